@@ -1,0 +1,89 @@
+"""Configs of the alignment stages (paper sections 2.3-2.5, 3.3)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from bim_align.configbase import StageConfig
+
+
+class BimConfig(StageConfig):
+    include_classes: list[str] = []
+    """IFC classes to keep (empty: all)."""
+    exclude_classes: list[str] = ["IfcOpeningElement", "IfcSpace", "IfcSite", "IfcAnnotation"]
+    """IFC classes to drop."""
+    exclude_ids: list[str] = []
+    """Element GlobalIds to drop (e.g. elements not built yet)."""
+    units: str | None = None
+    """Units of a mesh file (mm, cm, m); IFC files carry their own."""
+
+
+class InitConfig(StageConfig):
+    n_samples: int = 20000
+    """Points sampled on the BIM for scale, PCA and footprint scoring."""
+    footprint_resolution: int = 128
+    """Footprint raster cells along the scene's longest extent."""
+    use_up_prior: bool = True
+    """Break near-ties between candidates with the reconstruction's up direction (beyond the paper)."""
+    tie_tolerance: float = 0.05
+    """Candidates whose score is within this of the best are treated as tied."""
+
+
+class IcpConfig(StageConfig):
+    enabled: bool = False
+    """Run the ICP-with-scale peer as a stage."""
+    max_iterations: int = 50
+    """ICP iterations per phase."""
+    distance_factor: float = 5.0
+    """Correspondence distance as a multiple of the building cloud's point spacing."""
+
+
+class TrainConfig(StageConfig):
+    """One 3DGS alignment phase (coarse or fine)."""
+
+    n_points: int = 500_000
+    """P: points sampled on the BIM for the Gaussian means."""
+    iterations: int = 500
+    """Optimisation steps."""
+    views_per_step: int = 20
+    """K: views whose mean loss is taken per step."""
+    lr_start: float = 1e-1
+    """Sim(3) learning rate at step 0 (after warm-up)."""
+    lr_end: float = 1e-2
+    """Sim(3) learning rate at the last step (exponential decay)."""
+    mask: Literal["M0", "M1", "M3", "none"] = "M0"
+    """Mask multiplied into the losses."""
+    image_scale: float = 1.0
+    """Render resolution as a fraction of the survey images."""
+    lambda_dssim: float = 0.2
+    """Weight of D-SSIM inside the RGB loss."""
+    lambda_rgb: float = 1.0
+    """Weight of the RGB loss."""
+    lambda_depth: float = 0.1
+    """Weight of the inverse-depth L1 loss."""
+    sh_degree: int = 0
+    """Spherical-harmonics degree of the Gaussian colours."""
+    seed: int = 0
+    """Seed of the view sampler and of the point sampling."""
+
+
+PRESETS: dict[str, dict[str, dict]] = {
+    "quick": {
+        "bim": {}, "init": {"n_samples": 10000}, "icp": {},
+        "coarse": {"n_points": 20000, "iterations": 150, "views_per_step": 4, "image_scale": 0.5},
+        "fine": {"n_points": 40000, "iterations": 150, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
+                 "mask": "M3"},
+    },
+    "default": {
+        "bim": {}, "init": {}, "icp": {},
+        "coarse": {"n_points": 100000, "iterations": 500, "views_per_step": 8, "image_scale": 0.5},
+        "fine": {"n_points": 200000, "iterations": 1500, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
+                 "mask": "M3"},
+    },
+    "paper": {
+        "bim": {}, "init": {}, "icp": {},
+        "coarse": {"n_points": 500_000, "iterations": 500, "views_per_step": 20, "lr_start": 1e-1, "lr_end": 1e-2},
+        "fine": {"n_points": 500_000, "iterations": 30_000, "views_per_step": 1, "lr_start": 1e-3, "lr_end": 1e-4,
+                 "mask": "M3"},
+    },
+}

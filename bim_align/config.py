@@ -1,0 +1,119 @@
+"""The pipeline config: one documented sub-config per stage, named presets, YAML/JSON loading.
+
+Each stage's config class and its preset overrides live beside the stage (``<pkg>/config.py``);
+this module composes them. ``resolve_config`` is what the CLI and flows call; the resolved config
+is saved into ``run.json`` so a run can be reproduced from its folder.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import Field, ValidationError
+
+from bim_align.align import config as align_cfg
+from bim_align.configbase import StageConfig
+from bim_align.errors import InputError
+from bim_align.evaluate import config as eval_cfg
+from bim_align.priors import config as priors_cfg
+from bim_align.reconstruct import config as recon_cfg
+from bim_align.synthetic import config as synth_cfg
+
+PresetName = Literal["quick", "default", "paper"]
+PRESET_NAMES: tuple[str, ...] = ("quick", "default", "paper")
+
+
+class PipelineConfig(StageConfig):
+    preset: str = "default"
+    """Name of the preset this config started from."""
+    seed: int = 0
+    """Global seed; stage seeds derive from it."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Torch device for rendering and optimisation."""
+    render_backend: Literal["auto", "torch", "gsplat"] = "auto"
+    """Rasterizer backend: gsplat on CUDA, our torch rasterizer elsewhere."""
+    synth: synth_cfg.SynthConfig = Field(default_factory=synth_cfg.SynthConfig)
+    """Synthetic survey generator."""
+    sfm: recon_cfg.SfmConfig = Field(default_factory=recon_cfg.SfmConfig)
+    """Structure from motion."""
+    dense: recon_cfg.DenseConfig = Field(default_factory=recon_cfg.DenseConfig)
+    """Dense cloud."""
+    building: recon_cfg.BuildingConfig = Field(default_factory=recon_cfg.BuildingConfig)
+    """Building extraction."""
+    bim: align_cfg.BimConfig = Field(default_factory=align_cfg.BimConfig)
+    """BIM loading and filtering."""
+    init: align_cfg.InitConfig = Field(default_factory=align_cfg.InitConfig)
+    """Initial alignment."""
+    icp: align_cfg.IcpConfig = Field(default_factory=align_cfg.IcpConfig)
+    """ICP-with-scale peer."""
+    coarse: align_cfg.TrainConfig = Field(default_factory=align_cfg.TrainConfig)
+    """Coarse 3DGS alignment."""
+    fine: align_cfg.TrainConfig = Field(default_factory=lambda: align_cfg.TrainConfig(mask="M3"))
+    """Fine 3DGS alignment."""
+    priors: priors_cfg.PriorsConfig = Field(default_factory=priors_cfg.PriorsConfig)
+    """Masks and depth."""
+    evaluate: eval_cfg.EvaluateConfig = Field(default_factory=eval_cfg.EvaluateConfig)
+    """Overlays and reports."""
+
+
+_STAGE_PRESETS = (recon_cfg.PRESETS, align_cfg.PRESETS, priors_cfg.PRESETS, synth_cfg.PRESETS, eval_cfg.PRESETS)
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def preset(name: str) -> PipelineConfig:
+    """The named preset: 'quick' (CI, 2 CPU cores), 'default' (a laptop or one GPU), 'paper'."""
+    if name not in PRESET_NAMES:
+        raise InputError(f"unknown preset {name!r}; choose one of {', '.join(PRESET_NAMES)}")
+    data: dict[str, Any] = {"preset": name}
+    for table in _STAGE_PRESETS:
+        data = _deep_merge(data, table.get(name, {}))
+    if name == "paper":
+        data["render_backend"] = "auto"
+    return PipelineConfig.model_validate(data)
+
+
+def load_overrides(path: str | Path) -> dict[str, Any]:
+    """Read a YAML or JSON config file into a dict of overrides."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"config file {p} does not exist")
+    try:
+        text = p.read_text()
+        data = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as e:
+        raise InputError(f"config file {p} does not parse: {e}") from e
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise InputError(f"config file {p} must hold a mapping at the top level")
+    return data
+
+
+def resolve_config(
+    preset_name: str = "default",
+    config_file: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> PipelineConfig:
+    """Preset, then the config file, then explicit overrides; validated."""
+    data = preset(preset_name).model_dump()
+    if config_file is not None:
+        file_over = load_overrides(config_file)
+        if "preset" in file_over and file_over["preset"] != preset_name:
+            data = preset(str(file_over["preset"])).model_dump()
+        data = _deep_merge(data, file_over)
+    if overrides:
+        data = _deep_merge(data, overrides)
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as e:
+        src = f" (from {config_file})" if config_file else ""
+        raise InputError(f"invalid config{src}: {e}") from e

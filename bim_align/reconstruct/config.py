@@ -1,0 +1,67 @@
+"""Configs of the as-built reconstruction stages (paper section 2.2)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from bim_align.configbase import StageConfig
+
+
+class SfmConfig(StageConfig):
+    camera_model: str = "SIMPLE_RADIAL"
+    """COLMAP camera model for all images."""
+    single_camera: bool = True
+    """Share one set of intrinsics across the survey (one drone camera)."""
+    matcher: Literal["auto", "exhaustive", "sequential", "vocabtree"] = "auto"
+    """Matching strategy; 'auto' picks exhaustive up to `exhaustive_max_images`, else sequential with loops."""
+    exhaustive_max_images: int = 120
+    """Largest survey matched exhaustively under matcher='auto'."""
+    sequential_overlap: int = 10
+    """Neighbours matched on each side in sequential matching."""
+    mapper: Literal["incremental", "global"] = "incremental"
+    """COLMAP mapper."""
+    max_image_size: int = 3200
+    """SIFT extraction downscales larger images to this size (pixels, longest side)."""
+    max_num_features: int = 8192
+    """SIFT features kept per image."""
+    min_registered_fraction: float = 0.5
+    """SfM registering fewer than this fraction of usable images is an error."""
+    num_threads: int = 2
+    """CPU threads for extraction and matching."""
+
+
+class DenseConfig(StageConfig):
+    method: Literal["auto", "patch_match_cuda", "torch_mvs"] = "auto"
+    """Dense method; 'auto' uses COLMAP PatchMatch when pycolmap has CUDA, else our torch MVS."""
+    max_image_size: int = 640
+    """Longest side of the images the depth maps are computed at."""
+    num_source_views: int = 4
+    """Neighbouring views per reference view, chosen by SfM covisibility."""
+    num_depth_planes: int = 128
+    """Depth hypotheses of the plane sweep."""
+    ncc_window: int = 5
+    """Side of the NCC window in pixels."""
+    min_consistent_views: int = 2
+    """A depth survives when at least this many source views agree with it geometrically."""
+    depth_rel_tolerance: float = 0.01
+    """Relative depth disagreement under which two views agree."""
+
+
+class BuildingConfig(StageConfig):
+    voxel_size_factor: float = 1.0
+    """Voxel size for downsampling, as a multiple of the cloud's median neighbour spacing."""
+    eps_factor: float = 4.0
+    """DBSCAN eps as a multiple of the median neighbour spacing."""
+    min_points: int = 10
+    """DBSCAN min_points."""
+    remove_ground: bool = True
+    """Remove the dominant ground plane by RANSAC before clustering."""
+    ground_distance_factor: float = 3.0
+    """RANSAC inlier distance as a multiple of the median neighbour spacing."""
+
+
+PRESETS: dict[str, dict[str, dict]] = {
+    "quick": {"sfm": {}, "dense": {"max_image_size": 320, "num_depth_planes": 96}, "building": {}},
+    "default": {"sfm": {}, "dense": {}, "building": {}},
+    "paper": {"sfm": {}, "dense": {"max_image_size": 960}, "building": {}},
+}
