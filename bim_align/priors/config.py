@@ -10,8 +10,9 @@ PAPER_BACKGROUND_PROMPTS = ["dirt", "bush", "tree", "car", "sky", "crane", "cont
 
 
 class PriorsConfig(StageConfig):
-    segmenter: Literal["auto", "onnx", "projected_cloud", "synthetic_labels"] = "auto"
-    """M0 source: 'auto' = ONNX when a model is configured, else the no-weights projected building cloud."""
+    segmenter: Literal["auto", "onnx", "onnx_prompt", "projected_cloud", "synthetic_labels"] = "auto"
+    """M0 source: 'auto' = ONNX semantic model when configured, else the prompt model (background prompts)
+    when configured, else the no-weights projected building cloud. 'synthetic_labels' is for tests/demo."""
     segmentation_model: str | None = None
     """Path to an ONNX semantic segmentation model."""
     segmentation_classes: str | None = None
@@ -34,6 +35,38 @@ class PriorsConfig(StageConfig):
     """Views with fewer visible SfM points are dropped from depth supervision."""
     max_calibration_residual: float = 0.1
     """Views whose robust relative residual exceeds this are dropped."""
+    segmentation_input_size: list[int] = [512, 512]
+    """(height, width) the ONNX segmenter's input is resized to when the model's input size is dynamic."""
+    segmentation_mean: list[float] = [0.485, 0.456, 0.406]
+    """Per-channel RGB mean subtracted from [0,1] pixels before segmentation (ImageNet, as SegFormer)."""
+    segmentation_std: list[float] = [0.229, 0.224, 0.225]
+    """Per-channel RGB std dividing [0,1] pixels before segmentation."""
+    instance_vocabulary: str | None = None
+    """Path to a JSON list of the text prompts baked into the ONNX decoder, in prompt-id order."""
+    instance_prompts: list[str] = PAPER_BACKGROUND_PROMPTS + ["building", "wall", "slab", "column", "roof", "window"]
+    """Text prompts whose instances refine M1 into M2."""
+    instance_input_size: list[int] = [1008, 1008]
+    """(height, width) of the instance encoder's input when the model's input size is dynamic."""
+    instance_score_threshold: float = 0.5
+    """Instances whose decoder score is below this are discarded."""
+    superpixel_scale: float = 0.5
+    """Felzenszwalb scale as a fraction of the image diagonal in pixels (larger = bigger segments)."""
+    superpixel_min_size_fraction: float = 0.001
+    """Smallest superpixel as a fraction of the image area."""
+    projection_close_factor: float = 2.0
+    """Closing kernel of the projected-cloud mask, in multiples of the projected point spacing."""
+    projection_depth_tolerance: float = 3.0
+    """Building points further than this many point spacings behind the dense z-buffer are occluded."""
+    depth_input_size: list[int] = [518, 518]
+    """(height, width) of the ONNX depth model's input when dynamic (multiples of 14 for ViT models)."""
+    depth_mean: list[float] = [0.485, 0.456, 0.406]
+    """Per-channel RGB mean of the depth model's normalisation."""
+    depth_std: list[float] = [0.229, 0.224, 0.225]
+    """Per-channel RGB std of the depth model's normalisation."""
+    calibration_inlier_threshold: float = 0.05
+    """RANSAC inlier threshold on inverse depth, relative to the median target inverse depth."""
+    calibration_iterations: int = 200
+    """RANSAC hypotheses per view (seeded)."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {"quick": {"priors": {}}, "default": {"priors": {}}, "paper": {"priors": {}}}
