@@ -24,9 +24,18 @@ if TYPE_CHECKING:
     from bim_align.cameras import Camera
 
 __all__ = [
-    "sim3_matrix", "decompose_sim3", "invert_sim3", "apply", "apply_rotation", "compose",
-    "rotation_angle_deg", "project_to_so3", "umeyama", "fit_sim3_cameras", "transform_camera",
+    "apply",
+    "apply_rotation",
+    "compose",
+    "decompose_sim3",
+    "fit_sim3_cameras",
+    "invert_sim3",
+    "project_to_so3",
+    "rotation_angle_deg",
     "sim3_difference",
+    "sim3_matrix",
+    "transform_camera",
+    "umeyama",
 ]
 
 
