@@ -28,6 +28,10 @@ class SfmConfig(StageConfig):
     """SfM registering fewer than this fraction of usable images is an error."""
     num_threads: int = 2
     """CPU threads for extraction and matching."""
+    vocab_tree_path: str = ""
+    """COLMAP vocabulary tree file for matcher='vocabtree' and sequential loop detection ('' = none)."""
+    random_seed: int = 0
+    """Seed of COLMAP's RANSAC and mapper sampling."""
 
 
 class DenseConfig(StageConfig):
@@ -45,6 +49,26 @@ class DenseConfig(StageConfig):
     """A depth survives when at least this many source views agree with it geometrically."""
     depth_rel_tolerance: float = 0.01
     """Relative depth disagreement under which two views agree."""
+    max_reproj_px: float = 1.0
+    """Forward-backward reprojection error (MVS pixels) under which two views agree."""
+    min_ncc: float = 0.5
+    """Pixels whose best NCC score (mean over the better half of the sources) is lower are dropped."""
+    min_texture: float = 0.01
+    """Pixels whose window intensity std (intensities in [0,1]) is lower are textureless and dropped."""
+    depth_range_margin: float = 0.2
+    """Relative widening of the per-view depth range taken from the visible sparse points."""
+    min_triangulation_angle_deg: float = 3.0
+    """Source views seeing the shared sparse points under a smaller median angle are ranked last."""
+    refine_steps: int = 9
+    """Hypotheses of the second, per-pixel sweep around the coarse winner (1 = no refinement)."""
+    refine_span: float = 1.0
+    """Half-width of the refinement sweep, in coarse inverse-depth steps."""
+    plane_chunk: int = 16
+    """Depth hypotheses scored per batch (memory vs. speed)."""
+    fusion_voxel_factor: float = 1.0
+    """Fusion voxel size as a multiple of the median pixel footprint (depth / focal)."""
+    num_threads: int = 2
+    """Torch CPU threads of our MVS."""
 
 
 class BuildingConfig(StageConfig):
