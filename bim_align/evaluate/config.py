@@ -12,6 +12,16 @@ class EvaluateConfig(StageConfig):
     """Views shown in the all-stages contact sheet."""
     edge_angle_deg: float = 30.0
     """Dihedral angle above which a mesh edge is drawn as a feature edge."""
+    overlay_max_side: int = 1600
+    """Overlays are drawn at most this many pixels on the photo's long side (photos are downscaled)."""
+    occlusion_tolerance: float = 0.01
+    """An edge sample is hidden when the z-buffer is nearer by more than this fraction of its depth."""
+    occlusion_window_px: int = 1
+    """Half-size of the z-buffer window whose farthest depth an edge sample is tested against."""
+    min_run_px: int = 6
+    """Visible runs shorter than this are dropped (stubs of hidden edges at a visible vertex)."""
+    line_px: int = 2
+    """Overlay line width in pixels at the drawn resolution."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {"quick": {"evaluate": {}}, "default": {"evaluate": {}}, "paper": {"evaluate": {}}}
