@@ -1,0 +1,236 @@
+"""BIM ingestion: IFC/IFC-ZIP (ifcopenshell) and mesh files (trimesh) into one element-tagged mesh.
+
+Outputs in the run folder (``run/bim/``):
+  bim.ply        the merged triangle mesh in the BIM's own frame and units (float32 vertices: for
+                 viewers and open3d; coordinates far from the origin lose precision there)
+  mesh.npz       the authoritative copy: ``vertices`` float64 [V,3], ``faces`` int64 [F,3],
+                 ``face_element`` int32 [F] (index into elements.json's ``ids``)
+  elements.json  ``{"ids": [...], "classes": [...], "face_element": [...], "units", "alpha_cm_per_bim_unit"}``
+
+Units: IFC files carry their length unit (the mesh stays in it; alpha = cm per unit). Mesh files
+take ``cfg.units``, else a synthetic survey's ``site.json`` beside the file (``units`` and
+``alpha_cm_per_bim_unit``), else stay ``unknown`` (alpha None: metrics in cm are then not possible).
+Per-face element ids for mesh files come from a ``bim_elements.json`` / ``<stem>_elements.json``
+sidecar when its face count matches, else one element per scene node.
+
+Several files are merged into the first file's unit (one project's sub-models share a frame).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bim_align.align.config import BimConfig
+from bim_align.artifacts import BimArtifact
+from bim_align.errors import InputError
+from bim_align.io.ifc import ElementMesh, read_ifc, unit_name
+from bim_align.run_folder import RunFolder, atomic_dir
+
+MESH_SUFFIXES = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
+IFC_SUFFIXES = {".ifc", ".ifczip"}
+_UNIT_M = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001, "ft": 0.3048, "in": 0.0254}
+
+
+def metres_per_unit(units: str | None) -> float | None:
+    return None if units is None else _UNIT_M.get(units.strip().lower())
+
+
+def _sidecar_elements(path: Path, n_faces: int) -> tuple[np.ndarray, list[str], list[str]] | None:
+    for cand in (path.with_name(f"{path.stem}_elements.json"), path.with_name("bim_elements.json")):
+        if not cand.is_file():
+            continue
+        data = json.loads(cand.read_text())
+        fe = data.get("face_element")
+        if fe is None or len(fe) != n_faces:
+            continue
+        elements = {str(k): str(v) for k, v in (data.get("elements") or {}).items()}
+        keys = [str(x) for x in fe]
+        ids = list(dict.fromkeys(keys))
+        index = {k: i for i, k in enumerate(ids)}
+        return (np.array([index[k] for k in keys], dtype=np.int32), ids,
+                [elements.get(k, "element") for k in ids])
+    return None
+
+
+def _site_units(path: Path) -> tuple[str | None, float | None]:
+    site = path.with_name("site.json")
+    if site.is_file():
+        d = json.loads(site.read_text())
+        return d.get("units"), d.get("alpha_cm_per_bim_unit")
+    return None, None
+
+
+def read_mesh_file(path: str | Path, units: str | None = None) -> ElementMesh:
+    """A mesh file (OBJ/PLY/STL/GLB/GLTF/OFF) as an ElementMesh, scenes flattened with their transforms."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: BIM file not found")
+    try:
+        # process=False keeps the file's face order so a per-face sidecar still lines up.
+        scene = trimesh.load(str(path), force="scene", process=False, maintain_order=True)
+    except Exception as e:
+        raise InputError(f"{path}: trimesh could not read it ({type(e).__name__}: {e}); "
+                         "export OBJ, PLY, STL, GLB or IFC") from e
+    verts, faces, face_el, ids, classes = [], [], [], [], []
+    offset = 0
+    for node in scene.graph.nodes_geometry:
+        transform, geom_name = scene.graph[node]
+        geom = scene.geometry[geom_name]
+        if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+            continue
+        v = trimesh.transform_points(np.asarray(geom.vertices, dtype=np.float64), transform)
+        verts.append(v)
+        faces.append(np.asarray(geom.faces, dtype=np.int64) + offset)
+        face_el.append(np.full(len(geom.faces), len(ids), dtype=np.int32))
+        ids.append(str(node))
+        classes.append(str(geom_name))
+        offset += len(v)
+    if not faces:
+        raise InputError(f"{path}: the BIM has no triangle faces (point clouds and line drawings "
+                         "cannot be aligned); export the model's surfaces")
+    F = np.vstack(faces)
+    fe = np.concatenate(face_el)
+    side = _sidecar_elements(path, len(F))
+    if side is not None:
+        fe, ids, classes = side
+    site_units, site_alpha = _site_units(path)
+    u = units or site_units
+    m = metres_per_unit(u)
+    if m is None and site_alpha is not None and u == site_units:
+        m = float(site_alpha) / 100.0
+    return ElementMesh(np.vstack(verts), F, fe, ids, classes, u or "unknown", m, [str(path)])
+
+
+def _filter(mesh: ElementMesh, cfg: BimConfig, path: str) -> ElementMesh:
+    keep_el = np.ones(len(mesh.element_ids), dtype=bool)
+    if cfg.include_classes:
+        keep_el &= np.array([c in cfg.include_classes for c in mesh.element_classes], dtype=bool)
+    if cfg.exclude_classes:
+        keep_el &= ~np.array([c in cfg.exclude_classes for c in mesh.element_classes], dtype=bool)
+    if cfg.exclude_ids:
+        drop = set(cfg.exclude_ids)
+        keep_el &= ~np.array([i in drop for i in mesh.element_ids], dtype=bool)
+    if keep_el.all():
+        return mesh
+    if not keep_el.any():
+        raise InputError(f"{path}: the class/id filters remove every element "
+                         f"({len(mesh.element_ids)} elements); relax include_classes/exclude_classes/exclude_ids")
+    return _subset(mesh, keep_el)
+
+
+def _subset(mesh: ElementMesh, keep_el: np.ndarray) -> ElementMesh:
+    keep_f = keep_el[mesh.face_element]
+    new_index = np.cumsum(keep_el) - 1
+    F = mesh.faces[keep_f]
+    used, inv = np.unique(F, return_inverse=True)
+    return ElementMesh(mesh.vertices[used], inv.reshape(-1, 3).astype(np.int64),
+                       new_index[mesh.face_element[keep_f]].astype(np.int32),
+                       [i for i, k in zip(mesh.element_ids, keep_el) if k],
+                       [c for c, k in zip(mesh.element_classes, keep_el) if k],
+                       mesh.units, mesh.metres_per_unit, mesh.sources)
+
+
+def merge(meshes: list[ElementMesh]) -> ElementMesh:
+    """Merge meshes into the first one's unit (those with an unknown unit are taken as-is)."""
+    base = meshes[0]
+    verts, faces, fe, ids, classes = [], [], [], [], []
+    offset = 0
+    for m in meshes:
+        f = 1.0
+        if base.metres_per_unit and m.metres_per_unit:
+            f = m.metres_per_unit / base.metres_per_unit
+        verts.append(m.vertices * f)
+        faces.append(m.faces + offset)
+        fe.append(m.face_element + len(ids))
+        ids += m.element_ids
+        classes += m.element_classes
+        offset += len(m.vertices)
+    return ElementMesh(np.vstack(verts), np.vstack(faces), np.concatenate(fe).astype(np.int32), ids, classes,
+                       base.units, base.metres_per_unit, [s for m in meshes for s in m.sources])
+
+
+def read_bim_files(paths: list[str | Path], cfg: BimConfig) -> ElementMesh:
+    """Load and filter every file, then merge. Pure: writes nothing."""
+    if not paths:
+        raise InputError("no BIM file given; pass --bim FILE (IFC, IFC-ZIP, OBJ, PLY, STL, GLB)")
+    meshes = []
+    for p in paths:
+        p = Path(p)
+        suffix = p.suffix.lower()
+        if suffix in IFC_SUFFIXES:  # an IFC's own length unit wins over cfg.units: it is part of the file
+            m = read_ifc(p, cfg.include_classes, cfg.exclude_classes, cfg.exclude_ids)
+        elif suffix in MESH_SUFFIXES:
+            m = _filter(read_mesh_file(p, cfg.units), cfg, str(p))
+        else:
+            raise InputError(f"{p}: unsupported BIM format '{suffix}'; use IFC, IFC-ZIP, OBJ, PLY, STL, GLB or GLTF")
+        meshes.append(m)
+    return merge(meshes)
+
+
+def write_bim(mesh: ElementMesh, out_dir: Path) -> None:
+    import trimesh
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(str(out_dir / "bim.ply"))
+    np.savez_compressed(out_dir / "mesh.npz", vertices=mesh.vertices, faces=mesh.faces,
+                        face_element=mesh.face_element)
+    (out_dir / "elements.json").write_text(json.dumps({
+        "ids": mesh.element_ids, "classes": mesh.element_classes, "face_element": mesh.face_element.tolist(),
+        "units": mesh.units, "alpha_cm_per_bim_unit": mesh.alpha_cm_per_unit, "sources": mesh.sources}))
+
+
+def load_bim(paths: list[str], cfg: BimConfig, run: RunFolder) -> BimArtifact:
+    """Stage: read, filter and merge the BIM files into ``run/bim/`` and describe them."""
+    t0 = time.perf_counter()
+    mesh = read_bim_files([Path(p) for p in paths], cfg)
+    with atomic_dir(run.root / "bim") as tmp:
+        write_bim(mesh, tmp)
+    out = run.root / "bim"
+    art = BimArtifact(run_dir=str(run.root), sources=[str(Path(p).resolve()) for p in paths], units=mesh.units,
+                      alpha_cm_per_bim_unit=mesh.alpha_cm_per_unit, n_faces=len(mesh.faces),
+                      n_vertices=len(mesh.vertices), n_elements=len(mesh.element_ids),
+                      bounds=[mesh.vertices.min(0).tolist(), mesh.vertices.max(0).tolist()])
+    for key, name in (("mesh", "bim.ply"), ("npz", "mesh.npz"), ("elements", "elements.json")):
+        art.add_file(key, out / name)
+    classes: dict[str, int] = {}
+    for c in mesh.element_classes:
+        classes[c] = classes.get(c, 0) + 1
+    art.summary = {"classes": classes, "area": float(mesh_area(mesh.vertices, mesh.faces))}
+    art.wall_s = time.perf_counter() - t0
+    return art
+
+
+def mesh_area(vertices: np.ndarray, faces: np.ndarray) -> float:
+    a = vertices[faces[:, 1]] - vertices[faces[:, 0]]
+    b = vertices[faces[:, 2]] - vertices[faces[:, 0]]
+    return float(0.5 * np.linalg.norm(np.cross(a, b), axis=1).sum())
+
+
+def read_bim(bim: BimArtifact) -> ElementMesh:
+    """The mesh a ``load_bim`` stage wrote (float64, with element ids), for later stages."""
+    d = np.load(bim.path("npz"))
+    el = json.loads(bim.path("elements").read_text())
+    m_per_unit = metres_per_unit(bim.units)
+    if m_per_unit is None and bim.alpha_cm_per_bim_unit is not None:
+        m_per_unit = bim.alpha_cm_per_bim_unit / 100.0
+    return ElementMesh(d["vertices"], d["faces"], d["face_element"], el["ids"], el["classes"], bim.units,
+                       m_per_unit, list(bim.sources))
+
+
+__all__ = [
+    "load_bim",
+    "merge",
+    "mesh_area",
+    "metres_per_unit",
+    "read_bim",
+    "read_bim_files",
+    "read_mesh_file",
+    "unit_name",
+    "write_bim",
+]
