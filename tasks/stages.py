@@ -1,0 +1,246 @@
+"""One thin Prefect task per pipeline stage: no maths, only caching, retries, isolation and progress.
+
+Each task calls its library function (imported lazily, so a stage that is not built yet costs
+nothing until it is used) and returns the stage's pydantic artifact. Tasks are defined with the
+retry rule and the content-hash cache key; the flow binds the result storage (inside the run
+folder) and the per-stage timeout with ``Task.with_options`` at run time.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+
+from bim_align.artifacts import (AlignmentArtifact, Artifact, BimArtifact, BuildingCloudArtifact, DenseCloudArtifact,
+                                 MetricsArtifact, PriorsArtifact, ReconstructionArtifact, ReportArtifact,
+                                 SurveyArtifact)
+from bim_align.run_folder import RunFolder
+from tasks.runtime import (STAGE_TARGETS, ProgressFn, retry_delays, retry_on_transient, run_isolated,
+                           stage_cache_key)
+
+_COMMON: dict[str, Any] = dict(
+    cache_key_fn=stage_cache_key,
+    persist_result=True,
+    retries=2,
+    retry_delay_seconds=retry_delays(),
+    retry_jitter_factor=0.2,
+    retry_condition_fn=retry_on_transient,
+)
+
+
+def _call(target: str, *args: Any, isolate: bool = False, timeout_s: float | None = None,
+          progress: ProgressFn | None = None, **kwargs: Any) -> Any:
+    """Call a library stage function, in this process or in a killable subprocess."""
+    if isolate:
+        return run_isolated(target, *args, timeout_s=timeout_s, progress=progress, **kwargs)
+    module_name, _, fn_name = target.partition(":")
+    fn = getattr(importlib.import_module(module_name), fn_name)
+    if progress is not None:
+        kwargs["progress"] = progress
+    return fn(*args, **kwargs)
+
+
+# task name -> the library function it calls; its module's source is part of the cache key
+STAGE_TARGETS.update({
+    "scan-survey": "bim_align.io.images:scan_survey",
+    "ingest-mcap": "bim_align.io.mcap:ingest_mcap",
+    "sfm": "bim_align.reconstruct.sfm:run_sfm",
+    "dense": "bim_align.reconstruct.dense:run_dense",
+    "building": "bim_align.reconstruct.building:extract_building",
+    "load-bim": "bim_align.io.bim:load_bim",
+    "initial-alignment": "bim_align.align.initial:run_initial",
+    "icp": "bim_align.align.icp:run_icp",
+    "m0-and-depth": "bim_align.priors.stage:run_m0_and_depth",
+    "refined-masks": "bim_align.priors.stage:run_refined_masks",
+    "coarse-alignment": "bim_align.align.refine:run_coarse",
+    "fine-alignment": "bim_align.align.refine:run_fine",
+    "aligned-bim": "bim_align.io.bim:load_bim",
+    "metrics": "bim_align.evaluate.metrics:evaluate_run",
+    "report": "bim_align.evaluate.report:write_report",
+})
+
+
+def progress_reporter(key: str | None, description: str) -> ProgressFn:
+    """A progress callable (step, total, info) that keeps a Prefect progress artifact up to date.
+
+    Updates are throttled to whole percent steps so a 30k-step schedule does not flood the API.
+    """
+    from prefect.artifacts import create_progress_artifact, update_progress_artifact
+
+    artifact_id = create_progress_artifact(0.0, key=key, description=description)
+    last = {"pct": -1.0}
+
+    def report(step: int, total: int, info: dict[str, Any] | None = None) -> None:
+        pct = 100.0 * min(max(step, 0), max(total, 1)) / max(total, 1)
+        if pct - last["pct"] >= 1.0 or step >= total:
+            last["pct"] = pct
+            loss = (info or {}).get("loss")
+            text = description + (f" (step {step}/{total}, loss {loss:.4g})" if isinstance(loss, (int, float))
+                                  else f" (step {step}/{total})")
+            update_progress_artifact(artifact_id, pct, description=text)
+
+    return report
+
+
+# --- survey ---------------------------------------------------------------------------------------
+
+
+@task(name="scan-survey", **_COMMON)
+def scan_survey_task(image_dir: Path, run: RunFolder, source: str = "folder") -> SurveyArtifact:
+    """The photos of the survey: names, hashes, sizes, and the skipped files with the reason."""
+    from bim_align.io.images import scan_survey, write_survey
+
+    art = scan_survey(image_dir, run.root, source=source)
+    return write_survey(art, run.survey_json)
+
+
+
+@task(name="ingest-mcap", **_COMMON)
+def ingest_mcap_task(mcap_path: Path, run: RunFolder, options: Any = None) -> SurveyArtifact:
+    """Images and GPS fixes of an MCAP log, written as a survey folder inside the run folder."""
+    from bim_align.io.images import write_survey
+    from bim_align.io.mcap import McapConfig, ingest_mcap
+
+    art = ingest_mcap(mcap_path, run.root / "images", run.root, options or McapConfig())
+    return write_survey(art, run.survey_json)
+
+
+
+# --- reconstruction -------------------------------------------------------------------------------
+
+
+@task(name="sfm", **_COMMON)
+def sfm_task(survey: SurveyArtifact, cfg: Any, run: RunFolder, isolate: bool = True,
+             timeout_s: float | None = None) -> ReconstructionArtifact:
+    """COLMAP SfM (native code: isolated so a timeout really stops it)."""
+    return _call("bim_align.reconstruct.sfm:run_sfm", survey, cfg, run,
+                 isolate=isolate, timeout_s=timeout_s)
+
+
+@task(name="dense", **_COMMON)
+def dense_task(survey: SurveyArtifact, recon: ReconstructionArtifact, cfg: Any, run: RunFolder, device: str = "cpu",
+               isolate: bool = True, timeout_s: float | None = None) -> DenseCloudArtifact:
+    """Dense cloud (native/torch: isolated)."""
+    return _call("bim_align.reconstruct.dense:run_dense", survey, recon, cfg, run,
+                 isolate=isolate, timeout_s=timeout_s, device=device)
+
+
+@task(name="building", **_COMMON)
+def building_task(dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: Any,
+                  run: RunFolder) -> BuildingCloudArtifact:
+    """The building's points: ground removal and DBSCAN."""
+    return _call("bim_align.reconstruct.building:extract_building", dense, recon, cfg, run)
+
+
+@task(name="load-bim", **_COMMON)
+def load_bim_task(paths: list[Path], cfg: Any, run: RunFolder) -> BimArtifact:
+    """The BIM as a triangle mesh with per-face elements (``bim/``)."""
+    return _call("bim_align.io.bim:load_bim", [str(p) for p in paths], cfg, run)
+
+
+# --- alignment ------------------------------------------------------------------------------------
+
+
+@task(name="initial-alignment", **_COMMON)
+def initial_task(bim: BimArtifact, building: BuildingCloudArtifact, recon: ReconstructionArtifact, cfg: Any,
+                 run: RunFolder, seed: int = 0) -> AlignmentArtifact:
+    """24 cube rotations + PCA + footprint IoU (stage 'init')."""
+    return _call("bim_align.align.initial:run_initial", bim, building, recon, cfg,
+                 run, seed=seed)
+
+
+@task(name="icp", **_COMMON)
+def icp_task(bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: Any,
+             run: RunFolder) -> AlignmentArtifact:
+    """ICP with scale (stage 'icp')."""
+    return _call("bim_align.align.icp:run_icp", bim, building, alignment, cfg, run)
+
+
+@task(name="m0-and-depth", **_COMMON)
+def m0_depth_task(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact,
+                  building: BuildingCloudArtifact, cfg: Any, run: RunFolder, segmenter: Any = None) -> PriorsArtifact:
+    """Building masks M0 and calibrated depth."""
+    return _call("bim_align.priors.stage:run_m0_and_depth", survey, recon, dense, building,
+                 cfg, run, segmenter=segmenter)
+
+
+@task(name="refined-masks", **_COMMON)
+def refined_masks_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact,
+                       alignment: AlignmentArtifact, priors: PriorsArtifact, cfg: Any, run: RunFolder,
+                       stage: str = "coarse", segmenter: Any = None) -> PriorsArtifact:
+    """Masks M1..M3 from the BIM rendered at the coarse alignment."""
+    return _call("bim_align.priors.stage:run_refined_masks", survey, recon, bim,
+                 alignment, priors, cfg, run, stage=stage, segmenter=segmenter)
+
+
+def _train(phase: str, survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact,
+           alignment: AlignmentArtifact, priors: PriorsArtifact, cfg: Any, run: RunFolder, device: str,
+           backend: str, isolate: bool, timeout_s: float | None, artifact_key: str | None) -> AlignmentArtifact:
+    progress = progress_reporter(f"{artifact_key}-{phase}-progress" if artifact_key else None,
+                                 f"{phase} 3DGS alignment")
+    return _call(f"bim_align.align.refine:run_{phase}", survey, recon, bim, alignment, priors, cfg, run,
+                 isolate=isolate, timeout_s=timeout_s, progress=progress, device=device, backend=backend)
+
+
+@task(name="coarse-alignment", **_COMMON)
+def coarse_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: AlignmentArtifact,
+                priors: PriorsArtifact, cfg: Any, run: RunFolder, device: str = "cpu", backend: str = "auto",
+                isolate: bool = True, timeout_s: float | None = None,
+                artifact_key: str | None = None) -> AlignmentArtifact:
+    """Coarse 3DGS alignment of the Sim(3) (stage 'coarse'); reports progress to the UI."""
+    return _train("coarse", survey, recon, bim, alignment, priors, cfg, run, device, backend, isolate, timeout_s,
+                  artifact_key)
+
+
+
+@task(name="fine-alignment", **_COMMON)
+def fine_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: AlignmentArtifact,
+              priors: PriorsArtifact, cfg: Any, run: RunFolder, device: str = "cpu", backend: str = "auto",
+              isolate: bool = True, timeout_s: float | None = None,
+              artifact_key: str | None = None) -> AlignmentArtifact:
+    """Fine 3DGS alignment (stage 'fine'); reports progress to the UI."""
+    return _train("fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, isolate, timeout_s,
+                  artifact_key)
+
+
+
+# --- outputs --------------------------------------------------------------------------------------
+
+
+@task(name="aligned-bim", **_COMMON)
+def aligned_bim_task(bim: BimArtifact, alignment: AlignmentArtifact, run: RunFolder) -> Artifact:
+    """``aligned_bim.ply`` and ``.glb``: the BIM mesh moved into the SfM frame by the final similarity."""
+    import numpy as np
+    import trimesh
+
+    from bim_align.run_folder import atomic_file
+
+    t0 = time.perf_counter()
+    meshes = [k for k, f in bim.files.items() if f.path.lower().endswith((".ply", ".obj", ".glb", ".stl"))]
+    mesh = trimesh.load(bim.path(meshes[0]) if meshes else run.root / "bim" / "bim.ply", force="mesh")
+    mesh.apply_transform(np.asarray(alignment.bim_to_sfm, dtype=float))
+    art = Artifact(run_dir=str(run.root))
+    for key, path in (("ply", run.aligned_bim_ply), ("glb", run.aligned_bim_ply.with_suffix(".glb"))):
+        with atomic_file(path) as tmp:
+            mesh.export(tmp)
+        art.add_file(key, path)
+    art.summary = {"faces": int(len(mesh.faces)), "scale": float(alignment.scale)}
+    art.wall_s = time.perf_counter() - t0
+    return art
+
+
+@task(name="metrics", **_COMMON)
+def metrics_task(run: RunFolder, correspondences: Path, alignment: AlignmentArtifact) -> MetricsArtifact:
+    """``metrics.json`` from the annotated correspondences (alignment is keyed so new results re-evaluate)."""
+    return _call("bim_align.evaluate.metrics:evaluate_run", str(run.root), str(correspondences))
+
+
+@task(name="report", **_COMMON)
+def report_task(run: RunFolder, alignment: AlignmentArtifact | None = None,
+                metrics: MetricsArtifact | None = None) -> ReportArtifact:
+    """Overlays, ``report.md`` and ``report.html`` (keyed by what they show)."""
+    return _call("bim_align.evaluate.report:write_report", str(run.root))
