@@ -176,6 +176,8 @@ class BimArtifact(Artifact):
     n_vertices: int = 0
     n_elements: int = 0
     bounds: list[list[float]] = Field(default_factory=list)
+    up_axis: str | None = None
+    """The BIM's up axis ('z', 'y', '-y', ...) when known: IFC is z; mesh files take BimConfig.up_axis or site.json."""
 
 
 class InitCandidate(BaseModel):

@@ -44,10 +44,10 @@ def test_obj_with_synthetic_sidecar_and_site_units(tmp_path):
     (tmp_path / "bim.obj").write_text(trimesh.exchange.obj.export_obj(box, include_normals=False))
     fe = ["w1"] * 6 + ["w2"] * 6
     (tmp_path / "bim_elements.json").write_text(json.dumps({"face_element": fe, "elements": {"w1": "wall", "w2": "slab"}}))
-    (tmp_path / "site.json").write_text(json.dumps({"units": "mm", "alpha_cm_per_bim_unit": 0.1}))
+    (tmp_path / "site.json").write_text(json.dumps({"units": "mm", "alpha_cm_per_bim_unit": 0.1, "up_axis": "Y"}))
     m = read_mesh_file(tmp_path / "bim.obj")
     assert m.units == "mm" and m.alpha_cm_per_unit == pytest.approx(0.1)
-    assert m.element_ids == ["w1", "w2"] and m.element_classes == ["wall", "slab"]
+    assert m.element_ids == ["w1", "w2"] and m.element_classes == ["wall", "slab"] and m.up_axis == "y"
     assert np.bincount(m.face_element).tolist() == [6, 6]
     # A class filter applies to mesh files as well.
     only = read_bim_files([tmp_path / "bim.obj"], BimConfig(include_classes=["slab"]))
@@ -76,7 +76,7 @@ def test_schependomlaan_ifc_and_ifczip_merge_in_millimetres(tmp_path):
     run = RunFolder(tmp_path / "run")
     paths = [str(IFC_DIR / "YTONG-Kavel 01.ifc"), str(IFC_DIR / "ROOT-kalkzandsteen.ifczip")]
     art = load_bim(paths, BimConfig(), run)
-    assert art.units == "mm" and art.alpha_cm_per_bim_unit == pytest.approx(0.1)
+    assert art.units == "mm" and art.alpha_cm_per_bim_unit == pytest.approx(0.1) and art.up_axis == "z"
     assert art.n_elements == 93 + 135
     for key in ("mesh", "npz", "elements"):
         assert art.path(key).is_file()

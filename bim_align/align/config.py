@@ -16,6 +16,8 @@ class BimConfig(StageConfig):
     """Element GlobalIds to drop (e.g. elements not built yet)."""
     units: str | None = None
     """Units of a mesh file (mm, cm, m); IFC files carry their own."""
+    up_axis: str | None = None
+    """Up axis of a mesh file ('z', 'y', '-y', ...); IFC is always z, glTF defaults to y (its spec)."""
 
 
 class InitConfig(StageConfig):
@@ -27,6 +29,10 @@ class InitConfig(StageConfig):
     """Break near-ties between candidates with the reconstruction's up direction (beyond the paper)."""
     tie_tolerance: float = 0.05
     """Candidates whose score is within this of the best are treated as tied."""
+    extent_percentile: float = 1.0
+    """Percent trimmed at each end of the principal-frame extents used for scale (robust to stray points)."""
+    footprint_closing: int = 1
+    """Binary closing iterations applied to both footprints (fills gaps between sampled points)."""
 
 
 class IcpConfig(StageConfig):

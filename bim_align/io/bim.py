@@ -56,15 +56,29 @@ def _sidecar_elements(path: Path, n_faces: int) -> tuple[np.ndarray, list[str], 
     return None
 
 
-def _site_units(path: Path) -> tuple[str | None, float | None]:
+def _site_info(path: Path) -> dict:
     site = path.with_name("site.json")
-    if site.is_file():
-        d = json.loads(site.read_text())
-        return d.get("units"), d.get("alpha_cm_per_bim_unit")
-    return None, None
+    return json.loads(site.read_text()) if site.is_file() else {}
 
 
-def read_mesh_file(path: str | Path, units: str | None = None) -> ElementMesh:
+def normalize_axis(axis: str | None) -> str | None:
+    """'Z', '+z', 'z' -> 'z'; '-Y' -> '-y'; None stays None."""
+    if axis is None:
+        return None
+    a = str(axis).strip().lower().lstrip("+")
+    if a not in {"x", "y", "z", "-x", "-y", "-z"}:
+        raise InputError(f"up axis '{axis}' is not one of x, y, z, -x, -y, -z")
+    return a
+
+
+def axis_vector(axis: str) -> np.ndarray:
+    a = normalize_axis(axis)
+    v = np.zeros(3)
+    v["xyz".index(a[-1])] = -1.0 if a.startswith("-") else 1.0
+    return v
+
+
+def read_mesh_file(path: str | Path, units: str | None = None, up_axis: str | None = None) -> ElementMesh:
     """A mesh file (OBJ/PLY/STL/GLB/GLTF/OFF) as an ElementMesh, scenes flattened with their transforms."""
     import trimesh
 
@@ -99,12 +113,15 @@ def read_mesh_file(path: str | Path, units: str | None = None) -> ElementMesh:
     side = _sidecar_elements(path, len(F))
     if side is not None:
         fe, ids, classes = side
-    site_units, site_alpha = _site_units(path)
+    site = _site_info(path)
+    site_units, site_alpha = site.get("units"), site.get("alpha_cm_per_bim_unit")
     u = units or site_units
     m = metres_per_unit(u)
     if m is None and site_alpha is not None and u == site_units:
         m = float(site_alpha) / 100.0
-    return ElementMesh(np.vstack(verts), F, fe, ids, classes, u or "unknown", m, [str(path)])
+    up = up_axis or site.get("up_axis") or ("y" if path.suffix.lower() in {".glb", ".gltf"} else None)
+    return ElementMesh(np.vstack(verts), F, fe, ids, classes, u or "unknown", m, [str(path)],
+                       up_axis=normalize_axis(up))
 
 
 def _filter(mesh: ElementMesh, cfg: BimConfig, path: str) -> ElementMesh:
@@ -133,7 +150,7 @@ def _subset(mesh: ElementMesh, keep_el: np.ndarray) -> ElementMesh:
                        new_index[mesh.face_element[keep_f]].astype(np.int32),
                        [i for i, k in zip(mesh.element_ids, keep_el) if k],
                        [c for c, k in zip(mesh.element_classes, keep_el) if k],
-                       mesh.units, mesh.metres_per_unit, mesh.sources)
+                       mesh.units, mesh.metres_per_unit, mesh.sources, mesh.up_axis)
 
 
 def merge(meshes: list[ElementMesh]) -> ElementMesh:
@@ -152,7 +169,7 @@ def merge(meshes: list[ElementMesh]) -> ElementMesh:
         classes += m.element_classes
         offset += len(m.vertices)
     return ElementMesh(np.vstack(verts), np.vstack(faces), np.concatenate(fe).astype(np.int32), ids, classes,
-                       base.units, base.metres_per_unit, [s for m in meshes for s in m.sources])
+                       base.units, base.metres_per_unit, [s for m in meshes for s in m.sources], base.up_axis)
 
 
 def read_bim_files(paths: list[str | Path], cfg: BimConfig) -> ElementMesh:
@@ -166,7 +183,7 @@ def read_bim_files(paths: list[str | Path], cfg: BimConfig) -> ElementMesh:
         if suffix in IFC_SUFFIXES:  # an IFC's own length unit wins over cfg.units: it is part of the file
             m = read_ifc(p, cfg.include_classes, cfg.exclude_classes, cfg.exclude_ids)
         elif suffix in MESH_SUFFIXES:
-            m = _filter(read_mesh_file(p, cfg.units), cfg, str(p))
+            m = _filter(read_mesh_file(p, cfg.units, cfg.up_axis), cfg, str(p))
         else:
             raise InputError(f"{p}: unsupported BIM format '{suffix}'; use IFC, IFC-ZIP, OBJ, PLY, STL, GLB or GLTF")
         meshes.append(m)
@@ -182,7 +199,8 @@ def write_bim(mesh: ElementMesh, out_dir: Path) -> None:
                         face_element=mesh.face_element)
     (out_dir / "elements.json").write_text(json.dumps({
         "ids": mesh.element_ids, "classes": mesh.element_classes, "face_element": mesh.face_element.tolist(),
-        "units": mesh.units, "alpha_cm_per_bim_unit": mesh.alpha_cm_per_unit, "sources": mesh.sources}))
+        "units": mesh.units, "alpha_cm_per_bim_unit": mesh.alpha_cm_per_unit, "sources": mesh.sources,
+        "up_axis": mesh.up_axis}))
 
 
 def load_bim(paths: list[str], cfg: BimConfig, run: RunFolder) -> BimArtifact:
@@ -195,7 +213,7 @@ def load_bim(paths: list[str], cfg: BimConfig, run: RunFolder) -> BimArtifact:
     art = BimArtifact(run_dir=str(run.root), sources=[str(Path(p).resolve()) for p in paths], units=mesh.units,
                       alpha_cm_per_bim_unit=mesh.alpha_cm_per_unit, n_faces=len(mesh.faces),
                       n_vertices=len(mesh.vertices), n_elements=len(mesh.element_ids),
-                      bounds=[mesh.vertices.min(0).tolist(), mesh.vertices.max(0).tolist()])
+                      bounds=[mesh.vertices.min(0).tolist(), mesh.vertices.max(0).tolist()], up_axis=mesh.up_axis)
     for key, name in (("mesh", "bim.ply"), ("npz", "mesh.npz"), ("elements", "elements.json")):
         art.add_file(key, out / name)
     classes: dict[str, int] = {}
@@ -220,7 +238,7 @@ def read_bim(bim: BimArtifact) -> ElementMesh:
     if m_per_unit is None and bim.alpha_cm_per_bim_unit is not None:
         m_per_unit = bim.alpha_cm_per_bim_unit / 100.0
     return ElementMesh(d["vertices"], d["faces"], d["face_element"], el["ids"], el["classes"], bim.units,
-                       m_per_unit, list(bim.sources))
+                       m_per_unit, list(bim.sources), bim.up_axis)
 
 
 __all__ = [

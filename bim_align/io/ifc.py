@@ -50,6 +50,8 @@ class ElementMesh:
     metres_per_unit: float | None = None
     """Length of one unit in metres, when known."""
     sources: list[str] = field(default_factory=list)
+    up_axis: str | None = None
+    """'z', 'y', '-y', ... when known (IFC: z)."""
 
     @property
     def alpha_cm_per_unit(self) -> float | None:
@@ -139,4 +141,4 @@ def read_ifc(path: str | Path, include_classes: list[str] | None = None,
         raise InputError(f"{path}: the IFC parsed but produced no triangles ({len(products)} elements); "
                          "check that it holds 3D body representations")
     return ElementMesh(np.vstack(verts), np.vstack(faces), np.concatenate(face_el), ids, classes,
-                       unit_name(m_per_unit), m_per_unit, [str(path)])
+                       unit_name(m_per_unit), m_per_unit, [str(path)], up_axis="z")
