@@ -1,0 +1,418 @@
+"""The priors stages: M0 and calibrated inverse depth, then M1/M2/M3 from an alignment stage.
+
+Outputs (run folder contract): ``priors/masks/{M0,M1,M2,M3}/<stem>.png`` (0/255),
+``priors/depth/<stem>.npy`` (inverse depth float32 in SfM units, 0 = invalid; only for views whose
+calibration passed), ``priors/calibration.json`` and ``priors/index.json`` (per-image input hashes:
+an image whose output exists with the same input hash is skipped). Every product is at the SfM
+camera's resolution; photos of another size are resized to it first.
+
+``validate_models(cfg)`` checks every configured model file in milliseconds and is meant to run
+before any long stage.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from bim_align.artifacts import (
+    BimArtifact, BuildingCloudArtifact, DenseCloudArtifact, PriorsArtifact, ReconstructionArtifact,
+    SurveyArtifact,
+)
+from bim_align.cameras import Camera
+from bim_align.errors import InputError
+from bim_align.hashing import sha256_bytes, sha256_file, sha256_tree
+from bim_align.io.colmap import SparseModel, read_sparse_model
+from bim_align.priors.calibration import ViewCalibration, calibrate_view
+from bim_align.priors.config import PriorsConfig
+from bim_align.priors.depth import OnnxDepthModel, check_depth_model, read_dense_inverse_depth
+from bim_align.priors.instances import InstanceSegmenter, OnnxPromptSegmenter, SuperpixelInstances, check_prompt_models
+from bim_align.priors.masks import MeshMaskRenderer, read_mask, refine_with_instances, refine_with_labels, \
+    transform_points, write_mask
+from bim_align.priors.models import load_names, read_signature, require_ranks
+from bim_align.priors.segmentation import (
+    BackgroundSegmenter, OnnxSemanticSegmenter, ProjectedCloudSegmenter, PromptBackgroundSegmenter,
+    background_ids,
+)
+from bim_align.run_folder import RunFolder, atomic_file, write_json_atomic
+
+# --- choosing and validating models ---------------------------------------------------------------
+
+
+def segmenter_kind(cfg: PriorsConfig) -> str:
+    if cfg.segmenter != "auto":
+        return cfg.segmenter
+    if cfg.segmentation_model:
+        return "onnx"
+    if cfg.instance_encoder and cfg.instance_decoder:
+        return "onnx_prompt"
+    return "projected_cloud"
+
+
+def instance_kind(cfg: PriorsConfig) -> str:
+    if cfg.instance_segmenter != "auto":
+        return cfg.instance_segmenter
+    return "onnx" if cfg.instance_encoder and cfg.instance_decoder else "superpixels"
+
+
+def depth_kind(cfg: PriorsConfig) -> str:
+    if cfg.depth_source != "auto":
+        return cfg.depth_source
+    return "onnx" if cfg.depth_model else "dense"
+
+
+def validate_models(cfg: PriorsConfig) -> dict[str, str]:
+    """Check every model file the config will use; ``InputError`` naming the file if any is unusable.
+
+    Reads only graph signatures and the name maps, so it takes milliseconds: the flow calls it
+    before SfM. Returns {role: resolved path} of the files checked.
+    """
+    checked: dict[str, str] = {}
+    seg, inst, dep = segmenter_kind(cfg), instance_kind(cfg), depth_kind(cfg)
+    if seg == "onnx":
+        if not cfg.segmentation_model or not cfg.segmentation_classes:
+            raise InputError("priors.segmenter='onnx' needs priors.segmentation_model (an .onnx file) and "
+                             "priors.segmentation_classes (a JSON list or {id: name} map)")
+        sig = read_signature(cfg.segmentation_model, "segmentation")
+        require_ranks(sig, "segmentation", first_input=(4,), first_output=(4,))
+        names = load_names(cfg.segmentation_classes, "segmentation classes")
+        if not background_ids(names, cfg.background_classes):
+            raise InputError(f"segmentation classes {cfg.segmentation_classes}: no class matches the background "
+                             f"classes {cfg.background_classes}; edit priors.background_classes or the class map")
+        c = sig.outputs[0].shape[1]
+        if isinstance(c, int) and c > 0 and max(names) >= c:
+            raise InputError(f"segmentation model {cfg.segmentation_model} outputs {c} classes but "
+                             f"{cfg.segmentation_classes} names id {max(names)}")
+        checked.update(segmentation_model=str(Path(cfg.segmentation_model).resolve()),
+                       segmentation_classes=str(Path(cfg.segmentation_classes).resolve()))
+    if seg == "onnx_prompt" or inst == "onnx":
+        if not (cfg.instance_encoder and cfg.instance_decoder and cfg.instance_vocabulary):
+            raise InputError("the ONNX prompt segmenter needs priors.instance_encoder, priors.instance_decoder and "
+                             "priors.instance_vocabulary (JSON list of the prompts baked into the decoder)")
+        check_prompt_models(cfg.instance_encoder, cfg.instance_decoder)
+        load_names(cfg.instance_vocabulary, "instance vocabulary")
+        checked.update(instance_encoder=str(Path(cfg.instance_encoder).resolve()),
+                       instance_decoder=str(Path(cfg.instance_decoder).resolve()),
+                       instance_vocabulary=str(Path(cfg.instance_vocabulary).resolve()))
+    if dep == "onnx":
+        if not cfg.depth_model:
+            raise InputError("priors.depth_source='onnx' needs priors.depth_model (an .onnx file)")
+        check_depth_model(cfg.depth_model)
+        checked["depth_model"] = str(Path(cfg.depth_model).resolve())
+    return checked
+
+
+def make_instance_segmenter(cfg: PriorsConfig) -> InstanceSegmenter:
+    if instance_kind(cfg) == "onnx":
+        validate_models(cfg)
+        return OnnxPromptSegmenter(cfg.instance_encoder, cfg.instance_decoder, cfg.instance_vocabulary,
+                                   input_size=cfg.instance_input_size, mean=cfg.segmentation_mean,
+                                   std=cfg.segmentation_std, score_threshold=cfg.instance_score_threshold)
+    return SuperpixelInstances(cfg.superpixel_scale, cfg.superpixel_min_size_fraction)
+
+
+def make_segmenter(cfg: PriorsConfig, sparse: SparseModel | None = None, dense_ply: Path | None = None,
+                   building_ply: Path | None = None) -> BackgroundSegmenter:
+    """The configured M0 segmenter ('synthetic_labels' is built by the caller: it needs the survey folder)."""
+    kind = segmenter_kind(cfg)
+    if kind == "onnx":
+        validate_models(cfg)
+        return OnnxSemanticSegmenter(cfg.segmentation_model, cfg.segmentation_classes, cfg.background_classes,
+                                     cfg.segmentation_input_size, cfg.segmentation_mean, cfg.segmentation_std)
+    if kind == "onnx_prompt":
+        return PromptBackgroundSegmenter(make_instance_segmenter(cfg.model_copy(update={"instance_segmenter": "onnx"})),
+                                         cfg.background_classes)
+    if kind == "projected_cloud":
+        if sparse is None or building_ply is None:
+            raise InputError("the projected-cloud segmenter needs the SfM model and dense/building.ply")
+        dense = read_points(dense_ply) if dense_ply is not None and dense_ply.is_file() else None
+        return ProjectedCloudSegmenter(read_points(building_ply), dense, sparse.cameras, cfg.projection_close_factor,
+                                       cfg.projection_depth_tolerance)
+    raise InputError(f"priors.segmenter='{kind}' must be passed in as a segmenter object "
+                     "(SyntheticLabelSegmenter(survey_dir)); it is for tests and the demo only")
+
+
+# --- inputs ---------------------------------------------------------------------------------------
+
+
+def read_points(path: str | Path) -> np.ndarray:
+    import open3d as o3d
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"point cloud {p} is missing: rerun the stage that writes it")
+    pts = np.asarray(o3d.io.read_point_cloud(str(p)).points, np.float64)
+    if len(pts) == 0:
+        raise InputError(f"point cloud {p} has no points")
+    return pts
+
+
+def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"BIM mesh {p} is missing: rerun the BIM stage")
+    m = trimesh.load(str(p), force="mesh", process=False)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def _file(art: Any, keys: tuple[str, ...], suffix: str, fallback: Path) -> Path:
+    """A file an upstream artifact names (by key, else by name ending), else the contract path."""
+    files = getattr(art, "files", {}) or {}
+    for k in keys:
+        if k in files:
+            return art.path(k)
+    for k, ref in files.items():
+        if ref.path.endswith(suffix):
+            return art.path(k)
+    return fallback
+
+
+def _sfm_dir(recon: ReconstructionArtifact) -> Path:
+    p = _file(recon, ("images",), "images.bin", Path(recon.run_dir) / "sfm" / "images.bin")
+    return p.parent
+
+
+def load_image(survey: SurveyArtifact, name: str, cam: Camera | None) -> np.ndarray:
+    """RGB uint8 at the camera's resolution."""
+    p = Path(survey.image_dir) / name
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"survey image {p} is unreadable")
+    img = np.ascontiguousarray(img[..., ::-1])
+    if cam is not None and img.shape[:2] != (cam.height, cam.width):
+        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    return img
+
+
+class _Index:
+    """``priors/index.json``: output key -> hash of the inputs it was made from."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.data: dict[str, str] = json.loads(path.read_text()) if path.is_file() else {}
+
+    def fresh(self, key: str, h: str, *outputs: Path) -> bool:
+        return self.data.get(key) == h and all(p.is_file() for p in outputs)
+
+    def set(self, key: str, h: str) -> None:
+        self.data[key] = h
+
+    def save(self) -> None:
+        write_json_atomic(self.path, dict(sorted(self.data.items())))
+
+
+def _h(*parts: Any) -> str:
+    return sha256_bytes(json.dumps(parts, sort_keys=True, default=str).encode())
+
+
+def _file_hash(p: Path | None) -> str:
+    return sha256_file(p) if p is not None and p.is_file() else "none"
+
+
+def _segmenter_key(seg: Any, cfg: PriorsConfig, dense_ply: Path | None, building_ply: Path | None) -> str:
+    """What an M0 mask depends on besides its image and camera."""
+    models = {k: _file_hash(Path(v)) for k, v in validate_models(cfg).items() if not k.startswith("depth")}
+    extra: dict[str, Any] = {}
+    if isinstance(seg, ProjectedCloudSegmenter):
+        extra = {"building": _file_hash(building_ply), "dense": _file_hash(dense_ply),
+                 "close": cfg.projection_close_factor, "tol": cfg.projection_depth_tolerance}
+    elif isinstance(seg, (OnnxSemanticSegmenter, PromptBackgroundSegmenter)):
+        extra = {"models": models, "size": [cfg.segmentation_input_size, cfg.instance_input_size],
+                 "norm": [cfg.segmentation_mean, cfg.segmentation_std], "score": cfg.instance_score_threshold}
+    return _h(getattr(seg, "name", type(seg).__name__), cfg.background_classes, extra)
+
+
+# --- stage 1: M0 and depth ------------------------------------------------------------------------
+
+
+def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact | None,
+                     building: BuildingCloudArtifact | None, cfg: PriorsConfig, run: RunFolder,
+                     segmenter: BackgroundSegmenter | None = None, *, depth_model: OnnxDepthModel | None = None
+                     ) -> PriorsArtifact:
+    """M0 for every registered image, and calibrated inverse depth; cached per image."""
+    t0 = time.perf_counter()
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    with run.stage("priors") as info:
+        validate_models(cfg)
+        sfm_dir = _sfm_dir(recon)
+        sparse = read_sparse_model(sfm_dir)
+        sfm_hash = sha256_tree(sfm_dir)
+        dense_ply = _file(dense, ("dense",), "dense.ply", run.dense_ply) if dense is not None else None
+        building_ply = _file(building, ("building",), "building.ply", run.building_ply) if building is not None \
+            else run.building_ply
+        if segmenter is None:
+            segmenter = make_segmenter(cfg, sparse, dense_ply, building_ply)
+        seg_key = _segmenter_key(segmenter, cfg, dense_ply, building_ply)
+        dkind = depth_kind(cfg)
+        if dkind == "onnx" and depth_model is None:
+            depth_model = OnnxDepthModel(cfg.depth_model, cfg.depth_input_size, cfg.depth_mean, cfg.depth_std)
+        depth_name = depth_model.name if dkind == "onnx" else "dense_depth_maps"
+        depth_key = _h(depth_name, _file_hash(Path(cfg.depth_model)) if dkind == "onnx" else "",
+                       cfg.min_calibration_points, cfg.max_calibration_residual, cfg.calibration_inlier_threshold,
+                       cfg.calibration_iterations, cfg.depth_input_size, cfg.depth_mean, cfg.depth_std)
+        dense_depth_dir = (Path(dense.run_dir) / dense.depth_dir) if dense is not None and dense.depth_dir \
+            else run.dense_dir / "depth"
+
+        m0_dir, depth_dir = run.mask_dir("M0"), run.depth_dir
+        m0_dir.mkdir(parents=True, exist_ok=True)
+        depth_dir.mkdir(parents=True, exist_ok=True)
+        index = _Index(run.priors_dir / "index.json")
+        calib_path = run.priors_dir / "calibration.json"
+        old_calib = {c["image"]: c for c in json.loads(calib_path.read_text()).get("views", [])} \
+            if calib_path.is_file() else {}
+        calib: list[ViewCalibration] = []
+        sha = {r.name: r.sha256 for r in survey.images}
+        computed = {"M0": 0, "depth": 0}
+        skipped_unregistered: list[str] = []
+        for rec in survey.images:
+            name = rec.name
+            cam = sparse.cameras.get(name)
+            if cam is None:
+                skipped_unregistered.append(name)
+                continue
+            stem = Path(name).stem
+            cam_key = _h(cam.to_json(), sfm_hash)
+            img = None
+            # M0
+            out = m0_dir / f"{stem}.png"
+            h = _h(seg_key, sha[name], cam_key)
+            if not index.fresh(f"M0/{stem}", h, out):
+                img = load_image(survey, name, cam)
+                write_mask(out, segmenter.segment(img, name))
+                index.set(f"M0/{stem}", h)
+                computed["M0"] += 1
+            # depth
+            out = depth_dir / f"{stem}.npy"
+            dense_map = dense_depth_dir / f"{stem}.npy"
+            h = _h(depth_key, sha[name], cam_key, _file_hash(dense_map) if dkind == "dense" else "")
+            prev = old_calib.get(name)
+            if index.fresh(f"depth/{stem}", h) and prev is not None and (out.is_file() or not prev["ok"]):
+                calib.append(ViewCalibration.model_validate(prev))
+                continue
+            pts = sparse.points[sparse.visibility.get(name, np.zeros(0, np.int64))]
+            kw = dict(min_points=cfg.min_calibration_points, max_residual=cfg.max_calibration_residual,
+                      inlier_threshold=cfg.calibration_inlier_threshold, iterations=cfg.calibration_iterations)
+            if dkind == "onnx":
+                img = load_image(survey, name, cam) if img is None else img
+                pred = depth_model.predict(img)
+                c = calibrate_view(pred, cam, pts, **kw)
+                inv = np.clip(c.scale * pred + c.shift, 0, None).astype(np.float32) if c.ok else None
+            elif not dense_map.is_file():
+                c = ViewCalibration(image=name, ok=False, reason=f"no dense depth map {dense_map.name}")
+                inv = None
+            else:
+                # metric already (SfM units): the fit only checks it, the map is kept as it is
+                inv = read_dense_inverse_depth(dense_map, (cam.height, cam.width))
+                c = calibrate_view(inv, cam, pts, valid=inv > 0, **kw)
+                inv = inv if c.ok else None
+            if inv is not None:
+                with atomic_file(out) as tmp:
+                    with open(tmp, "wb") as fh:
+                        np.save(fh, inv)
+            elif out.is_file():
+                out.unlink()
+            calib.append(c)
+            index.set(f"depth/{stem}", h)
+            computed["depth"] += 1
+        index.save()
+        dropped = {c.image: c.reason for c in calib if not c.ok}
+        write_json_atomic(calib_path, {"depth_source": depth_name, "applied_affine": dkind == "onnx",
+                                       "views": [c.model_dump(mode="json") for c in calib], "dropped": dropped})
+        art = PriorsArtifact(run_dir=str(run.root), segmenter=segmenter.name, depth_source=depth_name,
+                             mask_dirs={"M0": str(m0_dir.relative_to(run.root))},
+                             depth_dir=str(depth_dir.relative_to(run.root)), dropped_depth_views=dropped)
+        art.add_file("calibration", calib_path)
+        ok = [c for c in calib if c.ok]
+        art.summary = {
+            "n_views": len(calib), "n_depth_ok": len(ok), "n_depth_dropped": len(dropped),
+            "computed": computed, "unregistered": skipped_unregistered,
+            "median_calibration_residual": float(np.median([c.residual for c in ok])) if ok else None,
+            "masks_sha256": {"M0": sha256_tree(m0_dir, "*.png")}, "depth_sha256": sha256_tree(depth_dir, "*.npy"),
+        }
+        art.wall_s = time.perf_counter() - t0
+        info.update(segmenter=art.segmenter, depth_source=art.depth_source, computed=computed)
+    run.note(priors={"segmenter": art.segmenter, "depth_source": art.depth_source})
+    return art
+
+
+# --- stage 2: M1, M2, M3 --------------------------------------------------------------------------
+
+
+def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: Any,
+                      priors: PriorsArtifact, cfg: PriorsConfig, run: RunFolder, stage: str = "coarse",
+                      segmenter: InstanceSegmenter | None = None) -> PriorsArtifact:
+    """M1 from the BIM under ``alignment.stages[stage]``, M2 with instance masks (beta), M3 = M2 & M0."""
+    t0 = time.perf_counter()
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    stages = getattr(alignment, "stages", {}) or {}
+    if stage not in stages:
+        raise InputError(f"alignment has no stage '{stage}' (it has {sorted(stages)}): run that stage first")
+    T = np.asarray(stages[stage], np.float64)
+    with run.stage(f"masks_{stage}") as info:
+        sfm_dir = _sfm_dir(recon)
+        sparse = read_sparse_model(sfm_dir)
+        bim_path = _file(bim, ("mesh", "bim"), "bim.ply", run.root / "bim" / "bim.ply")
+        V, F = read_mesh(bim_path)
+        renderer = MeshMaskRenderer(transform_points(T, V), F)
+        inst = segmenter if segmenter is not None else make_instance_segmenter(cfg)
+        inst_key = _h(inst.name, {k: _file_hash(Path(v)) for k, v in validate_models(cfg).items()
+                                  if k.startswith("instance")}, cfg.instance_prompts, cfg.instance_score_threshold)
+        base_key = _h(T.tolist(), sha256_file(bim_path), sha256_tree(sfm_dir), inst_key, cfg.beta)
+        m0_dir = Path(priors.run_dir) / priors.mask_dirs.get("M0", "priors/masks/M0")
+        dirs = {k: run.mask_dir(k) for k in ("M1", "M2", "M3")}
+        for d in dirs.values():
+            d.mkdir(parents=True, exist_ok=True)
+        index = _Index(run.priors_dir / "index.json")
+        sha = {r.name: r.sha256 for r in survey.images}
+        computed, kept_total, stats = 0, 0, []
+        for rec in survey.images:
+            cam = sparse.cameras.get(rec.name)
+            if cam is None:
+                continue
+            stem = Path(rec.name).stem
+            m0_path = m0_dir / f"{stem}.png"
+            h = _h(base_key, sha[rec.name], cam.to_json(), _file_hash(m0_path))
+            outs = [dirs[k] / f"{stem}.png" for k in ("M1", "M2", "M3")]
+            if index.fresh(f"masks/{stem}", h, *outs):
+                continue
+            m0 = read_mask(m0_path)
+            m1 = renderer.mask(cam)
+            img = load_image(survey, rec.name, cam)
+            if isinstance(inst, SuperpixelInstances):
+                m2, kept = refine_with_labels(m1, inst.labels(img), cfg.beta)
+            else:
+                m2, kept = refine_with_instances(m1, inst.instances(img, cfg.instance_prompts), cfg.beta)
+            if m0.shape != m1.shape:
+                raise InputError(f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: "
+                                 "rerun run_m0_and_depth")
+            m3 = m2 & m0
+            for p, m in zip(outs, (m1, m2, m3)):
+                write_mask(p, m)
+            index.set(f"masks/{stem}", h)
+            computed += 1
+            kept_total += kept
+            stats.append((m1.mean(), m3.mean()))
+        index.save()
+        art = priors.model_copy(deep=True)
+        art.run_dir = str(run.root)
+        art.mask_dirs.update({k: str(d.relative_to(run.root)) for k, d in dirs.items()})
+        art.summary = dict(art.summary)
+        art.summary.update({
+            "refined_stage": stage, "instance_segmenter": inst.name, "beta": cfg.beta,
+            "masks_computed": computed, "instances_kept": kept_total,
+            "mean_M1_fraction": float(np.mean([s[0] for s in stats])) if stats else None,
+            "mean_M3_fraction": float(np.mean([s[1] for s in stats])) if stats else None,
+            "masks_sha256": {**art.summary.get("masks_sha256", {}),
+                             **{k: sha256_tree(d, "*.png") for k, d in dirs.items()}},
+        })
+        art.wall_s = time.perf_counter() - t0
+        info.update(instance_segmenter=inst.name, computed=computed)
+    run.note(priors={"instance_segmenter": inst.name, "refined_masks_stage": stage})
+    return art
