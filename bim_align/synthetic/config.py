@@ -18,10 +18,36 @@ class SynthConfig(StageConfig):
     """BIM/as-built 3D pairs for the manual baseline."""
     pair_noise_m: float = 0.02
     """Picking noise of the manual pairs, in metres."""
+    hfov_deg: float = 60.0
+    """Horizontal field of view of the survey camera."""
+    orbit_fraction: float = 0.84
+    """Share of the photos on the oblique orbit; the rest fly straight passes."""
+    elevation_deg: float = 35.0
+    """Orbit elevation above the building centre (oblique UAV views)."""
+    pass_elevation_step_deg: float = 12.0
+    """How much steeper the passes look than the orbit (kept under ~15 deg so they link)."""
+    supersample: int = 2
+    """Colour rays per pixel along each axis (anti-aliasing)."""
+    atlas_size: int = 2048
+    """Side of the building and ground texture atlases, in pixels (clutter gets half)."""
+    jpeg_quality: int = 92
+    """JPEG quality of the photos."""
+    noise_sigma: float = 1.5
+    """Sensor noise, in 8-bit grey levels."""
+    exposure_jitter: float = 0.08
+    """Per-photo exposure gain varies uniformly within 1 +- this."""
+    deviation_sigma_m: float = 0.008
+    """As-built deviation of each element from the BIM (rigid offset), standard deviation in metres."""
+    visibility_tol_rel: float = 0.0015
+    """A feature is visible if its pixel's ray hits the building within this share of the building diagonal."""
+    ring_px: float = 3.0
+    """Radius of the ring of pixels that must also see the building (at 320 px width; scales with width)."""
+    ring_depth_rel: float = 0.03
+    """Those ring pixels must be within this relative depth of the feature (keeps off silhouettes)."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {
-    "quick": {"synth": {"n_images": 24, "width": 320, "height": 240}},
-    "default": {"synth": {"n_images": 40, "width": 640, "height": 480}},
+    "quick": {"synth": {"n_images": 24, "width": 320, "height": 240, "orbit_fraction": 0.84}},
+    "default": {"synth": {"n_images": 40, "width": 640, "height": 480, "orbit_fraction": 0.7}},
     "paper": {"synth": {"n_images": 87, "width": 960, "height": 720}},
 }
