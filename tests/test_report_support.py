@@ -212,3 +212,34 @@ def recall_within(target: np.ndarray, drawn: np.ndarray, radius_px: float) -> fl
         return float("nan")
     dist = cv2.distanceTransform((~drawn).astype(np.uint8), cv2.DIST_L2, 5)
     return float((dist[target] <= radius_px).mean())
+
+
+def fixture_metrics(d: dict, alpha_cm: float = 0.1) -> dict:
+    """metrics.json of a box run, computed from its ground truth (the same contract evaluate_run writes).
+
+    Annotations are the BIM's corner points seen by each camera; the 2D error is the distance between
+    the projections under a stage's transform and under the ground truth, the 3D error the BIM-frame
+    distance between the annotated point and its position pulled back through the stage's transform.
+    """
+    bim = d["bim"]
+    q = np.unique(np.round(bim.vertices, 6), axis=0)
+    T_gt = d["T"]
+    out = {}
+    for stage, T in d["stage_T"].items():
+        Tinv = np.linalg.inv(T)
+        per_px, per_cm = {}, {}
+        for c in d["cams"]:
+            gt_uv, z = c.project(q @ T_gt[:3, :3].T + T_gt[:3, 3])
+            uv, _ = c.project(q @ T[:3, :3].T + T[:3, 3])
+            ok = z > 0
+            per_px[c.name] = float(np.sqrt(np.mean(np.sum((uv[ok] - gt_uv[ok]) ** 2, axis=1))))
+            x_sfm = q[ok] @ T_gt[:3, :3].T + T_gt[:3, 3]
+            back = x_sfm @ Tinv[:3, :3].T + Tinv[:3, 3]
+            per_cm[c.name] = float(alpha_cm * np.sqrt(np.mean(np.sum((back - q[ok]) ** 2, axis=1))))
+        px, cm = np.array(list(per_px.values())), np.array(list(per_cm.values()))
+        out[stage] = {"rmse_px": {"mean": float(px.mean()), "median": float(np.median(px)),
+                                  "p95": float(np.percentile(px, 95))},
+                      "rmse_cm": {"mean": float(cm.mean()), "median": float(np.median(cm)),
+                                  "p95": float(np.percentile(cm, 95))},
+                      "per_image_px": per_px, "per_image_cm": per_cm, "n_points": int(len(q) * len(d["cams"]))}
+    return {"run_dir": str(d["run"].root), "stages": out}

@@ -1,0 +1,471 @@
+"""The run report: ``OUT/report.md`` and a self-contained ``OUT/report.html``.
+
+What a site engineer reads to decide whether to trust an alignment: the survey and SfM statistics,
+the 24 initial candidates, per-stage wall times, the coarse/fine optimisation curves, the paper's
+Table 1 for this run (when correspondences were given) with error histograms, and the overlays.
+Plots are embedded in the HTML (base64 PNG) and written beside the Markdown under ``report_files/``;
+overlays are linked by paths relative to the run folder, so the folder can be moved or zipped.
+A partial run (a stage failed or was not run) still gets a report that says what is missing.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bim_align.artifacts import FileRef, ReportArtifact
+from bim_align.evaluate import plots
+from bim_align.evaluate.config import EvaluateConfig
+from bim_align.evaluate.overlays import OverlayResult, bim_mesh_path, ordered_stages, write_overlays
+from bim_align.run_folder import RunFolder, atomic_file
+
+ALIGN_STAGES = ("init", "icp", "coarse", "fine")
+STAGE_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale", "coarse": "Ours (coarse alignment)",
+                "fine": "Ours (fine alignment)", "manual": "Manual baseline", "oracle": "Oracle (ground truth)"}
+
+
+# --- a tiny document model rendered to both Markdown and HTML ---------------------------------------
+
+
+@dataclass
+class Doc:
+    blocks: list[tuple[str, Any]] = field(default_factory=list)
+
+    def h(self, level: int, text: str) -> None:
+        self.blocks.append(("h", (level, text)))
+
+    def p(self, text: str) -> None:
+        self.blocks.append(("p", text))
+
+    def bullets(self, items: list[str]) -> None:
+        if items:
+            self.blocks.append(("ul", items))
+
+    def table(self, header: list[str], rows: list[list[Any]]) -> None:
+        self.blocks.append(("table", (header, rows)))
+
+    def figure(self, rel_path: str, png: bytes, caption: str) -> None:
+        self.blocks.append(("fig", (rel_path, png, caption)))
+
+    def gallery(self, items: list[tuple[str, str]], caption: str) -> None:
+        """Linked images: (path relative to the run folder, alt text)."""
+        if items:
+            self.blocks.append(("gallery", (items, caption)))
+
+    def sheet(self, rel_path: str, caption: str) -> None:
+        """One large linked image (the contact sheet)."""
+        self.blocks.append(("sheet", (rel_path, caption)))
+
+    def markdown(self) -> str:
+        out: list[str] = []
+        for kind, v in self.blocks:
+            if kind == "h":
+                out.append("#" * v[0] + " " + v[1])
+            elif kind == "p":
+                out.append(v)
+            elif kind == "ul":
+                out.append("\n".join(f"- {x}" for x in v))
+            elif kind == "table":
+                header, rows = v
+                def md(c: Any) -> str:
+                    return _cell(c).replace("|", "\\|").replace("\n", " ")
+
+                out.append("| " + " | ".join(md(h) for h in header) + " |\n|" + "---|" * len(header) + "\n"
+                           + "\n".join("| " + " | ".join(md(c) for c in r) + " |" for r in rows))
+            elif kind == "fig":
+                out.append(f"![{v[2]}]({v[0]})\n\n*{v[2]}*")
+            elif kind == "sheet":
+                out.append(f"[![{v[1]}]({v[0]})]({v[0]})\n\n*{v[1]}*")
+            elif kind == "gallery":
+                items, caption = v
+                out.append(f"*{caption}*\n\n" + " ".join(f"[![{alt}]({p})]({p})" for p, alt in items))
+        return "\n\n".join(out) + "\n"
+
+    def html(self, title: str) -> str:
+        e = html.escape
+        body: list[str] = []
+        for kind, v in self.blocks:
+            if kind == "h":
+                body.append(f"<h{v[0]}>{e(v[1])}</h{v[0]}>")
+            elif kind == "p":
+                body.append(f"<p>{_inline(v)}</p>")
+            elif kind == "ul":
+                body.append("<ul>" + "".join(f"<li>{_inline(x)}</li>" for x in v) + "</ul>")
+            elif kind == "table":
+                header, rows = v
+                body.append("<table><thead><tr>" + "".join(f"<th>{e(h)}</th>" for h in header) + "</tr></thead><tbody>"
+                            + "".join("<tr>" + "".join(f"<td>{e(_cell(c))}</td>" for c in r) + "</tr>" for r in rows)
+                            + "</tbody></table>")
+            elif kind == "fig":
+                b64 = base64.b64encode(v[1]).decode()
+                body.append(f'<figure><img class="plot" alt="{e(v[2])}" src="data:image/png;base64,{b64}">'
+                            f"<figcaption>{e(v[2])}</figcaption></figure>")
+            elif kind == "sheet":
+                body.append(f'<figure><a href="{e(v[0])}"><img class="sheet" alt="{e(v[1])}" src="{e(v[0])}"></a>'
+                            f"<figcaption>{e(v[1])}</figcaption></figure>")
+            elif kind == "gallery":
+                items, caption = v
+                body.append('<figure><div class="gallery">' + "".join(
+                    f'<a href="{e(p)}"><img class="overlay" loading="eager" alt="{e(alt)}" src="{e(p)}"></a>'
+                    for p, alt in items) + f"</div><figcaption>{e(caption)}</figcaption></figure>")
+        # The check writes how many images decoded into the page (the browser test reads it).
+        check = ("<script>window.addEventListener('load',function(){var im=document.images,n=0;"
+                 "for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0)n++;}"
+                 "var d=document.getElementById('image-check');d.setAttribute('data-loaded',n);"
+                 "d.setAttribute('data-total',im.length);d.textContent=n+' of '+im.length+' images loaded';});"
+                 "</script>")
+        return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{e(title)}</title>"
+                f"<style>{_CSS}</style></head><body>\n" + "\n".join(body)
+                + f'\n<footer><span id="image-check" data-loaded="-1" data-total="-1">images not checked</span></footer>'
+                + check + "\n</body></html>\n")
+
+
+_CSS = """
+body{font-family:system-ui,-apple-system,'DejaVu Sans',sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;
+color:#1d232a;line-height:1.45}
+h1{border-bottom:2px solid #006eff}h2{margin-top:1.8em;border-bottom:1px solid #d0d7de}
+table{border-collapse:collapse;margin:0.6em 0;font-size:0.92em}
+th,td{border:1px solid #d0d7de;padding:3px 8px;text-align:right}th{background:#f1f4f8}
+td:first-child,th:first-child{text-align:left}
+img.plot{max-width:100%}figure{margin:1em 0}figcaption{color:#57606a;font-size:0.9em}
+.gallery{display:flex;flex-wrap:wrap;gap:6px}.gallery img{width:280px;height:auto;border:1px solid #d0d7de}
+img.sheet{max-width:100%}code{background:#f1f4f8;padding:0 3px}footer{color:#57606a;margin-top:2em;font-size:0.85em}
+"""
+
+
+def _cell(c: Any) -> str:
+    if c is None:
+        return "-"
+    if isinstance(c, float):
+        if not math.isfinite(c):
+            return "-"
+        return f"{c:.3g}" if abs(c) >= 1e4 or (abs(c) < 1e-2 and c != 0) else f"{c:.2f}"
+    return str(c)
+
+
+_LINK = re.compile(r"\[([^\]]+)\]\(([^)\s]+)\)")
+
+
+def _inline(text: str) -> str:
+    """Markdown `code` spans and [text](relative links) to HTML; everything else escaped."""
+    parts = html.escape(text, quote=False).split("`")
+    out = "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
+    return _LINK.sub(lambda m: f'<a href="{html.escape(m.group(2))}">{m.group(1)}</a>', out)
+
+
+# --- reading the run folder ---------------------------------------------------------------------------
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _stat(d: dict[str, Any] | None, *keys: str) -> float | None:
+    """First present of ``keys`` (e.g. 'median' or 'med') as a float."""
+    if not isinstance(d, dict):
+        return None
+    for k in keys:
+        v = d.get(k)
+        if isinstance(v, (int, float)):
+            return float(v)
+    return None
+
+
+def sfm_statistics(sfm_dir: Path) -> dict[str, Any] | None:
+    """Registered images, points, mean reprojection error and track length of a COLMAP model."""
+    from bim_align.io.colmap import read_sparse_model
+
+    try:
+        m = read_sparse_model(sfm_dir)
+    except Exception:
+        return None
+    n_obs = sum(len(v) for v in m.visibility.values())
+    return {"registered": len(m.cameras), "points": int(len(m.points)),
+            # COLMAP stores -1 for points whose error was never computed.
+            "mean_reprojection_error_px": float(np.mean(m.errors[m.errors >= 0])) if np.any(m.errors >= 0) else None,
+            "mean_track_length": n_obs / len(m.points) if len(m.points) else None,
+            "image_sizes": sorted({f"{c.width}x{c.height}" for c in m.cameras.values()}),
+            "camera_models": sorted({c.model for c in m.cameras.values()}),
+            "names": sorted(m.cameras)}
+
+
+def _sim3_summary(T: np.ndarray) -> tuple[float, float, float]:
+    """(scale, rotation angle deg, |t|) of a similarity."""
+    from bim_align.align.sim3 import decompose_sim3, rotation_angle_deg
+
+    s, R, t = decompose_sim3(T)
+    return s, rotation_angle_deg(R), float(np.linalg.norm(t))
+
+
+# --- the report -------------------------------------------------------------------------------------
+
+
+def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, overlays: bool = True,
+                 export: bool = True) -> ReportArtifact:
+    """Write overlays, ``aligned_bim.ply/.glb`` (when missing), ``report.md`` and ``report.html``.
+
+    Never fails because a stage is missing: every section says what it lacks instead.
+    """
+    t0 = time.perf_counter()
+    cfg = cfg or EvaluateConfig()
+    run = RunFolder(run_dir)
+    log = _read_json(run.run_json) or {}
+    survey = _read_json(run.survey_json)
+    align = _read_json(run.alignment_json)
+    metrics = _read_json(run.metrics_json)
+    missing: list[str] = []
+    files_dir = run.root / "report_files"
+    files_dir.mkdir(exist_ok=True)
+    for old in files_dir.glob("*.png"):  # plots of an earlier report that may not apply any more
+        old.unlink()
+    doc = Doc()
+    doc.h(1, f"BIM-Align report: {run.root.name}")
+    facts = [f"run folder `{run.root}`"]
+    if log.get("started"):
+        facts.append(f"started {log['started']}")
+    cfg_log = log.get("config") if isinstance(log.get("config"), dict) else {}
+    if cfg_log.get("preset"):
+        facts.append(f"preset `{cfg_log['preset']}`")
+    if log.get("seed") is not None:
+        facts.append(f"seed {log['seed']}")
+    if log.get("device"):
+        facts.append(f"device `{log['device']}`")
+    doc.p(", ".join(facts) + ".")
+    summary_at = len(doc.blocks)  # the verdict and the list of missing parts go here at the end
+
+    # aligned BIM export
+    if export and align and align.get("bim_to_sfm") is not None and bim_mesh_path(run.root).is_file():
+        from bim_align.evaluate.export import write_aligned_bim
+
+        if not run.aligned_bim_ply.is_file() or run.aligned_bim_ply.stat().st_mtime < run.alignment_json.stat().st_mtime:
+            try:
+                write_aligned_bim(bim_mesh_path(run.root), np.asarray(align["bim_to_sfm"]), run.aligned_bim_ply,
+                                  run.aligned_bim_ply.with_suffix(".glb"))
+            except Exception as e:  # the report must still come out
+                missing.append(f"aligned BIM export failed: {e}")
+
+    # survey
+    doc.h(2, "Survey")
+    if survey:
+        imgs = survey.get("images", [])
+        sizes = sorted({f"{r.get('width')}x{r.get('height')}" for r in imgs})
+        doc.bullets([f"{len(imgs)} images from `{survey.get('image_dir', '?')}` (source: {survey.get('source', '?')})",
+                     f"image sizes: {', '.join(sizes) or '-'}",
+                     f"{len(survey.get('skipped', []))} files skipped", f"{len(survey.get('gps', []))} GPS fixes"])
+        if survey.get("skipped"):
+            doc.table(["skipped file", "reason"], [[s.get("name"), s.get("reason")] for s in survey["skipped"][:50]])
+    else:
+        doc.p("survey.json missing: the survey stage did not run.")
+        missing.append("survey.json")
+
+    # SfM
+    doc.h(2, "Structure from motion")
+    sfm = sfm_statistics(run.sfm_dir)
+    if sfm:
+        total = len(survey.get("images", [])) if survey else None
+        unreg = sorted({r["name"] for r in survey.get("images", [])} - set(sfm["names"])) if survey else []
+        doc.table(["registered", "images", "3D points", "mean reprojection error (px)", "mean track length",
+                   "camera models"],
+                  [[sfm["registered"], total, sfm["points"], sfm["mean_reprojection_error_px"],
+                    sfm["mean_track_length"], ", ".join(sfm["camera_models"])]])
+        if unreg:
+            doc.p(f"Not registered ({len(unreg)}): " + ", ".join(unreg[:40]) + (" ..." if len(unreg) > 40 else ""))
+    else:
+        doc.p("No readable SfM model under `sfm/`.")
+        missing.append("SfM model (sfm/)")
+
+    # BIM and alignment
+    doc.h(2, "Alignment")
+    if align:
+        units = align.get("units") or {}
+        doc.p(f"BIM units: {units.get('bim', '?')}, alpha = {units.get('alpha_cm_per_bim_unit', '?')} cm per BIM unit. "
+              "Every stage matrix is the full BIM-to-SfM similarity after that stage.")
+        stages = align.get("stages") or {}
+        rows = []
+        prev = None
+        for st in ordered_stages(stages):
+            try:
+                T = np.asarray(stages[st], dtype=np.float64)
+                s, ang, tn = _sim3_summary(T)
+                change = "-"
+                if prev is not None:
+                    from bim_align.align.sim3 import sim3_difference
+
+                    dd = sim3_difference(T, prev)
+                    change = f"{dd['rotation_deg']:.3g} deg, x{dd['scale_ratio']:.4f}, {dd['translation']:.3g}"
+                rows.append([st, s, ang, tn, change])
+                prev = T
+            except (ValueError, TypeError) as e:
+                rows.append([st, None, None, None, f"invalid matrix: {e}"])
+        doc.table(["stage", "scale s", "rotation (deg)", "translation norm (SfM units)", "change from previous stage"], rows)
+        absent = [s for s in ALIGN_STAGES if s not in stages and not (s == "icp" and not _icp_expected(log))]
+        if absent:
+            doc.p("Stages without a result in alignment.json: " + ", ".join(absent) + ".")
+            missing.extend(f"alignment stage '{s}'" for s in absent)
+        if run.aligned_bim_ply.is_file():
+            doc.p("The aligned BIM in the SfM frame: [aligned_bim.ply](aligned_bim.ply)"
+                  + (", [aligned_bim.glb](aligned_bim.glb)." if run.aligned_bim_ply.with_suffix(".glb").is_file() else "."))
+    else:
+        doc.p("alignment.json missing: no alignment stage finished.")
+        missing.append("alignment.json")
+
+    # initial candidates
+    doc.h(2, "Initial alignment: the 24 rotation candidates")
+    cands = (align or {}).get("init_candidates") or []
+    if cands:
+        extra = [k for k in cands[0] if k not in ("rotation_index", "score") and
+                 isinstance(cands[0][k], (int, float, str, bool))][:4]
+        chosen = next((int(c["rotation_index"]) for c in cands if c.get("chosen")), None)
+        if chosen is None:
+            chosen = int(max(cands, key=lambda c: float(c.get("score", -np.inf)))["rotation_index"])
+        order = sorted(cands, key=lambda c: -float(c.get("score", -np.inf)))
+        doc.table(["rank", "rotation", "score", *extra, "chosen"],
+                  [[i + 1, c.get("rotation_index"), _f(c.get("score")), *[_f(c.get(k)) for k in extra],
+                    "yes" if int(c.get("rotation_index", -1)) == chosen else ""] for i, c in enumerate(order)])
+        if len(order) > 1:
+            margin = float(order[0].get("score", 0)) - float(order[1].get("score", 0))
+            doc.p(f"{len(cands)} candidates; the best leads the runner-up by {margin:.3g}"
+                  + (" (a near tie: check the overlays of the initial stage)." if abs(margin) < 0.02 else "."))
+        png = plots.candidates_figure(cands, chosen)
+        if png:
+            _figure(doc, files_dir, run.root, "candidates.png", png, "Score of each initial rotation candidate")
+    else:
+        doc.p("No initial candidates recorded (alignment.json lacks init_candidates).")
+        missing.append("initial candidates")
+
+    # timings
+    doc.h(2, "Stage wall times")
+    st_log = log.get("stages") if isinstance(log.get("stages"), dict) else {}
+    if st_log:
+        rows, times = [], {}
+        for name, rec in st_log.items():
+            rec = rec if isinstance(rec, dict) else {}
+            rows.append([name, rec.get("status", "?"), _f(rec.get("wall_s")), rec.get("error", "")])
+            if isinstance(rec.get("wall_s"), (int, float)):
+                times[name] = float(rec["wall_s"])
+        total = sum(times.values())
+        rows.append(["total", "", total, ""])
+        doc.table(["stage", "status", "wall time (s)", "error"], rows)
+        failed = [n for n, r in st_log.items() if isinstance(r, dict) and r.get("status") == "failed"]
+        if failed:
+            missing.extend(f"stage '{n}' failed" for n in failed)
+        png = plots.stage_times_figure(times)
+        if png:
+            _figure(doc, files_dir, run.root, "stage_times.png", png, "Wall time of each stage")
+    else:
+        doc.p("run.json has no stage records.")
+        missing.append("stage timings (run.json)")
+
+    # curves
+    doc.h(2, "Coarse and fine optimisation")
+    hist = (align or {}).get("history") or {}
+    hist = {k: v for k, v in hist.items() if isinstance(v, dict)}
+    png = plots.history_figure(hist)
+    if png:
+        doc.p("Recorded: " + "; ".join(f"{k}: {', '.join(plots.history_keys_present(v)) or 'nothing usable'}"
+                                        for k, v in hist.items()) + ".")
+        _figure(doc, files_dir, run.root, "history.png", png, "Loss and Sim(3) parameters against step")
+    else:
+        doc.p("No optimisation history in alignment.json (the coarse and fine stages did not run or recorded none).")
+        missing.append("coarse/fine optimisation history")
+
+    # Table 1
+    doc.h(2, "Accuracy (the paper's Table 1 for this run)")
+    mstages = (metrics or {}).get("stages") or {}
+    if mstages:
+        rows, per_image = [], {}
+        for st in ordered_stages(mstages):
+            m = mstages[st] if isinstance(mstages[st], dict) else {}
+            px, cm = m.get("rmse_px") or {}, m.get("rmse_cm") or {}
+            rows.append([STAGE_TITLES.get(st, st), _stat(px, "mean"), _stat(px, "median", "med"), _stat(px, "p95"),
+                         _stat(cm, "mean"), _stat(cm, "median", "med"), _stat(cm, "p95"), m.get("n_points")])
+            per_image[st] = {"px": m.get("per_image_px") or {}, "cm": m.get("per_image_cm") or {}}
+        doc.table(["method", "2D RMSE mean (px)", "2D median", "2D p95", "3D RMSE mean (cm)", "3D median", "3D p95",
+                   "points"], rows)
+        doc.p("Per-image RMSE of the annotated points, then mean, median and 95th percentile over images "
+              "(2D: projection of the aligned BIM point; 3D: back-projection of the annotated pixel, in cm).")
+        png = plots.error_histograms_figure(per_image)
+        if png:
+            _figure(doc, files_dir, run.root, "error_histograms.png", png, "Per-image RMSE per stage")
+    else:
+        doc.p("metrics.json missing: no correspondences were given, so accuracy is not measured "
+              "(run `bim-align evaluate --run DIR --correspondences FILE`).")
+        missing.append("metrics.json (accuracy)")
+
+    # overlays
+    doc.h(2, "Overlays")
+    ov = write_overlays(run.root, cfg) if overlays else OverlayResult(missing=["overlays not requested"])
+    if ov.contact_sheet:
+        doc.sheet(ov.contact_sheet,
+                  "Contact sheet. Rows: the photo, then each stage's aligned BIM edges (hidden lines removed); "
+                  "columns: views.")
+    for st, paths in ov.stages.items():
+        doc.gallery([(p, f"{st} {Path(p).stem}") for p in paths], f"Stage {st}: {len(paths)} views")
+    if ov.missing:
+        doc.bullets(ov.missing[:20])
+        if not ov.stages:
+            missing.append("overlays")
+
+    # verdict up front
+    head = Doc()
+    head.h(2, "Summary")
+    fin = _stat(((mstages.get("fine") or {}).get("rmse_px") if isinstance(mstages.get("fine"), dict) else None), "mean")
+    lines = []
+    if align and align.get("stages"):
+        lines.append("stages with a result: " + ", ".join(ordered_stages(align["stages"])))
+    if fin is not None:
+        lines.append(f"fine alignment 2D RMSE mean {fin:.2f} px")
+    lines.append("complete: nothing missing" if not missing else "missing: " + "; ".join(missing))
+    head.bullets(lines)
+    doc.blocks[summary_at:summary_at] = head.blocks
+
+    title = f"BIM-Align report: {run.root.name}"
+    with atomic_file(run.report_md) as tmp:
+        tmp.write_text(doc.markdown())
+    with atomic_file(run.report_html) as tmp:
+        tmp.write_text(doc.html(title))
+    art = ReportArtifact(run_dir=str(run.root), overlays=[p for ps in ov.stages.values() for p in ps])
+    art.add_file("report_md", run.report_md)
+    art.add_file("report_html", run.report_html)
+    if ov.contact_sheet:
+        art.add_file("contact_sheet", run.root / ov.contact_sheet)
+    for p in sorted(files_dir.glob("*.png")):
+        art.files[f"plot_{p.stem}"] = FileRef.of(p, run.root)
+    if run.aligned_bim_ply.is_file():
+        art.add_file("aligned_bim_ply", run.aligned_bim_ply)
+    art.summary = {"missing": missing, "stages": list(ov.stages), "overlay_views": ov.views,
+                   "n_overlays": len(art.overlays), "fine_rmse_px_mean": fin}
+    art.wall_s = time.perf_counter() - t0
+    return art
+
+
+def _f(v: Any) -> Any:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+
+
+def _icp_expected(log: dict[str, Any]) -> bool:
+    cfg = log.get("config") if isinstance(log.get("config"), dict) else {}
+    icp = cfg.get("icp") if isinstance(cfg.get("icp"), dict) else {}
+    return bool(icp.get("enabled", False))
+
+
+def _figure(doc: Doc, files_dir: Path, root: Path, name: str, png: bytes, caption: str) -> None:
+    path = files_dir / name
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(png)
+    doc.figure(str(path.relative_to(root)), png, caption)
