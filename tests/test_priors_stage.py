@@ -1,0 +1,116 @@
+"""The priors stage functions end to end on a ground-truth scene laid out as a run folder."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+from test_priors_helpers import BUILDING, make_scene, onnx_depth
+
+from bim_align.artifacts import (
+    AlignmentArtifact, BimArtifact, BuildingCloudArtifact, DenseCloudArtifact, ReconstructionArtifact,
+)
+from bim_align.io.images import scan_survey
+from bim_align.priors.config import PriorsConfig
+from bim_align.priors.masks import iou, read_mask
+from bim_align.priors.segmentation import SyntheticLabelSegmenter
+from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
+from bim_align.run_folder import RunFolder
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return make_scene(tmp_path_factory.mktemp("stage_scene"), n_views=4)
+
+
+def _inputs(root):
+    run = RunFolder(root)
+    survey = scan_survey(root / "images", root)
+    recon = ReconstructionArtifact(run_dir=str(root))
+    dense = DenseCloudArtifact(run_dir=str(root), depth_dir="dense/depth")
+    building = BuildingCloudArtifact(run_dir=str(root))
+    bim = BimArtifact(run_dir=str(root))
+    return run, survey, recon, dense, building, bim
+
+
+def _mean_iou(root, kind, scene):
+    return float(np.mean([iou(read_mask(root / "priors" / "masks" / kind / f"{n[:-4]}.png"),
+                              scene.labels[n] == BUILDING) for n in scene.cameras]))
+
+
+def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
+    run, survey, recon, dense, building, bim = _inputs(scene.root)
+    cfg = PriorsConfig()
+    pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
+    assert pri.segmenter == "projected_cloud" and pri.depth_source == "dense_depth_maps"
+    log = json.loads(run.run_json.read_text())
+    assert log["priors"] == {"segmenter": "projected_cloud", "depth_source": "dense_depth_maps"}
+    assert pri.summary["computed"] == {"M0": 4, "depth": 4}
+    # dense depth default: inverse of the dense z-depth, holes left at 0, every view calibrates to ~identity
+    calib = json.loads((scene.root / "priors" / "calibration.json").read_text())
+    for v in calib["views"]:
+        assert v["ok"] and abs(v["scale"] - 1) < 0.01 and abs(v["shift"]) < 1e-3, v
+    name = next(iter(scene.cameras))
+    inv = np.load(scene.root / "priors" / "depth" / f"{name[:-4]}.npy")
+    z = np.load(scene.root / "dense" / "depth" / f"{name[:-4]}.npy")
+    assert inv.dtype == np.float32 and np.allclose(inv[z > 0], 1 / z[z > 0]) and (inv[z == 0] == 0).all()
+
+    # M1 from a slightly wrong coarse alignment (as after the coarse stage), M2 and M3 from it
+    T = scene.bim_to_world.copy()
+    T[:3, 3] += [0.25, 0.0, 0.1]
+    align = AlignmentArtifact(run_dir=str(scene.root), bim_to_sfm=T.tolist(), stages={"coarse": T.tolist()})
+    ref = run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
+    assert set(ref.mask_dirs) == {"M0", "M1", "M2", "M3"} and ref.summary["masks_computed"] == 4
+    m0, m1, m3 = (_mean_iou(scene.root, k, scene) for k in ("M0", "M1", "M3"))
+    assert m0 > 0.85 and m1 > 0.8
+    print(f"IoU M0 {m0:.3f} M1 {m1:.3f} M3 {m3:.3f}")
+    assert m3 >= m1, (m0, m1, m3)
+    assert json.loads(run.run_json.read_text())["priors"]["instance_segmenter"].startswith("superpixels")
+
+    # cached per image: a rerun computes nothing; one changed M0 recomputes only that view's masks
+    again = run_m0_and_depth(survey, recon, dense, building, cfg, run)
+    assert again.summary["computed"] == {"M0": 0, "depth": 0}
+    assert again.dropped_depth_views == pri.dropped_depth_views
+    assert run_refined_masks(survey, recon, bim, align, again, cfg, run).summary["masks_computed"] == 0
+    (scene.root / "priors" / "masks" / "M0" / f"{name[:-4]}.png").unlink()
+    third = run_m0_and_depth(survey, recon, dense, building, cfg, run)
+    assert third.summary["computed"] == {"M0": 1, "depth": 0}
+    assert run_refined_masks(survey, recon, bim, align, third, cfg, run).summary["masks_computed"] == 0  # same M0 bytes
+
+
+def test_stub_segmenter_and_onnx_depth_with_dropped_views(scene, tmp_path):
+    root = tmp_path / "run"
+    shutil.copytree(scene.root, root, ignore=shutil.ignore_patterns("priors", "run.json"))
+    # a synthetic-survey stub: site.json + labels/ in the survey layout
+    (root / "labels").mkdir()
+    for n, lab in scene.labels.items():
+        cv2.imwrite(str(root / "labels" / n), lab)
+    (root / "site.json").write_text(json.dumps({"label_names": {"0": "sky", "1": "building", "2": "ground", "3": "tree"}}))
+    # photos whose red channel encodes the true inverse depth, and a depth "network" reading it
+    zmax_inv = max(1 / d[d > 0].min() for d in scene.depth.values())
+    names = list(scene.cameras)
+    for n in names:
+        z = scene.depth[n]
+        inv = np.where(z > 0, 1 / np.maximum(z, 1e-6), 0)
+        img = cv2.imread(str(root / "images" / n))
+        img[..., 2] = np.round(255 * inv / zmax_inv).astype(np.uint8)
+        if n == names[-1]:
+            img[..., 2] = 255 - img[..., 2]  # this view's "network" says near is far: must be dropped
+        cv2.imwrite(str(root / "images" / n), img)
+    model = onnx_depth(tmp_path / "d.onnx", [1.0, 0.0, 0.0], 0.0)
+    run, survey, recon, dense, building, _ = _inputs(root)
+    cfg = PriorsConfig(depth_model=str(model), depth_input_size=[120, 160])
+    pri = run_m0_and_depth(survey, recon, dense, building, cfg, run, segmenter=SyntheticLabelSegmenter(root))
+    assert pri.segmenter == "synthetic_labels" and pri.depth_source == "onnx_depth:d.onnx"
+    assert _mean_iou(root, "M0", scene) == 1.0
+    assert list(pri.dropped_depth_views) == [names[-1]] and "non-positive" in pri.dropped_depth_views[names[-1]]
+    assert not (root / "priors" / "depth" / f"{names[-1][:-4]}.npy").exists()
+    for n in names[:-1]:
+        cal = np.load(root / "priors" / "depth" / f"{n[:-4]}.npy")
+        z = scene.depth[n]
+        sky_free = (z > 0) & (scene.labels[n] != 0)
+        rel = np.abs(cal[sky_free] * z[sky_free] - 1)
+        assert np.median(rel) < 0.02, np.median(rel)  # 8-bit photo quantisation of 1/z is the limit
