@@ -61,6 +61,7 @@ STAGE_TARGETS.update({
     "aligned-bim": "bim_align.io.bim:load_bim",
     "metrics": "bim_align.evaluate.metrics:evaluate_run",
     "report": "bim_align.evaluate.report:write_report",
+    "synthesize": "bim_align.synthetic.generate:generate_survey",
 })
 
 
@@ -244,3 +245,14 @@ def report_task(run: RunFolder, alignment: AlignmentArtifact | None = None,
                 metrics: MetricsArtifact | None = None) -> ReportArtifact:
     """Overlays, ``report.md`` and ``report.html`` (keyed by what they show)."""
     return _call("bim_align.evaluate.report:write_report", str(run.root))
+
+
+# --- demo -----------------------------------------------------------------------------------------
+
+
+@task(name="synthesize", **_COMMON)
+def synthesize_task(out_dir: str, seed: int, cfg: Any, preset: str) -> dict[str, Any]:
+    """A synthetic survey with ground truth (demo and tests); keyed by seed, preset and config."""
+    from bim_align.synthetic.generate import generate_survey
+
+    return generate_survey(out_dir, seed=seed, cfg=cfg, preset=preset)

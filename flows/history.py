@@ -1,0 +1,99 @@
+"""Run history in the Prefect UI: report, per-stage tables, overlay links and progress, keyed per site.
+
+Artifact keys are ``<site>-<what>`` (lowercase, dashes), so the UI's Artifacts page lists every
+survey of a site as versions of the same few keys.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+from uuid import UUID
+
+from prefect.artifacts import (create_link_artifact, create_markdown_artifact, create_progress_artifact,
+                               create_table_artifact, update_progress_artifact)
+
+from bim_align.sites import slug
+
+MAX_OVERLAY_LINKS = 12
+
+
+def artifact_key(site: str | None, out: str | Path) -> str:
+    """The key prefix of a run's artifacts: the site id, else the run folder's name."""
+    return slug(site) if site else slug(Path(out).resolve().name)
+
+
+def metrics_rows(metrics_json: Path) -> list[dict[str, Any]]:
+    """One row per alignment stage of ``metrics.json``: 2D (px) and 3D (cm) RMSE over images."""
+    if not metrics_json.is_file():
+        return []
+    data = json.loads(metrics_json.read_text())
+    rows = []
+    for stage, m in (data.get("stages") or {}).items():
+        px, cm = m.get("rmse_px") or {}, m.get("rmse_cm") or {}
+        rows.append({"stage": stage, "px_mean": px.get("mean"), "px_median": px.get("median"), "px_p95": px.get("p95"),
+                     "cm_mean": cm.get("mean"), "cm_median": cm.get("median"), "points": m.get("n_points")})
+    return rows
+
+
+def run_summary_markdown(result: dict[str, Any], run_dir: Path) -> str:
+    """A markdown summary of one flow run: stages, the survey's skipped files, the report if any."""
+    lines = [f"# BIM-Align run `{run_dir.name}`", "", f"Run folder: `{run_dir}`", ""]
+    if result.get("site"):
+        lines += [f"Site: **{result['site']}**", ""]
+    if result.get("scale") is not None:
+        lines += [f"Final scale (SfM units per BIM unit): **{result['scale']:.6g}**", ""]
+    lines += ["| stage | status | wall (s) |", "|---|---|---|"]
+    for name, st in result.get("stages", {}).items():
+        lines.append(f"| {name} | {st['status']} | {st['wall_s']:.2f} |")
+    skipped = result.get("skipped") or []
+    if skipped:
+        lines += ["", f"## {len(skipped)} file(s) skipped", ""]
+        lines += [f"- `{s['name']}`: {s['reason']}" for s in skipped]
+    if result.get("not_built"):
+        lines += ["", "Stages not available in this installation: " + ", ".join(result["not_built"])]
+    report = run_dir / "report.md"
+    if report.is_file():
+        lines += ["", "---", "", report.read_text()]
+    return "\n".join(lines) + "\n"
+
+
+def publish_run(result: dict[str, Any], run_dir: Path, key: str) -> dict[str, str]:
+    """Create the run's artifacts (markdown report, stage table, metrics table, overlay links)."""
+    ids: dict[str, str] = {}
+    ids["report"] = str(create_markdown_artifact(run_summary_markdown(result, run_dir), key=f"{key}-report",
+                                                 description=f"BIM-Align run {run_dir.name}"))
+    stage_rows = [{"stage": n, "status": s["status"], "wall_s": round(s["wall_s"], 3),
+                   **{k: v for k, v in (s.get("summary") or {}).items() if isinstance(v, (int, float, str))}}
+                  for n, s in result.get("stages", {}).items()]
+    if stage_rows:
+        # A table artifact wants the same columns in every row.
+        cols = sorted({c for r in stage_rows for c in r}, key=lambda c: (c not in ("stage", "status", "wall_s"), c))
+        ids["stages"] = str(create_table_artifact([{c: r.get(c) for c in cols} for r in stage_rows],
+                                                  key=f"{key}-stages", description="per-stage status and wall time"))
+    rows = metrics_rows(run_dir / "metrics.json")
+    if rows:
+        ids["metrics"] = str(create_table_artifact(rows, key=f"{key}-metrics",
+                                                   description="reprojection RMSE per alignment stage"))
+    overlays = sorted((run_dir / "overlays").glob("*.png"))[:MAX_OVERLAY_LINKS] if (run_dir / "overlays").is_dir() else []
+    for i, p in enumerate(overlays):
+        create_link_artifact(p.resolve().as_uri(), link_text=p.name, key=f"{key}-overlay-{i}",
+                             description=f"overlay {p.name} of run {run_dir.name}")
+    if overlays:
+        ids["overlays"] = str(len(overlays))
+    return ids
+
+
+class FlowProgress:
+    """A progress artifact for the whole flow, advanced after each stage."""
+
+    def __init__(self, key: str, total: int):
+        self.total = max(total, 1)
+        self.done = 0
+        self.id: UUID = create_progress_artifact(0.0, key=f"{key}-progress", description="survey flow")
+
+    def advance(self, stage: str) -> None:
+        self.done += 1
+        update_progress_artifact(self.id, 100.0 * min(self.done, self.total) / self.total,
+                                 description=f"finished {stage} ({self.done}/{self.total})")

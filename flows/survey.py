@@ -1,0 +1,349 @@
+"""The survey flow: photos (or an MCAP log) + BIM -> aligned BIM, metrics and report, as Prefect tasks.
+
+Stage order: survey -> (validate inputs and model files early) -> sfm -> dense -> building ->
+load_bim -> initial -> [icp] -> m0+depth -> coarse -> refined masks -> fine -> aligned BIM ->
+metrics (with correspondences) -> report. A stage whose library function is not part of this
+installation is left out (with everything that depends on it) and named in the result.
+
+With no Prefect server configured the flow uses Prefect's ephemeral local API; PREFECT_HOME and
+the task result store default to the run folder (``.prefect/``) so a run folder is self-contained
+and a re-run over the same inputs is served from cache.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from bim_align.sites import slug
+
+# Prefect reads these when it is first imported: keep the ephemeral API's state out of $HOME and
+# telemetry off unless the user configured otherwise.
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+os.environ.setdefault("DO_NOT_TRACK", "1")
+
+from prefect import flow, get_run_logger  # noqa: E402
+
+from bim_align.artifacts import Artifact  # noqa: E402
+from bim_align.errors import InputError  # noqa: E402
+from bim_align.run_folder import RunFolder  # noqa: E402
+from flows.history import FlowProgress, artifact_key, publish_run  # noqa: E402
+from tasks import stages as T  # noqa: E402
+from tasks.runtime import STAGE_TARGETS, files_present, retry_delays  # noqa: E402
+
+STAGE_ORDER = ("survey", "sfm", "dense", "building", "load-bim", "initial-alignment", "icp", "m0-and-depth",
+               "coarse-alignment", "refined-masks", "fine-alignment", "aligned-bim", "metrics", "report")
+# Stages run in a killable subprocess by default (native code or long torch loops).
+ISOLATED = {"sfm", "dense", "coarse-alignment", "fine-alignment"}
+DEFAULT_TIMEOUTS_S: dict[str, float] = {
+    "survey": 1800, "sfm": 6 * 3600, "dense": 6 * 3600, "building": 3600, "load-bim": 3600,
+    "initial-alignment": 3600, "icp": 3600, "m0-and-depth": 4 * 3600, "coarse-alignment": 6 * 3600,
+    "refined-masks": 4 * 3600, "fine-alignment": 24 * 3600, "aligned-bim": 1800, "metrics": 1800, "report": 3600,
+}
+BIM_SUFFIXES = {".ifc", ".ifczip", ".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
+
+
+def stage_available(target: str) -> bool:
+    """True when the library function ``module:function`` exists in this installation."""
+    module_name, _, fn = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        if e.name and module_name.startswith(e.name):
+            return False
+        raise  # the stage exists but a dependency of it is missing: say so
+    return hasattr(module, fn)
+
+
+def result_storage(run: RunFolder) -> Any:
+    """Where task results (and so cache records) live: ``BIM_ALIGN_RESULT_STORAGE`` (a Prefect
+    storage block slug, e.g. ``s3-bucket/bim-align``) or ``<run>/.prefect/results``."""
+    configured = os.environ.get("BIM_ALIGN_RESULT_STORAGE")
+    if configured:
+        return configured
+    return run.root / ".prefect" / "results"
+
+
+def resolve_device(device: str) -> str:
+    if device != "auto":
+        return device
+    try:
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    except ImportError:  # pragma: no cover
+        return "cpu"
+
+
+def validate_inputs(bim: list[str], correspondences: str | None, cfg: Any) -> None:
+    """Fail in seconds, not after SfM: BIM files, correspondences and configured model files."""
+    if not bim:
+        raise InputError("no BIM file given: pass --bim FILE (IFC, IFCZIP, OBJ, PLY, STL, GLB)")
+    for b in bim:
+        p = Path(b)
+        if not p.is_file():
+            raise InputError(f"BIM file {p} does not exist")
+        if p.suffix.lower() not in BIM_SUFFIXES:
+            raise InputError(f"BIM file {p} has an unsupported type {p.suffix!r}; use one of {sorted(BIM_SUFFIXES)}")
+    if correspondences:
+        p = Path(correspondences)
+        if not p.is_file():
+            raise InputError(f"correspondences file {p} does not exist")
+        try:
+            data = json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise InputError(f"correspondences file {p} is not JSON: {e}") from e
+        if not isinstance(data, dict) or "correspondences" not in data:
+            raise InputError(f"correspondences file {p} has no 'correspondences' list (see ARCHITECTURE.md)")
+    if stage_available("bim_align.priors.stage:validate_models"):
+        from bim_align.priors.stage import validate_models
+
+        validate_models(cfg.priors)
+
+
+class _Pipeline:
+    """Runs stage tasks with the run's storage and timeouts; records status and wall time in run.json."""
+
+    def __init__(self, run: RunFolder, key: str, timeouts: dict[str, float], isolate: bool, stop_after: str | None):
+        self.run = run
+        self.key = key
+        self.timeouts = timeouts
+        self.isolate = isolate
+        self.stop_after = stop_after
+        self.storage = result_storage(run)
+        self.stages: dict[str, dict[str, Any]] = {}
+        self.not_built: list[str] = []
+        self.stopped = False
+        self.logger = get_run_logger()
+        self.progress: FlowProgress | None = None
+
+    def wants(self, name: str) -> bool:
+        """Whether the stage should run: it exists and the run has not stopped before it."""
+        if self.stopped:
+            return False
+        target = STAGE_TARGETS.get(name)
+        if name not in ("survey", "aligned-bim") and target and not stage_available(target):
+            self.not_built.append(name)
+            self.logger.warning("stage %s is not available (%s); it and the stages after it are left out",
+                                name, target)
+            self.stopped = True
+            return False
+        return True
+
+    def options(self, name: str) -> dict[str, Any]:
+        opts: dict[str, Any] = {"result_storage": self.storage, "retry_delay_seconds": retry_delays()}
+        if name not in ISOLATED or not self.isolate:
+            opts["timeout_seconds"] = self.timeouts.get(name)
+        return opts
+
+    def call(self, name: str, task: Any, **kwargs: Any) -> Any:
+        if name in ISOLATED:
+            kwargs.update(isolate=self.isolate, timeout_s=self.timeouts.get(name))
+        configured = task.with_options(**self.options(name))
+        t0 = time.perf_counter()
+        state = configured(**kwargs, return_state=True)
+        cached = state.name == "Cached"
+        if state.is_completed():
+            art = state.result()
+            if cached and not files_present(art):
+                # The cache points at outputs that were deleted or moved: compute them again.
+                self.logger.warning("cached %s result names missing files; recomputing", name)
+                state = configured.with_options(refresh_cache=True)(**kwargs, return_state=True)
+                cached = False
+        wall = time.perf_counter() - t0
+        if not state.is_completed():
+            exc = state.result(raise_on_failure=False)
+            self.stages[name] = {"status": "failed", "wall_s": wall, "error": f"{type(exc).__name__}: {exc}"}
+            self.run.record_stage(name, "failed", wall, error=f"{type(exc).__name__}: {exc}",
+                                  task_state=state.name)
+            if isinstance(exc, BaseException):
+                raise exc
+            raise RuntimeError(f"stage {name} ended in state {state.name}")
+        art = state.result()
+        summary = dict(getattr(art, "summary", {}) or {})
+        status = "cached" if cached else "ok"
+        self.stages[name] = {"status": status, "wall_s": wall, "summary": summary, "state": state.name}
+        self.run.record_stage(name, status, wall, task_state=state.name,
+                              compute_wall_s=round(float(getattr(art, "wall_s", 0.0)), 3), summary=summary)
+        if self.progress is not None:
+            self.progress.advance(name)
+        if self.stop_after == name:
+            self.stopped = True
+        return art
+
+
+@flow(name="bim-align-survey", log_prints=True, validate_parameters=False)
+def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: list[str] | None = None,
+                out: str = "bim-align-run", preset: str = "default", config_file: str | None = None,
+                correspondences: str | None = None, device: str = "auto", site: str | None = None,
+                segmenter: Any = None, overrides: dict[str, Any] | None = None, stop_after: str | None = None,
+                isolate: bool = True, timeouts: dict[str, float] | None = None,
+                mcap_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Align a BIM to one survey; writes the run folder ``out`` and returns a summary dict.
+
+    ``stop_after`` ends the run after the named stage (one of STAGE_ORDER); ``isolate`` runs the
+    heavy stages in killable subprocesses; ``timeouts`` overrides DEFAULT_TIMEOUTS_S per stage.
+    """
+    from bim_align.config import resolve_config
+
+    if (images is None) == (mcap is None):
+        raise InputError("give exactly one of images (a folder of photos) or mcap (an MCAP log)")
+    if stop_after is not None and stop_after not in STAGE_ORDER:
+        raise InputError(f"stop_after={stop_after!r} is not a stage; choose one of {', '.join(STAGE_ORDER)}")
+    cfg = resolve_config(preset, config_file, overrides)
+    dev = resolve_device(device if device != "auto" else cfg.device)
+    bim = [str(b) for b in (bim or [])]
+    validate_inputs(bim, correspondences, cfg)
+
+    run = RunFolder(out)
+    key = artifact_key(site, out)
+    run.start(cfg, dev, extra={
+        "inputs": {"images": images, "mcap": mcap, "bim": bim, "config_file": config_file,
+                   "correspondences": correspondences, "site": site, "preset": preset},
+        "service": {"flow": "bim-align-survey", "artifact_key": key, "stop_after": stop_after},
+    })
+    p = _Pipeline(run, key, {**DEFAULT_TIMEOUTS_S, **(timeouts or {})}, isolate, stop_after)
+    planned = STAGE_ORDER.index(stop_after) + 1 if stop_after else len(STAGE_ORDER) - (0 if correspondences else 1)
+    p.progress = FlowProgress(key, planned)
+    logger = p.logger
+
+    # 1. the survey
+    if mcap is not None:
+        from bim_align.io.mcap import McapConfig
+
+        survey = p.call("survey", T.ingest_mcap_task, mcap_path=Path(mcap).resolve(), run=run,
+                        options=McapConfig.model_validate(mcap_options or {}))
+    else:
+        survey = p.call("survey", T.scan_survey_task, image_dir=Path(images).resolve(), run=run)
+    for s in survey.skipped:
+        logger.warning("skipped %s: %s", s.name, s.reason)
+    run.note(skipped=[s.model_dump() for s in survey.skipped])
+
+    arts: dict[str, Any] = {"survey": survey}
+    recon = dense = building = bim_art = align = priors = None
+    if p.wants("sfm"):
+        recon = arts["sfm"] = p.call("sfm", T.sfm_task, survey=survey, cfg=cfg.sfm, run=run)
+    if recon is not None and p.wants("dense"):
+        dense = arts["dense"] = p.call("dense", T.dense_task, survey=survey, recon=recon, cfg=cfg.dense, run=run,
+                                       device=dev)
+    if dense is not None and p.wants("building"):
+        building = arts["building"] = p.call("building", T.building_task, dense=dense, recon=recon,
+                                             cfg=cfg.building, run=run)
+    if building is not None and p.wants("load-bim"):
+        bim_art = arts["load-bim"] = p.call("load-bim", T.load_bim_task, paths=[Path(b).resolve() for b in bim],
+                                            cfg=cfg.bim, run=run)
+    if bim_art is not None and p.wants("initial-alignment"):
+        align = arts["initial-alignment"] = p.call("initial-alignment", T.initial_task, bim=bim_art,
+                                                   building=building, recon=recon, cfg=cfg.init, run=run,
+                                                   seed=cfg.seed)
+    if align is not None and cfg.icp.enabled and p.wants("icp"):
+        align = arts["icp"] = p.call("icp", T.icp_task, bim=bim_art, building=building, alignment=align,
+                                     cfg=cfg.icp, run=run)
+    if align is not None and p.wants("m0-and-depth"):
+        priors = arts["m0-and-depth"] = p.call("m0-and-depth", T.m0_depth_task, survey=survey, recon=recon,
+                                               dense=dense, building=building, cfg=cfg.priors, run=run,
+                                               segmenter=segmenter)
+    train = dict(device=dev, backend=cfg.render_backend, artifact_key=key)
+    if priors is not None and p.wants("coarse-alignment"):
+        align = arts["coarse-alignment"] = p.call("coarse-alignment", T.coarse_task, survey=survey, recon=recon,
+                                                  bim=bim_art, alignment=align, priors=priors, cfg=cfg.coarse,
+                                                  run=run, **train)
+        if p.wants("refined-masks"):
+            priors = arts["refined-masks"] = p.call("refined-masks", T.refined_masks_task, survey=survey,
+                                                    recon=recon, bim=bim_art, alignment=align, priors=priors,
+                                                    cfg=cfg.priors, run=run, stage="coarse")
+            if p.wants("fine-alignment"):
+                align = arts["fine-alignment"] = p.call("fine-alignment", T.fine_task, survey=survey, recon=recon,
+                                                        bim=bim_art, alignment=align, priors=priors,
+                                                        cfg=cfg.fine, run=run, **train)
+    if align is not None and p.wants("aligned-bim"):
+        arts["aligned-bim"] = p.call("aligned-bim", T.aligned_bim_task, bim=bim_art, alignment=align, run=run)
+    metrics = None
+    if align is not None and correspondences and p.wants("metrics"):
+        metrics = arts["metrics"] = p.call("metrics", T.metrics_task, run=run,
+                                           correspondences=Path(correspondences).resolve(), alignment=align)
+    if align is not None and p.wants("report"):
+        arts["report"] = p.call("report", T.report_task, run=run, alignment=align, metrics=metrics)
+
+    result: dict[str, Any] = {
+        "run_dir": str(run.root), "site": site, "device": dev, "preset": preset,
+        "stages": p.stages, "not_built": p.not_built,
+        "skipped": [s.model_dump() for s in survey.skipped],
+        "images": len(survey.images),
+        "scale": float(align.scale) if align is not None else None,
+        "bim_to_sfm": align.bim_to_sfm if align is not None else None,
+        "artifacts": {k: v.content_hash() for k, v in arts.items() if isinstance(v, Artifact)},
+    }
+    result["ui_artifacts"] = publish_run(result, run.root, key)
+    run.note(service={"not_built": p.not_built, "finished": time.time()})
+    return result
+
+
+@flow(name="bim-align-demo", log_prints=True, validate_parameters=False)
+def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, device: str = "auto",
+              overrides: dict[str, Any] | None = None, stop_after: str | None = None,
+              isolate: bool = True) -> dict[str, Any]:
+    """Synthesise a construction-site survey with ground truth into OUT/survey-data, then align it.
+
+    The demo uses the synthetic survey's ground-truth label maps as M0 (SyntheticLabelSegmenter, a
+    stub for tests and the demo only) since no segmentation weights ship with the package.
+    """
+    from bim_align.config import resolve_config
+
+    cfg = resolve_config(preset, None, overrides)
+    data = Path(out).resolve() / "survey-data"
+    synth = T.synthesize_task.with_options(
+        result_storage=Path(out).resolve() / ".prefect" / "results")
+    kwargs = dict(out_dir=str(data), seed=seed, cfg=cfg.synth, preset=preset)
+    info = synth(**kwargs)
+    if not (data / "site.json").is_file():  # the cached survey was deleted: make it again
+        info = synth.with_options(refresh_cache=True)(**kwargs)
+    site = json.loads((data / "site.json").read_text())
+    from bim_align.priors.segmentation import SyntheticLabelSegmenter
+
+    over = dict(overrides or {})
+    over.setdefault("bim", {}).setdefault("units", site.get("units"))
+    result = survey_pipeline(images=str(data / "images"), bim=[str(data / "bim.obj")], out=str(Path(out).resolve() / "run"),
+                         preset=preset, correspondences=str(data / "correspondences.json"), device=device,
+                         site=f"demo-{slug(str(site.get('preset', preset)))}-{seed}",
+                         segmenter=SyntheticLabelSegmenter(data), overrides=over, stop_after=stop_after,
+                         isolate=isolate)
+    result["survey_data"] = str(data)
+    result["synthetic"] = info
+    return result
+
+
+def use_local_prefect_home(out: str | Path) -> None:
+    """With no Prefect server or home configured, keep the ephemeral API's database in the run folder."""
+    from prefect.settings import get_current_settings
+
+    if os.environ.get("PREFECT_API_URL") or os.environ.get("PREFECT_HOME") or get_current_settings().api.url:
+        return
+    home = Path(out).resolve() / ".prefect" / "home"
+    home.mkdir(parents=True, exist_ok=True)
+    os.environ["PREFECT_HOME"] = str(home)
+
+
+def survey_flow(images: str | None = None, mcap: str | None = None, bim: list[str] | None = None,
+                out: str = "bim-align-run", preset: str = "default", config_file: str | None = None,
+                correspondences: str | None = None, device: str = "auto", site: str | None = None,
+                segmenter: Any = None, **options: Any) -> dict[str, Any]:
+    """Run the survey flow (``survey_pipeline``) locally; see it for the parameters.
+
+    Without a configured Prefect server this uses Prefect's ephemeral API with its state in
+    ``out/.prefect/``; with ``PREFECT_API_URL`` set, the run appears in that server's UI.
+    """
+    use_local_prefect_home(out)
+    return survey_pipeline(images=images, mcap=mcap, bim=bim, out=out, preset=preset, config_file=config_file,
+                           correspondences=correspondences, device=device, site=site, segmenter=segmenter, **options)
+
+
+def demo_flow(out: str = "demo-out", preset: str = "quick", seed: int = 0, device: str = "auto",
+              **options: Any) -> dict[str, Any]:
+    """Run the demo flow (``demo_pipeline``) locally: synthesise a survey into OUT and align it."""
+    use_local_prefect_home(out)
+    return demo_pipeline(out=out, preset=preset, seed=seed, device=device, **options)

@@ -1,0 +1,221 @@
+"""The survey flow under one session-scoped prefect_test_harness: run folder, UI artifacts, cache, retries.
+
+The fast tests stop after the survey stage (the stages after it are tested in their own modules);
+the full synthetic pipeline with the stubbed segmenter is the slow test at the bottom.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from prefect_fixtures import flow_runs, prefect_harness, read_artifacts  # noqa: F401
+
+import bim_align.io.images as images_mod
+from bim_align.errors import InputError
+from bim_align.run_folder import RunFolder
+
+N_IMAGES = 12
+
+
+def _photos(folder: Path, n: int = N_IMAGES, corrupt: bool = True) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        img = cv2.resize(rng.integers(0, 255, (30, 40, 3), dtype=np.uint8), (320, 240))
+        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), img)
+    if corrupt:
+        good = (folder / "IMG_0000.jpg").read_bytes()
+        (folder / "IMG_9999.jpg").write_bytes(good[: len(good) // 2])  # a truncated upload
+        (folder / "notes.txt").write_text("pilot notes")
+    return folder
+
+
+def _bim(path: Path) -> Path:
+    path.write_text("v 0 0 0\nv 1000 0 0\nv 0 1000 0\nv 0 0 1000\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
+    return path
+
+
+class _Counting:
+    """Wraps scan_survey: counts calls, optionally fails the first ``fail_first`` with ``exc``."""
+
+    def __init__(self, real, exc: BaseException | None = None, fail_first: int = 0):
+        self.real, self.exc, self.fail_first, self.calls = real, exc, fail_first, 0
+
+    def __call__(self, *a, **k):
+        self.calls += 1
+        if self.exc is not None and self.calls <= self.fail_first:
+            raise self.exc
+        return self.real(*a, **k)
+
+
+def test_flow_writes_run_folder_artifacts_and_is_cached(prefect_harness, tmp_path, monkeypatch) -> None:
+    from flows.survey import survey_flow
+
+    photos = _photos(tmp_path / "photos")
+    bim = _bim(tmp_path / "bim.obj")
+    out = tmp_path / "runs" / "tower-a" / "2026-12-01"
+    counter = _Counting(images_mod.scan_survey)
+    monkeypatch.setattr(images_mod, "scan_survey", counter)
+
+    t0 = time.perf_counter()
+    r1 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
+                     stop_after="survey")
+    first = time.perf_counter() - t0
+    assert counter.calls == 1
+    assert r1["stages"]["survey"]["status"] == "ok"
+    assert r1["images"] == N_IMAGES
+    # the corrupt photo and the text file are reported, not fatal
+    assert {s["name"]: s["reason"] for s in r1["skipped"]} == {
+        "IMG_9999.jpg": "truncated JPEG (no end-of-image marker)", "notes.txt": "not an image file (.txt)"}
+    log = RunFolder(out).read_log()
+    assert log["stages"]["survey"]["status"] == "ok" and log["stages"]["survey"]["wall_s"] >= 0
+    assert log["config"]["preset"] == "quick" and log["service"]["artifact_key"] == "tower-a"
+    assert [s["name"] for s in log["skipped"]] == ["IMG_9999.jpg", "notes.txt"]
+    survey = json.loads((out / "survey.json").read_text())
+    assert len(survey["images"]) == N_IMAGES and survey["skipped"][0]["name"] == "IMG_9999.jpg"
+    # results persisted inside the run folder
+    assert any((out / ".prefect" / "results").iterdir())
+    # UI artifacts keyed by site
+    keys = {a.key for a in read_artifacts("tower-a-")}
+    assert {"tower-a-report", "tower-a-stages", "tower-a-progress"} <= keys
+    report = next(a for a in read_artifacts("tower-a-report"))
+    assert "IMG_9999.jpg" in report.data and "truncated JPEG" in report.data
+
+    # same inputs: served from cache, the library is not called again
+    t0 = time.perf_counter()
+    r2 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
+                     stop_after="survey")
+    second = time.perf_counter() - t0
+    assert counter.calls == 1
+    assert r2["stages"]["survey"]["state"] == "Cached" and r2["stages"]["survey"]["status"] == "cached"
+    assert r2["artifacts"]["survey"] == r1["artifacts"]["survey"]
+    assert RunFolder(out).read_log()["stages"]["survey"]["status"] == "cached"
+    assert second < first
+
+    # a changed photo is a new input: computed again
+    cv2.imwrite(str(photos / "IMG_0003.jpg"), np.full((240, 320, 3), 77, np.uint8))
+    r3 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
+                     stop_after="survey")
+    assert counter.calls == 2 and r3["stages"]["survey"]["status"] == "ok"
+    assert r3["artifacts"]["survey"] != r1["artifacts"]["survey"]
+
+    # outputs deleted behind the cache's back: recomputed, not served stale
+    (out / "survey.json").unlink()
+    r4 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
+                     stop_after="survey")
+    assert counter.calls == 3 and (out / "survey.json").is_file() and r4["stages"]["survey"]["status"] == "ok"
+
+
+def test_transient_failure_is_retried(prefect_harness, tmp_path, monkeypatch) -> None:
+    from flows.survey import survey_flow
+
+    photos = _photos(tmp_path / "photos", corrupt=False)
+    counter = _Counting(images_mod.scan_survey, OSError("NFS server not responding"), fail_first=1)
+    monkeypatch.setattr(images_mod, "scan_survey", counter)
+    r = survey_flow(images=str(photos), bim=[str(_bim(tmp_path / "b.obj"))], out=str(tmp_path / "run"),
+                    preset="quick", stop_after="survey")
+    assert counter.calls == 2
+    assert r["stages"]["survey"]["status"] == "ok" and r["images"] == N_IMAGES
+
+
+def test_deterministic_failure_is_not_retried(prefect_harness, tmp_path, monkeypatch) -> None:
+    from flows.survey import survey_flow
+
+    photos = _photos(tmp_path / "photos", corrupt=False)
+    counter = _Counting(images_mod.scan_survey, InputError("survey photos are all black"), fail_first=5)
+    monkeypatch.setattr(images_mod, "scan_survey", counter)
+    with pytest.raises(InputError, match="all black"):
+        survey_flow(images=str(photos), bim=[str(_bim(tmp_path / "b.obj"))], out=str(tmp_path / "run"),
+                    preset="quick", stop_after="survey")
+    assert counter.calls == 1
+    st = RunFolder(tmp_path / "run").read_log()["stages"]["survey"]
+    assert st["status"] == "failed" and "all black" in st["error"]
+
+
+def test_bad_inputs_fail_before_any_stage(prefect_harness, tmp_path) -> None:
+    from flows.survey import survey_flow
+
+    photos = _photos(tmp_path / "photos", corrupt=False)
+    with pytest.raises(InputError, match="BIM file .* does not exist"):
+        survey_flow(images=str(photos), bim=[str(tmp_path / "missing.ifc")], out=str(tmp_path / "r1"))
+    bad = tmp_path / "corr.json"
+    bad.write_text("{not json")
+    with pytest.raises(InputError, match="not JSON"):
+        survey_flow(images=str(photos), bim=[str(_bim(tmp_path / "b.obj"))], out=str(tmp_path / "r2"),
+                    correspondences=str(bad))
+    assert not (tmp_path / "r2" / "survey.json").exists()
+
+
+def test_mcap_survey(prefect_harness, tmp_path) -> None:
+    from test_mcap import N_FRAMES, _write_foxglove
+
+    from flows.survey import survey_flow
+
+    log = tmp_path / "flight.mcap"
+    _write_foxglove(log)
+    out = tmp_path / "run"
+    r = survey_flow(mcap=str(log), bim=[str(_bim(tmp_path / "b.obj"))], out=str(out), preset="quick",
+                    stop_after="survey", mcap_options={"min_interval_s": 1.5})
+    assert r["images"] == (N_FRAMES + 1) // 2
+    survey = json.loads((out / "survey.json").read_text())
+    assert survey["source"] == "mcap" and len(survey["gps"]) == 2 * N_FRAMES
+    assert sorted(p.name for p in (out / "images").iterdir()) == [f"{i:05d}.jpg" for i in range(r["images"])]
+
+
+def test_isolated_stage_timeout_really_stops_it(tmp_path) -> None:
+    from bim_align.errors import StageError
+    from tasks.runtime import StageTimeoutError, WorkerLostError, is_transient, run_isolated
+
+    t0 = time.perf_counter()
+    with pytest.raises(StageTimeoutError, match="limit"):
+        run_isolated("time:sleep", 120, timeout_s=3)
+    assert time.perf_counter() - t0 < 30
+    with pytest.raises(WorkerLostError, match="exit code 7"):
+        run_isolated("os:_exit", 7, timeout_s=60)
+    with pytest.raises(InputError, match="does not exist"):
+        run_isolated("bim_align.sites:load_registry", str(tmp_path / "nope.yaml"), timeout_s=60)
+    assert run_isolated("bim_align.sites:slug", "Tower A / North", timeout_s=60) == "tower-a-north"
+    # the retry rule
+    assert is_transient(OSError("io")) and is_transient(WorkerLostError("gone"))
+    assert not is_transient(InputError("bad")) and not is_transient(StageError("no"))
+    assert not is_transient(StageTimeoutError("slow")) and not is_transient(ZeroDivisionError())
+
+
+def test_cache_key_follows_content_not_location(tmp_path) -> None:
+    from bim_align.io.images import scan_survey
+    from tasks.runtime import fingerprint
+
+    a = _photos(tmp_path / "a", corrupt=False)
+    b = tmp_path / "b"
+    shutil.copytree(a, b)
+    # same photos, two run folders: same artifact fingerprint (the run folder's location is not content)
+    sa, sb = scan_survey(a, tmp_path / "ra"), scan_survey(a, tmp_path / "rb")
+    assert fingerprint(a) == fingerprint(b) and fingerprint(sa) == fingerprint(sb)
+    cv2.imwrite(str(b / "IMG_0001.jpg"), np.zeros((240, 320, 3), np.uint8))
+    assert fingerprint(a) != fingerprint(b)
+    assert fingerprint(RunFolder(tmp_path / "ra")) != fingerprint(RunFolder(tmp_path / "rb"))
+
+
+@pytest.mark.slow
+def test_demo_full_pipeline(prefect_harness, tmp_path) -> None:
+    """The whole pipeline on the quick synthetic survey with the stubbed M0 segmenter (minutes)."""
+    from flows.survey import demo_flow, stage_available
+
+    if not stage_available("bim_align.synthetic.generate:generate_survey"):
+        pytest.skip("the synthetic survey generator is not built yet")
+    r = demo_flow(out=str(tmp_path / "demo"), preset="quick", seed=0, device="cpu")
+    run = Path(r["run_dir"])
+    assert (run / "run.json").is_file() and (run / "survey.json").is_file()
+    assert all(s["status"] == "ok" for s in r["stages"].values()), r["stages"]
+    if not r["not_built"]:
+        assert (run / "alignment.json").is_file() and (run / "aligned_bim.ply").is_file()
+        metrics = json.loads((run / "metrics.json").read_text())
+        assert metrics["stages"]["fine"]["rmse_px"]["mean"] < metrics["stages"]["init"]["rmse_px"]["mean"]
+    r2 = demo_flow(out=str(tmp_path / "demo"), preset="quick", seed=0, device="cpu")
+    assert all(s["status"] == "cached" for s in r2["stages"].values()), r2["stages"]
