@@ -33,6 +33,12 @@ class InitConfig(StageConfig):
     """Percent trimmed at each end of the principal-frame extents used for scale (robust to stray points)."""
     footprint_closing: int = 1
     """Binary closing iterations applied to both footprints (fills gaps between sampled points)."""
+    uniform_cells: int = 64
+    """Both clouds are voxel-thinned to this many cells along their longest extent before PCA (even density)."""
+    refine_steps_deg: list[float] = [10.0, 5.0, 2.0, 0.5]
+    """Rotation steps of the local footprint-score search after PCA (empty: the paper's PCA only)."""
+    refine_top: int = 3
+    """How many of the best PCA candidates get the local search."""
 
 
 class IcpConfig(StageConfig):
