@@ -28,16 +28,21 @@ def farthest_point_order(rng: np.random.Generator, X: np.ndarray, k: int) -> np.
     return np.array(sel, dtype=np.int64)
 
 
-def visible_features(sr: SceneRays, K: np.ndarray, cam_from_design: np.ndarray, width: int, height: int,
-                     X_design: np.ndarray, hit_tol_m: float, ring_px: float, ring_depth_rel: float
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """(mask of visible, non-silhouette points [N], their pixels [N,2]) for one camera."""
+def visible_features(sr: SceneRays, K: np.ndarray, cam_from_design: np.ndarray, labels: np.ndarray,
+                     depth: np.ndarray, X_design: np.ndarray, hit_tol_m: float, disc_px: float,
+                     disc_depth_rel: float, building_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """(mask of visible, non-silhouette points [N], their pixels [N,2]) for one camera.
+
+    ``labels``/``depth`` are the camera's pixel-centre class and z-depth maps: every pixel centre
+    within ``disc_px`` of the feature must show the building within ``disc_depth_rel`` of its depth.
+    """
+    height, width = labels.shape
     Xc = X_design @ cam_from_design[:3, :3].T + cam_from_design[:3, 3]
     z = Xc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (Xc @ K.T)[:, :2] / z[:, None]
-    m = (z > 0) & (uv[:, 0] >= ring_px + 1) & (uv[:, 0] <= width - ring_px - 1) \
-        & (uv[:, 1] >= ring_px + 1) & (uv[:, 1] <= height - ring_px - 1)
+    m = (z > 0) & (uv[:, 0] >= disc_px + 1) & (uv[:, 0] <= width - disc_px - 1) \
+        & (uv[:, 1] >= disc_px + 1) & (uv[:, 1] <= height - disc_px - 1)
     ok = np.zeros(len(X_design), dtype=bool)
     idx = np.flatnonzero(m)
     if len(idx) == 0:
@@ -45,14 +50,18 @@ def visible_features(sr: SceneRays, K: np.ndarray, cam_from_design: np.ndarray, 
     o, d = pixel_rays(K, cam_from_design, uv[idx])
     t, pid = cast(sr, o, d)  # t is the z-depth (d has unit z in the camera)
     good = (pid >= 0) & (pid < sr.n_building_faces) & (np.abs(t - z[idx]) < hit_tol_m)
-    ang = np.linspace(0, 2 * np.pi, 8, endpoint=False)
-    ring = ring_px * np.stack([np.cos(ang), np.sin(ang)], 1)
-    P = (uv[idx][:, None, :] + ring[None]).reshape(-1, 2)
-    o, d = pixel_rays(K, cam_from_design, P)
-    tr, pr = cast(sr, o, d)
-    tr, pr = tr.reshape(len(idx), 8), pr.reshape(len(idx), 8)
-    on_building = (pr >= 0) & (pr < sr.n_building_faces)
-    near = np.abs(tr - z[idx, None]) < ring_depth_rel * z[idx, None]
-    good &= np.all(on_building & near, axis=1)
+    r = int(np.ceil(disc_px)) + 1
+    for n, i in enumerate(idx):
+        if not good[n]:
+            continue
+        u0, v0 = uv[i]
+        cu, cv = int(np.floor(u0)), int(np.floor(v0))
+        us = np.arange(cu - r, cu + r + 1)
+        vs = np.arange(cv - r, cv + r + 1)
+        U, V = np.meshgrid(us, vs)
+        inside = (U + 0.5 - u0) ** 2 + (V + 0.5 - v0) ** 2 <= disc_px ** 2
+        U, V = U[inside], V[inside]
+        lab, dep = labels[V, U], depth[V, U]
+        good[n] = bool(np.all(lab == building_id) and np.all(np.abs(dep - z[i]) < disc_depth_rel * z[i]))
     ok[idx[good]] = True
     return ok, uv

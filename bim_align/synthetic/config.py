@@ -40,10 +40,10 @@ class SynthConfig(StageConfig):
     """As-built deviation of each element from the BIM (rigid offset), standard deviation in metres."""
     visibility_tol_rel: float = 0.0015
     """A feature is visible if its pixel's ray hits the building within this share of the building diagonal."""
-    ring_px: float = 3.0
-    """Radius of the ring of pixels that must also see the building (at 320 px width; scales with width)."""
-    ring_depth_rel: float = 0.03
-    """Those ring pixels must be within this relative depth of the feature (keeps off silhouettes)."""
+    disc_px: float = 3.0
+    """Radius of the disc of pixels around a feature that must also see the building (at 320 px width; scales)."""
+    disc_depth_rel: float = 0.03
+    """Those disc pixels must be within this relative depth of the feature (keeps off silhouettes)."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {

@@ -130,6 +130,24 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
                             [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
     _dump_json(out / "cameras.json", {"cameras": [cams[n].to_json() for n in names]})
 
+    # --- annotation candidates --------------------------------------------------------------
+    # Candidate features: the true corners of every element, deduplicated on the written BIM value.
+    cand_d, cand_owner = [], []
+    for k, e in enumerate(b.elements):
+        cand_d.append(e.corners)
+        cand_owner.append(np.full(len(e.corners), k))
+    cand_d = np.concatenate(cand_d)
+    cand_owner = np.concatenate(cand_owner)
+    cand_b = np.round(cand_d @ site.B_from_D[:3, :3].T + site.B_from_D[:3, 3], BIM_DECIMALS)
+    _, first = np.unique(cand_b, axis=0, return_index=True)
+    first = np.sort(first)
+    cand_b, cand_owner = cand_b[first], cand_owner[first]
+    cand_w = cand_b @ bim_to_world[:3, :3].T + bim_to_world[:3, 3]
+    cand_dd = cand_w @ D_from_W[:3, :3].T + D_from_W[:3, 3]
+    diag = float(np.linalg.norm(hi - lo))
+    disc = cfg.disc_px * cfg.width / 320.0
+    building_id = next(k for k, v in LABEL_NAMES.items() if v == "building")
+    corr: list[dict] = []
     # --- renders --------------------------------------------------------------------------------
     atlases = make_atlases(r_tex, [LABEL_NAMES[i] for i in sorted(LABEL_NAMES) if i != 0], cfg.atlas_size)
     sr = build_scene(site)
@@ -152,33 +170,15 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
         ok, buf = cv2.imencode(".png", lab)
         (out / "labels" / f"{stem}.png").write_bytes(buf.tobytes())
         np.save(out / "depth" / f"{stem}.npy", depth)
-
-    # --- correspondences and pairs --------------------------------------------------------------
-    # Candidate features: the true corners of every element, deduplicated on the written BIM value.
-    cand_d, cand_owner = [], []
-    for k, e in enumerate(b.elements):
-        cand_d.append(e.corners)
-        cand_owner.append(np.full(len(e.corners), k))
-    cand_d = np.concatenate(cand_d)
-    cand_owner = np.concatenate(cand_owner)
-    cand_b = np.round(cand_d @ site.B_from_D[:3, :3].T + site.B_from_D[:3, 3], BIM_DECIMALS)
-    _, first = np.unique(cand_b, axis=0, return_index=True)
-    first = np.sort(first)
-    cand_b, cand_owner = cand_b[first], cand_owner[first]
-    cand_w = cand_b @ bim_to_world[:3, :3].T + bim_to_world[:3, 3]
-    cand_dd = cand_w @ D_from_W[:3, :3].T + D_from_W[:3, 3]
-    diag = float(np.linalg.norm(hi - lo))
-    ring = cfg.ring_px * cfg.width / 320.0
-    corr = []
-    for name, P in zip(names, poses_d):
-        vis, uv = visible_features(sr, K, P, cfg.width, cfg.height, cand_dd, cfg.visibility_tol_rel * diag,
-                                   ring, cfg.ring_depth_rel)
+        vis, uv = visible_features(sr, K, P, lab, depth, cand_dd, cfg.visibility_tol_rel * diag, disc,
+                                   cfg.disc_depth_rel, building_id)
         idx = np.flatnonzero(vis)
         pick = idx[farthest_point_order(r_ann, uv[idx], cfg.n_correspondences_per_image)]
         # Exact pixels through the written matrices (what a consumer reading the files computes).
         uvw = cams[name].project(cand_w[pick])[0]
         for j, px in zip(pick, uvw):
             corr.append({"image": name, "pixel": [float(px[0]), float(px[1])], "bim": [float(x) for x in cand_b[j]]})
+
     pair_idx = farthest_point_order(r_ann, cand_dd, cfg.n_pairs)
     pairs = []
     for j in pair_idx:

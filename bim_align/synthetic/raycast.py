@@ -39,46 +39,59 @@ def build_scene(site: Site) -> SceneRays:
 
 def cast(sr: SceneRays, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(t_hit [N] in units of |dir|, inf on a miss; triangle id [N], -1 on a miss)."""
-    rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-    out = sr.scene.cast_rays(o3d.core.Tensor(rays))
-    t = out["t_hit"].numpy().astype(np.float64)
+    rays = np.empty((len(dirs), 6), np.float32)
+    rays[:, :3] = origins
+    rays[:, 3:] = dirs
+    out = sr.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+    t = out["t_hit"].numpy()
     pid = out["primitive_ids"].numpy().astype(np.int64)
     pid[~np.isfinite(t)] = -1
-    return t, pid
+    return t.astype(np.float64), pid
 
 
 def pixel_rays(K: np.ndarray, cam_from_world: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rays through pixels [N,2]; directions scaled so that the hit distance is the z-depth."""
+    """(centre [3], directions [N,3]) through pixels [N,2], scaled so the hit distance is the z-depth.
+
+    Written elementwise: small-matrix products through BLAS were the slowest part on a busy machine.
+    """
     R, tvec = cam_from_world[:3, :3], cam_from_world[:3, 3]
     C = -R.T @ tvec
-    d_cam = np.concatenate([px, np.ones((len(px), 1))], axis=1) @ np.linalg.inv(K).T
-    return np.broadcast_to(C, d_cam.shape), d_cam @ R
+    x = (px[:, 0] - K[0, 2] - K[0, 1] * (px[:, 1] - K[1, 2]) / K[1, 1]) / K[0, 0]
+    y = (px[:, 1] - K[1, 2]) / K[1, 1]
+    d = x[:, None] * R[0] + y[:, None] * R[1] + R[2]
+    return C, d
 
 
-def _shade(sr: SceneRays, atlases: dict[str, Atlas], origins: np.ndarray, dirs: np.ndarray, sun: np.ndarray,
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[:, 0] * b[..., 0] + a[:, 1] * b[..., 1] + a[:, 2] * b[..., 2]
+
+
+def _shade(sr: SceneRays, atlases: dict[str, Atlas], C: np.ndarray, dirs: np.ndarray, sun: np.ndarray,
            sky: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    t, pid = cast(sr, origins, dirs)
+    t, pid = cast(sr, C, dirs)
     hit = pid >= 0
     col = np.empty((len(t), 3))
     # Sky: a vertical gradient, featureless on purpose.
-    dn = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    w = np.clip(dn[:, 2:3], 0, 1)
-    col[~hit] = ((1 - w) * sky[0] + w * sky[1])[~hit]
+    miss = ~hit
+    dm = dirs[miss]
+    w = np.clip(dm[:, 2] / np.sqrt(_dot(dm, dm)), 0, 1)[:, None]
+    col[miss] = (1 - w) * sky[0] + w * sky[1]
     if hit.any():
-        p = origins[hit] + t[hit, None] * dirs[hit]
-        n = sr.face_normal[pid[hit]]
-        n = np.where((np.sum(n * dirs[hit], axis=1) > 0)[:, None], -n, n)  # face the viewer
-        lab = sr.face_label[pid[hit]]
+        dh = dirs[hit]
+        p = C + t[hit, None] * dh
+        ph = pid[hit]
+        n = sr.face_normal[ph]
+        n = np.where((_dot(n, dh) > 0)[:, None], -n, n)  # face the viewer
+        lab = sr.face_label[ph]
         uv = planar_coords(p, n)
         alb = np.empty((len(p), 3))
         for cid in np.unique(lab):
             m = lab == cid
             alb[m] = sample(atlases[LABEL_NAMES[int(cid)]], uv[m])
-        alb *= sr.face_tint[pid[hit]]
+        alb *= sr.face_tint[ph]
         # Cast shadows: a second ray towards the sun, offset off the surface.
         ts, _ = cast(sr, p + 0.02 * n, np.broadcast_to(sun, p.shape))
-        lit = ~np.isfinite(ts)
-        lam = np.clip(n @ sun, 0, None) * lit
+        lam = np.clip(_dot(n, sun), 0, None) * ~np.isfinite(ts)
         col[hit] = alb * (0.38 + 0.72 * lam)[:, None]
     return col
 
@@ -92,12 +105,12 @@ def render_view(sr: SceneRays, atlases: dict[str, Atlas], K: np.ndarray, cam_fro
     off = (np.arange(s) + 0.5) / s
     uu, vv = np.meshgrid(np.arange(width * s) // s + np.tile(off, width),
                          np.arange(height * s) // s + np.tile(off, height))
-    o, d = pixel_rays(K, cam_from_world, np.stack([uu.ravel(), vv.ravel()], 1))
-    col = _shade(sr, atlases, o, d, sun, sky).reshape(height, s, width, s, 3).mean(axis=(1, 3))
+    C, d = pixel_rays(K, cam_from_world, np.stack([uu.ravel(), vv.ravel()], 1))
+    col = _shade(sr, atlases, C, d, sun, sky).reshape(height, s, width, s, 3).mean(axis=(1, 3))
 
     uc, vc = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    o, d = pixel_rays(K, cam_from_world, np.stack([uc.ravel(), vc.ravel()], 1))
-    t, pid = cast(sr, o, d)
+    C, d = pixel_rays(K, cam_from_world, np.stack([uc.ravel(), vc.ravel()], 1))
+    t, pid = cast(sr, C, d)
     lab = np.zeros(len(t), np.uint8)
     lab[pid >= 0] = sr.face_label[pid[pid >= 0]]
     depth = np.where(pid >= 0, t, 0.0).astype(np.float32)
