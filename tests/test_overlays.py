@@ -182,3 +182,33 @@ def test_write_aligned_bim(tmp_path, box_run):
         write_aligned_bim(tmp_path / "missing.ply", T, tmp_path / "x.ply")
     with pytest.raises(InputError, match="4x4"):
         write_aligned_bim(run.root / "bim" / "bim.ply", np.eye(3), tmp_path / "x.ply")
+
+
+def test_overlays_match_the_synthetic_surveys_building_labels(tmp_path):
+    # Independent ground truth: the generator's own label images (its renderer, its conventions),
+    # with the run in an SfM frame an arbitrary similarity away from the survey's world frame.
+    from test_report_support import make_synthetic_run, small_synthetic_survey
+
+    survey = small_synthetic_survey(tmp_path / "survey", seed=0, n_images=6)
+    d = make_synthetic_run(survey, tmp_path / "run")
+    res = write_overlays(d["run"].root, EvaluateConfig(overlay_max_images=6, line_px=1))
+    building = survey.label_id("building")
+    recall = {}
+    for stage, paths in res.stages.items():
+        vals = []
+        for rel in paths:
+            name = Path(rel).stem + ".jpg"
+            ov = cv2.imread(str(d["run"].root / rel))
+            photo = cv2.imread(str(survey.images_dir / name))
+            drawn = drawn_mask(ov, photo, thresh=90)
+            drawn[:30] = False
+            target = boundary(survey.labels(name) == building)
+            target[:30] = False
+            # Building outline against ground or sky: clutter in front makes outlines the BIM lacks.
+            lab = survey.labels(name)
+            open_ = (lab == survey.label_id("ground")) | (lab == survey.label_id("sky"))
+            near_open = cv2.dilate(open_.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            vals.append(recall_within(target & near_open, drawn, 2.0))
+        recall[stage] = float(np.nanmean(vals))
+    assert recall["fine"] > 0.95, recall  # 1.00 on all 24 views of the quick seed-0 survey
+    assert recall["init"] < 0.45 and recall["coarse"] < recall["fine"] - 0.1, recall

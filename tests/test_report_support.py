@@ -243,3 +243,42 @@ def fixture_metrics(d: dict, alpha_cm: float = 0.1) -> dict:
                                   "p95": float(np.percentile(cm, 95))},
                       "per_image_px": per_px, "per_image_cm": per_cm, "n_points": int(len(q) * len(d["cams"]))}
     return {"run_dir": str(d["run"].root), "stages": out}
+
+
+SFM_FROM_WORLD = sim3(0.37, rot([0.5, 0.1, -0.3], 71.0), [-4.0, 9.0, 2.0])
+"""The fixture's 'SfM' frame: an arbitrary similarity away from the synthetic world, as COLMAP's is."""
+
+
+def small_synthetic_survey(out: Path, seed: int = 0, n_images: int = 6):
+    """A few-image synthetic survey (supersampling and atlases reduced: a test fixture, seconds)."""
+    from bim_align.synthetic.config import SynthConfig
+    from bim_align.synthetic.generate import generate_survey
+    from bim_align.synthetic.survey import load_survey
+
+    cfg = SynthConfig(n_images=n_images, supersample=1, atlas_size=512, orbit_fraction=1.0)
+    generate_survey(out, seed, cfg, "quick")
+    return load_survey(out)
+
+
+def make_synthetic_run(survey, root: Path, stages: tuple[str, ...] = ("init", "coarse", "fine")) -> dict:
+    """A run folder over a synthetic survey: GT cameras in an 'SfM' frame, stages from the GT transform."""
+    from bim_align.align.sim3 import transform_camera
+    from bim_align.io.images import scan_survey, write_survey
+    from bim_align.run_folder import RunFolder
+
+    run = RunFolder(Path(root))
+    (run.root / "bim").mkdir(parents=True, exist_ok=True)
+    bim = trimesh.load(survey.bim_path, force="mesh", process=False)
+    bim.export(run.root / "bim" / "bim.ply")
+    write_survey(scan_survey(survey.images_dir, run.root), run.survey_json)
+    cams = [transform_camera(c, SFM_FROM_WORLD) for c in survey.cameras.values()]
+    write_colmap(cams, run.sfm_dir)
+    T = SFM_FROM_WORLD @ survey.bim_to_world
+    verts = bim.vertices @ T[:3, :3].T + T[:3, 3]
+    centre = verts.mean(axis=0)
+    size = float(np.linalg.norm(verts.max(0) - verts.min(0)))
+    mats = {s: perturbed(T, *PERTURB[s], centre, size) for s in stages}
+    run.alignment_json.write_text(json.dumps({
+        "bim_to_sfm": mats[stages[-1]].tolist(), "stages": {k: v.tolist() for k, v in mats.items()},
+        "units": {"bim": survey.units, "alpha_cm_per_bim_unit": survey.alpha}}))
+    return {"run": run, "T": T, "stage_T": mats, "cams": {c.name: c for c in cams}}
