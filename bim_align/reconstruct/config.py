@@ -32,6 +32,9 @@ class SfmConfig(StageConfig):
     """COLMAP vocabulary tree file for matcher='vocabtree' and sequential loop detection ('' = none)."""
     random_seed: int = 0
     """Seed of COLMAP's RANSAC and mapper sampling."""
+    refine_principal_point: bool = True
+    """Refine the principal point in bundle adjustment: a wrongly centred one tilts every camera
+    (on Herz-Jesu-P8 it halves the camera-centre error after a similarity fit)."""
 
 
 class DenseConfig(StageConfig):
@@ -67,8 +70,8 @@ class DenseConfig(StageConfig):
     """Depth hypotheses scored per batch (memory vs. speed)."""
     fusion_voxel_factor: float = 1.0
     """Fusion voxel size as a multiple of the median pixel footprint (depth / focal)."""
-    num_threads: int = 2
-    """Torch CPU threads of our MVS."""
+    num_threads: int = 1
+    """Torch CPU threads of our MVS (2-thread OpenMP ran several times slower on a shared 2-core box)."""
 
 
 class BuildingConfig(StageConfig):
@@ -82,6 +85,12 @@ class BuildingConfig(StageConfig):
     """Remove the dominant ground plane by RANSAC before clustering."""
     ground_distance_factor: float = 3.0
     """RANSAC inlier distance as a multiple of the median neighbour spacing."""
+    ground_max_tilt_deg: float = 50.0
+    """A ground plane's normal is at most this far from the cameras' mean image-up direction."""
+    ground_candidates: int = 3
+    """Planes extracted in turn (largest first) and checked for being the ground."""
+    ransac_iterations: int = 1000
+    """RANSAC iterations per plane."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {

@@ -136,9 +136,24 @@ def sparse_depth_range(model: SparseModel, name: str, margin: float) -> tuple[fl
 # --- photometric cost -----------------------------------------------------------------------------
 
 
+def _box_sum(x: torch.Tensor, w: int) -> torch.Tensor:
+    """Sum over a w x w window (zero outside), separable shifted adds: 5x faster than avg_pool2d on CPU."""
+    r = w // 2
+    p = F.pad(x, (r, r, r, r))
+    H, W = x.shape[-2], x.shape[-1]
+    rows = p[..., :, 0:W].clone()
+    for k in range(1, w):
+        rows += p[..., :, k:k + W]
+    out = rows[..., 0:H, :].clone()
+    for k in range(1, w):
+        out += rows[..., k:k + H, :]
+    return out
+
+
 def _box(x: torch.Tensor, w: int) -> torch.Tensor:
-    """Mean over a w x w window; x [B,H,W]."""
-    return F.avg_pool2d(x.unsqueeze(1), w, stride=1, padding=w // 2, count_include_pad=False).squeeze(1)
+    """Mean over the part of a w x w window inside the image; x [B,H,W]."""
+    count = _box_sum(torch.ones(1, *x.shape[-2:]), w)
+    return _box_sum(x, w) / count
 
 
 class _Pair:
@@ -187,6 +202,9 @@ class NccCost:
         self.sigma_r = var_r.sqrt()
         self.textured = (self.sigma_r[0] >= min_texture)
         self.src_imgs = [s.gray.view(1, 1, *s.gray.shape) for s in sources]
+        self.count = _box_sum(torch.ones(1, H, W), window)
+        self.margin_x = (window // 2 + 0.5) * 2 / W
+        self.margin_y = (window // 2 + 0.5) * 2 / H
 
     def ncc(self, depth: torch.Tensor) -> torch.Tensor:
         """depth [B,H,W] -> NCC [S,B,H,W]; -1 where a source does not see the pixel."""
@@ -198,13 +216,13 @@ class NccCost:
             grid = pair.grid(flat).view(B, self.H, self.W, 2)
             warped = F.grid_sample(img.expand(B, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
                                    align_corners=False).squeeze(1)
-            inside = ((grid[..., 0].abs() <= 1) & (grid[..., 1].abs() <= 1)).float()
-            mu_s = _box(warped, self.window)
-            var_s = (_box(warped * warped, self.window) - mu_s ** 2).clamp_min(0)
-            cross = _box(warped * g, self.window) - mu_s * self.mu_r
+            # A window reaching outside the source is unreliable: keep the centre half a window inside.
+            inside = (grid[..., 0].abs() <= 1 - self.margin_x) & (grid[..., 1].abs() <= 1 - self.margin_y)
+            stats = _box_sum(torch.cat([warped, warped * warped, warped * g], 0), self.window) / self.count
+            mu_s, m2, mrs = stats[:B], stats[B:2 * B], stats[2 * B:]
+            var_s = (m2 - mu_s ** 2).clamp_min(0)
+            cross = mrs - mu_s * self.mu_r
             n = cross / (var_s.sqrt() * self.sigma_r + 1e-4)
-            # A window partly outside the source is unreliable: require the centre and a full window.
-            inside = _box(inside, self.window) > 0.999
             out.append(torch.where(inside, n, torch.full_like(n, -1.0)))
         return torch.stack(out, 0)
 

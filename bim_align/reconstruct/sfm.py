@@ -85,6 +85,7 @@ def _map(db: Path, image_dir: Path, out: Path, cfg: SfmConfig) -> dict[int, Any]
         opts = pycolmap.GlobalPipelineOptions(num_threads=cfg.num_threads, random_seed=cfg.random_seed)
         return pycolmap.global_mapping(str(db), str(image_dir), str(out), options=opts)
     opts = pycolmap.IncrementalPipelineOptions(num_threads=cfg.num_threads, random_seed=cfg.random_seed)
+    opts.ba_refine_principal_point = cfg.refine_principal_point
     return pycolmap.incremental_mapping(str(db), str(image_dir), str(out), options=opts)
 
 

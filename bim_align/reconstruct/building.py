@@ -1,0 +1,146 @@
+"""Extract the building from the dense cloud (paper 2.2): ground removal, then DBSCAN, largest cluster.
+
+Every tolerance is a multiple of the cloud's own median neighbour spacing. The ground is the large
+RANSAC plane whose normal, turned towards the cameras, agrees with the cameras' mean "up" (image
+up, i.e. -y of the camera) and that has the rest of the scene above it; a facade plane also has
+the cameras on one side but the building behind it, so it is not taken for the ground.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bim_align.artifacts import BuildingCloudArtifact, DenseCloudArtifact, ReconstructionArtifact
+from bim_align.errors import InputError, StageError
+from bim_align.io.colmap import read_sparse_model
+from bim_align.reconstruct.config import BuildingConfig
+from bim_align.reconstruct.dense import read_ply_points, write_ply
+from bim_align.run_folder import RunFolder, atomic_file
+
+
+def median_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """Median distance of a point to its nearest neighbour (on a sample, for speed)."""
+    from scipy.spatial import cKDTree
+
+    if len(points) < 2:
+        return 0.0
+    tree = cKDTree(points)
+    rng = np.random.default_rng(seed)
+    q = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
+    d, _ = tree.query(q, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def camera_up(centers: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """Mean world direction of the cameras' image 'up' (-y axis); horizontal parts cancel around a site."""
+    up = -rotations[:, 1, :].mean(0)
+    n = np.linalg.norm(up)
+    return up / n if n > 0 else np.array([0.0, 0.0, 1.0])
+
+
+def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, distance: float,
+                      cfg: BuildingConfig, seed: int = 0) -> tuple[np.ndarray | None, dict]:
+    """Largest plane that is below the cameras, faces up, and has the scene above it.
+
+    Returns (plane [a,b,c,d] with unit normal towards the cameras, or None; diagnostics).
+    """
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    remaining = np.arange(len(points))
+    best: tuple[int, np.ndarray] | None = None
+    tried = []
+    cos_max = np.cos(np.radians(cfg.ground_max_tilt_deg))
+    for _ in range(cfg.ground_candidates):
+        if len(remaining) < 3 * 10:
+            break
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
+        plane, inl = pc.segment_plane(distance_threshold=distance, ransac_n=3, num_iterations=cfg.ransac_iterations)
+        plane = np.asarray(plane, np.float64)
+        plane /= np.linalg.norm(plane[:3])
+        side = centers @ plane[:3] + plane[3]
+        if np.median(side) < 0:
+            plane = -plane
+            side = -side
+        cams_above = round(float((side > 0).mean()), 3)
+        sd = points @ plane[:3] + plane[3]
+        others_above = float((sd[np.setdiff1d(np.arange(len(points)), remaining[inl])] > -distance).mean()) \
+            if len(inl) < len(points) else 1.0
+        cos_up = float(plane[:3] @ up)
+        ok = cams_above >= 0.9 and cos_up >= cos_max and others_above >= 0.5
+        tried.append({"inliers": len(inl), "cos_up": round(cos_up, 3), "cams_above": cams_above,
+                      "scene_above": round(others_above, 3), "ground": bool(ok)})
+        if ok and (best is None or len(inl) > best[0]):
+            best = (len(inl), plane)
+        remaining = np.delete(remaining, inl)
+    return (best[1] if best else None), {"candidates": tried}
+
+
+def extract_building(dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: BuildingConfig,
+                     run: RunFolder) -> BuildingCloudArtifact:
+    """Largest DBSCAN cluster of the dense cloud after ground removal; writes ``OUT/dense/building.ply``."""
+    import open3d as o3d
+
+    t0 = time.perf_counter()
+    dense_ply = dense.path("dense") if "dense" in dense.files else run.dense_ply
+    if not Path(dense_ply).is_file():
+        raise InputError(f"dense cloud {dense_ply} is missing; run the dense stage first")
+    P, C = read_ply_points(dense_ply)
+    if len(P) < cfg.min_points * 2:
+        raise StageError(f"dense cloud {dense_ply} has {len(P)} points, too few to find a building")
+    sfm_dir = recon.path("images").parent if "images" in recon.files else run.sfm_dir
+    model = read_sparse_model(sfm_dir)
+    centers = np.array([c.center for c in model.cameras.values()])
+    rots = np.array([c.R for c in model.cameras.values()])
+
+    spacing0 = median_spacing(P)
+    voxel = cfg.voxel_size_factor * spacing0
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    pc.colors = o3d.utility.Vector3dVector(C / 255.0)
+    if voxel > 0:
+        pc = pc.voxel_down_sample(voxel)
+    P = np.asarray(pc.points)
+    C = (np.asarray(pc.colors) * 255).round().astype(np.uint8)
+    spacing = median_spacing(P)
+
+    up = camera_up(centers, rots)
+    plane = None
+    ground_info: dict = {}
+    keep = np.ones(len(P), bool)
+    if cfg.remove_ground:
+        dist = cfg.ground_distance_factor * spacing
+        plane, ground_info = find_ground_plane(P, centers, up, dist, cfg)
+        if plane is not None:
+            # Everything on or below the ground is not building (below-ground points are MVS noise).
+            keep = P @ plane[:3] + plane[3] > dist
+    Pk, Ck = P[keep], C[keep]
+    eps = cfg.eps_factor * spacing
+    pk = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Pk))
+    labels = np.asarray(pk.cluster_dbscan(eps=eps, min_points=cfg.min_points, print_progress=False))
+    valid = labels[labels >= 0]
+    if len(valid) == 0:
+        raise StageError(f"DBSCAN found no cluster in {dense_ply} (eps {eps:.4g} = {cfg.eps_factor} x spacing "
+                         f"{spacing:.4g}); raise building.eps_factor or lower building.min_points")
+    sizes = np.bincount(valid)
+    order = np.argsort(-sizes)
+    largest = int(order[0])
+    sel = labels == largest
+    with atomic_file(run.building_ply) as tmp:
+        write_ply(tmp, Pk[sel], Ck[sel])
+    art = BuildingCloudArtifact(run_dir=str(run.root), n_points=int(sel.sum()), eps=float(eps),
+                                n_clusters=int(len(sizes)), cluster_sizes=[int(s) for s in sizes[order][:20]],
+                                ground_plane=[float(x) for x in plane] if plane is not None else None)
+    art.add_file("building", run.building_ply)
+    bmin, bmax = Pk[sel].min(0), Pk[sel].max(0)
+    art.summary = {
+        "downsampled_points": int(len(P)),
+        "spacing_input": spacing0, "voxel": voxel, "spacing": spacing, "eps": float(eps),
+        "ground_points_removed": int((~keep).sum()), "noise_points": int((labels < 0).sum()),
+        "building_points": int(sel.sum()), "building_fraction": float(sel.sum() / max(1, keep.sum())),
+        "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), **ground_info,
+    }
+    art.wall_s = time.perf_counter() - t0
+    return art
