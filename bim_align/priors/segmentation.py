@@ -221,8 +221,9 @@ def project_cloud_mask(building: np.ndarray, occluders: np.ndarray | None, cam: 
     behind another part of the building still lies on a building pixel. Each point covers a disc of
     radius ``spacing * f / z`` pixels, ``spacing`` being its cloud's median nearest-neighbour
     distance (about half the mean gap of a randomly sampled surface, so the discs overlap), so the
-    occluders' z-buffer has no gaps. A building point is hidden when an occluder is more than
-    ``max(depth_tolerance * spacing, depth_relative * z)`` in front of it. The visible points'
+    occluders' z-buffer has no gaps. A building point is hidden when an occluder is in front of it
+    by more than ``depth_tolerance`` times the occluder's spacing plus
+    ``max(depth_tolerance * spacing, depth_relative * z)``. The visible points'
     discs are closed with a kernel of ``close_factor`` times the median projected spacing.
     """
     H, W = cam.height, cam.width
@@ -239,7 +240,10 @@ def project_cloud_mask(building: np.ndarray, occluders: np.ndarray | None, cam: 
         osp = np.broadcast_to(np.asarray(spacing if occluder_spacing is None else occluder_spacing, np.float64),
                               (len(occluders),))
         ox, oy, oz, sel = _pixels(cam, occluders, with_index=True)
-        zbuf = _splat((H, W), ox, oy, oz, radius(oz, osp[sel]), reduce="min")
+        # an occluder's disc stands for a surface patch of its own spacing: only what lies behind the
+        # whole patch is hidden, so a sparse straggler's large disc cannot punch holes in a wall
+        front = oz + depth_tolerance * osp[sel]
+        zbuf = _splat((H, W), ox, oy, front, radius(oz, osp[sel]), reduce="min")
         vis = bz <= zbuf[by, bx] + np.maximum(depth_tolerance * spacing, depth_relative * bz)  # inf: nothing in front
         bx, by, bz = bx[vis], by[vis], bz[vis]
     if len(bz) == 0:
@@ -257,7 +261,7 @@ class ProjectedCloudSegmenter:
 
     ``cameras`` are the SfM cameras (pinhole assumed: images are undistorted or nearly so); an
     image of another size than its camera is handled by scaling the intrinsics. The dense cloud
-    minus the building (points farther than two building spacings from it) are the occluders.
+    minus the building (points farther than three building spacings from it) are the occluders.
     """
 
     def __init__(self, building_points: np.ndarray, dense_points: np.ndarray | None, cameras: dict[str, Camera],
@@ -269,7 +273,7 @@ class ProjectedCloudSegmenter:
         self.occluder_spacing = self.spacing
         if dense_points is not None:
             occ = non_building_points(np.asarray(dense_points, np.float64).reshape(-1, 3), self.building,
-                                      2.0 * self.spacing)
+                                      3.0 * self.spacing)
             if len(occ) >= 4:
                 from scipy.spatial import cKDTree
 
