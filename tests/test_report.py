@@ -5,13 +5,12 @@ from __future__ import annotations
 import json
 import re
 import shutil
-from pathlib import Path
 
 import pytest
+from test_report_support import fixture_metrics, make_box_run
 
 from bim_align.evaluate import plots
 from bim_align.evaluate.report import write_report
-from test_report_support import fixture_metrics, make_box_run
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from test_report_support import fixture_metrics, make_box_run
 
 from bim_align.evaluate.report import write_report
-from test_report_support import fixture_metrics, make_box_run
 
 CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = [
@@ -28,7 +28,7 @@ def _chromium(page: Path, profile: Path, *extra: str) -> subprocess.CompletedPro
            f"--user-data-dir={profile}", "--allow-file-access-from-files",
            # Virtual time lets the load event (and the page's image check) run before the dump.
            "--virtual-time-budget=10000", *extra, page.resolve().as_uri()]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    return subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=120)
 
 
 def _image_check(dom: str) -> tuple[int, int]:

@@ -108,7 +108,7 @@ def visible_edges(segments_world: np.ndarray, cam: Camera, zbuf: np.ndarray, *,
     # Near plane: a small fraction of each segment's farther depth (scale-free).
     zfar = np.maximum(a[:, 2], b[:, 2])
     near = np.maximum(1e-3 * np.abs(zfar), 1e-9)
-    keep, a, b = _clip_to_near(a, b, a[:, 2], b[:, 2], near)
+    _, a, b = _clip_to_near(a, b, a[:, 2], b[:, 2], near)
     if len(a) == 0:
         return EdgeDrawing([], 0, 0, 0)
     K = cam.K
@@ -156,7 +156,7 @@ def visible_edges(segments_world: np.ndarray, cam: Camera, zbuf: np.ndarray, *,
         for s0, e0 in zip(starts, ends):
             if e0 - s0 >= max(2, int(np.ceil(min_run_px * samples_per_px))):
                 polylines.append(uv[lo + s0:lo + e0])
-    return EdgeDrawing(polylines, int(len(a)), n_samples, n_vis)
+    return EdgeDrawing(polylines, len(a), n_samples, n_vis)
 
 
 def distort_pixels(uv: np.ndarray, cam: Camera) -> np.ndarray:

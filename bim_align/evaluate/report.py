@@ -125,7 +125,7 @@ class Doc:
                  "</script>")
         return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{e(title)}</title>"
                 f"<style>{_CSS}</style></head><body>\n" + "\n".join(body)
-                + f'\n<footer><span id="image-check" data-loaded="-1" data-total="-1">images not checked</span></footer>'
+                + '\n<footer><span id="image-check" data-loaded="-1" data-total="-1">images not checked</span></footer>'
                 + check + "\n</body></html>\n")
 
 
@@ -195,7 +195,7 @@ def sfm_statistics(sfm_dir: Path) -> dict[str, Any] | None:
     except Exception:
         return None
     n_obs = sum(len(v) for v in m.visibility.values())
-    return {"registered": len(m.cameras), "points": int(len(m.points)),
+    return {"registered": len(m.cameras), "points": len(m.points),
             # COLMAP stores -1 for points whose error was never computed.
             "mean_reprojection_error_px": float(np.mean(m.errors[m.errors >= 0])) if np.any(m.errors >= 0) else None,
             "mean_track_length": n_obs / len(m.points) if len(m.points) else None,
@@ -222,9 +222,15 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     Never fails because a stage is missing: every section says what it lacks instead.
     """
     t0 = time.perf_counter()
-    cfg = cfg or EvaluateConfig()
     run = RunFolder(run_dir)
     log = _read_json(run.run_json) or {}
+    if cfg is None:
+        # The run's own evaluate config (run.json), so the report matches the preset it ran with.
+        saved = (log.get("config") or {}).get("evaluate") if isinstance(log.get("config"), dict) else None
+        try:
+            cfg = EvaluateConfig.model_validate(saved) if isinstance(saved, dict) else EvaluateConfig()
+        except ValueError:
+            cfg = EvaluateConfig()
     survey = _read_json(run.survey_json)
     align = _read_json(run.alignment_json)
     metrics = _read_json(run.metrics_json)
