@@ -17,7 +17,7 @@ from bim_align.synthetic import load_survey
 from bim_align.synthetic.config import SynthConfig
 from bim_align.synthetic.generate import generate_survey
 from bim_align.synthetic.site import make_site
-from bim_align.synthetic.trajectory import neighbour_angles_deg
+from bim_align.synthetic.trajectory import neighbour_angles_deg, view_graph_components
 
 TINY = SynthConfig(n_images=4, width=160, height=120, atlas_size=512, n_correspondences_per_image=4)
 
@@ -166,7 +166,14 @@ def test_cameras_neighbours_and_framing(quick):
     s = load_survey(out)
     poses = [c.cam_from_world for c in s.cameras.values()]
     ang = neighbour_angles_deg(poses)
-    assert ang.max() < 15.5, ang
+    assert ang.max() < 15.0, ang
+    # Not only a close neighbour each: the whole survey is one chain of views < 15 degrees apart.
+    assert view_graph_components(poses, 15.0) == 1
+    # Oblique UAV views: every camera above the building, looking down.
+    for c in s.cameras.values():
+        assert c.R[2, 2] < -0.3 and c.center[2] > 15
+    # No camera sits inside or right against an object.
+    assert min(float(s.depth(n)[s.depth(n) > 0].min()) for n in s.image_names) > 5.0
     # The building is in every photo, a good share of the frame.
     frac = [np.mean(s.labels(n) == s.label_id("building")) for n in s.image_names]
     assert min(frac) > 0.1, frac

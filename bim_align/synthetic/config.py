@@ -20,9 +20,9 @@ class SynthConfig(StageConfig):
     """Picking noise of the manual pairs, in metres."""
     hfov_deg: float = 60.0
     """Horizontal field of view of the survey camera."""
-    orbit_fraction: float = 0.84
+    orbit_fraction: float = 0.875
     """Share of the photos on the oblique orbit; the rest fly straight passes."""
-    elevation_deg: float = 35.0
+    elevation_deg: float = 38.0
     """Orbit elevation above the building centre (oblique UAV views)."""
     pass_elevation_step_deg: float = 12.0
     """How much steeper the passes look than the orbit (kept under ~15 deg so they link)."""
@@ -47,7 +47,7 @@ class SynthConfig(StageConfig):
 
 
 PRESETS: dict[str, dict[str, dict]] = {
-    "quick": {"synth": {"n_images": 24, "width": 320, "height": 240, "orbit_fraction": 0.84}},
+    "quick": {"synth": {"n_images": 24, "width": 320, "height": 240, "orbit_fraction": 0.875}},
     "default": {"synth": {"n_images": 40, "width": 640, "height": 480, "orbit_fraction": 0.7}},
     "paper": {"synth": {"n_images": 87, "width": 960, "height": 720}},
 }

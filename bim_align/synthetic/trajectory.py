@@ -45,10 +45,10 @@ def survey_poses(rng: np.random.Generator, n_images: int, centre: np.ndarray, ra
     el = np.radians(elevation_deg)
     for k in range(n_orbit):
         az = phase + 2 * np.pi * k / n_orbit
-        e = el + np.radians(rng.uniform(-2, 2))
+        e = el + np.radians(rng.uniform(-1, 1))
         d = dist * rng.uniform(0.95, 1.05)
         C = centre + d * np.array([np.cos(az) * np.cos(e), np.sin(az) * np.cos(e), np.sin(e)])
-        target = centre + rng.normal(0, 0.03 * radius_m, 3)
+        target = centre + rng.normal(0, 0.015 * radius_m, 3)
         poses.append(look_at(C, target))
     # Passes: straight lines at a steeper elevation, crossing azimuths the orbit already covers;
     # each pass spans an azimuth range with the orbit's spacing so it links into the orbit.
@@ -67,7 +67,7 @@ def survey_poses(rng: np.random.Generator, n_images: int, centre: np.ndarray, ra
         for k in range(m):
             s = 0.5 if m == 1 else k / (m - 1)
             C = (1 - s) * ends[0] + s * ends[1]
-            target = centre + rng.normal(0, 0.03 * radius_m, 3)
+            target = centre + rng.normal(0, 0.015 * radius_m, 3)
             poses.append(look_at(C, target))
     return poses
 
@@ -78,3 +78,23 @@ def neighbour_angles_deg(poses: list[np.ndarray]) -> np.ndarray:
     c = np.clip(z @ z.T, -1, 1)
     np.fill_diagonal(c, -1)
     return np.degrees(np.arccos(c.max(axis=1)))
+
+
+def view_graph_components(poses: list[np.ndarray], max_angle_deg: float) -> int:
+    """Connected components of the graph linking views whose optical axes differ by < max_angle_deg."""
+    z = np.stack([p[2, :3] for p in poses])
+    adj = np.degrees(np.arccos(np.clip(z @ z.T, -1, 1))) < max_angle_deg
+    seen = np.zeros(len(poses), dtype=bool)
+    comps = 0
+    for s in range(len(poses)):
+        if seen[s]:
+            continue
+        comps += 1
+        stack = [s]
+        seen[s] = True
+        while stack:
+            i = stack.pop()
+            for j in np.flatnonzero(adj[i] & ~seen):
+                seen[j] = True
+                stack.append(int(j))
+    return comps
