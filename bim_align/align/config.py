@@ -77,6 +77,40 @@ class TrainConfig(StageConfig):
     """Spherical-harmonics degree of the Gaussian colours."""
     seed: int = 0
     """Seed of the view sampler and of the point sampling."""
+    warmup_steps: int = 20
+    """Sim(3) learning rate ramps up linearly over these steps while the colours settle."""
+    color_lr: float = 0.05
+    """Adam learning rate of the Gaussian colours (RGB units)."""
+    learn_geometry: bool = False
+    """Also learn per-Gaussian opacity, scale and rotation (they grow to hide misalignment)."""
+    opacity_lr: float = 0.05
+    """Adam learning rate of opacity logits when learn_geometry."""
+    shape_lr: float = 0.005
+    """Adam learning rate of log-scales and quaternions when learn_geometry."""
+    sigma_factor: float = 0.5
+    """Initial Gaussian sigma as a multiple of the local sample spacing."""
+    flatness: float = 0.1
+    """Normal-axis sigma as a fraction of the in-plane sigma (flat disks on the surface)."""
+    opacity_init: float = 0.95
+    """Initial Gaussian opacity."""
+    composite: Literal["photo", "black"] = "photo"
+    """Background the render is composited over: the photo itself (unbiased) or black (paper)."""
+    lambda_silhouette: float = 0.0
+    """Weight of the calibrated silhouette term (mesh mask at the current pose vs the target mask)."""
+    pyramid_levels: int = 1
+    """Image pyramid levels (each halves the resolution; coarsest first, equal step shares)."""
+    early_stop_window: int = 25
+    """Steps between convergence checks (0: never stop early)."""
+    early_stop_tol: float = 1e-4
+    """Stop when the building's bounding sphere moved less than this (in radii) over a window."""
+    max_restarts: int = 2
+    """Restarts from another seed at half the learning rate after a divergence."""
+    max_scale_change: float = 2.0
+    """Divergence: the phase changed the scale by more than this factor."""
+    blowup_factor: float = 5.0
+    """Divergence: the smoothed loss exceeded this multiple of its early value."""
+    history_points: int = 500
+    """At most about this many history entries are kept per phase."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {

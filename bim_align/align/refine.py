@@ -1,0 +1,292 @@
+"""The coarse and fine 3DGS alignment stages (paper 2.4-2.5): stage functions over the run folder.
+
+Each stage samples fresh Gaussians on the BIM placed by the previous stage's matrix (B_init for
+coarse, B_coarse for fine), learns one Sim(3) on top of it, and writes the composed BIM->SfM
+matrix into ``alignment.json`` under its own name. A failed stage raises before anything is
+written, so the previous stage's alignment is never lost.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from bim_align.align.config import TrainConfig
+from bim_align.align.gaussians import gaussians_from_mesh, transform_points
+from bim_align.align.sim3_torch import decompose_similarity
+from bim_align.align.trainer import (
+    MeshSilhouette,
+    ProgressFn,
+    RenderFn,
+    TrainResult,
+    TrainView,
+    ViewBank,
+    train_phase,
+)
+from bim_align.artifacts import (
+    AlignmentArtifact,
+    BimArtifact,
+    PriorsArtifact,
+    ReconstructionArtifact,
+    SurveyArtifact,
+)
+from bim_align.cameras import Camera
+from bim_align.errors import InputError
+from bim_align.run_folder import RunFolder, write_json_atomic
+
+_MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
+
+
+@dataclass
+class StageOutcome:
+    """A refinement's result before it is written anywhere."""
+
+    matrix: np.ndarray
+    """The composed 4x4 BIM->SfM similarity after the stage."""
+    result: TrainResult
+    notes: list[str] = field(default_factory=list)
+
+
+# --- inputs -----------------------------------------------------------------------------------------
+
+
+def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"BIM mesh {p} does not exist; run the BIM stage first")
+    mesh = trimesh.load(str(p), force="mesh", process=False)
+    if len(mesh.faces) == 0:
+        raise InputError(f"BIM mesh {p} has no triangles; re-export the BIM as a triangle mesh")
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+
+
+def bim_mesh_path(bim: BimArtifact) -> Path:
+    """The BIM mesh file of the BIM stage (key 'mesh', else its first mesh file)."""
+    if "mesh" in bim.files:
+        return bim.path("mesh")
+    for key, ref in bim.files.items():
+        if ref.path.lower().endswith(_MESH_SUFFIXES):
+            return bim.path(key)
+    fallback = Path(bim.run_dir) / "bim" / "bim.ply"
+    if fallback.is_file():
+        return fallback
+    raise InputError(f"the BIM artifact names no mesh file (files: {sorted(bim.files)}); re-run the BIM stage")
+
+
+def _cv_distortion(cam: Camera) -> np.ndarray | None:
+    """OpenCV distortion coefficients of a COLMAP camera, or None for a pinhole."""
+    p = list(cam.params)
+    m = cam.model.upper()
+    if m == "SIMPLE_RADIAL" and len(p) >= 4:
+        d = [p[3], 0, 0, 0]
+    elif m == "RADIAL" and len(p) >= 5:
+        d = [p[3], p[4], 0, 0]
+    elif m in ("OPENCV", "FULL_OPENCV") and len(p) >= 8:
+        d = p[4:8] + (p[8:12] if m == "FULL_OPENCV" else [])
+    else:
+        return None
+    d = np.asarray(d, dtype=np.float64)
+    return d if np.any(np.abs(d) > 0) else None
+
+
+def _undistort(a: np.ndarray, cam: Camera, dist: np.ndarray, nearest: bool = False) -> np.ndarray:
+    # OpenCV puts pixel centres at integers, COLMAP at +0.5: shift the principal point.
+    K = cam.K.copy()
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    m1, m2 = cv2.initUndistortRectifyMap(K, dist, None, K, (cam.width, cam.height), cv2.CV_32FC1)
+    return cv2.remap(a, m1, m2, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def _read_rgb(path: Path, cam: Camera) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(f"image {path} cannot be read; check the survey folder")
+    img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+    if img.shape[:2] != (cam.height, cam.width):
+        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def _read_mask(path: Path, cam: Camera) -> np.ndarray | None:
+    if not path.is_file():
+        return None
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        return None
+    m = m.astype(np.float32) / 255.0
+    if m.shape != (cam.height, cam.width):
+        m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+    return m
+
+
+def _read_depth(path: Path, cam: Camera) -> np.ndarray | None:
+    if not path.is_file():
+        return None
+    d = np.load(path).astype(np.float32)
+    d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+    if d.shape != (cam.height, cam.width):
+        d = cv2.resize(d, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+    return d
+
+
+def load_views(cameras: dict[str, Camera], image_dir: str | Path, mask_dir: str | Path | None = None,
+               depth_dir: str | Path | None = None, names: list[str] | None = None) -> tuple[list[TrainView], list[str]]:
+    """Training views from the cameras and the image, mask and inverse-depth folders (undistorted)."""
+    image_dir = Path(image_dir)
+    notes: list[str] = []
+    views: list[TrainView] = []
+    missing_masks = 0
+    for name in sorted(cameras):
+        if names is not None and name not in names:
+            continue
+        cam = cameras[name]
+        path = image_dir / name
+        if not path.is_file():
+            notes.append(f"{name}: registered but not in {image_dir}; skipped")
+            continue
+        stem = Path(name).stem
+        img = _read_rgb(path, cam)
+        mask = _read_mask(Path(mask_dir) / f"{stem}.png", cam) if mask_dir is not None else None
+        if mask_dir is not None and mask is None:
+            missing_masks += 1
+        depth = _read_depth(Path(depth_dir) / f"{stem}.npy", cam) if depth_dir is not None else None
+        dist = _cv_distortion(cam)
+        if dist is not None:
+            img = _undistort(img, cam, dist)
+            mask = None if mask is None else _undistort(mask, cam, dist)
+            depth = None if depth is None else _undistort(depth, cam, dist, nearest=True)
+        pin = Camera(cam.name, cam.K.copy(), cam.cam_from_world.copy(), cam.width, cam.height, "PINHOLE",
+                     [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]])
+        views.append(TrainView(pin, img, mask, depth))
+    if missing_masks:
+        notes.append(f"{missing_masks} views have no mask in {mask_dir}: trained unmasked")
+    return views, notes
+
+
+# --- the stage core (no run folder: tests and benchmarks call it with ground-truth cameras) ----------
+
+
+def refine_alignment(vertices: np.ndarray, faces: np.ndarray, previous: np.ndarray, views: list[TrainView],
+                     cfg: TrainConfig, device: str = "cpu", backend: str = "auto",
+                     progress: ProgressFn | None = None, render_fn: RenderFn | None = None) -> StageOutcome:
+    """One refinement stage: Gaussians on the BIM placed by ``previous`` (4x4 BIM->SfM), one Sim(3).
+
+    Returns the composed matrix delta @ previous. Raises DivergenceError when every restart diverged.
+    """
+    previous = np.asarray(previous, dtype=np.float64)
+    if previous.shape != (4, 4) or not np.isfinite(previous).all():
+        raise InputError("the previous alignment matrix must be a finite 4x4 similarity; re-run the initial alignment")
+    notes: list[str] = []
+    if cfg.mask != "none" and not all(v.mask is not None for v in views):
+        notes.append(f"mask {cfg.mask} missing for some views: those views are unmasked")
+    bank = ViewBank(views, device=device)
+
+    def build(seed: int):
+        return gaussians_from_mesh(vertices, faces, previous, cfg.n_points, seed=seed, sh_degree=cfg.sh_degree,
+                                   sigma_factor=cfg.sigma_factor, flatness=cfg.flatness, opacity=cfg.opacity_init)
+
+    silhouette = None
+    if cfg.lambda_silhouette > 0:
+        if bank.has_mask and cfg.mask != "none":
+            silhouette = MeshSilhouette(transform_points(previous, vertices), faces)
+        else:
+            notes.append("silhouette term off: no target masks")
+    res = train_phase(build, bank, cfg, device=device, backend=backend, progress=progress, silhouette=silhouette,
+                      render_fn=render_fn)
+    return StageOutcome(res.delta @ previous, res, notes + res.notes)
+
+
+# --- stage functions (the contract) -------------------------------------------------------------------
+
+
+def _mask_dir(priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder) -> tuple[Path | None, str]:
+    if cfg.mask == "none":
+        return None, "none (configured)"
+    if priors is None:
+        return None, f"none: no priors artifact, {cfg.mask} unavailable"
+    rel = priors.mask_dirs.get(cfg.mask)
+    if not rel:
+        return None, f"none: priors have no {cfg.mask} masks (have {sorted(priors.mask_dirs)})"
+    p = Path(rel) if Path(rel).is_absolute() else run.root / rel
+    if not p.is_dir():
+        return None, f"none: mask folder {p} missing"
+    return p, cfg.mask
+
+
+def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
+               alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
+               device: str, backend: str, progress: ProgressFn | None) -> AlignmentArtifact:
+    from bim_align.io.colmap import read_sparse_model
+
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    t0 = time.perf_counter()
+    with run.stage(stage) as info:
+        model = read_sparse_model(run.sfm_dir)
+        mask_dir, mask_used = _mask_dir(priors, cfg, run)
+        depth_dir = None
+        if priors is not None and priors.depth_dir:
+            dd = Path(priors.depth_dir)
+            depth_dir = dd if dd.is_absolute() else run.root / dd
+            if not depth_dir.is_dir():
+                depth_dir = None
+        survey_names = {im.name for im in survey.images} if survey.images else None
+        names = [n for n in model.cameras if survey_names is None or n in survey_names]
+        views, notes = load_views(model.cameras, survey.image_dir, mask_dir, depth_dir, names)
+        if mask_dir is None:
+            cfg = cfg.model_copy(update={"mask": "none"})
+        V, F = load_mesh(bim_mesh_path(bim))
+        out = refine_alignment(V, F, np.asarray(alignment.bim_to_sfm), views, cfg, device=device, backend=backend,
+                               progress=progress)
+        notes += out.notes
+        T = out.matrix
+        s, _, _ = decompose_similarity(out.result.delta)
+        ang = math.degrees(math.acos(np.clip((np.trace(out.result.delta[:3, :3] / s) - 1) / 2, -1, 1)))
+        art = alignment.model_copy(deep=True)
+        art.run_dir = str(run.root)
+        art.stages[stage] = T.tolist()
+        art.bim_to_sfm = T.tolist()
+        art.scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+        art.history[stage] = {**out.result.history, "steps": out.result.steps,
+                              "stopped_early": out.result.stopped_early, "restarts": out.result.restarts,
+                              "time_per_step_s": out.result.time_per_step_s}
+        summary: dict[str, Any] = {
+            "steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
+            "stopped_early": out.result.stopped_early, "restarts": out.result.restarts, "mask": mask_used,
+            "depth": "yes" if depth_dir is not None and cfg.lambda_depth > 0 else "no",
+            "views": len(views), "n_gaussians": cfg.n_points, "views_per_step": cfg.views_per_step,
+            "delta_scale": s, "delta_angle_deg": ang,
+            "delta_translation": float(np.linalg.norm(out.result.delta[:3, 3])), "final_loss": out.result.final_loss,
+            "notes": notes,
+        }
+        art.summary = {**alignment.summary, stage: summary}
+        art.wall_s = time.perf_counter() - t0
+        payload = {"bim_to_sfm": art.bim_to_sfm, "stages": art.stages, "scale": art.scale, "units": art.units,
+                   "init_candidates": [c.model_dump() for c in art.init_candidates]}
+        write_json_atomic(run.alignment_json, payload)
+        art.add_file("alignment", run.alignment_json)
+        info.update({"steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
+                     "mask": mask_used, "restarts": out.result.restarts})
+    return art
+
+
+def run_coarse(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
+               alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
+               device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None) -> AlignmentArtifact:
+    """Coarse stage: Gaussians from B_init, masks cfg.mask (M0), K = cfg.views_per_step."""
+    return _run_stage("coarse", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress)
+
+
+def run_fine(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
+             alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
+             device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None) -> AlignmentArtifact:
+    """Fine stage: Gaussians re-sampled from B_coarse (the alignment's current matrix), masks cfg.mask (M3)."""
+    return _run_stage("fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress)

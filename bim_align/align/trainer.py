@@ -1,0 +1,341 @@
+"""One 3DGS alignment phase: optimise a global Sim(3) (and the Gaussians' appearance) against photos.
+
+What the trainer does beyond the paper, and why:
+- The rendered image is composited over the *photo itself* (``composite="photo"``): a pixel the
+  Gaussians do not cover shows the target, so the loss there is zero. The loss at a pixel becomes
+  alpha * |mean colour - photo|: coverage is neither rewarded nor punished, only wrong coverage
+  is. A black (or any constant) background instead makes every partly covered pixel near the
+  silhouette pay, and the Sim(3) trades scale for coverage - the systematic scale bias the
+  prototype measured. The inverse depth is composited the same way.
+- Optional calibrated silhouette term (``lambda_silhouette``): the mesh's own mask at the current
+  pose is cast (open3d ray casting) and the Gaussians' alpha is corrected by its own bias against
+  that mask, ``A - sg(A - M_mesh)``, before comparing with the target mask. Its value is the mesh
+  mask's mismatch and its gradient vanishes exactly when the mesh silhouette matches the target:
+  the silhouette pins scale without the one-sigma-wider bias of splatted silhouettes.
+- Learning-rate warm-up: the Sim(3) learning rate ramps from zero while the constant initial
+  colours become the building's, because Adam's first steps move every parameter by about the
+  full learning rate whatever the gradient's size.
+- Divergence detection (non-finite values, scale collapse, loss blow-up) with restarts from
+  another seed at a smaller learning rate; early stopping when the Sim(3) stops moving; an image
+  pyramid so CPU runs start at low resolution; a progress callback.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from bim_align.align.config import TrainConfig
+from bim_align.align.gaussians import GaussianModel
+from bim_align.align.losses import total_loss
+from bim_align.align.sim3_torch import Sim3
+from bim_align.cameras import Camera
+from bim_align.errors import DivergenceError, InputError
+
+ProgressFn = Callable[[int, int, dict[str, Any]], None]
+RenderFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+@dataclass
+class TrainView:
+    """One training view at full resolution."""
+
+    camera: Camera
+    image: np.ndarray
+    """[H,W,3] float32 in [0,1]."""
+    mask: np.ndarray | None = None
+    """[H,W] float32 in [0,1] (1 = building), or None for no mask."""
+    inv_depth: np.ndarray | None = None
+    """[H,W] float32 target inverse depth, 0 where invalid."""
+
+
+def _resize_weighted(a: np.ndarray, w: int, h: int, valid: np.ndarray | None = None) -> np.ndarray:
+    """Area-resize; with ``valid`` average only valid values (invalid stays 0)."""
+    if valid is None:
+        return cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
+    num = cv2.resize((a * valid).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    den = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    out = np.where(den > 0.5, num / np.maximum(den, 1e-6), 0.0)
+    return out.astype(np.float32)
+
+
+class ViewBank:
+    """The training views as stacked tensors per render scale (built once per scale)."""
+
+    def __init__(self, views: list[TrainView], device: torch.device | str = "cpu"):
+        if not views:
+            raise InputError("no training views: the reconstruction has no registered image that is also in the survey")
+        self.views = views
+        self.device = torch.device(device)
+        self._cache: dict[float, dict[str, Any]] = {}
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    @property
+    def has_mask(self) -> bool:
+        return all(v.mask is not None for v in self.views)
+
+    @property
+    def has_depth(self) -> bool:
+        return any(v.inv_depth is not None for v in self.views)
+
+    def at(self, scale: float) -> dict[str, Any]:
+        key = round(float(scale), 6)
+        if key in self._cache:
+            return self._cache[key]
+        cams, imgs, masks, depths, Ks, vms = [], [], [], [], [], []
+        for v in self.views:
+            W, H = v.camera.width, v.camera.height
+            w, h = max(8, round(W * scale)), max(8, round(H * scale))
+            cam = v.camera.scaled(w / W)
+            cam = Camera(cam.name, cam.K, cam.cam_from_world, w, h, cam.model, cam.params)
+            cam.K[1, :] *= (h / H) / (w / W)  # keep exact per-axis ratios when rounding differs
+            cams.append(cam)
+            img = v.image if v.image.shape[:2] == (h, w) else cv2.resize(v.image, (w, h), interpolation=cv2.INTER_AREA)
+            imgs.append(np.asarray(img, dtype=np.float32))
+            m = np.ones((h, w), np.float32) if v.mask is None else _resize_weighted(v.mask.astype(np.float32), w, h)
+            masks.append(m)
+            if v.inv_depth is None:
+                depths.append(np.zeros((h, w), np.float32))
+            else:
+                d = v.inv_depth.astype(np.float32)
+                depths.append(_resize_weighted(d, w, h, (d > 0).astype(np.float32)))
+            Ks.append(cam.K)
+            vms.append(cam.cam_from_world)
+        dev = self.device
+        invd = torch.as_tensor(np.stack(depths), device=dev)
+        med = []
+        for d in depths:
+            pos = d[d > 0]
+            med.append(float(np.median(pos)) if pos.size else 1.0)
+        entry = {
+            "cameras": cams, "width": cams[0].width, "height": cams[0].height,
+            "images": torch.as_tensor(np.stack(imgs), device=dev),
+            "masks": torch.as_tensor(np.stack(masks), device=dev),
+            "inv_depth": invd, "depth_median": torch.as_tensor(med, dtype=torch.float32, device=dev),
+            "Ks": torch.as_tensor(np.stack(Ks), dtype=torch.float32, device=dev),
+            "viewmats": torch.as_tensor(np.stack(vms), dtype=torch.float32, device=dev),
+        }
+        sizes = {(c.width, c.height) for c in cams}
+        if len(sizes) > 1:
+            raise InputError(f"training views have different sizes {sorted(sizes)}; the survey must use one camera size")
+        self._cache[key] = entry
+        return entry
+
+
+class MeshSilhouette:
+    """The mesh's own mask at the current Sim(3) pose, by ray casting (no gradient)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        import open3d as o3d
+
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                                 o3d.core.Tensor(np.asarray(faces, np.uint32)))
+        self._rays: dict[tuple[str, int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def _camera_rays(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+        key = (cam.name, cam.width, cam.height)
+        if key not in self._rays:
+            u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+            o, d = cam.rays(np.stack([u.ravel(), v.ravel()], 1))
+            self._rays[key] = (o, d)
+        return self._rays[key]
+
+    def masks(self, cams: list[Camera], delta: np.ndarray) -> np.ndarray:
+        """[C,H,W] float32: 1 where the mesh, moved by ``delta`` (4x4), covers the pixel centre."""
+        import open3d as o3d
+
+        inv = np.linalg.inv(delta)
+        out = []
+        for cam in cams:
+            o, d = self._camera_rays(cam)
+            o2 = o @ inv[:3, :3].T + inv[:3, 3]
+            d2 = d @ inv[:3, :3].T
+            rays = np.concatenate([o2, d2], 1).astype(np.float32)
+            hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            out.append(np.isfinite(hit).reshape(cam.height, cam.width).astype(np.float32))
+        return np.stack(out)
+
+
+@dataclass
+class TrainResult:
+    delta: np.ndarray
+    """4x4 similarity this phase applied on top of the previous stage (SfM frame)."""
+    history: dict[str, list] = field(default_factory=dict)
+    steps: int = 0
+    stopped_early: bool = False
+    restarts: int = 0
+    wall_s: float = 0.0
+    time_per_step_s: float = 0.0
+    final_loss: float = float("nan")
+    notes: list[str] = field(default_factory=list)
+
+
+class _Diverged(Exception):
+    pass
+
+
+def lr_at(step: int, cfg: TrainConfig, lr_scale: float = 1.0) -> float:
+    """Linear warm-up, then exponential decay lr_start -> lr_end over the iterations (paper 3.3)."""
+    n = max(1, cfg.iterations - 1)
+    frac = min(1.0, step / n)
+    lr = cfg.lr_start * (cfg.lr_end / cfg.lr_start) ** frac
+    if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
+        lr *= (step + 1) / (cfg.warmup_steps + 1)
+    return lr * lr_scale
+
+
+def pyramid_scale(step: int, cfg: TrainConfig) -> float:
+    """Render scale at ``step``: levels of halving resolution, the coarsest first, equal step shares."""
+    L = max(1, cfg.pyramid_levels)
+    level = min(L - 1, step * L // max(1, cfg.iterations))
+    return cfg.image_scale * 0.5 ** (L - 1 - level)
+
+
+def _composite(rgb: torch.Tensor, invd: torch.Tensor, alpha: torch.Tensor, target_rgb: torch.Tensor,
+               target_invd: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    # the renderer's inverse depth is normalised by alpha; un-normalise it so it composites like rgb
+    invd = invd * alpha
+    if mode == "photo":
+        rgb = rgb + (1.0 - alpha[..., None]) * target_rgb
+        invd = invd + (1.0 - alpha) * target_invd
+    return rgb, invd
+
+
+def _default_render() -> RenderFn:
+    from bim_align.render import render
+
+    return render
+
+
+def train_phase(build_model: Callable[[int], GaussianModel], bank: ViewBank, cfg: TrainConfig,
+                device: torch.device | str = "cpu", backend: str = "auto", progress: ProgressFn | None = None,
+                silhouette: MeshSilhouette | None = None, render_fn: RenderFn | None = None) -> TrainResult:
+    """Run one phase with restarts on divergence. ``build_model(seed)`` samples a fresh Gaussian set."""
+    t0 = time.perf_counter()
+    notes: list[str] = []
+    last_err = ""
+    for attempt in range(cfg.max_restarts + 1):
+        seed = cfg.seed + 1009 * attempt
+        lr_scale = 0.5**attempt
+        try:
+            res = _train_once(build_model(seed), bank, cfg, seed, lr_scale, device, backend, progress, silhouette,
+                              render_fn or _default_render())
+        except _Diverged as e:
+            last_err = str(e)
+            notes.append(f"attempt {attempt} (seed {seed}) diverged: {e}")
+            continue
+        res.restarts = attempt
+        res.notes = notes + res.notes
+        res.wall_s = time.perf_counter() - t0
+        return res
+    raise DivergenceError(f"the Sim(3) optimisation diverged {cfg.max_restarts + 1} times (last: {last_err}); "
+                          "the previous stage's alignment is kept. Try a smaller lr_start or more views_per_step.")
+
+
+def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: int, lr_scale: float,
+                device: torch.device | str, backend: str, progress: ProgressFn | None,
+                silhouette: MeshSilhouette | None, render: RenderFn) -> TrainResult:
+    device = torch.device(device)
+    model = model.to(device)
+    sim3 = Sim3(model.centroid(), model.radius()).to(device)
+    gen = torch.Generator().manual_seed(int(seed))
+    sim_params = [sim3.log_s, sim3.q, sim3.t]
+    groups: list[dict[str, Any]] = [{"params": sim_params, "lr": 0.0, "name": "sim3"},
+                                    {"params": model.appearance_parameters(), "lr": cfg.color_lr, "name": "color"}]
+    if cfg.learn_geometry:
+        groups.append({"params": [model.opacity_logits], "lr": cfg.opacity_lr, "name": "geometry"})
+        groups.append({"params": [model.log_scales, model.quats], "lr": cfg.shape_lr, "name": "geometry"})
+    else:
+        for p in model.geometry_parameters():
+            p.requires_grad_(False)
+    opt = torch.optim.Adam(groups, eps=1e-15)
+    K = min(cfg.views_per_step, len(bank))
+    hist: dict[str, list] = {"step": [], "loss": [], "log_s": [], "q": [], "t": [], "angle_deg": [], "lr": []}
+    every = max(1, cfg.iterations // cfg.history_points)
+    use_depth = cfg.lambda_depth > 0 and bank.has_depth
+    sil_w = cfg.lambda_silhouette if silhouette is not None else 0.0
+    loss_ref: float | None = None
+    ema: float | None = None
+    snapshot = sim3.params()
+    stopped = False
+    step = 0
+    t_loop = time.perf_counter()
+    last_loss = float("nan")
+    for step in range(cfg.iterations):
+        lr = lr_at(step, cfg, lr_scale)
+        for g in opt.param_groups:
+            if g["name"] == "sim3":
+                g["lr"] = lr
+        data = bank.at(pyramid_scale(step, cfg))
+        idx = torch.randperm(len(bank), generator=gen)[:K]
+        idx_d = idx.to(device)
+        inputs = model.render_inputs(sim3)
+        rgb, invd, alpha = render(inputs["means"], inputs["quats"], inputs["scales"], inputs["opacities"],
+                                  inputs["colors"], data["viewmats"][idx_d], data["Ks"][idx_d], data["width"],
+                                  data["height"], sh_degree=inputs["sh_degree"], backend=backend)
+        tgt = data["images"][idx_d]
+        tgt_d = data["inv_depth"][idx_d]
+        mask = data["masks"][idx_d] if cfg.mask != "none" else None
+        rgb_c, invd_c = _composite(rgb, invd, alpha, tgt, tgt_d, cfg.composite)
+        loss, parts = total_loss(rgb_c, tgt, mask, invd_c if use_depth else None, tgt_d if use_depth else None,
+                                 cfg.lambda_rgb, cfg.lambda_depth if use_depth else 0.0, cfg.lambda_dssim,
+                                 data["depth_median"][idx_d])
+        if sil_w > 0:
+            cams = [data["cameras"][int(i)] for i in idx]
+            mesh_m = torch.as_tensor(silhouette.masks(cams, sim3.matrix()), device=device)
+            target_m = data["masks"][idx_d]
+            calibrated = alpha - (alpha - mesh_m).detach()
+            l_sil = ((calibrated - target_m) ** 2).mean()
+            loss = loss + sil_w * l_sil
+            parts["silhouette"] = float(l_sil.detach())
+        lv = float(loss.detach())
+        if not math.isfinite(lv):
+            raise _Diverged(f"non-finite loss at step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sim3.renormalize_()
+        last_loss = lv
+        # divergence checks: NaN parameters, scale collapse or explosion, loss blow-up
+        if not all(torch.isfinite(p).all() for p in sim_params):
+            raise _Diverged(f"non-finite Sim(3) at step {step}")
+        if abs(float(sim3.log_s.detach())) > math.log(cfg.max_scale_change):
+            raise _Diverged(f"scale left [1/{cfg.max_scale_change}, {cfg.max_scale_change}] at step {step}")
+        ema = lv if ema is None else 0.9 * ema + 0.1 * lv
+        if step == min(4, cfg.iterations - 1):
+            loss_ref = ema
+        if loss_ref is not None and ema > cfg.blowup_factor * loss_ref:
+            raise _Diverged(f"loss blew up ({ema:.4g} > {cfg.blowup_factor} x {loss_ref:.4g}) at step {step}")
+        p = sim3.params()
+        if step % every == 0 or step == cfg.iterations - 1:
+            hist["step"].append(step)
+            hist["loss"].append(lv)
+            hist["log_s"].append(p["log_s"])
+            hist["q"].append(p["q"])
+            hist["t"].append(p["t"])
+            hist["angle_deg"].append(p["angle_deg"])
+            hist["lr"].append(lr)
+        if progress is not None:
+            progress(step + 1, cfg.iterations, {"loss": lv, **parts, "scale": math.exp(p["log_s"]),
+                                                "angle_deg": p["angle_deg"], "lr": lr})
+        # early stopping: the Sim(3) barely moved over the last window (after the warm-up)
+        if cfg.early_stop_window > 0 and (step + 1) % cfg.early_stop_window == 0:
+            moved = sim3.motion(snapshot)
+            snapshot = p
+            if step + 1 >= cfg.warmup_steps + 2 * cfg.early_stop_window and moved < cfg.early_stop_tol:
+                stopped = True
+                break
+    steps = step + 1
+    loop_s = time.perf_counter() - t_loop
+    return TrainResult(delta=sim3.matrix(), history=hist, steps=steps, stopped_early=stopped,
+                       time_per_step_s=loop_s / max(1, steps), final_loss=last_loss)
