@@ -8,8 +8,15 @@ import trimesh
 from test_priors_helpers import BUILDING, TREE, make_scene
 
 from bim_align.io.colmap import read_sparse_model
-from bim_align.priors.masks import MeshMaskRenderer, iou, read_mask, refine_with_instances, refine_with_labels, \
-    transform_points, write_mask
+from bim_align.priors.masks import (
+    MeshMaskRenderer,
+    iou,
+    read_mask,
+    refine_with_instances,
+    refine_with_labels,
+    transform_points,
+    write_mask,
+)
 from bim_align.priors.segmentation import ProjectedCloudSegmenter
 from bim_align.priors.stage import read_points
 
@@ -30,6 +37,7 @@ def test_m1_ray_cast_of_the_aligned_bim_matches_the_building_silhouette(scene):
         assert iou(m1, silhouette) > 0.99
         assert (m1 & (lab == BUILDING)).sum() == (lab == BUILDING).sum()
         hit, z = r.hits(cam)
+        assert np.array_equal(hit, m1)
         zz = scene.depth[name][lab == BUILDING]
         assert np.allclose(z[lab == BUILDING], zz, rtol=1e-4)
     # a wrong alignment is visibly worse (the test would catch an ignored matrix)

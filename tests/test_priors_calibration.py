@@ -33,20 +33,12 @@ def _camera() -> Camera:
     return Camera("v.jpg", K, np.eye(4), 80, 60)
 
 
-def _points(rng, n):
-    uv = rng.uniform([2, 2], [78, 58], (n, 2))
-    z = rng.uniform(4, 20, n)
-    cam = _camera()
-    _, d = cam.rays(uv)
-    return d / d[:, 2:3] * z[:, None], uv, z
-
-
 def test_calibrate_view_accepts_a_good_prediction_and_drops_bad_ones():
     rng = np.random.default_rng(0)
     cam = _camera()
-    X, uv, z = _points(rng, 200)
-    # a prediction map that is affine in the true inverse depth of a fronto-parallel ramp
-    u, v = np.meshgrid(np.arange(80) + 0.5, np.arange(60) + 0.5)
+    uv = rng.uniform([2, 2], [78, 58], (200, 2))
+    # a prediction map that is affine in the true inverse depth of a slanted plane z = 4 + 16 u / 80
+    u, _ = np.meshgrid(np.arange(80) + 0.5, np.arange(60) + 0.5)
     zmap = 4 + 16 * u / 80
     X = np.stack([(uv[:, 0] - 40) / 100, (uv[:, 1] - 30) / 100, np.ones(len(uv))], 1) * (4 + 16 * uv[:, 0] / 80)[:, None]
     pred = (1 / zmap - 0.01) / 2.5

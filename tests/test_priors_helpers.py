@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from bim_align.cameras import Camera
+from bim_align.priors.synthetic_inputs import write_colmap_text
 
 SKY, BUILDING, GROUND, TREE = 0, 1, 2, 3
 LABEL_NAMES = {SKY: "sky", BUILDING: "building", GROUND: "ground", TREE: "tree"}
@@ -125,42 +126,8 @@ def make_scene(root: Path, n_views: int = 6, width: int = 160, height: int = 120
         zz = z.copy()
         zz[rng.random(zz.shape) < 0.05] = 0  # holes, as a real dense stage leaves
         np.save(root / "dense" / "depth" / f"{Path(name).stem}.npy", zz)
-    write_colmap_text(root / "sfm", cams, dense_pts[rng.choice(len(dense_pts), 1500, replace=False)], depth)
+    write_colmap_text(root / "sfm", cams, dense_pts[rng.choice(len(dense_pts), 1500, replace=False)], depth, 0.02)
     return Scene(root, cams, labels, depth, building, bim_to_world)
-
-
-def write_colmap_text(sfm: Path, cams: dict[str, Camera], pts: np.ndarray, depth: dict[str, np.ndarray]) -> None:
-    """A COLMAP text model: one PINHOLE camera per image, points visible where ray-cast depth agrees."""
-    sfm.mkdir(parents=True, exist_ok=True)
-    cam_lines, img_lines = [], []
-    tracks: dict[int, list[tuple[int, int]]] = {i: [] for i in range(len(pts))}
-    from scipy.spatial.transform import Rotation
-
-    for k, (name, cam) in enumerate(cams.items(), start=1):
-        fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
-        cam_lines.append(f"{k} PINHOLE {cam.width} {cam.height} {fx} {fy} {cx} {cy}")
-        qx, qy, qz, qw = Rotation.from_matrix(cam.R).as_quat()
-        t = cam.t
-        uv, z = cam.project(pts)
-        D = depth[name]
-        obs = []
-        for i, ((u, v), zi) in enumerate(zip(uv, z)):
-            if zi <= 0 or not (0 <= u < cam.width and 0 <= v < cam.height):
-                continue
-            zd = D[int(v), int(u)]
-            if zd > 0 and abs(zd - zi) < 0.02 * zi:
-                tracks[i].append((k, len(obs)))
-                obs.append(f"{u} {v} {i + 1}")
-        img_lines.append(f"{k} {qw} {qx} {qy} {qz} {t[0]} {t[1]} {t[2]} {k} {name}")
-        img_lines.append(" ".join(obs))
-    (sfm / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
-    (sfm / "images.txt").write_text("\n".join(img_lines) + "\n")
-    p_lines = []
-    for i, p in enumerate(pts):
-        if len(tracks[i]) >= 1:
-            tr = " ".join(f"{a} {b}" for a, b in tracks[i])
-            p_lines.append(f"{i + 1} {p[0]} {p[1]} {p[2]} 128 128 128 0.5 {tr}")
-    (sfm / "points3D.txt").write_text("\n".join(p_lines) + "\n")
 
 
 # --- tiny ONNX models -----------------------------------------------------------------------------

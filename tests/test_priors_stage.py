@@ -11,7 +11,11 @@ import pytest
 from test_priors_helpers import BUILDING, make_scene, onnx_depth
 
 from bim_align.artifacts import (
-    AlignmentArtifact, BimArtifact, BuildingCloudArtifact, DenseCloudArtifact, ReconstructionArtifact,
+    AlignmentArtifact,
+    BimArtifact,
+    BuildingCloudArtifact,
+    DenseCloudArtifact,
+    ReconstructionArtifact,
 )
 from bim_align.io.images import scan_survey
 from bim_align.priors.config import PriorsConfig

@@ -124,8 +124,8 @@ def calibrate_view(pred_inv: np.ndarray, cam: Camera, points: np.ndarray, *, min
         return ViewCalibration(image=cam.name, ok=False, n_points=len(p),
                                reason=f"too few visible SfM points ({len(p)} < {min_points})")
     fit = fit_affine_robust(p, t, inlier_threshold=inlier_threshold, iterations=iterations, seed=seed)
-    base = dict(image=cam.name, scale=fit.scale, shift=fit.shift, n_points=fit.n_points, n_inliers=fit.n_inliers,
-                residual=fit.residual)
+    base = {"image": cam.name, "scale": fit.scale, "shift": fit.shift, "n_points": fit.n_points,
+            "n_inliers": fit.n_inliers, "residual": fit.residual}
     if not fit.scale > 0:
         return ViewCalibration(ok=False, reason=f"non-positive scale {fit.scale:.4g}", **base)
     if fit.n_inliers < min_inlier_fraction * fit.n_points:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Literal
 
+from pydantic import Field
+
 from bim_align.configbase import StageConfig
 
 PAPER_BACKGROUND_PROMPTS = ["dirt", "bush", "tree", "car", "sky", "crane", "container", "road", "fence", "metal"]
@@ -35,17 +37,18 @@ class PriorsConfig(StageConfig):
     """Views with fewer visible SfM points are dropped from depth supervision."""
     max_calibration_residual: float = 0.1
     """Views whose robust relative residual exceeds this are dropped."""
-    segmentation_input_size: list[int] = [512, 512]
+    segmentation_input_size: list[int] = Field(default_factory=lambda: [512, 512])
     """(height, width) the ONNX segmenter's input is resized to when the model's input size is dynamic."""
-    segmentation_mean: list[float] = [0.485, 0.456, 0.406]
+    segmentation_mean: list[float] = Field(default_factory=lambda: [0.485, 0.456, 0.406])
     """Per-channel RGB mean subtracted from [0,1] pixels before segmentation (ImageNet, as SegFormer)."""
-    segmentation_std: list[float] = [0.229, 0.224, 0.225]
+    segmentation_std: list[float] = Field(default_factory=lambda: [0.229, 0.224, 0.225])
     """Per-channel RGB std dividing [0,1] pixels before segmentation."""
     instance_vocabulary: str | None = None
     """Path to a JSON list of the text prompts baked into the ONNX decoder, in prompt-id order."""
-    instance_prompts: list[str] = PAPER_BACKGROUND_PROMPTS + ["building", "wall", "slab", "column", "roof", "window"]
+    instance_prompts: list[str] = Field(
+        default_factory=lambda: [*PAPER_BACKGROUND_PROMPTS, "building", "wall", "slab", "column", "roof", "window"])
     """Text prompts whose instances refine M1 into M2."""
-    instance_input_size: list[int] = [1008, 1008]
+    instance_input_size: list[int] = Field(default_factory=lambda: [1008, 1008])
     """(height, width) of the instance encoder's input when the model's input size is dynamic."""
     instance_score_threshold: float = 0.5
     """Instances whose decoder score is below this are discarded."""
@@ -57,11 +60,11 @@ class PriorsConfig(StageConfig):
     """Closing kernel of the projected-cloud mask, in multiples of the projected point spacing."""
     projection_depth_tolerance: float = 3.0
     """Building points further than this many point spacings behind the dense z-buffer are occluded."""
-    depth_input_size: list[int] = [518, 518]
+    depth_input_size: list[int] = Field(default_factory=lambda: [518, 518])
     """(height, width) of the ONNX depth model's input when dynamic (multiples of 14 for ViT models)."""
-    depth_mean: list[float] = [0.485, 0.456, 0.406]
+    depth_mean: list[float] = Field(default_factory=lambda: [0.485, 0.456, 0.406])
     """Per-channel RGB mean of the depth model's normalisation."""
-    depth_std: list[float] = [0.229, 0.224, 0.225]
+    depth_std: list[float] = Field(default_factory=lambda: [0.229, 0.224, 0.225])
     """Per-channel RGB std of the depth model's normalisation."""
     calibration_inlier_threshold: float = 0.05
     """RANSAC inlier threshold on inverse depth, relative to the median target inverse depth."""

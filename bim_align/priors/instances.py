@@ -27,7 +27,14 @@ import cv2
 import numpy as np
 
 from bim_align.errors import InputError
-from bim_align.priors.models import load_names, open_session, read_signature, require_ranks, static_hw, to_nchw
+from bim_align.priors.models import (
+    load_names,
+    open_session,
+    read_signature,
+    require_ranks,
+    static_hw,
+    to_nchw,
+)
 from bim_align.priors.segmentation import BACKGROUND_SYNONYMS, _tokens
 
 

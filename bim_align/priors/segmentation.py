@@ -27,7 +27,14 @@ import numpy as np
 
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
-from bim_align.priors.models import load_names, open_session, read_signature, require_ranks, static_hw, to_nchw
+from bim_align.priors.models import (
+    load_names,
+    open_session,
+    read_signature,
+    require_ranks,
+    static_hw,
+    to_nchw,
+)
 
 
 @runtime_checkable
@@ -249,7 +256,7 @@ def project_cloud_mask(building: np.ndarray, occluders: np.ndarray | None, cam: 
     if len(bz) == 0:
         return mask
     m = _splat((H, W), bx, by, bz, radius(bz, spacing), reduce="any")
-    k = max(1, int(round(close_factor * float(np.median(spacing * f / bz)))))
+    k = max(1, round(close_factor * float(np.median(spacing * f / bz))))
     k = min(k, max(H, W) // 8 + 1)
     if k > 1:
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))

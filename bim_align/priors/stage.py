@@ -21,7 +21,11 @@ import cv2
 import numpy as np
 
 from bim_align.artifacts import (
-    BimArtifact, BuildingCloudArtifact, DenseCloudArtifact, PriorsArtifact, ReconstructionArtifact,
+    BimArtifact,
+    BuildingCloudArtifact,
+    DenseCloudArtifact,
+    PriorsArtifact,
+    ReconstructionArtifact,
     SurveyArtifact,
 )
 from bim_align.cameras import Camera
@@ -31,12 +35,26 @@ from bim_align.io.colmap import SparseModel, read_sparse_model
 from bim_align.priors.calibration import ViewCalibration, calibrate_view
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.depth import OnnxDepthModel, check_depth_model, read_dense_inverse_depth
-from bim_align.priors.instances import InstanceSegmenter, OnnxPromptSegmenter, SuperpixelInstances, check_prompt_models
-from bim_align.priors.masks import MeshMaskRenderer, read_mask, refine_with_instances, refine_with_labels, \
-    transform_points, write_mask
+from bim_align.priors.instances import (
+    InstanceSegmenter,
+    OnnxPromptSegmenter,
+    SuperpixelInstances,
+    check_prompt_models,
+)
+from bim_align.priors.masks import (
+    MeshMaskRenderer,
+    read_mask,
+    refine_with_instances,
+    refine_with_labels,
+    transform_points,
+    write_mask,
+)
 from bim_align.priors.models import load_names, read_signature, require_ranks
 from bim_align.priors.segmentation import (
-    BackgroundSegmenter, OnnxSemanticSegmenter, ProjectedCloudSegmenter, PromptBackgroundSegmenter,
+    BackgroundSegmenter,
+    OnnxSemanticSegmenter,
+    ProjectedCloudSegmenter,
+    PromptBackgroundSegmenter,
     background_ids,
 )
 from bim_align.run_folder import RunFolder, atomic_file, write_json_atomic
@@ -297,8 +315,8 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
                 calib.append(ViewCalibration.model_validate(prev))
                 continue
             pts = sparse.points[sparse.visibility.get(name, np.zeros(0, np.int64))]
-            kw = dict(min_points=cfg.min_calibration_points, max_residual=cfg.max_calibration_residual,
-                      inlier_threshold=cfg.calibration_inlier_threshold, iterations=cfg.calibration_iterations)
+            kw = {"min_points": cfg.min_calibration_points, "max_residual": cfg.max_calibration_residual,
+                  "inlier_threshold": cfg.calibration_inlier_threshold, "iterations": cfg.calibration_iterations}
             if dkind == "onnx":
                 img = load_image(survey, name, cam) if img is None else img
                 pred = depth_model.predict(img)
@@ -313,9 +331,8 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
                 c = calibrate_view(inv, cam, pts, valid=inv > 0, **kw)
                 inv = inv if c.ok else None
             if inv is not None:
-                with atomic_file(out) as tmp:
-                    with open(tmp, "wb") as fh:
-                        np.save(fh, inv)
+                with atomic_file(out) as tmp, open(tmp, "wb") as fh:
+                    np.save(fh, inv)
             elif out.is_file():
                 out.unlink()
             calib.append(c)

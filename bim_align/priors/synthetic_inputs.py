@@ -15,7 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from bim_align.artifacts import (
-    AlignmentArtifact, BimArtifact, BuildingCloudArtifact, DenseCloudArtifact, ReconstructionArtifact,
+    AlignmentArtifact,
+    BimArtifact,
+    BuildingCloudArtifact,
+    DenseCloudArtifact,
+    ReconstructionArtifact,
     SurveyArtifact,
 )
 from bim_align.cameras import Camera
