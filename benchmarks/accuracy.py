@@ -15,8 +15,9 @@ initialises its fine run, as in the paper) and ``evaluate_run`` on every trial. 
   Sim(3) fitted from the SfM cameras to the ground-truth cameras (centres and orientations);
 - oracle: the ground-truth BIM->world transform mapped the same way (the best any alignment can do
   given the SfM model).
-Baselines are scored by the same ``evaluate_run`` (their matrices are written as stages of an
-evaluation copy of the run folder). Tables 2 and 3 (K views in coarse, M1 vs M3 masks in fine)
+Both come from ``evaluate_run`` (which finds the ground truth beside the correspondences); when it
+does not report them, ``baseline_transforms`` computes them here and they are scored by the same
+``evaluate_run`` as stages of an evaluation copy of the run folder. Tables 2 and 3 (K views in coarse, M1 vs M3 masks in fine)
 run on the first seed, 2D px only, while the time budget allows.
 
 Budget: quick preset on 2 CPU cores, 45 minutes. A trial that would not finish before the deadline
@@ -206,10 +207,14 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
     base_mats: dict[str, np.ndarray] = {"init": np.asarray(init.stages.get("init", init.bim_to_sfm))}
     if icp is not None and "icp" in icp.stages:
         base_mats["icp"] = np.asarray(icp.stages["icp"])
-    base_mats.update(baseline_transforms(survey, run.sfm_dir, seed))
     try:
+        # evaluate_run adds the manual and oracle rows itself (ground truth beside the correspondences).
         m = timer("evaluate", evaluate_matrices, base, work / "eval_baselines", base_mats, corr)
-        for k in base_mats:
+        if "manual" not in m or "oracle" not in m:
+            extra = {k: v for k, v in baseline_transforms(survey, run.sfm_dir, seed).items() if k not in m}
+            m.update({k: v for k, v in evaluate_matrices(base, work / "eval_baselines2", extra, corr).items()
+                      if k in extra})
+        for k in ("init", "icp", "manual", "oracle"):
             if k in m:
                 res["metrics"][k].append(m[k])
     except ImportError as e:

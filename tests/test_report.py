@@ -53,6 +53,9 @@ def test_report_has_table1_with_the_runs_numbers(reported):
     scores = [float(r[2]) for r in ranks]
     assert scores == sorted(scores, reverse=True) and ranks[0][-1] == "yes"
     assert _table_row(md, "total")[2] == "24.60"  # 0.1 + 12.5 + 3 + 4 + 5 from run.json
+    # Each stage against the oracle: the fixture's fine stage is the ground truth itself.
+    assert _table_row(md, "fine", "Alignment")[-1] == "0 deg, x1.0000, 0"
+    assert _table_row(md, "init", "Alignment")[-1].startswith("12 deg, x1.1500")
 
 
 def test_report_files_and_relative_links(reported):
@@ -63,7 +66,7 @@ def test_report_files_and_relative_links(reported):
     embedded = [s for s in srcs if s.startswith("data:image/png;base64,")]
     linked = [s for s in srcs if not s.startswith("data:")]
     assert len(embedded) == 4  # candidates, stage times, history, error histograms
-    assert len(linked) == 1 + 3 * 8  # contact sheet + 3 stages x 8 views
+    assert len(linked) == 1 + 4 * 8  # contact sheet + (3 stages + the oracle from metrics.json) x 8 views
     for s in linked:
         assert not s.startswith("/") and (root / s).is_file(), s
     for key in ("report_md", "report_html", "contact_sheet", "aligned_bim_ply"):
@@ -71,7 +74,7 @@ def test_report_files_and_relative_links(reported):
     md = d["run"].report_md.read_text()
     for s in re.findall(r"\]\(([^)]+)\)", md):
         assert (root / s).is_file(), s
-    assert len(art.overlays) == 24
+    assert len(art.overlays) == 32
 
 
 def test_partial_run_says_what_is_missing(tmp_path, reported):

@@ -48,7 +48,7 @@ def report_run(tmp_path_factory):
 def test_report_images_load_in_chromium(report_run, tmp_path):
     run = report_run["run"]
     n_img = len(re.findall(r"<img ", run.report_html.read_text()))
-    assert n_img == 4 + 1 + 3 * 6  # plots, contact sheet, 3 stages x 6 overlays
+    assert n_img == 4 + 1 + 4 * 6  # plots, contact sheet, (3 stages + oracle) x 6 overlays
     res = _chromium(run.report_html, tmp_path / "profile", "--dump-dom")
     assert res.returncode == 0, res.stderr[-2000:]
     assert _image_check(res.stdout) == (n_img, n_img)

@@ -225,7 +225,7 @@ def fixture_metrics(d: dict, alpha_cm: float = 0.1) -> dict:
     q = np.unique(np.round(bim.vertices, 6), axis=0)
     T_gt = d["T"]
     out = {}
-    for stage, T in d["stage_T"].items():
+    for stage, T in {**d["stage_T"], "oracle": T_gt}.items():
         Tinv = np.linalg.inv(T)
         per_px, per_cm = {}, {}
         for c in d["cams"]:
@@ -241,7 +241,8 @@ def fixture_metrics(d: dict, alpha_cm: float = 0.1) -> dict:
                                   "p95": float(np.percentile(px, 95))},
                       "rmse_cm": {"mean": float(cm.mean()), "median": float(np.median(cm)),
                                   "p95": float(np.percentile(cm, 95))},
-                      "per_image_px": per_px, "per_image_cm": per_cm, "n_points": int(len(q) * len(d["cams"]))}
+                      "per_image_px": per_px, "per_image_cm": per_cm, "n_points": int(len(q) * len(d["cams"])),
+                      "bim_to_sfm": T.tolist()}
     return {"run_dir": str(d["run"].root), "stages": out}
 
 

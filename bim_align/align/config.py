@@ -48,6 +48,12 @@ class IcpConfig(StageConfig):
     """ICP iterations per phase."""
     distance_factor: float = 5.0
     """Correspondence distance as a multiple of the building cloud's point spacing."""
+    coarse_fractions: list[float] = [0.1, 0.03]
+    """Earlier point-to-point passes: correspondence distance as fractions of the building's diagonal."""
+    n_samples: int = 20000
+    """Points sampled on the BIM (and at most kept of the building cloud)."""
+    chain: bool = False
+    """Make ICP's result the run's bim_to_sfm (later stages start from it); default: a peer row only."""
 
 
 class TrainConfig(StageConfig):

@@ -302,6 +302,8 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         doc.p(f"BIM units: {units.get('bim', '?')}, alpha = {units.get('alpha_cm_per_bim_unit', '?')} cm per BIM unit. "
               "Every stage matrix is the full BIM-to-SfM similarity after that stage.")
         stages = align.get("stages") or {}
+        oracle = ((metrics or {}).get("stages") or {}).get("oracle") or {}
+        T_oracle = np.asarray(oracle["bim_to_sfm"], dtype=np.float64) if oracle.get("bim_to_sfm") else None
         rows = []
         prev = None
         for st in ordered_stages(stages):
@@ -314,11 +316,18 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
 
                     dd = sim3_difference(T, prev)
                     change = f"{dd['rotation_deg']:.3g} deg, x{dd['scale_ratio']:.4f}, {dd['translation']:.3g}"
-                rows.append([st, s, ang, tn, change])
+                row = [st, s, ang, tn, change]
+                if T_oracle is not None:
+                    from bim_align.align.sim3 import sim3_difference
+
+                    do = sim3_difference(T, T_oracle)
+                    row.append(f"{do['rotation_deg']:.3g} deg, x{do['scale_ratio']:.4f}, {do['translation']:.3g}")
+                rows.append(row)
                 prev = T
             except (ValueError, TypeError) as e:
-                rows.append([st, None, None, None, f"invalid matrix: {e}"])
-        doc.table(["stage", "scale s", "rotation (deg)", "translation norm (SfM units)", "change from previous stage"], rows)
+                rows.append([st, None, None, None, f"invalid matrix: {e}"] + ([""] if T_oracle is not None else []))
+        doc.table(["stage", "scale s", "rotation (deg)", "translation norm (SfM units)", "change from previous stage"]
+                  + (["error vs oracle (rotation, scale, translation)"] if T_oracle is not None else []), rows)
         absent = [s for s in ALIGN_STAGES if s not in stages and not (s == "icp" and not _icp_expected(log))]
         if absent:
             doc.p("Stages without a result in alignment.json: " + ", ".join(absent) + ".")
