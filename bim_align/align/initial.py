@@ -99,8 +99,9 @@ def _box_centre(Q: np.ndarray, pct: float) -> np.ndarray:
 
 def footprint_ious(A: np.ndarray, B: np.ndarray, resolution: int, closing: int = 1) -> np.ndarray:
     """IoUs of the XY, XZ and YZ binary footprints of two point sets given in the same frame."""
-    from scipy.ndimage import binary_closing
+    import cv2
 
+    kernel = np.ones((3, 3), np.uint8)
     lo = np.minimum(A.min(0), B.min(0))
     hi = np.maximum(A.max(0), B.max(0))
     cell = float((hi - lo).max()) / max(int(resolution), 1)
@@ -113,12 +114,12 @@ def footprint_ious(A: np.ndarray, B: np.ndarray, resolution: int, closing: int =
     for ax in ((0, 1), (0, 2), (1, 2)):
         grids = []
         for idx in (ia, ib):
-            g = np.zeros((shape[ax[0]], shape[ax[1]]), dtype=bool)
-            g[idx[:, ax[0]], idx[:, ax[1]]] = True
+            g = np.zeros((shape[ax[0]], shape[ax[1]]), dtype=np.uint8)
+            g[idx[:, ax[0]], idx[:, ax[1]]] = 1
             if closing > 0:
-                # Pad so the closing does not erode footprints that touch the raster border.
-                g = binary_closing(np.pad(g, closing), iterations=closing)[closing:-closing, closing:-closing]
-            grids.append(g)
+                # OpenCV's default border neither dilates nor erodes from outside the raster.
+                g = cv2.morphologyEx(g, cv2.MORPH_CLOSE, kernel, iterations=closing)
+            grids.append(g.astype(bool))
         union = np.logical_or(*grids).sum()
         out.append(np.logical_and(*grids).sum() / union if union else 0.0)
     return np.asarray(out, dtype=np.float64)
