@@ -113,8 +113,8 @@ def grid_slab(eid: str, cells: np.ndarray, xs: np.ndarray, ys: np.ndarray, z0: f
         verts.extend([p00, p10, p11, p01])
         tris.extend(_quad(p00, p10, p11, p01, np.asarray(outward, float), base))
 
-    P = lambda i, j, z: np.array([xs[i], ys[j], z], dtype=np.float64)  # noqa: E731
-    occ = lambda i, j: 0 <= i < nx and 0 <= j < ny and bool(cells[i, j])  # noqa: E731
+    P = lambda i, j, z: np.array([xs[i], ys[j], z], dtype=np.float64)
+    occ = lambda i, j: 0 <= i < nx and 0 <= j < ny and bool(cells[i, j])
     for i in range(nx):
         for j in range(ny):
             if not cells[i, j]:
@@ -264,9 +264,9 @@ def generate_building(rng: np.random.Generator) -> Building:
                         zs, zl = z0 + rng.uniform(0.8, 1.0), z1 - rng.uniform(0.4, 0.6)
                         boxes.append((np.r_[lo_xy, z0], np.r_[hi_xy, zs]))
                         boxes.append((np.r_[lo_xy, zl], np.r_[hi_xy, z1]))
-                        p_hi = hi_xy.copy(); p_hi[along] = w0  # noqa: E702
+                        p_hi = hi_xy.copy(); p_hi[along] = w0
                         boxes.append((np.r_[lo_xy, zs], np.r_[p_hi, zl]))
-                        p_lo = lo_xy.copy(); p_lo[along] = w1  # noqa: E702
+                        p_lo = lo_xy.copy(); p_lo[along] = w1
                         boxes.append((np.r_[p_lo, zs], np.r_[hi_xy, zl]))
                     else:
                         boxes.append((np.r_[lo_xy, z0], np.r_[hi_xy, z1]))
@@ -290,10 +290,10 @@ def generate_building(rng: np.random.Generator) -> Building:
                 m = 0.5 * (lo[along] + hi[along])
                 d0, d1 = m - 0.5, m + 0.5
                 zt = z0 + 2.1
-                a_hi = hi.copy(); a_hi[along] = d0  # noqa: E702
-                b_lo = lo.copy(); b_lo[along] = d1  # noqa: E702
-                l_lo = lo.copy(); l_lo[along] = d0; l_lo[2] = zt  # noqa: E702
-                l_hi = hi.copy(); l_hi[along] = d1  # noqa: E702
+                a_hi = hi.copy(); a_hi[along] = d0
+                b_lo = lo.copy(); b_lo[along] = d1
+                l_lo = lo.copy(); l_lo[along] = d0; l_lo[2] = zt
+                l_hi = hi.copy(); l_hi[along] = d1
                 boxes = [(lo, a_hi), (b_lo, hi), (l_lo, l_hi)]
             else:
                 boxes = [(lo, hi)]

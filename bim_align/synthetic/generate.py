@@ -19,7 +19,7 @@ import numpy as np
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.synthetic.annotate import farthest_point_order, visible_features
-from bim_align.synthetic.config import SynthConfig
+from bim_align.synthetic.config import PRESETS, SynthConfig
 from bim_align.synthetic.raycast import build_scene, render_view
 from bim_align.synthetic.site import LABEL_NAMES, Site, make_site
 from bim_align.synthetic.textures import make_atlases
@@ -83,8 +83,14 @@ _CLASS_RGB = {"building": (150, 150, 145), "ground": (120, 100, 80), "tree": (40
 
 def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None = None,
                     preset: str = "quick") -> dict:
-    """Generate the survey of site ``seed`` into ``out_dir`` (cleared first); returns a summary."""
-    cfg = cfg or SynthConfig()
+    """Generate the survey of site ``seed`` into ``out_dir`` (cleared first); returns a summary.
+
+    Without ``cfg`` the preset's generator settings are used.
+    """
+    if cfg is None:
+        if preset not in PRESETS:
+            raise InputError(f"unknown synthetic preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        cfg = SynthConfig(**PRESETS[preset].get("synth", {}))
     t_start = time.perf_counter()
     out = Path(out_dir)
     _prepare_out_dir(out)
@@ -163,11 +169,10 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
         img = np.clip(gain * col, 0, 1) ** (1 / 1.2) * 255.0
         img = img + ri.normal(0, cfg.noise_sigma, img.shape)
         img8 = np.clip(np.round(img), 0, 255).astype(np.uint8)
-        ok, buf = cv2.imencode(".jpg", img8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-        assert ok
+        _, buf = cv2.imencode(".jpg", img8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
         stem = Path(name).stem
         (out / "images" / name).write_bytes(buf.tobytes())
-        ok, buf = cv2.imencode(".png", lab)
+        _, buf = cv2.imencode(".png", lab)
         (out / "labels" / f"{stem}.png").write_bytes(buf.tobytes())
         np.save(out / "depth" / f"{stem}.npy", depth)
         vis, uv = visible_features(sr, K, P, lab, depth, cand_dd, cfg.visibility_tol_rel * diag, disc,
@@ -202,10 +207,10 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
         "asbuilt_deviation_m": {"mean": float(dev.mean()), "max": float(dev.max())},
         "sun_direction_world": (site.W_from_D[:3, :3] @ sun).tolist(),
         "n_images": len(names), "image_size": [cfg.width, cfg.height],
-        "n_bim_faces": int(len(bf)), "n_site_faces": int(len(site.faces)),
+        "n_bim_faces": len(bf), "n_site_faces": len(site.faces),
     })
     return {"out_dir": str(out), "seed": seed, "preset": preset, "n_images": len(names),
             "width": cfg.width, "height": cfg.height, "units": site.units, "up_axis": site.up_axis,
-            "alpha_cm_per_bim_unit": site.alpha, "footprint": b.shape, "n_bim_faces": int(len(bf)),
+            "alpha_cm_per_bim_unit": site.alpha, "footprint": b.shape, "n_bim_faces": len(bf),
             "n_correspondences": len(corr), "n_pairs": len(pairs),
             "wall_s": round(time.perf_counter() - t_start, 2)}

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+_UP = np.array([0.0, 0.0, 1.0])
 
-def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+
+def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = _UP) -> np.ndarray:
     """cam_from_world (OpenCV: x right, y down, z forward) of a camera at ``centre`` facing ``target``."""
     f = target - centre
     f = f / np.linalg.norm(f)
@@ -38,7 +40,7 @@ def survey_poses(rng: np.random.Generator, n_images: int, centre: np.ndarray, ra
     vertical field of view with a margin.
     """
     dist = radius_m / np.tan(np.radians(vfov_deg) / 2) / 0.9
-    n_orbit = max(3, int(round(n_images * orbit_fraction)))
+    n_orbit = max(3, round(n_images * orbit_fraction))
     n_pass = n_images - n_orbit
     poses = []
     phase = rng.uniform(0, 2 * np.pi)
