@@ -27,6 +27,7 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 
 from prefect import flow, get_run_logger  # noqa: E402
+from prefect.runtime import flow_run  # noqa: E402
 
 from bim_align.artifacts import Artifact  # noqa: E402
 from bim_align.errors import InputError  # noqa: E402
@@ -271,6 +272,7 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
 
     result: dict[str, Any] = {
         "run_dir": str(run.root), "site": site, "device": dev, "preset": preset,
+        "flow_run_id": str(flow_run.get_id()),
         "stages": p.stages, "not_built": p.not_built,
         "skipped": [s.model_dump() for s in survey.skipped],
         "images": len(survey.images),

@@ -17,15 +17,29 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ["BIM_ALIGN_RETRY_BASE_S"] = "0.2"
 
 
+_STATE: dict = {}
+
+
 @pytest.fixture(scope="session")
 def prefect_harness(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    home = tmp_path_factory.mktemp("prefect-home")
-    os.environ["PREFECT_HOME"] = str(home)
-    from prefect.testing.utilities import prefect_test_harness
+    """The session's Prefect harness. Each test module imports this fixture (conftest.py is shared), so
+    pytest sees one definition per module: the first one starts the harness, the others reuse it."""
+    owner = not _STATE
+    if owner:
+        home = tmp_path_factory.mktemp("prefect-home")
+        os.environ["PREFECT_HOME"] = str(home)
+        from prefect.testing.utilities import prefect_test_harness
 
-    # the shared machine is loaded: give the temporary server time to come up
-    with prefect_test_harness(server_startup_timeout=240):
-        yield home
+        # the shared machine is loaded: give the temporary server time to come up
+        cm = prefect_test_harness(server_startup_timeout=240)
+        cm.__enter__()
+        _STATE.update(cm=cm, home=home)
+    try:
+        yield _STATE["home"]
+    finally:
+        if owner:
+            _STATE.pop("cm").__exit__(None, None, None)
+            _STATE.clear()
 
 
 def read_artifacts(key_prefix: str) -> list:

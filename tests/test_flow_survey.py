@@ -84,7 +84,7 @@ def test_flow_writes_run_folder_artifacts_and_is_cached(prefect_harness, tmp_pat
     # UI artifacts keyed by site
     keys = {a.key for a in read_artifacts("tower-a-")}
     assert {"tower-a-report", "tower-a-stages", "tower-a-progress"} <= keys
-    report = next(a for a in read_artifacts("tower-a-report"))
+    report = next(a for a in read_artifacts("tower-a-report") if str(a.flow_run_id) == r1["flow_run_id"])
     assert "IMG_9999.jpg" in report.data and "truncated JPEG" in report.data
 
     # same inputs: served from cache, the library is not called again
