@@ -20,7 +20,6 @@ from bim_align.artifacts import (
 from bim_align.io.images import scan_survey
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.masks import iou, read_mask
-from bim_align.priors.segmentation import SyntheticLabelSegmenter
 from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
 from bim_align.run_folder import RunFolder
 
@@ -107,7 +106,8 @@ def test_stub_segmenter_and_onnx_depth_with_dropped_views(scene, tmp_path):
     model = onnx_depth(tmp_path / "d.onnx", [1.0, 0.0, 0.0], 0.0)
     run, survey, recon, dense, building, _ = _inputs(root)
     cfg = PriorsConfig(depth_model=str(model), depth_input_size=[120, 160])
-    pri = run_m0_and_depth(survey, recon, dense, building, cfg, run, segmenter=SyntheticLabelSegmenter(root))
+    pri = run_m0_and_depth(survey, recon, dense, building, cfg.model_copy(update={"segmenter": "synthetic_labels"}),
+                           run)
     assert pri.segmenter == "synthetic_labels" and pri.depth_source == "onnx_depth:d.onnx"
     assert _mean_iou(root, "M0", scene) == 1.0
     assert list(pri.dropped_depth_views) == [names[-1]] and "non-positive" in pri.dropped_depth_views[names[-1]]

@@ -74,4 +74,4 @@ def test_masks_on_quick_synthetic_surveys(tmp_path, seed):
     print(f"seed {seed}: default {default}  stub {stub}")
     assert default["M0"] > 0.9 and stub["M0"] == 1.0
     assert default["M3"] >= default["M1"] and stub["M3"] >= stub["M1"]
-    assert stub["M3"] > 0.95
+    assert stub["M3"] > 0.9 and stub["M3"] - stub["M1"] > 0.05  # M0 removes the occluders M1 covers

@@ -55,6 +55,7 @@ from bim_align.priors.segmentation import (
     OnnxSemanticSegmenter,
     ProjectedCloudSegmenter,
     PromptBackgroundSegmenter,
+    SyntheticLabelSegmenter,
     background_ids,
 )
 from bim_align.run_folder import RunFolder, atomic_file, write_json_atomic
@@ -265,6 +266,8 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
         dense_ply = _file(dense, ("dense",), "dense.ply", run.dense_ply) if dense is not None else None
         building_ply = _file(building, ("building",), "building.ply", run.building_ply) if building is not None \
             else run.building_ply
+        if segmenter is None and segmenter_kind(cfg) == "synthetic_labels":
+            segmenter = SyntheticLabelSegmenter(Path(survey.image_dir).parent)  # the survey layout: images/ in its root
         if segmenter is None:
             segmenter = make_segmenter(cfg, sparse, dense_ply, building_ply)
         seg_key = _segmenter_key(segmenter, cfg, dense_ply, building_ply)
