@@ -13,6 +13,15 @@ from bim_align.render.projection import quat_to_rotmat
 F64 = torch.float64
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Single-threaded torch ops: on the shared 2-core machine OpenMP's 2 threads stall under load."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def _scene(n: int, seed: int, dtype=F64, spread: float = 0.5, scale: tuple[float, float] = (0.05, 0.25),
            sh_k: int | None = None):
     g = torch.Generator().manual_seed(seed)
@@ -53,12 +62,12 @@ def _grads(fn, inputs, cams, seed=3, **kw):
     return [o.detach() for o in outs], [x.grad for x in leaves]
 
 
-@pytest.mark.parametrize("tile", [4, 8, 16])
-def test_tiles_match_dense_reference_with_cutoffs(tile):
+@pytest.mark.parametrize("impl,tile", [("c", 4), ("c", 8), ("c", 16), ("tiles", 4), ("tiles", 16)])
+def test_tiles_match_dense_reference_with_cutoffs(impl, tile):
     """Dense, overlapping scene (pixels terminate): images and every gradient equal the dense autograd."""
     scene = _scene(250, seed=1)
     cams = _cams(2, w=37, h=29)  # not a multiple of the tile: exercises the padding
-    o_t, g_t = _grads(render_torch, scene, cams, tile_size=tile, chunk=16)
+    o_t, g_t = _grads(render_torch, scene, cams, tile_size=tile, chunk=16, impl=impl)
     o_d, g_d = _grads(render_dense, scene, cams)
     assert float(o_d[2].max()) > 0.9998  # some pixels hit the transmittance cut-off
     assert float((o_d[2] < 0.05).float().mean()) > 0.02  # and some see little: both regimes covered

@@ -63,10 +63,14 @@ def bin_splats(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor,
     counts = span[:, 0] * span[:, 1]
     order = torch.argsort(depths.detach())
     counts_o = counts[order]
-    n_pairs = int(counts_o.sum())
-    splat = torch.repeat_interleave(order, counts_o)
-    first = torch.cumsum(counts_o, 0) - counts_o
-    k = torch.arange(n_pairs, device=dev) - torch.repeat_interleave(first, counts_o)
+    ends = torch.cumsum(counts_o, 0)
+    n_pairs = int(ends[-1]) if ends.numel() else 0
+    # Expand splat -> its pairs with searchsorted (repeat_interleave and bincount fall onto a slow
+    # multi-threaded path when another process holds a core).
+    pair = torch.arange(n_pairs, device=dev)
+    rank = torch.searchsorted(ends, pair, right=True)
+    splat = order[rank]
+    k = pair - (ends - counts_o)[rank]
     wx = span[splat, 0]
     tx = lo[splat, 0] + k % wx
     ty = lo[splat, 1] + k // wx
@@ -74,8 +78,9 @@ def bin_splats(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor,
     # Pairs were generated in depth order; a stable sort by tile keeps that order inside each tile.
     tile_id, perm = torch.sort(tile_id, stable=True)
     pair_splat = splat[perm]
-    tile_count = torch.bincount(tile_id, minlength=ntx * nty)
-    tile_start = torch.cumsum(tile_count, 0) - tile_count
+    bounds = torch.searchsorted(tile_id, torch.arange(ntx * nty + 1, device=dev))
+    tile_start = bounds[:-1]
+    tile_count = bounds[1:] - tile_start
     return Binning(tile, ntx, nty, pair_splat, tile_start, tile_count)
 
 
@@ -307,3 +312,115 @@ def composite(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tens
     img = out.reshape(b.nty, b.ntx, tile, tile, D).permute(0, 2, 1, 3, 4).reshape(b.nty * tile, b.ntx * tile, D)
     a = alpha.reshape(b.nty, b.ntx, tile, tile).permute(0, 2, 1, 3).reshape(b.nty * tile, b.ntx * tile)
     return img[:height, :width], a[:height, :width]
+
+
+# ---------------------------------------------------------------------------------------------
+# The same compositing, per pixel in C (cpu_kernels.py); used on CPU whenever the kernels build.
+
+
+def _tile_rects(means2d: torch.Tensor, radii: torch.Tensor, width: int, height: int, tile: int
+                ) -> tuple[torch.Tensor, int, int]:
+    """Inclusive tile ranges [M, 4] int32 (x0, y0, x1, y1) of each splat's alpha_min box."""
+    ntx, nty = -(-width // tile), -(-height // tile)
+    m = means2d.detach()
+    lo = ((m - radii - 0.5) / tile).floor()
+    hi = ((m + radii - 0.5) / tile).floor()
+    lim = torch.tensor([ntx - 1, nty - 1], device=m.device, dtype=m.dtype)
+    lo = torch.minimum(torch.clamp(lo, min=0.0), lim)
+    hi = torch.minimum(torch.clamp(hi, min=-1.0), lim)
+    return torch.cat([lo, hi], -1).to(torch.int32).contiguous(), ntx, nty
+
+
+def _ranges(tile_start: torch.Tensor, parts: int) -> list[tuple[int, int]]:
+    """Split tiles into ``parts`` contiguous ranges of about equal pair counts."""
+    ntiles = tile_start.numel() - 1
+    total = int(tile_start[-1])
+    if parts <= 1 or total == 0:
+        return [(0, ntiles)]
+    targets = torch.linspace(0, total, parts + 1, dtype=torch.float64)[1:-1].to(tile_start.dtype)
+    cuts = [0, *torch.searchsorted(tile_start, targets).tolist(), ntiles]
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
+
+def _run(fn, jobs: list[tuple]) -> None:
+    from . import cpu_kernels
+
+    if len(jobs) == 1:
+        fn(*jobs[0])
+        return
+    futures = [cpu_kernels.pool().submit(fn, *j) for j in jobs]
+    for f in futures:
+        f.result()
+
+
+class _CComposite(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, opac, feats, radii, depths, width, height, tile, opts, lib, stats):
+        from . import cpu_kernels
+        from .cpu_kernels import ptr
+
+        means2d, conics, opac, feats = (x.detach().contiguous() for x in (means2d, conics, opac, feats))
+        dt = means2d.dtype
+        M, D = feats.shape
+        rect, ntx, nty = _tile_rects(means2d, radii, width, height, tile)
+        ntiles = ntx * nty
+        n_pairs = int(((rect[:, 2] - rect[:, 0] + 1).clamp_min(0).long()
+                       * (rect[:, 3] - rect[:, 1] + 1).clamp_min(0).long()).sum()) if M else 0
+        order = torch.argsort(depths.detach()).contiguous()
+        tile_start = torch.zeros(ntiles + 1, dtype=torch.int64)
+        pair_splat = torch.empty(max(n_pairs, 1), dtype=torch.int64)
+        if M:
+            lib.bin_pairs(M, ptr(order), ptr(rect), ntx, ntiles, ptr(tile_start), ptr(pair_splat))
+        out = torch.zeros(height, width, D, dtype=dt)
+        alpha = torch.zeros(height, width, dtype=dt)
+        t_final = torch.ones(height, width, dtype=dt)
+        n_contrib = torch.zeros(height, width, dtype=torch.int32)
+        ranges = _ranges(tile_start, 2 * cpu_kernels.get_threads() if cpu_kernels.get_threads() > 1 else 1)
+        common = (ntx, tile, width, height, ptr(means2d), ptr(conics), ptr(opac), ptr(feats), D, ptr(tile_start),
+                  ptr(pair_splat), opts.alpha_min, opts.alpha_max, opts.t_min, opts.sigma_max)
+        n_used = stats.setdefault("n_used", torch.zeros(height, width, dtype=torch.int32)) if stats is not None else None
+        _run(lib.raster_fwd, [(a, b, *common, ptr(out), ptr(alpha), ptr(t_final), ptr(n_contrib),
+                               None if n_used is None else ptr(n_used)) for a, b in ranges])
+        if stats is not None:
+            stats["pairs"] = n_pairs
+        ctx.geom = (ntx, tile, width, height, D, opts, lib, ranges)
+        ctx.save_for_backward(means2d, conics, opac, feats, tile_start, pair_splat, out, t_final, n_contrib)
+        return out, alpha
+
+    @staticmethod
+    def backward(ctx, g_out, g_alpha):
+        from .cpu_kernels import ptr
+
+        means2d, conics, opac, feats, tile_start, pair_splat, out, t_final, n_contrib = ctx.saved_tensors
+        ntx, tile, width, height, D, opts, lib, ranges = ctx.geom
+        dt = means2d.dtype
+        g_out = torch.zeros_like(out) if g_out is None else g_out.to(dt).contiguous()
+        g_alpha = torch.zeros_like(t_final) if g_alpha is None else g_alpha.to(dt).contiguous()
+        M = means2d.shape[0]
+        # One gradient buffer per tile range: ranges run concurrently and must not share one.
+        bufs = [torch.zeros(M, 2 + 3 + 1 + D, dtype=dt) for _ in ranges]
+        views = [(b[:, 0:2].contiguous(), b[:, 2:5].contiguous(), b[:, 5].contiguous(), b[:, 6:].contiguous())
+                 for b in bufs]
+        common = (ntx, tile, width, height, ptr(means2d), ptr(conics), ptr(opac), ptr(feats), D, ptr(tile_start),
+                  ptr(pair_splat), opts.alpha_min, opts.alpha_max, opts.sigma_max, ptr(out), ptr(t_final),
+                  ptr(n_contrib), ptr(g_out), ptr(g_alpha))
+        _run(lib.raster_bwd, [(a, b, *common, *(ptr(x) for x in v)) for (a, b), v in zip(ranges, views)])
+        gm, gc, go, gf = (sum(v[i] for v in views) for i in range(4))
+        return gm, gc, go, gf, None, None, None, None, None, None, None, None
+
+
+def composite_c(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, feats: torch.Tensor,
+                radii: torch.Tensor, depths: torch.Tensor, width: int, height: int, tile: int,
+                opts: RasterOptions, stats: dict | None = None) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``composite`` with the C kernels; None where they are unavailable (not CPU, no compiler, D > 8).
+
+    ``stats`` (benchmarks) receives "pairs" and "n_used" [H, W], the contributions per pixel.
+    """
+    from . import cpu_kernels
+
+    if means2d.device.type != "cpu" or tile > 16 or feats.shape[1] > 8:
+        return None
+    lib = cpu_kernels.load(means2d.dtype)
+    if lib is None:
+        return None
+    return _CComposite.apply(means2d, conics, opacities, feats, radii, depths, width, height, tile, opts, lib, stats)

@@ -6,7 +6,7 @@ import torch
 
 from .options import DEFAULT_OPTIONS, RasterOptions
 from .projection import project, view_colors
-from .rasterize import auto_tile_size, composite
+from .rasterize import auto_tile_size, composite, composite_c
 
 
 def check_inputs(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
@@ -48,10 +48,12 @@ def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
                  colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, *,
                  backgrounds: torch.Tensor | None = None, sh_degree: int | None = None, near: float = 0.01,
                  far: float = 1e10, tile_size: int | None = None, options: RasterOptions = DEFAULT_OPTIONS,
-                 chunk: int = 32) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Render C views with the pure-torch rasterizer; see ``bim_align.render.render`` for conventions.
+                 chunk: int = 32, impl: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Render C views with the CPU/any-device rasterizer; see ``bim_align.render.render`` for conventions.
 
-    ``options`` exposes the 3DGS thresholds (tests smooth them), ``chunk`` the splats per tile per round.
+    ``options`` exposes the 3DGS thresholds (tests smooth them). ``impl`` picks the compositor:
+    "c" (per-pixel C kernels, CPU only), "tiles" (pure torch, any device, ``chunk`` splats per
+    tile per round) or "auto" (C where it builds, else torch).
     """
     check_inputs(means, quats, scales, opacities, colors, viewmats, Ks)
     tile = tile_size or auto_tile_size(width, height)
@@ -62,8 +64,14 @@ def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
     outs, alphas = [], []
     for c in range(viewmats.shape[0]):
         ids = torch.nonzero(proj.valid[c])[:, 0]
-        img, a = composite(proj.means2d[c, ids], proj.conics[c, ids], opacities[ids], feats_all[c, ids],
-                           proj.radii[c, ids], proj.depths[c, ids], width, height, tile, options, chunk)
+        args = (proj.means2d[c, ids], proj.conics[c, ids], opacities[ids], feats_all[c, ids], proj.radii[c, ids],
+                proj.depths[c, ids], width, height, tile, options)
+        res = composite_c(*args) if impl in ("auto", "c") else None
+        if res is None:
+            if impl == "c":
+                raise RuntimeError("render impl 'c' needs CPU tensors, tile_size <= 16 and a C compiler")
+            res = composite(*args, chunk=chunk)
+        img, a = res
         outs.append(img)
         alphas.append(a)
     return finish(torch.stack(outs), torch.stack(alphas), backgrounds)
