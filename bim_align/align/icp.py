@@ -1,11 +1,12 @@
 """The classical peer: ICP with scale from the initial alignment (open3d), stage "icp".
 
-Point-to-point ICP with ``with_scaling=True`` estimates the similarity; it runs coarse to fine
+Point-to-point ICP with ``with_scaling=True`` estimates the similarity (registering the cloud onto
+the BIM samples already mapped into the SfM frame, then inverting; see ``icp_with_scale``); coarse to fine
 (correspondence distances ``cfg.coarse_fractions`` of the building's diagonal, then
 ``cfg.distance_factor`` times the building cloud's median point spacing) because the initial
 alignment can be off by a few percent of the building's size. A final point-to-plane pass
-(rigid, so the scale stays the one point-to-point found) polishes the pose against the as-built
-normals. Source: BIM surface samples mapped by the initial matrix; target: the building cloud.
+(rigid, so the scale stays the one point-to-point found) polishes the pose against the BIM's
+exact face normals.
 
 The result is stored as ``stages["icp"]`` in ``alignment.json`` (the full BIM -> SfM matrix). It is
 a benchmark row: ``bim_to_sfm`` stays the one the alignment already had unless ``cfg.chain``.
@@ -36,35 +37,49 @@ def median_spacing(P: np.ndarray, sample: int = 5000, seed: int = 0) -> float:
     return float(np.median(d[:, 1]))
 
 
-def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: IcpConfig
-                   ) -> tuple[np.ndarray, dict]:
-    """Refine ``T0`` (source -> target similarity) by scaled point-to-point then point-to-plane ICP."""
+def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: IcpConfig,
+                   source_normals: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Refine ``T0`` (BIM samples ``source`` -> as-built ``target`` similarity): scaled point-to-point, then point-to-plane.
+
+    The registration runs from the as-built cloud *to* the BIM samples and is inverted at the
+    end: every as-built point has a counterpart on the BIM, while much of the BIM (undersides,
+    inner slabs, hidden faces) has none in a photogrammetric cloud, so the BIM -> cloud direction
+    drags the model towards wrong matches. With ``source_normals`` (the BIM's exact face normals)
+    the point-to-plane pass uses them; otherwise they are estimated.
+    """
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     if len(source) < 10 or len(target) < 10:
         raise InputError(f"ICP needs at least 10 points on each side (BIM {len(source)}, as-built {len(target)})")
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, np.float64)))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, np.float64)))
-    spacing = median_spacing(np.asarray(target))
-    diag = float(np.linalg.norm(np.ptp(np.asarray(target), axis=0)))
+    B = sim3.apply(T0, np.asarray(source, np.float64))  # BIM samples in the SfM frame
+    A = np.asarray(target, np.float64)
+    bim_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(B))
+    asb_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A))
+    spacing = median_spacing(A)
+    diag = float(np.linalg.norm(np.ptp(A, axis=0)))
     fine = cfg.distance_factor * spacing
     crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=cfg.max_iterations)
-    T = np.asarray(T0, dtype=np.float64)
+    M = np.eye(4)  # as-built -> BIM-in-SfM-frame correction
     trace = []
     for dist in [f * diag for f in cfg.coarse_fractions if f * diag > fine] + [fine]:
-        r = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPoint(with_scaling=True), crit)
+        r = reg.registration_icp(asb_pc, bim_pc, dist, M, reg.TransformationEstimationPointToPoint(with_scaling=True),
+                                 crit)
         if r.fitness > 0:
-            T = np.asarray(r.transformation)
+            M = np.asarray(r.transformation)
         trace.append({"method": "point_to_point_scaled", "distance": dist, "fitness": float(r.fitness),
-                      "inlier_rmse": float(r.inlier_rmse), "scale": sim3.decompose_sim3(T)[0]})
-    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0 * spacing, max_nn=30))
-    r = reg.registration_icp(src, tgt, fine, T, reg.TransformationEstimationPointToPlane(), crit)
+                      "inlier_rmse": float(r.inlier_rmse), "scale": 1.0 / sim3.decompose_sim3(M)[0]})
+    if source_normals is not None:
+        bim_pc.normals = o3d.utility.Vector3dVector(sim3.apply_rotation(T0, np.asarray(source_normals, np.float64)))
+    else:
+        bim_pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0 * spacing, max_nn=30))
+    r = reg.registration_icp(asb_pc, bim_pc, fine, M, reg.TransformationEstimationPointToPlane(), crit)
     if r.fitness > 0:
-        T = np.asarray(r.transformation)
+        M = np.asarray(r.transformation)
     trace.append({"method": "point_to_plane", "distance": fine, "fitness": float(r.fitness),
-                  "inlier_rmse": float(r.inlier_rmse), "scale": sim3.decompose_sim3(T)[0]})
-    return T, {"spacing": spacing, "diagonal": diag, "passes": trace}
+                  "inlier_rmse": float(r.inlier_rmse), "scale": 1.0 / sim3.decompose_sim3(M)[0]})
+    return sim3.invert_sim3(M) @ T0, {"spacing": spacing, "diagonal": diag, "passes": trace,
+                                       "direction": "as-built -> BIM, inverted"}
 
 
 def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: IcpConfig,
@@ -76,14 +91,11 @@ def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: Alignm
     start_key = "init" if "init" in alignment.stages else None
     T_start = np.asarray(alignment.stages[start_key] if start_key else alignment.bim_to_sfm, dtype=np.float64)
     mesh = read_bim(bim)
-    B, _, _ = sample_surface(mesh.vertices, mesh.faces, cfg.n_samples, seed=0)
+    B, _, N = sample_surface(mesh.vertices, mesh.faces, cfg.n_samples, seed=0)
     A = _read_points(building)
     if len(A) > cfg.n_samples:
         A = A[np.random.default_rng(0).choice(len(A), cfg.n_samples, replace=False)]
-    # ICP works on the BIM already mapped into the SfM frame (well-conditioned numbers); the
-    # delta it finds is composed back onto the starting matrix.
-    T_delta, info = icp_with_scale(sim3.apply(T_start, B), A, np.eye(4), cfg)
-    T = T_delta @ T_start
+    T, info = icp_with_scale(B, A, T_start, cfg, source_normals=N)
     art = alignment.model_copy(deep=True)
     art.stages["icp"] = T.tolist()
     if cfg.chain:
