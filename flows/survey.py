@@ -25,6 +25,8 @@ from bim_align.sites import slug
 # telemetry off unless the user configured otherwise.
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
+# The ephemeral API's 20 s start-up limit is too short on a loaded two-core machine.
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 
 from prefect import flow, get_run_logger  # noqa: E402
 from prefect.runtime import flow_run  # noqa: E402
@@ -127,7 +129,7 @@ class _Pipeline:
         if self.stopped:
             return False
         target = STAGE_TARGETS.get(name)
-        if name not in ("survey", "aligned-bim") and target and not stage_available(target):
+        if name != "survey" and target and not stage_available(target):
             self.not_built.append(name)
             self.logger.warning("stage %s is not available (%s); it and the stages after it are left out",
                                 name, target)

@@ -58,7 +58,7 @@ STAGE_TARGETS.update({
     "refined-masks": "bim_align.priors.stage:run_refined_masks",
     "coarse-alignment": "bim_align.align.refine:run_coarse",
     "fine-alignment": "bim_align.align.refine:run_fine",
-    "aligned-bim": "bim_align.io.bim:load_bim",
+    "aligned-bim": "bim_align.evaluate.export:write_aligned_bim",
     "metrics": "bim_align.evaluate.metrics:evaluate_run",
     "report": "bim_align.evaluate.report:write_report",
     "synthesize": "bim_align.synthetic.generate:generate_survey",
@@ -215,20 +215,15 @@ def fine_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArt
 @task(name="aligned-bim", **_COMMON)
 def aligned_bim_task(bim: BimArtifact, alignment: AlignmentArtifact, run: RunFolder) -> Artifact:
     """``aligned_bim.ply`` and ``.glb``: the BIM mesh moved into the SfM frame by the final similarity."""
-    import numpy as np
-    import trimesh
-
-    from bim_align.run_folder import atomic_file
+    from bim_align.evaluate.export import write_aligned_bim
 
     t0 = time.perf_counter()
-    meshes = [k for k, f in bim.files.items() if f.path.lower().endswith((".ply", ".obj", ".glb", ".stl"))]
-    mesh = trimesh.load(bim.path(meshes[0]) if meshes else run.root / "bim" / "bim.ply", force="mesh")
-    mesh.apply_transform(np.asarray(alignment.bim_to_sfm, dtype=float))
+    mesh_path = bim.path("mesh") if "mesh" in bim.files else run.root / "bim" / "bim.ply"
+    glb = run.aligned_bim_ply.with_suffix(".glb")
+    mesh = write_aligned_bim(mesh_path, alignment.bim_to_sfm, run.aligned_bim_ply, glb)
     art = Artifact(run_dir=str(run.root))
-    for key, path in (("ply", run.aligned_bim_ply), ("glb", run.aligned_bim_ply.with_suffix(".glb"))):
-        with atomic_file(path) as tmp:
-            mesh.export(tmp)
-        art.add_file(key, path)
+    art.add_file("ply", run.aligned_bim_ply)
+    art.add_file("glb", glb)
     art.summary = {"faces": int(len(mesh.faces)), "scale": float(alignment.scale)}
     art.wall_s = time.perf_counter() - t0
     return art

@@ -240,6 +240,30 @@ def test_deployments_schedule_and_upload_trigger(prefect_harness, tmp_path) -> N
     assert params == {"site": "depot", "survey": "s9"}
 
 
+def test_prefect_yaml_matches_served_deployments() -> None:
+    import yaml
+
+    from flows.serve import survey_trigger
+    from bim_align.sites import SiteRegistry
+
+    spec = yaml.safe_load((Path(__file__).resolve().parents[1] / "deployments" / "prefect.yaml").read_text())
+    deps = {d["name"]: d for d in spec["deployments"]}
+    assert deps["nightly"]["entrypoint"] == "flows/site.py:nightly_flow"
+    assert deps["nightly"]["schedules"][0]["cron"] == SiteRegistry().nightly_cron
+    assert deps["on-upload"]["entrypoint"] == "flows/site.py:site_survey_flow"
+    served = survey_trigger().model_dump(mode="json")
+    (declared,) = deps["on-upload"]["triggers"]
+    for field in ("type", "match", "expect", "for_each", "posture", "threshold", "parameters", "name"):
+        got = declared[field]
+        assert (sorted(got) if isinstance(got, list) else got) == \
+            (sorted(served[field]) if isinstance(served[field], list) else served[field]), field
+    for d in deps.values():  # every entrypoint exists
+        module, fn = d["entrypoint"].split(":")
+        import importlib
+
+        assert hasattr(importlib.import_module(module.removesuffix(".py").replace("/", ".")), fn)
+
+
 def test_serve_refuses_without_a_server(tmp_path, monkeypatch) -> None:
     from bim_align.errors import InputError
     from flows.serve import serve
