@@ -168,7 +168,7 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
     survey = load_survey(sdir)
     corr = survey.correspondences_path
     base = work / "base"
-    if base.exists():
+    if base.exists() and not args.reuse:
         shutil.rmtree(base)
     run = RunFolder(base)
     run.start(cfg, "cpu", extra={"benchmark": "accuracy", "seed": seed})
@@ -180,9 +180,22 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
     from bim_align.reconstruct.dense import run_dense
     from bim_align.reconstruct.sfm import run_sfm
 
+    cache = base / ".bench"
+    cache.mkdir(exist_ok=True)
+
     def staged(name: str, fn: Callable[..., Any], *a: Any, **kw: Any) -> Any:
+        """Run a stage (timed, recorded in run.json); with --reuse, a stage finished before is read back."""
+        import bim_align.artifacts as arts
+
+        saved = cache / f"{name}.json"
+        if args.reuse and saved.is_file():
+            rec = json.loads(saved.read_text())
+            log(f"seed {seed}: {name} reused from {saved}")
+            return getattr(arts, rec["type"]).model_validate(rec["artifact"])
         with run.stage(name):
-            return timer(name, fn, *a, **kw)
+            art = timer(name, fn, *a, **kw)
+        saved.write_text(json.dumps({"type": type(art).__name__, "artifact": art.model_dump(mode="json")}))
+        return art
 
     log(f"seed {seed}: survey, SfM, dense, building, BIM, initial alignment")
     s_art = staged("survey", scan_survey, survey.images_dir, base)
@@ -201,8 +214,9 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
         from bim_align.align.icp import run_icp
 
         icp = staged("icp", run_icp, bim, building, init, cfg.icp.model_copy(update={"enabled": True}), run)
-    except ImportError as e:
-        res["notes"].append(f"ICP row missing: {e}")
+    except Exception as e:  # the peer must not cost the rest of the table
+        res["notes"].append(f"ICP row missing: {type(e).__name__}: {e}")
+        traceback.print_exc()
 
     base_mats: dict[str, np.ndarray] = {"init": np.asarray(init.stages.get("init", init.bim_to_sfm))}
     if icp is not None and "icp" in icp.stages:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from pathlib import Path
 
 import pytest
 from test_report_support import fixture_metrics, make_box_run
@@ -105,3 +106,24 @@ def test_history_plot_reads_the_trainers_keys():
     assert plots.history_figure({}) is None and plots.history_figure({"coarse": {"step": [1]}}) is None
     assert plots.candidates_figure([]) is None and plots.stage_times_figure({}) is None
     assert plots.error_histograms_figure({"fine": {"px": {}, "cm": {}}}) is None
+
+
+def test_benchmark_table_formats_mean_and_std():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_accuracy", Path(__file__).resolve().parents[1] / "benchmarks" / "accuracy.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    table1, table_px = bench.table1, bench.table_px
+
+    def m(px: float, cm: float) -> dict:
+        return {"rmse_px": {"mean": px, "median": px / 2, "p95": px * 2}, "rmse_cm": {"mean": cm, "median": cm, "p95": cm}}
+
+    md = table1({"init": [m(300.0, 1000.0)], "coarse": [m(2.0, 10.0), m(4.0, 30.0)], "fine": [m(1.0, 5.0)]}, "T")
+    rows = {r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]] for r in md.splitlines()[4:]}
+    assert rows["Ours (initial alignment)"] == ["300.00", "150.00", "600.00", "1000.00", "1000.00", "1000.00", "1"]
+    assert rows["Ours (coarse alignment)"][:4] == ["3.00 ± 1.41", "1.50 ± 0.71", "6.00 ± 2.83", "20.00 ± 14.14"]
+    assert rows["Ours (fine alignment)"][0] == "1.00" and rows["Manual baseline (30 pairs, 2 cm noise)"][0] == "N/A"
+    k = table_px({"K = 1": [], "K = 4": [m(5.0, 0.0)]}, "K", "T2")
+    assert "| K = 1 | N/A | N/A | N/A | 0 |" in k and "| K = 4 | 5.00 | 2.50 | 10.00 | 1 |" in k
