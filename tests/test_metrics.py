@@ -192,3 +192,32 @@ def test_evaluate_run_writes_metrics_json(tmp_path, scene):
     assert doc["stages"]["manual"]["rmse_cm"]["mean"] < 5.0 and doc["stages"]["manual"]["rmse_px"]["mean"] < 1.0
     assert doc["stages"]["init"]["rmse_px"]["mean"] > 10 * doc["stages"]["manual"]["rmse_px"]["mean"]
     assert np.allclose(doc["stages"]["manual"]["bim_to_sfm"], scene["oracle"], atol=0.05 * np.abs(scene["oracle"]).max())
+
+
+def test_oracle_with_noisy_sfm_cameras_sits_at_their_reprojection_floor(tmp_path, scene):
+    # SfM poses with 0.1 deg / 3 cm errors: the oracle's 2D error is what those pose errors alone
+    # cause, computed here independently by projecting the true points with the noisy cameras.
+    rng = np.random.default_rng(5)
+    sw = scene["sfm_from_world"]
+    noisy = {}
+    for n, c in scene["gt"].items():
+        M = c.cam_from_world.copy()
+        w = rng.normal(scale=np.radians(0.1), size=3)
+        dR = sim3.project_to_so3(np.eye(3) + np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]))
+        centre = c.center + rng.normal(scale=0.03, size=3)
+        M[:3, :3] = dR @ M[:3, :3]
+        M[:3, 3] = -M[:3, :3] @ centre
+        noisy[n] = sim3.transform_camera(Camera(n, c.K, M, c.width, c.height), sw)
+    path = _write_survey_files(tmp_path, scene)
+    res, frame = evaluate(noisy, load_correspondences(path), {}, scene["V"], scene["F"])
+    expected = {}
+    for n, cam in noisy.items():
+        e = [np.linalg.norm(pinhole(cam.K, cam.cam_from_world, sim3.apply(sw @ BIM_TO_WORLD, np.asarray(x.bim)))
+                            - np.asarray(x.pixel)) for x in scene["corr"] if x.image == n]
+        expected[n] = float(np.sqrt(np.mean(np.square(e))))
+    got = res["oracle"].per_image_px
+    assert np.mean(list(expected.values())) > 0.3  # the noise is visible
+    # The fitted frame is the least-squares one, so the floor it reaches is at or below the true frame's.
+    assert np.mean(list(got.values())) <= 1.05 * np.mean(list(expected.values()))
+    assert np.mean(list(got.values())) >= 0.5 * np.mean(list(expected.values()))
+    assert sim3.sim3_difference(frame.sfm_from_frame, sw)["rotation_deg"] < 0.1
