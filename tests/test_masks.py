@@ -99,3 +99,25 @@ def test_projected_cloud_m0_finds_the_building_and_hides_what_is_in_front(scene)
     assert big.shape == (240, 320)
     small = big.reshape(120, 2, 160, 2).mean(axis=(1, 3)) > 0.5
     assert iou(small, lab == BUILDING) > 0.8
+
+
+def test_distorted_cameras_get_masks_on_the_photo_grid():
+    from bim_align.cameras import Camera
+    from bim_align.priors.distortion import pinhole_pixels, pinhole_to_photo
+
+    K = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
+    cam = Camera("d.jpg", K, np.eye(4), 160, 120, "SIMPLE_RADIAL", [200.0, 80.0, 60.0, -0.08])
+    rng = np.random.default_rng(0)
+    p = rng.uniform([0, 0], [160, 120], (50, 2))
+    x = (p - [80, 60]) / 200  # forward SIMPLE_RADIAL: x_d = x (1 + k r^2)
+    xd = x * (1 - 0.08 * (x ** 2).sum(1, keepdims=True))
+    assert np.allclose(pinhole_pixels(xd * 200 + [80, 60], cam), p, atol=1e-3)
+    # a pinhole-image map resampled onto the photo: barrel distortion pulls the corners inwards
+    ramp = np.tile((np.arange(160) + 0.5).astype(np.float32), (120, 1))
+    photo = pinhole_to_photo(ramp, cam, nearest=False)
+    g = pinhole_pixels(np.array([[0.5, 0.5]]), cam)[0]
+    assert g[0] < 0 and g[1] < 0  # the photo's corner sees further out than the pinhole image reaches
+    assert photo[0, 0] == 0 and abs(photo[60, 80] - 80.5) < 0.01  # outside: 0; the centre stays
+    assert abs(photo[60, 20] - pinhole_pixels(np.array([[20.5, 60.5]]), cam)[0, 0]) < 0.01
+    pin = Camera("p.jpg", K, np.eye(4), 160, 120)
+    assert pinhole_to_photo(ramp, pin) is ramp

@@ -105,13 +105,18 @@ def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def calibrate_view(pred_inv: np.ndarray, cam: Camera, points: np.ndarray, *, min_points: int = 30,
                    max_residual: float = 0.1, inlier_threshold: float = 0.05, iterations: int = 200,
-                   min_inlier_fraction: float = 0.5, seed: int = 0, valid: np.ndarray | None = None) -> ViewCalibration:
+                   min_inlier_fraction: float = 0.5, seed: int = 0, valid: np.ndarray | None = None,
+                   pixels: np.ndarray | None = None) -> ViewCalibration:
     """Fit the view's prediction to its visible SfM ``points`` (world/SfM frame) and judge the fit.
 
-    ``valid`` (bool HxW) marks prediction pixels that may be used (e.g. inverse depth > 0 for the
-    dense source, where 0 is a hole).
+    ``pixels`` are where the points were observed in the photo (SfM keypoints: right under lens
+    distortion); without them the points are projected through the pinhole ``cam.K``. ``valid``
+    (bool HxW) marks prediction pixels that may be used (e.g. inverse depth > 0 for the dense
+    source, where 0 is a hole).
     """
     uv, z = cam.project(points)
+    if pixels is not None:
+        uv = np.asarray(pixels, np.float64).reshape(-1, 2)
     keep = z > 0
     uv, z = uv[keep], z[keep]
     p = sample_bilinear(pred_inv.astype(np.float64), uv)

@@ -1,7 +1,8 @@
 """Refined building masks (paper section 2.5): M1 from the aligned BIM, M2 with instances, M3 with M0.
 
 M1: the BIM mesh under a stage's BIM->SfM similarity, ray cast into each SfM view through the
-pixel centres (open3d ``RaycastingScene``). M2 = M1 union every instance mask with more than
+photo's pixel centres (open3d ``RaycastingScene``; the rays follow the camera's lens distortion, so
+masks sit on the photos as taken). M2 = M1 union every instance mask with more than
 ``beta`` of its pixels inside M1. M3 = M2 intersect M0. Masks are PNG, 0 or 255.
 """
 
@@ -14,6 +15,7 @@ import numpy as np
 
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
+from bim_align.priors.distortion import photo_grid
 from bim_align.run_folder import atomic_file
 
 
@@ -37,9 +39,9 @@ class MeshMaskRenderer:
         self.scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
 
     def rays(self, cam: Camera) -> np.ndarray:
-        """[H,W,6] rays through the pixel centres (+0.5), origins then unit directions."""
-        u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
-        o, d = cam.rays(np.stack([u.ravel(), v.ravel()], 1))
+        """[H,W,6] rays through the photo's pixel centres (+0.5; lens distortion removed), origins then
+        unit directions."""
+        o, d = cam.rays(photo_grid(cam))
         return np.concatenate([o, d], 1).astype(np.float32).reshape(cam.height, cam.width, 6)
 
     def hits(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:

@@ -27,6 +27,7 @@ import numpy as np
 
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
+from bim_align.priors.distortion import pinhole_to_photo
 from bim_align.priors.models import (
     load_names,
     open_session,
@@ -296,8 +297,9 @@ class ProjectedCloudSegmenter:
         if name not in self.cameras:
             raise InputError(f"image {name} has no SfM camera: it was not registered")
         cam = fit_camera(self.cameras[name], image_rgb.shape[:2])
-        return project_cloud_mask(self.building, self.occluders, cam, self.spacing, self.close_factor,
-                                  self.depth_tolerance, occluder_spacing=self.occluder_spacing)
+        m = project_cloud_mask(self.building, self.occluders, cam, self.spacing, self.close_factor,
+                               self.depth_tolerance, occluder_spacing=self.occluder_spacing)
+        return pinhole_to_photo(m, cam)  # computed in the pinhole image, returned on the photo's grid
 
 
 def fit_camera(cam: Camera, hw: tuple[int, int]) -> Camera:

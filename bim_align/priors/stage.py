@@ -222,6 +222,7 @@ class _Index:
 
     def set(self, key: str, h: str) -> None:
         self.data[key] = h
+        self.save()  # after every image: an interrupted stage keeps what it finished
 
     def save(self) -> None:
         write_json_atomic(self.path, dict(sorted(self.data.items())))
@@ -318,12 +319,14 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
                 calib.append(ViewCalibration.model_validate(prev))
                 continue
             pts = sparse.points[sparse.visibility.get(name, np.zeros(0, np.int64))]
+            obs = sparse.observations.get(name)
+            obs = obs if obs is not None and len(obs) == len(pts) else None
             kw = {"min_points": cfg.min_calibration_points, "max_residual": cfg.max_calibration_residual,
                   "inlier_threshold": cfg.calibration_inlier_threshold, "iterations": cfg.calibration_iterations}
             if dkind == "onnx":
                 img = load_image(survey, name, cam) if img is None else img
                 pred = depth_model.predict(img)
-                c = calibrate_view(pred, cam, pts, **kw)
+                c = calibrate_view(pred, cam, pts, pixels=obs, **kw)
                 inv = np.clip(c.scale * pred + c.shift, 0, None).astype(np.float32) if c.ok else None
             elif not dense_map.is_file():
                 c = ViewCalibration(image=name, ok=False, reason=f"no dense depth map {dense_map.name}")
@@ -331,7 +334,7 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
             else:
                 # metric already (SfM units): the fit only checks it, the map is kept as it is
                 inv = read_dense_inverse_depth(dense_map, (cam.height, cam.width))
-                c = calibrate_view(inv, cam, pts, valid=inv > 0, **kw)
+                c = calibrate_view(inv, cam, pts, valid=inv > 0, pixels=obs, **kw)
                 inv = inv if c.ok else None
             if inv is not None:
                 with atomic_file(out) as tmp, open(tmp, "wb") as fh:
