@@ -233,3 +233,207 @@ void raster_bwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
         }
     }
 }
+
+/* ------------------------------------------------------------------------------------------
+ * EWA projection of Gaussians [n0, n1) into one pinhole view, and its backward. Same maths as
+ * projection.py: gsplat's Jacobian clamp at 1.3x the field of view, eps2d dilation, alpha_min box.
+ * viewmat is 4x4 row-major cam_from_world, K 3x3 row-major. */
+
+static void quat_rot(const REAL *q, REAL *qn, REAL *R) {
+    REAL n = (REAL)sqrt((double)(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]));
+    REAL w = q[0] / n, x = q[1] / n, y = q[2] / n, z = q[3] / n;
+    qn[0] = w, qn[1] = x, qn[2] = y, qn[3] = z;
+    R[0] = 1 - 2 * (y * y + z * z), R[1] = 2 * (x * y - w * z), R[2] = 2 * (x * z + w * y);
+    R[3] = 2 * (x * y + w * z), R[4] = 1 - 2 * (x * x + z * z), R[5] = 2 * (y * z - w * x);
+    R[6] = 2 * (x * z - w * y), R[7] = 2 * (y * z + w * x), R[8] = 1 - 2 * (x * x + y * y);
+}
+
+/* Camera-frame covariance Wc = W R S S^T R^T W^T (row-major 3x3), with M = R S kept for backward. */
+static void cam_cov(const REAL *W, const REAL *R, const REAL *s, REAL *M, REAL *Sig, REAL *Sc) {
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) M[3 * i + j] = R[3 * i + j] * s[j];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+            REAL v = 0;
+            for (int k = 0; k < 3; ++k) v += M[3 * i + k] * M[3 * j + k];
+            Sig[3 * i + j] = v;
+        }
+    REAL WS[9];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+            REAL v = 0;
+            for (int k = 0; k < 3; ++k) v += W[4 * i + k] * Sig[3 * k + j];
+            WS[3 * i + j] = v;
+        }
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+            REAL v = 0;
+            for (int k = 0; k < 3; ++k) v += WS[3 * i + k] * W[4 * j + k];
+            Sc[3 * i + j] = v;
+        }
+}
+
+typedef struct {
+    REAL x, y, z, ux, uy;
+    int clx, cly; /* Jacobian clamp active */
+    REAL J[6];    /* row-major 2x3 */
+} Persp;
+
+static void persp(const REAL *p, const REAL *K, int64_t width, int64_t height, Persp *o) {
+    REAL fx = K[0], fy = K[4], cx = K[2], cy = K[5];
+    REAL tx = (REAL)0.5 * width / fx, ty = (REAL)0.5 * height / fy;
+    REAL lxn = -(cx / fx + (REAL)0.3 * tx), lxp = (width - cx) / fx + (REAL)0.3 * tx;
+    REAL lyn = -(cy / fy + (REAL)0.3 * ty), lyp = (height - cy) / fy + (REAL)0.3 * ty;
+    o->x = p[0], o->y = p[1], o->z = p[2];
+    REAL ux = p[0] / p[2], uy = p[1] / p[2];
+    o->clx = ux < lxn || ux > lxp;
+    o->cly = uy < lyn || uy > lyp;
+    o->ux = ux < lxn ? lxn : (ux > lxp ? lxp : ux);
+    o->uy = uy < lyn ? lyn : (uy > lyp ? lyp : uy);
+    o->J[0] = fx / p[2], o->J[1] = 0, o->J[2] = -fx * o->ux / p[2];
+    o->J[3] = 0, o->J[4] = fy / p[2], o->J[5] = -fy * o->uy / p[2];
+}
+
+void project_fwd(int64_t n0, int64_t n1, const REAL *means, const REAL *quats, const REAL *scales,
+                 const REAL *opac, const REAL *W, const REAL *K, int64_t width, int64_t height, REAL near,
+                 REAL far, REAL eps2d, REAL amin, REAL *means2d, REAL *conics, REAL *depths, REAL *radii,
+                 uint8_t *valid) {
+    for (int64_t i = n0; i < n1; ++i) {
+        const REAL *m = means + 3 * i;
+        REAL p[3];
+        for (int r = 0; r < 3; ++r) p[r] = W[4 * r] * m[0] + W[4 * r + 1] * m[1] + W[4 * r + 2] * m[2] + W[4 * r + 3];
+        depths[i] = p[2];
+        valid[i] = 0;
+        means2d[2 * i] = means2d[2 * i + 1] = 0;
+        conics[3 * i] = conics[3 * i + 1] = conics[3 * i + 2] = 0;
+        radii[2 * i] = radii[2 * i + 1] = 0;
+        if (!(p[2] > near && p[2] < far)) continue;
+        REAL qn[4], R[9], M[9], Sig[9], Sc[9];
+        quat_rot(quats + 4 * i, qn, R);
+        cam_cov(W, R, scales + 3 * i, M, Sig, Sc);
+        Persp P;
+        persp(p, K, width, height, &P);
+        REAL T[6];
+        for (int r = 0; r < 2; ++r)
+            for (int c = 0; c < 3; ++c)
+                T[3 * r + c] = P.J[3 * r] * Sc[c] + P.J[3 * r + 1] * Sc[3 + c] + P.J[3 * r + 2] * Sc[6 + c];
+        REAL a = T[0] * P.J[0] + T[1] * P.J[1] + T[2] * P.J[2] + eps2d;
+        REAL b = T[0] * P.J[3] + T[1] * P.J[4] + T[2] * P.J[5];
+        REAL c = T[3] * P.J[3] + T[4] * P.J[4] + T[5] * P.J[5] + eps2d;
+        REAL det = a * c - b * b;
+        if (!(det > 0)) continue;
+        REAL u = K[0] * p[0] / p[2] + K[2], v = K[4] * p[1] / p[2] + K[5];
+        REAL k;
+        if (amin > 0) {
+            if (!(opac[i] >= amin)) continue;
+            REAL l = (REAL)log((double)opac[i] / (double)amin);
+            k = (REAL)sqrt(2.0 * (double)(l > 0 ? l : 0));
+        } else {
+            if (!(opac[i] > 0)) continue;
+            k = (REAL)INFINITY;
+        }
+        REAL rx = k * (REAL)sqrt((double)a), ry = k * (REAL)sqrt((double)c);
+        if (!(u + rx > 0 && u - rx < width && v + ry > 0 && v - ry < height)) continue;
+        if (!(isfinite(u) && isfinite(v))) continue;
+        means2d[2 * i] = u, means2d[2 * i + 1] = v;
+        conics[3 * i] = c / det, conics[3 * i + 1] = -b / det, conics[3 * i + 2] = a / det;
+        radii[2 * i] = rx, radii[2 * i + 1] = ry;
+        valid[i] = 1;
+    }
+}
+
+void project_bwd(int64_t n0, int64_t n1, const REAL *means, const REAL *quats, const REAL *scales,
+                 const REAL *W, const REAL *K, int64_t width, int64_t height, REAL eps2d, const uint8_t *valid,
+                 const REAL *g_means2d, const REAL *g_conics, const REAL *g_depths, REAL *g_means, REAL *g_quats,
+                 REAL *g_scales) {
+    REAL fx = K[0], fy = K[4];
+    for (int64_t i = n0; i < n1; ++i) {
+        const REAL *m = means + 3 * i;
+        REAL p[3];
+        for (int r = 0; r < 3; ++r) p[r] = W[4 * r] * m[0] + W[4 * r + 1] * m[1] + W[4 * r + 2] * m[2] + W[4 * r + 3];
+        REAL dp[3] = {0, 0, g_depths[i]};
+        if (valid[i]) {
+            REAL qn[4], R[9], M[9], Sig[9], Sc[9];
+            quat_rot(quats + 4 * i, qn, R);
+            cam_cov(W, R, scales + 3 * i, M, Sig, Sc);
+            Persp P;
+            persp(p, K, width, height, &P);
+            const REAL *J = P.J;
+            REAL T[6];
+            for (int r = 0; r < 2; ++r)
+                for (int c = 0; c < 3; ++c)
+                    T[3 * r + c] = J[3 * r] * Sc[c] + J[3 * r + 1] * Sc[3 + c] + J[3 * r + 2] * Sc[6 + c];
+            REAL a = T[0] * J[0] + T[1] * J[1] + T[2] * J[2] + eps2d;
+            REAL b = T[0] * J[3] + T[1] * J[4] + T[2] * J[5];
+            REAL c = T[3] * J[3] + T[4] * J[4] + T[5] * J[5] + eps2d;
+            REAL det = a * c - b * b;
+            REAL iA = c / det, iB = -b / det, iC = a / det;
+            /* conic = S^-1: dL/dS = -S^-1 G S^-1 with G the symmetric gradient of the conic. */
+            REAL gA = g_conics[3 * i], gB = (REAL)0.5 * g_conics[3 * i + 1], gC = g_conics[3 * i + 2];
+            REAL t00 = iA * gA + iB * gB, t01 = iA * gB + iB * gC, t10 = iB * gA + iC * gB, t11 = iB * gB + iC * gC;
+            REAL H00 = -(t00 * iA + t01 * iB), H01 = -(t00 * iB + t01 * iC), H11 = -(t10 * iB + t11 * iC);
+            REAL G2[4] = {H00, H01, H01, H11}; /* symmetric dL/dC2 (a, b counted once each way) */
+            /* C2 = J Sc J^T: dJ = 2 G2 J Sc = 2 G2 T, dSc = J^T G2 J. */
+            REAL dJ[6];
+            for (int r = 0; r < 2; ++r)
+                for (int c2 = 0; c2 < 3; ++c2) dJ[3 * r + c2] = 2 * (G2[2 * r] * T[c2] + G2[2 * r + 1] * T[3 + c2]);
+            REAL dSc[9];
+            for (int r = 0; r < 3; ++r)
+                for (int c2 = 0; c2 < 3; ++c2)
+                    dSc[3 * r + c2] = J[r] * (G2[0] * J[c2] + G2[1] * J[3 + c2]) +
+                                      J[3 + r] * (G2[2] * J[c2] + G2[3] * J[3 + c2]);
+            /* Sc = W Sig W^T: dSig = W^T dSc W. */
+            REAL tmp[9], dSig[9];
+            for (int r = 0; r < 3; ++r)
+                for (int c2 = 0; c2 < 3; ++c2) {
+                    REAL v = 0;
+                    for (int k = 0; k < 3; ++k) v += W[4 * k + r] * dSc[3 * k + c2];
+                    tmp[3 * r + c2] = v;
+                }
+            for (int r = 0; r < 3; ++r)
+                for (int c2 = 0; c2 < 3; ++c2) {
+                    REAL v = 0;
+                    for (int k = 0; k < 3; ++k) v += tmp[3 * r + k] * W[4 * k + c2];
+                    dSig[3 * r + c2] = v;
+                }
+            /* Sig = M M^T: dM = 2 dSig M; M = R diag(s). */
+            REAL dR[9];
+            const REAL *s = scales + 3 * i;
+            REAL *gs = g_scales + 3 * i;
+            for (int r = 0; r < 3; ++r)
+                for (int c2 = 0; c2 < 3; ++c2) {
+                    REAL v = 0;
+                    for (int k = 0; k < 3; ++k) v += dSig[3 * r + k] * M[3 * k + c2];
+                    v *= 2;
+                    dR[3 * r + c2] = v * s[c2];
+                    gs[c2] += v * R[3 * r + c2];
+                }
+            REAL w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+            REAL dq[4];
+            dq[0] = 2 * (-z * dR[1] + y * dR[2] + z * dR[3] - x * dR[5] - y * dR[6] + x * dR[7]);
+            dq[1] = 2 * (y * dR[1] + z * dR[2] + y * dR[3] - 2 * x * dR[4] - w * dR[5] + z * dR[6] + w * dR[7] -
+                         2 * x * dR[8]);
+            dq[2] = 2 * (-2 * y * dR[0] + x * dR[1] + w * dR[2] + x * dR[3] + z * dR[5] - w * dR[6] + z * dR[7] -
+                         2 * y * dR[8]);
+            dq[3] = 2 * (-2 * z * dR[0] - w * dR[1] + x * dR[2] + w * dR[3] - 2 * z * dR[4] + y * dR[5] + x * dR[6] +
+                         y * dR[7]);
+            const REAL *q = quats + 4 * i;
+            REAL qnorm = (REAL)sqrt((double)(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]));
+            REAL dot = w * dq[0] + x * dq[1] + y * dq[2] + z * dq[3];
+            for (int k = 0; k < 4; ++k) g_quats[4 * i + k] += (dq[k] - qn[k] * dot) / qnorm;
+            /* Jacobian entries -> camera-frame position. */
+            REAL iz = 1 / p[2], iz2 = iz * iz;
+            dp[2] += -fx * iz2 * dJ[0] - fy * iz2 * dJ[4];
+            if (P.clx) dp[2] += fx * P.ux * iz2 * dJ[2];
+            else dp[0] += -fx * iz2 * dJ[2], dp[2] += 2 * fx * p[0] * iz2 * iz * dJ[2];
+            if (P.cly) dp[2] += fy * P.uy * iz2 * dJ[5];
+            else dp[1] += -fy * iz2 * dJ[5], dp[2] += 2 * fy * p[1] * iz2 * iz * dJ[5];
+            REAL gu = g_means2d[2 * i], gv = g_means2d[2 * i + 1];
+            dp[0] += fx * iz * gu;
+            dp[1] += fy * iz * gv;
+            dp[2] += -(fx * p[0] * gu + fy * p[1] * gv) * iz2;
+        }
+        REAL *gm = g_means + 3 * i;
+        for (int k = 0; k < 3; ++k) gm[k] += W[k] * dp[0] + W[4 + k] * dp[1] + W[8 + k] * dp[2];
+    }
+}

@@ -115,6 +115,10 @@ def load(dtype: torch.dtype) -> ctypes.CDLL | None:
             lib.raster_fwd.restype = None
             lib.raster_bwd.argtypes = ([_I64] * 6 + [_PTR] * 4 + [_I64, _PTR, _PTR] + [R] * 3 + [_PTR] * 9)
             lib.raster_bwd.restype = None
+            lib.project_fwd.argtypes = [_I64, _I64] + [_PTR] * 6 + [_I64, _I64] + [R] * 4 + [_PTR] * 5
+            lib.project_fwd.restype = None
+            lib.project_bwd.argtypes = [_I64, _I64] + [_PTR] * 5 + [_I64, _I64, R] + [_PTR] * 7
+            lib.project_bwd.restype = None
         _libs[dtype] = lib
         return lib
 

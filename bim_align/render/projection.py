@@ -105,3 +105,64 @@ def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opac
                     & (m[..., 1] + radii[..., 1] > 0) & (m[..., 1] - radii[..., 1] < height))
         valid = in_front & (z < far) & (det > 0) & keep_o & on_image & torch.isfinite(m).all(-1)
     return Projection(means2d=means2d, conics=conics, depths=z, radii=radii, valid=valid)
+
+
+class _CProject(torch.autograd.Function):
+    """``project`` for one view with the C kernels; grads for means, quats, scales (cameras fixed)."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, opacities, viewmat, K, width, height, near, far, opts, lib):
+        from . import cpu_kernels
+        from .cpu_kernels import ptr
+
+        means, quats, scales, opacities = (x.detach().contiguous() for x in (means, quats, scales, opacities))
+        W = viewmat.detach().to(means.dtype).contiguous()
+        Kc = K.detach().to(means.dtype).contiguous()
+        n = means.shape[0]
+        dt = means.dtype
+        m2, cn, z = torch.empty(n, 2, dtype=dt), torch.empty(n, 3, dtype=dt), torch.empty(n, dtype=dt)
+        radii, valid = torch.empty(n, 2, dtype=dt), torch.empty(n, dtype=torch.uint8)
+        parts = _parts(n, cpu_kernels.get_threads())
+        common = (ptr(means), ptr(quats), ptr(scales), ptr(opacities), ptr(W), ptr(Kc), width, height, near, far,
+                  opts.eps2d, opts.alpha_min, ptr(m2), ptr(cn), ptr(z), ptr(radii), ptr(valid))
+        _run_parts(lib.project_fwd, [(a, b, *common) for a, b in parts])
+        ctx.save_for_backward(means, quats, scales, W, Kc, valid)
+        ctx.geom = (width, height, opts, lib, parts)
+        valid_b = valid.bool()
+        ctx.mark_non_differentiable(radii, valid_b)
+        return m2, cn, z, radii, valid_b
+
+    @staticmethod
+    def backward(ctx, g_m2, g_cn, g_z, _g_radii, _g_valid):
+        from .cpu_kernels import ptr
+
+        means, quats, scales, W, Kc, valid = ctx.saved_tensors
+        width, height, opts, lib, parts = ctx.geom
+        dt = means.dtype
+        g_m2, g_cn, g_z = (torch.zeros(s, dtype=dt) if g is None else g.to(dt).contiguous()
+                           for g, s in ((g_m2, means.shape[:1] + (2,)), (g_cn, means.shape[:1] + (3,)),
+                                        (g_z, means.shape[:1])))
+        gm, gq, gs = torch.zeros_like(means), torch.zeros_like(quats), torch.zeros_like(scales)
+        common = (ptr(means), ptr(quats), ptr(scales), ptr(W), ptr(Kc), width, height, opts.eps2d, ptr(valid),
+                  ptr(g_m2), ptr(g_cn), ptr(g_z), ptr(gm), ptr(gq), ptr(gs))
+        _run_parts(lib.project_bwd, [(a, b, *common) for a, b in parts])
+        return gm, gq, gs, None, None, None, None, None, None, None, None, None
+
+
+def _parts(n: int, k: int) -> list[tuple[int, int]]:
+    k = max(1, min(k, n // 4096 or 1))
+    cuts = [n * i // k for i in range(k + 1)]
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
+
+
+def _run_parts(fn, jobs: list[tuple]) -> None:
+    from .rasterize import _run
+
+    _run(fn, jobs)
+
+
+def project_c(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
+              viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int, near: float, far: float,
+              options: RasterOptions, lib) -> tuple[torch.Tensor, ...]:
+    """One view: (means2d [N,2], conics [N,3], depths [N], radii [N,2], valid [N]) from the C kernels."""
+    return _CProject.apply(means, quats, scales, opacities, viewmat, K, width, height, near, far, options, lib)

@@ -318,9 +318,9 @@ def composite(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tens
 # The same compositing, per pixel in C (cpu_kernels.py); used on CPU whenever the kernels build.
 
 
-def _tile_rects(means2d: torch.Tensor, radii: torch.Tensor, width: int, height: int, tile: int
-                ) -> tuple[torch.Tensor, int, int]:
-    """Inclusive tile ranges [M, 4] int32 (x0, y0, x1, y1) of each splat's alpha_min box."""
+def _tile_rects(means2d: torch.Tensor, radii: torch.Tensor, width: int, height: int, tile: int,
+                valid: torch.Tensor | None = None) -> tuple[torch.Tensor, int, int]:
+    """Inclusive tile ranges [M, 4] int32 (x0, y0, x1, y1) of each splat's alpha_min box (empty if invalid)."""
     ntx, nty = -(-width // tile), -(-height // tile)
     m = means2d.detach()
     lo = ((m - radii - 0.5) / tile).floor()
@@ -328,6 +328,8 @@ def _tile_rects(means2d: torch.Tensor, radii: torch.Tensor, width: int, height: 
     lim = torch.tensor([ntx - 1, nty - 1], device=m.device, dtype=m.dtype)
     lo = torch.minimum(torch.clamp(lo, min=0.0), lim)
     hi = torch.minimum(torch.clamp(hi, min=-1.0), lim)
+    if valid is not None:
+        hi = torch.where(valid[:, None], hi, torch.full_like(hi, -1.0))
     return torch.cat([lo, hi], -1).to(torch.int32).contiguous(), ntx, nty
 
 
@@ -355,14 +357,14 @@ def _run(fn, jobs: list[tuple]) -> None:
 
 class _CComposite(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, opac, feats, radii, depths, width, height, tile, opts, lib, stats):
+    def forward(ctx, means2d, conics, opac, feats, radii, depths, width, height, tile, opts, lib, stats, valid):
         from . import cpu_kernels
         from .cpu_kernels import ptr
 
         means2d, conics, opac, feats = (x.detach().contiguous() for x in (means2d, conics, opac, feats))
         dt = means2d.dtype
         M, D = feats.shape
-        rect, ntx, nty = _tile_rects(means2d, radii, width, height, tile)
+        rect, ntx, nty = _tile_rects(means2d, radii, width, height, tile, valid)
         ntiles = ntx * nty
         n_pairs = int(((rect[:, 2] - rect[:, 0] + 1).clamp_min(0).long()
                        * (rect[:, 3] - rect[:, 1] + 1).clamp_min(0).long()).sum()) if M else 0
@@ -406,15 +408,17 @@ class _CComposite(torch.autograd.Function):
                   ptr(n_contrib), ptr(g_out), ptr(g_alpha))
         _run(lib.raster_bwd, [(a, b, *common, *(ptr(x) for x in v)) for (a, b), v in zip(ranges, views)])
         gm, gc, go, gf = (sum(v[i] for v in views) for i in range(4))
-        return gm, gc, go, gf, None, None, None, None, None, None, None, None
+        return gm, gc, go, gf, None, None, None, None, None, None, None, None, None
 
 
 def composite_c(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, feats: torch.Tensor,
                 radii: torch.Tensor, depths: torch.Tensor, width: int, height: int, tile: int,
-                opts: RasterOptions, stats: dict | None = None) -> tuple[torch.Tensor, torch.Tensor] | None:
+                opts: RasterOptions, stats: dict | None = None, valid: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``composite`` with the C kernels; None where they are unavailable (not CPU, no compiler, D > 8).
 
     ``stats`` (benchmarks) receives "pairs" and "n_used" [H, W], the contributions per pixel.
+    ``valid`` [M] bool skips splats (uncompacted inputs from the C projection).
     """
     from . import cpu_kernels
 
@@ -423,4 +427,4 @@ def composite_c(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Te
     lib = cpu_kernels.load(means2d.dtype)
     if lib is None:
         return None
-    return _CComposite.apply(means2d, conics, opacities, feats, radii, depths, width, height, tile, opts, lib, stats)
+    return _CComposite.apply(means2d, conics, opacities, feats, radii, depths, width, height, tile, opts, lib, stats, valid)

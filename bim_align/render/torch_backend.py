@@ -5,8 +5,9 @@ from __future__ import annotations
 import torch
 
 from .options import DEFAULT_OPTIONS, RasterOptions
-from .projection import project, view_colors
+from .projection import project, project_c, view_colors
 from .rasterize import auto_tile_size, composite, composite_c
+from . import cpu_kernels
 
 
 def check_inputs(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
@@ -57,6 +58,12 @@ def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
     """
     check_inputs(means, quats, scales, opacities, colors, viewmats, Ks)
     tile = tile_size or auto_tile_size(width, height)
+    lib = _c_kernels(means, viewmats, Ks, tile, impl)
+    if lib is not None:
+        return _render_c(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds, sh_degree,
+                         near, far, tile, options, lib)
+    if impl == "c":
+        raise RuntimeError("render impl 'c' needs CPU tensors, tile_size <= 16, constant cameras and a C compiler")
     proj = project(means, quats, scales, opacities, viewmats, Ks, width, height, near, far, options)
     rgb = view_colors(means, colors, viewmats, sh_degree)
     inv_z = 1.0 / torch.where(proj.valid, proj.depths, torch.ones_like(proj.depths))
@@ -66,12 +73,31 @@ def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
         ids = torch.nonzero(proj.valid[c])[:, 0]
         args = (proj.means2d[c, ids], proj.conics[c, ids], opacities[ids], feats_all[c, ids], proj.radii[c, ids],
                 proj.depths[c, ids], width, height, tile, options)
-        res = composite_c(*args) if impl in ("auto", "c") else None
-        if res is None:
-            if impl == "c":
-                raise RuntimeError("render impl 'c' needs CPU tensors, tile_size <= 16 and a C compiler")
-            res = composite(*args, chunk=chunk)
-        img, a = res
+        img, a = composite(*args, chunk=chunk)
+        outs.append(img)
+        alphas.append(a)
+    return finish(torch.stack(outs), torch.stack(alphas), backgrounds)
+
+
+def _c_kernels(means: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, tile: int, impl: str):
+    """The C kernels when ``impl`` allows them and they apply (CPU, fixed cameras, tile <= 16)."""
+    if impl not in ("auto", "c") or means.device.type != "cpu" or tile > 16:
+        return None
+    if viewmats.requires_grad or Ks.requires_grad:
+        return None  # the C projection has no camera gradients; autograd's projection does
+    return cpu_kernels.load(means.dtype)
+
+
+def _render_c(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds, sh_degree, near,
+              far, tile, options, lib):
+    rgb = view_colors(means, colors, viewmats, sh_degree)
+    outs, alphas = [], []
+    for c in range(viewmats.shape[0]):
+        m2, cn, z, radii, valid = project_c(means, quats, scales, opacities, viewmats[c], Ks[c], width, height,
+                                            near, far, options, lib)
+        inv_z = 1.0 / torch.where(valid, z, torch.ones_like(z))
+        feats = torch.cat([rgb[c], inv_z[:, None]], -1)
+        img, a = composite_c(m2, cn, opacities, feats, radii, z, width, height, tile, options, valid=valid)
         outs.append(img)
         alphas.append(a)
     return finish(torch.stack(outs), torch.stack(alphas), backgrounds)
