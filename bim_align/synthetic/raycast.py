@@ -34,7 +34,9 @@ def build_scene(site: Site) -> SceneRays:
     v = site.vertices[site.faces]
     n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    return SceneRays(scene, n, site.face_label, site.face_tint, site.n_building_faces)
+    # float32 attributes: shading hundreds of thousands of samples per view is memory-bound.
+    return SceneRays(scene, n.astype(np.float32), site.face_label, site.face_tint.astype(np.float32),
+                     site.n_building_faces)
 
 
 def cast(sr: SceneRays, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -69,30 +71,32 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _shade(sr: SceneRays, atlases: dict[str, Atlas], C: np.ndarray, dirs: np.ndarray, sun: np.ndarray,
            sky: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     t, pid = cast(sr, C, dirs)
+    dirs = dirs.astype(np.float32)
+    t = t.astype(np.float32)
     hit = pid >= 0
-    col = np.empty((len(t), 3))
+    col = np.empty((len(t), 3), np.float32)
     # Sky: a vertical gradient, featureless on purpose.
     miss = ~hit
     dm = dirs[miss]
     w = np.clip(dm[:, 2] / np.sqrt(_dot(dm, dm)), 0, 1)[:, None]
-    col[miss] = (1 - w) * sky[0] + w * sky[1]
+    col[miss] = (1 - w) * sky[0].astype(np.float32) + w * sky[1].astype(np.float32)
     if hit.any():
         dh = dirs[hit]
-        p = C + t[hit, None] * dh
+        p = C.astype(np.float32) + t[hit, None] * dh
         ph = pid[hit]
         n = sr.face_normal[ph]
         n = np.where((_dot(n, dh) > 0)[:, None], -n, n)  # face the viewer
         lab = sr.face_label[ph]
         uv = planar_coords(p, n)
-        alb = np.empty((len(p), 3))
+        alb = np.empty((len(p), 3), np.float32)
         for cid in np.unique(lab):
             m = lab == cid
             alb[m] = sample(atlases[LABEL_NAMES[int(cid)]], uv[m])
         alb *= sr.face_tint[ph]
         # Cast shadows: a second ray towards the sun, offset off the surface.
-        ts, _ = cast(sr, p + 0.02 * n, np.broadcast_to(sun, p.shape))
-        lam = np.clip(_dot(n, sun), 0, None) * ~np.isfinite(ts)
-        col[hit] = alb * (0.38 + 0.72 * lam)[:, None]
+        ts, _ = cast(sr, p + np.float32(0.02) * n, np.broadcast_to(sun, p.shape))
+        lam = np.clip(_dot(n, sun.astype(np.float32)), 0, None) * ~np.isfinite(ts)
+        col[hit] = alb * (np.float32(0.38) + np.float32(0.72) * lam)[:, None]
     return col
 
 

@@ -141,13 +141,14 @@ _SHEAR = np.array([[0.7310, 1.3770], [0.6130, 1.2910], [0.5290, 1.7110]])
 def planar_coords(p: np.ndarray, n: np.ndarray) -> np.ndarray:
     """[N,3] design-frame points and normals -> [N,2] metric texture coordinates."""
     a = np.argmax(np.abs(n), axis=1)
-    sign = np.where(n[np.arange(len(n)), a] >= 0, 1.0, -1.0)
-    uv = np.empty((len(p), 2))
-    for ax, (i, j) in enumerate(((1, 2), (0, 2), (0, 1))):
-        m = a == ax
-        k = p[m, ax]
-        uv[m, 0] = p[m, i] + _SHEAR[ax, 0] * k + 17.3 * sign[m] + 41.0 * ax
-        uv[m, 1] = p[m, j] + _SHEAR[ax, 1] * k + 29.1 * sign[m] + 23.0 * ax
+    sign = np.where(np.take_along_axis(n, a[:, None], 1)[:, 0] >= 0, 1.0, -1.0)
+    # Per-axis (in-plane i, in-plane j, normal axis) picked by index, no masks over all samples.
+    ii = np.array([1, 0, 0])[a]
+    jj = np.array([2, 2, 1])[a]
+    k = np.take_along_axis(p, a[:, None], 1)[:, 0]
+    uv = np.empty((len(p), 2), np.float64)
+    uv[:, 0] = np.take_along_axis(p, ii[:, None], 1)[:, 0] + _SHEAR[a, 0] * k + 17.3 * sign + 41.0 * a
+    uv[:, 1] = np.take_along_axis(p, jj[:, None], 1)[:, 0] + _SHEAR[a, 1] * k + 29.1 * sign + 23.0 * a
     return uv
 
 
