@@ -168,6 +168,13 @@ def test_mcap_survey(prefect_harness, tmp_path) -> None:
     assert sorted(p.name for p in (out / "images").iterdir()) == [f"{i:05d}.jpg" for i in range(r["images"])]
 
 
+def count_with_progress(n: int, progress=None) -> int:
+    """Runs in the isolated child process: reports n progress steps."""
+    for i in range(1, n + 1):
+        progress(i, n, {"loss": 1.0 / i})
+    return n * 10
+
+
 def test_isolated_stage_timeout_really_stops_it(tmp_path) -> None:
     from bim_align.errors import StageError
     from tasks.runtime import StageTimeoutError, WorkerLostError, is_transient, run_isolated
@@ -181,6 +188,11 @@ def test_isolated_stage_timeout_really_stops_it(tmp_path) -> None:
     with pytest.raises(InputError, match="does not exist"):
         run_isolated("bim_align.sites:load_registry", str(tmp_path / "nope.yaml"), timeout_s=60)
     assert run_isolated("bim_align.sites:slug", "Tower A / North", timeout_s=60) == "tower-a-north"
+    # progress calls made in the child reach the parent's callable, in order
+    seen: list = []
+    assert run_isolated("test_flow_survey:count_with_progress", 5, timeout_s=120,
+                        progress=lambda s, t, info: seen.append((s, t, info["loss"]))) == 50
+    assert seen == [(i, 5, pytest.approx(1.0 / i)) for i in range(1, 6)]
     # the retry rule
     assert is_transient(OSError("io")) and is_transient(WorkerLostError("gone"))
     assert not is_transient(InputError("bad")) and not is_transient(StageError("no"))
