@@ -116,7 +116,14 @@ def test_ifc_openings_are_cut():
         v = m.vertices[m.faces]
         return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)
 
-    cut = read_ifc(path)
-    uncut = read_ifc(path, cut_openings=False)
+    import ifcopenshell
+
+    f = ifcopenshell.open(str(path))
+    voided = sorted({r.RelatingBuildingElement.GlobalId for r in f.by_type("IfcRelVoidsElement")})[:6]
+    others = [p.GlobalId for p in f.by_type("IfcProduct") if p.GlobalId not in voided]
+    cut = read_ifc(path, exclude_ids=others)  # only elements with openings: keeps the test fast
+    uncut = read_ifc(path, exclude_ids=others, cut_openings=False)
+    assert set(cut.element_ids) == set(voided)
     assert len(cut.element_ids) == len(uncut.element_ids)
-    assert volume(cut) < volume(uncut) * 0.998  # measured: 0.9948
+    assert volume(cut) < volume(uncut) * 0.997  # measured 0.9932: six slabs with their holes
+    assert len(cut.faces) > len(uncut.faces)  # the holes add side faces
