@@ -1,0 +1,28 @@
+"""End to end on a generated quick survey: load_bim -> init -> ICP -> evaluate_run (slow: renders photos)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_synthetic_survey_init_icp_manual_oracle(tmp_path):
+    pytest.importorskip("pycolmap")
+    spec = importlib.util.spec_from_file_location("bench_initial", ROOT / "benchmarks" / "initial.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    args = argparse.Namespace(work=str(tmp_path), preset="quick", reuse=False, pipeline=False)
+    row = bench.bench_seed(0, args)
+    st = row["stages"]
+    assert set(st) >= {"init", "icp", "manual", "oracle"}
+    assert row["init_rot_err_deg"] < 15.0 and row["icp_rot_err_deg"] < 1.0
+    assert st["oracle"]["px"]["mean"] < 0.01  # ground-truth cameras: the floor is exact
+    assert st["manual"]["px"]["mean"] < 0.5  # 30 pairs with 2 cm noise
+    assert st["icp"]["px"]["mean"] < st["init"]["px"]["mean"]
+    assert st["init"]["unreg"] == 0
