@@ -223,3 +223,11 @@ def test_regenerating_clears_the_folder_and_refuses_foreign_folders(tmp_path):
     assert (foreign / "notes.txt").read_text() == "keep me"
     with pytest.raises(InputError):
         load_survey(foreign)
+
+
+def test_config_rejects_unusable_surveys():
+    from pydantic import ValidationError
+
+    for bad in ({"n_images": 2}, {"supersample": 0}, {"orbit_fraction": 0.0}, {"width": 8}):
+        with pytest.raises(ValidationError):
+            SynthConfig(**bad)

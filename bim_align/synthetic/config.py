@@ -2,35 +2,37 @@
 
 from __future__ import annotations
 
+from pydantic import Field
+
 from bim_align.configbase import StageConfig
 
 
 class SynthConfig(StageConfig):
-    n_images: int = 24
+    n_images: int = Field(24, ge=4)
     """Photos in the survey."""
-    width: int = 320
+    width: int = Field(320, ge=64)
     """Image width in pixels."""
-    height: int = 240
+    height: int = Field(240, ge=48)
     """Image height in pixels."""
     n_correspondences_per_image: int = 8
     """Annotated 2D-3D correspondences per image (at most)."""
-    n_pairs: int = 30
+    n_pairs: int = Field(30, ge=0)
     """BIM/as-built 3D pairs for the manual baseline."""
     pair_noise_m: float = 0.02
     """Picking noise of the manual pairs, in metres."""
-    hfov_deg: float = 60.0
+    hfov_deg: float = Field(60.0, gt=10.0, lt=120.0)
     """Horizontal field of view of the survey camera."""
-    orbit_fraction: float = 0.875
+    orbit_fraction: float = Field(0.875, gt=0.0, le=1.0)
     """Share of the photos on the oblique orbit; the rest fly straight passes."""
     elevation_deg: float = 38.0
     """Orbit elevation above the building centre (oblique UAV views)."""
     pass_elevation_step_deg: float = 12.0
     """How much steeper the passes look than the orbit (kept under ~15 deg so they link)."""
-    supersample: int = 2
+    supersample: int = Field(2, ge=1, le=4)
     """Colour rays per pixel along each axis (anti-aliasing)."""
-    atlas_size: int = 2048
+    atlas_size: int = Field(2048, ge=256)
     """Side of the building and ground texture atlases, in pixels (clutter gets half)."""
-    jpeg_quality: int = 92
+    jpeg_quality: int = Field(92, ge=50, le=100)
     """JPEG quality of the photos."""
     noise_sigma: float = 1.5
     """Sensor noise, in 8-bit grey levels."""
