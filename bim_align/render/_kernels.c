@@ -13,6 +13,9 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef __AVX2__
+#include <immintrin.h>
+#endif
 
 #ifndef REAL
 #define REAL float
@@ -48,13 +51,107 @@ static void stage(Batch *bt, const int64_t *pair_splat, int64_t k0, int64_t n, c
         /* A hair above the exact cut so rounding never drops a splat the exact test would keep. */
         bt->cut[j] = cut < smax ? cut + (REAL)1e-4 : smax;
     }
+    for (int64_t j = n; j < CH; ++j) {
+        bt->g[j] = 0;
+        bt->mx[j] = bt->my[j] = bt->a[j] = bt->b[j] = bt->c[j] = bt->o[j] = 0;
+        bt->cut[j] = -1;
+    }
 }
 
-static inline void sigmas(const Batch *bt, int64_t n, REAL px, REAL py, REAL *sig) {
-    for (int64_t j = 0; j < n; ++j) {
+/* sigma of the first n splats at (px, py), and a bitmask of those under their cut (candidates). */
+static inline uint64_t sigmas(const Batch *bt, int64_t n, REAL px, REAL py, REAL *sig) {
+    for (int64_t j = 0; j < CH; ++j) {
         REAL dx = px - bt->mx[j], dy = py - bt->my[j];
         sig[j] = (REAL)0.5 * (bt->a[j] * dx * dx + bt->c[j] * dy * dy) + bt->b[j] * dx * dy;
     }
+    uint64_t mask = 0;
+#if defined(__AVX2__) && !REAL_IS_DOUBLE
+    for (int j = 0; j < CH; j += 8) {
+        __m256 le = _mm256_cmp_ps(_mm256_loadu_ps(sig + j), _mm256_loadu_ps(bt->cut + j), _CMP_LE_OQ);
+        mask |= (uint64_t)(uint32_t)_mm256_movemask_ps(le) << j;
+    }
+#elif defined(__AVX2__)
+    for (int j = 0; j < CH; j += 4) {
+        __m256d le = _mm256_cmp_pd(_mm256_loadu_pd(sig + j), _mm256_loadu_pd(bt->cut + j), _CMP_LE_OQ);
+        mask |= (uint64_t)(uint32_t)_mm256_movemask_pd(le) << j;
+    }
+#else
+    for (int j = 0; j < CH; ++j) mask |= (uint64_t)(sig[j] <= bt->cut[j]) << j;
+#endif
+    return n >= 64 ? mask : mask & (((uint64_t)1 << n) - 1);
+}
+
+/* Order-preserving unsigned key of a float/double (negative values flip). */
+#if REAL_IS_DOUBLE
+typedef uint64_t Key;
+#define KEY_BYTES 8
+#else
+typedef uint32_t Key;
+#define KEY_BYTES 4
+#endif
+static inline Key real_key(REAL v) {
+    Key k;
+    memcpy(&k, &v, sizeof k);
+    Key sign = (Key)1 << (8 * KEY_BYTES - 1);
+    return (k & sign) ? ~k : (k | sign);
+}
+
+/* Tile rects of the valid splats (alpha_min boxes, clamped to the image) and the splats with a
+ * non-empty rect in depth order (stable LSD radix sort). Returns the number of (tile, splat) pairs;
+ * *n_order receives the number of splats in `order`. */
+int64_t bin_prepare(int64_t M, const REAL *means2d, const REAL *radii, const uint8_t *valid, const REAL *depths,
+                    int64_t tile, int64_t ntx, int64_t nty, int32_t *rect, int64_t *order, int64_t *n_order) {
+    int64_t n = 0, pairs = 0;
+    Key *keys = (Key *)malloc(sizeof(Key) * (size_t)(M > 0 ? M : 1) * 2);
+    int64_t *tmp = (int64_t *)malloc(sizeof(int64_t) * (size_t)(M > 0 ? M : 1));
+    Key *ktmp = keys + M;
+    for (int64_t i = 0; i < M; ++i) {
+        int32_t *r = rect + 4 * i;
+        r[0] = r[1] = 0, r[2] = r[3] = -1;
+        if (valid && !valid[i]) continue;
+        REAL lo[2], hi[2];
+        int64_t lim[2] = {ntx - 1, nty - 1};
+        int ok = 1;
+        for (int d = 0; d < 2; ++d) {
+            REAL m = means2d[2 * i + d], rr = radii[2 * i + d];
+            lo[d] = (REAL)floor((double)((m - rr - (REAL)0.5) / (REAL)tile));
+            hi[d] = (REAL)floor((double)((m + rr - (REAL)0.5) / (REAL)tile));
+            if (!(lo[d] <= (REAL)lim[d])) ok = 0;
+            if (!(hi[d] >= 0)) ok = 0;
+            if (lo[d] < 0) lo[d] = 0;
+            if (hi[d] > (REAL)lim[d]) hi[d] = (REAL)lim[d];
+        }
+        if (!ok) continue;
+        r[0] = (int32_t)lo[0], r[1] = (int32_t)lo[1], r[2] = (int32_t)hi[0], r[3] = (int32_t)hi[1];
+        pairs += (int64_t)(r[2] - r[0] + 1) * (r[3] - r[1] + 1);
+        order[n] = i;
+        keys[n] = real_key(depths[i]);
+        ++n;
+    }
+    int64_t cnt[256];
+    for (int byte = 0; byte < KEY_BYTES; ++byte) {
+        memset(cnt, 0, sizeof cnt);
+        int shift = 8 * byte;
+        for (int64_t i = 0; i < n; ++i) cnt[(keys[i] >> shift) & 255]++;
+        if (cnt[(keys[0] >> shift) & 255] == n) continue; /* all equal in this byte */
+        int64_t sum = 0;
+        for (int b = 0; b < 256; ++b) {
+            int64_t c = cnt[b];
+            cnt[b] = sum;
+            sum += c;
+        }
+        for (int64_t i = 0; i < n; ++i) {
+            int64_t dst = cnt[(keys[i] >> shift) & 255]++;
+            ktmp[dst] = keys[i];
+            tmp[dst] = order[i];
+        }
+        memcpy(keys, ktmp, sizeof(Key) * (size_t)n);
+        memcpy(order, tmp, sizeof(int64_t) * (size_t)n);
+    }
+    free(keys);
+    free(tmp);
+    *n_order = n;
+    return pairs;
 }
 
 /* Pairs (tile, splat): splats in `order` (depth order) appended to every tile of their rect
@@ -106,13 +203,14 @@ void raster_fwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
             for (int64_t p = 0; p < np; ++p) {
                 if (done[p]) continue;
                 int64_t x = x0 + p % tw, y = y0 + p / tw, pix = y * width + x;
-                sigmas(&bt, n, (REAL)x + (REAL)0.5, (REAL)y + (REAL)0.5, sig);
+                uint64_t cand = sigmas(&bt, n, (REAL)x + (REAL)0.5, (REAL)y + (REAL)0.5, sig);
                 REAL Tp = T[p];
                 REAL *o = out + pix * D;
                 REAL asum = 0;
-                for (int64_t j = 0; j < n; ++j) {
+                while (cand) {
+                    int64_t j = __builtin_ctzll(cand);
+                    cand &= cand - 1;
                     REAL sg = sig[j];
-                    if (sg > bt.cut[j]) continue;
                     if (sg < 0) sg = 0;
                     REAL al = bt.o[j] * EXP(-sg);
                     if (al > amax) al = amax;
@@ -187,12 +285,13 @@ void raster_bwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
                 if (stop <= 0) continue;
                 if (stop > n) stop = n;
                 REAL px = (REAL)x + (REAL)0.5, py = (REAL)y + (REAL)0.5;
-                sigmas(&bt, stop, px, py, sig);
+                uint64_t cand = sigmas(&bt, stop, px, py, sig);
                 REAL Tp = T[p], pre = prefix[p], b0 = behind0[p];
                 const REAL *gp = g_out + pix * D;
-                for (int64_t j = 0; j < stop; ++j) {
+                while (cand) {
+                    int64_t j = __builtin_ctzll(cand);
+                    cand &= cand - 1;
                     REAL sg = sig[j];
-                    if (sg > bt.cut[j]) continue;
                     if (sg < 0) sg = 0;
                     REAL G = EXP(-sg);
                     REAL oG = bt.o[j] * G;

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 _SRC = Path(__file__).with_name("_kernels.c")
-_FLAGS = ["-O3", "-fPIC", "-shared", "-fno-math-errno", "-std=c99"]
+_FLAGS = ["-O3", "-fPIC", "-shared", "-fno-math-errno", "-std=gnu99"]
 
 
 def _arch_flags() -> list[str]:
@@ -109,6 +109,8 @@ def load(dtype: torch.dtype) -> ctypes.CDLL | None:
                 lib = None
         if lib is not None:
             R = ctypes.c_float if real == "float" else ctypes.c_double
+            lib.bin_prepare.argtypes = [_I64] + [_PTR] * 4 + [_I64] * 3 + [_PTR] * 3
+            lib.bin_prepare.restype = _I64
             lib.bin_pairs.argtypes = [_I64, _PTR, _PTR, _I64, _I64, _PTR, _PTR]
             lib.bin_pairs.restype = None
             lib.raster_fwd.argtypes = [_I64] * 6 + [_PTR] * 4 + [_I64, _PTR, _PTR] + [R] * 4 + [_PTR] * 5

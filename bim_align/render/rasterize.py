@@ -12,6 +12,7 @@ colour to get the "everything behind" sums, so nothing per pair is kept between 
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import torch
@@ -364,15 +365,19 @@ class _CComposite(torch.autograd.Function):
         means2d, conics, opac, feats = (x.detach().contiguous() for x in (means2d, conics, opac, feats))
         dt = means2d.dtype
         M, D = feats.shape
-        rect, ntx, nty = _tile_rects(means2d, radii, width, height, tile, valid)
+        ntx, nty = -(-width // tile), -(-height // tile)
         ntiles = ntx * nty
-        n_pairs = int(((rect[:, 2] - rect[:, 0] + 1).clamp_min(0).long()
-                       * (rect[:, 3] - rect[:, 1] + 1).clamp_min(0).long()).sum()) if M else 0
-        order = torch.argsort(depths.detach()).contiguous()
+        radii = radii.detach().to(dt).contiguous()
+        depths = depths.detach().to(dt).contiguous()
+        valid_u8 = None if valid is None else valid.to(torch.uint8).contiguous()
+        rect = torch.empty(max(M, 1), 4, dtype=torch.int32)
+        order = torch.empty(max(M, 1), dtype=torch.int64)
+        n_order = ctypes.c_int64(0)
+        n_pairs = int(lib.bin_prepare(M, ptr(means2d), ptr(radii), None if valid_u8 is None else ptr(valid_u8),
+                                      ptr(depths), tile, ntx, nty, ptr(rect), ptr(order), ctypes.byref(n_order)))
         tile_start = torch.zeros(ntiles + 1, dtype=torch.int64)
         pair_splat = torch.empty(max(n_pairs, 1), dtype=torch.int64)
-        if M:
-            lib.bin_pairs(M, ptr(order), ptr(rect), ntx, ntiles, ptr(tile_start), ptr(pair_splat))
+        lib.bin_pairs(n_order.value, ptr(order), ptr(rect), ntx, ntiles, ptr(tile_start), ptr(pair_splat))
         out = torch.zeros(height, width, D, dtype=dt)
         alpha = torch.zeros(height, width, dtype=dt)
         t_final = torch.ones(height, width, dtype=dt)
