@@ -197,7 +197,11 @@ def _splat(shape: tuple[int, int], x, y, values, radii, *, reduce: str) -> np.nd
         sel = radii == r
         if reduce == "min":
             buf = np.full((H, W), np.inf, np.float32)
-            np.minimum.at(buf, (y[sel], x[sel]), values[sel].astype(np.float32))
+            lin, val = y[sel] * W + x[sel], values[sel].astype(np.float32)
+            order = np.lexsort((val, lin))  # by pixel, then value: the first of each pixel is its minimum
+            lin, val = lin[order], val[order]
+            first = np.r_[True, lin[1:] != lin[:-1]]
+            buf.flat[lin[first]] = val[first]
             if r > 0:
                 k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
                 buf = cv2.erode(buf, k, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
@@ -279,7 +283,8 @@ class ProjectedCloudSegmenter:
     """
 
     def __init__(self, building_points: np.ndarray, dense_points: np.ndarray | None, cameras: dict[str, Camera],
-                 close_factor: float = 2.0, depth_tolerance: float = 3.0, spacing: float | None = None):
+                 close_factor: float = 2.0, depth_tolerance: float = 3.0, spacing: float | None = None,
+                 max_occluders: int = 500_000, seed: int = 0):
         self.building = np.asarray(building_points, np.float64).reshape(-1, 3)
         self.cameras = cameras
         self.spacing = float(spacing) if spacing else median_spacing(self.building)
@@ -288,6 +293,8 @@ class ProjectedCloudSegmenter:
         if dense_points is not None:
             occ = non_building_points(np.asarray(dense_points, np.float64).reshape(-1, 3), self.building,
                                       3.0 * self.spacing)
+            if len(occ) > max_occluders:  # a seeded subsample: the per-point spacing below widens the discs to match
+                occ = occ[np.random.default_rng(seed).choice(len(occ), max_occluders, replace=False)]
             if len(occ) >= 4:
                 from scipy.spatial import cKDTree
 
