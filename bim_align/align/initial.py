@@ -20,6 +20,12 @@ the candidate with the largest sum of XY, XZ and YZ footprint IoUs wins. Our pre
   are arbitrary; in the principal frame the footprints are the building's plan and elevations).
   The raster covers the union of both clouds' boxes with ``cfg.footprint_resolution`` cells along
   its longest side; both occupancy images get the same binary closing to fill sampling gaps.
+* Beyond the paper, measured necessary: both clouds are voxel-thinned to even density first
+  (``cfg.uniform_cells``; MVS density follows visibility, BIM samples follow area), and the best
+  ``cfg.refine_top`` candidates get a coordinate search over small rotations
+  (``cfg.refine_steps_deg``) on the same footprint score: with two near-equal eigenvalues the PCA
+  directions of a partial cloud were off by up to 31 degrees on test buildings, the search brought
+  them within 5. ``refine_steps_deg=[]`` and ``uniform_cells=0`` give the paper's method alone.
 * Beyond the paper (``cfg.use_up_prior``): the reconstruction's up direction (the building's
   ground-plane normal, else the cameras' mean image-up, else the direction from the building to
   the cameras) breaks ties: among candidates within ``cfg.tie_tolerance`` of the best score, the
