@@ -236,8 +236,7 @@ def project_cloud_mask(building: np.ndarray, occluders: np.ndarray | None, cam: 
     occluders' z-buffer has no gaps. A building point is hidden when an occluder is in front of it
     by more than ``depth_tolerance`` times the occluder's spacing plus
     ``max(depth_tolerance * spacing, depth_relative * z)``. The visible points' discs are closed
-    with a kernel of ``close_factor`` times the median projected spacing, then eroded by the
-    median disc radius.
+    with a kernel of ``close_factor`` times the median projected spacing.
     """
     H, W = cam.height, cam.width
     f = float(0.5 * (cam.K[0, 0] + cam.K[1, 1]))
@@ -266,11 +265,9 @@ def project_cloud_mask(building: np.ndarray, occluders: np.ndarray | None, cam: 
     k = min(k, max(H, W) // 8 + 1)
     if k > 1:
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    # the discs reach one radius past the silhouette: take it back (precision matters more than
-    # recall for a loss mask; on the quick synthetic surveys this raised precision 0.96 -> 0.98)
-    r = int(np.ceil(float(np.median(spacing * f / bz))))
-    if r > 0:
-        m = cv2.erode(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
+    # The discs reach about one radius past the silhouette. Eroding that back raised M0's IoU on the
+    # quick surveys (0.934 -> 0.939) but lowered M3 = M2 & M0 (0.971 -> 0.956 at the true pose):
+    # M0's job in M3 is to cut clutter, not to trim the silhouette, so M0 stays permissive.
     return m.astype(bool)
 
 
