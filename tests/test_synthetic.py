@@ -231,3 +231,40 @@ def test_config_rejects_unusable_surveys():
     for bad in ({"n_images": 2}, {"supersample": 0}, {"orbit_fraction": 0.0}, {"width": 8}):
         with pytest.raises(ValidationError):
             SynthConfig(**bad)
+
+
+def test_texture_atlases_do_not_repeat():
+    import cv2 as _cv2
+
+    from bim_align.synthetic.textures import make_atlases
+
+    def peak(g: np.ndarray) -> float:
+        """Highest normalised autocorrelation of the high-passed image away from zero lag."""
+        g = g - _cv2.GaussianBlur(g, (0, 0), 6)
+        F = np.fft.fft2(g)
+        ac = np.fft.fftshift(np.real(np.fft.ifft2(F * np.conj(F))))
+        ac /= ac.max()
+        c, r = g.shape[0] // 2, 12
+        ac[c - r:c + r + 1, c - r:c + r + 1] = -1
+        return float(ac.max())
+
+    atlases = make_atlases(np.random.default_rng(0), ["building", "ground", "tree", "container"], 512)
+    for name, a in atlases.items():
+        assert peak(a.image.mean(axis=2)) < 0.2, name
+    tiled = np.tile(atlases["building"].image[:64, :64].mean(axis=2), (8, 8))
+    assert peak(tiled) > 0.9  # the measure does see a periodic texture
+    # Different classes use different atlases (walls and ground once shared one: false matches).
+    assert not np.allclose(atlases["building"].image[:256, :256], atlases["ground"].image[:256, :256], atol=0.05)
+
+
+def test_cli_synth_writes_a_loadable_survey(tmp_path, capsys):
+    from bim_align.cli import main
+
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps({"synth": TINY.model_dump()}))
+    out = tmp_path / "cli"
+    assert main(["synth", "--out", str(out), "--seed", "2", "--preset", "quick", "--config", str(cfg)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    s = load_survey(out)
+    assert info["n_images"] == len(s.cameras) == TINY.n_images
+    assert s.seed == 2 and s.preset == "quick" and s.up_axis == "Y" and s.units == "mm"

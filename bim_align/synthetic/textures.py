@@ -123,14 +123,15 @@ def make_atlases(rng: np.random.Generator, class_names: list[str], size: int = 2
             S, texel = size, 0.03
             img = _concrete(r, S, texel)
         elif name == "ground":
-            S, texel = size, 0.07
+            S, texel = size, 0.09
             img = _ground(r, S, texel)
         else:
             S, texel = size // 2, 0.025
             color, amp = CLASS_STYLE.get(name, ((0.5, 0.5, 0.5), 0.3))
             img = _generic(r, S, texel, color, amp)
         mod = 1.0 + 0.15 * _smooth_noise(r, 256, 16)
-        out[name] = Atlas(img.astype(np.float32), texel, mod.astype(np.float32), 0.53)
+        # Modulation period (256 x 0.41 m) incommensurate with the atlases' own periods.
+        out[name] = Atlas(img.astype(np.float32), texel, mod.astype(np.float32), 0.41)
     return out
 
 
