@@ -20,8 +20,8 @@ class EvaluateConfig(StageConfig):
     """Half-size of the z-buffer window whose farthest depth an edge sample is tested against."""
     min_run_px: int = 6
     """Visible runs shorter than this are dropped (stubs of hidden edges at a visible vertex)."""
-    line_px: int = 2
-    """Overlay line width in pixels at the drawn resolution."""
+    line_px: float = 2.0
+    """Overlay line width in pixels per 1000 pixels of the drawn image's long side (at least 1 px)."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {"quick": {"evaluate": {}}, "default": {"evaluate": {}}, "paper": {"evaluate": {}}}

@@ -105,7 +105,9 @@ def overlay_view(photo: np.ndarray, cam: Camera, edges_world: np.ndarray, depth:
     zbuf = depth.zdepth(cam)
     drawing = visible_edges(edges_world, cam, zbuf, occlusion_tolerance=cfg.occlusion_tolerance,
                             window_px=cfg.occlusion_window_px, min_run_px=cfg.min_run_px)
-    img = draw_polylines(photo, drawing.polylines, cam, color=color, thickness=cfg.line_px)
+    # Line width follows the image size so overlays read the same on 320 px and 4000 px photos.
+    thickness = max(1, round(cfg.line_px * max(cam.width, cam.height) / 1000))
+    img = draw_polylines(photo, drawing.polylines, cam, color=color, thickness=thickness)
     return StageOverlay(img, float(np.isfinite(zbuf).mean()), len(drawing.polylines))
 
 
