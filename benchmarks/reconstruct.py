@@ -64,14 +64,14 @@ def main(argv: list[str] | None = None) -> int:
         row = {"seed": seed, "registered": f"{recon.registered}/{recon.total}",
                "reproj_px": round(recon.mean_reprojection_error_px, 3), "sfm_s": round(sfm_s, 1),
                **{f"sfm_{k}": recon.summary[k] for k in ("extract_s", "match_s", "map_s")},
-               "dense_s": round(dense_s, 1),
+               "dense_s": round(dense_s, 1), "dense_cpu_s": dense.summary.get("cpu_s"),
                **{f"dense_{k}": dense.summary.get(k) for k in ("load_s", "sweep_s", "consistency_s", "fusion_s")},
                "building_s": round(bld_s, 1), "dense_points": dense.n_points, "building_points": bld.n_points,
                "ground_removed": bld.ground_plane is not None,
                **{k: (round(v, 5) if isinstance(v, float) else v) for k, v in q.items()}}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    keys = ["seed", "registered", "reproj_px", "sfm_s", "dense_s", "dense_sweep_s", "building_s",
+    keys = ["seed", "registered", "reproj_px", "sfm_s", "dense_s", "dense_cpu_s", "dense_sweep_s", "building_s",
             "dense_median_dist_rel_diag", "coverage", "building_precision", "building_recall"]
     print("\n| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))

@@ -9,6 +9,7 @@ the cameras on one side but the building behind it, so it is not taken for the g
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -79,34 +80,38 @@ def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, d
     return (best[1] if best else None), {"candidates": tried}
 
 
-def extract_building(dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: BuildingConfig,
-                     run: RunFolder) -> BuildingCloudArtifact:
-    """Largest DBSCAN cluster of the dense cloud after ground removal; writes ``OUT/dense/building.ply``."""
+@dataclass
+class BuildingSegmentation:
+    points: np.ndarray
+    """[M,3] the building cluster (voxel-downsampled cloud)."""
+    colors: np.ndarray
+    """[M,3] uint8."""
+    ground_plane: np.ndarray | None
+    """(a, b, c, d), unit normal towards the cameras, or None."""
+    eps: float
+    cluster_sizes: list[int]
+    """All cluster sizes, largest first."""
+    info: dict
+
+
+def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotations: np.ndarray,
+                     cfg: BuildingConfig, source: str = "the dense cloud") -> BuildingSegmentation:
+    """Voxel downsample, remove the ground, DBSCAN; keep the largest cluster. Pure (no files)."""
     import open3d as o3d
 
-    t0 = time.perf_counter()
-    dense_ply = dense.path("dense") if "dense" in dense.files else run.dense_ply
-    if not Path(dense_ply).is_file():
-        raise InputError(f"dense cloud {dense_ply} is missing; run the dense stage first")
-    P, C = read_ply_points(dense_ply)
     if len(P) < cfg.min_points * 2:
-        raise StageError(f"dense cloud {dense_ply} has {len(P)} points, too few to find a building")
-    sfm_dir = recon.path("images").parent if "images" in recon.files else run.sfm_dir
-    model = read_sparse_model(sfm_dir)
-    centers = np.array([c.center for c in model.cameras.values()])
-    rots = np.array([c.R for c in model.cameras.values()])
-
+        raise StageError(f"{source} has {len(P)} points, too few to find a building")
     spacing0 = median_spacing(P)
     voxel = cfg.voxel_size_factor * spacing0
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-    pc.colors = o3d.utility.Vector3dVector(C / 255.0)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(P, np.float64)))
+    pc.colors = o3d.utility.Vector3dVector(np.asarray(C, np.float64) / 255.0)
     if voxel > 0:
         pc = pc.voxel_down_sample(voxel)
     P = np.asarray(pc.points)
     C = (np.asarray(pc.colors) * 255).round().astype(np.uint8)
     spacing = median_spacing(P)
 
-    up = camera_up(centers, rots)
+    up = camera_up(centers, rotations)
     plane = None
     ground_info: dict = {}
     keep = np.ones(len(P), bool)
@@ -122,25 +127,42 @@ def extract_building(dense: DenseCloudArtifact, recon: ReconstructionArtifact, c
     labels = np.asarray(pk.cluster_dbscan(eps=eps, min_points=cfg.min_points, print_progress=False))
     valid = labels[labels >= 0]
     if len(valid) == 0:
-        raise StageError(f"DBSCAN found no cluster in {dense_ply} (eps {eps:.4g} = {cfg.eps_factor} x spacing "
+        raise StageError(f"DBSCAN found no cluster in {source} (eps {eps:.4g} = {cfg.eps_factor} x spacing "
                          f"{spacing:.4g}); raise building.eps_factor or lower building.min_points")
     sizes = np.bincount(valid)
     order = np.argsort(-sizes)
-    largest = int(order[0])
-    sel = labels == largest
-    with atomic_file(run.building_ply) as tmp:
-        write_ply(tmp, Pk[sel], Ck[sel])
-    art = BuildingCloudArtifact(run_dir=str(run.root), n_points=int(sel.sum()), eps=float(eps),
-                                n_clusters=int(len(sizes)), cluster_sizes=[int(s) for s in sizes[order][:20]],
-                                ground_plane=[float(x) for x in plane] if plane is not None else None)
-    art.add_file("building", run.building_ply)
+    sel = labels == int(order[0])
     bmin, bmax = Pk[sel].min(0), Pk[sel].max(0)
-    art.summary = {
+    info = {
         "downsampled_points": int(len(P)),
         "spacing_input": spacing0, "voxel": voxel, "spacing": spacing, "eps": float(eps),
         "ground_points_removed": int((~keep).sum()), "noise_points": int((labels < 0).sum()),
         "building_points": int(sel.sum()), "building_fraction": float(sel.sum() / max(1, keep.sum())),
         "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), **ground_info,
     }
+    return BuildingSegmentation(Pk[sel], Ck[sel], plane, float(eps), [int(x) for x in sizes[order]], info)
+
+
+def extract_building(dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: BuildingConfig,
+                     run: RunFolder) -> BuildingCloudArtifact:
+    """Largest DBSCAN cluster of the dense cloud after ground removal; writes ``OUT/dense/building.ply``."""
+    t0 = time.perf_counter()
+    dense_ply = dense.path("dense") if "dense" in dense.files else run.dense_ply
+    if not Path(dense_ply).is_file():
+        raise InputError(f"dense cloud {dense_ply} is missing; run the dense stage first")
+    P, C = read_ply_points(dense_ply)
+    sfm_dir = recon.path("images").parent if "images" in recon.files else run.sfm_dir
+    model = read_sparse_model(sfm_dir)
+    centers = np.array([c.center for c in model.cameras.values()])
+    rots = np.array([c.R for c in model.cameras.values()])
+    seg = segment_building(P, C, centers, rots, cfg, source=f"dense cloud {dense_ply}")
+    with atomic_file(run.building_ply) as tmp:
+        write_ply(tmp, seg.points, seg.colors)
+    plane = seg.ground_plane
+    art = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(seg.points), eps=seg.eps,
+                                n_clusters=len(seg.cluster_sizes), cluster_sizes=seg.cluster_sizes[:20],
+                                ground_plane=[float(x) for x in plane] if plane is not None else None)
+    art.add_file("building", run.building_ply)
+    art.summary = seg.info
     art.wall_s = time.perf_counter() - t0
     return art

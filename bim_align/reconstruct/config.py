@@ -46,15 +46,21 @@ class DenseConfig(StageConfig):
     """Neighbouring views per reference view, chosen by SfM covisibility."""
     num_depth_planes: int = 128
     """Depth hypotheses of the plane sweep."""
-    ncc_window: int = 5
+    ncc_window: int = 7
     """Side of the NCC window in pixels."""
     min_consistent_views: int = 2
     """A depth survives when at least this many source views agree with it geometrically."""
-    depth_rel_tolerance: float = 0.01
+    depth_rel_tolerance: float = 0.005
     """Relative depth disagreement under which two views agree."""
+    max_free_space_violations: int = 1
+    """Drop a depth that more than this many other views see past (edge fattening); -1 = no check."""
+    free_space_margin: float = 0.03
+    """Relative depth by which another view must see past a point to count as a violation."""
+    shift_windows: bool = False
+    """Score each pixel by the best NCC window containing it (shiftable windows: less edge fattening)."""
     max_reproj_px: float = 1.0
     """Forward-backward reprojection error (MVS pixels) under which two views agree."""
-    min_ncc: float = 0.5
+    min_ncc: float = 0.6
     """Pixels whose best NCC score (mean over the better half of the sources) is lower are dropped."""
     min_texture: float = 0.01
     """Pixels whose window intensity std (intensities in [0,1]) is lower are textureless and dropped."""
@@ -65,7 +71,9 @@ class DenseConfig(StageConfig):
     refine_steps: int = 9
     """Hypotheses of the second, per-pixel sweep around the coarse winner (1 = no refinement)."""
     refine_span: float = 1.0
-    """Half-width of the refinement sweep, in coarse inverse-depth steps."""
+    """Half-width of a refinement sweep, in steps of the previous sweep."""
+    refine_passes: int = 2
+    """Refinement sweeps after the plane sweep (each shrinks the step by (refine_steps-1)/(2 refine_span))."""
     plane_chunk: int = 16
     """Depth hypotheses scored per batch (memory vs. speed)."""
     fusion_voxel_factor: float = 1.0

@@ -182,6 +182,7 @@ def run_dense(survey: SurveyArtifact, recon: ReconstructionArtifact, cfg: DenseC
               device: str = "cpu") -> DenseCloudArtifact:
     """Dense cloud and per-image depth maps for the registered views; writes ``OUT/dense/``."""
     t0 = time.perf_counter()
+    c0 = time.process_time()
     sfm_dir = recon.path("images").parent if "images" in recon.files else run.sfm_dir
     model = read_sparse_model(sfm_dir)
     if len(model.cameras) < 2:
@@ -199,4 +200,6 @@ def run_dense(survey: SurveyArtifact, recon: ReconstructionArtifact, cfg: DenseC
     art.summary = {"points": n, "views": len(model.cameras), **stats}
     art.wall_s = time.perf_counter() - t0
     art.summary["wall_s"] = round(art.wall_s, 3)
+    # CPU seconds of this process: on a shared machine wall time mostly measures the neighbours.
+    art.summary["cpu_s"] = round(time.process_time() - c0, 3)
     return art

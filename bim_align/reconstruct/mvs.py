@@ -184,8 +184,10 @@ class _Pair:
 class NccCost:
     """Windowed NCC of the reference against warped sources, for batches of per-pixel depths."""
 
-    def __init__(self, ref: MvsView, sources: Sequence[MvsView], window: int, min_texture: float):
+    def __init__(self, ref: MvsView, sources: Sequence[MvsView], window: int, min_texture: float,
+                 shift_windows: bool = False):
         self.ref = ref
+        self.shift_windows = shift_windows
         self.sources = sources
         self.window = window
         cam = ref.camera
@@ -229,6 +231,12 @@ class NccCost:
     def score(self, depth: torch.Tensor, top_k: int) -> torch.Tensor:
         """Mean of the best ``top_k`` source NCCs: [B,H,W]."""
         n = self.ncc(depth)
+        if self.shift_windows:
+            # Shiftable windows: a pixel takes the best of the windows that contain it, so next to
+            # a depth edge a window lying wholly on the pixel's own surface wins (less fattening).
+            S, B, H, W = n.shape
+            r = self.window // 2
+            n = F.max_pool2d(n.reshape(S * B, 1, H, W), self.window, stride=1, padding=r).reshape(S, B, H, W)
         k = min(top_k, n.shape[0])
         return n.topk(k, dim=0).values.mean(0)
 
@@ -272,19 +280,22 @@ def estimate_depth(ref: MvsView, sources: Sequence[MvsView], cfg: DenseConfig) -
     if not sources:
         z = np.zeros((ref.camera.height, ref.camera.width), np.float32)
         return z, z.copy()
-    cost = NccCost(ref, sources, cfg.ncc_window, cfg.min_texture)
+    cost = NccCost(ref, sources, cfg.ncc_window, cfg.min_texture, cfg.shift_windows)
     top_k = max(1, math.ceil(len(sources) / 2))
     inv_near, inv_far = 1.0 / ref.depth_min, 1.0 / ref.depth_max
     D = cfg.num_depth_planes
     planes = torch.linspace(inv_far, inv_near, D)
     inv, score = sweep(cost, planes, top_k, chunk=cfg.plane_chunk)
     step = (inv_near - inv_far) / (D - 1)
-    # Second sweep: a finer comb around each pixel's winner, covering +-refine_span coarse steps.
+    # Finer sweeps: each a comb around every pixel's current winner covering +-refine_span of the
+    # previous step, so the step shrinks by (R-1)/(2 span) per pass at a fraction of the first cost.
     R = cfg.refine_steps
     if R > 1:
-        offs = torch.linspace(-cfg.refine_span, cfg.refine_span, R).view(-1, 1, 1) * step
-        comb = (inv.unsqueeze(0) + offs).clamp(inv_far * 0.5, inv_near * 2)
-        inv, score = sweep(cost, comb, top_k, chunk=cfg.plane_chunk)
+        for _ in range(cfg.refine_passes):
+            offs = torch.linspace(-cfg.refine_span, cfg.refine_span, R).view(-1, 1, 1) * step
+            comb = (inv.unsqueeze(0) + offs).clamp(inv_far * 0.5, inv_near * 2)
+            inv, score = sweep(cost, comb, top_k, chunk=cfg.plane_chunk)
+            step = step * 2 * cfg.refine_span / (R - 1)
     depth = 1.0 / inv.clamp_min(1e-12)
     ok = cost.textured & (score >= cfg.min_ncc) & (depth >= ref.depth_min) & (depth <= ref.depth_max)
     depth = torch.where(ok, depth, torch.zeros_like(depth))
@@ -305,38 +316,94 @@ def _backproject(cam: Camera, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return idx, Xw
 
 
+def _sample_depth(D: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Depth at sub-pixel locations: bilinear where the four neighbours are valid and close, else nearest.
+
+    Bilinear sampling lets a source's depth estimate the same 3D point the reference proposes; near
+    depth edges (neighbours disagreeing by more than 5 %) nearest keeps surfaces from mixing.
+    """
+    H, W = D.shape
+    x = uv[:, 0] - 0.5
+    y = uv[:, 1] - 0.5
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, W - 1)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, H - 1)
+    x1 = np.clip(x0 + 1, 0, W - 1)
+    y1 = np.clip(y0 + 1, 0, H - 1)
+    fx = np.clip(x - x0, 0, 1)
+    fy = np.clip(y - y0, 0, 1)
+    d00, d01, d10, d11 = D[y0, x0], D[y0, x1], D[y1, x0], D[y1, x1]
+    bil = (d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy)
+    quad = np.stack([d00, d01, d10, d11], 1)
+    lo, hi = quad.min(1), quad.max(1)
+    smooth = (lo > 0) & (hi - lo < 0.05 * hi)
+    ni = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, W - 1)
+    nj = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, H - 1)
+    return np.where(smooth, bil, D[nj, ni])
+
+
 def consistency_counts(views: dict[str, MvsView], depths: dict[str, np.ndarray], neighbours: dict[str, list[str]],
-                       cfg: DenseConfig) -> dict[str, np.ndarray]:
-    """Per view, how many neighbour depth maps agree with each pixel's depth (forward-backward)."""
+                       cfg: DenseConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per view, how many neighbour depth maps agree with each pixel (forward-backward), and the
+    mean of the agreeing depths (the reference's own and each agreeing source's, seen from the
+    reference), which averages the matching noise of several views."""
     counts: dict[str, np.ndarray] = {}
+    fused: dict[str, np.ndarray] = {}
     for r, ref in views.items():
         D = depths[r]
         cnt = np.zeros(D.size, np.int32)
+        zsum = D.ravel().astype(np.float64).copy()
         idx, X = _backproject(ref.camera, D)
         for s in neighbours.get(r, []):
             if s not in depths:
                 continue
             sc = views[s].camera
-            Ds = depths[s]
             uv, z = sc.project(X)
-            ui = np.floor(uv[:, 0]).astype(np.int64)
-            vi = np.floor(uv[:, 1]).astype(np.int64)
-            ok = (z > 0) & (ui >= 0) & (vi >= 0) & (ui < sc.width) & (vi < sc.height)
+            ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < sc.width) & (uv[:, 1] < sc.height)
             ok_i = np.flatnonzero(ok)
-            ds = Ds[vi[ok_i], ui[ok_i]]
+            ds = _sample_depth(depths[s], uv[ok_i])
             has = ds > 0
             ok_i, ds = ok_i[has], ds[has]
             rel = np.abs(z[ok_i] - ds) / ds
-            # back-project the source's own depth and reproject into the reference
-            pix = np.stack([ui[ok_i] + 0.5, vi[ok_i] + 0.5, np.ones(len(ok_i))], 1)
+            # back-project the source's own depth at that pixel and reproject into the reference
+            pix = np.concatenate([uv[ok_i], np.ones((len(ok_i), 1))], 1)
             Xs = ((pix @ np.linalg.inv(sc.K).T) * ds[:, None] - sc.t) @ sc.R
-            uv_back, _ = ref.camera.project(Xs)
+            uv_back, z_back = ref.camera.project(Xs)
             v0, u0 = np.divmod(idx[ok_i], D.shape[1])
             err = np.hypot(uv_back[:, 0] - (u0 + 0.5), uv_back[:, 1] - (v0 + 0.5))
             agree = (rel < cfg.depth_rel_tolerance) & (err < cfg.max_reproj_px)
             cnt[idx[ok_i[agree]]] += 1
+            zsum[idx[ok_i[agree]]] += z_back[agree]
         counts[r] = cnt.reshape(D.shape)
-    return counts
+        fused[r] = (zsum / (cnt + 1)).reshape(D.shape).astype(np.float32)
+    return counts, fused
+
+
+def free_space_violations(views: dict[str, MvsView], depths: dict[str, np.ndarray], margin: float
+                          ) -> dict[str, np.ndarray]:
+    """Per view and pixel, how many other views see clearly past its 3D point.
+
+    A point another view's depth map puts well behind it (by more than ``margin`` of the depth)
+    lies in space that view sees through: typically a background pixel next to a silhouette that
+    took the foreground's depth ("edge fattening"), floating in front of the true surface.
+    """
+    out: dict[str, np.ndarray] = {}
+    for r, ref in views.items():
+        D = depths[r]
+        viol = np.zeros(D.size, np.int32)
+        idx, X = _backproject(ref.camera, D)
+        for s, view in views.items():
+            if s == r:
+                continue
+            sc = view.camera
+            uv, z = sc.project(X)
+            ui = np.floor(uv[:, 0]).astype(np.int64)
+            vi = np.floor(uv[:, 1]).astype(np.int64)
+            ok = np.flatnonzero((z > 0) & (ui >= 0) & (vi >= 0) & (ui < sc.width) & (vi < sc.height))
+            ds = depths[s][vi[ok], ui[ok]]
+            bad = (ds > 0) & (z[ok] < ds * (1 - margin))
+            viol[idx[ok[bad]]] += 1
+        out[r] = viol.reshape(D.shape)
+    return out
 
 
 def fuse(views: dict[str, MvsView], depths: dict[str, np.ndarray], voxel_factor: float
@@ -392,11 +459,19 @@ def run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: DenseC
             log(f"mvs {i + 1}/{len(views)} {name}: {np.count_nonzero(raw[name])} px")
     times["sweep_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    counts = consistency_counts(views, raw, neighbours, cfg)
-    filtered = {n: np.where(counts[n] >= cfg.min_consistent_views, raw[n], 0).astype(np.float32) for n in raw}
+    counts, averaged = consistency_counts(views, raw, neighbours, cfg)
+    filtered = {n: np.where(counts[n] >= cfg.min_consistent_views, averaged[n], 0).astype(np.float32) for n in raw}
+    n_free = 0
+    if cfg.max_free_space_violations >= 0:
+        viol = free_space_violations(views, filtered, cfg.free_space_margin)
+        for n in filtered:
+            drop = (viol[n] > cfg.max_free_space_violations) & (filtered[n] > 0)
+            n_free += int(drop.sum())
+            filtered[n][drop] = 0
     times["consistency_s"] = time.perf_counter() - t
     n_raw = sum(int(np.count_nonzero(d)) for d in raw.values())
     n_ok = sum(int(np.count_nonzero(d)) for d in filtered.values())
     stats = {**{k: round(v, 3) for k, v in times.items()}, "raw_pixels": n_raw, "consistent_pixels": n_ok,
+             "free_space_dropped": n_free,
              "views": len(views)}
     return views, filtered, stats

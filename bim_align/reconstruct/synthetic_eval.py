@@ -64,7 +64,7 @@ def evaluate_reconstruction(run_dir: str | Path, survey, tol_rel: float = 0.005)
     # Work in the SfM frame, as the brief asks: map the true meshes in, tolerances scale by 1/s.
     bv_s, sv_s = transform_points(Tinv, bv), transform_points(Tinv, sv)
     tol = tol_w / s
-    res: dict[str, float] = {"registered": len(model.cameras), "images": len(survey.cameras),
+    res: dict[str, float] = {"registered_views": len(model.cameras), "images": len(survey.cameras),
                              "building_diag_sfm": diag_w / s, "tol_sfm": tol, "sim3_scale_world_per_sfm": s}
     cam_err = [np.linalg.norm(transform_points(T, model.cameras[n].center)[0] - survey.cameras[n].center)
                for n in model.cameras if n in survey.cameras]
