@@ -331,7 +331,10 @@ def ablations(args: argparse.Namespace, cfg: Any, base: Path, work: Path, trial:
         best_tag, best_align = res["trials"][best], res["coarse_aligns"][best]
         for mask in ("M1", "M3"):
             out["masks"][mask] = []
-            for r in range(reps):
+            if mask == cfg.fine.mask and best < len(res["metrics"]["fine"]):
+                # The paired fine run of the best coarse trial is already this experiment's first repeat.
+                out["masks"][mask].append(res["metrics"]["fine"][best])
+            for r in range(len(out["masks"][mask]), reps):
                 if not budget.allows(timer.last("fine", 120) + 30):
                     out["notes"].append(f"mask {mask} repeat {r}: skipped (time budget)")
                     break
@@ -390,7 +393,8 @@ def times_table(timer: Timer) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0],
+                    help="synthetic sites; one seed with 5 trials and the ablations fits 45 min on 2 cores")
     ap.add_argument("--repeats", type=int, default=5, help="paired coarse->fine trials per seed (paper: 5)")
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bim_accuracy"))
