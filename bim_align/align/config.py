@@ -103,6 +103,9 @@ class TrainConfig(StageConfig):
     """Background the render is composited over: the photo itself (unbiased) or black (paper)."""
     lambda_silhouette: float = 0.0
     """Weight of the calibrated silhouette term (mesh mask at the current pose vs the target mask)."""
+    silhouette_band: float = 0.0
+    """Half-width, in projected Gaussian sigmas, of the band about the mesh's own silhouette left out of
+    the photometric and depth terms (0: keep it)."""
     pyramid_levels: int = 1
     """Image pyramid levels (each halves the resolution; coarsest first, equal step shares)."""
     early_stop_window: int = 25

@@ -195,11 +195,11 @@ def refine_alignment(vertices: np.ndarray, faces: np.ndarray, previous: np.ndarr
                                    sigma_factor=cfg.sigma_factor, flatness=cfg.flatness, opacity=cfg.opacity_init)
 
     silhouette = None
-    if cfg.lambda_silhouette > 0:
-        if bank.has_mask and cfg.mask != "none":
-            silhouette = MeshSilhouette(transform_points(previous, vertices), faces)
-        else:
-            notes.append("silhouette term off: no target masks")
+    if cfg.lambda_silhouette > 0 and not (bank.has_mask and cfg.mask != "none"):
+        notes.append("silhouette term off: no target masks")
+        cfg = cfg.model_copy(update={"lambda_silhouette": 0.0})
+    if cfg.lambda_silhouette > 0 or cfg.silhouette_band > 0:
+        silhouette = MeshSilhouette(transform_points(previous, vertices), faces)
     res = train_phase(build, bank, cfg, device=device, backend=backend, progress=progress, silhouette=silhouette,
                       render_fn=render_fn)
     return StageOutcome(res.delta @ previous, res, notes + res.notes)
@@ -290,3 +290,26 @@ def run_fine(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: 
              device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None) -> AlignmentArtifact:
     """Fine stage: Gaussians re-sampled from B_coarse (the alignment's current matrix), masks cfg.mask (M3)."""
     return _run_stage("fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress)
+
+
+def views_from_synthetic(survey: Any, use_depth: bool = True, names: list[str] | None = None) -> list[TrainView]:
+    """Training views of a synthetic survey with its ground-truth cameras (world frame = SfM frame).
+
+    Masks are the survey's own "building" labels (the stubbed segmenter of tests and benchmarks),
+    inverse depth its ground-truth depth. ``survey`` is a ``bim_align.synthetic.SyntheticSurvey``.
+    """
+    building = survey.label_id("building")
+    views: list[TrainView] = []
+    for name in sorted(survey.cameras):
+        if names is not None and name not in names:
+            continue
+        cam = survey.cameras[name]
+        img = _read_rgb(Path(survey.images_dir) / name, cam)
+        mask = (survey.labels(name) == building).astype(np.float32)
+        invd = None
+        if use_depth:
+            z = survey.depth(name).astype(np.float64)
+            ok = np.isfinite(z) & (z > 0)
+            invd = np.where(ok, 1.0 / np.where(ok, z, 1.0), 0.0).astype(np.float32)
+        views.append(TrainView(cam, img, mask, invd))
+    return views

@@ -201,6 +201,28 @@ def pyramid_scale(step: int, cfg: TrainConfig) -> float:
     return cfg.image_scale * 0.5 ** (L - 1 - level)
 
 
+def _interior_weight(mesh_masks: np.ndarray, cams: list[Camera], delta: np.ndarray, sigma3d: float,
+                     centroid: np.ndarray, band_sigmas: float) -> np.ndarray:
+    """[C,H,W] 0 within ``band_sigmas`` projected Gaussian sigmas of the mesh's own silhouette, else 1.
+
+    Splatted silhouettes are soft and saturate (alpha = 1 - prod(1 - a_i)), so their 50% contour
+    lies outside the mesh edge: photometric and depth residuals there are biased towards a smaller
+    building. The band follows the mesh at the current pose; the silhouette term covers it instead.
+    """
+    s = float(np.cbrt(np.linalg.det(delta[:3, :3])))
+    c = delta[:3, :3] @ centroid + delta[:3, 3]
+    out = np.ones_like(mesh_masks)
+    for k, cam in enumerate(cams):
+        z = float(cam.world_to_cam(c[None])[0, 2])
+        px = band_sigmas * s * sigma3d * float(cam.K[0, 0]) / max(z, 1e-9)
+        r = max(1.0, px)
+        m = (mesh_masks[k] > 0.5).astype(np.uint8)
+        d_in = cv2.distanceTransform(m, cv2.DIST_L2, 3)
+        d_out = cv2.distanceTransform(1 - m, cv2.DIST_L2, 3)
+        out[k] = ((np.where(m > 0, d_in, d_out)) > r).astype(np.float32)
+    return out
+
+
 def _composite(rgb: torch.Tensor, invd: torch.Tensor, alpha: torch.Tensor, target_rgb: torch.Tensor,
                target_invd: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
     # the renderer's inverse depth is normalised by alpha; un-normalise it so it composites like rgb
@@ -264,6 +286,8 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
     every = max(1, cfg.iterations // cfg.history_points)
     use_depth = cfg.lambda_depth > 0 and bank.has_depth
     sil_w = cfg.lambda_silhouette if silhouette is not None else 0.0
+    sigma3d = float(model.log_scales.detach()[:, :2].exp().median())
+    centroid = model.centroid()
     loss_ref: float | None = None
     ema: float | None = None
     snapshot = sim3.params()
@@ -286,13 +310,22 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
         tgt = data["images"][idx_d]
         tgt_d = data["inv_depth"][idx_d]
         mask = data["masks"][idx_d] if cfg.mask != "none" else None
+        mesh_m = None
+        if silhouette is not None:
+            cams = [data["cameras"][int(i)] for i in idx]
+            delta = sim3.matrix()
+            mesh_np = silhouette.masks(cams, delta)
+            mesh_m = torch.as_tensor(mesh_np, device=device)
+            if cfg.silhouette_band > 0:
+                keep = torch.as_tensor(_interior_weight(mesh_np, cams, delta, sigma3d, centroid, cfg.silhouette_band),
+                                       device=device)
+                mask = keep if mask is None else mask * keep
         rgb_c, invd_c = _composite(rgb, invd, alpha, tgt, tgt_d, cfg.composite)
         loss, parts = total_loss(rgb_c, tgt, mask, invd_c if use_depth else None, tgt_d if use_depth else None,
                                  cfg.lambda_rgb, cfg.lambda_depth if use_depth else 0.0, cfg.lambda_dssim,
                                  data["depth_median"][idx_d])
-        if sil_w > 0:
-            cams = [data["cameras"][int(i)] for i in idx]
-            mesh_m = torch.as_tensor(silhouette.masks(cams, sim3.matrix()), device=device)
+        if sil_w > 0 and mesh_m is not None:
+            # calibrated silhouette: value (M_mesh - M)^2, gradient 2 (M_mesh - M) dA/dtheta, zero at the truth
             target_m = data["masks"][idx_d]
             calibrated = alpha - (alpha - mesh_m).detach()
             l_sil = ((calibrated - target_m) ** 2).mean()
