@@ -241,7 +241,7 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
     except ImportError as e:
         res["notes"].append(f"coarse/fine rows missing: {e}")
         return res
-    priors = staged("priors M0+depth", run_m0_and_depth, s_art, recon, dense, building, cfg.priors, run)
+    priors = staged("priors", run_m0_and_depth, s_art, recon, dense, building, cfg.priors, run)
     keep = ("survey.json", "run.json", "sfm", "dense", "bim", "priors", "alignment.json")
 
     def trial(tag: str, coarse_cfg: Any, fine_cfg: Any | None, coarse_from: Any = None) -> dict[str, Any]:
