@@ -86,7 +86,7 @@ def _work(scene, vm, K, w, h) -> tuple[int, int]:
         m2, cn, z, radii, valid = project_c(*scene[:4], vm, K, w, h, 0.01, 1e10, DEFAULT_OPTIONS, lib)
         feats = torch.cat([view_colors(scene[0], scene[4], vm[None], None)[0], z[:, None]], -1)
         stats: dict = {}
-        composite_c(m2, cn, scene[3], feats, radii, z, w, h, auto_tile_size(w, h), DEFAULT_OPTIONS, stats, valid)
+        composite_c(m2, cn, scene[3], feats, radii, z, w, h, auto_tile_size(w, h, "c"), DEFAULT_OPTIONS, stats, valid)
     return int(stats["pairs"]), int(stats["n_used"].sum())
 
 

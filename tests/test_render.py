@@ -216,3 +216,75 @@ def test_bad_shapes_are_reported():
     means, quats, scales, opac, rgb = _scene(4, seed=0, dtype=torch.float32)
     with pytest.raises(ValueError, match="quats"):
         render(means, quats[:, :3], scales, opac, rgb, *_cams(1, dtype=torch.float32), backend="torch")
+
+
+def test_building_scene_c_kernels_match_dense():
+    """The realistic workload (flat splats on a box, two facades deep, float32) against the dense reference."""
+    from bim_align.render.demo_scene import building_gaussians, drone_camera
+
+    scene = building_gaussians(2000, seed=2)
+    vm, K = drone_camera(48, 36)
+    vm, K = vm[None], K[None]
+    o_c, g_c = _grads(render_torch, scene, (vm, K, 48, 36), impl="c")
+    o_d, g_d = _grads(render_dense, scene, (vm, K, 48, 36))
+    assert float((o_d[2] > 0.999).float().mean()) > 0.1  # opaque facade pixels exist
+    for a, b in zip(o_c, o_d):
+        assert float((a - b).abs().max()) < 2e-4
+    for name, a, b in zip(["means", "quats", "scales", "opacities", "colors"], g_c, g_d):
+        scale = float(b.abs().max())
+        assert scale > 0, name
+        assert float((a - b).abs().max()) < 2e-3 * scale, name
+
+
+def test_camera_gradients_use_the_autograd_projection():
+    """With viewmats requiring grad the C projection (no camera grads) steps aside; grads match FD."""
+    scene = _scene(6, seed=9, spread=0.3, scale=(0.1, 0.3))
+    vm, K, w, h = _cams(1, w=12, h=10)
+    twist = torch.tensor([0.01, -0.02, 0.03], dtype=F64)
+
+    def loss(tw):
+        v = vm.clone()
+        v = v.index_put((torch.tensor([0]), torch.tensor([0]), torch.tensor([3])), v[0, 0, 3] + tw[0:1])
+        v = v.index_put((torch.tensor([0]), torch.tensor([1]), torch.tensor([3])), v[0, 1, 3] + tw[1:2])
+        v = v.index_put((torch.tensor([0]), torch.tensor([2]), torch.tensor([3])), v[0, 2, 3] + tw[2:3])
+        return _weighted_loss(render_torch(*scene, v, K, w, h, options=SMOOTH_OPTIONS), seed=5)
+
+    _fd_check(loss, [twist])
+
+
+def test_fallback_without_c_kernels(monkeypatch):
+    """BIM_ALIGN_NO_CKERNELS (or no compiler) -> the pure-torch compositor, same image."""
+    from bim_align.render import cpu_kernels
+
+    scene = _scene(80, seed=10, dtype=torch.float32)
+    cams = _cams(1, dtype=torch.float32)
+    with torch.no_grad():
+        a = render_torch(*scene, *cams)
+        monkeypatch.setenv("BIM_ALIGN_NO_CKERNELS", "1")
+        assert cpu_kernels.load(torch.float32) is None or cpu_kernels._libs  # cached libs stay loaded
+        b = render_torch(*scene, *cams, impl="tiles")
+    for x, y in zip(a, b):
+        assert float((x - y).abs().max()) < 1e-5
+
+
+def test_worker_threads_give_identical_images():
+    from bim_align.render import cpu_kernels
+
+    scene = _scene(400, seed=12, dtype=torch.float32)
+    cams = _cams(2, dtype=torch.float32, w=64, h=48)
+    before = cpu_kernels.get_threads()
+    try:
+        leaves1 = [x.clone().requires_grad_() for x in scene]
+        cpu_kernels.set_threads(1)
+        o1 = render_torch(*leaves1, *cams)
+        _weighted_loss(o1, 1).backward()
+        leaves2 = [x.clone().requires_grad_() for x in scene]
+        cpu_kernels.set_threads(2)
+        o2 = render_torch(*leaves2, *cams)
+        _weighted_loss(o2, 1).backward()
+    finally:
+        cpu_kernels.set_threads(before)
+    for a, b in zip(o1, o2):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for a, b in zip(leaves1, leaves2):  # per-thread gradient buffers sum in another order
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-5 * float(b.grad.abs().max()))

@@ -27,6 +27,33 @@
 #define EXP expf
 #endif
 
+/* exp(x) for x in [-126 ln 2, 0], branch-free so loops over a batch vectorise: 2^(x log2 e) split
+ * into integer and fractional parts, 2^f by its degree-7 Taylor polynomial (|f| <= 1/2, relative
+ * error ~1e-8, below float32 resolution). */
+static inline REAL exp_neg(REAL x) {
+#if REAL_IS_DOUBLE
+    return exp(x);
+#else
+    float y = x * 1.4426950408889634f;
+    float n = (y + 12582912.0f) - 12582912.0f; /* round to nearest (1.5 * 2^23 trick), vectorises */
+    float f = (y - n) * 0.6931471805599453f;
+    float p = 1.0f / 5040;
+    p = p * f + 1.0f / 720;
+    p = p * f + 1.0f / 120;
+    p = p * f + 1.0f / 24;
+    p = p * f + 1.0f / 6;
+    p = p * f + 0.5f;
+    p = p * f + 1.0f;
+    p = p * f + 1.0f;
+    union {
+        int32_t i;
+        float f;
+    } u;
+    u.i = ((int32_t)n + 127) << 23;
+    return p * u.f;
+#endif
+}
+
 #define CH 64 /* splats staged per tile at a time (stays in L1 while every pixel reads it) */
 
 /* A batch of a tile's splats in structure-of-arrays form, so the per-pixel sigma pass vectorises.
@@ -58,11 +85,19 @@ static void stage(Batch *bt, const int64_t *pair_splat, int64_t k0, int64_t n, c
     }
 }
 
-/* sigma of the first n splats at (px, py), and a bitmask of those under their cut (candidates). */
-static inline uint64_t sigmas(const Batch *bt, int64_t n, REAL px, REAL py, REAL *sig) {
-    for (int64_t j = 0; j < CH; ++j) {
-        REAL dx = px - bt->mx[j], dy = py - bt->my[j];
-        sig[j] = (REAL)0.5 * (bt->a[j] * dx * dx + bt->c[j] * dy * dy) + bt->b[j] * dx * dy;
+/* sigma of the batch at (px, py), G = exp(-clamp(sigma, 0, smax)) in G, and a bitmask of the
+ * first n splats under their cut (the candidates). */
+static inline uint64_t sigmas(const Batch *restrict bt, int64_t n, REAL px, REAL py, REAL smax,
+                              REAL *restrict sig, REAL *restrict G) {
+    const REAL *restrict mx = bt->mx, *restrict my = bt->my, *restrict a = bt->a, *restrict b = bt->b,
+                         *restrict c = bt->c;
+    for (int j = 0; j < CH; ++j) {
+        REAL dx = px - mx[j], dy = py - my[j];
+        REAL sg = (REAL)0.5 * (a[j] * dx * dx + c[j] * dy * dy) + b[j] * dx * dy;
+        sig[j] = sg;
+        sg = sg < (REAL)0 ? (REAL)0 : sg;
+        sg = sg > smax ? smax : sg;
+        G[j] = exp_neg(-sg);
     }
     uint64_t mask = 0;
 #if defined(__AVX2__) && !REAL_IS_DOUBLE
@@ -180,7 +215,7 @@ void raster_fwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
                 const int64_t *tile_start, const int64_t *pair_splat, REAL amin, REAL amax, REAL tmin,
                 REAL smax, REAL *out, REAL *alpha_out, REAL *t_final, int32_t *n_contrib, int32_t *n_used) {
     Batch bt;
-    REAL sig[CH];
+    REAL sig[CH], Gv[CH];
     REAL T[256];
     int32_t last[256], used[256];
     unsigned char done[256];
@@ -203,16 +238,14 @@ void raster_fwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
             for (int64_t p = 0; p < np; ++p) {
                 if (done[p]) continue;
                 int64_t x = x0 + p % tw, y = y0 + p / tw, pix = y * width + x;
-                uint64_t cand = sigmas(&bt, n, (REAL)x + (REAL)0.5, (REAL)y + (REAL)0.5, sig);
+                uint64_t cand = sigmas(&bt, n, (REAL)x + (REAL)0.5, (REAL)y + (REAL)0.5, smax, sig, Gv);
                 REAL Tp = T[p];
                 REAL *o = out + pix * D;
                 REAL asum = 0;
                 while (cand) {
                     int64_t j = __builtin_ctzll(cand);
                     cand &= cand - 1;
-                    REAL sg = sig[j];
-                    if (sg < 0) sg = 0;
-                    REAL al = bt.o[j] * EXP(-sg);
+                    REAL al = bt.o[j] * Gv[j];
                     if (al > amax) al = amax;
                     if (al < amin) continue;
                     REAL nT = Tp * (1 - al);
@@ -249,7 +282,7 @@ void raster_bwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
                 const REAL *out, const REAL *t_final, const int32_t *n_contrib, const REAL *g_out,
                 const REAL *g_alpha, REAL *gm, REAL *gc, REAL *go, REAL *gf) {
     Batch bt;
-    REAL sig[CH];
+    REAL sig[CH], Gv[CH];
     /* Per-batch gradient accumulators: a splat is hit by many pixels of the tile, flush once. */
     REAL am[CH][2], ac[CH][3], ao[CH], af[CH][8];
     REAL T[256], prefix[256], behind0[256];
@@ -285,15 +318,13 @@ void raster_bwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
                 if (stop <= 0) continue;
                 if (stop > n) stop = n;
                 REAL px = (REAL)x + (REAL)0.5, py = (REAL)y + (REAL)0.5;
-                uint64_t cand = sigmas(&bt, stop, px, py, sig);
+                uint64_t cand = sigmas(&bt, stop, px, py, smax, sig, Gv);
                 REAL Tp = T[p], pre = prefix[p], b0 = behind0[p];
                 const REAL *gp = g_out + pix * D;
                 while (cand) {
                     int64_t j = __builtin_ctzll(cand);
                     cand &= cand - 1;
-                    REAL sg = sig[j];
-                    if (sg < 0) sg = 0;
-                    REAL G = EXP(-sg);
+                    REAL G = Gv[j];
                     REAL oG = bt.o[j] * G;
                     REAL al = oG > amax ? amax : oG;
                     if (al < amin) continue;

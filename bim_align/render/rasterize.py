@@ -38,9 +38,14 @@ class Binning:
     """[ntiles] number of pairs of each tile (long)."""
 
 
-def auto_tile_size(width: int, height: int) -> int:
-    """Small tiles at small resolutions: fewer (tile, splat) pairs whose pixels mostly miss the splat."""
+def auto_tile_size(width: int, height: int, impl: str = "tiles") -> int:
+    """Small tiles at small resolutions: fewer (tile, splat) pairs whose pixels mostly miss the splat.
+
+    The C kernels pay little per pair, so they keep small tiles longer (measured on the building
+    scene: 4 best up to 320x240, 4 and 8 equal at 640x480 where 8 halves the pairs)."""
     px = width * height
+    if impl == "c":
+        return 4 if px <= 400 * 300 else 8
     if px <= 200 * 150:
         return 4
     if px <= 400 * 300:

@@ -57,8 +57,8 @@ def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
     tile per round) or "auto" (C where it builds, else torch).
     """
     check_inputs(means, quats, scales, opacities, colors, viewmats, Ks)
-    tile = tile_size or auto_tile_size(width, height)
-    lib = _c_kernels(means, viewmats, Ks, tile, impl)
+    lib = _c_kernels(means, viewmats, Ks, tile_size or 8, impl)
+    tile = tile_size or auto_tile_size(width, height, "c" if lib is not None else "tiles")
     if lib is not None:
         return _render_c(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds, sh_degree,
                          near, far, tile, options, lib)
