@@ -288,3 +288,15 @@ def test_worker_threads_give_identical_images():
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     for a, b in zip(leaves1, leaves2):  # per-thread gradient buffers sum in another order
         torch.testing.assert_close(a.grad, b.grad, rtol=1e-4, atol=1e-5 * float(b.grad.abs().max()))
+
+
+def test_backend_resolution_on_cpu():
+    from bim_align.render import resolve_backend
+
+    assert resolve_backend("auto", "cpu") == "torch"
+    assert resolve_backend("torch", "cpu") == "torch"
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="gsplat"):
+            resolve_backend("gsplat", "cpu")
+    with pytest.raises(ValueError, match="backend"):
+        resolve_backend("vulkan", "cpu")  # type: ignore[arg-type]
