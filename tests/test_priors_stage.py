@@ -118,3 +118,33 @@ def test_stub_segmenter_and_onnx_depth_with_dropped_views(scene, tmp_path):
         sky_free = (z > 0) & (scene.labels[n] != 0)
         rel = np.abs(cal[sky_free] * z[sky_free] - 1)
         assert np.median(rel) < 0.02, np.median(rel)  # 8-bit photo quantisation of 1/z is the limit
+
+
+def test_configured_onnx_models_drive_both_stages(scene, tmp_path):
+    from test_priors_helpers import onnx_prompt_pair
+    from test_priors_onnx import COLORS, _nearest_colour_conv, _norm
+
+    root = tmp_path / "run"
+    shutil.copytree(scene.root, root, ignore=shutil.ignore_patterns("priors", "run.json"))
+    enc, dec = onnx_prompt_pair(tmp_path / "enc.onnx", tmp_path / "dec.onnx",
+                                np.stack([_norm(c) for c in COLORS.values()]), hw=(120, 160))
+    (tmp_path / "vocab.json").write_text(json.dumps(list(COLORS)))
+    (tmp_path / "classes.json").write_text(json.dumps(list(COLORS)))
+    files = {"instance_encoder": str(enc), "instance_decoder": str(dec), "instance_vocabulary": str(tmp_path / "vocab.json")}
+    run, survey, recon, dense, building, bim = _inputs(root)
+    # prompt model only: M0 from the background prompts, M2 from the prompt instances
+    cfg = PriorsConfig(**files)
+    pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
+    assert pri.segmenter == "prompt_background:onnx_prompt:enc.onnx+dec.onnx"
+    assert _mean_iou(root, "M0", scene) > 0.9
+    align = AlignmentArtifact(run_dir=str(root), bim_to_sfm=scene.bim_to_world.tolist(),
+                              stages={"coarse": scene.bim_to_world.tolist()})
+    ref = run_refined_masks(survey, recon, bim, align, pri, cfg, run)
+    assert ref.summary["instance_segmenter"].startswith("onnx_prompt") and ref.summary["instances_kept"] >= 0
+    assert _mean_iou(root, "M3", scene) >= _mean_iou(root, "M1", scene)
+    # a semantic model configured as well takes over M0; the cache notices the new segmenter
+    seg_cfg = cfg.model_copy(update={"segmentation_model": str(_nearest_colour_conv(tmp_path, (120, 160))),
+                                     "segmentation_classes": str(tmp_path / "classes.json")})
+    pri2 = run_m0_and_depth(survey, recon, dense, building, seg_cfg, run)
+    assert pri2.segmenter == "onnx_semantic:seg.onnx" and pri2.summary["computed"]["M0"] == len(scene.cameras)
+    assert _mean_iou(root, "M0", scene) > 0.9
