@@ -1,0 +1,163 @@
+"""Coarse and fine stage functions over a run folder, and (slow) the synthetic-survey accuracy tests."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from bim_align.align.config import TrainConfig
+from bim_align.align.gaussians import sample_surface
+from bim_align.align.refine import load_mesh, refine_alignment, run_coarse, run_fine, views_from_synthetic
+from bim_align.artifacts import AlignmentArtifact, BimArtifact, PriorsArtifact, SurveyArtifact
+from bim_align.errors import DivergenceError
+from bim_align.run_folder import RunFolder, write_json_atomic
+from test_trainer import make_scene, perturbation, reprojection_px
+
+
+def _write_colmap(cams, sfm_dir: Path) -> None:
+    import pycolmap
+
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    rec = pycolmap.Reconstruction()
+    for i, c in enumerate(cams, start=1):
+        pc = pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height,
+                             params=[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]], camera_id=i)
+        rec.add_camera_with_trivial_rig(pc)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(c.cam_from_world[:3, :3]), c.cam_from_world[:3, 3])
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=c.name, camera_id=i, image_id=i), pose)
+    rec.write(str(sfm_dir))
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory: pytest.TempPathFactory):
+    """A run folder: photos, a COLMAP model of the true cameras, the BIM, M0 masks, inverse depth, a perturbed init."""
+    torch.set_num_threads(1)
+    V, F, views = make_scene()
+    root = tmp_path_factory.mktemp("refine_run")
+    run = RunFolder(root / "run")
+    img_dir = root / "images"
+    img_dir.mkdir()
+    (run.mask_dir("M0")).mkdir(parents=True)
+    run.depth_dir.mkdir(parents=True)
+    for v in views:
+        cv2.imwrite(str(img_dir / v.camera.name), cv2.cvtColor((v.image * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(run.mask_dir("M0") / f"{Path(v.camera.name).stem}.png"), (v.mask * 255).astype(np.uint8))
+        np.save(run.depth_dir / f"{Path(v.camera.name).stem}.npy", v.inv_depth)
+    _write_colmap([v.camera for v in views], run.sfm_dir)
+    (run.root / "bim").mkdir()
+    trimesh.Trimesh(V, F, process=False).export(run.root / "bim" / "bim.ply")
+    bim = BimArtifact(run_dir=str(run.root))
+    bim.add_file("mesh", run.root / "bim" / "bim.ply")
+    survey = SurveyArtifact(run_dir=str(run.root), image_dir=str(img_dir))
+    priors = PriorsArtifact(run_dir=str(run.root), mask_dirs={"M0": "priors/masks/M0"}, depth_dir="priors/depth")
+    pts = sample_surface(V, F, 2000, seed=5).points
+    T0 = perturbation(5.0, 0.05, 0.4, pts.mean(0))
+    init = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=T0.tolist(), stages={"init": T0.tolist()},
+                             scale=float(np.cbrt(np.linalg.det(T0[:3, :3]))), units={"bim": "m"})
+    write_json_atomic(run.alignment_json, {"bim_to_sfm": init.bim_to_sfm, "stages": init.stages})
+    return {"run": run, "survey": survey, "bim": bim, "priors": priors, "init": init, "views": views, "pts": pts}
+
+
+def test_coarse_then_fine_write_composed_stages(toy_run) -> None:
+    r = toy_run
+    coarse_cfg = TrainConfig(n_points=3000, iterations=100, views_per_step=3, lr_start=0.02, lr_end=0.002,
+                             warmup_steps=20, mask="M0", early_stop_window=0)
+    steps = []
+    a1 = run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], coarse_cfg, r["run"],
+                    progress=lambda s, n, info: steps.append(s))
+    assert steps[-1] == 100 and a1.summary["coarse"]["mask"] == "M0" and a1.summary["coarse"]["depth"] == "yes"
+    fine_cfg = TrainConfig(n_points=4000, iterations=40, views_per_step=2, lr_start=5e-3, lr_end=5e-4, warmup_steps=10,
+                           mask="M3", early_stop_window=0)
+    a2 = run_fine(r["survey"], None, r["bim"], a1, r["priors"], fine_cfg, r["run"])
+    data = json.loads(r["run"].alignment_json.read_text())
+    assert set(data["stages"]) == {"init", "coarse", "fine"}
+    np.testing.assert_allclose(data["bim_to_sfm"], data["stages"]["fine"])
+    np.testing.assert_allclose(data["stages"]["coarse"], a1.bim_to_sfm)
+    # the priors have no M3: the fine stage says so and trains unmasked
+    assert "no M3" in a2.summary["fine"]["mask"]
+    e = {k: reprojection_px(np.asarray(data["stages"][k]), r["views"], r["pts"]) for k in ("init", "coarse", "fine")}
+    assert e["coarse"] < 0.3 * e["init"]
+    assert e["fine"] < 0.2  # px at 80x60
+    assert len(a2.history["fine"]["loss"]) == 40 and a2.history["coarse"]["steps"] == 100
+    assert a2.scale == pytest.approx(float(np.cbrt(np.linalg.det(np.asarray(a2.bim_to_sfm)[:3, :3]))))
+    log = r["run"].read_log()
+    assert log["stages"]["coarse"]["status"] == "ok" and log["stages"]["fine"]["status"] == "ok"
+
+
+def test_divergence_keeps_the_previous_alignment(toy_run) -> None:
+    r = toy_run
+    before = r["run"].alignment_json.read_text()
+    bad = TrainConfig(n_points=500, iterations=30, views_per_step=1, lr_start=3.0, lr_end=3.0, warmup_steps=0,
+                      max_restarts=0, max_scale_change=1.2, early_stop_window=0, mask="M0")
+    with pytest.raises(DivergenceError):
+        run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], bad, r["run"])
+    assert r["run"].alignment_json.read_text() == before
+    assert r["run"].read_log()["stages"]["coarse"]["status"] == "failed"
+
+
+# --- synthetic surveys with ground-truth cameras (slow) ---------------------------------------------------
+
+
+def _survey(tmp: Path, seed: int):
+    from bim_align.config import resolve_config
+    from bim_align.synthetic import load_survey
+    from bim_align.synthetic.generate import generate_survey
+
+    out = tmp / f"synth{seed}"
+    generate_survey(out, seed=seed, cfg=resolve_config("quick", None).synth, preset="quick")
+    return load_survey(out)
+
+
+def _errors(sv, V, F, T):
+    pts = sample_surface(V, F, 3000, seed=7).points
+    views = views_from_synthetic(sv, use_depth=False)
+    s = np.cbrt(np.linalg.det(T[:3, :3])) / np.cbrt(np.linalg.det(sv.bim_to_world[:3, :3]))
+    return reprojection_px(T, views, pts, sv.bim_to_world), s - 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fine_stage_is_stationary_at_the_truth(tmp_path: Path, seed: int) -> None:
+    """The bias test: ground-truth cameras, started at the true transform, quick fine settings."""
+    from bim_align.config import resolve_config
+
+    torch.set_num_threads(1)
+    sv = _survey(tmp_path, seed)
+    V, F = load_mesh(sv.bim_path)
+    cfg = resolve_config("quick", None).fine.model_copy(update={"mask": "M0", "early_stop_window": 0})
+    out = refine_alignment(V, F, sv.bim_to_world, views_from_synthetic(sv), cfg)
+    px, ds = _errors(sv, V, F, out.matrix)
+    print(f"seed {seed}: drift {px:.3f} px, scale {100 * ds:+.3f} %")
+    assert px < 0.2 and abs(ds) < 0.002
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_quick_coarse_and_fine_converge_from_a_perturbed_start(tmp_path: Path, seed: int) -> None:
+    """8 deg, 8 %, 0.4 m with ground-truth cameras -> under 1 px at 320x240, in under 10 minutes."""
+    from bim_align.config import resolve_config
+
+    torch.set_num_threads(1)
+    sv = _survey(tmp_path, seed)
+    V, F = load_mesh(sv.bim_path)
+    cfg = resolve_config("quick", None)
+    centre = (sample_surface(V, F, 3000, seed=7).points @ sv.bim_to_world[:3, :3].T + sv.bim_to_world[:3, 3]).mean(0)
+    T = perturbation(8.0, 0.08, 0.4, centre, seed=seed + 1) @ sv.bim_to_world
+    views = views_from_synthetic(sv)
+    start, _ = _errors(sv, V, F, T)
+    t0 = time.perf_counter()
+    T = refine_alignment(V, F, T, views, cfg.coarse.model_copy(update={"mask": "M0"})).matrix
+    coarse, _ = _errors(sv, V, F, T)
+    T = refine_alignment(V, F, T, views, cfg.fine.model_copy(update={"mask": "M0"})).matrix
+    wall = time.perf_counter() - t0
+    fine, ds = _errors(sv, V, F, T)
+    print(f"seed {seed}: {start:.2f} -> coarse {coarse:.2f} -> fine {fine:.2f} px, scale {100 * ds:+.2f} %, {wall:.0f} s")
+    assert start > 4.0 and coarse < start and fine < coarse
+    assert fine < 1.0 and wall < 600
