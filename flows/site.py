@@ -14,9 +14,20 @@ from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.runtime import flow_run
 
-from bim_align.sites import (claim, is_processed, load_registry, mark_processed, pending_surveys, release,
-                             safe_name, stage_upload, summarize_site, summary_markdown, survey_state,
-                             write_site_summary)
+from bim_align.sites import (
+    claim,
+    is_processed,
+    load_registry,
+    mark_processed,
+    pending_surveys,
+    release,
+    safe_name,
+    stage_upload,
+    summarize_site,
+    summary_markdown,
+    survey_state,
+    write_site_summary,
+)
 from flows.survey import survey_pipeline
 
 
@@ -78,7 +89,7 @@ def nightly_flow(sites_file: str) -> list[dict[str, Any]]:
     for site_id, state in pending_surveys(registry):
         try:
             out.append(site_survey_flow(site=site_id, survey=state.name, sites_file=str(registry.path)))
-        except Exception as e:  # one bad survey must not stop the others; its run records why
+        except Exception as e:  # one bad survey must not stop the others; its run records why  # noqa: BLE001
             get_run_logger().error("survey %s/%s failed: %s", site_id, state.name, e)
             out.append({"site": site_id, "survey": state.name, "status": "failed", "error": str(e)})
     return out

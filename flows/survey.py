@@ -28,15 +28,15 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 # The ephemeral API's 20 s start-up limit is too short on a loaded two-core machine.
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 
-from prefect import flow, get_run_logger  # noqa: E402
-from prefect.runtime import flow_run  # noqa: E402
+from prefect import flow, get_run_logger
+from prefect.runtime import flow_run
 
-from bim_align.artifacts import Artifact  # noqa: E402
-from bim_align.errors import InputError  # noqa: E402
-from bim_align.run_folder import RunFolder  # noqa: E402
-from flows.history import FlowProgress, artifact_key, publish_run  # noqa: E402
-from tasks import stages as T  # noqa: E402
-from tasks.runtime import STAGE_TARGETS, files_present, retry_delays  # noqa: E402
+from bim_align.artifacts import Artifact
+from bim_align.errors import InputError
+from bim_align.run_folder import RunFolder
+from flows.history import FlowProgress, artifact_key, publish_run
+from tasks import stages as T
+from tasks.runtime import STAGE_TARGETS, files_present, retry_delays
 
 STAGE_ORDER = ("survey", "sfm", "dense", "building", "load-bim", "initial-alignment", "icp", "m0-and-depth",
                "coarse-alignment", "refined-masks", "fine-alignment", "aligned-bim", "metrics", "report")
@@ -250,7 +250,7 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
         priors = arts["m0-and-depth"] = p.call("m0-and-depth", T.m0_depth_task, survey=survey, recon=recon,
                                                dense=dense, building=building, cfg=cfg.priors, run=run,
                                                segmenter=segmenter)
-    train = dict(device=dev, backend=cfg.render_backend, artifact_key=key)
+    train = {"device": dev, "backend": cfg.render_backend, "artifact_key": key}
     if priors is not None and p.wants("coarse-alignment"):
         align = arts["coarse-alignment"] = p.call("coarse-alignment", T.coarse_task, survey=survey, recon=recon,
                                                   bim=bim_art, alignment=align, priors=priors, cfg=cfg.coarse,
@@ -302,7 +302,7 @@ def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, d
     data = Path(out).resolve() / "survey-data"
     synth = T.synthesize_task.with_options(
         result_storage=Path(out).resolve() / ".prefect" / "results")
-    kwargs = dict(out_dir=str(data), seed=seed, cfg=cfg.synth, preset=preset)
+    kwargs = {"out_dir": str(data), "seed": seed, "cfg": cfg.synth, "preset": preset}
     info = synth(**kwargs)
     if not (data / "site.json").is_file():  # the cached survey was deleted: make it again
         info = synth.with_options(refresh_cache=True)(**kwargs)

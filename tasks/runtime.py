@@ -61,7 +61,7 @@ def retry_on_transient(task: Any, task_run: Any, state: Any) -> bool:
     """Prefect ``retry_condition_fn``: retry only transient failures."""
     try:
         exc = state.result(raise_on_failure=False)
-    except BaseException as e:  # the state may re-raise instead of returning the exception
+    except BaseException as e:  # the state may re-raise instead of returning the exception  # noqa: BLE001
         exc = e
     return is_transient(exc if isinstance(exc, BaseException) else None)
 
@@ -168,11 +168,11 @@ def _child(target: str, args: tuple, kwargs: dict, conn: Any, with_progress: boo
             kwargs = {**kwargs, "progress": progress}
         result = _resolve(target)(*args, **kwargs)
         conn.send(("ok", result))
-    except BaseException as e:  # report everything; the parent decides what it means
+    except BaseException as e:  # report everything; the parent decides what it means  # noqa: BLE001
         tb = traceback.format_exc()
         try:
             conn.send(("error", (e, tb)))
-        except Exception:  # the exception itself does not pickle
+        except Exception:  # the exception itself does not pickle  # noqa: BLE001
             conn.send(("error", (RuntimeError(f"{type(e).__name__}: {e}"), tb)))
     finally:
         conn.close()

@@ -15,21 +15,36 @@ from typing import Any
 
 from prefect import task
 
-from bim_align.artifacts import (AlignmentArtifact, Artifact, BimArtifact, BuildingCloudArtifact, DenseCloudArtifact,
-                                 MetricsArtifact, PriorsArtifact, ReconstructionArtifact, ReportArtifact,
-                                 SurveyArtifact)
-from bim_align.run_folder import RunFolder
-from tasks.runtime import (STAGE_TARGETS, ProgressFn, retry_delays, retry_on_transient, run_isolated,
-                           stage_cache_key)
-
-_COMMON: dict[str, Any] = dict(
-    cache_key_fn=stage_cache_key,
-    persist_result=True,
-    retries=2,
-    retry_delay_seconds=retry_delays(),
-    retry_jitter_factor=0.2,
-    retry_condition_fn=retry_on_transient,
+from bim_align.artifacts import (
+    AlignmentArtifact,
+    Artifact,
+    BimArtifact,
+    BuildingCloudArtifact,
+    DenseCloudArtifact,
+    MetricsArtifact,
+    PriorsArtifact,
+    ReconstructionArtifact,
+    ReportArtifact,
+    SurveyArtifact,
 )
+from bim_align.run_folder import RunFolder
+from tasks.runtime import (
+    STAGE_TARGETS,
+    ProgressFn,
+    retry_delays,
+    retry_on_transient,
+    run_isolated,
+    stage_cache_key,
+)
+
+_COMMON: dict[str, Any] = {
+    "cache_key_fn": stage_cache_key,
+    "persist_result": True,
+    "retries": 2,
+    "retry_delay_seconds": retry_delays(),
+    "retry_jitter_factor": 0.2,
+    "retry_condition_fn": retry_on_transient,
+}
 
 
 def _call(target: str, *args: Any, isolate: bool = False, timeout_s: float | None = None,
@@ -224,7 +239,7 @@ def aligned_bim_task(bim: BimArtifact, alignment: AlignmentArtifact, run: RunFol
     art = Artifact(run_dir=str(run.root))
     art.add_file("ply", run.aligned_bim_ply)
     art.add_file("glb", glb)
-    art.summary = {"faces": int(len(mesh.faces)), "scale": float(alignment.scale)}
+    art.summary = {"faces": len(mesh.faces), "scale": float(alignment.scale)}
     art.wall_s = time.perf_counter() - t0
     return art
 

@@ -44,29 +44,29 @@ def _bim(path: Path) -> Path:
 class _Counting:
     """Wraps scan_survey: counts calls, optionally fails the first ``fail_first`` with ``exc``."""
 
-    def __init__(self, real, exc: BaseException | None = None, fail_first: int = 0):
-        self.real, self.exc, self.fail_first, self.calls = real, exc, fail_first, 0
+    def __init__(self, real, exc: BaseException | None = None, fail_first: int = 0, delay_s: float = 0.0):
+        self.real, self.exc, self.fail_first, self.calls, self.delay_s = real, exc, fail_first, 0, delay_s
 
     def __call__(self, *a, **k):
         self.calls += 1
+        time.sleep(self.delay_s)  # stands in for an expensive stage
         if self.exc is not None and self.calls <= self.fail_first:
             raise self.exc
         return self.real(*a, **k)
 
 
-def test_flow_writes_run_folder_artifacts_and_is_cached(prefect_harness, tmp_path, monkeypatch) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_flow_writes_run_folder_artifacts_and_is_cached(tmp_path, monkeypatch) -> None:
     from flows.survey import survey_flow
 
     photos = _photos(tmp_path / "photos")
     bim = _bim(tmp_path / "bim.obj")
     out = tmp_path / "runs" / "tower-a" / "2026-12-01"
-    counter = _Counting(images_mod.scan_survey)
+    counter = _Counting(images_mod.scan_survey, delay_s=3.0)
     monkeypatch.setattr(images_mod, "scan_survey", counter)
 
-    t0 = time.perf_counter()
     r1 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
                      stop_after="survey")
-    first = time.perf_counter() - t0
     assert counter.calls == 1
     assert r1["stages"]["survey"]["status"] == "ok"
     assert r1["images"] == N_IMAGES
@@ -88,15 +88,15 @@ def test_flow_writes_run_folder_artifacts_and_is_cached(prefect_harness, tmp_pat
     assert "IMG_9999.jpg" in report.data and "truncated JPEG" in report.data
 
     # same inputs: served from cache, the library is not called again
-    t0 = time.perf_counter()
     r2 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
                      stop_after="survey")
-    second = time.perf_counter() - t0
     assert counter.calls == 1
     assert r2["stages"]["survey"]["state"] == "Cached" and r2["stages"]["survey"]["status"] == "cached"
     assert r2["artifacts"]["survey"] == r1["artifacts"]["survey"]
     assert RunFolder(out).read_log()["stages"]["survey"]["status"] == "cached"
-    assert second < first
+    # the cached stage skipped the (3 s) work
+    assert r1["stages"]["survey"]["wall_s"] >= 3.0
+    assert r2["stages"]["survey"]["wall_s"] < r1["stages"]["survey"]["wall_s"] - 2.0
 
     # a changed photo is a new input: computed again
     cv2.imwrite(str(photos / "IMG_0003.jpg"), np.full((240, 320, 3), 77, np.uint8))
@@ -112,7 +112,8 @@ def test_flow_writes_run_folder_artifacts_and_is_cached(prefect_harness, tmp_pat
     assert counter.calls == 3 and (out / "survey.json").is_file() and r4["stages"]["survey"]["status"] == "ok"
 
 
-def test_transient_failure_is_retried(prefect_harness, tmp_path, monkeypatch) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_transient_failure_is_retried(tmp_path, monkeypatch) -> None:
     from flows.survey import survey_flow
 
     photos = _photos(tmp_path / "photos", corrupt=False)
@@ -124,7 +125,8 @@ def test_transient_failure_is_retried(prefect_harness, tmp_path, monkeypatch) ->
     assert r["stages"]["survey"]["status"] == "ok" and r["images"] == N_IMAGES
 
 
-def test_deterministic_failure_is_not_retried(prefect_harness, tmp_path, monkeypatch) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_deterministic_failure_is_not_retried(tmp_path, monkeypatch) -> None:
     from flows.survey import survey_flow
 
     photos = _photos(tmp_path / "photos", corrupt=False)
@@ -138,7 +140,8 @@ def test_deterministic_failure_is_not_retried(prefect_harness, tmp_path, monkeyp
     assert st["status"] == "failed" and "all black" in st["error"]
 
 
-def test_bad_inputs_fail_before_any_stage(prefect_harness, tmp_path) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_bad_inputs_fail_before_any_stage(tmp_path) -> None:
     from flows.survey import survey_flow
 
     photos = _photos(tmp_path / "photos", corrupt=False)
@@ -152,7 +155,8 @@ def test_bad_inputs_fail_before_any_stage(prefect_harness, tmp_path) -> None:
     assert not (tmp_path / "r2" / "survey.json").exists()
 
 
-def test_mcap_survey(prefect_harness, tmp_path) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_mcap_survey(tmp_path) -> None:
     from test_mcap import N_FRAMES, _write_foxglove
 
     from flows.survey import survey_flow
@@ -215,7 +219,8 @@ def test_cache_key_follows_content_not_location(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_demo_full_pipeline(prefect_harness, tmp_path) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_demo_full_pipeline(tmp_path) -> None:
     """The whole pipeline on the quick synthetic survey with the stubbed M0 segmenter (minutes)."""
     from flows.survey import demo_flow, stage_available
 

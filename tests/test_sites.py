@@ -10,9 +10,23 @@ from pathlib import Path
 import pytest
 
 from bim_align.errors import InputError
-from bim_align.sites import (classify_upload, claim, is_processed, list_surveys, load_registry, mark_processed,
-                             pending_surveys, release, safe_name, slug, stage_upload, summarize_site,
-                             summary_markdown, survey_state, write_site_summary)
+from bim_align.sites import (
+    claim,
+    classify_upload,
+    is_processed,
+    list_surveys,
+    load_registry,
+    mark_processed,
+    pending_surveys,
+    release,
+    safe_name,
+    slug,
+    stage_upload,
+    summarize_site,
+    summary_markdown,
+    survey_state,
+    write_site_summary,
+)
 
 JPEG = bytes.fromhex("ffd8ffe000104a464946") + b"\x00" * 20 + b"\xff\xd9"
 

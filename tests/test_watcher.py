@@ -72,7 +72,8 @@ def _wait(pred, timeout: float = 30.0) -> bool:
     return pred()
 
 
-def test_slow_upload_starts_exactly_one_run_after_completion(prefect_harness, tmp_path) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_slow_upload_starts_exactly_one_run_after_completion(tmp_path) -> None:
     from flows.site import site_survey_flow
     from flows.watch import UploadWatcher
 
@@ -173,7 +174,8 @@ def test_quiet_time_completion_without_marker(tmp_path) -> None:
     assert len(fired) == 1 and fired[0] - last >= 1.0
 
 
-def test_two_surveys_at_once_each_processed_once(prefect_harness, tmp_path) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_two_surveys_at_once_each_processed_once(tmp_path) -> None:
     from flows.site import nightly_flow, site_survey_flow
     from flows.watch import UploadWatcher
 
@@ -201,7 +203,8 @@ def test_two_surveys_at_once_each_processed_once(prefect_harness, tmp_path) -> N
         assert sum(1 for r in flow_runs("bim-align-survey") if r.parameters.get("out") == out) == 1
 
 
-def test_nightly_processes_complete_unprocessed_surveys(prefect_harness, tmp_path) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_nightly_processes_complete_unprocessed_surveys(tmp_path) -> None:
     from flows.site import nightly_flow
 
     sites = _registry(tmp_path, quiet_s=3600.0)
@@ -215,12 +218,13 @@ def test_nightly_processes_complete_unprocessed_surveys(prefect_harness, tmp_pat
     assert not reg.run_dir("depot", "uploading").exists()
 
 
-def test_deployments_schedule_and_upload_trigger(prefect_harness, tmp_path) -> None:
+@pytest.mark.usefixtures("prefect_harness")
+def test_deployments_schedule_and_upload_trigger(tmp_path) -> None:
     import jinja2
 
+    from bim_align.sites import survey_state
     from flows.serve import build_deployments
     from flows.watch import SURVEY_EVENT, emit_survey_complete
-    from bim_align.sites import survey_state
 
     reg = load_registry(_registry(tmp_path))
     nightly, upload = build_deployments(reg)
@@ -243,8 +247,8 @@ def test_deployments_schedule_and_upload_trigger(prefect_harness, tmp_path) -> N
 def test_prefect_yaml_matches_served_deployments() -> None:
     import yaml
 
-    from flows.serve import survey_trigger
     from bim_align.sites import SiteRegistry
+    from flows.serve import survey_trigger
 
     spec = yaml.safe_load((Path(__file__).resolve().parents[1] / "deployments" / "prefect.yaml").read_text())
     deps = {d["name"]: d for d in spec["deployments"]}
@@ -265,12 +269,12 @@ def test_prefect_yaml_matches_served_deployments() -> None:
 
 
 def test_serve_refuses_without_a_server(tmp_path, monkeypatch) -> None:
-    from bim_align.errors import InputError
-    from flows.serve import serve
-
     import types
 
     import prefect.settings
+
+    from bim_align.errors import InputError
+    from flows.serve import serve
 
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     monkeypatch.setattr(prefect.settings, "get_current_settings",

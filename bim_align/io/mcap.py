@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 
 from bim_align.artifacts import GpsFix, SurveyArtifact
 from bim_align.configbase import StageConfig
@@ -28,9 +29,9 @@ _EARTH_RADIUS_M = 6_371_008.8  # mean Earth radius; the local flat-earth distanc
 
 
 class McapConfig(StageConfig):
-    image_topics: list[str] = []
+    image_topics: list[str] = Field(default_factory=list)
     """Image topics to read (empty: every compressed-image topic)."""
-    gps_topics: list[str] = []
+    gps_topics: list[str] = Field(default_factory=list)
     """GPS topics to read (empty: every NavSatFix / LocationFix topic)."""
     min_interval_s: float = 0.0
     """Keep an image only when at least this long after the last kept one of its topic (0: no limit)."""
