@@ -7,8 +7,9 @@ For every (N Gaussians, resolution) it prints median wall and CPU time of the fo
 forward+backward (gradients for means, quats, scales, opacities, colours), the peak resident memory
 the case added, the work done ((tile, splat) pairs, contributions = (pixel, splat) pairs that
 actually blend), and an arithmetic lower bound: contributions and projections times an idealised
-flop count, divided by the peak FMA rate measured here with a large matmul (so "x LB" says how far
-from a perfect per-pixel rasterizer we are; memory traffic and culling tests are ignored). On the
+flop count, divided by the peak FMA rate measured here with a large matmul (so "xLB" says how far
+from a perfect per-pixel rasterizer we are, in wall time and in CPU time per core; memory traffic
+and culling tests are ignored). On the
 small cases the naive dense implementation (every splat against every pixel, autograd) runs in the
 same process, and its time is printed as a ratio to ours. Wall time on a shared machine is noisy
 (load average printed); CPU time is the work actually done, summed over threads.
@@ -67,9 +68,10 @@ def peak_flops(threads: int) -> float:
     return 2 * 1024**3 / best * threads
 
 
-def _timed(fn, reps: int) -> tuple[float, float]:
-    """Median wall and CPU (process, all threads) seconds of ``fn`` after one warm-up call."""
-    fn()
+def _timed(fn, reps: int, warm: bool = True) -> tuple[float, float]:
+    """Median wall and CPU (process, all threads) seconds of ``fn`` (after one warm-up call)."""
+    if warm:
+        fn()
     walls, cpus = [], []
     for _ in range(reps):
         w, c = time.perf_counter(), time.process_time()
@@ -90,7 +92,7 @@ def _work(scene, vm, K, w, h) -> tuple[int, int]:
     return int(stats["pairs"]), int(stats["n_used"].sum())
 
 
-def bench_case(fn, scene, vm, K, w, h, reps: int) -> dict:
+def bench_case(fn, scene, vm, K, w, h, reps: int, warm: bool = True) -> dict:
     vms, Ks = vm[None], K[None]
 
     def fwd():
@@ -109,8 +111,8 @@ def bench_case(fn, scene, vm, K, w, h, reps: int) -> dict:
 
     base = _rss_kib("VmRSS")
     ok = _reset_peak()
-    f_wall, f_cpu = _timed(fwd, reps)
-    b_wall, b_cpu = _timed(fwd_bwd, reps)
+    f_wall, f_cpu = _timed(fwd, reps, warm)
+    b_wall, b_cpu = _timed(fwd_bwd, reps, warm)
     peak = (_rss_kib("VmHWM") - base) / 1024 if ok else float("nan")
     return dict(f_wall=f_wall, f_cpu=f_cpu, b_wall=b_wall, b_cpu=b_cpu, peak_mb=peak)
 
@@ -138,7 +140,7 @@ def main() -> None:
           f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}, C workers {args.threads}, torch threads 1, "
           f"peak {flops / 1e9:.0f} GFLOP/s (sgemm x threads), torch {torch.__version__}")
     print(f"{'N':>7} {'res':>8} {'impl':>6} | {'fwd ms':>7} {'cpu':>6} | {'f+b ms':>7} {'cpu':>6} | {'peak MB':>7} | "
-          f"{'pairs':>8} {'contrib':>9} | {'LB f+b':>6} {'x LB':>5} | vs dense f / f+b")
+          f"{'pairs':>8} {'contrib':>9} | {'LB f+b':>6} {'xLB':>4} {'cpu':>4} | vs dense f / f+b")
     for n in sizes:
         scene = building_gaussians(n)
         for w, h in res:
@@ -152,7 +154,8 @@ def main() -> None:
             if key in tiles:
                 rows.append(("tiles", bench_case(lambda *a: render_torch(*a, impl="tiles"), scene, vm, K, w, h,
                                                  max(1, args.reps // 2))))
-            ref = bench_case(render_dense, scene, vm, K, w, h, 1) if key in dense else None
+            # The dense reference takes seconds per call: one timed call, no warm-up.
+            ref = bench_case(render_dense, scene, vm, K, w, h, 1, warm=False) if key in dense else None
             if ref is not None:
                 rows.append(("dense", ref))
             for name, r in rows:
@@ -161,7 +164,8 @@ def main() -> None:
                     ratio = f"x{r['f_wall'] / ours['f_wall']:.0f} / x{r['b_wall'] / ours['b_wall']:.0f} (ours faster)"
                 print(f"{n:>7} {w:>4}x{h:<4}{name:>6} | {r['f_wall'] * 1e3:7.1f} {r['f_cpu'] * 1e3:6.1f} | "
                       f"{r['b_wall'] * 1e3:7.1f} {r['b_cpu'] * 1e3:6.1f} | {r['peak_mb']:7.0f} | {pairs:8d} {contrib:9d} "
-                      f"| {lb_b * 1e3:6.2f} {r['b_wall'] / lb_b:5.0f} | {ratio}", flush=True)
+                      f"| {lb_b * 1e3:6.2f} {r['b_wall'] / lb_b:4.0f} {r['b_cpu'] / (lb_b * args.threads):4.0f} | {ratio}",
+                      flush=True)
 
 
 if __name__ == "__main__":

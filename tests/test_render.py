@@ -300,3 +300,15 @@ def test_backend_resolution_on_cpu():
             resolve_backend("gsplat", "cpu")
     with pytest.raises(ValueError, match="backend"):
         resolve_backend("vulkan", "cpu")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("impl", ["c", "tiles"])
+def test_empty_scene_renders_background(impl):
+    e = torch.zeros
+    bg = torch.tensor([[0.2, 0.3, 0.4]])
+    K = torch.tensor([[[10.0, 0, 5], [0, 10.0, 4], [0, 0, 1]]])
+    rgb, inv_depth, alpha = render_torch(e(0, 3), e(0, 4), e(0, 3), e(0), e(0, 3), torch.eye(4)[None], K, 10, 8,
+                                         backgrounds=bg, impl=impl)
+    assert rgb.shape == (1, 8, 10, 3)
+    assert float((rgb - bg[0]).abs().max()) == 0.0
+    assert float(alpha.abs().max()) == 0.0 and float(inv_depth.abs().max()) == 0.0

@@ -16,6 +16,15 @@ Conventions (both backends):
 - 3DGS rules: EWA projection with 0.3 px^2 dilation, Gaussians with z <= near (or >= far) culled,
   alpha = min(0.99, o exp(-sigma)), contributions with alpha < 1/255 skipped, a pixel stops before
   the Gaussian that would take its transmittance below 1e-4.
+
+Backends. "gsplat": ``gsplat.rasterization`` on CUDA (colours and 1/z passed as per-view features
+so conventions match exactly). "torch": on CPU, projection and compositing run in small C kernels
+(``_kernels.c``, built with the system C compiler on first use and cached, called through ctypes
+on ``set_render_threads(n)`` worker threads, default 2) with hand-written backward passes; on other
+devices, without a compiler, or when cameras need gradients it uses pure torch (autograd projection,
+tile compositor with a hand-written backward). ``render_dense`` is the naive reference. Callers
+that train on CPU should ``torch.set_num_threads(1)``: the kernels bring their own parallelism and
+PyTorch's 2-thread OpenMP stalls when another process holds a core.
 """
 
 from __future__ import annotations
@@ -24,6 +33,8 @@ from typing import Literal
 
 import torch
 
+from .cpu_kernels import get_threads as get_render_threads
+from .cpu_kernels import set_threads as set_render_threads
 from .gsplat_backend import gsplat_available, render_gsplat
 from .options import DEFAULT_OPTIONS, SMOOTH_OPTIONS, RasterOptions
 from .reference import render_dense
@@ -32,7 +43,7 @@ from .torch_backend import render_torch
 Backend = Literal["auto", "torch", "gsplat"]
 
 __all__ = ["render", "render_torch", "render_gsplat", "render_dense", "gsplat_available", "resolve_backend",
-           "RasterOptions", "DEFAULT_OPTIONS", "SMOOTH_OPTIONS"]
+           "set_render_threads", "get_render_threads", "RasterOptions", "DEFAULT_OPTIONS", "SMOOTH_OPTIONS"]
 
 
 def resolve_backend(backend: Backend, device: torch.device | str) -> str:

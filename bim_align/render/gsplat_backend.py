@@ -33,6 +33,8 @@ def render_gsplat(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor
     import gsplat
 
     check_inputs(means, quats, scales, opacities, colors, viewmats, Ks)
+    viewmats = viewmats.to(means.dtype)
+    Ks = Ks.to(means.dtype)
     rgb = view_colors(means, colors, viewmats, sh_degree)  # [C, N, 3]
     z = torch.einsum("cj,nj->cn", viewmats[:, 2, :3], means) + viewmats[:, 2, 3:4]
     # Culled Gaussians get no weight in gsplat, so their 1/z value never shows; keep it finite.

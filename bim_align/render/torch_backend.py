@@ -40,7 +40,8 @@ def finish(feats: torch.Tensor, alpha: torch.Tensor, backgrounds: torch.Tensor |
     """
     rgb = feats[..., :3]
     if backgrounds is not None:
-        rgb = rgb + (1.0 - alpha)[..., None] * backgrounds[:, None, None, :]
+        bg = backgrounds.to(rgb.dtype).reshape(-1, 3).expand(rgb.shape[0], 3)  # [3] or [C, 3]
+        rgb = rgb + (1.0 - alpha)[..., None] * bg[:, None, None, :]
     inv_depth = feats[..., 3] / alpha.clamp_min(1e-10)
     return rgb, inv_depth, alpha
 
@@ -57,6 +58,8 @@ def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
     tile per round) or "auto" (C where it builds, else torch).
     """
     check_inputs(means, quats, scales, opacities, colors, viewmats, Ks)
+    viewmats = viewmats.to(means.dtype)
+    Ks = Ks.to(means.dtype)
     lib = _c_kernels(means, viewmats, Ks, tile_size or 8, impl)
     tile = tile_size or auto_tile_size(width, height, "c" if lib is not None else "tiles")
     if lib is not None:
