@@ -281,3 +281,44 @@ def test_run_dense_rejects_cuda_without_cuda(hj_subset, tmp_path: Path):
         run_dense(hj_subset["survey"], hj_subset["recon"], DenseConfig(method="patch_match_cuda"),
                   hj_subset["run"])
     assert isinstance(hj_subset["recon"], ReconstructionArtifact)
+
+
+def test_colmap_workspace_depths_round_trip(hj_subset, tmp_path: Path):
+    """The CUDA path's plumbing on CPU: our depths written as a COLMAP workspace (undistorted
+    cameras) and read back by ``colmap_depths_to_sfm`` give the same depths; stereo_fusion runs."""
+    import pycolmap
+
+    from bim_align.reconstruct.dense import colmap_depths_to_sfm
+
+    run, dense = hj_subset["run"], hj_subset["dense"]
+    model = read_sparse_model(run.sfm_dir)
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    pycolmap.undistort_images(str(ws), str(run.sfm_dir), hj_subset["survey"].image_dir, output_type="COLMAP",
+                              undistort_options=pycolmap.UndistortCameraOptions(max_image_size=200))
+    rec = pycolmap.Reconstruction(str(ws / "sparse"))
+    for sub in ("depth_maps", "normal_maps"):
+        (ws / "stereo" / sub).mkdir(parents=True, exist_ok=True)
+    for img in rec.images.values():
+        cu = rec.cameras[img.camera_id]
+        cs = model.cameras[img.name]
+        D = np.load(run.root / dense.depth_dir / f"{Path(img.name).stem}.npy")
+        grid = Camera(img.name, np.asarray(cu.calibration_matrix()), cs.cam_from_world, cu.width, cu.height)
+        Du = depth_to_sfm_resolution(D, cs.K, grid)
+        N = np.zeros(Du.shape + (3,), np.float32)
+        N[..., 2] = -1
+        v = Du[Du > 0]
+        pycolmap.DepthMap.from_array(Du, float(v.min()), float(v.max())).write(
+            str(ws / "stereo" / "depth_maps" / f"{img.name}.geometric.bin"))
+        pycolmap.NormalMap.from_array(N).write(str(ws / "stereo" / "normal_maps" / f"{img.name}.geometric.bin"))
+    out = tmp_path / "back"
+    out.mkdir()
+    assert colmap_depths_to_sfm(ws, model, out) == 4
+    for name in SUBSET:
+        a = np.load(out / f"{Path(name).stem}.npy")
+        b = np.load(run.root / dense.depth_dir / f"{Path(name).stem}.npy")
+        ok = (a > 0) & (b > 0)
+        assert ok.mean() > 0.1 and np.median(np.abs(a[ok] - b[ok]) / b[ok]) < 1e-6
+    pycolmap.stereo_fusion(str(ws / "fused.ply"), str(ws), workspace_format="COLMAP", input_type="geometric",
+                           options=pycolmap.StereoFusionOptions(max_normal_error=180), output_type="PLY")
+    assert len(read_ply_points(ws / "fused.ply")[0]) > 50

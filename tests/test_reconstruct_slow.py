@@ -52,7 +52,8 @@ def test_synthetic_quick_reconstruction(seed: int, tmp_path: Path):
     assert dense.summary["cpu_s"] < 300  # CPU seconds; wall time depends on the machine's load
     extract_building(dense, recon, cfg.building, run)
     q = evaluate_reconstruction(run.root, survey, tol_rel=0.005)
-    print(seed, q)
+    times = {k: dense.summary.get(k) for k in ("wall_s", "cpu_s", "sweep_s", "consistency_s", "fusion_s")}
+    print(f"seed {seed}: sfm {recon.summary}, dense {times}, quality {q}")
     assert q["dense_median_dist_rel_diag"] <= 0.005
     assert q["coverage"] >= 0.5
     assert q["building_precision"] >= 0.9

@@ -80,6 +80,26 @@ def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, d
     return (best[1] if best else None), {"candidates": tried}
 
 
+def smooth_to_local_planes(P: np.ndarray, k: int, max_residual: float) -> tuple[np.ndarray, np.ndarray]:
+    """Project each point onto the plane fitted (PCA) to its ``k`` nearest neighbours.
+
+    MVS noise is mostly along the viewing rays, i.e. across the surface; the local plane averages
+    it out. Points farther than ``max_residual`` from their local plane are dropped (returned mask
+    False) rather than moved: they are stray points, not noisy surface samples.
+    """
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(P).query(P, k=k)
+    nb = P[nn]
+    centroid = nb.mean(1)
+    Q = nb - centroid[:, None, :]
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", Q, Q))
+    normal = vecs[:, :, 0]
+    res = np.einsum("ni,ni->n", P - centroid, normal)
+    keep = np.abs(res) <= max_residual
+    return (P - res[:, None] * normal)[keep], keep
+
+
 @dataclass
 class BuildingSegmentation:
     points: np.ndarray
@@ -132,15 +152,22 @@ def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotation
     sizes = np.bincount(valid)
     order = np.argsort(-sizes)
     sel = labels == int(order[0])
-    bmin, bmax = Pk[sel].min(0), Pk[sel].max(0)
+    Pb, Cb = Pk[sel], Ck[sel]
+    n_smooth_dropped = 0
+    if cfg.smooth_neighbors > 3 and len(Pb) > cfg.smooth_neighbors:
+        Pb, keep_s = smooth_to_local_planes(Pb, cfg.smooth_neighbors, cfg.smooth_max_residual_factor * spacing)
+        Cb = Cb[keep_s]
+        n_smooth_dropped = int((~keep_s).sum())
+    bmin, bmax = Pb.min(0), Pb.max(0)
     info = {
         "downsampled_points": int(len(P)),
         "spacing_input": spacing0, "voxel": voxel, "spacing": spacing, "eps": float(eps),
         "ground_points_removed": int((~keep).sum()), "noise_points": int((labels < 0).sum()),
-        "building_points": int(sel.sum()), "building_fraction": float(sel.sum() / max(1, keep.sum())),
+        "building_points": int(len(Pb)), "building_fraction": float(sel.sum() / max(1, keep.sum())),
+        "smoothing_dropped": n_smooth_dropped,
         "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), **ground_info,
     }
-    return BuildingSegmentation(Pk[sel], Ck[sel], plane, float(eps), [int(x) for x in sizes[order]], info)
+    return BuildingSegmentation(Pb, Cb, plane, float(eps), [int(x) for x in sizes[order]], info)
 
 
 def extract_building(dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: BuildingConfig,

@@ -93,6 +93,10 @@ class BuildingConfig(StageConfig):
     """Remove the dominant ground plane by RANSAC before clustering."""
     ground_distance_factor: float = 3.0
     """RANSAC inlier distance as a multiple of the median neighbour spacing."""
+    smooth_neighbors: int = 24
+    """Building points are projected onto the PCA plane of this many neighbours (0 = no smoothing)."""
+    smooth_max_residual_factor: float = 1.0
+    """Points farther than this many spacings from their local plane are dropped as strays."""
     ground_max_tilt_deg: float = 50.0
     """A ground plane's normal is at most this far from the cameras' mean image-up direction."""
     ground_candidates: int = 3
