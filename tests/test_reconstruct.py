@@ -167,14 +167,14 @@ def _synthetic_site(rng: np.random.Generator):
     q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     q *= np.sign(np.linalg.det(q))
     s, t = 0.37, np.array([3.0, -2.0, 5.0])
-    to_sfm = lambda X: s * X @ q.T + t  # noqa: E731
+    to_sfm = lambda X: s * X @ q.T + t
     rots_sfm = np.array([R @ q.T for R in rots])
     return to_sfm(P), lab, to_sfm(np.array(centers)), rots_sfm, q, s
 
 
 def test_segment_building_precision_recall_and_ground_plane():
     rng = np.random.default_rng(1)
-    P, lab, centers, rots, q, s = _synthetic_site(rng)
+    P, lab, centers, rots, q, _ = _synthetic_site(rng)
     C = np.full((len(P), 3), 128, np.uint8)
     seg = segment_building(P, C, centers, rots, BuildingConfig())
     assert seg.ground_plane is not None
@@ -183,7 +183,7 @@ def test_segment_building_precision_recall_and_ground_plane():
     assert np.all(centers @ seg.ground_plane[:3] + seg.ground_plane[3] > 0)  # normal towards cameras
     from scipy.spatial import cKDTree
 
-    d, i = cKDTree(P).query(seg.points, k=1)
+    _, i = cKDTree(P).query(seg.points, k=1)
     precision = (lab[i] == 1).mean()
     bld = P[lab == 1]
     dk, _ = cKDTree(seg.points).query(bld, k=1)
@@ -194,7 +194,7 @@ def test_segment_building_precision_recall_and_ground_plane():
 
 
 def test_camera_up_and_spacing():
-    _, _, centers, rots, q, s = _synthetic_site(np.random.default_rng(2))
+    _, _, centers, rots, q, _ = _synthetic_site(np.random.default_rng(2))
     up = camera_up(centers, rots)
     assert up @ (q @ np.array([0, 0, 1.0])) > 0.99  # horizontal parts cancel around the orbit
     g = np.mgrid[0:10, 0:10, 0:1].reshape(3, -1).T * 0.25

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_reconstruct import HJ, gt_cameras
 
 from bim_align.config import preset
 from bim_align.io.colmap import read_sparse_model
@@ -16,7 +17,6 @@ from bim_align.reconstruct.dense import run_dense
 from bim_align.reconstruct.quality import camera_center_errors
 from bim_align.reconstruct.sfm import run_sfm
 from bim_align.run_folder import RunFolder
-from test_reconstruct import HJ, gt_cameras
 
 pytestmark = pytest.mark.slow
 

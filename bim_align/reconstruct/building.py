@@ -160,10 +160,10 @@ def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotation
         n_smooth_dropped = int((~keep_s).sum())
     bmin, bmax = Pb.min(0), Pb.max(0)
     info = {
-        "downsampled_points": int(len(P)),
+        "downsampled_points": len(P),
         "spacing_input": spacing0, "voxel": voxel, "spacing": spacing, "eps": float(eps),
         "ground_points_removed": int((~keep).sum()), "noise_points": int((labels < 0).sum()),
-        "building_points": int(len(Pb)), "building_fraction": float(sel.sum() / max(1, keep.sum())),
+        "building_points": len(Pb), "building_fraction": float(sel.sum() / max(1, keep.sum())),
         "smoothing_dropped": n_smooth_dropped,
         "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), **ground_info,
     }

@@ -307,7 +307,7 @@ def estimate_depth(ref: MvsView, sources: Sequence[MvsView], cfg: DenseConfig) -
 
 def _backproject(cam: Camera, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels with depth > 0 -> (flat indices, world points [N,3])."""
-    H, W = depth.shape
+    W = depth.shape[1]
     idx = np.flatnonzero(depth.ravel() > 0)
     v, u = np.divmod(idx, W)
     pix = np.stack([u + 0.5, v + 0.5, np.ones_like(u, dtype=np.float64)], 1)
@@ -464,10 +464,10 @@ def run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: DenseC
     n_free = 0
     if cfg.max_free_space_violations >= 0:
         viol = free_space_violations(views, filtered, cfg.free_space_margin)
-        for n in filtered:
-            drop = (viol[n] > cfg.max_free_space_violations) & (filtered[n] > 0)
+        for n, dmap in filtered.items():
+            drop = (viol[n] > cfg.max_free_space_violations) & (dmap > 0)
             n_free += int(drop.sum())
-            filtered[n][drop] = 0
+            dmap[drop] = 0
     times["consistency_s"] = time.perf_counter() - t
     n_raw = sum(int(np.count_nonzero(d)) for d in raw.values())
     n_ok = sum(int(np.count_nonzero(d)) for d in filtered.values())
