@@ -289,6 +289,15 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
         for k in ("coarse", "fine"):
             if k in t["metrics"]:
                 res["metrics"][k].append(t["metrics"][k])
+    fine_runs = [(stage_value(m, "rmse_px", "mean"), i) for i, m in enumerate(res["metrics"]["fine"])]
+    fine_runs = [f for f in fine_runs if f[0] is not None]
+    if args.report and fine_runs:
+        # The paper's Figure 2 shows the paired trial with the lowest fine error: report that one.
+        from bim_align.evaluate.report import write_report
+
+        best_dir = work / res["trials"][min(fine_runs)[1]]
+        timer("report", write_report, best_dir)
+        res["notes"].append(f"seed {seed}: report of the best trial: {best_dir / 'report.html'}")
     if args.ablations and seed == args.seeds[0]:
         res["ablations"] = ablations(args, cfg, base, work, trial, res, budget, timer, log)
     return res
@@ -401,6 +410,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget-min", type=float, default=45.0, help="wall-clock budget; later trials are skipped")
     ap.add_argument("--no-ablations", dest="ablations", action="store_false")
     ap.add_argument("--ablation-repeats", type=int, default=2)
+    ap.add_argument("--no-report", dest="report", action="store_false",
+                    help="skip the report (overlays, Figure 2) of each seed's best trial")
     ap.add_argument("--reuse", action="store_true", help="reuse generated surveys under --work")
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown here")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the field notes: 1 is faster when loaded)")
