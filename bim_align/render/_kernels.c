@@ -58,10 +58,20 @@ static inline REAL exp_neg(REAL x) {
 
 /* A batch of a tile's splats in structure-of-arrays form, so the per-pixel sigma pass vectorises.
  * cut = log(o / amin): sigma above it means alpha < amin, so exp is never evaluated there. */
+#define DMAX 8 /* most feature channels the kernels take (the renderer uses 4: RGB + 1/z) */
+
 typedef struct {
     REAL mx[CH], my[CH], a[CH], b[CH], c[CH], o[CH], cut[CH];
+    REAL F[DMAX][CH]; /* features, channel-major */
     int64_t g[CH];
 } Batch;
+
+static void stage_feats(Batch *bt, int64_t n, const REAL *feats, int64_t D) {
+    for (int64_t j = 0; j < n; ++j)
+        for (int64_t d = 0; d < D; ++d) bt->F[d][j] = feats[bt->g[j] * D + d];
+    for (int64_t d = 0; d < D; ++d)
+        for (int64_t j = n; j < CH; ++j) bt->F[d][j] = 0;
+}
 
 static void stage(Batch *bt, const int64_t *pair_splat, int64_t k0, int64_t n, const REAL *means2d,
                   const REAL *conics, const REAL *opac, REAL amin, REAL smax) {
@@ -234,6 +244,7 @@ void raster_fwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
         for (int64_t k0 = s; k0 < e; k0 += CH) {
             int64_t n = e - k0 < CH ? e - k0 : CH;
             stage(&bt, pair_splat, k0, n, means2d, conics, opac, amin, smax);
+            stage_feats(&bt, n, feats, D);
             int n_live = 0;
             for (int64_t p = 0; p < np; ++p) {
                 if (done[p]) continue;
@@ -254,8 +265,7 @@ void raster_fwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
                         break;
                     }
                     REAL w = al * Tp;
-                    const REAL *f = feats + bt.g[j] * D;
-                    for (int64_t d = 0; d < D; ++d) o[d] += w * f[d];
+                    for (int64_t d = 0; d < D; ++d) o[d] += w * bt.F[d][j];
                     asum += w;
                     Tp = nT;
                     last[p] = (int32_t)(k0 + j - s + 1);
@@ -283,10 +293,13 @@ void raster_bwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
                 const REAL *g_alpha, REAL *gm, REAL *gc, REAL *go, REAL *gf) {
     Batch bt;
     REAL sig[CH], Gv[CH];
+    /* Per-pixel weights W (colour) and dL/dalpha DA (geometry, 0 where alpha was clamped), filled by
+     * the sequential transmittance pass, then turned into gradients for the whole batch at once. */
+    REAL W[CH], DA[CH];
     /* Per-batch gradient accumulators: a splat is hit by many pixels of the tile, flush once. */
-    REAL am[CH][2], ac[CH][3], ao[CH], af[CH][8];
+    REAL am0[CH], am1[CH], ac0[CH], ac1[CH], ac2[CH], ao[CH], af[DMAX][CH];
     REAL T[256], prefix[256], behind0[256];
-    if (D > 8) return; /* the Python side only calls with D <= 8 */
+    if (D > DMAX) return; /* the Python side only calls with D <= DMAX */
     for (int64_t t = t0; t < t1; ++t) {
         int64_t s = tile_start[t];
         int64_t x0 = (t % ntx) * tile, y0 = (t / ntx) * tile;
@@ -308,10 +321,14 @@ void raster_bwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
         for (int64_t k0 = s; k0 < s + nmax; k0 += CH) {
             int64_t n = s + nmax - k0 < CH ? s + nmax - k0 : CH;
             stage(&bt, pair_splat, k0, n, means2d, conics, opac, amin, smax);
-            memset(am, 0, sizeof(am));
-            memset(ac, 0, sizeof(ac));
-            memset(ao, 0, sizeof(ao));
-            memset(af, 0, sizeof(af));
+            stage_feats(&bt, n, feats, D);
+            memset(am0, 0, sizeof am0);
+            memset(am1, 0, sizeof am1);
+            memset(ac0, 0, sizeof ac0);
+            memset(ac1, 0, sizeof ac1);
+            memset(ac2, 0, sizeof ac2);
+            memset(ao, 0, sizeof ao);
+            memset(af, 0, sizeof af);
             for (int64_t p = 0; p < np; ++p) {
                 int64_t x = x0 + p % tw, y = y0 + p / tw, pix = y * width + x;
                 int64_t stop = s + n_contrib[pix] - k0; /* this pixel's splats in this batch */
@@ -319,46 +336,52 @@ void raster_bwd(int64_t t0, int64_t t1, int64_t ntx, int64_t tile, int64_t width
                 if (stop > n) stop = n;
                 REAL px = (REAL)x + (REAL)0.5, py = (REAL)y + (REAL)0.5;
                 uint64_t cand = sigmas(&bt, stop, px, py, smax, sig, Gv);
+                if (!cand) continue;
                 REAL Tp = T[p], pre = prefix[p], b0 = behind0[p];
                 const REAL *gp = g_out + pix * D;
+                memset(W, 0, sizeof W);
+                memset(DA, 0, sizeof DA);
                 while (cand) {
                     int64_t j = __builtin_ctzll(cand);
                     cand &= cand - 1;
-                    REAL G = Gv[j];
-                    REAL oG = bt.o[j] * G;
+                    REAL oG = bt.o[j] * Gv[j];
                     REAL al = oG > amax ? amax : oG;
                     if (al < amin) continue;
-                    const REAL *f = feats + bt.g[j] * D;
                     REAL cg = 0;
-                    for (int64_t d = 0; d < D; ++d) cg += f[d] * gp[d];
+                    for (int64_t d = 0; d < D; ++d) cg += bt.F[d][j] * gp[d];
                     REAL w = al * Tp;
                     pre += w * cg;
-                    REAL da = Tp * cg - (b0 - pre) / (1 - al);
-                    for (int64_t d = 0; d < D; ++d) af[j][d] += w * gp[d];
-                    if (oG < amax) {
-                        REAL dx = px - bt.mx[j], dy = py - bt.my[j];
-                        REAL ds = -oG * da; /* dL/dsigma */
-                        ao[j] += G * da;
-                        ac[j][0] += (REAL)0.5 * dx * dx * ds;
-                        ac[j][1] += dx * dy * ds;
-                        ac[j][2] += (REAL)0.5 * dy * dy * ds;
-                        am[j][0] -= (bt.a[j] * dx + bt.b[j] * dy) * ds;
-                        am[j][1] -= (bt.b[j] * dx + bt.c[j] * dy) * ds;
-                    }
+                    W[j] = w;
+                    DA[j] = oG < amax ? Tp * cg - (b0 - pre) / (1 - al) : 0;
                     Tp *= 1 - al;
                 }
                 T[p] = Tp;
                 prefix[p] = pre;
+                for (int j = 0; j < CH; ++j) {
+                    REAL dx = px - bt.mx[j], dy = py - bt.my[j];
+                    REAL da = DA[j];
+                    REAL ds = -bt.o[j] * Gv[j] * da; /* dL/dsigma */
+                    ao[j] += Gv[j] * da;
+                    ac0[j] += (REAL)0.5 * dx * dx * ds;
+                    ac1[j] += dx * dy * ds;
+                    ac2[j] += (REAL)0.5 * dy * dy * ds;
+                    am0[j] -= (bt.a[j] * dx + bt.b[j] * dy) * ds;
+                    am1[j] -= (bt.b[j] * dx + bt.c[j] * dy) * ds;
+                }
+                for (int64_t d = 0; d < D; ++d) {
+                    REAL gd = gp[d];
+                    for (int j = 0; j < CH; ++j) af[d][j] += W[j] * gd;
+                }
             }
             for (int64_t j = 0; j < n; ++j) {
                 int64_t g = bt.g[j];
-                gm[2 * g] += am[j][0];
-                gm[2 * g + 1] += am[j][1];
-                gc[3 * g] += ac[j][0];
-                gc[3 * g + 1] += ac[j][1];
-                gc[3 * g + 2] += ac[j][2];
+                gm[2 * g] += am0[j];
+                gm[2 * g + 1] += am1[j];
+                gc[3 * g] += ac0[j];
+                gc[3 * g + 1] += ac1[j];
+                gc[3 * g + 2] += ac2[j];
                 go[g] += ao[j];
-                for (int64_t d = 0; d < D; ++d) gf[g * D + d] += af[j][d];
+                for (int64_t d = 0; d < D; ++d) gf[g * D + d] += af[d][j];
             }
         }
     }
