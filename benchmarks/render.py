@@ -11,7 +11,8 @@ flop count, divided by the peak FMA rate measured here with a large matmul (so "
 from a perfect per-pixel rasterizer we are, in wall time and in CPU time per core; memory traffic
 and culling tests are ignored). On the
 small cases the naive dense implementation (every splat against every pixel, autograd) runs in the
-same process, and its time is printed as a ratio to ours. Wall time on a shared machine is noisy
+same run, and its time is printed as a ratio to ours. Every row runs in a fresh process, so the
+peak memory (resident-set high-water mark above the process's size before the case) is its own. Wall time on a shared machine is noisy
 (load average printed); CPU time is the work actually done, summed over threads.
 """
 
@@ -19,8 +20,10 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import os
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -109,12 +112,30 @@ def bench_case(fn, scene, vm, K, w, h, reps: int, warm: bool = True) -> dict:
         outs = fn(*leaves, vms, Ks, w, h)
         sum((o * wt).sum() for o, wt in zip(outs, weights)).backward()
 
+    import gc
+
+    gc.collect()
     base = _rss_kib("VmRSS")
     ok = _reset_peak()
     f_wall, f_cpu = _timed(fwd, reps, warm)
     b_wall, b_cpu = _timed(fwd_bwd, reps, warm)
     peak = (_rss_kib("VmHWM") - base) / 1024 if ok else float("nan")
     return dict(f_wall=f_wall, f_cpu=f_cpu, b_wall=b_wall, b_cpu=b_cpu, peak_mb=peak)
+
+
+def run_case(n: int, w: int, h: int, impl: str, reps: int, threads: int) -> dict:
+    """One case in this (fresh) process: timings, peak memory above the scene's own, work counts."""
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    cpu_kernels.set_threads(threads)
+    scene = building_gaussians(n)
+    vm, K = drone_camera(w, h)
+    pairs, contrib = _work(scene, vm, K, w, h)
+    fn = {"c": render_torch, "tiles": lambda *a: render_torch(*a, impl="tiles"), "dense": render_dense}[impl]
+    # The dense reference takes seconds per call: one timed call, no warm-up.
+    r = bench_case(fn, scene, vm, K, w, h, 1 if impl == "dense" else reps, warm=impl != "dense")
+    r.update(pairs=pairs, contrib=contrib)
+    return r
 
 
 def main() -> None:
@@ -125,10 +146,15 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--dense", default="10000@160x120", help="cases also run with the dense reference, N@WxH,...")
     ap.add_argument("--tiles", default="50000@160x120", help="cases also run with the pure-torch tile compositor")
+    ap.add_argument("--case", default=None, help=argparse.SUPPRESS)  # N@WxH:impl, run in a child process
     args = ap.parse_args()
+    if args.case:
+        key, impl = args.case.split(":")
+        n, wh = key.split("@")
+        w, h = (int(v) for v in wh.split("x"))
+        print(json.dumps(run_case(int(n), w, h, impl, args.reps, args.threads)))
+        return
     torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
-    cpu_kernels.set_threads(args.threads)
     if cpu_kernels.load(torch.float32) is None:
         sys.exit("the C kernels did not build (no C compiler?): nothing to benchmark but the torch fallback")
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -138,34 +164,28 @@ def main() -> None:
     flops = peak_flops(args.threads)
     print(f"# {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {os.cpu_count()} CPUs, load avg "
           f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}, C workers {args.threads}, torch threads 1, "
-          f"peak {flops / 1e9:.0f} GFLOP/s (sgemm x threads), torch {torch.__version__}")
+          f"peak {flops / 1e9:.0f} GFLOP/s (sgemm x threads), torch {torch.__version__}; one process per row")
     print(f"{'N':>7} {'res':>8} {'impl':>6} | {'fwd ms':>7} {'cpu':>6} | {'f+b ms':>7} {'cpu':>6} | {'peak MB':>7} | "
           f"{'pairs':>8} {'contrib':>9} | {'LB f+b':>6} {'xLB':>4} {'cpu':>4} | vs dense f / f+b")
     for n in sizes:
-        scene = building_gaussians(n)
         for w, h in res:
-            vm, K = drone_camera(w, h)
-            pairs, contrib = _work(scene, vm, K, w, h)
-            lb_f = (contrib * FLOPS_PIX_FWD + n * FLOPS_PROJ_FWD) / flops
-            lb_b = lb_f + (contrib * FLOPS_PIX_BWD + n * FLOPS_PROJ_BWD) / flops
-            ours = bench_case(render_torch, scene, vm, K, w, h, args.reps)
             key = f"{n}@{w}x{h}"
-            rows = [("c", ours)]
-            if key in tiles:
-                rows.append(("tiles", bench_case(lambda *a: render_torch(*a, impl="tiles"), scene, vm, K, w, h,
-                                                 max(1, args.reps // 2))))
-            # The dense reference takes seconds per call: one timed call, no warm-up.
-            ref = bench_case(render_dense, scene, vm, K, w, h, 1, warm=False) if key in dense else None
-            if ref is not None:
-                rows.append(("dense", ref))
-            for name, r in rows:
+            impls = ["c"] + (["tiles"] if key in tiles else []) + (["dense"] if key in dense else [])
+            ours = None
+            for impl in impls:
+                out = subprocess.run([sys.executable, __file__, "--case", f"{key}:{impl}", "--reps", str(args.reps),
+                                      "--threads", str(args.threads)], capture_output=True, text=True, check=True)
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                ours = ours or r
+                lb_f = (r["contrib"] * FLOPS_PIX_FWD + n * FLOPS_PROJ_FWD) / flops
+                lb_b = lb_f + (r["contrib"] * FLOPS_PIX_BWD + n * FLOPS_PROJ_BWD) / flops
                 ratio = ""
-                if name != "c":
+                if impl != "c":
                     ratio = f"x{r['f_wall'] / ours['f_wall']:.0f} / x{r['b_wall'] / ours['b_wall']:.0f} (ours faster)"
-                print(f"{n:>7} {w:>4}x{h:<4}{name:>6} | {r['f_wall'] * 1e3:7.1f} {r['f_cpu'] * 1e3:6.1f} | "
-                      f"{r['b_wall'] * 1e3:7.1f} {r['b_cpu'] * 1e3:6.1f} | {r['peak_mb']:7.0f} | {pairs:8d} {contrib:9d} "
-                      f"| {lb_b * 1e3:6.2f} {r['b_wall'] / lb_b:4.0f} {r['b_cpu'] / (lb_b * args.threads):4.0f} | {ratio}",
-                      flush=True)
+                print(f"{n:>7} {w:>4}x{h:<4}{impl:>6} | {r['f_wall'] * 1e3:7.1f} {r['f_cpu'] * 1e3:6.1f} | "
+                      f"{r['b_wall'] * 1e3:7.1f} {r['b_cpu'] * 1e3:6.1f} | {r['peak_mb']:7.0f} | {r['pairs']:8d} "
+                      f"{r['contrib']:9d} | {lb_b * 1e3:6.2f} {r['b_wall'] / lb_b:4.0f} "
+                      f"{r['b_cpu'] / (lb_b * args.threads):4.0f} | {ratio}", flush=True)
 
 
 if __name__ == "__main__":
