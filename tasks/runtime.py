@@ -159,7 +159,23 @@ def _resolve(target: str) -> Callable[..., Any]:
     return fn
 
 
-def _child(target: str, args: tuple, kwargs: dict, conn: Any, with_progress: bool) -> None:
+def _exit_with_parent(parent_pid: int, poll_s: float = 2.0) -> None:
+    """In the stage process: exit when the parent (the task's worker) is gone, so a killed worker
+    does not leave an orphaned stage burning CPU."""
+    import threading
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:
+                os._exit(70)
+
+    threading.Thread(target=watch, name="bim-align-parent-watch", daemon=True).start()
+
+
+def _child(target: str, args: tuple, kwargs: dict, conn: Any, with_progress: bool, parent_pid: int = 0) -> None:
+    if parent_pid:
+        _exit_with_parent(parent_pid)
     try:
         if with_progress:
             def progress(step: int, total: int, info: dict[str, Any] | None = None) -> None:
@@ -198,7 +214,7 @@ def run_isolated(target: str, *args: Any, timeout_s: float | None = None, progre
     """
     ctx = mp.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(target, args, kwargs, send, progress is not None), daemon=True,
+    proc = ctx.Process(target=_child, args=(target, args, kwargs, send, progress is not None, os.getpid()), daemon=True,
                        name=f"bim-align:{target}")
     proc.start()
     send.close()

@@ -7,7 +7,10 @@ the full synthetic pipeline with the stubbed segmenter is the slow test at the b
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -177,6 +180,48 @@ def count_with_progress(n: int, progress=None) -> int:
     for i in range(1, n + 1):
         progress(i, n, {"loss": 1.0 / i})
     return n * 10
+
+
+def write_pid_and_sleep(path: str) -> None:
+    """Runs in the isolated child process: says who it is, then hangs like a stuck native stage."""
+    Path(path).write_text(str(os.getpid()))
+    time.sleep(300)
+
+
+def test_isolated_stage_dies_with_its_worker(tmp_path) -> None:
+    """A worker killed outright (OOM, SIGKILL) must not leave its stage process running."""
+    pid_file = tmp_path / "child.pid"
+    code = ("import sys; sys.path.insert(0, sys.argv[2]); from tasks.runtime import run_isolated; "
+            "run_isolated('test_flow_survey:write_pid_and_sleep', sys.argv[1])")
+    worker = subprocess.Popen([sys.executable, "-c", code, str(pid_file), str(Path(__file__).parent)],
+                              cwd=Path(__file__).resolve().parents[1])
+    try:
+        assert _wait_for(lambda: pid_file.is_file() and pid_file.read_text(), 120)
+        child = int(pid_file.read_text())
+        worker.kill()
+        worker.wait(30)
+        assert _wait_for(lambda: not _alive(child), 30), "stage process outlived its worker"
+    finally:
+        worker.kill()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by init) counts as gone
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.is_file() and stat.read_text().split(")")[-1].split()[0] == "Z")
+
+
+def _wait_for(pred, timeout: float) -> bool:
+    end = time.time() + timeout
+    while time.time() < end:
+        if pred():
+            return True
+        time.sleep(0.2)
+    return bool(pred())
 
 
 def test_isolated_stage_timeout_really_stops_it(tmp_path) -> None:
