@@ -263,6 +263,33 @@ def test_cache_key_follows_content_not_location(tmp_path) -> None:
     assert fingerprint(RunFolder(tmp_path / "ra")) != fingerprint(RunFolder(tmp_path / "rb"))
 
 
+TINY_SYNTH = {"synth": {"n_images": 6, "width": 160, "height": 120}}
+
+
+@pytest.mark.usefixtures("prefect_harness")
+def test_demo_on_tiny_synthetic_survey_is_cached(tmp_path) -> None:
+    """The demo flow on a 6-photo synthetic survey with the stubbed (ground-truth label) segmenter, up to
+    the survey stage: synthetic data, BIM units from site.json, correspondences; then all from cache."""
+    from flows.survey import demo_flow, stage_available
+
+    if not stage_available("bim_align.synthetic.generate:generate_survey"):
+        pytest.skip("the synthetic survey generator is not built yet")
+    out = tmp_path / "demo"
+    r1 = demo_flow(out=str(out), preset="quick", seed=0, device="cpu", overrides=TINY_SYNTH, stop_after="survey")
+    data = Path(r1["survey_data"])
+    site = json.loads((data / "site.json").read_text())
+    assert r1["images"] == 6 and r1["stages"]["survey"]["status"] == "ok"
+    log = RunFolder(r1["run_dir"]).read_log()
+    assert log["config"]["bim"]["units"] == site["units"] and log["config"]["synth"]["n_images"] == 6
+    assert log["inputs"]["correspondences"] == str(data / "correspondences.json")
+    assert log["service"]["artifact_key"] == r1["site"] == "demo-quick-0"
+    assert {"demo-quick-0-report", "demo-quick-0-stages"} <= {a.key for a in read_artifacts("demo-quick-0-")}
+    mtime = (data / "site.json").stat().st_mtime_ns
+    r2 = demo_flow(out=str(out), preset="quick", seed=0, device="cpu", overrides=TINY_SYNTH, stop_after="survey")
+    assert r2["stages"]["survey"]["status"] == "cached" and r2["artifacts"] == r1["artifacts"]
+    assert (data / "site.json").stat().st_mtime_ns == mtime  # the survey was not generated again
+
+
 @pytest.mark.slow
 @pytest.mark.usefixtures("prefect_harness")
 def test_demo_full_pipeline(tmp_path) -> None:
