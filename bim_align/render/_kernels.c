@@ -178,7 +178,7 @@ int64_t bin_prepare(int64_t M, const REAL *means2d, const REAL *radii, const uin
         memset(cnt, 0, sizeof cnt);
         int shift = 8 * byte;
         for (int64_t i = 0; i < n; ++i) cnt[(keys[i] >> shift) & 255]++;
-        if (cnt[(keys[0] >> shift) & 255] == n) continue; /* all equal in this byte */
+        if (n == 0 || cnt[(keys[0] >> shift) & 255] == n) continue; /* all equal in this byte */
         int64_t sum = 0;
         for (int b = 0; b < 256; ++b) {
             int64_t c = cnt[b];

@@ -8,6 +8,11 @@ composites with transmittance from ``cumsum(log(1 - alpha))`` and carries transm
 next round. Tiles whose list is exhausted or whose pixels all terminated retire. The backward
 replays the same rounds front to back (same ops, so the same alphas and masks), using the final
 colour to get the "everything behind" sums, so nothing per pair is kept between the passes.
+
+The second half (``composite_c``) runs the same algorithm per pixel in C (``_kernels.c``): binning
+with a radix depth sort, then per tile and pixel a walk through the depth-sorted list with exact
+early termination, and a backward that replays it front to back. It is what the CPU path uses;
+the torch version serves other devices and machines without a C compiler.
 """
 
 from __future__ import annotations
@@ -322,21 +327,6 @@ def composite(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tens
 
 # ---------------------------------------------------------------------------------------------
 # The same compositing, per pixel in C (cpu_kernels.py); used on CPU whenever the kernels build.
-
-
-def _tile_rects(means2d: torch.Tensor, radii: torch.Tensor, width: int, height: int, tile: int,
-                valid: torch.Tensor | None = None) -> tuple[torch.Tensor, int, int]:
-    """Inclusive tile ranges [M, 4] int32 (x0, y0, x1, y1) of each splat's alpha_min box (empty if invalid)."""
-    ntx, nty = -(-width // tile), -(-height // tile)
-    m = means2d.detach()
-    lo = ((m - radii - 0.5) / tile).floor()
-    hi = ((m + radii - 0.5) / tile).floor()
-    lim = torch.tensor([ntx - 1, nty - 1], device=m.device, dtype=m.dtype)
-    lo = torch.minimum(torch.clamp(lo, min=0.0), lim)
-    hi = torch.minimum(torch.clamp(hi, min=-1.0), lim)
-    if valid is not None:
-        hi = torch.where(valid[:, None], hi, torch.full_like(hi, -1.0))
-    return torch.cat([lo, hi], -1).to(torch.int32).contiguous(), ntx, nty
 
 
 def _ranges(tile_start: torch.Tensor, parts: int) -> list[tuple[int, int]]:
