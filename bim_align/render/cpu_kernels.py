@@ -75,10 +75,17 @@ def _build(real: str) -> Path | None:
         return None
     defs = [f"-DREAL={real}", f"-DREAL_IS_DOUBLE={int(real == 'double')}", *_arch_flags()]
     key = hashlib.sha256(src + " ".join(_FLAGS + defs + [cc]).encode()).hexdigest()[:16]
-    out = _cache_dir() / f"render_{real}_{key}.so"
+    name = f"render_{real}_{key}.so"
+    out = _cache_dir() / name
     if out.exists():
         return out
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:  # read-only home (containers): build into the temp folder instead
+        out = Path(tempfile.gettempdir()) / "bim_align_kernels" / name
+        if out.exists():
+            return out
+        out.parent.mkdir(parents=True, exist_ok=True)
     # Build to a temporary name and rename: concurrent processes never load a half-written file.
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
