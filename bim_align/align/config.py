@@ -101,9 +101,11 @@ class TrainConfig(StageConfig):
     """Initial Gaussian opacity."""
     composite: Literal["photo", "black"] = "photo"
     """Background the render is composited over: the photo itself (unbiased) or black (paper)."""
-    lambda_silhouette: float = 0.0
+    lambda_silhouette: float = 30.0
     """Weight of the calibrated silhouette term (mesh mask at the current pose vs the target mask)."""
-    silhouette_band: float = 0.0
+    calibrate_depth: bool = True
+    """Take the depth residual's value from the mesh's own inverse depth at the current pose (unbiased)."""
+    silhouette_band: float = 4.0
     """Half-width, in projected Gaussian sigmas, of the band about the mesh's own silhouette left out of
     the photometric and depth terms (0: keep it)."""
     pyramid_levels: int = 1
@@ -125,15 +127,20 @@ class TrainConfig(StageConfig):
 PRESETS: dict[str, dict[str, dict]] = {
     "quick": {
         "bim": {}, "init": {"n_samples": 10000}, "icp": {},
-        "coarse": {"n_points": 20000, "iterations": 150, "views_per_step": 4, "image_scale": 0.5},
-        "fine": {"n_points": 40000, "iterations": 150, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
-                 "mask": "M3"},
+        # measured on 2 loaded CPU cores, seed 0, GT cameras, 8 deg / 8 % / 0.4 m start (6.6 px):
+        # coarse 150 x 0.33 s -> 1.3 px, fine 150 x 0.56 s -> 0.65 px. Fine K = 2: one view per step
+        # leaves the scale-about-the-camera ambiguity (the paper's K = 1 relies on 30k steps averaging it).
+        "coarse": {"n_points": 10000, "iterations": 150, "views_per_step": 4, "image_scale": 0.5,
+                   "lr_start": 1e-1, "lr_end": 1e-2, "pyramid_levels": 2},
+        "fine": {"n_points": 20000, "iterations": 150, "views_per_step": 2, "lr_start": 2e-2, "lr_end": 2e-3,
+                 "mask": "M3", "early_stop_window": 10},
     },
     "default": {
         "bim": {}, "init": {}, "icp": {},
-        "coarse": {"n_points": 100000, "iterations": 500, "views_per_step": 8, "image_scale": 0.5},
+        "coarse": {"n_points": 100000, "iterations": 500, "views_per_step": 8, "image_scale": 0.5,
+                   "pyramid_levels": 2},
         "fine": {"n_points": 200000, "iterations": 1500, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
-                 "mask": "M3"},
+                 "mask": "M3", "early_stop_window": 50},
     },
     "paper": {
         "bim": {}, "init": {}, "icp": {},

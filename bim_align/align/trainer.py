@@ -150,20 +150,28 @@ class MeshSilhouette:
             self._rays[key] = (o, d)
         return self._rays[key]
 
-    def masks(self, cams: list[Camera], delta: np.ndarray) -> np.ndarray:
-        """[C,H,W] float32: 1 where the mesh, moved by ``delta`` (4x4), covers the pixel centre."""
+    def render(self, cams: list[Camera], delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[C,H,W] mask (1 where the mesh moved by ``delta`` covers the pixel centre) and inverse z-depth (0 off it)."""
         import open3d as o3d
 
         inv = np.linalg.inv(delta)
-        out = []
+        masks, invd = [], []
         for cam in cams:
             o, d = self._camera_rays(cam)
+            # cast in the mesh's frame; t_hit stays the distance along the unit SfM-frame ray
             o2 = o @ inv[:3, :3].T + inv[:3, 3]
             d2 = d @ inv[:3, :3].T
             rays = np.concatenate([o2, d2], 1).astype(np.float32)
-            hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-            out.append(np.isfinite(hit).reshape(cam.height, cam.width).astype(np.float32))
-        return np.stack(out)
+            hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+            ok = np.isfinite(hit)
+            z = np.where(ok, hit, 0.0) * (d @ cam.R[2])
+            masks.append(ok.reshape(cam.height, cam.width).astype(np.float32))
+            invd.append(np.where(ok & (z > 0), 1.0 / np.where(z > 0, z, 1.0), 0.0).reshape(cam.height, cam.width))
+        return np.stack(masks), np.stack(invd).astype(np.float32)
+
+    def masks(self, cams: list[Camera], delta: np.ndarray) -> np.ndarray:
+        """[C,H,W] float32: 1 where the mesh, moved by ``delta`` (4x4), covers the pixel centre."""
+        return self.render(cams, delta)[0]
 
 
 @dataclass
@@ -314,13 +322,20 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
         if silhouette is not None:
             cams = [data["cameras"][int(i)] for i in idx]
             delta = sim3.matrix()
-            mesh_np = silhouette.masks(cams, delta)
+            mesh_np, mesh_invd = silhouette.render(cams, delta)
             mesh_m = torch.as_tensor(mesh_np, device=device)
             if cfg.silhouette_band > 0:
                 keep = torch.as_tensor(_interior_weight(mesh_np, cams, delta, sigma3d, centroid, cfg.silhouette_band),
                                        device=device)
                 mask = keep if mask is None else mask * keep
         rgb_c, invd_c = _composite(rgb, invd, alpha, tgt, tgt_d, cfg.composite)
+        if mesh_m is not None and use_depth and cfg.calibrate_depth:
+            # calibrated depth: alpha compositing weights the nearer of overlapping oblique disks more, so
+            # splatted inverse depth reads nearer than the surface and the depth term shrinks the building
+            # (measured -0.8 % in 150 fine steps). Value from the mesh's own depth, gradient from the splats.
+            mesh_d = torch.as_tensor(mesh_invd, device=device)
+            mesh_c = mesh_m * mesh_d + (1.0 - mesh_m) * tgt_d
+            invd_c = invd_c - (invd_c - mesh_c).detach()
         loss, parts = total_loss(rgb_c, tgt, mask, invd_c if use_depth else None, tgt_d if use_depth else None,
                                  cfg.lambda_rgb, cfg.lambda_depth if use_depth else 0.0, cfg.lambda_dssim,
                                  data["depth_median"][idx_d])
