@@ -312,3 +312,29 @@ def test_empty_scene_renders_background(impl):
     assert rgb.shape == (1, 8, 10, 3)
     assert float((rgb - bg[0]).abs().max()) == 0.0
     assert float(alpha.abs().max()) == 0.0 and float(inv_depth.abs().max()) == 0.0
+
+
+def test_render_in_forked_child_after_parent_used_the_pool():
+    """Process pools fork: the child must not wait on the parent's (absent) worker threads."""
+    import multiprocessing as mp
+
+    from bim_align.render import cpu_kernels
+
+    scene = _scene(300, seed=13, dtype=torch.float32)
+    cams = _cams(1, dtype=torch.float32, w=64, h=48)
+    before = cpu_kernels.get_threads()
+    cpu_kernels.set_threads(2)
+    try:
+        with torch.no_grad():
+            ref = render_torch(*scene, *cams)[2].sum().item()
+        ctx = mp.get_context("fork")
+        with ctx.Pool(1) as p:
+            got = p.apply_async(_child_alpha_sum, (scene, cams)).get(timeout=60)
+    finally:
+        cpu_kernels.set_threads(before)
+    assert abs(got - ref) < 1e-3 * abs(ref)
+
+
+def _child_alpha_sum(scene, cams):
+    with torch.no_grad():
+        return render_torch(*scene, *cams)[2].sum().item()

@@ -36,6 +36,7 @@ def _arch_flags() -> list[str]:
 _lock = threading.Lock()
 _libs: dict[torch.dtype, ctypes.CDLL | None] = {}
 _pool: ThreadPoolExecutor | None = None
+_pool_pid = -1
 _threads = max(1, min(2, os.cpu_count() or 1))
 
 _I64, _PTR = ctypes.c_int64, ctypes.c_void_p
@@ -56,10 +57,12 @@ def get_threads() -> int:
 
 
 def pool() -> ThreadPoolExecutor:
-    global _pool
+    global _pool, _pool_pid
     with _lock:
-        if _pool is None:
+        # A forked child (process pools) inherits the executor but not its threads: make a new one.
+        if _pool is None or _pool_pid != os.getpid():
             _pool = ThreadPoolExecutor(max_workers=_threads, thread_name_prefix="bim-render")
+            _pool_pid = os.getpid()
         return _pool
 
 
