@@ -41,6 +41,7 @@ MCAP_SUFFIXES = {".mcap"}
 COMPLETE_MARKER = ".complete"
 CLAIM_MARKER = ".claimed"
 PROCESSED_MARKER = ".processed"
+FAILED_MARKER = ".failed"
 _ID = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 
 
@@ -336,12 +337,46 @@ def mark_processed(run_dir: str | Path, info: dict[str, Any]) -> None:
     release(d)
 
 
+def upload_fingerprint(state: SurveyState) -> str:
+    """Names, sizes and modification times of a survey's accepted files: changes when the upload does."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in state.accepted:
+        st = (Path(state.path) / name).stat()
+        h.update(f"{name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def mark_failed(run_dir: str | Path, state: SurveyState, error: str) -> None:
+    """Remember that this upload failed for a reason retrying cannot fix (bad input)."""
+    d = Path(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / FAILED_MARKER).write_text(json.dumps({"at": datetime.now(timezone.utc).isoformat(), "error": error,
+                                               "upload": upload_fingerprint(state)}, indent=2))
+    release(d)
+
+
+def failed_unchanged(run_dir: str | Path, state: SurveyState) -> bool:
+    """True when the upload failed deterministically before and has not changed since."""
+    p = Path(run_dir) / FAILED_MARKER
+    if not p.is_file():
+        return False
+    try:
+        return json.loads(p.read_text()).get("upload") == upload_fingerprint(state)
+    except (OSError, ValueError):
+        return False
+
+
 def pending_surveys(registry: SiteRegistry, now: float | None = None) -> list[tuple[str, SurveyState]]:
-    """(site id, survey) for every complete survey not processed yet, across all sites."""
+    """(site id, survey) for every complete survey not processed yet, across all sites.
+
+    A survey whose run failed on bad input is left out until its upload changes."""
     out = []
     for sid, site in sorted(registry.sites.items()):
         for st in list_surveys(site, registry.quiet_s, now):
-            if st.complete and not is_processed(registry.run_dir(sid, st.name)):
+            d = registry.run_dir(sid, st.name)
+            if st.complete and not is_processed(d) and not failed_unchanged(d, st):
                 out.append((sid, st))
     return out
 

@@ -14,10 +14,13 @@ from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.runtime import flow_run
 
+from bim_align.errors import InputError, StageError
 from bim_align.sites import (
     claim,
+    failed_unchanged,
     is_processed,
     load_registry,
+    mark_failed,
     mark_processed,
     pending_surveys,
     release,
@@ -61,6 +64,9 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
     run_dir = registry.run_dir(site, name)
     if is_processed(run_dir):
         return {"site": site, "survey": name, "status": "already processed", "run_dir": str(run_dir)}
+    if failed_unchanged(run_dir, state):
+        return {"site": site, "survey": name, "status": "failed before on this upload; change it to retry",
+                "run_dir": str(run_dir)}
     if not claim(run_dir, registry.claim_stale_s, owner=f"flow-run:{flow_run.get_id()}"):
         return {"site": site, "survey": name, "status": "claimed by another run", "run_dir": str(run_dir)}
     try:
@@ -72,8 +78,12 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
             config_file=str(s.config) if s.config else None,
             correspondences=str(s.correspondences) if s.correspondences else None,
             site=site, overrides=overrides, stop_after=s.stop_after)
+    except (InputError, StageError) as e:
+        # Deterministic: the same upload would fail again. Not retried until the upload changes.
+        mark_failed(run_dir, state, f"{type(e).__name__}: {e}")
+        raise
     except BaseException:
-        release(run_dir)  # a failed run may be retried by the next trigger or the nightly sweep
+        release(run_dir)  # transient: the next trigger or the nightly sweep retries it
         raise
     mark_processed(run_dir, {"flow_run": str(flow_run.get_id()), "images": result["images"],
                              "scale": result["scale"], "refused": state.refused})

@@ -212,10 +212,20 @@ def test_nightly_processes_complete_unprocessed_surveys(tmp_path) -> None:
     _photos(reg.site("depot").survey_root / "old", 3)
     (reg.site("depot").survey_root / "old" / ".complete").touch()
     _photos(reg.site("depot").survey_root / "uploading", 3)  # recent files, no marker: not complete
+    bad = reg.site("tower-a").survey_root / "too-few"
+    _photos(bad, 2)  # fewer photos than a survey needs: an InputError, retrying cannot help
+    (bad / ".complete").touch()
     out = nightly_flow(sites_file=str(sites))
-    assert [(r["site"], r["survey"], r["status"]) for r in out] == [("depot", "old", "processed")]
+    assert [(r["site"], r["survey"], r["status"]) for r in out] == [("depot", "old", "processed"),
+                                                                     ("tower-a", "too-few", "failed")]
+    assert "at least 3 are needed" in out[1]["error"]
+    # nothing left: the bad upload is not retried every night while it stays the same
     assert nightly_flow(sites_file=str(sites)) == []
     assert not reg.run_dir("depot", "uploading").exists()
+    # the user adds the missing photo: retried, and processed
+    shutil.copyfile(tmp_path / "uploads" / "depot" / "old" / "IMG_0000.jpg", bad / "IMG_0002.jpg")
+    out = nightly_flow(sites_file=str(sites))
+    assert [(r["site"], r["survey"], r["status"]) for r in out] == [("tower-a", "too-few", "processed")]
 
 
 @pytest.mark.usefixtures("prefect_harness")
