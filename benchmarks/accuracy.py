@@ -307,12 +307,11 @@ def ablations(args: argparse.Namespace, cfg: Any, base: Path, work: Path, trial:
               res: dict[str, Any], budget: Budget, timer: Timer, log: Callable[[str], None]) -> dict[str, Any]:
     """Table 2 (K views per coarse step) and Table 3 (M1 vs M3 in fine, from the best coarse trial)."""
     out: dict[str, Any] = {"K": {}, "masks": {}, "notes": []}
-    try:  # the trainer engineer's ablation functions, when they exist, define the experiment
-        import benchmarks.ablations as abl  # type: ignore[import-not-found]
-
-        out["notes"].append(f"benchmarks/ablations.py present ({', '.join(n for n in dir(abl) if not n.startswith('_'))[:200]})")
-    except ImportError:
-        pass
+    if (ROOT / "benchmarks" / "ablations.py").is_file():
+        # That script runs Tables 2 and 3 from ground-truth cameras and offers no callable API;
+        # here they run on this pipeline's own SfM, initial alignment and priors.
+        out["notes"].append("Tables 2 and 3 here use the full pipeline; benchmarks/ablations.py runs them "
+                            "from ground-truth cameras")
     k_default = cfg.coarse.views_per_step
     ks = sorted({max(1, k_default // 4), max(1, k_default // 2), k_default})
     reps = max(1, min(args.ablation_repeats, args.repeats))
