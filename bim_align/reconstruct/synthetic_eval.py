@@ -8,7 +8,8 @@ box diagonal.
 * coverage: share of the building surface seen in the photos (ground-truth depth of pixels
   labelled "building", back-projected) that has a dense point within the tolerance;
 * building precision: share of ``building.ply`` points within the tolerance of the building;
-* building recall: share of the dense points on the building that the cluster kept.
+* building recall: of the visible building surface the dense cloud covers, the share the cluster
+  covers too (``building_recall_points``: the same over dense points near the building mesh).
 """
 
 from __future__ import annotations
@@ -89,8 +90,16 @@ def evaluate_reconstruction(run_dir: str | Path, survey, tol_rel: float = 0.005)
         db = points_to_mesh_distance(B, bv_s, bf)
         res["building_points"] = len(B)
         res["building_precision"] = float((db < tol).mean())
+        # Recall over the building surface the photos show (pixels labelled "building"): of the
+        # samples the dense cloud captured, the share the cluster kept. Ground points beside the
+        # wall base are near the building mesh too but are ground (labelled so): they do not count.
+        tree_b = cKDTree(B)
+        covered = dv < tol
+        db_vis, _ = tree_b.query(vis[covered], k=1)
+        res["building_recall"] = float((db_vis < tol).mean()) if covered.any() else 0.0
+        # The point-based variant (dense points within tol of the building mesh, ground-contact
+        # points included), for reference.
         on_bld = d_bld < tol
-        # a dense point counts as kept when the (voxel-downsampled) cluster has a point within tol
-        dk, _ = cKDTree(B).query(P[on_bld], k=1)
-        res["building_recall"] = float((dk < tol).mean()) if on_bld.any() else 0.0
+        dk, _ = tree_b.query(P[on_bld], k=1)
+        res["building_recall_points"] = float((dk < tol).mean()) if on_bld.any() else 0.0
     return res
