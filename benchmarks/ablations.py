@@ -23,12 +23,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from refine import per_view_rmse, perturbation, survey  # noqa: E402  (benchmarks/refine.py)
-from bim_align.align.gaussians import sample_surface, transform_points  # noqa: E402
-from bim_align.align.refine import load_mesh, refine_alignment, views_from_synthetic  # noqa: E402
-from bim_align.align.trainer import MeshSilhouette, TrainView  # noqa: E402
-from bim_align.config import resolve_config  # noqa: E402
-from bim_align.errors import DivergenceError  # noqa: E402
+from refine import per_view_rmse, perturbation, survey
+
+from bim_align.align.gaussians import sample_surface, transform_points
+from bim_align.align.refine import load_mesh, refine_alignment, views_from_synthetic
+from bim_align.align.trainer import MeshSilhouette, TrainView
+from bim_align.config import resolve_config
+from bim_align.errors import DivergenceError
 
 
 def stats(e: np.ndarray | None) -> str:

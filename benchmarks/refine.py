@@ -23,10 +23,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bim_align.align.gaussians import sample_surface  # noqa: E402
-from bim_align.align.refine import load_mesh, refine_alignment, views_from_synthetic  # noqa: E402
-from bim_align.align.sim3_torch import similarity_matrix  # noqa: E402
-from bim_align.config import resolve_config  # noqa: E402
+from bim_align.align.gaussians import sample_surface
+from bim_align.align.refine import load_mesh, refine_alignment, views_from_synthetic
+from bim_align.align.sim3_torch import similarity_matrix
+from bim_align.config import resolve_config
 
 
 def perturbation(deg: float, ds: float, dt: float, centre: np.ndarray, seed: int) -> np.ndarray:

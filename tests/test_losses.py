@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from bim_align.align.losses import gaussian_window, inverse_depth_loss, masked_mean, rgb_loss, ssim, ssim_map, total_loss
+from bim_align.align.losses import (
+    gaussian_window,
+    inverse_depth_loss,
+    masked_mean,
+    rgb_loss,
+    ssim,
+    ssim_map,
+    total_loss,
+)
 
 
 def test_gaussian_window_is_normalised_and_symmetric() -> None:

@@ -7,8 +7,14 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from bim_align.align.sim3_torch import (Sim3, decompose_similarity, quat_multiply, quat_to_rotmat, rotmat_to_quat,
-                                        similarity_matrix)
+from bim_align.align.sim3_torch import (
+    Sim3,
+    decompose_similarity,
+    quat_multiply,
+    quat_to_rotmat,
+    rotmat_to_quat,
+    similarity_matrix,
+)
 
 
 def test_quaternion_algebra_matches_scipy() -> None:

@@ -186,6 +186,10 @@ def refine_alignment(vertices: np.ndarray, faces: np.ndarray, previous: np.ndarr
     if previous.shape != (4, 4) or not np.isfinite(previous).all():
         raise InputError("the previous alignment matrix must be a finite 4x4 similarity; re-run the initial alignment")
     notes: list[str] = []
+    if device == "auto":
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     if cfg.mask != "none" and not all(v.mask is not None for v in views):
         notes.append(f"mask {cfg.mask} missing for some views: those views are unmasked")
     bank = ViewBank(views, device=device)
