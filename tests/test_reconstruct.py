@@ -12,6 +12,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 import pytest
 
 from bim_align.artifacts import ReconstructionArtifact
@@ -322,3 +323,11 @@ def test_colmap_workspace_depths_round_trip(hj_subset, tmp_path: Path):
     pycolmap.stereo_fusion(str(ws / "fused.ply"), str(ws), workspace_format="COLMAP", input_type="geometric",
                            options=pycolmap.StereoFusionOptions(max_normal_error=180), output_type="PLY")
     assert len(read_ply_points(ws / "fused.ply")[0]) > 50
+
+
+def test_dense_stage_leaves_denormals_on(hj_subset):
+    """The MVS turns flush-to-zero on for speed; it must not leak: with it left on, scipy's cKDTree
+    recursed until the stack overflowed on BIM samples in a later stage (a segfault)."""
+    tiny = np.array([5e-324], dtype=np.float64)
+    assert (tiny * 1.0)[0] != 0.0
+    assert float(torch.tensor(1e-40, dtype=torch.float32) * 1.0) != 0.0

@@ -437,9 +437,20 @@ def fuse(views: dict[str, MvsView], depths: dict[str, np.ndarray], voxel_factor:
 def run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: DenseConfig,
                   log: Callable[[str], None] | None = None) -> tuple[dict[str, MvsView], dict[str, np.ndarray], dict]:
     """Depth maps for every registered view; returns (views, filtered depths at MVS resolution, stats)."""
+    # Flush-to-zero speeds the sweep's exp/NCC up, but it is process-global CPU state (MXCSR): left
+    # on, it breaks later code that relies on denormals (scipy's cKDTree recursed until the stack
+    # overflowed on BIM samples). Scope it to this function.
+    torch.set_flush_denormal(True)
+    try:
+        return _run_torch_mvs(model, images, cfg, log)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: DenseConfig,
+                   log: Callable[[str], None] | None = None) -> tuple[dict[str, MvsView], dict[str, np.ndarray], dict]:
     import time
 
-    torch.set_flush_denormal(True)
     times = {"load_s": 0.0, "sweep_s": 0.0, "consistency_s": 0.0}
     t = time.perf_counter()
     neighbours = select_source_views(model, cfg.num_source_views, cfg.min_triangulation_angle_deg)
