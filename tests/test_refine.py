@@ -86,6 +86,7 @@ def test_coarse_then_fine_write_composed_stages(toy_run) -> None:
     assert e["coarse"] < 0.3 * e["init"]
     assert e["fine"] < 0.25  # px at 80x60 (1 px at 320x240); the accuracy tests are the slow synthetic ones
     assert len(a2.history["fine"]["loss"]) == 40 and a2.history["coarse"]["steps"] == 100
+    assert set(data["history"]) == {"coarse", "fine"} and len(data["history"]["fine"]["loss"]) == 40
     assert a2.scale == pytest.approx(float(np.cbrt(np.linalg.det(np.asarray(a2.bim_to_sfm)[:3, :3]))))
     log = r["run"].read_log()
     assert log["stages"]["coarse"]["status"] == "ok" and log["stages"]["fine"]["status"] == "ok"
