@@ -88,8 +88,7 @@ def test_coarse_then_fine_write_composed_stages(toy_run) -> None:
     assert len(a2.history["fine"]["loss"]) == 40 and a2.history["coarse"]["steps"] == 100
     assert set(data["history"]) == {"coarse", "fine"} and len(data["history"]["fine"]["loss"]) == 40
     assert a2.scale == pytest.approx(float(np.cbrt(np.linalg.det(np.asarray(a2.bim_to_sfm)[:3, :3]))))
-    log = r["run"].read_log()
-    assert log["stages"]["coarse"]["status"] == "ok" and log["stages"]["fine"]["status"] == "ok"
+    assert "coarse" not in r["run"].read_log().get("stages", {})  # the orchestrator records stages, once
     # priors without M3: the fine stage says so, trains unmasked, and the silhouette terms are off
     a3 = run_fine(r["survey"], None, r["bim"], a1, r["priors"], fine_cfg.model_copy(update={"iterations": 2}), r["run"])
     assert "no M3" in a3.summary["fine"]["mask"] and a3.summary["fine"]["steps"] == 2
@@ -104,7 +103,6 @@ def test_divergence_keeps_the_previous_alignment(toy_run) -> None:
     with pytest.raises(DivergenceError):
         run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], bad, r["run"])
     assert r["run"].alignment_json.read_text() == before
-    assert r["run"].read_log()["stages"]["coarse"]["status"] == "failed"
 
 
 # --- synthetic surveys with ground-truth cameras (slow) ---------------------------------------------------

@@ -8,6 +8,7 @@ written, so the previous stage's alignment is never lost.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -233,7 +234,9 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
 
     run = run if isinstance(run, RunFolder) else RunFolder(run)
     t0 = time.perf_counter()
-    with run.stage(stage) as info:
+    # Stage records in run.json belong to the orchestrator (the flow, a benchmark), which names and
+    # times each stage once; ``info`` only collects this stage's facts.
+    with contextlib.nullcontext({}) as info:
         model = read_sparse_model(run.sfm_dir)
         mask_dir, mask_used = _mask_dir(priors, cfg, run)
         depth_dir = None

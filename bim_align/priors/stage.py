@@ -12,6 +12,7 @@ before any long stage.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -259,7 +260,9 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
     """M0 for every registered image, and calibrated inverse depth; cached per image."""
     t0 = time.perf_counter()
     run = run if isinstance(run, RunFolder) else RunFolder(run)
-    with run.stage("priors") as info:
+    # Stage records in run.json belong to the orchestrator (the flow, a benchmark), which names and
+    # times each stage once; ``info`` only collects this stage's facts.
+    with contextlib.nullcontext({}) as info:
         validate_models(cfg)
         sfm_dir = _sfm_dir(recon)
         sparse = read_sparse_model(sfm_dir)
@@ -378,7 +381,7 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
     if stage not in stages:
         raise InputError(f"alignment has no stage '{stage}' (it has {sorted(stages)}): run that stage first")
     T = np.asarray(stages[stage], np.float64)
-    with run.stage(f"masks_{stage}") as info:
+    with contextlib.nullcontext({}) as info:  # no run.json stage record: see run_m0_and_depth
         sfm_dir = _sfm_dir(recon)
         sparse = read_sparse_model(sfm_dir)
         bim_path = _file(bim, ("mesh", "bim"), "bim.ply", run.root / "bim" / "bim.ply")
