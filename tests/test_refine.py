@@ -17,6 +17,7 @@ from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import sample_surface
 from bim_align.align.refine import load_mesh, refine_alignment, run_coarse, run_fine, views_from_synthetic
 from bim_align.artifacts import AlignmentArtifact, BimArtifact, PriorsArtifact, SurveyArtifact
+from bim_align.config import resolve_config
 from bim_align.errors import DivergenceError
 from bim_align.run_folder import RunFolder, write_json_atomic
 
@@ -93,6 +94,13 @@ def test_coarse_then_fine_write_composed_stages(toy_run) -> None:
     a3 = run_fine(r["survey"], None, r["bim"], a1, r["priors"], fine_cfg.model_copy(update={"iterations": 2}), r["run"])
     assert "no M3" in a3.summary["fine"]["mask"] and a3.summary["fine"]["steps"] == 2
     assert any("silhouette term off" in n for n in a3.summary["fine"]["notes"])
+    # the quick fine preset drops the silhouette term only for masks from the projected-cloud segmenter
+    quick_fine = resolve_config("quick", None).fine.model_copy(update={"iterations": 2, "n_points": 500})
+    for segmenter, expected in (("projected_cloud", 0.0), ("synthetic_labels", quick_fine.lambda_silhouette)):
+        pri = with_m3.model_copy(update={"segmenter": segmenter})
+        a4 = run_fine(r["survey"], None, r["bim"], a1, pri, quick_fine, r["run"])
+        assert a4.summary["fine"]["lambda_silhouette"] == expected
+    assert quick_fine.lambda_silhouette > 0
 
 
 def test_divergence_keeps_the_previous_alignment(toy_run) -> None:

@@ -103,6 +103,9 @@ class TrainConfig(StageConfig):
     """Background the render is composited over: the photo itself (unbiased) or black (paper)."""
     lambda_silhouette: float = 30.0
     """Weight of the calibrated silhouette term (mesh mask at the current pose vs the target mask)."""
+    silhouette_with_projected_masks: float | None = None
+    """Silhouette weight used instead of ``lambda_silhouette`` when the mask comes from the no-weights
+    projected-cloud segmenter, whose outline is only as exact as its closing kernel (None: no change)."""
     calibrate_depth: bool = True
     """Take the depth residual's value from the mesh's own inverse depth at the current pose (unbiased)."""
     silhouette_band: float = 4.0
@@ -132,15 +135,19 @@ PRESETS: dict[str, dict[str, dict]] = {
         # leaves the scale-about-the-camera ambiguity (the paper's K = 1 relies on 30k steps averaging it).
         "coarse": {"n_points": 10000, "iterations": 150, "views_per_step": 4, "image_scale": 0.5,
                    "lr_start": 1e-1, "lr_end": 1e-2, "pyramid_levels": 2},
+        # Fine: with the no-weights M0 (projected building cloud) the silhouette term pulls the BIM onto
+        # a mask outline that is a pixel or so off. Measured through the whole pipeline, seeds 0-4:
+        # fine 1.68/1.92/1.31/2.26/2.93 px with weight 30, 0.94/0.71/0.74/0.81/0.79 px without. With
+        # exact masks the term is what keeps the fine stage at the truth (0.34 px drift without it).
         "fine": {"n_points": 20000, "iterations": 150, "views_per_step": 2, "lr_start": 2e-2, "lr_end": 2e-3,
-                 "mask": "M3", "early_stop_window": 10},
+                 "mask": "M3", "early_stop_window": 10, "silhouette_with_projected_masks": 0.0},
     },
     "default": {
         "bim": {}, "init": {}, "icp": {},
         "coarse": {"n_points": 100000, "iterations": 500, "views_per_step": 8, "image_scale": 0.5,
                    "pyramid_levels": 2},
         "fine": {"n_points": 200000, "iterations": 1500, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
-                 "mask": "M3", "early_stop_window": 50},
+                 "mask": "M3", "early_stop_window": 50, "silhouette_with_projected_masks": 0.0},
     },
     "paper": {
         "bim": {}, "init": {}, "icp": {},

@@ -239,6 +239,9 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
     with contextlib.nullcontext({}) as info:
         model = read_sparse_model(run.sfm_dir)
         mask_dir, mask_used = _mask_dir(priors, cfg, run)
+        if (cfg.silhouette_with_projected_masks is not None and priors is not None
+                and priors.segmenter == "projected_cloud" and mask_dir is not None):
+            cfg = cfg.model_copy(update={"lambda_silhouette": cfg.silhouette_with_projected_masks})
         depth_dir = None
         if priors is not None and priors.depth_dir:
             dd = Path(priors.depth_dir)
@@ -270,6 +273,7 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
             "stopped_early": out.result.stopped_early, "restarts": out.result.restarts, "mask": mask_used,
             "depth": "yes" if depth_dir is not None and cfg.lambda_depth > 0 else "no",
             "views": len(views), "n_gaussians": cfg.n_points, "views_per_step": cfg.views_per_step,
+            "lambda_silhouette": cfg.lambda_silhouette,
             "delta_scale": s, "delta_angle_deg": ang,
             "delta_translation": float(np.linalg.norm(out.result.delta[:3, 3])), "final_loss": out.result.final_loss,
             "notes": notes,
