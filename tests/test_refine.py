@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from test_report_support import write_colmap
 from test_trainer import make_scene, perturbation, reprojection_px
 
 from bim_align.align.config import TrainConfig
@@ -20,20 +21,6 @@ from bim_align.artifacts import AlignmentArtifact, BimArtifact, PriorsArtifact, 
 from bim_align.config import resolve_config
 from bim_align.errors import DivergenceError
 from bim_align.run_folder import RunFolder, write_json_atomic
-
-
-def _write_colmap(cams, sfm_dir: Path) -> None:
-    import pycolmap
-
-    sfm_dir.mkdir(parents=True, exist_ok=True)
-    rec = pycolmap.Reconstruction()
-    for i, c in enumerate(cams, start=1):
-        pc = pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height,
-                             params=[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]], camera_id=i)
-        rec.add_camera_with_trivial_rig(pc)
-        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(c.cam_from_world[:3, :3]), c.cam_from_world[:3, 3])
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=c.name, camera_id=i, image_id=i), pose)
-    rec.write(str(sfm_dir))
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +38,7 @@ def toy_run(tmp_path_factory: pytest.TempPathFactory):
         cv2.imwrite(str(img_dir / v.camera.name), cv2.cvtColor((v.image * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(run.mask_dir("M0") / f"{Path(v.camera.name).stem}.png"), (v.mask * 255).astype(np.uint8))
         np.save(run.depth_dir / f"{Path(v.camera.name).stem}.npy", v.inv_depth)
-    _write_colmap([v.camera for v in views], run.sfm_dir)
+    write_colmap([v.camera for v in views], run.sfm_dir)
     (run.root / "bim").mkdir()
     trimesh.Trimesh(V, F, process=False).export(run.root / "bim" / "bim.ply")
     bim = BimArtifact(run_dir=str(run.root))
