@@ -194,6 +194,8 @@ class AlignmentArtifact(Artifact):
     scale: float = 1.0
     units: dict[str, Any] = Field(default_factory=dict)
     init_candidates: list[InitCandidate] = Field(default_factory=list)
+    init_search: dict[str, Any] = Field(default_factory=dict)
+    """How the initial matrix was chosen: method "pca24" (the paper's 24 candidates) or "up_yaw"."""
     history: dict[str, Any] = Field(default_factory=dict)
     """Per-stage optimisation traces (loss, Sim(3) parameters), for reports."""
 

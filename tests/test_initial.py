@@ -138,4 +138,9 @@ def test_run_initial_writes_alignment_json_with_24_candidates(tmp_path):
     err = sim3.sim3_difference(np.asarray(doc["bim_to_sfm"]), T_true)
     assert err["rotation_deg"] < 6.0 and abs(err["scale_ratio"] - 1) < 0.04
     assert np.allclose(doc["stages"]["init"], doc["bim_to_sfm"])
+    # The ground plane gave a trusted up direction: the up-constrained yaw search chose the matrix,
+    # none of the 24 is marked chosen, and the record says how far the paper's best one lies.
+    assert doc["init_search"]["method"] == "up_yaw" and doc["init_search"]["up_source"] == "ground_plane"
+    assert not any(c["chosen"] for c in doc["init_candidates"])
+    assert doc["init_search"]["rotation_to_best_candidate_deg"] >= 0.0
     assert art.history["init"]["up_source"] == "ground_plane"

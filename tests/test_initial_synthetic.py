@@ -45,3 +45,25 @@ def test_quick_sites_seeds_0_to_9_rotation_within_15_degrees():
     print("rotation errors (deg):", np.round(errors, 2), f"{time.perf_counter() - t0:.1f} s")
     assert sum(e < 15.0 for e in errors) >= 9, errors
     assert all(scores_ok)
+
+
+def test_up_constrained_yaw_search_beats_the_24_pca_hypotheses():
+    # With the up direction known (the reconstruction's ground plane), only the yaw is searched: on
+    # the benchmark's MVS clouds the 24 PCA hypotheses were 2-37 deg off, this search 0.1-5 deg.
+    yaw_err, pca_err, scale_err = [], [], []
+    for seed in range(10):
+        B, A, T_true, up_b, up_s = case(seed, 5000)
+        res = initial_alignment(B, A, InitConfig(n_samples=5000), up_b, up_s)
+        assert res.method == "up_yaw" and abs(res.search["score"] - sum(res.search["ious"])) < 1e-9
+        d = sim3.sim3_difference(res.T, T_true)
+        yaw_err.append(d["rotation_deg"])
+        scale_err.append(d["scale_ratio"] - 1.0)
+        pca_err.append(sim3.rotation_angle_deg(res.candidates[res.best_index]["T"], T_true))
+        # Off by switch (and without trust in the up direction): the paper's 24 candidates decide.
+        off = initial_alignment(B, A, InitConfig(n_samples=5000, up_yaw_search=False), up_b, up_s)
+        assert off.method == "pca24" and np.allclose(off.T, off.candidates[off.best_index]["T"])
+    print("yaw search (deg):", np.round(yaw_err, 2), "scale:", np.round(scale_err, 3),
+          "24 PCA (deg):", np.round(pca_err, 2))
+    assert max(yaw_err) < 3.0, yaw_err
+    assert max(abs(e) for e in scale_err) < 0.05, scale_err
+    assert np.mean(yaw_err) < np.mean(pca_err)

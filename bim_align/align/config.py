@@ -38,7 +38,11 @@ class InitConfig(StageConfig):
     refine_steps_deg: list[float] = [10.0, 5.0, 2.0, 0.5]
     """Rotation steps of the local footprint-score search after PCA (empty: the paper's PCA only)."""
     refine_top: int = 3
-    """How many of the best PCA candidates get the local search."""
+    """How many of the best PCA candidates (and of the yaw sweep's best yaws) get the local search."""
+    up_yaw_search: bool = True
+    """With both up directions known: map the BIM's up onto the reconstruction's and search only the yaw (beyond the paper)."""
+    yaw_step_deg: float = 5.0
+    """Step of the up-constrained yaw sweep, before the local search."""
 
 
 class IcpConfig(StageConfig):

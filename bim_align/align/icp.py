@@ -106,7 +106,8 @@ def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: Alignm
     doc = json.loads(run.alignment_json.read_text()) if run.alignment_json.is_file() else {}
     doc.update({"bim_to_sfm": art.bim_to_sfm, "stages": {**doc.get("stages", {}), **art.stages},
                 "scale": art.scale, "units": art.units or doc.get("units", {}),
-                "init_candidates": doc.get("init_candidates", [c.model_dump() for c in art.init_candidates])})
+                "init_candidates": doc.get("init_candidates", [c.model_dump() for c in art.init_candidates]),
+                "init_search": doc.get("init_search", art.init_search)})
     write_json_atomic(run.alignment_json, doc)
     art.run_dir = str(run.root)
     art.add_file("alignment", run.alignment_json)

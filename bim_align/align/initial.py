@@ -56,6 +56,10 @@ from bim_align.errors import InputError
 from bim_align.run_folder import RunFolder, write_json_atomic
 
 
+TRUSTED_UP_SOURCES = ("ground_plane", "camera_image_up")
+"""Up directions measured from the reconstruction, good enough to constrain the rotation."""
+
+
 def cube_rotations() -> np.ndarray:
     """The 24 proper rotations of the cube: signed permutation matrices with det +1, [24,3,3].
 
@@ -137,15 +141,22 @@ class InitResult:
     """Chosen BIM -> SfM similarity."""
     scale: float
     best_index: int
-    """Index into ``candidates`` of the chosen one."""
+    """Index into ``candidates`` of the best of the 24 cube hypotheses (after the up tie-break)."""
     candidates: list[dict] = field(default_factory=list)
     """All 24: rotation_index, score, ious, up_cos (when the prior is known), matrix."""
     info: dict = field(default_factory=dict)
+    method: str = "pca24"
+    """"pca24": ``T`` is ``candidates[best_index]``; "up_yaw": ``T`` is ``search["T"]``."""
+    search: dict = field(default_factory=dict)
+    """The up-constrained yaw search's result when it ran: yaw_deg, score, ious, scale, T."""
 
 
 def initial_alignment(bim_points: np.ndarray, asbuilt_points: np.ndarray, cfg: InitConfig,
-                      up_bim: np.ndarray | None = None, up_sfm: np.ndarray | None = None) -> InitResult:
-    """The paper's initial alignment on two point sets (pure). Up vectors are optional (the prior)."""
+                      up_bim: np.ndarray | None = None, up_sfm: np.ndarray | None = None,
+                      up_yaw: bool = True) -> InitResult:
+    """The paper's initial alignment on two point sets (pure). Up vectors are optional (the prior);
+    with both given, ``cfg.up_yaw_search`` and ``up_yaw`` (the caller's trust in ``up_sfm``), the
+    up-constrained yaw search chooses the matrix."""
     B = np.asarray(bim_points, dtype=np.float64)
     A = np.asarray(asbuilt_points, dtype=np.float64)
     if len(B) < 10 or len(A) < 10:
@@ -200,7 +211,75 @@ def initial_alignment(bim_points: np.ndarray, asbuilt_points: np.ndarray, cfg: I
         info["tied"] = [int(i) for i in tied]
         best = int(max(tied, key=lambda i: (cands[i]["up_cos"], scores[i])))
     info["chosen"] = best
+    if use_prior and cfg.up_yaw_search and up_yaw:
+        found = up_yaw_search(B, A, s, np.asarray(up_bim, float), np.asarray(up_sfm, float), cfg)
+        info["method"] = "up_yaw"
+        return InitResult(found["T"], found["scale"], best, cands, info, "up_yaw", found)
+    info["method"] = "pca24"
     return InitResult(cands[best]["T"], s, best, cands, info)
+
+
+def gravity_frame(up: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Right-handed frame (columns x, y, z) with z = ``up`` and x the principal horizontal direction of P."""
+    z = up / np.linalg.norm(up)
+    H = P - P.mean(0)
+    H = H - np.outer(H @ z, z)
+    _, V = np.linalg.eigh(np.cov(H.T))
+    x = V[:, -1] - (V[:, -1] @ z) * z
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], 1)
+
+
+def up_yaw_search(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, up_sfm: np.ndarray,
+                  cfg: InitConfig) -> dict:
+    """Rotation constrained to map ``up_bim`` onto ``up_sfm``; the yaw about it maximises the footprint score.
+
+    Footprints are taken in the as-built gravity frame (plan = XY, elevations = XZ and YZ). After
+    the yaw is found the scale is re-estimated from both clouds' percentile extents along the same
+    (gravity-frame) axes, which is far less biased than comparing extents along each cloud's own
+    principal axes, and the yaw is refined at that scale.
+    """
+    pct = cfg.extent_percentile
+    Fa = gravity_frame(up_sfm, A)
+    Fb = gravity_frame(up_bim, B)
+    Qa = A @ Fa
+    ca = _box_centre(Qa, pct)
+    Bf = B @ Fb  # BIM in its own gravity frame: a yaw about z maps it into the as-built's
+
+    def evaluate(yaw: float, s: float) -> tuple[float, np.ndarray, np.ndarray]:
+        Qb = s * (Bf @ _axis_rotation(2, yaw).T)
+        t = ca - _box_centre(Qb, pct)
+        ious = footprint_ious(Qa, Qb + t, cfg.footprint_resolution, cfg.footprint_closing)
+        return float(ious.sum()), ious, t
+
+    def climb(yaw: float, s: float, steps: list[float]) -> tuple[float, float]:
+        best = evaluate(yaw, s)[0]
+        for step in steps:
+            improved = True
+            while improved:
+                improved = False
+                for sign in (1.0, -1.0):
+                    sc = evaluate(yaw + sign * step, s)[0]
+                    if sc > best + 1e-9:
+                        best, yaw, improved = sc, yaw + sign * step, True
+        return best, yaw
+
+    step = max(float(cfg.yaw_step_deg), 0.1)
+    sweep = [(evaluate(y, s0)[0], float(y)) for y in np.arange(0.0, 360.0, step)]
+    sweep.sort(reverse=True)
+    fine_steps = [d for d in cfg.refine_steps_deg if d < step] or [step / 4]
+    score, yaw = max(climb(y, s0, fine_steps) for _, y in sweep[: max(1, cfg.refine_top)])
+    # Scale from extents along common axes (the BIM turned into the as-built gravity frame).
+    Qb = Bf @ _axis_rotation(2, yaw).T
+    ext_a = np.percentile(Qa, 100 - pct, 0) - np.percentile(Qa, pct, 0)
+    ext_b = np.percentile(Qb, 100 - pct, 0) - np.percentile(Qb, pct, 0)
+    s = float(np.linalg.norm(ext_a) / np.linalg.norm(ext_b))
+    score, yaw = climb(yaw, s, fine_steps[-2:])
+    _, ious, t = evaluate(yaw, s)
+    R = Fa @ _axis_rotation(2, yaw) @ Fb.T
+    return {"yaw_deg": float(yaw % 360.0), "score": score, "ious": [float(x) for x in ious], "scale": s,
+            "scale_pca": s0, "sweep_best": [[round(sc, 4), y] for sc, y in sweep[:5]],
+            "T": sim3.sim3_matrix(s, R, Fa @ t)}
 
 
 def _axis_rotation(axis: int, deg: float) -> np.ndarray:
@@ -279,7 +358,7 @@ def _read_points(building: BuildingCloudArtifact) -> np.ndarray:
 def _write_alignment(run: RunFolder, art: AlignmentArtifact) -> None:
     """alignment.json in the ARCHITECTURE format (other stages' entries are kept)."""
     doc = {"bim_to_sfm": art.bim_to_sfm, "stages": art.stages, "scale": art.scale, "units": art.units,
-           "init_candidates": [c.model_dump() for c in art.init_candidates]}
+           "init_candidates": [c.model_dump() for c in art.init_candidates], "init_search": art.init_search}
     write_json_atomic(run.alignment_json, doc)
 
 
@@ -311,20 +390,30 @@ def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: Recons
             up_source = "no cameras or ground plane"
         if up_bim is None:
             up_source = "BIM up axis unknown (set bim.up_axis)"
-    res = initial_alignment(Bp, A, cfg, up_bim, up_sfm)
+    # The yaw search trusts the up direction only when it was measured (ground plane, image-up).
+    res = initial_alignment(Bp, A, cfg, up_bim, up_sfm, up_yaw=up_source in TRUSTED_UP_SOURCES)
     T = res.T.tolist()
     cands = [InitCandidate(rotation_index=c["rotation_index"], score=c["score"], ious=c["ious"],
-                           **({"up_cos": c["up_cos"]} if "up_cos" in c else {}), matrix=c["T"].tolist())
-             for c in res.candidates]
+                           **({"up_cos": c["up_cos"]} if "up_cos" in c else {}), matrix=c["T"].tolist(),
+                           chosen=res.method == "pca24" and i == res.best_index)
+             for i, c in enumerate(res.candidates)]
+    search = {"method": res.method, "best_candidate": int(res.candidates[res.best_index]["rotation_index"])}
+    if res.method == "up_yaw":
+        search.update({k: v for k, v in res.search.items() if k != "T"})
+        search["up_source"] = up_source
+        search["rotation_to_best_candidate_deg"] = sim3.rotation_angle_deg(
+            sim3.decompose_sim3(res.T)[1], sim3.decompose_sim3(res.candidates[res.best_index]["T"])[1])
     art = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=T, stages={"init": T}, scale=res.scale,
                             units={"bim": bim.units, "alpha_cm_per_bim_unit": bim.alpha_cm_per_bim_unit},
-                            init_candidates=cands)
+                            init_candidates=cands, init_search=search)
     art.history["init"] = {**res.info, "up_source": up_source, "seed": seed}
     _write_alignment(run, art)
     art.add_file("alignment", run.alignment_json)
-    art.summary = {"rotation_index": res.candidates[res.best_index]["rotation_index"],
-                   "score": res.candidates[res.best_index]["score"], "scale": res.scale, "up_source": up_source,
-                   "tied": res.info.get("tied", [])}
+    art.summary = {"method": res.method, "rotation_index": res.candidates[res.best_index]["rotation_index"],
+                   "score": res.search.get("score", res.candidates[res.best_index]["score"]), "scale": res.scale,
+                   "up_source": up_source, "tied": res.info.get("tied", [])}
+    if res.method == "up_yaw":
+        art.summary["yaw_deg"] = res.search["yaw_deg"]
     art.wall_s = time.perf_counter() - t0
     return art
 

@@ -282,6 +282,7 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         art.wall_s = time.perf_counter() - t0
         payload = {"bim_to_sfm": art.bim_to_sfm, "stages": art.stages, "scale": art.scale, "units": art.units,
                    "init_candidates": [c.model_dump() for c in art.init_candidates],
+                   "init_search": art.init_search,
                    # Loss and Sim(3) traces per stage: the report plots them (an addition to the contract).
                    "history": art.history}
         write_json_atomic(run.alignment_json, payload)

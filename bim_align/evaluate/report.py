@@ -356,6 +356,13 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
             margin = float(order[0].get("score", 0)) - float(order[1].get("score", 0))
             doc.p(f"{len(cands)} candidates; the best leads the runner-up by {margin:.3g}"
                   + (" (a near tie: check the overlays of the initial stage)." if abs(margin) < 0.02 else "."))
+        search = (align or {}).get("init_search") or {}
+        if search.get("method") == "up_yaw":
+            doc.p(f"The matrix was chosen by the up-constrained yaw search (beyond the paper): the BIM's up axis "
+                  f"mapped onto the reconstruction's ({search.get('up_source', 'measured')}), yaw "
+                  f"{_num(search.get('yaw_deg'), '.1f')} deg, footprint score {_num(search.get('score'), '.3f')}, scale "
+                  f"{_num(search.get('scale'), '.6g')}; it lies {_num(search.get('rotation_to_best_candidate_deg'), '.1f')} deg from the "
+                  f"best of the 24 candidates below (rotation {search.get('best_candidate')}), which are kept for comparison.")
         png = plots.candidates_figure(cands, chosen)
         if png:
             _figure(doc, files_dir, run.root, "candidates.png", png, "Score of each initial rotation candidate")
@@ -467,6 +474,10 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
                    "n_overlays": len(art.overlays), "fine_rmse_px_mean": fin}
     art.wall_s = time.perf_counter() - t0
     return art
+
+
+def _num(v: Any, spec: str) -> str:
+    return format(float(v), spec) if isinstance(v, (int, float)) and not isinstance(v, bool) else "?"
 
 
 def _f(v: Any) -> Any:
