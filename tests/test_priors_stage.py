@@ -8,7 +8,8 @@ import shutil
 import cv2
 import numpy as np
 import pytest
-from test_priors_helpers import BUILDING, make_scene, onnx_depth
+import trimesh
+from test_priors_helpers import TREE, BUILDING, make_scene, onnx_depth
 
 from bim_align.artifacts import (
     AlignmentArtifact,
@@ -19,6 +20,7 @@ from bim_align.artifacts import (
 )
 from bim_align.io.images import scan_survey
 from bim_align.priors.config import PriorsConfig
+from bim_align.priors.masks import MeshMaskRenderer, photo_consistent_masks, transform_points
 from bim_align.priors.masks import iou, read_mask
 from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
 from bim_align.run_folder import RunFolder
@@ -65,23 +67,53 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     T = scene.bim_to_world.copy()
     T[:3, 3] += [0.25, 0.0, 0.1]
     align = AlignmentArtifact(run_dir=str(scene.root), bim_to_sfm=T.tolist(), stages={"coarse": T.tolist()})
-    ref = run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
+    # The paper's M3 = M2 & M0 first (this scene's M0 is near exact: uniform walls and ground, no holes).
+    paper = cfg.model_copy(update={"m3_source": "M0"})
+    ref = run_refined_masks(survey, recon, bim, align, pri, paper, run, stage="coarse")
     assert set(ref.mask_dirs) == {"M0", "M1", "M2", "M3"} and ref.summary["masks_computed"] == 4
+    assert ref.summary["m3_source"] == "M0"
     m0, m1, m3 = (_mean_iou(scene.root, k, scene) for k in ("M0", "M1", "M3"))
     assert m0 > 0.85 and m1 > 0.8
     print(f"IoU M0 {m0:.3f} M1 {m1:.3f} M3 {m3:.3f}")
     assert m3 >= m1, (m0, m1, m3)
     assert json.loads(run.run_json.read_text())["priors"]["instance_segmenter"].startswith("superpixels")
+    # The default for a projected-cloud M0: M0 where the dense stage saw the pixel, photo-consistency
+    # in its holes; still better than M1.
+    ref = run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
+    assert ref.summary["m3_source"] == "photo_consistency" and ref.summary["masks_computed"] == 4
+    m3_pc = _mean_iou(scene.root, "M3", scene)
+    print(f"IoU M3 (photo-consistency in M0's holes) {m3_pc:.3f}")
+    assert m3_pc >= m1
+    # Photo-consistency itself: the tree in front of the building is in M1 in every view but has
+    # another colour than the wall behind it in the other views, so it is dropped; the wall is kept.
+    mesh = trimesh.load(scene.root / "bim" / "bim.ply", process=False)
+    names = list(scene.cameras)
+    cams = [scene.cameras[n] for n in names]
+    imgs = [cv2.imread(str(scene.root / "images" / n))[..., ::-1] for n in names]
+    pcm = photo_consistent_masks(MeshMaskRenderer(transform_points(T, mesh.vertices), mesh.faces), cams, imgs)
+    tree_in_m1 = tree_kept = wall = wall_kept = 0
+    for n, m in zip(names, pcm):
+        m1n = read_mask(scene.root / "priors" / "masks" / "M1" / f"{n[:-4]}.png")
+        tree = (scene.labels[n] == TREE) & m1n
+        tree_in_m1 += tree.sum()
+        tree_kept += (tree & m).sum()
+        w = (scene.labels[n] == BUILDING) & m1n
+        wall += w.sum()
+        wall_kept += (w & m).sum()
+    print(f"photo-consistent: tree pixels kept {tree_kept}/{tree_in_m1}, wall {wall_kept}/{wall}")
+    assert tree_in_m1 > 100 and tree_kept < 0.2 * tree_in_m1
+    assert wall_kept > 0.85 * wall
+    ref = run_refined_masks(survey, recon, bim, align, pri, paper, run, stage="coarse")  # back to the paper's
 
     # cached per image: a rerun computes nothing; one changed M0 recomputes only that view's masks
     again = run_m0_and_depth(survey, recon, dense, building, cfg, run)
     assert again.summary["computed"] == {"M0": 0, "depth": 0}
     assert again.dropped_depth_views == pri.dropped_depth_views
-    assert run_refined_masks(survey, recon, bim, align, again, cfg, run).summary["masks_computed"] == 0
+    assert run_refined_masks(survey, recon, bim, align, again, paper, run).summary["masks_computed"] == 0
     (scene.root / "priors" / "masks" / "M0" / f"{name[:-4]}.png").unlink()
     third = run_m0_and_depth(survey, recon, dense, building, cfg, run)
     assert third.summary["computed"] == {"M0": 1, "depth": 0}
-    assert run_refined_masks(survey, recon, bim, align, third, cfg, run).summary["masks_computed"] == 0  # same M0 bytes
+    assert run_refined_masks(survey, recon, bim, align, third, paper, run).summary["masks_computed"] == 0  # same M0 bytes
 
 
 def test_stub_segmenter_and_onnx_depth_with_dropped_views(scene, tmp_path):

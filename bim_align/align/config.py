@@ -143,7 +143,9 @@ PRESETS: dict[str, dict[str, dict]] = {
         # a mask outline that is a pixel or so off. Measured through the whole pipeline, seeds 0-4:
         # fine 1.68/1.92/1.31/2.26/2.93 px with weight 30, 0.94/0.71/0.74/0.81/0.79 px without. With
         # exact masks the term is what keeps the fine stage at the truth (0.34 px drift without it).
-        "fine": {"n_points": 20000, "iterations": 150, "views_per_step": 2, "lr_start": 2e-2, "lr_end": 2e-3,
+        # 250 steps: from the coarse result (about 2 px) 150 steps were still moving (seed 0, M3: 0.96 px at
+        # 150, 0.88 at 300), about 0.2 s a step.
+        "fine": {"n_points": 20000, "iterations": 250, "views_per_step": 2, "lr_start": 2e-2, "lr_end": 2e-3,
                  "mask": "M3", "early_stop_window": 10, "silhouette_with_projected_masks": 0.0},
     },
     "default": {

@@ -52,6 +52,17 @@ class PriorsConfig(StageConfig):
     """(height, width) of the instance encoder's input when the model's input size is dynamic."""
     instance_score_threshold: float = 0.5
     """Instances whose decoder score is below this are discarded."""
+    m3_source: Literal["auto", "M0", "photo_consistency"] = "auto"
+    """M3 = M2 intersect this: 'M0' (the paper); 'photo_consistency' (M0 where the dense stage measured the
+    pixel, elsewhere, in M0's MVS holes, the M1 pixels whose BIM surface colour agrees across the views that
+    see it, which drops occluders and unbuilt elements); 'auto' = photo_consistency when M0 is the
+    projected building cloud, else M0."""
+    photo_tolerance: float = 0.08
+    """Photo-consistency: largest mean absolute RGB difference (in [0, 1]) from the median over the views."""
+    photo_blur_px: int = 5
+    """Photo-consistency: Gaussian blur kernel applied before sampling colours (the pose is a pixel or two off)."""
+    photo_min_views: int = 3
+    """Photo-consistency: pixels whose surface point fewer views see are kept (nothing to compare with)."""
     superpixel_scale: float = 0.5
     """Felzenszwalb scale as a fraction of the image diagonal in pixels (larger = bigger segments)."""
     superpixel_min_size_fraction: float = 0.001

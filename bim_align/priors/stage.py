@@ -44,6 +44,7 @@ from bim_align.priors.instances import (
 )
 from bim_align.priors.masks import (
     MeshMaskRenderer,
+    photo_consistent_masks,
     read_mask,
     refine_with_instances,
     refine_with_labels,
@@ -229,6 +230,17 @@ class _Index:
         write_json_atomic(self.path, dict(sorted(self.data.items())))
 
 
+def _dense_seen(run: RunFolder, stem: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Pixels the dense stage measured a depth for (its depth map > 0); everywhere when there is no map."""
+    p = run.dense_dir / "depth" / f"{stem}.npy"
+    if not p.is_file():
+        return np.ones(shape, bool)
+    z = np.load(p)
+    if z.shape != tuple(shape):
+        z = cv2.resize(z.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+    return np.isfinite(z) & (z > 0)
+
+
 def _h(*parts: Any) -> str:
     return sha256_bytes(json.dumps(parts, sort_keys=True, default=str).encode())
 
@@ -390,7 +402,12 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
         inst = segmenter if segmenter is not None else make_instance_segmenter(cfg)
         inst_key = _h(inst.name, {k: _file_hash(Path(v)) for k, v in validate_models(cfg).items()
                                   if k.startswith("instance")}, cfg.instance_prompts, cfg.instance_score_threshold)
-        base_key = _h(T.tolist(), sha256_file(bim_path), sha256_tree(sfm_dir), inst_key, cfg.beta)
+        m3_source = cfg.m3_source if cfg.m3_source != "auto" else \
+            ("photo_consistency" if priors.segmenter == "projected_cloud" else "M0")
+        base_key = _h(T.tolist(), sha256_file(bim_path), sha256_tree(sfm_dir), inst_key, cfg.beta, m3_source)
+        if m3_source == "photo_consistency":  # every view's mask depends on every image
+            base_key = _h(base_key, sorted((r.name, r.sha256) for r in survey.images), cfg.photo_tolerance,
+                          cfg.photo_blur_px, cfg.photo_min_views)
         m0_dir = Path(priors.run_dir) / priors.mask_dirs.get("M0", "priors/masks/M0")
         dirs = {k: run.mask_dir(k) for k in ("M1", "M2", "M3")}
         for d in dirs.values():
@@ -398,14 +415,26 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
         index = _Index(run.priors_dir / "index.json")
         sha = {r.name: r.sha256 for r in survey.images}
         computed, kept_total, stats = 0, 0, []
-        for rec in survey.images:
-            cam = sparse.cameras.get(rec.name)
-            if cam is None:
-                continue
+        registered = [(rec, sparse.cameras[rec.name]) for rec in survey.images if rec.name in sparse.cameras]
+
+        def key(rec: Any, cam: Camera) -> str:
+            return _h(base_key, sha[rec.name], cam.to_json(), _file_hash(m0_dir / f"{Path(rec.name).stem}.png"))
+
+        def outputs(rec: Any) -> list[Path]:
+            return [dirs[k] / f"{Path(rec.name).stem}.png" for k in ("M1", "M2", "M3")]
+
+        photo: dict[str, np.ndarray] = {}
+        if m3_source == "photo_consistency" and not all(index.fresh(f"masks/{Path(r.name).stem}", key(r, c), *outputs(r))
+                                                        for r, c in registered):
+            pc = photo_consistent_masks(renderer, [c for _, c in registered],
+                                        [load_image(survey, r.name, c) for r, c in registered],
+                                        cfg.photo_tolerance, cfg.photo_blur_px, cfg.photo_min_views)
+            photo = {r.name: m for (r, _), m in zip(registered, pc)}
+        for rec, cam in registered:
             stem = Path(rec.name).stem
             m0_path = m0_dir / f"{stem}.png"
-            h = _h(base_key, sha[rec.name], cam.to_json(), _file_hash(m0_path))
-            outs = [dirs[k] / f"{stem}.png" for k in ("M1", "M2", "M3")]
+            h = key(rec, cam)
+            outs = outputs(rec)
             if index.fresh(f"masks/{stem}", h, *outs):
                 continue
             m0 = read_mask(m0_path)
@@ -418,7 +447,12 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
             if m0.shape != m1.shape:
                 raise InputError(f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: "
                                  "rerun run_m0_and_depth")
-            m3 = m2 & m0
+            if m3_source == "photo_consistency":
+                # M0 where the dense reconstruction saw the pixel, photo-consistency in M0's holes
+                seen = _dense_seen(run, stem, m0.shape)
+                m3 = m2 & np.where(seen, m0, photo[rec.name])
+            else:
+                m3 = m2 & m0
             for p, m in zip(outs, (m1, m2, m3)):
                 write_mask(p, m)
             index.set(f"masks/{stem}", h)
@@ -431,7 +465,7 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
         art.mask_dirs.update({k: str(d.relative_to(run.root)) for k, d in dirs.items()})
         art.summary = dict(art.summary)
         art.summary.update({
-            "refined_stage": stage, "instance_segmenter": inst.name, "beta": cfg.beta,
+            "refined_stage": stage, "instance_segmenter": inst.name, "beta": cfg.beta, "m3_source": m3_source,
             "masks_computed": computed, "instances_kept": kept_total,
             "mean_M1_fraction": float(np.mean([s[0] for s in stats])) if stats else None,
             "mean_M3_fraction": float(np.mean([s[1] for s in stats])) if stats else None,
@@ -440,5 +474,5 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
         })
         art.wall_s = time.perf_counter() - t0
         info.update(instance_segmenter=inst.name, computed=computed)
-    run.note(priors={"instance_segmenter": inst.name, "refined_masks_stage": stage})
+    run.note(priors={"instance_segmenter": inst.name, "refined_masks_stage": stage, "m3_source": m3_source})
     return art
