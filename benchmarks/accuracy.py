@@ -44,10 +44,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-ROW_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale", "coarse": "Ours (coarse alignment)",
+ROW_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale",
+              "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)", "coarse": "Ours (coarse alignment)",
               "fine": "Ours (fine alignment)", "manual": "Manual baseline (30 pairs, 2 cm noise)",
               "oracle": "Oracle (ground truth in the SfM frame)"}
-ROWS = ("init", "icp", "coarse", "fine", "manual", "oracle")
+ROWS = ("init", "icp", "coarse_3dgs", "coarse", "fine", "manual", "oracle")
 STATS = (("rmse_px", "mean"), ("rmse_px", "median"), ("rmse_px", "p95"),
          ("rmse_cm", "mean"), ("rmse_cm", "median"), ("rmse_cm", "p95"))
 
@@ -286,7 +287,7 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
             continue
         res["trials"].append(t["tag"])
         res.setdefault("coarse_aligns", []).append(t["coarse_align"])
-        for k in ("coarse", "fine"):
+        for k in ("coarse_3dgs", "coarse", "fine"):
             if k in t["metrics"]:
                 res["metrics"][k].append(t["metrics"][k])
     fine_runs = [(stage_value(m, "rmse_px", "mean"), i) for i, m in enumerate(res["metrics"]["fine"])]
@@ -375,10 +376,12 @@ def table1(rows: dict[str, list[dict[str, Any]]], title: str) -> str:
     lines = [f"**{title}**", "", head]
     for r in ROWS:
         ms = rows.get(r, [])
+        if r == "coarse_3dgs" and not ms:
+            continue  # no ICP polish in this preset: the coarse row is the 3DGS result
         cells = []
         for g, s in STATS:
             vals = [v for v in (stage_value(m, g, s) for m in ms) if v is not None]
-            cells.append(fmt(vals, r in ("coarse", "fine") or len(vals) > 1))
+            cells.append(fmt(vals, r in ("coarse_3dgs", "coarse", "fine") or len(vals) > 1))
         lines.append(f"| {ROW_TITLES[r]} | " + " | ".join(cells) + f" | {len(ms)} |")
     return "\n".join(lines)
 

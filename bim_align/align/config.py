@@ -115,6 +115,13 @@ class TrainConfig(StageConfig):
     silhouette_band: float = 4.0
     """Half-width, in projected Gaussian sigmas, of the band about the mesh's own silhouette left out of
     the photometric and depth terms (0: keep it)."""
+    icp_polish: bool = False
+    """After this phase, ICP with scale against the building cloud from its result, kept when it stays within
+    the limits below; the pure 3DGS matrix is kept as stage '<phase>_3dgs' (beyond the paper)."""
+    icp_polish_max_deg: float = 3.0
+    """Largest rotation the ICP polish may apply."""
+    icp_polish_max_scale: float = 0.05
+    """Largest relative scale change the ICP polish may apply."""
     pyramid_levels: int = 1
     """Image pyramid levels (each halves the resolution; coarsest first, equal step shares)."""
     early_stop_window: int = 25
@@ -137,8 +144,10 @@ PRESETS: dict[str, dict[str, dict]] = {
         # measured on 2 loaded CPU cores, seed 0, GT cameras, 8 deg / 8 % / 0.4 m start (6.6 px):
         # coarse 150 x 0.33 s -> 1.3 px, fine 150 x 0.56 s -> 0.65 px. Fine K = 2: one view per step
         # leaves the scale-about-the-camera ambiguity (the paper's K = 1 relies on 30k steps averaging it).
+        # ICP polish: the coarse 3DGS result (1.5-2.1 px on the benchmark seeds) polished by ICP with scale
+        # against the building cloud: 0.56-0.67 px in under 2 s, and the fine stage starts from there.
         "coarse": {"n_points": 10000, "iterations": 150, "views_per_step": 4, "image_scale": 0.5,
-                   "lr_start": 1e-1, "lr_end": 1e-2, "pyramid_levels": 2},
+                   "lr_start": 1e-1, "lr_end": 1e-2, "pyramid_levels": 2, "icp_polish": True},
         # Fine: with the no-weights M0 (projected building cloud) the silhouette term pulls the BIM onto
         # a mask outline that is a pixel or so off. Measured through the whole pipeline, seeds 0-4:
         # fine 1.68/1.92/1.31/2.26/2.93 px with weight 30, 0.94/0.71/0.74/0.81/0.79 px without. With
@@ -151,7 +160,7 @@ PRESETS: dict[str, dict[str, dict]] = {
     "default": {
         "bim": {}, "init": {}, "icp": {},
         "coarse": {"n_points": 100000, "iterations": 500, "views_per_step": 8, "image_scale": 0.5,
-                   "pyramid_levels": 2},
+                   "pyramid_levels": 2, "icp_polish": True},
         "fine": {"n_points": 200000, "iterations": 1500, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
                  "mask": "M3", "early_stop_window": 50, "silhouette_with_projected_masks": 0.0},
     },

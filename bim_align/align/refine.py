@@ -262,12 +262,18 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         ang = math.degrees(math.acos(np.clip((np.trace(out.result.delta[:3, :3] / s) - 1) / 2, -1, 1)))
         art = alignment.model_copy(deep=True)
         art.run_dir = str(run.root)
+        polish = None
+        if cfg.icp_polish:
+            art.stages[f"{stage}_3dgs"] = T.tolist()
+            T, polish = _icp_polish(T, V, F, run, cfg)
+            notes.append(f"ICP polish: {polish['outcome']}")
         art.stages[stage] = T.tolist()
         art.bim_to_sfm = T.tolist()
         art.scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
         art.history[stage] = {**out.result.history, "steps": out.result.steps,
                               "stopped_early": out.result.stopped_early, "restarts": out.result.restarts,
-                              "time_per_step_s": out.result.time_per_step_s}
+                              "time_per_step_s": out.result.time_per_step_s,
+                              **({"icp_polish": polish} if polish is not None else {})}
         summary: dict[str, Any] = {
             "steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
             "stopped_early": out.result.stopped_early, "restarts": out.result.restarts, "mask": mask_used,
@@ -290,6 +296,40 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         info.update({"steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
                      "mask": mask_used, "restarts": out.result.restarts})
     return art
+
+
+def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg: TrainConfig
+                ) -> tuple[np.ndarray, dict[str, Any]]:
+    """ICP with scale from the 3DGS result against the building cloud; kept only when it stays near.
+
+    The 3DGS stage captures a start that ICP could not (tens of pixels off); from its result, about
+    2 px off, ICP converges to the cloud's own accuracy (0.56-0.68 px on the quick benchmark), which
+    the fine stage then refines further. A polish that moves more than ``cfg.icp_polish_max_deg`` or
+    ``cfg.icp_polish_max_scale`` is rejected: ICP then slid somewhere else, the 3DGS result stands.
+    """
+    from bim_align.align.config import IcpConfig
+    from bim_align.align.icp import icp_with_scale
+    from bim_align.align.sampling import sample_surface
+    from bim_align.align.sim3 import sim3_difference
+
+    if not run.building_ply.is_file():
+        return T, {"outcome": f"skipped: no building cloud at {run.building_ply}"}
+    import open3d as o3d
+
+    A = np.asarray(o3d.io.read_point_cloud(str(run.building_ply)).points, np.float64)
+    icfg = IcpConfig()
+    if len(A) < 100:
+        return T, {"outcome": f"skipped: the building cloud has {len(A)} points"}
+    if len(A) > icfg.n_samples:
+        A = A[np.random.default_rng(0).choice(len(A), icfg.n_samples, replace=False)]
+    B, _, N = sample_surface(V, F, icfg.n_samples, seed=0)
+    T_icp, info = icp_with_scale(B, A, T, icfg, source_normals=N)
+    d = sim3_difference(T_icp, T)
+    change = {"rotation_deg": float(d["rotation_deg"]), "scale_ratio": float(d["scale_ratio"])}
+    if not np.isfinite(T_icp).all() or d["rotation_deg"] > cfg.icp_polish_max_deg \
+            or abs(d["scale_ratio"] - 1.0) > cfg.icp_polish_max_scale:
+        return T, {"outcome": "rejected (moved too far)", "change": change, "passes": info["passes"]}
+    return T_icp, {"outcome": "applied", "change": change, "passes": info["passes"]}
 
 
 def run_coarse(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,

@@ -1,0 +1,68 @@
+"""The coarse stage's ICP polish: applied when it stays near the 3DGS result, rejected otherwise."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from bim_align.align import sim3
+from bim_align.align.config import TrainConfig
+from bim_align.align.refine import _icp_polish
+from bim_align.align.sampling import sample_surface
+from bim_align.run_folder import RunFolder
+
+
+def _building() -> trimesh.Trimesh:
+    # an L-shaped block with a tower: no symmetry ICP could slide along
+    parts = [trimesh.creation.box(extents=[20.0, 8.0, 6.0]), trimesh.creation.box(extents=[8.0, 14.0, 6.0]),
+             trimesh.creation.box(extents=[4.0, 4.0, 12.0])]
+    parts[0].apply_translation([10.0, 4.0, 3.0])
+    parts[1].apply_translation([4.0, 11.0, 3.0])
+    parts[2].apply_translation([16.0, 2.0, 6.0])
+    return trimesh.util.concatenate(parts)
+
+
+def test_icp_polish_applies_near_and_rejects_far(tmp_path):
+    mesh = _building()
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    rng = np.random.default_rng(3)
+    T_true = sim3.sim3_matrix(0.05, sim3.project_to_so3(rng.normal(size=(3, 3))), [1.0, -2.0, 0.5])
+    P = sim3.apply(T_true, sample_surface(V, F, 30000, seed=1)[0])
+    P = P + rng.normal(0, 0.002, P.shape)  # MVS-like noise (4 cm at this scale)
+    run = RunFolder(tmp_path / "run")
+    run.dense_dir.mkdir(parents=True)
+    o3d.io.write_point_cloud(str(run.building_ply), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P)))
+    cfg = TrainConfig(icp_polish=True)
+
+    def perturbed(deg: float, ds: float) -> np.ndarray:
+        axis = rng.normal(size=3)
+        R = _rot(axis, deg)
+        c = sim3.apply(T_true, V.mean(0)[None])[0]
+        D = sim3.sim3_matrix(1.0 + ds, R, c - (1.0 + ds) * R @ c)  # about the building's centre
+        return D @ T_true
+
+    near = perturbed(1.5, 0.02)
+    T, info = _icp_polish(near, V, F, run, cfg)
+    assert info["outcome"] == "applied"
+    before, after = sim3.sim3_difference(near, T_true), sim3.sim3_difference(T, T_true)
+    assert after["rotation_deg"] < 0.3 and abs(after["scale_ratio"] - 1) < 0.003, after
+    assert after["rotation_deg"] < before["rotation_deg"] / 4
+
+    far = perturbed(25.0, 0.0)
+    T, info = _icp_polish(far, V, F, run, cfg.model_copy(update={"icp_polish_max_deg": 3.0}))
+    if info["outcome"] != "applied":  # ICP moved more than 3 degrees: the 3DGS result stands
+        assert info["outcome"].startswith("rejected") and np.array_equal(T, far)
+    else:
+        assert info["change"]["rotation_deg"] <= 3.0
+
+    (run.building_ply).unlink()
+    T, info = _icp_polish(near, V, F, run, cfg)
+    assert info["outcome"].startswith("skipped") and np.array_equal(T, near)
+
+
+def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
+    import cv2
+
+    a = np.asarray(axis, float) / np.linalg.norm(axis) * np.radians(deg)
+    return cv2.Rodrigues(a)[0]
