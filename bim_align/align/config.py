@@ -153,16 +153,21 @@ PRESETS: dict[str, dict[str, dict]] = {
         # fine 1.68/1.92/1.31/2.26/2.93 px with weight 30, 0.94/0.71/0.74/0.81/0.79 px without. With
         # exact masks the term is what keeps the fine stage at the truth (0.34 px drift without it).
         # 250 steps: from the coarse result (about 2 px) 150 steps were still moving (seed 0, M3: 0.96 px at
-        # 150, 0.88 at 300), about 0.2 s a step.
+        # 150, 0.88 at 300), about 0.2 s a step. Depth weight 3: without the silhouette term the photometric
+        # interior alone left 0.4-0.77 px (0.66 px started at the truth, seed 4, even with exact masks);
+        # from the polished coarse results, seeds 0/1/2/4: lambda 0.1 -> 0.43/0.38/0.77/0.69 px,
+        # 1 -> -/-/0.53/0.48, 3 -> 0.46/0.51/0.25/0.27, 10 -> 0.56 (seed 0).
         "fine": {"n_points": 20000, "iterations": 250, "views_per_step": 2, "lr_start": 2e-2, "lr_end": 2e-3,
-                 "mask": "M3", "early_stop_window": 10, "silhouette_with_projected_masks": 0.0},
+                 "mask": "M3", "early_stop_window": 10, "silhouette_with_projected_masks": 0.0,
+                 "lambda_depth": 3.0},
     },
     "default": {
         "bim": {}, "init": {}, "icp": {},
         "coarse": {"n_points": 100000, "iterations": 500, "views_per_step": 8, "image_scale": 0.5,
                    "pyramid_levels": 2, "icp_polish": True},
         "fine": {"n_points": 200000, "iterations": 1500, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
-                 "mask": "M3", "early_stop_window": 50, "silhouette_with_projected_masks": 0.0},
+                 "mask": "M3", "early_stop_window": 50, "silhouette_with_projected_masks": 0.0,
+                 "lambda_depth": 3.0},
     },
     "paper": {
         "bim": {}, "init": {}, "icp": {},
