@@ -20,7 +20,7 @@ from bim_align.evaluate.config import EvaluateConfig
 from bim_align.evaluate.edges import DepthBuffer, draw_polylines, feature_edges, visible_edges
 from bim_align.run_folder import RunFolder, atomic_file
 
-STAGE_ORDER: tuple[str, ...] = ("init", "icp", "coarse", "fine", "manual", "oracle")
+STAGE_ORDER: tuple[str, ...] = ("init", "icp", "coarse_3dgs", "coarse", "fine", "manual", "oracle")
 """Order in which stages appear in overlays and reports (others follow, sorted)."""
 
 STAGE_COLORS_BGR: dict[str, tuple[int, int, int]] = {

@@ -28,8 +28,8 @@ from bim_align.evaluate.config import EvaluateConfig
 from bim_align.evaluate.overlays import OverlayResult, bim_mesh_path, ordered_stages, write_overlays
 from bim_align.run_folder import RunFolder, atomic_file
 
-ALIGN_STAGES = ("init", "icp", "coarse", "fine")
-STAGE_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale", "coarse": "Ours (coarse alignment)",
+ALIGN_STAGES = ("init", "icp", "coarse_3dgs", "coarse", "fine")
+STAGE_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale", "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)", "coarse": "Ours (coarse alignment)",
                 "fine": "Ours (fine alignment)", "manual": "Manual baseline", "oracle": "Oracle (ground truth)"}
 
 
@@ -328,7 +328,8 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
                 rows.append([st, None, None, None, f"invalid matrix: {e}"] + ([""] if T_oracle is not None else []))
         doc.table(["stage", "scale s", "rotation (deg)", "translation norm (SfM units)", "change from previous stage"]
                   + (["error vs oracle (rotation, scale, translation)"] if T_oracle is not None else []), rows)
-        absent = [s for s in ALIGN_STAGES if s not in stages and not (s == "icp" and not _icp_expected(log))]
+        absent = [s for s in ALIGN_STAGES if s not in stages and not (s == "icp" and not _icp_expected(log))
+                  and not (s == "coarse_3dgs" and not _polish_expected(log))]
         if absent:
             doc.p("Stages without a result in alignment.json: " + ", ".join(absent) + ".")
             missing.extend(f"alignment stage '{s}'" for s in absent)
@@ -488,6 +489,12 @@ def _icp_expected(log: dict[str, Any]) -> bool:
     cfg = log.get("config") if isinstance(log.get("config"), dict) else {}
     icp = cfg.get("icp") if isinstance(cfg.get("icp"), dict) else {}
     return bool(icp.get("enabled", False))
+
+
+def _polish_expected(log: dict[str, Any]) -> bool:
+    cfg = log.get("config") if isinstance(log.get("config"), dict) else {}
+    coarse = cfg.get("coarse") if isinstance(cfg.get("coarse"), dict) else {}
+    return bool(coarse.get("icp_polish", False))
 
 
 def _figure(doc: Doc, files_dir: Path, root: Path, name: str, png: bytes, caption: str) -> None:
