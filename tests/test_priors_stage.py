@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
-from test_priors_helpers import TREE, BUILDING, make_scene, onnx_depth
+from test_priors_helpers import BUILDING, TREE, make_scene, onnx_depth
 
 from bim_align.artifacts import (
     AlignmentArtifact,
@@ -20,8 +20,7 @@ from bim_align.artifacts import (
 )
 from bim_align.io.images import scan_survey
 from bim_align.priors.config import PriorsConfig
-from bim_align.priors.masks import MeshMaskRenderer, photo_consistent_masks, transform_points
-from bim_align.priors.masks import iou, read_mask
+from bim_align.priors.masks import MeshMaskRenderer, iou, photo_consistent_masks, read_mask, transform_points
 from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
 from bim_align.run_folder import RunFolder
 

@@ -55,7 +55,6 @@ from bim_align.artifacts import (
 from bim_align.errors import InputError
 from bim_align.run_folder import RunFolder, write_json_atomic
 
-
 TRUSTED_UP_SOURCES = ("ground_plane", "camera_image_up")
 """Up directions measured from the reconstruction, good enough to constrain the rotation."""
 
