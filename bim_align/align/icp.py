@@ -82,6 +82,17 @@ def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: 
                                        "direction": "as-built -> BIM, inverted"}
 
 
+def icp_mesh_to_cloud(vertices: np.ndarray, faces: np.ndarray, cloud: np.ndarray, T0: np.ndarray,
+                      cfg: IcpConfig) -> tuple[np.ndarray, dict]:
+    """``icp_with_scale`` from ``T0`` between ``cfg.n_samples`` seeded samples of the BIM mesh (with their
+    face normals) and at most as many points of the as-built cloud (a seeded subsample)."""
+    B, _, N = sample_surface(vertices, faces, cfg.n_samples, seed=0)
+    A = np.asarray(cloud, np.float64)
+    if len(A) > cfg.n_samples:
+        A = A[np.random.default_rng(0).choice(len(A), cfg.n_samples, replace=False)]
+    return icp_with_scale(B, A, T0, cfg, source_normals=N)
+
+
 def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: IcpConfig,
             run: RunFolder) -> AlignmentArtifact:
     """Stage "icp": ICP with scale from the alignment's current matrix; adds ``stages["icp"]``."""
@@ -91,11 +102,7 @@ def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: Alignm
     start_key = "init" if "init" in alignment.stages else None
     T_start = np.asarray(alignment.stages[start_key] if start_key else alignment.bim_to_sfm, dtype=np.float64)
     mesh = read_bim(bim)
-    B, _, N = sample_surface(mesh.vertices, mesh.faces, cfg.n_samples, seed=0)
-    A = _read_points(building)
-    if len(A) > cfg.n_samples:
-        A = A[np.random.default_rng(0).choice(len(A), cfg.n_samples, replace=False)]
-    T, info = icp_with_scale(B, A, T_start, cfg, source_normals=N)
+    T, info = icp_mesh_to_cloud(mesh.vertices, mesh.faces, _read_points(building), T_start, cfg)
     art = alignment.model_copy(deep=True)
     art.stages["icp"] = T.tolist()
     if cfg.chain:

@@ -308,8 +308,7 @@ def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg
     ``cfg.icp_polish_max_scale`` is rejected: ICP then slid somewhere else, the 3DGS result stands.
     """
     from bim_align.align.config import IcpConfig
-    from bim_align.align.icp import icp_with_scale
-    from bim_align.align.sampling import sample_surface
+    from bim_align.align.icp import icp_mesh_to_cloud
     from bim_align.align.sim3 import sim3_difference
 
     if not run.building_ply.is_file():
@@ -317,13 +316,9 @@ def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg
     import open3d as o3d
 
     A = np.asarray(o3d.io.read_point_cloud(str(run.building_ply)).points, np.float64)
-    icfg = IcpConfig()
     if len(A) < 100:
         return T, {"outcome": f"skipped: the building cloud has {len(A)} points"}
-    if len(A) > icfg.n_samples:
-        A = A[np.random.default_rng(0).choice(len(A), icfg.n_samples, replace=False)]
-    B, _, N = sample_surface(V, F, icfg.n_samples, seed=0)
-    T_icp, info = icp_with_scale(B, A, T, icfg, source_normals=N)
+    T_icp, info = icp_mesh_to_cloud(V, F, A, T, IcpConfig())
     d = sim3_difference(T_icp, T)
     change = {"rotation_deg": float(d["rotation_deg"]), "scale_ratio": float(d["scale_ratio"])}
     if not np.isfinite(T_icp).all() or d["rotation_deg"] > cfg.icp_polish_max_deg \
