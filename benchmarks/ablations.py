@@ -23,10 +23,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from refine import per_view_rmse, perturbation, survey
+from refine import per_view_rmse, scene
 
-from bim_align.align.gaussians import sample_surface, transform_points
-from bim_align.align.refine import load_mesh, refine_alignment, views_from_synthetic
+from bim_align.align.gaussians import transform_points
+from bim_align.align.refine import refine_alignment, views_from_synthetic
+from bim_align.align.sim3 import perturbation
 from bim_align.align.trainer import MeshSilhouette, TrainView
 from bim_align.config import resolve_config
 from bim_align.errors import DivergenceError
@@ -68,12 +69,8 @@ def main() -> None:
     t2: dict[int, list[np.ndarray | None]] = {k: [] for k in args.ks}
     t3: dict[str, list[np.ndarray]] = {"M1": [], "M3": []}
     for seed in args.seeds:
-        sv = survey(args.surveys, seed, args.preset)
-        V, F = load_mesh(sv.bim_path)
-        Tgt = sv.bim_to_world
-        pts = sample_surface(V, F, 3000, seed=7).points
-        cams = [sv.cameras[n] for n in sorted(sv.cameras)]
-        T0 = perturbation(8.0, 0.08, 0.4, (pts @ Tgt[:3, :3].T + Tgt[:3, 3]).mean(0), seed + 1) @ Tgt
+        sv, V, F, Tgt, pts, cams, centre = scene(args.surveys, seed, args.preset)
+        T0 = perturbation(8.0, 0.08, 0.4, centre, seed + 1) @ Tgt
         views = views_from_synthetic(sv)
         best, best_err = None, np.inf
         for k in args.ks:

@@ -25,21 +25,18 @@ sys.path.insert(0, str(ROOT))
 
 from bim_align.align.gaussians import sample_surface
 from bim_align.align.refine import load_mesh, refine_alignment, views_from_synthetic
-from bim_align.align.sim3_torch import similarity_matrix
+from bim_align.align.sim3 import perturbation
 from bim_align.config import resolve_config
 
 
-def perturbation(deg: float, ds: float, dt: float, centre: np.ndarray, seed: int) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(seed)
-    ax = rng.normal(size=3)
-    ax /= np.linalg.norm(ax)
-    R = Rotation.from_rotvec(np.radians(deg) * ax).as_matrix()
-    tv = rng.normal(size=3)
-    tv *= dt / np.linalg.norm(tv)
-    s = 1 + ds
-    return similarity_matrix(s, R, centre + tv - s * R @ centre)
+def scene(surveys: Path, seed: int, preset: str) -> tuple:
+    """A survey with its BIM mesh, true BIM -> world, 3000 BIM check points, cameras and the building centre."""
+    sv = survey(surveys, seed, preset)
+    V, F = load_mesh(sv.bim_path)
+    Tgt = sv.bim_to_world
+    pts = sample_surface(V, F, 3000, seed=7).points
+    cams = [sv.cameras[n] for n in sorted(sv.cameras)]
+    return sv, V, F, Tgt, pts, cams, (pts @ Tgt[:3, :3].T + Tgt[:3, 3]).mean(0)
 
 
 def per_view_rmse(T: np.ndarray, ref: np.ndarray, cams: list, pts: np.ndarray) -> np.ndarray:
@@ -85,12 +82,7 @@ def main() -> None:
     cfg = resolve_config(args.preset, None)
     rows = []
     for seed in args.seeds:
-        sv = survey(args.surveys, seed, args.preset)
-        V, F = load_mesh(sv.bim_path)
-        Tgt = sv.bim_to_world
-        pts = sample_surface(V, F, 3000, seed=7).points
-        cams = [sv.cameras[n] for n in sorted(sv.cameras)]
-        centre = (pts @ Tgt[:3, :3].T + Tgt[:3, 3]).mean(0)
+        sv, V, F, Tgt, pts, cams, centre = scene(args.surveys, seed, args.preset)
         T = perturbation(args.deg, args.ds, args.dt, centre, seed + 1) @ Tgt
         views = views_from_synthetic(sv)
         err = {"start": per_view_rmse(T, Tgt, cams, pts)}

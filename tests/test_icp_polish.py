@@ -35,12 +35,10 @@ def test_icp_polish_applies_near_and_rejects_far(tmp_path):
     o3d.io.write_point_cloud(str(run.building_ply), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P)))
     cfg = TrainConfig(icp_polish=True)
 
+    centre = sim3.apply(T_true, V.mean(0)[None])[0]
+
     def perturbed(deg: float, ds: float) -> np.ndarray:
-        axis = rng.normal(size=3)
-        R = _rot(axis, deg)
-        c = sim3.apply(T_true, V.mean(0)[None])[0]
-        D = sim3.sim3_matrix(1.0 + ds, R, c - (1.0 + ds) * R @ c)  # about the building's centre
-        return D @ T_true
+        return sim3.perturbation(deg, ds, 0.0, centre, seed=int(rng.integers(1 << 30))) @ T_true
 
     near = perturbed(1.5, 0.02)
     T, info = _icp_polish(near, V, F, run, cfg)
@@ -60,9 +58,3 @@ def test_icp_polish_applies_near_and_rejects_far(tmp_path):
     T, info = _icp_polish(near, V, F, run, cfg)
     assert info["outcome"].startswith("skipped") and np.array_equal(T, near)
 
-
-def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
-    import cv2
-
-    a = np.asarray(axis, float) / np.linalg.norm(axis) * np.radians(deg)
-    return cv2.Rodrigues(a)[0]

@@ -12,11 +12,12 @@ import pytest
 import torch
 import trimesh
 from test_report_support import write_colmap
-from test_trainer import make_scene, perturbation, reprojection_px
+from test_trainer import make_scene, reprojection_px
 
 from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import sample_surface
 from bim_align.align.refine import load_mesh, refine_alignment, run_coarse, run_fine, views_from_synthetic
+from bim_align.align.sim3 import perturbation
 from bim_align.artifacts import AlignmentArtifact, BimArtifact, PriorsArtifact, SurveyArtifact
 from bim_align.config import resolve_config
 from bim_align.errors import DivergenceError

@@ -12,12 +12,11 @@ import open3d as o3d
 import pytest
 import torch
 import trimesh
-from scipy.spatial.transform import Rotation
 
 from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import gaussians_from_mesh, sample_surface
 from bim_align.align.refine import refine_alignment
-from bim_align.align.sim3_torch import similarity_matrix
+from bim_align.align.sim3 import perturbation
 from bim_align.align.trainer import MeshSilhouette, TrainView, ViewBank, lr_at, pyramid_scale, train_phase
 from bim_align.cameras import Camera
 from bim_align.errors import DivergenceError
@@ -77,15 +76,6 @@ def make_scene(n_views: int = 10, width: int = 80, height: int = 60, seed: int =
     return V, F, views
 
 
-def perturbation(deg: float, ds: float, dt: float, centre: np.ndarray, seed: int = 1) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    ax = rng.normal(size=3)
-    ax /= np.linalg.norm(ax)
-    R = Rotation.from_rotvec(np.radians(deg) * ax).as_matrix()
-    tv = rng.normal(size=3)
-    tv *= dt / np.linalg.norm(tv)
-    s = 1 + ds
-    return similarity_matrix(s, R, centre + tv - s * R @ centre)
 
 
 def reprojection_px(T: np.ndarray, views: list[TrainView], pts: np.ndarray, ref: np.ndarray | None = None) -> float:

@@ -47,6 +47,22 @@ def sim3_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+def perturbation(deg: float, ds: float, dt: float, centre: np.ndarray, seed: int = 1) -> np.ndarray:
+    """A seeded similarity of known size about ``centre``: rotation by ``deg`` degrees about a random
+    axis, scale ``1 + ds``, and ``centre`` moved by ``dt`` in a random direction (tests, benchmarks)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    ax = rng.normal(size=3)
+    ax /= np.linalg.norm(ax)
+    R = Rotation.from_rotvec(np.radians(deg) * ax).as_matrix()
+    tv = rng.normal(size=3)
+    tv *= dt / np.linalg.norm(tv)
+    s = 1 + ds
+    centre = np.asarray(centre, dtype=np.float64).reshape(3)
+    return sim3_matrix(s, R, centre + tv - s * R @ centre)
+
+
 def decompose_sim3(T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """``(s, R, t)`` of a 4x4 similarity. ``R`` is re-orthonormalised so rounding never leaks in."""
     T = np.asarray(T, dtype=np.float64).reshape(4, 4)

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from bim_align.align.sim3 import sim3_matrix
+
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     """Unit quaternions wxyz [..., 4] -> rotation matrices [..., 3, 3]."""
@@ -75,11 +77,8 @@ def decompose_similarity(T: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     return s, A / s, T[:3, 3].copy()
 
 
-def similarity_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = s * np.asarray(R, dtype=np.float64)
-    T[:3, 3] = np.asarray(t, dtype=np.float64)
-    return T
+similarity_matrix = sim3_matrix
+"""4x4 matrix of ``x' = s R x + t`` (the numpy ``sim3.sim3_matrix``, kept under this name here)."""
 
 
 class Sim3(nn.Module):
