@@ -72,6 +72,10 @@ class RunFolder:
     @property
     def report_html(self) -> Path: return self.root / "report.html"
     @property
+    def progress_dir(self) -> Path: return self.root / "progress"
+    @property
+    def bim_frame_dir(self) -> Path: return self.root / "bim_frame"
+    @property
     def work_dir(self) -> Path:
         """Scratch space of stages (databases, undistorted images); not part of the contract."""
         return self.root / "work"
