@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Literal
 
+from pydantic import Field
+
 from bim_align.configbase import StageConfig
 
 
@@ -18,6 +20,41 @@ class BimConfig(StageConfig):
     """Units of a mesh file (mm, cm, m); IFC files carry their own."""
     up_axis: str | None = None
     """Up axis of a mesh file ('z', 'y', '-y', ...); IFC is always z, glTF defaults to y (its spec)."""
+
+
+class VerifyConfig(StageConfig):
+    """Scoring a pose by what the cameras saw (``bim_align.align.verify``) and what counts as confident."""
+
+    views: int = 12
+    """Registered views used (spread over the camera centres)."""
+    width: int = 80
+    """Verification render width in pixels (the height follows the camera's aspect)."""
+    depth_tolerance: float = 0.02
+    """BIM and observed depth agree within this fraction of the as-built building's diagonal."""
+    w_support: float = 1.0
+    """Weight of the depth-support term."""
+    w_silhouette: float = 0.5
+    """Weight of the visible-BIM vs building-pixels IoU."""
+    w_footprint: float = 0.25
+    """Weight of the paper's footprint score (divided by 3)."""
+    w_violation: float = 1.0
+    """Weight of the free-space violation term."""
+    w_back: float = 1.0
+    """Weight of the share of visible BIM pixels seen from the back of their face."""
+    min_score: float = 0.45
+    """Confidence is low below this verification score."""
+    min_support: float = 0.3
+    """Confidence is low below this depth support."""
+    max_violation: float = 0.15
+    """Confidence is low above this free-space violation."""
+    min_margin: float = 0.03
+    """Confidence is low when a materially different pose scores within this of the chosen one."""
+    min_up_cos: float = 0.9
+    """Confidence is low when a known BIM up axis lands farther from the as-built up than this cosine."""
+    distinct_deg: float = 5.0
+    """Poses at least this far apart in rotation (or ``distinct_scale`` in scale) are different answers."""
+    distinct_scale: float = 0.05
+    """Relative scale difference that makes two poses different answers."""
 
 
 class InitConfig(StageConfig):
@@ -43,6 +80,22 @@ class InitConfig(StageConfig):
     """With both up directions known: map the BIM's up onto the reconstruction's and search only the yaw (beyond the paper)."""
     yaw_step_deg: float = 5.0
     """Step of the up-constrained yaw sweep, before the local search."""
+    verify: VerifyConfig = Field(default_factory=VerifyConfig)
+    """How candidates (and every later stage) are scored against the photos; the init stage records it."""
+    verified: bool = True
+    """Hypothesise, refine each candidate by ICP and choose by verification against the photos (beyond the paper)."""
+    yaw_peaks: int = 2
+    """Distinct peaks of the yaw sweep kept per BIM up hypothesis, each with its 90/180/270-degree turns."""
+    scale_factors: list[float] = [1.0]
+    """Start scales of each candidate, as factors of its extent-based scale."""
+    candidate_icp_samples: int = 3000
+    """BIM samples (and at most as many cloud points) of each candidate's cheap ICP."""
+    candidate_icp_iterations: int = 30
+    """ICP iterations per pass of each candidate's cheap ICP."""
+    refit_top: int = 4
+    """Best verified candidates whose scale and centre are re-estimated from the visible BIM only."""
+    refit_iterations: int = 3
+    """Visible-set / scale / ICP rounds of that re-estimate."""
 
 
 class IcpConfig(StageConfig):
@@ -136,6 +189,12 @@ class TrainConfig(StageConfig):
     """Divergence: the smoothed loss exceeded this multiple of its early value."""
     history_points: int = 500
     """At most about this many history entries are kept per phase."""
+    keep_if_not_worse: bool = True
+    """Keep the phase's result only if it verifies at least as well as its start; else hand on the start."""
+    multi_start_margin: float = 0.05
+    """Coarse: when the initial candidates' verification margin is below this, start from the best few."""
+    multi_start_top: int = 3
+    """Coarse: how many of the best distinct initial candidates a multi-start runs from."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {
