@@ -18,11 +18,21 @@ from bim_align.align import config as align_cfg
 from bim_align.configbase import StageConfig
 from bim_align.errors import InputError
 from bim_align.evaluate import config as eval_cfg
+from bim_align.io import config as io_cfg
 from bim_align.priors import config as priors_cfg
 from bim_align.reconstruct import config as recon_cfg
 from bim_align.synthetic import config as synth_cfg
 
 PresetName = Literal["quick", "default", "paper"]
+
+
+class ConfigError(InputError):
+    """The config (preset, config file or overrides) is unusable; ``lines`` holds one message per
+    problem, each ``<field path>: <what is wrong>``."""
+
+    def __init__(self, lines: list[str]):
+        self.lines = list(lines)
+        super().__init__("\n".join(self.lines))
 PRESET_NAMES: tuple[str, ...] = ("quick", "default", "paper")
 
 
@@ -57,9 +67,12 @@ class PipelineConfig(StageConfig):
     """Masks and depth."""
     evaluate: eval_cfg.EvaluateConfig = Field(default_factory=eval_cfg.EvaluateConfig)
     """Overlays and reports."""
+    inputs: io_cfg.InputConfig = Field(default_factory=io_cfg.InputConfig)
+    """Limits the inputs are checked against before any stage runs (``bim_align.preflight``)."""
 
 
-_STAGE_PRESETS = (recon_cfg.PRESETS, align_cfg.PRESETS, priors_cfg.PRESETS, synth_cfg.PRESETS, eval_cfg.PRESETS)
+_STAGE_PRESETS = (recon_cfg.PRESETS, align_cfg.PRESETS, priors_cfg.PRESETS, synth_cfg.PRESETS, eval_cfg.PRESETS,
+                  io_cfg.PRESETS)
 
 
 def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -72,7 +85,7 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 def preset(name: str) -> PipelineConfig:
     """The named preset: 'quick' (CI, 2 CPU cores), 'default' (a laptop or one GPU), 'paper'."""
     if name not in PRESET_NAMES:
-        raise InputError(f"unknown preset {name!r}; choose one of {', '.join(PRESET_NAMES)}")
+        raise ConfigError([f"unknown preset {name!r}; choose one of {', '.join(PRESET_NAMES)}"])
     data: dict[str, Any] = {"preset": name}
     for table in _STAGE_PRESETS:
         data = _deep_merge(data, table.get(name, {}))
@@ -85,16 +98,16 @@ def load_overrides(path: str | Path) -> dict[str, Any]:
     """Read a YAML or JSON config file into a dict of overrides."""
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"config file {p} does not exist")
+        raise ConfigError([f"config file {p} does not exist"])
     try:
         text = p.read_text()
         data = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as e:
-        raise InputError(f"config file {p} does not parse: {e}") from e
+        raise ConfigError([f"config file {p} does not parse: {' '.join(str(e).split())}"]) from e
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise InputError(f"config file {p} must hold a mapping at the top level")
+        raise ConfigError([f"config file {p} must hold a mapping at the top level"])
     return data
 
 
@@ -115,5 +128,17 @@ def resolve_config(
     try:
         return PipelineConfig.model_validate(data)
     except ValidationError as e:
-        src = f" (from {config_file})" if config_file else ""
-        raise InputError(f"invalid config{src}: {e}") from e
+        raise ConfigError(error_lines(e, config_file)) from e
+
+
+def error_lines(e: ValidationError, source: str | Path | None = None) -> list[str]:
+    """One line per validation error: ``fine.iterations: Input should be ... (got -5, in c.yaml)``."""
+    lines = []
+    for err in e.errors():
+        loc = "".join(f"[{x}]" if isinstance(x, int) else f".{x}" for x in err["loc"]).lstrip(".") or "config"
+        msg = "is not a setting here (misspelt?)" if err["type"] == "extra_forbidden" else err["msg"]
+        got = repr(err.get("input"))
+        got = got if len(got) <= 60 else got[:57] + "..."
+        where = f", in {source}" if source else ""
+        lines.append(f"{loc}: {msg} (got {got}{where})")
+    return lines

@@ -18,7 +18,9 @@ Several files are merged into the first file's unit (one project's sub-models sh
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -27,7 +29,9 @@ import numpy as np
 from bim_align.align.config import BimConfig
 from bim_align.artifacts import BimArtifact
 from bim_align.errors import InputError
-from bim_align.io.ifc import ElementMesh, read_ifc, unit_name
+from bim_align.hashing import sha256_file
+from bim_align.io.ifc import (DEFAULT_MAX_ZIP_BYTES, DEFAULT_MAX_ZIP_RATIO, ElementMesh, read_ifc,
+                                 unit_name)
 from bim_align.run_folder import RunFolder, atomic_dir
 
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
@@ -172,22 +176,114 @@ def merge(meshes: list[ElementMesh]) -> ElementMesh:
                        base.units, base.metres_per_unit, [s for m in meshes for s in m.sources], base.up_axis)
 
 
-def read_bim_files(paths: list[str | Path], cfg: BimConfig) -> ElementMesh:
-    """Load and filter every file, then merge. Pure: writes nothing."""
+def check_geometry(mesh: ElementMesh, path: str | Path) -> None:
+    """Refuse a mesh that cannot be aligned: no faces, non-finite vertices, bad indices, no area."""
+    n_v = len(mesh.vertices)
+    if len(mesh.faces) == 0 or n_v == 0:
+        raise InputError(f"{path}: the BIM has no triangle faces; export the model's surfaces")
+    bad = ~np.isfinite(mesh.vertices).all(axis=1)
+    if bad.any():
+        raise InputError(f"{path}: {int(bad.sum())} of {n_v} BIM vertices are not finite (NaN or inf); "
+                         "the export is broken: export it again")
+    if mesh.faces.min() < 0 or mesh.faces.max() >= n_v:
+        raise InputError(f"{path}: BIM faces refer to vertices that do not exist; export it again")
+    if not mesh_area(mesh.vertices, mesh.faces) > 0:
+        raise InputError(f"{path}: the BIM's triangles have no surface area (every face is degenerate); "
+                         "export it again")
+
+
+class _ParsedCache:
+    """The last parsed BIM files, keyed by content: the preflight parses them, the load-bim stage
+    (hours later, same process) takes them instead of parsing again. One set is held at a time."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._entries: dict[tuple[str, ...], ElementMesh] = {}
+
+    @staticmethod
+    def key(path: Path, cfg: BimConfig) -> tuple[str, ...]:
+        # Mesh files also read their sidecars beside them: they are part of the key.
+        sidecars = [c for c in (path.with_name(f"{path.stem}_elements.json"), path.with_name("bim_elements.json"),
+                                path.with_name("site.json")) if c.is_file()]
+        return (str(path.resolve()), sha256_file(path), *(f"{c.name}:{sha256_file(c)}" for c in sidecars),
+                cfg.model_dump_json())
+
+    def get(self, key: tuple[str, ...]) -> ElementMesh | None:
+        with self._lock:
+            m = self._entries.get(key)
+        return None if m is None else _copy(m)
+
+    def put(self, keys: list[tuple[str, ...]], meshes: list[ElementMesh]) -> None:
+        with self._lock:
+            self._entries = dict(zip(keys, meshes))
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries = {}
+
+
+def _copy(m: ElementMesh) -> ElementMesh:
+    return dataclasses.replace(m, vertices=m.vertices.copy(), faces=m.faces.copy(),
+                               face_element=m.face_element.copy(), element_ids=list(m.element_ids),
+                               element_classes=list(m.element_classes), sources=list(m.sources))
+
+
+_PARSED = _ParsedCache()
+
+
+def read_bim_file(path: str | Path, cfg: BimConfig, *, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
+                  max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> ElementMesh:
+    """Load, filter and check one BIM file (IFC, IFC-ZIP or mesh). Pure: writes nothing."""
+    p = _checked_path(path)
+    if p.suffix.lower() in IFC_SUFFIXES:  # an IFC's own length unit wins over cfg.units: it is part of the file
+        m = read_ifc(p, cfg.include_classes, cfg.exclude_classes, cfg.exclude_ids,
+                     max_zip_bytes=max_zip_bytes, max_zip_ratio=max_zip_ratio)
+    else:
+        m = _filter(read_mesh_file(p, cfg.units, cfg.up_axis), cfg, str(p))
+    check_geometry(m, p)
+    return m
+
+
+def _checked_path(path: str | Path) -> Path:
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in IFC_SUFFIXES | MESH_SUFFIXES:
+        raise InputError(f"{p}: unsupported BIM format '{suffix}'; use IFC, IFC-ZIP, OBJ, PLY, STL, GLB or GLTF")
+    if not p.is_file():
+        raise InputError(f"{p}: BIM file not found")
+    return p
+
+
+def read_bim_meshes(paths: list[str | Path], cfg: BimConfig, *, keep: bool = False,
+                    max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
+                    max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> list[ElementMesh]:
+    """Every file read by ``read_bim_file``, each taken from the parse cache when its content is unchanged.
+
+    ``keep=True`` (the preflight) leaves the parsed meshes cached for the load-bim stage; otherwise
+    the cache is emptied afterwards so the meshes do not outlive the stage that needed them."""
     if not paths:
         raise InputError("no BIM file given; pass --bim FILE (IFC, IFC-ZIP, OBJ, PLY, STL, GLB)")
+    keys = [_ParsedCache.key(_checked_path(p), cfg) for p in paths]
     meshes = []
-    for p in paths:
-        p = Path(p)
-        suffix = p.suffix.lower()
-        if suffix in IFC_SUFFIXES:  # an IFC's own length unit wins over cfg.units: it is part of the file
-            m = read_ifc(p, cfg.include_classes, cfg.exclude_classes, cfg.exclude_ids)
-        elif suffix in MESH_SUFFIXES:
-            m = _filter(read_mesh_file(p, cfg.units, cfg.up_axis), cfg, str(p))
+    for p, k in zip(paths, keys):
+        m = _PARSED.get(k)
+        if m is None:
+            m = read_bim_file(p, cfg, max_zip_bytes=max_zip_bytes, max_zip_ratio=max_zip_ratio)
         else:
-            raise InputError(f"{p}: unsupported BIM format '{suffix}'; use IFC, IFC-ZIP, OBJ, PLY, STL, GLB or GLTF")
+            m.sources = [str(p)]  # as this caller named it
         meshes.append(m)
-    return merge(meshes)
+    if keep:
+        _PARSED.put(keys, [_copy(m) for m in meshes])
+    else:
+        _PARSED.clear()
+    return meshes
+
+
+def read_bim_files(paths: list[str | Path], cfg: BimConfig, *, keep: bool = False,
+                   max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
+                   max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> ElementMesh:
+    """Load, filter and check every file (``read_bim_meshes``), then merge. Pure: writes nothing."""
+    return merge(read_bim_meshes(paths, cfg, keep=keep, max_zip_bytes=max_zip_bytes, max_zip_ratio=max_zip_ratio))
 
 
 def write_bim(mesh: ElementMesh, out_dir: Path) -> None:
@@ -246,8 +342,11 @@ __all__ = [
     "merge",
     "mesh_area",
     "metres_per_unit",
+    "check_geometry",
     "read_bim",
+    "read_bim_file",
     "read_bim_files",
+    "read_bim_meshes",
     "read_mesh_file",
     "unit_name",
     "write_bim",

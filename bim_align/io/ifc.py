@@ -58,18 +58,62 @@ class ElementMesh:
         return None if self.metres_per_unit is None else 100.0 * self.metres_per_unit
 
 
-def _open_ifc(path: Path):
+STEP_END = b"END-ISO-10303-21;"
+DEFAULT_MAX_ZIP_BYTES = 2_000_000_000
+"""The default of ``InputConfig.max_zip_uncompressed_mb`` (2 GB)."""
+DEFAULT_MAX_ZIP_RATIO = 100.0
+"""The default of ``InputConfig.max_zip_ratio``: IFC text compresses 5-20x, a zip bomb 1000x."""
+_TAIL_BYTES = 4096
+
+
+def check_step_complete(path: Path, shown: Path | None = None) -> None:
+    """Refuse a STEP (.ifc) file that does not end with ``END-ISO-10303-21;``: it was cut off.
+
+    ifcopenshell opens a truncated file without a word and yields the elements before the cut."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(max(0, size - _TAIL_BYTES))
+        tail = f.read()
+    if STEP_END not in tail:
+        raise InputError(f"{shown or path}: the IFC file is truncated (it does not end with "
+                         f"{STEP_END.decode()}, {size} bytes); copy or export it again")
+
+
+def _extract_capped(z: zipfile.ZipFile, info: zipfile.ZipInfo, dest: Path, path: Path,
+                    max_bytes: int, max_ratio: float) -> Path:
+    """Extract one entry, refusing a zip bomb from its header first and counting bytes while writing
+    (a forged header cannot make it write more than ``max_bytes``)."""
+    ratio = info.file_size / max(info.compress_size, 1)
+    if info.file_size > max_bytes or ratio > max_ratio:
+        raise InputError(f"{path}: {info.filename} would unpack to {info.file_size / 1e6:.0f} MB "
+                         f"({ratio:.0f}x its compressed size); the limits are {max_bytes / 1e6:g} MB and "
+                         f"{max_ratio:g}x (inputs.max_zip_uncompressed_mb, inputs.max_zip_ratio)")
+    out = dest / "model.ifc"
+    written = 0
+    with z.open(info) as src, open(out, "wb") as dst:
+        while chunk := src.read(1 << 20):
+            written += len(chunk)
+            if written > max_bytes:
+                raise InputError(f"{path}: {info.filename} unpacks to more than {max_bytes / 1e6:g} MB "
+                                 "(inputs.max_zip_uncompressed_mb); its zip header understates it")
+            dst.write(chunk)
+    return out
+
+
+def _open_ifc(path: Path, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES, max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO):
     import ifcopenshell
 
     try:
         if path.suffix.lower() == ".ifczip" or zipfile.is_zipfile(path):
             with zipfile.ZipFile(path) as z:
-                names = [n for n in z.namelist() if n.lower().endswith(".ifc")]
-                if not names:
+                infos = [i for i in z.infolist() if i.filename.lower().endswith(".ifc")]
+                if not infos:
                     raise InputError(f"{path}: the IFC-ZIP holds no .ifc file (it has {z.namelist()[:5]})")
                 with tempfile.TemporaryDirectory() as tmp:
-                    inner = Path(z.extract(names[0], tmp))
+                    inner = _extract_capped(z, infos[0], Path(tmp), path, max_zip_bytes, max_zip_ratio)
+                    check_step_complete(inner, shown=Path(f"{path}!{infos[0].filename}"))
                     return ifcopenshell.open(str(inner))
+        check_step_complete(path)
         return ifcopenshell.open(str(path))
     except InputError:
         raise
@@ -84,13 +128,15 @@ def _is_class(entity, classes: list[str]) -> bool:
 
 def read_ifc(path: str | Path, include_classes: list[str] | None = None,
              exclude_classes: list[str] | None = None, exclude_ids: list[str] | None = None,
-             num_threads: int = 1, cut_openings: bool = True) -> ElementMesh:
+             num_threads: int = 1, cut_openings: bool = True, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
+             max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> ElementMesh:
     """Triangulate one IFC / IFC-ZIP file in its own length unit, keeping element id and class per face.
 
     ``include_classes`` (empty: all) and ``exclude_classes`` match subclasses too (``IfcWall``
     includes ``IfcWallStandardCase``). ``cut_openings=False`` keeps walls and slabs uncut (only for
     diagnostics: the as-built has the holes). Raises ``InputError`` naming the file when it does not parse,
-    or when nothing with geometry is left after filtering.
+    is truncated, is a zip bomb (``max_zip_bytes``, ``max_zip_ratio``), when the geometry iterator
+    fails, or when nothing with geometry is left after filtering.
     """
     import ifcopenshell.geom
     import ifcopenshell.util.unit
@@ -98,7 +144,7 @@ def read_ifc(path: str | Path, include_classes: list[str] | None = None,
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: BIM file not found")
-    f = _open_ifc(path)
+    f = _open_ifc(path, max_zip_bytes, max_zip_ratio)
     m_per_unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
     exclude_ids_set = set(exclude_ids or [])
     products = [p for p in f.by_type("IfcProduct") if getattr(p, "Representation", None) is not None]
@@ -116,27 +162,31 @@ def read_ifc(path: str | Path, include_classes: list[str] | None = None,
     settings = ifcopenshell.geom.settings()
     settings.set("use-world-coords", True)
     settings.set("disable-opening-subtractions", not cut_openings)
-    it = ifcopenshell.geom.iterator(settings, f, max(1, num_threads), include=products)
     verts, faces, face_el = [], [], []
     ids: list[str] = []
     classes: list[str] = []
     offset = 0
     to_units = 1.0 / m_per_unit  # the iterator works in metres
-    if it.initialize():
-        while True:
-            shape = it.get()
-            g = shape.geometry
-            v = np.asarray(g.verts, dtype=np.float64).reshape(-1, 3) * to_units
-            fa = np.asarray(g.faces, dtype=np.int64).reshape(-1, 3)
-            if len(fa):
-                verts.append(v)
-                faces.append(fa + offset)
-                face_el.append(np.full(len(fa), len(ids), dtype=np.int32))
-                ids.append(str(shape.guid))
-                classes.append(str(shape.type))
-                offset += len(v)
-            if not it.next():
-                break
+    try:
+        it = ifcopenshell.geom.iterator(settings, f, max(1, num_threads), include=products)
+        if it.initialize():
+            while True:
+                shape = it.get()
+                g = shape.geometry
+                v = np.asarray(g.verts, dtype=np.float64).reshape(-1, 3) * to_units
+                fa = np.asarray(g.faces, dtype=np.int64).reshape(-1, 3)
+                if len(fa):
+                    verts.append(v)
+                    faces.append(fa + offset)
+                    face_el.append(np.full(len(fa), len(ids), dtype=np.int32))
+                    ids.append(str(shape.guid))
+                    classes.append(str(shape.type))
+                    offset += len(v)
+                if not it.next():
+                    break
+    except Exception as e:  # the iterator raises RuntimeError (and its own types) on broken geometry
+        raise InputError(f"{path}: ifcopenshell's geometry iterator failed after {len(ids)} of {len(products)} "
+                         f"elements ({type(e).__name__}: {e}); repair or export the model again") from e
     if not faces:
         raise InputError(f"{path}: the IFC parsed but produced no triangles ({len(products)} elements); "
                          "check that it holds 3D body representations")

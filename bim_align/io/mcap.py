@@ -85,6 +85,26 @@ def _topics(reader: Any, schemas: set[str], wanted: list[str]) -> list[str]:
     return [t for t in found if not wanted or t in wanted]
 
 
+def image_topics(path: str | Path, cfg: McapConfig | None = None) -> list[str]:
+    """The log's compressed-image topics (from its summary: cheap); ``InputError`` naming the log if none."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    cfg = cfg or McapConfig()
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"MCAP file {path} does not exist")
+    try:
+        with open(path, "rb") as f:
+            topics = _topics(make_reader(f, decoder_factories=_decoders()), IMAGE_SCHEMAS, cfg.image_topics)
+    except McapError as e:
+        raise InputError(f"MCAP file {path} cannot be read ({e}); is it a complete .mcap log?") from e
+    if not topics:
+        raise InputError(f"MCAP file {path} has no compressed-image topic ({' or '.join(sorted(IMAGE_SCHEMAS))})"
+                         + (f" among {cfg.image_topics}" if cfg.image_topics else ""))
+    return topics
+
+
 def _local_xyz(fixes: list[_Fix], lat0: float, lon0: float) -> np.ndarray:
     """East/north/up metres around (lat0, lon0) (equirectangular: fine over a site's extent)."""
     lat = np.radians([f.lat for f in fixes])

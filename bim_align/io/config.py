@@ -1,0 +1,37 @@
+"""Limits on the inputs, checked before any expensive stage (``bim_align.preflight``)."""
+
+from __future__ import annotations
+
+from pydantic import Field, model_validator
+
+from bim_align.configbase import StageConfig
+
+
+class InputConfig(StageConfig):
+    max_image_megapixels: float = Field(200.0, gt=0)
+    """Photos above this many megapixels (read from the file header, never decoded) are refused."""
+    max_zip_uncompressed_mb: float = Field(2000.0, gt=0)
+    """An IFC-ZIP whose IFC would unpack to more than this many MB is refused before extraction."""
+    max_zip_ratio: float = Field(100.0, gt=1)
+    """An IFC-ZIP entry expanding more than this many times its compressed size is refused (a zip bomb)."""
+    min_bim_extent_m: float = Field(1.0, gt=0)
+    """A BIM whose largest extent is shorter than this, in metres of its units, is refused (units wrong?)."""
+    max_bim_extent_m: float = Field(2000.0, gt=0)
+    """A BIM whose largest extent is longer than this, in metres of its units, is refused (units wrong?)."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> InputConfig:
+        if self.min_bim_extent_m >= self.max_bim_extent_m:
+            raise ValueError("min_bim_extent_m must be smaller than max_bim_extent_m")
+        return self
+
+    @property
+    def max_image_pixels(self) -> int:
+        return int(self.max_image_megapixels * 1e6)
+
+    @property
+    def max_zip_bytes(self) -> int:
+        return int(self.max_zip_uncompressed_mb * 1e6)
+
+
+PRESETS: dict[str, dict[str, dict]] = {"quick": {"inputs": {}}, "default": {"inputs": {}}, "paper": {"inputs": {}}}
