@@ -39,7 +39,7 @@ PRESET_NAMES: tuple[str, ...] = ("quick", "default", "paper")
 class PipelineConfig(StageConfig):
     preset: str = "default"
     """Name of the preset this config started from."""
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     """Global seed; stage seeds derive from it."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Torch device for rendering and optimisation."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, PositiveFloat
 
 from bim_align.configbase import StageConfig
 
@@ -25,89 +25,89 @@ class BimConfig(StageConfig):
 class VerifyConfig(StageConfig):
     """Scoring a pose by what the cameras saw (``bim_align.align.verify``) and what counts as confident."""
 
-    views: int = 12
+    views: int = Field(12, ge=1)
     """Registered views used (spread over the camera centres)."""
-    width: int = 80
+    width: int = Field(80, ge=8)
     """Verification render width in pixels (the height follows the camera's aspect)."""
-    depth_tolerance: float = 0.02
+    depth_tolerance: float = Field(0.02, gt=0)
     """BIM and observed depth agree within this fraction of the as-built building's diagonal."""
-    w_support: float = 1.0
+    w_support: float = Field(1.0, ge=0)
     """Weight of the depth-support term."""
-    w_silhouette: float = 0.5
+    w_silhouette: float = Field(0.5, ge=0)
     """Weight of the visible-BIM vs building-pixels IoU."""
-    w_footprint: float = 0.25
+    w_footprint: float = Field(0.25, ge=0)
     """Weight of the paper's footprint score (divided by 3)."""
-    w_violation: float = 1.0
+    w_violation: float = Field(1.0, ge=0)
     """Weight of the free-space violation term."""
-    w_back: float = 1.0
+    w_back: float = Field(1.0, ge=0)
     """Weight of the share of visible BIM pixels seen from the back of their face."""
     min_score: float = 0.45
     """Confidence is low below this verification score."""
-    min_support: float = 0.3
+    min_support: float = Field(0.3, ge=0, le=1)
     """Confidence is low below this depth support."""
-    max_violation: float = 0.15
+    max_violation: float = Field(0.15, ge=0, le=1)
     """Confidence is low above this free-space violation."""
-    min_margin: float = 0.03
+    min_margin: float = Field(0.03, ge=0)
     """Confidence is low when a materially different pose scores within this of the chosen one."""
-    min_up_cos: float = 0.9
+    min_up_cos: float = Field(0.9, ge=-1, le=1)
     """Confidence is low when a known BIM up axis lands farther from the as-built up than this cosine."""
-    distinct_deg: float = 5.0
+    distinct_deg: float = Field(5.0, gt=0)
     """Poses at least this far apart in rotation (or ``distinct_scale`` in scale) are different answers."""
-    distinct_scale: float = 0.05
+    distinct_scale: float = Field(0.05, gt=0)
     """Relative scale difference that makes two poses different answers."""
 
 
 class InitConfig(StageConfig):
-    n_samples: int = 20000
+    n_samples: int = Field(20000, ge=100)
     """Points sampled on the BIM for scale, PCA and footprint scoring."""
-    footprint_resolution: int = 128
+    footprint_resolution: int = Field(128, ge=8)
     """Footprint raster cells along the scene's longest extent."""
     use_up_prior: bool = True
     """Break near-ties between candidates with the reconstruction's up direction (beyond the paper)."""
-    tie_tolerance: float = 0.05
+    tie_tolerance: float = Field(0.05, ge=0)
     """Candidates whose score is within this of the best are treated as tied."""
-    extent_percentile: float = 1.0
+    extent_percentile: float = Field(1.0, ge=0, lt=50)
     """Percent trimmed at each end of the principal-frame extents used for scale (robust to stray points)."""
-    footprint_closing: int = 1
+    footprint_closing: int = Field(1, ge=0)
     """Binary closing iterations applied to both footprints (fills gaps between sampled points)."""
-    uniform_cells: int = 64
+    uniform_cells: int = Field(64, ge=4)
     """Both clouds are voxel-thinned to this many cells along their longest extent before PCA (even density)."""
-    refine_steps_deg: list[float] = [10.0, 5.0, 2.0, 0.5]
+    refine_steps_deg: list[PositiveFloat] = [10.0, 5.0, 2.0, 0.5]
     """Rotation steps of the local footprint-score search after PCA (empty: the paper's PCA only)."""
-    refine_top: int = 3
+    refine_top: int = Field(3, ge=1)
     """How many of the best PCA candidates (and of the yaw sweep's best yaws) get the local search."""
     up_yaw_search: bool = True
     """With both up directions known: map the BIM's up onto the reconstruction's and search only the yaw (beyond the paper)."""
-    yaw_step_deg: float = 5.0
+    yaw_step_deg: float = Field(5.0, gt=0, le=180)
     """Step of the up-constrained yaw sweep, before the local search."""
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     """How candidates (and every later stage) are scored against the photos; the init stage records it."""
     verified: bool = True
     """Hypothesise, refine each candidate by ICP and choose by verification against the photos (beyond the paper)."""
-    yaw_peaks: int = 2
+    yaw_peaks: int = Field(2, ge=1)
     """Distinct peaks of the yaw sweep kept per BIM up hypothesis, each with its 90/180/270-degree turns."""
-    scale_factors: list[float] = [1.0]
+    scale_factors: list[PositiveFloat] = Field([1.0], min_length=1)
     """Start scales of each candidate, as factors of its extent-based scale."""
-    candidate_icp_samples: int = 3000
+    candidate_icp_samples: int = Field(3000, ge=10)
     """BIM samples (and at most as many cloud points) of each candidate's cheap ICP."""
-    candidate_icp_iterations: int = 30
+    candidate_icp_iterations: int = Field(30, ge=0)
     """ICP iterations per pass of each candidate's cheap ICP."""
-    refit_top: int = 4
+    refit_top: int = Field(4, ge=0)
     """Best verified candidates whose scale and centre are re-estimated from the visible BIM only."""
-    refit_iterations: int = 3
+    refit_iterations: int = Field(3, ge=0)
     """Visible-set / scale / ICP rounds of that re-estimate."""
 
 
 class IcpConfig(StageConfig):
     enabled: bool = False
     """Run the ICP-with-scale peer as a stage."""
-    max_iterations: int = 50
+    max_iterations: int = Field(50, ge=1)
     """ICP iterations per phase."""
-    distance_factor: float = 5.0
+    distance_factor: float = Field(5.0, gt=0)
     """Correspondence distance as a multiple of the building cloud's point spacing."""
-    coarse_fractions: list[float] = [0.1, 0.03]
+    coarse_fractions: list[PositiveFloat] = [0.1, 0.03]
     """Earlier point-to-point passes: correspondence distance as fractions of the building's diagonal."""
-    n_samples: int = 20000
+    n_samples: int = Field(20000, ge=100)
     """Points sampled on the BIM (and at most kept of the building cloud)."""
     chain: bool = False
     """Make ICP's result the run's bim_to_sfm (later stages start from it); default: a peer row only."""
@@ -116,84 +116,84 @@ class IcpConfig(StageConfig):
 class TrainConfig(StageConfig):
     """One 3DGS alignment phase (coarse or fine)."""
 
-    n_points: int = 500_000
+    n_points: int = Field(500_000, ge=100)
     """P: points sampled on the BIM for the Gaussian means."""
-    iterations: int = 500
+    iterations: int = Field(500, ge=1)
     """Optimisation steps."""
-    views_per_step: int = 20
+    views_per_step: int = Field(20, ge=1)
     """K: views whose mean loss is taken per step."""
-    lr_start: float = 1e-1
+    lr_start: float = Field(1e-1, gt=0)
     """Sim(3) learning rate at step 0 (after warm-up)."""
-    lr_end: float = 1e-2
+    lr_end: float = Field(1e-2, gt=0)
     """Sim(3) learning rate at the last step (exponential decay)."""
     mask: Literal["M0", "M1", "M3", "none"] = "M0"
     """Mask multiplied into the losses."""
-    image_scale: float = 1.0
+    image_scale: float = Field(1.0, gt=0, le=1)
     """Render resolution as a fraction of the survey images."""
-    lambda_dssim: float = 0.2
+    lambda_dssim: float = Field(0.2, ge=0, le=1)
     """Weight of D-SSIM inside the RGB loss."""
-    lambda_rgb: float = 1.0
+    lambda_rgb: float = Field(1.0, ge=0)
     """Weight of the RGB loss."""
-    lambda_depth: float = 0.1
+    lambda_depth: float = Field(0.1, ge=0)
     """Weight of the inverse-depth L1 loss."""
-    sh_degree: int = 0
+    sh_degree: int = Field(0, ge=0, le=3)
     """Spherical-harmonics degree of the Gaussian colours."""
-    seed: int = 0
+    seed: int = Field(0, ge=0)
     """Seed of the view sampler and of the point sampling."""
-    warmup_steps: int = 20
+    warmup_steps: int = Field(20, ge=0)
     """Sim(3) learning rate ramps up linearly over these steps while the colours settle."""
-    color_lr: float = 0.05
+    color_lr: float = Field(0.05, ge=0)
     """Adam learning rate of the Gaussian colours (RGB units)."""
     learn_geometry: bool = False
     """Also learn per-Gaussian opacity, scale and rotation (they grow to hide misalignment)."""
-    opacity_lr: float = 0.05
+    opacity_lr: float = Field(0.05, ge=0)
     """Adam learning rate of opacity logits when learn_geometry."""
-    shape_lr: float = 0.005
+    shape_lr: float = Field(0.005, ge=0)
     """Adam learning rate of log-scales and quaternions when learn_geometry."""
-    sigma_factor: float = 0.5
+    sigma_factor: float = Field(0.5, gt=0)
     """Initial Gaussian sigma as a multiple of the local sample spacing."""
-    flatness: float = 0.1
+    flatness: float = Field(0.1, gt=0, le=1)
     """Normal-axis sigma as a fraction of the in-plane sigma (flat disks on the surface)."""
-    opacity_init: float = 0.95
+    opacity_init: float = Field(0.95, gt=0, lt=1)
     """Initial Gaussian opacity."""
     composite: Literal["photo", "black"] = "photo"
     """Background the render is composited over: the photo itself (unbiased) or black (paper)."""
-    lambda_silhouette: float = 30.0
+    lambda_silhouette: float = Field(30.0, ge=0)
     """Weight of the calibrated silhouette term (mesh mask at the current pose vs the target mask)."""
-    silhouette_with_projected_masks: float | None = None
+    silhouette_with_projected_masks: float | None = Field(None, ge=0)
     """Silhouette weight used instead of ``lambda_silhouette`` when the mask comes from the no-weights
     projected-cloud segmenter, whose outline is only as exact as its closing kernel (None: no change)."""
     calibrate_depth: bool = True
     """Take the depth residual's value from the mesh's own inverse depth at the current pose (unbiased)."""
-    silhouette_band: float = 4.0
+    silhouette_band: float = Field(4.0, ge=0)
     """Half-width, in projected Gaussian sigmas, of the band about the mesh's own silhouette left out of
     the photometric and depth terms (0: keep it)."""
     icp_polish: bool = False
     """After this phase, ICP with scale against the building cloud from its result, kept when it stays within
     the limits below; the pure 3DGS matrix is kept as stage '<phase>_3dgs' (beyond the paper)."""
-    icp_polish_max_deg: float = 3.0
+    icp_polish_max_deg: float = Field(3.0, ge=0, le=180)
     """Largest rotation the ICP polish may apply."""
-    icp_polish_max_scale: float = 0.05
+    icp_polish_max_scale: float = Field(0.05, ge=0)
     """Largest relative scale change the ICP polish may apply."""
-    pyramid_levels: int = 1
+    pyramid_levels: int = Field(1, ge=1)
     """Image pyramid levels (each halves the resolution; coarsest first, equal step shares)."""
-    early_stop_window: int = 25
+    early_stop_window: int = Field(25, ge=0)
     """Steps between convergence checks (0: never stop early)."""
-    early_stop_tol: float = 1e-4
+    early_stop_tol: float = Field(1e-4, ge=0)
     """Stop when the building's bounding sphere moved less than this (in radii) over a window."""
-    max_restarts: int = 2
+    max_restarts: int = Field(2, ge=0)
     """Restarts from another seed at half the learning rate after a divergence."""
-    max_scale_change: float = 2.0
+    max_scale_change: float = Field(2.0, gt=1)
     """Divergence: the phase changed the scale by more than this factor."""
-    blowup_factor: float = 5.0
+    blowup_factor: float = Field(5.0, gt=1)
     """Divergence: the smoothed loss exceeded this multiple of its early value."""
-    history_points: int = 500
+    history_points: int = Field(500, ge=2)
     """At most about this many history entries are kept per phase."""
     keep_if_not_worse: bool = True
     """Keep the phase's result only if it verifies at least as well as its start; else hand on the start."""
-    multi_start_margin: float = 0.05
+    multi_start_margin: float = Field(0.05, ge=0)
     """Coarse: when the initial candidates' verification margin is below this, start from the best few."""
-    multi_start_top: int = 3
+    multi_start_top: int = Field(3, ge=1)
     """Coarse: how many of the best distinct initial candidates a multi-start runs from."""
 
 

@@ -30,8 +30,7 @@ from bim_align.align.config import BimConfig
 from bim_align.artifacts import BimArtifact
 from bim_align.errors import InputError
 from bim_align.hashing import sha256_file
-from bim_align.io.ifc import (DEFAULT_MAX_ZIP_BYTES, DEFAULT_MAX_ZIP_RATIO, ElementMesh, read_ifc,
-                                 unit_name)
+from bim_align.io.ifc import DEFAULT_MAX_ZIP_BYTES, DEFAULT_MAX_ZIP_RATIO, ElementMesh, read_ifc, unit_name
 from bim_align.run_folder import RunFolder, atomic_dir
 
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
@@ -338,11 +337,11 @@ def read_bim(bim: BimArtifact) -> ElementMesh:
 
 
 __all__ = [
+    "check_geometry",
     "load_bim",
     "merge",
     "mesh_area",
     "metres_per_unit",
-    "check_geometry",
     "read_bim",
     "read_bim_file",
     "read_bim_files",

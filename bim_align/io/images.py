@@ -82,9 +82,7 @@ def read_image_header(path: str | Path) -> tuple[ImageHeader | None, str | None]
             w, h = (int(v) for v in im.size)
             fmt = str(im.format or path.suffix.lstrip(".").upper())
             camera, focal = _exif_camera(im, w)
-    except OSError as e:  # PIL's UnidentifiedImageError is an OSError
-        return None, f"cannot be read as an image ({type(e).__name__}: {e})"
-    except Exception as e:  # a malformed header can raise anything from a plugin
+    except Exception as e:  # noqa: BLE001 - PIL's plugins raise anything on a malformed header
         return None, f"cannot be read as an image ({type(e).__name__}: {e})"
     return ImageHeader(path.name, w, h, fmt, camera, focal), None
 
@@ -95,7 +93,7 @@ def _exif_camera(im: Any, width: int) -> tuple[str | None, float | None]:
         sub = exif.get_ifd(0x8769) if hasattr(exif, "get_ifd") else {}
         f35 = sub.get(0xA405) or exif.get(0xA405)
         make, model = (str(exif.get(t) or "").strip("\x00 ") for t in (0x010F, 0x0110))
-    except Exception:
+    except Exception:  # noqa: BLE001 - a broken EXIF block only loses the camera name and focal length
         return None, None
     camera = " ".join(x for x in (make, model) if x) or None
     return camera, (float(f35) / 36.0 * width if f35 else None)

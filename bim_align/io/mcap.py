@@ -33,11 +33,11 @@ class McapConfig(StageConfig):
     """Image topics to read (empty: every compressed-image topic)."""
     gps_topics: list[str] = Field(default_factory=list)
     """GPS topics to read (empty: every NavSatFix / LocationFix topic)."""
-    min_interval_s: float = 0.0
+    min_interval_s: float = Field(0.0, ge=0)
     """Keep an image only when at least this long after the last kept one of its topic (0: no limit)."""
-    min_distance_m: float = 0.0
+    min_distance_m: float = Field(0.0, ge=0)
     """Keep an image only when the GPS position moved at least this far since the last kept one (0: off)."""
-    max_images: int | None = None
+    max_images: int | None = Field(None, ge=1)
     """Stop after this many kept images (None: all)."""
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, PositiveFloat, PositiveInt
 
 from bim_align.configbase import StageConfig
 
@@ -27,59 +27,59 @@ class PriorsConfig(StageConfig):
     """Path to the ONNX image encoder of the prompt-based instance segmenter."""
     instance_decoder: str | None = None
     """Path to the ONNX mask decoder of the prompt-based instance segmenter."""
-    beta: float = 0.9
+    beta: float = Field(0.9, ge=0, le=1)
     """Keep an instance mask when more than this fraction of its pixels lie inside M1."""
     depth_source: Literal["auto", "onnx", "dense"] = "auto"
     """Monocular ONNX depth (calibrated) or the dense reconstruction's depth maps."""
     depth_model: str | None = None
     """Path to an ONNX monocular inverse-depth model."""
-    min_calibration_points: int = 30
+    min_calibration_points: int = Field(30, ge=0)
     """Views with fewer visible SfM points are dropped from depth supervision."""
-    max_calibration_residual: float = 0.1
+    max_calibration_residual: float = Field(0.1, gt=0)
     """Views whose robust relative residual exceeds this are dropped."""
-    segmentation_input_size: list[int] = Field(default_factory=lambda: [512, 512])
+    segmentation_input_size: list[PositiveInt] = Field(default_factory=lambda: [512, 512], min_length=2, max_length=2)
     """(height, width) the ONNX segmenter's input is resized to when the model's input size is dynamic."""
-    segmentation_mean: list[float] = Field(default_factory=lambda: [0.485, 0.456, 0.406])
+    segmentation_mean: list[float] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)
     """Per-channel RGB mean subtracted from [0,1] pixels before segmentation (ImageNet, as SegFormer)."""
-    segmentation_std: list[float] = Field(default_factory=lambda: [0.229, 0.224, 0.225])
+    segmentation_std: list[PositiveFloat] = Field(default_factory=lambda: [0.229, 0.224, 0.225], min_length=3, max_length=3)
     """Per-channel RGB std dividing [0,1] pixels before segmentation."""
     instance_vocabulary: str | None = None
     """Path to a JSON list of the text prompts baked into the ONNX decoder, in prompt-id order."""
     instance_prompts: list[str] = Field(
         default_factory=lambda: [*PAPER_BACKGROUND_PROMPTS, "building", "wall", "slab", "column", "roof", "window"])
     """Text prompts whose instances refine M1 into M2."""
-    instance_input_size: list[int] = Field(default_factory=lambda: [1008, 1008])
+    instance_input_size: list[PositiveInt] = Field(default_factory=lambda: [1008, 1008], min_length=2, max_length=2)
     """(height, width) of the instance encoder's input when the model's input size is dynamic."""
-    instance_score_threshold: float = 0.5
+    instance_score_threshold: float = Field(0.5, ge=0, le=1)
     """Instances whose decoder score is below this are discarded."""
     m3_source: Literal["auto", "M0", "photo_consistency"] = "auto"
     """M3 = M2 intersect this: 'M0' (the paper); 'photo_consistency' (M0 where the dense stage measured the
     pixel, elsewhere, in M0's MVS holes, the M1 pixels whose BIM surface colour agrees across the views that
     see it, which drops occluders and unbuilt elements); 'auto' = photo_consistency when M0 is the
     projected building cloud, else M0."""
-    photo_tolerance: float = 0.08
+    photo_tolerance: float = Field(0.08, gt=0)
     """Photo-consistency: largest mean absolute RGB difference (in [0, 1]) from the median over the views."""
-    photo_blur_px: int = 5
+    photo_blur_px: int = Field(5, ge=0)
     """Photo-consistency: Gaussian blur kernel applied before sampling colours (the pose is a pixel or two off)."""
-    photo_min_views: int = 3
+    photo_min_views: int = Field(3, ge=1)
     """Photo-consistency: pixels whose surface point fewer views see are kept (nothing to compare with)."""
-    superpixel_scale: float = 0.5
+    superpixel_scale: float = Field(0.5, gt=0)
     """Felzenszwalb scale as a fraction of the image diagonal in pixels (larger = bigger segments)."""
-    superpixel_min_size_fraction: float = 0.001
+    superpixel_min_size_fraction: float = Field(0.001, ge=0, lt=1)
     """Smallest superpixel as a fraction of the image area."""
-    projection_close_factor: float = 2.0
+    projection_close_factor: float = Field(2.0, ge=0)
     """Closing kernel of the projected-cloud mask, in multiples of the projected point spacing."""
-    projection_depth_tolerance: float = 3.0
+    projection_depth_tolerance: float = Field(3.0, gt=0)
     """Building points further than this many point spacings behind the dense z-buffer are occluded."""
-    depth_input_size: list[int] = Field(default_factory=lambda: [518, 518])
+    depth_input_size: list[PositiveInt] = Field(default_factory=lambda: [518, 518], min_length=2, max_length=2)
     """(height, width) of the ONNX depth model's input when dynamic (multiples of 14 for ViT models)."""
-    depth_mean: list[float] = Field(default_factory=lambda: [0.485, 0.456, 0.406])
+    depth_mean: list[float] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)
     """Per-channel RGB mean of the depth model's normalisation."""
-    depth_std: list[float] = Field(default_factory=lambda: [0.229, 0.224, 0.225])
+    depth_std: list[PositiveFloat] = Field(default_factory=lambda: [0.229, 0.224, 0.225], min_length=3, max_length=3)
     """Per-channel RGB std of the depth model's normalisation."""
-    calibration_inlier_threshold: float = 0.05
+    calibration_inlier_threshold: float = Field(0.05, gt=0)
     """RANSAC inlier threshold on inverse depth, relative to the median target inverse depth."""
-    calibration_iterations: int = 200
+    calibration_iterations: int = Field(200, ge=1)
     """RANSAC hypotheses per view (seeded)."""
 
 

@@ -14,19 +14,19 @@ class SynthConfig(StageConfig):
     """Image width in pixels."""
     height: int = Field(240, ge=48)
     """Image height in pixels."""
-    n_correspondences_per_image: int = 8
+    n_correspondences_per_image: int = Field(8, ge=0)
     """Annotated 2D-3D correspondences per image (at most)."""
     n_pairs: int = Field(30, ge=0)
     """BIM/as-built 3D pairs for the manual baseline."""
-    pair_noise_m: float = 0.02
+    pair_noise_m: float = Field(0.02, ge=0)
     """Picking noise of the manual pairs, in metres."""
     hfov_deg: float = Field(60.0, gt=10.0, lt=120.0)
     """Horizontal field of view of the survey camera."""
     orbit_fraction: float = Field(0.875, gt=0.0, le=1.0)
     """Share of the photos on the oblique orbit; the rest fly straight passes."""
-    elevation_deg: float = 38.0
+    elevation_deg: float = Field(38.0, gt=0, lt=90)
     """Orbit elevation above the building centre (oblique UAV views)."""
-    pass_elevation_step_deg: float = 12.0
+    pass_elevation_step_deg: float = Field(12.0, ge=0, lt=90)
     """How much steeper the passes look than the orbit (kept under ~15 deg so they link)."""
     supersample: int = Field(2, ge=1, le=4)
     """Colour rays per pixel along each axis (anti-aliasing)."""
@@ -34,17 +34,17 @@ class SynthConfig(StageConfig):
     """Side of the building and ground texture atlases, in pixels (clutter gets half)."""
     jpeg_quality: int = Field(92, ge=50, le=100)
     """JPEG quality of the photos."""
-    noise_sigma: float = 1.5
+    noise_sigma: float = Field(1.5, ge=0)
     """Sensor noise, in 8-bit grey levels."""
-    exposure_jitter: float = 0.08
+    exposure_jitter: float = Field(0.08, ge=0, lt=1)
     """Per-photo exposure gain varies uniformly within 1 +- this."""
-    deviation_sigma_m: float = 0.008
+    deviation_sigma_m: float = Field(0.008, ge=0)
     """As-built deviation of each element from the BIM (rigid offset), standard deviation in metres."""
-    visibility_tol_rel: float = 0.0015
+    visibility_tol_rel: float = Field(0.0015, gt=0)
     """A feature is visible if its pixel's ray hits the building within this share of the building diagonal."""
-    disc_px: float = 3.0
+    disc_px: float = Field(3.0, ge=0)
     """Radius of the disc of pixels around a feature that must also see the building (at 320 px width; scales)."""
-    disc_depth_rel: float = 0.03
+    disc_depth_rel: float = Field(0.03, gt=0)
     """Those disc pixels must be within this relative depth of the feature (keeps off silhouettes)."""
 
 
