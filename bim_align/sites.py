@@ -13,35 +13,50 @@ surveys are uploaded to::
         survey_root: uploads/tower-a  # each sub-folder is one survey (images and/or .mcap files)
         preset: default
 
-A survey is *complete* when it holds a ``.complete`` marker, or when none of its accepted files
-changed for ``quiet_s`` seconds. It is processed at most once: a run claims it with an atomic
-``.claimed`` file in its run folder and leaves a ``.processed`` marker when it succeeds. Uploads
-are only read: nothing here deletes, moves or rewrites a user's files.
+A survey is *complete* when it holds a ``.complete`` marker, or (with a warning) when nothing in
+its folder changed for ``quiet_s`` seconds. Each version of an upload is processed exactly once:
+a run claims its run folder (``.claimed``, taken under an ``flock`` and kept alive by a heartbeat
+process), writes ``.processed`` with the upload's fingerprint when it succeeds, and an upload that
+changes after that is processed again as a new version in ``<survey>-v2``, ``<survey>-v3``, ...
+Uploads are only read: nothing here deletes, moves or rewrites a user's files.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
 import json
 import os
 import re
 import shutil
 import socket
+import subprocess
+import sys
 import time
+import uuid
+from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from bim_align.errors import InputError
+from bim_align import __version__
+from bim_align.errors import BimAlignError, InputError
 from bim_align.io.images import IMAGE_SUFFIXES
+from bim_align.run_folder import write_json_atomic
 
 MCAP_SUFFIXES = {".mcap"}
 COMPLETE_MARKER = ".complete"
 CLAIM_MARKER = ".claimed"
+CLAIM_LOCK = ".claim.lock"
 PROCESSED_MARKER = ".processed"
 FAILED_MARKER = ".failed"
+ATTEMPTS_MARKER = ".attempts"
+IDENTITY_MARKER = ".survey.json"
+"""Which upload (site, survey, version) a run folder belongs to; written on the first claim."""
 _ID = re.compile(r"^[a-z0-9][a-z0-9-]{0,62}$")
 
 
@@ -86,16 +101,29 @@ class SiteRegistry(BaseModel):
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
     runs_root: Path = Path("runs")
     """Where run folders go: ``runs_root/<site>/<survey>/``."""
-    quiet_s: float = 300.0
-    """A survey without a marker is complete when its files are unchanged this long (seconds)."""
+    quiet_s: float = Field(300.0, gt=0)
+    """A survey without a ``.complete`` marker is complete when nothing in its folder changed this long
+    (seconds). Long on purpose: a stalled copy must not pass for a finished one."""
     nightly_cron: str = "0 2 * * *"
     """Cron schedule of the nightly processing of every not-yet-processed survey."""
-    claim_stale_s: float = 24 * 3600.0
-    """A claim older than this is considered left by a crashed run and may be taken over."""
+    claim_heartbeat_s: float = Field(30.0, gt=0)
+    """How often a running survey refreshes its claim (seconds)."""
+    claim_stale_s: float = Field(600.0, gt=0)
+    """A claim whose heartbeat is older than this was left by a dead run and may be taken over
+    (seconds; at least 3 heartbeats). A live run's heartbeat keeps its claim however long it runs."""
+    max_attempts: int = Field(3, ge=1)
+    """Runs of one upload that may fail on errors not known to be deterministic before it is marked failed."""
     sites: dict[str, Site] = Field(default_factory=dict)
     """Site id -> site."""
     path: Path | None = None
     """The registry file this was read from."""
+
+    @model_validator(mode="after")
+    def _stale_after_heartbeats(self) -> SiteRegistry:
+        if self.claim_stale_s < 3 * self.claim_heartbeat_s:
+            raise ValueError(f"claim_stale_s ({self.claim_stale_s:g} s) must be at least 3 x claim_heartbeat_s "
+                             f"({self.claim_heartbeat_s:g} s), or a live run's claim could be taken over")
+        return self
 
     def site(self, site_id: str) -> Site:
         if site_id not in self.sites:
@@ -206,15 +234,26 @@ class SurveyState(BaseModel):
     path: str
     complete: bool
     reason: str
+    completeness: Literal["marker", "quiet_time"] | None = None
+    """What decided completeness: the ``.complete`` marker, or only that nothing changed for quiet_s."""
     accepted: list[str] = Field(default_factory=list)
     """Image and MCAP files that may be ingested (names relative to the survey folder)."""
     refused: dict[str, str] = Field(default_factory=dict)
     """Name -> why it is not ingested."""
+    stats: dict[str, tuple[int, int]] = Field(default_factory=dict)
+    """Accepted name -> (size in bytes, mtime in ns) when the folder was read: the upload's fingerprint."""
     newest_mtime: float | None = None
+    """Latest change of anything in the folder: its entries (hidden partial files too) and the folder itself."""
 
 
 def survey_state(survey_dir: str | Path, root: str | Path, quiet_s: float, now: float | None = None) -> SurveyState:
-    """Completeness of one survey folder under the upload ``root``."""
+    """Completeness of one survey folder under the upload ``root``.
+
+    Quiet time counts from the latest change of *anything* in the folder: the folder's own mtime
+    (an entry created, renamed or deleted), hidden partial files (``.IMG_1.jpg.part`` growing) and
+    refused files, not only the accepted files, whose mtimes ``cp -p``/``rsync -t`` set to the
+    camera's time and so say nothing about when they arrived.
+    """
     d = Path(survey_dir)
     now = time.time() if now is None else now
     why = None
@@ -228,32 +267,58 @@ def survey_state(survey_dir: str | Path, root: str | Path, quiet_s: float, now: 
         return SurveyState(name=d.name, path=str(d), complete=False, reason=f"survey folder refused: {why}")
     accepted: list[str] = []
     refused: dict[str, str] = {}
+    stats: dict[str, tuple[int, int]] = {}
     newest: float | None = None
+    newest_name = ""
     marker = False
+
+    def seen(p: Path) -> os.stat_result | None:
+        nonlocal newest, newest_name
+        try:
+            st = p.lstat()
+        except FileNotFoundError:  # renamed or removed while we looked: the folder's mtime covers it
+            return None
+        if newest is None or st.st_mtime >= newest:  # ties: name the entry, not the folder
+            newest, newest_name = st.st_mtime, p.name
+        return st
+
+    if d.is_dir():
+        seen(d)
     for p in sorted(d.iterdir()) if d.is_dir() else []:
-        if p.name.startswith(".") and p.name != COMPLETE_MARKER:
-            continue  # partial-upload temp files (.foo.jpg.part) and OS clutter
+        if p.name == COMPLETE_MARKER:
+            why = classify_upload(root, p)
+            if why is None:
+                marker = True
+            else:
+                refused[p.name] = why
+            continue
+        st = seen(p)
+        if st is None or p.name.startswith("."):
+            continue  # partial-upload temp files (.foo.jpg.part) and OS clutter: they only delay quiet time
         why = classify_upload(root, p)
         if why is not None:
             refused[p.name] = why
             continue
-        if p.name == COMPLETE_MARKER:
-            marker = True
-            continue
         accepted.append(p.name)
-        m = p.stat().st_mtime
-        newest = m if newest is None else max(newest, m)
+        stats[p.name] = (st.st_size, st.st_mtime_ns)
     if not accepted:
         return SurveyState(name=d.name, path=str(d), complete=False, reason="no image or MCAP files yet",
-                           refused=refused)
+                           refused=refused, newest_mtime=newest)
+    age = now - (newest if newest is not None else now)
+    completeness: Literal["marker", "quiet_time"] | None = None
     if marker:
-        complete, reason = True, f"{COMPLETE_MARKER} marker present"
-    elif newest is not None and now - newest >= quiet_s:
-        complete, reason = True, f"files unchanged for {now - newest:.0f} s (quiet time {quiet_s:.0f} s)"
+        complete, completeness, reason = True, "marker", f"{COMPLETE_MARKER} marker present"
+    elif age >= quiet_s:
+        complete, completeness = True, "quiet_time"
+        reason = (f"no {COMPLETE_MARKER} marker: nothing changed for {age:.0f} s (quiet time {quiet_s:.0f} s), "
+                  f"so taken as complete; if the upload resumes, the changed upload is processed again as a "
+                  f"new version. Upload tools should write {COMPLETE_MARKER} when done")
     else:
-        complete, reason = False, f"files changed {now - (newest or now):.0f} s ago (quiet time {quiet_s:.0f} s)"
-    return SurveyState(name=d.name, path=str(d), complete=complete, reason=reason, accepted=accepted,
-                       refused=refused, newest_mtime=newest)
+        complete = False
+        what = "the folder" if newest_name == d.name else newest_name
+        reason = f"files changed {age:.0f} s ago ({what}; quiet time {quiet_s:.0f} s)"
+    return SurveyState(name=d.name, path=str(d), complete=complete, reason=reason, completeness=completeness,
+                       accepted=accepted, refused=refused, stats=stats, newest_mtime=newest)
 
 
 def list_surveys(site: Site, quiet_s: float, now: float | None = None) -> list[SurveyState]:
@@ -265,118 +330,422 @@ def list_surveys(site: Site, quiet_s: float, now: float | None = None) -> list[S
             if (p.is_dir() or p.is_symlink()) and not p.name.startswith(".")]
 
 
+class UploadChangedError(BimAlignError):
+    """An accepted file changed between reading the survey folder and staging it: the upload is still moving."""
+
+
+class ClaimLostError(BimAlignError):
+    """This run's claim was taken over (its heartbeat went stale): another run owns the survey now."""
+
+
 def stage_upload(state: SurveyState, dest: str | Path) -> tuple[Path, Path | None]:
     """Give the run its own view of the accepted files: (image folder, MCAP file or None).
 
-    Files are hard-linked (copied across file systems) into ``dest``; the upload itself is never
-    touched, and refused files (symlinks, other types) never reach the pipeline.
+    ``dest`` is rebuilt from scratch every time (staged into a temporary sibling, then swapped in),
+    so a photo deleted from the upload is gone and a replaced one has its new content. Files are
+    hard-linked (copied across file systems); the upload itself is never touched, and refused files
+    (symlinks, other types) never reach the pipeline. Raises UploadChangedError when a file no
+    longer matches ``state`` (the upload is still being written).
     """
     dest = Path(dest)
-    dest.mkdir(parents=True, exist_ok=True)
     src_dir = Path(state.path)
     mcaps = [n for n in state.accepted if Path(n).suffix.lower() in MCAP_SUFFIXES]
     images = [n for n in state.accepted if n not in mcaps]
-    for name in images + mcaps:
-        src, dst = src_dir / name, dest / name
-        if dst.exists():
-            continue
-        try:
-            os.link(src, dst, follow_symlinks=False)
-        except OSError:
-            shutil.copy2(src, dst, follow_symlinks=False)
+    if not images and len(mcaps) > 1:
+        raise InputError(f"survey {src_dir} holds {len(mcaps)} MCAP files and no images; upload one log per survey")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    # Temporary names in run_folder's leftover pattern, so a killed staging is swept at the next start.
+    tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp.mkdir()
+    try:
+        for name in images + mcaps:
+            src, dst = src_dir / name, tmp / name
+            try:
+                try:
+                    os.link(src, dst, follow_symlinks=False)
+                except OSError:
+                    shutil.copy2(src, dst, follow_symlinks=False)
+                st = dst.lstat()
+            except FileNotFoundError as e:
+                raise UploadChangedError(f"survey {src_dir}: {name} disappeared while staging it") from e
+            want = state.stats.get(name)
+            if want is not None and (st.st_size, st.st_mtime_ns) != tuple(want):
+                raise UploadChangedError(f"survey {src_dir}: {name} changed while staging it")
+        # upload/ is wholly the service's (links to the user's files): swap the folder, do not merge.
+        old = dest.with_name(f".{dest.name}.{uuid.uuid4().hex[:8]}.old")
+        if dest.exists() or dest.is_symlink():
+            os.replace(dest, old)
+        os.replace(tmp, dest)
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old, ignore_errors=True)
+        elif old.exists() or old.is_symlink():
+            old.unlink()
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
     if images:
         return dest, None
-    if len(mcaps) > 1:
-        raise InputError(f"survey {src_dir} holds {len(mcaps)} MCAP files and no images; upload one log per survey")
     return dest, (dest / mcaps[0]) if mcaps else None
 
 
-# --- processed once -------------------------------------------------------------------------------
+# --- fingerprints -----------------------------------------------------------------------------------
+
+
+def upload_files(state: SurveyState) -> list[dict[str, Any]]:
+    """The accepted files as read: name, size, mtime (ns). Stored in ``.processed`` to say what was processed."""
+    out = []
+    for name in state.accepted:
+        if name in state.stats:
+            size, mtime_ns = state.stats[name]
+        else:  # a state built by hand
+            st = (Path(state.path) / name).stat()
+            size, mtime_ns = st.st_size, st.st_mtime_ns
+        out.append({"name": name, "size": int(size), "mtime_ns": int(mtime_ns)})
+    return out
+
+
+def upload_fingerprint(state: SurveyState) -> str:
+    """Names, sizes and modification times of a survey's accepted files: changes when the upload does."""
+    h = hashlib.sha256()
+    for f in upload_files(state):
+        h.update(f"{f['name']}\0{f['size']}\0{f['mtime_ns']}\n".encode())
+    return h.hexdigest()
+
+
+def inputs_fingerprint(site: Site, state: SurveyState) -> str:
+    """The upload plus everything else a run of it reads: the site's entry, its BIM/config/correspondence
+    files (size and mtime) and bim-align's version. A deterministic failure is retried when this changes
+    (a new photo, a fixed BIM or config, an upgrade), not every night."""
+    h = hashlib.sha256(upload_fingerprint(state).encode())
+    h.update(site.model_dump_json().encode())
+    for p in [*site.bim, site.config, site.correspondences]:
+        if p is None:
+            continue
+        try:
+            st = Path(p).stat()
+            h.update(f"{p}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        except OSError:
+            h.update(f"{p}\0missing\n".encode())
+    h.update(__version__.encode())
+    return h.hexdigest()
+
+
+# --- claims: one live run per run folder ----------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _claim_lock(run_dir: Path) -> Iterator[None]:
+    """Serialise claim decisions on one run folder across processes (released when the holder dies)."""
+    fd = os.open(run_dir / CLAIM_LOCK, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing drops the flock
+
+
+def _read_claim(marker: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(marker.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def claim_is_stale(run_dir: str | Path, stale_s: float, now: float | None = None) -> bool | None:
+    """None when the folder is not claimed; else whether its claim was left by a dead run: its heartbeat
+    (the claim file's mtime) is older than ``stale_s``, or the run outlived its recorded deadline."""
+    marker = Path(run_dir) / CLAIM_MARKER
+    info = _read_claim(marker)
+    if info is None:
+        return None
+    now = time.time() if now is None else now
+    try:
+        beat = marker.stat().st_mtime
+    except FileNotFoundError:
+        return None
+    deadline = info.get("deadline")
+    return now - beat > stale_s or (isinstance(deadline, (int, float)) and now > deadline)
+
+
+# The heartbeat is a separate tiny process, not a thread: native calls that hold the GIL (open3d's
+# DBSCAN in-process held it for its whole 0.6 s run on 200k points; minutes on a real site) would
+# silence a thread and let another worker take a live run's survey. It stops when its parent dies
+# (it is re-parented) or the claim is no longer ours.
+_HEARTBEAT = r"""
+import json, os, sys, time
+path, token, every, parent = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+while os.getppid() == parent:
+    try:
+        with open(path) as f:
+            mine = json.load(f).get("token") == token
+    except (OSError, ValueError):
+        mine = False
+    if not mine:
+        sys.exit(3)
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+    end = time.monotonic() + every
+    while os.getppid() == parent and time.monotonic() < end:
+        time.sleep(min(0.5, every))
+"""
+
+
+class Claim:
+    """A run's hold on one run folder: its token, the heartbeat that keeps it fresh, and release."""
+
+    def __init__(self, run_dir: Path, token: str, owner: str):
+        self.run_dir, self.token, self.owner = run_dir, token, owner
+        self._beat: subprocess.Popen[bytes] | None = None
+
+    @property
+    def marker(self) -> Path:
+        return self.run_dir / CLAIM_MARKER
+
+    def owned(self) -> bool:
+        """The claim file still carries this run's token (nobody took it over)."""
+        info = _read_claim(self.marker)
+        return bool(info) and info.get("token") == self.token
+
+    def start_heartbeat(self, every_s: float) -> None:
+        """Refresh the claim every ``every_s`` seconds from a helper process until ``stop_heartbeat``."""
+        if self._beat is None:
+            self._beat = subprocess.Popen(
+                [sys.executable, "-I", "-c", _HEARTBEAT, str(self.marker), self.token, str(every_s), str(os.getpid())],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def heartbeat_alive(self) -> bool:
+        return self._beat is not None and self._beat.poll() is None
+
+    def stop_heartbeat(self) -> None:
+        if self._beat is not None:
+            if self._beat.poll() is None:
+                self._beat.terminate()
+            try:
+                self._beat.wait(5)
+            except subprocess.TimeoutExpired:
+                self._beat.kill()
+                self._beat.wait()
+            self._beat = None
+
+    def release(self) -> None:
+        """Stop the heartbeat and drop the claim if it is still ours (the next trigger may take it)."""
+        self.stop_heartbeat()
+        with _claim_lock(self.run_dir):
+            if self.owned():
+                self.marker.unlink(missing_ok=True)
+
+    def __bool__(self) -> bool:
+        return True
+
+    def __repr__(self) -> str:
+        return f"Claim({self.run_dir}, owner={self.owner!r})"
+
+
+def claim(run_dir: str | Path, stale_s: float = 600.0, owner: str | None = None, *,
+          deadline_s: float | None = None, identity: dict[str, Any] | None = None) -> Claim | None:
+    """Claim a survey's run folder; None when it is processed or a live run holds it.
+
+    The decision (read the claim, judge it stale, write ours) happens under an ``flock`` on the
+    folder's ``.claim.lock``, so of any number of processes racing for a free or stale claim exactly
+    one wins. ``deadline_s`` caps the whole run (a backstop for a hung but living process; keep it
+    longer than the longest possible run). ``identity`` (site, survey, version) is recorded in the
+    folder the first time it is claimed.
+    """
+    d = Path(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    owner = owner or f"{socket.gethostname()}:{os.getpid()}"
+    with _claim_lock(d):
+        if is_processed(d):
+            return None
+        if claim_is_stale(d, stale_s) is False:
+            return None
+        now = time.time()
+        token = uuid.uuid4().hex
+        write_json_atomic(d / CLAIM_MARKER, {
+            "owner": owner, "token": token, "host": socket.gethostname(), "pid": os.getpid(),
+            "at": datetime.now(timezone.utc).isoformat(), "t": now,
+            "deadline": now + deadline_s if deadline_s else None})
+        if identity and not (d / IDENTITY_MARKER).is_file():
+            write_json_atomic(d / IDENTITY_MARKER, identity)
+    return Claim(d, token, owner)
+
+
+def release(run_dir: str | Path) -> None:
+    """Drop a folder's claim whoever holds it (prefer ``Claim.release``, which drops only its own)."""
+    d = Path(run_dir)
+    if d.is_dir():
+        with _claim_lock(d):
+            (d / CLAIM_MARKER).unlink(missing_ok=True)
+
+
+# --- processed once per upload version -----------------------------------------------------------
 
 
 def is_processed(run_dir: str | Path) -> bool:
     return (Path(run_dir) / PROCESSED_MARKER).is_file()
 
 
-def claim(run_dir: str | Path, stale_s: float = 24 * 3600.0, owner: str | None = None) -> bool:
-    """Atomically claim a survey's run folder; False when it is processed or another run holds it."""
+def _finish(d: Path, claim_: Claim | None) -> None:
+    if claim_ is not None:
+        claim_.release()
+    else:
+        release(d)
+
+
+def _check_owned(claim_: Claim | None) -> None:
+    if claim_ is not None and not claim_.owned():
+        claim_.stop_heartbeat()
+        raise ClaimLostError(f"run folder {claim_.run_dir}: the claim was taken over by another run "
+                             f"(this run's heartbeat went stale); its result is not marked")
+
+
+def mark_processed(run_dir: str | Path, info: dict[str, Any], state: SurveyState | None = None,
+                   claim: Claim | None = None) -> None:
+    """Write ``.processed`` (with the upload's fingerprint and files when ``state`` is given) and release.
+
+    With ``claim``, refuses (ClaimLostError) when the claim is no longer this run's."""
+    d = Path(run_dir)
+    _check_owned(claim)
+    data: dict[str, Any] = {"at": datetime.now(timezone.utc).isoformat(), **info}
+    if state is not None:
+        data.update(upload=upload_fingerprint(state), files=upload_files(state), completeness=state.completeness)
+    prior = _read_json(d / FAILED_MARKER)
+    if prior:
+        data["earlier_failure"] = prior
+    write_json_atomic(d / PROCESSED_MARKER, data)
+    (d / FAILED_MARKER).unlink(missing_ok=True)
+    (d / ATTEMPTS_MARKER).unlink(missing_ok=True)
+    _finish(d, claim)
+
+
+def processed_fingerprint(run_dir: str | Path) -> str | None:
+    """The upload fingerprint recorded in ``.processed`` (None for markers written before fingerprints)."""
+    fp = _read_json(Path(run_dir) / PROCESSED_MARKER).get("upload")
+    return fp if isinstance(fp, str) else None
+
+
+def mark_failed(run_dir: str | Path, state: SurveyState, error: str, site: Site | None = None,
+                claim: Claim | None = None) -> None:
+    """Remember that this upload failed for a reason retrying cannot fix, and release the claim.
+
+    Not retried until the upload (or, with ``site``, the site's BIM/config or bim-align) changes."""
     d = Path(run_dir)
     d.mkdir(parents=True, exist_ok=True)
-    if is_processed(d):
+    data: dict[str, Any] = {"at": datetime.now(timezone.utc).isoformat(), "error": error,
+                            "upload": upload_fingerprint(state)}
+    if site is not None:
+        data["inputs"] = inputs_fingerprint(site, state)
+    write_json_atomic(d / FAILED_MARKER, data)
+    (d / ATTEMPTS_MARKER).unlink(missing_ok=True)
+    _finish(d, claim)
+
+
+def failed_unchanged(run_dir: str | Path, state: SurveyState, site: Site | None = None) -> bool:
+    """True when the upload failed deterministically before and nothing it depends on changed since."""
+    data = _read_json(Path(run_dir) / FAILED_MARKER)
+    if not data:
         return False
-    marker = d / CLAIM_MARKER
-    info = json.dumps({"owner": owner or f"{socket.gethostname()}:{os.getpid()}",
-                       "at": datetime.now(timezone.utc).isoformat(), "t": time.time()})
-    for _ in range(2):
-        try:
-            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            try:
-                held = json.loads(marker.read_text()).get("t", 0.0)
-            except (OSError, ValueError):
-                held = marker.stat().st_mtime if marker.exists() else 0.0
-            if time.time() - float(held) < stale_s:
-                return False
-            marker.unlink(missing_ok=True)  # a crashed run's claim: take it over
+    if site is not None and "inputs" in data:
+        return data["inputs"] == inputs_fingerprint(site, state)
+    return data.get("upload") == upload_fingerprint(state)
+
+
+def record_attempt(run_dir: str | Path, site: Site, state: SurveyState, error: str) -> int:
+    """Count a failure that may be transient on these inputs; returns how many there were in a row."""
+    d = Path(run_dir)
+    fp = inputs_fingerprint(site, state)
+    data = _read_json(d / ATTEMPTS_MARKER)
+    if data.get("inputs") != fp:
+        data = {"inputs": fp, "errors": []}
+    data["errors"] = [*data.get("errors", []), {"at": datetime.now(timezone.utc).isoformat(), "error": error}][-5:]
+    data["count"] = int(data.get("count", 0)) + 1
+    write_json_atomic(d / ATTEMPTS_MARKER, data)
+    return data["count"]
+
+
+# --- which run folder an upload goes to -------------------------------------------------------------
+
+
+def version_dir(base: str | Path, version: int) -> Path:
+    """Version 1 of a survey is ``runs/<site>/<survey>``; later versions are ``<survey>-v<N>`` beside it."""
+    base = Path(base)
+    return base if version == 1 else base.with_name(f"{base.name}-v{version}")
+
+
+class SurveyPlan(BaseModel):
+    """What to do with a complete upload now, and in which run folder."""
+
+    model_config = ConfigDict(extra="forbid")
+    site: str
+    survey: str
+    version: int
+    run_dir: Path
+    action: Literal["process", "processed", "failed", "busy", "conflict"]
+    """process: claim run_dir and run; processed: the latest version holds this upload; failed: it failed
+    deterministically on the same inputs; busy: a live run holds run_dir; conflict: the folder is another upload's."""
+    reason: str
+    upload: str
+    """The upload's fingerprint."""
+
+
+def _identity(d: Path) -> dict[str, Any]:
+    return _read_json(d / IDENTITY_MARKER)
+
+
+def plan_survey(registry: SiteRegistry, site_id: str, state: SurveyState, now: float | None = None) -> SurveyPlan:
+    """Where and whether to process a complete upload: a new version when it changed after processing.
+
+    Reads only (the watcher may see the run folders read-only)."""
+    site = registry.site(site_id)
+    base = registry.run_dir(site_id, state.name)
+    fp = upload_fingerprint(state)
+
+    def plan(version: int, d: Path, action: str, reason: str) -> SurveyPlan:
+        return SurveyPlan(site=site_id, survey=state.name, version=version, run_dir=d, action=action,  # type: ignore[arg-type]
+                          reason=reason, upload=fp)
+
+    version, latest = 1, None
+    while True:
+        d = version_dir(base, version)
+        ident = _identity(d)
+        if ident and (ident.get("site"), ident.get("survey")) != (site_id, state.name):
+            if version == 1:
+                return plan(version, d, "conflict",
+                            f"run folder {d} belongs to {ident.get('site')}/{ident.get('survey')} "
+                            f"version {ident.get('version')}; rename the upload folder {state.path}")
+            version += 1  # another upload's folder happens to carry this name: skip the number
             continue
-        with os.fdopen(fd, "w") as f:
-            f.write(info)
-        return True
-    return False
-
-
-def release(run_dir: str | Path) -> None:
-    (Path(run_dir) / CLAIM_MARKER).unlink(missing_ok=True)
-
-
-def mark_processed(run_dir: str | Path, info: dict[str, Any]) -> None:
-    d = Path(run_dir)
-    tmp = d / f".{PROCESSED_MARKER}.tmp"
-    tmp.write_text(json.dumps({"at": datetime.now(timezone.utc).isoformat(), **info}, indent=2, default=str))
-    os.replace(tmp, d / PROCESSED_MARKER)
-    release(d)
-
-
-def upload_fingerprint(state: SurveyState) -> str:
-    """Names, sizes and modification times of a survey's accepted files: changes when the upload does."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for name in state.accepted:
-        st = (Path(state.path) / name).stat()
-        h.update(f"{name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()
-
-
-def mark_failed(run_dir: str | Path, state: SurveyState, error: str) -> None:
-    """Remember that this upload failed for a reason retrying cannot fix (bad input)."""
-    d = Path(run_dir)
-    d.mkdir(parents=True, exist_ok=True)
-    (d / FAILED_MARKER).write_text(json.dumps({"at": datetime.now(timezone.utc).isoformat(), "error": error,
-                                               "upload": upload_fingerprint(state)}, indent=2))
-    release(d)
-
-
-def failed_unchanged(run_dir: str | Path, state: SurveyState) -> bool:
-    """True when the upload failed deterministically before and has not changed since."""
-    p = Path(run_dir) / FAILED_MARKER
-    if not p.is_file():
-        return False
-    try:
-        return json.loads(p.read_text()).get("upload") == upload_fingerprint(state)
-    except (OSError, ValueError):
-        return False
+        if not is_processed(d):
+            break
+        latest = (version, d)
+        version += 1
+    if latest is not None:
+        done = processed_fingerprint(latest[1])
+        # a marker from before fingerprints were recorded counts as this upload: no mass reprocessing
+        if done is None or done == fp:
+            return plan(latest[0], latest[1], "processed", f"processed in {latest[1]}")
+    if failed_unchanged(d, state, site):
+        return plan(version, d, "failed", f"failed before on these inputs ({d / FAILED_MARKER}); "
+                                          "change the upload, the site's BIM or config to retry")
+    if claim_is_stale(d, registry.claim_stale_s, now) is False:
+        return plan(version, d, "busy", f"a live run holds {d / CLAIM_MARKER}")
+    why = "new upload" if latest is None else f"the upload changed after version {latest[0]} was processed"
+    return plan(version, d, "process", why)
 
 
 def pending_surveys(registry: SiteRegistry, now: float | None = None) -> list[tuple[str, SurveyState]]:
-    """(site id, survey) for every complete survey not processed yet, across all sites.
+    """(site id, survey) for every complete upload whose current version is not processed yet.
 
-    A survey whose run failed on bad input is left out until its upload changes."""
+    A survey whose run failed on bad input is left out until its inputs change; one a live run holds too."""
     out = []
     for sid, site in sorted(registry.sites.items()):
         for st in list_surveys(site, registry.quiet_s, now):
-            d = registry.run_dir(sid, st.name)
-            if st.complete and not is_processed(d) and not failed_unchanged(d, st):
+            if st.complete and plan_survey(registry, sid, st, now).action == "process":
                 out.append((sid, st))
     return out
 
@@ -388,7 +757,12 @@ class SurveySummary(BaseModel):
     model_config = ConfigDict(extra="forbid")
     survey: str
     status: str
-    """'processed', 'running', 'failed', 'pending'."""
+    """'processed', 'superseded' (a later version of the upload is processed), 'running', 'failed', 'pending'."""
+    upload: str | None = None
+    """The upload folder this run folder processed (differs from ``survey`` for versions 2 and later)."""
+    version: int = 1
+    completeness: str | None = None
+    """'marker' or 'quiet_time' (no .complete marker: the upload may have been partial)."""
     processed_at: str | None = None
     images: int | None = None
     scale: float | None = None
@@ -418,7 +792,7 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
         done = _read_json(d / PROCESSED_MARKER)
         if done:
             status = "processed"
-        elif any(s == "failed" for s in stages.values()):
+        elif (d / FAILED_MARKER).is_file() or any(s == "failed" for s in stages.values()):
             status = "failed"
         elif (d / CLAIM_MARKER).exists():
             status = "running"
@@ -434,10 +808,19 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
                     px[stage] = float(m["rmse_px"]["mean"])
                 if "mean" in (m.get("rmse_cm") or {}):
                     cm[stage] = float(m["rmse_cm"]["mean"])
+        ident = _identity(d)
         rows.append(SurveySummary(
-            survey=d.name, status=status, processed_at=done.get("at"),
+            survey=d.name, status=status, upload=ident.get("survey", d.name), version=int(ident.get("version", 1)),
+            completeness=done.get("completeness"), processed_at=done.get("at"),
             images=len(survey["images"]) if isinstance(survey.get("images"), list) else None,
             scale=float(align["scale"]) if "scale" in align else None, stages=stages, rmse_px=px, rmse_cm=cm))
+    latest: dict[str, int] = {}
+    for r in rows:
+        if r.status == "processed":
+            latest[r.upload or r.survey] = max(latest.get(r.upload or r.survey, 0), r.version)
+    for r in rows:
+        if r.status == "processed" and r.version < latest[r.upload or r.survey]:
+            r.status = "superseded"
     return rows
 
 
@@ -453,6 +836,10 @@ def summary_markdown(site_id: str, rows: list[SurveySummary]) -> str:
         scale = f"{r.scale:.6g}" if r.scale is not None else "-"
         lines.append(f"| {r.survey} | {r.status} | {r.processed_at or '-'} | {r.images if r.images is not None else '-'}"
                      f" | {scale} | {final or '-'} | {px} | {cm} |")
+    quiet = [r.survey for r in rows if r.completeness == "quiet_time"]
+    if quiet:
+        lines += ["", f"Taken as complete by quiet time, with no {COMPLETE_MARKER} marker (check they are whole): "
+                  + ", ".join(quiet)]
     return "\n".join(lines) + "\n"
 
 

@@ -1,8 +1,10 @@
 """Flows over the site registry: one survey of one site (the upload trigger's target) and the nightly sweep.
 
-A survey is processed only when complete and never twice: the run claims its folder
-(``runs/<site>/<survey>/.claimed``, atomic) and marks it ``.processed`` on success. Earlier
-surveys' run folders stay; after each survey the site's summary table is refreshed.
+Each version of an upload is processed exactly once: the run claims its folder
+(``runs/<site>/<survey>/.claimed``, under an flock, kept fresh by a heartbeat process), rebuilds
+``upload/`` from the upload, and marks ``.processed`` with the upload's fingerprint on success.
+An upload that changes afterwards is processed as a new version (``<survey>-v2``, ...); earlier
+versions' folders stay. After each survey the site's summary table is refreshed.
 """
 
 from __future__ import annotations
@@ -15,23 +17,59 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.runtime import flow_run
 
 from bim_align.errors import InputError, StageError
+from bim_align.run_folder import RunFolder
 from bim_align.sites import (
+    ClaimLostError,
+    SurveyState,
+    UploadChangedError,
     claim,
-    failed_unchanged,
-    is_processed,
     load_registry,
     mark_failed,
     mark_processed,
     pending_surveys,
-    release,
+    plan_survey,
+    record_attempt,
     safe_name,
     stage_upload,
     summarize_site,
     summary_markdown,
     survey_state,
+    upload_fingerprint,
     write_site_summary,
 )
-from flows.survey import survey_pipeline
+from flows.survey import DEFAULT_TIMEOUTS_S, survey_pipeline
+from tasks.runtime import retry_delays
+
+# Failures that repeat on the same input: the survey is marked failed and left alone until its
+# inputs change. (A deterministic native crash is a StageError subclass in tasks/runtime.py.)
+DETERMINISTIC = (InputError, StageError)
+# Slack over the stage timeouts for the flow's own work (staging, Prefect API calls, the report).
+_RUN_SLACK_S = 3600.0
+
+
+def run_limit_s(timeouts: dict[str, float] | None = None) -> float:
+    """An upper bound on one survey run: every stage at its timeout, with all of its retries.
+
+    Recorded in the claim as a deadline, a backstop behind the heartbeat for a run that hangs alive."""
+    t = {**DEFAULT_TIMEOUTS_S, **(timeouts or {})}
+    return sum(t.values()) * (1 + len(retry_delays())) + _RUN_SLACK_S
+
+
+def _note_upload(run_dir: Path, note: dict[str, Any]) -> None:
+    """Record the upload (and a quiet-time warning) in run.json once the run has written it: a folder
+    whose run.json bim-align did not start is refused by the survey flow's run-folder check."""
+    run = RunFolder(run_dir)
+    if run.run_json.is_file():
+        run.note(upload=note)
+
+
+def _upload_note(state: SurveyState, version: int, survey: str) -> dict[str, Any]:
+    note: dict[str, Any] = {"survey": survey, "version": version, "path": state.path,
+                            "completeness": state.completeness, "fingerprint": upload_fingerprint(state),
+                            "files": len(state.accepted), "refused": state.refused}
+    if state.completeness == "quiet_time":
+        note["warning"] = state.reason
+    return note
 
 
 def publish_site_summary(registry: Any, site_id: str) -> Path:
@@ -50,7 +88,7 @@ def publish_site_summary(registry: Any, site_id: str) -> Path:
 
 @flow(name="bim-align-site-survey", log_prints=True)
 def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
-    """Process one survey of a registered site, if it is complete and not processed yet."""
+    """Process one survey of a registered site, if it is complete and its current version is not processed."""
     logger = get_run_logger()
     registry = load_registry(sites_file)
     s = registry.site(site)
@@ -61,15 +99,29 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
     if not state.complete:
         logger.info("survey %s/%s is not complete yet (%s); nothing to do", site, name, state.reason)
         return {"site": site, "survey": name, "status": "incomplete", "reason": state.reason}
-    run_dir = registry.run_dir(site, name)
-    if is_processed(run_dir):
-        return {"site": site, "survey": name, "status": "already processed", "run_dir": str(run_dir)}
-    if failed_unchanged(run_dir, state):
-        return {"site": site, "survey": name, "status": "failed before on this upload; change it to retry",
-                "run_dir": str(run_dir)}
-    if not claim(run_dir, registry.claim_stale_s, owner=f"flow-run:{flow_run.get_id()}"):
-        return {"site": site, "survey": name, "status": "claimed by another run", "run_dir": str(run_dir)}
+    plan = plan_survey(registry, site, state)
+    run_dir = plan.run_dir
+    out = {"site": site, "survey": name, "version": plan.version, "run_dir": str(run_dir)}
+    if plan.action == "processed":
+        return {**out, "status": "already processed"}
+    if plan.action == "failed":
+        return {**out, "status": "failed before on this upload; change it to retry", "reason": plan.reason}
+    if plan.action == "conflict":
+        logger.error("survey %s/%s: %s", site, name, plan.reason)
+        return {**out, "status": "conflict", "reason": plan.reason}
+    held = claim(run_dir, registry.claim_stale_s, owner=f"flow-run:{flow_run.get_id()}", deadline_s=run_limit_s(),
+                 identity={"site": site, "survey": name, "version": plan.version})
+    if held is None:
+        return {**out, "status": "claimed by another run"}
+    if state.completeness == "quiet_time":
+        logger.warning("survey %s/%s: %s", site, name, state.reason)
+    if plan.version > 1:
+        logger.info("survey %s/%s: %s; processing it as version %d in %s", site, name, plan.reason, plan.version,
+                    run_dir)
+    note = _upload_note(state, plan.version, name)
     try:
+        held.start_heartbeat(registry.claim_heartbeat_s)
+        _note_upload(run_dir, note)  # a folder run before: the note is there while this run goes
         images_dir, mcap = stage_upload(state, run_dir / "upload")
         overrides = {"bim": {"units": s.bim_units}} if s.bim_units else None
         result = survey_pipeline(
@@ -78,17 +130,43 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
             config_file=str(s.config) if s.config else None,
             correspondences=str(s.correspondences) if s.correspondences else None,
             site=site, overrides=overrides, stop_after=s.stop_after)
-    except (InputError, StageError) as e:
-        # Deterministic: the same upload would fail again. Not retried until the upload changes.
-        mark_failed(run_dir, state, f"{type(e).__name__}: {e}")
+        _note_upload(run_dir, note)
+        mark_processed(run_dir, {"flow_run": str(flow_run.get_id()), "images": result["images"],
+                                 "scale": result["scale"], "refused": state.refused, "site": site, "survey": name,
+                                 "version": plan.version}, state=state, claim=held)
+    except UploadChangedError as e:
+        held.release()  # not a failure: the upload is still moving; the next trigger sees it settled
+        logger.warning("survey %s/%s: %s; left for the next trigger", site, name, e)
+        return {**out, "status": "incomplete", "reason": str(e)}
+    except ClaimLostError:
+        raise  # another run owns the folder now: leave its claim alone
+    except DETERMINISTIC as e:
+        # The same inputs would fail again: not retried until the upload, BIM or config changes.
+        _note_upload(run_dir, note)
+        mark_failed(run_dir, state, f"{type(e).__name__}: {e}", site=s, claim=held)
+        raise
+    except Exception as e:
+        _note_upload(run_dir, note)
+        n = record_attempt(run_dir, s, state, f"{type(e).__name__}: {e}")
+        if n >= registry.max_attempts:
+            logger.error("survey %s/%s failed %d times on the same inputs; marking it failed", site, name, n)
+            mark_failed(run_dir, state, f"failed {n} times on the same inputs; last: {type(e).__name__}: {e}",
+                        site=s, claim=held)
+        else:
+            held.release()  # maybe transient: the next trigger or the nightly sweep retries it
         raise
     except BaseException:
-        release(run_dir)  # transient: the next trigger or the nightly sweep retries it
+        held.release()  # cancelled or interrupted: not the upload's fault
         raise
-    mark_processed(run_dir, {"flow_run": str(flow_run.get_id()), "images": result["images"],
-                             "scale": result["scale"], "refused": state.refused})
+    finally:
+        held.stop_heartbeat()
+    now = survey_state(s.survey_root / name, s.survey_root, registry.quiet_s)
+    if upload_fingerprint(now) != plan.upload:
+        logger.warning("survey %s/%s changed while it was processed; the changed upload will be processed as "
+                       "version %d", site, name, plan.version + 1)
     publish_site_summary(registry, site)
-    return {"site": site, "survey": name, "status": "processed", "run_dir": str(run_dir), "result": result}
+    return {**out, "status": "processed", "result": result,
+            "completeness": state.completeness, "warning": note.get("warning")}
 
 
 @flow(name="bim-align-nightly", log_prints=True)

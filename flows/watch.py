@@ -1,9 +1,11 @@
 """The upload watcher: a watchdog observer that emits a Prefect event when a survey folder is complete.
 
 Prefect has no file watcher of its own: this process watches every site's survey root, and when
-a survey sub-folder is complete (a ``.complete`` marker, or no accepted file changed for the
-registry's ``quiet_s``) it calls ``on_complete`` once - by default ``emit_survey_complete``, whose
-event a ``DeploymentEventTrigger`` (flows/serve.py) turns into a run of the site-survey flow.
+a survey sub-folder is complete (a ``.complete`` marker, or, with a warning, nothing in it changed
+for the registry's ``quiet_s``) it calls ``on_complete`` once per version of the upload - by default
+``emit_survey_complete``, whose event a ``DeploymentEventTrigger`` (flows/serve.py) turns into a
+run of the site-survey flow. An upload that changes after it was processed is reported again (the
+flow processes it as a new version); one a live run holds is re-checked until that run ends.
 
 Safe by default: only image and MCAP files under the root count; symlinks, paths escaping the
 root and other file types are refused and logged; the watcher only reads (it never deletes,
@@ -23,7 +25,7 @@ from typing_extensions import Self
 from watchdog.events import FileSystemEvent, FileSystemEventHandler
 from watchdog.observers import Observer
 
-from bim_align.sites import SiteRegistry, SurveyState, classify_upload, is_processed, survey_state
+from bim_align.sites import SiteRegistry, SurveyState, classify_upload, plan_survey, survey_state
 
 SURVEY_EVENT = "bim-align.survey.complete"
 log = logging.getLogger("bim_align.watch")
@@ -42,7 +44,8 @@ def emit_survey_complete(site: str, state: SurveyState) -> Any:
 
     return emit_event(event=SURVEY_EVENT, resource=survey_resource(site, state.name),
                       payload={"site": site, "survey": state.name, "path": state.path, "reason": state.reason,
-                               "files": len(state.accepted), "refused": state.refused})
+                               "completeness": state.completeness, "files": len(state.accepted),
+                               "refused": state.refused})
 
 
 class _Handler(FileSystemEventHandler):
@@ -55,7 +58,7 @@ class _Handler(FileSystemEventHandler):
 
 
 class UploadWatcher:
-    """Watch every site's survey root; call ``on_complete(site, state)`` once per complete survey."""
+    """Watch every site's survey root; call ``on_complete(site, state)`` once per complete upload version."""
 
     def __init__(self, registry: SiteRegistry, on_complete: OnComplete = emit_survey_complete,
                  quiet_s: float | None = None, poll_s: float = 1.0):
@@ -67,6 +70,8 @@ class UploadWatcher:
         """Path -> why it was refused (each logged once)."""
         self.emitted: list[tuple[str, str]] = []
         """(site, survey) in the order on_complete was called."""
+        self._emitted_upload: dict[tuple[str, str], str] = {}
+        """(site, survey) -> fingerprint of the upload last reported (not reported twice)."""
         self._dirty: dict[tuple[str, str], Path] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -112,10 +117,6 @@ class UploadWatcher:
             candidates = list(self._dirty.items())
         fired = []
         for (sid, name), survey_dir in candidates:
-            if (sid, name) in self.emitted:
-                with self._lock:
-                    self._dirty.pop((sid, name), None)
-                continue
             site = self.registry.sites[sid]
             state = survey_state(survey_dir, site.survey_root, self.quiet_s, now)
             if state.reason.startswith("survey folder refused"):
@@ -127,13 +128,20 @@ class UploadWatcher:
                 self._refuse(survey_dir / fname, why)
             if not state.complete:
                 continue
+            plan = plan_survey(self.registry, sid, state, now)
+            if plan.action == "busy":
+                continue  # stays a candidate: looked at again once the live run is done
             with self._lock:
                 self._dirty.pop((sid, name), None)
-            if is_processed(self.registry.run_dir(sid, name)):
+            if plan.action != "process" or self._emitted_upload.get((sid, name)) == plan.upload:
+                if plan.action == "conflict":
+                    self._refuse(survey_dir, plan.reason)
                 continue
+            self._emitted_upload[(sid, name)] = plan.upload
             self.emitted.append((sid, name))
             fired.append((sid, name))
-            log.info("upload watcher: survey %s/%s complete (%s)", sid, name, state.reason)
+            log_fn = log.warning if state.completeness == "quiet_time" else log.info
+            log_fn("upload watcher: survey %s/%s complete, version %d (%s)", sid, name, plan.version, state.reason)
             try:
                 self.on_complete(sid, state)
             except Exception:  # a failed emit must not kill the watcher; the nightly sweep catches up

@@ -106,7 +106,9 @@ def test_completeness_by_marker_or_quiet_time(tmp_path: Path) -> None:
     st = survey_state(s, root, 60.0, now=now)
     assert not st.complete and "quiet time" in st.reason
     assert survey_state(s, root, 60.0, now=now + 61).complete
+    # quiet time counts from the latest change of the file or of the folder (an entry added or renamed)
     os.utime(s / "a.jpg", (now - 30, now - 30))
+    os.utime(s, (now - 30, now - 30))
     assert not survey_state(s, root, 60.0, now=now).complete
     assert survey_state(s, root, 60.0, now=now + 31).complete
     (s / ".complete").touch()
@@ -147,6 +149,7 @@ def test_claims_and_processed_markers(tmp_path: Path) -> None:
     run2 = tmp_path / "runs" / "a" / "s2"
     run2.mkdir(parents=True)
     (run2 / ".claimed").write_text(json.dumps({"t": time.time() - 100}))
+    os.utime(run2 / ".claimed", (time.time() - 100, time.time() - 100))  # its heartbeat stopped 100 s ago
     assert not claim(run2, stale_s=1000) and claim(run2, stale_s=10)
 
 
