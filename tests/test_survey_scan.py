@@ -91,5 +91,7 @@ def test_run_json_records_stages(tmp_path):
     assert log["stages"]["sfm"]["status"] == "ok" and log["stages"]["sfm"]["registered"] == 5
     assert log["stages"]["dense"]["status"] == "failed" and "KeyError" in log["stages"]["dense"]["error"]
     assert "torch" in log["versions"]
-    run.start(preset("quick"), device="cpu")  # a re-run keeps earlier stage records
-    assert "sfm" in run.read_log()["stages"]
+    run.start(preset("quick"), device="cpu")  # a re-run starts afresh; the last run's records are kept aside
+    log = run.read_log()
+    assert log["stages"] == {} and log["status"] == "running"
+    assert log["previous_runs"][-1]["stages"] == {"sfm": "ok", "dense": "failed"}

@@ -29,6 +29,8 @@ from bim_align.evaluate.overlays import OverlayResult, bim_mesh_path, ordered_st
 from bim_align.run_folder import RunFolder, atomic_file
 
 ALIGN_STAGES = ("init", "icp", "coarse_3dgs", "coarse", "fine")
+REPORT_PLOTS = ("candidates.png", "stage_times.png", "history.png", "error_histograms.png")
+"""The plots the report writes into ``report_files/`` (only these are ever replaced or removed there)."""
 STAGE_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale", "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)", "coarse": "Ours (coarse alignment)",
                 "fine": "Ours (fine alignment)", "manual": "Manual baseline", "oracle": "Oracle (ground truth)"}
 
@@ -237,8 +239,8 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     missing: list[str] = []
     files_dir = run.root / "report_files"
     files_dir.mkdir(exist_ok=True)
-    for old in files_dir.glob("*.png"):  # plots of an earlier report that may not apply any more
-        old.unlink()
+    for name in REPORT_PLOTS:  # our plots of an earlier report that may not apply any more (nobody else's)
+        (files_dir / name).unlink(missing_ok=True)
     doc = Doc()
     doc.h(1, f"BIM-Align report: {run.root.name}")
     facts = [f"run folder `{run.root}`"]
@@ -251,6 +253,9 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         facts.append(f"seed {log['seed']}")
     if log.get("device"):
         facts.append(f"device `{log['device']}`")
+    if log.get("run_id"):
+        facts.append(f"run `{log['run_id']}`" + (f" ({log['status']})" if log.get("status") not in (None, "running")
+                                                 else ""))
     doc.p(", ".join(facts) + ".")
     summary_at = len(doc.blocks)  # the verdict and the list of missing parts go here at the end
 
@@ -394,6 +399,15 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         doc.p("run.json has no stage records.")
         missing.append("stage timings (run.json)")
 
+    # which run produced each file
+    rows = provenance_rows(log)
+    if rows:
+        doc.h(2, "Which run produced each file")
+        doc.p(f"This report was written by run `{log.get('run_id')}`. A file served from cache was produced "
+              "by an earlier run over the same inputs; outputs of earlier runs that this run did not produce "
+              "or confirm are moved into `.stale/` when it ends.")
+        doc.table(["file", "stage", "produced by run", "sha256"], rows)
+
     # curves
     doc.h(2, "Coarse and fine optimisation")
     hist = (align or {}).get("history") or {}
@@ -467,14 +481,29 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     art.add_file("report_html", run.report_html)
     if ov.contact_sheet:
         art.add_file("contact_sheet", run.root / ov.contact_sheet)
-    for p in sorted(files_dir.glob("*.png")):
-        art.files[f"plot_{p.stem}"] = FileRef.of(p, run.root)
+    for p in sorted(files_dir / name for name in REPORT_PLOTS):
+        if p.is_file():
+            art.files[f"plot_{p.stem}"] = FileRef.of(p, run.root)
     if run.aligned_bim_ply.is_file():
         art.add_file("aligned_bim_ply", run.aligned_bim_ply)
     art.summary = {"missing": missing, "stages": list(ov.stages), "overlay_views": ov.views,
                    "n_overlays": len(art.overlays), "fine_rmse_px_mean": fin}
     art.wall_s = time.perf_counter() - t0
     return art
+
+
+def provenance_rows(log: dict[str, Any]) -> list[list[str]]:
+    """Per output file of the run (``run.json`` ``files``): file, stage, producing run, short sha256."""
+    rid = log.get("run_id")
+    files = log.get("files") if isinstance(log.get("files"), dict) else {}
+    rows = []
+    for rel, ref in sorted(files.items()):
+        if not isinstance(ref, dict) or (rid and ref.get("seen") != rid):
+            continue
+        producer = ref.get("run_id")
+        who = "this run" if producer == rid else f"`{producer}` (served from cache)"
+        rows.append([f"`{rel}`", str(ref.get("stage", "?")), who, str(ref.get("sha256", ""))[:12]])
+    return rows
 
 
 def _num(v: Any, spec: str) -> str:

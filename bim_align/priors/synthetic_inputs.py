@@ -8,7 +8,6 @@ the as-built building and of the site mesh stand in for ``dense/building.ply`` a
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from bim_align.artifacts import (
     SurveyArtifact,
 )
 from bim_align.cameras import Camera
-from bim_align.run_folder import RunFolder
+from bim_align.run_folder import RunFolder, atomic_dir
 
 
 def write_colmap_text(sfm: str | Path, cams: dict[str, Camera], pts: np.ndarray, depth: dict[str, np.ndarray],
@@ -127,9 +126,8 @@ def run_folder_from_survey(survey_dir: str | Path, run_dir: str | Path, *, build
     _write_cloud(run.dense_ply, np.concatenate([site, b_pts]))
     rng = np.random.default_rng(seed)
     sparse = np.concatenate([site, b_pts])[rng.choice(len(site) + len(b_pts), sparse_points, replace=False)]
-    if run.sfm_dir.exists():
-        shutil.rmtree(run.sfm_dir)
-    write_colmap_text(run.sfm_dir, sv.cameras, sparse, depth)
+    with atomic_dir(run.sfm_dir) as tmp:  # replaces an earlier model's files, nobody else's
+        write_colmap_text(tmp, sv.cameras, sparse, depth)
     bim_dir = run.root / "bim"
     bim_dir.mkdir(exist_ok=True)
     mesh = trimesh.load(str(sv.bim_path), force="mesh", process=False)

@@ -2,13 +2,13 @@
 
 Both methods write ``OUT/dense/dense.ply`` (coloured points in the SfM frame) and keep per-image
 depth maps ``OUT/dense/depth/<stem>.npy``: float32 z-depth in SfM units, at the SfM camera's
-resolution, in the pinhole geometry of its K (0 = invalid). The folder is written atomically, so a
-failed run never replaces a previous good ``dense/``.
+resolution, in the pinhole geometry of its K (0 = invalid). The files are written through
+``atomic_dir``, so a failed run never replaces a previous good ``dense/`` and a re-run replaces only
+the files the stage wrote (``dense/building.ply`` and anyone else's files stay).
 """
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 
@@ -20,7 +20,10 @@ from bim_align.cameras import Camera
 from bim_align.errors import InputError, StageError
 from bim_align.io.colmap import SparseModel, read_sparse_model
 from bim_align.reconstruct.config import DenseConfig
-from bim_align.run_folder import RunFolder, atomic_dir
+from bim_align.run_folder import RunFolder, atomic_dir, scratch_dir
+
+COLMAP_MVS_SCRATCH = ("images", "sparse", "stereo", "fused.ply", "fused.ply.vis")
+"""The COLMAP workspace entries under ``work/colmap_mvs/`` (cleared before each run; others stay)."""
 
 
 def resolve_method(cfg: DenseConfig) -> str:
@@ -147,34 +150,33 @@ def _patch_match_cuda(survey: SurveyArtifact, model: SparseModel, sfm_dir: Path,
     import pycolmap
 
     stats: dict = {}
-    mvs_dir = work / "colmap_mvs"
-    shutil.rmtree(mvs_dir, ignore_errors=True)
-    mvs_dir.mkdir(parents=True)
-    t = time.perf_counter()
-    pycolmap.undistort_images(str(mvs_dir), str(sfm_dir), survey.image_dir, image_names=sorted(model.cameras),
-                              output_type="COLMAP")
-    stats["undistort_s"] = round(time.perf_counter() - t, 3)
-    t = time.perf_counter()
-    pm = pycolmap.PatchMatchOptions(max_image_size=cfg.max_image_size, geom_consistency=True,
-                                    window_radius=cfg.ncc_window // 2,
-                                    filter_min_num_consistent=cfg.min_consistent_views)
-    pycolmap.patch_match_stereo(str(mvs_dir), workspace_format="COLMAP", options=pm)
-    stats["patch_match_s"] = round(time.perf_counter() - t, 3)
-    t = time.perf_counter()
-    fusion = pycolmap.StereoFusionOptions(max_image_size=cfg.max_image_size,
-                                          min_num_pixels=cfg.min_consistent_views + 1,
-                                          max_depth_error=cfg.depth_rel_tolerance,
-                                          max_reproj_error=2 * cfg.max_reproj_px)
-    fused = mvs_dir / "fused.ply"
-    pycolmap.stereo_fusion(str(fused), str(mvs_dir), workspace_format="COLMAP", input_type="geometric",
-                           options=fusion, output_type="PLY")
-    stats["fusion_s"] = round(time.perf_counter() - t, 3)
-    P, C = read_ply_points(fused)
-    if len(P) == 0:
-        raise StageError(f"COLMAP PatchMatch fusion of survey {survey.image_dir} produced no points")
-    write_ply(out / "dense.ply", P, C)
-    (out / "depth").mkdir()
-    stats["depth_maps"] = colmap_depths_to_sfm(mvs_dir, model, out / "depth")
+    # The COLMAP workspace is scratch: only what this stage made there before is cleared.
+    with scratch_dir(work / "colmap_mvs", COLMAP_MVS_SCRATCH) as mvs_dir:
+        t = time.perf_counter()
+        pycolmap.undistort_images(str(mvs_dir), str(sfm_dir), survey.image_dir, image_names=sorted(model.cameras),
+                                  output_type="COLMAP")
+        stats["undistort_s"] = round(time.perf_counter() - t, 3)
+        t = time.perf_counter()
+        pm = pycolmap.PatchMatchOptions(max_image_size=cfg.max_image_size, geom_consistency=True,
+                                        window_radius=cfg.ncc_window // 2,
+                                        filter_min_num_consistent=cfg.min_consistent_views)
+        pycolmap.patch_match_stereo(str(mvs_dir), workspace_format="COLMAP", options=pm)
+        stats["patch_match_s"] = round(time.perf_counter() - t, 3)
+        t = time.perf_counter()
+        fusion = pycolmap.StereoFusionOptions(max_image_size=cfg.max_image_size,
+                                              min_num_pixels=cfg.min_consistent_views + 1,
+                                              max_depth_error=cfg.depth_rel_tolerance,
+                                              max_reproj_error=2 * cfg.max_reproj_px)
+        fused = mvs_dir / "fused.ply"
+        pycolmap.stereo_fusion(str(fused), str(mvs_dir), workspace_format="COLMAP", input_type="geometric",
+                               options=fusion, output_type="PLY")
+        stats["fusion_s"] = round(time.perf_counter() - t, 3)
+        P, C = read_ply_points(fused)
+        if len(P) == 0:
+            raise StageError(f"COLMAP PatchMatch fusion of survey {survey.image_dir} produced no points")
+        write_ply(out / "dense.ply", P, C)
+        (out / "depth").mkdir()
+        stats["depth_maps"] = colmap_depths_to_sfm(mvs_dir, model, out / "depth")
     return len(P), stats
 
 

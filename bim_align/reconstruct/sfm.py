@@ -2,13 +2,13 @@
 
 ``run_sfm`` feeds COLMAP exactly the images the survey scan accepted (corrupt files never reach
 it), matches exhaustively for small surveys and sequentially for large ones, maps incrementally
-(or globally), keeps the largest model and writes it to ``OUT/sfm/`` atomically, so a failed run
-leaves a previous good model in place. The database and mapper scratch live under ``run.work_dir``.
+(or globally), keeps the largest model and writes it to ``OUT/sfm/`` (``atomic_dir``: only its own
+files are replaced, only after success), so a failed run leaves a previous good model in place.
+The database and mapper scratch live under ``run.work_dir / "sfm"``.
 """
 
 from __future__ import annotations
 
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -18,10 +18,12 @@ import numpy as np
 from bim_align.artifacts import ReconstructionArtifact, SurveyArtifact
 from bim_align.errors import InputError, StageError
 from bim_align.reconstruct.config import SfmConfig
-from bim_align.run_folder import RunFolder, atomic_dir
+from bim_align.run_folder import RunFolder, atomic_dir, scratch_dir
 
 MIN_IMAGES = 3
 """Fewer usable photos cannot give a reconstruction worth aligning to (two views fix no scale chain)."""
+SFM_SCRATCH = ("database.db", "database.db-journal", "database.db-wal", "database.db-shm", "models")
+"""What SfM writes into ``work/sfm/`` (cleared before each run; other files there are left alone)."""
 
 
 def _prior_camera_params(survey: SurveyArtifact, cfg: SfmConfig) -> str:
@@ -115,11 +117,6 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
     if missing:
         raise InputError(f"survey {image_dir} lists images that are not in the folder: {missing[:5]}; rescan it")
 
-    work = run.work_dir / "sfm"
-    shutil.rmtree(work, ignore_errors=True)  # a stale database would mix in another run's images
-    work.mkdir(parents=True)
-    db = work / "database.db"
-
     reader = pycolmap.ImageReaderOptions(camera_model=cfg.camera_model)
     prior = _prior_camera_params(survey, cfg)
     if prior:
@@ -128,16 +125,20 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
     extraction.sift.max_num_features = cfg.max_num_features
     mode = pycolmap.CameraMode.SINGLE if cfg.single_camera else pycolmap.CameraMode.PER_IMAGE
     times: dict[str, float] = {}
-    t = time.perf_counter()
-    pycolmap.extract_features(str(db), str(image_dir), image_names=names, camera_mode=mode,
-                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
-    times["extract_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    matcher = _match(db, len(names), cfg)
-    times["match_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    recs = _map(db, image_dir, work / "models", cfg)
-    times["map_s"] = time.perf_counter() - t
+    # A stale database would mix in another run's images: the scratch starts without our old entries
+    # (anything else in work/sfm/ is someone's and stays).
+    with scratch_dir(run.work_dir / "sfm", SFM_SCRATCH) as work:
+        db = work / "database.db"
+        t = time.perf_counter()
+        pycolmap.extract_features(str(db), str(image_dir), image_names=names, camera_mode=mode,
+                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        times["extract_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        matcher = _match(db, len(names), cfg)
+        times["match_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        recs = _map(db, image_dir, work / "models", cfg)
+        times["map_s"] = time.perf_counter() - t
 
     if not recs:
         raise StageError(f"SfM registered no image of survey {image_dir} ({len(names)} images): the photos share "
