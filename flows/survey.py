@@ -29,11 +29,12 @@ os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 
 from prefect import flow, get_run_logger
+from prefect.exceptions import TerminationSignal
 from prefect.runtime import flow_run
 
 from bim_align.artifacts import Artifact
 from bim_align.errors import InputError
-from bim_align.run_folder import RunFolder
+from bim_align.run_folder import FAILED, INTERRUPTED, OK, RunFolder, outputs_of
 from flows.history import FlowProgress, artifact_key, publish_run
 from tasks import stages as T
 from tasks.runtime import STAGE_TARGETS, files_present, retry_delays
@@ -170,7 +171,7 @@ class _Pipeline:
         summary = dict(getattr(art, "summary", {}) or {})
         status = "cached" if cached else "ok"
         self.stages[name] = {"status": status, "wall_s": wall, "summary": summary, "state": state.name}
-        self.run.record_stage(name, status, wall, task_state=state.name,
+        self.run.record_stage(name, status, wall, outputs=outputs_of(art), task_state=state.name,
                               compute_wall_s=round(float(getattr(art, "wall_s", 0.0)), 3), summary=summary)
         if self.progress is not None:
             self.progress.advance(name)
@@ -198,17 +199,39 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
     if stop_after is not None and stop_after not in STAGE_ORDER:
         raise InputError(f"stop_after={stop_after!r} is not a stage; choose one of {', '.join(STAGE_ORDER)}")
     cfg = resolve_config(preset, config_file, overrides)
+    # Before any work: the folder must be new, empty or bim-align's (a photo folder inside it is fine).
+    run = RunFolder.claim_for_run(out, inputs=[images, mcap])
     dev = resolve_device(device if device != "auto" else cfg.device)
     bim = [str(b) for b in (bim or [])]
     validate_inputs(bim, correspondences, cfg)
 
-    run = RunFolder(out)
     key = artifact_key(site, out)
-    run.start(cfg, dev, extra={
+    run_id = run.start(cfg, dev, extra={
         "inputs": {"images": images, "mcap": mcap, "bim": bim, "config_file": config_file,
                    "correspondences": correspondences, "site": site, "preset": preset},
-        "service": {"flow": "bim-align-survey", "artifact_key": key, "stop_after": stop_after},
+        "service": {"flow": "bim-align-survey", "artifact_key": key, "stop_after": stop_after,
+                    "flow_run_id": str(flow_run.get_id())},
     })
+    try:
+        result = _run_stages(run, key, cfg, dev, images=images, mcap=mcap, bim=bim, correspondences=correspondences,
+                             site=site, preset=preset, segmenter=segmenter, stop_after=stop_after, isolate=isolate,
+                             timeouts=timeouts, mcap_options=mcap_options)
+    except BaseException as e:
+        # Ctrl-C, or SIGTERM (Prefect raises TerminationSignal for it): interrupted; anything else failed.
+        interrupted = isinstance(e, (KeyboardInterrupt, TerminationSignal))
+        run.finish(INTERRUPTED if interrupted else FAILED, error=f"{type(e).__name__}: {e}")
+        raise
+    result["status"] = run.finish(OK)
+    result["run_id"] = run_id
+    result["ui_artifacts"] = publish_run(result, run.root, key)
+    return result
+
+
+def _run_stages(run: RunFolder, key: str, cfg: Any, dev: str, *, images: str | None, mcap: str | None,
+                bim: list[str], correspondences: str | None, site: str | None, preset: str, segmenter: Any,
+                stop_after: str | None, isolate: bool, timeouts: dict[str, float] | None,
+                mcap_options: dict[str, Any] | None) -> dict[str, Any]:
+    """The stages of ``survey_pipeline`` in order; returns its summary dict (without status)."""
     p = _Pipeline(run, key, {**DEFAULT_TIMEOUTS_S, **(timeouts or {})}, isolate, stop_after)
     planned = STAGE_ORDER.index(stop_after) + 1 if stop_after else len(STAGE_ORDER) - (0 if correspondences else 1)
     p.progress = FlowProgress(key, planned)
@@ -282,8 +305,7 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
         "bim_to_sfm": align.bim_to_sfm if align is not None else None,
         "artifacts": {k: v.content_hash() for k, v in arts.items() if isinstance(v, Artifact)},
     }
-    result["ui_artifacts"] = publish_run(result, run.root, key)
-    run.note(service={"not_built": p.not_built, "finished": time.time()})
+    run.note(service={"not_built": p.not_built})
     return result
 
 
@@ -299,6 +321,7 @@ def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, d
     from bim_align.config import resolve_config
 
     cfg = resolve_config(preset, None, overrides)
+    RunFolder.check_for_run(Path(out).resolve() / "run")  # refuse a foreign OUT/run before synthesising
     data = Path(out).resolve() / "survey-data"
     synth = T.synthesize_task.with_options(
         result_storage=Path(out).resolve() / ".prefect" / "results")
@@ -341,6 +364,7 @@ def survey_flow(images: str | None = None, mcap: str | None = None, bim: list[st
     Without a configured Prefect server this uses Prefect's ephemeral API with its state in
     ``out/.prefect/``; with ``PREFECT_API_URL`` set, the run appears in that server's UI.
     """
+    RunFolder.check_for_run(out, inputs=[images, mcap])  # before .prefect/ is made in it
     use_local_prefect_home(out)
     return survey_pipeline(images=images, mcap=mcap, bim=bim, out=out, preset=preset, config_file=config_file,
                            correspondences=correspondences, device=device, site=site, segmenter=segmenter, **options)
