@@ -90,6 +90,29 @@ def box_mesh(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+def beam_mesh(p0: np.ndarray, p1: np.ndarray, width: float, depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A square-ish bar from ``p0`` to ``p1`` (tube, strut, brace): 8 vertices, 12 outward triangles.
+
+    ``width`` is across the bar horizontally (or along x for a vertical bar), ``depth`` across
+    the other way (default ``width``).
+    """
+    p0 = np.asarray(p0, dtype=np.float64)
+    p1 = np.asarray(p1, dtype=np.float64)
+    a = p1 - p0
+    a /= np.linalg.norm(a)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    u = np.cross(ref, a)
+    u /= np.linalg.norm(u)
+    w = np.cross(a, u)
+    hw, hd = 0.5 * width, 0.5 * (width if depth is None else depth)
+    # Same vertex order as box_mesh (i along u, j along w, k along the bar), so its faces apply.
+    v = np.array([(p0, p1)[k] + (2 * i - 1) * hw * u + (2 * j - 1) * hd * w
+                  for k in (0, 1) for j in (0, 1) for i in (0, 1)])
+    _, f = box_mesh(np.zeros(3), np.ones(3))
+    # (u, w, a) is right-handed like (x, y, z), so box_mesh's outward winding carries over.
+    return v, f
+
+
 def boxes_element(eid: str, ifc_class: str, boxes: list[tuple[np.ndarray, np.ndarray]]) -> Element:
     """An element made of several boxes (a stair flight, a wall with an opening)."""
     vs, fs, base = [], [], 0

@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -19,6 +21,8 @@ import numpy as np
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.synthetic.annotate import farthest_point_order, visible_features
+from bim_align.synthetic.bim_file import BIM_DECIMALS, write_obj, write_ply
+from bim_align.synthetic.building import Building, Element
 from bim_align.synthetic.config import PRESETS, SynthConfig
 from bim_align.synthetic.raycast import build_scene, render_view
 from bim_align.synthetic.site import LABEL_NAMES, Site, make_site
@@ -27,41 +31,11 @@ from bim_align.synthetic.trajectory import intrinsics, survey_poses
 
 GENERATOR_VERSION = 1
 SURVEY_MARKER = "site.json"
-BIM_DECIMALS = 4
-"""Decimals of the BIM file's coordinates (0.1 um in mm); annotations use the written values."""
+_write_obj = write_obj
 
 
 def _dump_json(path: Path, obj: object) -> None:
     path.write_text(json.dumps(obj, sort_keys=True, indent=1) + "\n")
-
-
-def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, header: list[str]) -> None:
-    lines = [f"# {h}" for h in header]
-    lines += [f"v {x:.{BIM_DECIMALS}f} {y:.{BIM_DECIMALS}f} {z:.{BIM_DECIMALS}f}" for x, y, z in vertices]
-    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
-    path.write_text("\n".join(lines) + "\n")
-
-
-def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """Binary little-endian PLY (float32 xyz, optional uchar rgb per vertex, int32 triangles)."""
-    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}",
-            "property float x", "property float y", "property float z"]
-    vdt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if colors is not None:
-        head += ["property uchar red", "property uchar green", "property uchar blue"]
-        vdt += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    head += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
-    v = np.zeros(len(vertices), dtype=vdt)
-    v["x"], v["y"], v["z"] = vertices[:, 0], vertices[:, 1], vertices[:, 2]
-    if colors is not None:
-        v["red"], v["green"], v["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
-    f = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    f["n"] = 3
-    f["i"] = faces
-    with open(path, "wb") as fh:
-        fh.write(("\n".join(head) + "\n").encode("ascii"))
-        fh.write(v.tobytes())
-        fh.write(f.tobytes())
 
 
 def _prepare_out_dir(out: Path) -> None:
@@ -78,7 +52,69 @@ def _prepare_out_dir(out: Path) -> None:
 
 _CLASS_RGB = {"building": (150, 150, 145), "ground": (120, 100, 80), "tree": (40, 110, 40), "car": (60, 60, 200),
               "container": (190, 90, 40), "crane": (230, 190, 20), "fence": (160, 160, 160),
-              "material": (130, 100, 70)}
+              "material": (130, 100, 70), "scaffold": (200, 200, 210), "hut": (90, 160, 200)}
+
+
+@dataclass
+class BimPlan:
+    """What a survey's BIM file holds and how it is written.
+
+    ``elements`` are in the design frame; ``built`` says which of them stand on site (only their
+    corners are annotated, moved by their as-built ``deviation``); ``quantise`` maps BIM-unit
+    coordinates to the values the written file stores, so annotations use what a reader reads.
+    """
+
+    elements: list[Element]
+    deviation: np.ndarray
+    """[E,4,4] rigid as-built deviation of each element (design frame)."""
+    built: np.ndarray
+    """[E] bool."""
+    file_name: str
+    """BIM file path relative to the survey folder."""
+    elements_file: str
+    """Per-face element sidecar (``bim_elements.json`` format) relative to the survey folder."""
+    write: Callable[[Path, np.ndarray, np.ndarray], None]
+    """(path, vertices in BIM units [V,3], faces [F,3]) -> writes the file."""
+    quantise: Callable[[np.ndarray], np.ndarray]
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(vertices [V,3], faces [F,3], face element index [F]) in the design frame."""
+        return Building(self.elements, np.zeros((0, 0), bool), np.zeros(0), np.zeros(0), "", 0, 0.0,
+                        (0, 0)).mesh()
+
+
+@dataclass
+class SurveyPlan:
+    """Everything ``write_survey`` needs besides the scene: BIM, seeds, layout and extra truth."""
+
+    seed: int
+    preset: str
+    bim: BimPlan
+    rngs: tuple[np.random.Generator, ...]
+    """(texture, camera, image noise, annotation) generators."""
+    label_names: dict[int, str]
+    atlas_names: list[str]
+    poses: Callable[..., list[np.ndarray]]
+    """(rng, n_images, centre, radius, vfov_deg, cfg) -> cam_from_design matrices."""
+    site_info: dict
+    """Extra site.json entries (the building description under "building", zoo truth, ...)."""
+    summary: dict
+    """Extra entries of the returned summary."""
+
+
+def orbit_poses(rng: np.random.Generator, n: int, centre: np.ndarray, radius: float, vfov: float,
+                cfg: SynthConfig) -> list[np.ndarray]:
+    """The base generator's UAV trajectory: an oblique orbit plus straight passes."""
+    return survey_poses(rng, n, centre, radius, vfov, cfg.orbit_fraction, cfg.elevation_deg,
+                        cfg.pass_elevation_step_deg)
+
+
+def resolve_synth_config(cfg: SynthConfig | None, preset: str) -> SynthConfig:
+    if cfg is not None:
+        return cfg
+    if preset not in PRESETS:
+        raise InputError(f"unknown synthetic preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    return SynthConfig(**PRESETS[preset].get("synth", {}))
 
 
 def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None = None,
@@ -87,36 +123,45 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
 
     Without ``cfg`` the preset's generator settings are used.
     """
-    if cfg is None:
-        if preset not in PRESETS:
-            raise InputError(f"unknown synthetic preset {preset!r}; choose one of {', '.join(PRESETS)}")
-        cfg = SynthConfig(**PRESETS[preset].get("synth", {}))
+    cfg = resolve_synth_config(cfg, preset)
     t_start = time.perf_counter()
     out = Path(out_dir)
     _prepare_out_dir(out)
-    for sub in ("images", "labels", "depth"):
-        (out / sub).mkdir()
-
     site: Site = make_site(seed, cfg.deviation_sigma_m)
     ss = np.random.SeedSequence([seed, 7919])
-    r_tex, r_cam, r_img, r_ann = (np.random.default_rng(s) for s in ss.spawn(4))
+    b = site.building
+    header = [f"BIM-Align synthetic site {seed}", f"units {site.units}", f"up {site.up_axis}"]
+    bim = BimPlan(b.elements, site.element_deviation, np.ones(len(b.elements), bool), "bim.obj",
+                  "bim_elements.json", lambda path, v, f: _write_obj(path, v, f, header),
+                  lambda x: np.round(x, BIM_DECIMALS))
+    plan = SurveyPlan(seed, preset, bim, tuple(np.random.default_rng(s) for s in ss.spawn(4)), LABEL_NAMES,
+                      [LABEL_NAMES[i] for i in sorted(LABEL_NAMES) if i != 0], orbit_poses,
+                      {"building": b.info}, {"footprint": b.shape})
+    return write_survey(out, site, plan, cfg, t_start)
+
+
+def write_survey(out: Path, site: Site, plan: SurveyPlan, cfg: SynthConfig, t_start: float) -> dict:
+    """Render, annotate and write the survey of ``site`` into the (prepared, empty) folder ``out``."""
+    seed, preset, bim = plan.seed, plan.preset, plan.bim
+    for sub in ("images", "labels", "depth"):
+        (out / sub).mkdir()
+    r_tex, r_cam, r_img, r_ann = plan.rngs
 
     # --- the BIM file, in its own units and axes --------------------------------------------
-    b = site.building
-    bv, bf, owner = b.mesh()
-    bim_v = np.round(bv @ site.B_from_D[:3, :3].T + site.B_from_D[:3, 3], BIM_DECIMALS)
-    _write_obj(out / "bim.obj", bim_v, bf,
-               [f"BIM-Align synthetic site {seed}", f"units {site.units}", f"up {site.up_axis}"])
-    _dump_json(out / "bim_elements.json", {
-        "face_element": [b.elements[k].id for k in owner],
-        "elements": {e.id: e.ifc_class for e in b.elements},
+    bv, bf, owner = bim.mesh()
+    bim_v = bim.quantise(bv @ site.B_from_D[:3, :3].T + site.B_from_D[:3, 3])
+    (out / bim.file_name).parent.mkdir(parents=True, exist_ok=True)
+    bim.write(out / bim.file_name, bim_v, bf)
+    _dump_json(out / bim.elements_file, {
+        "face_element": [bim.elements[k].id for k in owner],
+        "elements": {e.id: e.ifc_class for e in bim.elements},
     })
     bim_to_world = site.bim_to_world
     D_from_W = np.linalg.inv(site.W_from_D)
     asb_world = site.to_world(site.asbuilt_vertices)
-    write_ply(out / "asbuilt_building.ply", asb_world, bf)
+    write_ply(out / "asbuilt_building.ply", asb_world, site.faces[:site.n_building_faces])
     rgb = np.zeros((len(site.vertices), 3), np.uint8)
-    rgb[site.faces.ravel()] = np.array([_CLASS_RGB[LABEL_NAMES[int(c)]] for c in site.face_label])[
+    rgb[site.faces.ravel()] = np.array([_CLASS_RGB[plan.label_names[int(c)]] for c in site.face_label])[
         np.repeat(np.arange(len(site.faces)), 3)]
     write_ply(out / "site_mesh.ply", site.to_world(site.vertices), site.faces, rgb)
 
@@ -126,8 +171,7 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
     lo, hi = site.asbuilt_vertices.min(axis=0), site.asbuilt_vertices.max(axis=0)
     centre = 0.5 * (lo + hi)
     radius = 0.5 * float(np.linalg.norm(hi - lo))
-    poses_d = survey_poses(r_cam, cfg.n_images, centre, radius, vfov, cfg.orbit_fraction, cfg.elevation_deg,
-                           cfg.pass_elevation_step_deg)
+    poses_d = plan.poses(r_cam, cfg.n_images, centre, radius, vfov, cfg)
     names = [f"{i:04d}.jpg" for i in range(len(poses_d))]
     cams = {}
     for name, P in zip(names, poses_d):
@@ -137,14 +181,17 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
     _dump_json(out / "cameras.json", {"cameras": [cams[n].to_json() for n in names]})
 
     # --- annotation candidates --------------------------------------------------------------
-    # Candidate features: the true corners of every element, deduplicated on the written BIM value.
+    # Candidate features: the true corners of every element standing on site, deduplicated on the
+    # written BIM value.
     cand_d, cand_owner = [], []
-    for k, e in enumerate(b.elements):
+    for k, e in enumerate(bim.elements):
+        if not bim.built[k]:
+            continue
         cand_d.append(e.corners)
         cand_owner.append(np.full(len(e.corners), k))
     cand_d = np.concatenate(cand_d)
     cand_owner = np.concatenate(cand_owner)
-    cand_b = np.round(cand_d @ site.B_from_D[:3, :3].T + site.B_from_D[:3, 3], BIM_DECIMALS)
+    cand_b = bim.quantise(cand_d @ site.B_from_D[:3, :3].T + site.B_from_D[:3, 3])
     _, first = np.unique(cand_b, axis=0, return_index=True)
     first = np.sort(first)
     cand_b, cand_owner = cand_b[first], cand_owner[first]
@@ -152,10 +199,10 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
     cand_dd = cand_w @ D_from_W[:3, :3].T + D_from_W[:3, 3]
     diag = float(np.linalg.norm(hi - lo))
     disc = cfg.disc_px * cfg.width / 320.0
-    building_id = next(k for k, v in LABEL_NAMES.items() if v == "building")
+    building_id = next(k for k, v in plan.label_names.items() if v == "building")
     corr: list[dict] = []
     # --- renders --------------------------------------------------------------------------------
-    atlases = make_atlases(r_tex, [LABEL_NAMES[i] for i in sorted(LABEL_NAMES) if i != 0], cfg.atlas_size)
+    atlases = make_atlases(r_tex, plan.atlas_names, cfg.atlas_size)
     sr = build_scene(site)
     sun_az = r_tex.uniform(0, 2 * np.pi)
     sun_el = np.radians(r_tex.uniform(35, 60))
@@ -187,7 +234,7 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
     pair_idx = farthest_point_order(r_ann, cand_dd, cfg.n_pairs)
     pairs = []
     for j in pair_idx:
-        T = site.element_deviation[cand_owner[j]]
+        T = bim.deviation[cand_owner[j]]
         asb = site.to_world((T[:3, :3] @ cand_dd[j] + T[:3, 3])[None])[0]
         # Isotropic picking noise with an RMS 3D error of pair_noise_m.
         asb = asb + r_ann.normal(0, cfg.pair_noise_m / np.sqrt(3), 3)
@@ -195,22 +242,25 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
     _dump_json(out / "correspondences.json", {"alpha_cm_per_bim_unit": site.alpha, "correspondences": corr,
                                               "pairs": pairs})
 
-    dev = np.linalg.norm(site.asbuilt_vertices - bv, axis=1)
+    dev = np.linalg.norm(np.concatenate([
+        e.vertices @ bim.deviation[k][:3, :3].T + bim.deviation[k][:3, 3] for k, e in enumerate(bim.elements)
+        if bim.built[k]]) - np.concatenate([e.vertices for k, e in enumerate(bim.elements) if bim.built[k]]), axis=1)
     _dump_json(out / "site.json", {
         "seed": seed, "preset": preset, "generator_version": GENERATOR_VERSION,
         "bim_to_world": bim_to_world.tolist(), "alpha_cm_per_bim_unit": site.alpha, "units": site.units,
         "up_axis": site.up_axis, "world_up": [0.0, 0.0, 1.0],
-        "label_names": {str(k): v for k, v in LABEL_NAMES.items()},
+        "label_names": {str(k): v for k, v in plan.label_names.items()},
         "depth_invalid_value": 0.0, "depth_kind": "z-depth in metres along the camera's optical axis",
         "correspondence_pixels": "exact projection of bim_to_world @ bim through the true camera",
-        "building": b.info, "building_scale_m": float(np.linalg.norm(hi - lo)),
+        "building_scale_m": float(np.linalg.norm(hi - lo)),
         "asbuilt_deviation_m": {"mean": float(dev.mean()), "max": float(dev.max())},
         "sun_direction_world": (site.W_from_D[:3, :3] @ sun).tolist(),
         "n_images": len(names), "image_size": [cfg.width, cfg.height],
         "n_bim_faces": len(bf), "n_site_faces": len(site.faces),
+        **plan.site_info,
     })
     return {"out_dir": str(out), "seed": seed, "preset": preset, "n_images": len(names),
             "width": cfg.width, "height": cfg.height, "units": site.units, "up_axis": site.up_axis,
-            "alpha_cm_per_bim_unit": site.alpha, "footprint": b.shape, "n_bim_faces": len(bf),
+            "alpha_cm_per_bim_unit": site.alpha, "n_bim_faces": len(bf),
             "n_correspondences": len(corr), "n_pairs": len(pairs),
-            "wall_s": round(time.perf_counter() - t_start, 2)}
+            "wall_s": round(time.perf_counter() - t_start, 2), **plan.summary}

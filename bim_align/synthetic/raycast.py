@@ -25,6 +25,10 @@ class SceneRays:
     face_label: np.ndarray
     face_tint: np.ndarray
     n_building_faces: int
+    face_material: np.ndarray
+    """[F] texture atlas id per triangle."""
+    material_names: dict[int, str]
+    """Atlas name by material id."""
 
 
 def build_scene(site: Site) -> SceneRays:
@@ -35,8 +39,10 @@ def build_scene(site: Site) -> SceneRays:
     n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     # float32 attributes: shading hundreds of thousands of samples per view is memory-bound.
+    material = site.face_label if site.face_material is None else site.face_material
+    names = LABEL_NAMES if site.material_names is None else site.material_names
     return SceneRays(scene, n.astype(np.float32), site.face_label, site.face_tint.astype(np.float32),
-                     site.n_building_faces)
+                     site.n_building_faces, material, names)
 
 
 def cast(sr: SceneRays, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -86,12 +92,12 @@ def _shade(sr: SceneRays, atlases: dict[str, Atlas], C: np.ndarray, dirs: np.nda
         ph = pid[hit]
         n = sr.face_normal[ph]
         n = np.where((_dot(n, dh) > 0)[:, None], -n, n)  # face the viewer
-        lab = sr.face_label[ph]
+        mat = sr.face_material[ph]
         uv = planar_coords(p, n)
         alb = np.empty((len(p), 3), np.float32)
-        for cid in np.unique(lab):
-            m = lab == cid
-            alb[m] = sample(atlases[LABEL_NAMES[int(cid)]], uv[m])
+        for cid in np.unique(mat):
+            m = mat == cid
+            alb[m] = sample(atlases[sr.material_names[int(cid)]], uv[m])
         alb *= sr.face_tint[ph]
         # Cast shadows: a second ray towards the sun, offset off the surface.
         ts, _ = cast(sr, p + np.float32(0.02) * n, np.broadcast_to(sun, p.shape))

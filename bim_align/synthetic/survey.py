@@ -81,8 +81,9 @@ def load_survey(root: str | Path) -> SyntheticSurvey:
     site = json.loads(site_p.read_text())
     cams = [Camera.from_json(c) for c in json.loads(cams_p.read_text())["cameras"]]
     return SyntheticSurvey(
-        root=root, images_dir=root / "images", bim_path=root / "bim.obj",
-        bim_elements_path=root / "bim_elements.json",
+        # Zoo surveys keep the BIM in bim/ (no site.json beside it, as a user's file has none).
+        root=root, images_dir=root / "images", bim_path=root / site.get("bim_file", "bim.obj"),
+        bim_elements_path=root / site.get("bim_elements_file", "bim_elements.json"),
         bim_to_world=np.asarray(site["bim_to_world"], dtype=np.float64),
         alpha=float(site["alpha_cm_per_bim_unit"]), units=site["units"], up_axis=site["up_axis"],
         cameras={c.name: c for c in cams},

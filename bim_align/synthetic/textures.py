@@ -104,6 +104,52 @@ def _generic(rng: np.random.Generator, S: int, texel: float, color: tuple[float,
     return np.clip(np.array(color, np.float32) * (1.0 + L[..., None]), 0.02, 1.0)
 
 
+def _masonry(rng: np.random.Generator, S: int, texel: float) -> np.ndarray:
+    """Brick in running bond: each brick its own shade, mortar joints, weathering at several scales.
+
+    The courses are periodic as real brickwork is; the per-brick shades and the stains are not.
+    """
+    L = np.full((S, S), -0.35, np.float32)  # mortar
+    bw, bh, joint = 0.225 / texel, 0.075 / texel, max(1, round(0.01 / texel))
+    for row in range(int(S / bh) + 1):
+        y0 = int(row * bh)
+        off = 0.5 * bw * (row % 2) + rng.uniform(-0.03, 0.03) * bw
+        x = -off
+        while x < S:
+            cv2.rectangle(L, (int(x), y0), (int(x + bw) - joint, y0 + int(bh) - joint),
+                          float(rng.normal(0.0, 0.14)), -1)
+            x += bw
+    _blobs(rng, L, int(S * S / 6000), 0.15 / texel, 2.0 / texel, 0.15)
+    L = cv2.GaussianBlur(L, (0, 0), 0.7)
+    L += 0.22 * _smooth_noise(rng, S, max(4, int(S * texel / 2.0)))
+    L += 0.04 * rng.standard_normal((S, S)).astype(np.float32)
+    base = np.array([0.58, 0.33, 0.24], np.float32)
+    return np.clip(base * (1.0 + 0.8 * L[..., None]), 0.02, 1.0)
+
+
+def _cladding(rng: np.random.Generator, S: int, texel: float) -> np.ndarray:
+    """Metal sandwich panels about 1 m wide, each its own shade, with joints and dirt."""
+    L = np.zeros((S, S), np.float32)
+    x = 0.0
+    while x < S:
+        w = rng.uniform(0.9, 1.2) / texel
+        cv2.rectangle(L, (int(x), 0), (int(x + w), S), float(rng.normal(0.0, 0.08)), -1)
+        cv2.line(L, (int(x), 0), (int(x), S), -0.3, max(1, int(0.02 / texel)))
+        x += w
+    _blobs(rng, L, int(S * S / 5000), 0.1 / texel, 1.5 / texel, 0.12)
+    L = cv2.GaussianBlur(L, (0, 0), 0.8)
+    L += 0.15 * _smooth_noise(rng, S, max(4, int(S * texel / 2.0)))
+    L += 0.03 * rng.standard_normal((S, S)).astype(np.float32)
+    base = np.array([0.70, 0.72, 0.74], np.float32)
+    return np.clip(base * (1.0 + 0.8 * L[..., None]), 0.02, 1.0)
+
+
+def _plain(rng: np.random.Generator, S: int, color: tuple[float, float, float], amp: float) -> np.ndarray:
+    """A nearly uniform surface (a roof membrane or screed): too little texture for stereo."""
+    L = amp * _smooth_noise(rng, S, 8)
+    return np.clip(np.array(color, np.float32) * (1.0 + L[..., None]), 0.02, 1.0)
+
+
 CLASS_STYLE: dict[str, tuple[tuple[float, float, float], float]] = {
     "tree": ((0.22, 0.36, 0.16), 0.5),
     "car": ((0.55, 0.55, 0.58), 0.25),
@@ -111,6 +157,11 @@ CLASS_STYLE: dict[str, tuple[tuple[float, float, float], float]] = {
     "crane": ((0.85, 0.70, 0.15), 0.3),
     "fence": ((0.55, 0.57, 0.55), 0.35),
     "material": ((0.50, 0.42, 0.35), 0.45),
+    "steel": ((0.42, 0.46, 0.52), 0.3),
+    "scaffold": ((0.70, 0.71, 0.72), 0.25),
+    "timber": ((0.62, 0.50, 0.34), 0.4),
+    "hut": ((0.80, 0.82, 0.80), 0.3),
+    "glass": ((0.16, 0.20, 0.24), 0.15),
 }
 
 
@@ -125,11 +176,21 @@ def make_atlases(rng: np.random.Generator, class_names: list[str], size: int = 2
         elif name == "ground":
             S, texel = size, 0.09
             img = _ground(r, S, texel)
+        elif name == "masonry":
+            S, texel = size, 0.012
+            img = _masonry(r, S, texel)
+        elif name == "cladding":
+            S, texel = size // 2, 0.02
+            img = _cladding(r, S, texel)
+        elif name == "roof":
+            S, texel = size // 4, 0.1
+            img = _plain(r, S, (0.52, 0.52, 0.50), 0.012)
         else:
             S, texel = size // 2, 0.025
             color, amp = CLASS_STYLE.get(name, ((0.5, 0.5, 0.5), 0.3))
             img = _generic(r, S, texel, color, amp)
-        mod = 1.0 + 0.15 * _smooth_noise(r, 256, 16)
+        # A roof membrane stays nearly uniform at every scale (no stereo texture at all).
+        mod = 1.0 + (0.01 if name == "roof" else 0.15) * _smooth_noise(r, 256, 16)
         # Modulation period (256 x 0.41 m) incommensurate with the atlases' own periods.
         out[name] = Atlas(img.astype(np.float32), texel, mod.astype(np.float32), 0.41)
     return out

@@ -100,3 +100,25 @@ def view_graph_components(poses: list[np.ndarray], max_angle_deg: float) -> int:
                 seen[j] = True
                 stack.append(int(j))
     return comps
+
+
+def arc_poses(rng: np.random.Generator, n_images: int, centre: np.ndarray, radius_m: float, vfov_deg: float,
+              facing_az: float, span_deg: float, elevations_deg: tuple[float, ...]) -> list[np.ndarray]:
+    """cam_from_world matrices on arcs in front of one facade (a facade survey, not an orbit).
+
+    ``facing_az`` is the facade's outward direction (radians about z); the views spread over
+    ``span_deg`` of azimuth around it, one arc per elevation, the images shared out between arcs.
+    """
+    dist = radius_m / np.tan(np.radians(vfov_deg) / 2) / 0.9
+    rows = len(elevations_deg)
+    per_row = [n_images // rows + (1 if i < n_images % rows else 0) for i in range(rows)]
+    poses = []
+    for el_deg, m in zip(elevations_deg, per_row):
+        e = np.radians(el_deg)
+        for k in range(m):
+            s = 0.5 if m == 1 else k / (m - 1)
+            az = facing_az + np.radians(span_deg) * (s - 0.5) + np.radians(rng.uniform(-0.5, 0.5))
+            d = dist * rng.uniform(0.97, 1.03)
+            C = centre + d * np.array([np.cos(az) * np.cos(e), np.sin(az) * np.cos(e), np.sin(e)])
+            poses.append(look_at(C, centre + rng.normal(0, 0.015 * radius_m, 3)))
+    return poses
