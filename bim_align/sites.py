@@ -706,8 +706,8 @@ def plan_survey(registry: SiteRegistry, site_id: str, state: SurveyState, now: f
     fp = upload_fingerprint(state)
 
     def plan(version: int, d: Path, action: str, reason: str) -> SurveyPlan:
-        return SurveyPlan(site=site_id, survey=state.name, version=version, run_dir=d, action=action,  # type: ignore[arg-type]
-                          reason=reason, upload=fp)
+        return SurveyPlan.model_validate({"site": site_id, "survey": state.name, "version": version, "run_dir": d,
+                                          "action": action, "reason": reason, "upload": fp})
 
     version, latest = 1, None
     while True:

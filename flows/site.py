@@ -41,7 +41,8 @@ from flows.survey import DEFAULT_TIMEOUTS_S, survey_pipeline
 from tasks.runtime import retry_delays
 
 # Failures that repeat on the same input: the survey is marked failed and left alone until its
-# inputs change. (A deterministic native crash is a StageError subclass in tasks/runtime.py.)
+# inputs change. A native crash that repeated on the same input is tasks.runtime.DeterministicCrashError,
+# a StageError. Anything else may be transient: released, retried up to the registry's max_attempts.
 DETERMINISTIC = (InputError, StageError)
 # Slack over the stage timeouts for the flow's own work (staging, Prefect API calls, the report).
 _RUN_SLACK_S = 3600.0

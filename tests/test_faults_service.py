@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from prefect_fixtures import prefect_harness  # noqa: F401
 
-from bim_align.errors import InputError, StageError
+from bim_align.errors import InputError
 from bim_align.sites import (
     CLAIM_MARKER,
     ClaimLostError,
@@ -32,6 +32,7 @@ from bim_align.sites import (
     summarize_site,
     summary_markdown,
     survey_state,
+    upload_fingerprint,
 )
 
 WEEK_S = 7 * 24 * 3600.0
@@ -142,6 +143,36 @@ def test_quiet_time_completion_warns_and_a_later_change_is_a_new_version(tmp_pat
     assert (rows["2026-12-13"].status, rows["2026-12-13-v2"].status) == ("superseded", "processed")
     assert rows["2026-12-13-v2"].upload == "2026-12-13" and rows["2026-12-13-v2"].version == 2
     assert "Taken as complete by quiet time" in summary_markdown("tower-a", list(rows.values()))
+
+
+def test_watcher_reports_each_upload_version_once(tmp_path: Path) -> None:
+    from flows.watch import UploadWatcher
+
+    reg = load_registry(_registry(tmp_path, quiet_s=1.0))
+    root = reg.site("tower-a").survey_root
+    survey = _photos(root / "s1", 3)
+    (survey / ".complete").touch()
+    fired: list[str] = []
+    w = UploadWatcher(reg, on_complete=lambda site, st: fired.append(upload_fingerprint(st)))
+    for _ in range(2):
+        w.scan()
+        w.check()
+    assert len(fired) == 1
+    # a run holds the survey; a photo is added meanwhile: nothing reported while that run lives
+    run = reg.run_dir("tower-a", "s1")
+    held = claim(run, reg.claim_stale_s)
+    first = survey_state(survey, root, 1.0)
+    _photos(survey, 1, seed=3, start=3)
+    w.scan()
+    w.check()
+    assert len(fired) == 1
+    mark_processed(run, {}, state=first, claim=held)  # the run finishes with the 3-photo upload
+    w.check()  # still a candidate: the 4-photo upload is reported, for version 2
+    assert len(fired) == 2 and fired[1] == upload_fingerprint(survey_state(survey, root, 1.0)) != fired[0]
+    assert w.emitted == [("tower-a", "s1"), ("tower-a", "s1")]
+    w.scan()
+    w.check()
+    assert len(fired) == 2
 
 
 def test_version_folder_of_another_upload_is_not_taken(tmp_path: Path) -> None:
@@ -314,6 +345,7 @@ def test_deterministic_failure_waits_for_changed_inputs(tmp_path: Path) -> None:
 def test_service_failures_transient_released_deterministic_kept(tmp_path: Path, monkeypatch) -> None:
     import flows.site
     from flows.site import nightly_flow
+    from tasks.runtime import DeterministicCrashError
 
     sites = _registry(tmp_path, quiet_s=1.0, extra="max_attempts: 2\n")
     reg = load_registry(sites)
@@ -329,8 +361,8 @@ def test_service_failures_transient_released_deterministic_kept(tmp_path: Path, 
         calls.append(name)
         assert (Path(kw["out"]) / CLAIM_MARKER).is_file()  # held while the pipeline runs
         RunFolder(kw["out"]).start({"seed": 0}, "cpu")  # the run began, then failed
-        if name == "broken":
-            raise StageError("sfm: the same native crash twice on this input")
+        if name == "broken":  # row 9: COLMAP died twice on the same image
+            raise DeterministicCrashError("sfm: killed by SIGSEGV twice on the same input (IMG_0001.jpg)")
         raise OSError("NFS hiccup")
 
     monkeypatch.setattr(flows.site, "survey_pipeline", pipeline)
