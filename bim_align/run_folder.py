@@ -416,25 +416,41 @@ def is_leftover(name: str) -> bool:
     return bool(_LEFTOVER.match(name))
 
 
-def sweep_leftovers(root: str | Path) -> list[Path]:
+LEFTOVER_MIN_AGE_S = 10.0
+"""A temporary name younger than this may be a live write (the service refreshing its claim marker
+during the run): left for the next sweep."""
+
+
+def sweep_leftovers(root: str | Path, min_age_s: float = LEFTOVER_MIN_AGE_S) -> list[Path]:
     """Delete the ``.<name>.<hex>.tmp[.ext]`` / ``.<name>.<hex>.old`` files and folders a killed run left
-    anywhere in the run folder tree; nothing else is touched. Returns what was removed."""
+    anywhere in the run folder tree (not in ``.prefect/`` or ``.stale/``); nothing else is touched.
+    Returns what was removed."""
     root = Path(root)
     removed: list[Path] = []
+    cutoff = time.time() - min_age_s
+
+    def old_enough(p: Path) -> bool:
+        try:
+            return p.lstat().st_mtime <= cutoff
+        except OSError:
+            return False
+
     for dirpath, dirnames, filenames in os.walk(root):
         here = Path(dirpath)
         if here == root:
             dirnames[:] = [d for d in dirnames if d not in _NOT_SWEPT]
         for d in [d for d in dirnames if is_leftover(d)]:
-            dirnames.remove(d)
+            dirnames.remove(d)  # never descend into a leftover: it goes whole, or stays whole
             target = here / d
+            if not old_enough(target):
+                continue
             if target.is_symlink():
                 target.unlink()
             else:
                 shutil.rmtree(target, ignore_errors=True)
             removed.append(target)
         for f in filenames:
-            if is_leftover(f):
+            if is_leftover(f) and old_enough(here / f):
                 (here / f).unlink(missing_ok=True)
                 removed.append(here / f)
     return removed

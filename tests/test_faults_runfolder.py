@@ -10,6 +10,8 @@ run-folder code of ``run_sfm``/``run_dense`` around them is the real one.
 from __future__ import annotations
 
 import json
+import os
+import time
 from pathlib import Path
 
 import cv2
@@ -22,6 +24,7 @@ import bim_align.reconstruct.dense as dense_mod
 import bim_align.reconstruct.sfm as sfm_mod
 from bim_align.artifacts import ImageRecord, SurveyArtifact
 from bim_align.errors import InputError
+from bim_align.evaluate.report import provenance_rows
 from bim_align.hashing import sha256_file
 from bim_align.run_folder import (
     EXIT_CODES,
@@ -49,6 +52,13 @@ def _plant(root: Path, files: dict[str, bytes]) -> None:
     for rel, data in files.items():
         (root / rel).parent.mkdir(parents=True, exist_ok=True)
         (root / rel).write_bytes(data)
+
+
+def _age(root: Path, seconds: float = 3600) -> None:
+    """Make everything under ``root`` look written ``seconds`` ago (leftovers of a killed run)."""
+    t = time.time() - seconds
+    for p in [root, *root.rglob("*")]:
+        os.utime(p, (t, t), follow_symlinks=False)
 
 
 def _intact(root: Path, files: dict[str, bytes]) -> None:
@@ -256,6 +266,9 @@ def test_status_run_id_and_stale_outputs_set_aside(tmp_path: Path) -> None:
     sv = run.root / "survey.json"
     run.record_stage("survey", "cached", 0.1, outputs={"survey.json": {"sha256": sha256_file(sv), "bytes": 2}})
     run.record_stage("sfm", "failed", 0.1, error="StageError: too few images")
+    # what the report of this run says about its files: only the survey, produced by run 1
+    assert provenance_rows(run.read_log()) == [["`survey.json`", "survey", f"`{rid1}` (served from cache)",
+                                                sha256_file(sv)[:12]]]
     assert run.finish(FAILED, error="StageError: too few images") == FAILED
     log = run.read_log()
     assert log["status"] == FAILED and log["error"].startswith("StageError") and exit_code(run.root) == 1
@@ -300,12 +313,15 @@ def test_leftovers_of_a_killed_run_are_swept(tmp_path: Path) -> None:
             "dense/notes.1a2b3c4d.tmp": b"c", ".stale/r1/.a.12345678.tmp": b"d"}
     _plant(run.root, {rel: b"partial" for rel in leftovers})
     _plant(run.root, kept)
+    assert sweep_leftovers(run.root) == []  # just written: could be a live write, left for now
+    _age(run.root)
     removed = sweep_leftovers(run.root)
     assert sorted(p.relative_to(run.root).parts[-1] for p in removed) == sorted(
         [".run.json.1a2b3c4d.tmp", ".dense.0badc0de.tmp.ply", ".sfm.12345678.old", ".dense.deadbeef.tmp",
          ".IMG_0001.abcdef01.tmp.png"])
     _intact(run.root, kept)
     _plant(run.root, {"work/sfm/.database.db.0123abcd.tmp": b"x"})
+    _age(run.root)
     run.start({"seed": 0}, "cpu")  # the start of a run sweeps
     assert not (run.work_dir / "sfm" / ".database.db.0123abcd.tmp").exists()
 
@@ -354,6 +370,7 @@ def test_flow_reruns_keep_foreign_files_and_tell_the_truth(tmp_path: Path, monke
     assert r1["status"] == OK and r1["stages"]["dense"]["status"] == "ok"
     _plant(out, FOREIGN)
     _plant(out, {".dense.0badc0de.tmp/dense.ply": b"left by kill -9"})
+    _age(out)
     r2 = survey_flow(**kw, overrides={"sfm": {"max_num_features": 1000}})
     assert r2["stages"]["sfm"]["status"] == "ok" and r2["stages"]["dense"]["status"] == "ok"
     _intact(out, FOREIGN)

@@ -44,7 +44,7 @@ from bim_align.io.correspondences import (
     load_cameras_json,
     load_correspondences,
 )
-from bim_align.run_folder import RunFolder, write_json_atomic
+from bim_align.run_folder import RunFolder
 
 
 class MeshRaycaster:
@@ -218,7 +218,7 @@ def evaluate_run(run_dir: str | Path, correspondences_path: str | Path) -> Metri
            "asbuilt_frame": {"source": frame.source, "sfm_from_frame": frame.sfm_from_frame.tolist(),
                              "n_cameras": frame.n_cameras},
            "stages": {k: v.model_dump() for k, v in results.items()}, "notes": notes}
-    write_json_atomic(run.metrics_json, out)
+    run.write_json(run.metrics_json, out)  # stamped with the run that computed it
     art = MetricsArtifact(run_dir=str(run.root), stages=results)
     art.add_file("metrics", run.metrics_json)
     art.summary = {k: {"px_mean": v.rmse_px.get("mean"), "cm_mean": v.rmse_cm.get("mean")} for k, v in results.items()}
