@@ -2,7 +2,9 @@
 
 A thin wrapper: every subcommand calls a library function or a flow. This is the one module of
 ``bim_align`` that reaches ``flows/``, lazily, inside the commands that run a flow, so importing
-the library never imports Prefect.
+the library never imports Prefect. ``run`` resolves the config, checks the output folder and
+preflights every input before it imports Prefect, so a bad value or file is one line in a second
+or two, not a traceback after the API started.
 """
 
 from __future__ import annotations
@@ -12,8 +14,21 @@ import json
 import sys
 from pathlib import Path
 
-from bim_align.config import PRESET_NAMES
-from bim_align.errors import BimAlignError
+from bim_align.config import PRESET_NAMES, ConfigError
+from bim_align.errors import BimAlignError, InputError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NEEDS_REVIEW, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+RUN_EPILOG = """exit status:
+  0    the run finished and its final alignment is confident (run.json status "ok")
+  3    the run finished but needs review: the final alignment's confidence is low ("needs_review")
+  1    the run failed ("failed": a stage failed) or an input was refused before any work
+  2    usage or config error (arguments, an invalid config value, an --out folder that is not a run
+       folder); nothing ran
+  130  interrupted"""
+
+
+class UsageError(BimAlignError):
+    """The command line itself is wrong (exit status 2)."""
 
 
 def _add_common(p: argparse.ArgumentParser, default_preset: str = "default") -> None:
@@ -32,30 +47,81 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _exit_code(out: Path, finished: bool) -> int:
+    """The exit status for the run recorded in ``out`` (``run_folder.exit_code``'s table).
+
+    A flow that returned normally but recorded no status at all (an older flow) finished: 0."""
+    from bim_align.run_folder import exit_code
+
+    if finished and _read_status(out) is None:
+        return EXIT_OK
+    return exit_code(out)
+
+
+def _read_status(out: Path) -> str | None:
+    try:
+        log = json.loads((out / "run.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return log.get("status") if isinstance(log, dict) else None
+
+
+def _check_out(out: Path, inputs: list[Path | None]) -> None:
+    """Refuse an --out that is not new, empty or a bim-align run folder, before anything is written."""
+    from bim_align.run_folder import RunFolder
+
+    try:
+        RunFolder.check_for_run(out, inputs)
+    except InputError as e:
+        raise UsageError(str(e)) from e
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    from flows.survey import survey_flow
+    from bim_align.config import resolve_config
+    from bim_align.preflight import preflight
 
     if (args.images is None) == (args.mcap is None):
-        print("bim-align run: give exactly one of --images DIR or --mcap FILE", file=sys.stderr)
-        return 2
-    result = survey_flow(
-        images=str(args.images) if args.images else None,
-        mcap=str(args.mcap) if args.mcap else None,
-        bim=[str(b) for b in args.bim],
-        out=str(args.out),
-        preset=args.preset,
-        config_file=str(args.config) if args.config else None,
-        correspondences=str(args.correspondences) if args.correspondences else None,
-        device=args.device,
-    )
+        raise UsageError("give exactly one of --images DIR or --mcap FILE")
+    cfg = resolve_config(args.preset, args.config)
+    _check_out(args.out, [args.images, args.mcap, *args.bim, args.correspondences, args.config])
+    report = preflight(args.bim, cfg, images=args.images, mcap=args.mcap, correspondences=args.correspondences)
+    for w in report.warnings:
+        print(f"bim-align run: warning: {w}", file=sys.stderr)
+
+    from flows.survey import survey_flow  # imports Prefect: only once the inputs are known to be usable
+
+    try:
+        result = survey_flow(
+            images=str(args.images) if args.images else None,
+            mcap=str(args.mcap) if args.mcap else None,
+            bim=[str(b) for b in args.bim],
+            out=str(args.out),
+            preset=args.preset,
+            config_file=str(args.config) if args.config else None,
+            correspondences=str(args.correspondences) if args.correspondences else None,
+            device=args.device,
+        )
+    except BimAlignError:
+        raise
+    except Exception as e:  # noqa: BLE001 - the flow's log has the traceback; the command says it in one line
+        print(f"bim-align run: error: the run failed: {type(e).__name__}: {e} (see {args.out / 'run.json'} and the "
+              "log above)", file=sys.stderr)
+        code = _exit_code(args.out, finished=False)
+        return code if code != EXIT_OK else EXIT_FAILED
     print(json.dumps(result, indent=2, default=str))
-    return 0
+    return _exit_code(args.out, finished=True)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from bim_align.config import load_overrides, resolve_config
+
+    resolve_config(args.preset, args.config)  # config errors before Prefect starts
+    overrides = load_overrides(args.config) if args.config else None
+
     from flows.survey import demo_flow
 
-    result = demo_flow(out=str(args.out), preset=args.preset, seed=args.seed, device=args.device)
+    result = demo_flow(out=str(args.out), preset=args.preset, seed=args.seed, device=args.device,
+                       overrides=overrides)
     print(json.dumps(result, indent=2, default=str))
     return 0
 
@@ -63,7 +129,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from bim_align.evaluate.metrics import evaluate_run
 
-    art = evaluate_run(args.run, args.correspondences)
+    run = Path(args.run)
+    if not run.is_dir():
+        raise UsageError(f"run folder {run} does not exist; give the --out folder of a bim-align run")
+    if not (run / "run.json").is_file():
+        raise UsageError(f"{run} is not a bim-align run folder (it has no run.json); give the --out folder of a "
+                         "bim-align run")
+    art = evaluate_run(run, args.correspondences)
     for stage, m in art.stages.items():
         px = m.rmse_px
         cm = m.rmse_cm
@@ -90,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, default_preset="quick")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("run", help="align a BIM to a photo survey")
+    p = sub.add_parser("run", help="align a BIM to a photo survey", epilog=RUN_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--images", type=Path, default=None, help="folder of survey photos")
     p.add_argument("--mcap", type=Path, default=None, help="MCAP log with compressed images (and GPS)")
     p.add_argument("--bim", type=Path, nargs="+", required=True, help="BIM file(s): IFC, IFCZIP, OBJ, PLY, STL, GLB")
@@ -117,13 +190,27 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _say(command: str, lines: list[str]) -> None:
+    for line in lines:
+        print(f"bim-align {command}: error: {line}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)  # argparse itself exits 2 on a bad command line
     try:
         return int(args.func(args) or 0)
+    except ConfigError as e:
+        _say(args.command, e.lines)
+        return EXIT_USAGE
+    except UsageError as e:
+        _say(args.command, str(e).splitlines())
+        return EXIT_USAGE
     except BimAlignError as e:
-        print(f"bim-align {args.command}: error: {e}", file=sys.stderr)
-        return 1
+        _say(args.command, str(e).splitlines())
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print(f"bim-align {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -15,7 +15,7 @@ import yaml
 from pydantic import Field, ValidationError
 
 from bim_align.align import config as align_cfg
-from bim_align.configbase import StageConfig
+from bim_align.configbase import StageConfig, error_lines
 from bim_align.errors import InputError
 from bim_align.evaluate import config as eval_cfg
 from bim_align.io import config as io_cfg
@@ -129,16 +129,3 @@ def resolve_config(
         return PipelineConfig.model_validate(data)
     except ValidationError as e:
         raise ConfigError(error_lines(e, config_file)) from e
-
-
-def error_lines(e: ValidationError, source: str | Path | None = None) -> list[str]:
-    """One line per validation error: ``fine.iterations: Input should be ... (got -5, in c.yaml)``."""
-    lines = []
-    for err in e.errors():
-        loc = "".join(f"[{x}]" if isinstance(x, int) else f".{x}" for x in err["loc"]).lstrip(".") or "config"
-        msg = "is not a setting here (misspelt?)" if err["type"] == "extra_forbidden" else err["msg"]
-        got = repr(err.get("input"))
-        got = got if len(got) <= 60 else got[:57] + "..."
-        where = f", in {source}" if source else ""
-        lines.append(f"{loc}: {msg} (got {got}{where})")
-    return lines

@@ -87,7 +87,7 @@ def read_mesh_file(path: str | Path, units: str | None = None, up_axis: str | No
 
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: BIM file not found")
+        raise InputError(f"BIM file {path} does not exist; check the --bim path")
     try:
         # process=False keeps the file's face order so a per-face sidecar still lines up.
         scene = trimesh.load(str(path), force="scene", process=False, maintain_order=True)
@@ -249,7 +249,7 @@ def _checked_path(path: str | Path) -> Path:
     if suffix not in IFC_SUFFIXES | MESH_SUFFIXES:
         raise InputError(f"{p}: unsupported BIM format '{suffix}'; use IFC, IFC-ZIP, OBJ, PLY, STL, GLB or GLTF")
     if not p.is_file():
-        raise InputError(f"{p}: BIM file not found")
+        raise InputError(f"BIM file {p} does not exist; check the --bim path")
     return p
 
 

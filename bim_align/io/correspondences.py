@@ -28,6 +28,7 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from bim_align.configbase import error_lines
 from bim_align.errors import InputError
 
 Matrix4 = list[list[float]]
@@ -106,8 +107,12 @@ def load_correspondences(path: str | Path) -> Correspondences:
     try:
         data = json.loads(path.read_text())
         c = Correspondences.model_validate(data)
-    except (json.JSONDecodeError, ValidationError) as e:
-        raise InputError(f"{path}: not a valid correspondences file ({e}); see ARCHITECTURE 'Correspondences'") from e
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: not a valid correspondences file (not JSON: {e}); see ARCHITECTURE "
+                         "'Correspondences'") from e
+    except ValidationError as e:
+        raise InputError(f"{path}: not a valid correspondences file ({'; '.join(error_lines(e))}); see "
+                         "ARCHITECTURE 'Correspondences'") from e
     c.source = str(path.resolve())
     if c.alpha_cm_per_bim_unit <= 0:
         raise InputError(f"{path}: alpha_cm_per_bim_unit must be positive (cm per BIM unit)")

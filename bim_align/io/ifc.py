@@ -143,7 +143,7 @@ def read_ifc(path: str | Path, include_classes: list[str] | None = None,
 
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: BIM file not found")
+        raise InputError(f"BIM file {path} does not exist; check the --bim path")
     f = _open_ifc(path, max_zip_bytes, max_zip_ratio)
     m_per_unit = float(ifcopenshell.util.unit.calculate_unit_scale(f))
     exclude_ids_set = set(exclude_ids or [])

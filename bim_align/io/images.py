@@ -87,9 +87,20 @@ def read_image_header(path: str | Path) -> tuple[ImageHeader | None, str | None]
     return ImageHeader(path.name, w, h, fmt, camera, focal), None
 
 
+# Formats whose getexif() reads the header only; PNG's decodes the whole image to look past IDAT.
+_EXIF_IN_HEADER = {"JPEG", "MPO", "TIFF", "WEBP"}
+
+
 def _exif_camera(im: Any, width: int) -> tuple[str | None, float | None]:
+    from PIL import Image
+
     try:
-        exif = im.getexif()
+        if im.format in _EXIF_IN_HEADER:
+            exif = im.getexif()
+        else:  # an eXIf chunk before the pixel data is in info after the lazy open; later ones are not read
+            exif = Image.Exif()
+            if im.info.get("exif"):
+                exif.load(im.info["exif"])
         sub = exif.get_ifd(0x8769) if hasattr(exif, "get_ifd") else {}
         f35 = sub.get(0xA405) or exif.get(0xA405)
         make, model = (str(exif.get(t) or "").strip("\x00 ") for t in (0x010F, 0x0110))

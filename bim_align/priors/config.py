@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, PositiveFloat, PositiveInt
 
-from bim_align.configbase import StageConfig
+from bim_align.configbase import StageConfig, UnitFloat
 
 PAPER_BACKGROUND_PROMPTS = ["dirt", "bush", "tree", "car", "sky", "crane", "container", "road", "fence", "metal"]
 
@@ -39,7 +39,7 @@ class PriorsConfig(StageConfig):
     """Views whose robust relative residual exceeds this are dropped."""
     segmentation_input_size: list[PositiveInt] = Field(default_factory=lambda: [512, 512], min_length=2, max_length=2)
     """(height, width) the ONNX segmenter's input is resized to when the model's input size is dynamic."""
-    segmentation_mean: list[float] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)
+    segmentation_mean: list[UnitFloat] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)
     """Per-channel RGB mean subtracted from [0,1] pixels before segmentation (ImageNet, as SegFormer)."""
     segmentation_std: list[PositiveFloat] = Field(default_factory=lambda: [0.229, 0.224, 0.225], min_length=3, max_length=3)
     """Per-channel RGB std dividing [0,1] pixels before segmentation."""
@@ -73,7 +73,7 @@ class PriorsConfig(StageConfig):
     """Building points further than this many point spacings behind the dense z-buffer are occluded."""
     depth_input_size: list[PositiveInt] = Field(default_factory=lambda: [518, 518], min_length=2, max_length=2)
     """(height, width) of the ONNX depth model's input when dynamic (multiples of 14 for ViT models)."""
-    depth_mean: list[float] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)
+    depth_mean: list[UnitFloat] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)
     """Per-channel RGB mean of the depth model's normalisation."""
     depth_std: list[PositiveFloat] = Field(default_factory=lambda: [0.229, 0.224, 0.225], min_length=3, max_length=3)
     """Per-channel RGB std of the depth model's normalisation."""
