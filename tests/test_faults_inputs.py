@@ -31,7 +31,7 @@ from bim_align.errors import InputError
 from bim_align.io import bim as bim_io
 from bim_align.io.bim import read_bim_files
 from bim_align.io.ifc import read_ifc
-from bim_align.io.images import check_image_bytes, jpeg_end, scan_headers, scan_survey, write_survey
+from bim_align.io.images import check_image_bytes, jpeg_end, scan_survey, write_survey
 from bim_align.io.mcap import McapConfig
 from bim_align.preflight import likely_units, preflight
 
@@ -257,7 +257,8 @@ for name, fn in (("scan", lambda: scan_survey({str(d)!r}, {str(tmp_path / 'run')
 out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps(out))
 """
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=REPO)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=REPO,
+                         check=False)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout.strip().splitlines()[-1])
     for name in ("scan", "preflight"):
@@ -280,7 +281,7 @@ def test_pixel_limit_is_configurable(tmp_path):
 
 
 def test_jpeg_with_trailer_accepted_truncated_refused(tmp_path):
-    ok, buf = cv2.imencode(".jpg", np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    _, buf = cv2.imencode(".jpg", np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8))
     good = buf.tobytes()
     with_trailer = good + b"\x00\x00MOTION-PHOTO-TRAILER" + good  # phones append a second stream
     assert jpeg_end(with_trailer) == len(good)
@@ -362,12 +363,10 @@ def test_every_numeric_config_field_has_a_bound():
             args = [a for a in getattr(ann, "__args__", (ann,)) if a is not type(None)]
             if (model.__name__, name) in _UNBOUNDED:
                 continue
-            if all(a in (int, float) for a in args) and args:
-                if not any(isinstance(m, _BOUND) for m in f.metadata):
-                    missing.append(f"{model.__name__}.{name}")
-            elif getattr(ann, "__origin__", None) is list and getattr(ann, "__args__", (None,))[0] in (int, float):
-                if not any(isinstance(m, (at.MinLen, at.MaxLen)) for m in f.metadata):
-                    missing.append(f"{model.__name__}.{name} (items)")
+            if args and all(a in (int, float) for a in args) and not any(isinstance(m, _BOUND) for m in f.metadata):
+                missing.append(f"{model.__name__}.{name}")
+            elif getattr(ann, "__origin__", None) is list and ann.__args__[0] in (int, float):
+                missing.append(f"{model.__name__}.{name} (its items: list[PositiveFloat] etc.)")
     assert not missing, f"numeric config fields without bounds: {missing}"
 
 
@@ -379,7 +378,7 @@ def _cli(args: list[str], cwd: Path) -> tuple[int, list[str], bool, float]:
     script = ("import sys, time; t0 = time.perf_counter(); from bim_align.cli import main; rc = main(sys.argv[1:]); "
               "print('RESULT', rc, 'prefect' in sys.modules, time.perf_counter() - t0)")
     res = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120,
-                         cwd=cwd, env={**os.environ, "PYTHONPATH": str(REPO)})
+                         cwd=cwd, env={**os.environ, "PYTHONPATH": str(REPO)}, check=False)
     last = [line for line in res.stdout.splitlines() if line.startswith("RESULT")][-1].split()
     return int(last[1]), [x for x in res.stderr.splitlines() if x.strip()], last[2] == "True", float(last[3])
 
