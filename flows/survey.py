@@ -83,30 +83,24 @@ def resolve_device(device: str) -> str:
         return "cpu"
 
 
-def validate_inputs(bim: list[str], correspondences: str | None, cfg: Any) -> None:
-    """Fail in seconds, not after SfM: BIM files, correspondences and configured model files."""
-    if not bim:
-        raise InputError("no BIM file given: pass --bim FILE (IFC, IFCZIP, OBJ, PLY, STL, GLB)")
-    for b in bim:
-        p = Path(b)
-        if not p.is_file():
-            raise InputError(f"BIM file {p} does not exist")
-        if p.suffix.lower() not in BIM_SUFFIXES:
-            raise InputError(f"BIM file {p} has an unsupported type {p.suffix!r}; use one of {sorted(BIM_SUFFIXES)}")
-    if correspondences:
-        p = Path(correspondences)
-        if not p.is_file():
-            raise InputError(f"correspondences file {p} does not exist")
-        try:
-            data = json.loads(p.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(f"correspondences file {p} is not JSON: {e}") from e
-        if not isinstance(data, dict) or "correspondences" not in data:
-            raise InputError(f"correspondences file {p} has no 'correspondences' list (see ARCHITECTURE.md)")
-    if stage_available("bim_align.priors.stage:validate_models"):
-        from bim_align.priors.stage import validate_models
+def validate_inputs(bim: list[str], correspondences: str | None, cfg: Any, images: str | None = None,
+                    mcap: str | None = None, mcap_options: dict[str, Any] | None = None) -> Any:
+    """Fail in seconds, not after SfM: ``bim_align.preflight`` over every input; its warnings are logged.
 
-        validate_models(cfg.priors)
+    Returns the ``PreflightReport``."""
+    from bim_align.preflight import preflight
+
+    report = preflight(bim, cfg, images=images, mcap=mcap, correspondences=correspondences,
+                       mcap_options=mcap_options)
+    try:
+        logger = get_run_logger()
+    except Exception:  # noqa: BLE001 - called outside a flow run (tests, tools): log to the module logger
+        import logging
+
+        logger = logging.getLogger(__name__)
+    for w in report.warnings:
+        logger.warning("input: %s", w)
+    return report
 
 
 class _Pipeline:
