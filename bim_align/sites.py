@@ -636,6 +636,7 @@ def mark_failed(run_dir: str | Path, state: SurveyState, error: str, site: Site 
     Not retried until the upload (or, with ``site``, the site's BIM/config or bim-align) changes."""
     d = Path(run_dir)
     d.mkdir(parents=True, exist_ok=True)
+    _check_owned(claim)  # a taken-over run must not mark the new owner's folder
     data: dict[str, Any] = {"at": datetime.now(timezone.utc).isoformat(), "error": error,
                             "upload": upload_fingerprint(state)}
     if site is not None:

@@ -293,8 +293,11 @@ def test_taken_over_run_cannot_mark_processed_or_release_the_new_owner(tmp_path:
     assert second is not None and second.owned() and not first.owned()
     with pytest.raises(ClaimLostError, match="taken over"):
         mark_processed(run, {}, claim=first)
+    run_state = survey_state(_photos(tmp_path / "up" / "s", 3), tmp_path / "up", 0.0)
+    with pytest.raises(ClaimLostError):
+        mark_failed(run, run_state, "StageError: x", claim=first)
     first.release()
-    assert not (run / ".processed").exists() and second.owned()
+    assert not (run / ".processed").exists() and not (run / ".failed").exists() and second.owned()
     mark_processed(run, {}, claim=second)
     assert (run / ".processed").is_file() and not (run / CLAIM_MARKER).exists()
 
