@@ -410,6 +410,16 @@ def test_cli_refuses_a_bad_bim_in_one_line_before_prefect(tmp_path):
     assert rc == 2 and len(err) == 1 and "exactly one of --images" in err[0]
 
 
+def test_cli_refuses_a_foreign_out_folder_before_prefect(tmp_path):
+    out = tmp_path / "thesis"
+    out.mkdir()
+    (out / "thesis.docx").write_bytes(b"years of work")
+    rc, err, prefect, _ = _cli(["run", "--images", str(_photos(tmp_path / "imgs")), "--bim",
+                                str(_box_obj(tmp_path / "b.obj")), "--out", str(out)], tmp_path)
+    assert rc == 2 and not prefect and len(err) == 1 and "thesis.docx" in err[0]
+    assert [p.name for p in out.iterdir()] == ["thesis.docx"]
+
+
 def test_evaluate_typo_creates_nothing(tmp_path, capsys):
     from bim_align.cli import main
 
