@@ -1,0 +1,157 @@
+"""Per-element status of the BIM under the final alignment: pure, on arrays (no files).
+
+Frames: the BIM mesh is given in its own frame and units and moved into the SfM frame by
+``bim_to_sfm`` (x' = s R x + t), where the cameras and the as-built cloud live. Tolerances are
+converted cm -> BIM units (alpha) -> SfM units (s); results come back in cm, or in BIM units when
+alpha is unknown (the ``*_rel`` tolerances are used then).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bim_align.align import sim3
+from bim_align.align.sampling import face_areas_normals
+from bim_align.cameras import Camera
+from bim_align.errors import InputError
+from bim_align.progress.config import ProgressConfig
+from bim_align.progress.elements import ElementInfo
+from bim_align.progress.evidence import fit_offset, nearby_points, robust_stats, supported
+from bim_align.progress.status import Deviation, ElementProgress, classify
+from bim_align.progress.visibility import DepthLookup, ElementRaycaster, observe, sample_elements
+from bim_align.reconstruct.building import median_spacing
+
+
+@dataclass
+class Tolerances:
+    """The stage's tolerances in SfM units, and how SfM lengths convert to the reported unit."""
+
+    support: float
+    radius: float
+    deviation: float
+    report_per_sfm: float
+    """Reported unit (cm, or BIM units without alpha) per SfM unit."""
+    report_unit: str
+    cloud_spacing: float
+    deviation_floor: float = 0.0
+    """``deviation_noise_factor`` x the median fitted offset: the survey's own noise floor."""
+
+    def as_dict(self) -> dict[str, float | str]:
+        r = self.report_per_sfm
+        return {"unit": self.report_unit, "support": round(self.support * r, 4), "radius": round(self.radius * r, 4),
+                "deviation": round(self.deviation * r, 4), "deviation_floor": round(self.deviation_floor * r, 4),
+                "cloud_spacing": round(self.cloud_spacing * r, 4)}
+
+
+@dataclass
+class Assessment:
+    elements: list[ElementProgress]
+    tolerances: Tolerances
+    info: dict = field(default_factory=dict)
+
+
+def tolerances(cfg: ProgressConfig, scale: float, alpha_cm_per_unit: float | None, bim_diagonal: float,
+               cloud_spacing: float) -> Tolerances:
+    """Config tolerances in SfM units (``scale``: SfM units per BIM unit)."""
+    if alpha_cm_per_unit:
+        per_cm = scale / alpha_cm_per_unit
+        support, radius, dev = (cfg.support_tolerance_cm * per_cm, cfg.deviation_radius_cm * per_cm,
+                                cfg.deviation_tolerance_cm * per_cm)
+        report, unit = 1.0 / per_cm, "cm"
+    else:
+        d = bim_diagonal * scale
+        support, radius, dev = cfg.support_tolerance_rel * d, cfg.deviation_radius_rel * d, cfg.deviation_tolerance_rel * d
+        report, unit = 1.0 / scale, "bim_units"
+    support = max(support, cfg.support_spacing_factor * cloud_spacing)
+    return Tolerances(support, max(radius, support), dev, report, unit, cloud_spacing)
+
+
+def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray,
+                    infos: Sequence[ElementInfo], bim_to_sfm: np.ndarray, cameras: Sequence[Camera],
+                    cloud_sfm: np.ndarray, alpha_cm_per_unit: float | None, cfg: ProgressConfig,
+                    depth: DepthLookup | None = None, cloud_spacing: float | None = None) -> Assessment:
+    """Visibility, support, deviation and status of every element.
+
+    Args:
+        vertices: [V,3] BIM vertices in BIM units; faces [F,3]; face_element [F] index into ``infos``.
+        bim_to_sfm: 4x4 similarity of the final alignment.
+        cameras: registered cameras (SfM frame).
+        cloud_sfm: [N,3] as-built points (SfM frame).
+        depth: image name -> z-depth map [H,W] in SfM units (the dense stage's), for the free-space test.
+        cloud_spacing: median nearest-neighbour spacing of ``cloud_sfm`` when the caller has it.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(faces) == 0:
+        raise InputError("the BIM mesh has no faces: check bim/mesh.npz (re-run the BIM stage)")
+    if len(cloud_sfm) == 0:
+        raise InputError("the as-built cloud is empty: re-run the dense stage (dense/dense.ply)")
+    T = np.asarray(bim_to_sfm, dtype=np.float64)
+    s, _, _ = sim3.decompose_sim3(T)
+    V = sim3.apply(T, vertices)
+    fe = np.asarray(face_element, dtype=np.int64)
+    n_el = len(infos)
+    diag = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    spacing = median_spacing(cloud_sfm) if cloud_spacing is None else cloud_spacing
+    tol = tolerances(cfg, s, alpha_cm_per_unit, diag, spacing)
+
+    samples = sample_elements(V, faces, fe, n_el, cfg.n_samples, cfg.min_samples_per_element, cfg.seed)
+    caster = ElementRaycaster(V, faces)
+    use_depth = depth is not None and cfg.use_depth_maps
+    obs = observe(samples, cameras, caster, fe, cfg.max_incidence_deg, cfg.hit_tolerance_rel,
+                  depth if use_depth else None, tol.support)
+    visible = obs.views >= cfg.min_views
+    tree = cKDTree(cloud_sfm)
+    sup = np.zeros(len(visible), dtype=bool)
+    sup[visible] = supported(samples.points[visible], tree, tol.support)
+    free = visible & ~sup & (obs.beyond >= cfg.min_free_space_views) & (obs.beyond > obs.agree)
+
+    _, face_normals = face_areas_normals(V, faces)
+    near = nearby_points(cloud_sfm, caster, fe, face_normals, tol.radius, (V.min(0), V.max(0)))
+
+    n_s = np.bincount(samples.element, minlength=n_el)
+    n_v = np.bincount(samples.element, weights=visible, minlength=n_el)
+    n_sup = np.bincount(samples.element, weights=sup, minlength=n_el)
+    n_free = np.bincount(samples.element, weights=free, minlength=n_el)
+    order = np.argsort(near.element, kind="stable")
+    bounds = np.searchsorted(near.element[order], np.arange(n_el + 1))
+    _, R, _ = sim3.decompose_sim3(T)
+    r = tol.report_per_sfm
+    offsets: dict[int, np.ndarray] = {}
+    for k in range(n_el):
+        sel = order[bounds[k]:bounds[k + 1]]
+        if len(sel) >= cfg.min_deviation_points:
+            offsets[k] = fit_offset(near.signed[sel], near.normals[sel], cfg.observable_eigen_fraction,
+                                    floor=0.25 * tol.deviation)[0]
+    floor = float(np.median([np.linalg.norm(t) for t in offsets.values()])) if offsets else 0.0
+    tol.deviation_floor = cfg.deviation_noise_factor * floor
+    dev_threshold = max(tol.deviation, tol.deviation_floor)
+    out: list[ElementProgress] = []
+    for k, info in enumerate(infos):
+        sel = order[bounds[k]:bounds[k + 1]]
+        vis_frac = float(n_v[k] / n_s[k]) if n_s[k] else 0.0
+        sup_frac = float(n_sup[k] / n_v[k]) if n_v[k] else 0.0
+        free_frac = (float(n_free[k] / n_v[k]) if n_v[k] else 0.0) if use_depth else None
+        dev = Deviation()
+        offset = None
+        if len(sel):
+            med, p95 = robust_stats(near.signed[sel])
+            dev.median, dev.p95 = round(med * r, 3), round(p95 * r, 3)
+        if k in offsets:
+            offset = float(np.linalg.norm(offsets[k]))
+            dev.offset = round(offset * r, 3)
+            dev.offset_vector = [round(float(x) * r, 3) for x in R.T @ offsets[k]]  # back into BIM axes
+        status = classify(vis_frac, int(n_v[k]), sup_frac, free_frac, offset, len(sel), dev_threshold, cfg)
+        out.append(ElementProgress(id=info.id, name=info.name, ifc_class=info.ifc_class, storey=info.storey,
+                                   status=status, visible_fraction=round(vis_frac, 4),
+                                   supported_fraction=round(sup_frac, 4),
+                                   free_space_fraction=None if free_frac is None else round(free_frac, 4),
+                                   deviation_cm=dev,
+                                   n_points=len(sel), n_samples=int(n_s[k])))
+    info_d = {"n_samples": len(samples.points), "n_visible_samples": int(visible.sum()),
+              "n_free_space_samples": int(free.sum()), "depth_maps": use_depth,
+              "n_cameras": len(cameras), "n_cloud_points": len(cloud_sfm), "n_nearby_points": len(near.signed)}
+    return Assessment(out, tol, info_d)

@@ -1,0 +1,91 @@
+"""Config of the per-element progress stage (issue 17).
+
+Tolerances are in centimetres (converted to BIM units with alpha, then to the SfM frame with the
+alignment's scale); where the BIM's unit is unknown the ``*_rel`` fields, shares of the BIM's
+bounding-box diagonal, stand in. Defaults come from the synthetic generator, where the truth is
+known: every element deviates from the BIM by a rigid offset of sigma 0.8 cm per axis (clipped at
+2 cm), and the quick survey's CPU dense cloud lies within a few cm of the surface.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from bim_align.configbase import StageConfig
+
+
+class ProgressConfig(StageConfig):
+    n_samples: int = Field(100_000, ge=1_000, le=10_000_000)
+    """Surface samples on the whole BIM (area-weighted), on which visibility and support are measured."""
+    min_samples_per_element: int = Field(64, ge=1, le=100_000)
+    """Every element gets at least this many samples, so small elements are measured too."""
+    seed: int = Field(0, ge=0)
+    """Seed of the surface sampling."""
+    min_views: int = Field(2, ge=1, le=1000)
+    """Registered views that must see a sample for it to count as visible (dense stereo needs two)."""
+    max_incidence_deg: float = Field(80.0, gt=0.0, le=90.0)
+    """A view sees a sample only when its ray meets the surface at most this far from the normal."""
+    hit_tolerance_rel: float = Field(0.002, gt=0.0, le=0.1)
+    """The first ray hit must lie within this share of the sample's distance (else something occludes it)."""
+    cloud: Literal["dense", "building"] = "dense"
+    """As-built evidence: the whole dense cloud, or only the extracted building cluster."""
+    support_tolerance_cm: float = Field(10.0, gt=0.0, le=1000.0)
+    """A visible sample is supported when an as-built point lies within this distance of it."""
+    support_tolerance_rel: float = Field(0.004, gt=0.0, le=0.5)
+    """The same, as a share of the BIM diagonal, when the BIM's unit is unknown."""
+    support_spacing_factor: float = Field(2.0, ge=0.0, le=20.0)
+    """The support tolerance is at least this many median point spacings of the as-built cloud."""
+    built_fraction: float = Field(0.5, gt=0.0, le=1.0)
+    """An element is built when at least this share of its observed samples is supported (observed:
+    supported, or seen through by a depth map; without depth maps: every visible sample)."""
+    not_built_fraction: float = Field(0.15, ge=0.0, le=1.0)
+    """An element is not built when less than this share of its observed samples is supported."""
+    use_depth_maps: bool = True
+    """Use the dense stage's per-view depth maps (dense/depth/) to tell free space from holes."""
+    min_free_space_views: int = Field(1, ge=1, le=1000)
+    """An unsupported visible sample is free space when at least this many views' depth maps see
+    past it (and more views see past it than agree with it)."""
+    min_evidence_fraction: float = Field(0.2, ge=0.0, le=1.0)
+    """With depth maps: below this observed share of its visible samples an element gets no verdict
+    (not_visible): the dense stage left a hole there, which says nothing about the element."""
+    min_visible_fraction: float = Field(0.05, ge=0.0, le=1.0)
+    """Below this visible share of its surface an element is not visible (no verdict)."""
+    min_visible_samples: int = Field(10, ge=1)
+    """An element needs at least this many visible samples for a verdict."""
+    deviation_radius_cm: float = Field(10.0, gt=0.0, le=1000.0)
+    """As-built points within this distance of an element's surface are its points (deviation statistics)."""
+    deviation_radius_rel: float = Field(0.004, gt=0.0, le=0.5)
+    """The same, as a share of the BIM diagonal, when the BIM's unit is unknown."""
+    deviation_tolerance_cm: float = Field(3.0, gt=0.0, le=1000.0)
+    """A built element whose fitted rigid offset exceeds this is deviating (above the generator's 0.8 cm
+    per-axis as-built scatter and a usual construction tolerance)."""
+    deviation_tolerance_rel: float = Field(0.0012, gt=0.0, le=0.5)
+    """The same, as a share of the BIM diagonal, when the BIM's unit is unknown."""
+    deviation_noise_factor: float = Field(3.0, ge=0.0, le=100.0)
+    """A built element deviates only when its offset also exceeds this many times the median offset
+    of all fitted elements: the survey's own noise floor, since most elements stand where the BIM
+    puts them (0: the tolerance alone)."""
+    min_deviation_points: int = Field(30, ge=3)
+    """An element's offset is fitted (and can make it deviating) only from at least this many points."""
+    observable_eigen_fraction: float = Field(0.05, gt=0.0, lt=1.0)
+    """Offset directions whose share of the points' normal scatter is below this are unobservable
+    (a wall seen on one face only constrains its offset along the normal): they are reported as 0."""
+    las_resolution_cm: float = Field(0.1, gt=0.0, le=100.0)
+    """Coordinate resolution of the LAS/LAZ output (its integer scale), in cm."""
+    write_las: bool = True
+    """Write ``bim_frame/asbuilt.laz`` (needs laspy with a LAZ backend)."""
+    write_ifc: bool = True
+    """Write ``progress/progress.ifc`` for IFC inputs."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ProgressConfig:
+        if self.not_built_fraction > self.built_fraction:
+            raise ValueError(f"progress.not_built_fraction ({self.not_built_fraction}) must not exceed "
+                             f"progress.built_fraction ({self.built_fraction})")
+        return self
+
+
+PRESETS: dict[str, dict[str, dict]] = {"quick": {"progress": {"n_samples": 50_000}},
+                                       "default": {"progress": {}}, "paper": {"progress": {}}}

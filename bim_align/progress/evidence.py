@@ -1,0 +1,102 @@
+"""As-built evidence per element: support of its visible surface and the deviation of nearby points.
+
+* Support: a visible sample is supported when an as-built point lies within the tolerance of it.
+* Nearby points: every as-built point within the deviation radius of the aligned BIM belongs to
+  the element of its closest face; its signed distance is measured along that face's normal.
+* Offset: the element's systematic displacement is the translation ``t`` that best explains the
+  signed distances as ``n . t`` (point-to-plane least squares, trimmed at 3 MADs). The signed
+  median alone cannot show a shifted column (its two opposite faces cancel); the fitted ``t`` can.
+  Directions the normals do not constrain (a wall seen on one face) are left at 0.
+
+All lengths here are in the frame the inputs are in (the SfM frame in the stage).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bim_align.progress.visibility import ElementRaycaster
+
+
+def supported(sample_points: np.ndarray, cloud_tree, tolerance: float) -> np.ndarray:
+    """[S] True where an as-built point lies within ``tolerance`` of the sample."""
+    if len(sample_points) == 0:
+        return np.zeros(0, dtype=bool)
+    d, _ = cloud_tree.query(sample_points, k=1, distance_upper_bound=tolerance)
+    return np.isfinite(d) & (d <= tolerance)
+
+
+@dataclass
+class NearbyPoints:
+    element: np.ndarray
+    """[M] element index of each kept as-built point."""
+    signed: np.ndarray
+    """[M] signed distance along the closest face's normal."""
+    normals: np.ndarray
+    """[M,3] that face's unit normal."""
+
+
+def nearby_points(cloud: np.ndarray, caster: ElementRaycaster, face_element: np.ndarray,
+                  face_normals: np.ndarray, radius: float, bounds: tuple[np.ndarray, np.ndarray]) -> NearbyPoints:
+    """As-built points within ``radius`` of the mesh, each assigned to its closest face's element."""
+    lo, hi = bounds
+    inside = np.all((cloud >= lo - radius) & (cloud <= hi + radius), axis=1)
+    P = cloud[inside]
+    if len(P) == 0:
+        return NearbyPoints(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)))
+    q, face = caster.closest(P)
+    keep = (face >= 0) & (np.linalg.norm(P - q, axis=1) <= radius)
+    P, q, face = P[keep], q[keep], face[keep]
+    n = face_normals[face]
+    return NearbyPoints(np.asarray(face_element, np.int64)[face], np.einsum("ij,ij->i", P - q, n), n)
+
+
+def _solve(normals: np.ndarray, signed: np.ndarray, weights: np.ndarray, eigen_fraction: float) -> np.ndarray:
+    """Weighted least squares ``signed ~ normals @ t``, unconstrained directions left at 0."""
+    Nw = normals * weights[:, None]
+    w, V = np.linalg.eigh(Nw.T @ normals)
+    ok = w >= eigen_fraction * max(float(w.sum()), 1e-300)
+    b = V.T @ (Nw.T @ signed)
+    return V[:, ok] @ (b[ok] / w[ok])
+
+
+def fit_offset(signed: np.ndarray, normals: np.ndarray, eigen_fraction: float, floor: float,
+               iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """(offset [3], inlier mask [M]): the translation that best explains ``signed ~ normals @ t``.
+
+    The start is robust: the median signed distance of each normal direction (about 15 degree
+    bins), weighted by its point count, so stray points of a neighbour cannot mask a face. Then
+    residuals beyond 3 MADs, but never below ``floor`` (the noise a clean cloud still has), are
+    dropped and the fit repeated on the rest.
+    """
+    signed = np.asarray(signed, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    if len(signed) < 3:
+        return np.zeros(3), np.ones(len(signed), dtype=bool)
+    _, group, count = np.unique(np.round(normals * 4.0).astype(np.int64), axis=0, return_inverse=True,
+                                return_counts=True)
+    group = group.ravel()
+    n_g = np.zeros((len(count), 3))
+    np.add.at(n_g, group, normals)
+    n_g /= np.maximum(np.linalg.norm(n_g, axis=1, keepdims=True), 1e-300)
+    med_g = np.array([np.median(signed[group == g]) for g in range(len(count))])
+    t = _solve(n_g, med_g, count.astype(np.float64), eigen_fraction)
+    keep = np.ones(len(signed), dtype=bool)
+    for _ in range(iterations):
+        e = signed - normals @ t
+        mad = 1.4826 * np.median(np.abs(e[keep]))
+        new = np.abs(e) <= max(3.0 * mad, floor)
+        if new.sum() < 3:
+            break
+        keep = new
+        t = _solve(normals[keep], signed[keep], np.ones(int(keep.sum())), eigen_fraction)
+    return t, keep
+
+
+def robust_stats(signed: np.ndarray) -> tuple[float, float]:
+    """(median signed distance, 95th percentile of the absolute distance)."""
+    if len(signed) == 0:
+        return float("nan"), float("nan")
+    return float(np.median(signed)), float(np.percentile(np.abs(signed), 95))

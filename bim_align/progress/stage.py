@@ -1,0 +1,164 @@
+"""Stage ``progress``: per-element status and the survey in the BIM's frame (after ``aligned-bim``).
+
+Reads the run folder's BIM (``bim/``), SfM model, dense and building clouds and the final
+alignment; writes ``progress/`` (elements.json, elements.csv, progress.ifc for IFC inputs) and
+``bim_frame/`` (asbuilt.laz/.ply, building.ply, the COLMAP model and transform.json). Each folder
+is swapped in whole, so a failure leaves the previous outputs in place.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from bim_align.align import sim3
+from bim_align.artifacts import AlignmentArtifact, Artifact, BimArtifact, BuildingCloudArtifact
+from bim_align.errors import InputError
+from bim_align.io.bim import IFC_SUFFIXES, read_bim
+from bim_align.io.colmap import read_sparse_model
+from bim_align.progress.assess import Assessment, assess_elements
+from bim_align.progress.bim_frame import classify_points, write_colmap_in_frame, write_las
+from bim_align.progress.config import ProgressConfig
+from bim_align.progress.elements import element_infos
+from bim_align.progress.frames import sfm_to_bim
+from bim_align.progress.ifc_progress import MapConversion, write_progress_ifc
+from bim_align.progress.records import status_counts, write_elements_csv, write_elements_json
+from bim_align.progress.visibility import DepthLookup
+from bim_align.reconstruct.building import median_spacing
+from bim_align.reconstruct.dense import read_ply_points, write_ply
+from bim_align.run_folder import RunFolder, atomic_dir
+
+
+def survey_date(run: RunFolder) -> str:
+    """ISO date of the survey: its earliest photo time, else the run's start, else today (UTC)."""
+    stamps: list[float] = []
+    if run.survey_json.is_file():
+        data = json.loads(run.survey_json.read_text())
+        stamps = [float(i["timestamp"]) for i in data.get("images", []) if i.get("timestamp") is not None]
+    if stamps:
+        return datetime.fromtimestamp(min(stamps), tz=timezone.utc).date().isoformat()
+    started = run.read_log().get("started")
+    if started:
+        try:
+            return datetime.fromisoformat(str(started)).date().isoformat()
+        except ValueError:
+            pass
+    return datetime.now(timezone.utc).date().isoformat()
+
+
+def dense_depth_lookup(depth_dir: Path) -> DepthLookup | None:
+    """The dense stage's depth maps (``<image stem>.npy``, SfM units, 0 = none), or None without any."""
+    if not depth_dir.is_dir() or not any(depth_dir.glob("*.npy")):
+        return None
+
+    def lookup(name: str) -> np.ndarray | None:
+        p = depth_dir / f"{Path(name).stem}.npy"
+        return np.load(p) if p.is_file() else None
+
+    return lookup
+
+
+def _require(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise InputError(f"{what} {path} is missing: run the stage that writes it first")
+    return path
+
+
+def write_bim_frame(run: RunFolder, M: np.ndarray, alpha: float | None, units: str, cfg: ProgressConfig,
+                    dense: np.ndarray, colors: np.ndarray, dense_spacing: float,
+                    building: BuildingCloudArtifact | None, out: Path) -> dict:
+    """The dense and building clouds and the cameras, moved by ``M`` (SfM -> BIM), into ``out``."""
+    bpts, bcol = read_ply_points(run.building_ply) if run.building_ply.is_file() else (np.zeros((0, 3)), None)
+    # The building stage's DBSCAN radius is what made a point building; without it, two spacings.
+    radius = building.eps if building is not None and building.eps > 0 else 2.0 * dense_spacing
+    plane = building.ground_plane if building is not None else None
+    cls = classify_points(dense, bpts, radius, plane, 2.0 * dense_spacing)
+    dense_b = sim3.apply(M, dense)
+    write_ply(out / "asbuilt.ply", dense_b, colors)
+    if len(bpts):
+        write_ply(out / "building.ply", sim3.apply(M, bpts), bcol)
+    files = ["asbuilt.ply"] + (["building.ply"] if len(bpts) else [])
+    if cfg.write_las:
+        s = sim3.decompose_sim3(M)[0]
+        # Resolution in BIM units; without alpha, a ten-thousandth of the cloud's extent.
+        res = cfg.las_resolution_cm / alpha if alpha else 1e-4 * float(np.ptp(dense, axis=0).max()) * s
+        write_las(out / "asbuilt.laz", dense_b, colors, cls, res)
+        files.append("asbuilt.laz")
+    n_images = write_colmap_in_frame(run.sfm_dir, out / "sfm", M)
+    (out / "transform.json").write_text(json.dumps({
+        "sfm_to_bim": M.tolist(), "bim_to_sfm": sim3.invert_sim3(M).tolist(), "units": units,
+        "alpha_cm_per_bim_unit": alpha}, indent=1))
+    return {"files": files + ["sfm", "transform.json"], "n_points": len(dense),
+            "n_building_points": int((cls == 6).sum()), "n_ground_points": int((cls == 2).sum()),
+            "n_cameras": n_images}
+
+
+def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact, cfg: ProgressConfig,
+                 building: BuildingCloudArtifact | None = None,
+                 map_conversion: MapConversion | None = None) -> Artifact:
+    """Per-element progress under the final alignment, and the survey in BIM coordinates.
+
+    ``building`` (optional) gives the building stage's ground plane and DBSCAN radius for the LAS
+    classes; ``map_conversion`` (optional) georeferences progress.ifc when the survey's GPS is known.
+    """
+    t0 = time.perf_counter()
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    mesh = read_bim(bim)
+    infos = element_infos(bim)
+    if len(infos) != len(mesh.element_ids):
+        raise InputError(f"bim/elements.json lists {len(infos)} elements but the mesh has "
+                         f"{len(mesh.element_ids)}: re-run the load-bim stage")
+    model = read_sparse_model(run.sfm_dir)
+    dense, colors = read_ply_points(_require(run.dense_ply, "dense cloud"))
+    cloud = dense if cfg.cloud == "dense" else read_ply_points(_require(run.building_ply, "building cloud"))[0]
+    spacing = median_spacing(cloud)
+    T = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
+    alpha = bim.alpha_cm_per_bim_unit
+    t_assess = time.perf_counter()
+    res: Assessment = assess_elements(mesh.vertices, mesh.faces, mesh.face_element, infos, T,
+                                      list(model.cameras.values()), cloud, alpha, cfg,
+                                      depth=dense_depth_lookup(run.dense_dir / "depth"), cloud_spacing=spacing)
+    t_assess = time.perf_counter() - t_assess
+    M = sfm_to_bim(alignment)
+    date = survey_date(run)
+    meta = {"survey_date": date, "units": {"bim": bim.units, "alpha_cm_per_bim_unit": alpha,
+                                           "deviation": res.tolerances.report_unit},
+            "tolerances": res.tolerances.as_dict(), "sfm_to_bim": M.tolist(), "config": cfg.model_dump(mode="json"),
+            **res.info}
+
+    ifc_sources = [Path(s) for s in bim.sources if Path(s).suffix.lower() in IFC_SUFFIXES]
+    ifc_info: list[dict] = []
+    with atomic_dir(run.progress_dir) as tmp:
+        write_elements_json(tmp / "elements.json", res.elements, meta)
+        write_elements_csv(tmp / "elements.csv", res.elements)
+        if cfg.write_ifc:
+            for src in ifc_sources:
+                name = "progress.ifc" if len(ifc_sources) == 1 else f"progress_{src.stem}.ifc"
+                ifc_info.append({"file": name, **write_progress_ifc(src, tmp / name, res.elements, date,
+                                                                    map_conversion)})
+    t_frame = time.perf_counter()
+    with atomic_dir(run.bim_frame_dir) as tmp:
+        frame_info = write_bim_frame(run, M, alpha, bim.units, cfg, dense, colors,
+                                     spacing if cfg.cloud == "dense" else median_spacing(dense), building, tmp)
+    t_frame = time.perf_counter() - t_frame
+
+    art = Artifact(run_dir=str(run.root))
+    art.add_file("elements_json", run.progress_dir / "elements.json")
+    art.add_file("elements_csv", run.progress_dir / "elements.csv")
+    for item in ifc_info:
+        art.add_file(Path(item["file"]).stem, run.progress_dir / item["file"])
+    for name in ("asbuilt.laz", "asbuilt.ply", "building.ply", "transform.json"):
+        if (run.bim_frame_dir / name).is_file():
+            art.add_file(name.replace(".", "_"), run.bim_frame_dir / name)
+    art.add_file("cameras_images", run.bim_frame_dir / "sfm" / "images.bin")
+    counts = status_counts(res.elements)
+    art.summary = {"counts": counts, "n_elements": len(res.elements), "survey_date": date,
+                   "tolerances": res.tolerances.as_dict(), "ifc": ifc_info,
+                   "bim_frame": frame_info, "assess_s": round(t_assess, 3), "bim_frame_s": round(t_frame, 3),
+                   "sfm_to_bim": M.tolist(), **res.info}
+    art.wall_s = time.perf_counter() - t0
+    return art

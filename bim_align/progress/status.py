@@ -1,0 +1,72 @@
+"""The per-element verdict and its record (one row of ``progress/elements.json`` / ``.csv``)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from bim_align.progress.config import ProgressConfig
+
+Status = Literal["built", "not_built", "partial", "deviating", "not_visible"]
+STATUSES: tuple[str, ...] = ("built", "deviating", "partial", "not_built", "not_visible")
+
+
+class Deviation(BaseModel):
+    """Distances of the element's nearby as-built points, in cm (BIM units when alpha is unknown)."""
+
+    model_config = ConfigDict(extra="forbid")
+    median: float | None = None
+    """Median signed distance along the face normals (positive: outside the BIM surface)."""
+    p95: float | None = None
+    """95th percentile of the absolute distance."""
+    offset: float | None = None
+    """Length of the fitted rigid offset (what makes an element deviating)."""
+    offset_vector: list[float] | None = None
+    """The fitted offset in BIM axes; unobservable directions are 0."""
+
+
+class ElementProgress(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: str
+    """IFC GlobalId, or the mesh node name."""
+    name: str | None = None
+    ifc_class: str | None = None
+    storey: str | None = None
+    status: Status
+    visible_fraction: float
+    """Share of the element's surface samples that at least ``min_views`` registered views see."""
+    supported_fraction: float
+    """Share of the visible samples with an as-built point within the support tolerance."""
+    free_space_fraction: float | None = None
+    """Share of the visible samples that depth maps see through (unsupported); None without depth maps."""
+    deviation_cm: Deviation = Field(default_factory=Deviation)
+    n_points: int = 0
+    """As-built points within the deviation radius whose closest BIM face is this element's."""
+    n_samples: int = 0
+    """Surface samples drawn on the element."""
+
+
+def classify(visible_fraction: float, n_visible: int, supported_fraction: float,
+             free_space_fraction: float | None, offset: float | None, n_points: int, deviation_tolerance: float,
+             cfg: ProgressConfig) -> Status:
+    """Status from the measurements; ``offset`` and ``deviation_tolerance`` in the same unit.
+
+    With depth maps (``free_space_fraction`` not None) support is judged over the observed samples
+    (supported or seen through), so a hole of the dense cloud is no evidence of absence.
+    """
+    if n_visible < cfg.min_visible_samples or visible_fraction < cfg.min_visible_fraction:
+        return "not_visible"
+    share = supported_fraction
+    if free_space_fraction is not None:
+        observed = supported_fraction + free_space_fraction
+        if observed < cfg.min_evidence_fraction:
+            return "not_visible"
+        share = supported_fraction / observed
+    if share < cfg.not_built_fraction:
+        return "not_built"
+    if share < cfg.built_fraction:
+        return "partial"
+    if offset is not None and n_points >= cfg.min_deviation_points and offset > deviation_tolerance:
+        return "deviating"
+    return "built"
