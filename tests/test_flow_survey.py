@@ -172,7 +172,9 @@ def test_mcap_survey(tmp_path) -> None:
     assert r["images"] == (N_FRAMES + 1) // 2
     survey = json.loads((out / "survey.json").read_text())
     assert survey["source"] == "mcap" and len(survey["gps"]) == 2 * N_FRAMES
-    assert sorted(p.name for p in (out / "images").iterdir()) == [f"{i:05d}.jpg" for i in range(r["images"])]
+    # (hidden: the folder's ownership manifest)
+    assert sorted(p.name for p in (out / "images").iterdir() if not p.name.startswith(".")) == [
+        f"{i:05d}.jpg" for i in range(r["images"])]
 
 
 def count_with_progress(n: int, progress=None) -> int:
