@@ -263,6 +263,7 @@ def make_zoo_site(spec: SiteSpec, deviation_sigma_m: float = 0.008) -> ZooSite:
     pl = Placer(r_clut, lo, hi)
     runs = zb.runs()
     top = zb.built_height
+    planned_top = max(top, max(float(e.element.vertices[:, 2].max()) for e in zb.elements if e.in_bim))
     clutter: dict = {"scaffold": [], "cranes": [], "containers_against": None, "huts": None}
     for side in spec.scaffold_sides:
         clutter["scaffold"].append(scaffold(B, r_clut, runs[side], top, pl))
@@ -279,9 +280,10 @@ def make_zoo_site(spec: SiteSpec, deviation_sigma_m: float = 0.008) -> ZooSite:
         yaw = float(np.arctan2(to_c[1], to_c[0]) + np.radians(r_clut.normal(0, 20)))
         far = float(np.linalg.norm(to_c)) + 0.5 * float(np.linalg.norm(hi[:2] - lo[:2]))
         jib = float(np.clip(far * r_clut.uniform(0.8, 1.05), 22.0, 45.0))
-        H = top + (float(r_clut.uniform(4.5, 6.5)) if mode == "over" else float(r_clut.uniform(7.0, 12.0)))
-        clutter["cranes"].append({"mode": mode, "side": side,
-                                  **lattice_crane(B, r_clut, base, H, yaw, jib, float(r_clut.uniform(8, 11)), pl)})
+        # Cranes are set up to clear the building's planned height, not today's.
+        H = planned_top + (float(r_clut.uniform(4.5, 6.5)) if mode == "over" else float(r_clut.uniform(7.0, 12.0)))
+        clutter["cranes"].append({"mode": mode, "side": side, **lattice_crane(
+            B, r_clut, base, H, yaw, jib, float(r_clut.uniform(8, 11)), pl, planned_top)})
     n, side = spec.containers_against
     if n:
         clutter["containers_against"] = containers_against(B, r_clut, runs[side], n, pl)

@@ -40,7 +40,7 @@ SIDE_NORMALS = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
 class ZooElement:
     element: Element
     role: str
-    """structure | roof | unbuilt | basement | foundation."""
+    """structure | roof (both standing) | unbuilt (BIM only, not built yet) | basement | foundation (BIM only, below ground)."""
     in_bim: bool
     in_scene: bool
     """Stands on site and is rendered (a basement is built but below ground: not rendered)."""
@@ -270,13 +270,14 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
     col = float(rng.uniform(0.4, 0.55))
     wall_t = 0.36 if masonry else 0.2
     roof_built = spec.n_built == n
+    roof_role = "roof" if roof_built else "unbuilt"
 
     def node_used(i: int, j: int) -> bool:
         return any(0 <= a < nx and 0 <= b < ny and cells[a, b] for a in (i - 1, i) for b in (j - 1, j))
 
     for lev in range(n + 1):  # full slabs on every level, the roof included
         in_scene = lev <= spec.n_built
-        role = "roof" if lev == n else ("structure" if in_scene else "unbuilt")
+        role = ("roof" if lev == n else "structure") if in_scene else "unbuilt"
         top = "roof" if (lev == n and roof_built) else None
         E.add(grid_slab("", cells, xs, ys, lev * h, lev * h + t_slab), role, True, in_scene, "building", top)
 
@@ -342,7 +343,7 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
         inward = -np.array([di, dj], float)
         lo_p = np.minimum(lo, hi) + np.minimum(inward, 0) * 0.25
         hi_p = np.maximum(lo, hi) + np.maximum(inward, 0) * 0.25
-        E.boxes(IFC_WALL, [(np.r_[lo_p, zr], np.r_[hi_p, zr + par_h])], "roof", True, roof_built, wall_mat, None, side)
+        E.boxes(IFC_WALL, [(np.r_[lo_p, zr], np.r_[hi_p, zr + par_h])], roof_role, True, roof_built, wall_mat, None, side)
     occ = np.argwhere(cells)
     c = occ.mean(axis=0)
     d = np.linalg.norm(occ - c, axis=1)
@@ -350,7 +351,7 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
     ci, cj = (int(v) for v in cand[int(rng.integers(len(cand)))])
     ox0, ox1 = xs[ci] + 0.6, xs[ci] + 0.6 + min(4.0, xs[ci + 1] - xs[ci] - 1.2)
     oy0, oy1 = ys[cj] + 0.6, ys[cj] + 0.6 + min(3.0, ys[cj + 1] - ys[cj] - 1.2)
-    E.boxes(IFC_WALL, [(np.array([ox0, oy0, zr]), np.array([ox1, oy1, zr + 3.0]))], "roof", True, roof_built,
+    E.boxes(IFC_WALL, [(np.array([ox0, oy0, zr]), np.array([ox1, oy1, zr + 3.0]))], roof_role, True, roof_built,
             "building", "roof")
 
 
@@ -360,6 +361,7 @@ def _steel(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, c
     t_deck = 0.15
     col, beam_w, beam_d = 0.32, 0.22, 0.45
     roof_built = spec.n_built == n
+    roof_role = "roof" if roof_built else "unbuilt"
     n_clad = max(1, spec.n_built - 1 - int(rng.integers(0, 2)))  # lower storeys clad, upper ones open frame
 
     def node_used(i: int, j: int) -> bool:
@@ -368,7 +370,7 @@ def _steel(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, c
     E.add(grid_slab("", cells, xs, ys, 0.0, 0.25), "structure", True, True, "building")
     for lev in range(1, n + 1):
         in_scene = lev <= spec.n_built
-        role = "roof" if lev == n else ("structure" if in_scene else "unbuilt")
+        role = ("roof" if lev == n else "structure") if in_scene else "unbuilt"
         top = "roof" if (lev == n and roof_built) else None
         E.add(grid_slab("", cells, xs, ys, lev * h, lev * h + t_deck), role, True, in_scene, "building", top)
         z = lev * h
@@ -421,7 +423,7 @@ def _steel(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, c
     E.boxes(IFC_WALL, [(np.array([xs[ci] + 0.8, ys[cj] + 0.8, zr]),
                         np.array([xs[ci] + 0.8 + min(3.5, xs[ci + 1] - xs[ci] - 1.6),
                                   ys[cj] + 0.8 + min(2.5, ys[cj + 1] - ys[cj] - 1.6), zr + 2.6]))],
-            "roof", True, roof_built, "cladding", "roof")
+            roof_role, True, roof_built, "cladding", "roof")
 
 
 def _below_ground(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, cells) -> dict:

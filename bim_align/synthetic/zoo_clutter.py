@@ -71,8 +71,11 @@ def scaffold(B: SceneBuilder, rng: np.random.Generator, run: Run, top_z: float, 
 
 
 def lattice_crane(B: SceneBuilder, rng: np.random.Generator, base_xy: np.ndarray, H: float, yaw: float,
-                  jib_len: float, counter_len: float, pl: Placer) -> dict:
-    """A lattice tower crane: mast, slewing unit and cab, apex, triangular jib, counter-jib, ties, hook."""
+                  jib_len: float, counter_len: float, pl: Placer, clear_z: float) -> dict:
+    """A lattice tower crane: mast, slewing unit and cab, apex, triangular jib, counter-jib, ties, hook.
+
+    The hook hangs above ``clear_z`` (the building's planned top), so it never enters the building.
+    """
     Rz = axis_rotation(_Z, yaw)
     c = np.r_[np.asarray(base_xy, float), 0.0]
     P = lambda x, y, z: c + Rz @ np.array([x, y, z], float)
@@ -124,7 +127,7 @@ def lattice_crane(B: SceneBuilder, rng: np.random.Generator, base_xy: np.ndarray
     _bar(B, P(0, 0, apex_z), P(-counter_len + 1.0, 0, zb), 0.06, "crane", tint, "crane")
     # Trolley, hoist rope and hook block.
     r_t = float(rng.uniform(0.3, 0.9)) * jib_len
-    z_hook = float(rng.uniform(0.35, 0.8)) * H
+    z_hook = float(rng.uniform(clear_z + 1.5, max(clear_z + 1.6, H - 2.0)))
     B.add(*_oriented_box(P, (r_t - 0.6, -0.7, zb - 0.5), (r_t + 0.6, 0.7, zb)), "crane", tint, "crane")
     _bar(B, P(r_t, 0, z_hook + 0.6), P(r_t, 0, zb - 0.5), 0.04, "crane", (0.4, 0.4, 0.4), "crane")
     B.add(*_oriented_box(P, (r_t - 0.3, -0.3, z_hook), (r_t + 0.3, 0.3, z_hook + 0.6)), "crane", tint, "crane")
