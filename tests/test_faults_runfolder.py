@@ -201,6 +201,19 @@ def test_sfm_and_dense_reruns_keep_foreign_files(tmp_path: Path, monkeypatch: py
     assert (run.work_dir / "sfm" / "database.db").read_bytes() == b"sqlite"
 
 
+def test_report_replaces_only_its_own_plots(tmp_path: Path) -> None:
+    from bim_align.evaluate.report import write_report
+
+    run = RunFolder(tmp_path / "run")
+    run.start({"seed": 0}, "cpu")
+    _plant(run.root, {"report_files/my_sketch.png": b"mine", "report_files/stage_times.png": b"an old plot"})
+    art = write_report(run.root, overlays=False)
+    assert not (run.root / "report_files" / "stage_times.png").exists()  # ours, not drawn this time
+    _intact(run.root, {"report_files/my_sketch.png": b"mine"})
+    assert not any("my_sketch" in ref.path for ref in art.files.values())
+    assert f"run `{run.run_id}`" in run.report_md.read_text()
+
+
 # --- claiming the folder ------------------------------------------------------------------------------
 
 
