@@ -14,18 +14,17 @@ a benchmark row: ``bim_to_sfm`` stays the one the alignment already had unless `
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
 
 from bim_align.align import sim3
+from bim_align.align.alignment_file import write_alignment
 from bim_align.align.config import IcpConfig
-from bim_align.align.initial import _read_points
 from bim_align.align.sampling import sample_surface
 from bim_align.artifacts import AlignmentArtifact, BimArtifact, BuildingCloudArtifact
 from bim_align.errors import InputError
-from bim_align.run_folder import RunFolder, write_json_atomic
+from bim_align.run_folder import RunFolder
 
 
 def median_spacing(P: np.ndarray, sample: int = 5000, seed: int = 0) -> float:
@@ -96,6 +95,7 @@ def icp_mesh_to_cloud(vertices: np.ndarray, faces: np.ndarray, cloud: np.ndarray
 def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: IcpConfig,
             run: RunFolder) -> AlignmentArtifact:
     """Stage "icp": ICP with scale from the alignment's current matrix; adds ``stages["icp"]``."""
+    from bim_align.align.initial import _read_points
     from bim_align.io.bim import read_bim
 
     t0 = time.perf_counter()
@@ -110,13 +110,8 @@ def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: Alignm
         art.scale = sim3.decompose_sim3(T)[0]
     art.history["icp"] = {**info, "start": start_key or "bim_to_sfm", "chained": cfg.chain,
                           "change": sim3.sim3_difference(T, T_start)}
-    doc = json.loads(run.alignment_json.read_text()) if run.alignment_json.is_file() else {}
-    doc.update({"bim_to_sfm": art.bim_to_sfm, "stages": {**doc.get("stages", {}), **art.stages},
-                "scale": art.scale, "units": art.units or doc.get("units", {}),
-                "init_candidates": doc.get("init_candidates", [c.model_dump() for c in art.init_candidates]),
-                "init_search": doc.get("init_search", art.init_search)})
-    write_json_atomic(run.alignment_json, doc)
     art.run_dir = str(run.root)
+    write_alignment(run, art, "icp")
     art.add_file("alignment", run.alignment_json)
     last = info["passes"][-1]
     art.summary = {**art.summary, "icp_fitness": last["fitness"], "icp_inlier_rmse": last["inlier_rmse"],

@@ -43,8 +43,11 @@ from pathlib import Path
 import numpy as np
 
 from bim_align.align import sim3
-from bim_align.align.config import InitConfig
+from bim_align.align.config import IcpConfig, InitConfig, VerifyConfig
+from bim_align.align.icp import icp_with_scale
 from bim_align.align.sampling import sample_surface
+from bim_align.align.up_axis import AsBuiltUp, BimUp
+from bim_align.align.verify import BimDepth, Evidence, Verifier, visible_samples
 from bim_align.artifacts import (
     AlignmentArtifact,
     BimArtifact,
@@ -53,10 +56,7 @@ from bim_align.artifacts import (
     ReconstructionArtifact,
 )
 from bim_align.errors import InputError
-from bim_align.run_folder import RunFolder, write_json_atomic
-
-TRUSTED_UP_SOURCES = ("ground_plane", "camera_image_up")
-"""Up directions measured from the reconstruction, good enough to constrain the rotation."""
+from bim_align.run_folder import RunFolder
 
 
 def cube_rotations() -> np.ndarray:
@@ -229,6 +229,66 @@ def gravity_frame(up: np.ndarray, P: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z], 1)
 
 
+class _YawFit:
+    """The BIM turned about the as-built up: footprint score, scale and pose per yaw (gravity frames)."""
+
+    def __init__(self, B: np.ndarray, A: np.ndarray, up_bim: np.ndarray, up_sfm: np.ndarray, cfg: InitConfig):
+        self.cfg = cfg
+        self.pct = cfg.extent_percentile
+        self.Fa = gravity_frame(up_sfm, A)
+        self.Fb = gravity_frame(up_bim, B)
+        self.Qa = A @ self.Fa
+        self.ca = _box_centre(self.Qa, self.pct)
+        self.Bf = B @ self.Fb  # BIM in its own gravity frame: a yaw about z maps it into the as-built's
+
+    def evaluate(self, yaw: float, s: float) -> tuple[float, np.ndarray, np.ndarray]:
+        Qb = s * (self.Bf @ _axis_rotation(2, yaw).T)
+        t = self.ca - _box_centre(Qb, self.pct)
+        ious = footprint_ious(self.Qa, Qb + t, self.cfg.footprint_resolution, self.cfg.footprint_closing)
+        return float(ious.sum()), ious, t
+
+    def climb(self, yaw: float, s: float, steps: list[float]) -> tuple[float, float]:
+        best = self.evaluate(yaw, s)[0]
+        for step in steps:
+            improved = True
+            while improved:
+                improved = False
+                for sign in (1.0, -1.0):
+                    sc = self.evaluate(yaw + sign * step, s)[0]
+                    if sc > best + 1e-9:
+                        best, yaw, improved = sc, yaw + sign * step, True
+        return best, yaw
+
+    @property
+    def step(self) -> float:
+        return max(float(self.cfg.yaw_step_deg), 0.1)
+
+    @property
+    def fine_steps(self) -> list[float]:
+        return [d for d in self.cfg.refine_steps_deg if d < self.step] or [self.step / 4]
+
+    def sweep(self, s: float) -> list[tuple[float, float]]:
+        """(score, yaw) over the full turn, in yaw order."""
+        return [(self.evaluate(y, s)[0], float(y)) for y in np.arange(0.0, 360.0, self.step)]
+
+    def scale_at(self, yaw: float) -> float:
+        """Scale from both clouds' extents along common axes (the BIM turned into the as-built gravity frame)."""
+        Qb = self.Bf @ _axis_rotation(2, yaw).T
+        ext_a = np.percentile(self.Qa, 100 - self.pct, 0) - np.percentile(self.Qa, self.pct, 0)
+        ext_b = np.percentile(Qb, 100 - self.pct, 0) - np.percentile(Qb, self.pct, 0)
+        return float(np.linalg.norm(ext_a) / np.linalg.norm(ext_b))
+
+    def fit(self, yaw: float, s0: float) -> dict:
+        """Local climb from ``yaw`` at ``s0``, scale from extents at the result, climb again at that scale."""
+        _, yaw = self.climb(yaw, s0, self.fine_steps)
+        s = self.scale_at(yaw)
+        score, yaw = self.climb(yaw, s, self.fine_steps[-2:])
+        _, ious, t = self.evaluate(yaw, s)
+        R = self.Fa @ _axis_rotation(2, yaw) @ self.Fb.T
+        return {"yaw_deg": float(yaw % 360.0), "score": score, "ious": [float(x) for x in ious], "scale": s,
+                "T": sim3.sim3_matrix(s, R, self.Fa @ t)}
+
+
 def up_yaw_search(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, up_sfm: np.ndarray,
                   cfg: InitConfig) -> dict:
     """Rotation constrained to map ``up_bim`` onto ``up_sfm``; the yaw about it maximises the footprint score.
@@ -238,47 +298,39 @@ def up_yaw_search(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, u
     (gravity-frame) axes, which is far less biased than comparing extents along each cloud's own
     principal axes, and the yaw is refined at that scale.
     """
-    pct = cfg.extent_percentile
-    Fa = gravity_frame(up_sfm, A)
-    Fb = gravity_frame(up_bim, B)
-    Qa = A @ Fa
-    ca = _box_centre(Qa, pct)
-    Bf = B @ Fb  # BIM in its own gravity frame: a yaw about z maps it into the as-built's
+    fit = _YawFit(B, A, np.asarray(up_bim, float), np.asarray(up_sfm, float), cfg)
+    sweep = sorted(fit.sweep(s0), reverse=True)
+    score, yaw = max(fit.climb(y, s0, fit.fine_steps) for _, y in sweep[: max(1, cfg.refine_top)])
+    found = fit.fit(yaw, s0)
+    found.update({"scale_pca": s0, "sweep_best": [[round(sc, 4), y] for sc, y in sweep[:5]]})
+    return found
 
-    def evaluate(yaw: float, s: float) -> tuple[float, np.ndarray, np.ndarray]:
-        Qb = s * (Bf @ _axis_rotation(2, yaw).T)
-        t = ca - _box_centre(Qb, pct)
-        ious = footprint_ious(Qa, Qb + t, cfg.footprint_resolution, cfg.footprint_closing)
-        return float(ious.sum()), ious, t
 
-    def climb(yaw: float, s: float, steps: list[float]) -> tuple[float, float]:
-        best = evaluate(yaw, s)[0]
-        for step in steps:
-            improved = True
-            while improved:
-                improved = False
-                for sign in (1.0, -1.0):
-                    sc = evaluate(yaw + sign * step, s)[0]
-                    if sc > best + 1e-9:
-                        best, yaw, improved = sc, yaw + sign * step, True
-        return best, yaw
-
-    step = max(float(cfg.yaw_step_deg), 0.1)
-    sweep = [(evaluate(y, s0)[0], float(y)) for y in np.arange(0.0, 360.0, step)]
-    sweep.sort(reverse=True)
-    fine_steps = [d for d in cfg.refine_steps_deg if d < step] or [step / 4]
-    score, yaw = max(climb(y, s0, fine_steps) for _, y in sweep[: max(1, cfg.refine_top)])
-    # Scale from extents along common axes (the BIM turned into the as-built gravity frame).
-    Qb = Bf @ _axis_rotation(2, yaw).T
-    ext_a = np.percentile(Qa, 100 - pct, 0) - np.percentile(Qa, pct, 0)
-    ext_b = np.percentile(Qb, 100 - pct, 0) - np.percentile(Qb, pct, 0)
-    s = float(np.linalg.norm(ext_a) / np.linalg.norm(ext_b))
-    score, yaw = climb(yaw, s, fine_steps[-2:])
-    _, ious, t = evaluate(yaw, s)
-    R = Fa @ _axis_rotation(2, yaw) @ Fb.T
-    return {"yaw_deg": float(yaw % 360.0), "score": score, "ious": [float(x) for x in ious], "scale": s,
-            "scale_pca": s0, "sweep_best": [[round(sc, 4), y] for sc, y in sweep[:5]],
-            "T": sim3.sim3_matrix(s, R, Fa @ t)}
+def yaw_hypotheses(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, up_sfm: np.ndarray,
+                   cfg: InitConfig) -> list[dict]:
+    """The up-consistent candidates: the best ``cfg.yaw_peaks`` distinct peaks of the yaw sweep, each with
+    its 90, 180 and 270-degree turns (a near-square plan, a facade's back), each climbed locally."""
+    fit = _YawFit(B, A, np.asarray(up_bim, float), np.asarray(up_sfm, float), cfg)
+    sweep = fit.sweep(s0)
+    n = len(sweep)
+    peaks = sorted(((sc, y) for i, (sc, y) in enumerate(sweep)
+                    if sc >= sweep[i - 1][0] and sc >= sweep[(i + 1) % n][0]), reverse=True)
+    chosen: list[float] = []
+    for _, y in peaks:
+        # a peak a quarter turn from one already chosen is among its turns
+        if all(min((y - c) % 90.0, (c - y) % 90.0) > 10.0 for c in chosen):
+            chosen.append(y)
+        if len(chosen) >= max(1, cfg.yaw_peaks):
+            break
+    out: list[dict] = []
+    for peak, y in enumerate(chosen):
+        for turn in (0.0, 90.0, 180.0, 270.0):
+            found = fit.fit(y + turn, s0)
+            if any(min((found["yaw_deg"] - o["yaw_deg"]) % 360, (o["yaw_deg"] - found["yaw_deg"]) % 360) < 3.0
+                   for o in out):
+                continue
+            out.append({**found, "peak": peak, "turn_deg": turn})
+    return out
 
 
 def _axis_rotation(axis: int, deg: float) -> np.ndarray:
@@ -328,21 +380,6 @@ def _eigen_ratios(P: np.ndarray) -> list[float]:
     return [float(np.sqrt(w[1] / w[0])), float(np.sqrt(w[2] / max(w[1], 1e-300)))]
 
 
-def sfm_up_direction(centres: np.ndarray, rotations: np.ndarray, building_points: np.ndarray,
-                     ground_plane: list[float] | None) -> tuple[np.ndarray, str]:
-    """The reconstruction's up vector and where it came from."""
-    if ground_plane is not None:
-        n = np.asarray(ground_plane[:3], dtype=np.float64)
-        return n / np.linalg.norm(n), "ground_plane"
-    if len(rotations):
-        # Photos are taken roughly upright: the image -y axes agree on "up"; horizontal parts cancel.
-        up = -rotations[:, 1, :].mean(0)
-        if np.linalg.norm(up) > 0.5:
-            return up / np.linalg.norm(up), "camera_image_up"
-    d = centres.mean(0) - building_points.mean(0)
-    return d / np.linalg.norm(d), "building_to_cameras"
-
-
 def _read_points(building: BuildingCloudArtifact) -> np.ndarray:
     import open3d as o3d
 
@@ -354,74 +391,285 @@ def _read_points(building: BuildingCloudArtifact) -> np.ndarray:
     return P
 
 
-def _write_alignment(run: RunFolder, art: AlignmentArtifact) -> None:
-    """alignment.json in the ARCHITECTURE format (other stages' entries are kept)."""
-    doc = {"bim_to_sfm": art.bim_to_sfm, "stages": art.stages, "scale": art.scale, "units": art.units,
-           "init_candidates": [c.model_dump() for c in art.init_candidates], "init_search": art.init_search}
-    write_json_atomic(run.alignment_json, doc)
+def pose_footprint(B: np.ndarray, A: np.ndarray, E_a: np.ndarray, T: np.ndarray, cfg: InitConfig) -> float:
+    """The paper's footprint score of pose ``T``, in the as-built principal frame ``E_a``."""
+    return float(footprint_ious(A @ E_a, sim3.apply(T, B) @ E_a, cfg.footprint_resolution,
+                                cfg.footprint_closing).sum())
+
+
+def distinct(T1: np.ndarray, T2: np.ndarray, scale: float, cfg: VerifyConfig) -> bool:
+    """Two poses are different answers: rotation, scale, or the placed BIM's centre differ materially."""
+    d = sim3.sim3_difference(T1, T2)
+    return bool(d["rotation_deg"] > cfg.distinct_deg or abs(d["scale_ratio"] - 1.0) > cfg.distinct_scale
+                or d["translation"] > cfg.distinct_scale * scale)
+
+
+def _cheap_icp(B: np.ndarray, N: np.ndarray, A: np.ndarray, T0: np.ndarray, icp_cfg: IcpConfig) -> np.ndarray:
+    """ICP with scale from ``T0``, or ``T0`` when ICP slid into a degenerate similarity."""
+    try:
+        T, _ = icp_with_scale(B, A, T0, icp_cfg, source_normals=N)
+        ratio = sim3.decompose_sim3(T)[0] / sim3.decompose_sim3(T0)[0]
+    except (ValueError, InputError):
+        return T0
+    return T if np.isfinite(T).all() and 0.5 < ratio < 2.0 else T0
+
+
+def refit_visible(B: np.ndarray, N: np.ndarray, A: np.ndarray, T: np.ndarray, ev: Evidence, bim: BimDepth,
+                  cfg: InitConfig, icp_cfg: IcpConfig) -> tuple[np.ndarray, dict]:
+    """Scale and centre from the BIM parts some camera can see under the pose, then ICP on them; repeated.
+
+    A basement, foundations, the hidden side of a facade or floors outside every view have no
+    counterpart in the as-built cloud: counted in the extents they bias the scale and the centre.
+    """
+    pct = cfg.extent_percentile
+    frame = gravity_frame(ev.ground[:3], A) if ev.ground is not None else principal_frame(A)[1]
+    Qa = voxel_thin(A, cfg.uniform_cells) @ frame
+    ext_a = np.percentile(Qa, 100 - pct, 0) - np.percentile(Qa, pct, 0)
+    rounds: list[dict] = []
+    prev: np.ndarray | None = None
+    for _ in range(max(0, cfg.refit_iterations)):
+        vis = visible_samples(ev, bim, T, B, N)
+        if vis.sum() < 30:
+            rounds.append({"visible": int(vis.sum()), "stopped": "too few visible samples"})
+            break
+        if prev is not None and np.mean(vis != prev) < 0.01:
+            break
+        s, R, _ = sim3.decompose_sim3(T)
+        Qb = voxel_thin(B[vis] @ R.T, cfg.uniform_cells) @ frame
+        ext_b = np.percentile(Qb, 100 - pct, 0) - np.percentile(Qb, pct, 0)
+        s_new = float(np.linalg.norm(ext_a) / max(np.linalg.norm(ext_b), 1e-300))
+        t_new = frame @ (_box_centre(Qa, pct) - s_new * _box_centre(Qb, pct))
+        T = _cheap_icp(B[vis], N[vis], A, sim3.sim3_matrix(s_new, R, t_new), icp_cfg)
+        rounds.append({"visible": float(vis.mean()), "scale_from_extents": s_new,
+                       "scale_after_icp": sim3.decompose_sim3(T)[0]})
+        prev = vis
+    return T, {"rounds": rounds}
+
+
+def _up_consistent(T: np.ndarray, bim_up: BimUp, sfm_up: AsBuiltUp, min_cos: float = 0.7) -> bool:
+    """Whether pose ``T`` maps some BIM up hypothesis near the as-built up (True when either is unknown)."""
+    if sfm_up.up is None or not bim_up.hypotheses:
+        return True
+    R = sim3.decompose_sim3(T)[1]
+    return any(float((R @ h) @ sfm_up.up) >= min_cos for h in bim_up.hypotheses)
+
+
+@dataclass
+class VerifiedInit:
+    T: np.ndarray
+    """The chosen BIM -> SfM similarity."""
+    best: int
+    """Index of the chosen candidate."""
+    candidates: list[dict]
+    """Every candidate: kind, start and refined matrices, footprint score, verification terms, score."""
+    margin: float
+    """Chosen score minus the best materially different candidate's (inf when there is none)."""
+    runner_up: int | None
+    info: dict = field(default_factory=dict)
+
+
+def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt: np.ndarray, verifier: Verifier,
+                               cfg: InitConfig, bim_up: BimUp, sfm_up: AsBuiltUp, seed: int = 0) -> VerifiedInit:
+    """Hypothesise, refine each by cheap ICP with scale, verify against the photos, keep the best (pure).
+
+    Candidates: the paper's 24 PCA hypotheses, and with a trusted as-built up the yaw peaks (and
+    their quarter turns) for every BIM up hypothesis, each at ``cfg.scale_factors`` of its scale.
+    The ``cfg.refit_top`` best distinct ones are re-fitted on the BIM parts the cameras can see.
+    """
+    t0 = time.perf_counter()
+    vcfg, ev, bim = verifier.cfg, verifier.evidence, verifier.bim
+    A = np.asarray(asbuilt, np.float64)
+    B, _, N = sample_surface(vertices, faces, cfg.n_samples, seed=seed)
+    up_known = bim_up.hypotheses[0] if bim_up.sign_settled else None
+    base = initial_alignment(B, A, cfg, up_known, sfm_up.up, up_yaw=False)
+    starts: list[dict] = [{"kind": "pca24", "rotation_index": c["rotation_index"], "footprint_start": c["score"],
+                           "T0": c["T"]} for c in base.candidates]
+    Bt, At = voxel_thin(B, cfg.uniform_cells), voxel_thin(A, cfg.uniform_cells)
+    if cfg.up_yaw_search and sfm_up.trusted:
+        for h, up_b in enumerate(bim_up.hypotheses):
+            for y in yaw_hypotheses(Bt, At, base.scale, up_b, sfm_up.up, cfg):
+                starts.append({"kind": "up_yaw", "up_hypothesis": h, "yaw_deg": y["yaw_deg"], "peak": y["peak"],
+                               "turn_deg": y["turn_deg"], "footprint_start": y["score"], "T0": y["T"]})
+    # A PCA hypothesis next to an up-consistent one is the same start: one ICP basin, one candidate.
+    yaw_T = [c["T0"] for c in starts if c["kind"] == "up_yaw"]
+    starts = [c for c in starts if c["kind"] != "pca24"
+              or all(sim3.rotation_angle_deg(c["T0"], T) > 2 * vcfg.distinct_deg for T in yaw_T)]
+    centre = _box_centre(A, cfg.extent_percentile)
+    with_scales = []
+    for c in starts:
+        for f in cfg.scale_factors:
+            M = sim3.sim3_matrix(f, np.eye(3), centre - f * centre)
+            with_scales.append({**c, "scale_factor": f, "T0": M @ c["T0"]})
+    t_hyp = time.perf_counter() - t0
+
+    rng = np.random.default_rng(seed)
+    pick_b = rng.choice(len(B), min(len(B), cfg.candidate_icp_samples), replace=False)
+    Ai = A if len(A) <= cfg.candidate_icp_samples else A[rng.choice(len(A), cfg.candidate_icp_samples, replace=False)]
+    icp_cfg = IcpConfig(max_iterations=cfg.candidate_icp_iterations, n_samples=cfg.candidate_icp_samples)
+    cands: list[dict] = []
+    for i, c in enumerate(with_scales):
+        if up_known is not None and sfm_up.trusted and not _up_consistent(c["T0"], bim_up, sfm_up):
+            # Both ups known and this one turns the building over: scored where it starts, not refined.
+            terms = verifier(c["T0"])
+            cands.append({**c, "index": i, "T": c["T0"], "terms": terms, "score": terms["score"],
+                          "refined": "none (not up-consistent)"})
+            continue
+        T = _cheap_icp(B[pick_b], N[pick_b], Ai, c["T0"], icp_cfg)
+        terms = verifier(T)
+        rec = {**c, "index": i, "T": T, "terms": terms, "score": terms["score"], "refined": "icp"}
+        if c["kind"] == "up_yaw" or (not yaw_T and _up_consistent(c["T0"], bim_up, sfm_up)):
+            # From the start itself too: the extents of the whole BIM (a basement, foundations) put
+            # plain ICP in the wrong basin; the visible parts' extents do not.
+            T_v, info = refit_visible(B[pick_b], N[pick_b], Ai, c["T0"], ev, bim, cfg, icp_cfg)
+            terms_v = verifier(T_v)
+            if terms_v["score"] > terms["score"]:
+                rec.update({"T": T_v, "terms": terms_v, "score": terms_v["score"], "refined": "visible_refit",
+                            "refit_from_start": info})
+        cands.append(rec)
+    t_icp = time.perf_counter() - t0 - t_hyp
+
+    order = sorted(range(len(cands)), key=lambda i: -cands[i]["score"])
+    refit_done: list[int] = []
+    for i in order:
+        if len(refit_done) >= cfg.refit_top:
+            break
+        if not all(distinct(cands[i]["T"], cands[j]["T"], ev.scale, vcfg) for j in refit_done):
+            continue
+        refit_done.append(i)
+        T_r, info = refit_visible(B[pick_b], N[pick_b], Ai, cands[i]["T"], ev, bim, cfg, icp_cfg)
+        terms = verifier(T_r)
+        info["score_before"] = cands[i]["score"]
+        info["kept"] = bool(terms["score"] > cands[i]["score"])
+        if info["kept"]:
+            cands[i].update({"T": T_r, "terms": terms, "score": terms["score"]})
+        cands[i]["refit"] = info
+    t_refit = time.perf_counter() - t0 - t_hyp - t_icp
+
+    best = int(max(range(len(cands)), key=lambda i: cands[i]["score"]))
+    others = [i for i in range(len(cands)) if distinct(cands[i]["T"], cands[best]["T"], ev.scale, vcfg)]
+    runner = max(others, key=lambda i: cands[i]["score"]) if others else None
+    margin = cands[best]["score"] - cands[runner]["score"] if runner is not None else float("inf")
+    for c in cands:
+        c["distinct_from_best"] = c["index"] == best or c["index"] in others
+    info = {"n_candidates": len(cands), "evidence": {"source": ev.source, **ev.info, "scale": ev.scale, "tol": ev.tol},
+            "time_s": {"hypotheses": round(t_hyp, 3), "icp_and_verify": round(t_icp, 3), "refit": round(t_refit, 3)},
+            "scale_pca": base.scale, "pca_best_by_footprint": base.info.get("best_by_score")}
+    return VerifiedInit(cands[best]["T"], best, cands, margin, runner, info)
+
+
+
+def make_verifier(run: RunFolder, cameras: dict, vertices: np.ndarray, faces: np.ndarray, building: np.ndarray,
+                  ground_plane: list[float] | None, cfg: InitConfig, seed: int = 0) -> Verifier:
+    """The verification of a run folder's poses (what the init stage scored by, and every later stage)."""
+    from bim_align.align.verify import evidence_from_run
+
+    ev = evidence_from_run(run, cameras, building, ground_plane, cfg.verify)
+    return verifier_from_evidence(ev, vertices, faces, building, cfg, seed)
+
+
+def verifier_from_evidence(ev: Evidence, vertices: np.ndarray, faces: np.ndarray, building: np.ndarray,
+                           cfg: InitConfig, seed: int = 0) -> Verifier:
+    """A ``Verifier`` on ``ev`` whose footprint term uses the init stage's samples of the BIM and the cloud."""
+    B = voxel_thin(sample_surface(vertices, faces, cfg.n_samples, seed=seed)[0], cfg.uniform_cells)
+    A = np.asarray(building, np.float64)
+    if len(A) > cfg.n_samples:
+        A = A[np.random.default_rng(seed).choice(len(A), cfg.n_samples, replace=False)]
+    A = voxel_thin(A, cfg.uniform_cells)
+    _, E_a = principal_frame(A)
+    return Verifier(ev, BimDepth(vertices, faces), cfg.verify, lambda T: pose_footprint(B, A, E_a, T, cfg))
+
+
+def _candidate_record(c: dict, chosen: bool) -> InitCandidate:
+    extra = {k: c[k] for k in ("up_hypothesis", "yaw_deg", "peak", "turn_deg", "refit") if k in c}
+    # pca24 keep their cube index 0-23; the up-consistent candidates are numbered after them
+    idx = c["rotation_index"] if c["kind"] == "pca24" else 24 + c["index"]
+    return InitCandidate(rotation_index=int(idx), score=float(c["score"]), kind=c["kind"],
+                         footprint_score=float(3.0 * c["terms"]["footprint"]),
+                         footprint_start=float(c["footprint_start"]), scale_factor=float(c["scale_factor"]),
+                         terms={k: round(float(v), 5) for k, v in c["terms"].items()},
+                         distinct_from_chosen=bool(c["distinct_from_best"]) and not chosen,
+                         matrix=c["T"].tolist(), start_matrix=c["T0"].tolist(), chosen=chosen, **extra)
 
 
 def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: ReconstructionArtifact | None,
                 cfg: InitConfig, run: RunFolder, seed: int = 0) -> AlignmentArtifact:
-    """Stage "init": writes ``alignment.json`` with the chosen matrix and all 24 scored candidates."""
-    from bim_align.io.bim import axis_vector, read_bim
+    """Stage "init": writes ``alignment.json`` with the chosen matrix, every scored candidate and the
+    confidence of the choice (``init_search`` says how it was made)."""
+    from bim_align.align.alignment_file import write_alignment
+    from bim_align.align.confidence import assess, up_cosine
+    from bim_align.align.up_axis import asbuilt_up, infer_bim_up
+    from bim_align.io.bim import read_bim
+    from bim_align.io.colmap import read_sparse_model
 
     t0 = time.perf_counter()
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
     mesh = read_bim(bim)
-    Bp, _, _ = sample_surface(mesh.vertices, mesh.faces, cfg.n_samples, seed=seed)
     A = _read_points(building)
     if len(A) > cfg.n_samples:
         A = A[np.random.default_rng(seed).choice(len(A), cfg.n_samples, replace=False)]
-
-    up_bim = axis_vector(mesh.up_axis) if mesh.up_axis else None
-    up_sfm, up_source = None, "off"
-    if cfg.use_up_prior:
-        centres = rots = np.zeros((0, 3))
-        if recon is not None and "images" in recon.files:
-            from bim_align.io.colmap import read_sparse_model
-
-            model = read_sparse_model(recon.path("images").parent)
-            centres = np.array([c.center for c in model.cameras.values()]).reshape(-1, 3)
-            rots = np.array([c.R for c in model.cameras.values()]).reshape(-1, 3, 3)
-        if len(centres) or building.ground_plane is not None:
-            up_sfm, up_source = sfm_up_direction(centres, rots, A, building.ground_plane)
-        else:
-            up_source = "no cameras or ground plane"
-        if up_bim is None:
-            up_source = "BIM up axis unknown (set bim.up_axis)"
-    # The yaw search trusts the up direction only when it was measured (ground plane, image-up).
-    res = initial_alignment(Bp, A, cfg, up_bim, up_sfm, up_yaw=up_source in TRUSTED_UP_SOURCES)
-    T = res.T.tolist()
-    cands = [InitCandidate(rotation_index=c["rotation_index"], score=c["score"], ious=c["ious"],
-                           **({"up_cos": c["up_cos"]} if "up_cos" in c else {}), matrix=c["T"].tolist(),
-                           chosen=res.method == "pca24" and i == res.best_index)
-             for i, c in enumerate(res.candidates)]
-    search = {"method": res.method, "best_candidate": int(res.candidates[res.best_index]["rotation_index"])}
-    if res.method == "up_yaw":
-        search.update({k: v for k, v in res.search.items() if k != "T"})
-        search["up_source"] = up_source
-        search["rotation_to_best_candidate_deg"] = sim3.rotation_angle_deg(
-            sim3.decompose_sim3(res.T)[1], sim3.decompose_sim3(res.candidates[res.best_index]["T"])[1])
-    art = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=T, stages={"init": T}, scale=res.scale,
+    is_ifc = any(str(src).lower().endswith((".ifc", ".ifczip")) for src in bim.sources)
+    bim_up = infer_bim_up(mesh.vertices, mesh.faces, mesh.up_axis,
+                          "IFC" if is_ifc else "bim.up_axis, site.json or the glTF convention")
+    cameras = {}
+    sfm_dir = recon.path("images").parent if recon is not None and "images" in recon.files else run.sfm_dir
+    if (sfm_dir / "images.bin").is_file() or (sfm_dir / "images.txt").is_file():
+        cameras = read_sparse_model(sfm_dir).cameras
+    rots = np.array([c.R for c in cameras.values()]).reshape(-1, 3, 3)
+    sfm_up = asbuilt_up(rots, building.ground_plane) if cfg.use_up_prior else AsBuiltUp(None, "off")
+    search: dict = {"bim_up": bim_up.to_json(), "asbuilt_up": sfm_up.to_json(), "up_source": sfm_up.source}
+    notes: list[str] = []
+    if sfm_up.agree is False:
+        notes.append(f"the ground plane and the cameras disagree on up by {sfm_up.angle_deg:.0f} deg")
+    search.update({"init_config": cfg.model_dump(mode="json"), "seed": seed, "ground_plane": building.ground_plane})
+    if cfg.verified and cameras:
+        verifier = make_verifier(run, cameras, mesh.vertices, mesh.faces, _read_points(building),
+                                 building.ground_plane, cfg, seed)
+        vi = verified_initial_alignment(mesh.vertices, mesh.faces, A, verifier, cfg, bim_up, sfm_up, seed=seed)
+        T, best = vi.T, vi.candidates[vi.best]
+        scale = sim3.decompose_sim3(T)[0]
+        cands = [_candidate_record(c, i == vi.best) for i, c in enumerate(vi.candidates)]
+        up_cos = up_cosine(T, search)
+        conf = assess(best["terms"], cfg.verify, vi.margin, up_cos, notes)
+        search.update({"method": "verified", "chosen": cands[vi.best].rotation_index, "kind": best["kind"],
+                       "score": best["score"], "margin": conf["margin"],
+                       "runner_up": cands[vi.runner_up].rotation_index if vi.runner_up is not None else None,
+                       **{k: best[k] for k in ("yaw_deg", "up_hypothesis") if k in best}, **vi.info})
+        if up_cos is not None:
+            search["up_cos"] = up_cos
+        method = "verified"
+    else:
+        # Without cameras (or switched off) the paper's footprint choice, with the up-constrained yaw search.
+        up_b = bim_up.hypotheses[0] if bim_up.sign_settled else None
+        res = initial_alignment(_sample_bim(mesh, cfg, seed), A, cfg, up_b, sfm_up.up, up_yaw=sfm_up.trusted)
+        T, scale = res.T, res.scale
+        cands = [InitCandidate(rotation_index=c["rotation_index"], score=c["score"], ious=c["ious"], kind="pca24",
+                               **({"up_cos": c["up_cos"]} if "up_cos" in c else {}), matrix=c["T"].tolist(),
+                               chosen=res.method == "pca24" and i == res.best_index)
+                 for i, c in enumerate(res.candidates)]
+        search.update({"method": res.method, "best_candidate": int(res.candidates[res.best_index]["rotation_index"]),
+                       **{k: v for k, v in res.search.items() if k != "T"}})
+        if res.method == "up_yaw":
+            search["rotation_to_best_candidate_deg"] = sim3.rotation_angle_deg(
+                res.T, res.candidates[res.best_index]["T"])
+        if not cameras:
+            notes.append("no registered cameras: the pose could not be verified against the photos")
+        conf = {"level": "low", "score": None, "margin": None, "terms": {},
+                "reasons": notes or ["verification against the photos is switched off (init.verified)"]}
+        method = res.method
+    Tl = T.tolist()
+    art = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=Tl, stages={"init": Tl}, scale=scale,
                             units={"bim": bim.units, "alpha_cm_per_bim_unit": bim.alpha_cm_per_bim_unit},
                             init_candidates=cands, init_search=search)
-    art.history["init"] = {**res.info, "up_source": up_source, "seed": seed}
-    _write_alignment(run, art)
+    art.history["init"] = {"seed": seed, "up_source": sfm_up.source}
+    art.summary = {"method": method, "rotation_index": search.get("chosen", search.get("best_candidate")),
+                   "score": conf["score"], "scale": scale, "up_source": sfm_up.source,
+                   "bim_up": bim_up.axis, "bim_up_method": bim_up.method,
+                   "confidence": conf["level"], "stages_confidence": {"init": conf}}
+    write_alignment(run, art, "init", fresh=True)
     art.add_file("alignment", run.alignment_json)
-    art.summary = {"method": res.method, "rotation_index": res.candidates[res.best_index]["rotation_index"],
-                   "score": res.search.get("score", res.candidates[res.best_index]["score"]), "scale": res.scale,
-                   "up_source": up_source, "tied": res.info.get("tied", [])}
-    if res.method == "up_yaw":
-        art.summary["yaw_deg"] = res.search["yaw_deg"]
     art.wall_s = time.perf_counter() - t0
     return art
 
 
-def read_alignment(path: str | Path) -> dict:
-    """alignment.json as a dict with numpy matrices under ``bim_to_sfm`` and ``stages``."""
-    import json
-
-    d = json.loads(Path(path).read_text())
-    d["bim_to_sfm"] = np.asarray(d["bim_to_sfm"], dtype=np.float64)
-    d["stages"] = {k: np.asarray(v, dtype=np.float64) for k, v in d.get("stages", {}).items()}
-    return d
+def _sample_bim(mesh, cfg: InitConfig, seed: int) -> np.ndarray:
+    return sample_surface(mesh.vertices, mesh.faces, cfg.n_samples, seed=seed)[0]

@@ -18,9 +18,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from bim_align.align.alignment_file import write_alignment
 from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import gaussians_from_mesh, transform_points
 from bim_align.align.sim3_torch import decompose_similarity
+from bim_align.align.verify import Verifier
 from bim_align.align.trainer import (
     MeshSilhouette,
     ProgressFn,
@@ -39,7 +41,7 @@ from bim_align.artifacts import (
 )
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
-from bim_align.run_folder import RunFolder, write_json_atomic
+from bim_align.run_folder import RunFolder
 
 _MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
 
@@ -254,26 +256,56 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         if mask_dir is None:
             cfg = cfg.model_copy(update={"mask": "none"})
         V, F = load_mesh(bim_mesh_path(bim))
-        out = refine_alignment(V, F, np.asarray(alignment.bim_to_sfm), views, cfg, device=device, backend=backend,
-                               progress=progress)
+        verifier = _stage_verifier(run, model.cameras, V, F, alignment)
+        T_start = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
+        start_terms = verifier(T_start) if verifier is not None else None
+        starts = [("start", T_start)] + (_multi_starts(alignment, cfg, verifier) if stage == "coarse" else [])
+        tries = []
+        for label, T0 in starts:
+            out = refine_alignment(V, F, T0, views, cfg, device=device, backend=backend, progress=progress)
+            T_3dgs, polish = out.matrix, None
+            T_try = T_3dgs
+            if cfg.icp_polish:
+                T_try, polish = _icp_polish(T_3dgs, V, F, run, cfg)
+            terms = verifier(T_try) if verifier is not None else None
+            tries.append({"label": label, "start": T0, "out": out, "T_3dgs": T_3dgs, "T": T_try, "polish": polish,
+                          "terms": terms})
+        best = max(tries, key=lambda r: r["terms"]["score"]) if verifier is not None else tries[0]
+        out, polish = best["out"], best["polish"]
         notes += out.notes
-        T = out.matrix
+        if polish is not None:
+            notes.append(f"ICP polish: {polish['outcome']}")
+        verification: dict[str, Any] = {"outcome": "not verified (no building cloud or cameras)"}
+        T = best["T"]
+        if verifier is not None:
+            verification = {"start_score": start_terms["score"], "result_score": best["terms"]["score"],
+                            "start_terms": start_terms, "result_terms": best["terms"],
+                            "tries": [{"from": r["label"], "score": r["terms"]["score"]} for r in tries]}
+            if len(tries) > 1:
+                notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
+                             f"from {best['label']} (score {best['terms']['score']:.3f})")
+            if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"]:
+                T = T_start
+                verification["outcome"] = (f"handed on its start: the result verified worse "
+                                           f"({best['terms']['score']:.3f} < {start_terms['score']:.3f})")
+                verification["rejected_matrix"] = best["T"].tolist()
+                notes.append(f"{stage} {verification['outcome']}")
+            else:
+                verification["outcome"] = "kept its result"
+        final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
         s, _, _ = decompose_similarity(out.result.delta)
         ang = math.degrees(math.acos(np.clip((np.trace(out.result.delta[:3, :3] / s) - 1) / 2, -1, 1)))
         art = alignment.model_copy(deep=True)
         art.run_dir = str(run.root)
-        polish = None
         if cfg.icp_polish:
-            art.stages[f"{stage}_3dgs"] = T.tolist()
-            T, polish = _icp_polish(T, V, F, run, cfg)
-            notes.append(f"ICP polish: {polish['outcome']}")
+            art.stages[f"{stage}_3dgs"] = (T_start if T is T_start else best["T_3dgs"]).tolist()
         art.stages[stage] = T.tolist()
         art.bim_to_sfm = T.tolist()
         art.scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
         art.history[stage] = {**out.result.history, "steps": out.result.steps,
                               "stopped_early": out.result.stopped_early, "restarts": out.result.restarts,
                               "time_per_step_s": out.result.time_per_step_s,
-                              **({"icp_polish": polish} if polish is not None else {})}
+                              **({"icp_polish": polish} if polish is not None else {}), "verification": verification}
         summary: dict[str, Any] = {
             "steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
             "stopped_early": out.result.stopped_early, "restarts": out.result.restarts, "mask": mask_used,
@@ -282,20 +314,86 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
             "lambda_silhouette": cfg.lambda_silhouette,
             "delta_scale": s, "delta_angle_deg": ang,
             "delta_translation": float(np.linalg.norm(out.result.delta[:3, 3])), "final_loss": out.result.final_loss,
-            "notes": notes,
+            "verification": verification["outcome"], "notes": notes,
         }
-        art.summary = {**alignment.summary, stage: summary}
+        stages_conf = dict(alignment.summary.get("stages_confidence") or {})
+        stages_conf[stage] = _stage_confidence(final_terms, T, alignment, out.result.final_loss, verification)
+        art.summary = {**alignment.summary, stage: summary, "stages_confidence": stages_conf,
+                       "confidence": stages_conf[stage]["level"]}
         art.wall_s = time.perf_counter() - t0
-        payload = {"bim_to_sfm": art.bim_to_sfm, "stages": art.stages, "scale": art.scale, "units": art.units,
-                   "init_candidates": [c.model_dump() for c in art.init_candidates],
-                   "init_search": art.init_search,
-                   # Loss and Sim(3) traces per stage: the report plots them (an addition to the contract).
-                   "history": art.history}
-        write_json_atomic(run.alignment_json, payload)
+        write_alignment(run, art, stage)
         art.add_file("alignment", run.alignment_json)
         info.update({"steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
                      "mask": mask_used, "restarts": out.result.restarts})
     return art
+
+
+def _stage_verifier(run: RunFolder, cameras: dict[str, Camera], V: np.ndarray, F: np.ndarray,
+                    alignment: AlignmentArtifact) -> Verifier | None:
+    """The init stage's yardstick (its config and seed, as recorded in ``init_search``) for this run."""
+    from bim_align.align.config import InitConfig
+    from bim_align.align.initial import make_verifier
+
+    if not run.building_ply.is_file() or not cameras:
+        return None
+    import open3d as o3d
+
+    A = np.asarray(o3d.io.read_point_cloud(str(run.building_ply)).points, np.float64)
+    if len(A) < 10:
+        return None
+    search = alignment.init_search or {}
+    icfg = InitConfig.model_validate(search["init_config"]) if isinstance(search.get("init_config"), dict) \
+        else InitConfig()
+    return make_verifier(run, cameras, V, F, A, search.get("ground_plane"), icfg, int(search.get("seed", 0)))
+
+
+def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Verifier | None
+                  ) -> list[tuple[str, np.ndarray]]:
+    """When the initial choice was a near tie, the best distinct runners-up as extra coarse starts."""
+    if verifier is None or cfg.multi_start_top <= 1:
+        return []
+    init = (alignment.summary.get("stages_confidence") or {}).get("init") or {}
+    margin = init.get("margin")
+    if margin is None or margin >= cfg.multi_start_margin:
+        return []
+    from bim_align.align.initial import distinct
+
+    chosen = np.asarray(alignment.bim_to_sfm, np.float64)
+    picked: list[tuple[str, np.ndarray]] = []
+    for c in sorted(alignment.init_candidates, key=lambda c: -c.score):
+        M = getattr(c, "matrix", None)
+        if M is None:
+            continue
+        M = np.asarray(M, np.float64)
+        if all(distinct(M, T, verifier.evidence.scale, verifier.cfg) for T in [chosen] + [p[1] for p in picked]):
+            picked.append((f"init candidate {c.rotation_index}", M))
+        if len(picked) >= cfg.multi_start_top - 1:
+            break
+    return picked
+
+
+def _stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArtifact, loss: float,
+                      verification: dict) -> dict[str, Any]:
+    """Confidence of a refinement stage: its verification, its margin over the best distinct init candidate."""
+    from bim_align.align.config import InitConfig, VerifyConfig
+    from bim_align.align.confidence import assess, up_cosine
+    from bim_align.align.initial import distinct
+
+    if terms is None:
+        return {"level": "low", "score": None, "margin": None, "terms": {},
+                "reasons": ["not verified: no building cloud or cameras to check the pose against"]}
+    search = alignment.init_search or {}
+    vcfg = InitConfig.model_validate(search["init_config"]).verify if isinstance(search.get("init_config"), dict) \
+        else VerifyConfig()
+    scale = float((search.get("evidence") or {}).get("scale") or 0.0) or 1.0
+    others = [c.score for c in alignment.init_candidates if getattr(c, "matrix", None) is not None
+              and distinct(np.asarray(c.matrix, np.float64), T, scale, vcfg)]
+    margin = float(terms["score"] - max(others)) if others else None
+    conf = assess(terms, vcfg, margin, up_cosine(T, search))
+    if verification.get("rejected_matrix") is not None:  # a fact to report; the start's own checks decide the level
+        conf["reasons"].append("this stage's own result explained the photos worse than its start and was discarded")
+    conf["photometric_loss"] = float(loss) if np.isfinite(loss) else None
+    return conf
 
 
 def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg: TrainConfig
