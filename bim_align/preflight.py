@@ -153,7 +153,8 @@ def check_bim_size(mesh: ElementMesh, path: str | Path, limits: InputConfig) -> 
         fix = (f"it looks like {likely} ({_metres(ext * metres_per_unit(likely))}): set bim.units: {likely} in the "
                "config" if likely else "check the export's units and geometry")
         declared = f"units {mesh.units}"
-    raise InputError(f"{path}: the BIM's largest extent is {ext:.6g} {mesh.units} = {_metres(check.extent_m)} "
+    in_m = "" if mpu == 1.0 else f" = {_metres(check.extent_m)}"
+    raise InputError(f"{path}: the BIM's largest extent is {ext:.6g} {mesh.units}{in_m} "
                      f"({declared}), not a building's size ({lo:g} m to {hi:g} m, inputs.min_bim_extent_m/"
                      f"max_bim_extent_m); {fix}")
 

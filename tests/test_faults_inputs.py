@@ -254,7 +254,9 @@ for name, fn in (("scan", lambda: scan_survey({str(d)!r}, {str(tmp_path / 'run')
         out[name] = None
     except InputError as e:
         out[name] = [str(e), time.perf_counter() - t0]
-out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+# VmHWM: this process's own peak (ru_maxrss would include the forking pytest's memory)
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")]
+out["peak_mb"] = int(hwm[0].split()[1]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps(out))
 """
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=REPO,
@@ -264,8 +266,8 @@ print(json.dumps(out))
     for name in ("scan", "preflight"):
         msg, wall = out[name]
         assert "bomb.png" in msg and "30000x30000" in msg and "max_image_megapixels" in msg
-        assert wall < 5.0
-    assert out["peak_mb"] < 500, out
+        assert wall < 5.0, out
+    assert out["peak_mb"] < 500, out  # measured 147 MB, interpreter and imports included
 
 
 def test_pixel_limit_is_configurable(tmp_path):
