@@ -14,7 +14,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from bim_align.hashing import sha256_bytes, sha256_file
+from bim_align.hashing import Stamp, file_stamp, sha256_bytes, sha256_stamped
 
 Matrix4 = list[list[float]]
 
@@ -29,6 +29,8 @@ class FileRef(BaseModel):
     """Hex sha256 of the file's bytes when the artifact was made."""
     bytes: int
     """File size in bytes."""
+    stamp: Stamp | None = None
+    """(size, mtime_ns, ctime_ns, inode) when hashed: while the file keeps it, it is not re-hashed."""
 
     @classmethod
     def of(cls, path: str | Path, root: str | Path | None = None) -> FileRef:
@@ -39,11 +41,23 @@ class FileRef(BaseModel):
                 rel = str(p.resolve().relative_to(Path(root).resolve()))
             except ValueError:
                 rel = str(p.resolve())
-        return cls(path=rel, sha256=sha256_file(p), bytes=p.stat().st_size)
+        digest, stamp = sha256_stamped(p)
+        return cls(path=rel, sha256=digest, bytes=stamp[0] if stamp else p.stat().st_size, stamp=stamp)
 
     def resolve(self, root: str | Path) -> Path:
         p = Path(self.path)
         return p if p.is_absolute() else Path(root) / p
+
+    def current_sha256(self, root: str | Path) -> str | None:
+        """sha256 of the file as it is now, None when it is gone; an unchanged stamp vouches for the
+        recorded hash, anything else (a rewrite, a copy, a touch) is hashed again."""
+        p = self.resolve(root)
+        now = file_stamp(p)
+        if now is None:
+            return None
+        if self.stamp is not None and tuple(self.stamp) == now:
+            return self.sha256
+        return sha256_stamped(p)[0]
 
 
 class Artifact(BaseModel):
@@ -65,6 +79,15 @@ class Artifact(BaseModel):
 
     def add_file(self, key: str, path: str | Path) -> None:
         self.files[key] = FileRef.of(path, self.run_dir)
+
+    def changed_files(self) -> dict[str, str]:
+        """The named files that no longer hold what this artifact recorded: key -> 'missing' or 'changed'."""
+        out: dict[str, str] = {}
+        for key, ref in self.files.items():
+            now = ref.current_sha256(self.run_dir)
+            if now != ref.sha256:
+                out[key] = "missing" if now is None else "changed"
+        return out
 
     def content_hash(self) -> str:
         """Hash of what this artifact stands for: its files' contents and its summary.

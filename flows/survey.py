@@ -37,7 +37,8 @@ from bim_align.errors import InputError
 from bim_align.run_folder import FAILED, INTERRUPTED, OK, RunFolder, outputs_of
 from flows.history import FlowProgress, artifact_key, publish_run
 from tasks import stages as T
-from tasks.runtime import STAGE_TARGETS, files_present, retry_delays
+from tasks.results import result_storage_for
+from tasks.runtime import STAGE_TARGETS, record_outputs, retry_delays, stale_outputs
 
 STAGE_ORDER = ("survey", "sfm", "dense", "building", "load-bim", "initial-alignment", "icp", "m0-and-depth",
                "coarse-alignment", "refined-masks", "fine-alignment", "aligned-bim", "metrics", "report")
@@ -63,13 +64,12 @@ def stage_available(target: str) -> bool:
     return hasattr(module, fn)
 
 
-def result_storage(run: RunFolder) -> Any:
+def result_storage(run: RunFolder | str | Path) -> Any:
     """Where task results (and so cache records) live: ``BIM_ALIGN_RESULT_STORAGE`` (a Prefect
-    storage block slug, e.g. ``s3-bucket/bim-align``) or ``<run>/.prefect/results``."""
-    configured = os.environ.get("BIM_ALIGN_RESULT_STORAGE")
-    if configured:
-        return configured
-    return run.root / ".prefect" / "results"
+    storage block slug, e.g. ``s3-bucket/bim-align``) or ``<run>/.prefect/results`` (created 0700).
+    Results are JSON, and the cache key function sets aside any record bim-align did not write
+    before Prefect reads it (``tasks.results``), so a planted file cannot run code."""
+    return result_storage_for(run, os.environ.get("BIM_ALIGN_RESULT_STORAGE"))
 
 
 def resolve_device(device: str) -> str:
@@ -146,12 +146,16 @@ class _Pipeline:
         state = configured(**kwargs, return_state=True)
         cached = state.name == "Cached"
         if state.is_completed():
-            art = state.result()
-            if cached and not files_present(art):
-                # The cache points at outputs that were deleted or moved: compute them again.
-                self.logger.warning("cached %s result names missing files; recomputing", name)
+            stale = stale_outputs(name, state.result(), STAGE_ORDER) if cached else {}
+            if stale:
+                # The cache points at outputs deleted or rewritten since (e.g. by a run with other
+                # inputs in this folder): compute them again rather than serve them.
+                self.logger.warning("cached %s result: %s no longer as recorded; recomputing", name,
+                                    ", ".join(f"{k} {why}" for k, why in sorted(stale.items())))
                 state = configured.with_options(refresh_cache=True)(**kwargs, return_state=True)
                 cached = False
+            if state.is_completed():
+                record_outputs(name, state.result(), STAGE_ORDER)
         wall = time.perf_counter() - t0
         if not state.is_completed():
             exc = state.result(raise_on_failure=False)
@@ -339,9 +343,13 @@ def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, d
 
 
 def use_local_prefect_home(out: str | Path) -> None:
-    """With no Prefect server or home configured, keep the ephemeral API's database in the run folder."""
+    """With no Prefect server or home configured, keep the ephemeral API's database in the run folder.
+    The ephemeral API, when used, dies with this process (``tasks.local_api``)."""
     from prefect.settings import get_current_settings
 
+    from tasks.local_api import bind_ephemeral_api_to_parent
+
+    bind_ephemeral_api_to_parent()
     if os.environ.get("PREFECT_API_URL") or os.environ.get("PREFECT_HOME") or get_current_settings().api.url:
         return
     home = Path(out).resolve() / ".prefect" / "home"

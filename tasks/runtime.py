@@ -1,37 +1,46 @@
-"""Plumbing shared by the stage tasks: cache keys, the retry rule, result storage, process isolation.
+"""Plumbing shared by the stage tasks: cache keys, output checks, the retry rule, process isolation.
 
 Nothing here does maths. The rules:
 
 * Cache keys are content hashes: an artifact's ``content_hash()``, a file's (or folder's) sha256, a
-  config's JSON, plus the code version (``bim_align.__version__``, the task's source and the
-  source of the library module that does the work) and the run folder the outputs live in.
+  config's JSON, plus the code (``code_version()``: the source of every module of ``bim_align`` and
+  ``tasks``, the compiled kernels' C source, Python and the native libraries' versions) and the run
+  folder the outputs live in.
+* A cached result is used only while the files it names still hold what it recorded
+  (``stale_outputs``); the ledger in ``<run>/.prefect/outputs.json`` tells a file that a later stage
+  rewrote on purpose (``alignment.json``) from one that an earlier run with other inputs left.
 * Transient failures (``OSError``, a lost worker process) are retried with backoff; deterministic
-  ones (``InputError``, ``StageError``, a stage timeout) are not: retrying cannot help.
+  ones (``InputError``, ``StageError``, a stage timeout) are not: retrying cannot help. A stage
+  process that dies twice on the same input is a deterministic native crash
+  (``DeterministicCrashError``): one retry, then the stage fails naming its input.
 * Heavy native stages run in a ``spawn`` subprocess that is killed on timeout, because Prefect's
   thread-based timeouts cannot interrupt native code (Prefect issue 15760).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib
-import inspect
 import json
 import multiprocessing as mp
 import os
+import signal
+import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel
 
 import bim_align
-from bim_align.artifacts import Artifact
+import tasks
+from bim_align.artifacts import Artifact, BimArtifact, SurveyArtifact
 from bim_align.errors import InputError, StageError
-from bim_align.hashing import sha256_file, sha256_tree
-from bim_align.run_folder import RunFolder
+from bim_align.hashing import file_stamp, sha256_sources, sha256_stamped, sha256_tree
+from bim_align.run_folder import RunFolder, package_versions, write_json_atomic
 
 ProgressFn = Callable[[int, int, dict[str, Any]], None]
 
@@ -41,7 +50,36 @@ class StageTimeoutError(StageError):
 
 
 class WorkerLostError(RuntimeError):
-    """The process running a stage died without a result (killed, out of memory, crashed)."""
+    """The process running a stage died without a result (killed, out of memory, crashed).
+
+    ``exit_code`` is the process's exit status, negative for the signal that killed it.
+    """
+
+    def __init__(self, message: str, exit_code: int | None = None, target: str = ""):
+        super().__init__(message)
+        self.exit_code = exit_code
+        self.target = target
+
+    def __reduce__(self) -> tuple[Any, ...]:  # keep the fields when pickled (results, processes)
+        return (type(self), (str(self), self.exit_code, self.target))
+
+
+class DeterministicCrashError(StageError):
+    """A stage's process died twice on the same input (a native crash, not a hiccup): not retried.
+
+    A service should not retry the survey on later nights until its input changes.
+    """
+
+
+def exit_description(exit_code: int | None) -> str:
+    """'exit code 7' or 'killed by signal SIGSEGV (-11)'."""
+    if exit_code is not None and exit_code < 0:
+        try:
+            name = signal.Signals(-exit_code).name
+        except ValueError:
+            name = f"signal {-exit_code}"
+        return f"killed by {name} (exit code {exit_code})"
+    return f"exit code {exit_code}"
 
 
 # Failures worth another try: I/O hiccups (network shares, object stores) and a lost worker.
@@ -66,6 +104,46 @@ def retry_on_transient(task: Any, task_run: Any, state: Any) -> bool:
     return is_transient(exc if isinstance(exc, BaseException) else None)
 
 
+# task run -> how many times its stage process died; a second death is not transient.
+_CRASHES: dict[str, int] = {}
+_CRASHES_LOCK = threading.Lock()
+
+
+def crash_outcome(run_key: str, stage: str, exc: WorkerLostError, inputs: str) -> BaseException:
+    """What a lost stage process means: ``exc`` itself (transient, retried once) the first time for
+    ``run_key`` (one task run), a ``DeterministicCrashError`` naming the stage and its input the second."""
+    with _CRASHES_LOCK:
+        _CRASHES[run_key] = n = _CRASHES.get(run_key, 0) + 1
+    if n < 2:
+        return exc
+    return DeterministicCrashError(
+        f"stage {stage} crashed twice on the same input ({exit_description(exc.exit_code)}): {inputs}. "
+        "This is not transient and is not retried; fix or replace that input (or the stage's config) "
+        "and run again")
+
+
+def describe_input(value: Any) -> str:
+    """A short human name for one stage input (for error messages)."""
+    if isinstance(value, SurveyArtifact):
+        return f"the survey {value.image_dir} ({len(value.images)} images)"
+    if isinstance(value, BimArtifact):
+        return "the BIM " + ", ".join(value.sources)
+    if isinstance(value, Artifact):
+        return f"{type(value).__name__} {value.content_hash()[:12]}"
+    if isinstance(value, RunFolder):
+        return ""
+    if isinstance(value, BaseModel):
+        return f"{type(value).__name__} {hashlib.sha256(value.model_dump_json().encode()).hexdigest()[:12]}"
+    if isinstance(value, (list, tuple)):
+        return ", ".join(d for d in (describe_input(v) for v in value) if d)
+    return repr(value) if not isinstance(value, Path) else str(value)
+
+
+def describe_inputs(args: Sequence[Any], kwargs: dict[str, Any]) -> str:
+    parts = [describe_input(v) for v in (*args, *kwargs.values()) if not callable(v)]
+    return "; ".join(p for p in parts if p) or "(no inputs)"
+
+
 def retry_delays() -> list[float]:
     """Backoff between retries, in seconds (``BIM_ALIGN_RETRY_BASE_S`` scales it; tests use a tiny one)."""
     base = float(os.environ.get("BIM_ALIGN_RETRY_BASE_S", "10"))
@@ -86,7 +164,7 @@ def fingerprint(value: Any) -> str:
         return "run:" + str(value.root)
     if isinstance(value, Path):
         if value.is_file():
-            return "file:" + sha256_file(value)
+            return "file:" + sha256_stamped(value)[0]
         if value.is_dir():
             return "tree:" + sha256_tree(value)
         return "missing:" + str(value)
@@ -106,46 +184,119 @@ def fingerprint(value: Any) -> str:
     return f"obj:{type(value).__module__}.{type(value).__qualname__}:" + fingerprint({k: str(v) for k, v in state.items()})
 
 
-def _module_source_hash(target: str) -> str:
-    module_name = target.split(":", 1)[0]
-    try:
-        src = inspect.getsource(importlib.import_module(module_name))
-    except (OSError, TypeError, ImportError):
-        src = module_name
-    return hashlib.sha256(src.encode()).hexdigest()
+# Native libraries whose versions change stage results (their version is part of every key).
+_KEYED_PACKAGES = ("numpy", "scipy", "torch", "pycolmap", "open3d", "open3d-cpu", "trimesh", "opencv-python-headless",
+                   "ifcopenshell", "onnxruntime", "gsplat", "pydantic")
 
 
-# task name -> "module:function" of the library code it calls (its source is part of the key)
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """Hash of the code every stage runs: all source of ``bim_align`` (with ``_kernels.c``) and ``tasks``,
+    and the Python and library versions. Computed once per process; the same in every process while
+    nothing changed, and different after any source edit (a stage's imports are not traced: any
+    edit of the package invalidates every stage, which is the safe side)."""
+    roots = [Path(bim_align.__file__).parent, Path(tasks.__file__).parent]
+    versions = {k: v for k, v in package_versions().items() if k == "python" or k in _KEYED_PACKAGES}
+    h = hashlib.sha256(sha256_sources(roots).encode())
+    h.update(json.dumps(versions, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+# task name -> "module:function" of the library code it calls (which stages this installation has)
 STAGE_TARGETS: dict[str, str] = {}
 # parameters that do not change a stage's result (progress sinks, timeouts, isolation)
 NOT_KEYED = {"progress", "timeout_s", "isolate", "artifact_key"}
 
 
 def stage_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    """Prefect ``cache_key_fn``: inputs' content + code version + the run folder."""
+    """Prefect ``cache_key_fn``: the task, its inputs' content, the code version and the run folder."""
     task = context.task
     h = hashlib.sha256()
-    h.update(bim_align.__version__.encode())
-    try:
-        h.update(inspect.getsource(task.fn).encode())
-    except (OSError, TypeError):
-        h.update(task.name.encode())
-    target = STAGE_TARGETS.get(task.name)
-    if target:
-        h.update(_module_source_hash(target).encode())
+    h.update(task.name.encode())
+    h.update(code_version().encode())
     for name in sorted(parameters):
         if name in NOT_KEYED:
             continue
         h.update(name.encode())
         h.update(fingerprint(parameters[name]).encode())
-    return f"{task.name}-{h.hexdigest()[:32]}"
+    from tasks.results import trusted_key  # Prefect is imported lazily: stage subprocesses do not need it
+
+    # Prefect reads the record under this key next: a file that bim-align did not write is moved aside first.
+    return trusted_key(getattr(task, "result_storage", None), f"{task.name}-{h.hexdigest()[:32]}")
 
 
-def files_present(art: Any) -> bool:
-    """True when every file an artifact names still exists (a cached artifact is stale otherwise)."""
+# --- outputs of cached results --------------------------------------------------------------------
+
+LEDGER_NAME = "outputs.json"
+
+
+def _ledger_path(art: Artifact) -> Path:
+    return Path(art.run_dir) / ".prefect" / LEDGER_NAME
+
+
+def _read_ledger(path: Path) -> dict[str, dict[str, Any]]:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}  # no ledger (or a broken one): every changed file counts as stale, the safe side
+    return data if isinstance(data, dict) else {}
+
+
+def _current(path: Path, hints: Sequence[tuple[Any, Any]]) -> tuple[str | None, Any]:
+    """(sha256, stamp) of ``path`` now, (None, None) when missing; a hint (stamp, sha) whose stamp
+    still matches is trusted instead of re-hashing."""
+    now = file_stamp(path)
+    if now is None:
+        return None, None
+    for stamp, sha in hints:
+        if stamp is not None and tuple(stamp) == now:
+            return sha, now
+    return sha256_stamped(path)
+
+
+def _later(writer: str, stage: str, order: Sequence[str]) -> bool:
+    return writer in order and stage in order and order.index(writer) > order.index(stage)
+
+
+def stale_outputs(stage: str, art: Any, order: Sequence[str]) -> dict[str, str]:
+    """Files a cached ``art`` names that no longer hold what it recorded: key -> 'missing' / 'changed'.
+
+    A file rewritten by a stage later in ``order`` (as the ledger records) is not stale: stages
+    hand their results on in the artifact, and a shared output (``alignment.json``) is meant to
+    show the last stage's. A file rewritten by this stage or an earlier one (a run with other
+    inputs) is.
+    """
     if not isinstance(art, Artifact):
-        return True
-    return all(art.path(k).exists() for k in art.files)
+        return {}
+    ledger = _read_ledger(_ledger_path(art))
+    out: dict[str, str] = {}
+    for key, ref in art.files.items():
+        path = ref.resolve(art.run_dir)
+        entry = ledger.get(str(path.resolve()), {})
+        now, _ = _current(path, [(ref.stamp, ref.sha256), (entry.get("stamp"), entry.get("sha256"))])
+        if now == ref.sha256:
+            continue
+        if now is not None and entry.get("sha256") == now and _later(str(entry.get("stage")), stage, order):
+            continue
+        out[key] = "missing" if now is None else "changed"
+    return out
+
+
+def record_outputs(stage: str, art: Any, order: Sequence[str]) -> None:
+    """Note in the ledger that ``stage`` wrote the files ``art`` names (those that hold its content now)."""
+    if not isinstance(art, Artifact) or not art.files:
+        return
+    path = _ledger_path(art)
+    ledger = _read_ledger(path)
+    for ref in art.files.values():
+        p = ref.resolve(art.run_dir)
+        key = str(p.resolve())
+        entry = ledger.get(key, {})
+        now, stamp = _current(p, [(ref.stamp, ref.sha256), (entry.get("stamp"), entry.get("sha256"))])
+        if now == ref.sha256:  # else a later stage's content is there: its entry stays
+            ledger[key] = {"sha256": now, "stamp": list(stamp) if stamp else None, "stage": stage}
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    write_json_atomic(path, ledger)
 
 
 # --- process isolation ----------------------------------------------------------------------------
@@ -227,7 +378,8 @@ def run_isolated(target: str, *args: Any, timeout_s: float | None = None, progre
                     kind, payload = recv.recv()
                 except EOFError:
                     proc.join(5)
-                    raise WorkerLostError(f"stage process for {target} died (exit code {proc.exitcode})") from None
+                    raise WorkerLostError(f"stage process for {target} died ({exit_description(proc.exitcode)})",
+                                          proc.exitcode, target) from None
                 if kind == "progress":
                     if progress is not None:
                         progress(*payload)
@@ -245,7 +397,8 @@ def run_isolated(target: str, *args: Any, timeout_s: float | None = None, progre
                     f"stage {target} ran past its {timeout_s:.0f} s limit and was stopped; "
                     "raise the stage timeout or use a smaller preset")
             if not proc.is_alive() and not recv.poll(0):
-                raise WorkerLostError(f"stage process for {target} died (exit code {proc.exitcode})")
+                raise WorkerLostError(f"stage process for {target} died ({exit_description(proc.exitcode)})",
+                                      proc.exitcode, target)
     finally:
         _stop(proc)
         recv.close()

@@ -2,8 +2,9 @@
 
 Each task calls its library function (imported lazily, so a stage that is not built yet costs
 nothing until it is used) and returns the stage's pydantic artifact. Tasks are defined with the
-retry rule and the content-hash cache key; the flow binds the result storage (inside the run
-folder) and the per-stage timeout with ``Task.with_options`` at run time.
+retry rule, the content-hash cache key and the JSON result serializer (results never pickle); the
+flow binds the result storage (inside the run folder, verified on read) and the per-stage timeout
+with ``Task.with_options`` at run time.
 """
 
 from __future__ import annotations
@@ -28,9 +29,13 @@ from bim_align.artifacts import (
     SurveyArtifact,
 )
 from bim_align.run_folder import RunFolder
+from tasks.results import ResultJSONSerializer
 from tasks.runtime import (
     STAGE_TARGETS,
     ProgressFn,
+    WorkerLostError,
+    crash_outcome,
+    describe_inputs,
     retry_delays,
     retry_on_transient,
     run_isolated,
@@ -40,6 +45,7 @@ from tasks.runtime import (
 _COMMON: dict[str, Any] = {
     "cache_key_fn": stage_cache_key,
     "persist_result": True,
+    "result_serializer": ResultJSONSerializer(),
     "retries": 2,
     "retry_delay_seconds": retry_delays(),
     "retry_jitter_factor": 0.2,
@@ -49,9 +55,23 @@ _COMMON: dict[str, Any] = {
 
 def _call(target: str, *args: Any, isolate: bool = False, timeout_s: float | None = None,
           progress: ProgressFn | None = None, **kwargs: Any) -> Any:
-    """Call a library stage function, in this process or in a killable subprocess."""
+    """Call a library stage function, in this process or in a killable subprocess.
+
+    A subprocess that dies without a result is retried once (``WorkerLostError`` is transient); the
+    second death in the same task run is a ``DeterministicCrashError`` naming the stage and its input.
+    """
     if isolate:
-        return run_isolated(target, *args, timeout_s=timeout_s, progress=progress, **kwargs)
+        try:
+            return run_isolated(target, *args, timeout_s=timeout_s, progress=progress, **kwargs)
+        except WorkerLostError as lost:
+            from prefect.runtime import task_run
+
+            run_id = task_run.id
+            outcome = crash_outcome(str(run_id) if run_id else f"{target}:{describe_inputs(args, kwargs)}",
+                                    task_run.task_name or target, lost, describe_inputs(args, kwargs))
+            if outcome is lost:
+                raise
+            raise outcome from lost
     module_name, _, fn_name = target.partition(":")
     fn = getattr(importlib.import_module(module_name), fn_name)
     if progress is not None:
@@ -59,7 +79,7 @@ def _call(target: str, *args: Any, isolate: bool = False, timeout_s: float | Non
     return fn(*args, **kwargs)
 
 
-# task name -> the library function it calls; its module's source is part of the cache key
+# task name -> the library function it calls (whether this installation has the stage)
 STAGE_TARGETS.update({
     "scan-survey": "bim_align.io.images:scan_survey",
     "ingest-mcap": "bim_align.io.mcap:ingest_mcap",

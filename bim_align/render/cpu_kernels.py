@@ -1,7 +1,11 @@
 """The C compositing kernels (``_kernels.c``): compiled with the system C compiler on first use.
 
 Nothing is built at install time, so ``pip install`` is unaffected; the shared objects are cached
-under ``$BIM_ALIGN_KERNEL_CACHE`` (default ``~/.cache/bim_align/kernels``) keyed by the source
+under ``$BIM_ALIGN_KERNEL_CACHE`` (default ``~/.cache/bim_align/kernels``). Loading a shared object
+runs its code, so the cache is a private folder (0700, ours; else a per-user folder in the temp
+dir, else a fresh one) and each build is recorded in a sidecar ``render_<real>_<key>.json`` (the
+key hashes the source, the flags and the compiler) that names the ``.so`` and its sha256; a
+``.so`` is loaded only when the sidecar matches this source and flags and the file still has that
 hash. Without a working ``cc`` (or with ``BIM_ALIGN_NO_CKERNELS=1``) ``load()`` returns None and
 the renderer uses its pure-torch compositor instead. ctypes releases the GIL during a call, so
 tile ranges run in parallel on Python threads, each a single-threaded worker.
@@ -10,7 +14,8 @@ tile ranges run in parallel on Python threads, each a single-threaded worker.
 from __future__ import annotations
 
 import ctypes
-import hashlib
+import json
+import logging
 import os
 import shutil
 import subprocess
@@ -21,6 +26,10 @@ from pathlib import Path
 
 import torch
 
+from bim_align.hashing import sha256_bytes, sha256_file
+from bim_align.private_folder import UnsafeFolderError, owned_private_file, private_folder
+
+log = logging.getLogger(__name__)
 _SRC = Path(__file__).with_name("_kernels.c")
 _FLAGS = ["-O3", "-fPIC", "-shared", "-fno-math-errno", "-std=gnu99"]
 
@@ -67,39 +76,68 @@ def pool() -> ThreadPoolExecutor:
 
 
 def _cache_dir() -> Path:
-    root = os.environ.get("BIM_ALIGN_KERNEL_CACHE") or Path.home() / ".cache" / "bim_align" / "kernels"
-    return Path(root)
+    """A private folder for the compiled kernels (see the module docstring for the order tried)."""
+    configured = os.environ.get("BIM_ALIGN_KERNEL_CACHE")
+    home_cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "bim_align" / "kernels"
+    candidates = [Path(configured)] if configured else [home_cache]
+    candidates.append(Path(tempfile.gettempdir()) / f"bim_align_kernels-{os.geteuid()}")
+    for folder in candidates:
+        try:
+            return private_folder(folder, check_parent=True)
+        except (OSError, UnsafeFolderError) as e:  # read-only home (containers), or not ours
+            log.warning("kernel cache %s is not usable (%s); trying the next place", folder, e)
+    # Private to this process (mkdtemp makes it 0700): the kernels are rebuilt next time.
+    return Path(tempfile.mkdtemp(prefix="bim_align_kernels-"))
+
+
+def _verified(meta_path: Path, expect: dict[str, object]) -> Path | None:
+    """The ``.so`` the sidecar names, when the sidecar matches ``expect`` and the file its hash."""
+    if not owned_private_file(meta_path):
+        return None
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(meta, dict) or any(meta.get(k) != v for k, v in expect.items()):
+        return None
+    name = meta.get("so")
+    if not isinstance(name, str) or Path(name).name != name:
+        return None
+    so = meta_path.parent / name
+    if not owned_private_file(so) or sha256_file(so) != meta.get("so_sha256"):
+        return None
+    return so
 
 
 def _build(real: str) -> Path | None:
-    src = _SRC.read_bytes()
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if cc is None:
         return None
-    defs = [f"-DREAL={real}", f"-DREAL_IS_DOUBLE={int(real == 'double')}", *_arch_flags()]
-    key = hashlib.sha256(src + " ".join(_FLAGS + defs + [cc]).encode()).hexdigest()[:16]
-    name = f"render_{real}_{key}.so"
-    out = _cache_dir() / name
-    if out.exists():
-        return out
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError:  # read-only home (containers): build into the temp folder instead
-        out = Path(tempfile.gettempdir()) / "bim_align_kernels" / name
-        if out.exists():
-            return out
-        out.parent.mkdir(parents=True, exist_ok=True)
-    # Build to a temporary name and rename: concurrent processes never load a half-written file.
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    flags = [*_FLAGS, f"-DREAL={real}", f"-DREAL_IS_DOUBLE={int(real == 'double')}", *_arch_flags()]
+    expect: dict[str, object] = {"source_sha256": sha256_bytes(_SRC.read_bytes()), "flags": flags, "cc": cc}
+    key = sha256_bytes(json.dumps(expect, sort_keys=True).encode())[:16]
+    folder = _cache_dir()
+    meta_path = folder / f"render_{real}_{key}.json"
+    if (so := _verified(meta_path, expect)) is not None:
+        return so
+    # Build to a temporary name, then publish the .so under its own hash and the sidecar last:
+    # a concurrent reader sees either no sidecar or one that names a complete, matching file.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
     try:
-        subprocess.run([cc, *_FLAGS, *defs, "-o", tmp, str(_SRC), "-lm"], check=True, capture_output=True,
-                       timeout=120)
-        os.replace(tmp, out)
+        subprocess.run([cc, *flags, "-o", tmp, str(_SRC), "-lm"], check=True, capture_output=True, timeout=120)
+        digest = sha256_file(tmp)
+        name = f"render_{real}_{key}_{digest[:16]}.so"
+        os.chmod(tmp, 0o700)
+        os.replace(tmp, folder / name)
+        fd, tmp_meta = tempfile.mkstemp(suffix=".json", dir=folder)
+        with os.fdopen(fd, "w") as f:
+            json.dump({**expect, "so": name, "so_sha256": digest}, f)
+        os.replace(tmp_meta, meta_path)
     except (OSError, subprocess.SubprocessError):
         Path(tmp).unlink(missing_ok=True)
         return None
-    return out
+    return _verified(meta_path, expect)
 
 
 def load(dtype: torch.dtype) -> ctypes.CDLL | None:
