@@ -9,9 +9,10 @@ scratch entries, so a file someone else put in ``sfm/``, ``dense/`` or ``work/sf
 ``run.json`` tells the truth about the last run: a top-level ``status`` (``running`` from the start,
 then ``ok``, ``needs_review``, ``failed`` or ``interrupted``), its ``run_id``, the stages it ran, and
 ``files``: every output a stage of some run named, with its sha256, the run that produced it and
-the last run that used it. When a run ends, the outputs of earlier runs that it did not produce or
-confirm (from cache) are moved aside into ``.stale/<their run id>/``, so a failed run never leaves
-an earlier run's alignment or report looking like its own.
+the last run that used it. When a run ends, the outputs of earlier runs that no longer belong with
+it (its stages did not confirm them, or something upstream of them was recomputed or failed) are
+moved aside into ``.stale/<their run id>/``, so a failed run never leaves an earlier run's
+alignment or report looking like its own; a later cache hit can take them back (``restore_stale``).
 """
 
 from __future__ import annotations
@@ -301,14 +302,14 @@ class RunFolder:
         self.write_log(log)
 
     def finish(self, status: str, error: str | None = None) -> str:
-        """End the run: move aside earlier runs' outputs it did not confirm, then record the final
-        status (``ok`` becomes ``needs_review`` when the final alignment's confidence is low) and
-        return it."""
+        """End the run: move aside the outputs that are not this run's (``_set_aside_unconfirmed``),
+        then record the final status (``ok`` becomes ``needs_review`` when the final alignment's
+        confidence is low) and return it."""
         if status not in (OK, FAILED, INTERRUPTED):
             raise ValueError(f"finish status must be ok, failed or interrupted, not {status!r}")
         log = self.read_log()
         rid = log.get("run_id")
-        moved = self._set_aside_unconfirmed(log)
+        moved = self._set_aside_unconfirmed(log, status)
         if status == OK and (log.get("files") or {}).get("alignment.json", {}).get("seen") == rid:
             try:
                 alignment = json.loads(self.alignment_json.read_text())
@@ -324,13 +325,19 @@ class RunFolder:
         self.write_log(log)
         return status
 
-    def _set_aside_unconfirmed(self, log: dict[str, Any]) -> dict[str, list[str]]:
-        """Move aside the outputs on disk that are not this run's: files of earlier runs that no stage
-        of this run produced or confirmed go to ``.stale/<their run id>/`` when they still hold the
-        bytes bim-align wrote (a changed file is someone's: left alone); a file this run confirmed
-        whose bytes are no longer the confirmed ones (an upstream stage served from cache while a
-        failed later stage's file lies there) goes to ``.stale/unconfirmed-<this run id>/``."""
+    def _set_aside_unconfirmed(self, log: dict[str, Any], status: str) -> dict[str, list[str]]:
+        """Move aside the outputs on disk that are not this run's.
+
+        An earlier run's file goes to ``.stale/<its run id>/`` (when it still holds the bytes bim-align
+        wrote; a changed file is someone's and stays) if a stage of this run that completed did not
+        confirm it, or if its stage did not run this time and something upstream was recomputed or
+        failed (a run of only cached stages, e.g. ``stop_after``, leaves the rest consistent). A file
+        this run confirmed whose bytes are no longer the confirmed ones (an upstream stage served
+        from cache, a failed later stage's file lying there) goes to ``.stale/unconfirmed-<run id>/``.
+        """
         rid = log.get("run_id")
+        stages = {k: (v or {}).get("status") for k, v in (log.get("stages") or {}).items() if isinstance(v, dict)}
+        changed = status != OK or any(st != "cached" for st in stages.values())
         files: dict[str, Any] = log.get("files") or {}
         moved: dict[str, list[str]] = {}
         for rel in sorted(files):
@@ -339,6 +346,8 @@ class RunFolder:
             if not src.is_file():
                 del files[rel]
                 continue
+            if ref.get("seen") != rid and not changed and ref.get("stage") not in stages:
+                continue  # downstream of a run that only read from cache: still consistent
             ours = src.stat().st_size == ref.get("bytes") and sha256_file(src) == ref.get("sha256")
             if ref.get("seen") == rid:
                 if ours:
@@ -358,6 +367,27 @@ class RunFolder:
         if moved:
             _prune_stale(self.stale_dir, keep={Path(k).name for k in moved})
         return moved
+
+    def restore_stale(self, outputs: Mapping[str, Mapping[str, Any]]) -> list[str]:
+        """Put back from ``.stale/`` the outputs (``outputs_of(artifact)``) of a stage served from cache
+        that an earlier run's end set aside: missing in place, same bytes in a stale set. Returns
+        the relative paths restored (a cache hit then needs no recompute)."""
+        restored: list[str] = []
+        if not self.stale_dir.is_dir():
+            return restored
+        for rel, ref in outputs.items():
+            dest = self.root / rel
+            if dest.exists() or not _safe_rel(rel):
+                continue
+            for cand in sorted(self.stale_dir.glob(f"*/{rel}")):
+                if (cand.is_file() and cand.stat().st_size == ref.get("bytes")
+                        and sha256_file(cand) == ref.get("sha256")):
+                    dest.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(cand, dest)
+                    _remove_empty_parents(cand.parent, self.stale_dir)
+                    restored.append(rel)
+                    break
+        return restored
 
     @contextlib.contextmanager
     def stage(self, name: str) -> Iterator[dict[str, Any]]:

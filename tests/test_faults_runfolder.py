@@ -294,6 +294,25 @@ def test_status_run_id_and_stale_outputs_set_aside(tmp_path: Path) -> None:
     _intact(run.root, {"overlays/fine/my_markup.jpg": b"mine", "report_notes.txt": b"mine"})
 
 
+def test_outputs_set_aside_come_back_for_a_cache_hit(tmp_path: Path) -> None:
+    run = RunFolder(tmp_path / "run")
+    rid1 = _record_full_run(run)
+    run.finish(OK)
+    want = {"alignment.json": {"sha256": sha256_file(run.alignment_json), "bytes": run.alignment_json.stat().st_size}}
+    # a run that only read the survey from cache (stop_after="survey") leaves run 1's outputs consistent
+    run.start({"seed": 0}, "cpu")
+    sv = run.root / "survey.json"
+    run.record_stage("survey", "cached", 0.1, outputs={"survey.json": {"sha256": sha256_file(sv), "bytes": 2}})
+    assert run.finish(OK) == OK and run.alignment_json.is_file() and "stale" not in run.read_log()
+    run.start({"seed": 0}, "cpu")
+    run.finish(INTERRUPTED)  # Ctrl-C before anything: run 1's alignment is set aside
+    assert not run.alignment_json.exists() and (run.stale_dir / rid1 / "alignment.json").is_file()
+    assert run.restore_stale({"report.md": {"sha256": "0" * 64, "bytes": 8}}) == []  # other bytes: stays
+    assert run.restore_stale(want) == ["alignment.json"]  # a later cache hit on the same result
+    assert sha256_file(run.alignment_json) == want["alignment.json"]["sha256"]
+    assert not (run.stale_dir / rid1 / "alignment.json").exists()
+
+
 def test_a_file_changed_after_the_run_is_left_alone(tmp_path: Path) -> None:
     run = RunFolder(tmp_path / "run")
     _record_full_run(run)
