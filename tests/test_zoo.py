@@ -18,8 +18,18 @@ from bim_align.io.bim import read_mesh_file
 from bim_align.synthetic import load_survey
 from bim_align.synthetic.bim_file import UNIT_M
 from bim_align.synthetic.config import SynthConfig
-from bim_align.synthetic.zoo import (KIND_NAMES, KINDS, VALIDATION_SEEDS, ZOO_LABEL_NAMES, generate_zoo_survey,
-                                     kind_of, make_zoo_site, split_of, zoo_site)
+from bim_align.synthetic.generate import _CLASS_RGB
+from bim_align.synthetic.zoo import (
+    KIND_NAMES,
+    KINDS,
+    VALIDATION_SEEDS,
+    ZOO_LABEL_NAMES,
+    generate_zoo_survey,
+    kind_of,
+    make_zoo_site,
+    split_of,
+    zoo_site,
+)
 
 TINY = SynthConfig(n_images=4, width=128, height=96, atlas_size=256, supersample=1, n_correspondences_per_image=4,
                    n_pairs=10)
@@ -112,14 +122,14 @@ def test_near_symmetric_footprints():
         if spec.shape in ("U", "T"):
             assert np.array_equal(zb.cells, zb.cells[::-1]), spec.shape
             w = np.diff(zb.xs)
-            assert np.abs(w - w[::-1]).max() < 0.3  # mirror bays within centimetres
+            assert np.abs(w - w[::-1]).max() < 0.15  # mirror bays a few centimetres apart
         else:
             ext = np.array([zb.xs[-1], zb.ys[-1]])
             assert ext.max() / ext.min() < 1.06
 
 
 def test_layout_units_and_up_axis_as_declared(zoo):
-    for seed, d in zoo.items():
+    for d in zoo.values():
         s = load_survey(d)
         spec = s.site["zoo"]["spec"]
         assert s.bim_path.suffix == f".{spec['fmt']}" and s.bim_path.parent.name == "bim"
@@ -243,8 +253,6 @@ def test_clutter_is_in_the_photos_not_in_the_bim(zoo):
         bim = _scene(Vw, F)
         V, SF = _mesh(s.site_mesh_path)
         col = np.asarray(o3d.io.read_triangle_mesh(str(s.site_mesh_path)).vertex_colors)
-        from bim_align.synthetic.generate import _CLASS_RGB
-
         for k in CLUTTER:
             rgb = np.array(_CLASS_RGB[k]) / 255.0
             tri = np.all(np.abs(col[SF[:, 0]] - rgb) < 1e-3, axis=1)
@@ -261,10 +269,10 @@ def test_clutter_is_in_the_photos_not_in_the_bim(zoo):
 
 
 def test_facade_only_bim_and_textureless_roof(zoo):
-    for seed, d in zoo.items():
+    for d in zoo.values():
         s = load_survey(d)
         spec = s.site["zoo"]["spec"]
-        Vw, F, _, _ = _bim_world(s)
+        Vw, _F, _, _ = _bim_world(s)
         D = _design_from_world(s)
         Vd = Vw @ D[:3, :3].T + D[:3, 3]
         if spec["building"]["facade_sides"]:
