@@ -2,6 +2,19 @@
 
     python3 benchmarks/accuracy.py [--seeds 0 1] [--repeats 5] [--preset quick] [--work /tmp/bim_accuracy]
                                    [--budget-min 45] [--no-ablations] [--out accuracy.md] [--reuse]
+    python3 benchmarks/accuracy.py --split validation|tuning [--case real-facade] [--zoo-seeds 3 15]
+
+Sites: ``--seeds`` are the base generator's surveys; ``--zoo-seeds`` site-zoo surveys
+(``bim_align.synthetic.zoo``); ``--split validation`` the frozen validation split (zoo seeds
+1000-1011, one site of every kind: report them, never tune on them); ``--split tuning`` zoo seeds
+0-11 (one of every kind) plus base seeds 0-4 (``--seeds``/``--zoo-seeds`` replace those lists);
+``--case real-facade`` the real-photo facade case built from ``../shared/data/real/herz-jesus-p8``.
+With a split or a case, one trial per site and no ablations unless asked, and a per-site table
+comes first: initial (and coarse, fine) rotation error (deg) and scale error (%) against the
+ground truth in the SfM frame, fine 2D RMSE (px), manual baseline (px), their ratio and the
+final confidence level in ``alignment.json`` when the pipeline writes one. Zoo BIMs declare no
+units or up axis (as a user's mesh file); ``--declare-bim`` passes the truth in as ``bim.units``
+and ``bim.up_axis``.
 
 For each seed: generate the synthetic survey, run the library stages directly (no Prefect):
 survey -> SfM -> dense -> building -> BIM -> initial alignment -> ICP with scale -> M0 + depth, then
@@ -35,6 +48,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -147,7 +161,71 @@ def evaluate_matrices(base: Path, dst: Path, mats: dict[str, np.ndarray], corr: 
     return {k: v.model_dump() for k, v in art.stages.items()}
 
 
-def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, log: Callable[[str], None]
+@dataclass
+class BenchSite:
+    """One survey of the benchmark: how to make it and where its work folder goes."""
+
+    label: str
+    key: str
+    """Work folder name under --work."""
+    seed: int
+    split: str
+    make: Callable[[Path, Any, str], Any]
+    """(survey folder, synth config, preset) -> writes the survey."""
+
+
+def _base_site(seed: int) -> BenchSite:
+    from bim_align.synthetic.generate import generate_survey
+
+    return BenchSite(f"base {seed}", f"seed{seed}", seed, "tuning",
+                     lambda d, c, p: generate_survey(d, seed, c, p))
+
+
+def _zoo_site(seed: int) -> BenchSite:
+    from bim_align.synthetic.zoo import generate_zoo_survey, split_of, zoo_site
+
+    return BenchSite(f"zoo {seed} ({zoo_site(seed).kind})", f"zoo{seed}", seed, split_of(seed),
+                     lambda d, c, p: generate_zoo_survey(d, seed, c, p))
+
+
+def _real_facade_site() -> BenchSite:
+    from bim_align.synthetic.real_facade import build_real_facade_case
+
+    return BenchSite("real facade (herz-jesus-p8)", "real-facade", 0, "real",
+                     lambda d, c, p: build_real_facade_case(d))
+
+
+def select_sites(args: argparse.Namespace) -> list[BenchSite]:
+    """The sites the arguments ask for (see the module docstring)."""
+    from bim_align.synthetic.zoo import KINDS, VALIDATION_SEEDS
+
+    sites: list[BenchSite] = []
+    if args.split == "validation":
+        sites += [_zoo_site(s) for s in VALIDATION_SEEDS]
+    elif args.split == "tuning":
+        sites += [_zoo_site(s) for s in (args.zoo_seeds or range(len(KINDS)))]
+        sites += [_base_site(s) for s in (args.seeds or range(5))]
+    else:
+        sites += [_zoo_site(s) for s in args.zoo_seeds or []]
+        if args.seeds or not (args.zoo_seeds or args.case):
+            sites += [_base_site(s) for s in (args.seeds or [0])]
+    if args.split == "tuning" and any(s.split == "validation" for s in sites):
+        raise SystemExit("--split tuning must not include validation seeds (1000-1011)")
+    if args.case == "real-facade":
+        sites.append(_real_facade_site())
+    return sites
+
+
+def pose_errors(T: np.ndarray, T_true: np.ndarray) -> dict[str, float]:
+    """Rotation error (deg) and scale error (%) of a BIM -> SfM similarity against the truth."""
+    from bim_align.align.sim3 import decompose_sim3, rotation_angle_deg
+
+    s, _, _ = decompose_sim3(T)
+    s0, _, _ = decompose_sim3(T_true)
+    return {"rot_deg": rotation_angle_deg(T, T_true), "scale_pct": 100.0 * (s / s0 - 1.0)}
+
+
+def run_seed(site: BenchSite, args: argparse.Namespace, budget: Budget, timer: Timer, log: Callable[[str], None]
              ) -> dict[str, Any]:
     """Everything for one survey; returns {'metrics': {row: [per-trial stage metrics]}, 'ablations', 'notes'}."""
     import torch
@@ -155,18 +233,22 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
     from bim_align.config import preset
     from bim_align.io.images import scan_survey, write_survey
     from bim_align.run_folder import RunFolder
-    from bim_align.synthetic.generate import generate_survey
     from bim_align.synthetic.survey import load_survey
 
+    seed = site.seed
     cfg = preset(args.preset)
     cfg.seed = seed
-    res: dict[str, Any] = {"metrics": {r: [] for r in ROWS}, "notes": [], "ablations": {}, "trials": []}
-    work = args.work / f"seed{seed}"
+    res: dict[str, Any] = {"metrics": {r: [] for r in ROWS}, "notes": [], "ablations": {}, "trials": [],
+                           "site": site, "errors": {}, "confidence": None}
+    work = args.work / site.key
     sdir = work / "survey"
     if not (args.reuse and (sdir / "site.json").is_file()):
-        log(f"seed {seed}: generating the survey")
-        timer("synthetic survey", generate_survey, sdir, seed, cfg.synth, args.preset)
+        log(f"{site.label}: making the survey")
+        timer("survey generation", site.make, sdir, cfg.synth, args.preset)
     survey = load_survey(sdir)
+    if args.declare_bim:  # tell the pipeline what a user would know about the BIM file
+        cfg.bim.units = survey.units
+        cfg.bim.up_axis = survey.up_axis.lower()
     corr = survey.correspondences_path
     base = work / "base"
     if base.exists() and not args.reuse:
@@ -191,14 +273,14 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
         saved = cache / f"{name}.json"
         if args.reuse and saved.is_file():
             rec = json.loads(saved.read_text())
-            log(f"seed {seed}: {name} reused from {saved}")
+            log(f"{site.label}: {name} reused from {saved}")
             return getattr(arts, rec["type"]).model_validate(rec["artifact"])
         with run.stage(name):
             art = timer(name, fn, *a, **kw)
         saved.write_text(json.dumps({"type": type(art).__name__, "artifact": art.model_dump(mode="json")}))
         return art
 
-    log(f"seed {seed}: survey, SfM, dense, building, BIM, initial alignment")
+    log(f"{site.label}: survey, SfM, dense, building, BIM, initial alignment")
     s_art = staged("survey", scan_survey, survey.images_dir, base)
     write_survey(s_art, run.survey_json)
     recon = staged("sfm", run_sfm, s_art, cfg.sfm, run)
@@ -208,6 +290,11 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
     init = staged("init", run_initial, bim, building, recon, cfg.init, run, seed=seed)
     res["sfm"] = {"registered": recon.registered, "total": recon.total,
                   "reprojection_px": recon.mean_reprojection_error_px}
+    try:  # the truth in the SfM frame, for pose errors
+        res["truth"] = baseline_transforms(survey, run.sfm_dir, seed)
+        res["errors"]["init"] = pose_errors(np.asarray(init.stages.get("init", init.bim_to_sfm)), res["truth"]["oracle"])
+    except Exception as e:  # too few registered cameras to relate the frames
+        res["notes"].append(f"{site.label}: no pose errors ({type(e).__name__}: {e})")
 
     # ICP with scale (a peer, from the initial alignment); its metrics come with the baselines.
     icp = None
@@ -274,19 +361,28 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
     est = lambda: timer.last("coarse", 120) + timer.last("refined masks", 20) + timer.last("fine", 120) + 10
     for r in range(args.repeats):
         if not budget.allows(est()):
-            res["notes"].append(f"seed {seed}: repeats {r}..{args.repeats - 1} skipped (time budget)")
+            res["notes"].append(f"{site.label}: repeats {r}..{args.repeats - 1} skipped (time budget)")
             break
-        log(f"seed {seed}: trial {r + 1}/{args.repeats} (coarse seed {r})")
+        log(f"{site.label}: trial {r + 1}/{args.repeats} (coarse seed {r})")
         cc = cfg.coarse.model_copy(update={"seed": r})
         fc = cfg.fine.model_copy(update={"seed": r})
         try:
             t = trial(f"trial{r}", cc, fc)
         except Exception as e:  # a diverged trial is a result too (the paper's K = 5 'N/A')
-            res["notes"].append(f"seed {seed} trial {r} failed: {type(e).__name__}: {e}")
+            res["notes"].append(f"{site.label} trial {r} failed: {type(e).__name__}: {e}")
             traceback.print_exc()
             continue
         res["trials"].append(t["tag"])
         res.setdefault("coarse_aligns", []).append(t["coarse_align"])
+        if r == 0:
+            from bim_align.align.alignment_file import confidence_of, read_alignment, stage_matrices
+
+            doc = read_alignment(work / t["tag"])
+            res["confidence"] = confidence_of(doc)
+            if "truth" in res:
+                for k, T in stage_matrices(doc).items():
+                    if k in ("coarse", "fine"):
+                        res["errors"][k] = pose_errors(T, res["truth"]["oracle"])
         for k in ("coarse_3dgs", "coarse", "fine"):
             if k in t["metrics"]:
                 res["metrics"][k].append(t["metrics"][k])
@@ -298,8 +394,8 @@ def run_seed(seed: int, args: argparse.Namespace, budget: Budget, timer: Timer, 
 
         best_dir = work / res["trials"][min(fine_runs)[1]]
         timer("report", write_report, best_dir)
-        res["notes"].append(f"seed {seed}: report of the best trial: {best_dir / 'report.html'}")
-    if args.ablations and seed == args.seeds[0]:
+        res["notes"].append(f"{site.label}: report of the best trial: {best_dir / 'report.html'}")
+    if args.ablations and site.key == args.first_site:
         res["ablations"] = ablations(args, cfg, base, work, trial, res, budget, timer, log)
     return res
 
@@ -402,14 +498,53 @@ def times_table(timer: Timer) -> str:
     return "\n".join(lines)
 
 
+def _num(v: float | None, fmt: str = "{:.2f}") -> str:
+    return "N/A" if v is None or not math.isfinite(v) else fmt.format(v)
+
+
+def site_table(per_site: dict[str, dict[str, Any]]) -> str:
+    """One row per site: pose errors of init/coarse/fine, fine vs manual 2D RMSE, confidence."""
+    head = ("| site | split | SfM | init rot (deg) | init scale (%) | coarse rot / scale | fine rot / scale | "
+            "fine 2D (px) | manual (px) | fine / manual | confidence |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|")
+    lines = ["**Per site**", "", head]
+    for r in per_site.values():
+        e, sfm, site = r.get("errors", {}), r.get("sfm", {}), r["site"]
+        fine = [v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["fine"]) if v is not None]
+        man = [v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["manual"]) if v is not None]
+        f, m = (float(np.mean(fine)) if fine else None), (float(np.mean(man)) if man else None)
+        ratio = f / m if f is not None and m else None
+        conf = r.get("confidence") or {}
+        level = conf.get("level", "not written")
+        if conf.get("score") is not None:
+            level += f" ({conf['score']:.2f})" if isinstance(conf["score"], (int, float)) else ""
+        def pair(k: str, e: dict = e) -> str:
+            return f"{_num(e[k]['rot_deg'])} / {_num(e[k]['scale_pct'], '{:+.1f}')}" if k in e else "N/A"
+
+        lines.append(f"| {site.label} | {site.split} | {sfm.get('registered')}/{sfm.get('total')} | "
+                     f"{_num(e.get('init', {}).get('rot_deg'))} | {_num(e.get('init', {}).get('scale_pct'), '{:+.1f}')} | "
+                     f"{pair('coarse')} | {pair('fine')} | {_num(f)} | {_num(m)} | {_num(ratio)} | {level} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0],
-                    help="synthetic sites; one seed with 5 trials and the ablations fits 45 min on 2 cores")
-    ap.add_argument("--repeats", type=int, default=5, help="paired coarse->fine trials per seed (paper: 5)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="base-generator sites (default 0; one seed with 5 trials and the ablations fits 45 min "
+                         "on 2 cores)")
+    ap.add_argument("--zoo-seeds", type=int, nargs="+", default=None, help="site-zoo sites")
+    ap.add_argument("--split", choices=("tuning", "validation"), default=None,
+                    help="validation: zoo seeds 1000-1011 (never tune on them); tuning: zoo 0-11 and base 0-4")
+    ap.add_argument("--case", choices=("real-facade",), default=None, help="add the real-photo facade case")
+    ap.add_argument("--declare-bim", action="store_true",
+                    help="give the pipeline the BIM's true units and up axis (bim.units, bim.up_axis)")
+    ap.add_argument("--repeats", type=int, default=None,
+                    help="paired coarse->fine trials per site (paper: 5; default 5, 1 with a split or case)")
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bim_accuracy"))
     ap.add_argument("--budget-min", type=float, default=45.0, help="wall-clock budget; later trials are skipped")
+    ap.add_argument("--ablations", dest="ablations", action="store_true", default=None,
+                    help="Tables 2 and 3 on the first site (default on, off with a split or case)")
     ap.add_argument("--no-ablations", dest="ablations", action="store_false")
     ap.add_argument("--ablation-repeats", type=int, default=2)
     ap.add_argument("--no-report", dest="report", action="store_false",
@@ -418,6 +553,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown here")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the field notes: 1 is faster when loaded)")
     args = ap.parse_args(argv)
+    split_mode = args.split is not None or args.case is not None or args.zoo_seeds is not None
+    args.repeats = args.repeats if args.repeats is not None else (1 if split_mode else 5)
+    args.ablations = args.ablations if args.ablations is not None else not split_mode
+    sites = select_sites(args)
+    args.first_site = sites[0].key if sites else None
 
     import torch
 
@@ -430,40 +570,44 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(f"[{budget.elapsed() / 60:5.1f} min] {msg}", file=sys.stderr, flush=True)
 
-    per_seed: dict[int, dict[str, Any]] = {}
+    per_site: dict[str, dict[str, Any]] = {}
     notes: list[str] = []
-    for seed in args.seeds:
-        if per_seed and not budget.allows(sum(timer.last(k, 60) for k in ("sfm", "dense", "coarse", "fine"))):
-            notes.append(f"seed {seed} skipped (time budget)")
+    for site in sites:
+        if per_site and not budget.allows(sum(timer.last(k, 60) for k in ("sfm", "dense", "coarse", "fine"))):
+            notes.append(f"{site.label} skipped (time budget)")
             continue
         try:
-            per_seed[seed] = run_seed(seed, args, budget, timer, log)
+            per_site[site.key] = run_seed(site, args, budget, timer, log)
         except Exception as e:
-            notes.append(f"seed {seed} failed: {type(e).__name__}: {e}")
+            notes.append(f"{site.label} failed: {type(e).__name__}: {e}")
             traceback.print_exc()
-        if seed in per_seed:
-            notes.extend(per_seed[seed]["notes"])
+        if site.key in per_site:
+            notes.extend(per_site[site.key]["notes"])
 
-    out = [f"# Accuracy benchmark ({args.preset} preset, seeds {', '.join(map(str, args.seeds))}, "
-           f"{args.repeats} paired coarse->fine trials per seed)", "",
-           f"Wall time {budget.elapsed() / 60:.1f} min on {os.cpu_count()} CPU cores "
-           f"(budget {args.budget_min:.0f} min), torch threads {args.threads}.", ""]
-    for seed, r in per_seed.items():
+    what = f"split {args.split}" if args.split else "sites " + ", ".join(s.label for s in sites)
+    out = [(f"# Accuracy benchmark ({args.preset} preset, {what}, "
+            f"{args.repeats} paired coarse->fine trials per site)"), "",
+           (f"Wall time {budget.elapsed() / 60:.1f} min on {os.cpu_count()} CPU cores "
+            f"(budget {args.budget_min:.0f} min), torch threads {args.threads}"
+            f"{', BIM units/up axis declared' if args.declare_bim else ''}."), ""]
+    if split_mode and per_site:
+        out += [site_table(per_site), ""]
+    for r in per_site.values():
         sfm = r.get("sfm", {})
-        out.append(table1(r["metrics"], f"Table 1, seed {seed} (SfM registered {sfm.get('registered')}/"
+        out.append(table1(r["metrics"], f"Table 1, {r['site'].label} (SfM registered {sfm.get('registered')}/"
                                         f"{sfm.get('total')}, {sfm.get('reprojection_px', float('nan')):.2f} px)"))
         out.append("")
-    if len(per_seed) > 1:
-        pooled = {k: [m for r in per_seed.values() for m in r["metrics"][k]] for k in ROWS}
-        out += [table1(pooled, "Table 1, all seeds pooled (mean ± std over every trial)"), ""]
-    for seed, r in per_seed.items():
+    if len(per_site) > 1:
+        pooled = {k: [m for r in per_site.values() for m in r["metrics"][k]] for k in ROWS}
+        out += [table1(pooled, "Table 1, all sites pooled (mean ± std over every trial)"), ""]
+    for r in per_site.values():
         ab = r.get("ablations") or {}
         if ab.get("K"):
             out += [table_px({f"K = {k}": v for k, v in ab["K"].items()}, "K",
-                             f"Table 2, seed {seed}: views per coarse step"), ""]
+                             f"Table 2, {r['site'].label}: views per coarse step"), ""]
         if ab.get("masks"):
             out += [table_px({f"M{k[1:]}": v for k, v in ab["masks"].items()}, "Masks",
-                             f"Table 3, seed {seed}: fine-stage masks from the best coarse trial"), ""]
+                             f"Table 3, {r['site'].label}: fine-stage masks from the best coarse trial"), ""]
         notes.extend(ab.get("notes", []))
     out += [times_table(timer), ""]
     if notes:
@@ -472,7 +616,7 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     if args.out:
         args.out.write_text(text)
-    return 0 if per_seed else 1
+    return 0 if per_site else 1
 
 
 if __name__ == "__main__":

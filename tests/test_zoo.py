@@ -113,6 +113,18 @@ def test_zoo_site_is_deterministic_and_varies_within_its_kind():
         zoo_site(-1)
 
 
+def test_same_seed_writes_identical_files(tmp_path):
+    cfg = TINY.model_copy(update={"width": 96, "height": 72})
+    a, b = tmp_path / "a", tmp_path / "b"
+    generate_zoo_survey(a, 16, cfg)  # kind 4: a GLB
+    generate_zoo_survey(b, 16, cfg)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert Path("bim/model.glb") in files
+    for f in files:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
 def test_near_symmetric_footprints():
     for seed in VALIDATION_SEEDS:
         zs = make_zoo_site(zoo_site(seed))
