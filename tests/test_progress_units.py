@@ -123,3 +123,25 @@ def test_las_keeps_millimetres_far_from_the_origin(tmp_path: Path) -> None:
     Q, c = read_las(tmp_path / "a.laz")
     assert np.abs(Q - P).max() <= 0.5 + 1e-6
     assert np.array_equal(c, cls)
+
+
+def test_mesh_elements_take_sidecar_classes_or_node_names(tmp_path: Path) -> None:
+    import json
+
+    from bim_align.align.config import BimConfig
+    from bim_align.io.bim import load_bim
+    from bim_align.progress.elements import element_infos
+    from bim_align.run_folder import RunFolder
+
+    v, f = box_mesh(np.zeros(3), np.ones(3))
+    lines = [f"v {x} {y} {z}" for x, y, z in v] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
+    obj = tmp_path / "a" / "bim.obj"
+    obj.parent.mkdir()
+    obj.write_text("\n".join(lines) + "\n")
+    plain = element_infos(load_bim([str(obj)], BimConfig(units="m"), RunFolder(tmp_path / "run1")))
+    assert len(plain) == 1 and plain[0].ifc_class is None and plain[0].name == plain[0].id  # one ungrouped mesh
+    (obj.parent / "bim_elements.json").write_text(json.dumps(
+        {"face_element": ["E1"] * 6 + ["E2"] * 6, "elements": {"E1": "IfcWall", "E2": "IfcSlab"}}))
+    side = element_infos(load_bim([str(obj)], BimConfig(units="m"), RunFolder(tmp_path / "run2")))
+    assert [(e.id, e.ifc_class, e.name, e.storey) for e in side] == [("E1", "IfcWall", None, None),
+                                                                     ("E2", "IfcSlab", None, None)]

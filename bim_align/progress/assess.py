@@ -83,8 +83,6 @@ def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.nd
         depth: image name -> z-depth map [H,W] in SfM units (the dense stage's), for the free-space test.
         cloud_spacing: median nearest-neighbour spacing of ``cloud_sfm`` when the caller has it.
     """
-    from scipy.spatial import cKDTree
-
     if len(faces) == 0:
         raise InputError("the BIM mesh has no faces: check bim/mesh.npz (re-run the BIM stage)")
     if len(cloud_sfm) == 0:
@@ -104,13 +102,11 @@ def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.nd
     obs = observe(samples, cameras, caster, fe, cfg.max_incidence_deg, cfg.hit_tolerance_rel,
                   depth if use_depth else None, tol.support)
     visible = obs.views >= cfg.min_views
-    tree = cKDTree(cloud_sfm)
-    sup = np.zeros(len(visible), dtype=bool)
-    sup[visible] = supported(samples.points[visible], tree, tol.support)
-    free = visible & ~sup & (obs.beyond >= cfg.min_free_space_views) & (obs.beyond > obs.agree)
-
     _, face_normals = face_areas_normals(V, faces)
     near = nearby_points(cloud_sfm, caster, fe, face_normals, tol.radius, (V.min(0), V.max(0)))
+    sup = np.zeros(len(visible), dtype=bool)
+    sup[visible] = supported(samples.points[visible], samples.element[visible], near, tol.support)
+    free = visible & ~sup & (obs.beyond >= cfg.min_free_space_views) & (obs.beyond > obs.agree)
 
     n_s = np.bincount(samples.element, minlength=n_el)
     n_v = np.bincount(samples.element, weights=visible, minlength=n_el)

@@ -35,12 +35,14 @@ class ProgressConfig(StageConfig):
     """A visible sample is supported when an as-built point lies within this distance of it."""
     support_tolerance_rel: float = Field(0.004, gt=0.0, le=0.5)
     """The same, as a share of the BIM diagonal, when the BIM's unit is unknown."""
-    support_spacing_factor: float = Field(2.0, ge=0.0, le=20.0)
-    """The support tolerance is at least this many median point spacings of the as-built cloud."""
+    support_spacing_factor: float = Field(1.5, ge=0.0, le=20.0)
+    """The support tolerance is at least this many median point spacings of the as-built cloud (on the
+    quick generator survey, spacing 16 cm: 2 let stray points support removed columns, 1 left built
+    walls partial)."""
     built_fraction: float = Field(0.5, gt=0.0, le=1.0)
     """An element is built when at least this share of its observed samples is supported (observed:
     supported, or seen through by a depth map; without depth maps: every visible sample)."""
-    not_built_fraction: float = Field(0.15, ge=0.0, le=1.0)
+    not_built_fraction: float = Field(0.2, ge=0.0, le=1.0)
     """An element is not built when less than this share of its observed samples is supported."""
     use_depth_maps: bool = True
     """Use the dense stage's per-view depth maps (dense/depth/) to tell free space from holes."""

@@ -1,8 +1,8 @@
 """As-built evidence per element: support of its visible surface and the deviation of nearby points.
 
-* Support: a visible sample is supported when an as-built point lies within the tolerance of it.
 * Nearby points: every as-built point within the deviation radius of the aligned BIM belongs to
   the element of its closest face; its signed distance is measured along that face's normal.
+* Support: a visible sample is supported when a point of its own element lies within the tolerance.
 * Offset: the element's systematic displacement is the translation ``t`` that best explains the
   signed distances as ``n . t`` (point-to-plane least squares, trimmed at 3 MADs). The signed
   median alone cannot show a shifted column (its two opposite faces cancel); the fitted ``t`` can.
@@ -20,16 +20,10 @@ import numpy as np
 from bim_align.progress.visibility import ElementRaycaster
 
 
-def supported(sample_points: np.ndarray, cloud_tree, tolerance: float) -> np.ndarray:
-    """[S] True where an as-built point lies within ``tolerance`` of the sample."""
-    if len(sample_points) == 0:
-        return np.zeros(0, dtype=bool)
-    d, _ = cloud_tree.query(sample_points, k=1, distance_upper_bound=tolerance)
-    return np.isfinite(d) & (d <= tolerance)
-
-
 @dataclass
 class NearbyPoints:
+    points: np.ndarray
+    """[M,3] the kept as-built points."""
     element: np.ndarray
     """[M] element index of each kept as-built point."""
     signed: np.ndarray
@@ -45,12 +39,33 @@ def nearby_points(cloud: np.ndarray, caster: ElementRaycaster, face_element: np.
     inside = np.all((cloud >= lo - radius) & (cloud <= hi + radius), axis=1)
     P = cloud[inside]
     if len(P) == 0:
-        return NearbyPoints(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)))
+        return NearbyPoints(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)))
     q, face = caster.closest(P)
     keep = (face >= 0) & (np.linalg.norm(P - q, axis=1) <= radius)
     P, q, face = P[keep], q[keep], face[keep]
     n = face_normals[face]
-    return NearbyPoints(np.asarray(face_element, np.int64)[face], np.einsum("ij,ij->i", P - q, n), n)
+    return NearbyPoints(P, np.asarray(face_element, np.int64)[face], np.einsum("ij,ij->i", P - q, n), n)
+
+
+def supported(sample_points: np.ndarray, sample_element: np.ndarray, near: NearbyPoints, tolerance: float
+              ) -> np.ndarray:
+    """[S] True where an as-built point that belongs to the sample's element lies within ``tolerance``.
+
+    Only points whose closest BIM face is the element's count: the slab a removed column stood on,
+    or the wall behind it, lies within the tolerance of the column's samples but closer to its own
+    surface. Points and elements share one KD-tree, the element index as a fourth coordinate spaced
+    far beyond the tolerance, so one query finds same-element neighbours only.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(sample_points) == 0 or len(near.points) == 0:
+        return np.zeros(len(sample_points), dtype=bool)
+    lo, hi = near.points.min(0), near.points.max(0)
+    gap = 10.0 * (float(np.linalg.norm(hi - lo)) + tolerance)
+    tree = cKDTree(np.column_stack([near.points - lo, gap * near.element]))
+    q = np.column_stack([np.asarray(sample_points) - lo, gap * np.asarray(sample_element, dtype=np.float64)])
+    d, _ = tree.query(q, k=1, distance_upper_bound=tolerance)
+    return np.isfinite(d) & (d <= tolerance)
 
 
 def _solve(normals: np.ndarray, signed: np.ndarray, weights: np.ndarray, eigen_fraction: float) -> np.ndarray:

@@ -57,7 +57,7 @@ def _targets(f) -> list:
 def ensure_owner(f) -> None:
     """IFC2X3 needs an owner history on every rooted entity, which ifcopenshell's API builds from the
     model's first user and application: give a model that has none a bim-align user and application."""
-    import ifcopenshell.api.owner as owner
+    from ifcopenshell.api import owner
 
     if f.schema != "IFC2X3":
         return
