@@ -41,9 +41,11 @@ class VerifyConfig(StageConfig):
     """Weight of the free-space violation term."""
     w_back: float = Field(1.0, ge=0)
     """Weight of the share of visible BIM pixels seen from the back of their face."""
-    min_score: float = 0.45
-    """Confidence is low below this verification score."""
-    min_support: float = Field(0.3, ge=0, le=1)
+    min_score: float = 0.6
+    """Confidence is low below this verification score. Calibrated on generator seeds 0-2 through SfM and
+    the CPU dense stage: the true pose scores 0.86-1.0, the truth turned 10 deg about the vertical 0.51-0.71,
+    20 deg 0.30-0.48, scaled by 0.9 0.60-0.75 (ground-truth depth scores higher: 1.2-1.4 at the truth)."""
+    min_support: float = Field(0.25, ge=0, le=1)
     """Confidence is low below this depth support."""
     max_violation: float = Field(0.15, ge=0, le=1)
     """Confidence is low above this free-space violation."""

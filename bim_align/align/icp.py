@@ -37,14 +37,15 @@ def median_spacing(P: np.ndarray, sample: int = 5000, seed: int = 0) -> float:
 
 
 def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: IcpConfig,
-                   source_normals: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                   source_normals: np.ndarray | None = None, spacing: float | None = None) -> tuple[np.ndarray, dict]:
     """Refine ``T0`` (BIM samples ``source`` -> as-built ``target`` similarity): scaled point-to-point, then point-to-plane.
 
     The registration runs from the as-built cloud *to* the BIM samples and is inverted at the
     end: every as-built point has a counterpart on the BIM, while much of the BIM (undersides,
     inner slabs, hidden faces) has none in a photogrammetric cloud, so the BIM -> cloud direction
     drags the model towards wrong matches. With ``source_normals`` (the BIM's exact face normals)
-    the point-to-plane pass uses them; otherwise they are estimated.
+    the point-to-plane pass uses them; otherwise they are estimated. ``spacing`` (the target's median
+    point spacing) saves recomputing it when many starts share one target.
     """
     import open3d as o3d
 
@@ -55,7 +56,7 @@ def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: 
     A = np.asarray(target, np.float64)
     bim_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(B))
     asb_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A))
-    spacing = median_spacing(A)
+    spacing = median_spacing(A) if spacing is None else float(spacing)
     diag = float(np.linalg.norm(np.ptp(A, axis=0)))
     fine = cfg.distance_factor * spacing
     crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=cfg.max_iterations)

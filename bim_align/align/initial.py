@@ -44,7 +44,7 @@ import numpy as np
 
 from bim_align.align import sim3
 from bim_align.align.config import IcpConfig, InitConfig, VerifyConfig
-from bim_align.align.icp import icp_with_scale
+from bim_align.align.icp import icp_with_scale, median_spacing
 from bim_align.align.sampling import sample_surface
 from bim_align.align.up_axis import AsBuiltUp, BimUp
 from bim_align.align.verify import BimDepth, Evidence, Verifier, visible_samples
@@ -397,17 +397,25 @@ def pose_footprint(B: np.ndarray, A: np.ndarray, E_a: np.ndarray, T: np.ndarray,
                                 cfg.footprint_closing).sum())
 
 
-def distinct(T1: np.ndarray, T2: np.ndarray, scale: float, cfg: VerifyConfig) -> bool:
-    """Two poses are different answers: rotation, scale, or the placed BIM's centre differ materially."""
+def distinct(T1: np.ndarray, T2: np.ndarray, centre: np.ndarray, scale: float, cfg: VerifyConfig) -> bool:
+    """Two poses are different answers: their rotations or scales differ materially, or they place the
+    BIM differently at the building (``centre``, SfM frame) by more than ``distinct_scale`` of ``scale``.
+
+    Judged at the building, not by the matrices' translations: a BIM far from its origin turns a
+    tenth of a degree into metres of translation.
+    """
     d = sim3.sim3_difference(T1, T2)
+    c = np.asarray(centre, np.float64)
+    shift = float(np.linalg.norm(sim3.apply(np.asarray(T1) @ sim3.invert_sim3(T2), c) - c))
     return bool(d["rotation_deg"] > cfg.distinct_deg or abs(d["scale_ratio"] - 1.0) > cfg.distinct_scale
-                or d["translation"] > cfg.distinct_scale * scale)
+                or shift > cfg.distinct_scale * scale)
 
 
-def _cheap_icp(B: np.ndarray, N: np.ndarray, A: np.ndarray, T0: np.ndarray, icp_cfg: IcpConfig) -> np.ndarray:
+def _cheap_icp(B: np.ndarray, N: np.ndarray, A: np.ndarray, T0: np.ndarray, icp_cfg: IcpConfig,
+               spacing: float | None = None) -> np.ndarray:
     """ICP with scale from ``T0``, or ``T0`` when ICP slid into a degenerate similarity."""
     try:
-        T, _ = icp_with_scale(B, A, T0, icp_cfg, source_normals=N)
+        T, _ = icp_with_scale(B, A, T0, icp_cfg, source_normals=N, spacing=spacing)
         ratio = sim3.decompose_sim3(T)[0] / sim3.decompose_sim3(T0)[0]
     except (ValueError, InputError):
         return T0
@@ -415,7 +423,7 @@ def _cheap_icp(B: np.ndarray, N: np.ndarray, A: np.ndarray, T0: np.ndarray, icp_
 
 
 def refit_visible(B: np.ndarray, N: np.ndarray, A: np.ndarray, T: np.ndarray, ev: Evidence, bim: BimDepth,
-                  cfg: InitConfig, icp_cfg: IcpConfig) -> tuple[np.ndarray, dict]:
+                  cfg: InitConfig, icp_cfg: IcpConfig, spacing: float | None = None) -> tuple[np.ndarray, dict]:
     """Scale and centre from the BIM parts some camera can see under the pose, then ICP on them; repeated.
 
     A basement, foundations, the hidden side of a facade or floors outside every view have no
@@ -439,9 +447,11 @@ def refit_visible(B: np.ndarray, N: np.ndarray, A: np.ndarray, T: np.ndarray, ev
         ext_b = np.percentile(Qb, 100 - pct, 0) - np.percentile(Qb, pct, 0)
         s_new = float(np.linalg.norm(ext_a) / max(np.linalg.norm(ext_b), 1e-300))
         t_new = frame @ (_box_centre(Qa, pct) - s_new * _box_centre(Qb, pct))
-        T = _cheap_icp(B[vis], N[vis], A, sim3.sim3_matrix(s_new, R, t_new), icp_cfg)
-        rounds.append({"visible": float(vis.mean()), "scale_from_extents": s_new,
-                       "scale_after_icp": sim3.decompose_sim3(T)[0]})
+        T = _cheap_icp(B[vis], N[vis], A, sim3.sim3_matrix(s_new, R, t_new), icp_cfg, spacing)
+        s_icp = sim3.decompose_sim3(T)[0]
+        rounds.append({"visible": float(vis.mean()), "scale_from_extents": s_new, "scale_after_icp": s_icp})
+        if abs(s_icp / s - 1.0) < 0.005:  # the scale has settled: the visible set will not change much
+            break
         prev = vis
     return T, {"rounds": rounds}
 
@@ -506,25 +516,25 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
     pick_b = rng.choice(len(B), min(len(B), cfg.candidate_icp_samples), replace=False)
     Ai = A if len(A) <= cfg.candidate_icp_samples else A[rng.choice(len(A), cfg.candidate_icp_samples, replace=False)]
     icp_cfg = IcpConfig(max_iterations=cfg.candidate_icp_iterations, n_samples=cfg.candidate_icp_samples)
+    spacing = median_spacing(Ai)
     cands: list[dict] = []
     for i, c in enumerate(with_scales):
-        if up_known is not None and sfm_up.trusted and not _up_consistent(c["T0"], bim_up, sfm_up):
-            # Both ups known and this one turns the building over: scored where it starts, not refined.
+        if sfm_up.trusted and not _up_consistent(c["T0"], bim_up, sfm_up):
+            # It turns every BIM up hypothesis away from the as-built up: scored where it starts (the
+            # best distinct candidates are re-fitted below whatever their kind).
             terms = verifier(c["T0"])
             cands.append({**c, "index": i, "T": c["T0"], "terms": terms, "score": terms["score"],
                           "refined": "none (not up-consistent)"})
             continue
-        T = _cheap_icp(B[pick_b], N[pick_b], Ai, c["T0"], icp_cfg)
-        terms = verifier(T)
-        rec = {**c, "index": i, "T": T, "terms": terms, "score": terms["score"], "refined": "icp"}
         if c["kind"] == "up_yaw" or (not yaw_T and _up_consistent(c["T0"], bim_up, sfm_up)):
-            # From the start itself too: the extents of the whole BIM (a basement, foundations) put
-            # plain ICP in the wrong basin; the visible parts' extents do not.
-            T_v, info = refit_visible(B[pick_b], N[pick_b], Ai, c["T0"], ev, bim, cfg, icp_cfg)
-            terms_v = verifier(T_v)
-            if terms_v["score"] > terms["score"]:
-                rec.update({"T": T_v, "terms": terms_v, "score": terms_v["score"], "refined": "visible_refit",
-                            "refit_from_start": info})
+            # Scale and centre from the visible BIM, then ICP on it: the extents of the whole BIM (a
+            # basement, foundations) put plain ICP in the wrong basin.
+            T, info = refit_visible(B[pick_b], N[pick_b], Ai, c["T0"], ev, bim, cfg, icp_cfg, spacing)
+            extra = {"refined": "visible_refit", "refit_from_start": info}
+        else:
+            T, extra = _cheap_icp(B[pick_b], N[pick_b], Ai, c["T0"], icp_cfg, spacing), {"refined": "icp"}
+        terms = verifier(T)
+        rec = {**c, "index": i, "T": T, "terms": terms, "score": terms["score"], **extra}
         cands.append(rec)
     t_icp = time.perf_counter() - t0 - t_hyp
 
@@ -533,10 +543,10 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
     for i in order:
         if len(refit_done) >= cfg.refit_top:
             break
-        if not all(distinct(cands[i]["T"], cands[j]["T"], ev.scale, vcfg) for j in refit_done):
+        if not all(distinct(cands[i]["T"], cands[j]["T"], ev.centre, ev.scale, vcfg) for j in refit_done):
             continue
         refit_done.append(i)
-        T_r, info = refit_visible(B[pick_b], N[pick_b], Ai, cands[i]["T"], ev, bim, cfg, icp_cfg)
+        T_r, info = refit_visible(B[pick_b], N[pick_b], Ai, cands[i]["T"], ev, bim, cfg, icp_cfg, spacing)
         terms = verifier(T_r)
         info["score_before"] = cands[i]["score"]
         info["kept"] = bool(terms["score"] > cands[i]["score"])
@@ -546,12 +556,18 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
     t_refit = time.perf_counter() - t0 - t_hyp - t_icp
 
     best = int(max(range(len(cands)), key=lambda i: cands[i]["score"]))
-    others = [i for i in range(len(cands)) if distinct(cands[i]["T"], cands[best]["T"], ev.scale, vcfg)]
+    # With both ups known a pose that turns the building over is not an alternative answer (the up
+    # check of the confidence covers that failure); it does not count against the margin.
+    rivals = [i for i in range(len(cands)) if up_known is None or not sfm_up.trusted
+              or _up_consistent(cands[i]["T"], bim_up, sfm_up)]
+    others = [i for i in rivals if distinct(cands[i]["T"], cands[best]["T"], ev.centre, ev.scale, vcfg)]
     runner = max(others, key=lambda i: cands[i]["score"]) if others else None
     margin = cands[best]["score"] - cands[runner]["score"] if runner is not None else float("inf")
     for c in cands:
-        c["distinct_from_best"] = c["index"] == best or c["index"] in others
-    info = {"n_candidates": len(cands), "evidence": {"source": ev.source, **ev.info, "scale": ev.scale, "tol": ev.tol},
+        c["distinct_from_best"] = c["index"] in others
+        c["rival"] = c["index"] in rivals
+    info = {"n_candidates": len(cands),
+            "evidence": {"source": ev.source, **ev.info, "scale": ev.scale, "tol": ev.tol, "centre": ev.centre.tolist()},
             "time_s": {"hypotheses": round(t_hyp, 3), "icp_and_verify": round(t_icp, 3), "refit": round(t_refit, 3)},
             "scale_pca": base.scale, "pca_best_by_footprint": base.info.get("best_by_score")}
     return VerifiedInit(cands[best]["T"], best, cands, margin, runner, info)
@@ -587,7 +603,7 @@ def _candidate_record(c: dict, chosen: bool) -> InitCandidate:
                          footprint_score=float(3.0 * c["terms"]["footprint"]),
                          footprint_start=float(c["footprint_start"]), scale_factor=float(c["scale_factor"]),
                          terms={k: round(float(v), 5) for k, v in c["terms"].items()},
-                         distinct_from_chosen=bool(c["distinct_from_best"]) and not chosen,
+                         distinct_from_chosen=bool(c["distinct_from_best"]), rival=bool(c["rival"]),
                          matrix=c["T"].tolist(), start_matrix=c["T0"].tolist(), chosen=chosen, **extra)
 
 

@@ -362,10 +362,10 @@ def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Veri
     picked: list[tuple[str, np.ndarray]] = []
     for c in sorted(alignment.init_candidates, key=lambda c: -c.score):
         M = getattr(c, "matrix", None)
-        if M is None:
+        if M is None or not getattr(c, "rival", True):
             continue
         M = np.asarray(M, np.float64)
-        if all(distinct(M, T, verifier.evidence.scale, verifier.cfg) for T in [chosen] + [p[1] for p in picked]):
+        if all(distinct(M, T, verifier.evidence.centre, verifier.evidence.scale, verifier.cfg) for T in [chosen] + [p[1] for p in picked]):
             picked.append((f"init candidate {c.rotation_index}", M))
         if len(picked) >= cfg.multi_start_top - 1:
             break
@@ -385,9 +385,12 @@ def _stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArt
     search = alignment.init_search or {}
     vcfg = InitConfig.model_validate(search["init_config"]).verify if isinstance(search.get("init_config"), dict) \
         else VerifyConfig()
-    scale = float((search.get("evidence") or {}).get("scale") or 0.0) or 1.0
+    evidence = search.get("evidence") or {}
+    if "centre" not in evidence:
+        return assess(terms, vcfg, None, up_cosine(T, search))
+    centre, scale = np.asarray(evidence["centre"], np.float64), float(evidence["scale"])
     others = [c.score for c in alignment.init_candidates if getattr(c, "matrix", None) is not None
-              and distinct(np.asarray(c.matrix, np.float64), T, scale, vcfg)]
+              and getattr(c, "rival", True) and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)]
     margin = float(terms["score"] - max(others)) if others else None
     conf = assess(terms, vcfg, margin, up_cosine(T, search))
     if verification.get("rejected_matrix") is not None:  # a fact to report; the start's own checks decide the level

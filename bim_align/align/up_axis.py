@@ -6,9 +6,11 @@ area-weighted face normals are dominated by horizontal slabs and roofs and by ve
 the up axis is the one whose horizontal faces (normals within ``horizontal_tol_deg`` of it) have the
 largest area. Axes along which the model is thin (a facade-only BIM is thin along its normal) are
 not candidates. The sign is settled only by geometric evidence, else both signs stay hypotheses:
-more area facing one way (open meshes model roofs and slab tops, seldom their undersides), or a
-bottom-heavy building (the ground slab and the lower storeys cover more plan area than the top:
-setbacks, cores and unfinished storeys).
+an open mesh by more area facing one way (roofs and slab tops are modelled, seldom their
+undersides), a closed one by being bottom-heavy (the ground slab and the lower storeys cover more
+plan area than the top: setbacks, cores and unfinished storeys). The rule "largest horizontal area"
+assumes floors and roofs: a single-storey box whose long wall outweighs its roof is read sideways
+(both axes are kept when they are within ``axis_ratio``), and the photo verification decides.
 
 As-built: the ground plane's normal (oriented to the cameras) and the cameras' mean image-up
 (UAV photos are taken with the horizon level, so the mean image-down vector is gravity); both are
@@ -107,18 +109,18 @@ def infer_bim_up(vertices: np.ndarray, faces: np.ndarray, declared: str | None =
         axes.append(second)  # no clear winner: both axes stay hypotheses
     cues = _sign_cues(V, faces, areas, normals, best, cos_h)
     evidence["sign_cues"] = cues
-    votes = [np.sign(c) for c in cues.values() if abs(c) >= sign_margin]
-    settled = len(axes) == 1 and bool(votes) and all(v == votes[0] for v in votes)
+    # An open mesh (more area facing one way) is judged by that alone: without its underside the
+    # bottom band's plan coverage is just wall edges. A closed one by its plan coverage.
+    why = "facing_area" if abs(cues["facing_area"]) >= sign_margin else "bottom_heavy"
+    lean = cues.get(why, 0.0)
+    settled = len(axes) == 1 and abs(lean) >= sign_margin
     if settled:
-        sign = float(votes[0])
-        name = _axis_name(best, sign)
-        why = ", ".join(k for k, c in cues.items() if abs(c) >= sign_margin)
+        name = _axis_name(best, float(np.sign(lean)))
         return BimUp([axis_vector(name)], name, f"geometry (largest horizontal area on {AXES[best]}; sign: {why})",
                      True, evidence)
-    lean = 1.0 if sum(cues.values()) >= 0 else -1.0  # the sign the cues lean to comes first
     hyps = []
     for k in axes:
-        s = lean if k == best else 1.0
+        s = (1.0 if lean >= 0 else -1.0) if k == best else 1.0  # the sign the cue leans to comes first
         hyps += [axis_vector(_axis_name(k, s)), axis_vector(_axis_name(k, -s))]
     label = AXES[best] + "?"
     method = (f"geometry (largest horizontal area on {AXES[best]}; sign unsettled, both kept"

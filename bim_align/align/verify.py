@@ -68,6 +68,8 @@ class Evidence:
     """Ground plane (a, b, c, d), unit normal towards the cameras."""
     source: str = ""
     """Where the observed ranges came from."""
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """Centre of the as-built building cloud (where two poses are compared)."""
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -170,7 +172,7 @@ def build_evidence(cameras: Mapping[str, Camera], building_points: np.ndarray, c
               "projected dense cloud" if scene_points is not None else "projected building cloud")
     g = None if ground_plane is None else np.asarray(ground_plane, np.float64)
     return Evidence(cams, np.vstack(O), np.vstack(D), np.concatenate(R), np.concatenate(Bm), np.concatenate(Vi),
-                    scale, tol, g, source, {"views": names, "pixels": int(sum(len(x) for x in R)),
+                    scale, tol, g, source, 0.5 * (np.percentile(A, 99, 0) + np.percentile(A, 1, 0)), {"views": names, "pixels": int(sum(len(x) for x in R)),
                                             "observed_fraction": float(np.mean(np.concatenate(R) > 0))})
 
 
