@@ -88,8 +88,9 @@ class InitConfig(StageConfig):
     """Hypothesise, refine each candidate by ICP and choose by verification against the photos (beyond the paper)."""
     yaw_peaks: int = Field(2, ge=1)
     """Distinct peaks of the yaw sweep kept per BIM up hypothesis, each with its 90/180/270-degree turns."""
-    scale_factors: list[PositiveFloat] = Field([1.0], min_length=1)
-    """Start scales of each candidate, as factors of its extent-based scale."""
+    scale_factors: list[PositiveFloat] = Field([1.0, 1.4], min_length=1)
+    """Start scales of each up-consistent candidate, as factors of its extent-based scale (above 1: BIM parts
+    no camera sees, a basement or foundations, make the extents' scale too small)."""
     candidate_icp_samples: int = Field(3000, ge=10)
     """BIM samples (and at most as many cloud points) of each candidate's cheap ICP."""
     candidate_icp_iterations: int = Field(30, ge=0)

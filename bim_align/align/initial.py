@@ -483,7 +483,7 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
     """Hypothesise, refine each by cheap ICP with scale, verify against the photos, keep the best (pure).
 
     Candidates: the paper's 24 PCA hypotheses, and with a trusted as-built up the yaw peaks (and
-    their quarter turns) for every BIM up hypothesis, each at ``cfg.scale_factors`` of its scale.
+    their quarter turns) for every BIM up hypothesis, each of these at ``cfg.scale_factors`` of its scale.
     The ``cfg.refit_top`` best distinct ones are re-fitted on the BIM parts the cameras can see.
     """
     t0 = time.perf_counter()
@@ -507,7 +507,7 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
     centre = _box_centre(A, cfg.extent_percentile)
     with_scales = []
     for c in starts:
-        for f in cfg.scale_factors:
+        for f in (cfg.scale_factors if c["kind"] == "up_yaw" else [1.0]):
             M = sim3.sim3_matrix(f, np.eye(3), centre - f * centre)
             with_scales.append({**c, "scale_factor": f, "T0": M @ c["T0"]})
     t_hyp = time.perf_counter() - t0

@@ -27,6 +27,7 @@ hidden by the BIM itself nor behind an observed surface).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -110,7 +111,8 @@ def block_depth(z: np.ndarray, width: int, height: int) -> np.ndarray:
     valid = np.isfinite(blocks)
     out = np.zeros((height, width), np.float32)
     enough = valid.sum(-1) >= max(1, valid.shape[-1] // 4)  # a block mostly in a hole stays unmeasured
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():  # all-hole blocks: NaN, dropped just below
+        warnings.simplefilter("ignore", RuntimeWarning)
         med = np.nanmedian(np.where(valid, blocks, np.nan), axis=-1)
     out[enough] = med[enough]
     return out

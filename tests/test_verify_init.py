@@ -1,0 +1,62 @@
+"""The verified initial alignment on the issue's hard cases: a basement in the BIM, an undeclared up axis."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from verify_cases import site_case, write_run
+
+from bim_align.align import sim3
+from bim_align.align.config import InitConfig
+from bim_align.align.initial import initial_alignment, run_initial, verified_initial_alignment, verifier_from_evidence
+from bim_align.align.sampling import sample_surface
+from bim_align.align.up_axis import asbuilt_up, infer_bim_up
+from bim_align.align.verify import build_evidence
+
+# Smaller than the presets so the tests stay a few seconds; the benchmark runs the real settings.
+CFG = InitConfig(n_samples=5000, candidate_icp_samples=2000, yaw_peaks=1, refit_top=2)
+
+
+def test_a_basement_wider_than_the_footprint_is_left_out_of_the_scale():
+    c = site_case(2, basement=6.0)  # Y-up BIM, a 4 m deep basement 6 m wider than the building on every side
+    A = c.building[np.random.default_rng(0).choice(len(c.building), CFG.n_samples, replace=False)]
+    ev = build_evidence(c.cameras, c.building, CFG.verify, c.depth, ground_plane=c.ground)
+    bim_up = infer_bim_up(c.vertices, c.faces, c.up_axis)
+    sfm_up = asbuilt_up(np.array([cam.R for cam in c.cameras.values()]), c.ground)
+    # The footprint search alone takes the scale from the whole BIM's extents, the basement's included.
+    B = sample_surface(c.vertices, c.faces, CFG.n_samples, seed=0)[0]
+    old = sim3.sim3_difference(initial_alignment(B, A, CFG, bim_up.hypotheses[0], sfm_up.up).T, c.T_true)
+    assert old["scale_ratio"] < 0.8
+    vi = verified_initial_alignment(c.vertices, c.faces, A, verifier_from_evidence(ev, c.vertices, c.faces, c.building, CFG),
+                                    CFG, bim_up, sfm_up)
+    err = sim3.sim3_difference(vi.T, c.T_true)
+    assert err["rotation_deg"] < 2.0 and abs(err["scale_ratio"] - 1.0) < 0.03, err
+    best = vi.candidates[vi.best]
+    assert best["refined"] == "visible_refit" and best["refit_from_start"]["rounds"][0]["visible"] < 0.7
+    assert vi.margin > CFG.verify.min_margin
+
+
+def test_run_initial_infers_an_undeclared_up_axis_and_writes_the_verified_choice(tmp_path):
+    c = site_case(4)  # Z-up BIM whose geometry does not settle the sign: both signs are hypotheses
+    a = write_run(c, tmp_path, units="mm")  # an OBJ with no up axis declared anywhere
+    art = run_initial(a["bim"], a["building"], a["recon"], CFG, a["run"])
+    doc = json.loads(a["run"].alignment_json.read_text())
+    T = np.asarray(doc["bim_to_sfm"])
+    err = sim3.sim3_difference(T, c.T_true)
+    assert err["rotation_deg"] < 2.0 and abs(err["scale_ratio"] - 1.0) < 0.03, err
+    np.testing.assert_allclose(np.asarray(doc["sfm_to_bim"]) @ T, np.eye(4), atol=1e-9)
+    search = doc["init_search"]
+    assert search["method"] == "verified"
+    assert search["bim_up"]["axis"] == "z?" and search["bim_up"]["method"].startswith("geometry")
+    assert len(search["bim_up"]["hypotheses"]) == 2
+    up = search["asbuilt_up"]
+    assert up["source"] == "ground_plane+cameras" and up["agree"] and up["angle_deg"] < 15.0
+    kinds = {x["kind"] for x in doc["init_candidates"]}
+    assert kinds == {"pca24", "up_yaw"} and sum(x["chosen"] for x in doc["init_candidates"]) == 1
+    chosen = next(x for x in doc["init_candidates"] if x["chosen"])
+    assert chosen["score"] == max(x["score"] for x in doc["init_candidates"])
+    assert set(chosen["terms"]) >= {"support", "violation", "front", "silhouette", "footprint", "score"}
+    assert doc["confidence"]["level"] == "high" and doc["confidence"]["stage"] == "init"
+    assert doc["stages_confidence"]["init"]["margin"] > 0.1
+    assert art.summary["stages_confidence"]["init"]["level"] == "high"
