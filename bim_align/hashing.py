@@ -16,6 +16,7 @@ has unchanged bytes (short of a clock change)."""
 # (real path, stamp) -> sha256: a file is hashed once per process while it does not change.
 _MEMO: dict[tuple[str, Stamp], str] = {}
 _MEMO_LOCK = threading.Lock()
+_MEMO_MAX = 100_000
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
@@ -71,6 +72,8 @@ def sha256_stamped(path: str | Path) -> tuple[str, Stamp | None]:
     if before is None or after != before:
         return digest, None  # written while we read it: the stamp cannot vouch for these bytes
     with _MEMO_LOCK:
+        if len(_MEMO) >= _MEMO_MAX:  # a long-lived service: forget rather than grow without bound
+            _MEMO.clear()
         _MEMO[(key_path, before)] = digest
     return digest, before
 

@@ -221,8 +221,11 @@ def stage_cache_key(context: Any, parameters: dict[str, Any]) -> str:
         h.update(fingerprint(parameters[name]).encode())
     from tasks.results import trusted_key  # Prefect is imported lazily: stage subprocesses do not need it
 
-    # Prefect reads the record under this key next: a file that bim-align did not write is moved aside first.
-    return trusted_key(getattr(task, "result_storage", None), f"{task.name}-{h.hexdigest()[:32]}")
+    # Prefect reads the record under this key next, from the task run's result store: a file there
+    # that bim-align did not write is moved aside first.
+    store = getattr(context, "result_store", None)
+    storage = getattr(store, "result_storage", None) or getattr(task, "result_storage", None)
+    return trusted_key(storage, f"{task.name}-{h.hexdigest()[:32]}")
 
 
 # --- outputs of cached results --------------------------------------------------------------------

@@ -2,9 +2,9 @@
 
 Each task calls its library function (imported lazily, so a stage that is not built yet costs
 nothing until it is used) and returns the stage's pydantic artifact. Tasks are defined with the
-retry rule, the content-hash cache key and the JSON result serializer (results never pickle); the
-flow binds the result storage (inside the run folder, verified on read) and the per-stage timeout
-with ``Task.with_options`` at run time.
+retry rule, the content-hash cache key (which also sets aside result files bim-align did not write)
+and the JSON result serializer (results never pickle); the flow binds the result storage (inside
+the run folder) and the per-stage timeout with ``Task.with_options`` at run time.
 """
 
 from __future__ import annotations
@@ -97,6 +97,7 @@ STAGE_TARGETS.update({
     "metrics": "bim_align.evaluate.metrics:evaluate_run",
     "report": "bim_align.evaluate.report:write_report",
     "synthesize": "bim_align.synthetic.generate:generate_survey",
+    "progress": "bim_align.progress.stage:run_progress",
 })
 
 
@@ -262,6 +263,13 @@ def aligned_bim_task(bim: BimArtifact, alignment: AlignmentArtifact, run: RunFol
     art.summary = {"faces": len(mesh.faces), "scale": float(alignment.scale)}
     art.wall_s = time.perf_counter() - t0
     return art
+
+
+@task(name="progress", **_COMMON)
+def progress_task(bim: BimArtifact, alignment: AlignmentArtifact, building: BuildingCloudArtifact, cfg: Any,
+                  run: RunFolder) -> Artifact:
+    """Per-element progress (``progress/``) and the survey in BIM coordinates (``bim_frame/``)."""
+    return _call("bim_align.progress.stage:run_progress", run, bim, alignment, cfg, building=building)
 
 
 @task(name="metrics", **_COMMON)
