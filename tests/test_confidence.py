@@ -1,0 +1,165 @@
+"""Confidence of each stage, stages that never hand on a worse pose, multi-start, and alignment.json."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from verify_cases import site_case, turned, write_run
+
+import bim_align.align.refine as refine_mod
+from bim_align.align import sim3
+from bim_align.align.alignment_file import confidence_of, read_alignment, stage_matrices, write_alignment
+from bim_align.align.config import InitConfig, TrainConfig
+from bim_align.align.confidence import assess, up_cosine
+from bim_align.align.initial import run_initial, verifier_from_evidence
+from bim_align.align.trainer import TrainResult
+from bim_align.align.verify import build_evidence
+from bim_align.artifacts import AlignmentArtifact
+
+CFG = InitConfig(n_samples=5000, candidate_icp_samples=2000, yaw_peaks=1, refit_top=2)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_deliberately_wrong_start_is_low_and_the_truth_is_high(seed):
+    c = site_case(seed)
+    ev = build_evidence(c.cameras, c.building, CFG.verify, c.depth, ground_plane=c.ground)
+    verify = verifier_from_evidence(ev, c.vertices, c.faces, c.building, CFG)
+    up, ctr = c.ground[:3], c.building.mean(0)
+    side = np.cross(up, [0.3, 1.0, 0.2])
+    side /= np.linalg.norm(side)
+    search = {"bim_up": {"sign_settled": True, "hypotheses": [[0.0, 0.0, 1.0] if c.up_axis == "z" else [0.0, 1.0, 0.0]]},
+              "asbuilt_up": {"up": up.tolist()}}
+
+    def level(T):
+        return assess(verify(T), CFG.verify, None, up_cosine(T, search))
+
+    assert level(c.T_true)["level"] == "high", level(c.T_true)
+    for name, T in {"turned 20 deg about the vertical": turned(c.T_true, 20, up, ctr),
+                    "tilted 20 deg": turned(c.T_true, 20, side, ctr),
+                    "turned 180 deg (front and back swapped)": turned(c.T_true, 180, up, ctr),
+                    "flipped upside down": turned(c.T_true, 180, side, ctr)}.items():
+        conf = level(T)
+        assert conf["level"] == "low", (name, conf)
+        assert conf["reasons"] and all(isinstance(r, str) for r in conf["reasons"])
+    assert any("up axis" in r for r in level(turned(c.T_true, 180, side, ctr))["reasons"])
+
+
+@pytest.fixture(scope="module")
+def stage_run(tmp_path_factory):
+    """A run folder after a verified initial stage (site 1: Z-up, mm, declared)."""
+    c = site_case(1)
+    a = write_run(c, tmp_path_factory.mktemp("confidence"), units="mm", up_axis="z")
+    a["init"] = run_initial(a["bim"], a["building"], a["recon"], CFG, a["run"])
+    a["case"] = c
+    return a
+
+
+def _fake_refine(result_of):
+    """A stand-in for the 3DGS phase: ``result_of(start) -> matrix`` (records its starts)."""
+    calls = []
+
+    def fake(V, F, previous, views, cfg, **kwargs):
+        calls.append(np.asarray(previous))
+        T = np.asarray(result_of(np.asarray(previous)), np.float64)
+        return refine_mod.StageOutcome(T, TrainResult(delta=T @ sim3.invert_sim3(previous)), [])
+
+    return fake, calls
+
+
+def _coarse(a, alignment, monkeypatch, result_of, **cfg):
+    fake, calls = _fake_refine(result_of)
+    monkeypatch.setattr(refine_mod, "refine_alignment", fake)
+    art = refine_mod.run_coarse(a["survey"], a["recon"], a["bim"], alignment, a["priors"],
+                                TrainConfig(mask="none", **cfg), a["run"])
+    return art, calls
+
+
+def test_the_initial_stage_is_confident_at_a_correct_start(stage_run):
+    c, init = stage_run["case"], stage_run["init"]
+    assert sim3.rotation_angle_deg(np.asarray(init.bim_to_sfm), c.T_true) < 2.0
+    conf = init.summary["stages_confidence"]["init"]
+    assert conf["level"] == "high" and conf["margin"] > CFG.verify.min_margin
+
+
+def test_a_stage_that_makes_things_worse_hands_on_its_start(stage_run, monkeypatch):
+    c, init = stage_run["case"], stage_run["init"]
+    T0 = np.asarray(init.bim_to_sfm)
+    worse = turned(T0, 10.0, c.ground[:3], c.building.mean(0))
+    art, calls = _coarse(stage_run, init, monkeypatch, lambda start: worse)
+    assert len(calls) == 1
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), T0)
+    np.testing.assert_allclose(np.asarray(art.bim_to_sfm), T0)
+    ver = art.history["coarse"]["verification"]
+    assert ver["outcome"].startswith("handed on its start") and ver["result_score"] < ver["start_score"]
+    np.testing.assert_allclose(np.asarray(ver["rejected_matrix"]), worse)
+    assert art.summary["coarse"]["verification"].startswith("handed on its start")
+    doc = read_alignment(stage_run["run"])
+    np.testing.assert_allclose(stage_matrices(doc)["coarse"], T0)
+    conf = confidence_of(doc)
+    assert conf["stage"] == "coarse" and conf["level"] == "high"  # the start it handed on is right
+    assert any("discarded" in r for r in conf["reasons"])
+    # switched off, the worse result goes through (and is reported low)
+    art, _ = _coarse(stage_run, init, monkeypatch, lambda start: worse, keep_if_not_worse=False)
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), worse)
+
+
+def test_a_stage_that_improves_keeps_its_result_and_a_wrong_result_is_low(stage_run, monkeypatch):
+    c, init = stage_run["case"], stage_run["init"]
+    off = turned(c.T_true, 20.0, c.ground[:3], c.building.mean(0))
+    start = init.model_copy(update={"bim_to_sfm": off.tolist(), "stages": {"init": off.tolist()}})
+    art, _ = _coarse(stage_run, start, monkeypatch, lambda s: c.T_true)
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), c.T_true)
+    assert art.history["coarse"]["verification"]["outcome"] == "kept its result"
+    assert art.summary["stages_confidence"]["coarse"]["level"] == "high"
+    # a stage whose own result stays 20 deg off is low, even when it did not make things worse
+    art, _ = _coarse(stage_run, start, monkeypatch, lambda s: s)
+    assert art.summary["stages_confidence"]["coarse"]["level"] == "low"
+    assert json.loads(stage_run["run"].alignment_json.read_text())["confidence"]["level"] == "low"
+
+
+def test_a_near_tie_starts_the_coarse_stage_from_the_best_candidates(stage_run, monkeypatch):
+    c, init = stage_run["case"], stage_run["init"]
+    ctr = c.building.mean(0)
+    wrong = turned(c.T_true, 90.0, c.ground[:3], ctr)
+    near = turned(c.T_true, 3.0, c.ground[:3], ctr)
+    tie = init.model_copy(deep=True)
+    tie.bim_to_sfm, tie.stages = wrong.tolist(), {"init": wrong.tolist()}
+    tie.init_candidates = [init.init_candidates[0].model_copy(update={"matrix": wrong.tolist(), "score": 0.9}),
+                           init.init_candidates[1].model_copy(update={"matrix": near.tolist(), "score": 0.89,
+                                                                      "rival": True})]
+    tie.summary["stages_confidence"] = {"init": {"level": "low", "margin": 0.01}}
+    # the 3DGS phase captures the truth only from a start within a few degrees
+    art, calls = _coarse(stage_run, tie, monkeypatch,
+                         lambda s: c.T_true if sim3.rotation_angle_deg(s, c.T_true) < 5 else s)
+    assert len(calls) == 2
+    assert sim3.rotation_angle_deg(np.asarray(art.bim_to_sfm), c.T_true) < 1e-6
+    assert any("multi-start" in n for n in art.summary["coarse"]["notes"])
+    # a clear margin: one start only
+    tie.summary["stages_confidence"] = {"init": {"level": "high", "margin": 0.5}}
+    _, calls = _coarse(stage_run, tie, monkeypatch, lambda s: s)
+    assert len(calls) == 1
+
+
+def test_alignment_json_merges_stages_keeps_the_inverse_and_a_fresh_init_clears_them(tmp_path):
+    from bim_align.run_folder import RunFolder
+
+    run = RunFolder(tmp_path / "run")
+    T1 = sim3.sim3_matrix(0.5, sim3.project_to_so3(np.random.default_rng(0).normal(size=(3, 3))), [1.0, 2.0, 3.0])
+    T2 = sim3.sim3_matrix(1.1, np.eye(3), [0.0, 0.0, 1.0]) @ T1
+    init = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=T1.tolist(), stages={"init": T1.tolist()}, scale=0.5,
+                             summary={"stages_confidence": {"init": {"level": "low", "score": 0.1}}})
+    write_alignment(run, init, "init", fresh=True)
+    coarse = init.model_copy(deep=True)
+    coarse.bim_to_sfm, coarse.stages = T2.tolist(), {"coarse": T2.tolist()}
+    coarse.summary["stages_confidence"] = {"coarse": {"level": "high", "score": 0.9}}
+    doc = write_alignment(run, coarse, "coarse")
+    assert set(doc["stages"]) == {"init", "coarse"}
+    assert set(doc["stages_confidence"]) == {"init", "coarse"}
+    np.testing.assert_allclose(np.asarray(doc["sfm_to_bim"]) @ T2, np.eye(4), atol=1e-12)
+    assert confidence_of(doc) == {"level": "high", "score": 0.9, "stage": "coarse"}
+    assert confidence_of(doc, "init")["level"] == "low"
+    doc = write_alignment(run, init, "init", fresh=True)
+    assert set(read_alignment(run)["stages"]) == {"init"} and confidence_of(doc)["stage"] == "init"
+    assert read_alignment(tmp_path / "missing") is None
