@@ -98,7 +98,8 @@ def test_validation_seeds_cover_every_kind():
     assert any(s.containers_against[0] for s in specs) and any(s.huts[0] for s in specs)
     # A flat-roofed concrete frame with a textureless roof is among them.
     assert any(x.structure == "concrete" and x.n_built == x.n_levels and not x.facade_sides for x in b)
-    assert split_of(999) == "tuning" and split_of(1012) == "extra" and kind_of(5) == kind_of(1001 + 4 - 1000 + 12)
+    assert split_of(999) == "tuning" and split_of(1012) == "extra"
+    assert kind_of(5) == kind_of(17) and kind_of(1000) == KINDS[1000 % 12]
 
 
 def test_zoo_site_is_deterministic_and_varies_within_its_kind():

@@ -64,13 +64,13 @@ class FacadeCaseConfig:
     seed: int = 0
 
 
-def load_gt_cameras(src: Path, width: int) -> tuple[dict[str, Camera], dict[str, float]]:
-    """The set's cameras scaled to ``width`` (and the scale factors per image)."""
+def load_gt_cameras(src: Path, width: int) -> dict[str, Camera]:
+    """The set's cameras, scaled to images ``width`` pixels wide."""
     p = src / "gt_cameras.json"
     if not p.is_file():
         raise InputError(f"{src} has no gt_cameras.json; give the herz-jesus-p8 folder of ../shared/data/real")
     d = json.loads(p.read_text())
-    cams, scale = {}, {}
+    cams = {}
     for name, c in sorted(d["images"].items()):
         W, H = int(c["width"]), int(c["height"])
         w, h = width, round(H * width / W)
@@ -80,8 +80,7 @@ def load_gt_cameras(src: Path, width: int) -> tuple[dict[str, Camera], dict[str,
         M[:3, :3] = np.asarray(c["R"], np.float64)
         M[:3, 3] = np.asarray(c["t"], np.float64)
         cams[name] = Camera(name, K, M, w, h, "PINHOLE", [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
-        scale[name] = w / W
-    return cams, scale
+    return cams
 
 
 def projection(cam: Camera) -> np.ndarray:
@@ -309,7 +308,7 @@ def build_real_facade_case(out_dir: str | Path, src: str | Path | None = None,
     cfg = cfg or FacadeCaseConfig()
     src = Path(src) if src is not None else DEFAULT_SOURCE
     t0 = time.perf_counter()
-    cams, _ = load_gt_cameras(src, cfg.width)
+    cams = load_gt_cameras(src, cfg.width)
     out = Path(out_dir)
     _prepare_out_dir(out)
     (out / "images").mkdir()

@@ -21,7 +21,7 @@ tuning. ``--split validation`` in ``benchmarks/accuracy.py`` reports them; nothi
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -149,7 +149,6 @@ class SiteSpec:
     yaw_deg: float
     world_offset_m: tuple[float, float, float]
     views: str
-    notes: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return asdict(self)

@@ -161,13 +161,12 @@ def _grid(rng: np.random.Generator, shape: str, near_sym: bool) -> tuple[np.ndar
         cells = np.ones((nx, ny), bool)
         cut = int(rng.integers(1, ny - 1)) if ny > 2 else 1
         if shape == "U":
-            k = 1 if near_sym else int(rng.integers(1, 2))
-            cells[k:nx - k, cut:] = False  # courtyard open on +y
+            cells[1:nx - 1, cut:] = False  # courtyard open on +y
+            if not near_sym:
+                cells[nx - 1, ny - 1] = bool(rng.integers(2))  # one wing may stop a bay short
         else:
             cells[:1, cut:] = False
             cells[nx - 1:, cut:] = False  # the stem on +y, the bar along -y
-        if not near_sym:
-            cells[nx - 1, ny - 1] = shape == "U" and bool(rng.integers(2))
     elif shape == "L":
         nx, ny = int(rng.integers(4, 6)), int(rng.integers(3, 5))
         wx = _widths(rng, nx, 4.5, 7.5, False, 36.0)
