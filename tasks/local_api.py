@@ -13,40 +13,17 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 from typing import Any
 
 import prefect
 from prefect.server.api.server import SubprocessASGIServer
 from prefect.settings import get_current_settings
 
-# Runs as the server process: exit when the parent is gone (getppid changes on reparenting), then
-# hand the rest of argv to the named module as if it were run with ``python -m``. A poll rather than
-# prctl(PR_SET_PDEATHSIG), which fires when the *thread* that started the child ends.
-PARENT_WATCH = """\
-import os, runpy, sys, threading, time
-parent = int(sys.argv[1])
-def watch():
-    while True:
-        if os.getppid() != parent:
-            os._exit(0)
-        time.sleep(0.5)
-threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-if os.getppid() != parent:
-    os._exit(0)
-module = sys.argv[2]
-sys.argv = [module] + sys.argv[3:]
-runpy.run_module(module, run_name="__main__", alter_sys=True)
-"""
-
-
-def parent_bound_command(module: str, *args: str) -> list[str]:
-    """``python -m module args...`` that exits when this process dies."""
-    return [sys.executable, "-c", PARENT_WATCH, str(os.getpid()), module, *args]
+from tasks.runtime import parent_bound_command
 
 
 class ParentBoundASGIServer(SubprocessASGIServer):
-    """Prefect's ephemeral API server, started under ``PARENT_WATCH``."""
+    """Prefect's ephemeral API server, started under ``tasks.runtime.PARENT_WATCH``."""
 
     def _run_uvicorn_command(self) -> subprocess.Popen[Any]:
         # The same server Prefect starts (its UI off, marked ephemeral, this process's settings).

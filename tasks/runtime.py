@@ -26,6 +26,7 @@ import json
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -325,6 +326,31 @@ def _exit_with_parent(parent_pid: int, poll_s: float = 2.0) -> None:
                 os._exit(70)
 
     threading.Thread(target=watch, name="bim-align-parent-watch", daemon=True).start()
+
+
+# Runs as a helper process (the ephemeral Prefect API): exit when the parent is gone (getppid changes on reparenting), then
+# hand the rest of argv to the named module as if it were run with ``python -m``. A poll rather than
+# prctl(PR_SET_PDEATHSIG), which fires when the *thread* that started the child ends.
+PARENT_WATCH = """\
+import os, runpy, sys, threading, time
+parent = int(sys.argv[1])
+def watch():
+    while True:
+        if os.getppid() != parent:
+            os._exit(0)
+        time.sleep(0.5)
+threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+if os.getppid() != parent:
+    os._exit(0)
+module = sys.argv[2]
+sys.argv = [module] + sys.argv[3:]
+runpy.run_module(module, run_name="__main__", alter_sys=True)
+"""
+
+
+def parent_bound_command(module: str, *args: str) -> list[str]:
+    """``python -m module args...`` that exits when this process dies."""
+    return [sys.executable, "-c", PARENT_WATCH, str(os.getpid()), module, *args]
 
 
 def _child(target: str, args: tuple, kwargs: dict, conn: Any, with_progress: bool, parent_pid: int = 0) -> None:

@@ -7,6 +7,7 @@ The flow tests share the session's Prefect harness; everything else is plain Pyt
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import os
 import shutil
@@ -136,10 +137,8 @@ def test_cached_stage_whose_output_was_rewritten_is_recomputed(tmp_path) -> None
     assert load_bim_once(out, str(good))["status"] == "cached"
 
     # The issue's sequence: a NaN BIM (refused, or loaded) and then the good one again.
-    try:
+    with contextlib.suppress(Exception):  # refusing it is right too; what matters is the next run
         load_bim_once(out, str(_box_obj(tmp_path / "nan.obj", nan=True)))
-    except Exception:  # noqa: BLE001 - refusing it is right too; what matters is the next run
-        pass
     r5 = load_bim_once(out, str(good))
     assert sha256_file(npz) == good_sha == r5["art"].files["npz"].sha256
     with np.load(npz) as d:
@@ -179,7 +178,7 @@ def test_stale_outputs_tells_a_later_stage_rewrite_from_a_stale_file(tmp_path) -
 
 
 def test_file_check_trusts_an_unchanged_stamp_and_hashes_anything_else(tmp_path, monkeypatch) -> None:
-    import bim_align.hashing as hashing
+    from bim_align import hashing
     from bim_align.artifacts import FileRef
 
     p = tmp_path / "cloud.ply"
@@ -209,54 +208,100 @@ def test_file_check_trusts_an_unchanged_stamp_and_hashes_anything_else(tmp_path,
 # --- 2. the key covers the package's source, and only changes when it changes ----------------------
 
 
-_KEY_SCRIPT = r"""
-import json, sys
-from pathlib import Path
-from types import SimpleNamespace
-import bim_align, tasks
-from bim_align.config import resolve_config
-from bim_align.run_folder import RunFolder
-from tasks import stages as T
-from tasks.runtime import code_version, stage_cache_key
-assert Path(bim_align.__file__).is_relative_to(sys.argv[1]), bim_align.__file__
-run = RunFolder(sys.argv[2])
-keys = {t.name: stage_cache_key(SimpleNamespace(task=t.with_options(result_storage=Path(sys.argv[3]))),
-                                {"cfg": cfg, "run": run, "device": "cpu"})
-        for t, cfg in ((T.coarse_task, resolve_config("quick").coarse), (T.fine_task, resolve_config("quick").fine))}
-print(json.dumps({"code": code_version(), **keys}))
-"""
-
-
-def test_source_edit_invalidates_coarse_and_fine_and_keys_are_stable_across_processes(tmp_path) -> None:
-    """Row 3: the key hashed one module per stage and a constant version; now the whole source."""
+def _copy_source(tmp_path: Path) -> Path:
     src = tmp_path / "src"
     for pkg in ("bim_align", "tasks"):
         shutil.copytree(REPO / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.so"))
-    env = {**os.environ, "PYTHONPATH": str(src), "PREFECT_HOME": str(tmp_path / "home")}
+    return src
 
-    def keys() -> dict:
-        out = subprocess.run([sys.executable, "-c", _KEY_SCRIPT, str(src), str(tmp_path / "run"),
-                              str(tmp_path / "results")], env=env, cwd=tmp_path, capture_output=True,
-                             text=True, timeout=300)
-        assert out.returncode == 0, out.stderr[-3000:]
-        return json.loads(out.stdout.strip().splitlines()[-1])
 
-    first, again = keys(), keys()
-    assert first == again  # two processes, nothing changed: the same keys
+def _in_copy(src: Path, code: str, *args: str) -> str:
+    """Run ``code`` in a fresh interpreter that imports the package from the copy ``src``; its last line."""
+    env = {**os.environ, "PYTHONPATH": str(src), "PREFECT_HOME": str(src.parent / "home")}
+    check = f"import bim_align, sys; assert bim_align.__file__.startswith({str(src)!r}), bim_align.__file__\n"
+    out = subprocess.run([sys.executable, "-c", check + code, *args], env=env, cwd=src.parent,
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_source_edit_changes_the_code_version_which_is_stable_across_processes(tmp_path) -> None:
+    """Row 3: the key hashed one module per stage and a constant version; now the whole source."""
+    src = _copy_source(tmp_path)
+
+    def version() -> str:
+        return _in_copy(src, "from tasks.runtime import code_version; print(code_version())")
+
+    first = version()
+    assert version() == first  # another process, nothing changed: the same version
     with open(src / "bim_align" / "align" / "losses.py", "a") as f:
         f.write("\n# a changed loss\n")
-    after_losses = keys()
-    assert after_losses["code"] != first["code"]
-    assert after_losses["coarse-alignment"] != first["coarse-alignment"]
-    assert after_losses["fine-alignment"] != first["fine-alignment"]
+    after_losses = version()
     with open(src / "bim_align" / "align" / "trainer.py", "a") as f:
         f.write("\n# a changed schedule\n")
-    after_trainer = keys()
-    assert after_trainer["coarse-alignment"] not in (first["coarse-alignment"], after_losses["coarse-alignment"])
-    assert after_trainer["fine-alignment"] not in (first["fine-alignment"], after_losses["fine-alignment"])
+    after_trainer = version()
+    assert len({first, after_losses, after_trainer}) == 3
+    (src / "bim_align" / "render" / "_kernels.c").write_text("/* another kernel */")
+    after_kernels = version()
+    assert after_kernels != after_trainer
     (src / "bim_align" / "align" / "__pycache__").mkdir(exist_ok=True)
     (src / "bim_align" / "align" / "__pycache__" / "x.pyc").write_bytes(b"compiled, not source")
-    assert keys() == after_trainer
+    assert version() == after_kernels  # caches are not source
+
+
+def _coarse_fine_keys(run_dir: Path, results: Path) -> dict[str, str]:
+    from types import SimpleNamespace
+
+    from bim_align.config import resolve_config
+    from bim_align.run_folder import RunFolder
+    from tasks import stages as T
+    from tasks.runtime import stage_cache_key
+
+    cfg = resolve_config("quick")
+    run = RunFolder(run_dir)
+    return {t.name: stage_cache_key(SimpleNamespace(task=t.with_options(result_storage=results)),
+                                    {"cfg": c, "run": run, "device": "cpu"})
+            for t, c in ((T.coarse_task, cfg.coarse), (T.fine_task, cfg.fine))}
+
+
+def test_coarse_and_fine_keys_follow_the_code_version(tmp_path, monkeypatch) -> None:
+    from tasks import runtime
+
+    monkeypatch.setattr(runtime, "code_version", lambda: "source A")
+    a = _coarse_fine_keys(tmp_path / "run", tmp_path / "results")
+    assert _coarse_fine_keys(tmp_path / "run", tmp_path / "results") == a
+    monkeypatch.setattr(runtime, "code_version", lambda: "source B")
+    b = _coarse_fine_keys(tmp_path / "run", tmp_path / "results")
+    assert a["coarse-alignment"] != b["coarse-alignment"] and a["fine-alignment"] != b["fine-alignment"]
+
+
+_KEYS = """
+import json, sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+from test_faults_cache import _coarse_fine_keys
+from tasks.runtime import code_version
+print(json.dumps({"code": code_version(), **_coarse_fine_keys(Path(sys.argv[2]), Path(sys.argv[3]))}))
+"""
+
+
+@pytest.mark.slow
+def test_source_edit_invalidates_the_real_coarse_and_fine_keys_in_new_processes(tmp_path) -> None:
+    """The same end to end: each key computed by the real key function in a fresh process (about 25 s)."""
+    src = _copy_source(tmp_path)
+
+    def keys() -> dict:
+        return json.loads(_in_copy(src, _KEYS, str(Path(__file__).parent), str(tmp_path / "run"),
+                                   str(tmp_path / "results")))
+
+    first = keys()
+    assert keys() == first
+    with open(src / "bim_align" / "align" / "losses.py", "a") as f:
+        f.write("\n# a changed loss\n")
+    edited = keys()
+    assert edited["coarse-alignment"] != first["coarse-alignment"]
+    assert edited["fine-alignment"] != first["fine-alignment"]
+    assert keys() == edited
 
 
 # --- 3. results are JSON; a planted result file is never loaded -----------------------------------
@@ -292,10 +337,8 @@ def test_planted_payloads_would_run_if_prefect_read_them(tmp_path) -> None:
     for name in _planted_records(tmp_path / "m"):
         marker = tmp_path / f"ran-{name}"
         content = _planted_records(marker)[name]
-        try:
+        with contextlib.suppress(Exception):  # the payload runs before its (nonsense) result is checked
             ResultRecord.deserialize(content, backup_serializer=PickleSerializer())
-        except Exception:  # noqa: BLE001 - the payload runs before its (nonsense) result is checked
-            pass
         assert marker.exists(), name
 
 
@@ -494,7 +537,7 @@ def test_kernel_cache_avoids_a_folder_others_can_write(tmp_path, monkeypatch, ke
 
 _PARENT = r"""
 import subprocess, sys, time
-from tasks.local_api import parent_bound_command
+from tasks.runtime import parent_bound_command
 child = subprocess.Popen(parent_bound_command("http.server", "0", "--bind", "127.0.0.1"),
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 print(child.pid, flush=True)
@@ -519,7 +562,8 @@ def test_parent_bound_process_dies_with_a_killed_parent(tmp_path) -> None:
 def test_prefect_uses_the_parent_bound_server(monkeypatch) -> None:
     from prefect.server.api.server import SubprocessASGIServer
 
-    from tasks.local_api import PARENT_WATCH, ParentBoundASGIServer, bind_ephemeral_api_to_parent
+    from tasks.local_api import ParentBoundASGIServer, bind_ephemeral_api_to_parent
+    from tasks.runtime import PARENT_WATCH
 
     monkeypatch.setattr(SubprocessASGIServer, "_instances", {})
     assert bind_ephemeral_api_to_parent() and bind_ephemeral_api_to_parent()
