@@ -20,6 +20,7 @@ from bim_align.errors import InputError
 from bim_align.evaluate import config as eval_cfg
 from bim_align.io import config as io_cfg
 from bim_align.priors import config as priors_cfg
+from bim_align.progress import config as progress_cfg
 from bim_align.reconstruct import config as recon_cfg
 from bim_align.synthetic import config as synth_cfg
 
@@ -69,10 +70,12 @@ class PipelineConfig(StageConfig):
     """Overlays and reports."""
     inputs: io_cfg.InputConfig = Field(default_factory=io_cfg.InputConfig)
     """Limits the inputs are checked against before any stage runs (``bim_align.preflight``)."""
+    progress: progress_cfg.ProgressConfig = Field(default_factory=progress_cfg.ProgressConfig)
+    """Per-element progress and deviations under the final alignment (``progress/``, ``bim_frame/``)."""
 
 
 _STAGE_PRESETS = (recon_cfg.PRESETS, align_cfg.PRESETS, priors_cfg.PRESETS, synth_cfg.PRESETS, eval_cfg.PRESETS,
-                  io_cfg.PRESETS)
+                  io_cfg.PRESETS, progress_cfg.PRESETS)
 
 
 def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

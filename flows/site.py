@@ -130,8 +130,7 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
             bim=[str(b) for b in s.bim], out=str(run_dir), preset=s.preset,
             config_file=str(s.config) if s.config else None,
             correspondences=str(s.correspondences) if s.correspondences else None,
-            site=site, overrides=overrides, stop_after=s.stop_after)
-        _note_upload(run_dir, note)
+            site=site, overrides=overrides, stop_after=s.stop_after, run_notes={"upload": note})
         mark_processed(run_dir, {"flow_run": str(flow_run.get_id()), "images": result["images"],
                                  "scale": result["scale"], "refused": state.refused, "site": site, "survey": name,
                                  "version": plan.version}, state=state, claim=held)

@@ -41,15 +41,14 @@ from tasks.results import result_storage_for
 from tasks.runtime import STAGE_TARGETS, record_outputs, retry_delays, stale_outputs
 
 STAGE_ORDER = ("survey", "sfm", "dense", "building", "load-bim", "initial-alignment", "icp", "m0-and-depth",
-               "coarse-alignment", "refined-masks", "fine-alignment", "aligned-bim", "metrics", "report")
+               "coarse-alignment", "refined-masks", "fine-alignment", "aligned-bim", "progress", "metrics", "report")
 # Stages run in a killable subprocess by default (native code or long torch loops).
 ISOLATED = {"sfm", "dense", "coarse-alignment", "fine-alignment"}
 DEFAULT_TIMEOUTS_S: dict[str, float] = {
     "survey": 1800, "sfm": 6 * 3600, "dense": 6 * 3600, "building": 3600, "load-bim": 3600,
     "initial-alignment": 3600, "icp": 3600, "m0-and-depth": 4 * 3600, "coarse-alignment": 6 * 3600,
-    "refined-masks": 4 * 3600, "fine-alignment": 24 * 3600, "aligned-bim": 1800, "metrics": 1800, "report": 3600,
+    "refined-masks": 4 * 3600, "fine-alignment": 24 * 3600, "aligned-bim": 1800, "progress": 3600, "metrics": 1800, "report": 3600,
 }
-BIM_SUFFIXES = {".ifc", ".ifczip", ".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
 
 
 def stage_available(target: str) -> bool:
@@ -184,11 +183,12 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
                 correspondences: str | None = None, device: str = "auto", site: str | None = None,
                 segmenter: Any = None, overrides: dict[str, Any] | None = None, stop_after: str | None = None,
                 isolate: bool = True, timeouts: dict[str, float] | None = None,
-                mcap_options: dict[str, Any] | None = None) -> dict[str, Any]:
+                mcap_options: dict[str, Any] | None = None, run_notes: dict[str, Any] | None = None) -> dict[str, Any]:
     """Align a BIM to one survey; writes the run folder ``out`` and returns a summary dict.
 
     ``stop_after`` ends the run after the named stage (one of STAGE_ORDER); ``isolate`` runs the
-    heavy stages in killable subprocesses; ``timeouts`` overrides DEFAULT_TIMEOUTS_S per stage.
+    heavy stages in killable subprocesses; ``timeouts`` overrides DEFAULT_TIMEOUTS_S per stage;
+    ``run_notes`` are top-level facts written into ``run.json`` at the start (e.g. the service's upload).
     """
     from bim_align.config import resolve_config
 
@@ -201,7 +201,7 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
     run = RunFolder.claim_for_run(out, inputs=[images, mcap])
     dev = resolve_device(device if device != "auto" else cfg.device)
     bim = [str(b) for b in (bim or [])]
-    validate_inputs(bim, correspondences, cfg)
+    report = validate_inputs(bim, correspondences, cfg, images=images, mcap=mcap, mcap_options=mcap_options)
 
     key = artifact_key(site, out)
     run_id = run.start(cfg, dev, extra={
@@ -209,6 +209,8 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
                    "correspondences": correspondences, "site": site, "preset": preset},
         "service": {"flow": "bim-align-survey", "artifact_key": key, "stop_after": stop_after,
                     "flow_run_id": str(flow_run.get_id())},
+        "preflight": report.model_dump(mode="json") if report is not None else None,
+        **(run_notes or {}),
     })
     try:
         result = _run_stages(run, key, cfg, dev, images=images, mcap=mcap, bim=bim, correspondences=correspondences,
@@ -286,6 +288,9 @@ def _run_stages(run: RunFolder, key: str, cfg: Any, dev: str, *, images: str | N
                                                         cfg=cfg.fine, run=run, **train)
     if align is not None and p.wants("aligned-bim"):
         arts["aligned-bim"] = p.call("aligned-bim", T.aligned_bim_task, bim=bim_art, alignment=align, run=run)
+    if align is not None and p.wants("progress"):
+        arts["progress"] = p.call("progress", T.progress_task, bim=bim_art, alignment=align, building=building,
+                                  cfg=cfg.progress, run=run)
     metrics = None
     if align is not None and correspondences and p.wants("metrics"):
         metrics = arts["metrics"] = p.call("metrics", T.metrics_task, run=run,

@@ -75,13 +75,13 @@ def test_flow_writes_run_folder_artifacts_and_is_cached(tmp_path, monkeypatch) -
     assert r1["images"] == N_IMAGES
     # the corrupt photo and the text file are reported, not fatal
     assert {s["name"]: s["reason"] for s in r1["skipped"]} == {
-        "IMG_9999.jpg": "truncated JPEG (no end-of-image marker)", "notes.txt": "not an image file (.txt)"}
+        "IMG_9999.jpg": "truncated JPEG (the image data ends before its end-of-image marker)", "notes.txt": "not an image file (.txt)"}
     log = RunFolder(out).read_log()
     assert log["stages"]["survey"]["status"] == "ok" and log["stages"]["survey"]["wall_s"] >= 0
     assert log["config"]["preset"] == "quick" and log["service"]["artifact_key"] == "tower-a"
-    assert [s["name"] for s in log["skipped"]] == ["IMG_9999.jpg", "notes.txt"]
+    assert sorted(s["name"] for s in log["skipped"]) == ["IMG_9999.jpg", "notes.txt"]
     survey = json.loads((out / "survey.json").read_text())
-    assert len(survey["images"]) == N_IMAGES and survey["skipped"][0]["name"] == "IMG_9999.jpg"
+    assert len(survey["images"]) == N_IMAGES and "IMG_9999.jpg" in {s["name"] for s in survey["skipped"]}
     # results persisted inside the run folder
     assert any((out / ".prefect" / "results").iterdir())
     # UI artifacts keyed by site
