@@ -11,8 +11,10 @@ Sites: ``--seeds`` are the base generator's surveys; ``--zoo-seeds`` site-zoo su
 ``--case real-facade`` the real-photo facade case built from ``../shared/data/real/herz-jesus-p8``.
 With a split or a case, one trial per site and no ablations unless asked, and a per-site table
 comes first: initial (and coarse, fine) rotation error (deg) and scale error (%) against the
-ground truth in the SfM frame, fine 2D RMSE (px), manual baseline (px), their ratio and the
-final confidence level in ``alignment.json`` when the pipeline writes one. Zoo BIMs declare no
+ground truth in the SfM frame, fine 2D RMSE (px), manual baseline (px), the similarity fitted to
+the 2D correspondences through the SfM cameras (px; the floor on real photos, where the SfM
+cameras differ from the surveyed ones), the ratios, and the final confidence level in
+``alignment.json`` when the pipeline writes one. Zoo BIMs declare no
 units or up axis (as a user's mesh file); ``--declare-bim`` passes the truth in as ``bim.units``
 and ``bim.up_axis``.
 
@@ -61,8 +63,9 @@ if str(ROOT) not in sys.path:
 ROW_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale",
               "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)", "coarse": "Ours (coarse alignment)",
               "fine": "Ours (fine alignment)", "manual": "Manual baseline (30 pairs, 2 cm noise)",
-              "oracle": "Oracle (ground truth in the SfM frame)"}
-ROWS = ("init", "icp", "coarse_3dgs", "coarse", "fine", "manual", "oracle")
+              "oracle": "Oracle (ground truth in the SfM frame)",
+              "fitted": "Similarity fitted to the 2D correspondences (SfM cameras)"}
+ROWS = ("init", "icp", "coarse_3dgs", "coarse", "fine", "manual", "oracle", "fitted")
 STATS = (("rmse_px", "mean"), ("rmse_px", "median"), ("rmse_px", "p95"),
          ("rmse_cm", "mean"), ("rmse_cm", "median"), ("rmse_cm", "p95"))
 
@@ -145,7 +148,45 @@ def baseline_transforms(survey: Any, sfm_dir: Path, seed: int) -> dict[str, np.n
         asb_world = np.array([p["asbuilt"] for p in pairs], dtype=np.float64)
         asb_sfm = asb_world @ sfm_from_world[:3, :3].T + sfm_from_world[:3, 3]
         out["manual"] = umeyama(bim, asb_sfm, with_scale=True)
+    out["fitted"] = fit_sim3_to_pixels(out["oracle"], model.cameras, survey.correspondences()["correspondences"])
     return out
+
+
+def fit_sim3_to_pixels(T0: np.ndarray, cameras: dict[str, Any], corr: list[dict[str, Any]]) -> np.ndarray:
+    """The BIM -> SfM similarity that best explains the annotated pixels through the SfM cameras
+    (least squares from ``T0``). On real photos the SfM cameras differ from the surveyed ones
+    (principal point, focal), so the mapped truth is not the floor there; this is."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    from bim_align.align.sim3 import decompose_sim3, sim3_matrix
+
+    corr = [c for c in corr if c["image"] in cameras]
+    if len(corr) < 4:
+        return T0
+    X = np.array([c["bim"] for c in corr], np.float64)
+    px = np.array([c["pixel"] for c in corr], np.float64)
+    Xm = X.mean(axis=0)
+    s0, R0, _ = decompose_sim3(T0)
+    c0 = T0[:3, :3] @ Xm + T0[:3, 3]
+    groups = {}
+    for i, c in enumerate(corr):
+        groups.setdefault(c["image"], []).append(i)
+
+    def matrix(q: np.ndarray) -> np.ndarray:
+        s, R = s0 * np.exp(q[0]), Rotation.from_rotvec(q[1:4]).as_matrix() @ R0
+        return sim3_matrix(s, R, c0 + q[4:7] - s * R @ Xm)
+
+    def residual(q: np.ndarray) -> np.ndarray:
+        T = matrix(q)
+        Y = X @ T[:3, :3].T + T[:3, 3]
+        r = np.empty_like(px)
+        for name, idx in groups.items():
+            r[idx] = cameras[name].project(Y[idx])[0] - px[idx]
+        return r.ravel()
+
+    sol = least_squares(residual, np.zeros(7), x_scale="jac", method="lm")
+    return matrix(sol.x)
 
 
 def evaluate_matrices(base: Path, dst: Path, mats: dict[str, np.ndarray], corr: Path) -> dict[str, Any]:
@@ -307,6 +348,8 @@ def run_seed(site: BenchSite, args: argparse.Namespace, budget: Budget, timer: T
         traceback.print_exc()
 
     base_mats: dict[str, np.ndarray] = {"init": np.asarray(init.stages.get("init", init.bim_to_sfm))}
+    if "truth" in res:
+        base_mats["fitted"] = res["truth"]["fitted"]
     if icp is not None and "icp" in icp.stages:
         base_mats["icp"] = np.asarray(icp.stages["icp"])
     try:
@@ -316,7 +359,7 @@ def run_seed(site: BenchSite, args: argparse.Namespace, budget: Budget, timer: T
             extra = {k: v for k, v in baseline_transforms(survey, run.sfm_dir, seed).items() if k not in m}
             m.update({k: v for k, v in evaluate_matrices(base, work / "eval_baselines2", extra, corr).items()
                       if k in extra})
-        for k in ("init", "icp", "manual", "oracle"):
+        for k in ("init", "icp", "manual", "oracle", "fitted"):
             if k in m:
                 res["metrics"][k].append(m[k])
     except ImportError as e:
@@ -505,15 +548,18 @@ def _num(v: float | None, fmt: str = "{:.2f}") -> str:
 def site_table(per_site: dict[str, dict[str, Any]]) -> str:
     """One row per site: pose errors of init/coarse/fine, fine vs manual 2D RMSE, confidence."""
     head = ("| site | split | SfM | init rot (deg) | init scale (%) | coarse rot / scale | fine rot / scale | "
-            "fine 2D (px) | manual (px) | fine / manual | confidence |\n"
-            "|---|---|---|---|---|---|---|---|---|---|---|")
+            "fine 2D (px) | manual (px) | fine / manual | fitted (px) | fine / fitted | confidence |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     lines = ["**Per site**", "", head]
     for r in per_site.values():
         e, sfm, site = r.get("errors", {}), r.get("sfm", {}), r["site"]
         fine = [v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["fine"]) if v is not None]
         man = [v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["manual"]) if v is not None]
+        fit = [v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["fitted"]) if v is not None]
         f, m = (float(np.mean(fine)) if fine else None), (float(np.mean(man)) if man else None)
+        ft = float(np.mean(fit)) if fit else None
         ratio = f / m if f is not None and m else None
+        ratio_fit = f / ft if f is not None and ft else None
         conf = r.get("confidence") or {}
         level = conf.get("level", "not written")
         if conf.get("score") is not None:
@@ -523,7 +569,8 @@ def site_table(per_site: dict[str, dict[str, Any]]) -> str:
 
         lines.append(f"| {site.label} | {site.split} | {sfm.get('registered')}/{sfm.get('total')} | "
                      f"{_num(e.get('init', {}).get('rot_deg'))} | {_num(e.get('init', {}).get('scale_pct'), '{:+.1f}')} | "
-                     f"{pair('coarse')} | {pair('fine')} | {_num(f)} | {_num(m)} | {_num(ratio)} | {level} |")
+                     f"{pair('coarse')} | {pair('fine')} | {_num(f)} | {_num(m)} | {_num(ratio)} | {_num(ft)} | "
+                     f"{_num(ratio_fit)} | {level} |")
     return "\n".join(lines)
 
 
