@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
+from helpers.ifc import write_tiny_ifc
 from PIL import Image
 
 from bim_align.config import PRESET_NAMES, ConfigError, PipelineConfig, preset, resolve_config
@@ -68,35 +69,10 @@ def _metres() -> PipelineConfig:
     return resolve_config("quick", overrides={"bim": {"units": "m"}})
 
 
-def _ifc(path: Path, n_walls: int = 3) -> Path:
-    """A tiny IFC4 file in millimetres: ``n_walls`` 5 m x 3 m walls, 3 m apart."""
-    import ifcopenshell.api
-    import ifcopenshell.api.project
-
-    f = ifcopenshell.api.project.create_file(version="IFC4")
-    run = ifcopenshell.api.run
-    proj = run("root.create_entity", f, ifc_class="IfcProject", name="p")
-    run("unit.assign_unit", f, units=[run("unit.add_si_unit", f, unit_type="LENGTHUNIT", prefix="MILLI")])
-    model = run("context.add_context", f, context_type="Model")
-    body = run("context.add_context", f, context_type="Model", context_identifier="Body",
-               target_view="MODEL_VIEW", parent=model)
-    site = run("root.create_entity", f, ifc_class="IfcSite", name="s")
-    run("aggregate.assign_object", f, relating_object=proj, products=[site])
-    for i in range(n_walls):
-        w = run("root.create_entity", f, ifc_class="IfcWall", name=f"w{i}")
-        m = np.eye(4)
-        m[0, 3] = 3.0 * i
-        run("geometry.edit_object_placement", f, product=w, matrix=m)
-        rep = run("geometry.add_wall_representation", f, context=body, length=5, height=3, thickness=0.2)
-        run("geometry.assign_representation", f, product=w, representation=rep)
-        run("spatial.assign_container", f, relating_structure=site, products=[w])
-    f.write(str(path))
-    return path
-
-
 @pytest.fixture(scope="module")
 def ifc_file(tmp_path_factory) -> Path:
-    return _ifc(tmp_path_factory.mktemp("ifc") / "walls.ifc")
+    """Three 5 m x 3 m walls, 3 m apart, in millimetres (``helpers.ifc``)."""
+    return write_tiny_ifc(tmp_path_factory.mktemp("ifc") / "walls.ifc", n_walls=3, slab=False).path
 
 
 def _png_bomb(path: Path, side: int = 30000, rows_per_block: int = 1000) -> None:

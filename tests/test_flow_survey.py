@@ -272,10 +272,8 @@ TINY_SYNTH = {"synth": {"n_images": 6, "width": 160, "height": 120}}
 def test_demo_on_tiny_synthetic_survey_is_cached(tmp_path) -> None:
     """The demo flow on a 6-photo synthetic survey with the stubbed (ground-truth label) segmenter, up to
     the survey stage: synthetic data, BIM units from site.json, correspondences; then all from cache."""
-    from flows.survey import demo_flow, stage_available
+    from flows.survey import demo_flow
 
-    if not stage_available("bim_align.synthetic.generate:generate_survey"):
-        pytest.skip("the synthetic survey generator is not built yet")
     out = tmp_path / "demo"
     r1 = demo_flow(out=str(out), preset="quick", seed=0, device="cpu", overrides=TINY_SYNTH, stop_after="survey")
     data = Path(r1["survey_data"])
@@ -296,17 +294,15 @@ def test_demo_on_tiny_synthetic_survey_is_cached(tmp_path) -> None:
 @pytest.mark.usefixtures("prefect_harness")
 def test_demo_full_pipeline(tmp_path) -> None:
     """The whole pipeline on the quick synthetic survey with the stubbed M0 segmenter (minutes)."""
-    from flows.survey import demo_flow, stage_available
+    from flows.survey import demo_flow
 
-    if not stage_available("bim_align.synthetic.generate:generate_survey"):
-        pytest.skip("the synthetic survey generator is not built yet")
     r = demo_flow(out=str(tmp_path / "demo"), preset="quick", seed=0, device="cpu")
     run = Path(r["run_dir"])
     assert (run / "run.json").is_file() and (run / "survey.json").is_file()
     assert all(s["status"] == "ok" for s in r["stages"].values()), r["stages"]
-    if not r["not_built"]:
-        assert (run / "alignment.json").is_file() and (run / "aligned_bim.ply").is_file()
-        metrics = json.loads((run / "metrics.json").read_text())
-        assert metrics["stages"]["fine"]["rmse_px"]["mean"] < metrics["stages"]["init"]["rmse_px"]["mean"]
+    assert r["not_built"] == []  # every stage exists: none may be left out silently
+    assert (run / "alignment.json").is_file() and (run / "aligned_bim.ply").is_file()
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["stages"]["fine"]["rmse_px"]["mean"] < metrics["stages"]["init"]["rmse_px"]["mean"]
     r2 = demo_flow(out=str(tmp_path / "demo"), preset="quick", seed=0, device="cpu")
     assert all(s["status"] == "cached" for s in r2["stages"].values()), r2["stages"]

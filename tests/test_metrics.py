@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pycolmap
 import pytest
+from helpers.geometry import look_at_camera
 
 from bim_align.align import sim3
 from bim_align.cameras import Camera
@@ -18,17 +20,6 @@ ALPHA = 0.1  # BIM in millimetres
 BIM_TO_WORLD = sim3.sim3_matrix(0.001, np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]), [-300.0, 120.0, 0.0])
 
 
-def look_at(name: str, centre, target, f: float = 400.0) -> Camera:
-    centre, target = np.asarray(centre, float), np.asarray(target, float)
-    z = (target - centre) / np.linalg.norm(target - centre)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    M = np.eye(4)
-    M[:3, :3], M[:3, 3] = R, -R @ centre
-    return Camera(name, np.array([[f, 0, 160.0], [0, f, 120.0], [0, 0, 1]]), M, 320, 240)
-
-
 def wall_bim() -> tuple[np.ndarray, np.ndarray]:
     """One wall 40 m x 20 m in the world plane x = 0 (normal +x), expressed in BIM millimetres."""
     Vw = np.array([[0.0, -20, 0], [0, 20, 0], [0, 20, 20], [0, -20, 20]])
@@ -36,7 +27,8 @@ def wall_bim() -> tuple[np.ndarray, np.ndarray]:
 
 
 def gt_cameras() -> dict[str, Camera]:
-    return {f"{i:04d}.jpg": look_at(f"{i:04d}.jpg", [30.0, y, 8.0], [0.0, 0.6 * y, 9.0])
+    return {f"{i:04d}.jpg": look_at_camera(f"{i:04d}.jpg", [30.0, y, 8.0], [0.0, 0.6 * y, 9.0],
+                                                f=400.0, width=320, height=240)
             for i, y in enumerate([-12.0, -6.0, 0.0, 6.0, 12.0])}
 
 
@@ -165,7 +157,6 @@ def test_manual_baseline_and_oracle_from_a_synthetic_folder(tmp_path, scene):
 
 
 def test_evaluate_run_writes_metrics_json(tmp_path, scene):
-    pycolmap = pytest.importorskip("pycolmap")
     src = tmp_path / "survey"
     src.mkdir()
     path = _write_survey_files(src, scene, noise_m=0.02)

@@ -13,7 +13,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.slow
 def test_synthetic_survey_init_icp_manual_oracle(tmp_path):
-    pytest.importorskip("pycolmap")
     spec = importlib.util.spec_from_file_location("bench_initial", ROOT / "benchmarks" / "initial.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)

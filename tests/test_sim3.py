@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pycolmap
 import pytest
+from helpers.geometry import look_at_camera
 
 from bim_align.align import sim3
 from bim_align.cameras import Camera
@@ -23,20 +25,6 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 def random_sim3(rng: np.random.Generator) -> np.ndarray:
     return sim3.sim3_matrix(np.exp(rng.uniform(-3, 3)), random_rotation(rng), rng.normal(scale=50, size=3))
-
-
-def look_at_camera(name: str, center: np.ndarray, target: np.ndarray) -> Camera:
-    z = target - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    M = np.eye(4)
-    M[:3, :3] = R
-    M[:3, 3] = -R @ center
-    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
-    return Camera(name, K, M, 640, 480)
 
 
 def test_compose_decompose_invert_roundtrip():
@@ -71,7 +59,6 @@ def test_rotation_angle_deg_known_angles():
 
 
 def test_umeyama_exact_and_matches_pycolmap():
-    pycolmap = pytest.importorskip("pycolmap")
     rng = np.random.default_rng(1)
     for _ in range(10):
         T = random_sim3(rng)

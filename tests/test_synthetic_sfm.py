@@ -5,13 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 
 from bim_align.config import resolve_config
 from bim_align.synthetic import load_survey
 from bim_align.synthetic.generate import generate_survey
-
-pycolmap = pytest.importorskip("pycolmap")
 
 
 def _sfm(image_dir: Path, work: Path):

@@ -12,6 +12,7 @@ import open3d as o3d
 import pytest
 import torch
 import trimesh
+from helpers.geometry import look_at
 
 from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import gaussians_from_mesh, sample_surface
@@ -20,17 +21,6 @@ from bim_align.align.sim3 import perturbation
 from bim_align.align.trainer import MeshSilhouette, TrainView, ViewBank, lr_at, pyramid_scale, train_phase
 from bim_align.cameras import Camera
 from bim_align.errors import DivergenceError
-
-
-def look_at(center: np.ndarray, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    f = np.asarray(target, float) - center
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([r, np.cross(f, r), f])
-    T[:3, 3] = -T[:3, :3] @ center
-    return T
 
 
 def building() -> tuple[np.ndarray, np.ndarray]:

@@ -6,13 +6,13 @@ from __future__ import annotations
 import os
 import queue
 import shutil
-import threading
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from helpers.threads import CheckedThread
 from prefect_fixtures import flow_runs, prefect_harness, read_artifacts  # noqa: F401
 
 from bim_align.sites import is_processed, load_registry
@@ -102,7 +102,7 @@ def test_slow_upload_starts_exactly_one_run_after_completion(tmp_path) -> None:
             (survey / ".complete").touch()
             done_copying["t"] = time.time()
 
-        t = threading.Thread(target=upload)
+        t = CheckedThread(target=upload)  # its asserts fail the test
         t.start()
         t.join()
         assert _wait(lambda: not events.empty(), 20)
@@ -183,8 +183,8 @@ def test_two_surveys_at_once_each_processed_once(tmp_path) -> None:
     reg = load_registry(sites)
     events: queue.Queue = queue.Queue()
     with UploadWatcher(reg, on_complete=lambda s, st: events.put((s, st.name)), poll_s=0.1):
-        ups = [threading.Thread(target=_copy_slowly, args=(_photos(tmp_path / f"card{i}", 4, seed=i),
-                                                           reg.site(site).survey_root / "2026-12-14", 0.15))
+        ups = [CheckedThread(target=_copy_slowly, args=(_photos(tmp_path / f"card{i}", 4, seed=i),
+                                                        reg.site(site).survey_root / "2026-12-14", 0.15))
                for i, site in enumerate(("tower-a", "depot"))]
         for t in ups:
             t.start()
