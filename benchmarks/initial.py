@@ -1,20 +1,29 @@
 """Initial alignment, ICP with scale and the manual baseline per synthetic seed: 2D/3D RMSE table.
 
     python3 benchmarks/initial.py [--seeds 0 1 2] [--preset quick] [--work /tmp/bim_initial]
-                                  [--pipeline] [--reuse] [--out initial.md]
+                                  [--variant plain|noup|basement] [--pipeline] [--reuse] [--out initial.md]
 
 Per seed: generate the synthetic survey (kept with ``--reuse``), then build a run folder and run
-the library stages directly: load_bim -> run_initial -> run_icp -> evaluate_run. The "SfM" part:
+the library stages directly: load_bim -> run_initial (footprint only, then verified) -> run_icp ->
+evaluate_run. The "SfM" part:
 
 - default (fast, isolates these stages): the ground-truth cameras mapped into a random similarity
-  frame stand in for the SfM model, and the as-built cloud is the survey's ground-truth depth
+  frame stand in for the SfM model, the as-built cloud is the survey's ground-truth depth
   back-projected on building pixels (what a perfect MVS would give: visible surfaces only, with
-  0.3 % depth noise), so the numbers measure the alignment, not the reconstruction;
-- ``--pipeline``: the real SfM, dense and building-extraction stages (slow on 2 cores).
+  0.3 % depth noise) and the ground-truth depth maps stand in for the dense stage's, so the numbers
+  measure the alignment, not the reconstruction;
+- ``--pipeline``: the real SfM, dense and building-extraction stages (slow on 2 cores; with
+  ``--reuse`` a run folder that has them already is reused).
+
+Variants (issue 13's hard cases, made from the generator's sites): ``noup`` writes the BIM where no
+site.json declares its up axis (it is inferred from the geometry); ``basement`` adds a 4 m deep box
+below the ground, 6 m wider than the building on every side, to the BIM only.
 
 Rows per seed: init, icp, manual (Umeyama on the survey's 30 pairs with 2 cm picking noise),
 oracle (ground truth in the SfM frame; the floor). Columns: 2D RMSE mean/median/p95 (px) and
-3D RMSE mean/median/p95 (cm), over images, plus the initial rotation error against the truth.
+3D RMSE mean/median/p95 (cm), over images. A second table: the initial rotation and scale errors
+of the footprint-only choice (the paper's 24 hypotheses and the up-constrained yaw search) and of
+the verified one, their wall and CPU seconds, and the verified choice's confidence.
 """
 
 from __future__ import annotations
@@ -65,6 +74,43 @@ def depth_cloud(sv, max_points: int, rng: np.random.Generator) -> np.ndarray:
     return P[rng.choice(len(P), min(max_points, len(P)), replace=False)]
 
 
+def write_variant_bim(sv, variant: str, out: Path) -> tuple[Path, dict]:
+    """The survey's BIM as the variant needs it, and the BimConfig overrides to load it with."""
+    import shutil
+
+    if variant == "plain":
+        return sv.bim_path, {}
+    import trimesh
+
+    out.mkdir(parents=True, exist_ok=True)
+    mesh = trimesh.load(str(sv.bim_path), force="mesh", process=False)
+    if variant == "basement":
+        from bim_align.align import sim3
+        from bim_align.synthetic.building import box_mesh
+
+        # The box in the design frame (metres, z-up, ground at 0), written in the BIM's frame.
+        D_from_B = sim3.invert_sim3(_bim_from_design(sv))
+        V = sim3.apply(D_from_B, np.asarray(mesh.vertices))
+        lo, hi = V.min(0), V.max(0)
+        bv, bf = box_mesh(np.r_[lo[:2] - 6.0, -4.0], np.r_[hi[:2] + 6.0, -0.05])
+        mesh = trimesh.Trimesh(np.vstack([mesh.vertices, sim3.apply(sim3.invert_sim3(D_from_B), bv)]),
+                               np.vstack([mesh.faces, bf + len(mesh.vertices)]), process=False)
+        path = out / "bim_basement.obj"
+        (out / "site.json").write_text(json.dumps({k: sv.site[k] for k in ("units", "up_axis", "alpha_cm_per_bim_unit")}))
+    else:  # noup: no site.json beside it, the units given as a user would
+        path = out / "bim.obj"
+        shutil.copy(sv.bim_elements_path, out / "bim_elements.json")
+    path.write_text(trimesh.exchange.obj.export_obj(mesh, include_normals=False))
+    return path, ({"units": sv.units} if variant == "noup" else {})
+
+
+def _bim_from_design(sv) -> np.ndarray:
+    """BIM <- design similarity of a generator site (its bim_to_world composed with the world placement)."""
+    from bim_align.synthetic.site import make_site
+
+    return make_site(int(sv.seed)).B_from_D
+
+
 def fake_sfm_run(sv, run, seed: int):
     """Ground-truth cameras and depth cloud in a random similarity frame, as run-folder artifacts."""
     from bim_align.align import sim3
@@ -81,22 +127,43 @@ def fake_sfm_run(sv, run, seed: int):
         recon.add_file(key, run.sfm_dir / f"{key}.bin")
     P = sim3.apply(S, depth_cloud(sv, 60000, rng))
     run.dense_dir.mkdir(parents=True, exist_ok=True)
+    (run.dense_dir / "depth").mkdir(exist_ok=True)
+    s = sim3.decompose_sim3(S)[0]
+    for name in sv.cameras:  # ground-truth z-depth in the "SfM" units stands in for the dense stage's maps
+        z = np.asarray(sv.depth(name), np.float32)
+        np.save(run.dense_dir / "depth" / f"{Path(name).stem}.npy", np.where(np.isfinite(z) & (z > 0), z * s, 0.0))
     write_ply(run.building_ply, P, np.full((len(P), 3), 128, np.uint8))
-    building = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(P))
+    n = sim3.apply_rotation(S, np.array([[0.0, 0.0, 1.0]]))[0]  # world z-up, the ground at the design z = 0
+    g0 = sim3.apply(S, _ground_point(sv))
+    building = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(P), ground_plane=[*n.tolist(), float(-n @ g0)])
     building.add_file("building", run.building_ply)
     return recon, building, S
 
 
-def pipeline_run(sv, run, cfg):
+def _ground_point(sv) -> np.ndarray:
+    """A point of the ground (the design frame's origin) in the survey's world frame."""
+    from bim_align.align import sim3
+
+    return sim3.apply(np.asarray(sv.bim_to_world) @ _bim_from_design(sv), np.zeros(3))
+
+
+def pipeline_run(sv, run, cfg, reuse: bool = False):
+    from bim_align.artifacts import BuildingCloudArtifact, ReconstructionArtifact
     from bim_align.io.images import scan_survey
     from bim_align.reconstruct.building import extract_building
     from bim_align.reconstruct.dense import run_dense
     from bim_align.reconstruct.sfm import run_sfm
 
+    saved = run.root / "benchmark_artifacts.json"
+    if reuse and saved.is_file():
+        d = json.loads(saved.read_text())
+        return ReconstructionArtifact.model_validate(d["recon"]), BuildingCloudArtifact.model_validate(d["building"]), None
     survey = scan_survey(sv.images_dir, run.root)
     recon = run_sfm(survey, cfg.sfm, run)
     dense = run_dense(survey, recon, cfg.dense, run)
-    return recon, extract_building(dense, recon, cfg.building, run), None
+    building = extract_building(dense, recon, cfg.building, run)
+    saved.write_text(json.dumps({"recon": recon.model_dump(mode="json"), "building": building.model_dump(mode="json")}))
+    return recon, building, None
 
 
 def bench_seed(seed: int, args) -> dict:
@@ -119,22 +186,39 @@ def bench_seed(seed: int, args) -> dict:
     sv = load_survey(sdir)
     run = RunFolder(Path(args.work) / f"run_{seed}")
     t0 = time.perf_counter()
-    recon, building, _ = pipeline_run(sv, run, cfg) if args.pipeline else fake_sfm_run(sv, run, seed)
+    recon, building, _ = pipeline_run(sv, run, cfg, args.reuse) if args.pipeline else fake_sfm_run(sv, run, seed)
     t_recon = time.perf_counter() - t0
-    bim = load_bim([str(sv.bim_path)], cfg.bim, run)
-    init = run_initial(bim, building, recon, cfg.init, run, seed=0)
+    bim_path, bim_over = write_variant_bim(sv, args.variant, Path(args.work) / f"bim_{args.variant}_{seed}")
+    bim = load_bim([str(bim_path)], cfg.bim.model_copy(update=bim_over), run)
+    timed = {}
+    for verified in (False, True):  # the footprint-only choice first: the verified one is what the ICP row starts from
+        t, c = time.perf_counter(), time.process_time()
+        init = run_initial(bim, building, recon, cfg.init.model_copy(update={"verified": verified}), run, seed=0)
+        timed[verified] = (init, time.perf_counter() - t, time.process_time() - c)
+    init, init_s, init_cpu = timed[True]
     icp = run_icp(bim, building, init, cfg.icp, run)
     metrics = evaluate_run(run.root, sv.correspondences_path)
-    row = {"seed": seed, "shape": sv.site.get("building", {}).get("shape"), "units": sv.units, "up": sv.up_axis,
-           "init_s": init.wall_s, "icp_s": icp.wall_s, "gen_s": t_gen, "recon_s": t_recon,
+    conf = init.summary.get("stages_confidence", {}).get("init", {})
+    row = {"seed": seed, "variant": args.variant, "shape": sv.site.get("building", {}).get("shape"), "units": sv.units,
+           "up": sv.up_axis, "init_s": init_s, "init_cpu_s": init_cpu, "footprint_s": timed[False][1],
+           "footprint_cpu_s": timed[False][2], "icp_s": icp.wall_s, "gen_s": t_gen, "recon_s": t_recon,
            "rotation_index": init.summary["rotation_index"], "up_source": init.summary["up_source"],
+           "bim_up": f"{init.summary.get('bim_up')}" + (" (inferred)" if str(init.summary.get("bim_up_method", "")).startswith("geometry") else ""),
+           "confidence": conf.get("level"), "margin": conf.get("margin"),
+           "score": conf.get("score"),
            "stages": {k: {"px": v.rmse_px, "cm": v.rmse_cm, "misses": v.n_ray_misses, "unreg": v.n_unregistered}
                       for k, v in metrics.stages.items()}}
     if "oracle" in metrics.stages:
         T_or = np.asarray(metrics.stages["oracle"].bim_to_sfm)
-        row["init_rot_err_deg"] = sim3.rotation_angle_deg(np.asarray(init.stages["init"]), T_or)
-        row["icp_rot_err_deg"] = sim3.rotation_angle_deg(np.asarray(icp.stages["icp"]), T_or)
+        for key, T in (("footprint", timed[False][0].bim_to_sfm), ("init", init.stages["init"]), ("icp", icp.stages["icp"])):
+            d = sim3.sim3_difference(np.asarray(T), T_or)
+            row[f"{key}_rot_err_deg"] = d["rotation_deg"]
+            row[f"{key}_scale_err"] = d["scale_ratio"] - 1.0
     return row
+
+
+def _num(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
 
 
 def fmt(d: dict, k: str) -> str:
@@ -153,14 +237,25 @@ def table(rows: list[dict]) -> str:
             out.append(f"| {r['seed']} | {r['shape']} | {st} | {fmt(m['px'], 'mean')} | {fmt(m['px'], 'median')} | "
                        f"{fmt(m['px'], 'p95')} | {fmt(m['cm'], 'mean')} | {fmt(m['cm'], 'median')} | "
                        f"{fmt(m['cm'], 'p95')} | {m['misses']} |")
-    out += ["", "| seed | init rotation error (deg) | ICP rotation error (deg) | chosen rotation | up source | init s | ICP s |",
-            "|---|---|---|---|---|---|---|"]
+    nan = float("nan")
+    out += ["", "| seed | variant | BIM up | footprint-only rotation / scale error | verified rotation / scale error | "
+            "ICP rotation error | confidence (score, margin) | footprint-only s (CPU s) | verified s (CPU s) |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        out.append(f"| {r['seed']} | {r.get('init_rot_err_deg', float('nan')):.2f} | "
-                   f"{r.get('icp_rot_err_deg', float('nan')):.2f} | {r['rotation_index']} | {r['up_source']} | "
-                   f"{r['init_s']:.1f} | {r['icp_s']:.1f} |")
-    ok = sum(1 for r in rows if r.get("init_rot_err_deg", 1e9) < 15.0)
-    out += ["", f"Initial rotation within 15 deg of the truth: {ok}/{len(rows)}."]
+        out.append(f"| {r['seed']} | {r['variant']} | {r.get('bim_up')} | {r.get('footprint_rot_err_deg', nan):.2f} deg / "
+                   f"{100 * r.get('footprint_scale_err', nan):+.1f} % | {r.get('init_rot_err_deg', nan):.2f} deg / "
+                   f"{100 * r.get('init_scale_err', nan):+.1f} % | {r.get('icp_rot_err_deg', nan):.2f} deg | "
+                   f"{r.get('confidence')} ({_num(r.get('score'))}, {_num(r.get('margin'))}) | "
+                   f"{r['footprint_s']:.1f} ({r['footprint_cpu_s']:.1f}) | {r['init_s']:.1f} ({r['init_cpu_s']:.1f}) |")
+    for key, name in (("footprint", "footprint-only"), ("init", "verified")):
+        errs = [r.get(f"{key}_rot_err_deg", 1e9) for r in rows]
+        scl = [abs(r.get(f"{key}_scale_err", 1e9)) for r in rows]
+        out.append(f"- {name}: rotation <= 5 deg on {sum(e <= 5 for e in errs)}/{len(rows)}, scale within 3 % on "
+                   f"{sum(e <= 0.03 for e in scl)}/{len(rows)}; max rotation {max(errs):.2f} deg, max |scale| "
+                   f"{100 * max(scl):.1f} %")
+    added = [r["init_s"] - r["footprint_s"] for r in rows]
+    out.append(f"- time added by the verification: {np.mean(added):.1f} s mean, {max(added):.1f} s max (wall); "
+               f"{np.mean([r['init_cpu_s'] - r['footprint_cpu_s'] for r in rows]):.1f} CPU s mean")
     for st in ROWS:
         vals = [r["stages"][st]["px"].get("mean") for r in rows if st in r["stages"] and r["stages"][st]["px"]]
         cms = [r["stages"][st]["cm"].get("mean") for r in rows if st in r["stages"] and r["stages"][st]["cm"]]
@@ -175,6 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--work", default="/tmp/bim_initial")
     ap.add_argument("--pipeline", action="store_true", help="run the real SfM/dense/building stages")
+    ap.add_argument("--variant", choices=("plain", "noup", "basement"), default="plain",
+                    help="the BIM as written (plain), with no declared up axis, or with a basement added")
     ap.add_argument("--reuse", action="store_true", help="keep surveys already generated in --work")
     ap.add_argument("--out", default=None, help="also write the markdown here")
     args = ap.parse_args(argv)

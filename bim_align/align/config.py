@@ -82,6 +82,10 @@ class InitConfig(StageConfig):
     """With both up directions known: map the BIM's up onto the reconstruction's and search only the yaw (beyond the paper)."""
     yaw_step_deg: float = Field(5.0, gt=0, le=180)
     """Step of the up-constrained yaw sweep, before the local search."""
+    plan_upper_fraction: float = Field(0.5, ge=0.0, lt=1.0)
+    """Verified candidates' yaw search: the plan footprint and the scale compare only the points above this
+    fraction of each cloud's height range (a basement, foundations or a podium wider than the building do not
+    count; 0: all points, as the footprint-only ``up_yaw_search``)."""
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     """How candidates (and every later stage) are scored against the photos; the init stage records it."""
     verified: bool = True

@@ -106,8 +106,9 @@ def _box_centre(Q: np.ndarray, pct: float) -> np.ndarray:
     return 0.5 * (np.percentile(Q, pct, axis=0) + np.percentile(Q, 100.0 - pct, axis=0))
 
 
-def footprint_ious(A: np.ndarray, B: np.ndarray, resolution: int, closing: int = 1) -> np.ndarray:
-    """IoUs of the XY, XZ and YZ binary footprints of two point sets given in the same frame."""
+def footprint_ious(A: np.ndarray, B: np.ndarray, resolution: int, closing: int = 1,
+                   planes: tuple[tuple[int, int], ...] = ((0, 1), (0, 2), (1, 2))) -> np.ndarray:
+    """IoUs of the XY, XZ and YZ (or ``planes``) binary footprints of two point sets given in the same frame."""
     import cv2
 
     kernel = np.ones((3, 3), np.uint8)
@@ -120,7 +121,7 @@ def footprint_ious(A: np.ndarray, B: np.ndarray, resolution: int, closing: int =
     ia = np.minimum(((A - lo) / cell).astype(int), shape - 1)
     ib = np.minimum(((B - lo) / cell).astype(int), shape - 1)
     out = []
-    for ax in ((0, 1), (0, 2), (1, 2)):
+    for ax in planes:
         grids = []
         for idx in (ia, ib):
             g = np.zeros((shape[ax[0]], shape[ax[1]]), dtype=np.uint8)
@@ -232,19 +233,32 @@ def gravity_frame(up: np.ndarray, P: np.ndarray) -> np.ndarray:
 class _YawFit:
     """The BIM turned about the as-built up: footprint score, scale and pose per yaw (gravity frames)."""
 
-    def __init__(self, B: np.ndarray, A: np.ndarray, up_bim: np.ndarray, up_sfm: np.ndarray, cfg: InitConfig):
+    def __init__(self, B: np.ndarray, A: np.ndarray, up_bim: np.ndarray, up_sfm: np.ndarray, cfg: InitConfig,
+                 upper: float = 0.0):
         self.cfg = cfg
+        self.upper = upper
         self.pct = cfg.extent_percentile
         self.Fa = gravity_frame(up_sfm, A)
         self.Fb = gravity_frame(up_bim, B)
         self.Qa = A @ self.Fa
         self.ca = _box_centre(self.Qa, self.pct)
         self.Bf = B @ self.Fb  # BIM in its own gravity frame: a yaw about z maps it into the as-built's
+        self.a_up, self.b_up = self._upper(self.Qa[:, 2]), self._upper(self.Bf[:, 2])
+
+    def _upper(self, h: np.ndarray) -> np.ndarray:
+        """Points above ``upper`` of the (percentile-trimmed) height range."""
+        lo, hi = np.percentile(h, self.pct), np.percentile(h, 100 - self.pct)
+        return h >= lo + self.upper * (hi - lo)
 
     def evaluate(self, yaw: float, s: float) -> tuple[float, np.ndarray, np.ndarray]:
         Qb = s * (self.Bf @ _axis_rotation(2, yaw).T)
         t = self.ca - _box_centre(Qb, self.pct)
-        ious = footprint_ious(self.Qa, Qb + t, self.cfg.footprint_resolution, self.cfg.footprint_closing)
+        res, closing = self.cfg.footprint_resolution, self.cfg.footprint_closing
+        if self.upper > 0:
+            plan = footprint_ious(self.Qa[self.a_up], (Qb + t)[self.b_up], res, closing, ((0, 1),))
+            ious = np.concatenate([plan, footprint_ious(self.Qa, Qb + t, res, closing, ((0, 2), (1, 2)))])
+        else:
+            ious = footprint_ious(self.Qa, Qb + t, res, closing)
         return float(ious.sum()), ious, t
 
     def climb(self, yaw: float, s: float, steps: list[float]) -> tuple[float, float]:
@@ -272,11 +286,28 @@ class _YawFit:
         return [(self.evaluate(y, s)[0], float(y)) for y in np.arange(0.0, 360.0, self.step)]
 
     def scale_at(self, yaw: float) -> float:
-        """Scale from both clouds' extents along common axes (the BIM turned into the as-built gravity frame)."""
+        """Scale from both clouds' extents along common axes (the BIM turned into the as-built gravity frame);
+        with ``upper`` the horizontal extents of the upper parts only (the height of a BIM includes what is
+        below the ground, its plan below the ground may be wider)."""
         Qb = self.Bf @ _axis_rotation(2, yaw).T
-        ext_a = np.percentile(self.Qa, 100 - self.pct, 0) - np.percentile(self.Qa, self.pct, 0)
+        Qa = self.Qa
+        if self.upper > 0:
+            Qa, Qb = Qa[self.a_up, :2], Qb[self.b_up, :2]
+        ext_a = np.percentile(Qa, 100 - self.pct, 0) - np.percentile(Qa, self.pct, 0)
         ext_b = np.percentile(Qb, 100 - self.pct, 0) - np.percentile(Qb, self.pct, 0)
         return float(np.linalg.norm(ext_a) / np.linalg.norm(ext_b))
+
+    def plan_scale(self) -> float | None:
+        """Yaw-free scale for the sweep: the upper parts' horizontal principal extents (None when off)."""
+        if self.upper <= 0:
+            return None
+        ext = []
+        for Q in (self.Qa[self.a_up, :2], self.Bf[self.b_up, :2]):
+            Q = Q - Q.mean(0)
+            _, V = np.linalg.eigh(np.cov(Q.T))
+            P = Q @ V
+            ext.append(np.linalg.norm(np.percentile(P, 100 - self.pct, 0) - np.percentile(P, self.pct, 0)))
+        return float(ext[0] / max(ext[1], 1e-300))
 
     def fit(self, yaw: float, s0: float) -> dict:
         """Local climb from ``yaw`` at ``s0``, scale from extents at the result, climb again at that scale."""
@@ -310,7 +341,8 @@ def yaw_hypotheses(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, 
                    cfg: InitConfig) -> list[dict]:
     """The up-consistent candidates: the best ``cfg.yaw_peaks`` distinct peaks of the yaw sweep, each with
     its 90, 180 and 270-degree turns (a near-square plan, a facade's back), each climbed locally."""
-    fit = _YawFit(B, A, np.asarray(up_bim, float), np.asarray(up_sfm, float), cfg)
+    fit = _YawFit(B, A, np.asarray(up_bim, float), np.asarray(up_sfm, float), cfg, cfg.plan_upper_fraction)
+    s0 = fit.plan_scale() or s0
     sweep = fit.sweep(s0)
     n = len(sweep)
     peaks = sorted(((sc, y) for i, (sc, y) in enumerate(sweep)
