@@ -238,8 +238,8 @@ def table(rows: list[dict]) -> str:
                        f"{fmt(m['px'], 'p95')} | {fmt(m['cm'], 'mean')} | {fmt(m['cm'], 'median')} | "
                        f"{fmt(m['cm'], 'p95')} | {m['misses']} |")
     nan = float("nan")
-    out += ["", "| seed | variant | BIM up | footprint-only rotation / scale error | verified rotation / scale error | "
-            "ICP rotation error | confidence (score, margin) | footprint-only s (CPU s) | verified s (CPU s) |",
+    out += ["", ("| seed | variant | BIM up | footprint-only rotation / scale error | verified rotation / scale error | "
+                 "ICP rotation error | confidence (score, margin) | footprint-only s (CPU s) | verified s (CPU s) |"),
             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['seed']} | {r['variant']} | {r.get('bim_up')} | {r.get('footprint_rot_err_deg', nan):.2f} deg / "

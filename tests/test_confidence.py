@@ -6,13 +6,13 @@ import json
 
 import numpy as np
 import pytest
-from verify_cases import site_case, turned, write_run
+from helpers.alignment_cases import site_case, turned, write_run
 
 import bim_align.align.refine as refine_mod
 from bim_align.align import sim3
 from bim_align.align.alignment_file import confidence_of, read_alignment, stage_matrices, write_alignment
-from bim_align.align.config import InitConfig, TrainConfig
 from bim_align.align.confidence import assess, up_cosine
+from bim_align.align.config import InitConfig, TrainConfig
 from bim_align.align.initial import run_initial, verifier_from_evidence
 from bim_align.align.trainer import TrainResult
 from bim_align.align.verify import build_evidence

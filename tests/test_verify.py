@@ -4,13 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from verify_cases import facade_case, site_case, turned
+from helpers.alignment_cases import facade_case, site_case, turned
 
 from bim_align.align import sim3
 from bim_align.align.config import InitConfig, VerifyConfig
 from bim_align.align.initial import yaw_hypotheses
 from bim_align.align.sampling import sample_surface
-from bim_align.align.verify import BimDepth, block_depth, build_evidence, select_views, verify_pose, visible_samples
+from bim_align.align.verify import (
+    BimDepth,
+    block_depth,
+    build_evidence,
+    select_views,
+    verify_pose,
+    visible_samples,
+)
 
 
 @pytest.fixture(scope="module")

@@ -5,11 +5,16 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from verify_cases import site_case, write_run
+from helpers.alignment_cases import site_case, write_run
 
 from bim_align.align import sim3
 from bim_align.align.config import InitConfig
-from bim_align.align.initial import initial_alignment, run_initial, verified_initial_alignment, verifier_from_evidence
+from bim_align.align.initial import (
+    initial_alignment,
+    run_initial,
+    verified_initial_alignment,
+    verifier_from_evidence,
+)
 from bim_align.align.sampling import sample_surface
 from bim_align.align.up_axis import asbuilt_up, infer_bim_up
 from bim_align.align.verify import build_evidence

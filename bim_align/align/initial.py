@@ -38,7 +38,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from itertools import permutations, product
-from pathlib import Path
 
 import numpy as np
 
@@ -331,7 +330,7 @@ def up_yaw_search(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, u
     """
     fit = _YawFit(B, A, np.asarray(up_bim, float), np.asarray(up_sfm, float), cfg)
     sweep = sorted(fit.sweep(s0), reverse=True)
-    score, yaw = max(fit.climb(y, s0, fit.fine_steps) for _, y in sweep[: max(1, cfg.refine_top)])
+    _, yaw = max(fit.climb(y, s0, fit.fine_steps) for _, y in sweep[: max(1, cfg.refine_top)])
     found = fit.fit(yaw, s0)
     found.update({"scale_pca": s0, "sweep_best": [[round(sc, 4), y] for sc, y in sweep[:5]]})
     return found

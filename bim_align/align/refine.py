@@ -22,7 +22,6 @@ from bim_align.align.alignment_file import write_alignment
 from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import gaussians_from_mesh, transform_points
 from bim_align.align.sim3_torch import decompose_similarity
-from bim_align.align.verify import Verifier
 from bim_align.align.trainer import (
     MeshSilhouette,
     ProgressFn,
@@ -32,6 +31,7 @@ from bim_align.align.trainer import (
     ViewBank,
     train_phase,
 )
+from bim_align.align.verify import Verifier
 from bim_align.artifacts import (
     AlignmentArtifact,
     BimArtifact,
@@ -375,8 +375,8 @@ def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Veri
 def _stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArtifact, loss: float,
                       verification: dict) -> dict[str, Any]:
     """Confidence of a refinement stage: its verification, its margin over the best distinct init candidate."""
-    from bim_align.align.config import InitConfig, VerifyConfig
     from bim_align.align.confidence import assess, up_cosine
+    from bim_align.align.config import InitConfig, VerifyConfig
     from bim_align.align.initial import distinct
 
     if terms is None:

@@ -14,6 +14,7 @@ import numpy as np
 
 from bim_align.align import sim3
 from bim_align.cameras import Camera
+from helpers.geometry import look_at_camera
 
 
 @dataclass
@@ -140,19 +141,12 @@ def facade_case(n_views: int = 10, seed: int = 0) -> Case:
                         o3d.core.Tensor(np.vstack([F, GF + len(V)]).astype(np.uint32)))
     from bim_align.synthetic.trajectory import intrinsics
 
-    K = intrinsics(320, 240, 60.0)
+    f = intrinsics(320, 240, 60.0)[0, 0]
     cams, depth, pts = {}, {}, []
     target = np.array([0.0, 0.0, H / 2])
     for i, phi in enumerate(np.linspace(-50, 50, n_views)):
         c = np.array([28 * np.sin(np.radians(phi)), -28 * np.cos(np.radians(phi)), 8.0 + 4 * (i % 2)])
-        fwd = (target - c) / np.linalg.norm(target - c)
-        right = np.cross(fwd, [0, 0, 1.0])
-        right /= np.linalg.norm(right)
-        down = np.cross(fwd, right)
-        R = np.stack([right, down, fwd])
-        M = np.eye(4)
-        M[:3, :3], M[:3, 3] = R, -R @ c
-        cam = Camera(f"{i:04d}.jpg", K.copy(), M, 320, 240)
+        cam = look_at_camera(f"{i:04d}.jpg", c, target, f, 320, 240)
         half = cam.scaled(0.5)
         u, v = np.meshgrid(np.arange(half.width) + 0.5, np.arange(half.height) + 0.5)
         o, dirs = half.rays(np.stack([u.ravel(), v.ravel()], 1))
@@ -178,7 +172,12 @@ def write_run(case: Case, root, units: str = "cm", up_axis: str | None = None, i
     import trimesh
 
     from bim_align.align.config import BimConfig
-    from bim_align.artifacts import BuildingCloudArtifact, PriorsArtifact, ReconstructionArtifact, SurveyArtifact
+    from bim_align.artifacts import (
+        BuildingCloudArtifact,
+        PriorsArtifact,
+        ReconstructionArtifact,
+        SurveyArtifact,
+    )
     from bim_align.io.bim import load_bim
     from bim_align.priors.synthetic_inputs import write_colmap_text
     from bim_align.run_folder import RunFolder
