@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -114,7 +115,12 @@ def test_benchmark_table_formats_mean_and_std():
     spec = importlib.util.spec_from_file_location(
         "bench_accuracy", Path(__file__).resolve().parents[1] / "benchmarks" / "accuracy.py")
     bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    # A dataclass in the script resolves its annotations through sys.modules.
+    sys.modules[spec.name] = bench
+    try:
+        spec.loader.exec_module(bench)
+    finally:
+        sys.modules.pop(spec.name, None)
     table1, table_px = bench.table1, bench.table_px
 
     def m(px: float, cm: float) -> dict:

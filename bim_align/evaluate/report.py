@@ -10,13 +10,8 @@ A partial run (a stage failed or was not run) still gets a report that says what
 
 from __future__ import annotations
 
-import base64
-import html
 import json
-import math
-import re
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,142 +21,15 @@ from bim_align.artifacts import FileRef, ReportArtifact
 from bim_align.evaluate import plots
 from bim_align.evaluate.config import EvaluateConfig
 from bim_align.evaluate.overlays import OverlayResult, bim_mesh_path, ordered_stages, write_overlays
+from bim_align.evaluate.progress_report import PROGRESS_PLOTS, add_progress_section
+from bim_align.evaluate.report_doc import Doc
 from bim_align.run_folder import RunFolder, atomic_file
 
 ALIGN_STAGES = ("init", "icp", "coarse_3dgs", "coarse", "fine")
-REPORT_PLOTS = ("candidates.png", "stage_times.png", "history.png", "error_histograms.png")
+REPORT_PLOTS = ("candidates.png", "stage_times.png", "history.png", "error_histograms.png", *PROGRESS_PLOTS)
 """The plots the report writes into ``report_files/`` (only these are ever replaced or removed there)."""
 STAGE_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale", "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)", "coarse": "Ours (coarse alignment)",
                 "fine": "Ours (fine alignment)", "manual": "Manual baseline", "oracle": "Oracle (ground truth)"}
-
-
-# --- a tiny document model rendered to both Markdown and HTML ---------------------------------------
-
-
-@dataclass
-class Doc:
-    blocks: list[tuple[str, Any]] = field(default_factory=list)
-
-    def h(self, level: int, text: str) -> None:
-        self.blocks.append(("h", (level, text)))
-
-    def p(self, text: str) -> None:
-        self.blocks.append(("p", text))
-
-    def bullets(self, items: list[str]) -> None:
-        if items:
-            self.blocks.append(("ul", items))
-
-    def table(self, header: list[str], rows: list[list[Any]]) -> None:
-        self.blocks.append(("table", (header, rows)))
-
-    def figure(self, rel_path: str, png: bytes, caption: str) -> None:
-        self.blocks.append(("fig", (rel_path, png, caption)))
-
-    def gallery(self, items: list[tuple[str, str]], caption: str) -> None:
-        """Linked images: (path relative to the run folder, alt text)."""
-        if items:
-            self.blocks.append(("gallery", (items, caption)))
-
-    def sheet(self, rel_path: str, caption: str) -> None:
-        """One large linked image (the contact sheet)."""
-        self.blocks.append(("sheet", (rel_path, caption)))
-
-    def markdown(self) -> str:
-        out: list[str] = []
-        for kind, v in self.blocks:
-            if kind == "h":
-                out.append("#" * v[0] + " " + v[1])
-            elif kind == "p":
-                out.append(v)
-            elif kind == "ul":
-                out.append("\n".join(f"- {x}" for x in v))
-            elif kind == "table":
-                header, rows = v
-                def md(c: Any) -> str:
-                    return _cell(c).replace("|", "\\|").replace("\n", " ")
-
-                out.append("| " + " | ".join(md(h) for h in header) + " |\n|" + "---|" * len(header) + "\n"
-                           + "\n".join("| " + " | ".join(md(c) for c in r) + " |" for r in rows))
-            elif kind == "fig":
-                out.append(f"![{v[2]}]({v[0]})\n\n*{v[2]}*")
-            elif kind == "sheet":
-                out.append(f"[![{v[1]}]({v[0]})]({v[0]})\n\n*{v[1]}*")
-            elif kind == "gallery":
-                items, caption = v
-                out.append(f"*{caption}*\n\n" + " ".join(f"[![{alt}]({p})]({p})" for p, alt in items))
-        return "\n\n".join(out) + "\n"
-
-    def html(self, title: str) -> str:
-        e = html.escape
-        body: list[str] = []
-        for kind, v in self.blocks:
-            if kind == "h":
-                body.append(f"<h{v[0]}>{e(v[1])}</h{v[0]}>")
-            elif kind == "p":
-                body.append(f"<p>{_inline(v)}</p>")
-            elif kind == "ul":
-                body.append("<ul>" + "".join(f"<li>{_inline(x)}</li>" for x in v) + "</ul>")
-            elif kind == "table":
-                header, rows = v
-                body.append("<table><thead><tr>" + "".join(f"<th>{e(h)}</th>" for h in header) + "</tr></thead><tbody>"
-                            + "".join("<tr>" + "".join(f"<td>{e(_cell(c))}</td>" for c in r) + "</tr>" for r in rows)
-                            + "</tbody></table>")
-            elif kind == "fig":
-                b64 = base64.b64encode(v[1]).decode()
-                body.append(f'<figure><img class="plot" alt="{e(v[2])}" src="data:image/png;base64,{b64}">'
-                            f"<figcaption>{e(v[2])}</figcaption></figure>")
-            elif kind == "sheet":
-                body.append(f'<figure><a href="{e(v[0])}"><img class="sheet" alt="{e(v[1])}" src="{e(v[0])}"></a>'
-                            f"<figcaption>{e(v[1])}</figcaption></figure>")
-            elif kind == "gallery":
-                items, caption = v
-                body.append('<figure><div class="gallery">' + "".join(
-                    f'<a href="{e(p)}"><img class="overlay" loading="eager" alt="{e(alt)}" src="{e(p)}"></a>'
-                    for p, alt in items) + f"</div><figcaption>{e(caption)}</figcaption></figure>")
-        # The check writes how many images decoded into the page (the browser test reads it).
-        check = ("<script>window.addEventListener('load',function(){var im=document.images,n=0;"
-                 "for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0)n++;}"
-                 "var d=document.getElementById('image-check');d.setAttribute('data-loaded',n);"
-                 "d.setAttribute('data-total',im.length);d.textContent=n+' of '+im.length+' images loaded';});"
-                 "</script>")
-        return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{e(title)}</title>"
-                f"<style>{_CSS}</style></head><body>\n" + "\n".join(body)
-                + '\n<footer><span id="image-check" data-loaded="-1" data-total="-1">images not checked</span></footer>'
-                + check + "\n</body></html>\n")
-
-
-_CSS = """
-body{font-family:system-ui,-apple-system,'DejaVu Sans',sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;
-color:#1d232a;line-height:1.45}
-h1{border-bottom:2px solid #006eff}h2{margin-top:1.8em;border-bottom:1px solid #d0d7de}
-table{border-collapse:collapse;margin:0.6em 0;font-size:0.92em}
-th,td{border:1px solid #d0d7de;padding:3px 8px;text-align:right}th{background:#f1f4f8}
-td:first-child,th:first-child{text-align:left}
-img.plot{max-width:100%}figure{margin:1em 0}figcaption{color:#57606a;font-size:0.9em}
-.gallery{display:flex;flex-wrap:wrap;gap:6px}.gallery img{width:280px;height:auto;border:1px solid #d0d7de}
-img.sheet{max-width:100%}code{background:#f1f4f8;padding:0 3px}footer{color:#57606a;margin-top:2em;font-size:0.85em}
-"""
-
-
-def _cell(c: Any) -> str:
-    if c is None:
-        return "-"
-    if isinstance(c, float):
-        if not math.isfinite(c):
-            return "-"
-        return f"{c:.3g}" if abs(c) >= 1e4 or (abs(c) < 1e-2 and c != 0) else f"{c:.2f}"
-    return str(c)
-
-
-_LINK = re.compile(r"\[([^\]]+)\]\(([^)\s]+)\)")
-
-
-def _inline(text: str) -> str:
-    """Markdown `code` spans and [text](relative links) to HTML; everything else escaped."""
-    parts = html.escape(text, quote=False).split("`")
-    out = "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
-    return _LINK.sub(lambda m: f'<a href="{html.escape(m.group(2))}">{m.group(1)}</a>', out)
 
 
 # --- reading the run folder ---------------------------------------------------------------------------
@@ -257,7 +125,12 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         facts.append(f"run `{log['run_id']}`" + (f" ({log['status']})" if log.get("status") not in (None, "running")
                                                  else ""))
     doc.p(", ".join(facts) + ".")
-    summary_at = len(doc.blocks)  # the verdict and the list of missing parts go here at the end
+    summary_at = len(doc.blocks)  # the verdict, the list of missing parts and the progress go here at the end
+
+    # progress first: what the site engineer came for (its own Doc, placed after the summary)
+    prog = Doc()
+    progress = add_progress_section(prog, run, files_dir,
+                                    lambda d, name, png, caption: _figure(d, files_dir, run.root, name, png, caption))
 
     # aligned BIM export
     if export and align and align.get("bim_to_sfm") is not None and bim_mesh_path(run.root).is_file():
@@ -467,9 +340,11 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         lines.append("stages with a result: " + ", ".join(ordered_stages(align["stages"])))
     if fin is not None:
         lines.append(f"fine alignment 2D RMSE mean {fin:.2f} px")
+    if progress["counts"]:
+        lines.append("elements: " + ", ".join(f"{n} {s}" for s, n in progress["counts"].items() if n))
     lines.append("complete: nothing missing" if not missing else "missing: " + "; ".join(missing))
     head.bullets(lines)
-    doc.blocks[summary_at:summary_at] = head.blocks
+    doc.blocks[summary_at:summary_at] = head.blocks + prog.blocks
 
     title = f"BIM-Align report: {run.root.name}"
     with atomic_file(run.report_md) as tmp:
@@ -487,7 +362,7 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     if run.aligned_bim_ply.is_file():
         art.add_file("aligned_bim_ply", run.aligned_bim_ply)
     art.summary = {"missing": missing, "stages": list(ov.stages), "overlay_views": ov.views,
-                   "n_overlays": len(art.overlays), "fine_rmse_px_mean": fin}
+                   "n_overlays": len(art.overlays), "fine_rmse_px_mean": fin, "progress": progress}
     art.wall_s = time.perf_counter() - t0
     return art
 

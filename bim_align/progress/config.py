@@ -80,6 +80,10 @@ class ProgressConfig(StageConfig):
     """Write ``bim_frame/asbuilt.laz`` (needs laspy with a LAZ backend)."""
     write_ifc: bool = True
     """Write ``progress/progress.ifc`` for IFC inputs."""
+    write_glb: bool = True
+    """Write ``progress/elements.glb`` (the BIM coloured by status with the as-built points)."""
+    glb_max_points: int = Field(200_000, ge=0, le=10_000_000)
+    """As-built points in elements.glb at most (a seeded subsample: a viewer needs no more, the report embeds it)."""
 
     @model_validator(mode="after")
     def _ordered(self) -> ProgressConfig:

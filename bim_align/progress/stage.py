@@ -25,6 +25,7 @@ from bim_align.progress.bim_frame import classify_points, write_colmap_in_frame,
 from bim_align.progress.config import ProgressConfig
 from bim_align.progress.elements import element_infos
 from bim_align.progress.frames import sfm_to_bim
+from bim_align.progress.glb import elements_scene, write_elements_glb
 from bim_align.progress.ifc_progress import MapConversion, write_progress_ifc
 from bim_align.progress.records import status_counts, write_elements_csv, write_elements_json
 from bim_align.progress.visibility import DepthLookup
@@ -140,6 +141,13 @@ def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact,
                 name = "progress.ifc" if len(ifc_sources) == 1 else f"progress_{src.stem}.ifc"
                 ifc_info.append({"file": name, **write_progress_ifc(src, tmp / name, res.elements, date,
                                                                     map_conversion)})
+        if cfg.write_glb:
+            # The as-built building where the building stage found one, else the whole dense cloud.
+            pts, pcol = read_ply_points(run.building_ply) if run.building_ply.is_file() else (dense, colors)
+            write_elements_glb(tmp / "elements.glb", elements_scene(
+                mesh.vertices, mesh.faces, mesh.face_element, mesh.element_ids,
+                {e.id: e.status for e in res.elements}, sim3.apply(M, pts) if len(pts) else None, pcol,
+                mesh.metres_per_unit, bim.up_axis, cfg.glb_max_points, cfg.seed))
     t_frame = time.perf_counter()
     with atomic_dir(run.bim_frame_dir) as tmp:
         frame_info = write_bim_frame(run, M, alpha, bim.units, cfg, dense, colors,
@@ -149,6 +157,8 @@ def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact,
     art = Artifact(run_dir=str(run.root))
     art.add_file("elements_json", run.progress_dir / "elements.json")
     art.add_file("elements_csv", run.progress_dir / "elements.csv")
+    if (run.progress_dir / "elements.glb").is_file():
+        art.add_file("elements_glb", run.progress_dir / "elements.glb")
     for item in ifc_info:
         art.add_file(Path(item["file"]).stem, run.progress_dir / item["file"])
     for name in ("asbuilt.laz", "asbuilt.ply", "building.ply", "transform.json"):

@@ -10,6 +10,16 @@ from bim_align.progress.config import ProgressConfig
 
 Status = Literal["built", "not_built", "partial", "deviating", "not_visible"]
 STATUSES: tuple[str, ...] = ("built", "deviating", "partial", "not_built", "not_visible")
+STATUS_COLORS: dict[str, str] = {"built": "#2e9e44", "deviating": "#f08c00", "partial": "#e8c81e",
+                                 "not_built": "#d62828", "not_visible": "#9aa5b1"}
+"""The one colour of each status (pictures, GLB, report tables); elements without a record are light grey."""
+NO_RECORD_COLOR = "#dde3ea"
+
+
+def status_rgb(status: str | None) -> tuple[float, float, float]:
+    """The status colour as RGB in 0-1 (``NO_RECORD_COLOR`` for None or an unknown status)."""
+    h = STATUS_COLORS.get(status or "", NO_RECORD_COLOR).lstrip("#")
+    return tuple(int(h[i:i + 2], 16) / 255.0 for i in (0, 2, 4))  # type: ignore[return-value]
 
 
 class Deviation(BaseModel):
