@@ -160,6 +160,12 @@ def test_alignment_json_merges_stages_keeps_the_inverse_and_a_fresh_init_clears_
     np.testing.assert_allclose(np.asarray(doc["sfm_to_bim"]) @ T2, np.eye(4), atol=1e-12)
     assert confidence_of(doc) == {"level": "high", "score": 0.9, "stage": "coarse"}
     assert confidence_of(doc, "init")["level"] == "low"
+    # a peer stage (ICP, not chained) adds its matrix and confidence; the top-level one stays bim_to_sfm's
+    peer = coarse.model_copy(deep=True)
+    peer.stages = {"icp": T1.tolist()}
+    peer.summary["stages_confidence"] = {"icp": {"level": "low", "score": 0.2}}
+    doc = write_alignment(run, peer, "icp")
+    assert confidence_of(doc)["stage"] == "coarse" and confidence_of(doc, "icp")["level"] == "low"
     doc = write_alignment(run, init, "init", fresh=True)
     assert set(read_alignment(run)["stages"]) == {"init"} and confidence_of(doc)["stage"] == "init"
     assert read_alignment(tmp_path / "missing") is None

@@ -79,7 +79,8 @@ def write_alignment(run: RunFolder, art: AlignmentArtifact, stage: str, fresh: b
     """Write ``art`` (the alignment after ``stage``) into the run's ``alignment.json``; returns the document.
 
     ``fresh`` (the initial stage) starts a new file; otherwise per-stage entries merge into the
-    existing one. The stage's confidence comes from ``art.summary["stages_confidence"][stage]``.
+    existing one. The stage's confidence comes from ``art.summary["stages_confidence"][stage]`` and
+    becomes the top-level one when the stage's matrix is ``bim_to_sfm``.
     """
     doc: dict[str, Any] = {} if fresh else (read_alignment(run) or {})
     new = {"bim_to_sfm": art.bim_to_sfm, "stages": art.stages, "scale": art.scale, "units": art.units,
@@ -93,8 +94,10 @@ def write_alignment(run: RunFolder, art: AlignmentArtifact, stage: str, fresh: b
         else:
             doc[key] = value
     doc["sfm_to_bim"] = _inverse(doc["bim_to_sfm"])
+    # The top-level confidence belongs to bim_to_sfm: a peer stage (ICP not chained) leaves it alone.
     conf = (doc.get("stages_confidence") or {}).get(stage)
-    if conf is not None:
+    current = np.asarray(doc["bim_to_sfm"], np.float64)
+    if conf is not None and np.array_equal(np.asarray((doc.get("stages") or {}).get(stage, []), np.float64), current):
         doc["confidence"] = {**conf, "stage": stage}
     doc.update(extra or {})
     write_json_atomic(run.alignment_json, doc)

@@ -10,11 +10,17 @@ The thresholds live in ``VerifyConfig`` and were calibrated on generator seeds b
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from bim_align.align.config import VerifyConfig
+
+if TYPE_CHECKING:
+    from bim_align.align.verify import Verifier
+    from bim_align.artifacts import AlignmentArtifact
+    from bim_align.cameras import Camera
+    from bim_align.run_folder import RunFolder
 
 
 def assess(terms: Mapping[str, float], cfg: VerifyConfig, margin: float | None = None,
@@ -62,3 +68,51 @@ def up_cosine(T: np.ndarray, init_search: Mapping[str, Any]) -> float | None:
 
     u = sim3.apply_rotation(np.asarray(T, np.float64), np.asarray(bim_up["hypotheses"][0], np.float64)[None])[0]
     return float(u @ np.asarray(sfm_up, np.float64))
+
+
+def stage_verifier(run: RunFolder, cameras: Mapping[str, Camera], V: np.ndarray, F: np.ndarray,
+                    alignment: AlignmentArtifact) -> Verifier | None:
+    """The init stage's yardstick (its config and seed, as recorded in ``init_search``) for this run folder's
+    poses of the BIM mesh ``V``, ``F``; None without a building cloud or cameras."""
+    import open3d as o3d
+
+    from bim_align.align.config import InitConfig
+    from bim_align.align.initial import make_verifier
+
+    if not run.building_ply.is_file() or not cameras:
+        return None
+    A = np.asarray(o3d.io.read_point_cloud(str(run.building_ply)).points, np.float64)
+    if len(A) < 10:
+        return None
+    search = alignment.init_search or {}
+    icfg = InitConfig.model_validate(search["init_config"]) if isinstance(search.get("init_config"), dict) \
+        else InitConfig()
+    return make_verifier(run, cameras, V, F, A, search.get("ground_plane"), icfg, int(search.get("seed", 0)))
+
+
+def stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArtifact, loss: float,
+                      verification: dict) -> dict[str, Any]:
+    """Confidence of a stage after the initial one: its verification ``terms`` at its pose ``T``, its margin
+    over the best distinct initial candidate, the up check; ``loss`` (the photometric loss, when the stage
+    has one) and what the stage did with its result (``verification``) are recorded with it."""
+    from bim_align.align.config import InitConfig
+    from bim_align.align.initial import distinct
+
+    if terms is None:
+        return {"level": "low", "score": None, "margin": None, "terms": {},
+                "reasons": ["not verified: no building cloud or cameras to check the pose against"]}
+    search = alignment.init_search or {}
+    vcfg = InitConfig.model_validate(search["init_config"]).verify if isinstance(search.get("init_config"), dict) \
+        else VerifyConfig()
+    evidence = search.get("evidence") or {}
+    if "centre" not in evidence:
+        return assess(terms, vcfg, None, up_cosine(T, search))
+    centre, scale = np.asarray(evidence["centre"], np.float64), float(evidence["scale"])
+    others = [c.score for c in alignment.init_candidates if getattr(c, "matrix", None) is not None
+              and getattr(c, "rival", True) and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)]
+    margin = float(terms["score"] - max(others)) if others else None
+    conf = assess(terms, vcfg, margin, up_cosine(T, search))
+    if verification.get("rejected_matrix") is not None:  # a fact to report; the start's own checks decide the level
+        conf["reasons"].append("this stage's own result explained the photos worse than its start and was discarded")
+    conf["photometric_loss"] = float(loss) if np.isfinite(loss) else None
+    return conf

@@ -96,8 +96,10 @@ def icp_mesh_to_cloud(vertices: np.ndarray, faces: np.ndarray, cloud: np.ndarray
 def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: IcpConfig,
             run: RunFolder) -> AlignmentArtifact:
     """Stage "icp": ICP with scale from the alignment's current matrix; adds ``stages["icp"]``."""
+    from bim_align.align.confidence import stage_confidence, stage_verifier
     from bim_align.align.initial import _read_points
     from bim_align.io.bim import read_bim
+    from bim_align.io.colmap import read_sparse_model
 
     t0 = time.perf_counter()
     start_key = "init" if "init" in alignment.stages else None
@@ -112,6 +114,13 @@ def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: Alignm
     art.history["icp"] = {**info, "start": start_key or "bim_to_sfm", "chained": cfg.chain,
                           "change": sim3.sim3_difference(T, T_start)}
     art.run_dir = str(run.root)
+    # Verified like every stage (the top-level confidence follows it only when chained).
+    cameras = read_sparse_model(run.sfm_dir).cameras if (run.sfm_dir / "images.bin").is_file() \
+        or (run.sfm_dir / "images.txt").is_file() else {}
+    verifier = stage_verifier(run, cameras, mesh.vertices, mesh.faces, alignment)
+    terms = verifier(T) if verifier is not None else None
+    art.summary = {**art.summary, "stages_confidence": {**(art.summary.get("stages_confidence") or {}),
+                                                        "icp": stage_confidence(terms, T, alignment, float("nan"), {})}}
     write_alignment(run, art, "icp")
     art.add_file("alignment", run.alignment_json)
     last = info["passes"][-1]

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from bim_align.align.alignment_file import write_alignment
+from bim_align.align.confidence import stage_confidence, stage_verifier
 from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import gaussians_from_mesh, transform_points
 from bim_align.align.sim3_torch import decompose_similarity
@@ -256,7 +257,7 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         if mask_dir is None:
             cfg = cfg.model_copy(update={"mask": "none"})
         V, F = load_mesh(bim_mesh_path(bim))
-        verifier = _stage_verifier(run, model.cameras, V, F, alignment)
+        verifier = stage_verifier(run, model.cameras, V, F, alignment)
         T_start = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
         start_terms = verifier(T_start) if verifier is not None else None
         starts = [("start", T_start)] + (_multi_starts(alignment, cfg, verifier) if stage == "coarse" else [])
@@ -317,7 +318,7 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
             "verification": verification["outcome"], "notes": notes,
         }
         stages_conf = dict(alignment.summary.get("stages_confidence") or {})
-        stages_conf[stage] = _stage_confidence(final_terms, T, alignment, out.result.final_loss, verification)
+        stages_conf[stage] = stage_confidence(final_terms, T, alignment, out.result.final_loss, verification)
         art.summary = {**alignment.summary, stage: summary, "stages_confidence": stages_conf,
                        "confidence": stages_conf[stage]["level"]}
         art.wall_s = time.perf_counter() - t0
@@ -326,25 +327,6 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         info.update({"steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
                      "mask": mask_used, "restarts": out.result.restarts})
     return art
-
-
-def _stage_verifier(run: RunFolder, cameras: dict[str, Camera], V: np.ndarray, F: np.ndarray,
-                    alignment: AlignmentArtifact) -> Verifier | None:
-    """The init stage's yardstick (its config and seed, as recorded in ``init_search``) for this run."""
-    from bim_align.align.config import InitConfig
-    from bim_align.align.initial import make_verifier
-
-    if not run.building_ply.is_file() or not cameras:
-        return None
-    import open3d as o3d
-
-    A = np.asarray(o3d.io.read_point_cloud(str(run.building_ply)).points, np.float64)
-    if len(A) < 10:
-        return None
-    search = alignment.init_search or {}
-    icfg = InitConfig.model_validate(search["init_config"]) if isinstance(search.get("init_config"), dict) \
-        else InitConfig()
-    return make_verifier(run, cameras, V, F, A, search.get("ground_plane"), icfg, int(search.get("seed", 0)))
 
 
 def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Verifier | None
@@ -370,33 +352,6 @@ def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Veri
         if len(picked) >= cfg.multi_start_top - 1:
             break
     return picked
-
-
-def _stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArtifact, loss: float,
-                      verification: dict) -> dict[str, Any]:
-    """Confidence of a refinement stage: its verification, its margin over the best distinct init candidate."""
-    from bim_align.align.confidence import assess, up_cosine
-    from bim_align.align.config import InitConfig, VerifyConfig
-    from bim_align.align.initial import distinct
-
-    if terms is None:
-        return {"level": "low", "score": None, "margin": None, "terms": {},
-                "reasons": ["not verified: no building cloud or cameras to check the pose against"]}
-    search = alignment.init_search or {}
-    vcfg = InitConfig.model_validate(search["init_config"]).verify if isinstance(search.get("init_config"), dict) \
-        else VerifyConfig()
-    evidence = search.get("evidence") or {}
-    if "centre" not in evidence:
-        return assess(terms, vcfg, None, up_cosine(T, search))
-    centre, scale = np.asarray(evidence["centre"], np.float64), float(evidence["scale"])
-    others = [c.score for c in alignment.init_candidates if getattr(c, "matrix", None) is not None
-              and getattr(c, "rival", True) and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)]
-    margin = float(terms["score"] - max(others)) if others else None
-    conf = assess(terms, vcfg, margin, up_cosine(T, search))
-    if verification.get("rejected_matrix") is not None:  # a fact to report; the start's own checks decide the level
-        conf["reasons"].append("this stage's own result explained the photos worse than its start and was discarded")
-    conf["photometric_loss"] = float(loss) if np.isfinite(loss) else None
-    return conf
 
 
 def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg: TrainConfig
