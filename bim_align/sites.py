@@ -46,6 +46,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from bim_align import __version__
 from bim_align.errors import BimAlignError, InputError
 from bim_align.io.images import IMAGE_SUFFIXES
+from bim_align.progress.history import StatusChange, status_changes
+from bim_align.progress.records import read_elements_json, status_counts
+from bim_align.progress.status import STATUSES, ElementProgress
 from bim_align.run_folder import write_json_atomic
 
 MCAP_SUFFIXES = {".mcap"}
@@ -773,6 +776,14 @@ class SurveySummary(BaseModel):
     """Stage -> mean 2D RMSE (px), when metrics exist."""
     rmse_cm: dict[str, float] = Field(default_factory=dict)
     """Stage -> mean 3D RMSE (cm), when metrics exist."""
+    survey_date: str | None = None
+    """The survey's date as the progress stage found it (its earliest photo)."""
+    progress: dict[str, int] = Field(default_factory=dict)
+    """Status -> number of BIM elements (``progress/elements.json``); empty without a progress stage."""
+    compared_with: str | None = None
+    """The earlier survey ``changed`` is measured against: the last processed one with progress before it."""
+    changed: list[StatusChange] = Field(default_factory=list)
+    """Elements whose status differs from ``compared_with``'s."""
 
 
 def _read_json(p: Path) -> dict[str, Any]:
@@ -782,10 +793,26 @@ def _read_json(p: Path) -> dict[str, Any]:
         return {}
 
 
+def _progress_records(run_dir: Path) -> tuple[list[ElementProgress], dict[str, Any]] | None:
+    p = run_dir / "progress" / "elements.json"
+    if not p.is_file():
+        return None
+    try:
+        return read_elements_json(p)
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
-    """One row per survey run folder of the site (earlier results stay; this reads them all)."""
+    """One row per survey run folder of the site (earlier results stay; this reads them all).
+
+    With the progress stage's records, each row counts its elements per status and lists those
+    whose status changed since the previous processed survey with records (superseded and failed
+    runs are never the reference).
+    """
     site_dir = registry.site_dir(site_id)
     rows: list[SurveySummary] = []
+    progress: dict[str, list[ElementProgress]] = {}
     for d in sorted(p for p in site_dir.iterdir() if p.is_dir() and not p.name.startswith(".")) \
             if site_dir.is_dir() else []:
         log = _read_json(d / "run.json")
@@ -810,11 +837,16 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
                 if "mean" in (m.get("rmse_cm") or {}):
                     cm[stage] = float(m["rmse_cm"]["mean"])
         ident = _identity(d)
+        prog = _progress_records(d)
+        if prog is not None:
+            progress[d.name] = prog[0]
         rows.append(SurveySummary(
             survey=d.name, status=status, upload=ident.get("survey", d.name), version=int(ident.get("version", 1)),
             completeness=done.get("completeness"), processed_at=done.get("at"),
             images=len(survey["images"]) if isinstance(survey.get("images"), list) else None,
-            scale=float(align["scale"]) if "scale" in align else None, stages=stages, rmse_px=px, rmse_cm=cm))
+            scale=float(align["scale"]) if "scale" in align else None, stages=stages, rmse_px=px, rmse_cm=cm,
+            survey_date=(prog[1].get("survey_date") if prog else None),
+            progress=status_counts(prog[0]) if prog else {}))
     latest: dict[str, int] = {}
     for r in rows:
         if r.status == "processed":
@@ -822,26 +854,66 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
     for r in rows:
         if r.status == "processed" and r.version < latest[r.upload or r.survey]:
             r.status = "superseded"
+    reference: str | None = None
+    for r in rows:
+        if r.survey in progress and reference is not None:
+            r.compared_with = reference
+            r.changed = status_changes(progress[reference], progress[r.survey])
+        if r.status == "processed" and r.survey in progress:
+            reference = r.survey
     return rows
 
 
+MAX_CHANGES_LISTED = 100
+"""Changed elements listed per survey in summary.md at most (summary.json has them all)."""
+
+
 def summary_markdown(site_id: str, rows: list[SurveySummary]) -> str:
-    """A table of a site's surveys: status, images, scale and the final stage's errors."""
+    """A table of a site's surveys: status, images, scale, the final stage's errors, the element
+    counts per status and how many changed; then, per survey, the elements whose status changed."""
     lines = [f"# Site {site_id}: {len(rows)} survey(s)", "",
-             "| survey | status | processed | images | scale | final stage | 2D RMSE (px) | 3D RMSE (cm) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| survey | status | processed | images | scale | final stage | 2D RMSE (px) | 3D RMSE (cm) | "
+             + " | ".join(STATUSES) + " | changed |",
+             "|---|---|---|---|---|---|---|---|" + "---|" * (len(STATUSES) + 1)]
     for r in rows:
         final = next((s for s in ("fine", "coarse", "icp", "init") if s in r.rmse_px), None)
         px = f"{r.rmse_px[final]:.2f}" if final else "-"
         cm = f"{r.rmse_cm[final]:.2f}" if final and final in r.rmse_cm else "-"
         scale = f"{r.scale:.6g}" if r.scale is not None else "-"
+        counts = " | ".join(str(r.progress.get(s, 0)) if r.progress else "-" for s in STATUSES)
+        changed = str(len(r.changed)) if r.compared_with else "-"
         lines.append(f"| {r.survey} | {r.status} | {r.processed_at or '-'} | {r.images if r.images is not None else '-'}"
-                     f" | {scale} | {final or '-'} | {px} | {cm} |")
+                     f" | {scale} | {final or '-'} | {px} | {cm} | {counts} | {changed} |")
+    for r in rows:
+        if not r.compared_with:
+            continue
+        lines += ["", f"## {r.survey}: {len(r.changed)} element(s) changed since {r.compared_with}"]
+        if r.changed:
+            lines += ["", "| element | id | storey | before | after |", "|---|---|---|---|---|"]
+            lines += [f"| {c.name or '-'} | {c.id} | {c.storey or '-'} | {c.before or '(not in the BIM)'} | "
+                      f"{c.after or '(not in the BIM)'} |" for c in r.changed[:MAX_CHANGES_LISTED]]
+            if len(r.changed) > MAX_CHANGES_LISTED:
+                lines.append(f"\n... and {len(r.changed) - MAX_CHANGES_LISTED} more in summary.json.")
     quiet = [r.survey for r in rows if r.completeness == "quiet_time"]
     if quiet:
         lines += ["", f"Taken as complete by quiet time, with no {COMPLETE_MARKER} marker (check they are whole): "
                   + ", ".join(quiet)]
     return "\n".join(lines) + "\n"
+
+
+def progress_table_rows(rows: list[SurveySummary]) -> list[dict[str, Any]]:
+    """Per survey with progress records: its date, the count of each status and how many changed."""
+    return [{"survey": r.survey, "status": r.status, "survey_date": r.survey_date,
+             **{s: r.progress.get(s, 0) for s in STATUSES},
+             "compared_with": r.compared_with, "changed": len(r.changed) if r.compared_with else None}
+            for r in rows if r.progress]
+
+
+def changes_table_rows(rows: list[SurveySummary]) -> list[dict[str, Any]]:
+    """One row per element whose status changed, per survey (the site's table of changes)."""
+    return [{"survey": r.survey, "compared_with": r.compared_with, "element": c.name, "id": c.id,
+             "ifc_class": c.ifc_class, "storey": c.storey, "before": c.before, "after": c.after}
+            for r in rows for c in r.changed]
 
 
 def write_site_summary(registry: SiteRegistry, site_id: str) -> Path:

@@ -1,4 +1,5 @@
-"""Run history in the Prefect UI: report, per-stage tables, overlay links and progress, keyed per site.
+"""Run history in the Prefect UI: report, per-stage tables, overlay links and progress, keyed per site;
+the site's element progress over its surveys (``publish_site_progress``).
 
 Artifact keys are ``<site>-<what>`` (lowercase, dashes), so the UI's Artifacts page lists every
 survey of a site as versions of the same few keys.
@@ -19,7 +20,7 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
-from bim_align.sites import slug
+from bim_align.sites import SurveySummary, changes_table_rows, progress_table_rows, slug
 
 MAX_OVERLAY_LINKS = 12
 
@@ -87,6 +88,22 @@ def publish_run(result: dict[str, Any], run_dir: Path, key: str) -> dict[str, st
                              description=f"overlay {p.name} of run {run_dir.name}")
     if overlays:
         ids["overlays"] = str(len(overlays))
+    return ids
+
+
+def publish_site_progress(site_id: str, rows: list[SurveySummary]) -> dict[str, str]:
+    """The site's progress over time as table artifacts: ``<site>-progress`` (counts per status per
+    survey) and ``<site>-progress-changes`` (every element whose status changed, per survey)."""
+    ids: dict[str, str] = {}
+    counts = progress_table_rows(rows)
+    if counts:
+        ids["progress"] = str(create_table_artifact(counts, key=f"{slug(site_id)}-progress",
+                                                    description=f"elements per status per survey of {site_id}"))
+    changes = changes_table_rows(rows)
+    if changes:
+        ids["changes"] = str(create_table_artifact(
+            changes, key=f"{slug(site_id)}-progress-changes",
+            description=f"elements of {site_id} whose status changed since the previous survey"))
     return ids
 
 

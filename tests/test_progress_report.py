@@ -38,7 +38,7 @@ def test_section_comes_first_with_counts_per_status_and_storey(reported: dict) -
     md = reported["md"]
     assert md.index("## Summary") < md.index("## Progress: what is built") < md.index("## Survey")
     for status, n in {"built": 2, "deviating": 1, "partial": 0, "not_built": 1, "not_visible": 1}.items():
-        assert re.search(rf"^\| {status} \| {n} \|", md, re.M), status
+        assert re.search(rf"^\| {status} \| {n} \|", md, re.MULTILINE), status
     assert "| Level 0 | 2 | 0 | 0 | 1 | 0 | 3 |" in md
     assert "| Level 1 | 0 | 1 | 0 | 0 | 1 | 2 |" in md
     assert "elements: 2 built, 1 deviating, 1 not_built, 1 not_visible" in md
@@ -146,7 +146,7 @@ def test_glb_colours_by_status_with_the_points(tmp_path: Path) -> None:
     scene = trimesh.load(run.progress_dir / "elements.glb")
     statuses = {e[4] for e in ELEMENTS.values()}
     assert set(scene.geometry) == statuses | {"asbuilt"}
-    _, F, fe = element_meshes()
+    _, _, fe = element_meshes()
     for st in statuses:
         g = scene.geometry[st]
         want = [int(STATUS_COLORS[st][i:i + 2], 16) for i in (1, 3, 5)]
