@@ -4,16 +4,22 @@ A thin wrapper: every subcommand calls a library function or a flow. This is the
 ``bim_align`` that reaches ``flows/``, lazily, inside the commands that run a flow, so importing
 the library never imports Prefect. ``run`` resolves the config, checks the output folder and
 preflights every input before it imports Prefect, so a bad value or file is one line in a second
-or two, not a traceback after the API started.
+or two, not a traceback after the API started. While a flow runs, every log line (COLMAP's
+included) goes to the run folder's ``log.txt`` (``bim_align.logs``) and the console shows stage
+progress; the command ends with a short summary table (``bim_align.run_summary``), or the flow's
+result as JSON with ``--json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
+from typing import Any
 
+from bim_align import __version__
 from bim_align.config import PRESET_NAMES, ConfigError
 from bim_align.errors import BimAlignError, InputError
 
@@ -25,6 +31,16 @@ RUN_EPILOG = """exit status:
   2    usage or config error (arguments, an invalid config value, an --out folder that is not a run
        folder); nothing ran
   130  interrupted"""
+SITES_EXAMPLE = """\
+# sites.yaml (paths relative to this file; docs/SERVICE.md has every field)
+runs_root: runs                  # run folders: runs/<site>/<survey>/
+nightly_cron: "0 2 * * *"
+sites:
+  tower-a:
+    bim: [models/tower-a.ifc]
+    survey_root: uploads/tower-a   # each sub-folder is one survey; write .complete when uploaded
+    preset: default
+    config: configs/tower-a.yaml   # optional config overrides"""
 
 
 class UsageError(BimAlignError):
@@ -34,14 +50,74 @@ class UsageError(BimAlignError):
 def _add_common(p: argparse.ArgumentParser, default_preset: str = "default") -> None:
     p.add_argument("--preset", choices=PRESET_NAMES, default=default_preset, help="named config preset")
     p.add_argument("--config", type=Path, default=None, help="YAML/JSON file of config overrides")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override one config field (repeatable; VALUE is YAML, e.g. --set fine.iterations=3000 "
+                        "--set bim.units=mm); applied after --config and validated the same way")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device")
+
+
+def _add_output(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true",
+                   help="print the flow's full result as JSON instead of the summary table")
+
+
+_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
+def parse_sets(items: list[str]) -> dict[str, Any]:
+    """``["fine.iterations=3000", "bim.exclude_ids=[a, b]"]`` -> nested overrides; values parsed as YAML.
+
+    Raises ``UsageError`` (one line naming the item) when an item is not ``dotted.path=value``; the
+    values themselves are checked by the config validation, like a --config file's."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, eq, raw = item.partition("=")
+        parts = key.strip().split(".")
+        if not eq or not all(p.strip() for p in parts):
+            raise UsageError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. --set fine.iterations=3000")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError as e:
+            raise UsageError(f"--set {item!r}: the value does not parse as YAML ({' '.join(str(e).split())})") from e
+        if isinstance(value, str) and _FLOAT.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e-3 as a string; on a command line it is a number
+        node = out
+        for p in parts[:-1]:
+            nxt = node.setdefault(p.strip(), {})
+            if not isinstance(nxt, dict):
+                raise UsageError(f"--set {item!r}: {p.strip()} was already set to a value, not a section")
+            node = nxt
+        node[parts[-1].strip()] = value
+    return out
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The --config file's overrides with --set on top (None when neither was given)."""
+    from bim_align.config import _deep_merge, load_overrides
+
+    sets = parse_sets(args.sets)
+    if args.config is None:
+        return sets or None
+    return _deep_merge(load_overrides(args.config), sets)
+
+
+def _finish(run_dir: Path, result: Any, as_json: bool) -> None:
+    """The end of a flow command: the summary table (or, with --json, the flow's result)."""
+    from bim_align.run_summary import summary_lines
+
+    if as_json:
+        print(json.dumps(result, indent=2, default=str))
+        return
+    print("\n".join(summary_lines(run_dir)))
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from bim_align.config import resolve_config
     from bim_align.synthetic.generate import generate_survey
 
-    cfg = resolve_config(args.preset, args.config)
+    cfg = resolve_config(args.preset, args.config, parse_sets(args.sets) or None)
     info = generate_survey(args.out, seed=args.seed, cfg=cfg.synth, preset=args.preset)
     print(json.dumps(info, indent=2, default=str))
     return 0
@@ -82,48 +158,55 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if (args.images is None) == (args.mcap is None):
         raise UsageError("give exactly one of --images DIR or --mcap FILE")
-    cfg = resolve_config(args.preset, args.config)
+    sets = parse_sets(args.sets)
+    cfg = resolve_config(args.preset, args.config, sets or None)
     _check_out(args.out, [args.images, args.mcap, *args.bim, args.correspondences, args.config])
     report = preflight(args.bim, cfg, images=args.images, mcap=args.mcap, correspondences=args.correspondences)
     for w in report.warnings:
         print(f"bim-align run: warning: {w}", file=sys.stderr)
 
+    from bim_align.logs import LOG_NAME, run_logging
     from flows.survey import survey_flow  # imports Prefect: only once the inputs are known to be usable
 
     try:
-        result = survey_flow(
-            images=str(args.images) if args.images else None,
-            mcap=str(args.mcap) if args.mcap else None,
-            bim=[str(b) for b in args.bim],
-            out=str(args.out),
-            preset=args.preset,
-            config_file=str(args.config) if args.config else None,
-            correspondences=str(args.correspondences) if args.correspondences else None,
-            device=args.device,
-        )
+        with run_logging(args.out):
+            result = survey_flow(
+                images=str(args.images) if args.images else None,
+                mcap=str(args.mcap) if args.mcap else None,
+                bim=[str(b) for b in args.bim],
+                out=str(args.out),
+                preset=args.preset,
+                config_file=str(args.config) if args.config else None,
+                correspondences=str(args.correspondences) if args.correspondences else None,
+                device=args.device,
+                **({"overrides": sets} if sets else {}),
+            )
     except BimAlignError:
         raise
-    except Exception as e:  # noqa: BLE001 - the flow's log has the traceback; the command says it in one line
-        print(f"bim-align run: error: the run failed: {type(e).__name__}: {e} (see {args.out / 'run.json'} and the "
-              "log above)", file=sys.stderr)
+    except Exception as e:  # noqa: BLE001 - log.txt has the traceback; the command says it in one line
+        print(f"bim-align run: error: the run failed: {type(e).__name__}: {e} (see {args.out / 'run.json'} and "
+              f"{args.out / LOG_NAME})", file=sys.stderr)
         code = _exit_code(args.out, finished=False)
         return code if code != EXIT_OK else EXIT_FAILED
-    print(json.dumps(result, indent=2, default=str))
+    _finish(args.out, result, args.json)
     return _exit_code(args.out, finished=True)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from bim_align.config import load_overrides, resolve_config
+    from bim_align.config import resolve_config
 
-    resolve_config(args.preset, args.config)  # config errors before Prefect starts
-    overrides = load_overrides(args.config) if args.config else None
+    overrides = _overrides(args)
+    resolve_config(args.preset, args.config, parse_sets(args.sets) or None)  # config errors before Prefect starts
 
+    from bim_align.logs import run_logging
     from flows.survey import demo_flow
 
-    result = demo_flow(out=str(args.out), preset=args.preset, seed=args.seed, device=args.device,
-                       overrides=overrides)
-    print(json.dumps(result, indent=2, default=str))
-    return 0
+    run_dir = args.out / "run"
+    with run_logging(run_dir):
+        result = demo_flow(out=str(args.out), preset=args.preset, seed=args.seed, device=args.device,
+                           overrides=overrides)
+    _finish(run_dir, result, args.json)
+    return EXIT_OK
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -146,6 +229,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    if not args.sites.is_file():  # the one usage error with more than a line: the example is the fix
+        print(f"bim-align serve: error: no site registry at {args.sites}; write one like this (or pass --sites "
+              "FILE):", file=sys.stderr)
+        print(SITES_EXAMPLE, file=sys.stderr)
+        return EXIT_USAGE
     from flows.serve import serve
 
     serve(sites_file=args.sites, watch=not args.no_watch)
@@ -154,12 +242,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="bim-align", description="Automatic BIM-to-as-built alignment from UAV photos.")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="generate a synthetic survey and align it end to end")
     p.add_argument("--out", type=Path, default=Path("demo-out"))
     p.add_argument("--seed", type=int, default=0)
     _add_common(p, default_preset="quick")
+    _add_output(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="align a BIM to a photo survey", epilog=RUN_EPILOG,
@@ -170,6 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--correspondences", type=Path, default=None, help="annotated correspondences (evaluation)")
     _add_common(p)
+    _add_output(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("evaluate", help="compute metrics.json for a finished run")

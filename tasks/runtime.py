@@ -356,6 +356,9 @@ def parent_bound_command(module: str, *args: str) -> list[str]:
 def _child(target: str, args: tuple, kwargs: dict, conn: Any, with_progress: bool, parent_pid: int = 0) -> None:
     if parent_pid:
         _exit_with_parent(parent_pid)
+    from bim_align.logs import redirect_native_output
+
+    redirect_native_output()  # glog/COLMAP and other native output into the run's log.txt, off the console
     try:
         if with_progress:
             def progress(step: int, total: int, info: dict[str, Any] | None = None) -> None:
