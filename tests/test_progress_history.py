@@ -106,7 +106,7 @@ def test_table_rows_for_the_site_artifacts(site) -> None:
 
 
 def test_publish_site_progress_creates_the_two_tables(site, monkeypatch: pytest.MonkeyPatch) -> None:
-    import flows.history as history
+    from flows import history
 
     made: dict[str, list] = {}
 
