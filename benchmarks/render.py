@@ -32,10 +32,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bim_align.render import DEFAULT_OPTIONS, cpu_kernels, render_dense, render_torch  # noqa: E402
-from bim_align.render.demo_scene import building_gaussians, drone_camera  # noqa: E402
-from bim_align.render.projection import project_c, view_colors  # noqa: E402
-from bim_align.render.rasterize import auto_tile_size, composite_c  # noqa: E402
+from bim_align.render import DEFAULT_OPTIONS, cpu_kernels, render_dense, render_torch
+from bim_align.render.demo_scene import building_gaussians, drone_camera
+from bim_align.render.projection import project_c, view_colors
+from bim_align.render.rasterize import auto_tile_size, composite_c
 
 # Idealised flops: per contribution (quadratic form 8, exp ~10, alpha/transmittance 4, 4-channel
 # blend 8) and per projected Gaussian (quaternion, 3x3 products, 2x2 inverse, box).
@@ -120,7 +120,7 @@ def bench_case(fn, scene, vm, K, w, h, reps: int, warm: bool = True) -> dict:
     f_wall, f_cpu = _timed(fwd, reps, warm)
     b_wall, b_cpu = _timed(fwd_bwd, reps, warm)
     peak = (_rss_kib("VmHWM") - base) / 1024 if ok else float("nan")
-    return dict(f_wall=f_wall, f_cpu=f_cpu, b_wall=b_wall, b_cpu=b_cpu, peak_mb=peak)
+    return {"f_wall": f_wall, "f_cpu": f_cpu, "b_wall": b_wall, "b_cpu": b_cpu, "peak_mb": peak}
 
 
 def run_case(n: int, w: int, h: int, impl: str, reps: int, threads: int) -> dict:
@@ -162,7 +162,7 @@ def main() -> None:
     dense = {c for c in args.dense.split(",") if c}
     tiles = {c for c in args.tiles.split(",") if c}
     flops = peak_flops(args.threads)
-    print(f"# {dt.datetime.now(dt.timezone.utc):%Y-%m-%d %H:%M} UTC, {os.cpu_count()} CPUs, load avg "
+    print(f"# {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC, {os.cpu_count()} CPUs, load avg "
           f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}, C workers {args.threads}, torch threads 1, "
           f"peak {flops / 1e9:.0f} GFLOP/s (sgemm x threads), torch {torch.__version__}; one process per row")
     print(f"{'N':>7} {'res':>8} {'impl':>6} | {'fwd ms':>7} {'cpu':>6} | {'f+b ms':>7} {'cpu':>6} | {'peak MB':>7} | "

@@ -25,7 +25,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         import torch
 
         has_cuda = torch.cuda.is_available()
-    except Exception:  # pragma: no cover
+    except Exception:  # noqa: BLE001 - a broken torch install only loses the CUDA tests  # pragma: no cover
         has_cuda = False
     skip_cuda = pytest.mark.skip(reason="needs a CUDA GPU")
     for item in items:

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 import pytest
+import torch
 
 from bim_align.artifacts import ReconstructionArtifact
 from bim_align.cameras import Camera

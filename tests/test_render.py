@@ -156,7 +156,7 @@ def test_pixel_centre_convention():
     K = torch.tensor([[[50.0, 0, 10.5], [0, 50.0, 20.5], [0, 0, 1]]])
     vm = torch.eye(4)[None]
     means = torch.tensor([[0.0, 0.0, 5.0]])
-    rgb, inv_depth, alpha = render(means, torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.08),
+    _rgb, inv_depth, alpha = render(means, torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.08),
                                    torch.tensor([0.9]), torch.ones(1, 3), vm, K, 32, 40, backend="torch")
     a = alpha[0]
     assert divmod(int(a.argmax()), 32) == (20, 10)

@@ -60,19 +60,17 @@ def test_atomic_outputs_survive_a_failed_stage(tmp_path):
     target = tmp_path / "sfm"
     with atomic_dir(target) as d:
         (d / "model.bin").write_text("good")
-    with pytest.raises(RuntimeError):
-        with atomic_dir(target) as d:
-            (d / "model.bin").write_text("half-written")
-            raise RuntimeError("mapper crashed")
+    with pytest.raises(RuntimeError), atomic_dir(target) as d:
+        (d / "model.bin").write_text("half-written")
+        raise RuntimeError("mapper crashed")
     assert (target / "model.bin").read_text() == "good"
     assert [p.name for p in tmp_path.iterdir()] == ["sfm"]
     f = tmp_path / "a.json"
     with atomic_file(f) as t:
         t.write_text("1")
-    with pytest.raises(ValueError):
-        with atomic_file(f) as t:
-            t.write_text("2")
-            raise ValueError
+    with pytest.raises(ValueError), atomic_file(f) as t:
+        t.write_text("2")
+        raise ValueError
     assert f.read_text() == "1"
 
 
@@ -83,9 +81,8 @@ def test_run_json_records_stages(tmp_path):
     run.start(preset("quick"), device="cpu")
     with run.stage("sfm") as info:
         info["registered"] = 5
-    with pytest.raises(KeyError):
-        with run.stage("dense"):
-            raise KeyError("x")
+    with pytest.raises(KeyError), run.stage("dense"):
+        raise KeyError("x")
     log = run.read_log()
     assert log["config"]["preset"] == "quick" and log["seed"] == 0 and log["device"] == "cpu"
     assert log["stages"]["sfm"]["status"] == "ok" and log["stages"]["sfm"]["registered"] == 5

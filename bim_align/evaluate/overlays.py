@@ -83,7 +83,7 @@ def label(img: np.ndarray, text: str, color: tuple[int, int, int] = (255, 255, 2
     """Write ``text`` in the top-left corner on a dark box, scaled to the image size."""
     out = img.copy()
     scale = max(0.4, img.shape[1] / 900)
-    th = max(1, int(round(scale * 1.5)))
+    th = max(1, round(scale * 1.5))
     (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, th)
     cv2.rectangle(out, (0, 0), (w + 10, h + base + 10), (0, 0, 0), -1)
     cv2.putText(out, text, (5, h + 5), cv2.FONT_HERSHEY_SIMPLEX, scale, color, th, cv2.LINE_AA)
@@ -170,7 +170,7 @@ def write_overlays(run_dir: str | Path, cfg: EvaluateConfig | None = None,
         return res
     try:
         model = read_sparse_model(run.sfm_dir)
-    except Exception as e:  # a partial run: say why instead of failing the report
+    except Exception as e:  # noqa: BLE001 - a partial run: say why instead of failing the report
         res.missing.append(f"SfM model unreadable ({e}): no overlays")
         return res
     mesh = trimesh.load(mesh_path, force="mesh", process=False)
@@ -226,7 +226,7 @@ def contact_sheet(photos: dict[str, np.ndarray], drawn: dict[str, dict[str, np.n
     """Grid with one column per view and one row for the photo then each stage (paper Figure 2)."""
     rows = [("photo", photos)] + [(s, drawn[s]) for s in drawn]
     tw = min(tile_width, min(photos[v].shape[1] for v in views))
-    th = max(int(round(tw * photos[v].shape[0] / photos[v].shape[1])) for v in views)
+    th = max(round(tw * photos[v].shape[0] / photos[v].shape[1]) for v in views)
     gap = 4
     H = len(rows) * th + (len(rows) + 1) * gap
     W = len(views) * tw + (len(views) + 1) * gap
@@ -234,7 +234,7 @@ def contact_sheet(photos: dict[str, np.ndarray], drawn: dict[str, dict[str, np.n
     for r, (stage, imgs) in enumerate(rows):
         for c, v in enumerate(views):
             img = imgs[v]
-            h = int(round(tw * img.shape[0] / img.shape[1]))
+            h = round(tw * img.shape[0] / img.shape[1])
             tile = cv2.resize(img, (tw, h), interpolation=cv2.INTER_AREA)
             if c == 0:
                 tile = label(tile, stage, STAGE_COLORS_BGR.get(stage, (255, 255, 255)))

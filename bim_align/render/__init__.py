@@ -42,8 +42,19 @@ from .torch_backend import render_torch
 
 Backend = Literal["auto", "torch", "gsplat"]
 
-__all__ = ["render", "render_torch", "render_gsplat", "render_dense", "gsplat_available", "resolve_backend",
-           "set_render_threads", "get_render_threads", "RasterOptions", "DEFAULT_OPTIONS", "SMOOTH_OPTIONS"]
+__all__ = [
+    "DEFAULT_OPTIONS",
+    "SMOOTH_OPTIONS",
+    "RasterOptions",
+    "get_render_threads",
+    "gsplat_available",
+    "render",
+    "render_dense",
+    "render_gsplat",
+    "render_torch",
+    "resolve_backend",
+    "set_render_threads",
+]
 
 
 def resolve_backend(backend: Backend, device: torch.device | str) -> str:
@@ -69,7 +80,7 @@ def render(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opaci
     is [C,3] (default black). ``tile_size`` None picks one per resolution. See the module docstring.
     """
     which = resolve_backend(backend, means.device)
-    kw = dict(backgrounds=backgrounds, sh_degree=sh_degree, near=near, tile_size=tile_size)
+    kw = {"backgrounds": backgrounds, "sh_degree": sh_degree, "near": near, "tile_size": tile_size}
     if which == "gsplat":
         return render_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kw)
     return render_torch(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kw)

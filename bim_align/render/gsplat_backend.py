@@ -19,7 +19,7 @@ def gsplat_available() -> bool:
         return False
     try:
         import gsplat  # noqa: F401
-    except Exception:
+    except Exception:  # noqa: BLE001 - a gsplat that fails to import for any reason is not available
         return False
     return True
 

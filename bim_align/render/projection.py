@@ -6,6 +6,7 @@ compositing, so autograd handles its backward.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -152,7 +153,7 @@ class _CProject(torch.autograd.Function):
 def _parts(n: int, k: int) -> list[tuple[int, int]]:
     k = max(1, min(k, n // 4096 or 1))
     cuts = [n * i // k for i in range(k + 1)]
-    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
+    return [(a, b) for a, b in itertools.pairwise(cuts)]
 
 
 def _run_parts(fn, jobs: list[tuple]) -> None:

@@ -18,6 +18,7 @@ the torch version serves other devices and machines without a C compiler.
 from __future__ import annotations
 
 import ctypes
+import itertools
 from dataclasses import dataclass
 
 import torch
@@ -129,7 +130,7 @@ def _quad(mu: torch.Tensor, conic: torch.Tensor) -> torch.Tensor:
 class _Round:
     """Alphas, weights and the transmittance update of one round; shared by forward and backward."""
 
-    __slots__ = ("alpha", "oG", "t_incl", "t_excl", "w", "keep", "log1m")
+    __slots__ = ("alpha", "keep", "log1m", "oG", "t_excl", "t_incl", "w")
 
     def __init__(self, neg_q: torch.Tensor, o: torch.Tensor, basis: torch.Tensor, base: torch.Tensor,
                  opts: RasterOptions) -> None:
@@ -337,7 +338,7 @@ def _ranges(tile_start: torch.Tensor, parts: int) -> list[tuple[int, int]]:
         return [(0, ntiles)]
     targets = torch.linspace(0, total, parts + 1, dtype=torch.float64)[1:-1].to(tile_start.dtype)
     cuts = [0, *torch.searchsorted(tile_start, targets).tolist(), ntiles]
-    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    return [(a, b) for a, b in itertools.pairwise(cuts) if b > a]
 
 
 def _run(fn, jobs: list[tuple]) -> None:

@@ -15,7 +15,7 @@ _C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325
 
 def sh_degree_from_coeffs(k: int) -> int:
     """Largest degree whose (d+1)^2 coefficients fit in ``k``."""
-    d = int(math.isqrt(k)) - 1
+    d = math.isqrt(k) - 1
     if d < 0 or d > 3:
         raise ValueError(f"SH colours need 1..16 coefficients per channel, got {k}")
     return d

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 
+from . import cpu_kernels
 from .options import DEFAULT_OPTIONS, RasterOptions
 from .projection import project, project_c, view_colors
 from .rasterize import auto_tile_size, composite, composite_c
-from . import cpu_kernels
 
 
 def check_inputs(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
