@@ -84,9 +84,13 @@ class RunLogHandler(logging.Handler):
 
 
 class _ConsoleFilter(logging.Filter):
-    """The console gets INFO and above, without the libraries' chatter (``_QUIET``) below WARNING."""
+    """The console gets INFO and above, without the libraries' chatter (``_QUIET``) below WARNING and
+    without tracebacks."""
 
     def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info or record.exc_text:
+            # the traceback is in log.txt already (its handler runs first); the console keeps the message
+            record.exc_info, record.exc_text = None, None
         if record.levelno >= logging.WARNING:
             return True
         quiet = any(record.name == n or record.name.startswith(n + ".") for n in _QUIET)
@@ -115,7 +119,7 @@ def run_logging(run_dir: str | Path) -> Iterator[RunLogHandler]:
     attached = []
     for t in targets:
         if handler not in t.handlers and (t is root or not t.propagate):
-            t.addHandler(handler)
+            t.handlers.insert(0, handler)  # before the console's filter drops the traceback
             attached.append(t)
     chatty = {n: logging.getLogger(n).level for n in _CHATTY}
     for n in _CHATTY:  # one line per API request would bury the run's own lines

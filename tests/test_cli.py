@@ -155,6 +155,31 @@ def test_run_log_waits_for_the_run_folder_then_keeps_every_line(tmp_path):
     assert "after the command" not in (run / LOG_NAME).read_text()
 
 
+def test_tracebacks_go_to_the_log_file_and_only_the_message_to_the_console(tmp_path):
+    run = tmp_path / "out"
+    run.mkdir()
+    (run / "run.json").write_text("{}")
+    console = logging.StreamHandler(sys.stderr)
+    root = logging.getLogger()
+    root.addHandler(console)
+    seen: list[logging.LogRecord] = []
+    console.emit = seen.append  # what reaches the console, after its filters
+    try:
+        with run_logging(run):
+            try:
+                raise ValueError("the stage broke")
+            except ValueError:
+                logging.getLogger("prefect.flow_runs").exception("Encountered exception during execution")
+            logging.getLogger("bim_align.align.trainer").info("step 10/250")  # library chatter: file only
+    finally:
+        root.removeHandler(console)
+    assert [r.getMessage() for r in seen] == ["Encountered exception during execution"]
+    assert seen[0].exc_info is None
+    text = (run / LOG_NAME).read_text()
+    assert "Traceback (most recent call last)" in text and "ValueError: the stage broke" in text
+    assert "step 10/250" in text
+
+
 def test_run_log_is_not_created_when_the_folder_was_never_claimed(tmp_path):
     with run_logging(tmp_path / "refused"):
         logging.getLogger("bim_align.test").warning("an early line")
