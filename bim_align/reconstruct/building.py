@@ -4,6 +4,15 @@ Every tolerance is a multiple of the cloud's own median neighbour spacing. The g
 RANSAC plane whose normal, turned towards the cameras, agrees with the cameras' mean "up" (image
 up, i.e. -y of the camera) and that has the rest of the scene above it; a facade plane also has
 the cameras on one side but the building behind it, so it is not taken for the ground.
+
+Site clutter (issue 14): DBSCAN alone keeps whatever touches the building (containers and huts
+against a facade, heaps, the ground at the wall base) and loses facade pieces that MVS split off.
+With a ground plane, the clusters are therefore looked at from above (``footprint_filter``): the
+building's footprint is the set of grid cells whose points rise to at least ``FOOTPRINT_TALL_FRACTION``
+of the main cluster's height, closed and hole-filled (a textureless roof has points only on its
+parapet), small components dropped (a crane mast). Every clustered point over that footprint is kept
+(facade pieces of other clusters come back), every point beside it is dropped (low clutter). On the
+zoo tuning sites 0 and 1 the main cluster held 7.6 % / 3.3 % container points and 3 % ground.
 """
 
 from __future__ import annotations
@@ -100,6 +109,85 @@ def smooth_to_local_planes(P: np.ndarray, k: int, max_residual: float) -> tuple[
     return (P - res[:, None] * normal)[keep], keep
 
 
+FOOTPRINT_CELL_FACTOR = 2.0
+"""Footprint grid cell, in median spacings (the grid must resolve a scaffold's 0.6 m gap to the wall)."""
+FOOTPRINT_TALL_FRACTION = 0.5
+"""Wall cells rise from below this fraction of the main cluster's height to above it; roof cells hold
+only points above it (containers, huts and cars stay below; a crane jib has no wall cells)."""
+FOOTPRINT_WALL_FILL = 0.25
+"""A wall cell has points in at least this fraction of its height bins: a scaffold's open tubes and a
+crane mast's lattice have far fewer (zoo tuning sites 0, 1: wall cells up to 0.35-0.46, scaffold 0.2)."""
+FOOTPRINT_MIN_COMPONENT = 0.15
+"""Footprint components smaller than this fraction of the largest one are dropped (a crane jib or mast)."""
+ROOF_MAX_FRACTION = 1.25
+"""Roof cells and kept points lie at most this multiple of the main cluster's height above the ground
+(a crane jib higher up is not roof; a roof plant room is lower)."""
+OTHER_CLUSTER_OVER = 0.8
+"""Share of a non-main cluster's points over the footprint for it to join the building."""
+
+
+def ground_frame(plane: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(uv [N,2] coordinates in the ground plane, h [N] height above it) for a unit-normal plane."""
+    n = np.asarray(plane[:3], np.float64)
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    return np.c_[points @ e1, points @ e2], points @ n + plane[3]
+
+
+def footprint_filter(uv: np.ndarray, h: np.ndarray, labels: np.ndarray, main: int, cell: float,
+                     tall_fraction: float = FOOTPRINT_TALL_FRACTION, wall_fill: float = FOOTPRINT_WALL_FILL,
+                     min_component: float = FOOTPRINT_MIN_COMPONENT) -> tuple[np.ndarray, dict]:
+    """Points (of any cluster, ``labels >= 0``) that stand over the building's footprint.
+
+    ``uv``/``h`` are ground-plane coordinates and heights, ``labels`` the DBSCAN labels and ``main``
+    the largest cluster's label. The footprint is made of wall cells (points from low to high, densely
+    stacked) and roof cells (only high points), closed, hole-filled (a textureless roof has points on
+    its parapet only) and kept per component when it is large and has walls. Returns (keep, info).
+    """
+    from scipy import ndimage
+
+    clustered = labels >= 0
+    H = float(np.percentile(h[labels == main], 98))
+    ij = np.clip(np.floor((uv - uv[clustered].min(0)) / cell).astype(np.int64) + 2, 0, None)
+    shape = tuple(int(x) for x in ij[clustered].max(0) + 3)
+    inside = clustered & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1])
+    ci, cj, hi = ij[inside, 0], ij[inside, 1], h[inside]
+    hmax = np.full(shape, -np.inf)
+    hmin = np.full(shape, np.inf)
+    np.maximum.at(hmax, (ci, cj), hi)
+    np.minimum.at(hmin, (ci, cj), hi)
+    # distinct height bins per cell: how densely the column is stacked
+    bins = np.unique(np.c_[ci, cj, np.floor(hi / cell).astype(np.int64)], axis=0)
+    nbins = np.zeros(shape)
+    np.add.at(nbins, (bins[:, 0], bins[:, 1]), 1)
+    span = np.maximum(hmax - hmin, 0)
+    cut = tall_fraction * H
+    wall = (hmax >= cut) & (hmin <= cut) & (nbins >= wall_fill * np.maximum(1, np.ceil(span / cell)))
+    top = ROOF_MAX_FRACTION * H
+    roof = np.isfinite(hmin) & (hmin > cut) & (hmax <= top)
+    ring = ndimage.generate_binary_structure(2, 2)
+    foot = ndimage.binary_fill_holes(ndimage.binary_closing(wall | roof, ring, border_value=0))
+    comp, n = ndimage.label(foot, ring)
+    if n:
+        area = np.bincount(comp.ravel(), minlength=n + 1)
+        walls = np.bincount(comp[wall], minlength=n + 1)
+        area[0] = walls[0] = 0
+        ok = (area >= min_component * area.max()) & (walls >= 0.1 * walls.max())
+        foot = ok[comp]
+    # One cell of slack: a wall's points straddle the cell boundary.
+    foot = ndimage.binary_dilation(foot, ring)
+    over = np.zeros(len(h), bool)
+    over[inside] = foot[ci, cj]
+    # Another cluster joins only when nearly all of it stands over the footprint (a facade piece MVS
+    # split off); a crane whose jib crosses the roof does not.
+    share = np.bincount(labels[over], minlength=labels.max() + 1) / np.maximum(1, np.bincount(labels[clustered]))
+    keep = over & (h <= top) & ((labels == main) | (share[np.maximum(labels, 0)] >= OTHER_CLUSTER_OVER))
+    return keep, {"footprint_cells": int(foot.sum()), "footprint_cell": float(cell), "building_height": H,
+                  "footprint_components": int(n), "wall_cells": int(wall.sum()), "roof_cells": int(roof.sum())}
+
+
 @dataclass
 class BuildingSegmentation:
     points: np.ndarray
@@ -152,6 +240,13 @@ def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotation
     sizes = np.bincount(valid)
     order = np.argsort(-sizes)
     sel = labels == int(order[0])
+    foot_info: dict = {}
+    if plane is not None and getattr(cfg, "footprint_filter", True):
+        uv, h = ground_frame(plane, Pk)
+        sel, foot_info = footprint_filter(uv, h, labels, int(order[0]),
+                                          getattr(cfg, "footprint_cell_factor", FOOTPRINT_CELL_FACTOR) * spacing)
+        foot_info["main_cluster_dropped"] = int(((labels == int(order[0])) & ~sel).sum())
+        foot_info["other_clusters_added"] = int(((labels != int(order[0])) & sel).sum())
     Pb, Cb = Pk[sel], Ck[sel]
     n_smooth_dropped = 0
     if cfg.smooth_neighbors > 3 and len(Pb) > cfg.smooth_neighbors:
@@ -165,7 +260,7 @@ def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotation
         "ground_points_removed": int((~keep).sum()), "noise_points": int((labels < 0).sum()),
         "building_points": len(Pb), "building_fraction": float(sel.sum() / max(1, keep.sum())),
         "smoothing_dropped": n_smooth_dropped,
-        "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), **ground_info,
+        "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), **ground_info, **foot_info,
     }
     return BuildingSegmentation(Pb, Cb, plane, float(eps), [int(x) for x in sizes[order]], info)
 
