@@ -182,3 +182,26 @@ def test_storey_rows_keep_order_and_unassigned() -> None:
     recs[0] = recs[0].model_copy(update={"storey": None})
     rows = storey_rows(recs)
     assert [r[0] for r in rows] == ["-", "Level 0", "Level 1"] and sum(r[-1] for r in rows) == len(recs)
+
+
+def test_bim_up_declared_or_from_the_ground_plane() -> None:
+    from bim_align.artifacts import BuildingCloudArtifact
+    from bim_align.progress.stage import bim_up
+
+    R = trimesh.transformations.rotation_matrix(0.7, [1.0, 2.0, 0.5])[:3, :3]
+    M = np.eye(4)
+    M[:3, :3] = 2.0 * R.T  # SfM -> BIM: the SfM frame is the BIM frame turned by R
+    n_sfm = R @ np.array([0.0, 1.0, 0.0])  # the ground's normal, seen in the SfM frame
+    building = BuildingCloudArtifact(run_dir="/nowhere", n_points=1, eps=0.1, ground_plane=[*n_sfm.tolist(), 0.3])
+    assert np.allclose(bim_up(None, M, building), [0.0, 1.0, 0.0])
+    assert bim_up("z", M, building) == [0.0, 0.0, 1.0] and bim_up(None, M, None) is None
+
+
+def test_a_y_up_bim_renders_as_its_z_up_twin() -> None:
+    bim = _bim()
+    to_y = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # z -> y, y -> -z
+    a = render_faces(bim.vertices, bim.faces, PLAN, "z", width=200)
+    b = render_faces(bim.vertices @ to_y.T, bim.faces, PLAN, [0.0, 1.0, 0.0], width=200)
+    assert a.face.shape == b.face.shape
+    agree = (bim.face_element[np.maximum(a.face, 0)] == bim.face_element[np.maximum(b.face, 0)]) | (a.face < 0)
+    assert agree.mean() > 0.99

@@ -50,7 +50,8 @@ class BimFaces:
     faces: np.ndarray
     face_element: np.ndarray
     element_ids: list[str]
-    up_axis: str | None
+    up_axis: str | list[float] | None
+    """The BIM's up: an axis name or a vector in BIM axes (the progress stage's ``bim_up``)."""
     units: str | None
 
 
@@ -215,6 +216,8 @@ def add_progress_section(doc: Doc, run: RunFolder, files_dir: Path, figure: Any)
         doc.p("`bim/elements.json` does not match `bim/mesh.npz`: no pictures of the progress (re-run load-bim).")
         notes.append("bim/ inconsistent: no progress pictures")
     else:
+        if isinstance(meta.get("bim_up"), list) and len(meta["bim_up"]) == 3:
+            bim.up_axis = [float(x) for x in meta["bim_up"]]
         tol_dev = tol.get("deviation") if isinstance(tol.get("deviation"), (int, float)) else None
         captions = {"progress_plan.png": "Plan view of the BIM coloured by status",
                     "progress_oblique_sw.png": "Oblique view (south-west) coloured by status",

@@ -15,14 +15,14 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from bim_align.io.bim import axis_vector
 from bim_align.progress.status import STATUSES, status_rgb
+from bim_align.progress.views import up_vector
 from bim_align.run_folder import atomic_file
 
 
-def up_to_y(up_axis: str | None) -> np.ndarray:
-    """3x3 rotation taking the BIM's up axis onto +Y (glTF's up)."""
-    a = axis_vector(up_axis or "z")
+def up_to_y(up_axis: str | Sequence[float] | np.ndarray | None) -> np.ndarray:
+    """3x3 rotation taking the BIM's up axis (a name, a 3-vector, or None for z) onto +Y (glTF's up)."""
+    a = up_vector(up_axis)
     y = np.array([0.0, 1.0, 0.0])
     c = float(a @ y)
     if c > 1 - 1e-12:
@@ -38,7 +38,7 @@ def up_to_y(up_axis: str | None) -> np.ndarray:
 
 def elements_scene(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray, element_ids: Sequence[str],
                    status_of: dict[str, str], points: np.ndarray | None = None, point_colors: np.ndarray | None = None,
-                   m_per_unit: float | None = None, up_axis: str | None = "z", max_points: int = 200_000,
+                   m_per_unit: float | None = None, up_axis: str | Sequence[float] | np.ndarray | None = "z", max_points: int = 200_000,
                    seed: int = 0) -> trimesh.Scene:
     """The scene of ``elements.glb``; elements missing from ``status_of`` go into a ``no_record`` mesh."""
     V = np.asarray(vertices, dtype=np.float64)

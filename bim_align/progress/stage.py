@@ -18,7 +18,7 @@ import numpy as np
 from bim_align.align import sim3
 from bim_align.artifacts import AlignmentArtifact, Artifact, BimArtifact, BuildingCloudArtifact
 from bim_align.errors import InputError
-from bim_align.io.bim import IFC_SUFFIXES, read_bim
+from bim_align.io.bim import IFC_SUFFIXES, axis_vector, read_bim
 from bim_align.io.colmap import read_sparse_model
 from bim_align.progress.assess import Assessment, assess_elements
 from bim_align.progress.bim_frame import classify_points, write_colmap_in_frame, write_las
@@ -67,6 +67,18 @@ def _require(path: Path, what: str) -> Path:
     if not path.is_file():
         raise InputError(f"{what} {path} is missing: run the stage that writes it first")
     return path
+
+
+def bim_up(up_axis: str | None, M: np.ndarray, building: BuildingCloudArtifact | None) -> list[float] | None:
+    """The BIM's up direction in BIM axes: its declared axis, else the building stage's ground
+    normal (SfM frame) turned into the BIM frame by ``M`` (SfM -> BIM); None when neither is known."""
+    if up_axis:
+        return axis_vector(up_axis).tolist()
+    plane = building.ground_plane if building is not None else None
+    if not plane:
+        return None
+    u = M[:3, :3] @ np.asarray(plane[:3], dtype=np.float64)
+    return (u / np.linalg.norm(u)).tolist()
 
 
 def write_bim_frame(run: RunFolder, M: np.ndarray, alpha: float | None, units: str, cfg: ProgressConfig,
@@ -126,7 +138,8 @@ def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact,
     t_assess = time.perf_counter() - t_assess
     M = sfm_to_bim(alignment)
     date = survey_date(run)
-    meta = {"survey_date": date, "units": {"bim": bim.units, "alpha_cm_per_bim_unit": alpha,
+    up = bim_up(bim.up_axis, M, building)
+    meta = {"survey_date": date, "bim_up": up, "units": {"bim": bim.units, "alpha_cm_per_bim_unit": alpha,
                                            "deviation": res.tolerances.report_unit},
             "tolerances": res.tolerances.as_dict(), "sfm_to_bim": M.tolist(), "config": cfg.model_dump(mode="json"),
             **res.info}
@@ -147,7 +160,7 @@ def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact,
             write_elements_glb(tmp / "elements.glb", elements_scene(
                 mesh.vertices, mesh.faces, mesh.face_element, mesh.element_ids,
                 {e.id: e.status for e in res.elements}, sim3.apply(M, pts) if len(pts) else None, pcol,
-                mesh.metres_per_unit, bim.up_axis, cfg.glb_max_points, cfg.seed))
+                mesh.metres_per_unit, up, cfg.glb_max_points, cfg.seed))
     t_frame = time.perf_counter()
     with atomic_dir(run.bim_frame_dir) as tmp:
         frame_info = write_bim_frame(run, M, alpha, bim.units, cfg, dense, colors,

@@ -8,6 +8,7 @@ upper left, so the faces of one element stay distinguishable.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,14 @@ class ViewImage:
     """BIM units per pixel."""
 
 
+def up_vector(up: str | Sequence[float] | np.ndarray | None) -> np.ndarray:
+    """Unit up vector from an axis name ('z', '-y', ...), a 3-vector, or None (z)."""
+    if up is None or isinstance(up, str):
+        return axis_vector(up or "z")
+    v = np.asarray(up, dtype=np.float64).reshape(3)
+    return v / np.linalg.norm(v)
+
+
 def horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors spanning the horizontal plane of ``up`` (right-handed with it)."""
     up = up / np.linalg.norm(up)
@@ -67,7 +76,8 @@ def view_basis(view: View, up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     return right, sup, d
 
 
-def render_faces(vertices: np.ndarray, faces: np.ndarray, view: View, up_axis: str | None = "z",
+def render_faces(vertices: np.ndarray, faces: np.ndarray, view: View,
+                 up_axis: str | Sequence[float] | np.ndarray | None = "z",
                  width: int = 640, caster: ElementRaycaster | None = None) -> ViewImage:
     """The face seen at every pixel of an orthographic ``view`` of the mesh, and its shading.
 
@@ -75,7 +85,7 @@ def render_faces(vertices: np.ndarray, faces: np.ndarray, view: View, up_axis: s
     """
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
-    up = axis_vector(up_axis or "z")
+    up = up_vector(up_axis)
     right, sup, d = view_basis(view, up)
     centre = 0.5 * (V.min(0) + V.max(0))
     rel = V - centre
