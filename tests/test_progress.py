@@ -24,7 +24,7 @@ from bim_align.progress.ifc_progress import PSET_NAME, MapConversion, ensure_own
 from bim_align.progress.records import CSV_COLUMNS, read_elements_json
 from bim_align.progress.stage import run_progress
 from bim_align.progress.status import ElementProgress
-from bim_align.reconstruct.dense import write_ply
+from bim_align.reconstruct.dense import read_ply_points, write_ply
 from bim_align.run_folder import RunFolder
 from bim_align.synthetic.building import box_mesh
 from bim_align.synthetic.trajectory import intrinsics, look_at
@@ -266,6 +266,21 @@ def test_artifact_names_the_outputs(scene: dict) -> None:
         assert art.path(key).is_file(), key
     assert art.summary["counts"]["not_built"] == 1
     assert art.summary["bim_frame"]["n_cameras"] == 16
+
+
+def test_elements_glb_holds_the_statuses_and_the_building_points(scene: dict) -> None:
+    import trimesh
+
+    run = scene["run"]
+    glb = trimesh.load(scene["art"].path("elements_glb"))
+    records, meta = read_elements_json(run.progress_dir / "elements.json")
+    assert meta["bim_up"] == [0.0, 0.0, 1.0]  # an IFC is Z-up
+    assert set(glb.geometry) == {r.status for r in records} | {"asbuilt"}
+    by_status = glb.metadata.get("elements_by_status") or {}
+    for st in {r.status for r in records}:
+        assert sorted(by_status[st]) == sorted(r.id for r in records if r.status == st), st
+    n_building = len(read_ply_points(run.building_ply)[0])
+    assert len(glb.geometry["asbuilt"].vertices) == n_building  # below glb_max_points: all of them
 
 
 @pytest.mark.parametrize("schema", ["IFC4", "IFC2X3"])
