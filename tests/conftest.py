@@ -1,4 +1,4 @@
-"""Shared test setup: --runslow, CUDA detection, paths to the shared data."""
+"""Shared test setup: --runslow, CUDA detection, the Prefect harness and tiny-IFC fixtures, shared data."""
 
 from __future__ import annotations
 
@@ -6,6 +6,8 @@ import os
 from pathlib import Path
 
 import pytest
+from helpers.ifc import TinyIfc, write_tiny_ifc
+from helpers.prefect_harness import prefect_harness  # noqa: F401 - a fixture, registered for every test module
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 DATA = SHARED / "data"
@@ -40,3 +42,9 @@ def shared_data() -> Path:
     if not DATA.is_dir():
         pytest.skip(f"shared data folder {DATA} not present")
     return DATA
+
+
+@pytest.fixture(scope="session")
+def tiny_ifc(tmp_path_factory: pytest.TempPathFactory) -> TinyIfc:
+    """Three walls and a slab on one storey, in millimetres (``helpers.ifc``); read-only for tests."""
+    return write_tiny_ifc(tmp_path_factory.mktemp("tiny-ifc") / "tiny.ifc")

@@ -24,24 +24,19 @@ def _box_area(dx: float, dy: float, dz: float) -> float:
     return 2 * (dx * dy + dy * dz + dx * dz)
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return write_tiny_ifc(tmp_path_factory.mktemp("ifc") / "tiny.ifc")
-
-
-def test_ifc_walls_and_slab_keep_ids_classes_and_millimetres(tiny):
-    m = read_bim_file(tiny.path, BimConfig())
+def test_ifc_walls_and_slab_keep_ids_classes_and_millimetres(tiny_ifc):
+    m = read_bim_file(tiny_ifc.path, BimConfig())
     assert m.units == "mm" and m.metres_per_unit == pytest.approx(0.001) and m.alpha_cm_per_unit == pytest.approx(0.1)
     assert m.up_axis == "z"
-    assert sorted(m.element_ids) == sorted(tiny.ids.values())
-    assert dict(zip(m.element_ids, m.element_classes)) == {tiny.ids[n]: c for n, c in tiny.classes.items()}
+    assert sorted(m.element_ids) == sorted(tiny_ifc.ids.values())
+    assert dict(zip(m.element_ids, m.element_classes)) == {tiny_ifc.ids[n]: c for n, c in tiny_ifc.classes.items()}
     assert len(m.faces) == 12 * 4 and m.faces.dtype.kind == "i" and m.vertices.dtype == np.float64  # 4 boxes
-    for name, gid in tiny.ids.items():
+    for name, gid in tiny_ifc.ids.items():
         k = m.element_ids.index(gid)
         f = m.faces[m.face_element == k]
         v = m.vertices[np.unique(f)] / 1000.0  # mm -> m
         if name == "slab":
-            lo, hi = tiny.slab_extent_m()
+            lo, hi = tiny_ifc.slab_extent_m()
         else:
             i = int(name[1:])
             lo = np.array([WALL_PITCH_M * i, 0.0, 0.0])
@@ -49,7 +44,7 @@ def test_ifc_walls_and_slab_keep_ids_classes_and_millimetres(tiny):
         np.testing.assert_allclose(v.min(0), lo, atol=1e-9, err_msg=name)
         np.testing.assert_allclose(v.max(0), hi, atol=1e-9, err_msg=name)
         assert mesh_area(m.vertices, f) / 1e6 == pytest.approx(_box_area(*(hi - lo)), rel=1e-9), name
-    slab_lo, slab_hi = tiny.slab_extent_m()
+    slab_lo, slab_hi = tiny_ifc.slab_extent_m()
     assert slab_hi[2] - slab_lo[2] == pytest.approx(SLAB_DEPTH_M)
 
 
@@ -60,22 +55,22 @@ def test_ifc_in_metres_is_not_rescaled(tmp_path):
     np.testing.assert_allclose(m.vertices.max(0), [WALL_LENGTH_M, WALL_THICKNESS_M, WALL_HEIGHT_M], atol=1e-9)
 
 
-def test_ifc_class_and_id_filters(tiny):
-    walls = read_bim_file(tiny.path, BimConfig(include_classes=["IfcWall"]))
+def test_ifc_class_and_id_filters(tiny_ifc):
+    walls = read_bim_file(tiny_ifc.path, BimConfig(include_classes=["IfcWall"]))
     assert set(walls.element_classes) == {"IfcWall"} and len(walls.element_ids) == 3
-    no_w1 = read_bim_file(tiny.path, BimConfig(exclude_ids=[tiny.ids["w1"]]))
-    assert tiny.ids["w1"] not in no_w1.element_ids and len(no_w1.element_ids) == 3
+    no_w1 = read_bim_file(tiny_ifc.path, BimConfig(exclude_ids=[tiny_ifc.ids["w1"]]))
+    assert tiny_ifc.ids["w1"] not in no_w1.element_ids and len(no_w1.element_ids) == 3
 
 
-def test_load_bim_writes_the_float64_mesh_and_elements(tiny, tmp_path):
+def test_load_bim_writes_the_float64_mesh_and_elements(tiny_ifc, tmp_path):
     run = RunFolder(tmp_path / "run")
-    art = load_bim([str(tiny.path)], BimConfig(), run)
+    art = load_bim([str(tiny_ifc.path)], BimConfig(), run)
     assert art.units == "mm" and art.alpha_cm_per_bim_unit == pytest.approx(0.1) and art.n_elements == 4
     assert art.summary["classes"] == {"IfcWall": 3, "IfcSlab": 1}
     el = json.loads(art.path("elements").read_text())
-    assert el["units"] == "mm" and sorted(el["ids"]) == sorted(tiny.ids.values())
+    assert el["units"] == "mm" and sorted(el["ids"]) == sorted(tiny_ifc.ids.values())
     back = read_bim(art)
-    direct = read_bim_file(tiny.path, BimConfig())
+    direct = read_bim_file(tiny_ifc.path, BimConfig())
     np.testing.assert_array_equal(back.vertices, direct.vertices)
     np.testing.assert_array_equal(back.faces, direct.faces)
     assert back.element_ids == direct.element_ids and back.element_classes == direct.element_classes

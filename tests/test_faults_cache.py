@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from prefect_fixtures import prefect_harness  # noqa: F401
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -17,7 +17,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from prefect_fixtures import prefect_harness  # noqa: F401
 
 import bim_align.io.images as images_mod
 import bim_align.reconstruct.dense as dense_mod

@@ -14,7 +14,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from prefect_fixtures import prefect_harness  # noqa: F401
 
 from bim_align.errors import InputError
 from bim_align.sites import (

@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from prefect_fixtures import flow_runs, prefect_harness, read_artifacts  # noqa: F401
+from helpers.prefect_harness import read_artifacts
 
 import bim_align.io.images as images_mod
 from bim_align.errors import InputError

@@ -12,8 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers.prefect_harness import flow_runs, read_artifacts
 from helpers.threads import CheckedThread
-from prefect_fixtures import flow_runs, prefect_harness, read_artifacts  # noqa: F401
 
 from bim_align.sites import is_processed, load_registry
 
