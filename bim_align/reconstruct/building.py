@@ -109,8 +109,10 @@ def smooth_to_local_planes(P: np.ndarray, k: int, max_residual: float) -> tuple[
     return (P - res[:, None] * normal)[keep], keep
 
 
-FOOTPRINT_CELL_FACTOR = 2.0
-"""Footprint grid cell, in median spacings (the grid must resolve a scaffold's 0.6 m gap to the wall)."""
+FOOTPRINT_CELL_FACTOR = 1.5
+"""Footprint grid cell, in median spacings: fine enough that the closing cannot bridge a scaffold's 0.6 m
+gap to the wall (2.0 joined the inner standards to the footprint in the unit test), coarse enough to
+stack a wall's points."""
 FOOTPRINT_TALL_FRACTION = 0.5
 """Wall cells rise from below this fraction of the main cluster's height to above it; roof cells hold
 only points above it (containers, huts and cars stay below; a crane jib has no wall cells)."""
