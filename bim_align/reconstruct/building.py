@@ -109,10 +109,6 @@ def smooth_to_local_planes(P: np.ndarray, k: int, max_residual: float) -> tuple[
     return (P - res[:, None] * normal)[keep], keep
 
 
-FOOTPRINT_CELL_FACTOR = 1.5
-"""Footprint grid cell, in median spacings: fine enough that the closing cannot bridge a scaffold's 0.6 m
-gap to the wall (2.0 joined the inner standards to the footprint in the unit test), coarse enough to
-stack a wall's points."""
 FOOTPRINT_TALL_FRACTION = 0.5
 """Wall cells rise from below this fraction of the main cluster's height to above it; roof cells hold
 only points above it (containers, huts and cars stay below; a crane jib has no wall cells)."""
@@ -243,10 +239,10 @@ def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotation
     order = np.argsort(-sizes)
     sel = labels == int(order[0])
     foot_info: dict = {}
-    if plane is not None and getattr(cfg, "footprint_filter", True):
+    if plane is not None and cfg.footprint_filter:
         uv, h = ground_frame(plane, Pk)
         sel, foot_info = footprint_filter(uv, h, labels, int(order[0]),
-                                          getattr(cfg, "footprint_cell_factor", FOOTPRINT_CELL_FACTOR) * spacing)
+                                          cfg.footprint_cell_factor * spacing)
         foot_info["main_cluster_dropped"] = int(((labels == int(order[0])) & ~sel).sum())
         foot_info["other_clusters_added"] = int(((labels != int(order[0])) & sel).sum())
     Pb, Cb = Pk[sel], Ck[sel]

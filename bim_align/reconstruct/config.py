@@ -105,6 +105,11 @@ class BuildingConfig(StageConfig):
     """Planes extracted in turn (largest first) and checked for being the ground."""
     ransac_iterations: int = Field(1000, ge=1)
     """RANSAC iterations per plane."""
+    footprint_filter: bool = True
+    """Keep the clusters over the building's footprint seen from above (walls and roof cells, hole-filled);
+    drop low clutter beside it and anything far above the roof (issue 14)."""
+    footprint_cell_factor: float = Field(1.5, gt=0, le=20)
+    """Footprint grid cell in median point spacings (2 let a scaffold's inner standards join the wall)."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {
