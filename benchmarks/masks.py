@@ -1,20 +1,23 @@
-"""Mask quality on synthetic surveys: IoU with the ground-truth building labels, and timings.
+"""Mask quality on the site zoo: IoU of M0, M1, M2, M3 with the true building labels, per site.
 
-    python3 benchmarks/masks.py [--seeds 0 1] [--preset quick] [--work /tmp/bim_masks] [--onnx-free]
+    python3 benchmarks/masks.py --split tuning|validation [--seeds 0 1] [--work /tmp/bim_masks]
+                                [--m0 surface projected_cloud] [--runs /tmp/G]
 
-For each seed: generate (or reuse) the survey, lay out a run folder from its ground truth
-(``bim_align.priors.synthetic_inputs``: true cameras as the SfM model, surface samples as the
-dense and building clouds, true depth as the dense depth maps), then run the priors stages twice,
-once with the no-weights default M0 (projected building cloud) and once with the synthetic-label
-stub, and M1/M2/M3 from a 'coarse' alignment (the truth perturbed by 0.5 deg and 0.5 % of the
-building diagonal) and from the true alignment. Prints one row per seed and M0 source.
+For each zoo seed of the split (``bim_align.synthetic.zoo``; the validation split is for reporting
+only, never for choosing defaults): generate the survey and run SfM, dense and building extraction
+(preset quick), or reuse ``RUNS/run_<seed>`` with ``RUNS/survey_<seed>`` when they exist. The BIM
+is placed in the SfM frame by the similarity fitted from the SfM cameras to the true ones; M1-M3
+use that alignment perturbed by 0.5 deg and 0.5 % of the building diagonal (as after the coarse
+stage). Then the priors stages run once per M0 segmenter (each in its own run folder that links
+the shared sfm/ and dense/). Prints one row per site and M0 segmenter: the building cloud's
+precision and recall and the mean IoU over registered images of M0..M3; writes WORK/masks_<split>.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
+import os
 import sys
 import time
 from pathlib import Path
@@ -22,64 +25,136 @@ from pathlib import Path
 import numpy as np
 
 
-def mean_iou(run_root: Path, kind: str, survey) -> float:
+def mean_iou(run_root: Path, kind: str, survey, names: list[str]) -> float:
     from bim_align.priors.masks import iou, read_mask
 
     b = survey.label_id("building")
     return float(np.mean([iou(read_mask(run_root / "priors" / "masks" / kind / f"{Path(n).stem}.png"),
-                              survey.labels(n) == b) for n in survey.image_names]))
+                              survey.labels(n) == b) for n in names]))
+
+
+def reconstruct(seed: int, work: Path, runs: Path | None) -> tuple[Path, Path]:
+    """(survey dir, run dir with sfm/ and dense/{dense,building}.ply and dense/depth/)."""
+    if runs is not None and (runs / f"run_{seed}" / "dense" / "building.ply").is_file():
+        return runs / f"survey_{seed}", runs / f"run_{seed}"
+    from bim_align.config import preset
+    from bim_align.io.images import scan_survey
+    from bim_align.reconstruct.building import extract_building
+    from bim_align.reconstruct.dense import run_dense
+    from bim_align.reconstruct.sfm import run_sfm
+    from bim_align.run_folder import RunFolder
+    from bim_align.synthetic import load_survey
+    from bim_align.synthetic.zoo import generate_zoo_survey
+
+    sdir, rdir = work / f"survey_{seed}", work / f"run_{seed}"
+    if not (rdir / "dense" / "building.ply").is_file():
+        cfg = preset("quick")
+        if not (sdir / "cameras.json").is_file():
+            generate_zoo_survey(sdir, seed, preset="quick")
+        run = RunFolder(rdir)
+        scan = scan_survey(load_survey(sdir).images_dir, run.root)
+        recon = run_sfm(scan, cfg.sfm, run)
+        dense = run_dense(scan, recon, cfg.dense, run)
+        extract_building(dense, recon, cfg.building, run)
+    return sdir, rdir
+
+
+def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int):
+    """A fresh run folder ``dst`` linking ``src``'s sfm/ and dense/, with bim/ and the alignment."""
+    import shutil
+
+    import trimesh
+
+    from bim_align.artifacts import (
+        AlignmentArtifact,
+        BimArtifact,
+        BuildingCloudArtifact,
+        DenseCloudArtifact,
+        ReconstructionArtifact,
+    )
+    from bim_align.io.colmap import read_sparse_model
+    from bim_align.io.images import scan_survey
+    from bim_align.priors.synthetic_inputs import perturbed
+    from bim_align.reconstruct.dense import read_ply_points
+    from bim_align.reconstruct.quality import fit_sim3_cameras
+    from bim_align.run_folder import RunFolder
+    from bim_align.synthetic import load_survey
+
+    shutil.rmtree(dst, ignore_errors=True)
+    dst.mkdir(parents=True)
+    for d in ("sfm", "dense"):
+        os.symlink(src.resolve() / d, dst / d)
+    sv = load_survey(survey_dir)
+    run = RunFolder(dst)
+    model = read_sparse_model(dst / "sfm")
+    T = np.linalg.inv(fit_sim3_cameras(model.cameras, sv.cameras)) @ np.asarray(sv.bim_to_world, np.float64)
+    (dst / "bim").mkdir()
+    mesh = trimesh.load(str(sv.bim_path), force="mesh", process=False)
+    mesh.export(dst / "bim" / "bim.ply")
+    bim = BimArtifact(run_dir=str(dst), units=sv.units, alpha_cm_per_bim_unit=sv.alpha,
+                      n_faces=len(mesh.faces), n_vertices=len(mesh.vertices))
+    bim.add_file("mesh", dst / "bim" / "bim.ply")
+    B, _ = read_ply_points(dst / "dense" / "building.ply")
+    Tc = perturbed(T, float(np.linalg.norm(B.max(0) - B.min(0))), 0.5, 0.005, seed)
+    align = AlignmentArtifact(run_dir=str(dst), bim_to_sfm=Tc.tolist(), stages={"true": T.tolist(), "coarse": Tc.tolist()})
+    survey = scan_survey(sv.images_dir, dst)
+    recon = ReconstructionArtifact(run_dir=str(dst), registered=len(model.cameras), total=len(sv.cameras), points=0)
+    dense = DenseCloudArtifact(run_dir=str(dst), method="cached", n_points=0, depth_dir="dense/depth")
+    dense.add_file("dense", dst / "dense" / "dense.ply")
+    building = BuildingCloudArtifact(run_dir=str(dst), n_points=len(B))
+    building.add_file("building", dst / "dense" / "building.ply")
+    return sv, run, survey, recon, dense, building, bim, align, sorted(model.cameras)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--split", choices=("tuning", "validation"), default="tuning")
+    ap.add_argument("--seeds", type=int, nargs="+", help="zoo seeds (default: the split's; tuning 0-7)")
+    ap.add_argument("--m0", nargs="+", default=["surface", "projected_cloud"], help="M0 segmenters to compare")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bim_masks"))
+    ap.add_argument("--runs", type=Path, default=None, help="reuse RUNS/run_<seed> and RUNS/survey_<seed>")
     args = ap.parse_args(argv)
 
     import torch
 
     torch.set_num_threads(1)
     from bim_align.priors.config import PriorsConfig
-    from bim_align.priors.segmentation import SyntheticLabelSegmenter
     from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
-    from bim_align.priors.synthetic_inputs import run_folder_from_survey
-    from bim_align.synthetic import load_survey
-    from bim_align.synthetic.config import PRESETS, SynthConfig
-    from bim_align.synthetic.generate import generate_survey
+    from bim_align.reconstruct.synthetic_eval import evaluate_reconstruction
+    from bim_align.synthetic.zoo import VALIDATION_SEEDS, split_of
 
+    seeds = args.seeds or (list(VALIDATION_SEEDS) if args.split == "validation" else list(range(8)))
+    bad = [s for s in seeds if split_of(s) != args.split]
+    if bad:
+        ap.error(f"seeds {bad} are not in the {args.split} split")
     rows = []
-    for seed in args.seeds:
-        sdir = args.work / f"survey_{args.preset}_{seed}"
-        if not (sdir / "site.json").is_file():
-            generate_survey(sdir, seed=seed, cfg=SynthConfig(**PRESETS[args.preset]["synth"]), preset=args.preset)
-        sv = load_survey(sdir)
-        for m0_source in ("projected_cloud", "synthetic_labels"):
-            rdir = args.work / f"run_{args.preset}_{seed}_{m0_source}"
-            shutil.rmtree(rdir, ignore_errors=True)
-            inp = run_folder_from_survey(sdir, rdir, seed=seed)
-            cfg = PriorsConfig()
-            seg = SyntheticLabelSegmenter(sdir) if m0_source == "synthetic_labels" else None
+    for seed in seeds:
+        sdir, rdir = reconstruct(seed, args.work, args.runs)
+        from bim_align.synthetic import load_survey
+
+        q = evaluate_reconstruction(rdir, load_survey(sdir))
+        for m0 in args.m0:
             t0 = time.perf_counter()
-            pri = run_m0_and_depth(inp.survey, inp.recon, inp.dense, inp.building, cfg, inp.run, segmenter=seg)
-            t_m0 = time.perf_counter() - t0
-            row = {"seed": seed, "M0 source": m0_source, "M0": mean_iou(rdir, "M0", sv)}
-            for stage in ("coarse", "true"):
-                t0 = time.perf_counter()
-                run_refined_masks(inp.survey, inp.recon, inp.bim, inp.alignment, pri, cfg, inp.run, stage=stage)
-                t_ref = time.perf_counter() - t0
-                for k in ("M1", "M2", "M3"):
-                    row[f"{k} {stage}"] = mean_iou(rdir, k, sv)
-            row["depth ok"] = f"{pri.summary['n_depth_ok']}/{pri.summary['n_views']}"
-            row["s/img M0+depth"] = t_m0 / len(sv.image_names)
-            row["s/img M1-M3"] = t_ref / len(sv.image_names)
+            sv, run, survey, recon, dense, building, bim, align, names = priors_run(
+                rdir, args.work / f"priors_{seed}_{m0}", sdir, seed)
+            cfg = PriorsConfig(segmenter=m0)
+            pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
+            run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
+            row = {"seed": seed, "kind": str(sv.site.get("zoo", {}).get("kind")), "M0 source": m0,
+                   "precision": q.get("building_precision", float("nan")), "recall": q.get("building_recall", float("nan")),
+                   "views": f"{len(names)}/{len(sv.cameras)}"}
+            for k in ("M0", "M1", "M2", "M3"):
+                row[k] = mean_iou(run.root, k, sv, names)
+            row["s/site"] = time.perf_counter() - t0
             rows.append(row)
+            print(row, flush=True)
     cols = list(rows[0])
-    print(f"\nMask IoU with the ground-truth building labels (mean over images), preset {args.preset}")
-    print(" | ".join(f"{c:>16}" for c in cols))
+    print(f"\nMask IoU with the true building labels (mean over registered images), {args.split} split, coarse pose")
+    print(" | ".join(f"{c:>15}" for c in cols))
     for r in rows:
-        print(" | ".join(f"{r[c]:>16.3f}" if isinstance(r[c], float) else f"{r[c]!s:>16}" for c in cols))
-    (args.work / "masks_benchmark.json").write_text(json.dumps(rows, indent=2))
+        print(" | ".join(f"{r[c]:>15.3f}" if isinstance(r[c], float) else f"{r[c]!s:>15}" for c in cols))
+    args.work.mkdir(parents=True, exist_ok=True)
+    (args.work / f"masks_{args.split}.json").write_text(json.dumps(rows, indent=2))
     return 0
 
 

@@ -12,9 +12,11 @@ PAPER_BACKGROUND_PROMPTS = ["dirt", "bush", "tree", "car", "sky", "crane", "cont
 
 
 class PriorsConfig(StageConfig):
-    segmenter: Literal["auto", "onnx", "onnx_prompt", "projected_cloud", "synthetic_labels"] = "auto"
+    segmenter: Literal["auto", "onnx", "onnx_prompt", "projected_cloud", "surface", "synthetic_labels"] = "auto"
     """M0 source: 'auto' = ONNX semantic model when configured, else the prompt model (background prompts)
-    when configured, else the no-weights projected building cloud. 'synthetic_labels' is for tests/demo."""
+    when configured, else the no-weights projected building cloud. 'surface': the building cloud's 2.5D
+    footprint model ray cast into the views, z-buffered against the dense depth (no MVS holes).
+    'synthetic_labels' is for tests/demo."""
     segmentation_model: str | None = None
     """Path to an ONNX semantic segmentation model."""
     segmentation_classes: str | None = None
@@ -71,6 +73,12 @@ class PriorsConfig(StageConfig):
     """Closing kernel of the projected-cloud mask, in multiples of the projected point spacing."""
     projection_depth_tolerance: float = Field(3.0, gt=0)
     """Building points further than this many point spacings behind the dense z-buffer are occluded."""
+    surface_cell_factor: float = Field(2.0, gt=0)
+    """Surface M0: grid cell of the footprint model, in building-cloud point spacings."""
+    surface_closing_cells: int = Field(2, ge=0)
+    """Surface M0: closing radius (cells) that joins the footprint across facade gaps."""
+    surface_depth_tolerance: float = Field(0.03, gt=0, lt=1)
+    """Surface M0: a dense depth this much (relative) nearer than the model is an occluder in front."""
     depth_input_size: list[PositiveInt] = Field(default_factory=lambda: [518, 518], min_length=2, max_length=2)
     """(height, width) of the ONNX depth model's input when dynamic (multiples of 14 for ViT models)."""
     depth_mean: list[UnitFloat] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)

@@ -60,6 +60,7 @@ from bim_align.priors.segmentation import (
     SyntheticLabelSegmenter,
     background_ids,
 )
+from bim_align.priors.surface import SurfaceSegmenter
 from bim_align.run_folder import RunFolder, atomic_file, write_json_atomic
 
 # --- choosing and validating models ---------------------------------------------------------------
@@ -138,7 +139,7 @@ def make_instance_segmenter(cfg: PriorsConfig) -> InstanceSegmenter:
 
 
 def make_segmenter(cfg: PriorsConfig, sparse: SparseModel | None = None, dense_ply: Path | None = None,
-                   building_ply: Path | None = None) -> BackgroundSegmenter:
+                   building_ply: Path | None = None, depth_dir: Path | None = None) -> BackgroundSegmenter:
     """The configured M0 segmenter ('synthetic_labels' is built by the caller: it needs the survey folder)."""
     kind = segmenter_kind(cfg)
     if kind == "onnx":
@@ -154,6 +155,11 @@ def make_segmenter(cfg: PriorsConfig, sparse: SparseModel | None = None, dense_p
         dense = read_points(dense_ply) if dense_ply is not None and dense_ply.is_file() else None
         return ProjectedCloudSegmenter(read_points(building_ply), dense, sparse.cameras, cfg.projection_close_factor,
                                        cfg.projection_depth_tolerance)
+    if kind == "surface":
+        if sparse is None or building_ply is None:
+            raise InputError("the surface segmenter needs the SfM model and dense/building.ply")
+        return SurfaceSegmenter(read_points(building_ply), sparse.cameras, depth_dir, cfg.surface_cell_factor,
+                                cfg.surface_closing_cells, cfg.surface_depth_tolerance)
     raise InputError(f"priors.segmenter='{kind}' must be passed in as a segmenter object "
                      "(SyntheticLabelSegmenter(survey_dir)); it is for tests and the demo only")
 
@@ -256,6 +262,10 @@ def _segmenter_key(seg: Any, cfg: PriorsConfig, dense_ply: Path | None, building
     if isinstance(seg, ProjectedCloudSegmenter):
         extra = {"building": _file_hash(building_ply), "dense": _file_hash(dense_ply),
                  "close": cfg.projection_close_factor, "tol": cfg.projection_depth_tolerance}
+    elif isinstance(seg, SurfaceSegmenter):
+        depth = sorted(seg.depth_dir.glob("*.npy")) if seg.depth_dir is not None and seg.depth_dir.is_dir() else []
+        extra = {"building": _file_hash(building_ply), "depth": sha256_bytes("".join(_file_hash(p) for p in depth).encode()),
+                 "cell": cfg.surface_cell_factor, "closing": cfg.surface_closing_cells, "tol": cfg.surface_depth_tolerance}
     elif isinstance(seg, (OnnxSemanticSegmenter, PromptBackgroundSegmenter)):
         extra = {"models": models, "size": [cfg.segmentation_input_size, cfg.instance_input_size],
                  "norm": [cfg.segmentation_mean, cfg.segmentation_std], "score": cfg.instance_score_threshold}
@@ -282,10 +292,12 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
         dense_ply = _file(dense, ("dense",), "dense.ply", run.dense_ply) if dense is not None else None
         building_ply = _file(building, ("building",), "building.ply", run.building_ply) if building is not None \
             else run.building_ply
+        dense_depth_dir = (Path(dense.run_dir) / dense.depth_dir) if dense is not None and dense.depth_dir \
+            else run.dense_dir / "depth"
         if segmenter is None and segmenter_kind(cfg) == "synthetic_labels":
             segmenter = SyntheticLabelSegmenter(Path(survey.image_dir).parent)  # the survey layout: images/ in its root
         if segmenter is None:
-            segmenter = make_segmenter(cfg, sparse, dense_ply, building_ply)
+            segmenter = make_segmenter(cfg, sparse, dense_ply, building_ply, dense_depth_dir)
         seg_key = _segmenter_key(segmenter, cfg, dense_ply, building_ply)
         dkind = depth_kind(cfg)
         if dkind == "onnx" and depth_model is None:
@@ -294,8 +306,6 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
         depth_key = _h(depth_name, _file_hash(Path(cfg.depth_model)) if dkind == "onnx" else "",
                        cfg.min_calibration_points, cfg.max_calibration_residual, cfg.calibration_inlier_threshold,
                        cfg.calibration_iterations, cfg.depth_input_size, cfg.depth_mean, cfg.depth_std)
-        dense_depth_dir = (Path(dense.run_dir) / dense.depth_dir) if dense is not None and dense.depth_dir \
-            else run.dense_dir / "depth"
 
         m0_dir, depth_dir = run.mask_dir("M0"), run.depth_dir
         m0_dir.mkdir(parents=True, exist_ok=True)

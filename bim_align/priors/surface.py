@@ -1,0 +1,163 @@
+"""M0 from a surface: a 2.5D model of the building cloud, ray cast into each view.
+
+The projected building cloud (``segmentation.ProjectedCloudSegmenter``) leaves a hole wherever MVS
+found no points: textureless roof slabs and plain walls. Here the cloud becomes a closed 2.5D
+model instead: its points are binned on a grid in the ground plane (the cameras' mean 'up'), the
+occupied cells are closed and hole-filled into a footprint (a slab with points on its parapet only
+is filled), each footprint cell is a prism from the building's base to its height (cells without
+points take their nearest occupied neighbour's height), and the prisms' outer faces are the walls.
+The model is ray cast into each view through the photo's pixel centres (``masks.MeshMaskRenderer``)
+and z-buffered against the dense stage's depth map: where the dense stage measured something
+clearly in front of the model (a crane, a scaffold), the pixel is not building.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from bim_align.cameras import Camera
+from bim_align.errors import InputError
+from bim_align.priors.masks import MeshMaskRenderer
+from bim_align.priors.segmentation import fit_camera, median_spacing
+from bim_align.reconstruct.building import camera_up
+
+
+def _plane_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(up, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)
+
+
+def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cells: int = 2,
+                    min_component: float = 0.05, base_percentile: float = 0.5
+                    ) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(vertices [V,3], faces [F,3], info) of the 2.5D prism model of a building cloud.
+
+    ``cell`` is the grid cell (SfM units), ``closing_cells`` the closing radius in cells that joins
+    a footprint across facade gaps; components smaller than ``min_component`` of the largest are
+    dropped (stray points beside the building).
+    """
+    from scipy import ndimage
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(P) < 3:
+        raise InputError("the building cloud has fewer than 3 points: no surface to build M0 from")
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    e1, e2 = _plane_axes(up)
+    uv = np.c_[P @ e1, P @ e2]
+    h = P @ up
+    base = float(np.percentile(h, base_percentile))
+    pad = closing_cells + 2
+    o = uv.min(0)
+    ij = np.floor((uv - o) / cell).astype(np.int64) + pad
+    shape = tuple(int(x) for x in ij.max(0) + pad + 1)
+    hmax = np.full(shape, -np.inf)
+    np.maximum.at(hmax, (ij[:, 0], ij[:, 1]), h)
+    occ = np.isfinite(hmax)
+    ring = ndimage.generate_binary_structure(2, 2)
+    foot = ndimage.binary_closing(occ, ring, iterations=closing_cells, border_value=0) | occ
+    foot = ndimage.binary_fill_holes(foot)
+    comp, n = ndimage.label(foot, ring)
+    if n > 1:
+        area = np.bincount(comp.ravel(), minlength=n + 1)
+        area[0] = 0
+        foot = (area >= min_component * area.max())[comp]
+    # heights: a 3x3 median over the occupied cells damps single stray points above the roof;
+    # filled cells (a textureless slab's interior) take their nearest occupied cell's height
+    hm = np.where(occ, hmax, np.nan)
+    med = ndimage.generic_filter(hm, np.nanmedian, size=3, mode="constant", cval=np.nan) if hm.size < 250_000 \
+        else hm  # (the filter calls Python per cell)
+    med = np.where(occ, np.fmin(hm, np.where(np.isfinite(med), med, hm)), np.nan)
+    _, (ni, nj) = ndimage.distance_transform_edt(~occ, return_indices=True)
+    height = np.where(foot, med[ni, nj], base)
+    height = np.where(foot & (height > base), height, base)
+    solid = foot & (height > base)
+
+    quads: list[np.ndarray] = []  # [N,4,3] in (u, v, h) grid coordinates, then mapped to 3D
+
+    def uvh(i, j, hh):
+        return np.stack([np.broadcast_to(i, hh.shape).astype(np.float64),
+                         np.broadcast_to(j, hh.shape).astype(np.float64), hh], -1)
+
+    ci, cj = np.nonzero(solid)
+    hc = height[ci, cj]
+    quads.append(np.stack([uvh(ci, cj, hc), uvh(ci + 1, cj, hc), uvh(ci + 1, cj + 1, hc), uvh(ci, cj + 1, hc)], 1))
+    hp = np.pad(np.where(solid, height, base), 1, constant_values=base)
+    for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        hn = hp[1 + ci + di, 1 + cj + dj]
+        s = hn < hc
+        i, j, lo, hi = ci[s], cj[s], hn[s], hc[s]
+        # the shared edge of the cell and its lower neighbour
+        if di == 1:
+            a, b = (i + 1, j), (i + 1, j + 1)
+        elif di == -1:
+            a, b = (i, j), (i, j + 1)
+        elif dj == 1:
+            a, b = (i, j + 1), (i + 1, j + 1)
+        else:
+            a, b = (i, j), (i + 1, j)
+        quads.append(np.stack([uvh(*a, lo), uvh(*b, lo), uvh(*b, hi), uvh(*a, hi)], 1))
+    Q = np.concatenate(quads, 0)
+    if len(Q) == 0:
+        raise InputError("the building cloud gives an empty footprint: no surface to build M0 from")
+    g = Q.reshape(-1, 3)
+    u = (g[:, 0] - pad) * cell + o[0]
+    v = (g[:, 1] - pad) * cell + o[1]
+    V = u[:, None] * e1 + v[:, None] * e2 + g[:, 2:3] * up
+    k = np.arange(len(Q))[:, None] * 4
+    F = np.concatenate([k + [0, 1, 2], k + [0, 2, 3]], 0)
+    info = {"footprint_cells": int(solid.sum()), "occupied_cells": int((occ & solid).sum()), "cell": float(cell),
+            "base": base, "faces": len(F)}
+    return V, F.astype(np.int64), info
+
+
+def occlusion_free(hit: np.ndarray, z: np.ndarray, dense_z: np.ndarray | None, tolerance: float) -> np.ndarray:
+    """The surface's pixels where the dense depth shows nothing more than ``tolerance`` (relative) in front."""
+    if dense_z is None:
+        return hit
+    d = np.asarray(dense_z, np.float32)
+    if d.shape != hit.shape:
+        d = cv2.resize(d, (hit.shape[1], hit.shape[0]), interpolation=cv2.INTER_NEAREST)
+    front = np.isfinite(d) & (d > 0) & (d < z * (1.0 - tolerance))
+    return hit & ~front
+
+
+class SurfaceSegmenter:
+    """M0 with no weights: the building cloud's 2.5D model ray cast into each view (module docstring).
+
+    ``depth_dir`` holds the dense stage's z-depth maps (``<stem>.npy``, SfM units, 0 = none);
+    without a map a view's M0 is the model's silhouette. ``cell_factor`` sets the grid cell in
+    building-cloud spacings.
+    """
+
+    def __init__(self, building_points: np.ndarray, cameras: dict[str, Camera], depth_dir: str | Path | None = None,
+                 cell_factor: float = 2.0, closing_cells: int = 2, depth_tolerance: float = 0.03,
+                 up: np.ndarray | None = None):
+        self.cameras = cameras
+        self.depth_dir = Path(depth_dir) if depth_dir is not None else None
+        self.depth_tolerance = depth_tolerance
+        pts = np.asarray(building_points, np.float64).reshape(-1, 3)
+        if up is None:
+            if not cameras:
+                raise InputError("the surface segmenter needs the SfM cameras (for the up direction)")
+            cams = list(cameras.values())
+            up = camera_up(np.array([c.center for c in cams]), np.array([c.R for c in cams]))
+        self.spacing = median_spacing(pts)
+        V, F, self.info = footprint_model(pts, up, cell_factor * self.spacing, closing_cells)
+        self.renderer = MeshMaskRenderer(V, F)
+        self.name = "surface"
+
+    def dense_depth(self, name: str) -> np.ndarray | None:
+        p = self.depth_dir / f"{Path(name).stem}.npy" if self.depth_dir is not None else None
+        return np.load(p) if p is not None and p.is_file() else None
+
+    def segment(self, image_rgb: np.ndarray, name: str) -> np.ndarray:
+        if name not in self.cameras:
+            raise InputError(f"image {name} has no SfM camera: it was not registered")
+        cam = fit_camera(self.cameras[name], image_rgb.shape[:2])
+        hit, z = self.renderer.hits(cam)
+        return occlusion_free(hit, z, self.dense_depth(name), self.depth_tolerance)
