@@ -16,6 +16,7 @@ import argparse
 import json
 import re
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -103,14 +104,36 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any] | None:
     return _deep_merge(load_overrides(args.config), sets)
 
 
-def _finish(run_dir: Path, result: Any, as_json: bool) -> None:
-    """The end of a flow command: the summary table (or, with --json, the flow's result)."""
+def _flow_command(command: str, run_dir: Path, call: Callable[[], Any], as_json: bool,
+                  review_exit: bool = True) -> int:
+    """Run a flow with its log lines in ``run_dir/log.txt``; end with the summary table (or --json).
+
+    A failed run still prints the table (what ran, what failed), then one error line. The exit status
+    comes from ``run.json`` (``run_folder.exit_code``); ``review_exit=False`` (the demo) reports a
+    finished run needing review as 0."""
+    from bim_align.logs import LOG_NAME, run_logging
     from bim_align.run_summary import summary_lines
 
+    try:
+        with run_logging(run_dir):
+            result = call()
+    except Exception as e:  # KeyboardInterrupt is not an Exception: main() turns it into exit 130
+        lines = summary_lines(run_dir)
+        if lines and not as_json:
+            print("\n".join(lines))
+        if isinstance(e, BimAlignError):
+            raise  # main() says it in its own lines
+        first = (str(e).strip().splitlines() or [""])[0]
+        print(f"bim-align {command}: error: the run failed: {type(e).__name__}: {first} (see "
+              f"{run_dir / 'run.json'} and {run_dir / LOG_NAME})", file=sys.stderr)
+        code = _exit_code(run_dir, finished=False)
+        return code if code != EXIT_OK else EXIT_FAILED
     if as_json:
         print(json.dumps(result, indent=2, default=str))
-        return
-    print("\n".join(summary_lines(run_dir)))
+    else:
+        print("\n".join(summary_lines(run_dir)))
+    code = _exit_code(run_dir, finished=True)
+    return EXIT_OK if code == EXIT_NEEDS_REVIEW and not review_exit else code
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
@@ -165,31 +188,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     for w in report.warnings:
         print(f"bim-align run: warning: {w}", file=sys.stderr)
 
-    from bim_align.logs import LOG_NAME, run_logging
     from flows.survey import survey_flow  # imports Prefect: only once the inputs are known to be usable
 
-    try:
-        with run_logging(args.out):
-            result = survey_flow(
-                images=str(args.images) if args.images else None,
-                mcap=str(args.mcap) if args.mcap else None,
-                bim=[str(b) for b in args.bim],
-                out=str(args.out),
-                preset=args.preset,
-                config_file=str(args.config) if args.config else None,
-                correspondences=str(args.correspondences) if args.correspondences else None,
-                device=args.device,
-                **({"overrides": sets} if sets else {}),
-            )
-    except BimAlignError:
-        raise
-    except Exception as e:  # noqa: BLE001 - log.txt has the traceback; the command says it in one line
-        print(f"bim-align run: error: the run failed: {type(e).__name__}: {e} (see {args.out / 'run.json'} and "
-              f"{args.out / LOG_NAME})", file=sys.stderr)
-        code = _exit_code(args.out, finished=False)
-        return code if code != EXIT_OK else EXIT_FAILED
-    _finish(args.out, result, args.json)
-    return _exit_code(args.out, finished=True)
+    return _flow_command("run", args.out, lambda: survey_flow(
+        images=str(args.images) if args.images else None,
+        mcap=str(args.mcap) if args.mcap else None,
+        bim=[str(b) for b in args.bim],
+        out=str(args.out),
+        preset=args.preset,
+        config_file=str(args.config) if args.config else None,
+        correspondences=str(args.correspondences) if args.correspondences else None,
+        device=args.device,
+        **({"overrides": sets} if sets else {}),
+    ), args.json)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -198,15 +209,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     overrides = _overrides(args)
     resolve_config(args.preset, args.config, parse_sets(args.sets) or None)  # config errors before Prefect starts
 
-    from bim_align.logs import run_logging
     from flows.survey import demo_flow
 
-    run_dir = args.out / "run"
-    with run_logging(run_dir):
-        result = demo_flow(out=str(args.out), preset=args.preset, seed=args.seed, device=args.device,
-                           overrides=overrides)
-    _finish(run_dir, result, args.json)
-    return EXIT_OK
+    return _flow_command("demo", args.out / "run", lambda: demo_flow(
+        out=str(args.out), preset=args.preset, seed=args.seed, device=args.device, overrides=overrides),
+        args.json, review_exit=False)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

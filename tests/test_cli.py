@@ -203,3 +203,36 @@ def test_stage_subprocess_output_and_glog_go_to_the_log_file(tmp_path):
     assert "native" not in r.stderr + r.stdout
     text = log.read_text()
     assert "native stderr" in text and "native stdout" in text and "native glog" in text
+
+
+def test_a_finished_flow_command_ends_with_the_table_and_the_run_status(tmp_path, capsys):
+    run = tmp_path / "run"
+
+    def flow():
+        _write_run(run, status="needs_review")
+        logging.getLogger("prefect.task_runs").info("Finished in state Completed()")
+        return {"status": "needs_review", "stages": {}}
+
+    assert cli._flow_command("run", run, flow, as_json=False) == cli.EXIT_NEEDS_REVIEW
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].split() == ["stage", "status", "wall", "time"] and "{" not in out
+    assert "Finished in state Completed()" in (run / LOG_NAME).read_text()
+    # the demo: a low-confidence result is not an error; --json prints the flow's result instead
+    assert cli._flow_command("demo", run, lambda: {"status": "needs_review"}, as_json=True,
+                             review_exit=False) == cli.EXIT_OK
+    assert json.loads(capsys.readouterr().out) == {"status": "needs_review"}
+
+
+def test_a_failed_flow_command_shows_what_ran_then_one_error_line(tmp_path, capsys):
+    run = tmp_path / "run"
+
+    def flow():
+        _write_run(run, status="failed")
+        raise RuntimeError("the dense stage died\nwith a long native message")
+
+    assert cli._flow_command("run", run, flow, as_json=False) == cli.EXIT_FAILED
+    cap = capsys.readouterr()
+    assert "status:      failed" in cap.out and "sfm" in cap.out
+    err = cap.err.strip().splitlines()
+    assert err == [("bim-align run: error: the run failed: RuntimeError: the dense stage died "
+                    f"(see {run / 'run.json'} and {run / LOG_NAME})")]
