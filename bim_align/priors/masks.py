@@ -158,6 +158,24 @@ def refine_with_labels(m1: np.ndarray, labels: np.ndarray, beta: float = 0.9) ->
     return m1 | keep[labels], int(keep.sum())
 
 
+def trusted_m3(m2: np.ndarray, m1: np.ndarray, m0: np.ndarray, evidence: np.ndarray, fallback: np.ndarray,
+               min_agreement: float = 0.5) -> tuple[np.ndarray, dict]:
+    """M3 = M2 cut by M0 only where M0 is trusted; elsewhere by ``fallback`` (all True: M2 itself).
+
+    A view's M0 is trusted when its IoU with M1 reaches ``min_agreement`` (a view where the building
+    cloud missed the building, or covers clutter, would otherwise carve M1 up); within a trusted
+    view an M0 pixel counts where it has ``evidence`` (the dense stage measured a depth there), so
+    MVS holes fall back. Returns (M3, {m0_m1_iou, m0_evidence: share of M1 with evidence, m0_trusted}).
+    """
+    agree = iou(m0, m1)
+    trusted = bool(agree >= min_agreement)
+    cut = np.where(evidence, m0, fallback) if trusted else fallback
+    n1 = int(m1.sum())
+    info = {"m0_m1_iou": round(agree, 4), "m0_evidence": round(float((evidence & m1).sum() / n1), 4) if n1 else 0.0,
+            "m0_trusted": trusted}
+    return m2 & cut, info
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two boolean masks (1.0 when both are empty)."""
     u = np.logical_or(a, b).sum()

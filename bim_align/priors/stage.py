@@ -2,7 +2,8 @@
 
 Outputs (run folder contract): ``priors/masks/{M0,M1,M2,M3}/<stem>.png`` (0/255),
 ``priors/depth/<stem>.npy`` (inverse depth float32 in SfM units, 0 = invalid; only for views whose
-calibration passed), ``priors/calibration.json`` and ``priors/index.json`` (per-image input hashes:
+calibration passed), ``priors/calibration.json``, ``priors/summary.json`` (per view of the refined masks: ``m0_m1_iou``,
+``m0_evidence``, ``m0_trusted``; ``median_m0_m1_iou``, ``m0_untrusted``) and ``priors/index.json`` (per-image input hashes:
 an image whose output exists with the same input hash is skipped). Every product is at the SfM
 camera's resolution; photos of another size are resized to it first.
 
@@ -44,11 +45,13 @@ from bim_align.priors.instances import (
 )
 from bim_align.priors.masks import (
     MeshMaskRenderer,
+    iou,
     photo_consistent_masks,
     read_mask,
     refine_with_instances,
     refine_with_labels,
     transform_points,
+    trusted_m3,
     write_mask,
 )
 from bim_align.priors.models import load_names, read_signature, require_ranks
@@ -413,8 +416,9 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
         inst_key = _h(inst.name, {k: _file_hash(Path(v)) for k, v in validate_models(cfg).items()
                                   if k.startswith("instance")}, cfg.instance_prompts, cfg.instance_score_threshold)
         m3_source = cfg.m3_source if cfg.m3_source != "auto" else \
-            ("photo_consistency" if priors.segmenter == "projected_cloud" else "M0")
-        base_key = _h(T.tolist(), sha256_file(bim_path), sha256_tree(sfm_dir), inst_key, cfg.beta, m3_source)
+            {"projected_cloud": "photo_consistency", "surface": "trusted_M0"}.get(priors.segmenter, "M0")
+        base_key = _h(T.tolist(), sha256_file(bim_path), sha256_tree(sfm_dir), inst_key, cfg.beta, m3_source,
+                      cfg.m3_min_agreement)
         if m3_source == "photo_consistency":  # every view's mask depends on every image
             base_key = _h(base_key, sorted((r.name, r.sha256) for r in survey.images), cfg.photo_tolerance,
                           cfg.photo_blur_px, cfg.photo_min_views)
@@ -423,6 +427,9 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
         for d in dirs.values():
             d.mkdir(parents=True, exist_ok=True)
         index = _Index(run.priors_dir / "index.json")
+        summary_path = run.priors_dir / "summary.json"
+        old_summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        agreement: dict[str, dict] = dict(old_summary.get("views", {})) if old_summary.get("stage") == stage else {}
         sha = {r.name: r.sha256 for r in survey.images}
         computed, kept_total, stats = 0, 0, []
         registered = [(rec, sparse.cameras[rec.name]) for rec in survey.images if rec.name in sparse.cameras]
@@ -457,12 +464,15 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
             if m0.shape != m1.shape:
                 raise InputError(f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: "
                                  "rerun run_m0_and_depth")
-            if m3_source == "photo_consistency":
-                # M0 where the dense reconstruction saw the pixel, photo-consistency in M0's holes
-                seen = _dense_seen(run, stem, m0.shape)
-                m3 = m2 & np.where(seen, m0, photo[rec.name])
+            if m3_source == "M0":
+                m3, view = m2 & m0, {"m0_m1_iou": round(iou(m0, m1), 4)}
             else:
-                m3 = m2 & m0
+                # M0 where the dense reconstruction saw the pixel; in M0's holes, and in views whose M0
+                # disagrees with M1, photo-consistency or M2 itself
+                seen = _dense_seen(run, stem, m0.shape)
+                fallback = photo[rec.name] if m3_source == "photo_consistency" else np.ones_like(m2)
+                m3, view = trusted_m3(m2, m1, m0, seen, fallback, cfg.m3_min_agreement)
+            agreement[rec.name] = view
             for p, m in zip(outs, (m1, m2, m3)):
                 write_mask(p, m)
             index.set(f"masks/{stem}", h)
@@ -470,13 +480,22 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
             kept_total += kept
             stats.append((m1.mean(), m3.mean()))
         index.save()
+        agreement = {n: v for n, v in sorted(agreement.items()) if n in sparse.cameras}
+        ious = [v["m0_m1_iou"] for v in agreement.values()]
+        untrusted = sorted(n for n, v in agreement.items() if v.get("m0_trusted") is False)
+        write_json_atomic(summary_path, {
+            "stage": stage, "m3_source": m3_source, "m3_min_agreement": cfg.m3_min_agreement,
+            "median_m0_m1_iou": float(np.median(ious)) if ious else None, "m0_untrusted": untrusted,
+            "views": agreement})
         art = priors.model_copy(deep=True)
         art.run_dir = str(run.root)
         art.mask_dirs.update({k: str(d.relative_to(run.root)) for k, d in dirs.items()})
+        art.add_file("summary", summary_path)
         art.summary = dict(art.summary)
         art.summary.update({
             "refined_stage": stage, "instance_segmenter": inst.name, "beta": cfg.beta, "m3_source": m3_source,
             "masks_computed": computed, "instances_kept": kept_total,
+            "median_m0_m1_iou": float(np.median(ious)) if ious else None, "m0_untrusted_views": len(untrusted),
             "mean_M1_fraction": float(np.mean([s[0] for s in stats])) if stats else None,
             "mean_M3_fraction": float(np.mean([s[1] for s in stats])) if stats else None,
             "masks_sha256": {**art.summary.get("masks_sha256", {}),

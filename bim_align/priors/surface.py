@@ -13,6 +13,7 @@ clearly in front of the model (a crane, a scaffold), the pixel is not building.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import cv2
@@ -69,8 +70,10 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
     # heights: a 3x3 median over the occupied cells damps single stray points above the roof;
     # filled cells (a textureless slab's interior) take their nearest occupied cell's height
     hm = np.where(occ, hmax, np.nan)
-    med = ndimage.generic_filter(hm, np.nanmedian, size=3, mode="constant", cval=np.nan) if hm.size < 250_000 \
-        else hm  # (the filter calls Python per cell)
+    with warnings.catch_warnings():  # all-NaN windows (empty cells) are expected
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = ndimage.generic_filter(hm, np.nanmedian, size=3, mode="constant", cval=np.nan) \
+            if hm.size < 250_000 else hm  # (the filter calls Python per cell)
     med = np.where(occ, np.fmin(hm, np.where(np.isfinite(med), med, hm)), np.nan)
     _, (ni, nj) = ndimage.distance_transform_edt(~occ, return_indices=True)
     height = np.where(foot, med[ni, nj], base)

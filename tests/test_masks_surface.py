@@ -1,0 +1,134 @@
+"""Surface M0 (the building cloud's 2.5D model ray cast into the views) and the trusted M3."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from bim_align.priors.masks import MeshMaskRenderer, iou, trusted_m3
+from bim_align.priors.segmentation import ProjectedCloudSegmenter
+from bim_align.priors.surface import SurfaceSegmenter, footprint_model
+from tests.helpers.geometry import look_at_camera
+
+SIZE, HEIGHT, STEP = 10.0, 5.0, 0.1
+
+
+def _walls_and_parapet() -> np.ndarray:
+    """Points of a 10 x 10 x 5 box's walls and a 0.5 wide roof rim: the roof slab itself is textureless."""
+    s = np.arange(0, SIZE + 1e-9, STEP)
+    z = np.arange(0, HEIGHT + 1e-9, STEP)
+    S, Z = np.meshgrid(s, z)
+    S, Z = S.ravel(), Z.ravel()
+    walls = [np.c_[S, 0 * S, Z], np.c_[S, 0 * S + SIZE, Z], np.c_[0 * S, S, Z], np.c_[0 * S + SIZE, S, Z]]
+    X, Y = np.meshgrid(s, s)
+    X, Y = X.ravel(), Y.ravel()
+    rim = np.minimum.reduce([X, Y, SIZE - X, SIZE - Y]) < 0.5
+    roof = np.c_[X[rim], Y[rim], np.full(rim.sum(), HEIGHT)]
+    return np.concatenate([*walls, roof])
+
+
+def _cameras(radius: float = 22.0, height: float = 16.0) -> dict:
+    c = np.array([SIZE / 2, SIZE / 2, HEIGHT / 2])
+    cams = {}
+    for k, a in enumerate(np.radians([20, 110, 200, 290])):
+        centre = c + radius * np.array([np.cos(a), np.sin(a), 0.0]) + [0, 0, height]
+        cams[f"{k}.png"] = look_at_camera(f"{k}.png", centre, c, f=150.0, width=160, height=120)
+    return cams
+
+
+def _box() -> trimesh.Trimesh:
+    return trimesh.creation.box(bounds=[[0, 0, 0], [SIZE, SIZE, HEIGHT]])
+
+
+@pytest.fixture(scope="module")
+def scene():
+    pts, cams = _walls_and_parapet(), _cameras()
+    box = _box()
+    truth = MeshMaskRenderer(box.vertices, box.faces)
+    return pts, cams, truth
+
+
+def test_footprint_model_is_a_closed_prism_of_the_building(scene):
+    pts, cams, _ = scene
+    V, F, info = footprint_model(pts, np.array([0.0, 0.0, 1.0]), cell=0.2)
+    assert V[:, 2].max() == pytest.approx(HEIGHT, abs=0.05)
+    assert V[:, 2].min() == pytest.approx(0.0, abs=0.05)
+    # the footprint covers the whole box, filled roof included, to within a cell or so
+    assert info["footprint_cells"] * 0.2**2 == pytest.approx(SIZE**2, rel=0.1)
+    assert info["occupied_cells"] < 0.4 * info["footprint_cells"]  # most of it had no points
+
+
+def test_surface_m0_fills_the_textureless_roof_that_the_point_m0_leaves_open(scene):
+    pts, _, truth = scene
+    cams = _cameras(radius=5.0, height=24.0)  # steep views: the far walls do not show through the slab
+    img = np.zeros((120, 160, 3), np.uint8)
+    surf = SurfaceSegmenter(pts, cams)
+    proj = ProjectedCloudSegmenter(pts, None, cams)
+    roof = trimesh.Trimesh([[1.5, 1.5, HEIGHT], [8.5, 1.5, HEIGHT], [8.5, 8.5, HEIGHT], [1.5, 8.5, HEIGHT]],
+                           [[0, 1, 2], [0, 2, 3]])
+    inner = MeshMaskRenderer(roof.vertices, roof.faces)
+    for name, cam in cams.items():
+        t = truth.mask(cam)
+        ms, mp = surf.segment(img, name), proj.segment(img, name)
+        slab = inner.mask(cam)
+        assert slab.sum() > 200
+        assert mp[slab].mean() < 0.5, "the point M0 was expected to have a hole in the roof"
+        assert ms[slab].mean() > 0.99
+        assert iou(ms, t) > 0.93
+        assert iou(ms, t) > iou(mp, t) + 0.1
+
+
+def test_an_occluder_in_front_is_excluded(scene, tmp_path):
+    pts, cams, truth = scene
+    pole = trimesh.creation.box(bounds=[[-6, 3, 0], [-5, 4, 14]])  # a tall post between the camera and the wall
+    both = trimesh.util.concatenate([_box(), pole])
+    dense = MeshMaskRenderer(both.vertices, both.faces)
+    name, cam = "2.png", cams["2.png"]  # at 200 deg: the post stands in front of the x = 0 wall
+    _, z = dense.hits(cam)
+    np.save(tmp_path / "2.npy", np.where(np.isfinite(z), z, 0).astype(np.float32))
+    m0 = SurfaceSegmenter(pts, cams, depth_dir=tmp_path).segment(np.zeros((120, 160, 3), np.uint8), name)
+    hit_b, zb = truth.hits(cam)
+    hidden = hit_b & (z < 0.9 * zb)  # building pixels the post hides
+    assert hidden.sum() > 50
+    assert m0[hidden].mean() < 0.02
+    assert m0[hit_b & ~hidden].mean() > 0.97
+    # without the dense depth the post's pixels are (wrongly) building: the z-buffer is what drops them
+    assert SurfaceSegmenter(pts, cams).segment(np.zeros((120, 160, 3), np.uint8), name)[hidden].mean() > 0.97
+
+
+def _disc(shape, c, r):
+    y, x = np.mgrid[: shape[0], : shape[1]]
+    return (x - c[0]) ** 2 + (y - c[1]) ** 2 < r * r
+
+
+def test_m3_is_not_worse_than_m1_when_m0_is_bad():
+    shape = (120, 160)
+    truth = _disc(shape, (80, 60), 40)
+    m1 = _disc(shape, (83, 60), 40)  # the BIM a few pixels off
+    m2 = m1.copy()
+    evidence = np.ones(shape, bool)
+    bad = _disc(shape, (20, 20), 15)  # a building cloud that found clutter, not the building
+    m3, info = trusted_m3(m2, m1, bad, evidence, np.ones(shape, bool))
+    assert not info["m0_trusted"] and info["m0_m1_iou"] < 0.1
+    assert iou(m3, truth) >= iou(m1, truth)
+    assert iou(m2 & bad, truth) < 0.2 * iou(m1, truth)  # what the paper's M2 & M0 would give
+
+
+def test_trusted_m0_cuts_an_occluder_where_it_has_evidence_and_falls_back_in_its_holes():
+    shape = (120, 160)
+    truth = _disc(shape, (80, 60), 40)
+    crane = np.zeros(shape, bool)
+    crane[:, 70:76] = True
+    truth_visible = truth & ~crane
+    m1 = truth.copy()
+    m0 = truth_visible.copy()
+    hole = _disc(shape, (95, 60), 12)
+    m0[hole] = False  # an MVS hole in a textureless slab
+    evidence = ~hole
+    m3, info = trusted_m3(m1, m1, m0, evidence, np.ones(shape, bool))
+    assert info["m0_trusted"] and info["m0_evidence"] < 1.0
+    assert not m3[crane].any()
+    assert m3[hole & truth].all()
+    assert iou(m3, truth_visible) > iou(m1, truth_visible)
+    assert iou(m3, truth_visible) > iou(m1 & m0, truth_visible)
