@@ -49,9 +49,9 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     run, survey, recon, dense, building, bim = _inputs(scene.root)
     cfg = PriorsConfig()
     pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
-    assert pri.segmenter == "projected_cloud" and pri.depth_source == "dense_depth_maps"
+    assert pri.segmenter == "surface" and pri.depth_source == "dense_depth_maps"
     log = json.loads(run.run_json.read_text())
-    assert log["priors"] == {"segmenter": "projected_cloud", "depth_source": "dense_depth_maps"}
+    assert log["priors"] == {"segmenter": "surface", "depth_source": "dense_depth_maps"}
     assert pri.summary["computed"] == {"M0": 4, "depth": 4}
     # dense depth default: inverse of the dense z-depth, holes left at 0, every view calibrates to ~identity
     calib = json.loads((scene.root / "priors" / "calibration.json").read_text())
@@ -76,9 +76,20 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     print(f"IoU M0 {m0:.3f} M1 {m1:.3f} M3 {m3:.3f}")
     assert m3 >= m1, (m0, m1, m3)
     assert json.loads(run.run_json.read_text())["priors"]["instance_segmenter"].startswith("superpixels")
-    # The default for a projected-cloud M0: M0 where the dense stage saw the pixel, photo-consistency
-    # in its holes; still better than M1.
+    # The default for the surface M0: M0 where the dense stage saw the pixel, in views whose M0 agrees
+    # with M1; M2 elsewhere. Not worse than M1; the per-view agreement is in priors/summary.json.
     ref = run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
+    assert ref.summary["m3_source"] == "trusted_M0" and ref.summary["masks_computed"] == 4
+    m3_t = _mean_iou(scene.root, "M3", scene)
+    print(f"IoU M3 (trusted M0) {m3_t:.3f}")
+    assert m3_t >= m1
+    summ = json.loads((scene.root / "priors" / "summary.json").read_text())
+    assert set(summ["views"]) == set(scene.cameras) and summ["m0_untrusted"] == []
+    assert all(v["m0_trusted"] and 0.5 < v["m0_m1_iou"] <= 1 for v in summ["views"].values())
+    assert summ["median_m0_m1_iou"] == ref.summary["median_m0_m1_iou"] > 0.5
+    # photo-consistency in M0's holes (the projected cloud's default); still better than M1.
+    ref = run_refined_masks(survey, recon, bim, align, pri, cfg.model_copy(update={"m3_source": "photo_consistency"}),
+                            run, stage="coarse")
     assert ref.summary["m3_source"] == "photo_consistency" and ref.summary["masks_computed"] == 4
     m3_pc = _mean_iou(scene.root, "M3", scene)
     print(f"IoU M3 (photo-consistency in M0's holes) {m3_pc:.3f}")

@@ -29,7 +29,7 @@ def _ious(survey_dir: Path, run_dir: Path, stub: bool, seed: int, **kw) -> dict[
     cfg = PriorsConfig()
     seg = SyntheticLabelSegmenter(survey_dir) if stub else None
     pri = run_m0_and_depth(inp.survey, inp.recon, inp.dense, inp.building, cfg, inp.run, segmenter=seg)
-    assert pri.segmenter == ("synthetic_labels" if stub else "projected_cloud")
+    assert pri.segmenter == ("synthetic_labels" if stub else "surface")
     assert pri.summary["n_depth_ok"] == len(sv.image_names)  # true depth calibrates in every view
     run_refined_masks(inp.survey, inp.recon, inp.bim, inp.alignment, pri, cfg, inp.run, stage="coarse")
     out = {k: _mean_iou(inp.run.root, k, sv) for k in ("M0", "M1", "M2", "M3")}
@@ -48,7 +48,7 @@ def tiny_survey(tmp_path_factory) -> Path:
     return d
 
 
-@pytest.mark.parametrize("stub", [False, True], ids=["projected_cloud", "synthetic_labels"])
+@pytest.mark.parametrize("stub", [False, True], ids=["surface", "synthetic_labels"])
 def test_masks_on_a_tiny_synthetic_survey(tiny_survey, tmp_path, stub):
     r = _ious(tiny_survey, tmp_path / "run", stub, seed=1, building_points=15000, site_points=40000,
               sparse_points=3000)

@@ -14,8 +14,9 @@ PAPER_BACKGROUND_PROMPTS = ["dirt", "bush", "tree", "car", "sky", "crane", "cont
 class PriorsConfig(StageConfig):
     segmenter: Literal["auto", "onnx", "onnx_prompt", "projected_cloud", "surface", "synthetic_labels"] = "auto"
     """M0 source: 'auto' = ONNX semantic model when configured, else the prompt model (background prompts)
-    when configured, else the no-weights projected building cloud. 'surface': the building cloud's 2.5D
-    footprint model ray cast into the views, z-buffered against the dense depth (no MVS holes).
+    when configured, else the no-weights 'surface': the building cloud's 2.5D footprint model ray cast into
+    the views, z-buffered against the dense depth (no MVS holes). 'projected_cloud': the building cloud's
+    points splatted into the views (holes where MVS found no points).
     'synthetic_labels' is for tests/demo."""
     segmentation_model: str | None = None
     """Path to an ONNX semantic segmentation model."""

@@ -76,7 +76,8 @@ def segmenter_kind(cfg: PriorsConfig) -> str:
         return "onnx"
     if cfg.instance_encoder and cfg.instance_decoder:
         return "onnx_prompt"
-    return "projected_cloud"
+    # the surface M0 beat the projected cloud on every zoo tuning site (benchmarks/masks.py)
+    return "surface"
 
 
 def instance_kind(cfg: PriorsConfig) -> str:
