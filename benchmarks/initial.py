@@ -17,7 +17,9 @@ evaluate_run. The "SfM" part:
 
 Variants (issue 13's hard cases, made from the generator's sites): ``noup`` writes the BIM where no
 site.json declares its up axis (it is inferred from the geometry); ``basement`` adds a 4 m deep box
-below the ground, 6 m wider than the building on every side, to the BIM only.
+below the ground, 6 m wider than the building on every side, to the BIM only. ``--zoo`` runs the
+site zoo instead (tuning seeds below 1000; the validation seeds 1000-1011 only with
+``--allow-validation``, to report them), each BIM with its units given and no up axis declared.
 
 Rows per seed: init, icp, manual (Umeyama on the survey's 30 pairs with 2 cm picking noise),
 oracle (ground truth in the SfM frame; the floor). Columns: 2D RMSE mean/median/p95 (px) and
@@ -133,7 +135,7 @@ def fake_sfm_run(sv, run, seed: int):
         z = np.asarray(sv.depth(name), np.float32)
         np.save(run.dense_dir / "depth" / f"{Path(name).stem}.npy", np.where(np.isfinite(z) & (z > 0), z * s, 0.0))
     write_ply(run.building_ply, P, np.full((len(P), 3), 128, np.uint8))
-    n = sim3.apply_rotation(S, np.array([[0.0, 0.0, 1.0]]))[0]  # world z-up, the ground at the design z = 0
+    n = sim3.apply_rotation(S, np.array([[0.0, 0.0, 1.0]]))[0]  # world z-up
     g0 = sim3.apply(S, _ground_point(sv))
     building = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(P), ground_plane=[*n.tolist(), float(-n @ g0)])
     building.add_file("building", run.building_ply)
@@ -141,10 +143,16 @@ def fake_sfm_run(sv, run, seed: int):
 
 
 def _ground_point(sv) -> np.ndarray:
-    """A point of the ground (the design frame's origin) in the survey's world frame."""
-    from bim_align.align import sim3
-
-    return sim3.apply(np.asarray(sv.bim_to_world) @ _bim_from_design(sv), np.zeros(3))
+    """A point of the ground in the survey's world frame: the median of the ground-labelled pixels of a
+    few views back-projected with the true depth (z-up world)."""
+    gid = sv.label_id("ground")
+    zs = []
+    for name in sorted(sv.cameras)[::6]:
+        cam, D, L = sv.cameras[name], sv.depth(name), sv.labels(name)
+        v, u = np.nonzero((L == gid) & np.isfinite(D) & (D > 0))
+        o, d = cam.rays(np.c_[u + 0.5, v + 0.5])
+        zs.append((o + d * (D[v, u] / (d @ cam.R.T)[:, 2])[:, None])[:, 2])
+    return np.array([0.0, 0.0, float(np.median(np.concatenate(zs)))])
 
 
 def pipeline_run(sv, run, cfg, reuse: bool = False):
@@ -180,15 +188,31 @@ def bench_seed(seed: int, args) -> dict:
     cfg = resolve_config(args.preset)
     sdir = Path(args.work) / f"survey_{seed}"
     t0 = time.perf_counter()
+    if args.real_facade:
+        sdir = Path(args.work) / "survey_real_facade"
     if not (args.reuse and (sdir / "site.json").is_file()):
-        generate_survey(sdir, seed=seed, preset=args.preset)
+        if args.real_facade:
+            from bim_align.synthetic.real_facade import build_real_facade_case
+
+            build_real_facade_case(sdir)
+        elif args.zoo:
+            from bim_align.synthetic.zoo import generate_zoo_survey
+
+            generate_zoo_survey(sdir, seed=seed, preset=args.preset)
+        else:
+            generate_survey(sdir, seed=seed, preset=args.preset)
     t_gen = time.perf_counter() - t0
     sv = load_survey(sdir)
-    run = RunFolder(Path(args.work) / f"run_{seed}")
+    run = RunFolder(Path(args.work) / ("run_real_facade" if args.real_facade else f"run_{seed}"))
     t0 = time.perf_counter()
-    recon, building, _ = pipeline_run(sv, run, cfg, args.reuse) if args.pipeline else fake_sfm_run(sv, run, seed)
+    real = args.pipeline or args.real_facade  # the real photos have no depth maps to stand in for MVS
+    recon, building, _ = pipeline_run(sv, run, cfg, args.reuse) if real else fake_sfm_run(sv, run, seed)
     t_recon = time.perf_counter() - t0
-    bim_path, bim_over = write_variant_bim(sv, args.variant, Path(args.work) / f"bim_{args.variant}_{seed}")
+    if "bim_file" in sv.site:  # a zoo or real-facade BIM declares no up axis (a GLB is Y-up by its spec); its units
+        # given as a user would
+        bim_path, bim_over = sv.bim_path, {"units": sv.units}
+    else:
+        bim_path, bim_over = write_variant_bim(sv, args.variant, Path(args.work) / f"bim_{args.variant}_{seed}")
     bim = load_bim([str(bim_path)], cfg.bim.model_copy(update=bim_over), run)
     timed = {}
     for verified in (False, True):  # the footprint-only choice first: the verified one is what the ICP row starts from
@@ -199,7 +223,9 @@ def bench_seed(seed: int, args) -> dict:
     icp = run_icp(bim, building, init, cfg.icp, run)
     metrics = evaluate_run(run.root, sv.correspondences_path)
     conf = init.summary.get("stages_confidence", {}).get("init", {})
-    row = {"seed": seed, "variant": args.variant, "shape": sv.site.get("building", {}).get("shape"), "units": sv.units,
+    variant = "real facade" if args.real_facade else sv.site.get("zoo", {}).get("kind", "zoo") if args.zoo \
+        else args.variant
+    row = {"seed": seed, "variant": variant, "shape": sv.site.get("building", {}).get("shape"), "units": sv.units,
            "up": sv.up_axis, "init_s": init_s, "init_cpu_s": init_cpu, "footprint_s": timed[False][1],
            "footprint_cpu_s": timed[False][2], "icp_s": icp.wall_s, "gen_s": t_gen, "recon_s": t_recon,
            "rotation_index": init.summary["rotation_index"], "up_source": init.summary["up_source"],
@@ -272,12 +298,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pipeline", action="store_true", help="run the real SfM/dense/building stages")
     ap.add_argument("--variant", choices=("plain", "noup", "basement"), default="plain",
                     help="the BIM as written (plain), with no declared up axis, or with a basement added")
+    ap.add_argument("--zoo", action="store_true", help="zoo sites (bim_align.synthetic.zoo) instead of the base generator")
+    ap.add_argument("--real-facade", action="store_true",
+                    help="the real-photo facade case (bim_align.synthetic.real_facade) through SfM and dense; --seeds ignored")
+    ap.add_argument("--allow-validation", action="store_true",
+                    help="let --zoo run the frozen validation seeds 1000-1011 (to report them; never to tune on)")
     ap.add_argument("--reuse", action="store_true", help="keep surveys already generated in --work")
     ap.add_argument("--out", default=None, help="also write the markdown here")
     args = ap.parse_args(argv)
     Path(args.work).mkdir(parents=True, exist_ok=True)
+    if args.zoo and not args.allow_validation:
+        from bim_align.synthetic.zoo import VALIDATION_SEEDS
+
+        frozen = sorted(set(args.seeds) & set(VALIDATION_SEEDS))
+        if frozen:
+            ap.error(f"seeds {frozen} are the frozen validation split: tune on seeds below 1000 "
+                     "(--allow-validation only to report them)")
     rows = []
-    for seed in args.seeds:
+    for seed in ([0] if args.real_facade else args.seeds):
         t0 = time.perf_counter()
         rows.append(bench_seed(seed, args))
         print(f"seed {seed}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)

@@ -113,3 +113,18 @@ def test_asbuilt_up_from_ground_and_cameras_must_agree():
     assert only_ground.source == "ground_plane" and only_ground.camera_consistency < 0.5
     assert asbuilt_up(R, None).source == "cameras"
     assert asbuilt_up(np.zeros((0, 3, 3)), None).up is None
+
+
+def test_cameras_on_an_arc_in_front_of_a_facade_give_gravity_despite_their_pitch():
+    # A facade survey: an arc of 100 degrees, pitched 30 degrees down. The mean image-up leans towards the
+    # facade by about the pitch; the image-right axes stay horizontal and give the vertical exactly.
+    up = np.array([0.0, 0.0, 1.0])
+    R = _cameras_looking_at_origin(24, up, 30.0)[:7]  # 7 of 24 orbit positions: a 105-degree arc
+    lean = -R[:, 1, :].mean(0)
+    lean /= np.linalg.norm(lean)
+    assert np.degrees(np.arccos(lean @ up)) > 10.0
+    est = asbuilt_up(R, [*up, 0.0])
+    assert est.agree and est.angle_deg < 0.5 and np.allclose(est.cameras, up, atol=1e-6)
+    # all cameras facing one way: the image-right axes fix nothing, the mean image-up is the fallback
+    same = np.repeat(R[:1], 5, axis=0)
+    assert asbuilt_up(same, None).source == "cameras"

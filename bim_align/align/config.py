@@ -53,6 +53,10 @@ class VerifyConfig(StageConfig):
     """Confidence is low when a materially different pose scores within this of the chosen one."""
     min_up_cos: float = Field(0.9, ge=-1, le=1)
     """Confidence is low when a known BIM up axis lands farther from the as-built up than this cosine."""
+    ground_tie: float = Field(0.2, ge=0.0)
+    """Candidates within this score of the best are a tie (repeating storeys, a BIM turned over) ..."""
+    underground_margin: float = Field(0.1, ge=0.0, le=1.0)
+    """... which the one putting this share of the BIM's surface less below the as-built ground wins."""
     distinct_deg: float = Field(5.0, gt=0)
     """Poses at least this far apart in rotation (or ``distinct_scale`` in scale) are different answers."""
     distinct_scale: float = Field(0.05, gt=0)
@@ -86,6 +90,9 @@ class InitConfig(StageConfig):
     """Verified candidates' yaw search: the plan footprint and the scale compare only the points above this
     fraction of each cloud's height range (a basement, foundations or a podium wider than the building do not
     count; 0: all points, as the footprint-only ``up_yaw_search``)."""
+    facade_planes: int = Field(1, ge=0)
+    """A BIM thin along one axis (facade-only): its plane is also put onto this many of the as-built's largest
+    vertical planes facing the cameras (0: off)."""
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     """How candidates (and every later stage) are scored against the photos; the init stage records it."""
     verified: bool = True

@@ -364,6 +364,62 @@ def yaw_hypotheses(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, 
     return out
 
 
+def facade_hypotheses(B: np.ndarray, A: np.ndarray, bim_up: BimUp, thin: int, up_sfm: np.ndarray,
+                      toward: np.ndarray, cfg: InitConfig, seed: int = 0) -> list[dict]:
+    """Poses of a facade-only BIM (thin along axis ``thin``): its plane onto each of the as-built's
+    ``cfg.facade_planes`` largest vertical planes facing the cameras (``toward``: their mean centre),
+    each BIM up hypothesis in the plane onto the as-built up, both faces of the BIM to the front;
+    scale and centre from the in-plane extents of the BIM and of the plane's inliers.
+
+    A facade's footprints are a line: the footprint search cannot place it, and the whole as-built
+    building (sides, roof) is more than the BIM's extents hold.
+    """
+    import open3d as o3d
+
+    up = np.asarray(up_sfm, np.float64) / np.linalg.norm(up_sfm)
+    pct = cfg.extent_percentile
+    diag = float(np.linalg.norm(np.ptp(A, axis=0)))
+    o3d.utility.random.seed(seed)
+    rest, planes = A, []
+    for _ in range(3 * cfg.facade_planes):
+        if len(rest) < 100 or len(planes) >= cfg.facade_planes:
+            break
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rest))
+        model, inl = pc.segment_plane(distance_threshold=0.01 * diag, ransac_n=3, num_iterations=500)
+        n = np.asarray(model[:3], np.float64)
+        n /= np.linalg.norm(n)
+        P = rest[inl]
+        rest = np.delete(rest, inl, axis=0)
+        if abs(n @ up) > np.sin(np.radians(15.0)) or len(P) < 50:
+            continue  # not a wall
+        n = n - (n @ up) * up
+        n /= np.linalg.norm(n)
+        planes.append((n if n @ (toward - P.mean(0)) > 0 else -n, P))
+    e_thin = np.eye(3)[thin]
+    out = []
+    for k, (n_a, P) in enumerate(planes):
+        w_a = np.cross(up, n_a)
+        Qa = P @ np.stack([w_a, up], 1)
+        ext_a = np.percentile(Qa, 100 - pct, 0) - np.percentile(Qa, pct, 0)
+        c_a = _box_centre(Qa, pct)
+        d_a = float(np.median(P @ n_a))
+        for h, up_b in enumerate(bim_up.hypotheses):
+            if abs(up_b @ e_thin) > 0.5:
+                continue  # this up would stand the facade on its face
+            for front in (1.0, -1.0):
+                n_b = front * e_thin
+                w_b = np.cross(up_b, n_b)
+                R = np.stack([w_a, up, n_a], 1) @ np.stack([w_b, up_b, n_b], 1).T
+                Qb = B @ np.stack([w_b, up_b], 1)
+                ext_b = np.percentile(Qb, 100 - pct, 0) - np.percentile(Qb, pct, 0)
+                s = float(np.linalg.norm(ext_a) / max(np.linalg.norm(ext_b), 1e-300))
+                target = c_a[0] * w_a + c_a[1] * up + d_a * n_a  # the plane's centre
+                source = R @ (_box_centre(Qb, pct) @ np.stack([w_b, up_b]) + float(np.median(B @ n_b)) * n_b)
+                out.append({"up_hypothesis": h, "plane": k, "front": front,
+                            "T": sim3.sim3_matrix(s, R, target - s * source)})
+    return out
+
+
 def _axis_rotation(axis: int, deg: float) -> np.ndarray:
     c, sn = np.cos(np.radians(deg)), np.sin(np.radians(deg))
     i, j = [(1, 2), (2, 0), (0, 1)][axis]
@@ -531,8 +587,14 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
             for y in yaw_hypotheses(Bt, At, base.scale, up_b, sfm_up.up, cfg):
                 starts.append({"kind": "up_yaw", "up_hypothesis": h, "yaw_deg": y["yaw_deg"], "peak": y["peak"],
                                "turn_deg": y["turn_deg"], "footprint_start": y["score"], "T0": y["T"]})
+        thin = bim_up.evidence.get("thin_axes") or []
+        if thin and cfg.facade_planes > 0:
+            toward = np.mean([c.center for c in ev.cameras], axis=0)
+            for f in facade_hypotheses(Bt, At, bim_up, "xyz".index(thin[0]), sfm_up.up, toward, cfg, seed):
+                starts.append({"kind": "facade", **{k: f[k] for k in ("up_hypothesis", "plane", "front")},
+                               "footprint_start": 0.0, "T0": f["T"]})
     # A PCA hypothesis next to an up-consistent one is the same start: one ICP basin, one candidate.
-    yaw_T = [c["T0"] for c in starts if c["kind"] == "up_yaw"]
+    yaw_T = [c["T0"] for c in starts if c["kind"] in ("up_yaw", "facade")]
     starts = [c for c in starts if c["kind"] != "pca24"
               or all(sim3.rotation_angle_deg(c["T0"], T) > 2 * vcfg.distinct_deg for T in yaw_T)]
     centre = _box_centre(A, cfg.extent_percentile)
@@ -562,11 +624,12 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
             # basement, foundations) put plain ICP in the wrong basin.
             T, info = refit_visible(B[pick_b], N[pick_b], Ai, c["T0"], ev, bim, cfg, icp_cfg, spacing)
             extra = {"refined": "visible_refit", "refit_from_start": info}
-        else:
+        else:  # a facade start has its scale from the plane already: a partial BIM's extents would undo it
             T, extra = _cheap_icp(B[pick_b], N[pick_b], Ai, c["T0"], icp_cfg, spacing), {"refined": "icp"}
-        terms = verifier(T)
-        rec = {**c, "index": i, "T": T, "terms": terms, "score": terms["score"], **extra}
-        cands.append(rec)
+        terms, start_terms = verifier(T), verifier(c["T0"])
+        if start_terms["score"] > terms["score"]:  # a refinement that explains the photos worse is undone
+            T, terms, extra = c["T0"], start_terms, {"refined": f"none ({extra['refined']} verified worse)"}
+        cands.append({**c, "index": i, "T": T, "terms": terms, "score": terms["score"], **extra})
     t_icp = time.perf_counter() - t0 - t_hyp
 
     order = sorted(range(len(cands)), key=lambda i: -cands[i]["score"])
@@ -584,13 +647,29 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
         if info["kept"]:
             cands[i].update({"T": T_r, "terms": terms, "score": terms["score"]})
         cands[i]["refit"] = info
+    if ev.ground is not None:
+        # Repeating storeys explain the depth as well one storey (or two) lower, with the unbuilt upper
+        # floors then hidden underground: the best candidates also stand on the ground.
+        for i in refit_done:
+            T_g = grounded(B, cands[i]["T"], ev)
+            if T_g is not None:
+                terms = verifier(T_g)
+                cands.append({**cands[i], "index": len(cands), "T": T_g, "terms": terms, "score": terms["score"],
+                              "refined": "grounded", "grounded_from": i})
     t_refit = time.perf_counter() - t0 - t_hyp - t_icp
 
     best = int(max(range(len(cands)), key=lambda i: cands[i]["score"]))
+    tie_break = None
+    if ev.ground is not None:
+        for c in cands:
+            c["terms"]["below_ground"] = below_ground(B, c["T"], ev)
+        best, tie_break = _ground_tie_break(cands, best, vcfg)
     # With both ups known a pose that turns the building over is not an alternative answer (the up
-    # check of the confidence covers that failure); it does not count against the margin.
-    rivals = [i for i in range(len(cands)) if up_known is None or not sfm_up.trusted
-              or _up_consistent(cands[i]["T"], bim_up, sfm_up)]
+    # check of the confidence covers that failure); it does not count against the margin. Nor do the
+    # candidates the ground broke a tie against.
+    beaten = set(tie_break["beaten"]) if tie_break else set()
+    rivals = [i for i in range(len(cands)) if (up_known is None or not sfm_up.trusted
+              or _up_consistent(cands[i]["T"], bim_up, sfm_up)) and i not in beaten]
     others = [i for i in rivals if distinct(cands[i]["T"], cands[best]["T"], ev.centre, ev.scale, vcfg)]
     runner = max(others, key=lambda i: cands[i]["score"]) if others else None
     margin = cands[best]["score"] - cands[runner]["score"] if runner is not None else float("inf")
@@ -601,8 +680,41 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
             "evidence": {"source": ev.source, **ev.info, "scale": ev.scale, "tol": ev.tol, "centre": ev.centre.tolist()},
             "time_s": {"hypotheses": round(t_hyp, 3), "icp_and_verify": round(t_icp, 3), "refit": round(t_refit, 3)},
             "scale_pca": base.scale, "pca_best_by_footprint": base.info.get("best_by_score")}
+    if tie_break:
+        info["ground_tie_break"] = tie_break
     return VerifiedInit(cands[best]["T"], best, cands, margin, runner, info)
 
+
+def below_ground(B: np.ndarray, T: np.ndarray, ev: Evidence) -> float:
+    """Share of the BIM's surface samples ``B`` that pose ``T`` puts below the as-built ground."""
+    h = sim3.apply(T, B) @ ev.ground[:3] + ev.ground[3]
+    return float(np.mean(h < -ev.tol))
+
+
+def grounded(B: np.ndarray, T: np.ndarray, ev: Evidence) -> np.ndarray | None:
+    """``T`` moved along the as-built up so that the BIM's lowest samples sit on the ground (None when they do)."""
+    lift = -float(np.percentile(sim3.apply(T, B) @ ev.ground[:3] + ev.ground[3], 1))
+    if abs(lift) <= ev.tol:
+        return None
+    return sim3.sim3_matrix(1.0, np.eye(3), lift * ev.ground[:3]) @ T
+
+
+def _ground_tie_break(cands: list[dict], best: int, vcfg: VerifyConfig) -> tuple[int, dict | None]:
+    """Among the candidates within ``vcfg.ground_tie`` of the best score, the one that puts clearly less of
+    the BIM below the ground (by more than ``vcfg.underground_margin``). The depth cannot see underground,
+    so a BIM turned over, or sunk by a storey, hides its unbuilt upper floors there instead of showing them
+    in free space; buildings rise from the ground. A basement is no such tie: moved up it stands in free space."""
+    near = [i for i in range(len(cands)) if cands[i]["score"] >= cands[best]["score"] - vcfg.ground_tie]
+    low = min(near, key=lambda i: (cands[i]["terms"]["below_ground"], -cands[i]["score"]))
+    gain = cands[best]["terms"]["below_ground"] - cands[low]["terms"]["below_ground"]
+    if gain <= vcfg.underground_margin:
+        return best, None
+    lim = cands[low]["terms"]["below_ground"] + vcfg.underground_margin
+    return int(low), {"chosen": int(low), "instead_of": int(best),
+                      "score_given_up": float(cands[best]["score"] - cands[low]["score"]),
+                      "below_ground": [float(cands[low]["terms"]["below_ground"]),
+                                       float(cands[best]["terms"]["below_ground"])],
+                      "beaten": [i for i in near if cands[i]["terms"]["below_ground"] > lim]}
 
 
 def make_verifier(run: RunFolder, cameras: dict, vertices: np.ndarray, faces: np.ndarray, building: np.ndarray,

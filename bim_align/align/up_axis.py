@@ -12,9 +12,11 @@ plan area than the top: setbacks, cores and unfinished storeys). The rule "large
 assumes floors and roofs: a single-storey box whose long wall outweighs its roof is read sideways
 (both axes are kept when they are within ``axis_ratio``), and the photo verification decides.
 
-As-built: the ground plane's normal (oriented to the cameras) and the cameras' mean image-up
-(UAV photos are taken with the horizon level, so the mean image-down vector is gravity); both are
-recorded with the angle between them, and they must agree within ``max_disagreement_deg``.
+As-built: the ground plane's normal (oriented to the cameras) and the cameras' gravity (UAV photos
+are taken with the horizon level: every image-right axis is horizontal, so up is the direction most
+perpendicular to them, signed by the mean image-up; the mean image-up alone leans with the pitch
+when the cameras do not surround the building); both are recorded with the angle between them, and
+they must agree within ``max_disagreement_deg``.
 """
 
 from __future__ import annotations
@@ -155,6 +157,18 @@ def _sign_cues(V: np.ndarray, faces: np.ndarray, areas: np.ndarray, normals: np.
     return cues
 
 
+def _level_horizon_up(R: np.ndarray, min_spread: float = 0.05) -> np.ndarray | None:
+    """Gravity from level photos: every camera's image-right axis is horizontal, so up is the direction
+    most perpendicular to all of them. Unlike the mean image-up it does not lean with the cameras' pitch
+    when they do not surround the building (a facade survey); None when the image-right axes do not
+    spread over enough yaw to fix it."""
+    X = R[:, 0, :]
+    w, V = np.linalg.eigh(X.T @ X / len(X))
+    if w[1] < min_spread or w[0] > 0.2 * w[1]:
+        return None
+    return V[:, 0]
+
+
 def asbuilt_up(rotations: np.ndarray, ground_plane: list[float] | np.ndarray | None,
                max_disagreement_deg: float = 15.0, min_camera_consistency: float = 0.5) -> AsBuiltUp:
     """The reconstruction's up from the ground plane (a, b, c, d; normal towards the cameras) and the
@@ -172,6 +186,9 @@ def asbuilt_up(rotations: np.ndarray, ground_plane: list[float] | np.ndarray | N
         consistency = float(np.linalg.norm(R[:, 1, :].mean(0)))
         if consistency >= min_camera_consistency:
             cams = camera_up(np.zeros((len(R), 3)), R)
+            level = _level_horizon_up(R)
+            if level is not None:
+                cams = level if level @ cams > 0 else -level
     if ground is not None and cams is not None:
         angle = float(np.degrees(np.arccos(np.clip(ground @ cams, -1.0, 1.0))))
         agree = angle <= max_disagreement_deg

@@ -21,8 +21,8 @@ as-built building's diagonal:
           - w_violation violation - w_back (1 - front)`` (weights in ``VerifyConfig``).
 
 ``visible_samples`` is the other use of the same evidence: which BIM surface samples some camera
-can see under a pose (above the as-built ground, inside a frustum, facing that camera, neither
-hidden by the BIM itself nor behind an observed surface).
+can see under a pose (above the as-built ground and below its top, inside a frustum, facing that
+camera, neither hidden by the BIM itself nor behind an observed surface).
 """
 
 from __future__ import annotations
@@ -71,6 +71,8 @@ class Evidence:
     """Where the observed ranges came from."""
     centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """Centre of the as-built building cloud (where two poses are compared)."""
+    top: float | None = None
+    """Height of the as-built building's top above the ground (99th percentile), when the ground is known."""
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -173,8 +175,9 @@ def build_evidence(cameras: Mapping[str, Camera], building_points: np.ndarray, c
               f"dense depth maps ({n_map} views), projected cloud ({len(names) - n_map})" if n_map else
               "projected dense cloud" if scene_points is not None else "projected building cloud")
     g = None if ground_plane is None else np.asarray(ground_plane, np.float64)
+    top = None if g is None else float(np.percentile(A @ g[:3] + g[3], 99))
     return Evidence(cams, np.vstack(O), np.vstack(D), np.concatenate(R), np.concatenate(Bm), np.concatenate(Vi),
-                    scale, tol, g, source, 0.5 * (np.percentile(A, 99, 0) + np.percentile(A, 1, 0)), {"views": names, "pixels": int(sum(len(x) for x in R)),
+                    scale, tol, g, source, 0.5 * (np.percentile(A, 99, 0) + np.percentile(A, 1, 0)), top, {"views": names, "pixels": int(sum(len(x) for x in R)),
                                             "observed_fraction": float(np.mean(np.concatenate(R) > 0))})
 
 
@@ -230,7 +233,12 @@ class BimDepth:
 def verify_pose(ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig,
                 footprint: float | None = None) -> dict[str, float]:
     """The verification terms and score of pose ``T`` (see the module docstring)."""
-    r, cos_n = bim.cast(np.asarray(T, np.float64), ev.origins, ev.dirs)
+    T = np.asarray(T, np.float64)
+    r, cos_n = bim.cast(T, ev.origins, ev.dirs)
+    above = np.zeros(len(r), bool)
+    if ev.top is not None:
+        # BIM surfaces above the as-built top may not be built yet: looked through, like the cameras do.
+        r, cos_n, above = _through_unbuilt(ev, bim, T, r, cos_n)
     hit = np.isfinite(r)
     obs = ev.observed > 0
     ro = ev.observed
@@ -246,6 +254,7 @@ def verify_pose(ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig,
         "silhouette": float((visible & ev.building).sum() / max(1, union_vis)),
         "footprint": float(footprint / 3.0) if footprint is not None else 0.0,
         "bim_pixels": float(visible.sum() / max(1, len(r))),
+        "above_built": float(above.sum() / max(1, len(r))),
     }
     terms["score"] = verification_score(terms, cfg)
     return terms
@@ -266,6 +275,31 @@ class Verifier:
         return verify_pose(self.evidence, self.bim, T, self.cfg, None if self.footprint is None else self.footprint(T))
 
 
+def _through_unbuilt(ev: Evidence, bim: BimDepth, T: np.ndarray, r: np.ndarray, cos_n: np.ndarray,
+                     passes: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ranges and facing of the first BIM surface at or below the as-built top along each ray (surfaces
+    above it are stepped through, at most ``passes`` of them: two per slab or wall crossed); and which
+    rays stepped through one. A ray still above the top after that sees nothing."""
+    r, cos_n = r.copy(), cos_n.copy()
+    through = np.zeros(len(r), bool)
+    todo = np.arange(len(r))
+    for k in range(passes + 1):
+        ok = np.isfinite(r[todo])
+        h = np.full(len(todo), -np.inf)
+        h[ok] = (ev.origins[todo[ok]] + ev.dirs[todo[ok]] * r[todo[ok], None]) @ ev.ground[:3] + ev.ground[3]
+        todo = todo[h > ev.top + ev.tol]
+        if len(todo) == 0:
+            break
+        through[todo] = True
+        if k == passes:
+            r[todo] = np.inf
+            break
+        step = r[todo] + 1e-3 * ev.tol
+        r2, c2 = bim.cast(T, ev.origins[todo] + ev.dirs[todo] * step[:, None], ev.dirs[todo])
+        r[todo], cos_n[todo] = step + r2, c2
+    return r, cos_n, through
+
+
 def verification_score(terms: Mapping[str, float], cfg: VerifyConfig) -> float:
     return float(cfg.w_support * terms["support"] + cfg.w_silhouette * terms["silhouette"]
                  + cfg.w_footprint * terms.get("footprint", 0.0) - cfg.w_violation * terms["violation"]
@@ -284,8 +318,9 @@ def visible_samples(ev: Evidence, bim: BimDepth, T: np.ndarray, points: np.ndarr
     Nw = sim3.apply_rotation(T, normals)
     seen = np.zeros(len(X), bool)
     above = np.ones(len(X), bool)
-    if ev.ground is not None:
-        above = X @ ev.ground[:3] + ev.ground[3] > -ev.tol
+    if ev.ground is not None:  # underground parts are hidden, parts above the as-built top not built yet
+        h = X @ ev.ground[:3] + ev.ground[3]
+        above = (h > -ev.tol) & (h < ev.top + ev.tol if ev.top is not None else True)
     for i, cam in enumerate(ev.cameras):
         todo = np.flatnonzero(above & ~seen)
         if len(todo) == 0:
