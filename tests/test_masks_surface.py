@@ -50,8 +50,8 @@ def scene():
 
 
 def test_footprint_model_is_a_closed_prism_of_the_building(scene):
-    pts, cams, _ = scene
-    V, F, info = footprint_model(pts, np.array([0.0, 0.0, 1.0]), cell=0.2)
+    pts, _, _ = scene
+    V, _, info = footprint_model(pts, np.array([0.0, 0.0, 1.0]), cell=0.2)
     assert V[:, 2].max() == pytest.approx(HEIGHT, abs=0.05)
     assert V[:, 2].min() == pytest.approx(0.0, abs=0.05)
     # the footprint covers the whole box, filled roof included, to within a cell or so

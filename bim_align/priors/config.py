@@ -58,12 +58,14 @@ class PriorsConfig(StageConfig):
     m3_source: Literal["auto", "M0", "trusted_M0", "photo_consistency"] = "auto"
     """M3 = M2 intersect this: 'M0' (the paper); 'photo_consistency' (M0 where the dense stage measured the
     pixel, elsewhere, in M0's MVS holes, the M1 pixels whose BIM surface colour agrees across the views that
-    see it, which drops occluders and unbuilt elements); 'trusted_M0' (M0 where the dense stage measured the
-    pixel, M2 itself in M0's holes); 'auto' = photo_consistency for the projected building cloud, trusted_M0
-    for the surface M0, else M0. Every source but 'M0' is ignored in a view whose M0 agrees with M1 below
-    ``m3_min_agreement`` (M3 = M2 there, or M2 intersect photo-consistency)."""
-    m3_min_agreement: float = Field(0.5, ge=0, le=1)
-    """IoU of a view's M0 with its M1 below which M0 is not trusted to cut M3 (priors/summary.json has it)."""
+    see it, which drops occluders and unbuilt elements); 'trusted_M0' (M0 in the views whose M0 agrees with M1,
+    M2 itself elsewhere); 'auto' = photo_consistency for the projected building cloud, trusted_M0 for the
+    surface M0, else M0. Both fall back (to M2, or M2 intersect photo-consistency) in a view whose M0 agrees
+    with M1 below ``m3_min_agreement``."""
+    m3_min_agreement: float = Field(0.25, ge=0, le=1)
+    """IoU of a view's M0 with its M1 below which M0 is not trusted to cut M3 (priors/summary.json has it).
+    A safety net for a building cloud that found clutter: a low IoU more often means M1 is wrong (floors
+    the BIM has and the site has not built yet), where M0 is what M3 needs."""
     photo_tolerance: float = Field(0.08, gt=0)
     """Photo-consistency: largest mean absolute RGB difference (in [0, 1]) from the median over the views."""
     photo_blur_px: int = Field(5, ge=0)

@@ -468,11 +468,14 @@ def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim
             if m3_source == "M0":
                 m3, view = m2 & m0, {"m0_m1_iou": round(iou(m0, m1), 4)}
             else:
-                # M0 where the dense reconstruction saw the pixel; in M0's holes, and in views whose M0
-                # disagrees with M1, photo-consistency or M2 itself
-                seen = _dense_seen(run, stem, m0.shape)
-                fallback = photo[rec.name] if m3_source == "photo_consistency" else np.ones_like(m2)
-                m3, view = trusted_m3(m2, m1, m0, seen, fallback, cfg.m3_min_agreement)
+                # the projected cloud's M0 counts where the dense reconstruction saw the pixel (its MVS
+                # holes get photo-consistency); the surface M0 is closed, so all of it counts (cutting
+                # only where stereo saw the pixel lowered M3 on zoo tuning 1 from 0.76 to 0.63). A view
+                # whose M0 disagrees with M1 falls back to photo-consistency or to M2 itself.
+                pc = m3_source == "photo_consistency"
+                evidence = _dense_seen(run, stem, m0.shape) if pc else np.ones_like(m2)
+                fallback = photo[rec.name] if pc else np.ones_like(m2)
+                m3, view = trusted_m3(m2, m1, m0, evidence, fallback, cfg.m3_min_agreement)
             agreement[rec.name] = view
             for p, m in zip(outs, (m1, m2, m3)):
                 write_mask(p, m)

@@ -119,7 +119,7 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
 
 
 def occlusion_free(hit: np.ndarray, z: np.ndarray, dense_z: np.ndarray | None, tolerance: float) -> np.ndarray:
-    """The surface's pixels where the dense depth shows nothing more than ``tolerance`` (relative) in front."""
+    """The surface's pixels where the dense depth (0 = none) shows nothing more than ``tolerance`` (relative) in front."""
     if dense_z is None:
         return hit
     d = np.asarray(dense_z, np.float32)
@@ -133,8 +133,10 @@ class SurfaceSegmenter:
     """M0 with no weights: the building cloud's 2.5D model ray cast into each view (module docstring).
 
     ``depth_dir`` holds the dense stage's z-depth maps (``<stem>.npy``, SfM units, 0 = none);
-    without a map a view's M0 is the model's silhouette. ``cell_factor`` sets the grid cell in
-    building-cloud spacings.
+    without a map a view's M0 is the model's silhouette. (Z-buffering against the dense cloud's
+    non-building points as well, as ``project_cloud_mask`` does, lowered M0 on zoo tuning 0 from 0.822
+    to 0.810: facade points the building cluster missed count as occluders there.) ``cell_factor``
+    sets the grid cell in building-cloud spacings.
     """
 
     def __init__(self, building_points: np.ndarray, cameras: dict[str, Camera], depth_dir: str | Path | None = None,
