@@ -37,6 +37,7 @@ from bim_align.sites import (
     upload_fingerprint,
     write_site_summary,
 )
+from flows.history import publish_site_progress
 from flows.survey import DEFAULT_TIMEOUTS_S, survey_pipeline
 from tasks.runtime import retry_delays
 
@@ -84,6 +85,7 @@ def publish_site_summary(registry: Any, site_id: str) -> Path:
                                 "images": r.images, "scale": r.scale,
                                 "fine_px": r.rmse_px.get("fine"), "fine_cm": r.rmse_cm.get("fine")} for r in rows],
                               key=f"{site_id}-surveys", description=f"per-survey scale and errors of {site_id}")
+    publish_site_progress(site_id, rows)
     return path
 
 

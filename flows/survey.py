@@ -296,7 +296,8 @@ def _run_stages(run: RunFolder, key: str, cfg: Any, dev: str, *, images: str | N
         metrics = arts["metrics"] = p.call("metrics", T.metrics_task, run=run,
                                            correspondences=Path(correspondences).resolve(), alignment=align)
     if align is not None and p.wants("report"):
-        arts["report"] = p.call("report", T.report_task, run=run, alignment=align, metrics=metrics)
+        arts["report"] = p.call("report", T.report_task, run=run, alignment=align, metrics=metrics,
+                                progress=arts.get("progress"))
 
     result: dict[str, Any] = {
         "run_dir": str(run.root), "site": site, "device": dev, "preset": preset,

@@ -280,8 +280,8 @@ def metrics_task(run: RunFolder, correspondences: Path, alignment: AlignmentArti
 
 @task(name="report", **_COMMON)
 def report_task(run: RunFolder, alignment: AlignmentArtifact | None = None,
-                metrics: MetricsArtifact | None = None) -> ReportArtifact:
-    """Overlays, ``report.md`` and ``report.html`` (keyed by what they show)."""
+                metrics: MetricsArtifact | None = None, progress: Artifact | None = None) -> ReportArtifact:
+    """Overlays, ``report.md`` and ``report.html`` (keyed by what they show, the progress stage's included)."""
     return _call("bim_align.evaluate.report:write_report", str(run.root))
 
 
