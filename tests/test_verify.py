@@ -66,7 +66,7 @@ def test_the_true_pose_explains_the_depth_and_wrong_ones_do_not(seed0):
     s = [verify_pose(ev, bim, turned(c.T_true, d, up, ctr), cfg)["score"] for d in (0, 2, 5, 20)]
     assert s == sorted(s, reverse=True)
     # the BIM in front of what the cameras saw through is a violation
-    assert verify_pose(ev, bim, wrong["upside down"], cfg)["violation"] > 0.5
+    assert verify_pose(ev, bim, wrong["upside down"], cfg)["violation"] > 0.3
 
 
 def test_a_facade_seen_from_behind_is_told_apart_by_the_depth_verification():

@@ -65,3 +65,24 @@ def test_run_initial_infers_an_undeclared_up_axis_and_writes_the_verified_choice
     assert doc["confidence"]["level"] == "high" and doc["confidence"]["stage"] == "init"
     assert doc["stages_confidence"]["init"]["margin"] > 0.1
     assert art.summary["stages_confidence"]["init"]["level"] == "high"
+
+
+def test_floors_not_built_yet_are_neither_hidden_underground_nor_counted_against_the_truth():
+    # The BIM holds the building twice over (the upper copy not built yet). Sunk by a storey height the
+    # upper copy explains the photos exactly as well, with the built part hidden underground: the
+    # ground breaks that tie. At the truth the unbuilt copy is looked through, not a violation.
+    c = site_case(1, unbuilt=True)
+    A = c.building[np.random.default_rng(0).choice(len(c.building), CFG.n_samples, replace=False)]
+    ev = build_evidence(c.cameras, c.building, CFG.verify, c.depth, ground_plane=c.ground)
+    verifier = verifier_from_evidence(ev, c.vertices, c.faces, c.building, CFG)
+    truth = verifier(c.T_true)
+    assert truth["violation"] < 0.15 and truth["above_built"] > 0.1 and truth["score"] > 1.0
+    vi = verified_initial_alignment(c.vertices, c.faces, A, verifier, CFG,
+                                    infer_bim_up(c.vertices, c.faces, c.up_axis),
+                                    asbuilt_up(np.array([cam.R for cam in c.cameras.values()]), c.ground))
+    err = sim3.sim3_difference(vi.T, c.T_true)
+    centre = c.vertices.mean(0)
+    shift = np.linalg.norm(sim3.apply(vi.T, centre) - sim3.apply(c.T_true, centre))
+    assert err["rotation_deg"] < 2.0 and abs(err["scale_ratio"] - 1.0) < 0.03, err
+    assert shift < 0.03 * ev.scale, shift
+    assert vi.candidates[vi.best]["terms"]["below_ground"] < 0.05

@@ -704,7 +704,10 @@ def _ground_tie_break(cands: list[dict], best: int, vcfg: VerifyConfig) -> tuple
     the BIM below the ground (by more than ``vcfg.underground_margin``). The depth cannot see underground,
     so a BIM turned over, or sunk by a storey, hides its unbuilt upper floors there instead of showing them
     in free space; buildings rise from the ground. A basement is no such tie: moved up it stands in free space."""
-    near = [i for i in range(len(cands)) if cands[i]["score"] >= cands[best]["score"] - vcfg.ground_tie]
+    if cands[best]["score"] < vcfg.min_score:
+        return best, None  # no pose explains the photos: nothing to break a tie between
+    near = [i for i in range(len(cands))
+            if cands[i]["score"] >= max(cands[best]["score"] - vcfg.ground_tie, vcfg.min_score)]
     low = min(near, key=lambda i: (cands[i]["terms"]["below_ground"], -cands[i]["score"]))
     gain = cands[best]["terms"]["below_ground"] - cands[low]["terms"]["below_ground"]
     if gain <= vcfg.underground_margin:

@@ -21,8 +21,9 @@ as-built building's diagonal:
           - w_violation violation - w_back (1 - front)`` (weights in ``VerifyConfig``).
 
 ``visible_samples`` is the other use of the same evidence: which BIM surface samples some camera
-can see under a pose (above the as-built ground and below its top, inside a frustum, facing that
-camera, neither hidden by the BIM itself nor behind an observed surface).
+can see under a pose (above the as-built ground, inside a frustum, facing that camera, neither
+hidden by the BIM itself nor behind an observed surface). Floors not built yet are not left out
+there: under a pose still far off, "above the as-built top" says nothing about being unbuilt.
 """
 
 from __future__ import annotations
@@ -43,6 +44,50 @@ from bim_align.errors import InputError
 from bim_align.run_folder import RunFolder
 
 TERMS = ("support", "violation", "front", "silhouette", "footprint")
+
+
+@dataclass
+class TopMap:
+    """Height above the ground of the as-built building's top, per ground-plane cell (max over its points;
+    empty cells take their neighbours' max); -inf off the building."""
+
+    ground: np.ndarray
+    axes: np.ndarray
+    """[2,3] orthonormal in-plane axes."""
+    origin: np.ndarray
+    """[2] in-plane coordinates of cell (0, 0)'s corner."""
+    cell: float
+    grid: np.ndarray
+
+    @classmethod
+    def of(cls, points: np.ndarray, ground: np.ndarray, cell: float) -> TopMap:
+        n = ground[:3]
+        a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        axes = np.stack([a, np.cross(n, a)])
+        uv = points @ axes.T
+        h = points @ n + ground[3]
+        origin = uv.min(0) - cell
+        ij = np.floor((uv - origin) / cell).astype(np.int64)
+        grid = np.full(tuple(ij.max(0) + 2), -np.inf)
+        np.maximum.at(grid, (ij[:, 0], ij[:, 1]), h)
+        # fill the cells between points (MVS holes) from their neighbours, without raising measured ones
+        filled = cv2.dilate(np.where(np.isfinite(grid), grid, -1e30).astype(np.float32), np.ones((3, 3), np.uint8))
+        grid = np.where(np.isfinite(grid), grid, np.where(filled < -1e29, -np.inf, filled))
+        return cls(ground, axes, origin, float(cell), grid.astype(np.float64))
+
+    def at(self, P: np.ndarray) -> np.ndarray:
+        """The top above each point's ground position (-inf off the building)."""
+        ij = np.floor((P @ self.axes.T - self.origin) / self.cell).astype(np.int64)
+        ok = (ij >= 0).all(1) & (ij[:, 0] < self.grid.shape[0]) & (ij[:, 1] < self.grid.shape[1])
+        out = np.full(len(P), -np.inf)
+        out[ok] = self.grid[ij[ok, 0], ij[ok, 1]]
+        return out
+
+    def above(self, P: np.ndarray, tol: float) -> np.ndarray:
+        """Points higher than the as-built top under them by more than ``tol``, over the building."""
+        top = self.at(P)
+        return np.isfinite(top) & (P @ self.ground[:3] + self.ground[3] > top + tol)
 
 
 @dataclass
@@ -71,8 +116,8 @@ class Evidence:
     """Where the observed ranges came from."""
     centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """Centre of the as-built building cloud (where two poses are compared)."""
-    top: float | None = None
-    """Height of the as-built building's top above the ground (99th percentile), when the ground is known."""
+    top: TopMap | None = None
+    """The as-built building's top, cell by cell over the ground (when the ground is known)."""
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -175,7 +220,7 @@ def build_evidence(cameras: Mapping[str, Camera], building_points: np.ndarray, c
               f"dense depth maps ({n_map} views), projected cloud ({len(names) - n_map})" if n_map else
               "projected dense cloud" if scene_points is not None else "projected building cloud")
     g = None if ground_plane is None else np.asarray(ground_plane, np.float64)
-    top = None if g is None else float(np.percentile(A @ g[:3] + g[3], 99))
+    top = None if g is None else TopMap.of(A, g, 2.0 * tol)
     return Evidence(cams, np.vstack(O), np.vstack(D), np.concatenate(R), np.concatenate(Bm), np.concatenate(Vi),
                     scale, tol, g, source, 0.5 * (np.percentile(A, 99, 0) + np.percentile(A, 1, 0)), top, {"views": names, "pixels": int(sum(len(x) for x in R)),
                                             "observed_fraction": float(np.mean(np.concatenate(R) > 0))})
@@ -277,7 +322,7 @@ class Verifier:
 
 def _through_unbuilt(ev: Evidence, bim: BimDepth, T: np.ndarray, r: np.ndarray, cos_n: np.ndarray,
                      passes: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Ranges and facing of the first BIM surface at or below the as-built top along each ray (surfaces
+    """Ranges and facing of the first BIM surface not above the as-built top along each ray (surfaces
     above it are stepped through, at most ``passes`` of them: two per slab or wall crossed); and which
     rays stepped through one. A ray still above the top after that sees nothing."""
     r, cos_n = r.copy(), cos_n.copy()
@@ -285,9 +330,11 @@ def _through_unbuilt(ev: Evidence, bim: BimDepth, T: np.ndarray, r: np.ndarray, 
     todo = np.arange(len(r))
     for k in range(passes + 1):
         ok = np.isfinite(r[todo])
-        h = np.full(len(todo), -np.inf)
-        h[ok] = (ev.origins[todo[ok]] + ev.dirs[todo[ok]] * r[todo[ok], None]) @ ev.ground[:3] + ev.ground[3]
-        todo = todo[h > ev.top + ev.tol]
+        up = np.zeros(len(todo), bool)
+        up[ok] = ev.top.above(ev.origins[todo[ok]] + ev.dirs[todo[ok]] * r[todo[ok], None], ev.tol)
+        # the far side of an unbuilt slab or wall (seen from inside) is stepped through too
+        up |= ok & through[todo] & (cos_n[todo] > 0)
+        todo = todo[up]
         if len(todo) == 0:
             break
         through[todo] = True
@@ -318,9 +365,8 @@ def visible_samples(ev: Evidence, bim: BimDepth, T: np.ndarray, points: np.ndarr
     Nw = sim3.apply_rotation(T, normals)
     seen = np.zeros(len(X), bool)
     above = np.ones(len(X), bool)
-    if ev.ground is not None:  # underground parts are hidden, parts above the as-built top not built yet
-        h = X @ ev.ground[:3] + ev.ground[3]
-        above = (h > -ev.tol) & (h < ev.top + ev.tol if ev.top is not None else True)
+    if ev.ground is not None:  # underground parts are hidden
+        above = X @ ev.ground[:3] + ev.ground[3] > -ev.tol
     for i, cam in enumerate(ev.cameras):
         todo = np.flatnonzero(above & ~seen)
         if len(todo) == 0:

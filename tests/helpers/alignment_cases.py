@@ -46,9 +46,10 @@ def _cast(scene, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def site_case(seed: int, n_images: int = 24, frame_seed: int | None = None, basement: float = 0.0,
-              noise: float = 0.003) -> Case:
+              noise: float = 0.003, unbuilt: bool = False) -> Case:
     """Generator site ``seed`` with its survey cameras; ``basement`` > 0 adds a box below the ground
-    to the BIM (not to the site), that much wider than the footprint on every side (metres), 4 m deep."""
+    to the BIM (not to the site), that much wider than the footprint on every side (metres), 4 m deep;
+    ``unbuilt`` stacks a copy of the building on its top in the BIM (floors not built yet)."""
     import open3d as o3d
 
     from bim_align.synthetic.building import box_mesh
@@ -62,6 +63,10 @@ def site_case(seed: int, n_images: int = 24, frame_seed: int | None = None, base
         v, f = box_mesh(np.r_[lo[:2] - basement, -4.0], np.r_[hi[:2] + basement, -0.05])
         bf = np.vstack([bf, f + len(bv)])
         bv = np.vstack([bv, v])
+    if unbuilt:
+        h = float(bv[:, 2].max() - bv[:, 2].min())
+        bf = np.vstack([bf, bf + len(bv)])
+        bv = np.vstack([bv, bv + [0.0, 0.0, h]])
     bim_v = bv @ site.B_from_D[:3, :3].T + site.B_from_D[:3, 3]
     D_from_W = np.linalg.inv(site.W_from_D)
     rng = np.random.default_rng(seed)
