@@ -470,7 +470,8 @@ def _eigen_ratios(P: np.ndarray) -> list[float]:
 def _read_points(building: BuildingCloudArtifact) -> np.ndarray:
     import open3d as o3d
 
-    path = building.path("building") if "building" in building.files else next(iter(building.files.values())).resolve(building.run_dir)
+    path = building.path("building") if "building" in building.files \
+        else next(iter(building.files.values())).resolve(building.run_dir)
     pc = o3d.io.read_point_cloud(str(path))
     P = np.asarray(pc.points, dtype=np.float64)
     if len(P) == 0:
@@ -742,14 +743,16 @@ def verifier_from_evidence(ev: Evidence, vertices: np.ndarray, faces: np.ndarray
 
 
 def _candidate_record(c: dict, chosen: bool) -> InitCandidate:
-    extra = {k: c[k] for k in ("up_hypothesis", "yaw_deg", "peak", "turn_deg", "refit") if k in c}
+    extra = {k: c[k] for k in ("up_hypothesis", "yaw_deg", "peak", "turn_deg", "plane", "front", "refit",
+                               "grounded_from") if k in c}
     # pca24 keep their cube index 0-23; the up-consistent candidates are numbered after them
-    idx = c["rotation_index"] if c["kind"] == "pca24" else 24 + c["index"]
+    idx = c["rotation_index"] if c["kind"] == "pca24" and "grounded_from" not in c else 24 + c["index"]
     return InitCandidate(rotation_index=int(idx), score=float(c["score"]), kind=c["kind"],
                          footprint_score=float(3.0 * c["terms"]["footprint"]),
                          footprint_start=float(c["footprint_start"]), scale_factor=float(c["scale_factor"]),
                          terms={k: round(float(v), 5) for k, v in c["terms"].items()},
                          distinct_from_chosen=bool(c["distinct_from_best"]), rival=bool(c["rival"]),
+                         refined=c["refined"],
                          matrix=c["T"].tolist(), start_matrix=c["T0"].tolist(), chosen=chosen, **extra)
 
 

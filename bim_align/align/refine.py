@@ -347,7 +347,8 @@ def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Veri
         if M is None or not getattr(c, "rival", True):
             continue
         M = np.asarray(M, np.float64)
-        if all(distinct(M, T, verifier.evidence.centre, verifier.evidence.scale, verifier.cfg) for T in [chosen] + [p[1] for p in picked]):
+        ev = verifier.evidence
+        if all(distinct(M, T, ev.centre, ev.scale, verifier.cfg) for T in [chosen] + [p[1] for p in picked]):
             picked.append((f"init candidate {c.rotation_index}", M))
         if len(picked) >= cfg.multi_start_top - 1:
             break

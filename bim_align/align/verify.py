@@ -221,9 +221,11 @@ def build_evidence(cameras: Mapping[str, Camera], building_points: np.ndarray, c
               "projected dense cloud" if scene_points is not None else "projected building cloud")
     g = None if ground_plane is None else np.asarray(ground_plane, np.float64)
     top = None if g is None else TopMap.of(A, g, 2.0 * tol)
+    centre = 0.5 * (np.percentile(A, 99, 0) + np.percentile(A, 1, 0))
+    info = {"views": names, "pixels": int(sum(len(x) for x in R)),
+            "observed_fraction": float(np.mean(np.concatenate(R) > 0))}
     return Evidence(cams, np.vstack(O), np.vstack(D), np.concatenate(R), np.concatenate(Bm), np.concatenate(Vi),
-                    scale, tol, g, source, 0.5 * (np.percentile(A, 99, 0) + np.percentile(A, 1, 0)), top, {"views": names, "pixels": int(sum(len(x) for x in R)),
-                                            "observed_fraction": float(np.mean(np.concatenate(R) > 0))})
+                    scale, tol, g, source, centre, top, info)
 
 
 def evidence_from_run(run: RunFolder, cameras: Mapping[str, Camera], building_points: np.ndarray,
