@@ -175,8 +175,9 @@ class TrainConfig(StageConfig):
     lambda_silhouette: float = Field(30.0, ge=0)
     """Weight of the calibrated silhouette term (mesh mask at the current pose vs the target mask)."""
     silhouette_with_projected_masks: float | None = Field(None, ge=0)
-    """Silhouette weight used instead of ``lambda_silhouette`` when the mask comes from the no-weights
-    projected-cloud segmenter, whose outline is only as exact as its closing kernel (None: no change)."""
+    """Silhouette weight used instead of ``lambda_silhouette`` when the mask comes from a no-weights
+    geometric segmenter (projected cloud or surface), whose outline is only as exact as the building
+    cloud and its closing (None: no change)."""
     calibrate_depth: bool = True
     """Take the depth residual's value from the mesh's own inverse depth at the current pose (unbiased)."""
     silhouette_band: float = Field(4.0, ge=0)

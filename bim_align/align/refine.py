@@ -243,7 +243,7 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         model = read_sparse_model(run.sfm_dir)
         mask_dir, mask_used = _mask_dir(priors, cfg, run)
         if (cfg.silhouette_with_projected_masks is not None and priors is not None
-                and priors.segmenter == "projected_cloud" and mask_dir is not None):
+                and priors.segmenter in ("projected_cloud", "surface") and mask_dir is not None):
             cfg = cfg.model_copy(update={"lambda_silhouette": cfg.silhouette_with_projected_masks})
         depth_dir = None
         if priors is not None and priors.depth_dir:
