@@ -141,7 +141,12 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from bim_align.synthetic.generate import generate_survey
 
     cfg = resolve_config(args.preset, args.config, parse_sets(args.sets) or None)
-    info = generate_survey(args.out, seed=args.seed, cfg=cfg.synth, preset=args.preset)
+    if args.zoo:
+        from bim_align.synthetic.zoo import generate_zoo_survey
+
+        info = generate_zoo_survey(args.out, seed=args.seed, cfg=cfg.synth, preset=args.preset)
+    else:
+        info = generate_survey(args.out, seed=args.seed, cfg=cfg.synth, preset=args.preset)
     print(json.dumps(info, indent=2, default=str))
     return 0
 
@@ -278,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="write a synthetic construction-site survey with ground truth")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--zoo", action="store_true",
+                   help="a site-zoo survey (clutter, basements, unbuilt floors, mesh BIMs without units or up "
+                        "axis); seeds 1000-1011 are the frozen validation split")
     _add_common(p, default_preset="quick")
     p.set_defaults(func=cmd_synth)
 
