@@ -681,7 +681,7 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
             "evidence": {"source": ev.source, **ev.info, "scale": ev.scale, "tol": ev.tol, "centre": ev.centre.tolist()},
             "time_s": {"hypotheses": round(t_hyp, 3), "icp_and_verify": round(t_icp, 3), "refit": round(t_refit, 3)},
             "scale_pca": base.scale, "pca_best_by_footprint": base.info.get("best_by_score")}
-    if tie_break:
+    if tie_break and "chosen" in tie_break:
         info["ground_tie_break"] = tie_break
     return VerifiedInit(cands[best]["T"], best, cands, margin, runner, info)
 
@@ -700,25 +700,30 @@ def grounded(B: np.ndarray, T: np.ndarray, ev: Evidence) -> np.ndarray | None:
     return sim3.sim3_matrix(1.0, np.eye(3), lift * ev.ground[:3]) @ T
 
 
-def _ground_tie_break(cands: list[dict], best: int, vcfg: VerifyConfig) -> tuple[int, dict | None]:
+def _ground_tie_break(cands: list[dict], best: int, vcfg: VerifyConfig) -> tuple[int, dict]:
     """Among the candidates within ``vcfg.ground_tie`` of the best score, the one that puts clearly less of
     the BIM below the ground (by more than ``vcfg.underground_margin``). The depth cannot see underground,
     so a BIM turned over, or sunk by a storey, hides its unbuilt upper floors there instead of showing them
-    in free space; buildings rise from the ground. A basement is no such tie: moved up it stands in free space."""
+    in free space; buildings rise from the ground. A basement is no such tie: moved up it stands in free space.
+
+    Returns the choice and ``{"beaten": [...]}``: the near-equal candidates that put clearly more underground
+    than it (no rivals for the margin), with the details when the ground changed the choice.
+    """
     if cands[best]["score"] < vcfg.min_score:
-        return best, None  # no pose explains the photos: nothing to break a tie between
+        return best, {"beaten": []}  # no pose explains the photos: nothing to break a tie between
     near = [i for i in range(len(cands))
             if cands[i]["score"] >= max(cands[best]["score"] - vcfg.ground_tie, vcfg.min_score)]
     low = min(near, key=lambda i: (cands[i]["terms"]["below_ground"], -cands[i]["score"]))
-    gain = cands[best]["terms"]["below_ground"] - cands[low]["terms"]["below_ground"]
-    if gain <= vcfg.underground_margin:
-        return best, None
-    lim = cands[low]["terms"]["below_ground"] + vcfg.underground_margin
-    return int(low), {"chosen": int(low), "instead_of": int(best),
-                      "score_given_up": float(cands[best]["score"] - cands[low]["score"]),
-                      "below_ground": [float(cands[low]["terms"]["below_ground"]),
-                                       float(cands[best]["terms"]["below_ground"])],
-                      "beaten": [i for i in near if cands[i]["terms"]["below_ground"] > lim]}
+    choice = low if cands[best]["terms"]["below_ground"] - cands[low]["terms"]["below_ground"] \
+        > vcfg.underground_margin else best
+    lim = cands[choice]["terms"]["below_ground"] + vcfg.underground_margin
+    out: dict = {"beaten": [i for i in near if cands[i]["terms"]["below_ground"] > lim]}
+    if choice != best:
+        out.update({"chosen": int(choice), "instead_of": int(best),
+                    "score_given_up": float(cands[best]["score"] - cands[choice]["score"]),
+                    "below_ground": [float(cands[choice]["terms"]["below_ground"]),
+                                     float(cands[best]["terms"]["below_ground"])]})
+    return int(choice), out
 
 
 def make_verifier(run: RunFolder, cameras: dict, vertices: np.ndarray, faces: np.ndarray, building: np.ndarray,
