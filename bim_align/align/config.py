@@ -205,7 +205,11 @@ class TrainConfig(StageConfig):
     history_points: int = Field(500, ge=2)
     """At most about this many history entries are kept per phase."""
     keep_if_not_worse: bool = True
-    """Keep the phase's result only if it verifies at least as well as its start; else hand on the start."""
+    """Keep the phase's result only if it verifies as well as its start (within ``keep_tolerance``); else hand on the start."""
+    keep_tolerance: float = Field(0.05, ge=0.0)
+    """A result verifying at most this much worse than its start is kept: the verification cannot tell poses
+    that close apart (2 deg of yaw cost 0.03-0.05 of score on the calibration seeds, a sub-pixel refinement
+    less), and the photometric stages see finer than it."""
     multi_start_margin: float = Field(0.05, ge=0)
     """Coarse: when the initial candidates' verification margin is below this, start from the best few."""
     multi_start_top: int = Field(3, ge=1)

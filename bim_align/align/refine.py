@@ -285,10 +285,11 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
             if len(tries) > 1:
                 notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
                              f"from {best['label']} (score {best['terms']['score']:.3f})")
-            if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"]:
+            if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance:
                 T = T_start
                 verification["outcome"] = (f"handed on its start: the result verified worse "
-                                           f"({best['terms']['score']:.3f} < {start_terms['score']:.3f})")
+                                           f"({best['terms']['score']:.3f} < {start_terms['score']:.3f} - "
+                                           f"{cfg.keep_tolerance:g})")
                 verification["rejected_matrix"] = best["T"].tolist()
                 notes.append(f"{stage} {verification['outcome']}")
             else:
