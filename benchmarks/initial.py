@@ -210,7 +210,7 @@ def bench_seed(seed: int, args) -> dict:
     t_recon = time.perf_counter() - t0
     if "bim_file" in sv.site:  # a zoo or real-facade BIM declares no up axis (a GLB is Y-up by its spec); its units
         # given as a user would
-        bim_path, bim_over = sv.bim_path, {"units": sv.units}
+        bim_path, bim_over = sv.bim_path, {"units": sv.units, "up_axis": args.up_axis}
     else:
         bim_path, bim_over = write_variant_bim(sv, args.variant, Path(args.work) / f"bim_{args.variant}_{seed}")
     bim = load_bim([str(bim_path)], cfg.bim.model_copy(update=bim_over), run)
@@ -301,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--zoo", action="store_true", help="zoo sites (bim_align.synthetic.zoo) instead of the base generator")
     ap.add_argument("--real-facade", action="store_true",
                     help="the real-photo facade case (bim_align.synthetic.real_facade) through SfM and dense; --seeds ignored")
+    ap.add_argument("--up-axis", default=None, help="declare the BIM's up axis (zoo and real-facade cases)")
     ap.add_argument("--allow-validation", action="store_true",
                     help="let --zoo run the frozen validation seeds 1000-1011 (to report them; never to tune on)")
     ap.add_argument("--reuse", action="store_true", help="keep surveys already generated in --work")

@@ -31,6 +31,10 @@ class VerifyConfig(StageConfig):
     """Verification render width in pixels (the height follows the camera's aspect)."""
     depth_tolerance: float = Field(0.02, gt=0)
     """BIM and observed depth agree within this fraction of the as-built building's diagonal."""
+    fine_tolerance: float = Field(0.005, gt=0.0)
+    """Tighter agreement for the fine-support term (a facade's relief, a closed wall's front from its back)."""
+    w_fine: float = Field(0.5, ge=0.0)
+    """Weight of the fine-support term (MVS noise keeps it small for every pose; exact depth lets it decide)."""
     w_support: float = Field(1.0, ge=0)
     """Weight of the depth-support term."""
     w_silhouette: float = Field(0.5, ge=0)
@@ -41,10 +45,10 @@ class VerifyConfig(StageConfig):
     """Weight of the free-space violation term."""
     w_back: float = Field(1.0, ge=0)
     """Weight of the share of visible BIM pixels seen from the back of their face."""
-    min_score: float = 0.6
+    min_score: float = 0.7
     """Confidence is low below this verification score. Calibrated on generator seeds 0-2 through SfM and
-    the CPU dense stage: the true pose scores 0.86-1.0, the truth turned 10 deg about the vertical 0.51-0.71,
-    20 deg 0.30-0.48, scaled by 0.9 0.60-0.75 (ground-truth depth scores higher: 1.2-1.4 at the truth)."""
+    the CPU dense stage: the true pose scores 0.99-1.14, the truth turned 10 deg about the vertical 0.60-0.85,
+    20 deg 0.44-0.64, scaled by 0.9 0.67-0.83 (ground-truth depth scores higher: 1.4-1.6 at the truth)."""
     min_support: float = Field(0.25, ge=0, le=1)
     """Confidence is low below this depth support."""
     max_violation: float = Field(0.15, ge=0, le=1)

@@ -510,6 +510,16 @@ def _cheap_icp(B: np.ndarray, N: np.ndarray, A: np.ndarray, T0: np.ndarray, icp_
     return T if np.isfinite(T).all() and 0.5 < ratio < 2.0 else T0
 
 
+def _icp_on_built(B: np.ndarray, N: np.ndarray, A: np.ndarray, T: np.ndarray, ev: Evidence, bim: BimDepth,
+                  icp_cfg: IcpConfig, spacing: float | None) -> np.ndarray:
+    """ICP from a pose already near (a grounded variant) on the BIM samples some camera sees, those above the
+    as-built top (not built yet) left out: as targets they pull the scale up."""
+    keep = visible_samples(ev, bim, T, B, N)
+    if ev.top is not None:
+        keep &= ~ev.top.above(sim3.apply(T, B), ev.tol)
+    return _cheap_icp(B[keep], N[keep], A, T, icp_cfg, spacing) if keep.sum() >= 30 else T
+
+
 def refit_visible(B: np.ndarray, N: np.ndarray, A: np.ndarray, T: np.ndarray, ev: Evidence, bim: BimDepth,
                   cfg: InitConfig, icp_cfg: IcpConfig, spacing: float | None = None) -> tuple[np.ndarray, dict]:
     """Scale and centre from the BIM parts some camera can see under the pose, then ICP on them; repeated.
@@ -584,16 +594,21 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
                            "T0": c["T"]} for c in base.candidates]
     Bt, At = voxel_thin(B, cfg.uniform_cells), voxel_thin(A, cfg.uniform_cells)
     if cfg.up_yaw_search and sfm_up.trusted:
+        thin = bim_up.evidence.get("thin_axes") or []
+        thin = [str(bim_up.evidence["surface_facing"])[-1]] if bim_up.evidence.get("surface_facing") else thin
+        facades: list[dict] = []
+        if thin and cfg.facade_planes > 0:
+            toward = np.mean([c.center for c in ev.cameras], axis=0)
+            facades = facade_hypotheses(Bt, At, bim_up, "xyz".index(thin[0]), sfm_up.up, toward, cfg, seed)
+        for f in facades:
+            starts.append({"kind": "facade", **{k: f[k] for k in ("up_hypothesis", "plane", "front")},
+                           "footprint_start": 0.0, "T0": f["T"]})
         for h, up_b in enumerate(bim_up.hypotheses):
+            if facades and abs(up_b @ np.eye(3)["xyz".index(thin[0])]) < 0.5:
+                continue  # an up in the facade's plane: the plane hypotheses place it, the footprints cannot
             for y in yaw_hypotheses(Bt, At, base.scale, up_b, sfm_up.up, cfg):
                 starts.append({"kind": "up_yaw", "up_hypothesis": h, "yaw_deg": y["yaw_deg"], "peak": y["peak"],
                                "turn_deg": y["turn_deg"], "footprint_start": y["score"], "T0": y["T"]})
-        thin = bim_up.evidence.get("thin_axes") or []
-        if thin and cfg.facade_planes > 0:
-            toward = np.mean([c.center for c in ev.cameras], axis=0)
-            for f in facade_hypotheses(Bt, At, bim_up, "xyz".index(thin[0]), sfm_up.up, toward, cfg, seed):
-                starts.append({"kind": "facade", **{k: f[k] for k in ("up_hypothesis", "plane", "front")},
-                               "footprint_start": 0.0, "T0": f["T"]})
     # A PCA hypothesis next to an up-consistent one is the same start: one ICP basin, one candidate.
     yaw_T = [c["T0"] for c in starts if c["kind"] in ("up_yaw", "facade")]
     starts = [c for c in starts if c["kind"] != "pca24"
@@ -654,6 +669,7 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
         for i in refit_done:
             T_g = grounded(B, cands[i]["T"], ev)
             if T_g is not None:
+                T_g = _icp_on_built(B[pick_b], N[pick_b], Ai, T_g, ev, bim, icp_cfg, spacing)
                 terms = verifier(T_g)
                 cands.append({**cands[i], "index": len(cands), "T": T_g, "terms": terms, "score": terms["score"],
                               "refined": "grounded", "grounded_from": i})

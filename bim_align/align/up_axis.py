@@ -93,7 +93,16 @@ def infer_bim_up(vertices: np.ndarray, faces: np.ndarray, declared: str | None =
     difference) to settle the sign.
     """
     if declared:
-        return BimUp([axis_vector(declared)], normalize_axis(declared), f"declared ({declared_by})", True)
+        # The declared axis holds; the geometry's evidence (a facade's thin axis) still serves the search.
+        shape = infer_bim_up(vertices, faces, None, declared_by, horizontal_tol_deg, min_extent_fraction,
+                             axis_ratio, sign_margin)
+        facing = str(shape.evidence.get("surface_facing", ""))[-1:]
+        evidence = {k: v for k, v in shape.evidence.items() if k in ("horizontal_area_fraction", "thin_axes")}
+        a = normalize_axis(declared)
+        if facing and facing != a[-1]:  # a one-sided surface whose facing axis is not up: a facade
+            evidence["thin_axes"] = sorted(set(evidence["thin_axes"]) | {facing})
+        evidence["thin_axes"] = [t for t in evidence["thin_axes"] if t != a[-1]]
+        return BimUp([axis_vector(declared)], a, f"declared ({declared_by})", True, evidence)
     V = np.asarray(vertices, np.float64)
     areas, normals = face_areas_normals(V, faces)
     cos_h = np.cos(np.radians(horizontal_tol_deg))
@@ -115,6 +124,17 @@ def infer_bim_up(vertices: np.ndarray, faces: np.ndarray, declared: str | None =
     # bottom band's plan coverage is just wall edges. A closed one by its plan coverage.
     why = "facing_area" if abs(cues["facing_area"]) >= sign_margin else "bottom_heavy"
     lean = cues.get(why, 0.0)
+    others = [h_area[k] for k in range(3) if k != best]
+    if abs(cues["facing_area"]) >= 0.5 and max(others) < 0.15 * h_area[best]:
+        # A one-sided surface and little else (a 2.5D mesh): a roof or terrain seen from above, or a
+        # facade seen from the front. Up is its facing axis or one in its plane; the photos decide.
+        face = _axis_name(best, float(np.sign(cues["facing_area"])))
+        inplane = [k for k in range(3) if k != best]
+        hyps = [axis_vector(face)] + [axis_vector(_axis_name(k, sg)) for k in inplane for sg in (1.0, -1.0)]
+        evidence["surface_facing"] = face
+        evidence["thin_axes"] = sorted(set(evidence["thin_axes"]) | {AXES[best]})
+        return BimUp(hyps, face + "?", f"geometry (a one-sided surface facing {face}: up is {face} or in its "
+                     "plane; all kept)", False, evidence)
     settled = len(axes) == 1 and abs(lean) >= sign_margin
     if settled:
         name = _axis_name(best, float(np.sign(lean)))

@@ -9,7 +9,8 @@ scene serves every candidate) and comparing, with the tolerance ``cfg.depth_tole
 as-built building's diagonal:
 
 * ``support``: pixels where the BIM's first surface lies at the observed range, over the pixels
-  that show the building or the visible BIM (an IoU of agreeing depth);
+  that show the building or the visible BIM (an IoU of agreeing depth); ``support_fine`` the same
+  within ``cfg.fine_tolerance`` (a facade's relief; MVS noise keeps it small for every pose);
 * ``violation``: of the BIM pixels with an observed range, those where the BIM lies in front of
   it, i.e. in space the camera saw through;
 * ``front``: of the visible BIM pixels, those whose surface faces the camera (a facade seen from
@@ -17,7 +18,7 @@ as-built building's diagonal:
 * ``silhouette``: IoU of the visible BIM (not behind an observed surface) with the building pixels;
 * ``footprint``: the paper's XY/XZ/YZ footprint score over 3, when the caller has it.
 
-``score = w_support support + w_silhouette silhouette + w_footprint footprint
+``score = w_support support + w_fine support_fine + w_silhouette silhouette + w_footprint footprint
           - w_violation violation - w_back (1 - front)`` (weights in ``VerifyConfig``).
 
 ``visible_samples`` is the other use of the same evidence: which BIM surface samples some camera
@@ -294,8 +295,10 @@ def verify_pose(ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig,
     agree = hit & obs & (np.abs(r - ro) <= tol)
     violate = hit & obs & (r < ro - tol)
     union_vis = (visible | ev.building).sum()
+    fine = hit & obs & (np.abs(r - ro) <= cfg.fine_tolerance * ev.scale)
     terms = {
         "support": float(agree.sum() / max(1, union_vis)),
+        "support_fine": float(fine.sum() / max(1, union_vis)),
         "violation": float(violate.sum() / max(1, (hit & obs).sum())),
         "front": float(((cos_n < 0) & visible).sum() / max(1, visible.sum())),
         "silhouette": float((visible & ev.building).sum() / max(1, union_vis)),
@@ -350,7 +353,8 @@ def _through_unbuilt(ev: Evidence, bim: BimDepth, T: np.ndarray, r: np.ndarray, 
 
 
 def verification_score(terms: Mapping[str, float], cfg: VerifyConfig) -> float:
-    return float(cfg.w_support * terms["support"] + cfg.w_silhouette * terms["silhouette"]
+    return float(cfg.w_support * terms["support"] + cfg.w_fine * terms.get("support_fine", 0.0)
+                 + cfg.w_silhouette * terms["silhouette"]
                  + cfg.w_footprint * terms.get("footprint", 0.0) - cfg.w_violation * terms["violation"]
                  - cfg.w_back * (1.0 - terms["front"]))
 
