@@ -189,15 +189,23 @@ def scan_headers(image_dir: str | Path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXE
                  ) -> tuple[list[ImageHeader], list[SkippedFile]]:
     """Every photo's header, without decoding; raises ``InputError`` naming a photo over the pixel limit."""
     files, skipped = image_files(image_dir)
-    headers: list[ImageHeader] = []
+    headers = [header for _, header in checked_headers(files, skipped, max_pixels)]
+    return headers, skipped
+
+
+def checked_headers(files: list[Path], skipped: list[SkippedFile], max_pixels: int
+                    ) -> Iterator[tuple[Path, ImageHeader]]:
+    """Each photo with its header, checked against the pixel limit before anything decodes it.
+
+    A photo whose header cannot be read is appended to ``skipped``; one over ``max_pixels`` raises
+    ``InputError`` naming it."""
     for p in files:
         header, reason = read_image_header(p)
         if header is None:
             skipped.append(SkippedFile(name=p.name, reason=reason or "unreadable"))
             continue
         check_pixel_limit(p, header, max_pixels)
-        headers.append(header)
-    return headers, skipped
+        yield p, header
 
 
 def size_groups(items: list[tuple[str, int, int, str | None]]) -> list[dict[str, Any]]:
@@ -245,12 +253,7 @@ def scan_survey(image_dir: str | Path, run_dir: str | Path, *, min_images: int =
     files, skipped = image_files(image_dir)
     records: list[ImageRecord] = []
     cameras: dict[str, str | None] = {}
-    for p in files:
-        header, reason = read_image_header(p)
-        if header is None:
-            skipped.append(SkippedFile(name=p.name, reason=reason or "unreadable"))
-            continue
-        check_pixel_limit(p, header, max_pixels)
+    for p, header in checked_headers(files, skipped, max_pixels):
         try:
             data = p.read_bytes()
         except OSError as e:
