@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from bim_align.align.alignment_file import final_matrix, read_alignment, stage_matrices
 from bim_align.cameras import Camera
 from bim_align.evaluate.config import EvaluateConfig
 from bim_align.evaluate.edges import DepthBuffer, draw_polylines, feature_edges, visible_edges
@@ -47,12 +48,11 @@ def stage_transforms(run_dir: str | Path) -> dict[str, np.ndarray]:
     """
     run = RunFolder(run_dir)
     out: dict[str, np.ndarray] = {}
-    if run.alignment_json.is_file():
-        data = json.loads(run.alignment_json.read_text())
-        for k, v in (data.get("stages") or {}).items():
-            out[k] = np.asarray(v, dtype=np.float64)
-        if not out and data.get("bim_to_sfm") is not None:
-            out["final"] = np.asarray(data["bim_to_sfm"], dtype=np.float64)
+    doc = read_alignment(run)  # alignment.json has one reader/writer
+    out.update(stage_matrices(doc))
+    final = final_matrix(doc)
+    if not out and final is not None:
+        out["final"] = final
     if run.metrics_json.is_file():
         try:
             mdata = json.loads(run.metrics_json.read_text())
