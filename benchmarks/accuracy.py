@@ -312,6 +312,8 @@ def run_seed(site: BenchSite, args: argparse.Namespace, budget: Budget, timer: T
         import bim_align.artifacts as arts
 
         saved = cache / f"{name}.json"
+        if args.reuse and saved.is_file() and name in args.realign:
+            saved.unlink()  # --realign: this stage runs again (the code after it changed)
         if args.reuse and saved.is_file():
             rec = json.loads(saved.read_text())
             log(f"{site.label}: {name} reused from {saved}")
@@ -328,6 +330,10 @@ def run_seed(site: BenchSite, args: argparse.Namespace, budget: Budget, timer: T
     dense = staged("dense", run_dense, s_art, recon, cfg.dense, run, device="cpu")
     building = staged("building", extract_building, dense, recon, cfg.building, run)
     bim = staged("bim", load_bim, [str(survey.bim_path)], cfg.bim, run)
+    if args.prepare:  # the reconstruction only, for a later --reuse run of the alignment stages
+        res["sfm"] = {"registered": recon.registered, "total": recon.total,
+                      "reprojection_px": recon.mean_reprojection_error_px}
+        return res
     init = staged("init", run_initial, bim, building, recon, cfg.init, run, seed=seed)
     res["sfm"] = {"registered": recon.registered, "total": recon.total,
                   "reprojection_px": recon.mean_reprojection_error_px}
@@ -597,9 +603,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-report", dest="report", action="store_false",
                     help="skip the report (overlays, Figure 2) of each seed's best trial")
     ap.add_argument("--reuse", action="store_true", help="reuse generated surveys under --work")
+    ap.add_argument("--prepare", action="store_true",
+                    help="generate the surveys and run survey, SfM, dense, building and BIM only (then --reuse)")
+    ap.add_argument("--realign", action="store_true",
+                    help="with --reuse: keep the reconstruction, run the initial alignment, ICP and priors again")
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown here")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the field notes: 1 is faster when loaded)")
     args = ap.parse_args(argv)
+    args.realign = ("init", "icp", "priors") if args.realign else ()
     split_mode = args.split is not None or args.case is not None or args.zoo_seeds is not None
     args.repeats = args.repeats if args.repeats is not None else (1 if split_mode else 5)
     args.ablations = args.ablations if args.ablations is not None else not split_mode
