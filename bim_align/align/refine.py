@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from bim_align.align.alignment_file import write_alignment
@@ -28,11 +27,10 @@ from bim_align.align.trainer import (
     ProgressFn,
     RenderFn,
     TrainResult,
-    TrainView,
-    ViewBank,
     train_phase,
 )
 from bim_align.align.verify import Verifier
+from bim_align.align.views import TrainView, ViewBank, load_views, views_from_synthetic  # noqa: F401 - re-exported
 from bim_align.artifacts import (
     AlignmentArtifact,
     BimArtifact,
@@ -40,7 +38,6 @@ from bim_align.artifacts import (
     ReconstructionArtifact,
     SurveyArtifact,
 )
-from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.run_folder import RunFolder
 
@@ -83,97 +80,6 @@ def bim_mesh_path(bim: BimArtifact) -> Path:
     if fallback.is_file():
         return fallback
     raise InputError(f"the BIM artifact names no mesh file (files: {sorted(bim.files)}); re-run the BIM stage")
-
-
-def _cv_distortion(cam: Camera) -> np.ndarray | None:
-    """OpenCV distortion coefficients of a COLMAP camera, or None for a pinhole."""
-    p = list(cam.params)
-    m = cam.model.upper()
-    if m == "SIMPLE_RADIAL" and len(p) >= 4:
-        d = [p[3], 0, 0, 0]
-    elif m == "RADIAL" and len(p) >= 5:
-        d = [p[3], p[4], 0, 0]
-    elif m in ("OPENCV", "FULL_OPENCV") and len(p) >= 8:
-        d = p[4:8] + (p[8:12] if m == "FULL_OPENCV" else [])
-    else:
-        return None
-    d = np.asarray(d, dtype=np.float64)
-    return d if np.any(np.abs(d) > 0) else None
-
-
-def _undistort(a: np.ndarray, cam: Camera, dist: np.ndarray, nearest: bool = False) -> np.ndarray:
-    # OpenCV puts pixel centres at integers, COLMAP at +0.5: shift the principal point.
-    K = cam.K.copy()
-    K[0, 2] -= 0.5
-    K[1, 2] -= 0.5
-    m1, m2 = cv2.initUndistortRectifyMap(K, dist, None, K, (cam.width, cam.height), cv2.CV_32FC1)
-    return cv2.remap(a, m1, m2, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-
-
-def _read_rgb(path: Path, cam: Camera) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise InputError(f"image {path} cannot be read; check the survey folder")
-    img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
-    if img.shape[:2] != (cam.height, cam.width):
-        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    return img
-
-
-def _read_mask(path: Path, cam: Camera) -> np.ndarray | None:
-    if not path.is_file():
-        return None
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        return None
-    m = m.astype(np.float32) / 255.0
-    if m.shape != (cam.height, cam.width):
-        m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    return m
-
-
-def _read_depth(path: Path, cam: Camera) -> np.ndarray | None:
-    if not path.is_file():
-        return None
-    d = np.load(path).astype(np.float32)
-    d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
-    if d.shape != (cam.height, cam.width):
-        d = cv2.resize(d, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
-    return d
-
-
-def load_views(cameras: dict[str, Camera], image_dir: str | Path, mask_dir: str | Path | None = None,
-               depth_dir: str | Path | None = None, names: list[str] | None = None) -> tuple[list[TrainView], list[str]]:
-    """Training views from the cameras and the image, mask and inverse-depth folders (undistorted)."""
-    image_dir = Path(image_dir)
-    notes: list[str] = []
-    views: list[TrainView] = []
-    missing_masks = 0
-    for name in sorted(cameras):
-        if names is not None and name not in names:
-            continue
-        cam = cameras[name]
-        path = image_dir / name
-        if not path.is_file():
-            notes.append(f"{name}: registered but not in {image_dir}; skipped")
-            continue
-        stem = Path(name).stem
-        img = _read_rgb(path, cam)
-        mask = _read_mask(Path(mask_dir) / f"{stem}.png", cam) if mask_dir is not None else None
-        if mask_dir is not None and mask is None:
-            missing_masks += 1
-        depth = _read_depth(Path(depth_dir) / f"{stem}.npy", cam) if depth_dir is not None else None
-        dist = _cv_distortion(cam)
-        if dist is not None:
-            img = _undistort(img, cam, dist)
-            mask = None if mask is None else _undistort(mask, cam, dist)
-            depth = None if depth is None else _undistort(depth, cam, dist, nearest=True)
-        pin = Camera(cam.name, cam.K.copy(), cam.cam_from_world.copy(), cam.width, cam.height, "PINHOLE",
-                     [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]])
-        views.append(TrainView(pin, img, mask, depth))
-    if missing_masks:
-        notes.append(f"{missing_masks} views have no mask in {mask_dir}: trained unmasked")
-    return views, notes
 
 
 # --- the stage core (no run folder: tests and benchmarks call it with ground-truth cameras) ----------
@@ -397,26 +303,3 @@ def run_fine(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: 
              device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None) -> AlignmentArtifact:
     """Fine stage: Gaussians re-sampled from B_coarse (the alignment's current matrix), masks cfg.mask (M3)."""
     return _run_stage("fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress)
-
-
-def views_from_synthetic(survey: Any, use_depth: bool = True, names: list[str] | None = None) -> list[TrainView]:
-    """Training views of a synthetic survey with its ground-truth cameras (world frame = SfM frame).
-
-    Masks are the survey's own "building" labels (the stubbed segmenter of tests and benchmarks),
-    inverse depth its ground-truth depth. ``survey`` is a ``bim_align.synthetic.SyntheticSurvey``.
-    """
-    building = survey.label_id("building")
-    views: list[TrainView] = []
-    for name in sorted(survey.cameras):
-        if names is not None and name not in names:
-            continue
-        cam = survey.cameras[name]
-        img = _read_rgb(Path(survey.images_dir) / name, cam)
-        mask = (survey.labels(name) == building).astype(np.float32)
-        invd = None
-        if use_depth:
-            z = survey.depth(name).astype(np.float64)
-            ok = np.isfinite(z) & (z > 0)
-            invd = np.where(ok, 1.0 / np.where(ok, z, 1.0), 0.0).astype(np.float32)
-        views.append(TrainView(cam, img, mask, invd))
-    return views

@@ -36,99 +36,12 @@ from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import GaussianModel
 from bim_align.align.losses import total_loss
 from bim_align.align.sim3_torch import Sim3
+from bim_align.align.views import TrainView, ViewBank  # noqa: F401 - TrainView re-exported
 from bim_align.cameras import Camera
-from bim_align.errors import DivergenceError, InputError
+from bim_align.errors import DivergenceError
 
 ProgressFn = Callable[[int, int, dict[str, Any]], None]
 RenderFn = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
-
-
-@dataclass
-class TrainView:
-    """One training view at full resolution."""
-
-    camera: Camera
-    image: np.ndarray
-    """[H,W,3] float32 in [0,1]."""
-    mask: np.ndarray | None = None
-    """[H,W] float32 in [0,1] (1 = building), or None for no mask."""
-    inv_depth: np.ndarray | None = None
-    """[H,W] float32 target inverse depth, 0 where invalid."""
-
-
-def _resize_weighted(a: np.ndarray, w: int, h: int, valid: np.ndarray | None = None) -> np.ndarray:
-    """Area-resize; with ``valid`` average only valid values (invalid stays 0)."""
-    if valid is None:
-        return cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
-    num = cv2.resize((a * valid).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
-    den = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
-    out = np.where(den > 0.5, num / np.maximum(den, 1e-6), 0.0)
-    return out.astype(np.float32)
-
-
-class ViewBank:
-    """The training views as stacked tensors per render scale (built once per scale)."""
-
-    def __init__(self, views: list[TrainView], device: torch.device | str = "cpu"):
-        if not views:
-            raise InputError("no training views: the reconstruction has no registered image that is also in the survey")
-        self.views = views
-        self.device = torch.device(device)
-        self._cache: dict[float, dict[str, Any]] = {}
-
-    def __len__(self) -> int:
-        return len(self.views)
-
-    @property
-    def has_mask(self) -> bool:
-        return all(v.mask is not None for v in self.views)
-
-    @property
-    def has_depth(self) -> bool:
-        return any(v.inv_depth is not None for v in self.views)
-
-    def at(self, scale: float) -> dict[str, Any]:
-        key = round(float(scale), 6)
-        if key in self._cache:
-            return self._cache[key]
-        cams, imgs, masks, depths, Ks, vms = [], [], [], [], [], []
-        for v in self.views:
-            W, H = v.camera.width, v.camera.height
-            w, h = max(8, round(W * scale)), max(8, round(H * scale))
-            cam = v.camera.scaled(w / W)
-            cam = Camera(cam.name, cam.K, cam.cam_from_world, w, h, cam.model, cam.params)
-            cam.K[1, :] *= (h / H) / (w / W)  # keep exact per-axis ratios when rounding differs
-            cams.append(cam)
-            img = v.image if v.image.shape[:2] == (h, w) else cv2.resize(v.image, (w, h), interpolation=cv2.INTER_AREA)
-            imgs.append(np.asarray(img, dtype=np.float32))
-            m = np.ones((h, w), np.float32) if v.mask is None else _resize_weighted(v.mask.astype(np.float32), w, h)
-            masks.append(m)
-            if v.inv_depth is None:
-                depths.append(np.zeros((h, w), np.float32))
-            else:
-                d = v.inv_depth.astype(np.float32)
-                depths.append(_resize_weighted(d, w, h, (d > 0).astype(np.float32)))
-            Ks.append(cam.K)
-            vms.append(cam.cam_from_world)
-        dev = self.device
-        invd = torch.as_tensor(np.stack(depths), device=dev)
-        med = []
-        for d in depths:
-            pos = d[d > 0]
-            med.append(float(np.median(pos)) if pos.size else 1.0)
-        entry = {
-            "cameras": cams, "width": cams[0].width, "height": cams[0].height,
-            "images": torch.as_tensor(np.stack(imgs), device=dev),
-            "masks": torch.as_tensor(np.stack(masks), device=dev),
-            "inv_depth": invd, "depth_median": torch.as_tensor(med, dtype=torch.float32, device=dev),
-            "Ks": torch.as_tensor(np.stack(Ks), dtype=torch.float32, device=dev),
-            "viewmats": torch.as_tensor(np.stack(vms), dtype=torch.float32, device=dev),
-        }
-        sizes = {(c.width, c.height) for c in cams}
-        if len(sizes) > 1:
-            raise InputError(f"training views have different sizes {sorted(sizes)}; the survey must use one camera size")
-        self._cache[key] = entry
-        return entry
 
 
 class MeshSilhouette:
