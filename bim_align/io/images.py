@@ -290,3 +290,60 @@ def write_survey(art: SurveyArtifact, path: str | Path) -> SurveyArtifact:
     write_json_atomic(path, art.model_dump(mode="json"))
     art.files["survey"] = FileRef.of(path, art.run_dir)
     return art
+
+
+# --- decoding to a pixel budget -------------------------------------------------------------------
+
+_JPEG_SUFFIXES = {".jpg", ".jpeg"}
+_REDUCED_COLOR = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                  8: cv2.IMREAD_REDUCED_COLOR_8}
+_REDUCED_GRAY = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+                 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+
+
+def budget_size(width: int, height: int, max_long_side: int | None) -> tuple[int, int]:
+    """(w, h) of an image of ``width`` x ``height`` whose long side is capped at ``max_long_side`` (None: as is)."""
+    if max_long_side is None or max(width, height) <= max_long_side:
+        return int(width), int(height)
+    f = max_long_side / max(width, height)
+    return max(1, round(width * f)), max(1, round(height * f))
+
+
+def reduced_factor(full_long: int, full_short: int, want_long: int, want_short: int) -> int:
+    """The largest JPEG DCT reduction (1, 2, 4, 8) whose output is still at least the wanted size."""
+    for f in (8, 4, 2):
+        if -(-full_long // f) >= want_long and -(-full_short // f) >= want_short:
+            return f
+    return 1
+
+
+def read_image(path: str | Path, size: tuple[int, int] | None = None, *, max_long_side: int | None = None,
+               gray: bool = False) -> np.ndarray:
+    """A photo decoded straight to its working size: RGB (or grey) uint8 [h, w(, 3)].
+
+    ``size`` = (w, h) exactly, or ``max_long_side`` caps the long side (aspect kept); neither: as stored.
+    A JPEG is decoded at 1/2, 1/4 or 1/8 scale by libjpeg's DCT reduction (``IMREAD_REDUCED_*``)
+    when that still covers the wanted size, so a 20 MP photo never exists in memory at full size;
+    other formats are decoded whole (one image at a time) and area-resized.
+    """
+    p = Path(path)
+    factor = 1
+    if (size is not None or max_long_side is not None) and p.suffix.lower() in _JPEG_SUFFIXES:
+        header, _ = read_image_header(p)
+        if header is not None:
+            W, H = header.width, header.height
+            if size is None:  # from the header: the decoded image's rounding must not change the size
+                size = budget_size(W, H, max_long_side)
+            factor = reduced_factor(max(W, H), min(W, H), max(size), min(size))
+    flag = (_REDUCED_GRAY if gray else _REDUCED_COLOR)[factor]
+    img = cv2.imread(str(p), flag)
+    if img is None:
+        raise InputError(f"image {p} cannot be read (missing, corrupt or not an image); check the survey folder")
+    if not gray:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if size is None and max_long_side is not None:
+        size = budget_size(img.shape[1], img.shape[0], max_long_side)
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        interp = cv2.INTER_AREA if size[0] < img.shape[1] else cv2.INTER_LINEAR
+        img = cv2.resize(img, (int(size[0]), int(size[1])), interpolation=interp)
+    return img
