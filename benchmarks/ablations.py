@@ -25,12 +25,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from refine import per_view_rmse, scene
 
-from bim_align.align.gaussians import transform_points
 from bim_align.align.refine import refine_alignment, views_from_synthetic
 from bim_align.align.sim3 import perturbation
 from bim_align.align.trainer import MeshSilhouette, TrainView
 from bim_align.config import resolve_config
 from bim_align.errors import DivergenceError
+from bim_align.geometry import transform_points
 
 
 def stats(e: np.ndarray | None) -> str:

@@ -7,6 +7,7 @@ import pytest
 import trimesh
 from test_priors_helpers import BUILDING, TREE, make_scene
 
+from bim_align.geometry import transform_points
 from bim_align.io.colmap import read_sparse_model
 from bim_align.priors.masks import (
     MeshMaskRenderer,
@@ -14,7 +15,6 @@ from bim_align.priors.masks import (
     read_mask,
     refine_with_instances,
     refine_with_labels,
-    transform_points,
     write_mask,
 )
 from bim_align.priors.segmentation import ProjectedCloudSegmenter

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
-from test_report_support import boundary, drawn_mask, look_at, make_box_run, recall_within
+from test_report_support import boundary, drawn_mask, make_box_run, recall_within
 
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
@@ -17,6 +17,7 @@ from bim_align.evaluate.config import EvaluateConfig
 from bim_align.evaluate.edges import DepthBuffer, distort_pixels, draw_polylines, feature_edges, visible_edges
 from bim_align.evaluate.export import write_aligned_bim
 from bim_align.evaluate.overlays import stage_transforms, write_overlays
+from bim_align.geometry import look_at
 
 K = np.array([[900.0, 0, 160], [0, 900.0, 120], [0, 0, 1]])
 

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from bim_align.cameras import Camera
+from bim_align.geometry import look_at
 from bim_align.priors.synthetic_inputs import write_colmap_text
 
 SKY, BUILDING, GROUND, TREE = 0, 1, 2, 3
@@ -28,20 +29,6 @@ def box(lo, hi):
     m = trimesh.creation.box(extents=hi - lo)
     m.apply_translation((lo + hi) / 2)
     return m
-
-
-def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """cam_from_world for an OpenCV camera at ``center`` looking at ``target`` (world Z up)."""
-    z = target - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ center
-    return T
 
 
 @dataclass

@@ -18,9 +18,10 @@ from bim_align.artifacts import (
     DenseCloudArtifact,
     ReconstructionArtifact,
 )
+from bim_align.geometry import transform_points
 from bim_align.io.images import scan_survey
 from bim_align.priors.config import PriorsConfig
-from bim_align.priors.masks import MeshMaskRenderer, iou, photo_consistent_masks, read_mask, transform_points
+from bim_align.priors.masks import MeshMaskRenderer, iou, photo_consistent_masks, read_mask
 from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
 from bim_align.run_folder import RunFolder
 

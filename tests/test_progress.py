@@ -16,6 +16,7 @@ from bim_align.align import sim3
 from bim_align.align.config import BimConfig
 from bim_align.artifacts import AlignmentArtifact, BuildingCloudArtifact
 from bim_align.cameras import Camera
+from bim_align.geometry import look_at
 from bim_align.io.bim import load_bim
 from bim_align.priors.synthetic_inputs import write_colmap_text
 from bim_align.progress.bim_frame import LAS_BUILDING, LAS_GROUND, read_las
@@ -27,7 +28,7 @@ from bim_align.progress.status import ElementProgress
 from bim_align.reconstruct.dense import read_ply_points, write_ply
 from bim_align.run_folder import RunFolder
 from bim_align.synthetic.building import box_mesh
-from bim_align.synthetic.trajectory import intrinsics, look_at
+from bim_align.synthetic.trajectory import intrinsics
 
 # name -> (IFC class, lo, hi) in metres (the IFC is written in millimetres)
 ELEMENTS = {

@@ -12,6 +12,7 @@ from pydantic import ValidationError
 from bim_align.align import sim3
 from bim_align.artifacts import AlignmentArtifact
 from bim_align.cameras import Camera
+from bim_align.geometry import look_at
 from bim_align.progress.bim_frame import read_las, write_las
 from bim_align.progress.config import ProgressConfig
 from bim_align.progress.evidence import fit_offset
@@ -19,7 +20,7 @@ from bim_align.progress.frames import sfm_to_bim
 from bim_align.progress.status import classify
 from bim_align.progress.visibility import ElementRaycaster, observe, sample_elements
 from bim_align.synthetic.building import box_mesh
-from bim_align.synthetic.trajectory import intrinsics, look_at
+from bim_align.synthetic.trajectory import intrinsics
 
 
 def _box_points(t: np.ndarray, noise: float, seed: int = 0, faces: tuple[int, ...] = tuple(range(6))):

@@ -16,6 +16,7 @@ import numpy as np
 import trimesh
 
 from bim_align.cameras import Camera
+from bim_align.geometry import look_at
 
 
 def rot(axis, deg: float) -> np.ndarray:
@@ -27,20 +28,6 @@ def sim3(s: float, R: np.ndarray, t) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = s * R
     T[:3, 3] = t
-    return T
-
-
-def look_at(center, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """cam_from_world of an OpenCV camera at ``center`` looking at ``target``."""
-    c, tg, up = (np.asarray(v, float) for v in (center, target, up))
-    z = tg - c
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ c
     return T
 
 

@@ -9,6 +9,7 @@ import pycolmap
 import pytest
 
 from bim_align.config import resolve_config
+from bim_align.geometry import transform_points, umeyama
 from bim_align.synthetic import load_survey
 from bim_align.synthetic.generate import generate_survey
 
@@ -27,17 +28,6 @@ def _sfm(image_dir: Path, work: Path):
     recs = pycolmap.incremental_mapping(db, image_dir, sparse, options=opts)
     assert recs, "SfM produced no model"
     return max(recs.values(), key=lambda r: r.num_reg_images())
-
-
-def _umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / (a ** 2).sum(1).mean())
-    return s, R, mu_d - s * R @ mu_s
 
 
 @pytest.mark.slow
@@ -61,7 +51,6 @@ def test_quick_survey_registers_every_image(tmp_path, seed):
     sfm_c = {img.name: img.projection_center() for img in rec.images.values() if img.has_pose}
     src = np.array([sfm_c[n] for n in names])
     dst = np.array([s.cameras[n].center for n in names])
-    sc, R, t = _umeyama(src, dst)
-    resid = np.linalg.norm(src @ R.T * sc + t - dst, axis=1)
+    resid = np.linalg.norm(transform_points(umeyama(src, dst), src) - dst, axis=1)
     radius = np.linalg.norm(dst - dst.mean(0), axis=1).mean()
     assert resid.max() < 0.01 * radius, resid.max() / radius

@@ -13,6 +13,7 @@ import open3d as o3d
 import pytest
 
 from bim_align.cameras import Camera
+from bim_align.geometry import look_at
 from bim_align.synthetic.real_facade import (
     FacadeCaseConfig,
     build_real_facade_case,
@@ -22,7 +23,6 @@ from bim_align.synthetic.real_facade import (
     sampson,
     triangulate,
 )
-from bim_align.synthetic.trajectory import look_at
 
 HJ = "real/herz-jesus-p8"
 

@@ -18,6 +18,7 @@ from torch import nn
 
 from bim_align.align.sim3_torch import Sim3
 from bim_align.errors import InputError
+from bim_align.geometry import transform_points
 
 SH_C0 = 0.28209479177387814
 """Zeroth spherical-harmonic basis constant: rgb = 0.5 + SH_C0 * dc (3DGS convention)."""
@@ -31,11 +32,6 @@ class SurfaceSamples:
     normals: np.ndarray
     spacing: np.ndarray
     face_index: np.ndarray
-
-
-def transform_points(T: np.ndarray, X: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    return np.asarray(X, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, transform: np.ndarray | None = None,

@@ -24,16 +24,8 @@ from bim_align.align.config import IcpConfig
 from bim_align.align.sampling import sample_surface
 from bim_align.artifacts import AlignmentArtifact, BimArtifact, BuildingCloudArtifact
 from bim_align.errors import InputError
+from bim_align.geometry import median_spacing
 from bim_align.run_folder import RunFolder
-
-
-def median_spacing(P: np.ndarray, sample: int = 5000, seed: int = 0) -> float:
-    from scipy.spatial import cKDTree
-
-    rng = np.random.default_rng(seed)
-    q = P if len(P) <= sample else P[rng.choice(len(P), sample, replace=False)]
-    d, _ = cKDTree(P).query(q, k=2)
-    return float(np.median(d[:, 1]))
 
 
 def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: IcpConfig,
@@ -56,7 +48,7 @@ def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: 
     A = np.asarray(target, np.float64)
     bim_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(B))
     asb_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(A))
-    spacing = median_spacing(A) if spacing is None else float(spacing)
+    spacing = median_spacing(A, sample=5000) if spacing is None else float(spacing)
     diag = float(np.linalg.norm(np.ptp(A, axis=0)))
     fine = cfg.distance_factor * spacing
     crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=cfg.max_iterations)

@@ -43,7 +43,7 @@ import numpy as np
 
 from bim_align.align import sim3
 from bim_align.align.config import IcpConfig, InitConfig, VerifyConfig
-from bim_align.align.icp import icp_with_scale, median_spacing
+from bim_align.align.icp import icp_with_scale
 from bim_align.align.sampling import sample_surface
 from bim_align.align.up_axis import AsBuiltUp, BimUp
 from bim_align.align.verify import BimDepth, Evidence, Verifier, visible_samples
@@ -55,6 +55,7 @@ from bim_align.artifacts import (
     ReconstructionArtifact,
 )
 from bim_align.errors import InputError
+from bim_align.geometry import median_spacing
 from bim_align.run_folder import RunFolder
 
 
@@ -625,7 +626,7 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
     pick_b = rng.choice(len(B), min(len(B), cfg.candidate_icp_samples), replace=False)
     Ai = A if len(A) <= cfg.candidate_icp_samples else A[rng.choice(len(A), cfg.candidate_icp_samples, replace=False)]
     icp_cfg = IcpConfig(max_iterations=cfg.candidate_icp_iterations, n_samples=cfg.candidate_icp_samples)
-    spacing = median_spacing(Ai)
+    spacing = median_spacing(Ai, sample=5000)  # the query sample the candidate ICP was tuned with
     cands: list[dict] = []
     for i, c in enumerate(with_scales):
         if sfm_up.trusted and not _up_consistent(c["T0"], bim_up, sfm_up):

@@ -4,9 +4,10 @@ Every alignment in the project is one of these (BIM -> SfM, SfM -> world, ...). 
 is ``[[s R, t], [0, 0, 0, 1]]``; ``decompose_sim3`` recovers ``(s, R, t)`` with ``s > 0`` and
 ``det R = +1``.
 
-``umeyama`` is our own closed-form least-squares similarity (Umeyama 1991); a test cross-checks
-it against ``pycolmap.estimate_sim3d``. ``fit_sim3_cameras`` aligns two sets of the same cameras
-(e.g. an SfM model and ground truth) from their centres *and* orientations: centres alone are
+``umeyama`` (our own closed-form least-squares similarity, Umeyama 1991; a test cross-checks it
+against ``pycolmap.estimate_sim3d``) and ``apply`` are ``bim_align.geometry``'s, re-exported here
+so that the layers below ``align`` share them. ``fit_sim3_cameras`` aligns two sets of the same
+cameras (e.g. an SfM model and ground truth) from their centres *and* orientations: centres alone are
 ill-conditioned on shallow arcs (FIELD-NOTES), so each camera also contributes points along its
 three axes at a distance relative to the scene's size, and the fit is one Umeyama over all of them.
 """
@@ -19,6 +20,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from bim_align.errors import InputError
+from bim_align.geometry import transform_points as apply  # one definition, re-exported under its Sim(3) name
+from bim_align.geometry import umeyama
 
 if TYPE_CHECKING:
     from bim_align.cameras import Camera
@@ -88,13 +91,6 @@ def compose(*Ts: np.ndarray) -> np.ndarray:
     return out
 
 
-def apply(T: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 similarity to points ``[N,3]`` (or one point ``[3]``)."""
-    T = np.asarray(T, dtype=np.float64).reshape(4, 4)
-    X = np.asarray(X, dtype=np.float64)
-    return X @ T[:3, :3].T + T[:3, 3]
-
-
 def apply_rotation(T: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Rotate direction vectors (normals) ``[N,3]`` by the rotation of ``T`` (no scale, no shift)."""
     _, R, _ = decompose_sim3(T)
@@ -128,41 +124,6 @@ def sim3_difference(T_est: np.ndarray, T_ref: np.ndarray) -> dict[str, float]:
     s2, R2, t2 = decompose_sim3(T_ref)
     return {"rotation_deg": rotation_angle_deg(R1, R2), "scale_ratio": s1 / s2,
             "translation": float(np.linalg.norm(t1 - t2))}
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True,
-            weights: np.ndarray | None = None) -> np.ndarray:
-    """Least-squares similarity ``T`` with ``dst ~ s R src + t`` (Umeyama 1991), optionally weighted.
-
-    Raises ``InputError`` when the points cannot determine a rotation (fewer than 3, or all on a line).
-    """
-    src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
-    dst = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
-    if src.shape != dst.shape:
-        raise InputError(f"umeyama: {len(src)} source points but {len(dst)} target points; give matched pairs")
-    if len(src) < 3:
-        raise InputError(f"umeyama: {len(src)} point pairs; at least 3 non-collinear pairs are needed")
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
-    if w.shape[0] != len(src) or np.any(w < 0) or w.sum() <= 0:
-        raise InputError("umeyama: weights must be non-negative, one per pair, not all zero")
-    w = w / w.sum()
-    mu_s = w @ src
-    mu_d = w @ dst
-    xs = src - mu_s
-    xd = dst - mu_d
-    var_s = float(w @ np.einsum("ij,ij->i", xs, xs))
-    cov = (xd * w[:, None]).T @ xs  # sum_i w_i (d_i)(s_i)^T
-    U, S, Vt = np.linalg.svd(cov)
-    # Rank test relative to the spread itself: collinear points leave the rotation about the line free.
-    if var_s <= 0 or S[1] <= 1e-12 * max(S[0], 1e-300):
-        raise InputError("umeyama: the source points are coincident or collinear; the rotation is undetermined")
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1.0
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / var_s) if with_scale else 1.0
-    t = mu_d - s * R @ mu_s
-    return sim3_matrix(s, R, t)
 
 
 def transform_camera(cam: Camera, T: np.ndarray) -> Camera:

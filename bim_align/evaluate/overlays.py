@@ -19,6 +19,7 @@ from bim_align.align.alignment_file import final_matrix, read_alignment, stage_m
 from bim_align.cameras import Camera
 from bim_align.evaluate.config import EvaluateConfig
 from bim_align.evaluate.edges import DepthBuffer, draw_polylines, feature_edges, visible_edges
+from bim_align.geometry import transform_points
 from bim_align.run_folder import RunFolder, atomic_file
 
 STAGE_ORDER: tuple[str, ...] = ("init", "icp", "coarse_3dgs", "coarse", "fine", "manual", "oracle")
@@ -63,10 +64,6 @@ def stage_transforms(run_dir: str | Path) -> dict[str, np.ndarray]:
             if T is not None and k not in out:
                 out[k] = np.asarray(T, dtype=np.float64)
     return {k: out[k] for k in ordered_stages(out)}
-
-
-def transform_points(T: np.ndarray, X: np.ndarray) -> np.ndarray:
-    return np.asarray(X, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
 def load_photo(path: Path | None, cam: Camera) -> np.ndarray:

@@ -28,12 +28,6 @@ from bim_align.priors.distortion import photo_grid
 from bim_align.run_folder import atomic_file
 
 
-def transform_points(T: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """x' = s R x + t for a 4x4 similarity."""
-    T = np.asarray(T, np.float64)
-    return np.asarray(X, np.float64) @ T[:3, :3].T + T[:3, 3]
-
-
 class MeshMaskRenderer:
     """Silhouettes of one triangle mesh (already in the SfM frame) in any number of views."""
 
@@ -126,15 +120,7 @@ def photo_consistent_masks(renderer: MeshMaskRenderer, cams: list[Camera], image
 
 def _photo_project(cam: Camera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points -> (photo pixel coordinates with pixel centres at +0.5, camera z), lens distortion applied."""
-    from bim_align.priors.distortion import opencv_coefficients
-
-    uv, z = cam.project(X)
-    dist = opencv_coefficients(cam)
-    if dist is not None and len(X):
-        rvec, _ = cv2.Rodrigues(cam.R.astype(np.float64))
-        pts, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, cam.t.astype(np.float64), cam.K.astype(np.float64), dist)
-        uv = pts.reshape(-1, 2)
-    return uv, z
+    return cam.project_photo(X)
 
 
 def refine_with_instances(m1: np.ndarray, instances: list[np.ndarray], beta: float = 0.9) -> tuple[np.ndarray, int]:

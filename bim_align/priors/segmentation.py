@@ -27,6 +27,7 @@ import numpy as np
 
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
+from bim_align.geometry import median_spacing
 from bim_align.priors.distortion import pinhole_to_photo
 from bim_align.priors.models import (
     load_names,
@@ -160,21 +161,12 @@ class PromptBackgroundSegmenter:
 # --- the no-weights default -----------------------------------------------------------------------
 
 
-def median_spacing(points: np.ndarray, max_points: int = 20000, seed: int = 0) -> float:
-    """Median nearest-neighbour distance of a cloud (on a seeded subsample when large)."""
-    from scipy.spatial import cKDTree
-
+def building_spacing(points: np.ndarray) -> float:
+    """``median_spacing`` of a building cloud, which needs two points to be projected into the views."""
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     if len(pts) < 2:
         raise InputError("the building cloud has fewer than 2 points: cannot project it into the views")
-    tree = cKDTree(pts)
-    q = pts if len(pts) <= max_points else pts[np.random.default_rng(seed).choice(len(pts), max_points, replace=False)]
-    d, _ = tree.query(q, k=2)
-    s = float(np.median(d[:, 1]))
-    if not s > 0:  # duplicated points: fall back to the mean of the non-zero distances
-        nz = d[:, 1][d[:, 1] > 0]
-        s = float(nz.mean()) if len(nz) else 1e-6
-    return s
+    return median_spacing(pts) or 1e-6  # all points coincide: a tiny positive spacing keeps the splats finite
 
 
 def _pixels(cam: Camera, X: np.ndarray, with_index: bool = False):
@@ -284,7 +276,7 @@ class ProjectedCloudSegmenter:
                  max_occluders: int = 500_000, seed: int = 0):
         self.building = np.asarray(building_points, np.float64).reshape(-1, 3)
         self.cameras = cameras
-        self.spacing = float(spacing) if spacing else median_spacing(self.building)
+        self.spacing = float(spacing) if spacing else building_spacing(self.building)
         self.occluders = None
         self.occluder_spacing = self.spacing
         if dense_points is not None:

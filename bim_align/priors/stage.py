@@ -32,6 +32,7 @@ from bim_align.artifacts import (
 )
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
+from bim_align.geometry import transform_points
 from bim_align.hashing import sha256_bytes, sha256_file, sha256_tree
 from bim_align.io.colmap import SparseModel, read_sparse_model
 from bim_align.priors.calibration import ViewCalibration, calibrate_view
@@ -50,7 +51,6 @@ from bim_align.priors.masks import (
     read_mask,
     refine_with_instances,
     refine_with_labels,
-    transform_points,
     trusted_m3,
     write_mask,
 )

@@ -22,7 +22,7 @@ import numpy as np
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.priors.masks import MeshMaskRenderer
-from bim_align.priors.segmentation import fit_camera, median_spacing
+from bim_align.priors.segmentation import building_spacing, fit_camera
 from bim_align.reconstruct.building import camera_up
 
 
@@ -151,7 +151,7 @@ class SurfaceSegmenter:
                 raise InputError("the surface segmenter needs the SfM cameras (for the up direction)")
             cams = list(cameras.values())
             up = camera_up(np.array([c.center for c in cams]), np.array([c.R for c in cams]))
-        self.spacing = median_spacing(pts)
+        self.spacing = building_spacing(pts)
         V, F, self.info = footprint_model(pts, up, cell_factor * self.spacing, closing_cells)
         self.renderer = MeshMaskRenderer(V, F)
         self.name = "surface"

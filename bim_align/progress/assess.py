@@ -17,12 +17,12 @@ from bim_align.align import sim3
 from bim_align.align.sampling import face_areas_normals
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
+from bim_align.geometry import median_spacing
 from bim_align.progress.config import ProgressConfig
 from bim_align.progress.elements import ElementInfo
 from bim_align.progress.evidence import fit_offset, nearby_points, robust_stats, supported
 from bim_align.progress.status import Deviation, ElementProgress, classify
 from bim_align.progress.visibility import DepthLookup, ElementRaycaster, observe, sample_elements
-from bim_align.reconstruct.building import median_spacing
 
 
 @dataclass

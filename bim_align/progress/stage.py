@@ -18,6 +18,7 @@ import numpy as np
 from bim_align.align import sim3
 from bim_align.artifacts import AlignmentArtifact, Artifact, BimArtifact, BuildingCloudArtifact
 from bim_align.errors import InputError
+from bim_align.geometry import median_spacing
 from bim_align.io.bim import IFC_SUFFIXES, axis_vector, read_bim
 from bim_align.io.colmap import read_sparse_model
 from bim_align.progress.assess import Assessment, assess_elements
@@ -29,7 +30,6 @@ from bim_align.progress.glb import elements_scene, write_elements_glb
 from bim_align.progress.ifc_progress import MapConversion, write_progress_ifc
 from bim_align.progress.records import status_counts, write_elements_csv, write_elements_json
 from bim_align.progress.visibility import DepthLookup
-from bim_align.reconstruct.building import median_spacing
 from bim_align.reconstruct.dense import read_ply_points, write_ply
 from bim_align.run_folder import RunFolder, atomic_dir
 

@@ -25,23 +25,11 @@ import numpy as np
 
 from bim_align.artifacts import BuildingCloudArtifact, DenseCloudArtifact, ReconstructionArtifact
 from bim_align.errors import InputError, StageError
+from bim_align.geometry import median_spacing
 from bim_align.io.colmap import read_sparse_model
 from bim_align.reconstruct.config import BuildingConfig
 from bim_align.reconstruct.dense import read_ply_points, write_ply
 from bim_align.run_folder import RunFolder, atomic_file
-
-
-def median_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
-    """Median distance of a point to its nearest neighbour (on a sample, for speed)."""
-    from scipy.spatial import cKDTree
-
-    if len(points) < 2:
-        return 0.0
-    tree = cKDTree(points)
-    rng = np.random.default_rng(seed)
-    q = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
-    d, _ = tree.query(q, k=2)
-    return float(np.median(d[:, 1]))
 
 
 def camera_up(centers: np.ndarray, rotations: np.ndarray) -> np.ndarray:

@@ -12,26 +12,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from bim_align.cameras import Camera
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> np.ndarray:
-    """4x4 similarity T minimising sum |dst - (s R src + t)|^2 (Umeyama 1991)."""
-    src = np.asarray(src, np.float64).reshape(-1, 3)
-    dst = np.asarray(dst, np.float64).reshape(-1, 3)
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    cov = b.T @ a / len(src)
-    U, S, Vt = np.linalg.svd(cov)
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var = (a ** 2).sum() / len(src)
-    s = float(np.trace(np.diag(S) @ D) / var) if with_scale else 1.0
-    T = np.eye(4)
-    T[:3, :3] = s * R
-    T[:3, 3] = mu_d - s * R @ mu_s
-    return T
+from bim_align.geometry import transform_points, umeyama
 
 
 def fit_sim3_cameras(src: Mapping[str, Camera], dst: Mapping[str, Camera]) -> np.ndarray:
@@ -56,17 +37,12 @@ def fit_sim3_cameras(src: Mapping[str, Camera], dst: Mapping[str, Camera]) -> np
     return umeyama(np.concatenate(ps), np.concatenate(pd))
 
 
-def transform_points(T: np.ndarray, X: np.ndarray) -> np.ndarray:
-    X = np.asarray(X, np.float64).reshape(-1, 3)
-    return X @ T[:3, :3].T + T[:3, 3]
-
-
 def camera_center_errors(sfm: Mapping[str, Camera], gt: Mapping[str, Camera]) -> tuple[np.ndarray, dict[str, float]]:
     """Fit SfM -> GT from cameras; return (T_sfm_to_gt, name -> centre error in GT units)."""
     T = fit_sim3_cameras(sfm, gt)
     errs = {}
     for n in sorted(set(sfm) & set(gt)):
-        errs[n] = float(np.linalg.norm(transform_points(T, sfm[n].center)[0] - gt[n].center))
+        errs[n] = float(np.linalg.norm(transform_points(T, sfm[n].center) - gt[n].center))
     return T, errs
 
 

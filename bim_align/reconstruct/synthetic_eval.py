@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bim_align.geometry import transform_points
 from bim_align.io.colmap import read_sparse_model
 from bim_align.reconstruct.dense import read_ply_points
-from bim_align.reconstruct.quality import fit_sim3_cameras, points_to_mesh_distance, transform_points
+from bim_align.reconstruct.quality import fit_sim3_cameras, points_to_mesh_distance
 
 
 def _mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -67,7 +68,7 @@ def evaluate_reconstruction(run_dir: str | Path, survey, tol_rel: float = 0.005)
     tol = tol_w / s
     res: dict[str, float] = {"registered_views": len(model.cameras), "images": len(survey.cameras),
                              "building_diag_sfm": diag_w / s, "tol_sfm": tol, "sim3_scale_world_per_sfm": s}
-    cam_err = [np.linalg.norm(transform_points(T, model.cameras[n].center)[0] - survey.cameras[n].center)
+    cam_err = [np.linalg.norm(transform_points(T, model.cameras[n].center) - survey.cameras[n].center)
                for n in model.cameras if n in survey.cameras]
     res["camera_center_err_rel_diag_max"] = float(np.max(cam_err) / diag_w)
 

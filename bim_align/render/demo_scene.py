@@ -11,6 +11,8 @@ import math
 
 import torch
 
+from bim_align.geometry import look_at
+
 
 def _rotation_to_quat(R: torch.Tensor) -> torch.Tensor:
     """Rotation matrices [N,3,3] -> wxyz quaternions [N,4] (Shepperd's branch-free-enough form)."""
@@ -61,22 +63,6 @@ def building_gaussians(n: int, seed: int = 0, size: tuple[float, float, float] =
     return tuple(x.to(dtype).contiguous() for x in (means, quats, scales, opac, colors))  # type: ignore[return-value]
 
 
-def look_at(centre: tuple[float, float, float], target: tuple[float, float, float],
-            dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """cam_from_world [4,4] (OpenCV axes) of a camera at ``centre`` looking at ``target``, Z up."""
-    c = torch.tensor(centre, dtype=torch.float64)
-    f = torch.tensor(target, dtype=torch.float64) - c
-    f = f / f.norm()
-    r = torch.cross(f, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), dim=0)
-    r = r / r.norm()
-    d = torch.cross(f, r, dim=0)
-    R = torch.stack([r, d, f])
-    vm = torch.eye(4, dtype=torch.float64)
-    vm[:3, :3] = R
-    vm[:3, 3] = -R @ c
-    return vm.to(dtype)
-
-
 def drone_camera(width: int, height: int, azimuth_deg: float = 30.0, elevation_deg: float = 30.0,
                  distance: float = 38.0, hfov_deg: float = 60.0, dtype: torch.dtype = torch.float32
                  ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -87,4 +73,4 @@ def drone_camera(width: int, height: int, azimuth_deg: float = 30.0, elevation_d
               target[2] + distance * math.sin(el))
     f = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
     K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=dtype)
-    return look_at(centre, target, dtype), K
+    return torch.as_tensor(look_at(centre, target), dtype=dtype), K

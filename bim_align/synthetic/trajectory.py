@@ -9,21 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-_UP = np.array([0.0, 0.0, 1.0])
-
-
-def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = _UP) -> np.ndarray:
-    """cam_from_world (OpenCV: x right, y down, z forward) of a camera at ``centre`` facing ``target``."""
-    f = target - centre
-    f = f / np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    R = np.stack([r, d, f])
-    M = np.eye(4)
-    M[:3, :3] = R
-    M[:3, 3] = -R @ centre
-    return M
+from bim_align.geometry import look_at
 
 
 def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bim_align.cameras import Camera
-from bim_align.synthetic.trajectory import look_at
+from bim_align.geometry import look_at
 
 __all__ = ["look_at", "look_at_camera", "pinhole_K"]
 
