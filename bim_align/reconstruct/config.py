@@ -12,14 +12,27 @@ from bim_align.configbase import StageConfig
 class SfmConfig(StageConfig):
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model for all images."""
-    single_camera: bool = True
-    """Share one set of intrinsics across the survey (one drone camera)."""
-    matcher: Literal["auto", "exhaustive", "sequential", "vocabtree"] = "auto"
-    """Matching strategy; 'auto' picks exhaustive up to `exhaustive_max_images`, else sequential with loops."""
-    exhaustive_max_images: int = Field(120, ge=2)
-    """Largest survey matched exhaustively under matcher='auto'."""
+    single_camera: bool = False
+    """One set of intrinsics for every photo of one size, whatever their EXIF says; by default each
+    EXIF make/model/focal/size group is one camera (a survey from two cameras keeps both)."""
+    default_focal_length_factor: float = Field(1.2, gt=0, le=10)
+    """Focal length guess (times the longest side) for photos whose EXIF gives none (COLMAP's default)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """SIFT extraction and matching: 'auto' uses the GPU when pycolmap has CUDA."""
+    matcher: Literal["auto", "exhaustive", "sequential", "spatial", "vocabtree"] = "auto"
+    """Matching: 'auto' matches exhaustively up to `exhaustive_max_images`, beyond that spatially when
+    most photos have GPS, else sequentially with retrieval loop closure."""
+    exhaustive_max_images: int = Field(100, ge=2)
+    """Largest survey matched exhaustively under matcher='auto' (pairs grow as N^2 beyond it)."""
     sequential_overlap: int = Field(10, ge=1)
-    """Neighbours matched on each side in sequential matching."""
+    """Successors each photo is matched to in sequential matching (plus those 2^k further on)."""
+    retrieval_neighbors: int = Field(8, ge=0)
+    """Sequential matching: most similar photos (bag of words) each photo is also matched to, outside
+    its sequence window: the loop closures and neighbouring flight lines (0 = none)."""
+    spatial_neighbors: int = Field(30, ge=1)
+    """Spatial matching: nearest photos by GPS position each photo is matched to."""
+    spatial_max_distance_m: float = Field(150.0, gt=0)
+    """Spatial matching: photos farther apart than this (GPS, metres) are not matched."""
     mapper: Literal["incremental", "global"] = "incremental"
     """COLMAP mapper."""
     max_image_size: int = Field(3200, ge=64)
@@ -28,8 +41,8 @@ class SfmConfig(StageConfig):
     """SIFT features kept per image."""
     min_registered_fraction: float = Field(0.5, ge=0, le=1)
     """SfM registering fewer than this fraction of usable images is an error."""
-    num_threads: int = Field(2, ge=1)
-    """CPU threads for extraction and matching."""
+    num_threads: int = Field(-1, ge=-1)
+    """CPU threads for extraction, matching and mapping (-1 = every core)."""
     vocab_tree_path: str = ""
     """COLMAP vocabulary tree file for matcher='vocabtree' and sequential loop detection ('' = none)."""
     random_seed: int = Field(0, ge=0)
@@ -37,6 +50,13 @@ class SfmConfig(StageConfig):
     refine_principal_point: bool = True
     """Refine the principal point in bundle adjustment: a wrongly centred one tilts every camera
     (on Herz-Jesu-P8 it halves the camera-centre error after a similarity fit)."""
+    georeference: bool = True
+    """With GPS (EXIF or MCAP fixes), move the model into metric local East-North-Up coordinates."""
+    gps_accuracy_m: float = Field(5.0, gt=0)
+    """GPS position error (metres) under which a camera counts as agreeing with the GPS registration
+    (a consumer drone receiver: a few metres; RTK: centimetres)."""
+    min_gps_cameras: int = Field(5, ge=3)
+    """Fewest registered cameras with agreeing GPS that a registration to ENU needs."""
 
 
 class DenseConfig(StageConfig):
