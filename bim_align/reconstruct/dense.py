@@ -10,6 +10,7 @@ the files the stage wrote (``dense/building.ply`` and anyone else's files stay).
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import cv2
@@ -19,6 +20,7 @@ from bim_align.artifacts import DenseCloudArtifact, ReconstructionArtifact, Surv
 from bim_align.cameras import Camera
 from bim_align.errors import InputError, StageError
 from bim_align.io.colmap import SparseModel, read_sparse_model
+from bim_align.io.images import read_image
 from bim_align.reconstruct.config import DenseConfig
 from bim_align.run_folder import RunFolder, atomic_dir, scratch_dir
 
@@ -60,26 +62,67 @@ def depth_to_sfm_resolution(depth: np.ndarray, K_depth: np.ndarray, camera: Came
     """Resample a z-depth map of a pinhole camera (same pose) into the SfM camera's pixel grid.
 
     Both cameras are pinhole with the same orientation, so target -> source pixels is affine and an
-    inverse nearest-neighbour lookup is exact (no depth mixing across edges).
+    inverse nearest-neighbour lookup is exact (no depth mixing across edges). ``warpAffine`` does it
+    without full-size coordinate grids (four float64 grids were 640 MB at 20 MP).
     """
     M = K_depth @ np.linalg.inv(camera.K)
-    u, v = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
-    su = M[0, 0] * u + M[0, 1] * v + M[0, 2] - 0.5
-    sv = M[1, 0] * u + M[1, 1] * v + M[1, 2] - 0.5
-    out = cv2.remap(depth.astype(np.float32), su.astype(np.float32), sv.astype(np.float32), cv2.INTER_NEAREST,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    # source pixel (integer-centred) of target pixel index (x, y): M @ (x + 0.5, y + 0.5, 1) - 0.5
+    A = M[:2, :2]
+    b = M[:2, :2] @ np.array([0.5, 0.5]) + M[:2, 2] - 0.5
+    out = cv2.warpAffine(depth.astype(np.float32), np.hstack([A, b[:, None]]).astype(np.float64),
+                         (camera.width, camera.height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
     out[~np.isfinite(out)] = 0
     return np.maximum(out, 0).astype(np.float32)
 
 
-def _read_images(survey: SurveyArtifact, names: list[str]) -> dict[str, np.ndarray]:
-    out = {}
-    for n in names:
-        img = cv2.imread(str(Path(survey.image_dir) / n), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError(f"image {n} of survey {survey.image_dir} cannot be read any more; rescan the survey")
-        out[n] = img
-    return out
+def read_depth_map(path: str | Path, camera: Camera) -> np.ndarray:
+    """A stored z-depth map (any size, pinhole geometry of the camera's K scaled to it) at ``camera``'s size.
+
+    Depth maps may be kept at their stage's working size; a reader at another size rescales
+    through here (nearest: no depth mixing across edges). 0 = invalid.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"depth map {p} is missing: rerun the dense stage")
+    z = np.load(p).astype(np.float32)
+    if z.shape == (camera.height, camera.width):
+        return np.where(np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)
+    K = camera.K.copy()
+    K[0] *= z.shape[1] / camera.width
+    K[1] *= z.shape[0] / camera.height
+    return depth_to_sfm_resolution(z, K, camera)
+
+
+class SurveyImages(Mapping[str, np.ndarray]):
+    """The survey's photos by name, decoded on access (BGR uint8) straight to the long side ``max_long_side``.
+
+    The dense stage streams through it: no photo is held at full size, and none is kept after use.
+    """
+
+    def __init__(self, image_dir: str | Path, names: list[str], max_long_side: int | None):
+        self.image_dir = Path(image_dir)
+        self.names = list(names)
+        self.max_long_side = max_long_side
+        self.decoded = 0
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self.names:
+            raise KeyError(name)
+        p = self.image_dir / name
+        try:
+            rgb = read_image(p, max_long_side=self.max_long_side)
+        except InputError as e:
+            raise InputError(f"image {name} of survey {self.image_dir} cannot be read any more; rescan the survey"
+                             ) from e
+        self.decoded += 1
+        return np.ascontiguousarray(rgb[..., ::-1])
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.names)
+
+    def __len__(self) -> int:
+        return len(self.names)
 
 
 def _torch_mvs(survey: SurveyArtifact, model: SparseModel, cfg: DenseConfig, out: Path, device: str
@@ -95,7 +138,8 @@ def _torch_mvs(survey: SurveyArtifact, model: SparseModel, cfg: DenseConfig, out
     torch.set_num_threads(cfg.num_threads)
     try:
         t = time.perf_counter()
-        images = _read_images(survey, sorted(model.cameras))
+        # decoded one at a time, at the MVS working size, as run_torch_mvs reaches each view
+        images = SurveyImages(survey.image_dir, sorted(model.cameras), cfg.max_image_size)
         read_s = time.perf_counter() - t
         views, depths, stats = run_torch_mvs(model, images, cfg)
     finally:
