@@ -24,7 +24,7 @@ from bim_align.io.images import scan_survey
 from bim_align.reconstruct.building import camera_up, segment_building
 from bim_align.reconstruct.config import BuildingConfig, DenseConfig, SfmConfig
 from bim_align.reconstruct.dense import depth_to_sfm_resolution, read_ply_points, run_dense
-from bim_align.reconstruct.mvs import _box, _sample_depth, undistort_to_pinhole
+from bim_align.reconstruct.mvs import _box, _sample_depth
 from bim_align.reconstruct.quality import camera_center_errors, fit_sim3_cameras
 from bim_align.reconstruct.sfm import run_sfm
 from bim_align.run_folder import RunFolder
@@ -254,24 +254,6 @@ def test_box_mean_matches_opencv():
     # interior equals OpenCV's box filter; borders average only the pixels inside
     np.testing.assert_allclose(ours[2:-2, 2:-2], ref[2:-2, 2:-2], atol=1e-5)
     np.testing.assert_allclose(ours[0, 0], x[0, :3, :3].mean(), atol=1e-6)
-
-
-def test_undistort_to_pinhole_moves_points_to_pinhole_projection():
-    import pycolmap
-
-    K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
-    cam = Camera("a", K, np.eye(4), 320, 240, "SIMPLE_RADIAL", [200.0, 160.0, 120.0, -0.15])
-    pc = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 200.0, 320, 240)
-    pc.params = cam.params
-    ray = np.array([[0.5, 0.35, 1.0]])
-    distorted = pc.img_from_cam(ray)[0]
-    img = np.zeros((240, 320), np.uint8)
-    cv2.circle(img, (int(distorted[0]), int(distorted[1])), 3, 255, -1)
-    und = undistort_to_pinhole(img, cam)
-    v, u = np.nonzero(und > 128)
-    expect = (K @ ray[0])[:2]
-    assert np.hypot(u.mean() + 0.5 - expect[0], v.mean() + 0.5 - expect[1]) < 1.5
-    assert np.hypot(*(distorted - expect)) > 5  # the distortion was real
 
 
 def test_run_dense_rejects_cuda_without_cuda(hj_subset, tmp_path: Path):

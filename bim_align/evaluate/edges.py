@@ -160,31 +160,12 @@ def visible_edges(segments_world: np.ndarray, cam: Camera, zbuf: np.ndarray, *,
 
 
 def distort_pixels(uv: np.ndarray, cam: Camera) -> np.ndarray:
-    """Pinhole pixels -> pixels of the camera's distorted photo (COLMAP radial/OpenCV models).
+    """Pinhole pixels -> pixels of the camera's photo, through its lens model (any COLMAP model).
 
     Overlays are drawn on the original photos, which SfM models with distortion; the z-buffer and
     the hidden-line test work in the pinhole image and only the drawing is distorted.
     """
-    model, p = cam.model.upper(), list(cam.params)
-    if model in ("PINHOLE", "SIMPLE_PINHOLE") or not p:
-        return uv
-    fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
-    x = (uv[:, 0] - cx) / fx
-    y = (uv[:, 1] - cy) / fy
-    r2 = x * x + y * y
-    k1 = k2 = p1 = p2 = 0.0
-    if model == "SIMPLE_RADIAL":
-        k1 = p[3]
-    elif model == "RADIAL":
-        k1, k2 = p[3], p[4]
-    elif model == "OPENCV":
-        k1, k2, p1, p2 = p[4:8]
-    else:
-        return uv  # other models: drawn as pinhole (documented limitation)
-    radial = 1 + k1 * r2 + k2 * r2 * r2
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([xd * fx + cx, yd * fy + cy], axis=1)
+    return cam.distort(uv)
 
 
 def draw_polylines(image: np.ndarray, polylines: list[np.ndarray], cam: Camera | None = None, *,
@@ -195,8 +176,13 @@ def draw_polylines(image: np.ndarray, polylines: list[np.ndarray], cam: Camera |
     pts = []
     for pl in polylines:
         q = distort_pixels(pl, cam) if cam is not None else pl
-        # cv2 puts integer coordinates at pixel centres; ours sit at +0.5.
-        pts.append(np.round((q - 0.5) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2))
+        # a line leaving the lens model's field (NaN) is cut there, never drawn to a folded-back pixel
+        ok = np.isfinite(q).all(axis=1)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
+        for s0, e0 in zip(edges[::2], edges[1::2]):
+            if e0 - s0 >= 2:
+                # cv2 puts integer coordinates at pixel centres; ours sit at +0.5.
+                pts.append(np.round((q[s0:e0] - 0.5) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2))
     if pts:
         cv2.polylines(out, pts, isClosed=False, color=color, thickness=thickness, lineType=cv2.LINE_AA, shift=shift)
     return out

@@ -3,16 +3,17 @@
 For every BIM -> SfM similarity ``T`` (each stage of ``alignment.json``, the manual baseline, the
 oracle when the run has ground truth) and every annotated image:
 
-* 2D: the annotated BIM point is mapped by ``T`` and projected with that image's SfM camera; the
-  error is its pixel distance to the annotated pixel.
-* 3D: the annotated pixel's ray is cast onto the aligned BIM (``T`` applied to the mesh), the hit
+* 2D: the annotated BIM point is mapped by ``T`` and projected with that image's SfM camera,
+  through its lens model (the annotated pixels are raw-photo pixels; ``Camera.project_photo``);
+  the error is its pixel distance to the annotated pixel.
+* 3D: the annotated pixel's ray (``Camera.rays_photo``, lens model too) is cast onto the aligned BIM (``T`` applied to the mesh), the hit
   is mapped back to BIM coordinates by ``T^-1`` and its distance to the annotated BIM point,
   times alpha, is the error in cm. Casting the ray mapped by ``T^-1`` onto the BIM in its own frame
   gives the same hit (a similarity preserves incidence), so one ray-casting scene serves every
   stage; the mesh is shifted to its centroid first because open3d casts in float32.
 
 Per image: RMSE over its points; then mean, median and p95 over images. Unregistered annotated
-images, points behind the camera and ray misses are counted in the result, never silently dropped
+images, points behind the camera (or outside the lens model's field) and ray misses are counted in the result, never silently dropped
 from the counts (they cannot contribute an error, so they are excluded from the RMSEs).
 
 Frames: the ``asbuilt`` points of the manual ``pairs`` may live in another frame than the run's SfM
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from bim_align.align import sim3
+from bim_align.align.alignment_file import final_matrix, read_alignment, stage_matrices
 from bim_align.artifacts import MetricsArtifact, StageMetrics
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
@@ -103,13 +105,14 @@ def stage_metrics(T_bim_to_sfm: np.ndarray, cameras: Mapping[str, Camera], corre
         Xb = np.array([c.bim for c in cs], dtype=np.float64)
         px = np.array([c.pixel for c in cs], dtype=np.float64)
         n_points += len(cs)
-        uv, z = cam.project(sim3.apply(T, Xb))
-        front = z > 0
+        # correspondences are raw-photo pixels: project and cast through the SfM lens model
+        uv, _ = cam.project_photo(sim3.apply(T, Xb))
+        front = np.all(np.isfinite(uv), axis=1)
         behind += int((~front).sum())
         if front.any():
             per_px[name] = float(np.sqrt(np.mean(np.sum((uv[front] - px[front]) ** 2, axis=1))))
         if raycaster is not None:
-            o, d = cam.rays(px)
+            o, d = cam.rays_photo(px)
             hit = raycaster.cast(sim3.apply(T_inv, o), d @ R_inv.T)
             ok = np.all(np.isfinite(hit), axis=1)
             misses += int((~ok).sum())
@@ -200,12 +203,13 @@ def evaluate_run(run_dir: str | Path, correspondences_path: str | Path) -> Metri
     t0 = time.perf_counter()
     run = RunFolder(run_dir)
     corr = load_correspondences(correspondences_path)
-    if not run.alignment_json.is_file():
-        raise InputError(f"{run.alignment_json} is missing; run the alignment before evaluating")
-    doc = json.loads(run.alignment_json.read_text())
-    stages = {k: np.asarray(v, dtype=np.float64) for k, v in (doc.get("stages") or {}).items()}
-    if not stages and doc.get("bim_to_sfm") is not None:
-        stages = {"final": np.asarray(doc["bim_to_sfm"], dtype=np.float64)}
+    doc = read_alignment(run)
+    if doc is None:
+        raise InputError(f"{run.alignment_json} is missing or unreadable; run the alignment before evaluating")
+    stages = stage_matrices(doc)
+    final = final_matrix(doc)
+    if not stages and final is not None:
+        stages = {"final": final}
     model = read_sparse_model(run.sfm_dir)
     V, F = _read_bim_mesh(run)
     results, frame = evaluate(model.cameras, corr, stages, V, F)

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from bim_align.cameras import Camera
+from bim_align.cameras import Camera, undistort_image
 from bim_align.io.colmap import SparseModel
 from bim_align.reconstruct.config import DenseConfig
 
@@ -49,42 +49,24 @@ class MvsView:
 # --- images ---------------------------------------------------------------------------------------
 
 
-def undistort_to_pinhole(image: np.ndarray, camera: Camera) -> np.ndarray:
-    """Resample an image of a COLMAP camera (any model) into the pinhole camera with the same K.
-
-    The pinhole image then obeys ``Camera.project`` exactly, which is what the later stages use.
-    """
-    if camera.model in ("PINHOLE", "SIMPLE_PINHOLE") or not camera.params:
-        return image
-    import pycolmap
-
-    cam = pycolmap.Camera.create_from_model_name(1, camera.model, 1.0, camera.width, camera.height)
-    cam.params = list(camera.params)
-    h, w = image.shape[:2]
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)
-    rays = pix @ np.linalg.inv(camera.K).T
-    src = cam.img_from_cam(rays, check_cheirality=False) - 0.5  # cv2.remap samples at integer centres
-    mx = src[:, 0].reshape(h, w).astype(np.float32)
-    my = src[:, 1].reshape(h, w).astype(np.float32)
-    return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-
-
 def mvs_scale(camera: Camera, max_image_size: int) -> float:
     return min(1.0, max_image_size / max(camera.width, camera.height))
 
 
 def load_view(image_bgr: np.ndarray, camera: Camera, cfg: DenseConfig, depth_range: tuple[float, float]) -> MvsView:
-    img = undistort_to_pinhole(image_bgr, camera)
+    h, w = image_bgr.shape[:2]
+    if (h, w) != (camera.height, camera.width):  # a photo decoded at a reduced size: the camera follows
+        camera = camera.scaled(w / camera.width)
+        camera.width, camera.height = w, h
+    # replicate the border: a black band would score as texture in the NCC windows
+    img = undistort_image(image_bgr, camera, replicate=True)
     f = mvs_scale(camera, cfg.max_image_size)
     cam = camera.scaled(f)
     if f < 1.0:
         img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
     rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     gray = torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0)
-    pin = Camera(cam.name, cam.K, cam.cam_from_world, cam.width, cam.height, "PINHOLE",
-                 [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]])
-    return MvsView(pin, gray, rgb, *depth_range)
+    return MvsView(cam.pinhole(), gray, rgb, *depth_range)
 
 
 # --- view selection and depth ranges --------------------------------------------------------------
