@@ -22,6 +22,7 @@ from bim_align.io import config as io_cfg
 from bim_align.priors import config as priors_cfg
 from bim_align.progress import config as progress_cfg
 from bim_align.reconstruct import config as recon_cfg
+from bim_align.scaleout import ServiceConfig
 from bim_align.synthetic import config as synth_cfg
 
 PresetName = Literal["quick", "default", "paper"]
@@ -72,6 +73,8 @@ class PipelineConfig(StageConfig):
     """Limits the inputs are checked against before any stage runs (``bim_align.preflight``)."""
     progress: progress_cfg.ProgressConfig = Field(default_factory=progress_cfg.ProgressConfig)
     """Per-element progress and deviations under the final alignment (``progress/``, ``bim_frame/``)."""
+    service: ServiceConfig = Field(default_factory=ServiceConfig)
+    """Task runner and batching of the per-image stages (``bim_align.scaleout``, docs/SCALING.md)."""
 
 
 _STAGE_PRESETS = (recon_cfg.PRESETS, align_cfg.PRESETS, priors_cfg.PRESETS, synth_cfg.PRESETS, eval_cfg.PRESETS,

@@ -35,9 +35,11 @@ from prefect.runtime import flow_run
 from bim_align.artifacts import Artifact
 from bim_align.errors import InputError
 from bim_align.run_folder import FAILED, INTERRUPTED, OK, RunFolder, outputs_of
+from bim_align.scaleout import image_batches
 from flows.history import FlowProgress, artifact_key, publish_run
 from tasks import stages as T
 from tasks.results import result_storage_for
+from tasks.runners import map_states
 from tasks.runtime import STAGE_TARGETS, record_outputs, retry_delays, stale_outputs
 
 STAGE_ORDER = ("survey", "sfm", "dense", "building", "load-bim", "initial-alignment", "icp", "m0-and-depth",
@@ -137,13 +139,47 @@ class _Pipeline:
             opts["timeout_seconds"] = self.timeouts.get(name)
         return opts
 
-    def call(self, name: str, task: Any, **kwargs: Any) -> Any:
+    def _failed(self, name: str, state: Any, wall: float) -> BaseException:
+        """Record stage ``name`` as failed in run.json; the exception to raise."""
+        exc = state.result(raise_on_failure=False)
+        self.stages[name] = {"status": "failed", "wall_s": wall, "error": f"{type(exc).__name__}: {exc}"}
+        self.run.record_stage(name, "failed", wall, error=f"{type(exc).__name__}: {exc}", task_state=state.name)
+        return exc if isinstance(exc, BaseException) else RuntimeError(f"stage {name} ended in state {state.name}")
+
+    def call_mapped(self, name: str, batch_task: Any, merge_task: Any, service: Any, batches: list[list[str]],
+                    **kwargs: Any) -> Any:
+        """Stage ``name`` as ``batch_task`` mapped over ``batches`` (its ``names`` argument) on the task
+        runner ``service`` (``ServiceConfig``) names, then ``merge_task(batches=<results>, run=...)``;
+        run.json records it as one stage, "cached" only when every batch and the merge were."""
+        t0 = time.perf_counter()
+        configured = batch_task.with_options(**self.options(name))
+        states = map_states(configured, service, {"names": batches}, kwargs)
+        stale = [i for i, st in enumerate(states) if st.name == "Cached" and stale_outputs(name, st.result(), STAGE_ORDER)]
+        if stale:  # as in call(): a cached batch whose files changed since is computed again
+            self.logger.warning("cached %s batches %s: their files are no longer as recorded; recomputing", name,
+                                stale)
+            again = map_states(configured.with_options(refresh_cache=True), service,
+                               {"names": [batches[i] for i in stale]}, kwargs)
+            for i, st in zip(stale, again):
+                states[i] = st
+        for st in states:
+            if not st.is_completed():
+                raise self._failed(name, st, time.perf_counter() - t0)
+        results = [st.result() for st in states]
+        for r in results:
+            record_outputs(name, r, STAGE_ORDER)
+        mapped = {"runner": service.task_runner, "batches": len(batches),
+                  "cached_batches": sum(st.name == "Cached" for st in states)}
+        return self.call(name, merge_task, started=t0, mapped=mapped, batches=results, run=self.run)
+
+    def call(self, name: str, task: Any, *, started: float | None = None, mapped: dict[str, Any] | None = None,
+             **kwargs: Any) -> Any:
         if name in ISOLATED:
             kwargs.update(isolate=self.isolate, timeout_s=self.timeouts.get(name))
         configured = task.with_options(**self.options(name))
-        t0 = time.perf_counter()
+        t0 = time.perf_counter() if started is None else started
         state = configured(**kwargs, return_state=True)
-        cached = state.name == "Cached"
+        cached = state.name == "Cached" and (mapped is None or mapped["cached_batches"] == mapped["batches"])
         if state.is_completed():
             stale = stale_outputs(name, state.result(), STAGE_ORDER) if cached else {}
             if stale:
@@ -157,15 +193,11 @@ class _Pipeline:
                 record_outputs(name, state.result(), STAGE_ORDER)
         wall = time.perf_counter() - t0
         if not state.is_completed():
-            exc = state.result(raise_on_failure=False)
-            self.stages[name] = {"status": "failed", "wall_s": wall, "error": f"{type(exc).__name__}: {exc}"}
-            self.run.record_stage(name, "failed", wall, error=f"{type(exc).__name__}: {exc}",
-                                  task_state=state.name)
-            if isinstance(exc, BaseException):
-                raise exc
-            raise RuntimeError(f"stage {name} ended in state {state.name}")
+            raise self._failed(name, state, wall)
         art = state.result()
         summary = dict(getattr(art, "summary", {}) or {})
+        if mapped is not None:
+            summary["mapped"] = mapped
         status = "cached" if cached else "ok"
         self.stages[name] = {"status": status, "wall_s": wall, "summary": summary, "state": state.name}
         self.run.record_stage(name, status, wall, outputs=outputs_of(art), task_state=state.name,
@@ -270,9 +302,12 @@ def _run_stages(run: RunFolder, key: str, cfg: Any, dev: str, *, images: str | N
         align = arts["icp"] = p.call("icp", T.icp_task, bim=bim_art, building=building, alignment=align,
                                      cfg=cfg.icp, run=run)
     if align is not None and p.wants("m0-and-depth"):
-        priors = arts["m0-and-depth"] = p.call("m0-and-depth", T.m0_depth_task, survey=survey, recon=recon,
-                                               dense=dense, building=building, cfg=cfg.priors, run=run,
-                                               segmenter=segmenter)
+        # per-image work: batches of images as mapped tasks on the configured runner (thread or Dask)
+        batches = image_batches([r.name for r in survey.images], cfg.service.batch_size)
+        priors = arts["m0-and-depth"] = p.call_mapped("m0-and-depth", T.m0_depth_batch_task, T.m0_depth_merge_task,
+                                                      cfg.service, batches, survey=survey, recon=recon, dense=dense,
+                                                      building=building, cfg=cfg.priors, run=run,
+                                                      segmenter=segmenter)
     train = {"device": dev, "backend": cfg.render_backend, "artifact_key": key}
     if priors is not None and p.wants("coarse-alignment"):
         align = arts["coarse-alignment"] = p.call("coarse-alignment", T.coarse_task, survey=survey, recon=recon,

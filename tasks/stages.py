@@ -90,6 +90,7 @@ STAGE_TARGETS.update({
     "initial-alignment": "bim_align.align.initial:run_initial",
     "icp": "bim_align.align.icp:run_icp",
     "m0-and-depth": "bim_align.priors.stage:run_m0_and_depth",
+    "m0-and-depth-batch": "bim_align.priors.stage:m0_depth_batch",
     "refined-masks": "bim_align.priors.stage:run_refined_masks",
     "coarse-alignment": "bim_align.align.refine:run_coarse",
     "fine-alignment": "bim_align.align.refine:run_fine",
@@ -197,12 +198,19 @@ def icp_task(bim: BimArtifact, building: BuildingCloudArtifact, alignment: Align
     return _call("bim_align.align.icp:run_icp", bim, building, alignment, cfg, run)
 
 
+@task(name="m0-and-depth-batch", **_COMMON)
+def m0_depth_batch_task(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact,
+                        building: BuildingCloudArtifact, cfg: Any, run: RunFolder, names: list[str],
+                        segmenter: Any = None) -> Any:
+    """M0 and calibrated depth for one batch of images (mapped over the survey; ``tasks.runners``)."""
+    return _call("bim_align.priors.stage:m0_depth_batch", survey, recon, dense, building, cfg, run, names,
+                 segmenter=segmenter)
+
+
 @task(name="m0-and-depth", **_COMMON)
-def m0_depth_task(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact,
-                  building: BuildingCloudArtifact, cfg: Any, run: RunFolder, segmenter: Any = None) -> PriorsArtifact:
-    """Building masks M0 and calibrated depth."""
-    return _call("bim_align.priors.stage:run_m0_and_depth", survey, recon, dense, building,
-                 cfg, run, segmenter=segmenter)
+def m0_depth_merge_task(batches: list[Any], run: RunFolder) -> PriorsArtifact:
+    """The M0/depth stage's artifact and ``priors/calibration.json`` from its batches."""
+    return _call("bim_align.priors.stage:merge_m0_depth", batches, run)
 
 
 @task(name="refined-masks", **_COMMON)

@@ -14,15 +14,20 @@ before any long stage.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
+import os
 import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+from pydantic import Field
 
 from bim_align.artifacts import (
+    Artifact,
     BimArtifact,
     BuildingCloudArtifact,
     DenseCloudArtifact,
@@ -223,21 +228,40 @@ def load_image(survey: SurveyArtifact, name: str, cam: Camera | None) -> np.ndar
 
 
 class _Index:
-    """``priors/index.json``: output key -> hash of the inputs it was made from."""
+    """``priors/index.json``: output key -> hash of the inputs it was made from.
+
+    Batches of one stage may write it at the same time (mapped tasks): every write re-reads the file
+    under an ``flock`` and adds this process's entries, so none is lost."""
 
     def __init__(self, path: Path):
         self.path = path
-        self.data: dict[str, str] = json.loads(path.read_text()) if path.is_file() else {}
+        self.data: dict[str, str] = self._read()
+        self.mine: dict[str, str] = {}
+
+    def _read(self) -> dict[str, str]:
+        return json.loads(self.path.read_text()) if self.path.is_file() else {}
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path.with_name(self.path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # closing drops the flock
 
     def fresh(self, key: str, h: str, *outputs: Path) -> bool:
         return self.data.get(key) == h and all(p.is_file() for p in outputs)
 
     def set(self, key: str, h: str) -> None:
-        self.data[key] = h
+        self.data[key] = self.mine[key] = h
         self.save()  # after every image: an interrupted stage keeps what it finished
 
     def save(self) -> None:
-        write_json_atomic(self.path, dict(sorted(self.data.items())))
+        with self._locked():
+            self.data = {**self._read(), **self.mine}
+            write_json_atomic(self.path, dict(sorted(self.data.items())))
 
 
 def _dense_seen(run: RunFolder, stem: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -279,119 +303,187 @@ def _segmenter_key(seg: Any, cfg: PriorsConfig, dense_ply: Path | None, building
 # --- stage 1: M0 and depth ------------------------------------------------------------------------
 
 
-def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact | None,
-                     building: BuildingCloudArtifact | None, cfg: PriorsConfig, run: RunFolder,
-                     segmenter: BackgroundSegmenter | None = None, *, depth_model: OnnxDepthModel | None = None
-                     ) -> PriorsArtifact:
-    """M0 for every registered image, and calibrated inverse depth; cached per image."""
-    t0 = time.perf_counter()
-    run = run if isinstance(run, RunFolder) else RunFolder(run)
-    # Stage records in run.json belong to the orchestrator (the flow, a benchmark), which names and
-    # times each stage once; ``info`` only collects this stage's facts.
-    with contextlib.nullcontext({}) as info:
+class M0DepthBatch(Artifact):
+    """What ``m0_depth_batch`` made of one batch of images: its masks and depth maps (``files``:
+    ``M0/<stem>``, ``depth/<stem>``, so a cached batch whose files changed is recomputed) and the
+    per-view calibrations for ``merge_m0_depth`` (which writes ``priors/calibration.json``)."""
+
+    names: list[str]
+    """The images of the batch, in survey order."""
+    segmenter: str
+    """The M0 segmenter's name."""
+    depth_source: str
+    """The depth model's name (or ``dense_depth_maps``)."""
+    calibrations: list[ViewCalibration] = Field(default_factory=list)
+    """One per registered image of the batch."""
+    computed: dict[str, int] = Field(default_factory=lambda: {"M0": 0, "depth": 0})
+    """How many masks and depth maps were computed (not found fresh)."""
+    unregistered: list[str] = Field(default_factory=list)
+    """Images of the batch that SfM did not register (no M0, no depth)."""
+
+
+class _M0Inputs:
+    """What every image of the M0/depth stage shares: the sparse model, the segmenter, the keys."""
+
+    def __init__(self, survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact | None,
+                 building: BuildingCloudArtifact | None, cfg: PriorsConfig, run: RunFolder,
+                 segmenter: BackgroundSegmenter | None, depth_model: OnnxDepthModel | None):
         validate_models(cfg)
+        self.cfg = cfg
         sfm_dir = _sfm_dir(recon)
-        sparse = read_sparse_model(sfm_dir)
-        sfm_hash = sha256_tree(sfm_dir)
+        self.sparse = read_sparse_model(sfm_dir)
+        self.sfm_hash = sha256_tree(sfm_dir)
         dense_ply = _file(dense, ("dense",), "dense.ply", run.dense_ply) if dense is not None else None
         building_ply = _file(building, ("building",), "building.ply", run.building_ply) if building is not None \
             else run.building_ply
-        dense_depth_dir = (Path(dense.run_dir) / dense.depth_dir) if dense is not None and dense.depth_dir \
+        self.dense_depth_dir = (Path(dense.run_dir) / dense.depth_dir) if dense is not None and dense.depth_dir \
             else run.dense_dir / "depth"
         if segmenter is None and segmenter_kind(cfg) == "synthetic_labels":
             segmenter = SyntheticLabelSegmenter(Path(survey.image_dir).parent)  # the survey layout: images/ in its root
         if segmenter is None:
-            segmenter = make_segmenter(cfg, sparse, dense_ply, building_ply, dense_depth_dir)
-        seg_key = _segmenter_key(segmenter, cfg, dense_ply, building_ply)
-        dkind = depth_kind(cfg)
-        if dkind == "onnx" and depth_model is None:
+            segmenter = make_segmenter(cfg, self.sparse, dense_ply, building_ply, self.dense_depth_dir)
+        self.segmenter = segmenter
+        self.seg_key = _segmenter_key(segmenter, cfg, dense_ply, building_ply)
+        self.dkind = depth_kind(cfg)
+        if self.dkind == "onnx" and depth_model is None:
             depth_model = OnnxDepthModel(cfg.depth_model, cfg.depth_input_size, cfg.depth_mean, cfg.depth_std)
-        depth_name = depth_model.name if dkind == "onnx" else "dense_depth_maps"
-        depth_key = _h(depth_name, _file_hash(Path(cfg.depth_model)) if dkind == "onnx" else "",
-                       cfg.min_calibration_points, cfg.max_calibration_residual, cfg.calibration_inlier_threshold,
-                       cfg.calibration_iterations, cfg.depth_input_size, cfg.depth_mean, cfg.depth_std)
+        self.depth_model = depth_model
+        self.depth_name = depth_model.name if self.dkind == "onnx" and depth_model is not None else "dense_depth_maps"
+        self.depth_key = _h(self.depth_name, _file_hash(Path(cfg.depth_model)) if self.dkind == "onnx" else "",
+                            cfg.min_calibration_points, cfg.max_calibration_residual,
+                            cfg.calibration_inlier_threshold, cfg.calibration_iterations, cfg.depth_input_size,
+                            cfg.depth_mean, cfg.depth_std)
+        self.m0_dir, self.depth_dir = run.mask_dir("M0"), run.depth_dir
+        self.calib_path = run.priors_dir / "calibration.json"
 
-        m0_dir, depth_dir = run.mask_dir("M0"), run.depth_dir
-        m0_dir.mkdir(parents=True, exist_ok=True)
-        depth_dir.mkdir(parents=True, exist_ok=True)
-        index = _Index(run.priors_dir / "index.json")
-        calib_path = run.priors_dir / "calibration.json"
-        old_calib = {c["image"]: c for c in json.loads(calib_path.read_text()).get("views", [])} \
-            if calib_path.is_file() else {}
-        calib: list[ViewCalibration] = []
-        sha = {r.name: r.sha256 for r in survey.images}
-        computed = {"M0": 0, "depth": 0}
-        skipped_unregistered: list[str] = []
-        for rec in survey.images:
-            name = rec.name
-            cam = sparse.cameras.get(name)
-            if cam is None:
-                skipped_unregistered.append(name)
-                continue
-            stem = Path(name).stem
-            cam_key = _h(cam.to_json(), sfm_hash)
-            img = None
-            # M0
-            out = m0_dir / f"{stem}.png"
-            h = _h(seg_key, sha[name], cam_key)
-            if not index.fresh(f"M0/{stem}", h, out):
-                img = load_image(survey, name, cam)
-                write_mask(out, segmenter.segment(img, name))
-                index.set(f"M0/{stem}", h)
-                computed["M0"] += 1
-            # depth
-            out = depth_dir / f"{stem}.npy"
-            dense_map = dense_depth_dir / f"{stem}.npy"
-            h = _h(depth_key, sha[name], cam_key, _file_hash(dense_map) if dkind == "dense" else "")
-            prev = old_calib.get(name)
-            if index.fresh(f"depth/{stem}", h) and prev is not None and (out.is_file() or not prev["ok"]):
-                calib.append(ViewCalibration.model_validate(prev))
-                continue
-            pts = sparse.points[sparse.visibility.get(name, np.zeros(0, np.int64))]
-            obs = sparse.observations.get(name)
-            obs = obs if obs is not None and len(obs) == len(pts) else None
-            kw = {"min_points": cfg.min_calibration_points, "max_residual": cfg.max_calibration_residual,
-                  "inlier_threshold": cfg.calibration_inlier_threshold, "iterations": cfg.calibration_iterations}
-            if dkind == "onnx":
-                img = load_image(survey, name, cam) if img is None else img
-                pred = depth_model.predict(img)
-                c = calibrate_view(pred, cam, pts, pixels=obs, **kw)
-                inv = np.clip(c.scale * pred + c.shift, 0, None).astype(np.float32) if c.ok else None
-            elif not dense_map.is_file():
-                c = ViewCalibration(image=name, ok=False, reason=f"no dense depth map {dense_map.name}")
-                inv = None
-            else:
-                # metric already (SfM units): the fit only checks it, the map is kept as it is
-                inv = read_dense_inverse_depth(dense_map, (cam.height, cam.width))
-                c = calibrate_view(inv, cam, pts, valid=inv > 0, pixels=obs, **kw)
-                inv = inv if c.ok else None
-            if inv is not None:
-                with atomic_file(out) as tmp, open(tmp, "wb") as fh:
-                    np.save(fh, inv)
-            elif out.is_file():
-                out.unlink()
-            calib.append(c)
-            index.set(f"depth/{stem}", h)
-            computed["depth"] += 1
-        index.save()
-        dropped = {c.image: c.reason for c in calib if not c.ok}
-        write_json_atomic(calib_path, {"depth_source": depth_name, "applied_affine": dkind == "onnx",
-                                       "views": [c.model_dump(mode="json") for c in calib], "dropped": dropped})
-        art = PriorsArtifact(run_dir=str(run.root), segmenter=segmenter.name, depth_source=depth_name,
-                             mask_dirs={"M0": str(m0_dir.relative_to(run.root))},
-                             depth_dir=str(depth_dir.relative_to(run.root)), dropped_depth_views=dropped)
-        art.add_file("calibration", calib_path)
-        ok = [c for c in calib if c.ok]
-        art.summary = {
-            "n_views": len(calib), "n_depth_ok": len(ok), "n_depth_dropped": len(dropped),
-            "computed": computed, "unregistered": skipped_unregistered,
-            "median_calibration_residual": float(np.median([c.residual for c in ok])) if ok else None,
-            "masks_sha256": {"M0": sha256_tree(m0_dir, "*.png")}, "depth_sha256": sha256_tree(depth_dir, "*.npy"),
-        }
-        art.wall_s = time.perf_counter() - t0
-        info.update(segmenter=art.segmenter, depth_source=art.depth_source, computed=computed)
+
+def m0_depth_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact | None,
+                   building: BuildingCloudArtifact | None, cfg: PriorsConfig, run: RunFolder,
+                   names: Sequence[str] | None = None, segmenter: BackgroundSegmenter | None = None, *,
+                   depth_model: OnnxDepthModel | None = None, _inputs: _M0Inputs | None = None) -> M0DepthBatch:
+    """M0 and calibrated depth for the survey images ``names`` (all when None); cached per image.
+
+    Batches of one survey may run at the same time (other processes, other machines on a shared run
+    folder): each writes only its own images' files, and ``priors/index.json`` is merged under a lock.
+    """
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    x = _inputs or _M0Inputs(survey, recon, dense, building, cfg, run, segmenter, depth_model)
+    wanted = set(names) if names is not None else None
+    records = [r for r in survey.images if wanted is None or r.name in wanted]
+    if wanted is not None and len(records) != len(wanted):
+        missing = sorted(wanted - {r.name for r in records})
+        raise InputError(f"images {', '.join(missing[:5])} are not in the survey {survey.image_dir}: "
+                         "batch the survey's own image names")
+    x.m0_dir.mkdir(parents=True, exist_ok=True)
+    x.depth_dir.mkdir(parents=True, exist_ok=True)
+    index = _Index(run.priors_dir / "index.json")
+    old_calib = {c["image"]: c for c in json.loads(x.calib_path.read_text()).get("views", [])} \
+        if x.calib_path.is_file() else {}
+    out_batch = M0DepthBatch(run_dir=str(run.root), names=[r.name for r in records], segmenter=x.segmenter.name,
+                             depth_source=x.depth_name)
+    calib, computed, sparse = out_batch.calibrations, out_batch.computed, x.sparse
+    for rec in records:
+        name = rec.name
+        cam = sparse.cameras.get(name)
+        if cam is None:
+            out_batch.unregistered.append(name)
+            continue
+        stem = Path(name).stem
+        cam_key = _h(cam.to_json(), x.sfm_hash)
+        img = None
+        # M0
+        out = x.m0_dir / f"{stem}.png"
+        h = _h(x.seg_key, rec.sha256, cam_key)
+        if not index.fresh(f"M0/{stem}", h, out):
+            img = load_image(survey, name, cam)
+            write_mask(out, x.segmenter.segment(img, name))
+            index.set(f"M0/{stem}", h)
+            computed["M0"] += 1
+        out_batch.add_file(f"M0/{stem}", out)
+        # depth
+        out = x.depth_dir / f"{stem}.npy"
+        dense_map = x.dense_depth_dir / f"{stem}.npy"
+        h = _h(x.depth_key, rec.sha256, cam_key, _file_hash(dense_map) if x.dkind == "dense" else "")
+        prev = old_calib.get(name)
+        if index.fresh(f"depth/{stem}", h) and prev is not None and (out.is_file() or not prev["ok"]):
+            calib.append(ViewCalibration.model_validate(prev))
+            if out.is_file():
+                out_batch.add_file(f"depth/{stem}", out)
+            continue
+        pts = sparse.points[sparse.visibility.get(name, np.zeros(0, np.int64))]
+        obs = sparse.observations.get(name)
+        obs = obs if obs is not None and len(obs) == len(pts) else None
+        kw = {"min_points": cfg.min_calibration_points, "max_residual": cfg.max_calibration_residual,
+              "inlier_threshold": cfg.calibration_inlier_threshold, "iterations": cfg.calibration_iterations}
+        if x.dkind == "onnx":
+            img = load_image(survey, name, cam) if img is None else img
+            pred = x.depth_model.predict(img)
+            c = calibrate_view(pred, cam, pts, pixels=obs, **kw)
+            inv = np.clip(c.scale * pred + c.shift, 0, None).astype(np.float32) if c.ok else None
+        elif not dense_map.is_file():
+            c = ViewCalibration(image=name, ok=False, reason=f"no dense depth map {dense_map.name}")
+            inv = None
+        else:
+            # metric already (SfM units): the fit only checks it, the map is kept as it is
+            inv = read_dense_inverse_depth(dense_map, (cam.height, cam.width))
+            c = calibrate_view(inv, cam, pts, valid=inv > 0, pixels=obs, **kw)
+            inv = inv if c.ok else None
+        if inv is not None:
+            with atomic_file(out) as tmp, open(tmp, "wb") as fh:
+                np.save(fh, inv)
+            out_batch.add_file(f"depth/{stem}", out)
+        elif out.is_file():
+            out.unlink()
+        calib.append(c)
+        index.set(f"depth/{stem}", h)
+        computed["depth"] += 1
+    return out_batch
+
+
+def merge_m0_depth(batches: Sequence[M0DepthBatch], run: RunFolder, *, wall_s: float = 0.0) -> PriorsArtifact:
+    """The stage's artifact and ``priors/calibration.json`` from its batches (in survey order)."""
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    if not batches:
+        raise InputError("merge_m0_depth needs at least one batch (a survey's batches are never empty)")
+    segmenter, depth_name = batches[0].segmenter, batches[0].depth_source
+    calib = [c for b in batches for c in b.calibrations]
+    computed = {k: sum(b.computed.get(k, 0) for b in batches) for k in ("M0", "depth")}
+    unregistered = [n for b in batches for n in b.unregistered]
+    m0_dir, depth_dir = run.mask_dir("M0"), run.depth_dir
+    m0_dir.mkdir(parents=True, exist_ok=True)
+    depth_dir.mkdir(parents=True, exist_ok=True)
+    calib_path = run.priors_dir / "calibration.json"
+    dropped = {c.image: c.reason for c in calib if not c.ok}
+    write_json_atomic(calib_path, {"depth_source": depth_name, "applied_affine": depth_name != "dense_depth_maps",
+                                   "views": [c.model_dump(mode="json") for c in calib], "dropped": dropped})
+    art = PriorsArtifact(run_dir=str(run.root), segmenter=segmenter, depth_source=depth_name,
+                         mask_dirs={"M0": str(m0_dir.relative_to(run.root))},
+                         depth_dir=str(depth_dir.relative_to(run.root)), dropped_depth_views=dropped)
+    art.add_file("calibration", calib_path)
+    ok = [c for c in calib if c.ok]
+    art.summary = {
+        "n_views": len(calib), "n_depth_ok": len(ok), "n_depth_dropped": len(dropped),
+        "computed": computed, "unregistered": unregistered,
+        "median_calibration_residual": float(np.median([c.residual for c in ok])) if ok else None,
+        "masks_sha256": {"M0": sha256_tree(m0_dir, "*.png")}, "depth_sha256": sha256_tree(depth_dir, "*.npy"),
+    }
+    art.wall_s = wall_s
     run.note(priors={"segmenter": art.segmenter, "depth_source": art.depth_source})
     return art
+
+
+def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact | None,
+                     building: BuildingCloudArtifact | None, cfg: PriorsConfig, run: RunFolder,
+                     segmenter: BackgroundSegmenter | None = None, *, depth_model: OnnxDepthModel | None = None
+                     ) -> PriorsArtifact:
+    """M0 for every registered image, and calibrated inverse depth; cached per image.
+
+    One batch of the whole survey; the flow maps ``m0_depth_batch`` over batches instead (the same
+    files and artifact). Stage records in run.json belong to the orchestrator (the flow, a benchmark)."""
+    t0 = time.perf_counter()
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    batch = m0_depth_batch(survey, recon, dense, building, cfg, run, None, segmenter, depth_model=depth_model)
+    return merge_m0_depth([batch], run, wall_s=time.perf_counter() - t0)
 
 
 # --- stage 2: M1, M2, M3 --------------------------------------------------------------------------
