@@ -255,12 +255,25 @@ def working_camera(camera: Camera, max_long_side: int | None = None) -> Camera:
                   [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]])
 
 
-def visible_points(camera: Camera, points: np.ndarray) -> np.ndarray:
-    """Indices of the points in the camera's frustum (in front, projecting inside the image)."""
+def visible_points(camera: Camera, points: np.ndarray, cells: int = 32, tolerance: float = 0.1) -> np.ndarray:
+    """Indices of the points the camera sees: in its frustum and not behind the cloud's own surface.
+
+    A coarse z-buffer (``cells`` along the long side) stands in for the surface: a point more than
+    ``tolerance`` (relative) behind the nearest point of its cell is hidden (the back of the building).
+    """
     uv, z = camera.project(points)
     ok = (z > 0) & np.isfinite(uv).all(1)
     ok &= (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
-    return np.flatnonzero(ok)
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return idx
+    size = max(camera.width, camera.height) / cells
+    cx = (uv[idx, 0] / size).astype(np.int64)
+    cy = (uv[idx, 1] / size).astype(np.int64)
+    key = cy * (cells + 1) + cx
+    zmin = np.full((cells + 1) ** 2, np.inf)
+    np.minimum.at(zmin, key, z[idx])
+    return idx[z[idx] <= zmin[key] * (1.0 + tolerance)]
 
 
 def select_views(cameras: dict[str, Camera], points: np.ndarray | None, max_views: int,

@@ -71,7 +71,7 @@ def read_dense_inverse_depth(path: str | Path, hw: tuple[int, int]) -> np.ndarra
     p = Path(path)
     if not p.is_file():
         raise InputError(f"dense depth map {p} is missing: rerun the dense stage or choose priors.depth_source='onnx'")
-    inv = inverse_depth_from_z(np.load(p))
-    if inv.shape != tuple(hw):
-        inv = cv2.resize(inv, (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST)
-    return inv
+    from bim_align.reconstruct.dense import rescale_depth
+
+    # the map may be stored at the dense stage's working size: rescaled with pixel centres kept
+    return inverse_depth_from_z(rescale_depth(np.load(p), hw[1], hw[0]))

@@ -85,13 +85,26 @@ def read_depth_map(path: str | Path, camera: Camera) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"depth map {p} is missing: rerun the dense stage")
-    z = np.load(p).astype(np.float32)
-    if z.shape == (camera.height, camera.width):
-        return np.where(np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)
-    K = camera.K.copy()
-    K[0] *= z.shape[1] / camera.width
-    K[1] *= z.shape[0] / camera.height
-    return depth_to_sfm_resolution(z, K, camera)
+    return rescale_depth(np.load(p), camera.width, camera.height)
+
+
+def rescale_depth(z: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A depth map (z or inverse; 0 / non-finite = invalid) at ``width`` x ``height``, nearest, pixel centres kept.
+
+    The map's camera is the same K scaled per axis to its grid, so the centre of target pixel x is
+    source position (x + 0.5) * W / width - 0.5 (``cv2.resize``'s nearest rounds without the half-pixel terms).
+    """
+    z = np.asarray(z, np.float32)
+    H, W = z.shape[:2]
+    if (W, H) == (width, height):
+        out = z.copy()
+    else:
+        sx, sy = W / width, H / height
+        A = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
+        out = cv2.warpAffine(z, A, (width, height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    out[~np.isfinite(out)] = 0
+    return np.maximum(out, 0).astype(np.float32)
 
 
 class SurveyImages(Mapping[str, np.ndarray]):
