@@ -313,6 +313,19 @@ def select_views(cameras: dict[str, Camera], points: np.ndarray | None, max_view
     return [names[i] for i in sorted(picked)]
 
 
+def read_cover_points(path: str | Path, max_points: int = 20000) -> np.ndarray | None:
+    """The building cloud's points (a sample) for ``select_views``, or None without a cloud file."""
+    p = Path(path)
+    if not p.is_file():
+        return None
+    import open3d as o3d
+
+    P = np.asarray(o3d.io.read_point_cloud(str(p)).points, np.float64)
+    if len(P) > max_points:
+        P = P[np.random.default_rng(0).choice(len(P), max_points, replace=False)]
+    return P if len(P) else None
+
+
 def load_views(cameras: dict[str, Camera], image_dir: str | Path, mask_dir: str | Path | None = None,
                depth_dir: str | Path | None = None, names: list[str] | None = None, *,
                max_long_side: int | None = None, max_views: int | None = None,
