@@ -171,15 +171,59 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
             "completeness": state.completeness, "warning": note.get("warning")}
 
 
+# The deployment of site_survey_flow that the nightly sweep fans out to (flows/serve.py, deployments/prefect.yaml).
+SURVEY_DEPLOYMENT = "bim-align-site-survey/on-upload"
+
+
+def registered_deployment(name: str) -> Any | None:
+    """The deployment ``<flow>/<deployment>`` on the Prefect API in use, or None when it is not registered
+    (local use: the ephemeral API has no deployments)."""
+    from prefect.client.orchestration import get_client
+    from prefect.exceptions import ObjectNotFound
+
+    with get_client(sync_client=True) as client:
+        try:
+            return client.read_deployment_by_name(name)
+        except ObjectNotFound:
+            return None
+
+
+def submit_survey_run(deployment: str, site_id: str, survey: str, sites_file: str) -> dict[str, Any]:
+    """One survey as a run of ``deployment`` (``run_deployment`` with ``timeout=0``: submitted, not
+    awaited), a child of the calling flow run in the UI; any worker of the deployment's pool takes it."""
+    from prefect.deployments import run_deployment
+
+    parent = flow_run.get_id()
+    run = run_deployment(deployment, parameters={"site": site_id, "survey": survey, "sites_file": sites_file},
+                         timeout=0, as_subflow=True, tags=["bim-align", "nightly"],
+                         # a retried nightly run submits each survey once
+                         idempotency_key=f"nightly-{parent}-{site_id}-{survey}" if parent else None)
+    return {"site": site_id, "survey": survey, "status": "submitted", "flow_run_id": str(run.id),
+            "flow_run_name": run.name, "deployment": deployment}
+
+
 @flow(name="bim-align-nightly", log_prints=True)
-def nightly_flow(sites_file: str) -> list[dict[str, Any]]:
-    """Process every complete, not-yet-processed survey of every site, one after another."""
+def nightly_flow(sites_file: str, deployment: str | None = SURVEY_DEPLOYMENT) -> list[dict[str, Any]]:
+    """Process every complete, not-yet-processed survey of every site.
+
+    With ``deployment`` registered, each survey becomes its own run of it (``submit_survey_run``), so
+    the workers of its pool share the surveys and this run ends once all are submitted; the survey
+    runs record their outcome in their run folders and the site summaries. Without it (no server,
+    nothing deployed, or ``deployment=None``): one after another in this process."""
     registry = load_registry(sites_file)
+    pending = list(pending_surveys(registry))
+    logger = get_run_logger()
+    if pending and deployment and registered_deployment(deployment) is not None:
+        logger.info("nightly: %d survey(s) submitted as runs of %s", len(pending), deployment)
+        return [submit_survey_run(deployment, site_id, state.name, str(registry.path)) for site_id, state in pending]
+    if pending and deployment:
+        logger.info("nightly: deployment %s is not registered; processing %d survey(s) in this process",
+                    deployment, len(pending))
     out = []
-    for site_id, state in pending_surveys(registry):
+    for site_id, state in pending:
         try:
             out.append(site_survey_flow(site=site_id, survey=state.name, sites_file=str(registry.path)))
         except Exception as e:  # one bad survey must not stop the others; its run records why  # noqa: BLE001
-            get_run_logger().error("survey %s/%s failed: %s", site_id, state.name, e)
+            logger.error("survey %s/%s failed: %s", site_id, state.name, e)
             out.append({"site": site_id, "survey": state.name, "status": "failed", "error": str(e)})
     return out
