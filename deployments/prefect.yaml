@@ -21,7 +21,7 @@ definitions:
 
 deployments:
   - name: nightly
-    description: Process every complete, not-yet-processed survey of every site.
+    description: Fan every complete, not-yet-processed survey out as a run of bim-align-site-survey/on-upload.
     entrypoint: flows/site.py:nightly_flow
     parameters:
       sites_file: *sites_file

@@ -117,5 +117,31 @@ services:
       deploy:
         condition: service_completed_successfully
 
+  # A Dask cluster for the per-image stages (docs/SCALING.md): docker compose --profile dask up -d, and
+  # in the site's config file: service: {task_runner: dask, dask_address: "tcp://dask-scheduler:8786"}.
+  # Workers see the uploads and runs at the same paths as the flow's worker (the batches write there).
+  dask-scheduler:
+    profiles: [dask]
+    image: bim-align:cpu
+    restart: unless-stopped
+    command: dask scheduler --host 0.0.0.0 --port 8786 --dashboard-address 127.0.0.1:8787
+    # no published port: only the workers and the flow's worker reach it, on the compose network
+
+  dask-worker:
+    profiles: [dask]
+    image: bim-align:cpu
+    restart: unless-stopped
+    environment: *prefect-client
+    working_dir: /opt/bim-align
+    command: dask worker tcp://dask-scheduler:8786 --nworkers 1 --nthreads 1 --memory-limit 6GiB
+    deploy:
+      replicas: 2   # docker compose --profile dask up -d --scale dask-worker=N
+    volumes:
+      - ${BIM_ALIGN_DATA:?set BIM_ALIGN_DATA}/uploads:/data/uploads:ro
+      - ${BIM_ALIGN_DATA:?set BIM_ALIGN_DATA}/runs:/data/runs
+      - ${BIM_ALIGN_DATA:?set BIM_ALIGN_DATA}/models:/data/models:ro
+    depends_on:
+      - dask-scheduler
+
 volumes:
   pgdata:

@@ -103,3 +103,23 @@ def test_nightly_submits_one_deployment_run_per_survey(tmp_path, stub_pipeline) 
     assert not any(is_processed(reg.run_dir(s, n)) for s, n in (("depot", "d1"), ("tower-a", "t1")))
     # deleted again: the other nightly tests of this session run in-process
     assert registered_deployment(SURVEY_DEPLOYMENT) is None
+
+
+def test_kubernetes_deployments_match_the_process_pool_ones() -> None:
+    """deployments/kubernetes.yaml registers the same flows, parameters and trigger as prefect.yaml, on the
+    Kubernetes pool with the image as a job variable; the nightly's fan-out target is one of them."""
+    import yaml
+
+    from flows.site import SURVEY_DEPLOYMENT, site_survey_flow
+
+    root = Path(__file__).resolve().parents[1] / "deployments"
+    proc = {d["name"]: d for d in yaml.safe_load((root / "prefect.yaml").read_text())["deployments"]}
+    k8s = {d["name"]: d for d in yaml.safe_load((root / "kubernetes.yaml").read_text())["deployments"]}
+    assert set(k8s) == {"nightly", "on-upload"} <= set(proc)
+    for name, d in k8s.items():
+        for field in ("entrypoint", "triggers", "schedules", "concurrency_limit"):
+            assert d.get(field) == proc[name].get(field), (name, field)
+        assert d["work_pool"]["name"] == "bim-align-k8s"
+        assert d["work_pool"]["job_variables"]["image"] == "{{ $BIM_ALIGN_IMAGE }}"
+    flow_name, dep_name = SURVEY_DEPLOYMENT.split("/")
+    assert k8s[dep_name]["entrypoint"] == "flows/site.py:site_survey_flow" and flow_name == site_survey_flow.name
