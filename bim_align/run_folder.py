@@ -311,11 +311,10 @@ class RunFolder:
         rid = log.get("run_id")
         moved = self._set_aside_unconfirmed(log, status)
         if status == OK and (log.get("files") or {}).get("alignment.json", {}).get("seen") == rid:
-            try:
-                alignment = json.loads(self.alignment_json.read_text())
-            except (OSError, ValueError):
-                alignment = None
-            if needs_review(alignment):
+            # lazy: alignment_file imports this module
+            from bim_align.align.alignment_file import read_alignment
+
+            if needs_review(read_alignment(self)):
                 status = NEEDS_REVIEW
         log.update({"status": status, "finished": _now()})
         if error:

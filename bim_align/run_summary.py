@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from bim_align.align.alignment_file import confidence_of, read_alignment
 from bim_align.logs import LOG_NAME
 
 FINAL_STAGES = ("fine", "coarse", "icp", "init")
@@ -47,8 +48,8 @@ def final_error(metrics: dict[str, Any] | None) -> str | None:
 
 def final_confidence(alignment: dict[str, Any] | None) -> str | None:
     """'high (score 2.41)' or 'low (score 0.52): <first reason>' from ``alignment.json``, or None."""
-    conf = (alignment or {}).get("confidence")
-    if not isinstance(conf, dict) or "level" not in conf:
+    conf = confidence_of(alignment)
+    if conf is None or "level" not in conf:
         return None
     text = str(conf["level"])
     if isinstance(conf.get("score"), (int, float)):
@@ -77,7 +78,7 @@ def summary_lines(run_dir: str | Path) -> list[str]:
     lines.append("")
     status = str(log.get("status", "unknown"))
     lines.append(f"status:      {status}" + (f" ({log['error']})" if log.get("error") else ""))
-    conf = final_confidence(_read(root / "alignment.json"))
+    conf = final_confidence(read_alignment(root))
     if conf:
         lines.append(f"confidence:  {conf}")
     err = final_error(_read(root / "metrics.json"))

@@ -44,6 +44,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from bim_align import __version__
+from bim_align.align.alignment_file import load_alignment
 from bim_align.errors import BimAlignError, InputError
 from bim_align.io.images import IMAGE_SUFFIXES
 from bim_align.progress.history import StatusChange, status_changes
@@ -826,7 +827,7 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
             status = "running"
         else:
             status = "pending"
-        align = _read_json(d / "alignment.json")
+        align = load_alignment(d / "alignment.json")
         metrics = _read_json(d / "metrics.json")
         survey = _read_json(d / "survey.json")
         px, cm = {}, {}
@@ -844,7 +845,7 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
             survey=d.name, status=status, upload=ident.get("survey", d.name), version=int(ident.get("version", 1)),
             completeness=done.get("completeness"), processed_at=done.get("at"),
             images=len(survey["images"]) if isinstance(survey.get("images"), list) else None,
-            scale=float(align["scale"]) if "scale" in align else None, stages=stages, rmse_px=px, rmse_cm=cm,
+            scale=align.scale if align else None, stages=stages, rmse_px=px, rmse_cm=cm,
             survey_date=(prog[1].get("survey_date") if prog else None),
             progress=status_counts(prog[0]) if prog else {}))
     latest: dict[str, int] = {}

@@ -133,3 +133,21 @@ def test_benchmark_table_formats_mean_and_std():
     assert rows["Ours (fine alignment)"][0] == "1.00" and rows["Manual baseline (30 pairs, 2 cm noise)"][0] == "N/A"
     k = table_px({"K = 1": [], "K = 4": [m(5.0, 0.0)]}, "K", "T2")
     assert "| K = 1 | N/A | N/A | N/A | 0 |" in k and "| K = 4 | 5.00 | 2.50 | 10.00 | 1 |" in k
+
+
+def test_candidate_table_has_one_chosen_column_and_a_damaged_matrix_is_reported(tmp_path, reported):
+    d, _, _ = reported
+    part = tmp_path / "cands"
+    part.mkdir()
+    for name in ("survey.json", "run.json"):
+        shutil.copy(d["run"].root / name, part / name)
+    align = json.loads(d["run"].alignment_json.read_text())
+    for c in align["init_candidates"]:
+        c["chosen"] = c["rotation_index"] == 5  # the initial stage marks its pick like this
+    align["bim_to_sfm"] = [[1.0, 2.0], [3.0]]
+    (part / "alignment.json").write_text(json.dumps(align))
+    art = write_report(part, overlays=False)
+    header = next(line for line in (part / "report.md").read_text().splitlines() if line.startswith("| rank"))
+    assert header.count("chosen") == 1, header
+    assert _table_row((part / "report.md").read_text(), "1")[-1] == ""  # 5 is not the best-scored candidate
+    assert any("not a finite 4x4 matrix" in m for m in art.summary["missing"])

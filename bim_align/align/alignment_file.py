@@ -4,12 +4,14 @@ Every alignment stage writes through ``write_alignment``: the initial stage star
 (later stages' results no longer apply), the others merge into it (``stages``, ``history`` and
 ``stages_confidence`` per stage; the rest replaced). Each write adds ``sfm_to_bim``, the inverse of
 ``bim_to_sfm``, and the top-level ``confidence`` of the latest stage. Readers (metrics, overlays,
-report, the site summary) use ``read_alignment``.
+report, the site summary, the run summary, ``RunFolder.finish``) use ``read_alignment`` or its
+typed view ``load_alignment``.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,25 +39,34 @@ def read_alignment(run: RunFolder | str | Path) -> dict[str, Any] | None:
         return None
     try:
         doc = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):  # ValueError: bad JSON, and bytes that are not UTF-8
         return None
     return doc if isinstance(doc, dict) else None
 
 
+def _matrix(v: Any) -> np.ndarray | None:
+    """``v`` as a finite 4x4 float array, or None (strings, ragged lists and NaNs included)."""
+    try:
+        M = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    return M if M.shape == (4, 4) and np.isfinite(M).all() else None
+
+
 def stage_matrices(doc: dict[str, Any] | None) -> dict[str, np.ndarray]:
     """Each stage's 4x4 BIM -> SfM matrix, in the file's order (invalid entries left out)."""
+    stages = (doc or {}).get("stages")
     out: dict[str, np.ndarray] = {}
-    for k, v in ((doc or {}).get("stages") or {}).items():
-        M = np.asarray(v, dtype=np.float64)
-        if M.shape == (4, 4) and np.isfinite(M).all():
+    for k, v in (stages.items() if isinstance(stages, dict) else ()):
+        M = _matrix(v)
+        if M is not None:
             out[k] = M
     return out
 
 
 def final_matrix(doc: dict[str, Any] | None) -> np.ndarray | None:
     """``bim_to_sfm`` as a 4x4 array, or None."""
-    M = np.asarray((doc or {}).get("bim_to_sfm", []), dtype=np.float64)
-    return M if M.shape == (4, 4) and np.isfinite(M).all() else None
+    return _matrix((doc or {}).get("bim_to_sfm"))
 
 
 def confidence_of(doc: dict[str, Any] | None, stage: str | None = None) -> dict[str, Any] | None:
@@ -65,6 +76,69 @@ def confidence_of(doc: dict[str, Any] | None, stage: str | None = None) -> dict[
     else:
         c = ((doc or {}).get("stages_confidence") or {}).get(stage)
     return c if isinstance(c, dict) else None
+
+
+@dataclass(frozen=True)
+class AlignmentDoc:
+    """``alignment.json`` as read, with typed access to what its readers use; ``raw`` is the document itself.
+
+    Nothing is validated on reading: a field that is missing or of the wrong type reads as empty
+    (None, {} or []), so a damaged file still yields a report that says what is missing.
+    """
+
+    raw: dict[str, Any]
+
+    @property
+    def bim_to_sfm(self) -> np.ndarray | None:
+        """The final BIM -> SfM 4x4 similarity, or None when absent or not a finite 4x4 matrix."""
+        return final_matrix(self.raw)
+
+    @property
+    def stages(self) -> dict[str, np.ndarray]:
+        """Each stage's valid 4x4 matrix, in the file's order."""
+        return stage_matrices(self.raw)
+
+    @property
+    def stage_entries(self) -> dict[str, Any]:
+        """``stages`` as written, invalid entries included (a report lists those as invalid)."""
+        return self._dict("stages")
+
+    @property
+    def scale(self) -> float | None:
+        v = self.raw.get("scale")
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+    @property
+    def units(self) -> dict[str, Any]:
+        return self._dict("units")
+
+    @property
+    def confidence(self) -> dict[str, Any] | None:
+        """The final alignment's confidence (``level``, ``score``, ``reasons``, ``stage``), or None."""
+        return confidence_of(self.raw)
+
+    @property
+    def init_candidates(self) -> list[dict[str, Any]]:
+        v = self.raw.get("init_candidates")
+        return [c for c in v if isinstance(c, dict)] if isinstance(v, list) else []
+
+    @property
+    def init_search(self) -> dict[str, Any]:
+        return self._dict("init_search")
+
+    @property
+    def history(self) -> dict[str, Any]:
+        return self._dict("history")
+
+    def _dict(self, key: str) -> dict[str, Any]:
+        v = self.raw.get(key)
+        return v if isinstance(v, dict) else {}
+
+
+def load_alignment(run: RunFolder | str | Path) -> AlignmentDoc | None:
+    """``read_alignment`` as an ``AlignmentDoc``; None when the file is missing or unreadable."""
+    doc = read_alignment(run)
+    return AlignmentDoc(doc) if doc is not None else None
 
 
 def _inverse(T: Any) -> list[list[float]] | None:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from bim_align.align.alignment_file import load_alignment
 from bim_align.artifacts import FileRef, ReportArtifact
 from bim_align.evaluate import plots
 from bim_align.evaluate.config import EvaluateConfig
@@ -102,7 +103,7 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         except ValueError:
             cfg = EvaluateConfig()
     survey = _read_json(run.survey_json)
-    align = _read_json(run.alignment_json)
+    align = load_alignment(run)
     metrics = _read_json(run.metrics_json)
     missing: list[str] = []
     files_dir = run.root / "report_files"
@@ -133,12 +134,15 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
                                     lambda d, name, png, caption: _figure(d, files_dir, run.root, name, png, caption))
 
     # aligned BIM export
-    if export and align and align.get("bim_to_sfm") is not None and bim_mesh_path(run.root).is_file():
+    T_final = align.bim_to_sfm if align is not None else None
+    if export and align is not None and T_final is None and "bim_to_sfm" in align.raw:
+        missing.append("aligned BIM export: bim_to_sfm in alignment.json is not a finite 4x4 matrix")
+    if export and T_final is not None and bim_mesh_path(run.root).is_file():
         from bim_align.evaluate.export import write_aligned_bim
 
         if not run.aligned_bim_ply.is_file() or run.aligned_bim_ply.stat().st_mtime < run.alignment_json.stat().st_mtime:
             try:
-                write_aligned_bim(bim_mesh_path(run.root), np.asarray(align["bim_to_sfm"]), run.aligned_bim_ply,
+                write_aligned_bim(bim_mesh_path(run.root), T_final, run.aligned_bim_ply,
                                   run.aligned_bim_ply.with_suffix(".glb"))
             except Exception as e:  # the report must still come out
                 missing.append(f"aligned BIM export failed: {e}")
@@ -175,11 +179,11 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
 
     # BIM and alignment
     doc.h(2, "Alignment")
-    if align:
-        units = align.get("units") or {}
+    if align is not None:
+        units = align.units
         doc.p(f"BIM units: {units.get('bim', '?')}, alpha = {units.get('alpha_cm_per_bim_unit', '?')} cm per BIM unit. "
               "Every stage matrix is the full BIM-to-SfM similarity after that stage.")
-        stages = align.get("stages") or {}
+        stages = align.stage_entries
         oracle = ((metrics or {}).get("stages") or {}).get("oracle") or {}
         T_oracle = np.asarray(oracle["bim_to_sfm"], dtype=np.float64) if oracle.get("bim_to_sfm") else None
         rows = []
@@ -220,9 +224,9 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
 
     # initial candidates
     doc.h(2, "Initial alignment: the 24 rotation candidates")
-    cands = (align or {}).get("init_candidates") or []
+    cands = align.init_candidates if align is not None else []
     if cands:
-        extra = [k for k in cands[0] if k not in ("rotation_index", "score") and
+        extra = [k for k in cands[0] if k not in ("rotation_index", "score", "chosen") and
                  isinstance(cands[0][k], (int, float, str, bool))][:4]
         chosen = next((int(c["rotation_index"]) for c in cands if c.get("chosen")), None)
         if chosen is None:
@@ -235,7 +239,7 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
             margin = float(order[0].get("score", 0)) - float(order[1].get("score", 0))
             doc.p(f"{len(cands)} candidates; the best leads the runner-up by {margin:.3g}"
                   + (" (a near tie: check the overlays of the initial stage)." if abs(margin) < 0.02 else "."))
-        search = (align or {}).get("init_search") or {}
+        search = align.init_search if align is not None else {}
         if search.get("method") == "up_yaw":
             doc.p(f"The matrix was chosen by the up-constrained yaw search (beyond the paper): the BIM's up axis "
                   f"mapped onto the reconstruction's ({search.get('up_source', 'measured')}), yaw "
@@ -283,7 +287,7 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
 
     # curves
     doc.h(2, "Coarse and fine optimisation")
-    hist = (align or {}).get("history") or {}
+    hist = align.history if align is not None else {}
     hist = {k: v for k, v in hist.items() if isinstance(v, dict)}
     png = plots.history_figure(hist)
     if png:
@@ -336,8 +340,8 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     head.h(2, "Summary")
     fin = _stat(((mstages.get("fine") or {}).get("rmse_px") if isinstance(mstages.get("fine"), dict) else None), "mean")
     lines = []
-    if align and align.get("stages"):
-        lines.append("stages with a result: " + ", ".join(ordered_stages(align["stages"])))
+    if align is not None and align.stage_entries:
+        lines.append("stages with a result: " + ", ".join(ordered_stages(align.stage_entries)))
     if fin is not None:
         lines.append(f"fine alignment 2D RMSE mean {fin:.2f} px")
     if progress["counts"]:
