@@ -1,0 +1,224 @@
+"""Scale benchmark: the whole pipeline on synthetic surveys of N photos at 12 MP; wall time and peak memory per stage.
+
+    python benchmarks/scale.py --sizes 24 100 200 [--width 4000 --height 3000] [--preset quick]
+                               [--work /tmp/bim_align_bench_scale] [--set coarse.max_views=60] [--json out.json]
+
+Each survey is rendered at ``--render-width`` x ``--render-height`` (default 400x300: rendering 200
+photos at 12 MP would take hours) and upscaled (bicubic) to ``--width`` x ``--height`` JPEGs, so the
+pipeline decodes, matches and holds photos of the real size; the upscaled photos carry no more
+detail than the render, so accuracy is not what this measures. ``bim-align run`` runs as a child
+process; the process tree's resident memory (the run and every process it starts: COLMAP's SfM
+worker, Prefect's server) is sampled every 0.2 s and charged to the stage whose "Finished" line
+comes next in the run's log. Printed: per stage the wall time at each N, the ratio to the first N
+(the baseline, measured in this same invocation), the growth exponent log(t2/t1)/log(N2/N1) between
+the last two sizes (target: at most 1.3), and the peak resident memory (target: at most 6 GB).
+``--native`` also runs the first N on the rendered photos themselves: the cost of the pixels alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+_FINISHED = re.compile(r"Task run '([\w-]+?)-[0-9a-f]{3}' - Finished in state (\w+)")
+
+
+def tree_rss(proc: Any) -> int:
+    """Resident bytes of a psutil process and all its descendants (0 for those that just ended)."""
+    import psutil
+
+    total = 0
+    try:
+        procs = [proc, *proc.children(recursive=True)]
+    except psutil.Error:
+        return 0
+    for p in procs:
+        try:
+            total += p.memory_info().rss
+        except psutil.Error:
+            pass
+    return total
+
+
+def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[str, Any]:
+    """Run ``cmd``; wall time, peak tree RSS overall and per finished task (in log order)."""
+    import psutil
+
+    t0 = time.perf_counter()
+    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, env=env)
+    proc = psutil.Process(child.pid)
+    state = {"window": 0, "peak": 0}
+    stages: list[dict[str, Any]] = []
+    lock = threading.Lock()
+
+    def sample() -> None:
+        while child.poll() is None:
+            r = tree_rss(proc)
+            with lock:
+                state["window"] = max(state["window"], r)
+                state["peak"] = max(state["peak"], r)
+            time.sleep(0.2)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    t_last = t0
+    with open(log_path, "w") as log:
+        assert child.stdout is not None
+        for line in child.stdout:
+            log.write(line)
+            m = _FINISHED.search(line)
+            if m:
+                now = time.perf_counter()
+                with lock:
+                    stages.append({"task": m.group(1), "state": m.group(2), "peak_rss": state["window"],
+                                   "since_last_s": now - t_last})
+                    state["window"] = 0
+                t_last = now
+    rc = child.wait()
+    th.join(timeout=2)
+    return {"rc": rc, "wall_s": time.perf_counter() - t0, "peak_rss": state["peak"], "tasks": stages}
+
+
+def upscale_survey(src: Path, dst: Path, width: int, height: int, quality: int = 90) -> int:
+    """The survey's photos upscaled to width x height JPEGs in ``dst`` (kept when already there)."""
+    import cv2
+
+    dst.mkdir(parents=True, exist_ok=True)
+    n = 0
+    for p in sorted(src.iterdir()):
+        if p.suffix.lower() not in (".jpg", ".jpeg", ".png"):
+            continue
+        out = dst / (p.stem + ".jpg")
+        if not out.is_file():
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            big = cv2.resize(img, (width, height), interpolation=cv2.INTER_CUBIC)
+            tmp = out.with_suffix(".tmp.jpg")
+            cv2.imwrite(str(tmp), big, [cv2.IMWRITE_JPEG_QUALITY, quality])
+            tmp.replace(out)
+        n += 1
+    return n
+
+
+def stage_table(results: list[dict[str, Any]]) -> str:
+    """Per stage: wall time and peak RSS at each N, the ratio to the first N, the growth exponent of the last two."""
+    names: list[str] = []
+    for r in results:
+        for k in r["stages"]:
+            if k not in names:
+                names.append(k)
+    base = results[0]
+    hdr = f"{'stage':<16}" + "".join(f"{r['label']:>22}" for r in results)
+    if len(results) > 1:
+        hdr += f"{'ratio last/first':>18}{'exponent':>10}"
+    lines = [hdr, "-" * len(hdr)]
+
+    def row(label: str, vals: list[float | None], fmt: str, exponent: bool) -> str:
+        s = f"{label:<16}" + "".join(f"{(fmt.format(v) if v is not None else '-'):>22}" for v in vals)
+        if len(vals) > 1:
+            a, b = vals[0], vals[-1]
+            s += f"{(f'{b / a:.2f}' if a and b else '-'):>18}"
+            n1, n2 = results[-2]["n"], results[-1]["n"]
+            t1, t2 = vals[-2], vals[-1]
+            ok = exponent and t1 and t2 and n2 != n1 and t1 > 0.5
+            s += f"{(f'{math.log(t2 / t1) / math.log(n2 / n1):.2f}' if ok else '-'):>10}"
+        return s
+
+    for k in names:
+        w = [r["stages"].get(k, {}).get("wall_s") for r in results]
+        m = [r["stages"].get(k, {}).get("peak_rss_gb") for r in results]
+        lines.append(row(k, w, "{:.1f} s", True))
+        lines.append(row("", m, "{:.2f} GB", False))
+    lines.append(row("total", [r["wall_s"] for r in results], "{:.1f} s", True))
+    lines.append(row("peak RSS", [r["peak_rss_gb"] for r in results], "{:.2f} GB", False))
+    del base
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[24, 100, 200])
+    ap.add_argument("--width", type=int, default=4000)
+    ap.add_argument("--height", type=int, default=3000)
+    ap.add_argument("--render-width", type=int, default=400)
+    ap.add_argument("--render-height", type=int, default=300)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--work", default="/tmp/bim_align_bench_scale")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="passed on to bim-align run (repeatable)")
+    ap.add_argument("--native", action="store_true", help="also run the first N on the rendered photos themselves")
+    ap.add_argument("--nice", type=int, default=10, help="niceness of the runs (shared machines)")
+    ap.add_argument("--json", default="", help="also write the results to this JSON file")
+    args = ap.parse_args(argv)
+
+    from bim_align.synthetic.config import SynthConfig
+    from bim_align.synthetic.generate import generate_survey
+
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    plan: list[tuple[str, int, Path, Path]] = []
+    for n in args.sizes:
+        sdir = work / f"survey_{n}_{args.render_width}x{args.render_height}_s{args.seed}"
+        if not (sdir / "cameras.json").is_file():
+            t = time.perf_counter()
+            generate_survey(sdir, args.seed, SynthConfig(n_images=n, width=args.render_width,
+                                                         height=args.render_height), args.preset)
+            print(f"N={n}: rendered at {args.render_width}x{args.render_height} in {time.perf_counter() - t:.0f} s",
+                  file=sys.stderr)
+        big = sdir / f"images_{args.width}x{args.height}"
+        t = time.perf_counter()
+        upscale_survey(sdir / "images", big, args.width, args.height)
+        print(f"N={n}: photos at {args.width}x{args.height} ({time.perf_counter() - t:.0f} s)", file=sys.stderr)
+        if args.native and not plan:
+            plan.append((f"N={n} native", n, sdir, sdir / "images"))
+        plan.append((f"N={n} {args.width}x{args.height}", n, sdir, big))
+
+    results = []
+    for label, n, sdir, images in plan:
+        bim = next(p for p in (sdir / "bim.obj", *sorted(sdir.glob("bim*.obj"))) if p.is_file())
+        out = work / f"run_{label.replace(' ', '_').replace('=', '')}"
+        cmd = ["nice", "-n", str(args.nice), sys.executable, "-m", "bim_align.cli", "run", "--images", str(images),
+               "--bim", str(bim), "--out", str(out), "--preset", args.preset]
+        if (sdir / "correspondences.json").is_file():
+            cmd += ["--correspondences", str(sdir / "correspondences.json")]
+        for s in args.set:
+            cmd += ["--set", s]
+        print(f"{label}: {' '.join(cmd)}", file=sys.stderr)
+        m = run_measured(cmd, work / f"{out.name}.log", env)
+        run_json = out / "run.json"
+        rec = json.loads(run_json.read_text()) if run_json.is_file() else {}
+        stages: dict[str, dict[str, Any]] = {}
+        peaks: dict[str, int] = {}
+        for t in m["tasks"]:  # a mapped task finishes many times: its peak is the largest
+            peaks[t["task"]] = max(peaks.get(t["task"], 0), t["peak_rss"])
+        for k, st in (rec.get("stages") or {}).items():
+            task = next((t for t in peaks if t == k), None) or next((t for t in peaks if k in t), None)
+            stages[k] = {"wall_s": st.get("wall_s"), "status": st.get("status"),
+                         "peak_rss_gb": peaks[task] / 1e9 if task else None}
+        res = {"label": label, "n": n, "images": str(images), "rc": m["rc"], "status": rec.get("status"),
+               "wall_s": m["wall_s"], "peak_rss_gb": m["peak_rss"] / 1e9, "stages": stages, "tasks": m["tasks"]}
+        results.append(res)
+        print(f"{label}: rc {m['rc']} status {res['status']} {m['wall_s']:.0f} s, peak RSS {res['peak_rss_gb']:.2f} GB",
+              file=sys.stderr)
+        if args.json:  # after every run: a long sweep that is stopped keeps what it measured
+            Path(args.json).write_text(json.dumps(results, indent=1))
+
+    print(f"\nquick pipeline at {args.width}x{args.height} (rendered at {args.render_width}x{args.render_height}, "
+          f"upscaled); baseline = {results[0]['label']}")
+    print(stage_table(results))
+    bad = [r["label"] for r in results if r["rc"] not in (0, 3)]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
