@@ -143,6 +143,36 @@ def stage_table(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def measure(label: str, n: int, sdir: Path, images: Path, work: Path, args: argparse.Namespace,
+            env: dict[str, str]) -> dict[str, Any]:
+    """One ``bim-align run`` of a survey, measured: wall time and peak RSS overall and per stage."""
+    bim = next(p for p in (sdir / "bim.obj", *sorted(sdir.glob("bim*.obj"))) if p.is_file())
+    out = work / f"run_{label.replace(' ', '_').replace('=', '')}"
+    cmd = ["nice", "-n", str(args.nice), sys.executable, "-m", "bim_align.cli", "run", "--images", str(images),
+           "--bim", str(bim), "--out", str(out), "--preset", args.preset]
+    if (sdir / "correspondences.json").is_file():
+        cmd += ["--correspondences", str(sdir / "correspondences.json")]
+    for s in args.set:
+        cmd += ["--set", s]
+    print(f"{label}: {' '.join(cmd)}", file=sys.stderr)
+    m = run_measured(cmd, work / f"{out.name}.log", env)
+    run_json = out / "run.json"
+    rec = json.loads(run_json.read_text()) if run_json.is_file() else {}
+    peaks: dict[str, int] = {}
+    for t in m["tasks"]:  # a mapped task finishes many times: its peak is the largest
+        peaks[t["task"]] = max(peaks.get(t["task"], 0), t["peak_rss"])
+    stages: dict[str, dict[str, Any]] = {}
+    for k, st in (rec.get("stages") or {}).items():
+        task = next((t for t in peaks if t == k), None) or next((t for t in peaks if k in t), None)
+        stages[k] = {"wall_s": st.get("wall_s"), "status": st.get("status"),
+                     "peak_rss_gb": peaks[task] / 1e9 if task else None}
+    res = {"label": label, "n": n, "images": str(images), "rc": m["rc"], "status": rec.get("status"),
+           "wall_s": m["wall_s"], "peak_rss_gb": m["peak_rss"] / 1e9, "stages": stages, "tasks": m["tasks"]}
+    print(f"{label}: rc {m['rc']} status {res['status']} {m['wall_s']:.0f} s, peak RSS {res['peak_rss_gb']:.2f} GB",
+          file=sys.stderr)
+    return res
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[24, 100, 200])
@@ -166,8 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    plan: list[tuple[str, int, Path, Path]] = []
-    for n in args.sizes:
+    results: list[dict[str, Any]] = []
+    for n in args.sizes:  # each size generated just before its run: a stopped sweep keeps its finished sizes
         sdir = work / f"survey_{n}_{args.render_width}x{args.render_height}_s{args.seed}"
         if not (sdir / "cameras.json").is_file():
             t = time.perf_counter()
@@ -179,39 +209,12 @@ def main(argv: list[str] | None = None) -> int:
         t = time.perf_counter()
         upscale_survey(sdir / "images", big, args.width, args.height)
         print(f"N={n}: photos at {args.width}x{args.height} ({time.perf_counter() - t:.0f} s)", file=sys.stderr)
-        if args.native and not plan:
-            plan.append((f"N={n} native", n, sdir, sdir / "images"))
-        plan.append((f"N={n} {args.width}x{args.height}", n, sdir, big))
-
-    results = []
-    for label, n, sdir, images in plan:
-        bim = next(p for p in (sdir / "bim.obj", *sorted(sdir.glob("bim*.obj"))) if p.is_file())
-        out = work / f"run_{label.replace(' ', '_').replace('=', '')}"
-        cmd = ["nice", "-n", str(args.nice), sys.executable, "-m", "bim_align.cli", "run", "--images", str(images),
-               "--bim", str(bim), "--out", str(out), "--preset", args.preset]
-        if (sdir / "correspondences.json").is_file():
-            cmd += ["--correspondences", str(sdir / "correspondences.json")]
-        for s in args.set:
-            cmd += ["--set", s]
-        print(f"{label}: {' '.join(cmd)}", file=sys.stderr)
-        m = run_measured(cmd, work / f"{out.name}.log", env)
-        run_json = out / "run.json"
-        rec = json.loads(run_json.read_text()) if run_json.is_file() else {}
-        stages: dict[str, dict[str, Any]] = {}
-        peaks: dict[str, int] = {}
-        for t in m["tasks"]:  # a mapped task finishes many times: its peak is the largest
-            peaks[t["task"]] = max(peaks.get(t["task"], 0), t["peak_rss"])
-        for k, st in (rec.get("stages") or {}).items():
-            task = next((t for t in peaks if t == k), None) or next((t for t in peaks if k in t), None)
-            stages[k] = {"wall_s": st.get("wall_s"), "status": st.get("status"),
-                         "peak_rss_gb": peaks[task] / 1e9 if task else None}
-        res = {"label": label, "n": n, "images": str(images), "rc": m["rc"], "status": rec.get("status"),
-               "wall_s": m["wall_s"], "peak_rss_gb": m["peak_rss"] / 1e9, "stages": stages, "tasks": m["tasks"]}
-        results.append(res)
-        print(f"{label}: rc {m['rc']} status {res['status']} {m['wall_s']:.0f} s, peak RSS {res['peak_rss_gb']:.2f} GB",
-              file=sys.stderr)
-        if args.json:  # after every run: a long sweep that is stopped keeps what it measured
-            Path(args.json).write_text(json.dumps(results, indent=1))
+        runs = [(f"N={n} native", sdir / "images")] if args.native and not results else []
+        runs.append((f"N={n} {args.width}x{args.height}", big))
+        for label, images in runs:
+            results.append(measure(label, n, sdir, images, work, args, env))
+            if args.json:  # after every run: a long sweep that is stopped keeps what it measured
+                Path(args.json).write_text(json.dumps(results, indent=1))
 
     print(f"\nquick pipeline at {args.width}x{args.height} (rendered at {args.render_width}x{args.render_height}, "
           f"upscaled); baseline = {results[0]['label']}")
