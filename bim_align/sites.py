@@ -36,7 +36,7 @@ import sys
 import time
 import uuid
 from collections.abc import Iterator
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
@@ -572,7 +572,7 @@ def claim(run_dir: str | Path, stale_s: float = 600.0, owner: str | None = None,
         token = uuid.uuid4().hex
         write_json_atomic(d / CLAIM_MARKER, {
             "owner": owner, "token": token, "host": socket.gethostname(), "pid": os.getpid(),
-            "at": datetime.now(timezone.utc).isoformat(), "t": now,
+            "at": datetime.now(UTC).isoformat(), "t": now,
             "deadline": now + deadline_s if deadline_s else None})
         if identity and not (d / IDENTITY_MARKER).is_file():
             write_json_atomic(d / IDENTITY_MARKER, identity)
@@ -615,7 +615,7 @@ def mark_processed(run_dir: str | Path, info: dict[str, Any], state: SurveyState
     With ``claim``, refuses (ClaimLostError) when the claim is no longer this run's."""
     d = Path(run_dir)
     _check_owned(claim)
-    data: dict[str, Any] = {"at": datetime.now(timezone.utc).isoformat(), **info}
+    data: dict[str, Any] = {"at": datetime.now(UTC).isoformat(), **info}
     if state is not None:
         data.update(upload=upload_fingerprint(state), files=upload_files(state), completeness=state.completeness)
     prior = _read_json(d / FAILED_MARKER)
@@ -641,7 +641,7 @@ def mark_failed(run_dir: str | Path, state: SurveyState, error: str, site: Site 
     d = Path(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     _check_owned(claim)  # a taken-over run must not mark the new owner's folder
-    data: dict[str, Any] = {"at": datetime.now(timezone.utc).isoformat(), "error": error,
+    data: dict[str, Any] = {"at": datetime.now(UTC).isoformat(), "error": error,
                             "upload": upload_fingerprint(state)}
     if site is not None:
         data["inputs"] = inputs_fingerprint(site, state)
@@ -667,7 +667,7 @@ def record_attempt(run_dir: str | Path, site: Site, state: SurveyState, error: s
     data = _read_json(d / ATTEMPTS_MARKER)
     if data.get("inputs") != fp:
         data = {"inputs": fp, "errors": []}
-    data["errors"] = [*data.get("errors", []), {"at": datetime.now(timezone.utc).isoformat(), "error": error}][-5:]
+    data["errors"] = [*data.get("errors", []), {"at": datetime.now(UTC).isoformat(), "error": error}][-5:]
     data["count"] = int(data.get("count", 0)) + 1
     write_json_atomic(d / ATTEMPTS_MARKER, data)
     return data["count"]

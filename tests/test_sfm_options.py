@@ -120,7 +120,7 @@ def test_sequence_pairs_grow_as_n_log_n():
     assert (0, 1) in p and (0, 3) in p and (0, 4) in p and (0, 8) in p and (0, 32) in p
     assert (0, 5) not in p and (0, 39) not in p
     n100, n200 = len(sequence_pairs(100, 10)), len(sequence_pairs(200, 10))
-    assert math.log(n200 / n100, 2) < 1.3  # the exponent between 100 and 200 photos
+    assert math.log2(n200 / n100) < 1.3  # the exponent between 100 and 200 photos
 
 
 def test_retrieval_finds_the_loop_closure_the_sequence_misses(tmp_path: Path):

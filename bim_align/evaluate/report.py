@@ -19,6 +19,7 @@ import numpy as np
 
 from bim_align.align.alignment_file import load_alignment
 from bim_align.artifacts import FileRef, ReportArtifact
+from bim_align.errors import BimAlignError
 from bim_align.evaluate import plots
 from bim_align.evaluate.config import EvaluateConfig
 from bim_align.evaluate.overlays import OverlayResult, bim_mesh_path, ordered_stages, write_overlays
@@ -63,7 +64,7 @@ def sfm_statistics(sfm_dir: Path) -> dict[str, Any] | None:
 
     try:
         m = read_sparse_model(sfm_dir)
-    except Exception:
+    except (BimAlignError, OSError, ValueError, RuntimeError):  # no model, or pycolmap cannot read it
         return None
     n_obs = sum(len(v) for v in m.visibility.values())
     return {"registered": len(m.cameras), "points": len(m.points),
@@ -144,7 +145,7 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
             try:
                 write_aligned_bim(bim_mesh_path(run.root), T_final, run.aligned_bim_ply,
                                   run.aligned_bim_ply.with_suffix(".glb"))
-            except Exception as e:  # the report must still come out
+            except Exception as e:  # noqa: BLE001 - any failure of the export (trimesh, disk) must not cost the report
                 missing.append(f"aligned BIM export failed: {e}")
 
     # survey

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -41,14 +41,14 @@ def survey_date(run: RunFolder) -> str:
         data = json.loads(run.survey_json.read_text())
         stamps = [float(i["timestamp"]) for i in data.get("images", []) if i.get("timestamp") is not None]
     if stamps:
-        return datetime.fromtimestamp(min(stamps), tz=timezone.utc).date().isoformat()
+        return datetime.fromtimestamp(min(stamps), tz=UTC).date().isoformat()
     started = run.read_log().get("started")
     if started:
         try:
             return datetime.fromisoformat(str(started)).date().isoformat()
         except ValueError:
             pass
-    return datetime.now(timezone.utc).date().isoformat()
+    return datetime.now(UTC).date().isoformat()
 
 
 def dense_depth_lookup(depth_dir: Path) -> DepthLookup | None:
