@@ -147,9 +147,9 @@ class _Pipeline:
         return exc if isinstance(exc, BaseException) else RuntimeError(f"stage {name} ended in state {state.name}")
 
     def call_mapped(self, name: str, batch_task: Any, merge_task: Any, service: Any, batches: list[list[str]],
-                    **kwargs: Any) -> Any:
+                    merge: dict[str, Any] | None = None, **kwargs: Any) -> Any:
         """Stage ``name`` as ``batch_task`` mapped over ``batches`` (its ``names`` argument) on the task
-        runner ``service`` (``ServiceConfig``) names, then ``merge_task(batches=<results>, run=...)``;
+        runner ``service`` (``ServiceConfig``) names, then ``merge_task(batches=<results>, run=..., **merge)``;
         run.json records it as one stage, "cached" only when every batch and the merge were."""
         t0 = time.perf_counter()
         configured = batch_task.with_options(**self.options(name))
@@ -170,7 +170,7 @@ class _Pipeline:
             record_outputs(name, r, STAGE_ORDER)
         mapped = {"runner": service.task_runner, "batches": len(batches),
                   "cached_batches": sum(st.name == "Cached" for st in states)}
-        return self.call(name, merge_task, started=t0, mapped=mapped, batches=results, run=self.run)
+        return self.call(name, merge_task, started=t0, mapped=mapped, batches=results, run=self.run, **(merge or {}))
 
     def call(self, name: str, task: Any, *, started: float | None = None, mapped: dict[str, Any] | None = None,
              **kwargs: Any) -> Any:
@@ -314,9 +314,14 @@ def _run_stages(run: RunFolder, key: str, cfg: Any, dev: str, *, images: str | N
                                                   bim=bim_art, alignment=align, priors=priors, cfg=cfg.coarse,
                                                   run=run, **train)
         if p.wants("refined-masks"):
-            priors = arts["refined-masks"] = p.call("refined-masks", T.refined_masks_task, survey=survey,
-                                                    recon=recon, bim=bim_art, alignment=align, priors=priors,
-                                                    cfg=cfg.priors, run=run, stage="coarse")
+            from bim_align.priors.stage import refined_masks_batches
+
+            batches = refined_masks_batches([r.name for r in survey.images], cfg.priors, priors,
+                                            cfg.service.batch_size)
+            priors = arts["refined-masks"] = p.call_mapped(
+                "refined-masks", T.refined_masks_batch_task, T.refined_masks_merge_task, cfg.service, batches,
+                merge={"priors": priors, "cfg": cfg.priors}, survey=survey, recon=recon, bim=bim_art,
+                alignment=align, priors=priors, cfg=cfg.priors, run=run, stage="coarse")
             if p.wants("fine-alignment"):
                 align = arts["fine-alignment"] = p.call("fine-alignment", T.fine_task, survey=survey, recon=recon,
                                                         bim=bim_art, alignment=align, priors=priors,

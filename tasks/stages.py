@@ -92,6 +92,7 @@ STAGE_TARGETS.update({
     "m0-and-depth": "bim_align.priors.stage:run_m0_and_depth",
     "m0-and-depth-batch": "bim_align.priors.stage:m0_depth_batch",
     "refined-masks": "bim_align.priors.stage:run_refined_masks",
+    "refined-masks-batch": "bim_align.priors.stage:refined_masks_batch",
     "coarse-alignment": "bim_align.align.refine:run_coarse",
     "fine-alignment": "bim_align.align.refine:run_fine",
     "aligned-bim": "bim_align.evaluate.export:write_aligned_bim",
@@ -213,13 +214,19 @@ def m0_depth_merge_task(batches: list[Any], run: RunFolder) -> PriorsArtifact:
     return _call("bim_align.priors.stage:merge_m0_depth", batches, run)
 
 
+@task(name="refined-masks-batch", **_COMMON)
+def refined_masks_batch_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact,
+                             alignment: AlignmentArtifact, priors: PriorsArtifact, cfg: Any, run: RunFolder,
+                             names: list[str], stage: str = "coarse", segmenter: Any = None) -> Any:
+    """Masks M1..M3 of one batch of images from the BIM rendered at the ``stage`` alignment (mapped)."""
+    return _call("bim_align.priors.stage:refined_masks_batch", survey, recon, bim, alignment, priors, cfg, run,
+                 names, stage=stage, segmenter=segmenter)
+
+
 @task(name="refined-masks", **_COMMON)
-def refined_masks_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact,
-                       alignment: AlignmentArtifact, priors: PriorsArtifact, cfg: Any, run: RunFolder,
-                       stage: str = "coarse", segmenter: Any = None) -> PriorsArtifact:
-    """Masks M1..M3 from the BIM rendered at the coarse alignment."""
-    return _call("bim_align.priors.stage:run_refined_masks", survey, recon, bim,
-                 alignment, priors, cfg, run, stage=stage, segmenter=segmenter)
+def refined_masks_merge_task(batches: list[Any], priors: PriorsArtifact, cfg: Any, run: RunFolder) -> PriorsArtifact:
+    """The refined-masks artifact and ``priors/summary.json`` from its batches."""
+    return _call("bim_align.priors.stage:merge_refined_masks", batches, priors, cfg, run)
 
 
 def _train(phase: str, survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact,

@@ -1,9 +1,11 @@
-"""The per-image stage (M0 and depth) mapped over image batches on a Dask cluster gives the sequential result.
+"""The per-image stages (M0 and depth, refined masks) mapped over image batches on a Dask cluster give the
+sequential result.
 
 A 6-photo synthetic survey laid out as a run folder from its ground truth (no SfM: seconds), the
-library's one-batch ``run_m0_and_depth`` in one folder, and in another the survey flow's mapped stage
-(``_Pipeline.call_mapped``: batches of 2 on prefect-dask's ``DaskTaskRunner``) on a
-``distributed.LocalCluster`` of 2 worker processes: the same masks, depth maps and calibration.
+library's one-batch ``run_m0_and_depth`` and ``run_refined_masks`` in one folder, and in another the
+survey flow's mapped stages (``_Pipeline.call_mapped``: batches of 2 on prefect-dask's
+``DaskTaskRunner``) on a ``distributed.LocalCluster`` of 2 worker processes: the same masks, depth
+maps, calibration and mask summary, byte for byte.
 """
 
 from __future__ import annotations
@@ -35,16 +37,18 @@ def survey_dir(tmp_path_factory) -> Path:
 def _outputs(run_dir: Path) -> dict[str, bytes]:
     """Every M0 mask and depth map of a run folder, by relative path, and its calibration views."""
     pri = run_dir / "priors"
-    files = {str(p.relative_to(pri)): p.read_bytes() for p in sorted(pri.glob("masks/M0/*.png"))}
+    files = {str(p.relative_to(pri)): p.read_bytes() for p in sorted(pri.glob("masks/M*/*.png"))}
     files.update({str(p.relative_to(pri)): p.read_bytes() for p in sorted(pri.glob("depth/*.npy"))})
-    files["calibration"] = json.dumps(json.loads((pri / "calibration.json").read_text()), sort_keys=True).encode()
+    for name in ("calibration", "summary"):
+        files[name] = json.dumps(json.loads((pri / f"{name}.json").read_text()), sort_keys=True).encode()
     return files
 
 
 def _mapped_flow():
-    """A flow that runs only the survey flow's mapped M0/depth stage (the stages before it are laid out)."""
+    """A flow that runs only the survey flow's two mapped stages (the stages before them are laid out)."""
     from prefect import flow
 
+    from bim_align.priors.stage import refined_masks_batches
     from flows.survey import _Pipeline
     from tasks import stages as T
 
@@ -57,20 +61,29 @@ def _mapped_flow():
         art = p.call_mapped("m0-and-depth", T.m0_depth_batch_task, T.m0_depth_merge_task, svc, batches,
                             survey=inp.survey, recon=inp.recon, dense=inp.dense, building=inp.building,
                             cfg=PriorsConfig(), run=inp.run, segmenter=None)
-        return {"summary": art.summary, "stage": p.stages["m0-and-depth"], "batches": batches}
+        refined = p.call_mapped("refined-masks", T.refined_masks_batch_task, T.refined_masks_merge_task, svc,
+                                refined_masks_batches([r.name for r in inp.survey.images], PriorsConfig(), art,
+                                                      svc.batch_size),
+                                merge={"priors": art, "cfg": PriorsConfig()}, survey=inp.survey, recon=inp.recon,
+                                bim=inp.bim, alignment=inp.alignment, priors=art, cfg=PriorsConfig(), run=inp.run,
+                                stage="coarse")
+        return {"summary": art.summary, "stage": p.stages["m0-and-depth"], "batches": batches,
+                "refined": refined.summary, "refined_stage": p.stages["refined-masks"]}
 
     return mapped
 
 
 @pytest.mark.usefixtures("prefect_harness")
-def test_mapped_m0_depth_on_a_two_worker_dask_cluster_equals_the_sequential_stage(survey_dir, tmp_path) -> None:
+def test_mapped_priors_stages_on_a_two_worker_dask_cluster_equal_the_sequential_ones(survey_dir, tmp_path) -> None:
     from distributed import Client, LocalCluster, get_task_stream
 
-    from bim_align.priors.stage import run_m0_and_depth
+    from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
 
     seq = run_folder_from_survey(survey_dir, tmp_path / "sequential", seed=0)
     art = run_m0_and_depth(seq.survey, seq.recon, seq.dense, seq.building, PriorsConfig(), seq.run)
     assert art.summary["computed"] == {"M0": N_IMAGES, "depth": N_IMAGES}
+    refined = run_refined_masks(seq.survey, seq.recon, seq.bim, seq.alignment, art, PriorsConfig(), seq.run)
+    assert refined.summary["masks_computed"] == N_IMAGES and refined.summary["m3_source"] == "trusted_M0"
 
     flow_fn = _mapped_flow()
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
@@ -88,18 +101,22 @@ def test_mapped_m0_depth_on_a_two_worker_dask_cluster_equals_the_sequential_stag
     assert r["summary"]["computed"] == {"M0": N_IMAGES, "depth": N_IMAGES}
     assert len(workers) == 2 and len(pids) == 2  # the three batches were spread over both worker processes
     seq_files, dask_files = _outputs(seq.run.root), _outputs(tmp_path / "dask")
-    assert sorted(seq_files) == sorted(dask_files) and len(seq_files) == 2 * N_IMAGES + 1
+    assert sorted(seq_files) == sorted(dask_files) and len(seq_files) == 5 * N_IMAGES + 2
     assert all(seq_files[k] == dask_files[k] for k in seq_files), [k for k in seq_files if seq_files[k] != dask_files[k]]
     assert r["summary"]["masks_sha256"] == art.summary["masks_sha256"]
     assert r["summary"]["depth_sha256"] == art.summary["depth_sha256"]
+    assert r["refined_stage"]["summary"]["mapped"] == {"runner": "dask", "batches": 3, "cached_batches": 0}
+    for k in ("masks_sha256", "mean_M1_fraction", "mean_M3_fraction", "median_m0_m1_iou", "masks_computed"):
+        assert r["refined"][k] == refined.summary[k], k
     index = json.loads((tmp_path / "dask" / "priors" / "index.json").read_text())
-    assert len(index) == 2 * N_IMAGES  # concurrent batches lost no entry of the shared index
+    assert len(index) == 3 * N_IMAGES  # concurrent batches lost no entry of the shared index
 
     # again on the thread runner (two at a time): every batch and the merge come from the cache
     r2 = flow_fn(str(tmp_path / "dask"), str(survey_dir), {"task_runner": "thread", "thread_workers": 2,
                                                            "batch_size": 2})
     assert r2["stage"]["status"] == "cached", r2["stage"]
     assert r2["stage"]["summary"]["mapped"]["cached_batches"] == 3
+    assert r2["refined_stage"]["status"] == "cached"
     assert np.array_equal(np.load(tmp_path / "dask" / "priors" / "depth" / f"{Path(r['batches'][0][0]).stem}.npy"),
                           np.load(seq.run.root / "priors" / "depth" / f"{Path(r['batches'][0][0]).stem}.npy"))
 
