@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bim_align.geometry import look_at
 from bim_align.reconstruct.building import footprint_filter, ground_frame, segment_building
 from bim_align.reconstruct.config import BuildingConfig
 
@@ -66,11 +67,8 @@ def cluttered_site():
     centers, rots = [], []
     for a in np.linspace(0, 2 * np.pi, 12, endpoint=False):
         c = np.array([20 * np.cos(a), 20 * np.sin(a), 14.0])
-        z = -c / np.linalg.norm(c)
-        x = np.cross(z, [0, 0, 1.0])
-        x /= np.linalg.norm(x)
         centers.append(c)
-        rots.append(np.stack([x, np.cross(z, x), z]))
+        rots.append(look_at(c, np.zeros(3))[:3, :3])
     return P, lab, np.array(centers), np.array(rots)
 
 

@@ -18,7 +18,7 @@ import torch
 from bim_align.artifacts import ReconstructionArtifact
 from bim_align.cameras import Camera
 from bim_align.errors import InputError, StageError
-from bim_align.geometry import median_spacing, transform_points
+from bim_align.geometry import look_at, median_spacing, transform_points
 from bim_align.io.colmap import read_sparse_model
 from bim_align.io.images import scan_survey
 from bim_align.reconstruct.building import camera_up, segment_building
@@ -159,12 +159,8 @@ def _synthetic_site(rng: np.random.Generator):
     centers, rots = [], []
     for a in np.linspace(0, 2 * np.pi, 12, endpoint=False):
         c = np.array([20 * np.cos(a), 20 * np.sin(a), 14.0])
-        z = -c / np.linalg.norm(c)
-        x = np.cross(z, [0, 0, 1.0])
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
         centers.append(c)
-        rots.append(np.stack([x, y, z]))
+        rots.append(look_at(c, np.zeros(3))[:3, :3])
     # an arbitrary similarity: the SfM frame is not Z-up
     q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     q *= np.sign(np.linalg.det(q))

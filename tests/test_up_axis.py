@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 from bim_align.align.up_axis import asbuilt_up, infer_bim_up
+from bim_align.geometry import look_at
 from bim_align.synthetic.site import make_site
 
 # world z-up -> another BIM up: x_b = M x_w
@@ -85,11 +86,7 @@ def _cameras_looking_at_origin(n: int, up: np.ndarray, elevation_deg: float) -> 
     for phi in np.linspace(0, 2 * np.pi, n, endpoint=False):
         el = np.radians(elevation_deg)
         c = np.cos(el) * (np.cos(phi) * a + np.sin(phi) * b) + np.sin(el) * z_up
-        fwd = -c
-        right = np.cross(fwd, z_up)
-        right /= np.linalg.norm(right)
-        down = np.cross(fwd, right)
-        Rs.append(np.stack([right, down, fwd]))
+        Rs.append(look_at(c, np.zeros(3), up=z_up)[:3, :3])
     return np.array(Rs)
 
 
