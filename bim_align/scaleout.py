@@ -17,7 +17,7 @@ from bim_align.configbase import StageConfig
 
 
 class ServiceConfig(StageConfig):
-    """How the survey flow spreads its per-image stages (M0 and depth) over workers."""
+    """How the survey flow spreads its per-image stages (M0 and depth, refined masks) over workers."""
 
     task_runner: Literal["thread", "dask"] = "thread"
     """``thread``: batches run in the flow's process (``thread_workers`` at a time); ``dask``: batches are
