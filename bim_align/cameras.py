@@ -212,12 +212,36 @@ def _lens_image(c: pycolmap.Camera, Xc: np.ndarray) -> np.ndarray:
 # --- whole images ---------------------------------------------------------------------------------
 
 _MAPS: OrderedDict[tuple, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-_MAPS_KEEP = 2  # one survey has one or two lenses; a 20 MP map pair is 160 MB
+_MAPS_BYTES = 256 << 20  # a few lenses x working sizes; one 20 MP map pair alone is 160 MB
 
 
 def _grid(width: int, height: int) -> np.ndarray:
     u, v = np.meshgrid(np.arange(width, dtype=np.float64) + 0.5, np.arange(height, dtype=np.float64) + 0.5)
     return np.stack([u.ravel(), v.ravel()], axis=1)
+
+
+_MAP_STEP = 4  # lens maps are smooth: exact every 4 px, bilinear between (< 0.02 px, tested)
+
+
+def _dense_map(fn, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap maps of a smooth pixel function ``fn`` ([N,2] -> [N,2]) over a width x height grid.
+
+    ``fn`` runs on a grid of nodes every ``_MAP_STEP`` px (one node beyond each border) and
+    cv2.resize interpolates bilinearly between them: 16x fewer lens evaluations than every pixel.
+    """
+    s = _MAP_STEP
+    nx, ny = -(-width // s) + 2, -(-height // s) + 2
+    # node k sits where cv2.resize samples source index k: pixel centre (k - 0.5) s, offset by a node
+    u, v = np.meshgrid((np.arange(nx) - 0.5) * s, (np.arange(ny) - 0.5) * s)
+    nodes = fn(np.stack([u.ravel(), v.ravel()], axis=1)) - 0.5  # cv2 samples at integer centres
+    out = []
+    for k in range(2):
+        coarse = nodes[:, k].reshape(ny, nx).astype(np.float32)
+        fine = cv2.resize(coarse, (nx * s, ny * s), interpolation=cv2.INTER_LINEAR)[s:s + height, s:s + width]
+        fine = np.ascontiguousarray(fine)
+        fine[np.isnan(fine)] = -1e6  # outside the lens model's field: the border value
+        out.append(fine)
+    return out[0], out[1]
 
 
 def _cached_maps(kind: str, cam: Camera, target: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -229,18 +253,17 @@ def _cached_maps(kind: str, cam: Camera, target: Camera) -> tuple[np.ndarray, np
         _MAPS.move_to_end(key)
         return _MAPS[key]
     if kind == "undistort":  # output: the pinhole target; input: the photo
-        rays = np.concatenate([_grid(target.width, target.height), np.ones((target.width * target.height, 1))], 1)
-        src = _lens_image(c, rays @ np.linalg.inv(target.K).T) if cam.has_distortion else \
-            (rays @ (cam.K @ np.linalg.inv(target.K)).T)[:, :2]
-        h, w = target.height, target.width
+        to_cam, lens = np.linalg.inv(target.K), cam.has_distortion
+
+        def fn(pix: np.ndarray) -> np.ndarray:
+            rays = np.concatenate([pix, np.ones((len(pix), 1))], axis=1) @ to_cam.T
+            return _lens_image(c, rays) if lens else (rays @ cam.K.T)[:, :2]
+
+        maps = _dense_map(fn, target.width, target.height)
     else:  # output: the photo; input: the pinhole target
-        xy = c.cam_from_img(_grid(cam.width, cam.height))
-        src = xy @ target.K[:2, :2].T + target.K[:2, 2]
-        h, w = cam.height, cam.width
-    src = np.nan_to_num(src - 0.5, nan=-1e6).astype(np.float32)  # cv2 samples at integer centres
-    maps = (np.ascontiguousarray(src[:, 0].reshape(h, w)), np.ascontiguousarray(src[:, 1].reshape(h, w)))
+        maps = _dense_map(lambda pix: c.cam_from_img(pix) @ target.K[:2, :2].T + target.K[:2, 2], cam.width, cam.height)
     _MAPS[key] = maps
-    while len(_MAPS) > _MAPS_KEEP:
+    while len(_MAPS) > 1 and sum(a.nbytes + b.nbytes for a, b in _MAPS.values()) > _MAPS_BYTES:
         _MAPS.popitem(last=False)
     return maps
 

@@ -146,3 +146,18 @@ def test_bad_lens_parameters_name_the_camera():
         Camera("x.jpg", K, np.eye(4), W, H, "BROWN", [F]).colmap()
     with pytest.raises(InputError, match="pinhole image plane"):
         Camera("x.jpg", K, np.eye(4), W, H, "EQUIRECTANGULAR", [float(W), float(H)]).colmap()
+
+
+@pytest.mark.parametrize("model", ["OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE"])
+def test_resampling_maps_match_the_lens_at_every_pixel(model):
+    """The maps are exact every few pixels and interpolated between: still within 0.02 px everywhere."""
+    from bim_align.cameras import _cached_maps, _grid
+
+    cam = lens_camera(model, EXTRA[model])
+    g = _grid(W, H)
+    for kind, exact in (("undistort", cam.distort(g)), ("distort", cam.undistort_points(g))):
+        mx, my = _cached_maps(kind, cam, cam.pinhole())
+        got = np.stack([mx.ravel(), my.ravel()], 1) + 0.5
+        inside = np.isfinite(exact).all(1) & (exact > -1).all(1) & (exact < [W + 1, H + 1]).all(1)
+        assert inside.mean() > 0.8
+        assert np.abs(got[inside] - exact[inside]).max() < 0.02
