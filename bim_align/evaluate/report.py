@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bim_align.align.alignment_file import load_alignment
+from bim_align.align.alignment_file import AlignmentDoc, load_alignment
+from bim_align.align.sim3 import decompose_sim3, rotation_angle_deg, sim3_difference
 from bim_align.artifacts import FileRef, ReportArtifact
 from bim_align.errors import BimAlignError
 from bim_align.evaluate import plots
@@ -78,13 +80,24 @@ def sfm_statistics(sfm_dir: Path) -> dict[str, Any] | None:
 
 def _sim3_summary(T: np.ndarray) -> tuple[float, float, float]:
     """(scale, rotation angle deg, |t|) of a similarity."""
-    from bim_align.align.sim3 import decompose_sim3, rotation_angle_deg
-
     s, R, t = decompose_sim3(T)
     return s, rotation_angle_deg(R), float(np.linalg.norm(t))
 
 
 # --- the report -------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Sections:
+    """What every section writes into: the document, the plot folder and the list of missing parts."""
+
+    run: RunFolder
+    doc: Doc
+    files_dir: Path
+    missing: list[str] = field(default_factory=list)
+
+    def figure(self, name: str, png: bytes, caption: str, doc: Doc | None = None) -> None:
+        _figure(self.doc if doc is None else doc, self.files_dir, self.run.root, name, png, caption)
 
 
 def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, overlays: bool = True,
@@ -96,22 +109,72 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     t0 = time.perf_counter()
     run = RunFolder(run_dir)
     log = _read_json(run.run_json) or {}
-    if cfg is None:
-        # The run's own evaluate config (run.json), so the report matches the preset it ran with.
-        saved = (log.get("config") or {}).get("evaluate") if isinstance(log.get("config"), dict) else None
-        try:
-            cfg = EvaluateConfig.model_validate(saved) if isinstance(saved, dict) else EvaluateConfig()
-        except ValueError:
-            cfg = EvaluateConfig()
+    cfg = cfg if cfg is not None else _saved_config(log)
     survey = _read_json(run.survey_json)
     align = load_alignment(run)
     metrics = _read_json(run.metrics_json)
-    missing: list[str] = []
+    mstages = (metrics or {}).get("stages") or {}
     files_dir = run.root / "report_files"
     files_dir.mkdir(exist_ok=True)
     for name in REPORT_PLOTS:  # our plots of an earlier report that may not apply any more (nobody else's)
         (files_dir / name).unlink(missing_ok=True)
-    doc = Doc()
+    sx = _Sections(run, Doc(), files_dir)
+    _header(sx.doc, run, log)
+    summary_at = len(sx.doc.blocks)  # the verdict, the list of missing parts and the progress go here at the end
+
+    # progress first: what the site engineer came for (its own Doc, placed after the summary)
+    prog = Doc()
+    progress = add_progress_section(prog, run, files_dir, lambda d, name, png, caption: sx.figure(name, png, caption, d))
+    if export:
+        _export_aligned_bim(sx, align)
+    _survey_section(sx, survey)
+    _sfm_section(sx, survey)
+    _alignment_section(sx, align, mstages, log)
+    _candidates_section(sx, align)
+    _timings_section(sx, log)
+    _provenance_section(sx, log)
+    _history_section(sx, align)
+    _accuracy_section(sx, mstages)
+    ov = _overlays_section(sx, cfg, overlays)
+
+    # verdict up front
+    fin = _stat(((mstages.get("fine") or {}).get("rmse_px") if isinstance(mstages.get("fine"), dict) else None), "mean")
+    sx.doc.blocks[summary_at:summary_at] = _summary(align, fin, progress, sx.missing).blocks + prog.blocks
+
+    title = f"BIM-Align report: {run.root.name}"
+    with atomic_file(run.report_md) as tmp:
+        tmp.write_text(sx.doc.markdown())
+    with atomic_file(run.report_html) as tmp:
+        tmp.write_text(sx.doc.html(title))
+    art = ReportArtifact(run_dir=str(run.root), overlays=[p for ps in ov.stages.values() for p in ps])
+    art.add_file("report_md", run.report_md)
+    art.add_file("report_html", run.report_html)
+    if ov.contact_sheet:
+        art.add_file("contact_sheet", run.root / ov.contact_sheet)
+    for p in sorted(files_dir / name for name in REPORT_PLOTS):
+        if p.is_file():
+            art.files[f"plot_{p.stem}"] = FileRef.of(p, run.root)
+    if run.aligned_bim_ply.is_file():
+        art.add_file("aligned_bim_ply", run.aligned_bim_ply)
+    art.summary = {"missing": sx.missing, "stages": list(ov.stages), "overlay_views": ov.views,
+                   "n_overlays": len(art.overlays), "fine_rmse_px_mean": fin, "progress": progress}
+    art.wall_s = time.perf_counter() - t0
+    return art
+
+
+# --- the sections, in the report's order ------------------------------------------------------------
+
+
+def _saved_config(log: dict[str, Any]) -> EvaluateConfig:
+    """The run's own evaluate config (run.json), so the report matches the preset it ran with."""
+    saved = (log.get("config") or {}).get("evaluate") if isinstance(log.get("config"), dict) else None
+    try:
+        return EvaluateConfig.model_validate(saved) if isinstance(saved, dict) else EvaluateConfig()
+    except ValueError:
+        return EvaluateConfig()
+
+
+def _header(doc: Doc, run: RunFolder, log: dict[str, Any]) -> None:
     doc.h(1, f"BIM-Align report: {run.root.name}")
     facts = [f"run folder `{run.root}`"]
     if log.get("started"):
@@ -127,28 +190,28 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         facts.append(f"run `{log['run_id']}`" + (f" ({log['status']})" if log.get("status") not in (None, "running")
                                                  else ""))
     doc.p(", ".join(facts) + ".")
-    summary_at = len(doc.blocks)  # the verdict, the list of missing parts and the progress go here at the end
 
-    # progress first: what the site engineer came for (its own Doc, placed after the summary)
-    prog = Doc()
-    progress = add_progress_section(prog, run, files_dir,
-                                    lambda d, name, png, caption: _figure(d, files_dir, run.root, name, png, caption))
 
-    # aligned BIM export
+def _export_aligned_bim(sx: _Sections, align: AlignmentDoc | None) -> None:
+    """``aligned_bim.ply/.glb`` from the final matrix, when missing or older than ``alignment.json``."""
+    run = sx.run
     T_final = align.bim_to_sfm if align is not None else None
-    if export and align is not None and T_final is None and "bim_to_sfm" in align.raw:
-        missing.append("aligned BIM export: bim_to_sfm in alignment.json is not a finite 4x4 matrix")
-    if export and T_final is not None and bim_mesh_path(run.root).is_file():
-        from bim_align.evaluate.export import write_aligned_bim
+    if align is not None and T_final is None and "bim_to_sfm" in align.raw:
+        sx.missing.append("aligned BIM export: bim_to_sfm in alignment.json is not a finite 4x4 matrix")
+    if T_final is None or not bim_mesh_path(run.root).is_file():
+        return
+    from bim_align.evaluate.export import write_aligned_bim
 
-        if not run.aligned_bim_ply.is_file() or run.aligned_bim_ply.stat().st_mtime < run.alignment_json.stat().st_mtime:
-            try:
-                write_aligned_bim(bim_mesh_path(run.root), T_final, run.aligned_bim_ply,
-                                  run.aligned_bim_ply.with_suffix(".glb"))
-            except Exception as e:  # noqa: BLE001 - any failure of the export (trimesh, disk) must not cost the report
-                missing.append(f"aligned BIM export failed: {e}")
+    if not run.aligned_bim_ply.is_file() or run.aligned_bim_ply.stat().st_mtime < run.alignment_json.stat().st_mtime:
+        try:
+            write_aligned_bim(bim_mesh_path(run.root), T_final, run.aligned_bim_ply,
+                              run.aligned_bim_ply.with_suffix(".glb"))
+        except Exception as e:  # noqa: BLE001 - any failure of the export (trimesh, disk) must not cost the report
+            sx.missing.append(f"aligned BIM export failed: {e}")
 
-    # survey
+
+def _survey_section(sx: _Sections, survey: dict[str, Any] | None) -> None:
+    doc = sx.doc
     doc.h(2, "Survey")
     if survey:
         imgs = survey.get("images", [])
@@ -160,9 +223,11 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
             doc.table(["skipped file", "reason"], [[s.get("name"), s.get("reason")] for s in survey["skipped"][:50]])
     else:
         doc.p("survey.json missing: the survey stage did not run.")
-        missing.append("survey.json")
+        sx.missing.append("survey.json")
 
-    # SfM
+
+def _sfm_section(sx: _Sections, survey: dict[str, Any] | None) -> None:
+    doc, run = sx.doc, sx.run
     doc.h(2, "Structure from motion")
     sfm = sfm_statistics(run.sfm_dir)
     if sfm:
@@ -176,16 +241,19 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
             doc.p(f"Not registered ({len(unreg)}): " + ", ".join(unreg[:40]) + (" ..." if len(unreg) > 40 else ""))
     else:
         doc.p("No readable SfM model under `sfm/`.")
-        missing.append("SfM model (sfm/)")
+        sx.missing.append("SfM model (sfm/)")
 
-    # BIM and alignment
+
+def _alignment_section(sx: _Sections, align: AlignmentDoc | None, mstages: dict[str, Any], log: dict[str, Any]) -> None:
+    """Each stage's similarity, its change from the stage before and, with an oracle, its error."""
+    doc, run = sx.doc, sx.run
     doc.h(2, "Alignment")
     if align is not None:
         units = align.units
         doc.p(f"BIM units: {units.get('bim', '?')}, alpha = {units.get('alpha_cm_per_bim_unit', '?')} cm per BIM unit. "
               "Every stage matrix is the full BIM-to-SfM similarity after that stage.")
         stages = align.stage_entries
-        oracle = ((metrics or {}).get("stages") or {}).get("oracle") or {}
+        oracle = mstages.get("oracle") or {}
         T_oracle = np.asarray(oracle["bim_to_sfm"], dtype=np.float64) if oracle.get("bim_to_sfm") else None
         rows = []
         prev = None
@@ -195,14 +263,10 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
                 s, ang, tn = _sim3_summary(T)
                 change = "-"
                 if prev is not None:
-                    from bim_align.align.sim3 import sim3_difference
-
                     dd = sim3_difference(T, prev)
                     change = f"{dd['rotation_deg']:.3g} deg, x{dd['scale_ratio']:.4f}, {dd['translation']:.3g}"
                 row = [st, s, ang, tn, change]
                 if T_oracle is not None:
-                    from bim_align.align.sim3 import sim3_difference
-
                     do = sim3_difference(T, T_oracle)
                     row.append(f"{do['rotation_deg']:.3g} deg, x{do['scale_ratio']:.4f}, {do['translation']:.3g}")
                 rows.append(row)
@@ -215,15 +279,17 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
                   and not (s == "coarse_3dgs" and not _polish_expected(log))]
         if absent:
             doc.p("Stages without a result in alignment.json: " + ", ".join(absent) + ".")
-            missing.extend(f"alignment stage '{s}'" for s in absent)
+            sx.missing.extend(f"alignment stage '{s}'" for s in absent)
         if run.aligned_bim_ply.is_file():
             doc.p("The aligned BIM in the SfM frame: [aligned_bim.ply](aligned_bim.ply)"
                   + (", [aligned_bim.glb](aligned_bim.glb)." if run.aligned_bim_ply.with_suffix(".glb").is_file() else "."))
     else:
         doc.p("alignment.json missing: no alignment stage finished.")
-        missing.append("alignment.json")
+        sx.missing.append("alignment.json")
 
-    # initial candidates
+
+def _candidates_section(sx: _Sections, align: AlignmentDoc | None) -> None:
+    doc = sx.doc
     doc.h(2, "Initial alignment: the 24 rotation candidates")
     cands = align.init_candidates if align is not None else []
     if cands:
@@ -249,12 +315,14 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
                   f"best of the 24 candidates below (rotation {search.get('best_candidate')}), which are kept for comparison.")
         png = plots.candidates_figure(cands, chosen)
         if png:
-            _figure(doc, files_dir, run.root, "candidates.png", png, "Score of each initial rotation candidate")
+            sx.figure("candidates.png", png, "Score of each initial rotation candidate")
     else:
         doc.p("No initial candidates recorded (alignment.json lacks init_candidates).")
-        missing.append("initial candidates")
+        sx.missing.append("initial candidates")
 
-    # timings
+
+def _timings_section(sx: _Sections, log: dict[str, Any]) -> None:
+    doc = sx.doc
     doc.h(2, "Stage wall times")
     st_log = log.get("stages") if isinstance(log.get("stages"), dict) else {}
     if st_log:
@@ -269,15 +337,18 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         doc.table(["stage", "status", "wall time (s)", "error"], rows)
         failed = [n for n, r in st_log.items() if isinstance(r, dict) and r.get("status") == "failed"]
         if failed:
-            missing.extend(f"stage '{n}' failed" for n in failed)
+            sx.missing.extend(f"stage '{n}' failed" for n in failed)
         png = plots.stage_times_figure(times)
         if png:
-            _figure(doc, files_dir, run.root, "stage_times.png", png, "Wall time of each stage")
+            sx.figure("stage_times.png", png, "Wall time of each stage")
     else:
         doc.p("run.json has no stage records.")
-        missing.append("stage timings (run.json)")
+        sx.missing.append("stage timings (run.json)")
 
-    # which run produced each file
+
+def _provenance_section(sx: _Sections, log: dict[str, Any]) -> None:
+    """Which run produced each file."""
+    doc = sx.doc
     rows = provenance_rows(log)
     if rows:
         doc.h(2, "Which run produced each file")
@@ -286,7 +357,10 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
               "or confirm are moved into `.stale/` when it ends.")
         doc.table(["file", "stage", "produced by run", "sha256"], rows)
 
-    # curves
+
+def _history_section(sx: _Sections, align: AlignmentDoc | None) -> None:
+    """The coarse and fine optimisation curves."""
+    doc = sx.doc
     doc.h(2, "Coarse and fine optimisation")
     hist = align.history if align is not None else {}
     hist = {k: v for k, v in hist.items() if isinstance(v, dict)}
@@ -294,14 +368,16 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     if png:
         doc.p("Recorded: " + "; ".join(f"{k}: {', '.join(plots.history_keys_present(v)) or 'nothing usable'}"
                                         for k, v in hist.items()) + ".")
-        _figure(doc, files_dir, run.root, "history.png", png, "Loss and Sim(3) parameters against step")
+        sx.figure("history.png", png, "Loss and Sim(3) parameters against step")
     else:
         doc.p("No optimisation history in alignment.json (the coarse and fine stages did not run or recorded none).")
-        missing.append("coarse/fine optimisation history")
+        sx.missing.append("coarse/fine optimisation history")
 
-    # Table 1
+
+def _accuracy_section(sx: _Sections, mstages: dict[str, Any]) -> None:
+    """The paper's Table 1 for this run, with per-image error histograms."""
+    doc = sx.doc
     doc.h(2, "Accuracy (the paper's Table 1 for this run)")
-    mstages = (metrics or {}).get("stages") or {}
     if mstages:
         rows, per_image = [], {}
         for st in ordered_stages(mstages):
@@ -316,13 +392,15 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
               "(2D: projection of the aligned BIM point; 3D: back-projection of the annotated pixel, in cm).")
         png = plots.error_histograms_figure(per_image)
         if png:
-            _figure(doc, files_dir, run.root, "error_histograms.png", png, "Per-image RMSE per stage")
+            sx.figure("error_histograms.png", png, "Per-image RMSE per stage")
     else:
         doc.p("metrics.json missing: no correspondences were given, so accuracy is not measured "
               "(run `bim-align evaluate --run DIR --correspondences FILE`).")
-        missing.append("metrics.json (accuracy)")
+        sx.missing.append("metrics.json (accuracy)")
 
-    # overlays
+
+def _overlays_section(sx: _Sections, cfg: EvaluateConfig, overlays: bool) -> OverlayResult:
+    doc, run = sx.doc, sx.run
     doc.h(2, "Overlays")
     ov = write_overlays(run.root, cfg) if overlays else OverlayResult(missing=["overlays not requested"])
     if ov.contact_sheet:
@@ -334,12 +412,14 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     if ov.missing:
         doc.bullets(ov.missing[:20])
         if not ov.stages:
-            missing.append("overlays")
+            sx.missing.append("overlays")
+    return ov
 
-    # verdict up front
+
+def _summary(align: AlignmentDoc | None, fin: float | None, progress: dict[str, Any], missing: list[str]) -> Doc:
+    """The verdict that goes up front: stages with a result, the final error, element counts, what is missing."""
     head = Doc()
     head.h(2, "Summary")
-    fin = _stat(((mstages.get("fine") or {}).get("rmse_px") if isinstance(mstages.get("fine"), dict) else None), "mean")
     lines = []
     if align is not None and align.stage_entries:
         lines.append("stages with a result: " + ", ".join(ordered_stages(align.stage_entries)))
@@ -349,27 +429,10 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         lines.append("elements: " + ", ".join(f"{n} {s}" for s, n in progress["counts"].items() if n))
     lines.append("complete: nothing missing" if not missing else "missing: " + "; ".join(missing))
     head.bullets(lines)
-    doc.blocks[summary_at:summary_at] = head.blocks + prog.blocks
+    return head
 
-    title = f"BIM-Align report: {run.root.name}"
-    with atomic_file(run.report_md) as tmp:
-        tmp.write_text(doc.markdown())
-    with atomic_file(run.report_html) as tmp:
-        tmp.write_text(doc.html(title))
-    art = ReportArtifact(run_dir=str(run.root), overlays=[p for ps in ov.stages.values() for p in ps])
-    art.add_file("report_md", run.report_md)
-    art.add_file("report_html", run.report_html)
-    if ov.contact_sheet:
-        art.add_file("contact_sheet", run.root / ov.contact_sheet)
-    for p in sorted(files_dir / name for name in REPORT_PLOTS):
-        if p.is_file():
-            art.files[f"plot_{p.stem}"] = FileRef.of(p, run.root)
-    if run.aligned_bim_ply.is_file():
-        art.add_file("aligned_bim_ply", run.aligned_bim_ply)
-    art.summary = {"missing": missing, "stages": list(ov.stages), "overlay_views": ov.views,
-                   "n_overlays": len(art.overlays), "fine_rmse_px_mean": fin, "progress": progress}
-    art.wall_s = time.perf_counter() - t0
-    return art
+
+# --- helpers ----------------------------------------------------------------------------------------
 
 
 def provenance_rows(log: dict[str, Any]) -> list[list[str]]:
