@@ -166,6 +166,31 @@ class Camera:
         return Camera(self.name, K, self.cam_from_world.copy(), self.width, self.height, "PINHOLE",
                       [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
 
+    def pinhole_cover(self, max_growth: float = 1.5) -> Camera:
+        """A pinhole camera of the same focal lengths whose image holds every ray of the photo.
+
+        Barrel distortion puts the photo's border beyond the pinhole image of ``K``; this camera
+        extends that image (same pixels of ``K`` shifted by ``K_cover - K`` in the principal
+        point) to the photo's border rays, by at most ``max_growth`` times the size (fisheye).
+        Without distortion it is ``pinhole()``.
+        """
+        if not self.has_distortion:
+            return self.pinhole()
+        W, H = self.width, self.height
+        t = np.linspace(0.0, 1.0, 65)
+        border = np.concatenate([np.c_[t * W, np.zeros_like(t)], np.c_[t * W, np.full_like(t, H)],
+                                 np.c_[np.zeros_like(t), t * H], np.c_[np.full_like(t, W), t * H]])
+        q = self.undistort_points(border)
+        q = q[np.isfinite(q).all(axis=1)]
+        grow = (max_growth - 1.0) / 2.0
+        lo = np.maximum(np.floor(np.minimum(q.min(axis=0), 0.0)), [-grow * W, -grow * H]) if len(q) else np.zeros(2)
+        hi = np.minimum(np.ceil(np.maximum(q.max(axis=0), [W, H])), [(1 + grow) * W, (1 + grow) * H]) if len(q) \
+            else np.array([W, H], float)
+        K = self.K.copy()
+        K[:2, 2] -= lo
+        return Camera(self.name, K, self.cam_from_world.copy(), int(hi[0] - lo[0]), int(hi[1] - lo[1]), "PINHOLE",
+                      [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+
     def scaled(self, factor: float) -> Camera:
         """The same camera for an image resized by ``factor`` (pixel-centre convention kept)."""
         K = self.K.copy()

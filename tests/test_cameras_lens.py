@@ -161,3 +161,21 @@ def test_resampling_maps_match_the_lens_at_every_pixel(model):
         inside = np.isfinite(exact).all(1) & (exact > -1).all(1) & (exact < [W + 1, H + 1]).all(1)
         assert inside.mean() > 0.8
         assert np.abs(got[inside] - exact[inside]).max() < 0.02
+
+
+@pytest.mark.parametrize("model", ["OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE", "PINHOLE"])
+def test_pinhole_cover_holds_every_ray_of_the_photo(model):
+    cam = lens_camera(model, EXTRA[model])
+    cover = cam.pinhole_cover()
+    assert cover.model == "PINHOLE" and cover.width >= W and cover.height >= H
+    assert cover.width <= 1.5 * W and cover.height <= 1.5 * H
+    rng = np.random.default_rng(2)
+    pix = np.r_[rng.uniform([0, 0], [W, H], (300, 2)), [[0, 0], [W, 0], [0, H], [W, H]]]
+    o, d = cam.rays_photo(pix)
+    uv, _ = cover.project(o + d)
+    assert (uv >= -1e-6).all() and (uv[:, 0] <= cover.width + 1e-6).all() and (uv[:, 1] <= cover.height + 1e-6).all()
+    # the cover's pixels are the pinhole pixels of K, shifted
+    shift = cover.K[:2, 2] - cam.K[:2, 2]
+    assert np.allclose(uv - shift, cam.undistort_points(pix), atol=1e-6)
+    if model == "PINHOLE":
+        assert (cover.width, cover.height) == (W, H)

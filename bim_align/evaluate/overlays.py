@@ -98,13 +98,20 @@ class StageOverlay:
 
 def overlay_view(photo: np.ndarray, cam: Camera, edges_world: np.ndarray, depth: DepthBuffer,
                  cfg: EvaluateConfig, color: tuple[int, int, int] = (255, 110, 0)) -> StageOverlay:
-    """Draw the visible edges (already in the camera's world frame) over one photo."""
-    zbuf = depth.zdepth(cam)
-    drawing = visible_edges(edges_world, cam, zbuf, occlusion_tolerance=cfg.occlusion_tolerance,
+    """Draw the visible edges (already in the camera's world frame) over one photo.
+
+    Hidden lines are removed in a pinhole image that holds every ray of the photo
+    (``Camera.pinhole_cover``: with barrel distortion the photo sees past the pinhole image of its
+    ``K``); the visible runs are then drawn through the lens model onto the photo.
+    """
+    view = cam.pinhole_cover()
+    zbuf = depth.zdepth(view)
+    drawing = visible_edges(edges_world, view, zbuf, occlusion_tolerance=cfg.occlusion_tolerance,
                             window_px=cfg.occlusion_window_px, min_run_px=cfg.min_run_px)
+    shift = view.K[:2, 2] - cam.K[:2, 2]  # cover pixels -> pinhole pixels of cam.K
     # Line width follows the image size so overlays read the same on 320 px and 4000 px photos.
     thickness = max(1, round(cfg.line_px * max(cam.width, cam.height) / 1000))
-    img = draw_polylines(photo, drawing.polylines, cam, color=color, thickness=thickness)
+    img = draw_polylines(photo, [pl - shift for pl in drawing.polylines], cam, color=color, thickness=thickness)
     return StageOverlay(img, float(np.isfinite(zbuf).mean()), len(drawing.polylines))
 
 
