@@ -103,3 +103,46 @@ def test_a_second_camera_of_another_size_is_registered(gps_survey, tmp_path: Pat
     assert sorted(c["images"] for c in cams) == [6, 18] and recon.summary["georef"] is None
     model = read_sparse_model(run.sfm_dir)
     assert {(model.cameras[n].width, model.cameras[n].height) for n in small} == {(240, 180)}
+
+
+def test_gps_fixes_of_an_mcap_log_make_the_frame_metric(gps_survey, tmp_path: Path):
+    """The same photos in a Foxglove MCAP log (1 Hz, no GPS in EXIF) with LocationFix at 2 Hz."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+    from mcap_protobuf.writer import Writer
+
+    from bim_align.io.mcap import ingest_mcap
+
+    survey, truth = gps_survey
+    names = sorted(truth)
+    rng = np.random.default_rng(1)
+    t0 = 1_700_000_000
+    log = tmp_path / "flight.mcap"
+    with open(log, "wb") as f:
+        w = Writer(f)
+        for i, n in enumerate(names):
+            data = insert_exif((survey.images_dir / n).read_bytes(), exif_bytes(make="Synth"))  # GPS stripped
+            img = CompressedImage(format="jpeg", data=data, frame_id="cam")
+            img.timestamp.seconds = t0 + i
+            w.write_message("/cam", img, log_time=(t0 + i) * 10**9)
+            nxt = truth[names[min(i + 1, len(names) - 1)]]
+            for half, enu in ((0, truth[n]), (1, 0.5 * (truth[n] + nxt))):
+                lat, lon, alt = enu_to_geodetic(enu + rng.normal(0, GPS_NOISE_M, 3), ORIGIN)[0]
+                fix = LocationFix(latitude=lat, longitude=lon, altitude=alt, frame_id="gps")
+                fix.timestamp.seconds, fix.timestamp.nanos = t0 + i, 500_000_000 * half
+                w.write_message("/gps", fix, log_time=(t0 + i) * 10**9 + half * 500_000_000)
+        w.finish()
+    run = RunFolder(tmp_path / "run")
+    art = ingest_mcap(log, run.root / "images", run.root)
+    cfg = preset("quick").sfm.model_copy(update={"gps_accuracy_m": 1.5})
+    recon = run_sfm(art, cfg, run)
+    geo = recon.summary["georef"]
+    assert recon.registered == 24 and geo["registered"] and geo["source"] == "mcap", geo
+    assert recon.summary["gps"] == {"source": "mcap", "images": 24, "priors_written": 24}
+    model = read_sparse_model(run.sfm_dir)
+    got = np.array([model.cameras[f"{i:05d}.jpg"].center for i in range(len(names))])
+    want = np.array([truth[n] for n in names])
+    T = umeyama(got, want)
+    s = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    print(f"mcap georef: scale {s:.4f}, tilt {np.degrees(np.arccos(np.clip(T[2, 2] / s, -1, 1))):.2f} deg, {geo}")
+    assert abs(s - 1.0) < 0.02 and T[2, 2] / s > np.cos(np.radians(1.0))

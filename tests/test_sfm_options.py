@@ -13,7 +13,14 @@ from bim_align.artifacts import ImageRecord, SurveyArtifact
 from bim_align.io.exif import GpsPosition, exif_bytes, insert_exif, read_exif
 from bim_align.reconstruct.config import SfmConfig
 from bim_align.reconstruct.pairs import bag_of_words, retrieval_pairs, sequence_pairs, write_pair_list
-from bim_align.reconstruct.sfm import _extract, _write_pose_priors, camera_groups, choose_matcher
+from bim_align.reconstruct.sfm import (
+    _extract,
+    _threads,
+    _write_pose_priors,
+    camera_groups,
+    choose_matcher,
+    extraction_plan,
+)
 
 
 def _textured(w: int, h: int, seed: int) -> np.ndarray:
@@ -103,7 +110,19 @@ def test_focal_prior_from_our_exif_where_colmap_finds_none(tmp_path: Path):
     groups = camera_groups(survey, {r.name: read_exif(img / r.name) for r in recs})
     cams = _extract(tmp_path / "db.db", img, groups, SfmConfig(max_num_features=300), gpu=False)
     assert cams == [{"camera_id": 1, "key": "unknown-300.0px-320x240", "images": 3, "focal_px": 300.0,
-                     "focal_source": "exif"}]
+                     "focal_source": "exif", "sift_first_octave": -1, "extraction_threads": _threads(SfmConfig())}]
+
+
+def test_extraction_plan_bounds_sift_memory():
+    cfg = SfmConfig(num_threads=16)
+    assert extraction_plan((320, 240), cfg, gpu=False) == (-1, 16)  # small: upsampled, all threads
+    # Herz-Jesu's 3072x2048: no upsampling (a 6144x4096 first octave is 1.8 GB per thread), 4 threads in 2 GB.
+    assert extraction_plan((3072, 2048), cfg, gpu=False) == (0, 4)
+    # 20 MP is worked at max_image_size 3200 (6.8 MP): the same bound.
+    assert extraction_plan((5472, 3648), cfg, gpu=False) == (0, 4)
+    assert extraction_plan((5472, 3648), cfg.model_copy(update={"extraction_memory_gb": 0.1}), gpu=False)[1] == 1
+    assert extraction_plan((5472, 3648), cfg, gpu=True) == (0, 16)  # the GPU holds its own scale space
+    assert extraction_plan((1600, 1200), cfg, gpu=False)[0] == -1
 
 
 def test_matcher_choice_has_no_cliff():

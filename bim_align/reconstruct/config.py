@@ -39,6 +39,12 @@ class SfmConfig(StageConfig):
     """SIFT extraction downscales larger images to this size (pixels, longest side)."""
     max_num_features: int = Field(8192, ge=100)
     """SIFT features kept per image."""
+    upsample_max_image_size: int = Field(1600, ge=0)
+    """SIFT upsamples a photo first (COLMAP's first_octave=-1) only when its working long side is at
+    most this; a larger one has features enough without, at a quarter of the memory and time."""
+    extraction_memory_gb: float = Field(2.0, gt=0)
+    """Memory SIFT extraction may use on the CPU: fewer threads than cores when one thread's
+    scale space (about 70 bytes per pixel of its first octave) would not fit."""
     min_registered_fraction: float = Field(0.5, ge=0, le=1)
     """SfM registering fewer than this fraction of usable images is an error."""
     num_threads: int = Field(-1, ge=-1)

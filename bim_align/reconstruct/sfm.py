@@ -57,6 +57,8 @@ class CameraGroup:
     names: list[str]
     focal_px: float | None
     """Our EXIF focal length (pixels), used where COLMAP's own reading finds none."""
+    size: tuple[int, int] = (0, 0)
+    """(width, height) of its photos."""
 
 
 def camera_groups(survey: SurveyArtifact, exif: dict[str, ExifInfo], single_camera: bool = False) -> list[CameraGroup]:
@@ -72,7 +74,7 @@ def camera_groups(survey: SurveyArtifact, exif: dict[str, ExifInfo], single_came
         camera = None if single_camera or e is None else e.camera
         f_key = "" if single_camera or not focal else f"-{focal:.1f}px"
         key = f"{camera or 'unknown'}{f_key}-{r.width}x{r.height}"
-        g = groups.setdefault(key, CameraGroup(key, [], focal))
+        g = groups.setdefault(key, CameraGroup(key, [], focal, (r.width, r.height)))
         g.names.append(r.name)
     return sorted(groups.values(), key=lambda g: (-len(g.names), g.key))
 
@@ -118,15 +120,37 @@ def _use_gpu(cfg: SfmConfig) -> bool:
     return cfg.device == "cuda" or (cfg.device == "auto" and bool(pycolmap.has_cuda))
 
 
+SIFT_BYTES_PER_PIXEL = 70
+"""CPU SIFT's scale space per pixel of its first octave (float32 Gaussians, DoGs, gradients: about 17 planes)."""
+
+
+def extraction_plan(size: tuple[int, int], cfg: SfmConfig, gpu: bool) -> tuple[int, int]:
+    """(SIFT first octave, extraction threads) for photos of ``size`` (width, height).
+
+    Upsampling (octave -1) only for small working images; on the CPU as many threads as cores
+    while their scale spaces fit ``cfg.extraction_memory_gb``.
+    """
+    long_side = min(max(size), cfg.max_image_size)
+    octave = -1 if long_side <= cfg.upsample_max_image_size else 0
+    threads = _threads(cfg)
+    if not gpu:
+        scale = long_side / max(max(size), 1)
+        per_thread = SIFT_BYTES_PER_PIXEL * size[0] * size[1] * scale ** 2 * (4.0 if octave < 0 else 1.0)
+        threads = max(1, min(threads, int(cfg.extraction_memory_gb * 1e9 // per_thread)))
+    return octave, threads
+
+
 def _extract(db: Path, image_dir: Path, groups: list[CameraGroup], cfg: SfmConfig, gpu: bool) -> list[dict]:
     """One extraction per camera group (one COLMAP camera each); the cameras' focal priors filled in."""
     import pycolmap
 
-    extraction = pycolmap.FeatureExtractionOptions(num_threads=_threads(cfg), max_image_size=cfg.max_image_size,
-                                                   use_gpu=gpu)
-    extraction.sift.max_num_features = cfg.max_num_features
     device = pycolmap.Device.cuda if gpu else pycolmap.Device.cpu
     for g in groups:
+        octave, threads = extraction_plan(g.size, cfg, gpu)
+        extraction = pycolmap.FeatureExtractionOptions(num_threads=threads, max_image_size=cfg.max_image_size,
+                                                       use_gpu=gpu)
+        extraction.sift.max_num_features = cfg.max_num_features
+        extraction.sift.first_octave = octave
         reader = pycolmap.ImageReaderOptions(camera_model=cfg.camera_model,
                                              default_focal_length_factor=cfg.default_focal_length_factor)
         pycolmap.extract_features(str(db), str(image_dir), image_names=g.names, camera_mode=pycolmap.CameraMode.SINGLE,
@@ -146,8 +170,10 @@ def _extract(db: Path, image_dir: Path, groups: list[CameraGroup], cfg: SfmConfi
                 cam.has_prior_focal_length = True
                 database.update_camera(cam)
                 source = "exif"
+            octave, threads = extraction_plan(g.size, cfg, gpu)
             out.append({"camera_id": int(cam.camera_id), "key": g.key, "images": len(g.names),
-                        "focal_px": round(float(cam.mean_focal_length()), 2), "focal_source": source})
+                        "focal_px": round(float(cam.mean_focal_length()), 2), "focal_source": source,
+                        "sift_first_octave": octave, "extraction_threads": threads})
     finally:
         database.close()
     return out
