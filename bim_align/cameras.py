@@ -293,6 +293,20 @@ def _cached_maps(kind: str, cam: Camera, target: Camera) -> tuple[np.ndarray, np
     return maps
 
 
+def photo_grid_pinhole(cam: Camera) -> np.ndarray:
+    """[H*W,2] pinhole pixels of ``cam.K`` of every photo pixel centre (row-major), NaN outside the lens field.
+
+    From the cached resampling maps (within 0.02 px of ``undistort_points``, 16x fewer lens
+    evaluations): the mask stages cast one ray per photo pixel of every view.
+    """
+    if not cam.has_distortion:
+        return _grid(cam.width, cam.height)
+    mx, my = _cached_maps("distort", cam, cam.pinhole())
+    g = np.stack([mx.ravel(), my.ravel()], axis=1).astype(np.float64) + 0.5
+    g[g[:, 0] < -1e5] = np.nan
+    return g
+
+
 def _remap(a: np.ndarray, maps: tuple[np.ndarray, np.ndarray], nearest: bool, replicate: bool) -> np.ndarray:
     src = a.astype(np.uint8) if a.dtype == bool else a
     out = cv2.remap(src, maps[0], maps[1], cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,

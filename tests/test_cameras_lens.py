@@ -179,3 +179,14 @@ def test_pinhole_cover_holds_every_ray_of_the_photo(model):
     assert np.allclose(uv - shift, cam.undistort_points(pix), atol=1e-6)
     if model == "PINHOLE":
         assert (cover.width, cover.height) == (W, H)
+
+
+def test_photo_grid_in_the_pinhole_image_is_the_lens_at_every_pixel():
+    from bim_align.cameras import _grid, photo_grid_pinhole
+
+    cam = lens_camera("OPENCV", EXTRA["OPENCV"])
+    g = photo_grid_pinhole(cam)
+    assert g.shape == (W * H, 2)
+    assert np.abs(g - cam.undistort_points(_grid(W, H))).max() < 0.02
+    pin = cam.pinhole()
+    assert np.array_equal(photo_grid_pinhole(pin), _grid(W, H))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bim_align.cameras import Camera, _grid, distort_image
+from bim_align.cameras import Camera, distort_image, photo_grid_pinhole
 
 
 def pinhole_pixels(uv: np.ndarray, cam: Camera) -> np.ndarray:
@@ -20,7 +20,7 @@ def pinhole_pixels(uv: np.ndarray, cam: Camera) -> np.ndarray:
 
 def photo_grid(cam: Camera) -> np.ndarray:
     """[H*W,2] pinhole pixel positions of the photo's pixel centres (row-major)."""
-    return cam.undistort_points(_grid(cam.width, cam.height))
+    return photo_grid_pinhole(cam)
 
 
 def pinhole_to_photo(a: np.ndarray, cam: Camera, nearest: bool = True) -> np.ndarray:
