@@ -190,3 +190,22 @@ def test_photo_grid_in_the_pinhole_image_is_the_lens_at_every_pixel():
     assert np.abs(g - cam.undistort_points(_grid(W, H))).max() < 0.02
     pin = cam.pinhole()
     assert np.array_equal(photo_grid_pinhole(pin), _grid(W, H))
+
+
+def test_mvs_views_are_undistorted_pinhole_images_at_mvs_size():
+    """reconstruct.mvs.load_view: a photo (also one decoded at half size) becomes the pinhole image at MVS size."""
+    from bim_align.reconstruct.config import DenseConfig
+    from bim_align.reconstruct.mvs import load_view
+
+    cam = lens_camera("OPENCV", [-0.15, 0.0, 0.0, 0.0])
+    ray = np.array([[0.4, 0.3, 1.0]])
+    dot = cam.project_photo(ray)[0][0]
+    img = np.zeros((H, W, 3), np.uint8)
+    cv2.circle(img, (int(dot[0]), int(dot[1])), 4, (255, 255, 255), -1)
+    for photo in (img, cv2.resize(img, (W // 2, H // 2), interpolation=cv2.INTER_AREA)):
+        view = load_view(photo, cam, DenseConfig(max_image_size=160), (1.0, 10.0))
+        assert view.camera.model == "PINHOLE" and (view.camera.width, view.camera.height) == (160, 120)
+        v, u = np.nonzero(view.rgb[..., 0] > 100)
+        expect = (view.camera.K @ ray[0])[:2]
+        assert np.hypot(u.mean() + 0.5 - expect[0], v.mean() + 0.5 - expect[1]) < 0.75
+    assert np.hypot(*(dot / 4 - (cam.K @ ray[0])[:2] / 4)) > 2  # the lens moved the dot (at MVS size)
