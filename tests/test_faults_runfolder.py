@@ -153,12 +153,11 @@ def _reconstruction(folder: Path, shift: float = 0.0):
 def _stub_colmap_and_mvs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, depth_names: list[list[str]]) -> None:
     """COLMAP's extraction/matching/mapping and the torch MVS replaced by instant stand-ins that write
     what they would (a database, models/0, dense.ply and depth maps); call k writes depth_names[k]."""
-    import pycolmap
-
     calls = {"map": 0, "mvs": 0}
 
     def extract(db, *a, **k):
         Path(db).write_bytes(b"sqlite")
+        return []
 
     def fake_map(db, image_dir, out, cfg):
         (out / "0").mkdir(parents=True, exist_ok=True)
@@ -175,8 +174,8 @@ def _stub_colmap_and_mvs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, depth_
             np.save(out / "depth" / f"{Path(n).stem}.npy", np.ones((240, 320), np.float32))
         return len(pts), {}
 
-    monkeypatch.setattr(pycolmap, "extract_features", extract)
-    monkeypatch.setattr(sfm_mod, "_match", lambda db, n, cfg: "exhaustive")
+    monkeypatch.setattr(sfm_mod, "_extract", extract)
+    monkeypatch.setattr(sfm_mod, "_match", lambda *a, **k: {"matcher": "exhaustive"})
     monkeypatch.setattr(sfm_mod, "_map", fake_map)
     monkeypatch.setattr(dense_mod, "_torch_mvs", fake_mvs)
 
