@@ -131,6 +131,9 @@ class SurveyImages(Mapping[str, np.ndarray]):
         self.decoded += 1
         return np.ascontiguousarray(rgb[..., ::-1])
 
+    def __contains__(self, name: object) -> bool:
+        return name in self.names  # Mapping's default would decode the photo to answer
+
     def __iter__(self) -> Iterator[str]:
         return iter(self.names)
 
