@@ -146,3 +146,16 @@ def test_gps_fixes_of_an_mcap_log_make_the_frame_metric(gps_survey, tmp_path: Pa
     s = float(np.cbrt(np.linalg.det(T[:3, :3])))
     print(f"mcap georef: scale {s:.4f}, tilt {np.degrees(np.arccos(np.clip(T[2, 2] / s, -1, 1))):.2f} deg, {geo}")
     assert abs(s - 1.0) < 0.02 and T[2, 2] / s > np.cos(np.radians(1.0))
+
+
+def test_sequential_matching_with_retrieval_registers_the_orbit(gps_survey, tmp_path: Path):
+    """The large-survey path on the small orbit: 2 successors (+2^k) and 3 retrieved photos per photo."""
+    survey, _ = gps_survey
+    run = RunFolder(tmp_path / "run")
+    cfg = preset("quick").sfm.model_copy(update={"matcher": "sequential", "sequential_overlap": 2,
+                                                 "retrieval_neighbors": 3, "georeference": False})
+    recon = run_sfm(scan_survey(survey.images_dir, run.root), cfg, run)
+    assert recon.summary["matcher"] == "sequential"
+    assert recon.summary["pairs"] < 24 * 23 // 2 // 2  # under half of the exhaustive pairs
+    assert recon.registered == recon.total == 24, recon.unregistered
+    assert recon.mean_reprojection_error_px < 1.0
