@@ -90,6 +90,6 @@ def test_no_other_module_parses_alignment_json():
                     and "alignment" in ast.unparse(node).lower():
                 offenders.append(f"{p.relative_to(ROOT)}:{node.lineno}")
             if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) in (
-                    "_read_json", "_read") and "alignment" in ast.unparse(node).lower():
+                    "_read_json", "_read", "read_marker") and "alignment" in ast.unparse(node).lower():
                 offenders.append(f"{p.relative_to(ROOT)}:{node.lineno}")
     assert offenders == []
