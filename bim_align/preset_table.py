@@ -102,8 +102,8 @@ def presets_markdown() -> str:
            ("`quick`: CI and the demo on two CPU cores. `default`: a laptop or one GPU. `paper`: the paper's "
             "numbers (P, K, iterations, learning rates, masks); the terms beyond the paper listed in the second "
             "part are on in it too unless its column says otherwise. "
-            f"{len(differing)} of {len(first)} settings differ between the presets; every other one has the "
-            "same value in all three (see the docstrings in each stage's `config.py`)."), "",
+            f"{len(differing)} settings differ between the presets; every other one has the same value in "
+            "all three (see the docstrings in each stage's `config.py`)."), "",
            "## What differs between the presets, per stage", ""]
     sections: dict[str, list[str]] = {}
     for p in differing:
