@@ -5,10 +5,12 @@ it). Photos are grouped into cameras by EXIF make, model, focal length and size 
 camera per group, so a second camera's photos are kept, not dropped); COLMAP reads the EXIF
 focal length itself, and our own EXIF reading (or ``default_focal_length_factor``) stands in
 where it finds none. GPS positions (EXIF, or the MCAP log's fixes) become pose priors in the
-database. Extraction and matching use every core, and the GPU when pycolmap has CUDA. Matching
-is exhaustive for small surveys; beyond ``exhaustive_max_images`` it is spatial when most photos
-have GPS, else sequential with quadratic overlap and retrieval loop closure (``pairs.py``): the
-pairs grow as N log N, with no cliff where flight lines meet. After mapping (incremental or
+database. Extraction and matching use every core (CPU SIFT: as many threads as
+``extraction_memory_gb`` holds, no upsampling of photos larger than ``upsample_max_image_size``)
+and the GPU when pycolmap has CUDA. Matching is exhaustive for small surveys; beyond
+``exhaustive_max_images`` it is spatial when most photos have GPS, else sequential with
+quadratic overlap and retrieval loop closure (``pairs.py``): the pairs grow as N log N, with no
+cliff where flight lines meet. After mapping (incremental or
 global; the largest model kept), a survey with GPS is registered to metric, gravity-aligned ENU
 coordinates (``georef.py``) and the registration written to ``sfm/georef.json``. The model goes
 to ``OUT/sfm/`` (``atomic_dir``: only its own files are replaced, only after success), so a failed
