@@ -158,3 +158,17 @@ def test_retrieval_finds_the_loop_closure_the_sequence_misses(tmp_path: Path):
     n = write_pair_list(tmp_path / "pairs.txt", [f"{i}.jpg" for i in range(14)], pairs | sequence_pairs(14, 2))
     lines = (tmp_path / "pairs.txt").read_text().splitlines()
     assert len(lines) == n and "0.jpg 12.jpg" in lines and "0.jpg 1.jpg" in lines
+
+
+def test_cuda_asked_without_a_cuda_pycolmap_is_an_input_error(monkeypatch: pytest.MonkeyPatch):
+    import pycolmap
+
+    from bim_align.errors import InputError
+    from bim_align.reconstruct.sfm import _use_gpu
+
+    monkeypatch.setattr(pycolmap, "has_cuda", False)
+    with pytest.raises(InputError, match="sfm.device is 'cuda'"):
+        _use_gpu(SfmConfig(device="cuda"))
+    assert _use_gpu(SfmConfig()) is False
+    monkeypatch.setattr(pycolmap, "has_cuda", True)
+    assert _use_gpu(SfmConfig()) is True and _use_gpu(SfmConfig(device="cpu")) is False
