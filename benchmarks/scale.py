@@ -50,7 +50,7 @@ def tree_rss(proc: Any) -> int:
 
 
 def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[str, Any]:
-    """Run ``cmd``; wall time, peak tree RSS overall and per finished task (in log order)."""
+    """Run ``cmd``; wall time, peak tree RSS overall and per finished task (in log order), the RSS timeline."""
     import psutil
 
     t0 = time.perf_counter()
@@ -58,6 +58,7 @@ def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[st
     proc = psutil.Process(child.pid)
     state = {"window": 0, "peak": 0}
     stages: list[dict[str, Any]] = []
+    timeline: list[tuple[float, int]] = []
     lock = threading.Lock()
 
     def sample() -> None:
@@ -66,6 +67,7 @@ def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[st
             with lock:
                 state["window"] = max(state["window"], r)
                 state["peak"] = max(state["peak"], r)
+                timeline.append((time.time(), r))
             time.sleep(0.2)
 
     th = threading.Thread(target=sample, daemon=True)
@@ -85,7 +87,34 @@ def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[st
                 t_last = now
     rc = child.wait()
     th.join(timeout=2)
-    return {"rc": rc, "wall_s": time.perf_counter() - t0, "peak_rss": state["peak"], "tasks": stages}
+    return {"rc": rc, "wall_s": time.perf_counter() - t0, "peak_rss": state["peak"], "tasks": stages,
+            "timeline": timeline}
+
+
+_LOG_FINISHED = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) INFO\s+prefect\.task_runs: Finished in state")
+
+
+def stage_peaks_from_run_log(run_log: Path, stage_names: list[str], timeline: list[tuple[float, int]]
+                             ) -> dict[str, int] | None:
+    """Peak RSS per stage from the run folder's ``log.txt`` (its task-finished times) and the RSS timeline.
+
+    For when the run's console output does not reach the pipe: the k-th finished task is the k-th
+    stage record of ``run.json`` (stages run one after another); None when the counts differ.
+    """
+    from datetime import datetime
+
+    if not run_log.is_file():
+        return None
+    ends = [datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+            for line in run_log.read_text(errors="replace").splitlines() if (m := _LOG_FINISHED.match(line))]
+    if len(ends) != len(stage_names) or not timeline:
+        return None
+    out: dict[str, int] = {}
+    start = timeline[0][0] - 1.0
+    for name, end in zip(stage_names, ends):
+        out[name] = max((r for t, r in timeline if start < t <= end + 0.2), default=0)
+        start = end
+    return out
 
 
 def upscale_survey(src: Path, dst: Path, width: int, height: int, quality: int = 90) -> int:
@@ -161,13 +190,17 @@ def measure(label: str, n: int, sdir: Path, images: Path, work: Path, args: argp
     peaks: dict[str, int] = {}
     for t in m["tasks"]:  # a mapped task finishes many times: its peak is the largest
         peaks[t["task"]] = max(peaks.get(t["task"], 0), t["peak_rss"])
+    recs = rec.get("stages") or {}
+    by_log = None if peaks else stage_peaks_from_run_log(out / "log.txt", list(recs), m["timeline"])
     stages: dict[str, dict[str, Any]] = {}
-    for k, st in (rec.get("stages") or {}).items():
+    for k, st in recs.items():
         task = next((t for t in peaks if t == k), None) or next((t for t in peaks if k in t), None)
+        peak = peaks[task] if task else (by_log or {}).get(k)
         stages[k] = {"wall_s": st.get("wall_s"), "status": st.get("status"),
-                     "peak_rss_gb": peaks[task] / 1e9 if task else None}
+                     "peak_rss_gb": peak / 1e9 if peak is not None else None}
     res = {"label": label, "n": n, "images": str(images), "rc": m["rc"], "status": rec.get("status"),
-           "wall_s": m["wall_s"], "peak_rss_gb": m["peak_rss"] / 1e9, "stages": stages, "tasks": m["tasks"]}
+           "wall_s": m["wall_s"], "peak_rss_gb": m["peak_rss"] / 1e9, "stages": stages, "tasks": m["tasks"],
+           "timeline": m["timeline"][::25]}
     print(f"{label}: rc {m['rc']} status {res['status']} {m['wall_s']:.0f} s, peak RSS {res['peak_rss_gb']:.2f} GB",
           file=sys.stderr)
     return res
