@@ -52,3 +52,14 @@ def bind_ephemeral_api_to_parent() -> bool:
     SubprocessASGIServer._instances.pop(None, None)
     ParentBoundASGIServer()  # registers itself as the instance for "any port"
     return True
+
+
+def ephemeral_api_url() -> str | None:
+    """The URL of this process's running ephemeral API, None when a server is configured or none runs.
+
+    Other processes of the same run (a local Dask cluster's workers) are given it, so their task runs
+    report to this API instead of each starting an ephemeral server of its own."""
+    if get_current_settings().api.url:
+        return None
+    current = SubprocessASGIServer._instances.get(None)
+    return current.api_url if current is not None and current.running else None

@@ -127,3 +127,26 @@ def test_image_batches_keep_order_and_are_never_empty() -> None:
     assert image_batches([], 4) == [[]]
     with pytest.raises(ValueError):
         image_batches(["a"], 0)
+
+
+def test_task_runner_follows_the_service_config(monkeypatch) -> None:
+    from prefect.task_runners import ThreadPoolTaskRunner
+    from prefect_dask import DaskTaskRunner
+
+    import tasks.local_api
+    from bim_align.errors import InputError
+    from tasks.runners import make_task_runner
+
+    monkeypatch.setattr(tasks.local_api, "ephemeral_api_url", lambda: None)  # a configured server
+    thread = make_task_runner(ServiceConfig(thread_workers=3))
+    assert isinstance(thread, ThreadPoolTaskRunner) and thread._max_workers == 3
+    remote = make_task_runner(ServiceConfig(task_runner="dask", dask_address="tcp://dask-scheduler:8786"))
+    assert isinstance(remote, DaskTaskRunner) and remote.address == "tcp://dask-scheduler:8786"
+    local = make_task_runner(ServiceConfig(task_runner="dask", dask_workers=3))
+    assert local.address is None and local.cluster_kwargs["n_workers"] == 3 and "env" not in local.cluster_kwargs
+    # the ephemeral API: local worker processes are pointed at it; a remote cluster cannot reach it
+    monkeypatch.setattr(tasks.local_api, "ephemeral_api_url", lambda: "http://127.0.0.1:8123/api")
+    local = make_task_runner(ServiceConfig(task_runner="dask"))
+    assert local.cluster_kwargs["env"] == {"PREFECT_API_URL": "http://127.0.0.1:8123/api"}
+    with pytest.raises(InputError, match="ephemeral API"):
+        make_task_runner(ServiceConfig(task_runner="dask", dask_address="tcp://dask-scheduler:8786"))
