@@ -55,7 +55,12 @@ def map_states(task: Any, service: ServiceConfig, mapped: dict[str, Sequence[Any
     """``task.map`` over ``mapped`` (equal-length lists) with ``static`` keyword arguments, on the
     runner ``service`` names; waits for every run and returns their final states, in order.
 
-    Call it inside a flow run: the task runs are the flow run's children in the UI."""
+    Call it inside a flow run: the task runs are the flow run's children in the UI. The default
+    (``thread`` with one worker) calls the task once per item in the flow's own thread, as a single
+    stage task was run: its timeout can then interrupt it, which a worker thread's cannot."""
+    if service.task_runner == "thread" and service.thread_workers == 1:
+        n = len(next(iter(mapped.values()), []))
+        return [task(**{k: v[i] for k, v in mapped.items()}, **static, return_state=True) for i in range(n)]
     runner = make_task_runner(service)
     with runner:
         futures = runner.map(task, {**mapped, **{k: unmapped(v) for k, v in static.items()}})

@@ -111,12 +111,12 @@ def test_mapped_priors_stages_on_a_two_worker_dask_cluster_equal_the_sequential_
     index = json.loads((tmp_path / "dask" / "priors" / "index.json").read_text())
     assert len(index) == 3 * N_IMAGES  # concurrent batches lost no entry of the shared index
 
-    # again on the thread runner (two at a time): every batch and the merge come from the cache
-    r2 = flow_fn(str(tmp_path / "dask"), str(survey_dir), {"task_runner": "thread", "thread_workers": 2,
-                                                           "batch_size": 2})
-    assert r2["stage"]["status"] == "cached", r2["stage"]
-    assert r2["stage"]["summary"]["mapped"]["cached_batches"] == 3
-    assert r2["refined_stage"]["status"] == "cached"
+    # again one batch after another (the default) and on a pool of two threads: every batch and the
+    # merge come from the cache, whichever runner made them
+    for threads in (1, 2):
+        r2 = flow_fn(str(tmp_path / "dask"), str(survey_dir), {"thread_workers": threads, "batch_size": 2})
+        assert r2["stage"]["status"] == "cached" and r2["refined_stage"]["status"] == "cached", r2["stage"]
+        assert r2["stage"]["summary"]["mapped"] == {"runner": "thread", "batches": 3, "cached_batches": 3}
     assert np.array_equal(np.load(tmp_path / "dask" / "priors" / "depth" / f"{Path(r['batches'][0][0]).stem}.npy"),
                           np.load(seq.run.root / "priors" / "depth" / f"{Path(r['batches'][0][0]).stem}.npy"))
 
