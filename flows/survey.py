@@ -4,6 +4,8 @@ Stage order: survey -> (validate inputs and model files early) -> sfm -> dense -
 load_bim -> initial -> [icp] -> m0+depth -> coarse -> refined masks -> fine -> aligned BIM ->
 metrics (with correspondences) -> report. A stage whose library function is not part of this
 installation is left out (with everything that depends on it) and named in the result.
+The per-image stages (m0+depth, refined masks) are mapped over batches of images on the task runner
+the config's ``service`` names (``tasks/runners.py``: threads, or a Dask cluster; docs/SCALING.md).
 
 With no Prefect server configured the flow uses Prefect's ephemeral local API; PREFECT_HOME and
 the task result store default to the run folder (``.prefect/``) so a run folder is self-contained
