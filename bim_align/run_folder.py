@@ -252,7 +252,7 @@ class RunFolder:
         previous = _summary_of_run(log)
         if previous is not None:
             log["previous_runs"] = ([*(log.get("previous_runs") or []), previous])[-MAX_PREVIOUS_RUNS:]
-        for stale_key in ("error", "finished", "stale"):
+        for stale_key in ("error", "finished", "stale", "georef"):  # facts of the previous run only
             log.pop(stale_key, None)
         cfg = config.model_dump(mode="json") if hasattr(config, "model_dump") else config
         run_id = uuid.uuid4().hex

@@ -286,7 +286,11 @@ def _run_stages(run: RunFolder, key: str, cfg: Any, dev: str, *, images: str | N
     arts: dict[str, Any] = {"survey": survey}
     recon = dense = building = bim_art = align = priors = None
     if p.wants("sfm"):
-        recon = arts["sfm"] = p.call("sfm", T.sfm_task, survey=survey, cfg=cfg.sfm, run=run)
+        sfm_cfg = cfg.sfm.model_copy(update={"device": "cpu"}) if dev == "cpu" else cfg.sfm
+        recon = arts["sfm"] = p.call("sfm", T.sfm_task, survey=survey, cfg=sfm_cfg, run=run)
+        if recon is not None:
+            # the frame of every later output: metric ENU when GPS registered it (sfm/georef.json), else SfM's own
+            run.note(georef=recon.summary.get("georef") or {"registered": False, "reason": "no GPS in the survey"})
     if recon is not None and p.wants("dense"):
         dense = arts["dense"] = p.call("dense", T.dense_task, survey=survey, recon=recon, cfg=cfg.dense, run=run,
                                        device=dev)

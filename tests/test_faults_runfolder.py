@@ -409,6 +409,7 @@ def test_flow_reruns_keep_foreign_files_and_tell_the_truth(tmp_path: Path, monke
     assert log["status"] == OK and log["run_id"] == r2["run_id"] != r1["run_id"]
     assert {log["files"][f"sfm/{n}.bin"]["run_id"] for n in ("cameras", "images", "points3D")} == {r2["run_id"]}
     assert log["files"]["survey.json"]["run_id"] == r1["run_id"]  # served from cache, produced by run 1
+    assert log["georef"]["registered"] is False and "GPS" in log["georef"]["reason"]  # photos without GPS
     assert sorted(p.name for p in (out / "dense" / "depth").iterdir()) == ["IMG_0000.npy", "IMG_0001.npy"]
 
     # run 3 (another config) fails in SfM: run 2's sfm/dense outputs are set aside, someone's files stay
@@ -420,6 +421,7 @@ def test_flow_reruns_keep_foreign_files_and_tell_the_truth(tmp_path: Path, monke
     log = RunFolder(out).read_log()
     assert log["status"] == FAILED and "no image" in log["error"]
     assert {k: v["status"] for k, v in log["stages"].items()} == {"survey": "cached", "sfm": "failed"}
+    assert "georef" not in log  # run 2's frame is not this run's
     assert not (out / "sfm" / "images.bin").exists() and not (out / "dense" / "dense.ply").exists()
     assert (out / ".stale" / r2["run_id"] / "sfm" / "images.bin").is_file()
     _intact(out, FOREIGN)
