@@ -25,8 +25,6 @@ from bim_align.reconstruct import config as recon_cfg
 from bim_align.scaleout import ServiceConfig
 from bim_align.synthetic import config as synth_cfg
 
-PresetName = Literal["quick", "default", "paper"]
-
 
 class ConfigError(InputError):
     """The config (preset, config file or overrides) is unusable; ``lines`` holds one message per

@@ -57,8 +57,6 @@ def run_summary_markdown(result: dict[str, Any], run_dir: Path) -> str:
     if skipped:
         lines += ["", f"## {len(skipped)} file(s) skipped", ""]
         lines += [f"- `{s['name']}`: {s['reason']}" for s in skipped]
-    if result.get("not_built"):
-        lines += ["", "Stages not available in this installation: " + ", ".join(result["not_built"])]
     report = run_dir / "report.md"
     if report.is_file():
         lines += ["", "---", "", report.read_text()]

@@ -14,7 +14,6 @@ and a re-run over the same inputs is served from cache.
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import time
@@ -42,7 +41,7 @@ from flows.history import FlowProgress, artifact_key, publish_run
 from tasks import stages as T
 from tasks.results import result_storage_for
 from tasks.runners import map_states
-from tasks.runtime import STAGE_TARGETS, record_outputs, retry_delays, stale_outputs
+from tasks.runtime import record_outputs, retry_delays, stale_outputs
 
 STAGE_ORDER = ("survey", "sfm", "dense", "building", "load-bim", "initial-alignment", "icp", "m0-and-depth",
                "coarse-alignment", "refined-masks", "fine-alignment", "aligned-bim", "progress", "metrics", "report")
@@ -53,18 +52,6 @@ DEFAULT_TIMEOUTS_S: dict[str, float] = {
     "initial-alignment": 3600, "icp": 3600, "m0-and-depth": 4 * 3600, "coarse-alignment": 6 * 3600,
     "refined-masks": 4 * 3600, "fine-alignment": 24 * 3600, "aligned-bim": 1800, "progress": 3600, "metrics": 1800, "report": 3600,
 }
-
-
-def stage_available(target: str) -> bool:
-    """True when the library function ``module:function`` exists in this installation."""
-    module_name, _, fn = target.partition(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
-        if e.name and module_name.startswith(e.name):
-            return False
-        raise  # the stage exists but a dependency of it is missing: say so
-    return hasattr(module, fn)
 
 
 def result_storage(run: RunFolder | str | Path) -> Any:
@@ -117,23 +104,13 @@ class _Pipeline:
         self.stop_after = stop_after
         self.storage = result_storage(run)
         self.stages: dict[str, dict[str, Any]] = {}
-        self.not_built: list[str] = []
         self.stopped = False
         self.logger = get_run_logger()
         self.progress: FlowProgress | None = None
 
     def wants(self, name: str) -> bool:
-        """Whether the stage should run: it exists and the run has not stopped before it."""
-        if self.stopped:
-            return False
-        target = STAGE_TARGETS.get(name)
-        if name != "survey" and target and not stage_available(target):
-            self.not_built.append(name)
-            self.logger.warning("stage %s is not available (%s); it and the stages after it are left out",
-                                name, target)
-            self.stopped = True
-            return False
-        return True
+        """Whether the stage should run: the run has not stopped before it (``stop_after``)."""
+        return not self.stopped
 
     def options(self, name: str) -> dict[str, Any]:
         opts: dict[str, Any] = {"result_storage": self.storage, "retry_delay_seconds": retry_delays()}
@@ -348,14 +325,13 @@ def _run_stages(run: RunFolder, key: str, cfg: Any, dev: str, *, images: str | N
     result: dict[str, Any] = {
         "run_dir": str(run.root), "site": site, "device": dev, "preset": preset,
         "flow_run_id": str(flow_run.get_id()),
-        "stages": p.stages, "not_built": p.not_built,
+        "stages": p.stages,
         "skipped": [s.model_dump() for s in survey.skipped],
         "images": len(survey.images),
         "scale": float(align.scale) if align is not None else None,
         "bim_to_sfm": align.bim_to_sfm if align is not None else None,
         "artifacts": {k: v.content_hash() for k, v in arts.items() if isinstance(v, Artifact)},
     }
-    run.note(service={"not_built": p.not_built})
     return result
 
 

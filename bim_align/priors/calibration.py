@@ -114,7 +114,7 @@ def calibrate_view(pred_inv: np.ndarray, cam: Camera, points: np.ndarray, *, min
     (bool HxW) marks prediction pixels that may be used (e.g. inverse depth > 0 for the dense
     source, where 0 is a hole).
     """
-    uv, z = cam.project(points)
+    uv, z = cam.project_photo(points)  # the depth prediction is on the photo grid
     if pixels is not None:
         uv = np.asarray(pixels, np.float64).reshape(-1, 2)
     keep = z > 0
