@@ -169,3 +169,26 @@ def test_alignment_json_merges_stages_keeps_the_inverse_and_a_fresh_init_clears_
     doc = write_alignment(run, init, "init", fresh=True)
     assert set(read_alignment(run)["stages"]) == {"init"} and confidence_of(doc)["stage"] == "init"
     assert read_alignment(tmp_path / "missing") is None
+
+
+def test_multi_start_keeps_the_initial_choice_unless_another_start_is_clearly_better(stage_run, monkeypatch):
+    """Each start hands on its start when its result verifies worse; another start's result replaces the
+    initial choice only when it verifies better by the verification margin (a near tie is no evidence)."""
+    c, init = stage_run["case"], stage_run["init"]
+    T0 = np.asarray(init.bim_to_sfm)
+    ctr, up = c.building.mean(0), c.ground[:3]
+    rival_start = turned(T0, 30.0, up, ctr)
+    tie = init.model_copy(deep=True)
+    tie.init_candidates = [init.init_candidates[0].model_copy(update={"matrix": T0.tolist(), "score": 0.9}),
+                           init.init_candidates[1].model_copy(update={"matrix": rival_start.tolist(), "score": 0.89,
+                                                                      "rival": True})]
+    tie.summary["stages_confidence"] = {"init": {"level": "low", "margin": 0.01}}
+    walked_away, almost = turned(T0, 10.0, up, ctr), turned(T0, 0.3, up, ctr)
+    art, calls = _coarse(stage_run, tie, monkeypatch,
+                         lambda s: walked_away if np.allclose(s, T0) else almost)
+    assert len(calls) == 2
+    np.testing.assert_allclose(np.asarray(art.bim_to_sfm), T0)
+    tries = art.history["coarse"]["verification"]["tries"]
+    assert tries[0]["handed_on_its_start"] and not tries[1]["handed_on_its_start"]
+    assert tries[0]["score"] < tries[1]["score"]  # the walked-away result itself verified worse than the rival's
+    assert art.history["coarse"]["verification"]["outcome"].startswith("handed on its start")

@@ -175,9 +175,17 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
             if cfg.icp_polish:
                 T_try, polish = _icp_polish(T_3dgs, V, F, run, cfg)
             terms = verifier(T_try) if verifier is not None else None
+            handed_on, eff = False, (terms["score"] if terms is not None else 0.0)
+            if terms is not None and cfg.keep_if_not_worse:
+                # each start, like the stage, counts as its start when its result explains the photos worse
+                t0_terms = start_terms if label == "start" else verifier(T0)
+                if terms["score"] < t0_terms["score"] - cfg.keep_tolerance:
+                    handed_on, eff = True, t0_terms["score"]
+                    if label != "start":
+                        notes.append(f"the result from {label} verified worse than that start and was discarded")
             tries.append({"label": label, "start": T0, "out": out, "T_3dgs": T_3dgs, "T": T_try, "polish": polish,
-                          "terms": terms})
-        best = max(tries, key=lambda r: r["terms"]["score"]) if verifier is not None else tries[0]
+                          "terms": terms, "handed_on": handed_on, "effective_score": eff})
+        best = _best_try(tries, verifier)
         out, polish = best["out"], best["polish"]
         notes += out.notes
         if polish is not None:
@@ -187,7 +195,8 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         if verifier is not None:
             verification = {"start_score": start_terms["score"], "result_score": best["terms"]["score"],
                             "start_terms": start_terms, "result_terms": best["terms"],
-                            "tries": [{"from": r["label"], "score": r["terms"]["score"]} for r in tries]}
+                            "tries": [{"from": r["label"], "score": r["terms"]["score"],
+                                       "handed_on_its_start": r["handed_on"]} for r in tries]}
             if len(tries) > 1:
                 notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
                              f"from {best['label']} (score {best['terms']['score']:.3f})")
@@ -234,6 +243,23 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         info.update({"steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
                      "mask": mask_used, "restarts": out.result.restarts})
     return art
+
+
+def _best_try(tries: list[dict[str, Any]], verifier: Verifier | None) -> dict[str, Any]:
+    """The stage's own start's try, unless another start's verifies better by the verification margin.
+
+    A try whose result verified worse than its start counts with its start's score (the stage then hands on
+    the start, see ``keep_if_not_worse``).
+    Different starts end in different basins; a score difference below ``verify.min_margin`` is the one the
+    confidence calls indistinguishable, so it is no reason to leave the initial alignment's choice.
+    """
+    if verifier is None:
+        return tries[0]
+    best = tries[0]
+    for r in tries[1:]:
+        if r["effective_score"] > best["effective_score"] + (verifier.cfg.min_margin if best is tries[0] else 0.0):
+            best = r
+    return best
 
 
 def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Verifier | None
