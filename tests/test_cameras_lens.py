@@ -209,3 +209,25 @@ def test_mvs_views_are_undistorted_pinhole_images_at_mvs_size():
         expect = (view.camera.K @ ray[0])[:2]
         assert np.hypot(u.mean() + 0.5 - expect[0], v.mean() + 0.5 - expect[1]) < 0.75
     assert np.hypot(*(dot / 4 - (cam.K @ ray[0])[:2] / 4)) > 2  # the lens moved the dot (at MVS size)
+
+
+@pytest.mark.parametrize("model", ["OPENCV", "OPENCV_FISHEYE"])
+def test_training_views_are_undistorted_through_the_lens_model(tmp_path, model):
+    """load_views + view_pixels: a dot of the photo lands at its pinhole pixel (any COLMAP model)."""
+    from bim_align.align.views import load_views, view_pixels
+
+    K2 = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    cam = lens_camera(model, EXTRA[model], K=K2, width=320, height=240)
+    cam.name = "d.png"
+    ray = np.array([[0.35, 0.25, 1.0]])
+    dot = cam.project_photo(ray)[0][0]
+    img = np.zeros((240, 320, 3), np.uint8)
+    cv2.circle(img, (int(dot[0]), int(dot[1])), 3, (255, 255, 255), -1)
+    cv2.imwrite(str(tmp_path / "d.png"), img)
+    views, _ = load_views({"d.png": cam}, tmp_path)
+    assert views[0].camera.model == "PINHOLE" and np.allclose(views[0].camera.K, K2)
+    rgb, _, _ = view_pixels(views[0], 320, 240)
+    v, u = np.nonzero(rgb[..., 0] > 128)
+    expect = (K2 @ ray[0])[:2]
+    assert np.hypot(u.mean() + 0.5 - expect[0], v.mean() + 0.5 - expect[1]) < 1.0
+    assert np.hypot(*(dot - expect)) > 3  # the lens moved the dot

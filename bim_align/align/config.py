@@ -147,7 +147,11 @@ class TrainConfig(StageConfig):
     mask: Literal["M0", "M1", "M3", "none"] = "M0"
     """Mask multiplied into the losses."""
     image_scale: float = Field(1.0, gt=0, le=1)
-    """Render resolution as a fraction of the survey images."""
+    """Render resolution as a fraction of the working size (the photos capped at ``max_long_side``)."""
+    max_long_side: int | None = Field(1024, ge=16)
+    """Pixel budget: the photos are decoded straight to this long side (px) before ``image_scale``; None: full size."""
+    max_views: int = Field(60, ge=1)
+    """At most this many views are trained on; a larger survey keeps those covering the building cloud (set cover)."""
     lambda_dssim: float = Field(0.2, ge=0, le=1)
     """Weight of D-SSIM inside the RGB loss."""
     lambda_rgb: float = Field(1.0, ge=0)

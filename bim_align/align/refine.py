@@ -30,7 +30,13 @@ from bim_align.align.trainer import (
     train_phase,
 )
 from bim_align.align.verify import Verifier
-from bim_align.align.views import TrainView, ViewBank, load_views, views_from_synthetic  # noqa: F401 - re-exported
+from bim_align.align.views import (  # noqa: F401 - views_from_synthetic re-exported
+    TrainView,
+    ViewBank,
+    load_views,
+    read_cover_points,
+    views_from_synthetic,
+)
 from bim_align.artifacts import (
     AlignmentArtifact,
     BimArtifact,
@@ -100,7 +106,7 @@ def refine_alignment(vertices: np.ndarray, faces: np.ndarray, previous: np.ndarr
         import torch
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    if cfg.mask != "none" and not all(v.mask is not None for v in views):
+    if cfg.mask != "none" and not all(v.has_mask for v in views):
         notes.append(f"mask {cfg.mask} missing for some views: those views are unmasked")
     bank = ViewBank(views, device=device)
 
@@ -159,7 +165,9 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
                 depth_dir = None
         survey_names = {im.name for im in survey.images} if survey.images else None
         names = [n for n in model.cameras if survey_names is None or n in survey_names]
-        views, notes = load_views(model.cameras, survey.image_dir, mask_dir, depth_dir, names)
+        views, notes = load_views(model.cameras, survey.image_dir, mask_dir, depth_dir, names,
+                                  max_long_side=cfg.max_long_side, max_views=cfg.max_views,
+                                  cover_points=read_cover_points(run.building_ply))
         if mask_dir is None:
             cfg = cfg.model_copy(update={"mask": "none"})
         V, F = load_mesh(bim_mesh_path(bim))

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 
-from bim_align.cameras import Camera
+from bim_align.cameras import Camera, undistort_image
 from bim_align.errors import InputError
 from bim_align.io.images import budget_size, read_image
 
@@ -112,15 +112,14 @@ def view_pixels(v: TrainView, w: int, h: int) -> tuple[np.ndarray, np.ndarray | 
         d = np.asarray(depth, np.float32)
         d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
         depth = d if d.shape == (h, w) else _resize_weighted(d, w, h, (d > 0).astype(np.float32))
-    dist = _cv_distortion(f.distorted) if f is not None and f.distorted is not None else None
-    if dist is not None:
+    if f is not None and f.distorted is not None and f.distorted.has_distortion:
         dcam = sized_camera(f.distorted, w, h)
         if v.image is None:
-            img = _undistort(img, dcam, dist)
+            img = undistort_image(img, dcam)
         if v.mask is None and mask is not None:
-            mask = _undistort(mask, dcam, dist)
+            mask = undistort_image(mask, dcam)
         if v.inv_depth is None and depth is not None:
-            depth = _undistort(depth, dcam, dist, nearest=True)
+            depth = undistort_image(depth, dcam, nearest=True)
     return img, mask, depth
 
 
@@ -222,37 +221,11 @@ class ViewBank:
         return entry
 
 
-def _cv_distortion(cam: Camera) -> np.ndarray | None:
-    """OpenCV distortion coefficients of a COLMAP camera, or None for a pinhole."""
-    p = list(cam.params)
-    m = cam.model.upper()
-    if m == "SIMPLE_RADIAL" and len(p) >= 4:
-        d = [p[3], 0, 0, 0]
-    elif m == "RADIAL" and len(p) >= 5:
-        d = [p[3], p[4], 0, 0]
-    elif m in ("OPENCV", "FULL_OPENCV") and len(p) >= 8:
-        d = p[4:8] + (p[8:12] if m == "FULL_OPENCV" else [])
-    else:
-        return None
-    d = np.asarray(d, dtype=np.float64)
-    return d if np.any(np.abs(d) > 0) else None
-
-
-def _undistort(a: np.ndarray, cam: Camera, dist: np.ndarray, nearest: bool = False) -> np.ndarray:
-    # OpenCV puts pixel centres at integers, COLMAP at +0.5: shift the principal point.
-    K = cam.K.copy()
-    K[0, 2] -= 0.5
-    K[1, 2] -= 0.5
-    m1, m2 = cv2.initUndistortRectifyMap(K, dist, None, K, (cam.width, cam.height), cv2.CV_32FC1)
-    return cv2.remap(a, m1, m2, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-
-
 def working_camera(camera: Camera, max_long_side: int | None = None) -> Camera:
     """The pinhole camera of the photo at its working size (long side at most ``max_long_side``)."""
     w, h = budget_size(camera.width, camera.height, max_long_side)
     cam = sized_camera(camera, w, h) if (w, h) != (camera.width, camera.height) else camera
-    return Camera(cam.name, cam.K.copy(), cam.cam_from_world.copy(), cam.width, cam.height, "PINHOLE",
-                  [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]])
+    return cam.pinhole()
 
 
 def visible_points(camera: Camera, points: np.ndarray, cells: int = 32, tolerance: float = 0.1) -> np.ndarray:
@@ -363,7 +336,7 @@ def load_views(cameras: dict[str, Camera], image_dir: str | Path, mask_dir: str 
         depth = Path(depth_dir) / f"{stem}.npy" if depth_dir is not None else None
         if depth is not None and not depth.is_file():
             depth = None
-        distorted = cam if _cv_distortion(cam) is not None else None
+        distorted = cam if cam.has_distortion else None
         views.append(TrainView(working_camera(cam, max_long_side),
                                files=ViewFiles(image_dir / name, mask, depth, distorted)))
     if missing_masks:
