@@ -232,12 +232,12 @@ def size_warnings(groups: list[dict[str, Any]]) -> list[str]:
         sizes = sorted({f"{g['width']}x{g['height']}" for g in other_size})
         out.append(f"{len(names)} photo(s) are {', '.join(sizes)} while the other {main['count']} are "
                    f"{main['width']}x{main['height']} ({', '.join(names[:10])}{', ...' if len(names) > 10 else ''}); "
-                   "with sfm.single_camera: true (the default) COLMAP cannot register them: set it to false "
-                   "or remove them")
+                   "they get their own COLMAP camera (SfM groups photos by EXIF camera and size; "
+                   "sfm.single_camera: true would share one set of intrinsics within a size)")
     cameras = sorted({str(g["camera"]) for g in groups if g["camera"]})
     if len(cameras) > 1:
-        out.append(f"the photos come from {len(cameras)} cameras ({', '.join(cameras)}); sfm.single_camera: true "
-                   "shares one set of intrinsics among them: set it to false")
+        out.append(f"the photos come from {len(cameras)} cameras ({', '.join(cameras)}); each gets its own COLMAP "
+                   "camera (sfm.single_camera: true would share one set of intrinsics among them)")
     return out
 
 
