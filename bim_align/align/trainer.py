@@ -60,7 +60,8 @@ class MeshSilhouette:
         if key not in self._rays:
             u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
             o, d = cam.rays(np.stack([u.ravel(), v.ravel()], 1))
-            self._rays[key] = (o, d)
+            # float32: open3d casts in float32 anyway, and a 20 MP view's rays are 0.5 GB in float64
+            self._rays[key] = (o.astype(np.float32), d.astype(np.float32))
         return self._rays[key]
 
     def render(self, cams: list[Camera], delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
