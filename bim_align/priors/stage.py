@@ -40,6 +40,7 @@ from bim_align.errors import InputError
 from bim_align.geometry import transform_points
 from bim_align.hashing import sha256_bytes, sha256_file, sha256_tree
 from bim_align.io.colmap import SparseModel, read_sparse_model
+from bim_align.io.images import read_image
 from bim_align.priors.calibration import ViewCalibration, calibrate_view
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.depth import OnnxDepthModel, check_depth_model, read_dense_inverse_depth
@@ -216,15 +217,8 @@ def _sfm_dir(recon: ReconstructionArtifact) -> Path:
 
 
 def load_image(survey: SurveyArtifact, name: str, cam: Camera | None) -> np.ndarray:
-    """RGB uint8 at the camera's resolution."""
-    p = Path(survey.image_dir) / name
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(f"survey image {p} is unreadable")
-    img = np.ascontiguousarray(img[..., ::-1])
-    if cam is not None and img.shape[:2] != (cam.height, cam.width):
-        img = cv2.resize(img, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
-    return img
+    """RGB uint8 at the camera's resolution, decoded straight to it (``io.images.read_image``)."""
+    return read_image(Path(survey.image_dir) / name, (cam.width, cam.height) if cam is not None else None)
 
 
 class _Index:
