@@ -192,3 +192,26 @@ def test_multi_start_keeps_the_initial_choice_unless_another_start_is_clearly_be
     assert tries[0]["handed_on_its_start"] and not tries[1]["handed_on_its_start"]
     assert tries[0]["score"] < tries[1]["score"]  # the walked-away result itself verified worse than the rival's
     assert art.history["coarse"]["verification"]["outcome"].startswith("handed on its start")
+
+
+def test_an_ambiguity_the_initial_stage_found_is_not_forgotten_by_a_refinement(stage_run, monkeypatch):
+    """A stage's own margin compares its refined pose with unrefined rivals; without a multi-start it keeps the
+    smallest margin of the stages before it, and the ground/cameras disagreement on up stays a reason."""
+    c, init = stage_run["case"], stage_run["init"]
+    tie = init.model_copy(deep=True)
+    tie.summary["stages_confidence"] = {"init": {"level": "low", "margin": 0.01}}
+    art, calls = _coarse(stage_run, tie, monkeypatch, lambda s: c.T_true, multi_start_top=1)
+    assert len(calls) == 1
+    conf = art.summary["stages_confidence"]["coarse"]
+    assert conf["level"] == "low" and conf["margin"] <= 0.01
+    assert any("materially different pose" in r for r in conf["reasons"])
+    # a clear initial margin: the refined truth is high
+    tie.summary["stages_confidence"] = {"init": {"level": "high", "margin": 0.5}}
+    art, _ = _coarse(stage_run, tie, monkeypatch, lambda s: c.T_true, multi_start_top=1)
+    assert art.summary["stages_confidence"]["coarse"]["level"] == "high"
+    # the as-built up directions disagreed at the initial stage: no refinement changes that
+    tie.init_search = {**tie.init_search, "asbuilt_up": {**(tie.init_search.get("asbuilt_up") or {}),
+                                                         "agree": False, "angle_deg": 33.0}}
+    art, _ = _coarse(stage_run, tie, monkeypatch, lambda s: c.T_true, multi_start_top=1)
+    conf = art.summary["stages_confidence"]["coarse"]
+    assert conf["level"] == "low" and any("disagree on up by 33 deg" in r for r in conf["reasons"])

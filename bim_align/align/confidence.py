@@ -90,6 +90,37 @@ def stage_verifier(run: RunFolder, cameras: Mapping[str, Camera], V: np.ndarray,
     return make_verifier(run, cameras, V, F, A, search.get("ground_plane"), icfg, int(search.get("seed", 0)))
 
 
+CHAINED_STAGES = ("init", "coarse", "fine")
+"""The stages each of which starts from the one before (the ICP row is a peer, not in the chain)."""
+
+
+def _chained_margin(margin: float | None, alignment: AlignmentArtifact, verification: Mapping[str, Any]
+                    ) -> float | None:
+    """A refinement stage's margin cannot exceed the ambiguity it inherited.
+
+    Its own margin compares its *refined* pose with *unrefined* rivals, so it grows by refinement alone. Only a
+    multi-start stage, which refined the rivals too, measures the ambiguity afresh (``multi_start_margin``);
+    any other stage keeps the smallest margin of the stages before it.
+    """
+    fresh = verification.get("multi_start_margin")
+    if fresh is not None:
+        return float(fresh) if margin is None else min(float(margin), float(fresh))
+    before = [c.get("margin") for k, c in (alignment.summary.get("stages_confidence") or {}).items()
+              if k in CHAINED_STAGES and isinstance(c, Mapping) and c.get("margin") is not None]
+    if not before:
+        return margin
+    inherited = min(float(m) for m in before)
+    return inherited if margin is None else min(float(margin), inherited)
+
+
+def _carried_notes(search: Mapping[str, Any]) -> list[str]:
+    """Facts of the initial stage that no refinement can change: the as-built up directions disagree."""
+    up = search.get("asbuilt_up") or {}
+    if up.get("agree") is False and up.get("angle_deg") is not None:
+        return [f"the ground plane and the cameras disagree on up by {float(up['angle_deg']):.0f} deg"]
+    return []
+
+
 def stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArtifact, loss: float,
                       verification: dict) -> dict[str, Any]:
     """Confidence of a stage after the initial one: its verification ``terms`` at its pose ``T``, its margin
@@ -111,7 +142,8 @@ def stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArti
     others = [c.score for c in alignment.init_candidates if getattr(c, "matrix", None) is not None
               and getattr(c, "rival", True) and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)]
     margin = float(terms["score"] - max(others)) if others else None
-    conf = assess(terms, vcfg, margin, up_cosine(T, search))
+    margin = _chained_margin(margin, alignment, verification)
+    conf = assess(terms, vcfg, margin, up_cosine(T, search), _carried_notes(search))
     if verification.get("rejected_matrix") is not None:  # a fact to report; the start's own checks decide the level
         conf["reasons"].append("this stage's own result explained the photos worse than its start and was discarded")
     conf["photometric_loss"] = float(loss) if np.isfinite(loss) else None

@@ -206,6 +206,9 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
                             "tries": [{"from": r["label"], "score": r["terms"]["score"],
                                        "handed_on_its_start": r["handed_on"]} for r in tries]}
             if len(tries) > 1:
+                # the ambiguity measured afresh: every start refined, the kept one against the best other
+                verification["multi_start_margin"] = best["effective_score"] - max(
+                    r["effective_score"] for r in tries if r is not best)
                 notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
                              f"from {best['label']} (score {best['terms']['score']:.3f})")
             if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance:
