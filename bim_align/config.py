@@ -53,7 +53,7 @@ class PipelineConfig(StageConfig):
     """Dense cloud."""
     building: recon_cfg.BuildingConfig = Field(default_factory=recon_cfg.BuildingConfig)
     """Building extraction."""
-    bim: align_cfg.BimConfig = Field(default_factory=align_cfg.BimConfig)
+    bim: io_cfg.BimConfig = Field(default_factory=io_cfg.BimConfig)
     """BIM loading and filtering."""
     init: align_cfg.InitConfig = Field(default_factory=align_cfg.InitConfig)
     """Initial alignment."""

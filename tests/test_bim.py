@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from bim_align.align.config import BimConfig
 from bim_align.errors import InputError
 from bim_align.io.bim import load_bim, mesh_area, read_bim, read_bim_files, read_mesh_file
+from bim_align.io.config import BimConfig
 from bim_align.io.ifc import read_ifc
 from bim_align.run_folder import RunFolder
 

@@ -15,8 +15,8 @@ from helpers.ifc import (
     write_tiny_ifc,
 )
 
-from bim_align.align.config import BimConfig
 from bim_align.io.bim import load_bim, mesh_area, read_bim, read_bim_file
+from bim_align.io.config import BimConfig
 from bim_align.run_folder import RunFolder
 
 

@@ -10,11 +10,12 @@ import pytest
 import trimesh
 
 from bim_align.align import sim3
-from bim_align.align.config import BimConfig, InitConfig
+from bim_align.align.config import InitConfig
 from bim_align.align.initial import cube_rotations, footprint_ious, initial_alignment, run_initial
 from bim_align.align.sampling import sample_surface
 from bim_align.artifacts import BuildingCloudArtifact
 from bim_align.io.bim import load_bim
+from bim_align.io.config import BimConfig
 from bim_align.run_folder import RunFolder
 
 Y_UP = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # world z-up -> BIM y-up (x_b = Y_UP x_w)

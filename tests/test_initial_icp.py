@@ -11,11 +11,12 @@ import open3d as o3d
 import trimesh
 
 from bim_align.align import sim3
-from bim_align.align.config import BimConfig, IcpConfig
+from bim_align.align.config import IcpConfig
 from bim_align.align.icp import icp_with_scale, run_icp
 from bim_align.align.sampling import sample_surface
 from bim_align.artifacts import AlignmentArtifact, BuildingCloudArtifact
 from bim_align.io.bim import load_bim
+from bim_align.io.config import BimConfig
 from bim_align.run_folder import RunFolder
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from bim_align.align import sim3
-from bim_align.align.config import BimConfig
 from bim_align.artifacts import AlignmentArtifact, BuildingCloudArtifact
 from bim_align.cameras import Camera
 from bim_align.geometry import look_at
 from bim_align.io.bim import load_bim
+from bim_align.io.config import BimConfig
 from bim_align.priors.synthetic_inputs import write_colmap_text
 from bim_align.progress.bim_frame import LAS_BUILDING, LAS_GROUND, read_las
 from bim_align.progress.config import ProgressConfig

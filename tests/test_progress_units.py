@@ -129,8 +129,8 @@ def test_las_keeps_millimetres_far_from_the_origin(tmp_path: Path) -> None:
 def test_mesh_elements_take_sidecar_classes_or_node_names(tmp_path: Path) -> None:
     import json
 
-    from bim_align.align.config import BimConfig
     from bim_align.io.bim import load_bim
+    from bim_align.io.config import BimConfig
     from bim_align.progress.elements import element_infos
     from bim_align.run_folder import RunFolder
 

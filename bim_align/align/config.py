@@ -9,19 +9,6 @@ from pydantic import Field, PositiveFloat
 from bim_align.configbase import StageConfig
 
 
-class BimConfig(StageConfig):
-    include_classes: list[str] = []
-    """IFC classes to keep (empty: all)."""
-    exclude_classes: list[str] = ["IfcOpeningElement", "IfcSpace", "IfcSite", "IfcAnnotation"]
-    """IFC classes to drop."""
-    exclude_ids: list[str] = []
-    """Element GlobalIds to drop (e.g. elements not built yet)."""
-    units: str | None = None
-    """Units of a mesh file (mm, cm, m); IFC files carry their own."""
-    up_axis: str | None = None
-    """Up axis of a mesh file ('z', 'y', '-y', ...); IFC is always z, glTF defaults to y (its spec)."""
-
-
 class VerifyConfig(StageConfig):
     """Scoring a pose by what the cameras saw (``bim_align.align.verify``) and what counts as confident."""
 
@@ -226,7 +213,7 @@ class TrainConfig(StageConfig):
 
 PRESETS: dict[str, dict[str, dict]] = {
     "quick": {
-        "bim": {}, "init": {"n_samples": 10000}, "icp": {},
+        "init": {"n_samples": 10000}, "icp": {},
         # measured on 2 loaded CPU cores, seed 0, GT cameras, 8 deg / 8 % / 0.4 m start (6.6 px):
         # coarse 150 x 0.33 s -> 1.3 px, fine 150 x 0.56 s -> 0.65 px. Fine K = 2: one view per step
         # leaves the scale-about-the-camera ambiguity (the paper's K = 1 relies on 30k steps averaging it).
@@ -248,7 +235,7 @@ PRESETS: dict[str, dict[str, dict]] = {
                  "lambda_depth": 3.0},
     },
     "default": {
-        "bim": {}, "init": {}, "icp": {},
+        "init": {}, "icp": {},
         "coarse": {"n_points": 100000, "iterations": 500, "views_per_step": 8, "image_scale": 0.5,
                    "pyramid_levels": 2, "icp_polish": True},
         "fine": {"n_points": 200000, "iterations": 1500, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
@@ -256,7 +243,7 @@ PRESETS: dict[str, dict[str, dict]] = {
                  "lambda_depth": 3.0},
     },
     "paper": {
-        "bim": {}, "init": {}, "icp": {},
+        "init": {}, "icp": {},
         "coarse": {"n_points": 500_000, "iterations": 500, "views_per_step": 20, "lr_start": 1e-1, "lr_end": 1e-2},
         "fine": {"n_points": 500_000, "iterations": 30_000, "views_per_step": 1, "lr_start": 1e-3, "lr_end": 1e-4,
                  "mask": "M3"},

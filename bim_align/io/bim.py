@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bim_align.align.config import BimConfig
 from bim_align.artifacts import BimArtifact
 from bim_align.errors import InputError
 from bim_align.hashing import sha256_file
+from bim_align.io.config import BimConfig
 from bim_align.io.ifc import DEFAULT_MAX_ZIP_BYTES, DEFAULT_MAX_ZIP_RATIO, ElementMesh, read_ifc, unit_name
 from bim_align.run_folder import RunFolder, atomic_dir
 

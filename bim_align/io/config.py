@@ -1,4 +1,5 @@
-"""Limits on the inputs, checked before any expensive stage (``bim_align.preflight``)."""
+"""Configs of the inputs: their limits, checked before any expensive stage (``bim_align.preflight``), and how
+the BIM is read."""
 
 from __future__ import annotations
 
@@ -32,6 +33,19 @@ class InputConfig(StageConfig):
     @property
     def max_zip_bytes(self) -> int:
         return int(self.max_zip_uncompressed_mb * 1e6)
+
+
+class BimConfig(StageConfig):
+    include_classes: list[str] = []
+    """IFC classes to keep (empty: all)."""
+    exclude_classes: list[str] = ["IfcOpeningElement", "IfcSpace", "IfcSite", "IfcAnnotation"]
+    """IFC classes to drop."""
+    exclude_ids: list[str] = []
+    """Element GlobalIds to drop (e.g. elements not built yet)."""
+    units: str | None = None
+    """Units of a mesh file (mm, cm, m); IFC files carry their own."""
+    up_axis: str | None = None
+    """Up axis of a mesh file ('z', 'y', '-y', ...); IFC is always z, glTF defaults to y (its spec)."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {"quick": {"inputs": {}}, "default": {"inputs": {}}, "paper": {"inputs": {}}}

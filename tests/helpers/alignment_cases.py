@@ -176,7 +176,6 @@ def write_run(case: Case, root, units: str = "cm", up_axis: str | None = None, i
     import open3d as o3d
     import trimesh
 
-    from bim_align.align.config import BimConfig
     from bim_align.artifacts import (
         BuildingCloudArtifact,
         PriorsArtifact,
@@ -184,6 +183,7 @@ def write_run(case: Case, root, units: str = "cm", up_axis: str | None = None, i
         SurveyArtifact,
     )
     from bim_align.io.bim import load_bim
+    from bim_align.io.config import BimConfig
     from bim_align.priors.synthetic_inputs import write_colmap_text
     from bim_align.run_folder import RunFolder
 
