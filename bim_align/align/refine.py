@@ -8,7 +8,6 @@ written, so the previous stage's alignment is never lost.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -150,109 +149,106 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
     run = run if isinstance(run, RunFolder) else RunFolder(run)
     t0 = time.perf_counter()
     # Stage records in run.json belong to the orchestrator (the flow, a benchmark), which names and
-    # times each stage once; ``info`` only collects this stage's facts.
-    with contextlib.nullcontext({}) as info:
-        model = read_sparse_model(run.sfm_dir)
-        mask_dir, mask_used = _mask_dir(priors, cfg, run)
-        if (cfg.silhouette_with_projected_masks is not None and priors is not None
-                and priors.segmenter in ("projected_cloud", "surface") and mask_dir is not None):
-            cfg = cfg.model_copy(update={"lambda_silhouette": cfg.silhouette_with_projected_masks})
-        depth_dir = None
-        if priors is not None and priors.depth_dir:
-            dd = Path(priors.depth_dir)
-            depth_dir = dd if dd.is_absolute() else run.root / dd
-            if not depth_dir.is_dir():
-                depth_dir = None
-        survey_names = {im.name for im in survey.images} if survey.images else None
-        names = [n for n in model.cameras if survey_names is None or n in survey_names]
-        views, notes = load_views(model.cameras, survey.image_dir, mask_dir, depth_dir, names,
-                                  max_long_side=cfg.max_long_side, max_views=cfg.max_views,
-                                  cover_points=read_cover_points(run.building_ply))
-        if mask_dir is None:
-            cfg = cfg.model_copy(update={"mask": "none"})
-        V, F = load_mesh(bim_mesh_path(bim))
-        verifier = stage_verifier(run, model.cameras, V, F, alignment)
-        T_start = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
-        start_terms = verifier(T_start) if verifier is not None else None
-        starts = [("start", T_start)] + (_multi_starts(alignment, cfg, verifier) if stage == "coarse" else [])
-        tries = []
-        for label, T0 in starts:
-            out = refine_alignment(V, F, T0, views, cfg, device=device, backend=backend, progress=progress)
-            T_3dgs, polish = out.matrix, None
-            T_try = T_3dgs
-            if cfg.icp_polish:
-                T_try, polish = _icp_polish(T_3dgs, V, F, run, cfg)
-            terms = verifier(T_try) if verifier is not None else None
-            handed_on, eff = False, (terms["score"] if terms is not None else 0.0)
-            if terms is not None and cfg.keep_if_not_worse:
-                # each start, like the stage, counts as its start when its result explains the photos worse
-                t0_terms = start_terms if label == "start" else verifier(T0)
-                if terms["score"] < t0_terms["score"] - cfg.keep_tolerance:
-                    handed_on, eff = True, t0_terms["score"]
-                    if label != "start":
-                        notes.append(f"the result from {label} verified worse than that start and was discarded")
-            tries.append({"label": label, "start": T0, "out": out, "T_3dgs": T_3dgs, "T": T_try, "polish": polish,
-                          "terms": terms, "handed_on": handed_on, "effective_score": eff})
-        best = _best_try(tries, verifier)
-        out, polish = best["out"], best["polish"]
-        notes += out.notes
-        if polish is not None:
-            notes.append(f"ICP polish: {polish['outcome']}")
-        verification: dict[str, Any] = {"outcome": "not verified (no building cloud or cameras)"}
-        T = best["T"]
-        if verifier is not None:
-            verification = {"start_score": start_terms["score"], "result_score": best["terms"]["score"],
-                            "start_terms": start_terms, "result_terms": best["terms"],
-                            "tries": [{"from": r["label"], "score": r["terms"]["score"],
-                                       "handed_on_its_start": r["handed_on"]} for r in tries]}
-            if len(tries) > 1:
-                # the ambiguity measured afresh: every start refined, the kept one against the best other
-                verification["multi_start_margin"] = best["effective_score"] - max(
-                    r["effective_score"] for r in tries if r is not best)
-                notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
-                             f"from {best['label']} (score {best['terms']['score']:.3f})")
-            if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance:
-                T = T_start
-                verification["outcome"] = (f"handed on its start: the result verified worse "
-                                           f"({best['terms']['score']:.3f} < {start_terms['score']:.3f} - "
-                                           f"{cfg.keep_tolerance:g})")
-                verification["rejected_matrix"] = best["T"].tolist()
-                notes.append(f"{stage} {verification['outcome']}")
-            else:
-                verification["outcome"] = "kept its result"
-        final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
-        s, _, _ = decompose_similarity(out.result.delta)
-        ang = math.degrees(math.acos(np.clip((np.trace(out.result.delta[:3, :3] / s) - 1) / 2, -1, 1)))
-        art = alignment.model_copy(deep=True)
-        art.run_dir = str(run.root)
+    # times each stage once; this stage's facts go into the artifact's summary.
+    model = read_sparse_model(run.sfm_dir)
+    mask_dir, mask_used = _mask_dir(priors, cfg, run)
+    if (cfg.silhouette_with_projected_masks is not None and priors is not None
+            and priors.segmenter in ("projected_cloud", "surface") and mask_dir is not None):
+        cfg = cfg.model_copy(update={"lambda_silhouette": cfg.silhouette_with_projected_masks})
+    depth_dir = None
+    if priors is not None and priors.depth_dir:
+        dd = Path(priors.depth_dir)
+        depth_dir = dd if dd.is_absolute() else run.root / dd
+        if not depth_dir.is_dir():
+            depth_dir = None
+    survey_names = {im.name for im in survey.images} if survey.images else None
+    names = [n for n in model.cameras if survey_names is None or n in survey_names]
+    views, notes = load_views(model.cameras, survey.image_dir, mask_dir, depth_dir, names,
+                              max_long_side=cfg.max_long_side, max_views=cfg.max_views,
+                              cover_points=read_cover_points(run.building_ply))
+    if mask_dir is None:
+        cfg = cfg.model_copy(update={"mask": "none"})
+    V, F = load_mesh(bim_mesh_path(bim))
+    verifier = stage_verifier(run, model.cameras, V, F, alignment)
+    T_start = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
+    start_terms = verifier(T_start) if verifier is not None else None
+    starts = [("start", T_start)] + (_multi_starts(alignment, cfg, verifier) if stage == "coarse" else [])
+    tries = []
+    for label, T0 in starts:
+        out = refine_alignment(V, F, T0, views, cfg, device=device, backend=backend, progress=progress)
+        T_3dgs, polish = out.matrix, None
+        T_try = T_3dgs
         if cfg.icp_polish:
-            art.stages[f"{stage}_3dgs"] = (T_start if T is T_start else best["T_3dgs"]).tolist()
-        art.stages[stage] = T.tolist()
-        art.bim_to_sfm = T.tolist()
-        art.scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
-        art.history[stage] = {**out.result.history, "steps": out.result.steps,
-                              "stopped_early": out.result.stopped_early, "restarts": out.result.restarts,
-                              "time_per_step_s": out.result.time_per_step_s,
-                              **({"icp_polish": polish} if polish is not None else {}), "verification": verification}
-        summary: dict[str, Any] = {
-            "steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
-            "stopped_early": out.result.stopped_early, "restarts": out.result.restarts, "mask": mask_used,
-            "depth": "yes" if depth_dir is not None and cfg.lambda_depth > 0 else "no",
-            "views": len(views), "n_gaussians": cfg.n_points, "views_per_step": cfg.views_per_step,
-            "lambda_silhouette": cfg.lambda_silhouette,
-            "delta_scale": s, "delta_angle_deg": ang,
-            "delta_translation": float(np.linalg.norm(out.result.delta[:3, 3])), "final_loss": out.result.final_loss,
-            "verification": verification["outcome"], "notes": notes,
-        }
-        stages_conf = dict(alignment.summary.get("stages_confidence") or {})
-        stages_conf[stage] = stage_confidence(final_terms, T, alignment, out.result.final_loss, verification)
-        art.summary = {**alignment.summary, stage: summary, "stages_confidence": stages_conf,
-                       "confidence": stages_conf[stage]["level"]}
-        art.wall_s = time.perf_counter() - t0
-        write_alignment(run, art, stage)
-        art.add_file("alignment", run.alignment_json)
-        info.update({"steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
-                     "mask": mask_used, "restarts": out.result.restarts})
+            T_try, polish = _icp_polish(T_3dgs, V, F, run, cfg)
+        terms = verifier(T_try) if verifier is not None else None
+        handed_on, eff = False, (terms["score"] if terms is not None else 0.0)
+        if terms is not None and cfg.keep_if_not_worse:
+            # each start, like the stage, counts as its start when its result explains the photos worse
+            t0_terms = start_terms if label == "start" else verifier(T0)
+            if terms["score"] < t0_terms["score"] - cfg.keep_tolerance:
+                handed_on, eff = True, t0_terms["score"]
+                if label != "start":
+                    notes.append(f"the result from {label} verified worse than that start and was discarded")
+        tries.append({"label": label, "start": T0, "out": out, "T_3dgs": T_3dgs, "T": T_try, "polish": polish,
+                      "terms": terms, "handed_on": handed_on, "effective_score": eff})
+    best = _best_try(tries, verifier)
+    out, polish = best["out"], best["polish"]
+    notes += out.notes
+    if polish is not None:
+        notes.append(f"ICP polish: {polish['outcome']}")
+    verification: dict[str, Any] = {"outcome": "not verified (no building cloud or cameras)"}
+    T = best["T"]
+    if verifier is not None:
+        verification = {"start_score": start_terms["score"], "result_score": best["terms"]["score"],
+                        "start_terms": start_terms, "result_terms": best["terms"],
+                        "tries": [{"from": r["label"], "score": r["terms"]["score"],
+                                   "handed_on_its_start": r["handed_on"]} for r in tries]}
+        if len(tries) > 1:
+            # the ambiguity measured afresh: every start refined, the kept one against the best other
+            verification["multi_start_margin"] = best["effective_score"] - max(
+                r["effective_score"] for r in tries if r is not best)
+            notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
+                         f"from {best['label']} (score {best['terms']['score']:.3f})")
+        if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance:
+            T = T_start
+            verification["outcome"] = (f"handed on its start: the result verified worse "
+                                       f"({best['terms']['score']:.3f} < {start_terms['score']:.3f} - "
+                                       f"{cfg.keep_tolerance:g})")
+            verification["rejected_matrix"] = best["T"].tolist()
+            notes.append(f"{stage} {verification['outcome']}")
+        else:
+            verification["outcome"] = "kept its result"
+    final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
+    s, _, _ = decompose_similarity(out.result.delta)
+    ang = math.degrees(math.acos(np.clip((np.trace(out.result.delta[:3, :3] / s) - 1) / 2, -1, 1)))
+    art = alignment.model_copy(deep=True)
+    art.run_dir = str(run.root)
+    if cfg.icp_polish:
+        art.stages[f"{stage}_3dgs"] = (T_start if T is T_start else best["T_3dgs"]).tolist()
+    art.stages[stage] = T.tolist()
+    art.bim_to_sfm = T.tolist()
+    art.scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
+    art.history[stage] = {**out.result.history, "steps": out.result.steps,
+                          "stopped_early": out.result.stopped_early, "restarts": out.result.restarts,
+                          "time_per_step_s": out.result.time_per_step_s,
+                          **({"icp_polish": polish} if polish is not None else {}), "verification": verification}
+    summary: dict[str, Any] = {
+        "steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
+        "stopped_early": out.result.stopped_early, "restarts": out.result.restarts, "mask": mask_used,
+        "depth": "yes" if depth_dir is not None and cfg.lambda_depth > 0 else "no",
+        "views": len(views), "n_gaussians": cfg.n_points, "views_per_step": cfg.views_per_step,
+        "lambda_silhouette": cfg.lambda_silhouette,
+        "delta_scale": s, "delta_angle_deg": ang,
+        "delta_translation": float(np.linalg.norm(out.result.delta[:3, 3])), "final_loss": out.result.final_loss,
+        "verification": verification["outcome"], "notes": notes,
+    }
+    stages_conf = dict(alignment.summary.get("stages_confidence") or {})
+    stages_conf[stage] = stage_confidence(final_terms, T, alignment, out.result.final_loss, verification)
+    art.summary = {**alignment.summary, stage: summary, "stages_confidence": stages_conf,
+                   "confidence": stages_conf[stage]["level"]}
+    art.wall_s = time.perf_counter() - t0
+    write_alignment(run, art, stage)
+    art.add_file("alignment", run.alignment_json)
     return art
 
 
