@@ -191,10 +191,11 @@ def fit_sim3_to_pixels(T0: np.ndarray, cameras: dict[str, Any], corr: list[dict[
 
 def evaluate_matrices(base: Path, dst: Path, mats: dict[str, np.ndarray], corr: Path) -> dict[str, Any]:
     """Score arbitrary BIM->SfM matrices with ``evaluate_run`` on a copy of the run folder."""
+    from bim_align.align.alignment_file import read_alignment
     from bim_align.evaluate.metrics import evaluate_run
 
     copy_run(base, dst, ("survey.json", "run.json", "sfm", "bim"))
-    align = json.loads((base / "alignment.json").read_text())
+    align = read_alignment(base) or {}  # an evaluation copy: its alignment.json holds only these matrices
     align["stages"] = {k: v.tolist() for k, v in mats.items()}
     align["bim_to_sfm"] = next(iter(mats.values())).tolist()
     (dst / "alignment.json").write_text(json.dumps(align))
