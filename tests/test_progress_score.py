@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
+from helpers.benchmarks import load_benchmark
 from test_progress_support import IDS, records
 
 from bim_align.progress.score import confusion_markdown, pooled, score_statuses
@@ -44,14 +41,7 @@ def test_pooled_sums_matrices_and_unknown_truth_is_refused() -> None:
 
 
 def test_benchmark_reads_the_zoo_truth() -> None:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "progress.py"
-    spec = importlib.util.spec_from_file_location("bench_progress", path)
-    bench = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = bench
-    try:
-        spec.loader.exec_module(bench)
-    finally:
-        sys.modules.pop(spec.name, None)
+    bench = load_benchmark("progress")
     truth, offsets = bench.site_truth({"bim_element_roles": {"a": "structure", "b": "unbuilt", "c": "structure"},
                                        "bim_not_on_site": ["b"], "bim_displaced": {"c": [0.03, 0.0, 0.04]}})
     assert truth == {"a": "built", "b": "not_built", "c": "deviating"}

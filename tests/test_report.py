@@ -5,10 +5,9 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import sys
-from pathlib import Path
 
 import pytest
+from helpers.benchmarks import load_benchmark
 from test_report_support import fixture_metrics, make_box_run
 
 from bim_align.evaluate import plots
@@ -110,17 +109,7 @@ def test_history_plot_reads_the_trainers_keys():
 
 
 def test_benchmark_table_formats_mean_and_std():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "bench_accuracy", Path(__file__).resolve().parents[1] / "benchmarks" / "accuracy.py")
-    bench = importlib.util.module_from_spec(spec)
-    # A dataclass in the script resolves its annotations through sys.modules.
-    sys.modules[spec.name] = bench
-    try:
-        spec.loader.exec_module(bench)
-    finally:
-        sys.modules.pop(spec.name, None)
+    bench = load_benchmark("accuracy")
     table1, table_px = bench.table1, bench.table_px
 
     def m(px: float, cm: float) -> dict:
