@@ -3,20 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 from pathlib import Path
 
 import pytest
+from helpers.benchmarks import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
 def test_synthetic_survey_init_icp_manual_oracle(tmp_path):
-    spec = importlib.util.spec_from_file_location("bench_initial", ROOT / "benchmarks" / "initial.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    args = argparse.Namespace(work=str(tmp_path), preset="quick", reuse=False, pipeline=False)
+    bench = load_benchmark("initial")
+    args = argparse.Namespace(work=str(tmp_path), preset="quick", reuse=False, pipeline=False, variant="plain",
+                              zoo=False, real_facade=False, up_axis=None, allow_validation=False)
     row = bench.bench_seed(0, args)
     st = row["stages"]
     assert set(st) >= {"init", "icp", "manual", "oracle"}
