@@ -113,8 +113,9 @@ def _chained_margin(margin: float | None, alignment: AlignmentArtifact, verifica
     return inherited if margin is None else min(float(margin), inherited)
 
 
-def _carried_notes(search: Mapping[str, Any]) -> list[str]:
-    """Facts of the initial stage that no refinement can change: the as-built up directions disagree."""
+def up_disagreement(search: Mapping[str, Any]) -> list[str]:
+    """The reason, if any, that the as-built up directions (ground plane, cameras) disagree: a fact of the
+    initial stage that no refinement changes, so every stage reports it."""
     up = search.get("asbuilt_up") or {}
     if up.get("agree") is False and up.get("angle_deg") is not None:
         return [f"the ground plane and the cameras disagree on up by {float(up['angle_deg']):.0f} deg"]
@@ -143,7 +144,7 @@ def stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArti
               and getattr(c, "rival", True) and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)]
     margin = float(terms["score"] - max(others)) if others else None
     margin = _chained_margin(margin, alignment, verification)
-    conf = assess(terms, vcfg, margin, up_cosine(T, search), _carried_notes(search))
+    conf = assess(terms, vcfg, margin, up_cosine(T, search), up_disagreement(search))
     if verification.get("rejected_matrix") is not None:  # a fact to report; the start's own checks decide the level
         conf["reasons"].append("this stage's own result explained the photos worse than its start and was discarded")
     conf["photometric_loss"] = float(loss) if np.isfinite(loss) else None

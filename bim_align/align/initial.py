@@ -783,7 +783,7 @@ def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: Recons
     """Stage "init": writes ``alignment.json`` with the chosen matrix, every scored candidate and the
     confidence of the choice (``init_search`` says how it was made)."""
     from bim_align.align.alignment_file import write_alignment
-    from bim_align.align.confidence import assess, up_cosine
+    from bim_align.align.confidence import assess, up_cosine, up_disagreement
     from bim_align.align.up_axis import asbuilt_up, infer_bim_up
     from bim_align.io.bim import read_bim
     from bim_align.io.colmap import read_sparse_model
@@ -804,9 +804,7 @@ def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: Recons
     rots = np.array([c.R for c in cameras.values()]).reshape(-1, 3, 3)
     sfm_up = asbuilt_up(rots, building.ground_plane) if cfg.use_up_prior else AsBuiltUp(None, "off")
     search: dict = {"bim_up": bim_up.to_json(), "asbuilt_up": sfm_up.to_json(), "up_source": sfm_up.source}
-    notes: list[str] = []
-    if sfm_up.agree is False:
-        notes.append(f"the ground plane and the cameras disagree on up by {sfm_up.angle_deg:.0f} deg")
+    notes = up_disagreement(search)
     search.update({"init_config": cfg.model_dump(mode="json"), "seed": seed, "ground_plane": building.ground_plane})
     if cfg.verified and cameras:
         verifier = make_verifier(run, cameras, mesh.vertices, mesh.faces, _read_points(building),
