@@ -14,7 +14,7 @@ import trimesh
 from test_report_support import write_colmap
 from test_trainer import make_scene, reprojection_px
 
-from bim_align.align.config import TrainConfig
+from bim_align.align.config import IcpConfig, TrainConfig
 from bim_align.align.gaussians import sample_surface
 from bim_align.align.refine import load_mesh, refine_alignment, run_coarse, run_fine, views_from_synthetic
 from bim_align.align.sim3 import perturbation
@@ -160,3 +160,24 @@ def test_quick_coarse_and_fine_converge_from_a_perturbed_start(tmp_path: Path, s
     print(f"seed {seed}: {start:.2f} -> coarse {coarse:.2f} -> fine {fine:.2f} px, scale {100 * ds:+.2f} %, {wall:.0f} s")
     assert start > 4.0 and coarse < start and fine < coarse
     assert fine < 1.0 and wall < 600
+
+
+def test_stages_pass_the_configured_icp_settings_to_the_polish(toy_run, monkeypatch) -> None:
+    from bim_align.align import refine
+
+    r = toy_run
+    seen = []
+
+    def polish(T, V, F, run, cfg, *, icp_cfg=None):
+        seen.append(icp_cfg)
+        return T, {"outcome": "skipped: recorded"}
+
+    monkeypatch.setattr(refine, "_icp_polish", polish)
+    cfg = TrainConfig(n_points=500, iterations=2, views_per_step=1, warmup_steps=0, early_stop_window=0,
+                      mask="M0", icp_polish=True)
+    icp = IcpConfig(max_iterations=7, coarse_fractions=[])
+    a1 = run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], cfg, r["run"], icp_cfg=icp)
+    run_fine(r["survey"], None, r["bim"], a1, r["priors"], cfg.model_copy(update={"mask": "none"}), r["run"],
+             icp_cfg=icp)
+    run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], cfg, r["run"])
+    assert seen == [icp, icp, None]  # None: the polish falls back to IcpConfig() defaults, as before

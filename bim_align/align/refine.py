@@ -18,7 +18,7 @@ import numpy as np
 
 from bim_align.align.alignment_file import write_alignment
 from bim_align.align.confidence import stage_confidence, stage_verifier
-from bim_align.align.config import TrainConfig
+from bim_align.align.config import IcpConfig, TrainConfig
 from bim_align.align.gaussians import gaussians_from_mesh, transform_points
 from bim_align.align.sim3_torch import decompose_similarity
 from bim_align.align.trainer import (
@@ -143,7 +143,8 @@ def _mask_dir(priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder) -
 
 def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
                alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
-               device: str, backend: str, progress: ProgressFn | None) -> AlignmentArtifact:
+               device: str, backend: str, progress: ProgressFn | None,
+               icp_cfg: IcpConfig | None = None) -> AlignmentArtifact:
     from bim_align.io.colmap import read_sparse_model
 
     run = run if isinstance(run, RunFolder) else RunFolder(run)
@@ -179,7 +180,7 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
         T_3dgs, polish = out.matrix, None
         T_try = T_3dgs
         if cfg.icp_polish:
-            T_try, polish = _icp_polish(T_3dgs, V, F, run, cfg)
+            T_try, polish = _icp_polish(T_3dgs, V, F, run, cfg, icp_cfg=icp_cfg)
         terms = verifier(T_try) if verifier is not None else None
         handed_on, eff = False, (terms["score"] if terms is not None else 0.0)
         if terms is not None and cfg.keep_if_not_worse:
@@ -295,16 +296,16 @@ def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Veri
     return picked
 
 
-def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg: TrainConfig
-                ) -> tuple[np.ndarray, dict[str, Any]]:
+def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg: TrainConfig, *,
+                icp_cfg: IcpConfig | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """ICP with scale from the 3DGS result against the building cloud; kept only when it stays near.
 
     The 3DGS stage captures a start that ICP could not (tens of pixels off); from its result, about
     2 px off, ICP converges to the cloud's own accuracy (0.56-0.68 px on the quick benchmark), which
     the fine stage then refines further. A polish that moves more than ``cfg.icp_polish_max_deg`` or
     ``cfg.icp_polish_max_scale`` is rejected: ICP then slid somewhere else, the 3DGS result stands.
+    ``icp_cfg`` is the run's ICP section (iterations, distances, samples); None: ``IcpConfig()`` defaults.
     """
-    from bim_align.align.config import IcpConfig
     from bim_align.align.icp import icp_mesh_to_cloud
     from bim_align.align.sim3 import sim3_difference
 
@@ -315,7 +316,7 @@ def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg
     A = np.asarray(o3d.io.read_point_cloud(str(run.building_ply)).points, np.float64)
     if len(A) < 100:
         return T, {"outcome": f"skipped: the building cloud has {len(A)} points"}
-    T_icp, info = icp_mesh_to_cloud(V, F, A, T, IcpConfig())
+    T_icp, info = icp_mesh_to_cloud(V, F, A, T, icp_cfg if icp_cfg is not None else IcpConfig())
     d = sim3_difference(T_icp, T)
     change = {"rotation_deg": float(d["rotation_deg"]), "scale_ratio": float(d["scale_ratio"])}
     if not np.isfinite(T_icp).all() or d["rotation_deg"] > cfg.icp_polish_max_deg \
@@ -326,13 +327,23 @@ def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg
 
 def run_coarse(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
                alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
-               device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None) -> AlignmentArtifact:
-    """Coarse stage: Gaussians from B_init, masks cfg.mask (M0), K = cfg.views_per_step."""
-    return _run_stage("coarse", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress)
+               device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None, *,
+               icp_cfg: IcpConfig | None = None) -> AlignmentArtifact:
+    """Coarse stage: Gaussians from B_init, masks cfg.mask (M0), K = cfg.views_per_step.
+
+    ``icp_cfg``: the run's ICP settings for the polish (``cfg.icp_polish``); None: ``IcpConfig()``.
+    """
+    return _run_stage("coarse", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress,
+                      icp_cfg=icp_cfg)
 
 
 def run_fine(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
              alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
-             device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None) -> AlignmentArtifact:
-    """Fine stage: Gaussians re-sampled from B_coarse (the alignment's current matrix), masks cfg.mask (M3)."""
-    return _run_stage("fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress)
+             device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None, *,
+             icp_cfg: IcpConfig | None = None) -> AlignmentArtifact:
+    """Fine stage: Gaussians re-sampled from B_coarse (the alignment's current matrix), masks cfg.mask (M3).
+
+    ``icp_cfg``: the run's ICP settings for the polish (``cfg.icp_polish``); None: ``IcpConfig()``.
+    """
+    return _run_stage("fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress,
+                      icp_cfg=icp_cfg)
