@@ -586,11 +586,40 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
     The ``cfg.refit_top`` best distinct ones are re-fitted on the BIM parts the cameras can see.
     """
     t0 = time.perf_counter()
-    vcfg, ev, bim = verifier.cfg, verifier.evidence, verifier.bim
     A = np.asarray(asbuilt, np.float64)
     B, _, N = sample_surface(vertices, faces, cfg.n_samples, seed=seed)
     up_known = bim_up.hypotheses[0] if bim_up.sign_settled else None
     base = initial_alignment(B, A, cfg, up_known, sfm_up.up, up_yaw=False)
+    with_scales, yaw_T = _hypotheses(B, A, base, verifier, cfg, bim_up, sfm_up, seed)
+    t_hyp = time.perf_counter() - t0
+
+    rng = np.random.default_rng(seed)
+    pick_b = rng.choice(len(B), min(len(B), cfg.candidate_icp_samples), replace=False)
+    Ai = A if len(A) <= cfg.candidate_icp_samples else A[rng.choice(len(A), cfg.candidate_icp_samples, replace=False)]
+    icp_cfg = IcpConfig(max_iterations=cfg.candidate_icp_iterations, n_samples=cfg.candidate_icp_samples)
+    spacing = median_spacing(Ai, sample=5000)  # the query sample the candidate ICP was tuned with
+    fit = _CandidateFit(B[pick_b], N[pick_b], Ai, verifier, cfg, icp_cfg, spacing)
+    cands = _refined_candidates(with_scales, bool(yaw_T), fit, bim_up, sfm_up)
+    t_icp = time.perf_counter() - t0 - t_hyp
+    _refit_best(cands, B, fit)
+    t_refit = time.perf_counter() - t0 - t_hyp - t_icp
+
+    best, runner, margin, tie_break = _choose(cands, B, verifier, up_known, bim_up, sfm_up)
+    ev = verifier.evidence
+    info = {"n_candidates": len(cands),
+            "evidence": {"source": ev.source, **ev.info, "scale": ev.scale, "tol": ev.tol, "centre": ev.centre.tolist()},
+            "time_s": {"hypotheses": round(t_hyp, 3), "icp_and_verify": round(t_icp, 3), "refit": round(t_refit, 3)},
+            "scale_pca": base.scale, "pca_best_by_footprint": base.info.get("best_by_score")}
+    if tie_break and "chosen" in tie_break:
+        info["ground_tie_break"] = tie_break
+    return VerifiedInit(cands[best]["T"], best, cands, margin, runner, info)
+
+
+def _hypotheses(B: np.ndarray, A: np.ndarray, base: InitResult, verifier: Verifier, cfg: InitConfig, bim_up: BimUp,
+                sfm_up: AsBuiltUp, seed: int) -> tuple[list[dict], list[np.ndarray]]:
+    """The candidates' starts (PCA, facade planes, up-consistent yaws; each at its start scales) and the
+    up-consistent starts' matrices."""
+    vcfg, ev = verifier.cfg, verifier.evidence
     starts: list[dict] = [{"kind": "pca24", "rotation_index": c["rotation_index"], "footprint_start": c["score"],
                            "T0": c["T"]} for c in base.candidates]
     Bt, At = voxel_thin(B, cfg.uniform_cells), voxel_thin(A, cfg.uniform_cells)
@@ -620,13 +649,32 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
         for f in (cfg.scale_factors if c["kind"] == "up_yaw" else [1.0]):
             M = sim3.sim3_matrix(f, np.eye(3), centre - f * centre)
             with_scales.append({**c, "scale_factor": f, "T0": M @ c["T0"]})
-    t_hyp = time.perf_counter() - t0
+    return with_scales, yaw_T
 
-    rng = np.random.default_rng(seed)
-    pick_b = rng.choice(len(B), min(len(B), cfg.candidate_icp_samples), replace=False)
-    Ai = A if len(A) <= cfg.candidate_icp_samples else A[rng.choice(len(A), cfg.candidate_icp_samples, replace=False)]
-    icp_cfg = IcpConfig(max_iterations=cfg.candidate_icp_iterations, n_samples=cfg.candidate_icp_samples)
-    spacing = median_spacing(Ai, sample=5000)  # the query sample the candidate ICP was tuned with
+
+@dataclass
+class _CandidateFit:
+    """What every candidate's cheap refinement shares: the BIM samples and normals, the cloud sample, the
+    verifier, the configs and the cloud sample's spacing."""
+
+    B: np.ndarray
+    N: np.ndarray
+    A: np.ndarray
+    verifier: Verifier
+    cfg: InitConfig
+    icp_cfg: IcpConfig
+    spacing: float
+
+    def refit(self, T: np.ndarray) -> tuple[np.ndarray, dict]:
+        ev, bim = self.verifier.evidence, self.verifier.bim
+        return refit_visible(self.B, self.N, self.A, T, ev, bim, self.cfg, self.icp_cfg, self.spacing)
+
+
+def _refined_candidates(with_scales: list[dict], any_yaw: bool, fit: _CandidateFit, bim_up: BimUp,
+                        sfm_up: AsBuiltUp) -> list[dict]:
+    """Each start refined (visible refit, or plain ICP for a facade start) and verified; a refinement that
+    explains the photos worse than its start is undone."""
+    verifier = fit.verifier
     cands: list[dict] = []
     for i, c in enumerate(with_scales):
         if sfm_up.trusted and not _up_consistent(c["T0"], bim_up, sfm_up):
@@ -636,28 +684,33 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
             cands.append({**c, "index": i, "T": c["T0"], "terms": terms, "score": terms["score"],
                           "refined": "none (not up-consistent)"})
             continue
-        if c["kind"] == "up_yaw" or (not yaw_T and _up_consistent(c["T0"], bim_up, sfm_up)):
+        if c["kind"] == "up_yaw" or (not any_yaw and _up_consistent(c["T0"], bim_up, sfm_up)):
             # Scale and centre from the visible BIM, then ICP on it: the extents of the whole BIM (a
             # basement, foundations) put plain ICP in the wrong basin.
-            T, info = refit_visible(B[pick_b], N[pick_b], Ai, c["T0"], ev, bim, cfg, icp_cfg, spacing)
+            T, info = fit.refit(c["T0"])
             extra = {"refined": "visible_refit", "refit_from_start": info}
         else:  # a facade start has its scale from the plane already: a partial BIM's extents would undo it
-            T, extra = _cheap_icp(B[pick_b], N[pick_b], Ai, c["T0"], icp_cfg, spacing), {"refined": "icp"}
+            T, extra = _cheap_icp(fit.B, fit.N, fit.A, c["T0"], fit.icp_cfg, fit.spacing), {"refined": "icp"}
         terms, start_terms = verifier(T), verifier(c["T0"])
         if start_terms["score"] > terms["score"]:  # a refinement that explains the photos worse is undone
             T, terms, extra = c["T0"], start_terms, {"refined": f"none ({extra['refined']} verified worse)"}
         cands.append({**c, "index": i, "T": T, "terms": terms, "score": terms["score"], **extra})
-    t_icp = time.perf_counter() - t0 - t_hyp
+    return cands
 
+
+def _refit_best(cands: list[dict], B: np.ndarray, fit: _CandidateFit) -> None:
+    """Re-fit the ``cfg.refit_top`` best distinct candidates on the visible BIM (kept when they verify
+    better), and add each one stood on the as-built ground (in place)."""
+    verifier, vcfg, ev = fit.verifier, fit.verifier.cfg, fit.verifier.evidence
     order = sorted(range(len(cands)), key=lambda i: -cands[i]["score"])
     refit_done: list[int] = []
     for i in order:
-        if len(refit_done) >= cfg.refit_top:
+        if len(refit_done) >= fit.cfg.refit_top:
             break
         if not all(distinct(cands[i]["T"], cands[j]["T"], ev.centre, ev.scale, vcfg) for j in refit_done):
             continue
         refit_done.append(i)
-        T_r, info = refit_visible(B[pick_b], N[pick_b], Ai, cands[i]["T"], ev, bim, cfg, icp_cfg, spacing)
+        T_r, info = fit.refit(cands[i]["T"])
         terms = verifier(T_r)
         info["score_before"] = cands[i]["score"]
         info["kept"] = bool(terms["score"] > cands[i]["score"])
@@ -670,12 +723,17 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
         for i in refit_done:
             T_g = grounded(B, cands[i]["T"], ev)
             if T_g is not None:
-                T_g = _icp_on_built(B[pick_b], N[pick_b], Ai, T_g, ev, bim, icp_cfg, spacing)
+                T_g = _icp_on_built(fit.B, fit.N, fit.A, T_g, ev, verifier.bim, fit.icp_cfg, fit.spacing)
                 terms = verifier(T_g)
                 cands.append({**cands[i], "index": len(cands), "T": T_g, "terms": terms, "score": terms["score"],
                               "refined": "grounded", "grounded_from": i})
-    t_refit = time.perf_counter() - t0 - t_hyp - t_icp
 
+
+def _choose(cands: list[dict], B: np.ndarray, verifier: Verifier, up_known: np.ndarray | None, bim_up: BimUp,
+            sfm_up: AsBuiltUp) -> tuple[int, int | None, float, dict | None]:
+    """(best candidate, its runner-up among the distinct rivals, the margin, the ground tie-break record);
+    marks each candidate ``distinct_from_best`` and ``rival``."""
+    vcfg, ev = verifier.cfg, verifier.evidence
     best = int(max(range(len(cands)), key=lambda i: cands[i]["score"]))
     tie_break = None
     if ev.ground is not None:
@@ -694,13 +752,7 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
     for c in cands:
         c["distinct_from_best"] = c["index"] in others
         c["rival"] = c["index"] in rivals
-    info = {"n_candidates": len(cands),
-            "evidence": {"source": ev.source, **ev.info, "scale": ev.scale, "tol": ev.tol, "centre": ev.centre.tolist()},
-            "time_s": {"hypotheses": round(t_hyp, 3), "icp_and_verify": round(t_icp, 3), "refit": round(t_refit, 3)},
-            "scale_pca": base.scale, "pca_best_by_footprint": base.info.get("best_by_score")}
-    if tie_break and "chosen" in tie_break:
-        info["ground_tie_break"] = tie_break
-    return VerifiedInit(cands[best]["T"], best, cands, margin, runner, info)
+    return best, runner, margin, tie_break
 
 
 def below_ground(B: np.ndarray, T: np.ndarray, ev: Evidence) -> float:
