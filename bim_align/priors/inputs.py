@@ -1,0 +1,122 @@
+"""What the priors stages read: point clouds, the BIM mesh, photos, upstream files, and their input hashes."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from bim_align.artifacts import ReconstructionArtifact, SurveyArtifact
+from bim_align.cameras import Camera
+from bim_align.errors import InputError
+from bim_align.hashing import sha256_bytes, sha256_file
+from bim_align.io.images import read_image
+from bim_align.run_folder import RunFolder, write_json_atomic
+
+
+def read_points(path: str | Path) -> np.ndarray:
+    import open3d as o3d
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"point cloud {p} is missing: rerun the stage that writes it")
+    pts = np.asarray(o3d.io.read_point_cloud(str(p)).points, np.float64)
+    if len(pts) == 0:
+        raise InputError(f"point cloud {p} has no points")
+    return pts
+
+
+def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"BIM mesh {p} is missing: rerun the BIM stage")
+    m = trimesh.load(str(p), force="mesh", process=False)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def artifact_file(art: Any, keys: tuple[str, ...], suffix: str, fallback: Path) -> Path:
+    """A file an upstream artifact names (by key, else by name ending), else the contract path."""
+    files = getattr(art, "files", {}) or {}
+    for k in keys:
+        if k in files:
+            return art.path(k)
+    for k, ref in files.items():
+        if ref.path.endswith(suffix):
+            return art.path(k)
+    return fallback
+
+
+def sfm_dir(recon: ReconstructionArtifact) -> Path:
+    p = artifact_file(recon, ("images",), "images.bin", Path(recon.run_dir) / "sfm" / "images.bin")
+    return p.parent
+
+
+def load_image(survey: SurveyArtifact, name: str, cam: Camera | None) -> np.ndarray:
+    """RGB uint8 at the camera's resolution, decoded straight to it (``io.images.read_image``)."""
+    return read_image(Path(survey.image_dir) / name, (cam.width, cam.height) if cam is not None else None)
+
+
+class InputIndex:
+    """``priors/index.json``: output key -> hash of the inputs it was made from.
+
+    Batches of one stage may write it at the same time (mapped tasks): every write re-reads the file
+    under an ``flock`` and adds this process's entries, so none is lost."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.data: dict[str, str] = self._read()
+        self.mine: dict[str, str] = {}
+
+    def _read(self) -> dict[str, str]:
+        return json.loads(self.path.read_text()) if self.path.is_file() else {}
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path.with_name(self.path.name + ".lock"), os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            yield
+        finally:
+            os.close(fd)  # closing drops the flock
+
+    def fresh(self, key: str, h: str, *outputs: Path) -> bool:
+        return self.data.get(key) == h and all(p.is_file() for p in outputs)
+
+    def set(self, key: str, h: str) -> None:
+        self.data[key] = self.mine[key] = h
+        self.save()  # after every image: an interrupted stage keeps what it finished
+
+    def save(self) -> None:
+        with self._locked():
+            self.data = {**self._read(), **self.mine}
+            write_json_atomic(self.path, dict(sorted(self.data.items())))
+
+
+def dense_seen(run: RunFolder, stem: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Pixels the dense stage measured a depth for (its depth map > 0); everywhere when there is no map."""
+    p = run.dense_dir / "depth" / f"{stem}.npy"
+    if not p.is_file():
+        return np.ones(shape, bool)
+    z = np.load(p)
+    if z.shape != tuple(shape):
+        z = cv2.resize(z.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+    return np.isfinite(z) & (z > 0)
+
+
+def input_hash(*parts: Any) -> str:
+    return sha256_bytes(json.dumps(parts, sort_keys=True, default=str).encode())
+
+
+def file_hash(p: Path | None) -> str:
+    return sha256_file(p) if p is not None and p.is_file() else "none"
+

@@ -1,0 +1,245 @@
+"""Stage 2 of the priors: M1 from the posed BIM, M2 with instances, M3 with M0 (see ``priors.stage``)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from bim_align.artifacts import Artifact, BimArtifact, PriorsArtifact, ReconstructionArtifact, SurveyArtifact
+from bim_align.cameras import Camera
+from bim_align.errors import InputError
+from bim_align.geometry import transform_points
+from bim_align.hashing import sha256_file, sha256_tree
+from bim_align.io.colmap import read_sparse_model
+from bim_align.priors.config import PriorsConfig
+from bim_align.priors.inputs import (
+    InputIndex,
+    artifact_file,
+    dense_seen,
+    file_hash,
+    input_hash,
+    load_image,
+    read_mesh,
+    sfm_dir,
+)
+from bim_align.priors.instances import InstanceSegmenter, SuperpixelInstances
+from bim_align.priors.masks import (
+    MeshMaskRenderer,
+    iou,
+    photo_consistent_masks,
+    read_mask,
+    refine_with_instances,
+    refine_with_labels,
+    trusted_m3,
+    write_mask,
+)
+from bim_align.priors.model_choice import make_instance_segmenter, validate_models
+from bim_align.run_folder import RunFolder, write_json_atomic
+
+
+class RefinedMasksBatch(Artifact):
+    """What ``refined_masks_batch`` made of one batch of images: its M1/M2/M3 masks (``files``) and the
+    per-view numbers ``merge_refined_masks`` puts into ``priors/summary.json``."""
+
+    names: list[str]
+    """The images of the batch, in survey order."""
+    registered: list[str] = Field(default_factory=list)
+    """Those of them SfM registered (the ones with masks)."""
+    stage: str = "coarse"
+    """The alignment stage the BIM was rendered at."""
+    instance_segmenter: str = ""
+    """The instance segmenter's name."""
+    m3_source: str = "M0"
+    """What M3 was cut with (``cfg.m3_source`` resolved)."""
+    views: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    """Image -> its agreement numbers (``m0_m1_iou``, ...), for the views computed in this batch."""
+    computed: int = 0
+    """Views whose masks were computed (not found fresh)."""
+    instances_kept: int = 0
+    """Instances kept by the beta rule, over the computed views."""
+    fractions: list[list[float]] = Field(default_factory=list)
+    """(M1 fraction, M3 fraction) of each computed view."""
+
+
+def resolved_m3_source(cfg: PriorsConfig, priors: PriorsArtifact) -> str:
+    """``cfg.m3_source`` with ``auto`` resolved from the M0 segmenter."""
+    return cfg.m3_source if cfg.m3_source != "auto" else \
+        {"projected_cloud": "photo_consistency", "surface": "trusted_M0"}.get(priors.segmenter, "M0")
+
+
+def refined_masks_batches(names: Sequence[str], cfg: PriorsConfig, priors: PriorsArtifact,
+                          batch_size: int) -> list[list[str]]:
+    """How ``refined_masks_batch`` may be mapped over the survey: batches of ``batch_size``, or one batch
+    of all images when M3 is cut by photo-consistency (every view's mask depends on every image)."""
+    from bim_align.scaleout import image_batches
+
+    if resolved_m3_source(cfg, priors) == "photo_consistency":
+        return [list(names)]
+    return image_batches(names, batch_size)
+
+
+class _RefinedInputs:
+    """What every image of the refined-masks stage shares: the sparse model, the posed BIM, the keys."""
+
+    def __init__(self, survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: Any,
+                 priors: PriorsArtifact, cfg: PriorsConfig, run: RunFolder, stage: str,
+                 segmenter: InstanceSegmenter | None):
+        stages = getattr(alignment, "stages", {}) or {}
+        if stage not in stages:
+            raise InputError(f"alignment has no stage '{stage}' (it has {sorted(stages)}): run that stage first")
+        T = np.asarray(stages[stage], np.float64)
+        sfm = sfm_dir(recon)
+        self.sparse = read_sparse_model(sfm)
+        bim_path = artifact_file(bim, ("mesh", "bim"), "bim.ply", run.root / "bim" / "bim.ply")
+        V, F = read_mesh(bim_path)
+        self.renderer = MeshMaskRenderer(transform_points(T, V), F)
+        self.inst = segmenter if segmenter is not None else make_instance_segmenter(cfg)
+        inst_key = input_hash(self.inst.name, {k: file_hash(Path(v)) for k, v in validate_models(cfg).items()
+                                       if k.startswith("instance")}, cfg.instance_prompts, cfg.instance_score_threshold)
+        self.m3_source = resolved_m3_source(cfg, priors)
+        base_key = input_hash(T.tolist(), sha256_file(bim_path), sha256_tree(sfm), inst_key, cfg.beta, self.m3_source,
+                      cfg.m3_min_agreement)
+        if self.m3_source == "photo_consistency":  # every view's mask depends on every image
+            base_key = input_hash(base_key, sorted((r.name, r.sha256) for r in survey.images), cfg.photo_tolerance,
+                          cfg.photo_blur_px, cfg.photo_min_views)
+        self.base_key = base_key
+        self.m0_dir = Path(priors.run_dir) / priors.mask_dirs.get("M0", "priors/masks/M0")
+        self.dirs = {k: run.mask_dir(k) for k in ("M1", "M2", "M3")}
+
+
+def refined_masks_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: Any,
+                        priors: PriorsArtifact, cfg: PriorsConfig, run: RunFolder, names: Sequence[str] | None = None,
+                        stage: str = "coarse", segmenter: InstanceSegmenter | None = None) -> RefinedMasksBatch:
+    """M1 from the BIM under ``alignment.stages[stage]``, M2 with instance masks (beta), M3 = M2 & M0, for
+    the survey images ``names`` (all when None); cached per image. With ``m3_source`` photo_consistency
+    a batch must hold every image (``refined_masks_batches``)."""
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    x = _RefinedInputs(survey, recon, bim, alignment, priors, cfg, run, stage, segmenter)
+    sparse, dirs, inst, m3_source = x.sparse, x.dirs, x.inst, x.m3_source
+    wanted = set(names) if names is not None else None
+    records = [r for r in survey.images if wanted is None or r.name in wanted]
+    if wanted is not None and len(records) != len(wanted):
+        raise InputError(f"images {', '.join(sorted(wanted - {r.name for r in records})[:5])} are not in the survey "
+                         f"{survey.image_dir}: batch the survey's own image names")
+    registered = [(rec, sparse.cameras[rec.name]) for rec in records if rec.name in sparse.cameras]
+    if m3_source == "photo_consistency" and len(records) != len(survey.images):
+        raise InputError("M3 by photo-consistency needs every image in one batch: use refined_masks_batches")
+    for d in dirs.values():
+        d.mkdir(parents=True, exist_ok=True)
+    index = InputIndex(run.priors_dir / "index.json")
+    out = RefinedMasksBatch(run_dir=str(run.root), names=[r.name for r in records],
+                            registered=[r.name for r, _ in registered], stage=stage, instance_segmenter=inst.name,
+                            m3_source=m3_source)
+
+    def key(rec: Any, cam: Camera) -> str:
+        return input_hash(x.base_key, rec.sha256, cam.to_json(), file_hash(x.m0_dir / f"{Path(rec.name).stem}.png"))
+
+    def outputs(rec: Any) -> list[Path]:
+        return [dirs[k] / f"{Path(rec.name).stem}.png" for k in ("M1", "M2", "M3")]
+
+    photo: dict[str, np.ndarray] = {}
+    if m3_source == "photo_consistency" and not all(index.fresh(f"masks/{Path(r.name).stem}", key(r, c), *outputs(r))
+                                                    for r, c in registered):
+        pc = photo_consistent_masks(x.renderer, [c for _, c in registered],
+                                    [load_image(survey, r.name, c) for r, c in registered],
+                                    cfg.photo_tolerance, cfg.photo_blur_px, cfg.photo_min_views)
+        photo = {r.name: m for (r, _), m in zip(registered, pc)}
+    for rec, cam in registered:
+        stem = Path(rec.name).stem
+        m0_path = x.m0_dir / f"{stem}.png"
+        h = key(rec, cam)
+        outs = outputs(rec)
+        if not index.fresh(f"masks/{stem}", h, *outs):
+            m0 = read_mask(m0_path)
+            m1 = x.renderer.mask(cam)
+            img = load_image(survey, rec.name, cam)
+            if isinstance(inst, SuperpixelInstances):
+                m2, kept = refine_with_labels(m1, inst.labels(img), cfg.beta)
+            else:
+                m2, kept = refine_with_instances(m1, inst.instances(img, cfg.instance_prompts), cfg.beta)
+            if m0.shape != m1.shape:
+                raise InputError(f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: "
+                                 "rerun run_m0_and_depth")
+            if m3_source == "M0":
+                m3, view = m2 & m0, {"m0_m1_iou": round(iou(m0, m1), 4)}
+            else:
+                # the projected cloud's M0 counts where the dense reconstruction saw the pixel (its MVS
+                # holes get photo-consistency); the surface M0 is closed, so all of it counts (cutting
+                # only where stereo saw the pixel lowered M3 on zoo tuning 1 from 0.76 to 0.63). A view
+                # whose M0 disagrees with M1 falls back to photo-consistency or to M2 itself.
+                pc = m3_source == "photo_consistency"
+                evidence = dense_seen(run, stem, m0.shape) if pc else np.ones_like(m2)
+                fallback = photo[rec.name] if pc else np.ones_like(m2)
+                m3, view = trusted_m3(m2, m1, m0, evidence, fallback, cfg.m3_min_agreement)
+            out.views[rec.name] = view
+            for p, m in zip(outs, (m1, m2, m3)):
+                write_mask(p, m)
+            index.set(f"masks/{stem}", h)
+            out.computed += 1
+            out.instances_kept += kept
+            out.fractions.append([float(m1.mean()), float(m3.mean())])
+        for k, p in zip(("M1", "M2", "M3"), outs):
+            out.add_file(f"{k}/{stem}", p)
+    return out
+
+
+def merge_refined_masks(batches: Sequence[RefinedMasksBatch], priors: PriorsArtifact, cfg: PriorsConfig,
+                        run: RunFolder, *, wall_s: float = 0.0) -> PriorsArtifact:
+    """The refined-masks artifact and ``priors/summary.json`` from the stage's batches (in survey order)."""
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    if not batches:
+        raise InputError("merge_refined_masks needs at least one batch (a survey's batches are never empty)")
+    first = batches[0]
+    stage, m3_source, inst_name = first.stage, first.m3_source, first.instance_segmenter
+    dirs = {k: run.mask_dir(k) for k in ("M1", "M2", "M3")}
+    for d in dirs.values():
+        d.mkdir(parents=True, exist_ok=True)
+    summary_path = run.priors_dir / "summary.json"
+    old_summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    agreement: dict[str, dict] = dict(old_summary.get("views", {})) if old_summary.get("stage") == stage else {}
+    for b in batches:
+        agreement.update(b.views)
+    registered = {n for b in batches for n in b.registered}
+    agreement = {n: v for n, v in sorted(agreement.items()) if n in registered}
+    stats = [f for b in batches for f in b.fractions]
+    ious = [v["m0_m1_iou"] for v in agreement.values()]
+    untrusted = sorted(n for n, v in agreement.items() if v.get("m0_trusted") is False)
+    write_json_atomic(summary_path, {
+        "stage": stage, "m3_source": m3_source, "m3_min_agreement": cfg.m3_min_agreement,
+        "median_m0_m1_iou": float(np.median(ious)) if ious else None, "m0_untrusted": untrusted,
+        "views": agreement})
+    art = priors.model_copy(deep=True)
+    art.run_dir = str(run.root)
+    art.mask_dirs.update({k: str(d.relative_to(run.root)) for k, d in dirs.items()})
+    art.add_file("summary", summary_path)
+    art.summary = dict(art.summary)
+    art.summary.update({
+        "refined_stage": stage, "instance_segmenter": inst_name, "beta": cfg.beta, "m3_source": m3_source,
+        "masks_computed": sum(b.computed for b in batches), "instances_kept": sum(b.instances_kept for b in batches),
+        "median_m0_m1_iou": float(np.median(ious)) if ious else None, "m0_untrusted_views": len(untrusted),
+        "mean_M1_fraction": float(np.mean([s[0] for s in stats])) if stats else None,
+        "mean_M3_fraction": float(np.mean([s[1] for s in stats])) if stats else None,
+        "masks_sha256": {**art.summary.get("masks_sha256", {}),
+                         **{k: sha256_tree(d, "*.png") for k, d in dirs.items()}},
+    })
+    art.wall_s = wall_s
+    run.note(priors={"instance_segmenter": inst_name, "refined_masks_stage": stage, "m3_source": m3_source})
+    return art
+
+
+def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: Any,
+                      priors: PriorsArtifact, cfg: PriorsConfig, run: RunFolder, stage: str = "coarse",
+                      segmenter: InstanceSegmenter | None = None) -> PriorsArtifact:
+    """M1 from the BIM under ``alignment.stages[stage]``, M2 with instance masks (beta), M3 = M2 & M0.
+
+    One batch of the whole survey; the flow maps ``refined_masks_batch`` over ``refined_masks_batches``."""
+    t0 = time.perf_counter()
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    batch = refined_masks_batch(survey, recon, bim, alignment, priors, cfg, run, None, stage, segmenter)
+    return merge_refined_masks([batch], priors, cfg, run, wall_s=time.perf_counter() - t0)
