@@ -16,7 +16,10 @@ as-built building's diagonal:
 * ``front``: of the visible BIM pixels, those whose surface faces the camera (a facade seen from
   behind, or a model turned inside out, shows its back);
 * ``silhouette``: IoU of the visible BIM (not behind an observed surface) with the building pixels;
-* ``footprint``: the paper's XY/XZ/YZ footprint score over 3, when the caller has it.
+* ``footprint``: the paper's XY/XZ/YZ footprint score over 3, when the caller has it;
+* ``occluded`` (not in the score): of the BIM pixels with an observed range, those where something lies
+  in front of the BIM (a scaffold, a crane, a container; or the pose is off): clutter the photometric
+  stages see inside the BIM's silhouette.
 
 ``score = w_support support + w_fine support_fine + w_silhouette silhouette + w_footprint footprint
           - w_violation violation - w_back (1 - front)`` (weights in ``VerifyConfig``).
@@ -294,6 +297,7 @@ def verify_pose(ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig,
     visible = hit & (~obs | (r <= ro + tol))
     agree = hit & obs & (np.abs(r - ro) <= tol)
     violate = hit & obs & (r < ro - tol)
+    hidden = hit & obs & (r > ro + tol)
     union_vis = (visible | ev.building).sum()
     fine = hit & obs & (np.abs(r - ro) <= cfg.fine_tolerance * ev.scale)
     terms = {
@@ -305,6 +309,7 @@ def verify_pose(ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig,
         "footprint": float(footprint / 3.0) if footprint is not None else 0.0,
         "bim_pixels": float(visible.sum() / max(1, len(r))),
         "above_built": float(above.sum() / max(1, len(r))),
+        "occluded": float(hidden.sum() / max(1, (hit & obs).sum())),
     }
     terms["score"] = verification_score(terms, cfg)
     return terms
