@@ -163,3 +163,26 @@ def test_converges_from_a_perturbed_start(scene) -> None:
     end = reprojection_px(out.matrix, views, pts)
     assert start > 1.5  # at 80x60
     assert end < 0.25 * start and end < 0.2  # 0.2 px at 80x60 is 0.8 px at 320x240
+
+
+def test_step_losses_equal_the_values_before_the_loss_dict(scene) -> None:
+    """Regression through the whole step objective (rgb + calibrated depth + calibrated silhouette + band).
+
+    The values were printed at commit b6fa12f (before losses.loss_dict) by this same call with a progress
+    callback; every term on, one thread, CPU renderer.
+    """
+    V, F, views = scene
+    T0 = perturbation(3.0, 0.03, 0.2, V.mean(0))
+    cfg = TrainConfig(n_points=600, iterations=4, views_per_step=2, lr_start=0.02, lr_end=0.002, warmup_steps=0,
+                      mask="M0", silhouette_band=4.0, lambda_silhouette=30.0, lambda_depth=3.0, early_stop_window=0)
+    seen = []
+    refine_alignment(V, F, T0, views[:4], cfg, progress=lambda s, n, info: seen.append(info))
+    before = [(1.0697828531265259, 0.3113331198692322, 0.009066588245332241, 0.02437499910593033),
+              (1.1888242959976196, 0.28727689385414124, 0.010932466015219688, 0.028958333656191826),
+              (0.9906589984893799, 0.2825758457183838, 0.007902701385319233, 0.022812500596046448),
+              (1.0269157886505127, 0.22623246908187866, 0.009602773934602737, 0.025729166343808174)]
+    assert len(seen) == 4
+    for info, (loss, rgb, depth, sil) in zip(seen, before, strict=True):
+        assert info["loss"] == pytest.approx(loss, abs=1e-6)
+        assert (info["rgb"], info["depth"], info["silhouette"]) == pytest.approx((rgb, depth, sil), abs=1e-6)
+        assert info["loss"] == pytest.approx(info["rgb"] + 3.0 * info["depth"] + 30.0 * info["silhouette"], rel=1e-5)

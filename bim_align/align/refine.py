@@ -20,6 +20,7 @@ from bim_align.align.alignment_file import write_alignment
 from bim_align.align.confidence import stage_confidence, stage_verifier
 from bim_align.align.config import IcpConfig, TrainConfig
 from bim_align.align.gaussians import gaussians_from_mesh, transform_points
+from bim_align.align.losses import stage_loss_config
 from bim_align.align.sim3_torch import decompose_similarity
 from bim_align.align.trainer import (
     MeshSilhouette,
@@ -114,9 +115,8 @@ def refine_alignment(vertices: np.ndarray, faces: np.ndarray, previous: np.ndarr
                                    sigma_factor=cfg.sigma_factor, flatness=cfg.flatness, opacity=cfg.opacity_init)
 
     silhouette = None
-    if cfg.lambda_silhouette > 0 and not (bank.has_mask and cfg.mask != "none"):
-        notes.append("silhouette term off: no target masks")
-        cfg = cfg.model_copy(update={"lambda_silhouette": 0.0})
+    cfg, loss_notes = stage_loss_config(cfg, target_masks=bank.has_mask)
+    notes += loss_notes
     if cfg.lambda_silhouette > 0 or cfg.silhouette_band > 0:
         silhouette = MeshSilhouette(transform_points(previous, vertices), faces)
     res = train_phase(build, bank, cfg, device=device, backend=backend, progress=progress, silhouette=silhouette,
@@ -141,21 +141,29 @@ def _mask_dir(priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder) -
     return p, cfg.mask
 
 
-def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
-               alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
-               device: str, backend: str, progress: ProgressFn | None,
-               icp_cfg: IcpConfig | None = None) -> AlignmentArtifact:
+@dataclass
+class _StageInputs:
+    """What a stage trains and verifies with, read from the run folder."""
+
+    cfg: TrainConfig
+    """The stage's config after the run-time loss changes (``stage_loss_config``) and the mask found."""
+    views: list[TrainView]
+    vertices: np.ndarray
+    faces: np.ndarray
+    verifier: Verifier | None
+    mask_used: str
+    has_depth: bool
+    notes: list[str]
+
+
+def _stage_inputs(survey: SurveyArtifact, bim: BimArtifact, alignment: AlignmentArtifact,
+                  priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder) -> _StageInputs:
     from bim_align.io.colmap import read_sparse_model
 
-    run = run if isinstance(run, RunFolder) else RunFolder(run)
-    t0 = time.perf_counter()
-    # Stage records in run.json belong to the orchestrator (the flow, a benchmark), which names and
-    # times each stage once; this stage's facts go into the artifact's summary.
     model = read_sparse_model(run.sfm_dir)
     mask_dir, mask_used = _mask_dir(priors, cfg, run)
-    if (cfg.silhouette_with_projected_masks is not None and priors is not None
-            and priors.segmenter in ("projected_cloud", "surface") and mask_dir is not None):
-        cfg = cfg.model_copy(update={"lambda_silhouette": cfg.silhouette_with_projected_masks})
+    cfg, notes = stage_loss_config(cfg, target_masks=mask_dir is not None,
+                                   geometric_masks=priors is not None and priors.segmenter in ("projected_cloud", "surface"))
     depth_dir = None
     if priors is not None and priors.depth_dir:
         dd = Path(priors.depth_dir)
@@ -164,23 +172,29 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
             depth_dir = None
     survey_names = {im.name for im in survey.images} if survey.images else None
     names = [n for n in model.cameras if survey_names is None or n in survey_names]
-    views, notes = load_views(model.cameras, survey.image_dir, mask_dir, depth_dir, names,
-                              max_long_side=cfg.max_long_side, max_views=cfg.max_views,
-                              cover_points=read_cover_points(run.building_ply))
+    views, view_notes = load_views(model.cameras, survey.image_dir, mask_dir, depth_dir, names,
+                                   max_long_side=cfg.max_long_side, max_views=cfg.max_views,
+                                   cover_points=read_cover_points(run.building_ply))
     if mask_dir is None:
         cfg = cfg.model_copy(update={"mask": "none"})
     V, F = load_mesh(bim_mesh_path(bim))
-    verifier = stage_verifier(run, model.cameras, V, F, alignment)
-    T_start = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
-    start_terms = verifier(T_start) if verifier is not None else None
-    starts = [("start", T_start)] + (_multi_starts(alignment, cfg, verifier) if stage == "coarse" else [])
+    return _StageInputs(cfg, views, V, F, stage_verifier(run, model.cameras, V, F, alignment), mask_used,
+                        depth_dir is not None, notes + view_notes)
+
+
+def _refine_starts(starts: list[tuple[str, np.ndarray]], x: _StageInputs, start_terms: dict[str, Any] | None,
+                   run: RunFolder, device: str, backend: str, progress: ProgressFn | None,
+                   icp_cfg: IcpConfig | None) -> list[dict[str, Any]]:
+    """Each start refined (and polished), verified, and handed on when its result verifies worse than it."""
+    cfg, verifier = x.cfg, x.verifier
     tries = []
     for label, T0 in starts:
-        out = refine_alignment(V, F, T0, views, cfg, device=device, backend=backend, progress=progress)
+        out = refine_alignment(x.vertices, x.faces, T0, x.views, cfg, device=device, backend=backend,
+                               progress=progress)
         T_3dgs, polish = out.matrix, None
         T_try = T_3dgs
         if cfg.icp_polish:
-            T_try, polish = _icp_polish(T_3dgs, V, F, run, cfg, icp_cfg=icp_cfg)
+            T_try, polish = _icp_polish(T_3dgs, x.vertices, x.faces, run, cfg, icp_cfg=icp_cfg)
         terms = verifier(T_try) if verifier is not None else None
         handed_on, eff = False, (terms["score"] if terms is not None else 0.0)
         if terms is not None and cfg.keep_if_not_worse:
@@ -189,39 +203,77 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
             if terms["score"] < t0_terms["score"] - cfg.keep_tolerance:
                 handed_on, eff = True, t0_terms["score"]
                 if label != "start":
-                    notes.append(f"the result from {label} verified worse than that start and was discarded")
+                    x.notes.append(f"the result from {label} verified worse than that start and was discarded")
         tries.append({"label": label, "start": T0, "out": out, "T_3dgs": T_3dgs, "T": T_try, "polish": polish,
                       "terms": terms, "handed_on": handed_on, "effective_score": eff})
+    return tries
+
+
+def _verify_stage(stage: str, tries: list[dict[str, Any]], best: dict[str, Any], T_start: np.ndarray,
+                  start_terms: dict[str, Any] | None, cfg: TrainConfig, notes: list[str]
+                  ) -> tuple[np.ndarray, dict[str, Any]]:
+    """The stage's matrix (its result, or its start when the result verified worse) and its verification record."""
+    if start_terms is None:
+        return best["T"], {"outcome": "not verified (no building cloud or cameras)"}
+    T = best["T"]
+    verification: dict[str, Any] = {
+        "start_score": start_terms["score"], "result_score": best["terms"]["score"],
+        "start_terms": start_terms, "result_terms": best["terms"],
+        "tries": [{"from": r["label"], "score": r["terms"]["score"], "handed_on_its_start": r["handed_on"]}
+                  for r in tries]}
+    if len(tries) > 1:
+        # the ambiguity measured afresh: every start refined, the kept one against the best other
+        verification["multi_start_margin"] = best["effective_score"] - max(
+            r["effective_score"] for r in tries if r is not best)
+        notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
+                     f"from {best['label']} (score {best['terms']['score']:.3f})")
+    if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance:
+        T = T_start
+        verification["outcome"] = (f"handed on its start: the result verified worse "
+                                   f"({best['terms']['score']:.3f} < {start_terms['score']:.3f} - "
+                                   f"{cfg.keep_tolerance:g})")
+        verification["rejected_matrix"] = best["T"].tolist()
+        notes.append(f"{stage} {verification['outcome']}")
+    else:
+        verification["outcome"] = "kept its result"
+    return T, verification
+
+
+def _stage_summary(x: _StageInputs, out: StageOutcome, verification: dict[str, Any]) -> dict[str, Any]:
+    r, cfg = out.result, x.cfg
+    s, _, _ = decompose_similarity(r.delta)
+    ang = math.degrees(math.acos(np.clip((np.trace(r.delta[:3, :3] / s) - 1) / 2, -1, 1)))
+    return {
+        "steps": r.steps, "time_per_step_s": round(r.time_per_step_s, 4), "stopped_early": r.stopped_early,
+        "restarts": r.restarts, "mask": x.mask_used, "depth": "yes" if x.has_depth and cfg.lambda_depth > 0 else "no",
+        "views": len(x.views), "n_gaussians": cfg.n_points, "views_per_step": cfg.views_per_step,
+        "lambda_silhouette": cfg.lambda_silhouette, "delta_scale": s, "delta_angle_deg": ang,
+        "delta_translation": float(np.linalg.norm(r.delta[:3, 3])), "final_loss": r.final_loss,
+        "verification": verification["outcome"], "notes": x.notes,
+    }
+
+
+def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
+               alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
+               device: str, backend: str, progress: ProgressFn | None,
+               icp_cfg: IcpConfig | None = None) -> AlignmentArtifact:
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    t0 = time.perf_counter()
+    # Stage records in run.json belong to the orchestrator (the flow, a benchmark), which names and
+    # times each stage once; this stage's facts go into the artifact's summary.
+    x = _stage_inputs(survey, bim, alignment, priors, cfg, run)
+    cfg, verifier = x.cfg, x.verifier
+    T_start = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
+    start_terms = verifier(T_start) if verifier is not None else None
+    starts = [("start", T_start)] + (_multi_starts(alignment, cfg, verifier) if stage == "coarse" else [])
+    tries = _refine_starts(starts, x, start_terms, run, device, backend, progress, icp_cfg)
     best = _best_try(tries, verifier)
     out, polish = best["out"], best["polish"]
-    notes += out.notes
+    x.notes += out.notes
     if polish is not None:
-        notes.append(f"ICP polish: {polish['outcome']}")
-    verification: dict[str, Any] = {"outcome": "not verified (no building cloud or cameras)"}
-    T = best["T"]
-    if verifier is not None:
-        verification = {"start_score": start_terms["score"], "result_score": best["terms"]["score"],
-                        "start_terms": start_terms, "result_terms": best["terms"],
-                        "tries": [{"from": r["label"], "score": r["terms"]["score"],
-                                   "handed_on_its_start": r["handed_on"]} for r in tries]}
-        if len(tries) > 1:
-            # the ambiguity measured afresh: every start refined, the kept one against the best other
-            verification["multi_start_margin"] = best["effective_score"] - max(
-                r["effective_score"] for r in tries if r is not best)
-            notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
-                         f"from {best['label']} (score {best['terms']['score']:.3f})")
-        if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance:
-            T = T_start
-            verification["outcome"] = (f"handed on its start: the result verified worse "
-                                       f"({best['terms']['score']:.3f} < {start_terms['score']:.3f} - "
-                                       f"{cfg.keep_tolerance:g})")
-            verification["rejected_matrix"] = best["T"].tolist()
-            notes.append(f"{stage} {verification['outcome']}")
-        else:
-            verification["outcome"] = "kept its result"
+        x.notes.append(f"ICP polish: {polish['outcome']}")
+    T, verification = _verify_stage(stage, tries, best, T_start, start_terms, cfg, x.notes)
     final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
-    s, _, _ = decompose_similarity(out.result.delta)
-    ang = math.degrees(math.acos(np.clip((np.trace(out.result.delta[:3, :3] / s) - 1) / 2, -1, 1)))
     art = alignment.model_copy(deep=True)
     art.run_dir = str(run.root)
     if cfg.icp_polish:
@@ -229,23 +281,13 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
     art.stages[stage] = T.tolist()
     art.bim_to_sfm = T.tolist()
     art.scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
-    art.history[stage] = {**out.result.history, "steps": out.result.steps,
-                          "stopped_early": out.result.stopped_early, "restarts": out.result.restarts,
-                          "time_per_step_s": out.result.time_per_step_s,
+    r = out.result
+    art.history[stage] = {**r.history, "steps": r.steps, "stopped_early": r.stopped_early, "restarts": r.restarts,
+                          "time_per_step_s": r.time_per_step_s,
                           **({"icp_polish": polish} if polish is not None else {}), "verification": verification}
-    summary: dict[str, Any] = {
-        "steps": out.result.steps, "time_per_step_s": round(out.result.time_per_step_s, 4),
-        "stopped_early": out.result.stopped_early, "restarts": out.result.restarts, "mask": mask_used,
-        "depth": "yes" if depth_dir is not None and cfg.lambda_depth > 0 else "no",
-        "views": len(views), "n_gaussians": cfg.n_points, "views_per_step": cfg.views_per_step,
-        "lambda_silhouette": cfg.lambda_silhouette,
-        "delta_scale": s, "delta_angle_deg": ang,
-        "delta_translation": float(np.linalg.norm(out.result.delta[:3, 3])), "final_loss": out.result.final_loss,
-        "verification": verification["outcome"], "notes": notes,
-    }
     stages_conf = dict(alignment.summary.get("stages_confidence") or {})
-    stages_conf[stage] = stage_confidence(final_terms, T, alignment, out.result.final_loss, verification)
-    art.summary = {**alignment.summary, stage: summary, "stages_confidence": stages_conf,
+    stages_conf[stage] = stage_confidence(final_terms, T, alignment, r.final_loss, verification)
+    art.summary = {**alignment.summary, stage: _stage_summary(x, out, verification), "stages_confidence": stages_conf,
                    "confidence": stages_conf[stage]["level"]}
     art.wall_s = time.perf_counter() - t0
     write_alignment(run, art, stage)

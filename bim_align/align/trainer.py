@@ -7,7 +7,8 @@ What the trainer does beyond the paper, and why:
   is. A black (or any constant) background instead makes every partly covered pixel near the
   silhouette pay, and the Sim(3) trades scale for coverage - the systematic scale bias the
   prototype measured. The inverse depth is composited the same way.
-- Optional calibrated silhouette term (``lambda_silhouette``): the mesh's own mask at the current
+- Optional calibrated silhouette term (``lambda_silhouette``; every term is computed by name in
+  ``losses.loss_dict``): the mesh's own mask at the current
   pose is cast (open3d ray casting) and the Gaussians' alpha is corrected by its own bias against
   that mask, ``A - sg(A - M_mesh)``, before comparing with the target mask. Its value is the mesh
   mask's mismatch and its gradient vanishes exactly when the mesh silhouette matches the target:
@@ -34,7 +35,7 @@ import torch
 
 from bim_align.align.config import TrainConfig
 from bim_align.align.gaussians import GaussianModel
-from bim_align.align.losses import total_loss
+from bim_align.align.losses import LossInputs, loss_dict, loss_weights, weighted_total
 from bim_align.align.sim3_torch import Sim3
 from bim_align.align.views import TrainView, ViewBank  # noqa: F401 - TrainView re-exported
 from bim_align.cameras import Camera
@@ -186,15 +187,9 @@ def train_phase(build_model: Callable[[int], GaussianModel], bank: ViewBank, cfg
                           "the previous stage's alignment is kept. Try a smaller lr_start or more views_per_step.")
 
 
-def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: int, lr_scale: float,
-                device: torch.device | str, backend: str, progress: ProgressFn | None,
-                silhouette: MeshSilhouette | None, render: RenderFn) -> TrainResult:
-    device = torch.device(device)
-    model = model.to(device)
-    sim3 = Sim3(model.centroid(), model.radius()).to(device)
-    gen = torch.Generator().manual_seed(int(seed))
-    sim_params = [sim3.log_s, sim3.q, sim3.t]
-    groups: list[dict[str, Any]] = [{"params": sim_params, "lr": 0.0, "name": "sim3"},
+def _optimizer(model: GaussianModel, sim3: Sim3, cfg: TrainConfig) -> torch.optim.Adam:
+    """Adam over the Sim(3) (its learning rate set per step), the colours and, when learnt, the geometry."""
+    groups: list[dict[str, Any]] = [{"params": [sim3.log_s, sim3.q, sim3.t], "lr": 0.0, "name": "sim3"},
                                     {"params": model.appearance_parameters(), "lr": cfg.color_lr, "name": "color"}]
     if cfg.learn_geometry:
         groups.append({"params": [model.opacity_logits], "lr": cfg.opacity_lr, "name": "geometry"})
@@ -202,16 +197,92 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
     else:
         for p in model.geometry_parameters():
             p.requires_grad_(False)
-    opt = torch.optim.Adam(groups, eps=1e-15)
+    return torch.optim.Adam(groups, eps=1e-15)
+
+
+@dataclass
+class _StepContext:
+    """What every step of one phase renders with (fixed for the phase)."""
+
+    model: GaussianModel
+    cfg: TrainConfig
+    device: torch.device
+    backend: str
+    render: RenderFn
+    silhouette: MeshSilhouette | None
+    sigma3d: float
+    centroid: np.ndarray
+    weights: dict[str, float]
+    """The loss terms that are on (``loss_weights``)."""
+
+
+def _loss_inputs(ctx: _StepContext, sim3: Sim3, data: dict[str, Any], idx: torch.Tensor) -> LossInputs:
+    """Render the sampled views ``idx`` at the current Sim(3) and gather what the loss terms compare."""
+    cfg, device = ctx.cfg, ctx.device
+    idx_d = idx.to(device)
+    inputs = ctx.model.render_inputs(sim3)
+    rgb, invd, alpha = ctx.render(inputs["means"], inputs["quats"], inputs["scales"], inputs["opacities"],
+                                  inputs["colors"], data["viewmats"][idx_d], data["Ks"][idx_d], data["width"],
+                                  data["height"], sh_degree=inputs["sh_degree"], backend=ctx.backend)
+    tgt, tgt_d = data["images"][idx_d], data["inv_depth"][idx_d]
+    # the masks are moved to the device once, and only when a term reads them
+    masks = data["masks"][idx_d] if cfg.mask != "none" or "silhouette" in ctx.weights else None
+    weight = masks if cfg.mask != "none" else None
+    mesh_m = mesh_d = None
+    if ctx.silhouette is not None:
+        cams = [data["cameras"][int(i)] for i in idx]
+        delta = sim3.matrix()
+        mesh_np, mesh_invd = ctx.silhouette.render(cams, delta)
+        mesh_m, mesh_d = torch.as_tensor(mesh_np, device=device), torch.as_tensor(mesh_invd, device=device)
+        if cfg.silhouette_band > 0:
+            keep = torch.as_tensor(_interior_weight(mesh_np, cams, delta, ctx.sigma3d, ctx.centroid,
+                                                    cfg.silhouette_band), device=device)
+            weight = keep if weight is None else weight * keep
+    rgb_c, invd_c = _composite(rgb, invd, alpha, tgt, tgt_d, cfg.composite)
+    return LossInputs(rgb=rgb_c, target_rgb=tgt, weight=weight, inv_depth=invd_c, target_inv_depth=tgt_d,
+                      depth_normaliser=data["depth_median"][idx_d], alpha=alpha, target_mask=masks,
+                      mesh_mask=mesh_m, mesh_inv_depth=mesh_d)
+
+
+class _DivergenceWatch:
+    """Non-finite values, scale collapse or explosion, loss blow-up against the smoothed early loss."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.ema: float | None = None
+        self.ref: float | None = None
+
+    def check(self, step: int, loss: float, sim3: Sim3) -> None:
+        cfg = self.cfg
+        if not all(torch.isfinite(p).all() for p in (sim3.log_s, sim3.q, sim3.t)):
+            raise _Diverged(f"non-finite Sim(3) at step {step}")
+        if abs(float(sim3.log_s.detach())) > math.log(cfg.max_scale_change):
+            raise _Diverged(f"scale left [1/{cfg.max_scale_change}, {cfg.max_scale_change}] at step {step}")
+        self.ema = loss if self.ema is None else 0.9 * self.ema + 0.1 * loss
+        if step == min(4, cfg.iterations - 1):
+            self.ref = self.ema
+        if self.ref is not None and self.ema > cfg.blowup_factor * self.ref:
+            raise _Diverged(f"loss blew up ({self.ema:.4g} > {cfg.blowup_factor} x {self.ref:.4g}) at step {step}")
+
+
+_HISTORY = ("step", "loss", "log_s", "q", "t", "angle_deg", "lr")
+
+
+def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: int, lr_scale: float,
+                device: torch.device | str, backend: str, progress: ProgressFn | None,
+                silhouette: MeshSilhouette | None, render: RenderFn) -> TrainResult:
+    device = torch.device(device)
+    model = model.to(device)
+    sim3 = Sim3(model.centroid(), model.radius()).to(device)
+    gen = torch.Generator().manual_seed(int(seed))
+    opt = _optimizer(model, sim3, cfg)
     K = min(cfg.views_per_step, len(bank))
-    hist: dict[str, list] = {"step": [], "loss": [], "log_s": [], "q": [], "t": [], "angle_deg": [], "lr": []}
+    hist: dict[str, list] = {k: [] for k in _HISTORY}
     every = max(1, cfg.iterations // cfg.history_points)
-    use_depth = cfg.lambda_depth > 0 and bank.has_depth
-    sil_w = cfg.lambda_silhouette if silhouette is not None else 0.0
-    sigma3d = float(model.log_scales.detach()[:, :2].exp().median())
-    centroid = model.centroid()
-    loss_ref: float | None = None
-    ema: float | None = None
+    weights = loss_weights(cfg, depth=bank.has_depth, mesh=silhouette is not None)
+    ctx = _StepContext(model, cfg, device, backend, render, silhouette,
+                       float(model.log_scales.detach()[:, :2].exp().median()), model.centroid(), weights)
+    watch = _DivergenceWatch(cfg)
     snapshot = sim3.params()
     stopped = False
     step = 0
@@ -224,42 +295,8 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
                 g["lr"] = lr
         data = bank.at(pyramid_scale(step, cfg))
         idx = torch.randperm(len(bank), generator=gen)[:K]
-        idx_d = idx.to(device)
-        inputs = model.render_inputs(sim3)
-        rgb, invd, alpha = render(inputs["means"], inputs["quats"], inputs["scales"], inputs["opacities"],
-                                  inputs["colors"], data["viewmats"][idx_d], data["Ks"][idx_d], data["width"],
-                                  data["height"], sh_degree=inputs["sh_degree"], backend=backend)
-        tgt = data["images"][idx_d]
-        tgt_d = data["inv_depth"][idx_d]
-        mask = data["masks"][idx_d] if cfg.mask != "none" else None
-        mesh_m = None
-        if silhouette is not None:
-            cams = [data["cameras"][int(i)] for i in idx]
-            delta = sim3.matrix()
-            mesh_np, mesh_invd = silhouette.render(cams, delta)
-            mesh_m = torch.as_tensor(mesh_np, device=device)
-            if cfg.silhouette_band > 0:
-                keep = torch.as_tensor(_interior_weight(mesh_np, cams, delta, sigma3d, centroid, cfg.silhouette_band),
-                                       device=device)
-                mask = keep if mask is None else mask * keep
-        rgb_c, invd_c = _composite(rgb, invd, alpha, tgt, tgt_d, cfg.composite)
-        if mesh_m is not None and use_depth and cfg.calibrate_depth:
-            # calibrated depth: alpha compositing weights the nearer of overlapping oblique disks more, so
-            # splatted inverse depth reads nearer than the surface and the depth term shrinks the building
-            # (measured -0.8 % in 150 fine steps). Value from the mesh's own depth, gradient from the splats.
-            mesh_d = torch.as_tensor(mesh_invd, device=device)
-            mesh_c = mesh_m * mesh_d + (1.0 - mesh_m) * tgt_d
-            invd_c = invd_c - (invd_c - mesh_c).detach()
-        loss, parts = total_loss(rgb_c, tgt, mask, invd_c if use_depth else None, tgt_d if use_depth else None,
-                                 cfg.lambda_rgb, cfg.lambda_depth if use_depth else 0.0, cfg.lambda_dssim,
-                                 data["depth_median"][idx_d])
-        if sil_w > 0 and mesh_m is not None:
-            # calibrated silhouette: value (M_mesh - M)^2, gradient 2 (M_mesh - M) dA/dtheta, zero at the truth
-            target_m = data["masks"][idx_d]
-            calibrated = alpha - (alpha - mesh_m).detach()
-            l_sil = ((calibrated - target_m) ** 2).mean()
-            loss = loss + sil_w * l_sil
-            parts["silhouette"] = float(l_sil.detach())
+        terms = loss_dict(_loss_inputs(ctx, sim3, data, idx), weights, cfg)
+        loss = weighted_total(terms, weights)
         lv = float(loss.detach())
         if not math.isfinite(lv):
             raise _Diverged(f"non-finite loss at step {step}")
@@ -268,26 +305,13 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
         opt.step()
         sim3.renormalize_()
         last_loss = lv
-        # divergence checks: NaN parameters, scale collapse or explosion, loss blow-up
-        if not all(torch.isfinite(p).all() for p in sim_params):
-            raise _Diverged(f"non-finite Sim(3) at step {step}")
-        if abs(float(sim3.log_s.detach())) > math.log(cfg.max_scale_change):
-            raise _Diverged(f"scale left [1/{cfg.max_scale_change}, {cfg.max_scale_change}] at step {step}")
-        ema = lv if ema is None else 0.9 * ema + 0.1 * lv
-        if step == min(4, cfg.iterations - 1):
-            loss_ref = ema
-        if loss_ref is not None and ema > cfg.blowup_factor * loss_ref:
-            raise _Diverged(f"loss blew up ({ema:.4g} > {cfg.blowup_factor} x {loss_ref:.4g}) at step {step}")
+        watch.check(step, lv, sim3)
         p = sim3.params()
         if step % every == 0 or step == cfg.iterations - 1:
-            hist["step"].append(step)
-            hist["loss"].append(lv)
-            hist["log_s"].append(p["log_s"])
-            hist["q"].append(p["q"])
-            hist["t"].append(p["t"])
-            hist["angle_deg"].append(p["angle_deg"])
-            hist["lr"].append(lr)
+            for k, v in zip(_HISTORY, (step, lv, p["log_s"], p["q"], p["t"], p["angle_deg"], lr), strict=True):
+                hist[k].append(v)
         if progress is not None:
+            parts = {k: float(v.detach()) for k, v in terms.items()}
             progress(step + 1, cfg.iterations, {"loss": lv, **parts, "scale": math.exp(p["log_s"]),
                                                 "angle_deg": p["angle_deg"], "lr": lr})
         # early stopping: the Sim(3) barely moved over the last window (after the warm-up)
