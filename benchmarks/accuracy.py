@@ -258,6 +258,17 @@ def select_sites(args: argparse.Namespace) -> list[BenchSite]:
     return sites
 
 
+LEGACY_BENCH_NAMES = {"load-bim": "bim", "initial-alignment": "init", "m0-and-depth": "priors"}
+"""What ``.bench/`` called three stages before the stage names were unified: a --reuse of a folder
+prepared then (e.g. the validation reconstructions) reads those records."""
+
+
+def _bench_record(cache: Path, name: str) -> Path:
+    """``.bench/<stage>.json``, or the record of a folder prepared under the old name when only that exists."""
+    path, old = cache / f"{name}.json", cache / f"{LEGACY_BENCH_NAMES.get(name, name)}.json"
+    return old if not path.is_file() and old.is_file() else path
+
+
 def pose_errors(T: np.ndarray, T_true: np.ndarray) -> dict[str, float]:
     """Rotation error (deg) and scale error (%) of a BIM -> SfM similarity against the truth."""
     from bim_align.align.sim3 import decompose_sim3, rotation_angle_deg
@@ -267,187 +278,217 @@ def pose_errors(T: np.ndarray, T_true: np.ndarray) -> dict[str, float]:
     return {"rot_deg": rotation_angle_deg(T, T_true), "scale_pct": 100.0 * (s / s0 - 1.0)}
 
 
+class SeedRun:
+    """One survey's benchmark run: its config, run folder and the stage slots filled so far.
+
+    Stages run through the stage table (``bim_align.pipeline.run_stage``), by their pipeline names."""
+
+    def __init__(self, site: BenchSite, args: argparse.Namespace, timer: Timer, log: Callable[[str], None]):
+        from bim_align.config import preset
+        from bim_align.run_folder import RunFolder
+        from bim_align.synthetic.survey import load_survey
+
+        self.site, self.args, self.timer, self.log = site, args, timer, log
+        self.cfg = cfg = preset(args.preset)
+        cfg.seed = site.seed
+        self.res: dict[str, Any] = {"metrics": {r: [] for r in ROWS}, "notes": [], "ablations": {}, "trials": [],
+                                    "site": site, "errors": {}, "confidence": None}
+        self.work = args.work / site.key
+        sdir = self.work / "survey"
+        if not (args.reuse and (sdir / "site.json").is_file()):
+            log(f"{site.label}: making the survey")
+            timer("survey generation", site.make, sdir, cfg.synth, args.preset)
+        self.survey = load_survey(sdir)
+        if args.declare_bim:  # tell the pipeline what a user would know about the BIM file
+            cfg.bim.units = self.survey.units
+            cfg.bim.up_axis = self.survey.up_axis.lower()
+        self.corr = self.survey.correspondences_path
+        self.base = self.work / "base"
+        if self.base.exists() and not args.reuse:
+            shutil.rmtree(self.base)
+        self.run = RunFolder(self.base)
+        self.run.start(cfg, "cpu", extra={"benchmark": "accuracy", "seed": site.seed})
+        self.cache = self.base / ".bench"
+        self.cache.mkdir(exist_ok=True)
+        self.slots: dict[str, Any] = {}
+
+    def staged(self, name: str, stage_cfg: Any = None, **context: Any) -> Any:
+        """Run a stage of the stage table on ``slots`` (timed, recorded in run.json) and fill its slot;
+        with --reuse, a stage finished before is read back."""
+        import bim_align.artifacts as arts
+        from bim_align.pipeline import run_stage, stage
+
+        saved = _bench_record(self.cache, name)
+        if self.args.reuse and saved.is_file() and name in self.args.realign:
+            saved.unlink()  # --realign: this stage runs again (the code after it changed)
+        if self.args.reuse and saved.is_file():
+            rec = json.loads(saved.read_text())
+            self.log(f"{self.site.label}: {name} reused from {saved}")
+            art = getattr(arts, rec["type"]).model_validate(rec["artifact"])
+        else:
+            with self.run.stage(name):
+                art = self.timer(name, run_stage, name, self.slots, stage_cfg or self.cfg, self.run, **context)
+            (self.cache / f"{name}.json").write_text(json.dumps({"type": type(art).__name__,
+                                                                 "artifact": art.model_dump(mode="json")}))
+        self.slots[stage(name).provides] = art
+        return art
+
+    def reconstruct(self) -> None:
+        """survey -> SfM -> dense -> building -> BIM, and the SfM numbers of the table's title."""
+        self.log(f"{self.site.label}: survey, SfM, dense, building, BIM")
+        self.staged("survey", image_dir=self.survey.images_dir)
+        recon = self.staged("sfm")
+        self.staged("dense", device="cpu")
+        self.staged("building")
+        self.staged("load-bim", bim_paths=[str(self.survey.bim_path)])
+        self.res["sfm"] = {"registered": recon.registered, "total": recon.total,
+                           "reprojection_px": recon.mean_reprojection_error_px}
+
+    def initial_and_icp(self) -> tuple[Any, Any]:
+        """The initial alignment (with its pose errors) and ICP with scale, a peer from it."""
+        init = self.staged("initial-alignment")
+        res, label = self.res, self.site.label
+        try:  # the truth in the SfM frame, for pose errors
+            res["truth"] = baseline_transforms(self.survey, self.run.sfm_dir, self.site.seed)
+            res["errors"]["init"] = pose_errors(np.asarray(init.stages.get("init", init.bim_to_sfm)),
+                                                res["truth"]["oracle"])
+        except Exception as e:  # too few registered cameras to relate the frames
+            res["notes"].append(f"{label}: no pose errors ({type(e).__name__}: {e})")
+        icp = None
+        try:
+            icp = self.staged("icp", self.cfg.model_copy(update={"icp": self.cfg.icp.model_copy(
+                update={"enabled": True})}))
+        except Exception as e:  # the peer must not cost the rest of the table
+            res["notes"].append(f"ICP row missing: {type(e).__name__}: {e}")
+            traceback.print_exc()
+        self.slots["alignment"] = init  # the paper starts coarse from the initial alignment, not the ICP peer
+        return init, icp
+
+    def baselines(self, init: Any, icp: Any) -> bool:
+        """Rows init, icp, manual, oracle, fitted from evaluation copies; False when metrics are unavailable."""
+        res = self.res
+        base_mats: dict[str, np.ndarray] = {"init": np.asarray(init.stages.get("init", init.bim_to_sfm))}
+        if "truth" in res:
+            base_mats["fitted"] = res["truth"]["fitted"]
+        if icp is not None and "icp" in icp.stages:
+            base_mats["icp"] = np.asarray(icp.stages["icp"])
+        try:
+            # evaluate_run adds the manual and oracle rows itself (ground truth beside the correspondences).
+            m = self.timer("evaluate", evaluate_matrices, self.base, self.work / "eval_baselines", base_mats,
+                           self.corr)
+            if "manual" not in m or "oracle" not in m:
+                extra = {k: v for k, v in baseline_transforms(self.survey, self.run.sfm_dir, self.site.seed).items()
+                         if k not in m}
+                m.update({k: v for k, v in evaluate_matrices(self.base, self.work / "eval_baselines2", extra,
+                                                             self.corr).items() if k in extra})
+            for k in ("init", "icp", "manual", "oracle", "fitted"):
+                if k in m:
+                    res["metrics"][k].append(m[k])
+        except ImportError as e:
+            res["notes"].append(f"metrics unavailable ({e}): no Table 1")
+            return False
+        return True
+
+    def trial(self, tag: str, coarse_cfg: Any, fine_cfg: Any | None, coarse_from: Any = None) -> dict[str, Any]:
+        """One coarse (-> refined masks -> fine) trial in its own copy of the run folder.
+
+        ``coarse_from``: a finished coarse AlignmentArtifact to start fine from (the mask ablation).
+        """
+        from bim_align.pipeline import run_stage, stage
+        from bim_align.run_folder import RunFolder
+
+        keep = ("survey.json", "run.json", "sfm", "dense", "bim", "priors", "alignment.json")
+        rdir = copy_run(self.base, self.work / tag, keep)
+        rrun = RunFolder(rdir)
+        rslots = {k: rebase(v, rdir) for k, v in self.slots.items() if k in ("survey", "recon", "bim", "priors")}
+        tcfg = self.cfg.model_copy(update={"coarse": coarse_cfg or self.cfg.coarse, "fine": fine_cfg or self.cfg.fine})
+        out: dict[str, Any] = {"tag": tag}
+
+        def step(name: str, **context: Any) -> Any:
+            rslots[stage(name).provides] = art = self.timer(name, run_stage, name, rslots, tcfg, rrun, **context)
+            return art
+
+        rslots["alignment"] = rebase(self.slots["alignment"] if coarse_from is None else coarse_from, rdir)
+        (rdir / "alignment.json").write_text(rslots["alignment"].model_dump_json())
+        out["coarse_align"] = step("coarse-alignment", device="cpu") if coarse_from is None else rslots["alignment"]
+        if fine_cfg is not None:
+            step("refined-masks")
+            step("fine-alignment", device="cpu")
+        out["final_align"] = rslots["alignment"]
+        out["metrics"] = {k: v.model_dump() for k, v in step("metrics", correspondences=self.corr).stages.items()}
+        return out
+
+    def paired_trials(self, budget: Budget) -> None:
+        """``--repeats`` paired coarse -> refined masks -> fine trials (coarse and fine seeded 0..R-1)."""
+        res, label, timer = self.res, self.site.label, self.timer
+        for r in range(self.args.repeats):
+            if not budget.allows(timer.last("coarse-alignment", 120) + timer.last("refined-masks", 20)
+                                 + timer.last("fine-alignment", 120) + 10):
+                res["notes"].append(f"{label}: repeats {r}..{self.args.repeats - 1} skipped (time budget)")
+                break
+            self.log(f"{label}: trial {r + 1}/{self.args.repeats} (coarse seed {r})")
+            try:
+                t = self.trial(f"trial{r}", self.cfg.coarse.model_copy(update={"seed": r}),
+                               self.cfg.fine.model_copy(update={"seed": r}))
+            except Exception as e:  # a diverged trial is a result too (the paper's K = 5 'N/A')
+                res["notes"].append(f"{label} trial {r} failed: {type(e).__name__}: {e}")
+                traceback.print_exc()
+                continue
+            res["trials"].append(t["tag"])
+            res.setdefault("coarse_aligns", []).append(t["coarse_align"])
+            res.setdefault("final_aligns", []).append(t["final_align"])
+            if r == 0:
+                self._first_trial_errors(t["tag"])
+            for k in ("coarse_3dgs", "coarse", "fine"):
+                if k in t["metrics"]:
+                    res["metrics"][k].append(t["metrics"][k])
+
+    def _first_trial_errors(self, tag: str) -> None:
+        from bim_align.align.alignment_file import confidence_of, read_alignment, stage_matrices
+
+        doc = read_alignment(self.work / tag)
+        self.res["confidence"] = confidence_of(doc)
+        if "truth" in self.res:
+            for k, T in stage_matrices(doc).items():
+                if k in ("coarse", "fine"):
+                    self.res["errors"][k] = pose_errors(T, self.res["truth"]["oracle"])
+
+    def report_best(self) -> None:
+        """The paper's Figure 2 shows the paired trial with the lowest fine error: the report of that one."""
+        from bim_align.pipeline import run_stage
+        from bim_align.run_folder import RunFolder
+
+        fine_runs = [(stage_value(m, "rmse_px", "mean"), i) for i, m in enumerate(self.res["metrics"]["fine"])]
+        fine_runs = [f for f in fine_runs if f[0] is not None]
+        if not fine_runs:
+            return
+        best = min(fine_runs)[1]
+        best_dir = self.work / self.res["trials"][best]
+        self.timer("report", run_stage, "report", {"alignment": self.res["final_aligns"][best]}, self.cfg,
+                   RunFolder(best_dir))
+        self.res["notes"].append(f"{self.site.label}: report of the best trial: {best_dir / 'report.html'}")
+
+
 def run_seed(site: BenchSite, args: argparse.Namespace, budget: Budget, timer: Timer, log: Callable[[str], None]
              ) -> dict[str, Any]:
     """Everything for one survey; returns {'metrics': {row: [per-trial stage metrics]}, 'ablations', 'notes'}."""
     import torch
 
-    from bim_align.config import preset
-    from bim_align.io.images import scan_survey, write_survey
-    from bim_align.run_folder import RunFolder
-    from bim_align.synthetic.survey import load_survey
-
-    seed = site.seed
-    cfg = preset(args.preset)
-    cfg.seed = seed
-    res: dict[str, Any] = {"metrics": {r: [] for r in ROWS}, "notes": [], "ablations": {}, "trials": [],
-                           "site": site, "errors": {}, "confidence": None}
-    work = args.work / site.key
-    sdir = work / "survey"
-    if not (args.reuse and (sdir / "site.json").is_file()):
-        log(f"{site.label}: making the survey")
-        timer("survey generation", site.make, sdir, cfg.synth, args.preset)
-    survey = load_survey(sdir)
-    if args.declare_bim:  # tell the pipeline what a user would know about the BIM file
-        cfg.bim.units = survey.units
-        cfg.bim.up_axis = survey.up_axis.lower()
-    corr = survey.correspondences_path
-    base = work / "base"
-    if base.exists() and not args.reuse:
-        shutil.rmtree(base)
-    run = RunFolder(base)
-    run.start(cfg, "cpu", extra={"benchmark": "accuracy", "seed": seed})
-    torch.manual_seed(seed)
-
-    from bim_align.align.initial import run_initial
-    from bim_align.io.bim import load_bim
-    from bim_align.reconstruct.building import extract_building
-    from bim_align.reconstruct.dense import run_dense
-    from bim_align.reconstruct.sfm import run_sfm
-
-    cache = base / ".bench"
-    cache.mkdir(exist_ok=True)
-
-    def staged(name: str, fn: Callable[..., Any], *a: Any, **kw: Any) -> Any:
-        """Run a stage (timed, recorded in run.json); with --reuse, a stage finished before is read back."""
-        import bim_align.artifacts as arts
-
-        saved = cache / f"{name}.json"
-        if args.reuse and saved.is_file() and name in args.realign:
-            saved.unlink()  # --realign: this stage runs again (the code after it changed)
-        if args.reuse and saved.is_file():
-            rec = json.loads(saved.read_text())
-            log(f"{site.label}: {name} reused from {saved}")
-            return getattr(arts, rec["type"]).model_validate(rec["artifact"])
-        with run.stage(name):
-            art = timer(name, fn, *a, **kw)
-        saved.write_text(json.dumps({"type": type(art).__name__, "artifact": art.model_dump(mode="json")}))
-        return art
-
-    log(f"{site.label}: survey, SfM, dense, building, BIM, initial alignment")
-    s_art = staged("survey", scan_survey, survey.images_dir, base)
-    write_survey(s_art, run.survey_json)
-    recon = staged("sfm", run_sfm, s_art, cfg.sfm, run)
-    dense = staged("dense", run_dense, s_art, recon, cfg.dense, run, device="cpu")
-    building = staged("building", extract_building, dense, recon, cfg.building, run)
-    bim = staged("bim", load_bim, [str(survey.bim_path)], cfg.bim, run)
+    s = SeedRun(site, args, timer, log)
+    torch.manual_seed(site.seed)
+    s.reconstruct()
     if args.prepare:  # the reconstruction only, for a later --reuse run of the alignment stages
-        res["sfm"] = {"registered": recon.registered, "total": recon.total,
-                      "reprojection_px": recon.mean_reprojection_error_px}
-        return res
-    init = staged("init", run_initial, bim, building, recon, cfg.init, run, seed=seed)
-    res["sfm"] = {"registered": recon.registered, "total": recon.total,
-                  "reprojection_px": recon.mean_reprojection_error_px}
-    try:  # the truth in the SfM frame, for pose errors
-        res["truth"] = baseline_transforms(survey, run.sfm_dir, seed)
-        res["errors"]["init"] = pose_errors(np.asarray(init.stages.get("init", init.bim_to_sfm)), res["truth"]["oracle"])
-    except Exception as e:  # too few registered cameras to relate the frames
-        res["notes"].append(f"{site.label}: no pose errors ({type(e).__name__}: {e})")
-
-    # ICP with scale (a peer, from the initial alignment); its metrics come with the baselines.
-    icp = None
-    try:
-        from bim_align.align.icp import run_icp
-
-        icp = staged("icp", run_icp, bim, building, init, cfg.icp.model_copy(update={"enabled": True}), run)
-    except Exception as e:  # the peer must not cost the rest of the table
-        res["notes"].append(f"ICP row missing: {type(e).__name__}: {e}")
-        traceback.print_exc()
-
-    base_mats: dict[str, np.ndarray] = {"init": np.asarray(init.stages.get("init", init.bim_to_sfm))}
-    if "truth" in res:
-        base_mats["fitted"] = res["truth"]["fitted"]
-    if icp is not None and "icp" in icp.stages:
-        base_mats["icp"] = np.asarray(icp.stages["icp"])
-    try:
-        # evaluate_run adds the manual and oracle rows itself (ground truth beside the correspondences).
-        m = timer("evaluate", evaluate_matrices, base, work / "eval_baselines", base_mats, corr)
-        if "manual" not in m or "oracle" not in m:
-            extra = {k: v for k, v in baseline_transforms(survey, run.sfm_dir, seed).items() if k not in m}
-            m.update({k: v for k, v in evaluate_matrices(base, work / "eval_baselines2", extra, corr).items()
-                      if k in extra})
-        for k in ("init", "icp", "manual", "oracle", "fitted"):
-            if k in m:
-                res["metrics"][k].append(m[k])
-    except ImportError as e:
-        res["notes"].append(f"metrics unavailable ({e}): no Table 1")
-        return res
-
-    try:
-        from bim_align.align.refine import run_coarse, run_fine
-        from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
-    except ImportError as e:
-        res["notes"].append(f"coarse/fine rows missing: {e}")
-        return res
-    priors = staged("priors", run_m0_and_depth, s_art, recon, dense, building, cfg.priors, run)
-    keep = ("survey.json", "run.json", "sfm", "dense", "bim", "priors", "alignment.json")
-
-    def trial(tag: str, coarse_cfg: Any, fine_cfg: Any | None, coarse_from: Any = None) -> dict[str, Any]:
-        """One coarse (-> refined masks -> fine) trial in its own copy of the run folder.
-
-        ``coarse_from``: a finished coarse AlignmentArtifact to start fine from (the mask ablation).
-        """
-        rdir = copy_run(base, work / tag, keep)
-        rrun = RunFolder(rdir)
-        rs, rr, rbim, rp = (rebase(a, rdir) for a in (s_art, recon, bim, priors))
-        out: dict[str, Any] = {"tag": tag}
-        if coarse_from is None:
-            align0 = rebase(init, rdir)
-            # The paper starts coarse from the initial alignment, not from the ICP peer.
-            (rdir / "alignment.json").write_text(align0.model_dump_json())
-            coarse = timer("coarse", run_coarse, rs, rr, rbim, align0, rp, coarse_cfg, rrun, device="cpu")
-        else:
-            coarse = rebase(coarse_from, rdir)
-            (rdir / "alignment.json").write_text(coarse.model_dump_json())
-        out["coarse_align"] = coarse
-        if fine_cfg is not None:
-            rp2 = timer("refined masks", run_refined_masks, rs, rr, rbim, coarse, rp, cfg.priors, rrun, stage="coarse")
-            timer("fine", run_fine, rs, rr, rbim, coarse, rp2, fine_cfg, rrun, device="cpu")
-        from bim_align.evaluate.metrics import evaluate_run
-
-        out["metrics"] = {k: v.model_dump() for k, v in timer("evaluate", evaluate_run, str(rdir), str(corr)).stages.items()}
-        return out
-
-    est = lambda: timer.last("coarse", 120) + timer.last("refined masks", 20) + timer.last("fine", 120) + 10
-    for r in range(args.repeats):
-        if not budget.allows(est()):
-            res["notes"].append(f"{site.label}: repeats {r}..{args.repeats - 1} skipped (time budget)")
-            break
-        log(f"{site.label}: trial {r + 1}/{args.repeats} (coarse seed {r})")
-        cc = cfg.coarse.model_copy(update={"seed": r})
-        fc = cfg.fine.model_copy(update={"seed": r})
-        try:
-            t = trial(f"trial{r}", cc, fc)
-        except Exception as e:  # a diverged trial is a result too (the paper's K = 5 'N/A')
-            res["notes"].append(f"{site.label} trial {r} failed: {type(e).__name__}: {e}")
-            traceback.print_exc()
-            continue
-        res["trials"].append(t["tag"])
-        res.setdefault("coarse_aligns", []).append(t["coarse_align"])
-        if r == 0:
-            from bim_align.align.alignment_file import confidence_of, read_alignment, stage_matrices
-
-            doc = read_alignment(work / t["tag"])
-            res["confidence"] = confidence_of(doc)
-            if "truth" in res:
-                for k, T in stage_matrices(doc).items():
-                    if k in ("coarse", "fine"):
-                        res["errors"][k] = pose_errors(T, res["truth"]["oracle"])
-        for k in ("coarse_3dgs", "coarse", "fine"):
-            if k in t["metrics"]:
-                res["metrics"][k].append(t["metrics"][k])
-    fine_runs = [(stage_value(m, "rmse_px", "mean"), i) for i, m in enumerate(res["metrics"]["fine"])]
-    fine_runs = [f for f in fine_runs if f[0] is not None]
-    if args.report and fine_runs:
-        # The paper's Figure 2 shows the paired trial with the lowest fine error: report that one.
-        from bim_align.evaluate.report import write_report
-
-        best_dir = work / res["trials"][min(fine_runs)[1]]
-        timer("report", write_report, best_dir)
-        res["notes"].append(f"{site.label}: report of the best trial: {best_dir / 'report.html'}")
+        return s.res
+    init, icp = s.initial_and_icp()
+    if not s.baselines(init, icp):
+        return s.res
+    s.staged("m0-and-depth")
+    s.paired_trials(budget)
+    if args.report:
+        s.report_best()
     if args.ablations and site.key == args.first_site:
-        res["ablations"] = ablations(args, cfg, base, work, trial, res, budget, timer, log)
-    return res
+        s.res["ablations"] = ablations(args, s.cfg, s.base, s.work, s.trial, s.res, budget, timer, log)
+    return s.res
 
 
 def ablations(args: argparse.Namespace, cfg: Any, base: Path, work: Path, trial: Callable[..., dict[str, Any]],
@@ -468,7 +509,7 @@ def ablations(args: argparse.Namespace, cfg: Any, base: Path, work: Path, trial:
             continue
         out["K"][K] = []
         for r in range(reps):
-            if not budget.allows(timer.last("coarse", 120) + 10):
+            if not budget.allows(timer.last("coarse-alignment", 120) + 10):
                 out["notes"].append(f"K={K} repeat {r}: skipped (time budget)")
                 break
             log(f"ablation: K={K} repeat {r}")
@@ -490,7 +531,7 @@ def ablations(args: argparse.Namespace, cfg: Any, base: Path, work: Path, trial:
                 # The paired fine run of the best coarse trial is already this experiment's first repeat.
                 out["masks"][mask].append(res["metrics"]["fine"][best])
             for r in range(len(out["masks"][mask]), reps):
-                if not budget.allows(timer.last("fine", 120) + 30):
+                if not budget.allows(timer.last("fine-alignment", 120) + 30):
                     out["notes"].append(f"mask {mask} repeat {r}: skipped (time budget)")
                     break
                 log(f"ablation: fine with {mask} from {best_tag}, repeat {r}")
@@ -581,7 +622,7 @@ def site_table(per_site: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, nargs="+", default=None,
                     help="base-generator sites (default 0; one seed with 5 trials and the ablations fits 45 min "
@@ -610,8 +651,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --reuse: keep the reconstruction, run the initial alignment, ICP and priors again")
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown here")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the field notes: 1 is faster when loaded)")
-    args = ap.parse_args(argv)
-    args.realign = ("init", "icp", "priors") if args.realign else ()
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    args.realign = ("initial-alignment", "icp", "m0-and-depth") if args.realign else ()
     split_mode = args.split is not None or args.case is not None or args.zoo_seeds is not None
     args.repeats = args.repeats if args.repeats is not None else (1 if split_mode else 5)
     args.ablations = args.ablations if args.ablations is not None else not split_mode
@@ -632,7 +677,8 @@ def main(argv: list[str] | None = None) -> int:
     per_site: dict[str, dict[str, Any]] = {}
     notes: list[str] = []
     for site in sites:
-        if per_site and not budget.allows(sum(timer.last(k, 60) for k in ("sfm", "dense", "coarse", "fine"))):
+        if per_site and not budget.allows(sum(timer.last(k, 60) for k in ("sfm", "dense", "coarse-alignment",
+                                                                           "fine-alignment"))):
             notes.append(f"{site.label} skipped (time budget)")
             continue
         try:
@@ -643,6 +689,16 @@ def main(argv: list[str] | None = None) -> int:
         if site.key in per_site:
             notes.extend(per_site[site.key]["notes"])
 
+    text = markdown(args, sites, per_site, notes, budget, timer, split_mode)
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+    return 0 if per_site else 1
+
+
+def markdown(args: argparse.Namespace, sites: list[BenchSite], per_site: dict[str, dict[str, Any]], notes: list[str],
+             budget: Budget, timer: Timer, split_mode: bool) -> str:
+    """The benchmark's markdown: the per-site table (splits), Tables 1-3, stage times and notes."""
     what = f"split {args.split}" if args.split else "sites " + ", ".join(s.label for s in sites)
     out = [(f"# Accuracy benchmark ({args.preset} preset, {what}, "
             f"{args.repeats} paired coarse->fine trials per site)"), "",
@@ -671,11 +727,7 @@ def main(argv: list[str] | None = None) -> int:
     out += [times_table(timer), ""]
     if notes:
         out += ["Notes:", *[f"- {n}" for n in notes], ""]
-    text = "\n".join(out)
-    print(text)
-    if args.out:
-        args.out.write_text(text)
-    return 0 if per_site else 1
+    return "\n".join(out)
 
 
 if __name__ == "__main__":

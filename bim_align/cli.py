@@ -23,6 +23,7 @@ from typing import Any
 from bim_align import __version__
 from bim_align.config import PRESET_NAMES, ConfigError
 from bim_align.errors import BimAlignError, InputError
+from bim_align.pipeline import STAGE_NAMES
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NEEDS_REVIEW, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 RUN_EPILOG = """exit status:
@@ -60,6 +61,22 @@ def _add_common(p: argparse.ArgumentParser, default_preset: str = "default") -> 
 def _add_output(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true",
                    help="print the flow's full result as JSON instead of the summary table")
+
+
+def _add_stage_range(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rerun-from", choices=STAGE_NAMES, default=None, metavar="STAGE",
+                   help="compute STAGE and every later stage again instead of serving them from the cache "
+                        "(earlier stages are still served from it); one of: " + ", ".join(STAGE_NAMES))
+    p.add_argument("--end-with", choices=STAGE_NAMES, default=None, metavar="STAGE",
+                   help="stop after STAGE; run.json's not_run names the stages left out and why")
+
+
+def _stage_range(args: argparse.Namespace) -> dict[str, Any]:
+    """The flow's ``rerun_from`` / ``stop_after`` from --rerun-from / --end-with (only those given)."""
+    if args.rerun_from and args.end_with and STAGE_NAMES.index(args.end_with) < STAGE_NAMES.index(args.rerun_from):
+        raise UsageError(f"--end-with {args.end_with} comes before --rerun-from {args.rerun_from}: nothing would "
+                         "run again; give a later --end-with")
+    return {k: v for k, v in (("rerun_from", args.rerun_from), ("stop_after", args.end_with)) if v}
 
 
 _FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
@@ -111,11 +128,13 @@ def _flow_command(command: str, run_dir: Path, call: Callable[[], Any], as_json:
     A failed run still prints the table (what ran, what failed), then one error line. The exit status
     comes from ``run.json`` (``run_folder.exit_code``); ``review_exit=False`` (the demo) reports a
     finished run needing review as 0."""
+    from bim_align.console import display_for, showing
     from bim_align.logs import LOG_NAME, run_logging
     from bim_align.run_summary import summary_lines
 
     try:
-        with run_logging(run_dir):
+        # the per-stage display on stdout (stderr with --json, whose stdout is the JSON)
+        with run_logging(run_dir), showing(display_for(sys.stderr if as_json else sys.stdout)):
             result = call()
     except Exception as e:  # KeyboardInterrupt is not an Exception: main() turns it into exit 130
         lines = summary_lines(run_dir)
@@ -187,6 +206,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if (args.images is None) == (args.mcap is None):
         raise UsageError("give exactly one of --images DIR or --mcap FILE")
     sets = parse_sets(args.sets)
+    stage_range = _stage_range(args)
     cfg = resolve_config(args.preset, args.config, sets or None)
     _check_out(args.out, [args.images, args.mcap, *args.bim, args.correspondences, args.config])
     report = preflight(args.bim, cfg, images=args.images, mcap=args.mcap, correspondences=args.correspondences)
@@ -205,6 +225,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         correspondences=str(args.correspondences) if args.correspondences else None,
         device=args.device,
         **({"overrides": sets} if sets else {}),
+        **stage_range,
     ), args.json)
 
 
@@ -212,13 +233,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from bim_align.config import resolve_config
 
     overrides = _overrides(args)
+    stage_range = _stage_range(args)
     resolve_config(args.preset, args.config, parse_sets(args.sets) or None)  # config errors before Prefect starts
 
     from flows.survey import demo_flow
 
     return _flow_command("demo", args.out / "run", lambda: demo_flow(
-        out=str(args.out), preset=args.preset, seed=args.seed, device=args.device, overrides=overrides),
-        args.json, review_exit=False)
+        out=str(args.out), preset=args.preset, seed=args.seed, device=args.device, overrides=overrides,
+        **stage_range), args.json, review_exit=False)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -262,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     _add_common(p, default_preset="quick")
     _add_output(p)
+    _add_stage_range(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("run", help="align a BIM to a photo survey", epilog=RUN_EPILOG,
@@ -273,6 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--correspondences", type=Path, default=None, help="annotated correspondences (evaluation)")
     _add_common(p)
     _add_output(p)
+    _add_stage_range(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("evaluate", help="compute metrics.json for a finished run")

@@ -28,8 +28,9 @@ _FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 _MAX_HELD = 20_000
 """Lines kept in memory before the run folder is claimed (the oldest are dropped beyond this)."""
 _QUIET = ("bim_align", "trimesh", "PIL", "matplotlib", "numba", "urllib3", "httpx", "httpcore", "asyncio",
-          "aiosqlite", "alembic", "docket", "uvicorn", "fakeredis", "websockets")
-"""Loggers whose lines go to log.txt only, never to the console."""
+          "aiosqlite", "alembic", "docket", "uvicorn", "fakeredis", "websockets", "prefect.task_runs")
+"""Loggers whose lines below WARNING go to log.txt only, never to the console (the stage display,
+``bim_align.console``, says what each task run did in one line)."""
 _CHATTY = ("httpx", "httpcore", "aiosqlite")
 """Loggers kept at WARNING while a run logs (Prefect's client logs every API request at INFO)."""
 

@@ -34,7 +34,20 @@ from prefect.exceptions import TerminationSignal
 from prefect.runtime import flow_run
 
 from bim_align.artifacts import Artifact
+from bim_align.console import current_display
 from bim_align.errors import InputError
+from bim_align.pipeline import (
+    DEFAULT_TIMEOUTS_S,
+    ISOLATED,
+    STAGE_NAMES,
+    STAGES,
+    SURVEY_FROM_MCAP,
+    Stage,
+    bind,
+    not_run_reason,
+    source_value,
+    stages_from,
+)
 from bim_align.run_folder import FAILED, INTERRUPTED, OK, RunFolder, outputs_of
 from bim_align.scaleout import image_batches
 from flows.history import FlowProgress, artifact_key, publish_run
@@ -43,15 +56,7 @@ from tasks.results import result_storage_for
 from tasks.runners import map_states
 from tasks.runtime import record_outputs, retry_delays, stale_outputs
 
-STAGE_ORDER = ("survey", "sfm", "dense", "building", "load-bim", "initial-alignment", "icp", "m0-and-depth",
-               "coarse-alignment", "refined-masks", "fine-alignment", "aligned-bim", "progress", "metrics", "report")
-# Stages run in a killable subprocess by default (native code or long torch loops).
-ISOLATED = {"sfm", "dense", "coarse-alignment", "fine-alignment"}
-DEFAULT_TIMEOUTS_S: dict[str, float] = {
-    "survey": 1800, "sfm": 6 * 3600, "dense": 6 * 3600, "building": 3600, "load-bim": 3600,
-    "initial-alignment": 3600, "icp": 3600, "m0-and-depth": 4 * 3600, "coarse-alignment": 6 * 3600,
-    "refined-masks": 4 * 3600, "fine-alignment": 24 * 3600, "aligned-bim": 1800, "progress": 3600, "metrics": 1800, "report": 3600,
-}
+STAGE_ORDER = STAGE_NAMES  # the stage table's order (bim_align.pipeline), named as the flow always named it
 
 
 def result_storage(run: RunFolder | str | Path) -> Any:
@@ -96,32 +101,51 @@ def validate_inputs(bim: list[str], correspondences: str | None, cfg: Any, image
 class _Pipeline:
     """Runs stage tasks with the run's storage and timeouts; records status and wall time in run.json."""
 
-    def __init__(self, run: RunFolder, key: str, timeouts: dict[str, float], isolate: bool, stop_after: str | None):
+    def __init__(self, run: RunFolder, key: str, timeouts: dict[str, float], isolate: bool, stop_after: str | None,
+                 rerun: tuple[str, ...] = ()):
         self.run = run
         self.key = key
         self.timeouts = timeouts
         self.isolate = isolate
         self.stop_after = stop_after
+        self.rerun = frozenset(rerun)
         self.storage = result_storage(run)
         self.stages: dict[str, dict[str, Any]] = {}
+        self.not_run: dict[str, str] = {}
         self.stopped = False
         self.logger = get_run_logger()
         self.progress: FlowProgress | None = None
-
-    def wants(self, name: str) -> bool:
-        """Whether the stage should run: the run has not stopped before it (``stop_after``)."""
-        return not self.stopped
+        self.display = current_display()
 
     def options(self, name: str) -> dict[str, Any]:
+        """Task options: the run's result storage and retry delays, the stage's timeout (a subprocess stage
+        enforces its own), and a recompute instead of a cache hit for a stage asked to run again."""
         opts: dict[str, Any] = {"result_storage": self.storage, "retry_delay_seconds": retry_delays()}
         if name not in ISOLATED or not self.isolate:
             opts["timeout_seconds"] = self.timeouts.get(name)
+        if name in self.rerun:
+            opts["refresh_cache"] = True
         return opts
+
+    def leave_out(self, name: str, reason: str) -> None:
+        """Stage ``name`` does not run in this run: say why (``run.json`` ``not_run``, the console)."""
+        self.not_run[name] = reason
+        self.display.stage_not_run(name, reason)
+
+    def run_stage(self, s: Stage, slots: dict[str, Any], cfg: Any, ctx: dict[str, Any]) -> Any:
+        """Stage ``s`` as its task (``tasks.stages.TASKS``), with its inputs bound from the stage table."""
+        kwargs = {**bind(s, slots, cfg, ctx), **{k: ctx.get(k) for k in s.task_only}}
+        if not s.mapped:
+            return self.call(s.name, T.TASKS[s.task_name], **kwargs)
+        merge = {k: v for k, v in bind(s, slots, cfg, ctx, s.merge_inputs).items() if k != "run"}
+        return self.call_mapped(s.name, T.TASKS[f"{s.name}-batch"], T.TASKS[s.name], cfg.service,
+                                stage_batches(s, slots, cfg), merge=merge, **kwargs)
 
     def _failed(self, name: str, state: Any, wall: float) -> BaseException:
         """Record stage ``name`` as failed in run.json; the exception to raise."""
         exc = state.result(raise_on_failure=False)
         self.stages[name] = {"status": "failed", "wall_s": wall, "error": f"{type(exc).__name__}: {exc}"}
+        self.display.stage_done(name, "failed", wall)
         self.run.record_stage(name, "failed", wall, error=f"{type(exc).__name__}: {exc}", task_state=state.name)
         return exc if isinstance(exc, BaseException) else RuntimeError(f"stage {name} ended in state {state.name}")
 
@@ -181,6 +205,7 @@ class _Pipeline:
         self.stages[name] = {"status": status, "wall_s": wall, "summary": summary, "state": state.name}
         self.run.record_stage(name, status, wall, outputs=outputs_of(art), task_state=state.name,
                               compute_wall_s=round(float(getattr(art, "wall_s", 0.0)), 3), summary=summary)
+        self.display.stage_done(name, status, wall)
         if self.progress is not None:
             self.progress.advance(name)
         if self.stop_after == name:
@@ -194,10 +219,12 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
                 correspondences: str | None = None, device: str = "auto", site: str | None = None,
                 segmenter: Any = None, overrides: dict[str, Any] | None = None, stop_after: str | None = None,
                 isolate: bool = True, timeouts: dict[str, float] | None = None,
-                mcap_options: dict[str, Any] | None = None, run_notes: dict[str, Any] | None = None) -> dict[str, Any]:
+                mcap_options: dict[str, Any] | None = None, run_notes: dict[str, Any] | None = None,
+                rerun_from: str | None = None) -> dict[str, Any]:
     """Align a BIM to one survey; writes the run folder ``out`` and returns a summary dict.
 
-    ``stop_after`` ends the run after the named stage (one of STAGE_ORDER); ``isolate`` runs the
+    ``stop_after`` ends the run after the named stage (one of STAGE_ORDER); ``rerun_from`` computes
+    that stage and every later one again instead of serving them from cache; ``isolate`` runs the
     heavy stages in killable subprocesses; ``timeouts`` overrides DEFAULT_TIMEOUTS_S per stage;
     ``run_notes`` are top-level facts written into ``run.json`` at the start (e.g. the service's upload).
     """
@@ -205,8 +232,9 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
 
     if (images is None) == (mcap is None):
         raise InputError("give exactly one of images (a folder of photos) or mcap (an MCAP log)")
-    if stop_after is not None and stop_after not in STAGE_ORDER:
-        raise InputError(f"stop_after={stop_after!r} is not a stage; choose one of {', '.join(STAGE_ORDER)}")
+    for option, value in (("stop_after", stop_after), ("rerun_from", rerun_from)):
+        if value is not None and value not in STAGE_ORDER:
+            raise InputError(f"{option}={value!r} is not a stage; choose one of {', '.join(STAGE_ORDER)}")
     cfg = resolve_config(preset, config_file, overrides)
     # Before any work: the folder must be new, empty or bim-align's (a photo folder inside it is fine).
     run = RunFolder.claim_for_run(out, inputs=[images, mcap])
@@ -219,126 +247,94 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
         "inputs": {"images": images, "mcap": mcap, "bim": bim, "config_file": config_file,
                    "correspondences": correspondences, "site": site, "preset": preset},
         "service": {"flow": "bim-align-survey", "artifact_key": key, "stop_after": stop_after,
-                    "flow_run_id": str(flow_run.get_id())},
+                    "rerun_from": rerun_from, "flow_run_id": str(flow_run.get_id())},
         "preflight": report.model_dump(mode="json") if report is not None else None,
         **(run_notes or {}),
     })
+    ctx = {"run": run, "device": dev, "backend": cfg.render_backend, "segmenter": segmenter, "artifact_key": key,
+           "image_dir": Path(images).resolve() if images else None, "mcap_path": Path(mcap).resolve() if mcap else None,
+           "mcap_options": mcap_options, "bim_paths": [Path(b).resolve() for b in bim],
+           "correspondences": Path(correspondences).resolve() if correspondences else None}
+    p = _Pipeline(run, key, {**DEFAULT_TIMEOUTS_S, **(timeouts or {})}, isolate, stop_after,
+                  rerun=stages_from(rerun_from) if rerun_from else ())
     try:
-        result = _run_stages(run, key, cfg, dev, images=images, mcap=mcap, bim=bim, correspondences=correspondences,
-                             site=site, preset=preset, segmenter=segmenter, stop_after=stop_after, isolate=isolate,
-                             timeouts=timeouts, mcap_options=mcap_options)
+        result = _run_stages(p, cfg, ctx)
     except BaseException as e:
         # Ctrl-C, or SIGTERM (Prefect raises TerminationSignal for it): interrupted; anything else failed.
         interrupted = isinstance(e, (KeyboardInterrupt, TerminationSignal))
         run.finish(INTERRUPTED if interrupted else FAILED, error=f"{type(e).__name__}: {e}")
         raise
+    result.update({"site": site, "preset": preset})
     result["status"] = run.finish(OK)
     result["run_id"] = run_id
     result["ui_artifacts"] = publish_run(result, run.root, key)
     return result
 
 
-def _run_stages(run: RunFolder, key: str, cfg: Any, dev: str, *, images: str | None, mcap: str | None,
-                bim: list[str], correspondences: str | None, site: str | None, preset: str, segmenter: Any,
-                stop_after: str | None, isolate: bool, timeouts: dict[str, float] | None,
-                mcap_options: dict[str, Any] | None) -> dict[str, Any]:
-    """The stages of ``survey_pipeline`` in order; returns its summary dict (without status)."""
-    p = _Pipeline(run, key, {**DEFAULT_TIMEOUTS_S, **(timeouts or {})}, isolate, stop_after)
-    planned = STAGE_ORDER.index(stop_after) + 1 if stop_after else len(STAGE_ORDER) - (0 if correspondences else 1)
-    p.progress = FlowProgress(key, planned)
-    logger = p.logger
+def stage_batches(s: Stage, slots: dict[str, Any], cfg: Any) -> list[list[str]]:
+    """The image batches a mapped stage runs over (refined masks may need all images in one batch)."""
+    names = [r.name for r in slots["survey"].images]
+    if s.name == "refined-masks":
+        from bim_align.priors.stage import refined_masks_batches
 
-    # 1. the survey
-    if mcap is not None:
-        from bim_align.io.mcap import McapConfig
+        return refined_masks_batches(names, cfg.priors, slots["priors"], cfg.service.batch_size)
+    return image_batches(names, cfg.service.batch_size)
 
-        survey = p.call("survey", T.ingest_mcap_task, mcap_path=Path(mcap).resolve(), run=run,
-                        options=McapConfig.model_validate(mcap_options or {}))
-    else:
-        survey = p.call("survey", T.scan_survey_task, image_dir=Path(images).resolve(), run=run)
+
+def _after_survey(p: _Pipeline, survey: Any) -> None:
     for s in survey.skipped:
-        logger.warning("skipped %s: %s", s.name, s.reason)
-    run.note(skipped=[s.model_dump() for s in survey.skipped])
+        p.logger.warning("skipped %s: %s", s.name, s.reason)
+    p.run.note(skipped=[s.model_dump() for s in survey.skipped])
 
-    arts: dict[str, Any] = {"survey": survey}
-    recon = dense = building = bim_art = align = priors = None
-    if p.wants("sfm"):
-        sfm_cfg = cfg.sfm.model_copy(update={"device": "cpu"}) if dev == "cpu" else cfg.sfm
-        recon = arts["sfm"] = p.call("sfm", T.sfm_task, survey=survey, cfg=sfm_cfg, run=run)
-        if recon is not None:
-            # the frame of every later output: metric ENU when GPS registered it (sfm/georef.json), else SfM's own
-            run.note(georef=recon.summary.get("georef") or {"registered": False, "reason": "no GPS in the survey"})
-    if recon is not None and p.wants("dense"):
-        dense = arts["dense"] = p.call("dense", T.dense_task, survey=survey, recon=recon, cfg=cfg.dense, run=run,
-                                       device=dev)
-    if dense is not None and p.wants("building"):
-        building = arts["building"] = p.call("building", T.building_task, dense=dense, recon=recon,
-                                             cfg=cfg.building, run=run)
-    if building is not None and p.wants("load-bim"):
-        bim_art = arts["load-bim"] = p.call("load-bim", T.load_bim_task, paths=[Path(b).resolve() for b in bim],
-                                            cfg=cfg.bim, run=run)
-    if bim_art is not None and p.wants("initial-alignment"):
-        align = arts["initial-alignment"] = p.call("initial-alignment", T.initial_task, bim=bim_art,
-                                                   building=building, recon=recon, cfg=cfg.init, run=run,
-                                                   seed=cfg.seed)
-    if align is not None and cfg.icp.enabled and p.wants("icp"):
-        align = arts["icp"] = p.call("icp", T.icp_task, bim=bim_art, building=building, alignment=align,
-                                     cfg=cfg.icp, run=run)
-    if align is not None and p.wants("m0-and-depth"):
-        # per-image work: batches of images as mapped tasks on the configured runner (thread or Dask)
-        batches = image_batches([r.name for r in survey.images], cfg.service.batch_size)
-        priors = arts["m0-and-depth"] = p.call_mapped("m0-and-depth", T.m0_depth_batch_task, T.m0_depth_merge_task,
-                                                      cfg.service, batches, survey=survey, recon=recon, dense=dense,
-                                                      building=building, cfg=cfg.priors, run=run,
-                                                      segmenter=segmenter)
-    train = {"device": dev, "backend": cfg.render_backend, "artifact_key": key}
-    if priors is not None and p.wants("coarse-alignment"):
-        align = arts["coarse-alignment"] = p.call("coarse-alignment", T.coarse_task, survey=survey, recon=recon,
-                                                  bim=bim_art, alignment=align, priors=priors, cfg=cfg.coarse,
-                                                  run=run, **train)
-        if p.wants("refined-masks"):
-            from bim_align.priors.stage import refined_masks_batches
 
-            batches = refined_masks_batches([r.name for r in survey.images], cfg.priors, priors,
-                                            cfg.service.batch_size)
-            priors = arts["refined-masks"] = p.call_mapped(
-                "refined-masks", T.refined_masks_batch_task, T.refined_masks_merge_task, cfg.service, batches,
-                merge={"priors": priors, "cfg": cfg.priors}, survey=survey, recon=recon, bim=bim_art,
-                alignment=align, priors=priors, cfg=cfg.priors, run=run, stage="coarse")
-            if p.wants("fine-alignment"):
-                align = arts["fine-alignment"] = p.call("fine-alignment", T.fine_task, survey=survey, recon=recon,
-                                                        bim=bim_art, alignment=align, priors=priors,
-                                                        cfg=cfg.fine, run=run, **train)
-    if align is not None and p.wants("aligned-bim"):
-        arts["aligned-bim"] = p.call("aligned-bim", T.aligned_bim_task, bim=bim_art, alignment=align, run=run)
-    if align is not None and p.wants("progress"):
-        arts["progress"] = p.call("progress", T.progress_task, bim=bim_art, alignment=align, building=building,
-                                  cfg=cfg.progress, run=run)
-    metrics = None
-    if align is not None and correspondences and p.wants("metrics"):
-        metrics = arts["metrics"] = p.call("metrics", T.metrics_task, run=run,
-                                           correspondences=Path(correspondences).resolve(), alignment=align)
-    if align is not None and p.wants("report"):
-        arts["report"] = p.call("report", T.report_task, run=run, alignment=align, metrics=metrics,
-                                progress=arts.get("progress"))
+def _after_sfm(p: _Pipeline, recon: Any) -> None:
+    # the frame of every later output: metric ENU when GPS registered it (sfm/georef.json), else SfM's own
+    p.run.note(georef=recon.summary.get("georef") or {"registered": False, "reason": "no GPS in the survey"})
 
-    result: dict[str, Any] = {
-        "run_dir": str(run.root), "site": site, "device": dev, "preset": preset,
-        "flow_run_id": str(flow_run.get_id()),
+
+_AFTER = {"survey": _after_survey, "sfm": _after_sfm}
+"""What the flow records once a stage's artifact is in (facts for run.json and the log)."""
+
+
+def _run_stages(p: _Pipeline, cfg: Any, ctx: dict[str, Any]) -> dict[str, Any]:
+    """The stage table (``bim_align.pipeline.STAGES``) in order, each stage as its task when its inputs
+    are there; returns ``survey_pipeline``'s summary dict (without status). ``run.json`` ``not_run``
+    names every stage left out and why."""
+    if ctx["device"] == "cpu":  # SfM's feature extraction must not try the GPU on a CPU run
+        cfg = cfg.model_copy(update={"sfm": cfg.sfm.model_copy(update={"device": "cpu"})})
+    table = [SURVEY_FROM_MCAP if s.name == "survey" and ctx["mcap_path"] else s for s in STAGES]
+    planned = [s.name for s in table[:STAGE_ORDER.index(p.stop_after) + 1 if p.stop_after else None]
+               if s.when is None or source_value(s.when, {}, cfg, ctx)]
+    p.progress = FlowProgress(p.key, len(planned))
+    p.display.plan(planned)
+    slots: dict[str, Any] = {}
+    arts: dict[str, Any] = {}
+    for s in table:
+        reason = f"the run ends with {p.stop_after}" if p.stopped else not_run_reason(s, slots, cfg, ctx)
+        if reason is not None:
+            p.leave_out(s.name, reason)
+            continue
+        slots[s.provides] = arts[s.name] = p.run_stage(s, slots, cfg, ctx)
+        if s.name in _AFTER and arts[s.name] is not None:
+            _AFTER[s.name](p, arts[s.name])
+    p.run.note(not_run=p.not_run)
+    survey, align = slots.get("survey"), slots.get("alignment")
+    return {
+        "run_dir": str(p.run.root), "device": ctx["device"], "flow_run_id": str(flow_run.get_id()),
         "stages": p.stages,
-        "skipped": [s.model_dump() for s in survey.skipped],
-        "images": len(survey.images),
+        "not_run": p.not_run,
+        "skipped": [s.model_dump() for s in survey.skipped] if survey is not None else [],
+        "images": len(survey.images) if survey is not None else 0,
         "scale": float(align.scale) if align is not None else None,
         "bim_to_sfm": align.bim_to_sfm if align is not None else None,
         "artifacts": {k: v.content_hash() for k, v in arts.items() if isinstance(v, Artifact)},
     }
-    return result
 
 
 @flow(name="bim-align-demo", log_prints=True, validate_parameters=False)
 def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, device: str = "auto",
               overrides: dict[str, Any] | None = None, stop_after: str | None = None,
-              isolate: bool = True) -> dict[str, Any]:
+              isolate: bool = True, rerun_from: str | None = None) -> dict[str, Any]:
     """Synthesise a construction-site survey with ground truth into OUT/survey-data, then align it.
 
     The demo uses the synthetic survey's ground-truth label maps as M0 (SyntheticLabelSegmenter, a
@@ -364,7 +360,7 @@ def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, d
                          preset=preset, correspondences=str(data / "correspondences.json"), device=device,
                          site=f"demo-{slug(str(site.get('preset', preset)))}-{seed}",
                          segmenter=SyntheticLabelSegmenter(data), overrides=over, stop_after=stop_after,
-                         isolate=isolate)
+                         isolate=isolate, rerun_from=rerun_from)
     result["survey_data"] = str(data)
     result["synthetic"] = info
     return result

@@ -3,8 +3,11 @@
 #   bash scripts/setup.sh          runtime + test dependencies into the current Python
 #   bash scripts/setup.sh --test   also headless Chromium, for the report-rendering test
 #   BIM_ALIGN_VENV=.venv bash scripts/setup.sh   same, inside a virtual environment
-# Installs: system libraries open3d needs (libusb), torch (the CPU build when no torch is present,
-# so pip never pulls a multi-GB CUDA build by accident), then this package with its extras.
+# Installs: system libraries open3d needs (libusb; BIM_ALIGN_SKIP_APT=1 skips them), torch when none
+# is present, then this package with its extras. torch is the CPU build unless CUDA is asked for
+# (BIM_ALIGN_CUDA=1) or an NVIDIA GPU is seen (nvidia-smi; BIM_ALIGN_CUDA=0 still says CPU): a local
+# CPU wheel when pip's find-links has one (our build machines), else on Linux, where PyPI's default
+# torch is a multi-GB CUDA build, the CPU build from download.pytorch.org/whl/cpu.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WITH_TEST_TOOLS=0
@@ -25,14 +28,31 @@ PY=${PYTHON:-python3}
 need_apt=()
 ldconfig -p 2>/dev/null | grep -q libusb-1.0 || need_apt+=(libusb-1.0-0)
 ldconfig -p 2>/dev/null | grep -q libgomp || need_apt+=(libgomp1)
-if [ ${#need_apt[@]} -gt 0 ] && command -v apt-get >/dev/null; then
+if [ ${#need_apt[@]} -gt 0 ] && [ "${BIM_ALIGN_SKIP_APT:-0}" != 1 ] && command -v apt-get >/dev/null; then
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
   $SUDO apt-get update -qq && $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
 fi
 
+TORCH_SPEC=${BIM_ALIGN_TORCH:-"torch>=2.2,<2.15"}
+TORCH_CPU_INDEX=https://download.pytorch.org/whl/cpu
+wants_cuda() {
+  case "${BIM_ALIGN_CUDA:-}" in
+    1|yes|true) return 0 ;;
+    0|no|false) return 1 ;;
+  esac
+  command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1
+}
 if ! $PY -c "import torch" 2>/dev/null; then
-  # The CPU wheel first (a local file on our build machines); a plain range may pull a CUDA build.
-  $PY -m pip install -q "torch==2.13.0" 2>/dev/null || $PY -m pip install -q "torch>=2.2,<2.15"
+  if wants_cuda; then
+    echo "setup.sh: CUDA asked for or an NVIDIA GPU found: installing PyPI's default (CUDA) torch" >&2
+    $PY -m pip install -q "$TORCH_SPEC"
+  elif $PY -m pip install -q --no-index "torch==2.13.0+cpu" 2>/dev/null; then
+    :  # the local CPU wheel (pip's find-links on our build machines)
+  elif [ "$(uname -s)" = Linux ]; then
+    $PY -m pip install -q --index-url "$TORCH_CPU_INDEX" "$TORCH_SPEC"
+  else
+    $PY -m pip install -q "$TORCH_SPEC"  # macOS and Windows wheels on PyPI are CPU builds
+  fi
 fi
 
 if [ "$WITH_TEST_TOOLS" = 1 ] && command -v apt-get >/dev/null; then

@@ -203,8 +203,6 @@ def code_version() -> str:
     return h.hexdigest()
 
 
-# task name -> "module:function" of the library code it calls (which stages this installation has)
-STAGE_TARGETS: dict[str, str] = {}
 # parameters that do not change a stage's result (progress sinks, timeouts, isolation)
 NOT_KEYED = {"progress", "timeout_s", "isolate", "artifact_key"}
 

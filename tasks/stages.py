@@ -1,7 +1,8 @@
 """One thin Prefect task per pipeline stage: no maths, only caching, retries, isolation and progress.
 
-Each task calls its library function (imported lazily, so a stage that is not built yet costs
-nothing until it is used) and returns the stage's pydantic artifact. Tasks are defined with the
+Each task calls the library function the stage table names (``bim_align.pipeline.target_of``,
+imported lazily when the task runs) with its own parameters, which are that function's, and returns
+the stage's pydantic artifact. Tasks are defined with the
 retry rule, the content-hash cache key (which also sets aside result files bim-align did not write)
 and the JSON result serializer (results never pickle); the flow binds the result storage (inside
 the run folder) and the per-stage timeout with ``Task.with_options`` at run time.
@@ -10,11 +11,10 @@ the run folder) and the per-stage timeout with ``Task.with_options`` at run time
 from __future__ import annotations
 
 import importlib
-import time
 from pathlib import Path
 from typing import Any
 
-from prefect import task
+from prefect import Task, task
 
 from bim_align.artifacts import (
     AlignmentArtifact,
@@ -28,10 +28,10 @@ from bim_align.artifacts import (
     ReportArtifact,
     SurveyArtifact,
 )
+from bim_align.pipeline import target_of
 from bim_align.run_folder import RunFolder
 from tasks.results import ResultJSONSerializer
 from tasks.runtime import (
-    STAGE_TARGETS,
     ProgressFn,
     WorkerLostError,
     crash_outcome,
@@ -79,42 +79,24 @@ def _call(target: str, *args: Any, isolate: bool = False, timeout_s: float | Non
     return fn(*args, **kwargs)
 
 
-# task name -> the library function it calls (whether this installation has the stage)
-STAGE_TARGETS.update({
-    "scan-survey": "bim_align.io.images:scan_survey",
-    "ingest-mcap": "bim_align.io.mcap:ingest_mcap",
-    "sfm": "bim_align.reconstruct.sfm:run_sfm",
-    "dense": "bim_align.reconstruct.dense:run_dense",
-    "building": "bim_align.reconstruct.building:extract_building",
-    "load-bim": "bim_align.io.bim:load_bim",
-    "initial-alignment": "bim_align.align.initial:run_initial",
-    "icp": "bim_align.align.icp:run_icp",
-    "m0-and-depth": "bim_align.priors.stage:run_m0_and_depth",
-    "m0-and-depth-batch": "bim_align.priors.stage:m0_depth_batch",
-    "refined-masks": "bim_align.priors.stage:run_refined_masks",
-    "refined-masks-batch": "bim_align.priors.stage:refined_masks_batch",
-    "coarse-alignment": "bim_align.align.refine:run_coarse",
-    "fine-alignment": "bim_align.align.refine:run_fine",
-    "aligned-bim": "bim_align.evaluate.export:write_aligned_bim",
-    "metrics": "bim_align.evaluate.metrics:evaluate_run",
-    "report": "bim_align.evaluate.report:write_report",
-    "synthesize": "bim_align.synthetic.generate:generate_survey",
-    "progress": "bim_align.progress.stage:run_progress",
-})
-
-
-def progress_reporter(key: str | None, description: str) -> ProgressFn:
-    """A progress callable (step, total, info) that keeps a Prefect progress artifact up to date.
+def progress_reporter(key: str | None, description: str, stage: str | None = None) -> ProgressFn:
+    """A progress callable (step, total, info) that keeps a Prefect progress artifact up to date and,
+    for ``stage``, the command's console display (``bim_align.console``).
 
     Updates are throttled to whole percent steps so a 30k-step schedule does not flood the API.
     """
     from prefect.artifacts import create_progress_artifact, update_progress_artifact
 
+    from bim_align.console import current_display
+
     artifact_id = create_progress_artifact(0.0, key=key, description=description)
     last = {"pct": -1.0}
+    display = current_display()
 
     def report(step: int, total: int, info: dict[str, Any] | None = None) -> None:
         pct = 100.0 * min(max(step, 0), max(total, 1)) / max(total, 1)
+        if stage is not None:
+            display.step(stage, step, total, info)
         if pct - last["pct"] >= 1.0 or step >= total:
             last["pct"] = pct
             loss = (info or {}).get("loss")
@@ -131,21 +113,14 @@ def progress_reporter(key: str | None, description: str) -> ProgressFn:
 @task(name="scan-survey", **_COMMON)
 def scan_survey_task(image_dir: Path, run: RunFolder, source: str = "folder") -> SurveyArtifact:
     """The photos of the survey: names, hashes, sizes, and the skipped files with the reason."""
-    from bim_align.io.images import scan_survey, write_survey
-
-    art = scan_survey(image_dir, run.root, source=source)
-    return write_survey(art, run.survey_json)
+    return _call(target_of("scan-survey"), image_dir=image_dir, run=run, source=source)
 
 
 
 @task(name="ingest-mcap", **_COMMON)
 def ingest_mcap_task(mcap_path: Path, run: RunFolder, options: Any = None) -> SurveyArtifact:
     """Images and GPS fixes of an MCAP log, written as a survey folder inside the run folder."""
-    from bim_align.io.images import write_survey
-    from bim_align.io.mcap import McapConfig, ingest_mcap
-
-    art = ingest_mcap(mcap_path, run.root / "images", run.root, options or McapConfig())
-    return write_survey(art, run.survey_json)
+    return _call(target_of("ingest-mcap"), mcap_path=mcap_path, run=run, options=options)
 
 
 
@@ -156,29 +131,28 @@ def ingest_mcap_task(mcap_path: Path, run: RunFolder, options: Any = None) -> Su
 def sfm_task(survey: SurveyArtifact, cfg: Any, run: RunFolder, isolate: bool = True,
              timeout_s: float | None = None) -> ReconstructionArtifact:
     """COLMAP SfM (native code: isolated so a timeout really stops it)."""
-    return _call("bim_align.reconstruct.sfm:run_sfm", survey, cfg, run,
-                 isolate=isolate, timeout_s=timeout_s)
+    return _call(target_of("sfm"), survey=survey, cfg=cfg, run=run, isolate=isolate, timeout_s=timeout_s)
 
 
 @task(name="dense", **_COMMON)
 def dense_task(survey: SurveyArtifact, recon: ReconstructionArtifact, cfg: Any, run: RunFolder, device: str = "cpu",
                isolate: bool = True, timeout_s: float | None = None) -> DenseCloudArtifact:
     """Dense cloud (native/torch: isolated)."""
-    return _call("bim_align.reconstruct.dense:run_dense", survey, recon, cfg, run,
-                 isolate=isolate, timeout_s=timeout_s, device=device)
+    return _call(target_of("dense"), survey=survey, recon=recon, cfg=cfg, run=run, device=device,
+                 isolate=isolate, timeout_s=timeout_s)
 
 
 @task(name="building", **_COMMON)
 def building_task(dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: Any,
                   run: RunFolder) -> BuildingCloudArtifact:
     """The building's points: ground removal and DBSCAN."""
-    return _call("bim_align.reconstruct.building:extract_building", dense, recon, cfg, run)
+    return _call(target_of("building"), dense=dense, recon=recon, cfg=cfg, run=run)
 
 
 @task(name="load-bim", **_COMMON)
 def load_bim_task(paths: list[Path], cfg: Any, run: RunFolder) -> BimArtifact:
     """The BIM as a triangle mesh with per-face elements (``bim/``)."""
-    return _call("bim_align.io.bim:load_bim", [str(p) for p in paths], cfg, run)
+    return _call(target_of("load-bim"), paths=[str(p) for p in paths], cfg=cfg, run=run)
 
 
 # --- alignment ------------------------------------------------------------------------------------
@@ -188,15 +162,15 @@ def load_bim_task(paths: list[Path], cfg: Any, run: RunFolder) -> BimArtifact:
 def initial_task(bim: BimArtifact, building: BuildingCloudArtifact, recon: ReconstructionArtifact, cfg: Any,
                  run: RunFolder, seed: int = 0) -> AlignmentArtifact:
     """24 cube rotations + PCA + footprint IoU (stage 'init')."""
-    return _call("bim_align.align.initial:run_initial", bim, building, recon, cfg,
-                 run, seed=seed)
+    return _call(target_of("initial-alignment"), bim=bim, building=building, recon=recon, cfg=cfg, run=run,
+                 seed=seed)
 
 
 @task(name="icp", **_COMMON)
 def icp_task(bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: Any,
              run: RunFolder) -> AlignmentArtifact:
     """ICP with scale (stage 'icp')."""
-    return _call("bim_align.align.icp:run_icp", bim, building, alignment, cfg, run)
+    return _call(target_of("icp"), bim=bim, building=building, alignment=alignment, cfg=cfg, run=run)
 
 
 @task(name="m0-and-depth-batch", **_COMMON)
@@ -204,14 +178,14 @@ def m0_depth_batch_task(survey: SurveyArtifact, recon: ReconstructionArtifact, d
                         building: BuildingCloudArtifact, cfg: Any, run: RunFolder, names: list[str],
                         segmenter: Any = None) -> Any:
     """M0 and calibrated depth for one batch of images (mapped over the survey; ``tasks.runners``)."""
-    return _call("bim_align.priors.stage:m0_depth_batch", survey, recon, dense, building, cfg, run, names,
-                 segmenter=segmenter)
+    return _call(target_of("m0-and-depth", batch=True), survey=survey, recon=recon, dense=dense,
+                 building=building, cfg=cfg, run=run, names=names, segmenter=segmenter)
 
 
 @task(name="m0-and-depth", **_COMMON)
 def m0_depth_merge_task(batches: list[Any], run: RunFolder) -> PriorsArtifact:
     """The M0/depth stage's artifact and ``priors/calibration.json`` from its batches."""
-    return _call("bim_align.priors.stage:merge_m0_depth", batches, run)
+    return _call("bim_align.priors.stage:merge_m0_depth", batches=batches, run=run)
 
 
 @task(name="refined-masks-batch", **_COMMON)
@@ -219,45 +193,44 @@ def refined_masks_batch_task(survey: SurveyArtifact, recon: ReconstructionArtifa
                              alignment: AlignmentArtifact, priors: PriorsArtifact, cfg: Any, run: RunFolder,
                              names: list[str], stage: str = "coarse", segmenter: Any = None) -> Any:
     """Masks M1..M3 of one batch of images from the BIM rendered at the ``stage`` alignment (mapped)."""
-    return _call("bim_align.priors.stage:refined_masks_batch", survey, recon, bim, alignment, priors, cfg, run,
-                 names, stage=stage, segmenter=segmenter)
+    return _call(target_of("refined-masks", batch=True), survey=survey, recon=recon, bim=bim, alignment=alignment,
+                 priors=priors, cfg=cfg, run=run, names=names, stage=stage, segmenter=segmenter)
 
 
 @task(name="refined-masks", **_COMMON)
 def refined_masks_merge_task(batches: list[Any], priors: PriorsArtifact, cfg: Any, run: RunFolder) -> PriorsArtifact:
     """The refined-masks artifact and ``priors/summary.json`` from its batches."""
-    return _call("bim_align.priors.stage:merge_refined_masks", batches, priors, cfg, run)
+    return _call("bim_align.priors.stage:merge_refined_masks", batches=batches, priors=priors, cfg=cfg, run=run)
 
 
-def _train(phase: str, survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact,
-           alignment: AlignmentArtifact, priors: PriorsArtifact, cfg: Any, run: RunFolder, device: str,
-           backend: str, isolate: bool, timeout_s: float | None, artifact_key: str | None) -> AlignmentArtifact:
+def _train(phase: str, artifact_key: str | None, **kwargs: Any) -> AlignmentArtifact:
+    """Stage ``<phase>-alignment`` with its progress reported to the UI (and the console's display)."""
+    name = f"{phase}-alignment"
     progress = progress_reporter(f"{artifact_key}-{phase}-progress" if artifact_key else None,
-                                 f"{phase} 3DGS alignment")
-    return _call(f"bim_align.align.refine:run_{phase}", survey, recon, bim, alignment, priors, cfg, run,
-                 isolate=isolate, timeout_s=timeout_s, progress=progress, device=device, backend=backend)
+                                 f"{phase} 3DGS alignment", stage=name)
+    return _call(target_of(name), progress=progress, **kwargs)
 
 
 @task(name="coarse-alignment", **_COMMON)
 def coarse_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: AlignmentArtifact,
                 priors: PriorsArtifact, cfg: Any, run: RunFolder, device: str = "cpu", backend: str = "auto",
-                isolate: bool = True, timeout_s: float | None = None,
+                icp_cfg: Any = None, isolate: bool = True, timeout_s: float | None = None,
                 artifact_key: str | None = None) -> AlignmentArtifact:
-    """Coarse 3DGS alignment of the Sim(3) (stage 'coarse'); reports progress to the UI."""
-    return _train("coarse", survey, recon, bim, alignment, priors, cfg, run, device, backend, isolate, timeout_s,
-                  artifact_key)
-
+    """Coarse 3DGS alignment of the Sim(3) (stage 'coarse'; ``icp_cfg``: its ICP polish); reports progress."""
+    return _train("coarse", artifact_key, survey=survey, recon=recon, bim=bim, alignment=alignment, priors=priors,
+                  cfg=cfg, run=run, device=device, backend=backend, icp_cfg=icp_cfg, isolate=isolate,
+                  timeout_s=timeout_s)
 
 
 @task(name="fine-alignment", **_COMMON)
 def fine_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: AlignmentArtifact,
               priors: PriorsArtifact, cfg: Any, run: RunFolder, device: str = "cpu", backend: str = "auto",
-              isolate: bool = True, timeout_s: float | None = None,
+              icp_cfg: Any = None, isolate: bool = True, timeout_s: float | None = None,
               artifact_key: str | None = None) -> AlignmentArtifact:
-    """Fine 3DGS alignment (stage 'fine'); reports progress to the UI."""
-    return _train("fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, isolate, timeout_s,
-                  artifact_key)
-
+    """Fine 3DGS alignment (stage 'fine'; ``icp_cfg``: its ICP polish); reports progress."""
+    return _train("fine", artifact_key, survey=survey, recon=recon, bim=bim, alignment=alignment, priors=priors,
+                  cfg=cfg, run=run, device=device, backend=backend, icp_cfg=icp_cfg, isolate=isolate,
+                  timeout_s=timeout_s)
 
 
 # --- outputs --------------------------------------------------------------------------------------
@@ -266,38 +239,27 @@ def fine_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArt
 @task(name="aligned-bim", **_COMMON)
 def aligned_bim_task(bim: BimArtifact, alignment: AlignmentArtifact, run: RunFolder) -> Artifact:
     """``aligned_bim.ply`` and ``.glb``: the BIM mesh moved into the SfM frame by the final similarity."""
-    from bim_align.evaluate.export import write_aligned_bim
-
-    t0 = time.perf_counter()
-    mesh_path = bim.path("mesh") if "mesh" in bim.files else run.root / "bim" / "bim.ply"
-    glb = run.aligned_bim_ply.with_suffix(".glb")
-    mesh = write_aligned_bim(mesh_path, alignment.bim_to_sfm, run.aligned_bim_ply, glb)
-    art = Artifact(run_dir=str(run.root))
-    art.add_file("ply", run.aligned_bim_ply)
-    art.add_file("glb", glb)
-    art.summary = {"faces": len(mesh.faces), "scale": float(alignment.scale)}
-    art.wall_s = time.perf_counter() - t0
-    return art
+    return _call(target_of("aligned-bim"), bim=bim, alignment=alignment, run=run)
 
 
 @task(name="progress", **_COMMON)
 def progress_task(bim: BimArtifact, alignment: AlignmentArtifact, building: BuildingCloudArtifact, cfg: Any,
                   run: RunFolder) -> Artifact:
     """Per-element progress (``progress/``) and the survey in BIM coordinates (``bim_frame/``)."""
-    return _call("bim_align.progress.stage:run_progress", run, bim, alignment, cfg, building=building)
+    return _call(target_of("progress"), run=run, bim=bim, alignment=alignment, cfg=cfg, building=building)
 
 
 @task(name="metrics", **_COMMON)
 def metrics_task(run: RunFolder, correspondences: Path, alignment: AlignmentArtifact) -> MetricsArtifact:
     """``metrics.json`` from the annotated correspondences (alignment is keyed so new results re-evaluate)."""
-    return _call("bim_align.evaluate.metrics:evaluate_run", str(run.root), str(correspondences))
+    return _call(target_of("metrics"), run=run, correspondences=correspondences, alignment=alignment)
 
 
 @task(name="report", **_COMMON)
 def report_task(run: RunFolder, alignment: AlignmentArtifact | None = None,
                 metrics: MetricsArtifact | None = None, progress: Artifact | None = None) -> ReportArtifact:
     """Overlays, ``report.md`` and ``report.html`` (keyed by what they show, the progress stage's included)."""
-    return _call("bim_align.evaluate.report:write_report", str(run.root))
+    return _call(target_of("report"), run=run, alignment=alignment, metrics=metrics, progress=progress)
 
 
 # --- demo -----------------------------------------------------------------------------------------
@@ -309,3 +271,8 @@ def synthesize_task(out_dir: str, seed: int, cfg: Any, preset: str) -> dict[str,
     from bim_align.synthetic.generate import generate_survey
 
     return generate_survey(out_dir, seed=seed, cfg=cfg, preset=preset)
+
+
+TASKS: dict[str, Task] = {t.name: t for t in list(globals().values()) if isinstance(t, Task)}
+"""Task name -> task: the flow looks up each stage's task here (``Stage.task_name``; mapped stages'
+batches as ``<name>-batch``)."""

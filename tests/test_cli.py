@@ -236,3 +236,48 @@ def test_a_failed_flow_command_shows_what_ran_then_one_error_line(tmp_path, caps
     err = cap.err.strip().splitlines()
     assert err == [("bim-align run: error: the run failed: RuntimeError: the dense stage died "
                     f"(see {run / 'run.json'} and {run / LOG_NAME})")]
+
+
+def test_unknown_stage_is_a_usage_error_listing_the_stages(tmp_path, capsys):
+    from bim_align.pipeline import STAGE_NAMES
+
+    for option in ("--rerun-from", "--end-with"):
+        with pytest.raises(SystemExit) as info:
+            cli.main(["demo", "--out", str(tmp_path / "d"), option, "init"])
+        assert info.value.code == cli.EXIT_USAGE
+        err = capsys.readouterr().err
+        assert f"{option}: invalid choice: 'init'" in err and all(f"'{n}'" in err for n in STAGE_NAMES), err
+    assert not (tmp_path / "d").exists()
+
+
+def test_end_with_before_rerun_from_is_refused(tmp_path, capsys):
+    out = tmp_path / "d"
+    assert cli.main(["demo", "--out", str(out), "--rerun-from", "dense", "--end-with", "sfm"]) == cli.EXIT_USAGE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [("bim-align demo: error: --end-with sfm comes before --rerun-from dense: nothing would run "
+                    "again; give a later --end-with")]
+    assert not out.exists()
+
+
+def test_stage_options_reach_the_flow(tmp_path, monkeypatch, capsys):
+    """--rerun-from / --end-with become the flow's rerun_from / stop_after; the display is installed while
+    the flow runs (plain lines off a terminal) and removed after."""
+    import flows.survey
+    from bim_align.console import PlainDisplay, StageDisplay, current_display
+
+    seen = {}
+
+    def demo_flow(**kw):
+        seen.update(kw, display=current_display())
+        current_display().stage_done("survey", "ok", 1.0)
+        return {"status": "ok"}
+
+    monkeypatch.setattr(flows.survey, "demo_flow", demo_flow)
+    out = tmp_path / "d"
+    assert cli.main(["demo", "--out", str(out), "--rerun-from", "sfm", "--end-with", "dense"]) == cli.EXIT_OK
+    assert seen["rerun_from"] == "sfm" and seen["stop_after"] == "dense"
+    assert isinstance(seen["display"], PlainDisplay) and type(current_display()) is StageDisplay
+    assert "[ 1] survey: ok in 1.0 s" in capsys.readouterr().out
+    seen.clear()
+    assert cli.main(["demo", "--out", str(out)]) == cli.EXIT_OK
+    assert "rerun_from" not in seen and "stop_after" not in seen

@@ -21,6 +21,7 @@ from helpers.prefect_harness import read_artifacts
 
 import bim_align.io.images as images_mod
 from bim_align.errors import InputError
+from bim_align.pipeline import STAGE_NAMES
 from bim_align.run_folder import RunFolder
 
 N_IMAGES = 12
@@ -300,7 +301,8 @@ def test_demo_full_pipeline(tmp_path) -> None:
     run = Path(r["run_dir"])
     assert (run / "run.json").is_file() and (run / "survey.json").is_file()
     assert all(s["status"] == "ok" for s in r["stages"].values()), r["stages"]
-    assert r["not_built"] == []  # every stage exists: none may be left out silently
+    # every stage runs but those the config or the inputs leave out, each named with its reason
+    assert set(r["not_run"]) <= {"icp"} and set(r["stages"]) == set(STAGE_NAMES) - set(r["not_run"]), r["not_run"]
     assert (run / "alignment.json").is_file() and (run / "aligned_bim.ply").is_file()
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["stages"]["fine"]["rmse_px"]["mean"] < metrics["stages"]["init"]["rmse_px"]["mean"]
