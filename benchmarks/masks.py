@@ -72,11 +72,11 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int):
         DenseCloudArtifact,
         ReconstructionArtifact,
     )
+    from bim_align.geometry import fit_sim3_cameras
     from bim_align.io.colmap import read_sparse_model
     from bim_align.io.images import scan_survey
     from bim_align.priors.synthetic_inputs import perturbed
     from bim_align.reconstruct.dense import read_ply_points
-    from bim_align.reconstruct.quality import fit_sim3_cameras
     from bim_align.run_folder import RunFolder
     from bim_align.synthetic import load_survey
 

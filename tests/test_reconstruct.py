@@ -18,14 +18,14 @@ import torch
 from bim_align.artifacts import ReconstructionArtifact
 from bim_align.cameras import Camera
 from bim_align.errors import InputError, StageError
-from bim_align.geometry import look_at, median_spacing, transform_points
+from bim_align.geometry import fit_sim3_cameras, look_at, median_spacing, transform_points
 from bim_align.io.colmap import read_sparse_model
 from bim_align.io.images import scan_survey
 from bim_align.reconstruct.building import camera_up, segment_building
 from bim_align.reconstruct.config import BuildingConfig, DenseConfig, SfmConfig
 from bim_align.reconstruct.dense import depth_to_sfm_resolution, read_ply_points, run_dense
 from bim_align.reconstruct.mvs import _box, _sample_depth
-from bim_align.reconstruct.quality import camera_center_errors, fit_sim3_cameras
+from bim_align.reconstruct.quality import camera_center_errors
 from bim_align.reconstruct.sfm import run_sfm
 from bim_align.run_folder import RunFolder
 

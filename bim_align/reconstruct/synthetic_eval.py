@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bim_align.geometry import transform_points
+from bim_align.geometry import fit_sim3_cameras, transform_points
 from bim_align.io.colmap import read_sparse_model
 from bim_align.reconstruct.dense import read_ply_points
-from bim_align.reconstruct.quality import fit_sim3_cameras, points_to_mesh_distance
+from bim_align.reconstruct.quality import points_to_mesh_distance
 
 
 def _mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
