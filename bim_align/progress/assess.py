@@ -20,7 +20,7 @@ from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
 from bim_align.progress.config import ProgressConfig
 from bim_align.progress.elements import ElementInfo
-from bim_align.progress.evidence import fit_offset, nearby_points, robust_stats, supported
+from bim_align.progress.evidence import NearbyPoints, fit_offset, nearby_points, robust_stats, supported
 from bim_align.progress.status import Deviation, ElementProgress, classify
 from bim_align.progress.visibility import DepthLookup, ElementRaycaster, observe, sample_elements
 
@@ -69,6 +69,21 @@ def tolerances(cfg: ProgressConfig, scale: float, alpha_cm_per_unit: float | Non
     return Tolerances(support, max(radius, support), dev, report, unit, cloud_spacing)
 
 
+def _element_offsets(near: NearbyPoints, order: np.ndarray, bounds: np.ndarray, cfg: ProgressConfig, deviation: float
+                     ) -> dict[int, np.ndarray]:
+    """Element index -> its fitted 3D offset (SfM frame), for the elements with enough nearby points.
+
+    ``order``/``bounds``: the nearby points sorted by element and each element's slice of them.
+    """
+    offsets: dict[int, np.ndarray] = {}
+    for k in range(len(bounds) - 1):
+        sel = order[bounds[k]:bounds[k + 1]]
+        if len(sel) >= cfg.min_deviation_points:
+            offsets[k] = fit_offset(near.signed[sel], near.normals[sel], cfg.observable_eigen_fraction,
+                                    floor=0.25 * deviation)[0]
+    return offsets
+
+
 def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray,
                     infos: Sequence[ElementInfo], bim_to_sfm: np.ndarray, cameras: Sequence[Camera],
                     cloud_sfm: np.ndarray, alpha_cm_per_unit: float | None, cfg: ProgressConfig,
@@ -88,7 +103,7 @@ def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.nd
     if len(cloud_sfm) == 0:
         raise InputError("the as-built cloud is empty: re-run the dense stage (dense/dense.ply)")
     T = np.asarray(bim_to_sfm, dtype=np.float64)
-    s, _, _ = sim3.decompose_sim3(T)
+    s, R, _ = sim3.decompose_sim3(T)
     V = sim3.apply(T, vertices)
     fe = np.asarray(face_element, dtype=np.int64)
     n_el = len(infos)
@@ -114,14 +129,8 @@ def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.nd
     n_free = np.bincount(samples.element, weights=free, minlength=n_el)
     order = np.argsort(near.element, kind="stable")
     bounds = np.searchsorted(near.element[order], np.arange(n_el + 1))
-    _, R, _ = sim3.decompose_sim3(T)
     r = tol.report_per_sfm
-    offsets: dict[int, np.ndarray] = {}
-    for k in range(n_el):
-        sel = order[bounds[k]:bounds[k + 1]]
-        if len(sel) >= cfg.min_deviation_points:
-            offsets[k] = fit_offset(near.signed[sel], near.normals[sel], cfg.observable_eigen_fraction,
-                                    floor=0.25 * tol.deviation)[0]
+    offsets = _element_offsets(near, order, bounds, cfg, tol.deviation)
     floor = float(np.median([np.linalg.norm(t) for t in offsets.values()])) if offsets else 0.0
     tol.deviation_floor = cfg.deviation_noise_factor * floor
     dev_threshold = max(tol.deviation, tol.deviation_floor)
