@@ -14,6 +14,12 @@ Per-face element ids for mesh files come from a ``bim_elements.json`` / ``<stem>
 sidecar when its face count matches, else one element per scene node.
 
 Several files are merged into the first file's unit (one project's sub-models share a frame).
+
+Readers: each file format is a ``BimReader`` in ``BIM_READERS`` (``ifc``, ``mesh``), which declares its
+name (``bim.reader`` selects it; 'auto' goes by the suffixes it declares), the ``BimConfig`` fields and
+sidecar files it reads and its own settings, if any (``bim.reader_options[name]``): those make its cache
+token, the key under which a parsed file is reused. Adding one is one ``register_bim_reader`` call
+(docs/EXTENDING.md).
 """
 
 from __future__ import annotations
@@ -22,9 +28,12 @@ import dataclasses
 import json
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel, ValidationError
 
 from bim_align.artifacts import BimArtifact
 from bim_align.errors import InputError
@@ -156,6 +165,103 @@ def _subset(mesh: ElementMesh, keep_el: np.ndarray) -> ElementMesh:
                        mesh.units, mesh.metres_per_unit, mesh.sources, mesh.up_axis)
 
 
+@dataclass(frozen=True)
+class ReadLimits:
+    """Safety limits every reader honours (``InputConfig``)."""
+
+    max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES
+    max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO
+
+
+@dataclass(frozen=True)
+class BimReader:
+    """One BIM file format: how it is chosen, read, and what its parsed result depends on."""
+
+    name: str
+    """The ``bim.reader`` value that selects it."""
+    suffixes: tuple[str, ...]
+    """Lower-case file suffixes (with the dot) it reads when ``bim.reader`` is 'auto'."""
+    read: Callable[[Path, BimConfig, ReadLimits, BaseModel | None], ElementMesh]
+    """Read one file and apply the config's filters (``check_geometry`` runs after it). The last argument is
+    its own settings (an ``options`` instance) or None."""
+    fields: tuple[str, ...] = ()
+    """The ``BimConfig`` fields it reads."""
+    sidecars: Callable[[Path], list[Path]] = lambda path: []
+    """Files beside the BIM file that it reads too."""
+    options: type[BaseModel] | None = None
+    """Its own settings, validated from ``bim.reader_options[name]``."""
+
+    def settings(self, cfg: BimConfig) -> BaseModel | None:
+        raw = cfg.reader_options.get(self.name, {})
+        if self.options is None:
+            if raw:
+                raise InputError(f"bim.reader_options.{self.name}: the '{self.name}' reader has no settings; "
+                                 "remove them")
+            return None
+        try:
+            return self.options.model_validate(raw)
+        except ValidationError as e:
+            raise InputError(f"bim.reader_options.{self.name} is not valid: {e}") from e
+
+    def cache_token(self, path: Path, cfg: BimConfig) -> tuple[str, ...]:
+        """What a parsed file depends on: the reader, the file's and its sidecars' content, the declared
+        fields and its own settings (any other setting may change without a re-parse)."""
+        opts = self.settings(cfg)
+        sides = [c for c in self.sidecars(path) if c.is_file()]
+        return (self.name, str(path.resolve()), sha256_file(path), *(f"{c.name}:{sha256_file(c)}" for c in sides),
+                json.dumps({f: getattr(cfg, f) for f in self.fields}, sort_keys=True),
+                opts.model_dump_json() if opts is not None else "")
+
+
+BIM_READERS: dict[str, BimReader] = {}
+"""The readers by name, in registration order (the first whose suffix matches wins under 'auto')."""
+
+
+def register_bim_reader(reader: BimReader) -> BimReader:
+    """Add a reader (a name already taken is an error: a plugin must not silently replace a built-in)."""
+    if reader.name in BIM_READERS or reader.name == "auto":
+        raise ValueError(f"a BIM reader named '{reader.name}' already exists; choose another name")
+    BIM_READERS[reader.name] = reader
+    return reader
+
+
+def bim_reader(path: Path, cfg: BimConfig) -> BimReader:
+    """The reader ``cfg.reader`` names, or under 'auto' the first whose suffixes match ``path``."""
+    if cfg.reader != "auto":
+        if cfg.reader not in BIM_READERS:
+            raise InputError(f"bim.reader '{cfg.reader}' is not a BIM reader; use 'auto' or one of "
+                             f"{sorted(BIM_READERS)}")
+        return BIM_READERS[cfg.reader]
+    suffix = path.suffix.lower()
+    for r in BIM_READERS.values():
+        if suffix in r.suffixes:
+            return r
+    known = ", ".join(s for r in BIM_READERS.values() for s in r.suffixes)
+    raise InputError(f"{path}: unsupported BIM format '{suffix}'; use one of {known} (or set bim.reader)")
+
+
+def _read_ifc_file(path: Path, cfg: BimConfig, limits: ReadLimits, _opts: BaseModel | None) -> ElementMesh:
+    # an IFC's own length unit wins over cfg.units: it is part of the file
+    return read_ifc(path, cfg.include_classes, cfg.exclude_classes, cfg.exclude_ids,
+                    max_zip_bytes=limits.max_zip_bytes, max_zip_ratio=limits.max_zip_ratio)
+
+
+def _read_mesh(path: Path, cfg: BimConfig, _limits: ReadLimits, _opts: BaseModel | None) -> ElementMesh:
+    return _filter(read_mesh_file(path, cfg.units, cfg.up_axis), cfg, str(path))
+
+
+def _mesh_sidecars(path: Path) -> list[Path]:
+    return [path.with_name(f"{path.stem}_elements.json"), path.with_name("bim_elements.json"),
+            path.with_name("site.json")]
+
+
+register_bim_reader(BimReader("ifc", tuple(sorted(IFC_SUFFIXES)), _read_ifc_file,
+                              fields=("include_classes", "exclude_classes", "exclude_ids")))
+register_bim_reader(BimReader("mesh", tuple(sorted(MESH_SUFFIXES)), _read_mesh,
+                              fields=("include_classes", "exclude_classes", "exclude_ids", "units", "up_axis"),
+                              sidecars=_mesh_sidecars))
+
+
 def merge(meshes: list[ElementMesh]) -> ElementMesh:
     """Merge meshes into the first one's unit (those with an unknown unit are taken as-is)."""
     base = meshes[0]
@@ -201,11 +307,7 @@ class _ParsedCache:
 
     @staticmethod
     def key(path: Path, cfg: BimConfig) -> tuple[str, ...]:
-        # Mesh files also read their sidecars beside them: they are part of the key.
-        sidecars = [c for c in (path.with_name(f"{path.stem}_elements.json"), path.with_name("bim_elements.json"),
-                                path.with_name("site.json")) if c.is_file()]
-        return (str(path.resolve()), sha256_file(path), *(f"{c.name}:{sha256_file(c)}" for c in sidecars),
-                cfg.model_dump_json())
+        return bim_reader(path, cfg).cache_token(path, cfg)
 
     def get(self, key: tuple[str, ...]) -> ElementMesh | None:
         with self._lock:
@@ -232,22 +334,17 @@ _PARSED = _ParsedCache()
 
 def read_bim_file(path: str | Path, cfg: BimConfig, *, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
                   max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> ElementMesh:
-    """Load, filter and check one BIM file (IFC, IFC-ZIP or mesh). Pure: writes nothing."""
-    p = _checked_path(path)
-    if p.suffix.lower() in IFC_SUFFIXES:  # an IFC's own length unit wins over cfg.units: it is part of the file
-        m = read_ifc(p, cfg.include_classes, cfg.exclude_classes, cfg.exclude_ids,
-                     max_zip_bytes=max_zip_bytes, max_zip_ratio=max_zip_ratio)
-    else:
-        m = _filter(read_mesh_file(p, cfg.units, cfg.up_axis), cfg, str(p))
+    """Load, filter and check one BIM file with its reader (``bim_reader``). Pure: writes nothing."""
+    p = _checked_path(path, cfg)
+    reader = bim_reader(p, cfg)
+    m = reader.read(p, cfg, ReadLimits(max_zip_bytes, max_zip_ratio), reader.settings(cfg))
     check_geometry(m, p)
     return m
 
 
-def _checked_path(path: str | Path) -> Path:
+def _checked_path(path: str | Path, cfg: BimConfig) -> Path:
     p = Path(path)
-    suffix = p.suffix.lower()
-    if suffix not in IFC_SUFFIXES | MESH_SUFFIXES:
-        raise InputError(f"{p}: unsupported BIM format '{suffix}'; use IFC, IFC-ZIP, OBJ, PLY, STL, GLB or GLTF")
+    bim_reader(p, cfg)  # an unsupported format is named before the file is looked for
     if not p.is_file():
         raise InputError(f"BIM file {p} does not exist; check the --bim path")
     return p
@@ -262,7 +359,7 @@ def read_bim_meshes(paths: list[str | Path], cfg: BimConfig, *, keep: bool = Fal
     the cache is emptied afterwards so the meshes do not outlive the stage that needed them."""
     if not paths:
         raise InputError("no BIM file given; pass --bim FILE (IFC, IFC-ZIP, OBJ, PLY, STL, GLB)")
-    keys = [_ParsedCache.key(_checked_path(p), cfg) for p in paths]
+    keys = [_ParsedCache.key(_checked_path(p, cfg), cfg) for p in paths]
     meshes = []
     for p, k in zip(paths, keys):
         m = _PARSED.get(k)
@@ -337,6 +434,10 @@ def read_bim(bim: BimArtifact) -> ElementMesh:
 
 
 __all__ = [
+    "BIM_READERS",
+    "BimReader",
+    "ReadLimits",
+    "bim_reader",
     "check_geometry",
     "load_bim",
     "merge",
@@ -347,6 +448,7 @@ __all__ = [
     "read_bim_files",
     "read_bim_meshes",
     "read_mesh_file",
+    "register_bim_reader",
     "unit_name",
     "write_bim",
 ]

@@ -3,6 +3,8 @@ the BIM is read."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from pydantic import Field, model_validator
 
 from bim_align.configbase import StageConfig
@@ -46,6 +48,11 @@ class BimConfig(StageConfig):
     """Units of a mesh file (mm, cm, m); IFC files carry their own."""
     up_axis: str | None = None
     """Up axis of a mesh file ('z', 'y', '-y', ...); IFC is always z, glTF defaults to y (its spec)."""
+    reader: str = "auto"
+    """BIM reader by name ('ifc', 'mesh' or any registered in ``bim_align.io.bim.BIM_READERS``); 'auto': by
+    the file's suffix."""
+    reader_options: dict[str, dict[str, Any]] = {}
+    """Settings of readers that declare their own (``BimReader.options``), by reader name."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {"quick": {"inputs": {}}, "default": {"inputs": {}}, "paper": {"inputs": {}}}
