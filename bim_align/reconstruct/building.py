@@ -1,9 +1,13 @@
 """Extract the building from the dense cloud (paper 2.2): ground removal, then DBSCAN, largest cluster.
 
 Every tolerance is a multiple of the cloud's own median neighbour spacing. The ground is the large
-RANSAC plane whose normal, turned towards the cameras, agrees with the cameras' mean "up" (image
-up, i.e. -y of the camera) and that has the rest of the scene above it; a facade plane also has
-the cameras on one side but the building behind it, so it is not taken for the ground.
+RANSAC plane whose normal, turned towards the cameras, lies within ``ground_max_tilt_deg`` of the
+cameras' gravity (``gravity_up``: UAV and handheld photos are taken with the horizon level, so up
+is the direction most perpendicular to every image-right axis; ``align.up_axis`` owns that rule)
+and that has the rest of the scene above it. A plane mostly vertical to that up (a facade) is never
+taken for the ground: on a real facade survey a 50-degree tolerance against the mean image-up
+(which leans with the cameras' pitch) accepted a plane 24 degrees off and removed 16,718 facade
+points. Every candidate's tilt is kept in the summary, and a rejected one says why.
 
 Site clutter (issue 14): DBSCAN alone keeps whatever touches the building (containers and huts
 against a facade, heaps, the ground at the wall base) and loses facade pieces that MVS split off.
@@ -39,9 +43,32 @@ def camera_up(centers: np.ndarray, rotations: np.ndarray) -> np.ndarray:
     return up / n if n > 0 else np.array([0.0, 0.0, 1.0])
 
 
+def gravity_up(centers: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, str]:
+    """(unit up in the SfM frame, how it was found): the cameras' gravity from ``align.up_axis``
+    (level horizons; the mean image-up when the image-right axes do not spread), else the mean image-up."""
+    from bim_align.align.up_axis import asbuilt_up
+
+    est = asbuilt_up(np.asarray(rotations, np.float64), None)
+    if est.cameras is not None:
+        return np.asarray(est.cameras, np.float64), "cameras' gravity (level horizons)"
+    return camera_up(centers, rotations), f"mean image-up ({est.source})"
+
+
+def _ground_verdict(cams_above: float, tilt: float, scene_above: float, max_tilt: float) -> str | None:
+    """Why a plane is not the ground, or None when it is."""
+    if tilt > max_tilt:
+        return f"tilted {tilt:.1f} deg from the cameras' up (building.ground_max_tilt_deg {max_tilt:g})"
+    if cams_above < 0.9:
+        return f"only {cams_above:.0%} of the cameras above it"
+    if scene_above < 0.5:
+        return f"only {scene_above:.0%} of the scene above it"
+    return None
+
+
 def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, distance: float,
                       cfg: BuildingConfig, seed: int = 0) -> tuple[np.ndarray | None, dict]:
-    """Largest plane that is below the cameras, faces up, and has the scene above it.
+    """Largest plane that is below the cameras, faces ``up`` (within ``ground_max_tilt_deg``), and has
+    the scene above it.
 
     Returns (plane [a,b,c,d] with unit normal towards the cameras, or None; diagnostics).
     """
@@ -51,7 +78,6 @@ def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, d
     remaining = np.arange(len(points))
     best: tuple[int, np.ndarray] | None = None
     tried = []
-    cos_max = np.cos(np.radians(cfg.ground_max_tilt_deg))
     for _ in range(cfg.ground_candidates):
         if len(remaining) < 3 * 10:
             break
@@ -67,14 +93,18 @@ def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, d
         sd = points @ plane[:3] + plane[3]
         others_above = float((sd[np.setdiff1d(np.arange(len(points)), remaining[inl])] > -distance).mean()) \
             if len(inl) < len(points) else 1.0
-        cos_up = float(plane[:3] @ up)
-        ok = cams_above >= 0.9 and cos_up >= cos_max and others_above >= 0.5
-        tried.append({"inliers": len(inl), "cos_up": round(cos_up, 3), "cams_above": cams_above,
-                      "scene_above": round(others_above, 3), "ground": bool(ok)})
-        if ok and (best is None or len(inl) > best[0]):
+        tilt = float(np.degrees(np.arccos(np.clip(plane[:3] @ up, -1.0, 1.0))))
+        why = _ground_verdict(cams_above, tilt, others_above, cfg.ground_max_tilt_deg)
+        tried.append({"inliers": len(inl), "tilt_deg": round(tilt, 2), "cams_above": cams_above,
+                      "scene_above": round(others_above, 3), "ground": why is None, "rejected": why})
+        if why is None and (best is None or len(inl) > best[0]):
             best = (len(inl), plane)
         remaining = np.delete(remaining, inl)
-    return (best[1] if best else None), {"candidates": tried}
+    info: dict = {"candidates": tried}
+    if best is None:
+        info["ground_rejected"] = "no RANSAC plane qualified as the ground, nothing removed as ground: " + \
+            "; ".join(f"{c['inliers']} points: {c['rejected']}" for c in tried)
+    return (best[1] if best else None), info
 
 
 def smooth_to_local_planes(P: np.ndarray, k: int, max_residual: float) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +235,7 @@ def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotation
     C = (np.asarray(pc.colors) * 255).round().astype(np.uint8)
     spacing = median_spacing(P)
 
-    up = camera_up(centers, rotations)
+    up, up_source = gravity_up(centers, rotations)
     plane = None
     ground_info: dict = {}
     keep = np.ones(len(P), bool)
@@ -246,7 +276,9 @@ def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotation
         "ground_points_removed": int((~keep).sum()), "noise_points": int((labels < 0).sum()),
         "building_points": len(Pb), "building_fraction": float(sel.sum() / max(1, keep.sum())),
         "smoothing_dropped": n_smooth_dropped,
-        "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), **ground_info, **foot_info,
+        "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), "camera_up_source": up_source,
+        "ground_tilt_deg": round(float(np.degrees(np.arccos(np.clip(plane[:3] @ up, -1, 1)))), 2)
+        if plane is not None else None, **ground_info, **foot_info,
     }
     return BuildingSegmentation(Pb, Cb, plane, float(eps), [int(x) for x in sizes[order]], info)
 

@@ -125,8 +125,11 @@ class BuildingConfig(StageConfig):
     """Building points are projected onto the PCA plane of this many neighbours (0 = no smoothing)."""
     smooth_max_residual_factor: float = Field(1.0, gt=0)
     """Points farther than this many spacings from their local plane are dropped as strays."""
-    ground_max_tilt_deg: float = Field(50.0, ge=0, le=90)
-    """A ground plane's normal is at most this far from the cameras' mean image-up direction."""
+    ground_max_tilt_deg: float = Field(15.0, ge=0, le=60)
+    """A ground plane's normal is at most this far from the cameras' gravity (level horizons). On the
+    tuning surveys (generator seed 0, zoo 0/1/6/7) the ground came out within 0.8 deg of it; 15 deg leaves
+    room for handheld roll and sloping sites and is the as-built up agreement of ``align.up_axis``,
+    so no plane removed here is later reported as disagreeing with the cameras."""
     ground_candidates: int = Field(3, ge=1)
     """Planes extracted in turn (largest first) and checked for being the ground."""
     ransac_iterations: int = Field(1000, ge=1)

@@ -1,0 +1,86 @@
+"""Ground removal agrees with the cameras' gravity (issue 14): a plane tilted away from it is not
+removed as ground, and a level ground is still found from a one-sided, pitched facade survey."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bim_align.geometry import look_at, median_spacing
+from bim_align.reconstruct.building import camera_up, find_ground_plane, gravity_up, segment_building
+from bim_align.reconstruct.config import BuildingConfig
+
+SP = 0.1
+
+
+def _grid(a0, a1, b0, b1) -> np.ndarray:
+    A, B = np.meshgrid(np.arange(a0, a1, SP), np.arange(b0, b1, SP))
+    return np.c_[A.ravel(), B.ravel()]
+
+
+def _orbit(n: int = 12, radius: float = 20.0, height: float = 14.0, arc: float = 2 * np.pi, target=(0, 0, 0)):
+    centers, rots = [], []
+    for a in np.linspace(0, arc, n, endpoint=arc < 2 * np.pi):
+        c = np.array([radius * np.cos(a), radius * np.sin(a), height])
+        centers.append(c)
+        rots.append(look_at(c, np.asarray(target, float))[:3, :3])  # level horizon, pitched down
+    return np.array(centers), np.array(rots)
+
+
+def _box(lo, hi) -> np.ndarray:
+    out = []
+    for y in (lo[1], hi[1]):
+        w = _grid(lo[0], hi[0], lo[2], hi[2])
+        out.append(np.c_[w[:, 0], np.full(len(w), y), w[:, 1]])
+    for x in (lo[0], hi[0]):
+        w = _grid(lo[1], hi[1], lo[2], hi[2])
+        out.append(np.c_[np.full(len(w), x), w[:, 0], w[:, 1]])
+    return np.concatenate(out)
+
+
+def tilted_slab_scene(tilt_deg: float = 24.0):
+    """A large plane 24 degrees off level (what a real facade survey offered as 'ground'), with a box
+    standing on it, under level cameras on an orbit. Returns (points, is_slab, centers, rotations)."""
+    rng = np.random.default_rng(1)
+    g = _grid(-10, 10, -10, 10)
+    t = np.tan(np.radians(tilt_deg))
+    slab = np.c_[g, g[:, 1] * t]
+    box = _box(np.array([-2.0, -2.0, 0.2]), np.array([2.0, 2.0, 5.0]))
+    box = box[box[:, 2] > box[:, 1] * t + 0.2]  # above the slab
+    P = np.concatenate([slab, box]) + rng.normal(0, 0.005, (len(slab) + len(box), 3))
+    centers, rots = _orbit()
+    return P, np.r_[np.ones(len(slab), bool), np.zeros(len(box), bool)], centers, rots
+
+
+def test_a_plane_tilted_from_the_cameras_up_is_not_removed_as_ground():
+    P, is_slab, centers, rots = tilted_slab_scene(24.0)
+    up, source = gravity_up(centers, rots)
+    assert np.degrees(np.arccos(up @ [0, 0, 1])) < 1.0, source
+    dist = 3 * median_spacing(P)
+    plane, info = find_ground_plane(P, centers, up, dist, BuildingConfig())
+    assert plane is None
+    assert "tilted 24" in info["ground_rejected"], info
+    seg = segment_building(P, np.full((len(P), 3), 128, np.uint8), centers, rots, BuildingConfig(smooth_neighbors=0))
+    assert seg.ground_plane is None and seg.info["ground_points_removed"] == 0
+    assert "ground_rejected" in seg.info
+    assert len(seg.points) > 0.9 * is_slab.sum()  # the slab's points are still there
+    # The old 50-degree tolerance took the slab for the ground.
+    plane_old, _ = find_ground_plane(P, centers, up, dist, BuildingConfig(ground_max_tilt_deg=50))
+    assert plane_old is not None and abs(np.degrees(np.arccos(abs(plane_old[2]))) - 24.0) < 1.0
+
+
+def test_level_ground_found_from_a_pitched_one_sided_facade_survey():
+    """Cameras on a 60-degree arc, all pitched down at the building: their mean image-up leans far
+    from gravity, the level-horizon estimate does not, and the level ground is removed."""
+    rng = np.random.default_rng(2)
+    g = _grid(-12, 12, -12, 12)
+    ground = np.c_[g, np.zeros(len(g))]
+    box = _box(np.array([-3.0, -3.0, 0.1]), np.array([3.0, 3.0, 6.0]))
+    P = np.concatenate([ground, box]) + rng.normal(0, 0.005, (len(ground) + len(box), 3))
+    centers, rots = _orbit(n=8, radius=18.0, height=12.0, arc=np.radians(60))
+    mean_up = camera_up(centers, rots)
+    assert np.degrees(np.arccos(mean_up @ [0, 0, 1])) > 15.0  # the mean image-up would reject the ground
+    seg = segment_building(P, np.full((len(P), 3), 128, np.uint8), centers, rots, BuildingConfig(smooth_neighbors=0))
+    assert seg.ground_plane is not None, seg.info
+    assert seg.info["ground_tilt_deg"] < 2.0
+    assert seg.info["ground_points_removed"] > 0.9 * len(ground)
+    assert seg.points[:, 2].min() > 0.05  # no ground point kept as building
