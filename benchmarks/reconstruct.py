@@ -5,6 +5,13 @@
 Generates (or reuses) each survey, runs SfM, dense (torch MVS on CPU, COLMAP PatchMatch with CUDA)
 and building extraction, and prints one table row per seed: registered images, reprojection
 error, per-step wall times, dense accuracy and coverage, building precision and recall.
+
+    python benchmarks/reconstruct.py --sites /tmp/s5/tune/zoo0 /tmp/s5/tune/zoo7 [--preset quick]
+
+reuses prepared sites instead (each ``SITE/base`` a run folder with ``sfm/`` and ``dense/``, ``SITE/survey``
+its survey; a bare run folder with ``--survey`` works too): copies the reconstruction into ``--work``
+(the prepared folders stay untouched), runs only building extraction and prints the building cloud's
+precision and recall per site (a survey without labels, the real facade, gets precision only).
 """
 
 from __future__ import annotations
@@ -24,7 +31,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", default="/tmp/bim_align_bench_reconstruct")
     ap.add_argument("--regenerate", action="store_true", help="regenerate surveys even if present")
     ap.add_argument("--json", default="", help="also write the rows to this JSON file")
+    ap.add_argument("--sites", nargs="+", default=None, help="prepared sites: building extraction only")
+    ap.add_argument("--survey", default=None, help="with one --sites run folder: its survey folder")
     args = ap.parse_args(argv)
+    if args.sites:
+        rows = building_table([Path(x) for x in args.sites], args.preset, Path(args.work), args.survey)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=2))
+        return 0
 
     import torch
 
@@ -80,6 +94,63 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
     return 0
+
+
+def _prepared_copy(site: Path, work: Path, survey: str | None) -> tuple[Path, Path]:
+    """(run folder copy under ``work``, survey folder) of a prepared site; only sfm/ and dense.ply are copied."""
+    import shutil
+
+    base = site / "base" if (site / "base" / "sfm").is_dir() else site
+    sdir = Path(survey) if survey else site / "survey"
+    if not (base / "sfm").is_dir() or not (base / "dense" / "dense.ply").is_file():
+        raise SystemExit(f"{site}: no sfm/ and dense/dense.ply (in {base}); prepare the site first")
+    dst = work / f"sites_{site.name}"
+    if dst.exists():
+        shutil.rmtree(dst)
+    (dst / "dense").mkdir(parents=True)
+    shutil.copytree(base / "sfm", dst / "sfm")
+    shutil.copy2(base / "dense" / "dense.ply", dst / "dense" / "dense.ply")
+    return dst, sdir
+
+
+def building_table(sites: list[Path], preset_name: str, work: Path, survey: str | None = None) -> list[dict]:
+    """Building extraction on prepared sites; prints and returns one row per site."""
+    from bim_align.artifacts import DenseCloudArtifact, ReconstructionArtifact
+    from bim_align.config import preset
+    from bim_align.reconstruct.building import extract_building
+    from bim_align.reconstruct.synthetic_eval import building_precision, evaluate_reconstruction
+    from bim_align.run_folder import RunFolder
+    from bim_align.synthetic import load_survey
+
+    cfg = preset(preset_name).building
+    rows = []
+    for site in sites:
+        rdir, sdir = _prepared_copy(site, work, survey)
+        run = RunFolder(rdir)
+        t = time.perf_counter()
+        art = extract_building(DenseCloudArtifact(run_dir=str(rdir), method="prepared", n_points=0),
+                               ReconstructionArtifact(run_dir=str(rdir), registered=0, total=0, points=0), cfg, run)
+        bld_s = time.perf_counter() - t
+        sv = load_survey(sdir)
+        labelled = (sdir / "labels").is_dir()
+        q = evaluate_reconstruction(rdir, sv) if labelled else building_precision(rdir, sv)
+        zoo = sv.site.get("zoo", {})
+        si = art.summary
+        row = {"site": site.name, "kind": zoo.get("kind", sv.site.get("kind")), "split": zoo.get("split", ""),
+               "precision": round(q["building_precision"], 3),
+               "recall": round(q["building_recall"], 3) if "building_recall" in q else None,
+               "precision_10cm": round(q["building_precision_10cm"], 3) if "building_precision_10cm" in q else None,
+               "points": art.n_points, "ground_tilt_deg": si.get("ground_tilt_deg"),
+               "ground_rejected": si.get("ground_rejected"), "up_source": si.get("camera_up_source"),
+               "building_s": round(bld_s, 1)}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    keys = ["site", "kind", "split", "precision", "recall", "precision_10cm", "points", "ground_tilt_deg", "building_s"]
+    print("\n| " + " | ".join(keys) + " |")
+    print("|" + "---|" * len(keys))
+    for r in rows:
+        print("| " + " | ".join(str(r.get(k)) for k in keys) + " |")
+    return rows
 
 
 if __name__ == "__main__":

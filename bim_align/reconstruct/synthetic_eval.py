@@ -50,6 +50,25 @@ def visible_building_samples(survey, per_image: int = 4000, seed: int = 0) -> np
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
+def building_precision(run_dir: str | Path, survey, tol_rel: float = 0.005,
+                       tol_m: tuple[float, ...] = (0.10,)) -> dict[str, float]:
+    """Precision of ``dense/building.ply`` against the survey's as-built building mesh only (no labels or
+    depth needed: the real facade case), at ``tol_rel`` of the building diagonal and at each ``tol_m``
+    (world units, metres)."""
+    run_dir = Path(run_dir)
+    model = read_sparse_model(run_dir / "sfm")
+    T = fit_sim3_cameras(model.cameras, survey.cameras)  # SfM -> world
+    bv, bf = _mesh(survey.asbuilt_mesh_path)
+    diag_w = float(np.linalg.norm(bv.max(0) - bv.min(0)))
+    B, _ = read_ply_points(run_dir / "dense" / "building.ply")
+    d = points_to_mesh_distance(transform_points(T, B), bv, bf)  # world units
+    res = {"building_points": len(B), "tol_world": tol_rel * diag_w,
+           "building_precision": float((d < tol_rel * diag_w).mean()) if len(B) else 0.0}
+    for t in tol_m:
+        res[f"building_precision_{round(t * 100)}cm"] = float((d < t).mean()) if len(B) else 0.0
+    return res
+
+
 def evaluate_reconstruction(run_dir: str | Path, survey, tol_rel: float = 0.005) -> dict[str, float]:
     """Numbers of the module docstring, for a run folder with sfm/, dense/dense.ply (and building.ply)."""
     from scipy.spatial import cKDTree
@@ -91,6 +110,7 @@ def evaluate_reconstruction(run_dir: str | Path, survey, tol_rel: float = 0.005)
         db = points_to_mesh_distance(B, bv_s, bf)
         res["building_points"] = len(B)
         res["building_precision"] = float((db < tol).mean())
+        res["building_precision_10cm"] = float((db * s < 0.10).mean())  # world units are metres
         # Recall over the building surface the photos show (pixels labelled "building"): of the
         # samples the dense cloud captured, the share the cluster kept. Ground points beside the
         # wall base are near the building mesh too but are ground (labelled so): they do not count.
