@@ -50,8 +50,9 @@ class PlainDisplay(StageDisplay):
         self._lock = threading.Lock()
 
     def _say(self, text: str) -> None:
-        with self._lock:
-            print(text, file=self.stream, flush=True)
+        with self._lock:  # write, not print: a flow's log_prints would turn a print into a log record
+            self.stream.write(text + "\n")
+            self.stream.flush()
 
     def _count(self) -> str:
         return f"[{self.done:>2}/{len(self.planned)}]" if self.planned else f"[{self.done:>2}]"
