@@ -45,6 +45,7 @@ from bim_align.artifacts import (
     SurveyArtifact,
 )
 from bim_align.errors import InputError
+from bim_align.priors.segmentation import outline_from_building_cloud
 from bim_align.run_folder import RunFolder
 
 _MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
@@ -163,7 +164,7 @@ def _stage_inputs(survey: SurveyArtifact, bim: BimArtifact, alignment: Alignment
     model = read_sparse_model(run.sfm_dir)
     mask_dir, mask_used = _mask_dir(priors, cfg, run)
     cfg, notes = stage_loss_config(cfg, target_masks=mask_dir is not None,
-                                   geometric_masks=priors is not None and priors.segmenter in ("projected_cloud", "surface"))
+                                   geometric_masks=priors is not None and outline_from_building_cloud(priors.segmenter))
     depth_dir = None
     if priors is not None and priors.depth_dir:
         dd = Path(priors.depth_dir)

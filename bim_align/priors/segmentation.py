@@ -13,21 +13,31 @@ Implementations of ``BackgroundSegmenter``:
   point spacing.
 - ``SyntheticLabelSegmenter``: reads a synthetic survey's ground-truth label maps. Tests and the
   demo only.
+
+Each is an entry of ``SEGMENTERS`` (``onnx``, ``onnx_prompt``, ``projected_cloud``, ``surface``,
+``synthetic_labels``; the surface M0 itself lives in ``surface.py``): a ``SegmenterEntry`` declares the
+``priors.segmenter`` name that selects it, how it is built, the ``PriorsConfig`` fields and the files its
+masks depend on (its cache token), its own settings if any, and whether its outline comes from the building
+cloud. Adding one is one ``register_segmenter`` call (docs/EXTENDING.md).
 """
 
 from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
+from pydantic import BaseModel, ValidationError
 
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
+from bim_align.hashing import sha256_bytes, sha256_file
 from bim_align.priors.distortion import pinhole_to_photo
 from bim_align.priors.models import (
     load_names,
@@ -37,6 +47,10 @@ from bim_align.priors.models import (
     static_hw,
     to_nchw,
 )
+
+if TYPE_CHECKING:
+    from bim_align.io.colmap import SparseModel
+    from bim_align.priors.config import PriorsConfig
 
 
 @runtime_checkable
@@ -349,3 +363,198 @@ class SyntheticLabelSegmenter:
         if m.shape != (H, W):
             m = cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
         return m
+
+
+# --- the registry ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SegmenterInputs:
+    """What a segmenter may be built from (the M0 stage has all of it; a test gives what its entry needs)."""
+
+    cfg: PriorsConfig
+    sparse: SparseModel | None = None
+    """The SfM model (its cameras)."""
+    dense_ply: Path | None = None
+    building_ply: Path | None = None
+    depth_dir: Path | None = None
+    """The dense stage's depth maps."""
+    survey_dir: Path | None = None
+    """The survey's root folder (a synthetic survey's labels are there)."""
+
+
+FileSet = dict[str, "Path | list[Path] | None"]
+
+
+@dataclass(frozen=True)
+class SegmenterEntry:
+    """One M0 segmenter: how ``priors.segmenter`` selects it, builds it, and what its masks depend on."""
+
+    name: str
+    """The ``priors.segmenter`` value that selects it."""
+    kind: type | str
+    """The class it builds, or its dotted path ('package.module.Class') where importing it here would be circular;
+    a segmenter object is matched to its entry by it (its class or a base)."""
+    build: Callable[[SegmenterInputs], BackgroundSegmenter]
+    """Make the segmenter; ``InputError`` naming what is missing."""
+    fields: tuple[str, ...] = ()
+    """The ``PriorsConfig`` fields it reads (their values are in its cache token)."""
+    files: Callable[[SegmenterInputs], FileSet] = lambda x: {}
+    """The files its masks depend on (their content is in its cache token)."""
+    geometric: bool = False
+    """Its outline is the building cloud's (no weights): the fine stage may weigh its silhouette less."""
+    options: type[BaseModel] | None = None
+    """Its own settings, validated from ``priors.segmenter_options[name]``."""
+
+    def settings(self, cfg: PriorsConfig) -> BaseModel | None:
+        raw = (getattr(cfg, "segmenter_options", None) or {}).get(self.name, {})
+        if self.options is None:
+            if raw:
+                raise InputError(f"priors.segmenter_options.{self.name}: the '{self.name}' segmenter has no "
+                                 "settings; remove them")
+            return None
+        try:
+            return self.options.model_validate(raw)
+        except ValidationError as e:
+            raise InputError(f"priors.segmenter_options.{self.name} is not valid: {e}") from e
+
+    def cache_token(self, seg: BackgroundSegmenter, x: SegmenterInputs) -> str:
+        """What an M0 mask depends on besides its image and camera: the segmenter's name, the declared fields'
+        values, the declared files' content and its own settings."""
+        opts = self.settings(x.cfg)
+        parts = [self.name, getattr(seg, "name", type(seg).__name__),
+                 {f: getattr(x.cfg, f) for f in self.fields},
+                 {k: _content(v) for k, v in sorted(self.files(x).items())},
+                 opts.model_dump() if opts is not None else None]
+        return sha256_bytes(json.dumps(parts, sort_keys=True, default=str).encode())
+
+
+def _content(files: Path | list[Path] | None) -> str:
+    paths = files if isinstance(files, list) else [files]
+    return sha256_bytes("".join(sha256_file(p) if p is not None and Path(p).is_file() else "none"
+                                for p in paths).encode())
+
+
+SEGMENTERS: dict[str, SegmenterEntry] = {}
+"""The M0 segmenters by name (``priors.segmenter``; 'auto' picks among the built-ins, see ``model_choice``)."""
+
+
+def register_segmenter(entry: SegmenterEntry) -> SegmenterEntry:
+    """Add a segmenter (a name already taken is an error: a plugin must not silently replace a built-in)."""
+    if entry.name in SEGMENTERS or entry.name == "auto":
+        raise ValueError(f"a segmenter named '{entry.name}' already exists; choose another name")
+    SEGMENTERS[entry.name] = entry
+    return entry
+
+
+def segmenter_entry(name: str) -> SegmenterEntry:
+    if name not in SEGMENTERS:
+        raise InputError(f"priors.segmenter '{name}' is not a segmenter; use 'auto' or one of {sorted(SEGMENTERS)}")
+    return SEGMENTERS[name]
+
+
+def build_segmenter(name: str, x: SegmenterInputs) -> BackgroundSegmenter:
+    """The segmenter registered as ``name``, built from ``x``."""
+    return segmenter_entry(name).build(x)
+
+
+def segmenter_cache_token(seg: BackgroundSegmenter, x: SegmenterInputs) -> str:
+    """The cache token of a segmenter object: its entry's (recognised by class), else its name's alone."""
+    entry = next((e for e in SEGMENTERS.values() if _is_kind(seg, e.kind)), None)
+    if entry is None:  # an object the caller built itself: only its name is known
+        return sha256_bytes(json.dumps([getattr(seg, "name", type(seg).__name__)]).encode())
+    return entry.cache_token(seg, x)
+
+
+def _is_kind(seg: Any, kind: type | str) -> bool:
+    if isinstance(kind, type):
+        return isinstance(seg, kind)
+    return any(f"{c.__module__}.{c.__qualname__}" == kind for c in type(seg).__mro__)
+
+
+def outline_from_building_cloud(segmenter_name: str) -> bool:
+    """Whether the masks of the segmenter named so (in a priors artifact) are the building cloud's outline."""
+    entry = SEGMENTERS.get(segmenter_name)
+    return entry is not None and entry.geometric
+
+
+def _needs_cloud(x: SegmenterInputs, name: str) -> tuple[SparseModel, Path]:
+    if x.sparse is None or x.building_ply is None:
+        raise InputError(f"the {name} segmenter needs the SfM model and dense/building.ply")
+    return x.sparse, x.building_ply
+
+
+def _build_onnx(x: SegmenterInputs) -> BackgroundSegmenter:
+    from bim_align.priors.model_choice import validate_models
+
+    cfg = x.cfg
+    validate_models(cfg.model_copy(update={"segmenter": "onnx"}))
+    return OnnxSemanticSegmenter(cfg.segmentation_model, cfg.segmentation_classes, cfg.background_classes,
+                                 cfg.segmentation_input_size, cfg.segmentation_mean, cfg.segmentation_std)
+
+
+def _build_prompt(x: SegmenterInputs) -> BackgroundSegmenter:
+    from bim_align.priors.model_choice import make_instance_segmenter
+
+    inst = make_instance_segmenter(x.cfg.model_copy(update={"instance_segmenter": "onnx"}))
+    return PromptBackgroundSegmenter(inst, x.cfg.background_classes)
+
+
+def _build_projected(x: SegmenterInputs) -> BackgroundSegmenter:
+    from bim_align.priors.inputs import read_points
+
+    sparse, building = _needs_cloud(x, "projected-cloud")
+    dense = read_points(x.dense_ply) if x.dense_ply is not None and x.dense_ply.is_file() else None
+    return ProjectedCloudSegmenter(read_points(building), dense, sparse.cameras, x.cfg.projection_close_factor,
+                                   x.cfg.projection_depth_tolerance)
+
+
+def _build_surface(x: SegmenterInputs) -> BackgroundSegmenter:
+    from bim_align.priors.inputs import read_points
+    from bim_align.priors.surface import SurfaceSegmenter
+
+    sparse, building = _needs_cloud(x, "surface")
+    return SurfaceSegmenter(read_points(building), sparse.cameras, x.depth_dir, x.cfg.surface_cell_factor,
+                            x.cfg.surface_closing_cells, x.cfg.surface_depth_tolerance)
+
+
+def _build_synthetic(x: SegmenterInputs) -> BackgroundSegmenter:
+    if x.survey_dir is None:
+        raise InputError("priors.segmenter='synthetic_labels' needs a synthetic survey folder (tests and the demo)")
+    return SyntheticLabelSegmenter(x.survey_dir)
+
+
+def _depth_maps(x: SegmenterInputs) -> list[Path]:
+    return sorted(x.depth_dir.glob("*.npy")) if x.depth_dir is not None and x.depth_dir.is_dir() else []
+
+
+def _onnx_files(x: SegmenterInputs) -> FileSet:
+    return {"model": _path(x.cfg.segmentation_model), "classes": _path(x.cfg.segmentation_classes)}
+
+
+def _prompt_files(x: SegmenterInputs) -> FileSet:
+    c = x.cfg
+    return {"encoder": _path(c.instance_encoder), "decoder": _path(c.instance_decoder),
+            "vocabulary": _path(c.instance_vocabulary)}
+
+
+def _path(p: str | None) -> Path | None:
+    return Path(p) if p else None
+
+
+_NORM = ("segmentation_mean", "segmentation_std")
+register_segmenter(SegmenterEntry(
+    "onnx", OnnxSemanticSegmenter, _build_onnx,
+    fields=("background_classes", "segmentation_input_size", *_NORM), files=_onnx_files))
+register_segmenter(SegmenterEntry(
+    "onnx_prompt", PromptBackgroundSegmenter, _build_prompt,
+    fields=("background_classes", "instance_input_size", "instance_score_threshold", *_NORM), files=_prompt_files))
+register_segmenter(SegmenterEntry(
+    "projected_cloud", ProjectedCloudSegmenter, _build_projected,
+    fields=("projection_close_factor", "projection_depth_tolerance"),
+    files=lambda x: {"building": x.building_ply, "dense": x.dense_ply}, geometric=True))
+register_segmenter(SegmenterEntry(
+    "surface", "bim_align.priors.surface.SurfaceSegmenter", _build_surface,
+    fields=("surface_cell_factor", "surface_closing_cells", "surface_depth_tolerance"),
+    files=lambda x: {"building": x.building_ply, "depth": _depth_maps(x)}, geometric=True))
+register_segmenter(SegmenterEntry("synthetic_labels", SyntheticLabelSegmenter, _build_synthetic))
