@@ -132,3 +132,25 @@ def test_trusted_m0_cuts_an_occluder_where_it_has_evidence_and_falls_back_in_its
     assert m3[hole & truth].all()
     assert iou(m3, truth_visible) > iou(m1, truth_visible)
     assert iou(m3, truth_visible) > iou(m1 & m0, truth_visible)
+
+
+def test_m3_is_m1_where_m0_has_no_evidence_so_a_worse_m2_cannot_pull_it_below_m1():
+    shape = (120, 160)
+    truth = _disc(shape, (80, 60), 40)
+    m1 = _disc(shape, (77, 60), 40)  # the BIM three pixels off
+    # M2 adds segments that spill over the building's edge: worse than M1
+    spill = np.zeros(shape, bool)
+    spill[10:110, 120:135] = True
+    m2 = m1 | spill
+    assert iou(m2, truth) < iou(m1, truth) - 0.05
+    m0 = truth | spill  # an M0 that agrees with the spill, but with no evidence anywhere
+    ones, none = np.ones(shape, bool), np.zeros(shape, bool)
+    m3, info = trusted_m3(m2, m1, m0, none, ones, support=none)
+    assert info["m0_trusted"] and info["m0_evidence"] == 0.0
+    assert (m3 == m1).all()  # pixel for pixel M1: no evidence, no change
+    # stereo support on the left half only: M0 changes M1 there (right), the spill is unsupported (kept out)
+    left = np.zeros(shape, bool)
+    left[:, :80] = True
+    m3, _ = trusted_m3(m2, m1, m0, left, ones, support=left)
+    assert (m3[:, 80:] == m1[:, 80:]).all() and not (m3 & spill & ~m1).any()
+    assert iou(m3, truth) > iou(m1, truth) > iou(m2 & m0, truth)

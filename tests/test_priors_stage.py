@@ -114,6 +114,13 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     print(f"photo-consistent: tree pixels kept {tree_kept}/{tree_in_m1}, wall {wall_kept}/{wall}")
     assert tree_in_m1 > 100 and tree_kept < 0.2 * tree_in_m1
     assert wall_kept > 0.85 * wall
+    # streamed: photos loaded on demand, each view against its neighbours; all 3 others = the same masks
+    renderer = MeshMaskRenderer(transform_points(T, mesh.vertices), mesh.faces)
+    loads = []
+    streamed = photo_consistent_masks(renderer, cams, lambda i: loads.append(i) or imgs[i], neighbours=3)
+    assert all((a == b).all() for a, b in zip(streamed, pcm)) and len(loads) <= 2 * len(cams)
+    one = photo_consistent_masks(renderer, cams, lambda i: imgs[i], neighbours=3, views=[1])
+    assert len(one) == 1 and (one[0] == pcm[1]).all()
     ref = run_refined_masks(survey, recon, bim, align, pri, paper, run, stage="coarse")  # back to the paper's
 
     # cached per image: a rerun computes nothing; one changed M0 recomputes only that view's masks
@@ -191,3 +198,32 @@ def test_configured_onnx_models_drive_both_stages(scene, tmp_path):
     pri2 = run_m0_and_depth(survey, recon, dense, building, seg_cfg, run)
     assert pri2.segmenter == "onnx_semantic:seg.onnx" and pri2.summary["computed"]["M0"] == len(scene.cameras)
     assert _mean_iou(root, "M0", scene) > 0.9
+
+
+def test_priors_work_and_store_their_masks_and_depth_at_the_working_size(scene, tmp_path):
+    root = tmp_path / "run"
+    shutil.copytree(scene.root, root, ignore=shutil.ignore_patterns("priors", "run.json"))
+    run, survey, recon, dense, building, bim = _inputs(root)
+    T = scene.bim_to_world.copy()
+    align = AlignmentArtifact(run_dir=str(root), bim_to_sfm=T.tolist(), stages={"coarse": T.tolist()})
+    cfg = PriorsConfig(max_long_side=80)  # the photos are 160 x 120
+    pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
+    assert pri.summary["n_depth_ok"] == 4  # the SfM keypoints are rescaled to the working grid
+    for mode in ("trusted_M0", "photo_consistency"):
+        run_refined_masks(survey, recon, bim, align, pri, cfg.model_copy(update={"m3_source": mode}), run)
+        for k in ("M0", "M1", "M2", "M3"):
+            for n in scene.cameras:
+                assert read_mask(root / "priors" / "masks" / k / f"{n[:-4]}.png").shape == (60, 80), (mode, k)
+    cams = json.loads((root / "priors" / "cameras.json").read_text())["views"]
+    assert set(cams) == set(scene.cameras)
+    for n, c in cams.items():
+        full = scene.cameras[n]
+        assert (c["width"], c["height"]) == (80, 60)
+        assert np.allclose(np.asarray(c["K"])[:2], full.K[:2] * 0.5)
+        assert np.load(root / "priors" / "depth" / f"{n[:-4]}.npy").shape == (60, 80)
+    # the masks at half size are the full-size ones halved: M1 against M1 rendered at 160 x 120
+    mesh = trimesh.load(root / "bim" / "bim.ply", process=False)
+    full_m1 = MeshMaskRenderer(transform_points(T, mesh.vertices), mesh.faces)
+    for n in scene.cameras:
+        ref = cv2.resize(full_m1.mask(scene.cameras[n]).astype(np.uint8), (80, 60), interpolation=cv2.INTER_AREA)
+        assert iou(read_mask(root / "priors" / "masks" / "M1" / f"{n[:-4]}.png"), ref > 0) > 0.97, n

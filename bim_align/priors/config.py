@@ -32,6 +32,10 @@ class PriorsConfig(StageConfig):
     """Path to the ONNX mask decoder of the prompt-based instance segmenter."""
     beta: float = Field(0.9, ge=0, le=1)
     """Keep an instance mask when more than this fraction of its pixels lie inside M1."""
+    max_long_side: int | None = Field(1024, ge=16)
+    """Pixel budget: the priors work at, and store their masks and depth maps at, the SfM camera scaled to
+    this long side (px; ``priors/cameras.json`` has each view's camera); photos are decoded straight to it.
+    None: the SfM camera's size. Readers rescale to their own working size."""
     depth_source: Literal["auto", "onnx", "dense"] = "auto"
     """Monocular ONNX depth (calibrated) or the dense reconstruction's depth maps."""
     depth_model: str | None = None
@@ -72,6 +76,9 @@ class PriorsConfig(StageConfig):
     """Photo-consistency: Gaussian blur kernel applied before sampling colours (the pose is a pixel or two off)."""
     photo_min_views: int = Field(3, ge=1)
     """Photo-consistency: pixels whose surface point fewer views see are kept (nothing to compare with)."""
+    photo_neighbours: int = Field(12, ge=1)
+    """Photo-consistency: a view's colours are compared with this many neighbour views (those that see most
+    of its BIM surface), so memory does not grow with the survey: a few views are held at a time."""
     superpixel_scale: float = Field(0.5, gt=0)
     """Felzenszwalb scale as a fraction of the image diagonal in pixels (larger = bigger segments)."""
     superpixel_min_size_fraction: float = Field(0.001, ge=0, lt=1)

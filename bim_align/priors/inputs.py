@@ -17,7 +17,8 @@ from bim_align.artifacts import ReconstructionArtifact, SurveyArtifact
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.hashing import sha256_bytes, sha256_file
-from bim_align.io.images import read_image
+from bim_align.io.images import budget_size, read_image
+from bim_align.priors.segmentation import fit_camera
 from bim_align.run_folder import RunFolder, write_json_atomic
 
 
@@ -58,6 +59,12 @@ def artifact_file(art: Any, keys: tuple[str, ...], suffix: str, fallback: Path) 
 def sfm_dir(recon: ReconstructionArtifact) -> Path:
     p = artifact_file(recon, ("images",), "images.bin", Path(recon.run_dir) / "sfm" / "images.bin")
     return p.parent
+
+
+def working_camera(cam: Camera, max_long_side: int | None) -> Camera:
+    """The SfM camera scaled to the priors' working size (long side at most ``max_long_side``; lens kept)."""
+    w, h = budget_size(cam.width, cam.height, max_long_side)
+    return fit_camera(cam, (h, w))
 
 
 def load_image(survey: SurveyArtifact, name: str, cam: Camera | None) -> np.ndarray:

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from pydantic import Field
 
@@ -26,7 +27,15 @@ from bim_align.io.colmap import read_sparse_model
 from bim_align.priors.calibration import ViewCalibration, calibrate_view
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.depth import OnnxDepthModel, read_dense_inverse_depth
-from bim_align.priors.inputs import InputIndex, artifact_file, file_hash, input_hash, load_image, sfm_dir
+from bim_align.priors.inputs import (
+    InputIndex,
+    artifact_file,
+    file_hash,
+    input_hash,
+    load_image,
+    sfm_dir,
+    working_camera,
+)
 from bim_align.priors.masks import write_mask
 from bim_align.priors.model_choice import depth_kind, make_segmenter, segmenter_kind, validate_models
 from bim_align.priors.segmentation import (
@@ -76,6 +85,9 @@ class M0DepthBatch(Artifact):
     """How many masks and depth maps were computed (not found fresh)."""
     unregistered: list[str] = Field(default_factory=list)
     """Images of the batch that SfM did not register (no M0, no depth)."""
+    cameras: dict[str, dict] = Field(default_factory=dict)
+    """Image -> the camera its mask and depth map are stored for (``Camera.to_json``: the SfM camera at the
+    working size, ``PriorsConfig.max_long_side``); ``merge_m0_depth`` writes them to ``priors/cameras.json``."""
 
 
 class _M0Inputs:
@@ -113,13 +125,21 @@ class _M0Inputs:
         self.calib_path = run.priors_dir / "calibration.json"
 
 
+def _on_grid(mask: np.ndarray, cam: Camera) -> np.ndarray:
+    """A segmenter's mask on the working camera's grid (a segmenter may answer at its own size)."""
+    if mask.shape == (cam.height, cam.width):
+        return mask
+    return cv2.resize(mask.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0
+
+
 def _calibrated_depth(x: _M0Inputs, name: str, cam: Camera, dense_map: Path, img: np.ndarray | None
                       ) -> tuple[ViewCalibration, np.ndarray | None]:
     """One view's calibration against its SfM points, and its inverse depth when the calibration passed."""
     cfg, sparse = x.cfg, x.sparse
     pts = sparse.points[sparse.visibility.get(name, np.zeros(0, np.int64))]
     obs = sparse.observations.get(name)
-    obs = obs if obs is not None and len(obs) == len(pts) else None
+    # SfM keypoints are on the SfM camera's grid; the working camera is that grid scaled
+    obs = obs * (cam.width / sparse.cameras[name].width) if obs is not None and len(obs) == len(pts) else None
     kw = {"min_points": cfg.min_calibration_points, "max_residual": cfg.max_calibration_residual,
           "inlier_threshold": cfg.calibration_inlier_threshold, "iterations": cfg.calibration_iterations}
     if x.dkind == "onnx":
@@ -165,6 +185,8 @@ def m0_depth_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, dense:
         if cam is None:
             out_batch.unregistered.append(name)
             continue
+        cam = working_camera(cam, cfg.max_long_side)
+        out_batch.cameras[name] = cam.to_json()
         stem = Path(name).stem
         cam_key = input_hash(cam.to_json(), x.sfm_hash)
         img = None
@@ -173,7 +195,7 @@ def m0_depth_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, dense:
         h = input_hash(x.seg_key, rec.sha256, cam_key)
         if not index.fresh(f"M0/{stem}", h, out):
             img = load_image(survey, name, cam)
-            write_mask(out, x.segmenter.segment(img, name))
+            write_mask(out, _on_grid(x.segmenter.segment(img, name), cam))
             index.set(f"M0/{stem}", h)
             computed["M0"] += 1
         out_batch.add_file(f"M0/{stem}", out)
@@ -222,6 +244,9 @@ def merge_m0_depth(batches: Sequence[M0DepthBatch], run: RunFolder, *, wall_s: f
                          mask_dirs={"M0": str(m0_dir.relative_to(run.root))},
                          depth_dir=str(depth_dir.relative_to(run.root)), dropped_depth_views=dropped)
     art.add_file("calibration", calib_path)
+    cameras_path = run.priors_dir / "cameras.json"  # what the masks and depth maps are stored for
+    write_json_atomic(cameras_path, {"views": {n: c for b in batches for n, c in sorted(b.cameras.items())}})
+    art.add_file("cameras", cameras_path)
     ok = [c for c in calib if c.ok]
     art.summary = {
         "n_views": len(calib), "n_depth_ok": len(ok), "n_depth_dropped": len(dropped),

@@ -17,6 +17,8 @@ for M2 intersect M0 (photo-consistency alone 0.873 / 0.831 / 0.819).
 
 from __future__ import annotations
 
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
@@ -63,59 +65,113 @@ class MeshMaskRenderer:
         return self.hits(cam)[0]
 
 
-def photo_consistent_masks(renderer: MeshMaskRenderer, cams: list[Camera], images: list[np.ndarray],
-                           tolerance: float = 0.08, blur_px: int = 5, min_views: int = 3,
-                           depth_tolerance: float = 0.01) -> list[np.ndarray]:
+def photo_consistent_masks(renderer: MeshMaskRenderer, cams: Sequence[Camera],
+                           images: Sequence[np.ndarray] | Callable[[int], np.ndarray], tolerance: float = 0.08,
+                           blur_px: int = 5, min_views: int = 3, depth_tolerance: float = 0.01, *,
+                           neighbours: int | None = None, views: Sequence[int] | None = None) -> list[np.ndarray]:
     """Per view, the M1 pixels whose BIM surface point is photo-consistent across the views.
 
-    ``images`` are RGB (uint8 or float in [0, 1]) on each camera's photo grid. For every pixel the
-    BIM covers, its surface point is projected into every view; where that view's BIM z-buffer agrees
+    ``images`` are RGB (uint8 or float in [0, 1]) on each camera's photo grid, or ``images(i)`` loads
+    the i-th on demand. For every pixel the BIM covers, its surface point is projected into the view
+    and its ``neighbours`` (``neighbour_views``; None: all views); where that view's BIM z-buffer agrees
     (within ``depth_tolerance`` of the depth) the point is visible there and its colour is sampled from
     the image blurred by ``blur_px`` (the pose is a pixel or two off). The pixel is kept when its own
     colour is within ``tolerance`` (mean absolute RGB difference) of the median over those views, or
-    when fewer than ``min_views`` see the point (nothing to compare with).
+    when fewer than ``min_views`` see the point (nothing to compare with). Only the masks of ``views``
+    (indices; None: all) are made, and only a view and its neighbours are held at a time.
     """
-    if len(cams) != len(images):
+    if not callable(images) and len(cams) != len(images):
         raise ValueError("photo_consistent_masks: one image per camera")
-    blurred, hits, depth, points = [], [], [], []
-    for cam, img in zip(cams, images):
-        im = np.asarray(img, np.float32)
-        if im.max() > 1.5:
-            im = im / 255.0
-        if im.shape[:2] != (cam.height, cam.width):
-            raise InputError(f"image {cam.name} is {im.shape[1]}x{im.shape[0]}, its camera {cam.width}x{cam.height}")
-        if blur_px > 1:
-            k = int(blur_px) | 1
-            im = cv2.GaussianBlur(im, (k, k), 0)
-        blurred.append(im)
-        hit, z = renderer.hits(cam)
-        rays = renderer.rays(cam)
-        dz = (rays[..., 3:] @ cam.R.T.astype(np.float32))[..., 2]
-        hits.append(hit)
-        depth.append(z)
-        points.append((rays[..., :3] + rays[..., 3:] * (z / np.where(hit, dz, 1.0))[..., None])[hit])
+    load = images if callable(images) else images.__getitem__
+    near = neighbour_views(renderer, cams, len(cams) - 1 if neighbours is None else neighbours)
+    cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+
+    def view(j: int) -> tuple[np.ndarray, np.ndarray]:
+        """(blurred image, BIM z-buffer) of view j, from a small cache (the survey is never all held)."""
+        if j not in cache:
+            cache[j] = (_blurred(load(j), cams[j], blur_px), renderer.hits(cams[j])[1])
+            while len(cache) > len(near[j]) + 2:
+                cache.popitem(last=False)
+        cache.move_to_end(j)
+        return cache[j]
+
     out = []
-    for i, cam in enumerate(cams):
-        P = points[i].astype(np.float64)
-        cols = np.full((len(cams), len(P), 3), np.nan, np.float32)
-        for j, cj in enumerate(cams):
+    for i in (range(len(cams)) if views is None else views):
+        cam = cams[i]
+        hit, P = _surface_points(renderer, cam)
+        group = [i, *near[i]]
+        cols = np.full((len(group), len(P), 3), np.nan, np.float32)
+        for g, j in enumerate(group):
+            img, depth = view(j)
+            cj = cams[j]
             uv, z = _photo_project(cj, P)
             u = np.floor(uv[:, 0]).astype(np.int64)
             v = np.floor(uv[:, 1]).astype(np.int64)
             ok = np.isfinite(uv).all(1) & (z > 0) & (u >= 0) & (u < cj.width) & (v >= 0) & (v < cj.height)
             idx = np.flatnonzero(ok)
-            vis = np.abs(depth[j][v[idx], u[idx]] - z[idx]) < depth_tolerance * z[idx]
-            idx = idx[vis]
-            cols[j, idx] = blurred[j][v[idx], u[idx]]
+            idx = idx[np.abs(depth[v[idx], u[idx]] - z[idx]) < depth_tolerance * z[idx]]
+            cols[g, idx] = img[v[idx], u[idx]]
         n_vis = np.isfinite(cols[..., 0]).sum(0)
         with np.errstate(all="ignore"):
             med = np.nanmedian(cols, axis=0)
-        dev = np.abs(cols[i] - med).mean(1)
-        keep = (n_vis < min_views) | (dev < tolerance)
+        dev = np.abs(cols[0] - med).mean(1)
         m = np.zeros((cam.height, cam.width), bool)
-        m[hits[i]] = keep
+        m[hit] = (n_vis < min_views) | (dev < tolerance)
         out.append(m)
     return out
+
+
+def neighbour_views(renderer: MeshMaskRenderer, cams: Sequence[Camera], k: int, samples: int = 2000
+                    ) -> list[list[int]]:
+    """Per view, the ``k`` other views that see most of its BIM surface (in their frame, in front).
+
+    Ranked among the ``3 k`` nearest camera centres (so the survey's size does not enter per view);
+    a sample of ``samples`` of the view's BIM surface points is projected into each candidate.
+    """
+    n = len(cams)
+    if k >= n - 1:
+        return [[j for j in range(n) if j != i] for i in range(n)]
+    C = np.array([c.center for c in cams])
+    rng = np.random.default_rng(0)
+    out = []
+    for i, cam in enumerate(cams):
+        d = np.linalg.norm(C - C[i], axis=1)
+        d[i] = np.inf
+        cand = np.argsort(d)[: min(n - 1, 3 * k)]
+        _, P = _surface_points(renderer, cam, scale=min(1.0, 64 / max(cam.width, cam.height)))
+        P = P[rng.choice(len(P), min(samples, len(P)), replace=False)] if len(P) else P
+        seen = []
+        for j in cand:
+            uv, z = cams[j].project_photo(P)
+            inside = np.isfinite(uv).all(1) & (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cams[j].width) \
+                & (uv[:, 1] >= 0) & (uv[:, 1] < cams[j].height)
+            seen.append(int(inside.sum()))
+        order = np.lexsort((d[cand], -np.asarray(seen)))  # most seen first, then nearest
+        out.append([int(cand[o]) for o in order[:k]])
+    return out
+
+
+def _blurred(img: np.ndarray, cam: Camera, blur_px: int) -> np.ndarray:
+    im = np.asarray(img, np.float32)
+    if im.max() > 1.5:
+        im = im / 255.0
+    if im.shape[:2] != (cam.height, cam.width):
+        raise InputError(f"image {cam.name} is {im.shape[1]}x{im.shape[0]}, its camera {cam.width}x{cam.height}")
+    if blur_px > 1:
+        k = int(blur_px) | 1
+        im = cv2.GaussianBlur(im, (k, k), 0)
+    return im
+
+
+def _surface_points(renderer: MeshMaskRenderer, cam: Camera, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(hit mask HxW, [N,3] BIM surface points under the hit pixels) of a view (or of it scaled by ``scale``)."""
+    if scale < 1.0:
+        cam = cam.scaled(scale)
+    hit, z = renderer.hits(cam)
+    rays = renderer.rays(cam)
+    dz = (rays[..., 3:] @ cam.R.T.astype(np.float32))[..., 2]
+    P = (rays[..., :3] + rays[..., 3:] * (z / np.where(hit, dz, 1.0))[..., None])[hit]
+    return hit, P.astype(np.float64)
 
 
 def _photo_project(cam: Camera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,21 +201,29 @@ def refine_with_labels(m1: np.ndarray, labels: np.ndarray, beta: float = 0.9) ->
 
 
 def trusted_m3(m2: np.ndarray, m1: np.ndarray, m0: np.ndarray, evidence: np.ndarray, fallback: np.ndarray,
-               min_agreement: float = 0.5) -> tuple[np.ndarray, dict]:
-    """M3 = M2 cut by M0 only where M0 is trusted; elsewhere by ``fallback`` (all True: M2 itself).
+               min_agreement: float = 0.5, support: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """M3: M1 changed only where M0 has evidence for the change; M1 itself (or ``fallback``) elsewhere.
 
     A view's M0 is trusted when its IoU with M1 reaches ``min_agreement`` (a view where the building
-    cloud missed the building, or covers clutter, would otherwise carve M1 up); within a trusted
-    view an M0 pixel counts where it has ``evidence`` (the dense stage measured a depth there), so
-    MVS holes fall back. Returns (M3, {m0_m1_iou, m0_evidence: share of M1 with evidence, m0_trusted}).
+    cloud missed the building, or covers clutter, would otherwise carve M1 up). In a trusted view an M1
+    pixel is kept where M0 has it and has ``evidence`` there (the surface M0: everywhere; the projected
+    cloud: where the dense stage measured a depth), else where ``fallback`` has it (all True: M1 kept;
+    or photo-consistency); M2's additions to M1 (instances) count only where M0 has them and they
+    have ``support`` (stereo: a dense depth there; default ``evidence``). So where M0 has no evidence
+    M3 is M1 pixel for pixel, and an instance source worse than M1 cannot pull M3 below it there.
+    Returns (M3, {m0_m1_iou, m0_evidence: share of M1 with evidence, m0_trusted}).
     """
     agree = iou(m0, m1)
     trusted = bool(agree >= min_agreement)
-    cut = np.where(evidence, m0, fallback) if trusted else fallback
+    support = evidence if support is None else support
+    if trusted:
+        m3 = (m1 & np.where(evidence, m0, fallback)) | (m2 & ~m1 & m0 & support)
+    else:
+        m3 = m1 & fallback
     n1 = int(m1.sum())
     info = {"m0_m1_iou": round(agree, 4), "m0_evidence": round(float((evidence & m1).sum() / n1), 4) if n1 else 0.0,
             "m0_trusted": trusted}
-    return m2 & cut, info
+    return m3, info
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -27,6 +27,7 @@ from bim_align.priors.inputs import (
     load_image,
     read_mesh,
     sfm_dir,
+    working_camera,
 )
 from bim_align.priors.instances import InstanceSegmenter, SuperpixelInstances
 from bim_align.priors.masks import (
@@ -75,12 +76,10 @@ def resolved_m3_source(cfg: PriorsConfig, priors: PriorsArtifact) -> str:
 
 def refined_masks_batches(names: Sequence[str], cfg: PriorsConfig, priors: PriorsArtifact,
                           batch_size: int) -> list[list[str]]:
-    """How ``refined_masks_batch`` may be mapped over the survey: batches of ``batch_size``, or one batch
-    of all images when M3 is cut by photo-consistency (every view's mask depends on every image)."""
+    """How ``refined_masks_batch`` may be mapped over the survey: batches of ``batch_size`` (with M3 cut by
+    photo-consistency too: a batch loads its views' neighbours itself)."""
     from bim_align.scaleout import image_batches
 
-    if resolved_m3_source(cfg, priors) == "photo_consistency":
-        return [list(names)]
     return image_batches(names, batch_size)
 
 
@@ -96,6 +95,8 @@ class _RefinedInputs:
         T = np.asarray(stages[stage], np.float64)
         sfm = sfm_dir(recon)
         self.sparse = read_sparse_model(sfm)
+        # every view at the priors' working size (its M0 was stored at it)
+        self.cameras = {n: working_camera(c, cfg.max_long_side) for n, c in self.sparse.cameras.items()}
         bim_path = artifact_file(bim, ("mesh", "bim"), "bim.ply", run.root / "bim" / "bim.ply")
         V, F = read_mesh(bim_path)
         self.renderer = MeshMaskRenderer(transform_points(T, V), F)
@@ -103,11 +104,12 @@ class _RefinedInputs:
         inst_key = input_hash(self.inst.name, {k: file_hash(Path(v)) for k, v in validate_models(cfg).items()
                                        if k.startswith("instance")}, cfg.instance_prompts, cfg.instance_score_threshold)
         self.m3_source = resolved_m3_source(cfg, priors)
+        # "m3": the rule trusted_m3 applies (M1 changed only where M0 has evidence), so older M3s are remade
         base_key = input_hash(T.tolist(), sha256_file(bim_path), sha256_tree(sfm), inst_key, cfg.beta, self.m3_source,
-                      cfg.m3_min_agreement)
-        if self.m3_source == "photo_consistency":  # every view's mask depends on every image
+                              cfg.m3_min_agreement, {"m3": 2})
+        if self.m3_source == "photo_consistency":  # a view's mask depends on its neighbours' images
             base_key = input_hash(base_key, sorted((r.name, r.sha256) for r in survey.images), cfg.photo_tolerance,
-                          cfg.photo_blur_px, cfg.photo_min_views)
+                                  cfg.photo_blur_px, cfg.photo_min_views, cfg.photo_neighbours)
         self.base_key = base_key
         self.m0_dir = Path(priors.run_dir) / priors.mask_dirs.get("M0", "priors/masks/M0")
         self.dirs = {k: run.mask_dir(k) for k in ("M1", "M2", "M3")}
@@ -116,77 +118,90 @@ class _RefinedInputs:
 def refined_masks_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: Any,
                         priors: PriorsArtifact, cfg: PriorsConfig, run: RunFolder, names: Sequence[str] | None = None,
                         stage: str = "coarse", segmenter: InstanceSegmenter | None = None) -> RefinedMasksBatch:
-    """M1 from the BIM under ``alignment.stages[stage]``, M2 with instance masks (beta), M3 = M2 & M0, for
-    the survey images ``names`` (all when None); cached per image. With ``m3_source`` photo_consistency
-    a batch must hold every image (``refined_masks_batches``)."""
+    """M1 from the BIM under ``alignment.stages[stage]``, M2 with instance masks (beta), M3 from M2 and M0
+    (``masks.trusted_m3``), for the survey images ``names`` (all when None); cached per image."""
     run = run if isinstance(run, RunFolder) else RunFolder(run)
     x = _RefinedInputs(survey, recon, bim, alignment, priors, cfg, run, stage, segmenter)
-    sparse, dirs, inst, m3_source = x.sparse, x.dirs, x.inst, x.m3_source
     wanted = set(names) if names is not None else None
     records = [r for r in survey.images if wanted is None or r.name in wanted]
     if wanted is not None and len(records) != len(wanted):
         raise InputError(f"images {', '.join(sorted(wanted - {r.name for r in records})[:5])} are not in the survey "
                          f"{survey.image_dir}: batch the survey's own image names")
-    registered = [(rec, sparse.cameras[rec.name]) for rec in records if rec.name in sparse.cameras]
-    if m3_source == "photo_consistency" and len(records) != len(survey.images):
-        raise InputError("M3 by photo-consistency needs every image in one batch: use refined_masks_batches")
-    for d in dirs.values():
+    registered = [(rec, x.cameras[rec.name]) for rec in records if rec.name in x.cameras]
+    for d in x.dirs.values():
         d.mkdir(parents=True, exist_ok=True)
     index = InputIndex(run.priors_dir / "index.json")
     out = RefinedMasksBatch(run_dir=str(run.root), names=[r.name for r in records],
-                            registered=[r.name for r, _ in registered], stage=stage, instance_segmenter=inst.name,
-                            m3_source=m3_source)
+                            registered=[r.name for r, _ in registered], stage=stage, instance_segmenter=x.inst.name,
+                            m3_source=x.m3_source)
 
     def key(rec: Any, cam: Camera) -> str:
         return input_hash(x.base_key, rec.sha256, cam.to_json(), file_hash(x.m0_dir / f"{Path(rec.name).stem}.png"))
 
     def outputs(rec: Any) -> list[Path]:
-        return [dirs[k] / f"{Path(rec.name).stem}.png" for k in ("M1", "M2", "M3")]
+        return [x.dirs[k] / f"{Path(rec.name).stem}.png" for k in ("M1", "M2", "M3")]
 
-    photo: dict[str, np.ndarray] = {}
-    if m3_source == "photo_consistency" and not all(index.fresh(f"masks/{Path(r.name).stem}", key(r, c), *outputs(r))
-                                                    for r, c in registered):
-        pc = photo_consistent_masks(x.renderer, [c for _, c in registered],
-                                    [load_image(survey, r.name, c) for r, c in registered],
-                                    cfg.photo_tolerance, cfg.photo_blur_px, cfg.photo_min_views)
-        photo = {r.name: m for (r, _), m in zip(registered, pc)}
-    for rec, cam in registered:
-        stem = Path(rec.name).stem
-        m0_path = x.m0_dir / f"{stem}.png"
-        h = key(rec, cam)
-        outs = outputs(rec)
-        if not index.fresh(f"masks/{stem}", h, *outs):
-            m0 = read_mask(m0_path)
-            m1 = x.renderer.mask(cam)
-            img = load_image(survey, rec.name, cam)
-            if isinstance(inst, SuperpixelInstances):
-                m2, kept = refine_with_labels(m1, inst.labels(img), cfg.beta)
-            else:
-                m2, kept = refine_with_instances(m1, inst.instances(img, cfg.instance_prompts), cfg.beta)
-            if m0.shape != m1.shape:
-                raise InputError(f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: "
-                                 "rerun run_m0_and_depth")
-            if m3_source == "M0":
-                m3, view = m2 & m0, {"m0_m1_iou": round(iou(m0, m1), 4)}
-            else:
-                # the projected cloud's M0 counts where the dense reconstruction saw the pixel (its MVS
-                # holes get photo-consistency); the surface M0 is closed, so all of it counts (cutting
-                # only where stereo saw the pixel lowered M3 on zoo tuning 1 from 0.76 to 0.63). A view
-                # whose M0 disagrees with M1 falls back to photo-consistency or to M2 itself.
-                pc = m3_source == "photo_consistency"
-                evidence = dense_seen(run, stem, m0.shape) if pc else np.ones_like(m2)
-                fallback = photo[rec.name] if pc else np.ones_like(m2)
-                m3, view = trusted_m3(m2, m1, m0, evidence, fallback, cfg.m3_min_agreement)
-            out.views[rec.name] = view
-            for p, m in zip(outs, (m1, m2, m3)):
-                write_mask(p, m)
-            index.set(f"masks/{stem}", h)
-            out.computed += 1
-            out.instances_kept += kept
-            out.fractions.append([float(m1.mean()), float(m3.mean())])
-        for k, p in zip(("M1", "M2", "M3"), outs):
-            out.add_file(f"{k}/{stem}", p)
+    stale = [(rec, cam) for rec, cam in registered
+             if not index.fresh(f"masks/{Path(rec.name).stem}", key(rec, cam), *outputs(rec))]
+    photo = _photo_masks(x, survey, cfg, [rec.name for rec, _ in stale]) if x.m3_source == "photo_consistency" \
+        else {}
+    for rec, cam in stale:
+        m1, m2, m3, view, kept = _view_masks(x, survey, cfg, run, rec.name, cam, photo.get(rec.name))
+        out.views[rec.name] = view
+        for p, m in zip(outputs(rec), (m1, m2, m3)):
+            write_mask(p, m)
+        index.set(f"masks/{Path(rec.name).stem}", key(rec, cam))
+        out.computed += 1
+        out.instances_kept += kept
+        out.fractions.append([float(m1.mean()), float(m3.mean())])
+    for rec, _ in registered:
+        for k, p in zip(("M1", "M2", "M3"), outputs(rec)):
+            out.add_file(f"{k}/{Path(rec.name).stem}", p)
     return out
+
+
+def _photo_masks(x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, names: Sequence[str]
+                 ) -> dict[str, np.ndarray]:
+    """The photo-consistent masks of the views ``names``, each compared with its neighbours among all the
+    registered views (photos decoded on demand at the working size, a few held at a time)."""
+    if not names:
+        return {}
+    order = [r.name for r in survey.images if r.name in x.cameras]
+    cams = [x.cameras[n] for n in order]
+    at = {n: i for i, n in enumerate(order)}
+    masks = photo_consistent_masks(x.renderer, cams, lambda i: load_image(survey, order[i], cams[i]),
+                                   cfg.photo_tolerance, cfg.photo_blur_px, cfg.photo_min_views,
+                                   neighbours=cfg.photo_neighbours, views=[at[n] for n in names])
+    return dict(zip(names, masks))
+
+
+def _view_masks(x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, run: RunFolder, name: str,
+                cam: Camera, photo: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict, int]:
+    """(M1, M2, M3, the view's agreement numbers, instances kept) of one view."""
+    stem = Path(name).stem
+    m0_path = x.m0_dir / f"{stem}.png"
+    m0 = read_mask(m0_path)
+    m1 = x.renderer.mask(cam)
+    img = load_image(survey, name, cam)
+    if isinstance(x.inst, SuperpixelInstances):
+        m2, kept = refine_with_labels(m1, x.inst.labels(img), cfg.beta)
+    else:
+        m2, kept = refine_with_instances(m1, x.inst.instances(img, cfg.instance_prompts), cfg.beta)
+    if m0.shape != m1.shape:
+        raise InputError(f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: "
+                         "rerun run_m0_and_depth")
+    if x.m3_source == "M0":
+        return m1, m2, m2 & m0, {"m0_m1_iou": round(iou(m0, m1), 4)}, kept
+    # the projected cloud's M0 counts where the dense reconstruction saw the pixel (its MVS holes get
+    # photo-consistency); the surface M0 is closed, so all of it counts against M1 (cutting only where
+    # stereo saw the pixel lowered M3 on zoo tuning 1 from 0.76 to 0.63), while M2's additions need
+    # stereo support (the superpixels' additions lowered M3 below M1 on zoo tuning 0 and 7)
+    seen = dense_seen(run, stem, m0.shape)
+    if x.m3_source == "photo_consistency":
+        m3, view = trusted_m3(m2, m1, m0, seen, photo, cfg.m3_min_agreement)
+    else:
+        m3, view = trusted_m3(m2, m1, m0, np.ones_like(m1), np.ones_like(m1), cfg.m3_min_agreement, support=seen)
+    return m1, m2, m3, view, kept
 
 
 def merge_refined_masks(batches: Sequence[RefinedMasksBatch], priors: PriorsArtifact, cfg: PriorsConfig,

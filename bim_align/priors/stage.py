@@ -4,8 +4,9 @@ Outputs (run folder contract): ``priors/masks/{M0,M1,M2,M3}/<stem>.png`` (0/255)
 ``priors/depth/<stem>.npy`` (inverse depth float32 in SfM units, 0 = invalid; only for views whose
 calibration passed), ``priors/calibration.json``, ``priors/summary.json`` (per view of the refined masks: ``m0_m1_iou``,
 ``m0_evidence``, ``m0_trusted``; ``median_m0_m1_iou``, ``m0_untrusted``) and ``priors/index.json`` (per-image input hashes:
-an image whose output exists with the same input hash is skipped). Every product is at the SfM
-camera's resolution; photos of another size are resized to it first.
+an image whose output exists with the same input hash is skipped). Every product is at the priors'
+working size: the SfM camera scaled to ``PriorsConfig.max_long_side`` (``priors/cameras.json`` has
+each view's camera; photos are decoded straight to it), so readers rescale to their own size.
 
 ``validate_models(cfg)`` checks every configured model file in milliseconds and is meant to run
 before any long stage.

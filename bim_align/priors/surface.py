@@ -80,7 +80,24 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
     height = np.where(foot & (height > base), height, base)
     solid = foot & (height > base)
 
-    quads: list[np.ndarray] = []  # [N,4,3] in (u, v, h) grid coordinates, then mapped to 3D
+    Q = _prism_quads(solid, height, base)
+    if len(Q) == 0:
+        raise InputError("the building cloud gives an empty footprint: no surface to build M0 from")
+    g = Q.reshape(-1, 3)
+    u = (g[:, 0] - pad) * cell + o[0]
+    v = (g[:, 1] - pad) * cell + o[1]
+    V = u[:, None] * e1 + v[:, None] * e2 + g[:, 2:3] * up
+    k = np.arange(len(Q))[:, None] * 4
+    F = np.concatenate([k + [0, 1, 2], k + [0, 2, 3]], 0)
+    info = {"footprint_cells": int(solid.sum()), "occupied_cells": int((occ & solid).sum()), "cell": float(cell),
+            "base": base, "faces": len(F)}
+    return V, F.astype(np.int64), info
+
+
+def _prism_quads(solid: np.ndarray, height: np.ndarray, base: float) -> np.ndarray:
+    """[N,4,3] quads, in (i, j, h) grid coordinates, of the prisms' tops and outer walls: each solid
+    cell's top at its height, and a wall on every edge to a lower neighbour (or the ground)."""
+    quads: list[np.ndarray] = []
 
     def uvh(i, j, hh):
         return np.stack([np.broadcast_to(i, hh.shape).astype(np.float64),
@@ -104,18 +121,7 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
         else:
             a, b = (i, j), (i + 1, j)
         quads.append(np.stack([uvh(*a, lo), uvh(*b, lo), uvh(*b, hi), uvh(*a, hi)], 1))
-    Q = np.concatenate(quads, 0)
-    if len(Q) == 0:
-        raise InputError("the building cloud gives an empty footprint: no surface to build M0 from")
-    g = Q.reshape(-1, 3)
-    u = (g[:, 0] - pad) * cell + o[0]
-    v = (g[:, 1] - pad) * cell + o[1]
-    V = u[:, None] * e1 + v[:, None] * e2 + g[:, 2:3] * up
-    k = np.arange(len(Q))[:, None] * 4
-    F = np.concatenate([k + [0, 1, 2], k + [0, 2, 3]], 0)
-    info = {"footprint_cells": int(solid.sum()), "occupied_cells": int((occ & solid).sum()), "cell": float(cell),
-            "base": base, "faces": len(F)}
-    return V, F.astype(np.int64), info
+    return np.concatenate(quads, 0)
 
 
 def occlusion_free(hit: np.ndarray, z: np.ndarray, dense_z: np.ndarray | None, tolerance: float) -> np.ndarray:
