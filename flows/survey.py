@@ -1,9 +1,11 @@
 """The survey flow: photos (or an MCAP log) + BIM -> aligned BIM, metrics and report, as Prefect tasks.
 
-Stage order: survey -> (validate inputs and model files early) -> sfm -> dense -> building ->
-load_bim -> initial -> [icp] -> m0+depth -> coarse -> refined masks -> fine -> aligned BIM ->
-metrics (with correspondences) -> report. A stage whose library function is not part of this
-installation is left out (with everything that depends on it) and named in the result.
+The stages, their order, inputs and outputs are the stage table's (``bim_align.pipeline.STAGES``):
+survey -> (validate inputs and model files early) -> sfm -> dense -> building -> load-bim ->
+initial-alignment -> [icp] -> m0-and-depth -> coarse-alignment -> refined-masks -> fine-alignment ->
+aligned-bim -> progress -> [metrics, with correspondences] -> report. ``_run_stages`` runs each as
+its task (``tasks.stages.TASKS``) with the inputs the table binds; a stage left out (its ``when`` is
+false, ``stop_after`` came before it) is named with the reason in ``run.json`` ``not_run``.
 The per-image stages (m0+depth, refined masks) are mapped over batches of images on the task runner
 the config's ``service`` names (``tasks/runners.py``: threads, or a Dask cluster; docs/SCALING.md).
 
