@@ -77,6 +77,10 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     print(f"IoU M0 {m0:.3f} M1 {m1:.3f} M3 {m3:.3f}")
     assert m3 >= m1, (m0, m1, m3)
     assert json.loads(run.run_json.read_text())["priors"]["instance_segmenter"].startswith("superpixels")
+    # every M3 rule records the same per-view agreement for the confidence (priors/summary.json)
+    views = json.loads((scene.root / "priors" / "summary.json").read_text())["views"]
+    assert set(views) == set(scene.cameras)
+    assert all(set(v) == {"m0_m1_iou", "m0_evidence", "m0_trusted"} for v in views.values())
     # The default for the surface M0: M0 where the dense stage saw the pixel, in views whose M0 agrees
     # with M1; M2 elsewhere. Not worse than M1; the per-view agreement is in priors/summary.json.
     ref = run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")

@@ -191,7 +191,8 @@ def _view_masks(x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, ru
         raise InputError(f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: "
                          "rerun run_m0_and_depth")
     if x.m3_source == "M0":
-        return m1, m2, m2 & m0, {"m0_m1_iou": round(iou(m0, m1), 4)}, kept
+        # the paper's rule uses all of M0: the same record as trusted_m3's, so readers find every key
+        return m1, m2, m2 & m0, {"m0_m1_iou": round(iou(m0, m1), 4), "m0_evidence": 1.0, "m0_trusted": True}, kept
     # the projected cloud's M0 counts where the dense reconstruction saw the pixel (its MVS holes get
     # photo-consistency); the surface M0 is closed, so all of it counts against M1 (cutting only where
     # stereo saw the pixel lowered M3 on zoo tuning 1 from 0.76 to 0.63), while M2's additions need
