@@ -63,7 +63,7 @@ def half():
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    return make_scene(tmp_path_factory.mktemp("registry_scene"), n_views=2, width=80, height=60)
+    return make_scene(tmp_path_factory.mktemp("registry_scene"), n_views=3, width=80, height=60)
 
 
 def test_the_built_ins_keep_their_config_names():
