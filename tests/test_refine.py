@@ -20,7 +20,9 @@ from bim_align.align.refine import load_mesh, refine_alignment, run_coarse, run_
 from bim_align.align.sim3 import perturbation
 from bim_align.artifacts import AlignmentArtifact, BimArtifact, PriorsArtifact, SurveyArtifact
 from bim_align.config import resolve_config
-from bim_align.errors import DivergenceError
+from bim_align.errors import DivergenceError, InputError
+from bim_align.io.bim import load_bim
+from bim_align.io.config import BimConfig
 from bim_align.run_folder import RunFolder, write_json_atomic
 
 
@@ -40,10 +42,8 @@ def toy_run(tmp_path_factory: pytest.TempPathFactory):
         cv2.imwrite(str(run.mask_dir("M0") / f"{Path(v.camera.name).stem}.png"), (v.mask * 255).astype(np.uint8))
         np.save(run.depth_dir / f"{Path(v.camera.name).stem}.npy", v.inv_depth)
     write_colmap([v.camera for v in views], run.sfm_dir)
-    (run.root / "bim").mkdir()
-    trimesh.Trimesh(V, F, process=False).export(run.root / "bim" / "bim.ply")
-    bim = BimArtifact(run_dir=str(run.root))
-    bim.add_file("mesh", run.root / "bim" / "bim.ply")
+    trimesh.Trimesh(V, F, process=False).export(root / "building.ply")
+    bim = load_bim([str(root / "building.ply")], BimConfig(units="m"), run)  # bim/mesh.npz, float64
     survey = SurveyArtifact(run_dir=str(run.root), image_dir=str(img_dir))
     priors = PriorsArtifact(run_dir=str(run.root), mask_dirs={"M0": "priors/masks/M0"}, depth_dir="priors/depth")
     pts = sample_surface(V, F, 2000, seed=5).points
@@ -181,3 +181,15 @@ def test_stages_pass_the_configured_icp_settings_to_the_polish(toy_run, monkeypa
              icp_cfg=icp)
     run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], cfg, r["run"])
     assert seen == [icp, icp, None]  # None: the polish falls back to IcpConfig() defaults, as before
+
+
+def test_the_stages_read_the_float64_bim_and_name_a_missing_one(toy_run) -> None:
+    from bim_align.align.refine import stage_mesh
+
+    r = toy_run
+    V, F = stage_mesh(r["bim"])
+    assert V.dtype == np.float64 and F.dtype == np.int64 and len(F) == r["bim"].n_faces
+    only_ply = BimArtifact(run_dir=str(r["run"].root))
+    only_ply.add_file("mesh", r["run"].root / "bim" / "bim.ply")
+    with pytest.raises(InputError, match="no mesh.npz.*re-run the BIM stage"):
+        run_coarse(r["survey"], None, only_ply, r["init"], r["priors"], TrainConfig(iterations=1), r["run"])

@@ -48,8 +48,6 @@ from bim_align.errors import InputError
 from bim_align.priors.segmentation import outline_from_building_cloud
 from bim_align.run_folder import RunFolder
 
-_MESH_SUFFIXES = (".ply", ".obj", ".glb", ".gltf", ".off", ".stl")
-
 
 @dataclass
 class StageOutcome:
@@ -76,17 +74,17 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
 
 
-def bim_mesh_path(bim: BimArtifact) -> Path:
-    """The BIM mesh file of the BIM stage (key 'mesh', else its first mesh file)."""
-    if "mesh" in bim.files:
-        return bim.path("mesh")
-    for key, ref in bim.files.items():
-        if ref.path.lower().endswith(_MESH_SUFFIXES):
-            return bim.path(key)
-    fallback = Path(bim.run_dir) / "bim" / "bim.ply"
-    if fallback.is_file():
-        return fallback
-    raise InputError(f"the BIM artifact names no mesh file (files: {sorted(bim.files)}); re-run the BIM stage")
+def stage_mesh(bim: BimArtifact) -> tuple[np.ndarray, np.ndarray]:
+    """The BIM stage's float64 mesh (``bim/mesh.npz``; ``bim.ply`` is float32, millimetres apart at
+    georeferenced coordinates), as the initial alignment, ICP and the metrics read it."""
+    from bim_align.io.bim import read_bim
+
+    if "npz" not in bim.files or not bim.path("npz").is_file():
+        raise InputError(f"the BIM artifact names no mesh.npz (files: {sorted(bim.files)}); re-run the BIM stage")
+    mesh = read_bim(bim)
+    if len(mesh.faces) == 0:
+        raise InputError(f"BIM mesh {bim.path('npz')} has no triangles; re-export the BIM as a triangle mesh")
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
 
 
 # --- the stage core (no run folder: tests and benchmarks call it with ground-truth cameras) ----------
@@ -178,7 +176,7 @@ def _stage_inputs(survey: SurveyArtifact, bim: BimArtifact, alignment: Alignment
                                    cover_points=read_cover_points(run.building_ply))
     if mask_dir is None:
         cfg = cfg.model_copy(update={"mask": "none"})
-    V, F = load_mesh(bim_mesh_path(bim))
+    V, F = stage_mesh(bim)
     return _StageInputs(cfg, views, V, F, stage_verifier(run, model.cameras, V, F, alignment), mask_used,
                         depth_dir is not None, notes + view_notes)
 
