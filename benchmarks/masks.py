@@ -1,7 +1,7 @@
 """Mask quality on the site zoo: IoU of M0, M1, M2, M3 with the true building labels, per site.
 
     python3 benchmarks/masks.py --split tuning|validation [--seeds 0 1] [--work /tmp/bim_masks]
-                                [--m0 surface projected_cloud] [--runs /tmp/G]
+                                [--m0 surface projected_cloud] [--runs /tmp/G] [--rebuild-building]
 
 For each zoo seed of the split (``bim_align.synthetic.zoo``; the validation split is for reporting
 only, never for choosing defaults): generate the survey and run SfM, dense and building extraction
@@ -34,9 +34,13 @@ def mean_iou(run_root: Path, kind: str, survey, names: list[str]) -> float:
 
 
 def reconstruct(seed: int, work: Path, runs: Path | None) -> tuple[Path, Path]:
-    """(survey dir, run dir with sfm/ and dense/{dense,building}.ply and dense/depth/)."""
-    if runs is not None and (runs / f"run_{seed}" / "dense" / "building.ply").is_file():
-        return runs / f"survey_{seed}", runs / f"run_{seed}"
+    """(survey dir, run dir with sfm/ and dense/{dense,building}.ply and dense/depth/).
+
+    Reused from ``RUNS/run_<seed>`` + ``RUNS/survey_<seed>`` or from the prepared validation layout
+    ``RUNS/zoo<seed>/base`` + ``RUNS/zoo<seed>/survey`` (both only read: the priors run links them)."""
+    for run_dir, survey_dir in ((f"run_{seed}", f"survey_{seed}"), (f"zoo{seed}/base", f"zoo{seed}/survey")):
+        if runs is not None and (runs / run_dir / "dense" / "building.ply").is_file():
+            return runs / survey_dir, runs / run_dir
     from bim_align.config import preset
     from bim_align.io.images import scan_survey
     from bim_align.reconstruct.building import extract_building
@@ -59,8 +63,11 @@ def reconstruct(seed: int, work: Path, runs: Path | None) -> tuple[Path, Path]:
     return sdir, rdir
 
 
-def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int):
-    """A fresh run folder ``dst`` linking ``src``'s sfm/ and dense/, with bim/ and the alignment."""
+def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool = False):
+    """A fresh run folder ``dst`` linking ``src``'s sfm/ and dense/, with bim/ and the alignment.
+
+    ``rebuild``: link only dense.ply and depth/, and extract the building cloud again with this
+    checkout's code (preset quick) into ``dst/dense/building.ply``."""
     import shutil
 
     import trimesh
@@ -82,8 +89,13 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int):
 
     shutil.rmtree(dst, ignore_errors=True)
     dst.mkdir(parents=True)
-    for d in ("sfm", "dense"):
-        os.symlink(src.resolve() / d, dst / d)
+    os.symlink(src.resolve() / "sfm", dst / "sfm")
+    if rebuild:
+        (dst / "dense").mkdir()
+        for d in ("dense.ply", "depth"):
+            os.symlink(src.resolve() / "dense" / d, dst / "dense" / d)
+    else:
+        os.symlink(src.resolve() / "dense", dst / "dense")
     sv = load_survey(survey_dir)
     run = RunFolder(dst)
     model = read_sparse_model(dst / "sfm")
@@ -94,6 +106,14 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int):
     bim = BimArtifact(run_dir=str(dst), units=sv.units, alpha_cm_per_bim_unit=sv.alpha,
                       n_faces=len(mesh.faces), n_vertices=len(mesh.vertices))
     bim.add_file("mesh", dst / "bim" / "bim.ply")
+    if rebuild:
+        from bim_align.config import preset
+        from bim_align.reconstruct.building import extract_building
+
+        rec0 = ReconstructionArtifact(run_dir=str(dst), registered=len(model.cameras), total=len(sv.cameras), points=0)
+        den0 = DenseCloudArtifact(run_dir=str(dst), method="cached", n_points=0, depth_dir="dense/depth")
+        den0.add_file("dense", dst / "dense" / "dense.ply")
+        extract_building(den0, rec0, preset("quick").building, run)
     B, _ = read_ply_points(dst / "dense" / "building.ply")
     Tc = perturbed(T, float(np.linalg.norm(B.max(0) - B.min(0))), 0.5, 0.005, seed)
     align = AlignmentArtifact(run_dir=str(dst), bim_to_sfm=Tc.tolist(), stages={"true": T.tolist(), "coarse": Tc.tolist()})
@@ -112,7 +132,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", help="zoo seeds (default: the split's; tuning 0-7)")
     ap.add_argument("--m0", nargs="+", default=["surface", "projected_cloud"], help="M0 segmenters to compare")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bim_masks"))
-    ap.add_argument("--runs", type=Path, default=None, help="reuse RUNS/run_<seed> and RUNS/survey_<seed>")
+    ap.add_argument("--runs", type=Path, default=None,
+                    help="reuse RUNS/run_<seed> and RUNS/survey_<seed> (or RUNS/zoo<seed>/{base,survey})")
+    ap.add_argument("--rebuild-building", action="store_true",
+                    help="extract the building cloud again from the reused dense cloud with this checkout's code")
     args = ap.parse_args(argv)
 
     import torch
@@ -132,11 +155,12 @@ def main(argv: list[str] | None = None) -> int:
         sdir, rdir = reconstruct(seed, args.work, args.runs)
         from bim_align.synthetic import load_survey
 
-        q = evaluate_reconstruction(rdir, load_survey(sdir))
+        q = None
         for m0 in args.m0:
             t0 = time.perf_counter()
             sv, run, survey, recon, dense, building, bim, align, names = priors_run(
-                rdir, args.work / f"priors_{seed}_{m0}", sdir, seed)
+                rdir, args.work / f"priors_{seed}_{m0}", sdir, seed, args.rebuild_building)
+            q = q or evaluate_reconstruction(run.root, load_survey(sdir))
             cfg = PriorsConfig(segmenter=m0)
             pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
             run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
