@@ -90,9 +90,11 @@ class RichDisplay(StageDisplay):
                                  TimeElapsedColumn(), console=self.console, transient=False)
         self.overall = self.progress.add_task("stages", total=None)
         self.steps: dict[str, Any] = {}
+        self.planned: list[str] = []
         self.progress.start()
 
     def plan(self, stages: Sequence[str]) -> None:
+        self.planned = list(stages)
         self.progress.update(self.overall, total=len(stages))
 
     def stage_done(self, name: str, status: str, wall_s: float) -> None:
@@ -103,9 +105,9 @@ class RichDisplay(StageDisplay):
 
     def stage_not_run(self, name: str, reason: str) -> None:
         self.progress.console.print(f"{name}: not run ({reason})", style="dim")
-        total = self.progress.tasks[0].total
-        if total:
-            self.progress.update(self.overall, total=max(total - 1, 0))
+        if name in self.planned:  # a stage the plan counted (not one its config already left out)
+            self.planned.remove(name)
+            self.progress.update(self.overall, total=len(self.planned))
 
     def step(self, name: str, step: int, total: int, info: dict[str, Any] | None = None) -> None:
         if name not in self.steps:

@@ -164,7 +164,11 @@ def test_plain_display_prints_one_line_per_stage_and_quarter_steps() -> None:
     tty = Tty()
     rich = display_for(tty)
     assert isinstance(rich, RichDisplay)
-    rich.plan(["coarse-alignment"])
+    rich.plan(["coarse-alignment", "report"])
+    rich.stage_not_run("icp", "cfg.icp.enabled is false")  # not planned: the total stays
+    assert rich.progress.tasks[0].total == 2
+    rich.stage_not_run("report", "the run ends with coarse-alignment")
+    assert rich.progress.tasks[0].total == 1
     rich.step("coarse-alignment", 5, 10, {"loss": 1.0})
     rich.stage_done("coarse-alignment", "ok", 3.0)
     rich.close()
