@@ -130,9 +130,18 @@ def smooth_to_local_planes(P: np.ndarray, k: int, max_residual: float) -> tuple[
 FOOTPRINT_TALL_FRACTION = 0.5
 """Wall cells rise from below this fraction of the main cluster's height to above it; roof cells hold
 only points above it (containers, huts and cars stay below; a crane jib has no wall cells)."""
-FOOTPRINT_WALL_FILL = 0.25
+FOOTPRINT_WALL_FILL = 0.30
 """A wall cell has points in at least this fraction of its height bins: a scaffold's open tubes and a
-crane mast's lattice have far fewer (zoo tuning sites 0, 1: wall cells up to 0.35-0.46, scaffold 0.2)."""
+crane mast's lattice have far fewer (zoo tuning site 7: building wall cells median 0.46, 10th percentile
+0.31; scaffold cells median 0.29)."""
+ROOF_LEVEL_MARGIN = 0.05
+"""Roof cells whose lowest point lies more than this fraction of the building height above the roof level
+(the median lowest point of the roof cells) are a step up; zoo tuning site 7: building roof cells at
+0.85 H, the scaffold's top lift and guard rails over the parapet at 0.95 H (median)."""
+ROOF_STEP_MIN_WIDTH = 0.08
+"""A step up is roof only where it is at least this fraction of the building height wide (a pitched roof,
+a stair core, an upper storey); a scaffold's top over the parapet or a crane is a narrower fringe
+(generator seed 0, T-shaped with a core: 0.15 lost 7 % recall, 0.08 1 %)."""
 FOOTPRINT_MIN_COMPONENT = 0.15
 """Footprint components smaller than this fraction of the largest one are dropped (a crane jib or mast)."""
 ROOF_MAX_FRACTION = 1.25
@@ -150,6 +159,21 @@ def ground_frame(plane: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     return np.c_[points @ e1, points @ e2], points @ n + plane[3]
+
+
+def roof_cells(hmin: np.ndarray, hmax: np.ndarray, cut: float, top: float, H: float, cell: float) -> np.ndarray:
+    """Cells holding only high points (``hmin > cut``, ``hmax <= top``) that are roof: at the roof level,
+    or a step above it at least ``ROOF_STEP_MIN_WIDTH * H`` wide. A scaffold rising over the parapet
+    leaves a narrow fringe of such cells outside the walls, which the closing and hole filling would
+    otherwise join to the footprint (zoo tuning sites 1, 7: 7 % and 18 % of the kept points were scaffold)."""
+    from scipy import ndimage
+
+    roof = np.isfinite(hmin) & (hmin > cut) & (hmax <= top)
+    if not roof.any():
+        return roof
+    step = roof & (hmin > float(np.median(hmin[roof])) + ROOF_LEVEL_MARGIN * H)
+    k = max(1, round(ROOF_STEP_MIN_WIDTH * H / cell))
+    return (roof & ~step) | ndimage.binary_opening(step, np.ones((k, k), bool))
 
 
 def footprint_filter(uv: np.ndarray, h: np.ndarray, labels: np.ndarray, main: int, cell: float,
@@ -182,7 +206,7 @@ def footprint_filter(uv: np.ndarray, h: np.ndarray, labels: np.ndarray, main: in
     cut = tall_fraction * H
     wall = (hmax >= cut) & (hmin <= cut) & (nbins >= wall_fill * np.maximum(1, np.ceil(span / cell)))
     top = ROOF_MAX_FRACTION * H
-    roof = np.isfinite(hmin) & (hmin > cut) & (hmax <= top)
+    roof = roof_cells(hmin, hmax, cut, top, H, cell)
     ring = ndimage.generate_binary_structure(2, 2)
     foot = ndimage.binary_fill_holes(ndimage.binary_closing(wall | roof, ring, border_value=0))
     comp, n = ndimage.label(foot, ring)
