@@ -106,3 +106,22 @@ def test_footprint_fills_a_textureless_roof_and_rejoins_a_split_facade():
     sel, info = footprint_filter(uv, h, labels, 0, 2 * SP)
     assert sel[piece].all()
     assert info["footprint_cells"] > 0.8 * (8 * 6) / (2 * SP) ** 2  # the whole 8 x 6 m footprint
+
+
+def test_roof_cells_drop_a_narrow_fringe_over_the_roof_and_keep_a_wide_step():
+    """Top-view cells: a flat roof (lowest point 10 m), a scaffold's top rising over the parapet along one
+    side (3 cells wide, lowest point 11.5 m) and a stair core on the roof (8 x 8 cells, 12 m)."""
+    from bim_align.reconstruct.building import roof_cells
+
+    H, cell, cut, top = 12.0, 0.25, 6.0, 15.0
+    hmin = np.full((40, 40), np.inf)
+    hmax = np.full((40, 40), -np.inf)
+    hmin[5:35, 5:35], hmax[5:35, 5:35] = 10.0, 10.3
+    hmin[2:5, 5:35], hmax[2:5, 5:35] = 11.5, 12.4  # fringe outside the wall line y = 5
+    hmin[15:23, 15:23], hmax[15:23, 15:23] = 12.0, 12.2  # core
+    roof = roof_cells(hmin, hmax, cut, top, H, cell)
+    assert roof[5:35, 5:35].all()  # the roof and the core on it
+    assert not roof[2:5].any()  # the fringe
+    # Without the step rule the fringe would be roof (what the closing then joined to the footprint).
+    assert (np.isfinite(hmin) & (hmin > cut) & (hmax <= top))[2:5, 5:35].all()
+
