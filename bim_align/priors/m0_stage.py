@@ -6,7 +6,6 @@ import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -22,7 +21,7 @@ from bim_align.artifacts import (
 )
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
-from bim_align.hashing import sha256_bytes, sha256_tree
+from bim_align.hashing import sha256_tree
 from bim_align.io.colmap import read_sparse_model
 from bim_align.priors.calibration import ViewCalibration, calibrate_view
 from bim_align.priors.config import PriorsConfig
@@ -37,35 +36,14 @@ from bim_align.priors.inputs import (
     working_camera,
 )
 from bim_align.priors.masks import write_mask
-from bim_align.priors.model_choice import depth_kind, make_segmenter, segmenter_kind, validate_models
+from bim_align.priors.model_choice import depth_kind, segmenter_kind, validate_models
 from bim_align.priors.segmentation import (
     BackgroundSegmenter,
-    OnnxSemanticSegmenter,
-    ProjectedCloudSegmenter,
-    PromptBackgroundSegmenter,
-    SyntheticLabelSegmenter,
+    SegmenterInputs,
+    build_segmenter,
+    segmenter_cache_token,
 )
-from bim_align.priors.surface import SurfaceSegmenter
 from bim_align.run_folder import RunFolder, atomic_file, write_json_atomic
-
-
-def _segmenter_key(seg: Any, cfg: PriorsConfig, dense_ply: Path | None, building_ply: Path | None) -> str:
-    """What an M0 mask depends on besides its image and camera."""
-    models = {k: file_hash(Path(v)) for k, v in validate_models(cfg).items() if not k.startswith("depth")}
-    extra: dict[str, Any] = {}
-    if isinstance(seg, ProjectedCloudSegmenter):
-        extra = {"building": file_hash(building_ply), "dense": file_hash(dense_ply),
-                 "close": cfg.projection_close_factor, "tol": cfg.projection_depth_tolerance}
-    elif isinstance(seg, SurfaceSegmenter):
-        depth = sorted(seg.depth_dir.glob("*.npy")) if seg.depth_dir is not None and seg.depth_dir.is_dir() else []
-        extra = {"building": file_hash(building_ply), "depth": sha256_bytes("".join(file_hash(p) for p in depth).encode()),
-                 "cell": cfg.surface_cell_factor, "closing": cfg.surface_closing_cells, "tol": cfg.surface_depth_tolerance}
-    elif isinstance(seg, (OnnxSemanticSegmenter, PromptBackgroundSegmenter)):
-        extra = {"models": models, "size": [cfg.segmentation_input_size, cfg.instance_input_size],
-                 "norm": [cfg.segmentation_mean, cfg.segmentation_std], "score": cfg.instance_score_threshold}
-    return input_hash(getattr(seg, "name", type(seg).__name__), cfg.background_classes, extra)
-
-
 
 
 class M0DepthBatch(Artifact):
@@ -106,12 +84,12 @@ class _M0Inputs:
             else run.building_ply
         self.dense_depth_dir = (Path(dense.run_dir) / dense.depth_dir) if dense is not None and dense.depth_dir \
             else run.dense_dir / "depth"
-        if segmenter is None and segmenter_kind(cfg) == "synthetic_labels":
-            segmenter = SyntheticLabelSegmenter(Path(survey.image_dir).parent)  # the survey layout: images/ in its root
-        if segmenter is None:
-            segmenter = make_segmenter(cfg, self.sparse, dense_ply, building_ply, self.dense_depth_dir)
-        self.segmenter = segmenter
-        self.seg_key = _segmenter_key(segmenter, cfg, dense_ply, building_ply)
+        # the survey layout: images/ in its root (a synthetic survey's labels are there too)
+        inputs = SegmenterInputs(cfg, self.sparse, dense_ply, building_ply, self.dense_depth_dir,
+                                 Path(survey.image_dir).parent)
+        self.segmenter = segmenter if segmenter is not None else \
+            build_segmenter(segmenter_kind(cfg), inputs)
+        self.seg_key = segmenter_cache_token(self.segmenter, inputs)
         self.dkind = depth_kind(cfg)
         if self.dkind == "onnx" and depth_model is None:
             depth_model = OnnxDepthModel(cfg.depth_model, cfg.depth_input_size, cfg.depth_mean, cfg.depth_std)

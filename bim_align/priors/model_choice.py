@@ -12,7 +12,6 @@ from bim_align.errors import InputError
 from bim_align.io.colmap import SparseModel
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.depth import check_depth_model
-from bim_align.priors.inputs import read_points
 from bim_align.priors.instances import (
     InstanceSegmenter,
     OnnxPromptSegmenter,
@@ -22,12 +21,10 @@ from bim_align.priors.instances import (
 from bim_align.priors.models import load_names, read_signature, require_ranks
 from bim_align.priors.segmentation import (
     BackgroundSegmenter,
-    OnnxSemanticSegmenter,
-    ProjectedCloudSegmenter,
-    PromptBackgroundSegmenter,
+    SegmenterInputs,
     background_ids,
+    build_segmenter,
 )
-from bim_align.priors.surface import SurfaceSegmenter
 
 
 def segmenter_kind(cfg: PriorsConfig) -> str:
@@ -104,27 +101,8 @@ def make_instance_segmenter(cfg: PriorsConfig) -> InstanceSegmenter:
 
 
 def make_segmenter(cfg: PriorsConfig, sparse: SparseModel | None = None, dense_ply: Path | None = None,
-                   building_ply: Path | None = None, depth_dir: Path | None = None) -> BackgroundSegmenter:
-    """The configured M0 segmenter ('synthetic_labels' is built by the caller: it needs the survey folder)."""
-    kind = segmenter_kind(cfg)
-    if kind == "onnx":
-        validate_models(cfg)
-        return OnnxSemanticSegmenter(cfg.segmentation_model, cfg.segmentation_classes, cfg.background_classes,
-                                     cfg.segmentation_input_size, cfg.segmentation_mean, cfg.segmentation_std)
-    if kind == "onnx_prompt":
-        return PromptBackgroundSegmenter(make_instance_segmenter(cfg.model_copy(update={"instance_segmenter": "onnx"})),
-                                         cfg.background_classes)
-    if kind == "projected_cloud":
-        if sparse is None or building_ply is None:
-            raise InputError("the projected-cloud segmenter needs the SfM model and dense/building.ply")
-        dense = read_points(dense_ply) if dense_ply is not None and dense_ply.is_file() else None
-        return ProjectedCloudSegmenter(read_points(building_ply), dense, sparse.cameras, cfg.projection_close_factor,
-                                       cfg.projection_depth_tolerance)
-    if kind == "surface":
-        if sparse is None or building_ply is None:
-            raise InputError("the surface segmenter needs the SfM model and dense/building.ply")
-        return SurfaceSegmenter(read_points(building_ply), sparse.cameras, depth_dir, cfg.surface_cell_factor,
-                                cfg.surface_closing_cells, cfg.surface_depth_tolerance)
-    raise InputError(f"priors.segmenter='{kind}' must be passed in as a segmenter object "
-                     "(SyntheticLabelSegmenter(survey_dir)); it is for tests and the demo only")
-
+                   building_ply: Path | None = None, depth_dir: Path | None = None,
+                   survey_dir: Path | None = None) -> BackgroundSegmenter:
+    """The configured M0 segmenter, built by its ``segmentation.SEGMENTERS`` entry."""
+    return build_segmenter(segmenter_kind(cfg), SegmenterInputs(cfg, sparse, dense_ply, building_ply, depth_dir,
+                                                                survey_dir))
