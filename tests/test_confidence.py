@@ -215,3 +215,78 @@ def test_an_ambiguity_the_initial_stage_found_is_not_forgotten_by_a_refinement(s
     art, _ = _coarse(stage_run, tie, monkeypatch, lambda s: c.T_true, multi_start_top=1)
     conf = art.summary["stages_confidence"]["coarse"]
     assert conf["level"] == "low" and any("disagree on up by 33 deg" in r for r in conf["reasons"])
+
+
+def test_pose_shift_px_is_the_displacement_in_the_photos():
+    from helpers.geometry import look_at_camera
+
+    from bim_align.align.confidence import pose_shift_px
+
+    cam = look_at_camera("a.jpg", [0.0, -10.0, 0.0], [0.0, 0.0, 0.0], f=500.0, width=640, height=480)
+    P = np.random.default_rng(0).uniform(-1, 1, (200, 3)) * [2.0, 0.01, 2.0]  # a wall 10 m in front
+    moved = sim3.sim3_matrix(1.0, np.eye(3), [0.02, 0.0, 0.0])  # 2 cm sideways at 10 m, f 500: 1 px
+    assert pose_shift_px(np.eye(4), moved, P, [cam]) == pytest.approx(1.0, rel=0.01)
+    assert pose_shift_px(moved, moved, P, [cam]) == pytest.approx(0.0, abs=1e-9)
+    behind = look_at_camera("b.jpg", [0.0, 10.0, 100.0], [0.0, 20.0, 100.0])
+    assert np.isnan(pose_shift_px(np.eye(4), moved, P, [behind]))  # no camera sees the points
+
+
+def test_subpixel_checks_name_each_check_that_fired():
+    from bim_align.align.confidence import subpixel_checks
+    from bim_align.align.config import VerifyConfig
+
+    cfg = VerifyConfig(max_occluded=0.1, min_mask_iou=0.6, max_refine_shift_px=1.0, max_refine_scale_change=0.002)
+    clean = {"occluded": 0.02, "mask_iou_median": 0.9, "refine_shift_px": 0.3, "refine_scale_change": 0.0005}
+    assert subpixel_checks(clean, cfg) == ([], [])
+    assert subpixel_checks({}, cfg) == ([], [])  # nothing measured: nothing to say
+    names, reasons = subpixel_checks({**clean, "refine_scale_change": -0.004}, cfg)
+    assert names == ["refine_scale"] and "-0.40%" in reasons[0]
+    names, reasons = subpixel_checks({"occluded": 0.3, "mask_iou_median": 0.4, "refine_shift_px": 2.0,
+                                      "refine_scale_change": 0.01}, cfg)
+    assert names == ["occluded", "mask_iou", "refine_shift", "refine_scale"] and len(reasons) == 4
+
+
+def _fine_confidence(a, start, T, summary=None):
+    """The fine stage's confidence in ``a``'s run folder from ``start`` (the coarse result) to ``T``, with
+    ``summary`` as priors/summary.json (removed afterwards: the run folder is the module's)."""
+    from bim_align.align.confidence import stage_confidence, stage_verifier
+    from bim_align.io.colmap import read_sparse_model
+
+    run, c, init = a["run"], a["case"], a["init"]
+    coarse = init.model_copy(deep=True)
+    coarse.bim_to_sfm = np.asarray(start).tolist()
+    coarse.stages = {**init.stages, "coarse": np.asarray(start).tolist()}
+    coarse.summary["stages_confidence"] = {"init": {**init.summary["stages_confidence"]["init"], "margin": 0.5}}
+    path = run.priors_dir / "summary.json"
+    if summary is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(summary))
+    try:
+        verify = stage_verifier(run, read_sparse_model(run.sfm_dir).cameras, c.vertices, c.faces, coarse)
+        return stage_confidence(verify(T), T, coarse, 0.1, {"outcome": "kept its result"})
+    finally:
+        path.unlink(missing_ok=True)
+
+
+def _views(iou):
+    return {"views": {f"{i:04d}.jpg": {"m0_m1_iou": iou, "m0_evidence": 1.0, "m0_trusted": True} for i in range(24)}}
+
+
+def test_a_fine_result_the_evidence_does_not_back_below_a_pixel_is_low_with_its_reason(stage_run):
+    c = stage_run["case"]
+    T = c.T_true
+    clean = _fine_confidence(stage_run, T, T, _views(0.92))
+    assert clean["level"] == "high", clean
+    facts = clean["subpixel"]["facts"]
+    assert clean["subpixel"]["fired"] == [] and facts["refine_shift_px"] == pytest.approx(0.0, abs=1e-9)
+    assert facts["mask_iou_median"] == pytest.approx(0.92) and facts["occluded"] < InitConfig().verify.max_occluded
+    # the fine stage scaled its start up by 2 %: photometric and geometric evidence disagree on the size
+    ctr = c.building.mean(0)
+    start = sim3.sim3_matrix(1 / 1.02, np.eye(3), ctr - ctr / 1.02) @ T
+    conf = _fine_confidence(stage_run, start, T, _views(0.92))
+    assert conf["level"] == "low" and "refine_scale" in conf["fired"], conf
+    assert any("scale" in r and "+2.00%" in r for r in conf["reasons"])
+    # masks that do not agree with the aligned BIM: low, and the reason says where to look
+    conf = _fine_confidence(stage_run, T, T, _views(0.3))
+    assert conf["level"] == "low" and conf["fired"] == ["mask_iou"], conf
+    assert any("priors/masks" in r for r in conf["reasons"])

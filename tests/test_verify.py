@@ -102,3 +102,21 @@ def test_basement_samples_are_not_visible_and_the_roof_is():
     assert below.sum() > 500 and seen[below].mean() < 0.02
     assert seen[roof].mean() > 0.9
     assert 0.2 < seen.mean() < 0.8  # inner faces, undersides and slab tops under the next storey are hidden
+
+
+def test_clutter_in_front_of_the_bim_is_counted_as_occluded_not_scored(seed0):
+    """Something the cameras saw in front of the BIM (a scaffold in the photos) raises ``occluded``; it is
+    not free space seen through, so the violation term does not count it."""
+    c, ev, bim = seed0
+    cfg = VerifyConfig()
+    clean = verify_pose(ev, bim, c.T_true, cfg)
+    r, _ = bim.cast(c.T_true, ev.origins, ev.dirs)
+    front = np.isfinite(r) & (ev.observed > 0) & (ev.view % 2 == 0)  # half the views see a screen 20 % nearer
+    ev2 = build_evidence(c.cameras, c.building, cfg, c.depth, ground_plane=c.ground)
+    ev2.observed = np.where(front, 0.8 * r, ev.observed)
+    ev2.building = ev.building
+    cluttered = verify_pose(ev2, bim, c.T_true, cfg)
+    share = front.sum() / max(1, (np.isfinite(r) & (ev.observed > 0)).sum())
+    assert cluttered["occluded"] >= clean["occluded"] + 0.8 * share
+    assert clean["occluded"] < cfg.max_occluded < cluttered["occluded"]
+    assert cluttered["violation"] <= clean["violation"] + 1e-9

@@ -24,27 +24,35 @@ if TYPE_CHECKING:
 
 
 def assess(terms: Mapping[str, float], cfg: VerifyConfig, margin: float | None = None,
-           up_cos: float | None = None, notes: Sequence[str] = ()) -> dict[str, Any]:
+           up_cos: float | None = None, notes: Sequence[str] = (), fired: Sequence[str] = ()) -> dict[str, Any]:
     """The confidence record of one stage (see the module docstring). ``notes`` are added as reasons
-    that make the level low (facts the caller found, e.g. the as-built up directions disagree)."""
+    that make the level low (facts the caller found, e.g. the as-built up directions disagree), ``fired``
+    the names of the checks behind them. The record's ``fired`` lists every check that made it low."""
     score = float(terms["score"])
     low: list[str] = []
+    names: list[str] = []
     if score < cfg.min_score:
+        names.append("score")
         low.append(f"verification score {score:.3f} is below {cfg.min_score:g}: the BIM at this pose does not "
                    "explain the observed depth")
     if terms["support"] < cfg.min_support:
+        names.append("support")
         low.append(f"only {100 * terms['support']:.0f}% of the building's pixels have BIM depth agreeing with the "
                    f"observed depth (at least {100 * cfg.min_support:.0f}% expected)")
     if terms["violation"] > cfg.max_violation:
+        names.append("violation")
         low.append(f"{100 * terms['violation']:.0f}% of the BIM's pixels lie in front of what the cameras saw "
                    f"(space they saw through; at most {100 * cfg.max_violation:.0f}% expected)")
     if margin is not None and np.isfinite(margin) and margin < cfg.min_margin:
+        names.append("margin")
         low.append(f"a materially different pose explains the photos nearly as well (margin {margin:.3f} < "
                    f"{cfg.min_margin:g}): check the overlays")
     if up_cos is not None and up_cos < cfg.min_up_cos:
         ang = float(np.degrees(np.arccos(np.clip(up_cos, -1.0, 1.0))))
+        names.append("up_axis")
         low.append(f"the BIM's up axis lands {ang:.0f} deg from the reconstruction's up")
     low += list(notes)
+    names += list(fired) if fired else (["notes"] if notes else [])
     if low:
         reasons = low
     else:
@@ -54,7 +62,103 @@ def assess(terms: Mapping[str, float], cfg: VerifyConfig, margin: float | None =
                       and np.isfinite(margin) else "")]
     return {"level": "low" if low else "high", "score": score,
             "margin": None if margin is None or not np.isfinite(margin) else float(margin),
-            "reasons": reasons, "terms": {k: float(v) for k, v in terms.items()}}
+            "reasons": reasons, "fired": names, "terms": {k: float(v) for k, v in terms.items()}}
+
+
+def pose_shift_px(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray, cameras: Sequence[Camera]) -> float:
+    """How far, in pixels, pose ``T_b`` moves what pose ``T_a`` puts at ``points`` (SfM frame, e.g. the
+    building cloud): per camera the RMS displacement of the points in front of it and inside the image,
+    then the mean over the cameras that see at least 10 (NaN when none does)."""
+    from bim_align.align import sim3
+
+    X = np.asarray(points, np.float64)
+    Y = sim3.apply(np.asarray(T_b, np.float64) @ sim3.invert_sim3(np.asarray(T_a, np.float64)), X)
+    per_view = []
+    for cam in cameras:
+        uv, z = cam.project(X)
+        uv2, z2 = cam.project(Y)
+        ok = (z > 0) & (z2 > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        if ok.sum() >= 10:
+            per_view.append(float(np.sqrt(np.mean(np.sum((uv2[ok] - uv[ok]) ** 2, 1)))))
+    return float(np.mean(per_view)) if per_view else float("nan")
+
+
+FINAL_STAGE = "fine"
+"""The stage whose result is meant to be sub-pixel: the one the sub-pixel trust checks apply to."""
+
+
+def read_mask_agreement(run: RunFolder) -> dict[str, float] | None:
+    """The refined masks' agreement with the BIM (``priors/summary.json``, written by the priors stage):
+    the median and lowest per-view IoU of M0 with M1, the share of views whose M0 was not trusted and the
+    median share of M1 with stereo evidence; None without the file."""
+    import json
+
+    path = run.priors_dir / "summary.json"
+    if not path.is_file():
+        return None
+    views = (json.loads(path.read_text()).get("views") or {}).values()
+    ious = [float(v["m0_m1_iou"]) for v in views if v.get("m0_m1_iou") is not None]
+    if not ious:
+        return None
+    evidence = [float(v["m0_evidence"]) for v in views if v.get("m0_evidence") is not None]
+    return {"mask_iou_median": float(np.median(ious)), "mask_iou_min": float(np.min(ious)),
+            "mask_untrusted": float(np.mean([v.get("m0_trusted") is False for v in views])),
+            "mask_evidence_median": float(np.median(evidence)) if evidence else float("nan")}
+
+
+def trust_facts(run: RunFolder, T: np.ndarray, start: np.ndarray, terms: Mapping[str, float],
+                max_points: int = 3000) -> dict[str, float]:
+    """What says whether a refinement's result can be trusted below a pixel (``subpixel_checks`` judges):
+    the clutter in front of the BIM at ``T`` (``occluded``), the masks' agreement with the BIM, and how far
+    the refinement moved its ``start`` in the photos (``refine_shift_px``, on the building cloud)."""
+    facts: dict[str, float] = {"occluded": float(terms.get("occluded", float("nan")))}
+    facts.update(read_mask_agreement(run) or {})
+    if run.building_ply.is_file() and run.sfm_dir.is_dir():
+        import open3d as o3d
+
+        from bim_align.io.colmap import read_sparse_model
+
+        A = np.asarray(o3d.io.read_point_cloud(str(run.building_ply)).points, np.float64)
+        if len(A) > max_points:
+            A = A[np.random.default_rng(0).choice(len(A), max_points, replace=False)]
+        cams = list(read_sparse_model(run.sfm_dir).cameras.values())
+        if len(A) >= 10 and cams:
+            facts["refine_shift_px"] = pose_shift_px(start, T, A, cams)
+    s_start = float(np.cbrt(np.linalg.det(np.asarray(start, np.float64)[:3, :3])))
+    facts["refine_scale_change"] = float(np.cbrt(np.linalg.det(np.asarray(T, np.float64)[:3, :3])) / s_start - 1.0)
+    return facts
+
+
+def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list[str], list[str]]:
+    """(names, reasons) of the checks on ``trust_facts`` that say the final result is not trustworthy at
+    the sub-pixel level, although it may explain the photos at the verification's coarse resolution."""
+    names: list[str] = []
+    reasons: list[str] = []
+    occ = facts.get("occluded", float("nan"))
+    if np.isfinite(occ) and occ > cfg.max_occluded:
+        names.append("occluded")
+        reasons.append(f"{100 * occ:.0f}% of the BIM's observed pixels lie behind something in front of it "
+                       f"(scaffold, crane, containers; at most {100 * cfg.max_occluded:.0f}% expected): the masks "
+                       "and depth the fine stage fits hold clutter, so its sub-pixel result is likely biased")
+    iou = facts.get("mask_iou_median", float("nan"))
+    if np.isfinite(iou) and iou < cfg.min_mask_iou:
+        names.append("mask_iou")
+        reasons.append(f"the building masks agree with the aligned BIM's silhouette only at median IoU {iou:.2f} "
+                       f"(at least {cfg.min_mask_iou:g} expected): check the masks under priors/masks")
+    shift = facts.get("refine_shift_px", float("nan"))
+    if np.isfinite(shift) and shift > cfg.max_refine_shift_px:
+        names.append("refine_shift")
+        reasons.append(f"the fine stage moved the geometrically polished coarse result by {shift:.2f} px (at most "
+                       f"{cfg.max_refine_shift_px:g} px expected): the photometric and the geometric evidence "
+                       "disagree below a pixel")
+    ds = facts.get("refine_scale_change", float("nan"))
+    if np.isfinite(ds) and abs(ds) > cfg.max_refine_scale_change:
+        names.append("refine_scale")
+        reasons.append(f"the fine stage changed the scale of the geometrically polished coarse result by "
+                       f"{100 * ds:+.2f}% (at most {100 * cfg.max_refine_scale_change:.2g}% expected): the photometric "
+                       "and the geometric evidence disagree on the building's size, the sign of a biased fit "
+                       "(clutter in the masks, BIM faces no camera sees)")
+    return names, reasons
 
 
 def up_cosine(T: np.ndarray, init_search: Mapping[str, Any]) -> float | None:
@@ -122,29 +226,52 @@ def up_disagreement(search: Mapping[str, Any]) -> list[str]:
     return []
 
 
+def _stage_of(alignment: AlignmentArtifact) -> str | None:
+    """The chained stage that follows the last one ``alignment`` holds (the stage now being assessed)."""
+    done = [k for k in CHAINED_STAGES if k in (alignment.stages or {})]
+    if not done:
+        return None
+    i = CHAINED_STAGES.index(done[-1])
+    return CHAINED_STAGES[i + 1] if i + 1 < len(CHAINED_STAGES) else None
+
+
 def stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArtifact, loss: float,
-                      verification: dict) -> dict[str, Any]:
+                      verification: dict, stage: str | None = None) -> dict[str, Any]:
     """Confidence of a stage after the initial one: its verification ``terms`` at its pose ``T``, its margin
     over the best distinct initial candidate, the up check; ``loss`` (the photometric loss, when the stage
-    has one) and what the stage did with its result (``verification``) are recorded with it."""
+    has one) and what the stage did with its result (``verification``) are recorded with it. The final
+    refinement (``stage`` ``FINAL_STAGE``; None: the chained stage after the last one ``alignment`` holds)
+    also gets the sub-pixel trust checks (``subpixel_checks``), recorded under ``subpixel``."""
     from bim_align.align.config import InitConfig
     from bim_align.align.initial import distinct
+    from bim_align.run_folder import RunFolder
 
     if terms is None:
-        return {"level": "low", "score": None, "margin": None, "terms": {},
+        return {"level": "low", "score": None, "margin": None, "terms": {}, "fired": ["not_verified"],
                 "reasons": ["not verified: no building cloud or cameras to check the pose against"]}
     search = alignment.init_search or {}
     vcfg = InitConfig.model_validate(search["init_config"]).verify if isinstance(search.get("init_config"), dict) \
         else VerifyConfig()
+    notes, fired = up_disagreement(search), []
+    fired += ["up_disagreement"] * len(notes)
+    subpixel = None
+    if (stage or _stage_of(alignment)) == FINAL_STAGE and alignment.run_dir:
+        facts = trust_facts(RunFolder(alignment.run_dir), T, np.asarray(alignment.bim_to_sfm, np.float64), terms)
+        names, reasons = subpixel_checks(facts, vcfg)
+        subpixel = {"facts": facts, "fired": names}
+        notes, fired = notes + reasons, fired + names
     evidence = search.get("evidence") or {}
     if "centre" not in evidence:
-        return assess(terms, vcfg, None, up_cosine(T, search))
-    centre, scale = np.asarray(evidence["centre"], np.float64), float(evidence["scale"])
-    others = [c.score for c in alignment.init_candidates if getattr(c, "matrix", None) is not None
-              and getattr(c, "rival", True) and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)]
-    margin = float(terms["score"] - max(others)) if others else None
-    margin = _chained_margin(margin, alignment, verification)
-    conf = assess(terms, vcfg, margin, up_cosine(T, search), up_disagreement(search))
+        conf = assess(terms, vcfg, None, up_cosine(T, search), notes, fired)
+    else:
+        centre, scale = np.asarray(evidence["centre"], np.float64), float(evidence["scale"])
+        others = [c.score for c in alignment.init_candidates if getattr(c, "matrix", None) is not None
+                  and getattr(c, "rival", True) and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)]
+        margin = float(terms["score"] - max(others)) if others else None
+        margin = _chained_margin(margin, alignment, verification)
+        conf = assess(terms, vcfg, margin, up_cosine(T, search), notes, fired)
+    if subpixel is not None:
+        conf["subpixel"] = subpixel
     if verification.get("rejected_matrix") is not None:  # a fact to report; the start's own checks decide the level
         conf["reasons"].append("this stage's own result explained the photos worse than its start and was discarded")
     conf["photometric_loss"] = float(loss) if np.isfinite(loss) else None

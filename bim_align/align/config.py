@@ -52,6 +52,22 @@ class VerifyConfig(StageConfig):
     """Poses at least this far apart in rotation (or ``distinct_scale`` in scale) are different answers."""
     distinct_scale: float = Field(0.05, gt=0)
     """Relative scale difference that makes two poses different answers."""
+    max_occluded: float = Field(0.35, ge=0, le=1)
+    """Sub-pixel trust of the final (fine) stage: low above this share of the BIM's observed pixels with something
+    in front of the BIM (the ``occluded`` term: scaffold, crane, containers in the masks and depth it fits).
+    Tuning runs (zoo seeds 0, 1, 2, 7, 9, base demo): 0.07-0.20 whether the fine result was good or not; at the
+    truth on a clean generator site 0.12 (the 80-px verification's edges), so only a gross share counts."""
+    min_mask_iou: float = Field(0.5, ge=0, le=1)
+    """Sub-pixel trust: low when the refined masks' median M0/M1 IoU (``priors/summary.json``) is below this
+    (tuning runs: 0.73-0.96; below one half the masks the fine stage fitted are mostly not the BIM)."""
+    max_refine_shift_px: float = Field(2.0, gt=0)
+    """Sub-pixel trust: low when the fine stage moved its start (the ICP-polished coarse result) by more than
+    this many pixels in the photos: it left the basin the geometry supports (tuning runs: 0.44-0.72 px,
+    good and bad results alike)."""
+    max_refine_scale_change: float = Field(0.015, gt=0)
+    """Sub-pixel trust: low when the fine stage changed its start's scale by more than this fraction (tuning
+    runs: up to 0.8 %, and a 0.76 % correction of a clutter-biased ICP scale gave the best result, 0.54x the
+    manual baseline: the size of the correction does not say whether it went far enough)."""
 
 
 class InitConfig(StageConfig):

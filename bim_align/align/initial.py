@@ -866,7 +866,7 @@ def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: Recons
         scale = sim3.decompose_sim3(T)[0]
         cands = [_candidate_record(c, i == vi.best) for i, c in enumerate(vi.candidates)]
         up_cos = up_cosine(T, search)
-        conf = assess(best["terms"], cfg.verify, vi.margin, up_cos, notes)
+        conf = assess(best["terms"], cfg.verify, vi.margin, up_cos, notes, ["up_disagreement"] * len(notes))
         search.update({"method": "verified", "chosen": cands[vi.best].rotation_index, "kind": best["kind"],
                        "score": best["score"], "margin": conf["margin"],
                        "runner_up": cands[vi.runner_up].rotation_index if vi.runner_up is not None else None,
