@@ -7,6 +7,7 @@ import logging
 import os
 import subprocess
 import sys
+import warnings
 from importlib.metadata import version
 from pathlib import Path
 
@@ -165,7 +166,10 @@ def test_tracebacks_go_to_the_log_file_and_only_the_message_to_the_console(tmp_p
     seen: list[logging.LogRecord] = []
     console.emit = seen.append  # what reaches the console, after its filters
     try:
-        with run_logging(run):
+        # after a Prefect test in the same session, Prefect's API handler warns about a record outside a
+        # flow run: that warning is not what this test is about
+        with warnings.catch_warnings(), run_logging(run):
+            warnings.filterwarnings("ignore", message=".*without a flow run id", category=UserWarning)
             try:
                 raise ValueError("the stage broke")
             except ValueError:

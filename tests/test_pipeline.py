@@ -62,7 +62,8 @@ def test_the_benchmark_runs_stages_through_the_table_by_their_names() -> None:
     tree = ast.parse((ROOT / "benchmarks" / "accuracy.py").read_text())
     named: set[str] = set()
     for node in ast.walk(tree):
-        if isinstance(node, ast.Call) and getattr(node.func, "id", None) in ("staged", "step", "run_stage"):
+        called = getattr(node.func, "id", None) or getattr(node.func, "attr", None) if isinstance(node, ast.Call) else None
+        if called in ("staged", "step", "run_stage"):
             first = node.args[0] if node.args else None
             if isinstance(first, ast.Constant) and isinstance(first.value, str):
                 named.add(first.value)
