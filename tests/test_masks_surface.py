@@ -59,6 +59,16 @@ def test_footprint_model_is_a_closed_prism_of_the_building(scene):
     assert info["occupied_cells"] < 0.4 * info["footprint_cells"]  # most of it had no points
 
 
+def test_footprint_model_stands_on_the_walls_foot_not_on_noise_below_the_ground(scene):
+    pts, _, _ = scene
+    rng = np.random.default_rng(0)
+    # 2 % of the cloud: MVS noise and a basement edge up to 1.5 below the ground, inside the footprint
+    noise = np.c_[rng.uniform(1, SIZE - 1, (len(pts) // 50, 2)), rng.uniform(-1.5, -0.5, len(pts) // 50)]
+    _, _, info = footprint_model(np.concatenate([pts, noise]), np.array([0.0, 0.0, 1.0]), cell=0.2)
+    assert info["base"] == pytest.approx(0.0, abs=0.05)
+    assert np.percentile(np.concatenate([pts, noise])[:, 2], 0.5) < -0.5  # where the lowest points would put it
+
+
 def test_surface_m0_fills_the_textureless_roof_that_the_point_m0_leaves_open(scene):
     pts, _, truth = scene
     cams = _cameras(radius=5.0, height=24.0)  # steep views: the far walls do not show through the slab

@@ -12,7 +12,13 @@ occluders in front of the BIM and elements the BIM has but the site has not yet 
 The priors stage then takes M3 = M2 intersect (M0 where the dense stage measured a depth, the
 photo-consistent mask in M0's holes). Measured on the quick benchmark surveys at the coarse pose,
 seeds 0, 1, 3: IoU with the true building labels 0.877 / 0.857 / 0.849 against 0.713 / 0.718 / 0.680
-for M2 intersect M0 (photo-consistency alone 0.873 / 0.831 / 0.819).
+for M2 intersect M0 (photo-consistency alone 0.873 / 0.831 / 0.819). Each view is compared with its
+``neighbours`` only (the views that see most of its BIM surface), photos loaded on demand, so the
+memory does not grow with the survey.
+
+``trusted_m3`` changes M1 only where M0 has evidence (``trusted_m3``'s docstring): where M0 has none
+M3 is M1 pixel for pixel, so superpixels that spill over the building's edge (M2 below M1) cannot pull
+M3 below M1 (zoo tuning seeds 0 / 7: M3 - M1 was -0.0002 / +0.003 with M3 = M2 & M0, +0.0008 / +0.0045).
 """
 
 from __future__ import annotations

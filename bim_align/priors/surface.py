@@ -34,13 +34,19 @@ def _plane_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cells: int = 2,
-                    min_component: float = 0.05, base_percentile: float = 0.5
+                    min_component: float = 0.05, base_percentile: float = 0.5, foot_percentile: float = 10.0
                     ) -> tuple[np.ndarray, np.ndarray, dict]:
     """(vertices [V,3], faces [F,3], info) of the 2.5D prism model of a building cloud.
 
     ``cell`` is the grid cell (SfM units), ``closing_cells`` the closing radius in cells that joins
     a footprint across facade gaps; components smaller than ``min_component`` of the largest are
-    dropped (stray points beside the building).
+    dropped (stray points beside the building). The prisms stand on the walls' foot: the
+    ``foot_percentile`` over the footprint's outer cells of their lowest point (the ``base_percentile``
+    of all heights when no outer cell has points). The lowest points overall are ground and noise the
+    cluster kept, and a base below the ground paints the ground in front of the walls as building
+    (zoo tuning 0 / 1 / 6 / 7, M0 IoU: 0.822 / 0.689 / 0.766 / 0.718 on the 0.5th percentile of all
+    heights; on the outer cells' lowest points 0.847 / 0.704 / 0.774 / 0.728 at the 5th percentile,
+    0.838 / 0.708 / 0.779 / 0.734 at the 10th, 0.810 / 0.706 / 0.775 / 0.733 at the 20th, 0.632 at the 50th).
     """
     from scipy import ndimage
 
@@ -51,7 +57,6 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
     e1, e2 = _plane_axes(up)
     uv = np.c_[P @ e1, P @ e2]
     h = P @ up
-    base = float(np.percentile(h, base_percentile))
     pad = closing_cells + 2
     o = uv.min(0)
     ij = np.floor((uv - o) / cell).astype(np.int64) + pad
@@ -67,6 +72,10 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
         area = np.bincount(comp.ravel(), minlength=n + 1)
         area[0] = 0
         foot = (area >= min_component * area.max())[comp]
+    hmin = np.full(shape, np.inf)
+    np.minimum.at(hmin, (ij[:, 0], ij[:, 1]), h)
+    edge = foot & occ & ~ndimage.binary_erosion(foot, ring, border_value=0)
+    base = float(np.percentile(hmin[edge], foot_percentile)) if edge.any() else float(np.percentile(h, base_percentile))
     # heights: a 3x3 median over the occupied cells damps single stray points above the roof;
     # filled cells (a textureless slab's interior) take their nearest occupied cell's height
     hm = np.where(occ, hmax, np.nan)
