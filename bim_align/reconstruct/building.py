@@ -130,10 +130,11 @@ def smooth_to_local_planes(P: np.ndarray, k: int, max_residual: float) -> tuple[
 FOOTPRINT_TALL_FRACTION = 0.5
 """Wall cells rise from below this fraction of the main cluster's height to above it; roof cells hold
 only points above it (containers, huts and cars stay below; a crane jib has no wall cells)."""
-FOOTPRINT_WALL_FILL = 0.30
+FOOTPRINT_WALL_FILL = 0.25
 """A wall cell has points in at least this fraction of its height bins: a scaffold's open tubes and a
-crane mast's lattice have far fewer (zoo tuning site 7: building wall cells median 0.46, 10th percentile
-0.31; scaffold cells median 0.29)."""
+crane mast's lattice have fewer (zoo tuning site 7: building wall cells median 0.46, 10th percentile 0.31;
+scaffold cells median 0.29, its ledgers, guard rails and toe boards at every lift). 0.30 dropped 4 % of the
+scaffold on site 7 but cost the U-shaped tuning site 13 % recall, so it stays."""
 ROOF_LEVEL_MARGIN = 0.05
 """Roof cells whose lowest point lies more than this fraction of the building height above the roof level
 (the median lowest point of the roof cells) are a step up; zoo tuning site 7: building roof cells at
