@@ -17,6 +17,12 @@ of the main cluster's height, closed and hole-filled (a textureless roof has poi
 parapet), small components dropped (a crane mast). Every clustered point over that footprint is kept
 (facade pieces of other clusters come back), every point beside it is dropped (low clutter). On the
 zoo tuning sites 0 and 1 the main cluster held 7.6 % / 3.3 % container points and 3 % ground.
+A scaffold rises over the parapet: its top made a fringe of "roof" cells outside the walls that the
+closing joined to the footprint, so a roof cell stands at the roof level or on a step up at least
+``ROOF_STEP_MIN_WIDTH`` of the height wide (``roof_cells``). What is left of a scaffold (tuning site 7:
+about 10 % of the kept points) are its lower lifts, whose ledgers, rails and toe boards fill a column
+as densely as a wall with windows; neither the points behind a vertical layer, nor its thickness,
+local eigenvalue shape or see-through votes in the depth maps told them apart on the tuning sites.
 """
 
 from __future__ import annotations
