@@ -34,7 +34,7 @@ def _plane_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cells: int = 2,
-                    min_component: float = 0.05, base_percentile: float = 0.5, foot_percentile: float = 10.0
+                    min_component: float = 0.05, base_percentile: float = 0.5, foot_percentile: float = 2.0
                     ) -> tuple[np.ndarray, np.ndarray, dict]:
     """(vertices [V,3], faces [F,3], info) of the 2.5D prism model of a building cloud.
 
@@ -43,10 +43,12 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
     dropped (stray points beside the building). The prisms stand on the walls' foot: the
     ``foot_percentile`` over the footprint's outer cells of their lowest point (the ``base_percentile``
     of all heights when no outer cell has points). The lowest points overall are ground and noise the
-    cluster kept, and a base below the ground paints the ground in front of the walls as building
-    (zoo tuning 0 / 1 / 6 / 7, M0 IoU: 0.822 / 0.689 / 0.766 / 0.718 on the 0.5th percentile of all
-    heights; on the outer cells' lowest points 0.847 / 0.704 / 0.774 / 0.728 at the 5th percentile,
-    0.838 / 0.708 / 0.779 / 0.734 at the 10th, 0.810 / 0.706 / 0.775 / 0.733 at the 20th, 0.632 at the 50th).
+    cluster kept, and a base below the ground paints the ground in front of the walls as building; a
+    base too high cuts the walls' foot off M0, and so off M3 (zoo tuning 0 / 1 / 6 / 7; old rule, the
+    0.5th percentile of all heights: M0 0.822 / 0.689 / 0.766 / 0.718, M3 0.872 / 0.764 / 0.815 / 0.825;
+    outer cells, 2nd percentile: M0 0.845 / 0.701 / 0.768 / 0.723, M3 0.872 / 0.779 / 0.815 / 0.825;
+    5th: M0 0.847 / 0.704 / 0.774 / 0.728, M3 0.871 / 0.783 / 0.815 / 0.826 (seed 0 at M1's 0.871);
+    10th: M0 0.838 / 0.708 / 0.779 / 0.734 but M3 on seed 0 0.851, below M1).
     """
     from scipy import ndimage
 
