@@ -235,14 +235,15 @@ def test_subpixel_checks_name_each_check_that_fired():
     from bim_align.align.confidence import subpixel_checks
     from bim_align.align.config import VerifyConfig
 
-    cfg = VerifyConfig(max_occluded=0.1, min_mask_iou=0.6, max_refine_shift_px=1.0, max_refine_scale_change=0.002)
-    clean = {"occluded": 0.02, "mask_iou_median": 0.9, "refine_shift_px": 0.3, "refine_scale_change": 0.0005}
+    cfg = VerifyConfig(max_occluded=0.1, min_mask_iou=0.6, max_refine_shift=0.002, max_refine_scale_change=0.002)
+    clean = {"occluded": 0.02, "mask_iou_median": 0.9, "refine_shift": 0.001, "refine_shift_px": 0.4,
+             "refine_scale_change": 0.0005}
     assert subpixel_checks(clean, cfg) == ([], [])
     assert subpixel_checks({}, cfg) == ([], [])  # nothing measured: nothing to say
     names, reasons = subpixel_checks({**clean, "refine_scale_change": -0.004}, cfg)
     assert names == ["refine_scale"] and "-0.40%" in reasons[0]
-    names, reasons = subpixel_checks({"occluded": 0.3, "mask_iou_median": 0.4, "refine_shift_px": 2.0,
-                                      "refine_scale_change": 0.01}, cfg)
+    names, reasons = subpixel_checks({"occluded": 0.3, "mask_iou_median": 0.4, "refine_shift": 0.005,
+                                      "refine_shift_px": 2.0, "refine_scale_change": 0.01}, cfg)
     assert names == ["occluded", "mask_iou", "refine_shift", "refine_scale"] and len(reasons) == 4
 
 
@@ -290,3 +291,7 @@ def test_a_fine_result_the_evidence_does_not_back_below_a_pixel_is_low_with_its_
     conf = _fine_confidence(stage_run, T, T, _views(0.3))
     assert conf["level"] == "low" and conf["fired"] == ["mask_iou"], conf
     assert any("priors/masks" in r for r in conf["reasons"])
+    # the fine stage turned its start by a degree (0.9 px here): nothing vouches for either pose
+    conf = _fine_confidence(stage_run, turned(T, 1.0, c.ground[:3], ctr), T, _views(0.92))
+    assert conf["level"] == "low" and conf["fired"] == ["refine_shift"], conf["subpixel"]
+    assert conf["subpixel"]["facts"]["refine_shift_px"] > 0.5 and any("px" in r for r in conf["reasons"])

@@ -5,6 +5,11 @@ materially different pose, and whether a known BIM up axis lands on the as-built
 ``{"level": "high" | "low", "score", "margin", "reasons", "terms"}``. The level is low when any check
 fails; ``reasons`` says which, in words a site engineer can act on (and, when high, what held).
 The thresholds live in ``VerifyConfig`` and were calibrated on generator seeds below 1000.
+
+The verification works at 80 pixels across: it catches a wrong pose, not a biased sub-pixel one. The final
+(fine) stage therefore also gets ``subpixel_checks`` on ``trust_facts``: clutter in front of the BIM, the
+refined masks' agreement with it (``priors/summary.json``), and how far (in the photos) and how much (in
+scale) the fine stage moved its ICP-polished start. Each record lists the checks that fired (``fired``).
 """
 
 from __future__ import annotations
@@ -124,6 +129,8 @@ def trust_facts(run: RunFolder, T: np.ndarray, start: np.ndarray, terms: Mapping
         cams = list(read_sparse_model(run.sfm_dir).cameras.values())
         if len(A) >= 10 and cams:
             facts["refine_shift_px"] = pose_shift_px(start, T, A, cams)
+            diag = float(np.mean([np.hypot(c.width, c.height) for c in cams]))
+            facts["refine_shift"] = facts["refine_shift_px"] / diag
     s_start = float(np.cbrt(np.linalg.det(np.asarray(start, np.float64)[:3, :3])))
     facts["refine_scale_change"] = float(np.cbrt(np.linalg.det(np.asarray(T, np.float64)[:3, :3])) / s_start - 1.0)
     return facts
@@ -145,12 +152,14 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
         names.append("mask_iou")
         reasons.append(f"the building masks agree with the aligned BIM's silhouette only at median IoU {iou:.2f} "
                        f"(at least {cfg.min_mask_iou:g} expected): check the masks under priors/masks")
-    shift = facts.get("refine_shift_px", float("nan"))
-    if np.isfinite(shift) and shift > cfg.max_refine_shift_px:
+    shift = facts.get("refine_shift", float("nan"))
+    if np.isfinite(shift) and shift > cfg.max_refine_shift:
         names.append("refine_shift")
-        reasons.append(f"the fine stage moved the geometrically polished coarse result by {shift:.2f} px (at most "
-                       f"{cfg.max_refine_shift_px:g} px expected): the photometric and the geometric evidence "
-                       "disagree below a pixel")
+        px = facts.get("refine_shift_px", float("nan"))
+        reasons.append(f"the fine stage moved the geometrically polished coarse result by {px:.2f} px "
+                       f"({1000 * shift:.2f} per mille of the photos' diagonal; at most {1000 * cfg.max_refine_shift:.2f} "
+                       "expected): the photos and the building cloud's geometry disagree below a pixel, so nothing "
+                       "vouches for a sub-pixel result; check the overlays")
     ds = facts.get("refine_scale_change", float("nan"))
     if np.isfinite(ds) and abs(ds) > cfg.max_refine_scale_change:
         names.append("refine_scale")

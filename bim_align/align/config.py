@@ -60,10 +60,14 @@ class VerifyConfig(StageConfig):
     min_mask_iou: float = Field(0.5, ge=0, le=1)
     """Sub-pixel trust: low when the refined masks' median M0/M1 IoU (``priors/summary.json``) is below this
     (tuning runs: 0.73-0.96; below one half the masks the fine stage fitted are mostly not the BIM)."""
-    max_refine_shift_px: float = Field(2.0, gt=0)
+    max_refine_shift: float = Field(0.00125, gt=0, le=0.1)
     """Sub-pixel trust: low when the fine stage moved its start (the ICP-polished coarse result) by more than
-    this many pixels in the photos: it left the basin the geometry supports (tuning runs: 0.44-0.72 px,
-    good and bad results alike)."""
+    this fraction of the photos' diagonal (0.5 px at 320x240). The two are estimates from different evidence
+    (the photos, the building cloud's geometry); where they disagree by more than half a pixel nothing vouches
+    for either at the manual baseline's 0.1-0.2 px. Tuning runs (zoo seeds 0, 1, 2, 7, 9; 320x240): 0.56, 0.61 px
+    for the sub-pixel failures (fine 4.6x and 5.1x the manual baseline, zoo 0 and 9), 0.45 px for the good
+    zoo 1 (1.3x); 0.64 px on a base-generator demo run whose fine stage rightly corrected a clutter-biased ICP
+    scale (0.54x: a false low, the price of never vouching for an unbacked sub-pixel result)."""
     max_refine_scale_change: float = Field(0.015, gt=0)
     """Sub-pixel trust: low when the fine stage changed its start's scale by more than this fraction (tuning
     runs: up to 0.8 %, and a 0.76 % correction of a clutter-biased ICP scale gave the best result, 0.54x the
