@@ -19,6 +19,7 @@ from bim_align.configbase import StageConfig, error_lines
 from bim_align.errors import InputError
 from bim_align.evaluate import config as eval_cfg
 from bim_align.io import config as io_cfg
+from bim_align.paper_method import paper_overrides
 from bim_align.priors import config as priors_cfg
 from bim_align.progress import config as progress_cfg
 from bim_align.reconstruct import config as recon_cfg
@@ -94,6 +95,8 @@ def preset(name: str) -> PipelineConfig:
     for table in _STAGE_PRESETS:
         data = _deep_merge(data, table.get(name, {}))
     if name == "paper":
+        # the paper's method wherever the code allows: every term beyond it at the paper's value
+        data = _deep_merge(data, paper_overrides())
         data["render_backend"] = "auto"
     return PipelineConfig.model_validate(data)
 

@@ -7,6 +7,7 @@ import pytest
 from bim_align import preset_table
 from bim_align.align import config as align_cfg
 from bim_align.config import PRESET_NAMES, preset
+from bim_align.paper_method import PAPER_TERMS
 
 
 def _row(md: str, path: str, section: str) -> list[str]:
@@ -49,3 +50,28 @@ def test_beyond_the_paper_rows_show_each_presets_value(path):
     for name, cell in zip(PRESET_NAMES, cells[1:4], strict=True):
         value = getattr(getattr(preset(name), section), field)
         assert cell == preset_table._cell(value), (name, path)
+
+
+@pytest.mark.parametrize("term", PAPER_TERMS, ids=lambda t: t.path)
+def test_the_paper_preset_is_the_papers_method(term):
+    """Every term beyond the paper is at the paper's value in the paper preset (issue 18 item 9)."""
+    section, field = term.path.split(".")
+    assert getattr(getattr(preset("paper"), section), field) == term.paper
+    assert term.effect and "{" not in term.effect, "every difference states its measured effect"
+
+
+def test_the_terms_beyond_the_paper_are_on_in_our_presets():
+    """A term listed as beyond the paper differs from the paper in quick or default (else it is no difference)."""
+    for term in PAPER_TERMS:
+        section, field = term.path.split(".")
+        ours = {repr(getattr(getattr(preset(n), section), field)) for n in ("quick", "default")}
+        assert ours != {repr(term.paper)}, term.path
+
+
+def test_the_readme_comparison_block_is_generated(tmp_path, monkeypatch):
+    text = preset_table.README_PATH.read_text()
+    assert preset_table.readme_text(text) == text, "README comparison out of date: python3 -m bim_align.preset_table --write"
+    stale = tmp_path / "README.md"
+    stale.write_text(text.replace("`coarse.icp_polish`", "`coarse.icp_polishing`", 1))
+    monkeypatch.setattr(preset_table, "README_PATH", stale)
+    assert preset_table.main(["--check"]) == 1
