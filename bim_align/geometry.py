@@ -223,3 +223,41 @@ def fit_sim3_cameras(cams_src: Mapping[str, PosedCamera], cams_dst: Mapping[str,
         if done:
             break
     return T
+
+
+def camera_up(rotations: np.ndarray) -> np.ndarray:
+    """Mean world direction of the cameras' image 'up' (-y axis; ``rotations`` [N,3,3] world -> camera);
+    horizontal parts cancel around a site, but it leans with the cameras' pitch."""
+    up = -np.asarray(rotations, np.float64).reshape(-1, 3, 3)[:, 1, :].mean(0)
+    n = np.linalg.norm(up)
+    return up / n if n > 0 else np.array([0.0, 0.0, 1.0])
+
+
+def level_horizon_up(rotations: np.ndarray, min_spread: float = 0.05) -> np.ndarray | None:
+    """Gravity from level photos: every camera's image-right axis is horizontal, so up is the direction
+    most perpendicular to all of them. Unlike the mean image-up it does not lean with the cameras' pitch
+    when they do not surround the building (a facade survey); None when the image-right axes do not
+    spread over enough yaw to fix it. The sign is not fixed."""
+    X = np.asarray(rotations, np.float64).reshape(-1, 3, 3)[:, 0, :]
+    w, V = np.linalg.eigh(X.T @ X / len(X))
+    if w[1] < min_spread or w[0] > 0.2 * w[1]:
+        return None
+    return V[:, 0]
+
+
+def camera_gravity(rotations: np.ndarray, min_consistency: float = 0.5) -> tuple[np.ndarray | None, str, float | None]:
+    """The cameras' gravity: (unit up or None, how it was found, the image-up consistency in [0, 1]).
+
+    Level horizons when the image-right axes spread, signed by the mean image-up; else the mean image-up
+    itself; None when the cameras' image-up directions do not agree (``min_consistency``)."""
+    R = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
+    if not len(R):
+        return None, "no cameras", None
+    consistency = float(np.linalg.norm(R[:, 1, :].mean(0)))
+    if consistency < min_consistency:
+        return None, "the cameras' image-up directions do not agree", consistency
+    mean_up = camera_up(R)
+    level = level_horizon_up(R)
+    if level is None:
+        return mean_up, "mean image-up", consistency
+    return (level if level @ mean_up > 0 else -level), "level horizons", consistency

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bim_align.geometry import look_at, median_spacing
-from bim_align.reconstruct.building import camera_up, find_ground_plane, gravity_up, segment_building
+from bim_align.geometry import camera_up, look_at, median_spacing
+from bim_align.reconstruct.building import find_ground_plane, gravity_up, segment_building
 from bim_align.reconstruct.config import BuildingConfig
 
 SP = 0.1
@@ -77,7 +77,7 @@ def test_level_ground_found_from_a_pitched_one_sided_facade_survey():
     box = _box(np.array([-3.0, -3.0, 0.1]), np.array([3.0, 3.0, 6.0]))
     P = np.concatenate([ground, box]) + rng.normal(0, 0.005, (len(ground) + len(box), 3))
     centers, rots = _orbit(n=8, radius=18.0, height=12.0, arc=np.radians(60))
-    mean_up = camera_up(centers, rots)
+    mean_up = camera_up(rots)
     assert np.degrees(np.arccos(mean_up @ [0, 0, 1])) > 15.0  # the mean image-up would reject the ground
     seg = segment_building(P, np.full((len(P), 3), 128, np.uint8), centers, rots, BuildingConfig(smooth_neighbors=0))
     assert seg.ground_plane is not None, seg.info

@@ -18,10 +18,10 @@ import torch
 from bim_align.artifacts import ReconstructionArtifact
 from bim_align.cameras import Camera
 from bim_align.errors import InputError, StageError
-from bim_align.geometry import fit_sim3_cameras, look_at, median_spacing, transform_points
+from bim_align.geometry import camera_up, fit_sim3_cameras, look_at, median_spacing, transform_points
 from bim_align.io.colmap import read_sparse_model
 from bim_align.io.images import scan_survey
-from bim_align.reconstruct.building import camera_up, segment_building
+from bim_align.reconstruct.building import segment_building
 from bim_align.reconstruct.config import BuildingConfig, DenseConfig, SfmConfig
 from bim_align.reconstruct.dense import depth_to_sfm_resolution, read_ply_points, run_dense
 from bim_align.reconstruct.mvs import _box, _sample_depth
@@ -192,8 +192,8 @@ def test_segment_building_precision_recall_and_ground_plane():
 
 
 def test_camera_up_and_spacing():
-    _, _, centers, rots, q, _ = _synthetic_site(np.random.default_rng(2))
-    up = camera_up(centers, rots)
+    _, _, _, rots, q, _ = _synthetic_site(np.random.default_rng(2))
+    up = camera_up(rots)
     assert up @ (q @ np.array([0, 0, 1.0])) > 0.99  # horizontal parts cancel around the orbit
     g = np.mgrid[0:10, 0:10, 0:1].reshape(3, -1).T * 0.25
     assert median_spacing(g.astype(float)) == pytest.approx(0.25)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from bim_align.align.sampling import face_areas_normals, sample_surface
+from bim_align.geometry import camera_gravity
 from bim_align.io.bim import axis_vector, normalize_axis
 
 AXES = ("x", "y", "z")
@@ -177,38 +178,17 @@ def _sign_cues(V: np.ndarray, faces: np.ndarray, areas: np.ndarray, normals: np.
     return cues
 
 
-def _level_horizon_up(R: np.ndarray, min_spread: float = 0.05) -> np.ndarray | None:
-    """Gravity from level photos: every camera's image-right axis is horizontal, so up is the direction
-    most perpendicular to all of them. Unlike the mean image-up it does not lean with the cameras' pitch
-    when they do not surround the building (a facade survey); None when the image-right axes do not
-    spread over enough yaw to fix it."""
-    X = R[:, 0, :]
-    w, V = np.linalg.eigh(X.T @ X / len(X))
-    if w[1] < min_spread or w[0] > 0.2 * w[1]:
-        return None
-    return V[:, 0]
-
-
 def asbuilt_up(rotations: np.ndarray, ground_plane: list[float] | np.ndarray | None,
                max_disagreement_deg: float = 15.0, min_camera_consistency: float = 0.5) -> AsBuiltUp:
     """The reconstruction's up from the ground plane (a, b, c, d; normal towards the cameras) and the
     cameras (``rotations`` [N,3,3] world -> camera). Prefers the ground normal when the two agree."""
-    from bim_align.reconstruct.building import camera_up
-
     ground = None
     if ground_plane is not None:
         n = np.asarray(ground_plane, np.float64)[:3]
         if np.linalg.norm(n) > 0:
             ground = n / np.linalg.norm(n)
-    cams = consistency = None
     R = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
-    if len(R):
-        consistency = float(np.linalg.norm(R[:, 1, :].mean(0)))
-        if consistency >= min_camera_consistency:
-            cams = camera_up(np.zeros((len(R), 3)), R)
-            level = _level_horizon_up(R)
-            if level is not None:
-                cams = level if level @ cams > 0 else -level
+    cams, _, consistency = camera_gravity(R, min_camera_consistency)
     if ground is not None and cams is not None:
         angle = float(np.degrees(np.arccos(np.clip(ground @ cams, -1.0, 1.0))))
         agree = angle <= max_disagreement_deg

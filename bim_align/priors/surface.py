@@ -21,9 +21,9 @@ import numpy as np
 
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
+from bim_align.geometry import camera_up
 from bim_align.priors.masks import MeshMaskRenderer
 from bim_align.priors.segmentation import building_spacing, fit_camera
-from bim_align.reconstruct.building import camera_up
 
 
 def _plane_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -167,7 +167,7 @@ class SurfaceSegmenter:
             if not cameras:
                 raise InputError("the surface segmenter needs the SfM cameras (for the up direction)")
             cams = list(cameras.values())
-            up = camera_up(np.array([c.center for c in cams]), np.array([c.R for c in cams]))
+            up = camera_up(np.array([c.R for c in cams]))
         self.spacing = building_spacing(pts)
         V, F, self.info = footprint_model(pts, up, cell_factor * self.spacing, closing_cells)
         self.renderer = MeshMaskRenderer(V, F)

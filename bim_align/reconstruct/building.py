@@ -35,29 +35,20 @@ import numpy as np
 
 from bim_align.artifacts import BuildingCloudArtifact, DenseCloudArtifact, ReconstructionArtifact
 from bim_align.errors import InputError, StageError
-from bim_align.geometry import median_spacing
+from bim_align.geometry import camera_gravity, camera_up, median_spacing
 from bim_align.io.colmap import read_sparse_model
 from bim_align.reconstruct.config import BuildingConfig
 from bim_align.reconstruct.dense import read_ply_points, write_ply
 from bim_align.run_folder import RunFolder, atomic_file
 
 
-def camera_up(centers: np.ndarray, rotations: np.ndarray) -> np.ndarray:
-    """Mean world direction of the cameras' image 'up' (-y axis); horizontal parts cancel around a site."""
-    up = -rotations[:, 1, :].mean(0)
-    n = np.linalg.norm(up)
-    return up / n if n > 0 else np.array([0.0, 0.0, 1.0])
-
-
 def gravity_up(centers: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, str]:
-    """(unit up in the SfM frame, how it was found): the cameras' gravity from ``align.up_axis``
-    (level horizons; the mean image-up when the image-right axes do not spread), else the mean image-up."""
-    from bim_align.align.up_axis import asbuilt_up
-
-    est = asbuilt_up(np.asarray(rotations, np.float64), None)
-    if est.cameras is not None:
-        return np.asarray(est.cameras, np.float64), "cameras' gravity (level horizons)"
-    return camera_up(centers, rotations), f"mean image-up ({est.source})"
+    """(unit up in the SfM frame, how it was found): the cameras' gravity (``geometry.camera_gravity``:
+    level horizons, else the mean image-up), the mean image-up when even that is inconsistent."""
+    up, method, _ = camera_gravity(rotations)
+    if up is not None:
+        return up, f"cameras' gravity ({method})"
+    return camera_up(rotations), f"mean image-up ({method})"
 
 
 def _ground_verdict(cams_above: float, tilt: float, scene_above: float, max_tilt: float) -> str | None:
