@@ -125,3 +125,30 @@ def test_the_projected_cloud_entry_builds_the_segmenter_and_its_token_follows_it
     assert segmenter_cache_token(seg, closer) != token
     other = dataclasses.replace(x, cfg=x.cfg.model_copy(update={"surface_cell_factor": 3.0}))
     assert segmenter_cache_token(seg, other) == token  # the surface M0's setting is not the projected cloud's
+
+
+def test_the_config_names_a_registered_segmenter_and_the_m0_stage_uses_it(half, scene, tmp_path):
+    from bim_align.artifacts import BuildingCloudArtifact, DenseCloudArtifact, ReconstructionArtifact
+    from bim_align.config import resolve_config
+    from bim_align.io.images import scan_survey
+    from bim_align.priors.masks import read_mask
+    from bim_align.priors.stage import run_m0_and_depth
+    from bim_align.run_folder import RunFolder
+
+    root = scene.root
+    cfg_file = tmp_path / "config.yaml"
+    cfg_file.write_text("priors:\n  segmenter: half\n  segmenter_options:\n    half:\n      side: right\n")
+    cfg = resolve_config("quick", cfg_file).priors
+    args = (scan_survey(root / "images", root), ReconstructionArtifact(run_dir=str(root)),
+            DenseCloudArtifact(run_dir=str(root), depth_dir="dense/depth"), BuildingCloudArtifact(run_dir=str(root)))
+    pri = run_m0_and_depth(*args, cfg, RunFolder(root))
+    assert pri.segmenter == "half:right" and pri.summary["computed"]["M0"] == len(scene.cameras)
+    for n in scene.cameras:
+        m = read_mask(root / "priors" / "masks" / "M0" / f"{Path(n).stem}.png")
+        w = m.shape[1] // 2
+        assert m[:, w:].all() and not m[:, :w].any()
+    assert run_m0_and_depth(*args, cfg, RunFolder(root)).summary["computed"]["M0"] == 0  # its cache token holds
+    left = cfg.model_copy(update={"segmenter_options": {"half": {"side": "left"}}})
+    assert run_m0_and_depth(*args, left, RunFolder(root)).summary["computed"]["M0"] == len(scene.cameras)
+    with pytest.raises(ValueError, match="'nosuch' is not a segmenter"):
+        PriorsConfig(segmenter="nosuch")

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field, PositiveFloat, PositiveInt
+from pydantic import Field, PositiveFloat, PositiveInt, field_validator
 
 from bim_align.configbase import StageConfig, UnitFloat
 
@@ -12,12 +12,15 @@ PAPER_BACKGROUND_PROMPTS = ["dirt", "bush", "tree", "car", "sky", "crane", "cont
 
 
 class PriorsConfig(StageConfig):
-    segmenter: Literal["auto", "onnx", "onnx_prompt", "projected_cloud", "surface", "synthetic_labels"] = "auto"
-    """M0 source: 'auto' = ONNX semantic model when configured, else the prompt model (background prompts)
-    when configured, else the no-weights 'surface': the building cloud's 2.5D footprint model ray cast into
-    the views, z-buffered against the dense depth (no MVS holes). 'projected_cloud': the building cloud's
-    points splatted into the views (holes where MVS found no points).
-    'synthetic_labels' is for tests/demo."""
+    segmenter: str = "auto"
+    """M0 source, by name in ``bim_align.priors.segmentation.SEGMENTERS``: 'onnx', 'onnx_prompt',
+    'projected_cloud', 'surface', 'synthetic_labels' or a registered one. 'auto' = ONNX semantic model when
+    configured, else the prompt model (background prompts) when configured, else the no-weights 'surface':
+    the building cloud's 2.5D footprint model ray cast into the views, z-buffered against the dense depth (no
+    MVS holes). 'projected_cloud': the building cloud's points splatted into the views (holes where MVS found
+    no points). 'synthetic_labels' is for tests/demo."""
+    segmenter_options: dict[str, dict[str, Any]] = {}
+    """Settings of segmenters that declare their own (``SegmenterEntry.options``), by segmenter name."""
     segmentation_model: str | None = None
     """Path to an ONNX semantic segmentation model."""
     segmentation_classes: str | None = None
@@ -103,6 +106,16 @@ class PriorsConfig(StageConfig):
     """RANSAC inlier threshold on inverse depth, relative to the median target inverse depth."""
     calibration_iterations: int = Field(200, ge=1)
     """RANSAC hypotheses per view (seeded)."""
+
+
+    @field_validator("segmenter")
+    @classmethod
+    def _registered(cls, v: str) -> str:
+        from bim_align.priors.segmentation import SEGMENTERS  # lazy: the registry's module is heavy
+
+        if v != "auto" and v not in SEGMENTERS:
+            raise ValueError(f"'{v}' is not a segmenter; use 'auto' or one of {sorted(SEGMENTERS)}")
+        return v
 
 
 PRESETS: dict[str, dict[str, dict]] = {"quick": {"priors": {}}, "default": {"priors": {}}, "paper": {"priors": {}}}
