@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 import bim_align
+import flows.survey  # imported here, not under capsys: Prefect's console handlers would keep the captured stream
 from bim_align import cli
 from bim_align.config import resolve_config
 from bim_align.logs import LOG_FILE_ENV, LOG_NAME, RunLogHandler, run_logging
@@ -266,7 +267,6 @@ def test_end_with_before_rerun_from_is_refused(tmp_path, capsys):
 def test_stage_options_reach_the_flow(tmp_path, monkeypatch, capsys):
     """--rerun-from / --end-with become the flow's rerun_from / stop_after; the display is installed while
     the flow runs (plain lines off a terminal) and removed after."""
-    import flows.survey
     from bim_align.console import PlainDisplay, StageDisplay, current_display
 
     seen = {}
