@@ -1,10 +1,7 @@
-# pre-commit install: `ruff check` on the staged Python files before each commit, with the ruff that
-# scripts/setup.sh installs (the dev extra), so the hook and .ci/run use the same version and rules.
+# pre-commit install: ruff lint and format before each commit, the same version CI runs (pyproject dev extra)
 repos:
-  - repo: local
+  - repo: https://github.com/astral-sh/ruff-pre-commit
+    rev: v0.17.7
     hooks:
-      - id: ruff-check
-        name: ruff check
-        entry: python3 -m ruff check --force-exclude
-        language: system
-        types_or: [python, pyi]
+      - id: ruff
+      - id: ruff-format

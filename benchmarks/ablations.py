@@ -39,8 +39,9 @@ def stats(e: np.ndarray | None) -> str:
     return f"{e.mean():.2f} | {np.median(e):.2f} | {np.percentile(e, 95):.2f}"
 
 
-def masks_m1_m3(views: list[TrainView], V: np.ndarray, F: np.ndarray, T: np.ndarray, beta: float
-                ) -> tuple[list[TrainView], list[TrainView]]:
+def masks_m1_m3(
+    views: list[TrainView], V: np.ndarray, F: np.ndarray, T: np.ndarray, beta: float
+) -> tuple[list[TrainView], list[TrainView]]:
     from bim_align.priors.instances import SuperpixelInstances
     from bim_align.priors.masks import refine_with_labels
 
@@ -100,7 +101,9 @@ def main() -> None:
             return None
         return np.concatenate(es)
 
-    print(f"\nTable 2: coarse stage, K views per step ({args.preset}, seeds {args.seeds}; px over all views)\n")
+    print(
+        f"\nTable 2: coarse stage, K views per step ({args.preset}, seeds {args.seeds}; px over all views)\n"
+    )
     print("| K | RMSE mean | RMSE median | RMSE p95 |\n|---|---|---|---|")
     for k in args.ks:
         print(f"| {k} | {stats(pooled(t2[k]))} |")

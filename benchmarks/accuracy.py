@@ -60,14 +60,25 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-ROW_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale",
-              "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)", "coarse": "Ours (coarse alignment)",
-              "fine": "Ours (fine alignment)", "manual": "Manual baseline (30 pairs, 2 cm noise)",
-              "oracle": "Oracle (ground truth in the SfM frame)",
-              "fitted": "Similarity fitted to the 2D correspondences (SfM cameras)"}
+ROW_TITLES = {
+    "init": "Ours (initial alignment)",
+    "icp": "ICP with scale",
+    "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)",
+    "coarse": "Ours (coarse alignment)",
+    "fine": "Ours (fine alignment)",
+    "manual": "Manual baseline (30 pairs, 2 cm noise)",
+    "oracle": "Oracle (ground truth in the SfM frame)",
+    "fitted": "Similarity fitted to the 2D correspondences (SfM cameras)",
+}
 ROWS = ("init", "icp", "coarse_3dgs", "coarse", "fine", "manual", "oracle", "fitted")
-STATS = (("rmse_px", "mean"), ("rmse_px", "median"), ("rmse_px", "p95"),
-         ("rmse_cm", "mean"), ("rmse_cm", "median"), ("rmse_cm", "p95"))
+STATS = (
+    ("rmse_px", "mean"),
+    ("rmse_px", "median"),
+    ("rmse_px", "p95"),
+    ("rmse_cm", "mean"),
+    ("rmse_cm", "median"),
+    ("rmse_cm", "p95"),
+)
 
 
 class Budget:
@@ -148,7 +159,9 @@ def baseline_transforms(survey: Any, sfm_dir: Path, seed: int) -> dict[str, np.n
         asb_world = np.array([p["asbuilt"] for p in pairs], dtype=np.float64)
         asb_sfm = asb_world @ sfm_from_world[:3, :3].T + sfm_from_world[:3, 3]
         out["manual"] = umeyama(bim, asb_sfm, with_scale=True)
-    out["fitted"] = fit_sim3_to_pixels(out["oracle"], model.cameras, survey.correspondences()["correspondences"])
+    out["fitted"] = fit_sim3_to_pixels(
+        out["oracle"], model.cameras, survey.correspondences()["correspondences"]
+    )
     return out
 
 
@@ -219,22 +232,29 @@ class BenchSite:
 def _base_site(seed: int) -> BenchSite:
     from bim_align.synthetic.generate import generate_survey
 
-    return BenchSite(f"base {seed}", f"seed{seed}", seed, "tuning",
-                     lambda d, c, p: generate_survey(d, seed, c, p))
+    return BenchSite(
+        f"base {seed}", f"seed{seed}", seed, "tuning", lambda d, c, p: generate_survey(d, seed, c, p)
+    )
 
 
 def _zoo_site(seed: int) -> BenchSite:
     from bim_align.synthetic.zoo import generate_zoo_survey, split_of, zoo_site
 
-    return BenchSite(f"zoo {seed} ({zoo_site(seed).kind})", f"zoo{seed}", seed, split_of(seed),
-                     lambda d, c, p: generate_zoo_survey(d, seed, c, p))
+    return BenchSite(
+        f"zoo {seed} ({zoo_site(seed).kind})",
+        f"zoo{seed}",
+        seed,
+        split_of(seed),
+        lambda d, c, p: generate_zoo_survey(d, seed, c, p),
+    )
 
 
 def _real_facade_site() -> BenchSite:
     from bim_align.synthetic.real_facade import build_real_facade_case
 
-    return BenchSite("real facade (herz-jesus-p8)", "real-facade", 0, "real",
-                     lambda d, c, p: build_real_facade_case(d))
+    return BenchSite(
+        "real facade (herz-jesus-p8)", "real-facade", 0, "real", lambda d, c, p: build_real_facade_case(d)
+    )
 
 
 def select_sites(args: argparse.Namespace) -> list[BenchSite]:
@@ -291,8 +311,15 @@ class SeedRun:
         self.site, self.args, self.timer, self.log = site, args, timer, log
         self.cfg = cfg = preset(args.preset)
         cfg.seed = site.seed
-        self.res: dict[str, Any] = {"metrics": {r: [] for r in ROWS}, "notes": [], "ablations": {}, "trials": [],
-                                    "site": site, "errors": {}, "confidence": None}
+        self.res: dict[str, Any] = {
+            "metrics": {r: [] for r in ROWS},
+            "notes": [],
+            "ablations": {},
+            "trials": [],
+            "site": site,
+            "errors": {},
+            "confidence": None,
+        }
         self.work = args.work / site.key
         sdir = self.work / "survey"
         if not (args.reuse and (sdir / "site.json").is_file()):
@@ -327,9 +354,12 @@ class SeedRun:
             art = getattr(arts, rec["type"]).model_validate(rec["artifact"])
         else:
             with self.run.stage(name):
-                art = self.timer(name, run_stage, name, self.slots, stage_cfg or self.cfg, self.run, **context)
-            (self.cache / f"{name}.json").write_text(json.dumps({"type": type(art).__name__,
-                                                                 "artifact": art.model_dump(mode="json")}))
+                art = self.timer(
+                    name, run_stage, name, self.slots, stage_cfg or self.cfg, self.run, **context
+                )
+            (self.cache / f"{name}.json").write_text(
+                json.dumps({"type": type(art).__name__, "artifact": art.model_dump(mode="json")})
+            )
         self.slots[stage(name).provides] = art
         return art
 
@@ -341,8 +371,11 @@ class SeedRun:
         self.staged("dense", device="cpu")
         self.staged("building")
         self.staged("load-bim", bim_paths=[str(self.survey.bim_path)])
-        self.res["sfm"] = {"registered": recon.registered, "total": recon.total,
-                           "reprojection_px": recon.mean_reprojection_error_px}
+        self.res["sfm"] = {
+            "registered": recon.registered,
+            "total": recon.total,
+            "reprojection_px": recon.mean_reprojection_error_px,
+        }
 
     def initial_and_icp(self) -> tuple[Any, Any]:
         """The initial alignment (with its pose errors) and ICP with scale, a peer from it."""
@@ -350,14 +383,16 @@ class SeedRun:
         res, label = self.res, self.site.label
         try:  # the truth in the SfM frame, for pose errors
             res["truth"] = baseline_transforms(self.survey, self.run.sfm_dir, self.site.seed)
-            res["errors"]["init"] = pose_errors(np.asarray(init.stages.get("init", init.bim_to_sfm)),
-                                                res["truth"]["oracle"])
+            res["errors"]["init"] = pose_errors(
+                np.asarray(init.stages.get("init", init.bim_to_sfm)), res["truth"]["oracle"]
+            )
         except Exception as e:  # too few registered cameras to relate the frames
             res["notes"].append(f"{label}: no pose errors ({type(e).__name__}: {e})")
         icp = None
         try:
-            icp = self.staged("icp", self.cfg.model_copy(update={"icp": self.cfg.icp.model_copy(
-                update={"enabled": True})}))
+            icp = self.staged(
+                "icp", self.cfg.model_copy(update={"icp": self.cfg.icp.model_copy(update={"enabled": True})})
+            )
         except Exception as e:  # the peer must not cost the rest of the table
             res["notes"].append(f"ICP row missing: {type(e).__name__}: {e}")
             traceback.print_exc()
@@ -374,13 +409,24 @@ class SeedRun:
             base_mats["icp"] = np.asarray(icp.stages["icp"])
         try:
             # evaluate_run adds the manual and oracle rows itself (ground truth beside the correspondences).
-            m = self.timer("evaluate", evaluate_matrices, self.base, self.work / "eval_baselines", base_mats,
-                           self.corr)
+            m = self.timer(
+                "evaluate", evaluate_matrices, self.base, self.work / "eval_baselines", base_mats, self.corr
+            )
             if "manual" not in m or "oracle" not in m:
-                extra = {k: v for k, v in baseline_transforms(self.survey, self.run.sfm_dir, self.site.seed).items()
-                         if k not in m}
-                m.update({k: v for k, v in evaluate_matrices(self.base, self.work / "eval_baselines2", extra,
-                                                             self.corr).items() if k in extra})
+                extra = {
+                    k: v
+                    for k, v in baseline_transforms(self.survey, self.run.sfm_dir, self.site.seed).items()
+                    if k not in m
+                }
+                m.update(
+                    {
+                        k: v
+                        for k, v in evaluate_matrices(
+                            self.base, self.work / "eval_baselines2", extra, self.corr
+                        ).items()
+                        if k in extra
+                    }
+                )
             for k in ("init", "icp", "manual", "oracle", "fitted"):
                 if k in m:
                     res["metrics"][k].append(m[k])
@@ -389,7 +435,9 @@ class SeedRun:
             return False
         return True
 
-    def trial(self, tag: str, coarse_cfg: Any, fine_cfg: Any | None, coarse_from: Any = None) -> dict[str, Any]:
+    def trial(
+        self, tag: str, coarse_cfg: Any, fine_cfg: Any | None, coarse_from: Any = None
+    ) -> dict[str, Any]:
         """One coarse (-> refined masks -> fine) trial in its own copy of the run folder.
 
         ``coarse_from``: a finished coarse AlignmentArtifact to start fine from (the mask ablation).
@@ -400,36 +448,53 @@ class SeedRun:
         keep = ("survey.json", "run.json", "sfm", "dense", "bim", "priors", "alignment.json")
         rdir = copy_run(self.base, self.work / tag, keep)
         rrun = RunFolder(rdir)
-        rslots = {k: rebase(v, rdir) for k, v in self.slots.items() if k in ("survey", "recon", "bim", "priors")}
-        tcfg = self.cfg.model_copy(update={"coarse": coarse_cfg or self.cfg.coarse, "fine": fine_cfg or self.cfg.fine})
+        rslots = {
+            k: rebase(v, rdir) for k, v in self.slots.items() if k in ("survey", "recon", "bim", "priors")
+        }
+        tcfg = self.cfg.model_copy(
+            update={"coarse": coarse_cfg or self.cfg.coarse, "fine": fine_cfg or self.cfg.fine}
+        )
         out: dict[str, Any] = {"tag": tag}
 
         def step(name: str, **context: Any) -> Any:
-            rslots[stage(name).provides] = art = self.timer(name, run_stage, name, rslots, tcfg, rrun, **context)
+            rslots[stage(name).provides] = art = self.timer(
+                name, run_stage, name, rslots, tcfg, rrun, **context
+            )
             return art
 
         rslots["alignment"] = rebase(self.slots["alignment"] if coarse_from is None else coarse_from, rdir)
         (rdir / "alignment.json").write_text(rslots["alignment"].model_dump_json())
-        out["coarse_align"] = step("coarse-alignment", device="cpu") if coarse_from is None else rslots["alignment"]
+        out["coarse_align"] = (
+            step("coarse-alignment", device="cpu") if coarse_from is None else rslots["alignment"]
+        )
         if fine_cfg is not None:
             step("refined-masks")
             step("fine-alignment", device="cpu")
         out["final_align"] = rslots["alignment"]
-        out["metrics"] = {k: v.model_dump() for k, v in step("metrics", correspondences=self.corr).stages.items()}
+        out["metrics"] = {
+            k: v.model_dump() for k, v in step("metrics", correspondences=self.corr).stages.items()
+        }
         return out
 
     def paired_trials(self, budget: Budget) -> None:
         """``--repeats`` paired coarse -> refined masks -> fine trials (coarse and fine seeded 0..R-1)."""
         res, label, timer = self.res, self.site.label, self.timer
         for r in range(self.args.repeats):
-            if not budget.allows(timer.last("coarse-alignment", 120) + timer.last("refined-masks", 20)
-                                 + timer.last("fine-alignment", 120) + 10):
+            if not budget.allows(
+                timer.last("coarse-alignment", 120)
+                + timer.last("refined-masks", 20)
+                + timer.last("fine-alignment", 120)
+                + 10
+            ):
                 res["notes"].append(f"{label}: repeats {r}..{self.args.repeats - 1} skipped (time budget)")
                 break
             self.log(f"{label}: trial {r + 1}/{self.args.repeats} (coarse seed {r})")
             try:
-                t = self.trial(f"trial{r}", self.cfg.coarse.model_copy(update={"seed": r}),
-                               self.cfg.fine.model_copy(update={"seed": r}))
+                t = self.trial(
+                    f"trial{r}",
+                    self.cfg.coarse.model_copy(update={"seed": r}),
+                    self.cfg.fine.model_copy(update={"seed": r}),
+                )
             except Exception as e:  # a diverged trial is a result too (the paper's K = 5 'N/A')
                 res["notes"].append(f"{label} trial {r} failed: {type(e).__name__}: {e}")
                 traceback.print_exc()
@@ -458,19 +523,28 @@ class SeedRun:
         from bim_align.pipeline import run_stage
         from bim_align.run_folder import RunFolder
 
-        fine_runs = [(stage_value(m, "rmse_px", "mean"), i) for i, m in enumerate(self.res["metrics"]["fine"])]
+        fine_runs = [
+            (stage_value(m, "rmse_px", "mean"), i) for i, m in enumerate(self.res["metrics"]["fine"])
+        ]
         fine_runs = [f for f in fine_runs if f[0] is not None]
         if not fine_runs:
             return
         best = min(fine_runs)[1]
         best_dir = self.work / self.res["trials"][best]
-        self.timer("report", run_stage, "report", {"alignment": self.res["final_aligns"][best]}, self.cfg,
-                   RunFolder(best_dir))
+        self.timer(
+            "report",
+            run_stage,
+            "report",
+            {"alignment": self.res["final_aligns"][best]},
+            self.cfg,
+            RunFolder(best_dir),
+        )
         self.res["notes"].append(f"{self.site.label}: report of the best trial: {best_dir / 'report.html'}")
 
 
-def run_seed(site: BenchSite, args: argparse.Namespace, budget: Budget, timer: Timer, log: Callable[[str], None]
-             ) -> dict[str, Any]:
+def run_seed(
+    site: BenchSite, args: argparse.Namespace, budget: Budget, timer: Timer, log: Callable[[str], None]
+) -> dict[str, Any]:
     """Everything for one survey; returns {'metrics': {row: [per-trial stage metrics]}, 'ablations', 'notes'}."""
     import torch
 
@@ -491,15 +565,26 @@ def run_seed(site: BenchSite, args: argparse.Namespace, budget: Budget, timer: T
     return s.res
 
 
-def ablations(args: argparse.Namespace, cfg: Any, base: Path, work: Path, trial: Callable[..., dict[str, Any]],
-              res: dict[str, Any], budget: Budget, timer: Timer, log: Callable[[str], None]) -> dict[str, Any]:
+def ablations(
+    args: argparse.Namespace,
+    cfg: Any,
+    base: Path,
+    work: Path,
+    trial: Callable[..., dict[str, Any]],
+    res: dict[str, Any],
+    budget: Budget,
+    timer: Timer,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
     """Table 2 (K views per coarse step) and Table 3 (M1 vs M3 in fine, from the best coarse trial)."""
     out: dict[str, Any] = {"K": {}, "masks": {}, "notes": []}
     if (ROOT / "benchmarks" / "ablations.py").is_file():
         # That script runs Tables 2 and 3 from ground-truth cameras and offers no callable API;
         # here they run on this pipeline's own SfM, initial alignment and priors.
-        out["notes"].append("Tables 2 and 3 here use the full pipeline; benchmarks/ablations.py runs them "
-                            "from ground-truth cameras")
+        out["notes"].append(
+            "Tables 2 and 3 here use the full pipeline; benchmarks/ablations.py runs them "
+            "from ground-truth cameras"
+        )
     k_default = cfg.coarse.views_per_step
     ks = sorted({max(1, k_default // 4), max(1, k_default // 2), k_default})
     reps = max(1, min(args.ablation_repeats, args.repeats))
@@ -514,7 +599,9 @@ def ablations(args: argparse.Namespace, cfg: Any, base: Path, work: Path, trial:
                 break
             log(f"ablation: K={K} repeat {r}")
             try:
-                t = trial(f"abl_K{K}_r{r}", cfg.coarse.model_copy(update={"views_per_step": K, "seed": r}), None)
+                t = trial(
+                    f"abl_K{K}_r{r}", cfg.coarse.model_copy(update={"views_per_step": K, "seed": r}), None
+                )
                 if "coarse" in t["metrics"]:
                     out["K"][K].append(t["metrics"]["coarse"])
             except Exception as e:
@@ -536,8 +623,12 @@ def ablations(args: argparse.Namespace, cfg: Any, base: Path, work: Path, trial:
                     break
                 log(f"ablation: fine with {mask} from {best_tag}, repeat {r}")
                 try:
-                    t = trial(f"abl_{mask}_r{r}", None, cfg.fine.model_copy(update={"mask": mask, "seed": r}),
-                              coarse_from=best_align)
+                    t = trial(
+                        f"abl_{mask}_r{r}",
+                        None,
+                        cfg.fine.model_copy(update={"mask": mask, "seed": r}),
+                        coarse_from=best_align,
+                    )
                     if "fine" in t["metrics"]:
                         out["masks"][mask].append(t["metrics"]["fine"])
                 except Exception as e:
@@ -558,8 +649,10 @@ def fmt(vals: list[float], with_std: bool) -> str:
 
 
 def table1(rows: dict[str, list[dict[str, Any]]], title: str) -> str:
-    head = ("| Method | 2D RMSE mean (px) | 2D med | 2D p95 | 3D RMSE mean (cm) | 3D med | 3D p95 | trials |\n"
-            "|---|---|---|---|---|---|---|---|")
+    head = (
+        "| Method | 2D RMSE mean (px) | 2D med | 2D p95 | 3D RMSE mean (cm) | 3D med | 3D p95 | trials |\n"
+        "|---|---|---|---|---|---|---|---|"
+    )
     lines = [f"**{title}**", "", head]
     for r in ROWS:
         ms = rows.get(r, [])
@@ -574,10 +667,17 @@ def table1(rows: dict[str, list[dict[str, Any]]], title: str) -> str:
 
 
 def table_px(rows: dict[Any, list[dict[str, Any]]], label: str, title: str) -> str:
-    lines = [f"**{title}**", "", f"| {label} | 2D RMSE mean (px) | 2D med | 2D p95 | runs |", "|---|---|---|---|---|"]
+    lines = [
+        f"**{title}**",
+        "",
+        f"| {label} | 2D RMSE mean (px) | 2D med | 2D p95 | runs |",
+        "|---|---|---|---|---|",
+    ]
     for k, ms in rows.items():
-        cells = [fmt([v for v in (stage_value(m, "rmse_px", s) for m in ms) if v is not None], True)
-                 for s in ("mean", "median", "p95")]
+        cells = [
+            fmt([v for v in (stage_value(m, "rmse_px", s) for m in ms) if v is not None], True)
+            for s in ("mean", "median", "p95")
+        ]
         lines.append(f"| {k} | " + " | ".join(cells) + f" | {len(ms)} |")
     return "\n".join(lines)
 
@@ -595,15 +695,21 @@ def _num(v: float | None, fmt: str = "{:.2f}") -> str:
 
 def site_table(per_site: dict[str, dict[str, Any]]) -> str:
     """One row per site: pose errors of init/coarse/fine, fine vs manual 2D RMSE, confidence."""
-    head = ("| site | split | SfM | init rot (deg) | init scale (%) | coarse rot / scale | fine rot / scale | "
-            "fine 2D (px) | manual (px) | fine / manual | fitted (px) | fine / fitted | confidence |\n"
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    head = (
+        "| site | split | SfM | init rot (deg) | init scale (%) | coarse rot / scale | fine rot / scale | "
+        "fine 2D (px) | manual (px) | fine / manual | fitted (px) | fine / fitted | confidence |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    )
     lines = ["**Per site**", "", head]
     for r in per_site.values():
         e, sfm, site = r.get("errors", {}), r.get("sfm", {}), r["site"]
         fine = [v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["fine"]) if v is not None]
-        man = [v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["manual"]) if v is not None]
-        fit = [v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["fitted"]) if v is not None]
+        man = [
+            v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["manual"]) if v is not None
+        ]
+        fit = [
+            v for v in (stage_value(m, "rmse_px", "mean") for m in r["metrics"]["fitted"]) if v is not None
+        ]
         f, m = (float(np.mean(fine)) if fine else None), (float(np.mean(man)) if man else None)
         ft = float(np.mean(fit)) if fit else None
         ratio = f / m if f is not None and m else None
@@ -612,45 +718,83 @@ def site_table(per_site: dict[str, dict[str, Any]]) -> str:
         level = conf.get("level", "not written")
         if conf.get("score") is not None:
             level += f" ({conf['score']:.2f})" if isinstance(conf["score"], (int, float)) else ""
+
         def pair(k: str, e: dict = e) -> str:
             return f"{_num(e[k]['rot_deg'])} / {_num(e[k]['scale_pct'], '{:+.1f}')}" if k in e else "N/A"
 
-        lines.append(f"| {site.label} | {site.split} | {sfm.get('registered')}/{sfm.get('total')} | "
-                     f"{_num(e.get('init', {}).get('rot_deg'))} | {_num(e.get('init', {}).get('scale_pct'), '{:+.1f}')} | "
-                     f"{pair('coarse')} | {pair('fine')} | {_num(f)} | {_num(m)} | {_num(ratio)} | {_num(ft)} | "
-                     f"{_num(ratio_fit)} | {level} |")
+        lines.append(
+            f"| {site.label} | {site.split} | {sfm.get('registered')}/{sfm.get('total')} | "
+            f"{_num(e.get('init', {}).get('rot_deg'))} | {_num(e.get('init', {}).get('scale_pct'), '{:+.1f}')} | "
+            f"{pair('coarse')} | {pair('fine')} | {_num(f)} | {_num(m)} | {_num(ratio)} | {_num(ft)} | "
+            f"{_num(ratio_fit)} | {level} |"
+        )
     return "\n".join(lines)
 
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, nargs="+", default=None,
-                    help="base-generator sites (default 0; one seed with 5 trials and the ablations fits 45 min "
-                         "on 2 cores)")
+    ap.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="base-generator sites (default 0; one seed with 5 trials and the ablations fits 45 min "
+        "on 2 cores)",
+    )
     ap.add_argument("--zoo-seeds", type=int, nargs="+", default=None, help="site-zoo sites")
-    ap.add_argument("--split", choices=("tuning", "validation"), default=None,
-                    help="validation: zoo seeds 1000-1011 (never tune on them); tuning: zoo 0-11 and base 0-4")
+    ap.add_argument(
+        "--split",
+        choices=("tuning", "validation"),
+        default=None,
+        help="validation: zoo seeds 1000-1011 (never tune on them); tuning: zoo 0-11 and base 0-4",
+    )
     ap.add_argument("--case", choices=("real-facade",), default=None, help="add the real-photo facade case")
-    ap.add_argument("--declare-bim", action="store_true",
-                    help="give the pipeline the BIM's true units and up axis (bim.units, bim.up_axis)")
-    ap.add_argument("--repeats", type=int, default=None,
-                    help="paired coarse->fine trials per site (paper: 5; default 5, 1 with a split or case)")
+    ap.add_argument(
+        "--declare-bim",
+        action="store_true",
+        help="give the pipeline the BIM's true units and up axis (bim.units, bim.up_axis)",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="paired coarse->fine trials per site (paper: 5; default 5, 1 with a split or case)",
+    )
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--work", type=Path, default=Path("/tmp/bim_accuracy"))
-    ap.add_argument("--budget-min", type=float, default=45.0, help="wall-clock budget; later trials are skipped")
-    ap.add_argument("--ablations", dest="ablations", action="store_true", default=None,
-                    help="Tables 2 and 3 on the first site (default on, off with a split or case)")
+    ap.add_argument(
+        "--budget-min", type=float, default=45.0, help="wall-clock budget; later trials are skipped"
+    )
+    ap.add_argument(
+        "--ablations",
+        dest="ablations",
+        action="store_true",
+        default=None,
+        help="Tables 2 and 3 on the first site (default on, off with a split or case)",
+    )
     ap.add_argument("--no-ablations", dest="ablations", action="store_false")
     ap.add_argument("--ablation-repeats", type=int, default=2)
-    ap.add_argument("--no-report", dest="report", action="store_false",
-                    help="skip the report (overlays, Figure 2) of each seed's best trial")
+    ap.add_argument(
+        "--no-report",
+        dest="report",
+        action="store_false",
+        help="skip the report (overlays, Figure 2) of each seed's best trial",
+    )
     ap.add_argument("--reuse", action="store_true", help="reuse generated surveys under --work")
-    ap.add_argument("--prepare", action="store_true",
-                    help="generate the surveys and run survey, SfM, dense, building and BIM only (then --reuse)")
-    ap.add_argument("--realign", action="store_true",
-                    help="with --reuse: keep the reconstruction, run the initial alignment, ICP and priors again")
+    ap.add_argument(
+        "--prepare",
+        action="store_true",
+        help="generate the surveys and run survey, SfM, dense, building and BIM only (then --reuse)",
+    )
+    ap.add_argument(
+        "--realign",
+        action="store_true",
+        help="with --reuse: keep the reconstruction, run the initial alignment, ICP and priors again",
+    )
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown here")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (the field notes: 1 is faster when loaded)")
+    ap.add_argument(
+        "--threads", type=int, default=1, help="torch threads (the field notes: 1 is faster when loaded)"
+    )
     return ap
 
 
@@ -677,8 +821,9 @@ def main(argv: list[str] | None = None) -> int:
     per_site: dict[str, dict[str, Any]] = {}
     notes: list[str] = []
     for site in sites:
-        if per_site and not budget.allows(sum(timer.last(k, 60) for k in ("sfm", "dense", "coarse-alignment",
-                                                                           "fine-alignment"))):
+        if per_site and not budget.allows(
+            sum(timer.last(k, 60) for k in ("sfm", "dense", "coarse-alignment", "fine-alignment"))
+        ):
             notes.append(f"{site.label} skipped (time budget)")
             continue
         try:
@@ -696,21 +841,41 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if per_site else 1
 
 
-def markdown(args: argparse.Namespace, sites: list[BenchSite], per_site: dict[str, dict[str, Any]], notes: list[str],
-             budget: Budget, timer: Timer, split_mode: bool) -> str:
+def markdown(
+    args: argparse.Namespace,
+    sites: list[BenchSite],
+    per_site: dict[str, dict[str, Any]],
+    notes: list[str],
+    budget: Budget,
+    timer: Timer,
+    split_mode: bool,
+) -> str:
     """The benchmark's markdown: the per-site table (splits), Tables 1-3, stage times and notes."""
     what = f"split {args.split}" if args.split else "sites " + ", ".join(s.label for s in sites)
-    out = [(f"# Accuracy benchmark ({args.preset} preset, {what}, "
-            f"{args.repeats} paired coarse->fine trials per site)"), "",
-           (f"Wall time {budget.elapsed() / 60:.1f} min on {os.cpu_count()} CPU cores "
+    out = [
+        (
+            f"# Accuracy benchmark ({args.preset} preset, {what}, "
+            f"{args.repeats} paired coarse->fine trials per site)"
+        ),
+        "",
+        (
+            f"Wall time {budget.elapsed() / 60:.1f} min on {os.cpu_count()} CPU cores "
             f"(budget {args.budget_min:.0f} min), torch threads {args.threads}"
-            f"{', BIM units/up axis declared' if args.declare_bim else ''}."), ""]
+            f"{', BIM units/up axis declared' if args.declare_bim else ''}."
+        ),
+        "",
+    ]
     if split_mode and per_site:
         out += [site_table(per_site), ""]
     for r in per_site.values():
         sfm = r.get("sfm", {})
-        out.append(table1(r["metrics"], f"Table 1, {r['site'].label} (SfM registered {sfm.get('registered')}/"
-                                        f"{sfm.get('total')}, {sfm.get('reprojection_px', float('nan')):.2f} px)"))
+        out.append(
+            table1(
+                r["metrics"],
+                f"Table 1, {r['site'].label} (SfM registered {sfm.get('registered')}/"
+                f"{sfm.get('total')}, {sfm.get('reprojection_px', float('nan')):.2f} px)",
+            )
+        )
         out.append("")
     if len(per_site) > 1:
         pooled = {k: [m for r in per_site.values() for m in r["metrics"][k]] for k in ROWS}
@@ -718,11 +883,23 @@ def markdown(args: argparse.Namespace, sites: list[BenchSite], per_site: dict[st
     for r in per_site.values():
         ab = r.get("ablations") or {}
         if ab.get("K"):
-            out += [table_px({f"K = {k}": v for k, v in ab["K"].items()}, "K",
-                             f"Table 2, {r['site'].label}: views per coarse step"), ""]
+            out += [
+                table_px(
+                    {f"K = {k}": v for k, v in ab["K"].items()},
+                    "K",
+                    f"Table 2, {r['site'].label}: views per coarse step",
+                ),
+                "",
+            ]
         if ab.get("masks"):
-            out += [table_px({f"M{k[1:]}": v for k, v in ab["masks"].items()}, "Masks",
-                             f"Table 3, {r['site'].label}: fine-stage masks from the best coarse trial"), ""]
+            out += [
+                table_px(
+                    {f"M{k[1:]}": v for k, v in ab["masks"].items()},
+                    "Masks",
+                    f"Table 3, {r['site'].label}: fine-stage masks from the best coarse trial",
+                ),
+                "",
+            ]
         notes.extend(ab.get("notes", []))
     out += [times_table(timer), ""]
     if notes:

@@ -51,8 +51,15 @@ def write_colmap(cams: list, sfm_dir: Path) -> None:
     sfm_dir.mkdir(parents=True, exist_ok=True)
     rec = pycolmap.Reconstruction()
     for i, c in enumerate(cams, start=1):
-        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height, camera_id=i,
-                                                        params=[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]]))
+        rec.add_camera_with_trivial_rig(
+            pycolmap.Camera(
+                model="PINHOLE",
+                width=c.width,
+                height=c.height,
+                camera_id=i,
+                params=[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]],
+            )
+        )
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(c.cam_from_world[:3, :3]), c.cam_from_world[:3, 3])
         rec.add_image_with_trivial_frame(pycolmap.Image(name=c.name, camera_id=i, image_id=i), pose)
     rec.write(str(sfm_dir))
@@ -95,10 +102,15 @@ def write_variant_bim(sv, variant: str, out: Path) -> tuple[Path, dict]:
         V = sim3.apply(D_from_B, np.asarray(mesh.vertices))
         lo, hi = V.min(0), V.max(0)
         bv, bf = box_mesh(np.r_[lo[:2] - 6.0, -4.0], np.r_[hi[:2] + 6.0, -0.05])
-        mesh = trimesh.Trimesh(np.vstack([mesh.vertices, sim3.apply(sim3.invert_sim3(D_from_B), bv)]),
-                               np.vstack([mesh.faces, bf + len(mesh.vertices)]), process=False)
+        mesh = trimesh.Trimesh(
+            np.vstack([mesh.vertices, sim3.apply(sim3.invert_sim3(D_from_B), bv)]),
+            np.vstack([mesh.faces, bf + len(mesh.vertices)]),
+            process=False,
+        )
         path = out / "bim_basement.obj"
-        (out / "site.json").write_text(json.dumps({k: sv.site[k] for k in ("units", "up_axis", "alpha_cm_per_bim_unit")}))
+        (out / "site.json").write_text(
+            json.dumps({k: sv.site[k] for k in ("units", "up_axis", "alpha_cm_per_bim_unit")})
+        )
     else:  # noup: no site.json beside it, the units given as a user would
         path = out / "bim.obj"
         shutil.copy(sv.bim_elements_path, out / "bim_elements.json")
@@ -120,8 +132,9 @@ def fake_sfm_run(sv, run, seed: int):
     from bim_align.reconstruct.dense import write_ply
 
     rng = np.random.default_rng(1000 + seed)
-    S = sim3.sim3_matrix(np.exp(rng.uniform(-1.5, 1.5)), sim3.project_to_so3(rng.normal(size=(3, 3))),
-                         rng.normal(size=3) * 5)
+    S = sim3.sim3_matrix(
+        np.exp(rng.uniform(-1.5, 1.5)), sim3.project_to_so3(rng.normal(size=(3, 3))), rng.normal(size=3) * 5
+    )
     cams = [sim3.transform_camera(c, S) for c in sv.cameras.values()]
     write_colmap(cams, run.sfm_dir)
     recon = ReconstructionArtifact(run_dir=str(run.root), registered=len(cams), total=len(cams))
@@ -133,11 +146,15 @@ def fake_sfm_run(sv, run, seed: int):
     s = sim3.decompose_sim3(S)[0]
     for name in sv.cameras:  # ground-truth z-depth in the "SfM" units stands in for the dense stage's maps
         z = np.asarray(sv.depth(name), np.float32)
-        np.save(run.dense_dir / "depth" / f"{Path(name).stem}.npy", np.where(np.isfinite(z) & (z > 0), z * s, 0.0))
+        np.save(
+            run.dense_dir / "depth" / f"{Path(name).stem}.npy", np.where(np.isfinite(z) & (z > 0), z * s, 0.0)
+        )
     write_ply(run.building_ply, P, np.full((len(P), 3), 128, np.uint8))
     n = sim3.apply_rotation(S, np.array([[0.0, 0.0, 1.0]]))[0]  # world z-up
     g0 = sim3.apply(S, _ground_point(sv))
-    building = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(P), ground_plane=[*n.tolist(), float(-n @ g0)])
+    building = BuildingCloudArtifact(
+        run_dir=str(run.root), n_points=len(P), ground_plane=[*n.tolist(), float(-n @ g0)]
+    )
     building.add_file("building", run.building_ply)
     return recon, building, S
 
@@ -165,12 +182,18 @@ def pipeline_run(sv, run, cfg, reuse: bool = False):
     saved = run.root / "benchmark_artifacts.json"
     if reuse and saved.is_file():
         d = json.loads(saved.read_text())
-        return ReconstructionArtifact.model_validate(d["recon"]), BuildingCloudArtifact.model_validate(d["building"]), None
+        return (
+            ReconstructionArtifact.model_validate(d["recon"]),
+            BuildingCloudArtifact.model_validate(d["building"]),
+            None,
+        )
     survey = scan_survey(sv.images_dir, run.root)
     recon = run_sfm(survey, cfg.sfm, run)
     dense = run_dense(survey, recon, cfg.dense, run)
     building = extract_building(dense, recon, cfg.building, run)
-    saved.write_text(json.dumps({"recon": recon.model_dump(mode="json"), "building": building.model_dump(mode="json")}))
+    saved.write_text(
+        json.dumps({"recon": recon.model_dump(mode="json"), "building": building.model_dump(mode="json")})
+    )
     return recon, building, None
 
 
@@ -208,35 +231,69 @@ def bench_seed(seed: int, args) -> dict:
     real = args.pipeline or args.real_facade  # the real photos have no depth maps to stand in for MVS
     recon, building, _ = pipeline_run(sv, run, cfg, args.reuse) if real else fake_sfm_run(sv, run, seed)
     t_recon = time.perf_counter() - t0
-    if "bim_file" in sv.site:  # a zoo or real-facade BIM declares no up axis (a GLB is Y-up by its spec); its units
+    if (
+        "bim_file" in sv.site
+    ):  # a zoo or real-facade BIM declares no up axis (a GLB is Y-up by its spec); its units
         # given as a user would
         bim_path, bim_over = sv.bim_path, {"units": sv.units, "up_axis": args.up_axis}
     else:
-        bim_path, bim_over = write_variant_bim(sv, args.variant, Path(args.work) / f"bim_{args.variant}_{seed}")
+        bim_path, bim_over = write_variant_bim(
+            sv, args.variant, Path(args.work) / f"bim_{args.variant}_{seed}"
+        )
     bim = load_bim([str(bim_path)], cfg.bim.model_copy(update=bim_over), run)
     timed = {}
-    for verified in (False, True):  # the footprint-only choice first: the verified one is what the ICP row starts from
+    for verified in (
+        False,
+        True,
+    ):  # the footprint-only choice first: the verified one is what the ICP row starts from
         t, c = time.perf_counter(), time.process_time()
-        init = run_initial(bim, building, recon, cfg.init.model_copy(update={"verified": verified}), run, seed=0)
+        init = run_initial(
+            bim, building, recon, cfg.init.model_copy(update={"verified": verified}), run, seed=0
+        )
         timed[verified] = (init, time.perf_counter() - t, time.process_time() - c)
     init, init_s, init_cpu = timed[True]
     icp = run_icp(bim, building, init, cfg.icp, run)
     metrics = evaluate_run(run.root, sv.correspondences_path)
     conf = init.summary.get("stages_confidence", {}).get("init", {})
-    variant = "real facade" if args.real_facade else sv.site.get("zoo", {}).get("kind", "zoo") if args.zoo \
+    variant = (
+        "real facade"
+        if args.real_facade
+        else sv.site.get("zoo", {}).get("kind", "zoo")
+        if args.zoo
         else args.variant
-    row = {"seed": seed, "variant": variant, "shape": sv.site.get("building", {}).get("shape"), "units": sv.units,
-           "up": sv.up_axis, "init_s": init_s, "init_cpu_s": init_cpu, "footprint_s": timed[False][1],
-           "footprint_cpu_s": timed[False][2], "icp_s": icp.wall_s, "gen_s": t_gen, "recon_s": t_recon,
-           "rotation_index": init.summary["rotation_index"], "up_source": init.summary["up_source"],
-           "bim_up": f"{init.summary.get('bim_up')}" + (" (inferred)" if str(init.summary.get("bim_up_method", "")).startswith("geometry") else ""),
-           "confidence": conf.get("level"), "margin": conf.get("margin"),
-           "score": conf.get("score"),
-           "stages": {k: {"px": v.rmse_px, "cm": v.rmse_cm, "misses": v.n_ray_misses, "unreg": v.n_unregistered}
-                      for k, v in metrics.stages.items()}}
+    )
+    row = {
+        "seed": seed,
+        "variant": variant,
+        "shape": sv.site.get("building", {}).get("shape"),
+        "units": sv.units,
+        "up": sv.up_axis,
+        "init_s": init_s,
+        "init_cpu_s": init_cpu,
+        "footprint_s": timed[False][1],
+        "footprint_cpu_s": timed[False][2],
+        "icp_s": icp.wall_s,
+        "gen_s": t_gen,
+        "recon_s": t_recon,
+        "rotation_index": init.summary["rotation_index"],
+        "up_source": init.summary["up_source"],
+        "bim_up": f"{init.summary.get('bim_up')}"
+        + (" (inferred)" if str(init.summary.get("bim_up_method", "")).startswith("geometry") else ""),
+        "confidence": conf.get("level"),
+        "margin": conf.get("margin"),
+        "score": conf.get("score"),
+        "stages": {
+            k: {"px": v.rmse_px, "cm": v.rmse_cm, "misses": v.n_ray_misses, "unreg": v.n_unregistered}
+            for k, v in metrics.stages.items()
+        },
+    }
     if "oracle" in metrics.stages:
         T_or = np.asarray(metrics.stages["oracle"].bim_to_sfm)
-        for key, T in (("footprint", timed[False][0].bim_to_sfm), ("init", init.stages["init"]), ("icp", icp.stages["icp"])):
+        for key, T in (
+            ("footprint", timed[False][0].bim_to_sfm),
+            ("init", init.stages["init"]),
+            ("icp", icp.stages["icp"]),
+        ):
             d = sim3.sim3_difference(np.asarray(T), T_or)
             row[f"{key}_rot_err_deg"] = d["rotation_deg"]
             row[f"{key}_scale_err"] = d["scale_ratio"] - 1.0
@@ -253,40 +310,59 @@ def fmt(d: dict, k: str) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    out = ["| seed | shape | method | 2D mean px | 2D median | 2D p95 | 3D mean cm | 3D median | 3D p95 | misses |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "| seed | shape | method | 2D mean px | 2D median | 2D p95 | 3D mean cm | 3D median | 3D p95 | misses |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         for st in ROWS:
             m = r["stages"].get(st)
             if m is None:
                 continue
-            out.append(f"| {r['seed']} | {r['shape']} | {st} | {fmt(m['px'], 'mean')} | {fmt(m['px'], 'median')} | "
-                       f"{fmt(m['px'], 'p95')} | {fmt(m['cm'], 'mean')} | {fmt(m['cm'], 'median')} | "
-                       f"{fmt(m['cm'], 'p95')} | {m['misses']} |")
+            out.append(
+                f"| {r['seed']} | {r['shape']} | {st} | {fmt(m['px'], 'mean')} | {fmt(m['px'], 'median')} | "
+                f"{fmt(m['px'], 'p95')} | {fmt(m['cm'], 'mean')} | {fmt(m['cm'], 'median')} | "
+                f"{fmt(m['cm'], 'p95')} | {m['misses']} |"
+            )
     nan = float("nan")
-    out += ["", ("| seed | variant | BIM up | footprint-only rotation / scale error | verified rotation / scale error | "
-                 "ICP rotation error | confidence (score, margin) | footprint-only s (CPU s) | verified s (CPU s) |"),
-            "|---|---|---|---|---|---|---|---|---|"]
+    out += [
+        "",
+        (
+            "| seed | variant | BIM up | footprint-only rotation / scale error | verified rotation / scale error | "
+            "ICP rotation error | confidence (score, margin) | footprint-only s (CPU s) | verified s (CPU s) |"
+        ),
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        out.append(f"| {r['seed']} | {r['variant']} | {r.get('bim_up')} | {r.get('footprint_rot_err_deg', nan):.2f} deg / "
-                   f"{100 * r.get('footprint_scale_err', nan):+.1f} % | {r.get('init_rot_err_deg', nan):.2f} deg / "
-                   f"{100 * r.get('init_scale_err', nan):+.1f} % | {r.get('icp_rot_err_deg', nan):.2f} deg | "
-                   f"{r.get('confidence')} ({_num(r.get('score'))}, {_num(r.get('margin'))}) | "
-                   f"{r['footprint_s']:.1f} ({r['footprint_cpu_s']:.1f}) | {r['init_s']:.1f} ({r['init_cpu_s']:.1f}) |")
+        out.append(
+            f"| {r['seed']} | {r['variant']} | {r.get('bim_up')} | {r.get('footprint_rot_err_deg', nan):.2f} deg / "
+            f"{100 * r.get('footprint_scale_err', nan):+.1f} % | {r.get('init_rot_err_deg', nan):.2f} deg / "
+            f"{100 * r.get('init_scale_err', nan):+.1f} % | {r.get('icp_rot_err_deg', nan):.2f} deg | "
+            f"{r.get('confidence')} ({_num(r.get('score'))}, {_num(r.get('margin'))}) | "
+            f"{r['footprint_s']:.1f} ({r['footprint_cpu_s']:.1f}) | {r['init_s']:.1f} ({r['init_cpu_s']:.1f}) |"
+        )
     for key, name in (("footprint", "footprint-only"), ("init", "verified")):
         errs = [r.get(f"{key}_rot_err_deg", 1e9) for r in rows]
         scl = [abs(r.get(f"{key}_scale_err", 1e9)) for r in rows]
-        out.append(f"- {name}: rotation <= 5 deg on {sum(e <= 5 for e in errs)}/{len(rows)}, scale within 3 % on "
-                   f"{sum(e <= 0.03 for e in scl)}/{len(rows)}; max rotation {max(errs):.2f} deg, max |scale| "
-                   f"{100 * max(scl):.1f} %")
+        out.append(
+            f"- {name}: rotation <= 5 deg on {sum(e <= 5 for e in errs)}/{len(rows)}, scale within 3 % on "
+            f"{sum(e <= 0.03 for e in scl)}/{len(rows)}; max rotation {max(errs):.2f} deg, max |scale| "
+            f"{100 * max(scl):.1f} %"
+        )
     added = [r["init_s"] - r["footprint_s"] for r in rows]
-    out.append(f"- time added by the verification: {np.mean(added):.1f} s mean, {max(added):.1f} s max (wall); "
-               f"{np.mean([r['init_cpu_s'] - r['footprint_cpu_s'] for r in rows]):.1f} CPU s mean")
+    out.append(
+        f"- time added by the verification: {np.mean(added):.1f} s mean, {max(added):.1f} s max (wall); "
+        f"{np.mean([r['init_cpu_s'] - r['footprint_cpu_s'] for r in rows]):.1f} CPU s mean"
+    )
     for st in ROWS:
-        vals = [r["stages"][st]["px"].get("mean") for r in rows if st in r["stages"] and r["stages"][st]["px"]]
+        vals = [
+            r["stages"][st]["px"].get("mean") for r in rows if st in r["stages"] and r["stages"][st]["px"]
+        ]
         cms = [r["stages"][st]["cm"].get("mean") for r in rows if st in r["stages"] and r["stages"][st]["cm"]]
         if vals:
-            out.append(f"- {st}: 2D mean over seeds {np.mean(vals):.2f} px, 3D mean {np.mean(cms) if cms else float('nan'):.2f} cm")
+            out.append(
+                f"- {st}: 2D mean over seeds {np.mean(vals):.2f} px, 3D mean {np.mean(cms) if cms else float('nan'):.2f} cm"
+            )
     return "\n".join(out)
 
 
@@ -296,14 +372,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--work", default="/tmp/bim_initial")
     ap.add_argument("--pipeline", action="store_true", help="run the real SfM/dense/building stages")
-    ap.add_argument("--variant", choices=("plain", "noup", "basement"), default="plain",
-                    help="the BIM as written (plain), with no declared up axis, or with a basement added")
-    ap.add_argument("--zoo", action="store_true", help="zoo sites (bim_align.synthetic.zoo) instead of the base generator")
-    ap.add_argument("--real-facade", action="store_true",
-                    help="the real-photo facade case (bim_align.synthetic.real_facade) through SfM and dense; --seeds ignored")
+    ap.add_argument(
+        "--variant",
+        choices=("plain", "noup", "basement"),
+        default="plain",
+        help="the BIM as written (plain), with no declared up axis, or with a basement added",
+    )
+    ap.add_argument(
+        "--zoo", action="store_true", help="zoo sites (bim_align.synthetic.zoo) instead of the base generator"
+    )
+    ap.add_argument(
+        "--real-facade",
+        action="store_true",
+        help="the real-photo facade case (bim_align.synthetic.real_facade) through SfM and dense; --seeds ignored",
+    )
     ap.add_argument("--up-axis", default=None, help="declare the BIM's up axis (zoo and real-facade cases)")
-    ap.add_argument("--allow-validation", action="store_true",
-                    help="let --zoo run the frozen validation seeds 1000-1011 (to report them; never to tune on)")
+    ap.add_argument(
+        "--allow-validation",
+        action="store_true",
+        help="let --zoo run the frozen validation seeds 1000-1011 (to report them; never to tune on)",
+    )
     ap.add_argument("--reuse", action="store_true", help="keep surveys already generated in --work")
     ap.add_argument("--out", default=None, help="also write the markdown here")
     args = ap.parse_args(argv)
@@ -313,10 +401,12 @@ def main(argv: list[str] | None = None) -> int:
 
         frozen = sorted(set(args.seeds) & set(VALIDATION_SEEDS))
         if frozen:
-            ap.error(f"seeds {frozen} are the frozen validation split: tune on seeds below 1000 "
-                     "(--allow-validation only to report them)")
+            ap.error(
+                f"seeds {frozen} are the frozen validation split: tune on seeds below 1000 "
+                "(--allow-validation only to report them)"
+            )
     rows = []
-    for seed in ([0] if args.real_facade else args.seeds):
+    for seed in [0] if args.real_facade else args.seeds:
         t0 = time.perf_counter()
         rows.append(bench_seed(seed, args))
         print(f"seed {seed}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)

@@ -29,8 +29,17 @@ def mean_iou(run_root: Path, kind: str, survey, names: list[str]) -> float:
     from bim_align.priors.masks import iou, read_mask
 
     b = survey.label_id("building")
-    return float(np.mean([iou(read_mask(run_root / "priors" / "masks" / kind / f"{Path(n).stem}.png"),
-                              survey.labels(n) == b) for n in names]))
+    return float(
+        np.mean(
+            [
+                iou(
+                    read_mask(run_root / "priors" / "masks" / kind / f"{Path(n).stem}.png"),
+                    survey.labels(n) == b,
+                )
+                for n in names
+            ]
+        )
+    )
 
 
 def reconstruct(seed: int, work: Path, runs: Path | None) -> tuple[Path, Path]:
@@ -103,22 +112,33 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool 
     (dst / "bim").mkdir()
     mesh = trimesh.load(str(sv.bim_path), force="mesh", process=False)
     mesh.export(dst / "bim" / "bim.ply")
-    bim = BimArtifact(run_dir=str(dst), units=sv.units, alpha_cm_per_bim_unit=sv.alpha,
-                      n_faces=len(mesh.faces), n_vertices=len(mesh.vertices))
+    bim = BimArtifact(
+        run_dir=str(dst),
+        units=sv.units,
+        alpha_cm_per_bim_unit=sv.alpha,
+        n_faces=len(mesh.faces),
+        n_vertices=len(mesh.vertices),
+    )
     bim.add_file("mesh", dst / "bim" / "bim.ply")
     if rebuild:
         from bim_align.config import preset
         from bim_align.reconstruct.building import extract_building
 
-        rec0 = ReconstructionArtifact(run_dir=str(dst), registered=len(model.cameras), total=len(sv.cameras), points=0)
+        rec0 = ReconstructionArtifact(
+            run_dir=str(dst), registered=len(model.cameras), total=len(sv.cameras), points=0
+        )
         den0 = DenseCloudArtifact(run_dir=str(dst), method="cached", n_points=0, depth_dir="dense/depth")
         den0.add_file("dense", dst / "dense" / "dense.ply")
         extract_building(den0, rec0, preset("quick").building, run)
     B, _ = read_ply_points(dst / "dense" / "building.ply")
     Tc = perturbed(T, float(np.linalg.norm(B.max(0) - B.min(0))), 0.5, 0.005, seed)
-    align = AlignmentArtifact(run_dir=str(dst), bim_to_sfm=Tc.tolist(), stages={"true": T.tolist(), "coarse": Tc.tolist()})
+    align = AlignmentArtifact(
+        run_dir=str(dst), bim_to_sfm=Tc.tolist(), stages={"true": T.tolist(), "coarse": Tc.tolist()}
+    )
     survey = scan_survey(sv.images_dir, dst)
-    recon = ReconstructionArtifact(run_dir=str(dst), registered=len(model.cameras), total=len(sv.cameras), points=0)
+    recon = ReconstructionArtifact(
+        run_dir=str(dst), registered=len(model.cameras), total=len(sv.cameras), points=0
+    )
     dense = DenseCloudArtifact(run_dir=str(dst), method="cached", n_points=0, depth_dir="dense/depth")
     dense.add_file("dense", dst / "dense" / "dense.ply")
     building = BuildingCloudArtifact(run_dir=str(dst), n_points=len(B))
@@ -130,12 +150,21 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--split", choices=("tuning", "validation"), default="tuning")
     ap.add_argument("--seeds", type=int, nargs="+", help="zoo seeds (default: the split's; tuning 0-7)")
-    ap.add_argument("--m0", nargs="+", default=["surface", "projected_cloud"], help="M0 segmenters to compare")
+    ap.add_argument(
+        "--m0", nargs="+", default=["surface", "projected_cloud"], help="M0 segmenters to compare"
+    )
     ap.add_argument("--work", type=Path, default=Path("/tmp/bim_masks"))
-    ap.add_argument("--runs", type=Path, default=None,
-                    help="reuse RUNS/run_<seed> and RUNS/survey_<seed> (or RUNS/zoo<seed>/{base,survey})")
-    ap.add_argument("--rebuild-building", action="store_true",
-                    help="extract the building cloud again from the reused dense cloud with this checkout's code")
+    ap.add_argument(
+        "--runs",
+        type=Path,
+        default=None,
+        help="reuse RUNS/run_<seed> and RUNS/survey_<seed> (or RUNS/zoo<seed>/{base,survey})",
+    )
+    ap.add_argument(
+        "--rebuild-building",
+        action="store_true",
+        help="extract the building cloud again from the reused dense cloud with this checkout's code",
+    )
     args = ap.parse_args(argv)
 
     import torch
@@ -159,21 +188,29 @@ def main(argv: list[str] | None = None) -> int:
         for m0 in args.m0:
             t0 = time.perf_counter()
             sv, run, survey, recon, dense, building, bim, align, names = priors_run(
-                rdir, args.work / f"priors_{seed}_{m0}", sdir, seed, args.rebuild_building)
+                rdir, args.work / f"priors_{seed}_{m0}", sdir, seed, args.rebuild_building
+            )
             q = q or evaluate_reconstruction(run.root, load_survey(sdir))
             cfg = PriorsConfig(segmenter=m0)
             pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
             run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
-            row = {"seed": seed, "kind": str(sv.site.get("zoo", {}).get("kind")), "M0 source": m0,
-                   "precision": q.get("building_precision", float("nan")), "recall": q.get("building_recall", float("nan")),
-                   "views": f"{len(names)}/{len(sv.cameras)}"}
+            row = {
+                "seed": seed,
+                "kind": str(sv.site.get("zoo", {}).get("kind")),
+                "M0 source": m0,
+                "precision": q.get("building_precision", float("nan")),
+                "recall": q.get("building_recall", float("nan")),
+                "views": f"{len(names)}/{len(sv.cameras)}",
+            }
             for k in ("M0", "M1", "M2", "M3"):
                 row[k] = mean_iou(run.root, k, sv, names)
             row["s/site"] = time.perf_counter() - t0
             rows.append(row)
             print(row, flush=True)
     cols = list(rows[0])
-    print(f"\nMask IoU with the true building labels (mean over registered images), {args.split} split, coarse pose")
+    print(
+        f"\nMask IoU with the true building labels (mean over registered images), {args.split} split, coarse pose"
+    )
     print(" | ".join(f"{c:>15}" for c in cols))
     for r in rows:
         print(" | ".join(f"{r[c]:>15.3f}" if isinstance(r[c], float) else f"{r[c]!s:>15}" for c in cols))

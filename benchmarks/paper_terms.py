@@ -54,7 +54,9 @@ def paper_value(phase: str, field: str):
     raise KeyError(f"{phase}.{field} is not a term beyond the paper (bim_align.paper_method.PAPER_TERMS)")
 
 
-def run_variant(sv, V, F, T0, Tgt, pts, cams, views, cfg, fields: tuple[str, ...]) -> tuple[float, float, float]:
+def run_variant(
+    sv, V, F, T0, Tgt, pts, cams, views, cfg, fields: tuple[str, ...]
+) -> tuple[float, float, float]:
     T = T0
     errs = []
     t0 = time.perf_counter()
@@ -79,8 +81,13 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--surveys", type=Path, default=Path("/tmp/bim_align_bench_surveys"))
-    ap.add_argument("--terms", nargs="+", choices=list(GROUPS), default=list(GROUPS),
-                    help="terms switched one at a time, in this order (every one of them for the all-paper row)")
+    ap.add_argument(
+        "--terms",
+        nargs="+",
+        choices=list(GROUPS),
+        default=list(GROUPS),
+        help="terms switched one at a time, in this order (every one of them for the all-paper row)",
+    )
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -98,13 +105,17 @@ def main() -> None:
             c, f, w = rows[name][-1]
             print(f"seed {seed} {name}: coarse {c:.2f} px, fine {f:.2f} px, {w:.0f} s", flush=True)
     ours = np.array([r[1] for r in rows["ours"]])
-    print(f"\n| term at the paper's value | coarse px | fine px | fine / ours | wall s |  (seeds {args.seeds}, "
-          f"{args.preset} preset, from 8 deg / 8 % / 0.4 m, exact masks and depth)")
+    print(
+        f"\n| term at the paper's value | coarse px | fine px | fine / ours | wall s |  (seeds {args.seeds}, "
+        f"{args.preset} preset, from 8 deg / 8 % / 0.4 m, exact masks and depth)"
+    )
     print("|---|---|---|---|---|")
     for name, vals in rows.items():
         a = np.array(vals)
         ratio = np.nanmean(a[:, 1] / ours) if np.isfinite(a[:, 1]).all() else float("nan")
-        print(f"| {name} | {np.mean(a[:, 0]):.2f} | {np.mean(a[:, 1]):.2f} | {ratio:.2f} | {np.sum(a[:, 2]):.0f} |")
+        print(
+            f"| {name} | {np.mean(a[:, 0]):.2f} | {np.mean(a[:, 1]):.2f} | {ratio:.2f} | {np.sum(a[:, 2]):.0f} |"
+        )
 
 
 if __name__ == "__main__":

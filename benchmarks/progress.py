@@ -35,7 +35,9 @@ def site_truth(site_json: dict[str, Any]) -> tuple[dict[str, str], dict[str, flo
         raise SystemExit("site.json has no bim_element_roles: not a site-zoo survey (regenerate it)")
     absent = set(site_json.get("bim_not_on_site") or [])
     displaced = {str(k): offset_norm_cm(v) for k, v in (site_json.get("bim_displaced") or {}).items()}
-    truth = {str(i): ("not_built" if i in absent else "deviating" if i in displaced else "built") for i in roles}
+    truth = {
+        str(i): ("not_built" if i in absent else "deviating" if i in displaced else "built") for i in roles
+    }
     return truth, displaced
 
 
@@ -44,7 +46,9 @@ def _bim_args(survey_dir: Path, site_json: dict[str, Any], declare: bool) -> lis
     if declare:
         units = site_json.get("units")
         up = (site_json.get("up_axis") or "").lower()
-        args += (["--set", f"bim.units={units}"] if units else []) + (["--set", f"bim.up_axis={up}"] if up else [])
+        args += (["--set", f"bim.units={units}"] if units else []) + (
+            ["--set", f"bim.up_axis={up}"] if up else []
+        )
     return args
 
 
@@ -64,18 +68,36 @@ def run_site(seed: int, args: argparse.Namespace, log) -> dict[str, Any]:
             shutil.rmtree(rdir)
         cli = shutil.which("bim-align")
         cmd = ([cli] if cli else [sys.executable, "-m", "bim_align.cli"]) + [
-            "run", "--images", str(sdir / "images"), *_bim_args(sdir, site, args.declare_bim), "--out", str(rdir),
-            "--preset", args.preset, "--device", "cpu"]
+            "run",
+            "--images",
+            str(sdir / "images"),
+            *_bim_args(sdir, site, args.declare_bim),
+            "--out",
+            str(rdir),
+            "--preset",
+            args.preset,
+            "--device",
+            "cpu",
+        ]
         log(f"zoo {seed}: {' '.join(cmd)}")
         res = subprocess.run(cmd, check=False, capture_output=True, text=True)
         if res.returncode not in (0, 3) or not elements.is_file():
-            return {"seed": seed, "kind": zoo_site(seed).kind, "error": f"exit {res.returncode}: "
-                    + (res.stderr or res.stdout)[-600:], "wall_s": time.perf_counter() - t0}
+            return {
+                "seed": seed,
+                "kind": zoo_site(seed).kind,
+                "error": f"exit {res.returncode}: " + (res.stderr or res.stdout)[-600:],
+                "wall_s": time.perf_counter() - t0,
+            }
     records, _meta = read_elements_json(elements)
     truth, offsets = site_truth(site)
     score = score_statuses(records, truth, offsets)
-    return {"seed": seed, "kind": zoo_site(seed).kind, "score": score, "wall_s": time.perf_counter() - t0,
-            "needs_review": json.loads((rdir / "run.json").read_text()).get("status") == "needs_review"}
+    return {
+        "seed": seed,
+        "kind": zoo_site(seed).kind,
+        "score": score,
+        "wall_s": time.perf_counter() - t0,
+        "needs_review": json.loads((rdir / "run.json").read_text()).get("status") == "needs_review",
+    }
 
 
 def _rate(v: float | None, fmt: str = "{:.3f}") -> str:
@@ -84,31 +106,43 @@ def _rate(v: float | None, fmt: str = "{:.3f}") -> str:
 
 def summary_row(label: str, sc: StatusScore) -> str:
     dev = f"{sc.deviation_recovered}/{sc.n_displaced}" if sc.n_displaced else "-"
-    return (f"| {label} | {sc.n_elements} | {sc.n_visible} | {_rate(sc.accuracy)} | {_rate(sc.not_built_precision)} "
-            f"| {_rate(sc.not_built_recall)} | {dev} |")
+    return (
+        f"| {label} | {sc.n_elements} | {sc.n_visible} | {_rate(sc.accuracy)} | {_rate(sc.not_built_precision)} "
+        f"| {_rate(sc.not_built_recall)} | {dev} |"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     from bim_align.synthetic.zoo import KINDS, VALIDATION_SEEDS
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--split", choices=("tuning", "validation"), default="tuning",
-                    help="validation: zoo seeds 1000-1011 (never tune on them); tuning: zoo 0-11")
-    ap.add_argument("--zoo-seeds", type=int, nargs="+", default=None, help="these zoo seeds instead of the split")
+    ap.add_argument(
+        "--split",
+        choices=("tuning", "validation"),
+        default="tuning",
+        help="validation: zoo seeds 1000-1011 (never tune on them); tuning: zoo 0-11",
+    )
+    ap.add_argument(
+        "--zoo-seeds", type=int, nargs="+", default=None, help="these zoo seeds instead of the split"
+    )
     ap.add_argument("--work", type=Path, default=Path("/tmp/bim-align-bench-progress"))
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--reuse", action="store_true", help="keep surveys and finished runs found in --work")
     ap.add_argument("--declare-bim", action="store_true", help="pass the BIM's true units and up axis")
     ap.add_argument("--json", type=Path, default=None, help="also write the per-site scores here")
     args = ap.parse_args(argv)
-    seeds = args.zoo_seeds or (list(VALIDATION_SEEDS) if args.split == "validation" else list(range(len(KINDS))))
+    seeds = args.zoo_seeds or (
+        list(VALIDATION_SEEDS) if args.split == "validation" else list(range(len(KINDS)))
+    )
     args.work.mkdir(parents=True, exist_ok=True)
 
     def log(msg: str) -> None:
         print(f"[progress bench] {msg}", file=sys.stderr, flush=True)
 
     results = [run_site(s, args, log) for s in seeds]
-    print(f"# Per-element status vs truth ({args.split if not args.zoo_seeds else 'zoo seeds'}, preset {args.preset})\n")
+    print(
+        f"# Per-element status vs truth ({args.split if not args.zoo_seeds else 'zoo seeds'}, preset {args.preset})\n"
+    )
     scores = []
     for r in results:
         label = f"zoo {r['seed']} ({r['kind']})"
@@ -116,9 +150,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"**{label}**: failed: {r['error']}\n")
             continue
         scores.append((label, r["score"]))
-        print(confusion_markdown(r["score"], label + (" (run needs review)" if r["needs_review"] else "")) + "\n")
+        print(
+            confusion_markdown(r["score"], label + (" (run needs review)" if r["needs_review"] else ""))
+            + "\n"
+        )
     if scores:
-        print("| site | elements | visible | accuracy | not_built precision | not_built recall | offsets recovered |")
+        print(
+            "| site | elements | visible | accuracy | not_built precision | not_built recall | offsets recovered |"
+        )
         print("|---|---|---|---|---|---|---|")
         for label, sc in scores:
             print(summary_row(label, sc))
@@ -127,8 +166,15 @@ def main(argv: list[str] | None = None) -> int:
         if not all_.n_displaced:
             print("\nNo displaced elements in these surveys' truth (site.json has no bim_displaced).")
     if args.json:
-        args.json.write_text(json.dumps([{k: (v.model_dump() if isinstance(v, StatusScore) else v)
-                                          for k, v in r.items()} for r in results], indent=1))
+        args.json.write_text(
+            json.dumps(
+                [
+                    {k: (v.model_dump() if isinstance(v, StatusScore) else v) for k, v in r.items()}
+                    for r in results
+                ],
+                indent=1,
+            )
+        )
     return 0 if scores and len(scores) == len(results) else 1
 
 

@@ -75,18 +75,39 @@ def main(argv: list[str] | None = None) -> int:
         bld = extract_building(dense, recon, cfg.building, run)
         bld_s = time.perf_counter() - t
         q = evaluate_reconstruction(run.root, survey)
-        row = {"seed": seed, "registered": f"{recon.registered}/{recon.total}",
-               "reproj_px": round(recon.mean_reprojection_error_px, 3), "sfm_s": round(sfm_s, 1),
-               **{f"sfm_{k}": recon.summary[k] for k in ("extract_s", "match_s", "map_s")},
-               "dense_s": round(dense_s, 1), "dense_cpu_s": dense.summary.get("cpu_s"),
-               **{f"dense_{k}": dense.summary.get(k) for k in ("load_s", "sweep_s", "consistency_s", "fusion_s")},
-               "building_s": round(bld_s, 1), "dense_points": dense.n_points, "building_points": bld.n_points,
-               "ground_removed": bld.ground_plane is not None,
-               **{k: (round(v, 5) if isinstance(v, float) else v) for k, v in q.items()}}
+        row = {
+            "seed": seed,
+            "registered": f"{recon.registered}/{recon.total}",
+            "reproj_px": round(recon.mean_reprojection_error_px, 3),
+            "sfm_s": round(sfm_s, 1),
+            **{f"sfm_{k}": recon.summary[k] for k in ("extract_s", "match_s", "map_s")},
+            "dense_s": round(dense_s, 1),
+            "dense_cpu_s": dense.summary.get("cpu_s"),
+            **{
+                f"dense_{k}": dense.summary.get(k) for k in ("load_s", "sweep_s", "consistency_s", "fusion_s")
+            },
+            "building_s": round(bld_s, 1),
+            "dense_points": dense.n_points,
+            "building_points": bld.n_points,
+            "ground_removed": bld.ground_plane is not None,
+            **{k: (round(v, 5) if isinstance(v, float) else v) for k, v in q.items()},
+        }
         rows.append(row)
         print(json.dumps(row), flush=True)
-    keys = ["seed", "registered", "reproj_px", "sfm_s", "dense_s", "dense_cpu_s", "dense_sweep_s", "building_s",
-            "dense_median_dist_rel_diag", "coverage", "building_precision", "building_recall"]
+    keys = [
+        "seed",
+        "registered",
+        "reproj_px",
+        "sfm_s",
+        "dense_s",
+        "dense_cpu_s",
+        "dense_sweep_s",
+        "building_s",
+        "dense_median_dist_rel_diag",
+        "coverage",
+        "building_precision",
+        "building_recall",
+    ]
     print("\n| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))
     for r in rows:
@@ -128,24 +149,46 @@ def building_table(sites: list[Path], preset_name: str, work: Path, survey: str 
         rdir, sdir = _prepared_copy(site, work, survey)
         run = RunFolder(rdir)
         t = time.perf_counter()
-        art = extract_building(DenseCloudArtifact(run_dir=str(rdir), method="prepared", n_points=0),
-                               ReconstructionArtifact(run_dir=str(rdir), registered=0, total=0, points=0), cfg, run)
+        art = extract_building(
+            DenseCloudArtifact(run_dir=str(rdir), method="prepared", n_points=0),
+            ReconstructionArtifact(run_dir=str(rdir), registered=0, total=0, points=0),
+            cfg,
+            run,
+        )
         bld_s = time.perf_counter() - t
         sv = load_survey(sdir)
         labelled = (sdir / "labels").is_dir()
         q = evaluate_reconstruction(rdir, sv) if labelled else building_precision(rdir, sv)
         zoo = sv.site.get("zoo", {})
         si = art.summary
-        row = {"site": site.name, "kind": zoo.get("kind", sv.site.get("kind")), "split": zoo.get("split", ""),
-               "precision": round(q["building_precision"], 3),
-               "recall": round(q["building_recall"], 3) if "building_recall" in q else None,
-               "precision_10cm": round(q["building_precision_10cm"], 3) if "building_precision_10cm" in q else None,
-               "points": art.n_points, "ground_tilt_deg": si.get("ground_tilt_deg"),
-               "ground_rejected": si.get("ground_rejected"), "up_source": si.get("camera_up_source"),
-               "building_s": round(bld_s, 1)}
+        row = {
+            "site": site.name,
+            "kind": zoo.get("kind", sv.site.get("kind")),
+            "split": zoo.get("split", ""),
+            "precision": round(q["building_precision"], 3),
+            "recall": round(q["building_recall"], 3) if "building_recall" in q else None,
+            "precision_10cm": round(q["building_precision_10cm"], 3)
+            if "building_precision_10cm" in q
+            else None,
+            "points": art.n_points,
+            "ground_tilt_deg": si.get("ground_tilt_deg"),
+            "ground_rejected": si.get("ground_rejected"),
+            "up_source": si.get("camera_up_source"),
+            "building_s": round(bld_s, 1),
+        }
         rows.append(row)
         print(json.dumps(row), flush=True)
-    keys = ["site", "kind", "split", "precision", "recall", "precision_10cm", "points", "ground_tilt_deg", "building_s"]
+    keys = [
+        "site",
+        "kind",
+        "split",
+        "precision",
+        "recall",
+        "precision_10cm",
+        "points",
+        "ground_tilt_deg",
+        "building_s",
+    ]
     print("\n| " + " | ".join(keys) + " |")
     print("|" + "---|" * len(keys))
     for r in rows:

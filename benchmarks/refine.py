@@ -99,19 +99,29 @@ def main() -> None:
         wall = time.perf_counter() - t0
         err["manual"] = per_view_rmse(manual_baseline(sv), Tgt, cams, pts)
         rows.append((seed, err, scale, timing, wall))
-        print(f"seed {seed}: " + ", ".join(f"{k} {v.mean():.2f}" for k, v in err.items()) + f" px; {wall:.0f} s",
-              flush=True)
+        print(
+            f"seed {seed}: "
+            + ", ".join(f"{k} {v.mean():.2f}" for k, v in err.items())
+            + f" px; {wall:.0f} s",
+            flush=True,
+        )
     w, h = cams[0].width, cams[0].height
-    print(f"\n| seed | start px | coarse px | fine px | manual px | coarse scale % | fine scale % | "
-          f"coarse steps x s | fine steps x s | wall s |  ({w}x{h}, mean over views of per-view RMSE)")
+    print(
+        f"\n| seed | start px | coarse px | fine px | manual px | coarse scale % | fine scale % | "
+        f"coarse steps x s | fine steps x s | wall s |  ({w}x{h}, mean over views of per-view RMSE)"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for seed, err, scale, timing, wall in rows:
-        print(f"| {seed} | {err['start'].mean():.2f} | {err['coarse'].mean():.2f} | {err['fine'].mean():.2f} | "
-              f"{err['manual'].mean():.2f} | {100 * scale['coarse']:+.2f} | {100 * scale['fine']:+.3f} | "
-              f"{timing['coarse'][0]} x {timing['coarse'][1]:.2f} | {timing['fine'][0]} x {timing['fine'][1]:.2f} | "
-              f"{wall:.0f} |")
+        print(
+            f"| {seed} | {err['start'].mean():.2f} | {err['coarse'].mean():.2f} | {err['fine'].mean():.2f} | "
+            f"{err['manual'].mean():.2f} | {100 * scale['coarse']:+.2f} | {100 * scale['fine']:+.3f} | "
+            f"{timing['coarse'][0]} x {timing['coarse'][1]:.2f} | {timing['fine'][0]} x {timing['fine'][1]:.2f} | "
+            f"{wall:.0f} |"
+        )
     fine = np.array([r[1]["fine"].mean() for r in rows])
-    print(f"\nfine <= 1.0 px on {int((fine <= 1.0).sum())} of {len(rows)} seeds; median fine {np.median(fine):.2f} px")
+    print(
+        f"\nfine <= 1.0 px on {int((fine <= 1.0).sum())} of {len(rows)} seeds; median fine {np.median(fine):.2f} px"
+    )
 
 
 if __name__ == "__main__":

@@ -91,7 +91,9 @@ def _work(scene, vm, K, w, h) -> tuple[int, int]:
         m2, cn, z, radii, valid = project_c(*scene[:4], vm, K, w, h, 0.01, 1e10, DEFAULT_OPTIONS, lib)
         feats = torch.cat([view_colors(scene[0], scene[4], vm[None], None)[0], z[:, None]], -1)
         stats: dict = {}
-        composite_c(m2, cn, scene[3], feats, radii, z, w, h, auto_tile_size(w, h, "c"), DEFAULT_OPTIONS, stats, valid)
+        composite_c(
+            m2, cn, scene[3], feats, radii, z, w, h, auto_tile_size(w, h, "c"), DEFAULT_OPTIONS, stats, valid
+        )
     return int(stats["pairs"]), int(stats["n_used"].sum())
 
 
@@ -104,7 +106,11 @@ def bench_case(fn, scene, vm, K, w, h, reps: int, warm: bool = True) -> dict:
 
     leaves = [x.clone().requires_grad_() for x in scene]
     g = torch.Generator().manual_seed(0)
-    weights = [torch.rand(1, h, w, 3, generator=g), torch.rand(1, h, w, generator=g), torch.rand(1, h, w, generator=g)]
+    weights = [
+        torch.rand(1, h, w, 3, generator=g),
+        torch.rand(1, h, w, generator=g),
+        torch.rand(1, h, w, generator=g),
+    ]
 
     def fwd_bwd():
         for x in leaves:
@@ -144,8 +150,12 @@ def main() -> None:
     ap.add_argument("--res", default="160x120,320x240,640x480")
     ap.add_argument("--threads", type=int, default=2, help="C worker threads (torch ops run on 1 thread)")
     ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--dense", default="10000@160x120", help="cases also run with the dense reference, N@WxH,...")
-    ap.add_argument("--tiles", default="50000@160x120", help="cases also run with the pure-torch tile compositor")
+    ap.add_argument(
+        "--dense", default="10000@160x120", help="cases also run with the dense reference, N@WxH,..."
+    )
+    ap.add_argument(
+        "--tiles", default="50000@160x120", help="cases also run with the pure-torch tile compositor"
+    )
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)  # N@WxH:impl, run in a child process
     args = ap.parse_args()
     if args.case:
@@ -162,19 +172,36 @@ def main() -> None:
     dense = {c for c in args.dense.split(",") if c}
     tiles = {c for c in args.tiles.split(",") if c}
     flops = peak_flops(args.threads)
-    print(f"# {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC, {os.cpu_count()} CPUs, load avg "
-          f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}, C workers {args.threads}, torch threads 1, "
-          f"peak {flops / 1e9:.0f} GFLOP/s (sgemm x threads), torch {torch.__version__}; one process per row")
-    print(f"{'N':>7} {'res':>8} {'impl':>6} | {'fwd ms':>7} {'cpu':>6} | {'f+b ms':>7} {'cpu':>6} | {'peak MB':>7} | "
-          f"{'pairs':>8} {'contrib':>9} | {'LB f+b':>6} {'xLB':>4} {'cpu':>4} | vs dense f / f+b")
+    print(
+        f"# {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC, {os.cpu_count()} CPUs, load avg "
+        f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}, C workers {args.threads}, torch threads 1, "
+        f"peak {flops / 1e9:.0f} GFLOP/s (sgemm x threads), torch {torch.__version__}; one process per row"
+    )
+    print(
+        f"{'N':>7} {'res':>8} {'impl':>6} | {'fwd ms':>7} {'cpu':>6} | {'f+b ms':>7} {'cpu':>6} | {'peak MB':>7} | "
+        f"{'pairs':>8} {'contrib':>9} | {'LB f+b':>6} {'xLB':>4} {'cpu':>4} | vs dense f / f+b"
+    )
     for n in sizes:
         for w, h in res:
             key = f"{n}@{w}x{h}"
             impls = ["c"] + (["tiles"] if key in tiles else []) + (["dense"] if key in dense else [])
             ours = None
             for impl in impls:
-                out = subprocess.run([sys.executable, __file__, "--case", f"{key}:{impl}", "--reps", str(args.reps),
-                                      "--threads", str(args.threads)], capture_output=True, text=True, check=True)
+                out = subprocess.run(
+                    [
+                        sys.executable,
+                        __file__,
+                        "--case",
+                        f"{key}:{impl}",
+                        "--reps",
+                        str(args.reps),
+                        "--threads",
+                        str(args.threads),
+                    ],
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                )
                 r = json.loads(out.stdout.strip().splitlines()[-1])
                 ours = ours or r
                 lb_f = (r["contrib"] * FLOPS_PIX_FWD + n * FLOPS_PROJ_FWD) / flops
@@ -182,10 +209,13 @@ def main() -> None:
                 ratio = ""
                 if impl != "c":
                     ratio = f"x{r['f_wall'] / ours['f_wall']:.0f} / x{r['b_wall'] / ours['b_wall']:.0f} (ours faster)"
-                print(f"{n:>7} {w:>4}x{h:<4}{impl:>6} | {r['f_wall'] * 1e3:7.1f} {r['f_cpu'] * 1e3:6.1f} | "
-                      f"{r['b_wall'] * 1e3:7.1f} {r['b_cpu'] * 1e3:6.1f} | {r['peak_mb']:7.0f} | {r['pairs']:8d} "
-                      f"{r['contrib']:9d} | {lb_b * 1e3:6.2f} {r['b_wall'] / lb_b:4.0f} "
-                      f"{r['b_cpu'] / (lb_b * args.threads):4.0f} | {ratio}", flush=True)
+                print(
+                    f"{n:>7} {w:>4}x{h:<4}{impl:>6} | {r['f_wall'] * 1e3:7.1f} {r['f_cpu'] * 1e3:6.1f} | "
+                    f"{r['b_wall'] * 1e3:7.1f} {r['b_cpu'] * 1e3:6.1f} | {r['peak_mb']:7.0f} | {r['pairs']:8d} "
+                    f"{r['contrib']:9d} | {lb_b * 1e3:6.2f} {r['b_wall'] / lb_b:4.0f} "
+                    f"{r['b_cpu'] / (lb_b * args.threads):4.0f} | {ratio}",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

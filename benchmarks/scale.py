@@ -54,7 +54,9 @@ def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[st
     import psutil
 
     t0 = time.perf_counter()
-    child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, env=env)
+    child = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, env=env
+    )
     proc = psutil.Process(child.pid)
     state = {"window": 0, "peak": 0}
     stages: list[dict[str, Any]] = []
@@ -81,21 +83,35 @@ def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[st
             if m:
                 now = time.perf_counter()
                 with lock:
-                    stages.append({"task": m.group(1), "state": m.group(2), "peak_rss": state["window"],
-                                   "since_last_s": now - t_last})
+                    stages.append(
+                        {
+                            "task": m.group(1),
+                            "state": m.group(2),
+                            "peak_rss": state["window"],
+                            "since_last_s": now - t_last,
+                        }
+                    )
                     state["window"] = 0
                 t_last = now
     rc = child.wait()
     th.join(timeout=2)
-    return {"rc": rc, "wall_s": time.perf_counter() - t0, "peak_rss": state["peak"], "tasks": stages,
-            "timeline": timeline}
+    return {
+        "rc": rc,
+        "wall_s": time.perf_counter() - t0,
+        "peak_rss": state["peak"],
+        "tasks": stages,
+        "timeline": timeline,
+    }
 
 
-_LOG_FINISHED = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) INFO\s+prefect\.task_runs: Finished in state")
+_LOG_FINISHED = re.compile(
+    r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) INFO\s+prefect\.task_runs: Finished in state"
+)
 
 
-def stage_peaks_from_run_log(run_log: Path, stage_names: list[str], timeline: list[tuple[float, int]]
-                             ) -> dict[str, int] | None:
+def stage_peaks_from_run_log(
+    run_log: Path, stage_names: list[str], timeline: list[tuple[float, int]]
+) -> dict[str, int] | None:
     """Peak RSS per stage from the run folder's ``log.txt`` (its task-finished times) and the RSS timeline.
 
     For when the run's console output does not reach the pipe: the k-th finished task is the k-th
@@ -105,8 +121,11 @@ def stage_peaks_from_run_log(run_log: Path, stage_names: list[str], timeline: li
 
     if not run_log.is_file():
         return None
-    ends = [datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
-            for line in run_log.read_text(errors="replace").splitlines() if (m := _LOG_FINISHED.match(line))]
+    ends = [
+        datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+        for line in run_log.read_text(errors="replace").splitlines()
+        if (m := _LOG_FINISHED.match(line))
+    ]
     if len(ends) != len(stage_names) or not timeline:
         return None
     out: dict[str, int] = {}
@@ -172,13 +191,29 @@ def stage_table(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def measure(label: str, n: int, sdir: Path, images: Path, work: Path, args: argparse.Namespace,
-            env: dict[str, str]) -> dict[str, Any]:
+def measure(
+    label: str, n: int, sdir: Path, images: Path, work: Path, args: argparse.Namespace, env: dict[str, str]
+) -> dict[str, Any]:
     """One ``bim-align run`` of a survey, measured: wall time and peak RSS overall and per stage."""
     bim = next(p for p in (sdir / "bim.obj", *sorted(sdir.glob("bim*.obj"))) if p.is_file())
     out = work / f"run_{label.replace(' ', '_').replace('=', '')}"
-    cmd = ["nice", "-n", str(args.nice), sys.executable, "-m", "bim_align.cli", "run", "--images", str(images),
-           "--bim", str(bim), "--out", str(out), "--preset", args.preset]
+    cmd = [
+        "nice",
+        "-n",
+        str(args.nice),
+        sys.executable,
+        "-m",
+        "bim_align.cli",
+        "run",
+        "--images",
+        str(images),
+        "--bim",
+        str(bim),
+        "--out",
+        str(out),
+        "--preset",
+        args.preset,
+    ]
     if (sdir / "correspondences.json").is_file():
         cmd += ["--correspondences", str(sdir / "correspondences.json")]
     for s in args.set:
@@ -196,13 +231,27 @@ def measure(label: str, n: int, sdir: Path, images: Path, work: Path, args: argp
     for k, st in recs.items():
         task = next((t for t in peaks if t == k), None) or next((t for t in peaks if k in t), None)
         peak = peaks[task] if task else (by_log or {}).get(k)
-        stages[k] = {"wall_s": st.get("wall_s"), "status": st.get("status"),
-                     "peak_rss_gb": peak / 1e9 if peak is not None else None}
-    res = {"label": label, "n": n, "images": str(images), "rc": m["rc"], "status": rec.get("status"),
-           "wall_s": m["wall_s"], "peak_rss_gb": m["peak_rss"] / 1e9, "stages": stages, "tasks": m["tasks"],
-           "timeline": m["timeline"][::25]}
-    print(f"{label}: rc {m['rc']} status {res['status']} {m['wall_s']:.0f} s, peak RSS {res['peak_rss_gb']:.2f} GB",
-          file=sys.stderr)
+        stages[k] = {
+            "wall_s": st.get("wall_s"),
+            "status": st.get("status"),
+            "peak_rss_gb": peak / 1e9 if peak is not None else None,
+        }
+    res = {
+        "label": label,
+        "n": n,
+        "images": str(images),
+        "rc": m["rc"],
+        "status": rec.get("status"),
+        "wall_s": m["wall_s"],
+        "peak_rss_gb": m["peak_rss"] / 1e9,
+        "stages": stages,
+        "tasks": m["tasks"],
+        "timeline": m["timeline"][::25],
+    }
+    print(
+        f"{label}: rc {m['rc']} status {res['status']} {m['wall_s']:.0f} s, peak RSS {res['peak_rss_gb']:.2f} GB",
+        file=sys.stderr,
+    )
     return res
 
 
@@ -216,9 +265,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default="/tmp/bim_align_bench_scale")
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                    help="passed on to bim-align run (repeatable)")
-    ap.add_argument("--native", action="store_true", help="also run the first N on the rendered photos themselves")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="passed on to bim-align run (repeatable)",
+    )
+    ap.add_argument(
+        "--native", action="store_true", help="also run the first N on the rendered photos themselves"
+    )
     ap.add_argument("--nice", type=int, default=10, help="niceness of the runs (shared machines)")
     ap.add_argument("--json", default="", help="also write the results to this JSON file")
     args = ap.parse_args(argv)
@@ -234,14 +290,22 @@ def main(argv: list[str] | None = None) -> int:
         sdir = work / f"survey_{n}_{args.render_width}x{args.render_height}_s{args.seed}"
         if not (sdir / "cameras.json").is_file():
             t = time.perf_counter()
-            generate_survey(sdir, args.seed, SynthConfig(n_images=n, width=args.render_width,
-                                                         height=args.render_height), args.preset)
-            print(f"N={n}: rendered at {args.render_width}x{args.render_height} in {time.perf_counter() - t:.0f} s",
-                  file=sys.stderr)
+            generate_survey(
+                sdir,
+                args.seed,
+                SynthConfig(n_images=n, width=args.render_width, height=args.render_height),
+                args.preset,
+            )
+            print(
+                f"N={n}: rendered at {args.render_width}x{args.render_height} in {time.perf_counter() - t:.0f} s",
+                file=sys.stderr,
+            )
         big = sdir / f"images_{args.width}x{args.height}"
         t = time.perf_counter()
         upscale_survey(sdir / "images", big, args.width, args.height)
-        print(f"N={n}: photos at {args.width}x{args.height} ({time.perf_counter() - t:.0f} s)", file=sys.stderr)
+        print(
+            f"N={n}: photos at {args.width}x{args.height} ({time.perf_counter() - t:.0f} s)", file=sys.stderr
+        )
         runs = [(f"N={n} native", sdir / "images")] if args.native and not results else []
         runs.append((f"N={n} {args.width}x{args.height}", big))
         for label, images in runs:
@@ -249,8 +313,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.json:  # after every run: a long sweep that is stopped keeps what it measured
                 Path(args.json).write_text(json.dumps(results, indent=1))
 
-    print(f"\nquick pipeline at {args.width}x{args.height} (rendered at {args.render_width}x{args.render_height}, "
-          f"upscaled); baseline = {results[0]['label']}")
+    print(
+        f"\nquick pipeline at {args.width}x{args.height} (rendered at {args.render_width}x{args.render_height}, "
+        f"upscaled); baseline = {results[0]['label']}"
+    )
     print(stage_table(results))
     bad = [r["label"] for r in results if r["rc"] not in (0, 3)]
     return 1 if bad else 0

@@ -104,14 +104,20 @@ class Camera:
         try:
             c = pycolmap.Camera.create_from_model_name(1, model, 1.0, int(self.width), int(self.height))
         except ValueError as e:
-            raise InputError(f"camera {self.name}: unknown COLMAP model {self.model!r}; use a COLMAP camera model") from e
+            raise InputError(
+                f"camera {self.name}: unknown COLMAP model {self.model!r}; use a COLMAP camera model"
+            ) from e
         if not c.is_perspective():
-            raise InputError(f"camera {self.name}: model {model} has no pinhole image plane; use a perspective model")
+            raise InputError(
+                f"camera {self.name}: model {model} has no pinhole image plane; use a perspective model"
+            )
         p = np.asarray(c.params, dtype=np.float64)
         if self.params:
             if len(self.params) != len(p):
-                raise InputError(f"camera {self.name}: {len(self.params)} parameters for {model} "
-                                 f"({c.params_info}); fix the camera's params")
+                raise InputError(
+                    f"camera {self.name}: {len(self.params)} parameters for {model} "
+                    f"({c.params_info}); fix the camera's params"
+                )
             p = np.asarray(self.params, dtype=np.float64).copy()
         elif c.extra_params_idxs():
             raise InputError(f"camera {self.name}: model {model} without parameters ({c.params_info})")
@@ -163,8 +169,15 @@ class Camera:
     def pinhole(self) -> Camera:
         """The pinhole camera of the same ``K``, size and pose (the camera of ``undistort_image``)."""
         K = self.K.copy()
-        return Camera(self.name, K, self.cam_from_world.copy(), self.width, self.height, "PINHOLE",
-                      [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        return Camera(
+            self.name,
+            K,
+            self.cam_from_world.copy(),
+            self.width,
+            self.height,
+            "PINHOLE",
+            [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        )
 
     def pinhole_cover(self, max_growth: float = 1.5) -> Camera:
         """A pinhole camera of the same focal lengths whose image holds every ray of the photo.
@@ -178,38 +191,79 @@ class Camera:
             return self.pinhole()
         W, H = self.width, self.height
         t = np.linspace(0.0, 1.0, 65)
-        border = np.concatenate([np.c_[t * W, np.zeros_like(t)], np.c_[t * W, np.full_like(t, H)],
-                                 np.c_[np.zeros_like(t), t * H], np.c_[np.full_like(t, W), t * H]])
+        border = np.concatenate(
+            [
+                np.c_[t * W, np.zeros_like(t)],
+                np.c_[t * W, np.full_like(t, H)],
+                np.c_[np.zeros_like(t), t * H],
+                np.c_[np.full_like(t, W), t * H],
+            ]
+        )
         q = self.undistort_points(border)
         q = q[np.isfinite(q).all(axis=1)]
         grow = (max_growth - 1.0) / 2.0
-        lo = np.maximum(np.floor(np.minimum(q.min(axis=0), 0.0)), [-grow * W, -grow * H]) if len(q) else np.zeros(2)
-        hi = np.minimum(np.ceil(np.maximum(q.max(axis=0), [W, H])), [(1 + grow) * W, (1 + grow) * H]) if len(q) \
+        lo = (
+            np.maximum(np.floor(np.minimum(q.min(axis=0), 0.0)), [-grow * W, -grow * H])
+            if len(q)
+            else np.zeros(2)
+        )
+        hi = (
+            np.minimum(np.ceil(np.maximum(q.max(axis=0), [W, H])), [(1 + grow) * W, (1 + grow) * H])
+            if len(q)
             else np.array([W, H], float)
+        )
         K = self.K.copy()
         K[:2, 2] -= lo
-        return Camera(self.name, K, self.cam_from_world.copy(), int(hi[0] - lo[0]), int(hi[1] - lo[1]), "PINHOLE",
-                      [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        return Camera(
+            self.name,
+            K,
+            self.cam_from_world.copy(),
+            int(hi[0] - lo[0]),
+            int(hi[1] - lo[1]),
+            "PINHOLE",
+            [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        )
 
     def scaled(self, factor: float) -> Camera:
         """The same camera for an image resized by ``factor`` (pixel-centre convention kept)."""
         K = self.K.copy()
         K[0, :] *= factor
         K[1, :] *= factor
-        cam = Camera(self.name, K, self.cam_from_world.copy(), max(1, round(self.width * factor)),
-                     max(1, round(self.height * factor)), self.model, list(self.params))
+        cam = Camera(
+            self.name,
+            K,
+            self.cam_from_world.copy(),
+            max(1, round(self.width * factor)),
+            max(1, round(self.height * factor)),
+            self.model,
+            list(self.params),
+        )
         if cam.params:  # keep params consistent with K (the distortion terms are scale-free)
             cam.params = [float(p) for p in cam.colmap().params]
         return cam
 
     def to_json(self) -> dict:
-        return {"name": self.name, "K": self.K.tolist(), "cam_from_world": self.cam_from_world.tolist(),
-                "width": self.width, "height": self.height, "model": self.model, "params": list(self.params)}
+        return {
+            "name": self.name,
+            "K": self.K.tolist(),
+            "cam_from_world": self.cam_from_world.tolist(),
+            "width": self.width,
+            "height": self.height,
+            "model": self.model,
+            "params": list(self.params),
+        }
 
     @classmethod
     def from_json(cls, d: dict) -> Camera:
-        return cls(d["name"], np.asarray(d["K"], dtype=np.float64), np.asarray(d["cam_from_world"], dtype=np.float64),
-                   int(d["width"]), int(d["height"]), d.get("model", "PINHOLE"), list(d.get("params", [])))
+        return cls(
+            d["name"],
+            np.asarray(d["K"], dtype=np.float64),
+            np.asarray(d["cam_from_world"], dtype=np.float64),
+            int(d["width"]),
+            int(d["height"]),
+            d.get("model", "PINHOLE"),
+            list(d.get("params", [])),
+        )
 
 
 def _lens_image(c: pycolmap.Camera, Xc: np.ndarray) -> np.ndarray:
@@ -262,7 +316,9 @@ def _dense_map(fn, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     out = []
     for k in range(2):
         coarse = nodes[:, k].reshape(ny, nx).astype(np.float32)
-        fine = cv2.resize(coarse, (nx * s, ny * s), interpolation=cv2.INTER_LINEAR)[s:s + height, s:s + width]
+        fine = cv2.resize(coarse, (nx * s, ny * s), interpolation=cv2.INTER_LINEAR)[
+            s : s + height, s : s + width
+        ]
         fine = np.ascontiguousarray(fine)
         fine[np.isnan(fine)] = -1e6  # outside the lens model's field: the border value
         out.append(fine)
@@ -272,8 +328,16 @@ def _dense_map(fn, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 def _cached_maps(kind: str, cam: Camera, target: Camera) -> tuple[np.ndarray, np.ndarray]:
     """cv2.remap maps: for each pixel of the output grid, where to sample the input."""
     c = cam.colmap()
-    key = (kind, c.model_name, cam.width, cam.height, tuple(np.round(c.params, 9)),
-           target.width, target.height, tuple(np.round(target.K.ravel(), 9)))
+    key = (
+        kind,
+        c.model_name,
+        cam.width,
+        cam.height,
+        tuple(np.round(c.params, 9)),
+        target.width,
+        target.height,
+        tuple(np.round(target.K.ravel(), 9)),
+    )
     if key in _MAPS:
         _MAPS.move_to_end(key)
         return _MAPS[key]
@@ -286,7 +350,9 @@ def _cached_maps(kind: str, cam: Camera, target: Camera) -> tuple[np.ndarray, np
 
         maps = _dense_map(fn, target.width, target.height)
     else:  # output: the photo; input: the pinhole target
-        maps = _dense_map(lambda pix: c.cam_from_img(pix) @ target.K[:2, :2].T + target.K[:2, 2], cam.width, cam.height)
+        maps = _dense_map(
+            lambda pix: c.cam_from_img(pix) @ target.K[:2, :2].T + target.K[:2, 2], cam.width, cam.height
+        )
     _MAPS[key] = maps
     while len(_MAPS) > 1 and sum(a.nbytes + b.nbytes for a, b in _MAPS.values()) > _MAPS_BYTES:
         _MAPS.popitem(last=False)
@@ -309,13 +375,20 @@ def photo_grid_pinhole(cam: Camera) -> np.ndarray:
 
 def _remap(a: np.ndarray, maps: tuple[np.ndarray, np.ndarray], nearest: bool, replicate: bool) -> np.ndarray:
     src = a.astype(np.uint8) if a.dtype == bool else a
-    out = cv2.remap(src, maps[0], maps[1], cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE if replicate else cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.remap(
+        src,
+        maps[0],
+        maps[1],
+        cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE if replicate else cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     return out.astype(bool) if a.dtype == bool else out
 
 
-def undistort_image(a: np.ndarray, cam: Camera, target: Camera | None = None, nearest: bool = False,
-                    replicate: bool = False) -> np.ndarray:
+def undistort_image(
+    a: np.ndarray, cam: Camera, target: Camera | None = None, nearest: bool = False, replicate: bool = False
+) -> np.ndarray:
     """A photo-grid array (image, mask, depth) of ``cam`` resampled into a pinhole image.
 
     ``target`` is the pinhole camera of the output (default ``cam.pinhole()``: same ``K`` and
@@ -331,7 +404,9 @@ def undistort_image(a: np.ndarray, cam: Camera, target: Camera | None = None, ne
             return a
         target = cam.pinhole()
     if target.model.upper() not in PINHOLE_MODELS:
-        raise InputError(f"undistort_image: the target camera of {cam.name} is {target.model}; give a pinhole camera")
+        raise InputError(
+            f"undistort_image: the target camera of {cam.name} is {target.model}; give a pinhole camera"
+        )
     return _remap(a, _cached_maps("undistort", cam, target), nearest, replicate)
 
 
@@ -345,5 +420,7 @@ def distort_image(a: np.ndarray, cam: Camera, nearest: bool = True) -> np.ndarra
 
 def _check_size(a: np.ndarray, cam: Camera) -> None:
     if a.shape[:2] != (cam.height, cam.width):
-        raise InputError(f"image of {cam.name} is {a.shape[1]}x{a.shape[0]}, its camera {cam.width}x{cam.height}; "
-                         "resize the camera with Camera.scaled first")
+        raise InputError(
+            f"image of {cam.name} is {a.shape[1]}x{a.shape[0]}, its camera {cam.width}x{cam.height}; "
+            "resize the camera with Camera.scaled first"
+        )

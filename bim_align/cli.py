@@ -52,30 +52,55 @@ class UsageError(BimAlignError):
 def _add_common(p: argparse.ArgumentParser, default_preset: str = "default") -> None:
     p.add_argument("--preset", choices=PRESET_NAMES, default=default_preset, help="named config preset")
     p.add_argument("--config", type=Path, default=None, help="YAML/JSON file of config overrides")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override one config field (repeatable; VALUE is YAML, e.g. --set fine.iterations=3000 "
-                        "--set bim.units=mm); applied after --config and validated the same way")
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override one config field (repeatable; VALUE is YAML, e.g. --set fine.iterations=3000 "
+        "--set bim.units=mm); applied after --config and validated the same way",
+    )
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device")
 
 
 def _add_output(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", action="store_true",
-                   help="print the flow's full result as JSON instead of the summary table")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the flow's full result as JSON instead of the summary table",
+    )
 
 
 def _add_stage_range(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rerun-from", choices=STAGE_NAMES, default=None, metavar="STAGE",
-                   help="compute STAGE and every later stage again instead of serving them from the cache "
-                        "(earlier stages are still served from it); one of: " + ", ".join(STAGE_NAMES))
-    p.add_argument("--end-with", choices=STAGE_NAMES, default=None, metavar="STAGE",
-                   help="stop after STAGE; run.json's not_run names the stages left out and why")
+    p.add_argument(
+        "--rerun-from",
+        choices=STAGE_NAMES,
+        default=None,
+        metavar="STAGE",
+        help="compute STAGE and every later stage again instead of serving them from the cache "
+        "(earlier stages are still served from it); one of: " + ", ".join(STAGE_NAMES),
+    )
+    p.add_argument(
+        "--end-with",
+        choices=STAGE_NAMES,
+        default=None,
+        metavar="STAGE",
+        help="stop after STAGE; run.json's not_run names the stages left out and why",
+    )
 
 
 def _stage_range(args: argparse.Namespace) -> dict[str, Any]:
     """The flow's ``rerun_from`` / ``stop_after`` from --rerun-from / --end-with (only those given)."""
-    if args.rerun_from and args.end_with and STAGE_NAMES.index(args.end_with) < STAGE_NAMES.index(args.rerun_from):
-        raise UsageError(f"--end-with {args.end_with} comes before --rerun-from {args.rerun_from}: nothing would "
-                         "run again; give a later --end-with")
+    if (
+        args.rerun_from
+        and args.end_with
+        and STAGE_NAMES.index(args.end_with) < STAGE_NAMES.index(args.rerun_from)
+    ):
+        raise UsageError(
+            f"--end-with {args.end_with} comes before --rerun-from {args.rerun_from}: nothing would "
+            "run again; give a later --end-with"
+        )
     return {k: v for k, v in (("rerun_from", args.rerun_from), ("stop_after", args.end_with)) if v}
 
 
@@ -98,7 +123,9 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
         try:
             value = yaml.safe_load(raw) if raw.strip() else ""
         except yaml.YAMLError as e:
-            raise UsageError(f"--set {item!r}: the value does not parse as YAML ({' '.join(str(e).split())})") from e
+            raise UsageError(
+                f"--set {item!r}: the value does not parse as YAML ({' '.join(str(e).split())})"
+            ) from e
         if isinstance(value, str) and _FLOAT.fullmatch(value.strip()):
             value = float(value)  # YAML 1.1 reads 1e-3 as a string; on a command line it is a number
         node = out
@@ -121,8 +148,9 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any] | None:
     return _deep_merge(load_overrides(args.config), sets)
 
 
-def _flow_command(command: str, run_dir: Path, call: Callable[[], Any], as_json: bool,
-                  review_exit: bool = True) -> int:
+def _flow_command(
+    command: str, run_dir: Path, call: Callable[[], Any], as_json: bool, review_exit: bool = True
+) -> int:
     """Run a flow with its log lines in ``run_dir/log.txt``; end with the summary table (or --json).
 
     A failed run still prints the table (what ran, what failed), then one error line. The exit status
@@ -143,8 +171,11 @@ def _flow_command(command: str, run_dir: Path, call: Callable[[], Any], as_json:
         if isinstance(e, BimAlignError):
             raise  # main() says it in its own lines
         first = (str(e).strip().splitlines() or [""])[0]
-        print(f"bim-align {command}: error: the run failed: {type(e).__name__}: {first} (see "
-              f"{run_dir / 'run.json'} and {run_dir / LOG_NAME})", file=sys.stderr)
+        print(
+            f"bim-align {command}: error: the run failed: {type(e).__name__}: {first} (see "
+            f"{run_dir / 'run.json'} and {run_dir / LOG_NAME})",
+            file=sys.stderr,
+        )
         code = _exit_code(run_dir, finished=False)
         return code if code != EXIT_OK else EXIT_FAILED
     if as_json:
@@ -209,24 +240,31 @@ def cmd_run(args: argparse.Namespace) -> int:
     stage_range = _stage_range(args)
     cfg = resolve_config(args.preset, args.config, sets or None)
     _check_out(args.out, [args.images, args.mcap, *args.bim, args.correspondences, args.config])
-    report = preflight(args.bim, cfg, images=args.images, mcap=args.mcap, correspondences=args.correspondences)
+    report = preflight(
+        args.bim, cfg, images=args.images, mcap=args.mcap, correspondences=args.correspondences
+    )
     for w in report.warnings:
         print(f"bim-align run: warning: {w}", file=sys.stderr)
 
     from flows.survey import survey_flow  # imports Prefect: only once the inputs are known to be usable
 
-    return _flow_command("run", args.out, lambda: survey_flow(
-        images=str(args.images) if args.images else None,
-        mcap=str(args.mcap) if args.mcap else None,
-        bim=[str(b) for b in args.bim],
-        out=str(args.out),
-        preset=args.preset,
-        config_file=str(args.config) if args.config else None,
-        correspondences=str(args.correspondences) if args.correspondences else None,
-        device=args.device,
-        **({"overrides": sets} if sets else {}),
-        **stage_range,
-    ), args.json)
+    return _flow_command(
+        "run",
+        args.out,
+        lambda: survey_flow(
+            images=str(args.images) if args.images else None,
+            mcap=str(args.mcap) if args.mcap else None,
+            bim=[str(b) for b in args.bim],
+            out=str(args.out),
+            preset=args.preset,
+            config_file=str(args.config) if args.config else None,
+            correspondences=str(args.correspondences) if args.correspondences else None,
+            device=args.device,
+            **({"overrides": sets} if sets else {}),
+            **stage_range,
+        ),
+        args.json,
+    )
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -234,13 +272,26 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     overrides = _overrides(args)
     stage_range = _stage_range(args)
-    resolve_config(args.preset, args.config, parse_sets(args.sets) or None)  # config errors before Prefect starts
+    resolve_config(
+        args.preset, args.config, parse_sets(args.sets) or None
+    )  # config errors before Prefect starts
 
     from flows.survey import demo_flow
 
-    return _flow_command("demo", args.out / "run", lambda: demo_flow(
-        out=str(args.out), preset=args.preset, seed=args.seed, device=args.device, overrides=overrides,
-        **stage_range), args.json, review_exit=False)
+    return _flow_command(
+        "demo",
+        args.out / "run",
+        lambda: demo_flow(
+            out=str(args.out),
+            preset=args.preset,
+            seed=args.seed,
+            device=args.device,
+            overrides=overrides,
+            **stage_range,
+        ),
+        args.json,
+        review_exit=False,
+    )
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -250,22 +301,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if not run.is_dir():
         raise UsageError(f"run folder {run} does not exist; give the --out folder of a bim-align run")
     if not (run / "run.json").is_file():
-        raise UsageError(f"{run} is not a bim-align run folder (it has no run.json); give the --out folder of a "
-                         "bim-align run")
+        raise UsageError(
+            f"{run} is not a bim-align run folder (it has no run.json); give the --out folder of a "
+            "bim-align run"
+        )
     art = evaluate_run(run, args.correspondences)
     for stage, m in art.stages.items():
         px = m.rmse_px
         cm = m.rmse_cm
-        print(f"{stage:>8}: 2D RMSE mean {px.get('mean', float('nan')):8.2f} px  median {px.get('median', float('nan')):8.2f}"
-              f"  p95 {px.get('p95', float('nan')):8.2f} | 3D mean {cm.get('mean', float('nan')):8.2f} cm")
+        print(
+            f"{stage:>8}: 2D RMSE mean {px.get('mean', float('nan')):8.2f} px  median {px.get('median', float('nan')):8.2f}"
+            f"  p95 {px.get('p95', float('nan')):8.2f} | 3D mean {cm.get('mean', float('nan')):8.2f} cm"
+        )
     print(f"wrote {Path(args.run) / 'metrics.json'}")
     return 0
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
     if not args.sites.is_file():  # the one usage error with more than a line: the example is the fix
-        print(f"bim-align serve: error: no site registry at {args.sites}; write one like this (or pass --sites "
-              "FILE):", file=sys.stderr)
+        print(
+            f"bim-align serve: error: no site registry at {args.sites}; write one like this (or pass --sites "
+            "FILE):",
+            file=sys.stderr,
+        )
         print(SITES_EXAMPLE, file=sys.stderr)
         return EXIT_USAGE
     from flows.serve import serve
@@ -275,7 +333,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="bim-align", description="Automatic BIM-to-as-built alignment from UAV photos.")
+    ap = argparse.ArgumentParser(
+        prog="bim-align", description="Automatic BIM-to-as-built alignment from UAV photos."
+    )
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -287,13 +347,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_stage_range(p)
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("run", help="align a BIM to a photo survey", epilog=RUN_EPILOG,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "run",
+        help="align a BIM to a photo survey",
+        epilog=RUN_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--images", type=Path, default=None, help="folder of survey photos")
     p.add_argument("--mcap", type=Path, default=None, help="MCAP log with compressed images (and GPS)")
-    p.add_argument("--bim", type=Path, nargs="+", required=True, help="BIM file(s): IFC, IFCZIP, OBJ, PLY, STL, GLB")
+    p.add_argument(
+        "--bim", type=Path, nargs="+", required=True, help="BIM file(s): IFC, IFCZIP, OBJ, PLY, STL, GLB"
+    )
     p.add_argument("--out", type=Path, required=True, help="run folder")
-    p.add_argument("--correspondences", type=Path, default=None, help="annotated correspondences (evaluation)")
+    p.add_argument(
+        "--correspondences", type=Path, default=None, help="annotated correspondences (evaluation)"
+    )
     _add_common(p)
     _add_output(p)
     _add_stage_range(p)
@@ -307,9 +375,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="write a synthetic construction-site survey with ground truth")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--zoo", action="store_true",
-                   help="a site-zoo survey (clutter, basements, unbuilt floors, mesh BIMs without units or up "
-                        "axis); seeds 1000-1011 are the frozen validation split")
+    p.add_argument(
+        "--zoo",
+        action="store_true",
+        help="a site-zoo survey (clutter, basements, unbuilt floors, mesh BIMs without units or up "
+        "axis); seeds 1000-1011 are the frozen validation split",
+    )
     _add_common(p, default_preset="quick")
     p.set_defaults(func=cmd_synth)
 

@@ -34,6 +34,8 @@ class ConfigError(InputError):
     def __init__(self, lines: list[str]):
         self.lines = list(lines)
         super().__init__("\n".join(self.lines))
+
+
 PRESET_NAMES: tuple[str, ...] = ("quick", "default", "paper")
 
 
@@ -76,8 +78,15 @@ class PipelineConfig(StageConfig):
     """Task runner and batching of the per-image stages (``bim_align.scaleout``, docs/SCALING.md)."""
 
 
-_STAGE_PRESETS = (recon_cfg.PRESETS, align_cfg.PRESETS, priors_cfg.PRESETS, synth_cfg.PRESETS, eval_cfg.PRESETS,
-                  io_cfg.PRESETS, progress_cfg.PRESETS)
+_STAGE_PRESETS = (
+    recon_cfg.PRESETS,
+    align_cfg.PRESETS,
+    priors_cfg.PRESETS,
+    synth_cfg.PRESETS,
+    eval_cfg.PRESETS,
+    io_cfg.PRESETS,
+    progress_cfg.PRESETS,
+)
 
 
 def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -16,8 +16,15 @@ import numpy as np
 
 from bim_align.errors import InputError
 
-__all__ = ["fit_sim3_cameras", "look_at", "median_spacing", "project_to_so3", "sim3_matrix", "transform_points",
-           "umeyama"]
+__all__ = [
+    "fit_sim3_cameras",
+    "look_at",
+    "median_spacing",
+    "project_to_so3",
+    "sim3_matrix",
+    "transform_points",
+    "umeyama",
+]
 
 _Z_UP = (0.0, 0.0, 1.0)
 
@@ -69,8 +76,9 @@ def median_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> fl
     return s
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True,
-            weights: np.ndarray | None = None) -> np.ndarray:
+def umeyama(
+    src: np.ndarray, dst: np.ndarray, with_scale: bool = True, weights: np.ndarray | None = None
+) -> np.ndarray:
     """Least-squares similarity ``T`` (4x4) with ``dst ~ s R src + t`` (Umeyama 1991), optionally weighted.
 
     Raises ``InputError`` when the points cannot determine a rotation (fewer than 3, or all on a line).
@@ -78,7 +86,9 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True,
     src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
     dst = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
     if src.shape != dst.shape:
-        raise InputError(f"umeyama: {len(src)} source points but {len(dst)} target points; give matched pairs")
+        raise InputError(
+            f"umeyama: {len(src)} source points but {len(dst)} target points; give matched pairs"
+        )
     if len(src) < 3:
         raise InputError(f"umeyama: {len(src)} point pairs; at least 3 non-collinear pairs are needed")
     w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
@@ -94,7 +104,9 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True,
     U, S, Vt = np.linalg.svd(cov)
     # Rank test relative to the spread itself: collinear points leave the rotation about the line free.
     if var_s <= 0 or S[1] <= 1e-12 * max(S[0], 1e-300):
-        raise InputError("umeyama: the source points are coincident or collinear; the rotation is undetermined")
+        raise InputError(
+            "umeyama: the source points are coincident or collinear; the rotation is undetermined"
+        )
     D = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         D[2, 2] = -1.0
@@ -162,8 +174,12 @@ def _scene_depth(R_cw: np.ndarray, centres: np.ndarray, spread: float) -> float:
     return float(np.clip(np.median(depth[ahead]), spread, 100.0 * spread))
 
 
-def fit_sim3_cameras(cams_src: Mapping[str, PosedCamera], cams_dst: Mapping[str, PosedCamera],
-                     axis_length: float | None = None, outlier_factor: float = 4.0) -> np.ndarray:
+def fit_sim3_cameras(
+    cams_src: Mapping[str, PosedCamera],
+    cams_dst: Mapping[str, PosedCamera],
+    axis_length: float | None = None,
+    outlier_factor: float = 4.0,
+) -> np.ndarray:
     """Similarity mapping the src world frame onto the dst world frame from the cameras both contain.
 
     Uses centres and orientations jointly: each camera contributes its centre and three points at
@@ -176,8 +192,10 @@ def fit_sim3_cameras(cams_src: Mapping[str, PosedCamera], cams_dst: Mapping[str,
     """
     names = sorted(set(cams_src) & set(cams_dst))
     if len(names) < 2:
-        raise InputError(f"fit_sim3_cameras: {len(names)} cameras in common; at least 2 are needed "
-                         "(check that both sets use the same image names)")
+        raise InputError(
+            f"fit_sim3_cameras: {len(names)} cameras in common; at least 2 are needed "
+            "(check that both sets use the same image names)"
+        )
     Rs = np.stack([cams_src[n].R for n in names])
     Rd = np.stack([cams_dst[n].R for n in names])
     cs = np.stack([cams_src[n].center for n in names])
@@ -197,16 +215,24 @@ def fit_sim3_cameras(cams_src: Mapping[str, PosedCamera], cams_dst: Mapping[str,
     ok = ds > 1e-9 * spread
     s = float(np.median(dd[ok] / ds[ok]))
     if not np.isfinite(s) or s <= 0:
-        raise InputError("fit_sim3_cameras: the destination cameras share one centre; the scale is undetermined")
+        raise InputError(
+            "fit_sim3_cameras: the destination cameras share one centre; the scale is undetermined"
+        )
     t = np.median(cd - s * cs @ R.T, axis=0)
     T = sim3_matrix(s, R, t)
     d = _scene_depth(Rs, cs, spread) if axis_length is None else float(axis_length)
 
     def residuals(T: np.ndarray) -> np.ndarray:
         sc = _scale(T)
-        return np.array([np.linalg.norm(transform_points(T, _axis_points(Rs[i], cs[i], d))
-                                        - _axis_points(Rd[i], cd[i], sc * d), axis=1).mean()
-                         for i in range(len(names))])
+        return np.array(
+            [
+                np.linalg.norm(
+                    transform_points(T, _axis_points(Rs[i], cs[i], d)) - _axis_points(Rd[i], cd[i], sc * d),
+                    axis=1,
+                ).mean()
+                for i in range(len(names))
+            ]
+        )
 
     keep = np.ones(len(names), dtype=bool)
     for _ in range(5):
@@ -245,7 +271,9 @@ def level_horizon_up(rotations: np.ndarray, min_spread: float = 0.05) -> np.ndar
     return V[:, 0]
 
 
-def camera_gravity(rotations: np.ndarray, min_consistency: float = 0.5) -> tuple[np.ndarray | None, str, float | None]:
+def camera_gravity(
+    rotations: np.ndarray, min_consistency: float = 0.5
+) -> tuple[np.ndarray | None, str, float | None]:
     """The cameras' gravity: (unit up or None, how it was found, the image-up consistency in [0, 1]).
 
     Level horizons when the image-right axes spread, signed by the mean image-up; else the mean image-up

@@ -87,8 +87,11 @@ def sha256_sources(roots: Iterable[str | Path], suffixes: tuple[str, ...] = (".p
     h = hashlib.sha256()
     for root in roots:
         root = Path(root)
-        files = sorted(p for p in root.rglob("*")
-                       if p.suffix in suffixes and p.is_file() and "__pycache__" not in p.parts)
+        files = sorted(
+            p
+            for p in root.rglob("*")
+            if p.suffix in suffixes and p.is_file() and "__pycache__" not in p.parts
+        )
         h.update(f"root:{root.name}\n".encode())
         for p in files:
             h.update(f"{p.relative_to(root).as_posix()}\n".encode())

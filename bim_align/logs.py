@@ -27,8 +27,24 @@ LOG_FILE_ENV = "BIM_ALIGN_LOG_FILE"
 _FORMAT = "%(asctime)s %(levelname)-7s %(name)s: %(message)s"
 _MAX_HELD = 20_000
 """Lines kept in memory before the run folder is claimed (the oldest are dropped beyond this)."""
-_QUIET = ("bim_align", "trimesh", "PIL", "matplotlib", "numba", "urllib3", "httpx", "httpcore", "asyncio",
-          "aiosqlite", "alembic", "docket", "uvicorn", "fakeredis", "websockets", "prefect.task_runs")
+_QUIET = (
+    "bim_align",
+    "trimesh",
+    "PIL",
+    "matplotlib",
+    "numba",
+    "urllib3",
+    "httpx",
+    "httpcore",
+    "asyncio",
+    "aiosqlite",
+    "alembic",
+    "docket",
+    "uvicorn",
+    "fakeredis",
+    "websockets",
+    "prefect.task_runs",
+)
 """Loggers whose lines below WARNING go to log.txt only, never to the console (the stage display,
 ``bim_align.console``, says what each task run did in one line)."""
 _CHATTY = ("httpx", "httpcore", "aiosqlite")
@@ -107,14 +123,19 @@ def run_logging(run_dir: str | Path) -> Iterator[RunLogHandler]:
     same file (``redirect_native_output``). Console handlers already installed keep INFO and above,
     minus the libraries' INFO chatter."""
     handler = RunLogHandler(Path(run_dir).expanduser().resolve())
-    targets = [logging.getLogger()] + [logging.getLogger(n) for n in ("prefect", "prefect.flow_runs",
-                                                                      "prefect.task_runs")]
+    targets = [logging.getLogger()] + [
+        logging.getLogger(n) for n in ("prefect", "prefect.flow_runs", "prefect.task_runs")
+    ]
     root = logging.getLogger()
     old_root_level = root.level
     root.setLevel(min(root.level or logging.INFO, logging.INFO))  # INFO reaches log.txt; DEBUG only if asked
     console_filter = _ConsoleFilter()
-    consoles = [h for t in targets for h in t.handlers if isinstance(h, logging.StreamHandler)
-                and getattr(h, "stream", None) in (sys.stderr, sys.stdout)]
+    consoles = [
+        h
+        for t in targets
+        for h in t.handlers
+        if isinstance(h, logging.StreamHandler) and getattr(h, "stream", None) in (sys.stderr, sys.stdout)
+    ]
     for h in consoles:
         h.addFilter(console_filter)
     attached = []

@@ -32,8 +32,20 @@ from bim_align.run_folder import RunFolder
 IN_PROCESS, SUBPROCESS = "in-process", "subprocess"
 HOUR = 3600.0
 
-CONTEXT = frozenset({"run", "device", "backend", "segmenter", "image_dir", "mcap_path", "mcap_options",
-                     "bim_paths", "correspondences", "artifact_key"})
+CONTEXT = frozenset(
+    {
+        "run",
+        "device",
+        "backend",
+        "segmenter",
+        "image_dir",
+        "mcap_path",
+        "mcap_options",
+        "bim_paths",
+        "correspondences",
+        "artifact_key",
+    }
+)
 """Sources that are facts of the run (given by the caller), not artifacts of a stage."""
 
 
@@ -94,45 +106,142 @@ def _is_slot(src: str) -> bool:
 _TRAIN = "survey recon bim alignment priors cfg=cfg.{phase} run device backend icp_cfg=cfg.icp"
 
 STAGES: tuple[Stage, ...] = (
-    Stage("survey", "bim_align.pipeline:survey_from_folder", _inputs("image_dir run"), "survey",
-          ("survey.json",), timeout_s=0.5 * HOUR, task="scan-survey"),
-    Stage("sfm", "bim_align.reconstruct.sfm:run_sfm", _inputs("survey cfg=cfg.sfm run"), "recon",
-          ("sfm/",), SUBPROCESS, 6 * HOUR),
-    Stage("dense", "bim_align.reconstruct.dense:run_dense", _inputs("survey recon cfg=cfg.dense run device"),
-          "dense", ("dense/dense.ply",), SUBPROCESS, 6 * HOUR),
-    Stage("building", "bim_align.reconstruct.building:extract_building", _inputs("dense recon cfg=cfg.building run"),
-          "building", ("dense/building.ply",)),
-    Stage("load-bim", "bim_align.io.bim:load_bim", _inputs("paths=bim_paths cfg=cfg.bim run"), "bim", ("bim/",)),
-    Stage("initial-alignment", "bim_align.align.initial:run_initial",
-          _inputs("bim building recon cfg=cfg.init run seed=cfg.seed"), "alignment", ("alignment.json",)),
-    Stage("icp", "bim_align.align.icp:run_icp", _inputs("bim building alignment cfg=cfg.icp run"), "alignment",
-          ("alignment.json",), when="cfg.icp.enabled"),
-    Stage("m0-and-depth", "bim_align.priors.stage:run_m0_and_depth",
-          _inputs("survey recon dense building cfg=cfg.priors run segmenter"), "priors",
-          ("priors/masks/M0/", "priors/depth/", "priors/calibration.json"), timeout_s=4 * HOUR,
-          batch_target="bim_align.priors.stage:m0_depth_batch", merge_inputs=_inputs("run")),
-    Stage("coarse-alignment", "bim_align.align.refine:run_coarse", _inputs(_TRAIN.format(phase="coarse")),
-          "alignment", ("alignment.json", "overlays/coarse/"), SUBPROCESS, 6 * HOUR, task_only=("artifact_key",)),
-    Stage("refined-masks", "bim_align.priors.stage:run_refined_masks",
-          _inputs("survey recon bim alignment priors cfg=cfg.priors run"), "priors",
-          ("priors/masks/M1/", "priors/masks/M3/", "priors/summary.json"), timeout_s=4 * HOUR,
-          batch_target="bim_align.priors.stage:refined_masks_batch",
-          merge_inputs=_inputs("priors cfg=cfg.priors run")),
-    Stage("fine-alignment", "bim_align.align.refine:run_fine", _inputs(_TRAIN.format(phase="fine")), "alignment",
-          ("alignment.json", "overlays/fine/"), SUBPROCESS, 24 * HOUR, task_only=("artifact_key",)),
-    Stage("aligned-bim", "bim_align.pipeline:aligned_bim", _inputs("bim alignment run"), "aligned_bim",
-          ("aligned_bim.ply", "aligned_bim.glb"), timeout_s=0.5 * HOUR),
-    Stage("progress", "bim_align.progress.stage:run_progress",
-          _inputs("run bim alignment building cfg=cfg.progress"), "progress", ("progress/", "bim_frame/"),
-          optional=True),
-    Stage("metrics", "bim_align.pipeline:metrics", _inputs("run correspondences alignment"), "metrics",
-          ("metrics.json",), timeout_s=0.5 * HOUR, when="correspondences", optional=True),
-    Stage("report", "bim_align.pipeline:report", _inputs("run alignment metrics=metrics? progress=progress?"),
-          "report", ("report.md", "report.html", "overlays/")),
+    Stage(
+        "survey",
+        "bim_align.pipeline:survey_from_folder",
+        _inputs("image_dir run"),
+        "survey",
+        ("survey.json",),
+        timeout_s=0.5 * HOUR,
+        task="scan-survey",
+    ),
+    Stage(
+        "sfm",
+        "bim_align.reconstruct.sfm:run_sfm",
+        _inputs("survey cfg=cfg.sfm run"),
+        "recon",
+        ("sfm/",),
+        SUBPROCESS,
+        6 * HOUR,
+    ),
+    Stage(
+        "dense",
+        "bim_align.reconstruct.dense:run_dense",
+        _inputs("survey recon cfg=cfg.dense run device"),
+        "dense",
+        ("dense/dense.ply",),
+        SUBPROCESS,
+        6 * HOUR,
+    ),
+    Stage(
+        "building",
+        "bim_align.reconstruct.building:extract_building",
+        _inputs("dense recon cfg=cfg.building run"),
+        "building",
+        ("dense/building.ply",),
+    ),
+    Stage(
+        "load-bim", "bim_align.io.bim:load_bim", _inputs("paths=bim_paths cfg=cfg.bim run"), "bim", ("bim/",)
+    ),
+    Stage(
+        "initial-alignment",
+        "bim_align.align.initial:run_initial",
+        _inputs("bim building recon cfg=cfg.init run seed=cfg.seed"),
+        "alignment",
+        ("alignment.json",),
+    ),
+    Stage(
+        "icp",
+        "bim_align.align.icp:run_icp",
+        _inputs("bim building alignment cfg=cfg.icp run"),
+        "alignment",
+        ("alignment.json",),
+        when="cfg.icp.enabled",
+    ),
+    Stage(
+        "m0-and-depth",
+        "bim_align.priors.stage:run_m0_and_depth",
+        _inputs("survey recon dense building cfg=cfg.priors run segmenter"),
+        "priors",
+        ("priors/masks/M0/", "priors/depth/", "priors/calibration.json"),
+        timeout_s=4 * HOUR,
+        batch_target="bim_align.priors.stage:m0_depth_batch",
+        merge_inputs=_inputs("run"),
+    ),
+    Stage(
+        "coarse-alignment",
+        "bim_align.align.refine:run_coarse",
+        _inputs(_TRAIN.format(phase="coarse")),
+        "alignment",
+        ("alignment.json", "overlays/coarse/"),
+        SUBPROCESS,
+        6 * HOUR,
+        task_only=("artifact_key",),
+    ),
+    Stage(
+        "refined-masks",
+        "bim_align.priors.stage:run_refined_masks",
+        _inputs("survey recon bim alignment priors cfg=cfg.priors run"),
+        "priors",
+        ("priors/masks/M1/", "priors/masks/M3/", "priors/summary.json"),
+        timeout_s=4 * HOUR,
+        batch_target="bim_align.priors.stage:refined_masks_batch",
+        merge_inputs=_inputs("priors cfg=cfg.priors run"),
+    ),
+    Stage(
+        "fine-alignment",
+        "bim_align.align.refine:run_fine",
+        _inputs(_TRAIN.format(phase="fine")),
+        "alignment",
+        ("alignment.json", "overlays/fine/"),
+        SUBPROCESS,
+        24 * HOUR,
+        task_only=("artifact_key",),
+    ),
+    Stage(
+        "aligned-bim",
+        "bim_align.pipeline:aligned_bim",
+        _inputs("bim alignment run"),
+        "aligned_bim",
+        ("aligned_bim.ply", "aligned_bim.glb"),
+        timeout_s=0.5 * HOUR,
+    ),
+    Stage(
+        "progress",
+        "bim_align.progress.stage:run_progress",
+        _inputs("run bim alignment building cfg=cfg.progress"),
+        "progress",
+        ("progress/", "bim_frame/"),
+        optional=True,
+    ),
+    Stage(
+        "metrics",
+        "bim_align.pipeline:metrics",
+        _inputs("run correspondences alignment"),
+        "metrics",
+        ("metrics.json",),
+        timeout_s=0.5 * HOUR,
+        when="correspondences",
+        optional=True,
+    ),
+    Stage(
+        "report",
+        "bim_align.pipeline:report",
+        _inputs("run alignment metrics=metrics? progress=progress?"),
+        "report",
+        ("report.md", "report.html", "overlays/"),
+    ),
 )
 
-SURVEY_FROM_MCAP = Stage("survey", "bim_align.pipeline:survey_from_mcap", _inputs("mcap_path run options=mcap_options"),
-                         "survey", ("survey.json", "images/"), timeout_s=0.5 * HOUR, task="ingest-mcap")
+SURVEY_FROM_MCAP = Stage(
+    "survey",
+    "bim_align.pipeline:survey_from_mcap",
+    _inputs("mcap_path run options=mcap_options"),
+    "survey",
+    ("survey.json", "images/"),
+    timeout_s=0.5 * HOUR,
+    task="ingest-mcap",
+)
 """The survey stage when the input is an MCAP log rather than a photo folder."""
 
 STAGE_NAMES: tuple[str, ...] = tuple(s.name for s in STAGES)
@@ -177,12 +286,20 @@ def source_value(src: str, slots: Mapping[str, Any], cfg: Any, context: Mapping[
     return (context if src in CONTEXT else slots).get(src)
 
 
-def bind(s: Stage, slots: Mapping[str, Any], cfg: Any, context: Mapping[str, Any],
-         inputs: tuple[tuple[str, str], ...] | None = None) -> dict[str, Any]:
+def bind(
+    s: Stage,
+    slots: Mapping[str, Any],
+    cfg: Any,
+    context: Mapping[str, Any],
+    inputs: tuple[tuple[str, str], ...] | None = None,
+) -> dict[str, Any]:
     """The keyword arguments of stage ``s`` (or of ``inputs``, e.g. its merge step's). A context value
     the caller did not give is left out, so the function's own default applies."""
-    return {param: source_value(src, slots, cfg, context) for param, src in (s.inputs if inputs is None else inputs)
-            if src not in CONTEXT or src in context}
+    return {
+        param: source_value(src, slots, cfg, context)
+        for param, src in (s.inputs if inputs is None else inputs)
+        if src not in CONTEXT or src in context
+    }
 
 
 def not_run_reason(s: Stage, slots: Mapping[str, Any], cfg: Any, context: Mapping[str, Any]) -> str | None:
@@ -258,12 +375,29 @@ def metrics(run: RunFolder, correspondences: str | Path, alignment: Any = None) 
     return evaluate_run(str(run.root), str(correspondences))
 
 
-def report(run: RunFolder, alignment: Any = None, metrics: Any = None, progress: Any = None) -> ReportArtifact:
+def report(
+    run: RunFolder, alignment: Any = None, metrics: Any = None, progress: Any = None
+) -> ReportArtifact:
     """Overlays, ``report.md`` and ``report.html`` (the other inputs only key the task's cache)."""
     from bim_align.evaluate.report import write_report
 
     return write_report(str(run.root))
 
 
-__all__ = ["CONTEXT", "DEFAULT_TIMEOUTS_S", "ISOLATED", "STAGES", "STAGE_NAMES", "SURVEY_FROM_MCAP", "Stage",
-           "bind", "call_target", "not_run_reason", "run_stage", "source_value", "stage", "stages_from", "target_of"]
+__all__ = [
+    "CONTEXT",
+    "DEFAULT_TIMEOUTS_S",
+    "ISOLATED",
+    "STAGES",
+    "STAGE_NAMES",
+    "SURVEY_FROM_MCAP",
+    "Stage",
+    "bind",
+    "call_target",
+    "not_run_reason",
+    "run_stage",
+    "source_value",
+    "stage",
+    "stages_from",
+    "target_of",
+]

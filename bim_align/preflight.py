@@ -63,9 +63,16 @@ class PreflightReport(BaseModel):
     wall_s: float = 0.0
 
 
-def preflight(bim: list[str | Path], cfg: PipelineConfig, *, images: str | Path | None = None,
-              mcap: str | Path | None = None, correspondences: str | Path | None = None,
-              mcap_options: dict[str, Any] | None = None, min_images: int = 3) -> PreflightReport:
+def preflight(
+    bim: list[str | Path],
+    cfg: PipelineConfig,
+    *,
+    images: str | Path | None = None,
+    mcap: str | Path | None = None,
+    correspondences: str | Path | None = None,
+    mcap_options: dict[str, Any] | None = None,
+    min_images: int = 3,
+) -> PreflightReport:
     """Check the inputs of one survey run, cheapest first; raise ``InputError`` naming the bad one.
 
     ``images`` (a folder) or ``mcap`` (a log) may both be None when only the BIM side is checked.
@@ -99,8 +106,10 @@ def _check_images(image_dir: Path, limits: InputConfig, min_images: int, rep: Pr
     headers, skipped = scan_headers(image_dir, limits.max_image_pixels)
     if len(headers) < min_images:
         detail = "; ".join(f"{s.name}: {s.reason}" for s in skipped[:10])
-        raise InputError(f"survey {image_dir} has {len(headers)} readable image(s), at least {min_images} are "
-                         "needed" + (f" (skipped: {detail})" if detail else ""))
+        raise InputError(
+            f"survey {image_dir} has {len(headers)} readable image(s), at least {min_images} are "
+            "needed" + (f" (skipped: {detail})" if detail else "")
+        )
     rep.images = len(headers)
     rep.skipped = skipped
     rep.size_groups = size_groups([(h.name, h.width, h.height, h.camera) for h in headers])
@@ -119,26 +128,38 @@ def _check_models(cfg: PipelineConfig) -> None:
 
 def _check_bim(paths: list[Path], cfg: PipelineConfig, rep: PreflightReport) -> None:
     lim = cfg.inputs
-    meshes = read_bim_meshes(paths, cfg.bim, keep=True, max_zip_bytes=lim.max_zip_bytes,
-                             max_zip_ratio=lim.max_zip_ratio)
+    meshes = read_bim_meshes(
+        paths, cfg.bim, keep=True, max_zip_bytes=lim.max_zip_bytes, max_zip_ratio=lim.max_zip_ratio
+    )
     for path, mesh in zip(paths, meshes):
         rep.bim.append(check_bim_size(mesh, path, lim))
         is_ifc = path.suffix.lower() in IFC_SUFFIXES
         if mesh.metres_per_unit is None:
-            rep.warnings.append(f"{path}: the BIM's units are unknown, so its size cannot be checked and metrics "
-                                "in cm are not possible; set bim.units (mm, cm, m, ft, in) in the config")
+            rep.warnings.append(
+                f"{path}: the BIM's units are unknown, so its size cannot be checked and metrics "
+                "in cm are not possible; set bim.units (mm, cm, m, ft, in) in the config"
+            )
         if is_ifc and cfg.bim.units and metres_per_unit(cfg.bim.units) != mesh.metres_per_unit:
-            rep.warnings.append(f"{path}: bim.units={cfg.bim.units!r} is ignored: the IFC declares its own "
-                                f"length unit ({mesh.units})")
+            rep.warnings.append(
+                f"{path}: bim.units={cfg.bim.units!r} is ignored: the IFC declares its own "
+                f"length unit ({mesh.units})"
+            )
 
 
 def check_bim_size(mesh: ElementMesh, path: str | Path, limits: InputConfig) -> BimCheck:
     """Refuse a BIM whose largest extent is not a building's (``limits``) in its declared units."""
     ext = float((mesh.vertices.max(0) - mesh.vertices.min(0)).max())
     mpu = mesh.metres_per_unit
-    check = BimCheck(path=str(path), units=mesh.units, metres_per_unit=mpu, n_faces=len(mesh.faces),
-                     n_vertices=len(mesh.vertices), n_elements=len(mesh.element_ids), extent=ext,
-                     extent_m=None if mpu is None else ext * mpu)
+    check = BimCheck(
+        path=str(path),
+        units=mesh.units,
+        metres_per_unit=mpu,
+        n_faces=len(mesh.faces),
+        n_vertices=len(mesh.vertices),
+        n_elements=len(mesh.element_ids),
+        extent=ext,
+        extent_m=None if mpu is None else ext * mpu,
+    )
     if check.extent_m is None:
         return check
     lo, hi = limits.min_bim_extent_m, limits.max_bim_extent_m
@@ -146,17 +167,27 @@ def check_bim_size(mesh: ElementMesh, path: str | Path, limits: InputConfig) -> 
         return check
     likely = likely_units(ext, lo, hi, exclude=mesh.units)
     if Path(path).suffix.lower() in IFC_SUFFIXES:
-        fix = (f"it looks like {likely} ({_metres(ext * metres_per_unit(likely))}): fix the length unit "
-               "(IfcUnitAssignment) in the export" if likely else "check the export's length unit and geometry")
+        fix = (
+            f"it looks like {likely} ({_metres(ext * metres_per_unit(likely))}): fix the length unit "
+            "(IfcUnitAssignment) in the export"
+            if likely
+            else "check the export's length unit and geometry"
+        )
         declared = f"the IFC declares {mesh.units}"
     else:
-        fix = (f"it looks like {likely} ({_metres(ext * metres_per_unit(likely))}): set bim.units: {likely} in the "
-               "config" if likely else "check the export's units and geometry")
+        fix = (
+            f"it looks like {likely} ({_metres(ext * metres_per_unit(likely))}): set bim.units: {likely} in the "
+            "config"
+            if likely
+            else "check the export's units and geometry"
+        )
         declared = f"units {mesh.units}"
     in_m = "" if mpu == 1.0 else f" = {_metres(check.extent_m)}"
-    raise InputError(f"{path}: the BIM's largest extent is {ext:.6g} {mesh.units}{in_m} "
-                     f"({declared}), not a building's size ({lo:g} m to {hi:g} m, inputs.min_bim_extent_m/"
-                     f"max_bim_extent_m); {fix}")
+    raise InputError(
+        f"{path}: the BIM's largest extent is {ext:.6g} {mesh.units}{in_m} "
+        f"({declared}), not a building's size ({lo:g} m to {hi:g} m, inputs.min_bim_extent_m/"
+        f"max_bim_extent_m); {fix}"
+    )
 
 
 def _metres(x: float) -> str:

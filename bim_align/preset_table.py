@@ -31,12 +31,17 @@ BEYOND_PAPER: tuple[tuple[str, str], ...] = tuple((t.path, t.meaning) for t in P
 def comparison_table(settings: dict[str, dict[str, tuple[Any, str]]] | None = None) -> list[str]:
     """Paper / ours / switch / effect measured, one row per term beyond the paper (README and PRESETS.md)."""
     settings = settings or preset_settings()
-    lines = ["| what | the paper (`paper` preset) | ours: quick / default | switch | effect measured |",
-             "|---|---|---|---|---|"]
+    lines = [
+        "| what | the paper (`paper` preset) | ours: quick / default | switch | effect measured |",
+        "|---|---|---|---|---|",
+    ]
     for t in PAPER_TERMS:
         ours = " / ".join(_cell(settings[n][t.path][0]) for n in ("quick", "default"))
-        lines.append(f"| {t.meaning} | {_cell(settings['paper'][t.path][0])} | {ours} | `{t.path}` | "
-                     + t.effect.replace("|", "\\|") + " |")
+        lines.append(
+            f"| {t.meaning} | {_cell(settings['paper'][t.path][0])} | {ours} | `{t.path}` | "
+            + t.effect.replace("|", "\\|")
+            + " |"
+        )
     return lines
 
 
@@ -78,14 +83,20 @@ def _section(path: str) -> str:
     return head if rest else "pipeline"
 
 
-def _table(paths: list[str], settings: dict[str, dict[str, tuple[Any, str]]],
-           notes: dict[str, str] | None = None) -> list[str]:
+def _table(
+    paths: list[str], settings: dict[str, dict[str, tuple[Any, str]]], notes: dict[str, str] | None = None
+) -> list[str]:
     names = list(settings)
     lines = ["| setting | " + " | ".join(names) + " | what it is |", "|---" * (len(names) + 2) + "|"]
     for p in paths:
         doc = (notes or {}).get(p) or settings[names[0]][p][1]
-        lines.append(f"| `{p}` | " + " | ".join(_cell(settings[n][p][0]) for n in names) + " | "
-                     + doc.replace("|", "\\|") + " |")
+        lines.append(
+            f"| `{p}` | "
+            + " | ".join(_cell(settings[n][p][0]) for n in names)
+            + " | "
+            + doc.replace("|", "\\|")
+            + " |"
+        )
     return lines
 
 
@@ -93,31 +104,55 @@ def presets_markdown() -> str:
     """The whole of ``docs/PRESETS.md``."""
     settings = preset_settings()
     first = settings[PRESET_NAMES[0]]
-    differing = [p for p in first if p != "preset" and len({repr(settings[n][p][0]) for n in PRESET_NAMES}) > 1]
-    out = ["# Presets", "",
-           ("Generated from the config by `python3 -m bim_align.preset_table --write`; do not edit by hand "
-            "(`tests/test_presets.py` fails when this page and the config disagree)."), "",
-           ("`quick`: CI and the demo on two CPU cores. `default`: a laptop or one GPU. `paper`: the paper's "
+    differing = [
+        p for p in first if p != "preset" and len({repr(settings[n][p][0]) for n in PRESET_NAMES}) > 1
+    ]
+    out = [
+        "# Presets",
+        "",
+        (
+            "Generated from the config by `python3 -m bim_align.preset_table --write`; do not edit by hand "
+            "(`tests/test_presets.py` fails when this page and the config disagree)."
+        ),
+        "",
+        (
+            "`quick`: CI and the demo on two CPU cores. `default`: a laptop or one GPU. `paper`: the paper's "
             "numbers (P, K, iterations, learning rates, masks); the terms beyond the paper listed in the second "
             "part are on in it too unless its column says otherwise. "
             f"{len(differing)} settings differ between the presets; every other one has the same value in "
-            "all three (see the docstrings in each stage's `config.py`)."), "",
-           "## What differs between the presets, per stage", ""]
+            "all three (see the docstrings in each stage's `config.py`)."
+        ),
+        "",
+        "## What differs between the presets, per stage",
+        "",
+    ]
     sections: dict[str, list[str]] = {}
     for p in differing:
         sections.setdefault(_section(p), []).append(p)
     for sec in [s for s in ("pipeline", *PipelineConfig.model_fields) if s in sections]:
         out += [f"### {sec}", "", *_table(sections[sec], settings), ""]
-    out += ["## Beyond the paper: terms and switches in every preset", "",
-            ("The `paper` preset sets every one of them to the paper's value (`bim_align/paper_method.py`); "
-             "the README's comparison table is generated from the same list."), "",
-            *_table([p for p, _ in BEYOND_PAPER], settings, dict(BEYOND_PAPER)), "",
-            "## The comparison with the paper", "", *comparison_table(settings), ""]
+    out += [
+        "## Beyond the paper: terms and switches in every preset",
+        "",
+        (
+            "The `paper` preset sets every one of them to the paper's value (`bim_align/paper_method.py`); "
+            "the README's comparison table is generated from the same list."
+        ),
+        "",
+        *_table([p for p, _ in BEYOND_PAPER], settings, dict(BEYOND_PAPER)),
+        "",
+        "## The comparison with the paper",
+        "",
+        *comparison_table(settings),
+        "",
+    ]
     return "\n".join(out)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python3 -m bim_align.preset_table", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python3 -m bim_align.preset_table", description=__doc__.splitlines()[0]
+    )
     group = ap.add_mutually_exclusive_group()
     group.add_argument("--write", action="store_true", help=f"write {DOC_PATH} and the README block")
     group.add_argument("--check", action="store_true", help=f"exit 1 when {DOC_PATH} is out of date")
@@ -131,7 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         current = DOC_PATH.read_text() if DOC_PATH.is_file() else ""
         for path, now, want in ((DOC_PATH, current, text), (README_PATH, readme, readme_text(readme))):
             if now != want:
-                print(f"{path} is out of date: run python3 -m bim_align.preset_table --write", file=sys.stderr)
+                print(
+                    f"{path} is out of date: run python3 -m bim_align.preset_table --write", file=sys.stderr
+                )
                 return 1
     else:
         sys.stdout.write(text)

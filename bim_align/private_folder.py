@@ -32,16 +32,19 @@ def private_folder(path: str | Path, check_parent: bool = False) -> Path:
     if stat.S_ISLNK(st.st_mode) or not stat.S_ISDIR(st.st_mode):
         raise UnsafeFolderError(f"{p} is a symlink or not a folder; remove it or point the setting elsewhere")
     if st.st_uid != os.geteuid():
-        raise UnsafeFolderError(f"{p} belongs to user id {st.st_uid}, not to this user ({os.geteuid()}); "
-                                "use a folder of your own")
+        raise UnsafeFolderError(
+            f"{p} belongs to user id {st.st_uid}, not to this user ({os.geteuid()}); use a folder of your own"
+        )
     if stat.S_IMODE(st.st_mode) & 0o077:
         os.chmod(p, 0o700)
     if check_parent:
         parent = os.stat(p.parent)
         if stat.S_IMODE(parent.st_mode) & 0o022 and not parent.st_mode & stat.S_ISVTX:
-            raise UnsafeFolderError(f"{p.parent} can be written by other users (mode "
-                                    f"{stat.S_IMODE(parent.st_mode):o}), so {p.name} could be swapped; "
-                                    "use a folder under a private parent")
+            raise UnsafeFolderError(
+                f"{p.parent} can be written by other users (mode "
+                f"{stat.S_IMODE(parent.st_mode):o}), so {p.name} could be swapped; "
+                "use a folder under a private parent"
+            )
     return p
 
 
@@ -51,5 +54,4 @@ def owned_private_file(path: str | Path) -> bool:
         st = os.lstat(path)
     except OSError:
         return False
-    return (stat.S_ISREG(st.st_mode) and st.st_uid == os.geteuid()
-            and not stat.S_IMODE(st.st_mode) & 0o022)
+    return stat.S_ISREG(st.st_mode) and st.st_uid == os.geteuid() and not stat.S_IMODE(st.st_mode) & 0o022

@@ -35,8 +35,19 @@ from bim_align.errors import InputError
 from bim_align.hashing import sha256_file
 
 _VERSIONED = (
-    "bim-align", "numpy", "torch", "pycolmap", "open3d-cpu", "open3d", "trimesh", "prefect", "pydantic",
-    "onnxruntime", "opencv-python-headless", "ifcopenshell", "gsplat",
+    "bim-align",
+    "numpy",
+    "torch",
+    "pycolmap",
+    "open3d-cpu",
+    "open3d",
+    "trimesh",
+    "prefect",
+    "pydantic",
+    "onnxruntime",
+    "opencv-python-headless",
+    "ifcopenshell",
+    "gsplat",
 )
 
 TOOL = "bim-align"
@@ -143,8 +154,10 @@ class RunFolder:
         if not p.exists():
             return
         if not p.is_dir():
-            raise InputError(f"output folder {p} is a file; give a new or empty folder (or an earlier bim-align "
-                             f"run folder) as --out")
+            raise InputError(
+                f"output folder {p} is a file; give a new or empty folder (or an earlier bim-align "
+                f"run folder) as --out"
+            )
         log_path = p / "run.json"
         if log_path.exists():
             try:
@@ -153,8 +166,10 @@ class RunFolder:
                 log = None
             if is_bim_align_log(log):
                 return
-            raise InputError(f"output folder {p} holds a run.json that bim-align did not write; give a new or empty "
-                             f"folder as --out so nothing in {p} is overwritten")
+            raise InputError(
+                f"output folder {p} holds a run.json that bim-align did not write; give a new or empty "
+                f"folder as --out so nothing in {p} is overwritten"
+            )
         own = [Path(i).expanduser().resolve() for i in inputs if i]
 
         def holds_input(entry: Path) -> bool:
@@ -164,8 +179,10 @@ class RunFolder:
         foreign = sorted(e.name for e in p.iterdir() if not e.name.startswith(".") and not holds_input(e))
         if foreign:
             shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-            raise InputError(f"output folder {p} is not empty and is not a bim-align run folder (no run.json): it "
-                             f"holds {shown}. Give a new or empty folder as --out so nothing in it is overwritten")
+            raise InputError(
+                f"output folder {p} is not empty and is not a bim-align run folder (no run.json): it "
+                f"holds {shown}. Give a new or empty folder as --out so nothing in it is overwritten"
+            )
 
     @classmethod
     def claim_for_run(cls, path: str | Path, inputs: Iterable[str | Path | None] = ()) -> RunFolder:
@@ -178,40 +195,76 @@ class RunFolder:
 
     # contract paths
     @property
-    def run_json(self) -> Path: return self.root / "run.json"
+    def run_json(self) -> Path:
+        return self.root / "run.json"
+
     @property
-    def survey_json(self) -> Path: return self.root / "survey.json"
+    def survey_json(self) -> Path:
+        return self.root / "survey.json"
+
     @property
-    def sfm_dir(self) -> Path: return self.root / "sfm"
+    def sfm_dir(self) -> Path:
+        return self.root / "sfm"
+
     @property
-    def dense_dir(self) -> Path: return self.root / "dense"
+    def dense_dir(self) -> Path:
+        return self.root / "dense"
+
     @property
-    def dense_ply(self) -> Path: return self.dense_dir / "dense.ply"
+    def dense_ply(self) -> Path:
+        return self.dense_dir / "dense.ply"
+
     @property
-    def building_ply(self) -> Path: return self.dense_dir / "building.ply"
+    def building_ply(self) -> Path:
+        return self.dense_dir / "building.ply"
+
     @property
-    def priors_dir(self) -> Path: return self.root / "priors"
-    def mask_dir(self, name: str) -> Path: return self.priors_dir / "masks" / name
+    def priors_dir(self) -> Path:
+        return self.root / "priors"
+
+    def mask_dir(self, name: str) -> Path:
+        return self.priors_dir / "masks" / name
+
     @property
-    def depth_dir(self) -> Path: return self.priors_dir / "depth"
+    def depth_dir(self) -> Path:
+        return self.priors_dir / "depth"
+
     @property
-    def alignment_json(self) -> Path: return self.root / "alignment.json"
+    def alignment_json(self) -> Path:
+        return self.root / "alignment.json"
+
     @property
-    def aligned_bim_ply(self) -> Path: return self.root / "aligned_bim.ply"
+    def aligned_bim_ply(self) -> Path:
+        return self.root / "aligned_bim.ply"
+
     @property
-    def overlays_dir(self) -> Path: return self.root / "overlays"
+    def overlays_dir(self) -> Path:
+        return self.root / "overlays"
+
     @property
-    def metrics_json(self) -> Path: return self.root / "metrics.json"
+    def metrics_json(self) -> Path:
+        return self.root / "metrics.json"
+
     @property
-    def report_md(self) -> Path: return self.root / "report.md"
+    def report_md(self) -> Path:
+        return self.root / "report.md"
+
     @property
-    def report_html(self) -> Path: return self.root / "report.html"
+    def report_html(self) -> Path:
+        return self.root / "report.html"
+
     @property
-    def progress_dir(self) -> Path: return self.root / "progress"
+    def progress_dir(self) -> Path:
+        return self.root / "progress"
+
     @property
-    def bim_frame_dir(self) -> Path: return self.root / "bim_frame"
+    def bim_frame_dir(self) -> Path:
+        return self.root / "bim_frame"
+
     @property
-    def stale_dir(self) -> Path: return self.root / STALE_DIR
+    def stale_dir(self) -> Path:
+        return self.root / STALE_DIR
+
     @property
     def work_dir(self) -> Path:
         """Scratch space of stages (databases, undistorted images); not part of the contract."""
@@ -256,26 +309,34 @@ class RunFolder:
             log.pop(stale_key, None)
         cfg = config.model_dump(mode="json") if hasattr(config, "model_dump") else config
         run_id = uuid.uuid4().hex
-        log.update({
-            "tool": TOOL,
-            "run_id": run_id,
-            "status": RUNNING,
-            "started": _now(),
-            "config": cfg,
-            "seed": cfg.get("seed") if isinstance(cfg, dict) else None,
-            "versions": package_versions(),
-            "device": device,
-            "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
-            "stages": {},
-        })
+        log.update(
+            {
+                "tool": TOOL,
+                "run_id": run_id,
+                "status": RUNNING,
+                "started": _now(),
+                "config": cfg,
+                "seed": cfg.get("seed") if isinstance(cfg, dict) else None,
+                "versions": package_versions(),
+                "device": device,
+                "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
+                "stages": {},
+            }
+        )
         log.setdefault("files", {})
         if extra:
             log.update(extra)
         self.write_log(log)
         return run_id
 
-    def record_stage(self, name: str, status: str, wall_s: float,
-                     outputs: Mapping[str, Mapping[str, Any]] | None = None, **info: Any) -> None:
+    def record_stage(
+        self,
+        name: str,
+        status: str,
+        wall_s: float,
+        outputs: Mapping[str, Mapping[str, Any]] | None = None,
+        **info: Any,
+    ) -> None:
         """Record a stage's status and wall time; ``outputs`` (``outputs_of(artifact)``) are the files it
         produced or, served from cache, confirmed for this run."""
         log = self.read_log()
@@ -287,8 +348,13 @@ class RunFolder:
                 old = files.get(rel) or {}
                 # Served from cache: the bytes an earlier run produced, confirmed for this one.
                 kept = status == "cached" and old.get("sha256") == ref.get("sha256")
-                files[rel] = {"sha256": ref.get("sha256"), "bytes": ref.get("bytes"), "stage": name,
-                              "run_id": old.get("run_id", rid) if kept else rid, "seen": rid}
+                files[rel] = {
+                    "sha256": ref.get("sha256"),
+                    "bytes": ref.get("bytes"),
+                    "stage": name,
+                    "run_id": old.get("run_id", rid) if kept else rid,
+                    "seen": rid,
+                }
         self.write_log(log)
 
     def note(self, **info: Any) -> None:
@@ -335,7 +401,9 @@ class RunFolder:
         from cache, a failed later stage's file lying there) goes to ``.stale/unconfirmed-<run id>/``.
         """
         rid = log.get("run_id")
-        stages = {k: (v or {}).get("status") for k, v in (log.get("stages") or {}).items() if isinstance(v, dict)}
+        stages = {
+            k: (v or {}).get("status") for k, v in (log.get("stages") or {}).items() if isinstance(v, dict)
+        }
         changed = status != OK or any(st != "cached" for st in stages.values())
         files: dict[str, Any] = log.get("files") or {}
         moved: dict[str, list[str]] = {}
@@ -379,8 +447,11 @@ class RunFolder:
             if dest.exists() or not _safe_rel(rel):
                 continue
             for cand in sorted(self.stale_dir.glob(f"*/{rel}")):
-                if (cand.is_file() and cand.stat().st_size == ref.get("bytes")
-                        and sha256_file(cand) == ref.get("sha256")):
+                if (
+                    cand.is_file()
+                    and cand.stat().st_size == ref.get("bytes")
+                    and sha256_file(cand) == ref.get("sha256")
+                ):
                     dest.parent.mkdir(parents=True, exist_ok=True)
                     os.replace(cand, dest)
                     _remove_empty_parents(cand.parent, self.stale_dir)
@@ -396,7 +467,9 @@ class RunFolder:
         try:
             yield info
         except BaseException as e:
-            self.record_stage(name, "failed", time.perf_counter() - t0, error=f"{type(e).__name__}: {e}", **info)
+            self.record_stage(
+                name, "failed", time.perf_counter() - t0, error=f"{type(e).__name__}: {e}", **info
+            )
             raise
         self.record_stage(name, "ok", time.perf_counter() - t0, **info)
 
@@ -407,10 +480,13 @@ def _summary_of_run(log: dict[str, Any]) -> dict[str, Any] | None:
     if not stages and not log.get("status"):
         return None
     status = log.get("status") or "unknown"
-    summary: dict[str, Any] = {"run_id": log.get("run_id"), "status": status, "started": log.get("started"),
-                               "finished": log.get("finished"),
-                               "stages": {k: (v or {}).get("status") for k, v in (stages or {}).items()
-                                          if isinstance(v, dict)}}
+    summary: dict[str, Any] = {
+        "run_id": log.get("run_id"),
+        "status": status,
+        "started": log.get("started"),
+        "finished": log.get("finished"),
+        "stages": {k: (v or {}).get("status") for k, v in (stages or {}).items() if isinstance(v, dict)},
+    }
     if status == RUNNING:  # it never recorded an end: killed (kill -9, power loss)
         summary["status"] = INTERRUPTED
         summary["note"] = "ended without recording a status (killed)"

@@ -38,8 +38,10 @@ def final_error(metrics: dict[str, Any] | None) -> str | None:
             continue
         px = (m.get("rmse_px") or {}).get("mean")
         cm = (m.get("rmse_cm") or {}).get("mean")
-        parts = [f"{px:.2f} px" if isinstance(px, (int, float)) else None,
-                 f"{cm:.1f} cm" if isinstance(cm, (int, float)) else None]
+        parts = [
+            f"{px:.2f} px" if isinstance(px, (int, float)) else None,
+            f"{cm:.1f} cm" if isinstance(cm, (int, float)) else None,
+        ]
         shown = ", ".join(p for p in parts if p)
         if shown:
             return f"{name}: {shown} (2D/3D RMSE, mean over images)"

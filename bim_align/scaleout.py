@@ -43,4 +43,4 @@ def image_batches(names: Sequence[str], batch_size: int) -> list[list[str]]:
     if batch_size < 1:
         raise ValueError(f"batch_size must be at least 1 (got {batch_size})")
     names = list(names)
-    return [names[i:i + batch_size] for i in range(0, len(names), batch_size)] or [[]]
+    return [names[i : i + batch_size] for i in range(0, len(names), batch_size)] or [[]]

@@ -38,8 +38,17 @@ def metrics_rows(metrics_json: Path) -> list[dict[str, Any]]:
     rows = []
     for stage, m in (data.get("stages") or {}).items():
         px, cm = m.get("rmse_px") or {}, m.get("rmse_cm") or {}
-        rows.append({"stage": stage, "px_mean": px.get("mean"), "px_median": px.get("median"), "px_p95": px.get("p95"),
-                     "cm_mean": cm.get("mean"), "cm_median": cm.get("median"), "points": m.get("n_points")})
+        rows.append(
+            {
+                "stage": stage,
+                "px_mean": px.get("mean"),
+                "px_median": px.get("median"),
+                "px_p95": px.get("p95"),
+                "cm_mean": cm.get("mean"),
+                "cm_median": cm.get("median"),
+                "points": m.get("n_points"),
+            }
+        )
     return rows
 
 
@@ -66,24 +75,53 @@ def run_summary_markdown(result: dict[str, Any], run_dir: Path) -> str:
 def publish_run(result: dict[str, Any], run_dir: Path, key: str) -> dict[str, str]:
     """Create the run's artifacts (markdown report, stage table, metrics table, overlay links)."""
     ids: dict[str, str] = {}
-    ids["report"] = str(create_markdown_artifact(run_summary_markdown(result, run_dir), key=f"{key}-report",
-                                                 description=f"BIM-Align run {run_dir.name}"))
-    stage_rows = [{"stage": n, "status": s["status"], "wall_s": round(s["wall_s"], 3),
-                   **{k: v for k, v in (s.get("summary") or {}).items() if isinstance(v, (int, float, str))}}
-                  for n, s in result.get("stages", {}).items()]
+    ids["report"] = str(
+        create_markdown_artifact(
+            run_summary_markdown(result, run_dir),
+            key=f"{key}-report",
+            description=f"BIM-Align run {run_dir.name}",
+        )
+    )
+    stage_rows = [
+        {
+            "stage": n,
+            "status": s["status"],
+            "wall_s": round(s["wall_s"], 3),
+            **{k: v for k, v in (s.get("summary") or {}).items() if isinstance(v, (int, float, str))},
+        }
+        for n, s in result.get("stages", {}).items()
+    ]
     if stage_rows:
         # A table artifact wants the same columns in every row.
-        cols = sorted({c for r in stage_rows for c in r}, key=lambda c: (c not in ("stage", "status", "wall_s"), c))
-        ids["stages"] = str(create_table_artifact([{c: r.get(c) for c in cols} for r in stage_rows],
-                                                  key=f"{key}-stages", description="per-stage status and wall time"))
+        cols = sorted(
+            {c for r in stage_rows for c in r}, key=lambda c: (c not in ("stage", "status", "wall_s"), c)
+        )
+        ids["stages"] = str(
+            create_table_artifact(
+                [{c: r.get(c) for c in cols} for r in stage_rows],
+                key=f"{key}-stages",
+                description="per-stage status and wall time",
+            )
+        )
     rows = metrics_rows(run_dir / "metrics.json")
     if rows:
-        ids["metrics"] = str(create_table_artifact(rows, key=f"{key}-metrics",
-                                                   description="reprojection RMSE per alignment stage"))
-    overlays = sorted((run_dir / "overlays").glob("*.png"))[:MAX_OVERLAY_LINKS] if (run_dir / "overlays").is_dir() else []
+        ids["metrics"] = str(
+            create_table_artifact(
+                rows, key=f"{key}-metrics", description="reprojection RMSE per alignment stage"
+            )
+        )
+    overlays = (
+        sorted((run_dir / "overlays").glob("*.png"))[:MAX_OVERLAY_LINKS]
+        if (run_dir / "overlays").is_dir()
+        else []
+    )
     for i, p in enumerate(overlays):
-        create_link_artifact(p.resolve().as_uri(), link_text=p.name, key=f"{key}-overlay-{i}",
-                             description=f"overlay {p.name} of run {run_dir.name}")
+        create_link_artifact(
+            p.resolve().as_uri(),
+            link_text=p.name,
+            key=f"{key}-overlay-{i}",
+            description=f"overlay {p.name} of run {run_dir.name}",
+        )
     if overlays:
         ids["overlays"] = str(len(overlays))
     return ids
@@ -95,13 +133,22 @@ def publish_site_progress(site_id: str, rows: list[SurveySummary]) -> dict[str, 
     ids: dict[str, str] = {}
     counts = progress_table_rows(rows)
     if counts:
-        ids["progress"] = str(create_table_artifact(counts, key=f"{slug(site_id)}-progress",
-                                                    description=f"elements per status per survey of {site_id}"))
+        ids["progress"] = str(
+            create_table_artifact(
+                counts,
+                key=f"{slug(site_id)}-progress",
+                description=f"elements per status per survey of {site_id}",
+            )
+        )
     changes = changes_table_rows(rows)
     if changes:
-        ids["changes"] = str(create_table_artifact(
-            changes, key=f"{slug(site_id)}-progress-changes",
-            description=f"elements of {site_id} whose status changed since the previous survey"))
+        ids["changes"] = str(
+            create_table_artifact(
+                changes,
+                key=f"{slug(site_id)}-progress-changes",
+                description=f"elements of {site_id} whose status changed since the previous survey",
+            )
+        )
     return ids
 
 
@@ -115,5 +162,8 @@ class FlowProgress:
 
     def advance(self, stage: str) -> None:
         self.done += 1
-        update_progress_artifact(self.id, 100.0 * min(self.done, self.total) / self.total,
-                                 description=f"finished {stage} ({self.done}/{self.total})")
+        update_progress_artifact(
+            self.id,
+            100.0 * min(self.done, self.total) / self.total,
+            description=f"finished {stage} ({self.done}/{self.total})",
+        )

@@ -46,11 +46,20 @@ def build_deployments(registry: SiteRegistry) -> list[Any]:
     sites_file = str(registry.path)
     tags = ["bim-align"] + [f"site:{s}" for s in sorted(registry.sites)]
     nightly = nightly_flow.to_deployment(
-        name="nightly", cron=registry.nightly_cron, parameters={"sites_file": sites_file}, tags=tags,
-        description="process every complete, not-yet-processed survey of every site", concurrency_limit=1)
+        name="nightly",
+        cron=registry.nightly_cron,
+        parameters={"sites_file": sites_file},
+        tags=tags,
+        description="process every complete, not-yet-processed survey of every site",
+        concurrency_limit=1,
+    )
     upload = site_survey_flow.to_deployment(
-        name="on-upload", triggers=[survey_trigger()], parameters={"sites_file": sites_file}, tags=tags,
-        description="process one survey as soon as its upload is complete")
+        name="on-upload",
+        triggers=[survey_trigger()],
+        parameters={"sites_file": sites_file},
+        tags=tags,
+        description="process one survey as soon as its upload is complete",
+    )
     return [nightly, upload]
 
 
@@ -63,7 +72,8 @@ def serve(sites_file: str | Path = "sites.yaml", watch: bool = True) -> None:
     if not (os.environ.get("PREFECT_API_URL") or get_current_settings().api.url):
         raise InputError(
             "bim-align serve needs a Prefect server for its schedule and upload trigger: run "
-            "`prefect server start --host 127.0.0.1` and `export PREFECT_API_URL=http://127.0.0.1:4200/api`")
+            "`prefect server start --host 127.0.0.1` and `export PREFECT_API_URL=http://127.0.0.1:4200/api`"
+        )
     watcher = UploadWatcher(registry).start() if watch else None
     try:
         prefect_serve(*build_deployments(registry))

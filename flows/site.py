@@ -66,9 +66,15 @@ def _note_upload(run_dir: Path, note: dict[str, Any]) -> None:
 
 
 def _upload_note(state: SurveyState, version: int, survey: str) -> dict[str, Any]:
-    note: dict[str, Any] = {"survey": survey, "version": version, "path": state.path,
-                            "completeness": state.completeness, "fingerprint": upload_fingerprint(state),
-                            "files": len(state.accepted), "refused": state.refused}
+    note: dict[str, Any] = {
+        "survey": survey,
+        "version": version,
+        "path": state.path,
+        "completeness": state.completeness,
+        "fingerprint": upload_fingerprint(state),
+        "files": len(state.accepted),
+        "refused": state.refused,
+    }
     if state.completeness == "quiet_time":
         note["warning"] = state.reason
     return note
@@ -78,13 +84,28 @@ def publish_site_summary(registry: Any, site_id: str) -> Path:
     """``runs/<site>/summary.md`` plus the site's summary artifacts (markdown and table)."""
     path = write_site_summary(registry, site_id)
     rows = summarize_site(registry, site_id)
-    create_markdown_artifact(summary_markdown(site_id, rows), key=f"{site_id}-summary",
-                             description=f"all surveys of site {site_id}")
+    create_markdown_artifact(
+        summary_markdown(site_id, rows),
+        key=f"{site_id}-summary",
+        description=f"all surveys of site {site_id}",
+    )
     if rows:
-        create_table_artifact([{"survey": r.survey, "status": r.status, "processed_at": r.processed_at,
-                                "images": r.images, "scale": r.scale,
-                                "fine_px": r.rmse_px.get("fine"), "fine_cm": r.rmse_cm.get("fine")} for r in rows],
-                              key=f"{site_id}-surveys", description=f"per-survey scale and errors of {site_id}")
+        create_table_artifact(
+            [
+                {
+                    "survey": r.survey,
+                    "status": r.status,
+                    "processed_at": r.processed_at,
+                    "images": r.images,
+                    "scale": r.scale,
+                    "fine_px": r.rmse_px.get("fine"),
+                    "fine_cm": r.rmse_cm.get("fine"),
+                }
+                for r in rows
+            ],
+            key=f"{site_id}-surveys",
+            description=f"per-survey scale and errors of {site_id}",
+        )
     publish_site_progress(site_id, rows)
     return path
 
@@ -112,15 +133,26 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
     if plan.action == "conflict":
         logger.error("survey %s/%s: %s", site, name, plan.reason)
         return {**out, "status": "conflict", "reason": plan.reason}
-    held = claim(run_dir, registry.claim_stale_s, owner=f"flow-run:{flow_run.get_id()}", deadline_s=run_limit_s(),
-                 identity={"site": site, "survey": name, "version": plan.version})
+    held = claim(
+        run_dir,
+        registry.claim_stale_s,
+        owner=f"flow-run:{flow_run.get_id()}",
+        deadline_s=run_limit_s(),
+        identity={"site": site, "survey": name, "version": plan.version},
+    )
     if held is None:
         return {**out, "status": "claimed by another run"}
     if state.completeness == "quiet_time":
         logger.warning("survey %s/%s: %s", site, name, state.reason)
     if plan.version > 1:
-        logger.info("survey %s/%s: %s; processing it as version %d in %s", site, name, plan.reason, plan.version,
-                    run_dir)
+        logger.info(
+            "survey %s/%s: %s; processing it as version %d in %s",
+            site,
+            name,
+            plan.reason,
+            plan.version,
+            run_dir,
+        )
     note = _upload_note(state, plan.version, name)
     try:
         held.start_heartbeat(registry.claim_heartbeat_s)
@@ -128,14 +160,32 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
         images_dir, mcap = stage_upload(state, run_dir / "upload")
         overrides = {"bim": {"units": s.bim_units}} if s.bim_units else None
         result = survey_pipeline(
-            images=None if mcap else str(images_dir), mcap=str(mcap) if mcap else None,
-            bim=[str(b) for b in s.bim], out=str(run_dir), preset=s.preset,
+            images=None if mcap else str(images_dir),
+            mcap=str(mcap) if mcap else None,
+            bim=[str(b) for b in s.bim],
+            out=str(run_dir),
+            preset=s.preset,
             config_file=str(s.config) if s.config else None,
             correspondences=str(s.correspondences) if s.correspondences else None,
-            site=site, overrides=overrides, stop_after=s.stop_after, run_notes={"upload": note})
-        mark_processed(run_dir, {"flow_run": str(flow_run.get_id()), "images": result["images"],
-                                 "scale": result["scale"], "refused": state.refused, "site": site, "survey": name,
-                                 "version": plan.version}, state=state, claim=held)
+            site=site,
+            overrides=overrides,
+            stop_after=s.stop_after,
+            run_notes={"upload": note},
+        )
+        mark_processed(
+            run_dir,
+            {
+                "flow_run": str(flow_run.get_id()),
+                "images": result["images"],
+                "scale": result["scale"],
+                "refused": state.refused,
+                "site": site,
+                "survey": name,
+                "version": plan.version,
+            },
+            state=state,
+            claim=held,
+        )
     except UploadChangedError as e:
         held.release()  # not a failure: the upload is still moving; the next trigger sees it settled
         logger.warning("survey %s/%s: %s; left for the next trigger", site, name, e)
@@ -152,8 +202,13 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
         n = record_attempt(run_dir, s, state, f"{type(e).__name__}: {e}")
         if n >= registry.max_attempts:
             logger.error("survey %s/%s failed %d times on the same inputs; marking it failed", site, name, n)
-            mark_failed(run_dir, state, f"failed {n} times on the same inputs; last: {type(e).__name__}: {e}",
-                        site=s, claim=held)
+            mark_failed(
+                run_dir,
+                state,
+                f"failed {n} times on the same inputs; last: {type(e).__name__}: {e}",
+                site=s,
+                claim=held,
+            )
         else:
             held.release()  # maybe transient: the next trigger or the nightly sweep retries it
         raise
@@ -164,11 +219,20 @@ def site_survey_flow(site: str, survey: str, sites_file: str) -> dict[str, Any]:
         held.stop_heartbeat()
     now = survey_state(s.survey_root / name, s.survey_root, registry.quiet_s)
     if upload_fingerprint(now) != plan.upload:
-        logger.warning("survey %s/%s changed while it was processed; the changed upload will be processed as "
-                       "version %d", site, name, plan.version + 1)
+        logger.warning(
+            "survey %s/%s changed while it was processed; the changed upload will be processed as version %d",
+            site,
+            name,
+            plan.version + 1,
+        )
     publish_site_summary(registry, site)
-    return {**out, "status": "processed", "result": result,
-            "completeness": state.completeness, "warning": note.get("warning")}
+    return {
+        **out,
+        "status": "processed",
+        "result": result,
+        "completeness": state.completeness,
+        "warning": note.get("warning"),
+    }
 
 
 # The deployment of site_survey_flow that the nightly sweep fans out to (flows/serve.py, deployments/prefect.yaml).
@@ -194,12 +258,23 @@ def submit_survey_run(deployment: str, site_id: str, survey: str, sites_file: st
     from prefect.deployments import run_deployment
 
     parent = flow_run.get_id()
-    run = run_deployment(deployment, parameters={"site": site_id, "survey": survey, "sites_file": sites_file},
-                         timeout=0, as_subflow=True, tags=["bim-align", "nightly"],
-                         # a retried nightly run submits each survey once
-                         idempotency_key=f"nightly-{parent}-{site_id}-{survey}" if parent else None)
-    return {"site": site_id, "survey": survey, "status": "submitted", "flow_run_id": str(run.id),
-            "flow_run_name": run.name, "deployment": deployment}
+    run = run_deployment(
+        deployment,
+        parameters={"site": site_id, "survey": survey, "sites_file": sites_file},
+        timeout=0,
+        as_subflow=True,
+        tags=["bim-align", "nightly"],
+        # a retried nightly run submits each survey once
+        idempotency_key=f"nightly-{parent}-{site_id}-{survey}" if parent else None,
+    )
+    return {
+        "site": site_id,
+        "survey": survey,
+        "status": "submitted",
+        "flow_run_id": str(run.id),
+        "flow_run_name": run.name,
+        "deployment": deployment,
+    }
 
 
 @flow(name="bim-align-nightly", log_prints=True)
@@ -215,10 +290,16 @@ def nightly_flow(sites_file: str, deployment: str | None = SURVEY_DEPLOYMENT) ->
     logger = get_run_logger()
     if pending and deployment and registered_deployment(deployment) is not None:
         logger.info("nightly: %d survey(s) submitted as runs of %s", len(pending), deployment)
-        return [submit_survey_run(deployment, site_id, state.name, str(registry.path)) for site_id, state in pending]
+        return [
+            submit_survey_run(deployment, site_id, state.name, str(registry.path))
+            for site_id, state in pending
+        ]
     if pending and deployment:
-        logger.info("nightly: deployment %s is not registered; processing %d survey(s) in this process",
-                    deployment, len(pending))
+        logger.info(
+            "nightly: deployment %s is not registered; processing %d survey(s) in this process",
+            deployment,
+            len(pending),
+        )
     out = []
     for site_id, state in pending:
         try:

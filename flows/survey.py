@@ -80,15 +80,22 @@ def resolve_device(device: str) -> str:
         return "cpu"
 
 
-def validate_inputs(bim: list[str], correspondences: str | None, cfg: Any, images: str | None = None,
-                    mcap: str | None = None, mcap_options: dict[str, Any] | None = None) -> Any:
+def validate_inputs(
+    bim: list[str],
+    correspondences: str | None,
+    cfg: Any,
+    images: str | None = None,
+    mcap: str | None = None,
+    mcap_options: dict[str, Any] | None = None,
+) -> Any:
     """Fail in seconds, not after SfM: ``bim_align.preflight`` over every input; its warnings are logged.
 
     Returns the ``PreflightReport``."""
     from bim_align.preflight import preflight
 
-    report = preflight(bim, cfg, images=images, mcap=mcap, correspondences=correspondences,
-                       mcap_options=mcap_options)
+    report = preflight(
+        bim, cfg, images=images, mcap=mcap, correspondences=correspondences, mcap_options=mcap_options
+    )
     try:
         logger = get_run_logger()
     except Exception:  # noqa: BLE001 - called outside a flow run (tests, tools): log to the module logger
@@ -103,8 +110,15 @@ def validate_inputs(bim: list[str], correspondences: str | None, cfg: Any, image
 class _Pipeline:
     """Runs stage tasks with the run's storage and timeouts; records status and wall time in run.json."""
 
-    def __init__(self, run: RunFolder, key: str, timeouts: dict[str, float], isolate: bool, stop_after: str | None,
-                 rerun: tuple[str, ...] = ()):
+    def __init__(
+        self,
+        run: RunFolder,
+        key: str,
+        timeouts: dict[str, float],
+        isolate: bool,
+        stop_after: str | None,
+        rerun: tuple[str, ...] = (),
+    ):
         self.run = run
         self.key = key
         self.timeouts = timeouts
@@ -140,31 +154,61 @@ class _Pipeline:
         if not s.mapped:
             return self.call(s.name, T.TASKS[s.task_name], **kwargs)
         merge = {k: v for k, v in bind(s, slots, cfg, ctx, s.merge_inputs).items() if k != "run"}
-        return self.call_mapped(s.name, T.TASKS[f"{s.name}-batch"], T.TASKS[s.name], cfg.service,
-                                stage_batches(s, slots, cfg), merge=merge, **kwargs)
+        return self.call_mapped(
+            s.name,
+            T.TASKS[f"{s.name}-batch"],
+            T.TASKS[s.name],
+            cfg.service,
+            stage_batches(s, slots, cfg),
+            merge=merge,
+            **kwargs,
+        )
 
     def _failed(self, name: str, state: Any, wall: float) -> BaseException:
         """Record stage ``name`` as failed in run.json; the exception to raise."""
         exc = state.result(raise_on_failure=False)
         self.stages[name] = {"status": "failed", "wall_s": wall, "error": f"{type(exc).__name__}: {exc}"}
         self.display.stage_done(name, "failed", wall)
-        self.run.record_stage(name, "failed", wall, error=f"{type(exc).__name__}: {exc}", task_state=state.name)
-        return exc if isinstance(exc, BaseException) else RuntimeError(f"stage {name} ended in state {state.name}")
+        self.run.record_stage(
+            name, "failed", wall, error=f"{type(exc).__name__}: {exc}", task_state=state.name
+        )
+        return (
+            exc
+            if isinstance(exc, BaseException)
+            else RuntimeError(f"stage {name} ended in state {state.name}")
+        )
 
-    def call_mapped(self, name: str, batch_task: Any, merge_task: Any, service: Any, batches: list[list[str]],
-                    merge: dict[str, Any] | None = None, **kwargs: Any) -> Any:
+    def call_mapped(
+        self,
+        name: str,
+        batch_task: Any,
+        merge_task: Any,
+        service: Any,
+        batches: list[list[str]],
+        merge: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> Any:
         """Stage ``name`` as ``batch_task`` mapped over ``batches`` (its ``names`` argument) on the task
         runner ``service`` (``ServiceConfig``) names, then ``merge_task(batches=<results>, run=..., **merge)``;
         run.json records it as one stage, "cached" only when every batch and the merge were."""
         t0 = time.perf_counter()
         configured = batch_task.with_options(**self.options(name))
         states = map_states(configured, service, {"names": batches}, kwargs)
-        stale = [i for i, st in enumerate(states) if st.name == "Cached" and stale_outputs(name, st.result(), STAGE_ORDER)]
+        stale = [
+            i
+            for i, st in enumerate(states)
+            if st.name == "Cached" and stale_outputs(name, st.result(), STAGE_ORDER)
+        ]
         if stale:  # as in call(): a cached batch whose files changed since is computed again
-            self.logger.warning("cached %s batches %s: their files are no longer as recorded; recomputing", name,
-                                stale)
-            again = map_states(configured.with_options(refresh_cache=True), service,
-                               {"names": [batches[i] for i in stale]}, kwargs)
+            self.logger.warning(
+                "cached %s batches %s: their files are no longer as recorded; recomputing", name, stale
+            )
+            again = map_states(
+                configured.with_options(refresh_cache=True),
+                service,
+                {"names": [batches[i] for i in stale]},
+                kwargs,
+            )
             for i, st in zip(stale, again):
                 states[i] = st
         for st in states:
@@ -173,12 +217,24 @@ class _Pipeline:
         results = [st.result() for st in states]
         for r in results:
             record_outputs(name, r, STAGE_ORDER)
-        mapped = {"runner": service.task_runner, "batches": len(batches),
-                  "cached_batches": sum(st.name == "Cached" for st in states)}
-        return self.call(name, merge_task, started=t0, mapped=mapped, batches=results, run=self.run, **(merge or {}))
+        mapped = {
+            "runner": service.task_runner,
+            "batches": len(batches),
+            "cached_batches": sum(st.name == "Cached" for st in states),
+        }
+        return self.call(
+            name, merge_task, started=t0, mapped=mapped, batches=results, run=self.run, **(merge or {})
+        )
 
-    def call(self, name: str, task: Any, *, started: float | None = None, mapped: dict[str, Any] | None = None,
-             **kwargs: Any) -> Any:
+    def call(
+        self,
+        name: str,
+        task: Any,
+        *,
+        started: float | None = None,
+        mapped: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> Any:
         if name in ISOLATED:
             kwargs.update(isolate=self.isolate, timeout_s=self.timeouts.get(name))
         configured = task.with_options(**self.options(name))
@@ -190,8 +246,11 @@ class _Pipeline:
             if stale:
                 # The cache points at outputs deleted or rewritten since (e.g. by a run with other
                 # inputs in this folder): compute them again rather than serve them.
-                self.logger.warning("cached %s result: %s no longer as recorded; recomputing", name,
-                                    ", ".join(f"{k} {why}" for k, why in sorted(stale.items())))
+                self.logger.warning(
+                    "cached %s result: %s no longer as recorded; recomputing",
+                    name,
+                    ", ".join(f"{k} {why}" for k, why in sorted(stale.items())),
+                )
                 state = configured.with_options(refresh_cache=True)(**kwargs, return_state=True)
                 cached = False
             if state.is_completed():
@@ -205,8 +264,15 @@ class _Pipeline:
             summary["mapped"] = mapped
         status = "cached" if cached else "ok"
         self.stages[name] = {"status": status, "wall_s": wall, "summary": summary, "state": state.name}
-        self.run.record_stage(name, status, wall, outputs=outputs_of(art), task_state=state.name,
-                              compute_wall_s=round(float(getattr(art, "wall_s", 0.0)), 3), summary=summary)
+        self.run.record_stage(
+            name,
+            status,
+            wall,
+            outputs=outputs_of(art),
+            task_state=state.name,
+            compute_wall_s=round(float(getattr(art, "wall_s", 0.0)), 3),
+            summary=summary,
+        )
         self.display.stage_done(name, status, wall)
         if self.progress is not None:
             self.progress.advance(name)
@@ -216,13 +282,25 @@ class _Pipeline:
 
 
 @flow(name="bim-align-survey", log_prints=True, validate_parameters=False)
-def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: list[str] | None = None,
-                out: str = "bim-align-run", preset: str = "default", config_file: str | None = None,
-                correspondences: str | None = None, device: str = "auto", site: str | None = None,
-                segmenter: Any = None, overrides: dict[str, Any] | None = None, stop_after: str | None = None,
-                isolate: bool = True, timeouts: dict[str, float] | None = None,
-                mcap_options: dict[str, Any] | None = None, run_notes: dict[str, Any] | None = None,
-                rerun_from: str | None = None) -> dict[str, Any]:
+def survey_pipeline(
+    images: str | None = None,
+    mcap: str | None = None,
+    bim: list[str] | None = None,
+    out: str = "bim-align-run",
+    preset: str = "default",
+    config_file: str | None = None,
+    correspondences: str | None = None,
+    device: str = "auto",
+    site: str | None = None,
+    segmenter: Any = None,
+    overrides: dict[str, Any] | None = None,
+    stop_after: str | None = None,
+    isolate: bool = True,
+    timeouts: dict[str, float] | None = None,
+    mcap_options: dict[str, Any] | None = None,
+    run_notes: dict[str, Any] | None = None,
+    rerun_from: str | None = None,
+) -> dict[str, Any]:
     """Align a BIM to one survey; writes the run folder ``out`` and returns a summary dict.
 
     ``stop_after`` ends the run after the named stage (one of STAGE_ORDER); ``rerun_from`` computes
@@ -245,20 +323,50 @@ def survey_pipeline(images: str | None = None, mcap: str | None = None, bim: lis
     report = validate_inputs(bim, correspondences, cfg, images=images, mcap=mcap, mcap_options=mcap_options)
 
     key = artifact_key(site, out)
-    run_id = run.start(cfg, dev, extra={
-        "inputs": {"images": images, "mcap": mcap, "bim": bim, "config_file": config_file,
-                   "correspondences": correspondences, "site": site, "preset": preset},
-        "service": {"flow": "bim-align-survey", "artifact_key": key, "stop_after": stop_after,
-                    "rerun_from": rerun_from, "flow_run_id": str(flow_run.get_id())},
-        "preflight": report.model_dump(mode="json") if report is not None else None,
-        **(run_notes or {}),
-    })
-    ctx = {"run": run, "device": dev, "backend": cfg.render_backend, "segmenter": segmenter, "artifact_key": key,
-           "image_dir": Path(images).resolve() if images else None, "mcap_path": Path(mcap).resolve() if mcap else None,
-           "mcap_options": mcap_options, "bim_paths": [Path(b).resolve() for b in bim],
-           "correspondences": Path(correspondences).resolve() if correspondences else None}
-    p = _Pipeline(run, key, {**DEFAULT_TIMEOUTS_S, **(timeouts or {})}, isolate, stop_after,
-                  rerun=stages_from(rerun_from) if rerun_from else ())
+    run_id = run.start(
+        cfg,
+        dev,
+        extra={
+            "inputs": {
+                "images": images,
+                "mcap": mcap,
+                "bim": bim,
+                "config_file": config_file,
+                "correspondences": correspondences,
+                "site": site,
+                "preset": preset,
+            },
+            "service": {
+                "flow": "bim-align-survey",
+                "artifact_key": key,
+                "stop_after": stop_after,
+                "rerun_from": rerun_from,
+                "flow_run_id": str(flow_run.get_id()),
+            },
+            "preflight": report.model_dump(mode="json") if report is not None else None,
+            **(run_notes or {}),
+        },
+    )
+    ctx = {
+        "run": run,
+        "device": dev,
+        "backend": cfg.render_backend,
+        "segmenter": segmenter,
+        "artifact_key": key,
+        "image_dir": Path(images).resolve() if images else None,
+        "mcap_path": Path(mcap).resolve() if mcap else None,
+        "mcap_options": mcap_options,
+        "bim_paths": [Path(b).resolve() for b in bim],
+        "correspondences": Path(correspondences).resolve() if correspondences else None,
+    }
+    p = _Pipeline(
+        run,
+        key,
+        {**DEFAULT_TIMEOUTS_S, **(timeouts or {})},
+        isolate,
+        stop_after,
+        rerun=stages_from(rerun_from) if rerun_from else (),
+    )
     try:
         result = _run_stages(p, cfg, ctx)
     except BaseException as e:
@@ -305,8 +413,11 @@ def _run_stages(p: _Pipeline, cfg: Any, ctx: dict[str, Any]) -> dict[str, Any]:
     if ctx["device"] == "cpu":  # SfM's feature extraction must not try the GPU on a CPU run
         cfg = cfg.model_copy(update={"sfm": cfg.sfm.model_copy(update={"device": "cpu"})})
     table = [SURVEY_FROM_MCAP if s.name == "survey" and ctx["mcap_path"] else s for s in STAGES]
-    planned = [s.name for s in table[:STAGE_ORDER.index(p.stop_after) + 1 if p.stop_after else None]
-               if s.when is None or source_value(s.when, {}, cfg, ctx)]
+    planned = [
+        s.name
+        for s in table[: STAGE_ORDER.index(p.stop_after) + 1 if p.stop_after else None]
+        if s.when is None or source_value(s.when, {}, cfg, ctx)
+    ]
     p.progress = FlowProgress(p.key, len(planned))
     p.display.plan(planned)
     slots: dict[str, Any] = {}
@@ -322,7 +433,9 @@ def _run_stages(p: _Pipeline, cfg: Any, ctx: dict[str, Any]) -> dict[str, Any]:
     p.run.note(not_run=p.not_run)
     survey, align = slots.get("survey"), slots.get("alignment")
     return {
-        "run_dir": str(p.run.root), "device": ctx["device"], "flow_run_id": str(flow_run.get_id()),
+        "run_dir": str(p.run.root),
+        "device": ctx["device"],
+        "flow_run_id": str(flow_run.get_id()),
         "stages": p.stages,
         "not_run": p.not_run,
         "skipped": [s.model_dump() for s in survey.skipped] if survey is not None else [],
@@ -334,9 +447,16 @@ def _run_stages(p: _Pipeline, cfg: Any, ctx: dict[str, Any]) -> dict[str, Any]:
 
 
 @flow(name="bim-align-demo", log_prints=True, validate_parameters=False)
-def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, device: str = "auto",
-              overrides: dict[str, Any] | None = None, stop_after: str | None = None,
-              isolate: bool = True, rerun_from: str | None = None) -> dict[str, Any]:
+def demo_pipeline(
+    out: str = "demo-out",
+    preset: str = "quick",
+    seed: int = 0,
+    device: str = "auto",
+    overrides: dict[str, Any] | None = None,
+    stop_after: str | None = None,
+    isolate: bool = True,
+    rerun_from: str | None = None,
+) -> dict[str, Any]:
     """Synthesise a construction-site survey with ground truth into OUT/survey-data, then align it.
 
     The demo uses the synthetic survey's ground-truth label maps as M0 (SyntheticLabelSegmenter, a
@@ -347,8 +467,7 @@ def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, d
     cfg = resolve_config(preset, None, overrides)
     RunFolder.check_for_run(Path(out).resolve() / "run")  # refuse a foreign OUT/run before synthesising
     data = Path(out).resolve() / "survey-data"
-    synth = T.synthesize_task.with_options(
-        result_storage=Path(out).resolve() / ".prefect" / "results")
+    synth = T.synthesize_task.with_options(result_storage=Path(out).resolve() / ".prefect" / "results")
     kwargs = {"out_dir": str(data), "seed": seed, "cfg": cfg.synth, "preset": preset}
     info = synth(**kwargs)
     if not (data / "site.json").is_file():  # the cached survey was deleted: make it again
@@ -358,11 +477,20 @@ def demo_pipeline(out: str = "demo-out", preset: str = "quick", seed: int = 0, d
 
     over = dict(overrides or {})
     over.setdefault("bim", {}).setdefault("units", site.get("units"))
-    result = survey_pipeline(images=str(data / "images"), bim=[str(data / "bim.obj")], out=str(Path(out).resolve() / "run"),
-                         preset=preset, correspondences=str(data / "correspondences.json"), device=device,
-                         site=f"demo-{slug(str(site.get('preset', preset)))}-{seed}",
-                         segmenter=SyntheticLabelSegmenter(data), overrides=over, stop_after=stop_after,
-                         isolate=isolate, rerun_from=rerun_from)
+    result = survey_pipeline(
+        images=str(data / "images"),
+        bim=[str(data / "bim.obj")],
+        out=str(Path(out).resolve() / "run"),
+        preset=preset,
+        correspondences=str(data / "correspondences.json"),
+        device=device,
+        site=f"demo-{slug(str(site.get('preset', preset)))}-{seed}",
+        segmenter=SyntheticLabelSegmenter(data),
+        overrides=over,
+        stop_after=stop_after,
+        isolate=isolate,
+        rerun_from=rerun_from,
+    )
     result["survey_data"] = str(data)
     result["synthetic"] = info
     return result
@@ -383,10 +511,19 @@ def use_local_prefect_home(out: str | Path) -> None:
     os.environ["PREFECT_HOME"] = str(home)
 
 
-def survey_flow(images: str | None = None, mcap: str | None = None, bim: list[str] | None = None,
-                out: str = "bim-align-run", preset: str = "default", config_file: str | None = None,
-                correspondences: str | None = None, device: str = "auto", site: str | None = None,
-                segmenter: Any = None, **options: Any) -> dict[str, Any]:
+def survey_flow(
+    images: str | None = None,
+    mcap: str | None = None,
+    bim: list[str] | None = None,
+    out: str = "bim-align-run",
+    preset: str = "default",
+    config_file: str | None = None,
+    correspondences: str | None = None,
+    device: str = "auto",
+    site: str | None = None,
+    segmenter: Any = None,
+    **options: Any,
+) -> dict[str, Any]:
     """Run the survey flow (``survey_pipeline``) locally; see it for the parameters.
 
     Without a configured Prefect server this uses Prefect's ephemeral API with its state in
@@ -394,12 +531,24 @@ def survey_flow(images: str | None = None, mcap: str | None = None, bim: list[st
     """
     RunFolder.check_for_run(out, inputs=[images, mcap])  # before .prefect/ is made in it
     use_local_prefect_home(out)
-    return survey_pipeline(images=images, mcap=mcap, bim=bim, out=out, preset=preset, config_file=config_file,
-                           correspondences=correspondences, device=device, site=site, segmenter=segmenter, **options)
+    return survey_pipeline(
+        images=images,
+        mcap=mcap,
+        bim=bim,
+        out=out,
+        preset=preset,
+        config_file=config_file,
+        correspondences=correspondences,
+        device=device,
+        site=site,
+        segmenter=segmenter,
+        **options,
+    )
 
 
-def demo_flow(out: str = "demo-out", preset: str = "quick", seed: int = 0, device: str = "auto",
-              **options: Any) -> dict[str, Any]:
+def demo_flow(
+    out: str = "demo-out", preset: str = "quick", seed: int = 0, device: str = "auto", **options: Any
+) -> dict[str, Any]:
     """Run the demo flow (``demo_pipeline``) locally: synthesise a survey into OUT and align it."""
     use_local_prefect_home(out)
     return demo_pipeline(out=out, preset=preset, seed=seed, device=device, **options)

@@ -33,18 +33,31 @@ OnComplete = Callable[[str, SurveyState], Any]
 
 
 def survey_resource(site: str, survey: str) -> dict[str, str]:
-    return {"prefect.resource.id": f"bim-align.survey.{site}.{survey}", "prefect.resource.name": f"{site}/{survey}",
-            "bim-align.site": site, "bim-align.survey": survey}
+    return {
+        "prefect.resource.id": f"bim-align.survey.{site}.{survey}",
+        "prefect.resource.name": f"{site}/{survey}",
+        "bim-align.site": site,
+        "bim-align.survey": survey,
+    }
 
 
 def emit_survey_complete(site: str, state: SurveyState) -> Any:
     """Emit the Prefect event that starts the site-survey deployment (returns the Event, or None)."""
     from prefect.events import emit_event
 
-    return emit_event(event=SURVEY_EVENT, resource=survey_resource(site, state.name),
-                      payload={"site": site, "survey": state.name, "path": state.path, "reason": state.reason,
-                               "completeness": state.completeness, "files": len(state.accepted),
-                               "refused": state.refused})
+    return emit_event(
+        event=SURVEY_EVENT,
+        resource=survey_resource(site, state.name),
+        payload={
+            "site": site,
+            "survey": state.name,
+            "path": state.path,
+            "reason": state.reason,
+            "completeness": state.completeness,
+            "files": len(state.accepted),
+            "refused": state.refused,
+        },
+    )
 
 
 class _Handler(FileSystemEventHandler):
@@ -59,8 +72,13 @@ class _Handler(FileSystemEventHandler):
 class UploadWatcher:
     """Watch every site's survey root; call ``on_complete(site, state)`` once per complete upload version."""
 
-    def __init__(self, registry: SiteRegistry, on_complete: OnComplete = emit_survey_complete,
-                 quiet_s: float | None = None, poll_s: float = 1.0):
+    def __init__(
+        self,
+        registry: SiteRegistry,
+        on_complete: OnComplete = emit_survey_complete,
+        quiet_s: float | None = None,
+        poll_s: float = 1.0,
+    ):
         self.registry = registry
         self.on_complete = on_complete
         self.quiet_s = registry.quiet_s if quiet_s is None else quiet_s
@@ -140,7 +158,13 @@ class UploadWatcher:
             self.emitted.append((sid, name))
             fired.append((sid, name))
             log_fn = log.warning if state.completeness == "quiet_time" else log.info
-            log_fn("upload watcher: survey %s/%s complete, version %d (%s)", sid, name, plan.version, state.reason)
+            log_fn(
+                "upload watcher: survey %s/%s complete, version %d (%s)",
+                sid,
+                name,
+                plan.version,
+                state.reason,
+            )
             try:
                 self.on_complete(sid, state)
             except Exception:  # a failed emit must not kill the watcher; the nightly sweep catches up
@@ -152,7 +176,9 @@ class UploadWatcher:
         self._observer = Observer()
         for sid, site in self.registry.sites.items():
             site.survey_root.mkdir(parents=True, exist_ok=True)
-            self._observer.schedule(_Handler(self, sid, site.survey_root), str(site.survey_root), recursive=True)
+            self._observer.schedule(
+                _Handler(self, sid, site.survey_root), str(site.survey_root), recursive=True
+            )
         self._observer.start()
         self.scan()
         self._thread = threading.Thread(target=self._loop, name="bim-align-upload-watcher", daemon=True)

@@ -54,7 +54,9 @@ def _qualname(obj_type: type) -> str:
 def _encode(obj: Any) -> Any:
     if isinstance(obj, BaseModel):
         if not obj.__class__.__module__.split(".")[0] in _TRUSTED_PACKAGES:
-            raise TypeError(f"{_qualname(type(obj))} is not a bim_align model; return an artifact or plain data")
+            raise TypeError(
+                f"{_qualname(type(obj))} is not a bim_align model; return an artifact or plain data"
+            )
         return {_MODEL: _qualname(type(obj)), "data": obj.model_dump(mode="json")}
     if isinstance(obj, Path):
         return {_PATH: str(obj)}
@@ -63,8 +65,10 @@ def _encode(obj: Any) -> Any:
     item = getattr(obj, "item", None)  # numpy scalars
     if callable(item) and getattr(obj, "shape", None) == ():
         return item()
-    raise TypeError(f"a task result of type {type(obj).__name__} cannot be stored as JSON; "
-                    "tasks return artifacts and plain data, never arrays")
+    raise TypeError(
+        f"a task result of type {type(obj).__name__} cannot be stored as JSON; "
+        "tasks return artifacts and plain data, never arrays"
+    )
 
 
 def _trusted_class(name: str) -> type | None:
@@ -123,8 +127,11 @@ def is_trusted_record(content: bytes) -> bool:
     except (ValueError, UnicodeDecodeError):
         return False
     meta = doc.get("metadata") if isinstance(doc, dict) else None
-    return (isinstance(meta, dict) and meta.get("serializer") == {"type": SERIALIZER_TYPE}
-            and isinstance(doc.get("result"), str))
+    return (
+        isinstance(meta, dict)
+        and meta.get("serializer") == {"type": SERIALIZER_TYPE}
+        and isinstance(doc.get("result"), str)
+    )
 
 
 def _storage_folder(storage: Any) -> Path | None:
@@ -170,17 +177,22 @@ def trusted_key(storage: Any, key: str) -> str:
         quarantine = private_folder(folder.parent / "quarantine")
         dest = quarantine / f"{key}.{time.strftime('%Y%m%dT%H%M%S')}.{os.getpid()}"
         os.replace(path, dest)
-        logger.warning("result file %s was not written by bim-align; moved to %s, the stage runs again", path, dest)
+        logger.warning(
+            "result file %s was not written by bim-align; moved to %s, the stage runs again", path, dest
+        )
         return key
     for n in range(8):
         candidate = key if n == 0 else f"{key}-r{n}"
         content = _read_block(storage, candidate)
         if content is None or is_trusted_record(content):
             if n:
-                logger.warning("result %s in %s was not written by bim-align; using %s", key, storage, candidate)
+                logger.warning(
+                    "result %s in %s was not written by bim-align; using %s", key, storage, candidate
+                )
             return candidate
-    raise UntrustedResultError(f"result storage {storage} holds untrusted records under {key} and 7 successors; "
-                               "clean the storage")
+    raise UntrustedResultError(
+        f"result storage {storage} holds untrusted records under {key} and 7 successors; clean the storage"
+    )
 
 
 def result_storage_for(where: RunFolder | str | Path, configured: str | None = None) -> str | Path:

@@ -30,8 +30,10 @@ def make_task_runner(service: ServiceConfig) -> TaskRunner:
     try:
         from prefect_dask import DaskTaskRunner
     except ImportError as e:  # pragma: no cover - a dependency of the package
-        raise InputError("service.task_runner is 'dask' but prefect-dask is not installed: "
-                         "`pip install prefect-dask` (or use service.task_runner: thread)") from e
+        raise InputError(
+            "service.task_runner is 'dask' but prefect-dask is not installed: "
+            "`pip install prefect-dask` (or use service.task_runner: thread)"
+        ) from e
     from tasks.local_api import ephemeral_api_url
 
     local_api = ephemeral_api_url()
@@ -40,18 +42,24 @@ def make_task_runner(service: ServiceConfig) -> TaskRunner:
             raise InputError(
                 f"service.dask_address is set but this run uses Prefect's ephemeral API ({local_api}), which "
                 "the cluster's workers cannot reach: start a Prefect server (`prefect server start`), set "
-                "PREFECT_API_URL here and on the workers, or leave dask_address unset for a local cluster")
+                "PREFECT_API_URL here and on the workers, or leave dask_address unset for a local cluster"
+            )
         return DaskTaskRunner(address=service.dask_address)
-    cluster: dict[str, Any] = {"n_workers": service.dask_workers, "threads_per_worker": 1,
-                               "processes": service.dask_processes, "dashboard_address": None}
+    cluster: dict[str, Any] = {
+        "n_workers": service.dask_workers,
+        "threads_per_worker": 1,
+        "processes": service.dask_processes,
+        "dashboard_address": None,
+    }
     if local_api is not None and service.dask_processes:
         # worker processes would otherwise each start an ephemeral API of their own (minutes on 2 cores)
         cluster["env"] = {"PREFECT_API_URL": local_api}
     return DaskTaskRunner(cluster_class="distributed.LocalCluster", cluster_kwargs=cluster)
 
 
-def map_states(task: Any, service: ServiceConfig, mapped: dict[str, Sequence[Any]],
-               static: dict[str, Any]) -> list[State]:
+def map_states(
+    task: Any, service: ServiceConfig, mapped: dict[str, Sequence[Any]], static: dict[str, Any]
+) -> list[State]:
     """``task.map`` over ``mapped`` (equal-length lists) with ``static`` keyword arguments, on the
     runner ``service`` names; waits for every run and returns their final states, in order.
 

@@ -120,7 +120,8 @@ def crash_outcome(run_key: str, stage: str, exc: WorkerLostError, inputs: str) -
     return DeterministicCrashError(
         f"stage {stage} crashed twice on the same input ({exit_description(exc.exit_code)}): {inputs}. "
         "This is not transient and is not retried; fix or replace that input (or the stage's config) "
-        "and run again")
+        "and run again"
+    )
 
 
 def describe_input(value: Any) -> str:
@@ -172,7 +173,11 @@ def fingerprint(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ",".join(fingerprint(v) for v in value) + "]"
     if isinstance(value, dict):
-        return "{" + ",".join(f"{k}={fingerprint(v)}" for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))) + "}"
+        return (
+            "{"
+            + ",".join(f"{k}={fingerprint(v)}" for k, v in sorted(value.items(), key=lambda kv: str(kv[0])))
+            + "}"
+        )
     if value is None or isinstance(value, (str, int, float, bool)):
         return json.dumps(value)
     token = getattr(value, "cache_token", None)
@@ -181,13 +186,31 @@ def fingerprint(value: Any) -> str:
     if token is not None:
         return f"obj:{type(value).__qualname__}:{token}"
     # An object without a declared identity (e.g. a segmenter) is keyed by its type and public state.
-    state = {k: v for k, v in sorted(vars(value).items()) if not k.startswith("_")} if hasattr(value, "__dict__") else {}
-    return f"obj:{type(value).__module__}.{type(value).__qualname__}:" + fingerprint({k: str(v) for k, v in state.items()})
+    state = (
+        {k: v for k, v in sorted(vars(value).items()) if not k.startswith("_")}
+        if hasattr(value, "__dict__")
+        else {}
+    )
+    return f"obj:{type(value).__module__}.{type(value).__qualname__}:" + fingerprint(
+        {k: str(v) for k, v in state.items()}
+    )
 
 
 # Native libraries whose versions change stage results (their version is part of every key).
-_KEYED_PACKAGES = ("numpy", "scipy", "torch", "pycolmap", "open3d", "open3d-cpu", "trimesh", "opencv-python-headless",
-                   "ifcopenshell", "onnxruntime", "gsplat", "pydantic")
+_KEYED_PACKAGES = (
+    "numpy",
+    "scipy",
+    "torch",
+    "pycolmap",
+    "open3d",
+    "open3d-cpu",
+    "trimesh",
+    "opencv-python-headless",
+    "ifcopenshell",
+    "onnxruntime",
+    "gsplat",
+    "pydantic",
+)
 
 
 @functools.lru_cache(maxsize=1)
@@ -351,7 +374,9 @@ def parent_bound_command(module: str, *args: str) -> list[str]:
     return [sys.executable, "-c", PARENT_WATCH, str(os.getpid()), module, *args]
 
 
-def _child(target: str, args: tuple, kwargs: dict, conn: Any, with_progress: bool, parent_pid: int = 0) -> None:
+def _child(
+    target: str, args: tuple, kwargs: dict, conn: Any, with_progress: bool, parent_pid: int = 0
+) -> None:
     if parent_pid:
         _exit_with_parent(parent_pid)
     from bim_align.logs import redirect_native_output
@@ -359,6 +384,7 @@ def _child(target: str, args: tuple, kwargs: dict, conn: Any, with_progress: boo
     redirect_native_output()  # glog/COLMAP and other native output into the run's log.txt, off the console
     try:
         if with_progress:
+
             def progress(step: int, total: int, info: dict[str, Any] | None = None) -> None:
                 conn.send(("progress", (int(step), int(total), dict(info or {}))))
 
@@ -384,8 +410,9 @@ def _stop(proc: Any) -> None:
         proc.join(3)
 
 
-def run_isolated(target: str, *args: Any, timeout_s: float | None = None, progress: ProgressFn | None = None,
-                 **kwargs: Any) -> Any:
+def run_isolated(
+    target: str, *args: Any, timeout_s: float | None = None, progress: ProgressFn | None = None, **kwargs: Any
+) -> Any:
     """Run ``module:function(*args, **kwargs)`` in a fresh 'spawn' process; kill it after ``timeout_s``.
 
     Arguments and the result travel pickled (artifacts and configs are small pydantic models).
@@ -395,8 +422,12 @@ def run_isolated(target: str, *args: Any, timeout_s: float | None = None, progre
     """
     ctx = mp.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(target, args, kwargs, send, progress is not None, os.getpid()), daemon=True,
-                       name=f"bim-align:{target}")
+    proc = ctx.Process(
+        target=_child,
+        args=(target, args, kwargs, send, progress is not None, os.getpid()),
+        daemon=True,
+        name=f"bim-align:{target}",
+    )
     proc.start()
     send.close()
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
@@ -408,8 +439,11 @@ def run_isolated(target: str, *args: Any, timeout_s: float | None = None, progre
                     kind, payload = recv.recv()
                 except EOFError:
                     proc.join(5)
-                    raise WorkerLostError(f"stage process for {target} died ({exit_description(proc.exitcode)})",
-                                          proc.exitcode, target) from None
+                    raise WorkerLostError(
+                        f"stage process for {target} died ({exit_description(proc.exitcode)})",
+                        proc.exitcode,
+                        target,
+                    ) from None
                 if kind == "progress":
                     if progress is not None:
                         progress(*payload)
@@ -425,10 +459,14 @@ def run_isolated(target: str, *args: Any, timeout_s: float | None = None, progre
             if deadline is not None and time.monotonic() >= deadline:
                 raise StageTimeoutError(
                     f"stage {target} ran past its {timeout_s:.0f} s limit and was stopped; "
-                    "raise the stage timeout or use a smaller preset")
+                    "raise the stage timeout or use a smaller preset"
+                )
             if not proc.is_alive() and not recv.poll(0):
-                raise WorkerLostError(f"stage process for {target} died ({exit_description(proc.exitcode)})",
-                                      proc.exitcode, target)
+                raise WorkerLostError(
+                    f"stage process for {target} died ({exit_description(proc.exitcode)})",
+                    proc.exitcode,
+                    target,
+                )
     finally:
         _stop(proc)
         recv.close()

@@ -53,8 +53,14 @@ _COMMON: dict[str, Any] = {
 }
 
 
-def _call(target: str, *args: Any, isolate: bool = False, timeout_s: float | None = None,
-          progress: ProgressFn | None = None, **kwargs: Any) -> Any:
+def _call(
+    target: str,
+    *args: Any,
+    isolate: bool = False,
+    timeout_s: float | None = None,
+    progress: ProgressFn | None = None,
+    **kwargs: Any,
+) -> Any:
     """Call a library stage function, in this process or in a killable subprocess.
 
     A subprocess that dies without a result is retried once (``WorkerLostError`` is transient); the
@@ -67,8 +73,12 @@ def _call(target: str, *args: Any, isolate: bool = False, timeout_s: float | Non
             from prefect.runtime import task_run
 
             run_id = task_run.id
-            outcome = crash_outcome(str(run_id) if run_id else f"{target}:{describe_inputs(args, kwargs)}",
-                                    task_run.task_name or target, lost, describe_inputs(args, kwargs))
+            outcome = crash_outcome(
+                str(run_id) if run_id else f"{target}:{describe_inputs(args, kwargs)}",
+                task_run.task_name or target,
+                lost,
+                describe_inputs(args, kwargs),
+            )
             if outcome is lost:
                 raise
             raise outcome from lost
@@ -100,8 +110,11 @@ def progress_reporter(key: str | None, description: str, stage: str | None = Non
         if pct - last["pct"] >= 1.0 or step >= total:
             last["pct"] = pct
             loss = (info or {}).get("loss")
-            text = description + (f" (step {step}/{total}, loss {loss:.4g})" if isinstance(loss, (int, float))
-                                  else f" (step {step}/{total})")
+            text = description + (
+                f" (step {step}/{total}, loss {loss:.4g})"
+                if isinstance(loss, (int, float))
+                else f" (step {step}/{total})"
+            )
             update_progress_artifact(artifact_id, pct, description=text)
 
     return report
@@ -116,35 +129,50 @@ def scan_survey_task(image_dir: Path, run: RunFolder, source: str = "folder") ->
     return _call(target_of("scan-survey"), image_dir=image_dir, run=run, source=source)
 
 
-
 @task(name="ingest-mcap", **_COMMON)
 def ingest_mcap_task(mcap_path: Path, run: RunFolder, options: Any = None) -> SurveyArtifact:
     """Images and GPS fixes of an MCAP log, written as a survey folder inside the run folder."""
     return _call(target_of("ingest-mcap"), mcap_path=mcap_path, run=run, options=options)
 
 
-
 # --- reconstruction -------------------------------------------------------------------------------
 
 
 @task(name="sfm", **_COMMON)
-def sfm_task(survey: SurveyArtifact, cfg: Any, run: RunFolder, isolate: bool = True,
-             timeout_s: float | None = None) -> ReconstructionArtifact:
+def sfm_task(
+    survey: SurveyArtifact, cfg: Any, run: RunFolder, isolate: bool = True, timeout_s: float | None = None
+) -> ReconstructionArtifact:
     """COLMAP SfM (native code: isolated so a timeout really stops it)."""
     return _call(target_of("sfm"), survey=survey, cfg=cfg, run=run, isolate=isolate, timeout_s=timeout_s)
 
 
 @task(name="dense", **_COMMON)
-def dense_task(survey: SurveyArtifact, recon: ReconstructionArtifact, cfg: Any, run: RunFolder, device: str = "cpu",
-               isolate: bool = True, timeout_s: float | None = None) -> DenseCloudArtifact:
+def dense_task(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    cfg: Any,
+    run: RunFolder,
+    device: str = "cpu",
+    isolate: bool = True,
+    timeout_s: float | None = None,
+) -> DenseCloudArtifact:
     """Dense cloud (native/torch: isolated)."""
-    return _call(target_of("dense"), survey=survey, recon=recon, cfg=cfg, run=run, device=device,
-                 isolate=isolate, timeout_s=timeout_s)
+    return _call(
+        target_of("dense"),
+        survey=survey,
+        recon=recon,
+        cfg=cfg,
+        run=run,
+        device=device,
+        isolate=isolate,
+        timeout_s=timeout_s,
+    )
 
 
 @task(name="building", **_COMMON)
-def building_task(dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: Any,
-                  run: RunFolder) -> BuildingCloudArtifact:
+def building_task(
+    dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: Any, run: RunFolder
+) -> BuildingCloudArtifact:
     """The building's points: ground removal and DBSCAN."""
     return _call(target_of("building"), dense=dense, recon=recon, cfg=cfg, run=run)
 
@@ -159,27 +187,51 @@ def load_bim_task(paths: list[Path], cfg: Any, run: RunFolder) -> BimArtifact:
 
 
 @task(name="initial-alignment", **_COMMON)
-def initial_task(bim: BimArtifact, building: BuildingCloudArtifact, recon: ReconstructionArtifact, cfg: Any,
-                 run: RunFolder, seed: int = 0) -> AlignmentArtifact:
+def initial_task(
+    bim: BimArtifact,
+    building: BuildingCloudArtifact,
+    recon: ReconstructionArtifact,
+    cfg: Any,
+    run: RunFolder,
+    seed: int = 0,
+) -> AlignmentArtifact:
     """24 cube rotations + PCA + footprint IoU (stage 'init')."""
-    return _call(target_of("initial-alignment"), bim=bim, building=building, recon=recon, cfg=cfg, run=run,
-                 seed=seed)
+    return _call(
+        target_of("initial-alignment"), bim=bim, building=building, recon=recon, cfg=cfg, run=run, seed=seed
+    )
 
 
 @task(name="icp", **_COMMON)
-def icp_task(bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: Any,
-             run: RunFolder) -> AlignmentArtifact:
+def icp_task(
+    bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: Any, run: RunFolder
+) -> AlignmentArtifact:
     """ICP with scale (stage 'icp')."""
     return _call(target_of("icp"), bim=bim, building=building, alignment=alignment, cfg=cfg, run=run)
 
 
 @task(name="m0-and-depth-batch", **_COMMON)
-def m0_depth_batch_task(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact,
-                        building: BuildingCloudArtifact, cfg: Any, run: RunFolder, names: list[str],
-                        segmenter: Any = None) -> Any:
+def m0_depth_batch_task(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    dense: DenseCloudArtifact,
+    building: BuildingCloudArtifact,
+    cfg: Any,
+    run: RunFolder,
+    names: list[str],
+    segmenter: Any = None,
+) -> Any:
     """M0 and calibrated depth for one batch of images (mapped over the survey; ``tasks.runners``)."""
-    return _call(target_of("m0-and-depth", batch=True), survey=survey, recon=recon, dense=dense,
-                 building=building, cfg=cfg, run=run, names=names, segmenter=segmenter)
+    return _call(
+        target_of("m0-and-depth", batch=True),
+        survey=survey,
+        recon=recon,
+        dense=dense,
+        building=building,
+        cfg=cfg,
+        run=run,
+        names=names,
+        segmenter=segmenter,
+    )
 
 
 @task(name="m0-and-depth", **_COMMON)
@@ -189,48 +241,121 @@ def m0_depth_merge_task(batches: list[Any], run: RunFolder) -> PriorsArtifact:
 
 
 @task(name="refined-masks-batch", **_COMMON)
-def refined_masks_batch_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact,
-                             alignment: AlignmentArtifact, priors: PriorsArtifact, cfg: Any, run: RunFolder,
-                             names: list[str], stage: str = "coarse", segmenter: Any = None) -> Any:
+def refined_masks_batch_task(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    priors: PriorsArtifact,
+    cfg: Any,
+    run: RunFolder,
+    names: list[str],
+    stage: str = "coarse",
+    segmenter: Any = None,
+) -> Any:
     """Masks M1..M3 of one batch of images from the BIM rendered at the ``stage`` alignment (mapped)."""
-    return _call(target_of("refined-masks", batch=True), survey=survey, recon=recon, bim=bim, alignment=alignment,
-                 priors=priors, cfg=cfg, run=run, names=names, stage=stage, segmenter=segmenter)
+    return _call(
+        target_of("refined-masks", batch=True),
+        survey=survey,
+        recon=recon,
+        bim=bim,
+        alignment=alignment,
+        priors=priors,
+        cfg=cfg,
+        run=run,
+        names=names,
+        stage=stage,
+        segmenter=segmenter,
+    )
 
 
 @task(name="refined-masks", **_COMMON)
-def refined_masks_merge_task(batches: list[Any], priors: PriorsArtifact, cfg: Any, run: RunFolder) -> PriorsArtifact:
+def refined_masks_merge_task(
+    batches: list[Any], priors: PriorsArtifact, cfg: Any, run: RunFolder
+) -> PriorsArtifact:
     """The refined-masks artifact and ``priors/summary.json`` from its batches."""
-    return _call("bim_align.priors.stage:merge_refined_masks", batches=batches, priors=priors, cfg=cfg, run=run)
+    return _call(
+        "bim_align.priors.stage:merge_refined_masks", batches=batches, priors=priors, cfg=cfg, run=run
+    )
 
 
 def _train(phase: str, artifact_key: str | None, **kwargs: Any) -> AlignmentArtifact:
     """Stage ``<phase>-alignment`` with its progress reported to the UI (and the console's display)."""
     name = f"{phase}-alignment"
-    progress = progress_reporter(f"{artifact_key}-{phase}-progress" if artifact_key else None,
-                                 f"{phase} 3DGS alignment", stage=name)
+    progress = progress_reporter(
+        f"{artifact_key}-{phase}-progress" if artifact_key else None, f"{phase} 3DGS alignment", stage=name
+    )
     return _call(target_of(name), progress=progress, **kwargs)
 
 
 @task(name="coarse-alignment", **_COMMON)
-def coarse_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: AlignmentArtifact,
-                priors: PriorsArtifact, cfg: Any, run: RunFolder, device: str = "cpu", backend: str = "auto",
-                icp_cfg: Any = None, isolate: bool = True, timeout_s: float | None = None,
-                artifact_key: str | None = None) -> AlignmentArtifact:
+def coarse_task(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    priors: PriorsArtifact,
+    cfg: Any,
+    run: RunFolder,
+    device: str = "cpu",
+    backend: str = "auto",
+    icp_cfg: Any = None,
+    isolate: bool = True,
+    timeout_s: float | None = None,
+    artifact_key: str | None = None,
+) -> AlignmentArtifact:
     """Coarse 3DGS alignment of the Sim(3) (stage 'coarse'; ``icp_cfg``: its ICP polish); reports progress."""
-    return _train("coarse", artifact_key, survey=survey, recon=recon, bim=bim, alignment=alignment, priors=priors,
-                  cfg=cfg, run=run, device=device, backend=backend, icp_cfg=icp_cfg, isolate=isolate,
-                  timeout_s=timeout_s)
+    return _train(
+        "coarse",
+        artifact_key,
+        survey=survey,
+        recon=recon,
+        bim=bim,
+        alignment=alignment,
+        priors=priors,
+        cfg=cfg,
+        run=run,
+        device=device,
+        backend=backend,
+        icp_cfg=icp_cfg,
+        isolate=isolate,
+        timeout_s=timeout_s,
+    )
 
 
 @task(name="fine-alignment", **_COMMON)
-def fine_task(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: AlignmentArtifact,
-              priors: PriorsArtifact, cfg: Any, run: RunFolder, device: str = "cpu", backend: str = "auto",
-              icp_cfg: Any = None, isolate: bool = True, timeout_s: float | None = None,
-              artifact_key: str | None = None) -> AlignmentArtifact:
+def fine_task(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    priors: PriorsArtifact,
+    cfg: Any,
+    run: RunFolder,
+    device: str = "cpu",
+    backend: str = "auto",
+    icp_cfg: Any = None,
+    isolate: bool = True,
+    timeout_s: float | None = None,
+    artifact_key: str | None = None,
+) -> AlignmentArtifact:
     """Fine 3DGS alignment (stage 'fine'; ``icp_cfg``: its ICP polish); reports progress."""
-    return _train("fine", artifact_key, survey=survey, recon=recon, bim=bim, alignment=alignment, priors=priors,
-                  cfg=cfg, run=run, device=device, backend=backend, icp_cfg=icp_cfg, isolate=isolate,
-                  timeout_s=timeout_s)
+    return _train(
+        "fine",
+        artifact_key,
+        survey=survey,
+        recon=recon,
+        bim=bim,
+        alignment=alignment,
+        priors=priors,
+        cfg=cfg,
+        run=run,
+        device=device,
+        backend=backend,
+        icp_cfg=icp_cfg,
+        isolate=isolate,
+        timeout_s=timeout_s,
+    )
 
 
 # --- outputs --------------------------------------------------------------------------------------
@@ -243,8 +368,9 @@ def aligned_bim_task(bim: BimArtifact, alignment: AlignmentArtifact, run: RunFol
 
 
 @task(name="progress", **_COMMON)
-def progress_task(bim: BimArtifact, alignment: AlignmentArtifact, building: BuildingCloudArtifact, cfg: Any,
-                  run: RunFolder) -> Artifact:
+def progress_task(
+    bim: BimArtifact, alignment: AlignmentArtifact, building: BuildingCloudArtifact, cfg: Any, run: RunFolder
+) -> Artifact:
     """Per-element progress (``progress/``) and the survey in BIM coordinates (``bim_frame/``)."""
     return _call(target_of("progress"), run=run, bim=bim, alignment=alignment, cfg=cfg, building=building)
 
@@ -256,8 +382,12 @@ def metrics_task(run: RunFolder, correspondences: Path, alignment: AlignmentArti
 
 
 @task(name="report", **_COMMON)
-def report_task(run: RunFolder, alignment: AlignmentArtifact | None = None,
-                metrics: MetricsArtifact | None = None, progress: Artifact | None = None) -> ReportArtifact:
+def report_task(
+    run: RunFolder,
+    alignment: AlignmentArtifact | None = None,
+    metrics: MetricsArtifact | None = None,
+    progress: Artifact | None = None,
+) -> ReportArtifact:
     """Overlays, ``report.md`` and ``report.html`` (keyed by what they show, the progress stage's included)."""
     return _call(target_of("report"), run=run, alignment=alignment, metrics=metrics, progress=progress)
 

@@ -30,9 +30,17 @@ def _write(root: Path, doc: object) -> Path:
 
 
 def test_typed_view_of_a_written_document(tmp_path):
-    _write(tmp_path, {"bim_to_sfm": T, "stages": {"init": T, "coarse": [[1, 2]]}, "scale": 2.0,
-                      "units": {"bim": "mm"}, "init_candidates": [{"rotation_index": 3, "score": 1.5}, "junk"],
-                      "confidence": {"level": "low", "score": 0.4, "reasons": ["r"]}})
+    _write(
+        tmp_path,
+        {
+            "bim_to_sfm": T,
+            "stages": {"init": T, "coarse": [[1, 2]]},
+            "scale": 2.0,
+            "units": {"bim": "mm"},
+            "init_candidates": [{"rotation_index": 3, "score": 1.5}, "junk"],
+            "confidence": {"level": "low", "score": 0.4, "reasons": ["r"]},
+        },
+    )
     doc = load_alignment(tmp_path)
     assert isinstance(doc, AlignmentDoc)
     np.testing.assert_array_equal(doc.bim_to_sfm, np.asarray(T))
@@ -51,7 +59,9 @@ def test_damaged_files_read_as_missing(tmp_path, content):
 
 
 def test_wrongly_typed_fields_read_as_empty(tmp_path):
-    _write(tmp_path, {"bim_to_sfm": "x", "stages": [1], "scale": True, "units": 3, "init_candidates": {"a": 1}})
+    _write(
+        tmp_path, {"bim_to_sfm": "x", "stages": [1], "scale": True, "units": 3, "init_candidates": {"a": 1}}
+    )
     doc = load_alignment(tmp_path)
     assert doc.bim_to_sfm is None and doc.stages == {} and doc.stage_entries == {}
     assert doc.scale is None and doc.units == {} and doc.init_candidates == [] and doc.confidence is None
@@ -73,8 +83,14 @@ def test_finish_marks_a_low_confidence_run_for_review(tmp_path):
         if damaged:
             p.write_bytes(b"\xff\xfe")
         rid = "r1"  # this run wrote the file (confirmed bytes), so finish reads it
-        run.write_log({"run_id": rid, "files": {"alignment.json": {
-            "seen": rid, "bytes": p.stat().st_size, "sha256": sha256_file(p)}}})
+        run.write_log(
+            {
+                "run_id": rid,
+                "files": {
+                    "alignment.json": {"seen": rid, "bytes": p.stat().st_size, "sha256": sha256_file(p)}
+                },
+            }
+        )
         assert run.finish(OK) == expected, (level, damaged)
 
 
@@ -86,10 +102,17 @@ def test_no_other_module_parses_alignment_json():
             continue
         tree = ast.parse(p.read_text(encoding="utf-8"))
         for node in ast.walk(tree):
-            if isinstance(node, ast.Call) and getattr(node.func, "attr", None) in ("loads", "load") \
-                    and "alignment" in ast.unparse(node).lower():
+            if (
+                isinstance(node, ast.Call)
+                and getattr(node.func, "attr", None) in ("loads", "load")
+                and "alignment" in ast.unparse(node).lower()
+            ):
                 offenders.append(f"{p.relative_to(ROOT)}:{node.lineno}")
-            if isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", None)) in (
-                    "_read_json", "_read", "read_marker") and "alignment" in ast.unparse(node).lower():
+            if (
+                isinstance(node, ast.Call)
+                and getattr(node.func, "id", getattr(node.func, "attr", None))
+                in ("_read_json", "_read", "read_marker")
+                and "alignment" in ast.unparse(node).lower()
+            ):
                 offenders.append(f"{p.relative_to(ROOT)}:{node.lineno}")
     assert offenders == []

@@ -43,8 +43,12 @@ def test_obj_with_synthetic_sidecar_and_site_units(tmp_path):
     box = trimesh.creation.box(extents=[3000.0, 2000.0, 1000.0])
     (tmp_path / "bim.obj").write_text(trimesh.exchange.obj.export_obj(box, include_normals=False))
     fe = ["w1"] * 6 + ["w2"] * 6
-    (tmp_path / "bim_elements.json").write_text(json.dumps({"face_element": fe, "elements": {"w1": "wall", "w2": "slab"}}))
-    (tmp_path / "site.json").write_text(json.dumps({"units": "mm", "alpha_cm_per_bim_unit": 0.1, "up_axis": "Y"}))
+    (tmp_path / "bim_elements.json").write_text(
+        json.dumps({"face_element": fe, "elements": {"w1": "wall", "w2": "slab"}})
+    )
+    (tmp_path / "site.json").write_text(
+        json.dumps({"units": "mm", "alpha_cm_per_bim_unit": 0.1, "up_axis": "Y"})
+    )
     m = read_mesh_file(tmp_path / "bim.obj")
     assert m.units == "mm" and m.alpha_cm_per_unit == pytest.approx(0.1)
     assert m.element_ids == ["w1", "w2"] and m.element_classes == ["wall", "slab"] and m.up_axis == "y"
@@ -58,8 +62,10 @@ def test_obj_with_synthetic_sidecar_and_site_units(tmp_path):
 
 def test_bad_inputs_name_the_file(tmp_path):
     empty = tmp_path / "empty.ply"
-    empty.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                     "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+    empty.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
+    )
     with pytest.raises(InputError, match="empty.ply"):
         read_bim_files([empty], BimConfig())
     garbage = tmp_path / "broken.ifc"
@@ -91,7 +97,9 @@ def test_schependomlaan_ifc_and_ifczip_merge_in_millimetres(tmp_path):
     el = np.asarray(m.element_classes)[m.face_element]
     ytong = m.vertices[np.unique(m.faces[el == "IfcBuildingElementPart"])]
     root = m.vertices[np.unique(m.faces[el != "IfcBuildingElementPart"])]
-    assert np.all(ytong[:, :2].min(0) >= root[:, :2].min(0)) and np.all(ytong[:, :2].max(0) <= root[:, :2].max(0))
+    assert np.all(ytong[:, :2].min(0) >= root[:, :2].min(0)) and np.all(
+        ytong[:, :2].max(0) <= root[:, :2].max(0)
+    )
     assert time.perf_counter() - t0 < 20
 
 

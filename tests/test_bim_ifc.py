@@ -26,10 +26,16 @@ def _box_area(dx: float, dy: float, dz: float) -> float:
 
 def test_ifc_walls_and_slab_keep_ids_classes_and_millimetres(tiny_ifc):
     m = read_bim_file(tiny_ifc.path, BimConfig())
-    assert m.units == "mm" and m.metres_per_unit == pytest.approx(0.001) and m.alpha_cm_per_unit == pytest.approx(0.1)
+    assert (
+        m.units == "mm"
+        and m.metres_per_unit == pytest.approx(0.001)
+        and m.alpha_cm_per_unit == pytest.approx(0.1)
+    )
     assert m.up_axis == "z"
     assert sorted(m.element_ids) == sorted(tiny_ifc.ids.values())
-    assert dict(zip(m.element_ids, m.element_classes)) == {tiny_ifc.ids[n]: c for n, c in tiny_ifc.classes.items()}
+    assert dict(zip(m.element_ids, m.element_classes)) == {
+        tiny_ifc.ids[n]: c for n, c in tiny_ifc.classes.items()
+    }
     assert len(m.faces) == 12 * 4 and m.faces.dtype.kind == "i" and m.vertices.dtype == np.float64  # 4 boxes
     for name, gid in tiny_ifc.ids.items():
         k = m.element_ids.index(gid)

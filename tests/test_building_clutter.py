@@ -57,10 +57,14 @@ def cluttered_site():
     top = _grid(c_lo[0], c_hi[0], c_lo[1], c_hi[1])
     side = _grid(c_lo[0], c_hi[0], 0.05, c_hi[2])
     end = _grid(c_lo[1], c_hi[1], 0.05, c_hi[2])
-    container = np.concatenate([np.c_[top, np.full(len(top), c_hi[2])],
-                                np.c_[side[:, 0], np.full(len(side), c_lo[1]), side[:, 1]],
-                                np.c_[side[:, 0], np.full(len(side), c_hi[1]), side[:, 1]],
-                                np.c_[np.full(len(end), c_hi[0]), end]])
+    container = np.concatenate(
+        [
+            np.c_[top, np.full(len(top), c_hi[2])],
+            np.c_[side[:, 0], np.full(len(side), c_lo[1]), side[:, 1]],
+            np.c_[side[:, 0], np.full(len(side), c_hi[1]), side[:, 1]],
+            np.c_[np.full(len(end), c_hi[0]), end],
+        ]
+    )
     P = np.concatenate([ground, building, scaffold, container])
     P = P + rng.normal(0, 0.01, P.shape)
     lab = np.repeat([0, 1, 2, 3], [len(ground), len(building), len(scaffold), len(container)])
@@ -74,8 +78,9 @@ def cluttered_site():
 
 def test_wall_kept_scaffold_and_container_dropped():
     P, lab, centers, rots = cluttered_site()
-    seg = segment_building(P, np.full((len(P), 3), 128, np.uint8), centers, rots,
-                           BuildingConfig(smooth_neighbors=0))
+    seg = segment_building(
+        P, np.full((len(P), 3), 128, np.uint8), centers, rots, BuildingConfig(smooth_neighbors=0)
+    )
     _, i = cKDTree(P).query(seg.points, k=1)
     got = lab[i]
     n_kept = {k: int((got == k).sum()) for k in range(4)}
@@ -124,4 +129,3 @@ def test_roof_cells_drop_a_narrow_fringe_over_the_roof_and_keep_a_wide_step():
     assert not roof[2:5].any()  # the fringe
     # Without the step rule the fringe would be roof (what the closing then joined to the footprint).
     assert (np.isfinite(hmin) & (hmin > cut) & (hmax <= top))[2:5, 5:35].all()
-

@@ -59,7 +59,9 @@ def test_a_plane_tilted_from_the_cameras_up_is_not_removed_as_ground():
     plane, info = find_ground_plane(P, centers, up, dist, BuildingConfig())
     assert plane is None
     assert "tilted 24" in info["ground_rejected"], info
-    seg = segment_building(P, np.full((len(P), 3), 128, np.uint8), centers, rots, BuildingConfig(smooth_neighbors=0))
+    seg = segment_building(
+        P, np.full((len(P), 3), 128, np.uint8), centers, rots, BuildingConfig(smooth_neighbors=0)
+    )
     assert seg.ground_plane is None and seg.info["ground_points_removed"] == 0
     assert "ground_rejected" in seg.info
     assert len(seg.points) > 0.9 * is_slab.sum()  # the slab's points are still there
@@ -79,7 +81,9 @@ def test_level_ground_found_from_a_pitched_one_sided_facade_survey():
     centers, rots = _orbit(n=8, radius=18.0, height=12.0, arc=np.radians(60))
     mean_up = camera_up(rots)
     assert np.degrees(np.arccos(mean_up @ [0, 0, 1])) > 15.0  # the mean image-up would reject the ground
-    seg = segment_building(P, np.full((len(P), 3), 128, np.uint8), centers, rots, BuildingConfig(smooth_neighbors=0))
+    seg = segment_building(
+        P, np.full((len(P), 3), 128, np.uint8), centers, rots, BuildingConfig(smooth_neighbors=0)
+    )
     assert seg.ground_plane is not None, seg.info
     assert seg.info["ground_tilt_deg"] < 2.0
     assert seg.info["ground_points_removed"] > 0.9 * len(ground)

@@ -14,23 +14,46 @@ W, H, F = 640, 480, 500.0
 K = np.array([[F, 0, W / 2], [0, F * 1.01, H / 2], [0, 0, 1]])
 # Visible distortion for every perspective COLMAP model (extra parameters in the model's order).
 EXTRA = {
-    "SIMPLE_PINHOLE": [], "PINHOLE": [], "SIMPLE_RADIAL": [-0.15], "RADIAL": [-0.15, 0.02],
-    "OPENCV": [-0.15, 0.02, 1e-3, -2e-3], "FULL_OPENCV": [-0.15, 0.02, 1e-3, -2e-3, 0.01, 0.05, 0.01, 0.002],
-    "OPENCV_FISHEYE": [0.05, -0.01, 0.002, 0.0], "SIMPLE_RADIAL_FISHEYE": [0.05], "RADIAL_FISHEYE": [0.05, -0.01],
+    "SIMPLE_PINHOLE": [],
+    "PINHOLE": [],
+    "SIMPLE_RADIAL": [-0.15],
+    "RADIAL": [-0.15, 0.02],
+    "OPENCV": [-0.15, 0.02, 1e-3, -2e-3],
+    "FULL_OPENCV": [-0.15, 0.02, 1e-3, -2e-3, 0.01, 0.05, 0.01, 0.002],
+    "OPENCV_FISHEYE": [0.05, -0.01, 0.002, 0.0],
+    "SIMPLE_RADIAL_FISHEYE": [0.05],
+    "RADIAL_FISHEYE": [0.05, -0.01],
     "THIN_PRISM_FISHEYE": [0.05, -0.01, 1e-3, -1e-3, 0.002, 0.0, 1e-3, -1e-3],
     "RAD_TAN_THIN_PRISM_FISHEYE": [0.05, -0.01, 0.002, 0.0, 0.0, 0.0, 1e-3, -1e-3, 1e-3, -1e-3, 1e-4, 1e-4],
-    "FOV": [0.3], "SIMPLE_DIVISION": [-0.1], "DIVISION": [-0.1], "EUCM": [0.3, 1.0],
-    "SIMPLE_FISHEYE": [], "FISHEYE": [],
+    "FOV": [0.3],
+    "SIMPLE_DIVISION": [-0.1],
+    "DIVISION": [-0.1],
+    "EUCM": [0.3, 1.0],
+    "SIMPLE_FISHEYE": [],
+    "FISHEYE": [],
 }
 
 
-def lens_camera(model: str, extra: list[float], K: np.ndarray = K, width: int = W, height: int = H,
-                cam_from_world: np.ndarray | None = None) -> Camera:
+def lens_camera(
+    model: str,
+    extra: list[float],
+    K: np.ndarray = K,
+    width: int = W,
+    height: int = H,
+    cam_from_world: np.ndarray | None = None,
+) -> Camera:
     c = pycolmap.Camera.create_from_model_name(1, model, float(K[0, 0]), width, height)
     p = np.asarray(c.params, float)
     p[c.extra_params_idxs()] = extra
-    cam = Camera("x.jpg", K.copy(), np.eye(4) if cam_from_world is None else cam_from_world, width, height, model,
-                 p.tolist())
+    cam = Camera(
+        "x.jpg",
+        K.copy(),
+        np.eye(4) if cam_from_world is None else cam_from_world,
+        width,
+        height,
+        model,
+        p.tolist(),
+    )
     cam.params = [float(v) for v in cam.colmap().params]  # focal/principal point as in K
     return cam
 
@@ -87,10 +110,13 @@ def test_undistort_image_matches_pycolmaps_undistorter():
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
     img = (127 + 60 * np.sin(u / 23.0) * np.cos(v / 17.0) + 40 * np.sin((u + v) / 41.0)).astype(np.uint8)
     rgb = np.dstack([img, img[::-1], img[:, ::-1]])
-    bitmap, pc = pycolmap.undistort_image(pycolmap.UndistortCameraOptions(), pycolmap.Bitmap.from_array(rgb),
-                                          cam.colmap())
+    bitmap, pc = pycolmap.undistort_image(
+        pycolmap.UndistortCameraOptions(), pycolmap.Bitmap.from_array(rgb), cam.colmap()
+    )
     ref = bitmap.to_array().astype(np.float32)
-    target = Camera("x.jpg", pc.calibration_matrix(), np.eye(4), pc.width, pc.height, "PINHOLE", list(pc.params))
+    target = Camera(
+        "x.jpg", pc.calibration_matrix(), np.eye(4), pc.width, pc.height, "PINHOLE", list(pc.params)
+    )
     ours = undistort_image(rgb, cam, target).astype(np.float32)
     assert ours.shape == ref.shape
     inner = (slice(8, -8), slice(8, -8))
@@ -173,7 +199,11 @@ def test_pinhole_cover_holds_every_ray_of_the_photo(model):
     pix = np.r_[rng.uniform([0, 0], [W, H], (300, 2)), [[0, 0], [W, 0], [0, H], [W, H]]]
     o, d = cam.rays_photo(pix)
     uv, _ = cover.project(o + d)
-    assert (uv >= -1e-6).all() and (uv[:, 0] <= cover.width + 1e-6).all() and (uv[:, 1] <= cover.height + 1e-6).all()
+    assert (
+        (uv >= -1e-6).all()
+        and (uv[:, 0] <= cover.width + 1e-6).all()
+        and (uv[:, 1] <= cover.height + 1e-6).all()
+    )
     # the cover's pixels are the pinhole pixels of K, shifted
     shift = cover.K[:2, 2] - cam.K[:2, 2]
     assert np.allclose(uv - shift, cam.undistort_points(pix), atol=1e-6)

@@ -34,16 +34,29 @@ def test_version_is_the_installed_package_version(capsys):
 
 
 def test_set_items_become_nested_typed_overrides():
-    over = cli.parse_sets(["fine.iterations=3000", "coarse.icp_polish=false", "bim.units=mm",
-                           "bim.exclude_ids=[2O2Fr$t4X7Zf8NOew3FLOH, abc]", "seed=7", "fine.lr_start=1e-3",
-                           "bim.up_axis=null"])
-    assert over == {"fine": {"iterations": 3000, "lr_start": 1e-3}, "coarse": {"icp_polish": False},
-                    "bim": {"units": "mm", "exclude_ids": ["2O2Fr$t4X7Zf8NOew3FLOH", "abc"], "up_axis": None},
-                    "seed": 7}
+    over = cli.parse_sets(
+        [
+            "fine.iterations=3000",
+            "coarse.icp_polish=false",
+            "bim.units=mm",
+            "bim.exclude_ids=[2O2Fr$t4X7Zf8NOew3FLOH, abc]",
+            "seed=7",
+            "fine.lr_start=1e-3",
+            "bim.up_axis=null",
+        ]
+    )
+    assert over == {
+        "fine": {"iterations": 3000, "lr_start": 1e-3},
+        "coarse": {"icp_polish": False},
+        "bim": {"units": "mm", "exclude_ids": ["2O2Fr$t4X7Zf8NOew3FLOH", "abc"], "up_axis": None},
+        "seed": 7,
+    }
     assert cli.parse_sets([]) == {}
 
 
-@pytest.mark.parametrize("item", ["fine.iterations", "=3", "fine..iterations=3", ".x=1", "fine.iterations=[1,"])
+@pytest.mark.parametrize(
+    "item", ["fine.iterations", "=3", "fine..iterations=3", ".x=1", "fine.iterations=[1,"]
+)
 def test_malformed_set_is_a_usage_error_naming_it(item):
     with pytest.raises(cli.UsageError, match="--set"):
         cli.parse_sets([item])
@@ -59,11 +72,14 @@ def test_set_wins_over_the_config_file(tmp_path):
     assert cfg.fine.iterations == 40 and cfg.bim.units == "cm"
 
 
-@pytest.mark.parametrize("item, expected", [
-    ("fine.iterations", "--set 'fine.iterations': expected SECTION.FIELD=VALUE"),
-    ("synth.n_images=-3", "synth.n_images: Input should be greater than or equal to 4 (got -3)"),
-    ("synth.bogus=1", "synth.bogus: is not a setting here (misspelt?)"),
-])
+@pytest.mark.parametrize(
+    "item, expected",
+    [
+        ("fine.iterations", "--set 'fine.iterations': expected SECTION.FIELD=VALUE"),
+        ("synth.n_images=-3", "synth.n_images: Input should be greater than or equal to 4 (got -3)"),
+        ("synth.bogus=1", "synth.bogus: is not a setting here (misspelt?)"),
+    ],
+)
 def test_bad_set_is_one_line_and_exit_2_before_anything_runs(tmp_path, capsys, item, expected):
     out = tmp_path / "synth"
     assert cli.main(["synth", "--out", str(out), "--set", item]) == cli.EXIT_USAGE
@@ -74,13 +90,33 @@ def test_bad_set_is_one_line_and_exit_2_before_anything_runs(tmp_path, capsys, i
 
 def test_run_with_a_bad_set_stops_before_prefect(tmp_path):
     """The --set values are validated with the preset before the run touches --out or imports Prefect."""
-    code = ("import sys; from bim_align.cli import main; rc = main(sys.argv[1:]); "
-            "print('PREFECT', 'prefect' in sys.modules); sys.exit(rc)")
+    code = (
+        "import sys; from bim_align.cli import main; rc = main(sys.argv[1:]); "
+        "print('PREFECT', 'prefect' in sys.modules); sys.exit(rc)"
+    )
     (tmp_path / "imgs").mkdir()
     out = tmp_path / "out"
-    r = subprocess.run([sys.executable, "-c", code, "run", "--images", str(tmp_path / "imgs"), "--bim", "x.obj",
-                        "--out", str(out), "--set", "fine.iterations=many"],
-                       check=False, capture_output=True, text=True, timeout=120, cwd=REPO)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            code,
+            "run",
+            "--images",
+            str(tmp_path / "imgs"),
+            "--bim",
+            "x.obj",
+            "--out",
+            str(out),
+            "--set",
+            "fine.iterations=many",
+        ],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
     assert r.returncode == 2, r.stderr
     assert r.stdout.strip() == "PREFECT False"
     err = r.stderr.strip().splitlines()
@@ -93,8 +129,9 @@ def test_serve_without_a_registry_prints_one_to_copy(tmp_path, capsys):
     assert cli.main(["serve", "--sites", str(missing)]) == cli.EXIT_USAGE
     err = capsys.readouterr().err
     first, example = err.split("\n", 1)
-    assert first == (f"bim-align serve: error: no site registry at {missing}; write one like this (or pass "
-                     "--sites FILE):")
+    assert first == (
+        f"bim-align serve: error: no site registry at {missing}; write one like this (or pass --sites FILE):"
+    )
     missing.write_text(example)  # the example is a registry the service accepts as it is
     reg = load_registry(missing)
     site = reg.site("tower-a")
@@ -104,15 +141,39 @@ def test_serve_without_a_registry_prints_one_to_copy(tmp_path, capsys):
 
 def _write_run(root: Path, status: str = "needs_review") -> Path:
     root.mkdir(parents=True)
-    (root / "run.json").write_text(json.dumps({
-        "status": status, "stages": {"survey": {"status": "ok", "wall_s": 0.04},
-                                     "sfm": {"status": "cached", "wall_s": 18.3},
-                                     "fine-alignment": {"status": "ok", "wall_s": 754.0}}}))
-    (root / "alignment.json").write_text(json.dumps({"confidence": {
-        "level": "low", "score": 0.52, "reasons": ["support 0.21 below 0.25", "margin 0.02"]}}))
-    (root / "metrics.json").write_text(json.dumps({"stages": {
-        "init": {"rmse_px": {"mean": 5.4}, "rmse_cm": {"mean": 80.0}},
-        "fine": {"rmse_px": {"mean": 0.444}, "rmse_cm": {"mean": 21.17}}}}))
+    (root / "run.json").write_text(
+        json.dumps(
+            {
+                "status": status,
+                "stages": {
+                    "survey": {"status": "ok", "wall_s": 0.04},
+                    "sfm": {"status": "cached", "wall_s": 18.3},
+                    "fine-alignment": {"status": "ok", "wall_s": 754.0},
+                },
+            }
+        )
+    )
+    (root / "alignment.json").write_text(
+        json.dumps(
+            {
+                "confidence": {
+                    "level": "low",
+                    "score": 0.52,
+                    "reasons": ["support 0.21 below 0.25", "margin 0.02"],
+                }
+            }
+        )
+    )
+    (root / "metrics.json").write_text(
+        json.dumps(
+            {
+                "stages": {
+                    "init": {"rmse_px": {"mean": 5.4}, "rmse_cm": {"mean": 80.0}},
+                    "fine": {"rmse_px": {"mean": 0.444}, "rmse_cm": {"mean": 21.17}},
+                }
+            }
+        )
+    )
     (root / "report.html").write_text("<html></html>")
     (root / LOG_NAME).write_text("")
     return root
@@ -123,8 +184,12 @@ def test_summary_table_names_stages_times_verdict_error_and_files(tmp_path):
     lines = summary_lines(run)
     assert lines[0].split() == ["stage", "status", "wall", "time"]
     rows = {ln.split()[0]: ln.split()[1:] for ln in lines[1:5]}
-    assert rows == {"survey": ["ok", "0.0", "s"], "sfm": ["cached", "18.3", "s"],
-                    "fine-alignment": ["ok", "12", "min", "34", "s"], "total": ["12", "min", "52", "s"]}
+    assert rows == {
+        "survey": ["ok", "0.0", "s"],
+        "sfm": ["cached", "18.3", "s"],
+        "fine-alignment": ["ok", "12", "min", "34", "s"],
+        "total": ["12", "min", "52", "s"],
+    }
     text = "\n".join(lines)
     assert "status:      needs_review" in text
     assert "confidence:  low (score 0.52): support 0.21 below 0.25 (+1 more)" in text
@@ -135,8 +200,10 @@ def test_summary_table_names_stages_times_verdict_error_and_files(tmp_path):
 
 
 def test_final_error_falls_back_to_the_last_stage_measured():
-    assert final_error({"stages": {"init": {"rmse_px": {"mean": 5.4}}}}) == \
-        "init: 5.40 px (2D/3D RMSE, mean over images)"
+    assert (
+        final_error({"stages": {"init": {"rmse_px": {"mean": 5.4}}}})
+        == "init: 5.40 px (2D/3D RMSE, mean over images)"
+    )
     assert final_error({"stages": {}}) is None and final_error(None) is None
 
 
@@ -194,15 +261,23 @@ def test_run_log_is_not_created_when_the_folder_was_never_claimed(tmp_path):
 def test_stage_subprocess_output_and_glog_go_to_the_log_file(tmp_path):
     """What native code writes to fd 1/2 in a stage process (COLMAP's glog included) lands in log.txt."""
     log = tmp_path / LOG_NAME
-    code = ("import sys\n"
-            "sys.path.insert(0, 'tests')\n"
-            "from tasks.runtime import run_isolated\n"
-            "if __name__ == '__main__':\n"
-            "    run_isolated('helpers.native:write_natively', 'native')\n"
-            "    print('parent still on the console')\n")
-    r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=180,
-                       cwd=REPO,
-                       env={**os.environ, LOG_FILE_ENV: str(log)})
+    code = (
+        "import sys\n"
+        "sys.path.insert(0, 'tests')\n"
+        "from tasks.runtime import run_isolated\n"
+        "if __name__ == '__main__':\n"
+        "    run_isolated('helpers.native:write_natively', 'native')\n"
+        "    print('parent still on the console')\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=REPO,
+        env={**os.environ, LOG_FILE_ENV: str(log)},
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "parent still on the console"
     assert "native" not in r.stderr + r.stdout
@@ -223,8 +298,10 @@ def test_a_finished_flow_command_ends_with_the_table_and_the_run_status(tmp_path
     assert out.splitlines()[0].split() == ["stage", "status", "wall", "time"] and "{" not in out
     assert "Finished in state Completed()" in (run / LOG_NAME).read_text()
     # the demo: a low-confidence result is not an error; --json prints the flow's result instead
-    assert cli._flow_command("demo", run, lambda: {"status": "needs_review"}, as_json=True,
-                             review_exit=False) == cli.EXIT_OK
+    assert (
+        cli._flow_command("demo", run, lambda: {"status": "needs_review"}, as_json=True, review_exit=False)
+        == cli.EXIT_OK
+    )
     assert json.loads(capsys.readouterr().out) == {"status": "needs_review"}
 
 
@@ -239,8 +316,12 @@ def test_a_failed_flow_command_shows_what_ran_then_one_error_line(tmp_path, caps
     cap = capsys.readouterr()
     assert "status:      failed" in cap.out and "sfm" in cap.out
     err = cap.err.strip().splitlines()
-    assert err == [("bim-align run: error: the run failed: RuntimeError: the dense stage died "
-                    f"(see {run / 'run.json'} and {run / LOG_NAME})")]
+    assert err == [
+        (
+            "bim-align run: error: the run failed: RuntimeError: the dense stage died "
+            f"(see {run / 'run.json'} and {run / LOG_NAME})"
+        )
+    ]
 
 
 def test_unknown_stage_is_a_usage_error_listing_the_stages(tmp_path, capsys):
@@ -257,10 +338,16 @@ def test_unknown_stage_is_a_usage_error_listing_the_stages(tmp_path, capsys):
 
 def test_end_with_before_rerun_from_is_refused(tmp_path, capsys):
     out = tmp_path / "d"
-    assert cli.main(["demo", "--out", str(out), "--rerun-from", "dense", "--end-with", "sfm"]) == cli.EXIT_USAGE
+    assert (
+        cli.main(["demo", "--out", str(out), "--rerun-from", "dense", "--end-with", "sfm"]) == cli.EXIT_USAGE
+    )
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [("bim-align demo: error: --end-with sfm comes before --rerun-from dense: nothing would run "
-                    "again; give a later --end-with")]
+    assert err == [
+        (
+            "bim-align demo: error: --end-with sfm comes before --rerun-from dense: nothing would run "
+            "again; give a later --end-with"
+        )
+    ]
     assert not out.exists()
 
 

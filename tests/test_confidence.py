@@ -29,17 +29,24 @@ def test_a_deliberately_wrong_start_is_low_and_the_truth_is_high(seed):
     up, ctr = c.ground[:3], c.building.mean(0)
     side = np.cross(up, [0.3, 1.0, 0.2])
     side /= np.linalg.norm(side)
-    search = {"bim_up": {"sign_settled": True, "hypotheses": [[0.0, 0.0, 1.0] if c.up_axis == "z" else [0.0, 1.0, 0.0]]},
-              "asbuilt_up": {"up": up.tolist()}}
+    search = {
+        "bim_up": {
+            "sign_settled": True,
+            "hypotheses": [[0.0, 0.0, 1.0] if c.up_axis == "z" else [0.0, 1.0, 0.0]],
+        },
+        "asbuilt_up": {"up": up.tolist()},
+    }
 
     def level(T):
         return assess(verify(T), CFG.verify, None, up_cosine(T, search))
 
     assert level(c.T_true)["level"] == "high", level(c.T_true)
-    for name, T in {"turned 20 deg about the vertical": turned(c.T_true, 20, up, ctr),
-                    "tilted 20 deg": turned(c.T_true, 20, side, ctr),
-                    "turned 180 deg (front and back swapped)": turned(c.T_true, 180, up, ctr),
-                    "flipped upside down": turned(c.T_true, 180, side, ctr)}.items():
+    for name, T in {
+        "turned 20 deg about the vertical": turned(c.T_true, 20, up, ctr),
+        "tilted 20 deg": turned(c.T_true, 20, side, ctr),
+        "turned 180 deg (front and back swapped)": turned(c.T_true, 180, up, ctr),
+        "flipped upside down": turned(c.T_true, 180, side, ctr),
+    }.items():
         conf = level(T)
         assert conf["level"] == "low", (name, conf)
         assert conf["reasons"] and all(isinstance(r, str) for r in conf["reasons"])
@@ -71,8 +78,9 @@ def _fake_refine(result_of):
 def _coarse(a, alignment, monkeypatch, result_of, **cfg):
     fake, calls = _fake_refine(result_of)
     monkeypatch.setattr(refine_mod, "refine_alignment", fake)
-    art = refine_mod.run_coarse(a["survey"], a["recon"], a["bim"], alignment, a["priors"],
-                                TrainConfig(mask="none", **cfg), a["run"])
+    art = refine_mod.run_coarse(
+        a["survey"], a["recon"], a["bim"], alignment, a["priors"], TrainConfig(mask="none", **cfg), a["run"]
+    )
     return art, calls
 
 
@@ -126,13 +134,15 @@ def test_a_near_tie_starts_the_coarse_stage_from_the_best_candidates(stage_run, 
     near = turned(c.T_true, 3.0, c.ground[:3], ctr)
     tie = init.model_copy(deep=True)
     tie.bim_to_sfm, tie.stages = wrong.tolist(), {"init": wrong.tolist()}
-    tie.init_candidates = [init.init_candidates[0].model_copy(update={"matrix": wrong.tolist(), "score": 0.9}),
-                           init.init_candidates[1].model_copy(update={"matrix": near.tolist(), "score": 0.89,
-                                                                      "rival": True})]
+    tie.init_candidates = [
+        init.init_candidates[0].model_copy(update={"matrix": wrong.tolist(), "score": 0.9}),
+        init.init_candidates[1].model_copy(update={"matrix": near.tolist(), "score": 0.89, "rival": True}),
+    ]
     tie.summary["stages_confidence"] = {"init": {"level": "low", "margin": 0.01}}
     # the 3DGS phase captures the truth only from a start within a few degrees
-    art, calls = _coarse(stage_run, tie, monkeypatch,
-                         lambda s: c.T_true if sim3.rotation_angle_deg(s, c.T_true) < 5 else s)
+    art, calls = _coarse(
+        stage_run, tie, monkeypatch, lambda s: c.T_true if sim3.rotation_angle_deg(s, c.T_true) < 5 else s
+    )
     assert len(calls) == 2
     assert sim3.rotation_angle_deg(np.asarray(art.bim_to_sfm), c.T_true) < 1e-6
     assert any("multi-start" in n for n in art.summary["coarse"]["notes"])
@@ -146,10 +156,17 @@ def test_alignment_json_merges_stages_keeps_the_inverse_and_a_fresh_init_clears_
     from bim_align.run_folder import RunFolder
 
     run = RunFolder(tmp_path / "run")
-    T1 = sim3.sim3_matrix(0.5, sim3.project_to_so3(np.random.default_rng(0).normal(size=(3, 3))), [1.0, 2.0, 3.0])
+    T1 = sim3.sim3_matrix(
+        0.5, sim3.project_to_so3(np.random.default_rng(0).normal(size=(3, 3))), [1.0, 2.0, 3.0]
+    )
     T2 = sim3.sim3_matrix(1.1, np.eye(3), [0.0, 0.0, 1.0]) @ T1
-    init = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=T1.tolist(), stages={"init": T1.tolist()}, scale=0.5,
-                             summary={"stages_confidence": {"init": {"level": "low", "score": 0.1}}})
+    init = AlignmentArtifact(
+        run_dir=str(run.root),
+        bim_to_sfm=T1.tolist(),
+        stages={"init": T1.tolist()},
+        scale=0.5,
+        summary={"stages_confidence": {"init": {"level": "low", "score": 0.1}}},
+    )
     write_alignment(run, init, "init", fresh=True)
     coarse = init.model_copy(deep=True)
     coarse.bim_to_sfm, coarse.stages = T2.tolist(), {"coarse": T2.tolist()}
@@ -179,18 +196,22 @@ def test_multi_start_keeps_the_initial_choice_unless_another_start_is_clearly_be
     ctr, up = c.building.mean(0), c.ground[:3]
     rival_start = turned(T0, 30.0, up, ctr)
     tie = init.model_copy(deep=True)
-    tie.init_candidates = [init.init_candidates[0].model_copy(update={"matrix": T0.tolist(), "score": 0.9}),
-                           init.init_candidates[1].model_copy(update={"matrix": rival_start.tolist(), "score": 0.89,
-                                                                      "rival": True})]
+    tie.init_candidates = [
+        init.init_candidates[0].model_copy(update={"matrix": T0.tolist(), "score": 0.9}),
+        init.init_candidates[1].model_copy(
+            update={"matrix": rival_start.tolist(), "score": 0.89, "rival": True}
+        ),
+    ]
     tie.summary["stages_confidence"] = {"init": {"level": "low", "margin": 0.01}}
     walked_away, almost = turned(T0, 10.0, up, ctr), turned(T0, 0.3, up, ctr)
-    art, calls = _coarse(stage_run, tie, monkeypatch,
-                         lambda s: walked_away if np.allclose(s, T0) else almost)
+    art, calls = _coarse(stage_run, tie, monkeypatch, lambda s: walked_away if np.allclose(s, T0) else almost)
     assert len(calls) == 2
     np.testing.assert_allclose(np.asarray(art.bim_to_sfm), T0)
     tries = art.history["coarse"]["verification"]["tries"]
     assert tries[0]["handed_on_its_start"] and not tries[1]["handed_on_its_start"]
-    assert tries[0]["score"] < tries[1]["score"]  # the walked-away result itself verified worse than the rival's
+    assert (
+        tries[0]["score"] < tries[1]["score"]
+    )  # the walked-away result itself verified worse than the rival's
     assert art.history["coarse"]["verification"]["outcome"].startswith("handed on its start")
 
 
@@ -210,8 +231,10 @@ def test_an_ambiguity_the_initial_stage_found_is_not_forgotten_by_a_refinement(s
     art, _ = _coarse(stage_run, tie, monkeypatch, lambda s: c.T_true, multi_start_top=1)
     assert art.summary["stages_confidence"]["coarse"]["level"] == "high"
     # the as-built up directions disagreed at the initial stage: no refinement changes that
-    tie.init_search = {**tie.init_search, "asbuilt_up": {**(tie.init_search.get("asbuilt_up") or {}),
-                                                         "agree": False, "angle_deg": 33.0}}
+    tie.init_search = {
+        **tie.init_search,
+        "asbuilt_up": {**(tie.init_search.get("asbuilt_up") or {}), "agree": False, "angle_deg": 33.0},
+    }
     art, _ = _coarse(stage_run, tie, monkeypatch, lambda s: c.T_true, multi_start_top=1)
     conf = art.summary["stages_confidence"]["coarse"]
     assert conf["level"] == "low" and any("disagree on up by 33 deg" in r for r in conf["reasons"])
@@ -235,15 +258,30 @@ def test_subpixel_checks_name_each_check_that_fired():
     from bim_align.align.confidence import subpixel_checks
     from bim_align.align.config import VerifyConfig
 
-    cfg = VerifyConfig(max_occluded=0.1, min_mask_iou=0.6, max_refine_shift=0.002, max_refine_scale_change=0.002)
-    clean = {"occluded": 0.02, "mask_iou_median": 0.9, "refine_shift": 0.001, "refine_shift_px": 0.4,
-             "refine_scale_change": 0.0005}
+    cfg = VerifyConfig(
+        max_occluded=0.1, min_mask_iou=0.6, max_refine_shift=0.002, max_refine_scale_change=0.002
+    )
+    clean = {
+        "occluded": 0.02,
+        "mask_iou_median": 0.9,
+        "refine_shift": 0.001,
+        "refine_shift_px": 0.4,
+        "refine_scale_change": 0.0005,
+    }
     assert subpixel_checks(clean, cfg) == ([], [])
     assert subpixel_checks({}, cfg) == ([], [])  # nothing measured: nothing to say
     names, reasons = subpixel_checks({**clean, "refine_scale_change": -0.004}, cfg)
     assert names == ["refine_scale"] and "-0.40%" in reasons[0]
-    names, reasons = subpixel_checks({"occluded": 0.3, "mask_iou_median": 0.4, "refine_shift": 0.005,
-                                      "refine_shift_px": 2.0, "refine_scale_change": 0.01}, cfg)
+    names, reasons = subpixel_checks(
+        {
+            "occluded": 0.3,
+            "mask_iou_median": 0.4,
+            "refine_shift": 0.005,
+            "refine_shift_px": 2.0,
+            "refine_scale_change": 0.01,
+        },
+        cfg,
+    )
     assert names == ["occluded", "mask_iou", "refine_shift", "refine_scale"] and len(reasons) == 4
 
 
@@ -257,7 +295,9 @@ def _fine_confidence(a, start, T, summary=None):
     coarse = init.model_copy(deep=True)
     coarse.bim_to_sfm = np.asarray(start).tolist()
     coarse.stages = {**init.stages, "coarse": np.asarray(start).tolist()}
-    coarse.summary["stages_confidence"] = {"init": {**init.summary["stages_confidence"]["init"], "margin": 0.5}}
+    coarse.summary["stages_confidence"] = {
+        "init": {**init.summary["stages_confidence"]["init"], "margin": 0.5}
+    }
     path = run.priors_dir / "summary.json"
     if summary is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -270,7 +310,11 @@ def _fine_confidence(a, start, T, summary=None):
 
 
 def _views(iou):
-    return {"views": {f"{i:04d}.jpg": {"m0_m1_iou": iou, "m0_evidence": 1.0, "m0_trusted": True} for i in range(24)}}
+    return {
+        "views": {
+            f"{i:04d}.jpg": {"m0_m1_iou": iou, "m0_evidence": 1.0, "m0_trusted": True} for i in range(24)
+        }
+    }
 
 
 def test_a_fine_result_the_evidence_does_not_back_below_a_pixel_is_low_with_its_reason(stage_run):
@@ -280,7 +324,10 @@ def test_a_fine_result_the_evidence_does_not_back_below_a_pixel_is_low_with_its_
     assert clean["level"] == "high", clean
     facts = clean["subpixel"]["facts"]
     assert clean["subpixel"]["fired"] == [] and facts["refine_shift_px"] == pytest.approx(0.0, abs=1e-9)
-    assert facts["mask_iou_median"] == pytest.approx(0.92) and facts["occluded"] < InitConfig().verify.max_occluded
+    assert (
+        facts["mask_iou_median"] == pytest.approx(0.92)
+        and facts["occluded"] < InitConfig().verify.max_occluded
+    )
     # the fine stage scaled its start up by 2 %: photometric and geometric evidence disagree on the size
     ctr = c.building.mean(0)
     start = sim3.sim3_matrix(1 / 1.02, np.eye(3), ctr - ctr / 1.02) @ T

@@ -70,16 +70,25 @@ def test_artifacts_json_round_trip(tmp_path):
     ref = A.FileRef.of(f, tmp_path)
     assert ref.path == "x.bin" and ref.bytes == 3
     arts = [
-        A.SurveyArtifact(run_dir=str(tmp_path), image_dir="/x", images=[A.ImageRecord(name="a.jpg", sha256="0" * 64,
-                         width=4, height=3, bytes=10)], skipped=[A.SkippedFile(name="b.jpg", reason="corrupt")],
-                         gps=[A.GpsFix(t=1.0, latitude=50.0, longitude=4.0, altitude=30.0)]),
+        A.SurveyArtifact(
+            run_dir=str(tmp_path),
+            image_dir="/x",
+            images=[A.ImageRecord(name="a.jpg", sha256="0" * 64, width=4, height=3, bytes=10)],
+            skipped=[A.SkippedFile(name="b.jpg", reason="corrupt")],
+            gps=[A.GpsFix(t=1.0, latitude=50.0, longitude=4.0, altitude=30.0)],
+        ),
         A.ReconstructionArtifact(run_dir=str(tmp_path), registered=3, total=4, points=100),
         A.DenseCloudArtifact(run_dir=str(tmp_path), method="torch_mvs", n_points=5),
         A.BuildingCloudArtifact(run_dir=str(tmp_path), n_points=4, cluster_sizes=[4, 1]),
         A.BimArtifact(run_dir=str(tmp_path), units="mm", alpha_cm_per_bim_unit=0.1, n_faces=12),
-        A.AlignmentArtifact(run_dir=str(tmp_path), bim_to_sfm=[[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)],
-                            init_candidates=[A.InitCandidate(rotation_index=0, score=2.4)]),
-        A.PriorsArtifact(run_dir=str(tmp_path), segmenter="projected_cloud", mask_dirs={"M0": "priors/masks/M0"}),
+        A.AlignmentArtifact(
+            run_dir=str(tmp_path),
+            bim_to_sfm=[[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)],
+            init_candidates=[A.InitCandidate(rotation_index=0, score=2.4)],
+        ),
+        A.PriorsArtifact(
+            run_dir=str(tmp_path), segmenter="projected_cloud", mask_dirs={"M0": "priors/masks/M0"}
+        ),
         A.MetricsArtifact(run_dir=str(tmp_path), stages={"init": A.StageMetrics(rmse_px={"mean": 3.0})}),
         A.ReportArtifact(run_dir=str(tmp_path), overlays=["overlays/a.jpg"]),
     ]

@@ -29,8 +29,9 @@ def survey_dir(tmp_path_factory) -> Path:
     from bim_align.synthetic.generate import generate_survey
 
     d = tmp_path_factory.mktemp("dask-survey") / "survey"
-    generate_survey(d, seed=3, cfg=SynthConfig(n_images=N_IMAGES, width=160, height=120, supersample=1,
-                                               atlas_size=512))
+    generate_survey(
+        d, seed=3, cfg=SynthConfig(n_images=N_IMAGES, width=160, height=120, supersample=1, atlas_size=512)
+    )
     return d
 
 
@@ -58,23 +59,51 @@ def _mapped_flow():
         p = _Pipeline(inp.run, "test-dask", {}, isolate=False, stop_after=None)
         svc = ServiceConfig.model_validate(service)
         batches = image_batches([r.name for r in inp.survey.images], svc.batch_size)
-        art = p.call_mapped("m0-and-depth", T.m0_depth_batch_task, T.m0_depth_merge_task, svc, batches,
-                            survey=inp.survey, recon=inp.recon, dense=inp.dense, building=inp.building,
-                            cfg=PriorsConfig(), run=inp.run, segmenter=None)
-        refined = p.call_mapped("refined-masks", T.refined_masks_batch_task, T.refined_masks_merge_task, svc,
-                                refined_masks_batches([r.name for r in inp.survey.images], PriorsConfig(), art,
-                                                      svc.batch_size),
-                                merge={"priors": art, "cfg": PriorsConfig()}, survey=inp.survey, recon=inp.recon,
-                                bim=inp.bim, alignment=inp.alignment, priors=art, cfg=PriorsConfig(), run=inp.run,
-                                stage="coarse")
-        return {"summary": art.summary, "stage": p.stages["m0-and-depth"], "batches": batches,
-                "refined": refined.summary, "refined_stage": p.stages["refined-masks"]}
+        art = p.call_mapped(
+            "m0-and-depth",
+            T.m0_depth_batch_task,
+            T.m0_depth_merge_task,
+            svc,
+            batches,
+            survey=inp.survey,
+            recon=inp.recon,
+            dense=inp.dense,
+            building=inp.building,
+            cfg=PriorsConfig(),
+            run=inp.run,
+            segmenter=None,
+        )
+        refined = p.call_mapped(
+            "refined-masks",
+            T.refined_masks_batch_task,
+            T.refined_masks_merge_task,
+            svc,
+            refined_masks_batches([r.name for r in inp.survey.images], PriorsConfig(), art, svc.batch_size),
+            merge={"priors": art, "cfg": PriorsConfig()},
+            survey=inp.survey,
+            recon=inp.recon,
+            bim=inp.bim,
+            alignment=inp.alignment,
+            priors=art,
+            cfg=PriorsConfig(),
+            run=inp.run,
+            stage="coarse",
+        )
+        return {
+            "summary": art.summary,
+            "stage": p.stages["m0-and-depth"],
+            "batches": batches,
+            "refined": refined.summary,
+            "refined_stage": p.stages["refined-masks"],
+        }
 
     return mapped
 
 
 @pytest.mark.usefixtures("prefect_harness")
-def test_mapped_priors_stages_on_a_two_worker_dask_cluster_equal_the_sequential_ones(survey_dir, tmp_path) -> None:
+def test_mapped_priors_stages_on_a_two_worker_dask_cluster_equal_the_sequential_ones(
+    survey_dir, tmp_path
+) -> None:
     from distributed import Client, LocalCluster, get_task_stream
 
     from bim_align.priors.stage import run_m0_and_depth, run_refined_masks
@@ -86,8 +115,10 @@ def test_mapped_priors_stages_on_a_two_worker_dask_cluster_equal_the_sequential_
     assert refined.summary["masks_computed"] == N_IMAGES and refined.summary["m3_source"] == "trusted_M0"
 
     flow_fn = _mapped_flow()
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-            Client(cluster) as client:
+    with (
+        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
         service = {"task_runner": "dask", "dask_address": cluster.scheduler_address, "batch_size": 2}
         with get_task_stream(client) as stream:
             r = flow_fn(str(tmp_path / "dask"), str(survey_dir), service)
@@ -102,7 +133,9 @@ def test_mapped_priors_stages_on_a_two_worker_dask_cluster_equal_the_sequential_
     assert len(workers) == 2 and len(pids) == 2  # the three batches were spread over both worker processes
     seq_files, dask_files = _outputs(seq.run.root), _outputs(tmp_path / "dask")
     assert sorted(seq_files) == sorted(dask_files) and len(seq_files) == 5 * N_IMAGES + 2
-    assert all(seq_files[k] == dask_files[k] for k in seq_files), [k for k in seq_files if seq_files[k] != dask_files[k]]
+    assert all(seq_files[k] == dask_files[k] for k in seq_files), [
+        k for k in seq_files if seq_files[k] != dask_files[k]
+    ]
     assert r["summary"]["masks_sha256"] == art.summary["masks_sha256"]
     assert r["summary"]["depth_sha256"] == art.summary["depth_sha256"]
     assert r["refined_stage"]["summary"]["mapped"] == {"runner": "dask", "batches": 3, "cached_batches": 0}
@@ -117,8 +150,10 @@ def test_mapped_priors_stages_on_a_two_worker_dask_cluster_equal_the_sequential_
         r2 = flow_fn(str(tmp_path / "dask"), str(survey_dir), {"thread_workers": threads, "batch_size": 2})
         assert r2["stage"]["status"] == "cached" and r2["refined_stage"]["status"] == "cached", r2["stage"]
         assert r2["stage"]["summary"]["mapped"] == {"runner": "thread", "batches": 3, "cached_batches": 3}
-    assert np.array_equal(np.load(tmp_path / "dask" / "priors" / "depth" / f"{Path(r['batches'][0][0]).stem}.npy"),
-                          np.load(seq.run.root / "priors" / "depth" / f"{Path(r['batches'][0][0]).stem}.npy"))
+    assert np.array_equal(
+        np.load(tmp_path / "dask" / "priors" / "depth" / f"{Path(r['batches'][0][0]).stem}.npy"),
+        np.load(seq.run.root / "priors" / "depth" / f"{Path(r['batches'][0][0]).stem}.npy"),
+    )
 
 
 def test_image_batches_keep_order_and_are_never_empty() -> None:
@@ -143,7 +178,9 @@ def test_task_runner_follows_the_service_config(monkeypatch) -> None:
     remote = make_task_runner(ServiceConfig(task_runner="dask", dask_address="tcp://dask-scheduler:8786"))
     assert isinstance(remote, DaskTaskRunner) and remote.address == "tcp://dask-scheduler:8786"
     local = make_task_runner(ServiceConfig(task_runner="dask", dask_workers=3))
-    assert local.address is None and local.cluster_kwargs["n_workers"] == 3 and "env" not in local.cluster_kwargs
+    assert (
+        local.address is None and local.cluster_kwargs["n_workers"] == 3 and "env" not in local.cluster_kwargs
+    )
     # the ephemeral API: local worker processes are pointed at it; a remote cluster cannot reach it
     monkeypatch.setattr(tasks.local_api, "ephemeral_api_url", lambda: "http://127.0.0.1:8123/api")
     local = make_task_runner(ServiceConfig(task_runner="dask"))

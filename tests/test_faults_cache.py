@@ -31,8 +31,20 @@ def _box_obj(path: Path, size: float = 10.0, nan: bool = False) -> Path:
     """A closed box of ``size`` metres as OBJ (12 triangles); ``nan`` breaks one vertex."""
     s = size
     v = [(0, 0, 0), (s, 0, 0), (s, s, 0), (0, s, 0), (0, 0, s), (s, 0, s), (s, s, s), (0, s, s)]
-    f = [(1, 2, 3), (1, 3, 4), (5, 6, 7), (5, 7, 8), (1, 2, 6), (1, 6, 5), (2, 3, 7), (2, 7, 6), (3, 4, 8),
-         (3, 8, 7), (4, 1, 5), (4, 5, 8)]
+    f = [
+        (1, 2, 3),
+        (1, 3, 4),
+        (5, 6, 7),
+        (5, 7, 8),
+        (1, 2, 6),
+        (1, 6, 5),
+        (2, 3, 7),
+        (2, 7, 6),
+        (3, 4, 8),
+        (3, 8, 7),
+        (4, 1, 5),
+        (4, 5, 8),
+    ]
     lines = [f"v {x} {y} {z}" for x, y, z in v]
     if nan:
         lines[6] = "v nan nan nan"
@@ -46,8 +58,10 @@ def _photos(folder: Path, n: int = 6) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)
     for i in range(n):
-        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"),
-                    cv2.resize(rng.integers(0, 255, (30, 40, 3), dtype=np.uint8), (320, 240)))
+        cv2.imwrite(
+            str(folder / f"IMG_{i:04d}.jpg"),
+            cv2.resize(rng.integers(0, 255, (30, 40, 3), dtype=np.uint8), (320, 240)),
+        )
     return folder
 
 
@@ -218,8 +232,15 @@ def _in_copy(src: Path, code: str, *args: str) -> str:
     """Run ``code`` in a fresh interpreter that imports the package from the copy ``src``; its last line."""
     env = {**os.environ, "PYTHONPATH": str(src), "PREFECT_HOME": str(src.parent / "home")}
     check = f"import bim_align, sys; assert bim_align.__file__.startswith({str(src)!r}), bim_align.__file__\n"
-    out = subprocess.run([sys.executable, "-c", check + code, *args], env=env, cwd=src.parent,
-                         capture_output=True, text=True, timeout=300, check=False)
+    out = subprocess.run(
+        [sys.executable, "-c", check + code, *args],
+        env=env,
+        cwd=src.parent,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     return out.stdout.strip().splitlines()[-1]
 
@@ -258,9 +279,13 @@ def _coarse_fine_keys(run_dir: Path, results: Path) -> dict[str, str]:
 
     cfg = resolve_config("quick")
     run = RunFolder(run_dir)
-    return {t.name: stage_cache_key(SimpleNamespace(task=t.with_options(result_storage=results)),
-                                    {"cfg": c, "run": run, "device": "cpu"})
-            for t, c in ((T.coarse_task, cfg.coarse), (T.fine_task, cfg.fine))}
+    return {
+        t.name: stage_cache_key(
+            SimpleNamespace(task=t.with_options(result_storage=results)),
+            {"cfg": c, "run": run, "device": "cpu"},
+        )
+        for t, c in ((T.coarse_task, cfg.coarse), (T.fine_task, cfg.fine))
+    }
 
 
 def test_coarse_and_fine_keys_follow_the_code_version(tmp_path, monkeypatch) -> None:
@@ -290,8 +315,9 @@ def test_source_edit_invalidates_the_real_coarse_and_fine_keys_in_new_processes(
     src = _copy_source(tmp_path)
 
     def keys() -> dict:
-        return json.loads(_in_copy(src, _KEYS, str(Path(__file__).parent), str(tmp_path / "run"),
-                                   str(tmp_path / "results")))
+        return json.loads(
+            _in_copy(src, _KEYS, str(Path(__file__).parent), str(tmp_path / "run"), str(tmp_path / "results"))
+        )
 
     first = keys()
     assert keys() == first
@@ -316,13 +342,17 @@ def _planted_records(marker: Path) -> dict[str, bytes]:
     meta = {"storage_key": None, "expiration": None, "prefect_version": "3.9.8", "storage_block_id": None}
 
     def record(serializer: dict, result: bytes) -> bytes:
-        return json.dumps({"metadata": {**meta, "serializer": serializer}, "result": result.decode()}).encode()
+        return json.dumps(
+            {"metadata": {**meta, "serializer": serializer}, "result": result.decode()}
+        ).encode()
 
     return {
         # the record's own metadata picks the deserializer
         "pickle-record": record({"type": "pickle", "picklelib": "cloudpickle"}, base64.encodebytes(payload)),
-        "compressed-pickle-record": record({"type": "compressed/pickle", "compressionlib": "lzma"},
-                                           base64.encodebytes(lzma.compress(base64.encodebytes(payload)))),
+        "compressed-pickle-record": record(
+            {"type": "compressed/pickle", "compressionlib": "lzma"},
+            base64.encodebytes(lzma.compress(base64.encodebytes(payload))),
+        ),
         # not a record at all: Prefect falls back to the store's serializer (pickle by default)
         "bare-pickle": base64.encodebytes(payload),
     }
@@ -356,12 +386,21 @@ def test_tampered_result_file_is_rejected_without_running_it(tmp_path, monkeypat
     out = tmp_path / "run"
 
     def run() -> dict:
-        return survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick",
-                           overrides={"bim": {"units": "m"}}, stop_after="survey")
+        return survey_flow(
+            images=str(photos),
+            bim=[str(bim)],
+            out=str(out),
+            preset="quick",
+            overrides={"bim": {"units": "m"}},
+            stop_after="survey",
+        )
 
     r1 = run()
     results = out / ".prefect" / "results"
-    assert stat.S_IMODE(results.stat().st_mode) == 0o700 and stat.S_IMODE((out / ".prefect").stat().st_mode) == 0o700
+    assert (
+        stat.S_IMODE(results.stat().st_mode) == 0o700
+        and stat.S_IMODE((out / ".prefect").stat().st_mode) == 0o700
+    )
     record = next(results.glob("scan-survey-*"))
     doc = json.loads(record.read_bytes())
     assert doc["metadata"]["serializer"] == {"type": SERIALIZER_TYPE}  # JSON, not a pickle
@@ -371,9 +410,14 @@ def test_tampered_result_file_is_rejected_without_running_it(tmp_path, monkeypat
 
     planted = _planted_records(tmp_path / "marker")
     # our own format naming a type outside the package: passes the format check, refused on decoding
-    planted["bim-align-json-naming-os-system"] = json.dumps({
-        "metadata": {"serializer": {"type": SERIALIZER_TYPE}},
-        "result": json.dumps({"__bim_align_model__": "os:system", "data": f"touch {tmp_path / 'marker'}"})}).encode()
+    planted["bim-align-json-naming-os-system"] = json.dumps(
+        {
+            "metadata": {"serializer": {"type": SERIALIZER_TYPE}},
+            "result": json.dumps(
+                {"__bim_align_model__": "os:system", "data": f"touch {tmp_path / 'marker'}"}
+            ),
+        }
+    ).encode()
     for n, (name, content) in enumerate(planted.items(), start=1):
         record.write_bytes(content)
         r = run()
@@ -395,8 +439,13 @@ def test_result_serializer_builds_only_bim_align_types(tmp_path) -> None:
     s = ResultJSONSerializer()
     art = AlignmentArtifact(run_dir=str(tmp_path), bim_to_sfm=np.eye(4).tolist(), scale=np.float64(2.0))
     art.files["alignment"] = FileRef(path="alignment.json", sha256="0" * 64, bytes=3, stamp=(3, 1, 2, 4))
-    value = {"art": art, "n": np.int64(3), "where": tmp_path, "err": InputError("bad BIM"),
-             "crash": DeterministicCrashError("twice")}
+    value = {
+        "art": art,
+        "n": np.int64(3),
+        "where": tmp_path,
+        "err": InputError("bad BIM"),
+        "crash": DeterministicCrashError("twice"),
+    }
     back = s.loads(s.dumps(value))
     assert back["art"] == art and back["n"] == 3 and back["where"] == tmp_path
     assert type(back["err"]) is InputError and str(back["err"]) == "bad BIM"
@@ -405,10 +454,12 @@ def test_result_serializer_builds_only_bim_align_types(tmp_path) -> None:
         s.dumps({"depth": np.zeros((2, 2))})
 
     assert "antigravity" not in sys.modules
-    for hostile in ({"__bim_align_model__": "antigravity:Thing", "data": {}},
-                    {"__bim_align_model__": "os:system", "data": "touch x"},
-                    {"__bim_align_model__": "prefect.settings:Settings", "data": {}},
-                    {"__bim_align_model__": "bim_align.hashing:sha256_file", "data": "/etc/passwd"}):
+    for hostile in (
+        {"__bim_align_model__": "antigravity:Thing", "data": {}},
+        {"__bim_align_model__": "os:system", "data": "touch x"},
+        {"__bim_align_model__": "prefect.settings:Settings", "data": {}},
+        {"__bim_align_model__": "bim_align.hashing:sha256_file", "data": "/etc/passwd"},
+    ):
         with pytest.raises(UntrustedResultError):
             s.loads(json.dumps(hostile).encode())
     assert "antigravity" not in sys.modules  # nothing outside the package was imported
@@ -508,7 +559,10 @@ def test_kernel_cache_is_private_and_never_loads_a_planted_library(tmp_path, mon
     lib = kernels.load(torch.float32)
     assert not marker.exists(), "a planted kernel library was loaded"
     assert lib is not None and hasattr(lib, "raster_fwd")  # rebuilt from the source
-    assert sha256_file(cache / json.loads(meta_path.read_text())["so"]) == json.loads(meta_path.read_text())["so_sha256"]
+    assert (
+        sha256_file(cache / json.loads(meta_path.read_text())["so"])
+        == json.loads(meta_path.read_text())["so_sha256"]
+    )
 
 
 def test_kernel_cache_avoids_a_folder_others_can_write(tmp_path, monkeypatch, kernels) -> None:
@@ -599,8 +653,13 @@ time.sleep(300)
 def test_ephemeral_prefect_server_dies_with_a_killed_flow(tmp_path) -> None:
     """Row 12: ``kill -9`` of a run orphaned Prefect's ephemeral API server (about 40 s here)."""
     env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "PREFECT_HOME")}
-    proc = subprocess.Popen([sys.executable, "-c", _FLOW_THEN_HANG, str(tmp_path / "home")], cwd=REPO,
-                            stdout=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _FLOW_THEN_HANG, str(tmp_path / "home")],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         server = int(proc.stdout.readline())
         assert _alive(server)

@@ -60,8 +60,9 @@ def _photos(d: Path, n: int = 3, **kw) -> Path:
 
 
 def _box_obj(path: Path, extents=(20.0, 10.0, 8.0)) -> Path:
-    path.write_text(trimesh.exchange.obj.export_obj(trimesh.creation.box(extents=list(extents)),
-                                                    include_normals=False))
+    path.write_text(
+        trimesh.exchange.obj.export_obj(trimesh.creation.box(extents=list(extents)), include_normals=False)
+    )
     return path
 
 
@@ -91,8 +92,12 @@ def _png_bomb(path: Path, side: int = 30000, rows_per_block: int = 1000) -> None
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 8, 0, 0, 0, 0))
-                     + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 8, 0, 0, 0, 0))
+        + chunk(b"IDAT", idat)
+        + chunk(b"IEND", b"")
+    )
 
 
 # --- row 8: the BIM is checked before SfM -------------------------------------------------------
@@ -127,8 +132,10 @@ def test_flow_validate_inputs_is_the_preflight(tmp_path):
 
 def test_empty_and_degenerate_bims_are_refused(tmp_path):
     cloud = tmp_path / "points.ply"
-    cloud.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                     "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+    cloud.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
+    )
     with pytest.raises(InputError, match=r"points\.ply.*no triangle faces"):
         preflight([cloud], preset("quick"))
     flat = tmp_path / "flat.obj"
@@ -169,7 +176,10 @@ def test_ifc_zip_bomb_refused_before_extraction(tmp_path, ifc_file):
     # The size cap, configurable: an honest 2 MB IFC (ratio about 2) over a 1 MB limit.
     big = tmp_path / "big.ifczip"
     with zipfile.ZipFile(big, "w", zipfile.ZIP_DEFLATED) as z:
-        z.writestr("model.ifc", text.replace(b"ENDSEC;", b"/*" + os.urandom(1_000_000).hex().encode() + b"*/ENDSEC;", 1))
+        z.writestr(
+            "model.ifc",
+            text.replace(b"ENDSEC;", b"/*" + os.urandom(1_000_000).hex().encode() + b"*/ENDSEC;", 1),
+        )
     cfg = resolve_config("quick", overrides={"inputs": {"max_zip_uncompressed_mb": 1.0}})
     with pytest.raises(InputError, match=r"big\.ifczip.*the limits are 1 MB"):
         preflight([big], cfg)
@@ -222,7 +232,7 @@ from bim_align.io.images import scan_survey
 from bim_align.preflight import preflight
 from bim_align.config import preset
 out = {{}}
-for name, fn in (("scan", lambda: scan_survey({str(d)!r}, {str(tmp_path / 'run')!r})),
+for name, fn in (("scan", lambda: scan_survey({str(d)!r}, {str(tmp_path / "run")!r})),
                  ("preflight", lambda: preflight([{str(bim)!r}], preset("quick"), images={str(d)!r}))):
     t0 = time.perf_counter()
     try:
@@ -235,8 +245,9 @@ hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")]
 out["peak_mb"] = int(hwm[0].split()[1]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps(out))
 """
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=REPO,
-                         check=False)
+    res = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=REPO, check=False
+    )
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout.strip().splitlines()[-1])
     for name in ("scan", "preflight"):
@@ -288,7 +299,9 @@ def test_photos_of_another_size_or_camera_are_reported_not_dropped(tmp_path):
     groups = summary["size_groups"]
     assert groups[0] == {"width": 64, "height": 48, "camera": "DJI FC6310", "count": 4}
     assert {(g["width"], g["height"], g["camera"], tuple(g["images"])) for g in groups[1:]} == {
-        (80, 60, "DJI FC6310", ("0100.jpg",)), (64, 48, "Sony ILCE-7RM4", ("0101.jpg",))}
+        (80, 60, "DJI FC6310", ("0100.jpg",)),
+        (64, 48, "Sony ILCE-7RM4", ("0101.jpg",)),
+    }
     size_w = [w for w in summary["warnings"] if "80x60" in w]
     assert size_w and "0100.jpg" in size_w[0] and "single_camera" in size_w[0]
     assert any("2 cameras" in w for w in summary["warnings"])
@@ -299,11 +312,16 @@ def test_photos_of_another_size_or_camera_are_reported_not_dropped(tmp_path):
 # --- row 10: config bounds -------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("over,path", [({"fine": {"iterations": -5}}, "fine.iterations"),
-                                       ({"dense": {"num_depth_planes": 0}}, "dense.num_depth_planes"),
-                                       ({"sfm": {"min_registered_fraction": -1}}, "sfm.min_registered_fraction"),
-                                       ({"priors": {"depth_std": [0.2, 0.0, 0.2]}}, "priors.depth_std[1]"),
-                                       ({"inputs": {"max_image_megapixels": 0}}, "inputs.max_image_megapixels")])
+@pytest.mark.parametrize(
+    "over,path",
+    [
+        ({"fine": {"iterations": -5}}, "fine.iterations"),
+        ({"dense": {"num_depth_planes": 0}}, "dense.num_depth_planes"),
+        ({"sfm": {"min_registered_fraction": -1}}, "sfm.min_registered_fraction"),
+        ({"priors": {"depth_std": [0.2, 0.0, 0.2]}}, "priors.depth_std[1]"),
+        ({"inputs": {"max_image_megapixels": 0}}, "inputs.max_image_megapixels"),
+    ],
+)
 def test_config_values_out_of_bounds_are_refused(over, path):
     with pytest.raises(ConfigError) as e:
         resolve_config("quick", overrides=over)
@@ -341,7 +359,11 @@ def test_every_numeric_config_field_has_a_bound():
             args = [a for a in getattr(ann, "__args__", (ann,)) if a is not type(None)]
             if (model.__name__, name) in _UNBOUNDED:
                 continue
-            if args and all(a in (int, float) for a in args) and not any(isinstance(m, _BOUND) for m in f.metadata):
+            if (
+                args
+                and all(a in (int, float) for a in args)
+                and not any(isinstance(m, _BOUND) for m in f.metadata)
+            ):
                 missing.append(f"{model.__name__}.{name}")
             elif getattr(ann, "__origin__", None) is list and ann.__args__[0] in (int, float):
                 missing.append(f"{model.__name__}.{name} (its items: list[PositiveFloat] etc.)")
@@ -353,10 +375,19 @@ def test_every_numeric_config_field_has_a_bound():
 
 def _cli(args: list[str], cwd: Path) -> tuple[int, list[str], bool, float]:
     """Run ``bim-align`` in a fresh interpreter: (rc, stderr lines, whether Prefect got imported, seconds)."""
-    script = ("import sys, time; t0 = time.perf_counter(); from bim_align.cli import main; rc = main(sys.argv[1:]); "
-              "print('RESULT', rc, 'prefect' in sys.modules, time.perf_counter() - t0)")
-    res = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120,
-                         cwd=cwd, env={**os.environ, "PYTHONPATH": str(REPO)}, check=False)
+    script = (
+        "import sys, time; t0 = time.perf_counter(); from bim_align.cli import main; rc = main(sys.argv[1:]); "
+        "print('RESULT', rc, 'prefect' in sys.modules, time.perf_counter() - t0)"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", script, *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        check=False,
+    )
     last = [line for line in res.stdout.splitlines() if line.startswith("RESULT")][-1].split()
     return int(last[1]), [x for x in res.stderr.splitlines() if x.strip()], last[2] == "True", float(last[3])
 
@@ -365,14 +396,20 @@ def test_cli_config_errors_are_one_line_each_before_prefect(tmp_path):
     images = _photos(tmp_path / "imgs")
     bim = _box_obj(tmp_path / "b.obj")
     cfg = tmp_path / "bad.yaml"
-    cfg.write_text("fine:\n  iterations: -5\ndense:\n  num_depth_planes: 0\nsfm:\n  min_registered_fraction: -1\n")
+    cfg.write_text(
+        "fine:\n  iterations: -5\ndense:\n  num_depth_planes: 0\nsfm:\n  min_registered_fraction: -1\n"
+    )
     out = tmp_path / "out"
-    rc, err, prefect, wall = _cli(["run", "--images", str(images), "--bim", str(bim), "--out", str(out),
-                                   "--config", str(cfg)], tmp_path)
+    rc, err, prefect, wall = _cli(
+        ["run", "--images", str(images), "--bim", str(bim), "--out", str(out), "--config", str(cfg)], tmp_path
+    )
     assert rc == 2 and not prefect and not out.exists()
     assert len(err) == 3 and all(e.startswith("bim-align run: error: ") for e in err)
-    assert {e.split(": ")[2] for e in err} == {"fine.iterations", "dense.num_depth_planes",
-                                               "sfm.min_registered_fraction"}
+    assert {e.split(": ")[2] for e in err} == {
+        "fine.iterations",
+        "dense.num_depth_planes",
+        "sfm.min_registered_fraction",
+    }
     assert wall < 15.0
 
 
@@ -381,10 +418,14 @@ def test_cli_refuses_a_bad_bim_in_one_line_before_prefect(tmp_path):
     bim = _box_obj(tmp_path / "nan.obj")
     bim.write_text(bim.read_text().replace("v 10.00000000", "v nan", 1))
     out = tmp_path / "out"
-    rc, err, prefect, _ = _cli(["run", "--images", str(images), "--bim", str(bim), "--out", str(out)], tmp_path)
+    rc, err, prefect, _ = _cli(
+        ["run", "--images", str(images), "--bim", str(bim), "--out", str(out)], tmp_path
+    )
     assert rc == 1 and not prefect and not out.exists()
     assert len(err) == 1 and err[0].startswith("bim-align run: error: ") and "nan.obj" in err[0]
-    rc, err, _, _ = _cli(["run", "--bim", str(bim), "--out", str(out)], tmp_path)  # neither --images nor --mcap
+    rc, err, _, _ = _cli(
+        ["run", "--bim", str(bim), "--out", str(out)], tmp_path
+    )  # neither --images nor --mcap
     assert rc == 2 and len(err) == 1 and "exactly one of --images" in err[0]
 
 
@@ -392,8 +433,18 @@ def test_cli_refuses_a_foreign_out_folder_before_prefect(tmp_path):
     out = tmp_path / "thesis"
     out.mkdir()
     (out / "thesis.docx").write_bytes(b"years of work")
-    rc, err, prefect, _ = _cli(["run", "--images", str(_photos(tmp_path / "imgs")), "--bim",
-                                str(_box_obj(tmp_path / "b.obj")), "--out", str(out)], tmp_path)
+    rc, err, prefect, _ = _cli(
+        [
+            "run",
+            "--images",
+            str(_photos(tmp_path / "imgs")),
+            "--bim",
+            str(_box_obj(tmp_path / "b.obj")),
+            "--out",
+            str(out),
+        ],
+        tmp_path,
+    )
     assert rc == 2 and not prefect and len(err) == 1 and "thesis.docx" in err[0]
     assert [p.name for p in out.iterdir()] == ["thesis.docx"]
 
@@ -412,7 +463,9 @@ def test_evaluate_typo_creates_nothing(tmp_path, capsys):
     assert len(err) == 2 and "does not exist" in err[0] and "no run.json" in err[1]
 
 
-@pytest.mark.parametrize("status,code", [("ok", 0), ("needs_review", 3), ("failed", 1), ("running", 1), (None, 0)])
+@pytest.mark.parametrize(
+    "status,code", [("ok", 0), ("needs_review", 3), ("failed", 1), ("running", 1), (None, 0)]
+)
 def test_run_exit_code_follows_the_recorded_status(tmp_path, status, code):
     from bim_align.cli import _exit_code
 
@@ -427,8 +480,12 @@ def test_run_help_documents_the_exit_codes(capsys):
         main(["run", "--help"])
     assert e.value.code == 0
     text = capsys.readouterr().out
-    for line in ("0    the run finished", "3    the run finished but needs review", "1    the run failed",
-                 "2    usage or config error"):
+    for line in (
+        "0    the run finished",
+        "3    the run finished but needs review",
+        "1    the run failed",
+        "2    usage or config error",
+    ):
         assert line in text
 
 

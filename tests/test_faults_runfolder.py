@@ -43,8 +43,12 @@ from bim_align.run_folder import (
 )
 
 NAMES = [f"IMG_{i:04d}.jpg" for i in range(3)]
-FOREIGN = {"sfm/thesis.docx": b"PK\x03\x04 a thesis, not ours", "dense/notes.txt": b"pilot notes\n",
-           "work/sfm/data.csv": b"a,b\n1,2\n", "work/colmap_mvs/readme.md": b"# mine\n"}
+FOREIGN = {
+    "sfm/thesis.docx": b"PK\x03\x04 a thesis, not ours",
+    "dense/notes.txt": b"pilot notes\n",
+    "work/sfm/data.csv": b"a,b\n1,2\n",
+    "work/colmap_mvs/readme.md": b"# mine\n",
+}
 
 
 def _plant(root: Path, files: dict[str, bytes]) -> None:
@@ -110,7 +114,11 @@ def test_scratch_dir_clears_its_own_entries_only(tmp_path: Path) -> None:
         (w / "database.db").write_bytes(b"db")
         (w / "models" / "0").mkdir(parents=True)
         (w / "extra.log").write_text("made by the stage")
-    assert sorted(json.loads((work / MANIFEST).read_text())["entries"]) == ["database.db", "extra.log", "models"]
+    assert sorted(json.loads((work / MANIFEST).read_text())["entries"]) == [
+        "database.db",
+        "extra.log",
+        "models",
+    ]
     with pytest.raises(RuntimeError), scratch_dir(work, ("database.db", "models")) as w:
         assert not (w / "extra.log").exists() and not (w / "models").exists()
         raise RuntimeError("mapper crashed")
@@ -126,8 +134,15 @@ def _survey(tmp_path: Path) -> SurveyArtifact:
     recs = []
     for n in NAMES:
         cv2.imwrite(str(photos / n), np.full((240, 320, 3), 90, np.uint8))
-        recs.append(ImageRecord(name=n, sha256=sha256_file(photos / n), width=320, height=240,
-                                bytes=(photos / n).stat().st_size))
+        recs.append(
+            ImageRecord(
+                name=n,
+                sha256=sha256_file(photos / n),
+                width=320,
+                height=240,
+                bytes=(photos / n).stat().st_size,
+            )
+        )
     return SurveyArtifact(run_dir=str(tmp_path / "run"), image_dir=str(photos), images=recs)
 
 
@@ -142,15 +157,22 @@ def _reconstruction(folder: Path, shift: float = 0.0):
     for k, name in enumerate(NAMES, start=1):
         tx = -0.3 * (k - 1) + shift
         lines.append(f"{k} 1 0 0 0 {tx} 0 0 1 {name}")
-        lines.append(" ".join(f"{300 * (x + tx) / z + 160} {300 * y / z + 120} {i + 1}"
-                              for i, (x, y, z) in enumerate(pts)))
+        lines.append(
+            " ".join(
+                f"{300 * (x + tx) / z + 160} {300 * y / z + 120} {i + 1}" for i, (x, y, z) in enumerate(pts)
+            )
+        )
     (folder / "images.txt").write_text("\n".join(lines) + "\n")
-    (folder / "points3D.txt").write_text("\n".join(f"{i + 1} {x} {y} {z} 128 128 128 0.5 1 {i} 2 {i} 3 {i}"
-                                                   for i, (x, y, z) in enumerate(pts)) + "\n")
+    (folder / "points3D.txt").write_text(
+        "\n".join(f"{i + 1} {x} {y} {z} 128 128 128 0.5 1 {i} 2 {i} 3 {i}" for i, (x, y, z) in enumerate(pts))
+        + "\n"
+    )
     return pycolmap.Reconstruction(str(folder))
 
 
-def _stub_colmap_and_mvs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, depth_names: list[list[str]]) -> None:
+def _stub_colmap_and_mvs(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, depth_names: list[list[str]]
+) -> None:
     """COLMAP's extraction/matching/mapping and the torch MVS replaced by instant stand-ins that write
     what they would (a database, models/0, dense.ply and depth maps); call k writes depth_names[k]."""
     calls = {"map": 0, "mvs": 0}
@@ -221,8 +243,11 @@ def test_claim_refuses_a_folder_that_is_not_a_run_folder(tmp_path: Path) -> None
     RunFolder.claim_for_run(tmp_path / "new")  # empty
     thesis = tmp_path / "docs"
     _plant(thesis, {"thesis.docx": b"x", "figures/a.png": b"y"})
-    with pytest.raises(InputError, match=r"output folder .*docs is not empty and is not a bim-align run folder"
-                                         r".*figures, thesis.docx"):
+    with pytest.raises(
+        InputError,
+        match=r"output folder .*docs is not empty and is not a bim-align run folder"
+        r".*figures, thesis.docx",
+    ):
         RunFolder.claim_for_run(thesis)
     with pytest.raises(InputError, match="is a file"):
         RunFolder.claim_for_run(thesis / "thesis.docx")
@@ -239,8 +264,13 @@ def test_claim_refuses_a_folder_that_is_not_a_run_folder(tmp_path: Path) -> None
     run.start({"seed": 0}, "cpu")
     _plant(run.root, {"alignment.json": b"{}"})
     RunFolder.claim_for_run(run.root)
-    _plant(tmp_path, {"legacy/run.json": json.dumps({"config": {}, "stages": {}, "versions": {}}).encode(),
-                      "legacy/sfm/cameras.bin": b""})
+    _plant(
+        tmp_path,
+        {
+            "legacy/run.json": json.dumps({"config": {}, "stages": {}, "versions": {}}).encode(),
+            "legacy/sfm/cameras.bin": b"",
+        },
+    )
     RunFolder.claim_for_run(tmp_path / "legacy")
 
 
@@ -251,11 +281,19 @@ def _record_full_run(run: RunFolder, confidence: str = "high") -> str:
     """What a finished run leaves: its outputs, named by its stages' artifacts."""
     rid = run.start({"seed": 0}, "cpu")
     _plant(run.root, {"survey.json": b"{}", "overlays/fine/IMG_0000.jpg": b"jpeg", "report.md": b"# report"})
-    run.write_json(run.alignment_json, {"bim_to_sfm": np.eye(4).tolist(), "confidence": {"level": confidence}})
-    for stage, rel in (("survey", "survey.json"), ("fine-alignment", "alignment.json"), ("report", "report.md"),
-                       ("report", "overlays/fine/IMG_0000.jpg")):
+    run.write_json(
+        run.alignment_json, {"bim_to_sfm": np.eye(4).tolist(), "confidence": {"level": confidence}}
+    )
+    for stage, rel in (
+        ("survey", "survey.json"),
+        ("fine-alignment", "alignment.json"),
+        ("report", "report.md"),
+        ("report", "overlays/fine/IMG_0000.jpg"),
+    ):
         p = run.root / rel
-        run.record_stage(stage, "ok", 1.0, outputs={rel: {"sha256": sha256_file(p), "bytes": p.stat().st_size}})
+        run.record_stage(
+            stage, "ok", 1.0, outputs={rel: {"sha256": sha256_file(p), "bytes": p.stat().st_size}}
+        )
     return rid
 
 
@@ -271,15 +309,22 @@ def test_status_run_id_and_stale_outputs_set_aside(tmp_path: Path) -> None:
     rid2 = run.start({"seed": 0}, "cpu")
     log = run.read_log()
     assert log["status"] == RUNNING and log["stages"] == {} and rid2 != rid1
-    assert log["previous_runs"][-1] == {"run_id": rid1, "status": OK, "started": log["previous_runs"][-1]["started"],
-                                        "finished": log["previous_runs"][-1]["finished"],
-                                        "stages": {"survey": "ok", "fine-alignment": "ok", "report": "ok"}}
+    assert log["previous_runs"][-1] == {
+        "run_id": rid1,
+        "status": OK,
+        "started": log["previous_runs"][-1]["started"],
+        "finished": log["previous_runs"][-1]["finished"],
+        "stages": {"survey": "ok", "fine-alignment": "ok", "report": "ok"},
+    }
     sv = run.root / "survey.json"
-    run.record_stage("survey", "cached", 0.1, outputs={"survey.json": {"sha256": sha256_file(sv), "bytes": 2}})
+    run.record_stage(
+        "survey", "cached", 0.1, outputs={"survey.json": {"sha256": sha256_file(sv), "bytes": 2}}
+    )
     run.record_stage("sfm", "failed", 0.1, error="StageError: too few images")
     # what the report of this run says about its files: only the survey, produced by run 1
-    assert provenance_rows(run.read_log()) == [["`survey.json`", "survey", f"`{rid1}` (served from cache)",
-                                                sha256_file(sv)[:12]]]
+    assert provenance_rows(run.read_log()) == [
+        ["`survey.json`", "survey", f"`{rid1}` (served from cache)", sha256_file(sv)[:12]]
+    ]
     assert run.finish(FAILED, error="StageError: too few images") == FAILED
     log = run.read_log()
     assert log["status"] == FAILED and log["error"].startswith("StageError") and exit_code(run.root) == 1
@@ -296,11 +341,18 @@ def test_outputs_set_aside_come_back_for_a_cache_hit(tmp_path: Path) -> None:
     run = RunFolder(tmp_path / "run")
     rid1 = _record_full_run(run)
     run.finish(OK)
-    want = {"alignment.json": {"sha256": sha256_file(run.alignment_json), "bytes": run.alignment_json.stat().st_size}}
+    want = {
+        "alignment.json": {
+            "sha256": sha256_file(run.alignment_json),
+            "bytes": run.alignment_json.stat().st_size,
+        }
+    }
     # a run that only read the survey from cache (stop_after="survey") leaves run 1's outputs consistent
     run.start({"seed": 0}, "cpu")
     sv = run.root / "survey.json"
-    run.record_stage("survey", "cached", 0.1, outputs={"survey.json": {"sha256": sha256_file(sv), "bytes": 2}})
+    run.record_stage(
+        "survey", "cached", 0.1, outputs={"survey.json": {"sha256": sha256_file(sv), "bytes": 2}}
+    )
     assert run.finish(OK) == OK and run.alignment_json.is_file() and "stale" not in run.read_log()
     run.start({"seed": 0}, "cpu")
     run.finish(INTERRUPTED)  # Ctrl-C before anything: run 1's alignment is set aside
@@ -322,7 +374,9 @@ def test_a_file_changed_after_the_run_is_left_alone(tmp_path: Path) -> None:
 
 
 def test_needs_review_and_interrupted(tmp_path: Path) -> None:
-    assert needs_review({"confidence": {"level": "low"}}) and not needs_review({"confidence": {"level": "high"}})
+    assert needs_review({"confidence": {"level": "low"}}) and not needs_review(
+        {"confidence": {"level": "high"}}
+    )
     assert not needs_review({}) and not needs_review(None)
     run = RunFolder(tmp_path / "run")
     _record_full_run(run, confidence="low")
@@ -337,18 +391,34 @@ def test_needs_review_and_interrupted(tmp_path: Path) -> None:
 
 def test_leftovers_of_a_killed_run_are_swept(tmp_path: Path) -> None:
     run = RunFolder(tmp_path / "run")
-    leftovers = [".run.json.1a2b3c4d.tmp", "dense/.dense.0badc0de.tmp.ply", ".sfm.12345678.old/cameras.bin",
-                 ".dense.deadbeef.tmp/depth/a.npy", "priors/masks/M0/.IMG_0001.abcdef01.tmp.png"]
-    kept = {".prefect/results/.x.12345678.tmp": b"prefect's", "notes.tmp": b"a", ".draft.tmp": b"b",
-            "dense/notes.1a2b3c4d.tmp": b"c", ".stale/r1/.a.12345678.tmp": b"d"}
+    leftovers = [
+        ".run.json.1a2b3c4d.tmp",
+        "dense/.dense.0badc0de.tmp.ply",
+        ".sfm.12345678.old/cameras.bin",
+        ".dense.deadbeef.tmp/depth/a.npy",
+        "priors/masks/M0/.IMG_0001.abcdef01.tmp.png",
+    ]
+    kept = {
+        ".prefect/results/.x.12345678.tmp": b"prefect's",
+        "notes.tmp": b"a",
+        ".draft.tmp": b"b",
+        "dense/notes.1a2b3c4d.tmp": b"c",
+        ".stale/r1/.a.12345678.tmp": b"d",
+    }
     _plant(run.root, {rel: b"partial" for rel in leftovers})
     _plant(run.root, kept)
     assert sweep_leftovers(run.root) == []  # just written: could be a live write, left for now
     _age(run.root)
     removed = sweep_leftovers(run.root)
     assert sorted(p.relative_to(run.root).parts[-1] for p in removed) == sorted(
-        [".run.json.1a2b3c4d.tmp", ".dense.0badc0de.tmp.ply", ".sfm.12345678.old", ".dense.deadbeef.tmp",
-         ".IMG_0001.abcdef01.tmp.png"])
+        [
+            ".run.json.1a2b3c4d.tmp",
+            ".dense.0badc0de.tmp.ply",
+            ".sfm.12345678.old",
+            ".dense.deadbeef.tmp",
+            ".IMG_0001.abcdef01.tmp.png",
+        ]
+    )
     _intact(run.root, kept)
     _plant(run.root, {"work/sfm/.database.db.0123abcd.tmp": b"x"})
     _age(run.root)
@@ -363,7 +433,9 @@ def _photos(folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)
     for n in NAMES:
-        cv2.imwrite(str(folder / n), cv2.resize(rng.integers(0, 255, (30, 40, 3), dtype=np.uint8), (320, 240)))
+        cv2.imwrite(
+            str(folder / n), cv2.resize(rng.integers(0, 255, (30, 40, 3), dtype=np.uint8), (320, 240))
+        )
     return folder
 
 
@@ -381,8 +453,13 @@ def test_flow_refuses_a_foreign_out_folder_before_any_work(tmp_path: Path, monke
     out = tmp_path / "Documents"
     _plant(out, {"thesis.docx": b"x"})
     with pytest.raises(InputError, match="Documents is not empty and is not a bim-align run folder"):
-        survey_flow(images=str(_photos(tmp_path / "photos")), bim=[str(_bim(tmp_path / "b.obj"))], out=str(out),
-                    preset="quick", stop_after="survey")
+        survey_flow(
+            images=str(_photos(tmp_path / "photos")),
+            bim=[str(_bim(tmp_path / "b.obj"))],
+            out=str(out),
+            preset="quick",
+            stop_after="survey",
+        )
     assert calls == [] and sorted(p.name for p in out.iterdir()) == ["thesis.docx"]  # not even .prefect/
 
 
@@ -394,8 +471,14 @@ def test_flow_reruns_keep_foreign_files_and_tell_the_truth(tmp_path: Path, monke
 
     _stub_colmap_and_mvs(monkeypatch, tmp_path, [NAMES, NAMES[:2]])
     photos, bim, out = _photos(tmp_path / "photos"), _bim(tmp_path / "b.obj"), tmp_path / "run"
-    kw: dict = {"images": str(photos), "bim": [str(bim)], "out": str(out), "preset": "quick", "stop_after": "dense",
-                "isolate": False}
+    kw: dict = {
+        "images": str(photos),
+        "bim": [str(bim)],
+        "out": str(out),
+        "preset": "quick",
+        "stop_after": "dense",
+        "isolate": False,
+    }
     r1 = survey_flow(**kw)
     assert r1["status"] == OK and r1["stages"]["dense"]["status"] == "ok"
     _plant(out, FOREIGN)
@@ -407,7 +490,9 @@ def test_flow_reruns_keep_foreign_files_and_tell_the_truth(tmp_path: Path, monke
     assert not (out / ".dense.0badc0de.tmp").exists()
     log = RunFolder(out).read_log()
     assert log["status"] == OK and log["run_id"] == r2["run_id"] != r1["run_id"]
-    assert {log["files"][f"sfm/{n}.bin"]["run_id"] for n in ("cameras", "images", "points3D")} == {r2["run_id"]}
+    assert {log["files"][f"sfm/{n}.bin"]["run_id"] for n in ("cameras", "images", "points3D")} == {
+        r2["run_id"]
+    }
     assert log["files"]["survey.json"]["run_id"] == r1["run_id"]  # served from cache, produced by run 1
     assert log["georef"]["registered"] is False and "GPS" in log["georef"]["reason"]  # photos without GPS
     assert sorted(p.name for p in (out / "dense" / "depth").iterdir()) == ["IMG_0000.npy", "IMG_0001.npy"]
@@ -437,4 +522,5 @@ def test_flow_reruns_keep_foreign_files_and_tell_the_truth(tmp_path: Path, monke
 def _raise(exc: BaseException):
     def fail(*a, **k):
         raise exc
+
     return fail

@@ -41,7 +41,10 @@ def _photos(folder: Path, n: int, seed: int = 0, start: int = 0) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     for i in range(start, start + n):
-        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), cv2.resize(rng.integers(0, 255, (24, 32, 3), np.uint8), (64, 48)))
+        cv2.imwrite(
+            str(folder / f"IMG_{i:04d}.jpg"),
+            cv2.resize(rng.integers(0, 255, (24, 32, 3), np.uint8), (64, 48)),
+        )
     return folder
 
 
@@ -130,7 +133,9 @@ def test_quiet_time_completion_warns_and_a_later_change_is_a_new_version(tmp_pat
     plan2 = plan_survey(reg, "tower-a", st2)
     assert (plan2.action, plan2.version) == ("process", 2)
     assert plan2.run_dir == reg.runs_root / "tower-a" / "2026-12-13-v2"
-    held = claim(plan2.run_dir, reg.claim_stale_s, identity={"site": "tower-a", "survey": "2026-12-13", "version": 2})
+    held = claim(
+        plan2.run_dir, reg.claim_stale_s, identity={"site": "tower-a", "survey": "2026-12-13", "version": 2}
+    )
     stage_upload(st2, plan2.run_dir / "upload")
     mark_processed(plan2.run_dir, {"images": 8}, state=st2, claim=held)
     # version 1 is untouched, and both versions are in the site summary
@@ -180,12 +185,15 @@ def test_version_folder_of_another_upload_is_not_taken(tmp_path: Path) -> None:
     # a user's own upload folder happens to be called like version 2 of another survey
     other = _photos(root / "north-v2", 3)
     (other / ".complete").touch()
-    held = claim(reg.run_dir("tower-a", "north-v2"),
-                 identity={"site": "tower-a", "survey": "north-v2", "version": 1})
+    held = claim(
+        reg.run_dir("tower-a", "north-v2"), identity={"site": "tower-a", "survey": "north-v2", "version": 1}
+    )
     mark_processed(reg.run_dir("tower-a", "north-v2"), {}, state=survey_state(other, root, 1.0), claim=held)
     north = _photos(root / "north", 3)
     (north / ".complete").touch()
-    held = claim(reg.run_dir("tower-a", "north"), identity={"site": "tower-a", "survey": "north", "version": 1})
+    held = claim(
+        reg.run_dir("tower-a", "north"), identity={"site": "tower-a", "survey": "north", "version": 1}
+    )
     mark_processed(reg.run_dir("tower-a", "north"), {}, state=survey_state(north, root, 1.0), claim=held)
     _photos(north, 1, seed=5, start=3)
     plan = plan_survey(reg, "tower-a", survey_state(north, root, 1.0))
@@ -217,7 +225,11 @@ def test_restaging_drops_deleted_photos_and_takes_replaced_content(tmp_path: Pat
         f.write(b"more bytes")
     with pytest.raises(UploadChangedError, match="IMG_0002.jpg changed"):
         stage_upload(st, run / "upload")
-    assert sorted(p.name for p in (run / "upload").iterdir()) == ["IMG_0001.jpg", "IMG_0002.jpg", "IMG_0003.jpg"]
+    assert sorted(p.name for p in (run / "upload").iterdir()) == [
+        "IMG_0001.jpg",
+        "IMG_0002.jpg",
+        "IMG_0003.jpg",
+    ]
     assert [p.name for p in run.iterdir()] == ["upload"]
 
 
@@ -402,7 +414,9 @@ def test_flow_processes_a_changed_upload_as_version_2(tmp_path: Path) -> None:
     v1 = reg.run_dir("tower-a", "s1")
     assert "no .complete marker" in json.loads((v1 / "run.json").read_text())["upload"]["warning"]
     survey_v1 = (v1 / "survey.json").read_text()
-    assert site_survey_flow(site="tower-a", survey="s1", sites_file=str(sites))["status"] == "already processed"
+    assert (
+        site_survey_flow(site="tower-a", survey="s1", sites_file=str(sites))["status"] == "already processed"
+    )
     # the rest of the photos arrive, then the marker
     _upload(card, root / "s1", names[3:])
     (root / "s1" / ".complete").touch()

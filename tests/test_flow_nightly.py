@@ -29,7 +29,10 @@ def _upload(folder: Path, n: int = 3) -> None:
     folder.mkdir(parents=True)
     rng = np.random.default_rng(len(str(folder)))
     for i in range(n):
-        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), cv2.resize(rng.integers(0, 255, (24, 32, 3), np.uint8), (64, 48)))
+        cv2.imwrite(
+            str(folder / f"IMG_{i:04d}.jpg"),
+            cv2.resize(rng.integers(0, 255, (24, 32, 3), np.uint8), (64, 48)),
+        )
     (folder / ".complete").touch()
 
 
@@ -60,8 +63,10 @@ def test_nightly_without_a_deployment_processes_in_process(tmp_path, stub_pipeli
     _upload(reg.site("tower-a").survey_root / "t1")
     assert registered_deployment(SURVEY_DEPLOYMENT) is None
     out = nightly_flow(sites_file=str(sites))
-    assert sorted((r["site"], r["survey"], r["status"]) for r in out) == [("depot", "d1", "processed"),
-                                                                           ("tower-a", "t1", "processed")]
+    assert sorted((r["site"], r["survey"], r["status"]) for r in out) == [
+        ("depot", "d1", "processed"),
+        ("tower-a", "t1", "processed"),
+    ]
     assert sorted(stub_pipeline) == ["depot/d1", "tower-a/t1"]
     assert is_processed(reg.run_dir("depot", "d1")) and is_processed(reg.run_dir("tower-a", "t1"))
 
@@ -78,26 +83,39 @@ def test_nightly_submits_one_deployment_run_per_survey(tmp_path, stub_pipeline) 
     for site, survey in (("depot", "d1"), ("depot", "d2"), ("tower-a", "t1")):
         _upload(reg.site(site).survey_root / survey)
     # a deployment registered on the test's API, with no worker: its runs stay scheduled
-    dep_id = site_survey_flow.to_deployment(name=SURVEY_DEPLOYMENT.split("/")[1],
-                                            parameters={"sites_file": str(sites)}).apply()
+    dep_id = site_survey_flow.to_deployment(
+        name=SURVEY_DEPLOYMENT.split("/")[1], parameters={"sites_file": str(sites)}
+    ).apply()
     try:
         assert registered_deployment(SURVEY_DEPLOYMENT).id == dep_id
         out = nightly_flow(sites_file=str(sites))
         with get_client(sync_client=True) as client:
-            runs = client.read_flow_runs(deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[dep_id])))
-            parents = {client.read_task_run(r.parent_task_run_id).flow_run_id for r in runs if r.parent_task_run_id}
+            runs = client.read_flow_runs(
+                deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[dep_id]))
+            )
+            parents = {
+                client.read_task_run(r.parent_task_run_id).flow_run_id for r in runs if r.parent_task_run_id
+            }
     finally:
         with get_client(sync_client=True) as client:
-            for r in client.read_flow_runs(flow_run_filter=FlowRunFilter(), deployment_filter=DeploymentFilter(
-                    id=DeploymentFilterId(any_=[dep_id]))):
+            for r in client.read_flow_runs(
+                flow_run_filter=FlowRunFilter(),
+                deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[dep_id])),
+            ):
                 client.delete_flow_run(r.id)
             client.delete_deployment(dep_id)  # the harness is shared: later nightly tests run in-process
     assert sorted((r["site"], r["survey"], r["status"]) for r in out) == [
-        ("depot", "d1", "submitted"), ("depot", "d2", "submitted"), ("tower-a", "t1", "submitted")]
+        ("depot", "d1", "submitted"),
+        ("depot", "d2", "submitted"),
+        ("tower-a", "t1", "submitted"),
+    ]
     assert stub_pipeline == []  # nothing ran here: the deployment's workers take the surveys
     assert {str(r.id) for r in runs} == {r["flow_run_id"] for r in out}
     assert sorted((r.parameters["site"], r.parameters["survey"]) for r in runs) == [
-        ("depot", "d1"), ("depot", "d2"), ("tower-a", "t1")]
+        ("depot", "d1"),
+        ("depot", "d2"),
+        ("tower-a", "t1"),
+    ]
     assert all(r.parameters["sites_file"] == str(reg.path) and r.state.is_scheduled() for r in runs)
     assert len(parents) == 1  # children of the one nightly run in the UI
     assert not any(is_processed(reg.run_dir(s, n)) for s, n in (("depot", "d1"), ("tower-a", "t1")))
@@ -122,4 +140,6 @@ def test_kubernetes_deployments_match_the_process_pool_ones() -> None:
         assert d["work_pool"]["name"] == "bim-align-k8s"
         assert d["work_pool"]["job_variables"]["image"] == "{{ $BIM_ALIGN_IMAGE }}"
     flow_name, dep_name = SURVEY_DEPLOYMENT.split("/")
-    assert k8s[dep_name]["entrypoint"] == "flows/site.py:site_survey_flow" and flow_name == site_survey_flow.name
+    assert (
+        k8s[dep_name]["entrypoint"] == "flows/site.py:site_survey_flow" and flow_name == site_survey_flow.name
+    )

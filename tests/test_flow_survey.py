@@ -69,14 +69,17 @@ def test_flow_writes_run_folder_artifacts_and_is_cached(tmp_path, monkeypatch) -
     counter = _Counting(images_mod.scan_survey, delay_s=3.0)
     monkeypatch.setattr(images_mod, "scan_survey", counter)
 
-    r1 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
-                     stop_after="survey")
+    r1 = survey_flow(
+        images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a", stop_after="survey"
+    )
     assert counter.calls == 1
     assert r1["stages"]["survey"]["status"] == "ok"
     assert r1["images"] == N_IMAGES
     # the corrupt photo and the text file are reported, not fatal
     assert {s["name"]: s["reason"] for s in r1["skipped"]} == {
-        "IMG_9999.jpg": "truncated JPEG (the image data ends before its end-of-image marker)", "notes.txt": "not an image file (.txt)"}
+        "IMG_9999.jpg": "truncated JPEG (the image data ends before its end-of-image marker)",
+        "notes.txt": "not an image file (.txt)",
+    }
     log = RunFolder(out).read_log()
     assert log["stages"]["survey"]["status"] == "ok" and log["stages"]["survey"]["wall_s"] >= 0
     assert log["config"]["preset"] == "quick" and log["service"]["artifact_key"] == "tower-a"
@@ -92,8 +95,9 @@ def test_flow_writes_run_folder_artifacts_and_is_cached(tmp_path, monkeypatch) -
     assert "IMG_9999.jpg" in report.data and "truncated JPEG" in report.data
 
     # same inputs: served from cache, the library is not called again
-    r2 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
-                     stop_after="survey")
+    r2 = survey_flow(
+        images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a", stop_after="survey"
+    )
     assert counter.calls == 1
     assert r2["stages"]["survey"]["state"] == "Cached" and r2["stages"]["survey"]["status"] == "cached"
     assert r2["artifacts"]["survey"] == r1["artifacts"]["survey"]
@@ -104,15 +108,17 @@ def test_flow_writes_run_folder_artifacts_and_is_cached(tmp_path, monkeypatch) -
 
     # a changed photo is a new input: computed again
     cv2.imwrite(str(photos / "IMG_0003.jpg"), np.full((240, 320, 3), 77, np.uint8))
-    r3 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
-                     stop_after="survey")
+    r3 = survey_flow(
+        images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a", stop_after="survey"
+    )
     assert counter.calls == 2 and r3["stages"]["survey"]["status"] == "ok"
     assert r3["artifacts"]["survey"] != r1["artifacts"]["survey"]
 
     # outputs deleted behind the cache's back: recomputed, not served stale
     (out / "survey.json").unlink()
-    r4 = survey_flow(images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a",
-                     stop_after="survey")
+    r4 = survey_flow(
+        images=str(photos), bim=[str(bim)], out=str(out), preset="quick", site="tower-a", stop_after="survey"
+    )
     assert counter.calls == 3 and (out / "survey.json").is_file() and r4["stages"]["survey"]["status"] == "ok"
 
 
@@ -123,8 +129,13 @@ def test_transient_failure_is_retried(tmp_path, monkeypatch) -> None:
     photos = _photos(tmp_path / "photos", corrupt=False)
     counter = _Counting(images_mod.scan_survey, OSError("NFS server not responding"), fail_first=1)
     monkeypatch.setattr(images_mod, "scan_survey", counter)
-    r = survey_flow(images=str(photos), bim=[str(_bim(tmp_path / "b.obj"))], out=str(tmp_path / "run"),
-                    preset="quick", stop_after="survey")
+    r = survey_flow(
+        images=str(photos),
+        bim=[str(_bim(tmp_path / "b.obj"))],
+        out=str(tmp_path / "run"),
+        preset="quick",
+        stop_after="survey",
+    )
     assert counter.calls == 2
     assert r["stages"]["survey"]["status"] == "ok" and r["images"] == N_IMAGES
 
@@ -137,8 +148,13 @@ def test_deterministic_failure_is_not_retried(tmp_path, monkeypatch) -> None:
     counter = _Counting(images_mod.scan_survey, InputError("survey photos are all black"), fail_first=5)
     monkeypatch.setattr(images_mod, "scan_survey", counter)
     with pytest.raises(InputError, match="all black"):
-        survey_flow(images=str(photos), bim=[str(_bim(tmp_path / "b.obj"))], out=str(tmp_path / "run"),
-                    preset="quick", stop_after="survey")
+        survey_flow(
+            images=str(photos),
+            bim=[str(_bim(tmp_path / "b.obj"))],
+            out=str(tmp_path / "run"),
+            preset="quick",
+            stop_after="survey",
+        )
     assert counter.calls == 1
     st = RunFolder(tmp_path / "run").read_log()["stages"]["survey"]
     assert st["status"] == "failed" and "all black" in st["error"]
@@ -154,8 +170,12 @@ def test_bad_inputs_fail_before_any_stage(tmp_path) -> None:
     bad = tmp_path / "corr.json"
     bad.write_text("{not json")
     with pytest.raises(InputError, match="not JSON"):
-        survey_flow(images=str(photos), bim=[str(_bim(tmp_path / "b.obj"))], out=str(tmp_path / "r2"),
-                    correspondences=str(bad))
+        survey_flow(
+            images=str(photos),
+            bim=[str(_bim(tmp_path / "b.obj"))],
+            out=str(tmp_path / "r2"),
+            correspondences=str(bad),
+        )
     assert not (tmp_path / "r2" / "survey.json").exists()
 
 
@@ -168,14 +188,21 @@ def test_mcap_survey(tmp_path) -> None:
     log = tmp_path / "flight.mcap"
     _write_foxglove(log)
     out = tmp_path / "run"
-    r = survey_flow(mcap=str(log), bim=[str(_bim(tmp_path / "b.obj"))], out=str(out), preset="quick",
-                    stop_after="survey", mcap_options={"min_interval_s": 1.5})
+    r = survey_flow(
+        mcap=str(log),
+        bim=[str(_bim(tmp_path / "b.obj"))],
+        out=str(out),
+        preset="quick",
+        stop_after="survey",
+        mcap_options={"min_interval_s": 1.5},
+    )
     assert r["images"] == (N_FRAMES + 1) // 2
     survey = json.loads((out / "survey.json").read_text())
     assert survey["source"] == "mcap" and len(survey["gps"]) == 2 * N_FRAMES
     # (hidden: the folder's ownership manifest)
     assert sorted(p.name for p in (out / "images").iterdir() if not p.name.startswith(".")) == [
-        f"{i:05d}.jpg" for i in range(r["images"])]
+        f"{i:05d}.jpg" for i in range(r["images"])
+    ]
 
 
 def count_with_progress(n: int, progress=None) -> int:
@@ -194,10 +221,14 @@ def write_pid_and_sleep(path: str) -> None:
 def test_isolated_stage_dies_with_its_worker(tmp_path) -> None:
     """A worker killed outright (OOM, SIGKILL) must not leave its stage process running."""
     pid_file = tmp_path / "child.pid"
-    code = ("import sys; sys.path.insert(0, sys.argv[2]); from tasks.runtime import run_isolated; "
-            "run_isolated('test_flow_survey:write_pid_and_sleep', sys.argv[1])")
-    worker = subprocess.Popen([sys.executable, "-c", code, str(pid_file), str(Path(__file__).parent)],
-                              cwd=Path(__file__).resolve().parents[1])
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[2]); from tasks.runtime import run_isolated; "
+        "run_isolated('test_flow_survey:write_pid_and_sleep', sys.argv[1])"
+    )
+    worker = subprocess.Popen(
+        [sys.executable, "-c", code, str(pid_file), str(Path(__file__).parent)],
+        cwd=Path(__file__).resolve().parents[1],
+    )
     try:
         assert _wait_for(lambda: pid_file.is_file() and pid_file.read_text(), 120)
         child = int(pid_file.read_text())
@@ -242,8 +273,15 @@ def test_isolated_stage_timeout_really_stops_it(tmp_path) -> None:
     assert run_isolated("bim_align.sites:slug", "Tower A / North", timeout_s=60) == "tower-a-north"
     # progress calls made in the child reach the parent's callable, in order
     seen: list = []
-    assert run_isolated("test_flow_survey:count_with_progress", 5, timeout_s=120,
-                        progress=lambda s, t, info: seen.append((s, t, info["loss"]))) == 50
+    assert (
+        run_isolated(
+            "test_flow_survey:count_with_progress",
+            5,
+            timeout_s=120,
+            progress=lambda s, t, info: seen.append((s, t, info["loss"])),
+        )
+        == 50
+    )
     assert seen == [(i, 5, pytest.approx(1.0 / i)) for i in range(1, 6)]
     # the retry rule
     assert is_transient(OSError("io")) and is_transient(WorkerLostError("gone"))
@@ -276,7 +314,9 @@ def test_demo_on_tiny_synthetic_survey_is_cached(tmp_path) -> None:
     from flows.survey import demo_flow
 
     out = tmp_path / "demo"
-    r1 = demo_flow(out=str(out), preset="quick", seed=0, device="cpu", overrides=TINY_SYNTH, stop_after="survey")
+    r1 = demo_flow(
+        out=str(out), preset="quick", seed=0, device="cpu", overrides=TINY_SYNTH, stop_after="survey"
+    )
     data = Path(r1["survey_data"])
     site = json.loads((data / "site.json").read_text())
     assert r1["images"] == 6 and r1["stages"]["survey"]["status"] == "ok"
@@ -286,7 +326,9 @@ def test_demo_on_tiny_synthetic_survey_is_cached(tmp_path) -> None:
     assert log["service"]["artifact_key"] == r1["site"] == "demo-quick-0"
     assert {"demo-quick-0-report", "demo-quick-0-stages"} <= {a.key for a in read_artifacts("demo-quick-0-")}
     mtime = (data / "site.json").stat().st_mtime_ns
-    r2 = demo_flow(out=str(out), preset="quick", seed=0, device="cpu", overrides=TINY_SYNTH, stop_after="survey")
+    r2 = demo_flow(
+        out=str(out), preset="quick", seed=0, device="cpu", overrides=TINY_SYNTH, stop_after="survey"
+    )
     assert r2["stages"]["survey"]["status"] == "cached" and r2["artifacts"] == r1["artifacts"]
     assert (data / "site.json").stat().st_mtime_ns == mtime  # the survey was not generated again
 
@@ -302,7 +344,9 @@ def test_demo_full_pipeline(tmp_path) -> None:
     assert (run / "run.json").is_file() and (run / "survey.json").is_file()
     assert all(s["status"] == "ok" for s in r["stages"].values()), r["stages"]
     # every stage runs but those the config or the inputs leave out, each named with its reason
-    assert set(r["not_run"]) <= {"icp"} and set(r["stages"]) == set(STAGE_NAMES) - set(r["not_run"]), r["not_run"]
+    assert set(r["not_run"]) <= {"icp"} and set(r["stages"]) == set(STAGE_NAMES) - set(r["not_run"]), r[
+        "not_run"
+    ]
     assert (run / "alignment.json").is_file() and (run / "aligned_bim.ply").is_file()
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["stages"]["fine"]["rmse_px"]["mean"] < metrics["stages"]["init"]["rmse_px"]["mean"]

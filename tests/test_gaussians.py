@@ -31,8 +31,11 @@ def test_samples_lie_on_the_transformed_surface_with_area_density() -> None:
     T[:3, 3] = [5, 6, 7]  # a metre box placed in a frame of centimetres
     s = sample_surface(V, F, 6000, transform=T, seed=0)
     p = (s.points - T[:3, 3]) / 100.0
-    on_face = (np.isclose(np.abs(p[:, 0]), 2.0, atol=1e-6) | np.isclose(np.abs(p[:, 1]), 1.0, atol=1e-6)
-               | np.isclose(np.abs(p[:, 2]), 0.5, atol=1e-6))
+    on_face = (
+        np.isclose(np.abs(p[:, 0]), 2.0, atol=1e-6)
+        | np.isclose(np.abs(p[:, 1]), 1.0, atol=1e-6)
+        | np.isclose(np.abs(p[:, 2]), 0.5, atol=1e-6)
+    )
     assert on_face.all()
     # the two 4x2 faces hold 16 of the 28 m^2: about 57% of the samples
     top_bottom = np.isclose(np.abs(p[:, 2]), 0.5, atol=1e-6).mean()
@@ -46,7 +49,9 @@ def test_samples_lie_on_the_transformed_surface_with_area_density() -> None:
 
 def test_model_is_flat_disks_with_frozen_means_and_constant_colour() -> None:
     V, F = _box()
-    m = gaussians_from_mesh(V, F, np.eye(4), 2000, seed=1, sigma_factor=0.5, flatness=0.1, opacity=0.9, color=0.4)
+    m = gaussians_from_mesh(
+        V, F, np.eye(4), 2000, seed=1, sigma_factor=0.5, flatness=0.1, opacity=0.9, color=0.4
+    )
     assert not m.means.requires_grad and "means" not in dict(m.named_parameters())
     sc = m.log_scales.exp().detach().numpy()
     np.testing.assert_allclose(sc[:, 2], 0.1 * sc[:, 0], rtol=1e-5)

@@ -55,9 +55,14 @@ def test_look_at_points_the_optical_axis_at_the_target_with_image_y_down():
 
 
 def test_median_spacing_of_a_grid_and_its_sample():
-    g = np.stack(np.meshgrid(np.arange(30), np.arange(30), np.arange(30), indexing="ij"), -1).reshape(-1, 3) * 0.25
+    g = (
+        np.stack(np.meshgrid(np.arange(30), np.arange(30), np.arange(30), indexing="ij"), -1).reshape(-1, 3)
+        * 0.25
+    )
     assert median_spacing(g) == pytest.approx(0.25)
-    assert median_spacing(g, sample=500, seed=3) == pytest.approx(0.25)  # queries are sampled, the tree is whole
+    assert median_spacing(g, sample=500, seed=3) == pytest.approx(
+        0.25
+    )  # queries are sampled, the tree is whole
     rng = np.random.default_rng(0)
     P = rng.uniform(size=(30000, 3))
     a, b = median_spacing(P, sample=5000), median_spacing(P, sample=5000)
@@ -93,7 +98,8 @@ def test_umeyama_recovers_a_similarity_and_rejects_degenerate_pairs():
 def test_geometry_imports_nothing_above_errors():
     tree = ast.parse((ROOT / "bim_align" / "geometry.py").read_text())
     mods = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)} | {
-        a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
+    }
     assert {m for m in mods if m and m.startswith("bim_align")} == {"bim_align.errors"}
 
 

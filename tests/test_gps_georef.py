@@ -45,8 +45,12 @@ def test_wgs84_ecef_enu_agree_with_colmap_and_invert():
 def _survey(rng: np.random.Generator, n: int = 30):
     """Cameras on two flight lines at 30-40 m height; their SfM frame is a random similarity of ENU."""
     t = np.linspace(0, 60, n // 2)
-    enu = np.concatenate([np.stack([t, np.zeros_like(t), np.full_like(t, 30.0)], 1),
-                          np.stack([t, np.full_like(t, 25.0), np.full_like(t, 40.0)], 1)])
+    enu = np.concatenate(
+        [
+            np.stack([t, np.zeros_like(t), np.full_like(t, 30.0)], 1),
+            np.stack([t, np.full_like(t, 25.0), np.full_like(t, 40.0)], 1),
+        ]
+    )
     enu = enu + [12.0, -7.0, 0.0]
     R = _rot([0.3, -0.5, 0.8], 73.0)
     s, tr = 0.0371, np.array([0.4, -1.2, 3.3])
@@ -104,12 +108,23 @@ def _record(name: str, t: float | None) -> ImageRecord:
 
 
 def test_gps_per_photo_from_exif_first_else_mcap_fixes_interpolated():
-    fixes = [GpsFix(t=100.0, latitude=47.0, longitude=8.0, altitude=400.0),
-             GpsFix(t=101.0, latitude=47.0001, longitude=8.0002, altitude=402.0),
-             GpsFix(t=102.0, latitude=47.0002, longitude=8.0004, altitude=404.0)]
-    survey = SurveyArtifact(run_dir="/tmp", image_dir="/tmp", source="mcap",
-                            images=[_record("a.jpg", 100.5), _record("b.jpg", 102.0), _record("c.jpg", 110.0),
-                                    _record("d.jpg", None)], gps=fixes)
+    fixes = [
+        GpsFix(t=100.0, latitude=47.0, longitude=8.0, altitude=400.0),
+        GpsFix(t=101.0, latitude=47.0001, longitude=8.0002, altitude=402.0),
+        GpsFix(t=102.0, latitude=47.0002, longitude=8.0004, altitude=404.0),
+    ]
+    survey = SurveyArtifact(
+        run_dir="/tmp",
+        image_dir="/tmp",
+        source="mcap",
+        images=[
+            _record("a.jpg", 100.5),
+            _record("b.jpg", 102.0),
+            _record("c.jpg", 110.0),
+            _record("d.jpg", None),
+        ],
+        gps=fixes,
+    )
     gps, src = gps_positions(survey, {})
     assert src == "mcap" and sorted(gps) == ["a.jpg", "b.jpg"]  # c: 8 s past the last fix; d: no time
     assert gps["a.jpg"] == pytest.approx((47.00005, 8.0001, 401.0))

@@ -15,8 +15,11 @@ from bim_align.run_folder import RunFolder
 
 def _building() -> trimesh.Trimesh:
     # an L-shaped block with a tower: no symmetry ICP could slide along
-    parts = [trimesh.creation.box(extents=[20.0, 8.0, 6.0]), trimesh.creation.box(extents=[8.0, 14.0, 6.0]),
-             trimesh.creation.box(extents=[4.0, 4.0, 12.0])]
+    parts = [
+        trimesh.creation.box(extents=[20.0, 8.0, 6.0]),
+        trimesh.creation.box(extents=[8.0, 14.0, 6.0]),
+        trimesh.creation.box(extents=[4.0, 4.0, 12.0]),
+    ]
     parts[0].apply_translation([10.0, 4.0, 3.0])
     parts[1].apply_translation([4.0, 11.0, 3.0])
     parts[2].apply_translation([16.0, 2.0, 6.0])
@@ -62,7 +65,6 @@ def test_icp_polish_applies_near_and_rejects_far(tmp_path):
     (run.building_ply).unlink()
     T, info = _icp_polish(near, V, F, run, cfg)
     assert info["outcome"].startswith("skipped") and np.array_equal(T, near)
-
 
 
 def test_icp_polish_uses_the_configured_icp_settings(tmp_path):

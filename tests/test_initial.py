@@ -27,11 +27,13 @@ def l_building(seed: int) -> trimesh.Trimesh:
     L, W, H = rng.uniform(20, 40), rng.uniform(8, 15), rng.uniform(6, 12)
     w2, l2, th = rng.uniform(6, 10), rng.uniform(10, 20), H * rng.uniform(1.5, 2.5)
     tm = trimesh.transformations.translation_matrix
-    return trimesh.util.concatenate([
-        trimesh.creation.box(extents=[L, W, H], transform=tm([L / 2, W / 2, H / 2])),
-        trimesh.creation.box(extents=[w2, l2, H], transform=tm([w2 / 2, W + l2 / 2, H / 2])),
-        trimesh.creation.box(extents=[5, 5, th], transform=tm([L - 3, 3, th / 2])),
-    ])
+    return trimesh.util.concatenate(
+        [
+            trimesh.creation.box(extents=[L, W, H], transform=tm([L / 2, W / 2, H / 2])),
+            trimesh.creation.box(extents=[w2, l2, H], transform=tm([w2 / 2, W + l2 / 2, H / 2])),
+            trimesh.creation.box(extents=[5, 5, th], transform=tm([L - 3, 3, th / 2])),
+        ]
+    )
 
 
 def asbuilt_cloud(mesh: trimesh.Trimesh, rng: np.random.Generator) -> np.ndarray:
@@ -74,7 +76,9 @@ def test_initial_alignment_recovers_known_similarity(seed):
     # BIM in millimetres, y-up for odd seeds, offset far from the origin as real models are.
     R_bim = Y_UP if seed % 2 else np.eye(3)
     bim_from_world = sim3.sim3_matrix(1000.0, R_bim, [5e4, 2e4, 0.0])
-    sfm_from_world = sim3.sim3_matrix(np.exp(rng.uniform(-1, 1)), random_rotation(rng), rng.normal(size=3) * 5)
+    sfm_from_world = sim3.sim3_matrix(
+        np.exp(rng.uniform(-1, 1)), random_rotation(rng), rng.normal(size=3) * 5
+    )
     T_true = sim3.compose(sfm_from_world, sim3.invert_sim3(bim_from_world))
     bim = world.copy()
     bim.apply_transform(bim_from_world)

@@ -40,7 +40,9 @@ def test_icp_recovers_rotation_scale_and_shift():
     assert err["rotation_deg"] < 0.3, err
     assert abs(err["scale_ratio"] - 1) < 0.005, err
     assert err["translation"] < 0.1, err  # metres on a ~35 m building with 5 cm noise
-    assert info["passes"][-1]["method"] == "point_to_plane" and info["passes"][-1]["fitness"] > 0.6  # BIM undersides are not in the cloud
+    assert (
+        info["passes"][-1]["method"] == "point_to_plane" and info["passes"][-1]["fitness"] > 0.6
+    )  # BIM undersides are not in the cloud
 
 
 def test_run_icp_adds_a_peer_stage(tmp_path):
@@ -58,10 +60,24 @@ def test_run_icp_adds_a_peer_stage(tmp_path):
     building = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(A))
     building.add_file("building", run.building_ply)
     T_init = _perturb(sfm_from_bim, 2.5, 0.97, np.array([0.3, 0.1, -0.2]))
-    init = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=T_init.tolist(), stages={"init": T_init.tolist()},
-                             scale=0.485, units={"bim": "m", "alpha_cm_per_bim_unit": 100.0})
-    run.alignment_json.write_text(json.dumps({"bim_to_sfm": init.bim_to_sfm, "stages": init.stages, "scale": 0.485,
-                                              "units": init.units, "init_candidates": []}))
+    init = AlignmentArtifact(
+        run_dir=str(run.root),
+        bim_to_sfm=T_init.tolist(),
+        stages={"init": T_init.tolist()},
+        scale=0.485,
+        units={"bim": "m", "alpha_cm_per_bim_unit": 100.0},
+    )
+    run.alignment_json.write_text(
+        json.dumps(
+            {
+                "bim_to_sfm": init.bim_to_sfm,
+                "stages": init.stages,
+                "scale": 0.485,
+                "units": init.units,
+                "init_candidates": [],
+            }
+        )
+    )
     art = run_icp(bim_art, building, init, IcpConfig(n_samples=6000), run)
     doc = json.loads(run.alignment_json.read_text())
     assert set(doc["stages"]) == {"init", "icp"}

@@ -31,7 +31,13 @@ def case(seed: int, n: int):
     rng = np.random.default_rng(seed)
     R = sim3.project_to_so3(rng.normal(size=(3, 3)))
     S = sim3.sim3_matrix(np.exp(rng.uniform(-2, 2)), R, rng.normal(size=3) * 3)
-    return B, sim3.apply(S, P), S @ site.bim_to_world, axis_vector(site.up_axis), R @ np.array([0.0, 0.0, 1.0])
+    return (
+        B,
+        sim3.apply(S, P),
+        S @ site.bim_to_world,
+        axis_vector(site.up_axis),
+        R @ np.array([0.0, 0.0, 1.0]),
+    )
 
 
 def test_quick_sites_seeds_0_to_9_rotation_within_15_degrees():
@@ -62,8 +68,14 @@ def test_up_constrained_yaw_search_beats_the_24_pca_hypotheses():
         # Off by switch (and without trust in the up direction): the paper's 24 candidates decide.
         off = initial_alignment(B, A, InitConfig(n_samples=5000, up_yaw_search=False), up_b, up_s)
         assert off.method == "pca24" and np.allclose(off.T, off.candidates[off.best_index]["T"])
-    print("yaw search (deg):", np.round(yaw_err, 2), "scale:", np.round(scale_err, 3),
-          "24 PCA (deg):", np.round(pca_err, 2))
+    print(
+        "yaw search (deg):",
+        np.round(yaw_err, 2),
+        "scale:",
+        np.round(scale_err, 3),
+        "24 PCA (deg):",
+        np.round(pca_err, 2),
+    )
     assert max(yaw_err) < 3.0, yaw_err
     assert max(abs(e) for e in scale_err) < 0.05, scale_err
     assert np.mean(yaw_err) < np.mean(pca_err)

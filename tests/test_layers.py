@@ -23,8 +23,12 @@ def _imports(path: Path) -> set[str]:
 
 @pytest.mark.parametrize("layer", ["io", "reconstruct"])
 def test_lower_layers_do_not_import_the_ones_above(layer: str) -> None:
-    bad = {f"{p.relative_to(LIB)}: {m}" for p in (LIB / layer).rglob("*.py") for m in _imports(p)
-           if m.startswith(ABOVE)}
+    bad = {
+        f"{p.relative_to(LIB)}: {m}"
+        for p in (LIB / layer).rglob("*.py")
+        for m in _imports(p)
+        if m.startswith(ABOVE)
+    }
     assert not bad, f"{layer}/ imports from a layer above it: {sorted(bad)}"
 
 

@@ -21,8 +21,14 @@ def test_edges_beyond_the_pinhole_image_are_drawn_where_the_lens_puts_them():
     # inside the photo (barrel distortion pulls it to u = 1.2)
     box = trimesh.creation.box(bounds=[[-2.0375, -0.5, 5.0], [-1.0, 0.5, 6.0]])
     cfg = EvaluateConfig()
-    ov = overlay_view(np.zeros((240, 320, 3), np.uint8), cam, feature_edges(box, cfg.edge_angle_deg),
-                      DepthBuffer.of(box), cfg, color=(255, 255, 255))
+    ov = overlay_view(
+        np.zeros((240, 320, 3), np.uint8),
+        cam,
+        feature_edges(box, cfg.edge_angle_deg),
+        DepthBuffer.of(box),
+        cfg,
+        color=(255, 255, 255),
+    )
     drawn = ov.image.max(axis=2) > 60
     edge = np.c_[np.full(41, -2.0375), np.linspace(-0.45, 0.45, 41), np.full(41, 5.0)]
     ref = cv2.projectPoints(edge, np.zeros(3), np.zeros(3), K, np.asarray(DIST))[0].reshape(-1, 2)

@@ -96,9 +96,18 @@ def _fixed_inputs() -> LossInputs:
     mask = (torch.rand(K, H, W, generator=g) > 0.3).float()
     alpha, mesh_m = torch.rand(K, H, W, generator=g), (torch.rand(K, H, W, generator=g) > 0.5).float()
     mesh_d, target_m = torch.rand(K, H, W, generator=g), (torch.rand(K, H, W, generator=g) > 0.4).float()
-    return LossInputs(rgb=rgb, target_rgb=tgt, weight=mask, inv_depth=invd, target_inv_depth=tgt_d,
-                      depth_normaliser=torch.tensor([0.4, 0.7]), alpha=alpha, target_mask=target_m, mesh_mask=mesh_m,
-                      mesh_inv_depth=mesh_d)
+    return LossInputs(
+        rgb=rgb,
+        target_rgb=tgt,
+        weight=mask,
+        inv_depth=invd,
+        target_inv_depth=tgt_d,
+        depth_normaliser=torch.tensor([0.4, 0.7]),
+        alpha=alpha,
+        target_mask=target_m,
+        mesh_mask=mesh_m,
+        mesh_inv_depth=mesh_d,
+    )
 
 
 def test_step_objective_equals_the_value_before_the_loss_dict() -> None:
@@ -117,8 +126,9 @@ def test_step_objective_equals_the_value_before_the_loss_dict() -> None:
     assert float(terms["silhouette"]) == pytest.approx(0.4947916567325592, abs=1e-6)
     # rgb alone, unweighted (no mask): total_loss(rgb, tgt, None, lambda_depth=0) then
     w_rgb = loss_weights(cfg.model_copy(update={"lambda_depth": 0.0}), depth=True, mesh=False)
-    assert float(weighted_total(loss_dict(LossInputs(x.rgb, x.target_rgb), w_rgb, cfg), w_rgb)) == pytest.approx(
-        0.4270704984664917, abs=1e-6)
+    assert float(
+        weighted_total(loss_dict(LossInputs(x.rgb, x.target_rgb), w_rgb, cfg), w_rgb)
+    ) == pytest.approx(0.4270704984664917, abs=1e-6)
 
 
 def test_terms_follow_the_config_and_what_the_views_carry() -> None:
@@ -126,8 +136,9 @@ def test_terms_follow_the_config_and_what_the_views_carry() -> None:
     cfg = TrainConfig(lambda_depth=3.0, lambda_silhouette=30.0)
     assert set(loss_weights(cfg, depth=False, mesh=True)) == {"rgb", "silhouette"}
     assert set(loss_weights(cfg, depth=True, mesh=False)) == {"rgb", "depth"}
-    assert loss_weights(cfg.model_copy(update={"lambda_silhouette": 0.0, "lambda_rgb": 0.0}), depth=True,
-                        mesh=True) == {"depth": 3.0}
+    assert loss_weights(
+        cfg.model_copy(update={"lambda_silhouette": 0.0, "lambda_rgb": 0.0}), depth=True, mesh=True
+    ) == {"depth": 3.0}
     # the depth value comes from the mesh's own depth only when calibrate_depth
     w = {"depth": 1.0}
     raw = float(loss_dict(x, w, cfg.model_copy(update={"calibrate_depth": False}))["depth"])
@@ -136,8 +147,11 @@ def test_terms_follow_the_config_and_what_the_views_carry() -> None:
     assert raw == pytest.approx(ref) and abs(cal - raw) > 1e-3
     # the calibrated silhouette term's value is the mesh mask's mismatch, its gradient flows into alpha
     alpha = x.alpha.clone().requires_grad_(True)
-    sil = loss_dict(LossInputs(x.rgb, x.target_rgb, alpha=alpha, mesh_mask=x.mesh_mask, target_mask=x.target_mask),
-                    {"silhouette": 1.0}, cfg)["silhouette"]
+    sil = loss_dict(
+        LossInputs(x.rgb, x.target_rgb, alpha=alpha, mesh_mask=x.mesh_mask, target_mask=x.target_mask),
+        {"silhouette": 1.0},
+        cfg,
+    )["silhouette"]
     assert float(sil) == pytest.approx(float(((x.mesh_mask - x.target_mask) ** 2).mean()))
     sil.backward()
     assert alpha.grad is not None and float(alpha.grad.abs().sum()) > 0
@@ -159,6 +173,9 @@ def test_stage_loss_config_is_the_one_run_time_change() -> None:
     assert off.lambda_silhouette == 0.0 and notes == ["silhouette term off: no target masks"]
     off, notes = stage_loss_config(cfg.model_copy(update={"mask": "none"}), target_masks=True)
     assert off.lambda_silhouette == 0.0 and len(notes) == 1
-    kept, _ = stage_loss_config(cfg.model_copy(update={"silhouette_with_projected_masks": None}), target_masks=True,
-                                geometric_masks=True)
+    kept, _ = stage_loss_config(
+        cfg.model_copy(update={"silhouette_with_projected_masks": None}),
+        target_masks=True,
+        geometric_masks=True,
+    )
     assert kept.lambda_silhouette == 30.0

@@ -53,10 +53,10 @@ def test_m2_keeps_instances_more_than_beta_inside_m1():
     m1[:, :5] = True
     inside_95 = np.zeros_like(m1)
     inside_95[0:4, 0:5] = True  # 20 px inside
-    inside_95[0, 5] = True       # 1 outside: 20/21 = 0.952
+    inside_95[0, 5] = True  # 1 outside: 20/21 = 0.952
     inside_85 = np.zeros_like(m1)
     inside_85[5:10, 1:5] = True  # 20 inside
-    inside_85[5:9, 5] = True     # 4 outside: 20/24 = 0.83
+    inside_85[5:9, 5] = True  # 4 outside: 20/24 = 0.83
     m2, kept = refine_with_instances(m1, [inside_95, inside_85], beta=0.9)
     assert kept == 1 and m2[0, 5] and not m2[5, 5] and m2[m1].all()
     labels = np.zeros((10, 10), np.int64)
@@ -79,8 +79,11 @@ def test_mask_png_roundtrip(tmp_path):
 
 def test_projected_cloud_m0_finds_the_building_and_hides_what_is_in_front(scene):
     sparse = read_sparse_model(scene.root / "sfm")
-    seg = ProjectedCloudSegmenter(read_points(scene.root / "dense" / "building.ply"),
-                                  read_points(scene.root / "dense" / "dense.ply"), sparse.cameras)
+    seg = ProjectedCloudSegmenter(
+        read_points(scene.root / "dense" / "building.ply"),
+        read_points(scene.root / "dense" / "dense.ply"),
+        sparse.cameras,
+    )
     no_occ = ProjectedCloudSegmenter(read_points(scene.root / "dense" / "building.ply"), None, sparse.cameras)
     ious, tree_fp, tree_fp_no_occ = [], [], []
     for name in scene.cameras:
@@ -110,7 +113,7 @@ def test_distorted_cameras_get_masks_on_the_photo_grid():
     rng = np.random.default_rng(0)
     p = rng.uniform([0, 0], [160, 120], (50, 2))
     x = (p - [80, 60]) / 200  # forward SIMPLE_RADIAL: x_d = x (1 + k r^2)
-    xd = x * (1 - 0.08 * (x ** 2).sum(1, keepdims=True))
+    xd = x * (1 - 0.08 * (x**2).sum(1, keepdims=True))
     assert np.allclose(pinhole_pixels(xd * 200 + [80, 60], cam), p, atol=1e-3)
     # a pinhole-image map resampled onto the photo: barrel distortion pulls the corners inwards
     ramp = np.tile((np.arange(160) + 0.5).astype(np.float32), (120, 1))

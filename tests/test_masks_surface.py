@@ -66,7 +66,9 @@ def test_footprint_model_stands_on_the_walls_foot_not_on_noise_below_the_ground(
     noise = np.c_[rng.uniform(1, SIZE - 1, (len(pts) // 50, 2)), rng.uniform(-1.5, -0.5, len(pts) // 50)]
     _, _, info = footprint_model(np.concatenate([pts, noise]), np.array([0.0, 0.0, 1.0]), cell=0.2)
     assert info["base"] == pytest.approx(0.0, abs=0.05)
-    assert np.percentile(np.concatenate([pts, noise])[:, 2], 0.5) < -0.5  # where the lowest points would put it
+    assert (
+        np.percentile(np.concatenate([pts, noise])[:, 2], 0.5) < -0.5
+    )  # where the lowest points would put it
 
 
 def test_surface_m0_fills_the_textureless_roof_that_the_point_m0_leaves_open(scene):
@@ -75,8 +77,10 @@ def test_surface_m0_fills_the_textureless_roof_that_the_point_m0_leaves_open(sce
     img = np.zeros((120, 160, 3), np.uint8)
     surf = SurfaceSegmenter(pts, cams)
     proj = ProjectedCloudSegmenter(pts, None, cams)
-    roof = trimesh.Trimesh([[1.5, 1.5, HEIGHT], [8.5, 1.5, HEIGHT], [8.5, 8.5, HEIGHT], [1.5, 8.5, HEIGHT]],
-                           [[0, 1, 2], [0, 2, 3]])
+    roof = trimesh.Trimesh(
+        [[1.5, 1.5, HEIGHT], [8.5, 1.5, HEIGHT], [8.5, 8.5, HEIGHT], [1.5, 8.5, HEIGHT]],
+        [[0, 1, 2], [0, 2, 3]],
+    )
     inner = MeshMaskRenderer(roof.vertices, roof.faces)
     for name, cam in cams.items():
         t = truth.mask(cam)
@@ -91,7 +95,9 @@ def test_surface_m0_fills_the_textureless_roof_that_the_point_m0_leaves_open(sce
 
 def test_an_occluder_in_front_is_excluded(scene, tmp_path):
     pts, cams, truth = scene
-    pole = trimesh.creation.box(bounds=[[-6, 3, 0], [-5, 4, 14]])  # a tall post between the camera and the wall
+    pole = trimesh.creation.box(
+        bounds=[[-6, 3, 0], [-5, 4, 14]]
+    )  # a tall post between the camera and the wall
     both = trimesh.util.concatenate([_box(), pole])
     dense = MeshMaskRenderer(both.vertices, both.faces)
     name, cam = "2.png", cams["2.png"]  # at 200 deg: the post stands in front of the x = 0 wall

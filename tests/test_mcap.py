@@ -23,9 +23,13 @@ string frame_id
 MSG: builtin_interfaces/Time
 int32 sec
 uint32 nanosec"""
-COMPRESSED_IMAGE = "std_msgs/Header header\nstring format\nuint8[] data\n" \
-    "================================================================================\nMSG: std_msgs/Header\n" + HEADER
-NAVSATFIX = """std_msgs/Header header
+COMPRESSED_IMAGE = (
+    "std_msgs/Header header\nstring format\nuint8[] data\n"
+    "================================================================================\nMSG: std_msgs/Header\n"
+    + HEADER
+)
+NAVSATFIX = (
+    """std_msgs/Header header
 sensor_msgs/NavSatStatus status
 float64 latitude
 float64 longitude
@@ -38,12 +42,16 @@ int8 status
 uint16 service
 ================================================================================
 MSG: std_msgs/Header
-""" + HEADER
+"""
+    + HEADER
+)
 
 
 def _jpeg(i: int) -> bytes:
     rng = np.random.default_rng(i)
-    img = cv2.resize(rng.integers(0, 255, (12, 16, 3), dtype=np.uint8), (64, 48), interpolation=cv2.INTER_NEAREST)
+    img = cv2.resize(
+        rng.integers(0, 255, (12, 16, 3), dtype=np.uint8), (64, 48), interpolation=cv2.INTER_NEAREST
+    )
     ok, buf = cv2.imencode(".jpg", img)
     assert ok
     return buf.tobytes()
@@ -90,16 +98,28 @@ def _write_ros2(path: Path) -> list[bytes]:
         gps_schema = w.register_msgdef("sensor_msgs/msg/NavSatFix", NAVSATFIX)
         for i in range(N_FRAMES):
             stamp = {"sec": t0 + i, "nanosec": 0}
-            w.write_message("/cam/compressed", img_schema,
-                            {"header": {"stamp": stamp, "frame_id": "cam"}, "format": "jpeg", "data": frames[i]},
-                            log_time=(t0 + i) * 10**9)
+            w.write_message(
+                "/cam/compressed",
+                img_schema,
+                {"header": {"stamp": stamp, "frame_id": "cam"}, "format": "jpeg", "data": frames[i]},
+                log_time=(t0 + i) * 10**9,
+            )
             lat, lon, alt = _fix(i)
             status = -1 if i == 3 else 0  # one fix without a position lock must be skipped
-            w.write_message("/fix", gps_schema,
-                            {"header": {"stamp": stamp, "frame_id": "gps"}, "status": {"status": status, "service": 1},
-                             "latitude": lat, "longitude": lon, "altitude": alt,
-                             "position_covariance": [0.0] * 9, "position_covariance_type": 0},
-                            log_time=(t0 + i) * 10**9)
+            w.write_message(
+                "/fix",
+                gps_schema,
+                {
+                    "header": {"stamp": stamp, "frame_id": "gps"},
+                    "status": {"status": status, "service": 1},
+                    "latitude": lat,
+                    "longitude": lon,
+                    "altitude": alt,
+                    "position_covariance": [0.0] * 9,
+                    "position_covariance_type": 0,
+                },
+                log_time=(t0 + i) * 10**9,
+            )
         w.finish()
     return frames
 

@@ -12,7 +12,9 @@ import bim_align.io.images as images_mod
 from bim_align.reconstruct.dense import SurveyImages
 
 
-def test_survey_images_decode_each_photo_reduced_on_access(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_survey_images_decode_each_photo_reduced_on_access(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     u = np.linspace(0, 255, 1200, dtype=np.float32)
     rgb = np.dstack([np.tile(u, (900, 1)), np.tile(u[::-1], (900, 1)), np.full((900, 1200), 90, np.float32)])
     for n in ("a.jpg", "b.jpg"):
@@ -24,7 +26,9 @@ def test_survey_images_decode_each_photo_reduced_on_access(tmp_path: Path, monke
     assert len(imgs) == 2 and list(imgs) == ["a.jpg", "b.jpg"] and flags == []  # nothing decoded up front
     a = imgs["a.jpg"]
     assert a.shape == (225, 300, 3) and flags == [cv2.IMREAD_REDUCED_COLOR_4]
-    assert abs(float(a[:, -5:, 2].mean()) - 250) < 6 and abs(float(a[:, :5, 2].mean()) - 5) < 6  # BGR: red rises
+    assert (
+        abs(float(a[:, -5:, 2].mean()) - 250) < 6 and abs(float(a[:, :5, 2].mean()) - 5) < 6
+    )  # BGR: red rises
     assert "b.jpg" in imgs and "c.jpg" not in imgs and imgs.decoded == 1
     with pytest.raises(KeyError):
         imgs["c.jpg"]

@@ -27,9 +27,12 @@ def wall_bim() -> tuple[np.ndarray, np.ndarray]:
 
 
 def gt_cameras() -> dict[str, Camera]:
-    return {f"{i:04d}.jpg": look_at_camera(f"{i:04d}.jpg", [30.0, y, 8.0], [0.0, 0.6 * y, 9.0],
-                                                f=400.0, width=320, height=240)
-            for i, y in enumerate([-12.0, -6.0, 0.0, 6.0, 12.0])}
+    return {
+        f"{i:04d}.jpg": look_at_camera(
+            f"{i:04d}.jpg", [30.0, y, 8.0], [0.0, 0.6 * y, 9.0], f=400.0, width=320, height=240
+        )
+        for i, y in enumerate([-12.0, -6.0, 0.0, 6.0, 12.0])
+    }
 
 
 def correspondences(cams: dict[str, Camera], rng: np.random.Generator) -> list[Correspondence]:
@@ -44,7 +47,7 @@ def correspondences(cams: dict[str, Camera], rng: np.random.Generator) -> list[C
 
 def pinhole(K, M, X):
     """Independent projection: K [R|t] X, dehomogenised."""
-    x = (K @ (M[:3, :3] @ X + M[:3, 3]))
+    x = K @ (M[:3, :3] @ X + M[:3, 3])
     return x[:2] / x[2]
 
 
@@ -55,12 +58,21 @@ def scene():
     sfm_from_world = sim3.sim3_matrix(0.37, sim3.project_to_so3(rng.normal(size=(3, 3))), [4.0, -2.0, 1.0])
     sfm = {n: sim3.transform_camera(c, sfm_from_world) for n, c in gt.items()}
     V, F = wall_bim()
-    return {"gt": gt, "sfm": sfm, "sfm_from_world": sfm_from_world, "V": V, "F": F,
-            "corr": correspondences(gt, rng), "oracle": sfm_from_world @ BIM_TO_WORLD}
+    return {
+        "gt": gt,
+        "sfm": sfm,
+        "sfm_from_world": sfm_from_world,
+        "V": V,
+        "F": F,
+        "corr": correspondences(gt, rng),
+        "oracle": sfm_from_world @ BIM_TO_WORLD,
+    }
 
 
 def test_oracle_is_at_the_floor(scene):
-    m = stage_metrics(scene["oracle"], scene["sfm"], scene["corr"], MeshRaycaster(scene["V"], scene["F"]), ALPHA)
+    m = stage_metrics(
+        scene["oracle"], scene["sfm"], scene["corr"], MeshRaycaster(scene["V"], scene["F"]), ALPHA
+    )
     assert m.n_points == 30 and m.n_unregistered == 0 and m.n_ray_misses == 0
     assert m.rmse_px["mean"] < 1e-6 and m.rmse_px["p95"] < 1e-6
     assert m.rmse_cm["mean"] < 0.05  # float32 ray casting on a 40 m wall: well under a millimetre
@@ -87,7 +99,9 @@ def test_known_translation_gives_the_analytic_errors(scene):
                 errs.append(np.linalg.norm(pinhole(cam.K, cam.cam_from_world, Xs) - np.asarray(c.pixel)))
         assert m.per_image_px[name] == pytest.approx(float(np.sqrt(np.mean(np.square(errs)))), rel=1e-9)
     vals = np.array(list(m.per_image_px.values()))
-    assert m.rmse_px["mean"] == pytest.approx(vals.mean()) and m.rmse_px["median"] == pytest.approx(np.median(vals))
+    assert m.rmse_px["mean"] == pytest.approx(vals.mean()) and m.rmse_px["median"] == pytest.approx(
+        np.median(vals)
+    )
     assert m.rmse_px["p95"] == pytest.approx(np.percentile(vals, 95))
     # Sanity on the magnitude: 0.5 m at about 30 m with f = 400 px is about 6-7 px.
     assert 4.0 < m.rmse_px["mean"] < 8.0
@@ -113,8 +127,11 @@ def test_scale_about_a_camera_is_invisible_to_it_but_not_to_another(scene):
         H = c4w + lam * (Xw - c4w)
         err3.append(np.linalg.norm(c0w + (H - c0w) / k - Xw) * 100.0)  # metres -> cm
         cam = scene["sfm"]["0004.jpg"]
-        err2.append(np.linalg.norm(pinhole(cam.K, cam.cam_from_world, sim3.apply(T, np.asarray(x.bim)))
-                                   - np.asarray(x.pixel)))
+        err2.append(
+            np.linalg.norm(
+                pinhole(cam.K, cam.cam_from_world, sim3.apply(T, np.asarray(x.bim))) - np.asarray(x.pixel)
+            )
+        )
     assert m.per_image_cm["0004.jpg"] == pytest.approx(float(np.sqrt(np.mean(np.square(err3)))), rel=1e-3)
     assert m.per_image_px["0004.jpg"] == pytest.approx(float(np.sqrt(np.mean(np.square(err2)))), rel=1e-9)
     assert m.per_image_cm["0004.jpg"] > 50.0  # a 10% scale error is metres at this range
@@ -137,10 +154,15 @@ def _write_survey_files(tmp_path, scene, noise_m: float = 0.0):
         Xw = np.array([0.0, rng.uniform(-15, 15), rng.uniform(1, 19)])
         Xb = sim3.apply(sim3.invert_sim3(BIM_TO_WORLD), Xw)
         pairs.append({"bim": Xb.tolist(), "asbuilt": (Xw + rng.normal(scale=noise_m, size=3)).tolist()})
-    corr = {"alpha_cm_per_bim_unit": ALPHA, "pairs": pairs,
-            "correspondences": [c.model_dump() for c in scene["corr"]]}
+    corr = {
+        "alpha_cm_per_bim_unit": ALPHA,
+        "pairs": pairs,
+        "correspondences": [c.model_dump() for c in scene["corr"]],
+    }
     (tmp_path / "correspondences.json").write_text(json.dumps(corr))
-    (tmp_path / "cameras.json").write_text(json.dumps({"cameras": [c.to_json() for c in scene["gt"].values()]}))
+    (tmp_path / "cameras.json").write_text(
+        json.dumps({"cameras": [c.to_json() for c in scene["gt"].values()]})
+    )
     (tmp_path / "site.json").write_text(json.dumps({"bim_to_world": BIM_TO_WORLD.tolist(), "units": "mm"}))
     return tmp_path / "correspondences.json"
 
@@ -163,8 +185,15 @@ def test_evaluate_run_writes_metrics_json(tmp_path, scene):
     run = RunFolder(tmp_path / "run")
     rec = pycolmap.Reconstruction()
     for i, c in enumerate(scene["sfm"].values(), start=1):
-        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height, camera_id=i,
-                                                        params=[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]]))
+        rec.add_camera_with_trivial_rig(
+            pycolmap.Camera(
+                model="PINHOLE",
+                width=c.width,
+                height=c.height,
+                camera_id=i,
+                params=[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]],
+            )
+        )
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(c.cam_from_world[:3, :3]), c.cam_from_world[:3, 3])
         rec.add_image_with_trivial_frame(pycolmap.Image(name=c.name, camera_id=i, image_id=i), pose)
     run.sfm_dir.mkdir(parents=True)
@@ -173,16 +202,27 @@ def test_evaluate_run_writes_metrics_json(tmp_path, scene):
     np.savez(run.root / "bim" / "mesh.npz", vertices=scene["V"], faces=scene["F"])
     init = scene["oracle"].copy()
     init[:3, 3] += 1.0
-    run.alignment_json.write_text(json.dumps({"bim_to_sfm": init.tolist(), "stages": {"init": init.tolist()},
-                                              "units": {"bim": "mm", "alpha_cm_per_bim_unit": ALPHA}}))
+    run.alignment_json.write_text(
+        json.dumps(
+            {
+                "bim_to_sfm": init.tolist(),
+                "stages": {"init": init.tolist()},
+                "units": {"bim": "mm", "alpha_cm_per_bim_unit": ALPHA},
+            }
+        )
+    )
     art = evaluate_run(run.root, path)
     doc = json.loads(run.metrics_json.read_text())
     assert set(doc["stages"]) == {"init", "manual", "oracle"} == set(art.stages)
     assert doc["stages"]["oracle"]["rmse_px"]["mean"] < 1e-3
     # Manual pairs picked with 2 cm noise: a few cm and a fraction of a pixel from the truth.
-    assert doc["stages"]["manual"]["rmse_cm"]["mean"] < 5.0 and doc["stages"]["manual"]["rmse_px"]["mean"] < 1.0
+    assert (
+        doc["stages"]["manual"]["rmse_cm"]["mean"] < 5.0 and doc["stages"]["manual"]["rmse_px"]["mean"] < 1.0
+    )
     assert doc["stages"]["init"]["rmse_px"]["mean"] > 10 * doc["stages"]["manual"]["rmse_px"]["mean"]
-    assert np.allclose(doc["stages"]["manual"]["bim_to_sfm"], scene["oracle"], atol=0.05 * np.abs(scene["oracle"]).max())
+    assert np.allclose(
+        doc["stages"]["manual"]["bim_to_sfm"], scene["oracle"], atol=0.05 * np.abs(scene["oracle"]).max()
+    )
 
 
 def test_oracle_with_noisy_sfm_cameras_sits_at_their_reprojection_floor(tmp_path, scene):
@@ -203,8 +243,14 @@ def test_oracle_with_noisy_sfm_cameras_sits_at_their_reprojection_floor(tmp_path
     res, frame = evaluate(noisy, load_correspondences(path), {}, scene["V"], scene["F"])
     expected = {}
     for n, cam in noisy.items():
-        e = [np.linalg.norm(pinhole(cam.K, cam.cam_from_world, sim3.apply(sw @ BIM_TO_WORLD, np.asarray(x.bim)))
-                            - np.asarray(x.pixel)) for x in scene["corr"] if x.image == n]
+        e = [
+            np.linalg.norm(
+                pinhole(cam.K, cam.cam_from_world, sim3.apply(sw @ BIM_TO_WORLD, np.asarray(x.bim)))
+                - np.asarray(x.pixel)
+            )
+            for x in scene["corr"]
+            if x.image == n
+        ]
         expected[n] = float(np.sqrt(np.mean(np.square(e))))
     got = res["oracle"].per_image_px
     assert np.mean(list(expected.values())) > 0.3  # the noise is visible

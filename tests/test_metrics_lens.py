@@ -18,8 +18,10 @@ BIM_TO_SFM = sim3.sim3_matrix(0.001, np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0
 # cv2.projectPoints, independent of pycolmap.
 LENSES = {
     "OPENCV": ([-0.15, 0.0, 0.0, 0.0], [-0.15, 0.0, 0.0, 0.0]),
-    "FULL_OPENCV": ([-0.15, 0.03, 1e-3, -1e-3, 0.01, 0.05, 0.01, 0.002],
-                    [-0.15, 0.03, 1e-3, -1e-3, 0.01, 0.05, 0.01, 0.002]),
+    "FULL_OPENCV": (
+        [-0.15, 0.03, 1e-3, -1e-3, 0.01, 0.05, 0.01, 0.002],
+        [-0.15, 0.03, 1e-3, -1e-3, 0.01, 0.05, 0.01, 0.002],
+    ),
     "RADIAL": ([-0.15, 0.03], [-0.15, 0.03, 0.0, 0.0]),
 }
 
@@ -45,7 +47,10 @@ def distorted_survey(model: str) -> tuple[dict[str, Camera], list[Correspondence
         uv = cv2.projectPoints(X, rvec, cam.t, K, np.asarray(coeffs, float))[0].reshape(-1, 2)
         inside = (uv[:, 0] > 2) & (uv[:, 0] < 318) & (uv[:, 1] > 2) & (uv[:, 1] < 238)
         Xb = sim3.apply(sim3.invert_sim3(BIM_TO_SFM), X[inside][:12])
-        corr += [Correspondence(image=cam.name, pixel=p.tolist(), bim=x.tolist()) for p, x in zip(uv[inside][:12], Xb)]
+        corr += [
+            Correspondence(image=cam.name, pixel=p.tolist(), bim=x.tolist())
+            for p, x in zip(uv[inside][:12], Xb)
+        ]
         cams[cam.name] = cam
     return cams, corr
 

@@ -14,8 +14,17 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 def test_synthetic_survey_init_icp_manual_oracle(tmp_path):
     bench = load_benchmark("initial")
-    args = argparse.Namespace(work=str(tmp_path), preset="quick", reuse=False, pipeline=False, variant="plain",
-                              zoo=False, real_facade=False, up_axis=None, allow_validation=False)
+    args = argparse.Namespace(
+        work=str(tmp_path),
+        preset="quick",
+        reuse=False,
+        pipeline=False,
+        variant="plain",
+        zoo=False,
+        real_facade=False,
+        up_axis=None,
+        allow_validation=False,
+    )
     row = bench.bench_seed(0, args)
     st = row["stages"]
     assert set(st) >= {"init", "icp", "manual", "oracle"}

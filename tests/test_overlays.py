@@ -33,7 +33,9 @@ def test_feature_edges_of_a_cube_and_a_sheet():
     assert e.shape == (12, 2, 3)
     assert np.allclose(np.linalg.norm(e[:, 0] - e[:, 1], axis=1), 2.0)  # no diagonals
     # Unmerged per-face vertices (as OBJ/IFC exports give) must not turn every edge into a boundary.
-    split = trimesh.Trimesh(box.vertices[box.faces].reshape(-1, 3), np.arange(36).reshape(12, 3), process=False)
+    split = trimesh.Trimesh(
+        box.vertices[box.faces].reshape(-1, 3), np.arange(36).reshape(12, 3), process=False
+    )
     assert feature_edges(split, 30.0).shape == (12, 2, 3)
     # An open square sheet: only its 4 boundary edges (the diagonal is flat).
     sheet = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]])
@@ -59,9 +61,16 @@ def test_hidden_edges_of_a_cube_are_removed():
 
 def test_occluder_hides_the_part_of_an_edge_behind_it():
     # A wall at x in [-0.5, 0.5] stands between the camera and the middle of a long edge.
-    wall = trimesh.creation.box([1.0, 0.1, 3.0], transform=trimesh.transformations.translation_matrix([0, 2, 0]))
-    cam = Camera("w.png", np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]]),
-                 look_at([0, 6, 0], [0, 0, 0], up=(0, 0, 1)), 320, 240)
+    wall = trimesh.creation.box(
+        [1.0, 0.1, 3.0], transform=trimesh.transformations.translation_matrix([0, 2, 0])
+    )
+    cam = Camera(
+        "w.png",
+        np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]]),
+        look_at([0, 6, 0], [0, 0, 0], up=(0, 0, 1)),
+        320,
+        240,
+    )
     zbuf = DepthBuffer.of(wall).zdepth(cam)
     edge = np.array([[[-3.0, 0.0, 0.0], [3.0, 0.0, 0.0]]])
     d = visible_edges(edge, cam, zbuf)
@@ -79,7 +88,9 @@ def test_projection_lands_on_the_rendered_silhouette():
     depth = DepthBuffer.of(box)
     zbuf = depth.zdepth(cam)
     d = visible_edges(feature_edges(box, 30.0), cam, zbuf)
-    img = draw_polylines(np.zeros((240, 320, 3), np.uint8), d.polylines, cam, color=(255, 255, 255), thickness=1)
+    img = draw_polylines(
+        np.zeros((240, 320, 3), np.uint8), d.polylines, cam, color=(255, 255, 255), thickness=1
+    )
     drawn = img.max(axis=2) > 60
     sil = boundary(np.isfinite(zbuf))
     assert recall_within(sil, drawn, 1.5) > 0.97
@@ -87,14 +98,26 @@ def test_projection_lands_on_the_rendered_silhouette():
     K2 = cam.K.copy()
     K2[0, 2] += 3
     shifted = Camera("c.png", K2, cam.cam_from_world, 320, 240)
-    img2 = draw_polylines(np.zeros_like(img), visible_edges(feature_edges(box, 30.0), shifted, zbuf).polylines,
-                          shifted, color=(255, 255, 255), thickness=1)
+    img2 = draw_polylines(
+        np.zeros_like(img),
+        visible_edges(feature_edges(box, 30.0), shifted, zbuf).polylines,
+        shifted,
+        color=(255, 255, 255),
+        thickness=1,
+    )
     assert recall_within(sil, img2.max(axis=2) > 60, 1.5) < 0.6
 
 
 def test_distortion_matches_opencv():
-    cam = Camera("d.png", np.array([[500.0, 0, 320], [0, 480.0, 240], [0, 0, 1]]), np.eye(4), 640, 480, "OPENCV",
-                 [500.0, 480.0, 320.0, 240.0, -0.12, 0.03, 0.001, -0.002])
+    cam = Camera(
+        "d.png",
+        np.array([[500.0, 0, 320], [0, 480.0, 240], [0, 0, 1]]),
+        np.eye(4),
+        640,
+        480,
+        "OPENCV",
+        [500.0, 480.0, 320.0, 240.0, -0.12, 0.03, 0.001, -0.002],
+    )
     rng = np.random.default_rng(0)
     X = np.c_[rng.uniform(-1, 1, (50, 2)), rng.uniform(2, 4, 50)]
     uv, _ = cam.project(X)
@@ -158,7 +181,9 @@ def test_stage_transforms_adds_baselines_from_metrics(tmp_path, box_run):
     d.mkdir()
     (d / "alignment.json").write_text(run.alignment_json.read_text())
     manual = np.diag([2.0, 2.0, 2.0, 1.0])
-    (d / "metrics.json").write_text(json.dumps({"stages": {"manual": {"bim_to_sfm": manual.tolist()}, "fine": {}}}))
+    (d / "metrics.json").write_text(
+        json.dumps({"stages": {"manual": {"bim_to_sfm": manual.tolist()}, "fine": {}}})
+    )
     st = stage_transforms(d)
     assert list(st) == ["init", "coarse", "fine", "manual"]
     assert np.allclose(st["manual"], manual)

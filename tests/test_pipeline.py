@@ -62,13 +62,22 @@ def test_the_benchmark_runs_stages_through_the_table_by_their_names() -> None:
     tree = ast.parse((ROOT / "benchmarks" / "accuracy.py").read_text())
     named: set[str] = set()
     for node in ast.walk(tree):
-        called = getattr(node.func, "id", None) or getattr(node.func, "attr", None) if isinstance(node, ast.Call) else None
+        called = (
+            getattr(node.func, "id", None) or getattr(node.func, "attr", None)
+            if isinstance(node, ast.Call)
+            else None
+        )
         if called in ("staged", "step", "run_stage"):
             first = node.args[0] if node.args else None
             if isinstance(first, ast.Constant) and isinstance(first.value, str):
                 named.add(first.value)
-        if (isinstance(node, ast.Call) and getattr(node.func, "id", None) == "timer" and len(node.args) > 2
-                and getattr(node.args[1], "id", None) == "run_stage" and isinstance(node.args[2], ast.Constant)):
+        if (
+            isinstance(node, ast.Call)
+            and getattr(node.func, "id", None) == "timer"
+            and len(node.args) > 2
+            and getattr(node.args[1], "id", None) == "run_stage"
+            and isinstance(node.args[2], ast.Constant)
+        ):
             named.add(node.args[2].value)
     assert named and named <= set(P.STAGE_NAMES), named - set(P.STAGE_NAMES)
     assert {"survey", "sfm", "initial-alignment", "coarse-alignment", "fine-alignment", "metrics"} <= named
@@ -104,14 +113,20 @@ def test_icp_section_reaches_the_coarse_and_fine_tasks_and_run_stage(monkeypatch
             s = P.stage(name)
             T.TASKS[name].fn(**P.bind(s, slots, cfg, ctx), **{k: ctx[k] for k in s.task_only})
             target, kw = calls[-1]
-            assert target == s.target and kw["icp_cfg"] == cfg.icp and kw["cfg"] == getattr(cfg, name.split("-")[0])
+            assert (
+                target == s.target
+                and kw["icp_cfg"] == cfg.icp
+                and kw["cfg"] == getattr(cfg, name.split("-")[0])
+            )
             seen.append(kw["icp_cfg"].max_iterations)
     assert seen == [7, 7, 31, 31]
 
     got = {}
     monkeypatch.setattr(refine, "run_coarse", lambda **kw: got.update(kw) or "coarse art")
     cfg = resolve_config("quick", None, {"icp": {"max_iterations": 13}})
-    assert P.run_stage("coarse-alignment", slots, cfg, RunFolder("/nonexistent"), device="cpu") == "coarse art"
+    assert (
+        P.run_stage("coarse-alignment", slots, cfg, RunFolder("/nonexistent"), device="cpu") == "coarse art"
+    )
     assert got["icp_cfg"].max_iterations == 13 and got["device"] == "cpu" and "backend" not in got
 
 
@@ -127,15 +142,27 @@ def test_not_run_reasons_say_why() -> None:
     cfg = resolve_config("quick", None, {"icp": {"enabled": False}})
     slots = {k: object() for k in ("bim", "building", "alignment")}
     assert P.not_run_reason(P.stage("icp"), slots, cfg, {}) == "cfg.icp.enabled is false"
-    assert P.not_run_reason(P.stage("metrics"), slots, cfg, {"correspondences": None}) == \
-        "correspondences is not set"
+    assert (
+        P.not_run_reason(P.stage("metrics"), slots, cfg, {"correspondences": None})
+        == "correspondences is not set"
+    )
     assert P.not_run_reason(P.stage("metrics"), slots, cfg, {"correspondences": Path("c.json")}) is None
     assert "no building" in P.not_run_reason(P.stage("progress"), {"bim": 1, "alignment": 1}, cfg, {})
     # report's metrics and progress are optional inputs: passed as None, not required
     assert P.not_run_reason(P.stage("report"), {"alignment": 1}, cfg, {}) is None
-    assert P.bind(P.stage("report"), {"alignment": 1}, cfg, {"run": "r"}) == \
-        {"run": "r", "alignment": 1, "metrics": None, "progress": None}
-    assert P.stages_from("fine-alignment") == ("fine-alignment", "aligned-bim", "progress", "metrics", "report")
+    assert P.bind(P.stage("report"), {"alignment": 1}, cfg, {"run": "r"}) == {
+        "run": "r",
+        "alignment": 1,
+        "metrics": None,
+        "progress": None,
+    }
+    assert P.stages_from("fine-alignment") == (
+        "fine-alignment",
+        "aligned-bim",
+        "progress",
+        "metrics",
+        "report",
+    )
     assert [s.name for s in P.STAGES if s.optional] == ["progress", "metrics"]
 
 
@@ -154,8 +181,11 @@ def test_plain_display_prints_one_line_per_stage_and_quarter_steps() -> None:
     lines = out.getvalue().splitlines()
     assert lines[0] == "[ 1/3] survey: cached in 0.2 s"
     assert "icp: not run (cfg.icp.enabled is false)" in lines[1]
-    assert [ln.strip() for ln in lines[2:5]] == ["sfm: step 25/100, loss 0.5", "sfm: step 50/100, loss 0.5",
-                                                "sfm: step 75/100, loss 0.5"]
+    assert [ln.strip() for ln in lines[2:5]] == [
+        "sfm: step 25/100, loss 0.5",
+        "sfm: step 50/100, loss 0.5",
+        "sfm: step 75/100, loss 0.5",
+    ]
     assert lines[5] == "[ 2/2] sfm: ok in 2 min 05 s" and len(lines) == 6
 
     class Tty(io.StringIO):

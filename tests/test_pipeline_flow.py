@@ -17,7 +17,13 @@ def test_rerun_from_recomputes_a_cached_stage_and_end_with_names_the_rest(tmp_pa
     photos, bim, out = _photos(tmp_path / "photos"), _bim(tmp_path / "bim.obj"), tmp_path / "run"
     counter = _Counting(images_mod.scan_survey)
     monkeypatch.setattr(images_mod, "scan_survey", counter)
-    kw = {"images": str(photos), "bim": [str(bim)], "out": str(out), "preset": "quick", "stop_after": "survey"}
+    kw = {
+        "images": str(photos),
+        "bim": [str(bim)],
+        "out": str(out),
+        "preset": "quick",
+        "stop_after": "survey",
+    }
 
     assert survey_flow(**kw)["stages"]["survey"]["status"] == "ok"
     assert survey_flow(**kw)["stages"]["survey"]["status"] == "cached" and counter.calls == 1
@@ -36,6 +42,10 @@ def test_unknown_stage_names_are_refused_before_any_work(tmp_path) -> None:
     from flows.survey import survey_flow
 
     with pytest.raises(InputError, match="rerun_from='init' is not a stage; choose one of survey, sfm"):
-        survey_flow(images=str(_photos(tmp_path / "p", n=3, corrupt=False)), bim=[str(_bim(tmp_path / "b.obj"))],
-                    out=str(tmp_path / "run"), rerun_from="init")
+        survey_flow(
+            images=str(_photos(tmp_path / "p", n=3, corrupt=False)),
+            bim=[str(_bim(tmp_path / "b.obj"))],
+            out=str(tmp_path / "run"),
+            rerun_from="init",
+        )
     assert not (tmp_path / "run" / "run.json").exists()

@@ -21,7 +21,8 @@ def _row(md: str, path: str, section: str) -> list[str]:
 
 def test_the_page_in_docs_is_the_generated_one():
     assert preset_table.DOC_PATH.read_text() == preset_table.presets_markdown(), (
-        "docs/PRESETS.md is out of date: run python3 -m bim_align.preset_table --write")
+        "docs/PRESETS.md is out of date: run python3 -m bim_align.preset_table --write"
+    )
     assert preset_table.main(["--check"]) == 0
 
 
@@ -70,7 +71,9 @@ def test_the_terms_beyond_the_paper_are_on_in_our_presets():
 
 def test_the_readme_comparison_block_is_generated(tmp_path, monkeypatch):
     text = preset_table.README_PATH.read_text()
-    assert preset_table.readme_text(text) == text, "README comparison out of date: python3 -m bim_align.preset_table --write"
+    assert preset_table.readme_text(text) == text, (
+        "README comparison out of date: python3 -m bim_align.preset_table --write"
+    )
     stale = tmp_path / "README.md"
     stale.write_text(text.replace("`coarse.icp_polish`", "`coarse.icp_polishing`", 1))
     monkeypatch.setattr(preset_table, "README_PATH", stale)

@@ -40,7 +40,10 @@ def test_calibrate_view_accepts_a_good_prediction_and_drops_bad_ones():
     # a prediction map that is affine in the true inverse depth of a slanted plane z = 4 + 16 u / 80
     u, _ = np.meshgrid(np.arange(80) + 0.5, np.arange(60) + 0.5)
     zmap = 4 + 16 * u / 80
-    X = np.stack([(uv[:, 0] - 40) / 100, (uv[:, 1] - 30) / 100, np.ones(len(uv))], 1) * (4 + 16 * uv[:, 0] / 80)[:, None]
+    X = (
+        np.stack([(uv[:, 0] - 40) / 100, (uv[:, 1] - 30) / 100, np.ones(len(uv))], 1)
+        * (4 + 16 * uv[:, 0] / 80)[:, None]
+    )
     pred = (1 / zmap - 0.01) / 2.5
     c = calibrate_view(pred, cam, X)
     assert c.ok and abs(c.scale - 2.5) < 0.01 * 2.5 and abs(c.shift - 0.01) < 0.01 * 0.01

@@ -42,8 +42,9 @@ class Scene:
     """4x4 similarity of the BIM file (mm, own frame) into the world (= SfM) frame."""
 
 
-def make_scene(root: Path, n_views: int = 6, width: int = 160, height: int = 120, seed: int = 0,
-               tree: bool = True) -> Scene:
+def make_scene(
+    root: Path, n_views: int = 6, width: int = 160, height: int = 120, seed: int = 0, tree: bool = True
+) -> Scene:
     import open3d as o3d
     import trimesh
 
@@ -56,8 +57,10 @@ def make_scene(root: Path, n_views: int = 6, width: int = 160, height: int = 120
     scene = o3d.t.geometry.RaycastingScene()
     geom_label = {}
     for lab, m in parts.items():
-        gid = scene.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
-                                  o3d.core.Tensor(np.asarray(m.faces, np.uint32)))
+        gid = scene.add_triangles(
+            o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+            o3d.core.Tensor(np.asarray(m.faces, np.uint32)),
+        )
         geom_label[gid] = lab
     K = np.array([[140.0, 0, width / 2], [0, 140.0, height / 2], [0, 0, 1]])
     cams: dict[str, Camera] = {}
@@ -65,8 +68,15 @@ def make_scene(root: Path, n_views: int = 6, width: int = 160, height: int = 120
     for i, a in enumerate(angles):
         c = np.array([18 * np.cos(a), 18 * np.sin(a), 7.0])
         name = f"{i:04d}.png"
-        cams[name] = Camera(name, K.copy(), look_at(c, np.array([0, 0, 2.5])), width, height, "PINHOLE",
-                            [140.0, 140.0, width / 2, height / 2])
+        cams[name] = Camera(
+            name,
+            K.copy(),
+            look_at(c, np.array([0, 0, 2.5])),
+            width,
+            height,
+            "PINHOLE",
+            [140.0, 140.0, width / 2, height / 2],
+        )
     (root / "images").mkdir(parents=True, exist_ok=True)
     labels, depth = {}, {}
     colors = {SKY: (150, 190, 235), BUILDING: (170, 160, 150), GROUND: (120, 95, 60), TREE: (40, 120, 40)}
@@ -98,10 +108,12 @@ def make_scene(root: Path, n_views: int = 6, width: int = 160, height: int = 120
     bim.apply_transform(world_to_bim)
     (root / "bim").mkdir(exist_ok=True)
     bim.export(root / "bim" / "bim.ply")
+
     # clouds: even surface samples (building without its hidden bottom face)
     def sample(m, n):
         pts, _ = trimesh.sample.sample_surface(m, n, seed=seed)
         return pts[pts[:, 2] > 1e-3] if m is building else pts
+
     b_pts = sample(building, 6000)
     others = [sample(m, 8000 if lab == GROUND else 2000) for lab, m in parts.items() if lab != BUILDING]
     dense_pts = np.concatenate([b_pts, *others])
@@ -113,7 +125,9 @@ def make_scene(root: Path, n_views: int = 6, width: int = 160, height: int = 120
         zz = z.copy()
         zz[rng.random(zz.shape) < 0.05] = 0  # holes, as a real dense stage leaves
         np.save(root / "dense" / "depth" / f"{Path(name).stem}.npy", zz)
-    write_colmap_text(root / "sfm", cams, dense_pts[rng.choice(len(dense_pts), 1500, replace=False)], depth, 0.02)
+    write_colmap_text(
+        root / "sfm", cams, dense_pts[rng.choice(len(dense_pts), 1500, replace=False)], depth, 0.02
+    )
     return Scene(root, cams, labels, depth, building, bim_to_world)
 
 
@@ -128,11 +142,17 @@ def onnx_conv_segmenter(path: Path, weights: np.ndarray, bias: np.ndarray, hw=(3
     C = weights.shape[0]
     W = numpy_helper.from_array(weights.reshape(C, 3, 1, 1).astype(np.float32), "W")
     B = numpy_helper.from_array(bias.astype(np.float32), "B")
-    nodes = [helper.make_node("Conv", ["pixel_values", "W", "B"], ["full"]),
-             helper.make_node("AveragePool", ["full"], ["logits"], kernel_shape=[2, 2], strides=[2, 2])]
-    g = helper.make_graph(nodes, "seg", [helper.make_tensor_value_info("pixel_values", TensorProto.FLOAT, [1, 3, *hw])],
-                          [helper.make_tensor_value_info("logits", TensorProto.FLOAT, [1, C, hw[0] // 2, hw[1] // 2])],
-                          [W, B])
+    nodes = [
+        helper.make_node("Conv", ["pixel_values", "W", "B"], ["full"]),
+        helper.make_node("AveragePool", ["full"], ["logits"], kernel_shape=[2, 2], strides=[2, 2]),
+    ]
+    g = helper.make_graph(
+        nodes,
+        "seg",
+        [helper.make_tensor_value_info("pixel_values", TensorProto.FLOAT, [1, 3, *hw])],
+        [helper.make_tensor_value_info("logits", TensorProto.FLOAT, [1, C, hw[0] // 2, hw[1] // 2])],
+        [W, B],
+    )
     onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(path))
     return path
 
@@ -144,9 +164,13 @@ def onnx_depth(path: Path, w: np.ndarray, b: float) -> Path:
 
     W = numpy_helper.from_array(np.asarray(w, np.float32).reshape(1, 3, 1, 1), "W")
     B = numpy_helper.from_array(np.asarray([b], np.float32), "B")
-    g = helper.make_graph([helper.make_node("Conv", ["image", "W", "B"], ["depth"])], "depth",
-                          [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, "h", "w"])],
-                          [helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1, 1, "h", "w"])], [W, B])
+    g = helper.make_graph(
+        [helper.make_node("Conv", ["image", "W", "B"], ["depth"])],
+        "depth",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, "h", "w"])],
+        [helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1, 1, "h", "w"])],
+        [W, B],
+    )
     onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(path))
     return path
 
@@ -157,9 +181,12 @@ def onnx_prompt_pair(enc_path: Path, dec_path: Path, colors: np.ndarray, hw=(32,
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
-    ge = helper.make_graph([helper.make_node("Identity", ["image"], ["image_embeddings"])], "enc",
-                           [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, *hw])],
-                           [helper.make_tensor_value_info("image_embeddings", TensorProto.FLOAT, [1, 3, *hw])])
+    ge = helper.make_graph(
+        [helper.make_node("Identity", ["image"], ["image_embeddings"])],
+        "enc",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, *hw])],
+        [helper.make_tensor_value_info("image_embeddings", TensorProto.FLOAT, [1, 3, *hw])],
+    )
     onnx.save(helper.make_model(ge, opset_imports=[helper.make_opsetid("", 17)]), str(enc_path))
     P = len(colors)
     cols = numpy_helper.from_array(np.asarray(colors, np.float32).reshape(P, 3, 1, 1), "colors")
@@ -167,21 +194,30 @@ def onnx_prompt_pair(enc_path: Path, dec_path: Path, colors: np.ndarray, hw=(32,
     axes1 = numpy_helper.from_array(np.asarray([1], np.int64), "axes1")
     axes0 = numpy_helper.from_array(np.asarray([0], np.int64), "axes0")
     nodes = [
-        helper.make_node("Gather", ["colors", "prompt_ids"], ["c"], axis=0),          # [P,3,1,1]
-        helper.make_node("Sub", ["image_embeddings", "c"], ["diff"]),                 # [P,3,h,w]
+        helper.make_node("Gather", ["colors", "prompt_ids"], ["c"], axis=0),  # [P,3,1,1]
+        helper.make_node("Sub", ["image_embeddings", "c"], ["diff"]),  # [P,3,h,w]
         helper.make_node("Mul", ["diff", "diff"], ["sq"]),
-        helper.make_node("ReduceSum", ["sq", "axes1"], ["d2"], keepdims=1),           # [P,1,h,w]
-        helper.make_node("Sub", ["one", "d2"], ["masks"]),                            # > 0 near the colour
+        helper.make_node("ReduceSum", ["sq", "axes1"], ["d2"], keepdims=1),  # [P,1,h,w]
+        helper.make_node("Sub", ["one", "d2"], ["masks"]),  # > 0 near the colour
         helper.make_node("Shape", ["prompt_ids"], ["np"]),
-        helper.make_node("ConstantOfShape", ["np"], ["s0"],
-                         value=helper.make_tensor("v", TensorProto.FLOAT, [1], [0.9])),
-        helper.make_node("Unsqueeze", ["s0", "axes1"], ["scores"]),                   # [P,1]
+        helper.make_node(
+            "ConstantOfShape", ["np"], ["s0"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [0.9])
+        ),
+        helper.make_node("Unsqueeze", ["s0", "axes1"], ["scores"]),  # [P,1]
     ]
     del axes0
-    gd = helper.make_graph(nodes, "dec", [
-        helper.make_tensor_value_info("image_embeddings", TensorProto.FLOAT, [1, 3, *hw]),
-        helper.make_tensor_value_info("prompt_ids", TensorProto.INT64, ["P"])],
-        [helper.make_tensor_value_info("masks", TensorProto.FLOAT, ["P", 1, *hw]),
-         helper.make_tensor_value_info("scores", TensorProto.FLOAT, ["P", 1])], [cols, one, axes1])
+    gd = helper.make_graph(
+        nodes,
+        "dec",
+        [
+            helper.make_tensor_value_info("image_embeddings", TensorProto.FLOAT, [1, 3, *hw]),
+            helper.make_tensor_value_info("prompt_ids", TensorProto.INT64, ["P"]),
+        ],
+        [
+            helper.make_tensor_value_info("masks", TensorProto.FLOAT, ["P", 1, *hw]),
+            helper.make_tensor_value_info("scores", TensorProto.FLOAT, ["P", 1]),
+        ],
+        [cols, one, axes1],
+    )
     onnx.save(helper.make_model(gd, opset_imports=[helper.make_opsetid("", 17)]), str(dec_path))
     return enc_path, dec_path

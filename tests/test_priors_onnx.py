@@ -21,7 +21,12 @@ from bim_align.priors.stage import validate_models
 MEAN = np.array([0.485, 0.456, 0.406])
 STD = np.array([0.229, 0.224, 0.225])
 # class colours of the test scene (RGB) and the names a model would give them
-COLORS = {"sky": (150, 190, 235), "building": (170, 160, 150), "earth, ground": (120, 95, 60), "tree": (40, 120, 40)}
+COLORS = {
+    "sky": (150, 190, 235),
+    "building": (170, 160, 150),
+    "earth, ground": (120, 95, 60),
+    "tree": (40, 120, 40),
+}
 
 
 def _norm(rgb) -> np.ndarray:
@@ -40,7 +45,7 @@ def _rgb(scene, name):
 def _nearest_colour_conv(tmp: Path, hw):
     # logit_c = mu_c . x - |mu_c|^2 / 2: the nearest class colour wins (a linear classifier)
     mu = np.stack([_norm(c) for c in COLORS.values()])
-    return onnx_conv_segmenter(tmp / "seg.onnx", mu, -0.5 * (mu ** 2).sum(1), hw=hw)
+    return onnx_conv_segmenter(tmp / "seg.onnx", mu, -0.5 * (mu**2).sum(1), hw=hw)
 
 
 def test_semantic_segmenter_runs_the_model_and_takes_the_background_complement(scene, tmp_path):
@@ -59,7 +64,9 @@ def test_semantic_segmenter_runs_the_model_and_takes_the_background_complement(s
 
 def test_semantic_segmenter_resizes_to_a_static_model_size(scene, tmp_path):
     model = _nearest_colour_conv(tmp_path, (64, 64))  # input size differs from the 160x120 photos
-    seg = OnnxSemanticSegmenter(model, {0: "sky", 1: "building", 2: "ground", 3: "tree"}, ["sky", "dirt", "tree"])
+    seg = OnnxSemanticSegmenter(
+        model, {0: "sky", 1: "building", 2: "ground", 3: "tree"}, ["sky", "dirt", "tree"]
+    )
     name = next(iter(scene.cameras))
     assert seg.hw == (64, 64)
     assert iou(seg.segment(_rgb(scene, name), name), scene.labels[name] == BUILDING) > 0.8
@@ -67,8 +74,12 @@ def test_semantic_segmenter_resizes_to_a_static_model_size(scene, tmp_path):
 
 def test_prompt_segmenter_encoder_decoder(scene, tmp_path):
     vocab = list(COLORS)
-    enc, dec = onnx_prompt_pair(tmp_path / "enc.onnx", tmp_path / "dec.onnx", np.stack([_norm(c) for c in COLORS.values()]),
-                                hw=(120, 160))
+    enc, dec = onnx_prompt_pair(
+        tmp_path / "enc.onnx",
+        tmp_path / "dec.onnx",
+        np.stack([_norm(c) for c in COLORS.values()]),
+        hw=(120, 160),
+    )
     (tmp_path / "vocab.json").write_text(json.dumps(vocab))
     inst = OnnxPromptSegmenter(enc, dec, tmp_path / "vocab.json")
     name = next(iter(scene.cameras))
@@ -100,8 +111,11 @@ def _write(p: Path, text: str) -> Path:
 def test_validate_models_names_the_bad_file(tmp_path):
     ok_seg = _nearest_colour_conv(tmp_path, (32, 32))
     classes = _write(tmp_path / "c.json", json.dumps(list(COLORS)))
-    good = PriorsConfig(segmentation_model=str(ok_seg), segmentation_classes=str(classes),
-                        depth_model=str(onnx_depth(tmp_path / "d.onnx", [1, 0, 0], 0)))
+    good = PriorsConfig(
+        segmentation_model=str(ok_seg),
+        segmentation_classes=str(classes),
+        depth_model=str(onnx_depth(tmp_path / "d.onnx", [1, 0, 0], 0)),
+    )
     checked = validate_models(good)
     assert set(checked) == {"segmentation_model", "segmentation_classes", "depth_model"}
     assert validate_models(PriorsConfig()) == {}  # no files: the no-weights defaults
@@ -116,9 +130,12 @@ def test_validate_models_names_the_bad_file(tmp_path):
     import onnx
     from onnx import TensorProto, helper
 
-    g = helper.make_graph([helper.make_node("Flatten", ["x"], ["y"])], "f",
-                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 8, 8])],
-                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 192])])
+    g = helper.make_graph(
+        [helper.make_node("Flatten", ["x"], ["y"])],
+        "f",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 8, 8])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 192])],
+    )
     flat = tmp_path / "flat.onnx"
     onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(flat))
     with pytest.raises(InputError, match="flat.onnx.*rank 2"):
@@ -127,7 +144,9 @@ def test_validate_models_names_the_bad_file(tmp_path):
         validate_models(PriorsConfig(segmentation_model=str(flat), segmentation_classes=str(classes)))
     # class map that matches no background class, and one naming more classes than the model has
     with pytest.raises(InputError, match="background"):
-        validate_models(good.model_copy(update={"segmentation_classes": str(_write(tmp_path / "x.json", '["a","b"]'))}))
+        validate_models(
+            good.model_copy(update={"segmentation_classes": str(_write(tmp_path / "x.json", '["a","b"]'))})
+        )
     many = _write(tmp_path / "many.json", json.dumps({str(i): "sky" for i in range(10)}))
     with pytest.raises(InputError, match="outputs 4 classes"):
         validate_models(good.model_copy(update={"segmentation_classes": str(many)}))
@@ -136,7 +155,16 @@ def test_validate_models_names_the_bad_file(tmp_path):
 
 
 def test_background_synonyms_match_ade20k_style_names():
-    ade = {2: "sky", 4: "tree", 6: "road;route", 13: "earth;ground", 17: "plant;flora;plant;life", 20: "car;auto",
-           32: "fence;fencing", 1: "building;edifice", 0: "wall"}
+    ade = {
+        2: "sky",
+        4: "tree",
+        6: "road;route",
+        13: "earth;ground",
+        17: "plant;flora;plant;life",
+        20: "car;auto",
+        32: "fence;fencing",
+        1: "building;edifice",
+        0: "wall",
+    }
     ids = background_ids(ade, ["dirt", "bush", "tree", "car", "sky", "road", "fence"])
     assert sorted(ids) == [2, 4, 6, 13, 17, 20, 32]

@@ -42,8 +42,16 @@ def _inputs(root):
 
 
 def _mean_iou(root, kind, scene):
-    return float(np.mean([iou(read_mask(root / "priors" / "masks" / kind / f"{n[:-4]}.png"),
-                              scene.labels[n] == BUILDING) for n in scene.cameras]))
+    return float(
+        np.mean(
+            [
+                iou(
+                    read_mask(root / "priors" / "masks" / kind / f"{n[:-4]}.png"), scene.labels[n] == BUILDING
+                )
+                for n in scene.cameras
+            ]
+        )
+    )
 
 
 def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
@@ -93,8 +101,16 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     assert all(v["m0_trusted"] and 0.5 < v["m0_m1_iou"] <= 1 for v in summ["views"].values())
     assert summ["median_m0_m1_iou"] == ref.summary["median_m0_m1_iou"] > 0.5
     # photo-consistency in M0's holes (the projected cloud's default); still better than M1.
-    ref = run_refined_masks(survey, recon, bim, align, pri, cfg.model_copy(update={"m3_source": "photo_consistency"}),
-                            run, stage="coarse")
+    ref = run_refined_masks(
+        survey,
+        recon,
+        bim,
+        align,
+        pri,
+        cfg.model_copy(update={"m3_source": "photo_consistency"}),
+        run,
+        stage="coarse",
+    )
     assert ref.summary["m3_source"] == "photo_consistency" and ref.summary["masks_computed"] == 4
     m3_pc = _mean_iou(scene.root, "M3", scene)
     print(f"IoU M3 (photo-consistency in M0's holes) {m3_pc:.3f}")
@@ -135,7 +151,9 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     (scene.root / "priors" / "masks" / "M0" / f"{name[:-4]}.png").unlink()
     third = run_m0_and_depth(survey, recon, dense, building, cfg, run)
     assert third.summary["computed"] == {"M0": 1, "depth": 0}
-    assert run_refined_masks(survey, recon, bim, align, third, paper, run).summary["masks_computed"] == 0  # same M0 bytes
+    assert (
+        run_refined_masks(survey, recon, bim, align, third, paper, run).summary["masks_computed"] == 0
+    )  # same M0 bytes
 
 
 def test_stub_segmenter_and_onnx_depth_with_dropped_views(scene, tmp_path):
@@ -145,7 +163,9 @@ def test_stub_segmenter_and_onnx_depth_with_dropped_views(scene, tmp_path):
     (root / "labels").mkdir()
     for n, lab in scene.labels.items():
         cv2.imwrite(str(root / "labels" / n), lab)
-    (root / "site.json").write_text(json.dumps({"label_names": {"0": "sky", "1": "building", "2": "ground", "3": "tree"}}))
+    (root / "site.json").write_text(
+        json.dumps({"label_names": {"0": "sky", "1": "building", "2": "ground", "3": "tree"}})
+    )
     # photos whose red channel encodes the true inverse depth, and a depth "network" reading it
     zmax_inv = max(1 / d[d > 0].min() for d in scene.depth.values())
     names = list(scene.cameras)
@@ -160,11 +180,14 @@ def test_stub_segmenter_and_onnx_depth_with_dropped_views(scene, tmp_path):
     model = onnx_depth(tmp_path / "d.onnx", [1.0, 0.0, 0.0], 0.0)
     run, survey, recon, dense, building, _ = _inputs(root)
     cfg = PriorsConfig(depth_model=str(model), depth_input_size=[120, 160])
-    pri = run_m0_and_depth(survey, recon, dense, building, cfg.model_copy(update={"segmenter": "synthetic_labels"}),
-                           run)
+    pri = run_m0_and_depth(
+        survey, recon, dense, building, cfg.model_copy(update={"segmenter": "synthetic_labels"}), run
+    )
     assert pri.segmenter == "synthetic_labels" and pri.depth_source == "onnx_depth:d.onnx"
     assert _mean_iou(root, "M0", scene) == 1.0
-    assert list(pri.dropped_depth_views) == [names[-1]] and "non-positive" in pri.dropped_depth_views[names[-1]]
+    assert (
+        list(pri.dropped_depth_views) == [names[-1]] and "non-positive" in pri.dropped_depth_views[names[-1]]
+    )
     assert not (root / "priors" / "depth" / f"{names[-1][:-4]}.npy").exists()
     for n in names[:-1]:
         cal = np.load(root / "priors" / "depth" / f"{n[:-4]}.npy")
@@ -180,25 +203,40 @@ def test_configured_onnx_models_drive_both_stages(scene, tmp_path):
 
     root = tmp_path / "run"
     shutil.copytree(scene.root, root, ignore=shutil.ignore_patterns("priors", "run.json"))
-    enc, dec = onnx_prompt_pair(tmp_path / "enc.onnx", tmp_path / "dec.onnx",
-                                np.stack([_norm(c) for c in COLORS.values()]), hw=(120, 160))
+    enc, dec = onnx_prompt_pair(
+        tmp_path / "enc.onnx",
+        tmp_path / "dec.onnx",
+        np.stack([_norm(c) for c in COLORS.values()]),
+        hw=(120, 160),
+    )
     (tmp_path / "vocab.json").write_text(json.dumps(list(COLORS)))
     (tmp_path / "classes.json").write_text(json.dumps(list(COLORS)))
-    files = {"instance_encoder": str(enc), "instance_decoder": str(dec), "instance_vocabulary": str(tmp_path / "vocab.json")}
+    files = {
+        "instance_encoder": str(enc),
+        "instance_decoder": str(dec),
+        "instance_vocabulary": str(tmp_path / "vocab.json"),
+    }
     run, survey, recon, dense, building, bim = _inputs(root)
     # prompt model only: M0 from the background prompts, M2 from the prompt instances
     cfg = PriorsConfig(**files)
     pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
     assert pri.segmenter == "prompt_background:onnx_prompt:enc.onnx+dec.onnx"
     assert _mean_iou(root, "M0", scene) > 0.9
-    align = AlignmentArtifact(run_dir=str(root), bim_to_sfm=scene.bim_to_world.tolist(),
-                              stages={"coarse": scene.bim_to_world.tolist()})
+    align = AlignmentArtifact(
+        run_dir=str(root),
+        bim_to_sfm=scene.bim_to_world.tolist(),
+        stages={"coarse": scene.bim_to_world.tolist()},
+    )
     ref = run_refined_masks(survey, recon, bim, align, pri, cfg, run)
     assert ref.summary["instance_segmenter"].startswith("onnx_prompt") and ref.summary["instances_kept"] >= 0
     assert _mean_iou(root, "M3", scene) >= _mean_iou(root, "M1", scene)
     # a semantic model configured as well takes over M0; the cache notices the new segmenter
-    seg_cfg = cfg.model_copy(update={"segmentation_model": str(_nearest_colour_conv(tmp_path, (120, 160))),
-                                     "segmentation_classes": str(tmp_path / "classes.json")})
+    seg_cfg = cfg.model_copy(
+        update={
+            "segmentation_model": str(_nearest_colour_conv(tmp_path, (120, 160))),
+            "segmentation_classes": str(tmp_path / "classes.json"),
+        }
+    )
     pri2 = run_m0_and_depth(survey, recon, dense, building, seg_cfg, run)
     assert pri2.segmenter == "onnx_semantic:seg.onnx" and pri2.summary["computed"]["M0"] == len(scene.cameras)
     assert _mean_iou(root, "M0", scene) > 0.9
@@ -229,5 +267,7 @@ def test_priors_work_and_store_their_masks_and_depth_at_the_working_size(scene, 
     mesh = trimesh.load(root / "bim" / "bim.ply", process=False)
     full_m1 = MeshMaskRenderer(transform_points(T, mesh.vertices), mesh.faces)
     for n in scene.cameras:
-        ref = cv2.resize(full_m1.mask(scene.cameras[n]).astype(np.uint8), (80, 60), interpolation=cv2.INTER_AREA)
+        ref = cv2.resize(
+            full_m1.mask(scene.cameras[n]).astype(np.uint8), (80, 60), interpolation=cv2.INTER_AREA
+        )
         assert iou(read_mask(root / "priors" / "masks" / "M1" / f"{n[:-4]}.png"), ref > 0) > 0.97, n

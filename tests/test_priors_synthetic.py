@@ -17,8 +17,14 @@ from bim_align.priors.synthetic_inputs import run_folder_from_survey
 
 def _mean_iou(root: Path, kind: str, sv) -> float:
     b = sv.label_id("building")
-    return float(np.mean([iou(read_mask(root / "priors" / "masks" / kind / f"{Path(n).stem}.png"), sv.labels(n) == b)
-                          for n in sv.image_names]))
+    return float(
+        np.mean(
+            [
+                iou(read_mask(root / "priors" / "masks" / kind / f"{Path(n).stem}.png"), sv.labels(n) == b)
+                for n in sv.image_names
+            ]
+        )
+    )
 
 
 def _ious(survey_dir: Path, run_dir: Path, stub: bool, seed: int, **kw) -> dict[str, float]:
@@ -44,14 +50,23 @@ def tiny_survey(tmp_path_factory) -> Path:
     from bim_align.synthetic.generate import generate_survey
 
     d = tmp_path_factory.mktemp("tiny_survey")
-    generate_survey(d, seed=1, cfg=SynthConfig(n_images=6, width=160, height=120, supersample=1, atlas_size=512))
+    generate_survey(
+        d, seed=1, cfg=SynthConfig(n_images=6, width=160, height=120, supersample=1, atlas_size=512)
+    )
     return d
 
 
 @pytest.mark.parametrize("stub", [False, True], ids=["surface", "synthetic_labels"])
 def test_masks_on_a_tiny_synthetic_survey(tiny_survey, tmp_path, stub):
-    r = _ious(tiny_survey, tmp_path / "run", stub, seed=1, building_points=15000, site_points=40000,
-              sparse_points=3000)
+    r = _ious(
+        tiny_survey,
+        tmp_path / "run",
+        stub,
+        seed=1,
+        building_points=15000,
+        site_points=40000,
+        sparse_points=3000,
+    )
     print(stub, r)
     if stub:
         assert r["M0"] == 1.0

@@ -43,11 +43,21 @@ ELEMENTS = {
 REMOVED = "C3"
 SHIFTED, SHIFT_M = "W1", np.array([0.0, 0.06, 0.0])
 HIDDEN = "Pipe"
-EXPECTED = {"Slab": "built", "C1": "built", "C2": "built", "C3": "not_built", "C4": "built", "W1": "deviating",
-            "Pipe": "not_visible"}
+EXPECTED = {
+    "Slab": "built",
+    "C1": "built",
+    "C2": "built",
+    "C3": "not_built",
+    "C4": "built",
+    "W1": "deviating",
+    "Pipe": "not_visible",
+}
 # SfM frame = SFM_FROM_WORLD (metres); BIM frame = millimetres
-SFM_FROM_WORLD = sim3.sim3_matrix(0.37, np.array([[np.cos(0.7), -np.sin(0.7), 0], [np.sin(0.7), np.cos(0.7), 0],
-                                                  [0, 0, 1.0]]), np.array([2.0, -1.0, 0.5]))
+SFM_FROM_WORLD = sim3.sim3_matrix(
+    0.37,
+    np.array([[np.cos(0.7), -np.sin(0.7), 0], [np.sin(0.7), np.cos(0.7), 0], [0, 0, 1.0]]),
+    np.array([2.0, -1.0, 0.5]),
+)
 BIM_TO_SFM = SFM_FROM_WORLD @ np.diag([0.001, 0.001, 0.001, 1.0])
 
 
@@ -60,8 +70,9 @@ def write_ifc(path: Path, schema: str = "IFC4") -> None:
     project = root.create_entity(f, ifc_class="IfcProject", name="Progress test")
     unit.assign_unit(f, units=[unit.add_si_unit(f, unit_type="LENGTHUNIT", prefix="MILLI")])
     model = context.add_context(f, context_type="Model")
-    body = context.add_context(f, context_type="Model", context_identifier="Body", target_view="MODEL_VIEW",
-                               parent=model)
+    body = context.add_context(
+        f, context_type="Model", context_identifier="Body", target_view="MODEL_VIEW", parent=model
+    )
     site = root.create_entity(f, ifc_class="IfcSite", name="Site")
     building = root.create_entity(f, ifc_class="IfcBuilding", name="Building")
     storey = root.create_entity(f, ifc_class="IfcBuildingStorey", name="Level 1")
@@ -109,8 +120,9 @@ def survey(n_views: int = 16, width: int = 160, height: int = 120) -> list[Camer
     return cams
 
 
-def render_depth(cams: list[Camera], V_sfm: np.ndarray, F: np.ndarray, noise: float, seed: int = 0
-                 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def render_depth(
+    cams: list[Camera], V_sfm: np.ndarray, F: np.ndarray, noise: float, seed: int = 0
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """z-depth maps and the back-projected cloud (with Gaussian noise along the rays), SfM frame."""
     from bim_align.progress.visibility import ElementRaycaster
 
@@ -140,8 +152,9 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> dict:
     cams = survey()
     depth, cloud = render_depth(cams, V_sfm, F, noise=0.005 * 0.37)
     rng = np.random.default_rng(1)
-    write_colmap_text(run.sfm_dir, {c.name: c for c in cams}, cloud[rng.choice(len(cloud), 300, replace=False)],
-                      depth)
+    write_colmap_text(
+        run.sfm_dir, {c.name: c for c in cams}, cloud[rng.choice(len(cloud), 300, replace=False)], depth
+    )
     run.dense_dir.mkdir(parents=True, exist_ok=True)
     colors = np.full((len(cloud), 3), 128, np.uint8)
     write_ply(run.dense_ply, cloud, colors)
@@ -154,8 +167,9 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> dict:
     plane = [*n.tolist(), float(-n @ p0)]
     above = cloud @ n + plane[3] > 0.05 * 0.37
     write_ply(run.building_ply, cloud[above], colors[above])
-    building = BuildingCloudArtifact(run_dir=str(run.root), n_points=int(above.sum()), eps=0.1 * 0.37,
-                                     ground_plane=plane)
+    building = BuildingCloudArtifact(
+        run_dir=str(run.root), n_points=int(above.sum()), eps=0.1 * 0.37, ground_plane=plane
+    )
     align = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=BIM_TO_SFM.tolist(), scale=0.37e-3)
     cfg = ProgressConfig(n_samples=20_000, min_views=2)
     art = run_progress(run, bim, align, cfg, building=building)
@@ -194,8 +208,17 @@ def test_elements_json_and_csv_schema(scene: dict) -> None:
     assert doc["units"]["deviation"] == "cm" and doc["units"]["bim"] == "mm"
     assert doc["counts"] == {"built": 4, "deviating": 1, "partial": 0, "not_built": 1, "not_visible": 1}
     assert np.allclose(np.asarray(doc["sfm_to_bim"]) @ BIM_TO_SFM, np.eye(4), atol=1e-9)
-    required = {"id", "name", "ifc_class", "storey", "status", "visible_fraction", "supported_fraction",
-                "deviation_cm", "n_points"}
+    required = {
+        "id",
+        "name",
+        "ifc_class",
+        "storey",
+        "status",
+        "visible_fraction",
+        "supported_fraction",
+        "deviation_cm",
+        "n_points",
+    }
     for r in doc["elements"]:
         assert required <= set(r)
         assert set(r["deviation_cm"]) >= {"median", "p95"}
@@ -293,8 +316,12 @@ def test_progress_ifc_schemas_and_map_conversion(tmp_path: Path, schema: str) ->
     write_ifc(src, schema=schema)
     f = ifcopenshell.open(str(src))
     cols = [e for e in f.by_type("IfcColumn")]
-    recs = [ElementProgress(id=c.GlobalId, status="built", visible_fraction=0.5, supported_fraction=0.9,
-                            n_points=12) for c in cols]
+    recs = [
+        ElementProgress(
+            id=c.GlobalId, status="built", visible_fraction=0.5, supported_fraction=0.9, n_points=12
+        )
+        for c in cols
+    ]
     mc = MapConversion(crs_name="EPSG:28992", eastings=187000.0, northings=428000.0, orthogonal_height=12.0)
     info = write_progress_ifc(src, tmp_path / "p.ifc", recs, "2026-12-01", mc)
     g = ifcopenshell.open(str(tmp_path / "p.ifc"))
@@ -315,8 +342,11 @@ def test_progress_ifc_schemas_and_map_conversion(tmp_path: Path, schema: str) ->
     write_progress_ifc(tmp_path / "p.ifc", tmp_path / "q.ifc", recs2, "2026-12-08")
     h = ifcopenshell.open(str(tmp_path / "q.ifc"))
     col = h.by_type("IfcColumn")[0]
-    sets = [r.RelatingPropertyDefinition for r in col.IsDefinedBy if r.is_a("IfcRelDefinesByProperties")
-            and r.RelatingPropertyDefinition.Name == PSET_NAME]
+    sets = [
+        r.RelatingPropertyDefinition
+        for r in col.IsDefinedBy
+        if r.is_a("IfcRelDefinesByProperties") and r.RelatingPropertyDefinition.Name == PSET_NAME
+    ]
     assert len(sets) == 1
     assert ifcopenshell.util.element.get_psets(col)[PSET_NAME]["Status"] == "deviating"
     assert json.dumps(info)  # plain data for the artifact summary

@@ -31,7 +31,9 @@ def _registry(tmp: Path) -> Path:
     (tmp / "models").mkdir()
     (tmp / "models" / "a.obj").write_text("v 0 0 0\n")
     f = tmp / "sites.yaml"
-    f.write_text("runs_root: runs\nsites:\n  tower-a:\n    bim: models/a.obj\n    survey_root: uploads/tower-a\n")
+    f.write_text(
+        "runs_root: runs\nsites:\n  tower-a:\n    bim: models/a.obj\n    survey_root: uploads/tower-a\n"
+    )
     return f
 
 
@@ -51,10 +53,20 @@ def site(tmp_path: Path):
     first = _with(records(), W1="not_built")  # C2 not built, W1 not built yet
     _survey(reg, "2026-11-01", first, "2026-11-01")
     # A failed run in between is no reference, whatever it says.
-    _survey(reg, "2026-11-15", _with(records(), Slab="not_built", C1="not_built"), "2026-11-15", processed=False)
+    _survey(
+        reg, "2026-11-15", _with(records(), Slab="not_built", C1="not_built"), "2026-11-15", processed=False
+    )
     second = _with(records(), C2="built", W1="built", B1="built")
-    second.append(ElementProgress(id="GUID99", name="C3", storey="Level 1", status="not_built",
-                                  visible_fraction=0.5, supported_fraction=0.0))
+    second.append(
+        ElementProgress(
+            id="GUID99",
+            name="C3",
+            storey="Level 1",
+            status="not_built",
+            visible_fraction=0.5,
+            supported_fraction=0.0,
+        )
+    )
     _survey(reg, "2026-12-01", [r for r in second if r.name != "Slab"], "2026-12-01")
     return reg
 
@@ -69,8 +81,11 @@ def test_status_changes_between_two_surveys() -> None:
 
 def test_site_summary_lists_counts_and_changed_elements(site) -> None:
     rows = summarize_site(site, "tower-a")
-    assert [(r.survey, r.status) for r in rows] == [("2026-11-01", "processed"), ("2026-11-15", "failed"),
-                                                     ("2026-12-01", "processed")]
+    assert [(r.survey, r.status) for r in rows] == [
+        ("2026-11-01", "processed"),
+        ("2026-11-15", "failed"),
+        ("2026-12-01", "processed"),
+    ]
     first, failed, second = rows
     assert first.progress == {"built": 2, "deviating": 0, "partial": 0, "not_built": 2, "not_visible": 1}
     assert first.compared_with is None and first.changed == []
@@ -79,9 +94,13 @@ def test_site_summary_lists_counts_and_changed_elements(site) -> None:
     assert second.survey_date == "2026-12-01"
     assert second.progress == {"built": 4, "deviating": 0, "partial": 0, "not_built": 1, "not_visible": 0}
     got = {c.id: (c.name, c.before, c.after) for c in second.changed}
-    assert got == {"GUID02": ("C2", "not_built", "built"), "GUID03": ("W1", "not_built", "built"),
-                   "GUID04": ("B1", "not_visible", "built"), "GUID99": ("C3", None, "not_built"),
-                   "GUID00": ("Slab", "built", None)}
+    assert got == {
+        "GUID02": ("C2", "not_built", "built"),
+        "GUID03": ("W1", "not_built", "built"),
+        "GUID04": ("B1", "not_visible", "built"),
+        "GUID99": ("C3", None, "not_built"),
+        "GUID00": ("Slab", "built", None),
+    }
 
     md = summary_markdown("tower-a", rows)
     assert "| built | deviating | partial | not_built | not_visible | changed |" in md
@@ -98,11 +117,16 @@ def test_table_rows_for_the_site_artifacts(site) -> None:
     rows = summarize_site(site, "tower-a")
     counts = progress_table_rows(rows)
     assert [(r["survey"], r["built"], r["not_built"], r["changed"]) for r in counts] == [
-        ("2026-11-01", 2, 2, None), ("2026-11-15", 0, 3, 3), ("2026-12-01", 4, 1, 5)]
+        ("2026-11-01", 2, 2, None),
+        ("2026-11-15", 0, 3, 3),
+        ("2026-12-01", 4, 1, 5),
+    ]
     changes = changes_table_rows(rows)
     assert len({tuple(sorted(r)) for r in changes}) == 1  # one set of columns in every row
     assert {(r["survey"], r["element"], r["after"]) for r in changes if r["survey"] == "2026-12-01"} >= {
-        ("2026-12-01", "W1", "built"), ("2026-12-01", "C2", "built")}
+        ("2026-12-01", "W1", "built"),
+        ("2026-12-01", "C2", "built"),
+    }
 
 
 def test_publish_site_progress_creates_the_two_tables(site, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -61,8 +61,9 @@ def test_pictures_written_and_embedded(reported: dict) -> None:
     assert reported["html"].count("data:image/png;base64,") == len(PROGRESS_PLOTS)
     assert reported["art"].summary["progress"]["pictures"] == list(PROGRESS_PLOTS)
     # The viewer: the pinned script copied beside the report, the GLB embedded as a data URI.
-    assert (run.root / "report_files" / VIEWER_JS).read_bytes() == \
-        (Path(__file__).parents[1] / "bim_align" / "evaluate" / "vendor" / VIEWER_JS).read_bytes()
+    assert (run.root / "report_files" / VIEWER_JS).read_bytes() == (
+        Path(__file__).parents[1] / "bim_align" / "evaluate" / "vendor" / VIEWER_JS
+    ).read_bytes()
     assert '<model-viewer id="progress-viewer" src="data:model/gltf-binary;base64,' in reported["html"]
     assert "[3D view: progress/elements.glb](progress/elements.glb)" in reported["md"]
 
@@ -87,7 +88,10 @@ def _pixel(img, bim: BimFaces, point_mm) -> tuple[int, int]:
     lo, hi = bim.vertices.min(0), bim.vertices.max(0)
     c = 0.5 * (lo + hi)
     h, w = img.face.shape
-    return (int(h / 2 - (point_mm[1] - c[1]) / img.extent_px), int(w / 2 + (point_mm[0] - c[0]) / img.extent_px))
+    return (
+        int(h / 2 - (point_mm[1] - c[1]) / img.extent_px),
+        int(w / 2 + (point_mm[0] - c[0]) / img.extent_px),
+    )
 
 
 def test_plan_view_shows_each_top_in_its_status_colour() -> None:
@@ -106,7 +110,7 @@ def test_plan_view_shows_each_top_in_its_status_colour() -> None:
     # The outline separates C1 from the slab of the same status.
     r, c = _pixel(img, bim, (-4000 - 200, -2000, 0))
     outlined = colour_image(img, np.ones((len(bim.faces), 3)), bim.face_element)
-    assert np.allclose(outlined[r - 2:r + 3, c - 2:c + 3].min(axis=(0, 1)), 0.15)
+    assert np.allclose(outlined[r - 2 : r + 3, c - 2 : c + 3].min(axis=(0, 1)), 0.15)
 
 
 def test_obliques_see_the_sides_and_hide_what_is_behind() -> None:
@@ -149,7 +153,7 @@ def test_glb_colours_by_status_with_the_points(tmp_path: Path) -> None:
     _, _, fe = element_meshes()
     for st in statuses:
         g = scene.geometry[st]
-        want = [int(STATUS_COLORS[st][i:i + 2], 16) for i in (1, 3, 5)]
+        want = [int(STATUS_COLORS[st][i : i + 2], 16) for i in (1, 3, 5)]
         assert list(g.visual.material.baseColorFactor[:3]) == want, st
         n_faces = sum(int((fe == k).sum()) for k, e in enumerate(ELEMENTS.values()) if e[4] == st)
         assert len(g.faces) == n_faces, st
@@ -192,7 +196,9 @@ def test_bim_up_declared_or_from_the_ground_plane() -> None:
     M = np.eye(4)
     M[:3, :3] = 2.0 * R.T  # SfM -> BIM: the SfM frame is the BIM frame turned by R
     n_sfm = R @ np.array([0.0, 1.0, 0.0])  # the ground's normal, seen in the SfM frame
-    building = BuildingCloudArtifact(run_dir="/nowhere", n_points=1, eps=0.1, ground_plane=[*n_sfm.tolist(), 0.3])
+    building = BuildingCloudArtifact(
+        run_dir="/nowhere", n_points=1, eps=0.1, ground_plane=[*n_sfm.tolist(), 0.3]
+    )
     assert np.allclose(bim_up(None, M, building), [0.0, 1.0, 0.0])
     assert bim_up("z", M, building) == [0.0, 0.0, 1.0] and bim_up(None, M, None) is None
 
@@ -203,5 +209,7 @@ def test_a_y_up_bim_renders_as_its_z_up_twin() -> None:
     a = render_faces(bim.vertices, bim.faces, PLAN, "z", width=200)
     b = render_faces(bim.vertices @ to_y.T, bim.faces, PLAN, [0.0, 1.0, 0.0], width=200)
     assert a.face.shape == b.face.shape
-    agree = (bim.face_element[np.maximum(a.face, 0)] == bim.face_element[np.maximum(b.face, 0)]) | (a.face < 0)
+    agree = (bim.face_element[np.maximum(a.face, 0)] == bim.face_element[np.maximum(b.face, 0)]) | (
+        a.face < 0
+    )
     assert agree.mean() > 0.99

@@ -14,16 +14,29 @@ from bim_align.evaluate.report import write_report
 CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = [
     pytest.mark.browser,
-    pytest.mark.skipif(not CHROMIUM.exists(),
-                       reason="headless Chromium not installed: run `bash scripts/install-browser.sh`"),
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="headless Chromium not installed: run `bash scripts/install-browser.sh`"
+    ),
 ]
 
 
 def _dump(page: Path, profile: Path) -> str:
     # --enable-unsafe-swiftshader: software WebGL without the browser's deprecation notice.
-    cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--enable-unsafe-swiftshader",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
-           f"--user-data-dir={profile}", "--virtual-time-budget=15000", "--dump-dom", page.resolve().as_uri()]
+    cmd = [
+        str(CHROMIUM),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--enable-unsafe-swiftshader",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        f"--user-data-dir={profile}",
+        "--virtual-time-budget=15000",
+        "--dump-dom",
+        page.resolve().as_uri(),
+    ]
     res = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stderr[-2000:]
     return res.stdout

@@ -11,14 +11,25 @@ from bim_align.progress.score import confusion_markdown, pooled, score_statuses
 
 def _truth() -> dict[str, str]:
     # records(): Slab built, C1 built, C2 not_built, W1 deviating (4.2 cm), B1 not_visible
-    return {IDS["Slab"]: "built", IDS["C1"]: "not_built", IDS["C2"]: "not_built", IDS["W1"]: "deviating",
-            IDS["B1"]: "built"}
+    return {
+        IDS["Slab"]: "built",
+        IDS["C1"]: "not_built",
+        IDS["C2"]: "not_built",
+        IDS["W1"]: "deviating",
+        IDS["B1"]: "built",
+    }
 
 
 def test_confusion_and_rates_over_visible_elements() -> None:
     sc = score_statuses(records(), _truth(), {IDS["W1"]: 5.0})
     assert sc.confusion["built"]["built"] == 1 and sc.confusion["built"]["not_visible"] == 1
-    assert sc.confusion["not_built"] == {"built": 1, "deviating": 0, "partial": 0, "not_built": 1, "not_visible": 0}
+    assert sc.confusion["not_built"] == {
+        "built": 1,
+        "deviating": 0,
+        "partial": 0,
+        "not_built": 1,
+        "not_visible": 0,
+    }
     assert sc.confusion["deviating"]["deviating"] == 1
     assert sc.n_visible == 4 and sc.accuracy == pytest.approx(3 / 4)
     assert sc.not_built_precision == 1.0 and sc.not_built_recall == pytest.approx(0.5)
@@ -42,8 +53,13 @@ def test_pooled_sums_matrices_and_unknown_truth_is_refused() -> None:
 
 def test_benchmark_reads_the_zoo_truth() -> None:
     bench = load_benchmark("progress")
-    truth, offsets = bench.site_truth({"bim_element_roles": {"a": "structure", "b": "unbuilt", "c": "structure"},
-                                       "bim_not_on_site": ["b"], "bim_displaced": {"c": [0.03, 0.0, 0.04]}})
+    truth, offsets = bench.site_truth(
+        {
+            "bim_element_roles": {"a": "structure", "b": "unbuilt", "c": "structure"},
+            "bim_not_on_site": ["b"],
+            "bim_displaced": {"c": [0.03, 0.0, 0.04]},
+        }
+    )
     assert truth == {"a": "built", "b": "not_built", "c": "deviating"}
     assert offsets == {"c": pytest.approx(5.0)}
     with pytest.raises(SystemExit):

@@ -46,11 +46,24 @@ def records() -> list[ElementProgress]:
     out = []
     for name, (_c, _s, cls, storey, status, off) in ELEMENTS.items():
         seen = status != "not_visible"
-        out.append(ElementProgress(
-            id=IDS[name], name=name, ifc_class=cls, storey=storey, status=status,
-            visible_fraction=0.8 if seen else 0.0, supported_fraction=0.05 if status == "not_built" else (0.9 if seen else 0.0),
-            deviation_cm=Deviation(median=None if off is None else off / 2, p95=None if off is None else off * 1.5,
-                                   offset=off), n_points=0 if off is None else 120, n_samples=200))
+        out.append(
+            ElementProgress(
+                id=IDS[name],
+                name=name,
+                ifc_class=cls,
+                storey=storey,
+                status=status,
+                visible_fraction=0.8 if seen else 0.0,
+                supported_fraction=0.05 if status == "not_built" else (0.9 if seen else 0.0),
+                deviation_cm=Deviation(
+                    median=None if off is None else off / 2,
+                    p95=None if off is None else off * 1.5,
+                    offset=off,
+                ),
+                n_points=0 if off is None else 120,
+                n_samples=200,
+            )
+        )
     return out
 
 
@@ -61,19 +74,49 @@ def make_progress_run(root: Path, n_points: int = 3000) -> RunFolder:
     bim.mkdir(parents=True)
     np.savez_compressed(bim / "mesh.npz", vertices=V, faces=F, face_element=fe.astype(np.int32))
     ids = list(IDS.values())
-    (bim / "elements.json").write_text(json.dumps({
-        "ids": ids, "classes": [e[2] for e in ELEMENTS.values()], "face_element": fe.tolist(), "units": "mm",
-        "alpha_cm_per_bim_unit": 0.1, "sources": [], "up_axis": "z"}))
+    (bim / "elements.json").write_text(
+        json.dumps(
+            {
+                "ids": ids,
+                "classes": [e[2] for e in ELEMENTS.values()],
+                "face_element": fe.tolist(),
+                "units": "mm",
+                "alpha_cm_per_bim_unit": 0.1,
+                "sources": [],
+                "up_axis": "z",
+            }
+        )
+    )
     trimesh.Trimesh(V, F, process=False).export(str(bim / "bim.ply"))
     run.progress_dir.mkdir(parents=True)
     recs = records()
-    write_elements_json(run.progress_dir / "elements.json", recs, {
-        "survey_date": "2026-05-04", "units": {"bim": "mm", "alpha_cm_per_bim_unit": 0.1, "deviation": "cm"},
-        "tolerances": {"unit": "cm", "deviation": 3.0}})
+    write_elements_json(
+        run.progress_dir / "elements.json",
+        recs,
+        {
+            "survey_date": "2026-05-04",
+            "units": {"bim": "mm", "alpha_cm_per_bim_unit": 0.1, "deviation": "cm"},
+            "tolerances": {"unit": "cm", "deviation": 3.0},
+        },
+    )
     # As-built points on the tops of the built elements.
     rng = np.random.default_rng(0)
-    pts = np.stack([rng.uniform(-6000, 6000, n_points), rng.uniform(-4000, 4000, n_points), np.zeros(n_points)], 1)
-    write_elements_glb(run.progress_dir / "elements.glb", elements_scene(
-        V, F, fe, ids, {r.id: r.status for r in recs}, pts, np.full((n_points, 3), 90, np.uint8),
-        m_per_unit=1e-3, up_axis="z", max_points=n_points // 2))
+    pts = np.stack(
+        [rng.uniform(-6000, 6000, n_points), rng.uniform(-4000, 4000, n_points), np.zeros(n_points)], 1
+    )
+    write_elements_glb(
+        run.progress_dir / "elements.glb",
+        elements_scene(
+            V,
+            F,
+            fe,
+            ids,
+            {r.id: r.status for r in recs},
+            pts,
+            np.full((n_points, 3), 90, np.uint8),
+            m_per_unit=1e-3,
+            up_axis="z",
+            max_points=n_points // 2,
+        ),
+    )
     return run

@@ -65,17 +65,20 @@ def test_sample_elements_area_weighted_with_a_floor() -> None:
     assert np.mean(np.abs(s.normals[big, 2]) > 0.5) == pytest.approx(200 / 240, abs=0.03)
 
 
-@pytest.mark.parametrize("args, expected", [
-    ((0.0, 0, 0.0, None, None, 0), "not_visible"),
-    ((0.6, 100, 0.9, None, 0.5, 100), "built"),
-    ((0.6, 100, 0.9, None, 5.0, 100), "deviating"),
-    ((0.6, 100, 0.9, None, 5.0, 10), "built"),           # too few points to call it deviating
-    ((0.6, 100, 0.3, None, None, 0), "partial"),
-    ((0.6, 100, 0.05, None, None, 0), "not_built"),
-    ((0.6, 100, 0.05, 0.05, None, 0), "not_visible"),   # a hole of the dense cloud: no verdict
-    ((0.6, 100, 0.05, 0.8, None, 0), "not_built"),      # seen through: free space
-    ((0.6, 100, 0.3, 0.1, None, 0), "built"),           # 0.3 of 0.4 observed is supported
-])
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        ((0.0, 0, 0.0, None, None, 0), "not_visible"),
+        ((0.6, 100, 0.9, None, 0.5, 100), "built"),
+        ((0.6, 100, 0.9, None, 5.0, 100), "deviating"),
+        ((0.6, 100, 0.9, None, 5.0, 10), "built"),  # too few points to call it deviating
+        ((0.6, 100, 0.3, None, None, 0), "partial"),
+        ((0.6, 100, 0.05, None, None, 0), "not_built"),
+        ((0.6, 100, 0.05, 0.05, None, 0), "not_visible"),  # a hole of the dense cloud: no verdict
+        ((0.6, 100, 0.05, 0.8, None, 0), "not_built"),  # seen through: free space
+        ((0.6, 100, 0.3, 0.1, None, 0), "built"),  # 0.3 of 0.4 observed is supported
+    ],
+)
 def test_status_rule(args: tuple, expected: str) -> None:
     vis, n_vis, sup, free, offset, n_points = args
     assert classify(vis, n_vis, sup, free, offset, n_points, 3.0, ProgressConfig()) == expected
@@ -91,7 +94,9 @@ def test_config_is_bounded_and_ordered() -> None:
 
 
 def test_sfm_to_bim_inverts_the_final_alignment() -> None:
-    T = sim3.sim3_matrix(0.004, sim3.perturbation(30.0, 0.0, 0.0, np.zeros(3))[:3, :3], np.array([3.0, -2, 1]))
+    T = sim3.sim3_matrix(
+        0.004, sim3.perturbation(30.0, 0.0, 0.0, np.zeros(3))[:3, :3], np.array([3.0, -2, 1])
+    )
     M = sfm_to_bim(AlignmentArtifact(run_dir="/tmp", bim_to_sfm=T.tolist()))
     X = np.array([[1000.0, 2000.0, 300.0]])
     assert np.allclose(sim3.apply(M, sim3.apply(T, X)), X, atol=1e-9)
@@ -140,9 +145,14 @@ def test_mesh_elements_take_sidecar_classes_or_node_names(tmp_path: Path) -> Non
     obj.parent.mkdir()
     obj.write_text("\n".join(lines) + "\n")
     plain = element_infos(load_bim([str(obj)], BimConfig(units="m"), RunFolder(tmp_path / "run1")))
-    assert len(plain) == 1 and plain[0].ifc_class is None and plain[0].name == plain[0].id  # one ungrouped mesh
-    (obj.parent / "bim_elements.json").write_text(json.dumps(
-        {"face_element": ["E1"] * 6 + ["E2"] * 6, "elements": {"E1": "IfcWall", "E2": "IfcSlab"}}))
+    assert (
+        len(plain) == 1 and plain[0].ifc_class is None and plain[0].name == plain[0].id
+    )  # one ungrouped mesh
+    (obj.parent / "bim_elements.json").write_text(
+        json.dumps({"face_element": ["E1"] * 6 + ["E2"] * 6, "elements": {"E1": "IfcWall", "E2": "IfcSlab"}})
+    )
     side = element_infos(load_bim([str(obj)], BimConfig(units="m"), RunFolder(tmp_path / "run2")))
-    assert [(e.id, e.ifc_class, e.name, e.storey) for e in side] == [("E1", "IfcWall", None, None),
-                                                                     ("E2", "IfcSlab", None, None)]
+    assert [(e.id, e.ifc_class, e.name, e.storey) for e in side] == [
+        ("E1", "IfcWall", None, None),
+        ("E2", "IfcSlab", None, None),
+    ]

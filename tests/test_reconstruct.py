@@ -58,7 +58,9 @@ def hj_subset(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):
     run = RunFolder(base / "run")
     survey = scan_survey(img, run.root)
     recon = run_sfm(survey, SfmConfig(max_image_size=640, max_num_features=4096), run)
-    dense = run_dense(survey, recon, DenseConfig(max_image_size=160, num_depth_planes=48, refine_passes=1), run)
+    dense = run_dense(
+        survey, recon, DenseConfig(max_image_size=160, num_depth_planes=48, refine_passes=1), run
+    )
     return {"src": src, "run": run, "survey": survey, "recon": recon, "dense": dense}
 
 
@@ -120,7 +122,9 @@ def test_failed_sfm_keeps_previous_output_and_names_survey(hj_subset, tmp_path: 
     (run.sfm_dir / "previous_good.txt").write_text("keep me")
     survey = scan_survey(img, run.root)
     with pytest.raises(StageError) as e:
-        run_sfm(survey, SfmConfig(max_image_size=480, max_num_features=2048, min_registered_fraction=0.9), run)
+        run_sfm(
+            survey, SfmConfig(max_image_size=480, max_num_features=2048, min_registered_fraction=0.9), run
+        )
     assert str(img) in str(e.value) and "noise" in str(e.value)
     assert (run.sfm_dir / "previous_good.txt").read_text() == "keep me"
 
@@ -258,8 +262,9 @@ def test_run_dense_rejects_cuda_without_cuda(hj_subset, tmp_path: Path):
     if pycolmap.has_cuda:
         pytest.skip("pycolmap has CUDA here")
     with pytest.raises(InputError, match="CUDA"):
-        run_dense(hj_subset["survey"], hj_subset["recon"], DenseConfig(method="patch_match_cuda"),
-                  hj_subset["run"])
+        run_dense(
+            hj_subset["survey"], hj_subset["recon"], DenseConfig(method="patch_match_cuda"), hj_subset["run"]
+        )
     assert isinstance(hj_subset["recon"], ReconstructionArtifact)
 
 
@@ -274,8 +279,13 @@ def test_colmap_workspace_depths_round_trip(hj_subset, tmp_path: Path):
     model = read_sparse_model(run.sfm_dir)
     ws = tmp_path / "ws"
     ws.mkdir()
-    pycolmap.undistort_images(str(ws), str(run.sfm_dir), hj_subset["survey"].image_dir, output_type="COLMAP",
-                              undistort_options=pycolmap.UndistortCameraOptions(max_image_size=200))
+    pycolmap.undistort_images(
+        str(ws),
+        str(run.sfm_dir),
+        hj_subset["survey"].image_dir,
+        output_type="COLMAP",
+        undistort_options=pycolmap.UndistortCameraOptions(max_image_size=200),
+    )
     rec = pycolmap.Reconstruction(str(ws / "sparse"))
     for sub in ("depth_maps", "normal_maps"):
         (ws / "stereo" / sub).mkdir(parents=True, exist_ok=True)
@@ -289,8 +299,11 @@ def test_colmap_workspace_depths_round_trip(hj_subset, tmp_path: Path):
         N[..., 2] = -1
         v = Du[Du > 0]
         pycolmap.DepthMap.from_array(Du, float(v.min()), float(v.max())).write(
-            str(ws / "stereo" / "depth_maps" / f"{img.name}.geometric.bin"))
-        pycolmap.NormalMap.from_array(N).write(str(ws / "stereo" / "normal_maps" / f"{img.name}.geometric.bin"))
+            str(ws / "stereo" / "depth_maps" / f"{img.name}.geometric.bin")
+        )
+        pycolmap.NormalMap.from_array(N).write(
+            str(ws / "stereo" / "normal_maps" / f"{img.name}.geometric.bin")
+        )
     out = tmp_path / "back"
     out.mkdir()
     assert colmap_depths_to_sfm(ws, model, out) == 4
@@ -299,8 +312,14 @@ def test_colmap_workspace_depths_round_trip(hj_subset, tmp_path: Path):
         b = np.load(run.root / dense.depth_dir / f"{Path(name).stem}.npy")
         ok = (a > 0) & (b > 0)
         assert ok.mean() > 0.1 and np.median(np.abs(a[ok] - b[ok]) / b[ok]) < 1e-6
-    pycolmap.stereo_fusion(str(ws / "fused.ply"), str(ws), workspace_format="COLMAP", input_type="geometric",
-                           options=pycolmap.StereoFusionOptions(max_normal_error=180), output_type="PLY")
+    pycolmap.stereo_fusion(
+        str(ws / "fused.ply"),
+        str(ws),
+        workspace_format="COLMAP",
+        input_type="geometric",
+        options=pycolmap.StereoFusionOptions(max_normal_error=180),
+        output_type="PLY",
+    )
     assert len(read_ply_points(ws / "fused.ply")[0]) > 50
 
 

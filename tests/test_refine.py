@@ -38,32 +38,78 @@ def toy_run(tmp_path_factory: pytest.TempPathFactory):
     (run.mask_dir("M0")).mkdir(parents=True)
     run.depth_dir.mkdir(parents=True)
     for v in views:
-        cv2.imwrite(str(img_dir / v.camera.name), cv2.cvtColor((v.image * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(run.mask_dir("M0") / f"{Path(v.camera.name).stem}.png"), (v.mask * 255).astype(np.uint8))
+        cv2.imwrite(
+            str(img_dir / v.camera.name),
+            cv2.cvtColor((v.image * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR),
+        )
+        cv2.imwrite(
+            str(run.mask_dir("M0") / f"{Path(v.camera.name).stem}.png"), (v.mask * 255).astype(np.uint8)
+        )
         np.save(run.depth_dir / f"{Path(v.camera.name).stem}.npy", v.inv_depth)
     write_colmap([v.camera for v in views], run.sfm_dir)
     trimesh.Trimesh(V, F, process=False).export(root / "building.ply")
     bim = load_bim([str(root / "building.ply")], BimConfig(units="m"), run)  # bim/mesh.npz, float64
     survey = SurveyArtifact(run_dir=str(run.root), image_dir=str(img_dir))
-    priors = PriorsArtifact(run_dir=str(run.root), mask_dirs={"M0": "priors/masks/M0"}, depth_dir="priors/depth")
+    priors = PriorsArtifact(
+        run_dir=str(run.root), mask_dirs={"M0": "priors/masks/M0"}, depth_dir="priors/depth"
+    )
     pts = sample_surface(V, F, 2000, seed=5).points
     T0 = perturbation(5.0, 0.05, 0.4, pts.mean(0))
-    init = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=T0.tolist(), stages={"init": T0.tolist()},
-                             scale=float(np.cbrt(np.linalg.det(T0[:3, :3]))), units={"bim": "m"})
+    init = AlignmentArtifact(
+        run_dir=str(run.root),
+        bim_to_sfm=T0.tolist(),
+        stages={"init": T0.tolist()},
+        scale=float(np.cbrt(np.linalg.det(T0[:3, :3]))),
+        units={"bim": "m"},
+    )
     write_json_atomic(run.alignment_json, {"bim_to_sfm": init.bim_to_sfm, "stages": init.stages})
-    return {"run": run, "survey": survey, "bim": bim, "priors": priors, "init": init, "views": views, "pts": pts}
+    return {
+        "run": run,
+        "survey": survey,
+        "bim": bim,
+        "priors": priors,
+        "init": init,
+        "views": views,
+        "pts": pts,
+    }
 
 
 def test_coarse_then_fine_write_composed_stages(toy_run) -> None:
     r = toy_run
-    coarse_cfg = TrainConfig(n_points=3000, iterations=100, views_per_step=3, lr_start=0.02, lr_end=0.002,
-                             warmup_steps=20, mask="M0", early_stop_window=0)
+    coarse_cfg = TrainConfig(
+        n_points=3000,
+        iterations=100,
+        views_per_step=3,
+        lr_start=0.02,
+        lr_end=0.002,
+        warmup_steps=20,
+        mask="M0",
+        early_stop_window=0,
+    )
     steps = []
-    a1 = run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], coarse_cfg, r["run"],
-                    progress=lambda s, n, info: steps.append(s))
-    assert steps[-1] == 100 and a1.summary["coarse"]["mask"] == "M0" and a1.summary["coarse"]["depth"] == "yes"
-    fine_cfg = TrainConfig(n_points=4000, iterations=40, views_per_step=2, lr_start=5e-3, lr_end=5e-4, warmup_steps=10,
-                           mask="M3", early_stop_window=0)
+    a1 = run_coarse(
+        r["survey"],
+        None,
+        r["bim"],
+        r["init"],
+        r["priors"],
+        coarse_cfg,
+        r["run"],
+        progress=lambda s, n, info: steps.append(s),
+    )
+    assert (
+        steps[-1] == 100 and a1.summary["coarse"]["mask"] == "M0" and a1.summary["coarse"]["depth"] == "yes"
+    )
+    fine_cfg = TrainConfig(
+        n_points=4000,
+        iterations=40,
+        views_per_step=2,
+        lr_start=5e-3,
+        lr_end=5e-4,
+        warmup_steps=10,
+        mask="M3",
+        early_stop_window=0,
+    )
     with_m3 = r["priors"].model_copy(update={"mask_dirs": {"M0": "priors/masks/M0", "M3": "priors/masks/M0"}})
     a2 = run_fine(r["survey"], None, r["bim"], a1, with_m3, fine_cfg, r["run"])
     data = json.loads(r["run"].alignment_json.read_text())
@@ -71,7 +117,10 @@ def test_coarse_then_fine_write_composed_stages(toy_run) -> None:
     np.testing.assert_allclose(data["bim_to_sfm"], data["stages"]["fine"])
     np.testing.assert_allclose(data["stages"]["coarse"], a1.bim_to_sfm)
     assert a2.summary["fine"]["mask"] == "M3"
-    e = {k: reprojection_px(np.asarray(data["stages"][k]), r["views"], r["pts"]) for k in ("init", "coarse", "fine")}
+    e = {
+        k: reprojection_px(np.asarray(data["stages"][k]), r["views"], r["pts"])
+        for k in ("init", "coarse", "fine")
+    }
     assert e["coarse"] < 0.3 * e["init"]
     assert e["fine"] < 0.25  # px at 80x60 (1 px at 320x240); the accuracy tests are the slow synthetic ones
     assert len(a2.history["fine"]["loss"]) == 40 and a2.history["coarse"]["steps"] == 100
@@ -79,7 +128,9 @@ def test_coarse_then_fine_write_composed_stages(toy_run) -> None:
     assert a2.scale == pytest.approx(float(np.cbrt(np.linalg.det(np.asarray(a2.bim_to_sfm)[:3, :3]))))
     assert "coarse" not in r["run"].read_log().get("stages", {})  # the orchestrator records stages, once
     # priors without M3: the fine stage says so, trains unmasked, and the silhouette terms are off
-    a3 = run_fine(r["survey"], None, r["bim"], a1, r["priors"], fine_cfg.model_copy(update={"iterations": 2}), r["run"])
+    a3 = run_fine(
+        r["survey"], None, r["bim"], a1, r["priors"], fine_cfg.model_copy(update={"iterations": 2}), r["run"]
+    )
     assert "no M3" in a3.summary["fine"]["mask"] and a3.summary["fine"]["steps"] == 2
     assert any("silhouette term off" in n for n in a3.summary["fine"]["notes"])
     # the quick fine preset drops the silhouette term only for masks from the projected-cloud segmenter
@@ -94,8 +145,18 @@ def test_coarse_then_fine_write_composed_stages(toy_run) -> None:
 def test_divergence_keeps_the_previous_alignment(toy_run) -> None:
     r = toy_run
     before = r["run"].alignment_json.read_text()
-    bad = TrainConfig(n_points=500, iterations=30, views_per_step=1, lr_start=3.0, lr_end=3.0, warmup_steps=0,
-                      max_restarts=0, max_scale_change=1.2, early_stop_window=0, mask="M0")
+    bad = TrainConfig(
+        n_points=500,
+        iterations=30,
+        views_per_step=1,
+        lr_start=3.0,
+        lr_end=3.0,
+        warmup_steps=0,
+        max_restarts=0,
+        max_scale_change=1.2,
+        early_stop_window=0,
+        mask="M0",
+    )
     with pytest.raises(DivergenceError):
         run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], bad, r["run"])
     assert r["run"].alignment_json.read_text() == before
@@ -147,7 +208,9 @@ def test_quick_coarse_and_fine_converge_from_a_perturbed_start(tmp_path: Path, s
     sv = _survey(tmp_path, seed)
     V, F = load_mesh(sv.bim_path)
     cfg = resolve_config("quick", None)
-    centre = (sample_surface(V, F, 3000, seed=7).points @ sv.bim_to_world[:3, :3].T + sv.bim_to_world[:3, 3]).mean(0)
+    centre = (
+        sample_surface(V, F, 3000, seed=7).points @ sv.bim_to_world[:3, :3].T + sv.bim_to_world[:3, 3]
+    ).mean(0)
     T = perturbation(8.0, 0.08, 0.4, centre, seed=seed + 1) @ sv.bim_to_world
     views = views_from_synthetic(sv)
     start, _ = _errors(sv, V, F, T)
@@ -157,7 +220,9 @@ def test_quick_coarse_and_fine_converge_from_a_perturbed_start(tmp_path: Path, s
     T = refine_alignment(V, F, T, views, cfg.fine.model_copy(update={"mask": "M0"})).matrix
     wall = time.perf_counter() - t0
     fine, ds = _errors(sv, V, F, T)
-    print(f"seed {seed}: {start:.2f} -> coarse {coarse:.2f} -> fine {fine:.2f} px, scale {100 * ds:+.2f} %, {wall:.0f} s")
+    print(
+        f"seed {seed}: {start:.2f} -> coarse {coarse:.2f} -> fine {fine:.2f} px, scale {100 * ds:+.2f} %, {wall:.0f} s"
+    )
     assert start > 4.0 and coarse < start and fine < coarse
     assert fine < 1.0 and wall < 600
 
@@ -173,12 +238,27 @@ def test_stages_pass_the_configured_icp_settings_to_the_polish(toy_run, monkeypa
         return T, {"outcome": "skipped: recorded"}
 
     monkeypatch.setattr(refine, "_icp_polish", polish)
-    cfg = TrainConfig(n_points=500, iterations=2, views_per_step=1, warmup_steps=0, early_stop_window=0,
-                      mask="M0", icp_polish=True)
+    cfg = TrainConfig(
+        n_points=500,
+        iterations=2,
+        views_per_step=1,
+        warmup_steps=0,
+        early_stop_window=0,
+        mask="M0",
+        icp_polish=True,
+    )
     icp = IcpConfig(max_iterations=7, coarse_fractions=[])
     a1 = run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], cfg, r["run"], icp_cfg=icp)
-    run_fine(r["survey"], None, r["bim"], a1, r["priors"], cfg.model_copy(update={"mask": "none"}), r["run"],
-             icp_cfg=icp)
+    run_fine(
+        r["survey"],
+        None,
+        r["bim"],
+        a1,
+        r["priors"],
+        cfg.model_copy(update={"mask": "none"}),
+        r["run"],
+        icp_cfg=icp,
+    )
     run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], cfg, r["run"])
     assert seen == [icp, icp, None]  # None: the polish falls back to IcpConfig() defaults, as before
 

@@ -28,8 +28,16 @@ def read_toy(path: Path, cfg: BimConfig, limits: ReadLimits, opts: BaseModel | N
     """'.tri' files: one triangle per line, nine numbers (three vertices), one element per line."""
     rows = np.loadtxt(path, ndmin=2).reshape(-1, 3, 3) * opts.scale
     n = len(rows)
-    return ElementMesh(rows.reshape(-1, 3), np.arange(3 * n).reshape(n, 3), np.arange(n, dtype=np.int32),
-                       [f"t{i}" for i in range(n)], ["triangle"] * n, cfg.units or "unknown", None, [str(path)])
+    return ElementMesh(
+        rows.reshape(-1, 3),
+        np.arange(3 * n).reshape(n, 3),
+        np.arange(n, dtype=np.int32),
+        [f"t{i}" for i in range(n)],
+        ["triangle"] * n,
+        cfg.units or "unknown",
+        None,
+        [str(path)],
+    )
 
 
 @pytest.fixture
@@ -81,7 +89,9 @@ def test_the_cache_token_covers_what_the_reader_declares(toy_reader, tmp_path):
     token = toy_reader.cache_token(tri, base)
     assert toy_reader.cache_token(tri, base) == token
     assert toy_reader.cache_token(tri, BimConfig(units="mm")) != token  # a declared field
-    assert toy_reader.cache_token(tri, BimConfig(reader_options={"toy": {"scale": 3.0}})) != token  # its settings
+    assert (
+        toy_reader.cache_token(tri, BimConfig(reader_options={"toy": {"scale": 3.0}})) != token
+    )  # its settings
     assert toy_reader.cache_token(tri, BimConfig(exclude_ids=["x"])) == token  # not read by the toy
     tri.write_text("0 0 0 1 0 0 0 1 0\n")
     assert toy_reader.cache_token(tri, base) != token  # the file's content

@@ -55,8 +55,16 @@ def _build_half(x: SegmenterInputs) -> HalfSegmenter:
 
 @pytest.fixture
 def half():
-    entry = register_segmenter(SegmenterEntry("half", HalfSegmenter, _build_half, fields=("beta",),
-                                              files=lambda x: {"building": x.building_ply}, options=HalfOptions))
+    entry = register_segmenter(
+        SegmenterEntry(
+            "half",
+            HalfSegmenter,
+            _build_half,
+            fields=("beta",),
+            files=lambda x: {"building": x.building_ply},
+            options=HalfOptions,
+        )
+    )
     yield entry
     del SEGMENTERS["half"]
 
@@ -98,21 +106,31 @@ def test_a_cache_token_covers_the_declared_fields_and_files_only(half, tmp_path)
     seg = build_segmenter("half", x)
     token = segmenter_cache_token(seg, x)
     assert segmenter_cache_token(seg, SegmenterInputs(PriorsConfig(beta=0.5), building_ply=building)) != token
-    assert segmenter_cache_token(seg, SegmenterInputs(PriorsConfig(photo_tolerance=0.2), building_ply=building)) \
-        == token  # a field the toy does not read
+    assert (
+        segmenter_cache_token(seg, SegmenterInputs(PriorsConfig(photo_tolerance=0.2), building_ply=building))
+        == token
+    )  # a field the toy does not read
     building.write_text("two")
     assert segmenter_cache_token(seg, x) != token  # a declared file's content
+
     # an object no entry built is keyed by its name alone
     class Foreign:
         name = "foreign"
-    assert segmenter_cache_token(Foreign(), x) == segmenter_cache_token(Foreign(), SegmenterInputs(PriorsConfig(beta=0.1)))
+
+    assert segmenter_cache_token(Foreign(), x) == segmenter_cache_token(
+        Foreign(), SegmenterInputs(PriorsConfig(beta=0.1))
+    )
 
 
 def test_the_projected_cloud_entry_builds_the_segmenter_and_its_token_follows_its_inputs(scene):
     root: Path = scene.root
     sparse = read_sparse_model(root / "sfm")
-    x = SegmenterInputs(PriorsConfig(segmenter="projected_cloud"), sparse, root / "dense" / "dense.ply",
-                        root / "dense" / "building.ply")
+    x = SegmenterInputs(
+        PriorsConfig(segmenter="projected_cloud"),
+        sparse,
+        root / "dense" / "dense.ply",
+        root / "dense" / "building.ply",
+    )
     seg = build_segmenter("projected_cloud", x)
     assert isinstance(seg, ProjectedCloudSegmenter)
     name = min(scene.cameras)
@@ -139,15 +157,21 @@ def test_the_config_names_a_registered_segmenter_and_the_m0_stage_uses_it(half, 
     cfg_file = tmp_path / "config.yaml"
     cfg_file.write_text("priors:\n  segmenter: half\n  segmenter_options:\n    half:\n      side: right\n")
     cfg = resolve_config("quick", cfg_file).priors
-    args = (scan_survey(root / "images", root), ReconstructionArtifact(run_dir=str(root)),
-            DenseCloudArtifact(run_dir=str(root), depth_dir="dense/depth"), BuildingCloudArtifact(run_dir=str(root)))
+    args = (
+        scan_survey(root / "images", root),
+        ReconstructionArtifact(run_dir=str(root)),
+        DenseCloudArtifact(run_dir=str(root), depth_dir="dense/depth"),
+        BuildingCloudArtifact(run_dir=str(root)),
+    )
     pri = run_m0_and_depth(*args, cfg, RunFolder(root))
     assert pri.segmenter == "half:right" and pri.summary["computed"]["M0"] == len(scene.cameras)
     for n in scene.cameras:
         m = read_mask(root / "priors" / "masks" / "M0" / f"{Path(n).stem}.png")
         w = m.shape[1] // 2
         assert m[:, w:].all() and not m[:, :w].any()
-    assert run_m0_and_depth(*args, cfg, RunFolder(root)).summary["computed"]["M0"] == 0  # its cache token holds
+    assert (
+        run_m0_and_depth(*args, cfg, RunFolder(root)).summary["computed"]["M0"] == 0
+    )  # its cache token holds
     left = cfg.model_copy(update={"segmenter_options": {"half": {"side": "left"}}})
     assert run_m0_and_depth(*args, left, RunFolder(root)).summary["computed"]["M0"] == len(scene.cameras)
     with pytest.raises(ValueError, match="'nosuch' is not a segmenter"):

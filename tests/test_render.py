@@ -22,15 +22,24 @@ def _one_thread():
     torch.set_num_threads(before)
 
 
-def _scene(n: int, seed: int, dtype=F64, spread: float = 0.5, scale: tuple[float, float] = (0.05, 0.25),
-           sh_k: int | None = None):
+def _scene(
+    n: int,
+    seed: int,
+    dtype=F64,
+    spread: float = 0.5,
+    scale: tuple[float, float] = (0.05, 0.25),
+    sh_k: int | None = None,
+):
     g = torch.Generator().manual_seed(seed)
     means = torch.randn(n, 3, generator=g, dtype=dtype) * spread + torch.tensor([0.0, 0.0, 4.0], dtype=dtype)
     quats = torch.randn(n, 4, generator=g, dtype=dtype)
     scales = torch.rand(n, 3, generator=g, dtype=dtype) * (scale[1] - scale[0]) + scale[0]
     opac = torch.rand(n, generator=g, dtype=dtype) * 0.85 + 0.1
-    colors = (torch.rand(n, 3, generator=g, dtype=dtype) if sh_k is None
-              else torch.randn(n, sh_k, 3, generator=g, dtype=dtype) * 0.3)
+    colors = (
+        torch.rand(n, 3, generator=g, dtype=dtype)
+        if sh_k is None
+        else torch.randn(n, sh_k, 3, generator=g, dtype=dtype) * 0.3
+    )
     return means, quats, scales, opac, colors
 
 
@@ -38,13 +47,19 @@ def _cams(c: int, dtype=F64, w: int = 40, h: int = 30):
     vms, Ks = [], []
     for i in range(c):
         ang = 0.15 * i
-        R = torch.tensor([[math.cos(ang), 0, -math.sin(ang)], [0, 1, 0], [math.sin(ang), 0, math.cos(ang)]], dtype=dtype)
+        R = torch.tensor(
+            [[math.cos(ang), 0, -math.sin(ang)], [0, 1, 0], [math.sin(ang), 0, math.cos(ang)]], dtype=dtype
+        )
         centre = torch.tensor([4 * math.sin(ang), 0.1 * i, 4 - 4 * math.cos(ang)], dtype=dtype)
         vm = torch.eye(4, dtype=dtype)
         vm[:3, :3] = R
         vm[:3, 3] = -R @ centre
         vms.append(vm)
-        Ks.append(torch.tensor([[0.9 * w, 0, w / 2 + 0.3 * i], [0, 0.9 * w, h / 2 - 0.2 * i], [0, 0, 1]], dtype=dtype))
+        Ks.append(
+            torch.tensor(
+                [[0.9 * w, 0, w / 2 + 0.3 * i], [0, 0.9 * w, h / 2 - 0.2 * i], [0, 0, 1]], dtype=dtype
+            )
+        )
     return torch.stack(vms), torch.stack(Ks), w, h
 
 
@@ -118,8 +133,10 @@ def test_gradients_match_finite_differences(sh_k):
     bg = torch.tensor([[0.1, 0.2, 0.3]], dtype=F64).expand(2, 3)
 
     def loss(*p):
-        return _weighted_loss(render_torch(*p, vm, K, w, h, backgrounds=bg, options=SMOOTH_OPTIONS, tile_size=4,
-                                           chunk=2), seed=7)
+        return _weighted_loss(
+            render_torch(*p, vm, K, w, h, backgrounds=bg, options=SMOOTH_OPTIONS, tile_size=4, chunk=2),
+            seed=7,
+        )
 
     _fd_check(loss, list(scene))
 
@@ -127,8 +144,15 @@ def test_gradients_match_finite_differences(sh_k):
 def _quat_mul(a, b):
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        -1,
+    )
 
 
 def test_sim3_gradient_through_frozen_gaussians():
@@ -156,8 +180,18 @@ def test_pixel_centre_convention():
     K = torch.tensor([[[50.0, 0, 10.5], [0, 50.0, 20.5], [0, 0, 1]]])
     vm = torch.eye(4)[None]
     means = torch.tensor([[0.0, 0.0, 5.0]])
-    _rgb, inv_depth, alpha = render(means, torch.tensor([[1.0, 0, 0, 0]]), torch.full((1, 3), 0.08),
-                                   torch.tensor([0.9]), torch.ones(1, 3), vm, K, 32, 40, backend="torch")
+    _rgb, inv_depth, alpha = render(
+        means,
+        torch.tensor([[1.0, 0, 0, 0]]),
+        torch.full((1, 3), 0.08),
+        torch.tensor([0.9]),
+        torch.ones(1, 3),
+        vm,
+        K,
+        32,
+        40,
+        backend="torch",
+    )
     a = alpha[0]
     assert divmod(int(a.argmax()), 32) == (20, 10)
     torch.testing.assert_close(a[20, 9], a[20, 11])
@@ -180,8 +214,19 @@ def test_near_plane_culling():
     q = torch.tensor([[1.0, 0, 0, 0]])
     s = torch.full((1, 3), 0.002)
     for z, near, seen in [(0.05, 0.01, True), (0.005, 0.01, False), (-1.0, 0.01, False), (0.5, 1.0, False)]:
-        _, _, alpha = render(torch.tensor([[0.0, 0.0, z]]), q, s, torch.tensor([0.9]), torch.ones(1, 3), vm, K,
-                             32, 24, backend="torch", near=near)
+        _, _, alpha = render(
+            torch.tensor([[0.0, 0.0, z]]),
+            q,
+            s,
+            torch.tensor([0.9]),
+            torch.ones(1, 3),
+            vm,
+            K,
+            32,
+            24,
+            backend="torch",
+            near=near,
+        )
         assert (float(alpha.max()) > 0.5) == seen, (z, near)
 
 
@@ -192,9 +237,11 @@ def test_batched_views_equal_single_views():
     with torch.no_grad():
         batched = render(*scene, vm, K, w, h, backgrounds=bg, backend="torch")
         for c in range(3):
-            single = render(*scene, vm[c:c + 1], K[c:c + 1], w, h, backgrounds=bg[c:c + 1], backend="torch")
+            single = render(
+                *scene, vm[c : c + 1], K[c : c + 1], w, h, backgrounds=bg[c : c + 1], backend="torch"
+            )
             for b, s in zip(batched, single):
-                torch.testing.assert_close(b[c:c + 1], s, rtol=0, atol=0)
+                torch.testing.assert_close(b[c : c + 1], s, rtol=0, atol=0)
 
 
 def test_sh_degree0_equals_rgb():
@@ -307,8 +354,9 @@ def test_empty_scene_renders_background(impl):
     e = torch.zeros
     bg = torch.tensor([[0.2, 0.3, 0.4]])
     K = torch.tensor([[[10.0, 0, 5], [0, 10.0, 4], [0, 0, 1]]])
-    rgb, inv_depth, alpha = render_torch(e(0, 3), e(0, 4), e(0, 3), e(0), e(0, 3), torch.eye(4)[None], K, 10, 8,
-                                         backgrounds=bg, impl=impl)
+    rgb, inv_depth, alpha = render_torch(
+        e(0, 3), e(0, 4), e(0, 3), e(0), e(0, 3), torch.eye(4)[None], K, 10, 8, backgrounds=bg, impl=impl
+    )
     assert rgb.shape == (1, 8, 10, 3)
     assert float((rgb - bg[0]).abs().max()) == 0.0
     assert float(alpha.abs().max()) == 0.0 and float(inv_depth.abs().max()) == 0.0

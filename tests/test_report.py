@@ -37,13 +37,22 @@ def test_report_has_table1_with_the_runs_numbers(reported):
     d, metrics, art = reported
     md = d["run"].report_md.read_text()
     assert art.summary["missing"] == []
-    for stage, title in (("init", "Ours (initial alignment)"), ("coarse", "Ours (coarse alignment)"),
-                         ("fine", "Ours (fine alignment)")):
+    for stage, title in (
+        ("init", "Ours (initial alignment)"),
+        ("coarse", "Ours (coarse alignment)"),
+        ("fine", "Ours (fine alignment)"),
+    ):
         row = _table_row(md, title)
         m = metrics["stages"][stage]
         got = [float(x) for x in row[1:7]]
-        want = [m["rmse_px"]["mean"], m["rmse_px"]["median"], m["rmse_px"]["p95"],
-                m["rmse_cm"]["mean"], m["rmse_cm"]["median"], m["rmse_cm"]["p95"]]
+        want = [
+            m["rmse_px"]["mean"],
+            m["rmse_px"]["median"],
+            m["rmse_px"]["p95"],
+            m["rmse_cm"]["mean"],
+            m["rmse_cm"]["median"],
+            m["rmse_cm"]["p95"],
+        ]
         assert got == pytest.approx(want, rel=5e-3, abs=6e-3)
     # The fixture's fine stage is exact and its init is far off: the table must show that ordering.
     assert float(_table_row(md, "Ours (fine alignment)")[1]) < 0.01
@@ -85,7 +94,11 @@ def test_partial_run_says_what_is_missing(tmp_path, reported):
     shutil.copy(d["run"].survey_json, part / "survey.json")
     shutil.copytree(d["run"].sfm_dir, part / "sfm")
     log = json.loads(d["run"].run_json.read_text())
-    log["stages"]["init"] = {"status": "failed", "wall_s": 1.0, "error": "InputError: building cloud is empty"}
+    log["stages"]["init"] = {
+        "status": "failed",
+        "wall_s": 1.0,
+        "error": "InputError: building cloud is empty",
+    }
     (part / "run.json").write_text(json.dumps(log))
     art = write_report(part)
     missing = " ".join(art.summary["missing"])
@@ -98,8 +111,14 @@ def test_partial_run_says_what_is_missing(tmp_path, reported):
 
 def test_history_plot_reads_the_trainers_keys():
     # The trainer records log_s, angle_deg and a translation vector t per step.
-    hist = {"step": [0, 10, 20], "loss": [1.0, 0.5, 0.2], "log_s": [0.0, -0.01, -0.02],
-            "angle_deg": [3.0, 1.0, 0.2], "t": [[0, 0, 1.0], [0, 0, 0.5], [0, 0, 0.1]], "q": [[1, 0, 0, 0]] * 3}
+    hist = {
+        "step": [0, 10, 20],
+        "loss": [1.0, 0.5, 0.2],
+        "log_s": [0.0, -0.01, -0.02],
+        "angle_deg": [3.0, 1.0, 0.2],
+        "t": [[0, 0, 1.0], [0, 0, 0.5], [0, 0, 0.1]],
+        "q": [[1, 0, 0, 0]] * 3,
+    }
     assert plots.history_keys_present(hist) == ["loss", "log_scale", "rot_deg", "trans"]
     png = plots.history_figure({"coarse": hist})
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
@@ -113,13 +132,34 @@ def test_benchmark_table_formats_mean_and_std():
     table1, table_px = bench.table1, bench.table_px
 
     def m(px: float, cm: float) -> dict:
-        return {"rmse_px": {"mean": px, "median": px / 2, "p95": px * 2}, "rmse_cm": {"mean": cm, "median": cm, "p95": cm}}
+        return {
+            "rmse_px": {"mean": px, "median": px / 2, "p95": px * 2},
+            "rmse_cm": {"mean": cm, "median": cm, "p95": cm},
+        }
 
-    md = table1({"init": [m(300.0, 1000.0)], "coarse": [m(2.0, 10.0), m(4.0, 30.0)], "fine": [m(1.0, 5.0)]}, "T")
+    md = table1(
+        {"init": [m(300.0, 1000.0)], "coarse": [m(2.0, 10.0), m(4.0, 30.0)], "fine": [m(1.0, 5.0)]}, "T"
+    )
     rows = {r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]] for r in md.splitlines()[4:]}
-    assert rows["Ours (initial alignment)"] == ["300.00", "150.00", "600.00", "1000.00", "1000.00", "1000.00", "1"]
-    assert rows["Ours (coarse alignment)"][:4] == ["3.00 ± 1.41", "1.50 ± 0.71", "6.00 ± 2.83", "20.00 ± 14.14"]
-    assert rows["Ours (fine alignment)"][0] == "1.00" and rows["Manual baseline (30 pairs, 2 cm noise)"][0] == "N/A"
+    assert rows["Ours (initial alignment)"] == [
+        "300.00",
+        "150.00",
+        "600.00",
+        "1000.00",
+        "1000.00",
+        "1000.00",
+        "1",
+    ]
+    assert rows["Ours (coarse alignment)"][:4] == [
+        "3.00 ± 1.41",
+        "1.50 ± 0.71",
+        "6.00 ± 2.83",
+        "20.00 ± 14.14",
+    ]
+    assert (
+        rows["Ours (fine alignment)"][0] == "1.00"
+        and rows["Manual baseline (30 pairs, 2 cm noise)"][0] == "N/A"
+    )
     k = table_px({"K = 1": [], "K = 4": [m(5.0, 0.0)]}, "K", "T2")
     assert "| K = 1 | N/A | N/A | N/A | 0 |" in k and "| K = 4 | 5.00 | 2.50 | 10.00 | 1 |" in k
 

@@ -17,17 +17,30 @@ from bim_align.evaluate.report import write_report
 CHROMIUM = Path("/usr/bin/chromium")
 pytestmark = [
     pytest.mark.browser,
-    pytest.mark.skipif(not CHROMIUM.exists(),
-                       reason="headless Chromium not installed: run `bash scripts/install-browser.sh`"),
+    pytest.mark.skipif(
+        not CHROMIUM.exists(), reason="headless Chromium not installed: run `bash scripts/install-browser.sh`"
+    ),
 ]
 
 
 def _chromium(page: Path, profile: Path, *extra: str) -> subprocess.CompletedProcess:
-    cmd = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-           "--disable-component-update", "--disable-sync", "--no-first-run", "--hide-scrollbars",
-           f"--user-data-dir={profile}", "--allow-file-access-from-files",
-           # Virtual time lets the load event (and the page's image check) run before the dump.
-           "--virtual-time-budget=10000", *extra, page.resolve().as_uri()]
+    cmd = [
+        str(CHROMIUM),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        "--hide-scrollbars",
+        f"--user-data-dir={profile}",
+        "--allow-file-access-from-files",
+        # Virtual time lets the load event (and the page's image check) run before the dump.
+        "--virtual-time-budget=10000",
+        *extra,
+        page.resolve().as_uri(),
+    ]
     return subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=120)
 
 
@@ -65,8 +78,9 @@ def test_report_images_load_in_chromium(report_run, tmp_path):
 
 def test_report_screenshot_is_not_blank(report_run, tmp_path):
     shot = tmp_path / "report.png"
-    res = _chromium(report_run["run"].report_html, tmp_path / "profile", "--window-size=1280,2400",
-                    f"--screenshot={shot}")
+    res = _chromium(
+        report_run["run"].report_html, tmp_path / "profile", "--window-size=1280,2400", f"--screenshot={shot}"
+    )
     assert res.returncode == 0 and shot.is_file(), res.stderr[-2000:]
     img = cv2.imread(str(shot))
     assert img.shape[:2] == (2400, 1280)

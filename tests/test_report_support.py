@@ -33,9 +33,12 @@ def sim3(s: float, R: np.ndarray, t) -> np.ndarray:
 
 def box_building_mm() -> trimesh.Trimesh:
     """A 20 x 12 x 9 m block and an 8 x 8 x 5 m wing, in mm, Z-up, ground at z = 0."""
-    a = trimesh.creation.box([20000, 12000, 9000], transform=trimesh.transformations.translation_matrix([0, 0, 4500]))
-    b = trimesh.creation.box([8000, 8000, 5000],
-                             transform=trimesh.transformations.translation_matrix([14000, 2000, 2500]))
+    a = trimesh.creation.box(
+        [20000, 12000, 9000], transform=trimesh.transformations.translation_matrix([0, 0, 4500])
+    )
+    b = trimesh.creation.box(
+        [8000, 8000, 5000], transform=trimesh.transformations.translation_matrix([14000, 2000, 2500])
+    )
     return trimesh.util.concatenate([a, b])
 
 
@@ -61,8 +64,11 @@ def ring_cameras(n: int = 8, width: int = 320, height: int = 240) -> list[Camera
         cfw = np.eye(4)
         cfw[:3, :3] = R
         cfw[:3, 3] = -R @ c_sfm
-        cams.append(Camera(f"{i:04d}.png", K.copy(), cfw, width, height, "PINHOLE",
-                           [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
+        cams.append(
+            Camera(
+                f"{i:04d}.png", K.copy(), cfw, width, height, "PINHOLE", [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+            )
+        )
     return cams
 
 
@@ -99,8 +105,13 @@ def write_colmap(cams: list[Camera], sfm_dir: Path, points: np.ndarray | None = 
     sfm_dir.mkdir(parents=True, exist_ok=True)
     rec = pycolmap.Reconstruction()
     for i, c in enumerate(cams, start=1):
-        pc = pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height,
-                             params=[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]], camera_id=i)
+        pc = pycolmap.Camera(
+            model="PINHOLE",
+            width=c.width,
+            height=c.height,
+            params=[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]],
+            camera_id=i,
+        )
         rec.add_camera_with_trivial_rig(pc)
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(c.cam_from_world[:3, :3]), c.cam_from_world[:3, 3])
         rec.add_image_with_trivial_frame(pycolmap.Image(name=c.name, camera_id=i, image_id=i), pose)
@@ -118,7 +129,9 @@ PERTURB = {
 }
 
 
-def perturbed(T: np.ndarray, deg: float, frac: float, sfac: float, centre: np.ndarray, size: float) -> np.ndarray:
+def perturbed(
+    T: np.ndarray, deg: float, frac: float, sfac: float, centre: np.ndarray, size: float
+) -> np.ndarray:
     """``T`` followed by a similarity about the building centre (in the SfM frame)."""
     D = np.eye(4)
     D[:3, :3] = sfac * rot([0.2, 0.9, 0.4], deg)
@@ -126,8 +139,13 @@ def perturbed(T: np.ndarray, deg: float, frac: float, sfac: float, centre: np.nd
     return D @ T
 
 
-def make_box_run(root: Path, n_views: int = 8, width: int = 320, height: int = 240,
-                 stages: tuple[str, ...] = ("init", "coarse", "fine")) -> dict:
+def make_box_run(
+    root: Path,
+    n_views: int = 8,
+    width: int = 320,
+    height: int = 240,
+    stages: tuple[str, ...] = ("init", "coarse", "fine"),
+) -> dict:
     """Write a run folder under ``root/run`` (photos under ``root/images``); returns what the tests need."""
     from bim_align.io.images import scan_survey, write_survey
     from bim_align.run_folder import RunFolder
@@ -140,7 +158,9 @@ def make_box_run(root: Path, n_views: int = 8, width: int = 320, height: int = 2
     T = GT_BIM_TO_SFM
     mesh_sfm = bim.copy()
     mesh_sfm.apply_transform(T)
-    ground = trimesh.creation.box([400000, 400000, 10], transform=trimesh.transformations.translation_matrix([0, 0, -5]))
+    ground = trimesh.creation.box(
+        [400000, 400000, 10], transform=trimesh.transformations.translation_matrix([0, 0, -5])
+    )
     ground.apply_transform(T)
     cams = ring_cameras(n_views, width, height)
     img_dir = root / "images"
@@ -162,20 +182,35 @@ def make_box_run(root: Path, n_views: int = 8, width: int = 320, height: int = 2
         "stages": {k: v.tolist() for k, v in mats.items()},
         "scale": float(np.cbrt(np.linalg.det(final[:3, :3]))),
         "units": {"bim": "mm", "alpha_cm_per_bim_unit": 0.1},
-        "init_candidates": [{"rotation_index": i, "score": float(0.2 + 0.8 * ((i * 7) % 24) / 23)} for i in range(24)],
+        "init_candidates": [
+            {"rotation_index": i, "score": float(0.2 + 0.8 * ((i * 7) % 24) / 23)} for i in range(24)
+        ],
         "history": {
-            s: {"step": list(range(0, 50, 5)), "loss": [float(1.0 / (1 + k)) for k in range(10)],
+            s: {
+                "step": list(range(0, 50, 5)),
+                "loss": [float(1.0 / (1 + k)) for k in range(10)],
                 "log_scale": [float(-0.1 * np.exp(-k / 3)) for k in range(10)],
                 "rot_deg": [float(5 * np.exp(-k / 3)) for k in range(10)],
-                "trans": [float(0.3 * np.exp(-k / 3)) for k in range(10)]}
-            for s in stages if s in ("coarse", "fine")
+                "trans": [float(0.3 * np.exp(-k / 3)) for k in range(10)],
+            }
+            for s in stages
+            if s in ("coarse", "fine")
         },
     }
     run.alignment_json.write_text(json.dumps(align))
     log = run.read_log()
-    log.update({"seed": 0, "device": "cpu", "config": {"preset": "quick"},
-                "stages": {"survey": {"status": "ok", "wall_s": 0.1}, "sfm": {"status": "ok", "wall_s": 12.5},
-                           **{s: {"status": "ok", "wall_s": 3.0 + i} for i, s in enumerate(stages)}}})
+    log.update(
+        {
+            "seed": 0,
+            "device": "cpu",
+            "config": {"preset": "quick"},
+            "stages": {
+                "survey": {"status": "ok", "wall_s": 0.1},
+                "sfm": {"status": "ok", "wall_s": 12.5},
+                **{s: {"status": "ok", "wall_s": 3.0 + i} for i, s in enumerate(stages)},
+            },
+        }
+    )
     run.write_log(log)
     return {"run": run, "cams": cams, "masks": masks, "T": T, "stage_T": mats, "bim": bim}
 
@@ -224,12 +259,22 @@ def fixture_metrics(d: dict, alpha_cm: float = 0.1) -> dict:
             back = x_sfm @ Tinv[:3, :3].T + Tinv[:3, 3]
             per_cm[c.name] = float(alpha_cm * np.sqrt(np.mean(np.sum((back - q[ok]) ** 2, axis=1))))
         px, cm = np.array(list(per_px.values())), np.array(list(per_cm.values()))
-        out[stage] = {"rmse_px": {"mean": float(px.mean()), "median": float(np.median(px)),
-                                  "p95": float(np.percentile(px, 95))},
-                      "rmse_cm": {"mean": float(cm.mean()), "median": float(np.median(cm)),
-                                  "p95": float(np.percentile(cm, 95))},
-                      "per_image_px": per_px, "per_image_cm": per_cm, "n_points": int(len(q) * len(d["cams"])),
-                      "bim_to_sfm": T.tolist()}
+        out[stage] = {
+            "rmse_px": {
+                "mean": float(px.mean()),
+                "median": float(np.median(px)),
+                "p95": float(np.percentile(px, 95)),
+            },
+            "rmse_cm": {
+                "mean": float(cm.mean()),
+                "median": float(np.median(cm)),
+                "p95": float(np.percentile(cm, 95)),
+            },
+            "per_image_px": per_px,
+            "per_image_cm": per_cm,
+            "n_points": int(len(q) * len(d["cams"])),
+            "bim_to_sfm": T.tolist(),
+        }
     return {"run_dir": str(d["run"].root), "stages": out}
 
 
@@ -266,7 +311,13 @@ def make_synthetic_run(survey, root: Path, stages: tuple[str, ...] = ("init", "c
     centre = verts.mean(axis=0)
     size = float(np.linalg.norm(verts.max(0) - verts.min(0)))
     mats = {s: perturbed(T, *PERTURB[s], centre, size) for s in stages}
-    run.alignment_json.write_text(json.dumps({
-        "bim_to_sfm": mats[stages[-1]].tolist(), "stages": {k: v.tolist() for k, v in mats.items()},
-        "units": {"bim": survey.units, "alpha_cm_per_bim_unit": survey.alpha}}))
+    run.alignment_json.write_text(
+        json.dumps(
+            {
+                "bim_to_sfm": mats[stages[-1]].tolist(),
+                "stages": {k: v.tolist() for k, v in mats.items()},
+                "units": {"bim": survey.units, "alpha_cm_per_bim_unit": survey.alpha},
+            }
+        )
+    )
     return {"run": run, "T": T, "stage_T": mats, "cams": {c.name: c for c in cams}}

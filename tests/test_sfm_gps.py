@@ -50,8 +50,11 @@ def gps_survey(tmp_path_factory: pytest.TempPathFactory):
         truth[name] = enu
         lat, lon, alt = enu_to_geodetic(enu + rng.normal(0, GPS_NOISE_M, 3), ORIGIN)[0]
         p = survey.images_dir / name
-        p.write_bytes(insert_exif(p.read_bytes(), exif_bytes(make="Synth", model="Cam320",
-                                                               gps=GpsPosition(lat, lon, alt))))
+        p.write_bytes(
+            insert_exif(
+                p.read_bytes(), exif_bytes(make="Synth", model="Cam320", gps=GpsPosition(lat, lon, alt))
+            )
+        )
     return survey, truth
 
 
@@ -66,7 +69,9 @@ def test_gps_in_exif_makes_the_sfm_frame_metric_and_recorded(gps_survey, tmp_pat
     assert recon.summary["gps"]["images"] == 24
     rec = json.loads((run.sfm_dir / GEOREF_FILE).read_text())
     assert recon.files["georef"].path.endswith(GEOREF_FILE)
-    assert set(rec["residual_m"]) == set(truth) and rec["origin"]["latitude"] == pytest.approx(ORIGIN[0], abs=1e-3)
+    assert set(rec["residual_m"]) == set(truth) and rec["origin"]["latitude"] == pytest.approx(
+        ORIGIN[0], abs=1e-3
+    )
     assert max(rec["residual_m"][n] for n in rec["residual_m"] if n not in rec["outliers"]) < 1.5
 
     model = read_sparse_model(run.sfm_dir)
@@ -144,7 +149,9 @@ def test_gps_fixes_of_an_mcap_log_make_the_frame_metric(gps_survey, tmp_path: Pa
     want = np.array([truth[n] for n in names])
     T = umeyama(got, want)
     s = float(np.cbrt(np.linalg.det(T[:3, :3])))
-    print(f"mcap georef: scale {s:.4f}, tilt {np.degrees(np.arccos(np.clip(T[2, 2] / s, -1, 1))):.2f} deg, {geo}")
+    print(
+        f"mcap georef: scale {s:.4f}, tilt {np.degrees(np.arccos(np.clip(T[2, 2] / s, -1, 1))):.2f} deg, {geo}"
+    )
     assert abs(s - 1.0) < 0.02 and T[2, 2] / s > np.cos(np.radians(1.0))
 
 
@@ -152,8 +159,14 @@ def test_sequential_matching_with_retrieval_registers_the_orbit(gps_survey, tmp_
     """The large-survey path on the small orbit: 2 successors (+2^k) and 3 retrieved photos per photo."""
     survey, _ = gps_survey
     run = RunFolder(tmp_path / "run")
-    cfg = preset("quick").sfm.model_copy(update={"matcher": "sequential", "sequential_overlap": 2,
-                                                 "retrieval_neighbors": 3, "georeference": False})
+    cfg = preset("quick").sfm.model_copy(
+        update={
+            "matcher": "sequential",
+            "sequential_overlap": 2,
+            "retrieval_neighbors": 3,
+            "georeference": False,
+        }
+    )
     recon = run_sfm(scan_survey(survey.images_dir, run.root), cfg, run)
     assert recon.summary["matcher"] == "sequential"
     assert recon.summary["pairs"] < 24 * 23 // 2 // 2  # under half of the exhaustive pairs

@@ -42,8 +42,13 @@ def two_cameras(tmp_path: Path):
     recs = []
     for i in range(6):
         name, (w, h) = f"{i:02d}.jpg", ((400, 300) if i % 2 == 0 else (320, 240))
-        ex = exif_bytes(make="DJI", model="FC6310", focal_35mm=24,
-                        gps=GpsPosition(47.0 + i * 1e-4, 8.0, 400.0)) if i % 2 == 0 else None
+        ex = (
+            exif_bytes(
+                make="DJI", model="FC6310", focal_35mm=24, gps=GpsPosition(47.0 + i * 1e-4, 8.0, 400.0)
+            )
+            if i % 2 == 0
+            else None
+        )
         _write(img, name, w, h, i, ex)
         recs.append(ImageRecord(name=name, sha256="0" * 64, width=w, height=h, bytes=1))
     survey = SurveyArtifact(run_dir=str(tmp_path), image_dir=str(img), images=recs)
@@ -54,7 +59,9 @@ def test_groups_by_exif_camera_and_size(two_cameras):
     survey, exif = two_cameras
     groups = camera_groups(survey, exif)
     assert [(len(g.names), g.key) for g in groups] == [
-        (3, "DJI FC6310-277.4px-400x300"), (3, "unknown-320x240")]
+        (3, "DJI FC6310-277.4px-400x300"),
+        (3, "unknown-320x240"),
+    ]
     assert groups[0].names == ["00.jpg", "02.jpg", "04.jpg"]
     assert groups[0].focal_px == pytest.approx(24 * 500 / math.hypot(36, 24))
     assert groups[1].focal_px is None
@@ -79,7 +86,10 @@ def test_extraction_keeps_both_cameras_with_their_focal_priors(two_cameras, tmp_
         for im in database.read_all_images():
             by_cam.setdefault(im.camera_id, []).append(im.name)
             assert database.num_keypoints_for_image(im.image_id) > 50
-        assert sorted(map(sorted, by_cam.values())) == [["00.jpg", "02.jpg", "04.jpg"], ["01.jpg", "03.jpg", "05.jpg"]]
+        assert sorted(map(sorted, by_cam.values())) == [
+            ["00.jpg", "02.jpg", "04.jpg"],
+            ["01.jpg", "03.jpg", "05.jpg"],
+        ]
         assert database.num_pose_priors() == 3  # COLMAP's reader took the EXIF GPS itself
     finally:
         database.close()
@@ -105,12 +115,23 @@ def test_focal_prior_from_our_exif_where_colmap_finds_none(tmp_path: Path):
     recs = []
     for i in range(3):
         cv2.imwrite(str(img / f"{i}.png"), _textured(320, 240, i))
-        recs.append(ImageRecord(name=f"{i}.png", sha256="0" * 64, width=320, height=240, bytes=1, focal_px=300.0))
+        recs.append(
+            ImageRecord(name=f"{i}.png", sha256="0" * 64, width=320, height=240, bytes=1, focal_px=300.0)
+        )
     survey = SurveyArtifact(run_dir=str(tmp_path), image_dir=str(img), images=recs)
     groups = camera_groups(survey, {r.name: read_exif(img / r.name) for r in recs})
     cams = _extract(tmp_path / "db.db", img, groups, SfmConfig(max_num_features=300), gpu=False)
-    assert cams == [{"camera_id": 1, "key": "unknown-300.0px-320x240", "images": 3, "focal_px": 300.0,
-                     "focal_source": "exif", "sift_first_octave": -1, "extraction_threads": _threads(SfmConfig())}]
+    assert cams == [
+        {
+            "camera_id": 1,
+            "key": "unknown-300.0px-320x240",
+            "images": 3,
+            "focal_px": 300.0,
+            "focal_source": "exif",
+            "sift_first_octave": -1,
+            "extraction_threads": _threads(SfmConfig()),
+        }
+    ]
 
 
 def test_extraction_plan_bounds_sift_memory():
@@ -120,7 +141,9 @@ def test_extraction_plan_bounds_sift_memory():
     assert extraction_plan((3072, 2048), cfg, gpu=False) == (0, 4)
     # 20 MP is worked at max_image_size 3200 (6.8 MP): the same bound.
     assert extraction_plan((5472, 3648), cfg, gpu=False) == (0, 4)
-    assert extraction_plan((5472, 3648), cfg.model_copy(update={"extraction_memory_gb": 0.1}), gpu=False)[1] == 1
+    assert (
+        extraction_plan((5472, 3648), cfg.model_copy(update={"extraction_memory_gb": 0.1}), gpu=False)[1] == 1
+    )
     assert extraction_plan((5472, 3648), cfg, gpu=True) == (0, 16)  # the GPU holds its own scale space
     assert extraction_plan((1600, 1200), cfg, gpu=False)[0] == -1
 
@@ -148,14 +171,18 @@ def test_retrieval_finds_the_loop_closure_the_sequence_misses(tmp_path: Path):
     places = [rng.normal(size=(60, 128)).astype(np.float32) for _ in range(12)]
 
     def photo(k: int) -> np.ndarray:  # photo k sees places k and k+1 (mod 12) plus noise features
-        return np.concatenate([places[k % 12], places[(k + 1) % 12], rng.normal(size=(40, 128)).astype(np.float32)])
+        return np.concatenate(
+            [places[k % 12], places[(k + 1) % 12], rng.normal(size=(40, 128)).astype(np.float32)]
+        )
 
     desc = [photo(k) for k in range(14)]  # photos 12 and 13 are back over places 0-2
     vec = bag_of_words(desc, words=64, per_image=200, seed=0)
     pairs = retrieval_pairs(vec, k=1, min_gap=3)
     assert (0, 12) in pairs and (1, 13) in pairs
     assert all(j - i >= 3 for i, j in pairs)
-    n = write_pair_list(tmp_path / "pairs.txt", [f"{i}.jpg" for i in range(14)], pairs | sequence_pairs(14, 2))
+    n = write_pair_list(
+        tmp_path / "pairs.txt", [f"{i}.jpg" for i in range(14)], pairs | sequence_pairs(14, 2)
+    )
     lines = (tmp_path / "pairs.txt").read_text().splitlines()
     assert len(lines) == n and "0.jpg 12.jpg" in lines and "0.jpg 1.jpg" in lines
 

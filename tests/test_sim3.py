@@ -16,11 +16,13 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def random_sim3(rng: np.random.Generator) -> np.ndarray:
@@ -55,7 +57,9 @@ def test_rotation_angle_deg_known_angles():
     assert sim3.rotation_angle_deg(rz(37.0), np.eye(3)) == pytest.approx(37.0, abs=1e-9)
     assert sim3.rotation_angle_deg(rz(170.0), rz(-170.0)) == pytest.approx(20.0, abs=1e-9)
     assert sim3.rotation_angle_deg(rz(180.0)) == pytest.approx(180.0, abs=1e-6)
-    assert sim3.rotation_angle_deg(sim3.sim3_matrix(3.0, rz(12.0), [1, 2, 3])) == pytest.approx(12.0, abs=1e-9)
+    assert sim3.rotation_angle_deg(sim3.sim3_matrix(3.0, rz(12.0), [1, 2, 3])) == pytest.approx(
+        12.0, abs=1e-9
+    )
 
 
 def test_umeyama_exact_and_matches_pycolmap():

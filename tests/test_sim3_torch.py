@@ -24,7 +24,9 @@ def test_quaternion_algebra_matches_scipy() -> None:
         qa = torch.tensor(np.roll(ra.as_quat(), 1))  # scipy is xyzw
         qb = torch.tensor(np.roll(rb.as_quat(), 1))
         np.testing.assert_allclose(quat_to_rotmat(qa).numpy(), ra.as_matrix(), atol=1e-12)
-        np.testing.assert_allclose(quat_to_rotmat(quat_multiply(qa, qb)).numpy(), (ra * rb).as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(
+            quat_to_rotmat(quat_multiply(qa, qb)).numpy(), (ra * rb).as_matrix(), atol=1e-12
+        )
         q = rotmat_to_quat(ra.as_matrix())
         np.testing.assert_allclose(quat_to_rotmat(torch.tensor(q)).numpy(), ra.as_matrix(), atol=1e-12)
 
@@ -45,8 +47,11 @@ def test_matrix_equals_applied_transform_about_pivot() -> None:
     assert s == pytest.approx(1.07, rel=1e-12)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
     # the pivot moves only by the translation (radius * t): rotation and scale act about it
-    np.testing.assert_allclose(sim.apply_points(torch.tensor(pivot)[None]).detach().numpy()[0],
-                               pivot + 5.0 * np.array([0.1, -0.2, 0.05]), atol=1e-9)
+    np.testing.assert_allclose(
+        sim.apply_points(torch.tensor(pivot)[None]).detach().numpy()[0],
+        pivot + 5.0 * np.array([0.1, -0.2, 0.05]),
+        atol=1e-9,
+    )
 
 
 def test_gaussian_frames_follow_the_transform() -> None:
@@ -55,7 +60,9 @@ def test_gaussian_frames_follow_the_transform() -> None:
         sim.log_s.fill_(np.log(2.0))
         sim.q.copy_(torch.tensor(np.roll(Rotation.from_euler("z", 30, degrees=True).as_quat(), 1)))
     q = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64)
-    np.testing.assert_allclose(quat_to_rotmat(sim.apply_quats(q))[0].detach().numpy(), sim.rotation().detach().numpy(), atol=1e-12)
+    np.testing.assert_allclose(
+        quat_to_rotmat(sim.apply_quats(q))[0].detach().numpy(), sim.rotation().detach().numpy(), atol=1e-12
+    )
     assert sim.apply_scales(torch.ones(1, 3, dtype=torch.float64)).detach().numpy() == pytest.approx(2.0)
 
 

@@ -161,25 +161,40 @@ def test_pending_and_summary_across_surveys(tmp_path: Path) -> None:
         (up / name / "a.jpg").write_bytes(JPEG)
     (up / "2026-11-01" / ".complete").touch()
     (up / "2026-12-01" / ".complete").touch()
-    assert [(s, st.name) for s, st in pending_surveys(reg)] == [("tower-a", "2026-11-01"), ("tower-a", "2026-12-01")]
+    assert [(s, st.name) for s, st in pending_surveys(reg)] == [
+        ("tower-a", "2026-11-01"),
+        ("tower-a", "2026-12-01"),
+    ]
     assert [st.complete for st in list_surveys(reg.site("tower-a"), reg.quiet_s)] == [True, True, False]
     # fake two finished runs with known numbers, one failed
     for name, scale, px in (("2026-11-01", 0.0101, 2.5), ("2026-12-01", 0.0102, 1.5)):
         d = reg.run_dir("tower-a", name)
         d.mkdir(parents=True)
         (d / "alignment.json").write_text(json.dumps({"scale": scale}))
-        (d / "metrics.json").write_text(json.dumps({"stages": {"init": {"rmse_px": {"mean": 40.0}},
-                                                               "fine": {"rmse_px": {"mean": px},
-                                                                        "rmse_cm": {"mean": px * 2}}}}))
+        (d / "metrics.json").write_text(
+            json.dumps(
+                {
+                    "stages": {
+                        "init": {"rmse_px": {"mean": 40.0}},
+                        "fine": {"rmse_px": {"mean": px}, "rmse_cm": {"mean": px * 2}},
+                    }
+                }
+            )
+        )
         (d / "survey.json").write_text(json.dumps({"images": [{}, {}, {}]}))
         mark_processed(d, {})
     failed = reg.run_dir("tower-a", "2026-12-02")
     failed.mkdir(parents=True)
-    (failed / "run.json").write_text(json.dumps({"stages": {"survey": {"status": "ok"}, "sfm": {"status": "failed"}}}))
+    (failed / "run.json").write_text(
+        json.dumps({"stages": {"survey": {"status": "ok"}, "sfm": {"status": "failed"}}})
+    )
     assert [st.name for _, st in pending_surveys(reg)] == []
     rows = summarize_site(reg, "tower-a")
-    assert [(r.survey, r.status) for r in rows] == [("2026-11-01", "processed"), ("2026-12-01", "processed"),
-                                                     ("2026-12-02", "failed")]
+    assert [(r.survey, r.status) for r in rows] == [
+        ("2026-11-01", "processed"),
+        ("2026-12-01", "processed"),
+        ("2026-12-02", "failed"),
+    ]
     assert rows[1].scale == pytest.approx(0.0102) and rows[1].rmse_px["fine"] == 1.5 and rows[1].images == 3
     md = summary_markdown("tower-a", rows)
     assert "| 2026-12-01 | processed |" in md and "| fine | 1.50 | 3.00 |" in md

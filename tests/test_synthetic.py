@@ -21,8 +21,18 @@ from bim_align.synthetic.trajectory import neighbour_angles_deg, view_graph_comp
 
 TINY = SynthConfig(n_images=4, width=160, height=120, atlas_size=512, n_correspondences_per_image=4)
 
-EXPECTED = ["images", "labels", "depth", "bim.obj", "bim_elements.json", "site.json", "cameras.json",
-            "asbuilt_building.ply", "site_mesh.ply", "correspondences.json"]
+EXPECTED = [
+    "images",
+    "labels",
+    "depth",
+    "bim.obj",
+    "bim_elements.json",
+    "site.json",
+    "cameras.json",
+    "asbuilt_building.ply",
+    "site_mesh.ply",
+    "correspondences.json",
+]
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +138,7 @@ def test_correspondences_reproject_and_are_visible(quick):
         assert abs(t_bld - dist) < 0.005 * diag, c
         lab = s.labels(c["image"])
         u, v = int(c["pixel"][0]), int(c["pixel"][1])
-        assert np.all(lab[v - 1:v + 2, u - 1:u + 2] == s.label_id("building")), c
+        assert np.all(lab[v - 1 : v + 2, u - 1 : u + 2] == s.label_id("building")), c
     assert max(errs) < 0.01
     pairs = data["pairs"]
     assert len(pairs) == 30
@@ -199,8 +209,14 @@ def test_seeds_vary_footprint_units_and_up_axis():
     sites = [make_site(seed) for seed in range(4)]
     assert {s.units for s in sites} == {"mm", "cm"}
     assert {s.up_axis for s in sites} == {"Y", "Z"}
-    prints = {(s.building.footprint_cells.shape, s.building.footprint_cells.tobytes(),
-               round(float(s.building.xs[-1]), 3)) for s in sites}
+    prints = {
+        (
+            s.building.footprint_cells.shape,
+            s.building.footprint_cells.tobytes(),
+            round(float(s.building.xs[-1]), 3),
+        )
+        for s in sites
+    }
     assert len(prints) == 4
     for s in sites:
         cells = s.building.footprint_cells
@@ -245,7 +261,7 @@ def test_texture_atlases_do_not_repeat():
         ac = np.fft.fftshift(np.real(np.fft.ifft2(F * np.conj(F))))
         ac /= ac.max()
         c, r = g.shape[0] // 2, 12
-        ac[c - r:c + r + 1, c - r:c + r + 1] = -1
+        ac[c - r : c + r + 1, c - r : c + r + 1] = -1
         return float(ac.max())
 
     atlases = make_atlases(np.random.default_rng(0), ["building", "ground", "tree", "container"], 512)
@@ -254,7 +270,9 @@ def test_texture_atlases_do_not_repeat():
     tiled = np.tile(atlases["building"].image[:64, :64].mean(axis=2), (8, 8))
     assert peak(tiled) > 0.9  # the measure does see a periodic texture
     # Different classes use different atlases (walls and ground once shared one: false matches).
-    assert not np.allclose(atlases["building"].image[:256, :256], atlases["ground"].image[:256, :256], atol=0.05)
+    assert not np.allclose(
+        atlases["building"].image[:256, :256], atlases["ground"].image[:256, :256], atol=0.05
+    )
 
 
 def test_cli_synth_writes_a_loadable_survey(tmp_path, capsys):

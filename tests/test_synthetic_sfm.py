@@ -16,11 +16,16 @@ from bim_align.synthetic.generate import generate_survey
 
 def _sfm(image_dir: Path, work: Path):
     db = work / "database.db"
-    pycolmap.extract_features(db, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
-                              extraction_options=pycolmap.FeatureExtractionOptions(num_threads=2),
-                              device=pycolmap.Device.cpu)
-    pycolmap.match_exhaustive(db, matching_options=pycolmap.FeatureMatchingOptions(num_threads=2),
-                              device=pycolmap.Device.cpu)
+    pycolmap.extract_features(
+        db,
+        image_dir,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        extraction_options=pycolmap.FeatureExtractionOptions(num_threads=2),
+        device=pycolmap.Device.cpu,
+    )
+    pycolmap.match_exhaustive(
+        db, matching_options=pycolmap.FeatureMatchingOptions(num_threads=2), device=pycolmap.Device.cpu
+    )
     sparse = work / "sparse"
     sparse.mkdir()
     opts = pycolmap.IncrementalPipelineOptions()
@@ -41,8 +46,10 @@ def test_quick_survey_registers_every_image(tmp_path, seed):
     rec = _sfm(s.images_dir, work)
     n_reg = rec.num_reg_images()
     mre = rec.compute_mean_reprojection_error()
-    print(f"seed {seed}: registered {n_reg}/{len(s.cameras)}, mean reprojection {mre:.3f} px, "
-          f"{rec.num_points3D()} points")
+    print(
+        f"seed {seed}: registered {n_reg}/{len(s.cameras)}, mean reprojection {mre:.3f} px, "
+        f"{rec.num_points3D()} points"
+    )
     assert n_reg == len(s.cameras)
     assert mre < 1.0
     # The SfM cameras agree with the ground truth up to one similarity (centres fit to a small

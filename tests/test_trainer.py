@@ -61,14 +61,20 @@ def make_scene(n_views: int = 10, width: int = 80, height: int = 60, seed: int =
         img[m] = texture(p)
         invd = np.zeros(len(hit))
         invd[m] = 1 / ((p - cam.center) @ cam.R[2])
-        views.append(TrainView(cam, img.reshape(height, width, 3).astype(np.float32),
-                               m.reshape(height, width).astype(np.float32), invd.reshape(height, width).astype(np.float32)))
+        views.append(
+            TrainView(
+                cam,
+                img.reshape(height, width, 3).astype(np.float32),
+                m.reshape(height, width).astype(np.float32),
+                invd.reshape(height, width).astype(np.float32),
+            )
+        )
     return V, F, views
 
 
-
-
-def reprojection_px(T: np.ndarray, views: list[TrainView], pts: np.ndarray, ref: np.ndarray | None = None) -> float:
+def reprojection_px(
+    T: np.ndarray, views: list[TrainView], pts: np.ndarray, ref: np.ndarray | None = None
+) -> float:
     """Mean over views of the RMSE (px) between BIM points placed by T and by the truth ``ref``."""
     ref = np.eye(4) if ref is None else ref
     errs = []
@@ -110,8 +116,10 @@ def test_view_bank_scales_intrinsics_and_averages_only_valid_depth(scene) -> Non
     d = half["inv_depth"][0].numpy()
     full = views[0].inv_depth
     # a 2x2 block fully on the building averages its four values; one off the building stays 0
-    i, j = np.argwhere((full[::2, ::2] > 0) & (full[1::2, ::2] > 0) & (full[::2, 1::2] > 0) & (full[1::2, 1::2] > 0))[0]
-    assert d[i, j] == pytest.approx(full[2 * i:2 * i + 2, 2 * j:2 * j + 2].mean(), rel=1e-5)
+    i, j = np.argwhere(
+        (full[::2, ::2] > 0) & (full[1::2, ::2] > 0) & (full[::2, 1::2] > 0) & (full[1::2, 1::2] > 0)
+    )[0]
+    assert d[i, j] == pytest.approx(full[2 * i : 2 * i + 2, 2 * j : 2 * j + 2].mean(), rel=1e-5)
     assert d[0, 0] == 0.0 and half["depth_median"][0] > 0
 
 
@@ -130,8 +138,18 @@ def test_mesh_silhouette_reproduces_the_masks_and_follows_the_pose(scene) -> Non
 
 def test_divergence_restarts_then_raises(scene) -> None:
     V, F, views = scene
-    cfg = TrainConfig(n_points=500, iterations=40, views_per_step=1, lr_start=3.0, lr_end=3.0, warmup_steps=0,
-                      max_restarts=1, max_scale_change=1.2, early_stop_window=0, mask="M0")
+    cfg = TrainConfig(
+        n_points=500,
+        iterations=40,
+        views_per_step=1,
+        lr_start=3.0,
+        lr_end=3.0,
+        warmup_steps=0,
+        max_restarts=1,
+        max_scale_change=1.2,
+        early_stop_window=0,
+        mask="M0",
+    )
     bank = ViewBank(views[:3])
     calls = []
     with pytest.raises(DivergenceError, match="diverged 2 times"):
@@ -141,11 +159,24 @@ def test_divergence_restarts_then_raises(scene) -> None:
 
 def test_early_stop_and_progress_at_the_truth(scene) -> None:
     V, F, views = scene
-    cfg = TrainConfig(n_points=800, iterations=200, views_per_step=2, lr_start=1e-5, lr_end=1e-5, warmup_steps=0,
-                      early_stop_window=5, early_stop_tol=1e-3, mask="M0")
+    cfg = TrainConfig(
+        n_points=800,
+        iterations=200,
+        views_per_step=2,
+        lr_start=1e-5,
+        lr_end=1e-5,
+        warmup_steps=0,
+        early_stop_window=5,
+        early_stop_tol=1e-3,
+        mask="M0",
+    )
     seen = []
-    res = train_phase(lambda s: gaussians_from_mesh(V, F, np.eye(4), 800, seed=s), ViewBank(views[:4]), cfg,
-                      progress=lambda step, total, info: seen.append((step, total, info["loss"])))
+    res = train_phase(
+        lambda s: gaussians_from_mesh(V, F, np.eye(4), 800, seed=s),
+        ViewBank(views[:4]),
+        cfg,
+        progress=lambda step, total, info: seen.append((step, total, info["loss"])),
+    )
     assert res.stopped_early and res.steps == 10
     assert [s for s, _, _ in seen] == list(range(1, 11)) and all(t == 200 for _, t, _ in seen)
     assert len(res.history["loss"]) == len(res.history["log_s"]) > 0
@@ -157,8 +188,18 @@ def test_converges_from_a_perturbed_start(scene) -> None:
     pts = sample_surface(V, F, 2000, seed=5).points
     T0 = perturbation(5.0, 0.05, 0.4, pts.mean(0))
     start = reprojection_px(T0, views, pts)
-    cfg = TrainConfig(n_points=3000, iterations=120, views_per_step=3, lr_start=0.02, lr_end=0.002, warmup_steps=20,
-                      mask="M0", silhouette_band=4.0, lambda_silhouette=30.0, early_stop_window=0)
+    cfg = TrainConfig(
+        n_points=3000,
+        iterations=120,
+        views_per_step=3,
+        lr_start=0.02,
+        lr_end=0.002,
+        warmup_steps=20,
+        mask="M0",
+        silhouette_band=4.0,
+        lambda_silhouette=30.0,
+        early_stop_window=0,
+    )
     out = refine_alignment(V, F, T0, views, cfg)
     end = reprojection_px(out.matrix, views, pts)
     assert start > 1.5  # at 80x60
@@ -173,16 +214,31 @@ def test_step_losses_equal_the_values_before_the_loss_dict(scene) -> None:
     """
     V, F, views = scene
     T0 = perturbation(3.0, 0.03, 0.2, V.mean(0))
-    cfg = TrainConfig(n_points=600, iterations=4, views_per_step=2, lr_start=0.02, lr_end=0.002, warmup_steps=0,
-                      mask="M0", silhouette_band=4.0, lambda_silhouette=30.0, lambda_depth=3.0, early_stop_window=0)
+    cfg = TrainConfig(
+        n_points=600,
+        iterations=4,
+        views_per_step=2,
+        lr_start=0.02,
+        lr_end=0.002,
+        warmup_steps=0,
+        mask="M0",
+        silhouette_band=4.0,
+        lambda_silhouette=30.0,
+        lambda_depth=3.0,
+        early_stop_window=0,
+    )
     seen = []
     refine_alignment(V, F, T0, views[:4], cfg, progress=lambda s, n, info: seen.append(info))
-    before = [(1.0697828531265259, 0.3113331198692322, 0.009066588245332241, 0.02437499910593033),
-              (1.1888242959976196, 0.28727689385414124, 0.010932466015219688, 0.028958333656191826),
-              (0.9906589984893799, 0.2825758457183838, 0.007902701385319233, 0.022812500596046448),
-              (1.0269157886505127, 0.22623246908187866, 0.009602773934602737, 0.025729166343808174)]
+    before = [
+        (1.0697828531265259, 0.3113331198692322, 0.009066588245332241, 0.02437499910593033),
+        (1.1888242959976196, 0.28727689385414124, 0.010932466015219688, 0.028958333656191826),
+        (0.9906589984893799, 0.2825758457183838, 0.007902701385319233, 0.022812500596046448),
+        (1.0269157886505127, 0.22623246908187866, 0.009602773934602737, 0.025729166343808174),
+    ]
     assert len(seen) == 4
     for info, (loss, rgb, depth, sil) in zip(seen, before, strict=True):
         assert info["loss"] == pytest.approx(loss, abs=1e-6)
         assert (info["rgb"], info["depth"], info["silhouette"]) == pytest.approx((rgb, depth, sil), abs=1e-6)
-        assert info["loss"] == pytest.approx(info["rgb"] + 3.0 * info["depth"] + 30.0 * info["silhouette"], rel=1e-5)
+        assert info["loss"] == pytest.approx(
+            info["rgb"] + 3.0 * info["depth"] + 30.0 * info["silhouette"], rel=1e-5
+        )

@@ -11,8 +11,12 @@ from bim_align.geometry import look_at
 from bim_align.synthetic.site import make_site
 
 # world z-up -> another BIM up: x_b = M x_w
-TO_AXIS = {"z": np.eye(3), "y": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),
-           "-y": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]), "x": np.array([[0, 0, 1.0], [0, 1, 0], [-1, 0, 0]])}
+TO_AXIS = {
+    "z": np.eye(3),
+    "y": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),
+    "-y": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),
+    "x": np.array([[0, 0, 1.0], [0, 1, 0], [-1, 0, 0]]),
+}
 
 
 def generator_building(seed: int, axis: str) -> tuple[np.ndarray, np.ndarray]:
@@ -32,7 +36,11 @@ def test_up_axis_inferred_from_the_geometry_of_generator_buildings(axis):
         true = TO_AXIS[axis] @ np.array([0.0, 0.0, 1.0])
         if up.sign_settled:
             settled += 1
-            assert len(up.hypotheses) == 1 and np.allclose(up.hypotheses[0], true), (seed, up.axis, up.evidence)
+            assert len(up.hypotheses) == 1 and np.allclose(up.hypotheses[0], true), (
+                seed,
+                up.axis,
+                up.evidence,
+            )
         else:  # both signs stay hypotheses: the verification decides
             assert any(np.allclose(h, true) for h in up.hypotheses)
             assert any(np.allclose(h, -true) for h in up.hypotheses)
@@ -58,11 +66,19 @@ def test_a_closed_symmetric_box_keeps_both_signs_and_a_declared_axis_wins():
 def test_a_facade_is_not_taken_for_a_floor_and_an_open_roof_settles_the_sign():
     # A facade-only BIM is thin along its normal (y): its large face area is not a floor. Window
     # recesses give horizontal sills and lintels (z) and vertical jambs (x); the sills win.
-    parts = [trimesh.creation.box(extents=[20.0, 0.3, 12.0], transform=trimesh.transformations.translation_matrix([0, 0, 6]))]
+    parts = [
+        trimesh.creation.box(
+            extents=[20.0, 0.3, 12.0], transform=trimesh.transformations.translation_matrix([0, 0, 6])
+        )
+    ]
     for x in (-6.0, 0.0, 6.0):
         for z in (2.0, 6.0, 10.0):
-            parts.append(trimesh.creation.box(extents=[3.0, 0.6, 1.2],
-                                              transform=trimesh.transformations.translation_matrix([x, -0.3, z])))
+            parts.append(
+                trimesh.creation.box(
+                    extents=[3.0, 0.6, 1.2],
+                    transform=trimesh.transformations.translation_matrix([x, -0.3, z]),
+                )
+            )
     facade = trimesh.util.concatenate(parts)
     up = infer_bim_up(facade.vertices, facade.faces)
     assert "y" in up.evidence["thin_axes"]

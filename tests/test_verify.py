@@ -24,7 +24,11 @@ from bim_align.align.verify import (
 def seed0():
     c = site_case(0)
     cfg = VerifyConfig()
-    return c, build_evidence(c.cameras, c.building, cfg, c.depth, ground_plane=c.ground), BimDepth(c.vertices, c.faces)
+    return (
+        c,
+        build_evidence(c.cameras, c.building, cfg, c.depth, ground_plane=c.ground),
+        BimDepth(c.vertices, c.faces),
+    )
 
 
 def test_block_depth_keeps_valid_medians_and_leaves_holes_empty():
@@ -53,12 +57,22 @@ def test_the_true_pose_explains_the_depth_and_wrong_ones_do_not(seed0):
     ctr, up = c.building.mean(0), c.ground[:3]
     side = np.cross(up, [1.0, 0, 0])
     true = verify_pose(ev, bim, c.T_true, cfg)
-    assert true["support"] > 0.7 and true["violation"] < 0.1 and true["front"] > 0.99 and true["silhouette"] > 0.8
-    wrong = {"yaw 5": turned(c.T_true, 5, up, ctr), "tilt 5": turned(c.T_true, 5, side, ctr),
-             "yaw 20": turned(c.T_true, 20, up, ctr), "yaw 90": turned(c.T_true, 90, up, ctr),
-             "yaw 180": turned(c.T_true, 180, up, ctr), "upside down": turned(c.T_true, 180, side, ctr),
-             "scale 0.9": sim3.sim3_matrix(0.9, np.eye(3), 0.1 * ctr) @ c.T_true,
-             "scale 1.1": sim3.sim3_matrix(1.1, np.eye(3), -0.1 * ctr) @ c.T_true}
+    assert (
+        true["support"] > 0.7
+        and true["violation"] < 0.1
+        and true["front"] > 0.99
+        and true["silhouette"] > 0.8
+    )
+    wrong = {
+        "yaw 5": turned(c.T_true, 5, up, ctr),
+        "tilt 5": turned(c.T_true, 5, side, ctr),
+        "yaw 20": turned(c.T_true, 20, up, ctr),
+        "yaw 90": turned(c.T_true, 90, up, ctr),
+        "yaw 180": turned(c.T_true, 180, up, ctr),
+        "upside down": turned(c.T_true, 180, side, ctr),
+        "scale 0.9": sim3.sim3_matrix(0.9, np.eye(3), 0.1 * ctr) @ c.T_true,
+        "scale 1.1": sim3.sim3_matrix(1.1, np.eye(3), -0.1 * ctr) @ c.T_true,
+    }
     for name, T in wrong.items():
         terms = verify_pose(ev, bim, T, cfg)
         assert terms["score"] < true["score"] - 0.25, (name, terms)
@@ -83,7 +97,10 @@ def test_a_facade_seen_from_behind_is_told_apart_by_the_depth_verification():
     back = min(hyps, key=lambda h: abs(sim3.rotation_angle_deg(h["T"], c.T_true) - 180.0))
     assert min(err) < 3.0 and abs(sim3.rotation_angle_deg(back["T"], c.T_true) - 180.0) < 3.0
     assert abs(front["score"] - back["score"]) < 0.1 * front["score"]
-    t_front, t_back = verify_pose(ev, bim, front["T"], cfg.verify), verify_pose(ev, bim, back["T"], cfg.verify)
+    t_front, t_back = (
+        verify_pose(ev, bim, front["T"], cfg.verify),
+        verify_pose(ev, bim, back["T"], cfg.verify),
+    )
     assert t_front["front"] > 0.95 and t_back["front"] < 0.1  # the cameras see the back of its faces
     assert t_front["score"] > t_back["score"] + 0.5
 

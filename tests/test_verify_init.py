@@ -33,8 +33,15 @@ def test_a_basement_wider_than_the_footprint_is_left_out_of_the_scale():
     B = sample_surface(c.vertices, c.faces, CFG.n_samples, seed=0)[0]
     old = sim3.sim3_difference(initial_alignment(B, A, CFG, bim_up.hypotheses[0], sfm_up.up).T, c.T_true)
     assert old["scale_ratio"] < 0.8
-    vi = verified_initial_alignment(c.vertices, c.faces, A, verifier_from_evidence(ev, c.vertices, c.faces, c.building, CFG),
-                                    CFG, bim_up, sfm_up)
+    vi = verified_initial_alignment(
+        c.vertices,
+        c.faces,
+        A,
+        verifier_from_evidence(ev, c.vertices, c.faces, c.building, CFG),
+        CFG,
+        bim_up,
+        sfm_up,
+    )
     err = sim3.sim3_difference(vi.T, c.T_true)
     assert err["rotation_deg"] < 2.0 and abs(err["scale_ratio"] - 1.0) < 0.03, err
     best = vi.candidates[vi.best]
@@ -77,9 +84,15 @@ def test_floors_not_built_yet_are_neither_hidden_underground_nor_counted_against
     verifier = verifier_from_evidence(ev, c.vertices, c.faces, c.building, CFG)
     truth = verifier(c.T_true)
     assert truth["violation"] < 0.15 and truth["above_built"] > 0.1 and truth["score"] > 1.0
-    vi = verified_initial_alignment(c.vertices, c.faces, A, verifier, CFG,
-                                    infer_bim_up(c.vertices, c.faces, c.up_axis),
-                                    asbuilt_up(np.array([cam.R for cam in c.cameras.values()]), c.ground))
+    vi = verified_initial_alignment(
+        c.vertices,
+        c.faces,
+        A,
+        verifier,
+        CFG,
+        infer_bim_up(c.vertices, c.faces, c.up_axis),
+        asbuilt_up(np.array([cam.R for cam in c.cameras.values()]), c.ground),
+    )
     err = sim3.sim3_difference(vi.T, c.T_true)
     centre = c.vertices.mean(0)
     shift = np.linalg.norm(sim3.apply(vi.T, centre) - sim3.apply(c.T_true, centre))

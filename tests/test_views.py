@@ -25,7 +25,9 @@ from bim_align.reconstruct.dense import read_depth_map
 def photo(w: int, h: int) -> np.ndarray:
     """A smooth colour pattern (RGB uint8): area-downscaling it and reduced JPEG decoding agree."""
     u, v = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
-    rgb = np.stack([0.5 + 0.4 * np.sin(6 * u), 0.5 + 0.4 * np.cos(5 * v), 0.5 + 0.3 * np.sin(4 * (u + v))], -1)
+    rgb = np.stack(
+        [0.5 + 0.4 * np.sin(6 * u), 0.5 + 0.4 * np.cos(5 * v), 0.5 + 0.3 * np.sin(4 * (u + v))], -1
+    )
     return (rgb * 255).astype(np.uint8)
 
 
@@ -86,7 +88,7 @@ def test_view_bank_holds_uint8_and_moves_only_the_sampled_views() -> None:
     for i, cam in enumerate(cams.values()):
         img = photo(64, 48).astype(np.float32) / 255.0
         mask = np.zeros((48, 64), np.float32)
-        mask[10:30, 5 + i:40] = 1.0
+        mask[10:30, 5 + i : 40] = 1.0
         views.append(TrainView(cam, img, mask, np.full((48, 64), 0.1, np.float32)))
     bank = ViewBank(views)
     data = bank.at(0.5)
@@ -106,21 +108,37 @@ def test_view_bank_holds_uint8_and_moves_only_the_sampled_views() -> None:
     def fake_render(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **_):
         c = viewmats.shape[0]
         s = torch.sigmoid(means.mean() + colors.mean())
-        return (s * torch.ones(c, height, width, 3), s * torch.ones(c, height, width),
-                0.5 * torch.ones(c, height, width))
+        return (
+            s * torch.ones(c, height, width, 3),
+            s * torch.ones(c, height, width),
+            0.5 * torch.ones(c, height, width),
+        )
 
-    cfg = TrainConfig(n_points=100, iterations=5, views_per_step=2, image_scale=0.5, pyramid_levels=1,
-                      early_stop_window=0, mask="M0", lambda_silhouette=0.0)
+    cfg = TrainConfig(
+        n_points=100,
+        iterations=5,
+        views_per_step=2,
+        image_scale=0.5,
+        pyramid_levels=1,
+        early_stop_window=0,
+        mask="M0",
+        lambda_silhouette=0.0,
+    )
     bank = ViewBank(views)
-    res = train_phase(lambda s: gaussians_from_mesh(V, np.asarray(F), np.eye(4), 100, seed=s), bank, cfg,
-                      render_fn=fake_render)
+    res = train_phase(
+        lambda s: gaussians_from_mesh(V, np.asarray(F), np.eye(4), 100, seed=s),
+        bank,
+        cfg,
+        render_fn=fake_render,
+    )
     data = bank.at(0.5)
     assert res.steps == 5
     assert data["images"].moved == 5 * 2 and data["masks"].moved == 5 * 2
 
 
-def test_load_views_reads_no_pixels_and_the_bank_decodes_at_the_render_size(tmp_path: Path,
-                                                                             imread_flags: list[int]) -> None:
+def test_load_views_reads_no_pixels_and_the_bank_decodes_at_the_render_size(
+    tmp_path: Path, imread_flags: list[int]
+) -> None:
     cams = {n: c.scaled(12.5) for n, c in ring_cameras(3).items()}  # 800x600 photos
     for n in cams:
         write_rgb(tmp_path / n, photo(800, 600))

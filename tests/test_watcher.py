@@ -24,7 +24,10 @@ def _photos(folder: Path, n: int = N, seed: int = 0) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     for i in range(n):
-        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), cv2.resize(rng.integers(0, 255, (24, 32, 3), np.uint8), (64, 48)))
+        cv2.imwrite(
+            str(folder / f"IMG_{i:04d}.jpg"),
+            cv2.resize(rng.integers(0, 255, (24, 32, 3), np.uint8), (64, 48)),
+        )
     return folder
 
 
@@ -125,7 +128,9 @@ def test_slow_upload_starts_exactly_one_run_after_completion(tmp_path) -> None:
     assert again["status"] == "already processed"
     assert sum(1 for r in flow_runs("bim-align-survey") if r.parameters.get("out") == str(run_dir)) == 1
     # site history artifacts
-    assert {"tower-a-summary", "tower-a-surveys", "tower-a-report"} <= {a.key for a in read_artifacts("tower-a-")}
+    assert {"tower-a-summary", "tower-a-surveys", "tower-a-report"} <= {
+        a.key for a in read_artifacts("tower-a-")
+    }
     assert (reg.site_dir("tower-a") / "summary.md").read_text().count("| 2026-12-13 | processed |") == 1
 
 
@@ -183,9 +188,17 @@ def test_two_surveys_at_once_each_processed_once(tmp_path) -> None:
     reg = load_registry(sites)
     events: queue.Queue = queue.Queue()
     with UploadWatcher(reg, on_complete=lambda s, st: events.put((s, st.name)), poll_s=0.1):
-        ups = [CheckedThread(target=_copy_slowly, args=(_photos(tmp_path / f"card{i}", 4, seed=i),
-                                                        reg.site(site).survey_root / "2026-12-14", 0.15))
-               for i, site in enumerate(("tower-a", "depot"))]
+        ups = [
+            CheckedThread(
+                target=_copy_slowly,
+                args=(
+                    _photos(tmp_path / f"card{i}", 4, seed=i),
+                    reg.site(site).survey_root / "2026-12-14",
+                    0.15,
+                ),
+            )
+            for i, site in enumerate(("tower-a", "depot"))
+        ]
         for t in ups:
             t.start()
         for t in ups:
@@ -216,8 +229,10 @@ def test_nightly_processes_complete_unprocessed_surveys(tmp_path) -> None:
     _photos(bad, 2)  # fewer photos than a survey needs: an InputError, retrying cannot help
     (bad / ".complete").touch()
     out = nightly_flow(sites_file=str(sites))
-    assert [(r["site"], r["survey"], r["status"]) for r in out] == [("depot", "old", "processed"),
-                                                                     ("tower-a", "too-few", "failed")]
+    assert [(r["site"], r["survey"], r["status"]) for r in out] == [
+        ("depot", "old", "processed"),
+        ("tower-a", "too-few", "failed"),
+    ]
     assert "at least 3 are needed" in out[1]["error"]
     # nothing left: the bad upload is not retried every night while it stays the same
     assert nightly_flow(sites_file=str(sites)) == []
@@ -269,8 +284,9 @@ def test_prefect_yaml_matches_served_deployments() -> None:
     (declared,) = deps["on-upload"]["triggers"]
     for field in ("type", "match", "expect", "for_each", "posture", "threshold", "parameters", "name"):
         got = declared[field]
-        assert (sorted(got) if isinstance(got, list) else got) == \
-            (sorted(served[field]) if isinstance(served[field], list) else served[field]), field
+        assert (sorted(got) if isinstance(got, list) else got) == (
+            sorted(served[field]) if isinstance(served[field], list) else served[field]
+        ), field
     for d in deps.values():  # every entrypoint exists
         module, fn = d["entrypoint"].split(":")
         import importlib
@@ -287,7 +303,10 @@ def test_serve_refuses_without_a_server(tmp_path, monkeypatch) -> None:
     from flows.serve import serve
 
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
-    monkeypatch.setattr(prefect.settings, "get_current_settings",
-                        lambda: types.SimpleNamespace(api=types.SimpleNamespace(url=None)))
+    monkeypatch.setattr(
+        prefect.settings,
+        "get_current_settings",
+        lambda: types.SimpleNamespace(api=types.SimpleNamespace(url=None)),
+    )
     with pytest.raises(InputError, match="prefect server start --host 127.0.0.1"):
         serve(_registry(tmp_path), watch=False)

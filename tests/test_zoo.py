@@ -31,8 +31,9 @@ from bim_align.synthetic.zoo import (
     zoo_site,
 )
 
-TINY = SynthConfig(n_images=4, width=128, height=96, atlas_size=256, supersample=1, n_correspondences_per_image=4,
-                   n_pairs=10)
+TINY = SynthConfig(
+    n_images=4, width=128, height=96, atlas_size=256, supersample=1, n_correspondences_per_image=4, n_pairs=10
+)
 CLUTTER = ("scaffold", "crane", "container", "hut")
 
 
@@ -105,7 +106,9 @@ def test_validation_seeds_cover_every_kind():
 def test_zoo_site_is_deterministic_and_varies_within_its_kind():
     assert zoo_site(7).to_json() == zoo_site(7).to_json()
     a, b = make_zoo_site(zoo_site(7)), make_zoo_site(zoo_site(7))
-    assert np.array_equal(a.site.vertices, b.site.vertices) and np.array_equal(a.site.face_material, b.site.face_material)
+    assert np.array_equal(a.site.vertices, b.site.vertices) and np.array_equal(
+        a.site.face_material, b.site.face_material
+    )
     # Same kind twelve seeds apart, different site.
     c = make_zoo_site(zoo_site(19))
     assert c.spec.kind == a.spec.kind and zoo_site(19).split == "tuning"
@@ -148,8 +151,15 @@ def test_layout_units_and_up_axis_as_declared(zoo):
         assert s.bim_path.suffix == f".{spec['fmt']}" and s.bim_path.parent.name == "bim"
         # Like a user's mesh file: no site.json beside it to give units or up away.
         assert not (s.bim_path.parent / "site.json").exists()
-        for name in ("images", "labels", "depth", "cameras.json", "correspondences.json", "asbuilt_building.ply",
-                     "site_mesh.ply"):
+        for name in (
+            "images",
+            "labels",
+            "depth",
+            "cameras.json",
+            "correspondences.json",
+            "asbuilt_building.ply",
+            "site_mesh.ply",
+        ):
             assert (d / name).exists(), name
         assert len(list((d / "images").iterdir())) == TINY.n_images
         m = read_mesh_file(s.bim_path)
@@ -185,8 +195,10 @@ def test_truth_maps_the_bim_onto_what_is_rendered(zoo):
         for name, cam in s.cameras.items():
             dep, lab = s.depth(name), s.labels(name)
             v, u = np.nonzero(lab == s.label_id("building"))
-            X = ((np.stack([u + 0.5, v + 0.5, np.ones(len(u))], 1) @ np.linalg.inv(cam.K).T) * dep[v, u, None]
-                 - cam.t) @ cam.R
+            X = (
+                (np.stack([u + 0.5, v + 0.5, np.ones(len(u))], 1) @ np.linalg.inv(cam.K).T) * dep[v, u, None]
+                - cam.t
+            ) @ cam.R
             near.append(_dist(bim_on, X) < 0.05)
         near = np.concatenate(near)
         facade_only = bool(s.site["zoo"]["spec"]["building"]["facade_sides"])
@@ -199,7 +211,9 @@ def test_truth_maps_the_bim_onto_what_is_rendered(zoo):
         see_through = n_in = 0
         for name, cam in s.cameras.items():
             uv, z = cam.project(P)
-            ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            ok = (
+                (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            )
             u, v = uv[ok].astype(int).T
             dep = s.depth(name)[v, u]
             n_in += int(ok.sum())
@@ -234,12 +248,20 @@ def test_bim_only_parts_are_below_ground_or_not_built(zoo):
             hi = Vd[np.unique(F[below])].max(axis=0)
             asb_d = A @ D[:3, :3].T + D[:3, 3]
             if s.site["building"]["below_ground"]["kind"] == "basement":  # ... and larger than the footprint
-                assert np.all(lo[:2] < asb_d.min(axis=0)[:2] - 1.0) and np.all(hi[:2] > asb_d.max(axis=0)[:2] - 0.5)
+                assert np.all(lo[:2] < asb_d.min(axis=0)[:2] - 1.0) and np.all(
+                    hi[:2] > asb_d.max(axis=0)[:2] - 0.5
+                )
             # ... and never visible: wherever it projects, something nearer is drawn.
             P = _centroids(Vw, F[below])
             for name, cam in s.cameras.items():
                 uv, z = cam.project(P)
-                ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+                ok = (
+                    (z > 0)
+                    & (uv[:, 0] >= 0)
+                    & (uv[:, 0] < cam.width)
+                    & (uv[:, 1] >= 0)
+                    & (uv[:, 1] < cam.height)
+                )
                 u, v = uv[ok].astype(int).T
                 assert np.all(s.depth(name)[v, u] < z[ok] - 0.2), (seed, name)
         unbuilt = np.array([roles[e] == "unbuilt" for e in fe])
@@ -253,7 +275,9 @@ def test_bim_only_parts_are_below_ground_or_not_built(zoo):
                 assert dist[fe[unbuilt] == e].max() > 0.5, (seed, e)
             b = s.site["building"]
             assert b["n_levels_bim"] > b["n_levels_built"]
-            assert (Vd[np.unique(F[unbuilt]), 2] > b["n_levels_built"] * b["storey_height_m"] - 0.05).all(), seed
+            assert (Vd[np.unique(F[unbuilt]), 2] > b["n_levels_built"] * b["storey_height_m"] - 0.05).all(), (
+                seed
+            )
             assert Vd[np.unique(F[unbuilt]), 2].max() > top + 2.0  # the BIM is taller than what stands
     assert seen_basement >= 2 and seen_unbuilt >= 2
 
@@ -307,9 +331,15 @@ def test_facade_only_bim_and_textureless_roof(zoo):
         img = cv2.imread(str(s.images_dir / name), cv2.IMREAD_GRAYSCALE).astype(np.float32)
         hp = np.abs(img - cv2.GaussianBlur(img, (0, 0), 1.5))
         dep = s.depth(name)
-        bld = cv2.erode((s.labels(name) == s.label_id("building")).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        bld = (
+            cv2.erode((s.labels(name) == s.label_id("building")).astype(np.uint8), np.ones((5, 5), np.uint8))
+            > 0
+        )
         v, u = np.nonzero(bld)
-        X = ((np.stack([u + 0.5, v + 0.5, np.ones(len(u))], 1) @ np.linalg.inv(cam.K).T) * dep[v, u, None] - cam.t) @ cam.R
+        X = (
+            (np.stack([u + 0.5, v + 0.5, np.ones(len(u))], 1) @ np.linalg.inv(cam.K).T) * dep[v, u, None]
+            - cam.t
+        ) @ cam.R
         zd = X @ D[2, :3] + D[2, 3]
         roof = np.abs(zd - (top - 3.0)) < 0.1  # the slab top (the overrun and parapet stand above it)
         roof_hp.append(hp[v[roof], u[roof]])

@@ -107,8 +107,12 @@ def test_real_facade_case_ground_truth(real_case: Path):
     ext = np.ptp(m.vertices, axis=0) * scale
     assert ext[0] > 12 and ext[2] > 8, ext  # a facade, metres across and high
     corr = s.correspondences()
-    err = [np.linalg.norm(s.cameras[c["image"]].project(M[:3, :3] @ np.array(c["bim"]) + M[:3, 3])[0][0]
-                          - c["pixel"]) for c in corr["correspondences"]]
+    err = [
+        np.linalg.norm(
+            s.cameras[c["image"]].project(M[:3, :3] @ np.array(c["bim"]) + M[:3, 3])[0][0] - c["pixel"]
+        )
+        for c in corr["correspondences"]
+    ]
     assert len(err) >= 60 and {c["image"] for c in corr["correspondences"]} == set(s.cameras)
     # The truth explains the observed keypoints to a fraction of a pixel (real measurement noise).
     assert np.sqrt(np.mean(np.square(err))) < 0.5 and max(err) < 1.5

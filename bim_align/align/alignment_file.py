@@ -57,7 +57,7 @@ def stage_matrices(doc: dict[str, Any] | None) -> dict[str, np.ndarray]:
     """Each stage's 4x4 BIM -> SfM matrix, in the file's order (invalid entries left out)."""
     stages = (doc or {}).get("stages")
     out: dict[str, np.ndarray] = {}
-    for k, v in (stages.items() if isinstance(stages, dict) else ()):
+    for k, v in stages.items() if isinstance(stages, dict) else ():
         M = _matrix(v)
         if M is not None:
             out[k] = M
@@ -148,8 +148,13 @@ def _inverse(T: Any) -> list[list[float]] | None:
         return None
 
 
-def write_alignment(run: RunFolder, art: AlignmentArtifact, stage: str, fresh: bool = False,
-                    extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def write_alignment(
+    run: RunFolder,
+    art: AlignmentArtifact,
+    stage: str,
+    fresh: bool = False,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Write ``art`` (the alignment after ``stage``) into the run's ``alignment.json``; returns the document.
 
     ``fresh`` (the initial stage) starts a new file; otherwise per-stage entries merge into the
@@ -157,9 +162,16 @@ def write_alignment(run: RunFolder, art: AlignmentArtifact, stage: str, fresh: b
     becomes the top-level one when the stage's matrix is ``bim_to_sfm``.
     """
     doc: dict[str, Any] = {} if fresh else (read_alignment(run) or {})
-    new = {"bim_to_sfm": art.bim_to_sfm, "stages": art.stages, "scale": art.scale, "units": art.units,
-           "init_candidates": [c.model_dump() for c in art.init_candidates], "init_search": art.init_search,
-           "history": art.history, "stages_confidence": art.summary.get("stages_confidence") or {}}
+    new = {
+        "bim_to_sfm": art.bim_to_sfm,
+        "stages": art.stages,
+        "scale": art.scale,
+        "units": art.units,
+        "init_candidates": [c.model_dump() for c in art.init_candidates],
+        "init_search": art.init_search,
+        "history": art.history,
+        "stages_confidence": art.summary.get("stages_confidence") or {},
+    }
     for key, value in new.items():
         if key in _PER_STAGE:
             doc[key] = {**(doc.get(key) or {}), **(value or {})}
@@ -171,7 +183,9 @@ def write_alignment(run: RunFolder, art: AlignmentArtifact, stage: str, fresh: b
     # The top-level confidence belongs to bim_to_sfm: a peer stage (ICP not chained) leaves it alone.
     conf = (doc.get("stages_confidence") or {}).get(stage)
     current = np.asarray(doc["bim_to_sfm"], np.float64)
-    if conf is not None and np.array_equal(np.asarray((doc.get("stages") or {}).get(stage, []), np.float64), current):
+    if conf is not None and np.array_equal(
+        np.asarray((doc.get("stages") or {}).get(stage, []), np.float64), current
+    ):
         doc["confidence"] = {**conf, "stage": stage}
     doc.update(extra or {})
     write_json_atomic(run.alignment_json, doc)

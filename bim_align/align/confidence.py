@@ -28,8 +28,14 @@ if TYPE_CHECKING:
     from bim_align.run_folder import RunFolder
 
 
-def assess(terms: Mapping[str, float], cfg: VerifyConfig, margin: float | None = None,
-           up_cos: float | None = None, notes: Sequence[str] = (), fired: Sequence[str] = ()) -> dict[str, Any]:
+def assess(
+    terms: Mapping[str, float],
+    cfg: VerifyConfig,
+    margin: float | None = None,
+    up_cos: float | None = None,
+    notes: Sequence[str] = (),
+    fired: Sequence[str] = (),
+) -> dict[str, Any]:
     """The confidence record of one stage (see the module docstring). ``notes`` are added as reasons
     that make the level low (facts the caller found, e.g. the as-built up directions disagree), ``fired``
     the names of the checks behind them. The record's ``fired`` lists every check that made it low."""
@@ -38,20 +44,28 @@ def assess(terms: Mapping[str, float], cfg: VerifyConfig, margin: float | None =
     names: list[str] = []
     if score < cfg.min_score:
         names.append("score")
-        low.append(f"verification score {score:.3f} is below {cfg.min_score:g}: the BIM at this pose does not "
-                   "explain the observed depth")
+        low.append(
+            f"verification score {score:.3f} is below {cfg.min_score:g}: the BIM at this pose does not "
+            "explain the observed depth"
+        )
     if terms["support"] < cfg.min_support:
         names.append("support")
-        low.append(f"only {100 * terms['support']:.0f}% of the building's pixels have BIM depth agreeing with the "
-                   f"observed depth (at least {100 * cfg.min_support:.0f}% expected)")
+        low.append(
+            f"only {100 * terms['support']:.0f}% of the building's pixels have BIM depth agreeing with the "
+            f"observed depth (at least {100 * cfg.min_support:.0f}% expected)"
+        )
     if terms["violation"] > cfg.max_violation:
         names.append("violation")
-        low.append(f"{100 * terms['violation']:.0f}% of the BIM's pixels lie in front of what the cameras saw "
-                   f"(space they saw through; at most {100 * cfg.max_violation:.0f}% expected)")
+        low.append(
+            f"{100 * terms['violation']:.0f}% of the BIM's pixels lie in front of what the cameras saw "
+            f"(space they saw through; at most {100 * cfg.max_violation:.0f}% expected)"
+        )
     if margin is not None and np.isfinite(margin) and margin < cfg.min_margin:
         names.append("margin")
-        low.append(f"a materially different pose explains the photos nearly as well (margin {margin:.3f} < "
-                   f"{cfg.min_margin:g}): check the overlays")
+        low.append(
+            f"a materially different pose explains the photos nearly as well (margin {margin:.3f} < "
+            f"{cfg.min_margin:g}): check the overlays"
+        )
     if up_cos is not None and up_cos < cfg.min_up_cos:
         ang = float(np.degrees(np.arccos(np.clip(up_cos, -1.0, 1.0))))
         names.append("up_axis")
@@ -61,13 +75,23 @@ def assess(terms: Mapping[str, float], cfg: VerifyConfig, margin: float | None =
     if low:
         reasons = low
     else:
-        reasons = [f"verification score {score:.3f} >= {cfg.min_score:g}; depth support "
-                   f"{100 * terms['support']:.0f}%, free-space violation {100 * terms['violation']:.0f}%"
-                   + (f", margin {margin:.3f} over the next different pose" if margin is not None
-                      and np.isfinite(margin) else "")]
-    return {"level": "low" if low else "high", "score": score,
-            "margin": None if margin is None or not np.isfinite(margin) else float(margin),
-            "reasons": reasons, "fired": names, "terms": {k: float(v) for k, v in terms.items()}}
+        reasons = [
+            f"verification score {score:.3f} >= {cfg.min_score:g}; depth support "
+            f"{100 * terms['support']:.0f}%, free-space violation {100 * terms['violation']:.0f}%"
+            + (
+                f", margin {margin:.3f} over the next different pose"
+                if margin is not None and np.isfinite(margin)
+                else ""
+            )
+        ]
+    return {
+        "level": "low" if low else "high",
+        "score": score,
+        "margin": None if margin is None or not np.isfinite(margin) else float(margin),
+        "reasons": reasons,
+        "fired": names,
+        "terms": {k: float(v) for k, v in terms.items()},
+    }
 
 
 def pose_shift_px(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray, cameras: Sequence[Camera]) -> float:
@@ -82,7 +106,14 @@ def pose_shift_px(T_a: np.ndarray, T_b: np.ndarray, points: np.ndarray, cameras:
     for cam in cameras:
         uv, z = cam.project(X)
         uv2, z2 = cam.project(Y)
-        ok = (z > 0) & (z2 > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        ok = (
+            (z > 0)
+            & (z2 > 0)
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] < cam.width)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] < cam.height)
+        )
         if ok.sum() >= 10:
             per_view.append(float(np.sqrt(np.mean(np.sum((uv2[ok] - uv[ok]) ** 2, 1)))))
     return float(np.mean(per_view)) if per_view else float("nan")
@@ -106,13 +137,17 @@ def read_mask_agreement(run: RunFolder) -> dict[str, float] | None:
     if not ious:
         return None
     evidence = [float(v["m0_evidence"]) for v in views if v.get("m0_evidence") is not None]
-    return {"mask_iou_median": float(np.median(ious)), "mask_iou_min": float(np.min(ious)),
-            "mask_untrusted": float(np.mean([v.get("m0_trusted") is False for v in views])),
-            "mask_evidence_median": float(np.median(evidence)) if evidence else float("nan")}
+    return {
+        "mask_iou_median": float(np.median(ious)),
+        "mask_iou_min": float(np.min(ious)),
+        "mask_untrusted": float(np.mean([v.get("m0_trusted") is False for v in views])),
+        "mask_evidence_median": float(np.median(evidence)) if evidence else float("nan"),
+    }
 
 
-def trust_facts(run: RunFolder, T: np.ndarray, start: np.ndarray, terms: Mapping[str, float],
-                max_points: int = 3000) -> dict[str, float]:
+def trust_facts(
+    run: RunFolder, T: np.ndarray, start: np.ndarray, terms: Mapping[str, float], max_points: int = 3000
+) -> dict[str, float]:
     """What says whether a refinement's result can be trusted below a pixel (``subpixel_checks`` judges):
     the clutter in front of the BIM at ``T`` (``occluded``), the masks' agreement with the BIM, and how far
     the refinement moved its ``start`` in the photos (``refine_shift_px``, on the building cloud)."""
@@ -132,7 +167,9 @@ def trust_facts(run: RunFolder, T: np.ndarray, start: np.ndarray, terms: Mapping
             diag = float(np.mean([np.hypot(c.width, c.height) for c in cams]))
             facts["refine_shift"] = facts["refine_shift_px"] / diag
     s_start = float(np.cbrt(np.linalg.det(np.asarray(start, np.float64)[:3, :3])))
-    facts["refine_scale_change"] = float(np.cbrt(np.linalg.det(np.asarray(T, np.float64)[:3, :3])) / s_start - 1.0)
+    facts["refine_scale_change"] = float(
+        np.cbrt(np.linalg.det(np.asarray(T, np.float64)[:3, :3])) / s_start - 1.0
+    )
     return facts
 
 
@@ -144,29 +181,37 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
     occ = facts.get("occluded", float("nan"))
     if np.isfinite(occ) and occ > cfg.max_occluded:
         names.append("occluded")
-        reasons.append(f"{100 * occ:.0f}% of the BIM's observed pixels lie behind something in front of it "
-                       f"(scaffold, crane, containers; at most {100 * cfg.max_occluded:.0f}% expected): the masks "
-                       "and depth the fine stage fits hold clutter, so its sub-pixel result is likely biased")
+        reasons.append(
+            f"{100 * occ:.0f}% of the BIM's observed pixels lie behind something in front of it "
+            f"(scaffold, crane, containers; at most {100 * cfg.max_occluded:.0f}% expected): the masks "
+            "and depth the fine stage fits hold clutter, so its sub-pixel result is likely biased"
+        )
     iou = facts.get("mask_iou_median", float("nan"))
     if np.isfinite(iou) and iou < cfg.min_mask_iou:
         names.append("mask_iou")
-        reasons.append(f"the building masks agree with the aligned BIM's silhouette only at median IoU {iou:.2f} "
-                       f"(at least {cfg.min_mask_iou:g} expected): check the masks under priors/masks")
+        reasons.append(
+            f"the building masks agree with the aligned BIM's silhouette only at median IoU {iou:.2f} "
+            f"(at least {cfg.min_mask_iou:g} expected): check the masks under priors/masks"
+        )
     shift = facts.get("refine_shift", float("nan"))
     if np.isfinite(shift) and shift > cfg.max_refine_shift:
         names.append("refine_shift")
         px = facts.get("refine_shift_px", float("nan"))
-        reasons.append(f"the fine stage moved the geometrically polished coarse result by {px:.2f} px "
-                       f"({1000 * shift:.2f} per mille of the photos' diagonal; at most {1000 * cfg.max_refine_shift:.2f} "
-                       "expected): the photos and the building cloud's geometry disagree below a pixel, so nothing "
-                       "vouches for a sub-pixel result; check the overlays")
+        reasons.append(
+            f"the fine stage moved the geometrically polished coarse result by {px:.2f} px "
+            f"({1000 * shift:.2f} per mille of the photos' diagonal; at most {1000 * cfg.max_refine_shift:.2f} "
+            "expected): the photos and the building cloud's geometry disagree below a pixel, so nothing "
+            "vouches for a sub-pixel result; check the overlays"
+        )
     ds = facts.get("refine_scale_change", float("nan"))
     if np.isfinite(ds) and abs(ds) > cfg.max_refine_scale_change:
         names.append("refine_scale")
-        reasons.append(f"the fine stage changed the scale of the geometrically polished coarse result by "
-                       f"{100 * ds:+.2f}% (at most {100 * cfg.max_refine_scale_change:.2g}% expected): the photometric "
-                       "and the geometric evidence disagree on the building's size, the sign of a biased fit "
-                       "(clutter in the masks, BIM faces no camera sees)")
+        reasons.append(
+            f"the fine stage changed the scale of the geometrically polished coarse result by "
+            f"{100 * ds:+.2f}% (at most {100 * cfg.max_refine_scale_change:.2g}% expected): the photometric "
+            "and the geometric evidence disagree on the building's size, the sign of a biased fit "
+            "(clutter in the masks, BIM faces no camera sees)"
+        )
     return names, reasons
 
 
@@ -179,12 +224,15 @@ def up_cosine(T: np.ndarray, init_search: Mapping[str, Any]) -> float | None:
         return None
     from bim_align.align import sim3
 
-    u = sim3.apply_rotation(np.asarray(T, np.float64), np.asarray(bim_up["hypotheses"][0], np.float64)[None])[0]
+    u = sim3.apply_rotation(np.asarray(T, np.float64), np.asarray(bim_up["hypotheses"][0], np.float64)[None])[
+        0
+    ]
     return float(u @ np.asarray(sfm_up, np.float64))
 
 
-def stage_verifier(run: RunFolder, cameras: Mapping[str, Camera], V: np.ndarray, F: np.ndarray,
-                    alignment: AlignmentArtifact) -> Verifier | None:
+def stage_verifier(
+    run: RunFolder, cameras: Mapping[str, Camera], V: np.ndarray, F: np.ndarray, alignment: AlignmentArtifact
+) -> Verifier | None:
     """The init stage's yardstick (its config and seed, as recorded in ``init_search``) for this run folder's
     poses of the BIM mesh ``V``, ``F``; None without a building cloud or cameras."""
     import open3d as o3d
@@ -198,8 +246,11 @@ def stage_verifier(run: RunFolder, cameras: Mapping[str, Camera], V: np.ndarray,
     if len(A) < 10:
         return None
     search = alignment.init_search or {}
-    icfg = InitConfig.model_validate(search["init_config"]) if isinstance(search.get("init_config"), dict) \
+    icfg = (
+        InitConfig.model_validate(search["init_config"])
+        if isinstance(search.get("init_config"), dict)
         else InitConfig()
+    )
     return make_verifier(run, cameras, V, F, A, search.get("ground_plane"), icfg, int(search.get("seed", 0)))
 
 
@@ -207,8 +258,9 @@ CHAINED_STAGES = ("init", "coarse", "fine")
 """The stages each of which starts from the one before (the ICP row is a peer, not in the chain)."""
 
 
-def _chained_margin(margin: float | None, alignment: AlignmentArtifact, verification: Mapping[str, Any]
-                    ) -> float | None:
+def _chained_margin(
+    margin: float | None, alignment: AlignmentArtifact, verification: Mapping[str, Any]
+) -> float | None:
     """A refinement stage's margin cannot exceed the ambiguity it inherited.
 
     Its own margin compares its *refined* pose with *unrefined* rivals, so it grows by refinement alone. Only a
@@ -218,8 +270,11 @@ def _chained_margin(margin: float | None, alignment: AlignmentArtifact, verifica
     fresh = verification.get("multi_start_margin")
     if fresh is not None:
         return float(fresh) if margin is None else min(float(margin), float(fresh))
-    before = [c.get("margin") for k, c in (alignment.summary.get("stages_confidence") or {}).items()
-              if k in CHAINED_STAGES and isinstance(c, Mapping) and c.get("margin") is not None]
+    before = [
+        c.get("margin")
+        for k, c in (alignment.summary.get("stages_confidence") or {}).items()
+        if k in CHAINED_STAGES and isinstance(c, Mapping) and c.get("margin") is not None
+    ]
     if not before:
         return margin
     inherited = min(float(m) for m in before)
@@ -244,8 +299,14 @@ def _stage_of(alignment: AlignmentArtifact) -> str | None:
     return CHAINED_STAGES[i + 1] if i + 1 < len(CHAINED_STAGES) else None
 
 
-def stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArtifact, loss: float,
-                      verification: dict, stage: str | None = None) -> dict[str, Any]:
+def stage_confidence(
+    terms: dict | None,
+    T: np.ndarray,
+    alignment: AlignmentArtifact,
+    loss: float,
+    verification: dict,
+    stage: str | None = None,
+) -> dict[str, Any]:
     """Confidence of a stage after the initial one: its verification ``terms`` at its pose ``T``, its margin
     over the best distinct initial candidate, the up check; ``loss`` (the photometric loss, when the stage
     has one) and what the stage did with its result (``verification``) are recorded with it. The final
@@ -256,16 +317,27 @@ def stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArti
     from bim_align.run_folder import RunFolder
 
     if terms is None:
-        return {"level": "low", "score": None, "margin": None, "terms": {}, "fired": ["not_verified"],
-                "reasons": ["not verified: no building cloud or cameras to check the pose against"]}
+        return {
+            "level": "low",
+            "score": None,
+            "margin": None,
+            "terms": {},
+            "fired": ["not_verified"],
+            "reasons": ["not verified: no building cloud or cameras to check the pose against"],
+        }
     search = alignment.init_search or {}
-    vcfg = InitConfig.model_validate(search["init_config"]).verify if isinstance(search.get("init_config"), dict) \
+    vcfg = (
+        InitConfig.model_validate(search["init_config"]).verify
+        if isinstance(search.get("init_config"), dict)
         else VerifyConfig()
+    )
     notes, fired = up_disagreement(search), []
     fired += ["up_disagreement"] * len(notes)
     subpixel = None
     if (stage or _stage_of(alignment)) == FINAL_STAGE and alignment.run_dir:
-        facts = trust_facts(RunFolder(alignment.run_dir), T, np.asarray(alignment.bim_to_sfm, np.float64), terms)
+        facts = trust_facts(
+            RunFolder(alignment.run_dir), T, np.asarray(alignment.bim_to_sfm, np.float64), terms
+        )
         names, reasons = subpixel_checks(facts, vcfg)
         subpixel = {"facts": facts, "fired": names}
         notes, fired = notes + reasons, fired + names
@@ -274,14 +346,23 @@ def stage_confidence(terms: dict | None, T: np.ndarray, alignment: AlignmentArti
         conf = assess(terms, vcfg, None, up_cosine(T, search), notes, fired)
     else:
         centre, scale = np.asarray(evidence["centre"], np.float64), float(evidence["scale"])
-        others = [c.score for c in alignment.init_candidates if getattr(c, "matrix", None) is not None
-                  and getattr(c, "rival", True) and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)]
+        others = [
+            c.score
+            for c in alignment.init_candidates
+            if getattr(c, "matrix", None) is not None
+            and getattr(c, "rival", True)
+            and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)
+        ]
         margin = float(terms["score"] - max(others)) if others else None
         margin = _chained_margin(margin, alignment, verification)
         conf = assess(terms, vcfg, margin, up_cosine(T, search), notes, fired)
     if subpixel is not None:
         conf["subpixel"] = subpixel
-    if verification.get("rejected_matrix") is not None:  # a fact to report; the start's own checks decide the level
-        conf["reasons"].append("this stage's own result explained the photos worse than its start and was discarded")
+    if (
+        verification.get("rejected_matrix") is not None
+    ):  # a fact to report; the start's own checks decide the level
+        conf["reasons"].append(
+            "this stage's own result explained the photos worse than its start and was discarded"
+        )
     conf["photometric_loss"] = float(loss) if np.isfinite(loss) else None
     return conf

@@ -233,14 +233,23 @@ class TrainConfig(StageConfig):
 
 PRESETS: dict[str, dict[str, dict]] = {
     "quick": {
-        "init": {"n_samples": 10000}, "icp": {},
+        "init": {"n_samples": 10000},
+        "icp": {},
         # measured on 2 loaded CPU cores, seed 0, GT cameras, 8 deg / 8 % / 0.4 m start (6.6 px):
         # coarse 150 x 0.33 s -> 1.3 px, fine 150 x 0.56 s -> 0.65 px. Fine K = 2: one view per step
         # leaves the scale-about-the-camera ambiguity (the paper's K = 1 relies on 30k steps averaging it).
         # ICP polish: the coarse 3DGS result (1.5-2.1 px on the benchmark seeds) polished by ICP with scale
         # against the building cloud: 0.56-0.67 px in under 2 s, and the fine stage starts from there.
-        "coarse": {"n_points": 10000, "iterations": 150, "views_per_step": 4, "image_scale": 0.5,
-                   "lr_start": 1e-1, "lr_end": 1e-2, "pyramid_levels": 2, "icp_polish": True},
+        "coarse": {
+            "n_points": 10000,
+            "iterations": 150,
+            "views_per_step": 4,
+            "image_scale": 0.5,
+            "lr_start": 1e-1,
+            "lr_end": 1e-2,
+            "pyramid_levels": 2,
+            "icp_polish": True,
+        },
         # Fine: with the no-weights M0 (projected building cloud) the silhouette term pulls the BIM onto
         # a mask outline that is a pixel or so off. Measured through the whole pipeline, seeds 0-4:
         # fine 1.68/1.92/1.31/2.26/2.93 px with weight 30, 0.94/0.71/0.74/0.81/0.79 px without. With
@@ -250,22 +259,58 @@ PRESETS: dict[str, dict[str, dict]] = {
         # interior alone left 0.4-0.77 px (0.66 px started at the truth, seed 4, even with exact masks);
         # from the polished coarse results, seeds 0/1/2/4: lambda 0.1 -> 0.43/0.38/0.77/0.69 px,
         # 1 -> -/-/0.53/0.48, 3 -> 0.46/0.51/0.25/0.27, 10 -> 0.56 (seed 0).
-        "fine": {"n_points": 20000, "iterations": 250, "views_per_step": 2, "lr_start": 2e-2, "lr_end": 2e-3,
-                 "mask": "M3", "early_stop_window": 10, "silhouette_with_projected_masks": 0.0,
-                 "lambda_depth": 3.0},
+        "fine": {
+            "n_points": 20000,
+            "iterations": 250,
+            "views_per_step": 2,
+            "lr_start": 2e-2,
+            "lr_end": 2e-3,
+            "mask": "M3",
+            "early_stop_window": 10,
+            "silhouette_with_projected_masks": 0.0,
+            "lambda_depth": 3.0,
+        },
     },
     "default": {
-        "init": {}, "icp": {},
-        "coarse": {"n_points": 100000, "iterations": 500, "views_per_step": 8, "image_scale": 0.5,
-                   "pyramid_levels": 2, "icp_polish": True},
-        "fine": {"n_points": 200000, "iterations": 1500, "views_per_step": 2, "lr_start": 1e-2, "lr_end": 1e-3,
-                 "mask": "M3", "early_stop_window": 50, "silhouette_with_projected_masks": 0.0,
-                 "lambda_depth": 3.0},
+        "init": {},
+        "icp": {},
+        "coarse": {
+            "n_points": 100000,
+            "iterations": 500,
+            "views_per_step": 8,
+            "image_scale": 0.5,
+            "pyramid_levels": 2,
+            "icp_polish": True,
+        },
+        "fine": {
+            "n_points": 200000,
+            "iterations": 1500,
+            "views_per_step": 2,
+            "lr_start": 1e-2,
+            "lr_end": 1e-3,
+            "mask": "M3",
+            "early_stop_window": 50,
+            "silhouette_with_projected_masks": 0.0,
+            "lambda_depth": 3.0,
+        },
     },
     "paper": {
-        "init": {}, "icp": {},
-        "coarse": {"n_points": 500_000, "iterations": 500, "views_per_step": 20, "lr_start": 1e-1, "lr_end": 1e-2},
-        "fine": {"n_points": 500_000, "iterations": 30_000, "views_per_step": 1, "lr_start": 1e-3, "lr_end": 1e-4,
-                 "mask": "M3"},
+        "init": {},
+        "icp": {},
+        "coarse": {
+            "n_points": 500_000,
+            "iterations": 500,
+            "views_per_step": 20,
+            "lr_start": 1e-1,
+            "lr_end": 1e-2,
+        },
+        "fine": {
+            "n_points": 500_000,
+            "iterations": 30_000,
+            "views_per_step": 1,
+            "lr_start": 1e-3,
+            "lr_end": 1e-4,
+            "mask": "M3",
+        },
     },
 }

@@ -34,8 +34,14 @@ class SurfaceSamples:
     face_index: np.ndarray
 
 
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, transform: np.ndarray | None = None,
-                   seed: int = 0, k_neighbours: int = 4) -> SurfaceSamples:
+def sample_surface(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    n_points: int,
+    transform: np.ndarray | None = None,
+    seed: int = 0,
+    k_neighbours: int = 4,
+) -> SurfaceSamples:
     """Area-weighted samples of the (transformed) mesh, with face normals and neighbour spacing.
 
     A similarity preserves area ratios, so sampling the transformed mesh is sampling the BIM and
@@ -47,8 +53,10 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, trans
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise InputError("the BIM mesh must have vertices [N,3] and triangle faces [M,3]; re-export the BIM as a "
-                         "triangle mesh")
+        raise InputError(
+            "the BIM mesh must have vertices [N,3] and triangle faces [M,3]; re-export the BIM as a "
+            "triangle mesh"
+        )
     if transform is not None:
         V = transform_points(transform, V)
     mesh = trimesh.Trimesh(V, F, process=False)
@@ -61,7 +69,11 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, trans
     k = min(k_neighbours + 1, len(pts))
     d, _ = tree.query(pts, k=k)
     spacing = d[:, 1:].mean(axis=1) if k > 1 else np.full(len(pts), np.sqrt(area.sum() / len(pts)))
-    med = float(np.median(spacing[spacing > 0])) if np.any(spacing > 0) else float(np.sqrt(area.sum() / len(pts)))
+    med = (
+        float(np.median(spacing[spacing > 0]))
+        if np.any(spacing > 0)
+        else float(np.sqrt(area.sum() / len(pts)))
+    )
     spacing = np.clip(spacing, 0.5 * med, 2.0 * med)
     return SurfaceSamples(np.asarray(pts), np.asarray(normals), spacing, np.asarray(fidx))
 
@@ -81,9 +93,16 @@ def normals_to_quats(normals: np.ndarray) -> np.ndarray:
 class GaussianModel(nn.Module):
     """Gaussians with frozen means; appearance (and optionally shape) learnable."""
 
-    def __init__(self, samples: SurfaceSamples, sh_degree: int = 0, sigma_factor: float = 0.5,
-                 flatness: float = 0.1, opacity: float = 0.95, color: float = 0.5,
-                 dtype: torch.dtype = torch.float32):
+    def __init__(
+        self,
+        samples: SurfaceSamples,
+        sh_degree: int = 0,
+        sigma_factor: float = 0.5,
+        flatness: float = 0.1,
+        opacity: float = 0.95,
+        color: float = 0.5,
+        dtype: torch.dtype = torch.float32,
+    ):
         super().__init__()
         n = len(samples.points)
         if n == 0:
@@ -133,14 +152,35 @@ class GaussianModel(nn.Module):
             scales = sim3.apply_scales(scales)
         opac = torch.sigmoid(self.opacity_logits)
         colors = self.colors.clamp(0.0, 1.0) if self.sh_degree == 0 else self.colors
-        return {"means": means, "quats": quats, "scales": scales, "opacities": opac, "colors": colors,
-                "sh_degree": None if self.sh_degree == 0 else self.sh_degree}
+        return {
+            "means": means,
+            "quats": quats,
+            "scales": scales,
+            "opacities": opac,
+            "colors": colors,
+            "sh_degree": None if self.sh_degree == 0 else self.sh_degree,
+        }
 
 
-def gaussians_from_mesh(vertices: np.ndarray, faces: np.ndarray, transform: np.ndarray, n_points: int, seed: int = 0,
-                        sh_degree: int = 0, sigma_factor: float = 0.5, flatness: float = 0.1,
-                        opacity: float = 0.95, color: float = 0.5) -> GaussianModel:
+def gaussians_from_mesh(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    transform: np.ndarray,
+    n_points: int,
+    seed: int = 0,
+    sh_degree: int = 0,
+    sigma_factor: float = 0.5,
+    flatness: float = 0.1,
+    opacity: float = 0.95,
+    color: float = 0.5,
+) -> GaussianModel:
     """The Gaussian model of the BIM mesh placed by ``transform`` (4x4 BIM -> SfM)."""
     samples = sample_surface(vertices, faces, n_points, transform=transform, seed=seed)
-    return GaussianModel(samples, sh_degree=sh_degree, sigma_factor=sigma_factor, flatness=flatness,
-                         opacity=opacity, color=color)
+    return GaussianModel(
+        samples,
+        sh_degree=sh_degree,
+        sigma_factor=sigma_factor,
+        flatness=flatness,
+        opacity=opacity,
+        color=color,
+    )

@@ -28,8 +28,14 @@ from bim_align.geometry import median_spacing
 from bim_align.run_folder import RunFolder
 
 
-def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: IcpConfig,
-                   source_normals: np.ndarray | None = None, spacing: float | None = None) -> tuple[np.ndarray, dict]:
+def icp_with_scale(
+    source: np.ndarray,
+    target: np.ndarray,
+    T0: np.ndarray,
+    cfg: IcpConfig,
+    source_normals: np.ndarray | None = None,
+    spacing: float | None = None,
+) -> tuple[np.ndarray, dict]:
     """Refine ``T0`` (BIM samples ``source`` -> as-built ``target`` similarity): scaled point-to-point, then point-to-plane.
 
     The registration runs from the as-built cloud *to* the BIM samples and is inverted at the
@@ -43,7 +49,9 @@ def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: 
 
     reg = o3d.pipelines.registration
     if len(source) < 10 or len(target) < 10:
-        raise InputError(f"ICP needs at least 10 points on each side (BIM {len(source)}, as-built {len(target)})")
+        raise InputError(
+            f"ICP needs at least 10 points on each side (BIM {len(source)}, as-built {len(target)})"
+        )
     B = sim3.apply(T0, np.asarray(source, np.float64))  # BIM samples in the SfM frame
     A = np.asarray(target, np.float64)
     bim_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(B))
@@ -51,31 +59,55 @@ def icp_with_scale(source: np.ndarray, target: np.ndarray, T0: np.ndarray, cfg: 
     spacing = median_spacing(A, sample=5000) if spacing is None else float(spacing)
     diag = float(np.linalg.norm(np.ptp(A, axis=0)))
     fine = cfg.distance_factor * spacing
-    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=cfg.max_iterations)
+    crit = reg.ICPConvergenceCriteria(
+        relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=cfg.max_iterations
+    )
     M = np.eye(4)  # as-built -> BIM-in-SfM-frame correction
     trace = []
     for dist in [f * diag for f in cfg.coarse_fractions if f * diag > fine] + [fine]:
-        r = reg.registration_icp(asb_pc, bim_pc, dist, M, reg.TransformationEstimationPointToPoint(with_scaling=True),
-                                 crit)
+        r = reg.registration_icp(
+            asb_pc, bim_pc, dist, M, reg.TransformationEstimationPointToPoint(with_scaling=True), crit
+        )
         if r.fitness > 0:
             M = np.asarray(r.transformation)
-        trace.append({"method": "point_to_point_scaled", "distance": dist, "fitness": float(r.fitness),
-                      "inlier_rmse": float(r.inlier_rmse), "scale": 1.0 / sim3.decompose_sim3(M)[0]})
+        trace.append(
+            {
+                "method": "point_to_point_scaled",
+                "distance": dist,
+                "fitness": float(r.fitness),
+                "inlier_rmse": float(r.inlier_rmse),
+                "scale": 1.0 / sim3.decompose_sim3(M)[0],
+            }
+        )
     if source_normals is not None:
-        bim_pc.normals = o3d.utility.Vector3dVector(sim3.apply_rotation(T0, np.asarray(source_normals, np.float64)))
+        bim_pc.normals = o3d.utility.Vector3dVector(
+            sim3.apply_rotation(T0, np.asarray(source_normals, np.float64))
+        )
     else:
         bim_pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0 * spacing, max_nn=30))
     r = reg.registration_icp(asb_pc, bim_pc, fine, M, reg.TransformationEstimationPointToPlane(), crit)
     if r.fitness > 0:
         M = np.asarray(r.transformation)
-    trace.append({"method": "point_to_plane", "distance": fine, "fitness": float(r.fitness),
-                  "inlier_rmse": float(r.inlier_rmse), "scale": 1.0 / sim3.decompose_sim3(M)[0]})
-    return sim3.invert_sim3(M) @ T0, {"spacing": spacing, "diagonal": diag, "passes": trace,
-                                       "direction": "as-built -> BIM, inverted"}
+    trace.append(
+        {
+            "method": "point_to_plane",
+            "distance": fine,
+            "fitness": float(r.fitness),
+            "inlier_rmse": float(r.inlier_rmse),
+            "scale": 1.0 / sim3.decompose_sim3(M)[0],
+        }
+    )
+    return sim3.invert_sim3(M) @ T0, {
+        "spacing": spacing,
+        "diagonal": diag,
+        "passes": trace,
+        "direction": "as-built -> BIM, inverted",
+    }
 
 
-def icp_mesh_to_cloud(vertices: np.ndarray, faces: np.ndarray, cloud: np.ndarray, T0: np.ndarray,
-                      cfg: IcpConfig) -> tuple[np.ndarray, dict]:
+def icp_mesh_to_cloud(
+    vertices: np.ndarray, faces: np.ndarray, cloud: np.ndarray, T0: np.ndarray, cfg: IcpConfig
+) -> tuple[np.ndarray, dict]:
     """``icp_with_scale`` from ``T0`` between ``cfg.n_samples`` seeded samples of the BIM mesh (with their
     face normals) and at most as many points of the as-built cloud (a seeded subsample)."""
     B, _, N = sample_surface(vertices, faces, cfg.n_samples, seed=0)
@@ -85,8 +117,13 @@ def icp_mesh_to_cloud(vertices: np.ndarray, faces: np.ndarray, cloud: np.ndarray
     return icp_with_scale(B, A, T0, cfg, source_normals=N)
 
 
-def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: AlignmentArtifact, cfg: IcpConfig,
-            run: RunFolder) -> AlignmentArtifact:
+def run_icp(
+    bim: BimArtifact,
+    building: BuildingCloudArtifact,
+    alignment: AlignmentArtifact,
+    cfg: IcpConfig,
+    run: RunFolder,
+) -> AlignmentArtifact:
     """Stage "icp": ICP with scale from the alignment's current matrix; adds ``stages["icp"]``."""
     from bim_align.align.confidence import stage_confidence, stage_verifier
     from bim_align.align.initial import _read_points
@@ -103,20 +140,37 @@ def run_icp(bim: BimArtifact, building: BuildingCloudArtifact, alignment: Alignm
     if cfg.chain:
         art.bim_to_sfm = T.tolist()
         art.scale = sim3.decompose_sim3(T)[0]
-    art.history["icp"] = {**info, "start": start_key or "bim_to_sfm", "chained": cfg.chain,
-                          "change": sim3.sim3_difference(T, T_start)}
+    art.history["icp"] = {
+        **info,
+        "start": start_key or "bim_to_sfm",
+        "chained": cfg.chain,
+        "change": sim3.sim3_difference(T, T_start),
+    }
     art.run_dir = str(run.root)
     # Verified like every stage (the top-level confidence follows it only when chained).
-    cameras = read_sparse_model(run.sfm_dir).cameras if (run.sfm_dir / "images.bin").is_file() \
-        or (run.sfm_dir / "images.txt").is_file() else {}
+    cameras = (
+        read_sparse_model(run.sfm_dir).cameras
+        if (run.sfm_dir / "images.bin").is_file() or (run.sfm_dir / "images.txt").is_file()
+        else {}
+    )
     verifier = stage_verifier(run, cameras, mesh.vertices, mesh.faces, alignment)
     terms = verifier(T) if verifier is not None else None
-    art.summary = {**art.summary, "stages_confidence": {**(art.summary.get("stages_confidence") or {}),
-                                                        "icp": stage_confidence(terms, T, alignment, float("nan"), {})}}
+    art.summary = {
+        **art.summary,
+        "stages_confidence": {
+            **(art.summary.get("stages_confidence") or {}),
+            "icp": stage_confidence(terms, T, alignment, float("nan"), {}),
+        },
+    }
     write_alignment(run, art, "icp")
     art.add_file("alignment", run.alignment_json)
     last = info["passes"][-1]
-    art.summary = {**art.summary, "icp_fitness": last["fitness"], "icp_inlier_rmse": last["inlier_rmse"],
-                   "icp_scale": sim3.decompose_sim3(T)[0], "icp_change_deg": art.history["icp"]["change"]["rotation_deg"]}
+    art.summary = {
+        **art.summary,
+        "icp_fitness": last["fitness"],
+        "icp_inlier_rmse": last["inlier_rmse"],
+        "icp_scale": sim3.decompose_sim3(T)[0],
+        "icp_change_deg": art.history["icp"]["change"]["rotation_deg"],
+    }
     art.wall_s = time.perf_counter() - t0
     return art

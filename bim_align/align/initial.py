@@ -106,8 +106,13 @@ def _box_centre(Q: np.ndarray, pct: float) -> np.ndarray:
     return 0.5 * (np.percentile(Q, pct, axis=0) + np.percentile(Q, 100.0 - pct, axis=0))
 
 
-def footprint_ious(A: np.ndarray, B: np.ndarray, resolution: int, closing: int = 1,
-                   planes: tuple[tuple[int, int], ...] = ((0, 1), (0, 2), (1, 2))) -> np.ndarray:
+def footprint_ious(
+    A: np.ndarray,
+    B: np.ndarray,
+    resolution: int,
+    closing: int = 1,
+    planes: tuple[tuple[int, int], ...] = ((0, 1), (0, 2), (1, 2)),
+) -> np.ndarray:
     """IoUs of the XY, XZ and YZ (or ``planes``) binary footprints of two point sets given in the same frame."""
     import cv2
 
@@ -151,16 +156,23 @@ class InitResult:
     """The up-constrained yaw search's result when it ran: yaw_deg, score, ious, scale, T."""
 
 
-def initial_alignment(bim_points: np.ndarray, asbuilt_points: np.ndarray, cfg: InitConfig,
-                      up_bim: np.ndarray | None = None, up_sfm: np.ndarray | None = None,
-                      up_yaw: bool = True) -> InitResult:
+def initial_alignment(
+    bim_points: np.ndarray,
+    asbuilt_points: np.ndarray,
+    cfg: InitConfig,
+    up_bim: np.ndarray | None = None,
+    up_sfm: np.ndarray | None = None,
+    up_yaw: bool = True,
+) -> InitResult:
     """The paper's initial alignment on two point sets (pure). Up vectors are optional (the prior);
     with both given, ``cfg.up_yaw_search`` and ``up_yaw`` (the caller's trust in ``up_sfm``), the
     up-constrained yaw search chooses the matrix."""
     B = np.asarray(bim_points, dtype=np.float64)
     A = np.asarray(asbuilt_points, dtype=np.float64)
     if len(B) < 10 or len(A) < 10:
-        raise InputError(f"initial alignment needs at least 10 points on each side (BIM {len(B)}, as-built {len(A)})")
+        raise InputError(
+            f"initial alignment needs at least 10 points on each side (BIM {len(B)}, as-built {len(A)})"
+        )
     pct = cfg.extent_percentile
     # MVS density follows how often a surface was seen, the BIM samples follow area: thin both to
     # one point per voxel so PCA, extents and boxes compare like with like.
@@ -185,8 +197,14 @@ def initial_alignment(bim_points: np.ndarray, asbuilt_points: np.ndarray, cfg: I
         Qb = Qb + t_pf
         ious = footprint_ious(Qa, Qb, cfg.footprint_resolution, cfg.footprint_closing)
         t = E_a @ t_pf
-        cands.append({"rotation_index": k, "score": float(ious.sum()), "ious": [float(x) for x in ious],
-                      "T": sim3.sim3_matrix(s, R, t)})
+        cands.append(
+            {
+                "rotation_index": k,
+                "score": float(ious.sum()),
+                "ious": [float(x) for x in ious],
+                "T": sim3.sim3_matrix(s, R, t),
+            }
+        )
     scores = np.array([c["score"] for c in cands])
     best = int(np.argmax(scores))
     if cfg.refine_steps_deg:
@@ -203,9 +221,15 @@ def initial_alignment(bim_points: np.ndarray, asbuilt_points: np.ndarray, cfg: I
         us = np.asarray(up_sfm, float) / np.linalg.norm(up_sfm)
         for c in cands:
             c["up_cos"] = float(sim3.decompose_sim3(c["T"])[1] @ ub @ us)
-    info = {"scale": s, "extent_bim": ext_b.tolist(), "extent_asbuilt": ext_a.tolist(),
-            "eigen_ratio_asbuilt": _eigen_ratios(A), "eigen_ratio_bim": _eigen_ratios(B),
-            "best_by_score": best, "up_prior": bool(use_prior)}
+    info = {
+        "scale": s,
+        "extent_bim": ext_b.tolist(),
+        "extent_asbuilt": ext_a.tolist(),
+        "eigen_ratio_asbuilt": _eigen_ratios(A),
+        "eigen_ratio_bim": _eigen_ratios(B),
+        "best_by_score": best,
+        "up_prior": bool(use_prior),
+    }
     if use_prior:
         tied = np.flatnonzero(scores >= scores[best] - cfg.tie_tolerance)
         info["tied"] = [int(i) for i in tied]
@@ -233,8 +257,15 @@ def gravity_frame(up: np.ndarray, P: np.ndarray) -> np.ndarray:
 class _YawFit:
     """The BIM turned about the as-built up: footprint score, scale and pose per yaw (gravity frames)."""
 
-    def __init__(self, B: np.ndarray, A: np.ndarray, up_bim: np.ndarray, up_sfm: np.ndarray, cfg: InitConfig,
-                 upper: float = 0.0):
+    def __init__(
+        self,
+        B: np.ndarray,
+        A: np.ndarray,
+        up_bim: np.ndarray,
+        up_sfm: np.ndarray,
+        cfg: InitConfig,
+        upper: float = 0.0,
+    ):
         self.cfg = cfg
         self.upper = upper
         self.pct = cfg.extent_percentile
@@ -316,12 +347,18 @@ class _YawFit:
         score, yaw = self.climb(yaw, s, self.fine_steps[-2:])
         _, ious, t = self.evaluate(yaw, s)
         R = self.Fa @ _axis_rotation(2, yaw) @ self.Fb.T
-        return {"yaw_deg": float(yaw % 360.0), "score": score, "ious": [float(x) for x in ious], "scale": s,
-                "T": sim3.sim3_matrix(s, R, self.Fa @ t)}
+        return {
+            "yaw_deg": float(yaw % 360.0),
+            "score": score,
+            "ious": [float(x) for x in ious],
+            "scale": s,
+            "T": sim3.sim3_matrix(s, R, self.Fa @ t),
+        }
 
 
-def up_yaw_search(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, up_sfm: np.ndarray,
-                  cfg: InitConfig) -> dict:
+def up_yaw_search(
+    B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, up_sfm: np.ndarray, cfg: InitConfig
+) -> dict:
     """Rotation constrained to map ``up_bim`` onto ``up_sfm``; the yaw about it maximises the footprint score.
 
     Footprints are taken in the as-built gravity frame (plan = XY, elevations = XZ and YZ). After
@@ -337,16 +374,19 @@ def up_yaw_search(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, u
     return found
 
 
-def yaw_hypotheses(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, up_sfm: np.ndarray,
-                   cfg: InitConfig) -> list[dict]:
+def yaw_hypotheses(
+    B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, up_sfm: np.ndarray, cfg: InitConfig
+) -> list[dict]:
     """The up-consistent candidates: the best ``cfg.yaw_peaks`` distinct peaks of the yaw sweep, each with
     its 90, 180 and 270-degree turns (a near-square plan, a facade's back), each climbed locally."""
     fit = _YawFit(B, A, np.asarray(up_bim, float), np.asarray(up_sfm, float), cfg, cfg.plan_upper_fraction)
     s0 = fit.plan_scale() or s0
     sweep = fit.sweep(s0)
     n = len(sweep)
-    peaks = sorted(((sc, y) for i, (sc, y) in enumerate(sweep)
-                    if sc >= sweep[i - 1][0] and sc >= sweep[(i + 1) % n][0]), reverse=True)
+    peaks = sorted(
+        ((sc, y) for i, (sc, y) in enumerate(sweep) if sc >= sweep[i - 1][0] and sc >= sweep[(i + 1) % n][0]),
+        reverse=True,
+    )
     chosen: list[float] = []
     for _, y in peaks:
         # a peak a quarter turn from one already chosen is among its turns
@@ -358,15 +398,25 @@ def yaw_hypotheses(B: np.ndarray, A: np.ndarray, s0: float, up_bim: np.ndarray, 
     for peak, y in enumerate(chosen):
         for turn in (0.0, 90.0, 180.0, 270.0):
             found = fit.fit(y + turn, s0)
-            if any(min((found["yaw_deg"] - o["yaw_deg"]) % 360, (o["yaw_deg"] - found["yaw_deg"]) % 360) < 3.0
-                   for o in out):
+            if any(
+                min((found["yaw_deg"] - o["yaw_deg"]) % 360, (o["yaw_deg"] - found["yaw_deg"]) % 360) < 3.0
+                for o in out
+            ):
                 continue
             out.append({**found, "peak": peak, "turn_deg": turn})
     return out
 
 
-def facade_hypotheses(B: np.ndarray, A: np.ndarray, bim_up: BimUp, thin: int, up_sfm: np.ndarray,
-                      toward: np.ndarray, cfg: InitConfig, seed: int = 0) -> list[dict]:
+def facade_hypotheses(
+    B: np.ndarray,
+    A: np.ndarray,
+    bim_up: BimUp,
+    thin: int,
+    up_sfm: np.ndarray,
+    toward: np.ndarray,
+    cfg: InitConfig,
+    seed: int = 0,
+) -> list[dict]:
     """Poses of a facade-only BIM (thin along axis ``thin``): its plane onto each of the as-built's
     ``cfg.facade_planes`` largest vertical planes facing the cameras (``toward``: their mean centre),
     each BIM up hypothesis in the plane onto the as-built up, both faces of the BIM to the front;
@@ -416,8 +466,14 @@ def facade_hypotheses(B: np.ndarray, A: np.ndarray, bim_up: BimUp, thin: int, up
                 s = float(np.linalg.norm(ext_a) / max(np.linalg.norm(ext_b), 1e-300))
                 target = c_a[0] * w_a + c_a[1] * up + d_a * n_a  # the plane's centre
                 source = R @ (_box_centre(Qb, pct) @ np.stack([w_b, up_b]) + float(np.median(B @ n_b)) * n_b)
-                out.append({"up_hypothesis": h, "plane": k, "front": front,
-                            "T": sim3.sim3_matrix(s, R, target - s * source)})
+                out.append(
+                    {
+                        "up_hypothesis": h,
+                        "plane": k,
+                        "front": front,
+                        "T": sim3.sim3_matrix(s, R, target - s * source),
+                    }
+                )
     return out
 
 
@@ -430,8 +486,9 @@ def _axis_rotation(axis: int, deg: float) -> np.ndarray:
     return M
 
 
-def _refine_candidate(c: dict, B: np.ndarray, Qa: np.ndarray, E_a: np.ndarray, ca: np.ndarray, s: float,
-                      cfg: InitConfig) -> dict:
+def _refine_candidate(
+    c: dict, B: np.ndarray, Qa: np.ndarray, E_a: np.ndarray, ca: np.ndarray, s: float, cfg: InitConfig
+) -> dict:
     """Coordinate search over small rotations about the as-built principal axes, maximising the score."""
     R0 = sim3.decompose_sim3(c["T"])[1]
     Rp = E_a.T @ R0  # BIM -> principal frame
@@ -457,8 +514,15 @@ def _refine_candidate(c: dict, B: np.ndarray, Qa: np.ndarray, E_a: np.ndarray, c
                         best, ious, t_pf, Rp, improved = sc, io, tp, Rn, True
     R = E_a @ Rp
     out = dict(c)
-    out.update({"score": best, "ious": [float(x) for x in ious], "T": sim3.sim3_matrix(s, R, E_a @ t_pf),
-                "score_pca": score0, "refined_deg": sim3.rotation_angle_deg(R, R0)})
+    out.update(
+        {
+            "score": best,
+            "ious": [float(x) for x in ious],
+            "T": sim3.sim3_matrix(s, R, E_a @ t_pf),
+            "score_pca": score0,
+            "refined_deg": sim3.rotation_angle_deg(R, R0),
+        }
+    )
     return out
 
 
@@ -471,8 +535,11 @@ def _eigen_ratios(P: np.ndarray) -> list[float]:
 def _read_points(building: BuildingCloudArtifact) -> np.ndarray:
     import open3d as o3d
 
-    path = building.path("building") if "building" in building.files \
+    path = (
+        building.path("building")
+        if "building" in building.files
         else next(iter(building.files.values())).resolve(building.run_dir)
+    )
     pc = o3d.io.read_point_cloud(str(path))
     P = np.asarray(pc.points, dtype=np.float64)
     if len(P) == 0:
@@ -482,8 +549,9 @@ def _read_points(building: BuildingCloudArtifact) -> np.ndarray:
 
 def pose_footprint(B: np.ndarray, A: np.ndarray, E_a: np.ndarray, T: np.ndarray, cfg: InitConfig) -> float:
     """The paper's footprint score of pose ``T``, in the as-built principal frame ``E_a``."""
-    return float(footprint_ious(A @ E_a, sim3.apply(T, B) @ E_a, cfg.footprint_resolution,
-                                cfg.footprint_closing).sum())
+    return float(
+        footprint_ious(A @ E_a, sim3.apply(T, B) @ E_a, cfg.footprint_resolution, cfg.footprint_closing).sum()
+    )
 
 
 def distinct(T1: np.ndarray, T2: np.ndarray, centre: np.ndarray, scale: float, cfg: VerifyConfig) -> bool:
@@ -496,12 +564,21 @@ def distinct(T1: np.ndarray, T2: np.ndarray, centre: np.ndarray, scale: float, c
     d = sim3.sim3_difference(T1, T2)
     c = np.asarray(centre, np.float64)
     shift = float(np.linalg.norm(sim3.apply(np.asarray(T1) @ sim3.invert_sim3(T2), c) - c))
-    return bool(d["rotation_deg"] > cfg.distinct_deg or abs(d["scale_ratio"] - 1.0) > cfg.distinct_scale
-                or shift > cfg.distinct_scale * scale)
+    return bool(
+        d["rotation_deg"] > cfg.distinct_deg
+        or abs(d["scale_ratio"] - 1.0) > cfg.distinct_scale
+        or shift > cfg.distinct_scale * scale
+    )
 
 
-def _cheap_icp(B: np.ndarray, N: np.ndarray, A: np.ndarray, T0: np.ndarray, icp_cfg: IcpConfig,
-               spacing: float | None = None) -> np.ndarray:
+def _cheap_icp(
+    B: np.ndarray,
+    N: np.ndarray,
+    A: np.ndarray,
+    T0: np.ndarray,
+    icp_cfg: IcpConfig,
+    spacing: float | None = None,
+) -> np.ndarray:
     """ICP with scale from ``T0``, or ``T0`` when ICP slid into a degenerate similarity."""
     try:
         T, _ = icp_with_scale(B, A, T0, icp_cfg, source_normals=N, spacing=spacing)
@@ -511,8 +588,16 @@ def _cheap_icp(B: np.ndarray, N: np.ndarray, A: np.ndarray, T0: np.ndarray, icp_
     return T if np.isfinite(T).all() and 0.5 < ratio < 2.0 else T0
 
 
-def _icp_on_built(B: np.ndarray, N: np.ndarray, A: np.ndarray, T: np.ndarray, ev: Evidence, bim: BimDepth,
-                  icp_cfg: IcpConfig, spacing: float | None) -> np.ndarray:
+def _icp_on_built(
+    B: np.ndarray,
+    N: np.ndarray,
+    A: np.ndarray,
+    T: np.ndarray,
+    ev: Evidence,
+    bim: BimDepth,
+    icp_cfg: IcpConfig,
+    spacing: float | None,
+) -> np.ndarray:
     """ICP from a pose already near (a grounded variant) on the BIM samples some camera sees, those above the
     as-built top (not built yet) left out: as targets they pull the scale up."""
     keep = visible_samples(ev, bim, T, B, N)
@@ -521,8 +606,17 @@ def _icp_on_built(B: np.ndarray, N: np.ndarray, A: np.ndarray, T: np.ndarray, ev
     return _cheap_icp(B[keep], N[keep], A, T, icp_cfg, spacing) if keep.sum() >= 30 else T
 
 
-def refit_visible(B: np.ndarray, N: np.ndarray, A: np.ndarray, T: np.ndarray, ev: Evidence, bim: BimDepth,
-                  cfg: InitConfig, icp_cfg: IcpConfig, spacing: float | None = None) -> tuple[np.ndarray, dict]:
+def refit_visible(
+    B: np.ndarray,
+    N: np.ndarray,
+    A: np.ndarray,
+    T: np.ndarray,
+    ev: Evidence,
+    bim: BimDepth,
+    cfg: InitConfig,
+    icp_cfg: IcpConfig,
+    spacing: float | None = None,
+) -> tuple[np.ndarray, dict]:
     """Scale and centre from the BIM parts some camera can see under the pose, then ICP on them; repeated.
 
     A basement, foundations, the hidden side of a facade or floors outside every view have no
@@ -577,8 +671,16 @@ class VerifiedInit:
     info: dict = field(default_factory=dict)
 
 
-def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt: np.ndarray, verifier: Verifier,
-                               cfg: InitConfig, bim_up: BimUp, sfm_up: AsBuiltUp, seed: int = 0) -> VerifiedInit:
+def verified_initial_alignment(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    asbuilt: np.ndarray,
+    verifier: Verifier,
+    cfg: InitConfig,
+    bim_up: BimUp,
+    sfm_up: AsBuiltUp,
+    seed: int = 0,
+) -> VerifiedInit:
     """Hypothesise, refine each by cheap ICP with scale, verify against the photos, keep the best (pure).
 
     Candidates: the paper's 24 PCA hypotheses, and with a trusted as-built up the yaw peaks (and
@@ -595,7 +697,11 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
 
     rng = np.random.default_rng(seed)
     pick_b = rng.choice(len(B), min(len(B), cfg.candidate_icp_samples), replace=False)
-    Ai = A if len(A) <= cfg.candidate_icp_samples else A[rng.choice(len(A), cfg.candidate_icp_samples, replace=False)]
+    Ai = (
+        A
+        if len(A) <= cfg.candidate_icp_samples
+        else A[rng.choice(len(A), cfg.candidate_icp_samples, replace=False)]
+    )
     icp_cfg = IcpConfig(max_iterations=cfg.candidate_icp_iterations, n_samples=cfg.candidate_icp_samples)
     spacing = median_spacing(Ai, sample=5000)  # the query sample the candidate ICP was tuned with
     fit = _CandidateFit(B[pick_b], N[pick_b], Ai, verifier, cfg, icp_cfg, spacing)
@@ -606,22 +712,45 @@ def verified_initial_alignment(vertices: np.ndarray, faces: np.ndarray, asbuilt:
 
     best, runner, margin, tie_break = _choose(cands, B, verifier, up_known, bim_up, sfm_up)
     ev = verifier.evidence
-    info = {"n_candidates": len(cands),
-            "evidence": {"source": ev.source, **ev.info, "scale": ev.scale, "tol": ev.tol, "centre": ev.centre.tolist()},
-            "time_s": {"hypotheses": round(t_hyp, 3), "icp_and_verify": round(t_icp, 3), "refit": round(t_refit, 3)},
-            "scale_pca": base.scale, "pca_best_by_footprint": base.info.get("best_by_score")}
+    info = {
+        "n_candidates": len(cands),
+        "evidence": {
+            "source": ev.source,
+            **ev.info,
+            "scale": ev.scale,
+            "tol": ev.tol,
+            "centre": ev.centre.tolist(),
+        },
+        "time_s": {
+            "hypotheses": round(t_hyp, 3),
+            "icp_and_verify": round(t_icp, 3),
+            "refit": round(t_refit, 3),
+        },
+        "scale_pca": base.scale,
+        "pca_best_by_footprint": base.info.get("best_by_score"),
+    }
     if tie_break and "chosen" in tie_break:
         info["ground_tie_break"] = tie_break
     return VerifiedInit(cands[best]["T"], best, cands, margin, runner, info)
 
 
-def _hypotheses(B: np.ndarray, A: np.ndarray, base: InitResult, verifier: Verifier, cfg: InitConfig, bim_up: BimUp,
-                sfm_up: AsBuiltUp, seed: int) -> tuple[list[dict], list[np.ndarray]]:
+def _hypotheses(
+    B: np.ndarray,
+    A: np.ndarray,
+    base: InitResult,
+    verifier: Verifier,
+    cfg: InitConfig,
+    bim_up: BimUp,
+    sfm_up: AsBuiltUp,
+    seed: int,
+) -> tuple[list[dict], list[np.ndarray]]:
     """The candidates' starts (PCA, facade planes, up-consistent yaws; each at its start scales) and the
     up-consistent starts' matrices."""
     vcfg, ev = verifier.cfg, verifier.evidence
-    starts: list[dict] = [{"kind": "pca24", "rotation_index": c["rotation_index"], "footprint_start": c["score"],
-                           "T0": c["T"]} for c in base.candidates]
+    starts: list[dict] = [
+        {"kind": "pca24", "rotation_index": c["rotation_index"], "footprint_start": c["score"], "T0": c["T"]}
+        for c in base.candidates
+    ]
     Bt, At = voxel_thin(B, cfg.uniform_cells), voxel_thin(A, cfg.uniform_cells)
     if cfg.up_yaw_search and sfm_up.trusted:
         thin = bim_up.evidence.get("thin_axes") or []
@@ -631,22 +760,41 @@ def _hypotheses(B: np.ndarray, A: np.ndarray, base: InitResult, verifier: Verifi
             toward = np.mean([c.center for c in ev.cameras], axis=0)
             facades = facade_hypotheses(Bt, At, bim_up, "xyz".index(thin[0]), sfm_up.up, toward, cfg, seed)
         for f in facades:
-            starts.append({"kind": "facade", **{k: f[k] for k in ("up_hypothesis", "plane", "front")},
-                           "footprint_start": 0.0, "T0": f["T"]})
+            starts.append(
+                {
+                    "kind": "facade",
+                    **{k: f[k] for k in ("up_hypothesis", "plane", "front")},
+                    "footprint_start": 0.0,
+                    "T0": f["T"],
+                }
+            )
         for h, up_b in enumerate(bim_up.hypotheses):
             if facades and abs(up_b @ np.eye(3)["xyz".index(thin[0])]) < 0.5:
                 continue  # an up in the facade's plane: the plane hypotheses place it, the footprints cannot
             for y in yaw_hypotheses(Bt, At, base.scale, up_b, sfm_up.up, cfg):
-                starts.append({"kind": "up_yaw", "up_hypothesis": h, "yaw_deg": y["yaw_deg"], "peak": y["peak"],
-                               "turn_deg": y["turn_deg"], "footprint_start": y["score"], "T0": y["T"]})
+                starts.append(
+                    {
+                        "kind": "up_yaw",
+                        "up_hypothesis": h,
+                        "yaw_deg": y["yaw_deg"],
+                        "peak": y["peak"],
+                        "turn_deg": y["turn_deg"],
+                        "footprint_start": y["score"],
+                        "T0": y["T"],
+                    }
+                )
     # A PCA hypothesis next to an up-consistent one is the same start: one ICP basin, one candidate.
     yaw_T = [c["T0"] for c in starts if c["kind"] in ("up_yaw", "facade")]
-    starts = [c for c in starts if c["kind"] != "pca24"
-              or all(sim3.rotation_angle_deg(c["T0"], T) > 2 * vcfg.distinct_deg for T in yaw_T)]
+    starts = [
+        c
+        for c in starts
+        if c["kind"] != "pca24"
+        or all(sim3.rotation_angle_deg(c["T0"], T) > 2 * vcfg.distinct_deg for T in yaw_T)
+    ]
     centre = _box_centre(A, cfg.extent_percentile)
     with_scales = []
     for c in starts:
-        for f in (cfg.scale_factors if c["kind"] == "up_yaw" else [1.0]):
+        for f in cfg.scale_factors if c["kind"] == "up_yaw" else [1.0]:
             M = sim3.sim3_matrix(f, np.eye(3), centre - f * centre)
             with_scales.append({**c, "scale_factor": f, "T0": M @ c["T0"]})
     return with_scales, yaw_T
@@ -670,8 +818,9 @@ class _CandidateFit:
         return refit_visible(self.B, self.N, self.A, T, ev, bim, self.cfg, self.icp_cfg, self.spacing)
 
 
-def _refined_candidates(with_scales: list[dict], any_yaw: bool, fit: _CandidateFit, bim_up: BimUp,
-                        sfm_up: AsBuiltUp) -> list[dict]:
+def _refined_candidates(
+    with_scales: list[dict], any_yaw: bool, fit: _CandidateFit, bim_up: BimUp, sfm_up: AsBuiltUp
+) -> list[dict]:
     """Each start refined (visible refit, or plain ICP for a facade start) and verified; a refinement that
     explains the photos worse than its start is undone."""
     verifier = fit.verifier
@@ -681,8 +830,16 @@ def _refined_candidates(with_scales: list[dict], any_yaw: bool, fit: _CandidateF
             # It turns every BIM up hypothesis away from the as-built up: scored where it starts (the
             # best distinct candidates are re-fitted below whatever their kind).
             terms = verifier(c["T0"])
-            cands.append({**c, "index": i, "T": c["T0"], "terms": terms, "score": terms["score"],
-                          "refined": "none (not up-consistent)"})
+            cands.append(
+                {
+                    **c,
+                    "index": i,
+                    "T": c["T0"],
+                    "terms": terms,
+                    "score": terms["score"],
+                    "refined": "none (not up-consistent)",
+                }
+            )
             continue
         if c["kind"] == "up_yaw" or (not any_yaw and _up_consistent(c["T0"], bim_up, sfm_up)):
             # Scale and centre from the visible BIM, then ICP on it: the extents of the whole BIM (a
@@ -725,12 +882,27 @@ def _refit_best(cands: list[dict], B: np.ndarray, fit: _CandidateFit) -> None:
             if T_g is not None:
                 T_g = _icp_on_built(fit.B, fit.N, fit.A, T_g, ev, verifier.bim, fit.icp_cfg, fit.spacing)
                 terms = verifier(T_g)
-                cands.append({**cands[i], "index": len(cands), "T": T_g, "terms": terms, "score": terms["score"],
-                              "refined": "grounded", "grounded_from": i})
+                cands.append(
+                    {
+                        **cands[i],
+                        "index": len(cands),
+                        "T": T_g,
+                        "terms": terms,
+                        "score": terms["score"],
+                        "refined": "grounded",
+                        "grounded_from": i,
+                    }
+                )
 
 
-def _choose(cands: list[dict], B: np.ndarray, verifier: Verifier, up_known: np.ndarray | None, bim_up: BimUp,
-            sfm_up: AsBuiltUp) -> tuple[int, int | None, float, dict | None]:
+def _choose(
+    cands: list[dict],
+    B: np.ndarray,
+    verifier: Verifier,
+    up_known: np.ndarray | None,
+    bim_up: BimUp,
+    sfm_up: AsBuiltUp,
+) -> tuple[int, int | None, float, dict | None]:
     """(best candidate, its runner-up among the distinct rivals, the margin, the ground tie-break record);
     marks each candidate ``distinct_from_best`` and ``rival``."""
     vcfg, ev = verifier.cfg, verifier.evidence
@@ -744,8 +916,12 @@ def _choose(cands: list[dict], B: np.ndarray, verifier: Verifier, up_known: np.n
     # check of the confidence covers that failure); it does not count against the margin. Nor do the
     # candidates the ground broke a tie against.
     beaten = set(tie_break["beaten"]) if tie_break else set()
-    rivals = [i for i in range(len(cands)) if (up_known is None or not sfm_up.trusted
-              or _up_consistent(cands[i]["T"], bim_up, sfm_up)) and i not in beaten]
+    rivals = [
+        i
+        for i in range(len(cands))
+        if (up_known is None or not sfm_up.trusted or _up_consistent(cands[i]["T"], bim_up, sfm_up))
+        and i not in beaten
+    ]
     others = [i for i in rivals if distinct(cands[i]["T"], cands[best]["T"], ev.centre, ev.scale, vcfg)]
     runner = max(others, key=lambda i: cands[i]["score"]) if others else None
     margin = cands[best]["score"] - cands[runner]["score"] if runner is not None else float("inf")
@@ -780,23 +956,45 @@ def _ground_tie_break(cands: list[dict], best: int, vcfg: VerifyConfig) -> tuple
     """
     if cands[best]["score"] < vcfg.min_score:
         return best, {"beaten": []}  # no pose explains the photos: nothing to break a tie between
-    near = [i for i in range(len(cands))
-            if cands[i]["score"] >= max(cands[best]["score"] - vcfg.ground_tie, vcfg.min_score)]
+    near = [
+        i
+        for i in range(len(cands))
+        if cands[i]["score"] >= max(cands[best]["score"] - vcfg.ground_tie, vcfg.min_score)
+    ]
     low = min(near, key=lambda i: (cands[i]["terms"]["below_ground"], -cands[i]["score"]))
-    choice = low if cands[best]["terms"]["below_ground"] - cands[low]["terms"]["below_ground"] \
-        > vcfg.underground_margin else best
+    choice = (
+        low
+        if cands[best]["terms"]["below_ground"] - cands[low]["terms"]["below_ground"]
+        > vcfg.underground_margin
+        else best
+    )
     lim = cands[choice]["terms"]["below_ground"] + vcfg.underground_margin
     out: dict = {"beaten": [i for i in near if cands[i]["terms"]["below_ground"] > lim]}
     if choice != best:
-        out.update({"chosen": int(choice), "instead_of": int(best),
-                    "score_given_up": float(cands[best]["score"] - cands[choice]["score"]),
-                    "below_ground": [float(cands[choice]["terms"]["below_ground"]),
-                                     float(cands[best]["terms"]["below_ground"])]})
+        out.update(
+            {
+                "chosen": int(choice),
+                "instead_of": int(best),
+                "score_given_up": float(cands[best]["score"] - cands[choice]["score"]),
+                "below_ground": [
+                    float(cands[choice]["terms"]["below_ground"]),
+                    float(cands[best]["terms"]["below_ground"]),
+                ],
+            }
+        )
     return int(choice), out
 
 
-def make_verifier(run: RunFolder, cameras: dict, vertices: np.ndarray, faces: np.ndarray, building: np.ndarray,
-                  ground_plane: list[float] | None, cfg: InitConfig, seed: int = 0) -> Verifier:
+def make_verifier(
+    run: RunFolder,
+    cameras: dict,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    building: np.ndarray,
+    ground_plane: list[float] | None,
+    cfg: InitConfig,
+    seed: int = 0,
+) -> Verifier:
     """The verification of a run folder's poses (what the init stage scored by, and every later stage)."""
     from bim_align.align.verify import evidence_from_run
 
@@ -804,8 +1002,14 @@ def make_verifier(run: RunFolder, cameras: dict, vertices: np.ndarray, faces: np
     return verifier_from_evidence(ev, vertices, faces, building, cfg, seed)
 
 
-def verifier_from_evidence(ev: Evidence, vertices: np.ndarray, faces: np.ndarray, building: np.ndarray,
-                           cfg: InitConfig, seed: int = 0) -> Verifier:
+def verifier_from_evidence(
+    ev: Evidence,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    building: np.ndarray,
+    cfg: InitConfig,
+    seed: int = 0,
+) -> Verifier:
     """A ``Verifier`` on ``ev`` whose footprint term uses the init stage's samples of the BIM and the cloud."""
     B = voxel_thin(sample_surface(vertices, faces, cfg.n_samples, seed=seed)[0], cfg.uniform_cells)
     A = np.asarray(building, np.float64)
@@ -817,21 +1021,39 @@ def verifier_from_evidence(ev: Evidence, vertices: np.ndarray, faces: np.ndarray
 
 
 def _candidate_record(c: dict, chosen: bool) -> InitCandidate:
-    extra = {k: c[k] for k in ("up_hypothesis", "yaw_deg", "peak", "turn_deg", "plane", "front", "refit",
-                               "grounded_from") if k in c}
+    extra = {
+        k: c[k]
+        for k in ("up_hypothesis", "yaw_deg", "peak", "turn_deg", "plane", "front", "refit", "grounded_from")
+        if k in c
+    }
     # pca24 keep their cube index 0-23; the up-consistent candidates are numbered after them
     idx = c["rotation_index"] if c["kind"] == "pca24" and "grounded_from" not in c else 24 + c["index"]
-    return InitCandidate(rotation_index=int(idx), score=float(c["score"]), kind=c["kind"],
-                         footprint_score=float(3.0 * c["terms"]["footprint"]),
-                         footprint_start=float(c["footprint_start"]), scale_factor=float(c["scale_factor"]),
-                         terms={k: round(float(v), 5) for k, v in c["terms"].items()},
-                         distinct_from_chosen=bool(c["distinct_from_best"]), rival=bool(c["rival"]),
-                         refined=c["refined"],
-                         matrix=c["T"].tolist(), start_matrix=c["T0"].tolist(), chosen=chosen, **extra)
+    return InitCandidate(
+        rotation_index=int(idx),
+        score=float(c["score"]),
+        kind=c["kind"],
+        footprint_score=float(3.0 * c["terms"]["footprint"]),
+        footprint_start=float(c["footprint_start"]),
+        scale_factor=float(c["scale_factor"]),
+        terms={k: round(float(v), 5) for k, v in c["terms"].items()},
+        distinct_from_chosen=bool(c["distinct_from_best"]),
+        rival=bool(c["rival"]),
+        refined=c["refined"],
+        matrix=c["T"].tolist(),
+        start_matrix=c["T0"].tolist(),
+        chosen=chosen,
+        **extra,
+    )
 
 
-def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: ReconstructionArtifact | None,
-                cfg: InitConfig, run: RunFolder, seed: int = 0) -> AlignmentArtifact:
+def run_initial(
+    bim: BimArtifact,
+    building: BuildingCloudArtifact,
+    recon: ReconstructionArtifact | None,
+    cfg: InitConfig,
+    run: RunFolder,
+    seed: int = 0,
+) -> AlignmentArtifact:
     """Stage "init": writes ``alignment.json`` with the chosen matrix, every scored candidate and the
     confidence of the choice (``init_search`` says how it was made)."""
     from bim_align.align.alignment_file import write_alignment
@@ -847,8 +1069,12 @@ def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: Recons
     if len(A) > cfg.n_samples:
         A = A[np.random.default_rng(seed).choice(len(A), cfg.n_samples, replace=False)]
     is_ifc = any(str(src).lower().endswith((".ifc", ".ifczip")) for src in bim.sources)
-    bim_up = infer_bim_up(mesh.vertices, mesh.faces, mesh.up_axis,
-                          "IFC" if is_ifc else "bim.up_axis, site.json or the glTF convention")
+    bim_up = infer_bim_up(
+        mesh.vertices,
+        mesh.faces,
+        mesh.up_axis,
+        "IFC" if is_ifc else "bim.up_axis, site.json or the glTF convention",
+    )
     cameras = {}
     sfm_dir = recon.path("images").parent if recon is not None and "images" in recon.files else run.sfm_dir
     if (sfm_dir / "images.bin").is_file() or (sfm_dir / "images.txt").is_file():
@@ -857,20 +1083,33 @@ def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: Recons
     sfm_up = asbuilt_up(rots, building.ground_plane) if cfg.use_up_prior else AsBuiltUp(None, "off")
     search: dict = {"bim_up": bim_up.to_json(), "asbuilt_up": sfm_up.to_json(), "up_source": sfm_up.source}
     notes = up_disagreement(search)
-    search.update({"init_config": cfg.model_dump(mode="json"), "seed": seed, "ground_plane": building.ground_plane})
+    search.update(
+        {"init_config": cfg.model_dump(mode="json"), "seed": seed, "ground_plane": building.ground_plane}
+    )
     if cfg.verified and cameras:
-        verifier = make_verifier(run, cameras, mesh.vertices, mesh.faces, _read_points(building),
-                                 building.ground_plane, cfg, seed)
-        vi = verified_initial_alignment(mesh.vertices, mesh.faces, A, verifier, cfg, bim_up, sfm_up, seed=seed)
+        verifier = make_verifier(
+            run, cameras, mesh.vertices, mesh.faces, _read_points(building), building.ground_plane, cfg, seed
+        )
+        vi = verified_initial_alignment(
+            mesh.vertices, mesh.faces, A, verifier, cfg, bim_up, sfm_up, seed=seed
+        )
         T, best = vi.T, vi.candidates[vi.best]
         scale = sim3.decompose_sim3(T)[0]
         cands = [_candidate_record(c, i == vi.best) for i, c in enumerate(vi.candidates)]
         up_cos = up_cosine(T, search)
         conf = assess(best["terms"], cfg.verify, vi.margin, up_cos, notes, ["up_disagreement"] * len(notes))
-        search.update({"method": "verified", "chosen": cands[vi.best].rotation_index, "kind": best["kind"],
-                       "score": best["score"], "margin": conf["margin"],
-                       "runner_up": cands[vi.runner_up].rotation_index if vi.runner_up is not None else None,
-                       **{k: best[k] for k in ("yaw_deg", "up_hypothesis") if k in best}, **vi.info})
+        search.update(
+            {
+                "method": "verified",
+                "chosen": cands[vi.best].rotation_index,
+                "kind": best["kind"],
+                "score": best["score"],
+                "margin": conf["margin"],
+                "runner_up": cands[vi.runner_up].rotation_index if vi.runner_up is not None else None,
+                **{k: best[k] for k in ("yaw_deg", "up_hypothesis") if k in best},
+                **vi.info,
+            }
+        )
         if up_cos is not None:
             search["up_cos"] = up_cos
         method = "verified"
@@ -879,29 +1118,61 @@ def run_initial(bim: BimArtifact, building: BuildingCloudArtifact, recon: Recons
         up_b = bim_up.hypotheses[0] if bim_up.sign_settled else None
         res = initial_alignment(_sample_bim(mesh, cfg, seed), A, cfg, up_b, sfm_up.up, up_yaw=sfm_up.trusted)
         T, scale = res.T, res.scale
-        cands = [InitCandidate(rotation_index=c["rotation_index"], score=c["score"], ious=c["ious"], kind="pca24",
-                               **({"up_cos": c["up_cos"]} if "up_cos" in c else {}), matrix=c["T"].tolist(),
-                               chosen=res.method == "pca24" and i == res.best_index)
-                 for i, c in enumerate(res.candidates)]
-        search.update({"method": res.method, "best_candidate": int(res.candidates[res.best_index]["rotation_index"]),
-                       **{k: v for k, v in res.search.items() if k != "T"}})
+        cands = [
+            InitCandidate(
+                rotation_index=c["rotation_index"],
+                score=c["score"],
+                ious=c["ious"],
+                kind="pca24",
+                **({"up_cos": c["up_cos"]} if "up_cos" in c else {}),
+                matrix=c["T"].tolist(),
+                chosen=res.method == "pca24" and i == res.best_index,
+            )
+            for i, c in enumerate(res.candidates)
+        ]
+        search.update(
+            {
+                "method": res.method,
+                "best_candidate": int(res.candidates[res.best_index]["rotation_index"]),
+                **{k: v for k, v in res.search.items() if k != "T"},
+            }
+        )
         if res.method == "up_yaw":
             search["rotation_to_best_candidate_deg"] = sim3.rotation_angle_deg(
-                res.T, res.candidates[res.best_index]["T"])
+                res.T, res.candidates[res.best_index]["T"]
+            )
         if not cameras:
             notes.append("no registered cameras: the pose could not be verified against the photos")
-        conf = {"level": "low", "score": None, "margin": None, "terms": {},
-                "reasons": notes or ["verification against the photos is switched off (init.verified)"]}
+        conf = {
+            "level": "low",
+            "score": None,
+            "margin": None,
+            "terms": {},
+            "reasons": notes or ["verification against the photos is switched off (init.verified)"],
+        }
         method = res.method
     Tl = T.tolist()
-    art = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=Tl, stages={"init": Tl}, scale=scale,
-                            units={"bim": bim.units, "alpha_cm_per_bim_unit": bim.alpha_cm_per_bim_unit},
-                            init_candidates=cands, init_search=search)
+    art = AlignmentArtifact(
+        run_dir=str(run.root),
+        bim_to_sfm=Tl,
+        stages={"init": Tl},
+        scale=scale,
+        units={"bim": bim.units, "alpha_cm_per_bim_unit": bim.alpha_cm_per_bim_unit},
+        init_candidates=cands,
+        init_search=search,
+    )
     art.history["init"] = {"seed": seed, "up_source": sfm_up.source}
-    art.summary = {"method": method, "rotation_index": search.get("chosen", search.get("best_candidate")),
-                   "score": conf["score"], "scale": scale, "up_source": sfm_up.source,
-                   "bim_up": bim_up.axis, "bim_up_method": bim_up.method,
-                   "confidence": conf["level"], "stages_confidence": {"init": conf}}
+    art.summary = {
+        "method": method,
+        "rotation_index": search.get("chosen", search.get("best_candidate")),
+        "score": conf["score"],
+        "scale": scale,
+        "up_source": sfm_up.source,
+        "bim_up": bim_up.axis,
+        "bim_up_method": bim_up.method,
+        "confidence": conf["level"],
+        "stages_confidence": {"init": conf},
+    }
     write_alignment(run, art, "init", fresh=True)
     art.add_file("alignment", run.alignment_json)
     art.wall_s = time.perf_counter() - t0

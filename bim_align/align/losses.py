@@ -26,8 +26,13 @@ SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
 
 
-def gaussian_window(size: int = 11, sigma: float = 1.5, channels: int = 3,
-                    dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> torch.Tensor:
+def gaussian_window(
+    size: int = 11,
+    sigma: float = 1.5,
+    channels: int = 3,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
     """Separable-Gaussian 2D window as a depthwise conv weight [channels, 1, size, size]."""
     x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
@@ -74,16 +79,21 @@ def masked_mean(v: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
     return (v * weight).sum(dim=(1, 2)) / weight.sum(dim=(1, 2)).clamp_min(1e-6)
 
 
-def rgb_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None,
-             lambda_dssim: float = 0.2) -> torch.Tensor:
+def rgb_loss(
+    pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None, lambda_dssim: float = 0.2
+) -> torch.Tensor:
     """Equation (2) with the mask of (1): (1 - l) L1 + l D-SSIM per image [B]."""
     l1 = (pred - target).abs().mean(-1)
     dssim = 1.0 - ssim_map(pred, target)
     return (1 - lambda_dssim) * masked_mean(l1, mask) + lambda_dssim * masked_mean(dssim, mask)
 
 
-def inverse_depth_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None,
-                       normaliser: torch.Tensor | None = None) -> torch.Tensor:
+def inverse_depth_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor | None,
+    normaliser: torch.Tensor | None = None,
+) -> torch.Tensor:
     """L1 between rendered and target inverse depth [B,H,W] where the target is valid (>0) -> [B].
 
     ``normaliser`` ([B], e.g. the median target inverse depth) makes the term relative, so its
@@ -138,13 +148,20 @@ def loss_weights(cfg: TrainConfig, *, depth: bool, mesh: bool) -> dict[str, floa
     ``depth``: the views carry target inverse depth; ``mesh``: the mesh's own silhouette is cast each step
     (``MeshSilhouette``), which the silhouette term needs.
     """
-    weights = {"rgb": cfg.lambda_rgb, "depth": cfg.lambda_depth if depth else 0.0,
-               "silhouette": cfg.lambda_silhouette if mesh else 0.0}
+    weights = {
+        "rgb": cfg.lambda_rgb,
+        "depth": cfg.lambda_depth if depth else 0.0,
+        "silhouette": cfg.lambda_silhouette if mesh else 0.0,
+    }
     return {k: float(w) for k, w in weights.items() if w > 0}
 
 
-def calibrated_inverse_depth(inv_depth: torch.Tensor, target_inv_depth: torch.Tensor, mesh_mask: torch.Tensor,
-                             mesh_inv_depth: torch.Tensor) -> torch.Tensor:
+def calibrated_inverse_depth(
+    inv_depth: torch.Tensor,
+    target_inv_depth: torch.Tensor,
+    mesh_mask: torch.Tensor,
+    mesh_inv_depth: torch.Tensor,
+) -> torch.Tensor:
     """[K,H,W] value from the mesh's own inverse depth (the target's off the mesh), gradient from the splats.
 
     Alpha compositing weights the nearer of overlapping oblique disks more, so splatted inverse depth reads
@@ -154,8 +171,9 @@ def calibrated_inverse_depth(inv_depth: torch.Tensor, target_inv_depth: torch.Te
     return inv_depth - (inv_depth - mesh_c).detach()
 
 
-def calibrated_silhouette_loss(alpha: torch.Tensor, mesh_mask: torch.Tensor, target_mask: torch.Tensor
-                               ) -> torch.Tensor:
+def calibrated_silhouette_loss(
+    alpha: torch.Tensor, mesh_mask: torch.Tensor, target_mask: torch.Tensor
+) -> torch.Tensor:
     """Scalar: value mean (M_mesh - M)^2, gradient 2 (M_mesh - M) dA/dtheta, zero at the truth.
 
     The Gaussians' alpha is corrected by its own bias against the mesh's mask, ``A - sg(A - M_mesh)``, so
@@ -168,8 +186,10 @@ def calibrated_silhouette_loss(alpha: torch.Tensor, mesh_mask: torch.Tensor, tar
 def _need(x: LossInputs, term: str, *names: str) -> None:
     missing = [n for n in names if getattr(x, n) is None]
     if missing:
-        raise ValueError(f"loss term '{term}' is on but its inputs {missing} are missing; turn it off in "
-                         "loss_weights (its weight 0) or pass them")
+        raise ValueError(
+            f"loss term '{term}' is on but its inputs {missing} are missing; turn it off in "
+            "loss_weights (its weight 0) or pass them"
+        )
 
 
 def loss_dict(x: LossInputs, weights: Mapping[str, float], cfg: TrainConfig) -> dict[str, torch.Tensor]:
@@ -201,15 +221,18 @@ def weighted_total(terms: Mapping[str, torch.Tensor], weights: Mapping[str, floa
     """The step loss: the sum of each term times its weight, in ``LOSS_TERMS`` order."""
     names = [k for k in LOSS_TERMS if k in terms]
     if not names:
-        raise ValueError("no loss term is on: give lambda_rgb, lambda_depth or lambda_silhouette a positive weight")
+        raise ValueError(
+            "no loss term is on: give lambda_rgb, lambda_depth or lambda_silhouette a positive weight"
+        )
     total = weights[names[0]] * terms[names[0]]
     for k in names[1:]:
         total = total + weights[k] * terms[k]
     return total
 
 
-def stage_loss_config(cfg: TrainConfig, *, target_masks: bool, geometric_masks: bool = False
-                      ) -> tuple[TrainConfig, list[str]]:
+def stage_loss_config(
+    cfg: TrainConfig, *, target_masks: bool, geometric_masks: bool = False
+) -> tuple[TrainConfig, list[str]]:
     """The loss settings a stage runs with once it knows its inputs (the one place they change at run time).
 
     ``target_masks``: every training view has the configured mask (else the silhouette term is off, said in a

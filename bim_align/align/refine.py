@@ -80,7 +80,9 @@ def stage_mesh(bim: BimArtifact) -> tuple[np.ndarray, np.ndarray]:
     from bim_align.io.bim import read_bim
 
     if "npz" not in bim.files or not bim.path("npz").is_file():
-        raise InputError(f"the BIM artifact names no mesh.npz (files: {sorted(bim.files)}); re-run the BIM stage")
+        raise InputError(
+            f"the BIM artifact names no mesh.npz (files: {sorted(bim.files)}); re-run the BIM stage"
+        )
     mesh = read_bim(bim)
     if len(mesh.faces) == 0:
         raise InputError(f"BIM mesh {bim.path('npz')} has no triangles; re-export the BIM as a triangle mesh")
@@ -90,16 +92,26 @@ def stage_mesh(bim: BimArtifact) -> tuple[np.ndarray, np.ndarray]:
 # --- the stage core (no run folder: tests and benchmarks call it with ground-truth cameras) ----------
 
 
-def refine_alignment(vertices: np.ndarray, faces: np.ndarray, previous: np.ndarray, views: list[TrainView],
-                     cfg: TrainConfig, device: str = "cpu", backend: str = "auto",
-                     progress: ProgressFn | None = None, render_fn: RenderFn | None = None) -> StageOutcome:
+def refine_alignment(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    previous: np.ndarray,
+    views: list[TrainView],
+    cfg: TrainConfig,
+    device: str = "cpu",
+    backend: str = "auto",
+    progress: ProgressFn | None = None,
+    render_fn: RenderFn | None = None,
+) -> StageOutcome:
     """One refinement stage: Gaussians on the BIM placed by ``previous`` (4x4 BIM->SfM), one Sim(3).
 
     Returns the composed matrix delta @ previous. Raises DivergenceError when every restart diverged.
     """
     previous = np.asarray(previous, dtype=np.float64)
     if previous.shape != (4, 4) or not np.isfinite(previous).all():
-        raise InputError("the previous alignment matrix must be a finite 4x4 similarity; re-run the initial alignment")
+        raise InputError(
+            "the previous alignment matrix must be a finite 4x4 similarity; re-run the initial alignment"
+        )
     notes: list[str] = []
     if device == "auto":
         import torch
@@ -110,16 +122,33 @@ def refine_alignment(vertices: np.ndarray, faces: np.ndarray, previous: np.ndarr
     bank = ViewBank(views, device=device)
 
     def build(seed: int):
-        return gaussians_from_mesh(vertices, faces, previous, cfg.n_points, seed=seed, sh_degree=cfg.sh_degree,
-                                   sigma_factor=cfg.sigma_factor, flatness=cfg.flatness, opacity=cfg.opacity_init)
+        return gaussians_from_mesh(
+            vertices,
+            faces,
+            previous,
+            cfg.n_points,
+            seed=seed,
+            sh_degree=cfg.sh_degree,
+            sigma_factor=cfg.sigma_factor,
+            flatness=cfg.flatness,
+            opacity=cfg.opacity_init,
+        )
 
     silhouette = None
     cfg, loss_notes = stage_loss_config(cfg, target_masks=bank.has_mask)
     notes += loss_notes
     if cfg.lambda_silhouette > 0 or cfg.silhouette_band > 0:
         silhouette = MeshSilhouette(transform_points(previous, vertices), faces)
-    res = train_phase(build, bank, cfg, device=device, backend=backend, progress=progress, silhouette=silhouette,
-                      render_fn=render_fn)
+    res = train_phase(
+        build,
+        bank,
+        cfg,
+        device=device,
+        backend=backend,
+        progress=progress,
+        silhouette=silhouette,
+        render_fn=render_fn,
+    )
     return StageOutcome(res.delta @ previous, res, notes + res.notes)
 
 
@@ -155,14 +184,23 @@ class _StageInputs:
     notes: list[str]
 
 
-def _stage_inputs(survey: SurveyArtifact, bim: BimArtifact, alignment: AlignmentArtifact,
-                  priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder) -> _StageInputs:
+def _stage_inputs(
+    survey: SurveyArtifact,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    priors: PriorsArtifact | None,
+    cfg: TrainConfig,
+    run: RunFolder,
+) -> _StageInputs:
     from bim_align.io.colmap import read_sparse_model
 
     model = read_sparse_model(run.sfm_dir)
     mask_dir, mask_used = _mask_dir(priors, cfg, run)
-    cfg, notes = stage_loss_config(cfg, target_masks=mask_dir is not None,
-                                   geometric_masks=priors is not None and outline_from_building_cloud(priors.segmenter))
+    cfg, notes = stage_loss_config(
+        cfg,
+        target_masks=mask_dir is not None,
+        geometric_masks=priors is not None and outline_from_building_cloud(priors.segmenter),
+    )
     depth_dir = None
     if priors is not None and priors.depth_dir:
         dd = Path(priors.depth_dir)
@@ -171,25 +209,48 @@ def _stage_inputs(survey: SurveyArtifact, bim: BimArtifact, alignment: Alignment
             depth_dir = None
     survey_names = {im.name for im in survey.images} if survey.images else None
     names = [n for n in model.cameras if survey_names is None or n in survey_names]
-    views, view_notes = load_views(model.cameras, survey.image_dir, mask_dir, depth_dir, names,
-                                   max_long_side=cfg.max_long_side, max_views=cfg.max_views,
-                                   cover_points=read_cover_points(run.building_ply))
+    views, view_notes = load_views(
+        model.cameras,
+        survey.image_dir,
+        mask_dir,
+        depth_dir,
+        names,
+        max_long_side=cfg.max_long_side,
+        max_views=cfg.max_views,
+        cover_points=read_cover_points(run.building_ply),
+    )
     if mask_dir is None:
         cfg = cfg.model_copy(update={"mask": "none"})
     V, F = stage_mesh(bim)
-    return _StageInputs(cfg, views, V, F, stage_verifier(run, model.cameras, V, F, alignment), mask_used,
-                        depth_dir is not None, notes + view_notes)
+    return _StageInputs(
+        cfg,
+        views,
+        V,
+        F,
+        stage_verifier(run, model.cameras, V, F, alignment),
+        mask_used,
+        depth_dir is not None,
+        notes + view_notes,
+    )
 
 
-def _refine_starts(starts: list[tuple[str, np.ndarray]], x: _StageInputs, start_terms: dict[str, Any] | None,
-                   run: RunFolder, device: str, backend: str, progress: ProgressFn | None,
-                   icp_cfg: IcpConfig | None) -> list[dict[str, Any]]:
+def _refine_starts(
+    starts: list[tuple[str, np.ndarray]],
+    x: _StageInputs,
+    start_terms: dict[str, Any] | None,
+    run: RunFolder,
+    device: str,
+    backend: str,
+    progress: ProgressFn | None,
+    icp_cfg: IcpConfig | None,
+) -> list[dict[str, Any]]:
     """Each start refined (and polished), verified, and handed on when its result verifies worse than it."""
     cfg, verifier = x.cfg, x.verifier
     tries = []
     for label, T0 in starts:
-        out = refine_alignment(x.vertices, x.faces, T0, x.views, cfg, device=device, backend=backend,
-                               progress=progress)
+        out = refine_alignment(
+            x.vertices, x.faces, T0, x.views, cfg, device=device, backend=backend, progress=progress
+        )
         T_3dgs, polish = out.matrix, None
         T_try = T_3dgs
         if cfg.icp_polish:
@@ -202,35 +263,64 @@ def _refine_starts(starts: list[tuple[str, np.ndarray]], x: _StageInputs, start_
             if terms["score"] < t0_terms["score"] - cfg.keep_tolerance:
                 handed_on, eff = True, t0_terms["score"]
                 if label != "start":
-                    x.notes.append(f"the result from {label} verified worse than that start and was discarded")
-        tries.append({"label": label, "start": T0, "out": out, "T_3dgs": T_3dgs, "T": T_try, "polish": polish,
-                      "terms": terms, "handed_on": handed_on, "effective_score": eff})
+                    x.notes.append(
+                        f"the result from {label} verified worse than that start and was discarded"
+                    )
+        tries.append(
+            {
+                "label": label,
+                "start": T0,
+                "out": out,
+                "T_3dgs": T_3dgs,
+                "T": T_try,
+                "polish": polish,
+                "terms": terms,
+                "handed_on": handed_on,
+                "effective_score": eff,
+            }
+        )
     return tries
 
 
-def _verify_stage(stage: str, tries: list[dict[str, Any]], best: dict[str, Any], T_start: np.ndarray,
-                  start_terms: dict[str, Any] | None, cfg: TrainConfig, notes: list[str]
-                  ) -> tuple[np.ndarray, dict[str, Any]]:
+def _verify_stage(
+    stage: str,
+    tries: list[dict[str, Any]],
+    best: dict[str, Any],
+    T_start: np.ndarray,
+    start_terms: dict[str, Any] | None,
+    cfg: TrainConfig,
+    notes: list[str],
+) -> tuple[np.ndarray, dict[str, Any]]:
     """The stage's matrix (its result, or its start when the result verified worse) and its verification record."""
     if start_terms is None:
         return best["T"], {"outcome": "not verified (no building cloud or cameras)"}
     T = best["T"]
     verification: dict[str, Any] = {
-        "start_score": start_terms["score"], "result_score": best["terms"]["score"],
-        "start_terms": start_terms, "result_terms": best["terms"],
-        "tries": [{"from": r["label"], "score": r["terms"]["score"], "handed_on_its_start": r["handed_on"]}
-                  for r in tries]}
+        "start_score": start_terms["score"],
+        "result_score": best["terms"]["score"],
+        "start_terms": start_terms,
+        "result_terms": best["terms"],
+        "tries": [
+            {"from": r["label"], "score": r["terms"]["score"], "handed_on_its_start": r["handed_on"]}
+            for r in tries
+        ],
+    }
     if len(tries) > 1:
         # the ambiguity measured afresh: every start refined, the kept one against the best other
         verification["multi_start_margin"] = best["effective_score"] - max(
-            r["effective_score"] for r in tries if r is not best)
-        notes.append(f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
-                     f"from {best['label']} (score {best['terms']['score']:.3f})")
+            r["effective_score"] for r in tries if r is not best
+        )
+        notes.append(
+            f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
+            f"from {best['label']} (score {best['terms']['score']:.3f})"
+        )
     if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance:
         T = T_start
-        verification["outcome"] = (f"handed on its start: the result verified worse "
-                                   f"({best['terms']['score']:.3f} < {start_terms['score']:.3f} - "
-                                   f"{cfg.keep_tolerance:g})")
+        verification["outcome"] = (
+            f"handed on its start: the result verified worse "
+            f"({best['terms']['score']:.3f} < {start_terms['score']:.3f} - "
+            f"{cfg.keep_tolerance:g})"
+        )
         verification["rejected_matrix"] = best["T"].tolist()
         notes.append(f"{stage} {verification['outcome']}")
     else:
@@ -243,19 +333,39 @@ def _stage_summary(x: _StageInputs, out: StageOutcome, verification: dict[str, A
     s, _, _ = decompose_similarity(r.delta)
     ang = math.degrees(math.acos(np.clip((np.trace(r.delta[:3, :3] / s) - 1) / 2, -1, 1)))
     return {
-        "steps": r.steps, "time_per_step_s": round(r.time_per_step_s, 4), "stopped_early": r.stopped_early,
-        "restarts": r.restarts, "mask": x.mask_used, "depth": "yes" if x.has_depth and cfg.lambda_depth > 0 else "no",
-        "views": len(x.views), "n_gaussians": cfg.n_points, "views_per_step": cfg.views_per_step,
-        "lambda_silhouette": cfg.lambda_silhouette, "delta_scale": s, "delta_angle_deg": ang,
-        "delta_translation": float(np.linalg.norm(r.delta[:3, 3])), "final_loss": r.final_loss,
-        "verification": verification["outcome"], "notes": x.notes,
+        "steps": r.steps,
+        "time_per_step_s": round(r.time_per_step_s, 4),
+        "stopped_early": r.stopped_early,
+        "restarts": r.restarts,
+        "mask": x.mask_used,
+        "depth": "yes" if x.has_depth and cfg.lambda_depth > 0 else "no",
+        "views": len(x.views),
+        "n_gaussians": cfg.n_points,
+        "views_per_step": cfg.views_per_step,
+        "lambda_silhouette": cfg.lambda_silhouette,
+        "delta_scale": s,
+        "delta_angle_deg": ang,
+        "delta_translation": float(np.linalg.norm(r.delta[:3, 3])),
+        "final_loss": r.final_loss,
+        "verification": verification["outcome"],
+        "notes": x.notes,
     }
 
 
-def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
-               alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
-               device: str, backend: str, progress: ProgressFn | None,
-               icp_cfg: IcpConfig | None = None) -> AlignmentArtifact:
+def _run_stage(
+    stage: str,
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact | None,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    priors: PriorsArtifact | None,
+    cfg: TrainConfig,
+    run: RunFolder,
+    device: str,
+    backend: str,
+    progress: ProgressFn | None,
+    icp_cfg: IcpConfig | None = None,
+) -> AlignmentArtifact:
     run = run if isinstance(run, RunFolder) else RunFolder(run)
     t0 = time.perf_counter()
     # Stage records in run.json belong to the orchestrator (the flow, a benchmark), which names and
@@ -281,13 +391,23 @@ def _run_stage(stage: str, survey: SurveyArtifact, recon: ReconstructionArtifact
     art.bim_to_sfm = T.tolist()
     art.scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
     r = out.result
-    art.history[stage] = {**r.history, "steps": r.steps, "stopped_early": r.stopped_early, "restarts": r.restarts,
-                          "time_per_step_s": r.time_per_step_s,
-                          **({"icp_polish": polish} if polish is not None else {}), "verification": verification}
+    art.history[stage] = {
+        **r.history,
+        "steps": r.steps,
+        "stopped_early": r.stopped_early,
+        "restarts": r.restarts,
+        "time_per_step_s": r.time_per_step_s,
+        **({"icp_polish": polish} if polish is not None else {}),
+        "verification": verification,
+    }
     stages_conf = dict(alignment.summary.get("stages_confidence") or {})
     stages_conf[stage] = stage_confidence(final_terms, T, alignment, r.final_loss, verification)
-    art.summary = {**alignment.summary, stage: _stage_summary(x, out, verification), "stages_confidence": stages_conf,
-                   "confidence": stages_conf[stage]["level"]}
+    art.summary = {
+        **alignment.summary,
+        stage: _stage_summary(x, out, verification),
+        "stages_confidence": stages_conf,
+        "confidence": stages_conf[stage]["level"],
+    }
     art.wall_s = time.perf_counter() - t0
     write_alignment(run, art, stage)
     art.add_file("alignment", run.alignment_json)
@@ -306,13 +426,16 @@ def _best_try(tries: list[dict[str, Any]], verifier: Verifier | None) -> dict[st
         return tries[0]
     best = tries[0]
     for r in tries[1:]:
-        if r["effective_score"] > best["effective_score"] + (verifier.cfg.min_margin if best is tries[0] else 0.0):
+        if r["effective_score"] > best["effective_score"] + (
+            verifier.cfg.min_margin if best is tries[0] else 0.0
+        ):
             best = r
     return best
 
 
-def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Verifier | None
-                  ) -> list[tuple[str, np.ndarray]]:
+def _multi_starts(
+    alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Verifier | None
+) -> list[tuple[str, np.ndarray]]:
     """When the initial choice was a near tie, the best distinct runners-up as extra coarse starts."""
     if verifier is None or cfg.multi_start_top <= 1:
         return []
@@ -337,8 +460,15 @@ def _multi_starts(alignment: AlignmentArtifact, cfg: TrainConfig, verifier: Veri
     return picked
 
 
-def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg: TrainConfig, *,
-                icp_cfg: IcpConfig | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+def _icp_polish(
+    T: np.ndarray,
+    V: np.ndarray,
+    F: np.ndarray,
+    run: RunFolder,
+    cfg: TrainConfig,
+    *,
+    icp_cfg: IcpConfig | None = None,
+) -> tuple[np.ndarray, dict[str, Any]]:
     """ICP with scale from the 3DGS result against the building cloud; kept only when it stays near.
 
     The 3DGS stage captures a start that ICP could not (tens of pixels off); from its result, about
@@ -360,31 +490,56 @@ def _icp_polish(T: np.ndarray, V: np.ndarray, F: np.ndarray, run: RunFolder, cfg
     T_icp, info = icp_mesh_to_cloud(V, F, A, T, icp_cfg if icp_cfg is not None else IcpConfig())
     d = sim3_difference(T_icp, T)
     change = {"rotation_deg": float(d["rotation_deg"]), "scale_ratio": float(d["scale_ratio"])}
-    if not np.isfinite(T_icp).all() or d["rotation_deg"] > cfg.icp_polish_max_deg \
-            or abs(d["scale_ratio"] - 1.0) > cfg.icp_polish_max_scale:
+    if (
+        not np.isfinite(T_icp).all()
+        or d["rotation_deg"] > cfg.icp_polish_max_deg
+        or abs(d["scale_ratio"] - 1.0) > cfg.icp_polish_max_scale
+    ):
         return T, {"outcome": "rejected (moved too far)", "change": change, "passes": info["passes"]}
     return T_icp, {"outcome": "applied", "change": change, "passes": info["passes"]}
 
 
-def run_coarse(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
-               alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
-               device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None, *,
-               icp_cfg: IcpConfig | None = None) -> AlignmentArtifact:
+def run_coarse(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact | None,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    priors: PriorsArtifact | None,
+    cfg: TrainConfig,
+    run: RunFolder,
+    device: str = "cpu",
+    backend: str = "auto",
+    progress: ProgressFn | None = None,
+    *,
+    icp_cfg: IcpConfig | None = None,
+) -> AlignmentArtifact:
     """Coarse stage: Gaussians from B_init, masks cfg.mask (M0), K = cfg.views_per_step.
 
     ``icp_cfg``: the run's ICP settings for the polish (``cfg.icp_polish``); None: ``IcpConfig()``.
     """
-    return _run_stage("coarse", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress,
-                      icp_cfg=icp_cfg)
+    return _run_stage(
+        "coarse", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress, icp_cfg=icp_cfg
+    )
 
 
-def run_fine(survey: SurveyArtifact, recon: ReconstructionArtifact | None, bim: BimArtifact,
-             alignment: AlignmentArtifact, priors: PriorsArtifact | None, cfg: TrainConfig, run: RunFolder,
-             device: str = "cpu", backend: str = "auto", progress: ProgressFn | None = None, *,
-             icp_cfg: IcpConfig | None = None) -> AlignmentArtifact:
+def run_fine(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact | None,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    priors: PriorsArtifact | None,
+    cfg: TrainConfig,
+    run: RunFolder,
+    device: str = "cpu",
+    backend: str = "auto",
+    progress: ProgressFn | None = None,
+    *,
+    icp_cfg: IcpConfig | None = None,
+) -> AlignmentArtifact:
     """Fine stage: Gaussians re-sampled from B_coarse (the alignment's current matrix), masks cfg.mask (M3).
 
     ``icp_cfg``: the run's ICP settings for the polish (``cfg.icp_polish``); None: ``IcpConfig()``.
     """
-    return _run_stage("fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress,
-                      icp_cfg=icp_cfg)
+    return _run_stage(
+        "fine", survey, recon, bim, alignment, priors, cfg, run, device, backend, progress, icp_cfg=icp_cfg
+    )

@@ -22,8 +22,9 @@ def face_areas_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndar
     return 0.5 * norm, unit
 
 
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int, seed: int = 0
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_surface(
+    vertices: np.ndarray, faces: np.ndarray, n_points: int, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``n_points`` uniform surface samples: (points [P,3], face index [P], unit normals [P,3])."""
     if n_points <= 0:
         raise InputError(f"sample_surface: n_points must be positive (got {n_points})")

@@ -93,6 +93,7 @@ def rotation_angle_deg(R1: np.ndarray, R2: np.ndarray | None = None) -> float:
 
     Accepts 4x4 similarities too (their rotation part is used).
     """
+
     def rot(M: np.ndarray) -> np.ndarray:
         M = np.asarray(M, dtype=np.float64)
         return decompose_sim3(M)[1] if M.shape == (4, 4) else project_to_so3(M)
@@ -106,8 +107,11 @@ def sim3_difference(T_est: np.ndarray, T_ref: np.ndarray) -> dict[str, float]:
     """How far ``T_est`` is from ``T_ref``: rotation angle (deg), scale ratio and translation offset."""
     s1, R1, t1 = decompose_sim3(T_est)
     s2, R2, t2 = decompose_sim3(T_ref)
-    return {"rotation_deg": rotation_angle_deg(R1, R2), "scale_ratio": s1 / s2,
-            "translation": float(np.linalg.norm(t1 - t2))}
+    return {
+        "rotation_deg": rotation_angle_deg(R1, R2),
+        "scale_ratio": s1 / s2,
+        "translation": float(np.linalg.norm(t1 - t2)),
+    }
 
 
 def transform_camera(cam: Camera, T: np.ndarray) -> Camera:

@@ -29,23 +29,35 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     """Unit quaternions wxyz [..., 4] -> rotation matrices [..., 3, 3]."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(*q.shape[:-1], 3, 3)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(*q.shape[:-1], 3, 3)
 
 
 def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product a * b of quaternions wxyz (broadcasting); R(a*b) = R(a) R(b)."""
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], dim=-1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        dim=-1,
+    )
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
@@ -88,7 +100,9 @@ class Sim3(nn.Module):
         super().__init__()
         if not (radius > 0 and math.isfinite(radius)):
             raise ValueError(f"Sim3 radius must be positive and finite, got {radius}")
-        self.register_buffer("pivot", torch.as_tensor(np.asarray(pivot, dtype=np.float64), dtype=dtype).reshape(3))
+        self.register_buffer(
+            "pivot", torch.as_tensor(np.asarray(pivot, dtype=np.float64), dtype=dtype).reshape(3)
+        )
         self.radius = float(radius)
         self.log_s = nn.Parameter(torch.zeros(1, dtype=dtype))
         self.q = nn.Parameter(torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=dtype))
@@ -138,8 +152,12 @@ class Sim3(nn.Module):
         """Current parameters (for histories): log_s, q (wxyz), t (SfM units), angle_deg."""
         q = self.unit_q().double().cpu().numpy()
         angle = 2 * math.degrees(math.acos(min(1.0, abs(float(q[0])))))
-        return {"log_s": float(self.log_s), "q": [float(v) for v in q],
-                "t": [float(v) for v in (self.radius * self.t.double().cpu().numpy())], "angle_deg": angle}
+        return {
+            "log_s": float(self.log_s),
+            "q": [float(v) for v in q],
+            "t": [float(v) for v in (self.radius * self.t.double().cpu().numpy())],
+            "angle_deg": angle,
+        }
 
     @torch.no_grad()
     def motion(self, previous: dict[str, float | list[float]]) -> float:

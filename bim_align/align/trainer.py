@@ -52,8 +52,9 @@ class MeshSilhouette:
         import open3d as o3d
 
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                                 o3d.core.Tensor(np.asarray(faces, np.uint32)))
+        self.scene.add_triangles(
+            o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32))
+        )
         self._rays: dict[tuple[str, int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def _camera_rays(self, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -81,7 +82,9 @@ class MeshSilhouette:
             ok = np.isfinite(hit)
             z = np.where(ok, hit, 0.0) * (d @ cam.R[2])
             masks.append(ok.reshape(cam.height, cam.width).astype(np.float32))
-            invd.append(np.where(ok & (z > 0), 1.0 / np.where(z > 0, z, 1.0), 0.0).reshape(cam.height, cam.width))
+            invd.append(
+                np.where(ok & (z > 0), 1.0 / np.where(z > 0, z, 1.0), 0.0).reshape(cam.height, cam.width)
+            )
         return np.stack(masks), np.stack(invd).astype(np.float32)
 
     def masks(self, cams: list[Camera], delta: np.ndarray) -> np.ndarray:
@@ -124,8 +127,14 @@ def pyramid_scale(step: int, cfg: TrainConfig) -> float:
     return cfg.image_scale * 0.5 ** (L - 1 - level)
 
 
-def _interior_weight(mesh_masks: np.ndarray, cams: list[Camera], delta: np.ndarray, sigma3d: float,
-                     centroid: np.ndarray, band_sigmas: float) -> np.ndarray:
+def _interior_weight(
+    mesh_masks: np.ndarray,
+    cams: list[Camera],
+    delta: np.ndarray,
+    sigma3d: float,
+    centroid: np.ndarray,
+    band_sigmas: float,
+) -> np.ndarray:
     """[C,H,W] 0 within ``band_sigmas`` projected Gaussian sigmas of the mesh's own silhouette, else 1.
 
     Splatted silhouettes are soft and saturate (alpha = 1 - prod(1 - a_i)), so their 50% contour
@@ -146,8 +155,14 @@ def _interior_weight(mesh_masks: np.ndarray, cams: list[Camera], delta: np.ndarr
     return out
 
 
-def _composite(rgb: torch.Tensor, invd: torch.Tensor, alpha: torch.Tensor, target_rgb: torch.Tensor,
-               target_invd: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _composite(
+    rgb: torch.Tensor,
+    invd: torch.Tensor,
+    alpha: torch.Tensor,
+    target_rgb: torch.Tensor,
+    target_invd: torch.Tensor,
+    mode: str,
+) -> tuple[torch.Tensor, torch.Tensor]:
     # the renderer's inverse depth is normalised by alpha; un-normalise it so it composites like rgb
     invd = invd * alpha
     if mode == "photo":
@@ -162,9 +177,16 @@ def _default_render() -> RenderFn:
     return render
 
 
-def train_phase(build_model: Callable[[int], GaussianModel], bank: ViewBank, cfg: TrainConfig,
-                device: torch.device | str = "cpu", backend: str = "auto", progress: ProgressFn | None = None,
-                silhouette: MeshSilhouette | None = None, render_fn: RenderFn | None = None) -> TrainResult:
+def train_phase(
+    build_model: Callable[[int], GaussianModel],
+    bank: ViewBank,
+    cfg: TrainConfig,
+    device: torch.device | str = "cpu",
+    backend: str = "auto",
+    progress: ProgressFn | None = None,
+    silhouette: MeshSilhouette | None = None,
+    render_fn: RenderFn | None = None,
+) -> TrainResult:
     """Run one phase with restarts on divergence. ``build_model(seed)`` samples a fresh Gaussian set."""
     t0 = time.perf_counter()
     notes: list[str] = []
@@ -173,8 +195,18 @@ def train_phase(build_model: Callable[[int], GaussianModel], bank: ViewBank, cfg
         seed = cfg.seed + 1009 * attempt
         lr_scale = 0.5**attempt
         try:
-            res = _train_once(build_model(seed), bank, cfg, seed, lr_scale, device, backend, progress, silhouette,
-                              render_fn or _default_render())
+            res = _train_once(
+                build_model(seed),
+                bank,
+                cfg,
+                seed,
+                lr_scale,
+                device,
+                backend,
+                progress,
+                silhouette,
+                render_fn or _default_render(),
+            )
         except _Diverged as e:
             last_err = str(e)
             notes.append(f"attempt {attempt} (seed {seed}) diverged: {e}")
@@ -183,14 +215,18 @@ def train_phase(build_model: Callable[[int], GaussianModel], bank: ViewBank, cfg
         res.notes = notes + res.notes
         res.wall_s = time.perf_counter() - t0
         return res
-    raise DivergenceError(f"the Sim(3) optimisation diverged {cfg.max_restarts + 1} times (last: {last_err}); "
-                          "the previous stage's alignment is kept. Try a smaller lr_start or more views_per_step.")
+    raise DivergenceError(
+        f"the Sim(3) optimisation diverged {cfg.max_restarts + 1} times (last: {last_err}); "
+        "the previous stage's alignment is kept. Try a smaller lr_start or more views_per_step."
+    )
 
 
 def _optimizer(model: GaussianModel, sim3: Sim3, cfg: TrainConfig) -> torch.optim.Adam:
     """Adam over the Sim(3) (its learning rate set per step), the colours and, when learnt, the geometry."""
-    groups: list[dict[str, Any]] = [{"params": [sim3.log_s, sim3.q, sim3.t], "lr": 0.0, "name": "sim3"},
-                                    {"params": model.appearance_parameters(), "lr": cfg.color_lr, "name": "color"}]
+    groups: list[dict[str, Any]] = [
+        {"params": [sim3.log_s, sim3.q, sim3.t], "lr": 0.0, "name": "sim3"},
+        {"params": model.appearance_parameters(), "lr": cfg.color_lr, "name": "color"},
+    ]
     if cfg.learn_geometry:
         groups.append({"params": [model.opacity_logits], "lr": cfg.opacity_lr, "name": "geometry"})
         groups.append({"params": [model.log_scales, model.quats], "lr": cfg.shape_lr, "name": "geometry"})
@@ -221,9 +257,19 @@ def _loss_inputs(ctx: _StepContext, sim3: Sim3, data: dict[str, Any], idx: torch
     cfg, device = ctx.cfg, ctx.device
     idx_d = idx.to(device)
     inputs = ctx.model.render_inputs(sim3)
-    rgb, invd, alpha = ctx.render(inputs["means"], inputs["quats"], inputs["scales"], inputs["opacities"],
-                                  inputs["colors"], data["viewmats"][idx_d], data["Ks"][idx_d], data["width"],
-                                  data["height"], sh_degree=inputs["sh_degree"], backend=ctx.backend)
+    rgb, invd, alpha = ctx.render(
+        inputs["means"],
+        inputs["quats"],
+        inputs["scales"],
+        inputs["opacities"],
+        inputs["colors"],
+        data["viewmats"][idx_d],
+        data["Ks"][idx_d],
+        data["width"],
+        data["height"],
+        sh_degree=inputs["sh_degree"],
+        backend=ctx.backend,
+    )
     tgt, tgt_d = data["images"][idx_d], data["inv_depth"][idx_d]
     # the masks are moved to the device once, and only when a term reads them
     masks = data["masks"][idx_d] if cfg.mask != "none" or "silhouette" in ctx.weights else None
@@ -235,13 +281,24 @@ def _loss_inputs(ctx: _StepContext, sim3: Sim3, data: dict[str, Any], idx: torch
         mesh_np, mesh_invd = ctx.silhouette.render(cams, delta)
         mesh_m, mesh_d = torch.as_tensor(mesh_np, device=device), torch.as_tensor(mesh_invd, device=device)
         if cfg.silhouette_band > 0:
-            keep = torch.as_tensor(_interior_weight(mesh_np, cams, delta, ctx.sigma3d, ctx.centroid,
-                                                    cfg.silhouette_band), device=device)
+            keep = torch.as_tensor(
+                _interior_weight(mesh_np, cams, delta, ctx.sigma3d, ctx.centroid, cfg.silhouette_band),
+                device=device,
+            )
             weight = keep if weight is None else weight * keep
     rgb_c, invd_c = _composite(rgb, invd, alpha, tgt, tgt_d, cfg.composite)
-    return LossInputs(rgb=rgb_c, target_rgb=tgt, weight=weight, inv_depth=invd_c, target_inv_depth=tgt_d,
-                      depth_normaliser=data["depth_median"][idx_d], alpha=alpha, target_mask=masks,
-                      mesh_mask=mesh_m, mesh_inv_depth=mesh_d)
+    return LossInputs(
+        rgb=rgb_c,
+        target_rgb=tgt,
+        weight=weight,
+        inv_depth=invd_c,
+        target_inv_depth=tgt_d,
+        depth_normaliser=data["depth_median"][idx_d],
+        alpha=alpha,
+        target_mask=masks,
+        mesh_mask=mesh_m,
+        mesh_inv_depth=mesh_d,
+    )
 
 
 class _DivergenceWatch:
@@ -262,15 +319,26 @@ class _DivergenceWatch:
         if step == min(4, cfg.iterations - 1):
             self.ref = self.ema
         if self.ref is not None and self.ema > cfg.blowup_factor * self.ref:
-            raise _Diverged(f"loss blew up ({self.ema:.4g} > {cfg.blowup_factor} x {self.ref:.4g}) at step {step}")
+            raise _Diverged(
+                f"loss blew up ({self.ema:.4g} > {cfg.blowup_factor} x {self.ref:.4g}) at step {step}"
+            )
 
 
 _HISTORY = ("step", "loss", "log_s", "q", "t", "angle_deg", "lr")
 
 
-def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: int, lr_scale: float,
-                device: torch.device | str, backend: str, progress: ProgressFn | None,
-                silhouette: MeshSilhouette | None, render: RenderFn) -> TrainResult:
+def _train_once(
+    model: GaussianModel,
+    bank: ViewBank,
+    cfg: TrainConfig,
+    seed: int,
+    lr_scale: float,
+    device: torch.device | str,
+    backend: str,
+    progress: ProgressFn | None,
+    silhouette: MeshSilhouette | None,
+    render: RenderFn,
+) -> TrainResult:
     device = torch.device(device)
     model = model.to(device)
     sim3 = Sim3(model.centroid(), model.radius()).to(device)
@@ -280,8 +348,17 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
     hist: dict[str, list] = {k: [] for k in _HISTORY}
     every = max(1, cfg.iterations // cfg.history_points)
     weights = loss_weights(cfg, depth=bank.has_depth, mesh=silhouette is not None)
-    ctx = _StepContext(model, cfg, device, backend, render, silhouette,
-                       float(model.log_scales.detach()[:, :2].exp().median()), model.centroid(), weights)
+    ctx = _StepContext(
+        model,
+        cfg,
+        device,
+        backend,
+        render,
+        silhouette,
+        float(model.log_scales.detach()[:, :2].exp().median()),
+        model.centroid(),
+        weights,
+    )
     watch = _DivergenceWatch(cfg)
     snapshot = sim3.params()
     stopped = False
@@ -308,12 +385,17 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
         watch.check(step, lv, sim3)
         p = sim3.params()
         if step % every == 0 or step == cfg.iterations - 1:
-            for k, v in zip(_HISTORY, (step, lv, p["log_s"], p["q"], p["t"], p["angle_deg"], lr), strict=True):
+            for k, v in zip(
+                _HISTORY, (step, lv, p["log_s"], p["q"], p["t"], p["angle_deg"], lr), strict=True
+            ):
                 hist[k].append(v)
         if progress is not None:
             parts = {k: float(v.detach()) for k, v in terms.items()}
-            progress(step + 1, cfg.iterations, {"loss": lv, **parts, "scale": math.exp(p["log_s"]),
-                                                "angle_deg": p["angle_deg"], "lr": lr})
+            progress(
+                step + 1,
+                cfg.iterations,
+                {"loss": lv, **parts, "scale": math.exp(p["log_s"]), "angle_deg": p["angle_deg"], "lr": lr},
+            )
         # early stopping: the Sim(3) barely moved over the last window (after the warm-up)
         if cfg.early_stop_window > 0 and (step + 1) % cfg.early_stop_window == 0:
             moved = sim3.motion(snapshot)
@@ -323,5 +405,11 @@ def _train_once(model: GaussianModel, bank: ViewBank, cfg: TrainConfig, seed: in
                 break
     steps = step + 1
     loop_s = time.perf_counter() - t_loop
-    return TrainResult(delta=sim3.matrix(), history=hist, steps=steps, stopped_early=stopped,
-                       time_per_step_s=loop_s / max(1, steps), final_loss=last_loss)
+    return TrainResult(
+        delta=sim3.matrix(),
+        history=hist,
+        steps=steps,
+        stopped_early=stopped,
+        time_per_step_s=loop_s / max(1, steps),
+        final_loss=last_loss,
+    )

@@ -47,8 +47,13 @@ class BimUp:
     evidence: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        return {"axis": self.axis, "method": self.method, "sign_settled": self.sign_settled,
-                "hypotheses": [[float(x) for x in h] for h in self.hypotheses], **self.evidence}
+        return {
+            "axis": self.axis,
+            "method": self.method,
+            "sign_settled": self.sign_settled,
+            "hypotheses": [[float(x) for x in h] for h in self.hypotheses],
+            **self.evidence,
+        }
 
 
 @dataclass
@@ -75,18 +80,32 @@ class AsBuiltUp:
         def vec(v: np.ndarray | None) -> list[float] | None:
             return None if v is None else [float(x) for x in v]
 
-        return {"up": vec(self.up), "source": self.source, "ground": vec(self.ground), "cameras": vec(self.cameras),
-                "angle_deg": self.angle_deg, "agree": self.agree, "camera_consistency": self.camera_consistency,
-                "trusted": self.trusted}
+        return {
+            "up": vec(self.up),
+            "source": self.source,
+            "ground": vec(self.ground),
+            "cameras": vec(self.cameras),
+            "angle_deg": self.angle_deg,
+            "agree": self.agree,
+            "camera_consistency": self.camera_consistency,
+            "trusted": self.trusted,
+        }
 
 
 def _axis_name(k: int, sign: float) -> str:
     return ("-" if sign < 0 else "") + AXES[k]
 
 
-def infer_bim_up(vertices: np.ndarray, faces: np.ndarray, declared: str | None = None,
-                 declared_by: str = "bim.up_axis", horizontal_tol_deg: float = 10.0,
-                 min_extent_fraction: float = 0.1, axis_ratio: float = 1.5, sign_margin: float = 0.2) -> BimUp:
+def infer_bim_up(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    declared: str | None = None,
+    declared_by: str = "bim.up_axis",
+    horizontal_tol_deg: float = 10.0,
+    min_extent_fraction: float = 0.1,
+    axis_ratio: float = 1.5,
+    sign_margin: float = 0.2,
+) -> BimUp:
     """The BIM's up hypotheses: the declared axis, else the geometry's (see the module docstring).
 
     ``axis_ratio``: the best axis' horizontal area must exceed the runner-up's by this factor, else
@@ -95,8 +114,16 @@ def infer_bim_up(vertices: np.ndarray, faces: np.ndarray, declared: str | None =
     """
     if declared:
         # The declared axis holds; the geometry's evidence (a facade's thin axis) still serves the search.
-        shape = infer_bim_up(vertices, faces, None, declared_by, horizontal_tol_deg, min_extent_fraction,
-                             axis_ratio, sign_margin)
+        shape = infer_bim_up(
+            vertices,
+            faces,
+            None,
+            declared_by,
+            horizontal_tol_deg,
+            min_extent_fraction,
+            axis_ratio,
+            sign_margin,
+        )
         facing = str(shape.evidence.get("surface_facing", ""))[-1:]
         evidence = {k: v for k, v in shape.evidence.items() if k in ("horizontal_area_fraction", "thin_axes")}
         a = normalize_axis(declared)
@@ -115,7 +142,8 @@ def infer_bim_up(vertices: np.ndarray, faces: np.ndarray, declared: str | None =
     second = order[1] if len(order) > 1 else None
     evidence: dict[str, Any] = {
         "horizontal_area_fraction": {AXES[k]: float(h_area[k] / max(areas.sum(), 1e-300)) for k in range(3)},
-        "thin_axes": [AXES[k] for k in range(3) if not allowed[k]]}
+        "thin_axes": [AXES[k] for k in range(3) if not allowed[k]],
+    }
     axes = [best]
     if second is not None and h_area[best] < axis_ratio * h_area[second]:
         axes.append(second)  # no clear winner: both axes stay hypotheses
@@ -134,25 +162,37 @@ def infer_bim_up(vertices: np.ndarray, faces: np.ndarray, declared: str | None =
         hyps = [axis_vector(face)] + [axis_vector(_axis_name(k, sg)) for k in inplane for sg in (1.0, -1.0)]
         evidence["surface_facing"] = face
         evidence["thin_axes"] = sorted(set(evidence["thin_axes"]) | {AXES[best]})
-        return BimUp(hyps, face + "?", f"geometry (a one-sided surface facing {face}: up is {face} or in its "
-                     "plane; all kept)", False, evidence)
+        return BimUp(
+            hyps,
+            face + "?",
+            f"geometry (a one-sided surface facing {face}: up is {face} or in its plane; all kept)",
+            False,
+            evidence,
+        )
     settled = len(axes) == 1 and abs(lean) >= sign_margin
     if settled:
         name = _axis_name(best, float(np.sign(lean)))
-        return BimUp([axis_vector(name)], name, f"geometry (largest horizontal area on {AXES[best]}; sign: {why})",
-                     True, evidence)
+        return BimUp(
+            [axis_vector(name)],
+            name,
+            f"geometry (largest horizontal area on {AXES[best]}; sign: {why})",
+            True,
+            evidence,
+        )
     hyps = []
     for k in axes:
         s = (1.0 if lean >= 0 else -1.0) if k == best else 1.0  # the sign the cue leans to comes first
         hyps += [axis_vector(_axis_name(k, s)), axis_vector(_axis_name(k, -s))]
     label = AXES[best] + "?"
-    method = (f"geometry (largest horizontal area on {AXES[best]}; sign unsettled, both kept"
-              + (f"; {AXES[axes[1]]} nearly as large, kept too)" if len(axes) > 1 else ")"))
+    method = f"geometry (largest horizontal area on {AXES[best]}; sign unsettled, both kept" + (
+        f"; {AXES[axes[1]]} nearly as large, kept too)" if len(axes) > 1 else ")"
+    )
     return BimUp(hyps, label, method, False, evidence)
 
 
-def _sign_cues(V: np.ndarray, faces: np.ndarray, areas: np.ndarray, normals: np.ndarray, k: int,
-               cos_h: float) -> dict[str, float]:
+def _sign_cues(
+    V: np.ndarray, faces: np.ndarray, areas: np.ndarray, normals: np.ndarray, k: int, cos_h: float
+) -> dict[str, float]:
     """Signed cues in [-1, 1] for +axis ``k`` being up (positive) or down (negative)."""
     up = areas[normals[:, k] >= cos_h].sum()
     down = areas[normals[:, k] <= -cos_h].sum()
@@ -178,8 +218,12 @@ def _sign_cues(V: np.ndarray, faces: np.ndarray, areas: np.ndarray, normals: np.
     return cues
 
 
-def asbuilt_up(rotations: np.ndarray, ground_plane: list[float] | np.ndarray | None,
-               max_disagreement_deg: float = 15.0, min_camera_consistency: float = 0.5) -> AsBuiltUp:
+def asbuilt_up(
+    rotations: np.ndarray,
+    ground_plane: list[float] | np.ndarray | None,
+    max_disagreement_deg: float = 15.0,
+    min_camera_consistency: float = 0.5,
+) -> AsBuiltUp:
     """The reconstruction's up from the ground plane (a, b, c, d; normal towards the cameras) and the
     cameras (``rotations`` [N,3,3] world -> camera). Prefers the ground normal when the two agree."""
     ground = None
@@ -197,6 +241,9 @@ def asbuilt_up(rotations: np.ndarray, ground_plane: list[float] | np.ndarray | N
         return AsBuiltUp(ground, "ground_plane", ground, None, None, None, consistency)
     if cams is not None:
         return AsBuiltUp(cams, "cameras", None, cams, None, None, consistency)
-    why = "no ground plane, and the cameras' image-up directions do not agree" if len(R) else \
-        "no ground plane and no cameras"
+    why = (
+        "no ground plane, and the cameras' image-up directions do not agree"
+        if len(R)
+        else "no ground plane and no cameras"
+    )
     return AsBuiltUp(None, why, None, None, None, None, consistency)

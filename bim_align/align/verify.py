@@ -76,7 +76,9 @@ class TopMap:
         grid = np.full(tuple(ij.max(0) + 2), -np.inf)
         np.maximum.at(grid, (ij[:, 0], ij[:, 1]), h)
         # fill the cells between points (MVS holes) from their neighbours, without raising measured ones
-        filled = cv2.dilate(np.where(np.isfinite(grid), grid, -1e30).astype(np.float32), np.ones((3, 3), np.uint8))
+        filled = cv2.dilate(
+            np.where(np.isfinite(grid), grid, -1e30).astype(np.float32), np.ones((3, 3), np.uint8)
+        )
         grid = np.where(np.isfinite(grid), grid, np.where(filled < -1e29, -np.inf, filled))
         return cls(ground, axes, origin, float(cell), grid.astype(np.float64))
 
@@ -181,15 +183,22 @@ def zbuffer(points: np.ndarray, cam: Camera) -> np.ndarray:
     return out.reshape(cam.height, cam.width)
 
 
-def build_evidence(cameras: Mapping[str, Camera], building_points: np.ndarray, cfg: VerifyConfig,
-                   depth_maps: Mapping[str, np.ndarray] | None = None, scene_points: np.ndarray | None = None,
-                   ground_plane: list[float] | np.ndarray | None = None) -> Evidence:
+def build_evidence(
+    cameras: Mapping[str, Camera],
+    building_points: np.ndarray,
+    cfg: VerifyConfig,
+    depth_maps: Mapping[str, np.ndarray] | None = None,
+    scene_points: np.ndarray | None = None,
+    ground_plane: list[float] | np.ndarray | None = None,
+) -> Evidence:
     """The evidence of ``cfg.views`` views: observed ranges from ``depth_maps`` (z-depth per image name at
     any resolution, 0 invalid), else from ``scene_points`` (the dense cloud) or ``building_points``
     z-buffered; building pixels from ``building_points`` that lie at the observed depth."""
     A = np.asarray(building_points, np.float64)
     if len(A) < 10:
-        raise InputError(f"verification needs the building cloud (it has {len(A)} points); check the building stage")
+        raise InputError(
+            f"verification needs the building cloud (it has {len(A)} points); check the building stage"
+        )
     if not cameras:
         raise InputError("verification needs registered cameras; check the SfM stage")
     scale = float(np.linalg.norm(np.percentile(A, 99, 0) - np.percentile(A, 1, 0)))
@@ -212,28 +221,62 @@ def build_evidence(cameras: Mapping[str, Camera], building_points: np.ndarray, c
         # Building pixels: a building point projects there and is not hidden behind the observed surface.
         zb = zbuffer(A, cam).ravel()
         bmask = (zb > 0) & ((z <= 0) | (zb <= z + tol * dz))
-        bmask = cv2.morphologyEx(bmask.reshape(cam.height, cam.width).astype(np.uint8), cv2.MORPH_CLOSE,
-                                 np.ones((3, 3), np.uint8)).ravel().astype(bool)
+        bmask = (
+            cv2.morphologyEx(
+                bmask.reshape(cam.height, cam.width).astype(np.uint8),
+                cv2.MORPH_CLOSE,
+                np.ones((3, 3), np.uint8),
+            )
+            .ravel()
+            .astype(bool)
+        )
         cams.append(cam)
         O.append(o)
         D.append(d)
         R.append(rng_obs)
         Bm.append(bmask)
         Vi.append(np.full(len(d), i))
-    source = ("dense depth maps" if n_map == len(names) else
-              f"dense depth maps ({n_map} views), projected cloud ({len(names) - n_map})" if n_map else
-              "projected dense cloud" if scene_points is not None else "projected building cloud")
+    source = (
+        "dense depth maps"
+        if n_map == len(names)
+        else f"dense depth maps ({n_map} views), projected cloud ({len(names) - n_map})"
+        if n_map
+        else "projected dense cloud"
+        if scene_points is not None
+        else "projected building cloud"
+    )
     g = None if ground_plane is None else np.asarray(ground_plane, np.float64)
     top = None if g is None else TopMap.of(A, g, 2.0 * tol)
     centre = 0.5 * (np.percentile(A, 99, 0) + np.percentile(A, 1, 0))
-    info = {"views": names, "pixels": int(sum(len(x) for x in R)),
-            "observed_fraction": float(np.mean(np.concatenate(R) > 0))}
-    return Evidence(cams, np.vstack(O), np.vstack(D), np.concatenate(R), np.concatenate(Bm), np.concatenate(Vi),
-                    scale, tol, g, source, centre, top, info)
+    info = {
+        "views": names,
+        "pixels": int(sum(len(x) for x in R)),
+        "observed_fraction": float(np.mean(np.concatenate(R) > 0)),
+    }
+    return Evidence(
+        cams,
+        np.vstack(O),
+        np.vstack(D),
+        np.concatenate(R),
+        np.concatenate(Bm),
+        np.concatenate(Vi),
+        scale,
+        tol,
+        g,
+        source,
+        centre,
+        top,
+        info,
+    )
 
 
-def evidence_from_run(run: RunFolder, cameras: Mapping[str, Camera], building_points: np.ndarray,
-                      ground_plane: list[float] | np.ndarray | None, cfg: VerifyConfig) -> Evidence:
+def evidence_from_run(
+    run: RunFolder,
+    cameras: Mapping[str, Camera],
+    building_points: np.ndarray,
+    ground_plane: list[float] | np.ndarray | None,
+    cfg: VerifyConfig,
+) -> Evidence:
     """The evidence of a run folder: the dense stage's depth maps (``dense/depth/<stem>.npy``) of the
     selected views, else the dense cloud (``dense/dense.ply``) z-buffered into them."""
     depth_dir = run.dense_dir / "depth"
@@ -263,8 +306,9 @@ class BimDepth:
         # Centred: BIM coordinates far from the origin lose precision in float32.
         self.centre = V.mean(0)
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor((V - self.centre).astype(np.float32)),
-                                 o3d.core.Tensor(F.astype(np.uint32)))
+        self.scene.add_triangles(
+            o3d.core.Tensor((V - self.centre).astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32))
+        )
 
     def cast(self, T: np.ndarray, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(range along each unit SfM-frame ray to the posed BIM [N], inf on a miss; cosine between the ray
@@ -281,8 +325,9 @@ class BimDepth:
         return t_hit, np.einsum("ij,ij->i", n, db)
 
 
-def verify_pose(ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig,
-                footprint: float | None = None) -> dict[str, float]:
+def verify_pose(
+    ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig, footprint: float | None = None
+) -> dict[str, float]:
     """The verification terms and score of pose ``T`` (see the module docstring)."""
     T = np.asarray(T, np.float64)
     r, cos_n = bim.cast(T, ev.origins, ev.dirs)
@@ -327,11 +372,14 @@ class Verifier:
 
     def __call__(self, T: np.ndarray) -> dict[str, float]:
         T = np.asarray(T, np.float64)
-        return verify_pose(self.evidence, self.bim, T, self.cfg, None if self.footprint is None else self.footprint(T))
+        return verify_pose(
+            self.evidence, self.bim, T, self.cfg, None if self.footprint is None else self.footprint(T)
+        )
 
 
-def _through_unbuilt(ev: Evidence, bim: BimDepth, T: np.ndarray, r: np.ndarray, cos_n: np.ndarray,
-                     passes: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _through_unbuilt(
+    ev: Evidence, bim: BimDepth, T: np.ndarray, r: np.ndarray, cos_n: np.ndarray, passes: int = 16
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ranges and facing of the first BIM surface not above the as-built top along each ray (surfaces
     above it are stepped through, at most ``passes`` of them: two per slab or wall crossed); and which
     rays stepped through one. A ray still above the top after that sees nothing."""
@@ -358,14 +406,19 @@ def _through_unbuilt(ev: Evidence, bim: BimDepth, T: np.ndarray, r: np.ndarray, 
 
 
 def verification_score(terms: Mapping[str, float], cfg: VerifyConfig) -> float:
-    return float(cfg.w_support * terms["support"] + cfg.w_fine * terms.get("support_fine", 0.0)
-                 + cfg.w_silhouette * terms["silhouette"]
-                 + cfg.w_footprint * terms.get("footprint", 0.0) - cfg.w_violation * terms["violation"]
-                 - cfg.w_back * (1.0 - terms["front"]))
+    return float(
+        cfg.w_support * terms["support"]
+        + cfg.w_fine * terms.get("support_fine", 0.0)
+        + cfg.w_silhouette * terms["silhouette"]
+        + cfg.w_footprint * terms.get("footprint", 0.0)
+        - cfg.w_violation * terms["violation"]
+        - cfg.w_back * (1.0 - terms["front"])
+    )
 
 
-def visible_samples(ev: Evidence, bim: BimDepth, T: np.ndarray, points: np.ndarray, normals: np.ndarray
-                    ) -> np.ndarray:
+def visible_samples(
+    ev: Evidence, bim: BimDepth, T: np.ndarray, points: np.ndarray, normals: np.ndarray
+) -> np.ndarray:
     """[P] bool: which BIM surface samples (BIM frame, with unit normals) some view can see under ``T``.
 
     Seen = above the as-built ground (when known), inside the view, facing it, the first BIM surface

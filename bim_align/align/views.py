@@ -161,7 +161,9 @@ class ViewBank:
 
     def __init__(self, views: list[TrainView], device: torch.device | str = "cpu"):
         if not views:
-            raise InputError("no training views: the reconstruction has no registered image that is also in the survey")
+            raise InputError(
+                "no training views: the reconstruction has no registered image that is also in the survey"
+            )
         self.views = views
         self.device = torch.device(device)
         self._cache: dict[float, dict[str, Any]] = {}
@@ -190,8 +192,10 @@ class ViewBank:
             W, H = v.camera.width, v.camera.height
             sizes.add((max(8, round(W * scale)), max(8, round(H * scale))))
         if len(sizes) > 1:
-            raise InputError(f"training views have different sizes {sorted(sizes)}; the survey must use one camera size")
-        (w, h), = sizes
+            raise InputError(
+                f"training views have different sizes {sorted(sizes)}; the survey must use one camera size"
+            )
+        ((w, h),) = sizes
         n = len(self.views)
         imgs = np.empty((n, h, w, 3), np.uint8)
         masks = np.full((n, h, w), 255, np.uint8)
@@ -209,13 +213,17 @@ class ViewBank:
             med.append(float(np.median(pos)) if pos.size else 1.0)
         dev = self.device
         entry = {
-            "cameras": cams, "width": w, "height": h,
+            "cameras": cams,
+            "width": w,
+            "height": h,
             "images": HostStack(imgs, dev, unit=True),
             "masks": HostStack(masks, dev, unit=True),
             "inv_depth": HostStack(depths, dev, unit=False),
             "depth_median": torch.as_tensor(med, dtype=torch.float32, device=dev),
             "Ks": torch.as_tensor(np.stack([c.K for c in cams]), dtype=torch.float32, device=dev),
-            "viewmats": torch.as_tensor(np.stack([c.cam_from_world for c in cams]), dtype=torch.float32, device=dev),
+            "viewmats": torch.as_tensor(
+                np.stack([c.cam_from_world for c in cams]), dtype=torch.float32, device=dev
+            ),
         }
         self._cache[key] = entry
         return entry
@@ -249,8 +257,9 @@ def visible_points(camera: Camera, points: np.ndarray, cells: int = 32, toleranc
     return idx[z[idx] <= zmin[key] * (1.0 + tolerance)]
 
 
-def select_views(cameras: dict[str, Camera], points: np.ndarray | None, max_views: int,
-                 max_points: int = 20000) -> list[str]:
+def select_views(
+    cameras: dict[str, Camera], points: np.ndarray | None, max_views: int, max_points: int = 20000
+) -> list[str]:
     """At most ``max_views`` view names that keep the building covered (greedy set cover, then depth).
 
     Each pick takes the view seeing the most points still seen fewer than ``depth`` times by the
@@ -299,10 +308,17 @@ def read_cover_points(path: str | Path, max_points: int = 20000) -> np.ndarray |
     return P if len(P) else None
 
 
-def load_views(cameras: dict[str, Camera], image_dir: str | Path, mask_dir: str | Path | None = None,
-               depth_dir: str | Path | None = None, names: list[str] | None = None, *,
-               max_long_side: int | None = None, max_views: int | None = None,
-               cover_points: np.ndarray | None = None) -> tuple[list[TrainView], list[str]]:
+def load_views(
+    cameras: dict[str, Camera],
+    image_dir: str | Path,
+    mask_dir: str | Path | None = None,
+    depth_dir: str | Path | None = None,
+    names: list[str] | None = None,
+    *,
+    max_long_side: int | None = None,
+    max_views: int | None = None,
+    cover_points: np.ndarray | None = None,
+) -> tuple[list[TrainView], list[str]]:
     """Training views of the cameras with the image, mask and inverse-depth folders; no pixels are read here.
 
     Each view's camera is the undistorted pinhole of its photo at the working size (long side at most
@@ -322,7 +338,11 @@ def load_views(cameras: dict[str, Camera], image_dir: str | Path, mask_dir: str 
     chosen = sorted(candidates)
     if max_views is not None and len(chosen) > max_views:
         chosen = select_views(candidates, cover_points, max_views)
-        how = "covering the building cloud" if cover_points is not None and len(cover_points) else "evenly spaced"
+        how = (
+            "covering the building cloud"
+            if cover_points is not None and len(cover_points)
+            else "evenly spaced"
+        )
         notes.append(f"{len(chosen)} of {len(candidates)} views kept (max_views {max_views}, {how})")
     views: list[TrainView] = []
     missing_masks = 0
@@ -337,14 +357,19 @@ def load_views(cameras: dict[str, Camera], image_dir: str | Path, mask_dir: str 
         if depth is not None and not depth.is_file():
             depth = None
         distorted = cam if cam.has_distortion else None
-        views.append(TrainView(working_camera(cam, max_long_side),
-                               files=ViewFiles(image_dir / name, mask, depth, distorted)))
+        views.append(
+            TrainView(
+                working_camera(cam, max_long_side), files=ViewFiles(image_dir / name, mask, depth, distorted)
+            )
+        )
     if missing_masks:
         notes.append(f"{missing_masks} views have no mask in {mask_dir}: trained unmasked")
     return views, notes
 
 
-def views_from_synthetic(survey: Any, use_depth: bool = True, names: list[str] | None = None) -> list[TrainView]:
+def views_from_synthetic(
+    survey: Any, use_depth: bool = True, names: list[str] | None = None
+) -> list[TrainView]:
     """Training views of a synthetic survey with its ground-truth cameras (world frame = SfM frame).
 
     Masks are the survey's own "building" labels (the stubbed segmenter of tests and benchmarks),

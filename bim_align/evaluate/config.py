@@ -26,4 +26,8 @@ class EvaluateConfig(StageConfig):
     """Overlay line width in pixels per 1000 pixels of the drawn image's long side (at least 1 px)."""
 
 
-PRESETS: dict[str, dict[str, dict]] = {"quick": {"evaluate": {}}, "default": {"evaluate": {}}, "paper": {"evaluate": {}}}
+PRESETS: dict[str, dict[str, dict]] = {
+    "quick": {"evaluate": {}},
+    "default": {"evaluate": {}},
+    "paper": {"evaluate": {}},
+}

@@ -44,8 +44,9 @@ class DepthBuffer:
         import open3d as o3d
 
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(np.ascontiguousarray(vertices, dtype=np.float32),
-                                 np.ascontiguousarray(faces, dtype=np.uint32))
+        self.scene.add_triangles(
+            np.ascontiguousarray(vertices, dtype=np.float32), np.ascontiguousarray(faces, dtype=np.uint32)
+        )
 
     @classmethod
     def of(cls, mesh: trimesh.Trimesh) -> DepthBuffer:
@@ -86,9 +87,16 @@ def _clip_to_near(a: np.ndarray, b: np.ndarray, za: np.ndarray, zb: np.ndarray, 
     return keep, a2, b2
 
 
-def visible_edges(segments_world: np.ndarray, cam: Camera, zbuf: np.ndarray, *,
-                  occlusion_tolerance: float = 0.01, window_px: int = 1,
-                  samples_per_px: float = 1.0, min_run_px: int = 6) -> EdgeDrawing:
+def visible_edges(
+    segments_world: np.ndarray,
+    cam: Camera,
+    zbuf: np.ndarray,
+    *,
+    occlusion_tolerance: float = 0.01,
+    window_px: int = 1,
+    samples_per_px: float = 1.0,
+    min_run_px: int = 6,
+) -> EdgeDrawing:
     """Hidden-line removal of segments [E,2,3] against a z-buffer [H,W] of the same camera.
 
     A sample at depth z is visible when ``z <= zmax * (1 + occlusion_tolerance)``, where zmax is the
@@ -115,8 +123,12 @@ def visible_edges(segments_world: np.ndarray, cam: Camera, zbuf: np.ndarray, *,
     pa = (a @ K.T)[:, :2] / a[:, 2:3]
     pb = (b @ K.T)[:, :2] / b[:, 2:3]
     # Cull segments entirely off-screen (both ends beyond the same image side).
-    off = ((pa[:, 0] < 0) & (pb[:, 0] < 0)) | ((pa[:, 0] > W) & (pb[:, 0] > W)) | \
-          ((pa[:, 1] < 0) & (pb[:, 1] < 0)) | ((pa[:, 1] > H) & (pb[:, 1] > H))
+    off = (
+        ((pa[:, 0] < 0) & (pb[:, 0] < 0))
+        | ((pa[:, 0] > W) & (pb[:, 0] > W))
+        | ((pa[:, 1] < 0) & (pb[:, 1] < 0))
+        | ((pa[:, 1] > H) & (pb[:, 1] > H))
+    )
     a, b, pa, pb = a[~off], b[~off], pa[~off], pb[~off]
     if len(a) == 0:
         return EdgeDrawing([], 0, 0, 0)
@@ -124,8 +136,10 @@ def visible_edges(segments_world: np.ndarray, cam: Camera, zbuf: np.ndarray, *,
     # would otherwise ask for millions of samples.
     length_px = np.minimum(np.linalg.norm(pb - pa, axis=1), 4.0 * (W + H))
     n = np.maximum(2, np.ceil(length_px * samples_per_px).astype(int) + 1)
-    zmax = cv2.dilate(np.where(np.isfinite(zbuf), zbuf, np.float32(3e38)).astype(np.float32),
-                      np.ones((2 * window_px + 1, 2 * window_px + 1), np.uint8))
+    zmax = cv2.dilate(
+        np.where(np.isfinite(zbuf), zbuf, np.float32(3e38)).astype(np.float32),
+        np.ones((2 * window_px + 1, 2 * window_px + 1), np.uint8),
+    )
     polylines: list[np.ndarray] = []
     # Samples are spaced uniformly in image space; perspective-correct interpolation in camera
     # space gives each sample's true depth.
@@ -155,7 +169,7 @@ def visible_edges(segments_world: np.ndarray, cam: Camera, zbuf: np.ndarray, *,
         ends = np.flatnonzero(d == -1)
         for s0, e0 in zip(starts, ends):
             if e0 - s0 >= max(2, int(np.ceil(min_run_px * samples_per_px))):
-                polylines.append(uv[lo + s0:lo + e0])
+                polylines.append(uv[lo + s0 : lo + e0])
     return EdgeDrawing(polylines, len(a), n_samples, n_vis)
 
 
@@ -168,8 +182,14 @@ def distort_pixels(uv: np.ndarray, cam: Camera) -> np.ndarray:
     return cam.distort(uv)
 
 
-def draw_polylines(image: np.ndarray, polylines: list[np.ndarray], cam: Camera | None = None, *,
-                   color: tuple[int, int, int] = (255, 96, 0), thickness: int = 2) -> np.ndarray:
+def draw_polylines(
+    image: np.ndarray,
+    polylines: list[np.ndarray],
+    cam: Camera | None = None,
+    *,
+    color: tuple[int, int, int] = (255, 96, 0),
+    thickness: int = 2,
+) -> np.ndarray:
     """Draw antialiased polylines (pixel-centre coordinates) on a copy of a BGR/RGB uint8 image."""
     out = image.copy()
     shift = 4  # sub-pixel precision of cv2's fixed-point coordinates
@@ -184,5 +204,7 @@ def draw_polylines(image: np.ndarray, polylines: list[np.ndarray], cam: Camera |
                 # cv2 puts integer coordinates at pixel centres; ours sit at +0.5.
                 pts.append(np.round((q[s0:e0] - 0.5) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2))
     if pts:
-        cv2.polylines(out, pts, isClosed=False, color=color, thickness=thickness, lineType=cv2.LINE_AA, shift=shift)
+        cv2.polylines(
+            out, pts, isClosed=False, color=color, thickness=thickness, lineType=cv2.LINE_AA, shift=shift
+        )
     return out

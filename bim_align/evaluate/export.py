@@ -14,8 +14,12 @@ from bim_align.errors import InputError
 from bim_align.run_folder import atomic_file
 
 
-def write_aligned_bim(bim_mesh_path: str | Path, T_bim_to_sfm: np.ndarray, out_ply: str | Path,
-                      out_glb: str | Path | None = None) -> trimesh.Trimesh:
+def write_aligned_bim(
+    bim_mesh_path: str | Path,
+    T_bim_to_sfm: np.ndarray,
+    out_ply: str | Path,
+    out_glb: str | Path | None = None,
+) -> trimesh.Trimesh:
     """Apply the BIM->SfM similarity ``x' = s R x + t`` to the BIM mesh and write PLY (and GLB).
 
     Vertex colours and face order are kept, so per-face element ids of ``bim/elements.json`` still
@@ -23,7 +27,9 @@ def write_aligned_bim(bim_mesh_path: str | Path, T_bim_to_sfm: np.ndarray, out_p
     """
     bim_mesh_path = Path(bim_mesh_path)
     if not bim_mesh_path.is_file():
-        raise InputError(f"BIM mesh {bim_mesh_path} not found: run the BIM stage first (it writes bim/bim.ply)")
+        raise InputError(
+            f"BIM mesh {bim_mesh_path} not found: run the BIM stage first (it writes bim/bim.ply)"
+        )
     T = np.asarray(T_bim_to_sfm, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise InputError(f"bim_to_sfm must be a finite 4x4 matrix, got shape {T.shape}: check alignment.json")

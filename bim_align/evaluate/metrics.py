@@ -60,8 +60,10 @@ class MeshRaycaster:
             raise InputError("the BIM mesh has no faces; the 3D metric needs the BIM surface")
         self.shift = V.mean(0)
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor((V - self.shift).astype(np.float32)),
-                                 o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
+        self.scene.add_triangles(
+            o3d.core.Tensor((V - self.shift).astype(np.float32)),
+            o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)),
+        )
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """First hits [N,3] (NaN where the ray misses)."""
@@ -81,12 +83,21 @@ def _stats(values: Sequence[float]) -> dict[str, float]:
     v = np.asarray([x for x in values if np.isfinite(x)], dtype=np.float64)
     if len(v) == 0:
         return {}
-    return {"mean": float(v.mean()), "median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
-            "n_images": len(v)}
+    return {
+        "mean": float(v.mean()),
+        "median": float(np.median(v)),
+        "p95": float(np.percentile(v, 95)),
+        "n_images": len(v),
+    }
 
 
-def stage_metrics(T_bim_to_sfm: np.ndarray, cameras: Mapping[str, Camera], correspondences: Sequence[Correspondence],
-                  raycaster: MeshRaycaster | None, alpha_cm_per_bim_unit: float) -> StageMetrics:
+def stage_metrics(
+    T_bim_to_sfm: np.ndarray,
+    cameras: Mapping[str, Camera],
+    correspondences: Sequence[Correspondence],
+    raycaster: MeshRaycaster | None,
+    alpha_cm_per_bim_unit: float,
+) -> StageMetrics:
     """2D (px) and 3D (cm) per-image RMSE of one BIM -> SfM similarity, with mean/median/p95 over images."""
     T = np.asarray(T_bim_to_sfm, dtype=np.float64)
     T_inv = sim3.invert_sim3(T)
@@ -118,17 +129,28 @@ def stage_metrics(T_bim_to_sfm: np.ndarray, cameras: Mapping[str, Camera], corre
             misses += int((~ok).sum())
             if ok.any():
                 err = np.linalg.norm(hit[ok] - Xb[ok], axis=1) * alpha_cm_per_bim_unit
-                per_cm[name] = float(np.sqrt(np.mean(err ** 2)))
-    return StageMetrics(rmse_px=_stats(per_px.values()), rmse_cm=_stats(per_cm.values()), per_image_px=per_px,
-                        per_image_cm=per_cm, n_points=n_points, n_unregistered=len(unregistered),
-                        n_ray_misses=misses, n_behind_camera=behind, unregistered_images=unregistered,
-                        n_images=len(by_image), bim_to_sfm=T.tolist())
+                per_cm[name] = float(np.sqrt(np.mean(err**2)))
+    return StageMetrics(
+        rmse_px=_stats(per_px.values()),
+        rmse_cm=_stats(per_cm.values()),
+        per_image_px=per_px,
+        per_image_cm=per_cm,
+        n_points=n_points,
+        n_unregistered=len(unregistered),
+        n_ray_misses=misses,
+        n_behind_camera=behind,
+        unregistered_images=unregistered,
+        n_images=len(by_image),
+        bim_to_sfm=T.tolist(),
+    )
 
 
 def manual_baseline(corr: Correspondences, sfm_from_frame: np.ndarray) -> np.ndarray:
     """Umeyama similarity from the ``pairs`` (BIM -> as-built, mapped into the SfM frame)."""
     if len(corr.pairs) < 3:
-        raise InputError(f"{corr.source}: {len(corr.pairs)} BIM/as-built pairs; the manual baseline needs 3 or more")
+        raise InputError(
+            f"{corr.source}: {len(corr.pairs)} BIM/as-built pairs; the manual baseline needs 3 or more"
+        )
     B = np.array([p.bim for p in corr.pairs], dtype=np.float64)
     A = sim3.apply(sfm_from_frame, np.array([p.asbuilt for p in corr.pairs], dtype=np.float64))
     return sim3.umeyama(B, A, with_scale=True)
@@ -155,9 +177,13 @@ def resolve_frame(corr: Correspondences, sfm_cameras: Mapping[str, Camera]) -> F
             gt = load_cameras_json(cams_path)
             common = set(gt) & set(sfm_cameras)
             if len(common) < 3:
-                raise InputError(f"{cams_path}: only {len(common)} of its cameras are registered in the run; "
-                                 "cannot relate its frame to the SfM frame")
-            info = FrameInfo(sim3.fit_sim3_cameras(gt, sfm_cameras), f"cameras:{cams_path}", n_cameras=len(common))
+                raise InputError(
+                    f"{cams_path}: only {len(common)} of its cameras are registered in the run; "
+                    "cannot relate its frame to the SfM frame"
+                )
+            info = FrameInfo(
+                sim3.fit_sim3_cameras(gt, sfm_cameras), f"cameras:{cams_path}", n_cameras=len(common)
+            )
     site = Path(corr.source).parent / "site.json" if corr.source else None
     if site is not None and site.is_file():
         d = json.loads(site.read_text())
@@ -180,9 +206,14 @@ def _read_bim_mesh(run: RunFolder) -> tuple[np.ndarray, np.ndarray]:
     raise InputError(f"{run.root}: no bim/mesh.npz or bim/bim.ply; run the load-bim stage first")
 
 
-def evaluate(cameras: Mapping[str, Camera], corr: Correspondences, stages: Mapping[str, np.ndarray],
-             vertices: np.ndarray | None, faces: np.ndarray | None,
-             frame: FrameInfo | None = None) -> tuple[dict[str, StageMetrics], FrameInfo]:
+def evaluate(
+    cameras: Mapping[str, Camera],
+    corr: Correspondences,
+    stages: Mapping[str, np.ndarray],
+    vertices: np.ndarray | None,
+    faces: np.ndarray | None,
+    frame: FrameInfo | None = None,
+) -> tuple[dict[str, StageMetrics], FrameInfo]:
     """Metrics of every given stage, plus 'manual' (when pairs exist) and 'oracle' (when known). Pure."""
     frame = frame or resolve_frame(corr, cameras)
     ray = MeshRaycaster(vertices, faces) if vertices is not None and faces is not None else None
@@ -191,8 +222,10 @@ def evaluate(cameras: Mapping[str, Camera], corr: Correspondences, stages: Mappi
         all_T["manual"] = manual_baseline(corr, frame.sfm_from_frame)
     if frame.oracle is not None:
         all_T["oracle"] = frame.oracle
-    out = {name: stage_metrics(T, cameras, corr.correspondences, ray, corr.alpha_cm_per_bim_unit)
-           for name, T in all_T.items()}
+    out = {
+        name: stage_metrics(T, cameras, corr.correspondences, ray, corr.alpha_cm_per_bim_unit)
+        for name, T in all_T.items()
+    }
     return out, frame
 
 
@@ -205,7 +238,9 @@ def evaluate_run(run_dir: str | Path, correspondences_path: str | Path) -> Metri
     corr = load_correspondences(correspondences_path)
     doc = read_alignment(run)
     if doc is None:
-        raise InputError(f"{run.alignment_json} is missing or unreadable; run the alignment before evaluating")
+        raise InputError(
+            f"{run.alignment_json} is missing or unreadable; run the alignment before evaluating"
+        )
     stages = stage_matrices(doc)
     final = final_matrix(doc)
     if not stages and final is not None:
@@ -216,16 +251,26 @@ def evaluate_run(run_dir: str | Path, correspondences_path: str | Path) -> Metri
     alpha_run = (doc.get("units") or {}).get("alpha_cm_per_bim_unit")
     notes = []
     if alpha_run is not None and abs(alpha_run / corr.alpha_cm_per_bim_unit - 1) > 1e-6:
-        notes.append(f"alpha differs: run {alpha_run}, correspondences {corr.alpha_cm_per_bim_unit} (the latter is used)")
-    out = {"correspondences": str(Path(correspondences_path).resolve()),
-           "alpha_cm_per_bim_unit": corr.alpha_cm_per_bim_unit,
-           "asbuilt_frame": {"source": frame.source, "sfm_from_frame": frame.sfm_from_frame.tolist(),
-                             "n_cameras": frame.n_cameras},
-           "stages": {k: v.model_dump() for k, v in results.items()}, "notes": notes}
+        notes.append(
+            f"alpha differs: run {alpha_run}, correspondences {corr.alpha_cm_per_bim_unit} (the latter is used)"
+        )
+    out = {
+        "correspondences": str(Path(correspondences_path).resolve()),
+        "alpha_cm_per_bim_unit": corr.alpha_cm_per_bim_unit,
+        "asbuilt_frame": {
+            "source": frame.source,
+            "sfm_from_frame": frame.sfm_from_frame.tolist(),
+            "n_cameras": frame.n_cameras,
+        },
+        "stages": {k: v.model_dump() for k, v in results.items()},
+        "notes": notes,
+    }
     run.write_json(run.metrics_json, out)  # stamped with the run that computed it
     art = MetricsArtifact(run_dir=str(run.root), stages=results)
     art.add_file("metrics", run.metrics_json)
-    art.summary = {k: {"px_mean": v.rmse_px.get("mean"), "cm_mean": v.rmse_cm.get("mean")} for k, v in results.items()}
+    art.summary = {
+        k: {"px_mean": v.rmse_px.get("mean"), "cm_mean": v.rmse_cm.get("mean")} for k, v in results.items()
+    }
     art.summary["asbuilt_frame"] = frame.source
     art.wall_s = time.perf_counter() - t0
     return art

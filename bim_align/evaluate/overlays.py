@@ -26,11 +26,11 @@ STAGE_ORDER: tuple[str, ...] = ("init", "icp", "coarse_3dgs", "coarse", "fine", 
 """Order in which stages appear in overlays and reports (others follow, sorted)."""
 
 STAGE_COLORS_BGR: dict[str, tuple[int, int, int]] = {
-    "init": (40, 40, 230),      # red: the starting guess
-    "icp": (0, 150, 255),       # orange
-    "coarse": (0, 220, 255),    # yellow
-    "fine": (255, 110, 0),      # blue, as the paper draws its overlays
-    "manual": (60, 200, 60),    # green
+    "init": (40, 40, 230),  # red: the starting guess
+    "icp": (0, 150, 255),  # orange
+    "coarse": (0, 220, 255),  # yellow
+    "fine": (255, 110, 0),  # blue, as the paper draws its overlays
+    "manual": (60, 200, 60),  # green
     "oracle": (255, 255, 255),  # white
 }
 
@@ -96,8 +96,14 @@ class StageOverlay:
     n_polylines: int
 
 
-def overlay_view(photo: np.ndarray, cam: Camera, edges_world: np.ndarray, depth: DepthBuffer,
-                 cfg: EvaluateConfig, color: tuple[int, int, int] = (255, 110, 0)) -> StageOverlay:
+def overlay_view(
+    photo: np.ndarray,
+    cam: Camera,
+    edges_world: np.ndarray,
+    depth: DepthBuffer,
+    cfg: EvaluateConfig,
+    color: tuple[int, int, int] = (255, 110, 0),
+) -> StageOverlay:
     """Draw the visible edges (already in the camera's world frame) over one photo.
 
     Hidden lines are removed in a pinhole image that holds every ray of the photo
@@ -106,12 +112,20 @@ def overlay_view(photo: np.ndarray, cam: Camera, edges_world: np.ndarray, depth:
     """
     view = cam.pinhole_cover()
     zbuf = depth.zdepth(view)
-    drawing = visible_edges(edges_world, view, zbuf, occlusion_tolerance=cfg.occlusion_tolerance,
-                            window_px=cfg.occlusion_window_px, min_run_px=cfg.min_run_px)
+    drawing = visible_edges(
+        edges_world,
+        view,
+        zbuf,
+        occlusion_tolerance=cfg.occlusion_tolerance,
+        window_px=cfg.occlusion_window_px,
+        min_run_px=cfg.min_run_px,
+    )
     shift = view.K[:2, 2] - cam.K[:2, 2]  # cover pixels -> pinhole pixels of cam.K
     # Line width follows the image size so overlays read the same on 320 px and 4000 px photos.
     thickness = max(1, round(cfg.line_px * max(cam.width, cam.height) / 1000))
-    img = draw_polylines(photo, [pl - shift for pl in drawing.polylines], cam, color=color, thickness=thickness)
+    img = draw_polylines(
+        photo, [pl - shift for pl in drawing.polylines], cam, color=color, thickness=thickness
+    )
     return StageOverlay(img, float(np.isfinite(zbuf).mean()), len(drawing.polylines))
 
 
@@ -153,8 +167,9 @@ def bim_mesh_path(run_dir: str | Path) -> Path:
     return RunFolder(run_dir).root / "bim" / "bim.ply"
 
 
-def write_overlays(run_dir: str | Path, cfg: EvaluateConfig | None = None,
-                   stages: dict[str, np.ndarray] | None = None) -> OverlayResult:
+def write_overlays(
+    run_dir: str | Path, cfg: EvaluateConfig | None = None, stages: dict[str, np.ndarray] | None = None
+) -> OverlayResult:
     """Write ``overlays/<stage>/<stem>.jpg`` and ``overlays/contact_sheet.jpg``; never raises on a partial run.
 
     ``stages`` overrides the transforms read from the run folder (stage name -> BIM->SfM 4x4).
@@ -225,8 +240,12 @@ def write_overlays(run_dir: str | Path, cfg: EvaluateConfig | None = None,
     return res
 
 
-def contact_sheet(photos: dict[str, np.ndarray], drawn: dict[str, dict[str, np.ndarray]], views: list[str],
-                  tile_width: int = 480) -> np.ndarray:
+def contact_sheet(
+    photos: dict[str, np.ndarray],
+    drawn: dict[str, dict[str, np.ndarray]],
+    views: list[str],
+    tile_width: int = 480,
+) -> np.ndarray:
     """Grid with one column per view and one row for the photo then each stage (paper Figure 2)."""
     rows = [("photo", photos)] + [(s, drawn[s]) for s in drawn]
     tw = min(tile_width, min(photos[v].shape[1] for v in views))
@@ -243,5 +262,5 @@ def contact_sheet(photos: dict[str, np.ndarray], drawn: dict[str, dict[str, np.n
             if c == 0:
                 tile = label(tile, stage, STAGE_COLORS_BGR.get(stage, (255, 255, 255)))
             y, x = gap + r * (th + gap), gap + c * (tw + gap)
-            sheet[y:y + h, x:x + tw] = tile
+            sheet[y : y + h, x : x + tw] = tile
     return sheet

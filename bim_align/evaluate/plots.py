@@ -15,8 +15,14 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-STAGE_COLORS = {"init": "#e62828", "icp": "#ff9600", "coarse": "#e6b800", "fine": "#006eff",
-                "manual": "#3cc83c", "oracle": "#555555"}
+STAGE_COLORS = {
+    "init": "#e62828",
+    "icp": "#ff9600",
+    "coarse": "#e6b800",
+    "fine": "#006eff",
+    "manual": "#3cc83c",
+    "oracle": "#555555",
+}
 
 # The trainer writes short keys; the report contract names longer ones. Accept both.
 _ALIASES = {
@@ -59,7 +65,12 @@ def history_figure(histories: Mapping[str, Mapping[str, Any]]) -> bytes | None:
 
     Panels: loss (log axis), log s, rotation angle (deg), |t| (SfM units).
     """
-    panels = [("loss", "loss"), ("log_scale", "log s"), ("rot_deg", "rotation (deg)"), ("trans", "|t| (SfM units)")]
+    panels = [
+        ("loss", "loss"),
+        ("log_scale", "log s"),
+        ("rot_deg", "rotation (deg)"),
+        ("trans", "|t| (SfM units)"),
+    ]
     usable = {s: h for s, h in histories.items() if isinstance(h, Mapping) and _series(h, "loss") is not None}
     if not usable:
         return None
@@ -90,8 +101,11 @@ def history_figure(histories: Mapping[str, Mapping[str, Any]]) -> bytes | None:
 
 def candidates_figure(candidates: Sequence[Mapping[str, Any]], chosen: int | None = None) -> bytes | None:
     """Footprint score of each of the 24 initial rotation candidates; the chosen one highlighted."""
-    rows = [(int(c["rotation_index"]), float(c["score"])) for c in candidates
-            if "rotation_index" in c and c.get("score") is not None and math.isfinite(float(c["score"]))]
+    rows = [
+        (int(c["rotation_index"]), float(c["score"]))
+        for c in candidates
+        if "rotation_index" in c and c.get("score") is not None and math.isfinite(float(c["score"]))
+    ]
     if not rows:
         return None
     rows.sort()
@@ -126,7 +140,9 @@ def stage_times_figure(times: Mapping[str, float]) -> bytes | None:
     ax.set_title("Stage wall times")
     ax.grid(axis="x", alpha=0.3)
     ax.set_xlim(0, max(vals) * 1.15)
-    fig.subplots_adjust(left=0.2, right=0.97, top=1 - 0.5 / fig.get_figheight(), bottom=0.55 / fig.get_figheight())
+    fig.subplots_adjust(
+        left=0.2, right=0.97, top=1 - 0.5 / fig.get_figheight(), bottom=0.55 / fig.get_figheight()
+    )
     return _png(fig)
 
 
@@ -136,8 +152,13 @@ def error_histograms_figure(per_image: Mapping[str, Mapping[str, Mapping[str, fl
     Log-spaced bins: the initial alignment is often two orders of magnitude worse than the fine one.
     """
     units = [("px", "2D reprojection RMSE per image (px)"), ("cm", "3D RMSE per image (cm)")]
-    have = {u: {s: np.array([v for v in d.get(u, {}).values() if v is not None and math.isfinite(v) and v > 0])
-                for s, d in per_image.items()} for u, _ in units}
+    have = {
+        u: {
+            s: np.array([v for v in d.get(u, {}).values() if v is not None and math.isfinite(v) and v > 0])
+            for s, d in per_image.items()
+        }
+        for u, _ in units
+    }
     have = {u: {s: a for s, a in d.items() if len(a)} for u, d in have.items()}
     have = {u: d for u, d in have.items() if d}
     if not have:
@@ -151,8 +172,14 @@ def error_histograms_figure(per_image: Mapping[str, Mapping[str, Mapping[str, fl
             hi = lo * 1.1 + 1e-9
         bins = np.geomspace(lo * 0.9, hi * 1.1, 30)
         for s, a in have[u].items():
-            ax.hist(a, bins=bins, histtype="step", linewidth=1.8, label=f"{s} (n={len(a)})",
-                    color=STAGE_COLORS.get(s))
+            ax.hist(
+                a,
+                bins=bins,
+                histtype="step",
+                linewidth=1.8,
+                label=f"{s} (n={len(a)})",
+                color=STAGE_COLORS.get(s),
+            )
         ax.set_xscale("log")
         ax.set_xlabel(title)
         ax.set_ylabel("images")

@@ -30,8 +30,12 @@ from bim_align.progress.status import NO_RECORD_COLOR, STATUS_COLORS, STATUSES, 
 from bim_align.progress.views import OBLIQUES, PLAN, View, ViewImage, colour_image, render_faces
 from bim_align.run_folder import RunFolder, atomic_file
 
-PROGRESS_PLOTS = ("progress_plan.png", "progress_oblique_sw.png", "progress_oblique_ne.png",
-                  "progress_deviation.png")
+PROGRESS_PLOTS = (
+    "progress_plan.png",
+    "progress_oblique_sw.png",
+    "progress_oblique_ne.png",
+    "progress_deviation.png",
+)
 """The pictures this section writes into ``report_files/``."""
 VIEWER_JS = "model-viewer-umd.min.js"
 VIEWER_SHA256 = "d785423b1d046ea84a9f59ef6cf15f3077603e1bf938b01ced9b0240691884a2"
@@ -63,9 +67,14 @@ def read_run_bim(run: RunFolder) -> BimFaces | None:
     try:
         d = np.load(npz)
         info = json.loads(el.read_text())
-        return BimFaces(np.asarray(d["vertices"], np.float64), np.asarray(d["faces"], np.int64),
-                        np.asarray(d["face_element"], np.int64), [str(i) for i in info["ids"]],
-                        info.get("up_axis"), info.get("units"))
+        return BimFaces(
+            np.asarray(d["vertices"], np.float64),
+            np.asarray(d["faces"], np.int64),
+            np.asarray(d["face_element"], np.int64),
+            [str(i) for i in info["ids"]],
+            info.get("up_axis"),
+            info.get("units"),
+        )
     except (OSError, ValueError, KeyError):
         return None
 
@@ -86,25 +95,35 @@ def face_status_rgb(bim: BimFaces, status_of: dict[str, str]) -> np.ndarray:
 
 def deviation_scale(records: Sequence[ElementProgress], tolerance: float | None) -> float:
     """Top of the heat map's colour scale: twice the tolerance, or the largest offset when larger."""
-    offs = [r.deviation_cm.offset for r in records if r.status in ("built", "deviating")
-            and r.deviation_cm.offset is not None]
+    offs = [
+        r.deviation_cm.offset
+        for r in records
+        if r.status in ("built", "deviating") and r.deviation_cm.offset is not None
+    ]
     top = max(offs, default=0.0)
     return float(max(2.0 * (tolerance or 0.0), top, 1e-6))
 
 
-def face_deviation_rgb(bim: BimFaces, records: Sequence[ElementProgress], vmax: float,
-                       cmap: str = "plasma") -> np.ndarray:
+def face_deviation_rgb(
+    bim: BimFaces, records: Sequence[ElementProgress], vmax: float, cmap: str = "plasma"
+) -> np.ndarray:
     """[F,3] RGB: built and deviating elements by their fitted offset (0..vmax), the rest light grey."""
     grey = status_rgb(None)
-    off = {r.id: r.deviation_cm.offset for r in records
-           if r.status in ("built", "deviating") and r.deviation_cm.offset is not None}
+    off = {
+        r.id: r.deviation_cm.offset
+        for r in records
+        if r.status in ("built", "deviating") and r.deviation_cm.offset is not None
+    }
     cm = colormaps[cmap]
-    el = np.array([cm(min(off[i] / vmax, 1.0))[:3] if i in off else grey for i in bim.element_ids]).reshape(-1, 3)
+    el = np.array([cm(min(off[i] / vmax, 1.0))[:3] if i in off else grey for i in bim.element_ids]).reshape(
+        -1, 3
+    )
     return el[bim.face_element]
 
 
-def _view_figure(rgb: np.ndarray, title: str, handles: list | None = None, mappable: Any = None,
-                 label: str = "") -> bytes:
+def _view_figure(
+    rgb: np.ndarray, title: str, handles: list | None = None, mappable: Any = None, label: str = ""
+) -> bytes:
     h, w = rgb.shape[:2]
     fig = Figure(figsize=(7.2, 0.6 + 7.2 * h / w * 0.86))
     ax = fig.add_axes((0.01, 0.01, 0.84 if mappable is not None else 0.98, 0.9))
@@ -119,8 +138,13 @@ def _view_figure(rgb: np.ndarray, title: str, handles: list | None = None, mappa
     return _png(fig)
 
 
-def progress_figures(bim: BimFaces, records: Sequence[ElementProgress], tolerance: float | None,
-                     unit: str = "cm", width: int = VIEW_WIDTH_PX) -> dict[str, bytes]:
+def progress_figures(
+    bim: BimFaces,
+    records: Sequence[ElementProgress],
+    tolerance: float | None,
+    unit: str = "cm",
+    width: int = VIEW_WIDTH_PX,
+) -> dict[str, bytes]:
     """The section's PNGs by file name (``PROGRESS_PLOTS``): three status views and the heat map."""
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
@@ -137,17 +161,24 @@ def progress_figures(bim: BimFaces, records: Sequence[ElementProgress], toleranc
     out: dict[str, bytes] = {}
     shots: dict[str, ViewImage] = {}
     views: tuple[View, ...] = (PLAN, *OBLIQUES)
-    titles = {"plan": "Plan view (from above)", "oblique_sw": "Oblique view from the south-west",
-              "oblique_ne": "Oblique view from the north-east"}
+    titles = {
+        "plan": "Plan view (from above)",
+        "oblique_sw": "Oblique view from the south-west",
+        "oblique_ne": "Oblique view from the north-east",
+    }
     for v in views:
         shots[v.name] = render_faces(bim.vertices, bim.faces, v, bim.up_axis, width, caster)
-        out[f"progress_{v.name}.png"] = _view_figure(colour_image(shots[v.name], rgb, bim.face_element),
-                                                     f"{titles[v.name]}, coloured by status", handles)
+        out[f"progress_{v.name}.png"] = _view_figure(
+            colour_image(shots[v.name], rgb, bim.face_element),
+            f"{titles[v.name]}, coloured by status",
+            handles,
+        )
     vmax = deviation_scale(records, tolerance)
     heat = colour_image(shots["oblique_sw"], face_deviation_rgb(bim, records, vmax), bim.face_element)
     sm = ScalarMappable(Normalize(0.0, vmax), colormaps["plasma"])
     out["progress_deviation.png"] = _view_figure(
-        heat, "Fitted offset of built and deviating elements (others grey)", None, sm, f"offset ({unit})")
+        heat, "Fitted offset of built and deviating elements (others grey)", None, sm, f"offset ({unit})"
+    )
     return out
 
 
@@ -156,8 +187,10 @@ def copy_viewer(files_dir: Path) -> Path:
     src = VENDOR_DIR / VIEWER_JS
     data = src.read_bytes()
     if hashlib.sha256(data).hexdigest() != VIEWER_SHA256:
-        raise ValueError(f"{src} does not hold the pinned model-viewer build (sha256 differs): "
-                         "reinstall the package or restore the file (see vendor/README.md)")
+        raise ValueError(
+            f"{src} does not hold the pinned model-viewer build (sha256 differs): "
+            "reinstall the package or restore the file (see vendor/README.md)"
+        )
     dst = files_dir / VIEWER_JS
     if not dst.is_file() or dst.read_bytes() != data:
         with atomic_file(dst) as tmp:
@@ -184,24 +217,37 @@ def add_progress_section(doc: Doc, run: RunFolder, files_dir: Path, figure: Any)
     doc.h(2, "Progress: what is built")
     path = run.progress_dir / "elements.json"
     if not path.is_file():
-        doc.p("No per-element progress: `progress/elements.json` is missing (the progress stage did not run).")
+        doc.p(
+            "No per-element progress: `progress/elements.json` is missing (the progress stage did not run)."
+        )
         return {"counts": None, "pictures": [], "viewer": False, "notes": ["progress/elements.json missing"]}
     try:
         records, meta = read_elements_json(path)
     except (OSError, ValueError, KeyError) as e:
         doc.p(f"`progress/elements.json` is unreadable ({e}): re-run the progress stage.")
-        return {"counts": None, "pictures": [], "viewer": False, "notes": [f"progress/elements.json unreadable: {e}"]}
+        return {
+            "counts": None,
+            "pictures": [],
+            "viewer": False,
+            "notes": [f"progress/elements.json unreadable: {e}"],
+        }
     counts = status_counts(records)
     tol = (meta.get("tolerances") or {}) if isinstance(meta.get("tolerances"), dict) else {}
-    unit = ((meta.get("units") or {}).get("deviation") if isinstance(meta.get("units"), dict) else None) or "cm"
+    unit = (
+        (meta.get("units") or {}).get("deviation") if isinstance(meta.get("units"), dict) else None
+    ) or "cm"
     date = meta.get("survey_date")
-    doc.p(f"{len(records)} BIM elements" + (f", survey of {date}" if date else "") + ". "
-          "Status per element under the final alignment ([elements.csv](progress/elements.csv), "
-          "[elements.json](progress/elements.json)"
-          + (", [progress.ifc](progress/progress.ifc)" if (run.progress_dir / "progress.ifc").is_file() else "")
-          + ").")
-    doc.table(["status", "elements", "share"],
-              [[s, counts[s], f"{100.0 * counts[s] / max(len(records), 1):.1f} %"] for s in STATUSES])
+    doc.p(
+        f"{len(records)} BIM elements" + (f", survey of {date}" if date else "") + ". "
+        "Status per element under the final alignment ([elements.csv](progress/elements.csv), "
+        "[elements.json](progress/elements.json)"
+        + (", [progress.ifc](progress/progress.ifc)" if (run.progress_dir / "progress.ifc").is_file() else "")
+        + ")."
+    )
+    doc.table(
+        ["status", "elements", "share"],
+        [[s, counts[s], f"{100.0 * counts[s] / max(len(records), 1):.1f} %"] for s in STATUSES],
+    )
     rows = storey_rows(records)
     if len(rows) > 1 or (rows and rows[0][0] != "-"):
         doc.table(["storey", *STATUSES, "total"], rows)
@@ -211,18 +257,23 @@ def add_progress_section(doc: Doc, run: RunFolder, files_dir: Path, figure: Any)
     if bim is None:
         doc.p("No BIM mesh in `bim/` (mesh.npz, elements.json): no pictures of the progress.")
         notes.append("bim/mesh.npz missing: no progress pictures")
-    elif len(bim.face_element) != len(bim.faces) or (len(bim.face_element) and
-                                                     bim.face_element.max() >= len(bim.element_ids)):
-        doc.p("`bim/elements.json` does not match `bim/mesh.npz`: no pictures of the progress (re-run load-bim).")
+    elif len(bim.face_element) != len(bim.faces) or (
+        len(bim.face_element) and bim.face_element.max() >= len(bim.element_ids)
+    ):
+        doc.p(
+            "`bim/elements.json` does not match `bim/mesh.npz`: no pictures of the progress (re-run load-bim)."
+        )
         notes.append("bim/ inconsistent: no progress pictures")
     else:
         if isinstance(meta.get("bim_up"), list) and len(meta["bim_up"]) == 3:
             bim.up_axis = [float(x) for x in meta["bim_up"]]
         tol_dev = tol.get("deviation") if isinstance(tol.get("deviation"), (int, float)) else None
-        captions = {"progress_plan.png": "Plan view of the BIM coloured by status",
-                    "progress_oblique_sw.png": "Oblique view (south-west) coloured by status",
-                    "progress_oblique_ne.png": "Oblique view (north-east) coloured by status",
-                    "progress_deviation.png": f"Deviation heat map: fitted offset of the built elements ({unit})"}
+        captions = {
+            "progress_plan.png": "Plan view of the BIM coloured by status",
+            "progress_oblique_sw.png": "Oblique view (south-west) coloured by status",
+            "progress_oblique_ne.png": "Oblique view (north-east) coloured by status",
+            "progress_deviation.png": f"Deviation heat map: fitted offset of the built elements ({unit})",
+        }
         for name, png in progress_figures(bim, records, tol_dev, unit).items():
             figure(doc, name, png, captions[name])
             pictures.append(name)
@@ -231,9 +282,12 @@ def add_progress_section(doc: Doc, run: RunFolder, files_dir: Path, figure: Any)
     if glb.is_file():
         try:
             script = copy_viewer(files_dir)
-            doc.viewer(glb_source(glb, "progress/elements.glb"), str(script.relative_to(run.root)),
-                       "progress/elements.glb",
-                       "The BIM coloured by status with the as-built points (drag to turn, scroll to zoom)")
+            doc.viewer(
+                glb_source(glb, "progress/elements.glb"),
+                str(script.relative_to(run.root)),
+                "progress/elements.glb",
+                "The BIM coloured by status with the as-built points (drag to turn, scroll to zoom)",
+            )
             viewer = True
         except (OSError, ValueError) as e:
             doc.p(f"No 3D view: {e}")
@@ -242,10 +296,33 @@ def add_progress_section(doc: Doc, run: RunFolder, files_dir: Path, figure: Any)
     if listed:
         doc.h(3, f"Not built or deviating ({len(listed)})")
         listed.sort(key=lambda r: (r.status, r.storey or "", _element_label(r)))
-        doc.table(["element", "id", "class", "storey", "status", "visible", "supported", f"offset ({unit})",
-                   f"median distance ({unit})"],
-                  [[_element_label(r), r.id, r.ifc_class, r.storey, r.status, r.visible_fraction,
-                    r.supported_fraction, r.deviation_cm.offset, r.deviation_cm.median] for r in listed[:LISTED_MAX]])
+        doc.table(
+            [
+                "element",
+                "id",
+                "class",
+                "storey",
+                "status",
+                "visible",
+                "supported",
+                f"offset ({unit})",
+                f"median distance ({unit})",
+            ],
+            [
+                [
+                    _element_label(r),
+                    r.id,
+                    r.ifc_class,
+                    r.storey,
+                    r.status,
+                    r.visible_fraction,
+                    r.supported_fraction,
+                    r.deviation_cm.offset,
+                    r.deviation_cm.median,
+                ]
+                for r in listed[:LISTED_MAX]
+            ],
+        )
         if len(listed) > LISTED_MAX:
             doc.p(f"... and {len(listed) - LISTED_MAX} more in `progress/elements.csv`.")
     else:

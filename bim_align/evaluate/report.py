@@ -32,8 +32,15 @@ from bim_align.run_folder import RunFolder, atomic_file
 ALIGN_STAGES = ("init", "icp", "coarse_3dgs", "coarse", "fine")
 REPORT_PLOTS = ("candidates.png", "stage_times.png", "history.png", "error_histograms.png", *PROGRESS_PLOTS)
 """The plots the report writes into ``report_files/`` (only these are ever replaced or removed there)."""
-STAGE_TITLES = {"init": "Ours (initial alignment)", "icp": "ICP with scale", "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)", "coarse": "Ours (coarse alignment)",
-                "fine": "Ours (fine alignment)", "manual": "Manual baseline", "oracle": "Oracle (ground truth)"}
+STAGE_TITLES = {
+    "init": "Ours (initial alignment)",
+    "icp": "ICP with scale",
+    "coarse_3dgs": "Ours (coarse 3DGS, before its ICP polish)",
+    "coarse": "Ours (coarse alignment)",
+    "fine": "Ours (fine alignment)",
+    "manual": "Manual baseline",
+    "oracle": "Oracle (ground truth)",
+}
 
 
 # --- reading the run folder ---------------------------------------------------------------------------
@@ -69,13 +76,18 @@ def sfm_statistics(sfm_dir: Path) -> dict[str, Any] | None:
     except (BimAlignError, OSError, ValueError, RuntimeError):  # no model, or pycolmap cannot read it
         return None
     n_obs = sum(len(v) for v in m.visibility.values())
-    return {"registered": len(m.cameras), "points": len(m.points),
-            # COLMAP stores -1 for points whose error was never computed.
-            "mean_reprojection_error_px": float(np.mean(m.errors[m.errors >= 0])) if np.any(m.errors >= 0) else None,
-            "mean_track_length": n_obs / len(m.points) if len(m.points) else None,
-            "image_sizes": sorted({f"{c.width}x{c.height}" for c in m.cameras.values()}),
-            "camera_models": sorted({c.model for c in m.cameras.values()}),
-            "names": sorted(m.cameras)}
+    return {
+        "registered": len(m.cameras),
+        "points": len(m.points),
+        # COLMAP stores -1 for points whose error was never computed.
+        "mean_reprojection_error_px": float(np.mean(m.errors[m.errors >= 0]))
+        if np.any(m.errors >= 0)
+        else None,
+        "mean_track_length": n_obs / len(m.points) if len(m.points) else None,
+        "image_sizes": sorted({f"{c.width}x{c.height}" for c in m.cameras.values()}),
+        "camera_models": sorted({c.model for c in m.cameras.values()}),
+        "names": sorted(m.cameras),
+    }
 
 
 def _sim3_summary(T: np.ndarray) -> tuple[float, float, float]:
@@ -100,8 +112,9 @@ class _Sections:
         _figure(self.doc if doc is None else doc, self.files_dir, self.run.root, name, png, caption)
 
 
-def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, overlays: bool = True,
-                 export: bool = True) -> ReportArtifact:
+def write_report(
+    run_dir: str | Path, cfg: EvaluateConfig | None = None, *, overlays: bool = True, export: bool = True
+) -> ReportArtifact:
     """Write overlays, ``aligned_bim.ply/.glb`` (when missing), ``report.md`` and ``report.html``.
 
     Never fails because a stage is missing: every section says what it lacks instead.
@@ -120,11 +133,15 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
         (files_dir / name).unlink(missing_ok=True)
     sx = _Sections(run, Doc(), files_dir)
     _header(sx.doc, run, log)
-    summary_at = len(sx.doc.blocks)  # the verdict, the list of missing parts and the progress go here at the end
+    summary_at = len(
+        sx.doc.blocks
+    )  # the verdict, the list of missing parts and the progress go here at the end
 
     # progress first: what the site engineer came for (its own Doc, placed after the summary)
     prog = Doc()
-    progress = add_progress_section(prog, run, files_dir, lambda d, name, png, caption: sx.figure(name, png, caption, d))
+    progress = add_progress_section(
+        prog, run, files_dir, lambda d, name, png, caption: sx.figure(name, png, caption, d)
+    )
     if export:
         _export_aligned_bim(sx, align)
     _survey_section(sx, survey)
@@ -138,7 +155,10 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
     ov = _overlays_section(sx, cfg, overlays)
 
     # verdict up front
-    fin = _stat(((mstages.get("fine") or {}).get("rmse_px") if isinstance(mstages.get("fine"), dict) else None), "mean")
+    fin = _stat(
+        ((mstages.get("fine") or {}).get("rmse_px") if isinstance(mstages.get("fine"), dict) else None),
+        "mean",
+    )
     sx.doc.blocks[summary_at:summary_at] = _summary(align, fin, progress, sx.missing).blocks + prog.blocks
 
     title = f"BIM-Align report: {run.root.name}"
@@ -156,8 +176,14 @@ def write_report(run_dir: str | Path, cfg: EvaluateConfig | None = None, *, over
             art.files[f"plot_{p.stem}"] = FileRef.of(p, run.root)
     if run.aligned_bim_ply.is_file():
         art.add_file("aligned_bim_ply", run.aligned_bim_ply)
-    art.summary = {"missing": sx.missing, "stages": list(ov.stages), "overlay_views": ov.views,
-                   "n_overlays": len(art.overlays), "fine_rmse_px_mean": fin, "progress": progress}
+    art.summary = {
+        "missing": sx.missing,
+        "stages": list(ov.stages),
+        "overlay_views": ov.views,
+        "n_overlays": len(art.overlays),
+        "fine_rmse_px_mean": fin,
+        "progress": progress,
+    }
     art.wall_s = time.perf_counter() - t0
     return art
 
@@ -187,8 +213,10 @@ def _header(doc: Doc, run: RunFolder, log: dict[str, Any]) -> None:
     if log.get("device"):
         facts.append(f"device `{log['device']}`")
     if log.get("run_id"):
-        facts.append(f"run `{log['run_id']}`" + (f" ({log['status']})" if log.get("status") not in (None, "running")
-                                                 else ""))
+        facts.append(
+            f"run `{log['run_id']}`"
+            + (f" ({log['status']})" if log.get("status") not in (None, "running") else "")
+        )
     doc.p(", ".join(facts) + ".")
 
 
@@ -202,10 +230,14 @@ def _export_aligned_bim(sx: _Sections, align: AlignmentDoc | None) -> None:
         return
     from bim_align.evaluate.export import write_aligned_bim
 
-    if not run.aligned_bim_ply.is_file() or run.aligned_bim_ply.stat().st_mtime < run.alignment_json.stat().st_mtime:
+    if (
+        not run.aligned_bim_ply.is_file()
+        or run.aligned_bim_ply.stat().st_mtime < run.alignment_json.stat().st_mtime
+    ):
         try:
-            write_aligned_bim(bim_mesh_path(run.root), T_final, run.aligned_bim_ply,
-                              run.aligned_bim_ply.with_suffix(".glb"))
+            write_aligned_bim(
+                bim_mesh_path(run.root), T_final, run.aligned_bim_ply, run.aligned_bim_ply.with_suffix(".glb")
+            )
         except Exception as e:  # noqa: BLE001 - any failure of the export (trimesh, disk) must not cost the report
             sx.missing.append(f"aligned BIM export failed: {e}")
 
@@ -216,11 +248,18 @@ def _survey_section(sx: _Sections, survey: dict[str, Any] | None) -> None:
     if survey:
         imgs = survey.get("images", [])
         sizes = sorted({f"{r.get('width')}x{r.get('height')}" for r in imgs})
-        doc.bullets([f"{len(imgs)} images from `{survey.get('image_dir', '?')}` (source: {survey.get('source', '?')})",
-                     f"image sizes: {', '.join(sizes) or '-'}",
-                     f"{len(survey.get('skipped', []))} files skipped", f"{len(survey.get('gps', []))} GPS fixes"])
+        doc.bullets(
+            [
+                f"{len(imgs)} images from `{survey.get('image_dir', '?')}` (source: {survey.get('source', '?')})",
+                f"image sizes: {', '.join(sizes) or '-'}",
+                f"{len(survey.get('skipped', []))} files skipped",
+                f"{len(survey.get('gps', []))} GPS fixes",
+            ]
+        )
         if survey.get("skipped"):
-            doc.table(["skipped file", "reason"], [[s.get("name"), s.get("reason")] for s in survey["skipped"][:50]])
+            doc.table(
+                ["skipped file", "reason"], [[s.get("name"), s.get("reason")] for s in survey["skipped"][:50]]
+            )
     else:
         doc.p("survey.json missing: the survey stage did not run.")
         sx.missing.append("survey.json")
@@ -233,25 +272,49 @@ def _sfm_section(sx: _Sections, survey: dict[str, Any] | None) -> None:
     if sfm:
         total = len(survey.get("images", [])) if survey else None
         unreg = sorted({r["name"] for r in survey.get("images", [])} - set(sfm["names"])) if survey else []
-        doc.table(["registered", "images", "3D points", "mean reprojection error (px)", "mean track length",
-                   "camera models"],
-                  [[sfm["registered"], total, sfm["points"], sfm["mean_reprojection_error_px"],
-                    sfm["mean_track_length"], ", ".join(sfm["camera_models"])]])
+        doc.table(
+            [
+                "registered",
+                "images",
+                "3D points",
+                "mean reprojection error (px)",
+                "mean track length",
+                "camera models",
+            ],
+            [
+                [
+                    sfm["registered"],
+                    total,
+                    sfm["points"],
+                    sfm["mean_reprojection_error_px"],
+                    sfm["mean_track_length"],
+                    ", ".join(sfm["camera_models"]),
+                ]
+            ],
+        )
         if unreg:
-            doc.p(f"Not registered ({len(unreg)}): " + ", ".join(unreg[:40]) + (" ..." if len(unreg) > 40 else ""))
+            doc.p(
+                f"Not registered ({len(unreg)}): "
+                + ", ".join(unreg[:40])
+                + (" ..." if len(unreg) > 40 else "")
+            )
     else:
         doc.p("No readable SfM model under `sfm/`.")
         sx.missing.append("SfM model (sfm/)")
 
 
-def _alignment_section(sx: _Sections, align: AlignmentDoc | None, mstages: dict[str, Any], log: dict[str, Any]) -> None:
+def _alignment_section(
+    sx: _Sections, align: AlignmentDoc | None, mstages: dict[str, Any], log: dict[str, Any]
+) -> None:
     """Each stage's similarity, its change from the stage before and, with an oracle, its error."""
     doc, run = sx.doc, sx.run
     doc.h(2, "Alignment")
     if align is not None:
         units = align.units
-        doc.p(f"BIM units: {units.get('bim', '?')}, alpha = {units.get('alpha_cm_per_bim_unit', '?')} cm per BIM unit. "
-              "Every stage matrix is the full BIM-to-SfM similarity after that stage.")
+        doc.p(
+            f"BIM units: {units.get('bim', '?')}, alpha = {units.get('alpha_cm_per_bim_unit', '?')} cm per BIM unit. "
+            "Every stage matrix is the full BIM-to-SfM similarity after that stage."
+        )
         stages = align.stage_entries
         oracle = mstages.get("oracle") or {}
         T_oracle = np.asarray(oracle["bim_to_sfm"], dtype=np.float64) if oracle.get("bim_to_sfm") else None
@@ -264,25 +327,51 @@ def _alignment_section(sx: _Sections, align: AlignmentDoc | None, mstages: dict[
                 change = "-"
                 if prev is not None:
                     dd = sim3_difference(T, prev)
-                    change = f"{dd['rotation_deg']:.3g} deg, x{dd['scale_ratio']:.4f}, {dd['translation']:.3g}"
+                    change = (
+                        f"{dd['rotation_deg']:.3g} deg, x{dd['scale_ratio']:.4f}, {dd['translation']:.3g}"
+                    )
                 row = [st, s, ang, tn, change]
                 if T_oracle is not None:
                     do = sim3_difference(T, T_oracle)
-                    row.append(f"{do['rotation_deg']:.3g} deg, x{do['scale_ratio']:.4f}, {do['translation']:.3g}")
+                    row.append(
+                        f"{do['rotation_deg']:.3g} deg, x{do['scale_ratio']:.4f}, {do['translation']:.3g}"
+                    )
                 rows.append(row)
                 prev = T
             except (ValueError, TypeError) as e:
-                rows.append([st, None, None, None, f"invalid matrix: {e}"] + ([""] if T_oracle is not None else []))
-        doc.table(["stage", "scale s", "rotation (deg)", "translation norm (SfM units)", "change from previous stage"]
-                  + (["error vs oracle (rotation, scale, translation)"] if T_oracle is not None else []), rows)
-        absent = [s for s in ALIGN_STAGES if s not in stages and not (s == "icp" and not _icp_expected(log))
-                  and not (s == "coarse_3dgs" and not _polish_expected(log))]
+                rows.append(
+                    [st, None, None, None, f"invalid matrix: {e}"] + ([""] if T_oracle is not None else [])
+                )
+        doc.table(
+            [
+                "stage",
+                "scale s",
+                "rotation (deg)",
+                "translation norm (SfM units)",
+                "change from previous stage",
+            ]
+            + (["error vs oracle (rotation, scale, translation)"] if T_oracle is not None else []),
+            rows,
+        )
+        absent = [
+            s
+            for s in ALIGN_STAGES
+            if s not in stages
+            and not (s == "icp" and not _icp_expected(log))
+            and not (s == "coarse_3dgs" and not _polish_expected(log))
+        ]
         if absent:
             doc.p("Stages without a result in alignment.json: " + ", ".join(absent) + ".")
             sx.missing.extend(f"alignment stage '{s}'" for s in absent)
         if run.aligned_bim_ply.is_file():
-            doc.p("The aligned BIM in the SfM frame: [aligned_bim.ply](aligned_bim.ply)"
-                  + (", [aligned_bim.glb](aligned_bim.glb)." if run.aligned_bim_ply.with_suffix(".glb").is_file() else "."))
+            doc.p(
+                "The aligned BIM in the SfM frame: [aligned_bim.ply](aligned_bim.ply)"
+                + (
+                    ", [aligned_bim.glb](aligned_bim.glb)."
+                    if run.aligned_bim_ply.with_suffix(".glb").is_file()
+                    else "."
+                )
+            )
     else:
         doc.p("alignment.json missing: no alignment stage finished.")
         sx.missing.append("alignment.json")
@@ -293,26 +382,44 @@ def _candidates_section(sx: _Sections, align: AlignmentDoc | None) -> None:
     doc.h(2, "Initial alignment: the 24 rotation candidates")
     cands = align.init_candidates if align is not None else []
     if cands:
-        extra = [k for k in cands[0] if k not in ("rotation_index", "score", "chosen") and
-                 isinstance(cands[0][k], (int, float, str, bool))][:4]
+        extra = [
+            k
+            for k in cands[0]
+            if k not in ("rotation_index", "score", "chosen")
+            and isinstance(cands[0][k], (int, float, str, bool))
+        ][:4]
         chosen = next((int(c["rotation_index"]) for c in cands if c.get("chosen")), None)
         if chosen is None:
             chosen = int(max(cands, key=lambda c: float(c.get("score", -np.inf)))["rotation_index"])
         order = sorted(cands, key=lambda c: -float(c.get("score", -np.inf)))
-        doc.table(["rank", "rotation", "score", *extra, "chosen"],
-                  [[i + 1, c.get("rotation_index"), _f(c.get("score")), *[_f(c.get(k)) for k in extra],
-                    "yes" if int(c.get("rotation_index", -1)) == chosen else ""] for i, c in enumerate(order)])
+        doc.table(
+            ["rank", "rotation", "score", *extra, "chosen"],
+            [
+                [
+                    i + 1,
+                    c.get("rotation_index"),
+                    _f(c.get("score")),
+                    *[_f(c.get(k)) for k in extra],
+                    "yes" if int(c.get("rotation_index", -1)) == chosen else "",
+                ]
+                for i, c in enumerate(order)
+            ],
+        )
         if len(order) > 1:
             margin = float(order[0].get("score", 0)) - float(order[1].get("score", 0))
-            doc.p(f"{len(cands)} candidates; the best leads the runner-up by {margin:.3g}"
-                  + (" (a near tie: check the overlays of the initial stage)." if abs(margin) < 0.02 else "."))
+            doc.p(
+                f"{len(cands)} candidates; the best leads the runner-up by {margin:.3g}"
+                + (" (a near tie: check the overlays of the initial stage)." if abs(margin) < 0.02 else ".")
+            )
         search = align.init_search if align is not None else {}
         if search.get("method") == "up_yaw":
-            doc.p(f"The matrix was chosen by the up-constrained yaw search (beyond the paper): the BIM's up axis "
-                  f"mapped onto the reconstruction's ({search.get('up_source', 'measured')}), yaw "
-                  f"{_num(search.get('yaw_deg'), '.1f')} deg, footprint score {_num(search.get('score'), '.3f')}, scale "
-                  f"{_num(search.get('scale'), '.6g')}; it lies {_num(search.get('rotation_to_best_candidate_deg'), '.1f')} deg from the "
-                  f"best of the 24 candidates below (rotation {search.get('best_candidate')}), which are kept for comparison.")
+            doc.p(
+                f"The matrix was chosen by the up-constrained yaw search (beyond the paper): the BIM's up axis "
+                f"mapped onto the reconstruction's ({search.get('up_source', 'measured')}), yaw "
+                f"{_num(search.get('yaw_deg'), '.1f')} deg, footprint score {_num(search.get('score'), '.3f')}, scale "
+                f"{_num(search.get('scale'), '.6g')}; it lies {_num(search.get('rotation_to_best_candidate_deg'), '.1f')} deg from the "
+                f"best of the 24 candidates below (rotation {search.get('best_candidate')}), which are kept for comparison."
+            )
         png = plots.candidates_figure(cands, chosen)
         if png:
             sx.figure("candidates.png", png, "Score of each initial rotation candidate")
@@ -352,9 +459,11 @@ def _provenance_section(sx: _Sections, log: dict[str, Any]) -> None:
     rows = provenance_rows(log)
     if rows:
         doc.h(2, "Which run produced each file")
-        doc.p(f"This report was written by run `{log.get('run_id')}`. A file served from cache was produced "
-              "by an earlier run over the same inputs; outputs of earlier runs that this run did not produce "
-              "or confirm are moved into `.stale/` when it ends.")
+        doc.p(
+            f"This report was written by run `{log.get('run_id')}`. A file served from cache was produced "
+            "by an earlier run over the same inputs; outputs of earlier runs that this run did not produce "
+            "or confirm are moved into `.stale/` when it ends."
+        )
         doc.table(["file", "stage", "produced by run", "sha256"], rows)
 
 
@@ -366,11 +475,19 @@ def _history_section(sx: _Sections, align: AlignmentDoc | None) -> None:
     hist = {k: v for k, v in hist.items() if isinstance(v, dict)}
     png = plots.history_figure(hist)
     if png:
-        doc.p("Recorded: " + "; ".join(f"{k}: {', '.join(plots.history_keys_present(v)) or 'nothing usable'}"
-                                        for k, v in hist.items()) + ".")
+        doc.p(
+            "Recorded: "
+            + "; ".join(
+                f"{k}: {', '.join(plots.history_keys_present(v)) or 'nothing usable'}"
+                for k, v in hist.items()
+            )
+            + "."
+        )
         sx.figure("history.png", png, "Loss and Sim(3) parameters against step")
     else:
-        doc.p("No optimisation history in alignment.json (the coarse and fine stages did not run or recorded none).")
+        doc.p(
+            "No optimisation history in alignment.json (the coarse and fine stages did not run or recorded none)."
+        )
         sx.missing.append("coarse/fine optimisation history")
 
 
@@ -383,19 +500,44 @@ def _accuracy_section(sx: _Sections, mstages: dict[str, Any]) -> None:
         for st in ordered_stages(mstages):
             m = mstages[st] if isinstance(mstages[st], dict) else {}
             px, cm = m.get("rmse_px") or {}, m.get("rmse_cm") or {}
-            rows.append([STAGE_TITLES.get(st, st), _stat(px, "mean"), _stat(px, "median", "med"), _stat(px, "p95"),
-                         _stat(cm, "mean"), _stat(cm, "median", "med"), _stat(cm, "p95"), m.get("n_points")])
+            rows.append(
+                [
+                    STAGE_TITLES.get(st, st),
+                    _stat(px, "mean"),
+                    _stat(px, "median", "med"),
+                    _stat(px, "p95"),
+                    _stat(cm, "mean"),
+                    _stat(cm, "median", "med"),
+                    _stat(cm, "p95"),
+                    m.get("n_points"),
+                ]
+            )
             per_image[st] = {"px": m.get("per_image_px") or {}, "cm": m.get("per_image_cm") or {}}
-        doc.table(["method", "2D RMSE mean (px)", "2D median", "2D p95", "3D RMSE mean (cm)", "3D median", "3D p95",
-                   "points"], rows)
-        doc.p("Per-image RMSE of the annotated points, then mean, median and 95th percentile over images "
-              "(2D: projection of the aligned BIM point; 3D: back-projection of the annotated pixel, in cm).")
+        doc.table(
+            [
+                "method",
+                "2D RMSE mean (px)",
+                "2D median",
+                "2D p95",
+                "3D RMSE mean (cm)",
+                "3D median",
+                "3D p95",
+                "points",
+            ],
+            rows,
+        )
+        doc.p(
+            "Per-image RMSE of the annotated points, then mean, median and 95th percentile over images "
+            "(2D: projection of the aligned BIM point; 3D: back-projection of the annotated pixel, in cm)."
+        )
         png = plots.error_histograms_figure(per_image)
         if png:
             sx.figure("error_histograms.png", png, "Per-image RMSE per stage")
     else:
-        doc.p("metrics.json missing: no correspondences were given, so accuracy is not measured "
-              "(run `bim-align evaluate --run DIR --correspondences FILE`).")
+        doc.p(
+            "metrics.json missing: no correspondences were given, so accuracy is not measured "
+            "(run `bim-align evaluate --run DIR --correspondences FILE`)."
+        )
         sx.missing.append("metrics.json (accuracy)")
 
 
@@ -404,9 +546,11 @@ def _overlays_section(sx: _Sections, cfg: EvaluateConfig, overlays: bool) -> Ove
     doc.h(2, "Overlays")
     ov = write_overlays(run.root, cfg) if overlays else OverlayResult(missing=["overlays not requested"])
     if ov.contact_sheet:
-        doc.sheet(ov.contact_sheet,
-                  "Contact sheet. Rows: the photo, then each stage's aligned BIM edges (hidden lines removed); "
-                  "columns: views.")
+        doc.sheet(
+            ov.contact_sheet,
+            "Contact sheet. Rows: the photo, then each stage's aligned BIM edges (hidden lines removed); "
+            "columns: views.",
+        )
     for st, paths in ov.stages.items():
         doc.gallery([(p, f"{st} {Path(p).stem}") for p in paths], f"Stage {st}: {len(paths)} views")
     if ov.missing:
@@ -416,7 +560,9 @@ def _overlays_section(sx: _Sections, cfg: EvaluateConfig, overlays: bool) -> Ove
     return ov
 
 
-def _summary(align: AlignmentDoc | None, fin: float | None, progress: dict[str, Any], missing: list[str]) -> Doc:
+def _summary(
+    align: AlignmentDoc | None, fin: float | None, progress: dict[str, Any], missing: list[str]
+) -> Doc:
     """The verdict that goes up front: stages with a result, the final error, element counts, what is missing."""
     head = Doc()
     head.h(2, "Summary")

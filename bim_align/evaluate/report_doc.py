@@ -58,11 +58,18 @@ class Doc:
                 out.append("\n".join(f"- {x}" for x in v))
             elif kind == "table":
                 header, rows = v
+
                 def md(c: Any) -> str:
                     return _cell(c).replace("|", "\\|").replace("\n", " ")
 
-                out.append("| " + " | ".join(md(h) for h in header) + " |\n|" + "---|" * len(header) + "\n"
-                           + "\n".join("| " + " | ".join(md(c) for c in r) + " |" for r in rows))
+                out.append(
+                    "| "
+                    + " | ".join(md(h) for h in header)
+                    + " |\n|"
+                    + "---|" * len(header)
+                    + "\n"
+                    + "\n".join("| " + " | ".join(md(c) for c in r) + " |" for r in rows)
+                )
             elif kind == "fig":
                 out.append(f"![{v[2]}]({v[0]})\n\n*{v[2]}*")
             elif kind == "sheet":
@@ -86,33 +93,52 @@ class Doc:
                 body.append("<ul>" + "".join(f"<li>{_inline(x)}</li>" for x in v) + "</ul>")
             elif kind == "table":
                 header, rows = v
-                body.append("<table><thead><tr>" + "".join(f"<th>{e(h)}</th>" for h in header) + "</tr></thead><tbody>"
-                            + "".join("<tr>" + "".join(f"<td>{e(_cell(c))}</td>" for c in r) + "</tr>" for r in rows)
-                            + "</tbody></table>")
+                body.append(
+                    "<table><thead><tr>"
+                    + "".join(f"<th>{e(h)}</th>" for h in header)
+                    + "</tr></thead><tbody>"
+                    + "".join("<tr>" + "".join(f"<td>{e(_cell(c))}</td>" for c in r) + "</tr>" for r in rows)
+                    + "</tbody></table>"
+                )
             elif kind == "fig":
                 b64 = base64.b64encode(v[1]).decode()
-                body.append(f'<figure><img class="plot" alt="{e(v[2])}" src="data:image/png;base64,{b64}">'
-                            f"<figcaption>{e(v[2])}</figcaption></figure>")
+                body.append(
+                    f'<figure><img class="plot" alt="{e(v[2])}" src="data:image/png;base64,{b64}">'
+                    f"<figcaption>{e(v[2])}</figcaption></figure>"
+                )
             elif kind == "sheet":
-                body.append(f'<figure><a href="{e(v[0])}"><img class="sheet" alt="{e(v[1])}" src="{e(v[0])}"></a>'
-                            f"<figcaption>{e(v[1])}</figcaption></figure>")
+                body.append(
+                    f'<figure><a href="{e(v[0])}"><img class="sheet" alt="{e(v[1])}" src="{e(v[0])}"></a>'
+                    f"<figcaption>{e(v[1])}</figcaption></figure>"
+                )
             elif kind == "viewer":
                 body.append(_viewer_html(*v))
             elif kind == "gallery":
                 items, caption = v
-                body.append('<figure><div class="gallery">' + "".join(
-                    f'<a href="{e(p)}"><img class="overlay" loading="eager" alt="{e(alt)}" src="{e(p)}"></a>'
-                    for p, alt in items) + f"</div><figcaption>{e(caption)}</figcaption></figure>")
+                body.append(
+                    '<figure><div class="gallery">'
+                    + "".join(
+                        f'<a href="{e(p)}"><img class="overlay" loading="eager" alt="{e(alt)}" src="{e(p)}"></a>'
+                        for p, alt in items
+                    )
+                    + f"</div><figcaption>{e(caption)}</figcaption></figure>"
+                )
         # The check writes how many images decoded into the page (the browser test reads it).
-        check = ("<script>window.addEventListener('load',function(){var im=document.images,n=0;"
-                 "for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0)n++;}"
-                 "var d=document.getElementById('image-check');d.setAttribute('data-loaded',n);"
-                 "d.setAttribute('data-total',im.length);d.textContent=n+' of '+im.length+' images loaded';});"
-                 "</script>")
-        return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{e(title)}</title>"
-                f"<style>{_CSS}</style></head><body>\n" + "\n".join(body)
-                + '\n<footer><span id="image-check" data-loaded="-1" data-total="-1">images not checked</span></footer>'
-                + check + "\n</body></html>\n")
+        check = (
+            "<script>window.addEventListener('load',function(){var im=document.images,n=0;"
+            "for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0)n++;}"
+            "var d=document.getElementById('image-check');d.setAttribute('data-loaded',n);"
+            "d.setAttribute('data-total',im.length);d.textContent=n+' of '+im.length+' images loaded';});"
+            "</script>"
+        )
+        return (
+            f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{e(title)}</title>'
+            f"<style>{_CSS}</style></head><body>\n"
+            + "\n".join(body)
+            + '\n<footer><span id="image-check" data-loaded="-1" data-total="-1">images not checked</span></footer>'
+            + check
+            + "\n</body></html>\n"
+        )
 
 
 def _viewer_html(model_src: str, script_rel: str, link_rel: str, caption: str) -> str:
@@ -120,26 +146,34 @@ def _viewer_html(model_src: str, script_rel: str, link_rel: str, caption: str) -
     data-errors (console errors, uncaught exceptions and rejections counted on the page), which the
     browser test reads."""
     e = html.escape
-    hook = ("<script>(function(){var c=document.getElementById('viewer-check'),n=0;"
-            "function bad(m){n++;c.setAttribute('data-errors',n);c.setAttribute('data-last-error',String(m).slice(0,300));}"
-            "window.__viewerBad=bad;var ce=console.error;console.error=function(){"
-            "bad(Array.prototype.join.call(arguments,' '));return ce.apply(console,arguments);};"
-            "window.addEventListener('error',function(ev){bad(ev.message||'error');});"
-            "window.addEventListener('unhandledrejection',function(ev){bad(ev.reason);});})();</script>")
-    watch = ("<script>(function(){var c=document.getElementById('viewer-check'),"
-             "mv=document.getElementById('progress-viewer');"
-             "if(!window.customElements||!customElements.get('model-viewer')){c.setAttribute('data-state','no-viewer');"
-             "c.textContent='3D viewer script did not load';return;}"
-             "mv.addEventListener('load',function(){c.setAttribute('data-state','loaded');c.textContent='3D model loaded';});"
-             "mv.addEventListener('error',function(ev){c.setAttribute('data-state','error');"
-             "c.textContent='3D model failed to load';window.__viewerBad('model-viewer: '+"
-             "JSON.stringify(ev.detail&&ev.detail.type));});})();</script>")
-    return ('<figure><span id="viewer-check" data-state="pending" data-errors="0">3D model pending</span>' + hook
-            + f'<script src="{e(script_rel)}"></script>'
-            + f'<model-viewer id="progress-viewer" src="{e(model_src)}" alt="{e(caption)}" loading="eager" camera-controls '
-            'camera-orbit="45deg 60deg auto" shadow-intensity="0" exposure="1.1" '
-            'style="width:100%;height:560px;background:#f6f8fa"></model-viewer>' + watch
-            + f'<figcaption>{e(caption)} (<a href="{e(link_rel)}">{e(link_rel)}</a>)</figcaption></figure>')
+    hook = (
+        "<script>(function(){var c=document.getElementById('viewer-check'),n=0;"
+        "function bad(m){n++;c.setAttribute('data-errors',n);c.setAttribute('data-last-error',String(m).slice(0,300));}"
+        "window.__viewerBad=bad;var ce=console.error;console.error=function(){"
+        "bad(Array.prototype.join.call(arguments,' '));return ce.apply(console,arguments);};"
+        "window.addEventListener('error',function(ev){bad(ev.message||'error');});"
+        "window.addEventListener('unhandledrejection',function(ev){bad(ev.reason);});})();</script>"
+    )
+    watch = (
+        "<script>(function(){var c=document.getElementById('viewer-check'),"
+        "mv=document.getElementById('progress-viewer');"
+        "if(!window.customElements||!customElements.get('model-viewer')){c.setAttribute('data-state','no-viewer');"
+        "c.textContent='3D viewer script did not load';return;}"
+        "mv.addEventListener('load',function(){c.setAttribute('data-state','loaded');c.textContent='3D model loaded';});"
+        "mv.addEventListener('error',function(ev){c.setAttribute('data-state','error');"
+        "c.textContent='3D model failed to load';window.__viewerBad('model-viewer: '+"
+        "JSON.stringify(ev.detail&&ev.detail.type));});})();</script>"
+    )
+    return (
+        '<figure><span id="viewer-check" data-state="pending" data-errors="0">3D model pending</span>'
+        + hook
+        + f'<script src="{e(script_rel)}"></script>'
+        + f'<model-viewer id="progress-viewer" src="{e(model_src)}" alt="{e(caption)}" loading="eager" camera-controls '
+        'camera-orbit="45deg 60deg auto" shadow-intensity="0" exposure="1.1" '
+        'style="width:100%;height:560px;background:#f6f8fa"></model-viewer>'
+        + watch
+        + f'<figcaption>{e(caption)} (<a href="{e(link_rel)}">{e(link_rel)}</a>)</figcaption></figure>'
+    )
 
 
 _CSS = """
@@ -173,5 +207,3 @@ def _inline(text: str) -> str:
     parts = html.escape(text, quote=False).split("`")
     out = "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
     return _LINK.sub(lambda m: f'<a href="{html.escape(m.group(2))}">{m.group(1)}</a>', out)
-
-

@@ -63,8 +63,11 @@ def _sidecar_elements(path: Path, n_faces: int) -> tuple[np.ndarray, list[str], 
         keys = [str(x) for x in fe]
         ids = list(dict.fromkeys(keys))
         index = {k: i for i, k in enumerate(ids)}
-        return (np.array([index[k] for k in keys], dtype=np.int32), ids,
-                [elements.get(k, "element") for k in ids])
+        return (
+            np.array([index[k] for k in keys], dtype=np.int32),
+            ids,
+            [elements.get(k, "element") for k in ids],
+        )
     return None
 
 
@@ -101,8 +104,9 @@ def read_mesh_file(path: str | Path, units: str | None = None, up_axis: str | No
         # process=False keeps the file's face order so a per-face sidecar still lines up.
         scene = trimesh.load(str(path), force="scene", process=False, maintain_order=True)
     except Exception as e:
-        raise InputError(f"{path}: trimesh could not read it ({type(e).__name__}: {e}); "
-                         "export OBJ, PLY, STL, GLB or IFC") from e
+        raise InputError(
+            f"{path}: trimesh could not read it ({type(e).__name__}: {e}); export OBJ, PLY, STL, GLB or IFC"
+        ) from e
     verts, faces, face_el, ids, classes = [], [], [], [], []
     offset = 0
     for node in scene.graph.nodes_geometry:
@@ -118,8 +122,10 @@ def read_mesh_file(path: str | Path, units: str | None = None, up_axis: str | No
         classes.append(str(geom_name))
         offset += len(v)
     if not faces:
-        raise InputError(f"{path}: the BIM has no triangle faces (point clouds and line drawings "
-                         "cannot be aligned); export the model's surfaces")
+        raise InputError(
+            f"{path}: the BIM has no triangle faces (point clouds and line drawings "
+            "cannot be aligned); export the model's surfaces"
+        )
     F = np.vstack(faces)
     fe = np.concatenate(face_el)
     side = _sidecar_elements(path, len(F))
@@ -132,8 +138,9 @@ def read_mesh_file(path: str | Path, units: str | None = None, up_axis: str | No
     if m is None and site_alpha is not None and u == site_units:
         m = float(site_alpha) / 100.0
     up = up_axis or site.get("up_axis") or ("y" if path.suffix.lower() in {".glb", ".gltf"} else None)
-    return ElementMesh(np.vstack(verts), F, fe, ids, classes, u or "unknown", m, [str(path)],
-                       up_axis=normalize_axis(up))
+    return ElementMesh(
+        np.vstack(verts), F, fe, ids, classes, u or "unknown", m, [str(path)], up_axis=normalize_axis(up)
+    )
 
 
 def _filter(mesh: ElementMesh, cfg: BimConfig, path: str) -> ElementMesh:
@@ -148,8 +155,10 @@ def _filter(mesh: ElementMesh, cfg: BimConfig, path: str) -> ElementMesh:
     if keep_el.all():
         return mesh
     if not keep_el.any():
-        raise InputError(f"{path}: the class/id filters remove every element "
-                         f"({len(mesh.element_ids)} elements); relax include_classes/exclude_classes/exclude_ids")
+        raise InputError(
+            f"{path}: the class/id filters remove every element "
+            f"({len(mesh.element_ids)} elements); relax include_classes/exclude_classes/exclude_ids"
+        )
     return _subset(mesh, keep_el)
 
 
@@ -158,11 +167,17 @@ def _subset(mesh: ElementMesh, keep_el: np.ndarray) -> ElementMesh:
     new_index = np.cumsum(keep_el) - 1
     F = mesh.faces[keep_f]
     used, inv = np.unique(F, return_inverse=True)
-    return ElementMesh(mesh.vertices[used], inv.reshape(-1, 3).astype(np.int64),
-                       new_index[mesh.face_element[keep_f]].astype(np.int32),
-                       [i for i, k in zip(mesh.element_ids, keep_el) if k],
-                       [c for c, k in zip(mesh.element_classes, keep_el) if k],
-                       mesh.units, mesh.metres_per_unit, mesh.sources, mesh.up_axis)
+    return ElementMesh(
+        mesh.vertices[used],
+        inv.reshape(-1, 3).astype(np.int64),
+        new_index[mesh.face_element[keep_f]].astype(np.int32),
+        [i for i, k in zip(mesh.element_ids, keep_el) if k],
+        [c for c, k in zip(mesh.element_classes, keep_el) if k],
+        mesh.units,
+        mesh.metres_per_unit,
+        mesh.sources,
+        mesh.up_axis,
+    )
 
 
 @dataclass(frozen=True)
@@ -195,8 +210,9 @@ class BimReader:
         raw = cfg.reader_options.get(self.name, {})
         if self.options is None:
             if raw:
-                raise InputError(f"bim.reader_options.{self.name}: the '{self.name}' reader has no settings; "
-                                 "remove them")
+                raise InputError(
+                    f"bim.reader_options.{self.name}: the '{self.name}' reader has no settings; remove them"
+                )
             return None
         try:
             return self.options.model_validate(raw)
@@ -208,9 +224,14 @@ class BimReader:
         fields and its own settings (any other setting may change without a re-parse)."""
         opts = self.settings(cfg)
         sides = [c for c in self.sidecars(path) if c.is_file()]
-        return (self.name, str(path.resolve()), sha256_file(path), *(f"{c.name}:{sha256_file(c)}" for c in sides),
-                json.dumps({f: getattr(cfg, f) for f in self.fields}, sort_keys=True),
-                opts.model_dump_json() if opts is not None else "")
+        return (
+            self.name,
+            str(path.resolve()),
+            sha256_file(path),
+            *(f"{c.name}:{sha256_file(c)}" for c in sides),
+            json.dumps({f: getattr(cfg, f) for f in self.fields}, sort_keys=True),
+            opts.model_dump_json() if opts is not None else "",
+        )
 
 
 BIM_READERS: dict[str, BimReader] = {}
@@ -229,8 +250,9 @@ def bim_reader(path: Path, cfg: BimConfig) -> BimReader:
     """The reader ``cfg.reader`` names, or under 'auto' the first whose suffixes match ``path``."""
     if cfg.reader != "auto":
         if cfg.reader not in BIM_READERS:
-            raise InputError(f"bim.reader '{cfg.reader}' is not a BIM reader; use 'auto' or one of "
-                             f"{sorted(BIM_READERS)}")
+            raise InputError(
+                f"bim.reader '{cfg.reader}' is not a BIM reader; use 'auto' or one of {sorted(BIM_READERS)}"
+            )
         return BIM_READERS[cfg.reader]
     suffix = path.suffix.lower()
     for r in BIM_READERS.values():
@@ -242,8 +264,14 @@ def bim_reader(path: Path, cfg: BimConfig) -> BimReader:
 
 def _read_ifc_file(path: Path, cfg: BimConfig, limits: ReadLimits, _opts: BaseModel | None) -> ElementMesh:
     # an IFC's own length unit wins over cfg.units: it is part of the file
-    return read_ifc(path, cfg.include_classes, cfg.exclude_classes, cfg.exclude_ids,
-                    max_zip_bytes=limits.max_zip_bytes, max_zip_ratio=limits.max_zip_ratio)
+    return read_ifc(
+        path,
+        cfg.include_classes,
+        cfg.exclude_classes,
+        cfg.exclude_ids,
+        max_zip_bytes=limits.max_zip_bytes,
+        max_zip_ratio=limits.max_zip_ratio,
+    )
 
 
 def _read_mesh(path: Path, cfg: BimConfig, _limits: ReadLimits, _opts: BaseModel | None) -> ElementMesh:
@@ -251,15 +279,30 @@ def _read_mesh(path: Path, cfg: BimConfig, _limits: ReadLimits, _opts: BaseModel
 
 
 def _mesh_sidecars(path: Path) -> list[Path]:
-    return [path.with_name(f"{path.stem}_elements.json"), path.with_name("bim_elements.json"),
-            path.with_name("site.json")]
+    return [
+        path.with_name(f"{path.stem}_elements.json"),
+        path.with_name("bim_elements.json"),
+        path.with_name("site.json"),
+    ]
 
 
-register_bim_reader(BimReader("ifc", tuple(sorted(IFC_SUFFIXES)), _read_ifc_file,
-                              fields=("include_classes", "exclude_classes", "exclude_ids")))
-register_bim_reader(BimReader("mesh", tuple(sorted(MESH_SUFFIXES)), _read_mesh,
-                              fields=("include_classes", "exclude_classes", "exclude_ids", "units", "up_axis"),
-                              sidecars=_mesh_sidecars))
+register_bim_reader(
+    BimReader(
+        "ifc",
+        tuple(sorted(IFC_SUFFIXES)),
+        _read_ifc_file,
+        fields=("include_classes", "exclude_classes", "exclude_ids"),
+    )
+)
+register_bim_reader(
+    BimReader(
+        "mesh",
+        tuple(sorted(MESH_SUFFIXES)),
+        _read_mesh,
+        fields=("include_classes", "exclude_classes", "exclude_ids", "units", "up_axis"),
+        sidecars=_mesh_sidecars,
+    )
+)
 
 
 def merge(meshes: list[ElementMesh]) -> ElementMesh:
@@ -277,8 +320,17 @@ def merge(meshes: list[ElementMesh]) -> ElementMesh:
         ids += m.element_ids
         classes += m.element_classes
         offset += len(m.vertices)
-    return ElementMesh(np.vstack(verts), np.vstack(faces), np.concatenate(fe).astype(np.int32), ids, classes,
-                       base.units, base.metres_per_unit, [s for m in meshes for s in m.sources], base.up_axis)
+    return ElementMesh(
+        np.vstack(verts),
+        np.vstack(faces),
+        np.concatenate(fe).astype(np.int32),
+        ids,
+        classes,
+        base.units,
+        base.metres_per_unit,
+        [s for m in meshes for s in m.sources],
+        base.up_axis,
+    )
 
 
 def check_geometry(mesh: ElementMesh, path: str | Path) -> None:
@@ -288,13 +340,16 @@ def check_geometry(mesh: ElementMesh, path: str | Path) -> None:
         raise InputError(f"{path}: the BIM has no triangle faces; export the model's surfaces")
     bad = ~np.isfinite(mesh.vertices).all(axis=1)
     if bad.any():
-        raise InputError(f"{path}: {int(bad.sum())} of {n_v} BIM vertices are not finite (NaN or inf); "
-                         "the export is broken: export it again")
+        raise InputError(
+            f"{path}: {int(bad.sum())} of {n_v} BIM vertices are not finite (NaN or inf); "
+            "the export is broken: export it again"
+        )
     if mesh.faces.min() < 0 or mesh.faces.max() >= n_v:
         raise InputError(f"{path}: BIM faces refer to vertices that do not exist; export it again")
     if not mesh_area(mesh.vertices, mesh.faces) > 0:
-        raise InputError(f"{path}: the BIM's triangles have no surface area (every face is degenerate); "
-                         "export it again")
+        raise InputError(
+            f"{path}: the BIM's triangles have no surface area (every face is degenerate); export it again"
+        )
 
 
 class _ParsedCache:
@@ -324,16 +379,27 @@ class _ParsedCache:
 
 
 def _copy(m: ElementMesh) -> ElementMesh:
-    return dataclasses.replace(m, vertices=m.vertices.copy(), faces=m.faces.copy(),
-                               face_element=m.face_element.copy(), element_ids=list(m.element_ids),
-                               element_classes=list(m.element_classes), sources=list(m.sources))
+    return dataclasses.replace(
+        m,
+        vertices=m.vertices.copy(),
+        faces=m.faces.copy(),
+        face_element=m.face_element.copy(),
+        element_ids=list(m.element_ids),
+        element_classes=list(m.element_classes),
+        sources=list(m.sources),
+    )
 
 
 _PARSED = _ParsedCache()
 
 
-def read_bim_file(path: str | Path, cfg: BimConfig, *, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
-                  max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> ElementMesh:
+def read_bim_file(
+    path: str | Path,
+    cfg: BimConfig,
+    *,
+    max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
+    max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO,
+) -> ElementMesh:
     """Load, filter and check one BIM file with its reader (``bim_reader``). Pure: writes nothing."""
     p = _checked_path(path, cfg)
     reader = bim_reader(p, cfg)
@@ -350,9 +416,14 @@ def _checked_path(path: str | Path, cfg: BimConfig) -> Path:
     return p
 
 
-def read_bim_meshes(paths: list[str | Path], cfg: BimConfig, *, keep: bool = False,
-                    max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
-                    max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> list[ElementMesh]:
+def read_bim_meshes(
+    paths: list[str | Path],
+    cfg: BimConfig,
+    *,
+    keep: bool = False,
+    max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
+    max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO,
+) -> list[ElementMesh]:
     """Every file read by ``read_bim_file``, each taken from the parse cache when its content is unchanged.
 
     ``keep=True`` (the preflight) leaves the parsed meshes cached for the load-bim stage; otherwise
@@ -375,11 +446,18 @@ def read_bim_meshes(paths: list[str | Path], cfg: BimConfig, *, keep: bool = Fal
     return meshes
 
 
-def read_bim_files(paths: list[str | Path], cfg: BimConfig, *, keep: bool = False,
-                   max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
-                   max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> ElementMesh:
+def read_bim_files(
+    paths: list[str | Path],
+    cfg: BimConfig,
+    *,
+    keep: bool = False,
+    max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
+    max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO,
+) -> ElementMesh:
     """Load, filter and check every file (``read_bim_meshes``), then merge. Pure: writes nothing."""
-    return merge(read_bim_meshes(paths, cfg, keep=keep, max_zip_bytes=max_zip_bytes, max_zip_ratio=max_zip_ratio))
+    return merge(
+        read_bim_meshes(paths, cfg, keep=keep, max_zip_bytes=max_zip_bytes, max_zip_ratio=max_zip_ratio)
+    )
 
 
 def write_bim(mesh: ElementMesh, out_dir: Path) -> None:
@@ -387,12 +465,22 @@ def write_bim(mesh: ElementMesh, out_dir: Path) -> None:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(str(out_dir / "bim.ply"))
-    np.savez_compressed(out_dir / "mesh.npz", vertices=mesh.vertices, faces=mesh.faces,
-                        face_element=mesh.face_element)
-    (out_dir / "elements.json").write_text(json.dumps({
-        "ids": mesh.element_ids, "classes": mesh.element_classes, "face_element": mesh.face_element.tolist(),
-        "units": mesh.units, "alpha_cm_per_bim_unit": mesh.alpha_cm_per_unit, "sources": mesh.sources,
-        "up_axis": mesh.up_axis}))
+    np.savez_compressed(
+        out_dir / "mesh.npz", vertices=mesh.vertices, faces=mesh.faces, face_element=mesh.face_element
+    )
+    (out_dir / "elements.json").write_text(
+        json.dumps(
+            {
+                "ids": mesh.element_ids,
+                "classes": mesh.element_classes,
+                "face_element": mesh.face_element.tolist(),
+                "units": mesh.units,
+                "alpha_cm_per_bim_unit": mesh.alpha_cm_per_unit,
+                "sources": mesh.sources,
+                "up_axis": mesh.up_axis,
+            }
+        )
+    )
 
 
 def load_bim(paths: list[str], cfg: BimConfig, run: RunFolder) -> BimArtifact:
@@ -402,10 +490,17 @@ def load_bim(paths: list[str], cfg: BimConfig, run: RunFolder) -> BimArtifact:
     with atomic_dir(run.root / "bim") as tmp:
         write_bim(mesh, tmp)
     out = run.root / "bim"
-    art = BimArtifact(run_dir=str(run.root), sources=[str(Path(p).resolve()) for p in paths], units=mesh.units,
-                      alpha_cm_per_bim_unit=mesh.alpha_cm_per_unit, n_faces=len(mesh.faces),
-                      n_vertices=len(mesh.vertices), n_elements=len(mesh.element_ids),
-                      bounds=[mesh.vertices.min(0).tolist(), mesh.vertices.max(0).tolist()], up_axis=mesh.up_axis)
+    art = BimArtifact(
+        run_dir=str(run.root),
+        sources=[str(Path(p).resolve()) for p in paths],
+        units=mesh.units,
+        alpha_cm_per_bim_unit=mesh.alpha_cm_per_unit,
+        n_faces=len(mesh.faces),
+        n_vertices=len(mesh.vertices),
+        n_elements=len(mesh.element_ids),
+        bounds=[mesh.vertices.min(0).tolist(), mesh.vertices.max(0).tolist()],
+        up_axis=mesh.up_axis,
+    )
     for key, name in (("mesh", "bim.ply"), ("npz", "mesh.npz"), ("elements", "elements.json")):
         art.add_file(key, out / name)
     classes: dict[str, int] = {}
@@ -429,8 +524,17 @@ def read_bim(bim: BimArtifact) -> ElementMesh:
     m_per_unit = metres_per_unit(bim.units)
     if m_per_unit is None and bim.alpha_cm_per_bim_unit is not None:
         m_per_unit = bim.alpha_cm_per_bim_unit / 100.0
-    return ElementMesh(d["vertices"], d["faces"], d["face_element"], el["ids"], el["classes"], bim.units,
-                       m_per_unit, list(bim.sources), bim.up_axis)
+    return ElementMesh(
+        d["vertices"],
+        d["faces"],
+        d["face_element"],
+        el["ids"],
+        el["classes"],
+        bim.units,
+        m_per_unit,
+        list(bim.sources),
+        bim.up_axis,
+    )
 
 
 __all__ = [

@@ -31,8 +31,15 @@ def camera_from_pycolmap(image, camera) -> Camera:
     K = np.asarray(camera.calibration_matrix(), dtype=np.float64)
     T = np.eye(4)
     T[:3, :] = np.asarray(image.cam_from_world().matrix(), dtype=np.float64)
-    return Camera(image.name, K, T, int(camera.width), int(camera.height), str(camera.model_name),
-                  [float(p) for p in camera.params])
+    return Camera(
+        image.name,
+        K,
+        T,
+        int(camera.width),
+        int(camera.height),
+        str(camera.model_name),
+        [float(p) for p in camera.params],
+    )
 
 
 def read_sparse_model(sfm_dir: str | Path) -> SparseModel:

@@ -55,4 +55,8 @@ class BimConfig(StageConfig):
     """Settings of readers that declare their own (``BimReader.options``), by reader name."""
 
 
-PRESETS: dict[str, dict[str, dict]] = {"quick": {"inputs": {}}, "default": {"inputs": {}}, "paper": {"inputs": {}}}
+PRESETS: dict[str, dict[str, dict]] = {
+    "quick": {"inputs": {}},
+    "default": {"inputs": {}},
+    "paper": {"inputs": {}},
+}

@@ -96,8 +96,11 @@ def _is_cameras_json(path: Path) -> bool:
         d = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return False
-    return isinstance(d, dict) and isinstance(d.get("cameras"), list) and all(
-        isinstance(c, dict) and "cam_from_world" in c and "K" in c for c in d["cameras"][:3])
+    return (
+        isinstance(d, dict)
+        and isinstance(d.get("cameras"), list)
+        and all(isinstance(c, dict) and "cam_from_world" in c and "K" in c for c in d["cameras"][:3])
+    )
 
 
 def load_correspondences(path: str | Path) -> Correspondences:
@@ -108,11 +111,14 @@ def load_correspondences(path: str | Path) -> Correspondences:
         data = json.loads(path.read_text())
         c = Correspondences.model_validate(data)
     except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not a valid correspondences file (not JSON: {e}); see ARCHITECTURE "
-                         "'Correspondences'") from e
+        raise InputError(
+            f"{path}: not a valid correspondences file (not JSON: {e}); see ARCHITECTURE 'Correspondences'"
+        ) from e
     except ValidationError as e:
-        raise InputError(f"{path}: not a valid correspondences file ({'; '.join(error_lines(e))}); see "
-                         "ARCHITECTURE 'Correspondences'") from e
+        raise InputError(
+            f"{path}: not a valid correspondences file ({'; '.join(error_lines(e))}); see "
+            "ARCHITECTURE 'Correspondences'"
+        ) from e
     c.source = str(path.resolve())
     if c.alpha_cm_per_bim_unit <= 0:
         raise InputError(f"{path}: alpha_cm_per_bim_unit must be positive (cm per BIM unit)")

@@ -132,8 +132,15 @@ def read_exif(path: str | Path) -> ExifInfo:
         sub = exif.get_ifd(_EXIF_IFD)
         gps = exif.get_ifd(_GPS_IFD)
         merged = {**{k: v for k, v in exif.items() if k in (_FOCAL_35MM, _FOCAL_MM)}, **sub}
-        return ExifInfo(w, h, _text(exif.get(_MAKE)), _text(exif.get(_MODEL)), _focal_px(merged, w, h),
-                        _gps(gps) if gps else None, _timestamp(sub))
+        return ExifInfo(
+            w,
+            h,
+            _text(exif.get(_MAKE)),
+            _text(exif.get(_MODEL)),
+            _focal_px(merged, w, h),
+            _gps(gps) if gps else None,
+            _timestamp(sub),
+        )
     except Exception:  # noqa: BLE001 - a broken EXIF block only loses what it held
         return ExifInfo(w, h)
 
@@ -145,8 +152,13 @@ def _rational_dms(deg: float) -> tuple[float, float, float]:
     return float(d), float(m), round((deg - d - m / 60.0) * 3600.0, 6)
 
 
-def exif_bytes(*, make: str | None = None, model: str | None = None, focal_35mm: float | None = None,
-               gps: GpsPosition | None = None) -> bytes:
+def exif_bytes(
+    *,
+    make: str | None = None,
+    model: str | None = None,
+    focal_35mm: float | None = None,
+    gps: GpsPosition | None = None,
+) -> bytes:
     """An EXIF block (``b'Exif\\0\\0' + TIFF``) with the given tags, as PIL writes it."""
     from PIL import Image
 
@@ -178,8 +190,8 @@ def insert_exif(jpeg: bytes, exif: bytes) -> bytes:
     out += b"\xff\xe1" + (len(exif) + 2).to_bytes(2, "big") + exif
     # Copy the header segments, skipping an old EXIF APP1; the rest (from SOS on) verbatim.
     while i + 4 <= len(jpeg) and jpeg[i] == 0xFF and jpeg[i + 1] not in (0xDA, 0xD9):
-        n = int.from_bytes(jpeg[i + 2:i + 4], "big")
-        seg = jpeg[i:i + 2 + n]
+        n = int.from_bytes(jpeg[i + 2 : i + 4], "big")
+        seg = jpeg[i : i + 2 + n]
         if not (jpeg[i + 1] == 0xE1 and seg[4:10] == b"Exif\x00\x00"):
             out += seg
         i += 2 + n

@@ -75,32 +75,41 @@ def check_step_complete(path: Path, shown: Path | None = None) -> None:
         f.seek(max(0, size - _TAIL_BYTES))
         tail = f.read()
     if STEP_END not in tail:
-        raise InputError(f"{shown or path}: the IFC file is truncated (it does not end with "
-                         f"{STEP_END.decode()}, {size} bytes); copy or export it again")
+        raise InputError(
+            f"{shown or path}: the IFC file is truncated (it does not end with "
+            f"{STEP_END.decode()}, {size} bytes); copy or export it again"
+        )
 
 
-def _extract_capped(z: zipfile.ZipFile, info: zipfile.ZipInfo, dest: Path, path: Path,
-                    max_bytes: int, max_ratio: float) -> Path:
+def _extract_capped(
+    z: zipfile.ZipFile, info: zipfile.ZipInfo, dest: Path, path: Path, max_bytes: int, max_ratio: float
+) -> Path:
     """Extract one entry, refusing a zip bomb from its header first and counting bytes while writing
     (a forged header cannot make it write more than ``max_bytes``)."""
     ratio = info.file_size / max(info.compress_size, 1)
     if info.file_size > max_bytes or ratio > max_ratio:
-        raise InputError(f"{path}: {info.filename} would unpack to {info.file_size / 1e6:.0f} MB "
-                         f"({ratio:.0f}x its compressed size); the limits are {max_bytes / 1e6:g} MB and "
-                         f"{max_ratio:g}x (inputs.max_zip_uncompressed_mb, inputs.max_zip_ratio)")
+        raise InputError(
+            f"{path}: {info.filename} would unpack to {info.file_size / 1e6:.0f} MB "
+            f"({ratio:.0f}x its compressed size); the limits are {max_bytes / 1e6:g} MB and "
+            f"{max_ratio:g}x (inputs.max_zip_uncompressed_mb, inputs.max_zip_ratio)"
+        )
     out = dest / "model.ifc"
     written = 0
     with z.open(info) as src, open(out, "wb") as dst:
         while chunk := src.read(1 << 20):
             written += len(chunk)
             if written > max_bytes:
-                raise InputError(f"{path}: {info.filename} unpacks to more than {max_bytes / 1e6:g} MB "
-                                 "(inputs.max_zip_uncompressed_mb); its zip header understates it")
+                raise InputError(
+                    f"{path}: {info.filename} unpacks to more than {max_bytes / 1e6:g} MB "
+                    "(inputs.max_zip_uncompressed_mb); its zip header understates it"
+                )
             dst.write(chunk)
     return out
 
 
-def _open_ifc(path: Path, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES, max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO):
+def _open_ifc(
+    path: Path, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES, max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO
+):
     import ifcopenshell
 
     try:
@@ -118,18 +127,26 @@ def _open_ifc(path: Path, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES, max_zip_ra
     except InputError:
         raise
     except Exception as e:  # ifcopenshell raises its own and RuntimeError types on bad files
-        raise InputError(f"{path}: not a readable IFC file ({type(e).__name__}: {e}); "
-                         "export it again as IFC2X3/IFC4 STEP or IFC-ZIP") from e
+        raise InputError(
+            f"{path}: not a readable IFC file ({type(e).__name__}: {e}); "
+            "export it again as IFC2X3/IFC4 STEP or IFC-ZIP"
+        ) from e
 
 
 def _is_class(entity, classes: list[str]) -> bool:
     return any(entity.is_a(c) for c in classes)
 
 
-def read_ifc(path: str | Path, include_classes: list[str] | None = None,
-             exclude_classes: list[str] | None = None, exclude_ids: list[str] | None = None,
-             num_threads: int = 1, cut_openings: bool = True, max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
-             max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO) -> ElementMesh:
+def read_ifc(
+    path: str | Path,
+    include_classes: list[str] | None = None,
+    exclude_classes: list[str] | None = None,
+    exclude_ids: list[str] | None = None,
+    num_threads: int = 1,
+    cut_openings: bool = True,
+    max_zip_bytes: int = DEFAULT_MAX_ZIP_BYTES,
+    max_zip_ratio: float = DEFAULT_MAX_ZIP_RATIO,
+) -> ElementMesh:
     """Triangulate one IFC / IFC-ZIP file in its own length unit, keeping element id and class per face.
 
     ``include_classes`` (empty: all) and ``exclude_classes`` match subclasses too (``IfcWall``
@@ -155,9 +172,11 @@ def read_ifc(path: str | Path, include_classes: list[str] | None = None,
         products = [p for p in products if not _is_class(p, exclude_classes)]
     products = [p for p in products if p.GlobalId not in exclude_ids_set]
     if not products:
-        raise InputError(f"{path}: no element with geometry is left after the filters "
-                         f"(include={include_classes}, exclude={exclude_classes}, {len(exclude_ids_set)} excluded ids; "
-                         f"{n_all} elements before); relax the filters")
+        raise InputError(
+            f"{path}: no element with geometry is left after the filters "
+            f"(include={include_classes}, exclude={exclude_classes}, {len(exclude_ids_set)} excluded ids; "
+            f"{n_all} elements before); relax the filters"
+        )
 
     settings = ifcopenshell.geom.settings()
     settings.set("use-world-coords", True)
@@ -185,10 +204,23 @@ def read_ifc(path: str | Path, include_classes: list[str] | None = None,
                 if not it.next():
                     break
     except Exception as e:  # the iterator raises RuntimeError (and its own types) on broken geometry
-        raise InputError(f"{path}: ifcopenshell's geometry iterator failed after {len(ids)} of {len(products)} "
-                         f"elements ({type(e).__name__}: {e}); repair or export the model again") from e
+        raise InputError(
+            f"{path}: ifcopenshell's geometry iterator failed after {len(ids)} of {len(products)} "
+            f"elements ({type(e).__name__}: {e}); repair or export the model again"
+        ) from e
     if not faces:
-        raise InputError(f"{path}: the IFC parsed but produced no triangles ({len(products)} elements); "
-                         "check that it holds 3D body representations")
-    return ElementMesh(np.vstack(verts), np.vstack(faces), np.concatenate(face_el), ids, classes,
-                       unit_name(m_per_unit), m_per_unit, [str(path)], up_axis="z")
+        raise InputError(
+            f"{path}: the IFC parsed but produced no triangles ({len(products)} elements); "
+            "check that it holds 3D body representations"
+        )
+    return ElementMesh(
+        np.vstack(verts),
+        np.vstack(faces),
+        np.concatenate(face_el),
+        ids,
+        classes,
+        unit_name(m_per_unit),
+        m_per_unit,
+        [str(path)],
+        up_axis="z",
+    )

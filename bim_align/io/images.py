@@ -110,13 +110,16 @@ def _exif_camera(im: Any, width: int) -> tuple[str | None, float | None]:
     return camera, (float(f35) / 36.0 * width if f35 else None)
 
 
-def check_pixel_limit(path: str | Path, header: ImageHeader, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> None:
+def check_pixel_limit(
+    path: str | Path, header: ImageHeader, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+) -> None:
     """Refuse a photo over the pixel limit, from its header alone (a 2.6 MB PNG can hold 900 MP)."""
     if header.pixels > max_pixels:
         raise InputError(
             f"{path}: {header.width}x{header.height} = {header.pixels / 1e6:.0f} MP is over the limit of "
             f"{max_pixels / 1e6:g} MP (read from the header; not decoded); downscale or remove this image, "
-            "or raise inputs.max_image_megapixels in the config")
+            "or raise inputs.max_image_megapixels in the config"
+        )
 
 
 def jpeg_end(data: bytes) -> int | None:
@@ -143,7 +146,7 @@ def jpeg_end(data: bytes) -> int | None:
             continue
         if i + 4 > n:
             return None
-        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
         if m == 0xDA:  # start of scan: entropy-coded data runs to the next marker
             nxt = _NEXT_MARKER.search(data, i)
             if nxt is None:
@@ -157,8 +160,11 @@ def check_image_bytes(name: str, data: bytes) -> tuple[np.ndarray | None, str | 
     if len(data) == 0:
         return None, "empty file"
     suffix = Path(name).suffix.lower()
-    if (suffix in (".jpg", ".jpeg") and jpeg_end(data) is None
-            and not data.rstrip(b"\x00").endswith(b"\xff\xd9")):
+    if (
+        suffix in (".jpg", ".jpeg")
+        and jpeg_end(data) is None
+        and not data.rstrip(b"\x00").endswith(b"\xff\xd9")
+    ):
         return None, "truncated JPEG (the image data ends before its end-of-image marker)"
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
@@ -185,16 +191,18 @@ def image_files(image_dir: str | Path) -> tuple[list[Path], list[SkippedFile]]:
     return files, skipped
 
 
-def scan_headers(image_dir: str | Path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
-                 ) -> tuple[list[ImageHeader], list[SkippedFile]]:
+def scan_headers(
+    image_dir: str | Path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+) -> tuple[list[ImageHeader], list[SkippedFile]]:
     """Every photo's header, without decoding; raises ``InputError`` naming a photo over the pixel limit."""
     files, skipped = image_files(image_dir)
     headers = [header for _, header in checked_headers(files, skipped, max_pixels)]
     return headers, skipped
 
 
-def checked_headers(files: list[Path], skipped: list[SkippedFile], max_pixels: int
-                    ) -> Iterator[tuple[Path, ImageHeader]]:
+def checked_headers(
+    files: list[Path], skipped: list[SkippedFile], max_pixels: int
+) -> Iterator[tuple[Path, ImageHeader]]:
     """Each photo with its header, checked against the pixel limit before anything decodes it.
 
     A photo whose header cannot be read is appended to ``skipped``; one over ``max_pixels`` raises
@@ -216,8 +224,10 @@ def size_groups(items: list[tuple[str, int, int, str | None]]) -> list[dict[str,
     for name, w, h, cam in items:
         groups.setdefault((w, h, cam), []).append(name)
     ordered = sorted(groups.items(), key=lambda kv: (-len(kv[1]), kv[0][0], kv[0][1], kv[0][2] or ""))
-    return [{"width": w, "height": h, "camera": cam, "count": len(names),
-             **({"images": names} if k else {})} for k, ((w, h, cam), names) in enumerate(ordered)]
+    return [
+        {"width": w, "height": h, "camera": cam, "count": len(names), **({"images": names} if k else {})}
+        for k, ((w, h, cam), names) in enumerate(ordered)
+    ]
 
 
 def size_warnings(groups: list[dict[str, Any]]) -> list[str]:
@@ -230,19 +240,29 @@ def size_warnings(groups: list[dict[str, Any]]) -> list[str]:
     if other_size:
         names = [n for g in other_size for n in g["images"]]
         sizes = sorted({f"{g['width']}x{g['height']}" for g in other_size})
-        out.append(f"{len(names)} photo(s) are {', '.join(sizes)} while the other {main['count']} are "
-                   f"{main['width']}x{main['height']} ({', '.join(names[:10])}{', ...' if len(names) > 10 else ''}); "
-                   "they get their own COLMAP camera (SfM groups photos by EXIF camera and size; "
-                   "sfm.single_camera: true would share one set of intrinsics within a size)")
+        out.append(
+            f"{len(names)} photo(s) are {', '.join(sizes)} while the other {main['count']} are "
+            f"{main['width']}x{main['height']} ({', '.join(names[:10])}{', ...' if len(names) > 10 else ''}); "
+            "they get their own COLMAP camera (SfM groups photos by EXIF camera and size; "
+            "sfm.single_camera: true would share one set of intrinsics within a size)"
+        )
     cameras = sorted({str(g["camera"]) for g in groups if g["camera"]})
     if len(cameras) > 1:
-        out.append(f"the photos come from {len(cameras)} cameras ({', '.join(cameras)}); each gets its own COLMAP "
-                   "camera (sfm.single_camera: true would share one set of intrinsics among them)")
+        out.append(
+            f"the photos come from {len(cameras)} cameras ({', '.join(cameras)}); each gets its own COLMAP "
+            "camera (sfm.single_camera: true would share one set of intrinsics among them)"
+        )
     return out
 
 
-def scan_survey(image_dir: str | Path, run_dir: str | Path, *, min_images: int = 3,
-                source: str = "folder", max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> SurveyArtifact:
+def scan_survey(
+    image_dir: str | Path,
+    run_dir: str | Path,
+    *,
+    min_images: int = 3,
+    source: str = "folder",
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS,
+) -> SurveyArtifact:
     """Describe the photos in ``image_dir``: names, sha256, sizes; list the skipped ones.
 
     Each photo's header is checked against ``max_pixels`` before it is decoded (``InputError``
@@ -267,19 +287,31 @@ def scan_survey(image_dir: str | Path, run_dir: str | Path, *, min_images: int =
         del img
         cameras[p.name] = header.camera
         focal = header.focal_px * w / header.width if header.focal_px else None  # EXIF-rotated decode
-        records.append(ImageRecord(name=p.name, sha256=sha256_bytes(data), width=w, height=h, bytes=len(data),
-                                   focal_px=focal))
+        records.append(
+            ImageRecord(
+                name=p.name, sha256=sha256_bytes(data), width=w, height=h, bytes=len(data), focal_px=focal
+            )
+        )
     if len(records) < min_images:
         detail = "; ".join(f"{s.name}: {s.reason}" for s in skipped[:10])
         raise InputError(
             f"survey {image_dir} has {len(records)} usable image(s), at least {min_images} are needed"
             + (f" (skipped: {detail})" if detail else "")
         )
-    art = SurveyArtifact(run_dir=str(Path(run_dir).resolve()), image_dir=str(image_dir), source=source,
-                         images=records, skipped=skipped)
+    art = SurveyArtifact(
+        run_dir=str(Path(run_dir).resolve()),
+        image_dir=str(image_dir),
+        source=source,
+        images=records,
+        skipped=skipped,
+    )
     groups = size_groups([(r.name, r.width, r.height, cameras.get(r.name)) for r in records])
-    art.summary = {"images": len(records), "skipped": len(skipped), "size_groups": groups,
-                   "warnings": size_warnings(groups)}
+    art.summary = {
+        "images": len(records),
+        "skipped": len(skipped),
+        "size_groups": groups,
+        "warnings": size_warnings(groups),
+    }
     art.wall_s = time.perf_counter() - t0
     return art
 
@@ -295,10 +327,18 @@ def write_survey(art: SurveyArtifact, path: str | Path) -> SurveyArtifact:
 # --- decoding to a pixel budget -------------------------------------------------------------------
 
 _JPEG_SUFFIXES = {".jpg", ".jpeg"}
-_REDUCED_COLOR = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                  8: cv2.IMREAD_REDUCED_COLOR_8}
-_REDUCED_GRAY = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
-                 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+_REDUCED_COLOR = {
+    1: cv2.IMREAD_COLOR,
+    2: cv2.IMREAD_REDUCED_COLOR_2,
+    4: cv2.IMREAD_REDUCED_COLOR_4,
+    8: cv2.IMREAD_REDUCED_COLOR_8,
+}
+_REDUCED_GRAY = {
+    1: cv2.IMREAD_GRAYSCALE,
+    2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+    4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+    8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
+}
 
 
 def budget_size(width: int, height: int, max_long_side: int | None) -> tuple[int, int]:
@@ -317,8 +357,13 @@ def reduced_factor(full_long: int, full_short: int, want_long: int, want_short: 
     return 1
 
 
-def read_image(path: str | Path, size: tuple[int, int] | None = None, *, max_long_side: int | None = None,
-               gray: bool = False) -> np.ndarray:
+def read_image(
+    path: str | Path,
+    size: tuple[int, int] | None = None,
+    *,
+    max_long_side: int | None = None,
+    gray: bool = False,
+) -> np.ndarray:
     """A photo decoded straight to its working size: RGB (or grey) uint8 [h, w(, 3)].
 
     ``size`` = (w, h) exactly, or ``max_long_side`` caps the long side (aspect kept); neither: as stored.
@@ -338,7 +383,9 @@ def read_image(path: str | Path, size: tuple[int, int] | None = None, *, max_lon
     flag = (_REDUCED_GRAY if gray else _REDUCED_COLOR)[factor]
     img = cv2.imread(str(p), flag)
     if img is None:
-        raise InputError(f"image {p} cannot be read (missing, corrupt or not an image); check the survey folder")
+        raise InputError(
+            f"image {p} cannot be read (missing, corrupt or not an image); check the survey folder"
+        )
     if not gray:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if size is None and max_long_side is not None:

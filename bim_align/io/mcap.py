@@ -80,8 +80,11 @@ def _topics(reader: Any, schemas: set[str], wanted: list[str]) -> list[str]:
     summary = reader.get_summary()
     if summary is None:
         return list(wanted)
-    found = [ch.topic for ch in summary.channels.values()
-             if summary.schemas.get(ch.schema_id) is not None and summary.schemas[ch.schema_id].name in schemas]
+    found = [
+        ch.topic
+        for ch in summary.channels.values()
+        if summary.schemas.get(ch.schema_id) is not None and summary.schemas[ch.schema_id].name in schemas
+    ]
     return [t for t in found if not wanted or t in wanted]
 
 
@@ -100,8 +103,10 @@ def image_topics(path: str | Path, cfg: McapConfig | None = None) -> list[str]:
     except McapError as e:
         raise InputError(f"MCAP file {path} cannot be read ({e}); is it a complete .mcap log?") from e
     if not topics:
-        raise InputError(f"MCAP file {path} has no compressed-image topic ({' or '.join(sorted(IMAGE_SCHEMAS))})"
-                         + (f" among {cfg.image_topics}" if cfg.image_topics else ""))
+        raise InputError(
+            f"MCAP file {path} has no compressed-image topic ({' or '.join(sorted(IMAGE_SCHEMAS))})"
+            + (f" among {cfg.image_topics}" if cfg.image_topics else "")
+        )
     return topics
 
 
@@ -143,8 +148,9 @@ def _position_at(fixes: list[GpsFix], xyz: np.ndarray, times: np.ndarray, t: flo
     return np.array([np.interp(t, times, xyz[:, k]) for k in range(3)])
 
 
-def ingest_mcap(path: str | Path, image_dir: str | Path, run_dir: str | Path,
-                cfg: McapConfig | None = None) -> SurveyArtifact:
+def ingest_mcap(
+    path: str | Path, image_dir: str | Path, run_dir: str | Path, cfg: McapConfig | None = None
+) -> SurveyArtifact:
     """Write the log's (subsampled) images into ``image_dir`` and describe them as a survey."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
@@ -161,11 +167,18 @@ def ingest_mcap(path: str | Path, image_dir: str | Path, run_dir: str | Path,
     except McapError as e:
         raise InputError(f"MCAP file {path} cannot be read ({e}); is it a complete .mcap log?") from e
     if cfg.min_distance_m > 0 and len(gps) < 2:
-        raise InputError(f"MCAP file {path} has {len(gps)} GPS fix(es); distance subsampling "
-                         f"(min_distance_m={cfg.min_distance_m}) needs a GPS track; subsample by time instead")
+        raise InputError(
+            f"MCAP file {path} has {len(gps)} GPS fix(es); distance subsampling "
+            f"(min_distance_m={cfg.min_distance_m}) needs a GPS track; subsample by time instead"
+        )
     gps_times = np.array([g.t for g in gps])
-    gps_xyz = _local_xyz([_Fix(g.t, g.latitude, g.longitude, g.altitude) for g in gps],
-                         gps[0].latitude, gps[0].longitude) if gps else np.zeros((0, 3))
+    gps_xyz = (
+        _local_xyz(
+            [_Fix(g.t, g.latitude, g.longitude, g.altitude) for g in gps], gps[0].latitude, gps[0].longitude
+        )
+        if gps
+        else np.zeros((0, 3))
+    )
 
     seen = 0
     kept: list[tuple[str, float]] = []
@@ -173,10 +186,14 @@ def ingest_mcap(path: str | Path, image_dir: str | Path, run_dir: str | Path,
         reader = make_reader(f, decoder_factories=_decoders())
         topics = _topics(reader, IMAGE_SCHEMAS, cfg.image_topics)
         if not topics:
-            raise InputError(f"MCAP file {path} has no compressed-image topic "
-                             f"({' or '.join(sorted(IMAGE_SCHEMAS))})"
-                             + (f" among {cfg.image_topics}" if cfg.image_topics else ""))
-        prefix = {t: (re.sub(r"[^A-Za-z0-9]+", "_", t).strip("_") + "_") if len(topics) > 1 else "" for t in topics}
+            raise InputError(
+                f"MCAP file {path} has no compressed-image topic "
+                f"({' or '.join(sorted(IMAGE_SCHEMAS))})"
+                + (f" among {cfg.image_topics}" if cfg.image_topics else "")
+            )
+        prefix = {
+            t: (re.sub(r"[^A-Za-z0-9]+", "_", t).strip("_") + "_") if len(topics) > 1 else "" for t in topics
+        }
         last_t: dict[str, float] = {}
         last_pos: dict[str, np.ndarray] = {}
         with atomic_dir(image_dir) as tmp:
@@ -190,8 +207,12 @@ def ingest_mcap(path: str | Path, image_dir: str | Path, run_dir: str | Path,
                     if cfg.min_interval_s > 0 and topic in last_t and t - last_t[topic] < cfg.min_interval_s:
                         continue
                     pos = _position_at(gps, gps_xyz, gps_times, t) if gps else None
-                    if (cfg.min_distance_m > 0 and pos is not None and topic in last_pos
-                            and float(np.linalg.norm(pos - last_pos[topic])) < cfg.min_distance_m):
+                    if (
+                        cfg.min_distance_m > 0
+                        and pos is not None
+                        and topic in last_pos
+                        and float(np.linalg.norm(pos - last_pos[topic])) < cfg.min_distance_m
+                    ):
                         continue
                     name = f"{prefix[topic]}{len(kept):05d}{_suffix(str(msg.format))}"
                     (tmp / name).write_bytes(bytes(msg.data))
@@ -214,7 +235,14 @@ def ingest_mcap(path: str | Path, image_dir: str | Path, run_dir: str | Path,
         for g in gps:
             g.image = k_names[int(np.argmin(np.abs(k_times - g.t)))]
     art.gps = gps
-    art.summary.update({"mcap": str(path.resolve()), "image_messages": seen, "kept": len(kept),
-                        "gps_fixes": len(gps), "topics": topics})
+    art.summary.update(
+        {
+            "mcap": str(path.resolve()),
+            "image_messages": seen,
+            "kept": len(kept),
+            "gps_fixes": len(gps),
+            "topics": topics,
+        }
+    )
     art.wall_s = time.perf_counter() - t0
     return art

@@ -48,8 +48,15 @@ def _lstsq(p: np.ndarray, t: np.ndarray, w: np.ndarray | None = None) -> tuple[f
     return float(a), float(b)
 
 
-def fit_affine_robust(pred: np.ndarray, target: np.ndarray, *, inlier_threshold: float = 0.05,
-                      iterations: int = 200, seed: int = 0, irls_rounds: int = 5) -> AffineFit:
+def fit_affine_robust(
+    pred: np.ndarray,
+    target: np.ndarray,
+    *,
+    inlier_threshold: float = 0.05,
+    iterations: int = 200,
+    seed: int = 0,
+    irls_rounds: int = 5,
+) -> AffineFit:
     """Robust fit of ``target = scale * pred + shift``; ``inlier_threshold`` is relative to median(target)."""
     p = np.asarray(pred, np.float64).ravel()
     t = np.asarray(target, np.float64).ravel()
@@ -82,7 +89,9 @@ def fit_affine_robust(pred: np.ndarray, target: np.ndarray, *, inlier_threshold:
     r_all = np.abs(a * p + b - t)
     inliers = int((r_all < thr).sum())
     scale_t = max(float(np.median(np.abs(t))), 1e-300)
-    return AffineFit(scale=a, shift=b, n_points=n, n_inliers=inliers, residual=float(np.median(r_all) / scale_t))
+    return AffineFit(
+        scale=a, shift=b, n_points=n, n_inliers=inliers, residual=float(np.median(r_all) / scale_t)
+    )
 
 
 def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -97,16 +106,30 @@ def sample_bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
     y0 = np.minimum(np.floor(y).astype(int), H - 2 if H > 1 else 0)
     fx, fy = x - x0, y - y0
     x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
-    v = (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x1] * fx * (1 - fy)
-         + img[y1, x0] * (1 - fx) * fy + img[y1, x1] * fx * fy)
+    v = (
+        img[y0, x0] * (1 - fx) * (1 - fy)
+        + img[y0, x1] * fx * (1 - fy)
+        + img[y1, x0] * (1 - fx) * fy
+        + img[y1, x1] * fx * fy
+    )
     out[ok] = v
     return out
 
 
-def calibrate_view(pred_inv: np.ndarray, cam: Camera, points: np.ndarray, *, min_points: int = 30,
-                   max_residual: float = 0.1, inlier_threshold: float = 0.05, iterations: int = 200,
-                   min_inlier_fraction: float = 0.5, seed: int = 0, valid: np.ndarray | None = None,
-                   pixels: np.ndarray | None = None) -> ViewCalibration:
+def calibrate_view(
+    pred_inv: np.ndarray,
+    cam: Camera,
+    points: np.ndarray,
+    *,
+    min_points: int = 30,
+    max_residual: float = 0.1,
+    inlier_threshold: float = 0.05,
+    iterations: int = 200,
+    min_inlier_fraction: float = 0.5,
+    seed: int = 0,
+    valid: np.ndarray | None = None,
+    pixels: np.ndarray | None = None,
+) -> ViewCalibration:
     """Fit the view's prediction to its visible SfM ``points`` (world/SfM frame) and judge the fit.
 
     ``pixels`` are where the points were observed in the photo (SfM keypoints: right under lens
@@ -126,11 +149,21 @@ def calibrate_view(pred_inv: np.ndarray, cam: Camera, points: np.ndarray, *, min
     good = np.isfinite(p)
     p, t = p[good], 1.0 / z[good]
     if len(p) < min_points:
-        return ViewCalibration(image=cam.name, ok=False, n_points=len(p),
-                               reason=f"too few visible SfM points ({len(p)} < {min_points})")
+        return ViewCalibration(
+            image=cam.name,
+            ok=False,
+            n_points=len(p),
+            reason=f"too few visible SfM points ({len(p)} < {min_points})",
+        )
     fit = fit_affine_robust(p, t, inlier_threshold=inlier_threshold, iterations=iterations, seed=seed)
-    base = {"image": cam.name, "scale": fit.scale, "shift": fit.shift, "n_points": fit.n_points,
-            "n_inliers": fit.n_inliers, "residual": fit.residual}
+    base = {
+        "image": cam.name,
+        "scale": fit.scale,
+        "shift": fit.shift,
+        "n_points": fit.n_points,
+        "n_inliers": fit.n_inliers,
+        "residual": fit.residual,
+    }
     if not fit.scale > 0:
         return ViewCalibration(ok=False, reason=f"non-positive scale {fit.scale:.4g}", **base)
     if fit.n_inliers < min_inlier_fraction * fit.n_points:

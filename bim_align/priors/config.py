@@ -8,7 +8,18 @@ from pydantic import Field, PositiveFloat, PositiveInt, field_validator
 
 from bim_align.configbase import StageConfig, UnitFloat
 
-PAPER_BACKGROUND_PROMPTS = ["dirt", "bush", "tree", "car", "sky", "crane", "container", "road", "fence", "metal"]
+PAPER_BACKGROUND_PROMPTS = [
+    "dirt",
+    "bush",
+    "tree",
+    "car",
+    "sky",
+    "crane",
+    "container",
+    "road",
+    "fence",
+    "metal",
+]
 
 
 class PriorsConfig(StageConfig):
@@ -47,18 +58,35 @@ class PriorsConfig(StageConfig):
     """Views with fewer visible SfM points are dropped from depth supervision."""
     max_calibration_residual: float = Field(0.1, gt=0)
     """Views whose robust relative residual exceeds this are dropped."""
-    segmentation_input_size: list[PositiveInt] = Field(default_factory=lambda: [512, 512], min_length=2, max_length=2)
+    segmentation_input_size: list[PositiveInt] = Field(
+        default_factory=lambda: [512, 512], min_length=2, max_length=2
+    )
     """(height, width) the ONNX segmenter's input is resized to when the model's input size is dynamic."""
-    segmentation_mean: list[UnitFloat] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)
+    segmentation_mean: list[UnitFloat] = Field(
+        default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3
+    )
     """Per-channel RGB mean subtracted from [0,1] pixels before segmentation (ImageNet, as SegFormer)."""
-    segmentation_std: list[PositiveFloat] = Field(default_factory=lambda: [0.229, 0.224, 0.225], min_length=3, max_length=3)
+    segmentation_std: list[PositiveFloat] = Field(
+        default_factory=lambda: [0.229, 0.224, 0.225], min_length=3, max_length=3
+    )
     """Per-channel RGB std dividing [0,1] pixels before segmentation."""
     instance_vocabulary: str | None = None
     """Path to a JSON list of the text prompts baked into the ONNX decoder, in prompt-id order."""
     instance_prompts: list[str] = Field(
-        default_factory=lambda: [*PAPER_BACKGROUND_PROMPTS, "building", "wall", "slab", "column", "roof", "window"])
+        default_factory=lambda: [
+            *PAPER_BACKGROUND_PROMPTS,
+            "building",
+            "wall",
+            "slab",
+            "column",
+            "roof",
+            "window",
+        ]
+    )
     """Text prompts whose instances refine M1 into M2."""
-    instance_input_size: list[PositiveInt] = Field(default_factory=lambda: [1008, 1008], min_length=2, max_length=2)
+    instance_input_size: list[PositiveInt] = Field(
+        default_factory=lambda: [1008, 1008], min_length=2, max_length=2
+    )
     """(height, width) of the instance encoder's input when the model's input size is dynamic."""
     instance_score_threshold: float = Field(0.5, ge=0, le=1)
     """Instances whose decoder score is below this are discarded."""
@@ -96,17 +124,22 @@ class PriorsConfig(StageConfig):
     """Surface M0: closing radius (cells) that joins the footprint across facade gaps."""
     surface_depth_tolerance: float = Field(0.03, gt=0, lt=1)
     """Surface M0: a dense depth this much (relative) nearer than the model is an occluder in front."""
-    depth_input_size: list[PositiveInt] = Field(default_factory=lambda: [518, 518], min_length=2, max_length=2)
+    depth_input_size: list[PositiveInt] = Field(
+        default_factory=lambda: [518, 518], min_length=2, max_length=2
+    )
     """(height, width) of the ONNX depth model's input when dynamic (multiples of 14 for ViT models)."""
-    depth_mean: list[UnitFloat] = Field(default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3)
+    depth_mean: list[UnitFloat] = Field(
+        default_factory=lambda: [0.485, 0.456, 0.406], min_length=3, max_length=3
+    )
     """Per-channel RGB mean of the depth model's normalisation."""
-    depth_std: list[PositiveFloat] = Field(default_factory=lambda: [0.229, 0.224, 0.225], min_length=3, max_length=3)
+    depth_std: list[PositiveFloat] = Field(
+        default_factory=lambda: [0.229, 0.224, 0.225], min_length=3, max_length=3
+    )
     """Per-channel RGB std of the depth model's normalisation."""
     calibration_inlier_threshold: float = Field(0.05, gt=0)
     """RANSAC inlier threshold on inverse depth, relative to the median target inverse depth."""
     calibration_iterations: int = Field(200, ge=1)
     """RANSAC hypotheses per view (seeded)."""
-
 
     @field_validator("segmenter")
     @classmethod
@@ -118,4 +151,8 @@ class PriorsConfig(StageConfig):
         return v
 
 
-PRESETS: dict[str, dict[str, dict]] = {"quick": {"priors": {}}, "default": {"priors": {}}, "paper": {"priors": {}}}
+PRESETS: dict[str, dict[str, dict]] = {
+    "quick": {"priors": {}},
+    "default": {"priors": {}},
+    "paper": {"priors": {}},
+}

@@ -32,9 +32,14 @@ def check_depth_model(path: str | Path):
 class OnnxDepthModel:
     """Relative inverse depth from an ONNX monocular model (I/O in the module docstring)."""
 
-    def __init__(self, model_path: str | Path, input_size: tuple[int, int] | list[int] = (518, 518),
-                 mean: list[float] = (0.485, 0.456, 0.406), std: list[float] = (0.229, 0.224, 0.225),
-                 threads: int = 1):
+    def __init__(
+        self,
+        model_path: str | Path,
+        input_size: tuple[int, int] | list[int] = (518, 518),
+        mean: list[float] = (0.485, 0.456, 0.406),
+        std: list[float] = (0.229, 0.224, 0.225),
+        threads: int = 1,
+    ):
         sig = check_depth_model(model_path)
         self.model_path = str(model_path)
         self.hw = static_hw(sig.inputs[0], input_size)
@@ -52,7 +57,9 @@ class OnnxDepthModel:
         elif out.ndim == 3 and out.shape[0] == 1:
             out = out[0]
         else:
-            raise InputError(f"depth model {self.model_path} returned shape {out.shape}, expected [1,1,h,w] or [1,h,w]")
+            raise InputError(
+                f"depth model {self.model_path} returned shape {out.shape}, expected [1,1,h,w] or [1,h,w]"
+            )
         H, W = image_rgb.shape[:2]
         return cv2.resize(out, (W, H), interpolation=cv2.INTER_LINEAR)
 
@@ -70,7 +77,9 @@ def read_dense_inverse_depth(path: str | Path, hw: tuple[int, int]) -> np.ndarra
     """The dense stage's z-depth map of one view as inverse depth at ``hw`` (nearest resize: no mixing across edges)."""
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"dense depth map {p} is missing: rerun the dense stage or choose priors.depth_source='onnx'")
+        raise InputError(
+            f"dense depth map {p} is missing: rerun the dense stage or choose priors.depth_source='onnx'"
+        )
     from bim_align.reconstruct.dense import rescale_depth
 
     # the map may be stored at the dense stage's working size: rescaled with pixel centres kept

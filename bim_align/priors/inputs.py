@@ -126,4 +126,3 @@ def input_hash(*parts: Any) -> str:
 
 def file_hash(p: Path | None) -> str:
     return sha256_file(p) if p is not None and p.is_file() else "none"
-

@@ -58,26 +58,42 @@ def check_prompt_models(encoder: str | Path, decoder: str | Path):
     enc = read_signature(encoder, "instance encoder")
     dec = read_signature(decoder, "instance decoder")
     require_ranks(enc, "instance encoder", inputs={ENCODER_INPUT: (4,)})
-    require_ranks(dec, "instance decoder", inputs={DECODER_PROMPT_INPUT: (1,)},
-                  outputs={DECODER_MASKS: (4,), DECODER_SCORES: (2,)})
+    require_ranks(
+        dec,
+        "instance decoder",
+        inputs={DECODER_PROMPT_INPUT: (1,)},
+        outputs={DECODER_MASKS: (4,), DECODER_SCORES: (2,)},
+    )
     enc_out = {o.name for o in enc.outputs}
     missing = [i.name for i in dec.inputs if i.name != DECODER_PROMPT_INPUT and i.name not in enc_out]
     if missing:
-        raise InputError(f"instance decoder {decoder} needs inputs {missing} that encoder {encoder} does not output "
-                         f"(it outputs {sorted(enc_out)}): give a matching encoder/decoder pair")
+        raise InputError(
+            f"instance decoder {decoder} needs inputs {missing} that encoder {encoder} does not output "
+            f"(it outputs {sorted(enc_out)}): give a matching encoder/decoder pair"
+        )
     return enc, dec
 
 
 class OnnxPromptSegmenter:
     """Prompt-based instance segmentation from an ONNX encoder/decoder pair (I/O in the module docstring)."""
 
-    def __init__(self, encoder_path: str | Path, decoder_path: str | Path, vocabulary: str | Path | list[str],
-                 input_size: tuple[int, int] | list[int] = (1008, 1008),
-                 mean: list[float] = (0.485, 0.456, 0.406), std: list[float] = (0.229, 0.224, 0.225),
-                 score_threshold: float = 0.5, threads: int = 1):
+    def __init__(
+        self,
+        encoder_path: str | Path,
+        decoder_path: str | Path,
+        vocabulary: str | Path | list[str],
+        input_size: tuple[int, int] | list[int] = (1008, 1008),
+        mean: list[float] = (0.485, 0.456, 0.406),
+        std: list[float] = (0.229, 0.224, 0.225),
+        score_threshold: float = 0.5,
+        threads: int = 1,
+    ):
         enc, dec = check_prompt_models(encoder_path, decoder_path)
-        self.vocab = list(vocabulary) if isinstance(vocabulary, list) else \
-            [v for _, v in sorted(load_names(vocabulary, "instance vocabulary").items())]
+        self.vocab = (
+            list(vocabulary)
+            if isinstance(vocabulary, list)
+            else [v for _, v in sorted(load_names(vocabulary, "instance vocabulary").items())]
+        )
         self.hw = static_hw(enc.input(ENCODER_INPUT), input_size)
         self.mean, self.std = list(mean), list(std)
         self.score_threshold = score_threshold
@@ -108,8 +124,10 @@ class OnnxPromptSegmenter:
         out = dict(zip([o.name for o in self._dec.get_outputs()], self._dec.run(None, feed)))
         masks, scores = out[DECODER_MASKS], out[DECODER_SCORES]
         if masks.ndim != 4 or scores.shape != masks.shape[:2]:
-            raise InputError(f"instance decoder returned masks {masks.shape} and scores {scores.shape}; "
-                             "expected [P,Q,h,w] and [P,Q]")
+            raise InputError(
+                f"instance decoder returned masks {masks.shape} and scores {scores.shape}; "
+                "expected [P,Q,h,w] and [P,Q]"
+            )
         H, W = image_rgb.shape[:2]
         result: list[np.ndarray] = []
         for p, q in zip(*np.nonzero(scores >= self.score_threshold)):
@@ -132,8 +150,12 @@ class SuperpixelInstances:
         from skimage.segmentation import felzenszwalb
 
         H, W = image_rgb.shape[:2]
-        return felzenszwalb(image_rgb, scale=self.scale * float(np.hypot(H, W)), sigma=self.sigma,
-                            min_size=max(4, int(self.min_size_fraction * H * W)))
+        return felzenszwalb(
+            image_rgb,
+            scale=self.scale * float(np.hypot(H, W)),
+            sigma=self.sigma,
+            min_size=max(4, int(self.min_size_fraction * H * W)),
+        )
 
     def instances(self, image_rgb: np.ndarray, prompts: list[str]) -> list[np.ndarray]:
         lab = self.labels(image_rgb)

@@ -71,34 +71,59 @@ class M0DepthBatch(Artifact):
 class _M0Inputs:
     """What every image of the M0/depth stage shares: the sparse model, the segmenter, the keys."""
 
-    def __init__(self, survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact | None,
-                 building: BuildingCloudArtifact | None, cfg: PriorsConfig, run: RunFolder,
-                 segmenter: BackgroundSegmenter | None, depth_model: OnnxDepthModel | None):
+    def __init__(
+        self,
+        survey: SurveyArtifact,
+        recon: ReconstructionArtifact,
+        dense: DenseCloudArtifact | None,
+        building: BuildingCloudArtifact | None,
+        cfg: PriorsConfig,
+        run: RunFolder,
+        segmenter: BackgroundSegmenter | None,
+        depth_model: OnnxDepthModel | None,
+    ):
         validate_models(cfg)
         self.cfg = cfg
         sfm = sfm_dir(recon)
         self.sparse = read_sparse_model(sfm)
         self.sfm_hash = sha256_tree(sfm)
-        dense_ply = artifact_file(dense, ("dense",), "dense.ply", run.dense_ply) if dense is not None else None
-        building_ply = artifact_file(building, ("building",), "building.ply", run.building_ply) if building is not None \
+        dense_ply = (
+            artifact_file(dense, ("dense",), "dense.ply", run.dense_ply) if dense is not None else None
+        )
+        building_ply = (
+            artifact_file(building, ("building",), "building.ply", run.building_ply)
+            if building is not None
             else run.building_ply
-        self.dense_depth_dir = (Path(dense.run_dir) / dense.depth_dir) if dense is not None and dense.depth_dir \
+        )
+        self.dense_depth_dir = (
+            (Path(dense.run_dir) / dense.depth_dir)
+            if dense is not None and dense.depth_dir
             else run.dense_dir / "depth"
+        )
         # the survey layout: images/ in its root (a synthetic survey's labels are there too)
-        inputs = SegmenterInputs(cfg, self.sparse, dense_ply, building_ply, self.dense_depth_dir,
-                                 Path(survey.image_dir).parent)
-        self.segmenter = segmenter if segmenter is not None else \
-            build_segmenter(segmenter_kind(cfg), inputs)
+        inputs = SegmenterInputs(
+            cfg, self.sparse, dense_ply, building_ply, self.dense_depth_dir, Path(survey.image_dir).parent
+        )
+        self.segmenter = segmenter if segmenter is not None else build_segmenter(segmenter_kind(cfg), inputs)
         self.seg_key = segmenter_cache_token(self.segmenter, inputs)
         self.dkind = depth_kind(cfg)
         if self.dkind == "onnx" and depth_model is None:
             depth_model = OnnxDepthModel(cfg.depth_model, cfg.depth_input_size, cfg.depth_mean, cfg.depth_std)
         self.depth_model = depth_model
-        self.depth_name = depth_model.name if self.dkind == "onnx" and depth_model is not None else "dense_depth_maps"
-        self.depth_key = input_hash(self.depth_name, file_hash(Path(cfg.depth_model)) if self.dkind == "onnx" else "",
-                            cfg.min_calibration_points, cfg.max_calibration_residual,
-                            cfg.calibration_inlier_threshold, cfg.calibration_iterations, cfg.depth_input_size,
-                            cfg.depth_mean, cfg.depth_std)
+        self.depth_name = (
+            depth_model.name if self.dkind == "onnx" and depth_model is not None else "dense_depth_maps"
+        )
+        self.depth_key = input_hash(
+            self.depth_name,
+            file_hash(Path(cfg.depth_model)) if self.dkind == "onnx" else "",
+            cfg.min_calibration_points,
+            cfg.max_calibration_residual,
+            cfg.calibration_inlier_threshold,
+            cfg.calibration_iterations,
+            cfg.depth_input_size,
+            cfg.depth_mean,
+            cfg.depth_std,
+        )
         self.m0_dir, self.depth_dir = run.mask_dir("M0"), run.depth_dir
         self.calib_path = run.priors_dir / "calibration.json"
 
@@ -110,16 +135,21 @@ def _on_grid(mask: np.ndarray, cam: Camera) -> np.ndarray:
     return cv2.resize(mask.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0
 
 
-def _calibrated_depth(x: _M0Inputs, name: str, cam: Camera, dense_map: Path, img: np.ndarray | None
-                      ) -> tuple[ViewCalibration, np.ndarray | None]:
+def _calibrated_depth(
+    x: _M0Inputs, name: str, cam: Camera, dense_map: Path, img: np.ndarray | None
+) -> tuple[ViewCalibration, np.ndarray | None]:
     """One view's calibration against its SfM points, and its inverse depth when the calibration passed."""
     cfg, sparse = x.cfg, x.sparse
     pts = sparse.points[sparse.visibility.get(name, np.zeros(0, np.int64))]
     obs = sparse.observations.get(name)
     # SfM keypoints are on the SfM camera's grid; the working camera is that grid scaled
     obs = obs * (cam.width / sparse.cameras[name].width) if obs is not None and len(obs) == len(pts) else None
-    kw = {"min_points": cfg.min_calibration_points, "max_residual": cfg.max_calibration_residual,
-          "inlier_threshold": cfg.calibration_inlier_threshold, "iterations": cfg.calibration_iterations}
+    kw = {
+        "min_points": cfg.min_calibration_points,
+        "max_residual": cfg.max_calibration_residual,
+        "inlier_threshold": cfg.calibration_inlier_threshold,
+        "iterations": cfg.calibration_iterations,
+    }
     if x.dkind == "onnx":
         pred = x.depth_model.predict(img)
         c = calibrate_view(pred, cam, pts, pixels=obs, **kw)
@@ -132,10 +162,19 @@ def _calibrated_depth(x: _M0Inputs, name: str, cam: Camera, dense_map: Path, img
     return c, (inv if c.ok else None)
 
 
-def m0_depth_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact | None,
-                   building: BuildingCloudArtifact | None, cfg: PriorsConfig, run: RunFolder,
-                   names: Sequence[str] | None = None, segmenter: BackgroundSegmenter | None = None, *,
-                   depth_model: OnnxDepthModel | None = None, _inputs: _M0Inputs | None = None) -> M0DepthBatch:
+def m0_depth_batch(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    dense: DenseCloudArtifact | None,
+    building: BuildingCloudArtifact | None,
+    cfg: PriorsConfig,
+    run: RunFolder,
+    names: Sequence[str] | None = None,
+    segmenter: BackgroundSegmenter | None = None,
+    *,
+    depth_model: OnnxDepthModel | None = None,
+    _inputs: _M0Inputs | None = None,
+) -> M0DepthBatch:
     """M0 and calibrated depth for the survey images ``names`` (all when None); cached per image.
 
     Batches of one survey may run at the same time (other processes, other machines on a shared run
@@ -147,15 +186,24 @@ def m0_depth_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, dense:
     records = [r for r in survey.images if wanted is None or r.name in wanted]
     if wanted is not None and len(records) != len(wanted):
         missing = sorted(wanted - {r.name for r in records})
-        raise InputError(f"images {', '.join(missing[:5])} are not in the survey {survey.image_dir}: "
-                         "batch the survey's own image names")
+        raise InputError(
+            f"images {', '.join(missing[:5])} are not in the survey {survey.image_dir}: "
+            "batch the survey's own image names"
+        )
     x.m0_dir.mkdir(parents=True, exist_ok=True)
     x.depth_dir.mkdir(parents=True, exist_ok=True)
     index = InputIndex(run.priors_dir / "index.json")
-    old_calib = {c["image"]: c for c in json.loads(x.calib_path.read_text()).get("views", [])} \
-        if x.calib_path.is_file() else {}
-    out_batch = M0DepthBatch(run_dir=str(run.root), names=[r.name for r in records], segmenter=x.segmenter.name,
-                             depth_source=x.depth_name)
+    old_calib = (
+        {c["image"]: c for c in json.loads(x.calib_path.read_text()).get("views", [])}
+        if x.calib_path.is_file()
+        else {}
+    )
+    out_batch = M0DepthBatch(
+        run_dir=str(run.root),
+        names=[r.name for r in records],
+        segmenter=x.segmenter.name,
+        depth_source=x.depth_name,
+    )
     calib, computed, sparse = out_batch.calibrations, out_batch.computed, x.sparse
     for rec in records:
         name = rec.name
@@ -216,31 +264,54 @@ def merge_m0_depth(batches: Sequence[M0DepthBatch], run: RunFolder, *, wall_s: f
     depth_dir.mkdir(parents=True, exist_ok=True)
     calib_path = run.priors_dir / "calibration.json"
     dropped = {c.image: c.reason for c in calib if not c.ok}
-    write_json_atomic(calib_path, {"depth_source": depth_name, "applied_affine": depth_name != "dense_depth_maps",
-                                   "views": [c.model_dump(mode="json") for c in calib], "dropped": dropped})
-    art = PriorsArtifact(run_dir=str(run.root), segmenter=segmenter, depth_source=depth_name,
-                         mask_dirs={"M0": str(m0_dir.relative_to(run.root))},
-                         depth_dir=str(depth_dir.relative_to(run.root)), dropped_depth_views=dropped)
+    write_json_atomic(
+        calib_path,
+        {
+            "depth_source": depth_name,
+            "applied_affine": depth_name != "dense_depth_maps",
+            "views": [c.model_dump(mode="json") for c in calib],
+            "dropped": dropped,
+        },
+    )
+    art = PriorsArtifact(
+        run_dir=str(run.root),
+        segmenter=segmenter,
+        depth_source=depth_name,
+        mask_dirs={"M0": str(m0_dir.relative_to(run.root))},
+        depth_dir=str(depth_dir.relative_to(run.root)),
+        dropped_depth_views=dropped,
+    )
     art.add_file("calibration", calib_path)
     cameras_path = run.priors_dir / "cameras.json"  # what the masks and depth maps are stored for
     write_json_atomic(cameras_path, {"views": {n: c for b in batches for n, c in sorted(b.cameras.items())}})
     art.add_file("cameras", cameras_path)
     ok = [c for c in calib if c.ok]
     art.summary = {
-        "n_views": len(calib), "n_depth_ok": len(ok), "n_depth_dropped": len(dropped),
-        "computed": computed, "unregistered": unregistered,
+        "n_views": len(calib),
+        "n_depth_ok": len(ok),
+        "n_depth_dropped": len(dropped),
+        "computed": computed,
+        "unregistered": unregistered,
         "median_calibration_residual": float(np.median([c.residual for c in ok])) if ok else None,
-        "masks_sha256": {"M0": sha256_tree(m0_dir, "*.png")}, "depth_sha256": sha256_tree(depth_dir, "*.npy"),
+        "masks_sha256": {"M0": sha256_tree(m0_dir, "*.png")},
+        "depth_sha256": sha256_tree(depth_dir, "*.npy"),
     }
     art.wall_s = wall_s
     run.note(priors={"segmenter": art.segmenter, "depth_source": art.depth_source})
     return art
 
 
-def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dense: DenseCloudArtifact | None,
-                     building: BuildingCloudArtifact | None, cfg: PriorsConfig, run: RunFolder,
-                     segmenter: BackgroundSegmenter | None = None, *, depth_model: OnnxDepthModel | None = None
-                     ) -> PriorsArtifact:
+def run_m0_and_depth(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    dense: DenseCloudArtifact | None,
+    building: BuildingCloudArtifact | None,
+    cfg: PriorsConfig,
+    run: RunFolder,
+    segmenter: BackgroundSegmenter | None = None,
+    *,
+    depth_model: OnnxDepthModel | None = None,
+) -> PriorsArtifact:
     """M0 for every registered image, and calibrated inverse depth; cached per image.
 
     One batch of the whole survey; the flow maps ``m0_depth_batch`` over batches instead (the same
@@ -249,4 +320,3 @@ def run_m0_and_depth(survey: SurveyArtifact, recon: ReconstructionArtifact, dens
     run = run if isinstance(run, RunFolder) else RunFolder(run)
     batch = m0_depth_batch(survey, recon, dense, building, cfg, run, None, segmenter, depth_model=depth_model)
     return merge_m0_depth([batch], run, wall_s=time.perf_counter() - t0)
-

@@ -71,10 +71,18 @@ class MeshMaskRenderer:
         return self.hits(cam)[0]
 
 
-def photo_consistent_masks(renderer: MeshMaskRenderer, cams: Sequence[Camera],
-                           images: Sequence[np.ndarray] | Callable[[int], np.ndarray], tolerance: float = 0.08,
-                           blur_px: int = 5, min_views: int = 3, depth_tolerance: float = 0.01, *,
-                           neighbours: int | None = None, views: Sequence[int] | None = None) -> list[np.ndarray]:
+def photo_consistent_masks(
+    renderer: MeshMaskRenderer,
+    cams: Sequence[Camera],
+    images: Sequence[np.ndarray] | Callable[[int], np.ndarray],
+    tolerance: float = 0.08,
+    blur_px: int = 5,
+    min_views: int = 3,
+    depth_tolerance: float = 0.01,
+    *,
+    neighbours: int | None = None,
+    views: Sequence[int] | None = None,
+) -> list[np.ndarray]:
     """Per view, the M1 pixels whose BIM surface point is photo-consistent across the views.
 
     ``images`` are RGB (uint8 or float in [0, 1]) on each camera's photo grid, or ``images(i)`` loads
@@ -102,7 +110,7 @@ def photo_consistent_masks(renderer: MeshMaskRenderer, cams: Sequence[Camera],
         return cache[j]
 
     out = []
-    for i in (range(len(cams)) if views is None else views):
+    for i in range(len(cams)) if views is None else views:
         cam = cams[i]
         hit, P = _surface_points(renderer, cam)
         group = [i, *near[i]]
@@ -127,8 +135,9 @@ def photo_consistent_masks(renderer: MeshMaskRenderer, cams: Sequence[Camera],
     return out
 
 
-def neighbour_views(renderer: MeshMaskRenderer, cams: Sequence[Camera], k: int, samples: int = 2000
-                    ) -> list[list[int]]:
+def neighbour_views(
+    renderer: MeshMaskRenderer, cams: Sequence[Camera], k: int, samples: int = 2000
+) -> list[list[int]]:
     """Per view, the ``k`` other views that see most of its BIM surface (in their frame, in front).
 
     Ranked among the ``3 k`` nearest camera centres (so the survey's size does not enter per view);
@@ -149,8 +158,14 @@ def neighbour_views(renderer: MeshMaskRenderer, cams: Sequence[Camera], k: int, 
         seen = []
         for j in cand:
             uv, z = cams[j].project_photo(P)
-            inside = np.isfinite(uv).all(1) & (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cams[j].width) \
-                & (uv[:, 1] >= 0) & (uv[:, 1] < cams[j].height)
+            inside = (
+                np.isfinite(uv).all(1)
+                & (z > 0)
+                & (uv[:, 0] >= 0)
+                & (uv[:, 0] < cams[j].width)
+                & (uv[:, 1] >= 0)
+                & (uv[:, 1] < cams[j].height)
+            )
             seen.append(int(inside.sum()))
         order = np.lexsort((d[cand], -np.asarray(seen)))  # most seen first, then nearest
         out.append([int(cand[o]) for o in order[:k]])
@@ -162,14 +177,18 @@ def _blurred(img: np.ndarray, cam: Camera, blur_px: int) -> np.ndarray:
     if im.max() > 1.5:
         im = im / 255.0
     if im.shape[:2] != (cam.height, cam.width):
-        raise InputError(f"image {cam.name} is {im.shape[1]}x{im.shape[0]}, its camera {cam.width}x{cam.height}")
+        raise InputError(
+            f"image {cam.name} is {im.shape[1]}x{im.shape[0]}, its camera {cam.width}x{cam.height}"
+        )
     if blur_px > 1:
         k = int(blur_px) | 1
         im = cv2.GaussianBlur(im, (k, k), 0)
     return im
 
 
-def _surface_points(renderer: MeshMaskRenderer, cam: Camera, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def _surface_points(
+    renderer: MeshMaskRenderer, cam: Camera, scale: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """(hit mask HxW, [N,3] BIM surface points under the hit pixels) of a view (or of it scaled by ``scale``)."""
     if scale < 1.0:
         cam = cam.scaled(scale)
@@ -185,7 +204,9 @@ def _photo_project(cam: Camera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return cam.project_photo(X)
 
 
-def refine_with_instances(m1: np.ndarray, instances: list[np.ndarray], beta: float = 0.9) -> tuple[np.ndarray, int]:
+def refine_with_instances(
+    m1: np.ndarray, instances: list[np.ndarray], beta: float = 0.9
+) -> tuple[np.ndarray, int]:
     """M2 = M1 union the instances with more than ``beta`` of their pixels in M1; also the count kept."""
     m2 = m1.copy()
     kept = 0
@@ -206,8 +227,15 @@ def refine_with_labels(m1: np.ndarray, labels: np.ndarray, beta: float = 0.9) ->
     return m1 | keep[labels], int(keep.sum())
 
 
-def trusted_m3(m2: np.ndarray, m1: np.ndarray, m0: np.ndarray, evidence: np.ndarray, fallback: np.ndarray,
-               min_agreement: float = 0.5, support: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+def trusted_m3(
+    m2: np.ndarray,
+    m1: np.ndarray,
+    m0: np.ndarray,
+    evidence: np.ndarray,
+    fallback: np.ndarray,
+    min_agreement: float = 0.5,
+    support: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict]:
     """M3: M1 changed only where M0 has evidence for the change; M1 itself (or ``fallback``) elsewhere.
 
     A view's M0 is trusted when its IoU with M1 reaches ``min_agreement`` (a view where the building
@@ -227,8 +255,11 @@ def trusted_m3(m2: np.ndarray, m1: np.ndarray, m0: np.ndarray, evidence: np.ndar
     else:
         m3 = m1 & fallback
     n1 = int(m1.sum())
-    info = {"m0_m1_iou": round(agree, 4), "m0_evidence": round(float((evidence & m1).sum() / n1), 4) if n1 else 0.0,
-            "m0_trusted": trusted}
+    info = {
+        "m0_m1_iou": round(agree, 4),
+        "m0_evidence": round(float((evidence & m1).sum() / n1), 4) if n1 else 0.0,
+        "m0_trusted": trusted,
+    }
     return m3, info
 
 

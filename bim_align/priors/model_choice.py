@@ -60,29 +60,41 @@ def validate_models(cfg: PriorsConfig) -> dict[str, str]:
     seg, inst, dep = segmenter_kind(cfg), instance_kind(cfg), depth_kind(cfg)
     if seg == "onnx":
         if not cfg.segmentation_model or not cfg.segmentation_classes:
-            raise InputError("priors.segmenter='onnx' needs priors.segmentation_model (an .onnx file) and "
-                             "priors.segmentation_classes (a JSON list or {id: name} map)")
+            raise InputError(
+                "priors.segmenter='onnx' needs priors.segmentation_model (an .onnx file) and "
+                "priors.segmentation_classes (a JSON list or {id: name} map)"
+            )
         sig = read_signature(cfg.segmentation_model, "segmentation")
         require_ranks(sig, "segmentation", first_input=(4,), first_output=(4,))
         names = load_names(cfg.segmentation_classes, "segmentation classes")
         if not background_ids(names, cfg.background_classes):
-            raise InputError(f"segmentation classes {cfg.segmentation_classes}: no class matches the background "
-                             f"classes {cfg.background_classes}; edit priors.background_classes or the class map")
+            raise InputError(
+                f"segmentation classes {cfg.segmentation_classes}: no class matches the background "
+                f"classes {cfg.background_classes}; edit priors.background_classes or the class map"
+            )
         c = sig.outputs[0].shape[1]
         if isinstance(c, int) and c > 0 and max(names) >= c:
-            raise InputError(f"segmentation model {cfg.segmentation_model} outputs {c} classes but "
-                             f"{cfg.segmentation_classes} names id {max(names)}")
-        checked.update(segmentation_model=str(Path(cfg.segmentation_model).resolve()),
-                       segmentation_classes=str(Path(cfg.segmentation_classes).resolve()))
+            raise InputError(
+                f"segmentation model {cfg.segmentation_model} outputs {c} classes but "
+                f"{cfg.segmentation_classes} names id {max(names)}"
+            )
+        checked.update(
+            segmentation_model=str(Path(cfg.segmentation_model).resolve()),
+            segmentation_classes=str(Path(cfg.segmentation_classes).resolve()),
+        )
     if seg == "onnx_prompt" or inst == "onnx":
         if not (cfg.instance_encoder and cfg.instance_decoder and cfg.instance_vocabulary):
-            raise InputError("the ONNX prompt segmenter needs priors.instance_encoder, priors.instance_decoder and "
-                             "priors.instance_vocabulary (JSON list of the prompts baked into the decoder)")
+            raise InputError(
+                "the ONNX prompt segmenter needs priors.instance_encoder, priors.instance_decoder and "
+                "priors.instance_vocabulary (JSON list of the prompts baked into the decoder)"
+            )
         check_prompt_models(cfg.instance_encoder, cfg.instance_decoder)
         load_names(cfg.instance_vocabulary, "instance vocabulary")
-        checked.update(instance_encoder=str(Path(cfg.instance_encoder).resolve()),
-                       instance_decoder=str(Path(cfg.instance_decoder).resolve()),
-                       instance_vocabulary=str(Path(cfg.instance_vocabulary).resolve()))
+        checked.update(
+            instance_encoder=str(Path(cfg.instance_encoder).resolve()),
+            instance_decoder=str(Path(cfg.instance_decoder).resolve()),
+            instance_vocabulary=str(Path(cfg.instance_vocabulary).resolve()),
+        )
     if dep == "onnx":
         if not cfg.depth_model:
             raise InputError("priors.depth_source='onnx' needs priors.depth_model (an .onnx file)")
@@ -94,15 +106,27 @@ def validate_models(cfg: PriorsConfig) -> dict[str, str]:
 def make_instance_segmenter(cfg: PriorsConfig) -> InstanceSegmenter:
     if instance_kind(cfg) == "onnx":
         validate_models(cfg)
-        return OnnxPromptSegmenter(cfg.instance_encoder, cfg.instance_decoder, cfg.instance_vocabulary,
-                                   input_size=cfg.instance_input_size, mean=cfg.segmentation_mean,
-                                   std=cfg.segmentation_std, score_threshold=cfg.instance_score_threshold)
+        return OnnxPromptSegmenter(
+            cfg.instance_encoder,
+            cfg.instance_decoder,
+            cfg.instance_vocabulary,
+            input_size=cfg.instance_input_size,
+            mean=cfg.segmentation_mean,
+            std=cfg.segmentation_std,
+            score_threshold=cfg.instance_score_threshold,
+        )
     return SuperpixelInstances(cfg.superpixel_scale, cfg.superpixel_min_size_fraction)
 
 
-def make_segmenter(cfg: PriorsConfig, sparse: SparseModel | None = None, dense_ply: Path | None = None,
-                   building_ply: Path | None = None, depth_dir: Path | None = None,
-                   survey_dir: Path | None = None) -> BackgroundSegmenter:
+def make_segmenter(
+    cfg: PriorsConfig,
+    sparse: SparseModel | None = None,
+    dense_ply: Path | None = None,
+    building_ply: Path | None = None,
+    depth_dir: Path | None = None,
+    survey_dir: Path | None = None,
+) -> BackgroundSegmenter:
     """The configured M0 segmenter, built by its ``segmentation.SEGMENTERS`` entry."""
-    return build_segmenter(segmenter_kind(cfg), SegmenterInputs(cfg, sparse, dense_ply, building_ply, depth_dir,
-                                                                survey_dir))
+    return build_segmenter(
+        segmenter_kind(cfg), SegmenterInputs(cfg, sparse, dense_ply, building_ply, depth_dir, survey_dir)
+    )

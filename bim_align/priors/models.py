@@ -61,13 +61,17 @@ def read_signature(path: str | Path, role: str) -> OnnxSignature:
 
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"{role} model {p} does not exist: give the path of an .onnx file or leave it unset "
-                         "to use the no-weights default")
+        raise InputError(
+            f"{role} model {p} does not exist: give the path of an .onnx file or leave it unset "
+            "to use the no-weights default"
+        )
     try:
         model = onnx.load(str(p), load_external_data=False)
     except Exception as e:  # protobuf raises DecodeError and friends
-        raise InputError(f"{role} model {p} is not an ONNX model ({type(e).__name__}: {e}); "
-                         "export it with torch.onnx.export or onnx.save") from e
+        raise InputError(
+            f"{role} model {p} is not an ONNX model ({type(e).__name__}: {e}); "
+            "export it with torch.onnx.export or onnx.save"
+        ) from e
     graph = model.graph
     if len(graph.output) == 0 or len(graph.node) == 0:
         raise InputError(f"{role} model {p} is not an ONNX model with a graph (no nodes or outputs)")
@@ -77,17 +81,28 @@ def read_signature(path: str | Path, role: str) -> OnnxSignature:
     return OnnxSignature(str(p), inputs, outputs)
 
 
-def require_ranks(sig: OnnxSignature, role: str, *, inputs: dict[str, tuple[int, ...]] | None = None,
-                  outputs: dict[str, tuple[int, ...]] | None = None, first_input: tuple[int, ...] | None = None,
-                  first_output: tuple[int, ...] | None = None) -> None:
+def require_ranks(
+    sig: OnnxSignature,
+    role: str,
+    *,
+    inputs: dict[str, tuple[int, ...]] | None = None,
+    outputs: dict[str, tuple[int, ...]] | None = None,
+    first_input: tuple[int, ...] | None = None,
+    first_output: tuple[int, ...] | None = None,
+) -> None:
     """Check tensor ranks by name (or of the first input/output); ``InputError`` naming the file otherwise."""
+
     def check(t: TensorSig | None, want: tuple[int, ...], what: str) -> None:
         if t is None:
-            raise InputError(f"{role} model {sig.path} has no {what}; its inputs are "
-                             f"{[i.name for i in sig.inputs]} and outputs {[o.name for o in sig.outputs]}")
+            raise InputError(
+                f"{role} model {sig.path} has no {what}; its inputs are "
+                f"{[i.name for i in sig.inputs]} and outputs {[o.name for o in sig.outputs]}"
+            )
         if t.rank not in want:
-            raise InputError(f"{role} model {sig.path}: {what} '{t.name}' has rank {t.rank} (shape {list(t.shape)}), "
-                             f"expected rank {' or '.join(map(str, want))}")
+            raise InputError(
+                f"{role} model {sig.path}: {what} '{t.name}' has rank {t.rank} (shape {list(t.shape)}), "
+                f"expected rank {' or '.join(map(str, want))}"
+            )
 
     if first_input is not None:
         check(sig.inputs[0] if sig.inputs else None, first_input, "input")
@@ -107,7 +122,9 @@ def open_session(path: str | Path, threads: int = 1):
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
-    providers = [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in ort.get_available_providers()]
+    providers = [
+        p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in ort.get_available_providers()
+    ]
     try:
         return ort.InferenceSession(str(path), sess_options=so, providers=providers)
     except Exception as e:

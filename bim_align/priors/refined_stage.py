@@ -70,12 +70,16 @@ class RefinedMasksBatch(Artifact):
 
 def resolved_m3_source(cfg: PriorsConfig, priors: PriorsArtifact) -> str:
     """``cfg.m3_source`` with ``auto`` resolved from the M0 segmenter."""
-    return cfg.m3_source if cfg.m3_source != "auto" else \
-        {"projected_cloud": "photo_consistency", "surface": "trusted_M0"}.get(priors.segmenter, "M0")
+    return (
+        cfg.m3_source
+        if cfg.m3_source != "auto"
+        else {"projected_cloud": "photo_consistency", "surface": "trusted_M0"}.get(priors.segmenter, "M0")
+    )
 
 
-def refined_masks_batches(names: Sequence[str], cfg: PriorsConfig, priors: PriorsArtifact,
-                          batch_size: int) -> list[list[str]]:
+def refined_masks_batches(
+    names: Sequence[str], cfg: PriorsConfig, priors: PriorsArtifact, batch_size: int
+) -> list[list[str]]:
     """How ``refined_masks_batch`` may be mapped over the survey: batches of ``batch_size`` (with M3 cut by
     photo-consistency too: a batch loads its views' neighbours itself)."""
     from bim_align.scaleout import image_batches
@@ -86,12 +90,23 @@ def refined_masks_batches(names: Sequence[str], cfg: PriorsConfig, priors: Prior
 class _RefinedInputs:
     """What every image of the refined-masks stage shares: the sparse model, the posed BIM, the keys."""
 
-    def __init__(self, survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: Any,
-                 priors: PriorsArtifact, cfg: PriorsConfig, run: RunFolder, stage: str,
-                 segmenter: InstanceSegmenter | None):
+    def __init__(
+        self,
+        survey: SurveyArtifact,
+        recon: ReconstructionArtifact,
+        bim: BimArtifact,
+        alignment: Any,
+        priors: PriorsArtifact,
+        cfg: PriorsConfig,
+        run: RunFolder,
+        stage: str,
+        segmenter: InstanceSegmenter | None,
+    ):
         stages = getattr(alignment, "stages", {}) or {}
         if stage not in stages:
-            raise InputError(f"alignment has no stage '{stage}' (it has {sorted(stages)}): run that stage first")
+            raise InputError(
+                f"alignment has no stage '{stage}' (it has {sorted(stages)}): run that stage first"
+            )
         T = np.asarray(stages[stage], np.float64)
         sfm = sfm_dir(recon)
         self.sparse = read_sparse_model(sfm)
@@ -101,23 +116,50 @@ class _RefinedInputs:
         V, F = read_mesh(bim_path)
         self.renderer = MeshMaskRenderer(transform_points(T, V), F)
         self.inst = segmenter if segmenter is not None else make_instance_segmenter(cfg)
-        inst_key = input_hash(self.inst.name, {k: file_hash(Path(v)) for k, v in validate_models(cfg).items()
-                                       if k.startswith("instance")}, cfg.instance_prompts, cfg.instance_score_threshold)
+        inst_key = input_hash(
+            self.inst.name,
+            {k: file_hash(Path(v)) for k, v in validate_models(cfg).items() if k.startswith("instance")},
+            cfg.instance_prompts,
+            cfg.instance_score_threshold,
+        )
         self.m3_source = resolved_m3_source(cfg, priors)
         # "m3": the rule trusted_m3 applies (M1 changed only where M0 has evidence), so older M3s are remade
-        base_key = input_hash(T.tolist(), sha256_file(bim_path), sha256_tree(sfm), inst_key, cfg.beta, self.m3_source,
-                              cfg.m3_min_agreement, {"m3": 2})
+        base_key = input_hash(
+            T.tolist(),
+            sha256_file(bim_path),
+            sha256_tree(sfm),
+            inst_key,
+            cfg.beta,
+            self.m3_source,
+            cfg.m3_min_agreement,
+            {"m3": 2},
+        )
         if self.m3_source == "photo_consistency":  # a view's mask depends on its neighbours' images
-            base_key = input_hash(base_key, sorted((r.name, r.sha256) for r in survey.images), cfg.photo_tolerance,
-                                  cfg.photo_blur_px, cfg.photo_min_views, cfg.photo_neighbours)
+            base_key = input_hash(
+                base_key,
+                sorted((r.name, r.sha256) for r in survey.images),
+                cfg.photo_tolerance,
+                cfg.photo_blur_px,
+                cfg.photo_min_views,
+                cfg.photo_neighbours,
+            )
         self.base_key = base_key
         self.m0_dir = Path(priors.run_dir) / priors.mask_dirs.get("M0", "priors/masks/M0")
         self.dirs = {k: run.mask_dir(k) for k in ("M1", "M2", "M3")}
 
 
-def refined_masks_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: Any,
-                        priors: PriorsArtifact, cfg: PriorsConfig, run: RunFolder, names: Sequence[str] | None = None,
-                        stage: str = "coarse", segmenter: InstanceSegmenter | None = None) -> RefinedMasksBatch:
+def refined_masks_batch(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    bim: BimArtifact,
+    alignment: Any,
+    priors: PriorsArtifact,
+    cfg: PriorsConfig,
+    run: RunFolder,
+    names: Sequence[str] | None = None,
+    stage: str = "coarse",
+    segmenter: InstanceSegmenter | None = None,
+) -> RefinedMasksBatch:
     """M1 from the BIM under ``alignment.stages[stage]``, M2 with instance masks (beta), M3 from M2 and M0
     (``masks.trusted_m3``), for the survey images ``names`` (all when None); cached per image."""
     run = run if isinstance(run, RunFolder) else RunFolder(run)
@@ -125,26 +167,41 @@ def refined_masks_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, b
     wanted = set(names) if names is not None else None
     records = [r for r in survey.images if wanted is None or r.name in wanted]
     if wanted is not None and len(records) != len(wanted):
-        raise InputError(f"images {', '.join(sorted(wanted - {r.name for r in records})[:5])} are not in the survey "
-                         f"{survey.image_dir}: batch the survey's own image names")
+        raise InputError(
+            f"images {', '.join(sorted(wanted - {r.name for r in records})[:5])} are not in the survey "
+            f"{survey.image_dir}: batch the survey's own image names"
+        )
     registered = [(rec, x.cameras[rec.name]) for rec in records if rec.name in x.cameras]
     for d in x.dirs.values():
         d.mkdir(parents=True, exist_ok=True)
     index = InputIndex(run.priors_dir / "index.json")
-    out = RefinedMasksBatch(run_dir=str(run.root), names=[r.name for r in records],
-                            registered=[r.name for r, _ in registered], stage=stage, instance_segmenter=x.inst.name,
-                            m3_source=x.m3_source)
+    out = RefinedMasksBatch(
+        run_dir=str(run.root),
+        names=[r.name for r in records],
+        registered=[r.name for r, _ in registered],
+        stage=stage,
+        instance_segmenter=x.inst.name,
+        m3_source=x.m3_source,
+    )
 
     def key(rec: Any, cam: Camera) -> str:
-        return input_hash(x.base_key, rec.sha256, cam.to_json(), file_hash(x.m0_dir / f"{Path(rec.name).stem}.png"))
+        return input_hash(
+            x.base_key, rec.sha256, cam.to_json(), file_hash(x.m0_dir / f"{Path(rec.name).stem}.png")
+        )
 
     def outputs(rec: Any) -> list[Path]:
         return [x.dirs[k] / f"{Path(rec.name).stem}.png" for k in ("M1", "M2", "M3")]
 
-    stale = [(rec, cam) for rec, cam in registered
-             if not index.fresh(f"masks/{Path(rec.name).stem}", key(rec, cam), *outputs(rec))]
-    photo = _photo_masks(x, survey, cfg, [rec.name for rec, _ in stale]) if x.m3_source == "photo_consistency" \
+    stale = [
+        (rec, cam)
+        for rec, cam in registered
+        if not index.fresh(f"masks/{Path(rec.name).stem}", key(rec, cam), *outputs(rec))
+    ]
+    photo = (
+        _photo_masks(x, survey, cfg, [rec.name for rec, _ in stale])
+        if x.m3_source == "photo_consistency"
         else {}
+    )
     for rec, cam in stale:
         m1, m2, m3, view, kept = _view_masks(x, survey, cfg, run, rec.name, cam, photo.get(rec.name))
         out.views[rec.name] = view
@@ -160,8 +217,9 @@ def refined_masks_batch(survey: SurveyArtifact, recon: ReconstructionArtifact, b
     return out
 
 
-def _photo_masks(x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, names: Sequence[str]
-                 ) -> dict[str, np.ndarray]:
+def _photo_masks(
+    x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, names: Sequence[str]
+) -> dict[str, np.ndarray]:
     """The photo-consistent masks of the views ``names``, each compared with its neighbours among all the
     registered views (photos decoded on demand at the working size, a few held at a time)."""
     if not names:
@@ -169,14 +227,28 @@ def _photo_masks(x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, n
     order = [r.name for r in survey.images if r.name in x.cameras]
     cams = [x.cameras[n] for n in order]
     at = {n: i for i, n in enumerate(order)}
-    masks = photo_consistent_masks(x.renderer, cams, lambda i: load_image(survey, order[i], cams[i]),
-                                   cfg.photo_tolerance, cfg.photo_blur_px, cfg.photo_min_views,
-                                   neighbours=cfg.photo_neighbours, views=[at[n] for n in names])
+    masks = photo_consistent_masks(
+        x.renderer,
+        cams,
+        lambda i: load_image(survey, order[i], cams[i]),
+        cfg.photo_tolerance,
+        cfg.photo_blur_px,
+        cfg.photo_min_views,
+        neighbours=cfg.photo_neighbours,
+        views=[at[n] for n in names],
+    )
     return dict(zip(names, masks))
 
 
-def _view_masks(x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, run: RunFolder, name: str,
-                cam: Camera, photo: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict, int]:
+def _view_masks(
+    x: _RefinedInputs,
+    survey: SurveyArtifact,
+    cfg: PriorsConfig,
+    run: RunFolder,
+    name: str,
+    cam: Camera,
+    photo: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict, int]:
     """(M1, M2, M3, the view's agreement numbers, instances kept) of one view."""
     stem = Path(name).stem
     m0_path = x.m0_dir / f"{stem}.png"
@@ -188,11 +260,18 @@ def _view_masks(x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, ru
     else:
         m2, kept = refine_with_instances(m1, x.inst.instances(img, cfg.instance_prompts), cfg.beta)
     if m0.shape != m1.shape:
-        raise InputError(f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: "
-                         "rerun run_m0_and_depth")
+        raise InputError(
+            f"M0 mask {m0_path} is {m0.shape[::-1]} but the view is {m1.shape[::-1]}: rerun run_m0_and_depth"
+        )
     if x.m3_source == "M0":
         # the paper's rule uses all of M0: the same record as trusted_m3's, so readers find every key
-        return m1, m2, m2 & m0, {"m0_m1_iou": round(iou(m0, m1), 4), "m0_evidence": 1.0, "m0_trusted": True}, kept
+        return (
+            m1,
+            m2,
+            m2 & m0,
+            {"m0_m1_iou": round(iou(m0, m1), 4), "m0_evidence": 1.0, "m0_trusted": True},
+            kept,
+        )
     # the projected cloud's M0 counts where the dense reconstruction saw the pixel (its MVS holes get
     # photo-consistency); the surface M0 is closed, so all of it counts against M1 (cutting only where
     # stereo saw the pixel lowered M3 on zoo tuning 1 from 0.76 to 0.63), while M2's additions need
@@ -201,12 +280,20 @@ def _view_masks(x: _RefinedInputs, survey: SurveyArtifact, cfg: PriorsConfig, ru
     if x.m3_source == "photo_consistency":
         m3, view = trusted_m3(m2, m1, m0, seen, photo, cfg.m3_min_agreement)
     else:
-        m3, view = trusted_m3(m2, m1, m0, np.ones_like(m1), np.ones_like(m1), cfg.m3_min_agreement, support=seen)
+        m3, view = trusted_m3(
+            m2, m1, m0, np.ones_like(m1), np.ones_like(m1), cfg.m3_min_agreement, support=seen
+        )
     return m1, m2, m3, view, kept
 
 
-def merge_refined_masks(batches: Sequence[RefinedMasksBatch], priors: PriorsArtifact, cfg: PriorsConfig,
-                        run: RunFolder, *, wall_s: float = 0.0) -> PriorsArtifact:
+def merge_refined_masks(
+    batches: Sequence[RefinedMasksBatch],
+    priors: PriorsArtifact,
+    cfg: PriorsConfig,
+    run: RunFolder,
+    *,
+    wall_s: float = 0.0,
+) -> PriorsArtifact:
     """The refined-masks artifact and ``priors/summary.json`` from the stage's batches (in survey order)."""
     run = run if isinstance(run, RunFolder) else RunFolder(run)
     if not batches:
@@ -218,7 +305,9 @@ def merge_refined_masks(batches: Sequence[RefinedMasksBatch], priors: PriorsArti
         d.mkdir(parents=True, exist_ok=True)
     summary_path = run.priors_dir / "summary.json"
     old_summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
-    agreement: dict[str, dict] = dict(old_summary.get("views", {})) if old_summary.get("stage") == stage else {}
+    agreement: dict[str, dict] = (
+        dict(old_summary.get("views", {})) if old_summary.get("stage") == stage else {}
+    )
     for b in batches:
         agreement.update(b.views)
     registered = {n for b in batches for n in b.registered}
@@ -226,32 +315,56 @@ def merge_refined_masks(batches: Sequence[RefinedMasksBatch], priors: PriorsArti
     stats = [f for b in batches for f in b.fractions]
     ious = [v["m0_m1_iou"] for v in agreement.values()]
     untrusted = sorted(n for n, v in agreement.items() if v.get("m0_trusted") is False)
-    write_json_atomic(summary_path, {
-        "stage": stage, "m3_source": m3_source, "m3_min_agreement": cfg.m3_min_agreement,
-        "median_m0_m1_iou": float(np.median(ious)) if ious else None, "m0_untrusted": untrusted,
-        "views": agreement})
+    write_json_atomic(
+        summary_path,
+        {
+            "stage": stage,
+            "m3_source": m3_source,
+            "m3_min_agreement": cfg.m3_min_agreement,
+            "median_m0_m1_iou": float(np.median(ious)) if ious else None,
+            "m0_untrusted": untrusted,
+            "views": agreement,
+        },
+    )
     art = priors.model_copy(deep=True)
     art.run_dir = str(run.root)
     art.mask_dirs.update({k: str(d.relative_to(run.root)) for k, d in dirs.items()})
     art.add_file("summary", summary_path)
     art.summary = dict(art.summary)
-    art.summary.update({
-        "refined_stage": stage, "instance_segmenter": inst_name, "beta": cfg.beta, "m3_source": m3_source,
-        "masks_computed": sum(b.computed for b in batches), "instances_kept": sum(b.instances_kept for b in batches),
-        "median_m0_m1_iou": float(np.median(ious)) if ious else None, "m0_untrusted_views": len(untrusted),
-        "mean_M1_fraction": float(np.mean([s[0] for s in stats])) if stats else None,
-        "mean_M3_fraction": float(np.mean([s[1] for s in stats])) if stats else None,
-        "masks_sha256": {**art.summary.get("masks_sha256", {}),
-                         **{k: sha256_tree(d, "*.png") for k, d in dirs.items()}},
-    })
+    art.summary.update(
+        {
+            "refined_stage": stage,
+            "instance_segmenter": inst_name,
+            "beta": cfg.beta,
+            "m3_source": m3_source,
+            "masks_computed": sum(b.computed for b in batches),
+            "instances_kept": sum(b.instances_kept for b in batches),
+            "median_m0_m1_iou": float(np.median(ious)) if ious else None,
+            "m0_untrusted_views": len(untrusted),
+            "mean_M1_fraction": float(np.mean([s[0] for s in stats])) if stats else None,
+            "mean_M3_fraction": float(np.mean([s[1] for s in stats])) if stats else None,
+            "masks_sha256": {
+                **art.summary.get("masks_sha256", {}),
+                **{k: sha256_tree(d, "*.png") for k, d in dirs.items()},
+            },
+        }
+    )
     art.wall_s = wall_s
     run.note(priors={"instance_segmenter": inst_name, "refined_masks_stage": stage, "m3_source": m3_source})
     return art
 
 
-def run_refined_masks(survey: SurveyArtifact, recon: ReconstructionArtifact, bim: BimArtifact, alignment: Any,
-                      priors: PriorsArtifact, cfg: PriorsConfig, run: RunFolder, stage: str = "coarse",
-                      segmenter: InstanceSegmenter | None = None) -> PriorsArtifact:
+def run_refined_masks(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    bim: BimArtifact,
+    alignment: Any,
+    priors: PriorsArtifact,
+    cfg: PriorsConfig,
+    run: RunFolder,
+    stage: str = "coarse",
+    segmenter: InstanceSegmenter | None = None,
+) -> PriorsArtifact:
     """M1 from the BIM under ``alignment.stages[stage]``, M2 with instance masks (beta), M3 = M2 & M0.
 
     One batch of the whole survey; the flow maps ``refined_masks_batch`` over ``refined_masks_batches``."""

@@ -69,11 +69,36 @@ class BackgroundSegmenter(Protocol):
 # (ADE20K, Cityscapes, COCO-stuff) and in our synthetic surveys. A class matches a prompt when the
 # prompt or one of its synonyms equals one of the class's comma/semicolon separated names.
 BACKGROUND_SYNONYMS: dict[str, list[str]] = {
-    "dirt": ["dirt", "earth", "ground", "land", "soil", "sand", "field", "dirt track", "gravel", "mud", "terrain"],
+    "dirt": [
+        "dirt",
+        "earth",
+        "ground",
+        "land",
+        "soil",
+        "sand",
+        "field",
+        "dirt track",
+        "gravel",
+        "mud",
+        "terrain",
+    ],
     "bush": ["bush", "shrub", "plant", "flora", "plant life", "grass", "flower", "hedge", "vegetation"],
     "tree": ["tree", "trees", "palm", "palm tree"],
-    "car": ["car", "auto", "automobile", "truck", "van", "bus", "vehicle", "lorry", "excavator", "minibike",
-            "bicycle", "motorcycle", "trailer"],
+    "car": [
+        "car",
+        "auto",
+        "automobile",
+        "truck",
+        "van",
+        "bus",
+        "vehicle",
+        "lorry",
+        "excavator",
+        "minibike",
+        "bicycle",
+        "motorcycle",
+        "trailer",
+    ],
     "sky": ["sky", "clouds"],
     "crane": ["crane", "tower crane"],
     "container": ["container", "box", "tank", "barrel", "ashcan", "trash can", "dumpster", "skip"],
@@ -113,23 +138,35 @@ class OnnxSemanticSegmenter:
     at two channels' cost instead of C.
     """
 
-    def __init__(self, model_path: str | Path, class_names: str | Path | dict[int, str], background: list[str],
-                 input_size: tuple[int, int] | list[int] = (512, 512),
-                 mean: list[float] = (0.485, 0.456, 0.406), std: list[float] = (0.229, 0.224, 0.225),
-                 threads: int = 1):
+    def __init__(
+        self,
+        model_path: str | Path,
+        class_names: str | Path | dict[int, str],
+        background: list[str],
+        input_size: tuple[int, int] | list[int] = (512, 512),
+        mean: list[float] = (0.485, 0.456, 0.406),
+        std: list[float] = (0.229, 0.224, 0.225),
+        threads: int = 1,
+    ):
         self.model_path = str(model_path)
         sig = read_signature(model_path, "segmentation")
         require_ranks(sig, "segmentation", first_input=(4,), first_output=(4,))
-        self.class_names = class_names if isinstance(class_names, dict) else load_names(class_names, "segmentation classes")
+        self.class_names = (
+            class_names if isinstance(class_names, dict) else load_names(class_names, "segmentation classes")
+        )
         self.bg = background_ids(self.class_names, background)
         if not self.bg:
-            raise InputError(f"segmentation classes of {model_path}: none of the background classes {background} "
-                             f"matches a class name ({list(self.class_names.values())[:12]}...); "
-                             "edit priors.background_classes or the class map")
+            raise InputError(
+                f"segmentation classes of {model_path}: none of the background classes {background} "
+                f"matches a class name ({list(self.class_names.values())[:12]}...); "
+                "edit priors.background_classes or the class map"
+            )
         c = sig.outputs[0].shape[1]
         if isinstance(c, int) and c > 0 and max(self.class_names) >= c:
-            raise InputError(f"segmentation model {model_path} outputs {c} classes but its class map names id "
-                             f"{max(self.class_names)}: give the class map of this model")
+            raise InputError(
+                f"segmentation model {model_path} outputs {c} classes but its class map names id "
+                f"{max(self.class_names)}: give the class map of this model"
+            )
         self.hw = static_hw(sig.inputs[0], input_size)
         self.mean, self.std = list(mean), list(std)
         self._session = open_session(model_path, threads)
@@ -141,7 +178,9 @@ class OnnxSemanticSegmenter:
         x = to_nchw(image_rgb, self.hw, self.mean, self.std)
         out = self._session.run(None, {self._input: x})[0]
         if out.ndim != 4 or out.shape[0] != 1:
-            raise InputError(f"segmentation model {self.model_path} returned shape {out.shape}, expected [1,C,h,w]")
+            raise InputError(
+                f"segmentation model {self.model_path} returned shape {out.shape}, expected [1,C,h,w]"
+            )
         return out[0]
 
     def segment(self, image_rgb: np.ndarray, name: str) -> np.ndarray:
@@ -163,7 +202,9 @@ class PromptBackgroundSegmenter:
     def __init__(self, instance_segmenter, background: list[str]):
         self.inst = instance_segmenter
         self.prompts = list(background)
-        self.name = f"prompt_background:{getattr(instance_segmenter, 'name', type(instance_segmenter).__name__)}"
+        self.name = (
+            f"prompt_background:{getattr(instance_segmenter, 'name', type(instance_segmenter).__name__)}"
+        )
 
     def segment(self, image_rgb: np.ndarray, name: str) -> np.ndarray:
         bg = np.zeros(image_rgb.shape[:2], bool)
@@ -230,9 +271,17 @@ def non_building_points(dense: np.ndarray, building: np.ndarray, radius: float) 
     return dense[~np.isfinite(d)]
 
 
-def project_cloud_mask(building: np.ndarray, occluders: np.ndarray | None, cam: Camera, spacing: float,
-                       close_factor: float = 2.0, depth_tolerance: float = 3.0, max_radius: int = 12,
-                       occluder_spacing: float | np.ndarray | None = None, depth_relative: float = 0.01) -> np.ndarray:
+def project_cloud_mask(
+    building: np.ndarray,
+    occluders: np.ndarray | None,
+    cam: Camera,
+    spacing: float,
+    close_factor: float = 2.0,
+    depth_tolerance: float = 3.0,
+    max_radius: int = 12,
+    occluder_spacing: float | np.ndarray | None = None,
+    depth_relative: float = 0.01,
+) -> np.ndarray:
     """Building mask of one view from the building cloud, hidden where non-building points lie in front.
 
     Only non-building points can hide the building from the mask's point of view: a building point
@@ -255,14 +304,18 @@ def project_cloud_mask(building: np.ndarray, occluders: np.ndarray | None, cam: 
         return np.clip(np.ceil(sp * f / z), 0, max_radius).astype(np.int64)
 
     if occluders is not None and len(occluders):
-        osp = np.broadcast_to(np.asarray(spacing if occluder_spacing is None else occluder_spacing, np.float64),
-                              (len(occluders),))
+        osp = np.broadcast_to(
+            np.asarray(spacing if occluder_spacing is None else occluder_spacing, np.float64),
+            (len(occluders),),
+        )
         ox, oy, oz, sel = _pixels(cam, occluders, with_index=True)
         # an occluder's disc stands for a surface patch of its own spacing: only what lies behind the
         # whole patch is hidden, so a sparse straggler's large disc cannot punch holes in a wall
         front = oz + depth_tolerance * osp[sel]
         zbuf = _splat((H, W), ox, oy, front, radius(oz, osp[sel]), reduce="min")
-        vis = bz <= zbuf[by, bx] + np.maximum(depth_tolerance * spacing, depth_relative * bz)  # inf: nothing in front
+        vis = bz <= zbuf[by, bx] + np.maximum(
+            depth_tolerance * spacing, depth_relative * bz
+        )  # inf: nothing in front
         bx, by, bz = bx[vis], by[vis], bz[vis]
     if len(bz) == 0:
         return mask
@@ -285,18 +338,29 @@ class ProjectedCloudSegmenter:
     minus the building (points farther than three building spacings from it) are the occluders.
     """
 
-    def __init__(self, building_points: np.ndarray, dense_points: np.ndarray | None, cameras: dict[str, Camera],
-                 close_factor: float = 2.0, depth_tolerance: float = 3.0, spacing: float | None = None,
-                 max_occluders: int = 500_000, seed: int = 0):
+    def __init__(
+        self,
+        building_points: np.ndarray,
+        dense_points: np.ndarray | None,
+        cameras: dict[str, Camera],
+        close_factor: float = 2.0,
+        depth_tolerance: float = 3.0,
+        spacing: float | None = None,
+        max_occluders: int = 500_000,
+        seed: int = 0,
+    ):
         self.building = np.asarray(building_points, np.float64).reshape(-1, 3)
         self.cameras = cameras
         self.spacing = float(spacing) if spacing else building_spacing(self.building)
         self.occluders = None
         self.occluder_spacing = self.spacing
         if dense_points is not None:
-            occ = non_building_points(np.asarray(dense_points, np.float64).reshape(-1, 3), self.building,
-                                      3.0 * self.spacing)
-            if len(occ) > max_occluders:  # a seeded subsample: the per-point spacing below widens the discs to match
+            occ = non_building_points(
+                np.asarray(dense_points, np.float64).reshape(-1, 3), self.building, 3.0 * self.spacing
+            )
+            if (
+                len(occ) > max_occluders
+            ):  # a seeded subsample: the per-point spacing below widens the discs to match
                 occ = occ[np.random.default_rng(seed).choice(len(occ), max_occluders, replace=False)]
             if len(occ) >= 4:
                 from scipy.spatial import cKDTree
@@ -313,8 +377,15 @@ class ProjectedCloudSegmenter:
         if name not in self.cameras:
             raise InputError(f"image {name} has no SfM camera: it was not registered")
         cam = fit_camera(self.cameras[name], image_rgb.shape[:2])
-        m = project_cloud_mask(self.building, self.occluders, cam, self.spacing, self.close_factor,
-                               self.depth_tolerance, occluder_spacing=self.occluder_spacing)
+        m = project_cloud_mask(
+            self.building,
+            self.occluders,
+            cam,
+            self.spacing,
+            self.close_factor,
+            self.depth_tolerance,
+            occluder_spacing=self.occluder_spacing,
+        )
         return pinhole_to_photo(m, cam)  # computed in the pinhole image, returned on the photo's grid
 
 
@@ -325,8 +396,10 @@ def fit_camera(cam: Camera, hw: tuple[int, int]) -> Camera:
         return cam
     f = W / cam.width
     if abs(H / cam.height - f) > 0.02:
-        raise InputError(f"image {cam.name} is {W}x{H} but its camera is {cam.width}x{cam.height} "
-                         "(a different aspect ratio): give the images the SfM used")
+        raise InputError(
+            f"image {cam.name} is {W}x{H} but its camera is {cam.width}x{cam.height} "
+            "(a different aspect ratio): give the images the SfM used"
+        )
     c = cam.scaled(f)
     c.width, c.height = W, H
     return c
@@ -410,8 +483,10 @@ class SegmenterEntry:
         raw = (getattr(cfg, "segmenter_options", None) or {}).get(self.name, {})
         if self.options is None:
             if raw:
-                raise InputError(f"priors.segmenter_options.{self.name}: the '{self.name}' segmenter has no "
-                                 "settings; remove them")
+                raise InputError(
+                    f"priors.segmenter_options.{self.name}: the '{self.name}' segmenter has no "
+                    "settings; remove them"
+                )
             return None
         try:
             return self.options.model_validate(raw)
@@ -422,17 +497,21 @@ class SegmenterEntry:
         """What an M0 mask depends on besides its image and camera: the segmenter's name, the declared fields'
         values, the declared files' content and its own settings."""
         opts = self.settings(x.cfg)
-        parts = [self.name, getattr(seg, "name", type(seg).__name__),
-                 {f: getattr(x.cfg, f) for f in self.fields},
-                 {k: _content(v) for k, v in sorted(self.files(x).items())},
-                 opts.model_dump() if opts is not None else None]
+        parts = [
+            self.name,
+            getattr(seg, "name", type(seg).__name__),
+            {f: getattr(x.cfg, f) for f in self.fields},
+            {k: _content(v) for k, v in sorted(self.files(x).items())},
+            opts.model_dump() if opts is not None else None,
+        ]
         return sha256_bytes(json.dumps(parts, sort_keys=True, default=str).encode())
 
 
 def _content(files: Path | list[Path] | None) -> str:
     paths = files if isinstance(files, list) else [files]
-    return sha256_bytes("".join(sha256_file(p) if p is not None and Path(p).is_file() else "none"
-                                for p in paths).encode())
+    return sha256_bytes(
+        "".join(sha256_file(p) if p is not None and Path(p).is_file() else "none" for p in paths).encode()
+    )
 
 
 SEGMENTERS: dict[str, SegmenterEntry] = {}
@@ -449,7 +528,9 @@ def register_segmenter(entry: SegmenterEntry) -> SegmenterEntry:
 
 def segmenter_entry(name: str) -> SegmenterEntry:
     if name not in SEGMENTERS:
-        raise InputError(f"priors.segmenter '{name}' is not a segmenter; use 'auto' or one of {sorted(SEGMENTERS)}")
+        raise InputError(
+            f"priors.segmenter '{name}' is not a segmenter; use 'auto' or one of {sorted(SEGMENTERS)}"
+        )
     return SEGMENTERS[name]
 
 
@@ -489,8 +570,14 @@ def _build_onnx(x: SegmenterInputs) -> BackgroundSegmenter:
 
     cfg = x.cfg
     validate_models(cfg.model_copy(update={"segmenter": "onnx"}))
-    return OnnxSemanticSegmenter(cfg.segmentation_model, cfg.segmentation_classes, cfg.background_classes,
-                                 cfg.segmentation_input_size, cfg.segmentation_mean, cfg.segmentation_std)
+    return OnnxSemanticSegmenter(
+        cfg.segmentation_model,
+        cfg.segmentation_classes,
+        cfg.background_classes,
+        cfg.segmentation_input_size,
+        cfg.segmentation_mean,
+        cfg.segmentation_std,
+    )
 
 
 def _build_prompt(x: SegmenterInputs) -> BackgroundSegmenter:
@@ -505,8 +592,13 @@ def _build_projected(x: SegmenterInputs) -> BackgroundSegmenter:
 
     sparse, building = _needs_cloud(x, "projected-cloud")
     dense = read_points(x.dense_ply) if x.dense_ply is not None and x.dense_ply.is_file() else None
-    return ProjectedCloudSegmenter(read_points(building), dense, sparse.cameras, x.cfg.projection_close_factor,
-                                   x.cfg.projection_depth_tolerance)
+    return ProjectedCloudSegmenter(
+        read_points(building),
+        dense,
+        sparse.cameras,
+        x.cfg.projection_close_factor,
+        x.cfg.projection_depth_tolerance,
+    )
 
 
 def _build_surface(x: SegmenterInputs) -> BackgroundSegmenter:
@@ -514,13 +606,21 @@ def _build_surface(x: SegmenterInputs) -> BackgroundSegmenter:
     from bim_align.priors.surface import SurfaceSegmenter
 
     sparse, building = _needs_cloud(x, "surface")
-    return SurfaceSegmenter(read_points(building), sparse.cameras, x.depth_dir, x.cfg.surface_cell_factor,
-                            x.cfg.surface_closing_cells, x.cfg.surface_depth_tolerance)
+    return SurfaceSegmenter(
+        read_points(building),
+        sparse.cameras,
+        x.depth_dir,
+        x.cfg.surface_cell_factor,
+        x.cfg.surface_closing_cells,
+        x.cfg.surface_depth_tolerance,
+    )
 
 
 def _build_synthetic(x: SegmenterInputs) -> BackgroundSegmenter:
     if x.survey_dir is None:
-        raise InputError("priors.segmenter='synthetic_labels' needs a synthetic survey folder (tests and the demo)")
+        raise InputError(
+            "priors.segmenter='synthetic_labels' needs a synthetic survey folder (tests and the demo)"
+        )
     return SyntheticLabelSegmenter(x.survey_dir)
 
 
@@ -534,8 +634,11 @@ def _onnx_files(x: SegmenterInputs) -> FileSet:
 
 def _prompt_files(x: SegmenterInputs) -> FileSet:
     c = x.cfg
-    return {"encoder": _path(c.instance_encoder), "decoder": _path(c.instance_decoder),
-            "vocabulary": _path(c.instance_vocabulary)}
+    return {
+        "encoder": _path(c.instance_encoder),
+        "decoder": _path(c.instance_decoder),
+        "vocabulary": _path(c.instance_vocabulary),
+    }
 
 
 def _path(p: str | None) -> Path | None:
@@ -543,18 +646,42 @@ def _path(p: str | None) -> Path | None:
 
 
 _NORM = ("segmentation_mean", "segmentation_std")
-register_segmenter(SegmenterEntry(
-    "onnx", OnnxSemanticSegmenter, _build_onnx,
-    fields=("background_classes", "segmentation_input_size", *_NORM), files=_onnx_files))
-register_segmenter(SegmenterEntry(
-    "onnx_prompt", PromptBackgroundSegmenter, _build_prompt,
-    fields=("background_classes", "instance_input_size", "instance_score_threshold", *_NORM), files=_prompt_files))
-register_segmenter(SegmenterEntry(
-    "projected_cloud", ProjectedCloudSegmenter, _build_projected,
-    fields=("projection_close_factor", "projection_depth_tolerance"),
-    files=lambda x: {"building": x.building_ply, "dense": x.dense_ply}, geometric=True))
-register_segmenter(SegmenterEntry(
-    "surface", "bim_align.priors.surface.SurfaceSegmenter", _build_surface,
-    fields=("surface_cell_factor", "surface_closing_cells", "surface_depth_tolerance"),
-    files=lambda x: {"building": x.building_ply, "depth": _depth_maps(x)}, geometric=True))
+register_segmenter(
+    SegmenterEntry(
+        "onnx",
+        OnnxSemanticSegmenter,
+        _build_onnx,
+        fields=("background_classes", "segmentation_input_size", *_NORM),
+        files=_onnx_files,
+    )
+)
+register_segmenter(
+    SegmenterEntry(
+        "onnx_prompt",
+        PromptBackgroundSegmenter,
+        _build_prompt,
+        fields=("background_classes", "instance_input_size", "instance_score_threshold", *_NORM),
+        files=_prompt_files,
+    )
+)
+register_segmenter(
+    SegmenterEntry(
+        "projected_cloud",
+        ProjectedCloudSegmenter,
+        _build_projected,
+        fields=("projection_close_factor", "projection_depth_tolerance"),
+        files=lambda x: {"building": x.building_ply, "dense": x.dense_ply},
+        geometric=True,
+    )
+)
+register_segmenter(
+    SegmenterEntry(
+        "surface",
+        "bim_align.priors.surface.SurfaceSegmenter",
+        _build_surface,
+        fields=("surface_cell_factor", "surface_closing_cells", "surface_depth_tolerance"),
+        files=lambda x: {"building": x.building_ply, "depth": _depth_maps(x)},
+        geometric=True,
+    )
+)
 register_segmenter(SegmenterEntry("synthetic_labels", SyntheticLabelSegmenter, _build_synthetic))

@@ -39,8 +39,23 @@ from bim_align.priors.refined_stage import (
 )
 
 __all__ = [
-    "M0DepthBatch", "RefinedMasksBatch", "depth_kind", "instance_kind", "load_image", "m0_depth_batch",
-    "make_instance_segmenter", "make_segmenter", "merge_m0_depth", "merge_refined_masks", "read_mesh",
-    "read_points", "refined_masks_batch", "refined_masks_batches", "resolved_m3_source", "run_m0_and_depth",
-    "run_refined_masks", "segmenter_kind", "validate_models",
+    "M0DepthBatch",
+    "RefinedMasksBatch",
+    "depth_kind",
+    "instance_kind",
+    "load_image",
+    "m0_depth_batch",
+    "make_instance_segmenter",
+    "make_segmenter",
+    "merge_m0_depth",
+    "merge_refined_masks",
+    "read_mesh",
+    "read_points",
+    "refined_masks_batch",
+    "refined_masks_batches",
+    "resolved_m3_source",
+    "run_m0_and_depth",
+    "run_refined_masks",
+    "segmenter_kind",
+    "validate_models",
 ]

@@ -33,9 +33,15 @@ def _plane_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(up, e1)
 
 
-def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cells: int = 2,
-                    min_component: float = 0.05, base_percentile: float = 0.5, foot_percentile: float = 2.0
-                    ) -> tuple[np.ndarray, np.ndarray, dict]:
+def footprint_model(
+    points: np.ndarray,
+    up: np.ndarray,
+    cell: float,
+    closing_cells: int = 2,
+    min_component: float = 0.05,
+    base_percentile: float = 0.5,
+    foot_percentile: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """(vertices [V,3], faces [F,3], info) of the 2.5D prism model of a building cloud.
 
     ``cell`` is the grid cell (SfM units), ``closing_cells`` the closing radius in cells that joins
@@ -77,14 +83,21 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
     hmin = np.full(shape, np.inf)
     np.minimum.at(hmin, (ij[:, 0], ij[:, 1]), h)
     edge = foot & occ & ~ndimage.binary_erosion(foot, ring, border_value=0)
-    base = float(np.percentile(hmin[edge], foot_percentile)) if edge.any() else float(np.percentile(h, base_percentile))
+    base = (
+        float(np.percentile(hmin[edge], foot_percentile))
+        if edge.any()
+        else float(np.percentile(h, base_percentile))
+    )
     # heights: a 3x3 median over the occupied cells damps single stray points above the roof;
     # filled cells (a textureless slab's interior) take their nearest occupied cell's height
     hm = np.where(occ, hmax, np.nan)
     with warnings.catch_warnings():  # all-NaN windows (empty cells) are expected
         warnings.simplefilter("ignore", RuntimeWarning)
-        med = ndimage.generic_filter(hm, np.nanmedian, size=3, mode="constant", cval=np.nan) \
-            if hm.size < 250_000 else hm  # (the filter calls Python per cell)
+        med = (
+            ndimage.generic_filter(hm, np.nanmedian, size=3, mode="constant", cval=np.nan)
+            if hm.size < 250_000
+            else hm
+        )  # (the filter calls Python per cell)
     med = np.where(occ, np.fmin(hm, np.where(np.isfinite(med), med, hm)), np.nan)
     _, (ni, nj) = ndimage.distance_transform_edt(~occ, return_indices=True)
     height = np.where(foot, med[ni, nj], base)
@@ -100,8 +113,13 @@ def footprint_model(points: np.ndarray, up: np.ndarray, cell: float, closing_cel
     V = u[:, None] * e1 + v[:, None] * e2 + g[:, 2:3] * up
     k = np.arange(len(Q))[:, None] * 4
     F = np.concatenate([k + [0, 1, 2], k + [0, 2, 3]], 0)
-    info = {"footprint_cells": int(solid.sum()), "occupied_cells": int((occ & solid).sum()), "cell": float(cell),
-            "base": base, "faces": len(F)}
+    info = {
+        "footprint_cells": int(solid.sum()),
+        "occupied_cells": int((occ & solid).sum()),
+        "cell": float(cell),
+        "base": base,
+        "faces": len(F),
+    }
     return V, F.astype(np.int64), info
 
 
@@ -111,12 +129,20 @@ def _prism_quads(solid: np.ndarray, height: np.ndarray, base: float) -> np.ndarr
     quads: list[np.ndarray] = []
 
     def uvh(i, j, hh):
-        return np.stack([np.broadcast_to(i, hh.shape).astype(np.float64),
-                         np.broadcast_to(j, hh.shape).astype(np.float64), hh], -1)
+        return np.stack(
+            [
+                np.broadcast_to(i, hh.shape).astype(np.float64),
+                np.broadcast_to(j, hh.shape).astype(np.float64),
+                hh,
+            ],
+            -1,
+        )
 
     ci, cj = np.nonzero(solid)
     hc = height[ci, cj]
-    quads.append(np.stack([uvh(ci, cj, hc), uvh(ci + 1, cj, hc), uvh(ci + 1, cj + 1, hc), uvh(ci, cj + 1, hc)], 1))
+    quads.append(
+        np.stack([uvh(ci, cj, hc), uvh(ci + 1, cj, hc), uvh(ci + 1, cj + 1, hc), uvh(ci, cj + 1, hc)], 1)
+    )
     hp = np.pad(np.where(solid, height, base), 1, constant_values=base)
     for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
         hn = hp[1 + ci + di, 1 + cj + dj]
@@ -135,7 +161,9 @@ def _prism_quads(solid: np.ndarray, height: np.ndarray, base: float) -> np.ndarr
     return np.concatenate(quads, 0)
 
 
-def occlusion_free(hit: np.ndarray, z: np.ndarray, dense_z: np.ndarray | None, tolerance: float) -> np.ndarray:
+def occlusion_free(
+    hit: np.ndarray, z: np.ndarray, dense_z: np.ndarray | None, tolerance: float
+) -> np.ndarray:
     """The surface's pixels where the dense depth (0 = none) shows nothing more than ``tolerance`` (relative) in front."""
     if dense_z is None:
         return hit
@@ -156,9 +184,16 @@ class SurfaceSegmenter:
     sets the grid cell in building-cloud spacings.
     """
 
-    def __init__(self, building_points: np.ndarray, cameras: dict[str, Camera], depth_dir: str | Path | None = None,
-                 cell_factor: float = 2.0, closing_cells: int = 2, depth_tolerance: float = 0.03,
-                 up: np.ndarray | None = None):
+    def __init__(
+        self,
+        building_points: np.ndarray,
+        cameras: dict[str, Camera],
+        depth_dir: str | Path | None = None,
+        cell_factor: float = 2.0,
+        closing_cells: int = 2,
+        depth_tolerance: float = 0.03,
+        up: np.ndarray | None = None,
+    ):
         self.cameras = cameras
         self.depth_dir = Path(depth_dir) if depth_dir is not None else None
         self.depth_tolerance = depth_tolerance

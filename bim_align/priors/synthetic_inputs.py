@@ -25,8 +25,13 @@ from bim_align.cameras import Camera
 from bim_align.run_folder import RunFolder, atomic_dir
 
 
-def write_colmap_text(sfm: str | Path, cams: dict[str, Camera], pts: np.ndarray, depth: dict[str, np.ndarray],
-                      rel_tol: float = 0.01) -> None:
+def write_colmap_text(
+    sfm: str | Path,
+    cams: dict[str, Camera],
+    pts: np.ndarray,
+    depth: dict[str, np.ndarray],
+    rel_tol: float = 0.01,
+) -> None:
     """A COLMAP text model: one PINHOLE camera per image; a point is observed where the
     ground-truth depth agrees with its own depth within ``rel_tol`` (so hidden points are not)."""
     from scipy.spatial.transform import Rotation
@@ -37,7 +42,9 @@ def write_colmap_text(sfm: str | Path, cams: dict[str, Camera], pts: np.ndarray,
     tracks: list[list[str]] = [[] for _ in range(len(pts))]
     for k, (name, cam) in enumerate(sorted(cams.items()), start=1):
         fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
-        cam_lines.append(f"{k} PINHOLE {cam.width} {cam.height} {float(fx):.17g} {float(fy):.17g} {float(cx):.17g} {float(cy):.17g}")
+        cam_lines.append(
+            f"{k} PINHOLE {cam.width} {cam.height} {float(fx):.17g} {float(fy):.17g} {float(cx):.17g} {float(cy):.17g}"
+        )
         qx, qy, qz, qw = Rotation.from_matrix(cam.R).as_quat()
         t = cam.t
         uv, z = cam.project(pts)
@@ -51,12 +58,17 @@ def write_colmap_text(sfm: str | Path, cams: dict[str, Camera], pts: np.ndarray,
         for j, i in enumerate(idx):
             tracks[i].append(f"{k} {j}")
             obs.append(f"{float(uv[i, 0]):.17g} {float(uv[i, 1]):.17g} {i + 1}")
-        img_lines.append(f"{k} {float(qw):.17g} {float(qx):.17g} {float(qy):.17g} {float(qz):.17g} {float(t[0]):.17g} {float(t[1]):.17g} {float(t[2]):.17g} {k} {name}")
+        img_lines.append(
+            f"{k} {float(qw):.17g} {float(qx):.17g} {float(qy):.17g} {float(qz):.17g} {float(t[0]):.17g} {float(t[1]):.17g} {float(t[2]):.17g} {k} {name}"
+        )
         img_lines.append(" ".join(obs))
     (sfm / "cameras.txt").write_text("\n".join(cam_lines) + "\n")
     (sfm / "images.txt").write_text("\n".join(img_lines) + "\n")
-    lines = [f"{i + 1} {float(p[0]):.17g} {float(p[1]):.17g} {float(p[2]):.17g} 128 128 128 0.5 {' '.join(tr)}"
-             for i, (p, tr) in enumerate(zip(pts, tracks)) if tr]
+    lines = [
+        f"{i + 1} {float(p[0]):.17g} {float(p[1]):.17g} {float(p[2]):.17g} 128 128 128 0.5 {' '.join(tr)}"
+        for i, (p, tr) in enumerate(zip(pts, tracks))
+        if tr
+    ]
     (sfm / "points3D.txt").write_text("\n".join(lines) + "\n")
 
 
@@ -101,9 +113,17 @@ def perturbed(T: np.ndarray, diag_m: float, angle_deg: float, shift_frac: float,
     return P @ T
 
 
-def run_folder_from_survey(survey_dir: str | Path, run_dir: str | Path, *, building_points: int = 40000,
-                           site_points: int = 120000, sparse_points: int = 6000, seed: int = 0,
-                           coarse_angle_deg: float = 0.5, coarse_shift_frac: float = 0.005) -> PriorsInputs:
+def run_folder_from_survey(
+    survey_dir: str | Path,
+    run_dir: str | Path,
+    *,
+    building_points: int = 40000,
+    site_points: int = 120000,
+    sparse_points: int = 6000,
+    seed: int = 0,
+    coarse_angle_deg: float = 0.5,
+    coarse_shift_frac: float = 0.005,
+) -> PriorsInputs:
     """Lay out ``run_dir`` with sfm/, dense/, bim/ from the survey's ground truth; return the artifacts."""
     import trimesh
 
@@ -132,18 +152,26 @@ def run_folder_from_survey(survey_dir: str | Path, run_dir: str | Path, *, build
     bim_dir.mkdir(exist_ok=True)
     mesh = trimesh.load(str(sv.bim_path), force="mesh", process=False)
     mesh.export(bim_dir / "bim.ply")
-    bim = BimArtifact(run_dir=str(run.root), units=sv.units, alpha_cm_per_bim_unit=sv.alpha,
-                      n_faces=len(mesh.faces), n_vertices=len(mesh.vertices))
+    bim = BimArtifact(
+        run_dir=str(run.root),
+        units=sv.units,
+        alpha_cm_per_bim_unit=sv.alpha,
+        n_faces=len(mesh.faces),
+        n_vertices=len(mesh.vertices),
+    )
     bim.add_file("mesh", bim_dir / "bim.ply")
     T = np.asarray(sv.bim_to_world, np.float64)
     diag = float(np.linalg.norm(b_pts.max(0) - b_pts.min(0)))
     Tc = perturbed(T, diag, coarse_angle_deg, coarse_shift_frac, seed)
-    align = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=Tc.tolist(),
-                              stages={"true": T.tolist(), "coarse": Tc.tolist()})
-    recon = ReconstructionArtifact(run_dir=str(run.root), registered=len(sv.cameras), total=len(sv.cameras),
-                                   points=sparse_points)
-    dense = DenseCloudArtifact(run_dir=str(run.root), method="ground_truth", n_points=len(site) + len(b_pts),
-                               depth_dir="dense/depth")
+    align = AlignmentArtifact(
+        run_dir=str(run.root), bim_to_sfm=Tc.tolist(), stages={"true": T.tolist(), "coarse": Tc.tolist()}
+    )
+    recon = ReconstructionArtifact(
+        run_dir=str(run.root), registered=len(sv.cameras), total=len(sv.cameras), points=sparse_points
+    )
+    dense = DenseCloudArtifact(
+        run_dir=str(run.root), method="ground_truth", n_points=len(site) + len(b_pts), depth_dir="dense/depth"
+    )
     dense.add_file("dense", run.dense_ply)
     building = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(b_pts))
     building.add_file("building", run.building_ply)

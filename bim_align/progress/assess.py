@@ -41,9 +41,14 @@ class Tolerances:
 
     def as_dict(self) -> dict[str, float | str]:
         r = self.report_per_sfm
-        return {"unit": self.report_unit, "support": round(self.support * r, 4), "radius": round(self.radius * r, 4),
-                "deviation": round(self.deviation * r, 4), "deviation_floor": round(self.deviation_floor * r, 4),
-                "cloud_spacing": round(self.cloud_spacing * r, 4)}
+        return {
+            "unit": self.report_unit,
+            "support": round(self.support * r, 4),
+            "radius": round(self.radius * r, 4),
+            "deviation": round(self.deviation * r, 4),
+            "deviation_floor": round(self.deviation_floor * r, 4),
+            "cloud_spacing": round(self.cloud_spacing * r, 4),
+        }
 
 
 @dataclass
@@ -53,41 +58,64 @@ class Assessment:
     info: dict = field(default_factory=dict)
 
 
-def tolerances(cfg: ProgressConfig, scale: float, alpha_cm_per_unit: float | None, bim_diagonal: float,
-               cloud_spacing: float) -> Tolerances:
+def tolerances(
+    cfg: ProgressConfig,
+    scale: float,
+    alpha_cm_per_unit: float | None,
+    bim_diagonal: float,
+    cloud_spacing: float,
+) -> Tolerances:
     """Config tolerances in SfM units (``scale``: SfM units per BIM unit)."""
     if alpha_cm_per_unit:
         per_cm = scale / alpha_cm_per_unit
-        support, radius, dev = (cfg.support_tolerance_cm * per_cm, cfg.deviation_radius_cm * per_cm,
-                                cfg.deviation_tolerance_cm * per_cm)
+        support, radius, dev = (
+            cfg.support_tolerance_cm * per_cm,
+            cfg.deviation_radius_cm * per_cm,
+            cfg.deviation_tolerance_cm * per_cm,
+        )
         report, unit = 1.0 / per_cm, "cm"
     else:
         d = bim_diagonal * scale
-        support, radius, dev = cfg.support_tolerance_rel * d, cfg.deviation_radius_rel * d, cfg.deviation_tolerance_rel * d
+        support, radius, dev = (
+            cfg.support_tolerance_rel * d,
+            cfg.deviation_radius_rel * d,
+            cfg.deviation_tolerance_rel * d,
+        )
         report, unit = 1.0 / scale, "bim_units"
     support = max(support, cfg.support_spacing_factor * cloud_spacing)
     return Tolerances(support, max(radius, support), dev, report, unit, cloud_spacing)
 
 
-def _element_offsets(near: NearbyPoints, order: np.ndarray, bounds: np.ndarray, cfg: ProgressConfig, deviation: float
-                     ) -> dict[int, np.ndarray]:
+def _element_offsets(
+    near: NearbyPoints, order: np.ndarray, bounds: np.ndarray, cfg: ProgressConfig, deviation: float
+) -> dict[int, np.ndarray]:
     """Element index -> its fitted 3D offset (SfM frame), for the elements with enough nearby points.
 
     ``order``/``bounds``: the nearby points sorted by element and each element's slice of them.
     """
     offsets: dict[int, np.ndarray] = {}
     for k in range(len(bounds) - 1):
-        sel = order[bounds[k]:bounds[k + 1]]
+        sel = order[bounds[k] : bounds[k + 1]]
         if len(sel) >= cfg.min_deviation_points:
-            offsets[k] = fit_offset(near.signed[sel], near.normals[sel], cfg.observable_eigen_fraction,
-                                    floor=0.25 * deviation)[0]
+            offsets[k] = fit_offset(
+                near.signed[sel], near.normals[sel], cfg.observable_eigen_fraction, floor=0.25 * deviation
+            )[0]
     return offsets
 
 
-def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray,
-                    infos: Sequence[ElementInfo], bim_to_sfm: np.ndarray, cameras: Sequence[Camera],
-                    cloud_sfm: np.ndarray, alpha_cm_per_unit: float | None, cfg: ProgressConfig,
-                    depth: DepthLookup | None = None, cloud_spacing: float | None = None) -> Assessment:
+def assess_elements(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    face_element: np.ndarray,
+    infos: Sequence[ElementInfo],
+    bim_to_sfm: np.ndarray,
+    cameras: Sequence[Camera],
+    cloud_sfm: np.ndarray,
+    alpha_cm_per_unit: float | None,
+    cfg: ProgressConfig,
+    depth: DepthLookup | None = None,
+    cloud_spacing: float | None = None,
+) -> Assessment:
     """Visibility, support, deviation and status of every element.
 
     Args:
@@ -114,8 +142,16 @@ def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.nd
     samples = sample_elements(V, faces, fe, n_el, cfg.n_samples, cfg.min_samples_per_element, cfg.seed)
     caster = ElementRaycaster(V, faces)
     use_depth = depth is not None and cfg.use_depth_maps
-    obs = observe(samples, cameras, caster, fe, cfg.max_incidence_deg, cfg.hit_tolerance_rel,
-                  depth if use_depth else None, tol.support)
+    obs = observe(
+        samples,
+        cameras,
+        caster,
+        fe,
+        cfg.max_incidence_deg,
+        cfg.hit_tolerance_rel,
+        depth if use_depth else None,
+        tol.support,
+    )
     visible = obs.views >= cfg.min_views
     _, face_normals = face_areas_normals(V, faces)
     near = nearby_points(cloud_sfm, caster, fe, face_normals, tol.radius, (V.min(0), V.max(0)))
@@ -136,7 +172,7 @@ def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.nd
     dev_threshold = max(tol.deviation, tol.deviation_floor)
     out: list[ElementProgress] = []
     for k, info in enumerate(infos):
-        sel = order[bounds[k]:bounds[k + 1]]
+        sel = order[bounds[k] : bounds[k + 1]]
         vis_frac = float(n_v[k] / n_s[k]) if n_s[k] else 0.0
         sup_frac = float(n_sup[k] / n_v[k]) if n_v[k] else 0.0
         free_frac = (float(n_free[k] / n_v[k]) if n_v[k] else 0.0) if use_depth else None
@@ -150,13 +186,28 @@ def assess_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.nd
             dev.offset = round(offset * r, 3)
             dev.offset_vector = [round(float(x) * r, 3) for x in R.T @ offsets[k]]  # back into BIM axes
         status = classify(vis_frac, int(n_v[k]), sup_frac, free_frac, offset, len(sel), dev_threshold, cfg)
-        out.append(ElementProgress(id=info.id, name=info.name, ifc_class=info.ifc_class, storey=info.storey,
-                                   status=status, visible_fraction=round(vis_frac, 4),
-                                   supported_fraction=round(sup_frac, 4),
-                                   free_space_fraction=None if free_frac is None else round(free_frac, 4),
-                                   deviation_cm=dev,
-                                   n_points=len(sel), n_samples=int(n_s[k])))
-    info_d = {"n_samples": len(samples.points), "n_visible_samples": int(visible.sum()),
-              "n_free_space_samples": int(free.sum()), "depth_maps": use_depth,
-              "n_cameras": len(cameras), "n_cloud_points": len(cloud_sfm), "n_nearby_points": len(near.signed)}
+        out.append(
+            ElementProgress(
+                id=info.id,
+                name=info.name,
+                ifc_class=info.ifc_class,
+                storey=info.storey,
+                status=status,
+                visible_fraction=round(vis_frac, 4),
+                supported_fraction=round(sup_frac, 4),
+                free_space_fraction=None if free_frac is None else round(free_frac, 4),
+                deviation_cm=dev,
+                n_points=len(sel),
+                n_samples=int(n_s[k]),
+            )
+        )
+    info_d = {
+        "n_samples": len(samples.points),
+        "n_visible_samples": int(visible.sum()),
+        "n_free_space_samples": int(free.sum()),
+        "depth_maps": use_depth,
+        "n_cameras": len(cameras),
+        "n_cloud_points": len(cloud_sfm),
+        "n_nearby_points": len(near.signed),
+    }
     return Assessment(out, tol, info_d)

@@ -24,8 +24,13 @@ from bim_align.errors import InputError
 LAS_UNCLASSIFIED, LAS_GROUND, LAS_BUILDING = 1, 2, 6
 
 
-def classify_points(dense: np.ndarray, building: np.ndarray, building_radius: float,
-                    ground_plane: list[float] | None, ground_distance: float) -> np.ndarray:
+def classify_points(
+    dense: np.ndarray,
+    building: np.ndarray,
+    building_radius: float,
+    ground_plane: list[float] | None,
+    ground_distance: float,
+) -> np.ndarray:
     """[N] uint8 ASPRS classes of the dense points (all in one frame).
 
     A dense point is building when a point of the building cloud lies within ``building_radius``
@@ -44,8 +49,9 @@ def classify_points(dense: np.ndarray, building: np.ndarray, building_radius: fl
     return cls
 
 
-def write_las(path: str | Path, points: np.ndarray, colors: np.ndarray, classification: np.ndarray,
-              resolution: float) -> None:
+def write_las(
+    path: str | Path, points: np.ndarray, colors: np.ndarray, classification: np.ndarray, resolution: float
+) -> None:
     """LAS/LAZ (by suffix) with integer coordinates at ``resolution`` (same unit as ``points``)."""
     import laspy
 

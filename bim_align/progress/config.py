@@ -88,10 +88,15 @@ class ProgressConfig(StageConfig):
     @model_validator(mode="after")
     def _ordered(self) -> ProgressConfig:
         if self.not_built_fraction > self.built_fraction:
-            raise ValueError(f"progress.not_built_fraction ({self.not_built_fraction}) must not exceed "
-                             f"progress.built_fraction ({self.built_fraction})")
+            raise ValueError(
+                f"progress.not_built_fraction ({self.not_built_fraction}) must not exceed "
+                f"progress.built_fraction ({self.built_fraction})"
+            )
         return self
 
 
-PRESETS: dict[str, dict[str, dict]] = {"quick": {"progress": {"n_samples": 50_000}},
-                                       "default": {"progress": {}}, "paper": {"progress": {}}}
+PRESETS: dict[str, dict[str, dict]] = {
+    "quick": {"progress": {"n_samples": 50_000}},
+    "default": {"progress": {}},
+    "paper": {"progress": {}},
+}

@@ -39,7 +39,11 @@ def _ifc_lookup(sources: list[str]) -> dict[str, tuple[str | None, str, str | No
         f = _open_ifc(p)
         for el in f.by_type("IfcProduct"):
             storey = ifcopenshell.util.element.get_container(el, ifc_class="IfcBuildingStorey")
-            out[el.GlobalId] = (el.Name, el.is_a(), None if storey is None else (storey.Name or storey.GlobalId))
+            out[el.GlobalId] = (
+                el.Name,
+                el.is_a(),
+                None if storey is None else (storey.Name or storey.GlobalId),
+            )
     return out
 
 

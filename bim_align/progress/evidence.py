@@ -32,8 +32,14 @@ class NearbyPoints:
     """[M,3] that face's unit normal."""
 
 
-def nearby_points(cloud: np.ndarray, caster: ElementRaycaster, face_element: np.ndarray,
-                  face_normals: np.ndarray, radius: float, bounds: tuple[np.ndarray, np.ndarray]) -> NearbyPoints:
+def nearby_points(
+    cloud: np.ndarray,
+    caster: ElementRaycaster,
+    face_element: np.ndarray,
+    face_normals: np.ndarray,
+    radius: float,
+    bounds: tuple[np.ndarray, np.ndarray],
+) -> NearbyPoints:
     """As-built points within ``radius`` of the mesh, each assigned to its closest face's element."""
     lo, hi = bounds
     inside = np.all((cloud >= lo - radius) & (cloud <= hi + radius), axis=1)
@@ -47,8 +53,9 @@ def nearby_points(cloud: np.ndarray, caster: ElementRaycaster, face_element: np.
     return NearbyPoints(P, np.asarray(face_element, np.int64)[face], np.einsum("ij,ij->i", P - q, n), n)
 
 
-def supported(sample_points: np.ndarray, sample_element: np.ndarray, near: NearbyPoints, tolerance: float
-              ) -> np.ndarray:
+def supported(
+    sample_points: np.ndarray, sample_element: np.ndarray, near: NearbyPoints, tolerance: float
+) -> np.ndarray:
     """[S] True where an as-built point that belongs to the sample's element lies within ``tolerance``.
 
     Only points whose closest BIM face is the element's count: the slab a removed column stood on,
@@ -77,8 +84,9 @@ def _solve(normals: np.ndarray, signed: np.ndarray, weights: np.ndarray, eigen_f
     return V[:, ok] @ (b[ok] / w[ok])
 
 
-def fit_offset(signed: np.ndarray, normals: np.ndarray, eigen_fraction: float, floor: float,
-               iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def fit_offset(
+    signed: np.ndarray, normals: np.ndarray, eigen_fraction: float, floor: float, iterations: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
     """(offset [3], inlier mask [M]): the translation that best explains ``signed ~ normals @ t``.
 
     The start is robust: the median signed distance of each normal direction (about 15 degree
@@ -90,8 +98,9 @@ def fit_offset(signed: np.ndarray, normals: np.ndarray, eigen_fraction: float, f
     normals = np.asarray(normals, dtype=np.float64)
     if len(signed) < 3:
         return np.zeros(3), np.ones(len(signed), dtype=bool)
-    _, group, count = np.unique(np.round(normals * 4.0).astype(np.int64), axis=0, return_inverse=True,
-                                return_counts=True)
+    _, group, count = np.unique(
+        np.round(normals * 4.0).astype(np.int64), axis=0, return_inverse=True, return_counts=True
+    )
     group = group.ravel()
     n_g = np.zeros((len(count), 3))
     np.add.at(n_g, group, normals)

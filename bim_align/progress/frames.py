@@ -17,5 +17,6 @@ def sfm_to_bim(alignment: AlignmentArtifact) -> np.ndarray:
             return np.asarray(given, dtype=np.float64).reshape(4, 4)
         return sim3.invert_sim3(np.asarray(alignment.bim_to_sfm, dtype=np.float64))
     except ValueError as e:
-        raise InputError(f"alignment.json's bim_to_sfm is not a proper similarity ({e}); "
-                         "re-run the alignment stages") from e
+        raise InputError(
+            f"alignment.json's bim_to_sfm is not a proper similarity ({e}); re-run the alignment stages"
+        ) from e

@@ -36,10 +36,19 @@ def up_to_y(up_axis: str | Sequence[float] | np.ndarray | None) -> np.ndarray:
     return np.eye(3) + s * K + (1 - c) * K @ K
 
 
-def elements_scene(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray, element_ids: Sequence[str],
-                   status_of: dict[str, str], points: np.ndarray | None = None, point_colors: np.ndarray | None = None,
-                   m_per_unit: float | None = None, up_axis: str | Sequence[float] | np.ndarray | None = "z", max_points: int = 200_000,
-                   seed: int = 0) -> trimesh.Scene:
+def elements_scene(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    face_element: np.ndarray,
+    element_ids: Sequence[str],
+    status_of: dict[str, str],
+    points: np.ndarray | None = None,
+    point_colors: np.ndarray | None = None,
+    m_per_unit: float | None = None,
+    up_axis: str | Sequence[float] | np.ndarray | None = "z",
+    max_points: int = 200_000,
+    seed: int = 0,
+) -> trimesh.Scene:
     """The scene of ``elements.glb``; elements missing from ``status_of`` go into a ``no_record`` mesh."""
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces, dtype=np.int64)
@@ -57,8 +66,15 @@ def elements_scene(vertices: np.ndarray, faces: np.ndarray, face_element: np.nda
         used, inv = np.unique(F[keep], return_inverse=True)
         mesh = trimesh.Trimesh((V[used] - centre).astype(np.float32), inv.reshape(-1, 3), process=False)
         rgb = [round(255 * c) for c in status_rgb(None if st == "no_record" else st)]
-        mesh.visual = trimesh.visual.TextureVisuals(material=trimesh.visual.material.PBRMaterial(
-            name=st, baseColorFactor=[*rgb, 255], metallicFactor=0.0, roughnessFactor=0.9, doubleSided=True))
+        mesh.visual = trimesh.visual.TextureVisuals(
+            material=trimesh.visual.material.PBRMaterial(
+                name=st,
+                baseColorFactor=[*rgb, 255],
+                metallicFactor=0.0,
+                roughnessFactor=0.9,
+                doubleSided=True,
+            )
+        )
         scene.add_geometry(mesh, geom_name=st, node_name=st, transform=root)
         groups[st] = [str(element_ids[k]) for k in np.flatnonzero(el_status == st)]
     if points is not None and len(points):
@@ -70,8 +86,12 @@ def elements_scene(vertices: np.ndarray, faces: np.ndarray, face_element: np.nda
         cols = None
         if C is not None:
             cols = np.concatenate([C[:, :3].astype(np.uint8), np.full((len(C), 1), 255, np.uint8)], axis=1)
-        scene.add_geometry(trimesh.PointCloud((P - centre).astype(np.float32), colors=cols), geom_name="asbuilt",
-                           node_name="asbuilt", transform=root)
+        scene.add_geometry(
+            trimesh.PointCloud((P - centre).astype(np.float32), colors=cols),
+            geom_name="asbuilt",
+            node_name="asbuilt",
+            transform=root,
+        )
     scene.metadata["bim_centre"] = centre.tolist()
     scene.metadata["elements_by_status"] = groups
     return scene

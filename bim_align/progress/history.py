@@ -23,7 +23,9 @@ class StatusChange(BaseModel):
     """Its status now (None: the element left the BIM)."""
 
 
-def status_changes(previous: Sequence[ElementProgress], current: Sequence[ElementProgress]) -> list[StatusChange]:
+def status_changes(
+    previous: Sequence[ElementProgress], current: Sequence[ElementProgress]
+) -> list[StatusChange]:
     """Elements whose status changed, in the current survey's order (then those that left the BIM)."""
     before = {r.id: r for r in previous}
     now = {r.id: r for r in current}
@@ -31,10 +33,21 @@ def status_changes(previous: Sequence[ElementProgress], current: Sequence[Elemen
     for r in current:
         old = before.get(r.id)
         if old is None or old.status != r.status:
-            out.append(StatusChange(id=r.id, name=r.name, ifc_class=r.ifc_class, storey=r.storey,
-                                    before=None if old is None else old.status, after=r.status))
+            out.append(
+                StatusChange(
+                    id=r.id,
+                    name=r.name,
+                    ifc_class=r.ifc_class,
+                    storey=r.storey,
+                    before=None if old is None else old.status,
+                    after=r.status,
+                )
+            )
     for r in previous:
         if r.id not in now:
-            out.append(StatusChange(id=r.id, name=r.name, ifc_class=r.ifc_class, storey=r.storey,
-                                    before=r.status, after=None))
+            out.append(
+                StatusChange(
+                    id=r.id, name=r.name, ifc_class=r.ifc_class, storey=r.storey, before=r.status, after=None
+                )
+            )
     return out

@@ -42,16 +42,25 @@ def pset_values(e: ElementProgress | None, survey_date: str) -> dict[str, Any]:
     if e is None:
         return {"Status": NOT_ASSESSED, "SurveyDate": survey_date}
     d = e.deviation_cm
-    vals: dict[str, Any] = {"Status": e.status, "VisibleFraction": float(e.visible_fraction),
-                            "SupportedFraction": float(e.supported_fraction), "DeviationMedianCm": d.median,
-                            "DeviationP95Cm": d.p95, "OffsetCm": d.offset, "PointCount": int(e.n_points),
-                            "SurveyDate": survey_date}
+    vals: dict[str, Any] = {
+        "Status": e.status,
+        "VisibleFraction": float(e.visible_fraction),
+        "SupportedFraction": float(e.supported_fraction),
+        "DeviationMedianCm": d.median,
+        "DeviationP95Cm": d.p95,
+        "OffsetCm": d.offset,
+        "PointCount": int(e.n_points),
+        "SurveyDate": survey_date,
+    }
     return {k: v for k, v in vals.items() if v is not None}
 
 
 def _targets(f) -> list:
-    return [el for el in f.by_type("IfcElement")
-            if getattr(el, "Representation", None) is not None and not el.is_a("IfcFeatureElement")]
+    return [
+        el
+        for el in f.by_type("IfcElement")
+        if getattr(el, "Representation", None) is not None and not el.is_a("IfcFeatureElement")
+    ]
 
 
 def ensure_owner(f) -> None:
@@ -67,8 +76,13 @@ def ensure_owner(f) -> None:
         owner.add_person_and_organisation(f, person=person, organisation=org)
     if not f.by_type("IfcApplication"):
         org = next(iter(f.by_type("IfcOrganization")))
-        owner.add_application(f, application_developer=org, version=_version(), application_full_name="bim-align",
-                              application_identifier="bim-align")
+        owner.add_application(
+            f,
+            application_developer=org,
+            version=_version(),
+            application_full_name="bim-align",
+            application_identifier="bim-align",
+        )
 
 
 def _version() -> str:
@@ -85,15 +99,27 @@ def _add_map_conversion(f, mc: MapConversion) -> bool:
     if not f.by_type("IfcMapConversion"):
         ifcopenshell.api.georeference.add_georeferencing(f)
     ifcopenshell.api.georeference.edit_georeferencing(
-        f, projected_crs={"Name": mc.crs_name},
-        coordinate_operation={"Eastings": mc.eastings, "Northings": mc.northings,
-                              "OrthogonalHeight": mc.orthogonal_height, "XAxisAbscissa": mc.x_axis_abscissa,
-                              "XAxisOrdinate": mc.x_axis_ordinate, "Scale": mc.scale})
+        f,
+        projected_crs={"Name": mc.crs_name},
+        coordinate_operation={
+            "Eastings": mc.eastings,
+            "Northings": mc.northings,
+            "OrthogonalHeight": mc.orthogonal_height,
+            "XAxisAbscissa": mc.x_axis_abscissa,
+            "XAxisOrdinate": mc.x_axis_ordinate,
+            "Scale": mc.scale,
+        },
+    )
     return True
 
 
-def write_progress_ifc(source: str | Path, out: str | Path, elements: Sequence[ElementProgress], survey_date: str,
-                       map_conversion: MapConversion | None = None) -> dict[str, Any]:
+def write_progress_ifc(
+    source: str | Path,
+    out: str | Path,
+    elements: Sequence[ElementProgress],
+    survey_date: str,
+    map_conversion: MapConversion | None = None,
+) -> dict[str, Any]:
     """Write ``source`` with the progress property sets to ``out``; returns counts for the summary."""
     import ifcopenshell.api.pset
     import ifcopenshell.util.element
@@ -115,9 +141,18 @@ def write_progress_ifc(source: str | Path, out: str | Path, elements: Sequence[E
         rec = by_id.get(gid)
         n_assessed += rec is not None
         existing = ifcopenshell.util.element.get_psets(el, psets_only=True).get(PSET_NAME)
-        pset = f.by_id(existing["id"]) if existing else ifcopenshell.api.pset.add_pset(f, product=el, name=PSET_NAME)
+        pset = (
+            f.by_id(existing["id"])
+            if existing
+            else ifcopenshell.api.pset.add_pset(f, product=el, name=PSET_NAME)
+        )
         ifcopenshell.api.pset.edit_pset(f, pset=pset, properties=pset_values(rec, survey_date))
     georeferenced = _add_map_conversion(f, map_conversion) if map_conversion is not None else False
     f.write(str(out))
-    return {"elements_with_pset": len(targets), "assessed": n_assessed, "not_assessed": len(targets) - n_assessed,
-            "map_conversion": georeferenced, "schema": f.schema}
+    return {
+        "elements_with_pset": len(targets),
+        "assessed": n_assessed,
+        "not_assessed": len(targets) - n_assessed,
+        "map_conversion": georeferenced,
+        "schema": f.schema,
+    }

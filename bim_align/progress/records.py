@@ -16,10 +16,24 @@ from typing import Any
 
 from bim_align.progress.status import STATUSES, ElementProgress
 
-CSV_COLUMNS = ("id", "name", "ifc_class", "storey", "status", "visible_fraction", "supported_fraction",
-               "free_space_fraction",
-               "deviation_median_cm", "deviation_p95_cm", "offset_cm", "offset_x_cm", "offset_y_cm",
-               "offset_z_cm", "n_points", "n_samples")
+CSV_COLUMNS = (
+    "id",
+    "name",
+    "ifc_class",
+    "storey",
+    "status",
+    "visible_fraction",
+    "supported_fraction",
+    "free_space_fraction",
+    "deviation_median_cm",
+    "deviation_p95_cm",
+    "offset_cm",
+    "offset_x_cm",
+    "offset_y_cm",
+    "offset_z_cm",
+    "n_points",
+    "n_samples",
+)
 
 
 def status_counts(elements: Sequence[ElementProgress]) -> dict[str, int]:
@@ -30,7 +44,11 @@ def status_counts(elements: Sequence[ElementProgress]) -> dict[str, int]:
 
 
 def write_elements_json(path: str | Path, elements: Sequence[ElementProgress], meta: dict[str, Any]) -> None:
-    doc = {**meta, "counts": status_counts(elements), "elements": [e.model_dump(mode="json") for e in elements]}
+    doc = {
+        **meta,
+        "counts": status_counts(elements),
+        "elements": [e.model_dump(mode="json") for e in elements],
+    }
     Path(path).write_text(json.dumps(doc, indent=1))
 
 
@@ -43,12 +61,24 @@ def read_elements_json(path: str | Path) -> tuple[list[ElementProgress], dict[st
 def csv_row(e: ElementProgress) -> dict[str, Any]:
     d = e.deviation_cm
     vec = d.offset_vector or [None, None, None]
-    return {"id": e.id, "name": e.name, "ifc_class": e.ifc_class, "storey": e.storey, "status": e.status,
-            "visible_fraction": e.visible_fraction, "supported_fraction": e.supported_fraction,
-            "free_space_fraction": e.free_space_fraction,
-            "deviation_median_cm": d.median, "deviation_p95_cm": d.p95, "offset_cm": d.offset,
-            "offset_x_cm": vec[0], "offset_y_cm": vec[1], "offset_z_cm": vec[2], "n_points": e.n_points,
-            "n_samples": e.n_samples}
+    return {
+        "id": e.id,
+        "name": e.name,
+        "ifc_class": e.ifc_class,
+        "storey": e.storey,
+        "status": e.status,
+        "visible_fraction": e.visible_fraction,
+        "supported_fraction": e.supported_fraction,
+        "free_space_fraction": e.free_space_fraction,
+        "deviation_median_cm": d.median,
+        "deviation_p95_cm": d.p95,
+        "offset_cm": d.offset,
+        "offset_x_cm": vec[0],
+        "offset_y_cm": vec[1],
+        "offset_z_cm": vec[2],
+        "n_points": e.n_points,
+        "n_samples": e.n_samples,
+    }
 
 
 def write_elements_csv(path: str | Path, elements: Sequence[ElementProgress]) -> None:

@@ -35,9 +35,13 @@ class StatusScore(BaseModel):
     """Truth ids with no record (the loaded BIM lacked them)."""
 
 
-def score_statuses(records: Sequence[ElementProgress], truth: Mapping[str, str],
-                   true_offset_cm: Mapping[str, float] | None = None, abs_tol_cm: float = 1.0,
-                   rel_tol: float = 0.3) -> StatusScore:
+def score_statuses(
+    records: Sequence[ElementProgress],
+    truth: Mapping[str, str],
+    true_offset_cm: Mapping[str, float] | None = None,
+    abs_tol_cm: float = 1.0,
+    rel_tol: float = 0.3,
+) -> StatusScore:
     """Confusion of ``records`` against ``truth`` (id -> built | deviating | not_built).
 
     ``true_offset_cm``: the displacement of each displaced element; its recovery is judged on the
@@ -65,17 +69,28 @@ def score_statuses(records: Sequence[ElementProgress], truth: Mapping[str, str],
         err = abs(r.deviation_cm.offset - off)
         errs.append(round(float(err), 3))
         recovered += err <= max(abs_tol_cm, rel_tol * off)
-    return StatusScore(confusion=conf, n_elements=sum(1 for i in truth if i in by_id), n_visible=n_vis,
-                       accuracy=acc, not_built_precision=hit_nb / pred_nb if pred_nb else None,
-                       not_built_recall=hit_nb / true_nb if true_nb else None,
-                       n_displaced=len(true_offset_cm or {}), deviation_recovered=recovered,
-                       deviation_errors_cm=errs, missing=sorted(i for i in truth if i not in by_id))
+    return StatusScore(
+        confusion=conf,
+        n_elements=sum(1 for i in truth if i in by_id),
+        n_visible=n_vis,
+        accuracy=acc,
+        not_built_precision=hit_nb / pred_nb if pred_nb else None,
+        not_built_recall=hit_nb / true_nb if true_nb else None,
+        n_displaced=len(true_offset_cm or {}),
+        deviation_recovered=recovered,
+        deviation_errors_cm=errs,
+        missing=sorted(i for i in truth if i not in by_id),
+    )
 
 
 def confusion_markdown(score: StatusScore, title: str) -> str:
     """The confusion matrix as a Markdown table: one row per truth, one column per predicted status."""
-    lines = [f"**{title}**", "", "| truth \\ status | " + " | ".join(STATUSES) + " |",
-             "|---|" + "---|" * len(STATUSES)]
+    lines = [
+        f"**{title}**",
+        "",
+        "| truth \\ status | " + " | ".join(STATUSES) + " |",
+        "|---|" + "---|" * len(STATUSES),
+    ]
     for t in TRUTHS:
         lines.append(f"| {t} | " + " | ".join(str(score.confusion[t][s]) for s in STATUSES) + " |")
     return "\n".join(lines)
@@ -89,13 +104,17 @@ def pooled(scores: Sequence[StatusScore]) -> StatusScore:
     pred_nb = sum(conf[t]["not_built"] for t in TRUTHS)
     errs = [e for sc in scores for e in sc.deviation_errors_cm]
     return StatusScore(
-        confusion=conf, n_elements=sum(sc.n_elements for sc in scores), n_visible=n_vis,
+        confusion=conf,
+        n_elements=sum(sc.n_elements for sc in scores),
+        n_visible=n_vis,
         accuracy=(sum(conf[t][t] for t in TRUTHS) / n_vis) if n_vis else None,
         not_built_precision=conf["not_built"]["not_built"] / pred_nb if pred_nb else None,
         not_built_recall=conf["not_built"]["not_built"] / vis["not_built"] if vis["not_built"] else None,
         n_displaced=sum(sc.n_displaced for sc in scores),
         deviation_recovered=sum(sc.deviation_recovered for sc in scores),
-        deviation_errors_cm=errs, missing=[m for sc in scores for m in sc.missing])
+        deviation_errors_cm=errs,
+        missing=[m for sc in scores for m in sc.missing],
+    )
 
 
 def offset_norm_cm(vector_m: Sequence[float]) -> float:

@@ -81,9 +81,18 @@ def bim_up(up_axis: str | None, M: np.ndarray, building: BuildingCloudArtifact |
     return (u / np.linalg.norm(u)).tolist()
 
 
-def write_bim_frame(run: RunFolder, M: np.ndarray, alpha: float | None, units: str, cfg: ProgressConfig,
-                    dense: np.ndarray, colors: np.ndarray, dense_spacing: float,
-                    building: BuildingCloudArtifact | None, out: Path) -> dict:
+def write_bim_frame(
+    run: RunFolder,
+    M: np.ndarray,
+    alpha: float | None,
+    units: str,
+    cfg: ProgressConfig,
+    dense: np.ndarray,
+    colors: np.ndarray,
+    dense_spacing: float,
+    building: BuildingCloudArtifact | None,
+    out: Path,
+) -> dict:
     """The dense and building clouds and the cameras, moved by ``M`` (SfM -> BIM), into ``out``."""
     bpts, bcol = read_ply_points(run.building_ply) if run.building_ply.is_file() else (np.zeros((0, 3)), None)
     # The building stage's DBSCAN radius is what made a point building; without it, two spacings.
@@ -102,17 +111,34 @@ def write_bim_frame(run: RunFolder, M: np.ndarray, alpha: float | None, units: s
         write_las(out / "asbuilt.laz", dense_b, colors, cls, res)
         files.append("asbuilt.laz")
     n_images = write_colmap_in_frame(run.sfm_dir, out / "sfm", M)
-    (out / "transform.json").write_text(json.dumps({
-        "sfm_to_bim": M.tolist(), "bim_to_sfm": sim3.invert_sim3(M).tolist(), "units": units,
-        "alpha_cm_per_bim_unit": alpha}, indent=1))
-    return {"files": files + ["sfm", "transform.json"], "n_points": len(dense),
-            "n_building_points": int((cls == 6).sum()), "n_ground_points": int((cls == 2).sum()),
-            "n_cameras": n_images}
+    (out / "transform.json").write_text(
+        json.dumps(
+            {
+                "sfm_to_bim": M.tolist(),
+                "bim_to_sfm": sim3.invert_sim3(M).tolist(),
+                "units": units,
+                "alpha_cm_per_bim_unit": alpha,
+            },
+            indent=1,
+        )
+    )
+    return {
+        "files": files + ["sfm", "transform.json"],
+        "n_points": len(dense),
+        "n_building_points": int((cls == 6).sum()),
+        "n_ground_points": int((cls == 2).sum()),
+        "n_cameras": n_images,
+    }
 
 
-def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact, cfg: ProgressConfig,
-                 building: BuildingCloudArtifact | None = None,
-                 map_conversion: MapConversion | None = None) -> Artifact:
+def run_progress(
+    run: RunFolder,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    cfg: ProgressConfig,
+    building: BuildingCloudArtifact | None = None,
+    map_conversion: MapConversion | None = None,
+) -> Artifact:
     """Per-element progress under the final alignment, and the survey in BIM coordinates.
 
     ``building`` (optional) gives the building stage's ground plane and DBSCAN radius for the LAS
@@ -123,26 +149,45 @@ def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact,
     mesh = read_bim(bim)
     infos = element_infos(bim)
     if len(infos) != len(mesh.element_ids):
-        raise InputError(f"bim/elements.json lists {len(infos)} elements but the mesh has "
-                         f"{len(mesh.element_ids)}: re-run the load-bim stage")
+        raise InputError(
+            f"bim/elements.json lists {len(infos)} elements but the mesh has "
+            f"{len(mesh.element_ids)}: re-run the load-bim stage"
+        )
     model = read_sparse_model(run.sfm_dir)
     dense, colors = read_ply_points(_require(run.dense_ply, "dense cloud"))
-    cloud = dense if cfg.cloud == "dense" else read_ply_points(_require(run.building_ply, "building cloud"))[0]
+    cloud = (
+        dense if cfg.cloud == "dense" else read_ply_points(_require(run.building_ply, "building cloud"))[0]
+    )
     spacing = median_spacing(cloud)
     T = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
     alpha = bim.alpha_cm_per_bim_unit
     t_assess = time.perf_counter()
-    res: Assessment = assess_elements(mesh.vertices, mesh.faces, mesh.face_element, infos, T,
-                                      list(model.cameras.values()), cloud, alpha, cfg,
-                                      depth=dense_depth_lookup(run.dense_dir / "depth"), cloud_spacing=spacing)
+    res: Assessment = assess_elements(
+        mesh.vertices,
+        mesh.faces,
+        mesh.face_element,
+        infos,
+        T,
+        list(model.cameras.values()),
+        cloud,
+        alpha,
+        cfg,
+        depth=dense_depth_lookup(run.dense_dir / "depth"),
+        cloud_spacing=spacing,
+    )
     t_assess = time.perf_counter() - t_assess
     M = sfm_to_bim(alignment)
     date = survey_date(run)
     up = bim_up(bim.up_axis, M, building)
-    meta = {"survey_date": date, "bim_up": up, "units": {"bim": bim.units, "alpha_cm_per_bim_unit": alpha,
-                                           "deviation": res.tolerances.report_unit},
-            "tolerances": res.tolerances.as_dict(), "sfm_to_bim": M.tolist(), "config": cfg.model_dump(mode="json"),
-            **res.info}
+    meta = {
+        "survey_date": date,
+        "bim_up": up,
+        "units": {"bim": bim.units, "alpha_cm_per_bim_unit": alpha, "deviation": res.tolerances.report_unit},
+        "tolerances": res.tolerances.as_dict(),
+        "sfm_to_bim": M.tolist(),
+        "config": cfg.model_dump(mode="json"),
+        **res.info,
+    }
 
     ifc_sources = [Path(s) for s in bim.sources if Path(s).suffix.lower() in IFC_SUFFIXES]
     ifc_info: list[dict] = []
@@ -152,19 +197,42 @@ def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact,
         if cfg.write_ifc:
             for src in ifc_sources:
                 name = "progress.ifc" if len(ifc_sources) == 1 else f"progress_{src.stem}.ifc"
-                ifc_info.append({"file": name, **write_progress_ifc(src, tmp / name, res.elements, date,
-                                                                    map_conversion)})
+                ifc_info.append(
+                    {"file": name, **write_progress_ifc(src, tmp / name, res.elements, date, map_conversion)}
+                )
         if cfg.write_glb:
             # The as-built building where the building stage found one, else the whole dense cloud.
             pts, pcol = read_ply_points(run.building_ply) if run.building_ply.is_file() else (dense, colors)
-            write_elements_glb(tmp / "elements.glb", elements_scene(
-                mesh.vertices, mesh.faces, mesh.face_element, mesh.element_ids,
-                {e.id: e.status for e in res.elements}, sim3.apply(M, pts) if len(pts) else None, pcol,
-                mesh.metres_per_unit, up, cfg.glb_max_points, cfg.seed))
+            write_elements_glb(
+                tmp / "elements.glb",
+                elements_scene(
+                    mesh.vertices,
+                    mesh.faces,
+                    mesh.face_element,
+                    mesh.element_ids,
+                    {e.id: e.status for e in res.elements},
+                    sim3.apply(M, pts) if len(pts) else None,
+                    pcol,
+                    mesh.metres_per_unit,
+                    up,
+                    cfg.glb_max_points,
+                    cfg.seed,
+                ),
+            )
     t_frame = time.perf_counter()
     with atomic_dir(run.bim_frame_dir) as tmp:
-        frame_info = write_bim_frame(run, M, alpha, bim.units, cfg, dense, colors,
-                                     spacing if cfg.cloud == "dense" else median_spacing(dense), building, tmp)
+        frame_info = write_bim_frame(
+            run,
+            M,
+            alpha,
+            bim.units,
+            cfg,
+            dense,
+            colors,
+            spacing if cfg.cloud == "dense" else median_spacing(dense),
+            building,
+            tmp,
+        )
     t_frame = time.perf_counter() - t_frame
 
     art = Artifact(run_dir=str(run.root))
@@ -179,9 +247,17 @@ def run_progress(run: RunFolder, bim: BimArtifact, alignment: AlignmentArtifact,
             art.add_file(name.replace(".", "_"), run.bim_frame_dir / name)
     art.add_file("cameras_images", run.bim_frame_dir / "sfm" / "images.bin")
     counts = status_counts(res.elements)
-    art.summary = {"counts": counts, "n_elements": len(res.elements), "survey_date": date,
-                   "tolerances": res.tolerances.as_dict(), "ifc": ifc_info,
-                   "bim_frame": frame_info, "assess_s": round(t_assess, 3), "bim_frame_s": round(t_frame, 3),
-                   "sfm_to_bim": M.tolist(), **res.info}
+    art.summary = {
+        "counts": counts,
+        "n_elements": len(res.elements),
+        "survey_date": date,
+        "tolerances": res.tolerances.as_dict(),
+        "ifc": ifc_info,
+        "bim_frame": frame_info,
+        "assess_s": round(t_assess, 3),
+        "bim_frame_s": round(t_frame, 3),
+        "sfm_to_bim": M.tolist(),
+        **res.info,
+    }
     art.wall_s = time.perf_counter() - t0
     return art

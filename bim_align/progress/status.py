@@ -10,8 +10,13 @@ from bim_align.progress.config import ProgressConfig
 
 Status = Literal["built", "not_built", "partial", "deviating", "not_visible"]
 STATUSES: tuple[str, ...] = ("built", "deviating", "partial", "not_built", "not_visible")
-STATUS_COLORS: dict[str, str] = {"built": "#2e9e44", "deviating": "#f08c00", "partial": "#e8c81e",
-                                 "not_built": "#d62828", "not_visible": "#9aa5b1"}
+STATUS_COLORS: dict[str, str] = {
+    "built": "#2e9e44",
+    "deviating": "#f08c00",
+    "partial": "#e8c81e",
+    "not_built": "#d62828",
+    "not_visible": "#9aa5b1",
+}
 """The one colour of each status (pictures, GLB, report tables); elements without a record are light grey."""
 NO_RECORD_COLOR = "#dde3ea"
 
@@ -19,7 +24,7 @@ NO_RECORD_COLOR = "#dde3ea"
 def status_rgb(status: str | None) -> tuple[float, float, float]:
     """The status colour as RGB in 0-1 (``NO_RECORD_COLOR`` for None or an unknown status)."""
     h = STATUS_COLORS.get(status or "", NO_RECORD_COLOR).lstrip("#")
-    return tuple(int(h[i:i + 2], 16) / 255.0 for i in (0, 2, 4))  # type: ignore[return-value]
+    return tuple(int(h[i : i + 2], 16) / 255.0 for i in (0, 2, 4))  # type: ignore[return-value]
 
 
 class Deviation(BaseModel):
@@ -57,9 +62,16 @@ class ElementProgress(BaseModel):
     """Surface samples drawn on the element."""
 
 
-def classify(visible_fraction: float, n_visible: int, supported_fraction: float,
-             free_space_fraction: float | None, offset: float | None, n_points: int, deviation_tolerance: float,
-             cfg: ProgressConfig) -> Status:
+def classify(
+    visible_fraction: float,
+    n_visible: int,
+    supported_fraction: float,
+    free_space_fraction: float | None,
+    offset: float | None,
+    n_points: int,
+    deviation_tolerance: float,
+    cfg: ProgressConfig,
+) -> Status:
     """Status from the measurements; ``offset`` and ``deviation_tolerance`` in the same unit.
 
     With depth maps (``free_space_fraction`` not None) support is judged over the observed samples

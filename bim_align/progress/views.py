@@ -76,9 +76,14 @@ def view_basis(view: View, up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     return right, sup, d
 
 
-def render_faces(vertices: np.ndarray, faces: np.ndarray, view: View,
-                 up_axis: str | Sequence[float] | np.ndarray | None = "z",
-                 width: int = 640, caster: ElementRaycaster | None = None) -> ViewImage:
+def render_faces(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    view: View,
+    up_axis: str | Sequence[float] | np.ndarray | None = "z",
+    width: int = 640,
+    caster: ElementRaycaster | None = None,
+) -> ViewImage:
     """The face seen at every pixel of an orthographic ``view`` of the mesh, and its shading.
 
     The image is ``width`` pixels wide and as tall as the mesh's projected extent needs (5 % margin).

@@ -34,8 +34,15 @@ class SurfaceSamples:
     """[S] int64 element index."""
 
 
-def sample_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.ndarray, n_elements: int,
-                    n_samples: int, min_per_element: int, seed: int = 0) -> SurfaceSamples:
+def sample_elements(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    face_element: np.ndarray,
+    n_elements: int,
+    n_samples: int,
+    min_per_element: int,
+    seed: int = 0,
+) -> SurfaceSamples:
     """Area-weighted samples with at least ``min_per_element`` on every element that has area."""
     areas, normals = face_areas_normals(vertices, faces)
     fe = np.asarray(face_element, dtype=np.int64)
@@ -58,7 +65,9 @@ def sample_elements(vertices: np.ndarray, faces: np.ndarray, face_element: np.nd
     r1 = np.sqrt(rng.random(len(el)))
     r2 = rng.random(len(el))
     tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)[face]]
-    pts = (1 - r1)[:, None] * tri[:, 0] + (r1 * (1 - r2))[:, None] * tri[:, 1] + (r1 * r2)[:, None] * tri[:, 2]
+    pts = (
+        (1 - r1)[:, None] * tri[:, 0] + (r1 * (1 - r2))[:, None] * tri[:, 1] + (r1 * r2)[:, None] * tri[:, 2]
+    )
     return SurfaceSamples(pts, normals[face], face.astype(np.int64), fe[face])
 
 
@@ -71,8 +80,10 @@ class ElementRaycaster:
         V = np.asarray(vertices, dtype=np.float64)
         self.shift = V.mean(0)
         self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor((V - self.shift).astype(np.float32)),
-                                 o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
+        self.scene.add_triangles(
+            o3d.core.Tensor((V - self.shift).astype(np.float32)),
+            o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)),
+        )
         self.invalid = int(o3d.t.geometry.RaycastingScene.INVALID_ID)
 
     def first_hits(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,8 +105,10 @@ class ElementRaycaster:
 
         q = (np.asarray(points, dtype=np.float64) - self.shift).astype(np.float32)
         ans = self.scene.compute_closest_points(o3d.core.Tensor(q))
-        return (ans["points"].numpy().astype(np.float64) + self.shift,
-                ans["primitive_ids"].numpy().astype(np.int64))
+        return (
+            ans["points"].numpy().astype(np.float64) + self.shift,
+            ans["primitive_ids"].numpy().astype(np.int64),
+        )
 
 
 @dataclass
@@ -114,9 +127,16 @@ DepthLookup = Callable[[str], "np.ndarray | None"]
 """Image name -> its z-depth map at the camera's resolution (0 or non-finite: no depth), or None."""
 
 
-def observe(samples: SurfaceSamples, cameras: Iterable[Camera], caster: ElementRaycaster,
-            face_element: np.ndarray, max_incidence_deg: float, hit_tolerance_rel: float,
-            depth: DepthLookup | None = None, depth_tolerance: float = 0.0) -> Observations:
+def observe(
+    samples: SurfaceSamples,
+    cameras: Iterable[Camera],
+    caster: ElementRaycaster,
+    face_element: np.ndarray,
+    max_incidence_deg: float,
+    hit_tolerance_rel: float,
+    depth: DepthLookup | None = None,
+    depth_tolerance: float = 0.0,
+) -> Observations:
     """Which cameras see each sample and, with per-view depth maps, whether the survey saw a surface
     there (within ``depth_tolerance``), past it (free space) or neither (a hole, or an occluder
     that is not in the BIM). Samples, cameras and depths in the caster's frame."""

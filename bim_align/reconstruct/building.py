@@ -62,8 +62,14 @@ def _ground_verdict(cams_above: float, tilt: float, scene_above: float, max_tilt
     return None
 
 
-def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, distance: float,
-                      cfg: BuildingConfig, seed: int = 0) -> tuple[np.ndarray | None, dict]:
+def find_ground_plane(
+    points: np.ndarray,
+    centers: np.ndarray,
+    up: np.ndarray,
+    distance: float,
+    cfg: BuildingConfig,
+    seed: int = 0,
+) -> tuple[np.ndarray | None, dict]:
     """Largest plane that is below the cameras, faces ``up`` (within ``ground_max_tilt_deg``), and has
     the scene above it.
 
@@ -79,7 +85,9 @@ def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, d
         if len(remaining) < 3 * 10:
             break
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        plane, inl = pc.segment_plane(distance_threshold=distance, ransac_n=3, num_iterations=cfg.ransac_iterations)
+        plane, inl = pc.segment_plane(
+            distance_threshold=distance, ransac_n=3, num_iterations=cfg.ransac_iterations
+        )
         plane = np.asarray(plane, np.float64)
         plane /= np.linalg.norm(plane[:3])
         side = centers @ plane[:3] + plane[3]
@@ -88,19 +96,32 @@ def find_ground_plane(points: np.ndarray, centers: np.ndarray, up: np.ndarray, d
             side = -side
         cams_above = round(float((side > 0).mean()), 3)
         sd = points @ plane[:3] + plane[3]
-        others_above = float((sd[np.setdiff1d(np.arange(len(points)), remaining[inl])] > -distance).mean()) \
-            if len(inl) < len(points) else 1.0
+        others_above = (
+            float((sd[np.setdiff1d(np.arange(len(points)), remaining[inl])] > -distance).mean())
+            if len(inl) < len(points)
+            else 1.0
+        )
         tilt = float(np.degrees(np.arccos(np.clip(plane[:3] @ up, -1.0, 1.0))))
         why = _ground_verdict(cams_above, tilt, others_above, cfg.ground_max_tilt_deg)
-        tried.append({"inliers": len(inl), "tilt_deg": round(tilt, 2), "cams_above": cams_above,
-                      "scene_above": round(others_above, 3), "ground": why is None, "rejected": why})
+        tried.append(
+            {
+                "inliers": len(inl),
+                "tilt_deg": round(tilt, 2),
+                "cams_above": cams_above,
+                "scene_above": round(others_above, 3),
+                "ground": why is None,
+                "rejected": why,
+            }
+        )
         if why is None and (best is None or len(inl) > best[0]):
             best = (len(inl), plane)
         remaining = np.delete(remaining, inl)
     info: dict = {"candidates": tried}
     if best is None:
-        info["ground_rejected"] = "no RANSAC plane qualified as the ground, nothing removed as ground: " + \
-            "; ".join(f"{c['inliers']} points: {c['rejected']}" for c in tried)
+        info["ground_rejected"] = (
+            "no RANSAC plane qualified as the ground, nothing removed as ground: "
+            + "; ".join(f"{c['inliers']} points: {c['rejected']}" for c in tried)
+        )
     return (best[1] if best else None), info
 
 
@@ -159,7 +180,9 @@ def ground_frame(plane: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.
     return np.c_[points @ e1, points @ e2], points @ n + plane[3]
 
 
-def roof_cells(hmin: np.ndarray, hmax: np.ndarray, cut: float, top: float, H: float, cell: float) -> np.ndarray:
+def roof_cells(
+    hmin: np.ndarray, hmax: np.ndarray, cut: float, top: float, H: float, cell: float
+) -> np.ndarray:
     """Cells holding only high points (``hmin > cut``, ``hmax <= top``) that are roof: at the roof level,
     or a step above it at least ``ROOF_STEP_MIN_WIDTH * H`` wide. A scaffold rising over the parapet
     leaves a narrow fringe of such cells outside the walls, which the closing and hole filling would
@@ -174,9 +197,16 @@ def roof_cells(hmin: np.ndarray, hmax: np.ndarray, cut: float, top: float, H: fl
     return (roof & ~step) | ndimage.binary_opening(step, np.ones((k, k), bool))
 
 
-def footprint_filter(uv: np.ndarray, h: np.ndarray, labels: np.ndarray, main: int, cell: float,
-                     tall_fraction: float = FOOTPRINT_TALL_FRACTION, wall_fill: float = FOOTPRINT_WALL_FILL,
-                     min_component: float = FOOTPRINT_MIN_COMPONENT) -> tuple[np.ndarray, dict]:
+def footprint_filter(
+    uv: np.ndarray,
+    h: np.ndarray,
+    labels: np.ndarray,
+    main: int,
+    cell: float,
+    tall_fraction: float = FOOTPRINT_TALL_FRACTION,
+    wall_fill: float = FOOTPRINT_WALL_FILL,
+    min_component: float = FOOTPRINT_MIN_COMPONENT,
+) -> tuple[np.ndarray, dict]:
     """Points (of any cluster, ``labels >= 0``) that stand over the building's footprint.
 
     ``uv``/``h`` are ground-plane coordinates and heights, ``labels`` the DBSCAN labels and ``main``
@@ -220,10 +250,18 @@ def footprint_filter(uv: np.ndarray, h: np.ndarray, labels: np.ndarray, main: in
     over[inside] = foot[ci, cj]
     # Another cluster joins only when nearly all of it stands over the footprint (a facade piece MVS
     # split off); a crane whose jib crosses the roof does not.
-    share = np.bincount(labels[over], minlength=labels.max() + 1) / np.maximum(1, np.bincount(labels[clustered]))
+    share = np.bincount(labels[over], minlength=labels.max() + 1) / np.maximum(
+        1, np.bincount(labels[clustered])
+    )
     keep = over & (h <= top) & ((labels == main) | (share[np.maximum(labels, 0)] >= OTHER_CLUSTER_OVER))
-    return keep, {"footprint_cells": int(foot.sum()), "footprint_cell": float(cell), "building_height": H,
-                  "footprint_components": int(n), "wall_cells": int(wall.sum()), "roof_cells": int(roof.sum())}
+    return keep, {
+        "footprint_cells": int(foot.sum()),
+        "footprint_cell": float(cell),
+        "building_height": H,
+        "footprint_components": int(n),
+        "wall_cells": int(wall.sum()),
+        "roof_cells": int(roof.sum()),
+    }
 
 
 @dataclass
@@ -240,8 +278,14 @@ class BuildingSegmentation:
     info: dict
 
 
-def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotations: np.ndarray,
-                     cfg: BuildingConfig, source: str = "the dense cloud") -> BuildingSegmentation:
+def segment_building(
+    P: np.ndarray,
+    C: np.ndarray,
+    centers: np.ndarray,
+    rotations: np.ndarray,
+    cfg: BuildingConfig,
+    source: str = "the dense cloud",
+) -> BuildingSegmentation:
     """Voxel downsample, remove the ground, DBSCAN; keep the largest cluster. Pure (no files)."""
     import open3d as o3d
 
@@ -273,40 +317,54 @@ def segment_building(P: np.ndarray, C: np.ndarray, centers: np.ndarray, rotation
     labels = np.asarray(pk.cluster_dbscan(eps=eps, min_points=cfg.min_points, print_progress=False))
     valid = labels[labels >= 0]
     if len(valid) == 0:
-        raise StageError(f"DBSCAN found no cluster in {source} (eps {eps:.4g} = {cfg.eps_factor} x spacing "
-                         f"{spacing:.4g}); raise building.eps_factor or lower building.min_points")
+        raise StageError(
+            f"DBSCAN found no cluster in {source} (eps {eps:.4g} = {cfg.eps_factor} x spacing "
+            f"{spacing:.4g}); raise building.eps_factor or lower building.min_points"
+        )
     sizes = np.bincount(valid)
     order = np.argsort(-sizes)
     sel = labels == int(order[0])
     foot_info: dict = {}
     if plane is not None and cfg.footprint_filter:
         uv, h = ground_frame(plane, Pk)
-        sel, foot_info = footprint_filter(uv, h, labels, int(order[0]),
-                                          cfg.footprint_cell_factor * spacing)
+        sel, foot_info = footprint_filter(uv, h, labels, int(order[0]), cfg.footprint_cell_factor * spacing)
         foot_info["main_cluster_dropped"] = int(((labels == int(order[0])) & ~sel).sum())
         foot_info["other_clusters_added"] = int(((labels != int(order[0])) & sel).sum())
     Pb, Cb = Pk[sel], Ck[sel]
     n_smooth_dropped = 0
     if cfg.smooth_neighbors > 3 and len(Pb) > cfg.smooth_neighbors:
-        Pb, keep_s = smooth_to_local_planes(Pb, cfg.smooth_neighbors, cfg.smooth_max_residual_factor * spacing)
+        Pb, keep_s = smooth_to_local_planes(
+            Pb, cfg.smooth_neighbors, cfg.smooth_max_residual_factor * spacing
+        )
         Cb = Cb[keep_s]
         n_smooth_dropped = int((~keep_s).sum())
     bmin, bmax = Pb.min(0), Pb.max(0)
     info = {
         "downsampled_points": len(P),
-        "spacing_input": spacing0, "voxel": voxel, "spacing": spacing, "eps": float(eps),
-        "ground_points_removed": int((~keep).sum()), "noise_points": int((labels < 0).sum()),
-        "building_points": len(Pb), "building_fraction": float(sel.sum() / max(1, keep.sum())),
+        "spacing_input": spacing0,
+        "voxel": voxel,
+        "spacing": spacing,
+        "eps": float(eps),
+        "ground_points_removed": int((~keep).sum()),
+        "noise_points": int((labels < 0).sum()),
+        "building_points": len(Pb),
+        "building_fraction": float(sel.sum() / max(1, keep.sum())),
         "smoothing_dropped": n_smooth_dropped,
-        "building_bbox": [bmin.tolist(), bmax.tolist()], "camera_up": up.tolist(), "camera_up_source": up_source,
+        "building_bbox": [bmin.tolist(), bmax.tolist()],
+        "camera_up": up.tolist(),
+        "camera_up_source": up_source,
         "ground_tilt_deg": round(float(np.degrees(np.arccos(np.clip(plane[:3] @ up, -1, 1)))), 2)
-        if plane is not None else None, **ground_info, **foot_info,
+        if plane is not None
+        else None,
+        **ground_info,
+        **foot_info,
     }
     return BuildingSegmentation(Pb, Cb, plane, float(eps), [int(x) for x in sizes[order]], info)
 
 
-def extract_building(dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: BuildingConfig,
-                     run: RunFolder) -> BuildingCloudArtifact:
+def extract_building(
+    dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: BuildingConfig, run: RunFolder
+) -> BuildingCloudArtifact:
     """Largest DBSCAN cluster of the dense cloud after ground removal; writes ``OUT/dense/building.ply``."""
     t0 = time.perf_counter()
     dense_ply = dense.path("dense") if "dense" in dense.files else run.dense_ply
@@ -321,9 +379,14 @@ def extract_building(dense: DenseCloudArtifact, recon: ReconstructionArtifact, c
     with atomic_file(run.building_ply) as tmp:
         write_ply(tmp, seg.points, seg.colors)
     plane = seg.ground_plane
-    art = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(seg.points), eps=seg.eps,
-                                n_clusters=len(seg.cluster_sizes), cluster_sizes=seg.cluster_sizes[:20],
-                                ground_plane=[float(x) for x in plane] if plane is not None else None)
+    art = BuildingCloudArtifact(
+        run_dir=str(run.root),
+        n_points=len(seg.points),
+        eps=seg.eps,
+        n_clusters=len(seg.cluster_sizes),
+        cluster_sizes=seg.cluster_sizes[:20],
+        ground_plane=[float(x) for x in plane] if plane is not None else None,
+    )
     art.add_file("building", run.building_ply)
     art.summary = seg.info
     art.wall_s = time.perf_counter() - t0

@@ -34,8 +34,10 @@ def resolve_method(cfg: DenseConfig) -> str:
     if cfg.method == "auto":
         return "patch_match_cuda" if pycolmap.has_cuda else "torch_mvs"
     if cfg.method == "patch_match_cuda" and not pycolmap.has_cuda:
-        raise InputError("dense.method='patch_match_cuda' needs a CUDA build of pycolmap (pycolmap.has_cuda is "
-                         "False); use method='auto' or 'torch_mvs'")
+        raise InputError(
+            "dense.method='patch_match_cuda' needs a CUDA build of pycolmap (pycolmap.has_cuda is "
+            "False); use method='auto' or 'torch_mvs'"
+        )
     return cfg.method
 
 
@@ -54,7 +56,11 @@ def read_ply_points(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
     pc = o3d.io.read_point_cloud(str(path))
     P = np.asarray(pc.points, np.float64)
-    C = (np.asarray(pc.colors) * 255).round().astype(np.uint8) if pc.has_colors() else np.zeros((len(P), 3), np.uint8)
+    C = (
+        (np.asarray(pc.colors) * 255).round().astype(np.uint8)
+        if pc.has_colors()
+        else np.zeros((len(P), 3), np.uint8)
+    )
     return P, C
 
 
@@ -69,9 +75,14 @@ def depth_to_sfm_resolution(depth: np.ndarray, K_depth: np.ndarray, camera: Came
     # source pixel (integer-centred) of target pixel index (x, y): M @ (x + 0.5, y + 0.5, 1) - 0.5
     A = M[:2, :2]
     b = M[:2, :2] @ np.array([0.5, 0.5]) + M[:2, 2] - 0.5
-    out = cv2.warpAffine(depth.astype(np.float32), np.hstack([A, b[:, None]]).astype(np.float64),
-                         (camera.width, camera.height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    out = cv2.warpAffine(
+        depth.astype(np.float32),
+        np.hstack([A, b[:, None]]).astype(np.float64),
+        (camera.width, camera.height),
+        flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
+    )
     out[~np.isfinite(out)] = 0
     return np.maximum(out, 0).astype(np.float32)
 
@@ -101,8 +112,14 @@ def rescale_depth(z: np.ndarray, width: int, height: int) -> np.ndarray:
     else:
         sx, sy = W / width, H / height
         A = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
-        out = cv2.warpAffine(z, A, (width, height), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        out = cv2.warpAffine(
+            z,
+            A,
+            (width, height),
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.0,
+        )
     out[~np.isfinite(out)] = 0
     return np.maximum(out, 0).astype(np.float32)
 
@@ -126,8 +143,9 @@ class SurveyImages(Mapping[str, np.ndarray]):
         try:
             rgb = read_image(p, max_long_side=self.max_long_side)
         except InputError as e:
-            raise InputError(f"image {name} of survey {self.image_dir} cannot be read any more; rescan the survey"
-                             ) from e
+            raise InputError(
+                f"image {name} of survey {self.image_dir} cannot be read any more; rescan the survey"
+            ) from e
         self.decoded += 1
         return np.ascontiguousarray(rgb[..., ::-1])
 
@@ -141,8 +159,9 @@ class SurveyImages(Mapping[str, np.ndarray]):
         return len(self.names)
 
 
-def _torch_mvs(survey: SurveyArtifact, model: SparseModel, cfg: DenseConfig, out: Path, device: str
-               ) -> tuple[int, dict]:
+def _torch_mvs(
+    survey: SurveyArtifact, model: SparseModel, cfg: DenseConfig, out: Path, device: str
+) -> tuple[int, dict]:
     import torch
 
     from bim_align.reconstruct.mvs import fuse, run_torch_mvs
@@ -166,8 +185,10 @@ def _torch_mvs(survey: SurveyArtifact, model: SparseModel, cfg: DenseConfig, out
     stats["read_s"] = round(read_s, 3)
     stats["fusion_voxel"] = voxel
     if len(P) == 0:
-        raise StageError(f"dense MVS of survey {survey.image_dir} kept no consistent depth: the views may overlap "
-                         "too little or lack texture; lower dense.min_ncc or dense.min_consistent_views")
+        raise StageError(
+            f"dense MVS of survey {survey.image_dir} kept no consistent depth: the views may overlap "
+            "too little or lack texture; lower dense.min_ncc or dense.min_consistent_views"
+        )
     write_ply(out / "dense.ply", P, C)
     t = time.perf_counter()
     (out / "depth").mkdir()
@@ -179,7 +200,9 @@ def _torch_mvs(survey: SurveyArtifact, model: SparseModel, cfg: DenseConfig, out
     return len(P), stats
 
 
-def colmap_depths_to_sfm(mvs_dir: Path, model: SparseModel, out_depth: Path, input_type: str = "geometric") -> int:
+def colmap_depths_to_sfm(
+    mvs_dir: Path, model: SparseModel, out_depth: Path, input_type: str = "geometric"
+) -> int:
     """Convert COLMAP workspace depth maps (undistorted cameras) into our per-image .npy depth maps."""
     import pycolmap
 
@@ -200,36 +223,55 @@ def colmap_depths_to_sfm(mvs_dir: Path, model: SparseModel, out_depth: Path, inp
         K_u = K_u.copy()
         K_u[0] *= D.shape[1] / cam_u.width
         K_u[1] *= D.shape[0] / cam_u.height
-        np.save(out_depth / f"{Path(img.name).stem}.npy", depth_to_sfm_resolution(D, K_u, model.cameras[img.name]))
+        np.save(
+            out_depth / f"{Path(img.name).stem}.npy", depth_to_sfm_resolution(D, K_u, model.cameras[img.name])
+        )
         n += 1
     return n
 
 
-def _patch_match_cuda(survey: SurveyArtifact, model: SparseModel, sfm_dir: Path, cfg: DenseConfig, out: Path,
-                      work: Path) -> tuple[int, dict]:
+def _patch_match_cuda(
+    survey: SurveyArtifact, model: SparseModel, sfm_dir: Path, cfg: DenseConfig, out: Path, work: Path
+) -> tuple[int, dict]:
     import pycolmap
 
     stats: dict = {}
     # The COLMAP workspace is scratch: only what this stage made there before is cleared.
     with scratch_dir(work / "colmap_mvs", COLMAP_MVS_SCRATCH) as mvs_dir:
         t = time.perf_counter()
-        pycolmap.undistort_images(str(mvs_dir), str(sfm_dir), survey.image_dir, image_names=sorted(model.cameras),
-                                  output_type="COLMAP")
+        pycolmap.undistort_images(
+            str(mvs_dir),
+            str(sfm_dir),
+            survey.image_dir,
+            image_names=sorted(model.cameras),
+            output_type="COLMAP",
+        )
         stats["undistort_s"] = round(time.perf_counter() - t, 3)
         t = time.perf_counter()
-        pm = pycolmap.PatchMatchOptions(max_image_size=cfg.max_image_size, geom_consistency=True,
-                                        window_radius=cfg.ncc_window // 2,
-                                        filter_min_num_consistent=cfg.min_consistent_views)
+        pm = pycolmap.PatchMatchOptions(
+            max_image_size=cfg.max_image_size,
+            geom_consistency=True,
+            window_radius=cfg.ncc_window // 2,
+            filter_min_num_consistent=cfg.min_consistent_views,
+        )
         pycolmap.patch_match_stereo(str(mvs_dir), workspace_format="COLMAP", options=pm)
         stats["patch_match_s"] = round(time.perf_counter() - t, 3)
         t = time.perf_counter()
-        fusion = pycolmap.StereoFusionOptions(max_image_size=cfg.max_image_size,
-                                              min_num_pixels=cfg.min_consistent_views + 1,
-                                              max_depth_error=cfg.depth_rel_tolerance,
-                                              max_reproj_error=2 * cfg.max_reproj_px)
+        fusion = pycolmap.StereoFusionOptions(
+            max_image_size=cfg.max_image_size,
+            min_num_pixels=cfg.min_consistent_views + 1,
+            max_depth_error=cfg.depth_rel_tolerance,
+            max_reproj_error=2 * cfg.max_reproj_px,
+        )
         fused = mvs_dir / "fused.ply"
-        pycolmap.stereo_fusion(str(fused), str(mvs_dir), workspace_format="COLMAP", input_type="geometric",
-                               options=fusion, output_type="PLY")
+        pycolmap.stereo_fusion(
+            str(fused),
+            str(mvs_dir),
+            workspace_format="COLMAP",
+            input_type="geometric",
+            options=fusion,
+            output_type="PLY",
+        )
         stats["fusion_s"] = round(time.perf_counter() - t, 3)
         P, C = read_ply_points(fused)
         if len(P) == 0:
@@ -240,16 +282,23 @@ def _patch_match_cuda(survey: SurveyArtifact, model: SparseModel, sfm_dir: Path,
     return len(P), stats
 
 
-def run_dense(survey: SurveyArtifact, recon: ReconstructionArtifact, cfg: DenseConfig, run: RunFolder,
-              device: str = "cpu") -> DenseCloudArtifact:
+def run_dense(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    cfg: DenseConfig,
+    run: RunFolder,
+    device: str = "cpu",
+) -> DenseCloudArtifact:
     """Dense cloud and per-image depth maps for the registered views; writes ``OUT/dense/``."""
     t0 = time.perf_counter()
     c0 = time.process_time()
     sfm_dir = recon.path("images").parent if "images" in recon.files else run.sfm_dir
     model = read_sparse_model(sfm_dir)
     if len(model.cameras) < 2:
-        raise InputError(f"the SfM model {sfm_dir} of survey {survey.image_dir} has {len(model.cameras)} registered "
-                         "view(s); dense stereo needs at least 2")
+        raise InputError(
+            f"the SfM model {sfm_dir} of survey {survey.image_dir} has {len(model.cameras)} registered "
+            "view(s); dense stereo needs at least 2"
+        )
     method = resolve_method(cfg)
     run.work_dir.mkdir(parents=True, exist_ok=True)
     with atomic_dir(run.dense_dir) as tmp:

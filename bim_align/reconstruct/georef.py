@@ -27,8 +27,14 @@ def geodetic_to_ecef(lat_deg: np.ndarray, lon_deg: np.ndarray, alt_m: np.ndarray
     lat, lon = np.radians(np.asarray(lat_deg, np.float64)), np.radians(np.asarray(lon_deg, np.float64))
     h = np.asarray(alt_m, np.float64)
     n = _WGS84_A / np.sqrt(1.0 - _WGS84_E2 * np.sin(lat) ** 2)
-    return np.stack([(n + h) * np.cos(lat) * np.cos(lon), (n + h) * np.cos(lat) * np.sin(lon),
-                     (n * (1.0 - _WGS84_E2) + h) * np.sin(lat)], axis=-1).reshape(-1, 3)
+    return np.stack(
+        [
+            (n + h) * np.cos(lat) * np.cos(lon),
+            (n + h) * np.cos(lat) * np.sin(lon),
+            (n * (1.0 - _WGS84_E2) + h) * np.sin(lat),
+        ],
+        axis=-1,
+    ).reshape(-1, 3)
 
 
 def ecef_to_geodetic(xyz: np.ndarray) -> np.ndarray:
@@ -50,9 +56,13 @@ def ecef_to_geodetic(xyz: np.ndarray) -> np.ndarray:
 def _enu_rotation(lat0: float, lon0: float) -> np.ndarray:
     """Rows: east, north, up unit vectors in ECEF at (lat0, lon0)."""
     la, lo = math.radians(lat0), math.radians(lon0)
-    return np.array([[-math.sin(lo), math.cos(lo), 0.0],
-                     [-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)],
-                     [math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)]])
+    return np.array(
+        [
+            [-math.sin(lo), math.cos(lo), 0.0],
+            [-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)],
+            [math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)],
+        ]
+    )
 
 
 def geodetic_to_enu(lla: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
@@ -94,8 +104,9 @@ def _fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
         return None
 
 
-def robust_similarity(src: np.ndarray, dst: np.ndarray, inlier_m: float, *, iterations: int = 500,
-                      seed: int = 0) -> RobustSim3 | None:
+def robust_similarity(
+    src: np.ndarray, dst: np.ndarray, inlier_m: float, *, iterations: int = 500, seed: int = 0
+) -> RobustSim3 | None:
     """RANSAC + LO similarity from ``src`` [N, 3] to ``dst`` [N, 3]; None when no sample fixes a rotation.
 
     A minimal sample is 3 pairs whose ``dst`` triangle is not thinner than ``inlier_m`` (a thinner
@@ -162,18 +173,28 @@ class Georeference:
 
     def to_json(self) -> dict:
         inl = [self.residuals_m[n] for n in self.inliers]
-        return {"frame": "ENU", "origin": {"latitude": self.origin[0], "longitude": self.origin[1],
-                                           "altitude": self.origin[2]},
-                "sfm_to_enu": [[float(v) for v in row] for row in self.sfm_to_enu],
-                "scale_m_per_sfm_unit": self.scale, "n_gps": self.n_gps, "n_used": self.n_used,
-                "rmse_m": float(np.sqrt(np.mean(np.square(inl)))) if inl else None,
-                "median_residual_m": float(np.median(inl)) if inl else None,
-                "residual_m": {k: round(v, 4) for k, v in sorted(self.residuals_m.items())},
-                "outliers": sorted(set(self.residuals_m) - set(self.inliers))}
+        return {
+            "frame": "ENU",
+            "origin": {"latitude": self.origin[0], "longitude": self.origin[1], "altitude": self.origin[2]},
+            "sfm_to_enu": [[float(v) for v in row] for row in self.sfm_to_enu],
+            "scale_m_per_sfm_unit": self.scale,
+            "n_gps": self.n_gps,
+            "n_used": self.n_used,
+            "rmse_m": float(np.sqrt(np.mean(np.square(inl)))) if inl else None,
+            "median_residual_m": float(np.median(inl)) if inl else None,
+            "residual_m": {k: round(v, 4) for k, v in sorted(self.residuals_m.items())},
+            "outliers": sorted(set(self.residuals_m) - set(self.inliers)),
+        }
 
 
-def georeference(centres: dict[str, np.ndarray], gps: dict[str, tuple[float, float, float]], *,
-                 inlier_m: float, min_cameras: int = 3, seed: int = 0) -> tuple[Georeference | None, str]:
+def georeference(
+    centres: dict[str, np.ndarray],
+    gps: dict[str, tuple[float, float, float]],
+    *,
+    inlier_m: float,
+    min_cameras: int = 3,
+    seed: int = 0,
+) -> tuple[Georeference | None, str]:
     """Fit SfM -> ENU from camera centres and their GPS (lat, lon, alt); (None, why) when it cannot.
 
     It cannot with fewer than ``min_cameras`` cameras with both, when the GPS positions are too
@@ -189,8 +210,10 @@ def georeference(centres: dict[str, np.ndarray], gps: dict[str, tuple[float, flo
     src = np.array([centres[n] for n in names], np.float64)
     fit = robust_similarity(src, enu, inlier_m, seed=seed)
     if fit is None:
-        return None, (f"the GPS positions of {len(names)} cameras span no triangle wider than the GPS accuracy "
-                      f"({inlier_m:g} m): too close together or on one line to fix the rotation")
+        return None, (
+            f"the GPS positions of {len(names)} cameras span no triangle wider than the GPS accuracy "
+            f"({inlier_m:g} m): too close together or on one line to fix the rotation"
+        )
     if fit.inliers.sum() < max(min_cameras, 3):
         return None, f"only {int(fit.inliers.sum())} of {len(names)} GPS fixes agree within {inlier_m:g} m"
     used = [n for n, k in zip(names, fit.inliers) if k]

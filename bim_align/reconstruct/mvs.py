@@ -53,7 +53,9 @@ def mvs_scale(camera: Camera, max_image_size: int) -> float:
     return min(1.0, max_image_size / max(camera.width, camera.height))
 
 
-def load_view(image_bgr: np.ndarray, camera: Camera, cfg: DenseConfig, depth_range: tuple[float, float]) -> MvsView:
+def load_view(
+    image_bgr: np.ndarray, camera: Camera, cfg: DenseConfig, depth_range: tuple[float, float]
+) -> MvsView:
     h, w = image_bgr.shape[:2]
     if (h, w) != (camera.height, camera.width):  # a photo decoded at a reduced size: the camera follows
         camera = camera.scaled(w / camera.width)
@@ -125,10 +127,10 @@ def _box_sum(x: torch.Tensor, w: int) -> torch.Tensor:
     H, W = x.shape[-2], x.shape[-1]
     rows = p[..., :, 0:W].clone()
     for k in range(1, w):
-        rows += p[..., :, k:k + W]
+        rows += p[..., :, k : k + W]
     out = rows[..., 0:H, :].clone()
     for k in range(1, w):
-        out += rows[..., k:k + H, :]
+        out += rows[..., k : k + H, :]
     return out
 
 
@@ -166,8 +168,14 @@ class _Pair:
 class NccCost:
     """Windowed NCC of the reference against warped sources, for batches of per-pixel depths."""
 
-    def __init__(self, ref: MvsView, sources: Sequence[MvsView], window: int, min_texture: float,
-                 shift_windows: bool = False):
+    def __init__(
+        self,
+        ref: MvsView,
+        sources: Sequence[MvsView],
+        window: int,
+        min_texture: float,
+        shift_windows: bool = False,
+    ):
         self.ref = ref
         self.shift_windows = shift_windows
         self.sources = sources
@@ -175,16 +183,19 @@ class NccCost:
         cam = ref.camera
         H, W = cam.height, cam.width
         self.H, self.W = H, W
-        u, v = torch.meshgrid(torch.arange(W, dtype=torch.float32) + 0.5,
-                              torch.arange(H, dtype=torch.float32) + 0.5, indexing="xy")
+        u, v = torch.meshgrid(
+            torch.arange(W, dtype=torch.float32) + 0.5,
+            torch.arange(H, dtype=torch.float32) + 0.5,
+            indexing="xy",
+        )
         pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(H * W)], 0)
         self.rays = torch.from_numpy(np.linalg.inv(cam.K).astype(np.float32)) @ pix  # z = 1
         self.pairs = [_Pair(cam, s.camera, self.rays) for s in sources]
         g = ref.gray.unsqueeze(0)
         self.mu_r = _box(g, window)
-        var_r = (_box(g * g, window) - self.mu_r ** 2).clamp_min(0)
+        var_r = (_box(g * g, window) - self.mu_r**2).clamp_min(0)
         self.sigma_r = var_r.sqrt()
-        self.textured = (self.sigma_r[0] >= min_texture)
+        self.textured = self.sigma_r[0] >= min_texture
         self.src_imgs = [s.gray.view(1, 1, *s.gray.shape) for s in sources]
         self.count = _box_sum(torch.ones(1, H, W), window)
         self.margin_x = (window // 2 + 0.5) * 2 / W
@@ -198,13 +209,14 @@ class NccCost:
         out = []
         for pair, img in zip(self.pairs, self.src_imgs):
             grid = pair.grid(flat).view(B, self.H, self.W, 2)
-            warped = F.grid_sample(img.expand(B, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros",
-                                   align_corners=False).squeeze(1)
+            warped = F.grid_sample(
+                img.expand(B, -1, -1, -1), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+            ).squeeze(1)
             # A window reaching outside the source is unreliable: keep the centre half a window inside.
             inside = (grid[..., 0].abs() <= 1 - self.margin_x) & (grid[..., 1].abs() <= 1 - self.margin_y)
             stats = _box_sum(torch.cat([warped, warped * warped, warped * g], 0), self.window) / self.count
-            mu_s, m2, mrs = stats[:B], stats[B:2 * B], stats[2 * B:]
-            var_s = (m2 - mu_s ** 2).clamp_min(0)
+            mu_s, m2, mrs = stats[:B], stats[B : 2 * B], stats[2 * B :]
+            var_s = (m2 - mu_s**2).clamp_min(0)
             cross = mrs - mu_s * self.mu_r
             n = cross / (var_s.sqrt() * self.sigma_r + 1e-4)
             out.append(torch.where(inside, n, torch.full_like(n, -1.0)))
@@ -230,7 +242,9 @@ def _parabola(c_m: torch.Tensor, c_0: torch.Tensor, c_p: torch.Tensor) -> torch.
     return torch.where(den < 0, off, torch.zeros_like(off)).clamp(-0.5, 0.5)
 
 
-def sweep(cost: NccCost, inv_planes: torch.Tensor, top_k: int, chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
+def sweep(
+    cost: NccCost, inv_planes: torch.Tensor, top_k: int, chunk: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Winner-take-all over inverse-depth hypotheses; per-pixel inverse-depth maps [D,H,W] or planes [D].
 
     Returns (best inverse depth [H,W] with parabolic refinement, best score [H,W]).
@@ -240,10 +254,10 @@ def sweep(cost: NccCost, inv_planes: torch.Tensor, top_k: int, chunk: int) -> tu
     per_pixel = inv_planes.dim() == 3
     scores = torch.empty(D, H, W)
     for i in range(0, D, chunk):
-        inv = inv_planes[i:i + chunk]
+        inv = inv_planes[i : i + chunk]
         if not per_pixel:
             inv = inv.view(-1, 1, 1).expand(-1, H, W)
-        scores[i:i + chunk] = cost.score(1.0 / inv, top_k)
+        scores[i : i + chunk] = cost.score(1.0 / inv, top_k)
     best_score, best = scores.max(0)
     im = (best - 1).clamp(0, D - 1)
     ip = (best + 1).clamp(0, D - 1)
@@ -257,7 +271,9 @@ def sweep(cost: NccCost, inv_planes: torch.Tensor, top_k: int, chunk: int) -> tu
     return g0 + off * step, best_score
 
 
-def estimate_depth(ref: MvsView, sources: Sequence[MvsView], cfg: DenseConfig) -> tuple[np.ndarray, np.ndarray]:
+def estimate_depth(
+    ref: MvsView, sources: Sequence[MvsView], cfg: DenseConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth [H,W] (0 = invalid) and NCC score [H,W] of one reference view."""
     if not sources:
         z = np.zeros((ref.camera.height, ref.camera.width), np.float32)
@@ -314,7 +330,7 @@ def _sample_depth(D: np.ndarray, uv: np.ndarray) -> np.ndarray:
     fx = np.clip(x - x0, 0, 1)
     fy = np.clip(y - y0, 0, 1)
     d00, d01, d10, d11 = D[y0, x0], D[y0, x1], D[y1, x0], D[y1, x1]
-    bil = (d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy)
+    bil = d00 * (1 - fx) * (1 - fy) + d01 * fx * (1 - fy) + d10 * (1 - fx) * fy + d11 * fx * fy
     quad = np.stack([d00, d01, d10, d11], 1)
     lo, hi = quad.min(1), quad.max(1)
     smooth = (lo > 0) & (hi - lo < 0.05 * hi)
@@ -323,8 +339,12 @@ def _sample_depth(D: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.where(smooth, bil, D[nj, ni])
 
 
-def consistency_counts(views: dict[str, MvsView], depths: dict[str, np.ndarray], neighbours: dict[str, list[str]],
-                       cfg: DenseConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def consistency_counts(
+    views: dict[str, MvsView],
+    depths: dict[str, np.ndarray],
+    neighbours: dict[str, list[str]],
+    cfg: DenseConfig,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Per view, how many neighbour depth maps agree with each pixel (forward-backward), and the
     mean of the agreeing depths (the reference's own and each agreeing source's, seen from the
     reference), which averages the matching noise of several views."""
@@ -360,8 +380,9 @@ def consistency_counts(views: dict[str, MvsView], depths: dict[str, np.ndarray],
     return counts, fused
 
 
-def free_space_violations(views: dict[str, MvsView], depths: dict[str, np.ndarray], margin: float
-                          ) -> dict[str, np.ndarray]:
+def free_space_violations(
+    views: dict[str, MvsView], depths: dict[str, np.ndarray], margin: float
+) -> dict[str, np.ndarray]:
     """Per view and pixel, how many other views see clearly past its 3D point.
 
     A point another view's depth map puts well behind it (by more than ``margin`` of the depth)
@@ -388,8 +409,9 @@ def free_space_violations(views: dict[str, MvsView], depths: dict[str, np.ndarra
     return out
 
 
-def fuse(views: dict[str, MvsView], depths: dict[str, np.ndarray], voxel_factor: float
-         ) -> tuple[np.ndarray, np.ndarray, float]:
+def fuse(
+    views: dict[str, MvsView], depths: dict[str, np.ndarray], voxel_factor: float
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Back-project every valid depth, merge on a voxel grid; return (points, colours uint8, voxel size)."""
     pts, cols, footprints = [], [], []
     for name, view in views.items():
@@ -416,8 +438,12 @@ def fuse(views: dict[str, MvsView], depths: dict[str, np.ndarray], voxel_factor:
     return Pm, np.clip(Cm.round(), 0, 255).astype(np.uint8), voxel
 
 
-def run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: DenseConfig,
-                  log: Callable[[str], None] | None = None) -> tuple[dict[str, MvsView], dict[str, np.ndarray], dict]:
+def run_torch_mvs(
+    model: SparseModel,
+    images: dict[str, np.ndarray],
+    cfg: DenseConfig,
+    log: Callable[[str], None] | None = None,
+) -> tuple[dict[str, MvsView], dict[str, np.ndarray], dict]:
     """Depth maps for every registered view; returns (views, filtered depths at MVS resolution, stats)."""
     # Flush-to-zero speeds the sweep's exp/NCC up, but it is process-global CPU state (MXCSR): left
     # on, it breaks later code that relies on denormals (scipy's cKDTree recursed until the stack
@@ -429,8 +455,12 @@ def run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: DenseC
         torch.set_flush_denormal(False)
 
 
-def _run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: DenseConfig,
-                   log: Callable[[str], None] | None = None) -> tuple[dict[str, MvsView], dict[str, np.ndarray], dict]:
+def _run_torch_mvs(
+    model: SparseModel,
+    images: dict[str, np.ndarray],
+    cfg: DenseConfig,
+    log: Callable[[str], None] | None = None,
+) -> tuple[dict[str, MvsView], dict[str, np.ndarray], dict]:
     import time
 
     times = {"load_s": 0.0, "sweep_s": 0.0, "consistency_s": 0.0}
@@ -453,7 +483,9 @@ def _run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: Dense
     times["sweep_s"] = time.perf_counter() - t
     t = time.perf_counter()
     counts, averaged = consistency_counts(views, raw, neighbours, cfg)
-    filtered = {n: np.where(counts[n] >= cfg.min_consistent_views, averaged[n], 0).astype(np.float32) for n in raw}
+    filtered = {
+        n: np.where(counts[n] >= cfg.min_consistent_views, averaged[n], 0).astype(np.float32) for n in raw
+    }
     n_free = 0
     if cfg.max_free_space_violations >= 0:
         viol = free_space_violations(views, filtered, cfg.free_space_margin)
@@ -464,7 +496,11 @@ def _run_torch_mvs(model: SparseModel, images: dict[str, np.ndarray], cfg: Dense
     times["consistency_s"] = time.perf_counter() - t
     n_raw = sum(int(np.count_nonzero(d)) for d in raw.values())
     n_ok = sum(int(np.count_nonzero(d)) for d in filtered.values())
-    stats = {**{k: round(v, 3) for k, v in times.items()}, "raw_pixels": n_raw, "consistent_pixels": n_ok,
-             "free_space_dropped": n_free,
-             "views": len(views)}
+    stats = {
+        **{k: round(v, 3) for k, v in times.items()},
+        "raw_pixels": n_raw,
+        "consistent_pixels": n_ok,
+        "free_space_dropped": n_free,
+        "views": len(views),
+    }
     return views, filtered, stats

@@ -33,8 +33,9 @@ def sequence_pairs(n: int, overlap: int, quadratic: bool = True) -> set[tuple[in
     return pairs
 
 
-def bag_of_words(descriptors: Sequence[np.ndarray], words: int = 256, per_image: int = 512,
-                 seed: int = 0) -> np.ndarray:
+def bag_of_words(
+    descriptors: Sequence[np.ndarray], words: int = 256, per_image: int = 512, seed: int = 0
+) -> np.ndarray:
     """L2-normalised tf-idf bag-of-words vectors [N, words] of the images' SIFT descriptors [n_i, 128].
 
     The vocabulary is k-means on up to ``per_image`` seeded-random descriptors of each image;
@@ -54,7 +55,7 @@ def bag_of_words(descriptors: Sequence[np.ndarray], words: int = 256, per_image:
     cv2.setRNGSeed(seed)
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1e-3)
     _, _, centres = cv2.kmeans(pool, k, None, crit, 1, cv2.KMEANS_PP_CENTERS)
-    c2 = (centres ** 2).sum(1)
+    c2 = (centres**2).sum(1)
     tf = np.zeros((len(descriptors), k))
     for i, s in enumerate(samples):
         if len(s):

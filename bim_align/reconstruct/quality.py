@@ -16,7 +16,9 @@ from bim_align.cameras import Camera
 from bim_align.geometry import fit_sim3_cameras, transform_points
 
 
-def camera_center_errors(sfm: Mapping[str, Camera], gt: Mapping[str, Camera]) -> tuple[np.ndarray, dict[str, float]]:
+def camera_center_errors(
+    sfm: Mapping[str, Camera], gt: Mapping[str, Camera]
+) -> tuple[np.ndarray, dict[str, float]]:
     """Fit SfM -> GT from cameras; return (T_sfm_to_gt, name -> centre error in GT units)."""
     T = fit_sim3_cameras(sfm, gt)
     errs = {}
@@ -30,7 +32,8 @@ def points_to_mesh_distance(points: np.ndarray, vertices: np.ndarray, triangles:
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(triangles, np.uint32))
+    )
     q = o3d.core.Tensor(np.asarray(points, np.float32))
     return scene.compute_distance(q).numpy().astype(np.float64)

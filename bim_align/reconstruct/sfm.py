@@ -39,7 +39,14 @@ from bim_align.run_folder import RunFolder, atomic_dir, scratch_dir
 
 MIN_IMAGES = 3
 """Fewer usable photos cannot give a reconstruction worth aligning to (two views fix no scale chain)."""
-SFM_SCRATCH = ("database.db", "database.db-journal", "database.db-wal", "database.db-shm", "models", "pairs.txt")
+SFM_SCRATCH = (
+    "database.db",
+    "database.db-journal",
+    "database.db-wal",
+    "database.db-shm",
+    "models",
+    "pairs.txt",
+)
 """What SfM writes into ``work/sfm/`` (cleared before each run; other files there are left alone)."""
 GEOREF_FILE = "georef.json"
 """The GPS registration inside ``OUT/sfm/`` (present only when the model was registered)."""
@@ -63,7 +70,9 @@ class CameraGroup:
     """(width, height) of its photos."""
 
 
-def camera_groups(survey: SurveyArtifact, exif: dict[str, ExifInfo], single_camera: bool = False) -> list[CameraGroup]:
+def camera_groups(
+    survey: SurveyArtifact, exif: dict[str, ExifInfo], single_camera: bool = False
+) -> list[CameraGroup]:
     """The survey's photos grouped by camera, largest group first.
 
     Without EXIF a photo is grouped by its size alone (one drone camera, a common case); with
@@ -99,7 +108,10 @@ def gps_positions(survey: SurveyArtifact, exif: dict[str, ExifInfo]) -> tuple[di
                 continue
             k = int(np.searchsorted(t, r.timestamp))
             lo, hi = max(k - 1, 0), min(k, len(t) - 1)
-            if t[lo] - MCAP_MAX_GAP_S <= r.timestamp <= t[hi] + MCAP_MAX_GAP_S and t[hi] - t[lo] <= 2 * MCAP_MAX_GAP_S:
+            if (
+                t[lo] - MCAP_MAX_GAP_S <= r.timestamp <= t[hi] + MCAP_MAX_GAP_S
+                and t[hi] - t[lo] <= 2 * MCAP_MAX_GAP_S
+            ):
                 out[r.name] = tuple(float(np.interp(r.timestamp, t, lla[:, c])) for c in range(3))  # type: ignore[assignment]
     return out, ("mcap" if out else "")
 
@@ -117,8 +129,10 @@ def _use_gpu(cfg: SfmConfig) -> bool:
     import pycolmap
 
     if cfg.device == "cuda" and not pycolmap.has_cuda:
-        raise InputError("sfm.device is 'cuda' but the installed pycolmap has no CUDA; install the CUDA build "
-                         "(pip install -e '.[cuda]') or set sfm.device to 'auto' or 'cpu'")
+        raise InputError(
+            "sfm.device is 'cuda' but the installed pycolmap has no CUDA; install the CUDA build "
+            "(pip install -e '.[cuda]') or set sfm.device to 'auto' or 'cpu'"
+        )
     return cfg.device == "cuda" or (cfg.device == "auto" and bool(pycolmap.has_cuda))
 
 
@@ -137,7 +151,7 @@ def extraction_plan(size: tuple[int, int], cfg: SfmConfig, gpu: bool) -> tuple[i
     threads = _threads(cfg)
     if not gpu:
         scale = long_side / max(max(size), 1)
-        per_thread = SIFT_BYTES_PER_PIXEL * size[0] * size[1] * scale ** 2 * (4.0 if octave < 0 else 1.0)
+        per_thread = SIFT_BYTES_PER_PIXEL * size[0] * size[1] * scale**2 * (4.0 if octave < 0 else 1.0)
         threads = max(1, min(threads, int(cfg.extraction_memory_gb * 1e9 // per_thread)))
     return octave, threads
 
@@ -149,14 +163,23 @@ def _extract(db: Path, image_dir: Path, groups: list[CameraGroup], cfg: SfmConfi
     device = pycolmap.Device.cuda if gpu else pycolmap.Device.cpu
     for g in groups:
         octave, threads = extraction_plan(g.size, cfg, gpu)
-        extraction = pycolmap.FeatureExtractionOptions(num_threads=threads, max_image_size=cfg.max_image_size,
-                                                       use_gpu=gpu)
+        extraction = pycolmap.FeatureExtractionOptions(
+            num_threads=threads, max_image_size=cfg.max_image_size, use_gpu=gpu
+        )
         extraction.sift.max_num_features = cfg.max_num_features
         extraction.sift.first_octave = octave
-        reader = pycolmap.ImageReaderOptions(camera_model=cfg.camera_model,
-                                             default_focal_length_factor=cfg.default_focal_length_factor)
-        pycolmap.extract_features(str(db), str(image_dir), image_names=g.names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=extraction, device=device)
+        reader = pycolmap.ImageReaderOptions(
+            camera_model=cfg.camera_model, default_focal_length_factor=cfg.default_focal_length_factor
+        )
+        pycolmap.extract_features(
+            str(db),
+            str(image_dir),
+            image_names=g.names,
+            camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=device,
+        )
     out = []
     database = pycolmap.Database.open(str(db))
     try:
@@ -173,9 +196,17 @@ def _extract(db: Path, image_dir: Path, groups: list[CameraGroup], cfg: SfmConfi
                 database.update_camera(cam)
                 source = "exif"
             octave, threads = extraction_plan(g.size, cfg, gpu)
-            out.append({"camera_id": int(cam.camera_id), "key": g.key, "images": len(g.names),
-                        "focal_px": round(float(cam.mean_focal_length()), 2), "focal_source": source,
-                        "sift_first_octave": octave, "extraction_threads": threads})
+            out.append(
+                {
+                    "camera_id": int(cam.camera_id),
+                    "key": g.key,
+                    "images": len(g.names),
+                    "focal_px": round(float(cam.mean_focal_length()), 2),
+                    "focal_source": source,
+                    "sift_first_octave": octave,
+                    "extraction_threads": threads,
+                }
+            )
     finally:
         database.close()
     return out
@@ -193,9 +224,11 @@ def _write_pose_priors(db: Path, gps: dict[str, LatLonAlt], sigma_m: float) -> i
         for im in database.read_all_images():
             if im.name not in gps or (im.data_id.sensor_id.id, im.data_id.id) in have:
                 continue
-            prior = pycolmap.PosePrior(position=np.array(gps[im.name], np.float64),
-                                       coordinate_system=pycolmap.PosePriorCoordinateSystem.WGS84,
-                                       position_covariance=np.eye(3) * sigma_m ** 2)
+            prior = pycolmap.PosePrior(
+                position=np.array(gps[im.name], np.float64),
+                coordinate_system=pycolmap.PosePriorCoordinateSystem.WGS84,
+                position_covariance=np.eye(3) * sigma_m**2,
+            )
             prior.corr_data_id = im.data_id
             database.write_pose_prior(prior)
             written += 1
@@ -207,8 +240,12 @@ def _write_pose_priors(db: Path, gps: dict[str, LatLonAlt], sigma_m: float) -> i
 def _sequence_order(survey: SurveyArtifact, exif: dict[str, ExifInfo]) -> list[str]:
     """Capture order: MCAP/EXIF timestamps when every photo has one, else the names (as COLMAP sorts)."""
     names = [r.name for r in survey.images]
-    t = {r.name: r.timestamp if r.timestamp is not None else (exif[r.name].timestamp if r.name in exif else None)
-         for r in survey.images}
+    t = {
+        r.name: r.timestamp
+        if r.timestamp is not None
+        else (exif[r.name].timestamp if r.name in exif else None)
+        for r in survey.images
+    }
     if all(v is not None for v in t.values()) and len(set(t.values())) == len(t):
         return sorted(names, key=lambda n: (t[n], n))
     return sorted(names)
@@ -226,8 +263,11 @@ def _sequential_pairs(db: Path, order: list[str], cfg: SfmConfig, path: Path) ->
         database.close()
     pairs = sequence_pairs(len(order), cfg.sequential_overlap)
     if cfg.retrieval_neighbors:
-        pairs |= retrieval_pairs(bag_of_words(desc, seed=cfg.random_seed), cfg.retrieval_neighbors,
-                                 min_gap=cfg.sequential_overlap + 1)
+        pairs |= retrieval_pairs(
+            bag_of_words(desc, seed=cfg.random_seed),
+            cfg.retrieval_neighbors,
+            min_gap=cfg.sequential_overlap + 1,
+        )
     return write_pair_list(path, order, pairs)
 
 
@@ -254,32 +294,48 @@ def _match(db: Path, order: list[str], n_gps: int, cfg: SfmConfig, gpu: bool, wo
         info["pairs"] = n * (n - 1) // 2
     elif kind == "spatial":
         if n_gps < 2:
-            raise InputError(f"sfm.matcher='spatial' needs GPS positions (EXIF or MCAP fixes); {n_gps} of {n} "
-                             "photos have one: use matcher='sequential' or 'auto'")
-        pairing = pycolmap.SpatialPairingOptions(max_num_neighbors=cfg.spatial_neighbors,
-                                                 max_distance=cfg.spatial_max_distance_m, ignore_z=False,
-                                                 num_threads=_threads(cfg))
+            raise InputError(
+                f"sfm.matcher='spatial' needs GPS positions (EXIF or MCAP fixes); {n_gps} of {n} "
+                "photos have one: use matcher='sequential' or 'auto'"
+            )
+        pairing = pycolmap.SpatialPairingOptions(
+            max_num_neighbors=cfg.spatial_neighbors,
+            max_distance=cfg.spatial_max_distance_m,
+            ignore_z=False,
+            num_threads=_threads(cfg),
+        )
         pycolmap.match_spatial(str(db), matching_options=matching, pairing_options=pairing, device=device)
-    elif kind == "sequential" and not cfg.vocab_tree_path and not any(any(c.isspace() for c in m) for m in order):
+    elif (
+        kind == "sequential"
+        and not cfg.vocab_tree_path
+        and not any(any(c.isspace() for c in m) for m in order)
+    ):
         pair_file = work / "pairs.txt"
         info["pairs"] = _sequential_pairs(db, order, cfg, pair_file)
-        pycolmap.match_image_pairs(str(db), matching_options=matching,
-                                   pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pair_file)),
-                                   device=device)
+        pycolmap.match_image_pairs(
+            str(db),
+            matching_options=matching,
+            pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pair_file)),
+            device=device,
+        )
     elif kind == "sequential":
         # COLMAP's own sequence (name order): with a vocabulary tree, or for names a pair list cannot hold.
         vocab = cfg.vocab_tree_path
         pairing = pycolmap.SequentialPairingOptions(
-            overlap=cfg.sequential_overlap, loop_detection=bool(vocab), num_threads=_threads(cfg))
+            overlap=cfg.sequential_overlap, loop_detection=bool(vocab), num_threads=_threads(cfg)
+        )
         if vocab:
             pairing.vocab_tree_path = vocab
         pycolmap.match_sequential(str(db), matching_options=matching, pairing_options=pairing, device=device)
     elif kind == "vocabtree":
         if not cfg.vocab_tree_path or not Path(cfg.vocab_tree_path).is_file():
-            raise InputError(f"sfm.matcher='vocabtree' needs sfm.vocab_tree_path to name a COLMAP vocabulary "
-                             f"tree file (got {cfg.vocab_tree_path!r}); download one or use matcher='sequential'")
-        pairing = pycolmap.VocabTreePairingOptions(vocab_tree_path=cfg.vocab_tree_path,
-                                                   num_threads=_threads(cfg))
+            raise InputError(
+                f"sfm.matcher='vocabtree' needs sfm.vocab_tree_path to name a COLMAP vocabulary "
+                f"tree file (got {cfg.vocab_tree_path!r}); download one or use matcher='sequential'"
+            )
+        pairing = pycolmap.VocabTreePairingOptions(
+            vocab_tree_path=cfg.vocab_tree_path, num_threads=_threads(cfg)
+        )
         pycolmap.match_vocabtree(str(db), matching_options=matching, pairing_options=pairing, device=device)
     else:  # pragma: no cover - the config Literal forbids it
         raise InputError(f"unknown sfm.matcher {cfg.matcher!r}")
@@ -302,10 +358,14 @@ def _georeference(rec: Any, gps: dict[str, LatLonAlt], source: str, cfg: SfmConf
     """Register ``rec`` in place to ENU from ``gps``; the record for georef.json, or the reason it was not."""
     import pycolmap
 
-    centres = {img.name: np.asarray(img.projection_center(), np.float64)
-               for img in rec.images.values() if img.has_pose}
-    geo, why = georeference(centres, gps, inlier_m=cfg.gps_accuracy_m, min_cameras=cfg.min_gps_cameras,
-                            seed=cfg.random_seed)
+    centres = {
+        img.name: np.asarray(img.projection_center(), np.float64)
+        for img in rec.images.values()
+        if img.has_pose
+    }
+    geo, why = georeference(
+        centres, gps, inlier_m=cfg.gps_accuracy_m, min_cameras=cfg.min_gps_cameras, seed=cfg.random_seed
+    )
     if geo is None:
         return {"registered": False, "source": source, "reason": why}
     T = geo.sfm_to_enu
@@ -332,10 +392,14 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
     names = [r.name for r in survey.images]
     image_dir = Path(survey.image_dir)
     if len(names) < MIN_IMAGES:
-        raise InputError(f"survey {image_dir} has {len(names)} usable image(s); SfM needs at least {MIN_IMAGES}")
+        raise InputError(
+            f"survey {image_dir} has {len(names)} usable image(s); SfM needs at least {MIN_IMAGES}"
+        )
     missing = [n for n in names if not (image_dir / n).is_file()]
     if missing:
-        raise InputError(f"survey {image_dir} lists images that are not in the folder: {missing[:5]}; rescan it")
+        raise InputError(
+            f"survey {image_dir} lists images that are not in the folder: {missing[:5]}; rescan it"
+        )
 
     gpu = _use_gpu(cfg)
     exif = {n: read_exif(image_dir / n) for n in names}
@@ -358,8 +422,10 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
         times["map_s"] = time.perf_counter() - t
 
     if not recs:
-        raise StageError(f"SfM registered no image of survey {image_dir} ({len(names)} images): the photos share "
-                         "too few features; check overlap (10-15 degrees between views) and texture")
+        raise StageError(
+            f"SfM registered no image of survey {image_dir} ({len(names)} images): the photos share "
+            "too few features; check overlap (10-15 degrees between views) and texture"
+        )
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
     stats = sfm_summary(rec)
     registered_names = {img.name for img in rec.images.values() if img.has_pose}
@@ -369,26 +435,41 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
         raise StageError(
             f"SfM registered {stats['registered']} of {len(names)} images of survey {image_dir} "
             f"({fraction:.0%} < min_registered_fraction {cfg.min_registered_fraction:.0%}); "
-            f"unregistered: {unregistered[:10]}. Add overlapping photos or check the survey")
+            f"unregistered: {unregistered[:10]}. Add overlapping photos or check the survey"
+        )
 
     georef = _georeference(rec, gps, gps_source, cfg) if gps and cfg.georeference else None
     with atomic_dir(run.sfm_dir) as tmp:
         rec.write_binary(str(tmp))
         if georef and georef["registered"]:
             (tmp / GEOREF_FILE).write_text(json.dumps(georef, indent=2))
-    art = ReconstructionArtifact(run_dir=str(run.root), registered=stats["registered"], total=len(names),
-                                 points=stats["points"],
-                                 mean_reprojection_error_px=stats["mean_reprojection_error_px"],
-                                 mean_track_length=stats["mean_track_length"], unregistered=unregistered)
+    art = ReconstructionArtifact(
+        run_dir=str(run.root),
+        registered=stats["registered"],
+        total=len(names),
+        points=stats["points"],
+        mean_reprojection_error_px=stats["mean_reprojection_error_px"],
+        mean_track_length=stats["mean_track_length"],
+        unregistered=unregistered,
+    )
     for key in ("cameras", "images", "points3D"):
         art.add_file(key, run.sfm_dir / f"{key}.bin")
     if georef and georef["registered"]:
         art.add_file("georef", run.sfm_dir / GEOREF_FILE)
-    art.summary = {**stats, "total": len(names), **match, "mapper": cfg.mapper, "models": len(recs),
-                   "device": "cuda" if gpu else "cpu", "threads": _threads(cfg), "cameras": cameras,
-                   "focal_prior": any(c["focal_source"] != "default" for c in cameras),
-                   "gps": {"source": gps_source, "images": len(gps), "priors_written": priors_written},
-                   "georef": _georef_summary(georef), **{k: round(v, 3) for k, v in times.items()}}
+    art.summary = {
+        **stats,
+        "total": len(names),
+        **match,
+        "mapper": cfg.mapper,
+        "models": len(recs),
+        "device": "cuda" if gpu else "cpu",
+        "threads": _threads(cfg),
+        "cameras": cameras,
+        "focal_prior": any(c["focal_source"] != "default" for c in cameras),
+        "gps": {"source": gps_source, "images": len(gps), "priors_written": priors_written},
+        "georef": _georef_summary(georef),
+        **{k: round(v, 3) for k, v in times.items()},
+    }
     art.wall_s = time.perf_counter() - t0
     return art
 
@@ -397,6 +478,15 @@ def _georef_summary(georef: dict[str, Any] | None) -> dict[str, Any] | None:
     """The registration's headline numbers (the per-camera residuals stay in georef.json)."""
     if georef is None or not georef["registered"]:
         return georef
-    keep = ("frame", "source", "origin", "scale_m_per_sfm_unit", "n_gps", "n_used", "rmse_m", "median_residual_m",
-            "outliers")
+    keep = (
+        "frame",
+        "source",
+        "origin",
+        "scale_m_per_sfm_unit",
+        "n_gps",
+        "n_used",
+        "rmse_m",
+        "median_residual_m",
+        "outliers",
+    )
     return {"registered": True, **{k: georef[k] for k in keep}}

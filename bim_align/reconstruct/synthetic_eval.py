@@ -50,8 +50,9 @@ def visible_building_samples(survey, per_image: int = 4000, seed: int = 0) -> np
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
-def building_precision(run_dir: str | Path, survey, tol_rel: float = 0.005,
-                       tol_m: tuple[float, ...] = (0.10,)) -> dict[str, float]:
+def building_precision(
+    run_dir: str | Path, survey, tol_rel: float = 0.005, tol_m: tuple[float, ...] = (0.10,)
+) -> dict[str, float]:
     """Precision of ``dense/building.ply`` against the survey's as-built building mesh only (no labels or
     depth needed: the real facade case), at ``tol_rel`` of the building diagonal and at each ``tol_m``
     (world units, metres)."""
@@ -62,8 +63,11 @@ def building_precision(run_dir: str | Path, survey, tol_rel: float = 0.005,
     diag_w = float(np.linalg.norm(bv.max(0) - bv.min(0)))
     B, _ = read_ply_points(run_dir / "dense" / "building.ply")
     d = points_to_mesh_distance(transform_points(T, B), bv, bf)  # world units
-    res = {"building_points": len(B), "tol_world": tol_rel * diag_w,
-           "building_precision": float((d < tol_rel * diag_w).mean()) if len(B) else 0.0}
+    res = {
+        "building_points": len(B),
+        "tol_world": tol_rel * diag_w,
+        "building_precision": float((d < tol_rel * diag_w).mean()) if len(B) else 0.0,
+    }
     for t in tol_m:
         res[f"building_precision_{round(t * 100)}cm"] = float((d < t).mean()) if len(B) else 0.0
     return res
@@ -85,10 +89,18 @@ def evaluate_reconstruction(run_dir: str | Path, survey, tol_rel: float = 0.005)
     # Work in the SfM frame, as the brief asks: map the true meshes in, tolerances scale by 1/s.
     bv_s, sv_s = transform_points(Tinv, bv), transform_points(Tinv, sv)
     tol = tol_w / s
-    res: dict[str, float] = {"registered_views": len(model.cameras), "images": len(survey.cameras),
-                             "building_diag_sfm": diag_w / s, "tol_sfm": tol, "sim3_scale_world_per_sfm": s}
-    cam_err = [np.linalg.norm(transform_points(T, model.cameras[n].center) - survey.cameras[n].center)
-               for n in model.cameras if n in survey.cameras]
+    res: dict[str, float] = {
+        "registered_views": len(model.cameras),
+        "images": len(survey.cameras),
+        "building_diag_sfm": diag_w / s,
+        "tol_sfm": tol,
+        "sim3_scale_world_per_sfm": s,
+    }
+    cam_err = [
+        np.linalg.norm(transform_points(T, model.cameras[n].center) - survey.cameras[n].center)
+        for n in model.cameras
+        if n in survey.cameras
+    ]
     res["camera_center_err_rel_diag_max"] = float(np.max(cam_err) / diag_w)
 
     P, _ = read_ply_points(run_dir / "dense" / "dense.ply")
@@ -96,8 +108,9 @@ def evaluate_reconstruction(run_dir: str | Path, survey, tol_rel: float = 0.005)
     d_bld = points_to_mesh_distance(P, bv_s, bf)
     res["dense_points"] = len(P)
     res["dense_median_dist_rel_diag"] = float(np.median(d_site) * s / diag_w)
-    res["dense_building_median_dist_rel_diag"] = float(np.median(d_bld[d_bld < 5 * tol]) * s / diag_w) \
-        if np.any(d_bld < 5 * tol) else float("inf")
+    res["dense_building_median_dist_rel_diag"] = (
+        float(np.median(d_bld[d_bld < 5 * tol]) * s / diag_w) if np.any(d_bld < 5 * tol) else float("inf")
+    )
     res["dense_inlier_fraction"] = float((d_site < tol).mean())
     vis = transform_points(Tinv, visible_building_samples(survey))
     tree = cKDTree(P)

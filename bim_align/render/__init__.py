@@ -58,22 +58,36 @@ __all__ = [
 
 
 def resolve_backend(backend: Backend, device: torch.device | str) -> str:
-    """"auto" -> "gsplat" when the tensors are on CUDA and gsplat imports, else "torch"."""
+    """ "auto" -> "gsplat" when the tensors are on CUDA and gsplat imports, else "torch"."""
     if backend == "auto":
         return "gsplat" if torch.device(device).type == "cuda" and gsplat_available() else "torch"
     if backend == "gsplat" and not gsplat_available():
-        raise RuntimeError("render backend 'gsplat' needs CUDA and the gsplat package "
-                           "(pip install 'bim-align[cuda]'); use backend='torch' or 'auto'")
+        raise RuntimeError(
+            "render backend 'gsplat' needs CUDA and the gsplat package "
+            "(pip install 'bim-align[cuda]'); use backend='torch' or 'auto'"
+        )
     if backend not in ("torch", "gsplat"):
         raise ValueError(f"render backend must be 'auto', 'torch' or 'gsplat', got {backend!r}")
     return backend
 
 
-def render(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-           colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, *,
-           backgrounds: torch.Tensor | None = None, sh_degree: int | None = None, backend: Backend = "auto",
-           near: float = 0.01, tile_size: int | None = None
-           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def render(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    backgrounds: torch.Tensor | None = None,
+    sh_degree: int | None = None,
+    backend: Backend = "auto",
+    near: float = 0.01,
+    tile_size: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Render C views of N Gaussians -> (rgb [C,H,W,3], inv_depth [C,H,W], alpha [C,H,W]).
 
     Differentiable w.r.t. means, quats, scales, opacities, colors (and backgrounds). ``backgrounds``

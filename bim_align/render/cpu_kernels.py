@@ -42,6 +42,8 @@ def _arch_flags() -> list[str]:
         return []
     flags = set(next((ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []))
     return ["-mavx2", "-mfma"] if {"avx2", "fma"} <= flags else []
+
+
 _lock = threading.Lock()
 _libs: dict[torch.dtype, ctypes.CDLL | None] = {}
 _pool: ThreadPoolExecutor | None = None
@@ -125,7 +127,9 @@ def _build(real: str) -> Path | None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
     try:
-        subprocess.run([cc, *flags, "-o", tmp, str(_SRC), "-lm"], check=True, capture_output=True, timeout=120)
+        subprocess.run(
+            [cc, *flags, "-o", tmp, str(_SRC), "-lm"], check=True, capture_output=True, timeout=120
+        )
         digest = sha256_file(tmp)
         name = f"render_{real}_{key}_{digest[:16]}.so"
         os.chmod(tmp, 0o700)
@@ -163,7 +167,7 @@ def load(dtype: torch.dtype) -> ctypes.CDLL | None:
             lib.bin_pairs.restype = None
             lib.raster_fwd.argtypes = [_I64] * 6 + [_PTR] * 4 + [_I64, _PTR, _PTR] + [R] * 4 + [_PTR] * 5
             lib.raster_fwd.restype = None
-            lib.raster_bwd.argtypes = ([_I64] * 6 + [_PTR] * 4 + [_I64, _PTR, _PTR] + [R] * 3 + [_PTR] * 9)
+            lib.raster_bwd.argtypes = [_I64] * 6 + [_PTR] * 4 + [_I64, _PTR, _PTR] + [R] * 3 + [_PTR] * 9
             lib.raster_bwd.restype = None
             lib.project_fwd.argtypes = [_I64, _I64] + [_PTR] * 6 + [_I64, _I64] + [R] * 4 + [_PTR] * 5
             lib.project_fwd.restype = None

@@ -27,9 +27,13 @@ def _rotation_to_quat(R: torch.Tensor) -> torch.Tensor:
     return torch.stack([w, x, y, z], -1)
 
 
-def building_gaussians(n: int, seed: int = 0, size: tuple[float, float, float] = (24.0, 14.0, 10.0),
-                       opacity: float = 0.8, dtype: torch.dtype = torch.float32
-                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def building_gaussians(
+    n: int,
+    seed: int = 0,
+    size: tuple[float, float, float] = (24.0, 14.0, 10.0),
+    opacity: float = 0.8,
+    dtype: torch.dtype = torch.float32,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``n`` Gaussians on the 4 walls and the roof of a box (metres, Z-up, base centred at the origin).
 
     Returns (means [n,3], quats [n,4] wxyz, scales [n,3], opacities [n], colors [n,3]).
@@ -63,14 +67,23 @@ def building_gaussians(n: int, seed: int = 0, size: tuple[float, float, float] =
     return tuple(x.to(dtype).contiguous() for x in (means, quats, scales, opac, colors))  # type: ignore[return-value]
 
 
-def drone_camera(width: int, height: int, azimuth_deg: float = 30.0, elevation_deg: float = 30.0,
-                 distance: float = 38.0, hfov_deg: float = 60.0, dtype: torch.dtype = torch.float32
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
+def drone_camera(
+    width: int,
+    height: int,
+    azimuth_deg: float = 30.0,
+    elevation_deg: float = 30.0,
+    distance: float = 38.0,
+    hfov_deg: float = 60.0,
+    dtype: torch.dtype = torch.float32,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(viewmat [4,4], K [3,3]) of an oblique view of ``building_gaussians``' default box."""
     az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
     target = (0.0, 0.0, 4.0)
-    centre = (target[0] + distance * math.cos(el) * math.sin(az), target[1] - distance * math.cos(el) * math.cos(az),
-              target[2] + distance * math.sin(el))
+    centre = (
+        target[0] + distance * math.cos(el) * math.sin(az),
+        target[1] - distance * math.cos(el) * math.cos(az),
+        target[2] + distance * math.sin(el),
+    )
     f = 0.5 * width / math.tan(math.radians(hfov_deg) / 2)
     K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=dtype)
     return torch.as_tensor(look_at(centre, target), dtype=dtype), K

@@ -24,11 +24,24 @@ def gsplat_available() -> bool:
     return True
 
 
-def render_gsplat(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-                  colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, *,
-                  backgrounds: torch.Tensor | None = None, sh_degree: int | None = None, near: float = 0.01,
-                  far: float = 1e10, tile_size: int | None = None, eps2d: float = 0.3
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def render_gsplat(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    backgrounds: torch.Tensor | None = None,
+    sh_degree: int | None = None,
+    near: float = 0.01,
+    far: float = 1e10,
+    tile_size: int | None = None,
+    eps2d: float = 0.3,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Render with ``gsplat.rasterization``; same arguments and outputs as ``render_torch``."""
     import gsplat
 
@@ -41,7 +54,23 @@ def render_gsplat(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor
     inv_z = 1.0 / torch.where(z > near, z, torch.ones_like(z))
     feats = torch.cat([rgb, inv_z[..., None]], -1)  # [C, N, 4]
     render_colors, render_alphas, _ = gsplat.rasterization(
-        means, quats, scales, opacities, feats, viewmats, Ks, width, height,
-        near_plane=near, far_plane=far, eps2d=eps2d, sh_degree=None, packed=False,
-        tile_size=tile_size or 16, backgrounds=None, render_mode="RGB", rasterize_mode="classic")
+        means,
+        quats,
+        scales,
+        opacities,
+        feats,
+        viewmats,
+        Ks,
+        width,
+        height,
+        near_plane=near,
+        far_plane=far,
+        eps2d=eps2d,
+        sh_degree=None,
+        packed=False,
+        tile_size=tile_size or 16,
+        backgrounds=None,
+        render_mode="RGB",
+        rasterize_mode="classic",
+    )
     return finish(render_colors, render_alphas[..., 0], backgrounds)

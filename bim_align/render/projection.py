@@ -20,11 +20,20 @@ def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
     """wxyz quaternions [..., 4] (normalised here) -> rotation matrices [..., 3, 3]."""
     q = quats / quats.norm(dim=-1, keepdim=True)
     w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(q.shape[:-1] + (3, 3))
 
 
 def covariances(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
@@ -33,8 +42,9 @@ def covariances(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
     return M @ M.transpose(-1, -2)
 
 
-def view_colors(means: torch.Tensor, colors: torch.Tensor, viewmats: torch.Tensor,
-                sh_degree: int | None) -> torch.Tensor:
+def view_colors(
+    means: torch.Tensor, colors: torch.Tensor, viewmats: torch.Tensor, sh_degree: int | None
+) -> torch.Tensor:
     """Per-view RGB [C, N, 3]: colours as given, or SH evaluated along centre->mean (+0.5, clamped >= 0)."""
     C = viewmats.shape[0]
     if colors.dim() == 2:
@@ -62,9 +72,19 @@ class Projection:
     """[C, N] bool: in front of the near plane, inside the far plane, touching the image."""
 
 
-def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-            viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, near: float, far: float,
-            options: RasterOptions) -> Projection:
+def project(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    options: RasterOptions,
+) -> Projection:
     """EWA projection with gsplat's Jacobian clamp (1.3x the field of view) and the eps2d dilation."""
     R = viewmats[:, :3, :3]
     t = viewmats[:, :3, 3]
@@ -80,7 +100,9 @@ def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opac
     ux = torch.clamp(x / zs, min=-(cx / fx + 0.3 * tan_x), max=(width - cx) / fx + 0.3 * tan_x)
     uy = torch.clamp(y / zs, min=-(cy / fy + 0.3 * tan_y), max=(height - cy) / fy + 0.3 * tan_y)
     zero = torch.zeros_like(zs)
-    J = torch.stack([fx / zs, zero, -fx * ux / zs, zero, fy / zs, -fy * uy / zs], dim=-1).reshape(zs.shape + (2, 3))
+    J = torch.stack([fx / zs, zero, -fx * ux / zs, zero, fy / zs, -fy * uy / zs], dim=-1).reshape(
+        zs.shape + (2, 3)
+    )
     cov2 = J @ cov_c @ J.transpose(-1, -2)
     a = cov2[..., 0, 0] + options.eps2d
     b = cov2[..., 0, 1]
@@ -100,10 +122,16 @@ def project(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opac
         else:
             k = torch.full_like(op, math.inf)
             keep_o = op > 0
-        radii = torch.stack([k * torch.sqrt(a.detach().clamp_min(0)), k * torch.sqrt(c.detach().clamp_min(0))], -1)
+        radii = torch.stack(
+            [k * torch.sqrt(a.detach().clamp_min(0)), k * torch.sqrt(c.detach().clamp_min(0))], -1
+        )
         m = means2d.detach()
-        on_image = ((m[..., 0] + radii[..., 0] > 0) & (m[..., 0] - radii[..., 0] < width)
-                    & (m[..., 1] + radii[..., 1] > 0) & (m[..., 1] - radii[..., 1] < height))
+        on_image = (
+            (m[..., 0] + radii[..., 0] > 0)
+            & (m[..., 0] - radii[..., 0] < width)
+            & (m[..., 1] + radii[..., 1] > 0)
+            & (m[..., 1] - radii[..., 1] < height)
+        )
         valid = in_front & (z < far) & (det > 0) & keep_o & on_image & torch.isfinite(m).all(-1)
     return Projection(means2d=means2d, conics=conics, depths=z, radii=radii, valid=valid)
 
@@ -124,8 +152,25 @@ class _CProject(torch.autograd.Function):
         m2, cn, z = torch.empty(n, 2, dtype=dt), torch.empty(n, 3, dtype=dt), torch.empty(n, dtype=dt)
         radii, valid = torch.empty(n, 2, dtype=dt), torch.empty(n, dtype=torch.uint8)
         parts = _parts(n, cpu_kernels.get_threads())
-        common = (ptr(means), ptr(quats), ptr(scales), ptr(opacities), ptr(W), ptr(Kc), width, height, near, far,
-                  opts.eps2d, opts.alpha_min, ptr(m2), ptr(cn), ptr(z), ptr(radii), ptr(valid))
+        common = (
+            ptr(means),
+            ptr(quats),
+            ptr(scales),
+            ptr(opacities),
+            ptr(W),
+            ptr(Kc),
+            width,
+            height,
+            near,
+            far,
+            opts.eps2d,
+            opts.alpha_min,
+            ptr(m2),
+            ptr(cn),
+            ptr(z),
+            ptr(radii),
+            ptr(valid),
+        )
         _run_parts(lib.project_fwd, [(a, b, *common) for a, b in parts])
         ctx.save_for_backward(means, quats, scales, W, Kc, valid)
         ctx.geom = (width, height, opts, lib, parts)
@@ -140,12 +185,32 @@ class _CProject(torch.autograd.Function):
         means, quats, scales, W, Kc, valid = ctx.saved_tensors
         width, height, opts, lib, parts = ctx.geom
         dt = means.dtype
-        g_m2, g_cn, g_z = (torch.zeros(s, dtype=dt) if g is None else g.to(dt).contiguous()
-                           for g, s in ((g_m2, means.shape[:1] + (2,)), (g_cn, means.shape[:1] + (3,)),
-                                        (g_z, means.shape[:1])))
+        g_m2, g_cn, g_z = (
+            torch.zeros(s, dtype=dt) if g is None else g.to(dt).contiguous()
+            for g, s in (
+                (g_m2, means.shape[:1] + (2,)),
+                (g_cn, means.shape[:1] + (3,)),
+                (g_z, means.shape[:1]),
+            )
+        )
         gm, gq, gs = torch.zeros_like(means), torch.zeros_like(quats), torch.zeros_like(scales)
-        common = (ptr(means), ptr(quats), ptr(scales), ptr(W), ptr(Kc), width, height, opts.eps2d, ptr(valid),
-                  ptr(g_m2), ptr(g_cn), ptr(g_z), ptr(gm), ptr(gq), ptr(gs))
+        common = (
+            ptr(means),
+            ptr(quats),
+            ptr(scales),
+            ptr(W),
+            ptr(Kc),
+            width,
+            height,
+            opts.eps2d,
+            ptr(valid),
+            ptr(g_m2),
+            ptr(g_cn),
+            ptr(g_z),
+            ptr(gm),
+            ptr(gq),
+            ptr(gs),
+        )
         _run_parts(lib.project_bwd, [(a, b, *common) for a, b in parts])
         return gm, gq, gs, None, None, None, None, None, None, None, None, None
 
@@ -162,8 +227,21 @@ def _run_parts(fn, jobs: list[tuple]) -> None:
     _run(fn, jobs)
 
 
-def project_c(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-              viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int, near: float, far: float,
-              options: RasterOptions, lib) -> tuple[torch.Tensor, ...]:
+def project_c(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    viewmat: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    options: RasterOptions,
+    lib,
+) -> tuple[torch.Tensor, ...]:
     """One view: (means2d [N,2], conics [N,3], depths [N], radii [N,2], valid [N]) from the C kernels."""
-    return _CProject.apply(means, quats, scales, opacities, viewmat, K, width, height, near, far, options, lib)
+    return _CProject.apply(
+        means, quats, scales, opacities, viewmat, K, width, height, near, far, options, lib
+    )

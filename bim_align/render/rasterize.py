@@ -59,8 +59,9 @@ def auto_tile_size(width: int, height: int, impl: str = "tiles") -> int:
     return 16
 
 
-def bin_splats(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor, width: int, height: int,
-               tile: int) -> Binning:
+def bin_splats(
+    means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor, width: int, height: int, tile: int
+) -> Binning:
     """Bin splats (already culled) into tiles by their per-axis alpha_min boxes; sort by tile, depth."""
     dev = means2d.device
     ntx, nty = -(-width // tile), -(-height // tile)
@@ -132,8 +133,14 @@ class _Round:
 
     __slots__ = ("alpha", "keep", "log1m", "oG", "t_excl", "t_incl", "w")
 
-    def __init__(self, neg_q: torch.Tensor, o: torch.Tensor, basis: torch.Tensor, base: torch.Tensor,
-                 opts: RasterOptions) -> None:
+    def __init__(
+        self,
+        neg_q: torch.Tensor,
+        o: torch.Tensor,
+        basis: torch.Tensor,
+        base: torch.Tensor,
+        opts: RasterOptions,
+    ) -> None:
         A, B = o.shape
         P = basis.shape[1]
         g = torch.mm(neg_q.reshape(A * B, 6), basis).reshape(A, B, P)
@@ -153,10 +160,18 @@ class _Round:
         else:
             keep = None
         self.alpha, self.oG, self.t_incl, self.t_excl, self.w, self.keep, self.log1m = (
-            alpha, oG, t_incl, t_excl, w, keep, log1m)
+            alpha,
+            oG,
+            t_incl,
+            t_excl,
+            w,
+            keep,
+            log1m,
+        )
 
-    def advance(self, log_t: torch.Tensor, live: torch.Tensor, opts: RasterOptions
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def advance(
+        self, log_t: torch.Tensor, live: torch.Tensor, opts: RasterOptions
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-transmittance after the kept splats, and which pixels are still live.
 
         Carrying log T (not T) keeps alpha = -expm1(log T) exact when it is tiny.
@@ -276,7 +291,7 @@ class _Composite(torch.autograd.Function):
                 if rd.keep is not None:
                     d_alpha.mul_(rd.keep)
                 # alpha = clamp(o G) above alpha_min: d alpha / d(-sigma) = o G where unclamped.
-                live_mask = (rd.oG < opts.alpha_max)
+                live_mask = rd.oG < opts.alpha_max
                 if opts.alpha_min > 0:
                     live_mask &= rd.alpha > 0
                 d_negsig = d_alpha.mul_(rd.oG).mul_(live_mask.to(dt))
@@ -297,7 +312,9 @@ class _Composite(torch.autograd.Function):
         return gm, gc, go, gf, None, None, None
 
 
-def _quad_backward(mu: torch.Tensor, conic: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _quad_backward(
+    mu: torch.Tensor, conic: torch.Tensor, d: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Chain rule of ``_quad``: grads of the 6 coefficients -> grads of (mx, my) and (a, b, c)."""
     a, b, c = conic.unbind(-1)
     mx, my = mu.unbind(-1)
@@ -313,15 +330,27 @@ def _quad_backward(mu: torch.Tensor, conic: torch.Tensor, d: torch.Tensor) -> tu
     return torch.stack([d_mx, d_my], -1), torch.stack([d_a, d_b, d_c], -1)
 
 
-def composite(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, feats: torch.Tensor,
-              radii: torch.Tensor, depths: torch.Tensor, width: int, height: int, tile: int,
-              opts: RasterOptions, chunk: int = 32) -> tuple[torch.Tensor, torch.Tensor]:
+def composite(
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    opacities: torch.Tensor,
+    feats: torch.Tensor,
+    radii: torch.Tensor,
+    depths: torch.Tensor,
+    width: int,
+    height: int,
+    tile: int,
+    opts: RasterOptions,
+    chunk: int = 32,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Composite M culled splats of one view -> (features [H, W, D], alpha [H, W]), differentiable
     w.r.t. means2d [M, 2], conics [M, 3], opacities [M] and feats [M, D]."""
     b = bin_splats(means2d, radii, depths, width, height, tile)
     out, alpha = _Composite.apply(means2d, conics, opacities, feats, b, opts, chunk)
     D = feats.shape[1]
-    img = out.reshape(b.nty, b.ntx, tile, tile, D).permute(0, 2, 1, 3, 4).reshape(b.nty * tile, b.ntx * tile, D)
+    img = (
+        out.reshape(b.nty, b.ntx, tile, tile, D).permute(0, 2, 1, 3, 4).reshape(b.nty * tile, b.ntx * tile, D)
+    )
     a = alpha.reshape(b.nty, b.ntx, tile, tile).permute(0, 2, 1, 3).reshape(b.nty * tile, b.ntx * tile)
     return img[:height, :width], a[:height, :width]
 
@@ -354,7 +383,9 @@ def _run(fn, jobs: list[tuple]) -> None:
 
 class _CComposite(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means2d, conics, opac, feats, radii, depths, width, height, tile, opts, lib, stats, valid):
+    def forward(
+        ctx, means2d, conics, opac, feats, radii, depths, width, height, tile, opts, lib, stats, valid
+    ):
         from . import cpu_kernels
         from .cpu_kernels import ptr
 
@@ -369,8 +400,21 @@ class _CComposite(torch.autograd.Function):
         rect = torch.empty(max(M, 1), 4, dtype=torch.int32)
         order = torch.empty(max(M, 1), dtype=torch.int64)
         n_order = ctypes.c_int64(0)
-        n_pairs = int(lib.bin_prepare(M, ptr(means2d), ptr(radii), None if valid_u8 is None else ptr(valid_u8),
-                                      ptr(depths), tile, ntx, nty, ptr(rect), ptr(order), ctypes.byref(n_order)))
+        n_pairs = int(
+            lib.bin_prepare(
+                M,
+                ptr(means2d),
+                ptr(radii),
+                None if valid_u8 is None else ptr(valid_u8),
+                ptr(depths),
+                tile,
+                ntx,
+                nty,
+                ptr(rect),
+                ptr(order),
+                ctypes.byref(n_order),
+            )
+        )
         tile_start = torch.zeros(ntiles + 1, dtype=torch.int64)
         pair_splat = torch.empty(max(n_pairs, 1), dtype=torch.int64)
         lib.bin_pairs(n_order.value, ptr(order), ptr(rect), ntx, ntiles, ptr(tile_start), ptr(pair_splat))
@@ -379,11 +423,44 @@ class _CComposite(torch.autograd.Function):
         t_final = torch.ones(height, width, dtype=dt)
         n_contrib = torch.zeros(height, width, dtype=torch.int32)
         ranges = _ranges(tile_start, 2 * cpu_kernels.get_threads() if cpu_kernels.get_threads() > 1 else 1)
-        common = (ntx, tile, width, height, ptr(means2d), ptr(conics), ptr(opac), ptr(feats), D, ptr(tile_start),
-                  ptr(pair_splat), opts.alpha_min, opts.alpha_max, opts.t_min, opts.sigma_max)
-        n_used = stats.setdefault("n_used", torch.zeros(height, width, dtype=torch.int32)) if stats is not None else None
-        _run(lib.raster_fwd, [(a, b, *common, ptr(out), ptr(alpha), ptr(t_final), ptr(n_contrib),
-                               None if n_used is None else ptr(n_used)) for a, b in ranges])
+        common = (
+            ntx,
+            tile,
+            width,
+            height,
+            ptr(means2d),
+            ptr(conics),
+            ptr(opac),
+            ptr(feats),
+            D,
+            ptr(tile_start),
+            ptr(pair_splat),
+            opts.alpha_min,
+            opts.alpha_max,
+            opts.t_min,
+            opts.sigma_max,
+        )
+        n_used = (
+            stats.setdefault("n_used", torch.zeros(height, width, dtype=torch.int32))
+            if stats is not None
+            else None
+        )
+        _run(
+            lib.raster_fwd,
+            [
+                (
+                    a,
+                    b,
+                    *common,
+                    ptr(out),
+                    ptr(alpha),
+                    ptr(t_final),
+                    ptr(n_contrib),
+                    None if n_used is None else ptr(n_used),
+                )
+                for a, b in ranges
+            ],
+        )
         if stats is not None:
             stats["pairs"] = n_pairs
         ctx.geom = (ntx, tile, width, height, D, opts, lib, ranges)
@@ -402,20 +479,50 @@ class _CComposite(torch.autograd.Function):
         M = means2d.shape[0]
         # One gradient buffer per tile range: ranges run concurrently and must not share one.
         bufs = [torch.zeros(M, 2 + 3 + 1 + D, dtype=dt) for _ in ranges]
-        views = [(b[:, 0:2].contiguous(), b[:, 2:5].contiguous(), b[:, 5].contiguous(), b[:, 6:].contiguous())
-                 for b in bufs]
-        common = (ntx, tile, width, height, ptr(means2d), ptr(conics), ptr(opac), ptr(feats), D, ptr(tile_start),
-                  ptr(pair_splat), opts.alpha_min, opts.alpha_max, opts.sigma_max, ptr(out), ptr(t_final),
-                  ptr(n_contrib), ptr(g_out), ptr(g_alpha))
+        views = [
+            (b[:, 0:2].contiguous(), b[:, 2:5].contiguous(), b[:, 5].contiguous(), b[:, 6:].contiguous())
+            for b in bufs
+        ]
+        common = (
+            ntx,
+            tile,
+            width,
+            height,
+            ptr(means2d),
+            ptr(conics),
+            ptr(opac),
+            ptr(feats),
+            D,
+            ptr(tile_start),
+            ptr(pair_splat),
+            opts.alpha_min,
+            opts.alpha_max,
+            opts.sigma_max,
+            ptr(out),
+            ptr(t_final),
+            ptr(n_contrib),
+            ptr(g_out),
+            ptr(g_alpha),
+        )
         _run(lib.raster_bwd, [(a, b, *common, *(ptr(x) for x in v)) for (a, b), v in zip(ranges, views)])
         gm, gc, go, gf = (sum(v[i] for v in views) for i in range(4))
         return gm, gc, go, gf, None, None, None, None, None, None, None, None, None
 
 
-def composite_c(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, feats: torch.Tensor,
-                radii: torch.Tensor, depths: torch.Tensor, width: int, height: int, tile: int,
-                opts: RasterOptions, stats: dict | None = None, valid: torch.Tensor | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor] | None:
+def composite_c(
+    means2d: torch.Tensor,
+    conics: torch.Tensor,
+    opacities: torch.Tensor,
+    feats: torch.Tensor,
+    radii: torch.Tensor,
+    depths: torch.Tensor,
+    width: int,
+    height: int,
+    tile: int,
+    opts: RasterOptions,
+    stats: dict | None = None,
+    valid: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``composite`` with the C kernels; None where they are unavailable (not CPU, no compiler, D > 8).
 
     ``stats`` (benchmarks) receives "pairs" and "n_used" [H, W], the contributions per pixel.
@@ -428,4 +535,6 @@ def composite_c(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Te
     lib = cpu_kernels.load(means2d.dtype)
     if lib is None:
         return None
-    return _CComposite.apply(means2d, conics, opacities, feats, radii, depths, width, height, tile, opts, lib, stats, valid)
+    return _CComposite.apply(
+        means2d, conics, opacities, feats, radii, depths, width, height, tile, opts, lib, stats, valid
+    )

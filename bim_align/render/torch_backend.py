@@ -10,8 +10,15 @@ from .projection import project, project_c, view_colors
 from .rasterize import auto_tile_size, composite, composite_c
 
 
-def check_inputs(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-                 colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor) -> None:
+def check_inputs(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+) -> None:
     n = means.shape[0]
     problems = []
     if means.shape != (n, 3):
@@ -32,8 +39,9 @@ def check_inputs(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
         raise ValueError("render: " + "; ".join(problems))
 
 
-def finish(feats: torch.Tensor, alpha: torch.Tensor, backgrounds: torch.Tensor | None
-           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def finish(
+    feats: torch.Tensor, alpha: torch.Tensor, backgrounds: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """[C,H,W,4] composited (rgb, 1/z) and [C,H,W] alpha -> (rgb + background, inv_depth, alpha).
 
     inv_depth is the alpha-normalised expected inverse depth sum_i w_i / z_i / alpha (0 where alpha = 0).
@@ -46,11 +54,26 @@ def finish(feats: torch.Tensor, alpha: torch.Tensor, backgrounds: torch.Tensor |
     return rgb, inv_depth, alpha
 
 
-def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
-                 colors: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, *,
-                 backgrounds: torch.Tensor | None = None, sh_degree: int | None = None, near: float = 0.01,
-                 far: float = 1e10, tile_size: int | None = None, options: RasterOptions = DEFAULT_OPTIONS,
-                 chunk: int = 32, impl: str = "auto") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def render_torch(
+    means: torch.Tensor,
+    quats: torch.Tensor,
+    scales: torch.Tensor,
+    opacities: torch.Tensor,
+    colors: torch.Tensor,
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+    *,
+    backgrounds: torch.Tensor | None = None,
+    sh_degree: int | None = None,
+    near: float = 0.01,
+    far: float = 1e10,
+    tile_size: int | None = None,
+    options: RasterOptions = DEFAULT_OPTIONS,
+    chunk: int = 32,
+    impl: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Render C views with the CPU/any-device rasterizer; see ``bim_align.render.render`` for conventions.
 
     ``options`` exposes the 3DGS thresholds (tests smooth them). ``impl`` picks the compositor:
@@ -63,10 +86,28 @@ def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
     lib = _c_kernels(means, viewmats, Ks, tile_size or 8, impl)
     tile = tile_size or auto_tile_size(width, height, "c" if lib is not None else "tiles")
     if lib is not None:
-        return _render_c(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds, sh_degree,
-                         near, far, tile, options, lib)
+        return _render_c(
+            means,
+            quats,
+            scales,
+            opacities,
+            colors,
+            viewmats,
+            Ks,
+            width,
+            height,
+            backgrounds,
+            sh_degree,
+            near,
+            far,
+            tile,
+            options,
+            lib,
+        )
     if impl == "c":
-        raise RuntimeError("render impl 'c' needs CPU tensors, tile_size <= 16, constant cameras and a C compiler")
+        raise RuntimeError(
+            "render impl 'c' needs CPU tensors, tile_size <= 16, constant cameras and a C compiler"
+        )
     proj = project(means, quats, scales, opacities, viewmats, Ks, width, height, near, far, options)
     rgb = view_colors(means, colors, viewmats, sh_degree)
     inv_z = 1.0 / torch.where(proj.valid, proj.depths, torch.ones_like(proj.depths))
@@ -74,8 +115,18 @@ def render_torch(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
     outs, alphas = [], []
     for c in range(viewmats.shape[0]):
         ids = torch.nonzero(proj.valid[c])[:, 0]
-        args = (proj.means2d[c, ids], proj.conics[c, ids], opacities[ids], feats_all[c, ids], proj.radii[c, ids],
-                proj.depths[c, ids], width, height, tile, options)
+        args = (
+            proj.means2d[c, ids],
+            proj.conics[c, ids],
+            opacities[ids],
+            feats_all[c, ids],
+            proj.radii[c, ids],
+            proj.depths[c, ids],
+            width,
+            height,
+            tile,
+            options,
+        )
         img, a = composite(*args, chunk=chunk)
         outs.append(img)
         alphas.append(a)
@@ -91,13 +142,30 @@ def _c_kernels(means: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor, ti
     return cpu_kernels.load(means.dtype)
 
 
-def _render_c(means, quats, scales, opacities, colors, viewmats, Ks, width, height, backgrounds, sh_degree, near,
-              far, tile, options, lib):
+def _render_c(
+    means,
+    quats,
+    scales,
+    opacities,
+    colors,
+    viewmats,
+    Ks,
+    width,
+    height,
+    backgrounds,
+    sh_degree,
+    near,
+    far,
+    tile,
+    options,
+    lib,
+):
     rgb = view_colors(means, colors, viewmats, sh_degree)
     outs, alphas = [], []
     for c in range(viewmats.shape[0]):
-        m2, cn, z, radii, valid = project_c(means, quats, scales, opacities, viewmats[c], Ks[c], width, height,
-                                            near, far, options, lib)
+        m2, cn, z, radii, valid = project_c(
+            means, quats, scales, opacities, viewmats[c], Ks[c], width, height, near, far, options, lib
+        )
         inv_z = 1.0 / torch.where(valid, z, torch.ones_like(z))
         feats = torch.cat([rgb[c], inv_z[:, None]], -1)
         img, a = composite_c(m2, cn, opacities, feats, radii, z, width, height, tile, options, valid=valid)

@@ -102,8 +102,20 @@ class Claim:
         """Refresh the claim every ``every_s`` seconds from a helper process until ``stop_heartbeat``."""
         if self._beat is None:
             self._beat = subprocess.Popen(
-                [sys.executable, "-I", "-c", _HEARTBEAT, str(self.marker), self.token, str(every_s), str(os.getpid())],
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                [
+                    sys.executable,
+                    "-I",
+                    "-c",
+                    _HEARTBEAT,
+                    str(self.marker),
+                    self.token,
+                    str(every_s),
+                    str(os.getpid()),
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
 
     def heartbeat_alive(self) -> bool:
         return self._beat is not None and self._beat.poll() is None
@@ -133,8 +145,14 @@ class Claim:
         return f"Claim({self.run_dir}, owner={self.owner!r})"
 
 
-def claim(run_dir: str | Path, stale_s: float = 600.0, owner: str | None = None, *,
-          deadline_s: float | None = None, identity: dict[str, Any] | None = None) -> Claim | None:
+def claim(
+    run_dir: str | Path,
+    stale_s: float = 600.0,
+    owner: str | None = None,
+    *,
+    deadline_s: float | None = None,
+    identity: dict[str, Any] | None = None,
+) -> Claim | None:
     """Claim a survey's run folder; None when it is processed or a live run holds it.
 
     The decision (read the claim, judge it stale, write ours) happens under an ``flock`` on the
@@ -153,10 +171,18 @@ def claim(run_dir: str | Path, stale_s: float = 600.0, owner: str | None = None,
             return None
         now = time.time()
         token = uuid.uuid4().hex
-        write_json_atomic(d / CLAIM_MARKER, {
-            "owner": owner, "token": token, "host": socket.gethostname(), "pid": os.getpid(),
-            "at": datetime.now(UTC).isoformat(), "t": now,
-            "deadline": now + deadline_s if deadline_s else None})
+        write_json_atomic(
+            d / CLAIM_MARKER,
+            {
+                "owner": owner,
+                "token": token,
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "at": datetime.now(UTC).isoformat(),
+                "t": now,
+                "deadline": now + deadline_s if deadline_s else None,
+            },
+        )
         if identity and not (d / IDENTITY_MARKER).is_file():
             write_json_atomic(d / IDENTITY_MARKER, identity)
     return Claim(d, token, owner)

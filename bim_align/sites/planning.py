@@ -36,7 +36,9 @@ class SurveyPlan(BaseModel):
     """The upload's fingerprint."""
 
 
-def plan_survey(registry: SiteRegistry, site_id: str, state: SurveyState, now: float | None = None) -> SurveyPlan:
+def plan_survey(
+    registry: SiteRegistry, site_id: str, state: SurveyState, now: float | None = None
+) -> SurveyPlan:
     """Where and whether to process a complete upload: a new version when it changed after processing.
 
     Reads only (the watcher may see the run folders read-only)."""
@@ -45,8 +47,17 @@ def plan_survey(registry: SiteRegistry, site_id: str, state: SurveyState, now: f
     fp = upload_fingerprint(state)
 
     def plan(version: int, d: Path, action: str, reason: str) -> SurveyPlan:
-        return SurveyPlan.model_validate({"site": site_id, "survey": state.name, "version": version, "run_dir": d,
-                                          "action": action, "reason": reason, "upload": fp})
+        return SurveyPlan.model_validate(
+            {
+                "site": site_id,
+                "survey": state.name,
+                "version": version,
+                "run_dir": d,
+                "action": action,
+                "reason": reason,
+                "upload": fp,
+            }
+        )
 
     version, latest = 1, None
     while True:
@@ -54,9 +65,13 @@ def plan_survey(registry: SiteRegistry, site_id: str, state: SurveyState, now: f
         ident = run_identity(d)
         if ident and (ident.get("site"), ident.get("survey")) != (site_id, state.name):
             if version == 1:
-                return plan(version, d, "conflict",
-                            f"run folder {d} belongs to {ident.get('site')}/{ident.get('survey')} "
-                            f"version {ident.get('version')}; rename the upload folder {state.path}")
+                return plan(
+                    version,
+                    d,
+                    "conflict",
+                    f"run folder {d} belongs to {ident.get('site')}/{ident.get('survey')} "
+                    f"version {ident.get('version')}; rename the upload folder {state.path}",
+                )
             version += 1  # another upload's folder happens to carry this name: skip the number
             continue
         if not is_processed(d):
@@ -69,8 +84,13 @@ def plan_survey(registry: SiteRegistry, site_id: str, state: SurveyState, now: f
         if done is None or done == fp:
             return plan(latest[0], latest[1], "processed", f"processed in {latest[1]}")
     if failed_unchanged(d, state, site):
-        return plan(version, d, "failed", f"failed before on these inputs ({d / FAILED_MARKER}); "
-                                          "change the upload, the site's BIM or config to retry")
+        return plan(
+            version,
+            d,
+            "failed",
+            f"failed before on these inputs ({d / FAILED_MARKER}); "
+            "change the upload, the site's BIM or config to retry",
+        )
     if claim_is_stale(d, registry.claim_stale_s, now) is False:
         return plan(version, d, "busy", f"a live run holds {d / CLAIM_MARKER}")
     why = "new upload" if latest is None else f"the upload changed after version {latest[0]} was processed"

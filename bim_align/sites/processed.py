@@ -23,12 +23,15 @@ def _finish(d: Path, claim_: Claim | None) -> None:
 def _check_owned(claim_: Claim | None) -> None:
     if claim_ is not None and not claim_.owned():
         claim_.stop_heartbeat()
-        raise ClaimLostError(f"run folder {claim_.run_dir}: the claim was taken over by another run "
-                             f"(this run's heartbeat went stale); its result is not marked")
+        raise ClaimLostError(
+            f"run folder {claim_.run_dir}: the claim was taken over by another run "
+            f"(this run's heartbeat went stale); its result is not marked"
+        )
 
 
-def mark_processed(run_dir: str | Path, info: dict[str, Any], state: SurveyState | None = None,
-                   claim: Claim | None = None) -> None:
+def mark_processed(
+    run_dir: str | Path, info: dict[str, Any], state: SurveyState | None = None, claim: Claim | None = None
+) -> None:
     """Write ``.processed`` (with the upload's fingerprint and files when ``state`` is given) and release.
 
     With ``claim``, refuses (ClaimLostError) when the claim is no longer this run's."""
@@ -36,7 +39,9 @@ def mark_processed(run_dir: str | Path, info: dict[str, Any], state: SurveyState
     _check_owned(claim)
     data: dict[str, Any] = {"at": datetime.now(UTC).isoformat(), **info}
     if state is not None:
-        data.update(upload=upload_fingerprint(state), files=upload_files(state), completeness=state.completeness)
+        data.update(
+            upload=upload_fingerprint(state), files=upload_files(state), completeness=state.completeness
+        )
     prior = read_marker(d / FAILED_MARKER)
     if prior:
         data["earlier_failure"] = prior
@@ -52,16 +57,20 @@ def processed_fingerprint(run_dir: str | Path) -> str | None:
     return fp if isinstance(fp, str) else None
 
 
-def mark_failed(run_dir: str | Path, state: SurveyState, error: str, site: Site | None = None,
-                claim: Claim | None = None) -> None:
+def mark_failed(
+    run_dir: str | Path, state: SurveyState, error: str, site: Site | None = None, claim: Claim | None = None
+) -> None:
     """Remember that this upload failed for a reason retrying cannot fix, and release the claim.
 
     Not retried until the upload (or, with ``site``, the site's BIM/config or bim-align) changes."""
     d = Path(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     _check_owned(claim)  # a taken-over run must not mark the new owner's folder
-    data: dict[str, Any] = {"at": datetime.now(UTC).isoformat(), "error": error,
-                            "upload": upload_fingerprint(state)}
+    data: dict[str, Any] = {
+        "at": datetime.now(UTC).isoformat(),
+        "error": error,
+        "upload": upload_fingerprint(state),
+    }
     if site is not None:
         data["inputs"] = inputs_fingerprint(site, state)
     write_json_atomic(d / FAILED_MARKER, data)

@@ -86,8 +86,10 @@ class SiteRegistry(BaseModel):
     @model_validator(mode="after")
     def _stale_after_heartbeats(self) -> SiteRegistry:
         if self.claim_stale_s < 3 * self.claim_heartbeat_s:
-            raise ValueError(f"claim_stale_s ({self.claim_stale_s:g} s) must be at least 3 x claim_heartbeat_s "
-                             f"({self.claim_heartbeat_s:g} s), or a live run's claim could be taken over")
+            raise ValueError(
+                f"claim_stale_s ({self.claim_stale_s:g} s) must be at least 3 x claim_heartbeat_s "
+                f"({self.claim_heartbeat_s:g} s), or a live run's claim could be taken over"
+            )
         return self
 
     def site(self, site_id: str) -> Site:

@@ -72,8 +72,11 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
     site_dir = registry.site_dir(site_id)
     rows: list[SurveySummary] = []
     progress: dict[str, list[ElementProgress]] = {}
-    for d in sorted(p for p in site_dir.iterdir() if p.is_dir() and not p.name.startswith(".")) \
-            if site_dir.is_dir() else []:
+    for d in (
+        sorted(p for p in site_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
+        if site_dir.is_dir()
+        else []
+    ):
         log = read_marker(d / "run.json")
         stages = {k: str(v.get("status")) for k, v in (log.get("stages") or {}).items()}
         done = read_marker(d / PROCESSED_MARKER)
@@ -99,13 +102,23 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
         prog = _progress_records(d)
         if prog is not None:
             progress[d.name] = prog[0]
-        rows.append(SurveySummary(
-            survey=d.name, status=status, upload=ident.get("survey", d.name), version=int(ident.get("version", 1)),
-            completeness=done.get("completeness"), processed_at=done.get("at"),
-            images=len(survey["images"]) if isinstance(survey.get("images"), list) else None,
-            scale=align.scale if align else None, stages=stages, rmse_px=px, rmse_cm=cm,
-            survey_date=(prog[1].get("survey_date") if prog else None),
-            progress=status_counts(prog[0]) if prog else {}))
+        rows.append(
+            SurveySummary(
+                survey=d.name,
+                status=status,
+                upload=ident.get("survey", d.name),
+                version=int(ident.get("version", 1)),
+                completeness=done.get("completeness"),
+                processed_at=done.get("at"),
+                images=len(survey["images"]) if isinstance(survey.get("images"), list) else None,
+                scale=align.scale if align else None,
+                stages=stages,
+                rmse_px=px,
+                rmse_cm=cm,
+                survey_date=(prog[1].get("survey_date") if prog else None),
+                progress=status_counts(prog[0]) if prog else {},
+            )
+        )
     latest: dict[str, int] = {}
     for r in rows:
         if r.status == "processed":
@@ -130,10 +143,14 @@ MAX_CHANGES_LISTED = 100
 def summary_markdown(site_id: str, rows: list[SurveySummary]) -> str:
     """A table of a site's surveys: status, images, scale, the final stage's errors, the element
     counts per status and how many changed; then, per survey, the elements whose status changed."""
-    lines = [f"# Site {site_id}: {len(rows)} survey(s)", "",
-             "| survey | status | processed | images | scale | final stage | 2D RMSE (px) | 3D RMSE (cm) | "
-             + " | ".join(STATUSES) + " | changed |",
-             "|---|---|---|---|---|---|---|---|" + "---|" * (len(STATUSES) + 1)]
+    lines = [
+        f"# Site {site_id}: {len(rows)} survey(s)",
+        "",
+        "| survey | status | processed | images | scale | final stage | 2D RMSE (px) | 3D RMSE (cm) | "
+        + " | ".join(STATUSES)
+        + " | changed |",
+        "|---|---|---|---|---|---|---|---|" + "---|" * (len(STATUSES) + 1),
+    ]
     for r in rows:
         final = next((s for s in ("fine", "coarse", "icp", "init") if s in r.rmse_px), None)
         px = f"{r.rmse_px[final]:.2f}" if final else "-"
@@ -141,38 +158,65 @@ def summary_markdown(site_id: str, rows: list[SurveySummary]) -> str:
         scale = f"{r.scale:.6g}" if r.scale is not None else "-"
         counts = " | ".join(str(r.progress.get(s, 0)) if r.progress else "-" for s in STATUSES)
         changed = str(len(r.changed)) if r.compared_with else "-"
-        lines.append(f"| {r.survey} | {r.status} | {r.processed_at or '-'} | {r.images if r.images is not None else '-'}"
-                     f" | {scale} | {final or '-'} | {px} | {cm} | {counts} | {changed} |")
+        lines.append(
+            f"| {r.survey} | {r.status} | {r.processed_at or '-'} | {r.images if r.images is not None else '-'}"
+            f" | {scale} | {final or '-'} | {px} | {cm} | {counts} | {changed} |"
+        )
     for r in rows:
         if not r.compared_with:
             continue
         lines += ["", f"## {r.survey}: {len(r.changed)} element(s) changed since {r.compared_with}"]
         if r.changed:
             lines += ["", "| element | id | storey | before | after |", "|---|---|---|---|---|"]
-            lines += [f"| {c.name or '-'} | {c.id} | {c.storey or '-'} | {c.before or '(not in the BIM)'} | "
-                      f"{c.after or '(not in the BIM)'} |" for c in r.changed[:MAX_CHANGES_LISTED]]
+            lines += [
+                f"| {c.name or '-'} | {c.id} | {c.storey or '-'} | {c.before or '(not in the BIM)'} | "
+                f"{c.after or '(not in the BIM)'} |"
+                for c in r.changed[:MAX_CHANGES_LISTED]
+            ]
             if len(r.changed) > MAX_CHANGES_LISTED:
                 lines.append(f"\n... and {len(r.changed) - MAX_CHANGES_LISTED} more in summary.json.")
     quiet = [r.survey for r in rows if r.completeness == "quiet_time"]
     if quiet:
-        lines += ["", f"Taken as complete by quiet time, with no {COMPLETE_MARKER} marker (check they are whole): "
-                  + ", ".join(quiet)]
+        lines += [
+            "",
+            f"Taken as complete by quiet time, with no {COMPLETE_MARKER} marker (check they are whole): "
+            + ", ".join(quiet),
+        ]
     return "\n".join(lines) + "\n"
 
 
 def progress_table_rows(rows: list[SurveySummary]) -> list[dict[str, Any]]:
     """Per survey with progress records: its date, the count of each status and how many changed."""
-    return [{"survey": r.survey, "status": r.status, "survey_date": r.survey_date,
-             **{s: r.progress.get(s, 0) for s in STATUSES},
-             "compared_with": r.compared_with, "changed": len(r.changed) if r.compared_with else None}
-            for r in rows if r.progress]
+    return [
+        {
+            "survey": r.survey,
+            "status": r.status,
+            "survey_date": r.survey_date,
+            **{s: r.progress.get(s, 0) for s in STATUSES},
+            "compared_with": r.compared_with,
+            "changed": len(r.changed) if r.compared_with else None,
+        }
+        for r in rows
+        if r.progress
+    ]
 
 
 def changes_table_rows(rows: list[SurveySummary]) -> list[dict[str, Any]]:
     """One row per element whose status changed, per survey (the site's table of changes)."""
-    return [{"survey": r.survey, "compared_with": r.compared_with, "element": c.name, "id": c.id,
-             "ifc_class": c.ifc_class, "storey": c.storey, "before": c.before, "after": c.after}
-            for r in rows for c in r.changed]
+    return [
+        {
+            "survey": r.survey,
+            "compared_with": r.compared_with,
+            "element": c.name,
+            "id": c.id,
+            "ifc_class": c.ifc_class,
+            "storey": c.storey,
+            "before": c.before,
+            "after": c.after,
+        }
+        for r in rows
+        for c in r.changed
+    ]
 
 
 def write_site_summary(registry: SiteRegistry, site_id: str) -> Path:

@@ -77,7 +77,9 @@ class SurveyState(BaseModel):
     """Latest change of anything in the folder: its entries (hidden partial files too) and the folder itself."""
 
 
-def survey_state(survey_dir: str | Path, root: str | Path, quiet_s: float, now: float | None = None) -> SurveyState:
+def survey_state(
+    survey_dir: str | Path, root: str | Path, quiet_s: float, now: float | None = None
+) -> SurveyState:
     """Completeness of one survey folder under the upload ``root``.
 
     Quiet time counts from the latest change of *anything* in the folder: the folder's own mtime
@@ -133,23 +135,40 @@ def survey_state(survey_dir: str | Path, root: str | Path, quiet_s: float, now: 
         accepted.append(p.name)
         stats[p.name] = (st.st_size, st.st_mtime_ns)
     if not accepted:
-        return SurveyState(name=d.name, path=str(d), complete=False, reason="no image or MCAP files yet",
-                           refused=refused, newest_mtime=newest)
+        return SurveyState(
+            name=d.name,
+            path=str(d),
+            complete=False,
+            reason="no image or MCAP files yet",
+            refused=refused,
+            newest_mtime=newest,
+        )
     age = now - (newest if newest is not None else now)
     completeness: Literal["marker", "quiet_time"] | None = None
     if marker:
         complete, completeness, reason = True, "marker", f"{COMPLETE_MARKER} marker present"
     elif age >= quiet_s:
         complete, completeness = True, "quiet_time"
-        reason = (f"no {COMPLETE_MARKER} marker: nothing changed for {age:.0f} s (quiet time {quiet_s:.0f} s), "
-                  f"so taken as complete; if the upload resumes, the changed upload is processed again as a "
-                  f"new version. Upload tools should write {COMPLETE_MARKER} when done")
+        reason = (
+            f"no {COMPLETE_MARKER} marker: nothing changed for {age:.0f} s (quiet time {quiet_s:.0f} s), "
+            f"so taken as complete; if the upload resumes, the changed upload is processed again as a "
+            f"new version. Upload tools should write {COMPLETE_MARKER} when done"
+        )
     else:
         complete = False
         what = "the folder" if newest_name == d.name else newest_name
         reason = f"files changed {age:.0f} s ago ({what}; quiet time {quiet_s:.0f} s)"
-    return SurveyState(name=d.name, path=str(d), complete=complete, reason=reason, completeness=completeness,
-                       accepted=accepted, refused=refused, stats=stats, newest_mtime=newest)
+    return SurveyState(
+        name=d.name,
+        path=str(d),
+        complete=complete,
+        reason=reason,
+        completeness=completeness,
+        accepted=accepted,
+        refused=refused,
+        stats=stats,
+        newest_mtime=newest,
+    )
 
 
 def list_surveys(site: Site, quiet_s: float, now: float | None = None) -> list[SurveyState]:
@@ -157,8 +176,11 @@ def list_surveys(site: Site, quiet_s: float, now: float | None = None) -> list[S
     root = site.survey_root
     if not root.is_dir():
         return []
-    return [survey_state(p, root, quiet_s, now) for p in sorted(root.iterdir())
-            if (p.is_dir() or p.is_symlink()) and not p.name.startswith(".")]
+    return [
+        survey_state(p, root, quiet_s, now)
+        for p in sorted(root.iterdir())
+        if (p.is_dir() or p.is_symlink()) and not p.name.startswith(".")
+    ]
 
 
 class UploadChangedError(BimAlignError):
@@ -183,7 +205,9 @@ def stage_upload(state: SurveyState, dest: str | Path) -> tuple[Path, Path | Non
     mcaps = [n for n in state.accepted if Path(n).suffix.lower() in MCAP_SUFFIXES]
     images = [n for n in state.accepted if n not in mcaps]
     if not images and len(mcaps) > 1:
-        raise InputError(f"survey {src_dir} holds {len(mcaps)} MCAP files and no images; upload one log per survey")
+        raise InputError(
+            f"survey {src_dir} holds {len(mcaps)} MCAP files and no images; upload one log per survey"
+        )
     dest.parent.mkdir(parents=True, exist_ok=True)
     # Temporary names in run_folder's leftover pattern, so a killed staging is swept at the next start.
     tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex[:8]}.tmp")

@@ -28,9 +28,18 @@ def farthest_point_order(rng: np.random.Generator, X: np.ndarray, k: int) -> np.
     return np.array(sel, dtype=np.int64)
 
 
-def visible_features(sr: SceneRays, K: np.ndarray, cam_from_design: np.ndarray, labels: np.ndarray,
-                     depth: np.ndarray, X_design: np.ndarray, hit_tol_m: float, disc_px: float,
-                     disc_depth_rel: float, building_id: int) -> tuple[np.ndarray, np.ndarray]:
+def visible_features(
+    sr: SceneRays,
+    K: np.ndarray,
+    cam_from_design: np.ndarray,
+    labels: np.ndarray,
+    depth: np.ndarray,
+    X_design: np.ndarray,
+    hit_tol_m: float,
+    disc_px: float,
+    disc_depth_rel: float,
+    building_id: int,
+) -> tuple[np.ndarray, np.ndarray]:
     """(mask of visible, non-silhouette points [N], their pixels [N,2]) for one camera.
 
     ``labels``/``depth`` are the camera's pixel-centre class and z-depth maps: every pixel centre
@@ -41,8 +50,13 @@ def visible_features(sr: SceneRays, K: np.ndarray, cam_from_design: np.ndarray, 
     z = Xc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (Xc @ K.T)[:, :2] / z[:, None]
-    m = (z > 0) & (uv[:, 0] >= disc_px + 1) & (uv[:, 0] <= width - disc_px - 1) \
-        & (uv[:, 1] >= disc_px + 1) & (uv[:, 1] <= height - disc_px - 1)
+    m = (
+        (z > 0)
+        & (uv[:, 0] >= disc_px + 1)
+        & (uv[:, 0] <= width - disc_px - 1)
+        & (uv[:, 1] >= disc_px + 1)
+        & (uv[:, 1] <= height - disc_px - 1)
+    )
     ok = np.zeros(len(X_design), dtype=bool)
     idx = np.flatnonzero(m)
     if len(idx) == 0:
@@ -59,7 +73,7 @@ def visible_features(sr: SceneRays, K: np.ndarray, cam_from_design: np.ndarray, 
         us = np.arange(cu - r, cu + r + 1)
         vs = np.arange(cv - r, cv + r + 1)
         U, V = np.meshgrid(us, vs)
-        inside = (U + 0.5 - u0) ** 2 + (V + 0.5 - v0) ** 2 <= disc_px ** 2
+        inside = (U + 0.5 - u0) ** 2 + (V + 0.5 - v0) ** 2 <= disc_px**2
         U, V = U[inside], V[inside]
         lab, dep = labels[V, U], depth[V, U]
         good[n] = bool(np.all(lab == building_id) and np.all(np.abs(dep - z[i]) < disc_depth_rel * z[i]))

@@ -47,8 +47,14 @@ def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, header: list[
 
 def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None) -> None:
     """Binary little-endian PLY (float32 xyz, optional uchar rgb per vertex, int32 triangles)."""
-    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}",
-            "property float x", "property float y", "property float z"]
+    head = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"element vertex {len(vertices)}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
     vdt = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if colors is not None:
         head += ["property uchar red", "property uchar green", "property uchar blue"]
@@ -81,8 +87,9 @@ def write_glb(path: Path, vertices: np.ndarray, faces: np.ndarray, node_origin: 
     path.write_bytes(scene.export(file_type="glb"))
 
 
-def bim_writer(fmt: str, header: list[str], node_origin: np.ndarray | None = None
-               ) -> tuple[Callable[[Path, np.ndarray, np.ndarray], None], Callable[[np.ndarray], np.ndarray]]:
+def bim_writer(
+    fmt: str, header: list[str], node_origin: np.ndarray | None = None
+) -> tuple[Callable[[Path, np.ndarray, np.ndarray], None], Callable[[np.ndarray], np.ndarray]]:
     """(write(path, vertices, faces), quantise(points)) for a BIM file format."""
     if fmt == "obj":
         return (lambda p, v, f: write_obj(p, v, f, header)), (lambda x: np.round(x, BIM_DECIMALS))
@@ -90,6 +97,8 @@ def bim_writer(fmt: str, header: list[str], node_origin: np.ndarray | None = Non
         return (lambda p, v, f: write_ply(p, v, f)), (lambda x: np.asarray(x, np.float32).astype(np.float64))
     if fmt == "glb":
         o = np.round(np.zeros(3) if node_origin is None else np.asarray(node_origin, np.float64))
-        return ((lambda p, v, f: write_glb(p, v, f, o)),
-                (lambda x: (np.asarray(x, np.float64) - o).astype(np.float32).astype(np.float64) + o))
+        return (
+            (lambda p, v, f: write_glb(p, v, f, o)),
+            (lambda x: (np.asarray(x, np.float64) - o).astype(np.float32).astype(np.float64) + o),
+        )
     raise InputError(f"synthetic BIM format {fmt!r} unknown; use one of {', '.join(BIM_FORMATS)}")

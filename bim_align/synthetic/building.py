@@ -67,8 +67,9 @@ class Building:
         return float(max(e.vertices[:, 2].max() for e in self.elements))
 
 
-def _quad(p00: np.ndarray, p10: np.ndarray, p11: np.ndarray, p01: np.ndarray, outward: np.ndarray,
-          base: int) -> list[tuple[int, int, int]]:
+def _quad(
+    p00: np.ndarray, p10: np.ndarray, p11: np.ndarray, p01: np.ndarray, outward: np.ndarray, base: int
+) -> list[tuple[int, int, int]]:
     """Two triangles over the quad (vertex indices base..base+3), wound to face ``outward``."""
     n = np.cross(p10 - p00, p11 - p00)
     if float(n @ outward) >= 0:
@@ -80,17 +81,32 @@ def box_mesh(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned box [lo, hi] as 8 vertices (index i + 2j + 4k) and 12 outward triangles."""
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
-    v = np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
-                  for k in (0, 1) for j in (0, 1) for i in (0, 1)])
-    f = np.array([
-        (0, 4, 6), (0, 6, 2), (1, 3, 7), (1, 7, 5),   # -x, +x
-        (0, 1, 5), (0, 5, 4), (2, 6, 7), (2, 7, 3),   # -y, +y
-        (0, 2, 3), (0, 3, 1), (4, 5, 7), (4, 7, 6),   # -z, +z
-    ], dtype=np.int64)
+    v = np.array(
+        [[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]] for k in (0, 1) for j in (0, 1) for i in (0, 1)]
+    )
+    f = np.array(
+        [
+            (0, 4, 6),
+            (0, 6, 2),
+            (1, 3, 7),
+            (1, 7, 5),  # -x, +x
+            (0, 1, 5),
+            (0, 5, 4),
+            (2, 6, 7),
+            (2, 7, 3),  # -y, +y
+            (0, 2, 3),
+            (0, 3, 1),
+            (4, 5, 7),
+            (4, 7, 6),  # -z, +z
+        ],
+        dtype=np.int64,
+    )
     return v, f
 
 
-def beam_mesh(p0: np.ndarray, p1: np.ndarray, width: float, depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def beam_mesh(
+    p0: np.ndarray, p1: np.ndarray, width: float, depth: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """A square-ish bar from ``p0`` to ``p1`` (tube, strut, brace): 8 vertices, 12 outward triangles.
 
     ``width`` is across the bar horizontally (or along x for a vertical bar), ``depth`` across
@@ -106,8 +122,14 @@ def beam_mesh(p0: np.ndarray, p1: np.ndarray, width: float, depth: float | None 
     w = np.cross(a, u)
     hw, hd = 0.5 * width, 0.5 * (width if depth is None else depth)
     # Same vertex order as box_mesh (i along u, j along w, k along the bar), so its faces apply.
-    v = np.array([(p0, p1)[k] + (2 * i - 1) * hw * u + (2 * j - 1) * hd * w
-                  for k in (0, 1) for j in (0, 1) for i in (0, 1)])
+    v = np.array(
+        [
+            (p0, p1)[k] + (2 * i - 1) * hw * u + (2 * j - 1) * hd * w
+            for k in (0, 1)
+            for j in (0, 1)
+            for i in (0, 1)
+        ]
+    )
     _, f = box_mesh(np.zeros(3), np.ones(3))
     # (u, w, a) is right-handed like (x, y, z), so box_mesh's outward winding carries over.
     return v, f
@@ -147,11 +169,15 @@ def grid_slab(eid: str, cells: np.ndarray, xs: np.ndarray, ys: np.ndarray, z0: f
             if not occ(i - 1, j):
                 add_quad(P(i, j, z0), P(i, j + 1, z0), P(i, j + 1, z1), P(i, j, z1), (-1, 0, 0))
             if not occ(i + 1, j):
-                add_quad(P(i + 1, j, z0), P(i + 1, j + 1, z0), P(i + 1, j + 1, z1), P(i + 1, j, z1), (1, 0, 0))
+                add_quad(
+                    P(i + 1, j, z0), P(i + 1, j + 1, z0), P(i + 1, j + 1, z1), P(i + 1, j, z1), (1, 0, 0)
+                )
             if not occ(i, j - 1):
                 add_quad(P(i, j, z0), P(i + 1, j, z0), P(i + 1, j, z1), P(i, j, z1), (0, -1, 0))
             if not occ(i, j + 1):
-                add_quad(P(i, j + 1, z0), P(i + 1, j + 1, z0), P(i + 1, j + 1, z1), P(i, j + 1, z1), (0, 1, 0))
+                add_quad(
+                    P(i, j + 1, z0), P(i + 1, j + 1, z0), P(i + 1, j + 1, z1), P(i, j + 1, z1), (0, 1, 0)
+                )
     v = np.array(verts)
     # Outline corners: grid nodes where the occupancy of the four surrounding cells is not a
     # straight edge (1 or 3 occupied, or 2 diagonal); mid-edge nodes are not visible features.
@@ -202,10 +228,10 @@ def generate_building(rng: np.random.Generator) -> Building:
     ys = np.concatenate([[0.0], np.cumsum(wy)])
     cells, shape = _footprint(rng, nx, ny)
 
-    n_levels = int(rng.integers(3, 6))          # complete slab levels, ground slab included
-    h = float(rng.uniform(3.0, 3.6))             # storey height
+    n_levels = int(rng.integers(3, 6))  # complete slab levels, ground slab included
+    h = float(rng.uniform(3.0, 3.6))  # storey height
     t_slab = 0.25
-    col = float(rng.uniform(0.4, 0.55))          # column width
+    col = float(rng.uniform(0.4, 0.55))  # column width
     wall_t = 0.2
 
     # The core sits in an occupied cell away from the footprint centroid (breaks symmetry).
@@ -287,9 +313,11 @@ def generate_building(rng: np.random.Generator) -> Building:
                         zs, zl = z0 + rng.uniform(0.8, 1.0), z1 - rng.uniform(0.4, 0.6)
                         boxes.append((np.r_[lo_xy, z0], np.r_[hi_xy, zs]))
                         boxes.append((np.r_[lo_xy, zl], np.r_[hi_xy, z1]))
-                        p_hi = hi_xy.copy(); p_hi[along] = w0
+                        p_hi = hi_xy.copy()
+                        p_hi[along] = w0
                         boxes.append((np.r_[lo_xy, zs], np.r_[p_hi, zl]))
-                        p_lo = lo_xy.copy(); p_lo[along] = w1
+                        p_lo = lo_xy.copy()
+                        p_lo[along] = w1
                         boxes.append((np.r_[p_lo, zs], np.r_[hi_xy, zl]))
                     else:
                         boxes.append((np.r_[lo_xy, z0], np.r_[hi_xy, z1]))
@@ -313,10 +341,15 @@ def generate_building(rng: np.random.Generator) -> Building:
                 m = 0.5 * (lo[along] + hi[along])
                 d0, d1 = m - 0.5, m + 0.5
                 zt = z0 + 2.1
-                a_hi = hi.copy(); a_hi[along] = d0
-                b_lo = lo.copy(); b_lo[along] = d1
-                l_lo = lo.copy(); l_lo[along] = d0; l_lo[2] = zt
-                l_hi = hi.copy(); l_hi[along] = d1
+                a_hi = hi.copy()
+                a_hi[along] = d0
+                b_lo = lo.copy()
+                b_lo[along] = d1
+                l_lo = lo.copy()
+                l_lo[along] = d0
+                l_lo[2] = zt
+                l_hi = hi.copy()
+                l_hi[along] = d1
                 boxes = [(lo, a_hi), (b_lo, hi), (l_lo, l_hi)]
             else:
                 boxes = [(lo, hi)]
@@ -336,6 +369,12 @@ def generate_building(rng: np.random.Generator) -> Building:
                 steps.append((np.array([x_a, y0, zb - rise]), np.array([x_a + run, y1, zb])))
             elements.append(boxes_element(eid(), IFC_STAIR, steps))
 
-    info = {"n_bays": [nx, ny], "extent_m": [float(xs[-1]), float(ys[-1])], "shape": shape,
-            "n_levels": n_levels, "storey_height_m": h, "core_cell": [ci, cj]}
+    info = {
+        "n_bays": [nx, ny],
+        "extent_m": [float(xs[-1]), float(ys[-1])],
+        "shape": shape,
+        "n_levels": n_levels,
+        "storey_height_m": h,
+        "core_cell": [ci, cj],
+    }
     return Building(elements, cells, xs, ys, shape, n_levels, h, (ci, cj), info)

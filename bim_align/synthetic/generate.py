@@ -44,15 +44,26 @@ def _prepare_out_dir(out: Path) -> None:
         if not out.is_dir():
             raise InputError(f"synthetic survey output {out} is a file; give a folder path")
         if any(out.iterdir()) and not (out / SURVEY_MARKER).is_file():
-            raise InputError(f"synthetic survey output {out} exists and is not a synthetic survey (no "
-                             f"{SURVEY_MARKER}); give an empty or new folder so nothing else is deleted")
+            raise InputError(
+                f"synthetic survey output {out} exists and is not a synthetic survey (no "
+                f"{SURVEY_MARKER}); give an empty or new folder so nothing else is deleted"
+            )
         shutil.rmtree(out)
     out.mkdir(parents=True)
 
 
-_CLASS_RGB = {"building": (150, 150, 145), "ground": (120, 100, 80), "tree": (40, 110, 40), "car": (60, 60, 200),
-              "container": (190, 90, 40), "crane": (230, 190, 20), "fence": (160, 160, 160),
-              "material": (130, 100, 70), "scaffold": (200, 200, 210), "hut": (90, 160, 200)}
+_CLASS_RGB = {
+    "building": (150, 150, 145),
+    "ground": (120, 100, 80),
+    "tree": (40, 110, 40),
+    "car": (60, 60, 200),
+    "container": (190, 90, 40),
+    "crane": (230, 190, 20),
+    "fence": (160, 160, 160),
+    "material": (130, 100, 70),
+    "scaffold": (200, 200, 210),
+    "hut": (90, 160, 200),
+}
 
 
 @dataclass
@@ -79,8 +90,9 @@ class BimPlan:
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(vertices [V,3], faces [F,3], face element index [F]) in the design frame."""
-        return Building(self.elements, np.zeros((0, 0), bool), np.zeros(0), np.zeros(0), "", 0, 0.0,
-                        (0, 0)).mesh()
+        return Building(
+            self.elements, np.zeros((0, 0), bool), np.zeros(0), np.zeros(0), "", 0, 0.0, (0, 0)
+        ).mesh()
 
 
 @dataclass
@@ -102,11 +114,13 @@ class SurveyPlan:
     """Extra entries of the returned summary."""
 
 
-def orbit_poses(rng: np.random.Generator, n: int, centre: np.ndarray, radius: float, vfov: float,
-                cfg: SynthConfig) -> list[np.ndarray]:
+def orbit_poses(
+    rng: np.random.Generator, n: int, centre: np.ndarray, radius: float, vfov: float, cfg: SynthConfig
+) -> list[np.ndarray]:
     """The base generator's UAV trajectory: an oblique orbit plus straight passes."""
-    return survey_poses(rng, n, centre, radius, vfov, cfg.orbit_fraction, cfg.elevation_deg,
-                        cfg.pass_elevation_step_deg)
+    return survey_poses(
+        rng, n, centre, radius, vfov, cfg.orbit_fraction, cfg.elevation_deg, cfg.pass_elevation_step_deg
+    )
 
 
 def resolve_synth_config(cfg: SynthConfig | None, preset: str) -> SynthConfig:
@@ -117,8 +131,9 @@ def resolve_synth_config(cfg: SynthConfig | None, preset: str) -> SynthConfig:
     return SynthConfig(**PRESETS[preset].get("synth", {}))
 
 
-def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None = None,
-                    preset: str = "quick") -> dict:
+def generate_survey(
+    out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None = None, preset: str = "quick"
+) -> dict:
     """Generate the survey of site ``seed`` into ``out_dir`` (cleared first); returns a summary.
 
     Without ``cfg`` the preset's generator settings are used.
@@ -131,12 +146,26 @@ def generate_survey(out_dir: str | Path, seed: int = 0, cfg: SynthConfig | None 
     ss = np.random.SeedSequence([seed, 7919])
     b = site.building
     header = [f"BIM-Align synthetic site {seed}", f"units {site.units}", f"up {site.up_axis}"]
-    bim = BimPlan(b.elements, site.element_deviation, np.ones(len(b.elements), bool), "bim.obj",
-                  "bim_elements.json", lambda path, v, f: _write_obj(path, v, f, header),
-                  lambda x: np.round(x, BIM_DECIMALS))
-    plan = SurveyPlan(seed, preset, bim, tuple(np.random.default_rng(s) for s in ss.spawn(4)), LABEL_NAMES,
-                      [LABEL_NAMES[i] for i in sorted(LABEL_NAMES) if i != 0], orbit_poses,
-                      {"building": b.info}, {"footprint": b.shape})
+    bim = BimPlan(
+        b.elements,
+        site.element_deviation,
+        np.ones(len(b.elements), bool),
+        "bim.obj",
+        "bim_elements.json",
+        lambda path, v, f: _write_obj(path, v, f, header),
+        lambda x: np.round(x, BIM_DECIMALS),
+    )
+    plan = SurveyPlan(
+        seed,
+        preset,
+        bim,
+        tuple(np.random.default_rng(s) for s in ss.spawn(4)),
+        LABEL_NAMES,
+        [LABEL_NAMES[i] for i in sorted(LABEL_NAMES) if i != 0],
+        orbit_poses,
+        {"building": b.info},
+        {"footprint": b.shape},
+    )
     return write_survey(out, site, plan, cfg, t_start)
 
 
@@ -152,17 +181,21 @@ def write_survey(out: Path, site: Site, plan: SurveyPlan, cfg: SynthConfig, t_st
     bim_v = bim.quantise(bv @ site.B_from_D[:3, :3].T + site.B_from_D[:3, 3])
     (out / bim.file_name).parent.mkdir(parents=True, exist_ok=True)
     bim.write(out / bim.file_name, bim_v, bf)
-    _dump_json(out / bim.elements_file, {
-        "face_element": [bim.elements[k].id for k in owner],
-        "elements": {e.id: e.ifc_class for e in bim.elements},
-    })
+    _dump_json(
+        out / bim.elements_file,
+        {
+            "face_element": [bim.elements[k].id for k in owner],
+            "elements": {e.id: e.ifc_class for e in bim.elements},
+        },
+    )
     bim_to_world = site.bim_to_world
     D_from_W = np.linalg.inv(site.W_from_D)
     asb_world = site.to_world(site.asbuilt_vertices)
-    write_ply(out / "asbuilt_building.ply", asb_world, site.faces[:site.n_building_faces])
+    write_ply(out / "asbuilt_building.ply", asb_world, site.faces[: site.n_building_faces])
     rgb = np.zeros((len(site.vertices), 3), np.uint8)
     rgb[site.faces.ravel()] = np.array([_CLASS_RGB[plan.label_names[int(c)]] for c in site.face_label])[
-        np.repeat(np.arange(len(site.faces)), 3)]
+        np.repeat(np.arange(len(site.faces)), 3)
+    ]
     write_ply(out / "site_mesh.ply", site.to_world(site.vertices), site.faces, rgb)
 
     # --- cameras ------------------------------------------------------------------------------
@@ -176,8 +209,9 @@ def write_survey(out: Path, site: Site, plan: SurveyPlan, cfg: SynthConfig, t_st
     cams = {}
     for name, P in zip(names, poses_d):
         cfw = P @ D_from_W
-        cams[name] = Camera(name, K.copy(), cfw, cfg.width, cfg.height, "PINHOLE",
-                            [K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        cams[name] = Camera(
+            name, K.copy(), cfw, cfg.width, cfg.height, "PINHOLE", [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+        )
     _dump_json(out / "cameras.json", {"cameras": [cams[n].to_json() for n in names]})
 
     # --- annotation candidates --------------------------------------------------------------
@@ -222,14 +256,26 @@ def write_survey(out: Path, site: Site, plan: SurveyPlan, cfg: SynthConfig, t_st
         _, buf = cv2.imencode(".png", lab)
         (out / "labels" / f"{stem}.png").write_bytes(buf.tobytes())
         np.save(out / "depth" / f"{stem}.npy", depth)
-        vis, uv = visible_features(sr, K, P, lab, depth, cand_dd, cfg.visibility_tol_rel * diag, disc,
-                                   cfg.disc_depth_rel, building_id)
+        vis, uv = visible_features(
+            sr,
+            K,
+            P,
+            lab,
+            depth,
+            cand_dd,
+            cfg.visibility_tol_rel * diag,
+            disc,
+            cfg.disc_depth_rel,
+            building_id,
+        )
         idx = np.flatnonzero(vis)
         pick = idx[farthest_point_order(r_ann, uv[idx], cfg.n_correspondences_per_image)]
         # Exact pixels through the written matrices (what a consumer reading the files computes).
         uvw = cams[name].project(cand_w[pick])[0]
         for j, px in zip(pick, uvw):
-            corr.append({"image": name, "pixel": [float(px[0]), float(px[1])], "bim": [float(x) for x in cand_b[j]]})
+            corr.append(
+                {"image": name, "pixel": [float(px[0]), float(px[1])], "bim": [float(x) for x in cand_b[j]]}
+            )
 
     pair_idx = farthest_point_order(r_ann, cand_dd, cfg.n_pairs)
     pairs = []
@@ -239,28 +285,60 @@ def write_survey(out: Path, site: Site, plan: SurveyPlan, cfg: SynthConfig, t_st
         # Isotropic picking noise with an RMS 3D error of pair_noise_m.
         asb = asb + r_ann.normal(0, cfg.pair_noise_m / np.sqrt(3), 3)
         pairs.append({"bim": [float(x) for x in cand_b[j]], "asbuilt": [float(x) for x in asb]})
-    _dump_json(out / "correspondences.json", {"alpha_cm_per_bim_unit": site.alpha, "correspondences": corr,
-                                              "pairs": pairs})
+    _dump_json(
+        out / "correspondences.json",
+        {"alpha_cm_per_bim_unit": site.alpha, "correspondences": corr, "pairs": pairs},
+    )
 
-    dev = np.linalg.norm(np.concatenate([
-        e.vertices @ bim.deviation[k][:3, :3].T + bim.deviation[k][:3, 3] for k, e in enumerate(bim.elements)
-        if bim.built[k]]) - np.concatenate([e.vertices for k, e in enumerate(bim.elements) if bim.built[k]]), axis=1)
-    _dump_json(out / "site.json", {
-        "seed": seed, "preset": preset, "generator_version": GENERATOR_VERSION,
-        "bim_to_world": bim_to_world.tolist(), "alpha_cm_per_bim_unit": site.alpha, "units": site.units,
-        "up_axis": site.up_axis, "world_up": [0.0, 0.0, 1.0],
-        "label_names": {str(k): v for k, v in plan.label_names.items()},
-        "depth_invalid_value": 0.0, "depth_kind": "z-depth in metres along the camera's optical axis",
-        "correspondence_pixels": "exact projection of bim_to_world @ bim through the true camera",
-        "building_scale_m": float(np.linalg.norm(hi - lo)),
-        "asbuilt_deviation_m": {"mean": float(dev.mean()), "max": float(dev.max())},
-        "sun_direction_world": (site.W_from_D[:3, :3] @ sun).tolist(),
-        "n_images": len(names), "image_size": [cfg.width, cfg.height],
-        "n_bim_faces": len(bf), "n_site_faces": len(site.faces),
-        **plan.site_info,
-    })
-    return {"out_dir": str(out), "seed": seed, "preset": preset, "n_images": len(names),
-            "width": cfg.width, "height": cfg.height, "units": site.units, "up_axis": site.up_axis,
-            "alpha_cm_per_bim_unit": site.alpha, "n_bim_faces": len(bf),
-            "n_correspondences": len(corr), "n_pairs": len(pairs),
-            "wall_s": round(time.perf_counter() - t_start, 2), **plan.summary}
+    dev = np.linalg.norm(
+        np.concatenate(
+            [
+                e.vertices @ bim.deviation[k][:3, :3].T + bim.deviation[k][:3, 3]
+                for k, e in enumerate(bim.elements)
+                if bim.built[k]
+            ]
+        )
+        - np.concatenate([e.vertices for k, e in enumerate(bim.elements) if bim.built[k]]),
+        axis=1,
+    )
+    _dump_json(
+        out / "site.json",
+        {
+            "seed": seed,
+            "preset": preset,
+            "generator_version": GENERATOR_VERSION,
+            "bim_to_world": bim_to_world.tolist(),
+            "alpha_cm_per_bim_unit": site.alpha,
+            "units": site.units,
+            "up_axis": site.up_axis,
+            "world_up": [0.0, 0.0, 1.0],
+            "label_names": {str(k): v for k, v in plan.label_names.items()},
+            "depth_invalid_value": 0.0,
+            "depth_kind": "z-depth in metres along the camera's optical axis",
+            "correspondence_pixels": "exact projection of bim_to_world @ bim through the true camera",
+            "building_scale_m": float(np.linalg.norm(hi - lo)),
+            "asbuilt_deviation_m": {"mean": float(dev.mean()), "max": float(dev.max())},
+            "sun_direction_world": (site.W_from_D[:3, :3] @ sun).tolist(),
+            "n_images": len(names),
+            "image_size": [cfg.width, cfg.height],
+            "n_bim_faces": len(bf),
+            "n_site_faces": len(site.faces),
+            **plan.site_info,
+        },
+    )
+    return {
+        "out_dir": str(out),
+        "seed": seed,
+        "preset": preset,
+        "n_images": len(names),
+        "width": cfg.width,
+        "height": cfg.height,
+        "units": site.units,
+        "up_axis": site.up_axis,
+        "alpha_cm_per_bim_unit": site.alpha,
+        "n_bim_faces": len(bf),
+        "n_correspondences": len(corr),
+        "n_pairs": len(pairs),
+        "wall_s": round(time.perf_counter() - t_start, 2),
+        **plan.summary,
+    }

@@ -33,16 +33,24 @@ class SceneRays:
 
 def build_scene(site: Site) -> SceneRays:
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(site.vertices.astype(np.float32)),
-                        o3d.core.Tensor(site.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(site.vertices.astype(np.float32)), o3d.core.Tensor(site.faces.astype(np.uint32))
+    )
     v = site.vertices[site.faces]
     n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     # float32 attributes: shading hundreds of thousands of samples per view is memory-bound.
     material = site.face_label if site.face_material is None else site.face_material
     names = LABEL_NAMES if site.material_names is None else site.material_names
-    return SceneRays(scene, n.astype(np.float32), site.face_label, site.face_tint.astype(np.float32),
-                     site.n_building_faces, material, names)
+    return SceneRays(
+        scene,
+        n.astype(np.float32),
+        site.face_label,
+        site.face_tint.astype(np.float32),
+        site.n_building_faces,
+        material,
+        names,
+    )
 
 
 def cast(sr: SceneRays, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,8 +82,14 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[:, 0] * b[..., 0] + a[:, 1] * b[..., 1] + a[:, 2] * b[..., 2]
 
 
-def _shade(sr: SceneRays, atlases: dict[str, Atlas], C: np.ndarray, dirs: np.ndarray, sun: np.ndarray,
-           sky: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+def _shade(
+    sr: SceneRays,
+    atlases: dict[str, Atlas],
+    C: np.ndarray,
+    dirs: np.ndarray,
+    sun: np.ndarray,
+    sky: tuple[np.ndarray, np.ndarray],
+) -> np.ndarray:
     t, pid = cast(sr, C, dirs)
     dirs = dirs.astype(np.float32)
     t = t.astype(np.float32)
@@ -106,15 +120,24 @@ def _shade(sr: SceneRays, atlases: dict[str, Atlas], C: np.ndarray, dirs: np.nda
     return col
 
 
-def render_view(sr: SceneRays, atlases: dict[str, Atlas], K: np.ndarray, cam_from_world: np.ndarray,
-                width: int, height: int, supersample: int, sun: np.ndarray,
-                sky: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render_view(
+    sr: SceneRays,
+    atlases: dict[str, Atlas],
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    width: int,
+    height: int,
+    supersample: int,
+    sun: np.ndarray,
+    sky: tuple[np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(linear colour [H,W,3] float, labels [H,W] uint8, z-depth [H,W] float32 with 0 on sky)."""
     s = supersample
     # Sub-pixel sample offsets in (0, 1): a regular s x s grid inside each pixel.
     off = (np.arange(s) + 0.5) / s
-    uu, vv = np.meshgrid(np.arange(width * s) // s + np.tile(off, width),
-                         np.arange(height * s) // s + np.tile(off, height))
+    uu, vv = np.meshgrid(
+        np.arange(width * s) // s + np.tile(off, width), np.arange(height * s) // s + np.tile(off, height)
+    )
     C, d = pixel_rays(K, cam_from_world, np.stack([uu.ravel(), vv.ravel()], 1))
     col = _shade(sr, atlases, C, d, sun, sky).reshape(height, s, width, s, 3).mean(axis=(1, 3))
 

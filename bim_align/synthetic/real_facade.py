@@ -68,7 +68,9 @@ def load_gt_cameras(src: Path, width: int) -> dict[str, Camera]:
     """The set's cameras, scaled to images ``width`` pixels wide."""
     p = src / "gt_cameras.json"
     if not p.is_file():
-        raise InputError(f"{src} has no gt_cameras.json; give the herz-jesus-p8 folder of ../shared/data/real")
+        raise InputError(
+            f"{src} has no gt_cameras.json; give the herz-jesus-p8 folder of ../shared/data/real"
+        )
     d = json.loads(p.read_text())
     cams = {}
     for name, c in sorted(d["images"].items()):
@@ -144,8 +146,9 @@ class Track:
     """Largest reprojection error over its views."""
 
 
-def match_and_triangulate(images: dict[str, np.ndarray], cams: dict[str, Camera], cfg: FacadeCaseConfig
-                          ) -> list[Track]:
+def match_and_triangulate(
+    images: dict[str, np.ndarray], cams: dict[str, Camera], cfg: FacadeCaseConfig
+) -> list[Track]:
     """Tracks of SIFT matches consistent with the true cameras, triangulated with them.
 
     ``images`` may be larger than the cameras (features found at the source resolution are scaled
@@ -237,7 +240,9 @@ def _nan(fn, a: np.ndarray) -> np.ndarray:
         return fn(a, axis=0)
 
 
-def heightfield_mesh(P: np.ndarray, cell: float, min_pts: int, fill: int) -> tuple[np.ndarray, np.ndarray, dict]:
+def heightfield_mesh(
+    P: np.ndarray, cell: float, min_pts: int, fill: int
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """A 2.5D mesh of facade-frame points [N,3] (y = relief): median relief per grid cell, small holes
     filled from their neighbours, triangles on the supported cells. Returns (vertices, faces, stats)."""
     lo = P[:, [0, 2]].min(axis=0)
@@ -270,18 +275,24 @@ def heightfield_mesh(P: np.ndarray, cell: float, min_pts: int, fill: int) -> tup
         if not miss.any():
             break
         pad = np.pad(g, 1, constant_values=np.nan)
-        nb = np.stack([pad[1 + di:1 + di + nx, 1 + dj:1 + dj + nz] for di in (-1, 0, 1) for dj in (-1, 0, 1)
-                       if (di, dj) != (0, 0)])
+        nb = np.stack(
+            [
+                pad[1 + di : 1 + di + nx, 1 + dj : 1 + dj + nz]
+                for di in (-1, 0, 1)
+                for dj in (-1, 0, 1)
+                if (di, dj) != (0, 0)
+            ]
+        )
         mean = _nan(np.nanmean, nb)
         g = np.where(miss & np.isfinite(mean), mean, g)
     support &= np.isfinite(g)
     # A 3x3 median over supported cells removes single-cell spikes.
     pad = np.pad(g, 1, constant_values=np.nan)
-    nb = np.stack([pad[1 + di:1 + di + nx, 1 + dj:1 + dj + nz] for di in (-1, 0, 1) for dj in (-1, 0, 1)])
+    nb = np.stack([pad[1 + di : 1 + di + nx, 1 + dj : 1 + dj + nz] for di in (-1, 0, 1) for dj in (-1, 0, 1)])
     g = np.where(support, _nan(np.nanmedian, nb), np.nan)
     # Vertices at cell corners: the mean relief of the supported cells around each corner.
     pg = np.pad(g, 1, constant_values=np.nan)
-    corners = np.stack([pg[a:a + nx + 1, b:b + nz + 1] for a in (0, 1) for b in (0, 1)])
+    corners = np.stack([pg[a : a + nx + 1, b : b + nz + 1] for a in (0, 1) for b in (0, 1)])
     cy = _nan(np.nanmean, corners)
     vid = -np.ones((nx + 1, nz + 1), int)
     used = np.zeros((nx + 1, nz + 1), bool)
@@ -295,13 +306,19 @@ def heightfield_mesh(P: np.ndarray, cell: float, min_pts: int, fill: int) -> tup
     a, b, c, d = vid[ci, cj], vid[ci + 1, cj], vid[ci + 1, cj + 1], vid[ci, cj + 1]
     # Wound so the normal points to +y (out of the facade, towards the cameras).
     F = np.concatenate([np.stack([a, c, b], 1), np.stack([a, d, c], 1)])
-    stats = {"cells": int(support.sum()), "measured_cells": int((measured & support).sum()),
-             "grid": [int(nx), int(nz)], "cell_m": cell, "points": len(P)}
+    stats = {
+        "cells": int(support.sum()),
+        "measured_cells": int((measured & support).sum()),
+        "grid": [int(nx), int(nz)],
+        "cell_m": cell,
+        "points": len(P),
+    }
     return V, F, stats
 
 
-def build_real_facade_case(out_dir: str | Path, src: str | Path | None = None,
-                           cfg: FacadeCaseConfig | None = None) -> dict:
+def build_real_facade_case(
+    out_dir: str | Path, src: str | Path | None = None, cfg: FacadeCaseConfig | None = None
+) -> dict:
     """Write the real-facade survey folder into ``out_dir`` (cleared first); returns a summary."""
     import open3d as o3d
 
@@ -323,7 +340,9 @@ def build_real_facade_case(out_dir: str | Path, src: str | Path | None = None,
         (out / "images" / name).write_bytes(buf.tobytes())
     tracks = match_and_triangulate(images, cams, cfg)
     if len(tracks) < 500:
-        raise InputError(f"{src}: only {len(tracks)} tracks triangulated; the photo set or cameras are not usable")
+        raise InputError(
+            f"{src}: only {len(tracks)} tracks triangulated; the photo set or cameras are not usable"
+        )
     X = np.array([t.X for t in tracks])
     fr = facade_frame(X, cams)
     Pf = (X - fr.origin) @ fr.R.T
@@ -349,8 +368,10 @@ def build_real_facade_case(out_dir: str | Path, src: str | Path | None = None,
     bim_v = np.round(Vw @ B_from_W[:3, :3].T + B_from_W[:3, 3], BIM_DECIMALS)
     (out / "bim").mkdir()
     write_obj(out / "bim" / "model.obj", bim_v, F, ["BIM-Align real facade case (herz-jesus-p8)"])
-    _dump_json(out / "bim" / "model_elements.json", {"face_element": ["F0001"] * len(F),
-                                                       "elements": {"F0001": "IfcWall"}})
+    _dump_json(
+        out / "bim" / "model_elements.json",
+        {"face_element": ["F0001"] * len(F), "elements": {"F0001": "IfcWall"}},
+    )
     world_mesh_v = bim_v @ bim_to_world[:3, :3].T + bim_to_world[:3, 3]
     write_ply(out / "asbuilt_building.ply", world_mesh_v, F)
     write_ply(out / "site_mesh.ply", world_mesh_v, F)
@@ -358,8 +379,12 @@ def build_real_facade_case(out_dir: str | Path, src: str | Path | None = None,
 
     # Correspondences: well-triangulated points on the mesh, at their observed keypoints.
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(world_mesh_v.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    good = [t for t, k in zip(tracks, near) if k and len(t.obs) >= 3 and t.reproj_px <= cfg.corr_max_reproj_px]
+    scene.add_triangles(
+        o3d.core.Tensor(world_mesh_v.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32))
+    )
+    good = [
+        t for t, k in zip(tracks, near) if k and len(t.obs) >= 3 and t.reproj_px <= cfg.corr_max_reproj_px
+    ]
     Xg = np.array([t.X for t in good])
     d_mesh = scene.compute_distance(o3d.core.Tensor(Xg.astype(np.float32))).numpy()
     good = [t for t, d in zip(good, d_mesh) if d < cfg.corr_mesh_tol_m]
@@ -382,34 +407,71 @@ def build_real_facade_case(out_dir: str | Path, src: str | Path | None = None,
         idx, px = idx[on], px[on]
         pick = farthest_point_order(rng, px, cfg.corr_per_image)
         for j in pick:
-            corr.append({"image": name, "pixel": [float(px[j][0]), float(px[j][1])],
-                         "bim": [float(v) for v in q(good[idx[j]].X)]})
+            corr.append(
+                {
+                    "image": name,
+                    "pixel": [float(px[j][0]), float(px[j][1])],
+                    "bim": [float(v) for v in q(good[idx[j]].X)],
+                }
+            )
     pair_idx = farthest_point_order(rng, np.array([t.X for t in good]).reshape(-1, 3), cfg.n_pairs)
     pairs = []
     for j in pair_idx:
         Xw = good[j].X
-        pairs.append({"bim": [float(v) for v in q(Xw)],
-                      "asbuilt": [float(v) for v in Xw + rng.normal(0, cfg.pair_noise_m / np.sqrt(3), 3)]})
+        pairs.append(
+            {
+                "bim": [float(v) for v in q(Xw)],
+                "asbuilt": [float(v) for v in Xw + rng.normal(0, cfg.pair_noise_m / np.sqrt(3), 3)],
+            }
+        )
     alpha = 100.0 * unit
-    _dump_json(out / "correspondences.json", {"alpha_cm_per_bim_unit": alpha, "correspondences": corr,
-                                              "pairs": pairs})
+    _dump_json(
+        out / "correspondences.json",
+        {"alpha_cm_per_bim_unit": alpha, "correspondences": corr, "pairs": pairs},
+    )
     reproj = np.array([t.reproj_px for t in tracks])
     ext = Vw.max(axis=0) - Vw.min(axis=0)
-    summary = {"out_dir": str(out), "kind": "real-facade", "n_images": len(cams), "n_tracks": len(tracks),
-               "n_correspondences": len(corr), "n_pairs": len(pairs), "n_bim_faces": len(F),
-               "wall_s": round(time.perf_counter() - t0, 2)}
-    _dump_json(out / "site.json", {
-        "seed": cfg.seed, "preset": "real", "generator_version": GENERATOR_VERSION, "kind": "real-facade",
-        "source": str(src), "bim_to_world": bim_to_world.tolist(), "alpha_cm_per_bim_unit": alpha,
-        "units": cfg.units, "up_axis": "Z", "world_up": fr.R[2].tolist(), "label_names": {},
-        "bim_file": "bim/model.obj", "bim_elements_file": "bim/model_elements.json", "bim_format": "obj",
-        "bim_declares": {"units": None, "up_axis": None}, "bim_origin_m": origin_m.tolist(),
-        "n_images": len(cams), "image_size": [cams[next(iter(cams))].width, cams[next(iter(cams))].height],
-        "building_scale_m": float(np.linalg.norm(ext)),
-        "triangulation": {"tracks": len(tracks), "median_views": float(np.median([len(t.obs) for t in tracks])),
-                          "reproj_px_median": float(np.median(reproj)), "reproj_px_max": float(reproj.max())},
-        "facade_mesh": {**mstats, "extent_m": ext.tolist()},
-        "correspondence_pixels": "observed SIFT keypoints of tracks triangulated with the true cameras",
-        "depth_kind": None,
-    })
+    summary = {
+        "out_dir": str(out),
+        "kind": "real-facade",
+        "n_images": len(cams),
+        "n_tracks": len(tracks),
+        "n_correspondences": len(corr),
+        "n_pairs": len(pairs),
+        "n_bim_faces": len(F),
+        "wall_s": round(time.perf_counter() - t0, 2),
+    }
+    _dump_json(
+        out / "site.json",
+        {
+            "seed": cfg.seed,
+            "preset": "real",
+            "generator_version": GENERATOR_VERSION,
+            "kind": "real-facade",
+            "source": str(src),
+            "bim_to_world": bim_to_world.tolist(),
+            "alpha_cm_per_bim_unit": alpha,
+            "units": cfg.units,
+            "up_axis": "Z",
+            "world_up": fr.R[2].tolist(),
+            "label_names": {},
+            "bim_file": "bim/model.obj",
+            "bim_elements_file": "bim/model_elements.json",
+            "bim_format": "obj",
+            "bim_declares": {"units": None, "up_axis": None},
+            "bim_origin_m": origin_m.tolist(),
+            "n_images": len(cams),
+            "image_size": [cams[next(iter(cams))].width, cams[next(iter(cams))].height],
+            "building_scale_m": float(np.linalg.norm(ext)),
+            "triangulation": {
+                "tracks": len(tracks),
+                "median_views": float(np.median([len(t.obs) for t in tracks])),
+                "reproj_px_median": float(np.median(reproj)),
+                "reproj_px_max": float(reproj.max()),
+            },
+            "facade_mesh": {**mstats, "extent_m": ext.tolist()},
+            "correspondence_pixels": "observed SIFT keypoints of tracks triangulated with the true cameras",
+            "depth_kind": None,
+        },
+    )
     return summary

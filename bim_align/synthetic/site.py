@@ -17,8 +17,17 @@ import numpy as np
 from bim_align.synthetic.bim_file import UNIT_M, bim_from_design
 from bim_align.synthetic.building import Building, box_mesh, generate_building
 
-LABEL_NAMES: dict[int, str] = {0: "sky", 1: "building", 2: "ground", 3: "tree", 4: "car", 5: "container",
-                               6: "crane", 7: "fence", 8: "material"}
+LABEL_NAMES: dict[int, str] = {
+    0: "sky",
+    1: "building",
+    2: "ground",
+    3: "tree",
+    4: "car",
+    5: "container",
+    6: "crane",
+    7: "fence",
+    8: "material",
+}
 LABEL_IDS: dict[str, int] = {v: k for k, v in LABEL_NAMES.items()}
 
 ALPHA_CM = {u: 100.0 * m for u, m in UNIT_M.items()}
@@ -71,7 +80,9 @@ def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
-def element_deviations(rng: np.random.Generator, b: Building, sigma_m: float) -> tuple[np.ndarray, np.ndarray]:
+def element_deviations(
+    rng: np.random.Generator, b: Building, sigma_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Small rigid offsets per element (a few mm to cm), as a built frame differs from its model."""
     verts = []
     T = np.zeros((len(b.elements), 4, 4))
@@ -110,7 +121,9 @@ class SceneBuilder:
     class itself; the site zoo passes larger tables (scaffold, huts; masonry, roof, ...).
     """
 
-    def __init__(self, label_ids: dict[str, int] | None = None, material_ids: dict[str, int] | None = None) -> None:
+    def __init__(
+        self, label_ids: dict[str, int] | None = None, material_ids: dict[str, int] | None = None
+    ) -> None:
         self.label_ids = LABEL_IDS if label_ids is None else label_ids
         self.material_ids = self.label_ids if material_ids is None else material_ids
         self.v: list[np.ndarray] = []
@@ -120,7 +133,9 @@ class SceneBuilder:
         self.tint: list[np.ndarray] = []
         self.n = 0
 
-    def add(self, v: np.ndarray, f: np.ndarray, label: str, tint, material: str | np.ndarray | None = None) -> None:
+    def add(
+        self, v: np.ndarray, f: np.ndarray, label: str, tint, material: str | np.ndarray | None = None
+    ) -> None:
         """Add triangles; ``material`` is a name, per-face material ids, or None for the label's own."""
         self.v.append(np.asarray(v, float))
         self.f.append(np.asarray(f) + self.n)
@@ -132,7 +147,9 @@ class SceneBuilder:
         self.tint.append(np.tile(np.asarray(tint, float), (len(f), 1)))
         self.n += len(v)
 
-    def box(self, lo, hi, label: str, tint, yaw: float = 0.0, pivot=None, material: str | None = None) -> None:
+    def box(
+        self, lo, hi, label: str, tint, yaw: float = 0.0, pivot=None, material: str | None = None
+    ) -> None:
         v, f = box_mesh(np.asarray(lo, float), np.asarray(hi, float))
         if yaw:
             p = np.asarray(pivot, float)
@@ -141,7 +158,9 @@ class SceneBuilder:
         self.add(v, f, label, tint, material)
 
 
-def ground_surface(B: SceneBuilder, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, half: float, n: int) -> None:
+def ground_surface(
+    B: SceneBuilder, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, half: float, n: int
+) -> None:
     """A gently undulating ground grid, flat under and around the building."""
     c = 0.5 * (lo + hi)
     g = np.linspace(-half, half, n + 1)
@@ -202,9 +221,22 @@ def _solid_crane(B: SceneBuilder, rng: np.random.Generator, pl: Placer, height: 
         B.box((p[0] - m, p[1] - m, 0), (p[0] + m, p[1] + m, H), "crane", (1, 1, 1))
         yaw = float(rng.uniform(0, 2 * np.pi))
         L, Lc = rng.uniform(22, 30), rng.uniform(8, 11)
-        B.box((p[0] - Lc, p[1] - 0.6, H), (p[0] + L, p[1] + 0.6, H + 1.4), "crane", (1, 1, 1), yaw, (p[0], p[1], 0))
-        B.box((p[0] - Lc, p[1] - 1.2, H - 1.8), (p[0] - Lc + 3, p[1] + 1.2, H), "crane", (0.6, 0.6, 0.6), yaw,
-              (p[0], p[1], 0))
+        B.box(
+            (p[0] - Lc, p[1] - 0.6, H),
+            (p[0] + L, p[1] + 0.6, H + 1.4),
+            "crane",
+            (1, 1, 1),
+            yaw,
+            (p[0], p[1], 0),
+        )
+        B.box(
+            (p[0] - Lc, p[1] - 1.2, H - 1.8),
+            (p[0] - Lc + 3, p[1] + 1.2, H),
+            "crane",
+            (0.6, 0.6, 0.6),
+            yaw,
+            (p[0], p[1], 0),
+        )
         B.box((p[0] - 1.2, p[1] - 1.2, H + 1.4), (p[0] + 1.2, p[1] + 1.2, H + 4.5), "crane", (1, 1, 1))
 
 
@@ -216,7 +248,14 @@ def containers(B: SceneBuilder, rng: np.random.Generator, pl: Placer, n: int) ->
             continue
         yaw = float(rng.uniform(0, np.pi))
         tint = rng.uniform(0.5, 1.5, 3)
-        B.box((p[0] - 3.0, p[1] - 1.2, 0), (p[0] + 3.0, p[1] + 1.2, 2.6), "container", tint, yaw, (p[0], p[1], 0))
+        B.box(
+            (p[0] - 3.0, p[1] - 1.2, 0),
+            (p[0] + 3.0, p[1] + 1.2, 2.6),
+            "container",
+            tint,
+            yaw,
+            (p[0], p[1], 0),
+        )
 
 
 def vehicles(B: SceneBuilder, rng: np.random.Generator, pl: Placer, n: int) -> None:
@@ -228,8 +267,14 @@ def vehicles(B: SceneBuilder, rng: np.random.Generator, pl: Placer, n: int) -> N
         yaw = float(rng.uniform(0, np.pi))
         tint = rng.uniform(0.4, 1.6, 3)
         B.box((p[0] - 2.3, p[1] - 0.9, 0.3), (p[0] + 2.3, p[1] + 0.9, 1.3), "car", tint, yaw, (p[0], p[1], 0))
-        B.box((p[0] - 1.0, p[1] - 0.85, 1.3), (p[0] + 1.0, p[1] + 0.85, 2.0), "car", tint * 0.8, yaw,
-              (p[0], p[1], 0))
+        B.box(
+            (p[0] - 1.0, p[1] - 0.85, 1.3),
+            (p[0] + 1.0, p[1] + 0.85, 2.0),
+            "car",
+            tint * 0.8,
+            yaw,
+            (p[0], p[1], 0),
+        )
 
 
 def material_stacks(B: SceneBuilder, rng: np.random.Generator, pl: Placer, n: int) -> None:
@@ -241,8 +286,14 @@ def material_stacks(B: SceneBuilder, rng: np.random.Generator, pl: Placer, n: in
         yaw = float(rng.uniform(0, np.pi))
         for k in range(int(rng.integers(1, 4))):
             w = rng.uniform(0.8, 1.8)
-            B.box((p[0] - w, p[1] - 0.6, 0.3 * k), (p[0] + w, p[1] + 0.6, 0.3 * (k + 1)), "material",
-                  rng.uniform(0.7, 1.3, 3), yaw + rng.normal(0, 0.1), (p[0], p[1], 0))
+            B.box(
+                (p[0] - w, p[1] - 0.6, 0.3 * k),
+                (p[0] + w, p[1] + 0.6, 0.3 * (k + 1)),
+                "material",
+                rng.uniform(0.7, 1.3, 3),
+                yaw + rng.normal(0, 0.1),
+                (p[0], p[1], 0),
+            )
 
 
 def trees(B: SceneBuilder, rng: np.random.Generator, pl: Placer, n: int) -> None:
@@ -277,7 +328,9 @@ def fence(B: SceneBuilder, rng: np.random.Generator, lo: np.ndarray, hi: np.ndar
                 s += w + 0.1
 
 
-def _clutter(B: SceneBuilder, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, height: float) -> None:
+def _clutter(
+    B: SceneBuilder, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, height: float
+) -> None:
     """Trees, vehicles, containers, material stacks, a tower crane and a perimeter fence."""
     pl = Placer(rng, lo, hi)
     _solid_crane(B, rng, pl, height)
@@ -312,5 +365,18 @@ def make_site(seed: int, deviation_sigma_m: float = 0.008) -> Site:
     W_from_D = np.eye(4)
     W_from_D[:3, :3] = axis_rotation(np.array([0.0, 0.0, 1.0]), yaw)
     W_from_D[:3, 3] = np.r_[r_frames.uniform(-80, 80, 2), r_frames.uniform(0, 20)]
-    return Site(b, asb, T, np.concatenate(B.v), np.concatenate(B.f), np.concatenate(B.label),
-                np.concatenate(B.tint), len(bf), units, up, B_from_D, W_from_D, half)
+    return Site(
+        b,
+        asb,
+        T,
+        np.concatenate(B.v),
+        np.concatenate(B.f),
+        np.concatenate(B.label),
+        np.concatenate(B.tint),
+        len(bf),
+        units,
+        up,
+        B_from_D,
+        W_from_D,
+        half,
+    )

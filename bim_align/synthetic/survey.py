@@ -76,17 +76,28 @@ def load_survey(root: str | Path) -> SyntheticSurvey:
     root = Path(root)
     site_p, cams_p = root / "site.json", root / "cameras.json"
     if not site_p.is_file() or not cams_p.is_file():
-        raise InputError(f"{root} is not a synthetic survey (site.json or cameras.json missing); "
-                         "write one with `bim-align synth --out DIR`")
+        raise InputError(
+            f"{root} is not a synthetic survey (site.json or cameras.json missing); "
+            "write one with `bim-align synth --out DIR`"
+        )
     site = json.loads(site_p.read_text())
     cams = [Camera.from_json(c) for c in json.loads(cams_p.read_text())["cameras"]]
     return SyntheticSurvey(
         # Zoo surveys keep the BIM in bim/ (no site.json beside it, as a user's file has none).
-        root=root, images_dir=root / "images", bim_path=root / site.get("bim_file", "bim.obj"),
+        root=root,
+        images_dir=root / "images",
+        bim_path=root / site.get("bim_file", "bim.obj"),
         bim_elements_path=root / site.get("bim_elements_file", "bim_elements.json"),
         bim_to_world=np.asarray(site["bim_to_world"], dtype=np.float64),
-        alpha=float(site["alpha_cm_per_bim_unit"]), units=site["units"], up_axis=site["up_axis"],
+        alpha=float(site["alpha_cm_per_bim_unit"]),
+        units=site["units"],
+        up_axis=site["up_axis"],
         cameras={c.name: c for c in cams},
         label_names={int(k): v for k, v in site["label_names"].items()},
-        correspondences_path=root / "correspondences.json", asbuilt_mesh_path=root / "asbuilt_building.ply",
-        site_mesh_path=root / "site_mesh.ply", seed=int(site["seed"]), preset=str(site["preset"]), site=site)
+        correspondences_path=root / "correspondences.json",
+        asbuilt_mesh_path=root / "asbuilt_building.ply",
+        site_mesh_path=root / "site_mesh.ply",
+        seed=int(site["seed"]),
+        preset=str(site["preset"]),
+        site=site,
+    )

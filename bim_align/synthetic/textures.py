@@ -31,17 +31,21 @@ def _smooth_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray
     g = rng.standard_normal((cells + 3, cells + 3)).astype(np.float32)
     big = cv2.resize(g, (size + 3 * size // cells, size + 3 * size // cells), interpolation=cv2.INTER_CUBIC)
     o = size // cells
-    out = big[o:o + size, o:o + size]
+    out = big[o : o + size, o : o + size]
     return out / (out.std() + 1e-6)
 
 
-def _blobs(rng: np.random.Generator, canvas: np.ndarray, n: int, r_min: float, r_max: float, amp: float) -> None:
+def _blobs(
+    rng: np.random.Generator, canvas: np.ndarray, n: int, r_min: float, r_max: float, amp: float
+) -> None:
     """Random filled ellipses with random brightness offsets (log-uniform sizes)."""
     S = canvas.shape[0]
     for _ in range(n):
         c = (int(rng.integers(S)), int(rng.integers(S)))
-        ax = (max(1, int(np.exp(rng.uniform(np.log(r_min), np.log(r_max))))),
-              max(1, int(np.exp(rng.uniform(np.log(r_min), np.log(r_max))))))
+        ax = (
+            max(1, int(np.exp(rng.uniform(np.log(r_min), np.log(r_max))))),
+            max(1, int(np.exp(rng.uniform(np.log(r_min), np.log(r_max))))),
+        )
         cv2.ellipse(canvas, c, ax, float(rng.uniform(0, 180)), 0, 360, float(rng.uniform(-amp, amp)), -1)
 
 
@@ -66,8 +70,13 @@ def _concrete(rng: np.random.Generator, S: int, texel: float) -> np.ndarray:
     _blobs(rng, L, int(S * S / 4000), 0.1 / texel, 1.5 / texel, 0.18)
     for _ in range(int(S * S / 20000)):
         x, y = int(rng.integers(S)), int(rng.integers(S))
-        cv2.line(L, (x, y), (x + int(rng.integers(-3, 4)), y + int(rng.uniform(0.5, 3.0) / texel)),
-                 float(rng.uniform(-0.25, -0.08)), max(1, int(rng.uniform(0.02, 0.08) / texel)))
+        cv2.line(
+            L,
+            (x, y),
+            (x + int(rng.integers(-3, 4)), y + int(rng.uniform(0.5, 3.0) / texel)),
+            float(rng.uniform(-0.25, -0.08)),
+            max(1, int(rng.uniform(0.02, 0.08) / texel)),
+        )
     L = cv2.GaussianBlur(L, (0, 0), 1.0)
     L += 0.25 * _smooth_noise(rng, S, max(4, int(S * texel / 3.0)))
     L += 0.05 * rng.standard_normal((S, S)).astype(np.float32)
@@ -96,7 +105,9 @@ def _ground(rng: np.random.Generator, S: int, texel: float) -> np.ndarray:
     return np.clip(base * (1.0 + 0.9 * L[..., None]), 0.02, 1.0)
 
 
-def _generic(rng: np.random.Generator, S: int, texel: float, color: tuple[float, float, float], amp: float) -> np.ndarray:
+def _generic(
+    rng: np.random.Generator, S: int, texel: float, color: tuple[float, float, float], amp: float
+) -> np.ndarray:
     L = 0.25 * _smooth_noise(rng, S, max(4, int(S * texel / 1.0)))
     _blobs(rng, L, int(S * S / 1500), 0.05 / texel, 0.6 / texel, amp)
     L = cv2.GaussianBlur(L, (0, 0), 0.8)
@@ -116,8 +127,9 @@ def _masonry(rng: np.random.Generator, S: int, texel: float) -> np.ndarray:
         off = 0.5 * bw * (row % 2) + rng.uniform(-0.03, 0.03) * bw
         x = -off
         while x < S:
-            cv2.rectangle(L, (int(x), y0), (int(x + bw) - joint, y0 + int(bh) - joint),
-                          float(rng.normal(0.0, 0.14)), -1)
+            cv2.rectangle(
+                L, (int(x), y0), (int(x + bw) - joint, y0 + int(bh) - joint), float(rng.normal(0.0, 0.14)), -1
+            )
             x += bw
     _blobs(rng, L, int(S * S / 6000), 0.15 / texel, 2.0 / texel, 0.15)
     L = cv2.GaussianBlur(L, (0, 0), 0.7)
@@ -232,5 +244,7 @@ def sample(atlas: Atlas, uv_m: np.ndarray) -> np.ndarray:
     col = _remap(atlas.image, np.mod(m[:, 0], S).astype(np.float32), np.mod(m[:, 1], S).astype(np.float32))
     M = atlas.modulation.shape[0]
     q = uv_m / atlas.modulation_texel_m
-    mod = _remap(atlas.modulation, np.mod(q[:, 0], M).astype(np.float32), np.mod(q[:, 1], M).astype(np.float32))
+    mod = _remap(
+        atlas.modulation, np.mod(q[:, 0], M).astype(np.float32), np.mod(q[:, 1], M).astype(np.float32)
+    )
     return col * mod.reshape(-1, 1)

@@ -17,9 +17,16 @@ def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
     return np.array([[f, 0, width / 2.0], [0, f, height / 2.0], [0, 0, 1.0]])
 
 
-def survey_poses(rng: np.random.Generator, n_images: int, centre: np.ndarray, radius_m: float,
-                 vfov_deg: float, orbit_fraction: float, elevation_deg: float,
-                 pass_elevation_step_deg: float) -> list[np.ndarray]:
+def survey_poses(
+    rng: np.random.Generator,
+    n_images: int,
+    centre: np.ndarray,
+    radius_m: float,
+    vfov_deg: float,
+    orbit_fraction: float,
+    elevation_deg: float,
+    pass_elevation_step_deg: float,
+) -> list[np.ndarray]:
     """cam_from_world matrices: an orbit of ``orbit_fraction`` of the images, the rest on passes.
 
     ``radius_m`` is the building's bounding-sphere radius; the camera distance fits it in the
@@ -51,7 +58,10 @@ def survey_poses(rng: np.random.Generator, n_images: int, centre: np.ndarray, ra
         span = step * (m - 1)
         # Points along the chord between the azimuth ends, at the pass elevation's distance.
         a_ends = [az0 - span / 2, az0 + span / 2]
-        ends = [centre + dist * np.array([np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)]) for a in a_ends]
+        ends = [
+            centre + dist * np.array([np.cos(a) * np.cos(e), np.sin(a) * np.cos(e), np.sin(e)])
+            for a in a_ends
+        ]
         for k in range(m):
             s = 0.5 if m == 1 else k / (m - 1)
             C = (1 - s) * ends[0] + s * ends[1]
@@ -88,8 +98,16 @@ def view_graph_components(poses: list[np.ndarray], max_angle_deg: float) -> int:
     return comps
 
 
-def arc_poses(rng: np.random.Generator, n_images: int, centre: np.ndarray, radius_m: float, vfov_deg: float,
-              facing_az: float, span_deg: float, elevations_deg: tuple[float, ...]) -> list[np.ndarray]:
+def arc_poses(
+    rng: np.random.Generator,
+    n_images: int,
+    centre: np.ndarray,
+    radius_m: float,
+    vfov_deg: float,
+    facing_az: float,
+    span_deg: float,
+    elevations_deg: tuple[float, ...],
+) -> list[np.ndarray]:
     """cam_from_world matrices on arcs in front of one facade (a facade survey, not an orbit).
 
     ``facing_az`` is the facade's outward direction (radians about z); the views spread over

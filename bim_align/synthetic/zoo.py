@@ -61,9 +61,25 @@ VALIDATION_SEEDS = tuple(range(1000, 1012))
 
 ZOO_LABEL_NAMES: dict[int, str] = {**LABEL_NAMES, 9: "scaffold", 10: "hut"}
 ZOO_LABEL_IDS = {v: k for k, v in ZOO_LABEL_NAMES.items()}
-ZOO_MATERIALS: dict[int, str] = {0: "sky", 1: "building", 2: "ground", 3: "tree", 4: "car", 5: "container",
-                                 6: "crane", 7: "fence", 8: "material", 9: "masonry", 10: "steel",
-                                 11: "cladding", 12: "roof", 13: "glass", 14: "scaffold", 15: "timber", 16: "hut"}
+ZOO_MATERIALS: dict[int, str] = {
+    0: "sky",
+    1: "building",
+    2: "ground",
+    3: "tree",
+    4: "car",
+    5: "container",
+    6: "crane",
+    7: "fence",
+    8: "material",
+    9: "masonry",
+    10: "steel",
+    11: "cladding",
+    12: "roof",
+    13: "glass",
+    14: "scaffold",
+    15: "timber",
+    16: "hut",
+}
 """Texture atlases: "building" is cast concrete, "roof" a nearly textureless membrane."""
 ZOO_MATERIAL_IDS = {v: k for k, v in ZOO_MATERIALS.items()}
 
@@ -94,33 +110,148 @@ class ZooKind:
 
 
 KINDS: tuple[ZooKind, ...] = (
-    ZooKind("concrete-flat", "4-storey-ish concrete frame, full slabs, textureless flat roof, tower crane, "
-            "scaffold on one facade, containers", "concrete", "rect", scaffold_sides=1, cranes=("beside",),
-            containers_against=2, fmt="obj", up_axis="Z", units="mm"),
-    ZooKind("u-basement", "U-shaped concrete frame, basement larger than the footprint, crane, scaffold",
-            "concrete", "U", near_symmetric=True, below="basement", scaffold_sides=1, cranes=("beside",),
-            fmt="obj", up_axis="Y", units="cm"),
-    ZooKind("facade-only", "masonry building, the BIM is one facade only, photos in front of it", "masonry", "rect",
-            facade_only=1, containers_against=1, fmt="ply", up_axis="Z", units="cm", views="facade"),
-    ZooKind("t-shaped", "near-symmetric T-shaped concrete frame, crane, containers", "concrete", "T",
-            near_symmetric=True, cranes=("beside",), containers_against=2, fmt="obj", up_axis="Y", units="mm"),
-    ZooKind("steel-square", "near-square steel frame, crane jib low over the roof", "steel", "square",
-            near_symmetric=True, cranes=("over",), fmt="glb", up_axis="Y", units="m"),
-    ZooKind("masonry-huts", "L-shaped masonry building with site huts and containers against it", "masonry", "L",
-            containers_against=2, huts=3, fmt="ply", up_axis="Y", units="mm"),
-    ZooKind("unbuilt-floors", "concrete frame whose BIM has upper floors not built yet, crane", "concrete", "rect",
-            unbuilt_levels=2, cranes=("beside",), scaffold_sides=1, fmt="obj", up_axis="Z", units="m"),
-    ZooKind("steel-scaffold", "steel frame with scaffold wrapping two facades", "steel", "rect", scaffold_sides=2,
-            containers_against=1, fmt="obj", up_axis="Z", units="cm"),
-    ZooKind("foundations", "L-shaped concrete frame whose BIM has pad footings and piles", "concrete", "L",
-            below="foundations", cranes=("beside",), fmt="glb", up_axis="Y", units="mm"),
-    ZooKind("square-flat", "near-square concrete frame, textureless flat roof, site huts", "concrete", "square",
-            near_symmetric=True, huts=2, fmt="ply", up_axis="Y", units="m"),
-    ZooKind("u-courtyard-crane", "near-symmetric U-shaped masonry building, crane in the courtyard", "masonry", "U",
-            near_symmetric=True, cranes=("over",), containers_against=1, fmt="glb", up_axis="Y", units="cm"),
-    ZooKind("t-steel-unbuilt", "T-shaped steel frame, floors not built yet and a basement, scaffold", "steel", "T",
-            below="basement", unbuilt_levels=1, scaffold_sides=1, containers_against=2, fmt="ply", up_axis="Z",
-            units="mm"),
+    ZooKind(
+        "concrete-flat",
+        "4-storey-ish concrete frame, full slabs, textureless flat roof, tower crane, "
+        "scaffold on one facade, containers",
+        "concrete",
+        "rect",
+        scaffold_sides=1,
+        cranes=("beside",),
+        containers_against=2,
+        fmt="obj",
+        up_axis="Z",
+        units="mm",
+    ),
+    ZooKind(
+        "u-basement",
+        "U-shaped concrete frame, basement larger than the footprint, crane, scaffold",
+        "concrete",
+        "U",
+        near_symmetric=True,
+        below="basement",
+        scaffold_sides=1,
+        cranes=("beside",),
+        fmt="obj",
+        up_axis="Y",
+        units="cm",
+    ),
+    ZooKind(
+        "facade-only",
+        "masonry building, the BIM is one facade only, photos in front of it",
+        "masonry",
+        "rect",
+        facade_only=1,
+        containers_against=1,
+        fmt="ply",
+        up_axis="Z",
+        units="cm",
+        views="facade",
+    ),
+    ZooKind(
+        "t-shaped",
+        "near-symmetric T-shaped concrete frame, crane, containers",
+        "concrete",
+        "T",
+        near_symmetric=True,
+        cranes=("beside",),
+        containers_against=2,
+        fmt="obj",
+        up_axis="Y",
+        units="mm",
+    ),
+    ZooKind(
+        "steel-square",
+        "near-square steel frame, crane jib low over the roof",
+        "steel",
+        "square",
+        near_symmetric=True,
+        cranes=("over",),
+        fmt="glb",
+        up_axis="Y",
+        units="m",
+    ),
+    ZooKind(
+        "masonry-huts",
+        "L-shaped masonry building with site huts and containers against it",
+        "masonry",
+        "L",
+        containers_against=2,
+        huts=3,
+        fmt="ply",
+        up_axis="Y",
+        units="mm",
+    ),
+    ZooKind(
+        "unbuilt-floors",
+        "concrete frame whose BIM has upper floors not built yet, crane",
+        "concrete",
+        "rect",
+        unbuilt_levels=2,
+        cranes=("beside",),
+        scaffold_sides=1,
+        fmt="obj",
+        up_axis="Z",
+        units="m",
+    ),
+    ZooKind(
+        "steel-scaffold",
+        "steel frame with scaffold wrapping two facades",
+        "steel",
+        "rect",
+        scaffold_sides=2,
+        containers_against=1,
+        fmt="obj",
+        up_axis="Z",
+        units="cm",
+    ),
+    ZooKind(
+        "foundations",
+        "L-shaped concrete frame whose BIM has pad footings and piles",
+        "concrete",
+        "L",
+        below="foundations",
+        cranes=("beside",),
+        fmt="glb",
+        up_axis="Y",
+        units="mm",
+    ),
+    ZooKind(
+        "square-flat",
+        "near-square concrete frame, textureless flat roof, site huts",
+        "concrete",
+        "square",
+        near_symmetric=True,
+        huts=2,
+        fmt="ply",
+        up_axis="Y",
+        units="m",
+    ),
+    ZooKind(
+        "u-courtyard-crane",
+        "near-symmetric U-shaped masonry building, crane in the courtyard",
+        "masonry",
+        "U",
+        near_symmetric=True,
+        cranes=("over",),
+        containers_against=1,
+        fmt="glb",
+        up_axis="Y",
+        units="cm",
+    ),
+    ZooKind(
+        "t-steel-unbuilt",
+        "T-shaped steel frame, floors not built yet and a basement, scaffold",
+        "steel",
+        "T",
+        below="basement",
+        unbuilt_levels=1,
+        scaffold_sides=1,
+        containers_against=2,
+        fmt="ply",
+        up_axis="Z",
+        units="mm",
+    ),
 )
 KIND_NAMES = tuple(k.name for k in KINDS)
 
@@ -194,12 +325,24 @@ def zoo_site(seed: int) -> SiteSpec:
     if cont[0]:
         cont = (cont[0] + int(rng.integers(0, 2)), cont[1])
     origin = rng.uniform(150.0, 900.0, 3) * rng.choice([-1.0, 1.0], 3)
-    return SiteSpec(seed=seed, kind=k.name, split=split_of(seed), building=b, scaffold_sides=tuple(scaf),
-                    cranes=cranes, containers_against=cont, huts=huts, free_containers=int(rng.integers(1, 4)),
-                    fmt=k.fmt, up_axis=k.up_axis, units=k.units, origin_m=tuple(float(v) for v in origin),
-                    yaw_deg=float(rng.uniform(0, 360)),
-                    world_offset_m=(float(rng.uniform(-80, 80)), float(rng.uniform(-80, 80)), float(rng.uniform(0, 20))),
-                    views=k.views)
+    return SiteSpec(
+        seed=seed,
+        kind=k.name,
+        split=split_of(seed),
+        building=b,
+        scaffold_sides=tuple(scaf),
+        cranes=cranes,
+        containers_against=cont,
+        huts=huts,
+        free_containers=int(rng.integers(1, 4)),
+        fmt=k.fmt,
+        up_axis=k.up_axis,
+        units=k.units,
+        origin_m=tuple(float(v) for v in origin),
+        yaw_deg=float(rng.uniform(0, 360)),
+        world_offset_m=(float(rng.uniform(-80, 80)), float(rng.uniform(-80, 80)), float(rng.uniform(0, 20))),
+        views=k.views,
+    )
 
 
 @dataclass
@@ -280,9 +423,16 @@ def make_zoo_site(spec: SiteSpec, deviation_sigma_m: float = 0.008) -> ZooSite:
         far = float(np.linalg.norm(to_c)) + 0.5 * float(np.linalg.norm(hi[:2] - lo[:2]))
         jib = float(np.clip(far * r_clut.uniform(0.8, 1.05), 22.0, 45.0))
         # Cranes are set up to clear the building's planned height, not today's.
-        H = planned_top + (float(r_clut.uniform(4.5, 6.5)) if mode == "over" else float(r_clut.uniform(7.0, 12.0)))
-        clutter["cranes"].append({"mode": mode, "side": side, **lattice_crane(
-            B, r_clut, base, H, yaw, jib, float(r_clut.uniform(8, 11)), pl, planned_top)})
+        H = planned_top + (
+            float(r_clut.uniform(4.5, 6.5)) if mode == "over" else float(r_clut.uniform(7.0, 12.0))
+        )
+        clutter["cranes"].append(
+            {
+                "mode": mode,
+                "side": side,
+                **lattice_crane(B, r_clut, base, H, yaw, jib, float(r_clut.uniform(8, 11)), pl, planned_top),
+            }
+        )
     n, side = spec.containers_against
     if n:
         clutter["containers_against"] = containers_against(B, r_clut, runs[side], n, pl)
@@ -300,9 +450,23 @@ def make_zoo_site(spec: SiteSpec, deviation_sigma_m: float = 0.008) -> ZooSite:
     W_from_D = np.eye(4)
     W_from_D[:3, :3] = axis_rotation(np.array([0.0, 0.0, 1.0]), np.radians(spec.yaw_deg))
     W_from_D[:3, 3] = spec.world_offset_m
-    site = Site(zb.as_building(scene_idx), asb_v, T[scene_idx], np.concatenate(B.v), np.concatenate(B.f),
-                np.concatenate(B.label), np.concatenate(B.tint), n_building_faces, spec.units, spec.up_axis,
-                B_from_D, W_from_D, half, np.concatenate(B.material), ZOO_MATERIALS)
+    site = Site(
+        zb.as_building(scene_idx),
+        asb_v,
+        T[scene_idx],
+        np.concatenate(B.v),
+        np.concatenate(B.f),
+        np.concatenate(B.label),
+        np.concatenate(B.tint),
+        n_building_faces,
+        spec.units,
+        spec.up_axis,
+        B_from_D,
+        W_from_D,
+        half,
+        np.concatenate(B.material),
+        ZOO_MATERIALS,
+    )
     return ZooSite(spec, site, zb, T, clutter)
 
 
@@ -320,14 +484,16 @@ def _facade_poses(zs: ZooSite):
         c = 0.5 * (lo + hi)
         r = 0.5 * float(np.linalg.norm(hi - lo))
         return arc_poses(rng, n_images, c, r, vfov, facing, span, (14.0, 30.0))
+
     return poses
 
 
 BIM_FILE_STEM = "bim/model"
 
 
-def generate_zoo_survey(out_dir: str | Path, seed: int, cfg: SynthConfig | None = None,
-                        preset: str = "quick") -> dict:
+def generate_zoo_survey(
+    out_dir: str | Path, seed: int, cfg: SynthConfig | None = None, preset: str = "quick"
+) -> dict:
     """Write the survey of zoo site ``seed`` into ``out_dir`` (cleared first); returns a summary."""
     cfg = resolve_synth_config(cfg, preset)
     t_start = time.perf_counter()
@@ -343,24 +509,47 @@ def generate_zoo_survey(out_dir: str | Path, seed: int, cfg: SynthConfig | None 
     header = [f"BIM-Align site zoo {seed} ({spec.kind})"]
     write, quantise = bim_writer(spec.fmt, header, anchor)
     bim_file = f"{BIM_FILE_STEM}.{spec.fmt}"
-    bim = BimPlan([e.element for e in elements], zs.deviation[bim_idx], np.array([e.in_scene for e in elements]),
-                  bim_file, f"{BIM_FILE_STEM}_elements.json", write, quantise)
+    bim = BimPlan(
+        [e.element for e in elements],
+        zs.deviation[bim_idx],
+        np.array([e.in_scene for e in elements]),
+        bim_file,
+        f"{BIM_FILE_STEM}_elements.json",
+        write,
+        quantise,
+    )
     ss = np.random.SeedSequence([seed, 7919, 0x5A00])
     used = sorted(set(np.unique(site.face_material).tolist()) - {0})
     poses = _facade_poses(zs) if spec.views == "facade" else orbit_poses
     roles = {e.element.id: e.role for e in elements}
     info = {
         "building": zs.building.info,
-        "zoo": {"version": ZOO_VERSION, "kind": spec.kind, "kind_index": KIND_NAMES.index(spec.kind),
-                "description": kind_of(seed).description, "split": spec.split, "spec": spec.to_json(),
-                "clutter": zs.clutter},
-        "bim_file": bim_file, "bim_format": spec.fmt, "bim_elements_file": bim.elements_file,
+        "zoo": {
+            "version": ZOO_VERSION,
+            "kind": spec.kind,
+            "kind_index": KIND_NAMES.index(spec.kind),
+            "description": kind_of(seed).description,
+            "split": spec.split,
+            "spec": spec.to_json(),
+            "clutter": zs.clutter,
+        },
+        "bim_file": bim_file,
+        "bim_format": spec.fmt,
+        "bim_elements_file": bim.elements_file,
         "bim_declares": {"units": None, "up_axis": "y" if spec.fmt == "glb" else None},
         "bim_element_roles": roles,
         "bim_not_on_site": sorted(e.element.id for e in elements if not e.in_scene),
         "bim_origin_m": list(spec.origin_m),
     }
-    plan = SurveyPlan(seed, preset, bim, tuple(np.random.default_rng(s) for s in ss.spawn(4)), ZOO_LABEL_NAMES,
-                      [ZOO_MATERIALS[i] for i in used], poses, info,
-                      {"zoo_kind": spec.kind, "split": spec.split, "bim_file": bim_file, "footprint": spec.building.shape})
+    plan = SurveyPlan(
+        seed,
+        preset,
+        bim,
+        tuple(np.random.default_rng(s) for s in ss.spawn(4)),
+        ZOO_LABEL_NAMES,
+        [ZOO_MATERIALS[i] for i in used],
+        poses,
+        info,
+        {"zoo_kind": spec.kind, "split": spec.split, "bim_file": bim_file, "footprint": spec.building.shape},
+    )
     return write_survey(out, site, plan, cfg, t_start)

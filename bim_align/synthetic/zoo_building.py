@@ -104,8 +104,17 @@ class ZooBuilding:
     def as_building(self, which: list[int] | None = None) -> Building:
         """A ``Building`` over the given element indices (all by default), for mesh()/deviations."""
         idx = range(len(self.elements)) if which is None else which
-        return Building([self.elements[k].element for k in idx], self.cells, self.xs, self.ys, self.spec.shape,
-                        self.spec.n_levels, self.storey_height, (0, 0), dict(self.info))
+        return Building(
+            [self.elements[k].element for k in idx],
+            self.cells,
+            self.xs,
+            self.ys,
+            self.spec.shape,
+            self.spec.n_levels,
+            self.storey_height,
+            (0, 0),
+            dict(self.info),
+        )
 
     @property
     def built_height(self) -> float:
@@ -136,7 +145,9 @@ class ZooBuilding:
         return out
 
 
-def _widths(rng: np.random.Generator, n: int, lo: float, hi: float, symmetric: bool, cap: float) -> np.ndarray:
+def _widths(
+    rng: np.random.Generator, n: int, lo: float, hi: float, symmetric: bool, cap: float
+) -> np.ndarray:
     if symmetric:
         half = rng.uniform(lo, hi, (n + 1) // 2)
         w = np.concatenate([half, half[: n // 2][::-1]])
@@ -161,18 +172,18 @@ def _grid(rng: np.random.Generator, shape: str, near_sym: bool) -> tuple[np.ndar
         cells = np.ones((nx, ny), bool)
         cut = int(rng.integers(1, ny - 1)) if ny > 2 else 1
         if shape == "U":
-            cells[1:nx - 1, cut:] = False  # courtyard open on +y
+            cells[1 : nx - 1, cut:] = False  # courtyard open on +y
             if not near_sym:
                 cells[nx - 1, ny - 1] = bool(rng.integers(2))  # one wing may stop a bay short
         else:
             cells[:1, cut:] = False
-            cells[nx - 1:, cut:] = False  # the stem on +y, the bar along -y
+            cells[nx - 1 :, cut:] = False  # the stem on +y, the bar along -y
     elif shape == "L":
         nx, ny = int(rng.integers(4, 6)), int(rng.integers(3, 5))
         wx = _widths(rng, nx, 4.5, 7.5, False, 36.0)
         wy = _widths(rng, ny, 4.5, 7.5, False, 28.0)
         cells = np.ones((nx, ny), bool)
-        cells[int(rng.integers(2, nx)):, int(rng.integers(1, ny - 1)):] = False
+        cells[int(rng.integers(2, nx)) :, int(rng.integers(1, ny - 1)) :] = False
     else:  # rect
         nx, ny = int(rng.integers(4, 7)), int(rng.integers(3, 5))
         wx = _widths(rng, nx, 4.5, 7.5, False, 38.0)
@@ -205,8 +216,14 @@ def _perimeter_edges(cells: np.ndarray, xs: np.ndarray, ys: np.ndarray):
                 yield i, j, di, dj, lo, hi, along, side
 
 
-def _wall_boxes(lo_xy: np.ndarray, hi_xy: np.ndarray, along: int, z0: float, z1: float,
-                openings: list[tuple[float, float, float, float]]) -> list[tuple[np.ndarray, np.ndarray]]:
+def _wall_boxes(
+    lo_xy: np.ndarray,
+    hi_xy: np.ndarray,
+    along: int,
+    z0: float,
+    z1: float,
+    openings: list[tuple[float, float, float, float]],
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Boxes of a wall [lo_xy, hi_xy] x [z0, z1] with rectangular openings (a0, a1, zb, zt) along it."""
     boxes = []
     cur = lo_xy[along]
@@ -235,8 +252,16 @@ class _Elements:
     def __init__(self) -> None:
         self.items: list[ZooElement] = []
 
-    def add(self, e: Element, role: str, in_bim: bool, in_scene: bool, material: str,
-            top_material: str | None = None, side: int | None = None) -> None:
+    def add(
+        self,
+        e: Element,
+        role: str,
+        in_bim: bool,
+        in_scene: bool,
+        material: str,
+        top_material: str | None = None,
+        side: int | None = None,
+    ) -> None:
         e.id = f"E{len(self.items) + 1:04d}"
         self.items.append(ZooElement(e, role, in_bim, in_scene, material, top_material, side))
 
@@ -254,13 +279,17 @@ def _storey_state(spec: BuildingSpec, storey: int) -> tuple[str, bool]:
     return ("structure", True) if storey < spec.n_built else ("unbuilt", False)
 
 
-def _windows_along(rng: np.random.Generator, a0: float, a1: float, per_bay: int, w: float) -> list[tuple[float, float]]:
+def _windows_along(
+    rng: np.random.Generator, a0: float, a1: float, per_bay: int, w: float
+) -> list[tuple[float, float]]:
     length = a1 - a0
     centres = a0 + length * (np.arange(per_bay) + 0.5) / per_bay + rng.normal(0, 0.04, per_bay)
     return [(c - w / 2, c + w / 2) for c in centres]
 
 
-def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, cells, h: float) -> None:
+def _concrete_or_masonry(
+    rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, cells, h: float
+) -> None:
     masonry = spec.structure == "masonry"
     t_slab = 0.25
     nx, ny = cells.shape
@@ -289,7 +318,9 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
             for j in range(ny + 1):
                 if not node_used(i, j):
                     continue
-                interior = 0 < i < nx and 0 < j < ny and all(cells[a, b] for a in (i - 1, i) for b in (j - 1, j))
+                interior = (
+                    0 < i < nx and 0 < j < ny and all(cells[a, b] for a in (i - 1, i) for b in (j - 1, j))
+                )
                 if masonry and not interior:
                     continue
                 up = in_scene or (starter and rng.random() < 0.4)
@@ -311,7 +342,10 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
             # Wall outer face on the grid line (masonry) or centred on it (infill).
             shift = inward * (wall_t / 2 if masonry else 0.0)
             lo_w, hi_w = lo + shift, hi + shift
-            lo_w, hi_w = np.minimum(lo_w, hi_w) - np.abs(inward) * wall_t / 2, np.maximum(lo_w, hi_w) + np.abs(inward) * wall_t / 2
+            lo_w, hi_w = (
+                np.minimum(lo_w, hi_w) - np.abs(inward) * wall_t / 2,
+                np.maximum(lo_w, hi_w) + np.abs(inward) * wall_t / 2,
+            )
             inset = 0.0 if masonry else col / 2
             lo_w[along] += inset
             hi_w[along] -= inset
@@ -319,13 +353,24 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
             per_bay = 1 if bay < 5.0 else 2
             ops = []
             if masonry or rng.random() < 0.8:
-                ops = [(a0, a1, z0 + sill, z0 + sill + win_h) for a0, a1 in _windows_along(rng, lo_w[along], hi_w[along],
-                                                                                          per_bay, win_w)]
+                ops = [
+                    (a0, a1, z0 + sill, z0 + sill + win_h)
+                    for a0, a1 in _windows_along(rng, lo_w[along], hi_w[along], per_bay, win_w)
+                ]
             if s == 0 and side == door_side and not door_done:
                 m = 0.5 * (lo_w[along] + hi_w[along])
                 ops = [(m - 1.1, m + 1.1, z0, z0 + 2.4)]
                 door_done = True
-            E.boxes(IFC_WALL, _wall_boxes(lo_w, hi_w, along, z0, z1, ops), role, True, in_scene, wall_mat, None, side)
+            E.boxes(
+                IFC_WALL,
+                _wall_boxes(lo_w, hi_w, along, z0, z1, ops),
+                role,
+                True,
+                in_scene,
+                wall_mat,
+                None,
+                side,
+            )
             # Glazing set back in each opening (the BIM's windows).
             for a0, a1, zb, zt in ops:
                 g_lo, g_hi = lo_w.copy(), hi_w.copy()
@@ -333,7 +378,16 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
                 mid = 0.5 * (g_lo + g_hi)
                 ax = 1 - along
                 g_lo[ax], g_hi[ax] = mid[ax] - 0.02, mid[ax] + 0.02
-                E.boxes(IFC_WINDOW, [(np.r_[g_lo, zb], np.r_[g_hi, zt])], role, True, in_scene, "glass", None, side)
+                E.boxes(
+                    IFC_WINDOW,
+                    [(np.r_[g_lo, zb], np.r_[g_hi, zt])],
+                    role,
+                    True,
+                    in_scene,
+                    "glass",
+                    None,
+                    side,
+                )
 
     # Parapet around the roof, and a stair/lift overrun off the centre (breaks near-symmetry).
     zr = n * h + t_slab
@@ -342,7 +396,16 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
         inward = -np.array([di, dj], float)
         lo_p = np.minimum(lo, hi) + np.minimum(inward, 0) * 0.25
         hi_p = np.maximum(lo, hi) + np.maximum(inward, 0) * 0.25
-        E.boxes(IFC_WALL, [(np.r_[lo_p, zr], np.r_[hi_p, zr + par_h])], roof_role, True, roof_built, wall_mat, None, side)
+        E.boxes(
+            IFC_WALL,
+            [(np.r_[lo_p, zr], np.r_[hi_p, zr + par_h])],
+            roof_role,
+            True,
+            roof_built,
+            wall_mat,
+            None,
+            side,
+        )
     occ = np.argwhere(cells)
     c = occ.mean(axis=0)
     d = np.linalg.norm(occ - c, axis=1)
@@ -350,8 +413,15 @@ def _concrete_or_masonry(rng: np.random.Generator, spec: BuildingSpec, E: _Eleme
     ci, cj = (int(v) for v in cand[int(rng.integers(len(cand)))])
     ox0, ox1 = xs[ci] + 0.6, xs[ci] + 0.6 + min(4.0, xs[ci + 1] - xs[ci] - 1.2)
     oy0, oy1 = ys[cj] + 0.6, ys[cj] + 0.6 + min(3.0, ys[cj + 1] - ys[cj] - 1.2)
-    E.boxes(IFC_WALL, [(np.array([ox0, oy0, zr]), np.array([ox1, oy1, zr + 3.0]))], roof_role, True, roof_built,
-            "building", "roof")
+    E.boxes(
+        IFC_WALL,
+        [(np.array([ox0, oy0, zr]), np.array([ox1, oy1, zr + 3.0]))],
+        roof_role,
+        True,
+        roof_built,
+        "building",
+        "roof",
+    )
 
 
 def _steel(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, cells, h: float) -> None:
@@ -377,15 +447,35 @@ def _steel(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, c
         for i in range(nx):
             for j in range(ny + 1):
                 if (j < ny and cells[i, j]) or (j > 0 and cells[i, j - 1]):
-                    E.boxes(IFC_BEAM, [(np.array([xs[i] + col / 2, ys[j] - beam_w / 2, z - beam_d]),
-                                        np.array([xs[i + 1] - col / 2, ys[j] + beam_w / 2, z]))],
-                            role, True, in_scene, "steel")
+                    E.boxes(
+                        IFC_BEAM,
+                        [
+                            (
+                                np.array([xs[i] + col / 2, ys[j] - beam_w / 2, z - beam_d]),
+                                np.array([xs[i + 1] - col / 2, ys[j] + beam_w / 2, z]),
+                            )
+                        ],
+                        role,
+                        True,
+                        in_scene,
+                        "steel",
+                    )
         for j in range(ny):
             for i in range(nx + 1):
                 if (i < nx and cells[i, j]) or (i > 0 and cells[i - 1, j]):
-                    E.boxes(IFC_BEAM, [(np.array([xs[i] - beam_w / 2, ys[j] + col / 2, z - beam_d]),
-                                        np.array([xs[i] + beam_w / 2, ys[j + 1] - col / 2, z]))],
-                            role, True, in_scene, "steel")
+                    E.boxes(
+                        IFC_BEAM,
+                        [
+                            (
+                                np.array([xs[i] - beam_w / 2, ys[j] + col / 2, z - beam_d]),
+                                np.array([xs[i] + beam_w / 2, ys[j + 1] - col / 2, z]),
+                            )
+                        ],
+                        role,
+                        True,
+                        in_scene,
+                        "steel",
+                    )
     for s in range(n):
         role, in_scene = _storey_state(spec, s)
         z0 = s * h + (0.25 if s == 0 else t_deck)
@@ -394,9 +484,19 @@ def _steel(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, c
             for j in range(ny + 1):
                 if node_used(i, j):
                     up = in_scene or (s == spec.n_built and rng.random() < 0.4)
-                    E.boxes(IFC_COLUMN, [(np.array([xs[i] - col / 2, ys[j] - col / 2, z0]),
-                                          np.array([xs[i] + col / 2, ys[j] + col / 2, z1]))],
-                            "structure" if up else role, True, up, "steel")
+                    E.boxes(
+                        IFC_COLUMN,
+                        [
+                            (
+                                np.array([xs[i] - col / 2, ys[j] - col / 2, z0]),
+                                np.array([xs[i] + col / 2, ys[j] + col / 2, z1]),
+                            )
+                        ],
+                        "structure" if up else role,
+                        True,
+                        up,
+                        "steel",
+                    )
         # Cladding with a ribbon window on the lower storeys, X-bracing in some open bays.
         for i, j, di, dj, lo, hi, along, side in _perimeter_edges(cells, xs, ys):
             outward = np.array([di, dj], float)
@@ -404,12 +504,24 @@ def _steel(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, c
                 lo_c = np.minimum(lo, hi) + np.maximum(outward, 0) * 0.2 + np.minimum(outward, 0) * 0.32
                 hi_c = np.maximum(lo, hi) + np.maximum(outward, 0) * 0.32 + np.minimum(outward, 0) * 0.2
                 zb, zt = s * h + 1.0, s * h + 2.2
-                boxes = [(np.r_[lo_c, s * h + 0.25], np.r_[hi_c, zb]), (np.r_[lo_c, zt], np.r_[hi_c, (s + 1) * h + t_deck])]
+                boxes = [
+                    (np.r_[lo_c, s * h + 0.25], np.r_[hi_c, zb]),
+                    (np.r_[lo_c, zt], np.r_[hi_c, (s + 1) * h + t_deck]),
+                ]
                 E.boxes(IFC_PLATE, boxes, role, True, in_scene, "cladding", None, side)
                 g_lo, g_hi = lo_c.copy(), hi_c.copy()
                 mid = 0.5 * (g_lo + g_hi)
                 g_lo[1 - along], g_hi[1 - along] = mid[1 - along] - 0.02, mid[1 - along] + 0.02
-                E.boxes(IFC_WINDOW, [(np.r_[g_lo, zb], np.r_[g_hi, zt])], role, True, in_scene, "glass", None, side)
+                E.boxes(
+                    IFC_WINDOW,
+                    [(np.r_[g_lo, zb], np.r_[g_hi, zt])],
+                    role,
+                    True,
+                    in_scene,
+                    "glass",
+                    None,
+                    side,
+                )
             elif rng.random() < 0.3:
                 a, b = np.r_[lo, z0], np.r_[hi, z1]
                 c_, d_ = np.r_[lo, z1], np.r_[hi, z0]
@@ -419,10 +531,26 @@ def _steel(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, c
     occ = np.argwhere(cells)
     ci, cj = (int(v) for v in occ[int(rng.integers(len(occ)))])
     zr = n * h + t_deck
-    E.boxes(IFC_WALL, [(np.array([xs[ci] + 0.8, ys[cj] + 0.8, zr]),
-                        np.array([xs[ci] + 0.8 + min(3.5, xs[ci + 1] - xs[ci] - 1.6),
-                                  ys[cj] + 0.8 + min(2.5, ys[cj + 1] - ys[cj] - 1.6), zr + 2.6]))],
-            roof_role, True, roof_built, "cladding", "roof")
+    E.boxes(
+        IFC_WALL,
+        [
+            (
+                np.array([xs[ci] + 0.8, ys[cj] + 0.8, zr]),
+                np.array(
+                    [
+                        xs[ci] + 0.8 + min(3.5, xs[ci + 1] - xs[ci] - 1.6),
+                        ys[cj] + 0.8 + min(2.5, ys[cj + 1] - ys[cj] - 1.6),
+                        zr + 2.6,
+                    ]
+                ),
+            )
+        ],
+        roof_role,
+        True,
+        roof_built,
+        "cladding",
+        "roof",
+    )
 
 
 def _below_ground(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs, ys, cells) -> dict:
@@ -437,41 +565,98 @@ def _below_ground(rng: np.random.Generator, spec: BuildingSpec, E: _Elements, xs
         m[int(rng.integers(4))] = rng.uniform(4.0, 5.0)
         x0, x1, y0, y1 = xs[0] - m[3], xs[-1] + m[1], ys[0] - m[0], ys[-1] + m[2]
         zb = -levels * hb
-        E.boxes(IFC_SLAB, [(np.array([x0, y0, zb - 0.3]), np.array([x1, y1, zb]))], "basement", True, False, "building")
-        E.boxes(IFC_SLAB, [(np.array([x0, y0, -0.65]), np.array([x1, y1, -0.35]))], "basement", True, False, "building")
+        E.boxes(
+            IFC_SLAB,
+            [(np.array([x0, y0, zb - 0.3]), np.array([x1, y1, zb]))],
+            "basement",
+            True,
+            False,
+            "building",
+        )
+        E.boxes(
+            IFC_SLAB,
+            [(np.array([x0, y0, -0.65]), np.array([x1, y1, -0.35]))],
+            "basement",
+            True,
+            False,
+            "building",
+        )
         t = 0.3
-        for lo, hi in (((x0, y0), (x1, y0 + t)), ((x0, y1 - t), (x1, y1)), ((x0, y0), (x0 + t, y1)), ((x1 - t, y0), (x1, y1))):
+        for lo, hi in (
+            ((x0, y0), (x1, y0 + t)),
+            ((x0, y1 - t), (x1, y1)),
+            ((x0, y0), (x0 + t, y1)),
+            ((x1 - t, y0), (x1, y1)),
+        ):
             E.boxes(IFC_WALL, [(np.r_[lo, zb], np.r_[hi, -0.65])], "basement", True, False, "building")
         for lev in range(1, levels):
-            E.boxes(IFC_SLAB, [(np.array([x0, y0, -lev * hb - 0.3]), np.array([x1, y1, -lev * hb]))], "basement", True,
-                    False, "building")
+            E.boxes(
+                IFC_SLAB,
+                [(np.array([x0, y0, -lev * hb - 0.3]), np.array([x1, y1, -lev * hb]))],
+                "basement",
+                True,
+                False,
+                "building",
+            )
         gx = np.linspace(x0 + 2.5, x1 - 2.5, max(2, int((x1 - x0) / 7.5) + 1))
         gy = np.linspace(y0 + 2.5, y1 - 2.5, max(2, int((y1 - y0) / 7.5) + 1))
         for x in gx:
             for y in gy:
-                E.boxes(IFC_COLUMN, [(np.array([x - 0.25, y - 0.25, zb]), np.array([x + 0.25, y + 0.25, -0.65]))],
-                        "basement", True, False, "building")
-        info.update({"levels": levels, "depth_m": levels * hb + 0.3, "margins_m": [float(v) for v in m],
-                     "extent_m": [float(x0), float(y0), float(x1), float(y1)]})
+                E.boxes(
+                    IFC_COLUMN,
+                    [(np.array([x - 0.25, y - 0.25, zb]), np.array([x + 0.25, y + 0.25, -0.65]))],
+                    "basement",
+                    True,
+                    False,
+                    "building",
+                )
+        info.update(
+            {
+                "levels": levels,
+                "depth_m": levels * hb + 0.3,
+                "margins_m": [float(v) for v in m],
+                "extent_m": [float(x0), float(y0), float(x1), float(y1)],
+            }
+        )
     elif spec.below == "foundations":
         pad = float(rng.uniform(1.8, 2.6))
         pile_len = float(rng.uniform(8.0, 14.0))
         zt, zb = -0.8, -1.6
         for i in range(nx + 1):
             for j in range(ny + 1):
-                if not any(0 <= a < nx and 0 <= b < ny and cells[a, b] for a in (i - 1, i) for b in (j - 1, j)):
+                if not any(
+                    0 <= a < nx and 0 <= b < ny and cells[a, b] for a in (i - 1, i) for b in (j - 1, j)
+                ):
                     continue
                 x, y = xs[i], ys[j]
-                E.boxes(IFC_FOOTING, [(np.array([x - pad / 2, y - pad / 2, zb]), np.array([x + pad / 2, y + pad / 2, zt]))],
-                        "foundation", True, False, "building")
+                E.boxes(
+                    IFC_FOOTING,
+                    [(np.array([x - pad / 2, y - pad / 2, zb]), np.array([x + pad / 2, y + pad / 2, zt]))],
+                    "foundation",
+                    True,
+                    False,
+                    "building",
+                )
                 for dx in (-0.5, 0.5):
-                    E.boxes(IFC_PILE, [(np.array([x + dx * pad / 2 - 0.3, y - 0.3, zb - pile_len]),
-                                        np.array([x + dx * pad / 2 + 0.3, y + 0.3, zb]))],
-                            "foundation", True, False, "building")
+                    E.boxes(
+                        IFC_PILE,
+                        [
+                            (
+                                np.array([x + dx * pad / 2 - 0.3, y - 0.3, zb - pile_len]),
+                                np.array([x + dx * pad / 2 + 0.3, y + 0.3, zb]),
+                            )
+                        ],
+                        "foundation",
+                        True,
+                        False,
+                        "building",
+                    )
         for i, j, di, dj, lo, hi, along, side in _perimeter_edges(cells, xs, ys):
             a, b = np.minimum(lo, hi), np.maximum(lo, hi)
             w = np.where(np.arange(2) == along, 0.0, 0.3)
-            E.boxes(IFC_BEAM, [(np.r_[a - w, -1.5], np.r_[b + w, -0.8])], "foundation", True, False, "building")
+            E.boxes(
+                IFC_BEAM, [(np.r_[a - w, -1.5], np.r_[b + w, -0.8])], "foundation", True, False, "building"
+            )
         info.update({"pad_m": pad, "pile_length_m": pile_len, "depth_m": 1.6 + pile_len})
     return info
 
@@ -489,8 +674,17 @@ def generate_zoo_building(rng: np.random.Generator, spec: BuildingSpec) -> ZooBu
     if spec.facade_sides:
         for e in E.items:  # the BIM is the chosen facades only; the building stands whole
             e.in_bim = e.side in spec.facade_sides
-    info = {"structure": spec.structure, "shape": spec.shape, "near_symmetric": spec.near_symmetric,
-            "n_bays": list(cells.shape), "extent_m": [float(xs[-1]), float(ys[-1])], "storey_height_m": h,
-            "n_levels_bim": spec.n_levels, "n_levels_built": spec.n_built, "below_ground": below,
-            "facade_sides": list(spec.facade_sides), "footprint_cells": cells.astype(int).tolist()}
+    info = {
+        "structure": spec.structure,
+        "shape": spec.shape,
+        "near_symmetric": spec.near_symmetric,
+        "n_bays": list(cells.shape),
+        "extent_m": [float(xs[-1]), float(ys[-1])],
+        "storey_height_m": h,
+        "n_levels_bim": spec.n_levels,
+        "n_levels_built": spec.n_built,
+        "below_ground": below,
+        "facade_sides": list(spec.facade_sides),
+        "footprint_cells": cells.astype(int).tolist(),
+    }
     return ZooBuilding(E.items, cells, xs, ys, spec, h, info)

@@ -46,32 +46,72 @@ def scaffold(B: SceneBuilder, rng: np.random.Generator, run: Run, top_z: float, 
         for off in (inner, outer):
             _bar(B, _pt(run, a0, off, z), _pt(run, a1, off, z), tube, "scaffold", tint, "scaffold")
         for ai in a:
-            _bar(B, _pt(run, ai, inner - 0.15, z + 0.06), _pt(run, ai, outer + 0.15, z + 0.06), tube, "scaffold",
-                 tint, "scaffold")
+            _bar(
+                B,
+                _pt(run, ai, inner - 0.15, z + 0.06),
+                _pt(run, ai, outer + 0.15, z + 0.06),
+                tube,
+                "scaffold",
+                tint,
+                "scaffold",
+            )
         for dz in (0.5, 1.0):  # guard rails on the outer side
-            _bar(B, _pt(run, a0, outer, z + dz), _pt(run, a1, outer, z + dz), tube, "scaffold", tint, "scaffold")
+            _bar(
+                B,
+                _pt(run, a0, outer, z + dz),
+                _pt(run, a1, outer, z + dz),
+                tube,
+                "scaffold",
+                tint,
+                "scaffold",
+            )
         if rng.random() < 0.75:  # boarded lift, with a toe board
             p, q = _pt(run, a0, inner + 0.05, z + 0.09), _pt(run, a1, outer - 0.05, z + 0.14)
-            B.box(np.minimum(p, q), np.maximum(p, q), "scaffold", rng.uniform(0.85, 1.15, 3), material="timber")
+            B.box(
+                np.minimum(p, q), np.maximum(p, q), "scaffold", rng.uniform(0.85, 1.15, 3), material="timber"
+            )
             p, q = _pt(run, a0, outer - 0.05, z + 0.14), _pt(run, a1, outer - 0.08, z + 0.3)
-            B.box(np.minimum(p, q), np.maximum(p, q), "scaffold", rng.uniform(0.85, 1.15, 3), material="timber")
+            B.box(
+                np.minimum(p, q), np.maximum(p, q), "scaffold", rng.uniform(0.85, 1.15, 3), material="timber"
+            )
             boards += 1
     # Facade braces: zig-zag on the outer face every few bays.
     zs = np.r_[0.0, lifts]
     for k in range(0, n_bays, 4):
         for m in range(len(zs) - 1):
             lo_a, hi_a = (a[k], a[k + 1]) if m % 2 == 0 else (a[k + 1], a[k])
-            _bar(B, _pt(run, lo_a, outer + 0.08, zs[m]), _pt(run, hi_a, outer + 0.08, zs[m + 1]), tube, "scaffold",
-                 tint, "scaffold")
+            _bar(
+                B,
+                _pt(run, lo_a, outer + 0.08, zs[m]),
+                _pt(run, hi_a, outer + 0.08, zs[m + 1]),
+                tube,
+                "scaffold",
+                tint,
+                "scaffold",
+            )
     for ai in np.arange(a0, a1 + 1e-6, 2.0):
         x, y = run.point(ai, 0.5 * (inner + outer))
         pl.claim(x, y, 1.2)
-    return {"side": run.side, "extent_m": [float(a0), float(a1)], "height_m": H, "lifts": len(lifts),
-            "boarded_lifts": boards}
+    return {
+        "side": run.side,
+        "extent_m": [float(a0), float(a1)],
+        "height_m": H,
+        "lifts": len(lifts),
+        "boarded_lifts": boards,
+    }
 
 
-def lattice_crane(B: SceneBuilder, rng: np.random.Generator, base_xy: np.ndarray, H: float, yaw: float,
-                  jib_len: float, counter_len: float, pl: Placer, clear_z: float) -> dict:
+def lattice_crane(
+    B: SceneBuilder,
+    rng: np.random.Generator,
+    base_xy: np.ndarray,
+    H: float,
+    yaw: float,
+    jib_len: float,
+    counter_len: float,
+    pl: Placer,
+    clear_z: float,
+) -> dict:
     """A lattice tower crane: mast, slewing unit and cab, apex, triangular jib, counter-jib, ties, hook.
 
     The hook hangs above ``clear_z`` (the building's planned top), so it never enters the building.
@@ -119,9 +159,15 @@ def lattice_crane(B: SceneBuilder, rng: np.random.Generator, base_xy: np.ndarray
     # Counter-jib with a walkway and the counterweights at its end.
     for s in (-hw, hw):
         _bar(B, P(0, s, zb), P(-counter_len, s, zb), chord, "crane", tint, "crane")
-    B.add(*_oriented_box(P, (-counter_len, -hw, zb - 0.05), (-1.1, hw, zb + 0.05)), "crane", tint * 0.7, "crane")
-    B.add(*_oriented_box(P, (-counter_len, -1.2, zb - 2.6), (-counter_len + 2.4, 1.2, zb)), "crane",
-          (0.6, 0.6, 0.6), "crane")
+    B.add(
+        *_oriented_box(P, (-counter_len, -hw, zb - 0.05), (-1.1, hw, zb + 0.05)), "crane", tint * 0.7, "crane"
+    )
+    B.add(
+        *_oriented_box(P, (-counter_len, -1.2, zb - 2.6), (-counter_len + 2.4, 1.2, zb)),
+        "crane",
+        (0.6, 0.6, 0.6),
+        "crane",
+    )
     # Ties from the apex to the jib and counter-jib.
     _bar(B, P(0, 0, apex_z), P(0.6 * jib_len, 0, zt), 0.06, "crane", tint, "crane")
     _bar(B, P(0, 0, apex_z), P(-counter_len + 1.0, 0, zb), 0.06, "crane", tint, "crane")
@@ -130,10 +176,18 @@ def lattice_crane(B: SceneBuilder, rng: np.random.Generator, base_xy: np.ndarray
     z_hook = float(rng.uniform(clear_z + 1.5, max(clear_z + 1.6, H - 2.0)))
     B.add(*_oriented_box(P, (r_t - 0.6, -0.7, zb - 0.5), (r_t + 0.6, 0.7, zb)), "crane", tint, "crane")
     _bar(B, P(r_t, 0, z_hook + 0.6), P(r_t, 0, zb - 0.5), 0.04, "crane", (0.4, 0.4, 0.4), "crane")
-    B.add(*_oriented_box(P, (r_t - 0.3, -0.3, z_hook), (r_t + 0.3, 0.3, z_hook + 0.6)), "crane", tint, "crane")
+    B.add(
+        *_oriented_box(P, (r_t - 0.3, -0.3, z_hook), (r_t + 0.3, 0.3, z_hook + 0.6)), "crane", tint, "crane"
+    )
     pl.claim(c[0], c[1], 2.5)
-    return {"base_xy": [float(c[0]), float(c[1])], "height_m": float(H), "yaw_deg": float(np.degrees(yaw)),
-            "jib_m": float(jib_len), "counter_jib_m": float(counter_len), "apex_m": float(apex_z)}
+    return {
+        "base_xy": [float(c[0]), float(c[1])],
+        "height_m": float(H),
+        "yaw_deg": float(np.degrees(yaw)),
+        "jib_m": float(jib_len),
+        "counter_jib_m": float(counter_len),
+        "apex_m": float(apex_z),
+    }
 
 
 def _oriented_box(P, lo, hi) -> tuple[np.ndarray, np.ndarray]:
@@ -144,7 +198,9 @@ def _oriented_box(P, lo, hi) -> tuple[np.ndarray, np.ndarray]:
     return np.array([P(*p) for p in local]), f
 
 
-def _along_run(rng: np.random.Generator, run: Run, lengths: list[float], gap: tuple[float, float]) -> list[float]:
+def _along_run(
+    rng: np.random.Generator, run: Run, lengths: list[float], gap: tuple[float, float]
+) -> list[float]:
     """Start positions along the run for objects of these lengths, spread with random gaps."""
     total = sum(lengths) + gap[1] * max(0, len(lengths) - 1)
     start = run.a0 + rng.uniform(0.0, max(0.0, run.length - total))
@@ -191,8 +247,15 @@ def site_huts(B: SceneBuilder, rng: np.random.Generator, run: Run, n: int, pl: P
         pl.claim(x, y, 3.4)
     if two:  # stair at the end of the row
         e = starts[-1] + L
-        _bar(B, _pt(run, e + 0.6, off + W - 0.6, 0.0), _pt(run, e + 0.6, off + 0.8, Hh + 0.2), 0.9, "hut",
-             (0.7, 0.7, 0.7), "steel")
+        _bar(
+            B,
+            _pt(run, e + 0.6, off + W - 0.6, 0.0),
+            _pt(run, e + 0.6, off + 0.8, Hh + 0.2),
+            0.9,
+            "hut",
+            (0.7, 0.7, 0.7),
+            "steel",
+        )
         x, y = run.point(e + 0.6, off + W / 2)
         pl.claim(x, y, 1.5)
     return {"side": run.side, "n": n, "two_storeys": bool(two)}

@@ -45,8 +45,14 @@ def _cast(scene, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.
     return t, np.where(np.isfinite(t), ans["primitive_ids"].numpy().astype(np.int64), 0)
 
 
-def site_case(seed: int, n_images: int = 24, frame_seed: int | None = None, basement: float = 0.0,
-              noise: float = 0.003, unbuilt: bool = False) -> Case:
+def site_case(
+    seed: int,
+    n_images: int = 24,
+    frame_seed: int | None = None,
+    basement: float = 0.0,
+    noise: float = 0.003,
+    unbuilt: bool = False,
+) -> Case:
     """Generator site ``seed`` with its survey cameras; ``basement`` > 0 adds a box below the ground
     to the BIM (not to the site), that much wider than the footprint on every side (metres), 4 m deep;
     ``unbuilt`` stacks a copy of the building on its top in the BIM (floors not built yet)."""
@@ -73,14 +79,19 @@ def site_case(seed: int, n_images: int = 24, frame_seed: int | None = None, base
     K = intrinsics(320, 240, 60.0)
     vfov = 2 * np.degrees(np.arctan(0.5 * 240 / K[1, 1]))
     lo, hi = site.asbuilt_vertices.min(0), site.asbuilt_vertices.max(0)
-    poses = survey_poses(rng, n_images, 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo)), vfov, 0.875, 38.0, 12.0)
+    poses = survey_poses(
+        rng, n_images, 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo)), vfov, 0.875, 38.0, 12.0
+    )
     fr = np.random.default_rng(1000 + seed if frame_seed is None else frame_seed)
-    S = sim3.sim3_matrix(np.exp(fr.uniform(-1.5, 1.5)), sim3.project_to_so3(fr.normal(size=(3, 3))),
-                         fr.normal(size=3) * 5)
+    S = sim3.sim3_matrix(
+        np.exp(fr.uniform(-1.5, 1.5)), sim3.project_to_so3(fr.normal(size=(3, 3))), fr.normal(size=3) * 5
+    )
     s = sim3.decompose_sim3(S)[0]
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(site.to_world(site.vertices).astype(np.float32)),
-                        o3d.core.Tensor(site.faces.astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(site.to_world(site.vertices).astype(np.float32)),
+        o3d.core.Tensor(site.faces.astype(np.uint32)),
+    )
     building_id = LABEL_IDS["building"]
     cams, depth, pts = {}, {}, []
     for i, P in enumerate(poses):
@@ -102,7 +113,9 @@ def site_case(seed: int, n_images: int = 24, frame_seed: int | None = None, base
     n = sim3.apply_rotation(S, np.array([[0.0, 0.0, 1.0]]))[0]
     g0 = sim3.apply(S, site.to_world(np.zeros((1, 3)))[0])  # the design frame's ground, z = 0
     ground = np.r_[n, -n @ g0]
-    return Case(bim_v, bf, cams, depth, sim3.apply(S, A), ground, S @ site.bim_to_world, site.up_axis.lower(), seed)
+    return Case(
+        bim_v, bf, cams, depth, sim3.apply(S, A), ground, S @ site.bim_to_world, site.up_axis.lower(), seed
+    )
 
 
 def turned(T: np.ndarray, deg: float, axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -142,8 +155,10 @@ def facade_case(n_views: int = 10, seed: int = 0) -> Case:
     GV = np.array([[-g, -g, 0.0], [g, -g, 0.0], [g, g, 0.0], [-g, g, 0.0]])
     GF = np.array([[0, 1, 2], [0, 2, 3]])
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.vstack([V, GV]).astype(np.float32)),
-                        o3d.core.Tensor(np.vstack([F, GF + len(V)]).astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.vstack([V, GV]).astype(np.float32)),
+        o3d.core.Tensor(np.vstack([F, GF + len(V)]).astype(np.uint32)),
+    )
     from bim_align.synthetic.trajectory import intrinsics
 
     f = intrinsics(320, 240, 60.0)[0, 0]
@@ -163,8 +178,17 @@ def facade_case(n_views: int = 10, seed: int = 0) -> Case:
         pts.append(o[on_f] + dirs[on_f] * t[on_f, None])
         cams[cam.name] = cam
     bim_from_world = sim3.sim3_matrix(100.0, np.eye(3), [3.1e6, 4.2e6, 1.5e4])
-    return Case(sim3.apply(bim_from_world, V), F, cams, depth, np.vstack(pts), np.array([0.0, 0.0, 1.0, 0.0]),
-                sim3.invert_sim3(bim_from_world), "z", seed)
+    return Case(
+        sim3.apply(bim_from_world, V),
+        F,
+        cams,
+        depth,
+        np.vstack(pts),
+        np.array([0.0, 0.0, 1.0, 0.0]),
+        sim3.invert_sim3(bim_from_world),
+        "z",
+        seed,
+    )
 
 
 def write_run(case: Case, root, units: str = "cm", up_axis: str | None = None, images: bool = True) -> dict:
@@ -194,21 +218,33 @@ def write_run(case: Case, root, units: str = "cm", up_axis: str | None = None, i
     (run.dense_dir / "depth").mkdir(parents=True, exist_ok=True)
     for name, z in case.depth.items():
         np.save(run.dense_dir / "depth" / f"{Path(name).stem}.npy", z)
-    o3d.io.write_point_cloud(str(run.building_ply), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(case.building)))
+    o3d.io.write_point_cloud(
+        str(run.building_ply), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(case.building))
+    )
     src = root / "src"
     src.mkdir(parents=True, exist_ok=True)
-    (src / "bim.obj").write_text(trimesh.exchange.obj.export_obj(trimesh.Trimesh(case.vertices, case.faces, process=False),
-                                                                 include_normals=False))
+    (src / "bim.obj").write_text(
+        trimesh.exchange.obj.export_obj(
+            trimesh.Trimesh(case.vertices, case.faces, process=False), include_normals=False
+        )
+    )
     bim = load_bim([str(src / "bim.obj")], BimConfig(units=units, up_axis=up_axis), run)
-    building = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(case.building),
-                                     ground_plane=[float(x) for x in case.ground])
+    building = BuildingCloudArtifact(
+        run_dir=str(run.root), n_points=len(case.building), ground_plane=[float(x) for x in case.ground]
+    )
     building.add_file("building", run.building_ply)
     img_dir = root / "images"
     img_dir.mkdir(exist_ok=True)
     if images:
         for name, cam in case.cameras.items():
             cv2.imwrite(str(img_dir / name), np.full((cam.height, cam.width, 3), 128, np.uint8))
-    return {"run": run, "bim": bim, "building": building,
-            "recon": ReconstructionArtifact(run_dir=str(run.root), registered=len(case.cameras), total=len(case.cameras)),
-            "survey": SurveyArtifact(run_dir=str(run.root), image_dir=str(img_dir)),
-            "priors": PriorsArtifact(run_dir=str(run.root))}
+    return {
+        "run": run,
+        "bim": bim,
+        "building": building,
+        "recon": ReconstructionArtifact(
+            run_dir=str(run.root), registered=len(case.cameras), total=len(case.cameras)
+        ),
+        "survey": SurveyArtifact(run_dir=str(run.root), image_dir=str(img_dir)),
+        "priors": PriorsArtifact(run_dir=str(run.root)),
+    }

@@ -31,12 +31,15 @@ class TinyIfc:
 
     def slab_extent_m(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) corners of the slab in metres."""
-        return (np.array([-0.5, -0.5, -SLAB_DEPTH_M]),
-                np.array([WALL_PITCH_M * (self.n_walls - 1) + WALL_LENGTH_M + 0.5, WALL_THICKNESS_M + 0.5, 0.0]))
+        return (
+            np.array([-0.5, -0.5, -SLAB_DEPTH_M]),
+            np.array([WALL_PITCH_M * (self.n_walls - 1) + WALL_LENGTH_M + 0.5, WALL_THICKNESS_M + 0.5, 0.0]),
+        )
 
 
-def write_tiny_ifc(path: Path, n_walls: int = 3, slab: bool = True, prefix: str | None = "MILLI",
-                   schema: str = "IFC4") -> TinyIfc:
+def write_tiny_ifc(
+    path: Path, n_walls: int = 3, slab: bool = True, prefix: str | None = "MILLI", schema: str = "IFC4"
+) -> TinyIfc:
     """Write the model described in the module docstring to ``path`` and say what is in it."""
     import ifcopenshell.api.aggregate
     import ifcopenshell.api.context
@@ -52,8 +55,9 @@ def write_tiny_ifc(path: Path, n_walls: int = 3, slab: bool = True, prefix: str 
     length = api.unit.add_si_unit(f, unit_type="LENGTHUNIT", prefix=prefix)
     api.unit.assign_unit(f, units=[length])
     model = api.context.add_context(f, context_type="Model")
-    body = api.context.add_context(f, context_type="Model", context_identifier="Body", target_view="MODEL_VIEW",
-                                   parent=model)
+    body = api.context.add_context(
+        f, context_type="Model", context_identifier="Body", target_view="MODEL_VIEW", parent=model
+    )
     site = api.root.create_entity(f, ifc_class="IfcSite", name="site")
     building = api.root.create_entity(f, ifc_class="IfcBuilding", name="building")
     storey = api.root.create_entity(f, ifc_class="IfcBuildingStorey", name="level 0")
@@ -67,8 +71,9 @@ def write_tiny_ifc(path: Path, n_walls: int = 3, slab: bool = True, prefix: str 
         m = np.eye(4)
         m[0, 3] = WALL_PITCH_M * i
         api.geometry.edit_object_placement(f, product=w, matrix=m)
-        rep = api.geometry.add_wall_representation(f, context=body, length=WALL_LENGTH_M, height=WALL_HEIGHT_M,
-                                                   thickness=WALL_THICKNESS_M)
+        rep = api.geometry.add_wall_representation(
+            f, context=body, length=WALL_LENGTH_M, height=WALL_HEIGHT_M, thickness=WALL_THICKNESS_M
+        )
         api.geometry.assign_representation(f, product=w, representation=rep)
         elements.append(w)
     info = TinyIfc(Path(path), _PREFIX_M[prefix], n_walls)
@@ -79,8 +84,9 @@ def write_tiny_ifc(path: Path, n_walls: int = 3, slab: bool = True, prefix: str 
         m[:3, 3] = [lo[0], lo[1], lo[2]]
         api.geometry.edit_object_placement(f, product=s, matrix=m)
         w, d = hi[0] - lo[0], hi[1] - lo[1]
-        rep = api.geometry.add_slab_representation(f, context=body, depth=SLAB_DEPTH_M,
-                                                   polyline=[(0.0, 0.0), (w, 0.0), (w, d), (0.0, d)])
+        rep = api.geometry.add_slab_representation(
+            f, context=body, depth=SLAB_DEPTH_M, polyline=[(0.0, 0.0), (w, 0.0), (w, d), (0.0, d)]
+        )
         api.geometry.assign_representation(f, product=s, representation=rep)
         elements.append(s)
     api.spatial.assign_container(f, relating_structure=storey, products=elements)
