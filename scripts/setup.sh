@@ -46,8 +46,9 @@ if ! $PY -c "import torch" 2>/dev/null; then
   if wants_cuda; then
     echo "setup.sh: CUDA asked for or an NVIDIA GPU found: installing PyPI's default (CUDA) torch" >&2
     $PY -m pip install -q "$TORCH_SPEC"
-  elif $PY -m pip install -q --no-index "torch==2.13.0+cpu" 2>/dev/null; then
-    :  # the local CPU wheel (pip's find-links on our build machines)
+  elif $PY -m pip install -q --no-index --no-deps "torch==2.13.0" 2>/dev/null; then
+    # the local CPU wheel (pip's find-links on our build machines); then its dependencies from the index
+    $PY -m pip install -q "torch==2.13.0"
   elif [ "$(uname -s)" = Linux ]; then
     $PY -m pip install -q --index-url "$TORCH_CPU_INDEX" "$TORCH_SPEC"
   else

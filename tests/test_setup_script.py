@@ -68,7 +68,10 @@ def test_a_cuda_default_machine_gets_the_cpu_build_explicitly(tmp_path) -> None:
 
 def test_the_local_cpu_wheel_is_taken_first(tmp_path) -> None:
     calls = _setup(tmp_path, local_wheel=True)
-    assert calls == ["-m pip install -q --no-index torch==2.13.0+cpu"]
+    assert calls == [
+        "-m pip install -q --no-index --no-deps torch==2.13.0",
+        "-m pip install -q torch==2.13.0",
+    ]
 
 
 @pytest.mark.parametrize("kw", [{"gpu": True}, {"cuda": "1"}], ids=["nvidia-smi", "BIM_ALIGN_CUDA=1"])
@@ -83,6 +86,6 @@ def test_cuda_off_wins_over_a_gpu_and_other_systems_use_pypi(tmp_path) -> None:
     calls = _setup(tmp_path / "a", gpu=True, cuda="0")
     assert CPU_INDEX in calls[-1]
     assert _setup(tmp_path / "b", system="Darwin") == [
-        "-m pip install -q --no-index torch==2.13.0+cpu",
+        "-m pip install -q --no-index --no-deps torch==2.13.0",
         "-m pip install -q torch>=2.2,<2.15",
     ]
