@@ -106,8 +106,11 @@ def make_scene(
     world_to_bim = np.linalg.inv(bim_to_world)
     bim = building.copy()
     bim.apply_transform(world_to_bim)
-    (root / "bim").mkdir(exist_ok=True)
-    bim.export(root / "bim" / "bim.ply")
+    # run/bim/ as the load-bim stage writes it (the float64 mesh.npz the priors stages read)
+    from bim_align.priors.synthetic_inputs import bim_artifact_for_mesh
+    from bim_align.run_folder import RunFolder
+
+    bim_artifact_for_mesh(RunFolder(root), np.asarray(bim.vertices), np.asarray(bim.faces), "mm", 0.1)
 
     # clouds: even surface samples (building without its hidden bottom face)
     def sample(m, n):

@@ -37,7 +37,9 @@ def _inputs(root):
     recon = ReconstructionArtifact(run_dir=str(root))
     dense = DenseCloudArtifact(run_dir=str(root), depth_dir="dense/depth")
     building = BuildingCloudArtifact(run_dir=str(root))
-    bim = BimArtifact(run_dir=str(root))
+    bim = BimArtifact(run_dir=str(root), units="mm", alpha_cm_per_bim_unit=0.1)
+    for key, name in (("mesh", "bim.ply"), ("npz", "mesh.npz"), ("elements", "elements.json")):
+        bim.add_file(key, root / "bim" / name)
     return run, survey, recon, dense, building, bim
 
 

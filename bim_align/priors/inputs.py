@@ -44,20 +44,14 @@ def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
 
 
-def artifact_file(art: Any, keys: tuple[str, ...], suffix: str, fallback: Path) -> Path:
-    """A file an upstream artifact names (by key, else by name ending), else the contract path."""
+def artifact_file(art: Any, key: str, contract: Path) -> Path:
+    """The file an upstream artifact names under ``key``, else its run folder's contract path (no guessing)."""
     files = getattr(art, "files", {}) or {}
-    for k in keys:
-        if k in files:
-            return art.path(k)
-    for k, ref in files.items():
-        if ref.path.endswith(suffix):
-            return art.path(k)
-    return fallback
+    return art.path(key) if key in files else contract
 
 
 def sfm_dir(recon: ReconstructionArtifact) -> Path:
-    p = artifact_file(recon, ("images",), "images.bin", Path(recon.run_dir) / "sfm" / "images.bin")
+    p = artifact_file(recon, "images", RunFolder(Path(recon.run_dir)).sfm_dir / "images.bin")
     return p.parent
 
 

@@ -87,11 +87,9 @@ class _M0Inputs:
         sfm = sfm_dir(recon)
         self.sparse = read_sparse_model(sfm)
         self.sfm_hash = sha256_tree(sfm)
-        dense_ply = (
-            artifact_file(dense, ("dense",), "dense.ply", run.dense_ply) if dense is not None else None
-        )
+        dense_ply = artifact_file(dense, "dense", run.dense_ply) if dense is not None else None
         building_ply = (
-            artifact_file(building, ("building",), "building.ply", run.building_ply)
+            artifact_file(building, "building", run.building_ply)
             if building is not None
             else run.building_ply
         )

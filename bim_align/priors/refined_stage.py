@@ -16,16 +16,15 @@ from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.geometry import transform_points
 from bim_align.hashing import sha256_file, sha256_tree
+from bim_align.io.bim import read_bim
 from bim_align.io.colmap import read_sparse_model
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.inputs import (
     InputIndex,
-    artifact_file,
     dense_seen,
     file_hash,
     input_hash,
     load_image,
-    read_mesh,
     sfm_dir,
     working_camera,
 )
@@ -112,8 +111,9 @@ class _RefinedInputs:
         self.sparse = read_sparse_model(sfm)
         # every view at the priors' working size (its M0 was stored at it)
         self.cameras = {n: working_camera(c, cfg.max_long_side) for n, c in self.sparse.cameras.items()}
-        bim_path = artifact_file(bim, ("mesh", "bim"), "bim.ply", run.root / "bim" / "bim.ply")
-        V, F = read_mesh(bim_path)
+        mesh = read_bim(bim)  # the float64 BIM, as every other stage reads it
+        bim_path = bim.path("npz")
+        V, F = mesh.vertices, mesh.faces
         self.renderer = MeshMaskRenderer(transform_points(T, V), F)
         self.inst = segmenter if segmenter is not None else make_instance_segmenter(cfg)
         inst_key = input_hash(

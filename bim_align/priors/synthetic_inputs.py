@@ -148,18 +148,8 @@ def run_folder_from_survey(
     sparse = np.concatenate([site, b_pts])[rng.choice(len(site) + len(b_pts), sparse_points, replace=False)]
     with atomic_dir(run.sfm_dir) as tmp:  # replaces an earlier model's files, nobody else's
         write_colmap_text(tmp, sv.cameras, sparse, depth)
-    bim_dir = run.root / "bim"
-    bim_dir.mkdir(exist_ok=True)
     mesh = trimesh.load(str(sv.bim_path), force="mesh", process=False)
-    mesh.export(bim_dir / "bim.ply")
-    bim = BimArtifact(
-        run_dir=str(run.root),
-        units=sv.units,
-        alpha_cm_per_bim_unit=sv.alpha,
-        n_faces=len(mesh.faces),
-        n_vertices=len(mesh.vertices),
-    )
-    bim.add_file("mesh", bim_dir / "bim.ply")
+    bim = bim_artifact_for_mesh(run, np.asarray(mesh.vertices), np.asarray(mesh.faces), sv.units, sv.alpha)
     T = np.asarray(sv.bim_to_world, np.float64)
     diag = float(np.linalg.norm(b_pts.max(0) - b_pts.min(0)))
     Tc = perturbed(T, diag, coarse_angle_deg, coarse_shift_frac, seed)
@@ -176,3 +166,24 @@ def run_folder_from_survey(
     building = BuildingCloudArtifact(run_dir=str(run.root), n_points=len(b_pts))
     building.add_file("building", run.building_ply)
     return PriorsInputs(run, survey, recon, dense, building, bim, align)
+
+
+def bim_artifact_for_mesh(
+    run: RunFolder, vertices: np.ndarray, faces: np.ndarray, units: str, alpha: float | None
+) -> BimArtifact:
+    """``run/bim/`` written as the load-bim stage writes it (``io.bim.write_bim``: the float64 mesh.npz,
+    elements.json, bim.ply), for a mesh that is one element, and its artifact."""
+    from bim_align.io.bim import write_bim
+    from bim_align.io.ifc import ElementMesh
+
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    m_per_unit = None if alpha is None else alpha / 100.0
+    mesh = ElementMesh(V, F, np.zeros(len(F), np.int32), ["bim"], ["mesh"], units, m_per_unit)
+    write_bim(mesh, run.root / "bim")
+    bim = BimArtifact(
+        run_dir=str(run.root), units=units, alpha_cm_per_bim_unit=alpha, n_faces=len(F), n_vertices=len(V)
+    )
+    for key, name in (("mesh", "bim.ply"), ("npz", "mesh.npz"), ("elements", "elements.json")):
+        bim.add_file(key, run.root / "bim" / name)
+    return bim
