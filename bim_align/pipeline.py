@@ -357,7 +357,7 @@ def aligned_bim(bim: Any, alignment: Any, run: RunFolder) -> Artifact:
     from bim_align.evaluate.export import write_aligned_bim
 
     t0 = time.perf_counter()
-    mesh_path = bim.path("mesh") if "mesh" in bim.files else run.root / "bim" / "bim.ply"
+    mesh_path = bim.path("npz")  # the float64 BIM
     glb = run.aligned_bim_ply.with_suffix(".glb")
     mesh = write_aligned_bim(mesh_path, alignment.bim_to_sfm, run.aligned_bim_ply, glb)
     art = Artifact(run_dir=str(run.root))

@@ -172,7 +172,7 @@ def test_overlays_of_partial_runs_say_what_is_missing(tmp_path, box_run):
     (tmp_path / "nobim").mkdir()
     (tmp_path / "nobim" / "alignment.json").write_text(run.alignment_json.read_text())
     res = write_overlays(tmp_path / "nobim")
-    assert res.stages == {} and "bim.ply" in res.missing[0]
+    assert res.stages == {} and "mesh.npz" in res.missing[0]
 
 
 def test_stage_transforms_adds_baselines_from_metrics(tmp_path, box_run):
@@ -193,7 +193,7 @@ def test_stage_transforms_adds_baselines_from_metrics(tmp_path, box_run):
 def test_write_aligned_bim(tmp_path, box_run):
     run = box_run["run"]
     T = box_run["T"]
-    mesh = write_aligned_bim(run.root / "bim" / "bim.ply", T, tmp_path / "a.ply", tmp_path / "a.glb")
+    mesh = write_aligned_bim(run.root / "bim" / "mesh.npz", T, tmp_path / "a.ply", tmp_path / "a.glb")
     bim = box_run["bim"]
     expect = bim.vertices @ T[:3, :3].T + T[:3, 3]
     back = trimesh.load(tmp_path / "a.ply", force="mesh", process=False)
@@ -204,10 +204,10 @@ def test_write_aligned_bim(tmp_path, box_run):
     # Volume scales by s^3 and stays positive (winding kept).
     s = np.cbrt(np.linalg.det(T[:3, :3]))
     assert back.volume == pytest.approx(bim.volume * s**3, rel=1e-6)
-    with pytest.raises(InputError, match="bim.ply|not found"):
+    with pytest.raises(InputError, match="mesh.npz|not found"):
         write_aligned_bim(tmp_path / "missing.ply", T, tmp_path / "x.ply")
     with pytest.raises(InputError, match="4x4"):
-        write_aligned_bim(run.root / "bim" / "bim.ply", np.eye(3), tmp_path / "x.ply")
+        write_aligned_bim(run.root / "bim" / "mesh.npz", np.eye(3), tmp_path / "x.ply")
 
 
 def test_overlays_match_the_synthetic_surveys_building_labels(tmp_path):

@@ -17,6 +17,7 @@ import trimesh
 
 from bim_align.cameras import Camera
 from bim_align.geometry import look_at
+from bim_align.priors.synthetic_inputs import bim_artifact_for_mesh
 
 
 def rot(axis, deg: float) -> np.ndarray:
@@ -153,8 +154,7 @@ def make_box_run(
     root = Path(root)
     run = RunFolder(root / "run")
     bim = box_building_mm()
-    (run.root / "bim").mkdir(parents=True, exist_ok=True)
-    bim.export(run.root / "bim" / "bim.ply")
+    bim_artifact_for_mesh(run, bim.vertices, bim.faces, "mm", 0.1)  # run/bim/ as the load-bim stage writes it
     T = GT_BIM_TO_SFM
     mesh_sfm = bim.copy()
     mesh_sfm.apply_transform(T)
@@ -300,9 +300,8 @@ def make_synthetic_run(survey, root: Path, stages: tuple[str, ...] = ("init", "c
     from bim_align.run_folder import RunFolder
 
     run = RunFolder(Path(root))
-    (run.root / "bim").mkdir(parents=True, exist_ok=True)
     bim = trimesh.load(survey.bim_path, force="mesh", process=False)
-    bim.export(run.root / "bim" / "bim.ply")
+    bim_artifact_for_mesh(run, bim.vertices, bim.faces, survey.units, survey.alpha)
     write_survey(scan_survey(survey.images_dir, run.root), run.survey_json)
     cams = [transform_camera(c, SFM_FROM_WORLD) for c in survey.cameras.values()]
     write_colmap(cams, run.sfm_dir)

@@ -193,17 +193,10 @@ def resolve_frame(corr: Correspondences, sfm_cameras: Mapping[str, Camera]) -> F
 
 
 def _read_bim_mesh(run: RunFolder) -> tuple[np.ndarray, np.ndarray]:
-    npz = run.root / "bim" / "mesh.npz"
-    if npz.is_file():
-        d = np.load(npz)
-        return d["vertices"], d["faces"]
-    ply = run.root / "bim" / "bim.ply"
-    if ply.is_file():
-        import trimesh
+    from bim_align.io.bim import load_mesh_npz, run_bim_mesh_path
 
-        m = trimesh.load(str(ply), force="mesh", process=False)
-        return np.asarray(m.vertices, np.float64), np.asarray(m.faces)
-    raise InputError(f"{run.root}: no bim/mesh.npz or bim/bim.ply; run the load-bim stage first")
+    m = load_mesh_npz(run_bim_mesh_path(run.root))  # the float64 BIM; an InputError names the missing file
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces)
 
 
 def evaluate(

@@ -13,13 +13,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import trimesh
 
 from bim_align.align.alignment_file import final_matrix, read_alignment, stage_matrices
 from bim_align.cameras import Camera
 from bim_align.evaluate.config import EvaluateConfig
 from bim_align.evaluate.edges import DepthBuffer, draw_polylines, feature_edges, visible_edges
 from bim_align.geometry import transform_points
+from bim_align.io.bim import load_mesh_npz, run_bim_mesh_path
 from bim_align.run_folder import RunFolder, atomic_file
 
 STAGE_ORDER: tuple[str, ...] = ("init", "icp", "coarse_3dgs", "coarse", "fine", "manual", "oracle")
@@ -164,7 +164,8 @@ def _photo_paths(run: RunFolder) -> dict[str, Path]:
 
 
 def bim_mesh_path(run_dir: str | Path) -> Path:
-    return RunFolder(run_dir).root / "bim" / "bim.ply"
+    """The float64 BIM of the run (``io.bim.run_bim_mesh_path``)."""
+    return run_bim_mesh_path(RunFolder(run_dir).root)
 
 
 def write_overlays(
@@ -192,7 +193,7 @@ def write_overlays(
     except Exception as e:  # noqa: BLE001 - a partial run: say why instead of failing the report
         res.missing.append(f"SfM model unreadable ({e}): no overlays")
         return res
-    mesh = trimesh.load(mesh_path, force="mesh", process=False)
+    mesh = load_mesh_npz(mesh_path)
     edges_bim = feature_edges(mesh, cfg.edge_angle_deg)
     photos = _photo_paths(run)
     views = pick_spread(list(model.cameras), cfg.overlay_max_images)

@@ -31,6 +31,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import BaseModel, ValidationError
@@ -41,6 +42,9 @@ from bim_align.hashing import sha256_file
 from bim_align.io.config import BimConfig
 from bim_align.io.ifc import DEFAULT_MAX_ZIP_BYTES, DEFAULT_MAX_ZIP_RATIO, ElementMesh, read_ifc, unit_name
 from bim_align.run_folder import RunFolder, atomic_dir
+
+if TYPE_CHECKING:
+    import trimesh
 
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
 IFC_SUFFIXES = {".ifc", ".ifczip"}
@@ -556,3 +560,22 @@ __all__ = [
     "unit_name",
     "write_bim",
 ]
+
+
+def run_bim_mesh_path(run_dir: str | Path) -> Path:
+    """The load-bim stage's float64 mesh in a run folder (``bim/mesh.npz``)."""
+    return Path(run_dir) / "bim" / "mesh.npz"
+
+
+def load_mesh_npz(path: str | Path) -> trimesh.Trimesh:
+    """``bim/mesh.npz`` (float64 vertices, int64 faces) as a ``trimesh.Trimesh``; the float32 ``bim.ply``
+    is millimetres apart at georeferenced coordinates, so every reader of the BIM takes this one."""
+    import trimesh
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"BIM mesh {p} not found: run the BIM stage first (it writes bim/mesh.npz)")
+    d = np.load(p)
+    return trimesh.Trimesh(
+        np.asarray(d["vertices"], np.float64), np.asarray(d["faces"], np.int64), process=False
+    )
