@@ -110,20 +110,45 @@ def publish_run(result: dict[str, Any], run_dir: Path, key: str) -> dict[str, st
                 rows, key=f"{key}-metrics", description="reprojection RMSE per alignment stage"
             )
         )
-    overlays = (
-        sorted((run_dir / "overlays").glob("*.png"))[:MAX_OVERLAY_LINKS]
-        if (run_dir / "overlays").is_dir()
-        else []
-    )
-    for i, p in enumerate(overlays):
-        create_link_artifact(
-            p.resolve().as_uri(),
-            link_text=p.name,
-            key=f"{key}-overlay-{i}",
-            description=f"overlay {p.name} of run {run_dir.name}",
+    ids.update(_publish_overlays(run_dir, key))
+    return ids
+
+
+def overlay_files(run_dir: Path) -> tuple[Path | None, list[tuple[str, Path]]]:
+    """The run's contact sheet (or None) and (stage, first overlay image) per stage folder of ``overlays/``."""
+    root = run_dir / "overlays"
+    if not root.is_dir():
+        return None, []
+    sheet = next((p for p in (root / "contact_sheet.jpg", root / "contact_sheet.png") if p.is_file()), None)
+    stages = []
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        first = next(iter(sorted([*d.glob("*.jpg"), *d.glob("*.png")])), None)
+        if first is not None:
+            stages.append((d.name, first))
+    return sheet, stages[:MAX_OVERLAY_LINKS]
+
+
+def _publish_overlays(run_dir: Path, key: str) -> dict[str, str]:
+    """The contact sheet as image markdown (the UI shows it) and one link per stage's overlays."""
+    ids: dict[str, str] = {}
+    sheet, stages = overlay_files(run_dir)
+    if sheet is not None:
+        ids["contact_sheet"] = str(
+            create_markdown_artifact(
+                f"![contact sheet: the photo and every stage]({sheet.resolve().as_uri()})",
+                key=f"{key}-overlays",
+                description=f"overlays of run {run_dir.name}",
+            )
         )
-    if overlays:
-        ids["overlays"] = str(len(overlays))
+    for i, (stage, first) in enumerate(stages):
+        create_link_artifact(
+            first.parent.resolve().as_uri(),
+            link_text=f"{stage} overlays ({first.name} first)",
+            key=f"{key}-overlay-{i}",
+            description=f"overlays of stage {stage} of run {run_dir.name}",
+        )
+    if stages:
+        ids["overlays"] = str(len(stages))
     return ids
 
 
