@@ -19,6 +19,7 @@ from bim_align.artifacts import (
     ReconstructionArtifact,
 )
 from bim_align.geometry import transform_points
+from bim_align.io.bim import add_bim_files
 from bim_align.io.images import scan_survey
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.masks import MeshMaskRenderer, iou, photo_consistent_masks, read_mask
@@ -37,9 +38,7 @@ def _inputs(root):
     recon = ReconstructionArtifact(run_dir=str(root))
     dense = DenseCloudArtifact(run_dir=str(root), depth_dir="dense/depth")
     building = BuildingCloudArtifact(run_dir=str(root))
-    bim = BimArtifact(run_dir=str(root), units="mm", alpha_cm_per_bim_unit=0.1)
-    for key, name in (("mesh", "bim.ply"), ("npz", "mesh.npz"), ("elements", "elements.json")):
-        bim.add_file(key, root / "bim" / name)
+    bim = add_bim_files(BimArtifact(run_dir=str(root), units="mm", alpha_cm_per_bim_unit=0.1), root / "bim")
     return run, survey, recon, dense, building, bim
 
 

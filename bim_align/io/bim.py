@@ -487,6 +487,21 @@ def write_bim(mesh: ElementMesh, out_dir: Path) -> None:
     )
 
 
+BIM_FILES: tuple[tuple[str, str], ...] = (
+    ("mesh", "bim.ply"),
+    ("npz", "mesh.npz"),
+    ("elements", "elements.json"),
+)
+"""The files ``write_bim`` writes, by the key a ``BimArtifact`` names them under."""
+
+
+def add_bim_files(art: BimArtifact, out_dir: Path) -> BimArtifact:
+    """Name the files ``write_bim`` wrote into ``out_dir`` on ``art`` (the keys later stages read)."""
+    for key, name in BIM_FILES:
+        art.add_file(key, Path(out_dir) / name)
+    return art
+
+
 def load_bim(paths: list[str], cfg: BimConfig, run: RunFolder) -> BimArtifact:
     """Stage: read, filter and merge the BIM files into ``run/bim/`` and describe them."""
     t0 = time.perf_counter()
@@ -505,8 +520,7 @@ def load_bim(paths: list[str], cfg: BimConfig, run: RunFolder) -> BimArtifact:
         bounds=[mesh.vertices.min(0).tolist(), mesh.vertices.max(0).tolist()],
         up_axis=mesh.up_axis,
     )
-    for key, name in (("mesh", "bim.ply"), ("npz", "mesh.npz"), ("elements", "elements.json")):
-        art.add_file(key, out / name)
+    add_bim_files(art, out)
     classes: dict[str, int] = {}
     for c in mesh.element_classes:
         classes[c] = classes.get(c, 0) + 1

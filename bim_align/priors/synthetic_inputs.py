@@ -173,7 +173,7 @@ def bim_artifact_for_mesh(
 ) -> BimArtifact:
     """``run/bim/`` written as the load-bim stage writes it (``io.bim.write_bim``: the float64 mesh.npz,
     elements.json, bim.ply), for a mesh that is one element, and its artifact."""
-    from bim_align.io.bim import write_bim
+    from bim_align.io.bim import add_bim_files, write_bim
     from bim_align.io.ifc import ElementMesh
 
     V = np.asarray(vertices, np.float64)
@@ -184,6 +184,4 @@ def bim_artifact_for_mesh(
     bim = BimArtifact(
         run_dir=str(run.root), units=units, alpha_cm_per_bim_unit=alpha, n_faces=len(F), n_vertices=len(V)
     )
-    for key, name in (("mesh", "bim.ply"), ("npz", "mesh.npz"), ("elements", "elements.json")):
-        bim.add_file(key, run.root / "bim" / name)
-    return bim
+    return add_bim_files(bim, run.root / "bim")
