@@ -5,8 +5,11 @@
 
 Each survey is rendered at ``--render-width`` x ``--render-height`` (default 400x300: rendering 200
 photos at 12 MP would take hours) and upscaled (bicubic) to ``--width`` x ``--height`` JPEGs, so the
-pipeline decodes, matches and holds photos of the real size; the upscaled photos carry no more
-detail than the render, so accuracy is not what this measures. ``bim-align run`` runs as a child
+pipeline decodes, matches and holds photos of the real size. The correspondences, annotated at the
+render size, are scaled to the photos' size (``scale_correspondences``), so the metrics are
+printed too; the upscaled photos carry no more detail than the render, so a 2D error in photo
+pixels is about width / render-width times the native one, and the cm error is comparable with
+``--native``'s. ``bim-align run`` runs as a child
 process; the process tree's resident memory (the run and every process it starts: COLMAP's SfM
 worker, Prefect's server) is sampled every 0.2 s and charged to the stage whose "Finished" line
 comes next in the run's log. Printed: per stage the wall time at each N, the ratio to the first N
@@ -191,32 +194,74 @@ def stage_table(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def scale_correspondences(src: Path, dst: Path, width: int, height: int) -> Path:
+    """The survey's correspondences (and its ``cameras.json``) rescaled to photos of width x height.
+
+    The annotated pixels are made at the render size; the pipeline sees the photos at their own
+    size, so a pixel (x, y) (pixel centres at +0.5) becomes (x * width / w, y * height / h), and the
+    cameras the pairs' frame is fitted to are scaled the same way. Returns the new file.
+    """
+    from bim_align.io.correspondences import load_cameras_json
+
+    cams = load_cameras_json(src / "cameras.json")
+    first = next(iter(cams.values()))
+    sx, sy = width / first.width, height / first.height
+    if abs(sx - sy) > 1e-3 * sx:
+        raise ValueError(f"{src}: photos of {first.width}x{first.height} cannot scale to {width}x{height}")
+    dst.mkdir(parents=True, exist_ok=True)
+    data = json.loads((src / "correspondences.json").read_text())
+    for c in data["correspondences"]:
+        c["pixel"] = [c["pixel"][0] * sx, c["pixel"][1] * sy]
+    scaled = [c.scaled(sx).to_json() for c in cams.values()]
+    (dst / "cameras.json").write_text(json.dumps({"cameras": scaled}, indent=1))
+    out = dst / "correspondences.json"
+    out.write_text(json.dumps(data, indent=1))
+    return out
+
+
+def run_accuracy(out: Path) -> dict[str, dict[str, float | None]]:
+    """Per stage of the run's ``metrics.json``: mean 2D RMSE (px) over images, mean 3D RMSE (cm), ray misses."""
+    p = out / "metrics.json"
+    if not p.is_file():
+        return {}
+    acc: dict[str, dict[str, float | None]] = {}
+    for k, st in json.loads(p.read_text()).get("stages", {}).items():
+        acc[k] = {
+            "px": (st.get("rmse_px") or {}).get("mean"),
+            "cm": (st.get("rmse_cm") or {}).get("mean"),
+            "ray_misses": st.get("n_ray_misses"),
+        }
+    return acc
+
+
+def accuracy_table(results: list[dict[str, Any]]) -> str:
+    """Per run and stage: mean 2D RMSE (px at the photos' size) and 3D RMSE (cm) against the correspondences."""
+    lines = []
+    for r in results:
+        acc = r.get("accuracy") or {}
+        cells = [
+            f"{k} {a['px']:.2f} px / " + (f"{a['cm']:.1f} cm" if a["cm"] is not None else "- cm")
+            for k, a in acc.items()
+            if a["px"] is not None
+        ]
+        lines.append(f"{r['label']}: " + ("; ".join(cells) if cells else "no metrics"))
+    return "\n".join(lines)
+
+
 def measure(
-    label: str, n: int, sdir: Path, images: Path, work: Path, args: argparse.Namespace, env: dict[str, str]
+    label: str,
+    run_args: list[str],
+    out: Path,
+    work: Path,
+    preset: str,
+    sets: list[str],
+    nice: int,
+    env: dict[str, str],
 ) -> dict[str, Any]:
-    """One ``bim-align run`` of a survey, measured: wall time and peak RSS overall and per stage."""
-    bim = next(p for p in (sdir / "bim.obj", *sorted(sdir.glob("bim*.obj"))) if p.is_file())
-    out = work / f"run_{label.replace(' ', '_').replace('=', '')}"
-    cmd = [
-        "nice",
-        "-n",
-        str(args.nice),
-        sys.executable,
-        "-m",
-        "bim_align.cli",
-        "run",
-        "--images",
-        str(images),
-        "--bim",
-        str(bim),
-        "--out",
-        str(out),
-        "--preset",
-        args.preset,
-    ]
-    if (sdir / "correspondences.json").is_file():
-        cmd += ["--correspondences", str(sdir / "correspondences.json")]
-    for s in args.set:
+    """One ``bim-align run`` (``run_args``: its inputs), measured: wall time, peak RSS overall and per stage."""
+    cmd = ["nice", "-n", str(nice), sys.executable, "-m", "bim_align.cli", "run", *run_args]
+    cmd += ["--out", str(out), "--preset", preset]
+    for s in sets:
         cmd += ["--set", s]
     print(f"{label}: {' '.join(cmd)}", file=sys.stderr)
     m = run_measured(cmd, work / f"{out.name}.log", env)
@@ -238,8 +283,6 @@ def measure(
         }
     res = {
         "label": label,
-        "n": n,
-        "images": str(images),
         "rc": m["rc"],
         "status": rec.get("status"),
         "wall_s": m["wall_s"],
@@ -247,11 +290,32 @@ def measure(
         "stages": stages,
         "tasks": m["tasks"],
         "timeline": m["timeline"][::25],
+        "accuracy": run_accuracy(out),
     }
     print(
         f"{label}: rc {m['rc']} status {res['status']} {m['wall_s']:.0f} s, peak RSS {res['peak_rss_gb']:.2f} GB",
         file=sys.stderr,
     )
+    return res
+
+
+def measure_survey(
+    label: str, n: int, sdir: Path, images: Path, work: Path, args: argparse.Namespace, env: dict[str, str]
+) -> dict[str, Any]:
+    """One synthetic survey's run; its correspondences scaled to the photos' size when they were upscaled."""
+    bim = next(p for p in (sdir / "bim.obj", *sorted(sdir.glob("bim*.obj"))) if p.is_file())
+    out = work / f"run_{label.replace(' ', '_').replace('=', '')}"
+    run_args = ["--images", str(images), "--bim", str(bim)]
+    if (sdir / "correspondences.json").is_file():
+        corr = sdir / "correspondences.json"
+        if images.name != "images":  # upscaled photos: the render-size pixels would be meaningless
+            corr = scale_correspondences(
+                sdir, images.parent / f"{images.name}_truth", args.width, args.height
+            )
+        run_args += ["--correspondences", str(corr)]
+    res = measure(label, run_args, out, work, args.preset, args.set, args.nice, env)
+    res["n"] = n
+    res["images"] = str(images)
     return res
 
 
@@ -309,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = [(f"N={n} native", sdir / "images")] if args.native and not results else []
         runs.append((f"N={n} {args.width}x{args.height}", big))
         for label, images in runs:
-            results.append(measure(label, n, sdir, images, work, args, env))
+            results.append(measure_survey(label, n, sdir, images, work, args, env))
             if args.json:  # after every run: a long sweep that is stopped keeps what it measured
                 Path(args.json).write_text(json.dumps(results, indent=1))
 
@@ -318,6 +382,8 @@ def main(argv: list[str] | None = None) -> int:
         f"upscaled); baseline = {results[0]['label']}"
     )
     print(stage_table(results))
+    print("\naccuracy (mean over images; px at the photos' size)")
+    print(accuracy_table(results))
     bad = [r["label"] for r in results if r["rc"] not in (0, 3)]
     return 1 if bad else 0
 
