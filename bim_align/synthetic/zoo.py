@@ -21,7 +21,7 @@ tuning. ``--split validation`` in ``benchmarks/accuracy.py`` reports them; nothi
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +54,12 @@ from bim_align.synthetic.site import (
 from bim_align.synthetic.trajectory import arc_poses
 from bim_align.synthetic.zoo_building import SIDE_NORMALS, BuildingSpec, ZooBuilding, generate_zoo_building
 from bim_align.synthetic.zoo_clutter import containers_against, lattice_crane, scaffold, site_huts
+from bim_align.synthetic.zoo_displace import (
+    Displacement,
+    apply_displacements,
+    displaced_json,
+    draw_displacements,
+)
 
 ZOO_VERSION = 1
 VALIDATION_SEEDS = tuple(range(1000, 1012))
@@ -355,6 +361,8 @@ class ZooSite:
     deviation: np.ndarray
     """[E,4,4] as-built deviation of every element of ``building``."""
     clutter: dict
+    displaced: list[Displacement] = field(default_factory=list)
+    """Elements moved off the BIM on purpose (empty unless ``displace`` was asked)."""
 
     @property
     def bim_index(self) -> list[int]:
@@ -381,12 +389,21 @@ def _courtyard_centre(zb: ZooBuilding) -> np.ndarray | None:
     return np.array([cx.mean(), cy.mean()])
 
 
-def make_zoo_site(spec: SiteSpec, deviation_sigma_m: float = 0.008) -> ZooSite:
-    """Build the scene of a zoo site in the design frame, with its BIM and world placements."""
+def make_zoo_site(spec: SiteSpec, deviation_sigma_m: float = 0.008, displace: int = 0) -> ZooSite:
+    """Build the scene of a zoo site in the design frame, with its BIM and world placements.
+
+    ``displace``: this many built elements stand 1-5 cm off the BIM (``zoo_displace``); 0 leaves
+    the site exactly as without the option.
+    """
     ss = np.random.SeedSequence([spec.seed, 104729])
     r_bld, r_dev, r_site, r_clut = (np.random.default_rng(s) for s in ss.spawn(4))
     zb = generate_zoo_building(r_bld, spec.building)
     _, T = element_deviations(r_dev, zb.as_building(), deviation_sigma_m)
+    moves = []
+    if displace > 0:
+        # Its own stream (not spawned from ``ss``), so every other draw of the site is unchanged.
+        moves = draw_displacements(np.random.default_rng([spec.seed, 104729, 0xD15]), zb, displace)
+        T = apply_displacements(T, zb, moves)
     scene_idx = [k for k, e in enumerate(zb.elements) if e.in_scene]
 
     B = SceneBuilder(ZOO_LABEL_IDS, ZOO_MATERIAL_IDS)
@@ -467,7 +484,7 @@ def make_zoo_site(spec: SiteSpec, deviation_sigma_m: float = 0.008) -> ZooSite:
         np.concatenate(B.material),
         ZOO_MATERIALS,
     )
-    return ZooSite(spec, site, zb, T, clutter)
+    return ZooSite(spec, site, zb, T, clutter, moves)
 
 
 def _facade_poses(zs: ZooSite):
@@ -492,15 +509,19 @@ BIM_FILE_STEM = "bim/model"
 
 
 def generate_zoo_survey(
-    out_dir: str | Path, seed: int, cfg: SynthConfig | None = None, preset: str = "quick"
+    out_dir: str | Path, seed: int, cfg: SynthConfig | None = None, preset: str = "quick", displace: int = 0
 ) -> dict:
-    """Write the survey of zoo site ``seed`` into ``out_dir`` (cleared first); returns a summary."""
+    """Write the survey of zoo site ``seed`` into ``out_dir`` (cleared first); returns a summary.
+
+    ``displace`` > 0 moves that many built elements 1-5 cm off the BIM and records them in
+    ``site.json`` (``bim_displaced``); 0 (the default) writes the same bytes as before the option.
+    """
     cfg = resolve_synth_config(cfg, preset)
     t_start = time.perf_counter()
     spec = zoo_site(seed)
     out = Path(out_dir)
     _prepare_out_dir(out)
-    zs = make_zoo_site(spec, cfg.deviation_sigma_m)
+    zs = make_zoo_site(spec, cfg.deviation_sigma_m, displace)
     site = zs.site
     bim_idx = zs.bim_index
     elements = [zs.building.elements[k] for k in bim_idx]
@@ -541,6 +562,8 @@ def generate_zoo_survey(
         "bim_not_on_site": sorted(e.element.id for e in elements if not e.in_scene),
         "bim_origin_m": list(spec.origin_m),
     }
+    if zs.displaced:
+        info["bim_displaced"] = displaced_json(zs.building, zs.displaced)
     plan = SurveyPlan(
         seed,
         preset,
