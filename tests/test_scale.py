@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
@@ -64,3 +68,79 @@ def test_stage_peaks_from_the_run_log_when_the_console_is_silent(tmp_path: Path)
     peaks = scale.stage_peaks_from_run_log(log, ["sfm", "dense"], timeline)
     assert peaks == {"sfm": 3 * 10**9, "dense": 10**9}
     assert scale.stage_peaks_from_run_log(log, ["sfm", "dense", "coarse"], timeline) is None  # counts differ
+
+
+def _survey(tmp_path: Path, w: int, h: int) -> Path:
+    """A survey folder with two cameras at w x h and correspondences made by projecting BIM points."""
+    from bim_align.cameras import Camera
+    from bim_align.geometry import look_at
+
+    K = np.array([[0.9 * w, 0, w / 2], [0, 0.9 * w, h / 2], [0, 0, 1.0]])
+    cams = [Camera(f"{i:04d}.jpg", K, look_at([8.0, 3.0 * i, 2.0], [0, 0, 1]), w, h) for i in range(2)]
+    X = np.array([[0.5, -0.3, 1.2], [-0.4, 0.6, 0.4], [0.1, 0.1, 2.0]])
+    corr = [
+        {"image": c.name, "pixel": uv.tolist(), "bim": (1000 * x).tolist()}  # BIM in mm
+        for c in cams
+        for uv, x in zip(c.project(X)[0], X)
+    ]
+    sdir = tmp_path / "survey"
+    sdir.mkdir()
+    (sdir / "cameras.json").write_text(json.dumps({"cameras": [c.to_json() for c in cams]}))
+    (sdir / "correspondences.json").write_text(
+        json.dumps({"alpha_cm_per_bim_unit": 0.1, "correspondences": corr, "pairs": []})
+    )
+    return sdir
+
+
+def test_scale_correspondences_puts_the_pixels_on_the_photos_grid(tmp_path: Path) -> None:
+    from bim_align.io.correspondences import load_cameras_json, load_correspondences
+
+    sdir = _survey(tmp_path, 400, 300)
+    out = scale.scale_correspondences(sdir, tmp_path / "big", 4000, 3000)
+    corr = load_correspondences(out)
+    big = load_cameras_json(corr.cameras_path())  # the pairs' frame: the scaled cameras beside the file
+    assert {c.width for c in big.values()} == {4000} and {c.height for c in big.values()} == {3000}
+    for c in corr.correspondences:
+        uv, _ = big[c.image].project(np.asarray(c.bim)[None] / 1000.0)
+        assert np.abs(uv[0] - c.pixel).max() < 1e-6  # the truth projects onto the scaled pixel
+    orig = json.loads((sdir / "correspondences.json").read_text())["correspondences"]
+    assert corr.correspondences[0].pixel == pytest.approx([10 * v for v in orig[0]["pixel"]])
+    with pytest.raises(ValueError, match="cannot scale"):
+        scale.scale_correspondences(sdir, tmp_path / "odd", 4000, 2000)  # another aspect ratio
+
+
+def test_accuracy_is_read_from_the_runs_metrics(tmp_path: Path) -> None:
+    (tmp_path / "metrics.json").write_text(
+        json.dumps(
+            {
+                "stages": {
+                    "fine": {"rmse_px": {"mean": 1.5}, "rmse_cm": {"mean": 2.5}, "n_ray_misses": 0},
+                    "init": {"rmse_px": {"mean": 9.0}, "rmse_cm": {}, "n_ray_misses": 4},
+                }
+            }
+        )
+    )
+    acc = scale.run_accuracy(tmp_path)
+    assert acc["fine"] == {"px": 1.5, "cm": 2.5, "ray_misses": 0} and acc["init"]["cm"] is None
+    line = scale.accuracy_table([{"label": "N=24", "accuracy": acc}])
+    assert line == "N=24: fine 1.50 px / 2.5 cm; init 9.00 px / - cm"
+    assert scale.run_accuracy(tmp_path / "none") == {}
+
+
+def test_full_photos_report_states_both_bars() -> None:
+    import full_photos
+
+    res = {
+        "label": "Herz-Jesu full",
+        "wall_s": 100.0,
+        "peak_rss_gb": 3.4,
+        "stages": {"sfm": {"wall_s": 60.0, "peak_rss_gb": 3.4}},
+        "accuracy": {},
+    }
+    text = full_photos.report(res, {"0000.jpg": 0.004, "0001.jpg": 0.031})
+    assert "peak RSS 3.40 GB (target <= 3 GB: NOT met)" in text
+    assert "max 31.0 mm, mean 17.5 mm (target <= 2 cm: NOT met)" in text
+    res["peak_rss_gb"] = 2.9
+    text = full_photos.report(res, {"0000.jpg": 0.004})
+    assert "target <= 3 GB: met" in text and "max 4.0 mm" in text and "target <= 2 cm: met" in text
+    assert "no model to compare" in full_photos.report(res, {})
