@@ -107,9 +107,7 @@ def top_exposed(elements: Sequence[Element], tol_m: float = 0.05) -> list[int]:
 def choose_removed(elements: Sequence[Element], n: int, seed: int, min_height_m: float = 0.3) -> list[str]:
     """``n`` element ids to leave off the site, drawn (seeded) from the top-exposed elements at least
     ``min_height_m`` tall (a thin strip left out would be below the survey's resolution)."""
-    cand = [
-        k for k in top_exposed(elements) if float(np.ptp(elements[k].vertices[:, 2])) >= min_height_m
-    ]
+    cand = [k for k in top_exposed(elements) if float(np.ptp(elements[k].vertices[:, 2])) >= min_height_m]
     if len(cand) < n:
         raise InputError(f"only {len(cand)} top-exposed elements can be left out; ask for at most that many")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xB1F]))
@@ -171,7 +169,16 @@ def make_bim_site(
     W_from_D[:3, :3] = axis_rotation(np.array([0.0, 0.0, 1.0]), float(r_frames.uniform(0, 2 * np.pi)))
     W_from_D[:3, 3] = np.r_[r_frames.uniform(-80, 80, 2), r_frames.uniform(0, 20)]
     site = Site(
-        Building([elements[k] for k in idx], np.zeros((0, 0), bool), np.zeros(0), np.zeros(0), "bim", 0, 0.0, (0, 0)),
+        Building(
+            [elements[k] for k in idx],
+            np.zeros((0, 0), bool),
+            np.zeros(0),
+            np.zeros(0),
+            "bim",
+            0,
+            0.0,
+            (0, 0),
+        ),
         asb_v,
         T[idx],
         np.concatenate(B.v),
