@@ -33,6 +33,8 @@ from pathlib import Path
 from typing import Any
 
 _FINISHED = re.compile(r"Task run '([\w-]+?)-[0-9a-f]{3}' - Finished in state (\w+)")
+_STAGE_DONE = re.compile(r"^\[\s*\d+(?:/\d+)?\] ([\w-]+): (\w+) in ")
+"""The console's plain line per finished stage (``console.PlainDisplay``), which replaced Prefect's task lines."""
 
 
 def tree_rss(proc: Any) -> int:
@@ -82,7 +84,7 @@ def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[st
         assert child.stdout is not None
         for line in child.stdout:
             log.write(line)
-            m = _FINISHED.search(line)
+            m = _FINISHED.search(line) or _STAGE_DONE.match(line)
             if m:
                 now = time.perf_counter()
                 with lock:

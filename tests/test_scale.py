@@ -35,6 +35,22 @@ def test_run_measured_charges_the_peak_to_the_task_that_finishes_next(tmp_path: 
     assert "Finished in state" in (tmp_path / "log.txt").read_text()
 
 
+def test_run_measured_reads_the_consoles_stage_lines(tmp_path: Path) -> None:
+    child = CHILD.replace(
+        "12:00:00 | INFO | Task run 'big-stage-a1f' - Finished in state Completed()",
+        "[ 1/2] sfm: ok in 1.2 s",
+    ).replace(
+        "12:00:01 | INFO | Task run 'small-stage-0b2' - Finished in state Completed()",
+        "[ 2/2] dense: ok in 0.6 s",
+    )
+    m = scale.run_measured(
+        [sys.executable, "-c", child + "print('      fine: step 5/10')"], tmp_path / "l", {}
+    )
+    tasks = {t["task"]: t for t in m["tasks"]}
+    assert list(tasks) == ["sfm", "dense"] and tasks["sfm"]["state"] == "ok"
+    assert tasks["sfm"]["peak_rss"] > 300e6 and tasks["dense"]["peak_rss"] < tasks["sfm"]["peak_rss"] - 200e6
+
+
 def test_stage_table_prints_ratio_and_growth_exponent() -> None:
     res = [
         {
