@@ -20,7 +20,16 @@ from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
 from bim_align.progress.config import ProgressConfig
 from bim_align.progress.elements import ElementInfo
-from bim_align.progress.evidence import NearbyPoints, fit_offset, nearby_points, robust_stats, supported
+from bim_align.progress.evidence import (
+    NearbyPoints,
+    OffsetFit,
+    nearby_points,
+    offset_fit,
+    offset_significance,
+    robust_stats,
+    supported,
+    systematic_floor,
+)
 from bim_align.progress.status import Deviation, ElementProgress, classify
 from bim_align.progress.visibility import DepthLookup, ElementRaycaster, observe, sample_elements
 
@@ -37,7 +46,7 @@ class Tolerances:
     report_unit: str
     cloud_spacing: float
     deviation_floor: float = 0.0
-    """``deviation_noise_factor`` x the median fitted offset: the survey's own noise floor."""
+    """The survey's systematic offset floor per axis (``systematic_floor`` over the fitted elements)."""
 
     def as_dict(self) -> dict[str, float | str]:
         r = self.report_per_sfm
@@ -88,19 +97,74 @@ def tolerances(
 
 def _element_offsets(
     near: NearbyPoints, order: np.ndarray, bounds: np.ndarray, cfg: ProgressConfig, deviation: float
-) -> dict[int, np.ndarray]:
+) -> dict[int, OffsetFit]:
     """Element index -> its fitted 3D offset (SfM frame), for the elements with enough nearby points.
 
     ``order``/``bounds``: the nearby points sorted by element and each element's slice of them.
     """
-    offsets: dict[int, np.ndarray] = {}
+    offsets: dict[int, OffsetFit] = {}
     for k in range(len(bounds) - 1):
         sel = order[bounds[k] : bounds[k + 1]]
         if len(sel) >= cfg.min_deviation_points:
-            offsets[k] = fit_offset(
+            offsets[k] = offset_fit(
                 near.signed[sel], near.normals[sel], cfg.observable_eigen_fraction, floor=0.25 * deviation
-            )[0]
+            )
     return offsets
+
+
+def _observe_and_support(
+    V: np.ndarray,
+    faces: np.ndarray,
+    fe: np.ndarray,
+    n_el: int,
+    cameras: Sequence[Camera],
+    cloud_sfm: np.ndarray,
+    cfg: ProgressConfig,
+    depth: DepthLookup | None,
+    tol: Tolerances,
+):
+    """(samples, visible, supported, free space, nearby points) of the aligned BIM ``V`` (SfM frame)."""
+    samples = sample_elements(V, faces, fe, n_el, cfg.n_samples, cfg.min_samples_per_element, cfg.seed)
+    caster = ElementRaycaster(V, faces)
+    use_depth = depth is not None and cfg.use_depth_maps
+    obs = observe(
+        samples,
+        cameras,
+        caster,
+        fe,
+        cfg.max_incidence_deg,
+        cfg.hit_tolerance_rel,
+        depth if use_depth else None,
+        tol.support,
+    )
+    visible = obs.views >= cfg.min_views
+    _, face_normals = face_areas_normals(V, faces)
+    near = nearby_points(cloud_sfm, caster, fe, face_normals, tol.radius, (V.min(0), V.max(0)))
+    sup = np.zeros(len(visible), dtype=bool)
+    sup[visible] = supported(samples.points[visible], samples.element[visible], near, tol.support)
+    free = visible & ~sup & (obs.beyond >= cfg.min_free_space_views) & (obs.beyond > obs.agree)
+
+    return samples, visible, sup, free, near
+
+
+def _deviation(
+    signed: np.ndarray, fit: OffsetFit | None, floor: float, r: float, R: np.ndarray
+) -> tuple[Deviation, float | None, float | None]:
+    """(reported Deviation, offset length and its p-value in SfM units) of one element's nearby points."""
+    dev = Deviation()
+    if len(signed):
+        med, p95 = robust_stats(signed)
+        dev.median, dev.p95 = round(med * r, 3), round(p95 * r, 3)
+    if fit is None:
+        return dev, None, None
+    offset = float(np.linalg.norm(fit.vector))
+    offset_p = offset_significance(fit, floor)
+    dev.offset = round(offset * r, 3)
+    dev.offset_vector = [round(float(x) * r, 3) for x in R.T @ fit.vector]  # back into BIM axes
+    u = fit.vector / offset if offset > 0 else np.zeros(3)
+    dev.offset_se = round(float(np.sqrt(max(u @ fit.cov @ u, 0.0))) * r, 4)
+    dev.offset_p = float(f"{offset_p:.3g}")
+    return dev, offset, offset_p
 
 
 def assess_elements(
@@ -139,26 +203,10 @@ def assess_elements(
     spacing = median_spacing(cloud_sfm) if cloud_spacing is None else cloud_spacing
     tol = tolerances(cfg, s, alpha_cm_per_unit, diag, spacing)
 
-    samples = sample_elements(V, faces, fe, n_el, cfg.n_samples, cfg.min_samples_per_element, cfg.seed)
-    caster = ElementRaycaster(V, faces)
-    use_depth = depth is not None and cfg.use_depth_maps
-    obs = observe(
-        samples,
-        cameras,
-        caster,
-        fe,
-        cfg.max_incidence_deg,
-        cfg.hit_tolerance_rel,
-        depth if use_depth else None,
-        tol.support,
+    samples, visible, sup, free, near = _observe_and_support(
+        V, faces, fe, n_el, cameras, cloud_sfm, cfg, depth, tol
     )
-    visible = obs.views >= cfg.min_views
-    _, face_normals = face_areas_normals(V, faces)
-    near = nearby_points(cloud_sfm, caster, fe, face_normals, tol.radius, (V.min(0), V.max(0)))
-    sup = np.zeros(len(visible), dtype=bool)
-    sup[visible] = supported(samples.points[visible], samples.element[visible], near, tol.support)
-    free = visible & ~sup & (obs.beyond >= cfg.min_free_space_views) & (obs.beyond > obs.agree)
-
+    use_depth = depth is not None and cfg.use_depth_maps
     n_s = np.bincount(samples.element, minlength=n_el)
     n_v = np.bincount(samples.element, weights=visible, minlength=n_el)
     n_sup = np.bincount(samples.element, weights=sup, minlength=n_el)
@@ -167,25 +215,17 @@ def assess_elements(
     bounds = np.searchsorted(near.element[order], np.arange(n_el + 1))
     r = tol.report_per_sfm
     offsets = _element_offsets(near, order, bounds, cfg, tol.deviation)
-    floor = float(np.median([np.linalg.norm(t) for t in offsets.values()])) if offsets else 0.0
-    tol.deviation_floor = cfg.deviation_noise_factor * floor
-    dev_threshold = max(tol.deviation, tol.deviation_floor)
+    tol.deviation_floor = systematic_floor(list(offsets.values()))
     out: list[ElementProgress] = []
     for k, info in enumerate(infos):
         sel = order[bounds[k] : bounds[k + 1]]
         vis_frac = float(n_v[k] / n_s[k]) if n_s[k] else 0.0
         sup_frac = float(n_sup[k] / n_v[k]) if n_v[k] else 0.0
         free_frac = (float(n_free[k] / n_v[k]) if n_v[k] else 0.0) if use_depth else None
-        dev = Deviation()
-        offset = None
-        if len(sel):
-            med, p95 = robust_stats(near.signed[sel])
-            dev.median, dev.p95 = round(med * r, 3), round(p95 * r, 3)
-        if k in offsets:
-            offset = float(np.linalg.norm(offsets[k]))
-            dev.offset = round(offset * r, 3)
-            dev.offset_vector = [round(float(x) * r, 3) for x in R.T @ offsets[k]]  # back into BIM axes
-        status = classify(vis_frac, int(n_v[k]), sup_frac, free_frac, offset, len(sel), dev_threshold, cfg)
+        dev, offset, offset_p = _deviation(near.signed[sel], offsets.get(k), tol.deviation_floor, r, R)
+        status = classify(
+            vis_frac, int(n_v[k]), sup_frac, free_frac, offset, len(sel), tol.deviation, cfg, offset_p
+        )
         out.append(
             ElementProgress(
                 id=info.id,
@@ -201,13 +241,7 @@ def assess_elements(
                 n_samples=int(n_s[k]),
             )
         )
-    info_d = {
-        "n_samples": len(samples.points),
-        "n_visible_samples": int(visible.sum()),
-        "n_free_space_samples": int(free.sum()),
-        "depth_maps": use_depth,
-        "n_cameras": len(cameras),
-        "n_cloud_points": len(cloud_sfm),
-        "n_nearby_points": len(near.signed),
-    }
-    return Assessment(out, tol, info_d)
+    n_vis, n_free = int(visible.sum()), int(free.sum())
+    info_d = {"n_samples": len(samples.points), "n_visible_samples": n_vis, "n_free_space_samples": n_free}
+    info_d |= {"depth_maps": use_depth, "n_cameras": len(cameras), "n_cloud_points": len(cloud_sfm)}
+    return Assessment(out, tol, info_d | {"n_nearby_points": len(near.signed)})

@@ -4,7 +4,8 @@ Tolerances are in centimetres (converted to BIM units with alpha, then to the Sf
 alignment's scale); where the BIM's unit is unknown the ``*_rel`` fields, shares of the BIM's
 bounding-box diagonal, stand in. Defaults come from the synthetic generator, where the truth is
 known: every element deviates from the BIM by a rigid offset of sigma 0.8 cm per axis (clipped at
-2 cm), and the quick survey's CPU dense cloud lies within a few cm of the surface.
+2 cm), a few zoo elements are displaced by 1-5 cm (``displace``), and the quick survey's CPU dense
+cloud lies within a few cm of the surface.
 """
 
 from __future__ import annotations
@@ -60,15 +61,16 @@ class ProgressConfig(StageConfig):
     """As-built points within this distance of an element's surface are its points (deviation statistics)."""
     deviation_radius_rel: float = Field(0.004, gt=0.0, le=0.5)
     """The same, as a share of the BIM diagonal, when the BIM's unit is unknown."""
-    deviation_tolerance_cm: float = Field(3.0, gt=0.0, le=1000.0)
-    """A built element whose fitted rigid offset exceeds this is deviating (above the generator's 0.8 cm
-    per-axis as-built scatter and a usual construction tolerance)."""
-    deviation_tolerance_rel: float = Field(0.0012, gt=0.0, le=0.5)
+    deviation_tolerance_cm: float = Field(1.0, gt=0.0, le=1000.0)
+    """A built element is deviating only when its fitted rigid offset is at least this long (issue 17:
+    displacements from 1 cm count) and also significant (``deviation_significance``)."""
+    deviation_tolerance_rel: float = Field(0.0004, gt=0.0, le=0.5)
     """The same, as a share of the BIM diagonal, when the BIM's unit is unknown."""
-    deviation_noise_factor: float = Field(3.0, ge=0.0, le=100.0)
-    """A built element deviates only when its offset also exceeds this many times the median offset
-    of all fitted elements: the survey's own noise floor, since most elements stand where the BIM
-    puts them (0: the tolerance alone)."""
+    deviation_significance: float = Field(1e-3, gt=0.0, lt=1.0)
+    """A built element deviates only when an offset this large has at most this chance under the
+    noise: its own standard error (from its points' count and residual spread) plus the survey's
+    systematic floor, measured on all fitted elements (most stand where the BIM puts them). About one
+    false 'deviating' per thousand elements when the noise model holds."""
     min_deviation_points: int = Field(30, ge=3)
     """An element's offset is fitted (and can make it deviating) only from at least this many points."""
     observable_eigen_fraction: float = Field(0.05, gt=0.0, lt=1.0)

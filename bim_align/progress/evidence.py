@@ -119,6 +119,80 @@ def fit_offset(
     return t, keep
 
 
+@dataclass
+class OffsetFit:
+    """An element's fitted offset with its statistical uncertainty (frame of the inputs)."""
+
+    vector: np.ndarray
+    """[3] the fitted translation; unobservable directions are 0."""
+    cov: np.ndarray
+    """[3,3] its covariance from the inliers' residual spread and count (observable subspace only)."""
+    basis: np.ndarray
+    """[3,r] orthonormal observable directions (r = rank, 0-3)."""
+    n_inliers: int
+    sigma: float
+    """Residual spread of the inliers (RMS about the fit)."""
+
+    @property
+    def rank(self) -> int:
+        return int(self.basis.shape[1])
+
+
+def offset_fit(
+    signed: np.ndarray, normals: np.ndarray, eigen_fraction: float, floor: float, iterations: int = 3
+) -> OffsetFit:
+    """``fit_offset`` plus the offset's covariance ``sigma^2 (N^T N)^-1`` on the observable directions.
+
+    The points are treated as independent: points of one dense depth map are not, so this
+    standard error is a lower bound; ``deviation_significance`` in the stage adds the survey's
+    systematic floor on top (measured on its other elements).
+    """
+    t, keep = fit_offset(signed, normals, eigen_fraction, floor, iterations)
+    N = np.asarray(normals, dtype=np.float64)[keep]
+    e = np.asarray(signed, dtype=np.float64)[keep] - N @ t
+    w, V = np.linalg.eigh(N.T @ N)
+    ok = w >= eigen_fraction * max(float(w.sum()), 1e-300)
+    basis = V[:, ok]
+    dof = max(len(e) - int(ok.sum()), 1)
+    sigma = float(np.sqrt(np.sum(e**2) / dof)) if len(e) else 0.0
+    cov = (basis / w[ok]) @ basis.T * sigma**2
+    return OffsetFit(t, cov, basis, int(keep.sum()), sigma)
+
+
+def systematic_floor(fits: list[OffsetFit]) -> float:
+    """Per-axis spread of the offsets that their own standard errors do not explain (same unit).
+
+    The median over elements of ``sqrt(max(0, |t|^2 - tr C) / rank)``: most elements stand where the
+    BIM puts them, so what is left after the statistical part is the survey's systematic error
+    (alignment residual, dense-cloud bias) plus the as-built scatter every element has.
+    """
+    vals = [
+        np.sqrt(max(0.0, float(f.vector @ f.vector) - float(np.trace(f.cov))) / f.rank)
+        for f in fits
+        if f.rank
+    ]
+    return float(np.median(vals)) if vals else 0.0
+
+
+def offset_significance(fit: OffsetFit, floor: float) -> float:
+    """Chance of an offset at least this large from noise alone (chi-square on the observable rank).
+
+    The noise is the fit's covariance plus ``floor``^2 per observable direction (``systematic_floor``).
+    """
+    from scipy.stats import chi2
+
+    if fit.rank == 0:
+        return 1.0
+    B = fit.basis
+    C = B.T @ fit.cov @ B + floor**2 * np.eye(fit.rank)
+    x = B.T @ fit.vector
+    if np.all(np.diag(C) > 0):
+        d2 = float(x @ np.linalg.solve(C, x))
+    else:  # no noise at all: any offset is significant
+        d2 = float("inf") if np.any(x != 0) else 0.0
+    return float(chi2.sf(d2, fit.rank))
+
+
 def robust_stats(signed: np.ndarray) -> tuple[float, float]:
     """(median signed distance, 95th percentile of the absolute distance)."""
     if len(signed) == 0:

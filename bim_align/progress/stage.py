@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -19,12 +20,12 @@ from bim_align.align import sim3
 from bim_align.artifacts import AlignmentArtifact, Artifact, BimArtifact, BuildingCloudArtifact
 from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
-from bim_align.io.bim import IFC_SUFFIXES, axis_vector, read_bim
+from bim_align.io.bim import IFC_SUFFIXES, ElementMesh, axis_vector, read_bim
 from bim_align.io.colmap import read_sparse_model
 from bim_align.progress.assess import Assessment, assess_elements
 from bim_align.progress.bim_frame import classify_points, write_colmap_in_frame, write_las
 from bim_align.progress.config import ProgressConfig
-from bim_align.progress.elements import element_infos
+from bim_align.progress.elements import ElementInfo, element_infos
 from bim_align.progress.frames import sfm_to_bim
 from bim_align.progress.glb import elements_scene, write_elements_glb
 from bim_align.progress.ifc_progress import MapConversion, write_progress_ifc
@@ -131,6 +132,62 @@ def write_bim_frame(
     }
 
 
+@dataclass
+class RunEvidence:
+    """What the assessment reads from a run folder, loaded once (a benchmark assesses it under several
+    alignments)."""
+
+    mesh: ElementMesh
+    infos: list[ElementInfo]
+    cameras: list
+    dense: np.ndarray
+    colors: np.ndarray | None
+    cloud: np.ndarray
+    """The as-built evidence (``cfg.cloud``: the dense or the building cloud)."""
+    spacing: float
+    depth: DepthLookup | None
+
+
+def load_evidence(run: RunFolder, bim: BimArtifact, cfg: ProgressConfig) -> RunEvidence:
+    """The run's BIM, registered cameras, as-built cloud and depth maps."""
+    mesh = read_bim(bim)
+    infos = element_infos(bim)
+    if len(infos) != len(mesh.element_ids):
+        raise InputError(
+            f"bim/elements.json lists {len(infos)} elements but the mesh has "
+            f"{len(mesh.element_ids)}: re-run the load-bim stage"
+        )
+    model = read_sparse_model(run.sfm_dir)
+    dense, colors = read_ply_points(_require(run.dense_ply, "dense cloud"))
+    cloud = (
+        dense if cfg.cloud == "dense" else read_ply_points(_require(run.building_ply, "building cloud"))[0]
+    )
+    depth = dense_depth_lookup(run.dense_dir / "depth")
+    return RunEvidence(
+        mesh, infos, list(model.cameras.values()), dense, colors, cloud, median_spacing(cloud), depth
+    )
+
+
+def assess_run(
+    ev: RunEvidence, bim_to_sfm: np.ndarray, alpha_cm_per_unit: float | None, cfg: ProgressConfig
+) -> Assessment:
+    """Per-element status of the loaded run under the BIM -> SfM similarity ``bim_to_sfm``."""
+    m = ev.mesh
+    return assess_elements(
+        m.vertices,
+        m.faces,
+        m.face_element,
+        ev.infos,
+        bim_to_sfm,
+        ev.cameras,
+        ev.cloud,
+        alpha_cm_per_unit,
+        cfg,
+        depth=ev.depth,
+        cloud_spacing=ev.spacing,
+    )
+
+
 def run_progress(
     run: RunFolder,
     bim: BimArtifact,
@@ -146,35 +203,11 @@ def run_progress(
     """
     t0 = time.perf_counter()
     run = run if isinstance(run, RunFolder) else RunFolder(run)
-    mesh = read_bim(bim)
-    infos = element_infos(bim)
-    if len(infos) != len(mesh.element_ids):
-        raise InputError(
-            f"bim/elements.json lists {len(infos)} elements but the mesh has "
-            f"{len(mesh.element_ids)}: re-run the load-bim stage"
-        )
-    model = read_sparse_model(run.sfm_dir)
-    dense, colors = read_ply_points(_require(run.dense_ply, "dense cloud"))
-    cloud = (
-        dense if cfg.cloud == "dense" else read_ply_points(_require(run.building_ply, "building cloud"))[0]
-    )
-    spacing = median_spacing(cloud)
-    T = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
+    ev = load_evidence(run, bim, cfg)
+    mesh, dense, colors, spacing = ev.mesh, ev.dense, ev.colors, ev.spacing
     alpha = bim.alpha_cm_per_bim_unit
     t_assess = time.perf_counter()
-    res: Assessment = assess_elements(
-        mesh.vertices,
-        mesh.faces,
-        mesh.face_element,
-        infos,
-        T,
-        list(model.cameras.values()),
-        cloud,
-        alpha,
-        cfg,
-        depth=dense_depth_lookup(run.dense_dir / "depth"),
-        cloud_spacing=spacing,
-    )
+    res: Assessment = assess_run(ev, np.asarray(alignment.bim_to_sfm, dtype=np.float64), alpha, cfg)
     t_assess = time.perf_counter() - t_assess
     M = sfm_to_bim(alignment)
     date = survey_date(run)

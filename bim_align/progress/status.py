@@ -39,6 +39,11 @@ class Deviation(BaseModel):
     """Length of the fitted rigid offset (what makes an element deviating)."""
     offset_vector: list[float] | None = None
     """The fitted offset in BIM axes; unobservable directions are 0."""
+    offset_se: float | None = None
+    """Standard error of the offset's length from its points alone (count and residual spread)."""
+    offset_p: float | None = None
+    """Chance of an offset this large from noise alone (the standard error plus the survey's systematic
+    floor); deviating needs it at most ``deviation_significance``."""
 
 
 class ElementProgress(BaseModel):
@@ -71,8 +76,13 @@ def classify(
     n_points: int,
     deviation_tolerance: float,
     cfg: ProgressConfig,
+    offset_p: float | None = None,
 ) -> Status:
     """Status from the measurements; ``offset`` and ``deviation_tolerance`` in the same unit.
+
+    ``offset_p``: the chance of so large an offset from the noise alone (``offset_significance``); a
+    built element deviates when its offset reaches the tolerance and, where ``offset_p`` is given,
+    is also significant at ``deviation_significance``.
 
     With depth maps (``free_space_fraction`` not None) support is judged over the observed samples
     (supported or seen through), so a hole of the dense cloud is no evidence of absence.
@@ -89,6 +99,8 @@ def classify(
         return "not_built"
     if share < cfg.built_fraction:
         return "partial"
-    if offset is not None and n_points >= cfg.min_deviation_points and offset > deviation_tolerance:
+    significant = offset_p is None or offset_p <= cfg.deviation_significance
+    enough = offset is not None and n_points >= cfg.min_deviation_points and offset >= deviation_tolerance
+    if enough and significant:
         return "deviating"
     return "built"
