@@ -84,6 +84,7 @@ def run_measured(cmd: list[str], log_path: Path, env: dict[str, str]) -> dict[st
         assert child.stdout is not None
         for line in child.stdout:
             log.write(line)
+            log.flush()  # a long run can be followed while it runs
             m = _FINISHED.search(line) or _STAGE_DONE.match(line)
             if m:
                 now = time.perf_counter()
