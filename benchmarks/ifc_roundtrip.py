@@ -1,11 +1,13 @@
 """IFC round trip (issue 17): a survey generated from a real IFC, its progress.ifc reopened and checked.
 
-    python3 benchmarks/ifc_roundtrip.py [--bim FILE ...] [--remove 10] [--seed 0] [--box X0 Y0 Z0 X1 Y1 Z1]
-                                        [--work DIR] [--preset quick] [--reuse] [--own] [--json FILE]
+    python3 benchmarks/ifc_roundtrip.py [--bim FILE ...] [--remove-walls 10] [--remove 0] [--seed 0]
+                                        [--box X0 Y0 Z0 X1 Y1 Z1] [--images N] [--work DIR] [--preset quick]
+                                        [--reuse] [--own] [--json FILE]
 
 1. ``bim_align.synthetic.from_bim.generate_bim_survey`` renders a site built from the IFC (default: the
    Schependomlaan ground-floor walls, ``../shared/data/ifc/schependomlaan/XELLA-Begane grond.ifc``),
-   with ``--remove`` top-exposed elements left off site (``--box``: only the elements whose centre lies
+   with ``--remove-walls`` whole walls (every ``IfcBuildingElementPart`` of an aggregated wall) and
+   ``--remove`` single top-exposed parts left off site (``--box``: only the elements whose centre lies
    in that box, in the IFC's units; the others are excluded from the BIM as ``bim.exclude_ids``).
 2. The pipeline's stages (``bim_align.pipeline.run_stage``, through ``benchmarks/accuracy.py``'s
    ``SeedRun``): survey, sfm, dense, building, load-bim; then progress under the true alignment (the
@@ -230,7 +232,10 @@ def status_table(res: dict[str, Any], title: str) -> str:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bim", type=Path, nargs="+", default=[DEFAULT_IFC], help="IFC file(s) of the building")
-    ap.add_argument("--remove", type=int, default=10, help="top-exposed elements left off site")
+    ap.add_argument(
+        "--remove-walls", type=int, default=10, help="IFC assemblies (walls of parts) left off site"
+    )
+    ap.add_argument("--remove", type=int, default=0, help="single top-exposed elements left off site")
     ap.add_argument("--seed", type=int, default=0, help="generator seed (tuning: below 1000)")
     ap.add_argument("--box", type=float, nargs=6, default=None, help="keep elements centred in this box")
     ap.add_argument("--images", type=int, default=None, help="photos (default: the preset's)")
@@ -262,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
         f"# IFC round trip: {', '.join(b['source'])}, seed {args.seed}, preset {args.preset} (tuning data)\n"
     )
     print(
-        f"{b['n_elements']} elements on the generated site ({b['n_removed']} removed), "
+        f"{b['n_elements']} elements on the generated site ({b['n_removed']} removed: "
+        f"{len(rt.site.get('bim_removed_assemblies') or {})} whole walls and single parts), "
         f"{rt.sr.slots['recon'].registered}/{rt.sr.slots['recon'].total} photos registered; "
         f"{time.perf_counter() - t0:.0f} s, peak {_memory_mb():.0f} MB resident\n"
     )

@@ -114,6 +114,35 @@ def choose_removed(elements: Sequence[Element], n: int, seed: int, min_height_m:
     return sorted(elements[k].id for k in rng.choice(cand, size=n, replace=False))
 
 
+def ifc_assemblies(paths: Sequence[str | Path]) -> dict[str, list[str]]:
+    """Parent GlobalId -> the GlobalIds of the parts it is made of (``IfcRelAggregates``), over the IFC
+    files among ``paths``: a wall modelled as courses of blocks (``IfcBuildingElementPart``) is not
+    built yet when none of its parts is, so a survey leaves out whole assemblies."""
+    from bim_align.io.ifc import _open_ifc
+
+    groups: dict[str, list[str]] = {}
+    for p in map(Path, paths):
+        if p.suffix.lower() not in (".ifc", ".ifczip"):
+            continue
+        for rel in _open_ifc(p).by_type("IfcRelAggregates"):
+            parts = [o.GlobalId for o in rel.RelatedObjects if o.is_a("IfcElement")]
+            if parts and rel.RelatingObject.is_a("IfcElement"):
+                groups.setdefault(rel.RelatingObject.GlobalId, []).extend(parts)
+    return {k: sorted(v) for k, v in groups.items()}
+
+
+def choose_removed_assemblies(
+    groups: dict[str, list[str]], ids: Sequence[str], n: int, seed: int, min_parts: int = 3
+) -> dict[str, list[str]]:
+    """``n`` assemblies (seeded) of at least ``min_parts`` parts, every part an element of ``ids``."""
+    have = set(ids)
+    cand = sorted(g for g, parts in groups.items() if len(parts) >= min_parts and set(parts) <= have)
+    if len(cand) < n:
+        raise InputError(f"only {len(cand)} assemblies of {min_parts}+ parts can be left out; ask for fewer")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xA55]))
+    return {g: groups[g] for g in sorted(rng.choice(cand, size=n, replace=False).tolist())}
+
+
 def ids_outside_box(mesh: ElementMesh, lo: Sequence[float], hi: Sequence[float]) -> list[str]:
     """Ids of the elements whose centre lies outside the box [lo, hi] (BIM units and axes): with them in
     ``BimConfig.exclude_ids`` a part of a large model makes a smaller site."""
@@ -207,6 +236,7 @@ def generate_bim_survey(
     bim_paths: Sequence[str | Path],
     removed_ids: Sequence[str] | None = None,
     n_removed: int = 0,
+    n_removed_assemblies: int = 0,
     seed: int = 0,
     cfg: SynthConfig | None = None,
     preset: str = "quick",
@@ -215,7 +245,8 @@ def generate_bim_survey(
 ) -> dict:
     """Write the survey of a site built from ``bim_paths`` into ``out_dir`` (cleared first); returns a summary.
 
-    ``removed_ids`` (else ``n_removed`` drawn by ``choose_removed``) are in the BIM but not on site.
+    ``removed_ids`` (else ``n_removed`` drawn by ``choose_removed``) are in the BIM but not on site, and
+    so are the parts of ``n_removed_assemblies`` IFC assemblies (``choose_removed_assemblies``: whole walls).
     ``bim_cfg`` filters the elements as the pipeline's ``bim`` config does (e.g. ``exclude_ids`` from
     ``ids_outside_box`` for a part of the model); it is recorded in site.json as ``bim_config``.
     """
@@ -228,6 +259,12 @@ def generate_bim_survey(
     elements = bim_design_elements(mesh, D_from_B)
     ids = [e.id for e in elements]
     removed = sorted(removed_ids) if removed_ids is not None else choose_removed(elements, n_removed, seed)
+    assemblies = (
+        choose_removed_assemblies(ifc_assemblies(sources), ids, n_removed_assemblies, seed)
+        if n_removed_assemblies
+        else {}
+    )
+    removed = sorted(set(removed).union(*assemblies.values()))
     unknown = sorted(set(removed) - set(ids))
     if unknown:
         raise InputError(f"removed ids {unknown[:5]} are not elements of {', '.join(map(str, sources))}")
@@ -263,6 +300,7 @@ def generate_bim_survey(
         "bim_config": bim_cfg.model_dump(mode="json"),
         "bim_element_roles": {e.id: e.ifc_class for e in elements},
         "bim_not_on_site": removed,
+        "bim_removed_assemblies": assemblies,
     }
     plan = SurveyPlan(
         seed,
