@@ -72,6 +72,30 @@ def reconstruct(seed: int, work: Path, runs: Path | None) -> tuple[Path, Path]:
     return sdir, rdir
 
 
+def dense_ground(run_root: Path, model) -> list[float] | None:
+    """The ground plane the building stage finds in a prepared run's dense cloud (prepared runs do not
+    store it; the refined masks' evidence_M0 reads it), found as ``segment_building`` finds it."""
+    import open3d as o3d
+
+    from bim_align.config import preset
+    from bim_align.geometry import median_spacing
+    from bim_align.reconstruct.building import find_ground_plane, gravity_up
+    from bim_align.reconstruct.dense import read_ply_points
+
+    cfg = preset("quick").building
+    P, _ = read_ply_points(run_root / "dense" / "dense.ply")
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    if cfg.voxel_size_factor > 0:
+        pc = pc.voxel_down_sample(cfg.voxel_size_factor * median_spacing(P))
+    P = np.asarray(pc.points)
+    cams = list(model.cameras.values())
+    up, _ = gravity_up(np.array([c.center for c in cams]), np.array([c.R for c in cams]))
+    plane, _ = find_ground_plane(
+        P, np.array([c.center for c in cams]), up, cfg.ground_distance_factor * median_spacing(P), cfg
+    )
+    return None if plane is None else [float(x) for x in plane]
+
+
 def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool = False):
     """A fresh run folder ``dst`` linking ``src``'s sfm/ and dense/, with bim/ and the alignment.
 
@@ -83,7 +107,6 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool 
 
     from bim_align.artifacts import (
         AlignmentArtifact,
-        BimArtifact,
         BuildingCloudArtifact,
         DenseCloudArtifact,
         ReconstructionArtifact,
@@ -91,7 +114,7 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool 
     from bim_align.geometry import fit_sim3_cameras
     from bim_align.io.colmap import read_sparse_model
     from bim_align.io.images import scan_survey
-    from bim_align.priors.synthetic_inputs import perturbed
+    from bim_align.priors.synthetic_inputs import bim_artifact_for_mesh, perturbed
     from bim_align.reconstruct.dense import read_ply_points
     from bim_align.run_folder import RunFolder
     from bim_align.synthetic import load_survey
@@ -109,17 +132,9 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool 
     run = RunFolder(dst)
     model = read_sparse_model(dst / "sfm")
     T = np.linalg.inv(fit_sim3_cameras(model.cameras, sv.cameras)) @ np.asarray(sv.bim_to_world, np.float64)
-    (dst / "bim").mkdir()
     mesh = trimesh.load(str(sv.bim_path), force="mesh", process=False)
-    mesh.export(dst / "bim" / "bim.ply")
-    bim = BimArtifact(
-        run_dir=str(dst),
-        units=sv.units,
-        alpha_cm_per_bim_unit=sv.alpha,
-        n_faces=len(mesh.faces),
-        n_vertices=len(mesh.vertices),
-    )
-    bim.add_file("mesh", dst / "bim" / "bim.ply")
+    # run/bim/ as the load-bim stage writes it (the refined masks read the float64 mesh.npz)
+    bim = bim_artifact_for_mesh(run, np.asarray(mesh.vertices), np.asarray(mesh.faces), sv.units, sv.alpha)
     if rebuild:
         from bim_align.config import preset
         from bim_align.reconstruct.building import extract_building
@@ -129,7 +144,7 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool 
         )
         den0 = DenseCloudArtifact(run_dir=str(dst), method="cached", n_points=0, depth_dir="dense/depth")
         den0.add_file("dense", dst / "dense" / "dense.ply")
-        extract_building(den0, rec0, preset("quick").building, run)
+        ground = extract_building(den0, rec0, preset("quick").building, run).ground_plane
     B, _ = read_ply_points(dst / "dense" / "building.ply")
     Tc = perturbed(T, float(np.linalg.norm(B.max(0) - B.min(0))), 0.5, 0.005, seed)
     align = AlignmentArtifact(
@@ -141,7 +156,9 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool 
     )
     dense = DenseCloudArtifact(run_dir=str(dst), method="cached", n_points=0, depth_dir="dense/depth")
     dense.add_file("dense", dst / "dense" / "dense.ply")
-    building = BuildingCloudArtifact(run_dir=str(dst), n_points=len(B))
+    building = BuildingCloudArtifact(
+        run_dir=str(dst), n_points=len(B), ground_plane=ground if rebuild else dense_ground(dst, model)
+    )
     building.add_file("building", dst / "dense" / "building.ply")
     return sv, run, survey, recon, dense, building, bim, align, sorted(model.cameras)
 

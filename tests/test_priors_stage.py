@@ -90,10 +90,10 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     views = json.loads((scene.root / "priors" / "summary.json").read_text())["views"]
     assert set(views) == set(scene.cameras)
     assert all(set(v) == {"m0_m1_iou", "m0_evidence", "m0_trusted"} for v in views.values())
-    # The default for the surface M0: M0 where the dense stage saw the pixel, in views whose M0 agrees
-    # with M1; M2 elsewhere. Not worse than M1; the per-view agreement is in priors/summary.json.
+    # The default for the surface M0: an M1 pixel M0 lacks goes only on evidence against the BIM there (the
+    # dense depth off it, a neighbour seeing through it). Not worse than M1; the agreement is in summary.json.
     ref = run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
-    assert ref.summary["m3_source"] == "trusted_M0" and ref.summary["masks_computed"] == 4
+    assert ref.summary["m3_source"] == "evidence_M0" and ref.summary["masks_computed"] == 4
     m3_t = _mean_iou(scene.root, "M3", scene)
     print(f"IoU M3 (trusted M0) {m3_t:.3f}")
     assert m3_t >= m1
@@ -252,7 +252,7 @@ def test_priors_work_and_store_their_masks_and_depth_at_the_working_size(scene, 
     cfg = PriorsConfig(max_long_side=80)  # the photos are 160 x 120
     pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
     assert pri.summary["n_depth_ok"] == 4  # the SfM keypoints are rescaled to the working grid
-    for mode in ("trusted_M0", "photo_consistency"):
+    for mode in ("trusted_M0", "evidence_M0", "photo_consistency"):
         run_refined_masks(survey, recon, bim, align, pri, cfg.model_copy(update={"m3_source": mode}), run)
         for k in ("M0", "M1", "M2", "M3"):
             for n in scene.cameras:
@@ -272,3 +272,31 @@ def test_priors_work_and_store_their_masks_and_depth_at_the_working_size(scene, 
             full_m1.mask(scene.cameras[n]).astype(np.uint8), (80, 60), interpolation=cv2.INTER_AREA
         )
         assert iou(read_mask(root / "priors" / "masks" / "M1" / f"{n[:-4]}.png"), ref > 0) > 0.97, n
+
+
+def test_default_m3_keeps_the_m1_pixels_a_lost_m0_lacks_without_evidence(scene, tmp_path):
+    """A building cloud that lost a wall (a scaffold in front) gives an M0 without it: the default M3 keeps
+    M1 there (the dense depth agrees with the BIM), the trusted-M0 rule cut it out (issue 14, zoo 1003)."""
+    root = tmp_path / "run"
+    shutil.copytree(scene.root, root, ignore=shutil.ignore_patterns("priors", "run.json"))
+    run, survey, recon, dense, building, bim = _inputs(root)
+    T = scene.bim_to_world.copy()
+    align = AlignmentArtifact(run_dir=str(root), bim_to_sfm=T.tolist(), stages={"coarse": T.tolist()})
+    cfg = PriorsConfig()
+    pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
+    name = sorted(scene.cameras)[1]
+    p = root / "priors" / "masks" / "M0" / f"{name[:-4]}.png"
+    m0 = read_mask(p)
+    m0[:, 80:] = False  # the wall's right half is not in the building cloud
+    cv2.imwrite(str(p), np.where(m0, 255, 0).astype(np.uint8))
+    truth = scene.labels[name] == BUILDING
+    out = {}
+    for mode in ("trusted_M0", "evidence_M0"):
+        ref = run_refined_masks(survey, recon, bim, align, pri, cfg.model_copy(update={"m3_source": mode}), run)
+        assert ref.summary["m3_source"] == mode
+        m1, m3 = (read_mask(root / "priors" / "masks" / k / f"{name[:-4]}.png") for k in ("M1", "M3"))
+        out[mode] = (iou(m1, truth), iou(m3, truth), (m3 & m1 & truth)[:, 80:].sum() / (m1 & truth)[:, 80:].sum())
+    (m1_iou, old, old_kept), (_, new, new_kept) = out["trusted_M0"], out["evidence_M0"]
+    assert old_kept < 0.05 and old < m1_iou - 0.1  # the old rule follows the lost M0
+    assert new_kept > 0.95 and new >= m1_iou - 0.01, out
+    assert run_refined_masks(survey, recon, bim, align, pri, cfg, run).summary["m3_source"] == "evidence_M0"

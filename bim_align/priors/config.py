@@ -90,13 +90,15 @@ class PriorsConfig(StageConfig):
     """(height, width) of the instance encoder's input when the model's input size is dynamic."""
     instance_score_threshold: float = Field(0.5, ge=0, le=1)
     """Instances whose decoder score is below this are discarded."""
-    m3_source: Literal["auto", "M0", "trusted_M0", "photo_consistency"] = "auto"
+    m3_source: Literal["auto", "M0", "trusted_M0", "evidence_M0", "photo_consistency"] = "auto"
     """M3 = M2 intersect this: 'M0' (the paper); 'photo_consistency' (M0 where the dense stage measured the
     pixel, elsewhere, in M0's MVS holes, the M1 pixels whose BIM surface colour agrees across the views that
     see it, which drops occluders and unbuilt elements); 'trusted_M0' (M0 in the views whose M0 agrees with M1,
-    M2 itself elsewhere); 'auto' = photo_consistency for the projected building cloud, trusted_M0 for the
-    surface M0, else M0. Both fall back (to M2, or M2 intersect photo-consistency) in a view whose M0 agrees
-    with M1 below ``m3_min_agreement``."""
+    M2 itself elsewhere); 'evidence_M0' (an M1 pixel M0 lacks is removed only where the dense depth shows the
+    BIM is not what the view sees: a surface in front or behind, a neighbour view seeing through the BIM
+    point, the point under the ground; so M3 never drops M1 for M0's silence); 'auto' = photo_consistency for
+    the projected building cloud, evidence_M0 for the surface M0, else M0. All fall back (to M2, or M2
+    intersect photo-consistency) in a view whose M0 agrees with M1 below ``m3_min_agreement``."""
     m3_min_agreement: float = Field(0.25, ge=0, le=1)
     """IoU of a view's M0 with its M1 below which M0 is not trusted to cut M3 (priors/summary.json has it).
     A safety net for a building cloud that found clutter: a low IoU more often means M1 is wrong (floors

@@ -66,6 +66,8 @@ class M0DepthBatch(Artifact):
     cameras: dict[str, dict] = Field(default_factory=dict)
     """Image -> the camera its mask and depth map are stored for (``Camera.to_json``: the SfM camera at the
     working size, ``PriorsConfig.max_long_side``); ``merge_m0_depth`` writes them to ``priors/cameras.json``."""
+    ground_plane: list[float] | None = None
+    """The building stage's ground plane (a, b, c, d), handed on to the refined masks (``evidence_m3``)."""
 
 
 class _M0Inputs:
@@ -201,6 +203,7 @@ def m0_depth_batch(
         names=[r.name for r in records],
         segmenter=x.segmenter.name,
         depth_source=x.depth_name,
+        ground_plane=getattr(building, "ground_plane", None),
     )
     calib, computed, sparse = out_batch.calibrations, out_batch.computed, x.sparse
     for rec in records:
@@ -293,6 +296,7 @@ def merge_m0_depth(batches: Sequence[M0DepthBatch], run: RunFolder, *, wall_s: f
         "median_calibration_residual": float(np.median([c.residual for c in ok])) if ok else None,
         "masks_sha256": {"M0": sha256_tree(m0_dir, "*.png")},
         "depth_sha256": sha256_tree(depth_dir, "*.npy"),
+        "ground_plane": next((b.ground_plane for b in batches if b.ground_plane is not None), None),
     }
     art.wall_s = wall_s
     run.note(priors={"segmenter": art.segmenter, "depth_source": art.depth_source})

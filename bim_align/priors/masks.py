@@ -19,12 +19,20 @@ memory does not grow with the survey.
 ``trusted_m3`` changes M1 only where M0 has evidence (``trusted_m3``'s docstring): where M0 has none
 M3 is M1 pixel for pixel, so superpixels that spill over the building's edge (M2 below M1) cannot pull
 M3 below M1 (zoo tuning seeds 0 / 7: M3 - M1 was -0.0002 / +0.003 with M3 = M2 & M0, +0.0008 / +0.0045).
+
+``evidence_m3`` (the surface M0's default) goes further: an M1 pixel M0 lacks is removed only on positive
+evidence against the BIM there (``depth_off_surface`` in the view, ``free_space_votes`` from its
+neighbours, ``below_plane``: a basement under the ground). Zoo tuning seeds 0 / 1 / 2 / 6 / 7, M3 with
+trusted_m3 0.872 / 0.779 / 0.572 / 0.815 / 0.825 (seed 2 below M1's 0.577), with evidence_m3
+0.876 / 0.784 / 0.578 / 0.808 / 0.825 (M1 0.871 / 0.569 / 0.577 / 0.593 / 0.820). The view's own depth
+alone (no votes, no ground) lost M0's gains where M1 is wrong against the sky or the ground: 0.593 on
+seed 1 (a basement), 0.645 on seed 6 (unbuilt floors).
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import cv2
@@ -112,7 +120,7 @@ def photo_consistent_masks(
     out = []
     for i in range(len(cams)) if views is None else views:
         cam = cams[i]
-        hit, P = _surface_points(renderer, cam)
+        hit, P = surface_points(renderer, cam)
         group = [i, *near[i]]
         cols = np.full((len(group), len(P), 3), np.nan, np.float32)
         for g, j in enumerate(group):
@@ -153,7 +161,7 @@ def neighbour_views(
         d = np.linalg.norm(C - C[i], axis=1)
         d[i] = np.inf
         cand = np.argsort(d)[: min(n - 1, 3 * k)]
-        _, P = _surface_points(renderer, cam, scale=min(1.0, 64 / max(cam.width, cam.height)))
+        _, P = surface_points(renderer, cam, scale=min(1.0, 64 / max(cam.width, cam.height)))
         P = P[rng.choice(len(P), min(samples, len(P)), replace=False)] if len(P) else P
         seen = []
         for j in cand:
@@ -186,7 +194,7 @@ def _blurred(img: np.ndarray, cam: Camera, blur_px: int) -> np.ndarray:
     return im
 
 
-def _surface_points(
+def surface_points(
     renderer: MeshMaskRenderer, cam: Camera, scale: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """(hit mask HxW, [N,3] BIM surface points under the hit pixels) of a view (or of it scaled by ``scale``)."""
@@ -258,6 +266,73 @@ def trusted_m3(
     info = {
         "m0_m1_iou": round(agree, 4),
         "m0_evidence": round(float((evidence & m1).sum() / n1), 4) if n1 else 0.0,
+        "m0_trusted": trusted,
+    }
+    return m3, info
+
+
+def depth_off_surface(hit: np.ndarray, bim_z: np.ndarray, dense_z: np.ndarray, tolerance: float) -> np.ndarray:
+    """The BIM's pixels where this view's dense depth (0 / non-finite = none) measured a surface more than
+    ``tolerance`` (relative) in front of the BIM (an occluder) or behind it (the view sees past the BIM)."""
+    d = np.asarray(dense_z, np.float32)
+    ok = hit & np.isfinite(d) & (d > 0)
+    return ok & (np.abs(d - bim_z) > tolerance * bim_z)
+
+
+def free_space_votes(
+    P: np.ndarray, views: Iterable[tuple[Camera, np.ndarray]], tolerance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(empty, surface) vote counts per point of ``P`` [N,3] from other views' dense z-depth maps.
+
+    A view votes 'empty' where its depth at the point's pixel lies more than ``tolerance`` (relative)
+    beyond the point (its ray passed through the point: nothing there), 'surface' where the depth is
+    within it; nearer depths (the point hidden) and pixels without depth do not vote."""
+    empty = np.zeros(len(P), np.int32)
+    surface = np.zeros(len(P), np.int32)
+    for cam, depth in views:
+        uv, z = cam.project_photo(P)
+        u = np.floor(uv[:, 0]).astype(np.int64)
+        v = np.floor(uv[:, 1]).astype(np.int64)
+        ok = np.isfinite(uv).all(1) & (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        d = np.zeros(len(P), np.float32)
+        d[ok] = depth[v[ok], u[ok]]
+        ok &= np.isfinite(d) & (d > 0)
+        empty += ok & (d > z * (1.0 + tolerance))
+        surface += ok & (np.abs(d - z) <= tolerance * z)
+    return empty, surface
+
+
+def below_plane(P: np.ndarray, plane: Sequence[float] | None) -> np.ndarray:
+    """Points under the ground plane [a, b, c, d] (unit normal towards the cameras); none without a plane."""
+    if plane is None or len(P) == 0:
+        return np.zeros(len(P), bool)
+    pl = np.asarray(plane, np.float64)
+    return P @ pl[:3] + pl[3] < 0.0
+
+
+def evidence_m3(
+    m2: np.ndarray,
+    m1: np.ndarray,
+    m0: np.ndarray,
+    against: np.ndarray,
+    support: np.ndarray,
+    min_agreement: float = 0.25,
+) -> tuple[np.ndarray, dict]:
+    """M3 that removes an M1 pixel only on positive evidence that the BIM is not what the view sees there.
+
+    An M1 pixel goes where M0 lacks it *and* ``against`` holds (measured: the dense depth off the BIM's,
+    another view seeing through the BIM point, the point under the ground); M0's silence alone never
+    removes one, so M3 keeps M1 where the cloud has nothing to say (a facade behind a scaffold the
+    building cloud lost, an MVS hole). M2's additions count where M0 has them with ``support`` (a dense
+    depth). A view whose M0 agrees with M1 below ``min_agreement`` keeps M1. Returns (M3, the
+    ``trusted_m3`` record, ``m0_evidence`` being the share of M1 with evidence against it)."""
+    agree = iou(m0, m1)
+    trusted = bool(agree >= min_agreement)
+    m3 = (m1 & ~(~m0 & against)) | (m2 & ~m1 & m0 & support) if trusted else m1.copy()
+    n1 = int(m1.sum())
+    info = {
+        "m0_m1_iou": round(agree, 4),
+        "m0_evidence": round(float((against & m1).sum() / n1), 4) if n1 else 0.0,
         "m0_trusted": trusted,
     }
     return m3, info

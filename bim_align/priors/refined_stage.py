@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -31,11 +32,17 @@ from bim_align.priors.inputs import (
 from bim_align.priors.instances import InstanceSegmenter, SuperpixelInstances
 from bim_align.priors.masks import (
     MeshMaskRenderer,
+    below_plane,
+    depth_off_surface,
+    evidence_m3,
+    free_space_votes,
     iou,
+    neighbour_views,
     photo_consistent_masks,
     read_mask,
     refine_with_instances,
     refine_with_labels,
+    surface_points,
     trusted_m3,
     write_mask,
 )
@@ -72,7 +79,7 @@ def resolved_m3_source(cfg: PriorsConfig, priors: PriorsArtifact) -> str:
     return (
         cfg.m3_source
         if cfg.m3_source != "auto"
-        else {"projected_cloud": "photo_consistency", "surface": "trusted_M0"}.get(priors.segmenter, "M0")
+        else {"projected_cloud": "photo_consistency", "surface": "evidence_M0"}.get(priors.segmenter, "M0")
     )
 
 
@@ -132,7 +139,7 @@ class _RefinedInputs:
             cfg.beta,
             self.m3_source,
             cfg.m3_min_agreement,
-            {"m3": 2},
+            {"m3": 3},
         )
         if self.m3_source == "photo_consistency":  # a view's mask depends on its neighbours' images
             base_key = input_hash(
@@ -143,9 +150,57 @@ class _RefinedInputs:
                 cfg.photo_min_views,
                 cfg.photo_neighbours,
             )
+        if self.m3_source == "evidence_M0":  # a view's M3 reads its neighbours' depth and the ground
+            base_key = input_hash(
+                base_key,
+                cfg.surface_depth_tolerance,
+                cfg.photo_neighbours,
+                priors.summary.get("ground_plane"),
+                sha256_tree(run.dense_dir / "depth", "*.npy") if (run.dense_dir / "depth").is_dir() else "",
+            )
         self.base_key = base_key
+        self.ground_plane = priors.summary.get("ground_plane")
+        self.depth_tolerance = cfg.surface_depth_tolerance
+        self.neighbour_k = cfg.photo_neighbours
+        self._near: dict[str, list[str]] | None = None
+        self._depths: OrderedDict[str, np.ndarray] = OrderedDict()
         self.m0_dir = Path(priors.run_dir) / priors.mask_dirs.get("M0", "priors/masks/M0")
         self.dirs = {k: run.mask_dir(k) for k in ("M1", "M2", "M3")}
+        self.run = run
+
+    def neighbours(self, name: str) -> list[str]:
+        """The registered views that see most of ``name``'s BIM surface (``masks.neighbour_views``)."""
+        if self._near is None:
+            order = sorted(self.cameras)
+            near = neighbour_views(self.renderer, [self.cameras[n] for n in order], self.neighbour_k)
+            self._near = {n: [order[j] for j in js] for n, js in zip(order, near)}
+        return self._near[name]
+
+    def dense_depth(self, name: str) -> np.ndarray:
+        """The dense stage's z-depth of a view on its working grid (0 = none), a few held at a time."""
+        if name not in self._depths:
+            from bim_align.reconstruct.dense import rescale_depth
+
+            cam = self.cameras[name]
+            p = self.run.dense_dir / "depth" / f"{Path(name).stem}.npy"
+            z = np.load(p) if p.is_file() else np.zeros((cam.height, cam.width), np.float32)
+            self._depths[name] = rescale_depth(z, cam.width, cam.height)
+            while len(self._depths) > self.neighbour_k + 2:
+                self._depths.popitem(last=False)
+        self._depths.move_to_end(name)
+        return self._depths[name]
+
+    def against_bim(self, name: str, cam: Camera) -> np.ndarray:
+        """Pixels with positive evidence that the view does not see the BIM's surface there: its dense depth
+        off the BIM's, a neighbour's depth beyond the BIM point (seen through), the point under the ground."""
+        hit, bim_z = self.renderer.hits(cam)
+        out = depth_off_surface(hit, bim_z, self.dense_depth(name), self.depth_tolerance)
+        P = surface_points(self.renderer, cam)[1]
+        empty, _ = free_space_votes(
+            P, ((self.cameras[j], self.dense_depth(j)) for j in self.neighbours(name)), self.depth_tolerance
+        )
+        out[hit] |= (empty > 0) | below_plane(P, self.ground_plane)
+        return out
 
 
 def refined_masks_batch(
@@ -277,7 +332,9 @@ def _view_masks(
     # stereo saw the pixel lowered M3 on zoo tuning 1 from 0.76 to 0.63), while M2's additions need
     # stereo support (the superpixels' additions lowered M3 below M1 on zoo tuning 0 and 7)
     seen = dense_seen(run, stem, m0.shape)
-    if x.m3_source == "photo_consistency":
+    if x.m3_source == "evidence_M0":
+        m3, view = evidence_m3(m2, m1, m0, x.against_bim(name, cam), seen, cfg.m3_min_agreement)
+    elif x.m3_source == "photo_consistency":
         m3, view = trusted_m3(m2, m1, m0, seen, photo, cfg.m3_min_agreement)
     else:
         m3, view = trusted_m3(
