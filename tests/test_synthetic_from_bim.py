@@ -14,9 +14,11 @@ from bim_align.synthetic.config import SynthConfig
 from bim_align.synthetic.from_bim import (
     bim_design_elements,
     choose_removed,
+    choose_removed_assemblies,
     design_from_bim,
     generate_bim_survey,
     ids_outside_box,
+    ifc_assemblies,
     top_exposed,
 )
 from bim_align.synthetic.survey import load_survey
@@ -102,3 +104,35 @@ def test_refuses_unknown_ids_and_units(tmp_path):
     with pytest.raises(InputError, match="units 'dm'"):
         design_from_bim(read_bim_files([inch.path], BimConfig()))
     assert not (tmp_path / "s").exists()  # refused before anything was written
+
+
+def _aggregate(path, names: list[str], tiny) -> str:
+    """Make the named walls the parts of one IfcElementAssembly (as a wall is made of block courses)."""
+    import ifcopenshell
+    import ifcopenshell.api.aggregate
+    import ifcopenshell.api.root
+
+    f = ifcopenshell.open(str(path))
+    asm = ifcopenshell.api.root.create_entity(f, ifc_class="IfcElementAssembly", name="wall of parts")
+    ifcopenshell.api.aggregate.assign_object(
+        f, relating_object=asm, products=[f.by_guid(tiny.ids[n]) for n in names]
+    )
+    f.write(str(path))
+    return asm.GlobalId
+
+
+def test_whole_assemblies_are_left_off_site(tmp_path):
+    tiny = write_tiny_ifc(tmp_path / "tiny.ifc", n_walls=3, slab=True)
+    asm = _aggregate(tiny.path, ["w0", "w1", "w2"], tiny)
+    parts = sorted(tiny.ids[n] for n in ("w0", "w1", "w2"))
+    groups = ifc_assemblies([tiny.path])
+    assert groups == {asm: parts}
+    ids = list(tiny.ids.values())
+    assert choose_removed_assemblies(groups, ids, 1, seed=0) == {asm: parts}
+    with pytest.raises(InputError, match="ask for fewer"):
+        choose_removed_assemblies(groups, ids[:2], 1, seed=0)  # a part is not in the BIM
+    generate_bim_survey(tmp_path / "s", [tiny.path], n_removed_assemblies=1, seed=0, cfg=TINY)
+    site = load_survey(tmp_path / "s").site
+    assert site["bim_not_on_site"] == parts
+    assert site["bim_removed_assemblies"] == {asm: parts}
+    assert asm not in site["bim_element_roles"]  # the assembly has no geometry of its own
