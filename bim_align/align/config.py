@@ -138,6 +138,42 @@ class IcpConfig(StageConfig):
     """Make ICP's result the run's bim_to_sfm (later stages start from it); default: a peer row only."""
 
 
+class EdgeFitConfig(StageConfig):
+    """The model-based edge fit (``align/edge_fit.py``): BIM feature edges against the photos' gradients."""
+
+    radii_px: list[PositiveFloat] = [3.0, 1.5, 0.75]
+    """Search half-widths along each edge's normal, coarse to fine, in working-size pixels."""
+    iterations: int = Field(4, ge=1, le=50)
+    """Gauss-Newton iterations per radius (each re-searches the image edges)."""
+    tukey_c_px: float = Field(2.0, gt=0)
+    """Tukey's constant at the first radius (scaled with the radius after)."""
+    search_step_px: float = Field(0.25, gt=0, le=2.0)
+    """Step of the search along the normal (the peak is refined between steps)."""
+    min_gradient: float = Field(0.01, ge=0)
+    """Weakest image gradient taken for an edge, in grey levels (0-1) per pixel."""
+    min_cos: float = Field(0.8, ge=0, le=1)
+    """An image gradient counts when its component along the edge normal is at least this share of it."""
+    blur_sigma_px: float = Field(1.0, ge=0)
+    """Gaussian smoothing of the photos before the gradients."""
+    feature_angle_deg: float = Field(30.0, gt=0, lt=180)
+    """Dihedral angle above which a mesh edge is a feature edge."""
+    samples_per_diagonal: float = Field(400.0, gt=1)
+    """Edge samples per building diagonal of edge length."""
+    max_samples: int = Field(20000, ge=100)
+    """At most this many edge samples (spacing grows to fit)."""
+    occlusion_tolerance: float = Field(0.01, ge=0)
+    """Relative depth tolerance of the BIM's own hidden-line test (as the overlays draw it)."""
+    window_px: int = Field(1, ge=0)
+    """Half-window of that test (pixels)."""
+    require_image_edge: bool = True
+    """Measure only samples where the BIM draws a line at the pose (see ``probe_px``); False: every unhidden one."""
+    probe_px: float = Field(1.5, gt=0)
+    """An edge sample draws a line when the BIM differs this far (px) to either side along its normal:
+    background on one side, a depth jump or a crease."""
+    depth_occlusion_tolerance: float = Field(0.05, ge=0)
+    """A sample is occluded when the dense depth puts a surface this much (relative) in front of it."""
+
+
 class TrainConfig(StageConfig):
     """One 3DGS alignment phase (coarse or fine)."""
 
@@ -205,6 +241,18 @@ class TrainConfig(StageConfig):
     """Largest rotation the ICP polish may apply."""
     icp_polish_max_scale: float = Field(0.05, ge=0)
     """Largest relative scale change the ICP polish may apply."""
+    edge_polish: bool = False
+    """After this phase (and its ICP polish), fit the BIM's visible feature edges to the photos' gradients
+    (``align/edge_fit.py``, mask-free); kept when it lowers its own robust cost, stays within the limits
+    below and verifies no worse; the 3DGS matrix is kept as stage '<phase>_3dgs' (beyond the paper)."""
+    edge_polish_max_deg: float = Field(1.0, ge=0, le=180)
+    """Largest rotation the edge polish may apply."""
+    edge_polish_max_scale: float = Field(0.02, ge=0)
+    """Largest relative scale change the edge polish may apply."""
+    edge_polish_verify_tolerance: float = Field(0.01, ge=0)
+    """The edge polish is rejected when its result verifies more than this below its start."""
+    edge_fit: EdgeFitConfig = Field(default_factory=EdgeFitConfig)
+    """The edge fit's settings."""
     pyramid_levels: int = Field(1, ge=1)
     """Image pyramid levels (each halves the resolution; coarsest first, equal step shares)."""
     early_stop_window: int = Field(25, ge=0)

@@ -255,6 +255,9 @@ def _refine_starts(
         T_try = T_3dgs
         if cfg.icp_polish:
             T_try, polish = _icp_polish(T_3dgs, x.vertices, x.faces, run, cfg, icp_cfg=icp_cfg)
+        edge = None
+        if cfg.edge_polish:
+            T_try, edge = _edge_polish(T_try, x, cfg)
         terms = verifier(T_try) if verifier is not None else None
         handed_on, eff = False, (terms["score"] if terms is not None else 0.0)
         if terms is not None and cfg.keep_if_not_worse:
@@ -274,6 +277,7 @@ def _refine_starts(
                 "T_3dgs": T_3dgs,
                 "T": T_try,
                 "polish": polish,
+                "edge_polish": edge,
                 "terms": terms,
                 "handed_on": handed_on,
                 "effective_score": eff,
@@ -381,11 +385,13 @@ def _run_stage(
     x.notes += out.notes
     if polish is not None:
         x.notes.append(f"ICP polish: {polish['outcome']}")
+    if best["edge_polish"] is not None:
+        x.notes.append(f"edge polish: {best['edge_polish']['outcome']}")
     T, verification = _verify_stage(stage, tries, best, T_start, start_terms, cfg, x.notes)
     final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
     art = alignment.model_copy(deep=True)
     art.run_dir = str(run.root)
-    if cfg.icp_polish:
+    if cfg.icp_polish or cfg.edge_polish:
         art.stages[f"{stage}_3dgs"] = (T_start if T is T_start else best["T_3dgs"]).tolist()
     art.stages[stage] = T.tolist()
     art.bim_to_sfm = T.tolist()
@@ -398,6 +404,7 @@ def _run_stage(
         "restarts": r.restarts,
         "time_per_step_s": r.time_per_step_s,
         **({"icp_polish": polish} if polish is not None else {}),
+        **({"edge_polish": best["edge_polish"]} if best["edge_polish"] is not None else {}),
         "verification": verification,
     }
     stages_conf = dict(alignment.summary.get("stages_confidence") or {})
@@ -497,6 +504,36 @@ def _icp_polish(
     ):
         return T, {"outcome": "rejected (moved too far)", "change": change, "passes": info["passes"]}
     return T_icp, {"outcome": "applied", "change": change, "passes": info["passes"]}
+
+
+def _edge_polish(T: np.ndarray, x: _StageInputs, cfg: TrainConfig) -> tuple[np.ndarray, dict[str, Any]]:
+    """The BIM's visible edges fitted to the photos' gradients from ``T`` (``align/edge_fit.py``), mask-free.
+
+    Kept only when it lowers its own robust cost, stays within ``edge_polish_max_deg`` / ``_max_scale`` and
+    verifies no worse than ``T`` (``edge_polish_verify_tolerance``): no polish hands on a result that
+    explains the photos worse than its start. The record is written to the stage's history either way.
+    """
+    from bim_align.align.edge_fit import edge_views, fit_edges
+    from bim_align.align.sim3 import sim3_difference
+
+    t0 = time.perf_counter()
+    views = edge_views(x.views, cfg.edge_fit.blur_sigma_px)
+    T_e, rec = fit_edges(x.vertices, x.faces, T, views, cfg.edge_fit)
+    d = sim3_difference(T_e, T)
+    rec["change"] = {"rotation_deg": float(d["rotation_deg"]), "scale_ratio": float(d["scale_ratio"])}
+    outcome = "applied"
+    if not np.isfinite(T_e).all() or not rec["cost_result"] < rec["cost_start"]:
+        outcome = "rejected (did not lower its robust edge cost)"
+    elif d["rotation_deg"] > cfg.edge_polish_max_deg or abs(d["scale_ratio"] - 1.0) > cfg.edge_polish_max_scale:
+        outcome = "rejected (moved too far)"
+    elif x.verifier is not None:
+        before, after = x.verifier(T)["score"], x.verifier(T_e)["score"]
+        rec["verify_start"], rec["verify_result"] = float(before), float(after)
+        if after < before - cfg.edge_polish_verify_tolerance:
+            outcome = "rejected (verified worse than its start)"
+    rec["outcome"] = outcome
+    rec["wall_s"] = time.perf_counter() - t0
+    return (T_e if outcome == "applied" else T), rec
 
 
 def run_coarse(

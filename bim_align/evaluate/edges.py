@@ -52,6 +52,14 @@ class DepthBuffer:
     def of(cls, mesh: trimesh.Trimesh) -> DepthBuffer:
         return cls(np.asarray(mesh.vertices), np.asarray(mesh.faces))
 
+    def hits(self, cam: Camera, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(z-depth [N] (``inf``: no face), unit face normals [N,3]) at pinhole pixels [N,2] of ``cam``."""
+        origins, dirs = cam.rays(pixels)
+        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+        hit = self.scene.cast_rays(rays)
+        t = hit["t_hit"].numpy().astype(np.float64)
+        return t * (dirs @ cam.R[2]), hit["primitive_normals"].numpy().astype(np.float64)
+
     def zdepth(self, cam: Camera) -> np.ndarray:
         """Camera z-depth [H, W] at pixel centres (+0.5), ``inf`` where no face is hit."""
         u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
@@ -74,6 +82,25 @@ class EdgeDrawing:
     """Edges in front of the camera that were tested."""
     n_samples: int
     n_visible_samples: int
+
+
+def farthest_depth(zbuf: np.ndarray, window_px: int = 1) -> np.ndarray:
+    """The farthest z-buffer depth [H, W] in a (2*window_px+1)^2 window (no hit: a huge depth)."""
+    return cv2.dilate(
+        np.where(np.isfinite(zbuf), zbuf, np.float32(3e38)).astype(np.float32),
+        np.ones((2 * window_px + 1, 2 * window_px + 1), np.uint8),
+    )
+
+
+def unhidden(uv: np.ndarray, z: np.ndarray, zmax: np.ndarray, occlusion_tolerance: float = 0.01) -> np.ndarray:
+    """Edge samples (pixels [N,2], depth [N]) that no surface hides: ``z <= zmax * (1 + tolerance)``.
+
+    ``zmax`` is ``farthest_depth`` of the same camera's z-buffer; the rule is ``visible_edges``'s.
+    """
+    H, W = zmax.shape
+    ix = np.clip(uv[:, 0].astype(int), 0, W - 1)
+    iy = np.clip(uv[:, 1].astype(int), 0, H - 1)
+    return z <= zmax[iy, ix] * (1.0 + occlusion_tolerance)
 
 
 def _clip_to_near(a: np.ndarray, b: np.ndarray, za: np.ndarray, zb: np.ndarray, near: np.ndarray):
@@ -136,10 +163,7 @@ def visible_edges(
     # would otherwise ask for millions of samples.
     length_px = np.minimum(np.linalg.norm(pb - pa, axis=1), 4.0 * (W + H))
     n = np.maximum(2, np.ceil(length_px * samples_per_px).astype(int) + 1)
-    zmax = cv2.dilate(
-        np.where(np.isfinite(zbuf), zbuf, np.float32(3e38)).astype(np.float32),
-        np.ones((2 * window_px + 1, 2 * window_px + 1), np.uint8),
-    )
+    zmax = farthest_depth(zbuf, window_px)
     polylines: list[np.ndarray] = []
     # Samples are spaced uniformly in image space; perspective-correct interpolation in camera
     # space gives each sample's true depth.
@@ -153,9 +177,7 @@ def visible_edges(
     z = 1.0 / inv_z
     uv = pa[seg_id] + s_img[:, None] * (pb[seg_id] - pa[seg_id])
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    ix = np.clip(uv[:, 0].astype(int), 0, W - 1)
-    iy = np.clip(uv[:, 1].astype(int), 0, H - 1)
-    vis = inside & (z <= zmax[iy, ix] * (1.0 + occlusion_tolerance))
+    vis = inside & unhidden(uv, z, zmax, occlusion_tolerance)
     n_samples = int(inside.sum())
     n_vis = int(vis.sum())
     # Split each segment's samples into runs of consecutive visible samples.

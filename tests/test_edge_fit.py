@@ -1,0 +1,182 @@
+"""The model-based edge fit (align/edge_fit.py) on a ray-cast scene with a known Sim(3) error."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from bim_align.align import sim3
+from bim_align.align.config import EdgeFitConfig
+from bim_align.align.edge_fit import EdgeView, edge_samples, fit_edges
+from bim_align.cameras import Camera
+from bim_align.geometry import look_at
+
+W, H, SS = 200, 150, 2  # image size and supersampling of the ray-cast "photos"
+
+
+def _building() -> trimesh.Trimesh:
+    """An L-shaped two-block building (10 x 6 x 4 and 4 x 6 x 7 boxes), all creases feature edges."""
+    a = trimesh.creation.box((10.0, 6.0, 4.0), trimesh.transformations.translation_matrix((0, 0, 2)))
+    b = trimesh.creation.box((4.0, 6.0, 7.0), trimesh.transformations.translation_matrix((7, 0, 3.5)))
+    return trimesh.util.concatenate([a, b])
+
+
+def _cameras(n: int = 6) -> list[Camera]:
+    K = np.array([[170.0, 0, W / 2], [0, 170.0, H / 2], [0, 0, 1]])
+    cams = []
+    for i, ang in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False)):
+        c = np.array([2 + 24 * np.cos(ang), 24 * np.sin(ang), 14.0])
+        cams.append(Camera(f"{i:02d}.png", K.copy(), look_at(c, (2.0, 0.0, 2.5)), W, H))
+    return cams
+
+
+def _render(meshes: list[trimesh.Trimesh], cam: Camera) -> np.ndarray:
+    """A grey photo: Lambert-shaded faces on a mid-grey ground-less background, box-filtered from SS x."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    normals = []
+    for m in meshes:
+        scene.add_triangles(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32))
+        normals.append(np.asarray(m.face_normals))
+    big = Camera(cam.name, cam.K * np.array([[SS], [SS], [1]]), cam.cam_from_world, W * SS, H * SS)
+    u, v = np.meshgrid(np.arange(big.width) + 0.5, np.arange(big.height) + 0.5)
+    o, d = big.rays(np.stack([u.ravel(), v.ravel()], 1))
+    hit = scene.cast_rays(np.concatenate([o, d], 1).astype(np.float32))
+    gid = hit["geometry_ids"].numpy().astype(np.int64)
+    pid = hit["primitive_ids"].numpy().astype(np.int64)
+    light = np.array([0.3, 0.5, 0.81])
+    shade = np.full(len(gid), 0.45)
+    for g, N in enumerate(normals):
+        s = (gid == g) & np.isfinite(hit["t_hit"].numpy())
+        shade[s] = 0.15 + 0.8 * np.abs(N[pid[s]] @ light)
+    img = shade.reshape(big.height, big.width).astype(np.float32)
+    img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def _views(scene_meshes: list[trimesh.Trimesh], T_true: np.ndarray, cams: list[Camera], depth_of=None) -> list[EdgeView]:
+    """EdgeViews of photos of ``scene_meshes`` (world frame); the gradients as ``edge_views`` makes them."""
+    out = []
+    for cam in cams:
+        g = cv2.GaussianBlur(_render(scene_meshes, cam), (0, 0), 1.0)
+        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        out.append(EdgeView(cam, gx, gy, depth_of(cam) if depth_of else None))
+    return out
+
+
+def _px(T1: np.ndarray, T2: np.ndarray, V: np.ndarray, cams: list[Camera]) -> float:
+    """Mean over views of the RMS image distance between the BIM's vertices placed by T1 and T2."""
+    out = []
+    for c in cams:
+        a, _ = c.project(sim3.apply(T1, V))
+        b, _ = c.project(sim3.apply(T2, V))
+        out.append(np.sqrt(np.mean(np.sum((a - b) ** 2, 1))))
+    return float(np.mean(out))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    bim = _building()
+    T_true = sim3.perturbation(30.0, 0.5, 3.0, np.zeros(3), seed=4)  # BIM -> world, far from identity
+    built = bim.copy()
+    built.apply_transform(T_true)
+    return bim, T_true, built, _cameras()
+
+
+def _start(T_true: np.ndarray, built: trimesh.Trimesh) -> np.ndarray:
+    centre = built.vertices.mean(0)
+    return sim3.perturbation(0.8, 0.012, 0.1, centre, seed=7) @ T_true
+
+
+def test_a_known_small_sim3_error_is_recovered_to_a_tenth_of_a_pixel(scene) -> None:
+    bim, T_true, built, cams = scene
+    T0 = _start(T_true, built)
+    V = np.asarray(bim.vertices)
+    before = _px(T0, T_true, V, cams)
+    assert 1.0 < before < 4.0  # a start within the search radius, well off the truth
+    T, rec = fit_edges(V, np.asarray(bim.faces), T0, _views([built], T_true, cams), EdgeFitConfig())
+    assert _px(T, T_true, V, cams) < 0.1
+    assert rec["cost_result"] < rec["cost_start"]
+    assert rec["inlier_rms_px"] < 0.3  # the detector's own noise on these renders is about 0.2 px
+
+
+def test_an_occluder_in_front_and_clutter_beside_do_not_pull_the_fit(scene) -> None:
+    """A pole in front of the building and a container against it: edges the BIM does not have."""
+    bim, T_true, built, cams = scene
+    pole = trimesh.creation.box((0.6, 0.6, 12.0), trimesh.transformations.translation_matrix((-3.0, -5.0, 6.0)))
+    box = trimesh.creation.box((3.0, 2.5, 2.6), trimesh.transformations.translation_matrix((0.0, -4.2, 1.3)))
+    clutter = [m.copy() for m in (pole, box)]
+    for m in clutter:
+        m.apply_transform(T_true)
+    world = [built] + clutter
+    import open3d as o3d
+
+    rc = o3d.t.geometry.RaycastingScene()
+    for m in world:
+        rc.add_triangles(np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.uint32))
+
+    def inv_depth(cam: Camera) -> np.ndarray:
+        u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        o, d = cam.rays(np.stack([u.ravel(), v.ravel()], 1))
+        t = rc.cast_rays(np.concatenate([o, d], 1).astype(np.float32))["t_hit"].numpy()
+        z = t * (d @ cam.R[2])
+        return np.where(np.isfinite(z), 1.0 / z, 0.0).reshape(H, W).astype(np.float32)
+
+    V = np.asarray(bim.vertices)
+    T0 = _start(T_true, built)
+    T, _ = fit_edges(V, np.asarray(bim.faces), T0, _views(world, T_true, cams, inv_depth), EdgeFitConfig())
+    assert _px(T, T_true, V, cams) < 0.15
+
+
+def test_samples_lie_on_the_feature_edges_and_never_on_vertices() -> None:
+    bim = _building()
+    S = edge_samples(np.asarray(bim.vertices), np.asarray(bim.faces), EdgeFitConfig(samples_per_diagonal=100))
+    assert len(S.points) > 100
+    assert np.allclose(np.linalg.norm(S.directions, axis=1), 1.0)
+    # every sample lies on an axis-aligned box edge: two of its coordinates are on the boxes' planes
+    planes = [np.array([-5, -3, 0, 3, 5, 9]), np.array([-3, 3]), np.array([0, 4, 7])]
+    on = [np.isclose(S.points[:, i, None], p[None]).any(1) for i, p in enumerate(planes)]
+    assert np.all(np.sum(on, axis=0) >= 2)
+    d = np.min(np.linalg.norm(S.points[:, None] - np.asarray(bim.vertices)[None], axis=2), axis=1)
+    assert d.min() > 1e-3
+
+
+def _train_views(meshes: list[trimesh.Trimesh], cams: list[Camera]):
+    from bim_align.align.views import TrainView
+
+    return [
+        TrainView(c, image=np.repeat((255 * _render(meshes, c) + 0.5).astype(np.uint8)[..., None], 3, axis=2))
+        for c in cams
+    ]
+
+
+def _stage_inputs(bim: trimesh.Trimesh, views, verifier):
+    from bim_align.align.config import TrainConfig
+    from bim_align.align.refine import _StageInputs
+
+    cfg = TrainConfig(edge_polish=True)
+    return _StageInputs(cfg, views, np.asarray(bim.vertices), np.asarray(bim.faces), verifier, "none", False, [])
+
+
+def test_the_edge_polish_is_kept_when_it_improves_and_its_start_handed_on_when_it_verifies_worse(scene) -> None:
+    from bim_align.align.refine import _edge_polish
+
+    bim, T_true, built, cams = scene
+    V = np.asarray(bim.vertices)
+    T0 = _start(T_true, built)
+    views = _train_views([built], cams)
+    # a verifier that prefers poses nearer the truth: the polish is applied
+    x = _stage_inputs(bim, views, lambda T: {"score": -_px(T, T_true, V, cams)})
+    T, rec = _edge_polish(T0, x, x.cfg)
+    assert rec["outcome"] == "applied"
+    assert _px(T, T_true, V, cams) < 0.15 < _px(T0, T_true, V, cams)
+    assert rec["shift_px"] > 1.0 and rec["cost_result"] < rec["cost_start"]
+    # a verifier that finds any move worse: the start is handed on, the record says why
+    x = _stage_inputs(bim, views, lambda T: {"score": 1.0 if np.allclose(T, T0) else 0.0})
+    T, rec = _edge_polish(T0, x, x.cfg)
+    assert rec["outcome"].startswith("rejected (verified worse")
+    assert np.array_equal(T, T0)
