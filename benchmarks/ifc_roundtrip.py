@@ -151,6 +151,7 @@ class RoundTrip:
             out,
             self.args.bim,
             n_removed=self.args.remove,
+            n_removed_assemblies=self.args.remove_walls,
             seed=self.args.seed,
             cfg=synth_cfg,
             preset=preset,
