@@ -273,3 +273,20 @@ def test_the_stages_read_the_float64_bim_and_name_a_missing_one(toy_run) -> None
     only_ply.add_file("mesh", r["run"].root / "bim" / "bim.ply")
     with pytest.raises(InputError, match="no mesh.npz.*re-run the BIM stage"):
         run_coarse(r["survey"], None, only_ply, r["init"], r["priors"], TrainConfig(iterations=1), r["run"])
+
+
+def test_the_fine_stage_keeps_its_3dgs_result_beside_the_edge_polished_one(toy_run) -> None:
+    r = toy_run
+    cfg = TrainConfig(
+        n_points=500, iterations=2, views_per_step=1, warmup_steps=0, early_stop_window=0, mask="none",
+        edge_polish=True,
+    )
+    a = run_fine(r["survey"], None, r["bim"], r["init"], r["priors"], cfg, r["run"])
+    data = json.loads(r["run"].alignment_json.read_text())
+    assert {"fine", "fine_3dgs"} <= set(data["stages"])
+    rec = data["history"]["fine"]["edge_polish"]
+    assert rec["samples"] > 0 and "cost_start" in rec and "per_view" in rec
+    assert any(n.startswith("edge polish: ") for n in a.summary["fine"]["notes"])
+    moved = not np.allclose(data["stages"]["fine"], data["stages"]["fine_3dgs"])
+    assert moved == (rec["outcome"] == "applied")
+    np.testing.assert_allclose(data["bim_to_sfm"], data["stages"]["fine"])

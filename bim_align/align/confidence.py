@@ -338,6 +338,11 @@ def stage_confidence(
         facts = trust_facts(
             RunFolder(alignment.run_dir), T, np.asarray(alignment.bim_to_sfm, np.float64), terms
         )
+        edge = verification.get("edge_polish") or {}
+        if edge.get("shift_px") is not None:
+            # report-only for now: on the tuning runs it did not separate good from biased results
+            facts["edge_shift_px"] = float(edge["shift_px"])
+            facts["edge_inlier_rms_px"] = float(edge.get("inlier_rms_px") or float("nan"))
         names, reasons = subpixel_checks(facts, vcfg)
         subpixel = {"facts": facts, "fired": names}
         notes, fired = notes + reasons, fired + names

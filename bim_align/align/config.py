@@ -165,8 +165,10 @@ class EdgeFitConfig(StageConfig):
     """Relative depth tolerance of the BIM's own hidden-line test (as the overlays draw it)."""
     window_px: int = Field(1, ge=0)
     """Half-window of that test (pixels)."""
-    require_image_edge: bool = True
-    """Measure only samples where the BIM draws a line at the pose (see ``probe_px``); False: every unhidden one."""
+    require_image_edge: bool = False
+    """Measure only samples where the BIM draws a line at the pose (see ``probe_px``); False: every unhidden one.
+    Off: on the tuning runs it drifted further from the truth (zoo 9: 0.42 px against 0.35 px; zoo 0: 0.34
+    against 0.28 px, started at the truth) and ended worse from the 3DGS result (zoo 0 0.45 against 0.33 px)."""
     probe_px: float = Field(1.5, gt=0)
     """An edge sample draws a line when the BIM differs this far (px) to either side along its normal:
     background on one side, a depth jump or a crease."""

@@ -388,6 +388,10 @@ def _run_stage(
     if best["edge_polish"] is not None:
         x.notes.append(f"edge polish: {best['edge_polish']['outcome']}")
     T, verification = _verify_stage(stage, tries, best, T_start, start_terms, cfg, x.notes)
+    if best["edge_polish"] is not None:
+        # the sub-pixel checks read what the mask-free edge fit said about the 3DGS result
+        ep = best["edge_polish"]
+        verification["edge_polish"] = {k: ep.get(k) for k in ("outcome", "shift_px", "inlier_rms_px", "matched_share")}
     final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
     art = alignment.model_copy(deep=True)
     art.run_dir = str(run.root)
