@@ -22,7 +22,10 @@ closing joined to the footprint, so a roof cell stands at the roof level or on a
 ``ROOF_STEP_MIN_WIDTH`` of the height wide (``roof_cells``). What is left of a scaffold (tuning site 7:
 about 10 % of the kept points) are its lower lifts, whose ledgers, rails and toe boards fill a column
 as densely as a wall with windows; neither the points behind a vertical layer, nor its thickness,
-local eigenvalue shape or see-through votes in the depth maps told them apart on the tuning sites.
+local eigenvalue shape or see-through votes in the depth maps told them apart on the tuning sites. Nor
+did a height band empty along a layer of wall cells (pooled 0.3 H along the facade, gap 0.08 H): it took
+site 7's precision from 0.838 to 0.930 but cut recall on sites 0 / 1 from 0.901 / 0.880 to 0.837 / 0.847
+(their walls have textureless bands with no stereo points; gaps of 0.12 H and 0.16 H did no better).
 """
 
 from __future__ import annotations
