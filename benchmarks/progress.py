@@ -134,7 +134,7 @@ def _site_dirs(seed: int, args: argparse.Namespace, log) -> tuple[Path, Path, st
         rdir = next((base / n for n in ("trial0", "run") if (base / n / "sfm").is_dir()), base / "run")
         return base / "survey", rdir, None
     work = args.work / (f"zoo{seed}" + (f"d{args.displace}" if args.displace else ""))
-    sdir, rdir = work / "survey", work / f"run-{args.alignment}"
+    sdir, rdir = work / "survey", work / "run"  # a whole run serves the truth alignment too
     if not (args.reuse and (sdir / "site.json").is_file()):
         log(f"zoo {seed}: making the survey")
         generate_zoo_survey(sdir, seed, preset=args.preset, displace=args.displace)

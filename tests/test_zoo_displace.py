@@ -42,7 +42,7 @@ def test_displaced_elements_move_by_their_recorded_vector_and_nothing_else_chang
     assert base.site.vertices.shape == moved.site.vertices.shape
     for d in moved.displaced:
         e = moved.building.elements[d.index]
-        assert e.in_bim and e.in_scene
+        assert e.in_bim and e.in_scene and e.element.ifc_class != "IfcWindow"
         assert DISPLACE_RANGE_CM[0] <= d.magnitude_cm <= DISPLACE_RANGE_CM[1]
         T = moved.deviation[d.index]
         v = e.element.vertices

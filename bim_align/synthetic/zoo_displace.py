@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bim_align.synthetic.zoo_building import ZooBuilding
+from bim_align.synthetic.zoo_building import IFC_WINDOW, ZooBuilding
 
 DISPLACE_RANGE_CM: tuple[float, float] = (1.0, 5.0)
 """Magnitudes drawn uniformly in this range (issue 17: 'a few displaced by 1-5 cm')."""
@@ -42,8 +42,15 @@ def dominant_normal(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def displacement_candidates(zb: ZooBuilding) -> list[int]:
-    """Built BIM elements a drone survey can see: facade elements first, else every standing one."""
-    standing = [k for k, e in enumerate(zb.elements) if e.in_bim and e.in_scene]
+    """Built BIM elements a drone survey can see: facade elements first, else every standing one.
+
+    Windows are left out: one sits in its wall's opening, a few cm behind the wall's face, so the
+    as-built points there belong to the wall and no survey measures the window apart (measured on
+    tuning zoo 0: both displaced windows had no points of their own).
+    """
+    standing = [
+        k for k, e in enumerate(zb.elements) if e.in_bim and e.in_scene and e.element.ifc_class != IFC_WINDOW
+    ]
     facade = [k for k in standing if zb.elements[k].side is not None]
     return facade or standing
 
