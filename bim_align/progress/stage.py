@@ -188,30 +188,20 @@ def assess_run(
     )
 
 
-def run_progress(
+def _write_progress_dir(
     run: RunFolder,
     bim: BimArtifact,
-    alignment: AlignmentArtifact,
+    ev: RunEvidence,
+    res: Assessment,
+    M: np.ndarray,
+    up: list[float] | None,
+    date: str,
     cfg: ProgressConfig,
-    building: BuildingCloudArtifact | None = None,
-    map_conversion: MapConversion | None = None,
-) -> Artifact:
-    """Per-element progress under the final alignment, and the survey in BIM coordinates.
-
-    ``building`` (optional) gives the building stage's ground plane and DBSCAN radius for the LAS
-    classes; ``map_conversion`` (optional) georeferences progress.ifc when the survey's GPS is known.
-    """
-    t0 = time.perf_counter()
-    run = run if isinstance(run, RunFolder) else RunFolder(run)
-    ev = load_evidence(run, bim, cfg)
-    mesh, dense, colors, spacing = ev.mesh, ev.dense, ev.colors, ev.spacing
+    map_conversion: MapConversion | None,
+) -> list[dict]:
+    """``progress/``: elements.json/.csv, progress.ifc per IFC input, elements.glb; the IFC files' info."""
+    mesh, dense, colors = ev.mesh, ev.dense, ev.colors
     alpha = bim.alpha_cm_per_bim_unit
-    t_assess = time.perf_counter()
-    res: Assessment = assess_run(ev, np.asarray(alignment.bim_to_sfm, dtype=np.float64), alpha, cfg)
-    t_assess = time.perf_counter() - t_assess
-    M = sfm_to_bim(alignment)
-    date = survey_date(run)
-    up = bim_up(bim.up_axis, M, building)
     meta = {
         "survey_date": date,
         "bim_up": up,
@@ -221,7 +211,6 @@ def run_progress(
         "config": cfg.model_dump(mode="json"),
         **res.info,
     }
-
     ifc_sources = [Path(s) for s in bim.sources if Path(s).suffix.lower() in IFC_SUFFIXES]
     ifc_info: list[dict] = []
     with atomic_dir(run.progress_dir) as tmp:
@@ -252,6 +241,34 @@ def run_progress(
                     cfg.seed,
                 ),
             )
+    return ifc_info
+
+
+def run_progress(
+    run: RunFolder,
+    bim: BimArtifact,
+    alignment: AlignmentArtifact,
+    cfg: ProgressConfig,
+    building: BuildingCloudArtifact | None = None,
+    map_conversion: MapConversion | None = None,
+) -> Artifact:
+    """Per-element progress under the final alignment, and the survey in BIM coordinates.
+
+    ``building`` (optional) gives the building stage's ground plane and DBSCAN radius for the LAS
+    classes; ``map_conversion`` (optional) georeferences progress.ifc when the survey's GPS is known.
+    """
+    t0 = time.perf_counter()
+    run = run if isinstance(run, RunFolder) else RunFolder(run)
+    ev = load_evidence(run, bim, cfg)
+    dense, colors, spacing = ev.dense, ev.colors, ev.spacing
+    alpha = bim.alpha_cm_per_bim_unit
+    t_assess = time.perf_counter()
+    res: Assessment = assess_run(ev, np.asarray(alignment.bim_to_sfm, dtype=np.float64), alpha, cfg)
+    t_assess = time.perf_counter() - t_assess
+    M = sfm_to_bim(alignment)
+    date = survey_date(run)
+    up = bim_up(bim.up_axis, M, building)
+    ifc_info = _write_progress_dir(run, bim, ev, res, M, up, date, cfg, map_conversion)
     t_frame = time.perf_counter()
     with atomic_dir(run.bim_frame_dir) as tmp:
         frame_info = write_bim_frame(
