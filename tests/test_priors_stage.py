@@ -299,4 +299,10 @@ def test_default_m3_keeps_the_m1_pixels_a_lost_m0_lacks_without_evidence(scene, 
     (m1_iou, old, old_kept), (_, new, new_kept) = out["trusted_M0"], out["evidence_M0"]
     assert old_kept < 0.05 and old < m1_iou - 0.1  # the old rule follows the lost M0
     assert new_kept > 0.95 and new >= m1_iou - 0.01, out
-    assert run_refined_masks(survey, recon, bim, align, pri, cfg, run).summary["m3_source"] == "evidence_M0"
+    again = run_refined_masks(survey, recon, bim, align, pri, cfg, run)
+    assert again.summary["m3_source"] == "evidence_M0" and again.summary["masks_computed"] == 0
+    # a view's M3 reads its neighbours' depth: a changed depth map remakes the views it is a neighbour of
+    other = sorted(scene.cameras)[2]
+    dp = root / "dense" / "depth" / f"{other[:-4]}.npy"
+    np.save(dp, np.load(dp) * 1.5)
+    assert run_refined_masks(survey, recon, bim, align, pri, cfg, run).summary["masks_computed"] == 4

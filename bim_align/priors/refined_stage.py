@@ -156,7 +156,6 @@ class _RefinedInputs:
                 cfg.surface_depth_tolerance,
                 cfg.photo_neighbours,
                 priors.summary.get("ground_plane"),
-                sha256_tree(run.dense_dir / "depth", "*.npy") if (run.dense_dir / "depth").is_dir() else "",
             )
         self.base_key = base_key
         self.ground_plane = priors.summary.get("ground_plane")
@@ -176,13 +175,16 @@ class _RefinedInputs:
             self._near = {n: [order[j] for j in js] for n, js in zip(order, near)}
         return self._near[name]
 
+    def depth_path(self, name: str) -> Path:
+        return self.run.dense_dir / "depth" / f"{Path(name).stem}.npy"
+
     def dense_depth(self, name: str) -> np.ndarray:
         """The dense stage's z-depth of a view on its working grid (0 = none), a few held at a time."""
         if name not in self._depths:
             from bim_align.reconstruct.dense import rescale_depth
 
             cam = self.cameras[name]
-            p = self.run.dense_dir / "depth" / f"{Path(name).stem}.npy"
+            p = self.depth_path(name)
             z = np.load(p) if p.is_file() else np.zeros((cam.height, cam.width), np.float32)
             self._depths[name] = rescale_depth(z, cam.width, cam.height)
             while len(self._depths) > self.neighbour_k + 2:
@@ -240,8 +242,14 @@ def refined_masks_batch(
     )
 
     def key(rec: Any, cam: Camera) -> str:
+        # evidence_M0 reads the view's dense depth and its neighbours' (not the whole folder: batches)
+        depths = (
+            [file_hash(x.depth_path(n)) for n in (rec.name, *x.neighbours(rec.name))]
+            if x.m3_source == "evidence_M0"
+            else []
+        )
         return input_hash(
-            x.base_key, rec.sha256, cam.to_json(), file_hash(x.m0_dir / f"{Path(rec.name).stem}.png")
+            x.base_key, rec.sha256, cam.to_json(), file_hash(x.m0_dir / f"{Path(rec.name).stem}.png"), *depths
         )
 
     def outputs(rec: Any) -> list[Path]:
