@@ -285,7 +285,7 @@ def test_subpixel_checks_name_each_check_that_fired():
     assert names == ["occluded", "mask_iou", "refine_shift", "refine_scale"] and len(reasons) == 4
 
 
-def _fine_confidence(a, start, T, summary=None):
+def _fine_confidence(a, start, T, summary=None, verification=None):
     """The fine stage's confidence in ``a``'s run folder from ``start`` (the coarse result) to ``T``, with
     ``summary`` as priors/summary.json (removed afterwards: the run folder is the module's)."""
     from bim_align.align.confidence import stage_confidence, stage_verifier
@@ -304,7 +304,7 @@ def _fine_confidence(a, start, T, summary=None):
         path.write_text(json.dumps(summary))
     try:
         verify = stage_verifier(run, read_sparse_model(run.sfm_dir).cameras, c.vertices, c.faces, coarse)
-        return stage_confidence(verify(T), T, coarse, 0.1, {"outcome": "kept its result"})
+        return stage_confidence(verify(T), T, coarse, 0.1, verification or {"outcome": "kept its result"})
     finally:
         path.unlink(missing_ok=True)
 
@@ -342,3 +342,27 @@ def test_a_fine_result_the_evidence_does_not_back_below_a_pixel_is_low_with_its_
     conf = _fine_confidence(stage_run, turned(T, 1.0, c.ground[:3], ctr), T, _views(0.92))
     assert conf["level"] == "low" and conf["fired"] == ["refine_shift"], conf["subpixel"]
     assert conf["subpixel"]["facts"]["refine_shift_px"] > 0.5 and any("px" in r for r in conf["reasons"])
+
+
+def test_the_edge_split_check_fires_above_its_bound_only():
+    from bim_align.align.confidence import subpixel_checks
+    from bim_align.align.config import VerifyConfig
+
+    cfg = VerifyConfig(max_edge_split=0.0002)
+    assert subpixel_checks({"edge_split": 0.00015, "edge_split_px": 0.06}, cfg) == ([], [])
+    names, reasons = subpixel_checks({"edge_split": 0.0003, "edge_split_px": 0.12}, cfg)
+    assert names == ["edge_split"] and "0.12 px" in reasons[0]
+
+
+def test_the_fine_stage_edge_polish_facts_reach_the_subpixel_record(stage_run):
+    T = stage_run["case"].T_true
+    edge = {"outcome": "applied", "shift_px": 0.3, "inlier_rms_px": 0.28, "split_px": 0.5, "split": 0.001}
+    conf = _fine_confidence(stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": edge})
+    facts = conf["subpixel"]["facts"]
+    assert facts["edge_shift_px"] == 0.3 and facts["edge_split_px"] == 0.5
+    assert conf["level"] == "low" and conf["subpixel"]["fired"] == ["edge_split"]
+    # a rejected polish's split says nothing about the result handed on
+    conf = _fine_confidence(
+        stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": {**edge, "outcome": "rejected"}}
+    )
+    assert "edge_split" not in conf["subpixel"]["facts"] and conf["level"] == "high"

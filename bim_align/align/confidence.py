@@ -203,6 +203,15 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
             "expected): the photos and the building cloud's geometry disagree below a pixel, so nothing "
             "vouches for a sub-pixel result; check the overlays"
         )
+    split = facts.get("edge_split", float("nan"))
+    if np.isfinite(split) and split > cfg.max_edge_split:
+        names.append("edge_split")
+        reasons.append(
+            f"the BIM's edges fitted to the even and to the odd photos disagree by "
+            f"{facts.get('edge_split_px', float('nan')):.2f} px ({1000 * split:.2f} per mille of the photos' "
+            f"diagonal; at most {1000 * cfg.max_edge_split:.2f} expected): the photos do not pin the pose below "
+            "a pixel the same way from every side; check the overlays"
+        )
     ds = facts.get("refine_scale_change", float("nan"))
     if np.isfinite(ds) and abs(ds) > cfg.max_refine_scale_change:
         names.append("refine_scale")
@@ -340,9 +349,12 @@ def stage_confidence(
         )
         edge = verification.get("edge_polish") or {}
         if edge.get("shift_px") is not None:
-            # report-only for now: on the tuning runs it did not separate good from biased results
+            # the shift is report-only: on the tuning runs it did not separate good from biased results
             facts["edge_shift_px"] = float(edge["shift_px"])
             facts["edge_inlier_rms_px"] = float(edge.get("inlier_rms_px") or float("nan"))
+        if edge.get("split") is not None and edge.get("outcome") == "applied":
+            facts["edge_split_px"] = float(edge["split_px"])
+            facts["edge_split"] = float(edge["split"])
         names, reasons = subpixel_checks(facts, vcfg)
         subpixel = {"facts": facts, "fired": names}
         notes, fired = notes + reasons, fired + names

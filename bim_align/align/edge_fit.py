@@ -319,3 +319,26 @@ def fit_edges(
 
 def _rms(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(r**2))) if len(r) else float("nan")
+
+
+def split_view_agreement(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    T: np.ndarray,
+    views: list[EdgeView],
+    cfg: EdgeFitConfig,
+    samples: EdgeSamples | None = None,
+) -> float:
+    """How far apart (px, over all views) the edge fits on the even and on the odd views end, both from ``T``.
+
+    Two fits on disjoint photos agree to their noise when the edges pin the pose; a view-dependent bias
+    (clutter against some facades, a BIM part built differently) pulls them apart. Fine radii only: it
+    checks a result, it does not capture one.
+    """
+    if len(views) < 4:
+        return float("nan")
+    S = samples if samples is not None else edge_samples(np.asarray(vertices, np.float64), faces, cfg)
+    fine = cfg.model_copy(update={"radii_px": list(cfg.radii_px[-2:])})
+    Ta, _ = fit_edges(vertices, faces, T, views[0::2], fine, S)
+    Tb, _ = fit_edges(vertices, faces, T, views[1::2], fine, S)
+    return pose_shift_px(Ta, Tb, sim3.apply(Ta, S.points), [ev.camera for ev in views])

@@ -391,7 +391,8 @@ def _run_stage(
     if best["edge_polish"] is not None:
         # the sub-pixel checks read what the mask-free edge fit said about the 3DGS result
         ep = best["edge_polish"]
-        verification["edge_polish"] = {k: ep.get(k) for k in ("outcome", "shift_px", "inlier_rms_px", "matched_share")}
+        keys = ("outcome", "shift_px", "inlier_rms_px", "matched_share", "split_px", "split")
+        verification["edge_polish"] = {k: ep.get(k) for k in keys}
     final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
     art = alignment.model_copy(deep=True)
     art.run_dir = str(run.root)
@@ -536,6 +537,11 @@ def _edge_polish(T: np.ndarray, x: _StageInputs, cfg: TrainConfig) -> tuple[np.n
         if after < before - cfg.edge_polish_verify_tolerance:
             outcome = "rejected (verified worse than its start)"
     rec["outcome"] = outcome
+    if cfg.edge_split_check and outcome == "applied":
+        from bim_align.align.edge_fit import split_view_agreement
+
+        rec["split_px"] = split_view_agreement(x.vertices, x.faces, T_e, views, cfg.edge_fit)
+        rec["split"] = rec["split_px"] / float(np.mean([np.hypot(v.camera.width, v.camera.height) for v in views]))
     rec["wall_s"] = time.perf_counter() - t0
     return (T_e if outcome == "applied" else T), rec
 
