@@ -1,0 +1,100 @@
+"""The edge polish (align/edge_fit.py) on finished run folders: fine px before/after against the manual baseline.
+
+    python3 benchmarks/edge_polish.py RUN:CORRESPONDENCES [RUN:CORRESPONDENCES ...] [--start fine|oracle]
+        [--split] [--config '{"radii_px": [3, 1.5, 0.75]}']
+
+Per run (read-only): the edge fit from the run's ``--start`` matrix (``fine``: the 3DGS fine result;
+``oracle``: the truth from metrics.json, to see the fit's own bias), on the fine stage's views at the
+working size (long side 1024) with the priors' dense depth, and the project's px metric
+(``evaluate.metrics.evaluate``) of the start, the fitted pose and the manual baseline; the shift
+between them in the photos, the fit's time, and with ``--split`` the even/odd split-view agreement
+(``split_view_agreement``). Tune on generator/zoo seeds below 1000 only. Prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bim_align.align.confidence import pose_shift_px
+from bim_align.align.config import EdgeFitConfig
+from bim_align.align.edge_fit import edge_samples, edge_views, fit_edges, split_view_agreement
+from bim_align.align.sim3 import apply as sim3_apply
+from bim_align.align.views import load_views
+from bim_align.artifacts import SurveyArtifact
+from bim_align.evaluate.metrics import evaluate
+from bim_align.io.bim import load_mesh_npz, run_bim_mesh_path
+from bim_align.io.colmap import read_sparse_model
+from bim_align.io.correspondences import load_correspondences
+from bim_align.run_folder import RunFolder
+
+
+def _survey(d: Path) -> SurveyArtifact:
+    if (d / "survey.json").is_file():
+        return SurveyArtifact.model_validate_json((d / "survey.json").read_text())
+    # benchmark run folders keep their artifacts in arts.json
+    return SurveyArtifact.model_validate(json.loads((d / "arts.json").read_text())["survey"])
+
+
+def one_run(d: Path, corr_path: Path, cfg: EdgeFitConfig, start: str, split: bool) -> dict:
+    run = RunFolder(d)
+    doc = json.loads(run.alignment_json.read_text())
+    cams = read_sparse_model(run.sfm_dir).cameras
+    m = load_mesh_npz(run_bim_mesh_path(run.root))
+    V, F = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
+    if start in doc["stages"]:
+        T0 = np.asarray(doc["stages"][start], np.float64)
+    else:
+        T0 = np.asarray(json.loads((d / "metrics.json").read_text())["stages"][start]["bim_to_sfm"])
+    views, _ = load_views(cams, _survey(d).image_dir, None, run.priors_dir / "depth", max_long_side=1024)
+    t0 = time.perf_counter()
+    evs = edge_views(views, cfg.blur_sigma_px)
+    S = edge_samples(V, F, cfg)
+    T1, rec = fit_edges(V, F, T0, evs, cfg, S)
+    wall = time.perf_counter() - t0
+    met, _ = evaluate(cams, load_correspondences(corr_path), {"start": T0, "edge": T1}, None, None)
+    man = met["manual"].rmse_px["mean"]
+    row = {
+        "run": str(d),
+        "start_px": met["start"].rmse_px["mean"],
+        "edge_px": met["edge"].rmse_px["mean"],
+        "manual_px": man,
+        "shift_px": pose_shift_px(T0, T1, sim3_apply(T0, S.points), [e.camera for e in evs]),
+        "inlier_rms_px": rec["inlier_rms_px"],
+        "wall_s": wall,
+        "level_before": (doc.get("stages_confidence") or {}).get("fine", {}).get("level"),
+    }
+    if split:
+        row["split_px"] = split_view_agreement(V, F, T1, evs, cfg, S)
+    row["ratio_start"], row["ratio_edge"] = row["start_px"] / man, row["edge_px"] / man
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", help="RUN_FOLDER:CORRESPONDENCES_JSON")
+    ap.add_argument("--start", default="fine")
+    ap.add_argument("--split", action="store_true")
+    ap.add_argument("--config", default="{}", help="EdgeFitConfig fields as JSON")
+    a = ap.parse_args()
+    cfg = EdgeFitConfig(**json.loads(a.config))
+    cols = ["start_px", "edge_px", "manual_px", "ratio_start", "ratio_edge", "shift_px", "inlier_rms_px", "wall_s"]
+    cols += ["split_px"] if a.split else []
+    print("| run | " + " | ".join(cols) + " | level before |")
+    print("|---" * (len(cols) + 2) + "|")
+    for spec in a.runs:
+        d, c = spec.rsplit(":", 1)
+        r = one_run(Path(d), Path(c), cfg, a.start, a.split)
+        print(f"| {r['run']} | " + " | ".join(f"{r[k]:.3f}" for k in cols) + f" | {r['level_before']} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
