@@ -35,6 +35,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -79,7 +81,7 @@ def check_roundtrip(run_dir: Path, site: dict[str, Any]) -> dict[str, Any]:
     from bim_align.progress.score import score_statuses
 
     truth, offsets = sibling("progress").site_truth(site)
-    records, _ = read_elements_json(run_dir / "progress" / "elements.json")
+    records, meta = read_elements_json(run_dir / "progress" / "elements.json")
     by_id = {r.id: r for r in records}
     status, _values = ifc_statuses(run_dir / "progress" / "progress.ifc")
     removed = list(site["bim_not_on_site"])
@@ -99,6 +101,7 @@ def check_roundtrip(run_dir: Path, site: dict[str, Any]) -> dict[str, Any]:
             for g in removed
         },
         "score": score_statuses(records, truth, offsets),
+        "tolerances_cm": meta.get("tolerances"),
     }
 
 
@@ -116,6 +119,17 @@ def checks_pass(res: dict[str, Any], min_visible: float = 0.0) -> list[str]:
     if wrong:
         bad.append(f"removed elements not marked not_built: {wrong}")
     return bad
+
+
+def ground_sample_cm(survey: Any) -> float:
+    """Median over the photos of the footprint of one pixel at the building's centre, in cm: what a
+    survey can resolve (a wall thinner than a few of these is a pixel or two in every photo)."""
+    from bim_align.reconstruct.dense import read_ply_points
+
+    pts, _ = read_ply_points(survey.asbuilt_mesh_path)
+    c = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    per = [np.linalg.norm(cam.center - c) / cam.K[0, 0] for cam in survey.cameras.values()]
+    return 100.0 * float(np.median(per))
 
 
 def _memory_mb() -> float:
@@ -207,6 +221,10 @@ class RoundTrip:
         return sr.staged("fine-alignment", device="cpu")
 
 
+def _r(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
 def status_table(res: dict[str, Any], title: str) -> str:
     from bim_align.progress.score import confusion_markdown
 
@@ -223,10 +241,15 @@ def status_table(res: dict[str, Any], title: str) -> str:
         f"removed: {len(nb)}, marked not_built {n_nb}, not_visible {n_nv}, other {len(nb) - n_nb - n_nv}"
     )
     rates = (
-        f"visible elements {sc.n_visible}/{sc.n_elements}, accuracy {sc.accuracy}, not_built precision "
-        f"{sc.not_built_precision}, recall {sc.not_built_recall}; progress stage {res['wall_s']} s"
+        f"visible elements {sc.n_visible}/{sc.n_elements}, accuracy {_r(sc.accuracy)}, not_built precision "
+        f"{_r(sc.not_built_precision)}, recall {_r(sc.not_built_recall)}; progress stage {res['wall_s']} s"
     )
-    lines = [confusion_markdown(sc, title), "", ifc_line, removed_line, rates]
+    tol = res.get("tolerances_cm") or {}
+    tol_line = (
+        f"dense cloud spacing {tol.get('cloud_spacing')} cm, support tolerance {tol.get('support')} cm "
+        "(a removed part within that of standing surfaces or the ground reads as supported)"
+    )
+    lines = [confusion_markdown(sc, title), "", ifc_line, removed_line, rates, tol_line]
     return "\n".join(lines)
 
 
@@ -270,7 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"{b['n_elements']} elements on the generated site ({b['n_removed']} removed: "
         f"{len(rt.site.get('bim_removed_assemblies') or {})} whole walls and single parts), "
-        f"{rt.sr.slots['recon'].registered}/{rt.sr.slots['recon'].total} photos registered; "
+        f"{rt.sr.slots['recon'].registered}/{rt.sr.slots['recon'].total} photos registered, "
+        f"{ground_sample_cm(rt.sr.survey):.1f} cm per pixel at the building; "
         f"{time.perf_counter() - t0:.0f} s, peak {_memory_mb():.0f} MB resident\n"
     )
     failed = []
