@@ -66,11 +66,13 @@ class ProgressConfig(StageConfig):
     displacements from 1 cm count) and also significant (``deviation_significance``)."""
     deviation_tolerance_rel: float = Field(0.0004, gt=0.0, le=0.5)
     """The same, as a share of the BIM diagonal, when the BIM's unit is unknown."""
-    deviation_significance: float = Field(1e-3, gt=0.0, lt=1.0)
+    deviation_significance: float = Field(1e-6, gt=0.0, lt=1.0)
     """A built element deviates only when an offset this large has at most this chance under the
     noise: its own standard error (from its points' count and residual spread) plus the survey's
-    systematic floor, measured on all fitted elements (most stand where the BIM puts them). About one
-    false 'deviating' per thousand elements when the noise model holds."""
+    systematic floor, measured on all fitted elements (most stand where the BIM puts them). The
+    offsets' tails are heavier than the Gaussian model's: on the quick tuning zoo (0-3, 7, 9, true
+    and run alignments, ~2000 built elements in view) 1e-3 called 49 built elements deviating,
+    1e-4 20, 1e-6 1."""
     min_deviation_points: int = Field(30, ge=3)
     """An element's offset is fitted (and can make it deviating) only from at least this many points."""
     observable_eigen_fraction: float = Field(0.05, gt=0.0, lt=1.0)
