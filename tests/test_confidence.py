@@ -366,3 +366,13 @@ def test_the_fine_stage_edge_polish_facts_reach_the_subpixel_record(stage_run):
         stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": {**edge, "outcome": "rejected"}}
     )
     assert "edge_split" not in conf["subpixel"]["facts"] and conf["level"] == "high"
+    # an applied polish: the refine-shift checks measure the photometric result it started from, as calibrated
+    from bim_align.align.sim3 import perturbation
+
+    Tp = perturbation(0.0, 0.0, 0.05, np.zeros(3), seed=3) @ T
+    start_only = {**edge, "split": None, "start_matrix": Tp.tolist()}
+    conf = _fine_confidence(stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": start_only})
+    moved = conf["subpixel"]["facts"]["refine_shift_px"]
+    rejected = {**start_only, "outcome": "rejected"}
+    conf = _fine_confidence(stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": rejected})
+    assert moved > 0.05 and conf["subpixel"]["facts"]["refine_shift_px"] == pytest.approx(0.0, abs=1e-9)

@@ -344,10 +344,18 @@ def stage_confidence(
     fired += ["up_disagreement"] * len(notes)
     subpixel = None
     if (stage or _stage_of(alignment)) == FINAL_STAGE and alignment.run_dir:
-        facts = trust_facts(
-            RunFolder(alignment.run_dir), T, np.asarray(alignment.bim_to_sfm, np.float64), terms
-        )
         edge = verification.get("edge_polish") or {}
+        # The refine-shift checks compare the photometric result with its geometric start, as calibrated; an
+        # applied edge polish moved it on (by 0.4-0.7 px on the tuning runs, good and bad alike), so they
+        # read the polish's start.
+        T_photo = (
+            np.asarray(edge["start_matrix"], np.float64)
+            if edge.get("outcome") == "applied" and edge.get("start_matrix") is not None
+            else T
+        )
+        facts = trust_facts(
+            RunFolder(alignment.run_dir), T_photo, np.asarray(alignment.bim_to_sfm, np.float64), terms
+        )
         if edge.get("shift_px") is not None:
             # the shift is report-only: on the tuning runs it did not separate good from biased results
             facts["edge_shift_px"] = float(edge["shift_px"])

@@ -257,7 +257,9 @@ def _refine_starts(
             T_try, polish = _icp_polish(T_3dgs, x.vertices, x.faces, run, cfg, icp_cfg=icp_cfg)
         edge = None
         if cfg.edge_polish:
+            T_edge_start = T_try
             T_try, edge = _edge_polish(T_try, x, cfg)
+            edge["start_matrix"] = T_edge_start.tolist()
         terms = verifier(T_try) if verifier is not None else None
         handed_on, eff = False, (terms["score"] if terms is not None else 0.0)
         if terms is not None and cfg.keep_if_not_worse:
@@ -391,7 +393,7 @@ def _run_stage(
     if best["edge_polish"] is not None:
         # the sub-pixel checks read what the mask-free edge fit said about the 3DGS result
         ep = best["edge_polish"]
-        keys = ("outcome", "shift_px", "inlier_rms_px", "matched_share", "split_px", "split")
+        keys = ("outcome", "shift_px", "inlier_rms_px", "matched_share", "split_px", "split", "start_matrix")
         verification["edge_polish"] = {k: ep.get(k) for k in keys}
     final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
     art = alignment.model_copy(deep=True)
