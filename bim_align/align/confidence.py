@@ -308,6 +308,30 @@ def _stage_of(alignment: AlignmentArtifact) -> str | None:
     return CHAINED_STAGES[i + 1] if i + 1 < len(CHAINED_STAGES) else None
 
 
+def _final_stage_facts(
+    run: RunFolder, T: np.ndarray, alignment: AlignmentArtifact, terms: Mapping[str, float], verification: Mapping
+) -> dict[str, float]:
+    """``trust_facts`` of the final stage's result ``T``, with what its edge polish (if any) recorded."""
+    edge = verification.get("edge_polish") or {}
+    # The refine-shift checks compare the photometric result with its geometric start, as calibrated; an
+    # applied edge polish moved it on (by 0.4-0.7 px on the tuning runs, good and bad alike), so they
+    # read the polish's start.
+    T_photo = (
+        np.asarray(edge["start_matrix"], np.float64)
+        if edge.get("outcome") == "applied" and edge.get("start_matrix") is not None
+        else T
+    )
+    facts = trust_facts(run, T_photo, np.asarray(alignment.bim_to_sfm, np.float64), terms)
+    if edge.get("shift_px") is not None:
+        # the shift is report-only: on the tuning runs it did not separate good from biased results
+        facts["edge_shift_px"] = float(edge["shift_px"])
+        facts["edge_inlier_rms_px"] = float(edge.get("inlier_rms_px") or float("nan"))
+    if edge.get("split") is not None and edge.get("outcome") == "applied":
+        facts["edge_split_px"] = float(edge["split_px"])
+        facts["edge_split"] = float(edge["split"])
+    return facts
+
+
 def stage_confidence(
     terms: dict | None,
     T: np.ndarray,
@@ -344,25 +368,7 @@ def stage_confidence(
     fired += ["up_disagreement"] * len(notes)
     subpixel = None
     if (stage or _stage_of(alignment)) == FINAL_STAGE and alignment.run_dir:
-        edge = verification.get("edge_polish") or {}
-        # The refine-shift checks compare the photometric result with its geometric start, as calibrated; an
-        # applied edge polish moved it on (by 0.4-0.7 px on the tuning runs, good and bad alike), so they
-        # read the polish's start.
-        T_photo = (
-            np.asarray(edge["start_matrix"], np.float64)
-            if edge.get("outcome") == "applied" and edge.get("start_matrix") is not None
-            else T
-        )
-        facts = trust_facts(
-            RunFolder(alignment.run_dir), T_photo, np.asarray(alignment.bim_to_sfm, np.float64), terms
-        )
-        if edge.get("shift_px") is not None:
-            # the shift is report-only: on the tuning runs it did not separate good from biased results
-            facts["edge_shift_px"] = float(edge["shift_px"])
-            facts["edge_inlier_rms_px"] = float(edge.get("inlier_rms_px") or float("nan"))
-        if edge.get("split") is not None and edge.get("outcome") == "applied":
-            facts["edge_split_px"] = float(edge["split_px"])
-            facts["edge_split"] = float(edge["split"])
+        facts = _final_stage_facts(RunFolder(alignment.run_dir), T, alignment, terms, verification)
         names, reasons = subpixel_checks(facts, vcfg)
         subpixel = {"facts": facts, "fired": names}
         notes, fired = notes + reasons, fired + names
