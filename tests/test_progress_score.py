@@ -64,3 +64,19 @@ def test_benchmark_reads_the_zoo_truth() -> None:
     assert offsets == {"c": pytest.approx(5.0)}
     with pytest.raises(SystemExit):
         bench.site_truth({})
+
+
+def test_benchmark_reads_the_zoo_displacement_records() -> None:
+    # The zoo's own record (zoo_displace.displaced_json): vector and magnitude in cm.
+    from bim_align.synthetic.zoo import make_zoo_site, zoo_site
+    from bim_align.synthetic.zoo_displace import displaced_json
+
+    zs = make_zoo_site(zoo_site(3), displace=2)
+    rec = displaced_json(zs.building, zs.displaced)
+    roles = {e.element.id: e.role for e in zs.building.elements if e.in_bim}
+    truth, offsets = load_benchmark("progress").site_truth(
+        {"bim_element_roles": roles, "bim_not_on_site": [], "bim_displaced": rec}
+    )
+    assert sorted(i for i, t in truth.items() if t == "deviating") == sorted(rec)
+    true = {zs.building.elements[d.index].element.id: d.magnitude_cm for d in zs.displaced}
+    assert offsets == {i: pytest.approx(m, abs=1e-3) for i, m in true.items()}
