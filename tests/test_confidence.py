@@ -344,14 +344,19 @@ def test_a_fine_result_the_evidence_does_not_back_below_a_pixel_is_low_with_its_
     assert conf["subpixel"]["facts"]["refine_shift_px"] > 0.5 and any("px" in r for r in conf["reasons"])
 
 
-def test_the_edge_split_check_fires_above_its_bound_only():
+def test_the_edge_split_referees_the_refine_shift():
     from bim_align.align.confidence import subpixel_checks
     from bim_align.align.config import VerifyConfig
 
-    cfg = VerifyConfig(max_edge_split=0.0002)
-    assert subpixel_checks({"edge_split": 0.00015, "edge_split_px": 0.06}, cfg) == ([], [])
-    names, reasons = subpixel_checks({"edge_split": 0.0003, "edge_split_px": 0.12}, cfg)
-    assert names == ["edge_split"] and "0.12 px" in reasons[0]
+    cfg = VerifyConfig(max_refine_shift=0.00125, max_edge_split=0.0002)
+    moved = {"refine_shift": 0.0017, "refine_shift_px": 0.68}
+    assert subpixel_checks(moved, cfg)[0] == ["refine_shift"]  # no polish: the shift alone decides
+    # the edges pin the pose the same from both halves of the photos: the disagreement is settled
+    assert subpixel_checks({**moved, "edge_split": 0.00013, "edge_split_px": 0.054}, cfg) == ([], [])
+    names, reasons = subpixel_checks({**moved, "edge_split": 0.0003, "edge_split_px": 0.12}, cfg)
+    assert names == ["refine_shift"] and "0.12 px" in reasons[0] and "do not settle it" in reasons[0]
+    # a split alone, with no disagreement to referee, says nothing
+    assert subpixel_checks({"refine_shift": 0.001, "edge_split": 0.0005, "edge_split_px": 0.2}, cfg) == ([], [])
 
 
 def test_the_fine_stage_edge_polish_facts_reach_the_subpixel_record(stage_run):
@@ -359,8 +364,8 @@ def test_the_fine_stage_edge_polish_facts_reach_the_subpixel_record(stage_run):
     edge = {"outcome": "applied", "shift_px": 0.3, "inlier_rms_px": 0.28, "split_px": 0.5, "split": 0.001}
     conf = _fine_confidence(stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": edge})
     facts = conf["subpixel"]["facts"]
-    assert facts["edge_shift_px"] == 0.3 and facts["edge_split_px"] == 0.5
-    assert conf["level"] == "low" and conf["subpixel"]["fired"] == ["edge_split"]
+    assert facts["edge_shift_px"] == 0.3 and facts["edge_split_px"] == 0.5 and facts["edge_split"] == 0.001
+    assert conf["level"] == "high" and conf["subpixel"]["fired"] == []  # nothing for the split to referee
     # a rejected polish's split says nothing about the result handed on
     conf = _fine_confidence(
         stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": {**edge, "outcome": "rejected"}}

@@ -194,7 +194,11 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
             f"(at least {cfg.min_mask_iou:g} expected): check the masks under priors/masks"
         )
     shift = facts.get("refine_shift", float("nan"))
-    if np.isfinite(shift) and shift > cfg.max_refine_shift:
+    split = facts.get("edge_split", float("nan"))
+    # With an edge polish and its split check the mask-free edges referee the photometric/geometric
+    # disagreement: it counts only when the edges do not pin the pose consistently either.
+    refereed = bool(np.isfinite(split))
+    if np.isfinite(shift) and shift > cfg.max_refine_shift and (not refereed or split > cfg.max_edge_split):
         names.append("refine_shift")
         px = facts.get("refine_shift_px", float("nan"))
         reasons.append(
@@ -202,15 +206,13 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
             f"({1000 * shift:.2f} per mille of the photos' diagonal; at most {1000 * cfg.max_refine_shift:.2f} "
             "expected): the photos and the building cloud's geometry disagree below a pixel, so nothing "
             "vouches for a sub-pixel result; check the overlays"
-        )
-    split = facts.get("edge_split", float("nan"))
-    if np.isfinite(split) and split > cfg.max_edge_split:
-        names.append("edge_split")
-        reasons.append(
-            f"the BIM's edges fitted to the even and to the odd photos disagree by "
-            f"{facts.get('edge_split_px', float('nan')):.2f} px ({1000 * split:.2f} per mille of the photos' "
-            f"diagonal; at most {1000 * cfg.max_edge_split:.2f} expected): the photos do not pin the pose below "
-            "a pixel the same way from every side; check the overlays"
+            + (
+                f"; the BIM's edges fitted to the even and to the odd photos disagree by "
+                f"{facts.get('edge_split_px', float('nan')):.2f} px (at most {1000 * cfg.max_edge_split:.2f} "
+                "per mille of the diagonal expected), so they do not settle it"
+                if refereed
+                else ""
+            )
         )
     ds = facts.get("refine_scale_change", float("nan"))
     if np.isfinite(ds) and abs(ds) > cfg.max_refine_scale_change:

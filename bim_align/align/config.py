@@ -69,12 +69,14 @@ class VerifyConfig(StageConfig):
     zoo 1 (1.3x); 0.64 px on a base-generator demo run whose fine stage rightly corrected a clutter-biased ICP
     scale (0.54x: a false low, the price of never vouching for an unbacked sub-pixel result)."""
     max_edge_split: float = Field(0.0002, gt=0, le=0.1)
-    """Sub-pixel trust (only where the fine stage ran its edge polish with ``edge_split_check``): low when the edge
-    fits on the even and on the odd views, both from the final pose, end further apart than this fraction of
-    the photos' diagonal (0.08 px at 320x240). Tuning runs (zoo seeds 0, 1, 9, generator seed 0, the demo;
-    320x240, after the polish): 0.117 px for zoo 9 (3.9x the manual baseline), 0.114 px zoo 0 (2.2x), 0.198 px
-    zoo 1 (0.43x: a false low, its manual baseline is 0.55 px), 0.054 and 0.053 px for seed 0 (0.81x) and the
-    demo (0.79x). No better than ``max_refine_shift`` on these five (one false low each), so off by default."""
+    """Sub-pixel trust, only where the fine stage's edge polish was applied with ``edge_split_check``: the edge
+    fits on the even and on the odd views, both from the polished pose, then referee ``max_refine_shift``: a
+    photometric/geometric disagreement counts only when these two also end further apart than this fraction of
+    the photos' diagonal (0.08 px at 320x240). Tuning runs (320x240, after the polish; refine shift, split,
+    fine / manual): zoo 9 0.61 / 0.117 px, 3.9x; zoo 0 0.56 / 0.114 px, 2.2x; zoo 1 0.45 / 0.198 px, 0.43x;
+    generator seed 0 0.68 / 0.054 px, 0.81x; demo 0.64 / 0.053 px, 0.79x. The refine shift alone calls the last
+    two low (false lows); refereed, the low ones are zoo 9 and 0. Five runs for two bounds: a candidate, off
+    by default (``edge_split_check``) until a larger tuning set confirms it."""
     max_refine_scale_change: float = Field(0.015, gt=0)
     """Sub-pixel trust: low when the fine stage changed its start's scale by more than this fraction (tuning
     runs: up to 0.8 %, and a 0.76 % correction of a clutter-biased ICP scale gave the best result, 0.54x the
@@ -260,7 +262,8 @@ class TrainConfig(StageConfig):
     """Largest relative scale change the edge polish may apply."""
     edge_split_check: bool = False
     """After an applied edge polish, fit the even and the odd views apart from its result and record how far
-    they disagree for the sub-pixel check (``verify.max_edge_split``); costs about as long again as the polish."""
+    they disagree; the sub-pixel check then lets that referee the refine shift (``verify.max_edge_split``).
+    Costs about as long again as the polish (14-22 s on the tuning runs, loaded cores)."""
     edge_polish_verify_tolerance: float = Field(0.01, ge=0)
     """The edge polish is rejected when its result verifies more than this below its start."""
     edge_fit: EdgeFitConfig = Field(default_factory=EdgeFitConfig)
