@@ -209,6 +209,14 @@ class RoundTrip:
             scale=sim3.decompose_sim3(T)[0],
         )
 
+    def alignment_report(self, own: Any, oracle: Any) -> dict[str, Any]:
+        """The pipeline's alignment against the truth (rotation, scale) and the confidence it reported."""
+        from bim_align.align.alignment_file import load_alignment
+
+        doc = load_alignment(self.sr.run)
+        errs = self.acc.pose_errors(np.asarray(own.bim_to_sfm), np.asarray(oracle.bim_to_sfm))
+        return {**errs, "confidence": (doc.confidence or {}).get("level") if doc else None}
+
     def own(self) -> Any:
         """The pipeline's own alignment, stage by stage as the survey flow runs them."""
         sr = self.sr
@@ -250,6 +258,12 @@ def status_table(res: dict[str, Any], title: str) -> str:
         "(a removed part within that of standing surfaces or the ground reads as supported)"
     )
     lines = [confusion_markdown(sc, title), "", ifc_line, removed_line, rates, tol_line]
+    if res.get("alignment"):
+        a = res["alignment"]
+        lines.append(
+            f"the alignment: {a['rot_deg']:.2f} deg and {a['scale_pct']:+.1f} % from the truth, "
+            f"confidence {a['confidence']}"
+        )
     return "\n".join(lines)
 
 
@@ -283,9 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     rt = RoundTrip(args, log)
     rt.reconstruct()
-    results = {"oracle": rt.progress_under("oracle", rt.oracle())}
+    oracle = rt.oracle()
+    results = {"oracle": rt.progress_under("oracle", oracle)}
     if args.own:
-        results["own"] = rt.progress_under("own", rt.own())
+        own = rt.own()
+        results["own"] = rt.progress_under("own", own)
+        results["own"]["alignment"] = rt.alignment_report(own, oracle)
     b = rt.site["building"]
     print(
         f"# IFC round trip: {', '.join(b['source'])}, seed {args.seed}, preset {args.preset} (tuning data)\n"
