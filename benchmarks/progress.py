@@ -149,7 +149,7 @@ def run_site(seed: int, args: argparse.Namespace, log) -> dict[str, Any]:
     from bim_align.align.alignment_file import read_alignment
     from bim_align.progress.config import ProgressConfig
     from bim_align.progress.stage import assess_run, load_evidence
-    from bim_align.run_folder import RunFolder
+    from bim_align.run_folder import RunFolder, needs_review
     from bim_align.synthetic.zoo import zoo_site
 
     t0 = time.perf_counter()
@@ -176,7 +176,8 @@ def run_site(seed: int, args: argparse.Namespace, log) -> dict[str, Any]:
         "kind": kind,
         "score": score,
         "wall_s": time.perf_counter() - t0,
-        "needs_review": status == "needs_review",
+        # The run's own verdict on its alignment: statuses under a low-confidence one are not to be trusted.
+        "needs_review": status == "needs_review" or (doc is not None and needs_review(doc)),
         "alignment_error_cm": _alignment_error_cm(ev.mesh.vertices, T, oracle, bim.alpha_cm_per_bim_unit),
         "tolerances": res.tolerances.as_dict(),
         "displaced": _displaced_rows(res.elements, offsets),
@@ -295,11 +296,12 @@ def main(argv: list[str] | None = None) -> int:
         if "error" in r:
             print(f"**{label}**: failed: {r['error']}\n")
             continue
-        scores.append((label, r["score"]))
+        scores.append((label + (" [review]" if r["needs_review"] else ""), r["score"]))
         note = f" (alignment error {r['alignment_error_cm']} cm; systematic floor {r['tolerances']['deviation_floor']} cm)"
         print(
             confusion_markdown(
-                r["score"], label + (" (run needs review)" if r["needs_review"] else "") + note
+                r["score"],
+                label + (" (alignment confidence low: run needs review)" if r["needs_review"] else "") + note,
             )
             + "\n"
         )
