@@ -34,7 +34,7 @@ def test_m0_silence_alone_never_removes_m1_but_evidence_against_the_bim_does():
     m0 = visible & ~lost
     against = crane & truth  # the crane's depth is in front of the BIM
     m3, info = evidence_m3(m1, m1, m0, against, np.ones(shape, bool))
-    assert info["m0_trusted"] and 0 < info["m0_evidence"] < 0.1
+    assert info["m0_trusted"] and info["m0_evidence"] == 1.0 and 0 < info["m1_against"] < 0.1
     assert m3[lost & truth].all()  # kept: no evidence against the BIM there
     assert not m3[crane].any()  # removed: M0 lacks it and the depth shows something in front
     assert iou(m3, visible) > iou(m1, visible)

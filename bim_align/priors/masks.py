@@ -325,15 +325,17 @@ def evidence_m3(
     removes one, so M3 keeps M1 where the cloud has nothing to say (a facade behind a scaffold the
     building cloud lost, an MVS hole). M2's additions count where M0 has them with ``support`` (a dense
     depth). A view whose M0 agrees with M1 below ``min_agreement`` keeps M1. Returns (M3, the
-    ``trusted_m3`` record, ``m0_evidence`` being the share of M1 with evidence against it)."""
+    ``trusted_m3`` record, ``m0_evidence`` the share of M1 with ``support``, and ``m1_against``: the share of
+    M1 with evidence against it)."""
     agree = iou(m0, m1)
     trusted = bool(agree >= min_agreement)
     m3 = (m1 & ~(~m0 & against)) | (m2 & ~m1 & m0 & support) if trusted else m1.copy()
     n1 = int(m1.sum())
     info = {
         "m0_m1_iou": round(agree, 4),
-        "m0_evidence": round(float((against & m1).sum() / n1), 4) if n1 else 0.0,
+        "m0_evidence": round(float((support & m1).sum() / n1), 4) if n1 else 0.0,
         "m0_trusted": trusted,
+        "m1_against": round(float((against & m1).sum() / n1), 4) if n1 else 0.0,
     }
     return m3, info
 
