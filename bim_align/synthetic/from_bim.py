@@ -51,6 +51,8 @@ from bim_align.synthetic.site import (
 
 FROM_BIM_VERSION = 1
 BIM_DIR = "bim"
+ELEMENTS_FILE = f"{BIM_DIR}/model_elements.json"
+"""The per-face element sidecar (``bim_elements.json`` format) of the written BIM."""
 GROUND_HALF_M = 140.0
 """Half side of the generated ground (the base generator's)."""
 
@@ -231,6 +233,36 @@ def _copy_sources(sources: Sequence[Path], first: Path) -> None:
         shutil.copyfile(src, first if i == 0 else first.parent / src.name)
 
 
+def _site_info(
+    sources: Sequence[Path],
+    mesh: ElementMesh,
+    elements: Sequence[Element],
+    site: Site,
+    bim_cfg: BimConfig,
+    removed: list[str],
+    assemblies: dict[str, list[str]],
+) -> dict:
+    """The site.json entries of a given-BIM survey: where the BIM is, how to read it, and the truth."""
+    return {
+        "building": {
+            "source": [s.name for s in sources],
+            "n_elements": len(elements),
+            "n_removed": len(removed),
+            "extent_m": (site.asbuilt_vertices.max(axis=0) - site.asbuilt_vertices.min(axis=0)).tolist(),
+            "from_bim_version": FROM_BIM_VERSION,
+        },
+        "bim_file": f"{BIM_DIR}/{sources[0].name}",
+        "bim_files": [f"{BIM_DIR}/{s.name}" for s in sources],
+        "bim_format": sources[0].suffix.lower().lstrip("."),
+        "bim_elements_file": ELEMENTS_FILE,
+        "bim_declares": {"units": mesh.units, "up_axis": mesh.up_axis},
+        "bim_config": bim_cfg.model_dump(mode="json"),
+        "bim_element_roles": {e.id: e.ifc_class for e in elements},
+        "bim_not_on_site": removed,
+        "bim_removed_assemblies": assemblies,
+    }
+
+
 def generate_bim_survey(
     out_dir: str | Path,
     bim_paths: Sequence[str | Path],
@@ -280,28 +312,11 @@ def generate_bim_survey(
         T,
         built,
         bim_file,
-        f"{BIM_DIR}/model_elements.json",
+        ELEMENTS_FILE,
         lambda path, _v, _f: _copy_sources(sources, path),
         lambda x: np.asarray(x, np.float64),
     )
-    info = {
-        "building": {
-            "source": [s.name for s in sources],
-            "n_elements": len(elements),
-            "n_removed": len(removed),
-            "extent_m": (site.asbuilt_vertices.max(axis=0) - site.asbuilt_vertices.min(axis=0)).tolist(),
-            "from_bim_version": FROM_BIM_VERSION,
-        },
-        "bim_file": bim_file,
-        "bim_files": [f"{BIM_DIR}/{s.name}" for s in sources],
-        "bim_format": sources[0].suffix.lower().lstrip("."),
-        "bim_elements_file": bim.elements_file,
-        "bim_declares": {"units": mesh.units, "up_axis": mesh.up_axis},
-        "bim_config": bim_cfg.model_dump(mode="json"),
-        "bim_element_roles": {e.id: e.ifc_class for e in elements},
-        "bim_not_on_site": removed,
-        "bim_removed_assemblies": assemblies,
-    }
+    info = _site_info(sources, mesh, elements, site, bim_cfg, removed, assemblies)
     plan = SurveyPlan(
         seed,
         preset,
