@@ -89,6 +89,19 @@ PAPER_TERMS: tuple[PaperTerm, ...] = (
         "as above",
     ),
     PaperTerm(
+        "fine.edge_polish",
+        False,
+        "mask-free polish after the fine phase: the BIM's visible feature edges fitted to the photos' gradients",
+        "tuning quick runs, fine px with the polish -> without (`benchmarks/edge_polish.py`): zoo 0 0.33 -> 0.69, "
+        "zoo 1 0.24 -> 0.69, zoo 9 0.35 -> 0.46, generator seed 0 0.23 -> 0.48, demo 0.21 -> 0.14",
+    ),
+    PaperTerm(
+        "fine.edge_split_check",
+        False,
+        "the edge fits on even and odd views referee the fine stage's sub-pixel shift check",
+        "confidence only: without it the shift check alone called two good tuning runs (0.8x manual) low",
+    ),
+    PaperTerm(
         "coarse.pyramid_levels",
         1,
         "image pyramid, coarse",

@@ -75,8 +75,9 @@ class VerifyConfig(StageConfig):
     the photos' diagonal (0.08 px at 320x240). Tuning runs (320x240, after the polish; refine shift, split,
     fine / manual): zoo 9 0.61 / 0.117 px, 3.9x; zoo 0 0.56 / 0.114 px, 2.2x; zoo 1 0.45 / 0.198 px, 0.43x;
     generator seed 0 0.68 / 0.054 px, 0.81x; demo 0.64 / 0.053 px, 0.79x. The refine shift alone calls the last
-    two low (false lows); refereed, the low ones are zoo 9 and 0. Five runs for two bounds: a candidate, off
-    by default (``edge_split_check``) until a larger tuning set confirms it."""
+    two low (false lows); refereed, the low ones are zoo 9 and 0. Five runs for two bounds, so a candidate
+    rule; on in the quick and default presets (``fine.edge_split_check``) because on every tuning run it turned
+    no failure high and both false lows high."""
     max_refine_scale_change: float = Field(0.015, gt=0)
     """Sub-pixel trust: low when the fine stage changed its start's scale by more than this fraction (tuning
     runs: up to 0.8 %, and a 0.76 % correction of a clutter-biased ICP scale gave the best result, 0.54x the
@@ -332,6 +333,11 @@ PRESETS: dict[str, dict[str, dict]] = {
             "early_stop_window": 10,
             "silhouette_with_projected_masks": 0.0,
             "lambda_depth": 3.0,
+            # Edge polish (benchmarks/edge_polish.py on the tuning runs, fine px 3DGS -> polished, manual):
+            # zoo 0 0.69 -> 0.33 (0.15), zoo 1 0.69 -> 0.24 (0.55), zoo 9 0.46 -> 0.35 (0.09), generator
+            # seed 0 0.48 -> 0.23 (0.28), demo 0.14 -> 0.21 (0.27); 12 s CPU, and the split check as long again.
+            "edge_polish": True,
+            "edge_split_check": True,
         },
     },
     "default": {
@@ -355,6 +361,11 @@ PRESETS: dict[str, dict[str, dict]] = {
             "early_stop_window": 50,
             "silhouette_with_projected_masks": 0.0,
             "lambda_depth": 3.0,
+            # Edge polish (benchmarks/edge_polish.py on the tuning runs, fine px 3DGS -> polished, manual):
+            # zoo 0 0.69 -> 0.33 (0.15), zoo 1 0.69 -> 0.24 (0.55), zoo 9 0.46 -> 0.35 (0.09), generator
+            # seed 0 0.48 -> 0.23 (0.28), demo 0.14 -> 0.21 (0.27); 12 s CPU, and the split check as long again.
+            "edge_polish": True,
+            "edge_split_check": True,
         },
     },
     "paper": {
