@@ -326,7 +326,7 @@ def evidence_m3(
     building cloud lost, an MVS hole). M2's additions count where M0 has them with ``support`` (a dense
     depth). A view whose M0 agrees with M1 below ``min_agreement`` keeps M1. Returns (M3, the
     ``trusted_m3`` record, ``m0_evidence`` the share of M1 with ``support``, and ``m1_against``: the share of
-    M1 with evidence against it)."""
+    M1 with evidence against it, where it was tested: the stage tests only where M0 lacks M1)."""
     agree = iou(m0, m1)
     trusted = bool(agree >= min_agreement)
     m3 = (m1 & ~(~m0 & against)) | (m2 & ~m1 & m0 & support) if trusted else m1.copy()

@@ -192,16 +192,21 @@ class _RefinedInputs:
         self._depths.move_to_end(name)
         return self._depths[name]
 
-    def against_bim(self, name: str, cam: Camera) -> np.ndarray:
-        """Pixels with positive evidence that the view does not see the BIM's surface there: its dense depth
-        off the BIM's, a neighbour's depth beyond the BIM point (seen through), the point under the ground."""
-        hit, bim_z = self.renderer.hits(cam)
-        out = depth_off_surface(hit, bim_z, self.dense_depth(name), self.depth_tolerance)
-        P = surface_points(self.renderer, cam)[1]
+    def against_bim(self, name: str, cam: Camera, where: np.ndarray) -> np.ndarray:
+        """The pixels of ``where`` with positive evidence that the view does not see the BIM's surface there:
+        its dense depth off the BIM's, a neighbour's depth beyond the BIM point (seen through), the point
+        under the ground. Only ``where`` (the pixels M3 may remove) is tested: the votes cost most."""
+        hit, P = surface_points(self.renderer, cam)
+        bim_z = self.renderer.hits(cam)[1]
+        out = depth_off_surface(hit & where, bim_z, self.dense_depth(name), self.depth_tolerance)
+        sel = where[hit]
+        Q = P[sel]
         empty, _ = free_space_votes(
-            P, ((self.cameras[j], self.dense_depth(j)) for j in self.neighbours(name)), self.depth_tolerance
+            Q, ((self.cameras[j], self.dense_depth(j)) for j in self.neighbours(name)), self.depth_tolerance
         )
-        out[hit] |= (empty > 0) | below_plane(P, self.ground_plane)
+        tested = np.zeros(len(P), bool)
+        tested[np.flatnonzero(sel)] = (empty > 0) | below_plane(Q, self.ground_plane)
+        out[hit] |= tested
         return out
 
 
@@ -341,7 +346,7 @@ def _view_masks(
     # stereo support (the superpixels' additions lowered M3 below M1 on zoo tuning 0 and 7)
     seen = dense_seen(run, stem, m0.shape)
     if x.m3_source == "evidence_M0":
-        m3, view = evidence_m3(m2, m1, m0, x.against_bim(name, cam), seen, cfg.m3_min_agreement)
+        m3, view = evidence_m3(m2, m1, m0, x.against_bim(name, cam, m1 & ~m0), seen, cfg.m3_min_agreement)
     elif x.m3_source == "photo_consistency":
         m3, view = trusted_m3(m2, m1, m0, seen, photo, cfg.m3_min_agreement)
     else:
