@@ -112,7 +112,7 @@ def test_mapped_priors_stages_on_a_two_worker_dask_cluster_equal_the_sequential_
     art = run_m0_and_depth(seq.survey, seq.recon, seq.dense, seq.building, PriorsConfig(), seq.run)
     assert art.summary["computed"] == {"M0": N_IMAGES, "depth": N_IMAGES}
     refined = run_refined_masks(seq.survey, seq.recon, seq.bim, seq.alignment, art, PriorsConfig(), seq.run)
-    assert refined.summary["masks_computed"] == N_IMAGES and refined.summary["m3_source"] == "trusted_M0"
+    assert refined.summary["masks_computed"] == N_IMAGES and refined.summary["m3_source"] == "evidence_M0"
 
     flow_fn = _mapped_flow()
     with (
