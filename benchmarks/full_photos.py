@@ -13,6 +13,13 @@ every 0.2 s and charged to the stage that finishes next). Printed: per stage wal
 resident memory (target: at most 3 GB for the whole run), the metrics per stage (px at 3072x2048),
 and the SfM camera centres' error after a similarity against ``full/gt_cameras.json`` (target:
 at most 2 cm). ``--rerun-from STAGE`` re-measures an existing run folder from that stage on.
+
+Measured (d183a56, 2 shared CPU cores at load average 10-12, quick preset; the real facade is a
+validation site, so these numbers are reported, not tuned on): rc 3 (needs_review) in 3892 s, peak
+RSS 2.54 GB (before: 4.66 GB, in SfM). Per stage, wall / peak: sfm 165 s / 1.94 GB, dense 78 s /
+1.39 GB, initial 68 s / 1.19 GB, coarse 871 s / 2.00 GB, refined masks 74 s / 1.16 GB, fine 2374 s /
+2.54 GB, report 83 s / 1.53 GB. SfM centres max 7.8 mm, mean 5.1 mm. Metrics at 3072x2048: init
+8.02 px / 4.8 cm, fine 5.38 px / 3.2 cm, manual 2.26 px / 2.4 cm.
 """
 
 from __future__ import annotations
