@@ -350,3 +350,37 @@ def test_progress_ifc_schemas_and_map_conversion(tmp_path: Path, schema: str) ->
     assert len(sets) == 1
     assert ifcopenshell.util.element.get_psets(col)[PSET_NAME]["Status"] == "deviating"
     assert json.dumps(info)  # plain data for the artifact summary
+
+
+def test_statuses_carry_the_alignments_confidence(scene: dict, tmp_path: Path) -> None:
+    """A status is only as good as its alignment: elements.json and every element's pset say how good."""
+    import ifcopenshell
+    import ifcopenshell.util.element
+
+    from bim_align.align.alignment_file import alignment_path
+    from bim_align.progress.stage import alignment_confidence
+
+    run = scene["run"]
+    _, meta = read_elements_json(run.progress_dir / "elements.json")
+    # The scene has no alignment.json: no confidence recorded, so the statuses are provisional.
+    assert meta["alignment_confidence"] == {"level": "unknown", "reasons": [], "statuses_provisional": True}
+    f = ifcopenshell.open(str(run.progress_dir / "progress.ifc"))
+    for el in f.by_type("IfcElement"):
+        if el.Representation is not None:
+            assert ifcopenshell.util.element.get_psets(el)[PSET_NAME]["AlignmentConfidence"] == "unknown"
+
+    other = RunFolder(tmp_path / "r")
+    p = alignment_path(other)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(
+        json.dumps({"bim_to_sfm": np.eye(4).tolist(), "confidence": {"level": "low", "reasons": ["margin"]}})
+    )
+    assert alignment_confidence(other) == {
+        "level": "low",
+        "reasons": ["margin"],
+        "statuses_provisional": True,
+    }
+    p.write_text(
+        json.dumps({"bim_to_sfm": np.eye(4).tolist(), "confidence": {"level": "high", "reasons": []}})
+    )
+    assert alignment_confidence(other)["statuses_provisional"] is False

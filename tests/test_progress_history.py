@@ -143,3 +143,27 @@ def test_publish_site_progress_creates_the_two_tables(site, monkeypatch: pytest.
     assert ids == {"progress": "id-tower-a-progress", "changes": "id-tower-a-progress-changes"}
     assert len(made["tower-a-progress"]) == 3 and len(made["tower-a-progress-changes"]) == 3 + 5
     assert history.publish_site_progress("tower-a", []) == {}
+
+
+def test_a_survey_under_a_low_confidence_alignment_is_never_the_reference(tmp_path: Path) -> None:
+    reg = load_registry(_registry(tmp_path))
+    _survey(reg, "2026-11-01", _with(records(), W1="not_built"), "2026-11-01")
+    d = reg.run_dir("tower-a", "2026-11-15")
+    (d / "progress").mkdir(parents=True)
+    low = {"level": "low", "reasons": ["margin"], "statuses_provisional": True}
+    everything_lost = [r.model_copy(update={"status": "not_built"}) for r in records()]
+    write_elements_json(
+        d / "progress" / "elements.json",
+        everything_lost,
+        {"survey_date": "2026-11-15", "alignment_confidence": low},
+    )
+    mark_processed(d, {})
+    _survey(reg, "2026-12-01", _with(records(), W1="built"), "2026-12-01")
+    first, provisional, last = summarize_site(reg, "tower-a")
+    assert provisional.progress_provisional and not first.progress_provisional
+    assert provisional.compared_with == "2026-11-01"
+    assert last.compared_with == "2026-11-01"  # not the provisional survey in between
+    assert {c.name: (c.before, c.after) for c in last.changed} == {"W1": ("not_built", "built")}
+    assert "Provisional: this survey's alignment confidence is low" in summary_markdown(
+        "tower-a", [first, provisional, last]
+    )

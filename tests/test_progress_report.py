@@ -213,3 +213,21 @@ def test_a_y_up_bim_renders_as_its_z_up_twin() -> None:
         a.face < 0
     )
     assert agree.mean() > 0.99
+
+
+def test_statuses_under_a_low_confidence_alignment_are_marked_provisional(
+    tmp_path: Path, reported: dict
+) -> None:
+    from bim_align.progress.records import read_elements_json, write_elements_json
+
+    assert "Provisional" not in reported["md"]  # no confidence recorded by the hand-made run: no claim made
+    run = make_progress_run(tmp_path)
+    recs, meta = read_elements_json(run.progress_dir / "elements.json")
+    meta["alignment_confidence"] = {"level": "low", "reasons": ["margin 0.002"], "statuses_provisional": True}
+    write_elements_json(run.progress_dir / "elements.json", recs, meta)
+    write_report(run.root, overlays=False, export=False)
+    md = run.report_md.read_text()
+    section = md.split("## Progress: what is built")[1]
+    assert section.index(
+        "**Provisional: the alignment's confidence is low (margin 0.002).**"
+    ) < section.index("| status |")

@@ -237,6 +237,13 @@ def add_progress_section(doc: Doc, run: RunFolder, files_dir: Path, figure: Any)
         (meta.get("units") or {}).get("deviation") if isinstance(meta.get("units"), dict) else None
     ) or "cm"
     date = meta.get("survey_date")
+    conf = meta.get("alignment_confidence") if isinstance(meta.get("alignment_confidence"), dict) else {}
+    if conf.get("statuses_provisional"):
+        why = "; ".join(conf.get("reasons") or []) or "no confidence recorded"
+        doc.p(
+            f"**Provisional: the alignment's confidence is {conf.get('level', 'unknown')} ({why}).** "
+            "Every status below was measured under that alignment; check the alignment before acting on them."
+        )
     doc.p(
         f"{len(records)} BIM elements" + (f", survey of {date}" if date else "") + ". "
         "Status per element under the final alignment ([elements.csv](progress/elements.csv), "

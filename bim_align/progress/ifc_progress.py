@@ -55,6 +55,24 @@ def pset_values(e: ElementProgress | None, survey_date: str) -> dict[str, Any]:
     return {k: v for k, v in vals.items() if v is not None}
 
 
+def assembly_values(el, by_id: dict[str, ElementProgress], survey_date: str) -> dict[str, Any] | None:
+    """The set of an element assessed only through its parts (``IfcRelAggregates``: a wall modelled as
+    courses of ``IfcBuildingElementPart``), or None when none of its parts was assessed. Status: the
+    parts' one status when the seen parts agree, else ``partial``; ``not_visible`` when none was seen."""
+    parts = [o for rel in (getattr(el, "IsDecomposedBy", None) or []) for o in rel.RelatedObjects]
+    recs = [by_id[p.GlobalId] for p in parts if getattr(p, "GlobalId", None) in by_id]
+    if not recs:
+        return None
+    seen = {r.status for r in recs if r.status != "not_visible"}
+    status = "not_visible" if not seen else seen.pop() if len(seen) == 1 else "partial"
+    return {
+        "Status": status,
+        "PartsAssessed": len(recs),
+        "PartsNotBuilt": sum(r.status == "not_built" for r in recs),
+        "SurveyDate": survey_date,
+    }
+
+
 def _targets(f) -> list:
     return [
         el
@@ -119,8 +137,12 @@ def write_progress_ifc(
     elements: Sequence[ElementProgress],
     survey_date: str,
     map_conversion: MapConversion | None = None,
+    alignment_confidence: str | None = None,
 ) -> dict[str, Any]:
-    """Write ``source`` with the progress property sets to ``out``; returns counts for the summary."""
+    """Write ``source`` with the progress property sets to ``out``; returns counts for the summary.
+
+    ``alignment_confidence`` (high/low/unknown), when given, is written into every element's set as
+    ``AlignmentConfidence``: a status measured under a low-confidence alignment is provisional."""
     import ifcopenshell.api.pset
     import ifcopenshell.util.element
 
@@ -139,14 +161,18 @@ def write_progress_ifc(
     n_assessed = 0
     for gid, el in targets.items():
         rec = by_id.get(gid)
-        n_assessed += rec is not None
+        vals = pset_values(rec, survey_date) if rec is not None else assembly_values(el, by_id, survey_date)
+        n_assessed += vals is not None
         existing = ifcopenshell.util.element.get_psets(el, psets_only=True).get(PSET_NAME)
         pset = (
             f.by_id(existing["id"])
             if existing
             else ifcopenshell.api.pset.add_pset(f, product=el, name=PSET_NAME)
         )
-        ifcopenshell.api.pset.edit_pset(f, pset=pset, properties=pset_values(rec, survey_date))
+        props = vals or pset_values(None, survey_date)
+        if alignment_confidence is not None:
+            props = {**props, "AlignmentConfidence": alignment_confidence}
+        ifcopenshell.api.pset.edit_pset(f, pset=pset, properties=props)
     georeferenced = _add_map_conversion(f, map_conversion) if map_conversion is not None else False
     f.write(str(out))
     return {

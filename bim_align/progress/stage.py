@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from bim_align.align import sim3
+from bim_align.align.alignment_file import confidence_of, read_alignment
 from bim_align.artifacts import AlignmentArtifact, Artifact, BimArtifact, BuildingCloudArtifact
 from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
@@ -198,6 +199,7 @@ def _write_progress_dir(
     date: str,
     cfg: ProgressConfig,
     map_conversion: MapConversion | None,
+    confidence: dict,
 ) -> list[dict]:
     """``progress/``: elements.json/.csv, progress.ifc per IFC input, elements.glb; the IFC files' info."""
     mesh, dense, colors = ev.mesh, ev.dense, ev.colors
@@ -208,6 +210,7 @@ def _write_progress_dir(
         "units": {"bim": bim.units, "alpha_cm_per_bim_unit": alpha, "deviation": res.tolerances.report_unit},
         "tolerances": res.tolerances.as_dict(),
         "sfm_to_bim": M.tolist(),
+        "alignment_confidence": confidence,
         "config": cfg.model_dump(mode="json"),
         **res.info,
     }
@@ -220,7 +223,12 @@ def _write_progress_dir(
             for src in ifc_sources:
                 name = "progress.ifc" if len(ifc_sources) == 1 else f"progress_{src.stem}.ifc"
                 ifc_info.append(
-                    {"file": name, **write_progress_ifc(src, tmp / name, res.elements, date, map_conversion)}
+                    {
+                        "file": name,
+                        **write_progress_ifc(
+                            src, tmp / name, res.elements, date, map_conversion, confidence["level"]
+                        ),
+                    }
                 )
         if cfg.write_glb:
             # The as-built building where the building stage found one, else the whole dense cloud.
@@ -242,6 +250,18 @@ def _write_progress_dir(
                 ),
             )
     return ifc_info
+
+
+def alignment_confidence(run: RunFolder) -> dict:
+    """The final alignment's confidence as the statuses' own caveat: ``level`` high/low/unknown and its reasons.
+
+    A status is only as good as the alignment it was measured under: a facade slid along itself stays
+    "supported" (validation zoo 1010, 16 m off, came out all built), so a low alignment makes every status
+    provisional, and elements.json, progress.ifc and the report say so."""
+    conf = confidence_of(read_alignment(run)) or {}
+    level = conf.get("level") if conf.get("level") in ("high", "low") else "unknown"
+    reasons = [str(r) for r in conf.get("reasons") or []]
+    return {"level": level, "reasons": reasons, "statuses_provisional": level != "high"}
 
 
 def run_progress(
@@ -268,7 +288,8 @@ def run_progress(
     M = sfm_to_bim(alignment)
     date = survey_date(run)
     up = bim_up(bim.up_axis, M, building)
-    ifc_info = _write_progress_dir(run, bim, ev, res, M, up, date, cfg, map_conversion)
+    confidence = alignment_confidence(run)
+    ifc_info = _write_progress_dir(run, bim, ev, res, M, up, date, cfg, map_conversion, confidence)
     t_frame = time.perf_counter()
     with atomic_dir(run.bim_frame_dir) as tmp:
         frame_info = write_bim_frame(

@@ -46,8 +46,12 @@ class SurveySummary(BaseModel):
     """The survey's date as the progress stage found it (its earliest photo)."""
     progress: dict[str, int] = Field(default_factory=dict)
     """Status -> number of BIM elements (``progress/elements.json``); empty without a progress stage."""
+    progress_provisional: bool = False
+    """The statuses were measured under a low-confidence alignment (``progress/elements.json``
+    ``alignment_confidence``): listed, but never the reference for a later survey's changes."""
     compared_with: str | None = None
-    """The earlier survey ``changed`` is measured against: the last processed one with progress before it."""
+    """The earlier survey ``changed`` is measured against: the last processed one with progress before it
+    whose statuses are not provisional."""
     changed: list[StatusChange] = Field(default_factory=list)
     """Elements whose status differs from ``compared_with``'s."""
 
@@ -117,6 +121,9 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
                 rmse_cm=cm,
                 survey_date=(prog[1].get("survey_date") if prog else None),
                 progress=status_counts(prog[0]) if prog else {},
+                progress_provisional=bool(
+                    prog and (prog[1].get("alignment_confidence") or {}).get("statuses_provisional")
+                ),
             )
         )
     latest: dict[str, int] = {}
@@ -131,7 +138,8 @@ def summarize_site(registry: SiteRegistry, site_id: str) -> list[SurveySummary]:
         if r.survey in progress and reference is not None:
             r.compared_with = reference
             r.changed = status_changes(progress[reference], progress[r.survey])
-        if r.status == "processed" and r.survey in progress:
+        # A survey whose statuses are provisional (low-confidence alignment) is never the reference.
+        if r.status == "processed" and r.survey in progress and not r.progress_provisional:
             reference = r.survey
     return rows
 
@@ -166,6 +174,8 @@ def summary_markdown(site_id: str, rows: list[SurveySummary]) -> str:
         if not r.compared_with:
             continue
         lines += ["", f"## {r.survey}: {len(r.changed)} element(s) changed since {r.compared_with}"]
+        if r.progress_provisional:
+            lines += ["", "Provisional: this survey's alignment confidence is low; check it before acting."]
         if r.changed:
             lines += ["", "| element | id | storey | before | after |", "|---|---|---|---|---|"]
             lines += [
