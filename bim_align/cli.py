@@ -194,7 +194,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
     if args.zoo:
         from bim_align.synthetic.zoo import generate_zoo_survey
 
-        info = generate_zoo_survey(args.out, seed=args.seed, cfg=cfg.synth, preset=args.preset)
+        info = generate_zoo_survey(
+            args.out, seed=args.seed, cfg=cfg.synth, preset=args.preset, displace=args.displace
+        )
     else:
         info = generate_survey(args.out, seed=args.seed, cfg=cfg.synth, preset=args.preset)
     print(json.dumps(info, indent=2, default=str))
@@ -380,6 +382,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="a site-zoo survey (clutter, basements, unbuilt floors, mesh BIMs without units or up "
         "axis); seeds 1000-1011 are the frozen validation split",
+    )
+    p.add_argument(
+        "--displace",
+        type=int,
+        default=0,
+        metavar="N",
+        help="with --zoo: move N built elements 1-5 cm off the BIM on site (truth in site.json bim_displaced)",
     )
     _add_common(p, default_preset="quick")
     p.set_defaults(func=cmd_synth)
