@@ -30,8 +30,15 @@ from bim_align.progress.evidence import (
     supported,
     systematic_floor,
 )
-from bim_align.progress.status import Deviation, ElementProgress, classify
-from bim_align.progress.visibility import DepthLookup, ElementRaycaster, observe, sample_elements
+from bim_align.progress.indistinct import distinct_samples
+from bim_align.progress.status import Deviation, ElementProgress, judge
+from bim_align.progress.visibility import (
+    DepthLookup,
+    ElementRaycaster,
+    SurfaceSamples,
+    observe,
+    sample_elements,
+)
 
 
 @dataclass
@@ -143,8 +150,34 @@ def _observe_and_support(
     sup = np.zeros(len(visible), dtype=bool)
     sup[visible] = supported(samples.points[visible], samples.element[visible], near, tol.support)
     free = visible & ~sup & (obs.beyond >= cfg.min_free_space_views) & (obs.beyond > obs.agree)
-
     return samples, visible, sup, free, near
+
+
+def _distinct_counts(
+    V: np.ndarray,
+    faces: np.ndarray,
+    fe: np.ndarray,
+    n_el: int,
+    samples,
+    visible: np.ndarray,
+    cfg: ProgressConfig,
+    tol: Tolerances,
+) -> np.ndarray | None:
+    """[n_el] visible samples per element with no other element within the tolerance (None: rule off)."""
+    if cfg.indistinct_distance_factor <= 0:
+        return None
+    ok = distinct_samples(
+        samples.points[visible],
+        samples.element[visible],
+        V,
+        faces,
+        fe,
+        n_el,
+        cfg.indistinct_distance_factor * tol.support,
+        cfg.indistinct_max_surface_samples,
+        cfg.seed + 1,
+    )
+    return np.bincount(samples.element[visible][ok], minlength=n_el)
 
 
 def _deviation(
@@ -165,6 +198,22 @@ def _deviation(
     dev.offset_se = round(float(np.sqrt(max(u @ fit.cov @ u, 0.0))) * r, 4)
     dev.offset_p = float(f"{offset_p:.3g}")
     return dev, offset, offset_p
+
+
+def _run_info(
+    samples: SurfaceSamples,
+    visible: np.ndarray,
+    free: np.ndarray,
+    use_depth: bool,
+    n_cameras: int,
+    n_cloud: int,
+    near: NearbyPoints,
+) -> dict:
+    """The assessment's counts (``Assessment.info``)."""
+    n_vis, n_free = int(visible.sum()), int(free.sum())
+    info = {"n_samples": len(samples.points), "n_visible_samples": n_vis, "n_free_space_samples": n_free}
+    info |= {"depth_maps": use_depth, "n_cameras": n_cameras, "n_cloud_points": n_cloud}
+    return info | {"n_nearby_points": len(near.signed)}
 
 
 def assess_elements(
@@ -202,11 +251,11 @@ def assess_elements(
     diag = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     spacing = median_spacing(cloud_sfm) if cloud_spacing is None else cloud_spacing
     tol = tolerances(cfg, s, alpha_cm_per_unit, diag, spacing)
-
     samples, visible, sup, free, near = _observe_and_support(
         V, faces, fe, n_el, cameras, cloud_sfm, cfg, depth, tol
     )
     use_depth = depth is not None and cfg.use_depth_maps
+    n_dist = _distinct_counts(V, faces, fe, n_el, samples, visible, cfg, tol)
     n_s = np.bincount(samples.element, minlength=n_el)
     n_v = np.bincount(samples.element, weights=visible, minlength=n_el)
     n_sup = np.bincount(samples.element, weights=sup, minlength=n_el)
@@ -223,8 +272,9 @@ def assess_elements(
         sup_frac = float(n_sup[k] / n_v[k]) if n_v[k] else 0.0
         free_frac = (float(n_free[k] / n_v[k]) if n_v[k] else 0.0) if use_depth else None
         dev, offset, offset_p = _deviation(near.signed[sel], offsets.get(k), tol.deviation_floor, r, R)
-        status = classify(
-            vis_frac, int(n_v[k]), sup_frac, free_frac, offset, len(sel), tol.deviation, cfg, offset_p
+        n_d = None if n_dist is None else int(n_dist[k])
+        status, reason = judge(
+            vis_frac, int(n_v[k]), sup_frac, free_frac, offset, len(sel), tol.deviation, cfg, offset_p, n_d
         )
         out.append(
             ElementProgress(
@@ -236,12 +286,13 @@ def assess_elements(
                 visible_fraction=round(vis_frac, 4),
                 supported_fraction=round(sup_frac, 4),
                 free_space_fraction=None if free_frac is None else round(free_frac, 4),
+                distinct_fraction=None if n_d is None else round(n_d / n_v[k], 4) if n_v[k] else 0.0,
+                reason=reason,
                 deviation_cm=dev,
                 n_points=len(sel),
                 n_samples=int(n_s[k]),
             )
         )
-    n_vis, n_free = int(visible.sum()), int(free.sum())
-    info_d = {"n_samples": len(samples.points), "n_visible_samples": n_vis, "n_free_space_samples": n_free}
-    info_d |= {"depth_maps": use_depth, "n_cameras": len(cameras), "n_cloud_points": len(cloud_sfm)}
-    return Assessment(out, tol, info_d | {"n_nearby_points": len(near.signed)})
+    return Assessment(
+        out, tol, _run_info(samples, visible, free, use_depth, len(cameras), len(cloud_sfm), near)
+    )

@@ -53,6 +53,20 @@ class ProgressConfig(StageConfig):
     min_evidence_fraction: float = Field(0.2, ge=0.0, le=1.0)
     """With depth maps: below this observed share of its visible samples an element gets no verdict
     (not_visible): the dense stage left a hole there, which says nothing about the element."""
+    indistinct_distance_factor: float = Field(1.0, ge=0.0, le=10.0)
+    """A visible sample is indistinct when another element's surface lies within this many support
+    tolerances of it (0 turns the rule off): an as-built point there may be the neighbour's. An
+    element with fewer than ``min_distinct_samples`` distinct visible samples gets no built, partial
+    or deviating verdict (not_visible, reason ``indistinct``); not_built stands. 1: the tolerance
+    itself, the reach of the false support. Tuning (generated Schependomlaan ground floor, seed 0,
+    quick, true alignment, 151 parts of 10 walls removed): removed parts read built 54 -> 31 and
+    not_built 66 -> 66, standing parts lost their verdict 134 of 526 (short blocks between others,
+    mortar beds and levelling courses), standing not_built 2 -> 2; zoo 0, 1, 2, 7, 9 lost 8 of 539."""
+    min_distinct_samples: int = Field(1, ge=1)
+    """Distinct visible samples an element needs for a built, partial or deviating verdict."""
+    indistinct_max_surface_samples: int = Field(2_000_000, ge=10_000, le=50_000_000)
+    """At most this many points stand for the BIM's surface in the indistinct test (about a third of
+    the tolerance apart where the budget allows)."""
     min_visible_fraction: float = Field(0.05, ge=0.0, le=1.0)
     """Below this visible share of its surface an element is not visible (no verdict)."""
     min_visible_samples: int = Field(10, ge=1)

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from bim_align.progress.config import ProgressConfig
 
 Status = Literal["built", "not_built", "partial", "deviating", "not_visible"]
+Reason = Literal["unseen", "no_evidence", "indistinct"]
 STATUSES: tuple[str, ...] = ("built", "deviating", "partial", "not_built", "not_visible")
 STATUS_COLORS: dict[str, str] = {
     "built": "#2e9e44",
@@ -60,6 +61,13 @@ class ElementProgress(BaseModel):
     """Share of the visible samples with an as-built point within the support tolerance."""
     free_space_fraction: float | None = None
     """Share of the visible samples that depth maps see through (unsupported); None without depth maps."""
+    distinct_fraction: float | None = None
+    """Share of the visible samples with no other element's surface within the support tolerance
+    (``progress/indistinct.py``); None when the indistinct rule is off."""
+    reason: Reason | None = None
+    """Why an element got no verdict (not_visible): ``unseen`` (too little of it in view),
+    ``no_evidence`` (the dense stage left a hole there) or ``indistinct`` (all of its visible surface
+    lies within the tolerance of another element, whose points could be what supports it)."""
     deviation_cm: Deviation = Field(default_factory=Deviation)
     n_points: int = 0
     """As-built points within the deviation radius whose closest BIM face is this element's."""
@@ -77,8 +85,37 @@ def classify(
     deviation_tolerance: float,
     cfg: ProgressConfig,
     offset_p: float | None = None,
+    n_distinct: int | None = None,
 ) -> Status:
-    """Status from the measurements; ``offset`` and ``deviation_tolerance`` in the same unit.
+    """The status of ``judge`` (without its reason)."""
+    return judge(
+        visible_fraction,
+        n_visible,
+        supported_fraction,
+        free_space_fraction,
+        offset,
+        n_points,
+        deviation_tolerance,
+        cfg,
+        offset_p,
+        n_distinct,
+    )[0]
+
+
+def judge(
+    visible_fraction: float,
+    n_visible: int,
+    supported_fraction: float,
+    free_space_fraction: float | None,
+    offset: float | None,
+    n_points: int,
+    deviation_tolerance: float,
+    cfg: ProgressConfig,
+    offset_p: float | None = None,
+    n_distinct: int | None = None,
+) -> tuple[Status, Reason | None]:
+    """(status, reason for no verdict) from the measurements; ``offset`` and ``deviation_tolerance``
+    in the same unit.
 
     ``offset_p``: the chance of so large an offset from the noise alone (``offset_significance``); a
     built element deviates when its offset reaches the tolerance and, where ``offset_p`` is given,
@@ -86,21 +123,27 @@ def classify(
 
     With depth maps (``free_space_fraction`` not None) support is judged over the observed samples
     (supported or seen through), so a hole of the dense cloud is no evidence of absence.
+
+    ``n_distinct``: visible samples with no other element within the support tolerance. Below
+    ``min_distinct_samples`` a built, partial or deviating verdict is withdrawn (``indistinct``):
+    the support may be a neighbour's points. not_built stands.
     """
     if n_visible < cfg.min_visible_samples or visible_fraction < cfg.min_visible_fraction:
-        return "not_visible"
+        return "not_visible", "unseen"
     share = supported_fraction
     if free_space_fraction is not None:
         observed = supported_fraction + free_space_fraction
         if observed < cfg.min_evidence_fraction:
-            return "not_visible"
+            return "not_visible", "no_evidence"
         share = supported_fraction / observed
     if share < cfg.not_built_fraction:
-        return "not_built"
+        return "not_built", None
+    if n_distinct is not None and n_distinct < cfg.min_distinct_samples:
+        return "not_visible", "indistinct"
     if share < cfg.built_fraction:
-        return "partial"
+        return "partial", None
     significant = offset_p is None or offset_p <= cfg.deviation_significance
     enough = offset is not None and n_points >= cfg.min_deviation_points and offset >= deviation_tolerance
     if enough and significant:
-        return "deviating"
-    return "built"
+        return "deviating", None
+    return "built", None
