@@ -3,6 +3,7 @@
     python3 benchmarks/ifc_roundtrip.py [--bim FILE ...] [--remove-walls 10] [--remove 0] [--seed 0]
                                         [--box X0 Y0 Z0 X1 Y1 Z1] [--images N] [--work DIR] [--preset quick]
                                         [--reuse] [--own] [--json FILE]
+                                        [--rescore DIR] [--set FIELD=VALUE ...]
 
 1. ``bim_align.synthetic.from_bim.generate_bim_survey`` renders a site built from the IFC (default: the
    Schependomlaan ground-floor walls, ``../shared/data/ifc/schependomlaan/XELLA-Begane grond.ifc``),
@@ -17,6 +18,11 @@
 3. ``progress/progress.ifc`` reopened with ifcopenshell: ``Pset_BimAlignProgress`` on every element,
    its Status equal to ``elements.json``'s, the removed elements ``not_built``; the confusion matrix of
    every status against the truth (``progress/score.py``). Exit 1 when a check fails.
+
+``--rescore DIR``: DIR is an earlier run's ``--work``; its ``<name>`` folder is copied into ``--work``
+(never written in place) and only the progress stage runs again (with ``--reuse``, every earlier stage
+is read back), e.g. after a change of the status rule or with ``--set`` (progress config fields:
+``--set indistinct_distance_factor=0`` is the rule before the indistinct test). About 20 s a run.
 
 The site is a generated one (tuning data, seed below 1000): nothing here is a validation number.
 """
@@ -36,6 +42,7 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -149,6 +156,8 @@ class RoundTrip:
         self.site = self.sr.survey.site
         # The pipeline loads the BIM with the generator's filters, so both see the same elements.
         self.sr.cfg.bim = type(self.sr.cfg.bim).model_validate(self.site["bim_config"])
+        pcfg = self.sr.cfg.progress
+        self.sr.cfg.progress = type(pcfg).model_validate({**pcfg.model_dump(), **args.progress_overrides})
 
     def make(self, out: Path, synth_cfg: Any, preset: str) -> dict[str, Any]:
         from bim_align.io.bim import read_bim_files
@@ -283,11 +292,34 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--reuse", action="store_true", help="keep the survey and finished stages in --work")
     ap.add_argument("--own", action="store_true", help="also under the pipeline's own alignment")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument(
+        "--rescore",
+        type=Path,
+        default=None,
+        help="an earlier run's --work: copy its <name> folder into --work and re-run only the progress stage",
+    )
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="progress config field=value")
     return ap
+
+
+def prepare_rescore(args: argparse.Namespace) -> None:
+    """``--rescore``: a copy of the earlier run's folder in ``--work``, its seed, and ``--reuse``."""
+    src, dst = args.rescore / args.name, args.work / args.name
+    site = src / "survey" / "site.json"
+    if not site.is_file():
+        raise SystemExit(f"--rescore {args.rescore}: no {site} (give the --work of a finished run)")
+    if src.resolve() != dst.resolve():
+        if dst.exists():
+            shutil.rmtree(dst)
+        shutil.copytree(src, dst, symlinks=True)
+    args.seed, args.reuse = int(json.loads(site.read_text())["seed"]), True
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.progress_overrides = {k: yaml.safe_load(v) for k, v in (x.split("=", 1) for x in args.sets)}
+    if args.rescore:
+        prepare_rescore(args)
     if args.seed >= 1000:
         raise SystemExit("--seed must be below 1000 (seeds 1000+ are reserved for validation)")
 
