@@ -65,27 +65,27 @@ def scene() -> dict:
     V, F, fe = _mesh(names)
     infos = [ElementInfo(id=n, name=n, ifc_class="IfcBuildingElementPart", storey=None) for n in names]
     args = (V, F, fe, infos, np.eye(4), _cameras(), _asbuilt_cloud(), 100.0)
-    return {"args": args}
+    return {"new": _statuses(args), "old": _statuses(args, indistinct_distance_factor=0.0)}
 
 
-def _statuses(scene: dict, **cfg) -> dict:
-    res = assess_elements(*scene["args"], ProgressConfig(n_samples=20_000, **cfg))
+def _statuses(args: tuple, **cfg) -> dict:
+    res = assess_elements(*args, ProgressConfig(n_samples=20_000, **cfg))
     return {e.id: e for e in res.elements}
 
 
 def test_missing_bed_on_a_standing_block_is_not_called_built(scene: dict) -> None:
-    old = _statuses(scene, indistinct_distance_factor=0.0)
+    old = scene["old"]
     # The old rule: the block's noise supports the missing bed (why the rule exists).
     assert old["Bed"].status in ("built", "partial")
     assert old["Bed"].supported_fraction > 0.5
-    new = _statuses(scene)
+    new = scene["new"]
     assert new["Bed"].status == "not_visible"
     assert new["Bed"].reason == "indistinct"
     assert new["Bed"].distinct_fraction == 0.0
 
 
 def test_distinct_elements_keep_their_verdicts(scene: dict) -> None:
-    new = _statuses(scene)
+    new = scene["new"]
     assert new["Block"].status == "built"
     assert new["Block"].reason is None
     assert 0.0 < new["Block"].distinct_fraction < 1.0  # its top next to the bed is indistinct
@@ -114,3 +114,15 @@ def test_judge_reasons() -> None:
     assert judge(0.6, 100, 0.05, None, None, 0, 1.0, cfg, n_distinct=0) == ("not_built", None)
     assert judge(0.6, 100, 0.9, None, None, 0, 1.0, cfg, n_distinct=5) == ("built", None)
     assert judge(0.6, 100, 0.9, None, None, 0, 1.0, cfg) == ("built", None)
+
+
+def test_reason_reaches_the_csv_and_the_pset(scene: dict) -> None:
+    from bim_align.progress.ifc_progress import pset_values
+    from bim_align.progress.records import CSV_COLUMNS, csv_row
+
+    bed = scene["new"]["Bed"]
+    row = csv_row(bed)
+    assert tuple(row) == CSV_COLUMNS
+    assert row["reason"] == "indistinct" and row["distinct_fraction"] == 0.0
+    assert pset_values(bed, "2026-01-01")["StatusReason"] == "indistinct"
+    assert "StatusReason" not in pset_values(scene["new"]["Block"], "2026-01-01")

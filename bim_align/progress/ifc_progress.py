@@ -44,6 +44,7 @@ def pset_values(e: ElementProgress | None, survey_date: str) -> dict[str, Any]:
     d = e.deviation_cm
     vals: dict[str, Any] = {
         "Status": e.status,
+        "StatusReason": e.reason,
         "VisibleFraction": float(e.visible_fraction),
         "SupportedFraction": float(e.supported_fraction),
         "DeviationMedianCm": d.median,

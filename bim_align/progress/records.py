@@ -2,7 +2,8 @@
 
 ``elements.json`` is ``{"survey_date", "units", "tolerances", "counts", "elements": [records]}``;
 a record is an ``ElementProgress`` (id, name, ifc_class, storey, status, visible_fraction,
-supported_fraction, free_space_fraction, deviation_cm {median, p95, offset, offset_vector}, n_points, n_samples).
+supported_fraction, free_space_fraction, deviation_cm {median, p95, offset, offset_vector}, n_points, n_samples,
+distinct_fraction, reason).
 The CSV has the same records flattened, one row per element.
 """
 
@@ -33,6 +34,8 @@ CSV_COLUMNS = (
     "offset_z_cm",
     "n_points",
     "n_samples",
+    "distinct_fraction",
+    "reason",
 )
 
 
@@ -78,6 +81,8 @@ def csv_row(e: ElementProgress) -> dict[str, Any]:
         "offset_z_cm": vec[2],
         "n_points": e.n_points,
         "n_samples": e.n_samples,
+        "distinct_fraction": e.distinct_fraction,
+        "reason": e.reason,
     }
 
 
