@@ -53,15 +53,16 @@ class ProgressConfig(StageConfig):
     min_evidence_fraction: float = Field(0.2, ge=0.0, le=1.0)
     """With depth maps: below this observed share of its visible samples an element gets no verdict
     (not_visible): the dense stage left a hole there, which says nothing about the element."""
-    indistinct_distance_factor: float = Field(1.0, ge=0.0, le=10.0)
+    indistinct_distance_factor: float = Field(0.5, ge=0.0, le=10.0)
     """A visible sample is indistinct when another element's surface lies within this many support
     tolerances of it (0 turns the rule off): an as-built point there may be the neighbour's. An
     element with fewer than ``min_distinct_samples`` distinct visible samples gets no built, partial
-    or deviating verdict (not_visible, reason ``indistinct``); not_built stands. 1: the tolerance
-    itself, the reach of the false support. Tuning (generated Schependomlaan ground floor, seed 0,
-    quick, true alignment, 151 parts of 10 walls removed): removed parts read built 54 -> 31 and
-    not_built 66 -> 66, standing parts lost their verdict 134 of 526 (short blocks between others,
-    mortar beds and levelling courses), standing not_built 2 -> 2; zoo 0, 1, 2, 7, 9 lost 8 of 539."""
+    or deviating verdict (not_visible, reason ``indistinct``); not_built stands. Tuning (quick
+    n_samples, true alignment; generated Schependomlaan ground floor seed 0, 151 parts of 10 walls
+    removed, and the same site with none removed): at 0.5 removed parts read built 54 -> 33,
+    not_built 66 -> 66; standing parts lost their verdict 93 of 526 (115 of 658 with none removed:
+    short blocks between others, mortar beds, levelling courses); at 1.0 built 54 -> 29 for 147 of
+    526 lost. Zoo 0, 1, 2, 7, 9 and the displaced zoo 0, 3, 9: 1 of 1497 visible lost."""
     min_distinct_samples: int = Field(1, ge=1)
     """Distinct visible samples an element needs for a built, partial or deviating verdict."""
     indistinct_max_surface_samples: int = Field(2_000_000, ge=10_000, le=50_000_000)
