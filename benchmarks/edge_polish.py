@@ -86,14 +86,26 @@ def main() -> None:
     ap.add_argument("--config", default="{}", help="EdgeFitConfig fields as JSON")
     a = ap.parse_args()
     cfg = EdgeFitConfig(**json.loads(a.config))
-    cols = ["start_px", "edge_px", "manual_px", "ratio_start", "ratio_edge", "shift_px", "inlier_rms_px", "wall_s"]
+    cols = [
+        "start_px",
+        "edge_px",
+        "manual_px",
+        "ratio_start",
+        "ratio_edge",
+        "shift_px",
+        "inlier_rms_px",
+        "wall_s",
+    ]
     cols += ["split_px"] if a.split else []
     print("| run | " + " | ".join(cols) + " | level before |")
     print("|---" * (len(cols) + 2) + "|")
     for spec in a.runs:
         d, c = spec.rsplit(":", 1)
         r = one_run(Path(d), Path(c), cfg, a.start, a.split)
-        print(f"| {r['run']} | " + " | ".join(f"{r[k]:.3f}" for k in cols) + f" | {r['level_before']} |", flush=True)
+        print(
+            f"| {r['run']} | " + " | ".join(f"{r[k]:.3f}" for k in cols) + f" | {r['level_before']} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

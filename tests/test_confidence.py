@@ -356,19 +356,28 @@ def test_the_edge_split_referees_the_refine_shift():
     names, reasons = subpixel_checks({**moved, "edge_split": 0.0003, "edge_split_px": 0.12}, cfg)
     assert names == ["refine_shift"] and "0.12 px" in reasons[0] and "do not settle it" in reasons[0]
     # a split alone, with no disagreement to referee, says nothing
-    assert subpixel_checks({"refine_shift": 0.001, "edge_split": 0.0005, "edge_split_px": 0.2}, cfg) == ([], [])
+    assert subpixel_checks({"refine_shift": 0.001, "edge_split": 0.0005, "edge_split_px": 0.2}, cfg) == (
+        [],
+        [],
+    )
 
 
 def test_the_fine_stage_edge_polish_facts_reach_the_subpixel_record(stage_run):
     T = stage_run["case"].T_true
     edge = {"outcome": "applied", "shift_px": 0.3, "inlier_rms_px": 0.28, "split_px": 0.5, "split": 0.001}
-    conf = _fine_confidence(stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": edge})
+    conf = _fine_confidence(
+        stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": edge}
+    )
     facts = conf["subpixel"]["facts"]
     assert facts["edge_shift_px"] == 0.3 and facts["edge_split_px"] == 0.5 and facts["edge_split"] == 0.001
     assert conf["level"] == "high" and conf["subpixel"]["fired"] == []  # nothing for the split to referee
     # a rejected polish's split says nothing about the result handed on
     conf = _fine_confidence(
-        stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": {**edge, "outcome": "rejected"}}
+        stage_run,
+        T,
+        T,
+        _views(0.92),
+        {"outcome": "kept its result", "edge_polish": {**edge, "outcome": "rejected"}},
     )
     assert "edge_split" not in conf["subpixel"]["facts"] and conf["level"] == "high"
     # an applied polish: the refine-shift checks measure the photometric result it started from, as calibrated
@@ -376,8 +385,12 @@ def test_the_fine_stage_edge_polish_facts_reach_the_subpixel_record(stage_run):
 
     Tp = perturbation(0.0, 0.0, 0.05, np.zeros(3), seed=3) @ T
     start_only = {**edge, "split": None, "start_matrix": Tp.tolist()}
-    conf = _fine_confidence(stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": start_only})
+    conf = _fine_confidence(
+        stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": start_only}
+    )
     moved = conf["subpixel"]["facts"]["refine_shift_px"]
     rejected = {**start_only, "outcome": "rejected"}
-    conf = _fine_confidence(stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": rejected})
+    conf = _fine_confidence(
+        stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": rejected}
+    )
     assert moved > 0.05 and conf["subpixel"]["facts"]["refine_shift_px"] == pytest.approx(0.0, abs=1e-9)

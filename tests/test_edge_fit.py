@@ -57,7 +57,9 @@ def _render(meshes: list[trimesh.Trimesh], cam: Camera) -> np.ndarray:
     return img
 
 
-def _views(scene_meshes: list[trimesh.Trimesh], T_true: np.ndarray, cams: list[Camera], depth_of=None) -> list[EdgeView]:
+def _views(
+    scene_meshes: list[trimesh.Trimesh], T_true: np.ndarray, cams: list[Camera], depth_of=None
+) -> list[EdgeView]:
     """EdgeViews of photos of ``scene_meshes`` (world frame); the gradients as ``edge_views`` makes them."""
     out = []
     for cam in cams:
@@ -107,7 +109,9 @@ def test_a_known_small_sim3_error_is_recovered_to_a_tenth_of_a_pixel(scene) -> N
 def test_an_occluder_in_front_and_clutter_beside_do_not_pull_the_fit(scene) -> None:
     """A pole in front of the building and a container against it: edges the BIM does not have."""
     bim, T_true, built, cams = scene
-    pole = trimesh.creation.box((0.6, 0.6, 12.0), trimesh.transformations.translation_matrix((-3.0, -5.0, 6.0)))
+    pole = trimesh.creation.box(
+        (0.6, 0.6, 12.0), trimesh.transformations.translation_matrix((-3.0, -5.0, 6.0))
+    )
     box = trimesh.creation.box((3.0, 2.5, 2.6), trimesh.transformations.translation_matrix((0.0, -4.2, 1.3)))
     clutter = [m.copy() for m in (pole, box)]
     for m in clutter:
@@ -159,10 +163,14 @@ def _stage_inputs(bim: trimesh.Trimesh, views, verifier):
     from bim_align.align.refine import _StageInputs
 
     cfg = TrainConfig(edge_polish=True)
-    return _StageInputs(cfg, views, np.asarray(bim.vertices), np.asarray(bim.faces), verifier, "none", False, [])
+    return _StageInputs(
+        cfg, views, np.asarray(bim.vertices), np.asarray(bim.faces), verifier, "none", False, []
+    )
 
 
-def test_the_edge_polish_is_kept_when_it_improves_and_its_start_handed_on_when_it_verifies_worse(scene) -> None:
+def test_the_edge_polish_is_kept_when_it_improves_and_its_start_handed_on_when_it_verifies_worse(
+    scene,
+) -> None:
     from bim_align.align.refine import _edge_polish
 
     bim, T_true, built, cams = scene

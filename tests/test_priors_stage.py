@@ -292,10 +292,16 @@ def test_default_m3_keeps_the_m1_pixels_a_lost_m0_lacks_without_evidence(scene, 
     truth = scene.labels[name] == BUILDING
     out = {}
     for mode in ("trusted_M0", "evidence_M0"):
-        ref = run_refined_masks(survey, recon, bim, align, pri, cfg.model_copy(update={"m3_source": mode}), run)
+        ref = run_refined_masks(
+            survey, recon, bim, align, pri, cfg.model_copy(update={"m3_source": mode}), run
+        )
         assert ref.summary["m3_source"] == mode
         m1, m3 = (read_mask(root / "priors" / "masks" / k / f"{name[:-4]}.png") for k in ("M1", "M3"))
-        out[mode] = (iou(m1, truth), iou(m3, truth), (m3 & m1 & truth)[:, 80:].sum() / (m1 & truth)[:, 80:].sum())
+        out[mode] = (
+            iou(m1, truth),
+            iou(m3, truth),
+            (m3 & m1 & truth)[:, 80:].sum() / (m1 & truth)[:, 80:].sum(),
+        )
     (m1_iou, old, old_kept), (_, new, new_kept) = out["trusted_M0"], out["evidence_M0"]
     assert old_kept < 0.05 and old < m1_iou - 0.1  # the old rule follows the lost M0
     assert new_kept > 0.95 and new >= m1_iou - 0.01, out

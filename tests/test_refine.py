@@ -278,7 +278,12 @@ def test_the_stages_read_the_float64_bim_and_name_a_missing_one(toy_run) -> None
 def test_the_fine_stage_keeps_its_3dgs_result_beside_the_edge_polished_one(toy_run) -> None:
     r = toy_run
     cfg = TrainConfig(
-        n_points=500, iterations=2, views_per_step=1, warmup_steps=0, early_stop_window=0, mask="none",
+        n_points=500,
+        iterations=2,
+        views_per_step=1,
+        warmup_steps=0,
+        early_stop_window=0,
+        mask="none",
         edge_polish=True,
     )
     a = run_fine(r["survey"], None, r["bim"], r["init"], r["priors"], cfg, r["run"])

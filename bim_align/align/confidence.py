@@ -311,7 +311,11 @@ def _stage_of(alignment: AlignmentArtifact) -> str | None:
 
 
 def _final_stage_facts(
-    run: RunFolder, T: np.ndarray, alignment: AlignmentArtifact, terms: Mapping[str, float], verification: Mapping
+    run: RunFolder,
+    T: np.ndarray,
+    alignment: AlignmentArtifact,
+    terms: Mapping[str, float],
+    verification: Mapping,
 ) -> dict[str, float]:
     """``trust_facts`` of the final stage's result ``T``, with what its edge polish (if any) recorded."""
     edge = verification.get("edge_polish") or {}

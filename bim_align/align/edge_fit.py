@@ -183,7 +183,12 @@ def _view_matches(
 
 
 def _matches(
-    views: list[EdgeView], S: EdgeSamples, T: np.ndarray, usable: list[np.ndarray], radius: float, cfg: EdgeFitConfig
+    views: list[EdgeView],
+    S: EdgeSamples,
+    T: np.ndarray,
+    usable: list[np.ndarray],
+    radius: float,
+    cfg: EdgeFitConfig,
 ) -> _Matches:
     X = sim3.apply(T, S.points)
     D = sim3.apply_rotation(T, S.directions)

@@ -531,7 +531,9 @@ def _edge_polish(T: np.ndarray, x: _StageInputs, cfg: TrainConfig) -> tuple[np.n
     outcome = "applied"
     if not np.isfinite(T_e).all() or not rec["cost_result"] < rec["cost_start"]:
         outcome = "rejected (did not lower its robust edge cost)"
-    elif d["rotation_deg"] > cfg.edge_polish_max_deg or abs(d["scale_ratio"] - 1.0) > cfg.edge_polish_max_scale:
+    elif (
+        d["rotation_deg"] > cfg.edge_polish_max_deg or abs(d["scale_ratio"] - 1.0) > cfg.edge_polish_max_scale
+    ):
         outcome = "rejected (moved too far)"
     elif x.verifier is not None:
         before, after = x.verifier(T)["score"], x.verifier(T_e)["score"]
@@ -543,7 +545,9 @@ def _edge_polish(T: np.ndarray, x: _StageInputs, cfg: TrainConfig) -> tuple[np.n
         from bim_align.align.edge_fit import split_view_agreement
 
         rec["split_px"] = split_view_agreement(x.vertices, x.faces, T_e, views, cfg.edge_fit)
-        rec["split"] = rec["split_px"] / float(np.mean([np.hypot(v.camera.width, v.camera.height) for v in views]))
+        rec["split"] = rec["split_px"] / float(
+            np.mean([np.hypot(v.camera.width, v.camera.height) for v in views])
+        )
     rec["wall_s"] = time.perf_counter() - t0
     return (T_e if outcome == "applied" else T), rec
 

@@ -92,7 +92,9 @@ def farthest_depth(zbuf: np.ndarray, window_px: int = 1) -> np.ndarray:
     )
 
 
-def unhidden(uv: np.ndarray, z: np.ndarray, zmax: np.ndarray, occlusion_tolerance: float = 0.01) -> np.ndarray:
+def unhidden(
+    uv: np.ndarray, z: np.ndarray, zmax: np.ndarray, occlusion_tolerance: float = 0.01
+) -> np.ndarray:
     """Edge samples (pixels [N,2], depth [N]) that no surface hides: ``z <= zmax * (1 + tolerance)``.
 
     ``zmax`` is ``farthest_depth`` of the same camera's z-buffer; the rule is ``visible_edges``'s.

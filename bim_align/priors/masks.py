@@ -271,7 +271,9 @@ def trusted_m3(
     return m3, info
 
 
-def depth_off_surface(hit: np.ndarray, bim_z: np.ndarray, dense_z: np.ndarray, tolerance: float) -> np.ndarray:
+def depth_off_surface(
+    hit: np.ndarray, bim_z: np.ndarray, dense_z: np.ndarray, tolerance: float
+) -> np.ndarray:
     """The BIM's pixels where this view's dense depth (0 / non-finite = none) measured a surface more than
     ``tolerance`` (relative) in front of the BIM (an occluder) or behind it (the view sees past the BIM)."""
     d = np.asarray(dense_z, np.float32)
