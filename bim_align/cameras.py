@@ -19,6 +19,7 @@ This module is the one owner of lens models: no caller repeats a distortion poly
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -264,6 +265,11 @@ class Camera:
             d.get("model", "PINHOLE"),
             list(d.get("params", [])),
         )
+
+
+def mean_diagonal_px(cameras: Iterable[Camera]) -> float:
+    """The photos' mean diagonal in pixels: the unit of the sub-pixel checks' per-mille thresholds."""
+    return float(np.mean([np.hypot(c.width, c.height) for c in cameras]))
 
 
 def _lens_image(c: pycolmap.Camera, Xc: np.ndarray) -> np.ndarray:

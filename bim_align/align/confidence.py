@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bim_align.align.config import VerifyConfig
+from bim_align.cameras import mean_diagonal_px
 
 if TYPE_CHECKING:
     from bim_align.align.verify import Verifier
@@ -164,8 +165,7 @@ def trust_facts(
         cams = list(read_sparse_model(run.sfm_dir).cameras.values())
         if len(A) >= 10 and cams:
             facts["refine_shift_px"] = pose_shift_px(start, T, A, cams)
-            diag = float(np.mean([np.hypot(c.width, c.height) for c in cams]))
-            facts["refine_shift"] = facts["refine_shift_px"] / diag
+            facts["refine_shift"] = facts["refine_shift_px"] / mean_diagonal_px(cams)
     s_start = float(np.cbrt(np.linalg.det(np.asarray(start, np.float64)[:3, :3])))
     facts["refine_scale_change"] = float(
         np.cbrt(np.linalg.det(np.asarray(T, np.float64)[:3, :3])) / s_start - 1.0

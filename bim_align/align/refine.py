@@ -44,6 +44,7 @@ from bim_align.artifacts import (
     ReconstructionArtifact,
     SurveyArtifact,
 )
+from bim_align.cameras import mean_diagonal_px
 from bim_align.errors import InputError
 from bim_align.priors.segmentation import outline_from_building_cloud
 from bim_align.run_folder import RunFolder
@@ -474,6 +475,11 @@ def _multi_starts(
     return picked
 
 
+def _moved_too_far(d: dict[str, Any], max_deg: float, max_scale: float) -> bool:
+    """A polish's change (``sim3_difference``) beyond its limits: it slid somewhere else, its start stands."""
+    return bool(d["rotation_deg"] > max_deg or abs(d["scale_ratio"] - 1.0) > max_scale)
+
+
 def _icp_polish(
     T: np.ndarray,
     V: np.ndarray,
@@ -504,11 +510,7 @@ def _icp_polish(
     T_icp, info = icp_mesh_to_cloud(V, F, A, T, icp_cfg if icp_cfg is not None else IcpConfig())
     d = sim3_difference(T_icp, T)
     change = {"rotation_deg": float(d["rotation_deg"]), "scale_ratio": float(d["scale_ratio"])}
-    if (
-        not np.isfinite(T_icp).all()
-        or d["rotation_deg"] > cfg.icp_polish_max_deg
-        or abs(d["scale_ratio"] - 1.0) > cfg.icp_polish_max_scale
-    ):
+    if not np.isfinite(T_icp).all() or _moved_too_far(d, cfg.icp_polish_max_deg, cfg.icp_polish_max_scale):
         return T, {"outcome": "rejected (moved too far)", "change": change, "passes": info["passes"]}
     return T_icp, {"outcome": "applied", "change": change, "passes": info["passes"]}
 
@@ -531,9 +533,7 @@ def _edge_polish(T: np.ndarray, x: _StageInputs, cfg: TrainConfig) -> tuple[np.n
     outcome = "applied"
     if not np.isfinite(T_e).all() or not rec["cost_result"] < rec["cost_start"]:
         outcome = "rejected (did not lower its robust edge cost)"
-    elif (
-        d["rotation_deg"] > cfg.edge_polish_max_deg or abs(d["scale_ratio"] - 1.0) > cfg.edge_polish_max_scale
-    ):
+    elif _moved_too_far(d, cfg.edge_polish_max_deg, cfg.edge_polish_max_scale):
         outcome = "rejected (moved too far)"
     elif x.verifier is not None:
         before, after = x.verifier(T)["score"], x.verifier(T_e)["score"]
@@ -545,9 +545,7 @@ def _edge_polish(T: np.ndarray, x: _StageInputs, cfg: TrainConfig) -> tuple[np.n
         from bim_align.align.edge_fit import split_view_agreement
 
         rec["split_px"] = split_view_agreement(x.vertices, x.faces, T_e, views, cfg.edge_fit)
-        rec["split"] = rec["split_px"] / float(
-            np.mean([np.hypot(v.camera.width, v.camera.height) for v in views])
-        )
+        rec["split"] = rec["split_px"] / mean_diagonal_px(v.camera for v in views)
     rec["wall_s"] = time.perf_counter() - t0
     return (T_e if outcome == "applied" else T), rec
 
