@@ -394,3 +394,26 @@ def test_the_fine_stage_edge_polish_facts_reach_the_subpixel_record(stage_run):
         stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": rejected}
     )
     assert moved > 0.05 and conf["subpixel"]["facts"]["refine_shift_px"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_an_edge_polish_the_result_could_not_follow_makes_the_run_low(stage_run):
+    from bim_align.align.confidence import EDGE_MOVED_TOO_FAR, EDGE_VERIFIED_WORSE
+
+    T = stage_run["case"].T_true
+    base = {"shift_px": 0.79, "inlier_rms_px": 0.28, "start_matrix": T.tolist()}
+    for outcome in (EDGE_MOVED_TOO_FAR, EDGE_VERIFIED_WORSE):
+        conf = _fine_confidence(
+            stage_run,
+            T,
+            T,
+            _views(0.92),
+            {"outcome": "kept its result", "edge_polish": {**base, "outcome": outcome}},
+        )
+        assert conf["level"] == "low" and conf["fired"] == ["edge_disagrees"], conf["subpixel"]
+        assert any("0.79 px" in r and "without any mask" in r for r in conf["reasons"])
+    # a polish that found the result at its own cost's minimum is no doubt
+    at_minimum = {**base, "outcome": "rejected (did not lower its robust edge cost)"}
+    conf = _fine_confidence(
+        stage_run, T, T, _views(0.92), {"outcome": "kept its result", "edge_polish": at_minimum}
+    )
+    assert conf["level"] == "high" and "edge_disagrees" not in conf["subpixel"]["facts"], conf["subpixel"]

@@ -188,3 +188,10 @@ def test_the_edge_polish_is_kept_when_it_improves_and_its_start_handed_on_when_i
     T, rec = _edge_polish(T0, x, x.cfg)
     assert rec["outcome"].startswith("rejected (verified worse")
     assert np.array_equal(T, T0)
+    # a drop the verification cannot resolve (within the stage's keep_tolerance, 0.05) does not reject it
+    assert x.cfg.edge_polish_verify_tolerance is None and x.cfg.keep_tolerance == 0.05
+    x = _stage_inputs(bim, views, lambda T: {"score": 1.0 if np.allclose(T, T0) else 0.97})
+    T, rec = _edge_polish(T0, x, x.cfg)
+    assert rec["outcome"] == "applied" and rec["verify_start"] - rec["verify_result"] == pytest.approx(0.03)
+    x = _stage_inputs(bim, views, lambda T: {"score": 1.0 if np.allclose(T, T0) else 0.94})
+    assert _edge_polish(T0, x, x.cfg)[1]["outcome"].startswith("rejected (verified worse")

@@ -173,6 +173,14 @@ def trust_facts(
     return facts
 
 
+EDGE_MOVED_TOO_FAR = "rejected (moved too far)"
+EDGE_VERIFIED_WORSE = "rejected (verified worse than its start)"
+EDGE_DISAGREES = (EDGE_MOVED_TOO_FAR, EDGE_VERIFIED_WORSE)
+"""The edge polish's outcomes (``refine._edge_polish`` writes them) that say the mask-free edges disagree
+with the result; a polish that merely did not lower its own cost found the result at an edge minimum,
+which is no doubt."""
+
+
 def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list[str], list[str]]:
     """(names, reasons) of the checks on ``trust_facts`` that say the final result is not trustworthy at
     the sub-pixel level, although it may explain the photos at the verification's coarse resolution."""
@@ -213,6 +221,15 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
                 if refereed
                 else ""
             )
+        )
+    if facts.get("edge_disagrees"):
+        names.append("edge_disagrees")
+        reasons.append(
+            f"the BIM's visible edges, fitted to the photos without any mask, pull the result "
+            f"{facts.get('edge_shift_px', float('nan')):.2f} px away, further than the fine stage's result "
+            "could follow (the edge polish was rejected: it moved beyond its limits or verified clearly "
+            "worse): the mask-free and the masked evidence disagree, so nothing vouches for a sub-pixel "
+            "result; check the overlays"
         )
     ds = facts.get("refine_scale_change", float("nan"))
     if np.isfinite(ds) and abs(ds) > cfg.max_refine_scale_change:
@@ -332,6 +349,10 @@ def _final_stage_facts(
         # the shift is report-only: on the tuning runs it did not separate good from biased results
         facts["edge_shift_px"] = float(edge["shift_px"])
         facts["edge_inlier_rms_px"] = float(edge.get("inlier_rms_px") or float("nan"))
+    outcome = str(edge.get("outcome") or "")
+    if outcome.startswith(EDGE_DISAGREES):
+        # the mask-free edges pulled the pose somewhere the result could not follow
+        facts["edge_disagrees"] = 1.0
     if edge.get("split") is not None and edge.get("outcome") == "applied":
         facts["edge_split_px"] = float(edge["split_px"])
         facts["edge_split"] = float(edge["split"])

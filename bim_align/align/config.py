@@ -256,7 +256,7 @@ class TrainConfig(StageConfig):
     edge_polish: bool = False
     """After this phase (and its ICP polish), fit the BIM's visible feature edges to the photos' gradients
     (``align/edge_fit.py``, mask-free); kept when it lowers its own robust cost, stays within the limits
-    below and verifies no worse; the 3DGS matrix is kept as stage '<phase>_3dgs' (beyond the paper)."""
+    below and verifies no worse than ``edge_polish_verify_tolerance``; the 3DGS matrix is kept as stage '<phase>_3dgs' (beyond the paper)."""
     edge_polish_max_deg: float = Field(1.0, ge=0, le=180)
     """Largest rotation the edge polish may apply."""
     edge_polish_max_scale: float = Field(0.02, ge=0)
@@ -265,8 +265,14 @@ class TrainConfig(StageConfig):
     """After an applied edge polish, fit the even and the odd views apart from its result and record how far
     they disagree; the sub-pixel check then lets that referee the refine shift (``verify.max_edge_split``).
     Costs about as long again as the polish (14-22 s on the tuning runs, loaded cores)."""
-    edge_polish_verify_tolerance: float = Field(0.01, ge=0)
-    """The edge polish is rejected when its result verifies more than this below its start."""
+    edge_polish_verify_tolerance: float | None = Field(None, ge=0)
+    """The edge polish is rejected when its result verifies more than this below its start; None (the
+    default): ``keep_tolerance``, the verification's own resolution, which every stage's result is held to.
+    It was 0.01 until the tuning runs showed that finer than the verification can tell: on zoo 1 the polish
+    verified 0.028 below its start and was rejected, yet it took the fine result from 0.69 px to 0.24 px
+    (manual 0.55 px); on zoo 0 and 9 it verified 0.002 and 0.005 below and took 0.69 -> 0.33 px and
+    0.46 -> 0.35 px. The masked verification reads the masks whose clutter biases the 3DGS stage; the
+    polish's own evidence (its robust edge cost, the limits above, the split check) is mask-free."""
     edge_fit: EdgeFitConfig = Field(default_factory=EdgeFitConfig)
     """The edge fit's settings."""
     pyramid_levels: int = Field(1, ge=1)

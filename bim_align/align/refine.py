@@ -17,7 +17,12 @@ from typing import Any
 import numpy as np
 
 from bim_align.align.alignment_file import write_alignment
-from bim_align.align.confidence import stage_confidence, stage_verifier
+from bim_align.align.confidence import (
+    EDGE_MOVED_TOO_FAR,
+    EDGE_VERIFIED_WORSE,
+    stage_confidence,
+    stage_verifier,
+)
 from bim_align.align.config import IcpConfig, TrainConfig
 from bim_align.align.gaussians import gaussians_from_mesh, transform_points
 from bim_align.align.losses import stage_loss_config
@@ -519,7 +524,7 @@ def _edge_polish(T: np.ndarray, x: _StageInputs, cfg: TrainConfig) -> tuple[np.n
     """The BIM's visible edges fitted to the photos' gradients from ``T`` (``align/edge_fit.py``), mask-free.
 
     Kept only when it lowers its own robust cost, stays within ``edge_polish_max_deg`` / ``_max_scale`` and
-    verifies no worse than ``T`` (``edge_polish_verify_tolerance``): no polish hands on a result that
+    verifies no worse than ``T`` (``edge_polish_verify_tolerance``, by default the stage's ``keep_tolerance``): no polish hands on a result that
     explains the photos worse than its start. The record is written to the stage's history either way.
     """
     from bim_align.align.edge_fit import edge_views, fit_edges
@@ -534,12 +539,17 @@ def _edge_polish(T: np.ndarray, x: _StageInputs, cfg: TrainConfig) -> tuple[np.n
     if not np.isfinite(T_e).all() or not rec["cost_result"] < rec["cost_start"]:
         outcome = "rejected (did not lower its robust edge cost)"
     elif _moved_too_far(d, cfg.edge_polish_max_deg, cfg.edge_polish_max_scale):
-        outcome = "rejected (moved too far)"
+        outcome = EDGE_MOVED_TOO_FAR
     elif x.verifier is not None:
         before, after = x.verifier(T)["score"], x.verifier(T_e)["score"]
         rec["verify_start"], rec["verify_result"] = float(before), float(after)
-        if after < before - cfg.edge_polish_verify_tolerance:
-            outcome = "rejected (verified worse than its start)"
+        tol = (
+            cfg.keep_tolerance
+            if cfg.edge_polish_verify_tolerance is None
+            else cfg.edge_polish_verify_tolerance
+        )
+        if after < before - tol:
+            outcome = EDGE_VERIFIED_WORSE
     rec["outcome"] = outcome
     if cfg.edge_split_check and outcome == "applied":
         from bim_align.align.edge_fit import split_view_agreement
