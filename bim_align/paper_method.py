@@ -65,6 +65,13 @@ PAPER_TERMS: tuple[PaperTerm, ...] = (
         "not measured on its own; only acts on a BIM thin along one axis",
     ),
     PaperTerm(
+        "init.edge_tie_break",
+        False,
+        "the BIM's edges in the photos break near ties the depth verification cannot resolve",
+        "tuning quick runs (`benchmarks/edge_tie.py`): zoo 2 (facade-only) initial rotation 179 -> 1 "
+        "deg; zoo 7 unchanged (no clear lead); the other five tuning runs had no tie",
+    ),
+    PaperTerm(
         "coarse.icp_polish",
         False,
         "ICP-with-scale polish after the coarse phase",

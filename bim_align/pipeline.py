@@ -146,7 +146,7 @@ STAGES: tuple[Stage, ...] = (
     Stage(
         "initial-alignment",
         "bim_align.align.initial:run_initial",
-        _inputs("bim building recon cfg=cfg.init run seed=cfg.seed"),
+        _inputs("bim building recon cfg=cfg.init run seed=cfg.seed survey=survey?"),
         "alignment",
         ("alignment.json",),
     ),

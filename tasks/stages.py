@@ -194,10 +194,18 @@ def initial_task(
     cfg: Any,
     run: RunFolder,
     seed: int = 0,
+    survey: SurveyArtifact | None = None,
 ) -> AlignmentArtifact:
-    """24 cube rotations + PCA + footprint IoU (stage 'init')."""
+    """24 cube rotations + PCA + footprint IoU, verified; near ties broken by the photos' edges (stage 'init')."""
     return _call(
-        target_of("initial-alignment"), bim=bim, building=building, recon=recon, cfg=cfg, run=run, seed=seed
+        target_of("initial-alignment"),
+        bim=bim,
+        building=building,
+        recon=recon,
+        cfg=cfg,
+        run=run,
+        seed=seed,
+        survey=survey,
     )
 
 

@@ -195,3 +195,67 @@ def test_the_edge_polish_is_kept_when_it_improves_and_its_start_handed_on_when_i
     assert rec["outcome"] == "applied" and rec["verify_start"] - rec["verify_result"] == pytest.approx(0.03)
     x = _stage_inputs(bim, views, lambda T: {"score": 1.0 if np.allclose(T, T0) else 0.94})
     assert _edge_polish(T0, x, x.cfg)[1]["outcome"].startswith("rejected (verified worse")
+
+
+def _half_turn(T: np.ndarray, built: trimesh.Trimesh) -> np.ndarray:
+    """``T`` turned half about the world's vertical through the built building's centre."""
+    c = built.vertices.mean(0)
+    M = np.eye(4)
+    M[:3, :3] = np.diag([-1.0, -1.0, 1.0])
+    M[:3, 3] = c - M[:3, :3] @ c
+    return M @ T
+
+
+def test_the_edge_tie_break_takes_the_pose_whose_edges_the_photos_draw(scene) -> None:
+    from bim_align.align.edge_tie import edge_tie_break
+
+    bim, T_true, built, cams = scene
+    V, F = np.asarray(bim.vertices), np.asarray(bim.faces)
+    views = _views([built], T_true, cams)
+    near, turned = _start(T_true, built), _half_turn(_start(T_true, built), built)
+    # the verification's choice (first) was the half turn: the edges overrule it
+    rec = edge_tie_break(V, F, [(7, turned), (3, near)], views, EdgeFitConfig(), 0.03)
+    assert rec["chosen"] == 3 and rec["changed"] and rec["gain"] > 0.1, rec
+    costs = {r["index"]: r["cost"] for r in rec["candidates"]}
+    assert costs[3] < costs[7]
+    # the right one first: it stands; a lead below the required gain never overrules
+    assert edge_tie_break(V, F, [(3, near), (7, turned)], views, EdgeFitConfig(), 0.03)["changed"] is False
+    held = edge_tie_break(V, F, [(7, turned), (3, near)], views, EdgeFitConfig(), 0.99)
+    assert held["chosen"] == 7 and not held["changed"]
+
+
+def test_the_init_stage_breaks_a_near_tie_by_the_edges_and_says_so(scene, tmp_path) -> None:
+    """``initial._edge_tie``: a verification that prefers the half turn by less than its margin, and photos."""
+    from types import SimpleNamespace
+
+    from bim_align.align.config import InitConfig, VerifyConfig
+    from bim_align.align.initial import VerifiedInit, _edge_tie
+    from bim_align.artifacts import SurveyArtifact
+
+    bim, T_true, built, cams = scene
+    for cam in cams:
+        cv2.imwrite(str(tmp_path / cam.name), (255 * _render([built], cam)).astype(np.uint8))
+    near, turned = _start(T_true, built), _half_turn(_start(T_true, built), built)
+    cands = [
+        {"index": 0, "kind": "facade", "T": turned, "score": 1.00, "rival": True},
+        {"index": 1, "kind": "facade", "T": near, "score": 0.99, "rival": True},
+        {"index": 2, "kind": "facade", "T": near.copy(), "score": 0.98, "rival": True},  # same pose as 1
+    ]
+    ev = SimpleNamespace(centre=built.vertices.mean(0), scale=float(np.ptp(built.vertices, 0).max()))
+    verifier = SimpleNamespace(evidence=ev, cfg=VerifyConfig())
+    vi = VerifiedInit(turned, 0, cands, 0.01, 1)
+    survey = SurveyArtifact(run_dir=str(tmp_path), image_dir=str(tmp_path))
+    notes: list[str] = []
+    out, rec = _edge_tie(vi, verifier, bim, {c.name: c for c in cams}, survey, InitConfig(), notes)
+    assert [r["candidate"] for r in rec["candidates"]] == [24, 25]  # the duplicate of 25 is not fitted again
+    assert rec["chosen"] == 25 and out.best == 1 and np.allclose(out.T, near)
+    assert out.margin == pytest.approx(0.99 - 1.00) and out.runner_up == 0
+    assert len(notes) == 1 and "candidate 25" in notes[0] and "candidate 24" in notes[0]
+    # a clear margin, or the switch off, or no photos: nothing is fitted
+    assert (
+        _edge_tie(VerifiedInit(turned, 0, cands, 0.2, 1), verifier, bim, {}, survey, InitConfig(), [])[1]
+        is None
+    )
+    off = InitConfig(edge_tie_break=False)
+    assert _edge_tie(vi, verifier, bim, {c.name: c for c in cams}, survey, off, [])[1] is None
+    assert _edge_tie(vi, verifier, bim, {c.name: c for c in cams}, None, InitConfig(), [])[1] is None

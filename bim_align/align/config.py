@@ -131,6 +131,25 @@ class InitConfig(StageConfig):
     """Best verified candidates whose scale and centre are re-estimated from the visible BIM only."""
     refit_iterations: int = Field(3, ge=0)
     """Visible-set / scale / ICP rounds of that re-estimate."""
+    edge_tie_break: bool = True
+    """Where the verification's margin is below ``verify.min_margin``, fit the BIM's visible edges to a few
+    photos from each tied candidate and take the one whose edge cost ends clearly lowest
+    (``align/edge_tie.py``; beyond the paper). Tuning runs (quick; ``benchmarks/edge_tie.py`` on finished
+    run folders): it acts only on the two tied ones of seven. Zoo 2 (facade-only):
+    the verification took a half turn (179 deg; the four half turns scored 1.001-1.022); the edge costs
+    were 0.0352 for the right pose against 0.0374-0.0391 for the turns (5.9 % lead): taken. Zoo 7
+    (steel frame, near-symmetric; two distinct tied poses): 0.0374 both (0.1 %): the verification's
+    choice (the right one) stands; 57 s and 13 s on loaded cores. Zoo 0, 1, 9, generator seed 0 and the
+    demo had margins of 0.08-0.87: not run."""
+    edge_tie_top: int = Field(4, ge=2)
+    """At most this many tied candidates (the verification's choice and its best distinct rivals) are fitted."""
+    edge_tie_views: int = Field(12, ge=1)
+    """Photos the tie-break fits on, spread evenly over the survey."""
+    edge_tie_long_side: int = Field(1024, ge=64)
+    """The tie-break's working size (long side of each photo, px)."""
+    edge_tie_min_gain: float = Field(0.03, ge=0, le=1)
+    """The lowest edge cost must be this much (relative) below every other tied candidate's to overrule the
+    verification (tuning: 5.9 % where the verification was wrong, 0.1 % between a symmetric pair)."""
 
 
 class IcpConfig(StageConfig):

@@ -36,8 +36,10 @@ the candidate with the largest sum of XY, XZ and YZ footprint IoUs wins. Our pre
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import permutations, product
+from typing import Any
 
 import numpy as np
 
@@ -53,6 +55,7 @@ from bim_align.artifacts import (
     BuildingCloudArtifact,
     InitCandidate,
     ReconstructionArtifact,
+    SurveyArtifact,
 )
 from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
@@ -1020,16 +1023,20 @@ def verifier_from_evidence(
     return Verifier(ev, BimDepth(vertices, faces), cfg.verify, lambda T: pose_footprint(B, A, E_a, T, cfg))
 
 
+def candidate_id(c: dict) -> int:
+    """A candidate's number in ``alignment.json``: the pca24 keep their cube index 0-23; the up-consistent
+    candidates are numbered after them."""
+    return int(c["rotation_index"] if c["kind"] == "pca24" and "grounded_from" not in c else 24 + c["index"])
+
+
 def _candidate_record(c: dict, chosen: bool) -> InitCandidate:
     extra = {
         k: c[k]
         for k in ("up_hypothesis", "yaw_deg", "peak", "turn_deg", "plane", "front", "refit", "grounded_from")
         if k in c
     }
-    # pca24 keep their cube index 0-23; the up-consistent candidates are numbered after them
-    idx = c["rotation_index"] if c["kind"] == "pca24" and "grounded_from" not in c else 24 + c["index"]
     return InitCandidate(
-        rotation_index=int(idx),
+        rotation_index=candidate_id(c),
         score=float(c["score"]),
         kind=c["kind"],
         footprint_score=float(3.0 * c["terms"]["footprint"]),
@@ -1046,6 +1053,95 @@ def _candidate_record(c: dict, chosen: bool) -> InitCandidate:
     )
 
 
+def tied_candidates(
+    cands: Sequence[Mapping[str, Any]],
+    best: int,
+    centre: np.ndarray,
+    scale: float,
+    vcfg: VerifyConfig,
+    top: int,
+) -> list[int]:
+    """The chosen candidate ``best`` and its rivals (``"rival"``) that score within ``vcfg.min_margin`` of it,
+    each materially different from the others (``distinct`` on ``"T"``), best first, at most ``top``."""
+    floor = cands[best]["score"] - vcfg.min_margin
+    picked = [best]
+    for i in sorted(range(len(cands)), key=lambda i: -cands[i]["score"]):
+        if len(picked) >= top or cands[i]["score"] < floor:
+            break
+        if cands[i].get("rival") and all(
+            distinct(np.asarray(cands[i]["T"]), np.asarray(cands[j]["T"]), centre, scale, vcfg)
+            for j in picked
+        ):
+            picked.append(i)
+    return picked
+
+
+def rechoose(vi: VerifiedInit, best: int, verifier: Verifier) -> VerifiedInit:
+    """``vi`` with ``best`` chosen instead: its runner-up and margin (possibly negative: the verification
+    preferred another) among the rivals materially different from it."""
+    ev, vcfg = verifier.evidence, verifier.cfg
+    cands = vi.candidates
+    others = [
+        i
+        for i, c in enumerate(cands)
+        if c.get("rival") and distinct(c["T"], cands[best]["T"], ev.centre, ev.scale, vcfg)
+    ]
+    for c in cands:
+        c["distinct_from_best"] = c["index"] in others
+    runner = max(others, key=lambda i: cands[i]["score"]) if others else None
+    margin = cands[best]["score"] - cands[runner]["score"] if runner is not None else float("inf")
+    return VerifiedInit(cands[best]["T"], best, cands, margin, runner, vi.info)
+
+
+def _edge_tie(
+    vi: VerifiedInit,
+    verifier: Verifier,
+    mesh,
+    cameras: dict,
+    survey: SurveyArtifact | None,
+    cfg: InitConfig,
+    notes: list[str],
+) -> tuple[VerifiedInit, dict | None]:
+    """The edge tie-break (``align/edge_tie.py``) where the verification's margin is a near tie."""
+    if not cfg.edge_tie_break or survey is None or not np.isfinite(vi.margin):
+        return vi, None
+    if vi.margin >= verifier.cfg.min_margin:
+        return vi, None
+    ev = verifier.evidence
+    tied = tied_candidates(vi.candidates, vi.best, ev.centre, ev.scale, verifier.cfg, cfg.edge_tie_top)
+    if len(tied) < 2:
+        return vi, None
+    from bim_align.align.config import EdgeFitConfig
+    from bim_align.align.edge_tie import edge_tie_break, tie_views
+
+    ecfg = EdgeFitConfig()
+    views = tie_views(
+        cameras, survey.image_dir, cfg.edge_tie_views, cfg.edge_tie_long_side, ecfg.blur_sigma_px
+    )
+    if not views:
+        return vi, {"skipped": f"no registered photo found in {survey.image_dir}"}
+    rec = edge_tie_break(
+        mesh.vertices,
+        mesh.faces,
+        [(i, vi.candidates[i]["T"]) for i in tied],
+        views,
+        ecfg,
+        cfg.edge_tie_min_gain,
+    )
+    chosen, was = rec["chosen"], vi.best
+    for row in rec["candidates"]:
+        row["candidate"] = candidate_id(vi.candidates[row.pop("index")])
+    rec["chosen"] = candidate_id(vi.candidates[chosen])
+    if rec["changed"]:
+        notes.append(
+            f"the verification could not tell {len(tied)} poses apart (margin {vi.margin:.3f}); the BIM's edges "
+            f"in the photos chose candidate {rec['chosen']} (edge cost {100 * rec['gain']:.1f}% below the "
+            f"next) over its choice, candidate {candidate_id(vi.candidates[was])}: check the overlays"
+        )
+        vi = rechoose(vi, chosen, verifier)
+    return vi, rec
+
+
 def run_initial(
     bim: BimArtifact,
     building: BuildingCloudArtifact,
@@ -1053,9 +1149,11 @@ def run_initial(
     cfg: InitConfig,
     run: RunFolder,
     seed: int = 0,
+    survey: SurveyArtifact | None = None,
 ) -> AlignmentArtifact:
     """Stage "init": writes ``alignment.json`` with the chosen matrix, every scored candidate and the
-    confidence of the choice (``init_search`` says how it was made)."""
+    confidence of the choice (``init_search`` says how it was made). With the ``survey`` (its photos), a
+    near tie is broken by the BIM's edges in the photos (``init.edge_tie_break``)."""
     from bim_align.align.alignment_file import write_alignment
     from bim_align.align.confidence import assess, up_cosine, up_disagreement
     from bim_align.align.up_axis import asbuilt_up, infer_bim_up
@@ -1093,11 +1191,20 @@ def run_initial(
         vi = verified_initial_alignment(
             mesh.vertices, mesh.faces, A, verifier, cfg, bim_up, sfm_up, seed=seed
         )
+        tie_notes: list[str] = []
+        vi, tie = _edge_tie(vi, verifier, mesh, cameras, survey, cfg, tie_notes)
         T, best = vi.T, vi.candidates[vi.best]
         scale = sim3.decompose_sim3(T)[0]
         cands = [_candidate_record(c, i == vi.best) for i, c in enumerate(vi.candidates)]
         up_cos = up_cosine(T, search)
-        conf = assess(best["terms"], cfg.verify, vi.margin, up_cos, notes, ["up_disagreement"] * len(notes))
+        conf = assess(
+            best["terms"],
+            cfg.verify,
+            vi.margin,
+            up_cos,
+            notes + tie_notes,
+            ["up_disagreement"] * len(notes) + ["edge_tie_break"] * len(tie_notes),
+        )
         search.update(
             {
                 "method": "verified",
@@ -1112,6 +1219,8 @@ def run_initial(
         )
         if up_cos is not None:
             search["up_cos"] = up_cos
+        if tie is not None:
+            search["edge_tie_break"] = tie
         method = "verified"
     else:
         # Without cameras (or switched off) the paper's footprint choice, with the up-constrained yaw search.
