@@ -259,3 +259,16 @@ def test_the_init_stage_breaks_a_near_tie_by_the_edges_and_says_so(scene, tmp_pa
     off = InitConfig(edge_tie_break=False)
     assert _edge_tie(vi, verifier, bim, {c.name: c for c in cams}, survey, off, [])[1] is None
     assert _edge_tie(vi, verifier, bim, {c.name: c for c in cams}, None, InitConfig(), [])[1] is None
+
+
+def test_depth_support_keeps_only_samples_with_a_surface_observed_at_their_depth() -> None:
+    from bim_align.align.edge_fit import _depth_supported
+
+    inv = np.zeros((20, 20), np.float32)
+    inv[5:10, 5:10] = 1 / 10.0  # a surface observed 10 m away, nothing elsewhere
+    uv = np.array([[7.5, 7.5], [11.5, 7.5], [7.5, 7.5], [16.5, 16.5]])
+    z = np.array([10.1, 10.0, 14.0, 10.0])  # on it; beside it (2 px); 40 % behind it; far from it
+    cfg = EdgeFitConfig(require_depth_support=True, support_tolerance=0.03, support_window_px=2)
+    assert _depth_supported(inv, uv, z, np.ones(4, bool), cfg).tolist() == [True, True, False, False]
+    narrow = cfg.model_copy(update={"support_window_px": 1})
+    assert _depth_supported(inv, uv, z, np.ones(4, bool), narrow).tolist() == [True, False, False, False]

@@ -203,6 +203,17 @@ class EdgeFitConfig(StageConfig):
     background on one side, a depth jump or a crease."""
     depth_occlusion_tolerance: float = Field(0.05, ge=0)
     """A sample is occluded when the dense depth puts a surface this much (relative) in front of it."""
+    require_depth_support: bool = False
+    """Measure only samples where the dense depth near the sample's pixel (``support_window_px``) puts a
+    surface at the sample's depth (``support_tolerance``): edges of unbuilt floors, foundations and parts
+    the cloud never saw draw no line in the photos. Off: on the seven tuning runs (``benchmarks/edge_polish.py
+    --config '{"require_depth_support": true}'``, fine px after the polish, without -> with) it helped zoo 0
+    (0.331 -> 0.312) and zoo 9 (0.354 -> 0.340) and hurt zoo 1 (0.240 -> 0.296), generator seed 0
+    (0.226 -> 0.253) and the demo (0.211 -> 0.242): the samples it drops steer as often as they bias."""
+    support_tolerance: float = Field(0.03, ge=0)
+    """Relative depth agreement that counts as support."""
+    support_window_px: int = Field(2, ge=0)
+    """Half-window (pixels) searched for that support."""
 
 
 class TrainConfig(StageConfig):

@@ -141,6 +141,8 @@ def usable_samples(
             iy = np.clip(np.where(ok, uv[:, 1], 0).astype(int), 0, cam.height - 1)
             inv = ev.inv_depth[iy, ix]
             ok &= ~((inv > 0) & (inv * z > 1.0 + cfg.depth_occlusion_tolerance))
+            if cfg.require_depth_support:
+                ok &= _depth_supported(ev.inv_depth, uv, z, ok, cfg)
         idx = np.flatnonzero(ok)
         za, na = buf.hits(cam, uv[idx] + cfg.probe_px * nrm[idx])
         zb, nb = buf.hits(cam, uv[idx] - cfg.probe_px * nrm[idx])
@@ -154,6 +156,25 @@ def usable_samples(
         keep[idx[real]] = True
         out.append(keep)
     return out
+
+
+def _depth_supported(
+    inv_depth: np.ndarray, uv: np.ndarray, z: np.ndarray, ok: np.ndarray, cfg: EdgeFitConfig
+) -> np.ndarray:
+    """[N] bool: the observed depth within ``support_window_px`` of the sample's pixel puts a surface at its
+    depth (relative ``support_tolerance``): the edge was built and seen. A BIM edge of an unbuilt floor,
+    of foundations or of a part the cloud never saw has nothing there to draw a line."""
+    h, w = inv_depth.shape
+    best = np.full(len(z), np.inf)
+    r = cfg.support_window_px
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            ix = np.clip(np.where(ok, uv[:, 0], 0).astype(int) + dx, 0, w - 1)
+            iy = np.clip(np.where(ok, uv[:, 1], 0).astype(int) + dy, 0, h - 1)
+            inv = inv_depth[iy, ix]
+            err = np.where(inv > 0, np.abs(inv * z - 1.0), np.inf)
+            best = np.minimum(best, err)
+    return best <= cfg.support_tolerance
 
 
 def _view_matches(
