@@ -37,7 +37,8 @@ from bim_align.io.correspondences import load_correspondences
 from bim_align.run_folder import RunFolder
 
 
-def _survey(d: Path) -> SurveyArtifact:
+def run_survey(d: Path) -> SurveyArtifact:
+    """A finished run folder's survey artifact (``survey.json``; older benchmark folders: ``arts.json``)."""
     if (d / "survey.json").is_file():
         return SurveyArtifact.model_validate_json((d / "survey.json").read_text())
     # benchmark run folders keep their artifacts in arts.json
@@ -54,7 +55,7 @@ def one_run(d: Path, corr_path: Path, cfg: EdgeFitConfig, start: str, split: boo
         T0 = np.asarray(doc["stages"][start], np.float64)
     else:
         T0 = np.asarray(json.loads((d / "metrics.json").read_text())["stages"][start]["bim_to_sfm"])
-    views, _ = load_views(cams, _survey(d).image_dir, None, run.priors_dir / "depth", max_long_side=1024)
+    views, _ = load_views(cams, run_survey(d).image_dir, None, run.priors_dir / "depth", max_long_side=1024)
     t0 = time.perf_counter()
     evs = edge_views(views, cfg.blur_sigma_px)
     S = edge_samples(V, F, cfg)

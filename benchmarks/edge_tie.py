@@ -21,21 +21,17 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from edge_polish import run_survey  # the one reader of a finished run's survey
 
 from bim_align.align.config import EdgeFitConfig, InitConfig
 from bim_align.align.edge_tie import edge_tie_break, tie_views
 from bim_align.align.initial import tied_candidates
 from bim_align.align.sim3 import sim3_difference
-from bim_align.artifacts import SurveyArtifact
 from bim_align.io.bim import load_mesh_npz, run_bim_mesh_path
 from bim_align.io.colmap import read_sparse_model
 from bim_align.run_folder import RunFolder
-
-
-def _survey(d: Path) -> SurveyArtifact:
-    if (d / "survey.json").is_file():
-        return SurveyArtifact.model_validate_json((d / "survey.json").read_text())
-    return SurveyArtifact.model_validate(json.loads((d / "arts.json").read_text())["survey"])
 
 
 def one_run(d: Path, top: int, min_gain: float) -> dict:
@@ -64,7 +60,7 @@ def one_run(d: Path, top: int, min_gain: float) -> dict:
     m = load_mesh_npz(run_bim_mesh_path(run.root))
     ecfg = EdgeFitConfig()
     views = tie_views(
-        cams, _survey(d).image_dir, icfg.edge_tie_views, icfg.edge_tie_long_side, ecfg.blur_sigma_px
+        cams, run_survey(d).image_dir, icfg.edge_tie_views, icfg.edge_tie_long_side, ecfg.blur_sigma_px
     )
     rec = edge_tie_break(
         np.asarray(m.vertices), np.asarray(m.faces), [(i, cands[i]["T"]) for i in tied], views, ecfg, min_gain
