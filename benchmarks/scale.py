@@ -2,6 +2,7 @@
 
     python benchmarks/scale.py --sizes 24 100 200 [--width 4000 --height 3000] [--preset quick]
                                [--work /tmp/bim_align_bench_scale] [--set coarse.max_views=60] [--json out.json]
+    python benchmarks/scale.py --merge a.json b.json   # sizes run apart (or side by side), one table
 
 Each survey is rendered at ``--render-width`` x ``--render-height`` (default 400x300: rendering 200
 photos at 12 MP would take hours) and upscaled (bicubic) to ``--width`` x ``--height`` JPEGs, so the
@@ -344,7 +345,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--nice", type=int, default=10, help="niceness of the runs (shared machines)")
     ap.add_argument("--json", default="", help="also write the results to this JSON file")
+    ap.add_argument(
+        "--merge",
+        nargs="+",
+        default=[],
+        metavar="JSON",
+        help="print the tables of earlier --json results together (sizes run apart), running nothing",
+    )
     args = ap.parse_args(argv)
+    if args.merge:
+        merged = sorted(
+            (r for f in args.merge for r in json.loads(Path(f).read_text())), key=lambda r: r["n"]
+        )
+        print(f"merged from {', '.join(args.merge)}; baseline = {merged[0]['label']}")
+        print(stage_table(merged))
+        print("\naccuracy (mean over images; px at the photos' size)")
+        print(accuracy_table(merged))
+        return 0
 
     from bim_align.synthetic.config import SynthConfig
     from bim_align.synthetic.generate import generate_survey

@@ -160,3 +160,29 @@ def test_full_photos_report_states_both_bars() -> None:
     text = full_photos.report(res, {"0000.jpg": 0.004})
     assert "target <= 3 GB: met" in text and "max 4.0 mm" in text and "target <= 2 cm: met" in text
     assert "no model to compare" in full_photos.report(res, {})
+
+
+def test_sizes_run_apart_merge_into_one_table_with_their_growth_exponents(tmp_path, capsys):
+    def result(n: int, sfm_s: float, dense_s: float) -> dict:
+        return {
+            "label": f"N={n} 4000x3000",
+            "n": n,
+            "rc": 0,
+            "wall_s": sfm_s + dense_s,
+            "peak_rss_gb": 1.0 + n / 100,
+            "stages": {
+                "sfm": {"wall_s": sfm_s, "peak_rss_gb": 0.5},
+                "dense": {"wall_s": dense_s, "peak_rss_gb": 0.9},
+            },
+            "accuracy": {},
+        }
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps([result(200, 400.0, 800.0)]))  # the larger size first: merged by N
+    b.write_text(json.dumps([result(100, 200.0, 200.0)]))
+    assert scale.main(["--merge", str(a), str(b)]) == 0
+    rows = {
+        line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines() if line[:1].isalpha()
+    }
+    assert rows["sfm"][-1] == "1.00" and rows["dense"][-1] == "2.00"  # exponents: t doubles / quadruples
+    assert rows["total"][-1] == f"{np.log(1200 / 400) / np.log(2):.2f}"
