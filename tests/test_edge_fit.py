@@ -233,6 +233,7 @@ def test_the_init_stage_breaks_a_near_tie_by_the_edges_and_says_so(scene, tmp_pa
     from bim_align.artifacts import SurveyArtifact
 
     bim, T_true, built, cams = scene
+    V, F = np.asarray(bim.vertices), np.asarray(bim.faces)
     for cam in cams:
         cv2.imwrite(str(tmp_path / cam.name), (255 * _render([built], cam)).astype(np.uint8))
     near, turned = _start(T_true, built), _half_turn(_start(T_true, built), built)
@@ -246,19 +247,19 @@ def test_the_init_stage_breaks_a_near_tie_by_the_edges_and_says_so(scene, tmp_pa
     vi = VerifiedInit(turned, 0, cands, 0.01, 1)
     survey = SurveyArtifact(run_dir=str(tmp_path), image_dir=str(tmp_path))
     notes: list[str] = []
-    out, rec = _edge_tie(vi, verifier, bim, {c.name: c for c in cams}, survey, InitConfig(), notes)
+    out, rec = _edge_tie(vi, verifier, V, F, {c.name: c for c in cams}, survey, InitConfig(), notes)
     assert [r["candidate"] for r in rec["candidates"]] == [24, 25]  # the duplicate of 25 is not fitted again
     assert rec["chosen"] == 25 and out.best == 1 and np.allclose(out.T, near)
     assert out.margin == pytest.approx(0.99 - 1.00) and out.runner_up == 0
     assert len(notes) == 1 and "candidate 25" in notes[0] and "candidate 24" in notes[0]
     # a clear margin, or the switch off, or no photos: nothing is fitted
     assert (
-        _edge_tie(VerifiedInit(turned, 0, cands, 0.2, 1), verifier, bim, {}, survey, InitConfig(), [])[1]
+        _edge_tie(VerifiedInit(turned, 0, cands, 0.2, 1), verifier, V, F, {}, survey, InitConfig(), [])[1]
         is None
     )
     off = InitConfig(edge_tie_break=False)
-    assert _edge_tie(vi, verifier, bim, {c.name: c for c in cams}, survey, off, [])[1] is None
-    assert _edge_tie(vi, verifier, bim, {c.name: c for c in cams}, None, InitConfig(), [])[1] is None
+    assert _edge_tie(vi, verifier, V, F, {c.name: c for c in cams}, survey, off, [])[1] is None
+    assert _edge_tie(vi, verifier, V, F, {c.name: c for c in cams}, None, InitConfig(), [])[1] is None
 
 
 def test_depth_support_keeps_only_samples_with_a_surface_observed_at_their_depth() -> None:

@@ -1096,7 +1096,8 @@ def rechoose(vi: VerifiedInit, best: int, verifier: Verifier) -> VerifiedInit:
 def _edge_tie(
     vi: VerifiedInit,
     verifier: Verifier,
-    mesh,
+    vertices: np.ndarray,
+    faces: np.ndarray,
     cameras: dict,
     survey: SurveyArtifact | None,
     cfg: InitConfig,
@@ -1121,8 +1122,8 @@ def _edge_tie(
     if not views:
         return vi, {"skipped": f"no registered photo found in {survey.image_dir}"}
     rec = edge_tie_break(
-        mesh.vertices,
-        mesh.faces,
+        vertices,
+        faces,
         [(i, vi.candidates[i]["T"]) for i in tied],
         views,
         ecfg,
@@ -1192,7 +1193,7 @@ def run_initial(
             mesh.vertices, mesh.faces, A, verifier, cfg, bim_up, sfm_up, seed=seed
         )
         tie_notes: list[str] = []
-        vi, tie = _edge_tie(vi, verifier, mesh, cameras, survey, cfg, tie_notes)
+        vi, tie = _edge_tie(vi, verifier, mesh.vertices, mesh.faces, cameras, survey, cfg, tie_notes)
         T, best = vi.T, vi.candidates[vi.best]
         scale = sim3.decompose_sim3(T)[0]
         cands = [_candidate_record(c, i == vi.best) for i, c in enumerate(vi.candidates)]
