@@ -257,9 +257,10 @@ def export_prompt(
     if check:
         got_px = open_session(enc_path).run(None, {"image": x.numpy()})[0]
         _compare(got_px, px, f"{enc_path}")
+        one = ids[-1:]  # another prompt count than the traced one: P must not be baked into the graph
         with torch.no_grad():
-            ref_m, ref_s = dec(px, ids)
-        got_m, got_s = open_session(dec_path).run(None, {"pixel_values": got_px, "prompt_ids": ids.numpy()})
+            ref_m, ref_s = dec(px, one)
+        got_m, got_s = open_session(dec_path).run(None, {"pixel_values": got_px, "prompt_ids": one.numpy()})
         _compare(got_m, ref_m, f"{dec_path} masks")
         _compare(got_s, ref_s, f"{dec_path} scores")
     return PromptExport(
@@ -348,6 +349,20 @@ def _processor_norm(proc: object, fallback: tuple[Sequence[float], Sequence[floa
     return tuple(float(v) for v in mean), tuple(float(v) for v in std)
 
 
+def _processor_hw(proc: object, fallback: tuple[int, int]) -> tuple[int, int]:
+    """(h, w) an image processor resizes to: its ``size`` (a dict or, in newer transformers, an object)."""
+    size = getattr(getattr(proc, "image_processor", proc), "size", None)
+
+    def get(key: str) -> int | None:
+        v = size.get(key) if isinstance(size, dict) else getattr(size, key, None)
+        return int(v) if isinstance(v, (int, float)) and v > 0 else None
+
+    h, w, edge = get("height"), get("width"), get("shortest_edge")
+    if h and w:
+        return h, w
+    return (edge, edge) if edge else fallback
+
+
 def load_segformer(model_id: str) -> tuple[nn.Module, dict[int, str], tuple, tuple, tuple[int, int]]:
     """(module, id2label, mean, std, (h, w)) of a Hugging Face SegFormer (a hub id or a local folder)."""
     tf = _transformers()
@@ -357,9 +372,7 @@ def load_segformer(model_id: str) -> tuple[nn.Module, dict[int, str], tuple, tup
     try:
         proc = tf.AutoImageProcessor.from_pretrained(model_id)
         mean, std = _processor_norm(proc, (mean, std))
-        s = getattr(proc, "size", None) or {}
-        if isinstance(s, dict) and "height" in s and "width" in s:
-            hw = (int(s["height"]), int(s["width"]))
+        hw = _processor_hw(proc, hw)
     except (OSError, ValueError):  # no preprocessor_config.json: SegFormer's published defaults
         pass
     return net, names, mean, std, hw
@@ -383,13 +396,15 @@ def load_clipseg(
     proc = tf.CLIPSegProcessor.from_pretrained(model_id)
     tok = proc.tokenizer(list(prompts), padding=True, return_tensors="pt")
     with torch.no_grad():
-        emb = net.get_conditional_embeddings(input_ids=tok["input_ids"], attention_mask=tok["attention_mask"])
+        emb = net.get_conditional_embeddings(
+            batch_size=len(prompts), input_ids=tok["input_ids"], attention_mask=tok["attention_mask"]
+        )
+    if not isinstance(emb, torch.Tensor):  # an output object in some transformers versions
+        emb = emb.pooler_output
     mean, std = _processor_norm(
         proc, ((0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711))
     )
-    s = getattr(proc.image_processor, "size", None) or {}
-    side = int(s.get("shortest_edge", s.get("height", 352))) if isinstance(s, dict) else 352
-    return _ClipSegLogits(net), emb, mean, std, (side, side)
+    return _ClipSegLogits(net), emb, mean, std, _processor_hw(proc, (352, 352))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

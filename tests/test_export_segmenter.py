@@ -4,6 +4,7 @@ script's functions and run through the pipeline's own ``onnx`` and ``onnx_prompt
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import yaml
 from torch import nn
 
 from bim_align.priors.config import PriorsConfig
-from bim_align.priors.segmentation import SegmenterInputs, build_segmenter
+from bim_align.priors.segmentation import OnnxSemanticSegmenter, SegmenterInputs, build_segmenter
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "export_segmenter.py"
 MEAN = np.array([0.485, 0.456, 0.406])
@@ -152,3 +153,104 @@ def test_without_transformers_the_script_says_what_to_install(export, monkeypatc
     monkeypatch.setitem(sys.modules, "transformers", None)  # import transformers raises ImportError
     assert export.main(["--segformer", "nvidia/segformer-b0-finetuned-ade-512-512", "--out", "unused"]) == 1
     assert "pip install transformers" in capsys.readouterr().err
+
+
+def test_hugging_face_segformer_and_clipseg_export_as_transformers_runs_them(export, tmp_path):
+    """Tiny random SegFormer and CLIPSeg built locally (no hub, no weights): the exported files give the logits
+    transformers gives, CLIPSeg's from the tokenised prompts. Skipped where transformers is not installed."""
+    tf = pytest.importorskip("transformers")
+    from bim_align.priors.models import open_session, to_nchw
+
+    rng = np.random.default_rng(0)
+    img = (rng.random((45, 60, 3)) * 255).astype(np.uint8)
+    names = ["wall", "building", "sky", "tree", "car"]
+    torch.manual_seed(0)
+    seg_cfg = tf.SegformerConfig(
+        depths=[1, 1, 1, 1],
+        hidden_sizes=[8, 8, 8, 8],
+        num_attention_heads=[1, 1, 1, 1],
+        decoder_hidden_size=8,
+        num_labels=len(names),
+        id2label=dict(enumerate(names)),
+        label2id={n: i for i, n in enumerate(names)},
+    )
+    tf.SegformerForSemanticSegmentation(seg_cfg).save_pretrained(tmp_path / "segformer")
+    tf.SegformerImageProcessor(size={"height": 64, "width": 64}).save_pretrained(tmp_path / "segformer")
+    assert (
+        export.main(["--segformer", str(tmp_path / "segformer"), "--out", str(tmp_path), "--name", "sf"]) == 0
+    )
+    net, _, mean, std, hw = export.load_segformer(str(tmp_path / "segformer"))
+    assert hw == (64, 64)
+    seg = OnnxSemanticSegmenter(tmp_path / "sf.onnx", tmp_path / "sf.classes.json", ["sky", "tree", "car"])
+    x = to_nchw(img, hw, mean, std)
+    with torch.no_grad():
+        ref = net(pixel_values=torch.from_numpy(x)).logits[0].numpy()
+    assert np.allclose(seg.logits(img), ref, atol=1e-5 + 1e-4 * np.abs(ref).max())
+
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1, **{c: 2 + i for i, c in enumerate(letters)}}
+    vocab.update({c + "</w>": 28 + i for i, c in enumerate(letters)})
+    (tmp_path / "vocab.json").write_text(json.dumps(vocab))
+    (tmp_path / "merges.txt").write_text("#version: 0.2\n")
+    tok = tf.CLIPTokenizer(str(tmp_path / "vocab.json"), str(tmp_path / "merges.txt"))
+    text = tf.CLIPSegTextConfig(
+        vocab_size=len(vocab),
+        hidden_size=16,
+        intermediate_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        max_position_embeddings=16,
+        bos_token_id=0,
+        eos_token_id=1,
+        pad_token_id=1,
+    )
+    vision = tf.CLIPSegVisionConfig(
+        hidden_size=16,
+        intermediate_size=32,
+        num_hidden_layers=3,
+        num_attention_heads=2,
+        image_size=64,
+        patch_size=16,
+    )
+    cs_cfg = tf.CLIPSegConfig(
+        text_config=text.to_dict(),
+        vision_config=vision.to_dict(),
+        projection_dim=8,
+        extract_layers=[1, 2],
+        reduce_dim=8,
+        decoder_num_attention_heads=2,
+        decoder_intermediate_size=16,
+    )
+    cs = tf.CLIPSegForImageSegmentation(cs_cfg).eval()
+    cs.save_pretrained(tmp_path / "clipseg")
+    clip_mean, clip_std = [0.48145466, 0.4578275, 0.40821073], [0.26862954, 0.26130258, 0.27577711]
+    proc = tf.ViTImageProcessor(size={"height": 64, "width": 64}, image_mean=clip_mean, image_std=clip_std)
+    tf.CLIPSegProcessor(image_processor=proc, tokenizer=tok).save_pretrained(tmp_path / "clipseg")
+    prompts = ["sky", "tree", "building", "car"]
+    args = [
+        "--clipseg",
+        str(tmp_path / "clipseg"),
+        "--out",
+        str(tmp_path),
+        "--name",
+        "cs",
+        "--prompts",
+        *prompts,
+    ]
+    assert export.main(args) == 0
+    enc = open_session(tmp_path / "cs.encoder.onnx").run(None, {"image": to_nchw(img, (64, 64), MEAN, STD)})[
+        0
+    ]
+    masks, scores = open_session(tmp_path / "cs.decoder.onnx").run(
+        None, {"pixel_values": enc, "prompt_ids": np.array([0, 1, 3], np.int64)}
+    )
+    t = tok(["sky", "tree", "car"], padding=True, return_tensors="pt")
+    raw = to_nchw(img, (64, 64), [0.0] * 3, [1.0] * 3)  # resized as the pipeline does, in [0, 1]
+    clip = (raw - np.reshape(clip_mean, (1, 3, 1, 1))) / np.reshape(clip_std, (1, 3, 1, 1))
+    x = torch.tensor(
+        clip.repeat(3, 0), dtype=torch.float32
+    )  # CLIPSeg's own normalisation, one image per prompt
+    with torch.no_grad():
+        ref = cs(input_ids=t["input_ids"], attention_mask=t["attention_mask"], pixel_values=x).logits.numpy()
+    assert masks.shape == (3, 1, 64, 64) and scores.shape == (3, 1)
+    assert np.allclose(masks[:, 0], ref, atol=1e-4 * max(1.0, np.abs(ref).max()))
