@@ -34,6 +34,49 @@ from typing import Any
 from bim_align.errors import InputError
 from bim_align.hashing import sha256_file
 
+try:  # POSIX advisory locks; elsewhere a run folder is not locked
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None  # type: ignore[assignment]
+
+LOCK_NAME = ".bim-align.lock"
+"""Hidden file a running run holds an exclusive lock on (released when it finishes or its process ends)."""
+_HELD: dict[Path, int] = {}
+"""Run folders this process holds: resolved path -> the lock file's descriptor."""
+
+
+def _lock_run_folder(root: Path) -> None:
+    """Hold ``root``'s run lock, or refuse (``InputError``) a folder another live run holds.
+
+    Two runs writing one folder at once would replace each other's stage outputs (seen when a benchmark
+    started a second run into a folder a first was still reconstructing). The lock is the kernel's
+    (``flock``): a crashed or killed run holds nothing, so no stale lock ever needs clearing by hand.
+    """
+    if fcntl is None or root in _HELD:
+        return
+    path = root / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise InputError(
+            f"output folder {root} is in use by another bim-align run (process {holder}); wait for it "
+            f"to finish, or give another --out"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _HELD[root] = fd
+
+
+def release_run_folder(root: str | Path) -> None:
+    """Let go of ``root``'s run lock if this process holds it (a finished run; the file stays)."""
+    fd = _HELD.pop(Path(root).resolve(), None)
+    if fd is not None:
+        os.close(fd)
+
+
 _VERSIONED = (
     "bim-align",
     "numpy",
@@ -186,12 +229,15 @@ class RunFolder:
 
     @classmethod
     def claim_for_run(cls, path: str | Path, inputs: Iterable[str | Path | None] = ()) -> RunFolder:
-        """``check_for_run`` then the folder (created when new): call before any work."""
+        """``check_for_run`` then the folder (created when new), held against any other live run until
+        ``finish`` (``_lock_run_folder``): call before any work."""
         cls.check_for_run(path, inputs)
         try:
-            return cls(Path(path).expanduser())
+            run = cls(Path(path).expanduser())
         except OSError as e:
             raise InputError(f"output folder {path} cannot be created ({e}); give a writable --out") from e
+        _lock_run_folder(run.root)
+        return run
 
     # contract paths
     @property
@@ -388,6 +434,7 @@ class RunFolder:
         if moved:
             log["stale"] = moved
         self.write_log(log)
+        release_run_folder(self.root)
         return status
 
     def _set_aside_unconfirmed(self, log: dict[str, Any], status: str) -> dict[str, list[str]]:

@@ -237,6 +237,46 @@ def test_report_replaces_only_its_own_plots(tmp_path: Path) -> None:
 # --- claiming the folder ------------------------------------------------------------------------------
 
 
+def test_a_folder_another_live_run_holds_is_refused_until_that_run_ends(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from bim_align.run_folder import release_run_folder
+
+    out = tmp_path / "run"
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import sys; from bim_align.run_folder import RunFolder; "
+                f"RunFolder.claim_for_run({str(out)!r}); print('held', flush=True); sys.stdin.readline()"
+            ),
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(
+            InputError,
+            match=rf"output folder .*run is in use by another bim-align run \(process {holder.pid}\)",
+        ):
+            RunFolder.claim_for_run(out)
+    finally:
+        holder.communicate("\n", timeout=30)  # it ends: the kernel drops its lock, nothing stale is left
+    run = RunFolder.claim_for_run(out)
+    RunFolder.claim_for_run(
+        out
+    )  # the same process claiming again (a rerun in one service worker) is no conflict
+    run.start({}, "cpu")
+    run.finish("ok")  # finishing lets go: another process may take the folder now
+    probe = f"from bim_align.run_folder import RunFolder; RunFolder.claim_for_run({str(out)!r})"
+    assert subprocess.run([sys.executable, "-c", probe], capture_output=True, check=False).returncode == 0
+    release_run_folder(out)
+
+
 def test_claim_refuses_a_folder_that_is_not_a_run_folder(tmp_path: Path) -> None:
     RunFolder.claim_for_run(tmp_path / "new")  # new: created
     assert (tmp_path / "new").is_dir()
