@@ -925,13 +925,23 @@ def _choose(
         if (up_known is None or not sfm_up.trusted or _up_consistent(cands[i]["T"], bim_up, sfm_up))
         and i not in beaten
     ]
+    for c in cands:
+        c["rival"] = c["index"] in rivals
+    runner, margin = _runner_up(cands, best, rivals, ev, vcfg)
+    return best, runner, margin, tie_break
+
+
+def _runner_up(
+    cands: list[dict], best: int, rivals: Sequence[int], ev: Evidence, vcfg: VerifyConfig
+) -> tuple[int | None, float]:
+    """(the best of ``rivals`` materially different from ``best``, ``best``'s margin over it: inf when there is
+    none, negative when it scores higher); marks each candidate ``distinct_from_best``."""
     others = [i for i in rivals if distinct(cands[i]["T"], cands[best]["T"], ev.centre, ev.scale, vcfg)]
-    runner = max(others, key=lambda i: cands[i]["score"]) if others else None
-    margin = cands[best]["score"] - cands[runner]["score"] if runner is not None else float("inf")
     for c in cands:
         c["distinct_from_best"] = c["index"] in others
-        c["rival"] = c["index"] in rivals
-    return best, runner, margin, tie_break
+    runner = max(others, key=lambda i: cands[i]["score"]) if others else None
+    margin = cands[best]["score"] - cands[runner]["score"] if runner is not None else float("inf")
+    return runner, margin
 
 
 def below_ground(B: np.ndarray, T: np.ndarray, ev: Evidence) -> float:
@@ -1079,17 +1089,9 @@ def tied_candidates(
 def rechoose(vi: VerifiedInit, best: int, verifier: Verifier) -> VerifiedInit:
     """``vi`` with ``best`` chosen instead: its runner-up and margin (possibly negative: the verification
     preferred another) among the rivals materially different from it."""
-    ev, vcfg = verifier.evidence, verifier.cfg
     cands = vi.candidates
-    others = [
-        i
-        for i, c in enumerate(cands)
-        if c.get("rival") and distinct(c["T"], cands[best]["T"], ev.centre, ev.scale, vcfg)
-    ]
-    for c in cands:
-        c["distinct_from_best"] = c["index"] in others
-    runner = max(others, key=lambda i: cands[i]["score"]) if others else None
-    margin = cands[best]["score"] - cands[runner]["score"] if runner is not None else float("inf")
+    rivals = [i for i, c in enumerate(cands) if c.get("rival")]
+    runner, margin = _runner_up(cands, best, rivals, verifier.evidence, verifier.cfg)
     return VerifiedInit(cands[best]["T"], best, cands, margin, runner, vi.info)
 
 
