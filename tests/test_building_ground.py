@@ -88,3 +88,33 @@ def test_level_ground_found_from_a_pitched_one_sided_facade_survey():
     assert seg.info["ground_tilt_deg"] < 2.0
     assert seg.info["ground_points_removed"] > 0.9 * len(ground)
     assert seg.points[:, 2].min() > 0.05  # no ground point kept as building
+
+
+def test_the_grounds_own_noise_is_ground_not_the_building():
+    """A wide, noisy ground (MVS at 320 px: the scale survey's ground noise was 2.4 point spacings, and
+    it held 87 % of the points) around a small building. Cut at 3 spacings, the ground's upper noise
+    band is the largest DBSCAN cluster and was taken for the building (N = 100 scale run, issue 16).
+    The band measured from the points below the plane removes it."""
+    rng = np.random.default_rng(3)
+    g = _grid(-15, 15, -15, 15) + rng.uniform(-SP / 2, SP / 2, (len(_grid(-15, 15, -15, 15)), 2))
+    ground = np.c_[g, rng.normal(0, 0.3, len(g))]  # 2.3 spacings
+    box = _box(np.array([-2.0, -2.0, 0.0]), np.array([2.0, 2.0, 4.0]))
+    box = box + rng.normal(0, 0.01, box.shape)
+    P = np.concatenate([ground, box])
+    centers, rots = _orbit(radius=18.0, height=12.0)
+    C = np.full((len(P), 3), 128, np.uint8)
+
+    def box_share(seg) -> float:
+        q = seg.points
+        return float(((np.abs(q[:, :2]).max(1) < 2.2) & (q[:, 2] > 0.5)).mean())
+
+    old = segment_building(P, C, centers, rots, BuildingConfig(smooth_neighbors=0, ground_noise_sigmas=0))
+    new = segment_building(P, C, centers, rots, BuildingConfig(smooth_neighbors=0))
+    assert box_share(old) < 0.5, old.info
+    assert box_share(new) > 0.95, new.info
+    lo, hi = np.asarray(new.info["building_bbox"])
+    assert np.all(np.abs(lo[:2]) < 2.5) and np.all(np.abs(hi[:2]) < 2.5)  # a cell of slack
+    assert hi[2] > 3.8 and lo[2] < 0.9  # the whole box less the wall base within the band (0.6)
+    sigma = new.info["ground_noise_sigma"]
+    assert 0.25 < sigma < 0.35, sigma  # the true 0.3
+    assert new.info["ground_band"] == new.info["ground_noise_sigma"] * BuildingConfig().ground_noise_sigmas

@@ -4,7 +4,8 @@ Every tolerance is a multiple of the cloud's own median neighbour spacing. The g
 RANSAC plane whose normal, turned towards the cameras, lies within ``ground_max_tilt_deg`` of the
 cameras' gravity (``gravity_up``: UAV and handheld photos are taken with the horizon level, so up
 is the direction most perpendicular to every image-right axis; ``align.up_axis`` owns that rule)
-and that has the rest of the scene above it. A plane mostly vertical to that up (a facade) is never
+and that has the rest of the scene above it. Points within the ground's own noise above it
+(``ground_noise_sigmas`` standard deviations, measured below the plane) are ground too. A plane mostly vertical to that up (a facade) is never
 taken for the ground: on a real facade survey a 50-degree tolerance against the mean image-up
 (which leans with the cameras' pitch) accepted a plane 24 degrees off and removed 16,718 facade
 points. Every candidate's tilt is kept in the summary, and a rejected one says why.
@@ -126,6 +127,17 @@ def find_ground_plane(
             + "; ".join(f"{c['inliers']} points: {c['rejected']}" for c in tried)
         )
     return (best[1] if best else None), info
+
+
+def ground_noise(signed_distance: np.ndarray, distance: float) -> float:
+    """Robust standard deviation of the ground's MVS noise from the points below the ground plane
+    (nothing stands there, so they are noise only): their median depth below it over the half-normal's
+    0.674. Only points within 20 RANSAC distances count (a basement pit is not noise); 0 when fewer
+    than 100 points lie below."""
+    below = -signed_distance[(signed_distance < 0) & (signed_distance > -20 * distance)]
+    if len(below) < 100:
+        return 0.0
+    return float(np.median(below) / 0.6745)
 
 
 def smooth_to_local_planes(P: np.ndarray, k: int, max_residual: float) -> tuple[np.ndarray, np.ndarray]:
@@ -312,8 +324,13 @@ def segment_building(
         dist = cfg.ground_distance_factor * spacing
         plane, ground_info = find_ground_plane(P, centers, up, dist, cfg)
         if plane is not None:
-            # Everything on or below the ground is not building (below-ground points are MVS noise).
-            keep = P @ plane[:3] + plane[3] > dist
+            # Everything on or below the ground, and within its own noise above it, is not building
+            # (below-ground points are MVS noise).
+            sd = P @ plane[:3] + plane[3]
+            sigma = ground_noise(sd, dist)
+            band = max(dist, cfg.ground_noise_sigmas * sigma)
+            ground_info.update(ground_noise_sigma=sigma, ground_band=band)
+            keep = sd > band
     Pk, Ck = P[keep], C[keep]
     eps = cfg.eps_factor * spacing
     pk = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Pk))

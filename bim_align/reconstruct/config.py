@@ -121,6 +121,14 @@ class BuildingConfig(StageConfig):
     """Remove the dominant ground plane by RANSAC before clustering."""
     ground_distance_factor: float = Field(3.0, gt=0)
     """RANSAC inlier distance as a multiple of the median neighbour spacing."""
+    ground_noise_sigmas: float = Field(2.0, ge=0)
+    """Points up to this many standard deviations of the ground's own MVS noise above the ground plane
+    are ground too (the band is never below ``ground_distance_factor`` spacings; 0: spacings only). The
+    noise is measured below the plane, where nothing stands. At 320 px MVS it was 1.3-3 spacings on the
+    tuning zoo (0, 1, 6, 9) and 2.4 on the N = 100 scale survey (generator seed 0), whose 87 % ground
+    then left a band of noise that became the largest DBSCAN cluster, taken for the building (building
+    precision 0.00; 0.89 with this band). On the tuning zoo 2 sigmas cost at most 0.017 of recall, 3 up
+    to 0.036 (issue 16)."""
     smooth_neighbors: int = Field(24, ge=0)
     """Building points are projected onto the PCA plane of this many neighbours (0 = no smoothing)."""
     smooth_max_residual_factor: float = Field(1.0, gt=0)
