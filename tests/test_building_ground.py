@@ -94,7 +94,7 @@ def test_the_grounds_own_noise_is_ground_not_the_building():
     """A wide, noisy ground (MVS at 320 px: the scale survey's ground noise was 2.4 point spacings, and
     it held 87 % of the points) around a small building. Cut at 3 spacings, the ground's upper noise
     band is the largest DBSCAN cluster and was taken for the building (N = 100 scale run, issue 16).
-    The band measured from the points below the plane removes it."""
+    The band measured from the points below the plane removes it, and gives the wall's base back."""
     rng = np.random.default_rng(3)
     g = _grid(-15, 15, -15, 15) + rng.uniform(-SP / 2, SP / 2, (len(_grid(-15, 15, -15, 15)), 2))
     ground = np.c_[g, rng.normal(0, 0.3, len(g))]  # 2.3 spacings
@@ -114,7 +114,11 @@ def test_the_grounds_own_noise_is_ground_not_the_building():
     assert box_share(new) > 0.95, new.info
     lo, hi = np.asarray(new.info["building_bbox"])
     assert np.all(np.abs(lo[:2]) < 2.5) and np.all(np.abs(hi[:2]) < 2.5)  # a cell of slack
-    assert hi[2] > 3.8 and lo[2] < 0.9  # the whole box less the wall base within the band (0.6)
+    assert hi[2] > 3.8
+    # The band's points over the footprint (the wall's base, 3 spacings to 2 sigmas up) rejoin it; the
+    # ground's noise beside the walls does not.
+    assert new.info["ground_band_added"] > 0 and lo[2] < 0.5 < new.info["ground_band"]
+    assert (np.abs(new.points[:, :2]).max(1) < 2.3).mean() > 0.99
     sigma = new.info["ground_noise_sigma"]
     assert 0.25 < sigma < 0.35, sigma  # the true 0.3
     assert new.info["ground_band"] == new.info["ground_noise_sigma"] * BuildingConfig().ground_noise_sigmas

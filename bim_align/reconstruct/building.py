@@ -183,6 +183,9 @@ ROOF_MAX_FRACTION = 1.25
 (a crane jib higher up is not roof; a roof plant room is lower)."""
 OTHER_CLUSTER_OVER = 0.8
 """Share of a non-main cluster's points over the footprint for it to join the building."""
+GROUND_BAND = -2
+"""``footprint_filter`` label of a point within the ground's noise band (``BuildingConfig.ground_noise_sigmas``):
+not clustered and not used to find the footprint, kept when it stands over it (a wall's base)."""
 
 
 def ground_frame(plane: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -259,16 +262,22 @@ def footprint_filter(
         area[0] = walls[0] = 0
         ok = (area >= min_component * area.max()) & (walls >= 0.1 * walls.max())
         foot = ok[comp]
+    core = foot
     # One cell of slack: a wall's points straddle the cell boundary.
     foot = ndimage.binary_dilation(foot, ring)
     over = np.zeros(len(h), bool)
     over[inside] = foot[ci, cj]
+    # A ground band's point (a wall's base, or the ground's noise beside it) only over the footprint
+    # itself, without the slack.
+    band = (labels == GROUND_BAND) & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1])
+    over[band] = core[ij[band, 0], ij[band, 1]]
     # Another cluster joins only when nearly all of it stands over the footprint (a facade piece MVS
     # split off); a crane whose jib crosses the roof does not.
-    share = np.bincount(labels[over], minlength=labels.max() + 1) / np.maximum(
+    share = np.bincount(labels[over & clustered], minlength=labels.max() + 1) / np.maximum(
         1, np.bincount(labels[clustered])
     )
-    keep = over & (h <= top) & ((labels == main) | (share[np.maximum(labels, 0)] >= OTHER_CLUSTER_OVER))
+    joins = (labels == main) | ((labels >= 0) & (share[np.maximum(labels, 0)] >= OTHER_CLUSTER_OVER))
+    keep = over & (h <= top) & (joins | (labels == GROUND_BAND))
     return keep, {
         "footprint_cells": int(foot.sum()),
         "footprint_cell": float(cell),
@@ -320,6 +329,7 @@ def segment_building(
     plane = None
     ground_info: dict = {}
     keep = np.ones(len(P), bool)
+    in_band = np.zeros(len(P), bool)
     if cfg.remove_ground:
         dist = cfg.ground_distance_factor * spacing
         plane, ground_info = find_ground_plane(P, centers, up, dist, cfg)
@@ -331,6 +341,7 @@ def segment_building(
             band = max(dist, cfg.ground_noise_sigmas * sigma)
             ground_info.update(ground_noise_sigma=sigma, ground_band=band)
             keep = sd > band
+            in_band = (sd > dist) & ~keep
     Pk, Ck = P[keep], C[keep]
     eps = cfg.eps_factor * spacing
     pk = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Pk))
@@ -346,10 +357,16 @@ def segment_building(
     sel = labels == int(order[0])
     foot_info: dict = {}
     if plane is not None and cfg.footprint_filter:
+        # The ground band's points take no part in clustering or in finding the footprint; those over
+        # the footprint are the building's wall base and rejoin it (``GROUND_BAND``).
+        n = len(Pk)
+        Pk, Ck = np.concatenate([Pk, P[in_band]]), np.concatenate([Ck, C[in_band]])
+        labels = np.r_[labels, np.full(int(in_band.sum()), GROUND_BAND)]
         uv, h = ground_frame(plane, Pk)
         sel, foot_info = footprint_filter(uv, h, labels, int(order[0]), cfg.footprint_cell_factor * spacing)
         foot_info["main_cluster_dropped"] = int(((labels == int(order[0])) & ~sel).sum())
-        foot_info["other_clusters_added"] = int(((labels != int(order[0])) & sel).sum())
+        foot_info["other_clusters_added"] = int(((labels >= 0) & (labels != int(order[0])) & sel).sum())
+        foot_info["ground_band_added"] = int(sel[n:].sum())
     Pb, Cb = Pk[sel], Ck[sel]
     n_smooth_dropped = 0
     if cfg.smooth_neighbors > 3 and len(Pb) > cfg.smooth_neighbors:

@@ -127,8 +127,9 @@ class BuildingConfig(StageConfig):
     noise is measured below the plane, where nothing stands. At 320 px MVS it was 1.3-3 spacings on the
     tuning zoo (0, 1, 6, 9) and 2.4 on the N = 100 scale survey (generator seed 0), whose 87 % ground
     then left a band of noise that became the largest DBSCAN cluster, taken for the building (building
-    precision 0.00; 0.89 with this band). On the tuning zoo 2 sigmas cost at most 0.017 of recall, 3 up
-    to 0.036 (issue 16)."""
+    precision 0.00; 0.89 with this band). The band's points over the building's footprint (a wall's base)
+    rejoin the building: without that, 2 sigmas cost up to 0.017 of recall on the tuning zoo, with it
+    none (issue 16)."""
     smooth_neighbors: int = Field(24, ge=0)
     """Building points are projected onto the PCA plane of this many neighbours (0 = no smoothing)."""
     smooth_max_residual_factor: float = Field(1.0, gt=0)
