@@ -33,12 +33,13 @@ def sha256_bytes(data: bytes) -> str:
 
 
 def sha256_tree(root: str | Path, pattern: str = "*") -> str:
-    """Hash of a folder: relative names and file contents, in sorted order."""
+    """Hash of a folder: relative names and file contents, in sorted order (each file through
+    ``sha256_known``: a folder whose files did not change is not read again in this process)."""
     root = Path(root)
     h = hashlib.sha256()
     for p in sorted(q for q in root.rglob(pattern) if q.is_file()):
         h.update(str(p.relative_to(root)).encode())
-        h.update(sha256_file(p).encode())
+        h.update(sha256_known(p).encode())
     return h.hexdigest()
 
 
@@ -97,3 +98,10 @@ def sha256_sources(roots: Iterable[str | Path], suffixes: tuple[str, ...] = (".p
             h.update(f"{p.relative_to(root).as_posix()}\n".encode())
             h.update(sha256_file(p).encode())
     return h.hexdigest()
+
+
+def sha256_known(path: str | Path) -> str:
+    """sha256 of a file, read once per process while its stamp does not change (``sha256_stamped``).
+    A stage's batches each key their inputs: with ``sha256_file`` every batch re-read every depth map
+    (the N = 100 scale run's M0 stage: 4.7 s a batch, 13 batches, cost growing as N squared)."""
+    return sha256_stamped(path)[0]

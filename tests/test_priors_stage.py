@@ -312,3 +312,57 @@ def test_default_m3_keeps_the_m1_pixels_a_lost_m0_lacks_without_evidence(scene, 
     dp = root / "dense" / "depth" / f"{other[:-4]}.npy"
     np.save(dp, np.load(dp) * 1.5)
     assert run_refined_masks(survey, recon, bim, align, pri, cfg, run).summary["masks_computed"] == 4
+
+
+def test_batches_of_one_survey_build_their_shared_inputs_once(scene, tmp_path, monkeypatch):
+    """Built per batch, the SfM model, the segmenter's mesh and every depth map's hash made the M0 stage
+    grow as N squared (N = 100 scale survey: 5-12 s a batch, 13 batches). One process builds them once
+    per survey while their files do not change; a changed file (a new building cloud, another pose)
+    builds them again, and the batches' masks are those of one whole-survey batch."""
+    from bim_align.priors import m0_stage, refined_stage
+    from bim_align.priors.stage import merge_m0_depth, refined_masks_batch
+
+    root = tmp_path / "run"
+    shutil.copytree(scene.root, root, ignore=shutil.ignore_patterns("priors", "run.json"))
+    run, survey, recon, dense, building, bim = _inputs(root)
+    built = {"m0": 0, "refined": 0}
+    for mod, cls, k in ((m0_stage, "_M0Inputs", "m0"), (refined_stage, "_RefinedInputs", "refined")):
+        orig = getattr(mod, cls)
+
+        class Counted(orig):  # type: ignore[misc, valid-type]
+            def __init__(self, *a, _k=k, **kw):
+                built[_k] += 1
+                super().__init__(*a, **kw)
+
+        monkeypatch.setattr(mod, cls, Counted)
+    cfg = PriorsConfig()
+    names = sorted(scene.cameras)
+    batches = [m0_stage.m0_depth_batch(survey, recon, dense, building, cfg, run, [n]) for n in names]
+    assert built["m0"] == 1
+    pri = merge_m0_depth(batches, run)
+    T = scene.bim_to_world.copy()
+    align = AlignmentArtifact(run_dir=str(root), bim_to_sfm=T.tolist(), stages={"coarse": T.tolist()})
+    for n in names:
+        refined_masks_batch(survey, recon, bim, align, pri, cfg, run, [n])
+    assert built["refined"] == 1
+    per_batch = {n: read_mask(root / "priors/masks/M3" / f"{n[:-4]}.png") for n in names}
+    # a changed building cloud builds the M0 inputs again (and its masks are recomputed from it)
+    ply = root / "dense" / "building.ply"
+    ply.write_bytes(ply.read_bytes() + b"\n")
+    m0_stage.m0_depth_batch(survey, recon, dense, building, cfg, run, names[:1])
+    assert built["m0"] == 2
+    # another pose builds the refined inputs again
+    T2 = T.copy()
+    T2[:3, 3] += 0.01
+    align2 = AlignmentArtifact(run_dir=str(root), bim_to_sfm=T2.tolist(), stages={"coarse": T2.tolist()})
+    refined_masks_batch(survey, recon, bim, align2, pri, cfg, run, names[:1])
+    assert built["refined"] == 2
+    # one whole-survey batch, from scratch, makes the same masks
+    root2 = tmp_path / "whole"
+    shutil.copytree(scene.root, root2, ignore=shutil.ignore_patterns("priors", "run.json"))
+    run2, survey2, recon2, dense2, building2, bim2 = _inputs(root2)
+    pri2 = run_m0_and_depth(survey2, recon2, dense2, building2, cfg, run2)
+    align_w = AlignmentArtifact(run_dir=str(root2), bim_to_sfm=T.tolist(), stages={"coarse": T.tolist()})
+    run_refined_masks(survey2, recon2, bim2, align_w, pri2, cfg, run2)
+    for n in names:
+        assert np.array_equal(read_mask(root2 / "priors/masks/M3" / f"{n[:-4]}.png"), per_batch[n]), n

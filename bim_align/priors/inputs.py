@@ -6,9 +6,10 @@ import contextlib
 import fcntl
 import json
 import os
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -16,7 +17,7 @@ import numpy as np
 from bim_align.artifacts import ReconstructionArtifact, SurveyArtifact
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
-from bim_align.hashing import sha256_bytes, sha256_file
+from bim_align.hashing import sha256_bytes, sha256_known
 from bim_align.io.images import budget_size, read_image
 from bim_align.priors.segmentation import fit_camera
 from bim_align.run_folder import RunFolder, write_json_atomic
@@ -119,4 +120,25 @@ def input_hash(*parts: Any) -> str:
 
 
 def file_hash(p: Path | None) -> str:
-    return sha256_file(p) if p is not None and p.is_file() else "none"
+    return sha256_known(p) if p is not None and p.is_file() else "none"
+
+
+_T = TypeVar("_T")
+_SHARED: dict[str, tuple[str, Any]] = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def shared(kind: str, key: str, build: Callable[[], _T]) -> _T:
+    """What every batch of a per-image stage shares (the SfM model, a segmenter's mesh, the posed BIM),
+    built once per process and ``kind`` while ``key`` (a hash of everything it is built from, files
+    through the process's stamp memo ``hashing.sha256_known``) does not change; only the last key's
+    object is kept. Built per batch, they cost 5-12 s a batch on the N = 100 scale survey (13 batches),
+    and that cost grows with the survey: the stage grew as N squared. Batches on the thread runner
+    share it (built under a lock); a process of its own (Dask, a subprocess) builds its own."""
+    with _SHARED_LOCK:
+        known = _SHARED.get(kind)
+        if known is not None and known[0] == key:
+            return known[1]
+        value = build()
+        _SHARED[kind] = (key, value)
+        return value

@@ -33,6 +33,7 @@ from bim_align.priors.inputs import (
     input_hash,
     load_image,
     sfm_dir,
+    shared,
     working_camera,
 )
 from bim_align.priors.masks import write_mask
@@ -86,20 +87,9 @@ class _M0Inputs:
     ):
         validate_models(cfg)
         self.cfg = cfg
-        sfm = sfm_dir(recon)
+        sfm, dense_ply, building_ply, self.dense_depth_dir = _input_paths(recon, dense, building, run)
         self.sparse = read_sparse_model(sfm)
         self.sfm_hash = sha256_tree(sfm)
-        dense_ply = artifact_file(dense, "dense", run.dense_ply) if dense is not None else None
-        building_ply = (
-            artifact_file(building, "building", run.building_ply)
-            if building is not None
-            else run.building_ply
-        )
-        self.dense_depth_dir = (
-            (Path(dense.run_dir) / dense.depth_dir)
-            if dense is not None and dense.depth_dir
-            else run.dense_dir / "depth"
-        )
         # the survey layout: images/ in its root (a synthetic survey's labels are there too)
         inputs = SegmenterInputs(
             cfg, self.sparse, dense_ply, building_ply, self.dense_depth_dir, Path(survey.image_dir).parent
@@ -126,6 +116,50 @@ class _M0Inputs:
         )
         self.m0_dir, self.depth_dir = run.mask_dir("M0"), run.depth_dir
         self.calib_path = run.priors_dir / "calibration.json"
+
+
+def _input_paths(
+    recon: ReconstructionArtifact,
+    dense: DenseCloudArtifact | None,
+    building: BuildingCloudArtifact | None,
+    run: RunFolder,
+) -> tuple[Path, Path | None, Path, Path]:
+    """(SfM folder, dense cloud, building cloud, the dense stage's depth maps) the stage reads."""
+    dense_ply = artifact_file(dense, "dense", run.dense_ply) if dense is not None else None
+    building_ply = (
+        artifact_file(building, "building", run.building_ply) if building is not None else run.building_ply
+    )
+    depth_dir = (
+        (Path(dense.run_dir) / dense.depth_dir)
+        if dense is not None and dense.depth_dir
+        else run.dense_dir / "depth"
+    )
+    return sfm_dir(recon), dense_ply, building_ply, depth_dir
+
+
+def shared_inputs(
+    survey: SurveyArtifact,
+    recon: ReconstructionArtifact,
+    dense: DenseCloudArtifact | None,
+    building: BuildingCloudArtifact | None,
+    cfg: PriorsConfig,
+    run: RunFolder,
+) -> _M0Inputs:
+    """The inputs every batch of one survey shares (``inputs.shared``), keyed by every file they are built
+    from: the SfM model, the dense and building clouds, the dense depth maps, and the config."""
+    sfm, dense_ply, building_ply, depth_dir = _input_paths(recon, dense, building, run)
+    key = input_hash(
+        str(run.root),
+        survey.image_dir,
+        sha256_tree(sfm),
+        file_hash(dense_ply),
+        file_hash(building_ply),
+        sha256_tree(depth_dir, "*.npy") if depth_dir.is_dir() else "none",
+        cfg.model_dump(mode="json"),
+    )
+    return shared(
+        "m0-and-depth", key, lambda: _M0Inputs(survey, recon, dense, building, cfg, run, None, None)
+    )
 
 
 def _on_grid(mask: np.ndarray, cam: Camera) -> np.ndarray:
@@ -181,7 +215,12 @@ def m0_depth_batch(
     folder): each writes only its own images' files, and ``priors/index.json`` is merged under a lock.
     """
     run = run if isinstance(run, RunFolder) else RunFolder(run)
-    x = _inputs or _M0Inputs(survey, recon, dense, building, cfg, run, segmenter, depth_model)
+    if _inputs is not None:
+        x = _inputs
+    elif segmenter is None and depth_model is None:
+        x = shared_inputs(survey, recon, dense, building, cfg, run)
+    else:  # objects the caller built: their state is not in any key
+        x = _M0Inputs(survey, recon, dense, building, cfg, run, segmenter, depth_model)
     wanted = set(names) if names is not None else None
     records = [r for r in survey.images if wanted is None or r.name in wanted]
     if wanted is not None and len(records) != len(wanted):

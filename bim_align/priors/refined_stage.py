@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import json
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -16,7 +18,7 @@ from bim_align.artifacts import Artifact, BimArtifact, PriorsArtifact, Reconstru
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.geometry import transform_points
-from bim_align.hashing import sha256_file, sha256_tree
+from bim_align.hashing import sha256_tree
 from bim_align.io.bim import read_bim
 from bim_align.io.colmap import read_sparse_model
 from bim_align.priors.config import PriorsConfig
@@ -27,6 +29,7 @@ from bim_align.priors.inputs import (
     input_hash,
     load_image,
     sfm_dir,
+    shared,
     working_camera,
 )
 from bim_align.priors.instances import InstanceSegmenter, SuperpixelInstances
@@ -133,7 +136,7 @@ class _RefinedInputs:
         # "m3": the rule trusted_m3 applies (M1 changed only where M0 has evidence), so older M3s are remade
         base_key = input_hash(
             T.tolist(),
-            sha256_file(bim_path),
+            file_hash(bim_path),
             sha256_tree(sfm),
             inst_key,
             cfg.beta,
@@ -161,18 +164,27 @@ class _RefinedInputs:
         self.ground_plane = priors.summary.get("ground_plane")
         self.depth_tolerance = cfg.surface_depth_tolerance
         self.neighbour_k = cfg.photo_neighbours
-        self._near: dict[str, list[str]] | None = None
+        # shared by the batches' copies (``for_batch``): computed once, under the lock
+        self._near: dict[str, list[str]] = {}
+        self._near_lock = threading.Lock()
         self._depths: OrderedDict[str, np.ndarray] = OrderedDict()
         self.m0_dir = Path(priors.run_dir) / priors.mask_dirs.get("M0", "priors/masks/M0")
         self.dirs = {k: run.mask_dir(k) for k in ("M1", "M2", "M3")}
         self.run = run
 
+    def for_batch(self) -> _RefinedInputs:
+        """A copy for one batch: everything shared but its own few held depth maps (``dense_depth``)."""
+        x = copy.copy(self)
+        x._depths = OrderedDict()
+        return x
+
     def neighbours(self, name: str) -> list[str]:
         """The registered views that see most of ``name``'s BIM surface (``masks.neighbour_views``)."""
-        if self._near is None:
-            order = sorted(self.cameras)
-            near = neighbour_views(self.renderer, [self.cameras[n] for n in order], self.neighbour_k)
-            self._near = {n: [order[j] for j in js] for n, js in zip(order, near)}
+        with self._near_lock:
+            if not self._near:
+                order = sorted(self.cameras)
+                near = neighbour_views(self.renderer, [self.cameras[n] for n in order], self.neighbour_k)
+                self._near.update({n: [order[j] for j in js] for n, js in zip(order, near)})
         return self._near[name]
 
     def depth_path(self, name: str) -> Path:
@@ -225,7 +237,25 @@ def refined_masks_batch(
     """M1 from the BIM under ``alignment.stages[stage]``, M2 with instance masks (beta), M3 from M2 and M0
     (``masks.trusted_m3``), for the survey images ``names`` (all when None); cached per image."""
     run = run if isinstance(run, RunFolder) else RunFolder(run)
-    x = _RefinedInputs(survey, recon, bim, alignment, priors, cfg, run, stage, segmenter)
+    if segmenter is None:
+        stages = getattr(alignment, "stages", {}) or {}
+        key = input_hash(
+            str(run.root),
+            survey.image_dir,
+            stage,
+            stages.get(stage),
+            file_hash(bim.path("npz")),
+            sha256_tree(sfm_dir(recon)),
+            priors.model_dump(mode="json"),
+            cfg.model_dump(mode="json"),
+        )
+        x = shared(
+            "refined-masks",
+            key,
+            lambda: _RefinedInputs(survey, recon, bim, alignment, priors, cfg, run, stage, None),
+        ).for_batch()
+    else:  # an object the caller built: its state is in no key
+        x = _RefinedInputs(survey, recon, bim, alignment, priors, cfg, run, stage, segmenter)
     wanted = set(names) if names is not None else None
     records = [r for r in survey.images if wanted is None or r.name in wanted]
     if wanted is not None and len(records) != len(wanted):

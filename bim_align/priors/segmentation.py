@@ -37,7 +37,7 @@ from pydantic import BaseModel, ValidationError
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
-from bim_align.hashing import sha256_bytes, sha256_file
+from bim_align.hashing import sha256_bytes, sha256_known
 from bim_align.priors.distortion import pinhole_to_photo
 from bim_align.priors.models import (
     load_names,
@@ -510,7 +510,7 @@ class SegmenterEntry:
 def _content(files: Path | list[Path] | None) -> str:
     paths = files if isinstance(files, list) else [files]
     return sha256_bytes(
-        "".join(sha256_file(p) if p is not None and Path(p).is_file() else "none" for p in paths).encode()
+        "".join(sha256_known(p) if p is not None and Path(p).is_file() else "none" for p in paths).encode()
     )
 
 
