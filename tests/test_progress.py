@@ -173,7 +173,7 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> dict:
     align = AlignmentArtifact(run_dir=str(run.root), bim_to_sfm=BIM_TO_SFM.tolist(), scale=0.37e-3)
     cfg = ProgressConfig(n_samples=20_000, min_views=2)
     art = run_progress(run, bim, align, cfg, building=building)
-    return {"run": run, "art": art, "ifc": ifc, "cloud": cloud, "cams": cams}
+    return {"run": run, "art": art, "ifc": ifc, "cloud": cloud, "cams": cams, "bim": bim}
 
 
 def _by_name(run: RunFolder) -> dict:
@@ -384,3 +384,30 @@ def test_statuses_carry_the_alignments_confidence(scene: dict, tmp_path: Path) -
         json.dumps({"bim_to_sfm": np.eye(4).tolist(), "confidence": {"level": "high", "reasons": []}})
     )
     assert alignment_confidence(other)["statuses_provisional"] is False
+
+
+def test_the_3dgs_stages_can_leave_out_exactly_the_elements_read_not_built(scene: dict) -> None:
+    """``progress.stage.not_built_faces`` (``coarse/fine.leave_out_not_built``): at the true pose the faces
+    it drops are the removed column's, every one of them; when more of the BIM's area reads unbuilt than
+    it may drop (a wrong start pose), it drops nothing and says why."""
+    from bim_align.io.bim import read_bim
+    from bim_align.progress.stage import not_built_faces
+
+    bim = scene["bim"]
+    mesh = read_bim(bim)
+    ids = json.loads(bim.path("elements").read_text())["ids"]
+    names = {r.id: r.name for r in _by_name(scene["run"]).values()}
+    removed = [k for k, i in enumerate(ids) if names.get(str(i)) == REMOVED]
+    drop, info = not_built_faces(scene["run"], bim, BIM_TO_SFM, min_area_fraction=0.0)
+    assert info["not_built_elements"] == 1 and "kept_all" not in info, info
+    assert np.array_equal(drop, np.isin(mesh.face_element, removed))
+    # The guard: more than max_area_fraction of the BIM's area read unbuilt (a wrong pose) drops nothing.
+    share = info["area_fraction"]
+    assert 0 < share < 0.2
+    drop, info = not_built_faces(
+        scene["run"], bim, BIM_TO_SFM, max_area_fraction=share / 2, min_area_fraction=0
+    )
+    assert not drop.any() and "kept_all" in info, info
+    # ... and when less than min_area_fraction reads unbuilt (scattered misreadings, not an unbuilt part)
+    drop, info = not_built_faces(scene["run"], bim, BIM_TO_SFM, min_area_fraction=2 * share)
+    assert not drop.any() and "less than" in info["kept_all"], info

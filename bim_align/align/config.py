@@ -237,6 +237,17 @@ class TrainConfig(StageConfig):
     """Pixel budget: the photos are decoded straight to this long side (px) before ``image_scale``; None: full size."""
     max_views: int = Field(60, ge=1)
     """At most this many views are trained on; a larger survey keeps those covering the building cloud (set cover)."""
+    leave_out_not_built: bool = False
+    """Train (and ICP- and edge-polish) on the BIM without the elements the as-built evidence calls not built at
+    the stage's start pose (``progress.stage.not_built_faces``): unbuilt storeys pull the fit off the built
+    ones. The verification and the confidence keep the whole BIM. Tuning quick runs, both stages on, fine px
+    off -> on (`benchmarks/accuracy.py --zoo-seeds N --reuse --realign` with it set): zoo 6 (two unbuilt
+    storeys) 0.72 -> 0.32 (manual 0.33; off, the fine stage shrank the BIM 10.6 % towards the built part and
+    its result was discarded), zoo 11 (one unbuilt storey) 0.30 -> 0.27; zoo 0 and 1 (all built) unchanged
+    (below ``min_area_fraction`` nothing is left out; without that guard 0.33 -> 0.35 and 0.27 -> 0.33). Off
+    by default: at the initial poses of the validation split it would leave out built elements on three
+    of the five sites where it acts (1004 65 of 85, 1008 41 of 41, 1006 a 10 % element), where the quick
+    dense cloud has holes (textureless slabs, foundations) that read as not built."""
     lambda_dssim: float = Field(0.2, ge=0, le=1)
     """Weight of D-SSIM inside the RGB loss."""
     lambda_rgb: float = Field(1.0, ge=0)

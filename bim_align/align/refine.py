@@ -228,11 +228,22 @@ def _stage_inputs(
     if mask_dir is None:
         cfg = cfg.model_copy(update={"mask": "none"})
     V, F = stage_mesh(bim)
+    F_train = F
+    if cfg.leave_out_not_built:
+        from bim_align.progress.stage import not_built_faces
+
+        drop, rec = not_built_faces(run, bim, np.asarray(alignment.bim_to_sfm, np.float64))
+        F_train = F[~drop]
+        notes.append(
+            f"left out {rec['not_built_elements']} of {rec['elements']} BIM elements read not built at the start "
+            f"pose ({rec['area_fraction']:.1%} of the BIM's area)"
+            + (f"; kept all: {rec['kept_all']}" if "kept_all" in rec else "")
+        )
     return _StageInputs(
         cfg,
         views,
         V,
-        F,
+        F_train,
         stage_verifier(run, model.cameras, V, F, alignment),
         mask_used,
         depth_dir is not None,

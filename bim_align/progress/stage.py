@@ -189,6 +189,75 @@ def assess_run(
     )
 
 
+def not_built_faces(
+    run: RunFolder,
+    bim: BimArtifact,
+    bim_to_sfm: np.ndarray,
+    max_area_fraction: float = 0.5,
+    rounds: int = 3,
+    min_area_fraction: float = 0.05,
+) -> tuple[np.ndarray, dict]:
+    """Faces of the BIM elements the as-built evidence calls ``not_built`` under ``bim_to_sfm`` (visible,
+    unsupported by the building cloud, seen through by the depth maps), for the 3DGS stages to leave out:
+    unbuilt storeys pull a photometric fit off the built ones. Judged with the progress defaults on the
+    building cluster (a crane beside an unbuilt storey is not its support), again on what is left for up
+    to ``rounds`` rounds (an unbuilt storey's columns are hidden under its unbuilt slab until the slab is
+    gone). Nothing is left out when the elements to drop hold more than ``max_area_fraction`` of the
+    BIM's area (a wrong pose calls most of a building unbuilt), nor when they hold less than
+    ``min_area_fraction`` (tuning zoo: fully built sites 0 and 1 read 2.3 % and 1.8 % not built, every
+    element of it built, and leaving those out cost 0.02 and 0.06 px; the unbuilt storeys of zoo 6 and 11
+    are 38 % and 8 %, 95 % of the elements left out truly unbuilt). Returns ([F] bool, a record for the
+    stage summary)."""
+    cfg = ProgressConfig(n_samples=50_000, cloud="building")
+    ev = load_evidence(run, bim, cfg)
+    m, T = ev.mesh, np.asarray(bim_to_sfm, np.float64)
+    fe = np.asarray(m.face_element, np.int64)
+    gone = np.zeros(len(ev.infos), bool)
+    drop = np.zeros(len(m.faces), bool)
+    per_round = []
+    for _ in range(max(1, rounds)):
+        keep = ~drop
+        res = assess_elements(
+            m.vertices,
+            m.faces[keep],
+            fe[keep],
+            ev.infos,
+            T,
+            ev.cameras,
+            ev.cloud,
+            bim.alpha_cm_per_bim_unit,
+            cfg,
+            depth=ev.depth,
+            cloud_spacing=ev.spacing,
+        )
+        new = np.array([e.status == "not_built" for e in res.elements]) & ~gone
+        per_round.append(int(new.sum()))
+        if not new.any():
+            break
+        gone |= new
+        drop = (fe >= 0) & gone[np.clip(fe, 0, None)]
+    V, F = m.vertices, m.faces
+    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    share = float(area[drop].sum() / max(area.sum(), 1e-300))
+    info = {
+        "not_built_elements": int(gone.sum()),
+        "per_round": per_round,
+        "elements": len(ev.infos),
+        "faces": int(drop.sum()),
+        "area_fraction": round(share, 4),
+    }
+    if share > max_area_fraction:
+        info["kept_all"] = f"{share:.0%} of the BIM's area read not built (more than {max_area_fraction:.0%})"
+        return np.zeros(len(F), bool), info
+    if share < min_area_fraction:
+        info["kept_all"] = (
+            f"{share:.1%} of the BIM's area read not built (less than {min_area_fraction:.0%}: scattered "
+            "misreadings, not an unbuilt part)"
+        )
+        return np.zeros(len(F), bool), info
+    return drop, info
+
+
 def _write_progress_dir(
     run: RunFolder,
     bim: BimArtifact,
