@@ -295,3 +295,48 @@ def test_the_fine_stage_keeps_its_3dgs_result_beside_the_edge_polished_one(toy_r
     moved = not np.allclose(data["stages"]["fine"], data["stages"]["fine_3dgs"])
     assert moved == (rec["outcome"] == "applied")
     np.testing.assert_allclose(data["bim_to_sfm"], data["stages"]["fine"])
+
+
+def test_a_stage_that_leaves_out_not_built_elements_trains_and_polishes_on_the_rest(
+    toy_run, monkeypatch
+) -> None:
+    """``leave_out_not_built``: the faces ``progress.stage.not_built_faces`` names at the stage's start pose
+    are not in the mesh the stage trains and polishes on (here: read for the ICP polish), and the
+    stage says how much it left out; off, the whole BIM is used."""
+    from bim_align.align import refine
+    from bim_align.progress import stage as progress_stage
+
+    r = toy_run
+    n_faces = len(refine.stage_mesh(r["bim"])[1])
+    starts, seen = [], []
+
+    def not_built(run, bim, T, **kw):
+        starts.append(np.asarray(T))
+        drop = np.zeros(n_faces, bool)
+        drop[: n_faces // 3] = True
+        return drop, {"not_built_elements": 2, "elements": 6, "faces": int(drop.sum()), "area_fraction": 0.3}
+
+    def polish(T, V, F, run, cfg, *, icp_cfg=None):
+        seen.append(len(F))
+        return T, {"outcome": "skipped: recorded"}
+
+    monkeypatch.setattr(progress_stage, "not_built_faces", not_built)
+    monkeypatch.setattr(refine, "_icp_polish", polish)
+    cfg = TrainConfig(
+        n_points=500, iterations=2, views_per_step=1, warmup_steps=0, early_stop_window=0, icp_polish=True
+    )
+    a = run_coarse(
+        r["survey"],
+        None,
+        r["bim"],
+        r["init"],
+        r["priors"],
+        cfg.model_copy(update={"leave_out_not_built": True}),
+        r["run"],
+    )
+    assert seen[-1] == n_faces - n_faces // 3
+    assert np.allclose(starts[-1], np.asarray(r["init"].bim_to_sfm))  # judged at the stage's start
+    notes = a.summary["coarse"].get("notes", [])
+    assert any("left out 2 of 6 BIM elements" in n for n in notes), notes
+    run_coarse(r["survey"], None, r["bim"], r["init"], r["priors"], cfg, r["run"])
+    assert seen[-1] == n_faces and len(starts) == 1
