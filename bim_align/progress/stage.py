@@ -18,6 +18,7 @@ import numpy as np
 
 from bim_align.align import sim3
 from bim_align.align.alignment_file import confidence_of, read_alignment
+from bim_align.align.sampling import face_areas_normals
 from bim_align.artifacts import AlignmentArtifact, Artifact, BimArtifact, BuildingCloudArtifact
 from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
@@ -170,14 +171,20 @@ def load_evidence(run: RunFolder, bim: BimArtifact, cfg: ProgressConfig) -> RunE
 
 
 def assess_run(
-    ev: RunEvidence, bim_to_sfm: np.ndarray, alpha_cm_per_unit: float | None, cfg: ProgressConfig
+    ev: RunEvidence,
+    bim_to_sfm: np.ndarray,
+    alpha_cm_per_unit: float | None,
+    cfg: ProgressConfig,
+    faces: np.ndarray | None = None,
 ) -> Assessment:
-    """Per-element status of the loaded run under the BIM -> SfM similarity ``bim_to_sfm``."""
+    """Per-element status of the loaded run under the BIM -> SfM similarity ``bim_to_sfm``; with ``faces``
+    (a [F] bool mask), of the BIM made of those faces only (the others neither seen nor occluding)."""
     m = ev.mesh
+    keep = slice(None) if faces is None else np.asarray(faces, bool)
     return assess_elements(
         m.vertices,
-        m.faces,
-        m.face_element,
+        m.faces[keep],
+        np.asarray(m.face_element)[keep],
         ev.infos,
         bim_to_sfm,
         ev.cameras,
@@ -216,28 +223,14 @@ def not_built_faces(
     drop = np.zeros(len(m.faces), bool)
     per_round = []
     for _ in range(max(1, rounds)):
-        keep = ~drop
-        res = assess_elements(
-            m.vertices,
-            m.faces[keep],
-            fe[keep],
-            ev.infos,
-            T,
-            ev.cameras,
-            ev.cloud,
-            bim.alpha_cm_per_bim_unit,
-            cfg,
-            depth=ev.depth,
-            cloud_spacing=ev.spacing,
-        )
+        res = assess_run(ev, T, bim.alpha_cm_per_bim_unit, cfg, faces=~drop)
         new = np.array([e.status == "not_built" for e in res.elements]) & ~gone
         per_round.append(int(new.sum()))
         if not new.any():
             break
         gone |= new
         drop = (fe >= 0) & gone[np.clip(fe, 0, None)]
-    V, F = m.vertices, m.faces
-    area = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    area, _ = face_areas_normals(m.vertices, m.faces)
     share = float(area[drop].sum() / max(area.sum(), 1e-300))
     info = {
         "not_built_elements": int(gone.sum()),
@@ -248,13 +241,13 @@ def not_built_faces(
     }
     if share > max_area_fraction:
         info["kept_all"] = f"{share:.0%} of the BIM's area read not built (more than {max_area_fraction:.0%})"
-        return np.zeros(len(F), bool), info
+        return np.zeros(len(m.faces), bool), info
     if share < min_area_fraction:
         info["kept_all"] = (
             f"{share:.1%} of the BIM's area read not built (less than {min_area_fraction:.0%}: scattered "
             "misreadings, not an unbuilt part)"
         )
-        return np.zeros(len(F), bool), info
+        return np.zeros(len(m.faces), bool), info
     return drop, info
 
 
