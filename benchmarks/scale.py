@@ -3,6 +3,8 @@
     python benchmarks/scale.py --sizes 24 100 200 [--width 4000 --height 3000] [--preset quick]
                                [--work /tmp/bim_align_bench_scale] [--set coarse.max_views=60] [--json out.json]
     python benchmarks/scale.py --merge a.json b.json   # sizes run apart (or side by side), one table
+    python benchmarks/scale.py --sizes 100 200 --work W --rerun-from dense   # re-measure from a stage on
+                                                       # an earlier sweep's run folders (idle machine)
 
 Each survey is rendered at ``--render-width`` x ``--render-height`` (default 400x300: rendering 200
 photos at 12 MP would take hours) and upscaled (bicubic) to ``--width`` x ``--height`` JPEGs, so the
@@ -163,6 +165,19 @@ def upscale_survey(src: Path, dst: Path, width: int, height: int, quality: int =
     return n
 
 
+STEP_KEYS = {
+    "sfm": ("extract_s", "match_s", "map_s"),
+    "dense": ("load_s", "sweep_s", "consistency_s"),
+}
+"""The timed steps inside a stage's summary, shown under it: incremental mapping is the part of SfM
+whose growth with N is least certain (global bundle adjustment)."""
+
+
+def stage_steps(summary: dict[str, Any]) -> dict[str, float]:
+    """The ``*_s`` step times a stage's summary reports (seconds), for the stages that have them."""
+    return {k[:-2]: float(v) for k, v in summary.items() if k.endswith("_s") and isinstance(v, (int, float))}
+
+
 def stage_table(results: list[dict[str, Any]]) -> str:
     """Per stage: wall time and peak RSS at each N, the ratio to the first N, the growth exponent of the last two."""
     names: list[str] = []
@@ -190,8 +205,13 @@ def stage_table(results: list[dict[str, Any]]) -> str:
     for k in names:
         w = [r["stages"].get(k, {}).get("wall_s") for r in results]
         m = [r["stages"].get(k, {}).get("peak_rss_gb") for r in results]
-        lines.append(row(k, w, "{:.1f} s", True))
+        cached = any(r["stages"].get(k, {}).get("cached") for r in results)
+        lines.append(row(k + (" (cached)" if cached else ""), w, "{:.1f} s", True))
         lines.append(row("", m, "{:.2f} GB", False))
+        for step in STEP_KEYS.get(k, ()):
+            vals = [r["stages"].get(k, {}).get("steps", {}).get(step[:-2]) for r in results]
+            if any(v is not None for v in vals):
+                lines.append(row(f"  {step[:-2]}", vals, "{:.1f} s", True))
     lines.append(row("total", [r["wall_s"] for r in results], "{:.1f} s", True))
     lines.append(row("peak RSS", [r["peak_rss_gb"] for r in results], "{:.2f} GB", False))
     del base
@@ -280,10 +300,14 @@ def measure(
     for k, st in recs.items():
         task = next((t for t in peaks if t == k), None) or next((t for t in peaks if k in t), None)
         peak = peaks[task] if task else (by_log or {}).get(k)
+        cached = st.get("status") == "cached"
         stages[k] = {
-            "wall_s": st.get("wall_s"),
+            # a stage served from the cache (--rerun-from) keeps the time it was computed in, and no peak
+            "wall_s": st.get("compute_wall_s") if cached else st.get("wall_s"),
             "status": st.get("status"),
-            "peak_rss_gb": peak / 1e9 if peak is not None else None,
+            "cached": cached,
+            "peak_rss_gb": peak / 1e9 if peak is not None and not cached else None,
+            "steps": stage_steps(st.get("summary") or {}),
         }
     res = {
         "label": label,
@@ -317,6 +341,8 @@ def measure_survey(
                 sdir, images.parent / f"{images.name}_truth", args.width, args.height
             )
         run_args += ["--correspondences", str(corr)]
+    if args.rerun_from:
+        run_args += ["--rerun-from", args.rerun_from]
     res = measure(label, run_args, out, work, args.preset, args.set, args.nice, env)
     res["n"] = n
     res["images"] = str(images)
@@ -342,6 +368,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--native", action="store_true", help="also run the first N on the rendered photos themselves"
+    )
+    ap.add_argument(
+        "--rerun-from",
+        default="",
+        metavar="STAGE",
+        help="reuse the run folders of an earlier sweep and compute STAGE and the later stages again "
+        "(bim-align run --rerun-from): re-measures them on an idle machine; earlier stages show the "
+        "times they were computed in, marked (cached)",
     )
     ap.add_argument("--nice", type=int, default=10, help="niceness of the runs (shared machines)")
     ap.add_argument("--json", default="", help="also write the results to this JSON file")

@@ -69,6 +69,34 @@ def test_stage_table_prints_ratio_and_growth_exponent() -> None:
     assert total.split()[-1] == "1.00"
 
 
+def test_stage_table_shows_sfm_steps_and_marks_stages_served_from_the_cache() -> None:
+    res = [
+        {
+            "label": f"N={n}",
+            "n": n,
+            "wall_s": 10.0 * n,
+            "peak_rss_gb": 1.0,
+            "stages": {
+                "sfm": {
+                    "wall_s": 3 * m,
+                    "cached": True,
+                    "peak_rss_gb": None,
+                    "steps": scale.stage_steps({"extract_s": m, "match_s": m, "map_s": m, "pairs": 9}),
+                },
+                "dense": {"wall_s": 2.0 * n, "peak_rss_gb": 1.0, "steps": {}},
+            },
+        }
+        for n, m in ((100, 10.0), (200, 40.0))
+    ]
+    lines = scale.stage_table(res).splitlines()
+    assert any(line.startswith("sfm (cached)") for line in lines)
+    mapping = next(line for line in lines if line.strip().startswith("map "))
+    assert mapping.split()[-1] == "2.00"  # 10 s -> 40 s for twice the photos: quadratic
+    assert not any(line.strip().startswith("pairs") for line in lines)  # only the *_s steps
+    dense = next(line for line in lines if line.startswith("dense"))
+    assert "cached" not in dense and dense.split()[-1] == "1.00"
+
+
 def test_stage_peaks_from_the_run_log_when_the_console_is_silent(tmp_path: Path) -> None:
     from datetime import datetime
 

@@ -199,3 +199,29 @@ def test_cuda_asked_without_a_cuda_pycolmap_is_an_input_error(monkeypatch: pytes
     assert _use_gpu(SfmConfig()) is False
     monkeypatch.setattr(pycolmap, "has_cuda", True)
     assert _use_gpu(SfmConfig()) is True and _use_gpu(SfmConfig(device="cpu")) is False
+
+
+def test_mapper_options_reach_colmap_and_a_misspelt_one_is_refused_before_any_work(tmp_path: Path):
+    from bim_align.errors import InputError
+    from bim_align.reconstruct.sfm import mapping_options, run_sfm
+    from bim_align.run_folder import RunFolder
+
+    fn, opts = mapping_options(SfmConfig(mapper_options={"ba_global_frames_ratio": 1.4}, random_seed=3))
+    assert fn.__name__ == "incremental_mapping" and opts.random_seed == 3
+    assert opts.ba_global_frames_ratio == pytest.approx(1.4) and opts.ba_refine_principal_point
+    fn, opts = mapping_options(SfmConfig(mapper="global"), {"random_seed": 5})
+    assert fn.__name__ == "global_mapping" and opts.random_seed == 5
+    img = tmp_path / "images"
+    img.mkdir()
+    for i in range(3):
+        _write(img, f"{i}.jpg", 64, 48, i)
+    survey = SurveyArtifact(
+        run_dir=str(tmp_path / "run"),
+        image_dir=str(img),
+        images=[
+            ImageRecord(name=f"{i}.jpg", sha256="0" * 64, width=64, height=48, bytes=1) for i in range(3)
+        ],
+    )
+    with pytest.raises(InputError, match="ba_global_frame_ratio"):
+        run_sfm(survey, SfmConfig(mapper_options={"ba_global_frame_ratio": 1.4}), RunFolder(tmp_path / "run"))
+    assert not (tmp_path / "run" / "work" / "sfm" / "database.db").exists()  # refused before extraction

@@ -35,6 +35,10 @@ class SfmConfig(StageConfig):
     """Spatial matching: photos farther apart than this (GPS, metres) are not matched."""
     mapper: Literal["incremental", "global"] = "incremental"
     """COLMAP mapper."""
+    mapper_options: dict[str, bool | int | float] = {}
+    """COLMAP's own mapper options set on top of ours, by name (fields of pycolmap's
+    IncrementalPipelineOptions, or GlobalPipelineOptions with mapper='global'), e.g.
+    {ba_global_frames_ratio: 1.4}; an unknown name is refused before any SfM work."""
     max_image_size: int = Field(3200, ge=64)
     """SIFT extraction downscales larger images to this size (pixels, longest side)."""
     max_num_features: int = Field(8192, ge=100)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -342,16 +343,33 @@ def _match(db: Path, order: list[str], n_gps: int, cfg: SfmConfig, gpu: bool, wo
     return info
 
 
-def _map(db: Path, image_dir: Path, out: Path, cfg: SfmConfig) -> dict[int, Any]:
+def mapping_options(
+    cfg: SfmConfig, overrides: dict[str, Any] | None = None
+) -> tuple[Callable[..., Any], Any]:
+    """COLMAP's mapping function and its options for ``cfg`` (``overrides``: option fields set after).
+
+    The one place the mapper is configured: the SfM stage and ``benchmarks/sfm_mapping.py`` both call it.
+    """
     import pycolmap
 
-    out.mkdir(parents=True, exist_ok=True)
     if cfg.mapper == "global":
         opts = pycolmap.GlobalPipelineOptions(num_threads=_threads(cfg), random_seed=cfg.random_seed)
-        return pycolmap.global_mapping(str(db), str(image_dir), str(out), options=opts)
-    opts = pycolmap.IncrementalPipelineOptions(num_threads=_threads(cfg), random_seed=cfg.random_seed)
-    opts.ba_refine_principal_point = cfg.refine_principal_point
-    return pycolmap.incremental_mapping(str(db), str(image_dir), str(out), options=opts)
+        fn = pycolmap.global_mapping
+    else:
+        opts = pycolmap.IncrementalPipelineOptions(num_threads=_threads(cfg), random_seed=cfg.random_seed)
+        opts.ba_refine_principal_point = cfg.refine_principal_point
+        fn = pycolmap.incremental_mapping
+    for key, value in {**cfg.mapper_options, **(overrides or {})}.items():
+        if not hasattr(opts, key):
+            raise InputError(f"{type(opts).__name__} has no option {key!r}")
+        setattr(opts, key, value)
+    return fn, opts
+
+
+def _map(db: Path, image_dir: Path, out: Path, cfg: SfmConfig) -> dict[int, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    fn, opts = mapping_options(cfg)
+    return fn(str(db), str(image_dir), str(out), options=opts)
 
 
 def _georeference(rec: Any, gps: dict[str, LatLonAlt], source: str, cfg: SfmConfig) -> dict[str, Any] | None:
@@ -402,6 +420,7 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
         )
 
     gpu = _use_gpu(cfg)
+    mapping_options(cfg)  # a misspelt sfm.mapper_options name fails here, before extraction
     exif = {n: read_exif(image_dir / n) for n in names}
     groups = camera_groups(survey, exif, cfg.single_camera)
     gps, gps_source = gps_positions(survey, exif)
