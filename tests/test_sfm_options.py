@@ -206,7 +206,9 @@ def test_mapper_options_reach_colmap_and_a_misspelt_one_is_refused_before_any_wo
     from bim_align.reconstruct.sfm import mapping_options, run_sfm
     from bim_align.run_folder import RunFolder
 
-    fn, opts = mapping_options(SfmConfig(mapper_options={"ba_global_frames_ratio": 1.4}, random_seed=3))
+    fn, opts = mapping_options(
+        SfmConfig(mapper="incremental", mapper_options={"ba_global_frames_ratio": 1.4}, random_seed=3)
+    )
     assert fn.__name__ == "incremental_mapping" and opts.random_seed == 3
     assert opts.ba_global_frames_ratio == pytest.approx(1.4) and opts.ba_refine_principal_point
     fn, opts = mapping_options(SfmConfig(mapper="global"), {"random_seed": 5})
@@ -223,5 +225,54 @@ def test_mapper_options_reach_colmap_and_a_misspelt_one_is_refused_before_any_wo
         ],
     )
     with pytest.raises(InputError, match="ba_global_frame_ratio"):
-        run_sfm(survey, SfmConfig(mapper_options={"ba_global_frame_ratio": 1.4}), RunFolder(tmp_path / "run"))
+        run_sfm(
+            survey,
+            SfmConfig(mapper="incremental", mapper_options={"ba_global_frame_ratio": 1.4}),
+            RunFolder(tmp_path / "run"),
+        )
     assert not (tmp_path / "run" / "work" / "sfm" / "database.db").exists()  # refused before extraction
+
+
+def test_auto_maps_large_surveys_globally_and_falls_back_when_the_global_model_is_short(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    from pydantic import ValidationError
+
+    from bim_align.reconstruct import sfm
+
+    cfg = SfmConfig()
+    assert sfm.resolve_mapper(cfg, cfg.global_mapper_min_images - 1) == "incremental"
+    assert sfm.resolve_mapper(cfg, cfg.global_mapper_min_images) == "global"
+    assert sfm.resolve_mapper(SfmConfig(mapper="incremental"), 10_000) == "incremental"
+    with pytest.raises(ValidationError, match="set sfm.mapper"):
+        SfmConfig(mapper_options={"ba_global_frames_ratio": 1.4})
+
+    class Model:
+        def __init__(self, n: int):
+            self.n = n
+
+        def num_reg_images(self) -> int:
+            return self.n
+
+    calls = []
+
+    def fake(kind: str, n: int):
+        def fn(db, image_dir, out, options):
+            calls.append((kind, Path(out).name))
+            return {0: Model(n)}
+
+        return fn
+
+    def options(cfg, overrides=None, mapper=None):
+        return fake(mapper, {"global": 150, "incremental": 190}[mapper]), None
+
+    monkeypatch.setattr(sfm, "mapping_options", options)
+    recs, info = sfm._map(tmp_path / "db", tmp_path, tmp_path / "models", cfg, 200)
+    assert [c[0] for c in calls] == ["global", "incremental"] and recs[0].n == 190
+    assert info == {
+        "mapper": "incremental",
+        "fallback": {"global_registered": 150, "incremental_registered": 190},
+    }
+    calls.clear()
+    recs, info = sfm._map(tmp_path / "db", tmp_path, tmp_path / "m2", SfmConfig(mapper="global"), 200)
+    assert [c[0] for c in calls] == ["global"] and info == {"mapper": "global"}  # named: no fallback

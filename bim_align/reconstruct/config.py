@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from bim_align.configbase import StageConfig
 
@@ -33,12 +33,25 @@ class SfmConfig(StageConfig):
     """Spatial matching: nearest photos by GPS position each photo is matched to."""
     spatial_max_distance_m: float = Field(150.0, gt=0)
     """Spatial matching: photos farther apart than this (GPS, metres) are not matched."""
-    mapper: Literal["incremental", "global"] = "incremental"
-    """COLMAP mapper."""
+    mapper: Literal["auto", "incremental", "global"] = "auto"
+    """COLMAP mapper: 'auto' maps incrementally below `global_mapper_min_images` and globally (GLOMAP)
+    from there, falling back to incremental when the global mapper registers fewer than
+    `global_mapper_min_registered` of the images."""
+    global_mapper_min_images: int = Field(100, ge=3)
+    """Smallest survey mapper='auto' maps globally. Incremental mapping's global bundle adjustments grow
+    faster than the survey (measured on the scale survey, `benchmarks/sfm_mapping.py`: 276 s at 100
+    photos, 850 s at 200, exponent 1.62); the global mapper took 168 s and 394 s (1.23) with camera
+    centres as accurate (7.8 / 7.9 mm against 7.6 / 8.7 mm; measured with GLOMAP's own principal point
+    held fixed, the stage refines it as `refine_principal_point` says). Smaller surveys keep the
+    incremental mapper every accuracy benchmark was measured with."""
+    global_mapper_min_registered: float = Field(0.95, ge=0, le=1)
+    """mapper='auto': a global model registering fewer than this share of the images is mapped again
+    incrementally, and the model with more registered images is kept."""
     mapper_options: dict[str, bool | int | float] = {}
     """COLMAP's own mapper options set on top of ours, by name (fields of pycolmap's
-    IncrementalPipelineOptions, or GlobalPipelineOptions with mapper='global'), e.g.
-    {ba_global_frames_ratio: 1.4}; an unknown name is refused before any SfM work."""
+    IncrementalPipelineOptions with mapper='incremental', GlobalPipelineOptions with mapper='global'),
+    e.g. {ba_global_frames_ratio: 1.4}; they need the mapper named, and an unknown name is refused
+    before any SfM work."""
     max_image_size: int = Field(3200, ge=64)
     """SIFT extraction downscales larger images to this size (pixels, longest side)."""
     max_num_features: int = Field(8192, ge=100)
@@ -67,6 +80,14 @@ class SfmConfig(StageConfig):
     (a consumer drone receiver: a few metres; RTK: centimetres)."""
     min_gps_cameras: int = Field(5, ge=3)
     """Fewest registered cameras with agreeing GPS that a registration to ENU needs."""
+
+    @model_validator(mode="after")
+    def _options_name_their_mapper(self) -> SfmConfig:
+        if self.mapper_options and self.mapper == "auto":
+            raise ValueError(
+                "sfm.mapper_options are one mapper's options: set sfm.mapper to 'incremental' or 'global' with them"
+            )
+        return self
 
 
 class DenseConfig(StageConfig):

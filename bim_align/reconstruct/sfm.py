@@ -343,17 +343,27 @@ def _match(db: Path, order: list[str], n_gps: int, cfg: SfmConfig, gpu: bool, wo
     return info
 
 
+def resolve_mapper(cfg: SfmConfig, n_images: int | None) -> str:
+    """'incremental' or 'global' for a survey of ``n_images`` (None: not known yet; 'auto' -> incremental)."""
+    if cfg.mapper != "auto":
+        return cfg.mapper
+    return "global" if n_images is not None and n_images >= cfg.global_mapper_min_images else "incremental"
+
+
 def mapping_options(
-    cfg: SfmConfig, overrides: dict[str, Any] | None = None
+    cfg: SfmConfig, overrides: dict[str, Any] | None = None, mapper: str | None = None
 ) -> tuple[Callable[..., Any], Any]:
-    """COLMAP's mapping function and its options for ``cfg`` (``overrides``: option fields set after).
+    """COLMAP's mapping function and its options for ``cfg`` (``overrides``: option fields set after;
+    ``mapper``: 'incremental' or 'global', default ``resolve_mapper(cfg, None)``).
 
     The one place the mapper is configured: the SfM stage and ``benchmarks/sfm_mapping.py`` both call it.
     """
     import pycolmap
 
-    if cfg.mapper == "global":
+    mapper = mapper or resolve_mapper(cfg, None)
+    if mapper == "global":
         opts = pycolmap.GlobalPipelineOptions(num_threads=_threads(cfg), random_seed=cfg.random_seed)
+        opts.mapper.bundle_adjustment.refine_principal_point = cfg.refine_principal_point
         fn = pycolmap.global_mapping
     else:
         opts = pycolmap.IncrementalPipelineOptions(num_threads=_threads(cfg), random_seed=cfg.random_seed)
@@ -361,15 +371,36 @@ def mapping_options(
         fn = pycolmap.incremental_mapping
     for key, value in {**cfg.mapper_options, **(overrides or {})}.items():
         if not hasattr(opts, key):
-            raise InputError(f"{type(opts).__name__} has no option {key!r}")
+            raise InputError(f"sfm.mapper_options: {type(opts).__name__} has no option {key!r}")
         setattr(opts, key, value)
     return fn, opts
 
 
-def _map(db: Path, image_dir: Path, out: Path, cfg: SfmConfig) -> dict[int, Any]:
-    out.mkdir(parents=True, exist_ok=True)
-    fn, opts = mapping_options(cfg)
-    return fn(str(db), str(image_dir), str(out), options=opts)
+def _largest(recs: dict[int, Any]) -> int:
+    return max((r.num_reg_images() for r in recs.values()), default=0)
+
+
+def _map(
+    db: Path, image_dir: Path, out: Path, cfg: SfmConfig, n_images: int
+) -> tuple[dict[int, Any], dict[str, Any]]:
+    """COLMAP's models of the database, and how they were mapped (mapper, fallback)."""
+    mapper = resolve_mapper(cfg, n_images)
+    (out / mapper).mkdir(parents=True, exist_ok=True)
+    fn, opts = mapping_options(cfg, mapper=mapper)
+    recs = fn(str(db), str(image_dir), str(out / mapper), options=opts)
+    info: dict[str, Any] = {"mapper": mapper}
+    if (
+        cfg.mapper == "auto"
+        and mapper == "global"
+        and _largest(recs) < cfg.global_mapper_min_registered * n_images
+    ):
+        fn, opts = mapping_options(cfg, mapper="incremental")
+        (out / "incremental").mkdir(parents=True, exist_ok=True)
+        inc = fn(str(db), str(image_dir), str(out / "incremental"), options=opts)
+        info["fallback"] = {"global_registered": _largest(recs), "incremental_registered": _largest(inc)}
+        if _largest(inc) > _largest(recs):
+            recs, info["mapper"] = inc, "incremental"
+    return recs, info
 
 
 def _georeference(rec: Any, gps: dict[str, LatLonAlt], source: str, cfg: SfmConfig) -> dict[str, Any] | None:
@@ -420,7 +451,7 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
         )
 
     gpu = _use_gpu(cfg)
-    mapping_options(cfg)  # a misspelt sfm.mapper_options name fails here, before extraction
+    mapping_options(cfg, mapper=resolve_mapper(cfg, len(names)))  # a misspelt option fails before extraction
     exif = {n: read_exif(image_dir / n) for n in names}
     groups = camera_groups(survey, exif, cfg.single_camera)
     gps, gps_source = gps_positions(survey, exif)
@@ -437,7 +468,7 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
         match = _match(db, _sequence_order(survey, exif), len(gps), cfg, gpu, work)
         times["match_s"] = time.perf_counter() - t
         t = time.perf_counter()
-        recs = _map(db, image_dir, work / "models", cfg)
+        recs, mapped = _map(db, image_dir, work / "models", cfg, len(names))
         times["map_s"] = time.perf_counter() - t
 
     if not recs:
@@ -479,7 +510,7 @@ def run_sfm(survey: SurveyArtifact, cfg: SfmConfig, run: RunFolder) -> Reconstru
         **stats,
         "total": len(names),
         **match,
-        "mapper": cfg.mapper,
+        **mapped,
         "models": len(recs),
         "device": "cuda" if gpu else "cpu",
         "threads": _threads(cfg),
