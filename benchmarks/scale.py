@@ -327,6 +327,17 @@ def measure(
     return res
 
 
+def recomputed_before(stages: dict[str, dict[str, Any]], rerun_from: str) -> list[str]:
+    """The stages before ``rerun_from`` (in run.json's order) that were computed, not served from the cache."""
+    names = list(stages)
+    if rerun_from not in names:
+        return []
+    before = names[: names.index(rerun_from)]
+    return [
+        k for k in before if k != "survey" and stages[k].get("status") != "cached"
+    ]  # the scan always runs
+
+
 def measure_survey(
     label: str, n: int, sdir: Path, images: Path, work: Path, args: argparse.Namespace, env: dict[str, str]
 ) -> dict[str, Any]:
@@ -345,6 +356,14 @@ def measure_survey(
         run_args += ["--rerun-from", args.rerun_from]
     res = measure(label, run_args, out, work, args.preset, args.set, args.nice, env)
     res["n"] = n
+    if args.rerun_from:
+        res["recomputed_before_rerun"] = recomputed_before(res["stages"], args.rerun_from)
+        if res["recomputed_before_rerun"]:
+            print(
+                f"{label}: {', '.join(res['recomputed_before_rerun'])} ran again instead of coming from the cache "
+                "(the config or code changed since the earlier sweep): their times are this run's",
+                file=sys.stderr,
+            )
     res["images"] = str(images)
     return res
 

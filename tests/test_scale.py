@@ -95,6 +95,10 @@ def test_stage_table_shows_sfm_steps_and_marks_stages_served_from_the_cache() ->
     assert not any(line.strip().startswith("pairs") for line in lines)  # only the *_s steps
     dense = next(line for line in lines if line.startswith("dense"))
     assert "cached" not in dense and dense.split()[-1] == "1.00"
+    stages = {"survey": {"status": "ok"}, "sfm": {"status": "ok"}, "dense": {"status": "ok"}}
+    assert scale.recomputed_before(stages, "dense") == ["sfm"]  # a changed config missed the cache
+    stages["sfm"]["status"] = "cached"  # the photos' scan runs every time
+    assert scale.recomputed_before(stages, "dense") == [] and scale.recomputed_before(stages, "nope") == []
 
 
 def test_stage_peaks_from_the_run_log_when_the_console_is_silent(tmp_path: Path) -> None:
