@@ -181,10 +181,12 @@ def _stub_colmap_and_mvs(
         Path(db).write_bytes(b"sqlite")
         return []
 
-    def fake_map(db, image_dir, out, cfg):
+    def fake_map(db, image_dir, out, cfg, n_images):
         (out / "0").mkdir(parents=True, exist_ok=True)
         calls["map"] += 1
-        return {0: _reconstruction(tmp_path / f"model{calls['map']}", shift=0.01 * calls["map"])}
+        return {0: _reconstruction(tmp_path / f"model{calls['map']}", shift=0.01 * calls["map"])}, {
+            "mapper": "incremental"
+        }
 
     def fake_mvs(survey, model, cfg, out, device):
         names = depth_names[min(calls["mvs"], len(depth_names) - 1)]
