@@ -33,8 +33,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bim_align.artifacts import SurveyArtifact
+from edge_polish import run_survey  # the one reader of a finished run's survey
+
 from bim_align.geometry import umeyama
 from bim_align.io.correspondences import load_cameras_json
 from bim_align.reconstruct.config import SfmConfig
@@ -51,9 +53,8 @@ def parse_run(arg: str) -> tuple[Path, Path | None]:
         raise SystemExit(f"{run}: no SfM database at {db}; run the SfM stage first")
     if cams_s:
         return run, Path(cams_s)
-    survey = run / "survey.json"
-    if survey.is_file():
-        image_dir = Path(SurveyArtifact.model_validate_json(survey.read_text()).image_dir)
+    if (run / "survey.json").is_file():
+        image_dir = Path(run_survey(run).image_dir)
         for cand in (image_dir.parent / "cameras.json", image_dir / "cameras.json"):
             if cand.is_file():
                 return run, cand
@@ -81,7 +82,7 @@ def map_once(run: Path, truth: Path | None, name: str, overrides: dict[str, Any]
     over = dict(overrides)
     cfg = SfmConfig(mapper=over.pop("mapper", "incremental"))
     fn, opts = mapping_options(cfg, over)
-    image_dir = Path(SurveyArtifact.model_validate_json((run / "survey.json").read_text()).image_dir)
+    image_dir = Path(run_survey(run).image_dir)
     with tempfile.TemporaryDirectory(prefix="bim_align_mapping_") as tmp:
         db = Path(tmp) / "database.db"
         shutil.copy(RunFolder(run).work_dir / "sfm" / "database.db", db)

@@ -51,15 +51,14 @@ def test_run_measured_reads_the_consoles_stage_lines(tmp_path: Path) -> None:
     assert tasks["sfm"]["peak_rss"] > 300e6 and tasks["dense"]["peak_rss"] < tasks["sfm"]["peak_rss"] - 200e6
 
 
+def _result(n: int, stages: dict) -> dict:
+    """One size's record as ``measure`` writes it (wall time 10 s per photo, peak 1 GB)."""
+    return {"label": f"N={n}", "n": n, "wall_s": 10.0 * n, "peak_rss_gb": 1.0, "stages": stages}
+
+
 def test_stage_table_prints_ratio_and_growth_exponent() -> None:
     res = [
-        {
-            "label": f"N={n}",
-            "n": n,
-            "wall_s": 10.0 * n,
-            "peak_rss_gb": 1.0,
-            "stages": {"sfm": {"wall_s": t, "peak_rss_gb": 1.5}},
-        }
+        _result(n, {"sfm": {"wall_s": t, "peak_rss_gb": 1.5}})
         for n, t in ((24, 5.0), (100, 20.0), (200, 80.0))
     ]
     table = scale.stage_table(res)
@@ -71,12 +70,9 @@ def test_stage_table_prints_ratio_and_growth_exponent() -> None:
 
 def test_stage_table_shows_sfm_steps_and_marks_stages_served_from_the_cache() -> None:
     res = [
-        {
-            "label": f"N={n}",
-            "n": n,
-            "wall_s": 10.0 * n,
-            "peak_rss_gb": 1.0,
-            "stages": {
+        _result(
+            n,
+            {
                 "sfm": {
                     "wall_s": 3 * m,
                     "cached": True,
@@ -85,7 +81,7 @@ def test_stage_table_shows_sfm_steps_and_marks_stages_served_from_the_cache() ->
                 },
                 "dense": {"wall_s": 2.0 * n, "peak_rss_gb": 1.0, "steps": {}},
             },
-        }
+        )
         for n, m in ((100, 10.0), (200, 40.0))
     ]
     lines = scale.stage_table(res).splitlines()
