@@ -2,6 +2,7 @@
 
     python3 benchmarks/masks.py --split tuning|validation [--seeds 0 1] [--work /tmp/bim_masks]
                                 [--m0 surface projected_cloud] [--runs /tmp/G] [--rebuild-building]
+                                [--gates builtin:zoo_building none]
 
 For each zoo seed of the split (``bim_align.synthetic.zoo``; the validation split is for reporting
 only, never for choosing defaults): generate the survey and run SfM, dense and building extraction
@@ -9,7 +10,8 @@ only, never for choosing defaults): generate the survey and run SfM, dense and b
 is placed in the SfM frame by the similarity fitted from the SfM cameras to the true ones; M1-M3
 use that alignment perturbed by 0.5 deg and 0.5 % of the building diagonal (as after the coarse
 stage). Then the priors stages run once per M0 segmenter (each in its own run folder that links
-the shared sfm/ and dense/). Prints one row per site and M0 segmenter: the building cloud's
+the shared sfm/ and dense/); the surface M0 runs once per ``--gates`` entry (its learned gate, or
+none). Prints one row per site and M0 segmenter: the building cloud's
 precision and recall and the mean IoU over registered images of M0..M3; writes WORK/masks_<split>.json.
 """
 
@@ -170,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--m0", nargs="+", default=["surface", "projected_cloud"], help="M0 segmenters to compare"
     )
+    ap.add_argument(
+        "--gates",
+        nargs="+",
+        default=["builtin:zoo_building", "none"],
+        help="the surface M0's gate models to compare (priors.surface_gate_model; 'none': the surface model alone)",
+    )
     ap.add_argument("--work", type=Path, default=Path("/tmp/bim_masks"))
     ap.add_argument(
         "--runs",
@@ -202,19 +210,21 @@ def main(argv: list[str] | None = None) -> int:
         from bim_align.synthetic import load_survey
 
         q = None
-        for m0 in args.m0:
+        variants = [(m0, gate) for m0 in args.m0 for gate in (args.gates if m0 == "surface" else ["none"])]
+        for m0, gate in variants:
             t0 = time.perf_counter()
+            label = m0 if gate == "none" or m0 != "surface" else f"{m0}+gate"
             sv, run, survey, recon, dense, building, bim, align, names = priors_run(
-                rdir, args.work / f"priors_{seed}_{m0}", sdir, seed, args.rebuild_building
+                rdir, args.work / f"priors_{seed}_{label}", sdir, seed, args.rebuild_building
             )
             q = q or evaluate_reconstruction(run.root, load_survey(sdir))
-            cfg = PriorsConfig(segmenter=m0)
+            cfg = PriorsConfig(segmenter=m0, surface_gate_model=None if gate == "none" else gate)
             pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
             run_refined_masks(survey, recon, bim, align, pri, cfg, run, stage="coarse")
             row = {
                 "seed": seed,
                 "kind": str(sv.site.get("zoo", {}).get("kind")),
-                "M0 source": m0,
+                "M0 source": label,
                 "precision": q.get("building_precision", float("nan")),
                 "recall": q.get("building_recall", float("nan")),
                 "views": f"{len(names)}/{len(sv.cameras)}",

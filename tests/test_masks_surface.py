@@ -170,3 +170,73 @@ def test_m3_is_m1_where_m0_has_no_evidence_so_a_worse_m2_cannot_pull_it_below_m1
     m3, _ = trusted_m3(m2, m1, m0, left, ones, support=left)
     assert (m3[:, 80:] == m1[:, 80:]).all() and not (m3 & spill & ~m1).any()
     assert iou(m3, truth) > iou(m1, truth) > iou(m2 & m0, truth)
+
+
+def _red_blue_gate(tmp_path, hw=(120, 160)):
+    """A gate model that calls blue pixels 'not building' and red ones 'building' (a 1x1 conv on the colours)."""
+    import json
+
+    from test_priors_helpers import onnx_conv_segmenter
+
+    from bim_align.priors.config import PriorsConfig
+    from bim_align.priors.segmentation import surface_gate
+
+    W = np.zeros((2, 3))
+    W[0, 2], W[1, 0] = 1.0, 1.0  # class 0 <- blue, class 1 <- red
+    model = onnx_conv_segmenter(tmp_path / "gate.onnx", W, np.zeros(2), hw=hw)
+    (tmp_path / "gate.classes.json").write_text(json.dumps(["not building", "building"]))
+    return surface_gate(PriorsConfig(surface_gate_model=str(model)))
+
+
+def test_the_gate_vetoes_exactly_the_pixels_it_calls_not_building(scene, tmp_path):
+    pts, cams, _ = scene
+    img = np.zeros((120, 160, 3), np.uint8)
+    img[:, :80, 2] = 255  # left half blue: not building to the gate
+    img[:, 80:, 0] = 255  # right half red: building
+    gate = _red_blue_gate(tmp_path)
+    plain = SurfaceSegmenter(pts, cams)
+    gated = SurfaceSegmenter(pts, cams, gate=gate)
+    assert gated.name == "surface" and gated.gate_name == "gate.onnx"
+    for name in cams:
+        a, b = plain.segment(img, name), gated.segment(img, name)
+        assert a[:, :78].sum() > 100 and a[:, 82:].sum() > 100  # the building shows on both halves
+        assert not b[:, :78].any()  # vetoed
+        assert np.array_equal(b[:, 82:], a[:, 82:])  # kept as the geometry has it
+        assert not (b & ~a).any()  # the gate only removes
+    # threshold 0 keeps every pixel (the surface model alone); 1 keeps none
+    name = next(iter(cams))
+    assert np.array_equal(
+        SurfaceSegmenter(pts, cams, gate=gate, gate_threshold=0.0).segment(img, name),
+        plain.segment(img, name),
+    )
+    assert not SurfaceSegmenter(pts, cams, gate=gate, gate_threshold=1.0).segment(img, name).any()
+
+
+def test_gate_files_resolve_the_shipped_model_and_name_what_is_missing(tmp_path):
+    from bim_align.errors import InputError
+    from bim_align.priors.surface import WEIGHTS, gate_files
+
+    model, classes = gate_files("builtin:zoo_building")
+    assert model == WEIGHTS / "zoo_building.onnx" and model.is_file() and classes.is_file()
+    assert gate_files(None) is None
+    with pytest.raises(InputError, match="builtin:zoo_building"):
+        gate_files("builtin:nonesuch")
+    (tmp_path / "m.onnx").write_bytes(b"")
+    with pytest.raises(InputError, match="m.classes.json"):
+        gate_files(str(tmp_path / "m.onnx"))
+    with pytest.raises(InputError, match="does not exist"):
+        gate_files(str(tmp_path / "absent.onnx"))
+
+
+def test_a_broken_gate_model_is_refused_before_any_stage(tmp_path):
+    from bim_align.errors import InputError
+    from bim_align.priors.config import PriorsConfig
+    from bim_align.priors.model_choice import validate_models
+
+    checked = validate_models(PriorsConfig())  # the default: the shipped gate
+    assert checked["surface_gate_model"].endswith("zoo_building.onnx")
+    (tmp_path / "bad.onnx").write_bytes(b"not a model")
+    (tmp_path / "bad.classes.json").write_text('["not building", "building"]')
+    with pytest.raises(InputError, match="bad.onnx"):
+        validate_models(PriorsConfig(surface_gate_model=str(tmp_path / "bad.onnx")))
+    assert "surface_gate_model" not in validate_models(PriorsConfig(surface_gate_model=None))

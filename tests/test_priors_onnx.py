@@ -118,7 +118,9 @@ def test_validate_models_names_the_bad_file(tmp_path):
     )
     checked = validate_models(good)
     assert set(checked) == {"segmentation_model", "segmentation_classes", "depth_model"}
-    assert validate_models(PriorsConfig()) == {}  # no files: the no-weights defaults
+    # no user files: the defaults read only the surface M0's gate shipped with the package
+    assert set(validate_models(PriorsConfig())) == {"surface_gate_model", "surface_gate_classes"}
+    assert validate_models(PriorsConfig(surface_gate_model=None)) == {}
 
     missing = tmp_path / "nope.onnx"
     with pytest.raises(InputError, match=str(missing)):

@@ -61,7 +61,12 @@ def test_defaults_need_no_model_files_and_refined_masks_beat_m1(scene):
     pri = run_m0_and_depth(survey, recon, dense, building, cfg, run)
     assert pri.segmenter == "surface" and pri.depth_source == "dense_depth_maps"
     log = json.loads(run.run_json.read_text())
-    assert log["priors"] == {"segmenter": "surface", "depth_source": "dense_depth_maps"}
+    assert log["priors"] == {
+        "segmenter": "surface",
+        "m0_gate": "zoo_building.onnx",
+        "depth_source": "dense_depth_maps",
+    }
+    assert 0 <= pri.summary["m0_gate_vetoed"] <= 1
     assert pri.summary["computed"] == {"M0": 4, "depth": 4}
     # dense depth default: inverse of the dense z-depth, holes left at 0, every view calibrates to ~identity
     calib = json.loads((scene.root / "priors" / "calibration.json").read_text())

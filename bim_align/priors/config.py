@@ -126,6 +126,15 @@ class PriorsConfig(StageConfig):
     """Surface M0: closing radius (cells) that joins the footprint across facade gaps."""
     surface_depth_tolerance: float = Field(0.03, gt=0, lt=1)
     """Surface M0: a dense depth this much (relative) nearer than the model is an occluder in front."""
+    surface_gate_model: str | None = "builtin:zoo_building"
+    """Surface M0: an ONNX semantic model (``priors.segmenter: onnx`` contract) that vetoes the surface model's
+    pixels it calls not building: occluders the dense stage has no depth for (scaffold tubes, crane lattice)
+    and the ground strip a footprint grown by clutter paints. 'builtin:zoo_building' is the 0.9 MB network
+    shipped in ``bim_align/priors/weights/`` (trained on the site zoo's tuning split by
+    ``scripts/train_zoo_segmenter.py``); a path selects another model (its class map beside it as
+    ``<stem>.classes.json``); None: the surface model alone."""
+    surface_gate_threshold: UnitFloat = 0.5
+    """Surface M0: a pixel stays building unless the gate's building probability is below this."""
     depth_input_size: list[PositiveInt] = Field(
         default_factory=lambda: [518, 518], min_length=2, max_length=2
     )

@@ -58,6 +58,10 @@ class M0DepthBatch(Artifact):
     """The M0 segmenter's name."""
     depth_source: str
     """The depth model's name (or ``dense_depth_maps``)."""
+    m0_gate: str | None = None
+    """The surface M0's gate model (file name), if it had one."""
+    gate_counts: list[int] = Field(default_factory=lambda: [0, 0])
+    """[surface-model pixels, those the gate vetoed] over the M0 masks this batch computed."""
     calibrations: list[ViewCalibration] = Field(default_factory=list)
     """One per registered image of the batch."""
     computed: dict[str, int] = Field(default_factory=lambda: {"M0": 0, "depth": 0})
@@ -245,6 +249,7 @@ def m0_depth_batch(
         ground_plane=getattr(building, "ground_plane", None),
     )
     calib, computed, sparse = out_batch.calibrations, out_batch.computed, x.sparse
+    gate_start = list(getattr(x.segmenter, "gate_counts", [0, 0]))
     for rec in records:
         name = rec.name
         cam = sparse.cameras.get(name)
@@ -287,6 +292,9 @@ def m0_depth_batch(
         calib.append(c)
         index.set(f"depth/{stem}", h)
         computed["depth"] += 1
+    out_batch.m0_gate = getattr(x.segmenter, "gate_name", None)
+    gate_end = getattr(x.segmenter, "gate_counts", [0, 0])
+    out_batch.gate_counts = [int(gate_end[k] - gate_start[k]) for k in range(2)]
     return out_batch
 
 
@@ -336,9 +344,18 @@ def merge_m0_depth(batches: Sequence[M0DepthBatch], run: RunFolder, *, wall_s: f
         "masks_sha256": {"M0": sha256_tree(m0_dir, "*.png")},
         "depth_sha256": sha256_tree(depth_dir, "*.npy"),
         "ground_plane": next((b.ground_plane for b in batches if b.ground_plane is not None), None),
+        "m0_gate": batches[0].m0_gate,
+        # the share of the surface model's pixels the gate vetoed, over the masks computed in this run
+        "m0_gate_vetoed": (
+            round(sum(b.gate_counts[1] for b in batches) / max(sum(b.gate_counts[0] for b in batches), 1), 4)
+            if batches[0].m0_gate
+            else None
+        ),
     }
     art.wall_s = wall_s
-    run.note(priors={"segmenter": art.segmenter, "depth_source": art.depth_source})
+    run.note(
+        priors={"segmenter": art.segmenter, "m0_gate": batches[0].m0_gate, "depth_source": art.depth_source}
+    )
     return art
 
 

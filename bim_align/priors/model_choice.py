@@ -25,6 +25,7 @@ from bim_align.priors.segmentation import (
     background_ids,
     build_segmenter,
 )
+from bim_align.priors.surface import gate_files
 
 
 def segmenter_kind(cfg: PriorsConfig) -> str:
@@ -64,24 +65,18 @@ def validate_models(cfg: PriorsConfig) -> dict[str, str]:
                 "priors.segmenter='onnx' needs priors.segmentation_model (an .onnx file) and "
                 "priors.segmentation_classes (a JSON list or {id: name} map)"
             )
-        sig = read_signature(cfg.segmentation_model, "segmentation")
-        require_ranks(sig, "segmentation", first_input=(4,), first_output=(4,))
-        names = load_names(cfg.segmentation_classes, "segmentation classes")
-        if not background_ids(names, cfg.background_classes):
-            raise InputError(
-                f"segmentation classes {cfg.segmentation_classes}: no class matches the background "
-                f"classes {cfg.background_classes}; edit priors.background_classes or the class map"
-            )
-        c = sig.outputs[0].shape[1]
-        if isinstance(c, int) and c > 0 and max(names) >= c:
-            raise InputError(
-                f"segmentation model {cfg.segmentation_model} outputs {c} classes but "
-                f"{cfg.segmentation_classes} names id {max(names)}"
-            )
+        _check_semantic(cfg.segmentation_model, cfg.segmentation_classes, cfg.background_classes)
         checked.update(
             segmentation_model=str(Path(cfg.segmentation_model).resolve()),
             segmentation_classes=str(Path(cfg.segmentation_classes).resolve()),
         )
+    if seg == "surface":
+        gate = gate_files(cfg.surface_gate_model)
+        if gate is not None:
+            _check_semantic(*gate, [*cfg.background_classes, "not building"])
+            checked.update(
+                surface_gate_model=str(gate[0].resolve()), surface_gate_classes=str(gate[1].resolve())
+            )
     if seg == "onnx_prompt" or inst == "onnx":
         if not (cfg.instance_encoder and cfg.instance_decoder and cfg.instance_vocabulary):
             raise InputError(
@@ -101,6 +96,23 @@ def validate_models(cfg: PriorsConfig) -> dict[str, str]:
         check_depth_model(cfg.depth_model)
         checked["depth_model"] = str(Path(cfg.depth_model).resolve())
     return checked
+
+
+def _check_semantic(model: str | Path, classes: str | Path, background: list[str]) -> None:
+    """``InputError`` unless ``model`` has the semantic contract and ``classes`` names a background class."""
+    sig = read_signature(model, "segmentation")
+    require_ranks(sig, "segmentation", first_input=(4,), first_output=(4,))
+    names = load_names(classes, "segmentation classes")
+    if not background_ids(names, background):
+        raise InputError(
+            f"segmentation classes {classes}: no class matches the background "
+            f"classes {background}; edit priors.background_classes or the class map"
+        )
+    c = sig.outputs[0].shape[1]
+    if isinstance(c, int) and c > 0 and max(names) >= c:
+        raise InputError(
+            f"segmentation model {model} outputs {c} classes but {classes} names id {max(names)}"
+        )
 
 
 def make_instance_segmenter(cfg: PriorsConfig) -> InstanceSegmenter:

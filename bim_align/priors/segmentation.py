@@ -183,17 +183,21 @@ class OnnxSemanticSegmenter:
             )
         return out[0]
 
-    def segment(self, image_rgb: np.ndarray, name: str) -> np.ndarray:
+    def background_margin(self, image_rgb: np.ndarray) -> np.ndarray:
+        """[H,W] float32 at the photo's size: max(background logits) - max(other logits); < 0 is M0.
+        (+inf everywhere when every class is background.)"""
         lg = self.logits(image_rgb).astype(np.float32)
         C = lg.shape[0]
         is_bg = np.zeros(C, bool)
         is_bg[[i for i in self.bg if i < C]] = True
-        if is_bg.all():
-            return np.zeros(image_rgb.shape[:2], bool)
-        margin = lg[is_bg].max(axis=0) - lg[~is_bg].max(axis=0)
         H, W = image_rgb.shape[:2]
-        margin = cv2.resize(margin, (W, H), interpolation=cv2.INTER_LINEAR)
-        return margin < 0
+        if is_bg.all():
+            return np.full((H, W), np.inf, np.float32)
+        margin = lg[is_bg].max(axis=0) - lg[~is_bg].max(axis=0)
+        return cv2.resize(margin, (W, H), interpolation=cv2.INTER_LINEAR)
+
+    def segment(self, image_rgb: np.ndarray, name: str) -> np.ndarray:
+        return self.background_margin(image_rgb) < 0
 
 
 class PromptBackgroundSegmenter:
@@ -613,7 +617,37 @@ def _build_surface(x: SegmenterInputs) -> BackgroundSegmenter:
         x.cfg.surface_cell_factor,
         x.cfg.surface_closing_cells,
         x.cfg.surface_depth_tolerance,
+        gate=surface_gate(x.cfg),
+        gate_threshold=x.cfg.surface_gate_threshold,
     )
+
+
+def surface_gate(cfg: PriorsConfig) -> OnnxSemanticSegmenter | None:
+    """The surface M0's gate model (``priors.surface_gate_model``), or None when there is none."""
+    from bim_align.priors.surface import gate_files
+
+    files = gate_files(cfg.surface_gate_model)
+    if files is None:
+        return None
+    model, classes = files
+    return OnnxSemanticSegmenter(
+        model,
+        classes,
+        [*cfg.background_classes, "not building"],
+        cfg.segmentation_input_size,
+        cfg.segmentation_mean,
+        cfg.segmentation_std,
+    )
+
+
+def _surface_files(x: SegmenterInputs) -> FileSet:
+    from bim_align.priors.surface import gate_files
+
+    files: FileSet = {"building": x.building_ply, "depth": _depth_maps(x)}
+    gate = gate_files(x.cfg.surface_gate_model)
+    if gate is not None:
+        files.update(gate_model=gate[0], gate_classes=gate[1])
+    return files
 
 
 def _build_synthetic(x: SegmenterInputs) -> BackgroundSegmenter:
@@ -679,8 +713,16 @@ register_segmenter(
         "surface",
         "bim_align.priors.surface.SurfaceSegmenter",
         _build_surface,
-        fields=("surface_cell_factor", "surface_closing_cells", "surface_depth_tolerance"),
-        files=lambda x: {"building": x.building_ply, "depth": _depth_maps(x)},
+        fields=(
+            "surface_cell_factor",
+            "surface_closing_cells",
+            "surface_depth_tolerance",
+            "surface_gate_model",
+            "surface_gate_threshold",
+            "background_classes",
+            *_NORM,
+        ),
+        files=_surface_files,
         geometric=True,
     )
 )

@@ -9,6 +9,14 @@ points take their nearest occupied neighbour's height), and the prisms' outer fa
 The model is ray cast into each view through the photo's pixel centres (``masks.MeshMaskRenderer``)
 and z-buffered against the dense stage's depth map: where the dense stage measured something
 clearly in front of the model (a crane, a scaffold), the pixel is not building.
+
+Thin occluders have no dense depth at survey resolution (scaffold tubes, crane lattice: 1-6 % of
+their pixels have one on the zoo tuning sites, against 15-27 % for the building), and clutter the
+building cluster kept grows the footprint over the ground in front of a wall. With the building
+cloud cleaned by the truth, scaffold still made 48-70 k false pixels per 24 views (zoo tuning 1, 7).
+So a small learned gate (``priors.surface_gate_model``, by default the network shipped in
+``weights/``) vetoes the pixels it calls clearly not building: M0 = surface model AND NOT gate
+background. The geometry decides the building's extent; the gate only removes.
 """
 
 from __future__ import annotations
@@ -24,6 +32,34 @@ from bim_align.errors import InputError
 from bim_align.geometry import camera_up
 from bim_align.priors.masks import MeshMaskRenderer
 from bim_align.priors.segmentation import building_spacing, fit_camera
+
+WEIGHTS = Path(__file__).parent / "weights"
+"""The model files shipped with the package (``builtin:<stem>`` in the config)."""
+
+
+def gate_files(value: str | None) -> tuple[Path, Path] | None:
+    """(model, class map) of ``priors.surface_gate_model``: 'builtin:<stem>' is ``WEIGHTS/<stem>.onnx``,
+    anything else a path to an .onnx with ``<stem>.classes.json`` beside it; None: no gate."""
+    if value is None:
+        return None
+    if value.startswith("builtin:"):
+        model = WEIGHTS / f"{value.removeprefix('builtin:')}.onnx"
+        if not model.is_file():
+            known = sorted(f"builtin:{p.stem}" for p in WEIGHTS.glob("*.onnx"))
+            raise InputError(
+                f"priors.surface_gate_model '{value}' is not shipped; use one of {known} or a path"
+            )
+    else:
+        model = Path(value)
+        if not model.is_file():
+            raise InputError(f"priors.surface_gate_model {model} does not exist (give an .onnx file or None)")
+    classes = model.with_suffix(".classes.json")
+    if not classes.is_file():
+        raise InputError(
+            f"the surface gate model {model} has no class map {classes.name} beside it "
+            "(a JSON list or {id: name} map; see scripts/train_zoo_segmenter.py)"
+        )
+    return model, classes
 
 
 def _plane_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -193,8 +229,13 @@ class SurfaceSegmenter:
         closing_cells: int = 2,
         depth_tolerance: float = 0.03,
         up: np.ndarray | None = None,
+        gate=None,
+        gate_threshold: float = 0.5,
     ):
         self.cameras = cameras
+        self.gate = gate
+        """An ``OnnxSemanticSegmenter`` (``background_margin``) that vetoes pixels, or None."""
+        self.gate_threshold = float(gate_threshold)
         self.depth_dir = Path(depth_dir) if depth_dir is not None else None
         self.depth_tolerance = depth_tolerance
         pts = np.asarray(building_points, np.float64).reshape(-1, 3)
@@ -207,6 +248,9 @@ class SurfaceSegmenter:
         V, F, self.info = footprint_model(pts, up, cell_factor * self.spacing, closing_cells)
         self.renderer = MeshMaskRenderer(V, F)
         self.name = "surface"
+        self.gate_name = None if gate is None else Path(gate.model_path).name
+        self.gate_counts = [0, 0]
+        """[the surface model's pixels, those the gate vetoed], over the views segmented so far."""
 
     def dense_depth(self, name: str) -> np.ndarray | None:
         p = self.depth_dir / f"{Path(name).stem}.npy" if self.depth_dir is not None else None
@@ -217,4 +261,19 @@ class SurfaceSegmenter:
             raise InputError(f"image {name} has no SfM camera: it was not registered")
         cam = fit_camera(self.cameras[name], image_rgb.shape[:2])
         hit, z = self.renderer.hits(cam)
-        return occlusion_free(hit, z, self.dense_depth(name), self.depth_tolerance)
+        m = occlusion_free(hit, z, self.dense_depth(name), self.depth_tolerance)
+        if self.gate is None:
+            return m
+        kept = m & self.gate_keeps(image_rgb)
+        self.gate_counts[0] += int(m.sum())
+        self.gate_counts[1] += int(m.sum() - kept.sum())
+        return kept
+
+    def gate_keeps(self, image_rgb: np.ndarray) -> np.ndarray:
+        """[H,W] bool: the pixels whose building probability under the gate is at least the threshold
+        (sigmoid of minus the background margin; threshold 0 keeps all, 1 keeps none)."""
+        t = self.gate_threshold
+        if t <= 0 or t >= 1:
+            return np.full(image_rgb.shape[:2], t <= 0, bool)
+        # p = sigmoid(-margin) >= t  <=>  margin <= log(1/t - 1)
+        return self.gate.background_margin(image_rgb) <= np.log(1.0 / t - 1.0)
