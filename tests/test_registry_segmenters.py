@@ -176,3 +176,23 @@ def test_the_config_names_a_registered_segmenter_and_the_m0_stage_uses_it(half, 
     assert run_m0_and_depth(*args, left, RunFolder(root)).summary["computed"]["M0"] == len(scene.cameras)
     with pytest.raises(ValueError, match="'nosuch' is not a segmenter"):
         PriorsConfig(segmenter="nosuch")
+
+
+def test_the_auto_m3_rule_is_the_one_each_segmenter_entry_declares():
+    from bim_align.artifacts import PriorsArtifact
+    from bim_align.priors.config import PriorsConfig
+    from bim_align.priors.refined_stage import resolved_m3_source
+    from bim_align.priors.segmentation import SEGMENTERS, auto_m3_source
+
+    assert auto_m3_source("surface") == "evidence_M0"
+    assert auto_m3_source("projected_cloud") == "photo_consistency"
+    assert auto_m3_source("onnx") == "M0" and auto_m3_source("no such segmenter") == "M0"
+    entry = register_segmenter(
+        SegmenterEntry("declares_trusted", HalfSegmenter, _build_half, m3_source="trusted_M0")
+    )
+    try:
+        pri = PriorsArtifact(run_dir=".", segmenter=entry.name)
+        assert resolved_m3_source(PriorsConfig(), pri) == "trusted_M0"
+        assert resolved_m3_source(PriorsConfig(m3_source="M0"), pri) == "M0"  # an explicit rule wins
+    finally:
+        del SEGMENTERS[entry.name]

@@ -50,6 +50,7 @@ from bim_align.priors.masks import (
     write_mask,
 )
 from bim_align.priors.model_choice import make_instance_segmenter, validate_models
+from bim_align.priors.segmentation import auto_m3_source
 from bim_align.run_folder import RunFolder, write_json_atomic
 
 
@@ -79,11 +80,7 @@ class RefinedMasksBatch(Artifact):
 
 def resolved_m3_source(cfg: PriorsConfig, priors: PriorsArtifact) -> str:
     """``cfg.m3_source`` with ``auto`` resolved from the M0 segmenter."""
-    return (
-        cfg.m3_source
-        if cfg.m3_source != "auto"
-        else {"projected_cloud": "photo_consistency", "surface": "evidence_M0"}.get(priors.segmenter, "M0")
-    )
+    return cfg.m3_source if cfg.m3_source != "auto" else auto_m3_source(priors.segmenter)
 
 
 def refined_masks_batches(

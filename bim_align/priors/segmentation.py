@@ -482,6 +482,8 @@ class SegmenterEntry:
     """Its outline is the building cloud's (no weights): the fine stage may weigh its silhouette less."""
     options: type[BaseModel] | None = None
     """Its own settings, validated from ``priors.segmenter_options[name]``."""
+    m3_source: str = "M0"
+    """The M3 rule ``priors.m3_source: auto`` takes with its masks (a ``PriorsConfig.m3_source`` value)."""
 
     def settings(self, cfg: PriorsConfig) -> BaseModel | None:
         raw = (getattr(cfg, "segmenter_options", None) or {}).get(self.name, {})
@@ -555,6 +557,12 @@ def _is_kind(seg: Any, kind: type | str) -> bool:
     if isinstance(kind, type):
         return isinstance(seg, kind)
     return any(f"{c.__module__}.{c.__qualname__}" == kind for c in type(seg).__mro__)
+
+
+def auto_m3_source(segmenter_name: str) -> str:
+    """The M3 rule ``priors.m3_source: auto`` takes with the named segmenter's masks ('M0' when unknown)."""
+    entry = SEGMENTERS.get(segmenter_name)
+    return entry.m3_source if entry is not None else "M0"
 
 
 def outline_from_building_cloud(segmenter_name: str) -> bool:
@@ -706,6 +714,7 @@ register_segmenter(
         fields=("projection_close_factor", "projection_depth_tolerance"),
         files=lambda x: {"building": x.building_ply, "dense": x.dense_ply},
         geometric=True,
+        m3_source="photo_consistency",
     )
 )
 register_segmenter(
@@ -724,6 +733,7 @@ register_segmenter(
         ),
         files=_surface_files,
         geometric=True,
+        m3_source="evidence_M0",
     )
 )
 register_segmenter(SegmenterEntry("synthetic_labels", SyntheticLabelSegmenter, _build_synthetic))
