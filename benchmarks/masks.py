@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         variants = [(m0, gate) for m0 in args.m0 for gate in (args.gates if m0 == "surface" else ["none"])]
         for m0, gate in variants:
             t0 = time.perf_counter()
-            label = m0 if gate == "none" or m0 != "surface" else f"{m0}+gate"
+            label = m0 if gate == "none" else f"{m0}+gate"
             sv, run, survey, recon, dense, building, bim, align, names = priors_run(
                 rdir, args.work / f"priors_{seed}_{label}", sdir, seed, args.rebuild_building
             )

@@ -126,6 +126,8 @@ def mean_iou(net, X: np.ndarray, Y: np.ndarray) -> float:
     import torch
     import torch.nn.functional as F
 
+    from bim_align.priors.masks import iou
+
     was_training = net.training
     net.eval()
     ious = []
@@ -134,7 +136,7 @@ def mean_iou(net, X: np.ndarray, Y: np.ndarray) -> float:
             lg = net(_tensor(X[k : k + 16].astype(np.float32) / 255))
             lg = F.interpolate(lg, size=SIZE, mode="bilinear", align_corners=False)
             for p, t in zip((lg[:, 1] > lg[:, 0]).numpy(), Y[k : k + 16].astype(bool)):
-                ious.append((p & t).sum() / max((p | t).sum(), 1))
+                ious.append(iou(p, t))
     net.train(was_training)
     return float(np.mean(ious)) if ious else float("nan")
 
@@ -147,7 +149,6 @@ def train(
     lr: float = 3e-3,
     seed: int = 0,
     log=print,
-    monitor: tuple[np.ndarray, np.ndarray] | None = None,
 ):
     """The trained network (eval mode) after ``iterations`` steps (cosine learning rate), and its wall time.
     Deterministic given the photos and ``seed`` (one torch thread count)."""
@@ -173,8 +174,6 @@ def train(
         loss.backward()
         opt.step()
         if it % 100 == 0:
-            if monitor is not None:
-                log(f"held-out IoU {mean_iou(net, *monitor):.3f}")
             log(f"iteration {it}, {time.perf_counter() - t0:.0f} s, loss {loss.item():.4f}")
     net.eval()
     return net, time.perf_counter() - t0

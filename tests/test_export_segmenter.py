@@ -3,7 +3,6 @@ script's functions and run through the pipeline's own ``onnx`` and ``onnx_prompt
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from helpers.benchmarks import load_script
 from torch import nn
 
 from bim_align.priors.config import PriorsConfig
@@ -29,11 +29,7 @@ BAND = 4  # px either side of a region edge left free: half a logit cell (1/4 of
 
 @pytest.fixture(scope="module")
 def export():
-    spec = importlib.util.spec_from_file_location("export_segmenter", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["export_segmenter"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(SCRIPT, "export_segmenter")
 
 
 def _photo() -> tuple[np.ndarray, np.ndarray]:

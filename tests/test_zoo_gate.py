@@ -3,12 +3,11 @@ training script end to end (a few steps), so a broken export or a junk weights f
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.benchmarks import load_script
 
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.masks import iou
@@ -20,13 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location(
-        "train_zoo_segmenter", ROOT / "scripts" / "train_zoo_segmenter.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(ROOT / "scripts" / "train_zoo_segmenter.py", "train_zoo_segmenter")
 
 
 @pytest.fixture(scope="module")
