@@ -130,7 +130,8 @@ def _observe_and_support(
     depth: DepthLookup | None,
     tol: Tolerances,
 ):
-    """(samples, visible, supported, free space, nearby points) of the aligned BIM ``V`` (SfM frame)."""
+    """(samples, visible, supported, free space, nearby points, observations) of the aligned BIM ``V``
+    (SfM frame)."""
     samples = sample_elements(V, faces, fe, n_el, cfg.n_samples, cfg.min_samples_per_element, cfg.seed)
     caster = ElementRaycaster(V, faces)
     use_depth = depth is not None and cfg.use_depth_maps
@@ -143,6 +144,7 @@ def _observe_and_support(
         cfg.hit_tolerance_rel,
         depth if use_depth else None,
         tol.support,
+        cfg.silhouette_probe_spacings * tol.cloud_spacing,
     )
     visible = obs.views >= cfg.min_views
     _, face_normals = face_areas_normals(V, faces)
@@ -150,7 +152,7 @@ def _observe_and_support(
     sup = np.zeros(len(visible), dtype=bool)
     sup[visible] = supported(samples.points[visible], samples.element[visible], near, tol.support)
     free = visible & ~sup & (obs.beyond >= cfg.min_free_space_views) & (obs.beyond > obs.agree)
-    return samples, visible, sup, free, near
+    return samples, visible, sup, free, near, obs
 
 
 def _distinct_counts(
@@ -251,7 +253,7 @@ def assess_elements(
     diag = float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     spacing = median_spacing(cloud_sfm) if cloud_spacing is None else cloud_spacing
     tol = tolerances(cfg, s, alpha_cm_per_unit, diag, spacing)
-    samples, visible, sup, free, near = _observe_and_support(
+    samples, visible, sup, free, near, obs = _observe_and_support(
         V, faces, fe, n_el, cameras, cloud_sfm, cfg, depth, tol
     )
     use_depth = depth is not None and cfg.use_depth_maps
@@ -260,6 +262,10 @@ def assess_elements(
     n_v = np.bincount(samples.element, weights=visible, minlength=n_el)
     n_sup = np.bincount(samples.element, weights=sup, minlength=n_el)
     n_free = np.bincount(samples.element, weights=free, minlength=n_el)
+    # Of the (visible sample, view) observations, those next to a silhouette: a thin element's.
+    n_obs = np.bincount(samples.element[visible], weights=obs.views[visible], minlength=n_el)
+    n_edge = np.bincount(samples.element[visible], weights=obs.edge[visible], minlength=n_el)
+    probing = cfg.silhouette_probe_spacings > 0
     order = np.argsort(near.element, kind="stable")
     bounds = np.searchsorted(near.element[order], np.arange(n_el + 1))
     r = tol.report_per_sfm
@@ -273,8 +279,19 @@ def assess_elements(
         free_frac = (float(n_free[k] / n_v[k]) if n_v[k] else 0.0) if use_depth else None
         dev, offset, offset_p = _deviation(near.signed[sel], offsets.get(k), tol.deviation_floor, r, R)
         n_d = None if n_dist is None else int(n_dist[k])
+        edge_frac = float(n_edge[k] / n_obs[k]) if probing and n_obs[k] else None
         status, reason = judge(
-            vis_frac, int(n_v[k]), sup_frac, free_frac, offset, len(sel), tol.deviation, cfg, offset_p, n_d
+            vis_frac,
+            int(n_v[k]),
+            sup_frac,
+            free_frac,
+            offset,
+            len(sel),
+            tol.deviation,
+            cfg,
+            offset_p,
+            n_d,
+            edge_frac,
         )
         out.append(
             ElementProgress(
@@ -287,6 +304,7 @@ def assess_elements(
                 supported_fraction=round(sup_frac, 4),
                 free_space_fraction=None if free_frac is None else round(free_frac, 4),
                 distinct_fraction=None if n_d is None else round(n_d / n_v[k], 4) if n_v[k] else 0.0,
+                silhouette_fraction=None if edge_frac is None else round(edge_frac, 4),
                 reason=reason,
                 deviation_cm=dev,
                 n_points=len(sel),

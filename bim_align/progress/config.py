@@ -68,6 +68,21 @@ class ProgressConfig(StageConfig):
     indistinct_max_surface_samples: int = Field(2_000_000, ge=10_000, le=50_000_000)
     """At most this many points stand for the BIM's surface in the indistinct test (about a third of
     the tolerance apart where the budget allows)."""
+    silhouette_probe_spacings: float = Field(2.0, ge=0.0, le=50.0)
+    """Probe distance, in as-built cloud spacings, of the silhouette test (``visibility.silhouette_probes``):
+    a sample seen within it of a silhouette of the BIM is next to one in that view (0: off). With
+    ``thin_free_space_fraction``, chosen on 16 tuning zoo sites (seeds 0, 1, 6, 11, 13, 16, 18, 20, 23, 25,
+    30, 32, 35, 36, 42, 47; quick, true alignment; 3,346 elements in view): off -> 1.5 / 2 spacings,
+    accuracy 0.964 -> 0.980 / 0.983, not_built precision 0.947 -> 0.959 / 0.973, recall 0.910 -> 0.938 /
+    0.938 (built columns called not_built 25 -> 18 / 12; unbuilt elements found 446 -> 426 / 426)."""
+    thin_silhouette_fraction: float = Field(0.5, ge=0.0, le=1.0)
+    """An element with at least this share of its observations next to a silhouette is thin."""
+    thin_free_space_fraction: float = Field(0.6, ge=0.0, le=1.0)
+    """A thin element is not_built only when at least this share of its visible samples is seen
+    through; below it, and when not supported enough to be built, it gets no verdict (``thin``). On the
+    tuning zoo, unbuilt columns were seen through on 64-95 % (10th-90th percentile), built ones the dense
+    stage lost on 20-67 %; 0.5 / 0.6 / 0.7 at a probe of 2 spacings: precision 0.962 / 0.966 / 0.969,
+    unbuilt elements found 432 / 426 / 408."""
     min_visible_fraction: float = Field(0.05, ge=0.0, le=1.0)
     """Below this visible share of its surface an element is not visible (no verdict)."""
     min_visible_samples: int = Field(10, ge=1)

@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from bim_align.progress.config import ProgressConfig
 
 Status = Literal["built", "not_built", "partial", "deviating", "not_visible"]
-Reason = Literal["unseen", "no_evidence", "indistinct"]
+Reason = Literal["unseen", "no_evidence", "indistinct", "thin"]
 STATUSES: tuple[str, ...] = ("built", "deviating", "partial", "not_built", "not_visible")
 STATUS_COLORS: dict[str, str] = {
     "built": "#2e9e44",
@@ -64,10 +64,16 @@ class ElementProgress(BaseModel):
     distinct_fraction: float | None = None
     """Share of the visible samples with no other element's surface within the support tolerance
     (``progress/indistinct.py``); None when the indistinct rule is off."""
+    silhouette_fraction: float | None = None
+    """Share of the element's observations (visible sample, seeing view) within the silhouette probe of
+    an edge of the BIM in that view (``progress.silhouette_probe_spacings``); None when the probe is off.
+    From ``progress.thin_silhouette_fraction`` up the element is thin for the survey's resolution."""
     reason: Reason | None = None
     """Why an element got no verdict (not_visible): ``unseen`` (too little of it in view),
-    ``no_evidence`` (the dense stage left a hole there) or ``indistinct`` (all of its visible surface
-    lies within the tolerance of another element, whose points could be what supports it)."""
+    ``no_evidence`` (the dense stage left a hole there), ``indistinct`` (all of its visible surface
+    lies within the tolerance of another element, whose points could be what supports it) or
+    ``thin`` (a few cloud spacings wide in the photos, not supported, and not seen through clearly
+    enough: stereo loses a built part that thin about as often as it sees past an unbuilt one)."""
     deviation_cm: Deviation = Field(default_factory=Deviation)
     n_points: int = 0
     """As-built points within the deviation radius whose closest BIM face is this element's."""
@@ -86,6 +92,7 @@ def classify(
     cfg: ProgressConfig,
     offset_p: float | None = None,
     n_distinct: int | None = None,
+    silhouette_fraction: float | None = None,
 ) -> Status:
     """The status of ``judge`` (without its reason)."""
     return judge(
@@ -99,6 +106,7 @@ def classify(
         cfg,
         offset_p,
         n_distinct,
+        silhouette_fraction,
     )[0]
 
 
@@ -113,6 +121,7 @@ def judge(
     cfg: ProgressConfig,
     offset_p: float | None = None,
     n_distinct: int | None = None,
+    silhouette_fraction: float | None = None,
 ) -> tuple[Status, Reason | None]:
     """(status, reason for no verdict) from the measurements; ``offset`` and ``deviation_tolerance``
     in the same unit.
@@ -127,6 +136,11 @@ def judge(
     ``n_distinct``: visible samples with no other element within the support tolerance. Below
     ``min_distinct_samples`` a built, partial or deviating verdict is withdrawn (``indistinct``):
     the support may be a neighbour's points. not_built stands.
+
+    ``silhouette_fraction``: the share of the element's observations next to a silhouette of the BIM.
+    From ``thin_silhouette_fraction`` up the element is thin: it is not_built only when at least
+    ``thin_free_space_fraction`` of its visible samples are seen through, and gets no partial verdict
+    (``thin``): stereo windows straddling it take the background's depth whether it stands or not.
     """
     if n_visible < cfg.min_visible_samples or visible_fraction < cfg.min_visible_fraction:
         return "not_visible", "unseen"
@@ -136,12 +150,15 @@ def judge(
         if observed < cfg.min_evidence_fraction:
             return "not_visible", "no_evidence"
         share = supported_fraction / observed
+    thin = silhouette_fraction is not None and silhouette_fraction >= cfg.thin_silhouette_fraction
     if share < cfg.not_built_fraction:
+        if thin and (free_space_fraction or 0.0) < cfg.thin_free_space_fraction:
+            return "not_visible", "thin"
         return "not_built", None
     if n_distinct is not None and n_distinct < cfg.min_distinct_samples:
         return "not_visible", "indistinct"
     if share < cfg.built_fraction:
-        return "partial", None
+        return ("not_visible", "thin") if thin else ("partial", None)
     significant = offset_p is None or offset_p <= cfg.deviation_significance
     enough = offset is not None and n_points >= cfg.min_deviation_points and offset >= deviation_tolerance
     if enough and significant:

@@ -121,6 +121,9 @@ class Observations:
     """[S] of those, views whose depth map puts a surface at the sample (within the tolerance)."""
     beyond: np.ndarray
     """[S] views whose depth map sees past the sample: free space where the element should be."""
+    edge: np.ndarray
+    """[S] of the seeing views, those in which the sample lies within the probe distance of a silhouette
+    of the BIM (``silhouette_probes``); zeros when no probe was asked for."""
 
 
 DepthLookup = Callable[[str], "np.ndarray | None"]
@@ -136,14 +139,17 @@ def observe(
     hit_tolerance_rel: float,
     depth: DepthLookup | None = None,
     depth_tolerance: float = 0.0,
+    probe: float = 0.0,
 ) -> Observations:
     """Which cameras see each sample and, with per-view depth maps, whether the survey saw a surface
     there (within ``depth_tolerance``), past it (free space) or neither (a hole, or an occluder
-    that is not in the BIM). Samples, cameras and depths in the caster's frame."""
+    that is not in the BIM). With ``probe`` > 0, also in how many of those views the sample lies
+    within ``probe`` (SfM units, across the view) of a silhouette of the BIM (``silhouette_probes``).
+    Samples, cameras and depths in the caster's frame."""
     fe = np.asarray(face_element, dtype=np.int64)
     cos_min = float(np.cos(np.radians(max_incidence_deg)))
     n = len(samples.points)
-    views, agree, beyond = (np.zeros(n, dtype=np.int64) for _ in range(3))
+    views, agree, beyond, edge = (np.zeros(n, dtype=np.int64) for _ in range(4))
     for cam in cameras:
         # Pinhole projection for the in-image test: lens distortion moves samples by a few pixels at
         # the border, which only shifts which border samples count.
@@ -166,6 +172,8 @@ def observe(
         seen = idx[same & (t >= dist * (1.0 - hit_tolerance_rel))]
         views[seen] += 1
         D = depth(cam.name) if depth is not None else None
+        if probe > 0 and len(seen):
+            edge[seen[silhouette_probes(caster, cam, samples.points[seen], probe)]] += 1
         if D is None or len(seen) == 0:
             continue
         col = np.clip(uv[seen, 0].astype(np.int64), 0, D.shape[1] - 1)
@@ -174,4 +182,34 @@ def observe(
         valid = np.isfinite(dz) & (dz > 0)
         agree[seen[valid & (np.abs(dz - z[seen]) <= depth_tolerance)]] += 1
         beyond[seen[valid & (dz > z[seen] + depth_tolerance)]] += 1
-    return Observations(views, agree, beyond)
+    return Observations(views, agree, beyond, edge)
+
+
+SILHOUETTE_SLACK = 2.0
+"""A probe ray meeting the BIM this many probe distances beyond the moved point has passed a silhouette;
+less is a surface tilted up to about 63 degrees, or a crease."""
+
+
+def silhouette_probes(caster: ElementRaycaster, cam: Camera, points: np.ndarray, probe: float) -> np.ndarray:
+    """[N] True where a point seen by ``cam`` lies within ``probe`` of a silhouette of the BIM in that view.
+
+    Four rays are cast from the camera through the points moved by ``probe`` right, left, up and down
+    in the image plane. A ray that misses the BIM, or meets it more than ``SILHOUETTE_SLACK`` probe
+    distances beyond the moved point, passes the element's silhouette onto what lies behind it: there a
+    stereo window of about ``probe`` straddles both and takes the depth of whichever has more texture,
+    so a built column a few pixels wide reads as free space as often as an unbuilt one does. (A nearer
+    surface beside the point can hide it from stereo, not make it look seen through.) The ground is
+    not in the BIM, so the foot of an element counts too; clearing it with the view's depth map was
+    measured and called 3 more built columns not_built over the 16 tuning sites.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    if len(P) == 0:
+        return np.zeros(0, dtype=bool)
+    right, down = cam.R[0], cam.R[1]
+    offsets = probe * np.stack([right, -right, down, -down])
+    Q = (P[None, :, :] + offsets[:, None, :]).reshape(-1, 3)
+    d = Q - cam.center
+    dist = np.linalg.norm(d, axis=1)
+    t, _ = caster.first_hits(np.repeat(cam.center[None], len(Q), axis=0), d / dist[:, None])
+    jump = ~np.isfinite(t) | (t > dist + SILHOUETTE_SLACK * probe)
+    return jump.reshape(4, len(P)).any(0)
