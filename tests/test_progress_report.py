@@ -231,3 +231,21 @@ def test_statuses_under_a_low_confidence_alignment_are_marked_provisional(
     assert section.index(
         "**Provisional: the alignment's confidence is low (margin 0.002).**"
     ) < section.index("| status |")
+
+
+def test_reasons_for_no_verdict_are_counted_and_worded() -> None:
+    from bim_align.evaluate.progress_report import REASON_WORDS, reason_counts
+
+    recs = records()
+    hidden = next(r for r in recs if r.status == "not_visible")
+    extra = [hidden.model_copy(update={"id": f"t{k}", "reason": "thin"}) for k in range(2)] + [
+        hidden.model_copy(update={"id": "u", "reason": "unseen"})
+    ]
+    counts = reason_counts([*recs, *extra])
+    assert list(counts)[:1] == ["unseen"] and counts["thin"] == 2
+    assert set(REASON_WORDS) >= {"unseen", "no_evidence", "indistinct", "thin"}
+    from typing import get_args
+
+    from bim_align.progress.status import Reason
+
+    assert set(get_args(Reason)) == set(REASON_WORDS)  # every reason has its words

@@ -87,6 +87,25 @@ def storey_rows(records: Sequence[ElementProgress]) -> list[list[Any]]:
     return [[s, *(c[k] for k in STATUSES), sum(c.values())] for s, c in by.items()]
 
 
+REASON_WORDS: dict[str, str] = {
+    "unseen": "unseen (too little of them in view)",
+    "no_evidence": "without evidence (holes of the dense cloud)",
+    "indistinct": "indistinct (within the tolerance of other elements)",
+    "thin": "too thin for the survey's resolution (fly lower or take larger photos)",
+}
+"""How the report words each ``reason`` of a not_visible record."""
+
+
+def reason_counts(records: list[ElementProgress]) -> dict[str, int]:
+    """The not_visible records per ``reason``, in the order of ``REASON_WORDS`` (unknown reasons last)."""
+    n: dict[str, int] = {}
+    for r in records:
+        if r.status == "not_visible" and r.reason:
+            n[r.reason] = n.get(r.reason, 0) + 1
+    order = list(REASON_WORDS)
+    return dict(sorted(n.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)))
+
+
 def face_status_rgb(bim: BimFaces, status_of: dict[str, str]) -> np.ndarray:
     """[F,3] RGB (0-1) of each face: its element's status colour."""
     el_rgb = np.array([status_rgb(status_of.get(i)) for i in bim.element_ids]).reshape(-1, 3)
@@ -255,6 +274,13 @@ def add_progress_section(doc: Doc, run: RunFolder, files_dir: Path, figure: Any)
         ["status", "elements", "share"],
         [[s, counts[s], f"{100.0 * counts[s] / max(len(records), 1):.1f} %"] for s in STATUSES],
     )
+    why = reason_counts(records)
+    if why:
+        doc.p(
+            "Why elements got no verdict: "
+            + ", ".join(f"{n} {REASON_WORDS.get(r, r)}" for r, n in why.items())
+            + "."
+        )
     rows = storey_rows(records)
     if len(rows) > 1 or (rows and rows[0][0] != "-"):
         doc.table(["storey", *STATUSES, "total"], rows)
