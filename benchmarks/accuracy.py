@@ -289,6 +289,19 @@ def _bench_record(cache: Path, name: str) -> Path:
     return old if not path.is_file() and old.is_file() else path
 
 
+def read_bench_record(saved: Path, work: Path) -> dict[str, Any]:
+    """A ``.bench/`` stage record with its paths moved to ``work`` (the site's folder) when it was
+    written under another one: records hold absolute paths (``run_dir``, the survey's images), and a
+    work folder moved or copied since must still reuse its stages rather than point at the old place."""
+    text = saved.read_text()
+    rec = json.loads(text)
+    old = rec.get("artifact", {}).get("run_dir")
+    if not old or Path(old).parent == work:
+        return rec
+    src, dst = json.dumps(str(Path(old).parent))[1:-1], json.dumps(str(work))[1:-1]
+    return json.loads(text.replace(f'"{src}/', f'"{dst}/').replace(f'"{src}"', f'"{dst}"'))
+
+
 def pose_errors(T: np.ndarray, T_true: np.ndarray) -> dict[str, float]:
     """Rotation error (deg) and scale error (%) of a BIM -> SfM similarity against the truth."""
     from bim_align.align.sim3 import decompose_sim3, rotation_angle_deg
@@ -349,7 +362,7 @@ class SeedRun:
         if self.args.reuse and saved.is_file() and name in self.args.realign:
             saved.unlink()  # --realign: this stage runs again (the code after it changed)
         if self.args.reuse and saved.is_file():
-            rec = json.loads(saved.read_text())
+            rec = read_bench_record(saved, self.work)
             self.log(f"{self.site.label}: {name} reused from {saved}")
             art = getattr(arts, rec["type"]).model_validate(rec["artifact"])
         else:
