@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers.geometry import element_boxes
 
 from bim_align.cameras import Camera
 from bim_align.geometry import look_at
@@ -15,7 +16,6 @@ from bim_align.progress.elements import ElementInfo
 from bim_align.progress.indistinct import distinct_samples
 from bim_align.progress.status import judge
 from bim_align.progress.visibility import sample_elements
-from bim_align.synthetic.building import box_mesh
 from bim_align.synthetic.trajectory import intrinsics
 
 # name -> (lo, hi) in metres; the BIM is in metres (alpha 100 cm per unit), BIM frame = SfM frame.
@@ -29,15 +29,7 @@ BUILT = ("Block",)
 
 
 def _mesh(names):
-    V, F, fe = [], [], []
-    n = 0
-    for k, name in enumerate(names):
-        v, f = box_mesh(np.array(BOXES[name][0]), np.array(BOXES[name][1]))
-        V.append(v)
-        F.append(f + n)
-        fe.append(np.full(len(f), k))
-        n += len(v)
-    return np.vstack(V), np.vstack(F), np.concatenate(fe)
+    return element_boxes([BOXES[n] for n in names])
 
 
 def _cameras(n: int = 12) -> list[Camera]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers.geometry import element_boxes
 
 from bim_align.cameras import Camera
 from bim_align.geometry import look_at
@@ -18,7 +19,6 @@ from bim_align.progress.config import ProgressConfig
 from bim_align.progress.elements import ElementInfo
 from bim_align.progress.status import judge
 from bim_align.progress.visibility import ElementRaycaster, sample_elements, silhouette_probes
-from bim_align.synthetic.building import box_mesh
 from bim_align.synthetic.trajectory import intrinsics
 
 # name -> (lo, hi) in metres; BIM frame = SfM frame, alpha 100 cm per unit.
@@ -28,18 +28,6 @@ BOXES = {
     "UnbuiltColumn": ((6.0, 4.0, 0.0), (6.5, 4.5, 3.0)),
 }
 SPACING = 0.15  # the survey's resolution: 15 cm between cloud points, as on a quick zoo survey
-
-
-def _boxes(items: list[tuple[tuple, tuple]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    V, F, fe = [], [], []
-    n = 0
-    for k, (lo, hi) in enumerate(items):
-        v, f = box_mesh(np.array(lo, float), np.array(hi, float))
-        V.append(v)
-        F.append(f + n)
-        fe.append(np.full(len(f), k))
-        n += len(v)
-    return np.vstack(V), np.vstack(F), np.concatenate(fe)
 
 
 def _cameras(n: int = 12) -> list[Camera]:
@@ -55,7 +43,7 @@ def _cameras(n: int = 12) -> list[Camera]:
 
 def _depth_maps(cams: list[Camera], scene: list[tuple[tuple, tuple]]) -> dict[str, np.ndarray]:
     """z-depth of the as-built scene (its boxes and a ground far larger than the site) in each view."""
-    V, F, _ = _boxes([*scene, ((-60.0, -60.0, -0.01), (60.0, 60.0, 0.0))])
+    V, F, _ = element_boxes([*scene, ((-60.0, -60.0, -0.01), (60.0, 60.0, 0.0))])
     caster = ElementRaycaster(V, F)
     out = {}
     for cam in cams:
@@ -68,14 +56,14 @@ def _depth_maps(cams: list[Camera], scene: list[tuple[tuple, tuple]]) -> dict[st
 
 
 def _cloud(items: list[tuple[tuple, tuple]]) -> np.ndarray:
-    V, F, fe = _boxes(items)
+    V, F, fe = element_boxes(items)
     return sample_elements(V, F, fe, len(items), 60_000, 1, 0).points
 
 
 @pytest.fixture(scope="module")
 def statuses() -> dict:
     names = list(BOXES)
-    V, F, fe = _boxes([BOXES[n] for n in names])
+    V, F, fe = element_boxes([BOXES[n] for n in names])
     infos = [ElementInfo(id=n, name=n, ifc_class=None, storey=None) for n in names]
     cams = _cameras()
     # What the dense stage kept of the built column: depth on its bottom half (the rest seen past, as
@@ -116,7 +104,7 @@ def test_a_wide_element_is_not_thin(statuses: dict) -> None:
 
 
 def test_silhouette_probes_find_the_depth_edges() -> None:
-    V, F, _ = _boxes([BOXES["Wall"], BOXES["BuiltColumn"]])
+    V, F, _ = element_boxes([BOXES["Wall"], BOXES["BuiltColumn"]])
     caster = ElementRaycaster(V, F)
     cam = Camera(
         "c.jpg",

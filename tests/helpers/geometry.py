@@ -7,7 +7,7 @@ import numpy as np
 from bim_align.cameras import Camera
 from bim_align.geometry import look_at
 
-__all__ = ["look_at", "look_at_camera", "pinhole_K"]
+__all__ = ["element_boxes", "look_at", "look_at_camera", "pinhole_K"]
 
 
 def pinhole_K(f: float, width: int, height: int) -> np.ndarray:
@@ -21,3 +21,18 @@ def look_at_camera(
     """A pinhole ``Camera`` at ``centre`` facing ``target`` (OpenCV axes, ``up`` the world's up)."""
     M = look_at(np.asarray(centre, float), np.asarray(target, float), np.asarray(up, float))
     return Camera(name, pinhole_K(f, width, height), M, width, height)
+
+
+def element_boxes(boxes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices, faces, face_element) of axis-aligned boxes ``[(lo, hi), ...]``, box k being element k."""
+    from bim_align.synthetic.building import box_mesh
+
+    V, F, fe = [], [], []
+    n = 0
+    for k, (lo, hi) in enumerate(boxes):
+        v, f = box_mesh(np.asarray(lo, float), np.asarray(hi, float))
+        V.append(v)
+        F.append(f + n)
+        fe.append(np.full(len(f), k))
+        n += len(v)
+    return np.vstack(V), np.vstack(F), np.concatenate(fe)
