@@ -6,17 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers.geometry import element_boxes
+from helpers.geometry import element_boxes, ring_cameras
 
-from bim_align.cameras import Camera
-from bim_align.geometry import look_at
 from bim_align.progress.assess import assess_elements
 from bim_align.progress.config import ProgressConfig
 from bim_align.progress.elements import ElementInfo
 from bim_align.progress.indistinct import distinct_samples
 from bim_align.progress.status import judge
 from bim_align.progress.visibility import sample_elements
-from bim_align.synthetic.trajectory import intrinsics
 
 # name -> (lo, hi) in metres; the BIM is in metres (alpha 100 cm per unit), BIM frame = SfM frame.
 BOXES = {
@@ -32,17 +29,6 @@ def _mesh(names):
     return element_boxes([BOXES[n] for n in names])
 
 
-def _cameras(n: int = 12) -> list[Camera]:
-    K = intrinsics(200, 150, 60.0)
-    target = np.array([5.0, 2.0, 0.5])
-    cams = []
-    for k in range(n):
-        az = 2 * np.pi * k / n
-        C = target + 14.0 * np.array([np.cos(az) * np.cos(0.8), np.sin(az) * np.cos(0.8), np.sin(0.8)])
-        cams.append(Camera(f"{k:03d}.jpg", K.copy(), look_at(C, target), 200, 150))
-    return cams
-
-
 def _asbuilt_cloud(noise: float = 0.02, seed: int = 0) -> np.ndarray:
     """Points on the built block only, 3 cm apart, with noise along the face normals."""
     V, F, fe = _mesh(BUILT)
@@ -56,7 +42,16 @@ def scene() -> dict:
     names = list(BOXES)
     V, F, fe = _mesh(names)
     infos = [ElementInfo(id=n, name=n, ifc_class="IfcBuildingElementPart", storey=None) for n in names]
-    args = (V, F, fe, infos, np.eye(4), _cameras(), _asbuilt_cloud(), 100.0)
+    args = (
+        V,
+        F,
+        fe,
+        infos,
+        np.eye(4),
+        ring_cameras((5.0, 2.0, 0.5), elevation=0.8, phase=0.0),
+        _asbuilt_cloud(),
+        100.0,
+    )
     return {"new": _statuses(args), "old": _statuses(args, indistinct_distance_factor=0.0)}
 
 

@@ -10,15 +10,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers.geometry import element_boxes
+from helpers.geometry import box_cloud, box_depth_maps, element_boxes, ring_cameras
+from helpers.progress_scenes import box_statuses
 
 from bim_align.cameras import Camera
 from bim_align.geometry import look_at
-from bim_align.progress.assess import assess_elements
 from bim_align.progress.config import ProgressConfig
-from bim_align.progress.elements import ElementInfo
 from bim_align.progress.status import judge
-from bim_align.progress.visibility import ElementRaycaster, sample_elements, silhouette_probes
+from bim_align.progress.visibility import ElementRaycaster, silhouette_probes
 from bim_align.synthetic.trajectory import intrinsics
 
 # name -> (lo, hi) in metres; BIM frame = SfM frame, alpha 100 cm per unit.
@@ -30,54 +29,19 @@ BOXES = {
 SPACING = 0.15  # the survey's resolution: 15 cm between cloud points, as on a quick zoo survey
 
 
-def _cameras(n: int = 12) -> list[Camera]:
-    K = intrinsics(200, 150, 60.0)
-    target = np.array([4.0, 2.5, 1.5])
-    cams = []
-    for k in range(n):
-        az = 2 * np.pi * (k + 0.5) / n
-        C = target + 14.0 * np.array([np.cos(az) * np.cos(0.5), np.sin(az) * np.cos(0.5), np.sin(0.5)])
-        cams.append(Camera(f"{k:03d}.jpg", K.copy(), look_at(C, target), 200, 150))
-    return cams
-
-
-def _depth_maps(cams: list[Camera], scene: list[tuple[tuple, tuple]]) -> dict[str, np.ndarray]:
-    """z-depth of the as-built scene (its boxes and a ground far larger than the site) in each view."""
-    V, F, _ = element_boxes([*scene, ((-60.0, -60.0, -0.01), (60.0, 60.0, 0.0))])
-    caster = ElementRaycaster(V, F)
-    out = {}
-    for cam in cams:
-        u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
-        o, d = cam.rays(np.stack([u.ravel(), v.ravel()], 1))
-        t, prim = caster.first_hits(o, d)
-        z = np.where(prim >= 0, t * (d @ cam.R[2]), 0.0)
-        out[cam.name] = z.reshape(cam.height, cam.width).astype(np.float32)
-    return out
-
-
-def _cloud(items: list[tuple[tuple, tuple]]) -> np.ndarray:
-    V, F, fe = element_boxes(items)
-    return sample_elements(V, F, fe, len(items), 60_000, 1, 0).points
-
-
 @pytest.fixture(scope="module")
 def statuses() -> dict:
-    names = list(BOXES)
-    V, F, fe = element_boxes([BOXES[n] for n in names])
-    infos = [ElementInfo(id=n, name=n, ifc_class=None, storey=None) for n in names]
-    cams = _cameras()
+    cams = ring_cameras((4.0, 2.5, 1.5))
     # What the dense stage kept of the built column: depth on its bottom half (the rest seen past, as
     # stereo does on a column three spacings wide) and no fused point (filtered); nothing of the other.
     col_lo, col_hi = BOXES["BuiltColumn"]
     kept_depth = (col_lo, (col_hi[0], col_hi[1], 1.5))
-    depth = _depth_maps(cams, [BOXES["Wall"], kept_depth])
-    cloud = _cloud([BOXES["Wall"]])
-    out = {}
-    for rule, probe in (("new", 2.0), ("old", 0.0)):
-        cfg = ProgressConfig(n_samples=20_000, silhouette_probe_spacings=probe)
-        res = assess_elements(V, F, fe, infos, np.eye(4), cams, cloud, 100.0, cfg, depth.get, SPACING)
-        out[rule] = {e.id: e for e in res.elements}
-    return out
+    depth = box_depth_maps(cams, [BOXES["Wall"], kept_depth])
+    cloud = box_cloud([BOXES["Wall"]])
+    return {
+        rule: box_statuses(BOXES, cams, depth, cloud, SPACING, silhouette_probe_spacings=probe)
+        for rule, probe in (("new", 2.0), ("old", 0.0))
+    }
 
 
 def test_a_thin_built_column_the_dense_stage_lost_is_not_called_not_built(statuses: dict) -> None:

@@ -18,6 +18,7 @@ from bim_align.align.sampling import face_areas_normals
 from bim_align.cameras import Camera
 from bim_align.errors import InputError
 from bim_align.geometry import median_spacing
+from bim_align.progress.bleed import bleed_band
 from bim_align.progress.config import ProgressConfig
 from bim_align.progress.elements import ElementInfo
 from bim_align.progress.evidence import (
@@ -31,7 +32,7 @@ from bim_align.progress.evidence import (
     systematic_floor,
 )
 from bim_align.progress.indistinct import distinct_samples
-from bim_align.progress.status import Deviation, ElementProgress, judge
+from bim_align.progress.status import Deviation, ElementProgress, is_thin, judge
 from bim_align.progress.visibility import (
     DepthLookup,
     ElementRaycaster,
@@ -155,6 +156,51 @@ def _observe_and_support(
     return samples, visible, sup, free, near, obs
 
 
+def _judged_counts(
+    samples: SurfaceSamples,
+    visible: np.ndarray,
+    sup: np.ndarray,
+    free: np.ndarray,
+    use_depth: bool,
+    n_el: int,
+    cfg: ProgressConfig,
+    tol: Tolerances,
+    thin: np.ndarray,
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
+    """(share of each element's visible samples in the bleed band or None when the rule is off, and the
+    [n_el] visible, supported and seen-through sample counts its status is judged on).
+
+    Those are the counts over the samples outside the band (``bleed``) where the element is well observed
+    there and seen through (``bleed_*`` fields), else over all its visible samples. ``thin`` [n_el]
+    elements are always judged on all of theirs: stereo sees past them whether they stand or not, so
+    the silhouette rule (``status.judge``) decides them.
+    """
+
+    def count(m: np.ndarray) -> np.ndarray:
+        return np.bincount(samples.element, weights=m, minlength=n_el)
+
+    n_v, n_sup, n_free = count(visible), count(sup), count(free)
+    if cfg.bleed_band_spacings <= 0:
+        return None, n_v, n_sup, n_free
+    band = np.zeros(len(visible), dtype=bool)
+    band[visible] = bleed_band(
+        samples.points[visible],
+        samples.element[visible],
+        sup[visible],
+        cfg.bleed_band_spacings * tol.cloud_spacing,
+    )
+    observed = (sup | free) if use_depth else visible
+    c_v, c_sup, c_free, c_obs = (count(m & ~band) for m in (visible, sup, free, observed))
+    clear = (
+        (c_obs >= cfg.min_visible_samples)
+        & (c_obs >= cfg.bleed_min_clear_fraction * count(observed))
+        & (c_free >= cfg.bleed_clear_free_fraction * c_v)
+        & ~thin
+    )
+    band_frac = np.divide(count(band), n_v, out=np.zeros(n_el), where=n_v > 0)
+    return band_frac, *(np.where(clear, c, a) for c, a in ((c_v, n_v), (c_sup, n_sup), (c_free, n_free)))
+
+
 def _distinct_counts(
     V: np.ndarray,
     faces: np.ndarray,
@@ -260,12 +306,15 @@ def assess_elements(
     n_dist = _distinct_counts(V, faces, fe, n_el, samples, visible, cfg, tol)
     n_s = np.bincount(samples.element, minlength=n_el)
     n_v = np.bincount(samples.element, weights=visible, minlength=n_el)
-    n_sup = np.bincount(samples.element, weights=sup, minlength=n_el)
-    n_free = np.bincount(samples.element, weights=free, minlength=n_el)
     # Of the (visible sample, view) observations, those next to a silhouette: a thin element's.
     n_obs = np.bincount(samples.element[visible], weights=obs.views[visible], minlength=n_el)
     n_edge = np.bincount(samples.element[visible], weights=obs.edge[visible], minlength=n_el)
     probing = cfg.silhouette_probe_spacings > 0
+    edge_fracs = [float(n_edge[k] / n_obs[k]) if probing and n_obs[k] else None for k in range(n_el)]
+    thin = np.array([is_thin(f, cfg) for f in edge_fracs], dtype=bool)
+    band_frac, n_v_j, n_sup_j, n_free_j = _judged_counts(
+        samples, visible, sup, free, use_depth, n_el, cfg, tol, thin
+    )
     order = np.argsort(near.element, kind="stable")
     bounds = np.searchsorted(near.element[order], np.arange(n_el + 1))
     r = tol.report_per_sfm
@@ -275,11 +324,11 @@ def assess_elements(
     for k, info in enumerate(infos):
         sel = order[bounds[k] : bounds[k + 1]]
         vis_frac = float(n_v[k] / n_s[k]) if n_s[k] else 0.0
-        sup_frac = float(n_sup[k] / n_v[k]) if n_v[k] else 0.0
-        free_frac = (float(n_free[k] / n_v[k]) if n_v[k] else 0.0) if use_depth else None
+        sup_frac = float(n_sup_j[k] / n_v_j[k]) if n_v_j[k] else 0.0
+        free_frac = (float(n_free_j[k] / n_v_j[k]) if n_v_j[k] else 0.0) if use_depth else None
         dev, offset, offset_p = _deviation(near.signed[sel], offsets.get(k), tol.deviation_floor, r, R)
         n_d = None if n_dist is None else int(n_dist[k])
-        edge_frac = float(n_edge[k] / n_obs[k]) if probing and n_obs[k] else None
+        edge_frac = edge_fracs[k]
         status, reason = judge(
             vis_frac,
             int(n_v[k]),
@@ -305,6 +354,7 @@ def assess_elements(
                 free_space_fraction=None if free_frac is None else round(free_frac, 4),
                 distinct_fraction=None if n_d is None else round(n_d / n_v[k], 4) if n_v[k] else 0.0,
                 silhouette_fraction=None if edge_frac is None else round(edge_frac, 4),
+                bleed_band_fraction=None if band_frac is None else round(float(band_frac[k]), 4),
                 reason=reason,
                 deviation_cm=dev,
                 n_points=len(sel),

@@ -83,6 +83,30 @@ class ProgressConfig(StageConfig):
     tuning zoo, unbuilt columns were seen through on 64-95 % (10th-90th percentile), built ones the dense
     stage lost on 20-67 %; 0.5 / 0.6 / 0.7 at a probe of 2 spacings: precision 0.962 / 0.966 / 0.969,
     unbuilt elements found 432 / 426 / 408."""
+    not_built_free_fraction: float = Field(0.3, ge=0.0, le=1.0)
+    """A not_built verdict needs at least this share of the element's judged visible samples seen through
+    (positive evidence of absence); below it, an unsupported element gets no verdict (``no_evidence``).
+    Thin elements have their own bar (``thin_free_space_fraction``). On 24 tuning zoo sites (0-11 with 6
+    displaced elements each, 13, 16, 18, 20, 23, 25, 30, 32, 35, 36, 42, 47; quick, true alignment, the
+    bleed band at 6): 0 / 0.3 / 0.4 / 0.5 found 435 / 430 / 420 / 411 unbuilt elements for 17 / 9 / 7 /
+    5 false not_built (built columns the dense stage lost, seen through on 21-49 % of them)."""
+    bleed_band_spacings: float = Field(6.0, ge=0.0, le=100.0)
+    """Width, in as-built cloud spacings, of the band next to a supported neighbour where that
+    neighbour's points bleed onto an element (``bleed``; 0: off). An element that is not thin is judged
+    on its samples outside the band when ``bleed_min_clear_fraction`` of its observed samples lie there
+    and ``bleed_clear_free_fraction`` of them are seen through. On the 24 tuning sites above (without
+    ``not_built_free_fraction``) 0 / 4 / 6 / 8 / 10 spacings found 421 / 436 / 435 / 436 / 433 unbuilt
+    elements, not_built precision 0.961 / 0.962 (17 false) at every width: the walls of unbuilt storeys
+    (zoo 6, 18, 42) whose lowest metre the slab edge's smear supported, read partial before."""
+    bleed_min_clear_fraction: float = Field(0.25, ge=0.0, le=1.0)
+    """Share of an element's observed samples that must lie outside the bleed band for it to be judged
+    on those alone."""
+    bleed_clear_free_fraction: float = Field(0.7, ge=0.0, le=1.0)
+    """...and the share of its visible samples outside the band that the depth maps see through: the
+    band's support is a neighbour's bleed only when the element's surface beyond it is seen to be empty
+    (a textureless built wall has its points near its edges too, and holes, not free space, between: on
+    tuning zoo 1 one such wall read not_built without this). 0.6 / 0.7 / 0.8 found 437 / 435 / 433 at
+    6 spacings, 17 false each."""
     min_visible_fraction: float = Field(0.05, ge=0.0, le=1.0)
     """Below this visible share of its surface an element is not visible (no verdict)."""
     min_visible_samples: int = Field(10, ge=1)

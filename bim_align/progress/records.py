@@ -3,7 +3,7 @@
 ``elements.json`` is ``{"survey_date", "units", "tolerances", "counts", "elements": [records]}``;
 a record is an ``ElementProgress`` (id, name, ifc_class, storey, status, visible_fraction,
 supported_fraction, free_space_fraction, deviation_cm {median, p95, offset, offset_vector}, n_points, n_samples,
-distinct_fraction, silhouette_fraction, reason).
+distinct_fraction, silhouette_fraction, bleed_band_fraction, reason).
 The CSV has the same records flattened, one row per element.
 """
 
@@ -37,6 +37,7 @@ CSV_COLUMNS = (
     "distinct_fraction",
     "reason",
     "silhouette_fraction",
+    "bleed_band_fraction",
 )
 
 
@@ -85,6 +86,7 @@ def csv_row(e: ElementProgress) -> dict[str, Any]:
         "distinct_fraction": e.distinct_fraction,
         "reason": e.reason,
         "silhouette_fraction": e.silhouette_fraction,
+        "bleed_band_fraction": e.bleed_band_fraction,
     }
 
 

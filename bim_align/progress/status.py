@@ -68,6 +68,10 @@ class ElementProgress(BaseModel):
     """Share of the element's observations (visible sample, seeing view) within the silhouette probe of
     an edge of the BIM in that view (``progress.silhouette_probe_spacings``); None when the probe is off.
     From ``progress.thin_silhouette_fraction`` up the element is thin for the survey's resolution."""
+    bleed_band_fraction: float | None = None
+    """Share of the visible samples next to a supported neighbour, where its points bleed onto this
+    element (``progress.bleed_band_spacings``; None when off). When enough of its observations lie
+    outside the band, supported_fraction and free_space_fraction are those of the samples outside it."""
     reason: Reason | None = None
     """Why an element got no verdict (not_visible): ``unseen`` (too little of it in view),
     ``no_evidence`` (the dense stage left a hole there), ``indistinct`` (all of its visible surface
@@ -110,6 +114,12 @@ def classify(
     )[0]
 
 
+def is_thin(silhouette_fraction: float | None, cfg: ProgressConfig) -> bool:
+    """An element is thin for the survey's resolution when enough of its observations lie next to a
+    silhouette of the BIM (``thin_silhouette_fraction``; never when the probe is off: None)."""
+    return silhouette_fraction is not None and silhouette_fraction >= cfg.thin_silhouette_fraction
+
+
 def judge(
     visible_fraction: float,
     n_visible: int,
@@ -150,10 +160,12 @@ def judge(
         if observed < cfg.min_evidence_fraction:
             return "not_visible", "no_evidence"
         share = supported_fraction / observed
-    thin = silhouette_fraction is not None and silhouette_fraction >= cfg.thin_silhouette_fraction
+    thin = is_thin(silhouette_fraction, cfg)
     if share < cfg.not_built_fraction:
         if thin and (free_space_fraction or 0.0) < cfg.thin_free_space_fraction:
             return "not_visible", "thin"
+        if free_space_fraction is not None and free_space_fraction < cfg.not_built_free_fraction:
+            return "not_visible", "no_evidence"
         return "not_built", None
     if n_distinct is not None and n_distinct < cfg.min_distinct_samples:
         return "not_visible", "indistinct"

@@ -1,4 +1,5 @@
-"""Camera poses for tests: the library's ``look_at`` and a pinhole ``Camera`` built on it."""
+"""Camera poses and box scenes for tests: the library's ``look_at``, a pinhole ``Camera`` built on it,
+and what a survey of a few boxes would give (a ring of views, their depth maps, a cloud)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,15 @@ import numpy as np
 from bim_align.cameras import Camera
 from bim_align.geometry import look_at
 
-__all__ = ["element_boxes", "look_at", "look_at_camera", "pinhole_K"]
+__all__ = [
+    "box_cloud",
+    "box_depth_maps",
+    "element_boxes",
+    "look_at",
+    "look_at_camera",
+    "pinhole_K",
+    "ring_cameras",
+]
 
 
 def pinhole_K(f: float, width: int, height: int) -> np.ndarray:
@@ -36,3 +45,47 @@ def element_boxes(boxes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         fe.append(np.full(len(f), k))
         n += len(v)
     return np.vstack(V), np.vstack(F), np.concatenate(fe)
+
+
+def ring_cameras(
+    target, n: int = 12, distance: float = 14.0, elevation: float = 0.5, phase: float = 0.5
+) -> list[Camera]:
+    """``n`` 200x150 views (60 deg field of view) on a ring around ``target``, ``elevation`` rad up,
+    view k at azimuth 2 pi (k + ``phase``) / n."""
+    from bim_align.synthetic.trajectory import intrinsics
+
+    K = intrinsics(200, 150, 60.0)
+    target = np.asarray(target, dtype=np.float64)
+    cams = []
+    for k in range(n):
+        az = 2 * np.pi * (k + phase) / n
+        C = target + distance * np.array(
+            [np.cos(az) * np.cos(elevation), np.sin(az) * np.cos(elevation), np.sin(elevation)]
+        )
+        cams.append(Camera(f"{k:03d}.jpg", K.copy(), look_at(C, target), 200, 150))
+    return cams
+
+
+def box_depth_maps(cams: list[Camera], scene) -> dict[str, np.ndarray]:
+    """z-depth of the as-built ``scene`` (boxes ``[(lo, hi), ...]`` and a ground far larger than the
+    site) in each view, keyed by image name."""
+    from bim_align.progress.visibility import ElementRaycaster
+
+    V, F, _ = element_boxes([*scene, ((-60.0, -60.0, -0.01), (60.0, 60.0, 0.0))])
+    caster = ElementRaycaster(V, F)
+    out = {}
+    for cam in cams:
+        u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+        o, d = cam.rays(np.stack([u.ravel(), v.ravel()], 1))
+        t, prim = caster.first_hits(o, d)
+        z = np.where(prim >= 0, t * (d @ cam.R[2]), 0.0)
+        out[cam.name] = z.reshape(cam.height, cam.width).astype(np.float32)
+    return out
+
+
+def box_cloud(items, n: int = 60_000) -> np.ndarray:
+    """[n,3] as-built points spread over the boxes' surfaces (area-weighted)."""
+    from bim_align.progress.visibility import sample_elements
+
+    V, F, fe = element_boxes(items)
+    return sample_elements(V, F, fe, len(items), n, 1, 0).points
