@@ -141,7 +141,8 @@ def judge(
     is also significant at ``deviation_significance``.
 
     With depth maps (``free_space_fraction`` not None) support is judged over the observed samples
-    (supported or seen through), so a hole of the dense cloud is no evidence of absence.
+    (supported or seen through), so a hole of the dense cloud is no evidence of absence; and not_built
+    needs ``not_built_free_fraction`` of the visible samples seen through (else ``no_evidence``).
 
     ``n_distinct``: visible samples with no other element within the support tolerance. Below
     ``min_distinct_samples`` a built, partial or deviating verdict is withdrawn (``indistinct``):
