@@ -89,7 +89,7 @@ def storey_rows(records: Sequence[ElementProgress]) -> list[list[Any]]:
 
 REASON_WORDS: dict[str, str] = {
     "unseen": "unseen (too little of them in view)",
-    "no_evidence": "without evidence (holes of the dense cloud)",
+    "no_evidence": "without evidence (holes of the dense cloud: neither points on them nor enough seen through)",
     "indistinct": "indistinct (within the tolerance of other elements)",
     "thin": "too thin for the survey's resolution (fly lower or take larger photos)",
 }

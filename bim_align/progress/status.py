@@ -74,8 +74,9 @@ class ElementProgress(BaseModel):
     outside the band, supported_fraction and free_space_fraction are those of the samples outside it."""
     reason: Reason | None = None
     """Why an element got no verdict (not_visible): ``unseen`` (too little of it in view),
-    ``no_evidence`` (the dense stage left a hole there), ``indistinct`` (all of its visible surface
-    lies within the tolerance of another element, whose points could be what supports it) or
+    ``no_evidence`` (the dense stage left a hole there: too little of it supported or seen through, or
+    unsupported and seen through on less than ``not_built_free_fraction``), ``indistinct`` (all of its
+    visible surface lies within the tolerance of another element, whose points could be what supports it) or
     ``thin`` (a few cloud spacings wide in the photos, not supported, and not seen through clearly
     enough: stereo loses a built part that thin about as often as it sees past an unbuilt one)."""
     deviation_cm: Deviation = Field(default_factory=Deviation)
