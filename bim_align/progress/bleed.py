@@ -8,8 +8,10 @@ the per-element support test cannot tell). The indistinct rule (``indistinct``) 
 within the support tolerance; this band is wider and only exists next to a neighbour that is itself
 supported (an unbuilt neighbour bleeds nothing).
 
-The stage then judges an element on its samples outside the band when enough of its observations
-lie there (``progress.bleed_min_clear_fraction``), else on all of them, as before.
+The stage (``assess._judged_counts``) then judges an element that is not thin on its samples outside
+the band when enough of its observations lie there (``progress.bleed_min_clear_fraction``) and most of
+those are seen through (``progress.bleed_clear_free_fraction``: the surface beyond the smear is seen
+to be empty), else on all of them, as before.
 """
 
 from __future__ import annotations
