@@ -18,25 +18,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from bim_align.progress.indistinct import near_other_element
+
 
 def bleed_band(points: np.ndarray, element: np.ndarray, supported: np.ndarray, radius: float) -> np.ndarray:
     """[S] True where a supported sample of another element lies within ``radius`` of the sample.
 
     ``points`` [S,3] (visible surface samples), their ``element`` index [S] and ``supported`` flags [S].
     """
-    from scipy.spatial import cKDTree
-
     P = np.asarray(points, dtype=np.float64)
     el = np.asarray(element, dtype=np.int64)
     sup = np.asarray(supported, dtype=bool)
-    out = np.zeros(len(P), dtype=bool)
-    if len(P) == 0 or radius <= 0 or not sup.any():
-        return out
-    src = np.flatnonzero(sup)
-    hits = cKDTree(P[src]).query_ball_point(P, radius)
-    counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
-    if counts.sum() == 0:
-        return out
-    owner = np.repeat(np.arange(len(P)), counts)
-    other = el[src[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits if h])]] != el[owner]
-    return np.bincount(owner[other], minlength=len(P)) > 0
+    return near_other_element(P, el, P[sup], el[sup], radius)

@@ -34,19 +34,33 @@ def distinct_samples(
     apart (at most ``max_surface_samples`` points), so a distance is measured to within that spacing.
     ``points`` [S,3] with their element index [S]; the mesh in the same frame.
     """
-    from scipy.spatial import cKDTree
-
     P = np.asarray(points, dtype=np.float64)
-    own = np.asarray(element, dtype=np.int64)
     if len(P) == 0 or radius <= 0:
         return np.ones(len(P), dtype=bool)
     area = float(face_areas_normals(vertices, faces)[0].sum())
     n_fine = int(np.clip(np.ceil(area / (radius / 3.0) ** 2), 1_000, max_surface_samples))
     fine = sample_elements(vertices, faces, face_element, n_elements, n_fine, 1, seed)
-    hits = cKDTree(fine.points).query_ball_point(P, radius)
+    return ~near_other_element(P, element, fine.points, fine.element, radius)
+
+
+def near_other_element(
+    points: np.ndarray, element: np.ndarray, ref_points: np.ndarray, ref_element: np.ndarray, radius: float
+) -> np.ndarray:
+    """[N] True where a reference point of another element than the point's own lies within ``radius``.
+
+    ``points`` [N,3] with their ``element`` index [N]; ``ref_points`` [M,3] with ``ref_element`` [M].
+    """
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, dtype=np.float64)
+    own = np.asarray(element, dtype=np.int64)
+    ref_el = np.asarray(ref_element, dtype=np.int64)
+    if len(P) == 0 or len(ref_el) == 0 or radius <= 0:
+        return np.zeros(len(P), dtype=bool)
+    hits = cKDTree(np.asarray(ref_points, dtype=np.float64)).query_ball_point(P, radius)
     counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
     if counts.sum() == 0:
-        return np.ones(len(P), dtype=bool)
+        return np.zeros(len(P), dtype=bool)
     owner = np.repeat(np.arange(len(P)), counts)
-    other = fine.element[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits if h])] != own[owner]
-    return np.bincount(owner[other], minlength=len(P)) == 0
+    other = ref_el[np.concatenate([np.asarray(h, dtype=np.int64) for h in hits if h])] != own[owner]
+    return np.bincount(owner[other], minlength=len(P)) > 0
