@@ -86,14 +86,30 @@ PAPER_TERMS: tuple[PaperTerm, ...] = (
     PaperTerm(
         "coarse.keep_if_not_worse",
         False,
-        "a phase hands on its start when its result verifies worse, coarse",
-        "a safety net, not an accuracy gain: only acts when a phase made things worse (issue 13's 7.4 -> 9.9 deg)",
+        "a phase hands on its start when its result verifies worse, or sinks the BIM into the ground, coarse",
+        "a safety net, not an accuracy gain: only acts when a phase made things worse (issue 13's 7.4 -> 9.9 deg); "
+        "the ground rule caught the coarse stage turning tuning zoo 18 (unbuilt floors) 180 deg by sinking it 23 %",
     ),
     PaperTerm(
         "fine.keep_if_not_worse",
         False,
-        "a phase hands on its start when its result verifies worse, fine",
+        "a phase hands on its start when its result verifies worse, or sinks the BIM into the ground, fine",
         "as above",
+    ),
+    PaperTerm(
+        "coarse.retry_sunk_without_not_built",
+        False,
+        "a phase whose result sank the BIM into the ground is refined again without the elements read not built",
+        "tuning quick runs, unbuilt floors (`bim-align run` / `benchmarks/accuracy.py`, scored against the "
+        "truth): zoo 6 fine 0.28 px (0.97x manual; without the retry both phases hand on their start), zoo 18 "
+        "0.07 deg / 1.14x (before the ground rule a sunk twin won the multi-start: 180 deg), zoo 42 1.27x "
+        "(before: sunk a storey); no other tuning site sank",
+    ),
+    PaperTerm(
+        "fine.retry_sunk_without_not_built",
+        False,
+        "the same retry, fine",
+        "as above (zoo 6's gain is the fine phase's retry)",
     ),
     PaperTerm(
         "fine.edge_polish",

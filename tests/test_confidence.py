@@ -63,20 +63,23 @@ def stage_run(tmp_path_factory):
     return a
 
 
-def _fake_refine(result_of):
-    """A stand-in for the 3DGS phase: ``result_of(start) -> matrix`` (records its starts)."""
+def _fake_refine(result_of, faces_seen=None):
+    """A stand-in for the 3DGS phase: ``result_of(start) -> matrix`` (records its starts); ``faces_seen(n)``,
+    when given, decides the result from the number of faces it was given instead."""
     calls = []
 
     def fake(V, F, previous, views, cfg, **kwargs):
         calls.append(np.asarray(previous))
-        T = np.asarray(result_of(np.asarray(previous)), np.float64)
+        T = np.asarray(
+            result_of(np.asarray(previous)) if faces_seen is None else faces_seen(len(F)), np.float64
+        )
         return refine_mod.StageOutcome(T, TrainResult(delta=T @ sim3.invert_sim3(previous)), [])
 
     return fake, calls
 
 
-def _coarse(a, alignment, monkeypatch, result_of, **cfg):
-    fake, calls = _fake_refine(result_of)
+def _coarse(a, alignment, monkeypatch, result_of, faces_seen=None, **cfg):
+    fake, calls = _fake_refine(result_of, faces_seen)
     monkeypatch.setattr(refine_mod, "refine_alignment", fake)
     art = refine_mod.run_coarse(
         a["survey"], a["recon"], a["bim"], alignment, a["priors"], TrainConfig(mask="none", **cfg), a["run"]
@@ -111,6 +114,63 @@ def test_a_stage_that_makes_things_worse_hands_on_its_start(stage_run, monkeypat
     # switched off, the worse result goes through (and is reported low)
     art, _ = _coarse(stage_run, init, monkeypatch, lambda start: worse, keep_if_not_worse=False)
     np.testing.assert_allclose(np.asarray(art.stages["coarse"]), worse)
+
+
+def test_a_stage_that_sinks_the_building_into_the_ground_hands_on_its_start(stage_run, monkeypatch):
+    """Repeating storeys explain the photos as well a storey lower, the unbuilt floors hidden underground, and
+    the depth verification may even score that higher: a result that puts clearly more of the BIM below the
+    as-built ground than its start is discarded however it verifies; a small settling is kept."""
+    c, init = stage_run["case"], stage_run["init"]
+    T0 = np.asarray(init.bim_to_sfm)
+    up = c.ground[:3] / np.linalg.norm(c.ground[:3])
+    h = c.building @ up
+    height = float(np.percentile(h, 99) - np.percentile(h, 1))
+
+    def lowered(frac):
+        return sim3.sim3_matrix(1.0, np.eye(3), -frac * height * up) @ T0
+
+    real = refine_mod.stage_verifier
+
+    def blind_to_the_ground(*a, **kw):
+        v = real(*a, **kw)
+        inner = v.__call__
+
+        class Blind(type(v)):
+            def __call__(self, T):  # every pose explains the photos equally well
+                return {**inner(T), "score": 1.0}
+
+        return Blind(v.evidence, v.bim, v.cfg, v.footprint)
+
+    monkeypatch.setattr(refine_mod, "stage_verifier", blind_to_the_ground)
+    sunk = lowered(0.4)
+    art, _ = _coarse(stage_run, init, monkeypatch, lambda start: sunk)
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), T0)
+    ver = art.history["coarse"]["verification"]
+    assert ver["outcome"].startswith("handed on its start") and "below the as-built ground" in ver["outcome"]
+    np.testing.assert_allclose(np.asarray(ver["rejected_matrix"]), sunk)
+    # settling by 1 % of the height is no sinking
+    settled = lowered(0.01)
+    art, _ = _coarse(stage_run, init, monkeypatch, lambda start: settled)
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), settled)
+    assert art.history["coarse"]["verification"]["outcome"] == "kept its result"
+    # the sunk start refined again without the elements read not built there: that result is kept
+    F_all = refine_mod.stage_mesh(stage_run["bim"])[1]
+    monkeypatch.setattr(
+        refine_mod, "_built_faces", lambda run, bim, F, T: (F[: len(F) // 2], "left out half of the BIM")
+    )
+    art, calls = _coarse(
+        stage_run,
+        init,
+        monkeypatch,
+        lambda start: sunk,
+        faces_seen=lambda n: settled if n < len(F_all) else sunk,
+    )
+    assert len(calls) == 2
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), settled)
+    tries = art.history["coarse"]["verification"]["tries"]
+    assert tries[0]["handed_on_its_start"] and "below the as-built ground" in tries[0]["why"]
+    assert tries[1]["retry"] and not tries[1]["handed_on_its_start"]
+    assert any("left out half of the BIM" in n for n in art.summary["coarse"]["notes"])
 
 
 def test_a_stage_that_improves_keeps_its_result_and_a_wrong_result_is_low(stage_run, monkeypatch):

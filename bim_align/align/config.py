@@ -336,6 +336,9 @@ class TrainConfig(StageConfig):
     """A result verifying at most this much worse than its start is kept: the verification cannot tell poses
     that close apart (2 deg of yaw cost 0.03-0.05 of score on the calibration seeds, a sub-pixel refinement
     less), and the photometric stages see finer than it."""
+    retry_sunk_without_not_built: bool = True
+    """When the kept result sank the BIM into the ground (more of it below the as-built ground than at its start,
+    by ``verify.underground_margin``), refine that start again without the elements read not built there."""
     multi_start_margin: float = Field(0.05, ge=0)
     """Coarse: when the initial candidates' verification margin is below this, start from the best few."""
     multi_start_top: int = Field(3, ge=1)

@@ -188,6 +188,8 @@ class _StageInputs:
     mask_used: str
     has_depth: bool
     notes: list[str]
+    ground_samples: np.ndarray | None = None
+    """Surface samples of the whole BIM (its frame) for the below-ground check (``sank_below_ground``)."""
 
 
 def _stage_inputs(
@@ -230,48 +232,92 @@ def _stage_inputs(
     V, F = stage_mesh(bim)
     F_train = F
     if cfg.leave_out_not_built:
-        from bim_align.progress.stage import not_built_faces
+        F_train, note = _built_faces(run, bim, F, np.asarray(alignment.bim_to_sfm, np.float64))
+        notes.append(note)
+    from bim_align.align.sampling import sample_surface
 
-        drop, rec = not_built_faces(run, bim, np.asarray(alignment.bim_to_sfm, np.float64))
-        F_train = F[~drop]
-        notes.append(
-            f"left out {rec['not_built_elements']} of {rec['elements']} BIM elements read not built at the start "
-            f"pose ({rec['area_fraction']:.1%} of the BIM's area)"
-            + (f"; kept all: {rec['kept_all']}" if "kept_all" in rec else "")
-        )
+    verifier = stage_verifier(run, model.cameras, V, F, alignment)
+    ground = None
+    if verifier is not None and verifier.evidence.ground is not None:
+        ground = sample_surface(V, F, GROUND_SAMPLES, seed=0)[0]
     return _StageInputs(
-        cfg,
-        views,
-        V,
-        F_train,
-        stage_verifier(run, model.cameras, V, F, alignment),
-        mask_used,
-        depth_dir is not None,
-        notes + view_notes,
+        cfg, views, V, F_train, verifier, mask_used, depth_dir is not None, notes + view_notes, ground
     )
 
 
+def _built_faces(run: RunFolder, bim: BimArtifact, F: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, str]:
+    """The faces of ``F`` without the BIM elements the as-built evidence reads not built under ``T``, and a note."""
+    from bim_align.progress.stage import not_built_faces
+
+    drop, rec = not_built_faces(run, bim, T)
+    note = (
+        f"left out {rec['not_built_elements']} of {rec['elements']} BIM elements read not built at the start "
+        f"pose ({rec['area_fraction']:.1%} of the BIM's area)"
+        + (f"; kept all: {rec['kept_all']}" if "kept_all" in rec else "")
+    )
+    return F[~drop], note
+
+
+WORSE = "verified worse than that start"
+
+GROUND_SAMPLES = 4000
+"""BIM surface samples of the below-ground check: its share is read to 1/4000."""
+
+
+def sank_below_ground(x: _StageInputs, T: np.ndarray, T0: np.ndarray) -> dict[str, float] | None:
+    """The shares of the BIM below the as-built ground under the result ``T`` and its start ``T0``, when ``T``
+    puts more of it there than ``T0`` by over ``verify.underground_margin``; else None.
+
+    Repeating storeys explain the photos as well a storey or two lower, the unbuilt upper floors then hidden
+    underground where no camera can contradict them; the depth verification cannot see that (it scores the
+    sunk pose higher: no more BIM in free space). The initial stage grounds its candidates and breaks such
+    ties by the ground (``initial._ground_tie_break``); a refinement that sinks its start is held to the same
+    rule: buildings rise from the ground. A basement below the ground is no such change: it is there at the
+    start already.
+    """
+    from bim_align.align.initial import below_ground
+
+    if x.ground_samples is None or x.verifier is None:
+        return None
+    ev, margin = x.verifier.evidence, x.verifier.cfg.underground_margin
+    after, before = below_ground(x.ground_samples, T, ev), below_ground(x.ground_samples, T0, ev)
+    return {"result": after, "start": before} if after - before > margin else None
+
+
+@dataclass
+class _Runner:
+    """Where and how a stage's refinements run: the run folder (the polish's building cloud), the device and
+    renderer backend, the progress sink and the run's ICP settings for the polish."""
+
+    run: RunFolder
+    device: str
+    backend: str
+    progress: ProgressFn | None
+    icp_cfg: IcpConfig | None
+
+
 def _refine_starts(
-    starts: list[tuple[str, np.ndarray]],
-    x: _StageInputs,
-    start_terms: dict[str, Any] | None,
-    run: RunFolder,
-    device: str,
-    backend: str,
-    progress: ProgressFn | None,
-    icp_cfg: IcpConfig | None,
+    starts: list[tuple[str, np.ndarray]], x: _StageInputs, start_terms: dict[str, Any] | None, how: _Runner
 ) -> list[dict[str, Any]]:
-    """Each start refined (and polished), verified, and handed on when its result verifies worse than it."""
+    """Each start refined (and polished), verified, and handed on when its result verifies worse than it or
+    sinks the BIM into the ground (``sank_below_ground``)."""
     cfg, verifier = x.cfg, x.verifier
     tries = []
     for label, T0 in starts:
         out = refine_alignment(
-            x.vertices, x.faces, T0, x.views, cfg, device=device, backend=backend, progress=progress
+            x.vertices,
+            x.faces,
+            T0,
+            x.views,
+            cfg,
+            device=how.device,
+            backend=how.backend,
+            progress=how.progress,
         )
         T_3dgs, polish = out.matrix, None
         T_try = T_3dgs
         if cfg.icp_polish:
-            T_try, polish = _icp_polish(T_3dgs, x.vertices, x.faces, run, cfg, icp_cfg=icp_cfg)
+            T_try, polish = _icp_polish(T_3dgs, x.vertices, x.faces, how.run, cfg, icp_cfg=how.icp_cfg)
         edge = None
         if cfg.edge_polish:
             T_edge_start = T_try
@@ -279,15 +325,25 @@ def _refine_starts(
             edge["start_matrix"] = T_edge_start.tolist()
         terms = verifier(T_try) if verifier is not None else None
         handed_on, eff = False, (terms["score"] if terms is not None else 0.0)
+        t0_terms, why, sank = None, None, None
         if terms is not None and cfg.keep_if_not_worse:
-            # each start, like the stage, counts as its start when its result explains the photos worse
+            # each start, like the stage, counts as its start when its result explains the photos worse,
+            # or sank the building into the ground
             t0_terms = start_terms if label == "start" else verifier(T0)
+            sank = sank_below_ground(x, T_try, T0)
+            reasons = []
             if terms["score"] < t0_terms["score"] - cfg.keep_tolerance:
+                reasons.append(WORSE)
+            if sank is not None:
+                reasons.append(
+                    f"put {sank['result']:.0%} of the BIM below the as-built ground "
+                    f"(its start {sank['start']:.0%})"
+                )
+            why = " and ".join(reasons) or None
+            if why is not None:
                 handed_on, eff = True, t0_terms["score"]
-                if label != "start":
-                    x.notes.append(
-                        f"the result from {label} verified worse than that start and was discarded"
-                    )
+                if label != "start":  # the stage's own start: its outcome says so (``_verify_stage``)
+                    x.notes.append(f"the result from {label} {why} and was discarded")
         tries.append(
             {
                 "label": label,
@@ -299,6 +355,9 @@ def _refine_starts(
                 "edge_polish": edge,
                 "terms": terms,
                 "handed_on": handed_on,
+                "why_handed_on": why,
+                "sank": sank,
+                "start_terms": t0_terms,
                 "effective_score": eff,
             }
         )
@@ -324,26 +383,39 @@ def _verify_stage(
         "start_terms": start_terms,
         "result_terms": best["terms"],
         "tries": [
-            {"from": r["label"], "score": r["terms"]["score"], "handed_on_its_start": r["handed_on"]}
+            {
+                "from": r["label"],
+                "score": r["terms"]["score"],
+                "handed_on_its_start": r["handed_on"],
+                **({"why": r["why_handed_on"]} if r["why_handed_on"] else {}),
+                **({"retry": r["retry"]} if "retry" in r else {}),
+            }
             for r in tries
         ],
     }
-    if len(tries) > 1:
+    others = [r for r in tries if r["label"] != best["label"]]
+    if others:
         # the ambiguity measured afresh: every start refined, the kept one against the best other
         verification["multi_start_margin"] = best["effective_score"] - max(
-            r["effective_score"] for r in tries if r is not best
+            r["effective_score"] for r in others
         )
         notes.append(
-            f"multi-start from {len(tries)} initial candidates (init margin small); kept the one "
+            f"multi-start from {len(others) + 1} initial candidates (init margin small); kept the one "
             f"from {best['label']} (score {best['terms']['score']:.3f})"
         )
-    if cfg.keep_if_not_worse and best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance:
-        T = T_start
-        verification["outcome"] = (
-            f"handed on its start: the result verified worse "
-            f"({best['terms']['score']:.3f} < {start_terms['score']:.3f} - "
-            f"{cfg.keep_tolerance:g})"
-        )
+    worse_than_stage_start = best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance
+    if best["handed_on"] or (cfg.keep_if_not_worse and worse_than_stage_start):
+        # the kept start's own matrix (the stage's start, or another start that verified clearly better)
+        T = best["start"] if best["handed_on"] and best["label"] != "start" else T_start
+        if best["why_handed_on"] in (None, WORSE):
+            ref = best["start_terms"] if best["handed_on"] else start_terms
+            why = (
+                f"the result verified worse ({best['terms']['score']:.3f} < "
+                f"{ref['score']:.3f} - {cfg.keep_tolerance:g})"
+            )
+        else:
+            why = f"the result {best['why_handed_on']}"
+        verification["outcome"] = f"handed on its start: {why}"
         verification["rejected_matrix"] = best["T"].tolist()
         notes.append(f"{stage} {verification['outcome']}")
     else:
@@ -398,8 +470,11 @@ def _run_stage(
     T_start = np.asarray(alignment.bim_to_sfm, dtype=np.float64)
     start_terms = verifier(T_start) if verifier is not None else None
     starts = [("start", T_start)] + (_multi_starts(alignment, cfg, verifier) if stage == "coarse" else [])
-    tries = _refine_starts(starts, x, start_terms, run, device, backend, progress, icp_cfg)
+    how = _Runner(run, device, backend, progress, icp_cfg)
+    tries = _refine_starts(starts, x, start_terms, how)
     best = _best_try(tries, verifier)
+    if _sank(best) and cfg.retry_sunk_without_not_built and not cfg.leave_out_not_built:
+        best = _retry_without_not_built(best, tries, x, bim, start_terms, how)
     out, polish = best["out"], best["polish"]
     x.notes += out.notes
     if polish is not None:
@@ -412,11 +487,14 @@ def _run_stage(
         ep = best["edge_polish"]
         keys = ("outcome", "shift_px", "inlier_rms_px", "matched_share", "split_px", "split", "start_matrix")
         verification["edge_polish"] = {k: ep.get(k) for k in keys}
-    final_terms = (start_terms if T is T_start else best["terms"]) if verifier is not None else None
+    kept_start = T is T_start or T is best["start"]
+    final_terms = None
+    if verifier is not None:
+        final_terms = start_terms if T is T_start else best["start_terms"] if kept_start else best["terms"]
     art = alignment.model_copy(deep=True)
     art.run_dir = str(run.root)
     if cfg.icp_polish or cfg.edge_polish:
-        art.stages[f"{stage}_3dgs"] = (T_start if T is T_start else best["T_3dgs"]).tolist()
+        art.stages[f"{stage}_3dgs"] = (T if kept_start else best["T_3dgs"]).tolist()
     art.stages[stage] = T.tolist()
     art.bim_to_sfm = T.tolist()
     art.scale = float(np.cbrt(np.linalg.det(T[:3, :3])))
@@ -443,6 +521,44 @@ def _run_stage(
     write_alignment(run, art, stage)
     art.add_file("alignment", run.alignment_json)
     return art
+
+
+def _sank(t: dict[str, Any]) -> bool:
+    """The try was handed on because (among others) its result sank the BIM into the ground."""
+    return bool(t["handed_on"] and t.get("sank"))
+
+
+def _retry_without_not_built(
+    best: dict[str, Any],
+    tries: list[dict[str, Any]],
+    x: _StageInputs,
+    bim: BimArtifact,
+    start_terms: dict[str, Any] | None,
+    how: _Runner,
+) -> dict[str, Any]:
+    """The kept start refined again without the BIM elements read not built there, when its result sank.
+
+    A result sinks when the unbuilt storeys pull the photometric fit down onto the built ones; without them
+    nothing pulls (``leave_out_not_built``, off by default because at a pose still off it also leaves out
+    built elements where the dense cloud has holes). The retry is held to the same rules as every try; it
+    replaces ``best`` only when it is kept (appended to ``tries`` either way).
+    """
+    import dataclasses
+
+    try:
+        F_built, note = _built_faces(how.run, bim, x.faces, best["start"])
+    except InputError as e:  # no dense cloud or depth to read the elements from: nothing to leave out
+        x.notes.append(f"the result sank into the ground; no retry: {e}")
+        return best
+    x.notes.append(f"the result sank into the ground; refined again from {best['label']}: {note}")
+    if len(F_built) == len(x.faces):
+        return best
+    x2 = dataclasses.replace(x, faces=F_built, notes=x.notes)
+    retry = _refine_starts([(best["label"], best["start"])], x2, start_terms, how)[0]
+    retry["label"] = best["label"]
+    retry["retry"] = "without the elements read not built"
+    tries.append(retry)
+    return best if retry["handed_on"] else retry
 
 
 def _best_try(tries: list[dict[str, Any]], verifier: Verifier | None) -> dict[str, Any]:
