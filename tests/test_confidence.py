@@ -275,6 +275,27 @@ def test_multi_start_keeps_the_initial_choice_unless_another_start_is_clearly_be
     assert art.history["coarse"]["verification"]["outcome"].startswith("handed on its start")
 
 
+def test_another_start_whose_refinement_failed_does_not_overrule_the_initial_choice(stage_run, monkeypatch):
+    """A rival start that itself verifies better than the initial choice, but whose refinement was handed on,
+    brings no new evidence: the initial stage's choice (which may rest on its ground or edge tie-break) stands."""
+    c, init = stage_run["case"], stage_run["init"]
+    ctr, up = c.building.mean(0), c.ground[:3]
+    chosen = turned(c.T_true, 12.0, up, ctr)
+    tie = init.model_copy(deep=True)
+    tie.bim_to_sfm, tie.stages = chosen.tolist(), {"init": chosen.tolist()}
+    tie.init_candidates = [
+        init.init_candidates[0].model_copy(update={"matrix": chosen.tolist(), "score": 0.8}),
+        init.init_candidates[1].model_copy(update={"matrix": c.T_true.tolist(), "score": 0.9, "rival": True}),
+    ]
+    tie.summary["stages_confidence"] = {"init": {"level": "low", "margin": -0.1}}
+    far = turned(c.T_true, 60.0, up, ctr)
+    art, calls = _coarse(stage_run, tie, monkeypatch, lambda s: s if np.allclose(s, chosen) else far)
+    assert len(calls) == 2
+    np.testing.assert_allclose(np.asarray(art.bim_to_sfm), chosen)
+    tries = art.history["coarse"]["verification"]["tries"]
+    assert not tries[0]["handed_on_its_start"] and tries[1]["handed_on_its_start"]
+
+
 def test_an_ambiguity_the_initial_stage_found_is_not_forgotten_by_a_refinement(stage_run, monkeypatch):
     """A stage's own margin compares its refined pose with unrefined rivals; without a multi-start it keeps the
     smallest margin of the stages before it, and the ground/cameras disagreement on up stays a reason."""

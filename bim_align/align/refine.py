@@ -405,8 +405,7 @@ def _verify_stage(
         )
     worse_than_stage_start = best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance
     if best["handed_on"] or (cfg.keep_if_not_worse and worse_than_stage_start):
-        # the kept start's own matrix (the stage's start, or another start that verified clearly better)
-        T = best["start"] if best["handed_on"] and best["label"] != "start" else T_start
+        T = T_start  # another start's try is the best only with a result it kept (``_best_try``)
         if best["why_handed_on"] in (None, WORSE):
             ref = best["start_terms"] if best["handed_on"] else start_terms
             why = (
@@ -487,10 +486,10 @@ def _run_stage(
         ep = best["edge_polish"]
         keys = ("outcome", "shift_px", "inlier_rms_px", "matched_share", "split_px", "split", "start_matrix")
         verification["edge_polish"] = {k: ep.get(k) for k in keys}
-    kept_start = T is T_start or T is best["start"]
+    kept_start = T is T_start
     final_terms = None
     if verifier is not None:
-        final_terms = start_terms if T is T_start else best["start_terms"] if kept_start else best["terms"]
+        final_terms = start_terms if kept_start else best["terms"]
     art = alignment.model_copy(deep=True)
     art.run_dir = str(run.root)
     if cfg.icp_polish or cfg.edge_polish:
@@ -564,8 +563,10 @@ def _retry_without_not_built(
 def _best_try(tries: list[dict[str, Any]], verifier: Verifier | None) -> dict[str, Any]:
     """The stage's own start's try, unless another start's verifies better by the verification margin.
 
-    A try whose result verified worse than its start counts with its start's score (the stage then hands on
-    the start, see ``keep_if_not_worse``).
+    A try whose result verified worse than its start (or sank it) counts with its start's score (the stage then
+    hands on the start, see ``keep_if_not_worse``); another start's try counts only with a result it kept: an
+    initial candidate's own score is no reason to overrule the initial stage's choice, which may rest on
+    more than that score (the ground and edge tie-breaks).
     Different starts end in different basins; a score difference below ``verify.min_margin`` is the one the
     confidence calls indistinguishable, so it is no reason to leave the initial alignment's choice.
     """
@@ -573,6 +574,8 @@ def _best_try(tries: list[dict[str, Any]], verifier: Verifier | None) -> dict[st
         return tries[0]
     best = tries[0]
     for r in tries[1:]:
+        if r["handed_on"]:
+            continue
         if r["effective_score"] > best["effective_score"] + (
             verifier.cfg.min_margin if best is tries[0] else 0.0
         ):
