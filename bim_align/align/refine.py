@@ -258,8 +258,6 @@ def _built_faces(run: RunFolder, bim: BimArtifact, F: np.ndarray, T: np.ndarray)
     return F[~drop], note
 
 
-WORSE = "verified worse than that start"
-
 GROUND_SAMPLES = 4000
 """BIM surface samples of the below-ground check: its share is read to 1/4000."""
 
@@ -333,7 +331,7 @@ def _refine_starts(
             sank = sank_below_ground(x, T_try, T0)
             reasons = []
             if terms["score"] < t0_terms["score"] - cfg.keep_tolerance:
-                reasons.append(WORSE)
+                reasons.append("verified worse than that start")
             if sank is not None:
                 reasons.append(
                     f"put {sank['result']:.0%} of the BIM below the as-built ground "
@@ -405,12 +403,12 @@ def _verify_stage(
         )
     worse_than_stage_start = best["terms"]["score"] < start_terms["score"] - cfg.keep_tolerance
     if best["handed_on"] or (cfg.keep_if_not_worse and worse_than_stage_start):
-        T = T_start  # another start's try is the best only with a result it kept (``_best_try``)
-        if best["why_handed_on"] in (None, WORSE):
-            ref = best["start_terms"] if best["handed_on"] else start_terms
+        # a handed-on try is the best only when it is the stage's own start's (``_best_try``)
+        T = T_start
+        if best["sank"] is None:
             why = (
                 f"the result verified worse ({best['terms']['score']:.3f} < "
-                f"{ref['score']:.3f} - {cfg.keep_tolerance:g})"
+                f"{start_terms['score']:.3f} - {cfg.keep_tolerance:g})"
             )
         else:
             why = f"the result {best['why_handed_on']}"
@@ -524,7 +522,7 @@ def _run_stage(
 
 def _sank(t: dict[str, Any]) -> bool:
     """The try was handed on because (among others) its result sank the BIM into the ground."""
-    return bool(t["handed_on"] and t.get("sank"))
+    return t["sank"] is not None
 
 
 def _retry_without_not_built(
@@ -552,9 +550,8 @@ def _retry_without_not_built(
     x.notes.append(f"the result sank into the ground; refined again from {best['label']}: {note}")
     if len(F_built) == len(x.faces):
         return best
-    x2 = dataclasses.replace(x, faces=F_built, notes=x.notes)
+    x2 = dataclasses.replace(x, faces=F_built)
     retry = _refine_starts([(best["label"], best["start"])], x2, start_terms, how)[0]
-    retry["label"] = best["label"]
     retry["retry"] = "without the elements read not built"
     tries.append(retry)
     return best if retry["handed_on"] else retry
