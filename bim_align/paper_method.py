@@ -112,6 +112,21 @@ PAPER_TERMS: tuple[PaperTerm, ...] = (
         "as above (zoo 6's gain is the fine phase's retry)",
     ),
     PaperTerm(
+        "coarse.retry_worse_without_not_built",
+        False,
+        "a phase whose result verified worse than its start is refined again without the elements read not built",
+        "tuning quick runs, T-shaped steel frames with an unbuilt floor and a basement (`benchmarks/accuracy.py "
+        "--zoo-seeds 11 23 35 47`): zoo 23 fine 2.59x -> 1.76x manual (both phases had handed on their start), "
+        "zoo 35 1.97x -> 1.01x (the fine phase had); zoo 11 and 47, and the scaffold sites 7, 19, 31, 43: no "
+        "phase handed on its start, unchanged",
+    ),
+    PaperTerm(
+        "fine.retry_worse_without_not_built",
+        False,
+        "the same retry, fine",
+        "as above",
+    ),
+    PaperTerm(
         "fine.edge_polish",
         False,
         "mask-free polish after the fine phase: the BIM's visible feature edges fitted to the photos' gradients",

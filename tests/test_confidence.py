@@ -116,6 +116,45 @@ def test_a_stage_that_makes_things_worse_hands_on_its_start(stage_run, monkeypat
     np.testing.assert_allclose(np.asarray(art.stages["coarse"]), worse)
 
 
+def test_a_stage_that_makes_things_worse_is_refined_again_without_the_elements_read_not_built(
+    stage_run, monkeypatch
+):
+    """Unbuilt storeys pull a phase off the built ones (scale, sideways) without sinking it: a result that verifies
+    worse than its start gets one more try without the elements read not built, kept only when it verifies."""
+    c, init = stage_run["case"], stage_run["init"]
+    T0 = np.asarray(init.bim_to_sfm)
+    worse = turned(T0, 10.0, c.ground[:3], c.building.mean(0))
+    better = turned(T0, 0.2, c.ground[:3], c.building.mean(0))
+    F_all = refine_mod.stage_mesh(stage_run["bim"])[1]
+    monkeypatch.setattr(
+        refine_mod, "_built_faces", lambda run, bim, F, T: (F[: len(F) // 2], "left out half of the BIM")
+    )
+    art, calls = _coarse(
+        stage_run, init, monkeypatch, None, faces_seen=lambda n: better if n < len(F_all) else worse
+    )
+    assert len(calls) == 2
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), better)
+    tries = art.history["coarse"]["verification"]["tries"]
+    assert tries[0]["handed_on_its_start"] and tries[0]["why"] == "verified worse than that start"
+    assert tries[1]["retry"] and not tries[1]["handed_on_its_start"]
+    assert any("verified worse than its start; refined again" in n for n in art.summary["coarse"]["notes"])
+    # a retry that verifies worse too is handed on as well: the start goes on
+    art, calls = _coarse(stage_run, init, monkeypatch, lambda start: worse)
+    assert len(calls) == 2
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), T0)
+    # switched off: one try, the start handed on
+    art, calls = _coarse(
+        stage_run,
+        init,
+        monkeypatch,
+        None,
+        faces_seen=lambda n: better if n < len(F_all) else worse,
+        retry_worse_without_not_built=False,
+    )
+    assert len(calls) == 1
+    np.testing.assert_allclose(np.asarray(art.stages["coarse"]), T0)
+
+
 def test_a_stage_that_sinks_the_building_into_the_ground_hands_on_its_start(stage_run, monkeypatch):
     """Repeating storeys explain the photos as well a storey lower, the unbuilt floors hidden underground, and
     the depth verification may even score that higher: a result that puts clearly more of the BIM below the

@@ -470,7 +470,7 @@ def _run_stage(
     how = _Runner(run, device, backend, progress, icp_cfg)
     tries = _refine_starts(starts, x, start_terms, how)
     best = _best_try(tries, verifier)
-    if _sank(best) and cfg.retry_sunk_without_not_built and not cfg.leave_out_not_built:
+    if _retry_wanted(best, cfg):
         best = _retry_without_not_built(best, tries, x, bim, start_terms, how)
     out, polish = best["out"], best["polish"]
     x.notes += out.notes
@@ -525,6 +525,14 @@ def _sank(t: dict[str, Any]) -> bool:
     return t["sank"] is not None
 
 
+def _retry_wanted(best: dict[str, Any], cfg: TrainConfig) -> bool:
+    """The kept try was handed on (it sank the BIM, or verified worse than its start) and its rule asks for a retry
+    without the elements read not built; never when the stage leaves them out already."""
+    if not best["handed_on"] or cfg.leave_out_not_built:
+        return False
+    return cfg.retry_sunk_without_not_built if _sank(best) else cfg.retry_worse_without_not_built
+
+
 def _retry_without_not_built(
     best: dict[str, Any],
     tries: list[dict[str, Any]],
@@ -533,21 +541,23 @@ def _retry_without_not_built(
     start_terms: dict[str, Any] | None,
     how: _Runner,
 ) -> dict[str, Any]:
-    """The kept start refined again without the BIM elements read not built there, when its result sank.
+    """The kept start refined again without the BIM elements read not built there, when its result sank or
+    verified worse than it (``_retry_wanted``).
 
-    A result sinks when the unbuilt storeys pull the photometric fit down onto the built ones; without them
-    nothing pulls (``leave_out_not_built``, off by default because at a pose still off it also leaves out
-    built elements where the dense cloud has holes). The retry is held to the same rules as every try; it
+    A result sinks when the unbuilt storeys pull the photometric fit down onto the built ones, and verifies worse
+    when they pull it off them in scale or sideways; without them nothing pulls (``leave_out_not_built``, off by
+    default because at a pose still off it also leaves out built elements where the dense cloud has holes). The retry is held to the same rules as every try; it
     replaces ``best`` only when it is kept (appended to ``tries`` either way).
     """
     import dataclasses
 
+    what = "the result sank into the ground" if _sank(best) else "the result verified worse than its start"
     try:
         F_built, note = _built_faces(how.run, bim, x.faces, best["start"])
     except InputError as e:  # no dense cloud or depth to read the elements from: nothing to leave out
-        x.notes.append(f"the result sank into the ground; no retry: {e}")
+        x.notes.append(f"{what}; no retry: {e}")
         return best
-    x.notes.append(f"the result sank into the ground; refined again from {best['label']}: {note}")
+    x.notes.append(f"{what}; refined again from {best['label']}: {note}")
     if len(F_built) == len(x.faces):
         return best
     x2 = dataclasses.replace(x, faces=F_built)
