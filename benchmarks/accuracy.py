@@ -567,7 +567,7 @@ def run_seed(
     if args.prepare:  # the reconstruction only, for a later --reuse run of the alignment stages
         return s.res
     init, icp = s.initial_and_icp()
-    if not s.baselines(init, icp):
+    if not s.baselines(init, icp) or args.init_only:
         return s.res
     s.staged("m0-and-depth")
     s.paired_trials(budget)
@@ -803,6 +803,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--realign",
         action="store_true",
         help="with --reuse: keep the reconstruction, run the initial alignment, ICP and priors again",
+    )
+    ap.add_argument(
+        "--init-only",
+        action="store_true",
+        help="the initial alignment and its ICP peer only (no priors, no 3DGS trials): with --reuse --realign, "
+        "an initial-stage change measured on prepared reconstructions in seconds a site",
     )
     ap.add_argument("--out", type=Path, default=None, help="also write the markdown here")
     ap.add_argument(

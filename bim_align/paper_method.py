@@ -65,6 +65,15 @@ PAPER_TERMS: tuple[PaperTerm, ...] = (
         "not measured on its own; only acts on a BIM thin along one axis",
     ),
     PaperTerm(
+        "init.storey_shifts",
+        False,
+        "the best initial candidates are also tried a storey up and down (the BIM's floor levels' spacing)",
+        "the initial stage alone on 20 tuning zoo reconstructions (`benchmarks/accuracy.py --zoo-seeds 0 1 2 3 4 5 "
+        "6 7 8 9 10 11 18 19 23 31 35 42 43 47 --reuse --realign --init-only`): only zoo 47 (T-shaped frame, a basement, an "
+        "unbuilt floor) changed, from a storey low (3.7 m at the centre, 14.4 px) to 0.17 m (0.92 px); its whole "
+        "run 94x -> 1.67x manual",
+    ),
+    PaperTerm(
         "init.edge_tie_break",
         False,
         "the BIM's edges in the photos break near ties the depth verification cannot resolve",

@@ -99,3 +99,66 @@ def test_floors_not_built_yet_are_neither_hidden_underground_nor_counted_against
     assert err["rotation_deg"] < 2.0 and abs(err["scale_ratio"] - 1.0) < 0.03, err
     assert shift < 0.03 * ev.scale, shift
     assert vi.candidates[vi.best]["terms"]["below_ground"] < 0.05
+
+
+def _storeys(levels: list[float], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Samples and normals of a 10 x 10 m block: upward-facing slab tops at ``levels``, walls between."""
+    B, N = [], []
+    for z in levels:
+        xy = rng.uniform(0, 10, (400, 2))
+        B.append(np.c_[xy, np.full(400, z)])
+        N.append(np.tile([0.0, 0.0, 1.0], (400, 1)))
+    walls = np.c_[np.zeros(800), rng.uniform(0, 10, 800), rng.uniform(min(levels), max(levels), 800)]
+    B.append(walls)
+    N.append(np.tile([1.0, 0.0, 0.0], (800, 1)))
+    return np.concatenate(B), np.concatenate(N)
+
+
+def test_the_storey_height_is_the_spacing_of_the_bims_floor_levels_under_the_pose():
+    from scipy.spatial.transform import Rotation
+
+    from bim_align.align.initial import storey_height
+
+    rng = np.random.default_rng(0)
+    z = np.array([0.0, 0.0, 1.0])
+    B, N = _storeys([-3.0, 0.0, 3.0, 6.0, 9.0], rng)  # a basement floor, the ground floor, three more
+    R = Rotation.from_rotvec([0.3, -0.5, 0.9]).as_matrix()
+    T = sim3.sim3_matrix(0.25, R, np.array([4.0, -2.0, 1.0]))
+    assert abs(storey_height(B, N, T, R @ z) - 0.75) < 1e-6  # 3 m at 0.25 SfM units per metre
+    # a steel frame: the beams' tops a slab's depth (0.4 m) below every slab; the storeys still repeat 3 m
+    B2, N2 = _storeys([-0.4, 0.0, 2.6, 3.0, 5.6, 6.0, 8.6, 9.0], rng)
+    assert abs(storey_height(B2, N2, np.eye(4), z) - 3.0) < 1e-6
+    # a facade (no floor) and a single slab have no storeys
+    wall = N[:, 0] == 1.0
+    assert storey_height(B[wall], N[wall], np.eye(4), z) is None
+    one = (N[:, 2] == 1.0) & (B[:, 2] == 0.0)
+    assert storey_height(B[one], N[one], np.eye(4), z) is None
+
+
+def test_a_candidate_a_storey_off_is_moved_onto_the_storey_that_verifies_better():
+    from types import SimpleNamespace
+
+    from bim_align.align.initial import _add_storey_shifts
+
+    B, N = _storeys([0.0, 3.0, 6.0, 9.0], np.random.default_rng(1))
+    up = np.array([0.0, 0.0, 1.0])
+    truth = np.eye(4)
+    low = sim3.sim3_matrix(1.0, np.eye(3), -3.0 * up)  # the ICP's basin a storey low
+
+    class Verifier:
+        def __init__(self, T_best):
+            self.T_best, self.evidence = T_best, SimpleNamespace(ground=np.r_[up, 0.0])
+
+        def __call__(self, T):
+            return {"score": 1.0 - float(np.linalg.norm(np.asarray(T)[:3, 3] - self.T_best[:3, 3]))}
+
+    cands = [{"T": low, "score": Verifier(truth)(low)["score"], "terms": {}, "refined": "visible_refit"}]
+    fit = SimpleNamespace(B=B, N=N, verifier=Verifier(truth), cfg=InitConfig())
+    _add_storey_shifts(cands, [0], fit)
+    assert [c["refined"] for c in cands] == ["visible_refit", "a storey up"]
+    np.testing.assert_allclose(cands[1]["T"], truth, atol=1e-9)
+    assert cands[1]["storey_shifted_from"] == 0 and cands[1]["score"] > cands[0]["score"]
+    # at the right storey already: neither shift verifies better, nothing is added
+    cands = [{"T": truth, "score": 1.0, "terms": {}, "refined": "visible_refit"}]
+    _add_storey_shifts(cands, [0], fit)
+    assert len(cands) == 1

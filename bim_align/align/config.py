@@ -131,6 +131,10 @@ class InitConfig(StageConfig):
     """Best verified candidates whose scale and centre are re-estimated from the visible BIM only."""
     refit_iterations: int = Field(3, ge=0)
     """Visible-set / scale / ICP rounds of that re-estimate."""
+    storey_shifts: bool = True
+    """Those re-fitted candidates also moved a storey up and down along the as-built up (the BIM's floor
+    levels' spacing), each kept as a candidate when it verifies better: repeating storeys leave the ICP in
+    the basin a storey off when the cloud lacks the BIM's basement or unbuilt top floors."""
     edge_tie_break: bool = True
     """Where the verification's margin is below ``verify.min_margin``, fit the BIM's visible edges to a few
     photos from each tied candidate and take the one whose edge cost ends clearly lowest

@@ -896,6 +896,29 @@ def _refit_best(cands: list[dict], B: np.ndarray, fit: _CandidateFit) -> None:
                         "grounded_from": i,
                     }
                 )
+    if fit.cfg.storey_shifts:
+        _add_storey_shifts(cands, refit_done, fit)
+
+
+def _add_storey_shifts(cands: list[dict], sources: list[int], fit: _CandidateFit) -> None:
+    """Each re-fitted candidate a storey up and down (``storey_shifted``), added when it verifies better than
+    it: the shift only opens another basin, it is no reason on its own."""
+    for i in sources:
+        for k, T_s in storey_shifted(fit.B, fit.N, cands[i]["T"], fit.verifier.evidence):
+            terms = fit.verifier(T_s)
+            if terms["score"] <= cands[i]["score"]:
+                continue
+            cands.append(
+                {
+                    **cands[i],
+                    "index": len(cands),
+                    "T": T_s,
+                    "terms": terms,
+                    "score": terms["score"],
+                    "refined": f"a storey {'up' if k > 0 else 'down'}",
+                    "storey_shifted_from": i,
+                }
+            )
 
 
 def _choose(
@@ -956,6 +979,56 @@ def grounded(B: np.ndarray, T: np.ndarray, ev: Evidence) -> np.ndarray | None:
     if abs(lift) <= ev.tol:
         return None
     return sim3.sim3_matrix(1.0, np.eye(3), lift * ev.ground[:3]) @ T
+
+
+STOREY_MIN_SHARE = 0.2
+"""A floor level holds at least this share of the most populous level's upward-facing BIM surface."""
+STOREY_MERGE = 0.02
+"""Upward-facing surface samples closer than this fraction of the BIM's height in height are one level."""
+
+
+def storey_height(B: np.ndarray, N: np.ndarray, T: np.ndarray, up: np.ndarray) -> float | None:
+    """The BIM's storey height along the as-built ``up`` under pose ``T`` (SfM units), None with fewer than two
+    floor levels (a single slab, a facade).
+
+    Floor levels are the heights where much upward-facing surface lies (slab tops, and in a frame the beams'
+    tops a slab's depth below them); the storey height is the spacing that most pairs of levels repeat,
+    weighted by their surface: the storeys repeat, a beam's top below its slab does not add up over them.
+    """
+    R = sim3.decompose_sim3(T)[1]
+    h = sim3.apply(T, B) @ up
+    H = float(np.percentile(h, 99) - np.percentile(h, 1))
+    hf = np.sort(h[(N @ R.T) @ up > 0.95])
+    if H <= 0 or len(hf) < 20:
+        return None
+    tol = STOREY_MERGE * H
+    # upward-facing samples of one slab share its height: split the sorted heights at the gaps between slabs
+    groups = np.split(hf, np.flatnonzero(np.diff(hf) > tol) + 1)
+    big = max(len(g) for g in groups)
+    levels = [(float(np.median(g)), float(len(g))) for g in groups if len(g) >= STOREY_MIN_SHARE * big]
+    if len(levels) < 2:
+        return None
+    lags = sorted((b[0] - a[0], a[1] * b[1]) for i, a in enumerate(levels) for b in levels[i + 1 :])
+    d = np.array([x[0] for x in lags])
+    w = np.array([x[1] for x in lags])
+    runs = np.split(np.arange(len(d)), np.flatnonzero(np.diff(d) > tol) + 1)
+    best = max(runs, key=lambda r: float(w[r].sum()))
+    return float(np.average(d[best], weights=w[best]))
+
+
+def storey_shifted(B: np.ndarray, N: np.ndarray, T: np.ndarray, ev: Evidence) -> list[tuple[int, np.ndarray]]:
+    """``T`` moved a storey up and a storey down along the as-built up ((+1 | -1, matrix) pairs; none without
+    a ground plane or storeys). Repeating storeys fit the as-built cloud as well one storey off: the cloud's
+    extents put a BIM whose basement or unbuilt top floors the cloud lacks a storey off (zoo tuning site 47,
+    a T-shaped frame with a basement and an unbuilt floor: chosen a storey low, the truth verifying 0.1
+    better), and no ICP leaves that basin."""
+    if ev.ground is None:
+        return []
+    up = np.asarray(ev.ground[:3], np.float64)
+    h = storey_height(B, N, T, up)
+    if h is None:
+        return []
+    return [(k, sim3.sim3_matrix(1.0, np.eye(3), k * h * up) @ T) for k in (1, -1)]
 
 
 def _ground_tie_break(cands: list[dict], best: int, vcfg: VerifyConfig) -> tuple[int, dict]:
