@@ -152,7 +152,7 @@ def test_terms_follow_the_config_and_what_the_views_carry() -> None:
         {"silhouette": 1.0},
         cfg,
     )["silhouette"]
-    assert float(sil) == pytest.approx(float(((x.mesh_mask - x.target_mask) ** 2).mean()))
+    assert float(sil.detach()) == pytest.approx(float(((x.mesh_mask - x.target_mask) ** 2).mean()))
     sil.backward()
     assert alpha.grad is not None and float(alpha.grad.abs().sum()) > 0
     with pytest.raises(ValueError, match="silhouette"):
