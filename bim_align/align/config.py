@@ -346,7 +346,7 @@ class TrainConfig(StageConfig):
     retry_worse_without_not_built: bool = True
     """When the result verified worse than its start (the start handed on), refine that start again without the
     elements read not built there: BIM storeys or parts not standing yet pull the photometric fit off the built
-    ones without always sinking it (a T-shaped frame with an unbuilt floor and a basement moved 3 % in scale)."""
+    ones without always sinking them, shrinking the BIM by a few per cent or moving it sideways (tuning zoo 23, 35)."""
     multi_start_margin: float = Field(0.05, ge=0)
     """Coarse: when the initial candidates' verification margin is below this, start from the best few."""
     multi_start_top: int = Field(3, ge=1)
