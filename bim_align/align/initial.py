@@ -884,18 +884,7 @@ def _refit_best(cands: list[dict], B: np.ndarray, fit: _CandidateFit) -> None:
             T_g = grounded(B, cands[i]["T"], ev)
             if T_g is not None:
                 T_g = _icp_on_built(fit.B, fit.N, fit.A, T_g, ev, verifier.bim, fit.icp_cfg, fit.spacing)
-                terms = verifier(T_g)
-                cands.append(
-                    {
-                        **cands[i],
-                        "index": len(cands),
-                        "T": T_g,
-                        "terms": terms,
-                        "score": terms["score"],
-                        "refined": "grounded",
-                        "grounded_from": i,
-                    }
-                )
+                _add_variant(cands, i, T_g, verifier(T_g), "grounded", "grounded_from")
     if fit.cfg.storey_shifts:
         _add_storey_shifts(cands, refit_done, fit)
 
@@ -906,19 +895,19 @@ def _add_storey_shifts(cands: list[dict], sources: list[int], fit: _CandidateFit
     for i in sources:
         for k, T_s in storey_shifted(fit.B, fit.N, cands[i]["T"], fit.verifier.evidence):
             terms = fit.verifier(T_s)
-            if terms["score"] <= cands[i]["score"]:
-                continue
-            cands.append(
-                {
-                    **cands[i],
-                    "index": len(cands),
-                    "T": T_s,
-                    "terms": terms,
-                    "score": terms["score"],
-                    "refined": f"a storey {'up' if k > 0 else 'down'}",
-                    "storey_shifted_from": i,
-                }
-            )
+            if terms["score"] > cands[i]["score"]:
+                refined = f"a storey {'up' if k > 0 else 'down'}"
+                _add_variant(cands, i, T_s, terms, refined, "storey_shifted_from")
+
+
+def _add_variant(
+    cands: list[dict], i: int, T: np.ndarray, terms: dict, refined: str, source_key: str
+) -> None:
+    """Candidate ``i`` at another pose ``T`` appended as a candidate of its own (``source_key`` names ``i``)."""
+    cands.append(
+        {**cands[i], "index": len(cands), "T": T, "terms": terms, "score": terms["score"], "refined": refined}
+        | {source_key: i}
+    )
 
 
 def _choose(

@@ -355,7 +355,6 @@ def _refine_starts(
                 "handed_on": handed_on,
                 "why_handed_on": why,
                 "sank": sank,
-                "start_terms": t0_terms,
                 "effective_score": eff,
             }
         )
@@ -546,8 +545,9 @@ def _retry_without_not_built(
 
     A result sinks when the unbuilt storeys pull the photometric fit down onto the built ones, and verifies worse
     when they pull it off them in scale or sideways; without them nothing pulls (``leave_out_not_built``, off by
-    default because at a pose still off it also leaves out built elements where the dense cloud has holes). The retry is held to the same rules as every try; it
-    replaces ``best`` only when it is kept (appended to ``tries`` either way).
+    default because at a pose still off it also leaves out built elements where the dense cloud has holes). The
+    retry is held to the same rules as every try; it replaces ``best`` only when it is kept (appended to
+    ``tries`` either way).
     """
     import dataclasses
 
