@@ -802,7 +802,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--realign",
         action="store_true",
-        help="with --reuse: keep the reconstruction, run the initial alignment, ICP and priors again",
+        help="with --reuse: keep the reconstruction, run the building extraction, initial alignment, ICP and priors again",
     )
     ap.add_argument(
         "--init-only",
@@ -819,7 +819,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    args.realign = ("initial-alignment", "icp", "m0-and-depth") if args.realign else ()
+    args.realign = ("building", "initial-alignment", "icp", "m0-and-depth") if args.realign else ()
     split_mode = args.split is not None or args.case is not None or args.zoo_seeds is not None
     args.repeats = args.repeats if args.repeats is not None else (1 if split_mode else 5)
     args.ablations = args.ablations if args.ablations is not None else not split_mode

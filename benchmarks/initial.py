@@ -175,7 +175,7 @@ def _ground_point(sv) -> np.ndarray:
 def pipeline_run(sv, run, cfg, reuse: bool = False):
     from bim_align.artifacts import BuildingCloudArtifact, ReconstructionArtifact
     from bim_align.io.images import scan_survey
-    from bim_align.reconstruct.building import extract_building
+    from bim_align.priors.building_vote import extract_building
     from bim_align.reconstruct.dense import run_dense
     from bim_align.reconstruct.sfm import run_sfm
 
@@ -190,7 +190,7 @@ def pipeline_run(sv, run, cfg, reuse: bool = False):
     survey = scan_survey(sv.images_dir, run.root)
     recon = run_sfm(survey, cfg.sfm, run)
     dense = run_dense(survey, recon, cfg.dense, run)
-    building = extract_building(dense, recon, cfg.building, run)
+    building = extract_building(dense, recon, cfg.building, run, survey)
     saved.write_text(
         json.dumps({"recon": recon.model_dump(mode="json"), "building": building.model_dump(mode="json")})
     )

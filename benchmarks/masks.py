@@ -54,7 +54,7 @@ def reconstruct(seed: int, work: Path, runs: Path | None) -> tuple[Path, Path]:
             return runs / survey_dir, runs / run_dir
     from bim_align.config import preset
     from bim_align.io.images import scan_survey
-    from bim_align.reconstruct.building import extract_building
+    from bim_align.priors.building_vote import extract_building
     from bim_align.reconstruct.dense import run_dense
     from bim_align.reconstruct.sfm import run_sfm
     from bim_align.run_folder import RunFolder
@@ -70,7 +70,7 @@ def reconstruct(seed: int, work: Path, runs: Path | None) -> tuple[Path, Path]:
         scan = scan_survey(load_survey(sdir).images_dir, run.root)
         recon = run_sfm(scan, cfg.sfm, run)
         dense = run_dense(scan, recon, cfg.dense, run)
-        extract_building(dense, recon, cfg.building, run)
+        extract_building(dense, recon, cfg.building, run, scan)
     return sdir, rdir
 
 
@@ -139,14 +139,15 @@ def priors_run(src: Path, dst: Path, survey_dir: Path, seed: int, rebuild: bool 
     bim = bim_artifact_for_mesh(run, np.asarray(mesh.vertices), np.asarray(mesh.faces), sv.units, sv.alpha)
     if rebuild:
         from bim_align.config import preset
-        from bim_align.reconstruct.building import extract_building
+        from bim_align.priors.building_vote import extract_building
 
         rec0 = ReconstructionArtifact(
             run_dir=str(dst), registered=len(model.cameras), total=len(sv.cameras), points=0
         )
         den0 = DenseCloudArtifact(run_dir=str(dst), method="cached", n_points=0, depth_dir="dense/depth")
         den0.add_file("dense", dst / "dense" / "dense.ply")
-        ground = extract_building(den0, rec0, preset("quick").building, run).ground_plane
+        scan0 = scan_survey(sv.images_dir, dst)
+        ground = extract_building(den0, rec0, preset("quick").building, run, scan0).ground_plane
     B, _ = read_ply_points(dst / "dense" / "building.ply")
     Tc = perturbed(T, float(np.linalg.norm(B.max(0) - B.min(0))), 0.5, 0.005, seed)
     align = AlignmentArtifact(

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from bim_align.config import preset
     from bim_align.io.images import scan_survey
-    from bim_align.reconstruct.building import extract_building
+    from bim_align.priors.building_vote import extract_building
     from bim_align.reconstruct.dense import run_dense
     from bim_align.reconstruct.sfm import run_sfm
     from bim_align.reconstruct.synthetic_eval import evaluate_reconstruction
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         dense = run_dense(scan, recon, cfg.dense, run)
         dense_s = time.perf_counter() - t
         t = time.perf_counter()
-        bld = extract_building(dense, recon, cfg.building, run)
+        bld = extract_building(dense, recon, cfg.building, run, scan)
         bld_s = time.perf_counter() - t
         q = evaluate_reconstruction(run.root, survey)
         row = {
@@ -131,6 +131,8 @@ def _prepared_copy(site: Path, work: Path, survey: str | None) -> tuple[Path, Pa
     (dst / "dense").mkdir(parents=True)
     shutil.copytree(base / "sfm", dst / "sfm")
     shutil.copy2(base / "dense" / "dense.ply", dst / "dense" / "dense.ply")
+    if (base / "dense" / "depth").is_dir():  # the building stage's photo vote reads the dense depth maps
+        (dst / "dense" / "depth").symlink_to((base / "dense" / "depth").resolve())
     return dst, sdir
 
 
@@ -138,7 +140,8 @@ def building_table(sites: list[Path], preset_name: str, work: Path, survey: str 
     """Building extraction on prepared sites; prints and returns one row per site."""
     from bim_align.artifacts import DenseCloudArtifact, ReconstructionArtifact
     from bim_align.config import preset
-    from bim_align.reconstruct.building import extract_building
+    from bim_align.io.images import scan_survey
+    from bim_align.priors.building_vote import extract_building
     from bim_align.reconstruct.synthetic_eval import building_precision, evaluate_reconstruction
     from bim_align.run_folder import RunFolder
     from bim_align.synthetic import load_survey
@@ -148,15 +151,17 @@ def building_table(sites: list[Path], preset_name: str, work: Path, survey: str 
     for site in sites:
         rdir, sdir = _prepared_copy(site, work, survey)
         run = RunFolder(rdir)
+        sv = load_survey(sdir)
+        scan = scan_survey(sv.images_dir, rdir)
         t = time.perf_counter()
         art = extract_building(
-            DenseCloudArtifact(run_dir=str(rdir), method="prepared", n_points=0),
+            DenseCloudArtifact(run_dir=str(rdir), method="prepared", n_points=0, depth_dir="dense/depth"),
             ReconstructionArtifact(run_dir=str(rdir), registered=0, total=0, points=0),
             cfg,
             run,
+            scan,
         )
         bld_s = time.perf_counter() - t
-        sv = load_survey(sdir)
         labelled = (sdir / "labels").is_dir()
         q = evaluate_reconstruction(rdir, sv) if labelled else building_precision(rdir, sv)
         zoo = sv.site.get("zoo", {})

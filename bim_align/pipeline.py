@@ -135,8 +135,8 @@ STAGES: tuple[Stage, ...] = (
     ),
     Stage(
         "building",
-        "bim_align.reconstruct.building:extract_building",
-        _inputs("dense recon cfg=cfg.building run"),
+        "bim_align.priors.building_vote:extract_building",
+        _inputs("dense recon cfg=cfg.building run survey=survey?"),
         "building",
         ("dense/building.ply",),
     ),

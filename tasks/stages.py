@@ -171,10 +171,14 @@ def dense_task(
 
 @task(name="building", **_COMMON)
 def building_task(
-    dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: Any, run: RunFolder
+    dense: DenseCloudArtifact,
+    recon: ReconstructionArtifact,
+    cfg: Any,
+    run: RunFolder,
+    survey: SurveyArtifact | None = None,
 ) -> BuildingCloudArtifact:
-    """The building's points: ground removal and DBSCAN."""
-    return _call(target_of("building"), dense=dense, recon=recon, cfg=cfg, run=run)
+    """The building's points: ground removal, DBSCAN, the footprint, the photos' vote."""
+    return _call(target_of("building"), dense=dense, recon=recon, cfg=cfg, run=run, survey=survey)
 
 
 @task(name="load-bim", **_COMMON)

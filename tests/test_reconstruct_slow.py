@@ -11,7 +11,7 @@ from test_reconstruct import HJ, gt_cameras
 from bim_align.config import preset
 from bim_align.io.colmap import read_sparse_model
 from bim_align.io.images import scan_survey
-from bim_align.reconstruct.building import extract_building
+from bim_align.priors.building_vote import extract_building
 from bim_align.reconstruct.config import SfmConfig
 from bim_align.reconstruct.dense import run_dense
 from bim_align.reconstruct.quality import camera_center_errors
@@ -50,7 +50,7 @@ def test_synthetic_quick_reconstruction(seed: int, tmp_path: Path):
     assert recon.registered == recon.total == len(survey.cameras)
     dense = run_dense(scan, recon, cfg.dense, run)
     assert dense.summary["cpu_s"] < 300  # CPU seconds; wall time depends on the machine's load
-    extract_building(dense, recon, cfg.building, run)
+    extract_building(dense, recon, cfg.building, run, scan)
     q = evaluate_reconstruction(run.root, survey, tol_rel=0.005)
     times = {k: dense.summary.get(k) for k in ("wall_s", "cpu_s", "sweep_s", "consistency_s", "fusion_s")}
     print(f"seed {seed}: sfm {recon.summary}, dense {times}, quality {q}")

@@ -632,9 +632,17 @@ def _build_surface(x: SegmenterInputs) -> BackgroundSegmenter:
 
 def surface_gate(cfg: PriorsConfig) -> OnnxSemanticSegmenter | None:
     """The surface M0's gate model (``priors.surface_gate_model``), or None when there is none."""
+    return gate_segmenter(cfg.surface_gate_model, cfg)
+
+
+def gate_segmenter(
+    value: str | None, cfg: PriorsConfig, field: str = "priors.surface_gate_model"
+) -> OnnxSemanticSegmenter | None:
+    """The building-or-not model a setting names (``surface.gate_files``), with ``cfg``'s input size,
+    normalisation and background classes (plus its own 'not building'); None for no model."""
     from bim_align.priors.surface import gate_files
 
-    files = gate_files(cfg.surface_gate_model)
+    files = gate_files(value, field)
     if files is None:
         return None
     model, classes = files

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -37,29 +38,38 @@ WEIGHTS = Path(__file__).parent / "weights"
 """The model files shipped with the package (``builtin:<stem>`` in the config)."""
 
 
-def gate_files(value: str | None) -> tuple[Path, Path] | None:
-    """(model, class map) of ``priors.surface_gate_model``: 'builtin:<stem>' is ``WEIGHTS/<stem>.onnx``,
-    anything else a path to an .onnx with ``<stem>.classes.json`` beside it; None: no gate."""
+def gate_files(value: str | None, field: str = "priors.surface_gate_model") -> tuple[Path, Path] | None:
+    """(model, class map) of a gate-model setting (``field``: ``priors.surface_gate_model``,
+    ``building.semantic_model``): 'builtin:<stem>' is ``WEIGHTS/<stem>.onnx``, anything else a path to
+    an .onnx with ``<stem>.classes.json`` beside it; None: no model."""
     if value is None:
         return None
     if value.startswith("builtin:"):
         model = WEIGHTS / f"{value.removeprefix('builtin:')}.onnx"
         if not model.is_file():
             known = sorted(f"builtin:{p.stem}" for p in WEIGHTS.glob("*.onnx"))
-            raise InputError(
-                f"priors.surface_gate_model '{value}' is not shipped; use one of {known} or a path"
-            )
+            raise InputError(f"{field} '{value}' is not shipped; use one of {known} or a path")
     else:
         model = Path(value)
         if not model.is_file():
-            raise InputError(f"priors.surface_gate_model {model} does not exist (give an .onnx file or None)")
+            raise InputError(f"{field} {model} does not exist (give an .onnx file or None)")
     classes = model.with_suffix(".classes.json")
     if not classes.is_file():
         raise InputError(
-            f"the surface gate model {model} has no class map {classes.name} beside it "
+            f"the {field} model {model} has no class map {classes.name} beside it "
             "(a JSON list or {id: name} map; see scripts/train_zoo_segmenter.py)"
         )
     return model, classes
+
+
+def gate_keeps(gate: Any, image_rgb: np.ndarray, threshold: float) -> np.ndarray:
+    """[H,W] bool: the pixels whose building probability under ``gate`` (an ``OnnxSemanticSegmenter``) is at
+    least ``threshold`` (sigmoid of minus the background margin; threshold 0 keeps all, 1 keeps none)."""
+    t = float(threshold)
+    if t <= 0 or t >= 1:
+        return np.full(image_rgb.shape[:2], t <= 0, bool)
+    # p = sigmoid(-margin) >= t  <=>  margin <= log(1/t - 1)
+    return gate.background_margin(image_rgb) <= np.log(1.0 / t - 1.0)
 
 
 def _plane_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -270,10 +280,5 @@ class SurfaceSegmenter:
         return kept
 
     def gate_keeps(self, image_rgb: np.ndarray) -> np.ndarray:
-        """[H,W] bool: the pixels whose building probability under the gate is at least the threshold
-        (sigmoid of minus the background margin; threshold 0 keeps all, 1 keeps none)."""
-        t = self.gate_threshold
-        if t <= 0 or t >= 1:
-            return np.full(image_rgb.shape[:2], t <= 0, bool)
-        # p = sigmoid(-margin) >= t  <=>  margin <= log(1/t - 1)
-        return self.gate.background_margin(image_rgb) <= np.log(1.0 / t - 1.0)
+        """[H,W] bool: the pixels the gate keeps (``gate_keeps``)."""
+        return gate_keeps(self.gate, image_rgb, self.gate_threshold)

@@ -27,11 +27,14 @@ local eigenvalue shape or see-through votes in the depth maps told them apart on
 did a height band empty along a layer of wall cells (pooled 0.3 H along the facade, gap 0.08 H): it took
 site 7's precision from 0.838 to 0.930 but cut recall on sites 0 / 1 from 0.901 / 0.880 to 0.837 / 0.847
 (their walls have textureless bands with no stereo points; gaps of 0.12 H and 0.16 H did no better).
+The photos tell them apart: the pipeline's building stage (``priors.building_vote``) passes a
+``point_filter`` that drops the points the views seeing them call not building.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -288,6 +291,10 @@ def footprint_filter(
     }
 
 
+PointFilter = Callable[[np.ndarray, float], tuple[np.ndarray, dict]]
+"""(building points [M,3], their median spacing) -> (keep [M] bool, summary): a vote from above this layer."""
+
+
 @dataclass
 class BuildingSegmentation:
     points: np.ndarray
@@ -309,8 +316,12 @@ def segment_building(
     rotations: np.ndarray,
     cfg: BuildingConfig,
     source: str = "the dense cloud",
+    point_filter: PointFilter | None = None,
 ) -> BuildingSegmentation:
-    """Voxel downsample, remove the ground, DBSCAN; keep the largest cluster. Pure (no files)."""
+    """Voxel downsample, remove the ground, DBSCAN; keep the largest cluster. Pure (no files).
+
+    ``point_filter`` (the photos' semantic vote, composed above this layer) drops kept points before the
+    smoothing; its summary is ``info["semantic_vote"]``."""
     import open3d as o3d
 
     if len(P) < cfg.min_points * 2:
@@ -368,6 +379,15 @@ def segment_building(
         foot_info["other_clusters_added"] = int(((labels >= 0) & (labels != int(order[0])) & sel).sum())
         foot_info["ground_band_added"] = int(sel[n:].sum())
     Pb, Cb = Pk[sel], Ck[sel]
+    vote_info: dict = {}
+    if point_filter is not None and len(Pb):
+        keep_v, vote_info = point_filter(Pb, spacing)
+        if keep_v.sum() >= cfg.min_points:
+            Pb, Cb = Pb[keep_v], Cb[keep_v]
+        else:
+            vote_info["ignored"] = (
+                f"the vote kept only {int(keep_v.sum())} points; the geometry's building is kept"
+            )
     n_smooth_dropped = 0
     if cfg.smooth_neighbors > 3 and len(Pb) > cfg.smooth_neighbors:
         Pb, keep_s = smooth_to_local_planes(
@@ -395,14 +415,22 @@ def segment_building(
         else None,
         **ground_info,
         **foot_info,
+        **({"semantic_vote": vote_info} if vote_info else {}),
     }
     return BuildingSegmentation(Pb, Cb, plane, float(eps), [int(x) for x in sizes[order]], info)
 
 
 def extract_building(
-    dense: DenseCloudArtifact, recon: ReconstructionArtifact, cfg: BuildingConfig, run: RunFolder
+    dense: DenseCloudArtifact,
+    recon: ReconstructionArtifact,
+    cfg: BuildingConfig,
+    run: RunFolder,
+    point_filter: PointFilter | None = None,
 ) -> BuildingCloudArtifact:
-    """Largest DBSCAN cluster of the dense cloud after ground removal; writes ``OUT/dense/building.ply``."""
+    """Largest DBSCAN cluster of the dense cloud after ground removal; writes ``OUT/dense/building.ply``.
+
+    The pipeline's stage is ``priors.building_vote.extract_building``, which adds the photos' vote
+    (``point_filter``) when ``cfg.semantic_model`` is set."""
     t0 = time.perf_counter()
     dense_ply = dense.path("dense") if "dense" in dense.files else run.dense_ply
     if not Path(dense_ply).is_file():
@@ -412,7 +440,9 @@ def extract_building(
     model = read_sparse_model(sfm_dir)
     centers = np.array([c.center for c in model.cameras.values()])
     rots = np.array([c.R for c in model.cameras.values()])
-    seg = segment_building(P, C, centers, rots, cfg, source=f"dense cloud {dense_ply}")
+    seg = segment_building(
+        P, C, centers, rots, cfg, source=f"dense cloud {dense_ply}", point_filter=point_filter
+    )
     with atomic_file(run.building_ply) as tmp:
         write_ply(tmp, seg.points, seg.colors)
     plane = seg.ground_plane

@@ -173,6 +173,21 @@ class BuildingConfig(StageConfig):
     drop low clutter beside it and anything far above the roof (issue 14)."""
     footprint_cell_factor: float = Field(1.5, gt=0, le=20)
     """Footprint grid cell in median point spacings (2 let a scaffold's inner standards join the wall)."""
+    semantic_model: str | None = "builtin:zoo_building"
+    """Building points the photos call not building are dropped (issue 14): each point is projected into
+    every view whose dense depth agrees with it, and this segmentation model (resolved like
+    ``priors.surface_gate_model``: 'builtin:<name>' or a path to an .onnx with its class map) votes
+    building or not there. None: no vote (geometry alone). A scaffold's boarded lifts and rails stand
+    over the footprint as densely as a wall; the geometric rules kept 2-10 % scaffold points on the
+    tuning scaffold sites, which stretched the initial scale by up to 7 %."""
+    semantic_min_share: float = Field(0.3, ge=0, le=1)
+    """A voted point stays when at least this share of the views that see it call it building."""
+    semantic_min_views: int = Field(2, ge=1)
+    """A point is dropped only when at least this many views see it (fewer: no evidence, kept)."""
+    semantic_depth_factor: float = Field(4.0, gt=0)
+    """A view sees a point when its dense depth there is within this many point spacings of the point's."""
+    semantic_max_long_side: int = Field(640, ge=64)
+    """Photos are read for the vote at most this long (the shipped model works at 320 x 240)."""
 
 
 PRESETS: dict[str, dict[str, dict]] = {

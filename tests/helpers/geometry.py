@@ -11,6 +11,7 @@ from bim_align.geometry import look_at
 __all__ = [
     "box_cloud",
     "box_depth_maps",
+    "box_views",
     "element_boxes",
     "look_at",
     "look_at_camera",
@@ -69,17 +70,24 @@ def ring_cameras(
 def box_depth_maps(cams: list[Camera], scene) -> dict[str, np.ndarray]:
     """z-depth of the as-built ``scene`` (boxes ``[(lo, hi), ...]`` and a ground far larger than the
     site) in each view, keyed by image name."""
+    return {name: z for name, (z, _) in box_views(cams, scene).items()}
+
+
+def box_views(cams: list[Camera], scene) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(z-depth float32, the box each pixel sees: its index in ``scene``, ``len(scene)`` the ground, -1
+    nothing) of each view, keyed by image name; the ground is far larger than the site."""
     from bim_align.progress.visibility import ElementRaycaster
 
-    V, F, _ = element_boxes([*scene, ((-60.0, -60.0, -0.01), (60.0, 60.0, 0.0))])
+    V, F, fe = element_boxes([*scene, ((-60.0, -60.0, -0.01), (60.0, 60.0, 0.0))])
     caster = ElementRaycaster(V, F)
     out = {}
     for cam in cams:
         u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
         o, d = cam.rays(np.stack([u.ravel(), v.ravel()], 1))
         t, prim = caster.first_hits(o, d)
-        z = np.where(prim >= 0, t * (d @ cam.R[2]), 0.0)
-        out[cam.name] = z.reshape(cam.height, cam.width).astype(np.float32)
+        z = np.where(prim >= 0, t * (d @ cam.R[2]), 0.0).reshape(cam.height, cam.width).astype(np.float32)
+        box = np.where(prim >= 0, fe[np.maximum(prim, 0)], -1).reshape(cam.height, cam.width)
+        out[cam.name] = (z, box)
     return out
 
 
