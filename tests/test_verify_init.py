@@ -135,6 +135,20 @@ def test_the_storey_height_is_the_spacing_of_the_bims_floor_levels_under_the_pos
     assert storey_height(B[one], N[one], np.eye(4), z) is None
 
 
+def test_the_storey_height_holds_under_a_pose_tilted_a_little_off_the_as_built_up():
+    """Levels are found along the BIM's own level direction: along the as-built up, a 40 m steel frame whose
+    pose is 0.7 deg off spread each slab's tops over 0.5 m, split the levels and gave a beam's depth (zoo 47)."""
+    from scipy.spatial.transform import Rotation
+
+    from bim_align.align.initial import storey_height
+
+    B, N = _storeys([-0.4, 0.0, 2.6, 3.0, 5.6, 6.0, 8.6, 9.0], np.random.default_rng(2))
+    B[:, :2] *= 4.0  # a 40 x 40 m frame
+    tilt = Rotation.from_rotvec(np.radians(0.7) * np.array([1.0, 0.0, 0.0])).as_matrix()
+    T = sim3.sim3_matrix(0.1, tilt, np.zeros(3))
+    assert abs(storey_height(B, N, T, np.array([0.0, 0.0, 1.0])) - 0.3) < 1e-6  # 3 m at 0.1 units per metre
+
+
 def test_a_candidate_a_storey_off_is_moved_onto_the_storey_that_verifies_better():
     from types import SimpleNamespace
 

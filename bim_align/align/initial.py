@@ -984,10 +984,19 @@ def storey_height(B: np.ndarray, N: np.ndarray, T: np.ndarray, up: np.ndarray) -
     tops a slab's depth below them); the storey height is the spacing that most pairs of levels repeat,
     weighted by their surface: the storeys repeat, a beam's top below its slab does not add up over them.
     """
-    R = sim3.decompose_sim3(T)[1]
-    h = sim3.apply(T, B) @ up
+    s, R, _ = sim3.decompose_sim3(T)
+    # Heights along the BIM's own level direction (the mean normal of its upward faces near the pose's
+    # up): slabs are level in the BIM, while along the as-built up a pose 0.7 deg off spread each slab's
+    # tops over 0.5 m of a 40 m frame, split its level and put the storey at a beam's depth (zoo 47).
+    u = R.T @ up
+    upward = N @ u > 0.95
+    if upward.sum() < 20:
+        return None
+    u = N[upward].mean(0)
+    u /= np.linalg.norm(u)
+    h = s * (B @ u)
     H = float(np.percentile(h, 99) - np.percentile(h, 1))
-    hf = np.sort(h[(N @ R.T) @ up > 0.95])
+    hf = np.sort(h[N @ u > 0.95])
     if H <= 0 or len(hf) < 20:
         return None
     tol = STOREY_MERGE * H
