@@ -99,6 +99,16 @@ class PriorsConfig(StageConfig):
     point, the point under the ground; so M3 never drops M1 for M0's silence); 'auto' = photo_consistency for
     the projected building cloud, evidence_M0 for the surface M0, else M0. All fall back (to M2, or M2
     intersect photo-consistency) in a view whose M0 agrees with M1 below ``m3_min_agreement``."""
+    m3_gate_evidence: bool = True
+    """With 'evidence_M0': an M1 pixel M0 lacks is also removed where the surface gate
+    (``surface_gate_model``) calls it not building. A scaffold 0.4-2 m in front of a facade lies within the
+    dense depth's tolerance of the BIM there (``surface_depth_tolerance``, 3 %: 1.5 m at 50 m), so the depth
+    alone left 15-20 % scaffold pixels in M3 on the tuning scaffold sites (zoo 7, 19). The call counts only
+    where the view's dense depth lies ``m3_gate_depth_tolerance`` in front of the BIM or is missing: the gate's
+    mistakes on the building itself (dark windows, doorways) have the BIM's depth there."""
+    m3_gate_depth_tolerance: float = Field(0.005, ge=0, lt=1)
+    """Relative depth in front of the BIM above which a gate-vetoed M1 pixel is an occluder (see
+    ``m3_gate_evidence``; the quick preset's dense depth is good to about 0.2 % of the distance)."""
     m3_min_agreement: float = Field(0.25, ge=0, le=1)
     """IoU of a view's M0 with its M1 below which M0 is not trusted to cut M3 (priors/summary.json has it).
     A safety net for a building cloud that found clutter: a low IoU more often means M1 is wrong (floors

@@ -50,7 +50,8 @@ from bim_align.priors.masks import (
     write_mask,
 )
 from bim_align.priors.model_choice import make_instance_segmenter, validate_models
-from bim_align.priors.segmentation import auto_m3_source
+from bim_align.priors.segmentation import auto_m3_source, surface_gate
+from bim_align.priors.surface import gate_keeps
 from bim_align.run_folder import RunFolder, write_json_atomic
 
 
@@ -157,6 +158,16 @@ class _RefinedInputs:
                 cfg.photo_neighbours,
                 priors.summary.get("ground_plane"),
             )
+        # the gate's not-building call as evidence against M1 (``priors.m3_gate_evidence``)
+        self.gate = surface_gate(cfg) if self.m3_source == "evidence_M0" and cfg.m3_gate_evidence else None
+        if self.gate is not None:
+            base_key = input_hash(
+                base_key,
+                file_hash(Path(self.gate.model_path)),
+                cfg.surface_gate_threshold,
+                cfg.m3_gate_depth_tolerance,
+            )
+        self.gate_threshold = cfg.surface_gate_threshold
         self.base_key = base_key
         self.ground_plane = priors.summary.get("ground_plane")
         self.depth_tolerance = cfg.surface_depth_tolerance
@@ -200,6 +211,14 @@ class _RefinedInputs:
                 self._depths.popitem(last=False)
         self._depths.move_to_end(name)
         return self._depths[name]
+
+    def in_front_or_unseen(self, name: str, cam: Camera, tolerance: float) -> np.ndarray:
+        """[H,W] bool: the BIM's pixels where this view's dense depth lies more than ``tolerance`` (relative)
+        in front of the BIM's surface, or where the view has no dense depth."""
+        hit, bim_z = self.renderer.hits(cam)
+        d = self.dense_depth(name)
+        valid = np.isfinite(d) & (d > 0)
+        return hit & (~valid | (d < bim_z * (1.0 - tolerance)))
 
     def against_bim(self, name: str, cam: Camera, where: np.ndarray) -> np.ndarray:
         """The pixels of ``where`` with positive evidence that the view does not see the BIM's surface there:
@@ -373,7 +392,11 @@ def _view_masks(
     # stereo support (the superpixels' additions lowered M3 below M1 on zoo tuning 0 and 7)
     seen = dense_seen(run, stem, m0.shape)
     if x.m3_source == "evidence_M0":
-        m3, view = evidence_m3(m2, m1, m0, x.against_bim(name, cam, m1 & ~m0), seen, cfg.m3_min_agreement)
+        against = x.against_bim(name, cam, m1 & ~m0)
+        if x.gate is not None:
+            vetoed = m1 & ~m0 & ~gate_keeps(x.gate, img, x.gate_threshold)
+            against |= vetoed & x.in_front_or_unseen(name, cam, cfg.m3_gate_depth_tolerance)
+        m3, view = evidence_m3(m2, m1, m0, against, seen, cfg.m3_min_agreement)
     elif x.m3_source == "photo_consistency":
         m3, view = trusted_m3(m2, m1, m0, seen, photo, cfg.m3_min_agreement)
     else:
