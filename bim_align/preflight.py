@@ -124,6 +124,9 @@ def _check_models(cfg: PipelineConfig) -> None:
             return
         raise
     validate_models(cfg.priors)
+    from bim_align.priors.building_vote import check_building_model
+
+    check_building_model(cfg.building)
 
 
 def _check_bim(paths: list[Path], cfg: PipelineConfig, rep: PreflightReport) -> None:

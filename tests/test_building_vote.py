@@ -125,3 +125,22 @@ def test_the_building_stage_runs_the_vote_from_its_config(scene, tmp_path):
     assert vote["views"] == vote["views_with_depth"] == len(cams) and vote["model"] == "gate.onnx"
     assert sheet(P) < 0.05 * n_plain and vote["dropped"] >= 0.9 * n_plain
     assert voted.n_points > 0.9 * (plain.n_points - n_plain)  # the building itself stays
+
+
+def test_a_broken_vote_model_is_refused_by_the_preflight_before_any_stage(tmp_path):
+    from bim_align.config import preset
+    from bim_align.errors import InputError
+    from bim_align.preflight import _check_models
+    from bim_align.priors.building_vote import check_building_model
+
+    cfg = preset("quick")
+    assert check_building_model(cfg.building)["building_semantic_model"].endswith("zoo_building.onnx")
+    assert check_building_model(BuildingConfig(semantic_model=None)) == {}
+    (tmp_path / "bad.onnx").write_bytes(b"not a model")
+    (tmp_path / "bad.classes.json").write_text('["not building", "building"]')
+    cfg.building.semantic_model = str(tmp_path / "bad.onnx")
+    with pytest.raises(InputError, match="bad.onnx"):
+        _check_models(cfg)
+    cfg.building.semantic_model = str(tmp_path / "absent.onnx")
+    with pytest.raises(InputError, match="building.semantic_model"):
+        _check_models(cfg)

@@ -123,6 +123,24 @@ def photo_vote(
     return run
 
 
+def check_building_model(cfg: BuildingConfig) -> dict[str, str]:
+    """``InputError`` naming the file unless ``building.semantic_model`` is usable (the preflight calls it before
+    SfM: a bad path would otherwise fail only after the dense stage). Returns {role: resolved path} checked."""
+    from bim_align.priors.model_choice import check_semantic
+    from bim_align.priors.surface import gate_files
+
+    files = gate_files(cfg.semantic_model, "building.semantic_model")
+    if files is None:
+        return {}
+    check_semantic(*files, [*VOTE_PRIORS.background_classes, "not building"])
+    return {"building_semantic_model": str(files[0].resolve())}
+
+
+VOTE_PRIORS = PriorsConfig()
+"""The vote model's input normalisation and background classes: the priors' defaults (the shipped model was
+trained with them); its input size comes from its own signature."""
+
+
 def extract_building(
     dense: DenseCloudArtifact,
     recon: ReconstructionArtifact,
@@ -134,9 +152,7 @@ def extract_building(
     ``cfg.semantic_model`` is set and the survey's photos are given."""
     point_filter: Callable | None = None
     if cfg.semantic_model is not None and survey is not None:
-        # The model's input normalisation and background classes are the priors' defaults (the
-        # shipped model was trained with them); its input size comes from its own signature.
-        model = gate_segmenter(cfg.semantic_model, PriorsConfig(), "building.semantic_model")
+        model = gate_segmenter(cfg.semantic_model, VOTE_PRIORS, "building.semantic_model")
         if model is not None:
             depth_dir = run.root / (dense.depth_dir or "dense/depth")
             point_filter = photo_vote(survey, recon, depth_dir, model, cfg)

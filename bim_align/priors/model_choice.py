@@ -65,7 +65,7 @@ def validate_models(cfg: PriorsConfig) -> dict[str, str]:
                 "priors.segmenter='onnx' needs priors.segmentation_model (an .onnx file) and "
                 "priors.segmentation_classes (a JSON list or {id: name} map)"
             )
-        _check_semantic(cfg.segmentation_model, cfg.segmentation_classes, cfg.background_classes)
+        check_semantic(cfg.segmentation_model, cfg.segmentation_classes, cfg.background_classes)
         checked.update(
             segmentation_model=str(Path(cfg.segmentation_model).resolve()),
             segmentation_classes=str(Path(cfg.segmentation_classes).resolve()),
@@ -73,7 +73,7 @@ def validate_models(cfg: PriorsConfig) -> dict[str, str]:
     if seg == "surface":
         gate = gate_files(cfg.surface_gate_model)
         if gate is not None:
-            _check_semantic(*gate, [*cfg.background_classes, "not building"])
+            check_semantic(*gate, [*cfg.background_classes, "not building"])
             checked.update(
                 surface_gate_model=str(gate[0].resolve()), surface_gate_classes=str(gate[1].resolve())
             )
@@ -98,7 +98,7 @@ def validate_models(cfg: PriorsConfig) -> dict[str, str]:
     return checked
 
 
-def _check_semantic(model: str | Path, classes: str | Path, background: list[str]) -> None:
+def check_semantic(model: str | Path, classes: str | Path, background: list[str]) -> None:
     """``InputError`` unless ``model`` has the semantic contract and ``classes`` names a background class."""
     sig = read_signature(model, "segmentation")
     require_ranks(sig, "segmentation", first_input=(4,), first_output=(4,))
