@@ -20,7 +20,6 @@ stays in its own layer. It is the ``building`` stage's target in ``pipeline.STAG
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +34,7 @@ from bim_align.cameras import Camera
 from bim_align.io.colmap import read_sparse_model
 from bim_align.priors.config import PriorsConfig
 from bim_align.priors.inputs import load_image, sfm_dir, working_camera
-from bim_align.priors.segmentation import OnnxSemanticSegmenter, gate_segmenter
+from bim_align.priors.segmentation import OnnxSemanticSegmenter, gate_segmenter, project_to_pixels
 from bim_align.reconstruct import building as geometric
 from bim_align.reconstruct.config import BuildingConfig
 from bim_align.reconstruct.dense import read_depth_map
@@ -59,14 +58,9 @@ def point_votes(
     for cam, depth, call in views:
         if depth is None:
             continue
-        uv, z = cam.project(points)
-        ok = (z > 0) & np.isfinite(uv).all(axis=1)
-        x = np.floor(uv[:, 0]).astype(np.int64)
-        y = np.floor(uv[:, 1]).astype(np.int64)
-        ok &= (x >= 0) & (x < cam.width) & (y >= 0) & (y < cam.height)
-        idx = np.nonzero(ok)[0]
-        d = depth[y[idx], x[idx]]
-        idx = idx[(d > 0) & (np.abs(d - z[idx]) <= tolerance)]
+        x, y, z, idx = project_to_pixels(cam, points, with_index=True)
+        d = depth[y, x]
+        idx = idx[(d > 0) & (np.abs(d - z) <= tolerance)]
         if not len(idx):
             continue
         # The photo's own pixel (lens distortion kept) for the model's call.
@@ -150,7 +144,7 @@ def extract_building(
 ) -> BuildingCloudArtifact:
     """The building stage: ``reconstruct.building.extract_building`` with the photos' vote when
     ``cfg.semantic_model`` is set and the survey's photos are given."""
-    point_filter: Callable | None = None
+    point_filter: geometric.PointFilter | None = None
     if cfg.semantic_model is not None and survey is not None:
         model = gate_segmenter(cfg.semantic_model, VOTE_PRIORS, "building.semantic_model")
         if model is not None:

@@ -281,6 +281,16 @@ def depth_off_surface(
     return ok & (np.abs(d - bim_z) > tolerance * bim_z)
 
 
+def depth_in_front_or_missing(
+    hit: np.ndarray, bim_z: np.ndarray, dense_z: np.ndarray, tolerance: float
+) -> np.ndarray:
+    """The BIM's pixels where this view's dense depth (0 / non-finite = none) lies more than ``tolerance``
+    (relative) in front of the BIM (an occluder), or where the view has no dense depth."""
+    d = np.asarray(dense_z, np.float32)
+    valid = np.isfinite(d) & (d > 0)
+    return hit & (~valid | (d < bim_z * (1.0 - tolerance)))
+
+
 def free_space_votes(
     P: np.ndarray, views: Iterable[tuple[Camera, np.ndarray]], tolerance: float
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -36,6 +36,7 @@ from bim_align.priors.instances import InstanceSegmenter, SuperpixelInstances
 from bim_align.priors.masks import (
     MeshMaskRenderer,
     below_plane,
+    depth_in_front_or_missing,
     depth_off_surface,
     evidence_m3,
     free_space_votes,
@@ -213,12 +214,9 @@ class _RefinedInputs:
         return self._depths[name]
 
     def in_front_or_unseen(self, name: str, cam: Camera, tolerance: float) -> np.ndarray:
-        """[H,W] bool: the BIM's pixels where this view's dense depth lies more than ``tolerance`` (relative)
-        in front of the BIM's surface, or where the view has no dense depth."""
+        """[H,W] bool: ``masks.depth_in_front_or_missing`` for this view."""
         hit, bim_z = self.renderer.hits(cam)
-        d = self.dense_depth(name)
-        valid = np.isfinite(d) & (d > 0)
-        return hit & (~valid | (d < bim_z * (1.0 - tolerance)))
+        return depth_in_front_or_missing(hit, bim_z, self.dense_depth(name), tolerance)
 
     def against_bim(self, name: str, cam: Camera, where: np.ndarray) -> np.ndarray:
         """The pixels of ``where`` with positive evidence that the view does not see the BIM's surface there:
@@ -395,7 +393,8 @@ def _view_masks(
         against = x.against_bim(name, cam, m1 & ~m0)
         if x.gate is not None:
             vetoed = m1 & ~m0 & ~gate_keeps(x.gate, img, x.gate_threshold)
-            against |= vetoed & x.in_front_or_unseen(name, cam, cfg.m3_gate_depth_tolerance)
+            if vetoed.any():  # the depth test casts the view's rays again: only where the gate vetoed
+                against |= vetoed & x.in_front_or_unseen(name, cam, cfg.m3_gate_depth_tolerance)
         m3, view = evidence_m3(m2, m1, m0, against, seen, cfg.m3_min_agreement)
     elif x.m3_source == "photo_consistency":
         m3, view = trusted_m3(m2, m1, m0, seen, photo, cfg.m3_min_agreement)

@@ -228,7 +228,7 @@ def building_spacing(points: np.ndarray) -> float:
     return median_spacing(pts) or 1e-6  # all points coincide: a tiny positive spacing keeps the splats finite
 
 
-def _pixels(cam: Camera, X: np.ndarray, with_index: bool = False):
+def project_to_pixels(cam: Camera, X: np.ndarray, with_index: bool = False):
     uv, z = cam.project(X)
     idx = np.nonzero((z > 0) & np.isfinite(uv).all(axis=1))[0]
     uv, z = uv[idx], z[idx]
@@ -299,7 +299,7 @@ def project_cloud_mask(
     """
     H, W = cam.height, cam.width
     f = float(0.5 * (cam.K[0, 0] + cam.K[1, 1]))
-    bx, by, bz = _pixels(cam, building)
+    bx, by, bz = project_to_pixels(cam, building)
     mask = np.zeros((H, W), bool)
     if len(bz) == 0:
         return mask
@@ -312,7 +312,7 @@ def project_cloud_mask(
             np.asarray(spacing if occluder_spacing is None else occluder_spacing, np.float64),
             (len(occluders),),
         )
-        ox, oy, oz, sel = _pixels(cam, occluders, with_index=True)
+        ox, oy, oz, sel = project_to_pixels(cam, occluders, with_index=True)
         # an occluder's disc stands for a surface patch of its own spacing: only what lies behind the
         # whole patch is hidden, so a sparse straggler's large disc cannot punch holes in a wall
         front = oz + depth_tolerance * osp[sel]
