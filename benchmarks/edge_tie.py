@@ -25,8 +25,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from edge_polish import run_survey  # the one reader of a finished run's survey
 
-from bim_align.align.config import EdgeFitConfig, InitConfig
-from bim_align.align.edge_tie import edge_tie_break, tie_views
+from bim_align.align.config import InitConfig
+from bim_align.align.edge_tie import TIE_FIT, edge_tie_break, tie_views
 from bim_align.align.initial import tied_candidates
 from bim_align.align.sim3 import sim3_difference
 from bim_align.io.bim import load_mesh_npz, run_bim_mesh_path
@@ -58,7 +58,7 @@ def one_run(d: Path, top: int, min_gain: float) -> dict:
         return row
     cams = read_sparse_model(run.sfm_dir).cameras
     m = load_mesh_npz(run_bim_mesh_path(run.root))
-    ecfg = EdgeFitConfig()
+    ecfg = TIE_FIT
     views = tie_views(
         cams, run_survey(d).image_dir, icfg.edge_tie_views, icfg.edge_tie_long_side, ecfg.blur_sigma_px
     )

@@ -9,7 +9,7 @@ import trimesh
 
 from bim_align.align import sim3
 from bim_align.align.config import EdgeFitConfig
-from bim_align.align.edge_fit import EdgeView, edge_samples, fit_edges
+from bim_align.align.edge_fit import EdgeView, _view_matches, edge_samples, fit_edges
 from bim_align.cameras import Camera
 from bim_align.geometry import look_at
 
@@ -63,7 +63,8 @@ def _views(
     """EdgeViews of photos of ``scene_meshes`` (world frame); the gradients as ``edge_views`` makes them."""
     out = []
     for cam in cams:
-        g = cv2.GaussianBlur(_render(scene_meshes, cam), (0, 0), 1.0)
+        g, sigma = _render(scene_meshes, cam), EdgeFitConfig().blur_sigma_px
+        g = cv2.GaussianBlur(g, (0, 0), sigma) if sigma > 0 else g
         gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
         gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
         out.append(EdgeView(cam, gx, gy, depth_of(cam) if depth_of else None))
@@ -207,20 +208,20 @@ def _half_turn(T: np.ndarray, built: trimesh.Trimesh) -> np.ndarray:
 
 
 def test_the_edge_tie_break_takes_the_pose_whose_edges_the_photos_draw(scene) -> None:
-    from bim_align.align.edge_tie import edge_tie_break
+    from bim_align.align.edge_tie import TIE_FIT, edge_tie_break
 
     bim, T_true, built, cams = scene
     V, F = np.asarray(bim.vertices), np.asarray(bim.faces)
     views = _views([built], T_true, cams)
     near, turned = _start(T_true, built), _half_turn(_start(T_true, built), built)
     # the verification's choice (first) was the half turn: the edges overrule it
-    rec = edge_tie_break(V, F, [(7, turned), (3, near)], views, EdgeFitConfig(), 0.03)
+    rec = edge_tie_break(V, F, [(7, turned), (3, near)], views, TIE_FIT, 0.03)
     assert rec["chosen"] == 3 and rec["changed"] and rec["gain"] > 0.1, rec
     costs = {r["index"]: r["cost"] for r in rec["candidates"]}
     assert costs[3] < costs[7]
     # the right one first: it stands; a lead below the required gain never overrules
-    assert edge_tie_break(V, F, [(3, near), (7, turned)], views, EdgeFitConfig(), 0.03)["changed"] is False
-    held = edge_tie_break(V, F, [(7, turned), (3, near)], views, EdgeFitConfig(), 0.99)
+    assert edge_tie_break(V, F, [(3, near), (7, turned)], views, TIE_FIT, 0.03)["changed"] is False
+    held = edge_tie_break(V, F, [(7, turned), (3, near)], views, TIE_FIT, 0.99)
     assert held["chosen"] == 7 and not held["changed"]
 
 
@@ -273,3 +274,25 @@ def test_depth_support_keeps_only_samples_with_a_surface_observed_at_their_depth
     assert _depth_supported(inv, uv, z, np.ones(4, bool), cfg).tolist() == [True, True, False, False]
     narrow = cfg.model_copy(update={"support_window_px": 1})
     assert _depth_supported(inv, uv, z, np.ones(4, bool), narrow).tolist() == [True, False, False, False]
+
+
+def test_the_edge_nearest_the_projected_sample_wins_over_a_stronger_parallel_line_beside_it() -> None:
+    """A lit slab face over the shadow under it: the BIM's edge draws a weaker line than the shadow's
+    border two pixels away. The fit takes the nearest strong-enough peak (``peak_ratio``), not the
+    strongest, else every such edge pulls the pose towards the shadows."""
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    cam = Camera("a.jpg", K, np.eye(4), 100, 100)
+    img = np.full((100, 100), 0.2, np.float32)
+    img[:, 50:] = 0.5  # the BIM's edge: a step of 0.3 at x = 50
+    img[:, 52:] = 1.0  # a parallel line two pixels on: a step of 0.5
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    ev = EdgeView(cam, gx, gy, None)
+    X = np.array([[0.0, 0.0, 10.0]])  # projects to (50, 50), on the weaker step
+    D = np.array([[0.0, 1.0, 0.0]])  # a vertical edge: its normal is the image's x axis
+    use = np.ones(1, bool)
+    _, _, near, found = _view_matches(ev, X, D, use, 3.0, EdgeFitConfig(peak_ratio=0.5))
+    _, _, strong, _ = _view_matches(ev, X, D, use, 3.0, EdgeFitConfig(peak_ratio=1.0))
+    assert found.all()
+    assert abs(near[0]) < 0.75, near
+    assert abs(abs(strong[0]) - 2.0) < 0.75, strong

@@ -176,18 +176,26 @@ class EdgeFitConfig(StageConfig):
 
     radii_px: list[PositiveFloat] = [3.0, 1.5, 0.75]
     """Search half-widths along each edge's normal, coarse to fine, in working-size pixels."""
-    iterations: int = Field(4, ge=1, le=50)
-    """Gauss-Newton iterations per radius (each re-searches the image edges)."""
+    iterations: int = Field(20, ge=1, le=50)
+    """Gauss-Newton iterations per radius (each re-searches the image edges). The fit walks to its optimum in
+    many small steps (edges of texture near every sample hold it back), so 4 stopped short: 12 tuning runs
+    (``benchmarks/edge_polish.py --start fine_3dgs``), with the two settings below, from 1.59 to 1.42 x the
+    manual baseline (geometric mean), the worst from 3.62 to 2.15 x; 6 s -> 19 s a fit."""
     tukey_c_px: float = Field(2.0, gt=0)
     """Tukey's constant at the first radius (scaled with the radius after)."""
     search_step_px: float = Field(0.25, gt=0, le=2.0)
     """Step of the search along the normal (the peak is refined between steps)."""
     min_gradient: float = Field(0.01, ge=0)
     """Weakest image gradient taken for an edge, in grey levels (0-1) per pixel."""
+    peak_ratio: float = Field(0.5, gt=0, le=1)
+    """The image edge taken along a sample's normal: the gradient peak nearest the projected sample among
+    those at least this share of the strongest within the radius (1: the strongest, as before)."""
     min_cos: float = Field(0.8, ge=0, le=1)
     """An image gradient counts when its component along the edge normal is at least this share of it."""
-    blur_sigma_px: float = Field(1.0, ge=0)
-    """Gaussian smoothing of the photos before the gradients."""
+    blur_sigma_px: float = Field(0.0, ge=0)
+    """Gaussian smoothing of the photos before the gradients (0: the Sobel operator's own). Smoothing merges
+    a line with a parallel one a pixel or two away (a slab edge and its shadow): started at the truth, 1 px
+    let the fit drift to 2.9 / 3.6 x the manual baseline on tuning zoo 5 / 9, none to 1.6 / 3.0 x."""
     feature_angle_deg: float = Field(30.0, gt=0, lt=180)
     """Dihedral angle above which a mesh edge is a feature edge."""
     samples_per_diagonal: float = Field(400.0, gt=1)

@@ -4,7 +4,8 @@ Classic model-based tracking (RAPID; the moving edges of ViSP): the BIM's featur
 3D, projected at the current pose into every view, hidden samples dropped (the BIM's own z-buffer, and
 the dense depth where something observed lies in front: scaffold, a crane, a container), and from each
 sample the photo is searched along the edge's image normal for the strongest gradient of the same
-orientation within ``radius`` pixels. One Sim(3) update for all views at once minimises the robust
+orientation within ``radius`` pixels (the one nearest the projected sample among the strong ones:
+``peak_ratio``). One Sim(3) update for all views at once minimises the robust
 (Tukey) point-to-line distances along the normals, Gauss-Newton, re-searching every iteration over
 shrinking radii. It never reads a building mask, so mask clutter cannot bias it; the 3DGS fine stage's
 sub-pixel bias (+0.5 % scale on cluttered masks) is what it is there to remove.
@@ -191,9 +192,9 @@ def _view_matches(
     gn = np.abs(gx * nrm[:, 0:1] + gy * nrm[:, 1:2])
     gm = np.sqrt(gx**2 + gy**2)
     score = np.where((gn >= cfg.min_cos * gm) & (gn >= cfg.min_gradient), gn, 0.0)
-    j = np.argmax(score, axis=1) if len(k) else np.zeros(len(idx), int)
     rows = np.arange(len(idx))
-    found = score[rows, j] > 0
+    j = _chosen_peak(score, k, cfg.peak_ratio)
+    found = score[rows, j] > 0 if len(k) else np.zeros(len(idx), bool)
     # sub-sample peak: a parabola through the peak and its neighbours (end of the range: none)
     jl, jr = np.clip(j - 1, 0, len(k) - 1), np.clip(j + 1, 0, len(k) - 1)
     a, b, c = gn[rows, jl], gn[rows, j], gn[rows, jr]
@@ -201,6 +202,25 @@ def _view_matches(
     frac = np.where((j > 0) & (j < len(k) - 1) & (den < 0), 0.5 * (a - c) / np.where(den < 0, den, -1), 0.0)
     off = k[j] + frac * cfg.search_step_px
     return idx, nrm, np.where(found, off, np.nan), found
+
+
+def _chosen_peak(score: np.ndarray, k: np.ndarray, peak_ratio: float) -> np.ndarray:
+    """[N] index into ``k`` (offsets along the normal) of each row's image edge: the gradient peak nearest the
+    projected sample among those at least ``peak_ratio`` of the row's strongest (1: the strongest).
+
+    The strongest within the radius is often not the BIM's edge: a slab's lit face next to the shadow
+    under it, a window frame inside its reveal, draw a stronger line a pixel or two away, and taking it
+    pulled the fit off the truth on the tuning runs (zoo 5 and 9, started at the truth)."""
+    if len(k) == 0:
+        return np.zeros(len(score), int)
+    if peak_ratio >= 1.0 or len(k) < 3:
+        return np.argmax(score, axis=1)
+    pad = np.full((len(score), 1), -1.0)
+    left = np.concatenate([pad, score[:, :-1]], axis=1)
+    right = np.concatenate([score[:, 1:], pad], axis=1)
+    peak = (score > 0) & (score >= left) & (score >= right)
+    peak &= score >= peak_ratio * score.max(axis=1, keepdims=True)
+    return np.argmin(np.where(peak, np.abs(k)[None, :], np.inf), axis=1)
 
 
 def _matches(

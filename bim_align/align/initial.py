@@ -1185,10 +1185,9 @@ def _edge_tie(
     tied = tied_candidates(vi.candidates, vi.best, ev.centre, ev.scale, verifier.cfg, cfg.edge_tie_top)
     if len(tied) < 2:
         return vi, None
-    from bim_align.align.config import EdgeFitConfig
-    from bim_align.align.edge_tie import edge_tie_break, tie_views
+    from bim_align.align.edge_tie import TIE_FIT, edge_tie_break, tie_views
 
-    ecfg = EdgeFitConfig()
+    ecfg = TIE_FIT
     views = tie_views(
         cameras, survey.image_dir, cfg.edge_tie_views, cfg.edge_tie_long_side, ecfg.blur_sigma_px
     )
