@@ -3,9 +3,9 @@
 Classic model-based tracking (RAPID; the moving edges of ViSP): the BIM's feature edges are sampled in
 3D, projected at the current pose into every view, hidden samples dropped (the BIM's own z-buffer, and
 the dense depth where something observed lies in front: scaffold, a crane, a container), and from each
-sample the photo is searched along the edge's image normal for the strongest gradient of the same
-orientation within ``radius`` pixels (the one nearest the projected sample among the strong ones:
-``peak_ratio``). One Sim(3) update for all views at once minimises the robust
+sample the photo is searched along the edge's image normal, within ``radius`` pixels, for a gradient of the
+same orientation (the peak nearest the projected sample among those at least ``peak_ratio`` of the
+strongest). One Sim(3) update for all views at once minimises the robust
 (Tukey) point-to-line distances along the normals, Gauss-Newton, re-searching every iteration over
 shrinking radii. It never reads a building mask, so mask clutter cannot bias it; the 3DGS fine stage's
 sub-pixel bias (+0.5 % scale on cluttered masks) is what it is there to remove.
