@@ -21,6 +21,7 @@ __all__ = [
     "look_at",
     "median_spacing",
     "project_to_so3",
+    "ransac_plane",
     "sim3_matrix",
     "transform_points",
     "umeyama",
@@ -74,6 +75,66 @@ def median_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> fl
         nz = d[:, 1][d[:, 1] > 0]
         s = float(nz.mean()) if len(nz) else 0.0
     return s
+
+
+def ransac_plane(
+    points: np.ndarray,
+    distance: float,
+    iterations: int,
+    seed: int = 0,
+    score_sample: int = 20_000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The plane within ``distance`` of the most ``points``: seeded RANSAC over minimal triples.
+
+    Returns (plane ``[a, b, c, d]`` with a unit normal, ``a x + b y + c z + d = 0``; the indices of the
+    points within ``distance`` of it, ascending). Each of ``iterations`` triples is scored by its inliers
+    among a seeded sample of at most ``score_sample`` points (ties: the earlier triple); the best is refitted
+    by least squares to its inliers among all points, and again to the points within ``distance`` of the
+    refit, while that gains inliers (at most 3 times). All ``iterations`` are drawn (no early stop; 0.3-0.5 s
+    for 1000 on a 50,000-point cloud). The same points and seed give the same plane on every run and machine:
+    open3d's ``segment_plane`` does not (its threads race, and between two near-equal planes the winner
+    changes run to run, seed or not).
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(P) < 3:
+        raise ValueError(f"a plane needs at least 3 points, got {len(P)}")
+    if not distance > 0 or iterations < 1:
+        raise ValueError(f"distance must be > 0 and iterations >= 1 (got {distance}, {iterations})")
+    rng = np.random.default_rng(seed)
+    S = P if len(P) <= score_sample else P[np.sort(rng.choice(len(P), score_sample, replace=False))]
+    tri = P[rng.integers(0, len(P), size=(iterations, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12 * max(float(np.ptp(P, axis=0).max()), 1e-12) ** 2
+    counts = np.full(iterations, -1, dtype=np.int64)
+    n[ok] /= norm[ok, None]
+    d = -np.einsum("ij,ij->i", n, tri[:, 0])
+    for lo in range(0, iterations, 64):
+        sl = np.arange(lo, min(lo + 64, iterations))
+        sl = sl[ok[sl]]
+        if len(sl):
+            counts[sl] = (np.abs(S @ n[sl].T + d[sl]) < distance).sum(axis=0)
+    best = int(np.argmax(counts))  # the first of the largest
+    if counts[best] < 0:
+        raise ValueError(f"no plane: the {len(P)} points are (nearly) coincident or collinear")
+    plane = np.append(n[best], d[best])
+    inl = np.flatnonzero(np.abs(P @ plane[:3] + plane[3]) < distance)
+    for _ in range(3):
+        if len(inl) < 3:
+            break
+        c = P[inl].mean(axis=0)
+        normal = np.linalg.svd(P[inl] - c, full_matrices=False)[2][2]
+        if normal @ plane[:3] < 0:
+            normal = -normal
+        refit = np.append(normal, -normal @ c)
+        inl_refit = np.flatnonzero(np.abs(P @ refit[:3] + refit[3]) < distance)
+        if len(inl_refit) < len(inl):
+            break
+        gained = len(inl_refit) > len(inl)
+        plane, inl = refit, inl_refit
+        if not gained:
+            break
+    return plane, inl
 
 
 def umeyama(

@@ -92,9 +92,11 @@ def test_level_ground_found_from_a_pitched_one_sided_facade_survey():
 
 def test_the_grounds_own_noise_is_ground_not_the_building():
     """A wide, noisy ground (MVS at 320 px: the scale survey's ground noise was 2.4 point spacings, and
-    it held 87 % of the points) around a small building. Cut at 3 spacings, the ground's upper noise
-    band is the largest DBSCAN cluster and was taken for the building (N = 100 scale run, issue 16).
-    The band measured from the points below the plane removes it, and gives the wall's base back."""
+    it held 87 % of the points) around a small building. Cut at 3 spacings from a RANSAC plane 0.7 deg
+    off level (open3d's, unrefined), the ground's upper noise band on one side was the largest DBSCAN
+    cluster and was taken for the building (N = 100 scale run, issue 16). The plane is now refitted to
+    its inliers (level within 0.2 deg here), and the band measured from the points below the plane
+    removes the noise and gives the wall's base back."""
     rng = np.random.default_rng(3)
     g = _grid(-15, 15, -15, 15) + rng.uniform(-SP / 2, SP / 2, (len(_grid(-15, 15, -15, 15)), 2))
     ground = np.c_[g, rng.normal(0, 0.3, len(g))]  # 2.3 spacings
@@ -110,7 +112,8 @@ def test_the_grounds_own_noise_is_ground_not_the_building():
 
     old = segment_building(P, C, centers, rots, BuildingConfig(smooth_neighbors=0, ground_noise_sigmas=0))
     new = segment_building(P, C, centers, rots, BuildingConfig(smooth_neighbors=0))
-    assert box_share(old) < 0.5, old.info
+    assert new.info["ground_tilt_deg"] < 0.2, new.info
+    assert old.info["ground_band_added"] == 0 and new.info["ground_band_added"] > 0
     assert box_share(new) > 0.95, new.info
     lo, hi = np.asarray(new.info["building_bbox"])
     assert np.all(np.abs(lo[:2]) < 2.5) and np.all(np.abs(hi[:2]) < 2.5)  # a cell of slack

@@ -1,4 +1,4 @@
-"""bim_align.geometry: the one definition of transform_points, look_at, median_spacing and umeyama."""
+"""bim_align.geometry: the one definition of transform_points, look_at, median_spacing, ransac_plane and umeyama."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from bim_align import geometry
 from bim_align.align import sim3
 from bim_align.errors import InputError
-from bim_align.geometry import look_at, median_spacing, transform_points, umeyama
+from bim_align.geometry import look_at, median_spacing, ransac_plane, transform_points, umeyama
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -93,6 +93,64 @@ def test_umeyama_recovers_a_similarity_and_rejects_degenerate_pairs():
         umeyama(np.outer(np.arange(5.0), [1, 2, 3]), np.outer(np.arange(5.0), [1, 2, 3]))
     with pytest.raises(InputError, match="at least 3"):
         umeyama(src[:2], src[:2])
+
+
+def _two_slabs(seed: int = 1, n: int = 6000) -> np.ndarray:
+    """Two level slabs 3 m apart with equally many points (noise 8 cm) and a third as many outliers."""
+    rng = np.random.default_rng(seed)
+    lo = np.c_[rng.uniform(-50, 50, (n, 2)), rng.normal(0.0, 0.08, n)]
+    hi = np.c_[rng.uniform(-50, 50, (n, 2)), 3.0 + rng.normal(0.0, 0.08, n)]
+    return np.vstack([lo, hi, rng.uniform(-50, 50, (n // 3, 3))])
+
+
+def test_ransac_plane_finds_the_largest_plane_among_outliers():
+    rng = np.random.default_rng(0)
+    n = 4000
+    wall = np.c_[rng.uniform(-10, 10, n), np.full(n, 5.0) + rng.normal(0, 0.02, n), rng.uniform(0, 20, n)]
+    P = np.vstack([wall, rng.uniform(-20, 20, (1500, 3))])
+    plane, inl = ransac_plane(P, 0.06, 300, seed=3)
+    assert abs(np.linalg.norm(plane[:3]) - 1.0) < 1e-9
+    assert abs(abs(plane[1]) - 1.0) < 1e-3 and abs(abs(plane[3]) - 5.0) < 0.01
+    assert np.all(np.diff(inl) > 0)
+    wall_in = np.isin(np.arange(n), inl)
+    assert wall_in.mean() > 0.99  # nearly every wall point (noise 2 cm, distance 6 cm)
+    assert (len(inl) - wall_in.sum()) < 0.02 * 1500  # few outliers inside the slab
+
+
+def test_ransac_plane_is_the_same_plane_on_every_call_between_two_near_equal_planes():
+    """Two slabs of equal size: the answer depends on the seed only (open3d's segment_plane flips
+    between them run to run with a fixed seed, its threads racing)."""
+    P = _two_slabs()
+    runs = [ransac_plane(P, 0.1, 400, seed=0) for _ in range(4)]
+    for plane, inl in runs[1:]:
+        np.testing.assert_array_equal(plane, runs[0][0])
+        np.testing.assert_array_equal(inl, runs[0][1])
+    assert min(abs(runs[0][0][3]), abs(abs(runs[0][0][3]) - 3.0)) < 0.02  # one of the two slabs
+    # A scoring sample smaller than the cloud still gives one answer per seed, and one of the slabs.
+    a, b = (ransac_plane(P, 0.1, 400, seed=5, score_sample=2000) for _ in range(2))
+    np.testing.assert_array_equal(a[1], b[1])
+    assert min(abs(a[0][3]), abs(abs(a[0][3]) - 3.0)) < 0.05
+
+
+def test_ransac_plane_is_refitted_to_its_inliers():
+    """A 100 m slab with 5 cm noise: the best triple's plane is tilted by its points' noise (0.01-0.03 deg
+    without the refit, which reads as 1-3 cm across the slab); refitted to the inliers it is level."""
+    rng = np.random.default_rng(0)
+    n = 20000
+    slab = np.c_[rng.uniform(-50, 50, (n, 2)), rng.normal(0, 0.05, n)]
+    P = np.vstack([slab, rng.uniform(-50, 50, (n // 4, 3))])
+    for seed in range(4):
+        plane, _ = ransac_plane(P, 0.15, 200, seed=seed)
+        assert np.degrees(np.arccos(abs(plane[2]))) < 0.005
+
+
+def test_ransac_plane_refuses_what_holds_no_plane():
+    with pytest.raises(ValueError, match="at least 3 points"):
+        ransac_plane(np.zeros((2, 3)), 0.1, 10)
+    with pytest.raises(ValueError, match="coincident or collinear"):
+        ransac_plane(np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)], 0.1, 10)
+    with pytest.raises(ValueError, match="distance"):
+        ransac_plane(np.random.default_rng(0).normal(size=(10, 3)), 0.0, 10)
 
 
 def test_geometry_imports_nothing_above_errors():

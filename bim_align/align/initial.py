@@ -58,7 +58,7 @@ from bim_align.artifacts import (
     SurveyArtifact,
 )
 from bim_align.errors import InputError
-from bim_align.geometry import median_spacing
+from bim_align.geometry import median_spacing, ransac_plane
 from bim_align.run_folder import RunFolder
 
 
@@ -428,20 +428,15 @@ def facade_hypotheses(
     A facade's footprints are a line: the footprint search cannot place it, and the whole as-built
     building (sides, roof) is more than the BIM's extents hold.
     """
-    import open3d as o3d
-
     up = np.asarray(up_sfm, np.float64) / np.linalg.norm(up_sfm)
     pct = cfg.extent_percentile
     diag = float(np.linalg.norm(np.ptp(A, axis=0)))
-    o3d.utility.random.seed(seed)
     rest, planes = A, []
     for _ in range(3 * cfg.facade_planes):
         if len(rest) < 100 or len(planes) >= cfg.facade_planes:
             break
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rest))
-        model, inl = pc.segment_plane(distance_threshold=0.01 * diag, ransac_n=3, num_iterations=500)
-        n = np.asarray(model[:3], np.float64)
-        n /= np.linalg.norm(n)
+        model, inl = ransac_plane(rest, 0.01 * diag, 500, seed=seed)
+        n = model[:3].copy()
         P = rest[inl]
         rest = np.delete(rest, inl, axis=0)
         if abs(n @ up) > np.sin(np.radians(15.0)) or len(P) < 50:

@@ -42,7 +42,7 @@ import numpy as np
 
 from bim_align.artifacts import BuildingCloudArtifact, DenseCloudArtifact, ReconstructionArtifact
 from bim_align.errors import InputError, StageError
-from bim_align.geometry import camera_gravity, camera_up, median_spacing
+from bim_align.geometry import camera_gravity, camera_up, median_spacing, ransac_plane
 from bim_align.io.colmap import read_sparse_model
 from bim_align.reconstruct.config import BuildingConfig
 from bim_align.reconstruct.dense import read_ply_points, write_ply
@@ -82,21 +82,13 @@ def find_ground_plane(
 
     Returns (plane [a,b,c,d] with unit normal towards the cameras, or None; diagnostics).
     """
-    import open3d as o3d
-
-    o3d.utility.random.seed(seed)
     remaining = np.arange(len(points))
     best: tuple[int, np.ndarray] | None = None
     tried = []
     for _ in range(cfg.ground_candidates):
         if len(remaining) < 3 * 10:
             break
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        plane, inl = pc.segment_plane(
-            distance_threshold=distance, ransac_n=3, num_iterations=cfg.ransac_iterations
-        )
-        plane = np.asarray(plane, np.float64)
-        plane /= np.linalg.norm(plane[:3])
+        plane, inl = ransac_plane(points[remaining], distance, cfg.ransac_iterations, seed=seed)
         side = centers @ plane[:3] + plane[3]
         if np.median(side) < 0:
             plane = -plane
