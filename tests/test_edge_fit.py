@@ -296,3 +296,35 @@ def test_the_edge_nearest_the_projected_sample_wins_over_a_stronger_parallel_lin
     assert found.all()
     assert abs(near[0]) < 0.75, near
     assert abs(abs(strong[0]) - 2.0) < 0.75, strong
+
+
+def _step_edge_view(u0: float, sigma: float = 0.5) -> EdgeView:
+    """A 100 x 100 photo of a vertical step edge at continuous x = ``u0`` (pixel i spans [i, i + 1)),
+    blurred by a Gaussian of ``sigma`` px and box-filtered over each pixel, as a camera would see it."""
+    from scipy.special import erf
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    s = (np.arange(100 * 64) + 0.5) / 64
+    profile = 0.2 + 0.25 * (1.0 + erf((s - u0) / (np.sqrt(2.0) * sigma)))
+    img = np.tile(profile.reshape(100, 64).mean(1).astype(np.float32), (100, 1))
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    return EdgeView(Camera("a.jpg", K, np.eye(4), 100, 100), gx, gy, None)
+
+
+def test_an_edge_between_pixel_centres_is_found_where_it_is_not_on_the_pixel_grid() -> None:
+    """Pixel locking: sampled by linear interpolation, the gradient profile along a normal is piecewise
+    linear with its kinks on the pixel grid, and the refined peak sticks to them (up to 0.4 px off on this
+    clean edge); the default interpolation finds the edge within a few hundredths at every sub-pixel
+    position, so the fit cannot slide along the grid without its cost changing."""
+    errors: dict[str, list[float]] = {"default": [], "linear": []}
+    for u0 in np.arange(50.0, 51.0, 0.1):
+        ev = _step_edge_view(u0)
+        X = np.array([[(u0 - 50.0) / 10.0, 0.0, 10.0]])  # projects onto the edge: u = 10 x + 50
+        D = np.array([[0.0, 1.0, 0.0]])
+        for name, cfg in (("default", EdgeFitConfig()), ("linear", EdgeFitConfig(interpolation="linear"))):
+            _, _, off, found = _view_matches(ev, X, D, np.ones(1, bool), 1.5, cfg)
+            assert found.all()
+            errors[name].append(float(off[0]))
+    assert np.max(np.abs(errors["default"])) < 0.03, errors["default"]
+    assert np.max(np.abs(errors["linear"])) > 0.15, errors["linear"]  # the effect the default removes

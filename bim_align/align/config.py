@@ -185,6 +185,15 @@ class EdgeFitConfig(StageConfig):
     """Tukey's constant at the first radius (scaled with the radius after)."""
     search_step_px: float = Field(0.25, gt=0, le=2.0)
     """Step of the search along the normal (the peak is refined between steps)."""
+    interpolation: Literal["linear", "cubic", "lanczos"] = "lanczos"
+    """How the photo gradients are sampled between pixel centres along the normals. Linear interpolation
+    makes every profile piecewise linear with its kinks on the pixel grid, so the refined peak sticks to the
+    grid ("pixel locking": up to 0.4 px off on a clean edge, a few hundredths with cubic or Lanczos) and the
+    fit slides along it without its cost changing. Chosen on the 14 tuning runs (zoo 0, 2, 5, 6, 7, 9, 11,
+    14, 19, 23, 31, 35, 43, 47; ``benchmarks/edge_polish.py``): with the survey's true cameras, started at
+    the truth, the fit's own drift 0.202 -> 0.157 px mean (better on all 14); from each run's 3DGS result with
+    its SfM cameras, fine / manual geometric mean 1.53 -> 1.43 over the 12 non-facade runs, within 1.5x on
+    6 -> 9. Lanczos costs about twice as long a fit as linear."""
     min_gradient: float = Field(0.01, ge=0)
     """Weakest image gradient taken for an edge, in grey levels (0-1) per pixel."""
     peak_ratio: float = Field(0.5, gt=0, le=1)

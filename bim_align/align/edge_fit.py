@@ -84,10 +84,15 @@ def edge_samples(vertices: np.ndarray, faces: np.ndarray, cfg: EdgeFitConfig) ->
     return EdgeSamples(seg[sid, 0] + s[:, None] * (seg[sid, 1] - seg[sid, 0]), d[sid])
 
 
-def _bilinear(a: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``a`` at pixel-centre coordinates (+0.5 convention), bilinear, 0 outside."""
+_INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
+
+
+def _interpolated(a: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: str = "linear") -> np.ndarray:
+    """``a`` at pixel-centre coordinates (+0.5 convention), interpolated (``EdgeFitConfig.interpolation``), 0 outside."""
     mx, my = (x - 0.5).astype(np.float32), (y - 0.5).astype(np.float32)
-    return cv2.remap(a, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return cv2.remap(
+        a, mx, my, _INTERPOLATION[interpolation], borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
+    )
 
 
 @dataclass
@@ -188,7 +193,7 @@ def _view_matches(
     k = np.arange(-radius, radius + 1e-9, cfg.search_step_px)
     px = uv[idx, 0:1] + k[None] * nrm[:, 0:1]
     py = uv[idx, 1:2] + k[None] * nrm[:, 1:2]
-    gx, gy = _bilinear(ev.gx, px, py), _bilinear(ev.gy, px, py)
+    gx, gy = _interpolated(ev.gx, px, py, cfg.interpolation), _interpolated(ev.gy, px, py, cfg.interpolation)
     gn = np.abs(gx * nrm[:, 0:1] + gy * nrm[:, 1:2])
     gm = np.sqrt(gx**2 + gy**2)
     score = np.where((gn >= cfg.min_cos * gm) & (gn >= cfg.min_gradient), gn, 0.0)
@@ -200,6 +205,9 @@ def _view_matches(
     a, b, c = gn[rows, jl], gn[rows, j], gn[rows, jr]
     den = a - 2 * b + c
     frac = np.where((j > 0) & (j < len(k) - 1) & (den < 0), 0.5 * (a - c) / np.where(den < 0, den, -1), 0.0)
+    # the vertex lies within half a step of the chosen sample when that is a maximum of the profile; the
+    # peak is chosen on the masked score, so a masked neighbour can be higher and the vertex fly off
+    frac = np.clip(frac, -0.5, 0.5)
     off = k[j] + frac * cfg.search_step_px
     return idx, nrm, np.where(found, off, np.nan), found
 
