@@ -1,7 +1,7 @@
 """The edge polish (align/edge_fit.py) on finished run folders: fine px before/after against the manual baseline.
 
     python3 benchmarks/edge_polish.py RUN:CORRESPONDENCES [RUN:CORRESPONDENCES ...] [--start fine|oracle]
-        [--split] [--config '{"radii_px": [3, 1.5, 0.75]}']
+        [--split] [--config '{"radii_px": [3, 1.5, 0.75]}'] [--true-cameras]
 
 Per run (read-only): the edge fit from the run's ``--start`` matrix (``fine``: the 3DGS fine result;
 ``oracle``: the truth from metrics.json, to see the fit's own bias), on the fine stage's views at the
@@ -9,6 +9,12 @@ working size (long side 1024) with the priors' dense depth, and the project's px
 (``evaluate.metrics.evaluate``) of the start, the fitted pose and the manual baseline; the shift
 between them in the photos, the fit's time, and with ``--split`` the even/odd split-view agreement
 (``split_view_agreement``). Tune on generator/zoo seeds below 1000 only. Prints a markdown table.
+
+``--true-cameras`` (generated surveys: the correspondences' folder is the survey, with ``site.json``,
+``cameras.json`` and ``depth/``) measures the fit alone, without SfM: the survey's true cameras, the
+generator's BIM -> world truth, and the rendered depth for the occlusion tests; ``--start`` names the run's
+pose whose error against the oracle is carried over to the truth (``oracle``: the truth itself), so a perfect
+fit scores 0 px and the manual baseline is that of the survey's own pairs.
 """
 
 from __future__ import annotations
@@ -45,17 +51,43 @@ def run_survey(d: Path) -> SurveyArtifact:
     return SurveyArtifact.model_validate(json.loads((d / "arts.json").read_text())["survey"])
 
 
-def one_run(d: Path, corr_path: Path, cfg: EdgeFitConfig, start: str, split: bool) -> dict:
+def _inverse_depth_dir(survey_dir: Path, out: Path) -> Path:
+    """The survey's rendered z-depth maps (0: sky) as the inverse-depth maps the views read (0: none)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for f in sorted((survey_dir / "depth").glob("*.npy")):
+        z = np.load(f)
+        np.save(out / f.name, np.where(z > 0, 1.0 / np.maximum(z, 1e-9), 0.0).astype(np.float32))
+    return out
+
+
+def one_run(
+    d: Path, corr_path: Path, cfg: EdgeFitConfig, start: str, split: bool, true_cameras: bool = False
+) -> dict:
+    import tempfile
+
     run = RunFolder(d)
     doc = json.loads(run.alignment_json.read_text())
-    cams = read_sparse_model(run.sfm_dir).cameras
     m = load_mesh_npz(run_bim_mesh_path(run.root))
     V, F = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
     if start in doc["stages"]:
         T0 = np.asarray(doc["stages"][start], np.float64)
     else:
         T0 = np.asarray(json.loads((d / "metrics.json").read_text())["stages"][start]["bim_to_sfm"])
-    views, _ = load_views(cams, run_survey(d).image_dir, None, run.priors_dir / "depth", max_long_side=1024)
+    tmp = tempfile.TemporaryDirectory(prefix="edge_polish_")
+    if true_cameras:
+        from bim_align.synthetic import load_survey
+
+        sv = load_survey(corr_path.parent)
+        cams = sv.cameras
+        oracle = np.asarray(json.loads((d / "metrics.json").read_text())["stages"]["oracle"]["bim_to_sfm"])
+        truth = np.asarray(sv.site["bim_to_world"], np.float64)
+        T0 = truth @ np.linalg.inv(oracle) @ T0  # the start's error against the truth, in the world frame
+        depth_dir = _inverse_depth_dir(corr_path.parent, Path(tmp.name))
+        image_dir = sv.images_dir
+    else:
+        cams = read_sparse_model(run.sfm_dir).cameras
+        depth_dir, image_dir = run.priors_dir / "depth", run_survey(d).image_dir
+    views, _ = load_views(cams, image_dir, None, depth_dir, max_long_side=1024)
     t0 = time.perf_counter()
     evs = edge_views(views, cfg.blur_sigma_px)
     S = edge_samples(V, F, cfg)
@@ -75,6 +107,7 @@ def one_run(d: Path, corr_path: Path, cfg: EdgeFitConfig, start: str, split: boo
     }
     if split:
         row["split_px"] = split_view_agreement(V, F, T1, evs, cfg, S)
+    tmp.cleanup()
     row["ratio_start"], row["ratio_edge"] = row["start_px"] / man, row["edge_px"] / man
     return row
 
@@ -85,6 +118,11 @@ def main() -> None:
     ap.add_argument("--start", default="fine")
     ap.add_argument("--split", action="store_true")
     ap.add_argument("--config", default="{}", help="EdgeFitConfig fields as JSON")
+    ap.add_argument(
+        "--true-cameras",
+        action="store_true",
+        help="the survey's true cameras and truth instead of SfM (the fit's own floor; generated surveys)",
+    )
     a = ap.parse_args()
     cfg = EdgeFitConfig(**json.loads(a.config))
     cols = [
@@ -102,7 +140,7 @@ def main() -> None:
     print("|---" * (len(cols) + 2) + "|")
     for spec in a.runs:
         d, c = spec.rsplit(":", 1)
-        r = one_run(Path(d), Path(c), cfg, a.start, a.split)
+        r = one_run(Path(d), Path(c), cfg, a.start, a.split, a.true_cameras)
         print(
             f"| {r['run']} | " + " | ".join(f"{r[k]:.3f}" for k in cols) + f" | {r['level_before']} |",
             flush=True,
