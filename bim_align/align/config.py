@@ -193,7 +193,7 @@ class EdgeFitConfig(StageConfig):
     14, 19, 23, 31, 35, 43, 47; ``benchmarks/edge_polish.py``): with the survey's true cameras, started at
     the truth, the fit's own drift 0.202 -> 0.157 px mean (better on all 14); from each run's 3DGS result with
     its SfM cameras, fine / manual geometric mean 1.53 -> 1.43 over the 12 non-facade runs, within 1.5x on
-    6 -> 9. Lanczos costs about twice as long a fit as linear."""
+    6 -> 9. A Lanczos fit takes about 1.5x as long as a linear one."""
     min_gradient: float = Field(0.01, ge=0)
     """Weakest image gradient taken for an edge, in grey levels (0-1) per pixel."""
     peak_ratio: float = Field(0.5, gt=0, le=1)

@@ -88,7 +88,8 @@ _INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos
 
 
 def _interpolated(a: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: str = "linear") -> np.ndarray:
-    """``a`` at pixel-centre coordinates (+0.5 convention), interpolated (``EdgeFitConfig.interpolation``), 0 outside."""
+    """``a`` at pixel-centre coordinates (+0.5 convention), interpolated as ``EdgeFitConfig.interpolation``
+    names (bilinear by default here), 0 outside."""
     mx, my = (x - 0.5).astype(np.float32), (y - 0.5).astype(np.float32)
     return cv2.remap(
         a, mx, my, _INTERPOLATION[interpolation], borderMode=cv2.BORDER_CONSTANT, borderValue=0.0

@@ -27,8 +27,9 @@ from bim_align.cameras import Camera
 
 TIE_FIT = EdgeFitConfig(iterations=4, blur_sigma_px=1.0, peak_ratio=1.0, interpolation="linear")
 """The edge fit the tie-break polishes each tied candidate with: the settings ``init.edge_tie_min_gain`` was
-measured with (linear interpolation too: the polish's Lanczos default came after). It compares candidates rather than polishing the result, and the polish's defaults (20
-iterations a radius) made it 10 x slower on tuning zoo 2 (154 s for its 4 candidates) for the same choice."""
+measured with (linear interpolation too: the polish's Lanczos default came after). It compares candidates
+rather than polishing the result, and the polish's defaults (20 iterations a radius) made it 10 x slower on
+tuning zoo 2 (154 s for its 4 candidates) for the same choice."""
 
 
 def tie_views(
