@@ -51,20 +51,9 @@ def run_survey(d: Path) -> SurveyArtifact:
     return SurveyArtifact.model_validate(json.loads((d / "arts.json").read_text())["survey"])
 
 
-def _inverse_depth_dir(survey_dir: Path, out: Path) -> Path:
-    """The survey's rendered z-depth maps (0: sky) as the inverse-depth maps the views read (0: none)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for f in sorted((survey_dir / "depth").glob("*.npy")):
-        z = np.load(f)
-        np.save(out / f.name, np.where(z > 0, 1.0 / np.maximum(z, 1e-9), 0.0).astype(np.float32))
-    return out
-
-
 def one_run(
     d: Path, corr_path: Path, cfg: EdgeFitConfig, start: str, split: bool, true_cameras: bool = False
 ) -> dict:
-    import tempfile
-
     run = RunFolder(d)
     doc = json.loads(run.alignment_json.read_text())
     m = load_mesh_npz(run_bim_mesh_path(run.root))
@@ -73,8 +62,8 @@ def one_run(
         T0 = np.asarray(doc["stages"][start], np.float64)
     else:
         T0 = np.asarray(json.loads((d / "metrics.json").read_text())["stages"][start]["bim_to_sfm"])
-    tmp = tempfile.TemporaryDirectory(prefix="edge_polish_")
     if true_cameras:
+        from bim_align.align.views import views_from_synthetic
         from bim_align.synthetic import load_survey
 
         sv = load_survey(corr_path.parent)
@@ -82,12 +71,12 @@ def one_run(
         oracle = np.asarray(json.loads((d / "metrics.json").read_text())["stages"]["oracle"]["bim_to_sfm"])
         truth = np.asarray(sv.site["bim_to_world"], np.float64)
         T0 = truth @ np.linalg.inv(oracle) @ T0  # the start's error against the truth, in the world frame
-        depth_dir = _inverse_depth_dir(corr_path.parent, Path(tmp.name))
-        image_dir = sv.images_dir
+        views = views_from_synthetic(sv)  # true cameras, photos, inverse depth from the rendered depth
     else:
         cams = read_sparse_model(run.sfm_dir).cameras
-        depth_dir, image_dir = run.priors_dir / "depth", run_survey(d).image_dir
-    views, _ = load_views(cams, image_dir, None, depth_dir, max_long_side=1024)
+        views, _ = load_views(
+            cams, run_survey(d).image_dir, None, run.priors_dir / "depth", max_long_side=1024
+        )
     t0 = time.perf_counter()
     evs = edge_views(views, cfg.blur_sigma_px)
     S = edge_samples(V, F, cfg)
@@ -107,7 +96,6 @@ def one_run(
     }
     if split:
         row["split_px"] = split_view_agreement(V, F, T1, evs, cfg, S)
-    tmp.cleanup()
     row["ratio_start"], row["ratio_edge"] = row["start_px"] / man, row["edge_px"] / man
     return row
 

@@ -87,9 +87,9 @@ def edge_samples(vertices: np.ndarray, faces: np.ndarray, cfg: EdgeFitConfig) ->
 _INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
 
 
-def _interpolated(a: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: str = "linear") -> np.ndarray:
+def _interpolated(a: np.ndarray, x: np.ndarray, y: np.ndarray, interpolation: str) -> np.ndarray:
     """``a`` at pixel-centre coordinates (+0.5 convention), interpolated as ``EdgeFitConfig.interpolation``
-    names (bilinear by default here), 0 outside."""
+    names, 0 outside."""
     mx, my = (x - 0.5).astype(np.float32), (y - 0.5).astype(np.float32)
     return cv2.remap(
         a, mx, my, _INTERPOLATION[interpolation], borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
