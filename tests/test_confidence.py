@@ -92,6 +92,59 @@ def test_the_initial_stage_is_confident_at_a_correct_start(stage_run):
     assert sim3.rotation_angle_deg(np.asarray(init.bim_to_sfm), c.T_true) < 2.0
     conf = init.summary["stages_confidence"]["init"]
     assert conf["level"] == "high" and conf["margin"] > CFG.verify.min_margin
+    # the margin's comparison view by view is recorded with it: the chosen pose wins every view
+    views = conf["margin_views"]
+    assert views == init.init_search["margin_views"] and conf["margin_source"] == "init"
+    assert views["wins"] == views["views"] > 1 and views["t"] > 3.0
+
+
+def test_a_small_margin_counts_when_every_view_agrees_on_it():
+    cfg = InitConfig().verify
+    terms = {"score": 1.0, "support": 0.5, "violation": 0.02}
+    consistent = {"views": 12, "wins": 12, "mean": 0.01, "t": 6.0}
+    coin_toss = {"views": 12, "wins": 7, "mean": 0.01, "t": 0.8}
+    conf = assess(terms, cfg, 0.01, margin_views=consistent)
+    assert conf["level"] == "high" and "margin" not in conf["fired"]
+    assert "consistent over the views" in conf["reasons"][0] and conf["margin_views"] == consistent
+    conf = assess(terms, cfg, 0.01, margin_views=coin_toss)
+    assert conf["level"] == "low" and conf["fired"] == ["margin"] and "7 of 12 views" in conf["reasons"][0]
+    assert assess(terms, cfg, 0.01)["fired"] == ["margin"]  # nothing measured view by view
+    # a rival that scores higher stays a reason, however the views split; the rule can be switched off
+    assert assess(terms, cfg, -0.01, margin_views={**consistent, "t": -6.0})["fired"] == ["margin"]
+    off = cfg.model_copy(update={"min_margin_t": None})
+    assert assess(terms, off, 0.01, margin_views=consistent)["fired"] == ["margin"]
+    assert assess(terms, cfg, 0.05)["level"] == "high"
+
+
+def test_a_refinement_inherits_the_fair_margins_not_an_earlier_refinements_own(stage_run):
+    """The initial margin and a multi-start's (poses refined alike) bound a later stage's; a coarse result
+    that verified a little worse than its start does not make the fine result ambiguous."""
+    from bim_align.align.confidence import _chained_margin
+
+    art = stage_run["init"].model_copy(deep=True)
+    views = {"views": 12, "wins": 12, "mean": 0.02, "t": 5.0}
+
+    def chained(coarse, own=0.1, verification=None):
+        art.summary["stages_confidence"] = {
+            "init": {"margin": 0.2, "margin_source": "init"},
+            "coarse": coarse,
+        }
+        return _chained_margin(own, None, art, verification or {})
+
+    assert chained({"margin": 0.01, "margin_source": "own"}) == (0.1, None, "own")
+    assert chained({"margin": 0.01, "margin_source": "multi-start", "margin_views": views}) == (
+        0.01,
+        views,
+        "multi-start",
+    )
+    assert chained({"margin": 0.01})[0] == 0.01  # a record from before the source was kept: inherited
+    assert chained({"margin": 0.5, "margin_source": "own"}, own=0.3) == (0.2, None, "init")
+    fresh = {"multi_start_margin": 0.02, "multi_start_views": views}
+    assert chained({"margin": 0.5, "margin_source": "own"}, verification=fresh) == (
+        0.02,
+        views,
+        "multi-start",
+    )
 
 
 def test_a_stage_that_makes_things_worse_hands_on_its_start(stage_run, monkeypatch):
@@ -245,6 +298,9 @@ def test_a_near_tie_starts_the_coarse_stage_from_the_best_candidates(stage_run, 
     assert len(calls) == 2
     assert sim3.rotation_angle_deg(np.asarray(art.bim_to_sfm), c.T_true) < 1e-6
     assert any("multi-start" in n for n in art.summary["coarse"]["notes"])
+    # the fresh margin's comparison view by view, for the confidence
+    ver = art.history["coarse"]["verification"]
+    assert ver["multi_start_views"]["views"] > 1 and np.isfinite(ver["multi_start_views"]["t"])
     # a clear margin: one start only
     tie.summary["stages_confidence"] = {"init": {"level": "high", "margin": 0.5}}
     _, calls = _coarse(stage_run, tie, monkeypatch, lambda s: s)

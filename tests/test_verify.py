@@ -16,6 +16,7 @@ from bim_align.align.verify import (
     build_evidence,
     select_views,
     verify_pose,
+    view_consistency,
     visible_samples,
 )
 
@@ -137,3 +138,20 @@ def test_clutter_in_front_of_the_bim_is_counted_as_occluded_not_scored(seed0):
     assert cluttered["occluded"] >= clean["occluded"] + 0.8 * share
     assert clean["occluded"] < cfg.max_occluded < cluttered["occluded"]
     assert cluttered["violation"] <= clean["violation"] + 1e-9
+
+
+def test_view_consistency_says_whether_every_view_prefers_a_pose(seed0):
+    c, ev, bim = seed0
+    cfg = VerifyConfig()
+    up, ctr = c.ground[:3], c.building.mean(0)
+    twin = turned(c.T_true, 180, up, ctr)
+    better = view_consistency(ev, bim, c.T_true, twin, cfg)
+    assert better["views"] == len(ev.cameras) == cfg.views
+    assert better["wins"] == better["views"] and better["t"] > 3.0 and better["mean"] > 0.1
+    worse = view_consistency(ev, bim, twin, c.T_true, cfg)  # the comparison is antisymmetric
+    assert worse["wins"] == 0 and worse["t"] == pytest.approx(-better["t"]) and worse["t"] < -3.0
+    same = view_consistency(ev, bim, c.T_true, c.T_true, cfg)
+    assert same["mean"] == 0.0 and same["wins"] == 0 and same["t"] == 0.0
+    # a pose two degrees off explains most views worse, not just the pooled evidence
+    near = view_consistency(ev, bim, c.T_true, turned(c.T_true, 2.0, up, ctr), cfg)
+    assert near["mean"] > 0 and near["wins"] == near["views"] and near["t"] > 3.0

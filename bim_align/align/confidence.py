@@ -36,10 +36,13 @@ def assess(
     up_cos: float | None = None,
     notes: Sequence[str] = (),
     fired: Sequence[str] = (),
+    margin_views: Mapping[str, float | None] | None = None,
 ) -> dict[str, Any]:
     """The confidence record of one stage (see the module docstring). ``notes`` are added as reasons
     that make the level low (facts the caller found, e.g. the as-built up directions disagree), ``fired``
-    the names of the checks behind them. The record's ``fired`` lists every check that made it low."""
+    the names of the checks behind them. The record's ``fired`` lists every check that made it low.
+    ``margin_views`` (``verify.view_consistency`` of the pose over the rival that gives the margin) lets a
+    small positive margin pass when every view agrees on it (``cfg.min_margin_t``)."""
     score = float(terms["score"])
     low: list[str] = []
     names: list[str] = []
@@ -61,12 +64,26 @@ def assess(
             f"{100 * terms['violation']:.0f}% of the BIM's pixels lie in front of what the cameras saw "
             f"(space they saw through; at most {100 * cfg.max_violation:.0f}% expected)"
         )
+    consistent = ""
     if margin is not None and np.isfinite(margin) and margin < cfg.min_margin:
-        names.append("margin")
-        low.append(
-            f"a materially different pose explains the photos nearly as well (margin {margin:.3f} < "
-            f"{cfg.min_margin:g}): check the overlays"
-        )
+        t = None if margin_views is None else margin_views.get("t")
+        if margin > 0 and cfg.min_margin_t is not None and t is not None and t >= cfg.min_margin_t:
+            consistent = (
+                f", small but consistent over the views (better in {int(margin_views['wins'])} of "
+                f"{int(margin_views['views'])} views, t {t:.1f} >= {cfg.min_margin_t:g})"
+            )
+        else:
+            names.append("margin")
+            low.append(
+                f"a materially different pose explains the photos nearly as well (margin {margin:.3f} < "
+                f"{cfg.min_margin:g}"
+                + (
+                    f"; better in {int(margin_views['wins'])} of {int(margin_views['views'])} views, t {t:.1f}"
+                    if t is not None and np.isfinite(t)
+                    else ""
+                )
+                + "): check the overlays"
+            )
     if up_cos is not None and up_cos < cfg.min_up_cos:
         ang = float(np.degrees(np.arccos(np.clip(up_cos, -1.0, 1.0))))
         names.append("up_axis")
@@ -80,7 +97,7 @@ def assess(
             f"verification score {score:.3f} >= {cfg.min_score:g}; depth support "
             f"{100 * terms['support']:.0f}%, free-space violation {100 * terms['violation']:.0f}%"
             + (
-                f", margin {margin:.3f} over the next different pose"
+                f", margin {margin:.3f} over the next different pose{consistent}"
                 if margin is not None and np.isfinite(margin)
                 else ""
             )
@@ -89,6 +106,7 @@ def assess(
         "level": "low" if low else "high",
         "score": score,
         "margin": None if margin is None or not np.isfinite(margin) else float(margin),
+        **({"margin_views": dict(margin_views)} if margin_views is not None else {}),
         "reasons": reasons,
         "fired": names,
         "terms": {k: float(v) for k, v in terms.items()},
@@ -286,27 +304,41 @@ CHAINED_STAGES = ("init", "coarse", "fine")
 """The stages each of which starts from the one before (the ICP row is a peer, not in the chain)."""
 
 
-def _chained_margin(
-    margin: float | None, alignment: AlignmentArtifact, verification: Mapping[str, Any]
-) -> float | None:
-    """A refinement stage's margin cannot exceed the ambiguity it inherited.
+FAIR_MARGINS = ("init", "multi-start")
+"""Margins measured between poses refined alike (the initial candidates; a multi-start's refined starts)."""
 
-    Its own margin compares its *refined* pose with *unrefined* rivals, so it grows by refinement alone. Only a
-    multi-start stage, which refined the rivals too, measures the ambiguity afresh (``multi_start_margin``);
-    any other stage keeps the smallest margin of the stages before it.
+
+def _chained_margin(
+    margin: float | None,
+    views: Mapping[str, float | None] | None,
+    alignment: AlignmentArtifact,
+    verification: Mapping[str, Any],
+) -> tuple[float | None, Mapping[str, float | None] | None, str]:
+    """A refinement stage's margin, with the per-view consistency of the same comparison and where it came
+    from (``"own"``, ``"multi-start"``, ``"init"``): the smallest of its own margin, a multi-start's fresh one
+    and the fair margins of the stages before it.
+
+    Its own margin (``margin``, ``views``) compares its *refined* pose with *unrefined* rivals, so it grows by
+    refinement alone: it cannot exceed the ambiguity measured between poses refined alike, the initial
+    stage's margin or a multi-start's (``multi_start_margin``, ``FAIR_MARGINS``). An earlier refinement's own
+    margin is no such measure (its pose is not this stage's), so it is not inherited: a coarse result that
+    verified a little worse than its start does not make the fine result that verifies better ambiguous.
     """
+    options: list[tuple[float, Mapping[str, float | None] | None, str]] = []
+    if margin is not None:
+        options.append((float(margin), views, "own"))
     fresh = verification.get("multi_start_margin")
     if fresh is not None:
-        return float(fresh) if margin is None else min(float(margin), float(fresh))
-    before = [
-        c.get("margin")
-        for k, c in (alignment.summary.get("stages_confidence") or {}).items()
-        if k in CHAINED_STAGES and isinstance(c, Mapping) and c.get("margin") is not None
-    ]
-    if not before:
-        return margin
-    inherited = min(float(m) for m in before)
-    return inherited if margin is None else min(float(margin), inherited)
+        options.append((float(fresh), verification.get("multi_start_views"), "multi-start"))
+    for k, c in (alignment.summary.get("stages_confidence") or {}).items():
+        if k not in CHAINED_STAGES or not isinstance(c, Mapping) or c.get("margin") is None:
+            continue
+        source = c.get("margin_source", "init" if k == "init" else "multi-start")  # older records: inherited
+        if source in FAIR_MARGINS:
+            options.append((float(c["margin"]), c.get("margin_views"), source))
+    if not options:
+        return None, None, "own"
+    return min(options, key=lambda o: o[0])
 
 
 def up_disagreement(search: Mapping[str, Any]) -> list[str]:
@@ -366,12 +398,14 @@ def stage_confidence(
     loss: float,
     verification: dict,
     stage: str | None = None,
+    verifier: Verifier | None = None,
 ) -> dict[str, Any]:
     """Confidence of a stage after the initial one: its verification ``terms`` at its pose ``T``, its margin
     over the best distinct initial candidate, the up check; ``loss`` (the photometric loss, when the stage
     has one) and what the stage did with its result (``verification``) are recorded with it. The final
     refinement (``stage`` ``FINAL_STAGE``; None: the chained stage after the last one ``alignment`` holds)
-    also gets the sub-pixel trust checks (``subpixel_checks``), recorded under ``subpixel``."""
+    also gets the sub-pixel trust checks (``subpixel_checks``), recorded under ``subpixel``. With the stage's
+    ``verifier`` its own margin gets its per-view consistency (``verify.view_consistency``)."""
     from bim_align.align.config import InitConfig
     from bim_align.align.initial import distinct
     from bim_align.run_folder import RunFolder
@@ -405,15 +439,21 @@ def stage_confidence(
     else:
         centre, scale = np.asarray(evidence["centre"], np.float64), float(evidence["scale"])
         others = [
-            c.score
+            c
             for c in alignment.init_candidates
             if getattr(c, "matrix", None) is not None
             and getattr(c, "rival", True)
             and distinct(np.asarray(c.matrix, np.float64), T, centre, scale, vcfg)
         ]
-        margin = float(terms["score"] - max(others)) if others else None
-        margin = _chained_margin(margin, alignment, verification)
-        conf = assess(terms, vcfg, margin, up_cosine(T, search), notes, fired)
+        margin, views = None, None
+        if others:
+            rival = max(others, key=lambda c: c.score)
+            margin = float(terms["score"] - rival.score)
+            if verifier is not None and margin < vcfg.min_margin:
+                views = verifier.consistency(T, np.asarray(rival.matrix, np.float64))
+        margin, views, source = _chained_margin(margin, views, alignment, verification)
+        conf = assess(terms, vcfg, margin, up_cosine(T, search), notes, fired, views)
+        conf["margin_source"] = source
     if subpixel is not None:
         conf["subpixel"] = subpixel
     if (

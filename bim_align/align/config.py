@@ -42,6 +42,14 @@ class VerifyConfig(StageConfig):
     """Confidence is low above this free-space violation."""
     min_margin: float = Field(0.03, ge=0)
     """Confidence is low when a materially different pose scores within this of the chosen one."""
+    min_margin_t: float | None = Field(3.0, gt=0)
+    """... unless the chosen pose wins view after view: a positive margin under ``min_margin`` still counts
+    when the paired t statistic of the per-view score differences (``verify.view_consistency``, over the
+    ``views`` selected views) is at least this (3.0: one-sided p about 0.006 over 12 views, a convention, not
+    fitted). On the tuning runs every near tie at the initial stage (180-degree twins of near-symmetric
+    footprints, margins 0.009-0.027: zoo 7, 19, 31, 43) had the right pose chosen, winning 10-12 of 12 views,
+    t 2.2-8.3; the truth against its twin on generator seed 0 wins 12 of 12, t 42. None: the margin alone
+    decides."""
     min_up_cos: float = Field(0.9, ge=-1, le=1)
     """Confidence is low when a known BIM up axis lands farther from the as-built up than this cosine."""
     ground_tie: float = Field(0.2, ge=0.0)

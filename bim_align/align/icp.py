@@ -159,7 +159,7 @@ def run_icp(
         **art.summary,
         "stages_confidence": {
             **(art.summary.get("stages_confidence") or {}),
-            "icp": stage_confidence(terms, T, alignment, float("nan"), {}),
+            "icp": stage_confidence(terms, T, alignment, float("nan"), {}, verifier=verifier),
         },
     }
     write_alignment(run, art, "icp")

@@ -1265,6 +1265,10 @@ def run_initial(
         scale = sim3.decompose_sim3(T)[0]
         cands = [_candidate_record(c, i == vi.best) for i, c in enumerate(vi.candidates)]
         up_cos = up_cosine(T, search)
+        # the margin's comparison view by view: a near tie every view agrees on is no coin toss
+        views = (
+            verifier.consistency(T, vi.candidates[vi.runner_up]["T"]) if vi.runner_up is not None else None
+        )
         conf = assess(
             best["terms"],
             cfg.verify,
@@ -1272,7 +1276,9 @@ def run_initial(
             up_cos,
             notes + tie_notes,
             ["up_disagreement"] * len(notes) + ["edge_tie_break"] * len(tie_notes),
+            views,
         )
+        conf["margin_source"] = "init"
         search.update(
             {
                 "method": "verified",
@@ -1280,6 +1286,7 @@ def run_initial(
                 "kind": best["kind"],
                 "score": best["score"],
                 "margin": conf["margin"],
+                **({"margin_views": views} if views is not None else {}),
                 "runner_up": cands[vi.runner_up].rotation_index if vi.runner_up is not None else None,
                 **{k: best[k] for k in ("yaw_deg", "up_hypothesis") if k in best},
                 **vi.info,

@@ -478,6 +478,10 @@ def _run_stage(
     if best["edge_polish"] is not None:
         x.notes.append(f"edge polish: {best['edge_polish']['outcome']}")
     T, verification = _verify_stage(stage, tries, best, T_start, start_terms, cfg, x.notes)
+    if verifier is not None and "multi_start_margin" in verification:
+        # the fresh margin's comparison view by view (the confidence's ``min_margin_t``)
+        rival = max((r for r in tries if r["label"] != best["label"]), key=lambda r: r["effective_score"])
+        verification["multi_start_views"] = verifier.consistency(_effective_T(best), _effective_T(rival))
     if best["edge_polish"] is not None:
         # the sub-pixel checks read what the mask-free edge fit said about the 3DGS result
         ep = best["edge_polish"]
@@ -506,7 +510,9 @@ def _run_stage(
         "verification": verification,
     }
     stages_conf = dict(alignment.summary.get("stages_confidence") or {})
-    stages_conf[stage] = stage_confidence(final_terms, T, alignment, r.final_loss, verification)
+    stages_conf[stage] = stage_confidence(
+        final_terms, T, alignment, r.final_loss, verification, verifier=verifier
+    )
     art.summary = {
         **alignment.summary,
         stage: _stage_summary(x, out, verification),
@@ -565,6 +571,11 @@ def _retry_without_not_built(
     retry["retry"] = "without the elements read not built"
     tries.append(retry)
     return best if retry["handed_on"] else retry
+
+
+def _effective_T(r: dict[str, Any]) -> np.ndarray:
+    """The pose a try stands for: its result, or its start where it handed that on (``effective_score``)."""
+    return np.asarray(r["start"] if r["handed_on"] else r["T"], np.float64)
 
 
 def _best_try(tries: list[dict[str, Any]], verifier: Verifier | None) -> dict[str, Any]:

@@ -24,6 +24,9 @@ as-built building's diagonal:
 ``score = w_support support + w_fine support_fine + w_silhouette silhouette + w_footprint footprint
           - w_violation violation - w_back (1 - front)`` (weights in ``VerifyConfig``).
 
+``view_consistency`` compares two poses view by view: whether a small margin between them is one
+that every view agrees on (a near-symmetric building whose few asymmetric parts decide) or a coin toss.
+
 ``visible_samples`` is the other use of the same evidence: which BIM surface samples some camera
 can see under a pose (above the as-built ground, inside a frustum, facing that camera, neither
 hidden by the BIM itself nor behind an observed surface). Floors not built yet are not left out
@@ -325,10 +328,10 @@ class BimDepth:
         return t_hit, np.einsum("ij,ij->i", n, db)
 
 
-def verify_pose(
-    ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig, footprint: float | None = None
-) -> dict[str, float]:
-    """The verification terms and score of pose ``T`` (see the module docstring)."""
+def _pixel_states(ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig) -> dict[str, np.ndarray]:
+    """Per evidence pixel under pose ``T``: where the BIM is hit, visible, agrees with the observed depth
+    (within the tolerance and the fine one), lies in front of it or behind it, faces the camera, is
+    stepped through as above the as-built top."""
     T = np.asarray(T, np.float64)
     r, cos_n = bim.cast(T, ev.origins, ev.dirs)
     above = np.zeros(len(r), bool)
@@ -340,24 +343,76 @@ def verify_pose(
     ro = ev.observed
     tol = ev.tol
     visible = hit & (~obs | (r <= ro + tol))
-    agree = hit & obs & (np.abs(r - ro) <= tol)
-    violate = hit & obs & (r < ro - tol)
-    hidden = hit & obs & (r > ro + tol)
-    union_vis = (visible | ev.building).sum()
-    fine = hit & obs & (np.abs(r - ro) <= cfg.fine_tolerance * ev.scale)
+    return {
+        "hit_obs": hit & obs,
+        "visible": visible,
+        "agree": hit & obs & (np.abs(r - ro) <= tol),
+        "fine": hit & obs & (np.abs(r - ro) <= cfg.fine_tolerance * ev.scale),
+        "violate": hit & obs & (r < ro - tol),
+        "hidden": hit & obs & (r > ro + tol),
+        "front": (cos_n < 0) & visible,
+        "above": above,
+    }
+
+
+def _terms(
+    ev: Evidence,
+    px: Mapping[str, np.ndarray],
+    cfg: VerifyConfig,
+    footprint: float | None,
+    where: np.ndarray | None = None,
+) -> dict[str, float]:
+    """The verification terms of the pixel states ``px`` over the evidence pixels ``where`` (all: None)."""
+    sel = slice(None) if where is None else where
+    p = {k: v[sel] for k, v in px.items()}
+    building = ev.building[sel]
+    n = len(building)
+    union_vis = (p["visible"] | building).sum()
+    n_obs = p["hit_obs"].sum()
     terms = {
-        "support": float(agree.sum() / max(1, union_vis)),
-        "support_fine": float(fine.sum() / max(1, union_vis)),
-        "violation": float(violate.sum() / max(1, (hit & obs).sum())),
-        "front": float(((cos_n < 0) & visible).sum() / max(1, visible.sum())),
-        "silhouette": float((visible & ev.building).sum() / max(1, union_vis)),
+        "support": float(p["agree"].sum() / max(1, union_vis)),
+        "support_fine": float(p["fine"].sum() / max(1, union_vis)),
+        "violation": float(p["violate"].sum() / max(1, n_obs)),
+        "front": float(p["front"].sum() / max(1, p["visible"].sum())),
+        "silhouette": float((p["visible"] & building).sum() / max(1, union_vis)),
         "footprint": float(footprint / 3.0) if footprint is not None else 0.0,
-        "bim_pixels": float(visible.sum() / max(1, len(r))),
-        "above_built": float(above.sum() / max(1, len(r))),
-        "occluded": float(hidden.sum() / max(1, (hit & obs).sum())),
+        "bim_pixels": float(p["visible"].sum() / max(1, n)),
+        "above_built": float(p["above"].sum() / max(1, n)),
+        "occluded": float(p["hidden"].sum() / max(1, n_obs)),
     }
     terms["score"] = verification_score(terms, cfg)
     return terms
+
+
+def verify_pose(
+    ev: Evidence, bim: BimDepth, T: np.ndarray, cfg: VerifyConfig, footprint: float | None = None
+) -> dict[str, float]:
+    """The verification terms and score of pose ``T`` (see the module docstring)."""
+    return _terms(ev, _pixel_states(ev, bim, T, cfg), cfg, footprint)
+
+
+def view_consistency(
+    ev: Evidence, bim: BimDepth, T: np.ndarray, T_rival: np.ndarray, cfg: VerifyConfig
+) -> dict[str, float | None]:
+    """Does pose ``T`` explain the photos better than ``T_rival`` view after view, or only on the whole?
+
+    The verification score of each selected view alone (the footprint term, the same for every view, left
+    out), the paired differences ``T`` minus ``T_rival``: their mean, how many views ``T`` wins, and the
+    paired t statistic (mean over its standard error; None with fewer than two views).
+    A small margin that every view agrees on is a fact about the building (a near-symmetric footprint whose
+    few asymmetric parts decide), a small margin that half the views contradict is a coin toss.
+    """
+    a, b = _pixel_states(ev, bim, T, cfg), _pixel_states(ev, bim, T_rival, cfg)
+    d = np.array(
+        [
+            _terms(ev, a, cfg, None, ev.view == k)["score"] - _terms(ev, b, cfg, None, ev.view == k)["score"]
+            for k in range(len(ev.cameras))
+        ]
+    )
+    n = len(d)
+    # a floor on the standard error keeps the statistic finite (JSON) where every view differs alike
+    t = float(d.mean() / max(float(d.std(ddof=1)) / np.sqrt(n), 1e-9)) if n >= 2 else None
+    return {"views": n, "wins": int((d > 0).sum()), "mean": float(d.mean()) if n else None, "t": t}
 
 
 @dataclass
@@ -374,6 +429,12 @@ class Verifier:
         T = np.asarray(T, np.float64)
         return verify_pose(
             self.evidence, self.bim, T, self.cfg, None if self.footprint is None else self.footprint(T)
+        )
+
+    def consistency(self, T: np.ndarray, T_rival: np.ndarray) -> dict[str, float | None]:
+        """``view_consistency`` of ``T`` over ``T_rival`` on this verifier's evidence."""
+        return view_consistency(
+            self.evidence, self.bim, np.asarray(T, np.float64), np.asarray(T_rival, np.float64), self.cfg
         )
 
 
