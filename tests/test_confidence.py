@@ -113,7 +113,28 @@ def test_a_small_margin_counts_when_every_view_agrees_on_it():
     assert assess(terms, cfg, -0.01, margin_views={**consistent, "t": -6.0})["fired"] == ["margin"]
     off = cfg.model_copy(update={"min_margin_t": None})
     assert assess(terms, off, 0.01, margin_views=consistent)["fired"] == ["margin"]
+    # the photos' edges fitted a tied rival better: the views' consistency does not stand against that
+    conf = assess(terms, cfg, 0.01, margin_views=consistent, edges_prefer_rival=True)
+    assert conf["fired"] == ["margin"] and "edges fit a tied rival better" in conf["reasons"][0]
     assert assess(terms, cfg, 0.05)["level"] == "high"
+
+
+def test_edges_prefer_rival_reads_the_edge_tie_break_record():
+    from bim_align.align.confidence import edges_prefer_rival
+
+    def tie(chosen, costs):
+        return {
+            "chosen": chosen,
+            "candidates": [{"candidate": k, "cost": v, "finite": True} for k, v in costs],
+        }
+
+    assert not edges_prefer_rival(None) and not edges_prefer_rival({})
+    assert not edges_prefer_rival(tie(3, [(3, 0.0351), (7, 0.0366)]))
+    assert edges_prefer_rival(tie(3, [(3, 0.0382), (7, 0.0381)]))  # by however little
+    assert not edges_prefer_rival(tie(3, [(3, 0.0382)]))  # nothing to compare
+    unfinished = tie(3, [(3, 0.0382), (7, 0.01)])
+    unfinished["candidates"][1]["finite"] = False
+    assert not edges_prefer_rival(unfinished)
 
 
 def test_a_refinement_inherits_the_fair_margins_not_an_earlier_refinements_own(stage_run):

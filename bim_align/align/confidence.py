@@ -37,12 +37,15 @@ def assess(
     notes: Sequence[str] = (),
     fired: Sequence[str] = (),
     margin_views: Mapping[str, float | None] | None = None,
+    edges_prefer_rival: bool = False,
 ) -> dict[str, Any]:
     """The confidence record of one stage (see the module docstring). ``notes`` are added as reasons
     that make the level low (facts the caller found, e.g. the as-built up directions disagree), ``fired``
     the names of the checks behind them. The record's ``fired`` lists every check that made it low.
     ``margin_views`` (``verify.view_consistency`` of the pose over the rival that gives the margin) lets a
-    small positive margin pass when every view agrees on it (``cfg.min_margin_t``)."""
+    small positive margin pass when every view agrees on it (``cfg.min_margin_t``), unless the initial stage's
+    edge tie-break fitted a tied rival's edges better (``edges_prefer_rival``): independent evidence that
+    contradicts the views is no consistency."""
     score = float(terms["score"])
     low: list[str] = []
     names: list[str] = []
@@ -67,7 +70,8 @@ def assess(
     consistent = ""
     if margin is not None and np.isfinite(margin) and margin < cfg.min_margin:
         t = None if margin_views is None else margin_views.get("t")
-        if margin > 0 and cfg.min_margin_t is not None and t is not None and t >= cfg.min_margin_t:
+        views_agree = cfg.min_margin_t is not None and t is not None and t >= cfg.min_margin_t
+        if margin > 0 and views_agree and not edges_prefer_rival:
             consistent = (
                 f", small but consistent over the views (better in {int(margin_views['wins'])} of "
                 f"{int(margin_views['views'])} views, t {t:.1f} >= {cfg.min_margin_t:g})"
@@ -82,6 +86,7 @@ def assess(
                     if t is not None and np.isfinite(t)
                     else ""
                 )
+                + ("; the photos' edges fit a tied rival better" if edges_prefer_rival else "")
                 + "): check the overlays"
             )
     if up_cos is not None and up_cos < cfg.min_up_cos:
@@ -304,6 +309,21 @@ CHAINED_STAGES = ("init", "coarse", "fine")
 """The stages each of which starts from the one before (the ICP row is a peer, not in the chain)."""
 
 
+def edges_prefer_rival(tie: Mapping[str, Any] | None) -> bool:
+    """Whether the initial stage's edge tie-break (its ``init_search.edge_tie_break`` record; None: it did not run)
+    fitted some tied candidate's edges better (a lower cost) than the chosen one's, by however little."""
+    if not tie:
+        return False
+    costs = {
+        c["candidate"]: float(c["cost"])
+        for c in tie.get("candidates") or []
+        if c.get("finite", True) and c.get("cost") is not None
+    }
+    chosen = tie.get("chosen")
+    others = [v for k, v in costs.items() if k != chosen]
+    return bool(chosen in costs and others and min(others) < costs[chosen])
+
+
 FAIR_MARGINS = ("init", "multi-start")
 """Margins measured between poses refined alike (the initial candidates; a multi-start's refined starts)."""
 
@@ -452,7 +472,16 @@ def stage_confidence(
             if verifier is not None and margin < vcfg.min_margin:
                 views = verifier.consistency(T, np.asarray(rival.matrix, np.float64))
         margin, views, source = _chained_margin(margin, views, alignment, verification)
-        conf = assess(terms, vcfg, margin, up_cosine(T, search), notes, fired, views)
+        conf = assess(
+            terms,
+            vcfg,
+            margin,
+            up_cosine(T, search),
+            notes,
+            fired,
+            views,
+            edges_prefer_rival(search.get("edge_tie_break")),
+        )
         conf["margin_source"] = source
     if subpixel is not None:
         conf["subpixel"] = subpixel

@@ -48,8 +48,9 @@ class VerifyConfig(StageConfig):
     ``views`` selected views) is at least this (3.0: one-sided p about 0.006 over 12 views, a convention, not
     fitted). On the tuning runs every near tie at the initial stage (180-degree twins of near-symmetric
     footprints, margins 0.009-0.027: zoo 7, 19, 31, 43) had the right pose chosen, winning 10-12 of 12 views,
-    t 2.2-8.3; the truth against its twin on generator seed 0 wins 12 of 12, t 42. None: the margin alone
-    decides."""
+    t 2.2-8.3; the truth against its twin on generator seed 0 wins 12 of 12, t 42. Not where the initial stage's
+    edge tie-break fitted a tied rival's edges better (``confidence.edges_prefer_rival``; on the tuning runs only
+    where t was under 3 anyway: zoo 7, 31). None: the margin alone decides."""
     min_up_cos: float = Field(0.9, ge=-1, le=1)
     """Confidence is low when a known BIM up axis lands farther from the as-built up than this cosine."""
     ground_tie: float = Field(0.2, ge=0.0)

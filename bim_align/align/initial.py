@@ -1223,7 +1223,7 @@ def run_initial(
     confidence of the choice (``init_search`` says how it was made). With the ``survey`` (its photos), a
     near tie is broken by the BIM's edges in the photos (``init.edge_tie_break``)."""
     from bim_align.align.alignment_file import write_alignment
-    from bim_align.align.confidence import assess, up_cosine, up_disagreement
+    from bim_align.align.confidence import assess, edges_prefer_rival, up_cosine, up_disagreement
     from bim_align.align.up_axis import asbuilt_up, infer_bim_up
     from bim_align.io.bim import read_bim
     from bim_align.io.colmap import read_sparse_model
@@ -1277,6 +1277,7 @@ def run_initial(
             notes + tie_notes,
             ["up_disagreement"] * len(notes) + ["edge_tie_break"] * len(tie_notes),
             views,
+            edges_prefer_rival(tie),
         )
         conf["margin_source"] = "init"
         search.update(
