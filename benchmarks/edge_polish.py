@@ -1,7 +1,7 @@
 """The edge polish (align/edge_fit.py) on finished run folders: fine px before/after against the manual baseline.
 
     python3 benchmarks/edge_polish.py RUN:CORRESPONDENCES [RUN:CORRESPONDENCES ...] [--start fine|oracle]
-        [--split] [--config '{"radii_px": [3, 1.5, 0.75]}'] [--true-cameras]
+        [--split] [--config '{"radii_px": [3, 1.5, 0.75]}'] [--true-cameras] [--by-kind]
 
 Per run (read-only): the edge fit from the run's ``--start`` matrix (``fine``: the 3DGS fine result;
 ``oracle``: the truth from metrics.json, to see the fit's own bias), on the fine stage's views at the
@@ -15,6 +15,11 @@ between them in the photos, the fit's time, and with ``--split`` the even/odd sp
 generator's BIM -> world truth, and the rendered depth for the occlusion tests; ``--start`` names the run's
 pose whose error against the oracle is carried over to the truth (``oracle``: the truth itself), so a perfect
 fit scores 0 px and the manual baseline is that of the survey's own pairs.
+
+``--by-kind`` prints instead, per run and search radius, the photo's edges found from the start pose per kind
+of BIM image edge (silhouette, depth jump, crease; ``edge_fit.offsets_by_kind``): how many and the median
+offset of those within Tukey's constant, positive towards the background or the farther surface. With
+``--true-cameras --start oracle`` it is the detector's own bias at the truth, kind by kind.
 """
 
 from __future__ import annotations
@@ -32,7 +37,13 @@ sys.path.insert(0, str(ROOT))
 
 from bim_align.align.confidence import pose_shift_px
 from bim_align.align.config import EdgeFitConfig
-from bim_align.align.edge_fit import edge_samples, edge_views, fit_edges, split_view_agreement
+from bim_align.align.edge_fit import (
+    edge_samples,
+    edge_views,
+    fit_edges,
+    offsets_by_kind,
+    split_view_agreement,
+)
 from bim_align.align.sim3 import apply as sim3_apply
 from bim_align.align.views import load_views
 from bim_align.artifacts import SurveyArtifact
@@ -52,7 +63,13 @@ def run_survey(d: Path) -> SurveyArtifact:
 
 
 def one_run(
-    d: Path, corr_path: Path, cfg: EdgeFitConfig, start: str, split: bool, true_cameras: bool = False
+    d: Path,
+    corr_path: Path,
+    cfg: EdgeFitConfig,
+    start: str,
+    split: bool,
+    true_cameras: bool = False,
+    by_kind: bool = False,
 ) -> dict:
     run = RunFolder(d)
     doc = json.loads(run.alignment_json.read_text())
@@ -80,6 +97,15 @@ def one_run(
     t0 = time.perf_counter()
     evs = edge_views(views, cfg.blur_sigma_px)
     S = edge_samples(V, F, cfg)
+    if by_kind:
+        rows = []
+        for radius in cfg.radii_px:
+            c = cfg.tukey_c_px * radius / max(cfg.radii_px)
+            for kind, off in offsets_by_kind(evs, S, T0, V, F, cfg, radius).items():
+                inl = off[np.abs(off) < c]
+                med = float(np.median(inl)) if len(inl) else float("nan")
+                rows.append({"radius": radius, "kind": kind, "matches": len(off), "median_px": med})
+        return {"run": str(d), "by_kind": rows}
     T1, rec = fit_edges(V, F, T0, evs, cfg, S)
     wall = time.perf_counter() - t0
     met, _ = evaluate(cams, load_correspondences(corr_path), {"start": T0, "edge": T1}, None, None)
@@ -111,8 +137,25 @@ def main() -> None:
         action="store_true",
         help="the survey's true cameras and truth instead of SfM (the fit's own floor; generated surveys)",
     )
+    ap.add_argument(
+        "--by-kind",
+        action="store_true",
+        help="the edges found from the start per kind of BIM image edge (the detector's bias), no fit",
+    )
     a = ap.parse_args()
     cfg = EdgeFitConfig(**json.loads(a.config))
+    if a.by_kind:
+        print("| run | radius (px) | kind | matches | median offset (px, + towards the far side) |")
+        print("|---|---|---|---|---|")
+        for spec in a.runs:
+            d, c = spec.rsplit(":", 1)
+            r = one_run(Path(d), Path(c), cfg, a.start, False, a.true_cameras, by_kind=True)
+            for row in r["by_kind"]:
+                print(
+                    f"| {r['run']} | {row['radius']:g} | {row['kind']} | {row['matches']} | {row['median_px']:+.3f} |",
+                    flush=True,
+                )
+        return
     cols = [
         "start_px",
         "edge_px",

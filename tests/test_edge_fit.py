@@ -328,3 +328,42 @@ def test_an_edge_between_pixel_centres_is_found_where_it_is_not_on_the_pixel_gri
             errors[name].append(float(off[0]))
     assert np.max(np.abs(errors["default"])) < 0.03, errors["default"]
     assert np.max(np.abs(errors["linear"])) > 0.15, errors["linear"]  # the effect the default removes
+
+
+def test_the_edges_found_are_told_apart_by_kind_and_signed_towards_the_far_side(scene) -> None:
+    """``sample_kinds`` partitions the measurable samples (the fit's ``usable_samples``: all of them, or its
+    silhouettes, depth jumps and creases with ``require_image_edge``); ``offsets_by_kind`` signs each found edge towards the background or the farther
+    surface, so a BIM drawn too large finds its silhouettes inside it (negative)."""
+    from bim_align.align.edge_fit import (
+        CREASE,
+        DEPTH_JUMP,
+        FLUSH,
+        SILHOUETTE,
+        offsets_by_kind,
+        sample_kinds,
+        usable_samples,
+    )
+
+    bim, T_true, built, cams = scene
+    V, F, cfg = np.asarray(bim.vertices), np.asarray(bim.faces), EdgeFitConfig()
+    views = _views([built], T_true, cams)
+    S = edge_samples(V, F, cfg)
+    kinds = sample_kinds(views, S, T_true, V, F, cfg)
+    edges_only = cfg.model_copy(update={"require_image_edge": True})
+    usable = zip(
+        usable_samples(views, S, T_true, V, F, cfg), usable_samples(views, S, T_true, V, F, edges_only)
+    )
+    for (kind, side), (use, use_edges) in zip(kinds, usable):
+        np.testing.assert_array_equal(use, kind > 0)
+        np.testing.assert_array_equal(use_edges, np.isin(kind, [SILHOUETTE, DEPTH_JUMP, CREASE]))
+        assert np.all(np.abs(side[np.isin(kind, [SILHOUETTE, DEPTH_JUMP, CREASE])]) == 1.0)
+        assert np.all(side[(kind == 0) | (kind == FLUSH)] == 0.0)
+    codes = np.concatenate([k for k, _ in kinds])
+    assert all(
+        (codes == c).sum() > 50 for c in (SILHOUETTE, DEPTH_JUMP, CREASE)
+    )  # the tall block hides the low one
+    at_truth = offsets_by_kind(views, S, T_true, V, F, cfg, 1.5)
+    assert abs(np.median(at_truth["silhouette"])) < 0.1
+    centre = built.vertices.mean(0)
+    larger = sim3.sim3_matrix(1.01, np.eye(3), centre - 1.01 * centre) @ T_true
+    assert np.median(offsets_by_kind(views, S, larger, V, F, cfg, 1.5)["silhouette"]) < -0.15

@@ -123,15 +123,22 @@ def _projected(ev: EdgeView, X: np.ndarray, D: np.ndarray, margin: float):
     return uv, z, np.stack([-t[:, 1], t[:, 0]], axis=1), ok
 
 
-def usable_samples(
-    views: list[EdgeView], S: EdgeSamples, T: np.ndarray, V: np.ndarray, F: np.ndarray, cfg: EdgeFitConfig
-) -> list[np.ndarray]:
-    """Per view, the samples [N] bool that can be measured at pose ``T``: unhidden by the BIM itself, not
-    behind a surface the dense depth observed in front (an occluder: scaffold, crane, container), and an
-    image edge of the BIM there: one side of it is background, a depth jump or another face direction.
+SILHOUETTE, DEPTH_JUMP, CREASE, FLUSH = 1, 2, 3, 4
+"""``sample_kinds``' codes (0: not measurable)."""
+KIND_NAMES = {SILHOUETTE: "silhouette", DEPTH_JUMP: "depth jump", CREASE: "crease", FLUSH: "flush"}
 
-    A mesh's feature edges include element outlines on flush faces (a slab edge in a wall) that draw no
-    line in the photo; measured, they would latch onto texture.
+
+def sample_kinds(
+    views: list[EdgeView], S: EdgeSamples, T: np.ndarray, V: np.ndarray, F: np.ndarray, cfg: EdgeFitConfig
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per view, what image edge each sample draws at pose ``T`` and which way it faces: (kind [N] int8, side [N]).
+
+    Kind 0: not measurable (hidden by the BIM itself, behind a surface the dense depth observed in front, or
+    outside the image); ``SILHOUETTE``: one side of it is background; ``DEPTH_JUMP``: both sides are BIM at
+    depths apart by the occlusion tolerance; ``CREASE``: another face direction; ``FLUSH``: none of these (an
+    element outline on flush faces). Side: +1 where the sample's image normal points to the background or the
+    farther surface (of a crease: the face farther at the probe), -1 where it points to the BIM or the nearer
+    one, 0 for flush outlines and the unmeasurable.
     """
     X = sim3.apply(T, S.points)
     D = sim3.apply_rotation(T, S.directions)
@@ -157,12 +164,64 @@ def usable_samples(
         both = fa & fb
         with np.errstate(invalid="ignore"):  # inf - inf where a side sees no face: masked by ``both``
             jump = np.abs(np.where(both, za - zb, 0.0)) > cfg.occlusion_tolerance * z[idx]
+            farther_plus = np.where(both, za > zb, False)
         crease = np.abs(np.sum(na * nb, axis=1)) < cos_crease
-        real = (fa != fb) | (both & (jump | crease)) if cfg.require_image_edge else np.ones(len(idx), bool)
-        keep = np.zeros(len(X), bool)
-        keep[idx[real]] = True
-        out.append(keep)
+        k = np.full(len(idx), FLUSH, np.int8)
+        k[both & crease & ~jump] = CREASE
+        k[both & jump] = DEPTH_JUMP
+        k[fa != fb] = SILHOUETTE
+        side = np.zeros(len(idx))
+        side[fa != fb] = np.where(fb[fa != fb], 1.0, -1.0)  # the + side has no face: background
+        bent = both & (jump | crease)
+        side[bent] = np.where(farther_plus[bent], 1.0, -1.0)
+        kind = np.zeros(len(X), np.int8)
+        kind[idx] = k
+        sides = np.zeros(len(X))
+        sides[idx] = side
+        out.append((kind, sides))
     return out
+
+
+def usable_samples(
+    views: list[EdgeView], S: EdgeSamples, T: np.ndarray, V: np.ndarray, F: np.ndarray, cfg: EdgeFitConfig
+) -> list[np.ndarray]:
+    """Per view, the samples [N] bool that can be measured at pose ``T``: unhidden by the BIM itself, not
+    behind a surface the dense depth observed in front (an occluder: scaffold, crane, container), and an
+    image edge of the BIM there: one side of it is background, a depth jump or another face direction
+    (``sample_kinds``; any measurable one without ``cfg.require_image_edge``).
+
+    A mesh's feature edges include element outlines on flush faces (a slab edge in a wall) that draw no
+    line in the photo; measured, they would latch onto texture.
+    """
+    if cfg.require_image_edge:
+        return [(k > 0) & (k != FLUSH) for k, _ in sample_kinds(views, S, T, V, F, cfg)]
+    return [k > 0 for k, _ in sample_kinds(views, S, T, V, F, cfg)]
+
+
+def offsets_by_kind(
+    views: list[EdgeView],
+    S: EdgeSamples,
+    T: np.ndarray,
+    V: np.ndarray,
+    F: np.ndarray,
+    cfg: EdgeFitConfig,
+    radius: float,
+) -> dict[str, np.ndarray]:
+    """The image edges found at pose ``T`` within ``radius`` of each measurable sample, per kind of edge
+    (``KIND_NAMES``): the signed offset (px) from the projected sample to the photo's edge, positive towards the
+    background or the farther surface (flush outlines: along the sample's normal, unsigned). At the true
+    pose a kind whose median is off zero is a bias of the detector there (``benchmarks/edge_polish.py
+    --by-kind``)."""
+    X = sim3.apply(T, S.points)
+    D = sim3.apply_rotation(T, S.directions)
+    found: dict[str, list[np.ndarray]] = {name: [] for name in KIND_NAMES.values()}
+    for ev, (kind, side) in zip(views, sample_kinds(views, S, T, V, F, cfg)):
+        idx, _, off, ok = _view_matches(ev, X, D, kind > 0, radius, cfg)
+        for code, name in KIND_NAMES.items():
+            sel = ok & (kind[idx] == code)
+            s = side[idx[sel]]
+            found[name].append(off[sel] * np.where(s == 0, 1.0, s))
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in found.items()}
 
 
 def _depth_supported(
