@@ -43,6 +43,7 @@ from bim_align.align.edge_fit import (
     fit_edges,
     offsets_by_kind,
     split_view_agreement,
+    tukey_c,
 )
 from bim_align.align.sim3 import apply as sim3_apply
 from bim_align.align.views import load_views
@@ -100,7 +101,7 @@ def one_run(
     if by_kind:
         rows = []
         for radius in cfg.radii_px:
-            c = cfg.tukey_c_px * radius / max(cfg.radii_px)
+            c = tukey_c(cfg, radius)
             for kind, off in offsets_by_kind(evs, S, T0, V, F, cfg, radius).items():
                 inl = off[np.abs(off) < c]
                 med = float(np.median(inl)) if len(inl) else float("nan")

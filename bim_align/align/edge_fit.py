@@ -164,7 +164,6 @@ def sample_kinds(
         both = fa & fb
         with np.errstate(invalid="ignore"):  # inf - inf where a side sees no face: masked by ``both``
             jump = np.abs(np.where(both, za - zb, 0.0)) > cfg.occlusion_tolerance * z[idx]
-            farther_plus = np.where(both, za > zb, False)
         crease = np.abs(np.sum(na * nb, axis=1)) < cos_crease
         k = np.full(len(idx), FLUSH, np.int8)
         k[both & crease & ~jump] = CREASE
@@ -173,7 +172,7 @@ def sample_kinds(
         side = np.zeros(len(idx))
         side[fa != fb] = np.where(fb[fa != fb], 1.0, -1.0)  # the + side has no face: background
         bent = both & (jump | crease)
-        side[bent] = np.where(farther_plus[bent], 1.0, -1.0)
+        side[bent] = np.where(za[bent] > zb[bent], 1.0, -1.0)
         kind = np.zeros(len(X), np.int8)
         kind[idx] = k
         sides = np.zeros(len(X))
@@ -313,6 +312,11 @@ def _matches(
     return _Matches(cat(Xs), cat(vs), cat(ns), cat(rs), tested)
 
 
+def tukey_c(cfg: EdgeFitConfig, radius: float) -> float:
+    """Tukey's constant (px) at search ``radius``: ``cfg.tukey_c_px`` at the first radius, scaled with it."""
+    return cfg.tukey_c_px * radius / max(cfg.radii_px)
+
+
 def _tukey_weights(r: np.ndarray, c: float) -> np.ndarray:
     u = np.clip(np.abs(r) / c, 0.0, 1.0)
     return (1.0 - u**2) ** 2
@@ -393,13 +397,13 @@ def fit_edges(
     Vw = sim3.apply(T, V)
     centre = Vw.mean(axis=0)
     L = float(np.linalg.norm(np.ptp(Vw, axis=0)))
-    c_final = cfg.tukey_c_px * cfg.radii_px[-1] / max(cfg.radii_px)
+    c_final = tukey_c(cfg, cfg.radii_px[-1])
     # visibility from the start pose only: the fit moves edges by pixels, which changes no z-buffer test
     # that matters and saves one ray cast per view and iteration
     usable = usable_samples(views, S, T, V, faces, cfg)
     T_cur, iters = T.copy(), 0
     for radius in cfg.radii_px:
-        c = cfg.tukey_c_px * radius / max(cfg.radii_px)
+        c = tukey_c(cfg, radius)
         for _ in range(cfg.iterations):
             m = _matches(views, S, T_cur, usable, radius, cfg)
             p = _gn_step(views, m, c, centre, L)
