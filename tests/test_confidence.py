@@ -482,9 +482,10 @@ def test_subpixel_checks_name_each_check_that_fired():
     assert names == ["occluded", "mask_iou", "refine_shift", "refine_scale"] and len(reasons) == 4
 
 
-def _fine_confidence(a, start, T, summary=None, verification=None):
+def _fine_confidence(a, start, T, summary=None, verification=None, with_verifier=False):
     """The fine stage's confidence in ``a``'s run folder from ``start`` (the coarse result) to ``T``, with
-    ``summary`` as priors/summary.json (removed afterwards: the run folder is the module's)."""
+    ``summary`` as priors/summary.json (removed afterwards: the run folder is the module's); with the stage's
+    verifier when ``with_verifier`` (as the pipeline passes it)."""
     from bim_align.align.confidence import stage_confidence, stage_verifier
     from bim_align.io.colmap import read_sparse_model
 
@@ -501,7 +502,14 @@ def _fine_confidence(a, start, T, summary=None, verification=None):
         path.write_text(json.dumps(summary))
     try:
         verify = stage_verifier(run, read_sparse_model(run.sfm_dir).cameras, c.vertices, c.faces, coarse)
-        return stage_confidence(verify(T), T, coarse, 0.1, verification or {"outcome": "kept its result"})
+        return stage_confidence(
+            verify(T),
+            T,
+            coarse,
+            0.1,
+            verification or {"outcome": "kept its result"},
+            verifier=verify if with_verifier else None,
+        )
     finally:
         path.unlink(missing_ok=True)
 
@@ -539,6 +547,43 @@ def test_a_fine_result_the_evidence_does_not_back_below_a_pixel_is_low_with_its_
     conf = _fine_confidence(stage_run, turned(T, 1.0, c.ground[:3], ctr), T, _views(0.92))
     assert conf["level"] == "low" and conf["fired"] == ["refine_shift"], conf["subpixel"]
     assert conf["subpixel"]["facts"]["refine_shift_px"] > 0.5 and any("px" in r for r in conf["reasons"])
+
+
+def test_the_verification_referees_the_refine_shift():
+    from bim_align.align.confidence import subpixel_checks
+    from bim_align.align.config import VerifyConfig
+
+    cfg = VerifyConfig(max_refine_shift=0.00125, refine_shift_t=3.0)
+    moved = {"refine_shift": 0.0017, "refine_shift_px": 0.68}
+    views = {"refine_shift_wins": 12.0, "refine_shift_views": 12.0}
+    assert subpixel_checks(moved, cfg)[0] == ["refine_shift"]  # not compared: the shift alone decides
+    # every view prefers the moved result: the geometry vouches for the move
+    assert subpixel_checks({**moved, **views, "refine_shift_t": 3.4}, cfg) == ([], [])
+    names, reasons = subpixel_checks({**moved, **views, "refine_shift_wins": 8.0, "refine_shift_t": 1.8}, cfg)
+    assert names == ["refine_shift"] and "8 of 12 views, t 1.8" in reasons[0]
+    off = cfg.model_copy(update={"refine_shift_t": None})
+    assert subpixel_checks({**moved, **views, "refine_shift_t": 9.0}, off)[0] == ["refine_shift"]
+
+
+def test_a_move_the_verification_prefers_view_after_view_is_no_doubt_and_one_away_from_the_truth_is(
+    stage_run,
+):
+    c = stage_run["case"]
+    T = c.T_true
+    ctr = c.building.mean(0)
+    off = turned(T, 1.0, c.ground[:3], ctr)  # 0.9 px from the truth here
+    # the fine stage corrected a start a degree off onto the truth: every view prefers its result
+    conf = _fine_confidence(stage_run, off, T, _views(0.92), with_verifier=True)
+    facts = conf["subpixel"]["facts"]
+    assert facts["refine_shift_px"] > 0.5 and facts["refine_shift_t"] >= 3.0, facts
+    assert conf["level"] == "high" and conf["subpixel"]["fired"] == [], conf
+    # it moved a start at the truth a degree away: the verification prefers the start, the shift counts
+    conf = _fine_confidence(stage_run, T, off, _views(0.92), with_verifier=True)
+    facts = conf["subpixel"]["facts"]
+    assert facts["refine_shift_t"] < 0 and conf["fired"] == ["refine_shift"], conf
+    assert any("would settle it" in r for r in conf["reasons"])
+    # without the verifier (older callers) the shift alone decides, as before
+    assert _fine_confidence(stage_run, off, T, _views(0.92))["fired"] == ["refine_shift"]
 
 
 def test_the_edge_split_referees_the_refine_shift():

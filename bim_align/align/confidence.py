@@ -204,6 +204,37 @@ with the result; a polish that merely did not lower its own cost found the resul
 which is no doubt."""
 
 
+def refine_shift_unsettled(facts: Mapping[str, float], cfg: VerifyConfig) -> bool:
+    """The fine stage moved its start further than ``cfg.max_refine_shift`` and the edge polish's split check
+    (where it ran) does not settle it: the mask-free edges do not pin the pose consistently either."""
+    shift = facts.get("refine_shift", float("nan"))
+    split = facts.get("edge_split", float("nan"))
+    refereed = bool(np.isfinite(split))
+    return bool(
+        np.isfinite(shift) and shift > cfg.max_refine_shift and (not refereed or split > cfg.max_edge_split)
+    )
+
+
+def _shift_vouched(facts: Mapping[str, float], cfg: VerifyConfig) -> bool:
+    """The verification prefers the moved result over its start view after view (``cfg.refine_shift_t``)."""
+    t = facts.get("refine_shift_t", float("nan"))
+    return cfg.refine_shift_t is not None and bool(np.isfinite(t)) and t >= cfg.refine_shift_t
+
+
+def shift_views(verifier: Verifier, T_photo: np.ndarray, start: np.ndarray) -> dict[str, float]:
+    """The facts ``subpixel_checks`` reads to referee a refine shift by the verification: the per-view
+    comparison (``verify.view_consistency``) of the photometric result ``T_photo`` over its ``start``."""
+    c = verifier.consistency(T_photo, start)
+    t = c.get("t")
+    if t is None:  # under two views: no comparison to make
+        return {}
+    return {
+        "refine_shift_t": float(t),
+        "refine_shift_wins": float(c["wins"] or 0),
+        "refine_shift_views": float(c["views"] or 0),
+    }
+
+
 def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list[str], list[str]]:
     """(names, reasons) of the checks on ``trust_facts`` that say the final result is not trustworthy at
     the sub-pixel level, although it may explain the photos at the verification's coarse resolution."""
@@ -224,14 +255,12 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
             f"the building masks agree with the aligned BIM's silhouette only at median IoU {iou:.2f} "
             f"(at least {cfg.min_mask_iou:g} expected): check the masks under priors/masks"
         )
-    shift = facts.get("refine_shift", float("nan"))
-    split = facts.get("edge_split", float("nan"))
-    # With an edge polish and its split check the mask-free edges referee the photometric/geometric
-    # disagreement: it counts only when the edges do not pin the pose consistently either.
-    refereed = bool(np.isfinite(split))
-    if np.isfinite(shift) and shift > cfg.max_refine_shift and (not refereed or split > cfg.max_edge_split):
+    if refine_shift_unsettled(facts, cfg) and not _shift_vouched(facts, cfg):
         names.append("refine_shift")
         px = facts.get("refine_shift_px", float("nan"))
+        shift = facts["refine_shift"]
+        refereed = bool(np.isfinite(facts.get("edge_split", float("nan"))))
+        t = facts.get("refine_shift_t", float("nan"))
         reasons.append(
             f"the fine stage moved the geometrically polished coarse result by {px:.2f} px "
             f"({1000 * shift:.2f} per mille of the photos' diagonal; at most {1000 * cfg.max_refine_shift:.2f} "
@@ -242,6 +271,13 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
                 f"{facts.get('edge_split_px', float('nan')):.2f} px (at most {1000 * cfg.max_edge_split:.2f} "
                 "per mille of the diagonal expected), so they do not settle it"
                 if refereed
+                else ""
+            )
+            + (
+                f"; the verification prefers the moved result in {int(facts['refine_shift_wins'])} of "
+                f"{int(facts['refine_shift_views'])} views, t {t:.1f} (at least {cfg.refine_shift_t:g} "
+                "would settle it)"
+                if np.isfinite(t) and cfg.refine_shift_t is not None
                 else ""
             )
         )
@@ -385,18 +421,16 @@ def _final_stage_facts(
     alignment: AlignmentArtifact,
     terms: Mapping[str, float],
     verification: Mapping,
+    vcfg: VerifyConfig,
+    verifier: Verifier | None = None,
 ) -> dict[str, float]:
-    """``trust_facts`` of the final stage's result ``T``, with what its edge polish (if any) recorded."""
+    """``trust_facts`` of the final stage's result ``T``, with what its edge polish (if any) recorded and, where
+    the refine shift is otherwise unsettled and a ``verifier`` is given, the verification's view-by-view
+    comparison of the moved result with its start (``shift_views``)."""
     edge = verification.get("edge_polish") or {}
-    # The refine-shift checks compare the photometric result with its geometric start, as calibrated; an
-    # applied edge polish moved it on (by 0.4-0.7 px on the tuning runs, good and bad alike), so they
-    # read the polish's start.
-    T_photo = (
-        np.asarray(edge["start_matrix"], np.float64)
-        if edge.get("outcome") == "applied" and edge.get("start_matrix") is not None
-        else T
-    )
-    facts = trust_facts(run, T_photo, np.asarray(alignment.bim_to_sfm, np.float64), terms)
+    T_photo = photometric_result(T, verification)
+    start = np.asarray(alignment.bim_to_sfm, np.float64)
+    facts = trust_facts(run, T_photo, start, terms)
     if edge.get("shift_px") is not None:
         # the shift is report-only: on the tuning runs it did not separate good from biased results
         facts["edge_shift_px"] = float(edge["shift_px"])
@@ -408,7 +442,19 @@ def _final_stage_facts(
     if edge.get("split") is not None and edge.get("outcome") == "applied":
         facts["edge_split_px"] = float(edge["split_px"])
         facts["edge_split"] = float(edge["split"])
+    if verifier is not None and vcfg.refine_shift_t is not None and refine_shift_unsettled(facts, vcfg):
+        facts.update(shift_views(verifier, T_photo, start))
     return facts
+
+
+def photometric_result(T: np.ndarray, verification: Mapping[str, Any]) -> np.ndarray:
+    """The final stage's photometric (3DGS) result that the refine-shift checks compare with its geometric start,
+    as calibrated: an applied edge polish moved it on (by 0.4-0.7 px on the tuning runs, good and bad alike),
+    so they read the polish's start; else ``T`` itself."""
+    edge = verification.get("edge_polish") or {}
+    if edge.get("outcome") == "applied" and edge.get("start_matrix") is not None:
+        return np.asarray(edge["start_matrix"], np.float64)
+    return np.asarray(T, np.float64)
 
 
 def stage_confidence(
@@ -449,7 +495,9 @@ def stage_confidence(
     fired += ["up_disagreement"] * len(notes)
     subpixel = None
     if (stage or _stage_of(alignment)) == FINAL_STAGE and alignment.run_dir:
-        facts = _final_stage_facts(RunFolder(alignment.run_dir), T, alignment, terms, verification)
+        facts = _final_stage_facts(
+            RunFolder(alignment.run_dir), T, alignment, terms, verification, vcfg, verifier
+        )
         names, reasons = subpixel_checks(facts, vcfg)
         subpixel = {"facts": facts, "fired": names}
         notes, fired = notes + reasons, fired + names

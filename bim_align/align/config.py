@@ -77,6 +77,15 @@ class VerifyConfig(StageConfig):
     for the sub-pixel failures (fine 4.6x and 5.1x the manual baseline, zoo 0 and 9), 0.45 px for the good
     zoo 1 (1.3x); 0.64 px on a base-generator demo run whose fine stage rightly corrected a clutter-biased ICP
     scale (0.54x: a false low, the price of never vouching for an unbacked sub-pixel result)."""
+    refine_shift_t: float | None = Field(3.0, gt=0)
+    """... and the verification referees it too: a shift over ``max_refine_shift`` does not count where the
+    verification prefers the moved (photometric) result over its start view after view, the paired t of the
+    per-view score differences (``verify.view_consistency``) at least this (3.0, the convention of
+    ``min_margin_t``, not fitted): the building cloud's geometry then vouches for the move. On the 14 tuning
+    runs of stop 35 (zoo 0, 2, 5, 6, 7, 9, 11, 14, 19, 23, 31, 35, 43, 47) the shift fired on five; t 3.39 on zoo
+    5 (1.43x the manual baseline, the check's only false low there with no other reason), 1.57 / 1.88 / 1.80
+    on zoo 7 (3.55x) / 31 / 47 and -26 on zoo 35, whose 3DGS result went astray (3.2 px) before the edge
+    polish found its way back. None: the shift is judged without it."""
     max_edge_split: float = Field(0.0002, gt=0, le=0.1)
     """Sub-pixel trust, only where the fine stage's edge polish was applied with ``edge_split_check``: the edge
     fits on the even and on the odd views, both from the polished pose, then referee ``max_refine_shift``: a
