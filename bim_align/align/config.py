@@ -83,9 +83,9 @@ class VerifyConfig(StageConfig):
     per-view score differences (``verify.view_consistency``) at least this (3.0, the convention of
     ``min_margin_t``, not fitted): the building cloud's geometry then vouches for the move. On the 14 tuning
     runs of stop 35 (zoo 0, 2, 5, 6, 7, 9, 11, 14, 19, 23, 31, 35, 43, 47) the shift fired on five; t 3.39 on zoo
-    5 (1.43x the manual baseline, the check's only false low there with no other reason), 1.57 / 1.88 / 1.80
-    on zoo 7 (3.55x) / 31 / 47 and -26 on zoo 35, whose 3DGS result went astray (3.2 px) before the edge
-    polish found its way back. None: the shift is judged without it."""
+    5 and 1.80 on zoo 47 (1.43x and 1.26x the manual baseline, the runs it alone made low), 1.57 / 1.88 on zoo 7
+    (3.55x) / 31 and -26 on zoo 35, whose 3DGS result went astray (3.2 px) before the edge polish found its way
+    back (``benchmarks/refine_shift.py``). None: the shift is judged without it."""
     max_edge_split: float = Field(0.0002, gt=0, le=0.1)
     """Sub-pixel trust, only where the fine stage's edge polish was applied with ``edge_split_check``: the edge
     fits on the even and on the odd views, both from the polished pose, then referee ``max_refine_shift``: a
