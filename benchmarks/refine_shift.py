@@ -4,9 +4,10 @@
 
 Per run: fine / manual (``metrics.json``), the final level and the checks that fired as the run wrote them, the
 refine shift (px) and the edge split (px) of its ``subpixel`` facts, the verification's view-by-view preference of
-the photometric (3DGS) result over the coarse result it started from (``confidence.shift_views``: the comparison
-the final stage makes where the shift is not otherwise settled, here for every run), and whether the refine
-shift counts with it under the default ``VerifyConfig`` (``subpixel_checks``). Tune on zoo seeds below 1000.
+the photometric (3DGS) result (``confidence.photometric_result``) over the coarse result it started from
+(``confidence.shift_views``: the comparison the final stage makes where the shift is not otherwise settled, here
+for every run), and whether the refine shift counts with it under the default ``VerifyConfig``
+(``subpixel_checks``). Tune on zoo seeds below 1000.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bim_align.align.confidence import shift_views, stage_verifier, subpixel_checks
+from bim_align.align.confidence import photometric_result, shift_views, stage_verifier, subpixel_checks
 from bim_align.align.config import VerifyConfig
 from bim_align.artifacts import AlignmentArtifact
 from bim_align.io.bim import load_mesh_npz, run_bim_mesh_path
@@ -50,8 +51,9 @@ def one_run(d: Path, cfg: VerifyConfig) -> str:
         st = json.loads((d / "metrics.json").read_text())["stages"]
         ratio = st["fine"]["rmse_px"]["mean"] / st["manual"]["rmse_px"]["mean"]
     stages = doc["stages"]
-    photo = stages.get("fine_3dgs", stages["fine"])
-    views = shift_views(verifier, np.asarray(photo, np.float64), np.asarray(stages["coarse"], np.float64))
+    verification = (doc.get("history", {}).get("fine") or {}).get("verification") or {}
+    photo = photometric_result(np.asarray(stages["fine"], np.float64), verification)
+    views = shift_views(verifier, photo, np.asarray(stages["coarse"], np.float64))
     counts = "refine_shift" in subpixel_checks({**facts, **views}, cfg)[0]
     return (
         f"| {d} | {ratio:.2f} | {conf['level']} | {', '.join(conf.get('fired', [])) or '-'} "
