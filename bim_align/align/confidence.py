@@ -29,6 +29,12 @@ if TYPE_CHECKING:
     from bim_align.run_folder import RunFolder
 
 
+def views_agree(t: float | None, bar: float | None) -> bool:
+    """Whether a per-view comparison (``verify.view_consistency``'s paired ``t``) settles a doubt: ``t`` at
+    least ``bar`` (``VerifyConfig.min_margin_t``, ``refine_shift_t``; None: nothing settles it)."""
+    return bar is not None and t is not None and bool(np.isfinite(t)) and t >= bar
+
+
 def assess(
     terms: Mapping[str, float],
     cfg: VerifyConfig,
@@ -70,8 +76,7 @@ def assess(
     consistent = ""
     if margin is not None and np.isfinite(margin) and margin < cfg.min_margin:
         t = None if margin_views is None else margin_views.get("t")
-        views_agree = cfg.min_margin_t is not None and t is not None and t >= cfg.min_margin_t
-        if margin > 0 and views_agree and not edges_prefer_rival:
+        if margin > 0 and views_agree(t, cfg.min_margin_t) and not edges_prefer_rival:
             consistent = (
                 f", small but consistent over the views (better in {int(margin_views['wins'])} of "
                 f"{int(margin_views['views'])} views, t {t:.1f} >= {cfg.min_margin_t:g})"
@@ -215,12 +220,6 @@ def refine_shift_unsettled(facts: Mapping[str, float], cfg: VerifyConfig) -> boo
     )
 
 
-def _shift_vouched(facts: Mapping[str, float], cfg: VerifyConfig) -> bool:
-    """The verification prefers the moved result over its start view after view (``cfg.refine_shift_t``)."""
-    t = facts.get("refine_shift_t", float("nan"))
-    return cfg.refine_shift_t is not None and bool(np.isfinite(t)) and t >= cfg.refine_shift_t
-
-
 def shift_views(verifier: Verifier, T_photo: np.ndarray, start: np.ndarray) -> dict[str, float]:
     """The facts ``subpixel_checks`` reads to referee a refine shift by the verification: the per-view
     comparison (``verify.view_consistency``) of the photometric result ``T_photo`` over its ``start``."""
@@ -230,8 +229,8 @@ def shift_views(verifier: Verifier, T_photo: np.ndarray, start: np.ndarray) -> d
         return {}
     return {
         "refine_shift_t": float(t),
-        "refine_shift_wins": float(c["wins"] or 0),
-        "refine_shift_views": float(c["views"] or 0),
+        "refine_shift_wins": float(c["wins"]),
+        "refine_shift_views": float(c["views"]),
     }
 
 
@@ -255,7 +254,9 @@ def subpixel_checks(facts: Mapping[str, float], cfg: VerifyConfig) -> tuple[list
             f"the building masks agree with the aligned BIM's silhouette only at median IoU {iou:.2f} "
             f"(at least {cfg.min_mask_iou:g} expected): check the masks under priors/masks"
         )
-    if refine_shift_unsettled(facts, cfg) and not _shift_vouched(facts, cfg):
+    if refine_shift_unsettled(facts, cfg) and not views_agree(
+        facts.get("refine_shift_t"), cfg.refine_shift_t
+    ):
         names.append("refine_shift")
         px = facts.get("refine_shift_px", float("nan"))
         shift = facts["refine_shift"]
